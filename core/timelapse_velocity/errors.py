@@ -1,0 +1,54 @@
+"""One exception root for Time-lapse Velocity.
+
+Every subclass also inherits a builtin so callers may catch either
+(``except InputError`` or ``except ValueError``). Messages name the file, the
+field (key) and what was expected.
+"""
+from __future__ import annotations
+
+
+class TimelapseVelocityError(Exception):
+    """Root of every error raised on purpose by this package."""
+
+
+class InputError(TimelapseVelocityError, ValueError):
+    """Bad user input: a file, a key or a value that is not what was expected."""
+
+    def __init__(self, message: str, *, path=None, key: str | None = None):
+        where = []
+        if path is not None:
+            where.append(str(path))
+        if key:
+            where.append(f"[{key}]")
+        prefix = (" ".join(where) + ": ") if where else ""
+        super().__init__(prefix + message)
+        self.path = path
+        self.key = key
+
+
+class ConfigError(InputError):
+    """project.toml is invalid (file, key and the expectation are in the message)."""
+
+
+class MissingFileError(InputError, FileNotFoundError):
+    """A file or folder named in the project does not exist."""
+
+
+class CRSError(InputError):
+    """An unknown, missing or inconsistent coordinate reference system."""
+
+
+class RegistrationError(TimelapseVelocityError, RuntimeError):
+    """Image-to-geometry registration failed (too few matches, no convergence...)."""
+
+
+class TrackingError(TimelapseVelocityError, RuntimeError):
+    """Point tracking could not run (e.g. no usable frames in a batch)."""
+
+
+class DependencyError(TimelapseVelocityError, ImportError):
+    """An optional dependency or model weight file is missing; the message says what to install."""
+
+
+class LockError(TimelapseVelocityError, RuntimeError):
+    """Another run holds the lock on the same output folder."""
