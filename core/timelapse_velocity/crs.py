@@ -1,0 +1,172 @@
+"""Coordinate reference systems: the project CRS (LV95), transforms from input CRSs, Swiss grids.
+
+All transforms use ``always_xy=True``: (E, N[, H]) / (lon, lat) order, whatever the CRS
+axis order says. LV03 (EPSG:21781) -> LV95 (EPSG:2056) uses the CHENyx06 NTv2 grid when it
+can be found (Debian's ``proj-data`` ships it as ``CHENYX06a.gsb``; PROJ looks for
+``CHENyx06a.gsb``), and otherwise falls back to the ~1 m Helmert path with a warning.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import warnings
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CRSError
+
+log = logging.getLogger(__name__)
+
+#: Debian / user file name -> name PROJ expects.
+SWISS_GRID_NAMES = {
+    "CHENYX06a.gsb": "CHENyx06a.gsb",
+    "CHENYX06_etrs.gsb": "CHENyx06_ETRS.gsb",
+}
+GRID_SEARCH_DIRS = ("/usr/share/proj", "/usr/local/share/proj")
+
+_state = {"grid_dir": None, "checked": False}
+
+
+class GridFallbackWarning(UserWarning):
+    """A transformation ran without its high-accuracy grid."""
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "timelapse-velocity" / "proj"
+
+
+def ensure_swiss_grids(extra_dirs=()) -> Path | None:
+    """Make the CHENyx06 grids visible to PROJ; return the folder used, or None.
+
+    Looks in ``extra_dirs``, ``$TLV_GRID_DIR`` and Debian's proj-data folders for the grid
+    files (either spelling), links them under the names PROJ expects into a cache folder and
+    appends that folder to pyproj's data directories. Idempotent.
+    """
+    import pyproj.datadir
+
+    if _state["grid_dir"] is not None and not extra_dirs:
+        return _state["grid_dir"]
+    dirs = [Path(d) for d in extra_dirs]
+    if os.environ.get("TLV_GRID_DIR"):
+        dirs.append(Path(os.environ["TLV_GRID_DIR"]))
+    dirs += [Path(d) for d in GRID_SEARCH_DIRS]
+    target = _cache_dir()
+    found = False
+    for d in dirs:
+        for src_name, proj_name in SWISS_GRID_NAMES.items():
+            for candidate in (d / src_name, d / proj_name):
+                if candidate.is_file():
+                    target.mkdir(parents=True, exist_ok=True)
+                    link = target / proj_name
+                    if not link.exists():
+                        try:
+                            link.symlink_to(candidate.resolve())
+                        except OSError:
+                            import shutil
+
+                            shutil.copyfile(candidate, link)
+                    found = True
+                    break
+    _state["checked"] = True
+    if not found and not (target / "CHENyx06a.gsb").exists():
+        return None
+    pyproj.datadir.append_data_dir(str(target))
+    _clear_caches()
+    _state["grid_dir"] = target
+    return target
+
+
+def _clear_caches():
+    transformer.cache_clear()
+
+
+def get_crs(text, *, path=None, key: str | None = None):
+    """Parse a CRS given as text (``"EPSG:2056"``, WKT, PROJ string) -> ``pyproj.CRS``.
+
+    Raises CRSError naming the file and key when the CRS is missing or unknown.
+    """
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError as PyprojCRSError
+
+    if text is None or (isinstance(text, str) and not text.strip()):
+        raise CRSError("a CRS is required (e.g. \"EPSG:2056\"); none was given",
+                       path=path, key=key)
+    try:
+        return CRS.from_user_input(text)
+    except PyprojCRSError as exc:
+        raise CRSError(f"unknown CRS {str(text)[:80]!r}: expected e.g. \"EPSG:2056\" "
+                       f"or \"EPSG:21781\" ({exc})", path=path, key=key) from None
+
+
+@dataclass(frozen=True)
+class TransformInfo:
+    """A ready transformer and what it does: description, accuracy (m, -1 unknown), grid use."""
+
+    transformer: object
+    description: str
+    accuracy_m: float
+    used_grid: bool
+    fallback: bool
+
+
+def _grid_names(tr) -> list[str]:
+    names = []
+    for op in getattr(tr, "operations", None) or [tr]:
+        for g in getattr(op, "grids", []) or []:
+            names.append(g.short_name)
+    return names
+
+
+@lru_cache(maxsize=64)
+def transformer(src: str, dst: str) -> TransformInfo:
+    """Best available transformer ``src`` -> ``dst`` (always_xy), with its description.
+
+    For LV03 <-> LV95 the CHENyx06 grid is required for cm accuracy; without it the
+    Helmert fallback (~1 m) is used and a GridFallbackWarning is issued.
+    """
+    from pyproj import CRS, Transformer
+    from pyproj.transformer import TransformerGroup
+
+    if not _state["checked"]:
+        ensure_swiss_grids()
+    s, d = CRS.from_user_input(src), CRS.from_user_input(dst)
+    group = TransformerGroup(s, d, always_xy=True)
+    best = None
+    for tr in group.transformers:
+        best = tr
+        break
+    fallback = False
+    if best is None:
+        best = Transformer.from_crs(s, d, always_xy=True)
+    if group.unavailable_operations:
+        first_unavail = group.unavailable_operations[0]
+        acc_u = first_unavail.accuracy if first_unavail.accuracy is not None else -1
+        acc_b = best.accuracy if best.accuracy is not None else -1
+        if acc_u >= 0 and (acc_b < 0 or acc_u < acc_b):
+            fallback = True
+            warnings.warn(
+                f"transformation {s.to_string()} -> {d.to_string()} runs without its grid "
+                f"({first_unavail.name}); using '{best.description}' with accuracy "
+                f"{acc_b if acc_b >= 0 else 'unknown'} m instead of {acc_u} m. Install "
+                "Debian's proj-data (CHENYX06a.gsb) or set TLV_GRID_DIR.",
+                GridFallbackWarning, stacklevel=2)
+    grids = _grid_names(best)
+    acc = best.accuracy if best.accuracy is not None else -1.0
+    return TransformInfo(best, best.description, float(acc), bool(grids), fallback)
+
+
+def transform_xyz(xyz, src: str, dst: str) -> np.ndarray:
+    """(N, 3) or (N, 2) coordinates from ``src`` to ``dst`` (always_xy) -> same shape."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if str(src) == str(dst):
+        return xyz.copy()
+    info = transformer(str(src), str(dst))
+    if xyz.shape[-1] == 2:
+        x, y = info.transformer.transform(xyz[..., 0], xyz[..., 1])
+        return np.stack([x, y], axis=-1)
+    x, y, z = info.transformer.transform(xyz[..., 0], xyz[..., 1], xyz[..., 2])
+    return np.stack([x, y, z], axis=-1)
