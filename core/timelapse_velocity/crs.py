@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import os
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -170,3 +171,65 @@ def transform_xyz(xyz, src: str, dst: str) -> np.ndarray:
         return np.stack([x, y], axis=-1)
     x, y, z = info.transformer.transform(xyz[..., 0], xyz[..., 1], xyz[..., 2])
     return np.stack([x, y, z], axis=-1)
+
+
+#: Height systems met in Swiss data: EPSG code -> description.
+HEIGHT_SYSTEMS = {
+    "EPSG:5728": "LN02 levelling heights (Swiss, 'Landesnivellement 1902'), the default with LV95",
+    "EPSG:5729": "LHN95 orthometric heights (Swiss national height network 1995)",
+    "ellipsoidal": "ellipsoidal heights on the CRS ellipsoid (Bessel 1841 for CH1903/CH1903+, "
+                   "GRS80 for ETRS89/WGS84 GNSS); differ from LN02 by ~50 m in the Alps",
+}
+
+
+def height_system(crs_text) -> str:
+    """Describe the vertical datum of a CRS given as text -> one line.
+
+    A compound CRS (e.g. ``"EPSG:2056+5728"``) names its vertical part; a 2D projected CRS
+    such as EPSG:2056 carries no height system, so heights are taken as LN02 (EPSG:5728) by
+    project convention; a 3D geographic CRS (e.g. EPSG:4979) is ellipsoidal.
+    """
+    crs = get_crs(crs_text)
+    for sub in crs.sub_crs_list or []:
+        if sub.is_vertical:
+            code = sub.to_epsg()
+            key = f"EPSG:{code}" if code else None
+            return HEIGHT_SYSTEMS.get(key, f"vertical CRS {sub.name}")
+    if crs.is_vertical:
+        code = crs.to_epsg()
+        return HEIGHT_SYSTEMS.get(f"EPSG:{code}", f"vertical CRS {crs.name}")
+    if len(crs.axis_info) == 3 and crs.is_geographic:
+        return HEIGHT_SYSTEMS["ellipsoidal"]
+    return HEIGHT_SYSTEMS["EPSG:5728"] + " (assumed: the CRS is 2D)"
+
+
+@contextmanager
+def hidden_swiss_grids():
+    """Context manager: make PROJ lose the CHENyx06 grids (to exercise the fallback path).
+
+    Inside, pyproj's data directories exclude every folder holding a CHENyx06 grid and the
+    transformer cache is cleared; on exit the previous directories and state come back.
+    For tests and for comparing grid vs Helmert results.
+    """
+    import pyproj.datadir
+
+    old_dirs = pyproj.datadir.get_data_dir()
+    old_state = dict(_state)
+
+    def has_grid(d):
+        return any((Path(d) / n).is_file() for pair in SWISS_GRID_NAMES.items() for n in pair)
+
+    keep = [d for d in old_dirs.split(os.pathsep) if d and not has_grid(d)]
+    if not keep:
+        raise RuntimeError(f"cannot hide the Swiss grids: every PROJ data folder holds them "
+                           f"({old_dirs})")
+    pyproj.datadir.set_data_dir(os.pathsep.join(keep))
+    _state.update(grid_dir=None, checked=True)
+    _clear_caches()
+    try:
+        yield
+    finally:
+        pyproj.datadir.set_data_dir(old_dirs)
+        _state.clear()
+        _state.update(old_state)
+        _clear_caches()

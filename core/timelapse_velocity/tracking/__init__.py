@@ -1,0 +1,24 @@
+"""Point tracking: the Tracker contract, the classical KLT default, query layouts.
+
+``make_tracker("klt")`` (default) or ``make_tracker("pips2", ...)`` (PIPs++ in ``pips2/``,
+imported lazily because it needs torch).
+"""
+from .base import (
+    FLAG_FB_FAIL,
+    FLAG_INTERPOLATED,
+    FLAG_LOST,
+    FLAG_NAMES,
+    FLAG_UNSTABLE_FRAME,
+    Tracker,
+    TrackResult,
+    available_trackers,
+    make_tracker,
+    register_tracker,
+)
+from .queries import batch_ranges, default_mask, grid_queries, patch_median, patch_queries
+
+__all__ = [
+    "FLAG_FB_FAIL", "FLAG_INTERPOLATED", "FLAG_LOST", "FLAG_NAMES", "FLAG_UNSTABLE_FRAME",
+    "Tracker", "TrackResult", "available_trackers", "make_tracker", "register_tracker",
+    "batch_ranges", "default_mask", "grid_queries", "patch_median", "patch_queries",
+]

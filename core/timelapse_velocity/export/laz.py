@@ -1,0 +1,133 @@
+"""``tracks3d.laz``: the back-projected 3D track positions, one point per track per frame.
+
+LAS 1.4, point format 6, WKT CRS VLR (project CRS), scale 1 mm. Standard fields:
+X, Y, Z = E, N, H (metres, project CRS); ``gps_time`` = Adjusted Standard GPS Time
+(GPS seconds - 1e9, global-encoding bit 0 set). Extra dimensions:
+
+- ``track_id`` int32, ``batch`` int32, ``frame`` int32 (frame index of the sequence);
+- ``time`` float64: the frame time as Unix seconds (UTC, since 1970-01-01, no leap seconds);
+- ``v3d_m_per_day`` float32: 3D velocity (m/day) of the track's interval that contains the
+  frame time (interval [t_start, t_end]; the frame at a shared boundary takes the later
+  interval, the last frame the last one); NaN where no interval covers it;
+- ``outlier`` uint8 (1 = that interval was flagged an outlier), ``sigma_m`` float32
+  (expected 3D error, m; NaN when unknown).
+
+Only valid rows with finite E, N, H are written.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..errors import InputError
+from ..io_utils import atomic_path
+
+GPS_EPOCH_UNIX = 315964800.0  # 1980-01-06T00:00:00Z
+#: Unix times at which GPS - UTC grew by one second (leap seconds since 1980).
+_LEAPS = pd.to_datetime([
+    "1981-07-01", "1982-07-01", "1983-07-01", "1985-07-01", "1988-01-01", "1990-01-01",
+    "1991-01-01", "1992-07-01", "1993-07-01", "1994-07-01", "1996-01-01", "1997-07-01",
+    "1999-01-01", "2006-01-01", "2009-01-01", "2012-07-01", "2015-07-01", "2017-01-01",
+], utc=True)
+_LEAPS = ((_LEAPS - pd.Timestamp("1970-01-01", tz="UTC")) / pd.Timedelta(seconds=1)).to_numpy(float)
+
+
+def unix_to_adjusted_gps(unix_s: np.ndarray) -> np.ndarray:
+    """Unix seconds (UTC) -> Adjusted Standard GPS Time (GPS seconds - 1e9), leap-second aware."""
+    unix_s = np.asarray(unix_s, dtype=float)
+    leaps = np.searchsorted(_LEAPS, unix_s, side="right")
+    return unix_s - GPS_EPOCH_UNIX + leaps - 1e9
+
+
+def _unix_seconds(times: pd.Series) -> np.ndarray:
+    t = pd.to_datetime(times)
+    if t.dt.tz is None:
+        raise InputError("column 'time' holds naive datetimes; expected timezone-aware times",
+                         key="tracks3d.time")
+    utc = t.dt.tz_convert("UTC")
+    return ((utc - pd.Timestamp("1970-01-01", tz="UTC")) / pd.Timedelta(seconds=1)).to_numpy(float)
+
+
+def interval_velocity(tracks3d: pd.DataFrame, velocities: pd.DataFrame | None):
+    """Per tracks3d row: (v3d_m_per_day, outlier) of the interval containing its time."""
+    n = len(tracks3d)
+    v3d = np.full(n, np.nan)
+    out = np.zeros(n, dtype=np.uint8)
+    if velocities is None or velocities.empty:
+        return v3d, out
+    t_pt = _unix_seconds(tracks3d["time"])
+    vel = velocities.assign(_ts=_unix_seconds(velocities["t_start"]),
+                            _te=_unix_seconds(velocities["t_end"]))
+    keys = ["batch", "track_id"] if "batch" in vel and "batch" in tracks3d else ["track_id"]
+    pos = pd.Series(np.arange(n), index=tracks3d.index)
+    for key, g in vel.sort_values("_ts").groupby(keys):
+        key = key if isinstance(key, tuple) else (key,)
+        sel = np.ones(n, dtype=bool)
+        for k, val in zip(keys, key):
+            sel &= (tracks3d[k] == val).to_numpy()
+        idx = pos.to_numpy()[sel]
+        if not len(idx):
+            continue
+        ts, te = g["_ts"].to_numpy(), g["_te"].to_numpy()
+        j = np.clip(np.searchsorted(ts, t_pt[idx], side="right") - 1, 0, len(g) - 1)
+        inside = (t_pt[idx] >= ts[j] - 1e-3) & (t_pt[idx] <= te[j] + 1e-3)
+        v3d[idx[inside]] = g["v3d_m_per_day"].to_numpy(float)[j[inside]]
+        if "outlier" in g:
+            out[idx[inside]] = g["outlier"].fillna(False).astype(bool).to_numpy()[j[inside]]
+    return v3d, out
+
+
+def write_tracks_laz(path, tracks3d: pd.DataFrame, velocities: pd.DataFrame | None = None, *,
+                     crs: str = "EPSG:2056") -> Path:
+    """Write the 3D track points to ``path`` (.laz compressed, .las plain), atomically."""
+    import laspy
+    import pyproj
+
+    path = Path(path)
+    need = ("batch", "track_id", "frame", "time", "E", "N", "H")
+    missing = [c for c in need if c not in tracks3d.columns]
+    if missing:
+        raise InputError(f"tracks3d frame lacks column(s) {missing}; expected {list(need)}",
+                         path=path, key="tracks3d")
+    t = tracks3d
+    ok = np.isfinite(t[["E", "N", "H"]].to_numpy(float)).all(axis=1)
+    if "valid" in t.columns:
+        ok &= t["valid"].fillna(False).astype(bool).to_numpy()
+    t = t.loc[ok].reset_index(drop=True)
+    v3d, outl = interval_velocity(t, velocities)
+    unix = _unix_seconds(t["time"]) if len(t) else np.zeros(0)
+
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.global_encoding.gps_time_type = laspy.header.GpsTimeType.STANDARD
+    header.add_extra_dims([
+        laspy.ExtraBytesParams(name="track_id", type=np.int32, description="track id"),
+        laspy.ExtraBytesParams(name="batch", type=np.int32, description="batch index"),
+        laspy.ExtraBytesParams(name="frame", type=np.int32, description="frame index"),
+        laspy.ExtraBytesParams(name="time", type=np.float64, description="unix s UTC"),
+        laspy.ExtraBytesParams(name="v3d_m_per_day", type=np.float32, description="m/day"),
+        laspy.ExtraBytesParams(name="outlier", type=np.uint8, description="1=outlier"),
+        laspy.ExtraBytesParams(name="sigma_m", type=np.float32, description="3D error m"),
+    ])
+    xyz = t[["E", "N", "H"]].to_numpy(float)
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.floor(xyz.min(axis=0)) if len(xyz) else np.zeros(3)
+    try:
+        header.add_crs(pyproj.CRS.from_user_input(crs))
+    except pyproj.exceptions.CRSError as exc:
+        raise InputError(f"unknown CRS {crs!r}: {exc}", path=path, key="project.crs") from exc
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    las.gps_time = unix_to_adjusted_gps(unix)
+    las.track_id = t["track_id"].to_numpy(np.int32)
+    las.batch = t["batch"].to_numpy(np.int32)
+    las.frame = t["frame"].to_numpy(np.int32)
+    las.time = unix
+    las.v3d_m_per_day = v3d.astype(np.float32)
+    las.outlier = outl
+    las.sigma_m = (t["sigma_m"].to_numpy(float) if "sigma_m" in t
+                   else np.full(len(t), np.nan)).astype(np.float32)
+    with atomic_path(path) as tmp:
+        las.write(str(tmp))
+    return path

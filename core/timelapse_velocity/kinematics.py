@@ -1,0 +1,320 @@
+"""Kinematics: displacements and velocities of back-projected tracks, zones, LoD, accuracy.
+
+Input ``tracks3d``: one row per track per frame of its batch, columns batch, track_id, kind,
+name, frame, time (tz-aware), x, y (reference-frame px), E, N, H (m, project CRS, NaN when
+not back-projected), range_m, sigma_m (expected 3D error, m), valid. Output velocities are
+m/day (86 400 s), displacements metres, angles degrees; one row per track per interval
+between consecutive frames of its batch where both ends are valid.
+
+Level of detection (LoD): from |v3d| of the tracks in the ``stable`` zone, per interval and
+over all intervals, by ``lod_rule``: ``"p95"`` (95th percentile, default), ``"mean2sd"``
+(mean + k sd) or ``"mad"`` (median + k * 1.4826 MAD). Outliers (``outlier_rule``) follow the
+authors' IQR rules per zone and interval and are left out of the LoD.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from .errors import InputError
+
+log = logging.getLogger(__name__)
+
+SECONDS_PER_DAY = 86400.0
+REQUIRED_COLUMNS = ("track_id", "frame", "time", "E", "N", "H", "valid")
+LOD_RULES = ("p95", "mean2sd", "mad")
+OUTLIER_RULES = (None, "iqr25", "iqr10")
+#: fewer stable points than this in an interval -> the interval uses the overall LoD.
+MIN_LOD_POINTS = 5
+
+
+@dataclass
+class Kinematics:
+    """Result of :func:`compute_velocities`.
+
+    velocities: one row per track per interval (columns in :func:`compute_velocities`);
+    lod: zone, interval, t_start, t_end, lod_m_per_day, lod_m, n_points, method;
+    track_summary: one row per track; settings: rules and counts used; zones: the polygons
+    used (GeoDataFrame; derived ones carry ``derived=True``) or None.
+    """
+
+    velocities: pd.DataFrame
+    lod: pd.DataFrame
+    track_summary: pd.DataFrame
+    settings: dict = field(default_factory=dict)
+    zones: object = None
+
+
+def _check_columns(tracks3d: pd.DataFrame) -> None:
+    missing = [c for c in REQUIRED_COLUMNS if c not in tracks3d.columns]
+    if missing:
+        raise InputError(f"tracks3d lacks columns {missing}; expected {list(REQUIRED_COLUMNS)}",
+                         key="tracks3d")
+
+
+def displacement_intervals(tracks3d: pd.DataFrame, *, min_dt_days: float = 0.0) -> pd.DataFrame:
+    """Consecutive-frame intervals of each track -> DataFrame (no zones, LoD or outliers).
+
+    Columns: track_id, batch, kind, name, t_start, t_end, dt_days, E, N, H (start), dx_m,
+    dy_m, dz_m, d3d_m, v3d_m_per_day, vh_m_per_day, vz_m_per_day, azimuth_deg (clockwise
+    from grid north, 0..360), plunge_deg (positive downward), sigma_m (sqrt(s0^2 + s1^2)),
+    range_m (start), x_px, y_px (start reference px). Intervals shorter than
+    ``min_dt_days`` are dropped.
+    """
+    _check_columns(tracks3d)
+    t = tracks3d.sort_values(["track_id", "frame"], kind="stable").reset_index(drop=True)
+    if not isinstance(t["time"].dtype, pd.DatetimeTZDtype):
+        raise InputError(f"tracks3d column 'time' must be timezone-aware datetimes, got "
+                         f"{t['time'].dtype}", key="tracks3d.time")
+    nxt = t.groupby("track_id", sort=False).shift(-1)
+    ok = (t["valid"].astype(bool) & nxt["valid"].fillna(False).astype(bool)
+          & np.isfinite(t["E"]) & np.isfinite(nxt["E"].astype(float)))
+    a, b = t[ok], nxt[ok]
+    dt = (b["time"] - a["time"]).dt.total_seconds().to_numpy() / SECONDS_PER_DAY
+    dx = b["E"].to_numpy(float) - a["E"].to_numpy(float)
+    dy = b["N"].to_numpy(float) - a["N"].to_numpy(float)
+    dz = b["H"].to_numpy(float) - a["H"].to_numpy(float)
+    dh = np.hypot(dx, dy)
+    d3 = np.sqrt(dh ** 2 + dz ** 2)
+
+    def col(name, default):
+        return a[name].to_numpy() if name in a.columns else np.full(len(a), default)
+
+    s0 = col("sigma_m", np.nan).astype(float)
+    s1 = b["sigma_m"].to_numpy(float) if "sigma_m" in b.columns else np.full(len(a), np.nan)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = pd.DataFrame({
+            "track_id": a["track_id"].to_numpy(),
+            "batch": col("batch", 0),
+            "kind": col("kind", "grid"),
+            "name": col("name", ""),
+            "t_start": a["time"].to_numpy(),
+            "t_end": b["time"].to_numpy(),
+            "dt_days": dt,
+            "E": a["E"].to_numpy(float), "N": a["N"].to_numpy(float),
+            "H": a["H"].to_numpy(float),
+            "dx_m": dx, "dy_m": dy, "dz_m": dz, "d3d_m": d3,
+            "v3d_m_per_day": d3 / dt, "vh_m_per_day": dh / dt, "vz_m_per_day": dz / dt,
+            "azimuth_deg": np.mod(np.degrees(np.arctan2(dx, dy)), 360.0),
+            "plunge_deg": np.degrees(np.arctan2(-dz, dh)),
+            "sigma_m": np.sqrt(s0 ** 2 + s1 ** 2),
+            "range_m": col("range_m", np.nan).astype(float),
+            "x_px": col("x", np.nan).astype(float), "y_px": col("y", np.nan).astype(float),
+        })
+    out["t_start"] = out["t_start"].dt.tz_convert(t["time"].dt.tz) if len(out) else a["time"]
+    out["t_end"] = pd.to_datetime(out["t_end"]).dt.tz_convert(t["time"].dt.tz) \
+        if len(out) else b["time"]
+    keep = out["dt_days"] >= min_dt_days
+    if (~keep).any():
+        log.warning("%d intervals shorter than %.2f days dropped", int((~keep).sum()), min_dt_days)
+    return out[keep].reset_index(drop=True)
+
+
+def interval_label(t_start, t_end) -> str:
+    """ISO 8601 interval ``"t_start/t_end"`` (with offsets)."""
+    return f"{pd.Timestamp(t_start).isoformat()}/{pd.Timestamp(t_end).isoformat()}"
+
+
+def lod_value(v: np.ndarray, rule: str = "p95", k: float = 2.0) -> float:
+    """Level of detection (m/day) from stable-area velocities ``v`` (m/day) by ``rule``."""
+    v = np.abs(np.asarray(v, dtype=float))
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return float("nan")
+    if rule == "p95":
+        return float(np.percentile(v, 95))
+    if rule == "mean2sd":
+        return float(v.mean() + k * (v.std(ddof=1) if v.size > 1 else 0.0))
+    if rule == "mad":
+        med = np.median(v)
+        return float(med + k * 1.4826 * np.median(np.abs(v - med)))
+    raise InputError(f"unknown LoD rule {rule!r}; expected one of {LOD_RULES}",
+                     key="kinematics.lod_rule")
+
+
+def outlier_mask(v: np.ndarray, rule: str | None) -> np.ndarray:
+    """True where ``v`` is an outlier by the authors' IQR rule -> (N,) bool.
+
+    ``"iqr25"``: outside [Q25 - 1.5 (Q75 - Q25), Q75 + 1.5 (Q75 - Q25)];
+    ``"iqr10"``: outside [Q10 - 1.5 (Q90 - Q10), Q90 + 1.5 (Q90 - Q10)]; None: none.
+    Fewer than 4 finite values: no outliers.
+    """
+    v = np.asarray(v, dtype=float)
+    out = np.zeros(v.shape, dtype=bool)
+    if rule is None:
+        return out
+    if rule not in ("iqr25", "iqr10"):
+        raise InputError(f"unknown outlier rule {rule!r}; expected one of {OUTLIER_RULES}",
+                         key="kinematics.outlier_rule")
+    fin = np.isfinite(v)
+    if fin.sum() < 4:
+        return out
+    lo_q, hi_q = (25, 75) if rule == "iqr25" else (10, 90)
+    q_lo, q_hi = np.percentile(v[fin], [lo_q, hi_q])
+    iqr = q_hi - q_lo
+    out[fin] = (v[fin] < q_lo - 1.5 * iqr) | (v[fin] > q_hi + 1.5 * iqr)
+    return out
+
+
+def _lod_table(vel: pd.DataFrame, stable: np.ndarray, rule: str, k: float) -> pd.DataFrame:
+    s = vel[stable & ~vel["outlier"].to_numpy()]
+    rows = []
+    for (t0, t1), g in s.groupby(["t_start", "t_end"], sort=True):
+        lod = lod_value(g["v3d_m_per_day"].to_numpy(), rule, k)
+        rows.append({"zone": "stable", "interval": interval_label(t0, t1), "t_start": t0,
+                     "t_end": t1, "lod_m_per_day": lod,
+                     "lod_m": lod * float(g["dt_days"].median()),
+                     "n_points": int(len(g)), "method": rule})
+    lod_all = lod_value(s["v3d_m_per_day"].to_numpy(), rule, k)
+    rows.append({"zone": "stable", "interval": "all", "t_start": s["t_start"].min(),
+                 "t_end": s["t_end"].max(), "lod_m_per_day": lod_all,
+                 "lod_m": lod_all * float(s["dt_days"].median()) if len(s) else np.nan,
+                 "n_points": int(len(s)), "method": rule})
+    return pd.DataFrame(rows)
+
+
+def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p95",
+                       lod_k: float = 2.0, outlier_rule: str | None = None,
+                       min_dt_days: float = 0.5, zones_path=None,
+                       noise_m_per_day: float | None = None) -> Kinematics:
+    """Velocities, zones, outliers and LoD of ``tracks3d`` -> :class:`Kinematics`.
+
+    ``zones``: GeoDataFrame from :func:`zones.read_zones` (field ``zone``) or None. When it is
+    None, or holds no tracks in a ``stable`` polygon, zones are derived from the tracks
+    (:func:`zones.derive_zones`; ``noise_m_per_day`` passed on) and the LoD uses the derived
+    stable zone (``settings["lod_zone_source"] = "derived"``); an InputError naming
+    ``zones.path`` (``zones_path``) is raised when nothing stable can be derived either.
+
+    velocities columns: those of :func:`displacement_intervals` + zone, outlier (bool),
+    above_lod (bool: v3d above its interval's LoD, the overall LoD where the interval has
+    fewer than MIN_LOD_POINTS stable points), lod_m_per_day.
+    """
+    from .zones import STABLE, assign_zones, derive_zones
+
+    if lod_rule not in LOD_RULES:
+        raise InputError(f"unknown LoD rule {lod_rule!r}; expected one of {LOD_RULES}",
+                         key="kinematics.lod_rule")
+    if outlier_rule not in OUTLIER_RULES:
+        raise InputError(f"unknown outlier rule {outlier_rule!r}; expected one of "
+                         f"{OUTLIER_RULES}", key="kinematics.outlier_rule")
+    vel = displacement_intervals(tracks3d, min_dt_days=min_dt_days)
+    if vel.empty:
+        raise InputError("no interval with both ends valid; expected tracks with >= 2 valid "
+                         "back-projected frames", key="tracks3d")
+    settings = {"lod_rule": lod_rule, "lod_k": lod_k, "outlier_rule": outlier_rule,
+                "min_dt_days": min_dt_days, "min_lod_points": MIN_LOD_POINTS,
+                "sigma_combination": "sqrt(sigma_start^2 + sigma_end^2)",
+                "zones_source": "file" if zones is not None else "derived"}
+    used_zones = zones
+    if zones is None:
+        used_zones = derive_zones(vel, noise_m_per_day=noise_m_per_day)
+    vel["zone"] = assign_zones(vel["E"], vel["N"], used_zones)
+
+    outlier = np.zeros(len(vel), dtype=bool)
+    if outlier_rule is not None:
+        for _, idx in vel.groupby(["zone", "t_start", "t_end"]).indices.items():
+            outlier[idx] = outlier_mask(vel["v3d_m_per_day"].to_numpy()[idx], outlier_rule)
+    vel["outlier"] = outlier
+    settings["n_outliers"] = int(outlier.sum())
+
+    stable = (vel["zone"] == STABLE).to_numpy()
+    settings["lod_zone_source"] = settings["zones_source"]
+    if not stable.any() and zones is not None:
+        try:
+            derived = derive_zones(vel, noise_m_per_day=noise_m_per_day)
+        except InputError:
+            derived = None
+        if derived is not None:
+            stable = assign_zones(vel["E"], vel["N"], derived) == STABLE
+            settings["lod_zone_source"] = "derived"
+            log.warning("no track in a 'stable' polygon of %s; LoD from derived zones",
+                        zones_path or "the zone file")
+    if not stable.any():
+        raise InputError("no track lies in a 'stable' zone and none could be derived; a "
+                         "polygon with zone = 'stable' (ground that does not move) is needed "
+                         "for the level of detection", path=zones_path, key="zones.path")
+    lod = _lod_table(vel, stable, lod_rule, lod_k)
+    per = lod[(lod["interval"] != "all") & (lod["n_points"] >= MIN_LOD_POINTS)]
+    lod_all = float(lod.loc[lod["interval"] == "all", "lod_m_per_day"].iloc[0])
+    key = pd.MultiIndex.from_frame(vel[["t_start", "t_end"]])
+    lut = pd.Series(per["lod_m_per_day"].to_numpy(),
+                    index=pd.MultiIndex.from_frame(per[["t_start", "t_end"]]))
+    vel["lod_m_per_day"] = lut.reindex(key).fillna(lod_all).to_numpy() if len(per) else lod_all
+    vel["above_lod"] = vel["v3d_m_per_day"].to_numpy() > vel["lod_m_per_day"].to_numpy()
+    settings.update(lod_m_per_day=lod_all, n_stable=int(stable.sum()),
+                    n_intervals=int(len(vel)))
+    return Kinematics(velocities=vel, lod=lod, track_summary=track_summary(vel),
+                      settings=settings, zones=used_zones)
+
+
+def track_summary(velocities: pd.DataFrame) -> pd.DataFrame:
+    """One row per track: track_id, batch, kind, name, zone (at start), t_start, t_end,
+    n_intervals, E/N/H_start, E/N/H_end, v3d_mean_m_per_day (mean of its interval
+    velocities, outliers excluded), v_net_m_per_day (|end - start| / elapsed days),
+    frac_above_lod."""
+    v = velocities.sort_values(["track_id", "t_start"])
+    if "outlier" in v.columns:
+        vin = v[~v["outlier"]]
+    else:
+        vin = v
+    g = v.groupby("track_id", sort=True)
+    first, last = g.first(), g.last()
+    out = pd.DataFrame({
+        "track_id": first.index.to_numpy(),
+        "batch": first["batch"].to_numpy(), "kind": first["kind"].to_numpy(),
+        "name": first["name"].to_numpy(),
+        "zone": first["zone"].to_numpy() if "zone" in first else "unassigned",
+        "t_start": first["t_start"].to_numpy(), "t_end": last["t_end"].to_numpy(),
+        "n_intervals": g.size().to_numpy(),
+        "E_start": first["E"].to_numpy(), "N_start": first["N"].to_numpy(),
+        "H_start": first["H"].to_numpy(),
+        "E_end": (last["E"] + last["dx_m"]).to_numpy(),
+        "N_end": (last["N"] + last["dy_m"]).to_numpy(),
+        "H_end": (last["H"] + last["dz_m"]).to_numpy(),
+    })
+    out["t_start"] = pd.to_datetime(out["t_start"]).dt.tz_convert(v["t_start"].dt.tz)
+    out["t_end"] = pd.to_datetime(out["t_end"]).dt.tz_convert(v["t_start"].dt.tz)
+    mean = vin.groupby("track_id")["v3d_m_per_day"].mean()
+    out["v3d_mean_m_per_day"] = mean.reindex(out["track_id"]).to_numpy()
+    days = (out["t_end"] - out["t_start"]).dt.total_seconds() / SECONDS_PER_DAY
+    net = np.sqrt((out["E_end"] - out["E_start"]) ** 2 + (out["N_end"] - out["N_start"]) ** 2
+                  + (out["H_end"] - out["H_start"]) ** 2)
+    out["v_net_m_per_day"] = (net / days).to_numpy()
+    if "above_lod" in v.columns:
+        out["frac_above_lod"] = g["above_lod"].mean().to_numpy()
+    return out
+
+
+def theoretical_accuracy(range_m, rmse_px: float, focal_px: float,
+                         max_reprojection_px: float) -> pd.DataFrame:
+    """Expected 3D error by range: sigma_m = rmse_px * range / focal_px, and the
+    back-projection threshold in metres (max_reprojection_px * range / focal_px).
+
+    range_m: (N,) metres -> DataFrame[range_m, sigma_m, reproj_threshold_m].
+    """
+    r = np.asarray(range_m, dtype=float).ravel()
+    if focal_px <= 0:
+        raise InputError(f"focal length must be > 0 px, got {focal_px}", key="camera.focal_px")
+    return pd.DataFrame({"range_m": r, "sigma_m": rmse_px * r / focal_px,
+                         "reproj_threshold_m": max_reprojection_px * r / focal_px})
+
+
+def accuracy_by_zone(velocities: pd.DataFrame) -> pd.DataFrame:
+    """Per zone: n, range_median_m, range_p95_m, sigma_median_m, sigma_p95_m (sigma of the
+    interval displacement, m) and the same as m/day over the median interval."""
+    rows = []
+    for zone, g in velocities.groupby("zone"):
+        r = g["range_m"].to_numpy(float) if "range_m" in g else np.full(len(g), np.nan)
+        s = g["sigma_m"].to_numpy(float)
+        fr, fs = r[np.isfinite(r)], s[np.isfinite(s)]
+        dtm = float(g["dt_days"].median())
+        rows.append({"zone": zone, "n": int(len(g)),
+                     "range_median_m": float(np.median(fr)) if fr.size else np.nan,
+                     "range_p95_m": float(np.percentile(fr, 95)) if fr.size else np.nan,
+                     "sigma_median_m": float(np.median(fs)) if fs.size else np.nan,
+                     "sigma_p95_m": float(np.percentile(fs, 95)) if fs.size else np.nan,
+                     "sigma_median_m_per_day": float(np.median(fs)) / dtm if fs.size else np.nan})
+    return pd.DataFrame(rows)

@@ -1,0 +1,653 @@
+"""Image-to-geometry registration: resection from 2D-3D points and the render-match-resect loop.
+
+:func:`resect` fits a pinhole camera (pose, focal length, principal point, optional OpenCV
+distortion) to pixel <-> world correspondences: RANSAC (OpenCV PnP from an approximate
+camera and/or a normalised DLT) followed by robust Levenberg-Marquardt (``scipy``
+``least_squares``, soft-L1 loss) with re-selection of inliers. World points are shifted to a
+local origin (the approximate camera centre, else their median) before any float work.
+
+:func:`register_camera` follows Hendrickx et al.: render the coloured point cloud from the
+current camera, match the real image against the rendering, reject outliers with a
+fundamental-matrix RANSAC between the two images, give each synthetic keypoint the 3D point
+of the nearest valid rendered pixel (within ``max_assign_px``), resect, and iterate from the
+new pose. It raises :class:`RegistrationError` (after writing a diagnostic figure) rather
+than return a doubtful camera.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .camera import Camera, rotation_angle_deg
+from .errors import InputError, RegistrationError
+
+log = logging.getLogger(__name__)
+
+DISTORTION_MODES = ("none", "auto", "k1k2", "full")
+
+
+@dataclass
+class ResectionResult:
+    """camera: fitted Camera. inliers: (N,) bool. rmse_px: inlier RMS reprojection error (px).
+    residuals_px: (N, 2) reprojection residuals of all points (projected - observed).
+    distortion_fitted: whether distortion coefficients were estimated."""
+
+    camera: Camera
+    inliers: np.ndarray
+    rmse_px: float
+    residuals_px: np.ndarray
+    distortion_fitted: bool = False
+
+    @property
+    def n_inliers(self) -> int:
+        return int(np.count_nonzero(self.inliers))
+
+
+@dataclass
+class RegistrationResult:
+    """Outcome of :func:`register_camera`.
+
+    camera: registered Camera. rmse_px / n_inliers / n_matches: of the last iteration.
+    iterations: one dict per iteration (matches, geometric_inliers, assigned, inliers,
+    rmse_px, centre_change_m, rotation_change_deg, focal_change_rel, shift_px, seconds).
+    rendering: the rendering from the *final* camera (reuse it for back-projection).
+    """
+
+    camera: Camera
+    rmse_px: float
+    n_inliers: int
+    n_matches: int
+    iterations: list = field(default_factory=list)
+    distortion_fitted: bool = False
+    rendering: object = None
+
+
+# ==== camera parameter vector ==================================================================
+class _Model:
+    """Maps a parameter vector to a camera in local coordinates (origin ``origin``)."""
+
+    def __init__(self, cam: Camera, origin, fit_focal, fit_pp, dist_mode):
+        self.cam0 = cam
+        self.origin = np.asarray(origin, float)
+        self.fit_focal, self.fit_pp = fit_focal, fit_pp
+        self.n_dist = {"none": 0, "k1k2": 2, "full": 5}[dist_mode]
+
+    def pack(self, cam: Camera) -> np.ndarray:
+        import cv2
+
+        rvec = cv2.Rodrigues(cam.R)[0].ravel()
+        x = [rvec, cam.C - self.origin]
+        if self.fit_focal:
+            x.append([cam.focal_px])
+        if self.fit_pp:
+            x.append(cam.K[:2, 2])
+        if self.n_dist:
+            x.append(cam.dist[: self.n_dist])
+        return np.concatenate([np.asarray(v, float).ravel() for v in x])
+
+    def unpack(self, x):
+        rvec, c = x[:3], x[3:6]
+        i = 6
+        f = self.cam0.focal_px
+        cx, cy = self.cam0.K[0, 2], self.cam0.K[1, 2]
+        if self.fit_focal:
+            f = x[i]
+            i += 1
+        if self.fit_pp:
+            cx, cy = x[i], x[i + 1]
+            i += 2
+        dist = np.zeros(5)
+        if self.n_dist:
+            dist[: self.n_dist] = x[i:i + self.n_dist]
+        return rvec, c, f, cx, cy, dist
+
+    def camera(self, x) -> Camera:
+        import cv2
+
+        rvec, c, f, cx, cy, dist = self.unpack(x)
+        K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+        return Camera(self.cam0.width, self.cam0.height, K, cv2.Rodrigues(rvec)[0],
+                      c + self.origin, dist)
+
+    def residuals(self, x, px, xyz_local):
+        import cv2
+
+        rvec, c, f, cx, cy, dist = self.unpack(x)
+        R = cv2.Rodrigues(rvec)[0]
+        pc = (xyz_local - c) @ R.T
+        z = pc[:, 2]
+        good = z > 1e-6
+        zs = np.where(good, z, 1.0)
+        xn, yn = pc[:, 0] / zs, pc[:, 1] / zs
+        if self.n_dist:
+            k1, k2, p1, p2, k3 = dist
+            r2 = xn * xn + yn * yn
+            rad = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 ** 3
+            xd = xn * rad + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
+            yd = yn * rad + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
+        else:
+            xd, yd = xn, yn
+        res = np.column_stack([f * xd + cx - px[:, 0], f * yd + cy - px[:, 1]])
+        res[~good] = 1e3
+        return res
+
+
+def _reproj_errors(cam: Camera, px, xyz):
+    proj, depth = cam.project(xyz)
+    res = proj - px
+    res[~(depth > 0)] = 1e6
+    return res, np.linalg.norm(res, axis=1)
+
+
+def _coverage_ok(px, inl, width, height, grid=4, min_per_cell=5, frac=0.7) -> bool:
+    p = px[inl]
+    if len(p) == 0:
+        return False
+    gx = np.clip((p[:, 0] / width * grid).astype(int), 0, grid - 1)
+    gy = np.clip((p[:, 1] / height * grid).astype(int), 0, grid - 1)
+    counts = np.bincount(gy * grid + gx, minlength=grid * grid)
+    return np.count_nonzero(counts >= min_per_cell) >= frac * grid * grid
+
+
+def _distortion_plausible(cam: Camera) -> bool:
+    """Radial mapping monotonic and within 25 % over the image diagonal."""
+    k1, k2, p1, p2, k3 = cam.dist
+    corners = np.array([[0, 0], [cam.width - 1, 0], [0, cam.height - 1],
+                        [cam.width - 1, cam.height - 1]], float)
+    rmax = np.max(np.linalg.norm((corners - cam.K[:2, 2]) / cam.focal_px, axis=1)) * 1.05
+    r = np.linspace(0, rmax, 50)
+    rd = r * (1 + k1 * r ** 2 + k2 * r ** 4 + k3 * r ** 6)
+    return bool(np.all(np.diff(rd) > 0) and np.max(np.abs(rd[1:] / r[1:] - 1)) < 0.25
+                and max(abs(p1), abs(p2)) < 0.05)
+
+
+def _refine(cam, px, xyz_local, origin, inl, fit_focal, fit_pp, dist_mode, f_scale):
+    from scipy.optimize import least_squares
+
+    model = _Model(cam, origin, fit_focal, fit_pp, dist_mode)
+    x0 = model.pack(cam)
+    p, X = px[inl], xyz_local[inl]
+    sol = least_squares(lambda x: model.residuals(x, p, X).ravel(), x0, method="trf",
+                        loss="soft_l1", f_scale=f_scale, x_scale="jac", max_nfev=200)
+    return model.camera(sol.x)
+
+
+# ==== DLT ====================================================================================
+def _normaliser(pts):
+    c = pts.mean(axis=0)
+    d = np.sqrt(((pts - c) ** 2).sum(axis=1)).mean()
+    s = math.sqrt(pts.shape[1]) / max(d, 1e-12)
+    T = np.eye(pts.shape[1] + 1)
+    T[:-1, :-1] *= s
+    T[:-1, -1] = -s * c
+    return T
+
+
+def _dlt(px, xyz):
+    """3x4 projection matrix from >= 6 correspondences (normalised DLT)."""
+    T2, T3 = _normaliser(px), _normaliser(xyz)
+    p = (np.column_stack([px, np.ones(len(px))]) @ T2.T)
+    X = (np.column_stack([xyz, np.ones(len(xyz))]) @ T3.T)
+    n = len(px)
+    A = np.zeros((2 * n, 12))
+    A[0::2, 0:4] = X
+    A[0::2, 8:12] = -p[:, :1] * X
+    A[1::2, 4:8] = X
+    A[1::2, 8:12] = -p[:, 1:2] * X
+    P = np.linalg.svd(A)[2][-1].reshape(3, 4)
+    return np.linalg.inv(T2) @ P @ T3
+
+
+def _proj_err_P(P, px, Xh):
+    q = Xh @ P.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = q[:, :2] / q[:, 2:3]
+    e = np.linalg.norm(uv - px, axis=1)
+    e[~np.isfinite(e)] = np.inf
+    return e, q[:, 2]
+
+
+def _camera_from_P(P, width, height, origin) -> Camera | None:
+    from scipy.linalg import rq
+
+    M = P[:, :3]
+    if abs(np.linalg.det(M)) < 1e-300:
+        return None
+    K, R = rq(M)
+    S = np.diag(np.sign(np.diag(K)))
+    K, R = K @ S, S @ R
+    if np.linalg.det(R) < 0:
+        R = -R
+    C = -np.linalg.solve(M, P[:, 3])
+    K = K / K[2, 2]
+    f = (K[0, 0] + K[1, 1]) / 2
+    if not (np.isfinite(f) and f > 0):
+        return None
+    Kc = np.array([[f, 0, K[0, 2]], [0, f, K[1, 2]], [0, 0, 1.0]])
+    return Camera(width, height, Kc, R, C + origin)
+
+
+def _ransac_dlt(px, xyz_local, thr, rng, max_iter=2000, conf=0.999):
+    n = len(px)
+    Xh = np.column_stack([xyz_local, np.ones(n)])
+    best, best_n = None, 0
+    it, need = 0, max_iter
+    while it < min(need, max_iter):
+        it += 1
+        idx = rng.choice(n, 6, replace=False)
+        try:
+            P = _dlt(px[idx], xyz_local[idx])
+        except np.linalg.LinAlgError:
+            continue
+        e, w = _proj_err_P(P, px, Xh)
+        if np.median(np.sign(w[idx])) < 0:
+            P, w = -P, -w
+        inl = (e < thr) & (w > 0)
+        k = int(inl.sum())
+        if k > best_n:
+            best, best_n = inl, k
+            frac = k / n
+            if frac > 0:
+                need = math.log(1 - conf) / math.log(max(1e-12, 1 - frac ** 6) if frac < 1 else 1e-12)
+    if best is None or best_n < 6:
+        return None
+    return _dlt(px[best], xyz_local[best])
+
+
+# ==== resection ==============================================================================
+def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
+           height: int | None = None, ransac_px: float = 2.0, fit_focal: bool = True,
+           fit_principal_point: bool = True, distortion: str = "none", min_inliers: int = 6,
+           seed: int = 0) -> ResectionResult:
+    """Robust camera resection from pixel <-> world correspondences.
+
+    px: (N, 2) float pixels. xyz: (N, 3) float world points (project CRS, m).
+    approx: approximate Camera (gives K for the PnP start, the focal / principal point kept
+    when not fitted, and the local origin) or None (start from RANSAC DLT; N >= 6).
+    width, height: image size (px); default from ``approx``.
+    ransac_px: inlier threshold (px). distortion: "none" | "auto" (k1, k2 when inliers cover
+    >= 70 % of a 4x4 grid with >= 5 each) | "k1k2" | "full" (k1 k2 p1 p2 k3).
+    Raises RegistrationError when fewer than ``min_inliers`` inliers remain.
+    """
+    import cv2
+
+    px = np.asarray(px, float).reshape(-1, 2)
+    xyz = np.asarray(xyz, float).reshape(-1, 3)
+    if len(px) != len(xyz):
+        raise InputError(f"expected as many pixels as world points, got {len(px)} and {len(xyz)}")
+    if distortion not in DISTORTION_MODES:
+        raise InputError(f"expected distortion in {DISTORTION_MODES}, got {distortion!r}",
+                         key="registration.distortion")
+    ok = np.all(np.isfinite(px), axis=1) & np.all(np.isfinite(xyz), axis=1)
+    if approx is not None:
+        width = approx.width if width is None else width
+        height = approx.height if height is None else height
+    if width is None or height is None:
+        raise InputError("resect: give width and height (or an approximate camera)")
+    n_ok = int(ok.sum())
+    if n_ok < max(6 if approx is None else 4, min_inliers):
+        raise RegistrationError(f"resection needs at least {max(6, min_inliers)} valid 2D-3D "
+                                f"correspondences, got {n_ok}")
+    origin = approx.C.copy() if approx is not None else np.median(xyz[ok], axis=0)
+    P_, X_ = px[ok], xyz[ok] - origin
+    rng = np.random.default_rng(seed)
+    start_thr = 4.0 * ransac_px
+
+    candidates: list[Camera] = []
+    if approx is not None:
+        K0 = approx.K.copy()
+        K0[0, 1] = 0.0
+        rvec0, _ = cv2.Rodrigues(approx.R)
+        tvec0 = -approx.R @ (approx.C - origin)
+        try:
+            okp, rvec, tvec, _ = cv2.solvePnPRansac(
+                X_.astype(np.float64), P_.astype(np.float64), K0, approx.dist, rvec0.copy(),
+                tvec0.reshape(3, 1).copy(), useExtrinsicGuess=True, iterationsCount=1000,
+                reprojectionError=float(start_thr), confidence=0.999,
+                flags=cv2.SOLVEPNP_ITERATIVE)
+        except cv2.error:
+            okp = False
+        if okp:
+            R = cv2.Rodrigues(rvec)[0]
+            candidates.append(Camera(width, height, K0, R, -R.T @ tvec.ravel() + origin,
+                                     approx.dist.copy()))
+        candidates.append(approx.copy())
+    if len(P_) >= 6:
+        P = _ransac_dlt(P_, X_, start_thr if approx is not None else 2 * ransac_px, rng)
+        if P is not None:
+            cam = _camera_from_P(P, width, height, origin)
+            if cam is not None:
+                if not fit_principal_point:
+                    ref = approx.K if approx is not None else None
+                    cx = ref[0, 2] if ref is not None else (width - 1) / 2
+                    cy = ref[1, 2] if ref is not None else (height - 1) / 2
+                    cam.K[0, 2], cam.K[1, 2] = cx, cy
+                if not fit_focal and approx is not None:
+                    cam.K[0, 0] = cam.K[1, 1] = approx.focal_px
+                cam.dist = approx.dist.copy() if approx is not None else np.zeros(5)
+                candidates.append(cam)
+    if not candidates:
+        raise RegistrationError(f"resection found no initial camera from {len(P_)} "
+                                "correspondences (RANSAC DLT failed); give an approximate camera")
+
+    best = None
+    for cam in candidates:
+        fitted = _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal,
+                             fit_principal_point, distortion, width, height)
+        if best is None or (fitted[1].sum(), -fitted[2]) > (best[1].sum(), -best[2]):
+            best = fitted
+    cam, inl_ok, rmse, dist_fitted = best
+    inliers = np.zeros(len(px), bool)
+    inliers[np.flatnonzero(ok)] = inl_ok
+    res_all = np.full((len(px), 2), np.nan)
+    res_all[ok] = _reproj_errors(cam, px[ok], xyz[ok])[0]
+    if inliers.sum() < min_inliers:
+        raise RegistrationError(f"resection kept {int(inliers.sum())} inliers of {len(px)} "
+                                f"correspondences (< {min_inliers}) at {ransac_px} px")
+    return ResectionResult(cam, inliers, rmse, res_all, dist_fitted)
+
+
+def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, distortion,
+                width, height):
+    """Alternate LM refinement and inlier selection with a threshold shrinking to ransac_px."""
+    X_world = X_ + origin
+    _, err = _reproj_errors(cam, P_, X_world)
+    thr = start_thr
+    inl = err < thr
+    dist_mode = "none" if distortion in ("none", "auto") else distortion
+    cam = cam.copy()
+    if distortion in ("none", "auto"):
+        cam.dist[:] = 0.0  # "auto" adds k1, k2 below once the inliers cover the image
+    dist_fitted = False
+    prev = None
+    for _ in range(8):
+        if inl.sum() < 6:
+            break
+        cam = _refine(cam, P_, X_, origin, inl, fit_focal, fit_pp, dist_mode,
+                      f_scale=max(0.5, thr / 4))
+        _, err = _reproj_errors(cam, P_, X_world)
+        thr = max(ransac_px, thr / 2)
+        inl = err < thr
+        if distortion == "auto" and thr == ransac_px and dist_mode == "none" and \
+                _coverage_ok(P_, inl, width, height):
+            trial = _refine(cam, P_, X_, origin, inl, fit_focal, fit_pp, "k1k2",
+                            f_scale=max(0.5, ransac_px / 4))
+            if _distortion_plausible(trial):
+                cam, dist_mode, dist_fitted = trial, "k1k2", True
+                _, err = _reproj_errors(cam, P_, X_world)
+                inl = err < thr
+            else:
+                log.info("distortion fit implausible (k=%s); kept zero", trial.dist[:2])
+        if distortion in ("k1k2", "full"):
+            dist_fitted = True
+        key = inl.tobytes()
+        if thr == ransac_px and key == prev:
+            break
+        prev = key
+    if distortion == "auto" and not dist_fitted:
+        log.info("distortion not fitted: inliers do not cover >= 70%% of a 4x4 grid")
+    rmse = float(np.sqrt(np.mean(err[inl] ** 2))) if inl.any() else math.inf
+    return cam, inl, rmse, dist_fitted
+
+
+# ==== 2D-3D assignment from a rendering =========================================================
+def assign_points(rendering, camera: Camera, xy_synth, *, max_assign_px=2.5, max_range_rel=0.1):
+    """3D points for synthetic-image keypoints.
+
+    xy_synth: (M, 2) px in the rendering. Each gets the XYZ of the nearest valid rendered
+    pixel within ``max_assign_px``; keypoints on depth discontinuities (range in the 5x5
+    window spreading by more than ``max_range_rel``) are dropped. Returns (xyz (M, 3) NaN where
+    none, offset (M, 2) = xy_synth - projection of that XYZ by ``camera``, px).
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    valid = np.asarray(rendering.valid, bool)
+    H, W = valid.shape
+    dist, (iy, ix) = distance_transform_edt(~valid, return_indices=True)
+    xy = np.asarray(xy_synth, float).reshape(-1, 2)
+    c = np.clip(np.rint(xy[:, 0]).astype(int), 0, W - 1)
+    r = np.clip(np.rint(xy[:, 1]).astype(int), 0, H - 1)
+    ny, nx = iy[r, c], ix[r, c]
+    d = np.hypot(nx - xy[:, 0], ny - xy[:, 1])
+    xyz = rendering.xyz[ny, nx].astype(float)
+    bad = (d > max_assign_px) | ~valid[ny, nx]
+    rng_m = np.asarray(rendering.range_m, float)
+    for i in np.flatnonzero(~bad):
+        y0, y1 = max(0, ny[i] - 2), min(H, ny[i] + 3)
+        x0, x1 = max(0, nx[i] - 2), min(W, nx[i] + 3)
+        w = rng_m[y0:y1, x0:x1]
+        w = w[np.isfinite(w)]
+        if w.size and (w.max() - w.min()) > max_range_rel * rng_m[ny[i], nx[i]]:
+            bad[i] = True
+    xyz[bad] = np.nan
+    proj, _ = camera.project(np.where(bad[:, None], 0.0, xyz))
+    offset = xy - proj
+    offset[bad] = np.nan
+    return xyz, offset
+
+
+def _geometric_filter(xy0, xy1, thr=2.0):
+    """Inlier mask of a fundamental-matrix RANSAC between two images (homography if < 15)."""
+    import cv2
+
+    n = len(xy0)
+    if n < 8:
+        return np.zeros(n, bool)
+    try:
+        if n >= 15:
+            F, m = cv2.findFundamentalMat(xy0, xy1, cv2.USAC_MAGSAC, thr, 0.999, 5000)
+        else:
+            F, m = cv2.findHomography(xy0, xy1, cv2.RANSAC, 2 * thr)
+    except cv2.error:
+        return np.zeros(n, bool)
+    return np.zeros(n, bool) if m is None else m.ravel().astype(bool)
+
+
+def _shift_px(cam_a: Camera, cam_b: Camera, xyz) -> float:
+    """Median pixel displacement of ``xyz`` between two cameras."""
+    if len(xyz) == 0:
+        return math.inf
+    pa, _ = cam_a.project(xyz)
+    pb, _ = cam_b.project(xyz)
+    return float(np.nanmedian(np.linalg.norm(pa - pb, axis=1)))
+
+
+# ==== the registration loop ==================================================================
+def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iterations: int = 3,
+                    max_assign_px: float = 2.5, distortion: str = "auto", mask=None,
+                    diag_dir=None, min_inliers: int = 30, ransac_px: float = 2.0,
+                    max_keypoints: int = 4096, max_focal_change: float = 0.3,
+                    max_centre_move_m: float = 200.0, max_rmse_px: float = 10.0,
+                    max_final_shift_px: float = 3.0, render_options: dict | None = None
+                    ) -> RegistrationResult:
+    """Register ``image`` to the point cloud, starting from ``approx``.
+
+    image: (H, W, 3) uint8 RGB of the reference frame (H, W = approx.height, approx.width).
+    cloud: PointCloud in the project CRS. mask: (H, W) bool, True where the real image may be
+    matched (False on the text banner and sky). Each iteration renders the cloud from the
+    current camera (:func:`timelapse_velocity.render.render`), matches (``matcher``: "sift" |
+    "lightglue" | "xfeat") real vs synthetic (synthetic mask: valid geometry), filters the
+    matches by a fundamental-matrix RANSAC, assigns 3D points and calls :func:`resect` (pose,
+    focal length, principal point, distortion per ``distortion``). Stops early when the
+    centre moves < 1 cm and the rotation < 0.001 deg. ``diag_dir``: diagnostic PNGs.
+
+    Raises RegistrationError (and writes ``registration_failed.png`` into ``diag_dir``) when
+    fewer than ``min_inliers`` inliers remain, the focal length changes by more than
+    ``max_focal_change`` (relative), the centre moves more than ``max_centre_move_m``, the
+    RMSE exceeds ``max_rmse_px`` or the last iteration still moved the image by more than
+    ``max_final_shift_px`` (not converged).
+    """
+    from .matching import match_images
+    from .render import render
+
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[:2] != (approx.height, approx.width):
+        raise InputError(f"expected an image of {approx.width}x{approx.height} px (the "
+                         f"camera size), got shape {image.shape}")
+    if distortion not in ("none", "auto"):
+        raise InputError(f"expected distortion 'auto' or 'none', got {distortion!r}",
+                         key="registration.distortion")
+    ropts = dict(render_options or {})
+    diag = Path(diag_dir) if diag_dir is not None else None
+    cam = approx.copy()
+    history: list[dict] = []
+    last = None
+    dist_fitted = False
+    rendering = None
+
+    def fail(msg, rendering_, matches_=None, inl_=None):
+        hint = ("try a better approximate camera (position / azimuth / pitch / focal length), "
+                "ground control points, or another matcher (matcher='lightglue' or 'sift')")
+        path = None
+        if diag is not None and rendering_ is not None:
+            path = diag / "registration_failed.png"
+            try:
+                _plot_matches(path, image, rendering_.image, matches_, inl_, title=msg)
+            except Exception as exc:  # diagnostics must not hide the real error
+                log.warning("could not write %s: %s", path, exc)
+                path = None
+        where = f"; diagnostic image: {path}" if path else ""
+        raise RegistrationError(f"registration failed: {msg}; {hint}{where}")
+
+    for it in range(int(iterations)):
+        t0 = time.perf_counter()
+        rendering = render(cloud, cam, **ropts)
+        valid = np.asarray(rendering.valid, bool)
+        if valid.sum() < 100:
+            fail(f"iteration {it + 1}: the point cloud is (almost) not visible from the "
+                 f"camera ({int(valid.sum())} rendered pixels)", rendering)
+        synth_mask = _erode(valid, 2)
+        matches = match_images(image, rendering.image, matcher, mask0=mask, mask1=synth_mask,
+                               max_keypoints=max_keypoints)
+        geo = _geometric_filter(matches.xy0, matches.xy1, thr=ransac_px)
+        xyz, offset = assign_points(rendering, cam, matches.xy1, max_assign_px=max_assign_px)
+        use = geo & np.all(np.isfinite(xyz), axis=1)
+        px_real = matches.xy0 - offset  # where the real image sees the assigned 3D point
+        info = {"iteration": it + 1, "matches": len(matches), "geometric_inliers": int(geo.sum()),
+                "assigned": int(use.sum())}
+        if use.sum() < min_inliers:
+            history.append(info)
+            fail(f"iteration {it + 1}: {len(matches)} matches, {int(geo.sum())} pass the "
+                 f"geometric check, {int(use.sum())} have 3D points (< min_inliers="
+                 f"{min_inliers})", rendering, matches, use)
+        try:
+            res = resect(px_real[use], xyz[use], cam, ransac_px=ransac_px,
+                         distortion=distortion, min_inliers=min_inliers)
+        except RegistrationError as exc:
+            history.append(info)
+            fail(f"iteration {it + 1}: {exc}", rendering, matches, use)
+        new = res.camera
+        info.update({
+            "inliers": res.n_inliers, "rmse_px": res.rmse_px,
+            "centre_change_m": float(np.linalg.norm(new.C - cam.C)),
+            "rotation_change_deg": rotation_angle_deg(new.R, cam.R),
+            "focal_change_rel": float(new.focal_px / cam.focal_px - 1.0),
+            "shift_px": _shift_px(cam, new, xyz[use][res.inliers]),
+            "distortion_fitted": res.distortion_fitted,
+            "seconds": time.perf_counter() - t0,
+        })
+        history.append(info)
+        log.info("registration iteration %d: %s", it + 1, info)
+        last = (matches, use, res, px_real, rendering)
+        dist_fitted = res.distortion_fitted
+        cam = new
+        if info["centre_change_m"] < 0.01 and info["rotation_change_deg"] < 0.001:
+            break
+
+    matches, use, res, px_real, matched_rendering = last
+    final = history[-1]
+    problems = []
+    if abs(cam.focal_px / approx.focal_px - 1) > max_focal_change:
+        problems.append(f"focal length changed from {approx.focal_px:.0f} to {cam.focal_px:.0f} px")
+    if np.linalg.norm(cam.C - approx.C) > max_centre_move_m:
+        problems.append(f"camera centre moved {np.linalg.norm(cam.C - approx.C):.0f} m "
+                        f"(> {max_centre_move_m:.0f} m)")
+    if res.rmse_px > max_rmse_px:
+        problems.append(f"RMSE {res.rmse_px:.1f} px > {max_rmse_px} px")
+    if len(history) > 1 and final["shift_px"] > max_final_shift_px and not (
+            final["centre_change_m"] < 0.01 and final["rotation_change_deg"] < 0.001):
+        problems.append(f"not converged: the last iteration still moved the image by "
+                        f"{final['shift_px']:.1f} px (increase iterations)")
+    if res.n_inliers < min_inliers:
+        problems.append(f"{res.n_inliers} inliers < {min_inliers}")
+    if problems:
+        fail("; ".join(problems) + f" ({final['matches']} matches, {res.n_inliers} inliers)",
+             rendering, matches, use)
+
+    # rendering from the final camera, for back-projection and the diagnostics
+    rendering = render(cloud, cam, **ropts)
+    if diag is not None:
+        diag.mkdir(parents=True, exist_ok=True)
+        sel = np.flatnonzero(use)[res.inliers]
+        inl = np.zeros(len(matches), bool)
+        inl[sel] = True
+        try:
+            _plot_matches(diag / "registration_matches.png", image, matched_rendering.image,
+                          matches, inl, title=f"{int(inl.sum())} inlier matches, RMSE "
+                                                f"{res.rmse_px:.2f} px")
+            _plot_residuals(diag / "registration_residuals.png", image, px_real[sel],
+                            res.residuals_px[res.inliers], res.rmse_px)
+        except Exception as exc:
+            log.warning("could not write registration diagnostics: %s", exc)
+    return RegistrationResult(cam, res.rmse_px, res.n_inliers, final["matches"], history,
+                              dist_fitted, rendering)
+
+
+def _erode(mask, r):
+    """Erode the valid mask by r px (keypoints need geometry around them)."""
+    from scipy.ndimage import binary_erosion
+
+    return binary_erosion(mask, iterations=r) if r > 0 else mask
+
+
+# ==== diagnostics =============================================================================
+def _figure(w_in, h_in):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w_in, h_in), dpi=100)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _plot_matches(path, real, synth, matches, inliers, title=""):
+    """Side-by-side real | synthetic image with match lines (green inliers, red others)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = real.shape[:2]
+    canvas = np.zeros((max(h, synth.shape[0]), w + synth.shape[1], 3), np.uint8)
+    canvas[:h, :w] = real
+    canvas[:synth.shape[0], w:] = synth
+    fig = _figure(16, 16 * canvas.shape[0] / canvas.shape[1] + 0.5)
+    ax = fig.add_axes([0, 0, 1, 0.95])
+    ax.imshow(canvas)
+    ax.set_axis_off()
+    if matches is not None and len(matches):
+        inl = np.zeros(len(matches), bool) if inliers is None else np.asarray(inliers, bool)
+        from matplotlib.collections import LineCollection
+
+        for sel, colour, lw in ((~inl, "red", 0.3), (inl, "lime", 0.5)):
+            if sel.any():
+                seg = np.stack([matches.xy0[sel], matches.xy1[sel] + [w, 0]], axis=1)
+                ax.add_collection(LineCollection(seg[:2000], colors=colour, linewidths=lw))
+    fig.suptitle(title[:200], fontsize=10)
+    fig.savefig(path)
+
+
+def _plot_residuals(path, real, px, residuals, rmse):
+    """Residual vectors (projected - observed, x50) on the real image."""
+    fig = _figure(12, 12 * real.shape[0] / real.shape[1] + 0.5)
+    ax = fig.add_axes([0, 0, 1, 0.95])
+    ax.imshow(real)
+    ax.set_axis_off()
+    if len(px):
+        ax.quiver(px[:, 0], px[:, 1], residuals[:, 0], -residuals[:, 1], color="yellow",
+                  angles="xy", scale_units="xy", scale=1 / 50.0, width=0.0015)
+    fig.suptitle(f"reprojection residuals x50 (RMSE {rmse:.2f} px, {len(px)} points)",
+                 fontsize=10)
+    fig.savefig(path)

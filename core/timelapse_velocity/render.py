@@ -1,0 +1,262 @@
+"""Render a coloured PointCloud as seen by a Camera: synthetic image + per-pixel XYZ map.
+
+Steps (all vectorised, float32 after shifting to the camera centre as local origin):
+projection with the camera's distortion, frustum culling, a z-buffer over range-dependent
+square point footprints (``ceil(spacing * f / depth)`` px), occlusion clean-up (drop points
+seen through gaps of closer surfaces) and radiometric gap filling of empty pixels inside the
+surface (sky, i.e. pixels far from any geometry, stays black and empty).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .camera import Camera
+from .errors import InputError
+
+_EMPTY_KEY = np.iinfo(np.int64).max
+
+
+@dataclass
+class Rendering:
+    """The rendering of a point cloud by a camera (H, W = camera.height, camera.width).
+
+    image: (H, W, 3) uint8 RGB (gap-filled where ``filled``). xyz: (H, W, 3) float64 E, N, H
+    (m, project CRS) of the visible point, NaN where not ``valid``. range_m: (H, W) float32
+    distance camera centre -> point (m), NaN where not ``valid``. valid: (H, W) bool, the pixel
+    holds a real point (after occlusion clean-up). filled: (H, W) bool, colour interpolated
+    from neighbours (no geometry). point_index: (H, W) int64 index into the cloud, -1 empty.
+    """
+
+    image: np.ndarray
+    xyz: np.ndarray
+    range_m: np.ndarray
+    valid: np.ndarray
+    filled: np.ndarray | None = None
+    point_index: np.ndarray | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.valid.shape
+
+    def save_npz(self, path) -> None:
+        """Write all arrays to a compressed .npz atomically."""
+        from .io_utils import atomic_path
+
+        arrays = {"image": self.image, "xyz": self.xyz, "range_m": self.range_m,
+                  "valid": self.valid}
+        if self.filled is not None:
+            arrays["filled"] = self.filled
+        if self.point_index is not None:
+            arrays["point_index"] = self.point_index
+        with atomic_path(path, suffix=".npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, **arrays)
+
+    @classmethod
+    def load_npz(cls, path) -> "Rendering":
+        """Read a rendering written by :meth:`save_npz` (no pickles)."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                d = {k: z[k] for k in z.files}
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot read rendering ({exc})", path=path) from None
+        missing = {"image", "xyz", "range_m", "valid"} - set(d)
+        if missing:
+            raise InputError(f"rendering file lacks arrays {sorted(missing)}", path=path)
+        return cls(d["image"], d["xyz"], d["range_m"], d["valid"], d.get("filled"),
+                   d.get("point_index"))
+
+
+def _normalised_limits(camera: Camera, margin_px: float) -> tuple[float, float, float, float, float]:
+    """Undistorted normalised bounds (xmin, xmax, ymin, ymax) of the image + margin, and the
+    largest r^2 for which the distortion model is trusted (monotonic region)."""
+    w, h = camera.width, camera.height
+    xs = np.linspace(-0.5 - margin_px, w - 0.5 + margin_px, 17)
+    ys = np.linspace(-0.5 - margin_px, h - 0.5 + margin_px, 13)
+    border = np.concatenate([np.column_stack([xs, np.full_like(xs, ys[0])]),
+                             np.column_stack([xs, np.full_like(xs, ys[-1])]),
+                             np.column_stack([np.full_like(ys, xs[0]), ys]),
+                             np.column_stack([np.full_like(ys, xs[-1]), ys])])
+    n = camera.undistort_normalized(border)
+    pad = 0.02 * (np.abs(n).max() + 1e-9) if np.any(camera.dist) else 0.0
+    r2max = float(((n ** 2).sum(axis=1)).max()) * (1.3 if np.any(camera.dist) else np.inf)
+    return (float(n[:, 0].min() - pad), float(n[:, 0].max() + pad),
+            float(n[:, 1].min() - pad), float(n[:, 1].max() + pad), r2max)
+
+
+def _project_chunk(xyz: np.ndarray, camera: Camera, R32: np.ndarray, lims, near: float):
+    """World points (M, 3) float64 -> (index into the chunk, u, v, depth) of points in view.
+
+    u, v: distorted pixel coordinates (float32); depth: along the optical axis (m). The
+    shift to the camera centre is done in float64, per column (float32 (M,3)@(3,3) matmuls
+    are slow in numpy), everything after in float32."""
+    d = [(xyz[:, i] - camera.C[i]).astype(np.float32) for i in range(3)]
+    z = R32[2, 0] * d[0] + R32[2, 1] * d[1] + R32[2, 2] * d[2]
+    idx = np.flatnonzero(z > near)
+    if len(idx) < len(z):
+        d = [c[idx] for c in d]
+        z = z[idx]
+    inv = np.float32(1.0) / z
+    xn = (R32[0, 0] * d[0] + R32[0, 1] * d[1] + R32[0, 2] * d[2]) * inv
+    yn = (R32[1, 0] * d[0] + R32[1, 1] * d[1] + R32[1, 2] * d[2]) * inv
+    xmin, xmax, ymin, ymax, r2max = lims
+    keep = (xn >= xmin) & (xn <= xmax) & (yn >= ymin) & (yn <= ymax)
+    if np.isfinite(r2max):
+        keep &= xn * xn + yn * yn <= r2max
+    if not keep.all():
+        idx, xn, yn, z = idx[keep], xn[keep], yn[keep], z[keep]
+    if np.any(camera.dist):
+        k1, k2, p1, p2, k3 = (np.float32(v) for v in camera.dist)
+        r2 = xn * xn + yn * yn
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
+        yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
+    else:
+        xd, yd = xn, yn
+    K = camera.K.astype(np.float32)
+    u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
+    v = K[1, 1] * yd + K[1, 2]
+    return idx, u, v, z
+
+
+def render(cloud, camera: Camera, *, fill: bool = True, point_size="auto",
+           spacing_m: float | None = None, max_point_px: int = 8, near_m: float = 0.5,
+           occlusion_window: int = 7, occlusion_rel: float = 0.08, fill_window: int = 9,
+           chunk_points: int = 2_000_000) -> Rendering:
+    """Render ``cloud`` (PointCloud in the camera's CRS) seen by ``camera`` -> Rendering.
+
+    point_size: "auto" (square footprint of ``ceil(spacing * f / depth)`` px, clipped to
+    1..max_point_px, spacing from ``spacing_m`` or ``cloud.spacing()``) or an int (px).
+    near_m: points closer than this along the optical axis are ignored.
+    occlusion_window (px, odd; 0/1 disables) and occlusion_rel: a point is dropped when its
+    depth exceeds the minimum depth in the window by more than ``occlusion_rel`` (relative).
+    fill: fill empty pixels whose ``fill_window`` x ``fill_window`` neighbourhood closure
+    contains geometry with the colour of nearby valid pixels (Gaussian-weighted, then
+    nearest); those pixels are flagged in ``filled`` and keep NaN xyz / range.
+    """
+    W, H = camera.width, camera.height
+    xyz_all = np.asarray(cloud.xyz)
+    rgb_all = np.asarray(cloud.rgb)
+    if len(xyz_all) >= 2 ** 31:
+        raise InputError("too many points for one rendering (>= 2^31); subsample the cloud")
+    if point_size == "auto":
+        spacing = float(spacing_m) if spacing_m else float(cloud.spacing())
+        fixed = None
+    else:
+        fixed = int(point_size)
+        if fixed < 1:
+            raise InputError(f"expected point_size >= 1 or \"auto\", got {point_size!r}",
+                             key="render.point_size")
+    f = np.float32(camera.focal_px)
+    half_max = (max_point_px if fixed is None else fixed) // 2 + 1
+    lims = _normalised_limits(camera, margin_px=float(half_max))
+    R32 = camera.R.astype(np.float32)
+
+    # z-buffer: per-pixel minimum of int64 keys (float32 depth bits << 32 | point index);
+    # positive float32 bit patterns sort like the floats, so one minimum gives both.
+    buf = np.full(W * H, _EMPTY_KEY, dtype=np.int64)
+    for start in range(0, len(xyz_all), chunk_points):
+        block = xyz_all[start:start + chunk_points]
+        idx, u, v, z = _project_chunk(block, camera, R32, lims, near_m)
+        if fixed is None:
+            size = np.clip(np.ceil(np.float32(spacing) * f / z), 1, max_point_px).astype(np.int8)
+        else:
+            size = np.full(len(z), fixed, dtype=np.int8)
+        gidx = (idx + start).astype(np.int64)
+        key = (z.astype(np.float32).view(np.int32).astype(np.int64) << 32) | gidx
+        counts = np.bincount(size, minlength=2)
+        sizes = np.flatnonzero(counts)
+        for s in sizes:
+            s = int(s)
+            sel = np.flatnonzero(size == s) if len(sizes) > 1 else slice(None)
+            # the s x s pixels nearest to (u, v): first column/row = round(u - (s - 1) / 2)
+            half = np.float32((s - 1) / 2.0 - 0.5)
+            u0 = np.floor(u[sel] - half).astype(np.int32)
+            v0 = np.floor(v[sel] - half).astype(np.int32)
+            ks = key[sel]
+            for dy in range(s):
+                vv = v0 + dy
+                for dx in range(s):
+                    uu = u0 + dx
+                    ok = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+                    if ok.all():
+                        np.minimum.at(buf, vv * W + uu, ks)
+                    else:
+                        np.minimum.at(buf, vv[ok] * W + uu[ok], ks[ok])
+
+
+    flat_hit = np.flatnonzero(buf != _EMPTY_KEY)
+    won = buf[flat_hit]
+    depth = np.full(H * W, np.inf, dtype=np.float32)
+    depth[flat_hit] = (won >> 32).astype(np.int32).view(np.float32)
+    depth = depth.reshape(H, W)
+    won = won & 0xFFFFFFFF
+
+    # occlusion clean-up: far points seen through gaps of a closer surface
+    if occlusion_window and occlusion_window > 1:
+        import cv2
+
+        kern = np.ones((int(occlusion_window), int(occlusion_window)), np.uint8)
+        local_min = cv2.erode(depth, kern, borderType=cv2.BORDER_REPLICATE).ravel()
+        d_hit = depth.ravel()[flat_hit]
+        keep = d_hit <= local_min[flat_hit] * np.float32(1.0 + occlusion_rel)
+        flat_hit, won = flat_hit[keep], won[keep]
+
+    valid = np.zeros(H * W, dtype=bool)
+    valid[flat_hit] = True
+    valid = valid.reshape(H, W)
+    pidx = np.full(H * W, -1, dtype=np.int64)
+    pidx[flat_hit] = won
+    pidx = pidx.reshape(H, W)
+    image = np.zeros((H * W, 3), dtype=np.uint8)
+    image[flat_hit] = rgb_all[won]
+    image = image.reshape(H, W, 3)
+    pts = xyz_all[won]
+    xyz_map = np.full((H * W, 3), np.nan, dtype=np.float64)
+    xyz_map[flat_hit] = pts
+    xyz_map = xyz_map.reshape(H, W, 3)
+    range_map = np.full(H * W, np.nan, dtype=np.float32)
+    dx, dy, dz = (pts[:, i] - camera.C[i] for i in range(3))
+    range_map[flat_hit] = np.sqrt(dx * dx + dy * dy + dz * dz)
+    range_map = range_map.reshape(H, W)
+
+    filled = np.zeros((H, W), dtype=bool)
+    if fill and valid.any() and not valid.all():
+        image, filled = _fill_gaps(image, valid, int(fill_window))
+    return Rendering(image, xyz_map, range_map, valid, filled, pidx)
+
+
+def _fill_gaps(image: np.ndarray, valid: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fill empty pixels inside the surface (morphological closing of ``valid``).
+
+    Colour = Gaussian-weighted mean of valid neighbours (sigma ~ window/4), falling back to the
+    nearest valid pixel. Returns (image, filled mask)."""
+    import cv2
+    from scipy import ndimage
+
+    window = max(3, window | 1)
+    kern = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (window, window))
+    closed = cv2.morphologyEx(valid.astype(np.uint8), cv2.MORPH_CLOSE, kern,
+                              borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+    todo = closed & ~valid
+    if not todo.any():
+        return image, todo
+    sigma = max(1.0, window / 4.0)
+    wv = valid.astype(np.float32)
+    wsum = cv2.GaussianBlur(wv, (0, 0), sigma)
+    out = image.copy()
+    csum = cv2.GaussianBlur(image.astype(np.float32) * wv[..., None], (0, 0), sigma)
+    good = todo & (wsum > 1e-3)
+    out[good] = np.clip(np.rint(csum[good] / wsum[good, None]), 0, 255).astype(np.uint8)
+    rest = todo & ~good
+    if rest.any():
+        _, (ri, ci) = ndimage.distance_transform_edt(~valid, return_indices=True)
+        out[rest] = image[ri[rest], ci[rest]]
+    return out, todo
+
+
+__all__ = ["Rendering", "render"]

@@ -1,0 +1,646 @@
+"""Stage implementations: each reads upstream artifacts, calls the domain modules and writes
+its own artifacts. Signature: ``stage_<name>(ctx) -> (outputs: list[Path], summary: dict)``.
+
+The domain work lives in the modules named by the stages (frames, stabilize, registration,
+tracking, georeference, kinematics, validation, export); this module only wires them.
+"""
+from __future__ import annotations
+
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .camera import Camera
+from .errors import InputError
+from .io_utils import atomic_write_json, write_parquet
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------- shared loaders
+
+
+def load_frames(ctx) -> pd.DataFrame:
+    """Usable frames (ok and selected), ordered by ``frame``."""
+    df = pd.read_parquet(ctx.path("frames.parquet"))
+    return df[df["frame"] >= 0].sort_values("frame").reset_index(drop=True)
+
+
+def reference_index(ctx, frames: pd.DataFrame) -> int:
+    ref = ctx.project.images.reference
+    if ref is None:
+        return 0
+    hit = frames.index[frames["stem"] == Path(ref).stem]
+    if len(hit) == 0:
+        raise InputError(f"reference frame {ref!r} is not among the usable frames",
+                         path=ctx.project.path, key="images.reference")
+    return int(hit[0])
+
+
+def image_mask(ctx, ref_rgb: np.ndarray) -> np.ndarray:
+    """(H, W) bool usable-area mask of the reference frame: user mask or banner/sky detection."""
+    import cv2
+
+    cfg = ctx.project.images
+    if cfg.mask is not None:
+        m = cv2.imread(str(cfg.mask), cv2.IMREAD_GRAYSCALE)
+        if m is None or m.shape != ref_rgb.shape[:2]:
+            raise InputError(f"expected a readable mask image of size "
+                             f"{ref_rgb.shape[1]}x{ref_rgb.shape[0]}", path=cfg.mask,
+                             key="images.mask")
+        return m > 127
+    from .tracking.queries import default_mask
+
+    return default_mask(ref_rgb, banner_rows=cfg.banner_rows)
+
+
+def load_camera(ctx) -> tuple[Camera, dict]:
+    import json
+
+    p = ctx.path("camera.json")
+    return Camera.load_json(p), json.loads(p.read_text())
+
+
+def load_rendering(ctx):
+    if "rendering" not in ctx.cache:
+        from .render import Rendering
+
+        ctx.cache["rendering"] = Rendering.load_npz(ctx.path("reference_render.npz"))
+    return ctx.cache["rendering"]
+
+
+def load_zones(ctx):
+    """Zone polygons (GeoDataFrame, project CRS) from the config, or None."""
+    z = ctx.project.zones
+    if z.path is None:
+        return None
+    from .zones import read_zones
+
+    return read_zones(z.path, project_crs=ctx.project.project.crs, field=z.field, layer=z.layer)
+
+
+def load_survey(ctx) -> pd.DataFrame | None:
+    from .validation import read_survey
+
+    parts = []
+    for src in ctx.project.validation.sources():
+        parts.append(read_survey(src.path, crs=src.crs, project_crs=ctx.project.project.crs,
+                                 columns=src.columns or None, time_format=src.time_format,
+                                 dayfirst=src.dayfirst, timezone=ctx.project.images.timezone,
+                                 source=src.source))
+    if not parts:
+        return None
+    return pd.concat(parts, ignore_index=True)
+
+
+# ----------------------------------------------------------------------------- stages
+
+
+def stage_frames(ctx):
+    from .frames import discover_frames
+
+    bar = ctx.progress(desc="frames", total=None)
+    df = discover_frames(ctx.project.images, progress=lambda i, n: bar.update(1))
+    bar.close()
+    out = ctx.path("frames.parquet")
+    write_parquet(df, out)
+    skipped = df[(~df["ok"]) & df["selected"] | (df["reason"].str.len() > 0) & ~df["ok"]]
+    summary = {
+        "n_images": int(len(df)), "n_selected": int(df["selected"].sum()),
+        "n_usable": int((df["frame"] >= 0).sum()),
+        "skipped": [{"file": Path(p).name, "reason": r}
+                    for p, r in zip(skipped["path"], skipped["reason"])],
+        "first": str(df.loc[df["frame"] >= 0, "time"].min()),
+        "last": str(df.loc[df["frame"] >= 0, "time"].max()),
+        "fog_frames": [Path(p).name for p in df.loc[df["fog"], "path"]],
+    }
+    return [out], summary
+
+
+def stage_stabilize(ctx):
+    import cv2
+
+    from .frames import read_image
+    from .stabilize import estimate_homographies
+
+    frames = load_frames(ctx)
+    ref = reference_index(ctx, frames)
+    ref_rgb = read_image(frames.at[ref, "path"])
+    mask = image_mask(ctx, ref_rgb)
+    paths = frames["path"].tolist()
+    bar = ctx.progress(desc="stabilize", total=len(paths))
+
+    def load_gray(i):
+        bar.update(1)
+        return read_image(paths[i], gray=True)
+
+    H = estimate_homographies(load_gray, len(paths), ref, mask=mask)
+    bar.close()
+    out = ctx.path("stabilize.parquet")
+    write_parquet(H, out)
+    mask_path = ctx.path("mask.png")
+    ok, buf = cv2.imencode(".png", mask.astype(np.uint8) * 255)
+    from .io_utils import atomic_write_bytes
+
+    atomic_write_bytes(mask_path, buf.tobytes())
+    bad = H[~H["ok"]]
+    summary = {"reference": frames.at[ref, "stem"], "n_ok": int(H["ok"].sum()),
+               "n_failed": int(len(bad)),
+               "failed": [{"frame": int(f), "reason": r} for f, r in zip(bad["frame"], bad["reason"])],
+               "median_rmse_px": float(np.nanmedian(H["rmse_px"])) if len(H) else None}
+    return [out, mask_path], summary
+
+
+def approximate_camera(ctx, width: int, height: int) -> Camera:
+    c = ctx.project.camera
+    pos = np.asarray(c.position, float)
+    if c.crs is not None and c.crs != ctx.project.project.crs:
+        from .crs import transform_xyz
+
+        pos = transform_xyz(pos[None], c.crs, ctx.project.project.crs)[0]
+    cx, cy = c.principal_point if c.principal_point else (None, None)
+    return Camera.from_pose(width, height, pos, c.azimuth_deg, c.pitch_deg, c.roll_deg,
+                            focal_px=c.focal_pixels(), cx=cx, cy=cy,
+                            dist=c.distortion_coefficients)
+
+
+def load_pointcloud(ctx):
+    from .pointcloud import pointcloud_from_dem, read_pointcloud
+
+    pc, crs = ctx.project.pointcloud, ctx.project.project.crs
+    if pc.path is not None:
+        return read_pointcloud(pc.path, crs=pc.crs, colour=pc.colour, project_crs=crs)
+    return pointcloud_from_dem(pc.dem, pc.orthophoto, project_crs=crs, crs=pc.crs)
+
+
+def check_camera_in_cloud(camera: Camera, cloud, *, path=None, margin_m: float = 500.0):
+    """InputError when the camera centre lies outside the point cloud's extent (+ margin)."""
+    xmin, ymin, zmin, xmax, ymax, zmax = cloud.bounds
+    E, N, _ = camera.C
+    if not (xmin - margin_m <= E <= xmax + margin_m and ymin - margin_m <= N <= ymax + margin_m):
+        raise InputError(
+            f"the camera position ({E:.1f}, {N:.1f}) lies outside the point cloud extent "
+            f"E {xmin:.1f}..{xmax:.1f}, N {ymin:.1f}..{ymax:.1f} (+{margin_m:.0f} m); check "
+            "camera.position and the point cloud's CRS", path=path, key="camera.position")
+
+
+def stage_register(ctx):
+    from .frames import read_image
+    from .registration import register_camera
+
+    frames = load_frames(ctx)
+    ref = reference_index(ctx, frames)
+    image = read_image(frames.at[ref, "path"])
+    h, w = image.shape[:2]
+    mask = image_mask(ctx, image)
+    cloud = load_pointcloud(ctx)
+    approx = approximate_camera(ctx, w, h)
+    check_camera_in_cloud(approx, cloud, path=ctx.project.path)
+    reg = ctx.project.registration
+    if reg.gcps is not None:
+        approx = _seed_from_gcps(ctx, approx)
+    diag = ctx.out / "figures" / "registration"
+    res = register_camera(image, cloud, approx, matcher=reg.matcher, iterations=reg.iterations,
+                          max_assign_px=reg.max_assign_px,
+                          distortion=ctx.project.camera.distortion, mask=mask,
+                          diag_dir=diag, min_inliers=reg.min_inliers)
+    cam_path = ctx.path("camera.json")
+    az, pitch, roll = approx.angles
+    res.camera.save_json(
+        cam_path, rmse_px=float(res.rmse_px), n_inliers=int(res.n_inliers),
+        n_matches=int(res.n_matches), distortion_fitted=bool(res.distortion_fitted),
+        matcher=reg.matcher, reference_frame=frames.at[ref, "stem"],
+        reference_time=str(frames.at[ref, "time"]), iterations=res.iterations,
+        crs=ctx.project.project.crs,
+        approximate={"C": approx.C.tolist(), "azimuth_deg": az, "pitch_deg": pitch,
+                     "roll_deg": roll, "focal_px": approx.focal_px})
+    render_path = ctx.path("reference_render.npz")
+    res.rendering.save_npz(render_path)
+    summary = {"rmse_px": float(res.rmse_px), "n_inliers": int(res.n_inliers),
+               "n_matches": int(res.n_matches), "matcher": reg.matcher,
+               "focal_px": res.camera.focal_px, "centre": res.camera.C.tolist(),
+               "angles_deg": list(res.camera.angles),
+               "distortion_fitted": bool(res.distortion_fitted), "n_points_cloud": int(len(cloud.xyz))}
+    return [cam_path, render_path], summary
+
+
+def _seed_from_gcps(ctx, approx: Camera) -> Camera:
+    from .crs import transform_xyz
+    from .registration import resect
+
+    reg = ctx.project.registration
+    g = pd.read_csv(reg.gcps)
+    need = ["x_px", "y_px", "E", "N", "H"]
+    missing = [c for c in need if c not in g.columns]
+    if missing:
+        raise InputError(f"missing columns {missing}; expected id, x_px, y_px, E, N, H",
+                         path=reg.gcps, key="registration.gcps")
+    xyz = g[["E", "N", "H"]].to_numpy(float)
+    if reg.gcps_crs and reg.gcps_crs != ctx.project.project.crs:
+        xyz = transform_xyz(xyz, reg.gcps_crs, ctx.project.project.crs)
+    res = resect(g[["x_px", "y_px"]].to_numpy(float), xyz, approx, width=approx.width,
+                 height=approx.height)
+    return res.camera
+
+
+def _survey_queries(ctx, camera: Camera, rendering, survey: pd.DataFrame | None,
+                    t_start) -> pd.DataFrame:
+    """Survey points visible in the reference frame at the epoch nearest ``t_start`` ->
+    DataFrame[name, x, y] (reference-frame pixels)."""
+    if survey is None or survey.empty:
+        return pd.DataFrame(columns=["name", "x", "y"])
+    rows = []
+    for pid, g in survey.groupby("point_id", sort=True):
+        i = int(np.argmin(np.abs((g["time"] - t_start).dt.total_seconds().to_numpy())))
+        xyz = g[["E", "N", "H"]].to_numpy(float)[i]
+        px, depth = camera.project(xyz[None])
+        x, y = px[0]
+        if not (depth[0] > 0 and camera.in_image(px, margin=4)[0]):
+            log.warning("survey point %s is outside the view; not tracked", pid)
+            continue
+        r = rendering.range_m[int(round(y)), int(round(x))]
+        dist = float(np.linalg.norm(xyz - camera.C))
+        if np.isfinite(r) and dist > r * 1.05 + 2.0:
+            log.warning("survey point %s is hidden behind closer terrain; not tracked", pid)
+            continue
+        rows.append((str(pid), float(x), float(y)))
+    return pd.DataFrame(rows, columns=["name", "x", "y"])
+
+
+def _named_points(ctx) -> pd.DataFrame:
+    p = ctx.project.tracking.points
+    if p is None:
+        return pd.DataFrame(columns=["name", "x", "y"])
+    df = pd.read_csv(p)
+    cols = {c.lower(): c for c in df.columns}
+    if not {"x", "y"} <= set(cols):
+        raise InputError("expected columns id, x, y (reference-frame pixels)", path=p,
+                         key="tracking.points")
+    ids = df[cols["id"]] if "id" in cols else df.index
+    return pd.DataFrame({"name": ids.astype(str), "x": df[cols["x"]].astype(float),
+                         "y": df[cols["y"]].astype(float)})
+
+
+def _grid_zones(ctx, rendering, xy: np.ndarray) -> np.ndarray:
+    """Zone label per reference-frame pixel via the rendered XYZ map (or 'unassigned')."""
+    zones = load_zones(ctx)
+    if zones is None:
+        return np.full(len(xy), "unassigned", dtype=object)
+    from .zones import assign_zones
+
+    ix = np.clip(np.round(xy[:, 0]).astype(int), 0, rendering.xyz.shape[1] - 1)
+    iy = np.clip(np.round(xy[:, 1]).astype(int), 0, rendering.xyz.shape[0] - 1)
+    p = rendering.xyz[iy, ix]
+    return np.asarray(assign_zones(p[:, 0], p[:, 1], zones), dtype=object)
+
+
+def stage_track(ctx):
+    from .frames import read_image
+    from .stabilize import apply_homography, shift_correction
+    from .tracking import (FLAG_UNSTABLE_FRAME, batch_ranges, grid_queries, make_tracker,
+                           patch_median, patch_queries)
+
+    cfg = ctx.project.tracking
+    frames = load_frames(ctx)
+    H = pd.read_parquet(ctx.path("stabilize.parquet")).sort_values("frame").reset_index(drop=True)
+    Hm = H[[f"h{i}{j}" for i in range(3) for j in range(3)]].to_numpy(float).reshape(-1, 3, 3)
+    h_ok = H["ok"].to_numpy(bool)
+    camera, _ = load_camera(ctx)
+    rendering = load_rendering(ctx)
+    import cv2
+
+    mask = cv2.imread(str(ctx.path("mask.png")), cv2.IMREAD_GRAYSCALE) > 127
+    mask &= rendering.valid | _dilate(rendering.valid)
+    grid = grid_queries(camera.width, camera.height, cfg.grid_points, mask=mask)
+    grid_zone = _grid_zones(ctx, rendering, grid)
+    stable = grid_zone == "stable"
+    named = _named_points(ctx)
+    survey = load_survey(ctx)
+    options = {}
+    if cfg.method == "pips2":
+        options = {"checkpoint": cfg.checkpoint, "device": cfg.device}
+    tracker = make_tracker(cfg.method, **options)
+    ranges = batch_ranges(len(frames), cfg.batch_frames, overlap=cfg.batch_overlap)
+    parts = []
+    bar = ctx.progress(desc="track", total=len(ranges))
+    for b, (s0, s1) in enumerate(ranges):
+        t0 = frames.at[s0, "time"]
+        sq = _survey_queries(ctx, camera, rendering, survey, t0)
+        groups = [("grid", [""] * len(grid), grid)]
+        for kind, pts in (("named", named), ("survey", sq)):
+            if len(pts):
+                groups.append((kind, list(pts["name"]),
+                               patch_queries(pts[["x", "y"]].to_numpy(float), cfg.patch)))
+        q_ref = np.concatenate([g[2] for g in groups])
+        H0inv = np.linalg.inv(Hm[s0])
+        q_raw = apply_homography(H0inv, q_ref)
+        imgs = [read_image(p, gray=True) for p in frames["path"].iloc[s0:s1]]
+        res = tracker.track(imgs, q_raw)
+        S = s1 - s0
+        xy_ref = np.stack([apply_homography(Hm[s0 + s], res.xy[s]) for s in range(S)])
+        flags = res.flags.copy()
+        for s in range(S):
+            if not h_ok[s0 + s]:
+                flags[s] |= FLAG_UNSTABLE_FRAME
+        n_grid = len(grid)
+        shift = np.zeros((S, 2))
+        if cfg.shift_correction and stable.sum() >= 5:
+            shift = shift_correction(xy_ref[:, :n_grid], stable)
+            shift = np.nan_to_num(shift)
+            xy_ref = xy_ref - shift[:, None, :]
+        off = 0
+        for kind, names, q in groups:
+            n = len(q)
+            xy_k, raw_k = xy_ref[:, off:off + n], res.xy[:, off:off + n]
+            qual_k, fl_k = res.quality[:, off:off + n], flags[:, off:off + n]
+            if kind != "grid":
+                m = n // (cfg.patch * cfg.patch)
+                xy_k = patch_median(xy_k, cfg.patch)
+                raw_k = patch_median(raw_k, cfg.patch)
+                qual_k = np.nanmedian(qual_k.reshape(S, m, -1), axis=2)
+                fl_k = np.bitwise_or.reduce(fl_k.reshape(S, m, -1), axis=2)
+                names_k = names
+            else:
+                names_k = names
+            parts.append(_track_rows(b, kind, names_k, frames.iloc[s0:s1], xy_k, raw_k, qual_k,
+                                     fl_k, base_id=b * 1_000_000 + off, shift=shift,
+                                     zone=grid_zone if kind == "grid" else None))
+            off += n
+        bar.update(1)
+    bar.close()
+    tracks = pd.concat(parts, ignore_index=True)
+    out = ctx.path("tracks.parquet")
+    write_parquet(tracks, out)
+    g = tracks[tracks["kind"] == "grid"]
+    per_track = g.groupby("track_id")["valid"].all()
+    summary = {"n_batches": len(ranges), "n_grid_points": int(len(grid)),
+               "n_tracks": int(tracks["track_id"].nunique()),
+               "fraction_tracked_through_batch": float(per_track.mean()) if len(per_track) else 0.0,
+               "method": cfg.method, "n_survey_points": int((tracks["kind"] == "survey").sum()
+                                                          and tracks.loc[tracks["kind"] == "survey", "name"].nunique()),
+               "n_stable_grid_points": int(stable.sum())}
+    return [out], summary
+
+
+def _dilate(mask: np.ndarray, r: int = 3) -> np.ndarray:
+    import cv2
+
+    return cv2.dilate(mask.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+
+
+def _track_rows(batch, kind, names, frames, xy, raw, quality, flags, *, base_id, shift, zone):
+    from .tracking import FLAG_LOST, FLAG_UNSTABLE_FRAME
+
+    S, N = xy.shape[:2]
+    ids = base_id + np.arange(N)
+    df = pd.DataFrame({
+        "batch": np.repeat(np.int32(batch), S * N),
+        "track_id": np.tile(ids, S).astype(np.int64),
+        "point_index": np.tile(np.arange(N), S).astype(np.int32),
+        "kind": kind,
+        "name": np.tile(np.asarray(names, dtype=object), S),
+        "frame": np.repeat(frames["frame"].to_numpy(np.int32), N),
+        "time": np.repeat(frames["time"].to_numpy(), N),
+        "x_raw": raw[..., 0].ravel(), "y_raw": raw[..., 1].ravel(),
+        "x": xy[..., 0].ravel(), "y": xy[..., 1].ravel(),
+        "quality": quality.ravel().astype(np.float32),
+        "flags": flags.ravel().astype(np.uint8),
+        "shift_x": np.repeat(shift[:, 0], N), "shift_y": np.repeat(shift[:, 1], N),
+        "image_zone": np.tile(zone, S) if zone is not None else "",
+    })
+    df["time"] = pd.to_datetime(df["time"])
+    if df["time"].dt.tz is None:
+        df["time"] = df["time"].dt.tz_localize("UTC")
+    df["valid"] = (np.isfinite(df["x"]) & np.isfinite(df["y"])
+                   & ((df["flags"] & (FLAG_LOST | FLAG_UNSTABLE_FRAME)) == 0))
+    return df
+
+
+def stage_georeference(ctx):
+    from .georeference import backproject
+
+    tracks = pd.read_parquet(ctx.path("tracks.parquet"))
+    camera, meta = load_camera(ctx)
+    rendering = load_rendering(ctx)
+    xy = tracks[["x", "y"]].to_numpy(float)
+    good = np.isfinite(xy).all(axis=1)
+    bp = pd.DataFrame(index=tracks.index, columns=["E", "N", "H", "range_m", "reproj_px",
+                                                   "sigma_m"], dtype=float)
+    bp_valid = np.zeros(len(tracks), bool)
+    if good.any():
+        r = backproject(camera, rendering, xy[good],
+                        max_reprojection_px=ctx.project.registration.max_reprojection_px,
+                        rmse_px=float(meta.get("rmse_px", 0.0)))
+        for c in bp.columns:
+            bp.loc[good, c] = r[c].to_numpy()
+        bp_valid[good] = r["valid"].to_numpy(bool)
+    t3 = pd.concat([tracks, bp], axis=1)
+    t3["valid"] = tracks["valid"].to_numpy() & bp_valid
+    out = ctx.path("tracks3d.parquet")
+    write_parquet(t3, out)
+    summary = {"n_points": int(len(t3)), "n_valid": int(t3["valid"].sum()),
+               "median_range_m": float(np.nanmedian(t3["range_m"])) if len(t3) else None,
+               "median_sigma_m": float(np.nanmedian(t3["sigma_m"])) if len(t3) else None}
+    return [out], summary
+
+
+def stage_kinematics(ctx):
+    from .kinematics import compute_velocities
+
+    t3 = pd.read_parquet(ctx.path("tracks3d.parquet"))
+    zones = load_zones(ctx)
+    k = ctx.project.kinematics
+    outputs = []
+    derived = False
+    if zones is None:
+        from .zones import derive_zones, write_zones
+
+        zones = derive_zones(t3)
+        derived = True
+        zp = ctx.out / "zones_derived.gpkg"
+        write_zones(zp, zones)
+        outputs.append(zp)
+    kin = compute_velocities(t3, zones, lod_rule=k.lod_rule, lod_k=k.lod_k,
+                             outlier_rule=k.outlier_rule)
+    for name, df in (("velocities", kin.velocities), ("lod", kin.lod),
+                     ("track_summary", kin.track_summary)):
+        p = ctx.path(f"{name}.parquet")
+        write_parquet(df, p)
+        outputs.append(p)
+    atomic_write_json(ctx.path("kinematics.json"), {"settings": kin.settings,
+                                                   "zones_derived": derived})
+    outputs.append(ctx.path("kinematics.json"))
+    v = kin.velocities
+    med = v[(v["zone"] == "moving") & (v["kind"] == "grid") & ~v.get("outlier", False)]
+    lod_all = kin.lod[(kin.lod["interval"] == "all")]
+    summary = {"n_velocities": int(len(v)),
+               "median_moving_v3d_m_per_day": float(med["v3d_m_per_day"].median()) if len(med) else None,
+               "lod_m_per_day": float(lod_all["lod_m_per_day"].iloc[0]) if len(lod_all) else None,
+               "lod_rule": k.lod_rule, "zones_derived": derived,
+               "fraction_above_lod_moving": float(med["above_lod"].mean()) if len(med) else None}
+    return outputs, summary
+
+
+def stage_validate(ctx):
+    from .validation import validate
+
+    survey = load_survey(ctx)
+    t3 = pd.read_parquet(ctx.path("tracks3d.parquet"))
+    lod = pd.read_parquet(ctx.path("lod.parquet"))
+    lod_all = lod.loc[lod["interval"] == "all", "lod_m_per_day"]
+    out = ctx.path("validation.parquet")
+    if survey is None:
+        write_parquet(pd.DataFrame(), out)
+        return [out], {"n_points": 0}
+    s = t3[(t3["kind"] == "survey") & t3["valid"]]
+    traj = pd.DataFrame({"point_id": s["name"].astype(str), "time": s["time"], "E": s["E"],
+                         "N": s["N"], "H": s["H"], "batch": s["batch"]})
+    survey = survey.assign(point_id=survey["point_id"].astype(str))
+    val = validate(survey, traj, lod_m_per_day=float(lod_all.iloc[0]) if len(lod_all) else 0.0,
+                   tolerance_days=ctx.project.validation.tolerance_days,
+                   match=ctx.project.validation.match)
+    write_parquet(val, out)
+    write_parquet(survey, ctx.path("survey.parquet"))
+    mae = val[val["point_id"] == "MAE"]
+    summary = {"n_points": int((val["point_id"] != "MAE").sum()),
+               "mae_diff_total_m": float(mae["diff_total_m"].iloc[0]) if len(mae) else None,
+               "mae_direction_deg": float(mae["diff_direction_deg"].iloc[0]) if len(mae) else None}
+    return [out, ctx.path("survey.parquet")], summary
+
+
+def stage_export(ctx):
+    from . import __version__
+    from .export import figures, gpkg, laz, rasters, report, tables
+
+    p = ctx.project
+    out = ctx.out
+    t3 = pd.read_parquet(ctx.path("tracks3d.parquet"))
+    vel = pd.read_parquet(ctx.path("velocities.parquet"))
+    lod = pd.read_parquet(ctx.path("lod.parquet"))
+    val = pd.read_parquet(ctx.path("validation.parquet"))
+    camera, cam_meta = load_camera(ctx)
+    import json
+
+    kin_meta = json.loads(ctx.path("kinematics.json").read_text())
+    zones = load_zones(ctx)
+    if zones is None and (out / "zones_derived.gpkg").exists():
+        from .zones import read_zones
+
+        zones = read_zones(out / "zones_derived.gpkg", project_crs=p.project.crs)
+    from .pipeline import run_summary
+
+    states = run_summary(p)
+    metadata = {"software": f"timelapse-velocity {__version__}", "project": p.project.name,
+                "crs": p.project.crs, "vertical_crs": p.project.vertical_crs,
+                "lod_rule": p.kinematics.lod_rule, "tracker": p.tracking.method,
+                "registration_rmse_px": cam_meta.get("rmse_px"),
+                "matcher": cam_meta.get("matcher"), "settings": kin_meta.get("settings"),
+                "zones_derived": kin_meta.get("zones_derived", False)}
+    outputs = []
+    gp = out / "velocities.gpkg"
+    gpkg.write_gpkg(gp, vel, t3, lod, val, crs=p.project.crs, metadata=metadata, zones=zones)
+    outputs.append(gp)
+    if p.export.monthly_rasters:
+        outputs += rasters.write_monthly_rasters(out / "rasters", vel,
+                                                 resolution_m=p.export.raster_resolution_m,
+                                                 crs=p.project.crs)
+    vp = out / "validation.csv"
+    tables.write_validation_csv(vp, val)
+    outputs.append(vp)
+    zp = out / "zone_weekly_summary.csv"
+    tables.write_csv(zp, tables.zone_weekly_summary(vel))
+    outputs.append(zp)
+    cp = out / "camera.json"
+    camera.save_json(cp, **{k: v for k, v in cam_meta.items() if k not in camera.to_dict()})
+    outputs.append(cp)
+    if p.export.laz:
+        lp = out / "tracks3d.laz"
+        laz.write_tracks_laz(lp, t3, vel, crs=p.project.crs)
+        outputs.append(lp)
+    if p.export.text_tracks:
+        outputs += _write_text_tracks(ctx, t3)
+    figs = []
+    if p.export.figures:
+        figs = _figures(ctx, vel, lod, t3, zones)
+        outputs += figs
+    if p.export.report:
+        summary = _report_summary(states, cam_meta, lod, val)
+        rp = report.write_report(out, summary=summary, figures=figs,
+                                 tables={"Level of detection": lod,
+                                         "Validation": val})
+        outputs.append(Path(rp))
+    return outputs, {"n_outputs": len(outputs)}
+
+
+def _write_text_tracks(ctx, t3) -> list[Path]:
+    """The original workflow's per-frame text files: ``<stem>_raw_points<k>.txt``."""
+    from .io_utils import atomic_write_text
+
+    frames = load_frames(ctx).set_index("frame")
+    folder = ctx.out / "tracks_txt"
+    outs = []
+    g = t3[t3["kind"] == "grid"]
+    for b, gb in g.groupby("batch"):
+        fr = sorted(gb["frame"].unique())
+        stem = frames.at[fr[0], "stem"]
+        for k, f in enumerate(fr, start=1):
+            rows = gb[gb["frame"] == f].sort_values("point_index")
+            text = "".join(f"{x:.18e} {y:.18e}\n" for x, y in zip(rows["x_raw"], rows["y_raw"]))
+            path = folder / f"{stem}_raw_points{k}.txt"
+            atomic_write_text(path, text)
+            outs.append(path)
+    return outs
+
+
+def _figures(ctx, vel, lod, t3, zones) -> list[Path]:
+    from .export import figures
+    from .frames import read_image
+
+    folder = ctx.out / "figures"
+    frames = load_frames(ctx)
+    ref_img = read_image(frames.at[reference_index(ctx, frames), "path"])
+    outs = []
+    survey_series = None
+    sp = ctx.path("survey.parquet")
+    if sp.exists():
+        from .validation import velocity_series
+
+        survey_series = velocity_series(pd.read_parquet(sp))
+    jobs = [
+        (figures.velocity_map, folder / "velocity_map.png", dict(velocities=vel, zones=zones)),
+        (figures.velocity_timeseries, folder / "velocity_timeseries.png",
+         dict(velocities=vel, survey_series=survey_series)),
+        (figures.stable_vs_moving, folder / "stable_vs_moving.png", dict(velocities=vel, lod=lod)),
+        (figures.track_quicklook, folder / "tracks_quicklook.png",
+         dict(image=ref_img, tracks=t3[t3["kind"] == "grid"])),
+    ]
+    for fn, path, kw in jobs:
+        try:
+            fn(path, **kw)
+            outs.append(path)
+        except Exception as exc:  # a figure must never lose the run's numbers
+            log.warning("figure %s not written: %s", path.name, exc)
+    diag = ctx.out / "figures" / "registration"
+    if diag.is_dir():
+        outs += sorted(diag.glob("*.png"))
+    return outs
+
+
+def _report_summary(states, cam_meta, lod, val) -> dict:
+    fr = states.get("frames", {})
+    kin = states.get("kinematics", {})
+    return {
+        "registration_rmse_px": cam_meta.get("rmse_px"),
+        "registration_inliers": cam_meta.get("n_inliers"),
+        "matcher": cam_meta.get("matcher"),
+        "distortion_fitted": cam_meta.get("distortion_fitted"),
+        "frames_usable": fr.get("n_usable"), "frames_skipped": fr.get("skipped", []),
+        "median_moving_v3d_m_per_day": kin.get("median_moving_v3d_m_per_day"),
+        "lod_m_per_day": kin.get("lod_m_per_day"), "lod_rule": kin.get("lod_rule"),
+        "zones_derived": kin.get("zones_derived"),
+        "validation_mae_m": states.get("validate", {}).get("mae_diff_total_m"),
+        "stages": {k: v for k, v in states.items()},
+    }

@@ -1,0 +1,208 @@
+"""Rendering of the sample scene: height-field ray casting, sun position, webcam effects.
+
+Ray casting marches each ray over a tabulated copy of the height field (1 m grid, cheap
+bilinear look-ups with a slope-bounded safe step) and refines the first crossing on the
+analytic surface (``SceneModel.z``) by the Illinois method, so hits are exact to < 1 mm.
+Local coordinates as in :mod:`synthetic_terrain` (x = E - E0, y = N - N0, z absolute).
+"""
+from __future__ import annotations
+
+import math
+from datetime import datetime, timezone
+
+import numpy as np
+
+from .synthetic_terrain import SceneModel, fbm, _smooth01
+
+LAT_DEG, LON_DEG = 46.16, 7.80  # Grabengufer / Randa (for the sun position)
+
+
+class TerrainTracer:
+    """First intersection of rays with the terrain of a :class:`SceneModel`."""
+
+    def __init__(self, model: SceneModel, step: float = 1.0, s_range=(-40.0, 650.0),
+                 l_half: float = 520.0, slope_bound: float = 2.2):
+        self.model = model
+        self.step = step
+        self.s0, s1 = s_range
+        self.l0 = -l_half
+        ns = int((s1 - self.s0) / step) + 1
+        nl = int(2 * l_half / step) + 1
+        S, Lg = np.meshgrid(self.s0 + step * np.arange(ns), self.l0 + step * np.arange(nl),
+                            indexing="ij")
+        x, y = model.from_sl(S, Lg)
+        self.grid = model.z(x, y).astype(np.float32)  # (ns, nl)
+        self.L = slope_bound
+
+    def _grid_z(self, x, y):
+        s, l = self.model.to_sl(x, y)
+        fs = (s - self.s0) / self.step
+        fl = (l - self.l0) / self.step
+        ns, nl = self.grid.shape
+        inside = (fs >= 0) & (fs < ns - 1) & (fl >= 0) & (fl < nl - 1)
+        fs = np.where(inside, fs, 0.0)
+        fl = np.where(inside, fl, 0.0)
+        i = fs.astype(np.int64)
+        j = fl.astype(np.int64)
+        a = fs - i
+        b = fl - j
+        g = self.grid
+        z = ((g[i, j] * (1 - b) + g[i, j + 1] * b) * (1 - a)
+             + (g[i + 1, j] * (1 - b) + g[i + 1, j + 1] * b) * a)
+        return z, inside
+
+    def trace(self, C, D, t_max: float = 1500.0) -> np.ndarray:
+        """Ray parameter t (m) of the first hit for rays ``C + t * D`` (D (N, 3) unit, C (3,)
+        local); NaN where the ray leaves the terrain (sky)."""
+        D = np.asarray(D, float)
+        C = np.asarray(C, float)
+        n = len(D)
+        t_hit = np.full(n, np.nan)
+        lo = np.full(n, np.nan)
+        hi = np.full(n, np.nan)
+        denom_all = self.L * np.hypot(D[:, 0], D[:, 1]) - D[:, 2]
+        idx = np.nonzero(denom_all > 1e-6)[0]
+        t = np.full(idx.size, 0.3)
+        t_prev = np.full(idx.size, 0.05)
+        for it in range(4000):
+            if idx.size == 0:
+                break
+            d = D[idx]
+            p = C + t[:, None] * d
+            zg, inside = self._grid_z(p[:, 0], p[:, 1])
+            gap = p[:, 2] - zg
+            below = inside & (gap <= 0)
+            lo[idx[below]] = t_prev[below]
+            hi[idx[below]] = t[below]
+            keep = ~below & (t < t_max) & (inside | (t < 1.0))
+            step = np.clip(gap / denom_all[idx], 0.15 + 0.002 * t, 40.0)
+            step = np.where(inside, step, 0.5)
+            idx, t, step = idx[keep], t[keep], step[keep]
+            t_prev = t
+            t = t + step
+        ok = np.nonzero(np.isfinite(hi))[0]
+        if ok.size:
+            t_hit[ok] = self._refine(C, D[ok], lo[ok], hi[ok])
+        return t_hit
+
+    def _f(self, C, d, t):
+        p = C + t[:, None] * d
+        return p[:, 2] - self.model.z(p[:, 0], p[:, 1])
+
+    def _refine(self, C, d, a, b, iters: int = 10) -> np.ndarray:
+        """Illinois regula falsi on the analytic surface inside [a, b] (widened if needed)."""
+        a = np.maximum(a, 0.05)
+        fa = self._f(C, d, a)
+        fb = self._f(C, d, b)
+        for _ in range(6):  # the grid crossing may be a few cm off the analytic one
+            bad_a = fa <= 0
+            bad_b = fb > 0
+            if not (bad_a.any() or bad_b.any()):
+                break
+            a = np.where(bad_a, np.maximum(a - 0.5 * (1 + _), 0.05), a)
+            b = np.where(bad_b, b + 0.5 * (1 + _), b)
+            fa = np.where(bad_a, self._f(C, d, a), fa)
+            fb = np.where(bad_b, self._f(C, d, b), fb)
+        side = np.zeros(len(a))
+        for _ in range(iters):
+            t = (a * fb - b * fa) / (fb - fa)
+            t = np.where(np.isfinite(t), t, 0.5 * (a + b))
+            ft = self._f(C, d, t)
+            pos = ft > 0
+            a = np.where(pos, t, a)
+            fa_new = np.where(pos, ft, fa)
+            b = np.where(pos, b, t)
+            fb_new = np.where(pos, fb, ft)
+            # Illinois: halve the stale end value when the same side is kept twice
+            fb_new = np.where(pos & (side == 1), 0.5 * fb_new, fb_new)
+            fa_new = np.where(~pos & (side == -1), 0.5 * fa_new, fa_new)
+            side = np.where(pos, 1, -1)
+            fa, fb = fa_new, fb_new
+        t = (a * fb - b * fa) / (fb - fa)
+        return np.where(np.isfinite(t), t, 0.5 * (a + b))
+
+
+# ---- sun ----------------------------------------------------------------------------------
+def sun_position(when: datetime, lat_deg: float = LAT_DEG, lon_deg: float = LON_DEG):
+    """(azimuth_deg clockwise from north, elevation_deg) of the sun (NOAA approximation)."""
+    u = when.astimezone(timezone.utc)
+    doy = u.timetuple().tm_yday
+    hour = u.hour + u.minute / 60 + u.second / 3600
+    g = 2 * math.pi / 365 * (doy - 1 + (hour - 12) / 24)
+    eqt = 229.18 * (0.000075 + 0.001868 * math.cos(g) - 0.032077 * math.sin(g)
+                    - 0.014615 * math.cos(2 * g) - 0.040849 * math.sin(2 * g))
+    decl = (0.006918 - 0.399912 * math.cos(g) + 0.070257 * math.sin(g) - 0.006758 * math.cos(2 * g)
+            + 0.000907 * math.sin(2 * g) - 0.002697 * math.cos(3 * g) + 0.00148 * math.sin(3 * g))
+    tst = hour * 60 + eqt + 4 * lon_deg
+    ha = math.radians(tst / 4 - 180)
+    lat = math.radians(lat_deg)
+    cz = math.sin(lat) * math.sin(decl) + math.cos(lat) * math.cos(decl) * math.cos(ha)
+    zen = math.acos(max(-1.0, min(1.0, cz)))
+    az = math.degrees(math.atan2(math.sin(ha), math.cos(ha) * math.sin(lat)
+                                 - math.tan(decl) * math.cos(lat))) + 180.0
+    return az % 360.0, 90.0 - math.degrees(zen)
+
+
+def sun_vector(az_deg: float, el_deg: float) -> np.ndarray:
+    """Unit vector (E, N, up) towards the sun."""
+    a, e = math.radians(az_deg), math.radians(el_deg)
+    return np.array([math.sin(a) * math.cos(e), math.cos(a) * math.cos(e), math.sin(e)])
+
+
+# ---- shading and effects --------------------------------------------------------------------
+def shade(albedo, normals, sun, ambient: float = 0.42, direct: float = 0.95):
+    """Linear radiance (..., 3): albedo * (sky ambient + direct sun * max(0, n . s))."""
+    ndl = np.clip(normals @ sun, 0.0, None)
+    sky = ambient * (0.55 + 0.45 * normals[..., 2])
+    return albedo * (sky + direct * ndl)[..., None]
+
+
+def sky_colour(dirs) -> np.ndarray:
+    """(..., 3) linear sky radiance: bright, blown out near the horizon, bluish higher up."""
+    el = np.degrees(np.arcsin(np.clip(dirs[..., 2], -1, 1)))
+    t = _smooth01((el - 5.0) / 45.0)[..., None]
+    horizon = np.array([1.15, 1.15, 1.15])
+    zenith = np.array([0.70, 0.80, 0.95])
+    return horizon * (1 - t) + zenith * t
+
+
+def snow_cover(model: SceneModel, x, y, z, kind: str) -> np.ndarray:
+    """Snow fraction in [0, 1] at local (x, y, z): ``remaining`` (patches above ~2880 m,
+    early summer) or ``dusting`` (fresh thin snow, partial everywhere, more higher up)."""
+    seed = model.params["seed"]
+    n = fbm(x, y, seed + 71, [35.0, 12.0, 4.0], [1.0, 0.5, 0.25])
+    if kind == "remaining":
+        return _smooth01((z - 2885.0 + 25.0 * n) / 6.0)
+    if kind == "remaining_less":
+        return _smooth01((z - 2905.0 + 25.0 * n) / 6.0)
+    fine = fbm(x, y, seed + 81, [3.0, 1.2], [1.0, 0.6])
+    return np.clip(0.35 + 0.35 * fine + 0.25 * n + (z - 2850.0) / 200.0, 0.0, 0.9)
+
+
+def vignette(width: int, height: int, strength: float = 0.42) -> np.ndarray:
+    """(H, W) multiplicative vignetting (1 in the centre)."""
+    yy, xx = np.mgrid[0:height, 0:width]
+    r = np.hypot((xx - (width - 1) / 2) / (width / 2), (yy - (height - 1) / 2) / (width / 2))
+    return 1.0 - strength * np.clip(r / math.hypot(1, height / width), 0, 1) ** 3
+
+
+def to_uint8(lin, rng, noise_sigma: float = 0.010, gain: float = 1.0) -> np.ndarray:
+    """Linear RGB (H, W, 3) -> gamma-encoded uint8 with sensor noise (deterministic rng)."""
+    v = np.clip(lin * gain, 0.0, 1.0) ** (1 / 2.1)
+    v = v + rng.normal(0.0, noise_sigma, v.shape[:2])[..., None] \
+        + rng.normal(0.0, noise_sigma * 0.6, v.shape)
+    return np.clip(np.round(v * 255.0), 0, 255).astype(np.uint8)
+
+
+def burn_banner(img_bgr: np.ndarray, text: str) -> int:
+    """Black banner over the top rows with a white text line (like the real webcam);
+    returns its height in rows."""
+    import cv2
+
+    h, w = img_bgr.shape[:2]
+    bh = max(6, int(round(14 * h / 768)))
+    img_bgr[:bh] = 0
+    scale = 0.8 * bh / 14
+    cv2.putText(img_bgr, text, (3, bh - max(2, bh // 5)), cv2.FONT_HERSHEY_PLAIN, scale,
+                (255, 255, 255), 1, cv2.LINE_AA)
+    return bh

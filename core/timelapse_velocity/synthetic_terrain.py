@@ -1,0 +1,340 @@
+"""Procedural world of the sample scene: height field, velocity field, albedo, advection.
+
+Everything is a deterministic function of a parameter dict (``SceneModel.params``, stored in
+``truth/scene.json``), evaluated at arbitrary local coordinates so that no huge texture
+arrays are needed.
+
+Coordinates: *local* ``x = E - E0``, ``y = N - N0`` (m, EPSG:2056 shifted by the origin
+``(E0, N0)``), heights ``z`` absolute (m). Internally the terrain is shaped in rotated
+coordinates ``s`` (along the camera azimuth, upslope) and ``l`` (to the right).
+Velocities are m/day; times are days.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+_M32 = np.uint64(0xFFFFFFFF)
+
+
+# ---- hashing / noise ------------------------------------------------------------------
+def _hash01(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
+    """Integer lattice (ix, iy) -> uniform [0, 1) float64 (stateless hash)."""
+    h = (ix.astype(np.int64).astype(np.uint64) * np.uint64(374761393)
+         + iy.astype(np.int64).astype(np.uint64) * np.uint64(668265263)
+         + np.uint64((seed * 2246822519) & 0xFFFFFFFF)) & _M32
+    h = ((h ^ (h >> np.uint64(13))) * np.uint64(1274126177)) & _M32
+    h = ((h ^ (h >> np.uint64(16))) * np.uint64(2246822519)) & _M32
+    h = h ^ (h >> np.uint64(15))
+    return h.astype(np.float64) / 4294967296.0
+
+
+def value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
+    """Smooth value noise in [-1, 1] at lattice spacing 1 (quintic interpolation)."""
+    xi = np.floor(x)
+    yi = np.floor(y)
+    fx = x - xi
+    fy = y - yi
+    ux = fx * fx * fx * (fx * (fx * 6 - 15) + 10)
+    uy = fy * fy * fy * (fy * (fy * 6 - 15) + 10)
+    xi = xi.astype(np.int64)
+    yi = yi.astype(np.int64)
+    a = _hash01(xi, yi, seed)
+    b = _hash01(xi + 1, yi, seed)
+    c = _hash01(xi, yi + 1, seed)
+    d = _hash01(xi + 1, yi + 1, seed)
+    v = a + (b - a) * ux + (c - a) * uy + (a - b - c + d) * ux * uy
+    return 2.0 * v - 1.0
+
+
+def fbm(x, y, seed: int, wavelengths, amplitudes, footprint=None) -> np.ndarray:
+    """Sum of rotated value-noise octaves (m); octaves shorter than ~3 footprints fade out.
+
+    footprint: None or array (m per pixel on the surface) for band limiting.
+    """
+    out = np.zeros(np.shape(x))
+    for k, (lam, amp) in enumerate(zip(wavelengths, amplitudes)):
+        ang = 0.61 * k + 0.3
+        ca, sa = math.cos(ang), math.sin(ang)
+        xr = (ca * x - sa * y) / lam + 17.3 * k
+        yr = (sa * x + ca * y) / lam - 9.1 * k
+        w = amp
+        if footprint is not None:
+            w = amp * _smooth01((lam / footprint - 2.0) / 2.0)
+            if not np.any(w):
+                continue
+        out = out + w * value_noise(xr, yr, seed + 101 * k)
+    return out
+
+
+def _smooth01(t):
+    """C2 smoothstep of t clipped to [0, 1]."""
+    t = np.clip(t, 0.0, 1.0)
+    return t * t * t * (t * (t * 6 - 15) + 10)
+
+
+def _ramp(x, w):
+    """0 for x <= 0, 1 for x >= w, C2 in between (compact-support taper)."""
+    return _smooth01(np.asarray(x) / w)
+
+
+def _softplus(x):
+    return np.logaddexp(0.0, x)
+
+
+def _sigmoid(x):
+    return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
+# ---- parameters -------------------------------------------------------------------------
+def default_params(seed: int = 0) -> dict:
+    """Scene parameters (all deterministic in ``seed``); JSON-serialisable."""
+    rng = np.random.default_rng(seed + 7)
+    spots = []
+    base = [(185.0, -35.0), (250.0, 40.0), (300.0, -10.0), (215.0, 20.0)]
+    amps = [0.42, 0.36, 0.30, 0.25]
+    for (s, l), a in zip(base, amps):
+        spots.append([s + float(rng.uniform(-10, 10)), l + float(rng.uniform(-8, 8)),
+                      float(rng.uniform(9, 14)), a])
+    return {
+        "seed": int(seed),
+        "origin_EN": [2628620.0, 1104520.0],
+        "azimuth_deg": 32.0 + float(rng.uniform(-2, 2)),
+        "ground_z": 2797.5,
+        "z_offset": 0.0,  # set by SceneModel so that z(0, 0) == ground_z
+        "profile": {"g0": 0.0, "s0": 12.0, "w0": 4.0, "d0": -0.75,
+                    "s1": 70.0, "w1": 22.0, "d1": 1.45,
+                    "s2": 400.0, "w2": 16.0, "d2": -0.95, "bowl": 0.00032},
+        "summit": [430.0, -190.0, 55.0, 80.0],  # s, l, height, sigma
+        "gully": [185.0, 14.0, 9.0],  # l, width, depth
+        "lobe": {"front_s": 135.0, "front_curv": 0.0045, "top_s": 360.0, "half_width": 100.0,
+                 "thickness": 7.0, "front_w": 4.5},
+        "rough": {"wavelengths": [60.0, 21.0, 7.0, 2.6], "amplitudes": [3.0, 1.0, 0.3, 0.08]},
+        "body": {"toe": 9.0, "front_taper": 14.0, "top_taper": 40.0, "side_taper": 28.0,
+                 "v_base": 0.10, "v_core": 0.14, "core_s": 240.0, "core_l": 0.0,
+                 "core_sigma_s": 95.0, "core_sigma_l": 60.0, "spots": spots},
+        "vgrid_step": 0.5,
+        "rk4_step_days": 1.75,
+    }
+
+
+class SceneModel:
+    """The synthetic world: ``z(x, y)``, ``velocity(x, y)``, ``albedo(x, y)``, ``flow``.
+
+    All coordinates are local (x = E - E0, y = N - N0, m); z absolute (m).
+    """
+
+    def __init__(self, params: dict):
+        self.params = params
+        self.E0, self.N0 = params["origin_EN"]
+        a = math.radians(params["azimuth_deg"])
+        self.u = np.array([math.sin(a), math.cos(a)])  # forward (upslope)
+        self.w = np.array([math.cos(a), -math.sin(a)])  # right
+        if params.get("z_offset", 0.0) == 0.0:
+            z00 = float(self._z_raw(np.zeros(1), np.zeros(1))[0])
+            params["z_offset"] = params["ground_z"] - z00
+        self.z_offset = params["z_offset"]
+        self._build_velocity_grid()
+
+    # ---- coordinate frames --------------------------------------------------------
+    def to_sl(self, x, y):
+        return x * self.u[0] + y * self.u[1], x * self.w[0] + y * self.w[1]
+
+    def from_sl(self, s, l):
+        return s * self.u[0] + l * self.w[0], s * self.u[1] + l * self.w[1]
+
+    # ---- height field ---------------------------------------------------------------
+    def _smooth_sl(self, s, l):
+        p = self.params["profile"]
+        s2 = p["s2"] + 25.0 * np.sin(l / 120.0) + 12.0 * np.sin(l / 47.0 + 1.0)
+        h = (p["g0"] * s + p["d0"] * p["w0"] * _softplus((s - p["s0"]) / p["w0"]) + p["d1"] * p["w1"] * _softplus((s - p["s1"]) / p["w1"])
+             + p["d2"] * p["w2"] * _softplus((s - s2) / p["w2"]) + p["bowl"] * l * l)
+        ss, sl, sh, sg = self.params["summit"]
+        h = h + sh * np.exp(-((s - ss) ** 2 + (l - sl) ** 2) / (2 * sg * sg))
+        gl, gw, gd = self.params["gully"]
+        h = h - gd * np.exp(-((l - gl) / gw) ** 2) * _sigmoid((s - 120.0) / 25.0)
+        h = h + self._lobe_sl(s, l)
+        return h
+
+    def _lobe_sl(self, s, l):
+        lb = self.params["lobe"]
+        front = lb["front_s"] + lb["front_curv"] * l * l
+        across = np.exp(-(l / lb["half_width"]) ** 6)
+        return (lb["thickness"] * _sigmoid((s - front) / lb["front_w"])
+                * _sigmoid((lb["top_s"] - s) / 30.0) * across)
+
+    def _z_raw(self, x, y):
+        s, l = self.to_sl(x, y)
+        r = self.params["rough"]
+        seed = self.params["seed"]
+        rough = fbm(x, y, seed + 11, r["wavelengths"], r["amplitudes"])
+        # transverse ridges on the lobe (typical rock-glacier surface)
+        lobe = self._lobe_sl(s, l) / self.params["lobe"]["thickness"]
+        ridges = 0.6 * lobe * np.sin(2 * np.pi * (s + 0.004 * l * l) / 17.0
+                                     + 1.5 * value_noise(x / 40.0, y / 40.0, seed + 5))
+        return self._smooth_sl(s, l) + rough + ridges
+
+    def z(self, x, y) -> np.ndarray:
+        """Terrain height (m) at local (x, y) (arrays of equal shape)."""
+        return self._z_raw(np.asarray(x, float), np.asarray(y, float)) + self.z_offset
+
+    def grad_z(self, x, y, h: float = 0.05):
+        """(dz/dx, dz/dy) by central differences (dimensionless)."""
+        gx = (self.z(x + h, y) - self.z(x - h, y)) / (2 * h)
+        gy = (self.z(x, y + h) - self.z(x, y - h)) / (2 * h)
+        return gx, gy
+
+    def normals(self, x, y) -> np.ndarray:
+        """Unit surface normals (..., 3) (E, N, up)."""
+        gx, gy = self.grad_z(x, y)
+        n = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
+        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+    # ---- velocity field ---------------------------------------------------------------
+    def body_taper(self, x, y) -> np.ndarray:
+        """Compact-support weight in [0, 1] of the moving body (0 on stable ground)."""
+        s, l = self.to_sl(x, y)
+        return self._taper_sl(s, l)
+
+    def _taper_sl(self, s, l):
+        lb, b = self.params["lobe"], self.params["body"]
+        front = lb["front_s"] + lb["front_curv"] * l * l - b["toe"]
+        return (_ramp(s - front, b["front_taper"]) * _ramp(lb["top_s"] + 10.0 - s, b["top_taper"])
+                * _ramp(lb["half_width"] - np.abs(l), b["side_taper"]))
+
+    def _speed_sl(self, s, l):
+        b = self.params["body"]
+        v = b["v_base"] + b["v_core"] * np.exp(-((s - b["core_s"]) / b["core_sigma_s"]) ** 2
+                                               - ((l - b["core_l"]) / b["core_sigma_l"]) ** 2)
+        for ss, sl, sg, a in b["spots"]:
+            v = v + a * np.exp(-((s - ss) ** 2 + (l - sl) ** 2) / (2 * sg * sg))
+        return v * self._taper_sl(s, l)
+
+    def velocity_analytic(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        """Horizontal velocity (vx, vy) m/day, downslope of the smooth surface."""
+        s, l = self.to_sl(x, y)
+        h = 0.5
+        gs = (self._smooth_sl(s + h, l) - self._smooth_sl(s - h, l)) / (2 * h)
+        gl = (self._smooth_sl(s, l + h) - self._smooth_sl(s, l - h)) / (2 * h)
+        norm = np.hypot(gs, gl) + 1e-9
+        sp = self._speed_sl(s, l)
+        vs, vl = -sp * gs / norm, -sp * gl / norm
+        return vs * self.u[0] + vl * self.w[0], vs * self.u[1] + vl * self.w[1]
+
+    def _build_velocity_grid(self):
+        """Tabulate (vx, vy) on a local x/y grid; the tabulated field *is* the true field."""
+        lb, b = self.params["lobe"], self.params["body"]
+        st = self.params["vgrid_step"]
+        s_lo = lb["front_s"] - b["toe"] - 2
+        s_hi = lb["top_s"] + 12
+        l_hi = lb["half_width"] + 2
+        s_front_hi = lb["front_s"] + lb["front_curv"] * l_hi * l_hi
+        corners = [self.from_sl(s, l) for s in (s_lo, s_hi) for l in (-l_hi, l_hi)]
+        xs = [c[0] for c in corners]
+        ys = [c[1] for c in corners]
+        del s_front_hi
+        self.vg_x0 = math.floor(min(xs) / st) * st - 2 * st
+        self.vg_y0 = math.floor(min(ys) / st) * st - 2 * st
+        nx = int(math.ceil((max(xs) - self.vg_x0) / st)) + 4
+        ny = int(math.ceil((max(ys) - self.vg_y0) / st)) + 4
+        gx = self.vg_x0 + st * np.arange(nx)
+        gy = self.vg_y0 + st * np.arange(ny)
+        X, Y = np.meshgrid(gx, gy)
+        vx, vy = self.velocity_analytic(X, Y)
+        vx[[0, 1, -2, -1], :] = 0
+        vx[:, [0, 1, -2, -1]] = 0
+        vy[[0, 1, -2, -1], :] = 0
+        vy[:, [0, 1, -2, -1]] = 0
+        self.vgrid = np.stack([vx, vy], axis=-1)  # (ny, nx, 2)
+        self.vg_step = st
+
+    def velocity_h(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        """True horizontal velocity (vx, vy) m/day (bilinear in the tabulated field)."""
+        st = self.vg_step
+        fx = (np.asarray(x) - self.vg_x0) / st
+        fy = (np.asarray(y) - self.vg_y0) / st
+        ny, nx, _ = self.vgrid.shape
+        inside = (fx >= 0) & (fx < nx - 1) & (fy >= 0) & (fy < ny - 1)
+        fx = np.where(inside, fx, 0.0)
+        fy = np.where(inside, fy, 0.0)
+        ix = np.floor(fx).astype(np.int64)
+        iy = np.floor(fy).astype(np.int64)
+        ax = (fx - ix)[..., None]
+        ay = (fy - iy)[..., None]
+        g = self.vgrid
+        v = ((g[iy, ix] * (1 - ax) + g[iy, ix + 1] * ax) * (1 - ay)
+             + (g[iy + 1, ix] * (1 - ax) + g[iy + 1, ix + 1] * ax) * ay)
+        v = np.where(inside[..., None], v, 0.0)
+        return v[..., 0], v[..., 1]
+
+    def velocity3d(self, x, y) -> np.ndarray:
+        """(..., 3) true velocity (vE, vN, vH) m/day; vH = grad(z) . v_h (surface-following)."""
+        vx, vy = self.velocity_h(x, y)
+        gx, gy = self.grad_z(x, y)
+        return np.stack([vx, vy, gx * vx + gy * vy], axis=-1)
+
+    def moving_mask(self, x, y) -> np.ndarray:
+        """(...) bool: inside the support of the velocity field."""
+        return self.body_taper(x, y) > 0
+
+    # ---- advection ----------------------------------------------------------------------
+    def flow(self, x, y, days: float) -> tuple[np.ndarray, np.ndarray]:
+        """Material positions after ``days`` (negative = backwards) by RK4 (fixed step <=
+        ``rk4_step_days``). Points with zero velocity stay exactly where they are."""
+        x = np.array(x, dtype=float, copy=True)
+        y = np.array(y, dtype=float, copy=True)
+        if days == 0 or x.size == 0:
+            return x, y
+        n = max(1, int(math.ceil(abs(days) / self.params["rk4_step_days"] - 1e-9)))
+        h = days / n
+        for _ in range(n):
+            k1x, k1y = self.velocity_h(x, y)
+            k2x, k2y = self.velocity_h(x + 0.5 * h * k1x, y + 0.5 * h * k1y)
+            k3x, k3y = self.velocity_h(x + 0.5 * h * k2x, y + 0.5 * h * k2y)
+            k4x, k4y = self.velocity_h(x + h * k3x, y + h * k3y)
+            x += h / 6.0 * (k1x + 2 * k2x + 2 * k3x + k4x)
+            y += h / 6.0 * (k1y + 2 * k2y + 2 * k3y + k4y)
+        return x, y
+
+    # ---- albedo -------------------------------------------------------------------------
+    def albedo(self, x, y, footprint) -> np.ndarray:
+        """(..., 3) linear RGB albedo of the material whose reference position is (x, y);
+        band-limited for ``footprint`` (m per pixel on the surface)."""
+        seed = self.params["seed"]
+        fp = np.maximum(np.asarray(footprint, float), 0.02)
+        tone = fbm(x, y, seed + 21, [80.0, 30.0, 11.0, 4.0, 1.6, 0.7, 0.3],
+                   [0.25, 0.18, 0.16, 0.14, 0.12, 0.10, 0.08], fp)
+        blocks = _blobs(x, y, 7.0, 0.18, 0.42, seed + 31, fp)
+        stones = _blobs(x, y, 2.2, 0.15, 0.45, seed + 41, fp)
+        grit = _blobs(x, y, 0.8, 0.2, 0.45, seed + 51, fp)
+        lum = 0.30 * np.exp(tone + 0.55 * blocks + 0.45 * stones + 0.3 * grit)
+        tint = fbm(x, y, seed + 61, [120.0, 35.0], [0.6, 0.4])
+        r = lum * (1.0 + 0.10 * tint)
+        g = lum * (1.0 + 0.02 * tint)
+        b = lum * (0.93 - 0.08 * tint)
+        return np.clip(np.stack([r, g, b], axis=-1), 0.02, 0.95)
+
+
+def _blobs(x, y, cell: float, rmin: float, rmax: float, seed: int, fp) -> np.ndarray:
+    """Rock blobs: one disc per lattice cell (radius rmin..rmax * cell), signed brightness
+    in [-1, 1]; edges soft over the footprint, small discs fade out below ~1 px."""
+    gx = x / cell
+    gy = y / cell
+    cx = np.floor(gx).astype(np.int64)
+    cy = np.floor(gy).astype(np.int64)
+    out = np.zeros(np.shape(x))
+    fpc = fp / cell
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            ix, iy = cx + dx, cy + dy
+            px = ix + _hash01(ix, iy, seed)
+            py = iy + _hash01(ix, iy, seed + 1)
+            rad = rmin + (rmax - rmin) * _hash01(ix, iy, seed + 2)
+            val = 2.0 * _hash01(ix, iy, seed + 3) - 1.0
+            d = np.hypot(gx - px, gy - py)
+            soft = np.maximum(fpc, 0.08 * rad)
+            cov = _smooth01((rad - d) / soft + 0.5)
+            vis = rad * rad / (rad * rad + fpc * fpc)  # prefilter: sub-pixel discs fade
+            out = out + val * cov * vis
+    return out

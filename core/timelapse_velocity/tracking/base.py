@@ -1,0 +1,126 @@
+"""Tracker contract: the result container, per-point flags and the tracker registry.
+
+Pixels are ``(x, y)`` = (column, row) with the origin at the centre of the top-left pixel.
+"""
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Callable, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from ..errors import ConfigError, DependencyError, InputError
+
+#: Position filled by linear interpolation in time between two good observations.
+FLAG_INTERPOLATED = 1
+#: Point lost and never recovered in this batch (position is NaN).
+FLAG_LOST = 2
+#: The frame as a whole could not be tracked/stabilised reliably (fog, snow, jitter).
+FLAG_UNSTABLE_FRAME = 4
+#: Forward-backward consistency check failed for this point in this frame.
+FLAG_FB_FAIL = 8
+
+FLAG_NAMES = {
+    FLAG_INTERPOLATED: "interpolated",
+    FLAG_LOST: "lost",
+    FLAG_UNSTABLE_FRAME: "unstable_frame",
+    FLAG_FB_FAIL: "fb_fail",
+}
+
+
+@dataclass
+class TrackResult:
+    """Trajectories of N points through S frames of one batch.
+
+    xy: (S, N, 2) float64 pixels of each frame (raw, not stabilised); NaN where lost.
+    quality: (S, N) float32 in 0..1 (normalised cross-correlation with the frame-0
+        template, 0 where lost or interpolated).
+    flags: (S, N) uint8 bit set of FLAG_* constants.
+    """
+
+    xy: np.ndarray
+    quality: np.ndarray
+    flags: np.ndarray
+
+    def __post_init__(self):
+        self.xy = np.asarray(self.xy, dtype=np.float64)
+        self.quality = np.asarray(self.quality, dtype=np.float32)
+        self.flags = np.asarray(self.flags, dtype=np.uint8)
+        if self.xy.ndim != 3 or self.xy.shape[2] != 2:
+            raise InputError(f"TrackResult.xy: expected shape (S, N, 2), got {self.xy.shape}", key="xy")
+        s, n = self.xy.shape[:2]
+        for name in ("quality", "flags"):
+            arr = getattr(self, name)
+            if arr.shape != (s, n):
+                raise InputError(f"TrackResult.{name}: expected shape {(s, n)}, got {arr.shape}", key=name)
+
+    @property
+    def n_frames(self) -> int:
+        return self.xy.shape[0]
+
+    @property
+    def n_points(self) -> int:
+        return self.xy.shape[1]
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(S, N) bool: a finite position that was observed (not interpolated, not lost)."""
+        finite = np.isfinite(self.xy).all(axis=2)
+        return finite & ((self.flags & (FLAG_INTERPOLATED | FLAG_LOST)) == 0)
+
+
+@runtime_checkable
+class Tracker(Protocol):
+    """Anything that tracks query points from frame 0 through a list of frames."""
+
+    def track(
+        self,
+        frames: Sequence[np.ndarray],
+        queries: np.ndarray,
+        *,
+        progress: Callable[[int, int], None] | None = None,
+    ) -> TrackResult:
+        """frames: list of S (H, W) uint8 grey images; queries: (N, 2) float64 px in frame 0.
+
+        ``progress(done, total)`` is called after each frame when given.
+        """
+        ...
+
+
+# name -> "module:Class" (imported lazily so optional dependencies stay optional)
+_REGISTRY: dict[str, str | Callable[..., Tracker]] = {
+    "klt": "timelapse_velocity.tracking.klt:KLTTracker",
+    "pips2": "timelapse_velocity.tracking.pips2.tracker:Pips2Tracker",
+}
+
+
+def register_tracker(name: str, factory: str | Callable[..., Tracker]) -> None:
+    """Register a tracker under ``name``: a callable or a lazy ``"module:Class"`` path."""
+    _REGISTRY[name.lower()] = factory
+
+
+def available_trackers() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def make_tracker(method: str = "klt", **options) -> Tracker:
+    """Build the tracker named ``method`` ("klt" default, "pips2") with keyword options."""
+    key = (method or "klt").lower()
+    if key not in _REGISTRY:
+        raise ConfigError(
+            f"unknown tracking method {method!r}; expected one of {available_trackers()}",
+            key="tracking.method",
+        )
+    factory = _REGISTRY[key]
+    if isinstance(factory, str):
+        module_name, _, attr = factory.partition(":")
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            raise DependencyError(
+                f"tracking method {method!r} needs module {exc.name!r} ({exc}); "
+                f"install the optional dependencies of that tracker (e.g. pip install torch)"
+            ) from exc
+        factory = getattr(module, attr)
+    return factory(**options)

@@ -1,0 +1,309 @@
+"""Classical default tracker: pyramidal Lucas-Kanade with forward-backward check, frame-0
+anchoring and template re-detection after fog / snow frames.
+
+Per frame t the points observed last in frame r (usually t-1) are tracked r -> t by LK
+(cv2.calcOpticalFlowPyrLK on brightness-normalised images, each normalised once), checked backwards t -> r, refined by a direct LK from frame 0 (limits drift), and
+accepted when the normalised cross-correlation (NCC) with the frame-0 or last-good
+template is high enough. Rejected points are searched again by template matching
+(TM_CCOEFF_NORMED, sub-pixel peak) in a window predicted from their recent velocity; a
+point recovered after a gap gets linearly interpolated positions (FLAG_INTERPOLATED) in the
+frames it missed; never recovered -> NaN + FLAG_LOST. A frame where too few points pass
+is treated as unusable as a whole (FLAG_UNSTABLE_FRAME, its points are interpolated).
+
+Pixels are (x, y) = (column, row), origin at the centre of the top-left pixel.
+"""
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..errors import InputError, TrackingError
+from .base import FLAG_FB_FAIL, FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAME, TrackResult
+
+DEFAULT_OPTIONS: dict = {
+    "win": 21,                  # LK window (px, odd)
+    "levels": 3,                # pyramid levels above full resolution
+    "fb_max_px": 0.75,          # forward-backward error above this -> FLAG_FB_FAIL
+    "ncc_min": 0.6,             # accept an LK result when NCC with a template >= this
+    "redetect_ncc": 0.7,        # accept a template re-detection when its NCC peak >= this
+    "template_half": 10,        # template = (2 half + 1)^2 px
+    "search_px": 12,            # re-detection search radius (px) + predicted motion
+    "anchor": True,             # refine each position by LK directly from frame 0
+    "anchor_max_jump_px": 1.5,  # the anchored position must stay this close to the chained one
+    "normalize": "local",       # "local" (mean/std), "clahe" or "none"
+    "norm_size": 31,            # box size (px) of the local normalisation
+    "min_frame_fraction": 0.3,  # below this share of points passing, a frame is unusable
+    "max_gap": None,            # give up a point after this many missed frames (None: never)
+}
+
+
+def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 31) -> np.ndarray:
+    """Brightness-normalised copy of an (H, W) uint8 image (robust to global gain/offset).
+
+    "local": (I - local mean) / local std mapped to 128 + 40 z; "clahe": OpenCV CLAHE.
+    """
+    import cv2
+
+    if mode == "none":
+        return np.ascontiguousarray(gray)
+    if mode == "clahe":
+        return cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(gray)
+    if mode != "local":
+        raise InputError(f"unknown normalize mode {mode!r}; expected 'local', 'clahe' or 'none'",
+                         key="tracking.normalize")
+    f = gray.astype(np.float32)
+    mean = cv2.boxFilter(f, -1, (size, size), borderType=cv2.BORDER_REFLECT)
+    sq = cv2.boxFilter(cv2.multiply(f, f), -1, (size, size), borderType=cv2.BORDER_REFLECT)
+    std = cv2.sqrt(cv2.max(cv2.subtract(sq, cv2.multiply(mean, mean)), 0.0))
+    z = cv2.divide(cv2.subtract(f, mean), cv2.add(std, 2.0))
+    z = cv2.add(cv2.multiply(z, 40.0), 128.0)
+    return np.clip(z, 0, 255).astype(np.uint8)
+
+
+def _patches(image: np.ndarray, xy: np.ndarray, half: int) -> np.ndarray:
+    """(n, 2T+1, 2T+1) float32 sub-pixel patches centred on xy (border replicated)."""
+    import cv2
+
+    size = (2 * half + 1, 2 * half + 1)
+    out = np.empty((len(xy), size[1], size[0]), np.float32)
+    for i, (x, y) in enumerate(xy):
+        out[i] = cv2.getRectSubPix(image, size, (float(x), float(y)), patchType=cv2.CV_32F)
+    return out
+
+
+def _ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Zero-mean normalised cross-correlation of stacks (n, h, w) -> (n,) in -1..1."""
+    a = a.reshape(len(a), -1)
+    b = b.reshape(len(b), -1)
+    a = a - a.mean(axis=1, keepdims=True)
+    b = b - b.mean(axis=1, keepdims=True)
+    den = np.sqrt((a * a).sum(axis=1) * (b * b).sum(axis=1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = (a * b).sum(axis=1) / den
+    return np.where(den > 1e-6, r, 0.0)
+
+
+def _subpixel_peak(res: np.ndarray) -> tuple[float, float, float]:
+    """Location (x, y) and value of the maximum of a correlation map, parabola-refined."""
+    import cv2
+
+    _, peak, _, (px, py) = cv2.minMaxLoc(res)
+    dx = dy = 0.0
+    if 0 < px < res.shape[1] - 1:
+        l, c, r = res[py, px - 1], res[py, px], res[py, px + 1]
+        d = l - 2 * c + r
+        if d < 0:
+            dx = float(np.clip(0.5 * (l - r) / d, -0.5, 0.5))
+    if 0 < py < res.shape[0] - 1:
+        u, c, b = res[py - 1, px], res[py, px], res[py + 1, px]
+        d = u - 2 * c + b
+        if d < 0:
+            dy = float(np.clip(0.5 * (u - b) / d, -0.5, 0.5))
+    return px + dx, py + dy, float(peak)
+
+
+class KLTTracker:
+    """Pyramidal Lucas-Kanade tracker with re-detection; options: see ``DEFAULT_OPTIONS``."""
+
+    def __init__(self, **options):
+        unknown = set(options) - set(DEFAULT_OPTIONS)
+        if unknown:
+            raise InputError(f"unknown KLT options {sorted(unknown)}; expected some of "
+                             f"{sorted(DEFAULT_OPTIONS)}", key="tracking")
+        self.options = {**DEFAULT_OPTIONS, **options}
+        if self.options["win"] % 2 == 0:
+            self.options["win"] += 1
+
+    # -- helpers -------------------------------------------------------------------
+    def _lk(self, pyr0, pyr1, p0, p1_guess, max_level=None):
+        import cv2
+
+        o = self.options
+        win = (o["win"], o["win"])
+        level = o["levels"] if max_level is None else max_level
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(
+            pyr0, pyr1, p0.astype(np.float32).reshape(-1, 1, 2),
+            p1_guess.astype(np.float32).reshape(-1, 1, 2), winSize=win, maxLevel=level,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01),
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        return p1.reshape(-1, 2).astype(np.float64), st.reshape(-1).astype(bool)
+
+    @staticmethod
+    def _inside(p, w, h):
+        return np.isfinite(p).all(axis=1) & (p[:, 0] >= 0) & (p[:, 0] <= w - 1) \
+            & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
+
+    def _lk_fb(self, pyr0, pyr1, p0, guess, max_level=None):
+        """Forward LK p0 -> p1 and backward check; returns p1, ok, fb error (px)."""
+        p1, st1 = self._lk(pyr0, pyr1, p0, guess, max_level)
+        pb, st2 = self._lk(pyr1, pyr0, p1, p0, max_level)
+        fb = np.linalg.norm(pb - p0, axis=1)
+        return p1, st1 & st2 & np.isfinite(fb), fb
+
+    # -- main ----------------------------------------------------------------------
+    def track(self, frames: Sequence[np.ndarray], queries: np.ndarray, *,
+              progress: Callable[[int, int], None] | None = None) -> TrackResult:
+        """Track queries (N, 2) px of frame 0 through frames (S of (H, W) uint8) -> TrackResult."""
+        import cv2
+
+        o = self.options
+        if len(frames) < 1:
+            raise TrackingError("no frames to track")
+        frames = [np.asarray(f) for f in frames]
+        h, w = frames[0].shape[:2]
+        for i, f in enumerate(frames):
+            if f.ndim != 2 or f.dtype != np.uint8:
+                raise InputError(f"frame {i}: expected (H, W) uint8 grey, got {f.shape} {f.dtype}",
+                                 key="frames")
+            if f.shape != (h, w):
+                raise InputError(f"frame {i}: size {f.shape} differs from frame 0 {(h, w)}", key="frames")
+        q = np.asarray(queries, dtype=np.float64).reshape(-1, 2)
+        s, n = len(frames), len(q)
+        xy = np.full((s, n, 2), np.nan)
+        quality = np.zeros((s, n), np.float32)
+        flags = np.zeros((s, n), np.uint8)
+        inside = np.isfinite(q).all(axis=1) & (q[:, 0] >= 0) & (q[:, 0] <= w - 1) \
+            & (q[:, 1] >= 0) & (q[:, 1] <= h - 1)
+        xy[0, inside] = q[inside]
+        quality[0, inside] = 1.0
+        flags[:, ~inside] = FLAG_LOST
+        if s == 1 or n == 0:
+            return TrackResult(xy, quality, flags)
+
+        half = o["template_half"]
+        norm: dict[int, np.ndarray] = {}
+
+        def get_norm(t):
+            if t not in norm:
+                norm[t] = normalize_frame(frames[t], o["normalize"], o["norm_size"])
+            return norm[t]
+
+        def get_pyr(t):
+            # OpenCV's Python binding does not accept prebuilt pyramids (buildOpticalFlowPyramid
+            # output) in calcOpticalFlowPyrLK, so LK builds them from the normalised image.
+            return get_norm(t)
+
+        alive = inside.copy()                 # still worth searching for
+        last_t = np.zeros(n, int)
+        last_p = q.copy()
+        vel = np.zeros((n, 2))
+        tmpl0 = np.zeros((n, 2 * half + 1, 2 * half + 1), np.float32)
+        tmpl0[inside] = _patches(get_norm(0), q[inside], half)
+        tmpl_last = tmpl0.copy()
+
+        for t in range(1, s):
+            idx_alive = np.flatnonzero(alive)
+            new_p = np.full((n, 2), np.nan)
+            accepted = np.zeros(n, bool)
+            ncc0 = np.zeros(n)
+            fb_fail = np.zeros(n, bool)
+            img_t = get_norm(t)
+            # 1) LK from the previous frame, forward-backward checked
+            idx = idx_alive[last_t[idx_alive] == t - 1]
+            if len(idx):
+                guess = last_p[idx] + vel[idx]
+                p1, ok, fb = self._lk_fb(get_pyr(t - 1), img_t, last_p[idx], guess)
+                fb_ok = ok & (fb <= o["fb_max_px"]) & self._inside(p1, w, h)
+                fb_fail[idx[~fb_ok]] = True
+                new_p[idx[fb_ok]] = p1[fb_ok]
+                accepted[idx[fb_ok]] = True
+            # 2) appearance check against the frame-0 and last-good templates
+            idx = np.flatnonzero(accepted)
+            if len(idx):
+                patch = _patches(img_t, new_p[idx], half)
+                best = np.maximum(_ncc(tmpl0[idx], patch), _ncc(tmpl_last[idx], patch))
+                accepted[idx[best < o["ncc_min"]]] = False
+            # 3) re-detection of the rest (and of points lost earlier) by template matching
+            lost_idx = np.flatnonzero(alive & ~accepted)
+            redetected = np.zeros(n, bool)
+            if len(lost_idx):
+                found, cand = self._redetect(lost_idx, t, img_t, last_t, last_p, vel, tmpl0, tmpl_last, w, h)
+                sel = lost_idx[found]
+                new_p[sel] = cand[found]
+                accepted[sel] = True
+                redetected[sel] = True
+            # 4) anchor: refine directly from frame 0 (limits drift; polishes re-detections)
+            idx = np.flatnonzero(accepted)
+            if len(idx) and (o["anchor"] or redetected.any()):
+                if not o["anchor"]:
+                    idx = np.flatnonzero(redetected)
+                pa, ok = self._lk(get_pyr(0), img_t, q[idx], new_p[idx], max_level=1)
+                jump = np.linalg.norm(pa - new_p[idx], axis=1)
+                limit = np.where(redetected[idx], 1.0, o["anchor_max_jump_px"])
+                use = ok & (jump <= limit) & self._inside(pa, w, h)
+                new_p[idx[use]] = pa[use]
+            patch_t = np.zeros((n, 2 * half + 1, 2 * half + 1), np.float32)
+            idx = np.flatnonzero(accepted)
+            if len(idx):
+                patch_t[idx] = _patches(img_t, new_p[idx], half)
+                ncc0[idx] = _ncc(tmpl0[idx], patch_t[idx])
+            # 5) a frame where too few points pass is unusable as a whole
+            n_alive = max(len(idx_alive), 1)
+            if len(idx_alive) >= 10 and accepted[idx_alive].sum() < o["min_frame_fraction"] * n_alive:
+                accepted[:] = False
+                flags[t] |= FLAG_UNSTABLE_FRAME
+            flags[t, fb_fail] |= FLAG_FB_FAIL
+            # 6) commit accepted points, interpolate the frames they missed
+            idx = np.flatnonzero(accepted)
+            if len(idx):
+                r = last_t[idx]
+                xy[t, idx] = new_p[idx]
+                quality[t, idx] = np.clip(ncc0[idx], 0, 1)
+                gap = t - r
+                for g in np.unique(gap[gap > 1]):
+                    sel = idx[gap == g]
+                    r0 = t - g
+                    for k in range(1, g):
+                        a = k / g
+                        xy[r0 + k, sel] = (1 - a) * last_p[sel] + a * new_p[sel]
+                        flags[r0 + k, sel] |= FLAG_INTERPOLATED
+                        flags[r0 + k, sel] &= np.uint8(~FLAG_LOST & 0xFF)
+                vel[idx] = (new_p[idx] - last_p[idx]) / gap[:, None]
+                last_t[idx] = t
+                last_p[idx] = new_p[idx]
+                tmpl_last[idx] = patch_t[idx]
+            missed = alive & ~accepted
+            flags[t, missed] |= FLAG_LOST   # provisional; cleared if interpolated later
+            if o["max_gap"] is not None:
+                alive &= (t - last_t) <= o["max_gap"]
+            # free normalised frames no longer referenced
+            keep = {0, t} | set(np.unique(last_t[alive]).tolist())
+            for k in [k for k in norm if k not in keep]:
+                del norm[k]
+            if progress is not None:
+                progress(t, s - 1)
+        return TrackResult(xy, quality, flags)
+
+    def _redetect(self, idx, t, img_t, last_t, last_p, vel, tmpl0, tmpl_last, w, h):
+        """Template search in frame t for points idx -> (found (n,) bool, positions (n, 2))."""
+        import cv2
+
+        o = self.options
+        half = o["template_half"]
+        n = len(idx)
+        found = np.zeros(n, bool)
+        cand = np.full((n, 2), np.nan)
+        gaps = t - last_t[idx]
+        pred = last_p[idx] + vel[idx] * gaps[:, None]
+        for j, i in enumerate(idx):
+            if not np.isfinite(pred[j]).all():
+                continue
+            radius = int(np.ceil(o["search_px"] + 0.5 * np.linalg.norm(vel[i]) * gaps[j]))
+            cx, cy = int(round(pred[j, 0])), int(round(pred[j, 1]))
+            x0, x1 = max(cx - radius - half, 0), min(cx + radius + half + 1, w)
+            y0, y1 = max(cy - radius - half, 0), min(cy + radius + half + 1, h)
+            if x1 - x0 < 2 * half + 3 or y1 - y0 < 2 * half + 3:
+                continue
+            window = img_t[y0:y1, x0:x1].astype(np.float32)
+            best = (0.0, 0.0, -1.0)
+            for tmpl in (tmpl0[i], tmpl_last[i]):
+                res = cv2.matchTemplate(window, tmpl, cv2.TM_CCOEFF_NORMED)
+                px, py, peak = _subpixel_peak(res)
+                if peak > best[2]:
+                    best = (x0 + px + half, y0 + py + half, peak)
+            if best[2] >= o["redetect_ncc"]:
+                found[j] = True
+                cand[j] = best[:2]
+        found &= (cand[:, 0] >= 0) & (cand[:, 0] <= w - 1) & (cand[:, 1] >= 0) & (cand[:, 1] <= h - 1)
+        return found, cand

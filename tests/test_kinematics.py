@@ -1,0 +1,171 @@
+"""Kinematics: velocities, LoD, outliers, accuracy on synthetic tracks with known truth."""
+import numpy as np
+import pandas as pd
+import pytest
+import shapely
+
+from timelapse_velocity.errors import InputError
+from timelapse_velocity.kinematics import (compute_velocities, displacement_intervals,
+                                           lod_value, outlier_mask, theoretical_accuracy,
+                                           accuracy_by_zone)
+
+T0 = pd.Timestamp("2022-06-06 17:05", tz="Europe/Zurich")
+V_MOVE = np.array([0.03, -0.04, -0.012])   # m/day E, N, H of the moving group
+
+
+def make_tracks(n_moving=60, n_stable=80, n_frames=5, noise=0.0, seed=0, dt_days=7.0):
+    """tracks3d: a moving group at E < 0 moving V_MOVE m/day and a stable group at E > 0."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    n = n_moving + n_stable
+    e0 = np.where(np.arange(n) < n_moving, rng.uniform(-100, -10, n), rng.uniform(10, 100, n))
+    n0 = rng.uniform(0, 100, n)
+    for tid in range(n):
+        moving = tid < n_moving
+        for f in range(n_frames):
+            d = V_MOVE * dt_days * f if moving else np.zeros(3)
+            eps = rng.normal(0, noise, 3)
+            rows.append(dict(batch=0, track_id=tid, kind="grid", name="", frame=f,
+                             time=T0 + pd.Timedelta(days=dt_days * f), x=float(tid), y=1.0,
+                             E=2628000 + e0[tid] + d[0] + eps[0],
+                             N=1105000 + n0[tid] + d[1] + eps[1], H=2800 + d[2] + eps[2],
+                             range_m=150.0, sigma_m=0.05, valid=True, quality=1.0, flags=0))
+    return pd.DataFrame(rows)
+
+
+def zones_gdf():
+    import geopandas as gpd
+    return gpd.GeoDataFrame(
+        {"zone": ["moving", "stable"]},
+        geometry=[shapely.box(2628000 - 200, 1104800, 2628000, 1105300),
+                  shapely.box(2628000, 1104800, 2628000 + 200, 1105300)], crs="EPSG:2056")
+
+
+def test_noise_free_velocities_match_truth():
+    t = make_tracks(noise=0.0)
+    k = compute_velocities(t, zones_gdf())
+    v = k.velocities
+    assert len(v) == 140 * 4
+    mv = v[v.zone == "moving"]
+    assert len(mv) == 60 * 4
+    np.testing.assert_allclose(mv.dt_days, 7.0, atol=1e-9)
+    np.testing.assert_allclose(mv.v3d_m_per_day, np.linalg.norm(V_MOVE), rtol=1e-6)
+    np.testing.assert_allclose(mv.vh_m_per_day, np.hypot(*V_MOVE[:2]), rtol=1e-6)
+    np.testing.assert_allclose(mv.vz_m_per_day, V_MOVE[2], rtol=1e-6)
+    az = np.degrees(np.arctan2(V_MOVE[0], V_MOVE[1])) % 360   # 143.13 deg (SE)
+    np.testing.assert_allclose(mv.azimuth_deg, az, atol=1e-6)
+    plunge = np.degrees(np.arctan2(-V_MOVE[2], np.hypot(*V_MOVE[:2])))
+    np.testing.assert_allclose(mv.plunge_deg, plunge, atol=1e-6)
+    assert plunge > 0                                        # moving downward
+    np.testing.assert_allclose(v.sigma_m, np.sqrt(2) * 0.05, rtol=1e-9)
+    assert (v.zone == "stable").sum() == 80 * 4
+    assert str(v.t_start.dt.tz) == "Europe/Zurich"
+    s = k.track_summary
+    assert len(s) == 140 and (s.n_intervals == 4).all()
+    np.testing.assert_allclose(s[s.zone == "moving"].v_net_m_per_day,
+                               np.linalg.norm(V_MOVE), rtol=1e-6)
+
+
+def test_noisy_velocities_within_tolerance_and_above_lod():
+    noise = 0.01      # m per coordinate per epoch -> ~0.002 m/day on a 7-day interval
+    t = make_tracks(noise=noise, seed=3)
+    k = compute_velocities(t, zones_gdf(), lod_rule="p95")
+    v = k.velocities
+    mv = v[v.zone == "moving"]
+    assert abs(mv.v3d_m_per_day.median() - np.linalg.norm(V_MOVE)) < 0.001
+    # LoD p95 of |v| for stable points: |diff of two N(0, noise)| in 3D / 7 days:
+    # chi(3) * sqrt(2) * noise / 7; chi(3) p95 = 2.7955
+    expected = 2.7955 * np.sqrt(2) * noise / 7.0
+    lod_all = k.lod[k.lod.interval == "all"].lod_m_per_day.iloc[0]
+    assert abs(lod_all - expected) / expected < 0.15
+    assert len(k.lod) == 5 and (k.lod.n_points.iloc[:4] == 80).all()
+    assert k.lod.interval.iloc[0].startswith("2022-06-06T17:05:00+02:00/")
+    np.testing.assert_allclose(k.lod.lod_m, k.lod.lod_m_per_day * 7.0, rtol=1e-9)
+    assert mv.above_lod.all()
+    st = v[v.zone == "stable"]
+    assert 0.02 < st.above_lod.mean() < 0.10      # ~5 % above their own p95 by definition
+
+
+def test_invalid_end_drops_interval_and_short_dt_dropped():
+    t = make_tracks(n_moving=10, n_stable=10, n_frames=3)
+    t.loc[(t.track_id == 0) & (t.frame == 1), "valid"] = False
+    t.loc[(t.track_id == 1) & (t.frame == 2), ["E", "N", "H"]] = np.nan
+    iv = displacement_intervals(t)
+    assert (iv.track_id == 0).sum() == 0          # frame 1 invalid kills both intervals
+    assert (iv.track_id == 1).sum() == 1
+    assert len(iv) == 20 * 2 - 3
+    t2 = make_tracks(n_moving=10, n_stable=10, n_frames=3, dt_days=0.25)
+    assert len(displacement_intervals(t2, min_dt_days=0.5)) == 0
+
+
+def test_lod_rules_on_known_distribution():
+    rng = np.random.default_rng(1)
+    v = np.abs(rng.normal(0, 0.01, 200_000))     # half-normal, sigma 0.01
+    assert abs(lod_value(v, "p95") - 1.95996 * 0.01) < 2e-4
+    # half-normal: mean = s*sqrt(2/pi), sd = s*sqrt(1-2/pi)
+    assert abs(lod_value(v, "mean2sd", 2.0)
+               - 0.01 * (np.sqrt(2 / np.pi) + 2 * np.sqrt(1 - 2 / np.pi))) < 2e-4
+    x = np.array([1.0, 2.0, 3.0, 4.0, 100.0])    # median 3, MAD 1
+    assert lod_value(x, "mad", 2.0) == pytest.approx(3 + 2 * 1.4826)
+    with pytest.raises(InputError, match="lod_rule"):
+        lod_value(x, "p99")
+
+
+def test_iqr_outlier_rules_on_crafted_set():
+    v = np.array([1.0] * 10 + [2.0] * 10 + [3.0] * 10 + [4.0] * 10 + [10.0, -5.0, 7.0])
+    # iqr25: Q25=2, Q75=4 -> [-1, 7]: 10 and -5 out, 7 kept
+    m = outlier_mask(v, "iqr25")
+    assert m.tolist() == [False] * 40 + [True, True, False]
+    # iqr10: Q10=1, Q90=4 (numpy linear) -> [-3.5, 8.5]: 10 and -5 out
+    q10, q90 = np.percentile(v, [10, 90])
+    lo, hi = q10 - 1.5 * (q90 - q10), q90 + 1.5 * (q90 - q10)
+    assert outlier_mask(v, "iqr10").tolist() == ((v < lo) | (v > hi)).tolist()
+    assert outlier_mask(v, None).sum() == 0
+
+
+def test_outliers_flagged_per_zone_interval_and_left_out_of_lod():
+    t = make_tracks(noise=0.005, seed=5)
+    # one stable track jumps 1 m between frame 1 and 2
+    t.loc[(t.track_id == 100) & (t.frame >= 2), "E"] += 1.0
+    k0 = compute_velocities(t, zones_gdf())
+    k = compute_velocities(t, zones_gdf(), outlier_rule="iqr25")
+    v = k.velocities
+    bad = v[(v.track_id == 100) & v.outlier]
+    assert len(bad) == 1 and bad.t_start.iloc[0] == T0 + pd.Timedelta(days=7)
+    assert k.settings["outlier_rule"] == "iqr25" and k.settings["n_outliers"] >= 1
+    l0 = k0.lod.set_index("interval").lod_m_per_day
+    l1 = k.lod.set_index("interval").lod_m_per_day
+    assert l1.iloc[1] <= l0.iloc[1]
+
+
+def test_no_stable_zone_raises_naming_zones_path():
+    import geopandas as gpd
+    t = make_tracks(n_moving=40, n_stable=0)          # everything moves the same way
+    z = gpd.GeoDataFrame({"zone": ["moving"]}, geometry=[shapely.box(2627000, 1104000,
+                                                                      2629000, 1106000)],
+                         crs="EPSG:2056")
+    with pytest.raises(InputError, match=r"zones.gpkg.*zones.path.*stable"):
+        compute_velocities(t, z, zones_path="zones.gpkg")
+
+
+def test_without_zones_uses_derived_zones():
+    t = make_tracks(noise=0.003, seed=2, n_moving=150, n_stable=150)
+    k = compute_velocities(t, None)
+    assert k.settings["zones_source"] == "derived"
+    assert bool(k.zones["derived"].all())
+    v = k.velocities
+    truth_moving = v.track_id < 150
+    agree = ((v.zone == "moving") == truth_moving).mean()
+    assert agree > 0.9
+    assert k.lod[k.lod.interval == "all"].lod_m_per_day.iloc[0] < 0.005
+
+
+def test_theoretical_accuracy_and_zone_summary():
+    a = theoretical_accuracy([100.0, 300.0], rmse_px=0.65, focal_px=1300.0,
+                             max_reprojection_px=2.0)
+    np.testing.assert_allclose(a.sigma_m, [0.05, 0.15])
+    np.testing.assert_allclose(a.reproj_threshold_m, [100 * 2 / 1300, 300 * 2 / 1300])
+    k = compute_velocities(make_tracks(), zones_gdf())
+    s = accuracy_by_zone(k.velocities).set_index("zone")
+    assert s.loc["moving", "range_median_m"] == 150.0
+    assert s.loc["stable", "sigma_p95_m"] == pytest.approx(np.sqrt(2) * 0.05)
