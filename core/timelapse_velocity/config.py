@@ -483,6 +483,9 @@ def load_project(path, *, check_files: bool = True) -> Project:
         min_inliers=r.number("min_inliers", 30, integer=True, minimum=6),
         gcps=r.path("gcps", must_exist=ce), gcps_crs=_crs_text(r, "gcps_crs"),
         per_frame=r.bool("per_frame", False))
+    if reg.per_frame:
+        raise r.err("per_frame", "per-frame registration is not available in this version; "
+                    "use the homography stabilisation (per_frame = false)")
     r.finish()
 
     # [tracking]
@@ -543,12 +546,18 @@ def load_project(path, *, check_files: bool = True) -> Project:
         monthly_rasters=r.bool("monthly_rasters", True), laz=r.bool("laz", True),
         figures=r.bool("figures", True), report=r.bool("report", True),
         text_tracks=r.bool("text_tracks", True), postgis=r.str("postgis"))
+    if exp.postgis:
+        raise r.err("postgis", "PostGIS export is not available in this version; the "
+                    "GeoPackage velocities.gpkg holds the same layers")
     r.finish()
 
     # [compute]
     r = reader("compute")
     cmp_ = ComputeSection(scheduler=r.str("scheduler"),
                           workers=r.number("workers", 1, integer=True, minimum=1))
+    if cmp_.scheduler:
+        raise r.err("scheduler", "Dask execution is not available in this version; remove "
+                    "the key to run locally")
     r.finish()
 
     return Project(file, root, proj, images, cam, pc, reg, trk, zon, val, kin, exp, cmp_)

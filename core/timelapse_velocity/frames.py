@@ -185,11 +185,11 @@ def read_image(path, *, gray: bool = False) -> np.ndarray:
     data = np.fromfile(str(path), dtype=np.uint8)
     if data.size == 0:
         raise InputError("empty file (0 bytes)", path=path)
+    if not _jpeg_complete(path, data):
+        raise InputError("truncated JPEG (no end-of-image marker)", path=path)
     img = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
     if img is None:
         raise InputError("not a readable image", path=path)
-    if not _jpeg_complete(path, data):
-        raise InputError("truncated JPEG (no end-of-image marker)", path=path)
     return img if gray else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 

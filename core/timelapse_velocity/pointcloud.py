@@ -251,7 +251,8 @@ def pointcloud_from_dem(dem_path, ortho_path, *, project_crs: str = "EPSG:2056",
     E, N: the cell centre; H: the DEM value (nodata cells dropped). Colour: the orthophoto
     averaged over the cell footprint (rasterio warp, so a finer orthophoto and another CRS
     are handled); a one-band orthophoto gives grey. step: keep every step-th cell in both
-    directions (the colour is then averaged over step x step cells). crs: fallback CRS for a
+    directions (the colour is then averaged over the step x step cell footprint centred on
+    the kept cell). crs: fallback CRS for a
     DEM without one (the file's wins). The swissALTI3D + SWISSIMAGE case.
     """
     import rasterio
@@ -267,8 +268,8 @@ def pointcloud_from_dem(dem_path, ortho_path, *, project_crs: str = "EPSG:2056",
         band = dem.read(1, masked=True)[::step, ::step]
         dem_crs = dem.crs
         src = _resolve_crs(_as_pyproj(dem_crs), crs, dem_path, key="pointcloud.crs")
-        t = dem.transform * Affine.translation(0.5 - step / 2.0, 0.5 - step / 2.0) \
-            * Affine.scale(step)
+        t = dem.transform @ Affine.translation(0.5 - step / 2.0, 0.5 - step / 2.0) \
+            @ Affine.scale(step)
     h, w = band.shape
     ok = ~np.ma.getmaskarray(band) & np.isfinite(np.ma.filled(band.astype(np.float64), np.nan))
     if not ok.any():

@@ -144,6 +144,10 @@ def _reproj_errors(cam: Camera, px, xyz):
     return res, np.linalg.norm(res, axis=1)
 
 
+def _count_inliers(cam, px, xyz, thr) -> int:
+    return int(np.count_nonzero(_reproj_errors(cam, px, xyz)[1] < thr))
+
+
 def _coverage_ok(px, inl, width, height, grid=4, min_per_cell=5, frac=0.7) -> bool:
     p = px[inl]
     if len(p) == 0:
@@ -199,7 +203,7 @@ def _dlt(px, xyz):
     A[0::2, 8:12] = -p[:, :1] * X
     A[1::2, 4:8] = X
     A[1::2, 8:12] = -p[:, 1:2] * X
-    P = np.linalg.svd(A)[2][-1].reshape(3, 4)
+    P = np.linalg.svd(A, full_matrices=False)[2][-1].reshape(3, 4)
     return np.linalg.inv(T2) @ P @ T3
 
 
@@ -317,7 +321,8 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
             candidates.append(Camera(width, height, K0, R, -R.T @ tvec.ravel() + origin,
                                      approx.dist.copy()))
         candidates.append(approx.copy())
-    if len(P_) >= 6:
+    if len(P_) >= 6 and (approx is None or not candidates
+                         or _count_inliers(candidates[0], P_, X_ + origin, start_thr) < 0.5 * len(P_)):
         P = _ransac_dlt(P_, X_, start_thr if approx is not None else 2 * ransac_px, rng)
         if P is not None:
             cam = _camera_from_P(P, width, height, origin)
@@ -335,8 +340,12 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
         raise RegistrationError(f"resection found no initial camera from {len(P_)} "
                                 "correspondences (RANSAC DLT failed); give an approximate camera")
 
+    # robust-fit the candidates, most initial inliers first; stop once one keeps >= 50 %
+    candidates.sort(key=lambda c: -_count_inliers(c, P_, X_ + origin, start_thr))
     best = None
     for cam in candidates:
+        if best is not None and best[1].sum() >= 0.5 * len(P_):
+            break
         fitted = _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal,
                              fit_principal_point, distortion, width, height)
         if best is None or (fitted[1].sum(), -fitted[2]) > (best[1].sum(), -best[2]):

@@ -93,7 +93,7 @@ def default_params(seed: int = 0) -> dict:
     rng = np.random.default_rng(seed + 7)
     spots = []
     base = [(185.0, -35.0), (250.0, 40.0), (300.0, -10.0), (215.0, 20.0)]
-    amps = [0.42, 0.36, 0.30, 0.25]
+    amps = [0.34, 0.30, 0.25, 0.20]
     for (s, l), a in zip(base, amps):
         spots.append([s + float(rng.uniform(-10, 10)), l + float(rng.uniform(-8, 8)),
                       float(rng.uniform(9, 14)), a])
@@ -112,7 +112,7 @@ def default_params(seed: int = 0) -> dict:
                  "thickness": 7.0, "front_w": 4.5},
         "rough": {"wavelengths": [60.0, 21.0, 7.0, 2.6], "amplitudes": [3.0, 1.0, 0.3, 0.08]},
         "body": {"toe": 9.0, "front_taper": 14.0, "top_taper": 40.0, "side_taper": 28.0,
-                 "v_base": 0.10, "v_core": 0.14, "core_s": 240.0, "core_l": 0.0,
+                 "v_base": 0.085, "v_core": 0.10, "core_s": 240.0, "core_l": 0.0,
                  "core_sigma_s": 95.0, "core_sigma_l": 60.0, "spots": spots},
         "vgrid_step": 0.5,
         "rk4_step_days": 1.75,

@@ -25,10 +25,11 @@ DEFAULT_OPTIONS: dict = {
     "win": 21,                  # LK window (px, odd)
     "levels": 3,                # pyramid levels above full resolution
     "fb_max_px": 0.75,          # forward-backward error above this -> FLAG_FB_FAIL
-    "ncc_min": 0.6,             # accept an LK result when NCC with a template >= this
-    "redetect_ncc": 0.7,        # accept a template re-detection when its NCC peak >= this
+    "ncc_min": 0.4,             # accept an LK result when NCC with a template >= this
+    "redetect_ncc": 0.6,        # accept a template re-detection when its NCC peak >= this
     "template_half": 10,        # template = (2 half + 1)^2 px
-    "search_px": 12,            # re-detection search radius (px) + predicted motion
+    "search_px": 16,            # search radius / largest jump from the prediction (px) + motion/2
+    "template_update_ncc": 0.7, # a patch becomes the "last good" template above this NCC
     "anchor": True,             # refine each position by LK directly from frame 0
     "anchor_max_jump_px": 1.5,  # the anchored position must stay this close to the chained one
     "normalize": "local",       # "local" (mean/std), "clahe" or "none"
@@ -52,13 +53,20 @@ def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 31) -> np
     if mode != "local":
         raise InputError(f"unknown normalize mode {mode!r}; expected 'local', 'clahe' or 'none'",
                          key="tracking.normalize")
-    f = gray.astype(np.float32)
-    mean = cv2.boxFilter(f, -1, (size, size), borderType=cv2.BORDER_REFLECT)
-    sq = cv2.boxFilter(cv2.multiply(f, f), -1, (size, size), borderType=cv2.BORDER_REFLECT)
-    std = cv2.sqrt(cv2.max(cv2.subtract(sq, cv2.multiply(mean, mean)), 0.0))
-    z = cv2.divide(cv2.subtract(f, mean), cv2.add(std, 2.0))
-    z = cv2.add(cv2.multiply(z, 40.0), 128.0)
-    return np.clip(z, 0, 255).astype(np.uint8)
+    # gain and offset are smooth fields: estimate them at 1/4 resolution, apply at full
+    h, w = gray.shape
+    f_small = cv2.resize(gray, (max(1, w // 4), max(1, h // 4)), interpolation=cv2.INTER_AREA)
+    f_small = f_small.astype(np.float32)
+    k = max(3, size // 4)
+    mean = cv2.boxFilter(f_small, -1, (k, k), borderType=cv2.BORDER_REFLECT)
+    sq = cv2.sqrBoxFilter(f_small, -1, (k, k), borderType=cv2.BORDER_REFLECT)
+    std = np.sqrt(np.maximum(sq - mean * mean, 0.0))
+    gain = 40.0 / (std + 2.0)
+    offset = 128.0 - mean * gain
+    gain = cv2.resize(gain, (w, h), interpolation=cv2.INTER_LINEAR)
+    offset = cv2.resize(offset, (w, h), interpolation=cv2.INTER_LINEAR)
+    out = cv2.multiply(gray, gain, dtype=cv2.CV_32F)
+    return cv2.add(out, offset, dtype=cv2.CV_8U)
 
 
 def _patches(image: np.ndarray, xy: np.ndarray, half: int) -> np.ndarray:
@@ -204,7 +212,9 @@ class KLTTracker:
             if len(idx):
                 guess = last_p[idx] + vel[idx]
                 p1, ok, fb = self._lk_fb(get_pyr(t - 1), img_t, last_p[idx], guess)
-                fb_ok = ok & (fb <= o["fb_max_px"]) & self._inside(p1, w, h)
+                limit = o["search_px"] + 0.5 * np.linalg.norm(vel[idx], axis=1)
+                jump_ok = np.linalg.norm(p1 - guess, axis=1) <= limit
+                fb_ok = ok & (fb <= o["fb_max_px"]) & self._inside(p1, w, h) & jump_ok
                 fb_fail[idx[~fb_ok]] = True
                 new_p[idx[fb_ok]] = p1[fb_ok]
                 accepted[idx[fb_ok]] = True
@@ -262,7 +272,8 @@ class KLTTracker:
                 vel[idx] = (new_p[idx] - last_p[idx]) / gap[:, None]
                 last_t[idx] = t
                 last_p[idx] = new_p[idx]
-                tmpl_last[idx] = patch_t[idx]
+                upd = idx[ncc0[idx] >= o["template_update_ncc"]]
+                tmpl_last[upd] = patch_t[upd]
             missed = alive & ~accepted
             flags[t, missed] |= FLAG_LOST   # provisional; cleared if interpolated later
             if o["max_gap"] is not None:
@@ -296,12 +307,17 @@ class KLTTracker:
             if x1 - x0 < 2 * half + 3 or y1 - y0 < 2 * half + 3:
                 continue
             window = img_t[y0:y1, x0:x1].astype(np.float32)
-            best = (0.0, 0.0, -1.0)
-            for tmpl in (tmpl0[i], tmpl_last[i]):
+            best_res, best_peak = None, -1.0
+            templates = (tmpl0[i],) if last_t[i] == 0 else (tmpl0[i], tmpl_last[i])
+            for tmpl in templates:
                 res = cv2.matchTemplate(window, tmpl, cv2.TM_CCOEFF_NORMED)
-                px, py, peak = _subpixel_peak(res)
-                if peak > best[2]:
-                    best = (x0 + px + half, y0 + py + half, peak)
+                peak = float(res.max())
+                if peak > best_peak:
+                    best_res, best_peak = res, peak
+            if best_peak < o["redetect_ncc"]:
+                continue
+            px, py, peak = _subpixel_peak(best_res)
+            best = (x0 + px + half, y0 + py + half, peak)
             if best[2] >= o["redetect_ncc"]:
                 found[j] = True
                 cand[j] = best[:2]

@@ -83,7 +83,8 @@ class Pips2Tracker:
 
     # ------------------------------------------------------------------------------
     def _to_tensor(self, frames: Sequence[np.ndarray]):
-        """list of (H, W) gray or (H, W, 3) RGB uint8 -> (S, 3, h, w) float32 0..255, scale (sx, sy)."""
+        """list of (H, W) gray or (H, W, 3) RGB uint8 -> (S, 3, h, w) 0..255 (uint8 at full
+        resolution, float32 when resized), scale (sx, sy) = working / input size."""
         import torch
         import torch.nn.functional as F
 
@@ -102,14 +103,14 @@ class Pips2Tracker:
             elif a.shape[:2] != shape:
                 raise InputError(f"frame {i}: size {a.shape[:2]} differs from frame 0 {shape}", key="frames")
             arrs.append(a)
-        x = torch.from_numpy(np.stack(arrs).astype(np.float32)).permute(0, 3, 1, 2)
+        # uint8 until the encoder converts each chunk (2048x1536x19 float32 would be 0.7 GB)
+        x = torch.from_numpy(np.ascontiguousarray(np.stack(arrs).astype(np.uint8, copy=False))).permute(0, 3, 1, 2)
         h, w = shape
-        if self.resolution == "full":
+        if self.resolution == "full" or tuple(self.resolution) == (h, w):
             return x, (1.0, 1.0)
         th, tw = self.resolution
-        if (th, tw) != (h, w):
-            x = torch.cat([F.interpolate(x[i : i + 8], (th, tw), mode="bilinear", align_corners=False)
-                           for i in range(0, len(x), 8)])
+        x = torch.cat([F.interpolate(x[i : i + 4].float(), (th, tw), mode="bilinear", align_corners=False)
+                       for i in range(0, len(x), 4)])
         return x, (tw / w, th / h)
 
     def track(

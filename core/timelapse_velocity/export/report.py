@@ -1,0 +1,185 @@
+"""The run report: ``report.html`` (self-contained, figures embedded as base64 PNG) and
+``report.md`` (figures linked relative to the report folder) with the key numbers.
+
+``summary`` is a plain dict; well-known keys are shown first with units (see
+``KEY_LABELS``: registration RMSE, inliers, LoD per zone, median velocities, validation MAE,
+skipped frames with reasons, CRS operations); any other key is listed after them. Values
+may be scalars, dicts (shown as nested key/value lists), lists or DataFrames.
+"""
+from __future__ import annotations
+
+import base64
+import html
+import os
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .. import __version__
+from ..io_utils import atomic_write_text
+from .tables import format_times
+
+#: summary key -> label shown in the report (in this order).
+KEY_LABELS = {
+    "project": "Project",
+    "crs": "CRS",
+    "period": "Period",
+    "n_frames": "Frames used",
+    "registration_rmse_px": "Registration RMSE (px)",
+    "n_inliers": "Registration inliers",
+    "lod_m_per_day": "LoD per zone (m/day)",
+    "median_velocity_m_per_day": "Median velocity per zone (m/day)",
+    "validation_mae_m": "Validation MAE (m)",
+    "validation_mae_m_per_day": "Validation MAE (m/day)",
+    "skipped_frames": "Skipped frames (reason)",
+    "crs_operations": "CRS operations used",
+}
+
+
+def _fmt(v) -> str:
+    if isinstance(v, (float, np.floating)):
+        return "n/a" if not np.isfinite(v) else f"{v:.4g}"
+    if isinstance(v, (pd.Timestamp, datetime)):
+        return pd.Timestamp(v).isoformat()
+    return str(v)
+
+
+def _label(key: str) -> str:
+    return KEY_LABELS.get(key, key.replace("_", " "))
+
+
+def _ordered_items(summary: dict):
+    keys = [k for k in KEY_LABELS if k in summary] + [k for k in summary if k not in KEY_LABELS]
+    return [(k, summary[k]) for k in keys]
+
+
+def _skipped_rows(value):
+    """Skipped frames given as DataFrame / list of dicts / dict -> list of 'frame: reason'."""
+    if isinstance(value, pd.DataFrame):
+        value = value.to_dict("records")
+    if isinstance(value, dict):
+        return [f"{k}: {v}" for k, v in value.items()]
+    out = []
+    for r in value or []:
+        if isinstance(r, dict):
+            name = r.get("path") or r.get("stem") or r.get("frame") or r.get("file")
+            out.append(f"{name}: {r.get('reason', '')}")
+        else:
+            out.append(str(r))
+    return out
+
+
+# ---------------------------------------------------------------- markdown
+def _md_table(df: pd.DataFrame) -> str:
+    df = format_times(df)
+    cols = [str(c) for c in df.columns]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for row in df.itertuples(index=False):
+        lines.append("| " + " | ".join(_fmt(x).replace("|", "\\|") for x in row) + " |")
+    return "\n".join(lines)
+
+
+def _md_value(key, value) -> str:
+    if key == "skipped_frames":
+        rows = _skipped_rows(value)
+        return (f"{len(rows)}\n" + "\n".join(f"  - {r}" for r in rows)) if rows else "none"
+    if isinstance(value, pd.DataFrame):
+        return "\n\n" + _md_table(value) + "\n"
+    if isinstance(value, dict):
+        return "\n" + "\n".join(f"  - {k}: {_fmt(v)}" for k, v in value.items())
+    if isinstance(value, (list, tuple)):
+        return ("\n" + "\n".join(f"  - {_fmt(v)}" for v in value)) if value else "none"
+    return _fmt(value)
+
+
+def _markdown(summary, figures, tables, folder: Path) -> str:
+    out = ["# Time-lapse Velocity report", "",
+           f"timelapse-velocity {__version__}, written "
+           f"{datetime.now(timezone.utc).replace(microsecond=0).isoformat()}", "",
+           "## Key numbers", ""]
+    for k, v in _ordered_items(summary):
+        out.append(f"- **{_label(k)}**: {_md_value(k, v)}")
+    if figures:
+        out += ["", "## Figures", ""]
+        for f in figures:
+            rel = os.path.relpath(Path(f).resolve(), folder.resolve())
+            out.append(f"![{Path(f).stem}]({Path(rel).as_posix()})")
+            out.append("")
+    for name, df in tables.items():
+        out += ["", f"## {name}", "", _md_table(df)]
+    return "\n".join(out) + "\n"
+
+
+# ---------------------------------------------------------------- html
+def _html_value(key, value) -> str:
+    e = html.escape
+    if key == "skipped_frames":
+        rows = _skipped_rows(value)
+        if not rows:
+            return "none"
+        return f"{len(rows)}<ul>" + "".join(f"<li>{e(r)}</li>" for r in rows) + "</ul>"
+    if isinstance(value, pd.DataFrame):
+        return format_times(value).to_html(index=False, float_format=lambda x: f"{x:.4g}",
+                                           border=0, classes="t")
+    if isinstance(value, dict):
+        return "<ul>" + "".join(f"<li>{e(str(k))}: {e(_fmt(v))}</li>"
+                                for k, v in value.items()) + "</ul>"
+    if isinstance(value, (list, tuple)):
+        return ("<ul>" + "".join(f"<li>{e(_fmt(v))}</li>" for v in value) + "</ul>"
+                if value else "none")
+    return e(_fmt(value))
+
+
+def _html(summary, figures, tables) -> str:
+    e = html.escape
+    parts = ["<!DOCTYPE html><html><head><meta charset='utf-8'>",
+             "<title>Time-lapse Velocity report</title><style>",
+             "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}",
+             "table{border-collapse:collapse;font-size:90%}td,th{border:1px solid #ccc;"
+             "padding:2px 6px;text-align:right}th{background:#eee}img{max-width:100%}",
+             "</style></head><body>", "<h1>Time-lapse Velocity report</h1>",
+             f"<p>timelapse-velocity {e(__version__)}, written "
+             f"{datetime.now(timezone.utc).replace(microsecond=0).isoformat()}</p>",
+             "<h2>Key numbers</h2><table class='key'>"]
+    for k, v in _ordered_items(summary):
+        parts.append(f"<tr><th style='text-align:left'>{e(_label(k))}</th>"
+                     f"<td style='text-align:left'>{_html_value(k, v)}</td></tr>")
+    parts.append("</table>")
+    if figures:
+        parts.append("<h2>Figures</h2>")
+        for f in figures:
+            data = base64.b64encode(Path(f).read_bytes()).decode("ascii")
+            parts.append(f"<figure><img alt='{e(Path(f).stem)}' "
+                         f"src='data:image/png;base64,{data}'><figcaption>{e(Path(f).stem)}"
+                         "</figcaption></figure>")
+    for name, df in tables.items():
+        parts.append(f"<h2>{e(name)}</h2>")
+        parts.append(format_times(df).to_html(index=False, border=0, na_rep="",
+                                              float_format=lambda x: f"{x:.4g}"))
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def write_report(folder, *, summary: dict, figures: list | None = None,
+                 tables: dict[str, pd.DataFrame] | None = None) -> Path:
+    """Write ``report.html`` and ``report.md`` into ``folder``; returns the HTML path.
+
+    ``figures``: PNG paths (embedded as base64 in the HTML, linked relative in the MD);
+    missing files are listed as missing rather than failing the report.
+    ``tables``: title -> DataFrame (times shown ISO 8601 with offset).
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tables = dict(tables or {})
+    figs, missing = [], []
+    for f in figures or []:
+        (figs if Path(f).is_file() else missing).append(Path(f))
+    summary = dict(summary)
+    if missing:
+        summary["missing_figures"] = [str(m) for m in missing]
+    atomic_write_text(folder / "report.md", _markdown(summary, figs, tables, folder))
+    html_path = folder / "report.html"
+    atomic_write_text(html_path, _html(summary, figs, tables))
+    return html_path

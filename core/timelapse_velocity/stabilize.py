@@ -1,0 +1,153 @@
+"""Per-frame homography to the reference frame (SIFT + RANSAC, moving area masked) and the
+paper's residual-shift correction from stable-area tracks.
+
+Pixels are (x, y) = (column, row), origin at the centre of the top-left pixel. A homography
+``H`` (3, 3) maps pixels of a frame to pixels of the reference frame.
+"""
+from __future__ import annotations
+
+import warnings
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+
+from .errors import InputError
+
+H_COLUMNS = [f"h{r}{c}" for r in range(3) for c in range(3)]
+
+
+def apply_homography(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Map (N, 2) px through H (3, 3) -> (N, 2) px; NaN rows stay NaN."""
+    H = np.asarray(H, dtype=np.float64).reshape(3, 3)
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    hom = xy @ H[:, :2].T + H[:, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return hom[:, :2] / hom[:, 2:3]
+
+
+def homography_from_row(row) -> np.ndarray:
+    """(3, 3) homography from a row of ``estimate_homographies`` output."""
+    return np.array([row[c] for c in H_COLUMNS], dtype=np.float64).reshape(3, 3)
+
+
+def _features(gray: np.ndarray, mask: np.ndarray | None, n_features: int):
+    import cv2
+
+    sift = cv2.SIFT_create(nfeatures=n_features)
+    m = None if mask is None else mask.astype(np.uint8) * 255
+    kp, desc = sift.detectAndCompute(gray, m)
+    pts = np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2)
+    return pts, desc
+
+
+def _match(desc_a, desc_b, ratio: float):
+    import cv2
+
+    if desc_a is None or desc_b is None or len(desc_a) < 2 or len(desc_b) < 2:
+        return np.zeros((0, 2), int)
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    pairs = matcher.knnMatch(desc_a, desc_b, k=2)
+    good = [(m.queryIdx, m.trainIdx) for m, *rest in pairs
+            if rest and m.distance < ratio * rest[0].distance]
+    return np.array(good, int).reshape(-1, 2)
+
+
+def estimate_homographies(load_gray: Callable[[int], np.ndarray], n_frames: int, ref_index: int = 0, *,
+                          mask: np.ndarray | None = None, min_inliers: int = 30,
+                          max_rmse_px: float = 1.5, ransac_px: float = 1.5, ratio: float = 0.8,
+                          n_features: int = 8000) -> pd.DataFrame:
+    """Homography of each frame to the reference frame.
+
+    load_gray(i) -> (H, W) uint8 of frame i; ``mask`` (H, W) bool, True = stable usable area
+    (moving zone, sky and banner set False). Returns one row per frame: frame, h00..h22 (H
+    maps frame px -> reference px; identity for the reference), n_inliers, rmse_px (inlier
+    reprojection RMS, px), ok, reason. Frames that cannot be stabilised get ok=False, a
+    reason and NaN coefficients; they are never silently used.
+    """
+    import cv2
+
+    if not 0 <= ref_index < n_frames:
+        raise InputError(f"ref_index {ref_index} outside 0..{n_frames - 1}", key="stabilize.ref_index")
+    ref = load_gray(ref_index)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != ref.shape[:2]:
+            raise InputError(f"mask shape {mask.shape} does not match the reference frame {ref.shape[:2]}",
+                             key="stabilize.mask")
+    ref_pts, ref_desc = _features(ref, mask, n_features)
+    rows = []
+    for i in range(n_frames):
+        row = {"frame": i, **{c: np.nan for c in H_COLUMNS}, "n_inliers": 0, "rmse_px": np.nan,
+               "ok": False, "reason": ""}
+        if i == ref_index:
+            row.update(dict(zip(H_COLUMNS, np.eye(3).ravel())), n_inliers=len(ref_pts), rmse_px=0.0,
+                       ok=True, reason="reference")
+            rows.append(row)
+            continue
+        try:
+            img = load_gray(i)
+        except Exception as exc:  # unreadable frame: reported, not fatal
+            row["reason"] = f"unreadable: {exc}"
+            rows.append(row)
+            continue
+        if img is None or img.shape[:2] != ref.shape[:2]:
+            row["reason"] = f"size {None if img is None else img.shape[:2]} differs from reference {ref.shape[:2]}"
+            rows.append(row)
+            continue
+        pts, desc = _features(img, mask, n_features)
+        pairs = _match(desc, ref_desc, ratio)
+        if len(pairs) < max(min_inliers, 4):
+            row["reason"] = f"only {len(pairs)} feature matches (< {min_inliers})"
+            rows.append(row)
+            continue
+        src, dst = pts[pairs[:, 0]], ref_pts[pairs[:, 1]]
+        H, inl = cv2.findHomography(src, dst, cv2.RANSAC, ransac_px, maxIters=5000, confidence=0.999)
+        if H is None:
+            row["reason"] = "RANSAC found no homography"
+            rows.append(row)
+            continue
+        inl = inl.ravel().astype(bool)
+        # least-squares refinement on the inliers
+        H_ls, _ = cv2.findHomography(src[inl], dst[inl], 0)
+        if H_ls is not None:
+            H = H_ls
+        H = H / H[2, 2]
+        res = np.linalg.norm(apply_homography(H, src[inl]) - dst[inl], axis=1)
+        rmse = float(np.sqrt(np.mean(res ** 2))) if len(res) else np.nan
+        n_in = int(inl.sum())
+        row.update(dict(zip(H_COLUMNS, H.ravel())), n_inliers=n_in, rmse_px=rmse)
+        if n_in < min_inliers:
+            row["reason"] = f"{n_in} inliers (< {min_inliers})"
+        elif not rmse <= max_rmse_px:
+            row["reason"] = f"inlier RMSE {rmse:.2f} px (> {max_rmse_px})"
+        elif np.linalg.det(H[:2, :2]) <= 0:
+            row["reason"] = "degenerate homography (orientation flip)"
+        else:
+            row["ok"] = True
+            row["reason"] = "ok"
+        rows.append(row)
+    df = pd.DataFrame(rows)
+    df["n_inliers"] = df["n_inliers"].astype(int)
+    df["ok"] = df["ok"].astype(bool)
+    return df
+
+
+def shift_correction(tracks_xy: np.ndarray, stable: np.ndarray) -> np.ndarray:
+    """Residual apparent shift per frame from stable-area tracks -> (S, 2) px.
+
+    tracks_xy: (S, N, 2) px; stable: (N,) bool. Per frame the median (NaN-aware) displacement
+    of the stable tracks relative to frame 0; subtract it from all tracks of that frame.
+    Frame 0 is 0; a frame with no valid stable track is NaN.
+    """
+    xy = np.asarray(tracks_xy, dtype=np.float64)
+    stable = np.asarray(stable, dtype=bool)
+    if xy.ndim != 3 or xy.shape[2] != 2 or stable.shape != (xy.shape[1],):
+        raise InputError(f"expected tracks (S, N, 2) and stable (N,), got {xy.shape} and {stable.shape}",
+                         key="stable")
+    disp = xy[:, stable] - xy[0:1, stable]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        shift = np.nanmedian(disp, axis=1) if disp.shape[1] else np.full((xy.shape[0], 2), np.nan)
+    shift[0] = 0.0
+    return shift

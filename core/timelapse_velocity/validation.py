@@ -1,0 +1,403 @@
+"""Validation against GNSS / total-station (TS) surveys: reading, matching, comparison.
+
+Survey tables are read into ``DataFrame[point_id, time (tz-aware), E, N, H, source]`` in the
+project CRS (default EPSG:2056, metres). :func:`validate` compares each survey point with the
+image trajectory of the same point (median trajectory of the 5x5 patch tracked around it,
+already back-projected) and returns the rows of ``validation.csv`` (ARCHITECTURE §5), the
+quantities of Hendrickx et al.'s Table 2, plus a mean-absolute-error row ``point_id="MAE"``.
+
+Movement vector of a trajectory: the projection of (last - first matched position) on its
+3D line fitted by SVD (principal axis of the centred points); for a straight trajectory that
+equals last - first. ``sd_line_*_m``: root mean square of the perpendicular distances of the
+matched positions to that line (the SD of the residuals about the line).
+"""
+from __future__ import annotations
+
+import logging
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .errors import InputError, MissingFileError
+
+log = logging.getLogger(__name__)
+
+SECONDS_PER_DAY = 86400.0
+OUR_COLUMNS = ("point_id", "time", "E", "N", "H", "source")
+UNIT_FACTORS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "km": 1000.0}
+VALIDATION_COLUMNS = ["point_id", "source", "n_epochs", "first", "last", "sd_line_ref_m",
+                      "sd_line_img_m", "diff_x_m", "diff_y_m", "diff_z_m", "diff_total_m",
+                      "diff_direction_deg", "centroid_offset_m", "v_ref_m_per_day",
+                      "v_img_m_per_day"]
+#: plausible orthometric heights (m); outside -> wrong units.
+H_RANGE = (-500.0, 9000.0)
+
+
+class SurveyRowWarning(UserWarning):
+    """Some survey rows were dropped (the message lists row numbers and why)."""
+
+
+def _read_table(path: Path, layer=None) -> tuple[pd.DataFrame, object]:
+    """CSV/TXT via pandas (delimiter sniffed, BOM stripped); else any OGR layer -> (df, crs)."""
+    if path.suffix.lower() in (".csv", ".txt", ".tsv"):
+        try:
+            df = pd.read_csv(path, sep=None, engine="python", encoding="utf-8-sig",
+                             dtype=str, skipinitialspace=True)
+        except Exception as exc:
+            raise InputError(f"cannot read the survey as CSV ({exc})", path=path,
+                             key="validation.path") from None
+        return df, None
+    import geopandas as gpd
+
+    try:
+        gdf = gpd.read_file(path, layer=layer)
+    except Exception as exc:
+        raise InputError(f"cannot read the survey as a vector layer ({exc})", path=path,
+                         key="validation.path") from None
+    df = pd.DataFrame(gdf.drop(columns=gdf.geometry.name))
+    geom = gdf.geometry
+    if len(gdf) and geom.notna().all() and (geom.geom_type == "Point").all():
+        df["__x"], df["__y"] = geom.x.to_numpy(), geom.y.to_numpy()
+        df["__z"] = geom.z.to_numpy() if geom.has_z.all() else np.nan
+    return df, gdf.crs
+
+
+def _resolve(df: pd.DataFrame, columns: dict, ours: str, path: Path):
+    """File column(s) for our name: from the mapping, else exact, else case-insensitive."""
+    if ours in columns:
+        want = columns[ours]
+        names = [want] if isinstance(want, str) else list(want)
+        missing = [c for c in names if c not in df.columns]
+        if missing:
+            raise InputError(f"column(s) {missing} (mapped to {ours!r}) not found; the file "
+                             f"has {list(df.columns)}", path=path, key=f"validation.columns.{ours}")
+        return names
+    if ours in df.columns:
+        return [ours]
+    lower = {c.lower().strip(): c for c in df.columns}
+    if ours.lower() in lower:
+        return [lower[ours.lower()]]
+    fallback = {"E": "__x", "N": "__y", "H": "__z"}.get(ours)
+    if fallback in df.columns:
+        return [fallback]
+    return None
+
+
+def _area_bounds(crs_obj):
+    """Projected (xmin, ymin, xmax, ymax) of the CRS area of use, or None."""
+    from pyproj import Transformer
+
+    aou = crs_obj.area_of_use
+    if aou is None or not crs_obj.is_projected:
+        return None
+    tr = Transformer.from_crs("EPSG:4326", crs_obj, always_xy=True)
+    return tr.transform_bounds(aou.west, aou.south, aou.east, aou.north)
+
+
+def _check_units(E, N, H, crs_obj, path, cols):
+    """InputError naming file and column when values look like wrong units or swapped axes."""
+    b = _area_bounds(crs_obj)
+    if b is not None:
+        xmin, ymin, xmax, ymax = b
+        mx, my = 0.1 * (xmax - xmin), 0.1 * (ymax - ymin)
+        e_in = (E >= xmin - mx) & (E <= xmax + mx)
+        n_in = (N >= ymin - my) & (N <= ymax + my)
+        if not (e_in.all() and n_in.all()):
+            swapped = ((N >= xmin - mx) & (N <= xmax + mx) & (E >= ymin - my) & (E <= ymax + my))
+            if swapped.mean() > 0.5:
+                raise InputError(
+                    f"easting/northing look swapped: column {cols['E']} holds values like "
+                    f"{np.nanmedian(E):.1f} (northing range of {crs_obj.name}) and "
+                    f"{cols['N']} values like {np.nanmedian(N):.1f}; map them with "
+                    f"columns={{'E': {cols['N']!r}, 'N': {cols['E']!r}}}", path=path,
+                    key=f"validation.columns.E")
+            bad_col = cols["E"] if not e_in.all() else cols["N"]
+            vals = E if not e_in.all() else N
+            med = float(np.nanmedian(vals))
+            hint = ""
+            for unit, f in (("km", 1000.0), ("mm", 0.001), ("cm", 0.01)):
+                v = vals * f
+                lo, hi = (xmin - mx, xmax + mx) if bad_col == cols["E"] else (ymin - my, ymax + my)
+                if np.nanmedian(v) >= lo and np.nanmedian(v) <= hi:
+                    hint = f"; the values look like {unit} (give units={unit!r})"
+                    break
+            raise InputError(
+                f"column {bad_col} holds values like {med:.3f}, outside the area of use of "
+                f"{crs_obj.name} ([{xmin:.0f}, {xmax:.0f}] x [{ymin:.0f}, {ymax:.0f}] m){hint}; "
+                "expected metres in the declared CRS", path=path, key="validation.crs")
+    fh = H[np.isfinite(H)]
+    if fh.size and (fh.min() < H_RANGE[0] or fh.max() > H_RANGE[1]):
+        raise InputError(f"column {cols['H']} holds heights like {np.median(fh):.3f}, outside "
+                         f"{H_RANGE} m; expected metres (wrong units?)", path=path,
+                         key="validation.columns.H")
+
+
+def _parse_time(raw: pd.Series, time_format, dayfirst, timezone) -> pd.Series:
+    """Strings -> tz-aware times in ``timezone`` (naive ones localised there); NaT if bad."""
+    t = pd.to_datetime(raw, format=time_format, dayfirst=dayfirst, errors="coerce", utc=False)
+    if not isinstance(t.dtype, pd.DatetimeTZDtype):
+        if t.dtype == object:        # mixed offsets: go through UTC
+            t = pd.to_datetime(raw, format=time_format, dayfirst=dayfirst, errors="coerce",
+                               utc=True).dt.tz_convert(timezone)
+        else:
+            t = t.dt.tz_localize(timezone, ambiguous="NaT", nonexistent="NaT")
+    else:
+        t = t.dt.tz_convert(timezone)
+    return t
+
+
+def read_survey(path, *, crs, project_crs: str = "EPSG:2056", columns: dict | None = None,
+                time_format: str | None = None, dayfirst: bool = False,
+                timezone: str = "Europe/Zurich", source: str | None = None,
+                units: str = "m", layer=None) -> pd.DataFrame:
+    """Read GNSS/TS survey points -> DataFrame[point_id, time, E, N, H, source] (project CRS).
+
+    path: CSV (delimiter sniffed) or any OGR vector layer (point geometry used when E/N/H
+    columns are absent; the layer's own CRS wins over ``crs``). columns: our name -> the
+    file's column name(s); ``time`` may map to a list joined with a space (e.g.
+    ``["DATE", "TIME GPS"]``). Without a point_id column every row gets ``source`` (or the
+    file stem) as point_id. Naive times are read in ``timezone``. ``units`` scales the
+    coordinates to metres before the transform (crs.transform_xyz).
+
+    Rows with an unparseable time or a non-numeric coordinate are dropped with a
+    SurveyRowWarning listing the row numbers (1-based file lines, header = line 1) and why;
+    InputError when none is left, and when the values look like wrong units or swapped axes.
+    """
+    from .crs import get_crs, transform_xyz
+
+    path = Path(path)
+    if not path.exists():
+        raise MissingFileError("survey file not found", path=path, key="validation.path")
+    columns = dict(columns or {})
+    unknown = set(columns) - set(OUR_COLUMNS)
+    if unknown:
+        raise InputError(f"unknown keys {sorted(unknown)} in the column mapping; expected "
+                         f"some of {list(OUR_COLUMNS)}", path=path, key="validation.columns")
+    if units not in UNIT_FACTORS:
+        raise InputError(f"unknown units {units!r}; expected one of {list(UNIT_FACTORS)}",
+                         path=path, key="validation.units")
+    df, file_crs = _read_table(path, layer)
+    src_crs = file_crs if file_crs is not None else get_crs(crs, path=path, key="validation.crs")
+    src_crs = get_crs(src_crs, path=path, key="validation.crs")
+    cols = {}
+    for ours in ("time", "E", "N", "H"):
+        c = _resolve(df, columns, ours, path)
+        if c is None:
+            raise InputError(f"no column for {ours!r}; the file has {list(df.columns)}; give "
+                             f"columns={{{ours!r}: '<file column>'}}", path=path,
+                             key=f"validation.columns.{ours}")
+        cols[ours] = c
+    raw_time = df[cols["time"]].astype(str).agg(" ".join, axis=1) if len(cols["time"]) > 1 \
+        else df[cols["time"][0]].astype(str)
+    time = _parse_time(raw_time.str.strip(), time_format, dayfirst, timezone)
+    xyz = {k: pd.to_numeric(df[cols[k][0]], errors="coerce").to_numpy(float)
+           for k in ("E", "N", "H")}
+    pid_col = _resolve(df, columns, "point_id", path)
+    src_col = _resolve(df, columns, "source", path)
+    default_source = source or path.stem
+    pid = df[pid_col[0]].astype(str).str.strip() if pid_col else \
+        pd.Series([default_source] * len(df))
+    src = df[src_col[0]].astype(str) if src_col else pd.Series([default_source] * len(df))
+
+    line0 = 2 if path.suffix.lower() in (".csv", ".txt", ".tsv") else 1
+    reasons = {}
+    for i in np.flatnonzero(time.isna().to_numpy()):
+        reasons.setdefault(i, []).append(f"unparseable time {raw_time.iloc[i]!r}")
+    for k in ("E", "N", "H"):
+        for i in np.flatnonzero(~np.isfinite(xyz[k])):
+            reasons.setdefault(i, []).append(
+                f"non-numeric {cols[k][0]} {df[cols[k][0]].iloc[i]!r}")
+    keep = np.ones(len(df), dtype=bool)
+    if reasons:
+        keep[list(reasons)] = False
+        listed = "; ".join(f"row {i + line0}: {', '.join(r)}"
+                           for i, r in sorted(reasons.items())[:20])
+        more = f" (and {len(reasons) - 20} more)" if len(reasons) > 20 else ""
+        if not keep.any():
+            raise InputError(f"no usable survey row: {listed}{more}", path=path,
+                             key="validation.path")
+        warnings.warn(f"{path}: {len(reasons)} survey rows dropped: {listed}{more}",
+                      SurveyRowWarning, stacklevel=2)
+    f = UNIT_FACTORS[units]
+    E, N, H = xyz["E"][keep] * f, xyz["N"][keep] * f, xyz["H"][keep] * f
+    _check_units(E, N, H, src_crs, path, {k: v[0] for k, v in cols.items()})
+    src_text = src_crs.to_string()
+    out = transform_xyz(np.column_stack([E, N, H]), src_text, project_crs)
+    res = pd.DataFrame({"point_id": pid[keep].to_numpy(), "time": time[keep].to_numpy(),
+                        "E": out[:, 0], "N": out[:, 1], "H": out[:, 2],
+                        "source": src[keep].to_numpy()})
+    res["time"] = pd.to_datetime(res["time"]).dt.tz_convert(timezone) \
+        if not isinstance(res["time"].dtype, pd.DatetimeTZDtype) else res["time"]
+    return res.sort_values(["point_id", "time"], kind="stable").reset_index(drop=True)
+
+
+def velocity_series(survey: pd.DataFrame) -> pd.DataFrame:
+    """Velocities between consecutive epochs of each point ->
+    DataFrame[point_id, t_start, t_end, dt_days, d3d_m, v_m_per_day] (3D step / elapsed days)."""
+    rows = []
+    for pid, g in survey.sort_values("time").groupby("point_id", sort=True):
+        p = g[["E", "N", "H"]].to_numpy(float)
+        t = g["time"]
+        d = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        dt = np.diff(_days(t))
+        rows.append(pd.DataFrame({"point_id": pid, "t_start": t.iloc[:-1].to_numpy(),
+                                  "t_end": t.iloc[1:].to_numpy(), "dt_days": dt, "d3d_m": d,
+                                  "v_m_per_day": d / dt}))
+    out = pd.concat(rows, ignore_index=True) if rows else pd.DataFrame(
+        columns=["point_id", "t_start", "t_end", "dt_days", "d3d_m", "v_m_per_day"])
+    tz = survey["time"].dt.tz
+    for c in ("t_start", "t_end"):
+        out[c] = pd.to_datetime(out[c], utc=True).dt.tz_convert(tz)
+    return out
+
+
+def fit_line(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """3D line by SVD: points (n,3) -> (centroid (3,), unit direction (3,), rms perpendicular
+    distance m). For n < 2 the direction is NaN and the distance 0."""
+    p = np.asarray(points, dtype=float)
+    c = p.mean(axis=0)
+    if len(p) < 2:
+        return c, np.full(3, np.nan), 0.0
+    q = p - c
+    _, _, vt = np.linalg.svd(q, full_matrices=False)
+    u = vt[0]
+    perp = q - np.outer(q @ u, u)
+    return c, u, float(np.sqrt(np.mean(np.sum(perp ** 2, axis=1))))
+
+
+def movement_vector(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Movement of a trajectory: (last - first) projected on its SVD line -> (vector (3,) m,
+    sd_line m). Points ordered in time, (n,3)."""
+    p = np.asarray(points, dtype=float)
+    _, u, sd = fit_line(p)
+    d = p[-1] - p[0]
+    if not np.all(np.isfinite(u)):
+        return np.zeros(3), sd
+    return (d @ u) * u, sd
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if na == 0 or nb == 0:
+        return float("nan")
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), a @ b)))
+
+
+_EPOCH = pd.Timestamp("1970-01-01", tz="UTC")
+
+
+def _days(t) -> np.ndarray:
+    """tz-aware times -> days since 1970-01-01 UTC (float64), whatever the resolution."""
+    idx = pd.DatetimeIndex(t)
+    if idx.tz is None:
+        raise InputError("times must be timezone-aware; expected e.g. 2022-06-06T12:00+02:00",
+                         key="time")
+    return (idx.tz_convert("UTC") - _EPOCH).total_seconds().to_numpy() / SECONDS_PER_DAY
+
+
+def match_epochs(ref: pd.DataFrame, img: pd.DataFrame, *, tolerance_days: float = 3.5,
+                 match: str = "nearest") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pair survey epochs with image epochs of one point.
+
+    ref, img: DataFrame[time, E, N, H]. ``"nearest"``: each survey epoch takes the nearest
+    image epoch within ``tolerance_days`` (an image epoch is used once, by its closest survey
+    epoch). ``"interpolate"``: image positions linearly interpolated at the survey times that
+    lie within the image time span widened by ``tolerance_days`` (held constant beyond it).
+    -> (ref_xyz (m,3), img_xyz (m,3), ref_days (m,), img_days (m,)).
+    """
+    ref = ref.sort_values("time")
+    img = img.sort_values("time")
+    rt, it = _days(ref["time"]), _days(img["time"])
+    rx, ix = ref[["E", "N", "H"]].to_numpy(float), img[["E", "N", "H"]].to_numpy(float)
+    if len(it) == 0 or len(rt) == 0:
+        return np.empty((0, 3)), np.empty((0, 3)), np.empty(0), np.empty(0)
+    if match == "nearest":
+        j = np.abs(rt[:, None] - it[None, :]).argmin(axis=1)
+        gap = np.abs(rt - it[j])
+        ok = gap <= tolerance_days
+        best = {}
+        for i in np.flatnonzero(ok):
+            if j[i] not in best or gap[i] < gap[best[j[i]]]:
+                best[j[i]] = i
+        ri = np.array(sorted(best.values()), dtype=int)
+        ii = j[ri]
+        return rx[ri], ix[ii], rt[ri], it[ii]
+    if match == "interpolate":
+        ok = (rt >= it.min() - tolerance_days) & (rt <= it.max() + tolerance_days)
+        t = rt[ok]
+        interp = np.column_stack([np.interp(t, it, ix[:, k]) for k in range(3)])
+        return rx[ok], interp, t, t
+    raise InputError(f"unknown match {match!r}; expected 'nearest' or 'interpolate'",
+                     key="validation.match")
+
+
+def validate(survey: pd.DataFrame, image_trajectories: pd.DataFrame, *, lod_m_per_day: float,
+             tolerance_days: float = 3.5, match: str = "nearest") -> pd.DataFrame:
+    """Compare survey points with image trajectories -> validation table (+ "MAE" row).
+
+    survey: DataFrame[point_id, time, E, N, H, source] (project CRS); image_trajectories:
+    DataFrame[point_id, time, E, N, H]. Per point: matched epochs (:func:`match_epochs`),
+    movement vectors (:func:`movement_vector`), diff_x/y/z_m = image - reference movement,
+    diff_total_m = |image - reference movement| (3D), diff_length_m = |image| - |reference|,
+    diff_direction_deg = 3D angle between the movement vectors, centroid_offset_m = distance
+    between the centroids of the matched positions (the measure that matters for points
+    below the LoD: below_lod = v_ref < lod_m_per_day), v_*_m_per_day = |movement| / elapsed
+    days between the first and last matched epochs. Points without >= 2 matched epochs get
+    NaNs and a note. The last row (point_id "MAE") holds the mean absolute value of each
+    numeric column over the points.
+    """
+    rows = []
+    img_groups = dict(tuple(image_trajectories.groupby("point_id", sort=False)))
+    for pid, ref in survey.groupby("point_id", sort=True):
+        src = ", ".join(sorted(set(map(str, ref["source"])))) if "source" in ref else ""
+        row = {"point_id": pid, "source": src, "n_epochs": 0, "first": pd.NaT, "last": pd.NaT}
+        img = img_groups.get(pid)
+        if img is None:
+            img = img_groups.get(str(pid))
+        if img is None:
+            rows.append({**row, "note": "no image trajectory for this point"})
+            continue
+        rx, ix, rt, it = match_epochs(ref, img, tolerance_days=tolerance_days, match=match)
+        row["n_epochs"] = int(len(rx))
+        if len(rx) < 2:
+            rows.append({**row, "note": f"fewer than 2 survey epochs within {tolerance_days} "
+                                        "days of an image epoch"})
+            continue
+        tz = ref["time"].dt.tz
+        row["first"] = (_EPOCH + pd.Timedelta(days=float(rt[0]))).round("us").tz_convert(tz)
+        row["last"] = (_EPOCH + pd.Timedelta(days=float(rt[-1]))).round("us").tz_convert(tz)
+        m_ref, sd_ref = movement_vector(rx)
+        m_img, sd_img = movement_vector(ix)
+        diff = m_img - m_ref
+        v_ref = np.linalg.norm(m_ref) / (rt[-1] - rt[0])
+        v_img = np.linalg.norm(m_img) / (it[-1] - it[0]) if it[-1] > it[0] else np.nan
+        row.update({
+            "sd_line_ref_m": sd_ref, "sd_line_img_m": sd_img,
+            "diff_x_m": diff[0], "diff_y_m": diff[1], "diff_z_m": diff[2],
+            "diff_total_m": float(np.linalg.norm(diff)),
+            "diff_direction_deg": _angle_deg(m_img, m_ref),
+            "centroid_offset_m": float(np.linalg.norm(ix.mean(axis=0) - rx.mean(axis=0))),
+            "v_ref_m_per_day": float(v_ref), "v_img_m_per_day": float(v_img),
+            "diff_length_m": float(np.linalg.norm(m_img) - np.linalg.norm(m_ref)),
+            "below_lod": bool(v_ref < lod_m_per_day),
+            "max_match_gap_days": float(np.max(np.abs(rt - it))),
+            "note": "",
+        })
+        rows.append(row)
+    out = pd.DataFrame(rows)
+    for c in VALIDATION_COLUMNS + ["diff_length_m", "below_lod", "max_match_gap_days", "note"]:
+        if c not in out.columns:
+            out[c] = np.nan
+    numeric = [c for c in VALIDATION_COLUMNS[5:] + ["diff_length_m"]]
+    good = out[out["n_epochs"] >= 2]
+    mae = {c: float(np.nanmean(np.abs(good[c].astype(float)))) if len(good) else np.nan
+           for c in numeric}
+    mae.update(point_id="MAE", source="mean absolute value over points",
+               n_epochs=int(good["n_epochs"].sum()) if len(good) else 0,
+               first=pd.NaT, last=pd.NaT, below_lod=None, max_match_gap_days=np.nan,
+               note=f"lod_m_per_day={lod_m_per_day:.4f}; match={match}")
+    out = pd.concat([out, pd.DataFrame([mae])], ignore_index=True)
+    extra = [c for c in out.columns if c not in VALIDATION_COLUMNS]
+    return out[VALIDATION_COLUMNS + extra]

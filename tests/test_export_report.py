@@ -1,0 +1,69 @@
+"""Figures render to PNG; report.html / report.md carry the key numbers and embed figures."""
+import numpy as np
+import pandas as pd
+import pytest
+import shapely
+import geopandas as gpd
+from PIL import Image
+
+from timelapse_velocity.export import figures
+from timelapse_velocity.export.report import write_report
+
+TZ = "Europe/Zurich"
+
+
+def velocities():
+    rng = np.random.default_rng(1)
+    times = pd.date_range("2022-06-06 12:00", periods=4, freq="7D", tz=TZ)
+    rows = []
+    for tid in range(30):
+        zone = "moving" if tid < 20 else "stable"
+        for a, b in zip(times[:-1], times[1:]):
+            v = (0.1 if zone == "moving" else 0.002) * (1 + 0.2 * rng.standard_normal())
+            rows.append(dict(batch=0, track_id=tid, t_start=a, t_end=b, E=2629000.0 + tid,
+                             N=1105000.0 + (tid % 5), H=2500.0, dx_m=0.1, dy_m=0.0, dz_m=0.0,
+                             v3d_m_per_day=abs(v), zone=zone, above_lod=zone == "moving",
+                             outlier=False))
+    return pd.DataFrame(rows)
+
+
+def test_figures_write_png(tmp_path):
+    v = velocities()
+    lod = pd.DataFrame(dict(zone=["stable"], lod_m_per_day=[0.004]))
+    zones = gpd.GeoDataFrame({"zone": ["moving"]}, geometry=[shapely.box(2628999, 1104999,
+                                                                        2629020, 1105005)],
+                             crs="EPSG:2056")
+    hill = np.random.default_rng(0).random((20, 40))
+    paths = [
+        figures.velocity_map(tmp_path / "map.png", v, background=(hill, (2628990, 2629040,
+                                                                         1104990, 1105010)),
+                             zones=zones),
+        figures.velocity_timeseries(tmp_path / "ts.png", v, survey_series=pd.DataFrame(
+            dict(point_id=["P1"], time=[v.t_start.iloc[1]], v_m_per_day=[0.11]))),
+        figures.stable_vs_moving(tmp_path / "dist.png", v, lod),
+        figures.track_quicklook(tmp_path / "ql.png", np.zeros((60, 80, 3), np.uint8),
+                                pd.DataFrame(dict(track_id=[1, 1, 2, 2], frame=[0, 1, 0, 1],
+                                                  x=[10., 15, 40, 42], y=[10., 12, 30, 20]))),
+    ]
+    for p in paths:
+        with Image.open(p) as im:
+            assert im.format == "PNG" and im.size[0] > 200 and im.size[1] > 100
+
+
+def test_report_contains_key_numbers(tmp_path):
+    fig = figures.stable_vs_moving(tmp_path / "figs" / "dist.png", velocities())
+    lod = pd.DataFrame(dict(zone=["stable"], interval=["all"], lod_m_per_day=[0.0042]))
+    summary = {"registration_rmse_px": 0.8734, "n_inliers": 412,
+               "lod_m_per_day": {"stable": 0.0042},
+               "median_velocity_m_per_day": {"moving": 0.1012, "stable": 0.0019},
+               "validation_mae_m": 0.0567,
+               "skipped_frames": [{"path": "m220612120000.jpg", "reason": "unreadable JPEG"}],
+               "crs_operations": ["EPSG:21781 -> EPSG:2056 via CHENyx06 (grid used)"]}
+    p = write_report(tmp_path, summary=summary, figures=[fig], tables={"LoD": lod})
+    text = p.read_text()
+    for s in ("0.8734", "412", "0.0042", "0.1012", "0.0567", "m220612120000.jpg",
+              "unreadable JPEG", "CHENyx06", "data:image/png;base64,"):
+        assert s in text
+    md = (tmp_path / "report.md").read_text()
+    assert "0.8734" in md and "0.0567" in md and "](figs/dist.png)" in md
+    assert "| zone | interval | lod_m_per_day |" in md

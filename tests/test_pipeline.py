@@ -1,0 +1,100 @@
+"""The whole pipeline on the bundled sample scene: outputs, accuracy against truth, resume."""
+from __future__ import annotations
+
+import shutil
+import sqlite3
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from timelapse_velocity.config import load_project
+from timelapse_velocity.errors import LockError
+from timelapse_velocity.pipeline import STAGES, run, run_lock
+
+pytestmark = pytest.mark.slow
+
+VELOCITY_FIELDS = ["track_id", "t_start", "t_end", "dt_days", "dx_m", "dy_m", "dz_m",
+                   "v3d_m_per_day", "vh_m_per_day", "azimuth_deg", "zone", "above_lod",
+                   "sigma_m", "x_px", "y_px"]
+VALIDATION_FIELDS = ["point_id", "source", "n_epochs", "first", "last", "sd_line_ref_m",
+                     "sd_line_img_m", "diff_x_m", "diff_y_m", "diff_z_m", "diff_total_m",
+                     "diff_direction_deg", "centroid_offset_m", "v_ref_m_per_day",
+                     "v_img_m_per_day"]
+
+
+@pytest.fixture(scope="module")
+def sample_run(sample_dir, tmp_path_factory):
+    """A copy of the sample scene, run once through every stage."""
+    d = tmp_path_factory.mktemp("sample") / "scene"
+    shutil.copytree(sample_dir, d, ignore=shutil.ignore_patterns("out"))
+    project = load_project(d / "project.toml")
+    results = run(project)
+    assert [r.name for r in results] == list(STAGES) and all(r.ran for r in results)
+    return d, project
+
+
+def test_outputs_follow_the_contract(sample_run):
+    import pyogrio
+    import rasterio
+
+    d, project = sample_run
+    out = project.output_dir
+    gp = out / "velocities.gpkg"
+    layers = {name for name, _ in pyogrio.list_layers(gp)}
+    assert {"velocities", "tracks", "lod", "validation"} <= layers
+    info = pyogrio.read_info(gp, layer="velocities")
+    assert set(VELOCITY_FIELDS) <= set(info["fields"])
+    assert info["geometry_type"] == "Point Z" and info["features"] > 100
+    assert "2056" in info["crs"]
+    assert "LineString" in pyogrio.read_info(gp, layer="tracks")["geometry_type"]
+    val = pd.read_csv(out / "validation.csv")
+    assert list(val.columns[: len(VALIDATION_FIELDS)]) == VALIDATION_FIELDS
+    rasters = sorted((out / "rasters").glob("velocity_20??-??.tif"))
+    assert len(rasters) >= 3
+    with rasterio.open(rasters[0]) as ds:
+        assert ds.crs.to_epsg() == 2056 and ds.dtypes[0] == "float32"
+        assert np.isnan(ds.nodata)
+    import json
+
+    cam = json.loads((out / "camera.json").read_text())
+    for key in ("width", "height", "K", "dist", "R", "C", "rmse_px", "n_inliers", "approximate"):
+        assert key in cam
+    con = sqlite3.connect(gp)
+    try:
+        (n,) = con.execute("select count(*) from gpkg_contents").fetchone()
+    finally:
+        con.close()
+    assert n >= 4
+
+
+def test_median_moving_velocity_within_25_percent_of_truth(sample_run):
+    from timelapse_velocity.demo import compare_with_truth
+
+    d, project = sample_run
+    c = compare_with_truth(d, project.output_dir)
+    assert c["n_moving_velocities"] > 100
+    assert abs(c["median_error_pct"]) <= 25.0, c
+
+
+def test_second_run_does_no_work(sample_run):
+    d, project = sample_run
+    results = run(project)
+    assert not any(r.ran for r in results)
+
+
+def test_deleting_an_artifact_reruns_that_stage_and_the_later_ones(sample_run):
+    d, project = sample_run
+    (project.work_dir / "tracks3d.parquet").unlink()
+    results = run(project)
+    ran = [r.name for r in results if r.ran]
+    assert ran == list(STAGES[STAGES.index("georeference"):])
+    # and a second pass is quiet again
+    assert not any(r.ran for r in run(project))
+
+
+def test_a_second_run_on_the_same_folder_is_refused(sample_run):
+    d, project = sample_run
+    with run_lock(project.work_dir):
+        with pytest.raises(LockError, match="another run"):
+            run(project)

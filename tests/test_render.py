@@ -1,0 +1,178 @@
+"""render(): analytic tilted textured plane seen by a known camera (truth known exactly)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from timelapse_velocity.camera import Camera
+from timelapse_velocity.errors import InputError
+from timelapse_velocity.pointcloud import PointCloud
+from timelapse_velocity.render import Rendering, render
+
+E0, N0 = 2600000.0, 1200000.0
+
+
+def plane_h(e, n):
+    """Tilted plane: H = 1000 m + 10 % slope to the north + 5 % to the east."""
+    return 1000.0 + 0.1 * (n - N0) + 0.05 * (e - E0)
+
+
+def texture(e, n):
+    g = 128 + 100 * np.sin(e / 4.0) * np.cos(n / 6.0)
+    return np.column_stack([g, 255 - g, np.full_like(g, 90)]).astype(np.uint8)
+
+
+def plane_cloud(spacing=0.6, seed=0, n_range=(80.0, 500.0), hole=None):
+    """Jittered grid on the plane, a wedge in front of the camera; ``hole`` = (E, N, radius)
+    removes a disc of points."""
+    rng = np.random.default_rng(seed)
+    ee, nn = np.meshgrid(np.arange(-320, 320, spacing), np.arange(*n_range, spacing))
+    keep = np.abs(ee) < 0.6 * nn + 10
+    ee = ee[keep] + rng.uniform(-spacing / 2, spacing / 2, keep.sum()) + E0
+    nn = nn[keep] + rng.uniform(-spacing / 2, spacing / 2, keep.sum()) + N0
+    if hole is not None:
+        out = np.hypot(ee - hole[0], nn - hole[1]) > hole[2]
+        ee, nn = ee[out], nn[out]
+    return PointCloud(np.column_stack([ee, nn, plane_h(ee, nn)]), texture(ee, nn))
+
+
+@pytest.fixture(scope="module")
+def camera():
+    # 100 m above the plane's origin, looking north and 20 deg down, mild barrel distortion
+    return Camera.from_pose(200, 150, (E0, N0, 1100.0), 0.0, -20.0, 0.0, focal_px=200.0,
+                            dist=[-0.05, 0.01, 0.0, 0.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def plane_rendering(camera):
+    return render(plane_cloud(), camera)
+
+
+def _pixel_grid(valid):
+    yy, xx = np.nonzero(valid)
+    return np.column_stack([xx, yy]).astype(float)
+
+
+def test_rendered_points_lie_on_plane_and_reproject_to_their_pixel(camera, plane_rendering):
+    r = plane_rendering
+    assert r.image.shape == (150, 200, 3) and r.image.dtype == np.uint8
+    assert r.xyz.shape == (150, 200, 3) and r.range_m.dtype == np.float32
+    assert r.valid.mean() > 0.7  # the plane fills most of the view below the horizon
+    p = r.xyz[r.valid]
+    assert np.abs(p[:, 2] - plane_h(p[:, 0], p[:, 1])).max() < 0.02  # m
+    uv, _ = camera.project(p)
+    err = np.hypot(*(uv - _pixel_grid(r.valid)).T)
+    assert np.percentile(err, 99) < 0.7 and err.max() < 0.75  # px
+    # range map = distance camera -> stored point; NaN exactly where not valid
+    np.testing.assert_allclose(r.range_m[r.valid], np.linalg.norm(p - camera.C, axis=1),
+                               rtol=1e-6)
+    assert np.isnan(r.range_m[~r.valid]).all() and np.isnan(r.xyz[~r.valid]).all()
+    # colours are those of the stored points (no filling at valid pixels)
+    np.testing.assert_array_equal(r.image[r.valid], texture(p[:, 0], p[:, 1]))
+
+
+def test_sky_stays_black_and_empty(camera, plane_rendering):
+    r = plane_rendering
+    # rays above the plane's far edge (N0 + 500 m, H = 1050 m) meet no geometry
+    e = E0 + np.linspace(-310, 310, 400)
+    edge, _ = camera.project(np.column_stack([e, np.full_like(e, N0 + 500.0),
+                                              plane_h(e, N0 + 500.0)]))
+    edge = edge[np.argsort(edge[:, 0])]
+    edge_row = np.interp(np.arange(200), edge[:, 0], edge[:, 1])
+    sky = np.arange(150)[:, None] < edge_row[None, :] - 1.5
+    assert sky.mean() > 0.1
+    assert not r.valid[sky].any()
+    assert not r.filled[sky].any()
+    assert (r.image[sky] == 0).all()
+
+
+def test_far_points_behind_a_near_wall_are_removed(camera):
+    # a sparse vertical wall 30 m in front of the camera (gaps of ~2-3 px at point_size 1)
+    far = plane_cloud(spacing=0.6)
+    ee, hh = np.meshgrid(np.arange(-6.0, 6.0, 0.35), np.arange(1080.0, 1092.0, 0.35))
+    wall_xyz = np.column_stack([E0 + ee.ravel(), np.full(ee.size, N0 + 30.0), hh.ravel()])
+    wall = PointCloud(wall_xyz, np.full((len(wall_xyz), 3), 255, np.uint8))
+    both = PointCloud(np.vstack([far.xyz, wall.xyz]), np.vstack([far.rgb, wall.rgb]))
+    r_raw = render(both, camera, point_size=1, occlusion_window=0, fill=False)
+    r = render(both, camera, point_size=1, fill=False)
+    corners, _ = camera.project(wall_xyz)
+    x0, y0 = np.ceil(corners.min(axis=0)).astype(int) + 1
+    x1, y1 = np.floor(corners.max(axis=0)).astype(int) - 1
+    strip_raw = r_raw.range_m[y0:y1 + 1, x0:x1 + 1]
+    strip = r.range_m[y0:y1 + 1, x0:x1 + 1]
+    # without clean-up the far plane shows through the gaps of the wall
+    assert np.nansum(strip_raw > 60) > 20
+    # with it, every remaining pixel in the wall's image belongs to the wall (30-35 m)
+    assert np.nanmax(strip) < 40.0
+    assert np.isfinite(strip).sum() > 0.15 * strip.size  # ~1 point per 2.3 x 2.3 px
+    # beside the strip, the far plane is kept
+    assert r.valid[y0:y1 + 1, x1 + 5:].mean() > 0.9
+    assert r.valid[y0:y1 + 1, :x0 - 5].mean() > 0.9
+
+
+def test_gap_filling_fills_holes_inside_the_surface_only(camera):
+    hole = (E0 + 5.0, N0 + 200.0, 3.0)  # 6 m wide hole ~ 5 px at ~230 m range
+    r = render(plane_cloud(hole=hole), camera)
+    r_nofill = render(plane_cloud(hole=hole), camera, fill=False)
+    uv, _ = camera.project(np.array([[hole[0], hole[1], plane_h(hole[0], hole[1])]]))
+    cx, cy = np.rint(uv[0]).astype(int)
+    assert not r.valid[cy, cx] and np.isnan(r.xyz[cy, cx]).all()
+    assert r.filled[cy, cx]
+    assert not r_nofill.filled.any() and (r_nofill.image[cy, cx] == 0).all()
+    # the filled colour comes from the neighbourhood (within the texture's range, not black)
+    neigh = r.image[cy - 4:cy + 5, cx - 4:cx + 5][r.valid[cy - 4:cy + 5, cx - 4:cx + 5]]
+    got = r.image[cy, cx].astype(int)
+    assert got[2] == 90  # constant blue channel of the texture
+    assert neigh[:, 0].min() - 2 <= got[0] <= neigh[:, 0].max() + 2
+    # filled pixels are never valid, and never in the sky
+    assert not (r.filled & r.valid).any()
+    assert r.filled.mean() < 0.05
+
+
+def test_point_size_auto_closes_gaps_of_a_sparse_cloud(camera):
+    sparse = plane_cloud(spacing=1.5)
+    r1 = render(sparse, camera, point_size=1, fill=False)
+    ra = render(sparse, camera, fill=False)
+    rows = slice(110, 150)  # near part (~110-150 m): 1.5 m spacing ~ 2-3 px
+    assert ra.valid[rows].mean() > r1.valid[rows].mean() + 0.2
+    assert ra.valid[rows].mean() > 0.9
+
+
+def test_far_cloud_coordinates_keep_float64_precision(camera, plane_rendering):
+    # LV95 coordinates ~2.6e6 m: float32 would quantise them to 0.25 m
+    p = plane_rendering.xyz[plane_rendering.valid]
+    assert p.dtype == np.float64
+    assert np.abs(p[:, 2] - plane_h(p[:, 0], p[:, 1])).max() < 1e-6
+
+
+def test_npz_roundtrip(tmp_path, plane_rendering):
+    path = tmp_path / "work" / "reference_render.npz"
+    plane_rendering.save_npz(path)
+    back = Rendering.load_npz(path)
+    for name in ("image", "xyz", "range_m", "valid", "filled", "point_index"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(plane_rendering, name))
+    assert [p.name for p in path.parent.iterdir()] == ["reference_render.npz"]
+
+
+def test_load_npz_errors_name_the_file(tmp_path):
+    bad = tmp_path / "broken.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(InputError, match="broken.npz"):
+        Rendering.load_npz(bad)
+    np.savez(tmp_path / "partial.npz", image=np.zeros((2, 2, 3), np.uint8))
+    with pytest.raises(InputError, match="xyz"):
+        Rendering.load_npz(tmp_path / "partial.npz")
+
+
+def test_points_behind_or_outside_are_ignored(camera):
+    behind = np.array([[E0, N0 - 50.0, 1000.0], [E0 + 5000.0, N0 + 10.0, 1000.0]])
+    cloud = PointCloud(behind, np.full((2, 3), 200, np.uint8))
+    r = render(cloud, camera)
+    assert not r.valid.any() and not r.filled.any() and (r.point_index == -1).all()
+
+
+def test_point_index_maps_pixels_to_cloud_points(camera, plane_rendering):
+    cloud = plane_cloud()
+    r = plane_rendering
+    np.testing.assert_array_equal(cloud.xyz[r.point_index[r.valid]], r.xyz[r.valid])
+    assert (r.point_index[~r.valid] == -1).all()
