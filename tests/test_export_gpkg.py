@@ -169,3 +169,30 @@ def test_naive_times_rejected(tmp_path):
     vel["t_start"] = vel["t_start"].dt.tz_localize(None)
     with pytest.raises(ValueError, match="t_start"):
         write_gpkg(tmp_path / "x.gpkg", vel, t3, None, None)
+
+
+def test_empty_run_still_writes_every_layer_with_schema(tmp_path):
+    t3, vel = make_frames()
+    p = write_gpkg(tmp_path / "e.gpkg", vel.iloc[:0], t3.iloc[:0], pd.DataFrame(),
+                   pd.DataFrame())
+    layers = dict(pyogrio.list_layers(p))
+    assert layers["velocities"] == "Point Z" and layers["lod"] is None
+    info = pyogrio.read_info(p, layer="validation")
+    assert info["features"] == 0 and list(info["fields"][:3]) == ["point_id", "source",
+                                                                   "n_epochs"]
+    assert pyogrio.read_info(p, layer="lod")["ogr_types"][2] == "OFTDateTime"
+
+
+def test_zones_layer_reprojected(tmp_path):
+    import geopandas as gpd
+    import shapely
+
+    t3, vel = make_frames()
+    zones = gpd.GeoDataFrame({"zone": ["moving"]},
+                             geometry=[shapely.box(600000, 200000, 600100, 200100)],
+                             crs="EPSG:21781")  # LV03: shifted by +2e6 / +1e6 in LV95
+    p = write_gpkg(tmp_path / "z.gpkg", vel, t3, None, None, zones=zones)
+    z = pyogrio.read_dataframe(p, layer="zones")
+    assert z.crs.to_epsg() == 2056
+    xmin, ymin, _, _ = z.total_bounds
+    assert abs(xmin - 2600000) < 2.0 and abs(ymin - 1200000) < 2.0

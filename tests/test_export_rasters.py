@@ -95,3 +95,18 @@ def test_bad_resolution_names_key(tmp_path):
     rows = [(2629000.0, 1105000.0, ts("2022-06-01"), ts("2022-06-08"), 0.2)]
     with pytest.raises(ValueError, match="raster_resolution_m"):
         write_monthly_rasters(tmp_path, frame(rows), resolution_m=0)
+
+
+def test_zones_mask_cells_outside(tmp_path):
+    import geopandas as gpd
+    import shapely
+
+    rows = [(2629000.5, 1105000.5, ts("2022-06-01"), ts("2022-06-08"), 0.2),
+            (2629009.5, 1105000.5, ts("2022-06-01"), ts("2022-06-08"), 0.4)]
+    zones = gpd.GeoDataFrame({"zone": ["moving"]},
+                             geometry=[shapely.box(2629000, 1104990, 2629005, 1105010)],
+                             crs="EPSG:2056")
+    (p, _) = write_monthly_rasters(tmp_path, frame(rows), resolution_m=1.0, zones=zones)
+    with rasterio.open(p) as ds:
+        v, cnt = ds.read(1), ds.read(2)
+    assert v[0, 0] == pytest.approx(0.2) and np.isnan(v[0, 9]) and cnt[0, 9] == 0

@@ -67,3 +67,14 @@ def test_report_contains_key_numbers(tmp_path):
     md = (tmp_path / "report.md").read_text()
     assert "0.8734" in md and "0.0567" in md and "](figs/dist.png)" in md
     assert "| zone | interval | lod_m_per_day |" in md
+
+
+def test_report_nested_summary_and_pipeline_keys(tmp_path):
+    summary = {"registration_inliers": 77, "frames_skipped": [{"path": "a.jpg",
+                                                              "reason": "truncated"}],
+               "stages": {"track": {"n_tracks": 1234}}, "lod_rule": None}
+    p = write_report(tmp_path, summary=summary, figures=[tmp_path / "nope.png"], tables={})
+    text = p.read_text()
+    assert "Registration inliers" in text and "77" in text
+    assert "a.jpg: truncated" in text and "1234" in text and "nope.png" in text
+    assert "n_tracks: 1234" in (tmp_path / "report.md").read_text()

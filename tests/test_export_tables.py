@@ -52,3 +52,8 @@ def test_zone_weekly_summary_numbers():
     assert m.dt_days == pytest.approx(7.0) and m.n_above_lod == 4
     assert s.iloc[2].median_m_per_day == pytest.approx(0.02)
     assert s.iloc[1].interval == "2022-06-13T12:00:00+02:00/2022-06-20T12:00:00+02:00"
+
+
+def test_empty_validation_gives_header_only(tmp_path):
+    p = write_validation_csv(tmp_path / "validation.csv", pd.DataFrame())
+    assert p.read_text().strip().split(",") == list(VALIDATION_COLUMNS)

@@ -148,6 +148,20 @@ def test_no_stable_zone_raises_naming_zones_path():
         compute_velocities(t, z, zones_path="zones.gpkg")
 
 
+def test_zone_file_without_stable_polygon_falls_back_to_derived_stable():
+    import geopandas as gpd
+    t = make_tracks(noise=0.003, seed=4, n_moving=150, n_stable=150)
+    z = gpd.GeoDataFrame({"zone": ["moving"]}, geometry=[shapely.box(2627800, 1104800,
+                                                                      2628000, 1105300)],
+                         crs="EPSG:2056")
+    k = compute_velocities(t, z, zones_path="zones.gpkg")
+    assert k.settings["zones_source"] == "file" and k.settings["lod_zone_source"] == "derived"
+    assert set(k.velocities.zone) == {"moving", "unassigned"}      # the file's zones kept
+    lod = k.lod[k.lod.interval == "all"].lod_m_per_day.iloc[0]
+    expected = 2.7955 * np.sqrt(2) * 0.003 / 7.0                  # p95 of the stable noise
+    assert abs(lod - expected) / expected < 0.2
+
+
 def test_without_zones_uses_derived_zones():
     t = make_tracks(noise=0.003, seed=2, n_moving=150, n_stable=150)
     k = compute_velocities(t, None)
@@ -169,3 +183,61 @@ def test_theoretical_accuracy_and_zone_summary():
     s = accuracy_by_zone(k.velocities).set_index("zone")
     assert s.loc["moving", "range_median_m"] == 150.0
     assert s.loc["stable", "sigma_p95_m"] == pytest.approx(np.sqrt(2) * 0.05)
+
+
+# ---------------------------------------------------------------- real data (Grabengufer)
+from pathlib import Path  # noqa: E402
+
+REAL = Path("/work/shared/real/grabengufer_wcam04")
+real = pytest.mark.skipif(not (REAL / "authors_3d").is_dir(),
+                          reason="real data /work/shared/real/grabengufer_wcam04 absent")
+
+
+def authors_tracks3d():
+    """tracks3d of the first batch (19 weekly frames) from the authors' 3D points, paired by
+    ID; times from the image names mYYMMDDhhmmssmmm (local Europe/Zurich)."""
+    stems = sorted(p.stem for p in (REAL / "images").glob("m*.jpg"))[:19]
+    times = [pd.Timestamp(pd.to_datetime(s[1:13], format="%y%m%d%H%M%S")
+                          + pd.Timedelta(milliseconds=int(s[13:16]))).tz_localize(
+                              "Europe/Zurich") for s in stems]
+    frames = []
+    for k in range(1, 20):
+        d = pd.read_csv(REAL / f"authors_3d/tracked_coordinates_{k}.txt", sep="\t")
+        frames.append(d.assign(frame=k - 1))
+    d = pd.concat(frames)
+    full = pd.MultiIndex.from_product([np.unique(d.ID), range(19)],
+                                      names=["ID", "frame"]).to_frame(index=False)
+    t = full.merge(d, on=["ID", "frame"], how="left")
+    return pd.DataFrame(dict(
+        batch=0, track_id=t.ID, kind="grid", name="", frame=t.frame,
+        time=pd.DatetimeIndex([times[f] for f in t.frame]), x=np.nan, y=np.nan,
+        E=t.X, N=t.Y, H=t.Z, range_m=np.nan, sigma_m=np.nan, valid=t.X.notna()))
+
+
+@pytest.mark.real
+@real
+def test_real_authors_points_weekly_velocities_and_lod():
+    from timelapse_velocity.zones import derive_zones, read_zones
+    tracks = authors_tracks3d()
+    zones = read_zones(REAL / "zones_derived.gpkg", layer="zones")
+    k = compute_velocities(tracks, zones, lod_rule="p95", outlier_rule="iqr25")
+    v = k.velocities
+    weekly = v[~v.outlier].groupby(["t_start", "zone"]).v3d_m_per_day.median().unstack()
+    # published: median velocity of the moving area for the first weekly pair ~0.04 m/day
+    first_moving = weekly["moving"].iloc[0]                       # measured 0.0388
+    assert abs(first_moving - 0.04) < 0.005, first_moving
+    # regular weeks (leave out the late-July event and the late-September weeks where
+    # everything, stable ground included, moves > 0.02 m/day)
+    lod = k.lod[k.lod.interval != "all"]
+    lod_p95 = lod.lod_m_per_day.median()                         # measured 0.0325
+    # p95 on these quantised points (nearest-point assignment) is above the published LoD
+    assert 0.02 < lod_p95 < 0.06, lod_p95
+    km = compute_velocities(tracks, zones, lod_rule="mean", outlier_rule="iqr25")
+    lod_mean = km.lod[km.lod.interval != "all"].lod_m_per_day.median()   # measured 0.0089
+    # published LoDs for this camera ~0.007-0.01 m/day
+    assert 0.005 < lod_mean < 0.012, lod_mean
+    # zones derived from the tracks alone overlap the published moving split
+    dz = derive_zones(v)
+    a = zones[zones.zone == "moving"].geometry.union_all()
+    b = dz[dz.zone == "moving"].geometry.union_all()
+    assert a.intersection(b).area / a.union(b).area > 0.5         # measured 0.62

@@ -25,6 +25,15 @@ from timelapse_velocity.tracking.pips2.model import (  # noqa: E402
 STATE_JSON = Path("/work/shared/design/pips2_state_dict.json")
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Small tensors: one thread is faster than several on a shared CPU."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):
     return make_official_layout_checkpoint(tmp_path_factory.mktemp("pips2") / "model-000200000.pth", seed=0)

@@ -130,6 +130,24 @@ def test_validate_known_offset_and_direction():
     assert abs(mae.diff_direction_deg - 10.0) < 1e-6        # ST1 does not move: NaN angle
 
 
+def test_validate_reduces_patch_rows_to_their_median():
+    survey, traj, *_ = synthetic_pair()
+    # per epoch 25 patch rows: 12 above, 12 below (symmetric per coordinate), 1 exact
+    rows = []
+    for _, r in traj.iterrows():
+        for s_ in (-1, 1):
+            for k in range(12):
+                rows.append({**r, "E": r.E + s_ * (k + 1) * 0.01,
+                             "N": r.N - s_ * (k + 1) * 0.02, "H": r.H + s_ * 0.03})
+        rows.append(dict(r))
+    patch_df = pd.DataFrame(rows)
+    a = validate(survey, traj, lod_m_per_day=0.01)
+    b = validate(survey, patch_df, lod_m_per_day=0.01)
+    cols = ["diff_x_m", "diff_y_m", "diff_z_m", "diff_direction_deg", "centroid_offset_m"]
+    np.testing.assert_allclose(b[cols].to_numpy(float), a[cols].to_numpy(float), atol=1e-9,
+                               equal_nan=True)
+
+
 def test_match_nearest_tolerance_and_interpolate():
     t_img = pd.date_range("2022-06-06", periods=3, freq="7D", tz=TZ)
     img = pd.DataFrame({"time": t_img, "E": [0.0, 7.0, 14.0], "N": 0.0, "H": 0.0})
@@ -186,3 +204,7 @@ def test_real_fixed_gps_velocity_series_matches_published_column():
     err = np.abs(v.v_m_per_day.to_numpy() - vmd / 10.0)[consistent]
     assert np.all(err <= 0.01 / v.dt_days.to_numpy()[consistent] + 1e-9)
     assert np.median(err) < 2e-4
+    # the same file read with X taken as easting is refused as swapped axes
+    with pytest.raises(InputError, match=r"Fixed_GPS.csv.*swapped"):
+        read_survey(path, crs="EPSG:2056", columns={**cols, "E": "X", "N": "Y"},
+                    time_format="%d/%m/%Y %H:%M")

@@ -30,6 +30,7 @@ def test_read_zones_normalises_and_transforms_from_lv03(tmp_path):
         lv95_zones().geometry.iloc[0]).area < 100 * 4 * 0.01
 
 
+@pytest.mark.filterwarnings("ignore:'crs' was not provided")
 def test_read_zones_errors(tmp_path):
     with pytest.raises(MissingFileError, match="nothere.gpkg"):
         read_zones(tmp_path / "nothere.gpkg")

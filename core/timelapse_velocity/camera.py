@@ -50,8 +50,11 @@ def angles_from_rotation(R: np.ndarray) -> tuple[float, float, float]:
 
 def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     """Angle (deg) of the relative rotation between two rotation matrices."""
-    c = (np.trace(np.asarray(Ra) @ np.asarray(Rb).T) - 1.0) / 2.0
-    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+    M = np.asarray(Ra) @ np.asarray(Rb).T
+    c = (np.trace(M) - 1.0) / 2.0
+    s = 0.5 * math.sqrt((M[2, 1] - M[1, 2]) ** 2 + (M[0, 2] - M[2, 0]) ** 2
+                        + (M[1, 0] - M[0, 1]) ** 2)
+    return math.degrees(math.atan2(s, c))  # stable for small and large angles
 
 
 @dataclass

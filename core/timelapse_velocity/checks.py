@@ -137,7 +137,8 @@ def check_project(path) -> CheckReport:
 
             s = read_survey(src.path, crs=src.crs, project_crs=project.project.crs,
                             columns=src.columns or None, time_format=src.time_format,
-                            dayfirst=src.dayfirst, timezone=im.timezone, source=src.source)
+                            dayfirst=src.dayfirst, timezone=src.timezone or im.timezone,
+                            source=src.source)
             rep.ok(f"survey {src.path.name}: {s['point_id'].nunique()} points, {len(s)} epochs")
         except TimelapseVelocityError as exc:
             rep.fail(str(exc))

@@ -117,6 +117,7 @@ class SurveySource:
     source: str | None = None  # default source label when the file has no source column
     time_format: str | None = None
     dayfirst: bool = False
+    timezone: str | None = None  # of naive survey times; default images.timezone
 
 
 @dataclass(frozen=True)
@@ -127,6 +128,7 @@ class ValidationSection:
     source: str | None = None
     time_format: str | None = None
     dayfirst: bool = False
+    timezone: str | None = None
     tolerance_days: float = 3.5
     match: str = "nearest"  # "nearest" | "interpolate"
     extra: tuple[SurveySource, ...] = ()
@@ -136,13 +138,13 @@ class ValidationSection:
         out = []
         if self.path is not None:
             out.append(SurveySource(self.path, self.crs, dict(self.columns), self.source,
-                                    self.time_format, self.dayfirst))
+                                    self.time_format, self.dayfirst, self.timezone))
         return out + list(self.extra)
 
 
 @dataclass(frozen=True)
 class KinematicsSection:
-    lod_rule: str = "p95"  # "p95" | "mean2sd" | "mad"
+    lod_rule: str = "p95"  # "p95" | "mean2sd" | "mad" | "mean"
     lod_k: float = 2.0
     outlier_rule: str | None = None  # None | "iqr25" | "iqr10"
 
@@ -343,6 +345,20 @@ def _datetime(r: _Reader, key, *, end=False):
     raise r.err(key, f"expected a date like 2022-06-06 or a date-time, got {v!r}")
 
 
+def _timezone(r: _Reader, key, default):
+    tz = r.str(key, default)
+    if tz is None:
+        return None
+    try:
+        import zoneinfo
+
+        zoneinfo.ZoneInfo(tz)
+    except Exception:
+        raise r.err(key, f"unknown time zone {tz!r}; expected an IANA name like "
+                    "\"Europe/Zurich\" or \"UTC\"") from None
+    return tz
+
+
 def _crs_text(r: _Reader, key, default=None, required=False):
     v = r.str(key, default)
     if v is None:
@@ -360,7 +376,8 @@ def _survey_source(file, root, section, table) -> SurveySource:
     src = SurveySource(
         path=r.path("path"), crs=_crs_text(r, "crs", required=True),
         columns=r.mapping("columns"), source=r.str("source"),
-        time_format=r.str("time_format"), dayfirst=r.bool("dayfirst", False))
+        time_format=r.str("time_format"), dayfirst=r.bool("dayfirst", False),
+        timezone=_timezone(r, "timezone", None))
     if src.path is None:
         raise r.err("path", "expected the path of a survey file")
     r.finish()
@@ -415,14 +432,7 @@ def load_project(path, *, check_files: bool = True) -> Project:
         every_td = parse_period(every) if every else None
     except ValueError as exc:
         raise r.err("every", str(exc)) from None
-    tz = r.str("timezone", "Europe/Zurich")
-    try:
-        import zoneinfo
-
-        zoneinfo.ZoneInfo(tz)
-    except Exception:
-        raise r.err("timezone", f"unknown time zone {tz!r}; expected an IANA name like "
-                    "\"Europe/Zurich\" or \"UTC\"") from None
+    tz = _timezone(r, "timezone", "Europe/Zurich")
     fmt = r.str("filename_time_format", "m%y%m%d%H%M%S")
     if "%" not in fmt:
         raise r.err("filename_time_format", f"expected a strptime format with % codes, got {fmt!r}")
@@ -525,6 +535,7 @@ def load_project(path, *, check_files: bool = True) -> Project:
         path=r.path("path", must_exist=ce), crs=_crs_text(r, "crs"),
         columns=r.mapping("columns"), source=r.str("source"),
         time_format=r.str("time_format"), dayfirst=r.bool("dayfirst", False),
+        timezone=_timezone(r, "timezone", None),
         tolerance_days=r.number("tolerance_days", 3.5, positive=True),
         match=r.str("match", "nearest", choices=("nearest", "interpolate")), extra=extra)
     if val.path is not None and val.crs is None:
@@ -534,7 +545,7 @@ def load_project(path, *, check_files: bool = True) -> Project:
     # [kinematics]
     r = reader("kinematics")
     kin = KinematicsSection(
-        lod_rule=r.str("lod_rule", "p95", choices=("p95", "mean2sd", "mad")),
+        lod_rule=r.str("lod_rule", "p95", choices=("p95", "mean2sd", "mad", "mean")),
         lod_k=r.number("lod_k", 2.0, positive=True),
         outlier_rule=r.str("outlier_rule", None, choices=("iqr25", "iqr10")))
     r.finish()

@@ -135,7 +135,10 @@ def transformer(src: str, dst: str) -> TransformInfo:
     if not _state["checked"]:
         ensure_swiss_grids()
     s, d = CRS.from_user_input(src), CRS.from_user_input(dst)
-    group = TransformerGroup(s, d, always_xy=True)
+    with warnings.catch_warnings():
+        # pyproj's "Best transformation is not available" is replaced by ours below
+        warnings.filterwarnings("ignore", message="Best transformation is not available")
+        group = TransformerGroup(s, d, always_xy=True)
     best = None
     for tr in group.transformers:
         best = tr

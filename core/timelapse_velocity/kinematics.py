@@ -8,7 +8,9 @@ between consecutive frames of its batch where both ends are valid.
 
 Level of detection (LoD): from |v3d| of the tracks in the ``stable`` zone, per interval and
 over all intervals, by ``lod_rule``: ``"p95"`` (95th percentile, default), ``"mean2sd"``
-(mean + k sd) or ``"mad"`` (median + k * 1.4826 MAD). Outliers (``outlier_rule``) follow the
+(mean + k sd), ``"mad"`` (median + k * 1.4826 MAD) or ``"mean"`` (mean |v|; with
+``outlier_rule="iqr25"`` it reproduces the published Grabengufer LoDs of ~0.007-0.01 m/day
+from the authors' points, where p95 gives 0.03-0.05). Outliers (``outlier_rule``) follow the
 authors' IQR rules per zone and interval and are left out of the LoD.
 """
 from __future__ import annotations
@@ -25,7 +27,7 @@ log = logging.getLogger(__name__)
 
 SECONDS_PER_DAY = 86400.0
 REQUIRED_COLUMNS = ("track_id", "frame", "time", "E", "N", "H", "valid")
-LOD_RULES = ("p95", "mean2sd", "mad")
+LOD_RULES = ("p95", "mean2sd", "mad", "mean")
 OUTLIER_RULES = (None, "iqr25", "iqr10")
 #: fewer stable points than this in an interval -> the interval uses the overall LoD.
 MIN_LOD_POINTS = 5
@@ -128,6 +130,8 @@ def lod_value(v: np.ndarray, rule: str = "p95", k: float = 2.0) -> float:
         return float(np.percentile(v, 95))
     if rule == "mean2sd":
         return float(v.mean() + k * (v.std(ddof=1) if v.size > 1 else 0.0))
+    if rule == "mean":
+        return float(v.mean())
     if rule == "mad":
         med = np.median(v)
         return float(med + k * 1.4826 * np.median(np.abs(v - med)))

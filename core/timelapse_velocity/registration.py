@@ -441,20 +441,30 @@ def assign_points(rendering, camera: Camera, xy_synth, *, max_assign_px=2.5, max
 
 
 def _geometric_filter(xy0, xy1, thr=2.0):
-    """Inlier mask of a fundamental-matrix RANSAC between two images (homography if < 15)."""
+    """Inlier mask of a geometric check between two images: the larger inlier set of a
+    fundamental-matrix RANSAC (``thr`` px; handles parallax from a wrong centre) and a
+    homography RANSAC (``4 * thr`` px; the F test degenerates when the two views nearly
+    coincide, i.e. near convergence)."""
     import cv2
 
     n = len(xy0)
+    best = np.zeros(n, bool)
     if n < 8:
-        return np.zeros(n, bool)
-    try:
-        if n >= 15:
-            F, m = cv2.findFundamentalMat(xy0, xy1, cv2.USAC_MAGSAC, thr, 0.999, 5000)
-        else:
-            F, m = cv2.findHomography(xy0, xy1, cv2.RANSAC, 2 * thr)
-    except cv2.error:
-        return np.zeros(n, bool)
-    return np.zeros(n, bool) if m is None else m.ravel().astype(bool)
+        return best
+    a = np.ascontiguousarray(xy0, dtype=np.float64)
+    b = np.ascontiguousarray(xy1, dtype=np.float64)
+    tries = [lambda: cv2.findHomography(a, b, cv2.RANSAC, 4.0 * thr, maxIters=5000,
+                                        confidence=0.999)]
+    if n >= 15:
+        tries.insert(0, lambda: cv2.findFundamentalMat(a, b, cv2.USAC_MAGSAC, thr, 0.999, 5000))
+    for fit in tries:
+        try:
+            M, m = fit()
+        except cv2.error:
+            continue
+        if M is not None and m is not None and int(m.sum()) > int(best.sum()):
+            best = m.ravel().astype(bool)
+    return best
 
 
 def _shift_px(cam_a: Camera, cam_b: Camera, xyz) -> float:

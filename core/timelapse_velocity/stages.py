@@ -89,7 +89,8 @@ def load_survey(ctx) -> pd.DataFrame | None:
     for src in ctx.project.validation.sources():
         parts.append(read_survey(src.path, crs=src.crs, project_crs=ctx.project.project.crs,
                                  columns=src.columns or None, time_format=src.time_format,
-                                 dayfirst=src.dayfirst, timezone=ctx.project.images.timezone,
+                                 dayfirst=src.dayfirst,
+                                 timezone=src.timezone or ctx.project.images.timezone,
                                  source=src.source))
     if not parts:
         return None
@@ -454,17 +455,16 @@ def stage_kinematics(ctx):
     zones = load_zones(ctx)
     k = ctx.project.kinematics
     outputs = []
-    derived = False
-    if zones is None:
-        from .zones import derive_zones, write_zones
-
-        zones = derive_zones(t3)
-        derived = True
-        zp = ctx.out / "zones_derived.gpkg"
-        write_zones(zp, zones)
-        outputs.append(zp)
     kin = compute_velocities(t3, zones, lod_rule=k.lod_rule, lod_k=k.lod_k,
-                             outlier_rule=k.outlier_rule)
+                             outlier_rule=k.outlier_rule,
+                             zones_path=ctx.project.zones.path)
+    derived = zones is None
+    if kin.zones is not None and (derived or kin.settings.get("lod_zone_source") == "derived"):
+        from .zones import write_zones
+
+        zp = ctx.out / "zones_derived.gpkg"
+        write_zones(zp, kin.zones)
+        outputs.append(zp)
     for name, df in (("velocities", kin.velocities), ("lod", kin.lod),
                      ("track_summary", kin.track_summary)):
         p = ctx.path(f"{name}.parquet")

@@ -112,14 +112,16 @@ def frame_file_name(t: datetime) -> str:
 class _View:
     """Per-pixel ray-cast geometry of one camera (local coordinates)."""
 
-    def __init__(self, model: SceneModel, tracer: TerrainTracer, cam: Camera, px=None):
+    def __init__(self, model: SceneModel, tracer: TerrainTracer, cam: Camera, px=None,
+                 hint=None):
+        C = cam.C - np.array([model.E0, model.N0, 0.0])
         if px is None:
             yy, xx = np.mgrid[0:cam.height, 0:cam.width]
             px = np.column_stack([xx.ravel(), yy.ravel()]).astype(float)
         self.px = px
         self.dirs = cam.rays(px)
-        C = cam.C - np.array([model.E0, model.N0, 0.0])
-        self.t = tracer.trace(C, self.dirs)
+        start = None if hint is None else _start_from_reference(hint[0], hint[1], self.dirs)
+        self.t = tracer.trace(C, self.dirs, t_start=start)
         self.hit = np.isfinite(self.t)
         p = C + np.where(self.hit, self.t, 0.0)[:, None] * self.dirs
         self.x, self.y, self.z = p[:, 0], p[:, 1], p[:, 2]
@@ -134,6 +136,22 @@ class _View:
             cos_i = np.clip(-(n * self.dirs[h]).sum(1), 0.15, 1.0)
             self.fp[h] = self.t[h] / cam.focal_px / np.sqrt(cos_i)
             self.moving[h] = model.moving_mask(self.x[h], self.y[h])
+
+
+def _start_from_reference(ref_view: "_View", ref_cam: Camera, dirs) -> np.ndarray:
+    """Safe ray start distances for rays ``dirs`` (N, 3) of a camera that differs from
+    ``ref_cam`` by a small rotation: the reference depth around the same direction minus a
+    margin; 0 (march from the camera) near depth edges and sky."""
+    W, H = ref_cam.width, ref_cam.height
+    q, depth = ref_cam.project(ref_cam.C + dirs)
+    tmap = np.where(ref_view.hit, ref_view.t, 0.0).reshape(H, W)
+    qx = np.clip(np.floor(q[:, 0]), 0, W - 2).astype(int)
+    qy = np.clip(np.floor(q[:, 1]), 0, H - 2).astype(int)
+    inside = (depth > 0) & ref_cam.in_image(q, margin=1.0)
+    c = np.stack([tmap[qy, qx], tmap[qy, qx + 1], tmap[qy + 1, qx], tmap[qy + 1, qx + 1]])
+    lo, hi = c.min(0), c.max(0)
+    smooth = inside & (lo > 0) & (hi - lo < 0.05 * lo)
+    return np.where(smooth, 0.9 * lo - 2.0, 0.0)
 
 
 def _render_frame(model, view: _View, albedo, sun, fr, cam: Camera, rng, vig) -> np.ndarray:
@@ -229,7 +247,7 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
         t_prev = days
         if np.any(fr["jitter_rvec"]):
             cam = frame_camera(ref, fr["jitter_rvec"])
-            view = _View(model, tracer, cam)
+            view = _View(model, tracer, cam, hint=(view0, ref))
             h = view.hit
             m = view.moving[h]
             ax, ay = view.x[h].copy(), view.y[h].copy()

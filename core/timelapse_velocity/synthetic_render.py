@@ -21,7 +21,7 @@ class TerrainTracer:
     """First intersection of rays with the terrain of a :class:`SceneModel`."""
 
     def __init__(self, model: SceneModel, step: float = 1.0, s_range=(-40.0, 650.0),
-                 l_half: float = 520.0, slope_bound: float = 2.2):
+                 l_half: float = 520.0, slope_bound: float = 1.2):
         self.model = model
         self.step = step
         self.s0, s1 = s_range
@@ -32,7 +32,9 @@ class TerrainTracer:
                             indexing="ij")
         x, y = model.from_sl(S, Lg)
         self.grid = model.z(x, y).astype(np.float32)  # (ns, nl)
-        self.L = slope_bound
+        gs = np.diff(self.grid, axis=0)[:, :-1] / step
+        gl = np.diff(self.grid, axis=1)[:-1] / step
+        self.L = max(slope_bound, 1.3 * float(np.hypot(gs, gl).max()))
 
     def _grid_z(self, x, y):
         s, l = self.model.to_sl(x, y)
@@ -51,9 +53,10 @@ class TerrainTracer:
              + (g[i + 1, j] * (1 - b) + g[i + 1, j + 1] * b) * a)
         return z, inside
 
-    def trace(self, C, D, t_max: float = 1500.0) -> np.ndarray:
+    def trace(self, C, D, t_max: float = 1500.0, t_start=None) -> np.ndarray:
         """Ray parameter t (m) of the first hit for rays ``C + t * D`` (D (N, 3) unit, C (3,)
-        local); NaN where the ray leaves the terrain (sky)."""
+        local); NaN where the ray leaves the terrain (sky). ``t_start`` (N,): optional safe
+        lower bounds of t (e.g. from neighbouring rays) to skip the empty part of the ray."""
         D = np.asarray(D, float)
         C = np.asarray(C, float)
         n = len(D)
@@ -63,33 +66,79 @@ class TerrainTracer:
         denom_all = self.L * np.hypot(D[:, 0], D[:, 1]) - D[:, 2]
         idx = np.nonzero(denom_all > 1e-6)[0]
         t = np.full(idx.size, 0.3)
-        t_prev = np.full(idx.size, 0.05)
+        if t_start is not None:
+            t = np.maximum(np.asarray(t_start, float)[idx], 0.3)
+        t_prev = t - 0.25
+        g_prev = np.full(idx.size, np.nan)
+        ga = np.full(n, np.nan)
+        gb = np.full(n, np.nan)
+        zmax = float(self.grid.max()) + 1.0
+        cs, cl = self.model.to_sl(C[0], C[1])
+        ds_all, dl_all = self.model.to_sl(D[:, 0], D[:, 1])
+        ns, nl = self.grid.shape
+        gflat = self.grid.ravel()
+        inv = 1.0 / self.step
         for it in range(4000):
             if idx.size == 0:
                 break
-            d = D[idx]
-            p = C + t[:, None] * d
-            zg, inside = self._grid_z(p[:, 0], p[:, 1])
-            gap = p[:, 2] - zg
+            dz = D[idx, 2]
+            pz = C[2] + t * dz
+            fs = (cs + t * ds_all[idx] - self.s0) * inv
+            fl = (cl + t * dl_all[idx] - self.l0) * inv
+            inside = (fs >= 0) & (fs < ns - 1) & (fl >= 0) & (fl < nl - 1)
+            i = np.clip(fs, 0, ns - 2).astype(np.int64)
+            j = np.clip(fl, 0, nl - 2).astype(np.int64)
+            a_ = np.clip(fs - i, 0.0, 1.0)
+            b_ = np.clip(fl - j, 0.0, 1.0)
+            k = i * nl + j
+            z0 = gflat[k] + (gflat[k + 1] - gflat[k]) * b_
+            z1 = gflat[k + nl] + (gflat[k + nl + 1] - gflat[k + nl]) * b_
+            gap = pz - (z0 + (z1 - z0) * a_)
             below = inside & (gap <= 0)
-            lo[idx[below]] = t_prev[below]
-            hi[idx[below]] = t[below]
-            keep = ~below & (t < t_max) & (inside | (t < 1.0))
+            bi = idx[below]
+            lo[bi], hi[bi] = t_prev[below], t[below]
+            ga[bi], gb[bi] = g_prev[below], gap[below]
+            escaped = (pz > zmax) & (dz >= 0)
+            keep = ~below & ~escaped & (t < t_max) & (inside | (t < 1.0))
             step = np.clip(gap / denom_all[idx], 0.15 + 0.002 * t, 40.0)
             step = np.where(inside, step, 0.5)
-            idx, t, step = idx[keep], t[keep], step[keep]
+            idx, t, step, g_prev = idx[keep], t[keep], step[keep], gap[keep]
             t_prev = t
             t = t + step
         ok = np.nonzero(np.isfinite(hi))[0]
         if ok.size:
-            t_hit[ok] = self._refine(C, D[ok], lo[ok], hi[ok])
+            t_hit[ok] = self._refine(C, D[ok], lo[ok], hi[ok], ga[ok], gb[ok])
         return t_hit
 
     def _f(self, C, d, t):
         p = C + t[:, None] * d
         return p[:, 2] - self.model.z(p[:, 0], p[:, 1])
 
-    def _refine(self, C, d, a, b, iters: int = 10) -> np.ndarray:
+    def _refine(self, C, d, a, b, ga, gb, tol: float = 2e-5) -> np.ndarray:
+        """Secant iterations on the analytic surface from the grid crossing; the rare rays
+        that do not converge to ``tol`` (m) go through the bracketed Illinois method."""
+        ga = np.where(np.isfinite(ga), ga, 1.0)
+        w = ga / np.maximum(ga - gb, 1e-12)
+        t0 = a + (b - a) * np.clip(w, 0.0, 1.0)
+        f0 = self._f(C, d, t0)
+        slope = np.minimum((gb - ga) / np.maximum(b - a, 1e-9), -1e-3)
+        t1 = t0 - f0 / slope
+        f1 = self._f(C, d, t1)
+        for _ in range(3):
+            den = f1 - f0
+            t2 = np.where(np.abs(den) > 1e-15, t1 - f1 * (t1 - t0) / np.where(den == 0, 1, den), t1)
+            t0, f0 = t1, f1
+            t1 = t2
+            f1 = self._f(C, d, t1)
+        bad = ~(np.abs(f1) < tol) | (t1 < a - 3.0) | (t1 > b + 3.0)
+        if bad.any():
+            t1[bad] = self._illinois(C, d[bad], a[bad], b[bad])
+            # rays grazing a silhouette where grid and surface disagree: treat as misses
+            still = np.abs(self._f(C, d[bad], t1[bad])) > 1e-3
+            t1[np.nonzero(bad)[0][still]] = np.nan
+        return t1
+
+    def _illinois(self, C, d, a, b, iters: int = 40) -> np.ndarray:
         """Illinois regula falsi on the analytic surface inside [a, b] (widened if needed)."""
         a = np.maximum(a, 0.05)
         fa = self._f(C, d, a)

@@ -30,6 +30,22 @@ def _hash01(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
     return h.astype(np.float64) / 4294967296.0
 
 
+_TABLE_BITS = 10
+_TABLE = None
+
+
+def _lattice(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
+    """Fast lattice values in [0, 1): a 1024x1024 hashed table, shifted per seed."""
+    global _TABLE
+    if _TABLE is None:
+        j, i = np.mgrid[0:1 << _TABLE_BITS, 0:1 << _TABLE_BITS]
+        _TABLE = _hash01(i.ravel(), j.ravel(), 12345)
+    m = (1 << _TABLE_BITS) - 1
+    sx = int(_hash01(np.array([seed]), np.array([1]), 99)[0] * 1024)
+    sy = int(_hash01(np.array([seed]), np.array([2]), 99)[0] * 1024)
+    return _TABLE[(((iy + sy) & m) << _TABLE_BITS) | ((ix + sx) & m)]
+
+
 def value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
     """Smooth value noise in [-1, 1] at lattice spacing 1 (quintic interpolation)."""
     xi = np.floor(x)
@@ -40,10 +56,10 @@ def value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
     uy = fy * fy * fy * (fy * (fy * 6 - 15) + 10)
     xi = xi.astype(np.int64)
     yi = yi.astype(np.int64)
-    a = _hash01(xi, yi, seed)
-    b = _hash01(xi + 1, yi, seed)
-    c = _hash01(xi, yi + 1, seed)
-    d = _hash01(xi + 1, yi + 1, seed)
+    a = _lattice(xi, yi, seed)
+    b = _lattice(xi + 1, yi, seed)
+    c = _lattice(xi, yi + 1, seed)
+    d = _lattice(xi + 1, yi + 1, seed)
     v = a + (b - a) * ux + (c - a) * uy + (a - b - c + d) * ux * uy
     return 2.0 * v - 1.0
 
@@ -160,7 +176,8 @@ class SceneModel:
     def _lobe_sl(self, s, l):
         lb = self.params["lobe"]
         front = lb["front_s"] + lb["front_curv"] * l * l
-        across = np.exp(-(l / lb["half_width"]) ** 6)
+        q = (l / lb["half_width"]) ** 2
+        across = np.exp(-q * q * q)
         return (lb["thickness"] * _sigmoid((s - front) / lb["front_w"])
                 * _sigmoid((lb["top_s"] - s) / 30.0) * across)
 

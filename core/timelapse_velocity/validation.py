@@ -179,6 +179,10 @@ def read_survey(path, *, crs, project_crs: str = "EPSG:2056", columns: dict | No
         raise InputError(f"unknown units {units!r}; expected one of {list(UNIT_FACTORS)}",
                          path=path, key="validation.units")
     df, file_crs = _read_table(path, layer)
+    if file_crs is not None and crs is not None and \
+            not get_crs(crs, path=path, key="validation.crs").equals(file_crs):
+        log.warning("%s carries its own CRS (%s); it wins over validation.crs = %s", path,
+                    file_crs.to_string(), crs)
     src_crs = file_crs if file_crs is not None else get_crs(crs, path=path, key="validation.crs")
     src_crs = get_crs(src_crs, path=path, key="validation.crs")
     cols = {}
@@ -338,7 +342,8 @@ def validate(survey: pd.DataFrame, image_trajectories: pd.DataFrame, *, lod_m_pe
     """Compare survey points with image trajectories -> validation table (+ "MAE" row).
 
     survey: DataFrame[point_id, time, E, N, H, source] (project CRS); image_trajectories:
-    DataFrame[point_id, time, E, N, H]. Per point: matched epochs (:func:`match_epochs`),
+    DataFrame[point_id, time, E, N, H] (rows sharing point_id and time are reduced to their
+    median, so the raw 5x5 patch tracks may be passed; NaN rows ignored). Per point: matched epochs (:func:`match_epochs`),
     movement vectors (:func:`movement_vector`), diff_x/y/z_m = image - reference movement,
     diff_total_m = |image - reference movement| (3D), diff_length_m = |image| - |reference|,
     diff_direction_deg = 3D angle between the movement vectors, centroid_offset_m = distance
@@ -349,7 +354,11 @@ def validate(survey: pd.DataFrame, image_trajectories: pd.DataFrame, *, lod_m_pe
     numeric column over the points.
     """
     rows = []
-    img_groups = dict(tuple(image_trajectories.groupby("point_id", sort=False)))
+    # several rows per point and time (e.g. the 5x5 patch, or a frame shared by two batches)
+    # -> their median position
+    traj = (image_trajectories.dropna(subset=["E", "N", "H"])
+            .groupby(["point_id", "time"], sort=True)[["E", "N", "H"]].median().reset_index())
+    img_groups = dict(tuple(traj.groupby("point_id", sort=False)))
     for pid, ref in survey.groupby("point_id", sort=True):
         src = ", ".join(sorted(set(map(str, ref["source"])))) if "source" in ref else ""
         row = {"point_id": pid, "source": src, "n_epochs": 0, "first": pd.NaT, "last": pd.NaT}

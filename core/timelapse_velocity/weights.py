@@ -54,17 +54,13 @@ WEIGHTS: dict[str, WeightFile] = {
 
 
 def checkpoints_dir() -> Path:
-    """``$TORCH_HOME/hub/checkpoints`` (torch's rule: TORCH_HOME, else $XDG_CACHE_HOME/torch)."""
-    try:
-        import torch.hub
-
-        return Path(torch.hub.get_dir()) / "checkpoints"
-    except ImportError:
-        home = os.environ.get("TORCH_HOME")
-        if not home:
-            cache = os.environ.get("XDG_CACHE_HOME", os.path.join(os.path.expanduser("~"), ".cache"))
-            home = os.path.join(cache, "torch")
-        return Path(home) / "hub" / "checkpoints"
+    """``$TORCH_HOME/hub/checkpoints`` (torch's rule: $TORCH_HOME, else
+    ``$XDG_CACHE_HOME/torch``, else ``~/.cache/torch``); does not import torch."""
+    home = os.environ.get("TORCH_HOME")
+    if not home:
+        cache = os.environ.get("XDG_CACHE_HOME", os.path.join(os.path.expanduser("~"), ".cache"))
+        home = os.path.join(cache, "torch")
+    return Path(home).expanduser() / "hub" / "checkpoints"
 
 
 def fix_command(key: str) -> str:
@@ -88,12 +84,12 @@ def weight_path(key: str) -> Path:
 
 def load_weights(key: str) -> dict:
     """State dict of weight ``key``, read on the CPU with ``weights_only=True``."""
+    path = weight_path(key)
     try:
         import torch
     except ImportError:
         raise DependencyError("torch is required for learned matchers; "
                               "pip install 'timelapse-velocity[ml]'") from None
-    path = weight_path(key)
     try:
         return torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as exc:  # corrupt / truncated file

@@ -89,7 +89,12 @@ def assign_zones(E, N, zones) -> np.ndarray:
 
 
 def _track_medians(data: pd.DataFrame) -> pd.DataFrame:
-    """Per track median 3D velocity (m/day) and median start position (E, N)."""
+    """Per track coherent 3D velocity ``v`` (m/day) and median start position (E, N).
+
+    With displacements (dx_m, dy_m, dz_m, dt_days) ``v`` = |sum of displacements| / sum of
+    days (coherent motion accumulates, noise and back-and-forth jumps do not); otherwise the
+    median of v3d_m_per_day.
+    """
     if "v3d_m_per_day" not in data.columns:
         from .kinematics import displacement_intervals
 
@@ -100,7 +105,15 @@ def _track_medians(data: pd.DataFrame) -> pd.DataFrame:
     if "sigma_m" in d.columns and "dt_days" in d.columns:
         d = d.assign(sigma_v=d["sigma_m"] / d["dt_days"])
         agg["sigma_v"] = ("sigma_v", "median")
-    return d.groupby(key).agg(**agg).reset_index(drop=True)
+    coherent = all(c in d.columns for c in ("dx_m", "dy_m", "dz_m", "dt_days"))
+    if coherent:
+        agg.update(sx=("dx_m", "sum"), sy=("dy_m", "sum"), sz=("dz_m", "sum"),
+                   sdt=("dt_days", "sum"))
+    out = d.groupby(key).agg(**agg).reset_index(drop=True)
+    if coherent:
+        out["v"] = np.sqrt(out.sx ** 2 + out.sy ** 2 + out.sz ** 2) / out.sdt
+        out = out.drop(columns=["sx", "sy", "sz", "sdt"])
+    return out
 
 
 def estimate_noise(v_track, *, k: float = 4.0, max_iter: int = 50) -> tuple[float, float]:
@@ -108,7 +121,7 @@ def estimate_noise(v_track, *, k: float = 4.0, max_iter: int = 50) -> tuple[floa
 
     The slowest population is found by one-sided clipping that starts from the slowest 20 %
     of the tracks and grows: S = {v <= median(S) + k * 1.4826 * MAD(S)} until it stops
-    changing. ``split`` is that final bound (a track above it moves); ``noise`` is the 95th
+    changing (the SD replaces a zero MAD, e.g. for quantised velocities). ``split`` is that final bound (a track above it moves); ``noise`` is the 95th
     percentile of S (the LoD-like noise level). Pure noise converges to (nearly) all tracks.
     """
     v = np.asarray(v_track, dtype=float)
@@ -120,7 +133,10 @@ def estimate_noise(v_track, *, k: float = 4.0, max_iter: int = 50) -> tuple[floa
     for _ in range(max_iter):
         S = v[v <= split]
         m = np.median(S)
-        new = float(m + k * 1.4826 * np.median(np.abs(S - m)))
+        scale = 1.4826 * np.median(np.abs(S - m))
+        if scale <= 0:                      # quantised values (many exact zeros)
+            scale = np.std(S) if np.std(S) > 0 else np.percentile(v, 50) - m
+        new = float(m + k * scale)
         new = max(new, split)              # the set only grows: convergence is monotone
         if np.isclose(new, split, rtol=1e-9, atol=0.0):
             break
@@ -135,7 +151,7 @@ def derive_zones(velocities_or_tracks: pd.DataFrame, *, noise_m_per_day: float |
 
     ``velocities_or_tracks``: a velocities table (v3d_m_per_day, E, N, track_id) or a
     ``tracks3d`` table (converted to consecutive-frame intervals first). Each track gets its
-    median 3D velocity; a track moves when that exceeds ``noise_m_per_day`` (default: the
+    coherent 3D velocity (|sum of its displacements| / days; median v3d without them); a track moves when that exceeds ``noise_m_per_day`` (default: the
     clipping bound of :func:`estimate_noise`; the column noise_m_per_day then holds the
     p95 of the slow population). The tracks' extent is cut into square cells of
     ``cell_m`` metres (default: 2x the mean point spacing); a cell is moving when at least

@@ -100,7 +100,11 @@ def velocity_timeseries(path, velocities: pd.DataFrame, survey_series: pd.DataFr
         t = (sv["time"] if "time" in sv else sv["t_start"] + (sv["t_end"] - sv["t_start"]) / 2)
         groups = sv.assign(_t=t).groupby("point_id") if "point_id" in sv else [("survey", sv.assign(_t=t))]
         for pid, g in groups:
-            ax.plot(g["_t"], g["v_m_per_day"], ls="none", marker="s", ms=4, label=f"survey {pid}")
+            line, = ax.plot(g["_t"], g["v_m_per_day"], ls="none", marker="s", ms=4,
+                            label=f"survey {pid}")
+            if "t_start" in g and "t_end" in g:  # the survey interval as a horizontal bar
+                ax.hlines(g["v_m_per_day"], g["t_start"], g["t_end"], color=line.get_color(),
+                          lw=1)
     ax.set_ylabel("3D velocity (m/day)")
     ax.set_xlabel("time")
     ax.grid(alpha=0.3)

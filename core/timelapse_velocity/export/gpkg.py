@@ -200,8 +200,35 @@ def tracks_layer(tracks3d: pd.DataFrame, velocities: pd.DataFrame, crs: str, pat
     return gpd.GeoDataFrame(df, geometry=geoms if geoms else np.array([], dtype=object), crs=crs)
 
 
+#: Columns an empty lod / validation table still gets (so the layer exists with its schema).
+TABLE_SCHEMAS = {
+    "lod": {"zone": "str", "interval": "str", "t_start": "datetime", "t_end": "datetime",
+            "lod_m_per_day": "float64", "lod_m": "float64", "n_points": "int64",
+            "method": "str"},
+    "validation": {"point_id": "str", "source": "str", "n_epochs": "int64",
+                   "first": "datetime", "last": "datetime", "sd_line_ref_m": "float64",
+                   "sd_line_img_m": "float64", "diff_x_m": "float64", "diff_y_m": "float64",
+                   "diff_z_m": "float64", "diff_total_m": "float64",
+                   "diff_direction_deg": "float64", "centroid_offset_m": "float64",
+                   "v_ref_m_per_day": "float64", "v_img_m_per_day": "float64"},
+}
+
+
+def _empty_with_schema(name: str) -> pd.DataFrame:
+    cols = {}
+    for c, kind in TABLE_SCHEMAS[name].items():
+        cols[c] = (pd.Series([], dtype="datetime64[ms, UTC]") if kind == "datetime"
+                   else pd.Series([], dtype=object if kind == "str" else kind))
+    return pd.DataFrame(cols)
+
+
 def _plain_table(df: pd.DataFrame, path, name: str) -> pd.DataFrame:
-    """Attribute table with tz-aware datetimes in UTC and string-like objects as str."""
+    """Attribute table with tz-aware datetimes in UTC and string-like objects as str.
+    An empty frame (no rows) gets the stable schema of ``TABLE_SCHEMAS[name]``."""
+    if len(df) == 0 and name in TABLE_SCHEMAS:
+        base = _empty_with_schema(name)
+        extra = [c for c in df.columns if c not in base.columns]
+        return pd.concat([base, pd.DataFrame(columns=extra)], axis=1) if extra else base
     out = df.reset_index(drop=True).copy()
     for c in out.columns:
         s = out[c]
@@ -211,9 +238,17 @@ def _plain_table(df: pd.DataFrame, path, name: str) -> pd.DataFrame:
             if s.map(lambda x: isinstance(x, (pd.Timestamp, datetime))).any():
                 out[c] = to_utc(pd.to_datetime(s, utc=False), name=c, path=path)
             else:
-                out[c] = s.map(lambda x: None if x is None or (isinstance(x, float) and np.isnan(x))
-                               else (x if isinstance(x, (str, int, float, bool)) else str(x)))
+                out[c] = s.map(_scalar)
     return out
+
+
+def _scalar(x):
+    """Object-column cell -> None / str / int / float / bool (numpy scalars unwrapped)."""
+    if isinstance(x, np.generic):
+        x = x.item()
+    if x is None or (isinstance(x, float) and np.isnan(x)):
+        return None
+    return x if isinstance(x, (str, int, float, bool)) else str(x)
 
 
 def validation_layer(validation: pd.DataFrame, crs: str, path=None):

@@ -27,18 +27,29 @@ KEY_LABELS = {
     "crs": "CRS",
     "period": "Period",
     "n_frames": "Frames used",
+    "frames_usable": "Frames used",
     "registration_rmse_px": "Registration RMSE (px)",
     "n_inliers": "Registration inliers",
+    "registration_inliers": "Registration inliers",
+    "matcher": "Matcher",
+    "lod_rule": "LoD rule",
     "lod_m_per_day": "LoD per zone (m/day)",
     "median_velocity_m_per_day": "Median velocity per zone (m/day)",
+    "median_moving_v3d_m_per_day": "Median velocity, moving zone (m/day)",
     "validation_mae_m": "Validation MAE (m)",
     "validation_mae_m_per_day": "Validation MAE (m/day)",
     "skipped_frames": "Skipped frames (reason)",
+    "frames_skipped": "Skipped frames (reason)",
     "crs_operations": "CRS operations used",
 }
 
 
+SKIPPED_KEYS = ("skipped_frames", "frames_skipped")
+
+
 def _fmt(v) -> str:
+    if v is None:
+        return "n/a"
     if isinstance(v, (float, np.floating)):
         return "n/a" if not np.isfinite(v) else f"{v:.4g}"
     if isinstance(v, (pd.Timestamp, datetime)):
@@ -81,14 +92,16 @@ def _md_table(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def _md_value(key, value) -> str:
-    if key == "skipped_frames":
+def _md_value(key, value, depth: int = 0) -> str:
+    if key in SKIPPED_KEYS:
         rows = _skipped_rows(value)
         return (f"{len(rows)}\n" + "\n".join(f"  - {r}" for r in rows)) if rows else "none"
     if isinstance(value, pd.DataFrame):
         return "\n\n" + _md_table(value) + "\n"
     if isinstance(value, dict):
-        return "\n" + "\n".join(f"  - {k}: {_fmt(v)}" for k, v in value.items())
+        pad = "  " * (depth + 1)
+        return "\n" + "\n".join(f"{pad}- {k}: {_md_value(k, v, depth + 1)}"
+                                 for k, v in value.items())
     if isinstance(value, (list, tuple)):
         return ("\n" + "\n".join(f"  - {_fmt(v)}" for v in value)) if value else "none"
     return _fmt(value)
@@ -115,7 +128,7 @@ def _markdown(summary, figures, tables, folder: Path) -> str:
 # ---------------------------------------------------------------- html
 def _html_value(key, value) -> str:
     e = html.escape
-    if key == "skipped_frames":
+    if key in SKIPPED_KEYS:
         rows = _skipped_rows(value)
         if not rows:
             return "none"
@@ -124,7 +137,7 @@ def _html_value(key, value) -> str:
         return format_times(value).to_html(index=False, float_format=lambda x: f"{x:.4g}",
                                            border=0, classes="t")
     if isinstance(value, dict):
-        return "<ul>" + "".join(f"<li>{e(str(k))}: {e(_fmt(v))}</li>"
+        return "<ul>" + "".join(f"<li>{e(str(k))}: {_html_value(k, v)}</li>"
                                 for k, v in value.items()) + "</ul>"
     if isinstance(value, (list, tuple)):
         return ("<ul>" + "".join(f"<li>{e(_fmt(v))}</li>" for v in value) + "</ul>"

@@ -73,8 +73,9 @@ def order_validation(validation: pd.DataFrame) -> pd.DataFrame:
 
 
 def write_validation_csv(path, validation: pd.DataFrame) -> Path:
-    """Write ``validation.csv`` (one row per survey point, plus the MAE row)."""
-    if "point_id" not in validation.columns:
+    """Write ``validation.csv`` (one row per survey point, plus the MAE row); an empty frame
+    (no survey) gives a header-only file with the stable columns."""
+    if len(validation) and "point_id" not in validation.columns:
         raise InputError("validation frame lacks 'point_id'", path=path, key="point_id")
     return write_csv(path, order_validation(validation))
 

@@ -192,6 +192,7 @@ class KLTTracker:
             # output) in calcOpticalFlowPyrLK, so LK builds them from the normalised image.
             return get_norm(t)
 
+        self.stats = []                       # per-frame counters of the last run (diagnostics)
         alive = inside.copy()                 # still worth searching for
         last_t = np.zeros(n, int)
         last_p = q.copy()
@@ -224,6 +225,8 @@ class KLTTracker:
                 patch = _patches(img_t, new_p[idx], half)
                 best = np.maximum(_ncc(tmpl0[idx], patch), _ncc(tmpl_last[idx], patch))
                 accepted[idx[best < o["ncc_min"]]] = False
+            n_lk_ok = len(idx)
+            n_ncc_ok = int(accepted.sum())
             # 3) re-detection of the rest (and of points lost earlier) by template matching
             lost_idx = np.flatnonzero(alive & ~accepted)
             redetected = np.zeros(n, bool)
@@ -233,16 +236,30 @@ class KLTTracker:
                 new_p[sel] = cand[found]
                 accepted[sel] = True
                 redetected[sel] = True
-            # 4) anchor: refine directly from frame 0 (limits drift; polishes re-detections)
-            idx = np.flatnonzero(accepted)
-            if len(idx) and (o["anchor"] or redetected.any()):
-                if not o["anchor"]:
-                    idx = np.flatnonzero(redetected)
-                pa, ok = self._lk(get_pyr(0), img_t, q[idx], new_p[idx], max_level=1)
-                jump = np.linalg.norm(pa - new_p[idx], axis=1)
+            # 4) anchor: LK straight from frame 0, in one call for every alive point: refines
+            #    accepted points (no drift accumulation), polishes re-detections, and
+            #    recovers the rest at their predicted position (appearance-checked)
+            n_anchor_found = 0
+            idx = np.flatnonzero(alive if o["anchor"] else redetected)
+            if len(idx):
+                gaps = t - last_t[idx]
+                pred = last_p[idx] + vel[idx] * gaps[:, None]
+                was_ok = accepted[idx]
+                start = np.where(was_ok[:, None], new_p[idx], pred)
+                pa, ok, fb = self._lk_fb(get_pyr(0), img_t, q[idx], start)
+                ok &= (fb <= o["fb_max_px"]) & self._inside(pa, w, h)
+                jump = np.linalg.norm(pa - start, axis=1)
                 limit = np.where(redetected[idx], 1.0, o["anchor_max_jump_px"])
-                use = ok & (jump <= limit) & self._inside(pa, w, h)
-                new_p[idx[use]] = pa[use]
+                refine = was_ok & ok & (jump <= limit)
+                new_p[idx[refine]] = pa[refine]
+                far = o["search_px"] + 0.5 * np.linalg.norm(vel[idx], axis=1) * gaps
+                rec = ~was_ok & ok & (jump <= far)
+                if rec.any():
+                    c0 = _ncc(tmpl0[idx[rec]], _patches(img_t, pa[rec], half))
+                    good = idx[rec][c0 >= max(o["ncc_min"], 0.5)]
+                    new_p[good] = pa[rec][c0 >= max(o["ncc_min"], 0.5)]
+                    accepted[good] = True
+                    n_anchor_found = len(good)
             patch_t = np.zeros((n, 2 * half + 1, 2 * half + 1), np.float32)
             idx = np.flatnonzero(accepted)
             if len(idx):
@@ -250,7 +267,12 @@ class KLTTracker:
                 ncc0[idx] = _ncc(tmpl0[idx], patch_t[idx])
             # 5) a frame where too few points pass is unusable as a whole
             n_alive = max(len(idx_alive), 1)
-            if len(idx_alive) >= 10 and accepted[idx_alive].sum() < o["min_frame_fraction"] * n_alive:
+            unstable = len(idx_alive) >= 10 and accepted[idx_alive].sum() < o["min_frame_fraction"] * n_alive
+            self.stats.append({"frame": t, "n_alive": len(idx_alive), "n_lk_ok": n_lk_ok,
+                               "n_appearance_ok": n_ncc_ok, "n_redetected": int(redetected.sum()),
+                               "n_anchor_recovered": n_anchor_found, "n_accepted": int(accepted.sum()),
+                               "unstable": bool(unstable)})
+            if unstable:
                 accepted[:] = False
                 flags[t] |= FLAG_UNSTABLE_FRAME
             flags[t, fb_fail] |= FLAG_FB_FAIL
@@ -279,7 +301,7 @@ class KLTTracker:
             if o["max_gap"] is not None:
                 alive &= (t - last_t) <= o["max_gap"]
             # free normalised frames no longer referenced
-            keep = {0, t} | set(np.unique(last_t[alive]).tolist())
+            keep = {0, t}
             for k in [k for k in norm if k not in keep]:
                 del norm[k]
             if progress is not None:

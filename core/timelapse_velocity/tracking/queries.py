@@ -182,7 +182,7 @@ def default_mask(image: np.ndarray, banner_rows: int | None = None, *, sky_brigh
     std = np.sqrt(np.maximum(cv2.blur(f * f, (k, k)) - mean * mean, 0))
     flat = std < sky_texture
     candidate = flat & ((mean > sky_brightness) | (mean < 25))
-    top = int(math.ceil(banner_rows * scale)) + 1
+    top = int(math.ceil(banner_rows * scale)) + k  # bridge the banner edge
     candidate[:top] = True  # let the sky connect through the banner
     n, labels = cv2.connectedComponents(candidate.astype(np.uint8), connectivity=4)
     top_labels = np.unique(labels[0][candidate[0]])

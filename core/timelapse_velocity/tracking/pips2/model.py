@@ -194,28 +194,38 @@ def local_correlation(
     where ``f`` is bilinear with zero padding outside the map (grid_sample,
     align_corners=True). Window index ``i*(2r+1)+j`` holds offset ``dx = i-r, dy = j-r``
     (the order of the reference, whose meshgrid puts the y offsets in the x slot).
-    Implementation: dot products with the (2r+2)^2 integer pixels of the patch, then one
-    bilinear blend with the shared fractional weights (exact by linearity).
     """
     m, c, h, w = fmap.shape
-    n, t = xy.shape[1], templates.shape[2]
+    flat = fmap.permute(0, 2, 3, 1).reshape(m * h * w, c)
+    return _local_correlation_flat(flat, h, w, templates, xy, radius)
+
+
+def _local_correlation_flat(flat, h: int, w: int, templates, xy, radius: int = CORR_RADIUS):
+    """:func:`local_correlation` on a channels-last map ``flat`` (M*H*W, C).
+
+    Dot products with the (2r+2)^2 integer pixels of the patch around each estimate, then
+    one bilinear blend with the shared fractional weights (exact by linearity; pixels
+    outside the map count as zero features).
+    """
+    m, n, _ = xy.shape
+    c, t = flat.shape[1], templates.shape[2]
     k = 2 * radius + 2
     x0f, y0f = torch.floor(xy[..., 0]), torch.floor(xy[..., 1])
     fx, fy = xy[..., 0] - x0f, xy[..., 1] - y0f  # M, N
     off = torch.arange(-radius, radius + 2, device=xy.device)
     px = x0f.long().unsqueeze(-1) + off  # M, N, k
     py = y0f.long().unsqueeze(-1) + off
-    inside = ((px >= 0) & (px < w)).unsqueeze(-2) & ((py >= 0) & (py < h)).unsqueeze(-1)  # M,N,k(y),k(x)
-    idx = py.clamp(0, h - 1).unsqueeze(-1) * w + px.clamp(0, w - 1).unsqueeze(-2)  # M, N, ky, kx
-    flat = fmap.reshape(m, c, h * w).transpose(1, 2)  # M, HW, C
-    patch = torch.gather(flat, 1, idx.reshape(m, n * k * k, 1).expand(-1, -1, c)).reshape(m, n, k * k, c)
-    dots = torch.einsum("mnpc,mntc->mntp", patch, templates) / math.sqrt(c)
-    dots = (dots * inside.reshape(m, n, 1, k * k)).reshape(m, n, t, k, k)  # [..., y, x]
+    inside = ((py >= 0) & (py < h)).unsqueeze(-1) & ((px >= 0) & (px < w)).unsqueeze(-2)  # M,N,ky,kx
+    base = (torch.arange(m, device=xy.device) * (h * w)).view(m, 1, 1, 1)
+    idx = base + py.clamp(0, h - 1).unsqueeze(-1) * w + px.clamp(0, w - 1).unsqueeze(-2)  # M,N,ky,kx
+    patch = flat.index_select(0, idx.reshape(-1)).view(m, n, k * k, c)
+    dots = torch.matmul(templates, patch.transpose(-1, -2))  # M, N, T, k*k
+    dots = (dots * (inside.view(m, n, 1, k * k).to(dots.dtype) / math.sqrt(c))).view(m, n, t, k, k)
     fx = fx[:, :, None, None, None]
     fy = fy[:, :, None, None, None]
-    top = dots[..., :-1, :-1] * (1 - fx) + dots[..., :-1, 1:] * fx
-    bottom = dots[..., 1:, :-1] * (1 - fx) + dots[..., 1:, 1:] * fx
-    win = top * (1 - fy) + bottom * fy  # M, N, T, 2r+1 (y), 2r+1 (x)
+    top = torch.lerp(dots[..., :-1, :-1], dots[..., :-1, 1:], fx)
+    bottom = torch.lerp(dots[..., 1:, :-1], dots[..., 1:, 1:], fx)
+    win = torch.lerp(top, bottom, fy)  # M, N, T, 2r+1 (y), 2r+1 (x)
     # reference order: outer index = x offset, inner = y offset
     return win.transpose(-1, -2).reshape(m, n, t, (2 * radius + 1) ** 2)
 
@@ -259,11 +269,12 @@ class Pips2(nn.Module):
         px -> (S, N, 3 * 196) ordered [template][level][window]."""
         s, n = coords.shape[:2]
         out = torch.empty(s, n, 3, CORR_LEVELS, (2 * CORR_RADIUS + 1) ** 2, device=coords.device, dtype=coords.dtype)
+        flats = [(fm.permute(0, 2, 3, 1).reshape(-1, fm.shape[1]), fm.shape[2], fm.shape[3]) for fm in pyramid]
         step = max(1, self.chunk_points)
         for j in range(0, n, step):
             sl = slice(j, j + step)
-            for lvl, fm in enumerate(pyramid):
-                out[:, sl, :, lvl] = local_correlation(fm, templates[:, sl], coords[:, sl] / 2**lvl)
+            for lvl, (flat, h, w) in enumerate(flats):
+                out[:, sl, :, lvl] = _local_correlation_flat(flat, h, w, templates[:, sl], coords[:, sl] / 2**lvl)
         return out.reshape(s, n, 3 * CORR_PER_TEMPLATE)
 
     # -- forward --------------------------------------------------------------------

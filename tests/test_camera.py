@@ -1,0 +1,80 @@
+"""Camera model: angles <-> R, project <-> rays, OpenCV agreement, JSON round trip."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from timelapse_velocity.camera import (Camera, angles_from_rotation, rotation_angle_deg,
+                                       rotation_from_angles)
+
+angles = st.tuples(st.floats(0, 359.999), st.floats(-80, 80), st.floats(-60, 60))
+
+
+@settings(max_examples=300, deadline=None)
+@given(angles)
+def test_angles_round_trip(a):
+    az, pitch, roll = a
+    R = rotation_from_angles(az, pitch, roll)
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.linalg.det(R) == pytest.approx(1)
+    az2, p2, r2 = angles_from_rotation(R)
+    assert rotation_angle_deg(R, rotation_from_angles(az2, p2, r2)) < 1e-6
+    assert p2 == pytest.approx(pitch, abs=1e-6) and r2 == pytest.approx(roll, abs=1e-6)
+    assert (az2 - az + 180) % 360 - 180 == pytest.approx(0, abs=1e-6)
+
+
+def test_conventions():
+    # azimuth 90 looks east: a point east of the camera projects to the principal point
+    cam = Camera.from_pose(1000, 800, [0, 0, 0], 90, 0, 0, focal_px=1000, cx=500, cy=400)
+    px, depth = cam.project(np.array([[100.0, 0, 0]]))
+    assert np.allclose(px, [[500, 400]]) and depth[0] == pytest.approx(100)
+    # a point north of it (to the left when looking east) has x < cx; a higher one has y < cy
+    px, _ = cam.project(np.array([[100.0, 10, 0], [100.0, 0, 10]]))
+    assert px[0, 0] < 500 and px[1, 1] < 400
+    # negative pitch looks down: a point below the horizon projects to the image centre
+    cam = Camera.from_pose(1000, 800, [0, 0, 0], 0, -30, 0, focal_px=1000, cx=500, cy=400)
+    px, _ = cam.project(np.array([[0.0, np.cos(np.radians(30)), -0.5]]))
+    assert np.allclose(px, [[500, 400]], atol=1e-9)
+    # positive roll = clockwise seen from behind: a point right of centre moves down
+    cam = Camera.from_pose(1000, 800, [0, 0, 0], 0, 0, 10, focal_px=1000, cx=500, cy=400)
+    px, _ = cam.project(np.array([[10.0, 100, 0]]))
+    assert px[0, 1] < 400  # the scene appears rotated anticlockwise in the image
+
+
+@settings(max_examples=200, deadline=None)
+@given(angles, st.floats(600, 3000), st.floats(-0.15, 0.1), st.floats(-0.03, 0.03),
+       st.floats(-1e-3, 1e-3), st.floats(-1e-3, 1e-3))
+def test_project_rays_round_trip_matches_opencv(a, f, k1, k2, p1, p2):
+    cam = Camera.from_pose(1024, 768, [2628620.0, 1104520.0, 2800.0], *a, focal_px=f,
+                           dist=[k1, k2, p1, p2, 0.0])
+    rng = np.random.default_rng(0)
+    px = rng.uniform([0, 0], [1023, 767], (50, 2))
+    rays = cam.rays(px)
+    xyz = cam.C + rays * rng.uniform(50, 500, (50, 1))
+    back, depth = cam.project(xyz)
+    assert np.all(depth > 0)
+    assert np.abs(back - px).max() < 1e-3
+    rv, tv = cam.rvec_tvec
+    ocv, _ = cv2.projectPoints(xyz - cam.C, rv, np.zeros(3), cam.K, cam.dist)
+    assert np.abs(ocv.reshape(-1, 2) - back).max() < 1e-6
+
+
+def test_behind_camera_is_nan():
+    cam = Camera.from_pose(100, 100, [0, 0, 0], 0, 0, 0, focal_px=100)
+    px, depth = cam.project(np.array([[0.0, -10, 0]]))
+    assert np.isnan(px).all() and depth[0] < 0
+
+
+def test_json_round_trip(tmp_path):
+    cam = Camera.from_pose(2048, 1536, [2628621.7, 1104518.2, 2799.2], 70, 12, -1,
+                           focal_px=1300, cx=1024.5, cy=769.2, dist=[-0.05, 0.01, 0, 0, 0])
+    cam.save_json(tmp_path / "camera.json", rmse_px=0.8, n_inliers=321)
+    back = Camera.load_json(tmp_path / "camera.json")
+    assert np.array_equal(back.R, cam.R) and np.array_equal(back.C, cam.C)
+    assert np.array_equal(back.K, cam.K) and np.array_equal(back.dist, cam.dist)
+    import json
+
+    d = json.loads((tmp_path / "camera.json").read_text())
+    assert d["rmse_px"] == 0.8 and d["n_inliers"] == 321 and d["width"] == 2048

@@ -1,0 +1,91 @@
+"""Stabilisation: homographies against a known warp, failure reporting, shift correction."""
+import cv2
+import numpy as np
+import pytest
+
+from timelapse_velocity.errors import InputError
+from timelapse_velocity.stabilize import (
+    apply_homography, estimate_homographies, homography_from_row, shift_correction,
+)
+
+W, H = 320, 240
+
+
+def texture(width=W, height=H, seed=0, sigma=2.0):
+    """Smoothed Gaussian noise, mean 128, std 40 grey levels -> (H, W) float32."""
+    rng = np.random.default_rng(seed)
+    noise = cv2.GaussianBlur(rng.normal(size=(height, width)).astype(np.float32), (0, 0), sigma)
+    noise = (noise - noise.mean()) / noise.std()
+    return np.clip(128 + 40 * noise, 0, 255).astype(np.float32)
+
+
+def _warp(img, Hm):
+    out = cv2.warpPerspective(img.astype(np.float32), Hm, (W, H), flags=cv2.INTER_CUBIC,
+                              borderMode=cv2.BORDER_REFLECT)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def _true_h(angle_deg, tx, ty):
+    a = np.deg2rad(angle_deg)
+    c = np.array([W / 2, H / 2])
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    Hm = np.eye(3)
+    Hm[:2, :2] = R
+    Hm[:2, 2] = c - R @ c + [tx, ty]
+    return Hm
+
+
+def test_homography_recovers_known_warp_with_moving_area_masked():
+    ref = texture(W, H, seed=3).astype(np.uint8)
+    # frame = reference warped by G (frame px = G(ref px)); a patch of it "moves" besides
+    G = _true_h(0.4, 1.7, -0.9)
+    frame = _warp(ref, G)
+    frame[60:140, 100:200] = np.roll(frame[60:140, 100:200], 5, axis=1)   # moving zone
+    mask = np.ones((H, W), bool)
+    mask[50:150, 90:210] = False
+    frames = [ref, frame, np.full((H, W), 128, np.uint8)]                 # frame 2: featureless
+    df = estimate_homographies(lambda i: frames[i], 3, 0, mask=mask)
+    assert list(df["ok"]) == [True, True, False]
+    assert "matches" in df.loc[2, "reason"] and np.isnan(df.loc[2, "h00"])
+    np.testing.assert_allclose(homography_from_row(df.iloc[0]), np.eye(3))
+    Hest = homography_from_row(df.iloc[1])                                 # frame px -> ref px
+    ref_pts = np.random.default_rng(1).uniform([20, 20], [W - 20, H - 20], (200, 2))
+    frame_pts = apply_homography(G, ref_pts)
+    err = np.linalg.norm(apply_homography(Hest, frame_pts) - ref_pts, axis=1)
+    assert err.max() <= 0.2
+    assert df.loc[1, "rmse_px"] <= 0.5 and df.loc[1, "n_inliers"] >= 30
+
+
+def test_apply_homography_roundtrip_and_nan():
+    Hm = _true_h(1.0, 3.0, -2.0)
+    Hm[2, :2] = [1e-5, -2e-5]
+    xy = np.array([[10.0, 20.0], [300.0, 200.0], [np.nan, 1.0]])
+    back = apply_homography(np.linalg.inv(Hm), apply_homography(Hm, xy))
+    np.testing.assert_allclose(back[:2], xy[:2], atol=1e-9)
+    assert np.isnan(back[2]).all()
+
+
+def test_bad_ref_index_and_mask():
+    img = texture(W, H).astype(np.uint8)
+    with pytest.raises(InputError):
+        estimate_homographies(lambda i: img, 2, 5)
+    with pytest.raises(InputError):
+        estimate_homographies(lambda i: img, 2, 0, mask=np.ones((5, 5), bool))
+
+
+def test_shift_correction_recovers_global_shift():
+    rng = np.random.default_rng(0)
+    s, n = 5, 300
+    start = rng.uniform(0, 300, (n, 2))
+    shift = np.array([[0, 0], [0.31, -0.12], [-0.52, 0.27], [1.05, 0.4], [0.0, -0.77]])
+    motion = np.zeros((s, n, 2))
+    stable = np.zeros(n, bool)
+    stable[:200] = True
+    motion[:, ~stable] = np.arange(s)[:, None, None] * [2.0, 1.0]        # moving area
+    xy = start + motion + shift[:, None] + rng.normal(0, 0.1, (s, n, 2))
+    xy[2, :30] = np.nan                                                   # some lost
+    xy[3, 30:40] += 25.0                                                  # some outliers
+    est = shift_correction(xy, stable)
+    np.testing.assert_allclose(est[0], 0.0)
+    np.testing.assert_allclose(est, shift, atol=0.05)
+    assert np.isnan(shift_correction(xy, np.zeros(n, bool))[1:]).all()

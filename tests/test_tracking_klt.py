@@ -1,0 +1,176 @@
+"""KLT tracker against synthetic sequences with exact sub-pixel motion (tests/_tracking_synth.py)."""
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from timelapse_velocity.tracking import (
+    FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAME, grid_queries, make_tracker,
+)
+
+# --- synthetic sequences: a textured patch moving by an exact sub-pixel step, still background
+RECT = (120.0, 80.0, 220.0, 170.0)  # moving patch in frame-0 pixels: x0, y0, x1, y1
+STEP = np.array([0.73, 0.41])       # patch motion per frame (px)
+
+
+def texture(width=320, height=240, seed=0, sigma=2.0):
+    rng = np.random.default_rng(seed)
+    noise = cv2.GaussianBlur(rng.normal(size=(height, width)).astype(np.float32), (0, 0), sigma)
+    noise = (noise - noise.mean()) / noise.std()
+    return np.clip(128 + 40 * noise, 0, 255).astype(np.float32)
+
+
+def in_rect(xy, rect=RECT, pad=0.0):
+    x0, y0, x1, y1 = rect
+    return (xy[..., 0] >= x0 - pad) & (xy[..., 0] <= x1 + pad) & (xy[..., 1] >= y0 - pad) & (xy[..., 1] <= y1 + pad)
+
+
+def render(base, disp):
+    """Frame where the RECT patch of ``base`` moved by ``disp`` (2,) px, background still."""
+    h, w = base.shape
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    src = np.stack([gx - disp[0], gy - disp[1]], axis=-1)
+    moving = in_rect(src)
+    mx = np.where(moving, src[..., 0], gx).astype(np.float32)
+    my = np.where(moving, src[..., 1], gy).astype(np.float32)
+    return cv2.remap(base, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+
+
+def sequence(n_frames=8, *, brightness=(), fog=(), fog_level=0.93, seed=0, width=320, height=240):
+    """-> frames (list of uint8), displacement of the patch per frame (S, 2)."""
+    base = texture(width, height, seed)
+    rng = np.random.default_rng(seed + 1)
+    frames, disps = [], []
+    for t in range(n_frames):
+        d = STEP * t
+        img = render(base, d)
+        if t in brightness:
+            img = 0.6 * img + 45.0
+        if t in fog:
+            img = (1 - fog_level) * img + fog_level * 128.0 + rng.normal(0, 1.5, img.shape)
+        frames.append(np.clip(np.rint(img), 0, 255).astype(np.uint8))
+        disps.append(d)
+    return frames, np.array(disps)
+
+
+def truth(queries, disps):
+    """(S, N, 2) true positions of frame-0 queries."""
+    moving = in_rect(queries)
+    return queries[None] + disps[:, None, :] * moving[None, :, None]
+
+
+def clean_queries(width=320, height=240, step=12, margin=20):
+    """Grid queries away from the patch edges (no occlusion) -> (N, 2), moving (N,) bool."""
+    xs = np.arange(margin, width - margin + 1, step, dtype=float)
+    ys = np.arange(margin, height - margin + 1, step, dtype=float)
+    gx, gy = np.meshgrid(xs, ys)
+    q = np.column_stack([gx.ravel(), gy.ravel()])
+    inner = in_rect(q, (RECT[0] + 14, RECT[1] + 14, RECT[2] - 14, RECT[3] - 14))
+    outer = ~in_rect(q, pad=22)
+    keep = inner | outer
+    return q[keep], inner[keep]
+
+
+REAL = Path(__file__).resolve().parents[2] / "shared/real/grabengufer_wcam04"
+
+
+def _err(res, q, disps):
+    return np.linalg.norm(res.xy - truth(q, disps), axis=2)
+
+
+def test_clear_frames_subpixel_with_brightness_change():
+    frames, disps = sequence(8, brightness=(3, 6))
+    q, moving = clean_queries()
+    res = make_tracker("klt").track(frames, q)
+    err = _err(res, q, disps)
+    assert res.xy.shape == (8, len(q), 2) and res.flags.dtype == np.uint8
+    assert np.isfinite(err).mean() >= 0.9
+    assert np.nanmedian(err[1:, moving]) <= 0.1       # moving patch, 0.41-0.73 px/frame
+    assert np.nanmedian(err[1:, ~moving]) <= 0.1      # stable background
+    assert np.nanpercentile(err[1:], 95) <= 0.3
+    assert res.valid.mean() >= 0.9
+    assert (res.quality[1:][res.valid[1:]] > 0.8).mean() > 0.9
+
+
+def test_dense_fog_frame_recovered_and_interpolated():
+    frames, disps = sequence(8, fog=(4,), fog_level=0.98)
+    q, moving = clean_queries()
+    res = make_tracker("klt").track(frames, q)
+    err = _err(res, q, disps)
+    # the fog frame is unusable as a whole: flagged, filled by interpolation
+    assert (res.flags[4] & FLAG_UNSTABLE_FRAME).all()
+    assert (res.flags[4] & FLAG_INTERPOLATED).mean() >= 0.9
+    assert np.nanmax(err[4]) <= 1.0
+    # every textured point is found again afterwards
+    assert np.isfinite(err[5:]).mean() >= 0.9
+    assert np.nanmedian(err[5:, moving]) <= 0.1
+    assert (res.flags[5:] & (FLAG_INTERPOLATED | FLAG_LOST)).any(axis=0).mean() <= 0.1
+
+
+@pytest.mark.parametrize("fog_level", [0.85, 0.92])
+def test_moderate_fog_frame_within_one_pixel(fog_level):
+    frames, disps = sequence(7, fog=(3,), fog_level=fog_level)
+    q, moving = clean_queries()
+    res = make_tracker("klt").track(frames, q)
+    err = _err(res, q, disps)
+    assert np.isfinite(err[3]).mean() >= 0.9
+    assert np.nanpercentile(err[3], 95) <= 1.0          # tracked or interpolated
+    assert np.nanmedian(err[4:, moving]) <= 0.15         # no damage after the fog
+
+
+def test_local_occlusion_interpolated_without_flagging_the_frame():
+    frames, disps = sequence(7)
+    q, moving = clean_queries()
+    occluded = frames[3].copy()
+    occluded[:, :100] = 128                               # a grey bar hides the left part
+    frames[3] = occluded
+    res = make_tracker("klt").track(frames, q)
+    err = _err(res, q, disps)
+    hidden = q[:, 0] < 100 - 12
+    assert not (res.flags[3] & FLAG_UNSTABLE_FRAME).any()
+    assert (res.flags[3, hidden] & FLAG_INTERPOLATED).all()
+    assert np.nanmax(err[3, hidden]) <= 1.0
+    assert np.nanmedian(err[4:]) <= 0.1
+
+
+def test_points_leaving_view_are_lost_not_invented():
+    base = texture(320, 240, seed=5)
+    frames = [np.clip(np.rint(render(base, np.zeros(2))), 0, 255).astype(np.uint8)] * 3
+    frames = frames[:1] + [np.full((240, 320), 128, np.uint8)] * 2   # texture gone for good
+    q = np.array([[160.0, 120.0], [200.0, 100.0], [-5.0, 10.0], [np.nan, 3.0]])
+    res = make_tracker("klt").track(frames, q)
+    assert np.isnan(res.xy[1:]).all()
+    assert (res.flags[1:] & FLAG_LOST).all()
+    assert (res.flags[:, 2:] & FLAG_LOST).all()          # queries outside / NaN
+
+
+def test_grid_queries_tracked_fraction():
+    frames, disps = sequence(6, brightness=(2,))
+    q = grid_queries(320, 240, 400, margin=16)
+    res = make_tracker("klt").track(frames, q)
+    occl = in_rect(q, pad=4) & ~in_rect(q, pad=-4)       # patch edges: occlusion zone
+    err = _err(res, q, disps)[:, ~occl]
+    assert (err[1:] <= 0.5).mean() >= 0.9
+
+
+@pytest.mark.slow
+@pytest.mark.real
+def test_real_frames_against_authors_pips():
+    import cv2
+
+    tracks = REAL / "authors_pips_tracks"
+    if not tracks.exists():
+        pytest.skip(f"real data absent: {REAL}")
+    files = sorted((REAL / "images").glob("*.jpg"))[:5]
+    frames = [cv2.resize(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), (1024, 768), interpolation=cv2.INTER_AREA)
+              for f in files]
+    authors = np.stack([np.loadtxt(tracks / f"m220606170502705_raw_points{k}.txt") for k in range(1, 6)])
+    q = (authors[0] + 0.5) / 2 - 0.5                       # full-res px -> half-res px
+    res = make_tracker("klt").track(frames, q)
+    ours = (res.xy + 0.5) * 2 - 0.5
+    d = np.linalg.norm((ours - ours[0]) - (authors - authors[0]), axis=2)
+    med = [float(np.nanmedian(d[k][res.valid[k]])) for k in range(1, 5)]
+    print("median |KLT - PIPs++| displacement difference (full-res px), frames 1-4:", np.round(med, 2),
+          "valid fraction:", res.valid[1:].mean(axis=1).round(2))
+    assert max(med) < 3.0                                  # loose: two different trackers
