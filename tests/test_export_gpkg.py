@@ -49,7 +49,9 @@ def gpkg(tmp_path):
                             n_points=[12], method=["p95 stable"]))
     val = pd.DataFrame(dict(point_id=["P1", "MAE"], source=["gnss", None], n_epochs=[3, 3],
                             E=[2629001.0, np.nan], N=[1105001.0, np.nan], H=[2501.0, np.nan],
-                            diff_total_m=[0.05, 0.05], v_ref_m_per_day=[0.1, np.nan]))
+                            diff_total_m=[0.05, 0.05], v_ref_m_per_day=[0.1, np.nan],
+                            first=pd.Series([vel.t_start.min(), pd.NaT], dtype=object),
+                            below_lod=[False, False]))
     path = tmp_path / "velocities.gpkg"
     write_gpkg(path, vel, t3, lod, val, crs="EPSG:2056",
                metadata={"project": "test", "lod_rule": "p95 of stable", "rmse_px": 0.8})
@@ -70,7 +72,13 @@ def test_layers_geometry_crs_counts(gpkg):
     assert pyogrio.read_info(path, layer="vectors")["features"] == len(vel)
     assert pyogrio.read_info(path, layer="tracks")["features"] == 3
     assert pyogrio.read_info(path, layer="lod")["features"] == 1
-    assert pyogrio.read_info(path, layer="validation")["features"] == 2
+    vinfo = pyogrio.read_info(path, layer="validation")
+    assert vinfo["features"] == 2
+    vtypes = dict(zip(vinfo["fields"], vinfo["ogr_types"]))
+    assert vtypes["first"] == "OFTDateTime" and vtypes["n_epochs"] in ("OFTInteger",
+                                                                         "OFTInteger64")
+    v = pyogrio.read_dataframe(path, layer="validation")
+    assert v.geometry.iloc[1] is None and v.geometry.iloc[0].x == pytest.approx(2629001.0)
 
 
 def test_field_types_and_values(gpkg):
@@ -196,3 +204,9 @@ def test_zones_layer_reprojected(tmp_path):
     assert z.crs.to_epsg() == 2056
     xmin, ymin, _, _ = z.total_bounds
     assert abs(xmin - 2600000) < 2.0 and abs(ymin - 1200000) < 2.0
+
+
+def test_unknown_crs_names_key(tmp_path):
+    t3, vel = make_frames()
+    with pytest.raises(ValueError, match="project.crs"):
+        write_gpkg(tmp_path / "x.gpkg", vel, t3, None, None, crs="EPSG:999999")

@@ -27,27 +27,37 @@ def velocities():
     return pd.DataFrame(rows)
 
 
-def test_figures_write_png(tmp_path):
-    v = velocities()
-    lod = pd.DataFrame(dict(zone=["stable"], lod_m_per_day=[0.004]))
-    zones = gpd.GeoDataFrame({"zone": ["moving"]}, geometry=[shapely.box(2628999, 1104999,
-                                                                        2629020, 1105005)],
+def _map(tmp_path, v):
+    zones = gpd.GeoDataFrame({"zone": ["moving"]},
+                             geometry=[shapely.box(2628999, 1104999, 2629020, 1105005)],
                              crs="EPSG:2056")
     hill = np.random.default_rng(0).random((20, 40))
-    paths = [
-        figures.velocity_map(tmp_path / "map.png", v, background=(hill, (2628990, 2629040,
-                                                                         1104990, 1105010)),
-                             zones=zones),
-        figures.velocity_timeseries(tmp_path / "ts.png", v, survey_series=pd.DataFrame(
-            dict(point_id=["P1"], time=[v.t_start.iloc[1]], v_m_per_day=[0.11]))),
-        figures.stable_vs_moving(tmp_path / "dist.png", v, lod),
-        figures.track_quicklook(tmp_path / "ql.png", np.zeros((60, 80, 3), np.uint8),
-                                pd.DataFrame(dict(track_id=[1, 1, 2, 2], frame=[0, 1, 0, 1],
-                                                  x=[10., 15, 40, 42], y=[10., 12, 30, 20]))),
-    ]
-    for p in paths:
-        with Image.open(p) as im:
-            assert im.format == "PNG" and im.size[0] > 200 and im.size[1] > 100
+    return figures.velocity_map(tmp_path / "map.png", v, zones=zones,
+                                background=(hill, (2628990, 2629040, 1104990, 1105010)))
+
+
+def _timeseries(tmp_path, v):
+    survey = pd.DataFrame(dict(point_id=["P1"], t_start=[v.t_start.iloc[0]],
+                               t_end=[v.t_end.iloc[0]], v_m_per_day=[0.11]))
+    return figures.velocity_timeseries(tmp_path / "ts.png", v, survey_series=survey)
+
+
+def _distributions(tmp_path, v):
+    return figures.stable_vs_moving(tmp_path / "dist.png", v,
+                                    pd.DataFrame(dict(zone=["stable"], lod_m_per_day=[0.004])))
+
+
+def _quicklook(tmp_path, v):
+    tracks = pd.DataFrame(dict(track_id=[1, 1, 2, 2], frame=[0, 1, 0, 1],
+                               x=[10., 15, 40, 42], y=[10., 12, 30, 20]))
+    return figures.track_quicklook(tmp_path / "ql.png", np.zeros((60, 80, 3), np.uint8), tracks)
+
+
+@pytest.mark.parametrize("make", [_map, _timeseries, _distributions, _quicklook])
+def test_figure_writes_png(tmp_path, make):
+    p = make(tmp_path, velocities())
+    with Image.open(p) as im:
+        assert im.format == "PNG" and im.size[0] > 200 and im.size[1] > 100
 
 
 def test_report_contains_key_numbers(tmp_path):

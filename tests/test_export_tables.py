@@ -1,5 +1,4 @@
 """CSV tables: stable validation column order, ISO 8601 offsets, zone interval summary."""
-import numpy as np
 import pandas as pd
 import pytest
 

@@ -195,7 +195,7 @@ def test_forward_uses_local_correlation_like_full_volume(ckpt, monkeypatch):
     with torch.no_grad():
         fast = model(rgbs, q, iters=2)
 
-    def brute(pyramid, templates, coords):
+    def brute(pyramid, templates, coords, **_):
         s, n = coords.shape[:2]
         lv = [_brute_force_corr(fm, templates, coords / 2**i) for i, fm in enumerate(pyramid[:3])]
         # level 3 is 1x1 here (the reference would divide by W-1 = 0); keep the local values

@@ -21,8 +21,8 @@ def _cloud(n=500, seed=1, origin=(2628600.0, 1104500.0, 2750.0), crs="EPSG:2056"
     return PointCloud(xyz, rgb, crs)
 
 
-def _raw_las(path, xyz, *, fmt=7, crs=None, rgb16=None, intensity=None):
-    header = laspy.LasHeader(point_format=fmt, version="1.4")
+def _raw_las(path, xyz, *, fmt=7, crs=None, rgb16=None, intensity=None, version="1.4"):
+    header = laspy.LasHeader(point_format=fmt, version=version)
     header.offsets = np.floor(xyz.min(axis=0)) if len(xyz) else np.zeros(3)
     header.scales = np.array([0.001, 0.001, 0.001])
     if crs:
@@ -86,6 +86,19 @@ def test_crs_from_file_and_lv03_to_lv95_transform(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         read_pointcloud(tmp_path / "lv03.las")
+
+
+def test_las12_geotiff_keys_crs(tmp_path):
+    # LAS 1.2 point format 3 carries its CRS as GeoTIFF keys, not WKT
+    lv03 = np.array([[628600.0, 104500.0, 2750.0], [628700.0, 104650.0, 2800.0]])
+    path = tmp_path / "old.las"
+    _raw_las(path, lv03, fmt=3, version="1.2", crs="EPSG:21781",
+             rgb16=np.full((2, 3), 100, np.uint16))
+    assert "GeoKeyDirectoryVlr" in [type(v).__name__ for v in laspy.read(path).header.vlrs]
+    cloud = read_pointcloud(path)
+    np.testing.assert_allclose(cloud.xyz, transform_xyz(lv03, "EPSG:21781", "EPSG:2056"),
+                               atol=1e-6)
+    np.testing.assert_array_equal(cloud.rgb, 100)  # 8-bit values stored in 16 bits
 
 
 def test_missing_crs_uses_config_or_names_the_key(tmp_path):

@@ -46,7 +46,8 @@ def test_homography_recovers_known_warp_with_moving_area_masked():
     frames = [ref, frame, np.full((H, W), 128, np.uint8)]                 # frame 2: featureless
     df = estimate_homographies(lambda i: frames[i], 3, 0, mask=mask)
     assert list(df["ok"]) == [True, True, False]
-    assert "matches" in df.loc[2, "reason"] and np.isnan(df.loc[2, "h00"])
+    assert "only" in df.loc[2, "reason"] and np.isnan(df.loc[2, "h00"])
+    assert df.loc[1, "method"] == "sift"
     np.testing.assert_allclose(homography_from_row(df.iloc[0]), np.eye(3))
     Hest = homography_from_row(df.iloc[1])                                 # frame px -> ref px
     ref_pts = np.random.default_rng(1).uniform([20, 20], [W - 20, H - 20], (200, 2))
@@ -89,3 +90,40 @@ def test_shift_correction_recovers_global_shift():
     np.testing.assert_allclose(est[0], 0.0)
     np.testing.assert_allclose(est, shift, atol=0.05)
     assert np.isnan(shift_correction(xy, np.zeros(n, bool))[1:]).all()
+
+
+def test_klt_fallback_when_descriptor_matching_fails():
+    ref = texture(W, H, seed=4).astype(np.uint8)
+    G = _true_h(-0.3, -2.2, 1.4)
+    frame = _warp(ref, G)
+    frame = np.clip(0.5 * frame.astype(np.float32) + 70, 0, 255).astype(np.uint8)  # exposure change
+    frames = [ref, frame]
+    # ratio=0 rejects every SIFT match, so the Lucas-Kanade grid has to do the work
+    df = estimate_homographies(lambda i: frames[i], 2, 0, ratio=0.0)
+    assert df.loc[1, "ok"] and df.loc[1, "method"] == "klt"
+    assert "sift: only 0 matches" in df.loc[1, "reason"]
+    ref_pts = np.random.default_rng(2).uniform([20, 20], [W - 20, H - 20], (200, 2))
+    err = np.linalg.norm(apply_homography(homography_from_row(df.iloc[1]), apply_homography(G, ref_pts))
+                         - ref_pts, axis=1)
+    assert err.max() <= 0.2
+    off = estimate_homographies(lambda i: frames[i], 2, 0, ratio=0.0, klt_fallback=False)
+    assert not off.loc[1, "ok"] and np.isnan(off.loc[1, "h00"])
+
+
+@pytest.mark.slow
+@pytest.mark.real
+def test_real_frames_stabilised_and_fog_rejected():
+    from pathlib import Path
+
+    from timelapse_velocity.tracking import default_mask
+
+    images = Path(__file__).resolve().parents[2] / "shared/real/grabengufer_wcam04/images"
+    if not images.exists():
+        pytest.skip(f"real data absent: {images}")
+    files = sorted(images.glob("*.jpg"))
+    chosen = [files[0], files[1], files[16], files[17]]   # 16: fog; 17: hard shadows and snow
+    load = lambda i: cv2.imread(str(chosen[i]), cv2.IMREAD_GRAYSCALE)  # noqa: E731
+    df = estimate_homographies(load, len(chosen), 0, mask=default_mask(load(0)))
+    print(df[["frame", "n_inliers", "rmse_px", "method", "ok", "reason"]].to_string())
+    assert list(df["ok"]) == [True, True, False, True]
+    assert (df.loc[df["ok"], "rmse_px"] <= 1.0).all()

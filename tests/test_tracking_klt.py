@@ -82,7 +82,11 @@ def _err(res, q, disps):
 def test_clear_frames_subpixel_with_brightness_change():
     frames, disps = sequence(8, brightness=(3, 6))
     q, moving = clean_queries()
-    res = make_tracker("klt").track(frames, q)
+    calls = []
+    tracker = make_tracker("klt")
+    res = tracker.track(frames, q, progress=lambda done, total: calls.append((done, total)))
+    assert calls == [(k, 7) for k in range(1, 8)]
+    assert [row["frame"] for row in tracker.stats] == list(range(1, 8))
     err = _err(res, q, disps)
     assert res.xy.shape == (8, len(q), 2) and res.flags.dtype == np.uint8
     assert np.isfinite(err).mean() >= 0.9

@@ -5,7 +5,7 @@ reference frame whose camera produced the :class:`~timelapse_velocity.render.Ren
 For each pixel position the 3D point is looked up in the XYZ map:
 
 1. **Interpolation** (the usual case): the 2 x 2 pixels around the sub-pixel position are
-   used when at least 3 of them hold a real point on one surface (ranges within
+   used when at least 3 of them hold a real point on one surface (depths within
    ``same_surface_rel`` of the nearest one) that projects within ``max_reprojection_px`` of
    the pixel. Their points' inverse depths are fitted as an
    affine function of the undistorted image coordinates (least squares, exact for a planar
@@ -38,17 +38,42 @@ _RIDGE_PX2 = 1e-6  # regularises the slope terms when neighbours hold the same p
 
 
 def _camera_frame(camera: Camera, xyz: np.ndarray) -> np.ndarray:
-    """(..., 3) world points -> camera-frame coordinates (..., 3), float64."""
-    return (xyz - camera.C) @ camera.R.T
+    """(M, 3) world points -> camera-frame coordinates (M, 3), float64 (column-wise)."""
+    d = [xyz[:, i] - camera.C[i] for i in range(3)]
+    R = camera.R
+    return np.column_stack([R[j, 0] * d[0] + R[j, 1] * d[1] + R[j, 2] * d[2] for j in range(3)])
 
 
-def _interpolate(camera: Camera, xyz_map, rng_map, valid_map, qn, x, y, same_surface_rel,
-                max_support_px):
+def _view_maps(camera: Camera, rendering, valid_map: np.ndarray):
+    """(H*W, 3) map of the stored points: undistorted normalised x, y and inverse depth
+    (1/m), NaN where not valid; interleaved so one gather fetches all three. Cached on the
+    rendering per camera pose."""
+    key = (camera.R.tobytes(), camera.C.tobytes())
+    cached = getattr(rendering, "_view_maps_cache", None)
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    n = valid_map.size
+    flat = np.flatnonzero(valid_map.ravel())
+    pc = _camera_frame(camera, rendering.xyz.reshape(-1, 3)[flat])
+    maps = np.full((n, 3), np.nan)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iz = np.where(pc[:, 2] > 0, 1.0 / pc[:, 2], np.nan)
+        maps[flat, 0] = pc[:, 0] * iz
+        maps[flat, 1] = pc[:, 1] * iz
+        maps[flat, 2] = iz
+    try:
+        rendering._view_maps_cache = (key, maps)
+    except AttributeError:  # a frozen / slotted stand-in: just do not cache
+        pass
+    return maps
+
+
+def _interpolate(camera: Camera, maps, shape, qn, x, y, same_surface_rel, max_support_px):
     """Perspective-correct interpolation from the 2 x 2 neighbourhood.
 
-    qn: (M, 2) undistorted normalised coordinates of the queries. Returns (points (M, 3),
-    support distance px (M,), ok (M,) bool)."""
-    H, W = valid_map.shape
+    maps: from :func:`_view_maps`. qn: (M, 2) undistorted normalised coordinates of the
+    queries. Returns (points (M, 3), support distance px (M,), ok (M,) bool)."""
+    H, W = shape
     m = len(x)
     pts = np.full((m, 3), np.nan)
     support = np.full(m, np.nan)
@@ -58,55 +83,64 @@ def _interpolate(camera: Camera, xyz_map, rng_map, valid_map, qn, x, y, same_sur
     inside = np.flatnonzero((x0 >= 0) & (y0 >= 0) & (x0 + 1 < W) & (y0 + 1 < H))
     if len(inside) == 0:
         return pts, support, ok
-    xa, ya = x0[inside], y0[inside]
-    fx, fy = x[inside] - xa, y[inside] - ya
-    cy = np.stack([ya, ya, ya + 1, ya + 1], axis=1)  # (K, 4)
-    cx = np.stack([xa, xa + 1, xa, xa + 1], axis=1)
-    v = valid_map[cy, cx]
-    r = np.where(v, rng_map[cy, cx], np.nan).astype(np.float64)
-    # the reference surface: the valid neighbour nearest to the query
-    d2 = np.stack([fx ** 2 + fy ** 2, (1 - fx) ** 2 + fy ** 2, fx ** 2 + (1 - fy) ** 2,
-                   (1 - fx) ** 2 + (1 - fy) ** 2], axis=1)
-    ref = np.argmin(np.where(v, d2, np.inf), axis=1)
-    r_ref = r[np.arange(len(inside)), ref]
-    with np.errstate(invalid="ignore"):
-        use = v & (np.abs(r - r_ref[:, None]) <= same_surface_rel * r_ref[:, None])
-    k = np.flatnonzero(use.sum(axis=1) >= 3)
-    if len(k) == 0:
-        return pts, support, ok
-    use = use[k]
-    pc = _camera_frame(camera, xyz_map[cy[k], cx[k]])  # (K, 4, 3)
-    pc = np.where(use[..., None], pc, np.array([0.0, 0.0, 1.0]))  # unused: harmless
-    z = pc[..., 2]
-    use &= z > 0
+    fx, fy = x[inside] - x0[inside], y[inside] - y0[inside]
+    base = y0[inside] * W + x0[inside]
+    corners = (base, base + 1, base + W, base + W + 1)
+    dist2 = (fx * fx + fy * fy, (1 - fx) ** 2 + fy * fy, fx * fx + (1 - fy) ** 2,
+             (1 - fx) ** 2 + (1 - fy) ** 2)
+    vals = [np.take(maps, c, axis=0) for c in corners]  # 4 x (K, 3): nx, ny, 1/z
+    izs = [vv[:, 2] for vv in vals]
+    # reference surface: the valid neighbour nearest to the query
+    best = np.full(len(inside), np.inf)
+    iz_ref = np.full(len(inside), np.nan)
+    for izc, d2 in zip(izs, dist2):
+        better = np.isfinite(izc) & (d2 < best)
+        best = np.where(better, d2, best)
+        iz_ref = np.where(better, izc, iz_ref)
     f = camera.focal_px
-    q = qn[inside[k]]
-    du = (pc[..., 0] / z - q[:, :1]) * f  # (K, 4) px (undistorted scale)
-    dv = (pc[..., 1] / z - q[:, 1:]) * f
-    dist = np.sqrt(du * du + dv * dv)
-    use &= dist <= max_support_px  # a neighbour whose point lies elsewhere is not support
-    enough = use.sum(axis=1) >= 3
-    k, use, du, dv, z, dist, q = (a_[enough] for a_ in (k, use, du, dv, z, dist, q))
-    use = use.astype(np.float64)
-    iz = 1.0 / z
-    # weighted least squares: 1/z = a + b du + c dv; a = inverse depth at the query
-    s1, su, sv = use.sum(1), (use * du).sum(1), (use * dv).sum(1)
-    suu = (use * du * du).sum(1) + _RIDGE_PX2
-    svv = (use * dv * dv).sum(1) + _RIDGE_PX2
-    suv = (use * du * dv).sum(1)
-    t0, t1, t2 = (use * iz).sum(1), (use * du * iz).sum(1), (use * dv * iz).sum(1)
-    M = np.stack([np.stack([s1, su, sv], -1), np.stack([su, suu, suv], -1),
-                  np.stack([sv, suv, svv], -1)], -2)
-    a = np.linalg.solve(M, np.stack([t0, t1, t2], -1)[..., None])[:, 0, 0]
-    good = a > 0
-    depth = np.where(good, 1.0 / np.where(good, a, 1.0), np.nan)
-    ray_cam = np.column_stack([q, np.ones(len(q))]) * depth[:, None]
-    world = ray_cam @ camera.R + camera.C
-    sup = np.where(use > 0, dist, 0.0).max(axis=1)
-    idx = inside[k]
-    pts[idx] = world
-    support[idx] = sup
-    ok[idx] = good
+    qx, qy = qn[inside, 0], qn[inside, 1]
+    lim2 = max_support_px * max_support_px
+    tol = same_surface_rel
+    w, du, dv = [], [], []
+    with np.errstate(invalid="ignore"):
+        for vv, izc in zip(vals, izs):
+            u = (vv[:, 0] - qx) * f
+            v = (vv[:, 1] - qy) * f
+            use = (np.abs(izc - iz_ref) <= tol * iz_ref) & (u * u + v * v <= lim2)
+            w.append(use.astype(np.float64))
+            du.append(np.where(use, u, 0.0))
+            dv.append(np.where(use, v, 0.0))
+    izs = [np.where(wc > 0, izc, 0.0) for wc, izc in zip(w, izs)]
+    count = w[0] + w[1] + w[2] + w[3]
+    # weighted least squares 1/z = a + b du + c dv (du, dv px from the query); a at the query
+    s1 = count
+    su = du[0] + du[1] + du[2] + du[3]
+    sv = dv[0] + dv[1] + dv[2] + dv[3]
+    suu = sum(d * d for d in du) + _RIDGE_PX2
+    svv = sum(d * d for d in dv) + _RIDGE_PX2
+    suv = sum(a_ * b_ for a_, b_ in zip(du, dv))
+    t0 = sum(izs)
+    t1 = sum(a_ * b_ for a_, b_ in zip(du, izs))
+    t2 = sum(a_ * b_ for a_, b_ in zip(dv, izs))
+    # Cramer's rule for the first unknown of the symmetric 3 x 3 system
+    c00 = suu * svv - suv * suv
+    c01 = su * svv - suv * sv
+    c02 = su * suv - suu * sv
+    det = s1 * c00 - su * c01 + sv * c02
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = (t0 * c00 - su * (t1 * svv - suv * t2) + sv * (t1 * suv - suu * t2)) / det
+    good = (count >= 3) & (a > 0) & np.isfinite(a)
+    depth = 1.0 / np.where(good, a, 1.0)
+    k = inside[good]
+    depth, qx, qy = depth[good], qx[good], qy[good]
+    cam = (qx * depth, qy * depth, depth)
+    R, C = camera.R, camera.C
+    for i in range(3):  # world = R^T cam + C
+        pts[k, i] = R[0, i] * cam[0] + R[1, i] * cam[1] + R[2, i] * cam[2] + C[i]
+    sup2 = np.maximum(np.maximum(du[0] ** 2 + dv[0] ** 2, du[1] ** 2 + dv[1] ** 2),
+                      np.maximum(du[2] ** 2 + dv[2] ** 2, du[3] ** 2 + dv[3] ** 2))
+    support[k] = np.sqrt(sup2[good])
+    ok[k] = True
     return pts, support, ok
 
 
@@ -144,7 +178,7 @@ def backproject(camera: Camera, rendering, px, *, max_reprojection_px: float = 2
     reference-frame pixels (x, y); NaN rows give invalid results. max_reprojection_px:
     reject results resting on 3D points that project farther than this from ``px``.
     rmse_px: the registration RMSE (px) used for ``sigma_m``. same_surface_rel: neighbours
-    whose range differs more than this (relative) are another surface.
+    whose depth differs more than this (relative) are another surface.
 
     Returns a DataFrame with N rows (input order): E, N, H (m, project CRS), range_m (m from
     the camera centre), reproj_px (px), sigma_m (m, = rmse_px * range_m / focal_px), valid
@@ -157,13 +191,13 @@ def backproject(camera: Camera, rendering, px, *, max_reprojection_px: float = 2
         raise InputError(f"rendering is {valid_map.shape[1]}x{valid_map.shape[0]} px but the "
                          f"camera is {camera.width}x{camera.height} px; expected the rendering "
                          "made with this camera")
+    maps = _view_maps(camera, rendering, valid_map)
     pts = np.full((len(px), 3), np.nan)
     reproj = np.full(len(px), np.nan)
     for start in range(0, len(px), int(chunk)):
         sl = slice(start, start + int(chunk))
-        pts[sl], reproj[sl] = _lookup(camera, rendering.xyz, rendering.range_m, valid_map,
-                                      px[sl], max_reprojection_px, search_radius_px,
-                                      same_surface_rel)
+        pts[sl], reproj[sl] = _lookup(camera, maps, rendering.xyz, valid_map, px[sl],
+                                      max_reprojection_px, search_radius_px, same_surface_rel)
     with np.errstate(invalid="ignore"):
         good = np.isfinite(pts).all(axis=1) & (reproj <= max_reprojection_px)
     pts[~good] = np.nan
@@ -173,7 +207,7 @@ def backproject(camera: Camera, rendering, px, *, max_reprojection_px: float = 2
                          "reproj_px": reproj, "sigma_m": sigma, "valid": good})
 
 
-def _lookup(camera, xyz_map, rng_map, valid_map, px, max_reprojection_px, search_radius_px,
+def _lookup(camera, maps, xyz_map, valid_map, px, max_reprojection_px, search_radius_px,
             same_surface_rel):
     """One chunk: (points (M, 3) NaN where none, reproj_px / support distance (M,))."""
     x, y = px[:, 0], px[:, 1]
@@ -181,7 +215,7 @@ def _lookup(camera, xyz_map, rng_map, valid_map, px, max_reprojection_px, search
     xs, ys = np.where(finite, x, -10.0), np.where(finite, y, -10.0)
     qn = camera.undistort_normalized(np.column_stack([xs, ys]))
 
-    pts, reproj, ok = _interpolate(camera, xyz_map, rng_map, valid_map, qn, xs, ys,
+    pts, reproj, ok = _interpolate(camera, maps, valid_map.shape, qn, xs, ys,
                                    same_surface_rel, max_reprojection_px)
     rest = np.flatnonzero(finite & ~ok)
     if len(rest):

@@ -242,9 +242,9 @@ def _run_lightglue(lg, kps, descs, sizes):
 
 
 def _match_disk_lightglue(rgb0, rgb1, s0, s1, m0, m1, max_keypoints):
+    disk, lg = _disk_lightglue_models()  # raises before importing torch
     import torch
 
-    disk, lg = _disk_lightglue_models()
     kps, descs, sizes, full = [], [], [], []
     for rgb, s, mask in ((rgb0, s0, m0), (rgb1, s1, m1)):
         t, w, h = _to_tensor(rgb, s)
@@ -267,9 +267,9 @@ def _match_disk_lightglue(rgb0, rgb1, s0, s1, m0, m1, max_keypoints):
 
 
 def _match_xfeat(rgb0, rgb1, s0, s1, m0, m1, max_keypoints):
+    xf, lg = _xfeat_models()  # raises before importing torch
     import torch
 
-    xf, lg = _xfeat_models()
     kps, descs, sizes, full = [], [], [], []
     for rgb, s, mask in ((rgb0, s0, m0), (rgb1, s1, m1)):
         t, w, h = _to_tensor(rgb, s)

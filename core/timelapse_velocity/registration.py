@@ -293,6 +293,9 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
         height = approx.height if height is None else height
     if width is None or height is None:
         raise InputError("resect: give width and height (or an approximate camera)")
+    if approx is None and not (fit_focal and fit_principal_point):
+        raise InputError("resect: fit_focal=False / fit_principal_point=False need an "
+                         "approximate camera that holds the fixed values")
     n_ok = int(ok.sum())
     if n_ok < max(6 if approx is None else 4, min_inliers):
         raise RegistrationError(f"resection needs at least {max(6, min_inliers)} valid 2D-3D "
@@ -374,7 +377,8 @@ def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, di
         cam.dist[:] = 0.0  # "auto" adds k1, k2 below once the inliers cover the image
     dist_fitted = False
     prev = None
-    for _ in range(8):
+    trials = 0
+    for _ in range(10):
         if inl.sum() < 6:
             break
         cam = _refine(cam, P_, X_, origin, inl, fit_focal, fit_pp, dist_mode,
@@ -382,24 +386,40 @@ def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, di
         _, err = _reproj_errors(cam, P_, X_world)
         thr = max(ransac_px, thr / 2)
         inl = err < thr
-        if distortion == "auto" and thr == ransac_px and dist_mode == "none" and \
-                _coverage_ok(P_, inl, width, height):
+        if distortion == "auto" and dist_mode == "none" and trials < 4 and inl.sum() >= 12:
+            # try k1, k2: keep them when they explain clearly more points (the inlier set of
+            # a distortion-free model may still miss the image border) or when they cover it
+            trials += 1
             trial = _refine(cam, P_, X_, origin, inl, fit_focal, fit_pp, "k1k2",
-                            f_scale=max(0.5, ransac_px / 4))
-            if _distortion_plausible(trial):
-                cam, dist_mode, dist_fitted = trial, "k1k2", True
-                _, err = _reproj_errors(cam, P_, X_world)
-                inl = err < thr
-            else:
-                log.info("distortion fit implausible (k=%s); kept zero", trial.dist[:2])
-        if distortion in ("k1k2", "full"):
-            dist_fitted = True
+                            f_scale=max(0.5, thr / 4))
+            t_inl = _reproj_errors(trial, P_, X_world)[1] < thr
+            if _distortion_plausible(trial) and (
+                    t_inl.sum() > 1.05 * inl.sum()
+                    or (t_inl.sum() >= inl.sum() and _coverage_ok(P_, t_inl, width, height))):
+                cam, dist_mode, inl = trial, "k1k2", t_inl
+                prev = None
+                continue
         key = inl.tobytes()
         if thr == ransac_px and key == prev:
             break
         prev = key
+    if dist_mode == "k1k2" and distortion == "auto":
+        if _coverage_ok(P_, inl, width, height):
+            dist_fitted = True
+        else:  # inliers do not cover the image: distortion is not determined -> zero
+            cam = cam.copy()
+            cam.dist[:] = 0.0
+            for _ in range(3):
+                cam = _refine(cam, P_, X_, origin, inl, fit_focal, fit_pp, "none",
+                              f_scale=max(0.5, ransac_px / 4))
+                _, err = _reproj_errors(cam, P_, X_world)
+                inl = err < ransac_px
+    elif distortion in ("k1k2", "full"):
+        dist_fitted = True
     if distortion == "auto" and not dist_fitted:
-        log.info("distortion not fitted: inliers do not cover >= 70%% of a 4x4 grid")
+        log.info("distortion not fitted: inliers do not cover >= 70%% of a 4x4 grid "
+                 "with >= 5 points each (or no gain); kept zero")
+    _, err = _reproj_errors(cam, P_, X_world)
     rmse = float(np.sqrt(np.mean(err[inl] ** 2))) if inl.any() else math.inf
     return cam, inl, rmse, dist_fitted
 
@@ -453,18 +473,27 @@ def _geometric_filter(xy0, xy1, thr=2.0):
         return best
     a = np.ascontiguousarray(xy0, dtype=np.float64)
     b = np.ascontiguousarray(xy1, dtype=np.float64)
-    tries = [lambda: cv2.findHomography(a, b, cv2.RANSAC, 4.0 * thr, maxIters=5000,
-                                        confidence=0.999)]
+    masks = {}
+    try:
+        Hm, m = cv2.findHomography(a, b, cv2.RANSAC, 4.0 * thr, maxIters=5000, confidence=0.999)
+        if Hm is not None and m is not None:
+            masks["H"] = m.ravel().astype(bool)
+    except cv2.error:
+        pass
     if n >= 15:
-        tries.insert(0, lambda: cv2.findFundamentalMat(a, b, cv2.USAC_MAGSAC, thr, 0.999, 5000))
-    for fit in tries:
         try:
-            M, m = fit()
+            F, m = cv2.findFundamentalMat(a, b, cv2.USAC_MAGSAC, thr, 0.999, 5000)
+            if F is not None and m is not None and F.shape == (3, 3):
+                masks["F"] = m.ravel().astype(bool)
         except cv2.error:
-            continue
-        if M is not None and m is not None and int(m.sum()) > int(best.sum()):
-            best = m.ravel().astype(bool)
-    return best
+            pass
+    if not masks:
+        return best
+    nh = int(masks["H"].sum()) if "H" in masks else -1
+    nf = int(masks["F"].sum()) if "F" in masks else -1
+    # F is degenerate (and lets outliers along epipolar lines pass) when a homography
+    # explains the matches nearly as well: prefer H then
+    return masks["H"] if nh >= 0.8 * nf else masks["F"]
 
 
 def _shift_px(cam_a: Camera, cam_b: Camera, xyz) -> float:
@@ -482,7 +511,8 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                     diag_dir=None, min_inliers: int = 30, ransac_px: float = 2.0,
                     max_keypoints: int = 4096, max_focal_change: float = 0.3,
                     max_centre_move_m: float = 200.0, max_rmse_px: float = 10.0,
-                    max_final_shift_px: float = 3.0, render_options: dict | None = None
+                    max_final_shift_px: float = 3.0, fit_focal: bool = True,
+                    fit_principal_point: bool = True, render_options: dict | None = None
                     ) -> RegistrationResult:
     """Register ``image`` to the point cloud, starting from ``approx``.
 
@@ -493,7 +523,9 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
     "lightglue" | "xfeat") real vs synthetic (synthetic mask: valid geometry), filters the
     matches by a fundamental-matrix RANSAC, assigns 3D points and calls :func:`resect` (pose,
     focal length, principal point, distortion per ``distortion``). Stops early when the
-    centre moves < 1 cm and the rotation < 0.001 deg. ``diag_dir``: diagnostic PNGs.
+    centre moves < 1 cm and the rotation < 0.001 deg. ``diag_dir``: diagnostic PNGs
+    (``registration_matches.png``, ``registration_residuals.png``). ``render_options``: passed
+    to ``render()``. fit_focal / fit_principal_point: passed to :func:`resect`.
 
     Raises RegistrationError (and writes ``registration_failed.png`` into ``diag_dir``) when
     fewer than ``min_inliers`` inliers remain, the focal length changes by more than
@@ -556,7 +588,8 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                  f"{min_inliers})", rendering, matches, use)
         try:
             res = resect(px_real[use], xyz[use], cam, ransac_px=ransac_px,
-                         distortion=distortion, min_inliers=min_inliers)
+                         distortion=distortion, min_inliers=min_inliers, fit_focal=fit_focal,
+                         fit_principal_point=fit_principal_point)
         except RegistrationError as exc:
             history.append(info)
             fail(f"iteration {it + 1}: {exc}", rendering, matches, use)
@@ -634,8 +667,9 @@ def _figure(w_in, h_in):
     return fig
 
 
-def _plot_matches(path, real, synth, matches, inliers, title=""):
-    """Side-by-side real | synthetic image with match lines (green inliers, red others)."""
+def _plot_matches(path, real, synth, matches, inliers, title="", max_lines=150):
+    """Side-by-side real | synthetic image: match points, with up to ``max_lines`` lines each
+    for inliers (green) and rejected matches (red)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     h, w = real.shape[:2]
@@ -650,10 +684,17 @@ def _plot_matches(path, real, synth, matches, inliers, title=""):
         inl = np.zeros(len(matches), bool) if inliers is None else np.asarray(inliers, bool)
         from matplotlib.collections import LineCollection
 
-        for sel, colour, lw in ((~inl, "red", 0.3), (inl, "lime", 0.5)):
+        rng = np.random.default_rng(0)
+        for sel, colour, lw in ((~inl, "red", 0.4), (inl, "lime", 0.6)):
+            idx = np.flatnonzero(sel)
+            if len(idx) > max_lines:  # a readable subset of lines; every point as a dot
+                idx = rng.choice(idx, max_lines, replace=False)
+            if len(idx):
+                seg = np.stack([matches.xy0[idx], matches.xy1[idx] + [w, 0]], axis=1)
+                ax.add_collection(LineCollection(seg, colors=colour, linewidths=lw, alpha=0.8))
             if sel.any():
-                seg = np.stack([matches.xy0[sel], matches.xy1[sel] + [w, 0]], axis=1)
-                ax.add_collection(LineCollection(seg[:2000], colors=colour, linewidths=lw))
+                ax.scatter(matches.xy0[sel, 0], matches.xy0[sel, 1], s=1.5, c=colour, lw=0)
+                ax.scatter(matches.xy1[sel, 0] + w, matches.xy1[sel, 1], s=1.5, c=colour, lw=0)
     fig.suptitle(title[:200], fontsize=10)
     fig.savefig(path)
 

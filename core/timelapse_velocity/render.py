@@ -42,18 +42,33 @@ class Rendering:
         return self.valid.shape
 
     def save_npz(self, path) -> None:
-        """Write all arrays to a compressed .npz atomically."""
+        """Write the rendering to an .npz atomically.
+
+        Per-pixel values (xyz, range_m, point_index) are stored only for ``valid`` pixels
+        (packed, uncompressed: float64 coordinates barely compress and zlib is slow);
+        image and masks are deflate-compressed. :meth:`load_npz` restores the full maps.
+        """
+        import zipfile
+
         from .io_utils import atomic_path
 
-        arrays = {"image": self.image, "xyz": self.xyz, "range_m": self.range_m,
-                  "valid": self.valid}
+        flat = self.valid.ravel()
+        arrays = {"image": self.image, "valid": self.valid,
+                  "xyz_valid": self.xyz.reshape(-1, 3)[flat],
+                  "range_valid": self.range_m.ravel()[flat]}
         if self.filled is not None:
             arrays["filled"] = self.filled
         if self.point_index is not None:
-            arrays["point_index"] = self.point_index
+            arrays["point_index_valid"] = self.point_index.ravel()[flat]
         with atomic_path(path, suffix=".npz") as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, **arrays)
+            with zipfile.ZipFile(tmp, "w", allowZip64=True) as zf:
+                for name, arr in arrays.items():
+                    info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+                    small = arr.dtype in (np.uint8, np.bool_)
+                    info.compress_type = zipfile.ZIP_DEFLATED if small else zipfile.ZIP_STORED
+                    with zf.open(info, "w", force_zip64=True) as fh:
+                        np.lib.format.write_array(fh, np.ascontiguousarray(arr),
+                                                  allow_pickle=False)
 
     @classmethod
     def load_npz(cls, path) -> "Rendering":
@@ -62,13 +77,29 @@ class Rendering:
         try:
             with np.load(path, allow_pickle=False) as z:
                 d = {k: z[k] for k in z.files}
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, EOFError) as exc:
             raise InputError(f"cannot read rendering ({exc})", path=path) from None
-        missing = {"image", "xyz", "range_m", "valid"} - set(d)
+        missing = {"image", "valid", "xyz_valid", "range_valid"} - set(d)
         if missing:
-            raise InputError(f"rendering file lacks arrays {sorted(missing)}", path=path)
-        return cls(d["image"], d["xyz"], d["range_m"], d["valid"], d.get("filled"),
-                   d.get("point_index"))
+            raise InputError(f"rendering file lacks arrays {sorted(missing)}; expected a file "
+                             "written by Rendering.save_npz", path=path)
+        valid = d["valid"].astype(bool)
+        h, w = valid.shape
+        flat = valid.ravel()
+        if len(d["xyz_valid"]) != int(flat.sum()):
+            raise InputError("rendering file is inconsistent (xyz count != valid pixels)",
+                             path=path)
+        xyz = np.full((h * w, 3), np.nan)
+        xyz[flat] = d["xyz_valid"]
+        rng = np.full(h * w, np.nan, dtype=np.float32)
+        rng[flat] = d["range_valid"]
+        pidx = None
+        if "point_index_valid" in d:
+            pidx = np.full(h * w, -1, dtype=np.int64)
+            pidx[flat] = d["point_index_valid"]
+            pidx = pidx.reshape(h, w)
+        return cls(d["image"], xyz.reshape(h, w, 3), rng.reshape(h, w), valid, d.get("filled"),
+                   pidx)
 
 
 def _normalised_limits(camera: Camera, margin_px: float) -> tuple[float, float, float, float, float]:

@@ -53,36 +53,99 @@ def _match(desc_a, desc_b, ratio: float):
     return np.array(good, int).reshape(-1, 2)
 
 
-def estimate_homographies(load_gray: Callable[[int], np.ndarray], n_frames: int, ref_index: int = 0, *,
-                          mask: np.ndarray | None = None, min_inliers: int = 30,
-                          max_rmse_px: float = 1.5, ransac_px: float = 1.5, ratio: float = 0.8,
-                          n_features: int = 8000) -> pd.DataFrame:
-    """Homography of each frame to the reference frame.
+def _fit(src: np.ndarray, dst: np.ndarray, ransac_px: float):
+    """RANSAC + least-squares homography src -> dst -> (H or None, n_inliers, rmse_px)."""
+    import cv2
 
-    load_gray(i) -> (H, W) uint8 of frame i; ``mask`` (H, W) bool, True = stable usable area
-    (moving zone, sky and banner set False). Returns one row per frame: frame, h00..h22 (H
-    maps frame px -> reference px; identity for the reference), n_inliers, rmse_px (inlier
-    reprojection RMS, px), ok, reason. Frames that cannot be stabilised get ok=False, a
-    reason and NaN coefficients; they are never silently used.
+    if len(src) < 4:
+        return None, 0, np.nan
+    H, inl = cv2.findHomography(src, dst, cv2.RANSAC, ransac_px, maxIters=5000, confidence=0.999)
+    if H is None:
+        return None, 0, np.nan
+    inl = inl.ravel().astype(bool)
+    if inl.sum() >= 4:
+        H_ls, _ = cv2.findHomography(src[inl], dst[inl], 0)  # least squares on the inliers
+        if H_ls is not None:
+            H = H_ls
+    H = H / H[2, 2]
+    res = np.linalg.norm(apply_homography(H, src[inl]) - dst[inl], axis=1)
+    rmse = float(np.sqrt(np.mean(res ** 2))) if len(res) else np.nan
+    return H, int(inl.sum()), rmse
+
+
+def _sift_pairs(img, mask, ref_pts, ref_desc, ratio, n_features):
+    pts, desc = _features(img, mask, n_features)
+    pairs = _match(desc, ref_desc, ratio)
+    return pts[pairs[:, 0]], ref_pts[pairs[:, 1]]
+
+
+def _klt_pairs(img, ref, ref_grid, fb_max_px=0.5, ncc_min=0.7):
+    """Stable-area grid tracked reference -> frame by LK (forward-backward + NCC checked).
+
+    Returns (frame px (M, 2), reference px (M, 2)). Works for small camera motion (tens of px)
+    and survives illumination changes that defeat descriptor matching.
     """
     import cv2
 
+    from .tracking.klt import _ncc, _patches
+
+    p0 = ref_grid.astype(np.float32).reshape(-1, 1, 2)
+    kw = dict(winSize=(31, 31), maxLevel=4,
+              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(ref, img, p0, None, **kw)
+    pb, st2, _ = cv2.calcOpticalFlowPyrLK(img, ref, p1, p0.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **kw)
+    p1, pb = p1.reshape(-1, 2).astype(np.float64), pb.reshape(-1, 2).astype(np.float64)
+    h, w = ref.shape
+    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(pb - ref_grid, axis=1) <= fb_max_px)
+    ok &= (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
+    idx = np.flatnonzero(ok)
+    if len(idx):
+        c = _ncc(_patches(ref, ref_grid[idx], 10), _patches(img, p1[idx], 10))
+        idx = idx[c >= ncc_min]
+    return p1[idx], ref_grid[idx]
+
+
+def estimate_homographies(load_gray: Callable[[int], np.ndarray], n_frames: int, ref_index: int = 0, *,
+                          mask: np.ndarray | None = None, min_inliers: int = 30,
+                          max_rmse_px: float = 1.5, ransac_px: float = 1.5, ratio: float = 0.8,
+                          n_features: int = 5000, klt_fallback: bool = True,
+                          klt_points: int = 3000) -> pd.DataFrame:
+    """Homography of each frame to the reference frame.
+
+    load_gray(i) -> (H, W) uint8 of frame i; ``mask`` (H, W) bool, True = stable usable area
+    (moving zone, sky and banner set False). Images are contrast-normalised (CLAHE); SIFT
+    features of the reference are matched (ratio test) in each frame and a homography fitted
+    by RANSAC (``ransac_px``) + least squares on the inliers. When that fails (strong
+    illumination change, few features) and ``klt_fallback``, a grid of ``klt_points`` in the
+    stable area is tracked reference -> frame by Lucas-Kanade instead.
+
+    Returns one row per frame: frame, h00..h22 (H maps frame px -> reference px; identity
+    for the reference), n_inliers, rmse_px (inlier RMS, px), method ("sift" | "klt"), ok,
+    reason. Frames that cannot be stabilised get ok=False, a reason and NaN coefficients
+    when no homography was found; they are never silently used.
+    """
+    import cv2
+
+    from .tracking.queries import grid_queries
+
     if not 0 <= ref_index < n_frames:
         raise InputError(f"ref_index {ref_index} outside 0..{n_frames - 1}", key="stabilize.ref_index")
-    ref = load_gray(ref_index)
+    clahe = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8))
+    ref = clahe.apply(load_gray(ref_index))
     if mask is not None:
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != ref.shape[:2]:
             raise InputError(f"mask shape {mask.shape} does not match the reference frame {ref.shape[:2]}",
                              key="stabilize.mask")
     ref_pts, ref_desc = _features(ref, mask, n_features)
+    ref_grid = None
     rows = []
     for i in range(n_frames):
         row = {"frame": i, **{c: np.nan for c in H_COLUMNS}, "n_inliers": 0, "rmse_px": np.nan,
-               "ok": False, "reason": ""}
+               "method": "", "ok": False, "reason": ""}
         if i == ref_index:
             row.update(dict(zip(H_COLUMNS, np.eye(3).ravel())), n_inliers=len(ref_pts), rmse_px=0.0,
-                       ok=True, reason="reference")
+                       method="reference", ok=True, reason="reference")
             rows.append(row)
             continue
         try:
@@ -95,37 +158,37 @@ def estimate_homographies(load_gray: Callable[[int], np.ndarray], n_frames: int,
             row["reason"] = f"size {None if img is None else img.shape[:2]} differs from reference {ref.shape[:2]}"
             rows.append(row)
             continue
-        pts, desc = _features(img, mask, n_features)
-        pairs = _match(desc, ref_desc, ratio)
-        if len(pairs) < max(min_inliers, 4):
-            row["reason"] = f"only {len(pairs)} feature matches (< {min_inliers})"
-            rows.append(row)
-            continue
-        src, dst = pts[pairs[:, 0]], ref_pts[pairs[:, 1]]
-        H, inl = cv2.findHomography(src, dst, cv2.RANSAC, ransac_px, maxIters=5000, confidence=0.999)
-        if H is None:
-            row["reason"] = "RANSAC found no homography"
-            rows.append(row)
-            continue
-        inl = inl.ravel().astype(bool)
-        # least-squares refinement on the inliers
-        H_ls, _ = cv2.findHomography(src[inl], dst[inl], 0)
-        if H_ls is not None:
-            H = H_ls
-        H = H / H[2, 2]
-        res = np.linalg.norm(apply_homography(H, src[inl]) - dst[inl], axis=1)
-        rmse = float(np.sqrt(np.mean(res ** 2))) if len(res) else np.nan
-        n_in = int(inl.sum())
-        row.update(dict(zip(H_COLUMNS, H.ravel())), n_inliers=n_in, rmse_px=rmse)
-        if n_in < min_inliers:
-            row["reason"] = f"{n_in} inliers (< {min_inliers})"
-        elif not rmse <= max_rmse_px:
-            row["reason"] = f"inlier RMSE {rmse:.2f} px (> {max_rmse_px})"
-        elif np.linalg.det(H[:2, :2]) <= 0:
-            row["reason"] = "degenerate homography (orientation flip)"
-        else:
-            row["ok"] = True
-            row["reason"] = "ok"
+        img = clahe.apply(img)
+        reasons = []
+        for method in ("sift", "klt") if klt_fallback else ("sift",):
+            if method == "sift":
+                src, dst = _sift_pairs(img, mask, ref_pts, ref_desc, ratio, n_features)
+            else:
+                if ref_grid is None:
+                    h, w = ref.shape
+                    ref_grid = grid_queries(w, h, klt_points, mask=mask, margin=16)
+                src, dst = _klt_pairs(img, ref, ref_grid)
+            if len(src) < max(min_inliers, 4):
+                reasons.append(f"{method}: only {len(src)} matches (< {min_inliers})")
+                continue
+            H, n_in, rmse = _fit(src, dst, ransac_px)
+            if H is None:
+                reasons.append(f"{method}: RANSAC found no homography")
+                continue
+            if n_in < min_inliers:
+                reasons.append(f"{method}: {n_in} inliers (< {min_inliers})")
+            elif not rmse <= max_rmse_px:
+                reasons.append(f"{method}: inlier RMSE {rmse:.2f} px (> {max_rmse_px})")
+            elif np.linalg.det(H[:2, :2]) <= 0:
+                reasons.append(f"{method}: degenerate homography (orientation flip)")
+            else:
+                row.update(dict(zip(H_COLUMNS, H.ravel())), n_inliers=n_in, rmse_px=rmse, method=method,
+                           ok=True, reason="; ".join(reasons + ["ok"]))
+                break
+            if not row["method"] or n_in > row["n_inliers"]:  # keep the best failed attempt
+                row.update(dict(zip(H_COLUMNS, H.ravel())), n_inliers=n_in, rmse_px=rmse, method=method)
+        if not row["ok"]:
+            row["reason"] = "; ".join(reasons)
         rows.append(row)
     df = pd.DataFrame(rows)
     df["n_inliers"] = df["n_inliers"].astype(int)

@@ -113,15 +113,18 @@ class _View:
     """Per-pixel ray-cast geometry of one camera (local coordinates)."""
 
     def __init__(self, model: SceneModel, tracer: TerrainTracer, cam: Camera, px=None,
-                 hint=None):
+                 pad: int = 0):
         C = cam.C - np.array([model.E0, model.N0, 0.0])
+        self.pad = pad
+        self.shape = (cam.height + 2 * pad, cam.width + 2 * pad)
         if px is None:
-            yy, xx = np.mgrid[0:cam.height, 0:cam.width]
+            yy, xx = np.mgrid[-pad:cam.height + pad, -pad:cam.width + pad]
             px = np.column_stack([xx.ravel(), yy.ravel()]).astype(float)
         self.px = px
+        self.inner = ((px[:, 0] >= 0) & (px[:, 0] <= cam.width - 1)
+                      & (px[:, 1] >= 0) & (px[:, 1] <= cam.height - 1))
         self.dirs = cam.rays(px)
-        start = None if hint is None else _start_from_reference(hint[0], hint[1], self.dirs)
-        self.t = tracer.trace(C, self.dirs, t_start=start)
+        self.t = tracer.trace(C, self.dirs)
         self.hit = np.isfinite(self.t)
         p = C + np.where(self.hit, self.t, 0.0)[:, None] * self.dirs
         self.x, self.y, self.z = p[:, 0], p[:, 1], p[:, 2]
@@ -131,57 +134,48 @@ class _View:
         self.moving = np.zeros(len(px), bool)
         h = self.hit
         if h.any():
-            n = model.normals(self.x[h], self.y[h])
+            n = model.normals(self.x[h], self.y[h], self.z[h])
             self.normals[h] = n
             cos_i = np.clip(-(n * self.dirs[h]).sum(1), 0.15, 1.0)
             self.fp[h] = self.t[h] / cam.focal_px / np.sqrt(cos_i)
             self.moving[h] = model.moving_mask(self.x[h], self.y[h])
 
 
-def _start_from_reference(ref_view: "_View", ref_cam: Camera, dirs) -> np.ndarray:
-    """Safe ray start distances for rays ``dirs`` (N, 3) of a camera that differs from
-    ``ref_cam`` by a small rotation: the reference depth around the same direction minus a
-    margin; 0 (march from the camera) near depth edges and sky."""
-    W, H = ref_cam.width, ref_cam.height
-    q, depth = ref_cam.project(ref_cam.C + dirs)
-    tmap = np.where(ref_view.hit, ref_view.t, 0.0).reshape(H, W)
-    qx = np.clip(np.floor(q[:, 0]), 0, W - 2).astype(int)
-    qy = np.clip(np.floor(q[:, 1]), 0, H - 2).astype(int)
-    inside = (depth > 0) & ref_cam.in_image(q, margin=1.0)
-    c = np.stack([tmap[qy, qx], tmap[qy, qx + 1], tmap[qy + 1, qx], tmap[qy + 1, qx + 1]])
-    lo, hi = c.min(0), c.max(0)
-    smooth = inside & (lo > 0) & (hi - lo < 0.05 * lo)
-    return np.where(smooth, 0.9 * lo - 2.0, 0.0)
-
-
-def _render_frame(model, view: _View, albedo, sun, fr, cam: Camera, rng, vig) -> np.ndarray:
-    """Compose one webcam frame (H, W, 3) uint8 BGR."""
-    import cv2
-
-    H, W = cam.height, cam.width
+def _radiance(model, view: _View, albedo, sun, fr) -> np.ndarray:
+    """Linear radiance (H+2p, W+2p, 3) of the view (terrain shading, snow, haze, fog, sky)."""
     lin = np.empty((len(view.px), 3))
     h = view.hit
-    alb = albedo.copy()
+    alb = albedo
     if fr["snow"]:
         cov = snow_cover(model, view.x[h], view.y[h], view.z[h], fr["snow"])
         alb = alb * (1 - cov[:, None]) + np.array([0.86, 0.88, 0.92]) * cov[:, None]
     lin[h] = shade(alb, view.normals[h], sun)
     lin[~h] = sky_colour(view.dirs[~h])
-    haze = np.array([0.95, 0.97, 1.0])
     t = np.where(h, view.t, 5000.0)
     a = (1 - np.exp(-t / 3500.0))[:, None] * 0.6
-    lin = lin * (1 - a) + haze * a
+    lin = lin * (1 - a) + np.array([0.95, 0.97, 1.0]) * a
     if fr["fog"] > 0:
-        f = fr["fog"]
-        fogc = np.array([0.82, 0.84, 0.86])
-        ff = (f * (0.55 + 0.45 * (1 - np.exp(-t / 120.0))))[:, None]
-        lin = lin * (1 - ff) + fogc * ff
-    lin = lin.reshape(H, W, 3) * vig[..., None]
+        ff = (fr["fog"] * (0.55 + 0.45 * (1 - np.exp(-t / 120.0))))[:, None]
+        lin = lin * (1 - ff) + np.array([0.82, 0.84, 0.86]) * ff
+    return lin.reshape(*view.shape, 3)
+
+
+def _jitter_warp(ref: Camera, cam: Camera, pad: int) -> np.ndarray:
+    """Sampling positions (2, H, W) (row, col in the padded reference image) of each pixel of
+    the rotated camera ``cam``: same centre, so the warp is exact (no parallax)."""
+    yy, xx = np.mgrid[0:cam.height, 0:cam.width]
+    px = np.column_stack([xx.ravel(), yy.ravel()]).astype(float)
+    q, _ = ref.project(ref.C + cam.rays(px))
+    return np.stack([q[:, 1].reshape(cam.height, cam.width) + pad,
+                     q[:, 0].reshape(cam.height, cam.width) + pad])
+
+
+def _finish(lin, fr, rng, vig) -> np.ndarray:
+    """Vignetting, exposure, sensor noise, gamma, banner -> (H, W, 3) uint8 BGR."""
     gain = 1.0 + 0.05 * rng.standard_normal()
-    rgb = to_uint8(lin, rng, gain=gain)
+    rgb = to_uint8(lin * vig[..., None], rng, gain=gain)
     bgr = np.ascontiguousarray(rgb[..., ::-1])
     burn_banner(bgr, fr["time"].strftime("%d.%m.%Y %H:%M:%S") + "  sample-grabengufer  TLV")
-    del cv2
     return bgr
 
 
@@ -231,35 +225,36 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
     t_ref = frames[0]["time"]
     vig = vignette(width, height)
     report("ray casting", 0.05)
-    view0 = _View(model, tracer, ref)
+    pad = int(math.ceil(ref.focal_px * math.tan(math.radians(0.35)))) + 3
+    view0 = _View(model, tracer, ref, pad=pad)
     # stable albedo is computed once; moving pixels carry their back-advected positions
     h0 = view0.hit
     alb0 = model.albedo(view0.x[h0], view0.y[h0], view0.fp[h0])
     mov0 = view0.moving[h0]
     bx, by = view0.x[h0][mov0], view0.y[h0][mov0]
+    fp_mov = view0.fp[h0][mov0]
     t_prev = 0.0
     rows = []
     for k, fr in enumerate(frames):
         report("frames", 0.1 + 0.6 * k / n_frames)
         days = (fr["time"] - t_ref).total_seconds() / 86400.0
         rng = np.random.default_rng([seed, 17, k])
-        bx, by = model.flow(bx, by, -(days - t_prev))
+        bx, by = model.flow(bx, by, -(days - t_prev))  # incremental: flows commute
         t_prev = days
-        if np.any(fr["jitter_rvec"]):
-            cam = frame_camera(ref, fr["jitter_rvec"])
-            view = _View(model, tracer, cam, hint=(view0, ref))
-            h = view.hit
-            m = view.moving[h]
-            ax, ay = view.x[h].copy(), view.y[h].copy()
-            ax[m], ay[m] = model.flow(ax[m], ay[m], -days)
-            alb = model.albedo(ax, ay, view.fp[h])
-        else:
-            cam, view = ref, view0
-            alb = alb0.copy()
-            if bx.size:
-                alb[mov0] = model.albedo(bx, by, view0.fp[h0][mov0])
+        alb = alb0.copy()
+        if bx.size:
+            alb[mov0] = model.albedo(bx, by, fp_mov)
         s_az, s_el = sun_position(fr["time"])
-        img = _render_frame(model, view, alb, sun_vector(s_az, s_el), fr, cam, rng, vig)
+        lin = _radiance(model, view0, alb, sun_vector(s_az, s_el), fr)
+        if np.any(fr["jitter_rvec"]):
+            from scipy.ndimage import map_coordinates
+
+            coords = _jitter_warp(ref, frame_camera(ref, fr["jitter_rvec"]), pad)
+            lin = np.stack([map_coordinates(lin[..., c], coords, order=3, mode="nearest")
+                            for c in range(3)], axis=-1)
+        else:
+            lin = lin[pad:pad + height, pad:pad + width]
+        img = _finish(np.clip(lin, 0.0, None), fr, rng, vig)
         name = frame_file_name(fr["time"])
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
         (out / "images" / name).write_bytes(buf.tobytes())

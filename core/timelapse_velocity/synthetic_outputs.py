@@ -50,7 +50,7 @@ def _vis_polygon(model, vis, dilate_cells: int = 0):
 
 def velocity_summary(model: SceneModel, view) -> dict:
     """True median 3D speed of the visible moving area (1 m cells and per pixel), m/day."""
-    h = view.hit & view.moving
+    h = view.hit & view.moving & view.inner
     x, y = view.x[h], view.y[h]
     cells = np.unique(np.column_stack([np.floor(x), np.floor(y)]), axis=0) + 0.5
     v_cell = np.linalg.norm(model.velocity3d(cells[:, 0], cells[:, 1]), axis=1)
@@ -61,7 +61,7 @@ def velocity_summary(model: SceneModel, view) -> dict:
             "true_velocity_p10_p90_m_per_day": [float(np.percentile(v_cell, 10)),
                                                 float(np.percentile(v_cell, 90))],
             "visible_moving_area_m2": int(len(cells)),
-            "moving_pixel_fraction": float(h.mean())}
+            "moving_pixel_fraction": float(h.sum() / view.inner.sum())}
 
 
 def _write_tif(path: Path, bands: np.ndarray, west: float, north: float, res: float,
@@ -275,7 +275,7 @@ def write_uav_laz(model: SceneModel, path: Path, vis, uav_time: datetime, t_ref:
         mv = model.moving_mask(xs, ys)
         ax[mv], ay[mv] = model.flow(xs[mv], ys[mv], -days)
         alb = model.albedo(ax, ay, np.full(xs.size, spacing))
-        lin = shade(alb, model.normals(xs, ys), sun, ambient=0.55, direct=0.8)
+        lin = shade(alb, model.normals(xs, ys, z[sl]), sun, ambient=0.55, direct=0.8)
         lin = lin * np.array([1.05, 1.0, 0.92])
         v = np.clip(lin, 0, 1) ** (1 / 2.2)
         rgb[sl] = np.round(v * 65535).astype(np.uint16)

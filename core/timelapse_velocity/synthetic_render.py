@@ -124,7 +124,7 @@ class TerrainTracer:
         slope = np.minimum((gb - ga) / np.maximum(b - a, 1e-9), -1e-3)
         t1 = t0 - f0 / slope
         f1 = self._f(C, d, t1)
-        for _ in range(3):
+        for _ in range(2):
             den = f1 - f0
             t2 = np.where(np.abs(den) > 1e-15, t1 - f1 * (t1 - t0) / np.where(den == 0, 1, den), t1)
             t0, f0 = t1, f1
@@ -199,7 +199,7 @@ def sun_vector(az_deg: float, el_deg: float) -> np.ndarray:
 
 
 # ---- shading and effects --------------------------------------------------------------------
-def shade(albedo, normals, sun, ambient: float = 0.42, direct: float = 0.95):
+def shade(albedo, normals, sun, ambient: float = 0.36, direct: float = 0.85):
     """Linear radiance (..., 3): albedo * (sky ambient + direct sun * max(0, n . s))."""
     ndl = np.clip(normals @ sun, 0.0, None)
     sky = ambient * (0.55 + 0.45 * normals[..., 2])
@@ -210,8 +210,8 @@ def sky_colour(dirs) -> np.ndarray:
     """(..., 3) linear sky radiance: bright, blown out near the horizon, bluish higher up."""
     el = np.degrees(np.arcsin(np.clip(dirs[..., 2], -1, 1)))
     t = _smooth01((el - 5.0) / 45.0)[..., None]
-    horizon = np.array([1.15, 1.15, 1.15])
-    zenith = np.array([0.70, 0.80, 0.95])
+    horizon = np.array([1.4, 1.4, 1.4])
+    zenith = np.array([0.88, 0.92, 0.99])
     return horizon * (1 - t) + zenith * t
 
 
@@ -221,9 +221,9 @@ def snow_cover(model: SceneModel, x, y, z, kind: str) -> np.ndarray:
     seed = model.params["seed"]
     n = fbm(x, y, seed + 71, [35.0, 12.0, 4.0], [1.0, 0.5, 0.25])
     if kind == "remaining":
-        return _smooth01((z - 2885.0 + 25.0 * n) / 6.0)
+        return _smooth01((z - 2870.0 + 25.0 * n) / 6.0)
     if kind == "remaining_less":
-        return _smooth01((z - 2905.0 + 25.0 * n) / 6.0)
+        return _smooth01((z - 2900.0 + 25.0 * n) / 6.0)
     fine = fbm(x, y, seed + 81, [3.0, 1.2], [1.0, 0.6])
     return np.clip(0.35 + 0.35 * fine + 0.25 * n + (z - 2850.0) / 200.0, 0.0, 0.9)
 

@@ -34,33 +34,43 @@ _TABLE_BITS = 10
 _TABLE = None
 
 
-def _lattice(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
-    """Fast lattice values in [0, 1): a 1024x1024 hashed table, shifted per seed."""
+def _table() -> np.ndarray:
     global _TABLE
     if _TABLE is None:
         j, i = np.mgrid[0:1 << _TABLE_BITS, 0:1 << _TABLE_BITS]
         _TABLE = _hash01(i.ravel(), j.ravel(), 12345)
-    m = (1 << _TABLE_BITS) - 1
+    return _TABLE
+
+
+def _seed_shift(seed: int) -> tuple[int, int]:
     sx = int(_hash01(np.array([seed]), np.array([1]), 99)[0] * 1024)
     sy = int(_hash01(np.array([seed]), np.array([2]), 99)[0] * 1024)
-    return _TABLE[(((iy + sy) & m) << _TABLE_BITS) | ((ix + sx) & m)]
+    return sx, sy
 
 
 def value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
-    """Smooth value noise in [-1, 1] at lattice spacing 1 (quintic interpolation)."""
-    xi = np.floor(x)
-    yi = np.floor(y)
-    fx = x - xi
-    fy = y - yi
+    """Smooth value noise in [-1, 1] at lattice spacing 1 (quintic interpolation); lattice
+    values from a hashed 1024x1024 table shifted per seed (period 1024 cells)."""
+    tab = _table()
+    m = (1 << _TABLE_BITS) - 1
+    sx, sy = _seed_shift(seed)
+    xf = np.floor(x)
+    yf = np.floor(y)
+    fx = x - xf
+    fy = y - yf
     ux = fx * fx * fx * (fx * (fx * 6 - 15) + 10)
     uy = fy * fy * fy * (fy * (fy * 6 - 15) + 10)
-    xi = xi.astype(np.int64)
-    yi = yi.astype(np.int64)
-    a = _lattice(xi, yi, seed)
-    b = _lattice(xi + 1, yi, seed)
-    c = _lattice(xi, yi + 1, seed)
-    d = _lattice(xi + 1, yi + 1, seed)
-    v = a + (b - a) * ux + (c - a) * uy + (a - b - c + d) * ux * uy
+    xi = xf.astype(np.int64) + sx
+    yi = yf.astype(np.int64) + sy
+    c0 = xi & m
+    c1 = (xi + 1) & m
+    r0 = (yi & m) << _TABLE_BITS
+    r1 = ((yi + 1) & m) << _TABLE_BITS
+    a = tab[r0 | c0]
+    b = tab[r0 | c1]
+    c = tab[r1 | c0]
+    d = tab[r1 | c1]
+    v = a + (b - a) * ux + (c - a + (a - b - c + d) * ux) * uy
     return 2.0 * v - 1.0
 
 
@@ -202,9 +212,14 @@ class SceneModel:
         gy = (self.z(x, y + h) - self.z(x, y - h)) / (2 * h)
         return gx, gy
 
-    def normals(self, x, y) -> np.ndarray:
-        """Unit surface normals (..., 3) (E, N, up)."""
-        gx, gy = self.grad_z(x, y)
+    def normals(self, x, y, z=None, h: float = 0.02) -> np.ndarray:
+        """Unit surface normals (..., 3) (E, N, up); with the heights ``z`` given, forward
+        differences (2 evaluations instead of 4, for shading)."""
+        if z is None:
+            gx, gy = self.grad_z(x, y)
+        else:
+            gx = (self.z(x + h, y) - z) / h
+            gy = (self.z(x, y + h) - z) / h
         n = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
         return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
@@ -264,26 +279,22 @@ class SceneModel:
         vy[[0, 1, -2, -1], :] = 0
         vy[:, [0, 1, -2, -1]] = 0
         self.vgrid = np.stack([vx, vy], axis=-1)  # (ny, nx, 2)
+        self._vgx = np.ascontiguousarray(vx)
+        self._vgy = np.ascontiguousarray(vy)
         self.vg_step = st
 
     def velocity_h(self, x, y) -> tuple[np.ndarray, np.ndarray]:
-        """True horizontal velocity (vx, vy) m/day (bilinear in the tabulated field)."""
+        """True horizontal velocity (vx, vy) m/day (bilinear in the tabulated field, exact
+        float64; 0 outside the grid)."""
+        from scipy.ndimage import map_coordinates
+
+        x = np.asarray(x, float)
         st = self.vg_step
-        fx = (np.asarray(x) - self.vg_x0) / st
-        fy = (np.asarray(y) - self.vg_y0) / st
-        ny, nx, _ = self.vgrid.shape
-        inside = (fx >= 0) & (fx < nx - 1) & (fy >= 0) & (fy < ny - 1)
-        fx = np.where(inside, fx, 0.0)
-        fy = np.where(inside, fy, 0.0)
-        ix = np.floor(fx).astype(np.int64)
-        iy = np.floor(fy).astype(np.int64)
-        ax = (fx - ix)[..., None]
-        ay = (fy - iy)[..., None]
-        g = self.vgrid
-        v = ((g[iy, ix] * (1 - ax) + g[iy, ix + 1] * ax) * (1 - ay)
-             + (g[iy + 1, ix] * (1 - ax) + g[iy + 1, ix + 1] * ax) * ay)
-        v = np.where(inside[..., None], v, 0.0)
-        return v[..., 0], v[..., 1]
+        c = np.stack([((np.asarray(y, float) - self.vg_y0) / st).ravel(),
+                      ((x - self.vg_x0) / st).ravel()])
+        vx = map_coordinates(self._vgx, c, order=1, mode="constant", cval=0.0, prefilter=False)
+        vy = map_coordinates(self._vgy, c, order=1, mode="constant", cval=0.0, prefilter=False)
+        return vx.reshape(x.shape), vy.reshape(x.shape)
 
     def velocity3d(self, x, y) -> np.ndarray:
         """(..., 3) true velocity (vE, vN, vH) m/day; vH = grad(z) . v_h (surface-following)."""
@@ -320,17 +331,68 @@ class SceneModel:
         band-limited for ``footprint`` (m per pixel on the surface)."""
         seed = self.params["seed"]
         fp = np.maximum(np.asarray(footprint, float), 0.02)
-        tone = fbm(x, y, seed + 21, [80.0, 30.0, 11.0, 4.0, 1.6, 0.7, 0.3],
-                   [0.25, 0.18, 0.16, 0.14, 0.12, 0.10, 0.08], fp)
-        blocks = _blobs(x, y, 7.0, 0.18, 0.42, seed + 31, fp)
-        stones = _blobs(x, y, 2.2, 0.15, 0.45, seed + 41, fp)
-        grit = _blobs(x, y, 0.8, 0.2, 0.45, seed + 51, fp)
-        lum = 0.30 * np.exp(tone + 0.55 * blocks + 0.45 * stones + 0.3 * grit)
-        tint = fbm(x, y, seed + 61, [120.0, 35.0], [0.6, 0.4])
-        r = lum * (1.0 + 0.10 * tint)
-        g = lum * (1.0 + 0.02 * tint)
-        b = lum * (0.93 - 0.08 * tint)
-        return np.clip(np.stack([r, g, b], axis=-1), 0.02, 0.95)
+        tone = fbm(x, y, seed + 21, [90.0, 32.0, 12.0, 4.5], [0.30, 0.30, 0.18, 0.10], fp)
+        # scree: dark interstices covered by stones of three sizes (largest on top)
+        lum = 0.10 * np.exp(fbm(x, y, seed + 23, [1.1, 0.45], [0.4, 0.3], fp))
+        lum = _stones(lum, x, y, 0.7, 0.30, 0.55, 0.9, 0.22, seed + 51, fp)
+        lum = _stones(lum, x, y, 2.0, 0.25, 0.50, 0.7, 0.26, seed + 41, fp)
+        lum = _stones(lum, x, y, 6.5, 0.18, 0.45, 0.35, 0.22, seed + 31, fp)
+        lum = lum * np.exp(tone)
+        tint = fbm(x, y, seed + 61, [120.0, 35.0, 9.0], [0.6, 0.4, 0.3])
+        r = lum * (1.0 + 0.12 * tint)
+        g = lum * (1.0 + 0.03 * tint)
+        b = lum * (0.92 - 0.08 * tint)
+        return np.clip(np.stack([r, g, b], axis=-1), 0.01, 0.95)
+
+
+def _cellrand(ix, iy, seed: int) -> np.ndarray:
+    """Per-cell uniform [0, 1) values from the hashed table (cheap)."""
+    tab = _table()
+    m = (1 << _TABLE_BITS) - 1
+    sx, sy = _seed_shift(seed)
+    return tab[(((iy + sy) & m) << _TABLE_BITS) | ((ix + sx) & m)]
+
+
+def _stones(base, x, y, cell: float, rmin: float, rmax: float, presence: float, mean: float,
+            seed: int, fp) -> np.ndarray:
+    """Composite one layer of stones over ``base`` luminance: at most one disc per lattice
+    cell (radius rmin..rmax * cell, present with probability ``presence``), brightness
+    around ``mean`` with a fixed top-left light / bottom-right shade across the disc; the
+    edge is soft over the footprint and sub-pixel stones fade to their mean (prefilter)."""
+    gx = x / cell
+    gy = y / cell
+    cx = np.floor(gx).astype(np.int64)
+    cy = np.floor(gy).astype(np.int64)
+    # disc centres lie in the middle half of their cell and radii <= 0.55 cell, so only the
+    # 2 x 2 cells nearest to the point can cover it
+    sx = np.where(gx - cx >= 0.5, 1, -1)
+    sy = np.where(gy - cy >= 0.5, 1, -1)
+    fpc = fp / cell
+    out = base
+    for dx in (0, 1):
+        for dy in (0, 1):
+            ix, iy = cx + dx * sx, cy + dy * sy
+            h0 = _cellrand(ix, iy, seed)
+            if presence < 1.0:
+                live = h0 < presence
+                if not live.any():
+                    continue
+            px = ix + 0.25 + 0.5 * _cellrand(ix, iy, seed + 1)
+            py = iy + 0.25 + 0.5 * _cellrand(ix, iy, seed + 2)
+            rad = rmin + (rmax - rmin) * _cellrand(ix, iy, seed + 3) ** 1.5
+            val = mean * np.exp(1.3 * (_cellrand(ix, iy, seed + 4) - 0.5))
+            ex = (gx - px) / rad
+            ey = (gy - py) / rad
+            d = np.hypot(ex, ey)
+            soft = np.maximum(fpc / rad, 0.12)
+            cov = _smooth01((1.0 - d) / soft + 0.5)
+            if presence < 1.0:
+                cov = np.where(live, cov, 0.0)
+            vis = rad * rad / (rad * rad + fpc * fpc)
+            facet = 1.0 + 0.45 * vis * (0.6 * ex - 0.8 * ey - 0.15 * d * d)
+            stone = val * np.clip(facet, 0.3, 1.6)
+            out = out + (stone - out) * cov
+    return out
 
 
 def _blobs(x, y, cell: float, rmin: float, rmax: float, seed: int, fp) -> np.ndarray:
@@ -345,10 +407,10 @@ def _blobs(x, y, cell: float, rmin: float, rmax: float, seed: int, fp) -> np.nda
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):
             ix, iy = cx + dx, cy + dy
-            px = ix + _hash01(ix, iy, seed)
-            py = iy + _hash01(ix, iy, seed + 1)
-            rad = rmin + (rmax - rmin) * _hash01(ix, iy, seed + 2)
-            val = 2.0 * _hash01(ix, iy, seed + 3) - 1.0
+            px = ix + _cellrand(ix, iy, seed)
+            py = iy + _cellrand(ix, iy, seed + 1)
+            rad = rmin + (rmax - rmin) * _cellrand(ix, iy, seed + 2)
+            val = 2.0 * _cellrand(ix, iy, seed + 3) - 1.0
             d = np.hypot(gx - px, gy - py)
             soft = np.maximum(fpc, 0.08 * rad)
             cov = _smooth01((rad - d) / soft + 0.5)

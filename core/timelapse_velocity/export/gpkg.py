@@ -29,7 +29,7 @@ import numpy as np
 import pandas as pd
 
 from .. import __version__
-from ..errors import InputError
+from ..errors import CRSError, InputError
 from ..io_utils import atomic_path
 
 STYLES_DIR = Path(__file__).resolve().parent.parent / "styles"
@@ -63,6 +63,17 @@ LAYER_DESCRIPTIONS = {
                   "the MAE row is the mean absolute error over points.",
     "zones": "Analysis zones (stable / moving) in {crs}.",
 }
+
+
+def check_crs(crs: str, path=None) -> None:
+    """CRSError naming ``project.crs`` when ``crs`` is not a CRS pyproj knows."""
+    import pyproj
+
+    try:
+        pyproj.CRS.from_user_input(crs)
+    except pyproj.exceptions.CRSError as exc:
+        raise CRSError(f"unknown CRS {crs!r}; expected e.g. 'EPSG:2056' ({exc})", path=path,
+                       key="project.crs") from None
 
 
 def _check_columns(df: pd.DataFrame, required, what: str, path) -> None:
@@ -315,6 +326,7 @@ def write_gpkg(path, velocities: pd.DataFrame, tracks3d: pd.DataFrame, lod: pd.D
     import pyogrio
 
     path = Path(path)
+    check_crs(crs, path)
     meta = {"software": "timelapse-velocity", "software_version": __version__, "crs": crs,
             "units": "m, m/day (86400 s), degrees; times UTC",
             **_metadata_strings(metadata)}
@@ -355,11 +367,11 @@ def write_gpkg(path, velocities: pd.DataFrame, tracks3d: pd.DataFrame, lod: pd.D
                 styles[name] = (geomcols.get(name, "geom"), qml)
         if styles:
             _write_layer_styles(tmp, styles)
-        _stamp_contents(tmp, crs)
+        _stamp_contents(tmp)
     return path
 
 
-def _stamp_contents(gpkg: Path, crs: str) -> None:
+def _stamp_contents(gpkg: Path) -> None:
     """Make sure every gpkg_contents row has a description (sqlite3, after GDAL closed)."""
     con = sqlite3.connect(gpkg)
     try:

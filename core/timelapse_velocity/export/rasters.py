@@ -162,7 +162,10 @@ def write_monthly_rasters(folder, velocities: pd.DataFrame, *, resolution_m: flo
     neighbours up to this distance (m); off by default (count band stays 0 there).
     Returns the written paths (months in order, then the mean).
     """
+    from .gpkg import check_crs
+
     folder = Path(folder)
+    check_crs(crs, folder)
     need = ("E", "N", "t_start", "t_end", "v3d_m_per_day")
     missing = [c for c in need if c not in velocities.columns]
     if missing:

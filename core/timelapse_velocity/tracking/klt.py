@@ -1,14 +1,21 @@
 """Classical default tracker: pyramidal Lucas-Kanade with forward-backward check, frame-0
 anchoring and template re-detection after fog / snow frames.
 
-Per frame t the points observed last in frame r (usually t-1) are tracked r -> t by LK
-(cv2.calcOpticalFlowPyrLK on brightness-normalised images, each normalised once), checked backwards t -> r, refined by a direct LK from frame 0 (limits drift), and
-accepted when the normalised cross-correlation (NCC) with the frame-0 or last-good
-template is high enough. Rejected points are searched again by template matching
-(TM_CCOEFF_NORMED, sub-pixel peak) in a window predicted from their recent velocity; a
-point recovered after a gap gets linearly interpolated positions (FLAG_INTERPOLATED) in the
-frames it missed; never recovered -> NaN + FLAG_LOST. A frame where too few points pass
-is treated as unusable as a whole (FLAG_UNSTABLE_FRAME, its points are interpolated).
+Per frame t (images brightness-normalised once each, so global gain/offset changes do
+not matter):
+1. points seen in frame t-1 are tracked t-1 -> t by LK (cv2.calcOpticalFlowPyrLK),
+   checked backwards (forward-backward error > ``fb_max_px`` -> FLAG_FB_FAIL) and by the
+   normalised cross-correlation (NCC) with their frame-0 or last-good template;
+2. every alive point is then tracked by LK directly from frame 0 (forward-backward
+   checked): this refines accepted points (no drift accumulates over the batch) and
+   recovers missing ones at the position predicted from their recent velocity;
+3. what is still missing is searched by template matching (TM_CCOEFF_NORMED, sub-pixel
+   parabola peak) in a window around the prediction;
+4. a frame where fewer than ``min_frame_fraction`` of the points pass is unusable as a
+   whole (fog, snow): FLAG_UNSTABLE_FRAME for all its points.
+A point recovered after a gap gets positions linearly interpolated in time in the frames it
+missed (FLAG_INTERPOLATED); never recovered -> NaN + FLAG_LOST. ``quality`` is the NCC with
+the frame-0 template clipped to 0..1 (0 where interpolated or lost).
 
 Pixels are (x, y) = (column, row), origin at the centre of the top-left pixel.
 """
@@ -24,6 +31,7 @@ from .base import FLAG_FB_FAIL, FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAM
 DEFAULT_OPTIONS: dict = {
     "win": 21,                  # LK window (px, odd)
     "levels": 3,                # pyramid levels above full resolution
+    "lk_iterations": 15,        # LK iterations per level (stop earlier at 0.01 px)
     "fb_max_px": 0.75,          # forward-backward error above this -> FLAG_FB_FAIL
     "ncc_min": 0.4,             # accept an LK result when NCC with a template >= this
     "redetect_ncc": 0.6,        # accept a template re-detection when its NCC peak >= this
@@ -40,9 +48,12 @@ DEFAULT_OPTIONS: dict = {
 
 
 def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 31) -> np.ndarray:
-    """Brightness-normalised copy of an (H, W) uint8 image (robust to global gain/offset).
+    """Brightness-normalised copy of an (H, W) uint8 image (robust to gain/offset changes).
 
-    "local": (I - local mean) / local std mapped to 128 + 40 z; "clahe": OpenCV CLAHE.
+    "local": 128 + 40 (I - local mean) / (local std + 2), with mean and std over ``size`` px
+    boxes estimated at 1/4 resolution (a smooth gain/offset field); "clahe": OpenCV CLAHE.
+    (LK gets the normalised image itself: OpenCV's Python binding does not accept the
+    pyramids of cv2.buildOpticalFlowPyramid, so each LK call builds its own.)
     """
     import cv2
 
@@ -120,20 +131,21 @@ class KLTTracker:
             raise InputError(f"unknown KLT options {sorted(unknown)}; expected some of "
                              f"{sorted(DEFAULT_OPTIONS)}", key="tracking")
         self.options = {**DEFAULT_OPTIONS, **options}
+        self.stats: list[dict] = []
         if self.options["win"] % 2 == 0:
             self.options["win"] += 1
 
     # -- helpers -------------------------------------------------------------------
-    def _lk(self, pyr0, pyr1, p0, p1_guess, max_level=None):
+    def _lk(self, img0, img1, p0, p1_guess, max_level=None):
         import cv2
 
         o = self.options
         win = (o["win"], o["win"])
         level = o["levels"] if max_level is None else max_level
         p1, st, _ = cv2.calcOpticalFlowPyrLK(
-            pyr0, pyr1, p0.astype(np.float32).reshape(-1, 1, 2),
+            img0, img1, p0.astype(np.float32).reshape(-1, 1, 2),
             p1_guess.astype(np.float32).reshape(-1, 1, 2), winSize=win, maxLevel=level,
-            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01),
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, o["lk_iterations"], 0.01),
             flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         return p1.reshape(-1, 2).astype(np.float64), st.reshape(-1).astype(bool)
 
@@ -142,20 +154,22 @@ class KLTTracker:
         return np.isfinite(p).all(axis=1) & (p[:, 0] >= 0) & (p[:, 0] <= w - 1) \
             & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
 
-    def _lk_fb(self, pyr0, pyr1, p0, guess, max_level=None):
+    def _lk_fb(self, img0, img1, p0, guess, max_level=None):
         """Forward LK p0 -> p1 and backward check; returns p1, ok, fb error (px)."""
-        p1, st1 = self._lk(pyr0, pyr1, p0, guess, max_level)
-        pb, st2 = self._lk(pyr1, pyr0, p1, p0, max_level)
+        p1, st1 = self._lk(img0, img1, p0, guess, max_level)
+        pb, st2 = self._lk(img1, img0, p1, p0, max_level)
         fb = np.linalg.norm(pb - p0, axis=1)
         return p1, st1 & st2 & np.isfinite(fb), fb
 
     # -- main ----------------------------------------------------------------------
     def track(self, frames: Sequence[np.ndarray], queries: np.ndarray, *,
               progress: Callable[[int, int], None] | None = None) -> TrackResult:
-        """Track queries (N, 2) px of frame 0 through frames (S of (H, W) uint8) -> TrackResult."""
-        import cv2
+        """Track queries (N, 2) px of frame 0 through frames (S of (H, W) uint8) -> TrackResult.
 
+        Per-frame counters of the run are left in ``self.stats`` (list of dicts).
+        """
         o = self.options
+        self.stats = []
         if len(frames) < 1:
             raise TrackingError("no frames to track")
         frames = [np.asarray(f) for f in frames]
@@ -187,12 +201,6 @@ class KLTTracker:
                 norm[t] = normalize_frame(frames[t], o["normalize"], o["norm_size"])
             return norm[t]
 
-        def get_pyr(t):
-            # OpenCV's Python binding does not accept prebuilt pyramids (buildOpticalFlowPyramid
-            # output) in calcOpticalFlowPyrLK, so LK builds them from the normalised image.
-            return get_norm(t)
-
-        self.stats = []                       # per-frame counters of the last run (diagnostics)
         alive = inside.copy()                 # still worth searching for
         last_t = np.zeros(n, int)
         last_p = q.copy()
@@ -212,7 +220,7 @@ class KLTTracker:
             idx = idx_alive[last_t[idx_alive] == t - 1]
             if len(idx):
                 guess = last_p[idx] + vel[idx]
-                p1, ok, fb = self._lk_fb(get_pyr(t - 1), img_t, last_p[idx], guess)
+                p1, ok, fb = self._lk_fb(get_norm(t - 1), img_t, last_p[idx], guess)
                 limit = o["search_px"] + 0.5 * np.linalg.norm(vel[idx], axis=1)
                 jump_ok = np.linalg.norm(p1 - guess, axis=1) <= limit
                 fb_ok = ok & (fb <= o["fb_max_px"]) & self._inside(p1, w, h) & jump_ok
@@ -227,30 +235,27 @@ class KLTTracker:
                 accepted[idx[best < o["ncc_min"]]] = False
             n_lk_ok = len(idx)
             n_ncc_ok = int(accepted.sum())
-            # 3) re-detection of the rest (and of points lost earlier) by template matching
-            lost_idx = np.flatnonzero(alive & ~accepted)
-            redetected = np.zeros(n, bool)
-            if len(lost_idx):
-                found, cand = self._redetect(lost_idx, t, img_t, last_t, last_p, vel, tmpl0, tmpl_last, w, h)
-                sel = lost_idx[found]
-                new_p[sel] = cand[found]
-                accepted[sel] = True
-                redetected[sel] = True
-            # 4) anchor: LK straight from frame 0, in one call for every alive point: refines
-            #    accepted points (no drift accumulation), polishes re-detections, and
-            #    recovers the rest at their predicted position (appearance-checked)
+            # 3) anchor: LK straight from frame 0, in one call for every alive point: refines
+            #    accepted points (no drift accumulation) and recovers the rest at their
+            #    predicted position (appearance-checked)
             n_anchor_found = 0
-            idx = np.flatnonzero(alive if o["anchor"] else redetected)
+            idx = np.flatnonzero(alive) if o["anchor"] else np.zeros(0, int)
             if len(idx):
                 gaps = t - last_t[idx]
                 pred = last_p[idx] + vel[idx] * gaps[:, None]
                 was_ok = accepted[idx]
                 start = np.where(was_ok[:, None], new_p[idx], pred)
-                pa, ok, fb = self._lk_fb(get_pyr(0), img_t, q[idx], start)
+                pa = np.full((len(idx), 2), np.nan)
+                ok = np.zeros(len(idx), bool)
+                fb = np.full(len(idx), np.inf)
+                # accepted points start within a pixel or two: two pyramid levels suffice
+                for part, level in ((was_ok, 1), (~was_ok, None)):
+                    if part.any():
+                        pa[part], ok[part], fb[part] = self._lk_fb(get_norm(0), img_t, q[idx[part]],
+                                                                   start[part], max_level=level)
                 ok &= (fb <= o["fb_max_px"]) & self._inside(pa, w, h)
                 jump = np.linalg.norm(pa - start, axis=1)
-                limit = np.where(redetected[idx], 1.0, o["anchor_max_jump_px"])
-                refine = was_ok & ok & (jump <= limit)
+                refine = was_ok & ok & (jump <= o["anchor_max_jump_px"])
                 new_p[idx[refine]] = pa[refine]
                 far = o["search_px"] + 0.5 * np.linalg.norm(vel[idx], axis=1) * gaps
                 rec = ~was_ok & ok & (jump <= far)
@@ -260,6 +265,16 @@ class KLTTracker:
                     new_p[good] = pa[rec][c0 >= max(o["ncc_min"], 0.5)]
                     accepted[good] = True
                     n_anchor_found = len(good)
+            # 4) template re-detection (frame-0 and last-good templates) of what is still
+            #    missing, in a window around the position predicted from the recent velocity
+            lost_idx = np.flatnonzero(alive & ~accepted)
+            n_redetected = 0
+            if len(lost_idx):
+                found, cand = self._redetect(lost_idx, t, img_t, last_t, last_p, vel, tmpl0, tmpl_last, w, h)
+                sel = lost_idx[found]
+                new_p[sel] = cand[found]
+                accepted[sel] = True
+                n_redetected = len(sel)
             patch_t = np.zeros((n, 2 * half + 1, 2 * half + 1), np.float32)
             idx = np.flatnonzero(accepted)
             if len(idx):
@@ -269,7 +284,7 @@ class KLTTracker:
             n_alive = max(len(idx_alive), 1)
             unstable = len(idx_alive) >= 10 and accepted[idx_alive].sum() < o["min_frame_fraction"] * n_alive
             self.stats.append({"frame": t, "n_alive": len(idx_alive), "n_lk_ok": n_lk_ok,
-                               "n_appearance_ok": n_ncc_ok, "n_redetected": int(redetected.sum()),
+                               "n_appearance_ok": n_ncc_ok, "n_redetected": n_redetected,
                                "n_anchor_recovered": n_anchor_found, "n_accepted": int(accepted.sum()),
                                "unstable": bool(unstable)})
             if unstable:
@@ -294,7 +309,10 @@ class KLTTracker:
                 vel[idx] = (new_p[idx] - last_p[idx]) / gap[:, None]
                 last_t[idx] = t
                 last_p[idx] = new_p[idx]
-                upd = idx[ncc0[idx] >= o["template_update_ncc"]]
+                # the last-good template follows slow appearance change (moving, deforming
+                # ground); patches of degraded frames (fog) correlate poorly and are not kept
+                best = np.maximum(ncc0[idx], _ncc(tmpl_last[idx], patch_t[idx]))
+                upd = idx[best >= o["template_update_ncc"]]
                 tmpl_last[upd] = patch_t[upd]
             missed = alive & ~accepted
             flags[t, missed] |= FLAG_LOST   # provisional; cleared if interpolated later

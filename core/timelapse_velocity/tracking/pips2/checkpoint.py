@@ -12,8 +12,8 @@ from ...errors import DependencyError, InputError
 
 CONFIG_KEY = "tracking.checkpoint"
 WHERE_TO_GET = (
-    "download the PIPs++ reference model (reference_model/model-000200000.pth) with "
-    "get_reference_model.sh from https://github.com/aharley/pips2 and set "
+    "download the PIPs++ reference model (reference_model/model-<step>.pth, from "
+    "get_reference_model.sh of https://github.com/aharley/pips2) and set "
     f"{CONFIG_KEY} in project.toml to its path"
 )
 
@@ -53,9 +53,14 @@ def load_pips2(path, *, device="cpu", chunk_frames: int | None = None):
     try:
         blob = torch.load(p, map_location=device, weights_only=True)
     except Exception as exc:  # pickle.UnpicklingError, RuntimeError from torch
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         raise InputError(
-            f"cannot load as a weights-only checkpoint (objects other than tensors/dicts are "
-            f"refused): {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}",
+            "cannot load as a weights-only checkpoint (objects other than tensors, dicts, "
+            "lists and numbers are refused; a training checkpoint may carry a pickled "
+            "scheduler). If you trust the file, extract the weights once yourself: "
+            "python -c \"import torch; c = torch.load('IN.pth', weights_only=False); "
+            "torch.save({'model_state_dict': c['model_state_dict']}, 'OUT.pth')\" "
+            f"and point {CONFIG_KEY} to OUT.pth. ({type(exc).__name__}: {first})",
             path=p,
             key=CONFIG_KEY,
         ) from exc

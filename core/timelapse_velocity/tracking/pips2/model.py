@@ -168,20 +168,28 @@ def sample_features(fmap: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
     clamped to the map while the weights are not, i.e. border padding outside the map.
     """
     m, c, h, w = fmap.shape
+    flat = fmap.permute(0, 2, 3, 1).reshape(m * h * w, c)
+    return _sample_flat(flat, h, w, torch.arange(m, device=xy.device), xy)
+
+
+def _sample_flat(flat, h: int, w: int, frames: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+    """:func:`sample_features` on a channels-last map ``flat`` (F*H*W, C); row ``i`` of
+    ``xy`` (M, N, 2) is sampled in frame ``frames[i]`` -> (M, N, C)."""
+    m, n, _ = xy.shape
     x, y = xy[..., 0], xy[..., 1]
     x0f, y0f = torch.floor(x), torch.floor(y)
-    wx1, wy1 = x - x0f, y - y0f
-    wx0, wy0 = 1.0 - wx1, 1.0 - wy1
+    wx1, wy1 = (x - x0f).unsqueeze(-1), (y - y0f).unsqueeze(-1)
     x0, y0 = x0f.long(), y0f.long()
+    base = (frames.to(xy.device).long() * (h * w)).view(m, 1)
     xs = (x0.clamp(0, w - 1), (x0 + 1).clamp(0, w - 1))
     ys = (y0.clamp(0, h - 1), (y0 + 1).clamp(0, h - 1))
-    flat = fmap.reshape(m, c, h * w).transpose(1, 2)  # M, HW, C
-    out = 0
-    for yi, wy in zip(ys, (wy0, wy1)):
-        for xi, wx in zip(xs, (wx0, wx1)):
-            idx = (yi * w + xi).unsqueeze(-1).expand(-1, -1, c)
-            out = out + (wx * wy).unsqueeze(-1) * torch.gather(flat, 1, idx)
-    return out
+
+    def at(yi, xi):
+        return flat.index_select(0, (base + yi * w + xi).reshape(-1)).view(m, n, -1)
+
+    top = torch.lerp(at(ys[0], xs[0]), at(ys[0], xs[1]), wx1)
+    bottom = torch.lerp(at(ys[1], xs[0]), at(ys[1], xs[1]), wx1)
+    return torch.lerp(top, bottom, wy1)
 
 
 def local_correlation(
@@ -240,9 +248,13 @@ def feature_pyramid(fmaps: torch.Tensor, levels: int = CORR_LEVELS) -> list[torc
 
 # ----------------------------------------------------------------------------- model
 class Pips2(nn.Module):
-    """PIPs++ point tracker. ``forward(rgbs, queries) -> tracks``; see :meth:`forward`."""
+    """PIPs++ point tracker. ``forward(rgbs, queries) -> tracks``; see :meth:`forward`.
 
-    def __init__(self, *, chunk_frames: int | None = None, chunk_points: int = 512):
+    chunk_frames: frames per encoder call (None: about 2 Mpx per call); chunk_points:
+    points per correlation / update-block call (bounds the working memory; exact).
+    """
+
+    def __init__(self, *, chunk_frames: int | None = None, chunk_points: int = 256):
         super().__init__()
         self.stride = STRIDE
         self.fnet = BasicEncoder(LATENT_DIM, STRIDE)
@@ -264,12 +276,20 @@ class Pips2(nn.Module):
             out.append(self.fnet(2.0 * (x / 255.0) - 1.0))
         return torch.cat(out, dim=0)
 
-    def correlations(self, pyramid: list[torch.Tensor], templates: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+    @staticmethod
+    def channels_last(pyramid: list[torch.Tensor]) -> list[tuple[torch.Tensor, int, int]]:
+        """levels of (S, C, h, w) -> [(flat (S*h*w, C), h, w)] as used by :meth:`correlations`."""
+        return [(fm.permute(0, 2, 3, 1).reshape(-1, fm.shape[1]), fm.shape[2], fm.shape[3]) for fm in pyramid]
+
+    def correlations(self, pyramid: list[torch.Tensor], templates: torch.Tensor, coords: torch.Tensor,
+                     flats=None) -> torch.Tensor:
         """pyramid: levels of (S, C, h, w); templates (S, N, 3, C); coords (S, N, 2) stride-8
-        px -> (S, N, 3 * 196) ordered [template][level][window]."""
+        px -> (S, N, 3 * 196) ordered [template][level][window]. ``flats``: the pyramid from
+        :meth:`channels_last`, computed once per clip."""
         s, n = coords.shape[:2]
         out = torch.empty(s, n, 3, CORR_LEVELS, (2 * CORR_RADIUS + 1) ** 2, device=coords.device, dtype=coords.dtype)
-        flats = [(fm.permute(0, 2, 3, 1).reshape(-1, fm.shape[1]), fm.shape[2], fm.shape[3]) for fm in pyramid]
+        if flats is None:
+            flats = self.channels_last(pyramid)
         step = max(1, self.chunk_points)
         for j in range(0, n, step):
             sl = slice(j, j + step)
@@ -317,6 +337,7 @@ class Pips2(nn.Module):
         s, c = fmaps.shape[:2]
         n = q.shape[0]
         pyramid = feature_pyramid(fmaps)
+        flats = self.channels_last(pyramid)
         coords = q.unsqueeze(0).repeat(s, 1, 1)  # zero-velocity start, frame 0 locked
         t0 = feat0.unsqueeze(0).expand(s, n, c)  # S, N, C (fixed)
         t2 = t4 = t0
@@ -325,15 +346,20 @@ class Pips2(nn.Module):
         for itr in range(iters):
             coords = coords.detach()
             if itr >= 1:
-                t2 = sample_features(fmaps[inds2], coords[inds2])
-                t4 = sample_features(fmaps[inds4], coords[inds4])
+                flat0, h0, w0 = flats[0]
+                t2 = _sample_flat(flat0, h0, w0, inds2, coords[inds2])
+                t4 = _sample_flat(flat0, h0, w0, inds4, coords[inds4])
             templ = torch.stack([t0, t2, t4], dim=2)  # S, N, 3, C
-            fcorr = self.correlations(pyramid, templ, coords)  # S, N, 588
+            fcorr = self.correlations(pyramid, templ, coords, flats=flats)  # S, N, 588
             flows = coords[1:] - coords[:-1]
             # the reference appends the flow of the FIRST step (flows_[:, 0:1]) to reach S
             # values; we keep it so that the trained weights see what they were trained on
             flows = torch.cat([flows, flows[:1]], dim=0)
-            delta = self.delta_block(fcorr.permute(1, 0, 2), flows.permute(1, 0, 2))  # N, S, 2
+            fcorr_, flows_ = fcorr.permute(1, 0, 2), flows.permute(1, 0, 2)  # N, S, C
+            step = max(1, self.chunk_points)  # points are independent in the update block
+            delta = torch.cat([self.delta_block(fcorr_[j : j + step], flows_[j : j + step])
+                               for j in range(0, n, step)], dim=0)  # N, S, 2
+            del fcorr, fcorr_
             if delta_mult is not None:
                 delta = delta * delta_mult
             if beautify and itr > 3 * iters // 4:

@@ -1,0 +1,213 @@
+"""Resection from 2D-3D sets and the render-match-resect registration loop."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+cv2 = pytest.importorskip("cv2")
+
+from timelapse_velocity.camera import Camera, rotation_angle_deg  # noqa: E402
+from timelapse_velocity.errors import RegistrationError  # noqa: E402
+from timelapse_velocity.registration import (  # noqa: E402
+    _geometric_filter, assign_points, register_camera, resect)
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "real" / "grabengufer_wcam04"
+if not REAL.is_dir():
+    REAL = Path("/work/shared/real/grabengufer_wcam04")
+
+TRUE_CAM = dict(width=2048, height=1536, position=[2600000.0, 1100000.0, 2500.0],
+                azimuth_deg=45.0, pitch_deg=-10.0, roll_deg=1.0, focal_px=1500.0)
+
+
+def synthetic_set(n=800, outliers=0.15, noise_px=0.3, dist=None, seed=1):
+    """Points 50-400 m in front of a known camera; (camera, px, xyz, outlier mask)."""
+    rng = np.random.default_rng(seed)
+    cam = Camera.from_pose(**TRUE_CAM, cx=1030.0, cy=760.0, dist=dist)
+    uv = np.column_stack([rng.uniform(0, 2047, n), rng.uniform(0, 1535, n)])
+    xyz = cam.C + cam.rays(uv) * rng.uniform(50, 400, n)[:, None]
+    px, _ = cam.project(xyz)
+    px += rng.normal(0, noise_px, px.shape)
+    out = rng.random(n) < outliers
+    px[out] = rng.uniform(0, 2000, (out.sum(), 2))
+    return cam, px, xyz, out
+
+
+def assert_camera_close(got: Camera, truth: Camera, centre_m, rot_deg, focal_rel):
+    assert np.linalg.norm(got.C - truth.C) < centre_m
+    assert rotation_angle_deg(got.R, truth.R) < rot_deg
+    assert abs(got.focal_px / truth.focal_px - 1) < focal_rel
+
+
+@pytest.mark.parametrize("start", ["dlt", "approx"])
+def test_resect_recovers_camera_with_outliers(start):
+    cam, px, xyz, out = synthetic_set()
+    approx = None
+    if start == "approx":
+        approx = Camera.from_pose(2048, 1536, cam.C + [3.0, -2.0, 2.0], 46.0, -9.0, 0.0, 1400.0)
+    res = resect(px, xyz, approx, width=2048, height=1536)
+    assert_camera_close(res.camera, cam, 0.05, 0.01, 0.002)
+    assert np.mean(res.inliers == ~out) > 0.99
+    assert res.rmse_px < 0.3 * np.sqrt(2) * 1.15  # noise is 0.3 px per axis
+    assert np.abs(res.camera.K[:2, 2] - [1030, 760]).max() < 2.0
+
+
+def test_resect_fits_distortion_only_when_asked_and_covered():
+    dist = [-0.08, 0.02, 0, 0, 0]
+    cam, px, xyz, out = synthetic_set(outliers=0.05, dist=dist)
+    auto = resect(px, xyz, None, width=2048, height=1536, distortion="auto")
+    assert auto.distortion_fitted
+    assert abs(auto.camera.dist[0] - dist[0]) < 0.005
+    assert_camera_close(auto.camera, cam, 0.1, 0.02, 0.003)
+    none = resect(px, xyz, None, width=2048, height=1536, distortion="none")
+    assert not none.distortion_fitted and not np.any(none.camera.dist)
+    assert none.rmse_px > 2 * auto.rmse_px
+    # points in one image quarter only: "auto" must leave distortion at zero
+    quarter = (px[:, 0] < 1024) & (px[:, 1] < 768)
+    part = resect(px[quarter], xyz[quarter], cam, distortion="auto")
+    assert not part.distortion_fitted and not np.any(part.camera.dist)
+
+
+def test_resect_too_few_points_raises():
+    cam, px, xyz, _ = synthetic_set(n=5, outliers=0.0)
+    with pytest.raises(RegistrationError, match="at least"):
+        resect(px, xyz, None, width=2048, height=1536)
+
+
+def test_geometric_filter_handles_identical_views():
+    """Near convergence real and synthetic views coincide: the F test degenerates, H must not."""
+    rng = np.random.default_rng(0)
+    xy0 = rng.uniform(0, 640, (500, 2))
+    xy1 = xy0 + rng.normal(0, 0.3, xy0.shape)
+    bad = rng.random(500) < 0.2
+    xy1[bad] += rng.uniform(20, 80, (bad.sum(), 2))
+    keep = _geometric_filter(xy0, xy1, thr=2.0)
+    assert np.mean(keep == ~bad) > 0.98
+
+
+class _FakeRendering:
+    def __init__(self, cam):
+        H, W = cam.height, cam.width
+        yy, xx = np.mgrid[0:H, 0:W]
+        px = np.column_stack([xx.ravel(), yy.ravel()]).astype(float)
+        xyz = cam.C + cam.rays(px) * 100.0
+        self.xyz = xyz.reshape(H, W, 3)
+        self.range_m = np.full((H, W), 100.0, np.float32)
+        self.valid = np.ones((H, W), bool)
+        self.valid[:, :20] = False
+        self.xyz[~self.valid] = np.nan
+
+
+def test_assign_points_takes_nearest_valid_pixel():
+    cam = Camera.from_pose(80, 60, [0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 70.0)
+    r = _FakeRendering(cam)
+    xy = np.array([[30.3, 20.6], [18.4, 10.0], [5.0, 5.0]])
+    xyz, offset = assign_points(r, cam, xy, max_assign_px=2.5)
+    assert np.allclose(cam.project(xyz[:1])[0], [[30, 21]], atol=1e-6)
+    assert np.allclose(offset[0], [0.3, -0.4], atol=1e-6)
+    assert np.allclose(cam.project(xyz[1:2])[0], [[20, 10]], atol=1e-6)  # 1.6 px away
+    assert np.all(np.isnan(xyz[2]))  # 15 px from any geometry
+
+
+@pytest.mark.real
+def test_resect_real_grabengufer_frame1():
+    grid = REAL / "authors_pips_tracks" / "m220606170502705_raw_points1.txt"
+    pts3d = REAL / "authors_3d" / "tracked_coordinates_1.txt"
+    if not (grid.is_file() and pts3d.is_file()):
+        pytest.skip(f"real data not found under {REAL}")
+    px_all = np.loadtxt(grid)
+    tab = np.loadtxt(pts3d, skiprows=1)
+    ids = tab[:, 0].astype(int)
+    res = resect(px_all[ids], tab[:, 1:4], None, width=2048, height=1536, ransac_px=2.0)
+    c = res.camera
+    assert np.linalg.norm(c.C - [2628621.7, 1104518.2, 2799.2]) < 2.0
+    assert abs(c.focal_px / 1300.0 - 1) < 0.03
+    assert res.rmse_px <= 1.0
+    assert 0.75 < res.inliers.mean() < 0.95  # README: ~85 % agree within 2 px
+
+
+# ---- the full loop on a small synthetic scene -----------------------------------------------
+def _noise_raster(shape, rng, scales):
+    out = np.zeros(shape, np.float32)
+    for s, a in scales:
+        g = rng.normal(size=(shape[0] // s + 2, shape[1] // s + 2)).astype(np.float32)
+        out += a * cv2.resize(g, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
+    return out
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """Textured height field (0.5 m grid, LV95-sized coordinates) + true camera + 'real' image."""
+    from timelapse_velocity.pointcloud import PointCloud
+    from timelapse_velocity.render import render
+
+    rng = np.random.default_rng(0)
+    E0, N0, H0 = 2600000.0, 1200000.0, 2000.0
+    X, Y = np.meshgrid(np.arange(-160, 160, 0.5), np.arange(60, 420, 0.5))
+    Z = 1880 + 0.25 * (Y - 60) + _noise_raster(X.shape, rng, [(40, 4.0), (10, 0.7)])
+    g = np.clip(128 + _noise_raster(X.shape, rng, [(2, 25.0), (6, 30.0), (20, 40.0)]), 0, 255)
+    rgb = np.stack([g, g * 0.9 + 10, g * 0.8 + 20], -1).reshape(-1, 3).astype(np.uint8)
+    cloud = PointCloud(np.column_stack([X.ravel() + E0, Y.ravel() + N0, Z.ravel()]), rgb)
+    cam = Camera.from_pose(480, 360, [E0, N0, H0], 2.0, -22.0, 0.5, 420.0)
+    real = render(cloud, cam).image.astype(np.float32)
+    noise = np.random.default_rng(5).normal(0, 4, real.shape)
+    real = np.clip(1.1 * real + noise - 5, 0, 255).astype(np.uint8)  # other gain + noise
+    return cloud, cam, real
+
+
+def _perturbed(cam, d_centre, d_az, d_pitch, d_roll, focal_factor):
+    az, p, r = cam.angles
+    return Camera.from_pose(cam.width, cam.height, cam.C + d_centre, az + d_az, p + d_pitch,
+                            r + d_roll, cam.focal_px * focal_factor)
+
+
+@pytest.mark.slow
+def test_register_camera_recovers_perturbed_camera(scene, tmp_path):
+    cloud, cam, real = scene
+    approx = _perturbed(cam, [2.0, -1.5, 1.0], 0.6, -0.4, 0.3, 1.04)
+    res = register_camera(real, cloud, approx, matcher="sift", diag_dir=tmp_path)
+    assert_camera_close(res.camera, cam, 1.0, 0.05, 0.01)
+    assert res.rmse_px <= 1.5
+    assert res.n_inliers >= 500 and res.n_matches >= res.n_inliers
+    assert 1 <= len(res.iterations) <= 3
+    assert {"matches", "inliers", "rmse_px", "centre_change_m", "rotation_change_deg",
+            "focal_change_rel"} <= set(res.iterations[0])
+    assert res.rendering.valid.shape == (360, 480)
+    assert (tmp_path / "registration_matches.png").stat().st_size > 10_000
+    assert (tmp_path / "registration_residuals.png").is_file()
+
+
+@pytest.mark.slow
+def test_register_camera_bad_start_converges_or_raises(scene, tmp_path):
+    cloud, cam, real = scene
+    starts = [_perturbed(cam, [20.0, -20.0, 5.0], 12.0, 4.0, 2.0, 1.2),
+              _perturbed(cam, [0.0, 0.0, 0.0], 180.0, 0.0, 0.0, 1.0)]  # looking away
+    outcomes = []
+    for i, approx in enumerate(starts):
+        try:
+            res = register_camera(real, cloud, approx, diag_dir=tmp_path / str(i))
+        except RegistrationError as exc:
+            outcomes.append("error")
+            assert "try a better approximate camera" in str(exc)
+            continue
+        outcomes.append("ok")
+        assert_camera_close(res.camera, cam, 1.0, 0.05, 0.01)  # never silently wrong
+    assert outcomes[1] == "error"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("matcher", ["lightglue"])
+def test_register_camera_learned_matcher(scene, matcher):
+    from timelapse_velocity.weights import weight_path
+
+    try:
+        weight_path("disk"), weight_path("disk_lightglue")
+    except Exception as exc:
+        pytest.skip(f"LightGlue weights not prepared: {exc}")
+    cloud, cam, real = scene
+    approx = _perturbed(cam, [2.0, -1.5, 1.0], 0.6, -0.4, 0.3, 1.04)
+    res = register_camera(real, cloud, approx, matcher=matcher, iterations=2,
+                          max_keypoints=2048)
+    assert_camera_close(res.camera, cam, 1.0, 0.05, 0.01)
+    assert res.rmse_px <= 1.5
