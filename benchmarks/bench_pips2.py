@@ -43,8 +43,11 @@ def child(cfg: dict) -> dict:
         c0 = time.process_time()
         fm = model.encode(rgbs[:k])
         enc_wall, enc_cpu = time.perf_counter() - t0, time.process_time() - c0
-        if k < s:
-            fm = fm.repeat((s + k - 1) // k, 1, 1, 1)[:s].contiguous()
+        enc_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        if k < s:  # tile in the channels-last storage the encoder produces
+            cl = fm.permute(0, 2, 3, 1)
+            fm = cl.repeat((s + k - 1) // k, 1, 1, 1)[:s].contiguous().permute(0, 3, 1, 2)
+            del cl
         qs = q / model.stride
         feat0 = sample_features(fm[:1], qs[None])[0]
         t1 = time.perf_counter()
@@ -65,6 +68,7 @@ def child(cfg: dict) -> dict:
         "extrapolated_wall_s_iters16": round(s * enc_pf + 16 * ref_pi, 1),
         "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "rss_after_import_and_model_mib": round(base_rss, 1),
+        "peak_rss_after_encoder_mib": round(enc_rss, 1),
     }
 
 

@@ -1,6 +1,7 @@
 """Resection from 2D-3D sets and the render-match-resect registration loop."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -211,3 +212,57 @@ def test_register_camera_learned_matcher(scene, matcher):
                           max_keypoints=2048)
     assert_camera_close(res.camera, cam, 1.0, 0.05, 0.01)
     assert res.rmse_px <= 1.5
+
+
+# ---- the sample scene (sample_data/, written by timelapse_velocity.synthetic) ------------------
+SAMPLE = Path(os.environ.get("TLV_SAMPLE_DIR", Path(__file__).resolve().parents[1] / "sample_data"))
+
+
+def _sample_reference_frame(scene: Path):
+    """First frame without snow, fog or jitter (truth/frames.csv), as (H, W, 3) uint8 RGB."""
+    import csv
+
+    from PIL import Image
+
+    with open(scene / "truth" / "frames.csv", newline="") as fh:
+        for row in csv.DictReader(fh):
+            if row["snow"] == "False" and float(row["fog"]) == 0 and float(row["jitter_deg"]) == 0:
+                return np.asarray(Image.open(scene / "images" / row["file"]).convert("RGB"))
+    pytest.skip(f"{scene}: no frame without snow / fog / jitter")
+
+
+@pytest.mark.slow
+def test_register_camera_on_sample_scene(tmp_path):
+    """From the approximate camera of sample_data/project.toml (~4 m, ~3 deg, 5 % off).
+
+    The scene is weakly conditioned (a band of terrain at similar range): principal point,
+    pitch and centre trade against each other, so the test checks what back-projection needs,
+    the image-space agreement of the registered camera with the truth over the rendered
+    terrain, plus loose parameter bounds.
+    """
+    import tomllib
+
+    needed = [SAMPLE / "project.toml", SAMPLE / "uav_2022.laz", SAMPLE / "truth" / "camera.json",
+              SAMPLE / "truth" / "frames.csv"]
+    if not all(p.is_file() for p in needed):
+        pytest.skip(f"sample scene not found under {SAMPLE} (make sample)")
+    from timelapse_velocity.pointcloud import read_pointcloud
+
+    truth = Camera.load_json(SAMPLE / "truth" / "camera.json")
+    image = _sample_reference_frame(SAMPLE)
+    cfg = tomllib.loads((SAMPLE / "project.toml").read_text())["camera"]
+    approx = Camera.from_pose(image.shape[1], image.shape[0], cfg["position"], cfg["azimuth_deg"],
+                              cfg["pitch_deg"], cfg.get("roll_deg", 0.0),
+                              focal_px=cfg.get("focal_px"),
+                              focal_length_mm=cfg.get("focal_length_mm"),
+                              pixel_size_um=cfg.get("pixel_size_um"))
+    cloud = read_pointcloud(SAMPLE / "uav_2022.laz")
+    mask = np.ones(image.shape[:2], bool)
+    mask[:20] = False  # burnt-in text banner
+    res = register_camera(image, cloud, approx, matcher="sift", mask=mask, diag_dir=tmp_path)
+    X = res.rendering.xyz[res.rendering.valid][::25]
+    err = np.linalg.norm(truth.project(X)[0] - res.camera.project(X)[0], axis=1)
+    assert np.median(err) < 0.6 and np.percentile(err, 90) < 1.5  # px
+    assert res.rmse_px <= 1.5
+    assert np.linalg.norm(res.camera.C - truth.C) < 3.0
+    assert abs(res.camera.focal_px / truth.focal_px - 1) < 0.02

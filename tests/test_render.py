@@ -1,6 +1,9 @@
 """render(): analytic tilted textured plane seen by a known camera (truth known exactly)."""
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -63,6 +66,10 @@ def test_rendered_points_lie_on_plane_and_reproject_to_their_pixel(camera, plane
     uv, _ = camera.project(p)
     err = np.hypot(*(uv - _pixel_grid(r.valid)).T)
     assert np.percentile(err, 99) < 0.7 and err.max() < 0.75  # px
+    # the kept point is the front-surface point nearest the pixel centre: no half-pixel bias
+    # towards the near edge of each pixel (plain min-depth z-buffering gives ~0.35 px here)
+    offset = (uv - _pixel_grid(r.valid)).mean(axis=0)
+    assert np.abs(offset).max() < 0.15 and np.median(err) < 0.3
     # range map = distance camera -> stored point; NaN exactly where not valid
     np.testing.assert_allclose(r.range_m[r.valid], np.linalg.norm(p - camera.C, axis=1),
                                rtol=1e-6)
@@ -176,3 +183,36 @@ def test_point_index_maps_pixels_to_cloud_points(camera, plane_rendering):
     r = plane_rendering
     np.testing.assert_array_equal(cloud.xyz[r.point_index[r.valid]], r.xyz[r.valid])
     assert (r.point_index[~r.valid] == -1).all()
+
+
+# the synthetic sample scene (synthetic.make_scene); TLV_SAMPLE_DIR overrides the location
+SAMPLE = Path(os.environ.get("TLV_SAMPLE_DIR",
+                             Path(__file__).resolve().parents[1] / "sample_data"))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (SAMPLE / "truth" / "camera.json").is_file(),
+                    reason="sample_data/ (synthetic scene) not generated")
+def test_sample_scene_rendering_matches_true_surface():
+    import rasterio
+
+    from timelapse_velocity.georeference import backproject
+    from timelapse_velocity.pointcloud import read_pointcloud
+
+    laz = sorted(SAMPLE.glob("*.laz"))
+    if not laz:
+        pytest.skip("sample_data/ holds no LAZ point cloud")
+    cam = Camera.load_json(SAMPLE / "truth" / "camera.json")
+    r = render(read_pointcloud(laz[0]), cam)
+    assert r.valid.mean() > 0.4
+    yy, xx = np.nonzero(r.valid)
+    rng = np.random.default_rng(0)
+    i = rng.choice(len(xx), 3000)
+    px = np.column_stack([xx[i], yy[i]]) + rng.uniform(-0.5, 0.5, (3000, 2))
+    df = backproject(cam, r, px)
+    assert df["valid"].mean() > 0.9
+    v = df[df["valid"]]
+    with rasterio.open(SAMPLE / "truth" / "dem.tif") as ds:
+        dem_h = np.array([s[0] for s in ds.sample(zip(v["E"], v["N"]))])
+    # true surface (nearest DEM cell, boulders inside cells): median within 0.1 m
+    assert abs(np.median(v["H"] - dem_h)) < 0.1

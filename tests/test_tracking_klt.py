@@ -160,21 +160,40 @@ def test_grid_queries_tracked_fraction():
 
 @pytest.mark.slow
 @pytest.mark.real
-def test_real_frames_against_authors_pips():
-    import cv2
+def test_real_frames_stable_area_still_and_close_to_authors_pips():
+    """First 5 weekly frames, the authors' 45x45 grid: after the residual-shift correction the
+    stable-zone points must stay still (truth: no motion); the moving zone is compared with
+    the authors' PIPs++ tracks (reported, loose)."""
+    import pandas as pd
+
+    gpd = pytest.importorskip("geopandas")
+    shapely = pytest.importorskip("shapely")
+    from timelapse_velocity.stabilize import shift_correction
 
     tracks = REAL / "authors_pips_tracks"
     if not tracks.exists():
         pytest.skip(f"real data absent: {REAL}")
     files = sorted((REAL / "images").glob("*.jpg"))[:5]
-    frames = [cv2.resize(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), (1024, 768), interpolation=cv2.INTER_AREA)
-              for f in files]
+    frames = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
     authors = np.stack([np.loadtxt(tracks / f"m220606170502705_raw_points{k}.txt") for k in range(1, 6)])
-    q = (authors[0] + 0.5) / 2 - 0.5                       # full-res px -> half-res px
-    res = make_tracker("klt").track(frames, q)
-    ours = (res.xy + 0.5) * 2 - 0.5
-    d = np.linalg.norm((ours - ours[0]) - (authors - authors[0]), axis=2)
-    med = [float(np.nanmedian(d[k][res.valid[k]])) for k in range(1, 5)]
-    print("median |KLT - PIPs++| displacement difference (full-res px), frames 1-4:", np.round(med, 2),
-          "valid fraction:", res.valid[1:].mean(axis=1).round(2))
-    assert max(med) < 3.0                                  # loose: two different trackers
+    ids = pd.read_csv(REAL / "authors_3d/tracked_coordinates_1.txt", sep="\t")
+    zones = gpd.read_file(REAL / "zones_derived.gpkg", layer="zones")
+    pts = shapely.points(ids["X"], ids["Y"])
+    in_zone = {z: np.zeros(len(authors[0]), bool) for z in ("stable", "moving")}
+    for _, row in zones.iterrows():
+        in_zone[row["zone"]][ids["ID"].to_numpy()[shapely.contains(row.geometry, pts)]] = True
+    stable, moving = in_zone["stable"], in_zone["moving"]
+
+    res = make_tracker("klt").track(frames, authors[0])
+    stats = {}
+    for name, xy in (("klt", np.where(res.valid[..., None], res.xy, np.nan)), ("pips", authors)):
+        corrected = xy - shift_correction(xy, stable)[:, None]
+        disp = np.linalg.norm(corrected - corrected[0], axis=2)
+        stats[name] = (np.nanmedian(disp[1:, stable], axis=1), np.nanmedian(disp[1:, moving], axis=1))
+    print("stable-zone median |displacement| px, KLT:", stats["klt"][0].round(2), "PIPs++:", stats["pips"][0].round(2))
+    print("moving-zone median |displacement| px, KLT:", stats["klt"][1].round(2), "PIPs++:", stats["pips"][1].round(2))
+    print("valid fraction stable / moving:", res.valid[1:, stable].mean(axis=1).round(2),
+          res.valid[1:, moving].mean(axis=1).round(2))
+    assert (stats["klt"][0] <= 1.0).all()                 # measured 0.28-0.44 px
+    assert res.valid[1:, stable].mean() >= 0.6
+    assert np.all(np.abs(stats["klt"][1] - stats["pips"][1]) <= 2.0)

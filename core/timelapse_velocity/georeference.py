@@ -47,7 +47,7 @@ def _camera_frame(camera: Camera, xyz: np.ndarray) -> np.ndarray:
 def _view_maps(camera: Camera, rendering, valid_map: np.ndarray):
     """(H*W, 3) map of the stored points: undistorted normalised x, y and inverse depth
     (1/m), NaN where not valid; interleaved so one gather fetches all three. Cached on the
-    rendering per camera pose."""
+    rendering per camera pose (do not modify a rendering's arrays in place afterwards)."""
     key = (camera.R.tobytes(), camera.C.tobytes())
     cached = getattr(rendering, "_view_maps_cache", None)
     if cached is not None and cached[0] == key:
@@ -86,17 +86,13 @@ def _interpolate(camera: Camera, maps, shape, qn, x, y, same_surface_rel, max_su
     fx, fy = x[inside] - x0[inside], y[inside] - y0[inside]
     base = y0[inside] * W + x0[inside]
     corners = (base, base + 1, base + W, base + W + 1)
-    dist2 = (fx * fx + fy * fy, (1 - fx) ** 2 + fy * fy, fx * fx + (1 - fy) ** 2,
-             (1 - fx) ** 2 + (1 - fy) ** 2)
     vals = [np.take(maps, c, axis=0) for c in corners]  # 4 x (K, 3): nx, ny, 1/z
     izs = [vv[:, 2] for vv in vals]
-    # reference surface: the valid neighbour nearest to the query
-    best = np.full(len(inside), np.inf)
-    iz_ref = np.full(len(inside), np.nan)
-    for izc, d2 in zip(izs, dist2):
-        better = np.isfinite(izc) & (d2 < best)
-        best = np.where(better, d2, best)
-        iz_ref = np.where(better, izc, iz_ref)
+    # reference surface: the nearest pixel centre's point, else the nearest surface (max 1/z)
+    near = (fx >= 0.5).astype(np.int64) + 2 * (fy >= 0.5)
+    iz_ref = np.choose(near, izs)
+    front = np.fmax(np.fmax(izs[0], izs[1]), np.fmax(izs[2], izs[3]))
+    iz_ref = np.where(np.isfinite(iz_ref), iz_ref, front)
     f = camera.focal_px
     qx, qy = qn[inside, 0], qn[inside, 1]
     lim2 = max_support_px * max_support_px

@@ -209,7 +209,8 @@ def _to_tensor(rgb, scale):
         h, w = rgb.shape[:2]
         rgb = cv2.resize(rgb, (max(16, round(w * scale)), max(16, round(h * scale))),
                          interpolation=cv2.INTER_AREA)
-    t = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div(255.0)[None]
+    rgb = np.array(rgb, dtype=np.uint8, order="C", copy=not rgb.flags.writeable)
+    t = torch.from_numpy(rgb).permute(2, 0, 1).float().div(255.0)[None]
     return t, rgb.shape[1], rgb.shape[0]
 
 

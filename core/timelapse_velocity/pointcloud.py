@@ -122,9 +122,19 @@ def _resolve_crs(file_crs, config_crs, path, key="pointcloud.crs"):
 
 
 def _needs_transform(src, project_crs: str) -> bool:
+    return not src.equals(_project_horizontal(project_crs), ignore_axis_order=True)
+
+
+def _project_horizontal(project_crs: str):
     from pyproj import CRS
 
-    return not src.equals(_horizontal(CRS.from_user_input(project_crs)), ignore_axis_order=True)
+    return _horizontal(CRS.from_user_input(project_crs))
+
+
+def _transform_target(project_crs: str) -> str:
+    """Horizontal part of the project CRS as text: heights pass through unchanged (LN02 in,
+    LN02 out; no vertical datum conversion is done)."""
+    return _crs_text(_project_horizontal(project_crs))
 
 
 # ---- LAS / LAZ ----------------------------------------------------------------------------
@@ -150,7 +160,8 @@ def read_pointcloud(path, *, crs: str | None = None, colour: str = "rgb",
 
     path: .las / .laz (LAZ via laspy's lazrs backend). crs: the configured
     ``pointcloud.crs``, used only when the file carries no CRS (the file's CRS wins, with a
-    warning when they differ). colour: "rgb" (16-bit LAS colours scaled to 8-bit) or
+    warning when they differ; only horizontal CRSs are compared and transformed, heights pass
+    through unchanged). colour: "rgb" (16-bit LAS colours scaled to 8-bit) or
     "intensity" (grey). Reads in chunks of ``CHUNK_POINTS`` so that only the output arrays
     are held in full.
     """
@@ -189,6 +200,7 @@ def read_pointcloud(path, *, crs: str | None = None, colour: str = "rgb",
         src = _resolve_crs(file_crs, crs, path)
         transform = _needs_transform(src, project_crs)
         src_text = _crs_text(src)
+        dst_text = _transform_target(project_crs) if transform else project_crs
 
         xyz = np.empty((n, 3), dtype=np.float64)
         col = np.empty((n, 3), dtype=np.uint16) if colour == "rgb" else np.empty(n, np.float32)
@@ -199,7 +211,7 @@ def read_pointcloud(path, *, crs: str | None = None, colour: str = "rgb",
             if transform:
                 from .crs import transform_xyz
 
-                block = transform_xyz(block, src_text, project_crs)
+                block = transform_xyz(block, src_text, dst_text)
             xyz[i:i + m] = block
             if colour == "rgb":
                 col[i:i + m, 0] = pts.red
@@ -299,7 +311,7 @@ def pointcloud_from_dem(dem_path, ortho_path, *, project_crs: str = "EPSG:2056",
     if _needs_transform(src, project_crs):
         from .crs import transform_xyz
 
-        xyz = transform_xyz(xyz, _crs_text(src), project_crs)
+        xyz = transform_xyz(xyz, _crs_text(src), _transform_target(project_crs))
     return PointCloud(xyz, rgb, project_crs, None, f"{dem_path} + {ortho_path}")
 
 

@@ -148,14 +148,22 @@ def _count_inliers(cam, px, xyz, thr) -> int:
     return int(np.count_nonzero(_reproj_errors(cam, px, xyz)[1] < thr))
 
 
-def _coverage_ok(px, inl, width, height, grid=4, min_per_cell=5, frac=0.7) -> bool:
-    p = px[inl]
-    if len(p) == 0:
+def _coverage_ok(px, inl, width, height, grid=4, min_per_cell=5, frac=0.7,
+                 min_cells_frac=0.5) -> bool:
+    """Do the inliers cover the image? On a ``grid`` x ``grid`` partition, a cell is covered
+    with >= ``min_per_cell`` inliers; of the cells that hold >= ``min_per_cell``
+    correspondences at all (sky and empty geometry cannot be covered), >= ``frac`` must be
+    covered, and covered cells must be >= ``min_cells_frac`` of the grid."""
+    def counts(p):
+        gx = np.clip((p[:, 0] / width * grid).astype(int), 0, grid - 1)
+        gy = np.clip((p[:, 1] / height * grid).astype(int), 0, grid - 1)
+        return np.bincount(gy * grid + gx, minlength=grid * grid)
+
+    if not np.any(inl):
         return False
-    gx = np.clip((p[:, 0] / width * grid).astype(int), 0, grid - 1)
-    gy = np.clip((p[:, 1] / height * grid).astype(int), 0, grid - 1)
-    counts = np.bincount(gy * grid + gx, minlength=grid * grid)
-    return np.count_nonzero(counts >= min_per_cell) >= frac * grid * grid
+    covered = np.count_nonzero(counts(px[inl]) >= min_per_cell)
+    occupied = np.count_nonzero(counts(px) >= min_per_cell)
+    return covered >= frac * occupied and covered >= min_cells_frac * grid * grid
 
 
 def _distortion_plausible(cam: Camera) -> bool:
@@ -170,14 +178,32 @@ def _distortion_plausible(cam: Camera) -> bool:
                 and max(abs(p1), abs(p2)) < 0.05)
 
 
-def _refine(cam, px, xyz_local, origin, inl, fit_focal, fit_pp, dist_mode, f_scale):
+def _refine(cam, px, xyz_local, origin, inl, fit_focal, fit_pp, dist_mode, f_scale,
+            priors=None):
+    """LM (soft-L1) on the inliers. ``priors``: None or (values (3,) f, cx, cy in px,
+    weights (3,) = prior_px_sigma / prior_sigma) -- Gaussian priors on the intrinsics,
+    expressed as pseudo-observations of ``f_scale``-sized pixel residuals."""
     from scipy.optimize import least_squares
 
     model = _Model(cam, origin, fit_focal, fit_pp, dist_mode)
     x0 = model.pack(cam)
     p, X = px[inl], xyz_local[inl]
-    sol = least_squares(lambda x: model.residuals(x, p, X).ravel(), x0, method="trf",
-                        loss="soft_l1", f_scale=f_scale, x_scale="jac", max_nfev=200)
+
+    def fun(x):
+        r = model.residuals(x, p, X).ravel()
+        if priors is None or not (fit_focal or fit_pp):
+            return r
+        _, _, f, cx, cy, _ = model.unpack(x)
+        vals, w = priors
+        extra = []
+        if fit_focal:
+            extra.append((f - vals[0]) * w[0])
+        if fit_pp:
+            extra += [(cx - vals[1]) * w[1], (cy - vals[2]) * w[2]]
+        return np.concatenate([r, extra])
+
+    sol = least_squares(fun, x0, method="trf", loss="soft_l1", f_scale=f_scale,
+                        x_scale="jac", max_nfev=200)
     return model.camera(sol.x)
 
 
@@ -267,7 +293,8 @@ def _ransac_dlt(px, xyz_local, thr, rng, max_iter=2000, conf=0.999):
 def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
            height: int | None = None, ransac_px: float = 2.0, fit_focal: bool = True,
            fit_principal_point: bool = True, distortion: str = "none", min_inliers: int = 6,
-           seed: int = 0) -> ResectionResult:
+           prior: Camera | None | str = "approx", focal_sigma_rel: float = 0.1,
+           principal_point_sigma_rel: float = 0.05, seed: int = 0) -> ResectionResult:
     """Robust camera resection from pixel <-> world correspondences.
 
     px: (N, 2) float pixels. xyz: (N, 3) float world points (project CRS, m).
@@ -276,6 +303,11 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
     width, height: image size (px); default from ``approx``.
     ransac_px: inlier threshold (px). distortion: "none" | "auto" (k1, k2 when inliers cover
     >= 70 % of a 4x4 grid with >= 5 each) | "k1k2" | "full" (k1 k2 p1 p2 k3).
+    prior: camera whose focal length and principal point act as weak Gaussian priors
+    (sigma ``focal_sigma_rel`` * f and ``principal_point_sigma_rel`` * max(W, H)); they only
+    matter where the points leave the intrinsics undetermined (e.g. a narrow band of far
+    points: principal point vs rotation, focal length vs distance). "approx" (default):
+    ``approx``; None: no priors.
     Raises RegistrationError when fewer than ``min_inliers`` inliers remain.
     """
     import cv2
@@ -345,12 +377,20 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
 
     # robust-fit the candidates, most initial inliers first; stop once one keeps >= 50 %
     candidates.sort(key=lambda c: -_count_inliers(c, P_, X_ + origin, start_thr))
+    prior_cam = approx if isinstance(prior, str) and prior == "approx" else prior
+    priors = None
+    if prior_cam is not None:
+        sig_px = max(0.5, ransac_px / 4)
+        sig_f = focal_sigma_rel * prior_cam.focal_px
+        sig_c = principal_point_sigma_rel * max(width, height)
+        priors = (np.array([prior_cam.focal_px, prior_cam.K[0, 2], prior_cam.K[1, 2]]),
+                  np.array([sig_px / sig_f, sig_px / sig_c, sig_px / sig_c]))
     best = None
     for cam in candidates:
         if best is not None and best[1].sum() >= 0.5 * len(P_):
             break
         fitted = _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal,
-                             fit_principal_point, distortion, width, height)
+                             fit_principal_point, distortion, width, height, priors)
         if best is None or (fitted[1].sum(), -fitted[2]) > (best[1].sum(), -best[2]):
             best = fitted
     cam, inl_ok, rmse, dist_fitted = best
@@ -365,7 +405,7 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
 
 
 def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, distortion,
-                width, height):
+                width, height, priors=None):
     """Alternate LM refinement and inlier selection with a threshold shrinking to ransac_px."""
     X_world = X_ + origin
     _, err = _reproj_errors(cam, P_, X_world)
@@ -378,20 +418,26 @@ def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, di
     dist_fitted = False
     prev = None
     trials = 0
+    fit_pp_wanted = fit_pp
     for _ in range(10):
         if inl.sum() < 6:
             break
+        # the principal point trades with the rotation unless the points cover the image
+        fit_pp = fit_pp_wanted and _coverage_ok(P_, inl, width, height)
         cam = _refine(cam, P_, X_, origin, inl, fit_focal, fit_pp, dist_mode,
-                      f_scale=max(0.5, thr / 4))
+                      f_scale=max(0.5, thr / 4), priors=priors)
         _, err = _reproj_errors(cam, P_, X_world)
         thr = max(ransac_px, thr / 2)
         inl = err < thr
         if distortion == "auto" and dist_mode == "none" and trials < 4 and inl.sum() >= 12:
             # try k1, k2: keep them when they explain clearly more points (the inlier set of
             # a distortion-free model may still miss the image border) or when they cover it
+            # the trial uses every point within 8x the threshold: a distortion-free model
+            # rejects the image border, which is where k1, k2 show
             trials += 1
-            trial = _refine(cam, P_, X_, origin, inl, fit_focal, fit_pp, "k1k2",
-                            f_scale=max(0.5, thr / 4))
+            wide = err < 8.0 * max(thr, ransac_px * 2)
+            trial = _refine(cam, P_, X_, origin, wide, fit_focal, fit_pp, "k1k2",
+                            f_scale=max(0.5, thr / 2), priors=priors)
             t_inl = _reproj_errors(trial, P_, X_world)[1] < thr
             if _distortion_plausible(trial) and (
                     t_inl.sum() > 1.05 * inl.sum()
@@ -411,7 +457,7 @@ def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, di
             cam.dist[:] = 0.0
             for _ in range(3):
                 cam = _refine(cam, P_, X_, origin, inl, fit_focal, fit_pp, "none",
-                              f_scale=max(0.5, ransac_px / 4))
+                              f_scale=max(0.5, ransac_px / 4), priors=priors)
                 _, err = _reproj_errors(cam, P_, X_world)
                 inl = err < ransac_px
     elif distortion in ("k1k2", "full"):
@@ -589,7 +635,7 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
         try:
             res = resect(px_real[use], xyz[use], cam, ransac_px=ransac_px,
                          distortion=distortion, min_inliers=min_inliers, fit_focal=fit_focal,
-                         fit_principal_point=fit_principal_point)
+                         fit_principal_point=fit_principal_point, prior=approx)
         except RegistrationError as exc:
             history.append(info)
             fail(f"iteration {it + 1}: {exc}", rendering, matches, use)

@@ -1,10 +1,12 @@
 """Render a coloured PointCloud as seen by a Camera: synthetic image + per-pixel XYZ map.
 
 Steps (all vectorised, float32 after shifting to the camera centre as local origin):
-projection with the camera's distortion, frustum culling, a z-buffer over range-dependent
-square point footprints (``ceil(spacing * f / depth)`` px), occlusion clean-up (drop points
-seen through gaps of closer surfaces) and radiometric gap filling of empty pixels inside the
-surface (sky, i.e. pixels far from any geometry, stays black and empty).
+projection with the camera's distortion, frustum culling, range-dependent square point
+footprints (``ceil(spacing * f / depth)`` px), a z-buffer with one ``np.minimum.at`` over
+int64 keys (front-surface depth bucket, then distance to the pixel centre, then point index),
+occlusion clean-up (drop points seen through gaps of closer surfaces) and radiometric gap
+filling of empty pixels inside the surface (sky, i.e. pixels far from any geometry, stays
+black and empty).
 """
 from __future__ import annotations
 
@@ -79,6 +81,9 @@ class Rendering:
                 d = {k: z[k] for k in z.files}
         except (OSError, ValueError, EOFError) as exc:
             raise InputError(f"cannot read rendering ({exc})", path=path) from None
+        if {"xyz", "range_m"} <= set(d):  # full maps (older files)
+            return cls(d["image"], d["xyz"], d["range_m"], d["valid"].astype(bool),
+                       d.get("filled"), d.get("point_index"))
         missing = {"image", "valid", "xyz_valid", "range_valid"} - set(d)
         if missing:
             raise InputError(f"rendering file lacks arrays {sorted(missing)}; expected a file "
@@ -102,9 +107,10 @@ class Rendering:
                    pidx)
 
 
-def _normalised_limits(camera: Camera, margin_px: float) -> tuple[float, float, float, float, float]:
+def _normalised_limits(camera: Camera, margin_px: float) -> tuple[float, ...]:
     """Undistorted normalised bounds (xmin, xmax, ymin, ymax) of the image + margin, and the
-    largest r^2 for which the distortion model is trusted (monotonic region)."""
+    r^2 beyond which points are culled (1.3 x that of the image border, with distortion) so
+    that the fold-back of the distortion polynomial cannot wrap far-off points into view."""
     w, h = camera.width, camera.height
     xs = np.linspace(-0.5 - margin_px, w - 0.5 + margin_px, 17)
     ys = np.linspace(-0.5 - margin_px, h - 0.5 + margin_px, 13)
@@ -157,12 +163,15 @@ def _project_chunk(xyz: np.ndarray, camera: Camera, R32: np.ndarray, lims, near:
 def render(cloud, camera: Camera, *, fill: bool = True, point_size="auto",
            spacing_m: float | None = None, max_point_px: int = 8, near_m: float = 0.5,
            occlusion_window: int = 7, occlusion_rel: float = 0.08, fill_window: int = 9,
-           chunk_points: int = 2_000_000) -> Rendering:
+           surface_tol: float = 0.03, chunk_points: int = 2_000_000) -> Rendering:
     """Render ``cloud`` (PointCloud in the camera's CRS) seen by ``camera`` -> Rendering.
 
     point_size: "auto" (square footprint of ``ceil(spacing * f / depth)`` px, clipped to
     1..max_point_px, spacing from ``spacing_m`` or ``cloud.spacing()``) or an int (px).
     near_m: points closer than this along the optical axis are ignored.
+    surface_tol: relative width of the depth buckets (rounded to a power of 2); points in
+    a pixel's nearest bucket form its front surface, and of those the one projecting closest
+    to the pixel centre is kept.
     occlusion_window (px, odd; 0/1 disables) and occlusion_rel: a point is dropped when its
     depth exceeds the minimum depth in the window by more than ``occlusion_rel`` (relative).
     fill: fill empty pixels whose ``fill_window`` x ``fill_window`` neighbourhood closure
@@ -175,7 +184,14 @@ def render(cloud, camera: Camera, *, fill: bool = True, point_size="auto",
     if len(xyz_all) >= 2 ** 31:
         raise InputError("too many points for one rendering (>= 2^31); subsample the cloud")
     if point_size == "auto":
-        spacing = float(spacing_m) if spacing_m else float(cloud.spacing())
+        if spacing_m:
+            spacing = float(spacing_m)
+        elif hasattr(cloud, "spacing"):
+            spacing = float(cloud.spacing())
+        else:  # any object with xyz / rgb arrays
+            from .pointcloud import PointCloud
+
+            spacing = PointCloud(xyz_all, rgb_all).spacing()
         fixed = None
     else:
         fixed = int(point_size)
@@ -187,45 +203,61 @@ def render(cloud, camera: Camera, *, fill: bool = True, point_size="auto",
     lims = _normalised_limits(camera, margin_px=float(half_max))
     R32 = camera.R.astype(np.float32)
 
-    # z-buffer: per-pixel minimum of int64 keys (float32 depth bits << 32 | point index);
-    # positive float32 bit patterns sort like the floats, so one minimum gives both.
-    buf = np.full(W * H, _EMPTY_KEY, dtype=np.int64)
-    for start in range(0, len(xyz_all), chunk_points):
-        block = xyz_all[start:start + chunk_points]
-        idx, u, v, z = _project_chunk(block, camera, R32, lims, near_m)
-        if fixed is None:
-            size = np.clip(np.ceil(np.float32(spacing) * f / z), 1, max_point_px).astype(np.int8)
-        else:
-            size = np.full(len(z), fixed, dtype=np.int8)
-        gidx = (idx + start).astype(np.int64)
-        key = (z.astype(np.float32).view(np.int32).astype(np.int64) << 32) | gidx
-        counts = np.bincount(size, minlength=2)
-        sizes = np.flatnonzero(counts)
-        for s in sizes:
-            s = int(s)
-            sel = np.flatnonzero(size == s) if len(sizes) > 1 else slice(None)
-            # the s x s pixels nearest to (u, v): first column/row = round(u - (s - 1) / 2)
-            half = np.float32((s - 1) / 2.0 - 0.5)
-            u0 = np.floor(u[sel] - half).astype(np.int32)
-            v0 = np.floor(v[sel] - half).astype(np.int32)
-            ks = key[sel]
-            for dy in range(s):
-                vv = v0 + dy
-                for dx in range(s):
-                    uu = u0 + dx
-                    ok = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
-                    if ok.all():
-                        np.minimum.at(buf, vv * W + uu, ks)
-                    else:
-                        np.minimum.at(buf, vv[ok] * W + uu[ok], ks[ok])
+    def splats():
+        """Yield (pixel index int32, depth float32, distance^2 to the pixel centre float32,
+        cloud index int64) for every pixel covered by every point in view."""
+        for start in range(0, len(xyz_all), chunk_points):
+            idx, u, v, z = _project_chunk(xyz_all[start:start + chunk_points], camera, R32,
+                                          lims, near_m)
+            if fixed is None:
+                size = np.clip(np.ceil(np.float32(spacing) * f / z), 1,
+                               max_point_px).astype(np.int8)
+            else:
+                size = np.full(len(z), fixed, dtype=np.int8)
+            gidx = idx.astype(np.int64) + start
+            sizes = np.flatnonzero(np.bincount(size, minlength=2))
+            for s in sizes:
+                s = int(s)
+                sel = np.flatnonzero(size == s) if len(sizes) > 1 else slice(None)
+                # the s x s pixels nearest to (u, v): first column/row = round(u - (s - 1) / 2)
+                half = np.float32((s - 1) / 2.0 - 0.5)
+                us, vs, zs, gs = u[sel], v[sel], z[sel], gidx[sel]
+                u0 = np.floor(us - half).astype(np.int32)
+                v0 = np.floor(vs - half).astype(np.int32)
+                for dy in range(s):
+                    vv = v0 + dy
+                    ddv = (vs - vv.astype(np.float32)) ** 2
+                    for dx in range(s):
+                        uu = u0 + dx
+                        d2 = (us - uu.astype(np.float32)) ** 2 + ddv
+                        ok = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+                        if ok.all():
+                            yield vv * W + uu, zs, d2, gs
+                        else:
+                            yield vv[ok] * W + uu[ok], zs[ok], d2[ok], gs[ok]
 
+    # z-buffer on one int64 key per covered pixel:
+    #   depth bucket << 48 | squared distance to the pixel centre (16 bits, 1/1024 px^2) << 32
+    #   | point index.
+    # The bucket is the float32 depth's bit pattern (exponent + top mantissa bits, which
+    # sorts like the depth) cut to a relative width ~surface_tol. The nearest bucket (front
+    # surface) wins; within it, the point projecting closest to the pixel centre: no bias
+    # towards the near edge of the pixel, Voronoi-like footprints.
+    mant_bits = int(np.clip(np.round(-np.log2(surface_tol)), 1, 7))
+    shift = 23 - mant_bits  # bucket < 2^(31 - shift) <= 2^15: the key stays positive
+    buf = np.full(W * H, _EMPTY_KEY, dtype=np.int64)
+    for lin, zs, d2, gs in splats():
+        bucket = (zs.view(np.int32) >> shift).astype(np.int64)
+        d2q = np.minimum(d2 * np.float32(1024.0), np.float32(65535.0)).astype(np.int64)
+        np.minimum.at(buf, lin, (bucket << 48) | (d2q << 32) | gs)
 
     flat_hit = np.flatnonzero(buf != _EMPTY_KEY)
-    won = buf[flat_hit]
-    depth = np.full(H * W, np.inf, dtype=np.float32)
-    depth[flat_hit] = (won >> 32).astype(np.int32).view(np.float32)
-    depth = depth.reshape(H, W)
-    won = won & 0xFFFFFFFF
+    won = buf[flat_hit] & 0xFFFFFFFF
+    pts = xyz_all[won]  # (M, 3) float64 kept points
+    rel = pts - camera.C
+    zw = np.full(H * W, np.inf, dtype=np.float32)  # depth of the kept point (m)
+    zw[flat_hit] = rel @ camera.R[2]
+    depth = zw.reshape(H, W)
 
     # occlusion clean-up: far points seen through gaps of a closer surface
     if occlusion_window and occlusion_window > 1:
@@ -233,9 +265,9 @@ def render(cloud, camera: Camera, *, fill: bool = True, point_size="auto",
 
         kern = np.ones((int(occlusion_window), int(occlusion_window)), np.uint8)
         local_min = cv2.erode(depth, kern, borderType=cv2.BORDER_REPLICATE).ravel()
-        d_hit = depth.ravel()[flat_hit]
-        keep = d_hit <= local_min[flat_hit] * np.float32(1.0 + occlusion_rel)
-        flat_hit, won = flat_hit[keep], won[keep]
+        keep = zw[flat_hit] <= local_min[flat_hit] * np.float32(1.0 + occlusion_rel)
+        if not keep.all():
+            flat_hit, won, pts, rel = flat_hit[keep], won[keep], pts[keep], rel[keep]
 
     valid = np.zeros(H * W, dtype=bool)
     valid[flat_hit] = True
@@ -246,13 +278,11 @@ def render(cloud, camera: Camera, *, fill: bool = True, point_size="auto",
     image = np.zeros((H * W, 3), dtype=np.uint8)
     image[flat_hit] = rgb_all[won]
     image = image.reshape(H, W, 3)
-    pts = xyz_all[won]
     xyz_map = np.full((H * W, 3), np.nan, dtype=np.float64)
     xyz_map[flat_hit] = pts
     xyz_map = xyz_map.reshape(H, W, 3)
     range_map = np.full(H * W, np.nan, dtype=np.float32)
-    dx, dy, dz = (pts[:, i] - camera.C[i] for i in range(3))
-    range_map[flat_hit] = np.sqrt(dx * dx + dy * dy + dz * dz)
+    range_map[flat_hit] = np.sqrt(np.einsum("ij,ij->i", rel, rel))
     range_map = range_map.reshape(H, W)
 
     filled = np.zeros((H, W), dtype=bool)

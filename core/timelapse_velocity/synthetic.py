@@ -189,12 +189,13 @@ def scene_params(seed: int = 0, width: int = 1024, height: int = 768, n_frames: 
                    "pitch_deg": 9.0 + float(rng.uniform(-0.3, 0.3)),
                    "roll_deg": 0.4 + float(rng.uniform(-0.2, 0.2))}
     p.update({"width": int(width), "height": int(height), "n_frames": int(n_frames),
-              "start": start, "uav_days_before": UAV_DAYS_BEFORE})
+              "start": start, "uav_days_before": UAV_DAYS_BEFORE,
+              "tracer_step_m": 1.0 if width >= 512 else 2.0})
     return p
 
 
 def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
-               height: int = 768, start: str = "2022-06-06", uav_spacing_m: float = 0.42,
+               height: int = 768, start: str = "2022-06-06", uav_spacing_m: float = 0.33,
                jitter_frames=None, fog_frames=None, snow_frames=None, write_pointcloud=True,
                progress=None) -> dict:
     """Write the sample scene into ``out_dir``; return a summary dict (also truth/scene.json).
@@ -219,7 +220,7 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
     report("world", 0.0)
     params = scene_params(seed, width, height, n_frames, start)
     model = SceneModel(params)
-    tracer = TerrainTracer(model)
+    tracer = TerrainTracer(model, step=params["tracer_step_m"])
     ref = true_reference_camera(params, width, height)
     frames = _frame_schedule(seed, n_frames, start, jitter_frames, fog_frames, snow_frames)
     t_ref = frames[0]["time"]
@@ -348,7 +349,8 @@ def load_truth(scene_dir) -> dict:
 
 def _tracer(truth) -> TerrainTracer:
     if "tracer" not in truth:
-        truth["tracer"] = TerrainTracer(truth["model"])
+        truth["tracer"] = TerrainTracer(truth["model"],
+                                        step=truth["scene"]["params"].get("tracer_step_m", 1.0))
     return truth["tracer"]
 
 

@@ -221,9 +221,9 @@ def snow_cover(model: SceneModel, x, y, z, kind: str) -> np.ndarray:
     seed = model.params["seed"]
     n = fbm(x, y, seed + 71, [35.0, 12.0, 4.0], [1.0, 0.5, 0.25])
     if kind == "remaining":
-        return _smooth01((z - 2870.0 + 25.0 * n) / 6.0)
+        return _smooth01((z - 2915.0 + 35.0 * n) / 5.0)
     if kind == "remaining_less":
-        return _smooth01((z - 2900.0 + 25.0 * n) / 6.0)
+        return _smooth01((z - 2945.0 + 35.0 * n) / 5.0)
     fine = fbm(x, y, seed + 81, [3.0, 1.2], [1.0, 0.6])
     return np.clip(0.35 + 0.35 * fine + 0.25 * n + (z - 2850.0) / 200.0, 0.0, 0.9)
 

@@ -136,8 +136,8 @@ def default_params(seed: int = 0) -> dict:
         "gully": [185.0, 14.0, 9.0],  # l, width, depth
         "lobe": {"front_s": 135.0, "front_curv": 0.0045, "top_s": 360.0, "half_width": 100.0,
                  "thickness": 7.0, "front_w": 4.5},
-        "rough": {"wavelengths": [60.0, 21.0, 7.0, 2.6], "amplitudes": [3.0, 1.0, 0.3, 0.08]},
-        "body": {"toe": 9.0, "front_taper": 14.0, "top_taper": 40.0, "side_taper": 28.0,
+        "rough": {"wavelengths": [60.0, 21.0, 7.0], "amplitudes": [3.0, 0.9, 0.12]},
+        "body": {"toe": 6.0, "front_taper": 10.0, "top_taper": 22.0, "side_taper": 16.0,
                  "v_base": 0.085, "v_core": 0.10, "core_s": 240.0, "core_l": 0.0,
                  "core_sigma_s": 95.0, "core_sigma_l": 60.0, "spots": spots},
         "vgrid_step": 0.5,
@@ -198,7 +198,7 @@ class SceneModel:
         rough = fbm(x, y, seed + 11, r["wavelengths"], r["amplitudes"])
         # transverse ridges on the lobe (typical rock-glacier surface)
         lobe = self._lobe_sl(s, l) / self.params["lobe"]["thickness"]
-        ridges = 0.6 * lobe * np.sin(2 * np.pi * (s + 0.004 * l * l) / 17.0
+        ridges = 0.35 * lobe * np.sin(2 * np.pi * (s + 0.004 * l * l) / 17.0
                                      + 1.5 * value_noise(x / 40.0, y / 40.0, seed + 5))
         return self._smooth_sl(s, l) + rough + ridges
 

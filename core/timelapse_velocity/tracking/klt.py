@@ -9,8 +9,10 @@ not matter):
 2. every alive point is then tracked by LK directly from frame 0 (forward-backward
    checked): this refines accepted points (no drift accumulates over the batch) and
    recovers missing ones at the position predicted from their recent velocity;
-3. what is still missing is searched by template matching (TM_CCOEFF_NORMED, sub-pixel
-   parabola peak) in a window around the prediction;
+3. points that missed only frame t-1 are tracked t-2 -> t; what is still missing is
+   searched by template matching (TM_CCOEFF_NORMED against the frame-0 and last-good
+   templates, sub-pixel parabola peak) in a window around the prediction; a point missing
+   for more than ``max_gap`` frames is given up;
 4. a frame where fewer than ``min_frame_fraction`` of the points pass is unusable as a
    whole (fog, snow): FLAG_UNSTABLE_FRAME for all its points.
 A point recovered after a gap gets positions linearly interpolated in time in the frames it
@@ -34,6 +36,7 @@ DEFAULT_OPTIONS: dict = {
     "lk_iterations": 15,        # LK iterations per level (stop earlier at 0.01 px)
     "fb_max_px": 0.75,          # forward-backward error above this -> FLAG_FB_FAIL
     "ncc_min": 0.4,             # accept an LK result when NCC with a template >= this
+    "recover_ncc": 0.5,         # accept an LK recovery of a missing point when NCC >= this
     "redetect_ncc": 0.6,        # accept a template re-detection when its NCC peak >= this
     "template_half": 10,        # template = (2 half + 1)^2 px
     "search_px": 16,            # search radius / largest jump from the prediction (px) + motion/2
@@ -41,13 +44,13 @@ DEFAULT_OPTIONS: dict = {
     "anchor": True,             # refine each position by LK directly from frame 0
     "anchor_max_jump_px": 1.5,  # the anchored position must stay this close to the chained one
     "normalize": "local",       # "local" (mean/std), "clahe" or "none"
-    "norm_size": 31,            # box size (px) of the local normalisation
+    "norm_size": 15,            # box size (px, >= 12) of the local normalisation
     "min_frame_fraction": 0.3,  # below this share of points passing, a frame is unusable
-    "max_gap": None,            # give up a point after this many missed frames (None: never)
+    "max_gap": 4,               # give up a point missing for more frames than this (None: never)
 }
 
 
-def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 31) -> np.ndarray:
+def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 15) -> np.ndarray:
     """Brightness-normalised copy of an (H, W) uint8 image (robust to gain/offset changes).
 
     "local": 128 + 40 (I - local mean) / (local std + 2), with mean and std over ``size`` px
@@ -248,8 +251,8 @@ class KLTTracker:
                 pa = np.full((len(idx), 2), np.nan)
                 ok = np.zeros(len(idx), bool)
                 fb = np.full(len(idx), np.inf)
-                # accepted points start within a pixel or two: two pyramid levels suffice
-                for part, level in ((was_ok, 1), (~was_ok, None)):
+                # accepted points start within a pixel or two: full resolution suffices
+                for part, level in ((was_ok, 0), (~was_ok, None)):
                     if part.any():
                         pa[part], ok[part], fb[part] = self._lk_fb(get_norm(0), img_t, q[idx[part]],
                                                                    start[part], max_level=level)
@@ -260,11 +263,30 @@ class KLTTracker:
                 far = o["search_px"] + 0.5 * np.linalg.norm(vel[idx], axis=1) * gaps
                 rec = ~was_ok & ok & (jump <= far)
                 if rec.any():
-                    c0 = _ncc(tmpl0[idx[rec]], _patches(img_t, pa[rec], half))
-                    good = idx[rec][c0 >= max(o["ncc_min"], 0.5)]
-                    new_p[good] = pa[rec][c0 >= max(o["ncc_min"], 0.5)]
+                    patch = _patches(img_t, pa[rec], half)
+                    c = np.maximum(_ncc(tmpl0[idx[rec]], patch), _ncc(tmpl_last[idx[rec]], patch))
+                    good = c >= o["recover_ncc"]
+                    new_p[idx[rec][good]] = pa[rec][good]
+                    accepted[idx[rec][good]] = True
+                    n_anchor_found = int(good.sum())
+            # 3b) still missing after one missed frame (fog, a passing cloud): LK from frame
+            #     t-2 to the prediction (one call; longer gaps are left to the template search)
+            n_gap_found = 0
+            miss = np.flatnonzero(alive & ~accepted & (last_t == t - 2))
+            for r in ([t - 2] if len(miss) >= 10 else []):
+                sel = miss
+                pred = last_p[sel] + vel[sel] * (t - r)
+                p1, ok, fb = self._lk_fb(get_norm(int(r)), img_t, last_p[sel], pred)
+                far = o["search_px"] + 0.5 * np.linalg.norm(vel[sel], axis=1) * (t - r)
+                ok &= (fb <= o["fb_max_px"]) & self._inside(p1, w, h) \
+                    & (np.linalg.norm(p1 - pred, axis=1) <= far)
+                if ok.any():
+                    patch = _patches(img_t, p1[ok], half)
+                    c = np.maximum(_ncc(tmpl0[sel[ok]], patch), _ncc(tmpl_last[sel[ok]], patch))
+                    good = sel[ok][c >= o["recover_ncc"]]
+                    new_p[good] = p1[ok][c >= o["recover_ncc"]]
                     accepted[good] = True
-                    n_anchor_found = len(good)
+                    n_gap_found += len(good)
             # 4) template re-detection (frame-0 and last-good templates) of what is still
             #    missing, in a window around the position predicted from the recent velocity
             lost_idx = np.flatnonzero(alive & ~accepted)
@@ -285,7 +307,8 @@ class KLTTracker:
             unstable = len(idx_alive) >= 10 and accepted[idx_alive].sum() < o["min_frame_fraction"] * n_alive
             self.stats.append({"frame": t, "n_alive": len(idx_alive), "n_lk_ok": n_lk_ok,
                                "n_appearance_ok": n_ncc_ok, "n_redetected": n_redetected,
-                               "n_anchor_recovered": n_anchor_found, "n_accepted": int(accepted.sum()),
+                               "n_anchor_recovered": n_anchor_found,
+                               "n_gap_recovered": n_gap_found, "n_accepted": int(accepted.sum()),
                                "unstable": bool(unstable)})
             if unstable:
                 accepted[:] = False
@@ -319,7 +342,7 @@ class KLTTracker:
             if o["max_gap"] is not None:
                 alive &= (t - last_t) <= o["max_gap"]
             # free normalised frames no longer referenced
-            keep = {0, t}
+            keep = {0, t - 1, t}
             for k in [k for k in norm if k not in keep]:
                 del norm[k]
             if progress is not None:

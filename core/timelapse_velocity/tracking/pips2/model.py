@@ -50,11 +50,11 @@ class _ResBlock2d(nn.Module):
             self.downsample = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride=stride), nn.InstanceNorm2d(c_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = F.relu(self.norm1(self.conv1(x)))
-        y = F.relu(self.norm2(self.conv2(y)))
+        y = F.relu(self.norm1(self.conv1(x)), inplace=True)
+        y = F.relu(self.norm2(self.conv2(y)), inplace=True)
         if self.downsample is not None:
             x = self.downsample(x)
-        return F.relu(x + y)
+        return F.relu(x + y, inplace=True)
 
 
 class BasicEncoder(nn.Module):
@@ -74,8 +74,9 @@ class BasicEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h8, w8 = x.shape[-2] // self.stride, x.shape[-1] // self.stride
-        x = F.relu(self.norm1(self.conv1(x)))
+        x = F.relu(self.norm1(self.conv1(x)), inplace=True)
         a = self.layer1(x)
+        del x
         b = self.layer2(a)
         c = self.layer3(b)
         d = self.layer4(c)
@@ -83,7 +84,7 @@ class BasicEncoder(nn.Module):
             [F.interpolate(t, (h8, w8), mode="bilinear", align_corners=True) for t in (a, b, c, d)], dim=1
         )
         del a, b, c, d
-        x = F.relu(self.norm2(self.conv2(cat)))
+        x = F.relu(self.norm2(self.conv2(cat)), inplace=True)
         return self.conv3(x)
 
 
@@ -242,7 +243,7 @@ def feature_pyramid(fmaps: torch.Tensor, levels: int = CORR_LEVELS) -> list[torc
     """(M, C, H, W) -> list of ``levels`` maps, each average-pooled x2 from the previous."""
     pyr = [fmaps]
     for _ in range(levels - 1):
-        pyr.append(F.avg_pool2d(pyr[-1], 2, stride=2))
+        pyr.append(F.avg_pool2d(pyr[-1], 2, stride=2).contiguous(memory_format=torch.channels_last))
     return pyr
 
 
@@ -270,11 +271,12 @@ class Pips2(nn.Module):
         if chunk_frames is None:
             chunk_frames = self.chunk_frames or max(1, int(2_000_000 // max(h * w, 1)))
         par = next(self.parameters())
-        out = []
+        # stored channels-last, so that the correlation's flat (S*h*w, C) view needs no copy
+        out = torch.empty(s, h // self.stride, w // self.stride, LATENT_DIM, device=par.device, dtype=par.dtype)
         for i in range(0, s, chunk_frames):
             x = rgbs[i : i + chunk_frames].to(par.device, par.dtype)
-            out.append(self.fnet(2.0 * (x / 255.0) - 1.0))
-        return torch.cat(out, dim=0)
+            out[i : i + chunk_frames] = self.fnet(2.0 * (x / 255.0) - 1.0).permute(0, 2, 3, 1)
+        return out.permute(0, 3, 1, 2)
 
     @staticmethod
     def channels_last(pyramid: list[torch.Tensor]) -> list[tuple[torch.Tensor, int, int]]:

@@ -1,0 +1,117 @@
+"""Validate a run against a survey table given at run time (QGIS layer, notebook frame).
+
+The validate stage reads its survey points from ``[validation]`` in project.toml, and the
+track stage tracks the visible survey points, so a survey chosen later must go through both.
+:func:`write_survey_csv` normalises a table to ``point_id,time,E,N,H,source`` in the project
+CRS; :func:`validate_with_survey` runs the pipeline until ``validate`` with a copy of the
+project whose ``[validation]`` names that CSV (track, georeference, kinematics and validate
+rerun the first time; an unchanged CSV is not rewritten, so a second run is up to date) and
+writes ``<output_dir>/validation.csv``. project.toml itself is never modified: a later
+``timelapse-velocity run project.toml`` with another ``[validation]`` reruns those stages.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .config import Project, replace
+from .errors import InputError
+from .io_utils import atomic_write_text
+
+#: columns of the normalised survey CSV
+SURVEY_COLUMNS = ("point_id", "time", "E", "N", "H", "source")
+#: default file name of the normalised survey table, inside the output folder
+SURVEY_CSV_NAME = "survey_selected.csv"
+
+
+def _time_text(value) -> str:
+    """A survey time -> ISO 8601 text (offset kept when known; '' for missing)."""
+    if value is None or (isinstance(value, float) and np.isnan(value)):
+        return ""
+    if isinstance(value, str):
+        return value.strip()
+    try:
+        ts = pd.Timestamp(value)
+    except (TypeError, ValueError):
+        return str(value).strip()
+    return "" if ts is pd.NaT else ts.isoformat()
+
+
+def write_survey_csv(path, rows: pd.DataFrame, *, crs: str, project_crs: str,
+                     source: str | None = None) -> Path:
+    """Write survey rows as ``point_id,time,E,N,H,source`` (E, N, H in ``project_crs``, m).
+
+    rows: DataFrame with ``point_id``, ``time`` (ISO strings or datetimes; naive ones are read
+    later in the project's time zone), ``E``, ``N``, ``H`` (metres, in ``crs``) and optionally
+    ``source`` (default ``source`` or 'survey'). The file is rewritten only when its content
+    changes, so the pipeline's fingerprints stay valid. Returns the path.
+    """
+    from .crs import transform_xyz
+
+    path = Path(path)
+    missing = [c for c in ("point_id", "time", "E", "N", "H") if c not in rows.columns]
+    if missing:
+        raise InputError(f"survey table lacks column(s) {missing}; expected "
+                         f"{list(SURVEY_COLUMNS)}", path=path, key="validation.columns")
+    if rows.empty:
+        raise InputError("the survey table has no rows", path=path, key="validation.path")
+    xyz = rows[["E", "N", "H"]].apply(pd.to_numeric, errors="coerce").to_numpy(float)
+    bad = np.flatnonzero(~np.isfinite(xyz).all(axis=1))
+    if len(bad):
+        raise InputError(f"survey rows {[int(i) + 1 for i in bad[:10]]} have no numeric E/N/H "
+                         "(check the height field or the layer's Z values)", path=path,
+                         key="validation.columns")
+    xyz = transform_xyz(xyz, crs, project_crs)
+    src = rows["source"].fillna(source or "survey").astype(str) if "source" in rows.columns \
+        else pd.Series([source or "survey"] * len(rows), index=rows.index)
+    out = pd.DataFrame({"point_id": rows["point_id"].astype(str).str.strip().to_numpy(),
+                        "time": [_time_text(t) for t in rows["time"]],
+                        "E": xyz[:, 0], "N": xyz[:, 1], "H": xyz[:, 2],
+                        "source": src.to_numpy()})
+    text = out.to_csv(index=False, float_format="%.4f", lineterminator="\n")
+    if not (path.is_file() and path.read_text(encoding="utf-8") == text):
+        atomic_write_text(path, text)
+    return path
+
+
+def project_with_survey(project: Project, survey_csv, *, timezone: str | None = None,
+                        time_format: str | None = None, keep_extra: bool = False) -> Project:
+    """Copy of ``project`` whose ``[validation]`` reads ``survey_csv`` (written by
+    :func:`write_survey_csv`, project CRS); ``keep_extra`` keeps ``[[validation.extra]]``."""
+    return replace(project, "validation", path=Path(survey_csv), crs=project.project.crs,
+                   columns={}, source=None, time_format=time_format, dayfirst=False,
+                   timezone=timezone, extra=project.validation.extra if keep_extra else ())
+
+
+def write_validation(project: Project) -> pd.DataFrame:
+    """The validate stage's table (work/validation.parquet) -> ``<output_dir>/validation.csv``
+    (written when not empty); returns the table."""
+    from .export.tables import write_validation_csv
+
+    val = pd.read_parquet(project.work_dir / "validation.parquet")
+    if not val.empty:
+        write_validation_csv(project.output_dir / "validation.csv", val)
+    return val
+
+
+def validate_with_survey(project: Project, survey_csv, *, timezone: str | None = None,
+                         time_format: str | None = None, keep_extra: bool = False,
+                         force: bool = False, progress=None) -> pd.DataFrame:
+    """Run the pipeline until ``validate`` against ``survey_csv`` and write
+    ``<output_dir>/validation.csv`` -> the validation table (ARCHITECTURE §5, + "MAE" row;
+    empty when no survey point could be tracked).
+
+    ``progress``: the pipeline's progress factory (default none).
+    """
+    from .pipeline import NullProgress, run
+
+    p = project_with_survey(project, survey_csv, timezone=timezone, time_format=time_format,
+                            keep_extra=keep_extra)
+    run(p, until="validate", force=force, progress=progress or NullProgress)
+    return write_validation(p)
+
+
+__all__ = ["SURVEY_COLUMNS", "SURVEY_CSV_NAME", "write_survey_csv", "project_with_survey",
+           "write_validation", "validate_with_survey"]
