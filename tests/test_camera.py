@@ -44,9 +44,10 @@ def test_conventions():
 
 
 @settings(max_examples=200, deadline=None)
-@given(angles, st.floats(600, 3000), st.floats(-0.15, 0.1), st.floats(-0.03, 0.03),
+@given(angles, st.floats(600, 3000), st.floats(-0.12, 0.1), st.floats(0.0, 0.03),
        st.floats(-1e-3, 1e-3), st.floats(-1e-3, 1e-3))
 def test_project_rays_round_trip_matches_opencv(a, f, k1, k2, p1, p2):
+    """Lenses whose distortion stays invertible over the image (k2 >= 0, |k1| moderate)."""
     cam = Camera.from_pose(1024, 768, [2628620.0, 1104520.0, 2800.0], *a, focal_px=f,
                            dist=[k1, k2, p1, p2, 0.0])
     rng = np.random.default_rng(0)

@@ -226,3 +226,14 @@ def test_tracker_gray_frames_resize_and_chaining(ckpt):
         tr.track([np.zeros((96, 128, 2), np.uint8)] * 2, q)
     with pytest.raises(InputError, match="tracking.resolution"):
         Pips2Tracker(ckpt, resolution=(32, 48))
+
+
+def test_make_tracker_builds_pips2(ckpt):
+    from timelapse_velocity.tracking import pips2
+    from timelapse_velocity.tracking.base import Tracker, make_tracker
+
+    tr = make_tracker("pips2", checkpoint=ckpt, device="cpu", iters=1)
+    assert isinstance(tr, pips2.Pips2Tracker) and isinstance(tr, Tracker)
+    assert tr.model.training is False and tr.device.type == "cpu"
+    with pytest.raises(DependencyError, match="tracking.checkpoint"):
+        make_tracker("pips2", checkpoint=Path(ckpt).with_name("absent.pth"))

@@ -139,6 +139,10 @@ def _noise_raster(shape, rng, scales):
 
 @pytest.fixture(scope="module")
 def scene():
+    return make_test_scene()
+
+
+def make_test_scene():
     """Textured height field (0.5 m grid, LV95-sized coordinates) + true camera + 'real' image."""
     from timelapse_velocity.pointcloud import PointCloud
     from timelapse_velocity.render import render

@@ -34,7 +34,6 @@ def _digest(folder: Path) -> dict:
             for p in sorted((folder / "images").glob("*.jpg"))}
 
 
-@pytest.mark.slow
 def test_same_seed_gives_identical_files(scene, tmp_path):
     d, _ = scene
     syn.make_scene(tmp_path, seed=3, write_pointcloud=False, **KW)
@@ -80,6 +79,7 @@ def test_laz_carries_crs_rgb_and_covers_view(scene):
     assert las.header.point_format.id == 7 and str(las.header.version) == "1.4"
     assert las.header.parse_crs().to_epsg() == 2056
     assert np.allclose(las.header.scales, 0.001)
+    assert np.all(np.abs(las.header.offsets[:2] - las.header.mins[:2]) < 2000)
     rgb = np.column_stack([las.red, las.green, las.blue]).astype(float)
     assert rgb.std(axis=0).min() > 1000 and rgb.max() > 20000  # 16-bit colour with texture
     cam = Camera.load_json(d / "truth" / "camera.json")

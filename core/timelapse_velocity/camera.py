@@ -160,8 +160,12 @@ class Camera:
         v = K[1, 1] * yd + K[1, 2]
         return np.column_stack([u, v]), z
 
-    def undistort_normalized(self, px: np.ndarray, iterations: int = 20) -> np.ndarray:
-        """Pixels (N, 2) -> undistorted normalised image coordinates (N, 2)."""
+    def undistort_normalized(self, px: np.ndarray, iterations: int = 12) -> np.ndarray:
+        """Pixels (N, 2) -> undistorted normalised image coordinates (N, 2).
+
+        Newton iterations on the distortion model (Jacobian by central differences), which
+        converge to ~1e-12 in a few steps wherever the lens model is invertible.
+        """
         px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
         K = self.K
         yd = (px[:, 1] - K[1, 2]) / K[1, 1]
@@ -169,10 +173,22 @@ class Camera:
         if not np.any(self.dist):
             return np.column_stack([xd, yd])
         xn, yn = xd.copy(), yd.copy()
-        for _ in range(iterations):  # fixed-point iteration, converges for realistic lenses
+        h = 1e-6
+        for _ in range(iterations):
             xe, ye = self.distort_normalized(xn, yn)
-            xn = xn - (xe - xd)
-            yn = yn - (ye - yd)
+            rx, ry = xe - xd, ye - yd
+            if np.nanmax(np.abs(rx) + np.abs(ry)) < 1e-13:
+                break
+            x1, y1 = self.distort_normalized(xn + h, yn)
+            x2, y2 = self.distort_normalized(xn - h, yn)
+            x3, y3 = self.distort_normalized(xn, yn + h)
+            x4, y4 = self.distort_normalized(xn, yn - h)
+            a, c = (x1 - x2) / (2 * h), (y1 - y2) / (2 * h)  # d(xe, ye)/dxn
+            b, d = (x3 - x4) / (2 * h), (y3 - y4) / (2 * h)  # d(xe, ye)/dyn
+            det = a * d - b * c
+            det = np.where(np.abs(det) < 1e-12, 1e-12, det)
+            xn = xn - (d * rx - b * ry) / det
+            yn = yn - (-c * rx + a * ry) / det
         return np.column_stack([xn, yn])
 
     def rays(self, px: np.ndarray) -> np.ndarray:

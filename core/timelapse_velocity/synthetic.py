@@ -278,7 +278,10 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
                "width": width, "height": height, "params": params,
                "camera_true": {"position": ref.C.tolist(), "azimuth_deg": ref.angles[0],
                                "pitch_deg": ref.angles[1], "roll_deg": ref.angles[2],
-                               "focal_px": ref.focal_px, "principal_point": ref.K[:2, 2].tolist(),
+                               "focal_px": ref.focal_px,
+                               "focal_length_mm": FOCAL_PX_1024 * PIXEL_UM_1024 / 1000.0,
+                               "pixel_size_um": PIXEL_UM_1024 * 1024.0 / width,
+                               "principal_point": ref.K[:2, 2].tolist(),
                                "dist": ref.dist.tolist()}}
     summary.update(so.velocity_summary(model, view0))
     so.write_truth_rasters(model, out / "truth", vis)
@@ -328,12 +331,12 @@ def load_truth(scene_dir) -> dict:
     import pandas as pd
 
     d = Path(scene_dir)
-    key = str(d.resolve())
-    if key in _CACHE:
-        return _CACHE[key]
     sj = d / "truth" / "scene.json"
     if not sj.exists():
         raise MissingFileError("scene truth not found (expected truth/scene.json)", path=sj)
+    key = (str(d.resolve()), sj.stat().st_mtime_ns)
+    if key in _CACHE:
+        return _CACHE[key]
     scene = json.loads(sj.read_text())
     cam = Camera.load_json(d / "truth" / "camera.json")
     frames = pd.read_csv(d / "truth" / "frames.csv")

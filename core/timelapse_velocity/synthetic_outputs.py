@@ -32,7 +32,7 @@ def visibility_cells(model: SceneModel, view) -> dict:
 def _vis_polygon(model, vis, dilate_cells: int = 0):
     """Shapely (multi)polygon of the visible cells in LV95."""
     import rasterio.features
-    from rasterio.transform import from_origin
+    from affine import Affine
     from scipy.ndimage import binary_closing, binary_dilation
     from shapely.geometry import shape
     from shapely.ops import unary_union
@@ -42,7 +42,7 @@ def _vis_polygon(model, vis, dilate_cells: int = 0):
         m = binary_dilation(m, iterations=dilate_cells)
     c = vis["cell"]
     ny = m.shape[0]
-    tr = from_origin(model.E0 + vis["x0"], model.N0 + vis["y0"] + ny * c, c, c)
+    tr = Affine(c, 0.0, model.E0 + vis["x0"], 0.0, -c, model.N0 + vis["y0"] + ny * c)
     polys = [shape(g) for g, v in rasterio.features.shapes(m[::-1].astype(np.uint8),
                                                            mask=m[::-1], transform=tr) if v]
     return unary_union(polys)
@@ -67,12 +67,12 @@ def velocity_summary(model: SceneModel, view) -> dict:
 def _write_tif(path: Path, bands: np.ndarray, west: float, north: float, res: float,
                descriptions, tags: dict) -> None:
     import rasterio
-    from rasterio.transform import from_origin
+    from affine import Affine
 
     bands = np.asarray(bands, np.float32)
     prof = {"driver": "GTiff", "width": bands.shape[2], "height": bands.shape[1],
             "count": bands.shape[0], "dtype": "float32", "crs": "EPSG:2056",
-            "transform": from_origin(west, north, res, res), "nodata": np.nan,
+            "transform": Affine(res, 0.0, west, 0.0, -res, north), "nodata": np.nan,
             "compress": "deflate", "predictor": 3, "tiled": True}
     with atomic_path(path) as tmp:
         with rasterio.open(tmp, "w", **prof) as ds:
@@ -286,6 +286,7 @@ def write_uav_laz(model: SceneModel, path: Path, vis, uav_time: datetime, t_ref:
     hdr.offsets = np.array([math.floor(E.min() / 1000) * 1000, math.floor(N.min() / 1000) * 1000,
                             math.floor(z.min() / 100) * 100])
     hdr.add_crs(pyproj.CRS("EPSG:2056"))
+    hdr.global_encoding.gps_time_type = laspy.header.GpsTimeType.STANDARD
     las = laspy.LasData(hdr)
     las.x, las.y, las.z = E, N, z
     las.red, las.green, las.blue = rgb[:, 0], rgb[:, 1], rgb[:, 2]

@@ -393,27 +393,3 @@ def _stones(base, x, y, cell: float, rmin: float, rmax: float, presence: float, 
             stone = val * np.clip(facet, 0.3, 1.6)
             out = out + (stone - out) * cov
     return out
-
-
-def _blobs(x, y, cell: float, rmin: float, rmax: float, seed: int, fp) -> np.ndarray:
-    """Rock blobs: one disc per lattice cell (radius rmin..rmax * cell), signed brightness
-    in [-1, 1]; edges soft over the footprint, small discs fade out below ~1 px."""
-    gx = x / cell
-    gy = y / cell
-    cx = np.floor(gx).astype(np.int64)
-    cy = np.floor(gy).astype(np.int64)
-    out = np.zeros(np.shape(x))
-    fpc = fp / cell
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            ix, iy = cx + dx, cy + dy
-            px = ix + _cellrand(ix, iy, seed)
-            py = iy + _cellrand(ix, iy, seed + 1)
-            rad = rmin + (rmax - rmin) * _cellrand(ix, iy, seed + 2)
-            val = 2.0 * _cellrand(ix, iy, seed + 3) - 1.0
-            d = np.hypot(gx - px, gy - py)
-            soft = np.maximum(fpc, 0.08 * rad)
-            cov = _smooth01((rad - d) / soft + 0.5)
-            vis = rad * rad / (rad * rad + fpc * fpc)  # prefilter: sub-pixel discs fade
-            out = out + val * cov * vis
-    return out
