@@ -108,3 +108,13 @@ def test_duplicate_timestamps_keep_first(tmp_path):
     dup = df[df["reason"].str.contains("duplicate")]
     assert len(dup) == 1
     assert (df["frame"] >= 0).sum() == 1
+
+
+def test_fog_frames_of_the_sample_are_flagged(sample_dir):
+    import pandas as pd
+
+    df = discover_frames(ImagesSection(dir=sample_dir / "images"))
+    truth = pd.read_csv(sample_dir / "truth" / "frames.csv")
+    foggy = set(truth.loc[truth["fog"] > 0.5, "file"].map(lambda f: f.rsplit(".", 1)[0]))
+    assert foggy, "the sample has fog frames"
+    assert set(df.loc[df["fog"], "stem"]) == foggy

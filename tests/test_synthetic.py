@@ -277,3 +277,58 @@ def test_committed_sample_data_is_complete():
     total = sum(p.stat().st_size for p in SAMPLE.rglob("*") if p.is_file())
     assert total <= 20 * 1024 * 1024
     assert (SAMPLE / "uav_2022.laz").stat().st_size <= 12 * 1024 * 1024
+
+
+def _match_shift(A, B, x, y, guess, r=12, R=20):
+    """Sub-pixel shift of the (2r+1)^2 patch of A at (x, y) in B, searched around guess."""
+    import cv2
+
+    P = A[y - r:y + r + 1, x - r:x + r + 1]
+    cx, cy = int(round(x + guess[0])), int(round(y + guess[1]))
+    S = B[cy - R:cy + R + 1, cx - R:cx + R + 1]
+    res = cv2.matchTemplate(S, P, cv2.TM_CCOEFF_NORMED)
+    _, _, _, (k, j) = cv2.minMaxLoc(res)
+
+    def sub(v0, v1, v2):
+        den = v0 - 2 * v1 + v2
+        return 0.0 if den == 0 else 0.5 * (v0 - v2) / den
+
+    sx = sub(*res[j, k - 1:k + 2]) if 0 < k < res.shape[1] - 1 else 0.0
+    sy = sub(*res[j - 1:j + 2, k]) if 0 < j < res.shape[0] - 1 else 0.0
+    return np.array([cx - R + k + sx + r - x, cy - R + j + sy + r - y])
+
+
+@pytest.mark.slow
+def test_sample_images_move_as_the_truth_says(sample_dir):
+    """Image-level check of the committed scene: patches matched between frames agree with
+    true_pixel_tracks (stable ground to the matcher's noise, the body to ~0.3 px)."""
+    import cv2
+
+    frames = pd.read_csv(sample_dir / "truth" / "frames.csv")
+    truth = syn.load_truth(sample_dir)
+    m, cam = truth["model"], truth["cameras"][0]
+    view = syn._View(m, syn._tracer(truth), cam)
+    taper = np.zeros(len(view.px))
+    taper[view.hit] = m.body_taper(view.x[view.hit], view.y[view.hit])
+    inner = ((view.px[:, 0] > 40) & (view.px[:, 0] < cam.width - 40) & (view.px[:, 1] > 60)
+             & (view.px[:, 1] < cam.height - 40))
+    rng = np.random.default_rng(1)
+    jittered = int(np.nonzero(frames["jitter_deg"].to_numpy() > 0.1)[0][0])
+    for a, b, stable_tol in ((2, 3, 0.05), (jittered - 1, jittered, 0.15)):
+        A = cv2.imread(str(sample_dir / "images" / frames["file"][a]), 0).astype(np.float32)
+        B = cv2.imread(str(sample_dir / "images" / frames["file"][b]), 0).astype(np.float32)
+        for moving in (False, True):
+            sel = inner & ((taper > 0.95) if moving else (view.hit & (taper == 0)))
+            px = view.px[rng.choice(np.nonzero(sel)[0], 30, replace=False)]
+            tr = syn.true_pixel_tracks(sample_dir, px, a, [a, b])
+            ok = np.isfinite(tr).all(axis=(0, 2))
+            d_true = tr[1, ok] - tr[0, ok]
+            d_img = np.array([_match_shift(A, B, int(x), int(y), g)
+                              for (x, y), g in zip(px[ok], d_true)])
+            err = np.hypot(*(d_img - d_true).T)
+            if moving:
+                along = ((d_img - d_true) * d_true).sum(1) / np.hypot(*d_true.T)
+                assert np.median(np.hypot(*d_true.T)) > 1.0
+                assert np.median(err) < 0.5 and abs(np.median(along)) < 0.2
+            else:
+                assert np.median(err) < stable_tol

@@ -160,7 +160,8 @@ def select_schedule(times: pd.Series, *, every: dt.timedelta | None,
 
 
 def frame_quality(gray: np.ndarray) -> dict:
-    """Quality statistics of a (H, W) uint8 frame: brightness, contrast, sharpness (0..255 units)."""
+    """Quality statistics of a (H, W) uint8 frame (0..255 units): brightness (mean), contrast
+    (std of the high-pass image), sharpness (std of the Laplacian), over/under-exposed fractions."""
     import cv2
 
     g = gray
@@ -169,9 +170,13 @@ def frame_quality(gray: np.ndarray) -> dict:
         g = cv2.resize(g, (int(g.shape[1] * s), int(g.shape[0] * s)), interpolation=cv2.INTER_AREA)
     g = g.astype(np.float32)
     lap = cv2.Laplacian(g, cv2.CV_32F)
+    # local contrast: std of the image minus a ~1/40-width blur (insensitive to vignetting
+    # and sky gradients, which inflate the global std of foggy frames)
+    k = max(3, (max(g.shape) // 40) | 1)
+    local = g - cv2.GaussianBlur(g, (k, k), 0)
     return {
         "brightness": float(g.mean()),
-        "contrast": float(g.std()),
+        "contrast": float(local.std()),
         "sharpness": float(lap.var() ** 0.5),
         "overexposed": float((g >= 250).mean()),
         "dark": float((g <= 5).mean()),
