@@ -3,6 +3,7 @@
 #   make demo      run the bundled sample scene and compare with its truth
 #   make test      the whole test suite (CI runs this)
 #   make bench     benchmarks -> benchmarks/results.json + benchmarks/RESULTS.md
+#   make plugin    QGIS plugin zip -> dist/
 # Every step is idempotent; demo and test install first when needed.
 
 SYS_PYTHON ?= /usr/bin/python3
@@ -16,16 +17,22 @@ WHEELS     := .cache/wheels
 export MALLOC_MMAP_THRESHOLD_ ?= 1000000000
 export MALLOC_TRIM_THRESHOLD_ ?= 1000000000
 
-.PHONY: install demo test test-fast bench clean-out sample
+.PHONY: install demo test test-fast bench clean-out sample plugin
 
 install: $(STAMP) $(WEIGHTS) $(GRIDS)
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(SYS_PYTHON) -m venv --system-site-packages $(VENV)
+	# hide Debian's python packages (QGIS pulls numpy 1.24, pyproj 3.4, ...) while pip
+	# resolves, so the venv gets its own versions; they are visible again afterwards
+	sed -i 's/^include-system-site-packages = .*/include-system-site-packages = false/' $(VENV)/pyvenv.cfg
 	$(BIN)/pip install --quiet --upgrade pip
 	# torch first: the local CPU wheel, before anything pulls a CUDA build
 	$(BIN)/pip install --quiet torch==2.13.0
 	$(BIN)/pip install --quiet -e ".[dev]"
+	sed -i 's/^include-system-site-packages = .*/include-system-site-packages = true/' $(VENV)/pyvenv.cfg
+	# Debian's matplotlib nspkg .pth would bind mpl_toolkits to the system copy
+	$(PY) -c "import pathlib, matplotlib; sp = pathlib.Path(matplotlib.__file__).parents[1]; (sp / 'mpl_toolkits' / '__init__.py').touch(); (sp / '00-mpl-toolkits-venv-first.pth').write_text('import mpl_toolkits\n')"
 	@touch $@
 
 $(WEIGHTS): $(STAMP)
@@ -57,6 +64,9 @@ test-fast: install
 
 bench: install
 	$(PY) benchmarks/run_benchmarks.py
+
+plugin: $(STAMP)
+	$(PY) scripts/build_plugin.py --out dist
 
 sample: install
 	$(BIN)/timelapse-velocity sample sample_data

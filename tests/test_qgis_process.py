@@ -109,6 +109,10 @@ def test_core_error_exits_1_with_the_clean_message(profile, tmp_path):
 def test_missing_packages_give_the_pip_command(profile, tmp_path):
     """QGIS's own Python (Debian) lacks OpenCV, laspy, ...: the algorithm says what to
     install instead of crashing; the vendored core is found under ext/."""
+    probe = subprocess.run(["/usr/bin/python3", "-c", "import cv2, laspy, pyogrio"],
+                           capture_output=True)
+    if probe.returncode == 0:
+        pytest.skip("the system Python has the core's packages; nothing is missing")
     t3, vel = make_frames()
     vel.to_parquet(tmp_path / "v.parquet")
     r = qgis_process(profile, "run", "timelapsevelocity:exportrasters", "--",

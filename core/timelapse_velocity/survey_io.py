@@ -26,27 +26,47 @@ SURVEY_COLUMNS = ("point_id", "time", "E", "N", "H", "source")
 SURVEY_CSV_NAME = "survey_selected.csv"
 
 
-def _time_text(value) -> str:
-    """A survey time -> ISO 8601 text (offset kept when known; '' for missing)."""
+def _iso_time(value, timezone: str, time_format: str | None, dayfirst: bool):
+    """One survey time (text, datetime or Timestamp) -> ISO 8601 with offset, or None.
+    Naive times are in ``timezone``; text is parsed with ``time_format`` when given."""
     if value is None or (isinstance(value, float) and np.isnan(value)):
-        return ""
-    if isinstance(value, str):
-        return value.strip()
+        return None
     try:
-        ts = pd.Timestamp(value)
+        if isinstance(value, str):
+            text = value.strip()
+            if not text:
+                return None
+            if time_format:
+                from datetime import datetime
+
+                ts = pd.Timestamp(datetime.strptime(text, time_format))
+            else:
+                ts = pd.to_datetime(text, dayfirst=dayfirst)
+        else:
+            ts = pd.Timestamp(value)
     except (TypeError, ValueError):
-        return str(value).strip()
-    return "" if ts is pd.NaT else ts.isoformat()
+        return None
+    if ts is pd.NaT:
+        return None
+    if ts.tzinfo is None:
+        ts = ts.tz_localize(timezone, ambiguous="NaT", nonexistent="NaT")
+        if ts is pd.NaT:
+            return None
+    return ts.isoformat()
 
 
 def write_survey_csv(path, rows: pd.DataFrame, *, crs: str, project_crs: str,
-                     source: str | None = None) -> Path:
-    """Write survey rows as ``point_id,time,E,N,H,source`` (E, N, H in ``project_crs``, m).
+                     source: str | None = None, timezone: str = "UTC",
+                     time_format: str | None = None, dayfirst: bool = False) -> Path:
+    """Write survey rows as ``point_id,time,E,N,H,source`` (E, N, H in ``project_crs``, m;
+    times ISO 8601 with offset).
 
-    rows: DataFrame with ``point_id``, ``time`` (ISO strings or datetimes; naive ones are read
-    later in the project's time zone), ``E``, ``N``, ``H`` (metres, in ``crs``) and optionally
-    ``source`` (default ``source`` or 'survey'). The file is rewritten only when its content
-    changes, so the pipeline's fingerprints stay valid. Returns the path.
+    rows: DataFrame with ``point_id``, ``time`` (text, datetimes or Timestamps; naive ones
+    are in ``timezone``, text parsed with ``time_format`` (strptime) when given, else
+    pandas), ``E``, ``N``, ``H`` (metres, in ``crs``) and optionally ``source`` (default
+    ``source`` or 'survey'). InputError listing the rows with unparseable times or
+    non-numeric coordinates. The file is rewritten only when its content changes, so the
+    pipeline's fingerprints stay valid. Returns the path.
     """
     from .crs import transform_xyz
 
@@ -63,11 +83,25 @@ def write_survey_csv(path, rows: pd.DataFrame, *, crs: str, project_crs: str,
         raise InputError(f"survey rows {[int(i) + 1 for i in bad[:10]]} have no numeric E/N/H "
                          "(check the height field or the layer's Z values)", path=path,
                          key="validation.columns")
+    try:
+        import zoneinfo
+
+        zoneinfo.ZoneInfo(timezone)
+    except (ValueError, KeyError):
+        raise InputError(f"unknown time zone {timezone!r}; expected an IANA name like "
+                         "\"Europe/Zurich\" or \"UTC\"", path=path,
+                         key="validation.timezone") from None
+    times = [_iso_time(t, timezone, time_format, dayfirst) for t in rows["time"]]
+    bad_t = [i for i, t in enumerate(times) if t is None]
+    if bad_t:
+        raise InputError(f"survey rows {[i + 1 for i in bad_t[:10]]} have no readable time "
+                         f"(e.g. {rows['time'].iloc[bad_t[0]]!r}; give the time format)",
+                         path=path, key="validation.time_format")
     xyz = transform_xyz(xyz, crs, project_crs)
     src = rows["source"].fillna(source or "survey").astype(str) if "source" in rows.columns \
         else pd.Series([source or "survey"] * len(rows), index=rows.index)
     out = pd.DataFrame({"point_id": rows["point_id"].astype(str).str.strip().to_numpy(),
-                        "time": [_time_text(t) for t in rows["time"]],
+                        "time": times,
                         "E": xyz[:, 0], "N": xyz[:, 1], "H": xyz[:, 2],
                         "source": src.to_numpy()})
     text = out.to_csv(index=False, float_format="%.4f", lineterminator="\n")
@@ -76,13 +110,13 @@ def write_survey_csv(path, rows: pd.DataFrame, *, crs: str, project_crs: str,
     return path
 
 
-def project_with_survey(project: Project, survey_csv, *, timezone: str | None = None,
-                        time_format: str | None = None, keep_extra: bool = False) -> Project:
+def project_with_survey(project: Project, survey_csv, *, keep_extra: bool = False) -> Project:
     """Copy of ``project`` whose ``[validation]`` reads ``survey_csv`` (written by
-    :func:`write_survey_csv`, project CRS); ``keep_extra`` keeps ``[[validation.extra]]``."""
+    :func:`write_survey_csv`: project CRS, times with offset); ``keep_extra`` keeps
+    ``[[validation.extra]]``."""
     return replace(project, "validation", path=Path(survey_csv), crs=project.project.crs,
-                   columns={}, source=None, time_format=time_format, dayfirst=False,
-                   timezone=timezone, extra=project.validation.extra if keep_extra else ())
+                   columns={}, source=None, time_format=None, dayfirst=False, timezone=None,
+                   extra=project.validation.extra if keep_extra else ())
 
 
 def write_validation(project: Project) -> pd.DataFrame:
@@ -96,10 +130,10 @@ def write_validation(project: Project) -> pd.DataFrame:
     return val
 
 
-def validate_with_survey(project: Project, survey_csv, *, timezone: str | None = None,
-                         time_format: str | None = None, keep_extra: bool = False,
+def validate_with_survey(project: Project, survey_csv, *, keep_extra: bool = False,
                          force: bool = False, progress=None) -> pd.DataFrame:
-    """Run the pipeline until ``validate`` against ``survey_csv`` and write
+    """Run the pipeline until ``validate`` against ``survey_csv`` (from
+    :func:`write_survey_csv`) and write
     ``<output_dir>/validation.csv`` -> the validation table (ARCHITECTURE §5, + "MAE" row;
     empty when no survey point could be tracked).
 
@@ -107,8 +141,7 @@ def validate_with_survey(project: Project, survey_csv, *, timezone: str | None =
     """
     from .pipeline import NullProgress, run
 
-    p = project_with_survey(project, survey_csv, timezone=timezone, time_format=time_format,
-                            keep_extra=keep_extra)
+    p = project_with_survey(project, survey_csv, keep_extra=keep_extra)
     run(p, until="validate", force=force, progress=progress or NullProgress)
     return write_validation(p)
 
