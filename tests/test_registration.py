@@ -35,6 +35,12 @@ def synthetic_set(n=800, outliers=0.15, noise_px=0.3, dist=None, seed=1):
     return cam, px, xyz, out
 
 
+def image_space_error(cam_a: Camera, cam_b: Camera, rendering, step=25) -> np.ndarray:
+    """(K,) px distance between the projections by two cameras of rendered terrain points."""
+    X = rendering.xyz[rendering.valid][::step]
+    return np.linalg.norm(cam_a.project(X)[0] - cam_b.project(X)[0], axis=1)
+
+
 def assert_camera_close(got: Camera, truth: Camera, centre_m, rot_deg, focal_rel):
     assert np.linalg.norm(got.C - truth.C) < centre_m
     assert rotation_angle_deg(got.R, truth.R) < rot_deg
@@ -143,19 +149,36 @@ def scene():
 
 
 def make_test_scene():
-    """Textured height field (0.5 m grid, LV95-sized coordinates) + true camera + 'real' image."""
+    """Textured height field (0.5 m grid, LV95-sized coordinates) + true camera + 'real' image.
+
+    The 'real' image is rendered from a 4x denser cloud of the same surface (bilinear in the
+    height and albedo rasters), with another gain and noise, so that it does not share the
+    block artefacts of the 0.5 m cloud's rendering (shared artefacts lock matches to zero
+    displacement and stall the loop, which a photograph never does).
+    """
+    from scipy.ndimage import map_coordinates
+
     from timelapse_velocity.pointcloud import PointCloud
     from timelapse_velocity.render import render
 
     rng = np.random.default_rng(0)
     E0, N0, H0 = 2600000.0, 1200000.0, 2000.0
-    X, Y = np.meshgrid(np.arange(-160, 160, 0.5), np.arange(60, 420, 0.5))
+    xs, ys = np.arange(-160, 160, 0.5), np.arange(60, 420, 0.5)
+    X, Y = np.meshgrid(xs, ys)
     Z = 1880 + 0.25 * (Y - 60) + _noise_raster(X.shape, rng, [(40, 4.0), (10, 0.7)])
     g = np.clip(128 + _noise_raster(X.shape, rng, [(2, 25.0), (6, 30.0), (20, 40.0)]), 0, 255)
-    rgb = np.stack([g, g * 0.9 + 10, g * 0.8 + 20], -1).reshape(-1, 3).astype(np.uint8)
-    cloud = PointCloud(np.column_stack([X.ravel() + E0, Y.ravel() + N0, Z.ravel()]), rgb)
+
+    def cloud_at(xq, yq):
+        rc = np.vstack([(yq.ravel() - ys[0]) / 0.5, (xq.ravel() - xs[0]) / 0.5])
+        z = map_coordinates(Z, rc, order=1, mode="nearest")
+        a = map_coordinates(g, rc, order=1, mode="nearest")
+        rgb = np.stack([a, a * 0.9 + 10, a * 0.8 + 20], -1).astype(np.uint8)
+        return PointCloud(np.column_stack([xq.ravel() + E0, yq.ravel() + N0, z]), rgb)
+
+    cloud = cloud_at(X, Y)
+    dense = cloud_at(*np.meshgrid(np.arange(-160, 159.5, 0.25), np.arange(60, 419.5, 0.25)))
     cam = Camera.from_pose(480, 360, [E0, N0, H0], 2.0, -22.0, 0.5, 420.0)
-    real = render(cloud, cam).image.astype(np.float32)
+    real = render(dense, cam).image.astype(np.float32)
     noise = np.random.default_rng(5).normal(0, 4, real.shape)
     real = np.clip(1.1 * real + noise - 5, 0, 255).astype(np.uint8)  # other gain + noise
     return cloud, cam, real
@@ -174,6 +197,7 @@ def test_register_camera_recovers_perturbed_camera(scene, tmp_path):
     res = register_camera(real, cloud, approx, matcher="sift", diag_dir=tmp_path)
     assert_camera_close(res.camera, cam, 1.0, 0.05, 0.01)
     assert res.rmse_px <= 1.5
+    assert np.median(image_space_error(res.camera, cam, res.rendering)) < 0.3
     assert res.n_inliers >= 500 and res.n_matches >= res.n_inliers
     assert 1 <= len(res.iterations) <= 3
     assert {"matches", "inliers", "rmse_px", "centre_change_m", "rotation_change_deg",
@@ -212,10 +236,13 @@ def test_register_camera_learned_matcher(scene, matcher):
         pytest.skip(f"LightGlue weights not prepared: {exc}")
     cloud, cam, real = scene
     approx = _perturbed(cam, [2.0, -1.5, 1.0], 0.6, -0.4, 0.3, 1.04)
+    # principal point held: with it free, pitch and c_y trade (a 0.1 deg error moves the
+    # image by < 0.2 px at the border), which this small view cannot resolve
     res = register_camera(real, cloud, approx, matcher=matcher, iterations=2,
-                          max_keypoints=2048)
+                          max_keypoints=2048, fit_principal_point=False)
     assert_camera_close(res.camera, cam, 1.0, 0.05, 0.01)
     assert res.rmse_px <= 1.5
+    assert np.median(image_space_error(res.camera, cam, res.rendering)) < 0.3
 
 
 # ---- the sample scene (sample_data/, written by timelapse_velocity.synthetic) ------------------
@@ -264,8 +291,7 @@ def test_register_camera_on_sample_scene(tmp_path):
     mask = np.ones(image.shape[:2], bool)
     mask[:20] = False  # burnt-in text banner
     res = register_camera(image, cloud, approx, matcher="sift", mask=mask, diag_dir=tmp_path)
-    X = res.rendering.xyz[res.rendering.valid][::25]
-    err = np.linalg.norm(truth.project(X)[0] - res.camera.project(X)[0], axis=1)
+    err = image_space_error(truth, res.camera, res.rendering)
     assert np.median(err) < 0.6 and np.percentile(err, 90) < 1.5  # px
     assert res.rmse_px <= 1.5
     assert np.linalg.norm(res.camera.C - truth.C) < 3.0

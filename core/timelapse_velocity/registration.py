@@ -413,7 +413,10 @@ def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, di
     inl = err < thr
     dist_mode = "none" if distortion in ("none", "auto") else distortion
     cam = cam.copy()
-    if distortion in ("none", "auto"):
+    if distortion == "auto" and np.any(cam.dist[:2]):
+        dist_mode = "k1k2"  # keep refining the incoming k1, k2 (checked for coverage below)
+        cam.dist[2:] = 0.0
+    elif distortion in ("none", "auto"):
         cam.dist[:] = 0.0  # "auto" adds k1, k2 below once the inliers cover the image
     dist_fitted = False
     prev = None
@@ -452,11 +455,14 @@ def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, di
     if dist_mode == "k1k2" and distortion == "auto":
         if _coverage_ok(P_, inl, width, height):
             dist_fitted = True
-        else:  # inliers do not cover the image: distortion is not determined -> zero
+        else:  # inliers do not cover the image: distortion (and the principal point,
+            # which would absorb it) are not determined -> zero / the prior's value
             cam = cam.copy()
             cam.dist[:] = 0.0
+            if priors is not None:
+                cam.K[0, 2], cam.K[1, 2] = priors[0][1], priors[0][2]
             for _ in range(3):
-                cam = _refine(cam, P_, X_, origin, inl, fit_focal, fit_pp, "none",
+                cam = _refine(cam, P_, X_, origin, inl, fit_focal, False, "none",
                               f_scale=max(0.5, ransac_px / 4), priors=priors)
                 _, err = _reproj_errors(cam, P_, X_world)
                 inl = err < ransac_px
@@ -557,7 +563,8 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                     diag_dir=None, min_inliers: int = 30, ransac_px: float = 2.0,
                     max_keypoints: int = 4096, max_focal_change: float = 0.3,
                     max_centre_move_m: float = 200.0, max_rmse_px: float = 10.0,
-                    max_final_shift_px: float = 3.0, fit_focal: bool = True,
+                    max_final_shift_px: float = 3.0, max_principal_point_shift_rel: float = 0.05,
+                    fit_focal: bool = True,
                     fit_principal_point: bool = True, render_options: dict | None = None
                     ) -> RegistrationResult:
     """Register ``image`` to the point cloud, starting from ``approx``.
@@ -568,7 +575,8 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
     current camera (:func:`timelapse_velocity.render.render`), matches (``matcher``: "sift" |
     "lightglue" | "xfeat") real vs synthetic (synthetic mask: valid geometry), filters the
     matches by a fundamental-matrix RANSAC, assigns 3D points and calls :func:`resect` (pose,
-    focal length, principal point, distortion per ``distortion``). Stops early when the
+    focal length, principal point, distortion per ``distortion``: "auto" | "none" | "k1k2" |
+    "full", see :func:`resect`). Stops early when the
     centre moves < 1 cm and the rotation < 0.001 deg. ``diag_dir``: diagnostic PNGs
     (``registration_matches.png``, ``registration_residuals.png``). ``render_options``: passed
     to ``render()``. fit_focal / fit_principal_point: passed to :func:`resect`.
@@ -576,7 +584,8 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
     Raises RegistrationError (and writes ``registration_failed.png`` into ``diag_dir``) when
     fewer than ``min_inliers`` inliers remain, the focal length changes by more than
     ``max_focal_change`` (relative), the centre moves more than ``max_centre_move_m``, the
-    RMSE exceeds ``max_rmse_px`` or the last iteration still moved the image by more than
+    RMSE exceeds ``max_rmse_px``, the principal point moves by more than
+    ``max_principal_point_shift_rel`` of the image size, or the last iteration still moved the image by more than
     ``max_final_shift_px`` (not converged).
     """
     from .matching import match_images
@@ -586,9 +595,9 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
     if image.ndim != 3 or image.shape[:2] != (approx.height, approx.width):
         raise InputError(f"expected an image of {approx.width}x{approx.height} px (the "
                          f"camera size), got shape {image.shape}")
-    if distortion not in ("none", "auto"):
-        raise InputError(f"expected distortion 'auto' or 'none', got {distortion!r}",
-                         key="registration.distortion")
+    if distortion not in DISTORTION_MODES:
+        raise InputError(f"expected distortion in {DISTORTION_MODES}, got {distortion!r}",
+                         key="camera.distortion")
     ropts = dict(render_options or {})
     diag = Path(diag_dir) if diag_dir is not None else None
     cam = approx.copy()
@@ -665,6 +674,12 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
     if np.linalg.norm(cam.C - approx.C) > max_centre_move_m:
         problems.append(f"camera centre moved {np.linalg.norm(cam.C - approx.C):.0f} m "
                         f"(> {max_centre_move_m:.0f} m)")
+    pp_shift = float(np.max(np.abs(cam.K[:2, 2] - approx.K[:2, 2])))
+    if pp_shift > max_principal_point_shift_rel * max(cam.width, cam.height):
+        problems.append(f"principal point moved {pp_shift:.0f} px from the approximate one "
+                        f"(> {max_principal_point_shift_rel:.0%} of the image; it trades with the "
+                        "rotation when matches do not cover the image: try "
+                        "fit_principal_point=False)")
     if res.rmse_px > max_rmse_px:
         problems.append(f"RMSE {res.rmse_px:.1f} px > {max_rmse_px} px")
     if len(history) > 1 and final["shift_px"] > max_final_shift_px and not (
