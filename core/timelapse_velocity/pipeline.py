@@ -16,6 +16,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -123,7 +124,8 @@ def _input_files(project: Project, stage: str) -> list:
     files = {
         "frames": [],
         "stabilize": [project.images.mask],
-        "register": [pc.path, pc.dem, pc.orthophoto, project.registration.gcps],
+        "register": [pc.path, pc.dem, pc.orthophoto, project.registration.gcps,
+                     project.images.mask],
         "track": [project.tracking.points, project.zones.path, project.tracking.checkpoint]
                  + [s.path for s in val.sources()],
         "kinematics": [project.zones.path],
@@ -144,12 +146,40 @@ def read_state(ctx: Context, stage: str) -> dict | None:
         return None
 
 
+#: upstream stages whose results each stage reads (their tokens enter its fingerprint).
+#: ``register`` reads only the reference frame (see :func:`_reference_signature`), so new
+#: images do not re-register the camera.
+STAGE_UPSTREAM = {
+    "frames": (),
+    "stabilize": ("frames",),
+    "register": (),
+    "track": ("frames", "stabilize", "register"),
+    "georeference": ("register", "track"),
+    "kinematics": ("georeference",),
+    "validate": ("georeference", "kinematics"),
+    "export": ("frames", "stabilize", "register", "track", "georeference", "kinematics",
+               "validate"),
+}
+
+
+def _reference_signature(ctx: Context):
+    """File signature of the reference frame (from frames.parquet), or None before frames."""
+    try:
+        import pandas as pd
+
+        from .stages import load_frames, reference_index
+
+        frames = load_frames(ctx)
+        return _file_signature(Path(frames.at[reference_index(ctx, frames), "path"]))
+    except (OSError, KeyError, ValueError, InputError, ImportError):
+        return None
+
+
 def fingerprint(ctx: Context, stage: str) -> str:
     """Hash of everything the stage's result depends on."""
     project = ctx.project
-    i = STAGES.index(stage)
     upstream = {}
-    for s in STAGES[:i]:
+    for s in STAGE_UPSTREAM[stage]:
         st = read_state(ctx, s)
         upstream[s] = st.get("token") if st else None
     payload = {
@@ -161,6 +191,9 @@ def fingerprint(ctx: Context, stage: str) -> str:
     }
     if stage == "frames":
         payload["images"] = _images_signature(project)
+    if stage == "register":
+        im = project.images
+        payload["reference"] = [_reference_signature(ctx), im.reference, im.banner_rows]
     blob = json.dumps(payload, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()
 
@@ -193,6 +226,36 @@ def run_lock(work: Path):
         fh.close()
 
 
+#: temporary names made by io_utils.atomic_path: ``.<target>.<8 random chars><suffix>``
+#: plus the side files SQLite/GDAL may open next to them
+_TEMP_NAME = re.compile(r"^\.(?P<target>.+)\.[a-z0-9_]{8}(?P<suffix>\.[^.-]*)?"
+                        r"(-journal|-wal|-shm|\.aux\.xml)?$")
+
+
+def is_temp_name(name: str) -> bool:
+    """True for the name of a temporary file left by :func:`io_utils.atomic_path`."""
+    m = _TEMP_NAME.match(name)
+    return bool(m) and m.group("target").endswith(m.group("suffix") or "")
+
+
+def remove_stale_temp_files(out: Path) -> list[Path]:
+    """Delete temporary files a killed run left under ``out`` (call with the lock held, so
+    no other run can be writing them). Returns the removed paths."""
+    removed = []
+    if not Path(out).is_dir():
+        return removed
+    for dirpath, _, names in os.walk(out):
+        for n in names:
+            if is_temp_name(n):
+                p = Path(dirpath) / n
+                with contextlib.suppress(OSError):
+                    p.unlink()
+                    removed.append(p)
+    if removed:
+        log.info("removed %d temporary file(s) of an interrupted run", len(removed))
+    return removed
+
+
 # ----------------------------------------------------------------------------- running
 
 
@@ -218,6 +281,7 @@ def run(project: Project, *, stages=None, until: str | None = None, force: bool 
     ctx = Context(project, progress=progress)
     results = []
     with run_lock(ctx.work):
+        remove_stale_temp_files(ctx.out)
         for name in names:
             fp = fingerprint(ctx, name)
             state = read_state(ctx, name)

@@ -30,9 +30,13 @@ def load_frames(ctx) -> pd.DataFrame:
 
 
 def reference_index(ctx, frames: pd.DataFrame) -> int:
+    """Index (into the usable frames) of the reference frame: ``images.reference`` when
+    given, else the first frame without a quality flag (fog, blur, dark, overexposed)."""
     ref = ctx.project.images.reference
     if ref is None:
-        return 0
+        flags = [c for c in ("fog", "blurred", "dark", "overexposed") if c in frames]
+        clean = ~frames[flags].any(axis=1) if flags else pd.Series(True, index=frames.index)
+        return int(clean.idxmax()) if clean.any() else 0
     hit = frames.index[frames["stem"] == Path(ref).stem]
     if len(hit) == 0:
         raise InputError(f"reference frame {ref!r} is not among the usable frames",
@@ -122,9 +126,15 @@ def stage_frames(ctx):
 
 
 def stage_stabilize(ctx):
+    """Homographies of every usable frame to the reference. Incremental: rows of frames whose
+    file, reference frame and mask are unchanged are reused from the previous run."""
     import cv2
+    import hashlib
+    import json
 
     from .frames import read_image
+    from .io_utils import atomic_write_bytes
+    from .pipeline import _file_signature
     from .stabilize import estimate_homographies
 
     frames = load_frames(ctx)
@@ -132,24 +142,45 @@ def stage_stabilize(ctx):
     ref_rgb = read_image(frames.at[ref, "path"])
     mask = image_mask(ctx, ref_rgb)
     paths = frames["path"].tolist()
-    bar = ctx.progress(desc="stabilize", total=len(paths))
-
-    def load_gray(i):
-        bar.update(1)
-        return read_image(paths[i], gray=True)
-
-    H = estimate_homographies(load_gray, len(paths), ref, mask=mask)
-    bar.close()
+    sigs = [json.dumps(_file_signature(Path(p))) for p in paths]
+    key = hashlib.sha256((sigs[ref] + hashlib.sha256(np.packbits(mask).tobytes()).hexdigest())
+                         .encode()).hexdigest()
     out = ctx.path("stabilize.parquet")
+    cached = {}
+    if out.exists():
+        prev = pd.read_parquet(out)
+        if "settings_key" in prev and (prev["settings_key"] == key).all():
+            cached = {sg: row for sg, row in zip(prev["signature"], prev.to_dict("records"))}
+    todo = [i for i, sg in enumerate(sigs) if sg not in cached]
+    bar = ctx.progress(desc="stabilize", total=len(todo) + 1 if todo else 0)
+    rows = []
+    if todo:
+        local = [ref] + [i for i in todo if i != ref]
+
+        def load_gray(j):
+            bar.update(1)
+            return read_image(paths[local[j]], gray=True)
+
+        H = estimate_homographies(load_gray, len(local), 0, mask=mask)
+        for rec in H.to_dict("records"):
+            i = local[int(rec["frame"])]
+            if i in todo:
+                rows.append({**rec, "frame": i})
+    bar.close()
+    for i, sg in enumerate(sigs):
+        if sg in cached:
+            rows.append({**cached[sg], "frame": i})
+    H = pd.DataFrame(rows).sort_values("frame").reset_index(drop=True)
+    H["path"] = [paths[i] for i in H["frame"]]
+    H["signature"] = [sigs[i] for i in H["frame"]]
+    H["settings_key"] = key
     write_parquet(H, out)
     mask_path = ctx.path("mask.png")
     ok, buf = cv2.imencode(".png", mask.astype(np.uint8) * 255)
-    from .io_utils import atomic_write_bytes
-
     atomic_write_bytes(mask_path, buf.tobytes())
-    bad = H[~H["ok"]]
+    bad = H[~H["ok"].astype(bool)]
     summary = {"reference": frames.at[ref, "stem"], "n_ok": int(H["ok"].sum()),
-               "n_failed": int(len(bad)),
+               "n_failed": int(len(bad)), "n_computed": len(todo), "n_reused": len(sigs) - len(todo),
                "failed": [{"frame": int(f), "reason": r} for f, r in zip(bad["frame"], bad["reason"])],
                "median_rmse_px": float(np.nanmedian(H["rmse_px"])) if len(H) else None}
     return [out, mask_path], summary
@@ -188,6 +219,10 @@ def check_camera_in_cloud(camera: Camera, cloud, *, path=None, margin_m: float =
             "camera.position and the point cloud's CRS", path=path, key="camera.position")
 
 
+#: camera.distortion (config) -> registration mode
+DISTORTION_MODE = {"none": "none", "auto": "auto", "k1k2p1p2k3": "full"}
+
+
 def stage_register(ctx):
     from .frames import read_image
     from .registration import register_camera
@@ -206,7 +241,7 @@ def stage_register(ctx):
     diag = ctx.out / "figures" / "registration"
     res = register_camera(image, cloud, approx, matcher=reg.matcher, iterations=reg.iterations,
                           max_assign_px=reg.max_assign_px,
-                          distortion=ctx.project.camera.distortion, mask=mask,
+                          distortion=DISTORTION_MODE[ctx.project.camera.distortion], mask=mask,
                           diag_dir=diag, min_inliers=reg.min_inliers)
     cam_path = ctx.path("camera.json")
     az, pitch, roll = approx.angles
@@ -299,10 +334,9 @@ def _grid_zones(ctx, rendering, xy: np.ndarray) -> np.ndarray:
 
 
 def stage_track(ctx):
-    from .frames import read_image
-    from .stabilize import apply_homography, shift_correction
-    from .tracking import (FLAG_UNSTABLE_FRAME, batch_ranges, grid_queries, make_tracker,
-                           patch_median, patch_queries)
+    from .execution import map_batches
+    from .tracking import batch_ranges, grid_queries, patch_queries
+    from .tracking_stage import TrackBatch, _tracker, track_batch
 
     cfg = ctx.project.tracking
     frames = load_frames(ctx)
@@ -323,54 +357,25 @@ def stage_track(ctx):
     options = {}
     if cfg.method == "pips2":
         options = {"checkpoint": cfg.checkpoint, "device": cfg.device}
-    tracker = make_tracker(cfg.method, **options)
+    _tracker(cfg.method, options)  # fail early on a bad method/checkpoint; reused serially
     ranges = batch_ranges(len(frames), cfg.batch_frames, overlap=cfg.batch_overlap)
-    parts = []
-    bar = ctx.progress(desc="track", total=len(ranges))
+    jobs = []
     for b, (s0, s1) in enumerate(ranges):
-        t0 = frames.at[s0, "time"]
-        sq = _survey_queries(ctx, camera, rendering, survey, t0)
+        sq = _survey_queries(ctx, camera, rendering, survey, frames.at[s0, "time"])
         groups = [("grid", [""] * len(grid), grid)]
         for kind, pts in (("named", named), ("survey", sq)):
             if len(pts):
                 groups.append((kind, list(pts["name"]),
                                patch_queries(pts[["x", "y"]].to_numpy(float), cfg.patch)))
-        q_ref = np.concatenate([g[2] for g in groups])
-        H0inv = np.linalg.inv(Hm[s0])
-        q_raw = apply_homography(H0inv, q_ref)
-        imgs = [read_image(p, gray=True) for p in frames["path"].iloc[s0:s1]]
-        res = tracker.track(imgs, q_raw)
-        S = s1 - s0
-        xy_ref = np.stack([apply_homography(Hm[s0 + s], res.xy[s]) for s in range(S)])
-        flags = res.flags.copy()
-        for s in range(S):
-            if not h_ok[s0 + s]:
-                flags[s] |= FLAG_UNSTABLE_FRAME
-        n_grid = len(grid)
-        shift = np.zeros((S, 2))
-        if cfg.shift_correction and stable.sum() >= 5:
-            shift = shift_correction(xy_ref[:, :n_grid], stable)
-            shift = np.nan_to_num(shift)
-            xy_ref = xy_ref - shift[:, None, :]
-        off = 0
-        for kind, names, q in groups:
-            n = len(q)
-            xy_k, raw_k = xy_ref[:, off:off + n], res.xy[:, off:off + n]
-            qual_k, fl_k = res.quality[:, off:off + n], flags[:, off:off + n]
-            if kind != "grid":
-                m = n // (cfg.patch * cfg.patch)
-                xy_k = patch_median(xy_k, cfg.patch)
-                raw_k = patch_median(raw_k, cfg.patch)
-                qual_k = np.nanmedian(qual_k.reshape(S, m, -1), axis=2)
-                fl_k = np.bitwise_or.reduce(fl_k.reshape(S, m, -1), axis=2)
-                names_k = names
-            else:
-                names_k = names
-            parts.append(_track_rows(b, kind, names_k, frames.iloc[s0:s1], xy_k, raw_k, qual_k,
-                                     fl_k, base_id=b * 1_000_000 + off, shift=shift,
-                                     zone=grid_zone if kind == "grid" else None))
-            off += n
-        bar.update(1)
+        jobs.append(TrackBatch(
+            index=b, paths=frames["path"].iloc[s0:s1].tolist(),
+            frames=frames[["frame", "time"]].iloc[s0:s1].reset_index(drop=True),
+            H=Hm[s0:s1], h_ok=h_ok[s0:s1], groups=groups, grid_zone=grid_zone, stable=stable,
+            method=cfg.method, options=options, patch=cfg.patch,
+            shift_correction=cfg.shift_correction))
+    bar = ctx.progress(desc="track", total=len(ranges))
+    parts = map_batches(track_batch, jobs, scheduler=ctx.project.compute.scheduler,
+                        workers=ctx.project.compute.workers, progress=lambda d, n: bar.update(1))
     bar.close()
     tracks = pd.concat(parts, ignore_index=True)
     out = ctx.path("tracks.parquet")
