@@ -1,0 +1,115 @@
+"""Running independent batches: serially, on local processes, or on a Dask cluster.
+
+:func:`map_batches` is the one entry point the stages use. Whatever runs the tasks, the
+results come back in task order, so a stage's output is identical to a serial run.
+
+* ``workers == 1`` and no scheduler: a plain loop in this process (no pickling).
+* ``workers > 1``: a ``concurrent.futures.ProcessPoolExecutor`` with the *spawn* start
+  method (safe with threads, OpenCV and PyTorch); ``fn`` and the tasks must be picklable
+  (``fn`` a module-level function).
+* ``scheduler`` (``"tcp://host:8786"``): a ``dask.distributed.Client`` connected to an
+  existing cluster; each task becomes one Dask task, progress is reported as tasks finish on
+  the cluster. The workers need the same ``timelapse_velocity`` version installed and must
+  be able to read the image files under the same paths (shared file system).
+"""
+from __future__ import annotations
+
+import logging
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from typing import Any, Callable, Iterable, Sequence
+
+from .errors import DependencyError, InputError
+
+log = logging.getLogger(__name__)
+
+#: ``progress(done, total)`` is called after every finished task
+Progress = Callable[[int, int], Any]
+
+
+def map_batches(fn: Callable[[Any], Any], tasks: Iterable[Any], *, scheduler: str | None = None,
+                workers: int = 1, progress: Progress | None = None) -> list:
+    """``[fn(t) for t in tasks]`` run serially, on ``workers`` local processes or on the Dask
+    cluster at ``scheduler``; results in task order. The first task error is re-raised."""
+    tasks = list(tasks)
+    if workers is None:
+        workers = 1
+    if int(workers) < 1:
+        raise InputError(f"expected workers >= 1, got {workers}", key="compute.workers")
+    if not tasks:
+        return []
+    if scheduler:
+        return _map_dask(fn, tasks, scheduler, progress)
+    if int(workers) == 1 or len(tasks) == 1:
+        return _map_serial(fn, tasks, progress)
+    return _map_processes(fn, tasks, min(int(workers), len(tasks)), progress)
+
+
+def _map_serial(fn, tasks: Sequence, progress: Progress | None) -> list:
+    out = []
+    for t in tasks:
+        out.append(fn(t))
+        if progress:
+            progress(len(out), len(tasks))
+    return out
+
+
+def _map_processes(fn, tasks: Sequence, workers: int, progress: Progress | None) -> list:
+    log.info("running %d tasks on %d local processes", len(tasks), workers)
+    results: list = [None] * len(tasks)
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
+        try:
+            for n, fut in enumerate(as_completed(futures), 1):
+                results[futures[fut]] = fut.result()
+                if progress:
+                    progress(n, len(tasks))
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+    return results
+
+
+def dask_client(scheduler):
+    """A ``dask.distributed.Client`` for an address (or the object itself when it is already
+    a Client). Raises DependencyError without dask, InputError when it cannot connect."""
+    try:
+        from distributed import Client
+    except ImportError as exc:  # pragma: no cover - dask is a declared dependency
+        raise DependencyError("Dask execution needs dask.distributed: "
+                              "pip install 'dask[distributed]'") from exc
+    if isinstance(scheduler, Client):
+        return scheduler, False
+    try:
+        return Client(scheduler, timeout="20s", set_as_default=False), True
+    except (OSError, TimeoutError) as exc:
+        raise InputError(f"cannot connect to the Dask scheduler {scheduler!r}: {exc}; expected "
+                         "the address of a running dask scheduler (tcp://host:8786)",
+                         key="compute.scheduler") from exc
+
+
+def _map_dask(fn, tasks: Sequence, scheduler, progress: Progress | None) -> list:
+    from distributed import as_completed as dask_as_completed
+
+    client, own = dask_client(scheduler)
+    try:
+        n_workers = len(client.scheduler_info().get("workers", {}))
+        log.info("running %d tasks on the Dask cluster %s (%d workers)", len(tasks),
+                 getattr(client.scheduler, "address", scheduler), n_workers)
+        futures = [client.submit(fn, t, pure=False) for t in tasks]
+        index = {f.key: i for i, f in enumerate(futures)}
+        results: list = [None] * len(tasks)
+        try:
+            for n, fut in enumerate(dask_as_completed(futures), 1):
+                results[index[fut.key]] = fut.result()
+                if progress:
+                    progress(n, len(tasks))
+        except BaseException:
+            client.cancel(futures)
+            raise
+        return results
+    finally:
+        if own:
+            client.close()
