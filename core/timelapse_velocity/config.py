@@ -157,7 +157,8 @@ class ExportSection:
     figures: bool = True
     report: bool = True
     text_tracks: bool = True  # <stem>_raw_points<k>.txt like the original workflow
-    postgis: str | None = None
+    postgis: str | None = None  # postgresql://user@host:port/db
+    postgis_schema: str | None = None  # default: tlv_<project>_<run>
 
 
 @dataclass(frozen=True)
@@ -556,19 +557,17 @@ def load_project(path, *, check_files: bool = True) -> Project:
         raster_resolution_m=r.number("raster_resolution_m", 2.0, positive=True),
         monthly_rasters=r.bool("monthly_rasters", True), laz=r.bool("laz", True),
         figures=r.bool("figures", True), report=r.bool("report", True),
-        text_tracks=r.bool("text_tracks", True), postgis=r.str("postgis"))
-    if exp.postgis:
-        raise r.err("postgis", "PostGIS export is not available in this version; the "
-                    "GeoPackage velocities.gpkg holds the same layers")
+        text_tracks=r.bool("text_tracks", True), postgis=r.str("postgis"),
+        postgis_schema=r.str("postgis_schema"))
     r.finish()
 
     # [compute]
     r = reader("compute")
     cmp_ = ComputeSection(scheduler=r.str("scheduler"),
                           workers=r.number("workers", 1, integer=True, minimum=1))
-    if cmp_.scheduler:
-        raise r.err("scheduler", "Dask execution is not available in this version; remove "
-                    "the key to run locally")
+    if cmp_.scheduler and "://" not in cmp_.scheduler:
+        raise r.err("scheduler", "expected a dask.distributed scheduler address such as "
+                    "\"tcp://host:8786\"")
     r.finish()
 
     return Project(file, root, proj, images, cam, pc, reg, trk, zon, val, kin, exp, cmp_)

@@ -284,14 +284,20 @@ def _seed_from_gcps(ctx, approx: Camera) -> Camera:
 
 def _survey_queries(ctx, camera: Camera, rendering, survey: pd.DataFrame | None,
                     t_start) -> pd.DataFrame:
-    """Survey points visible in the reference frame at the epoch nearest ``t_start`` ->
-    DataFrame[name, x, y] (reference-frame pixels)."""
+    """Survey points visible in the reference frame at ``t_start`` (their position
+    interpolated in time between survey epochs) -> DataFrame[name, x, y] (reference px)."""
     if survey is None or survey.empty:
         return pd.DataFrame(columns=["name", "x", "y"])
+    from .validation import survey_positions_at
+
+    pos = survey_positions_at(survey, [t_start])
     rows = []
-    for pid, g in survey.groupby("point_id", sort=True):
-        i = int(np.argmin(np.abs((g["time"] - t_start).dt.total_seconds().to_numpy())))
-        xyz = g[["E", "N", "H"]].to_numpy(float)[i]
+    for pid, E, N, H in zip(pos["point_id"], pos["E"], pos["N"], pos["H"]):
+        xyz = np.array([E, N, H], float)
+        if not np.isfinite(xyz).all():
+            log.warning("survey point %s has no position near %s; not tracked in this batch",
+                        pid, t_start)
+            continue
         px, depth = camera.project(xyz[None])
         x, y = px[0]
         if not (depth[0] > 0 and camera.in_image(px, margin=4)[0]):
@@ -460,9 +466,12 @@ def stage_kinematics(ctx):
     zones = load_zones(ctx)
     k = ctx.project.kinematics
     outputs = []
+    camera, meta = load_camera(ctx)
     kin = compute_velocities(t3, zones, lod_rule=k.lod_rule, lod_k=k.lod_k,
                              outlier_rule=k.outlier_rule,
-                             zones_path=ctx.project.zones.path)
+                             zones_path=ctx.project.zones.path, focal_px=camera.focal_px,
+                             rmse_px=float(meta.get("rmse_px", 0.0)),
+                             max_reprojection_px=ctx.project.registration.max_reprojection_px)
     derived = zones is None
     if kin.zones is not None and (derived or kin.settings.get("lod_zone_source") == "derived"):
         from .zones import write_zones
@@ -471,7 +480,8 @@ def stage_kinematics(ctx):
         write_zones(zp, kin.zones)
         outputs.append(zp)
     for name, df in (("velocities", kin.velocities), ("lod", kin.lod),
-                     ("track_summary", kin.track_summary)):
+                     ("track_summary", kin.track_summary),
+                     ("accuracy", kin.accuracy if kin.accuracy is not None else pd.DataFrame())):
         p = ctx.path(f"{name}.parquet")
         write_parquet(df, p)
         outputs.append(p)
@@ -548,6 +558,15 @@ def stage_export(ctx):
     gp = out / "velocities.gpkg"
     gpkg.write_gpkg(gp, vel, t3, lod, val, crs=p.project.crs, metadata=metadata, zones=zones)
     outputs.append(gp)
+    pg_summary = None
+    if p.export.postgis:
+        from .export import postgis
+
+        res = postgis.write_postgis(p.export.postgis, vel, t3, lod, val, crs=p.project.crs,
+                                    metadata=metadata, zones=zones,
+                                    schema=p.export.postgis_schema)
+        pg_summary = {"schema": res.schema, "srid": res.srid, "rows": res.rows,
+                      "styles": res.styles, "note": res.note}
     if p.export.monthly_rasters:
         outputs += rasters.write_monthly_rasters(out / "rasters", vel,
                                                  resolution_m=p.export.raster_resolution_m,
@@ -573,11 +592,17 @@ def stage_export(ctx):
         outputs += figs
     if p.export.report:
         summary = _report_summary(states, cam_meta, lod, val)
+        summary["crs_operations"] = _crs_operations(p)
+        acc = pd.read_parquet(ctx.path("accuracy.parquet"))
         rp = report.write_report(out, summary=summary, figures=figs,
                                  tables={"Level of detection": lod,
+                                         "Theoretical accuracy": acc,
                                          "Validation": val})
         outputs.append(Path(rp))
-    return outputs, {"n_outputs": len(outputs)}
+    summary = {"n_outputs": len(outputs)}
+    if pg_summary is not None:
+        summary["postgis"] = pg_summary
+    return outputs, summary
 
 
 def _write_text_tracks(ctx, t3) -> list[Path]:
@@ -632,6 +657,25 @@ def _figures(ctx, vel, lod, t3, zones) -> list[Path]:
     if diag.is_dir():
         outs += sorted(diag.glob("*.png"))
     return outs
+
+
+def _crs_operations(project) -> list[dict]:
+    """How each input CRS was transformed into the project CRS (grid used, accuracy)."""
+    from .crs import describe_transforms
+
+    srcs = [project.pointcloud.crs, project.camera.crs, project.registration.gcps_crs]
+    srcs += [s.crs for s in project.validation.sources()]
+    try:
+        import laspy
+
+        if project.pointcloud.path is not None:
+            with laspy.open(str(project.pointcloud.path)) as f:
+                c = f.header.parse_crs()
+            if c is not None:
+                srcs.append(c.to_string())
+    except Exception:  # the header was read by the register stage already; best effort here
+        pass
+    return describe_transforms([s for s in srcs if s], project.project.crs)
 
 
 def _report_summary(states, cam_meta, lod, val) -> dict:
