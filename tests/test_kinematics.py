@@ -224,8 +224,18 @@ def test_real_authors_points_weekly_velocities_and_lod():
     v = k.velocities
     weekly = v[~v.outlier].groupby(["t_start", "zone"]).v3d_m_per_day.median().unstack()
     # published: median velocity of the moving area for the first weekly pair ~0.04 m/day
-    first_moving = weekly["moving"].iloc[0]                       # measured 0.0388
+    first_moving = weekly["moving"].iloc[0]                       # measured 0.0367
     assert abs(first_moving - 0.04) < 0.005, first_moving
+    # weekly medians (docs/method-velocities.md): moving ~0.035 m/day in regular weeks,
+    # stable 0 (quantised points: most stable ids do not move at all), the late-July event
+    # weeks 0.35 / 0.29 m/day
+    assert len(weekly) == 18
+    assert abs(weekly["moving"].median() - 0.035) < 0.003         # measured 0.0348
+    assert weekly["stable"].median() == 0.0
+    assert (weekly["stable"] < 0.045).all()
+    event = weekly.index.strftime("%m-%d").isin(["07-25", "08-01"])
+    assert (weekly["moving"][event] > 0.25).all()                 # measured 0.354, 0.293
+    assert (weekly["moving"][~event] < 0.13).all()
     # regular weeks (leave out the late-July event and the late-September weeks where
     # everything, stable ground included, moves > 0.02 m/day)
     lod = k.lod[k.lod.interval != "all"]

@@ -122,6 +122,17 @@ def _grid_names(tr) -> list[str]:
     return names
 
 
+#: accuracy (m) stated for the LV03 <-> LV95 path without the CHENyx06 grid (PROJ gives
+#: none): its ballpark offset is 0.1-0.93 m off the grid result over Switzerland.
+FALLBACK_ACCURACY_M = 1.0
+
+def _is_swiss_pair(s, d) -> bool:
+    def codes(c):
+        return {c.to_epsg()} | {x.to_epsg() for x in (c.sub_crs_list or [])}
+    return bool(codes(s) & {21781, 4149}) and bool(codes(d) & {2056, 4150}) or \
+        bool(codes(d) & {21781, 4149}) and bool(codes(s) & {2056, 4150})
+
+
 @lru_cache(maxsize=64)
 def transformer(src: str, dst: str) -> TransformInfo:
     """Best available transformer ``src`` -> ``dst`` (always_xy), with its description.
@@ -152,10 +163,14 @@ def transformer(src: str, dst: str) -> TransformInfo:
         acc_b = best.accuracy if best.accuracy is not None else -1
         if acc_u >= 0 and (acc_b < 0 or acc_u < acc_b):
             fallback = True
+            acc_text = (f"{acc_b} m" if acc_b >= 0 else
+                        f"about {FALLBACK_ACCURACY_M:g} m (CH1903 -> CH1903+ ballpark offset; "
+                        "0.1-0.93 m off the grid across Switzerland)"
+                        if _is_swiss_pair(s, d) else "unknown accuracy")
             warnings.warn(
                 f"transformation {s.to_string()} -> {d.to_string()} runs without its grid "
-                f"({first_unavail.name}); using '{best.description}' with accuracy "
-                f"{acc_b if acc_b >= 0 else 'unknown'} m instead of {acc_u} m. Install "
+                f"({first_unavail.name}); using '{best.description}' with {acc_text} "
+                f"instead of {acc_u} m. Install "
                 "Debian's proj-data (CHENYX06a.gsb) or set TLV_GRID_DIR.",
                 GridFallbackWarning, stacklevel=2)
     grids = _grid_names(best)
@@ -236,3 +251,38 @@ def hidden_swiss_grids():
         _state.clear()
         _state.update(old_state)
         _clear_caches()
+
+
+def describe_transforms(src_list, dst: str) -> list[dict]:
+    """What each input CRS -> project CRS transformation does, for the run log and report.
+
+    src_list: CRS texts (duplicates and None ignored; e.g. the CRSs of the point cloud,
+    zones, survey sources, GCPs); dst: the project CRS. -> one dict per distinct source:
+    ``{"src", "dst", "description", "accuracy_m" (-1 unknown, 0 identity; the LV03 fallback
+    states FALLBACK_ACCURACY_M = 1 m), "used_grid"
+    (bool), "grids" (list of grid file names), "fallback" (bool: ran without its grid),
+    "operation"}`` where operation is ``"identity"``, ``"grid"``, ``"fallback"`` or
+    ``"transform"``. A fallback also raises the GridFallbackWarning of :func:`transformer`.
+    """
+    out, seen = [], set()
+    dst_crs = get_crs(dst, key="project.crs")
+    for src in src_list:
+        if src is None or str(src) in seen:
+            continue
+        seen.add(str(src))
+        s = get_crs(src)
+        if s.equals(dst_crs):
+            out.append({"src": str(src), "dst": str(dst), "description": "identity (same CRS)",
+                        "accuracy_m": 0.0, "used_grid": False, "grids": [], "fallback": False,
+                        "operation": "identity"})
+            continue
+        info = transformer(str(src), str(dst))
+        grids = _grid_names(info.transformer)
+        op = "fallback" if info.fallback else ("grid" if info.used_grid else "transform")
+        acc = info.accuracy_m
+        if info.fallback and acc < 0 and _is_swiss_pair(s, dst_crs):
+            acc = FALLBACK_ACCURACY_M
+        out.append({"src": str(src), "dst": str(dst), "description": info.description,
+                    "accuracy_m": acc, "used_grid": info.used_grid,
+                    "grids": grids, "fallback": info.fallback, "operation": op})
+    return out

@@ -40,7 +40,8 @@ class Kinematics:
     velocities: one row per track per interval (columns in :func:`compute_velocities`);
     lod: zone, interval, t_start, t_end, lod_m_per_day, lod_m, n_points, method;
     track_summary: one row per track; settings: rules and counts used; zones: the polygons
-    used (GeoDataFrame; derived ones carry ``derived=True``) or None.
+    used (GeoDataFrame; derived ones carry ``derived=True``) or None; accuracy: the
+    theoretical accuracy per zone (:func:`accuracy_table`).
     """
 
     velocities: pd.DataFrame
@@ -48,6 +49,8 @@ class Kinematics:
     track_summary: pd.DataFrame
     settings: dict = field(default_factory=dict)
     zones: object = None
+    #: theoretical accuracy by zone (:func:`accuracy_table`), one row per zone + "all".
+    accuracy: pd.DataFrame | None = None
 
 
 def _check_columns(tracks3d: pd.DataFrame) -> None:
@@ -183,7 +186,9 @@ def _lod_table(vel: pd.DataFrame, stable: np.ndarray, rule: str, k: float) -> pd
 def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p95",
                        lod_k: float = 2.0, outlier_rule: str | None = None,
                        min_dt_days: float = 0.5, zones_path=None,
-                       noise_m_per_day: float | None = None) -> Kinematics:
+                       noise_m_per_day: float | None = None, focal_px: float | None = None,
+                       rmse_px: float | None = None,
+                       max_reprojection_px: float | None = None) -> Kinematics:
     """Velocities, zones, outliers and LoD of ``tracks3d`` -> :class:`Kinematics`.
 
     ``zones``: GeoDataFrame from :func:`zones.read_zones` (field ``zone``) or None. When it is
@@ -194,7 +199,11 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
 
     velocities columns: those of :func:`displacement_intervals` + zone, outlier (bool),
     above_lod (bool: v3d above its interval's LoD, the overall LoD where the interval has
-    fewer than MIN_LOD_POINTS stable points), lod_m_per_day.
+    fewer than MIN_LOD_POINTS stable points), lod_m_per_day, sigma_v_m_per_day
+    (sigma_m / dt_days) and reproj_threshold_m (max_reprojection_px * range_m / focal_px;
+    NaN unless both are given). ``focal_px``, ``rmse_px``, ``max_reprojection_px`` (from
+    camera.json and registration.max_reprojection_px) feed :func:`accuracy_table`
+    (``Kinematics.accuracy``).
     """
     from .zones import STABLE, assign_zones, derive_zones
 
@@ -250,15 +259,24 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
     vel["above_lod"] = vel["v3d_m_per_day"].to_numpy() > vel["lod_m_per_day"].to_numpy()
     settings.update(lod_m_per_day=lod_all, n_stable=int(stable.sum()),
                     n_intervals=int(len(vel)))
+    add_accuracy_columns(vel, focal_px=focal_px, max_reprojection_px=max_reprojection_px)
+    acc = accuracy_table(vel, focal_px=focal_px, rmse_px=rmse_px,
+                         max_reprojection_px=max_reprojection_px, lod=lod)
+    settings.update(accuracy_formula="sigma_m = rmse_px * range_m / focal_px; "
+                                     "reproj_threshold_m = max_reprojection_px * range_m / "
+                                     "focal_px", focal_px=focal_px, rmse_px=rmse_px,
+                    max_reprojection_px=max_reprojection_px)
     return Kinematics(velocities=vel, lod=lod, track_summary=track_summary(vel),
-                      settings=settings, zones=used_zones)
+                      settings=settings, zones=used_zones, accuracy=acc)
 
 
 def track_summary(velocities: pd.DataFrame) -> pd.DataFrame:
     """One row per track: track_id, batch, kind, name, zone (at start), t_start, t_end,
     n_intervals, E/N/H_start, E/N/H_end, v3d_mean_m_per_day (mean of its interval
     velocities, outliers excluded), v_net_m_per_day (|end - start| / elapsed days),
-    frac_above_lod."""
+    frac_above_lod; and, where the velocities carry them, the medians over its intervals
+    range_median_m, sigma_median_m (interval displacement sigma), sigma_v_median_m_per_day,
+    reproj_threshold_median_m."""
     v = velocities.sort_values(["track_id", "t_start"])
     if "outlier" in v.columns:
         vin = v[~v["outlier"]]
@@ -289,7 +307,75 @@ def track_summary(velocities: pd.DataFrame) -> pd.DataFrame:
     out["v_net_m_per_day"] = (net / days).to_numpy()
     if "above_lod" in v.columns:
         out["frac_above_lod"] = g["above_lod"].mean().to_numpy()
+    for c, name in (("range_m", "range_median_m"), ("sigma_m", "sigma_median_m"),
+                    ("sigma_v_m_per_day", "sigma_v_median_m_per_day"),
+                    ("reproj_threshold_m", "reproj_threshold_median_m")):
+        if c in v.columns:
+            out[name] = g[c].median().to_numpy()
     return out
+
+
+def add_accuracy_columns(velocities: pd.DataFrame, *, focal_px: float | None = None,
+                         max_reprojection_px: float | None = None) -> pd.DataFrame:
+    """Add, in place, sigma_v_m_per_day = sigma_m / dt_days (1-sigma velocity error of the
+    interval, m/day; sigma_m already combines both ends) and reproj_threshold_m =
+    max_reprojection_px * range_m / focal_px (the back-projection acceptance radius in
+    metres at the point's range; NaN unless both are given). Returns the frame."""
+    v = velocities
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v["sigma_v_m_per_day"] = v["sigma_m"].to_numpy(float) / v["dt_days"].to_numpy(float)
+    if focal_px is not None and max_reprojection_px is not None:
+        if focal_px <= 0:
+            raise InputError(f"focal length must be > 0 px, got {focal_px}",
+                             key="camera.focal_px")
+        v["reproj_threshold_m"] = max_reprojection_px * v["range_m"].to_numpy(float) / focal_px
+    else:
+        v["reproj_threshold_m"] = np.nan
+    return v
+
+
+def accuracy_table(velocities: pd.DataFrame, *, focal_px: float | None = None,
+                   rmse_px: float | None = None, max_reprojection_px: float | None = None,
+                   lod: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Theoretical accuracy per zone and overall (zone "all") -> DataFrame.
+
+    Columns: zone, n_tracks, n_intervals, range_median_m, range_p95_m, sigma_median_m and
+    sigma_p95_m (expected 3D error of one position, sigma = rmse_px * range / focal_px, half
+    the combined interval value sqrt(2) sigma), sigma_d_median_m (of an interval
+    displacement, sqrt(2) sigma), sigma_v_median_m_per_day (sigma_d / dt),
+    reproj_threshold_median_m / _p95_m (max_reprojection_px * range / focal_px),
+    lod_m_per_day (the overall LoD, same on every row, for comparison), rmse_px, focal_px,
+    max_reprojection_px. ``velocities`` from :func:`compute_velocities` (or any frame with
+    zone, track_id, range_m, sigma_m, dt_days)."""
+    v = velocities
+    if "sigma_v_m_per_day" not in v.columns or "reproj_threshold_m" not in v.columns:
+        v = add_accuracy_columns(v.copy(), focal_px=focal_px,
+                                 max_reprojection_px=max_reprojection_px)
+    lod_all = np.nan
+    if lod is not None and len(lod):
+        hit = lod.loc[lod["interval"] == "all", "lod_m_per_day"]
+        lod_all = float(hit.iloc[0]) if len(hit) else np.nan
+
+    def stats(zone, g):
+        def q(col, p):
+            x = g[col].to_numpy(float)
+            x = x[np.isfinite(x)]
+            return float(np.percentile(x, p)) if x.size else np.nan
+
+        sd = q("sigma_m", 50)
+        return {"zone": zone, "n_tracks": int(g["track_id"].nunique()),
+                "n_intervals": int(len(g)),
+                "range_median_m": q("range_m", 50), "range_p95_m": q("range_m", 95),
+                "sigma_median_m": sd / np.sqrt(2), "sigma_p95_m": q("sigma_m", 95) / np.sqrt(2),
+                "sigma_d_median_m": sd, "sigma_v_median_m_per_day": q("sigma_v_m_per_day", 50),
+                "reproj_threshold_median_m": q("reproj_threshold_m", 50),
+                "reproj_threshold_p95_m": q("reproj_threshold_m", 95),
+                "lod_m_per_day": lod_all, "rmse_px": rmse_px, "focal_px": focal_px,
+                "max_reprojection_px": max_reprojection_px}
+
+    rows = [stats(z, g) for z, g in v.groupby("zone", sort=True)] if "zone" in v.columns else []
+    rows.append(stats("all", v))
+    return pd.DataFrame(rows)
 
 
 def theoretical_accuracy(range_m, rmse_px: float, focal_px: float,

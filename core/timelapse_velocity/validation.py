@@ -337,14 +337,123 @@ def match_epochs(ref: pd.DataFrame, img: pd.DataFrame, *, tolerance_days: float 
                      key="validation.match")
 
 
+def survey_positions_at(survey: pd.DataFrame, times, *,
+                        max_extrapolate_days: float = 14.0) -> pd.DataFrame:
+    """Survey positions of every point at ``times`` by linear interpolation in time.
+
+    survey: DataFrame[point_id, time, E, N, H]; times: tz-aware timestamp(s). Between two
+    epochs: linear; before the first / after the last epoch: linear extrapolation along the
+    nearest segment (constant for a single-epoch point) up to ``max_extrapolate_days``, NaN
+    beyond. -> DataFrame[point_id, time, E, N, H, gap_days (to the nearest epoch),
+    extrapolated (bool)].
+
+    Use it to place the patch queries of a batch at the survey point's position at the
+    batch's first image time: the survey epoch nearest that time can be days away, and on a
+    point moving 0.5 m/day that puts the patch on other material (a bias in the image
+    trajectory; see docs/method-velocities.md).
+    """
+    tq = _days(pd.DatetimeIndex([times] if isinstance(times, pd.Timestamp) else times))
+    tz = survey["time"].dt.tz
+    rows = []
+    for pid, g in survey.sort_values("time").groupby("point_id", sort=True):
+        t = _days(g["time"])
+        p = g[["E", "N", "H"]].to_numpy(float)
+        for tk in tq:
+            gap = float(np.min(np.abs(t - tk)))
+            extra = bool(tk < t[0] or tk > t[-1])
+            if len(t) == 1:
+                xyz = p[0].copy()
+            elif tk <= t[0]:
+                xyz = p[0] + (p[1] - p[0]) * (tk - t[0]) / (t[1] - t[0])
+            elif tk >= t[-1]:
+                xyz = p[-1] + (p[-1] - p[-2]) * (tk - t[-1]) / (t[-1] - t[-2])
+            else:
+                xyz = np.array([np.interp(tk, t, p[:, k]) for k in range(3)])
+            if extra and gap > max_extrapolate_days:
+                xyz = np.full(3, np.nan)
+            rows.append((pid, tk, *xyz, gap, extra))
+    out = pd.DataFrame(rows, columns=["point_id", "t", "E", "N", "H", "gap_days",
+                                      "extrapolated"])
+    out.insert(1, "time", (_EPOCH + pd.to_timedelta(out.pop("t"), unit="D")).dt.round("us")
+               .dt.tz_convert(tz))
+    return out
+
+
+def _line_at(times: np.ndarray, xyz: np.ndarray, t: float) -> np.ndarray:
+    """Least-squares straight-line motion through (times days, xyz (n,3)) evaluated at t."""
+    if len(times) == 1:
+        return xyz[0]
+    a = np.column_stack([np.ones_like(times), times - times.mean()])
+    coef, *_ = np.linalg.lstsq(a, xyz, rcond=None)
+    return coef[0] + coef[1] * (t - times.mean())
+
+
+def chain_batches(trajectory: pd.DataFrame, *, bridge_points: int = 3,
+                  max_bridge_days: float = 10.0) -> tuple[pd.DataFrame, dict]:
+    """Join the per-batch image trajectories of one point into one trajectory.
+
+    trajectory: DataFrame[time, E, N, H, batch] of one point (one row per time and batch).
+    Each batch re-queries the point (at the survey position the pipeline chose for the
+    batch start), so its absolute positions may belong to other material than the previous
+    batch's. Batch b is shifted by (previous position - batch-b position) at the latest time
+    both hold (batches overlap by one frame). Where no time is shared (the point is invalid
+    at the overlap frame in one of them) the gap is bridged: straight-line motions are
+    fitted to the last ``bridge_points`` positions before and the first after the gap and
+    the shift is their difference at the middle of the gap (``bridged``); a batch with a
+    single valid position next to a gap of more than ``max_bridge_days`` is kept unshifted
+    (``unchained``). Shared times keep the earlier batch's position.
+    -> (DataFrame[time, E, N, H], {"n_batches", "bridged", "unchained", "max_shift_m"}).
+    """
+    cols = ["E", "N", "H"]
+    t = trajectory.dropna(subset=cols)
+    info = {"n_batches": 0, "bridged": 0, "unchained": 0, "max_shift_m": 0.0}
+    if "batch" not in t.columns or t["batch"].nunique() <= 1:
+        out = t.groupby("time", sort=True)[cols].median().reset_index()
+        info["n_batches"] = int(t["batch"].nunique()) if "batch" in t.columns else 1
+        return out, info
+    done = None
+    for b, g in t.groupby("batch", sort=True):
+        g = g.groupby("time", sort=True)[cols].median()
+        info["n_batches"] += 1
+        if done is None:
+            done = g
+            continue
+        shared = done.index.intersection(g.index)
+        shift = None
+        if len(shared):
+            ts = shared.max()
+            shift = done.loc[ts].to_numpy(float) - g.loc[ts].to_numpy(float)
+        else:
+            before = done[done.index < g.index.min()].tail(bridge_points)
+            after = g.head(bridge_points)
+            if len(before) and len(after):
+                tb, ta = _days(before.index), _days(after.index)
+                gap = float(ta[0] - tb[-1])
+                if (len(before) >= 2 and len(after) >= 2) or gap <= max_bridge_days:
+                    tm = 0.5 * (ta[0] + tb[-1])
+                    shift = (_line_at(tb, before.to_numpy(float), tm)
+                             - _line_at(ta, after.to_numpy(float), tm))
+                    info["bridged"] += 1
+        if shift is not None:
+            g = g + shift
+            info["max_shift_m"] = max(info["max_shift_m"], float(np.linalg.norm(shift)))
+        else:
+            info["unchained"] += 1
+        done = pd.concat([done, g[~g.index.isin(done.index)]]).sort_index()
+    return done.reset_index(), info
+
+
 def validate(survey: pd.DataFrame, image_trajectories: pd.DataFrame, *, lod_m_per_day: float,
-             tolerance_days: float = 3.5, match: str = "nearest") -> pd.DataFrame:
+             tolerance_days: float = 3.5, match: str = "nearest",
+             chain: bool = True) -> pd.DataFrame:
     """Compare survey points with image trajectories -> validation table (+ "MAE" row).
 
     survey: DataFrame[point_id, time, E, N, H, source] (project CRS); image_trajectories:
     DataFrame[point_id, time, E, N, H] (rows sharing point_id and time are reduced to their
     median, so the raw 5x5 patch tracks may be passed; NaN rows ignored). Per point: matched epochs (:func:`match_epochs`),
-    movement vectors (:func:`movement_vector`), diff_x/y/z_m = image - reference movement,
+    movement vectors (:func:`movement_vector`), diff_x/y/z_m = image - reference movement
+    (the image movement scaled by ``span_scale`` = survey time span / image time span of the
+    matched epochs, 1 for ``"interpolate"``, so both cover the same time),
     diff_total_m = |image - reference movement| (3D), diff_length_m = |image| - |reference|,
     diff_direction_deg = 3D angle between the movement vectors, centroid_offset_m = distance
     between the centroids of the matched positions (the measure that matters for points
@@ -352,13 +461,29 @@ def validate(survey: pd.DataFrame, image_trajectories: pd.DataFrame, *, lod_m_pe
     days between the first and last matched epochs. Points without >= 2 matched epochs get
     NaNs and a note. The last row (point_id "MAE") holds the mean absolute value of each
     numeric column over the points.
+
+    When ``image_trajectories`` has a ``batch`` column and ``chain`` is True, the batches
+    of a point are joined by :func:`chain_batches` (displacements chained at the shared
+    frame, or bridged over a gap) before matching; ``n_batches`` / ``bridged_batches`` /
+    ``unchained_batches`` / ``batch_shift_m`` say
+    what was done. Without chaining, the jump between batches (the re-queried patch sits on
+    the material at the survey position of the epoch nearest the batch start) biases the
+    image velocity: -8 % on the sample scene.
     """
     rows = []
     # several rows per point and time (e.g. the 5x5 patch, or a frame shared by two batches)
-    # -> their median position
-    traj = (image_trajectories.dropna(subset=["E", "N", "H"])
-            .groupby(["point_id", "time"], sort=True)[["E", "N", "H"]].median().reset_index())
-    img_groups = dict(tuple(traj.groupby("point_id", sort=False)))
+    # -> their median position (within a batch; batches are chained)
+    cols = ["E", "N", "H"]
+    it = image_trajectories.dropna(subset=cols)
+    by_batch = chain and "batch" in it.columns
+    keys = ["point_id", "batch", "time"] if by_batch else ["point_id", "time"]
+    traj = it.groupby(keys, sort=True)[cols].median().reset_index()
+    img_groups, chain_info = {}, {}
+    for pid, g in traj.groupby("point_id", sort=False):
+        if by_batch:
+            img_groups[pid], chain_info[pid] = chain_batches(g)
+        else:
+            img_groups[pid] = g
     for pid, ref in survey.groupby("point_id", sort=True):
         src = ", ".join(sorted(set(map(str, ref["source"])))) if "source" in ref else ""
         row = {"point_id": pid, "source": src, "n_epochs": 0, "first": pd.NaT, "last": pd.NaT}
@@ -368,6 +493,10 @@ def validate(survey: pd.DataFrame, image_trajectories: pd.DataFrame, *, lod_m_pe
         if img is None:
             rows.append({**row, "note": "no image trajectory for this point"})
             continue
+        ci = chain_info.get(pid, chain_info.get(str(pid)))
+        if ci is not None:
+            row.update(n_batches=ci["n_batches"], bridged_batches=ci["bridged"],
+                       unchained_batches=ci["unchained"], batch_shift_m=ci["max_shift_m"])
         rx, ix, rt, it = match_epochs(ref, img, tolerance_days=tolerance_days, match=match)
         row["n_epochs"] = int(len(rx))
         if len(rx) < 2:
@@ -379,7 +508,11 @@ def validate(survey: pd.DataFrame, image_trajectories: pd.DataFrame, *, lod_m_pe
         row["last"] = (_EPOCH + pd.Timedelta(days=float(rt[-1]))).round("us").tz_convert(tz)
         m_ref, sd_ref = movement_vector(rx)
         m_img, sd_img = movement_vector(ix)
-        diff = m_img - m_ref
+        # nearest matching pairs epochs up to tolerance_days apart, so the two movements may
+        # span different times: the image movement is scaled to the survey's time span
+        span_scale = (rt[-1] - rt[0]) / (it[-1] - it[0]) if it[-1] > it[0] else np.nan
+        m_img_s = m_img * span_scale if np.isfinite(span_scale) else m_img
+        diff = m_img_s - m_ref
         v_ref = np.linalg.norm(m_ref) / (rt[-1] - rt[0])
         v_img = np.linalg.norm(m_img) / (it[-1] - it[0]) if it[-1] > it[0] else np.nan
         row.update({
@@ -389,14 +522,17 @@ def validate(survey: pd.DataFrame, image_trajectories: pd.DataFrame, *, lod_m_pe
             "diff_direction_deg": _angle_deg(m_img, m_ref),
             "centroid_offset_m": float(np.linalg.norm(ix.mean(axis=0) - rx.mean(axis=0))),
             "v_ref_m_per_day": float(v_ref), "v_img_m_per_day": float(v_img),
-            "diff_length_m": float(np.linalg.norm(m_img) - np.linalg.norm(m_ref)),
+            "diff_length_m": float(np.linalg.norm(m_img_s) - np.linalg.norm(m_ref)),
+            "span_scale": float(span_scale),
             "below_lod": bool(v_ref < lod_m_per_day),
             "max_match_gap_days": float(np.max(np.abs(rt - it))),
             "note": "",
         })
         rows.append(row)
     out = pd.DataFrame(rows)
-    for c in VALIDATION_COLUMNS + ["diff_length_m", "below_lod", "max_match_gap_days", "note"]:
+    for c in VALIDATION_COLUMNS + ["diff_length_m", "span_scale", "below_lod",
+                                   "max_match_gap_days", "note", "n_batches", "bridged_batches", "unchained_batches",
+                                   "batch_shift_m"]:
         if c not in out.columns:
             out[c] = np.nan
     numeric = [c for c in VALIDATION_COLUMNS[5:] + ["diff_length_m"]]
@@ -406,7 +542,10 @@ def validate(survey: pd.DataFrame, image_trajectories: pd.DataFrame, *, lod_m_pe
     mae.update(point_id="MAE", source="mean absolute value over points",
                n_epochs=int(good["n_epochs"].sum()) if len(good) else 0,
                first=pd.NaT, last=pd.NaT, below_lod=None, max_match_gap_days=np.nan,
-               note=f"lod_m_per_day={lod_m_per_day:.4f}; match={match}")
+               span_scale=np.nan, n_batches=np.nan, bridged_batches=np.nan, unchained_batches=np.nan,
+               batch_shift_m=np.nan,
+               note=f"lod_m_per_day={lod_m_per_day:.4f}; match={match}; "
+                    f"batches chained={bool(by_batch)}")
     out = pd.concat([out, pd.DataFrame([mae])], ignore_index=True)
     extra = [c for c in out.columns if c not in VALIDATION_COLUMNS]
     return out[VALIDATION_COLUMNS + extra]
