@@ -47,7 +47,7 @@ def test_homography_recovers_known_warp_with_moving_area_masked():
     df = estimate_homographies(lambda i: frames[i], 3, 0, mask=mask)
     assert list(df["ok"]) == [True, True, False]
     assert "only" in df.loc[2, "reason"] and np.isnan(df.loc[2, "h00"])
-    assert df.loc[1, "method"] == "sift"
+    assert df.loc[1, "method"] == "sift+klt"                              # coarse SIFT, LK refined
     np.testing.assert_allclose(homography_from_row(df.iloc[0]), np.eye(3))
     Hest = homography_from_row(df.iloc[1])                                 # frame px -> ref px
     ref_pts = np.random.default_rng(1).uniform([20, 20], [W - 20, H - 20], (200, 2))
@@ -100,8 +100,8 @@ def test_klt_fallback_when_descriptor_matching_fails():
     frames = [ref, frame]
     # ratio=0 rejects every SIFT match, so the Lucas-Kanade grid has to do the work
     df = estimate_homographies(lambda i: frames[i], 2, 0, ratio=0.0)
-    assert df.loc[1, "ok"] and df.loc[1, "method"] == "klt"
-    assert "sift: only 0 matches" in df.loc[1, "reason"]
+    assert df.loc[1, "ok"] and df.loc[1, "method"] == "klt"                 # coarse LK + LK refine
+    assert "coarse sift: 0 inliers" in df.loc[1, "reason"]
     ref_pts = np.random.default_rng(2).uniform([20, 20], [W - 20, H - 20], (200, 2))
     err = np.linalg.norm(apply_homography(homography_from_row(df.iloc[1]), apply_homography(G, ref_pts))
                          - ref_pts, axis=1)

@@ -68,31 +68,40 @@ def _fit(src: np.ndarray, dst: np.ndarray, ransac_px: float):
         if H_ls is not None:
             H = H_ls
     H = H / H[2, 2]
+    # tighten: drop inliers far above the typical residual (slowly moving ground that
+    # passed the RANSAC threshold), refit by least squares
+    res = np.linalg.norm(apply_homography(H, src) - dst, axis=1)
+    tight = inl & (res <= max(0.3, 3.0 * float(np.median(res[inl]))))
+    if 8 <= tight.sum() < inl.sum():
+        H_t, _ = cv2.findHomography(src[tight], dst[tight], 0)
+        if H_t is not None:
+            H, inl = H_t / H_t[2, 2], tight
     res = np.linalg.norm(apply_homography(H, src[inl]) - dst[inl], axis=1)
     rmse = float(np.sqrt(np.mean(res ** 2))) if len(res) else np.nan
     return H, int(inl.sum()), rmse
 
 
-def _sift_pairs(img, mask, ref_pts, ref_desc, ratio, n_features):
-    pts, desc = _features(img, mask, n_features)
-    pairs = _match(desc, ref_desc, ratio)
-    return pts[pairs[:, 0]], ref_pts[pairs[:, 1]]
-
-
-def _klt_pairs(img, ref, ref_grid, fb_max_px=0.5, ncc_min=0.7):
+def _klt_pairs(img, ref, ref_grid, fb_max_px=0.5, ncc_min=0.7, guess=None, ref_patches=None):
     """Stable-area grid tracked reference -> frame by LK (forward-backward + NCC checked).
 
-    Returns (frame px (M, 2), reference px (M, 2)). Works for small camera motion (tens of px)
-    and survives illumination changes that defeat descriptor matching.
+    ``guess`` (M, 2): predicted frame px of the grid (e.g. from a coarse homography); then
+    a shallow pyramid suffices. ``ref_patches``: the grid's reference patches, reused.
+    Returns (frame px (K, 2), reference px (K, 2)). Works for small camera motion (tens of
+    px) and survives illumination changes that defeat descriptor matching.
     """
     import cv2
 
     from .tracking.klt import _ncc, _patches
 
     p0 = ref_grid.astype(np.float32).reshape(-1, 1, 2)
-    kw = dict(winSize=(31, 31), maxLevel=4,
-              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
-    p1, st1, _ = cv2.calcOpticalFlowPyrLK(ref, img, p0, None, **kw)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+    if guess is None:
+        kw = dict(winSize=(31, 31), maxLevel=4, criteria=crit)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(ref, img, p0, None, **kw)
+    else:
+        kw = dict(winSize=(21, 21), maxLevel=2, criteria=crit)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(ref, img, p0, guess.astype(np.float32).reshape(-1, 1, 2),
+                                              flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **kw)
     pb, st2, _ = cv2.calcOpticalFlowPyrLK(img, ref, p1, p0.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **kw)
     p1, pb = p1.reshape(-1, 2).astype(np.float64), pb.reshape(-1, 2).astype(np.float64)
     h, w = ref.shape
@@ -100,36 +109,57 @@ def _klt_pairs(img, ref, ref_grid, fb_max_px=0.5, ncc_min=0.7):
     ok &= (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
     idx = np.flatnonzero(ok)
     if len(idx):
-        c = _ncc(_patches(ref, ref_grid[idx], 10), _patches(img, p1[idx], 10))
+        rp = _patches(ref, ref_grid[idx], 10) if ref_patches is None else ref_patches[idx]
+        c = _ncc(rp, _patches(img, p1[idx], 10))
         idx = idx[c >= ncc_min]
     return p1[idx], ref_grid[idx]
+
+
+def _resize(gray: np.ndarray, scale: float) -> np.ndarray:
+    import cv2
+
+    if scale == 1.0:
+        return gray
+    h, w = gray.shape[:2]
+    return cv2.resize(gray, (max(1, int(round(w * scale))), max(1, int(round(h * scale)))),
+                      interpolation=cv2.INTER_AREA)
 
 
 def estimate_homographies(load_gray: Callable[[int], np.ndarray], n_frames: int, ref_index: int = 0, *,
                           mask: np.ndarray | None = None, min_inliers: int = 30,
                           max_rmse_px: float = 1.5, ransac_px: float = 1.5, ratio: float = 0.8,
-                          n_features: int = 5000, klt_fallback: bool = True,
-                          klt_points: int = 3000) -> pd.DataFrame:
+                          n_features: int = 1000, fallback_features: int = 5000,
+                          klt_fallback: bool = True,
+                          klt_points: int = 1500, detect_scale: float = 0.5,
+                          refine: bool = True, klt_ncc_min: float = 0.7,
+                          klt_fb_max_px: float = 0.5) -> pd.DataFrame:
     """Homography of each frame to the reference frame.
 
     load_gray(i) -> (H, W) uint8 of frame i; ``mask`` (H, W) bool, True = stable usable area
-    (moving zone, sky and banner set False). Images are contrast-normalised (CLAHE); SIFT
-    features of the reference are matched (ratio test) in each frame and a homography fitted
-    by RANSAC (``ransac_px``) + least squares on the inliers. When that fails (strong
-    illumination change, few features) and ``klt_fallback``, a grid of ``klt_points`` in the
-    stable area is tracked reference -> frame by Lucas-Kanade instead.
+    (moving zone, sky and banner set False). Images are contrast-normalised (CLAHE). Fast
+    path (``refine``): SIFT features (``n_features``) detected at ``detect_scale`` of the
+    resolution (reference features computed once) give a coarse homography (when they fail,
+LK of a stable-area grid on ~512 px wide copies does, and the method is then "klt"); a grid of
+    ``klt_points`` in the stable area is then tracked reference -> frame at full resolution
+    by Lucas-Kanade from that prediction, and the homography refitted (RANSAC ``ransac_px``
+    + least squares on the inliers): method "sift+klt". When that fails, full-resolution
+    SIFT matching (``fallback_features``, ratio test; method "sift") and, with ``klt_fallback``, LK of the grid
+    from scratch (method "klt") are tried.
 
     Returns one row per frame: frame, h00..h22 (H maps frame px -> reference px; identity
-    for the reference), n_inliers, rmse_px (inlier RMS, px), method ("sift" | "klt"), ok,
-    reason. Frames that cannot be stabilised get ok=False, a reason and NaN coefficients
-    when no homography was found; they are never silently used.
+    for the reference), n_inliers, rmse_px (inlier RMS, px), method, ok, reason. Frames that
+    cannot be stabilised get ok=False, a reason and NaN coefficients when no homography was
+    found; they are never silently used.
     """
     import cv2
 
+    from .tracking.klt import _patches
     from .tracking.queries import grid_queries
 
     if not 0 <= ref_index < n_frames:
         raise InputError(f"ref_index {ref_index} outside 0..{n_frames - 1}", key="stabilize.ref_index")
+    if not 0 < detect_scale <= 1:
+        raise InputError(f"expected 0 < detect_scale <= 1, got {detect_scale}", key="stabilize.detect_scale")
     clahe = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8))
     ref = clahe.apply(load_gray(ref_index))
     if mask is not None:
@@ -137,15 +167,81 @@ def estimate_homographies(load_gray: Callable[[int], np.ndarray], n_frames: int,
         if mask.shape != ref.shape[:2]:
             raise InputError(f"mask shape {mask.shape} does not match the reference frame {ref.shape[:2]}",
                              key="stabilize.mask")
-    ref_pts, ref_desc = _features(ref, mask, n_features)
-    ref_grid = None
+    h, w = ref.shape
+    cache: dict = {}
+
+    def ref_features(scale):
+        if scale not in cache:
+            m = None if mask is None else _resize(mask.astype(np.uint8), scale) > 0
+            pts, desc = _features(_resize(ref, scale), m, n_features if scale == detect_scale and refine
+                                  else fallback_features)
+            cache[scale] = (pts / scale, desc)
+        return cache[scale]
+
+    def ref_grid():
+        if "grid" not in cache:
+            g = grid_queries(w, h, klt_points, mask=mask, margin=16)
+            cache["grid"] = (g, _patches(ref, g, 10))
+        return cache["grid"]
+
+    def frame_features(img, scale):
+        m = None if mask is None else _resize(mask.astype(np.uint8), scale) > 0
+        pts, desc = _features(_resize(img, scale), m, n_features if scale == detect_scale and refine
+                              else fallback_features)
+        return pts / scale, desc
+
+    state: dict = {}
+
+    def coarse_lk(img):
+        """Homography (full-res px) from LK of a stable-area grid at ~512 px width."""
+        sc = min(1.0, 512.0 / max(h, w))
+        if "coarse" not in cache:
+            small_ref = _resize(ref, sc)
+            sm = None if mask is None else _resize(mask.astype(np.uint8), sc) > 0
+            g = grid_queries(small_ref.shape[1], small_ref.shape[0], 600, mask=sm, margin=12)
+            cache["coarse"] = (small_ref, g, _patches(small_ref, g, 7))
+        small_ref, g, _ = cache["coarse"]
+        src, dst = _klt_pairs(_resize(img, sc), small_ref, g, fb_max_px=0.5, ncc_min=0.5)
+        Hs, n_l, _ = _fit(src, dst, 1.0) if len(src) >= 4 else (None, len(src), np.nan)
+        if Hs is None or n_l < max(min_inliers, 4):
+            return None, n_l
+        S = np.diag([sc, sc, 1.0])
+        return np.linalg.inv(S) @ Hs @ S, n_l
+
+    def pairs(method, img):
+        if method == "sift+klt":
+            fp, fd = frame_features(img, detect_scale)
+            rp, rd = ref_features(detect_scale)
+            pr = _match(fd, rd, ratio)
+            Hc, n_c, _ = _fit(fp[pr[:, 0]], rp[pr[:, 1]], ransac_px / detect_scale)
+            if Hc is None or n_c < max(min_inliers, 4):
+                # descriptors defeated (shadows, light): coarse LK on a small image instead
+                Hc, n_l = coarse_lk(img) if klt_fallback else (None, 0)
+                if Hc is None:
+                    return None, (f"coarse sift: {n_c} inliers (< {min_inliers}); "
+                                  f"coarse klt: {n_l} inliers (< {min_inliers})")
+                state["coarse"] = f"coarse sift: {n_c} inliers (< {min_inliers}), coarse klt used"
+            grid, patches = ref_grid()
+            guess = apply_homography(np.linalg.inv(Hc), grid)
+            return _klt_pairs(img, ref, grid, klt_fb_max_px, klt_ncc_min, guess=guess,
+                              ref_patches=patches), None
+        if method == "sift":
+            fp, fd = frame_features(img, 1.0)
+            rp, rd = ref_features(1.0)
+            pr = _match(fd, rd, ratio)
+            return (fp[pr[:, 0]], rp[pr[:, 1]]), None
+        grid, patches = ref_grid()
+        return _klt_pairs(img, ref, grid, klt_fb_max_px, klt_ncc_min, ref_patches=patches), None
+
+    methods = (["sift+klt"] if refine else []) + ["sift"] + (["klt"] if klt_fallback else [])
     rows = []
     for i in range(n_frames):
         row = {"frame": i, **{c: np.nan for c in H_COLUMNS}, "n_inliers": 0, "rmse_px": np.nan,
                "method": "", "ok": False, "reason": ""}
         if i == ref_index:
-            row.update(dict(zip(H_COLUMNS, np.eye(3).ravel())), n_inliers=len(ref_pts), rmse_px=0.0,
-                       method="reference", ok=True, reason="reference")
+            row.update(dict(zip(H_COLUMNS, np.eye(3).ravel())), n_inliers=len(ref_features(
+                detect_scale if refine else 1.0)[0]), rmse_px=0.0, method="reference", ok=True,
+                reason="reference")
             rows.append(row)
             continue
         try:
@@ -160,14 +256,16 @@ def estimate_homographies(load_gray: Callable[[int], np.ndarray], n_frames: int,
             continue
         img = clahe.apply(img)
         reasons = []
-        for method in ("sift", "klt") if klt_fallback else ("sift",):
-            if method == "sift":
-                src, dst = _sift_pairs(img, mask, ref_pts, ref_desc, ratio, n_features)
-            else:
-                if ref_grid is None:
-                    h, w = ref.shape
-                    ref_grid = grid_queries(w, h, klt_points, mask=mask, margin=16)
-                src, dst = _klt_pairs(img, ref, ref_grid)
+        for method in methods:
+            state.clear()
+            got, why = pairs(method, img)
+            if "coarse" in state:
+                reasons.append(state["coarse"])
+                method = "klt"
+            if got is None:
+                reasons.append(why)
+                continue
+            src, dst = got
             if len(src) < max(min_inliers, 4):
                 reasons.append(f"{method}: only {len(src)} matches (< {min_inliers})")
                 continue

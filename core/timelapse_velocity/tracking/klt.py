@@ -6,9 +6,14 @@ not matter):
 1. points seen in frame t-1 are tracked t-1 -> t by LK (cv2.calcOpticalFlowPyrLK),
    checked backwards (forward-backward error > ``fb_max_px`` -> FLAG_FB_FAIL) and by the
    normalised cross-correlation (NCC) with their frame-0 or last-good template;
-2. every alive point is then tracked by LK directly from frame 0 (forward-backward
-   checked): this refines accepted points (no drift accumulates over the batch) and
-   recovers missing ones at the position predicted from their recent velocity;
+   a point failing only the NCC check (snow dusting, shadows) is still accepted when its
+   step agrees with the median step of its nearest accepted neighbours (``coherence_px``,
+   NCC >= ``coherence_ncc_min``); forward-backward failures are retried once from the
+   neighbours' median step;
+2. every alive point is then tracked by LK directly from frame 0 (one call): this refines
+   accepted points within ``anchor_max_jump_px`` (no drift accumulates over the batch) and
+   recovers missing ones at the position predicted from their recent velocity
+   (forward-backward and NCC checked);
 3. points that missed only frame t-1 are tracked t-2 -> t; what is still missing is
    searched by template matching (TM_CCOEFF_NORMED against the frame-0 and last-good
    templates, sub-pixel parabola peak) in a window around the prediction; a point missing
@@ -40,9 +45,16 @@ DEFAULT_OPTIONS: dict = {
     "redetect_ncc": 0.6,        # accept a template re-detection when its NCC peak >= this
     "template_half": 10,        # template = (2 half + 1)^2 px
     "search_px": 16,            # search radius / largest jump from the prediction (px) + motion/2
-    "template_update_ncc": 0.7, # a patch becomes the "last good" template above this NCC
+    "template_update_ncc": 0.3, # a patch becomes the "last good" template above this NCC
+    "coherence_px": 0.75,       # low-NCC LK result accepted when its step agrees with the
+                                # median step of its accepted neighbours within this (px)
+    "coherence_ncc_min": 0.2,   # ... and its NCC with a template is at least this (fog guard)
+    "coherence_neighbours": 8,  # neighbours (nearest in frame 0) for the coherence check
+    "coherence_radius_px": 80.0,  # neighbours farther than this (frame-0 px) are ignored
     "anchor": True,             # refine each position by LK directly from frame 0
     "anchor_max_jump_px": 1.5,  # the anchored position must stay this close to the chained one
+    "back_levels": 3,           # pyramid levels of the backward check (<= levels)
+    "anchor_fb": False,         # forward-backward check of the anchor refinement too (slower)
     "normalize": "local",       # "local" (mean/std), "clahe" or "none"
     "norm_size": 15,            # box size (px, >= 12) of the local normalisation
     "min_frame_fraction": 0.3,  # below this share of points passing, a frame is unusable
@@ -158,9 +170,14 @@ class KLTTracker:
             & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
 
     def _lk_fb(self, img0, img1, p0, guess, max_level=None):
-        """Forward LK p0 -> p1 and backward check; returns p1, ok, fb error (px)."""
+        """Forward LK p0 -> p1 and backward check; returns p1, ok, fb error (px).
+
+        The backward pass starts at p0 and only has to cover the forward-backward error; it
+        runs on at most ``back_levels`` pyramid levels (fewer: cheaper, but a wrong
+        forward result in a degraded frame is then more often confirmed)."""
         p1, st1 = self._lk(img0, img1, p0, guess, max_level)
-        pb, st2 = self._lk(img1, img0, p1, p0, max_level)
+        level = self.options["levels"] if max_level is None else max_level
+        pb, st2 = self._lk(img1, img0, p1, p0, min(level, self.options["back_levels"]))
         fb = np.linalg.norm(pb - p0, axis=1)
         return p1, st1 & st2 & np.isfinite(fb), fb
 
@@ -238,6 +255,36 @@ class KLTTracker:
                 accepted[idx[best < o["ncc_min"]]] = False
             n_lk_ok = len(idx)
             n_ncc_ok = int(accepted.sum())
+            # 2b) appearance changed (snow dusting, shadows) but LK is forward-backward
+            #     consistent: accept when the step agrees with the accepted neighbours'
+            n_coherent = 0
+            doubt = idx[~accepted[idx]]
+            if len(doubt):
+                doubt = doubt[best[~accepted[idx]] >= o["coherence_ncc_min"]]
+            if len(doubt) and o["coherence_px"] and n_ncc_ok >= 10:
+                good = self._coherent(q, doubt, np.flatnonzero(accepted), new_p - last_p)
+                accepted[doubt[good]] = True
+                n_coherent = int(good.sum())
+            # 2c) forward-backward failures: retry once from the neighbours' median step
+            retry = np.flatnonzero(fb_fail & (last_t == t - 1))
+            if len(retry) and o["coherence_px"] and accepted.sum() >= 10:
+                ref = np.flatnonzero(accepted)
+                med = self._neighbour_step(q, retry, ref, new_p - last_p)
+                have = np.isfinite(med).all(axis=1)
+                retry, med = retry[have], med[have]
+                if len(retry):
+                    guess = last_p[retry] + med
+                    p1, ok, fb = self._lk_fb(get_norm(t - 1), img_t, last_p[retry], guess, max_level=1)
+                    ok &= (fb <= o["fb_max_px"]) & self._inside(p1, w, h) \
+                        & (np.linalg.norm(p1 - guess, axis=1) <= o["coherence_px"] + 0.25 * np.linalg.norm(med, axis=1))
+                    if ok.any():
+                        patch = _patches(img_t, p1[ok], half)
+                        c = np.maximum(_ncc(tmpl0[retry[ok]], patch), _ncc(tmpl_last[retry[ok]], patch))
+                        ok[np.flatnonzero(ok)[c < o["coherence_ncc_min"]]] = False
+                    new_p[retry[ok]] = p1[ok]
+                    accepted[retry[ok]] = True
+                    fb_fail[retry[ok]] = False
+                    n_coherent += int(ok.sum())
             # 3) anchor: LK straight from frame 0, in one call for every alive point: refines
             #    accepted points (no drift accumulation) and recovers the rest at their
             #    predicted position (appearance-checked)
@@ -248,14 +295,21 @@ class KLTTracker:
                 pred = last_p[idx] + vel[idx] * gaps[:, None]
                 was_ok = accepted[idx]
                 start = np.where(was_ok[:, None], new_p[idx], pred)
-                pa = np.full((len(idx), 2), np.nan)
-                ok = np.zeros(len(idx), bool)
-                fb = np.full(len(idx), np.inf)
-                # accepted points start within a pixel or two: full resolution suffices
-                for part, level in ((was_ok, 0), (~was_ok, None)):
+                # one forward call for all; accepted points start within a pixel or two
+                level = 0 if was_ok.all() else None
+                if o["anchor_fb"]:
+                    pa, ok, fb = self._lk_fb(get_norm(0), img_t, q[idx], start, max_level=level)
+                else:
+                    # refinements of accepted points are bounded by anchor_max_jump_px (their
+                    # chained position passed all checks); only recoveries get the backward check
+                    pa, ok = self._lk(get_norm(0), img_t, q[idx], start, level)
+                    fb = np.zeros(len(idx))
+                    part = ~was_ok & ok
                     if part.any():
-                        pa[part], ok[part], fb[part] = self._lk_fb(get_norm(0), img_t, q[idx[part]],
-                                                                   start[part], max_level=level)
+                        pb, st2 = self._lk(img_t, get_norm(0), pa[part], q[idx[part]],
+                                           min(o["back_levels"], o["levels"] if level is None else level))
+                        fb[part] = np.linalg.norm(pb - q[idx[part]], axis=1)
+                        ok[part] &= st2
                 ok &= (fb <= o["fb_max_px"]) & self._inside(pa, w, h)
                 jump = np.linalg.norm(pa - start, axis=1)
                 refine = was_ok & ok & (jump <= o["anchor_max_jump_px"])
@@ -306,7 +360,8 @@ class KLTTracker:
             n_alive = max(len(idx_alive), 1)
             unstable = len(idx_alive) >= 10 and accepted[idx_alive].sum() < o["min_frame_fraction"] * n_alive
             self.stats.append({"frame": t, "n_alive": len(idx_alive), "n_lk_ok": n_lk_ok,
-                               "n_appearance_ok": n_ncc_ok, "n_redetected": n_redetected,
+                               "n_appearance_ok": n_ncc_ok,
+                               "n_coherent": n_coherent, "n_redetected": n_redetected,
                                "n_anchor_recovered": n_anchor_found,
                                "n_gap_recovered": n_gap_found, "n_accepted": int(accepted.sum()),
                                "unstable": bool(unstable)})
@@ -348,6 +403,34 @@ class KLTTracker:
             if progress is not None:
                 progress(t, s - 1)
         return TrackResult(xy, quality, flags)
+
+    def _coherent(self, q, doubt, ref, step):
+        """Points ``doubt`` whose step (px) is within ``coherence_px`` of the median step of
+        their nearest accepted neighbours ``ref`` (neighbourhood in frame-0 px ``q``)."""
+        o = self.options
+        med = self._neighbour_step(q, doubt, ref, step)
+        dev = np.linalg.norm(step[doubt] - med, axis=1)
+        limit = o["coherence_px"] + 0.25 * np.linalg.norm(med, axis=1)  # strain: relative part
+        return np.isfinite(dev) & (dev <= limit)
+
+    def _neighbour_step(self, q, idx, ref, step):
+        """Median step (n, 2) px of the nearest ``ref`` points of each ``idx`` point (frame-0
+        neighbourhood ``q``); NaN where fewer than 3 lie within ``coherence_radius_px``."""
+        import warnings
+
+        from scipy.spatial import cKDTree
+
+        o = self.options
+        k = min(o["coherence_neighbours"], len(ref))
+        dist, nb = cKDTree(q[ref]).query(q[idx], k=k, distance_upper_bound=o["coherence_radius_px"])
+        dist, nb = dist.reshape(len(idx), k), nb.reshape(len(idx), k)
+        have = np.isfinite(dist)
+        steps = np.where(have[..., None], step[ref][np.minimum(nb, len(ref) - 1)], np.nan)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(steps, axis=1)
+        med[have.sum(axis=1) < 3] = np.nan
+        return med
 
     def _redetect(self, idx, t, img_t, last_t, last_p, vel, tmpl0, tmpl_last, w, h):
         """Template search in frame t for points idx -> (found (n,) bool, positions (n, 2))."""
