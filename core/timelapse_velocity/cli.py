@@ -43,7 +43,8 @@ def cmd_run(args) -> int:
     project = load_project(args.project)
     stages = args.only.split(",") if args.only else None
     results = run(project, stages=stages, until=args.until, force=args.force,
-                  progress=_progress_factory(args.quiet))
+                  progress=_progress_factory(args.quiet), scheduler=args.scheduler,
+                  workers=args.workers)
     if not args.quiet:
         for r in results:
             print(f"{r.name:13s} {'ran' if r.ran else 'up to date'}"
@@ -138,6 +139,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--until", metavar="STAGE", help="stop after this stage")
     r.add_argument("--only", metavar="STAGES", help="comma-separated stages to run")
     r.add_argument("--force", action="store_true", help="rerun stages even when up to date")
+    r.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run batches on this dask.distributed scheduler (tcp://host:8786); "
+                        "overrides [compute] scheduler")
+    r.add_argument("--workers", type=int, metavar="N",
+                   help="local worker processes (overrides [compute] workers)")
     r.set_defaults(func=cmd_run)
 
     c = sub.add_parser("check", parents=[common], help="validate a project's inputs")

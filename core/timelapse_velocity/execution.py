@@ -58,6 +58,9 @@ def _map_processes(fn, tasks: Sequence, workers: int, progress: Progress | None)
     log.info("running %d tasks on %d local processes", len(tasks), workers)
     results: list = [None] * len(tasks)
     ctx = multiprocessing.get_context("spawn")
+    exe = _python_executable()
+    if exe:
+        ctx.set_executable(exe)
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
         try:
@@ -70,6 +73,22 @@ def _map_processes(fn, tasks: Sequence, workers: int, progress: Progress | None)
                 f.cancel()
             raise
     return results
+
+
+def _python_executable() -> str | None:
+    """A Python interpreter for spawned workers when this process is not one (embedded in
+    QGIS, ``sys.executable`` is the QGIS binary); None to keep multiprocessing's default."""
+    import os
+    import sys
+
+    if "python" in os.path.basename(sys.executable).lower():
+        return None
+    for cand in (getattr(sys, "_base_executable", ""),
+                 os.path.join(sys.exec_prefix, "bin", "python3"),
+                 os.path.join(sys.exec_prefix, "python.exe")):
+        if cand and "python" in os.path.basename(cand).lower() and os.path.isfile(cand):
+            return cand
+    return None
 
 
 def dask_client(scheduler):
@@ -102,7 +121,7 @@ def _map_dask(fn, tasks: Sequence, scheduler, progress: Progress | None) -> list
         index = {f.key: i for i, f in enumerate(futures)}
         results: list = [None] * len(tasks)
         try:
-            for n, fut in enumerate(dask_as_completed(futures), 1):
+            for n, fut in enumerate(dask_as_completed(futures, loop=client.loop), 1):
                 results[index[fut.key]] = fut.result()
                 if progress:
                     progress(n, len(tasks))

@@ -97,18 +97,24 @@ def scan_times(paths: list[Path], *, timestamp: str, fmt: str, timezone: str,
     bad files are kept with ``time`` NaT and a ``reason`` (skipped, reported).
     """
     tz = zoneinfo.ZoneInfo(timezone)
-    rows = []
+    strs = [os.fspath(p) for p in paths]
+    stems = [os.path.splitext(os.path.basename(x))[0] for x in strs]
+    fast = _scan_filename_fast(stems, fmt, timezone) if timestamp != "exif" else None
+    times = fast if fast is not None else pd.Series(pd.NaT, index=range(len(strs)),
+                                                   dtype=f"datetime64[us, {timezone}]")
+    reasons = [""] * len(strs)
     first_error = None
-    for p in paths:
-        stem = p.stem
+    todo = range(len(strs)) if fast is None else np.flatnonzero(fast.isna().to_numpy())
+    for k in todo:
+        p = Path(strs[k])
         try:
-            naive = exif_time(p) if timestamp == "exif" else parse_filename_time(stem, fmt)
-            t, note = localize(naive, tz)
-            rows.append((str(p), stem, t, note))
+            naive = exif_time(p) if timestamp == "exif" else parse_filename_time(stems[k], fmt)
+            t, reasons[k] = localize(naive, tz)
+            times.iloc[k] = t
         except (ValueError, OSError) as exc:
             first_error = first_error or (p, exc)
-            rows.append((str(p), stem, pd.NaT, f"timestamp not parsed: {exc}"))
-    df = pd.DataFrame(rows, columns=["path", "stem", "time", "reason"])
+            reasons[k] = f"timestamp not parsed: {exc}"
+    df = pd.DataFrame({"path": strs, "stem": stems, "time": times.to_numpy(), "reason": reasons})
     if len(df) and df["time"].isna().all():
         p, exc = first_error
         what = ("EXIF time" if timestamp == "exif"
@@ -118,6 +124,38 @@ def scan_times(paths: list[Path], *, timestamp: str, fmt: str, timezone: str,
                          path=p, key="images.timestamp" if timestamp == "exif" else source_key)
     df["time"] = pd.to_datetime(df["time"], utc=True).dt.tz_convert(timezone)
     return df
+
+
+#: strptime directives of fixed width (when zero padded) that the fast scan path handles
+_FIXED_WIDTH = re.compile(r"%[YymdHMS%]")
+
+
+def _scan_filename_fast(stems: list[str], fmt: str, timezone: str) -> pd.Series | None:
+    """Vectorised file-name times for fixed-width formats -> Series of aware times (UTC
+    instants in ``timezone``), NaT where the slow path must decide (unpadded or unparseable
+    names, DST gaps/ambiguity). None when the format is not fixed-width.
+
+    Same result as ``localize(parse_filename_time(stem, fmt))`` for the rows it answers: the
+    name's head of the formatted width is parsed with the format, trailing digits are a
+    decimal fraction of a second.
+    """
+    if "%" in _FIXED_WIDTH.sub("", fmt) or not stems:
+        return None
+    width = len(dt.datetime(2000, 1, 1).strftime(fmt))
+    st = pd.Series(stems, dtype=object)
+    lens = st.str.len().to_numpy()
+    heads = st.str.slice(0, width)
+    rests = st.str.slice(width)
+    digits = rests.str.fullmatch(r"\d*").to_numpy(bool)
+    naive = pd.to_datetime(heads.where((lens >= width) & digits), format=fmt, errors="coerce")
+    naive = pd.DatetimeIndex(naive).as_unit("us")
+    has = np.flatnonzero((lens > width) & digits)
+    if len(has):
+        frac_us = np.zeros(len(st), np.int64)
+        frac_us[has] = [round(int(x) / 10 ** len(x) * 1e6) for x in rests.iloc[has]]
+        naive = naive + pd.to_timedelta(frac_us, unit="us")
+    aware = naive.tz_localize(timezone, ambiguous="NaT", nonexistent="NaT")
+    return pd.Series(aware, dtype=f"datetime64[us, {timezone}]")
 
 
 def select_schedule(times: pd.Series, *, every: dt.timedelta | None,

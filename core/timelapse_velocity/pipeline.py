@@ -69,6 +69,7 @@ class Context:
     project: Project
     progress: Callable[..., object] = NullProgress
     cache: dict = field(default_factory=dict)
+    force: bool = False  # recompute, ignoring per-frame / per-batch caches
 
     @property
     def work(self) -> Path:
@@ -260,13 +261,24 @@ def remove_stale_temp_files(out: Path) -> list[Path]:
 
 
 def run(project: Project, *, stages=None, until: str | None = None, force: bool = False,
-        progress: Callable[..., object] = NullProgress) -> list[StageResult]:
+        progress: Callable[..., object] = NullProgress, scheduler: str | None = None,
+        workers: int | None = None) -> list[StageResult]:
     """Run the pipeline. ``stages``: names to consider (default all, in order); ``until``:
-    stop after this stage; ``force``: rerun the considered stages even when up to date.
+    stop after this stage; ``force``: rerun the considered stages even when up to date;
+    ``scheduler``/``workers``: override ``[compute]`` (a Dask scheduler address, local
+    processes) for this run — results are identical, so they are not part of fingerprints.
 
     Returns one StageResult per considered stage (``ran`` False when skipped).
     """
     from . import stages as stage_impl
+
+    if scheduler is not None or workers is not None:
+        from .config import replace
+
+        changes = {"scheduler": scheduler} if scheduler is not None else {}
+        if workers is not None:
+            changes["workers"] = int(workers)
+        project = replace(project, "compute", **changes)
 
     names = list(STAGES)
     if until is not None:
@@ -278,7 +290,7 @@ def run(project: Project, *, stages=None, until: str | None = None, force: bool 
         if bad:
             raise InputError(f"unknown stage(s) {bad}; expected some of {', '.join(STAGES)}")
         names = [s for s in names if s in stages]
-    ctx = Context(project, progress=progress)
+    ctx = Context(project, progress=progress, force=force)
     results = []
     with run_lock(ctx.work):
         remove_stale_temp_files(ctx.out)

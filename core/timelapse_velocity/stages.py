@@ -147,7 +147,7 @@ def stage_stabilize(ctx):
                          .encode()).hexdigest()
     out = ctx.path("stabilize.parquet")
     cached = {}
-    if out.exists():
+    if out.exists() and not ctx.force:
         prev = pd.read_parquet(out)
         if "settings_key" in prev and (prev["settings_key"] == key).all():
             cached = {sg: row for sg, row in zip(prev["signature"], prev.to_dict("records"))}
@@ -379,22 +379,64 @@ def stage_track(ctx):
             H=Hm[s0:s1], h_ok=h_ok[s0:s1], groups=groups, grid_zone=grid_zone, stable=stable,
             method=cfg.method, options=options, patch=cfg.patch,
             shift_correction=cfg.shift_correction))
-    bar = ctx.progress(desc="track", total=len(ranges))
-    parts = map_batches(track_batch, jobs, scheduler=ctx.project.compute.scheduler,
-                        workers=ctx.project.compute.workers, progress=lambda d, n: bar.update(1))
+    # incremental: a batch whose inputs are unchanged is read back from work/batches/
+    cache = ctx.work / "batches"
+    keys = [_batch_key(job) for job in jobs]
+    todo = [i for i, k in enumerate(keys)
+            if ctx.force or not (cache / f"{k}.parquet").exists()]
+    bar = ctx.progress(desc="track", total=len(todo))
+    computed = map_batches(track_batch, [jobs[i] for i in todo],
+                           scheduler=ctx.project.compute.scheduler,
+                           workers=ctx.project.compute.workers,
+                           progress=lambda d, n: bar.update(1))
     bar.close()
+    for i, part in zip(todo, computed):
+        write_parquet(part, cache / f"{keys[i]}.parquet")
+    parts = [pd.read_parquet(cache / f"{k}.parquet") for k in keys]
+    for stale in set(cache.glob("*.parquet")) - {cache / f"{k}.parquet" for k in keys}:
+        stale.unlink()
     tracks = pd.concat(parts, ignore_index=True)
     out = ctx.path("tracks.parquet")
     write_parquet(tracks, out)
+    from .tracking import FLAG_LOST
+
     g = tracks[tracks["kind"] == "grid"]
-    per_track = g.groupby("track_id")["valid"].all()
+    # tracked = a position (observed or interpolated) in every frame of the batch
+    present = np.isfinite(g["x"]) & ((g["flags"] & FLAG_LOST) == 0)
+    per_track = present.groupby(g["track_id"]).all()
+    surveyed = tracks.loc[tracks["kind"] == "survey", "name"]
     summary = {"n_batches": len(ranges), "n_grid_points": int(len(grid)),
                "n_tracks": int(tracks["track_id"].nunique()),
                "fraction_tracked_through_batch": float(per_track.mean()) if len(per_track) else 0.0,
-               "method": cfg.method, "n_survey_points": int((tracks["kind"] == "survey").sum()
-                                                          and tracks.loc[tracks["kind"] == "survey", "name"].nunique()),
-               "n_stable_grid_points": int(stable.sum())}
+               "method": cfg.method, "n_survey_points": int(surveyed.nunique()),
+               "n_stable_grid_points": int(stable.sum()),
+               "n_batches_computed": len(todo), "n_batches_reused": len(jobs) - len(todo)}
     return [out], summary
+
+
+def _batch_key(job) -> str:
+    """Hash of everything a tracking batch's result depends on (files, homographies,
+    queries, zones, tracker settings, software version)."""
+    import hashlib
+    import json
+
+    from . import __version__
+    from .pipeline import _file_signature
+
+    h = hashlib.sha256()
+    h.update(json.dumps({
+        "version": __version__, "index": job.index, "method": job.method,
+        "options": repr(sorted(job.options.items())), "patch": job.patch,
+        "shift": job.shift_correction,
+        "files": [_file_signature(Path(p)) for p in job.paths],
+        "frames": job.frames["frame"].tolist(),
+        "times": [str(t) for t in job.frames["time"]],
+        "kinds": [(k, list(map(str, names))) for k, names, _ in job.groups],
+    }, sort_keys=True, default=str).encode())
+    for arr in [job.H, job.h_ok, job.stable] + [q for _, _, q in job.groups]:
+        h.update(np.ascontiguousarray(arr).tobytes())
+    h.update("|".join(map(str, job.grid_zone)).encode())
+    return h.hexdigest()[:32]
 
 
 def _dilate(mask: np.ndarray, r: int = 3) -> np.ndarray:
@@ -547,7 +589,7 @@ def stage_export(ctx):
         zones = read_zones(out / "zones_derived.gpkg", project_crs=p.project.crs)
     from .pipeline import run_summary
 
-    states = run_summary(p)
+    states = {k: v for k, v in run_summary(p).items() if k != "export"}  # not a stale own state
     metadata = {"software": f"timelapse-velocity {__version__}", "project": p.project.name,
                 "crs": p.project.crs, "vertical_crs": p.project.vertical_crs,
                 "lod_rule": p.kinematics.lod_rule, "tracker": p.tracking.method,

@@ -1,0 +1,641 @@
+"""The benchmark suite (``make bench``): measures on this machine, writes
+``benchmarks/results.json`` and a readable ``benchmarks/RESULTS.md``.
+
+Figures (each the median of repeated runs with min..max, and the 1/5/15-min load average
+when it was taken — on a shared machine the numbers are pessimistic):
+
+- ``scan``: list + time-stamp + weekly schedule of 50,000 empty image files (target <= 10 s)
+- ``render``: render 1, 10, 30 million synthetic points at 2048x1536 (target 10 M <= 3 s)
+- ``backproject``: georeference.backproject throughput (target >= 2 M points/s)
+- ``registration``: one sift iteration of register_camera on the sample scene
+- ``end_to_end``: the sample scene, whole pipeline in a subprocess: wall time, peak RSS
+- ``tracking``: benchmarks/bench_tracking.py (KLT throughput, JPEG-decode floor), merged
+- ``pips2``: benchmarks/bench_pips2.py (PIPs++ on CPU, small settings), merged
+- ``scaling``: the track-stage batch loop over 100/400/1600 frames of a synthetic 320x240
+  sequence: time (fitted exponent) and peak RSS per length, one fresh process each
+- ``dask``: the sample scene's track stage serial, on 2 local processes, and on a
+  dask.distributed LocalCluster with 1 and 2 workers (loopback)
+
+    .venv/bin/python benchmarks/run_benchmarks.py            # full, about 10 minutes
+    .venv/bin/python benchmarks/run_benchmarks.py --quick    # fewer repeats and sizes
+    .venv/bin/python benchmarks/run_benchmarks.py --only render,scan
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import platform
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+HERE = Path(__file__).resolve().parent
+SAMPLE = ROOT / "sample_data"
+#: run order: the subprocess benchmarks first, while this process is still small (a child's
+#: ru_maxrss starts at the parent's RSS at fork time; bench_tracking/bench_pips2 report it)
+SECTIONS = ("scan", "tracking", "pips2", "scaling", "end_to_end", "registration", "dask",
+            "render", "backproject")
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def loadavg() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process (MiB): VmHWM of /proc/self/status.
+
+    Not ``ru_maxrss``: on Linux a child's ru_maxrss starts at its parent's RSS at fork time
+    (the high-water mark survives exec), which would charge the benchmark runner's own
+    memory to every child.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def stats(values: list[float], unit: str = "s") -> dict:
+    """Median, min, max of repeated measurements."""
+    return {"median": round(statistics.median(values), 4), "min": round(min(values), 4),
+            "max": round(max(values), 4), "runs": len(values), "unit": unit,
+            "values": [round(v, 4) for v in values]}
+
+
+def timed(fn, repeats: int, setup=None) -> tuple[dict, list]:
+    """Run ``fn(setup())`` ``repeats`` times -> (stats of wall seconds + load, results)."""
+    times, cpus, out, loads = [], [], [], []
+    for _ in range(repeats):
+        arg = setup() if setup else None
+        loads.append(loadavg())
+        t0, c0 = time.perf_counter(), time.process_time()
+        out.append(fn(arg) if setup else fn())
+        times.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    s = stats(times)
+    s["loadavg"] = loads[len(loads) // 2]
+    s["cpu_s_median"] = round(statistics.median(cpus), 4)
+    return s, out
+
+
+def run_child(args: list[str], timeout: float) -> tuple[dict | None, dict]:
+    """Run a subprocess -> (its JSON stdout or None, {wall_s, maxrss_mb, rc, stderr_tail})."""
+    t0 = time.perf_counter()
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         cwd=ROOT)
+    try:
+        out, err = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        out, err = p.communicate()
+        return None, {"rc": "timeout", "wall_s": round(time.perf_counter() - t0, 2),
+                      "stderr_tail": (err or "")[-500:]}
+    wall = time.perf_counter() - t0
+    info = {"rc": p.returncode, "wall_s": round(wall, 3), "stderr_tail": (err or "")[-500:]}
+    try:
+        return json.loads(out), info
+    except json.JSONDecodeError:
+        info["stdout_tail"] = (out or "")[-500:]
+        return None, info
+
+
+def run_measured(args: list[str], timeout: float) -> dict:
+    """Run a command; wall time and CPU time of that one process (os.wait4)."""
+    t0 = time.perf_counter()
+    p = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
+    deadline = t0 + timeout
+    while True:
+        pid, status, ru = os.wait4(p.pid, os.WNOHANG)
+        if pid:
+            break
+        if time.perf_counter() > deadline:
+            p.kill()
+            pid, status, ru = os.wait4(p.pid, 0)
+            return {"rc": "timeout", "wall_s": round(time.perf_counter() - t0, 2)}
+        time.sleep(0.05)
+    wall = time.perf_counter() - t0
+    err = p.stderr.read().decode(errors="replace")[-500:] if p.stderr else ""
+    return {"rc": os.waitstatus_to_exitcode(status), "wall_s": round(wall, 3),
+            "cpu_s": round(ru.ru_utime + ru.ru_stime, 2), "stderr_tail": err}
+
+
+def scene_copy(dest: Path) -> Path:
+    """A fresh copy of the sample scene (without outputs) -> its project.toml."""
+    if dest.exists():
+        shutil.rmtree(dest)
+    shutil.copytree(SAMPLE, dest, ignore=shutil.ignore_patterns("out"))
+    return dest / "project.toml"
+
+
+# ----------------------------------------------------------------------------- sections
+
+
+def bench_scan(cfg, tmp: Path) -> dict:
+    from timelapse_velocity.frames import list_images, scan_times, select_schedule
+
+    n = 50_000
+    d = tmp / "scan"
+    d.mkdir()
+    t0 = dt.datetime(2015, 1, 1, 0, 5, 3)
+    for i in range(n):
+        name = (t0 + dt.timedelta(minutes=105 * i)).strftime("m%y%m%d%H%M%S") + f"{i % 1000:03d}.jpg"
+        os.close(os.open(d / name, os.O_CREAT | os.O_WRONLY, 0o644))
+
+    def once():
+        paths = list_images(d, "*.jpg")
+        df = scan_times(paths, timestamp="filename", fmt="m%y%m%d%H%M%S", timezone="Europe/Zurich")
+        sel = select_schedule(df["time"], every=dt.timedelta(days=7), time_of_day=dt.time(12))
+        return int(df["time"].notna().sum()), int(sel.sum())
+
+    s, out = timed(once, cfg["repeats"])
+    shutil.rmtree(d)
+    return {"files": n, "parsed": out[0][0], "selected_weekly": out[0][1], "seconds": s,
+            "target_s": 10.0, "pass": s["median"] <= 10.0}
+
+
+def synthetic_cloud(n: int, seed: int = 0):
+    """A wavy slope of ``n`` coloured points (LV95 coordinates) in front of :func:`bench_camera`."""
+    import numpy as np
+
+    from timelapse_velocity.pointcloud import PointCloud
+
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-500, 500, n)
+    y = rng.uniform(120, 1200, n)
+    z = 5 * np.sin(x / 40) * np.cos(y / 55)
+    xyz = np.column_stack([2628000.0 + x, 1104000.0 + y, z])
+    rgb = rng.integers(0, 256, (n, 3), dtype=np.uint8)
+    return PointCloud(xyz, rgb)
+
+
+def bench_camera(width=2048, height=1536):
+    from timelapse_velocity.camera import Camera
+
+    return Camera.from_pose(width, height, [2628000.0, 1104000.0, 150.0], 0.0, -20.0, 0.0,
+                            focal_px=1800.0 * width / 2048)
+
+
+def bench_render(cfg, tmp: Path) -> dict:
+    from timelapse_velocity.render import render
+
+    cam = bench_camera()
+    res = {"size": "2048x1536", "note": "cloud.spacing() computed once before timing (cached "
+           "on the cloud, as across registration iterations)"}
+    for millions in cfg["render_millions"]:
+        cloud = synthetic_cloud(int(millions * 1e6))
+        cloud.spacing()
+        reps = cfg["repeats"] if millions <= 10 else max(1, cfg["repeats"] - 1)
+        s, out = timed(lambda: render(cloud, cam), reps)
+        res[f"{millions:g}M"] = {"seconds": s, "valid_fraction": round(float(out[0].valid.mean()), 3)}
+        del cloud, out
+    if "10M" in res:
+        res["target_10M_s"] = 3.0
+        res["pass_10M"] = res["10M"]["seconds"]["median"] <= 3.0
+    return res
+
+
+def bench_backproject(cfg, tmp: Path) -> dict:
+    import numpy as np
+
+    from timelapse_velocity.georeference import backproject
+    from timelapse_velocity.render import render
+
+    cam = bench_camera()
+    cloud = synthetic_cloud(3_000_000)
+    rendering = render(cloud, cam)
+    rng = np.random.default_rng(1)
+    iy, ix = np.nonzero(rendering.valid)
+    k = rng.choice(len(ix), cfg["bp_points"], replace=True)
+    px = np.column_stack([ix[k] + rng.uniform(-0.5, 0.5, len(k)),
+                          iy[k] + rng.uniform(-0.5, 0.5, len(k))])
+    backproject(cam, rendering, px[:1000])  # warm-up (view maps)
+    s, out = timed(lambda: backproject(cam, rendering, px), cfg["repeats"])
+    rate = [len(px) / t for t in s["values"]]
+    return {"points": len(px), "seconds": s, "points_per_s": stats(rate, "points/s"),
+            "valid_fraction": round(float(out[0]["valid"].mean()), 3),
+            "target_points_per_s": 2e6, "pass": statistics.median(rate) >= 2e6}
+
+
+def _scene_ctx(toml: Path, until: str = "frames"):
+    from timelapse_velocity.config import load_project
+    from timelapse_velocity.pipeline import Context, run
+
+    project = load_project(toml)
+    run(project, until=until)
+    return Context(project)
+
+
+def bench_registration(cfg, tmp: Path, scene: Path | None) -> dict:
+    from timelapse_velocity import stages
+    from timelapse_velocity.frames import read_image
+    from timelapse_velocity.registration import register_camera
+
+    toml = scene or scene_copy(tmp / "reg_scene")
+    ctx = _scene_ctx(toml)
+    frames = stages.load_frames(ctx)
+    image = read_image(frames.at[stages.reference_index(ctx, frames), "path"])
+    mask = stages.image_mask(ctx, image)
+    cloud = stages.load_pointcloud(ctx)
+    cloud.spacing()
+    approx = stages.approximate_camera(ctx, image.shape[1], image.shape[0])
+    mode = stages.DISTORTION_MODE[ctx.project.camera.distortion]
+
+    def once():
+        return register_camera(image, cloud, approx, matcher="sift", iterations=1,
+                               max_assign_px=ctx.project.registration.max_assign_px,
+                               distortion=mode, mask=mask)
+
+    s, out = timed(once, cfg["reg_repeats"])
+    r = out[0]
+    return {"image": f"{image.shape[1]}x{image.shape[0]}", "cloud_points": int(len(cloud.xyz)),
+            "matcher": "sift", "seconds_per_iteration": s,
+            "rmse_px": round(float(getattr(r, "rmse_px", float("nan"))), 3),
+            "note": "one-iteration register_camera call (render + match + assign + resect)"}
+
+
+def bench_end_to_end(cfg, tmp: Path) -> tuple[dict, Path]:
+    toml = scene_copy(tmp / "e2e_scene")
+    peak = tmp / "e2e_peak.txt"
+    code = ("import sys; from pathlib import Path; from timelapse_velocity.cli import main; "
+            "rc = main(sys.argv[2:]); "
+            "hwm = [l for l in Path('/proc/self/status').read_text().splitlines() "
+            "if l.startswith('VmHWM:')]; "
+            "Path(sys.argv[1]).write_text(hwm[0].split()[1] if hwm else ''); sys.exit(rc)")
+    cmd = [sys.executable, "-c", code, str(peak), "run", str(toml), "-q"]
+    la = loadavg()
+    r = run_measured(cmd, timeout=cfg["e2e_timeout"])
+    txt = peak.read_text().strip() if peak.exists() else ""
+    r["maxrss_mb"] = round(int(txt) / 1024, 1) if txt else None
+    states = {}
+    for f in sorted((toml.parent / "out" / "work" / "state").glob("*.json")):
+        states[f.stem] = json.loads(f.read_text()).get("seconds")
+    return {"scene": "sample_data (21 weekly frames 1024x768, 2000 grid points, sift)",
+            "wall_s": r.get("wall_s"), "maxrss_mb": r.get("maxrss_mb"), "cpu_s": r.get("cpu_s"),
+            "rc": r.get("rc"), "stage_seconds": states, "loadavg": la, "runs": 1,
+            "stderr_tail": r.get("stderr_tail", "")[-300:] if r.get("rc") else ""}, toml
+
+
+def bench_tracking(cfg, tmp: Path) -> dict:
+    script = HERE / "bench_tracking.py"
+    if not script.exists():
+        return {"skipped": "benchmarks/bench_tracking.py not present"}
+    out = tmp / "bench_tracking.json"
+    args = [sys.executable, str(script), "--threads", "2", "--out", str(out)] + cfg["tracking_args"]
+    la = loadavg()
+    data, info = run_child(args, timeout=cfg["child_timeout"])
+    if data is None and out.exists():
+        data = json.loads(out.read_text())
+    return {"args": cfg["tracking_args"], "loadavg": la, "child": info, "result": data}
+
+
+def bench_pips2(cfg, tmp: Path) -> dict:
+    script = HERE / "bench_pips2.py"
+    if not script.exists():
+        return {"skipped": "benchmarks/bench_pips2.py not present"}
+    la = loadavg()
+    data, info = run_child([sys.executable, str(script)] + cfg["pips2_args"],
+                           timeout=cfg["child_timeout"])
+    return {"args": cfg["pips2_args"], "loadavg": la, "child": info, "result": data}
+
+
+# ---- scaling with sequence length (one fresh process per length)
+
+SEQ_SIZE = (320, 240)
+
+
+def make_sequence(folder: Path, n: int) -> None:
+    """``n`` JPEG frames of a textured scene drifting 0.02 px/frame to the right."""
+    import cv2
+    import numpy as np
+
+    folder.mkdir(parents=True, exist_ok=True)
+    w, h = SEQ_SIZE
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.integers(0, 256, (h + 40, w + 40)).astype(np.uint8), (0, 0), 1.5)
+    base = cv2.normalize(base, None, 0, 255, cv2.NORM_MINMAX)
+    for i in range(n):
+        M = np.float32([[1, 0, -20 + 0.02 * i], [0, 1, -20]])
+        img = cv2.warpAffine(base, M, (w, h), flags=cv2.INTER_LINEAR)
+        cv2.imwrite(str(folder / f"f{i:05d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 92])
+
+
+def scaling_child(folder: str, n: int, points: int, batch: int) -> dict:
+    """The track stage's batch loop (TrackBatch + track_batch, streaming) over ``n`` frames."""
+    import numpy as np
+    import pandas as pd
+
+    from timelapse_velocity.execution import map_batches
+    from timelapse_velocity.tracking import batch_ranges, grid_queries
+    from timelapse_velocity.tracking_stage import TrackBatch, _tracker, track_batch
+
+    paths = sorted(str(p) for p in Path(folder).glob("*.jpg"))[:n]
+    w, h = SEQ_SIZE
+    grid = grid_queries(w, h, points)
+    _tracker("klt", {})
+    rss0 = peak_rss_mb()
+    times = pd.Series(pd.date_range("2020-01-01", periods=n, freq="D", tz="UTC"))
+    jobs = [TrackBatch(index=b, paths=paths[s0:s1],
+                       frames=pd.DataFrame({"frame": np.arange(s0, s1, dtype=np.int32),
+                                            "time": times.iloc[s0:s1].to_numpy()}),
+                       H=np.repeat(np.eye(3)[None], s1 - s0, axis=0), h_ok=np.ones(s1 - s0, bool),
+                       groups=[("grid", [""] * len(grid), grid)],
+                       grid_zone=np.full(len(grid), "unassigned", dtype=object),
+                       stable=np.zeros(len(grid), bool))
+            for b, (s0, s1) in enumerate(batch_ranges(n, batch, overlap=1))]
+    rows, valid = 0, 0
+    t0 = time.perf_counter()
+    for j in jobs:  # the stage's loop; each batch's rows reduced at once (streaming)
+        part = map_batches(track_batch, [j])[0]
+        rows += len(part)
+        valid += int(part["valid"].sum())
+        bytes_per_row = part.memory_usage(deep=True).sum() / max(len(part), 1)
+    wall = time.perf_counter() - t0
+    return {"frames": n, "points": int(len(grid)), "batches": len(jobs), "wall_s": round(wall, 3),
+            "rows": rows, "valid_fraction": round(valid / max(rows, 1), 3),
+            "tracks_table_mb": round(rows * bytes_per_row / 2**20, 1),
+            "rss_after_imports_mb": round(rss0, 1),
+            "maxrss_mb": round(peak_rss_mb(), 1)}
+
+
+def bench_scaling(cfg, tmp: Path) -> dict:
+    import numpy as np
+
+    lengths = cfg["scaling_lengths"]
+    folder = tmp / "sequence"
+    t0 = time.perf_counter()
+    make_sequence(folder, max(lengths))
+    gen_s = time.perf_counter() - t0
+    runs = {}
+    for n in lengths:
+        per = []
+        for _ in range(cfg["scaling_repeats"]):
+            data, info = run_child([sys.executable, str(Path(__file__).resolve()), "--child-scaling",
+                                    json.dumps({"folder": str(folder), "n": n, "points": 200,
+                                                "batch": 11})], timeout=cfg["child_timeout"])
+            if data is None:
+                return {"error": info}
+            data["loadavg"] = loadavg()
+            per.append(data)
+        runs[str(n)] = {"seconds": stats([p["wall_s"] for p in per]),
+                        "maxrss_mb": stats([p["maxrss_mb"] for p in per], "MiB"),
+                        "seconds_per_frame": round(statistics.median(p["wall_s"] for p in per) / n, 5),
+                        "tracks_table_mb": per[0]["tracks_table_mb"], "rows": per[0]["rows"],
+                        "rss_after_imports_mb": per[0]["rss_after_imports_mb"],
+                        "valid_fraction": per[0]["valid_fraction"], "loadavg": per[0]["loadavg"],
+                        "all_frames_if_held_mb": round(n * SEQ_SIZE[0] * SEQ_SIZE[1] / 2**20, 1)}
+    ns = np.array(lengths, float)
+    ts = np.array([runs[str(n)]["seconds"]["median"] for n in lengths])
+    exponent = float(np.polyfit(np.log(ns), np.log(ts), 1)[0]) if len(ns) > 1 else None
+    lo, hi = str(min(lengths)), str(max(lengths))
+    ratio = runs[hi]["maxrss_mb"]["median"] / runs[lo]["maxrss_mb"]["median"]
+    return {"sequence": f"{SEQ_SIZE[0]}x{SEQ_SIZE[1]} JPEG, 200 grid points, KLT, batches of 11",
+            "generate_s": round(gen_s, 2), "lengths": runs,
+            "time_exponent": round(exponent, 3) if exponent is not None else None,
+            f"maxrss_ratio_{hi}_vs_{lo}": round(ratio, 3), "target_ratio": 1.10,
+            "pass": ratio <= 1.10,
+            "note": "peak RSS (VmHWM) of a fresh process running the track stage's batch loop with each "
+                    "batch's rows reduced at once; the tracks table the stage keeps is listed "
+                    "separately (tracks_table_mb, it grows with frames by design)"}
+
+
+def bench_dask(cfg, tmp: Path, scene: Path | None) -> dict:
+    import pandas as pd
+
+    from timelapse_velocity.config import load_project, replace
+    from timelapse_velocity.pipeline import run
+
+    toml = scene or scene_copy(tmp / "dask_scene")
+    project = load_project(toml)
+    if scene is None:
+        project = replace(project, "images", end=dt.datetime(2022, 9, 1))
+        run(project, until="register")
+    project = replace(project, "tracking", batch_frames=6)
+    ref = {}
+
+    def track(**kw):
+        run(project, stages=["track"], force=True, **kw)
+        return pd.read_parquet(project.work_dir / "tracks.parquet")
+
+    out = {"scene": f"sample scene track stage, batches of 6 frames ({toml.parent.name})"}
+    s, res = timed(lambda: track(), cfg["dask_repeats"])
+    ref = res[0]
+    out["serial"] = {"seconds": s}
+    s, res = timed(lambda: track(workers=2), cfg["dask_repeats"])
+    out["processes_2"] = {"seconds": s, "identical": bool(res[0].equals(ref))}
+    try:
+        from distributed import LocalCluster
+    except ImportError:
+        out["skipped"] = "dask.distributed not installed"
+        return out
+    for nw in (1, 2):
+        with LocalCluster(n_workers=nw, threads_per_worker=1, processes=True, host="127.0.0.1",
+                          dashboard_address=None) as cluster:
+            addr = cluster.scheduler_address
+            track(scheduler=addr)  # warm-up: workers import the package once
+            s, res = timed(lambda: track(scheduler=addr), cfg["dask_repeats"])
+        out[f"dask_{nw}_workers"] = {"seconds": s, "identical": bool(res[0].equals(ref))}
+    t1 = out["dask_1_workers"]["seconds"]["median"]
+    t2 = out["dask_2_workers"]["seconds"]["median"]
+    out["speedup_2_vs_1_workers"] = round(t1 / t2, 3)
+    out["n_batches"] = int(ref["batch"].nunique())
+    out["note"] = ("stage wall time incl. setup (queries, rendering load); Dask: cluster "
+                   "start-up and one warm-up run (imports on the workers) excluded; local "
+                   "processes: pool start-up (spawn + imports) included; 2 CPU cores shared "
+                   "with other jobs")
+    return out
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _fmt_s(s: dict | None) -> str:
+    if not s:
+        return "n/a"
+    if s["runs"] == 1:
+        return f"{s['median']:.3g} {s['unit']} (1 run)"
+    return f"{s['median']:.3g} {s['unit']} ({s['min']:.3g}..{s['max']:.3g}, {s['runs']} runs)"
+
+
+def _cpu(s: dict | None) -> str:
+    return f"{s['cpu_s_median']:.3g} s" if s and "cpu_s_median" in s else ""
+
+
+def write_markdown(results: dict, path: Path) -> None:
+    m = results["machine"]
+    L = ["# Benchmark results", "",
+         f"Measured {results['finished_at']} on {m['cpus']} CPU cores ({m['platform']}, "
+         f"Python {m['python']}), mode `{results['mode']}`, {results['total_s']:.0f} s in all.",
+         f"Load average at start {m['loadavg_start']}, at end {results['loadavg_end']}.", "",
+         "**The machine was shared with other jobs (load average well above the core count), so "
+         "every figure is pessimistic.** Each figure: median of the runs (min..max, runs); the "
+         "load average (1/5/15 min) next to it was taken when it was measured.", "",
+         "Regenerate: `make bench` (full) or `.venv/bin/python benchmarks/run_benchmarks.py "
+         "--quick`. *cpu* is this process's CPU time (all its threads) for the "
+         "median run; wall time well above cpu/cores means the process waited for the CPU.",
+         "", "| figure | value (wall) | cpu | target | load |", "|---|---|---|---|---|"]
+
+    def row(name, value, target="", load="", cpu=""):
+        L.append(f"| {name} | {value} | {cpu} | {target} | {load} |")
+
+    r = results["sections"]
+    if "scan" in r and "seconds" in r["scan"]:
+        s = r["scan"]
+        row(f"scan {s['files']:,} files (names -> times, weekly schedule)", _fmt_s(s["seconds"]),
+            f"<= 10 s: {'pass' if s['pass'] else 'FAIL'}", s["seconds"]["loadavg"],
+            _cpu(s["seconds"]))
+    if "render" in r:
+        for k, v in r["render"].items():
+            if isinstance(v, dict) and "seconds" in v:
+                tgt = (f"<= 3 s: {'pass' if r['render'].get('pass_10M') else 'FAIL'}"
+                       if k == "10M" else "")
+                row(f"render {k} points at 2048x1536", _fmt_s(v["seconds"]), tgt,
+                    v["seconds"]["loadavg"], _cpu(v["seconds"]))
+    if "backproject" in r and "points_per_s" in r["backproject"]:
+        b = r["backproject"]
+        p = b["points_per_s"]
+        row(f"back-projection ({b['points']:,} px)",
+            f"{p['median'] / 1e6:.2f} M points/s ({p['min'] / 1e6:.2f}..{p['max'] / 1e6:.2f})",
+            f">= 2 M/s: {'pass' if b['pass'] else 'FAIL'}", b["seconds"]["loadavg"],
+            _cpu(b["seconds"]))
+    if "registration" in r and "seconds_per_iteration" in r["registration"]:
+        g = r["registration"]
+        row(f"registration, one sift iteration ({g['image']}, {g['cloud_points']:,} pts)",
+            _fmt_s(g["seconds_per_iteration"]), "", g["seconds_per_iteration"]["loadavg"],
+            _cpu(g["seconds_per_iteration"]))
+    if "end_to_end" in r and r["end_to_end"].get("wall_s") is not None:
+        e = r["end_to_end"]
+        row("end to end, sample scene (wall)", f"{e['wall_s']:.1f} s (1 run, rc {e['rc']})", "",
+            e["loadavg"], f"{e['cpu_s']} s")
+        row("end to end, sample scene (peak RSS, VmHWM)", f"{e['maxrss_mb']} MiB", "", e["loadavg"])
+    if "scaling" in r and "lengths" in r["scaling"]:
+        sc = r["scaling"]
+        for n, v in sc["lengths"].items():
+            row(f"track loop {n} frames ({sc['sequence']})",
+                f"{_fmt_s(v['seconds'])}; peak RSS {v['maxrss_mb']['median']:.0f} MiB", "",
+                v["loadavg"])
+        key = [k for k in sc if k.startswith("maxrss_ratio")][0]
+        row("time exponent (t ~ frames^k)", f"{sc['time_exponent']}", "~1 (linear)", "")
+        row(f"peak RSS ratio ({key[13:].replace('_', ' ')})", f"{sc[key]}",
+            f"<= 1.10: {'pass' if sc['pass'] else 'FAIL'}", "")
+    if "dask" in r and "serial" in r["dask"]:
+        d = r["dask"]
+        for k in ("serial", "processes_2", "dask_1_workers", "dask_2_workers"):
+            if k in d:
+                same = "" if k == "serial" else f", identical: {d[k]['identical']}"
+                row(f"track stage, {k.replace('_', ' ')}", _fmt_s(d[k]["seconds"]) + same, "",
+                    d[k]["seconds"]["loadavg"], _cpu(d[k]["seconds"]))
+        if "speedup_2_vs_1_workers" in d:
+            row("Dask speed-up 2 vs 1 workers", f"{d['speedup_2_vs_1_workers']}x "
+                f"({d['n_batches']} batches)", "", "")
+    for name in ("tracking", "pips2"):
+        v = r.get(name)
+        if v is None:
+            continue
+        L += ["", f"## {name} (merged from benchmarks/bench_{name}.py)", ""]
+        if "skipped" in v:
+            L.append(v["skipped"])
+        elif v.get("result") is None:
+            L.append(f"failed: {json.dumps(v.get('child'))[:400]}")
+        else:
+            L += ["```json", json.dumps(v["result"], indent=1)[:6000], "```",
+                  f"args {v['args']}, load at start {v['loadavg']}"]
+    for name in ("end_to_end", "scaling", "dask", "render", "registration"):
+        note = r.get(name, {}).get("note") if isinstance(r.get(name), dict) else None
+        if note:
+            L.append(f"\n*{name}*: {note}")
+    if "end_to_end" in r and r["end_to_end"].get("stage_seconds"):
+        L += ["", "End-to-end stage seconds: " + ", ".join(
+            f"{k} {v}" for k, v in r["end_to_end"]["stage_seconds"].items())]
+    errs = {k: v["error"] for k, v in r.items() if isinstance(v, dict) and "error" in v}
+    if errs:
+        L += ["", "## Errors", "", "```", json.dumps(errs, indent=1)[:3000], "```"]
+    path.write_text("\n".join(L) + "\n")
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def config(quick: bool) -> dict:
+    if quick:
+        return {"repeats": 1, "reg_repeats": 1, "render_millions": [1, 10], "bp_points": 1_000_000,
+                "scaling_lengths": [100, 400], "scaling_repeats": 1, "dask_repeats": 1,
+                "e2e_timeout": 400, "child_timeout": 300,
+                "tracking_args": ["--runs", "1", "--repeat", "1", "--no-stabilize"],
+                "pips2_args": ["--sizes", "1024x768", "--S", "8", "--N", "256", "--iters", "1",
+                               "--enc-frames", "2", "--threads", "2"]}
+    return {"repeats": 3, "reg_repeats": 2, "render_millions": [1, 10, 30], "bp_points": 2_000_000,
+            "scaling_lengths": [100, 400, 1600], "scaling_repeats": 1, "dask_repeats": 2,
+            "e2e_timeout": 600, "child_timeout": 400,
+            "tracking_args": ["--runs", "2", "--repeat", "1"],
+            "pips2_args": ["--sizes", "1024x768", "--S", "8", "--N", "512", "--iters", "2",
+                           "--enc-frames", "2", "--threads", "2"]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats and sizes (~3 min)")
+    ap.add_argument("--only", help=f"comma-separated sections of {','.join(SECTIONS)}")
+    ap.add_argument("--out-dir", type=Path, default=HERE, help="where results.json/RESULTS.md go")
+    ap.add_argument("--child-scaling", help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.child_scaling:
+        c = json.loads(a.child_scaling)
+        print(json.dumps(scaling_child(c["folder"], c["n"], c["points"], c["batch"])))
+        return 0
+    todo = a.only.split(",") if a.only else list(SECTIONS)
+    bad = [s for s in todo if s not in SECTIONS]
+    if bad:
+        ap.error(f"unknown section(s) {bad}; expected some of {', '.join(SECTIONS)}")
+    cfg = config(a.quick)
+    results = {"mode": "quick" if a.quick else "full",
+               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+                           "python": platform.python_version(), "loadavg_start": loadavg()},
+               "config": cfg, "sections": {}}
+    t_all = time.perf_counter()
+    scene = None
+    with tempfile.TemporaryDirectory(prefix="tlv_bench_") as td:
+        tmp = Path(td)
+        for name in SECTIONS:
+            if name not in todo:
+                continue
+            print(f"[bench] {name} ... (load {loadavg()})", file=sys.stderr, flush=True)
+            t0 = time.perf_counter()
+            try:
+                if name == "end_to_end":
+                    res, toml = bench_end_to_end(cfg, tmp)
+                    scene = toml if res.get("rc") == 0 else None
+                elif name in ("registration", "dask"):
+                    res = globals()[f"bench_{name}"](cfg, tmp, scene)
+                else:
+                    res = globals()[f"bench_{name}"](cfg, tmp)
+            except Exception as exc:  # a failed section is reported, the others still run
+                res = {"error": f"{type(exc).__name__}: {exc}"}
+            res["section_s"] = round(time.perf_counter() - t0, 1)
+            results["sections"][name] = res
+            print(f"[bench] {name} done in {res['section_s']} s", file=sys.stderr, flush=True)
+    results["total_s"] = round(time.perf_counter() - t_all, 1)
+    results["loadavg_end"] = loadavg()
+    results["finished_at"] = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    a.out_dir.mkdir(parents=True, exist_ok=True)
+    (a.out_dir / "results.json").write_text(json.dumps(results, indent=1, default=str) + "\n")
+    write_markdown(results, a.out_dir / "RESULTS.md")
+    print(f"wrote {a.out_dir / 'results.json'} and {a.out_dir / 'RESULTS.md'} "
+          f"({results['total_s']:.0f} s)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
