@@ -139,3 +139,15 @@ def test_shape_mismatch_is_an_input_error(camera, rendering):
     other = Camera.from_pose(100, 80, camera.C, 0.0, -20.0, 0.0, focal_px=100.0)
     with pytest.raises(InputError, match="100x80"):
         backproject(other, rendering, np.zeros((1, 2)))
+
+
+def test_fast_undistort_matches_camera_inverse():
+    from timelapse_velocity.georeference import _undistort
+
+    cam = Camera.from_pose(2048, 1536, (E0, N0, 1100.0), 0.0, -20.0, 0.0, focal_px=1600.0,
+                           dist=[-0.08, 0.02, 0.001, -0.0005, 0.0])
+    rng = np.random.default_rng(0)
+    px = np.column_stack([rng.uniform(-0.5, 2047.5, 5000), rng.uniform(-0.5, 1535.5, 5000)])
+    a = _undistort(cam, px)
+    b = cam.undistort_normalized(px)
+    assert np.max(np.abs(a - b)) * cam.focal_px < 1e-6  # px

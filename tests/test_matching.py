@@ -131,3 +131,25 @@ def test_xfeat_recovers_known_homography():
     err = homography_errors(m)
     assert np.median(err) < 0.3
     assert np.mean(err < 2.0) > 0.8
+
+
+def test_dense_matches_ncc_recovers_subpixel_shift_without_pixel_locking():
+    import cv2
+    from scipy import ndimage
+
+    from timelapse_velocity.matching import dense_matches_ncc
+
+    rng = np.random.default_rng(3)
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (200, 260)).astype(np.float32), (0, 0), 2.0)
+    base = cv2.normalize(base, None, 0, 255, cv2.NORM_MINMAX).astype(np.float64)
+    img0 = np.rint(base).astype(np.uint8)
+    for sx, sy in [(0.3, -0.45), (1.25, 0.1), (0.1, 0.2)]:
+        # exact sub-pixel shift (cv2.warpAffine quantises shifts to 1/32 px): img1(x+s) = img0(x)
+        img1 = np.clip(np.rint(ndimage.shift(base, (sy, sx), order=3, mode="reflect")), 0, 255)
+        m = dense_matches_ncc(img0, img1.astype(np.uint8), step=10)
+        d = m.xy1 - m.xy0
+        assert len(m) > 300
+        assert np.all(m.score >= 0.6)
+        # the plain parabola is off by up to 0.055 px here (pulled towards whole pixels)
+        assert np.all(np.abs(np.median(d, axis=0) - [sx, sy]) < 0.015)
+        assert np.all(np.abs(np.mean(d, axis=0) - [sx, sy]) < 0.015)

@@ -216,3 +216,18 @@ def test_sample_scene_rendering_matches_true_surface():
         dem_h = np.array([s[0] for s in ds.sample(zip(v["E"], v["N"]))])
     # true surface (nearest DEM cell, boulders inside cells): median within 0.1 m
     assert abs(np.median(v["H"] - dem_h)) < 0.1
+
+
+def test_zbuffer_has_no_vertical_bias_on_grazing_terrain():
+    """The kept point's projection is centred on its pixel on average (no front-bucket
+    preference): on grazing terrain depth grows fast up the image, and a z-buffer that lets
+    nearer depth buckets win would pick points below the pixel centre (mean dv > 0)."""
+    cam = Camera.from_pose(240, 160, (E0, N0, 1012.0), 0.0, -3.0, 0.0, focal_px=300.0)
+    cloud = plane_cloud(spacing=0.25, n_range=(60.0, 220.0))
+    r = render(cloud, cam)
+    yy, xx = np.nonzero(r.valid)
+    uv, _ = cam.project(r.xyz[yy, xx])
+    dv, du = uv[:, 1] - yy, uv[:, 0] - xx
+    assert len(dv) > 5000
+    assert abs(dv.mean()) < 0.03 and abs(du.mean()) < 0.03  # px
+    assert np.abs(dv).max() <= 4.5  # within the largest footprint

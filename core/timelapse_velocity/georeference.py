@@ -45,17 +45,22 @@ def _camera_frame(camera: Camera, xyz: np.ndarray) -> np.ndarray:
 
 
 def _view_maps(camera: Camera, rendering, valid_map: np.ndarray):
-    """(H*W, 3) map of the stored points: undistorted normalised x, y and inverse depth
-    (1/m), NaN where not valid; interleaved so one gather fetches all three. Cached on the
-    rendering per camera pose (do not modify a rendering's arrays in place afterwards)."""
-    key = (camera.R.tobytes(), camera.C.tobytes())
+    """(H*W, 5) per-pixel map: the stored point's undistorted normalised x, y and inverse
+    depth (1/m), NaN where not valid, then the undistorted normalised x, y of the pixel
+    centre itself (everywhere; bilinear interpolation of these gives a query's ray to
+    ~1e-4 px, with no per-query lens inversion); interleaved so one gather fetches all.
+    Cached on the rendering per camera (do not modify a rendering's arrays in place)."""
+    key = (camera.R.tobytes(), camera.C.tobytes(), camera.K.tobytes(), camera.dist.tobytes())
     cached = getattr(rendering, "_view_maps_cache", None)
     if cached is not None and cached[0] == key:
         return cached[1]
     n = valid_map.size
     flat = np.flatnonzero(valid_map.ravel())
     pc = _camera_frame(camera, rendering.xyz.reshape(-1, 3)[flat])
-    maps = np.full((n, 3), np.nan)
+    maps = np.full((n, 5), np.nan)
+    H, W = valid_map.shape
+    yy, xx = np.divmod(np.arange(n), W)
+    maps[:, 3:5] = _undistort(camera, np.column_stack([xx, yy]).astype(np.float64))
     with np.errstate(divide="ignore", invalid="ignore"):
         iz = np.where(pc[:, 2] > 0, 1.0 / pc[:, 2], np.nan)
         maps[flat, 0] = pc[:, 0] * iz
@@ -68,11 +73,11 @@ def _view_maps(camera: Camera, rendering, valid_map: np.ndarray):
     return maps
 
 
-def _interpolate(camera: Camera, maps, shape, qn, x, y, same_surface_rel, max_support_px):
+def _interpolate(camera: Camera, maps, shape, x, y, same_surface_rel, max_support_px):
     """Perspective-correct interpolation from the 2 x 2 neighbourhood.
 
-    maps: from :func:`_view_maps`. qn: (M, 2) undistorted normalised coordinates of the
-    queries. Returns (points (M, 3), support distance px (M,), ok (M,) bool)."""
+    maps: from :func:`_view_maps`. x, y: (M,) query pixels. Returns (points (M, 3),
+    support distance px (M,), ok (M,) bool)."""
     H, W = shape
     m = len(x)
     pts = np.full((m, 3), np.nan)
@@ -86,7 +91,7 @@ def _interpolate(camera: Camera, maps, shape, qn, x, y, same_surface_rel, max_su
     fx, fy = x[inside] - x0[inside], y[inside] - y0[inside]
     base = y0[inside] * W + x0[inside]
     corners = (base, base + 1, base + W, base + W + 1)
-    vals = [np.take(maps, c, axis=0) for c in corners]  # 4 x (K, 3): nx, ny, 1/z
+    vals = [np.take(maps, c, axis=0) for c in corners]  # 4 x (K, 5): nx, ny, 1/z, ux, uy
     izs = [vv[:, 2] for vv in vals]
     # reference surface: the nearest pixel centre's point, else the nearest surface (max 1/z)
     near = (fx >= 0.5).astype(np.int64) + 2 * (fy >= 0.5)
@@ -94,7 +99,11 @@ def _interpolate(camera: Camera, maps, shape, qn, x, y, same_surface_rel, max_su
     front = np.fmax(np.fmax(izs[0], izs[1]), np.fmax(izs[2], izs[3]))
     iz_ref = np.where(np.isfinite(iz_ref), iz_ref, front)
     f = camera.focal_px
-    qx, qy = qn[inside, 0], qn[inside, 1]
+    wx0, wx1 = 1.0 - fx, fx  # the query's ray: bilinear in the pixel-centre rays
+    qx = (vals[0][:, 3] * wx0 + vals[1][:, 3] * wx1) * (1.0 - fy) \
+        + (vals[2][:, 3] * wx0 + vals[3][:, 3] * wx1) * fy
+    qy = (vals[0][:, 4] * wx0 + vals[1][:, 4] * wx1) * (1.0 - fy) \
+        + (vals[2][:, 4] * wx0 + vals[3][:, 4] * wx1) * fy
     lim2 = max_support_px * max_support_px
     tol = same_surface_rel
     w, du, dv = [], [], []
@@ -140,6 +149,49 @@ def _interpolate(camera: Camera, maps, shape, qn, x, y, same_surface_rel, max_su
     return pts, support, ok
 
 
+def _undistort(camera: Camera, px: np.ndarray, iterations: int = 12) -> np.ndarray:
+    """Pixels (M, 2) -> undistorted normalised coordinates (M, 2): fixed-point iteration
+    x = (x_d - tangential(x)) / radial(x) (one distortion evaluation per step instead of the
+    five of a finite-difference Newton step; contracts by ~3 |k1| r^2 per step, < 1e-9 after
+    12 steps for webcam lenses), falling back to Camera.undistort_normalized where it did not
+    converge to 1e-10."""
+    K = camera.K
+    yd = (px[:, 1] - K[1, 2]) / K[1, 1]
+    xd = (px[:, 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+    if not np.any(camera.dist):
+        return np.column_stack([xd, yd])
+    k1, k2, p1, p2, k3 = camera.dist
+    x, y = xd.copy(), yd.copy()
+    for _ in range(iterations):
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        x = (xd - (2 * p1 * x * y + p2 * (r2 + 2 * x * x))) / radial
+        y = (yd - (p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)) / radial
+    ex, ey = camera.distort_normalized(x, y)
+    with np.errstate(invalid="ignore"):
+        bad = ~(np.abs(ex - xd) + np.abs(ey - yd) < 1e-10)
+    out = np.column_stack([x, y])
+    if bad.any():
+        out[bad] = camera.undistort_normalized(px[bad])
+    return out
+
+
+def _near_valid(rendering, valid_map: np.ndarray, radius: int) -> np.ndarray:
+    """(H, W) bool: a valid pixel lies within ``radius`` px (chessboard); cached."""
+    cached = getattr(rendering, "_near_valid_cache", None)
+    if cached is not None and cached[0] == radius and cached[1].shape == valid_map.shape:
+        return cached[1]
+    import cv2
+
+    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    near = cv2.dilate(valid_map.astype(np.uint8), k) > 0
+    try:
+        rendering._near_valid_cache = (radius, near)
+    except AttributeError:
+        pass
+    return near
+
+
 def _nearest(xyz_map: np.ndarray, valid_map: np.ndarray, x: np.ndarray, y: np.ndarray,
              radius: int) -> np.ndarray:
     """XYZ (M, 3) of the nearest valid pixel centre within ``radius`` px (NaN where none)."""
@@ -167,7 +219,7 @@ def _nearest(xyz_map: np.ndarray, valid_map: np.ndarray, x: np.ndarray, y: np.nd
 
 def backproject(camera: Camera, rendering, px, *, max_reprojection_px: float = 2.0,
                 rmse_px: float = 0.0, search_radius_px: int = 2,
-                same_surface_rel: float = 0.1, chunk: int = 1 << 16) -> pd.DataFrame:
+                same_surface_rel: float = 0.1, chunk: int = 1 << 15) -> pd.DataFrame:
     """Pixels -> 3D points through the rendering's XYZ map.
 
     camera: the registered reference camera that produced ``rendering``. px: (N, 2) float
@@ -188,12 +240,14 @@ def backproject(camera: Camera, rendering, px, *, max_reprojection_px: float = 2
                          f"camera is {camera.width}x{camera.height} px; expected the rendering "
                          "made with this camera")
     maps = _view_maps(camera, rendering, valid_map)
+    near_valid = _near_valid(rendering, valid_map, int(search_radius_px))
     pts = np.full((len(px), 3), np.nan)
     reproj = np.full(len(px), np.nan)
     for start in range(0, len(px), int(chunk)):
         sl = slice(start, start + int(chunk))
-        pts[sl], reproj[sl] = _lookup(camera, maps, rendering.xyz, valid_map, px[sl],
-                                      max_reprojection_px, search_radius_px, same_surface_rel)
+        pts[sl], reproj[sl] = _lookup(camera, maps, rendering.xyz, valid_map, near_valid,
+                                      px[sl], max_reprojection_px, search_radius_px,
+                                      same_surface_rel)
     with np.errstate(invalid="ignore"):
         good = np.isfinite(pts).all(axis=1) & (reproj <= max_reprojection_px)
     pts[~good] = np.nan
@@ -203,24 +257,28 @@ def backproject(camera: Camera, rendering, px, *, max_reprojection_px: float = 2
                          "reproj_px": reproj, "sigma_m": sigma, "valid": good})
 
 
-def _lookup(camera, maps, xyz_map, valid_map, px, max_reprojection_px, search_radius_px,
-            same_surface_rel):
+def _lookup(camera, maps, xyz_map, valid_map, near_valid, px, max_reprojection_px,
+            search_radius_px, same_surface_rel):
     """One chunk: (points (M, 3) NaN where none, reproj_px / support distance (M,))."""
     x, y = px[:, 0], px[:, 1]
     finite = np.isfinite(x) & np.isfinite(y)
     xs, ys = np.where(finite, x, -10.0), np.where(finite, y, -10.0)
-    qn = camera.undistort_normalized(np.column_stack([xs, ys]))
-
-    pts, reproj, ok = _interpolate(camera, maps, valid_map.shape, qn, xs, ys,
+    pts, reproj, ok = _interpolate(camera, maps, valid_map.shape, xs, ys,
                                    same_surface_rel, max_reprojection_px)
     rest = np.flatnonzero(finite & ~ok)
+    if len(rest):  # only where a valid pixel lies within the search radius (not the sky)
+        H, W = valid_map.shape
+        rc = np.clip(np.rint(ys[rest]).astype(np.int64), 0, H - 1)
+        cc = np.clip(np.rint(xs[rest]).astype(np.int64), 0, W - 1)
+        rest = rest[near_valid[rc, cc]]
     if len(rest):
         near = _nearest(xyz_map, valid_map, xs[rest], ys[rest], int(search_radius_px))
         pts[rest] = near
         have = np.isfinite(near).all(axis=1)
+        qn = _undistort(camera, np.column_stack([xs[rest], ys[rest]]))
         pc = _camera_frame(camera, near[have])
         with np.errstate(divide="ignore", invalid="ignore"):
-            d = (pc[:, :2] / pc[:, 2:] - qn[rest[have]]) * camera.focal_px
+            d = (pc[:, :2] / pc[:, 2:] - qn[have]) * camera.focal_px
         err = np.hypot(d[:, 0], d[:, 1])
         err[~(pc[:, 2] > 0)] = np.inf
         reproj[rest] = np.nan

@@ -337,6 +337,74 @@ def refine_matches_ncc(g0: np.ndarray, g1: np.ndarray, xy0: np.ndarray, xy1: np.
     return out0, out1, ok
 
 
+def dense_matches_ncc(img0: np.ndarray, img1: np.ndarray, *, mask0=None, mask1=None,
+                      step: int = 8, half: int = 8, radius: int = 3, min_ncc: float = 0.6,
+                      min_std: float = 3.0, max_points: int = 20000,
+                      subpixel_passes: int = 2) -> Matches:
+    """Dense grid matches by normalised cross-correlation, for two images that already agree
+    to within ``radius`` px (real frame vs rendering from a nearly registered camera).
+
+    img0, img1: (H, W, 3) uint8 RGB or (H, W) uint8 gray, same size. A (2*half+1)^2 patch of
+    img0 is taken every ``step`` px (where ``mask0`` and, over the whole search window,
+    ``mask1`` are True, and the patch's grey-level std is >= ``min_std``) and searched in img1
+    within ``radius`` px of the same position; the peak is located to sub-pixel by a parabola
+    per axis, then refined ``subpixel_passes`` times by re-correlating against img1 resampled
+    (bilinear) at the estimate, which removes the parabola's bias towards whole pixels.
+    Kept when the peak NCC is >= ``min_ncc`` and not on the search border.
+    Returns :class:`Matches` (xy0 on the integer grid, xy1 sub-pixel, score = peak NCC),
+    sorted by decreasing score; at most ``max_points`` (the best).
+    """
+    import cv2
+
+    g0, m0 = _check_image(img0, mask0, "img0")
+    g1, m1 = _check_image(img1, mask1, "img1")
+    if g0.shape != g1.shape:
+        raise InputError(f"dense matching needs images of one size, got {g0.shape} and {g1.shape}")
+    h, w = g0.shape
+    R = half + radius
+    f0 = g0.astype(np.float32)
+    f1 = g1.astype(np.float32)
+    ys, xs = np.mgrid[R:h - R:step, R:w - R:step]
+    xs, ys = xs.ravel(), ys.ravel()
+    keep = np.ones(len(xs), bool)
+    if m0 is not None:
+        keep &= m0[ys, xs]
+    if m1 is not None:  # the whole search window must hold rendered geometry
+        er = cv2.erode(m1.astype(np.uint8), np.ones((2 * R + 1, 2 * R + 1), np.uint8)) > 0
+        keep &= er[ys, xs]
+    xs, ys = xs[keep], ys[keep]
+    out1 = np.zeros((len(xs), 2))
+    score = np.full(len(xs), -1.0)
+    n = 2 * radius + 1
+    for i in range(len(xs)):
+        x, y = xs[i], ys[i]
+        tpl = f0[y - half:y + half + 1, x - half:x + half + 1]
+        if tpl.std() < min_std:
+            continue
+        win = f1[y - R:y + R + 1, x - R:x + R + 1]
+        res = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
+        _, peak, _, (px, py) = cv2.minMaxLoc(res)
+        if peak < min_ncc or px in (0, n - 1) or py in (0, n - 1):
+            continue
+        dx = _parabola(res[py, px - 1], res[py, px], res[py, px + 1])
+        dy = _parabola(res[py - 1, px], res[py, px], res[py + 1, px])
+        u, v = x - radius + px + dx, y - radius + py + dy
+        for _ in range(subpixel_passes):
+            # the parabola is biased towards whole pixels ("pixel locking"), which would tie
+            # the matches to the camera the rendering came from; re-correlate on a window
+            # resampled at the estimate and correct by the (now small, unbiased) residual
+            win = cv2.getRectSubPix(f1, (2 * half + 3, 2 * half + 3), (float(u), float(v)))
+            r3 = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
+            u += _parabola(r3[1, 0], r3[1, 1], r3[1, 2])
+            v += _parabola(r3[0, 1], r3[1, 1], r3[2, 1])
+        out1[i] = (u, v)
+        score[i] = peak
+    ok = score >= min_ncc
+    order = np.argsort(-score[ok], kind="stable")[:max_points]
+    xy0 = np.column_stack([xs[ok], ys[ok]]).astype(np.float64)[order]
+    return Matches(xy0, out1[ok][order], score[ok][order])
+
+
 def _parabola(a, b, c) -> float:
     den = a - 2.0 * b + c
     if den >= 0:  # not a maximum

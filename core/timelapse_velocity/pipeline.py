@@ -40,7 +40,7 @@ STAGES = ("frames", "stabilize", "register", "track", "georeference", "kinematic
 STAGE_SECTIONS = {
     "frames": ("images",),
     "stabilize": ("images",),
-    "register": ("camera", "pointcloud", "registration", "project"),
+    "register": ("camera", "pointcloud", "registration", "project", "zones"),
     "track": ("tracking", "zones", "validation"),
     "georeference": ("registration",),
     "kinematics": ("zones", "kinematics"),
@@ -126,7 +126,7 @@ def _input_files(project: Project, stage: str) -> list:
         "frames": [],
         "stabilize": [project.images.mask],
         "register": [pc.path, pc.dem, pc.orthophoto, project.registration.gcps,
-                     project.images.mask],
+                     project.images.mask, project.zones.path],
         "track": [project.tracking.points, project.zones.path, project.tracking.checkpoint]
                  + [s.path for s in val.sources()],
         "kinematics": [project.zones.path],

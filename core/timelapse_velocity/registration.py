@@ -56,6 +56,7 @@ class RegistrationResult:
     iterations: one dict per iteration (matches, geometric_inliers, assigned, inliers,
     rmse_px, centre_change_m, rotation_change_deg, focal_change_rel, shift_px, seconds).
     rendering: the rendering from the *final* camera (reuse it for back-projection).
+    converged: the last iteration met the convergence test (see :func:`register_camera`).
     """
 
     camera: Camera
@@ -65,6 +66,7 @@ class RegistrationResult:
     iterations: list = field(default_factory=list)
     distortion_fitted: bool = False
     rendering: object = None
+    converged: bool = False
 
 
 # ==== camera parameter vector ==================================================================
@@ -335,6 +337,7 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
     origin = approx.C.copy() if approx is not None else np.median(xyz[ok], axis=0)
     P_, X_ = px[ok], xyz[ok] - origin
     rng = np.random.default_rng(seed)
+    cv2.setRNGSeed(int(seed))  # solvePnPRansac: reproducible
     start_thr = 4.0 * ransac_px
 
     candidates: list[Camera] = []
@@ -565,7 +568,11 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                     max_centre_move_m: float = 200.0, max_rmse_px: float = 10.0,
                     max_final_shift_px: float = 3.0, max_principal_point_shift_rel: float = 0.05,
                     fit_focal: bool = True,
-                    fit_principal_point: bool = True, render_options: dict | None = None
+                    fit_principal_point: bool = True, render_options: dict | None = None,
+                    exclude_polygons=None, seed: int = 0, dense_step_px: int = 8,
+                    dense_min_ncc: float = 0.6, converge_rotation_deg: float = 0.01,
+                    converge_centre_m: float = 0.05, max_extra_iterations: int = 5,
+                    max_final_rotation_deg: float = 0.02, max_final_centre_m: float = 0.2
                     ) -> RegistrationResult:
     """Register ``image`` to the point cloud, starting from ``approx``.
 
@@ -576,17 +583,36 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
     "lightglue" | "xfeat") real vs synthetic (synthetic mask: valid geometry), filters the
     matches by a fundamental-matrix RANSAC, assigns 3D points and calls :func:`resect` (pose,
     focal length, principal point, distortion per ``distortion``: "auto" | "none" | "k1k2" |
-    "full", see :func:`resect`). Stops early when the
-    centre moves < 1 cm and the rotation < 0.001 deg. ``diag_dir``: diagnostic PNGs
+    "full", see :func:`resect`). Convergence: an iteration that used dense matches (unless
+    ``dense_step_px`` is 0) and
+    changed the rotation by < ``converge_rotation_deg`` and the centre by <
+    ``converge_centre_m``; the loop stops there (even before ``iterations``), and goes on
+    past ``iterations`` (up to ``max_extra_iterations`` more) while not converged: principal
+    point, pitch and centre trade against each other in a narrow view, so the pose may still
+    drift by 0.1 deg while the image moves by < 0.1 px. ``diag_dir``: diagnostic PNGs
     (``registration_matches.png``, ``registration_residuals.png``). ``render_options``: passed
     to ``render()``. fit_focal / fit_principal_point: passed to :func:`resect`.
+    exclude_polygons: optional shapely (Multi)Polygon or sequence of them in the project CRS
+    (E, N); matches whose 3D point falls inside are not used for the resection. Pass the
+    *moving* zones: the point cloud shows moving ground where it was at the survey date, not
+    at the reference frame, so those matches are biased by the displacement since then
+    (on the sample scene ~5 px, enough to tilt the camera by 0.3 deg).
+    seed: seeds OpenCV's RNG (RANSAC) and resect's DLT RANSAC: reproducible results.
+    dense_step_px: once the previous iteration's inlier RMSE is < 1.5 px (the new rendering
+    agrees with the image to ~1 px), add dense NCC
+    matches on a grid of this step (:func:`timelapse_velocity.matching.dense_matches_ncc`,
+    17 px patches, +-3 px search, peak NCC >= ``dense_min_ncc``) to the feature matches:
+    ~5x more and ~2x better localised correspondences, which pin down the principal point /
+    rotation trade-off. 0 disables.
 
     Raises RegistrationError (and writes ``registration_failed.png`` into ``diag_dir``) when
     fewer than ``min_inliers`` inliers remain, the focal length changes by more than
     ``max_focal_change`` (relative), the centre moves more than ``max_centre_move_m``, the
     RMSE exceeds ``max_rmse_px``, the principal point moves by more than
-    ``max_principal_point_shift_rel`` of the image size, or the last iteration still moved the image by more than
-    ``max_final_shift_px`` (not converged).
+    ``max_principal_point_shift_rel`` of the image size, or the loop did not converge (the
+    last iteration still moved the image by more than ``max_final_shift_px``, rotated the
+    camera by more than ``max_final_rotation_deg`` or moved it by more than
+    ``max_final_centre_m``).
     """
     from .matching import match_images
     from .render import render
@@ -598,8 +624,12 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
     if distortion not in DISTORTION_MODES:
         raise InputError(f"expected distortion in {DISTORTION_MODES}, got {distortion!r}",
                          key="camera.distortion")
+    import cv2
+
+    cv2.setRNGSeed(int(seed))
     ropts = dict(render_options or {})
     diag = Path(diag_dir) if diag_dir is not None else None
+    excluded = _union_polygons(exclude_polygons)
     cam = approx.copy()
     history: list[dict] = []
     last = None
@@ -620,7 +650,8 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
         where = f"; diagnostic image: {path}" if path else ""
         raise RegistrationError(f"registration failed: {msg}; {hint}{where}")
 
-    for it in range(int(iterations)):
+    converged = False
+    for it in range(int(iterations) + max(0, int(max_extra_iterations))):
         t0 = time.perf_counter()
         rendering = render(cloud, cam, **ropts)
         valid = np.asarray(rendering.valid, bool)
@@ -630,12 +661,31 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
         synth_mask = _erode(valid, 2)
         matches = match_images(image, rendering.image, matcher, mask0=mask, mask1=synth_mask,
                                max_keypoints=max_keypoints)
+        n_feature = len(matches)
+        n_dense = 0
+        if dense_step_px and history and history[-1].get("rmse_px", math.inf) < 1.5:
+            from .matching import Matches, dense_matches_ncc
+
+            dm = dense_matches_ncc(image, rendering.image, mask0=mask, mask1=synth_mask,
+                                   step=int(dense_step_px), min_ncc=dense_min_ncc)
+            n_dense = len(dm)
+            matches = Matches(np.vstack([matches.xy0, dm.xy0]), np.vstack([matches.xy1, dm.xy1]),
+                              np.concatenate([matches.score, dm.score]))
         geo = _geometric_filter(matches.xy0, matches.xy1, thr=ransac_px)
         xyz, offset = assign_points(rendering, cam, matches.xy1, max_assign_px=max_assign_px)
         use = geo & np.all(np.isfinite(xyz), axis=1)
+        n_excluded = 0
+        if excluded is not None and use.any():
+            import shapely
+
+            inside = np.zeros(len(use), bool)
+            inside[use] = shapely.contains_xy(excluded, xyz[use, 0], xyz[use, 1])
+            n_excluded = int(inside.sum())
+            use &= ~inside
         px_real = matches.xy0 - offset  # where the real image sees the assigned 3D point
-        info = {"iteration": it + 1, "matches": len(matches), "geometric_inliers": int(geo.sum()),
-                "assigned": int(use.sum())}
+        info = {"iteration": it + 1, "matches": len(matches), "feature_matches": n_feature,
+                "dense_matches": n_dense, "geometric_inliers": int(geo.sum()),
+                "assigned": int(use.sum()), "excluded_zone": n_excluded}
         if use.sum() < min_inliers:
             history.append(info)
             fail(f"iteration {it + 1}: {len(matches)} matches, {int(geo.sum())} pass the "
@@ -644,7 +694,7 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
         try:
             res = resect(px_real[use], xyz[use], cam, ransac_px=ransac_px,
                          distortion=distortion, min_inliers=min_inliers, fit_focal=fit_focal,
-                         fit_principal_point=fit_principal_point, prior=approx)
+                         fit_principal_point=fit_principal_point, prior=approx, seed=seed)
         except RegistrationError as exc:
             history.append(info)
             fail(f"iteration {it + 1}: {exc}", rendering, matches, use)
@@ -663,7 +713,11 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
         last = (matches, use, res, px_real, rendering)
         dist_fitted = res.distortion_fitted
         cam = new
-        if info["centre_change_m"] < 0.01 and info["rotation_change_deg"] < 0.001:
+        converged = ((n_dense > 0 or not dense_step_px)
+                     and info["rotation_change_deg"] < converge_rotation_deg
+                     and info["centre_change_m"] < converge_centre_m)
+        info["converged"] = converged
+        if converged:
             break
 
     matches, use, res, px_real, matched_rendering = last
@@ -682,10 +736,18 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                         "fit_principal_point=False)")
     if res.rmse_px > max_rmse_px:
         problems.append(f"RMSE {res.rmse_px:.1f} px > {max_rmse_px} px")
-    if len(history) > 1 and final["shift_px"] > max_final_shift_px and not (
-            final["centre_change_m"] < 0.01 and final["rotation_change_deg"] < 0.001):
-        problems.append(f"not converged: the last iteration still moved the image by "
-                        f"{final['shift_px']:.1f} px (increase iterations)")
+    if not converged and (final["shift_px"] > max_final_shift_px
+                          or final["rotation_change_deg"] > max_final_rotation_deg
+                          or final["centre_change_m"] > max_final_centre_m):
+        problems.append(f"not converged after {len(history)} iterations: the last one still "
+                        f"moved the image by {final['shift_px']:.2f} px, rotated the camera by "
+                        f"{final['rotation_change_deg']:.3f} deg and moved it by "
+                        f"{final['centre_change_m']:.2f} m (increase iterations, or give a "
+                        "better approximate camera)")
+    elif not converged:
+        log.warning("registration: not fully converged after %d iterations (last change "
+                    "%.4f deg, %.3f m)", len(history), final["rotation_change_deg"],
+                    final["centre_change_m"])
     if res.n_inliers < min_inliers:
         problems.append(f"{res.n_inliers} inliers < {min_inliers}")
     if problems:
@@ -708,7 +770,26 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
         except Exception as exc:
             log.warning("could not write registration diagnostics: %s", exc)
     return RegistrationResult(cam, res.rmse_px, res.n_inliers, final["matches"], history,
-                              dist_fitted, rendering)
+                              dist_fitted, rendering, converged)
+
+
+def _union_polygons(polys):
+    """None, one shapely geometry or a sequence of them -> one prepared geometry or None."""
+    if polys is None:
+        return None
+    import shapely
+
+    geoms = [polys] if hasattr(polys, "geom_type") else list(polys)
+    geoms = [g for g in geoms if g is not None and not g.is_empty]
+    if not geoms:
+        return None
+    for g in geoms:
+        if g.geom_type not in ("Polygon", "MultiPolygon", "GeometryCollection"):
+            raise InputError(f"exclude_polygons: expected polygons (E, N in the project CRS), "
+                             f"got a {g.geom_type}", key="exclude_polygons")
+    u = shapely.union_all(geoms)
+    shapely.prepare(u)
+    return u
 
 
 def _erode(mask, r):

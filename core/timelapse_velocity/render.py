@@ -2,8 +2,8 @@
 
 Steps (all vectorised, float32 after shifting to the camera centre as local origin):
 projection with the camera's distortion, frustum culling, range-dependent square point
-footprints (``ceil(spacing * f / depth)`` px), a z-buffer with one ``np.minimum.at`` over
-int64 keys (front-surface depth bucket, then distance to the pixel centre, then point index),
+footprints (``ceil(spacing * f / depth)`` px), a two-pass z-buffer (nearest depth per pixel; then,
+among the points within ``surface_tol`` of it, the one closest to the pixel centre),
 occlusion clean-up (drop points seen through gaps of closer surfaces) and radiometric gap
 filling of empty pixels inside the surface (sky, i.e. pixels far from any geometry, stays
 black and empty).
@@ -169,9 +169,8 @@ def render(cloud, camera: Camera, *, fill: bool = True, point_size="auto",
     point_size: "auto" (square footprint of ``ceil(spacing * f / depth)`` px, clipped to
     1..max_point_px, spacing from ``spacing_m`` or ``cloud.spacing()``) or an int (px).
     near_m: points closer than this along the optical axis are ignored.
-    surface_tol: relative width of the depth buckets (rounded to a power of 2); points in
-    a pixel's nearest bucket form its front surface, and of those the one projecting closest
-    to the pixel centre is kept.
+    surface_tol: points within this relative depth of a pixel's nearest point form its front
+    surface, and of those the one projecting closest to the pixel centre is kept.
     occlusion_window (px, odd; 0/1 disables) and occlusion_rel: a point is dropped when its
     depth exceeds the minimum depth in the window by more than ``occlusion_rel`` (relative).
     fill: fill empty pixels whose ``fill_window`` x ``fill_window`` neighbourhood closure
@@ -203,53 +202,65 @@ def render(cloud, camera: Camera, *, fill: bool = True, point_size="auto",
     lims = _normalised_limits(camera, margin_px=float(half_max))
     R32 = camera.R.astype(np.float32)
 
-    def splats():
-        """Yield (pixel index int32, depth float32, distance^2 to the pixel centre float32,
-        cloud index int64) for every pixel covered by every point in view."""
-        for start in range(0, len(xyz_all), chunk_points):
-            idx, u, v, z = _project_chunk(xyz_all[start:start + chunk_points], camera, R32,
-                                          lims, near_m)
-            if fixed is None:
-                size = np.clip(np.ceil(np.float32(spacing) * f / z), 1,
-                               max_point_px).astype(np.int8)
-            else:
-                size = np.full(len(z), fixed, dtype=np.int8)
-            gidx = idx.astype(np.int64) + start
-            sizes = np.flatnonzero(np.bincount(size, minlength=2))
-            for s in sizes:
-                s = int(s)
-                sel = np.flatnonzero(size == s) if len(sizes) > 1 else slice(None)
-                # the s x s pixels nearest to (u, v): first column/row = round(u - (s - 1) / 2)
-                half = np.float32((s - 1) / 2.0 - 0.5)
-                us, vs, zs, gs = u[sel], v[sel], z[sel], gidx[sel]
-                u0 = np.floor(us - half).astype(np.int32)
-                v0 = np.floor(vs - half).astype(np.int32)
-                for dy in range(s):
-                    vv = v0 + dy
-                    ddv = (vs - vv.astype(np.float32)) ** 2
-                    for dx in range(s):
-                        uu = u0 + dx
-                        d2 = (us - uu.astype(np.float32)) ** 2 + ddv
-                        ok = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
-                        if ok.all():
-                            yield vv * W + uu, zs, d2, gs
-                        else:
-                            yield vv[ok] * W + uu[ok], zs[ok], d2[ok], gs[ok]
+    # project once (kept for both z-buffer passes: ~20 bytes per point in view), grouped
+    # by footprint size
+    groups = []
+    for start in range(0, len(xyz_all), chunk_points):
+        idx, u, v, z = _project_chunk(xyz_all[start:start + chunk_points], camera, R32,
+                                      lims, near_m)
+        if fixed is None:
+            size = np.clip(np.ceil(np.float32(spacing) * f / z), 1,
+                           max_point_px).astype(np.int8)
+        else:
+            size = np.full(len(z), fixed, dtype=np.int8)
+        gidx = idx.astype(np.int64) + start
+        sizes = np.flatnonzero(np.bincount(size, minlength=2))
+        for sz in sizes:
+            sel = np.flatnonzero(size == sz) if len(sizes) > 1 else slice(None)
+            groups.append((int(sz), u[sel], v[sel], z[sel], gidx[sel]))
 
-    # z-buffer on one int64 key per covered pixel:
-    #   depth bucket << 48 | squared distance to the pixel centre (16 bits, 1/1024 px^2) << 32
-    #   | point index.
-    # The bucket is the float32 depth's bit pattern (exponent + top mantissa bits, which
-    # sorts like the depth) cut to a relative width ~surface_tol. The nearest bucket (front
-    # surface) wins; within it, the point projecting closest to the pixel centre: no bias
-    # towards the near edge of the pixel, Voronoi-like footprints.
-    mant_bits = int(np.clip(np.round(-np.log2(surface_tol)), 1, 7))
-    shift = 23 - mant_bits  # bucket < 2^(31 - shift) <= 2^15: the key stays positive
+    def splats(with_d2: bool):
+        """Yield (pixel index int32, depth float32, distance^2 to the pixel centre float32
+        or None, cloud index int64) for every pixel covered by every point in view."""
+        for s, us, vs, zs, gs in groups:
+            # the s x s pixels nearest to (u, v): first column/row = round(u - (s - 1) / 2)
+            half = np.float32((s - 1) / 2.0 - 0.5)
+            u0 = np.floor(us - half).astype(np.int32)
+            v0 = np.floor(vs - half).astype(np.int32)
+            for dy in range(s):
+                vv = v0 + dy
+                ddv = (vs - vv.astype(np.float32)) ** 2 if with_d2 else None
+                okv = (vv >= 0) & (vv < H)
+                for dx in range(s):
+                    uu = u0 + dx
+                    d2 = (us - uu.astype(np.float32)) ** 2 + ddv if with_d2 else None
+                    ok = okv & (uu >= 0) & (uu < W)
+                    if ok.all():
+                        yield vv * W + uu, zs, d2, gs
+                    else:
+                        yield (vv[ok] * W + uu[ok], zs[ok], d2[ok] if with_d2 else None,
+                               gs[ok])
+
+    # two-pass z-buffer. Pass 1: the nearest depth per pixel (float32 depths > 0 sort like
+    # their int32 bit patterns). Pass 2: of the points within ``surface_tol`` (relative)
+    # of that front depth, the one projecting closest to the pixel centre wins (one int64
+    # key: squared distance in 1/1024 px^2 << 32 | point index). A tolerance relative to
+    # each pixel's own front depth has no bucket boundaries; fixed depth buckets let the
+    # nearer bucket win across a boundary, which on grazing terrain shifts the rendered
+    # texture by a fraction of a pixel (measured 0.1-0.2 px upwards on the sample scene).
+    zfront = np.full(W * H, np.iinfo(np.int32).max, dtype=np.int32)
+    for lin, zs, _, _ in splats(False):
+        np.minimum.at(zfront, lin, zs.view(np.int32))
+    zfront_f = zfront.view(np.float32)
+    tol = np.float32(1.0 + surface_tol)
     buf = np.full(W * H, _EMPTY_KEY, dtype=np.int64)
-    for lin, zs, d2, gs in splats():
-        bucket = (zs.view(np.int32) >> shift).astype(np.int64)
+    for lin, zs, d2, gs in splats(True):
+        front = zs <= zfront_f[lin] * tol
+        if not front.all():
+            lin, d2, gs = lin[front], d2[front], gs[front]
         d2q = np.minimum(d2 * np.float32(1024.0), np.float32(65535.0)).astype(np.int64)
-        np.minimum.at(buf, lin, (bucket << 48) | (d2q << 32) | gs)
+        np.minimum.at(buf, lin, (d2q << 32) | gs)
+    del groups
 
     flat_hit = np.flatnonzero(buf != _EMPTY_KEY)
     won = buf[flat_hit] & 0xFFFFFFFF

@@ -239,15 +239,20 @@ def stage_register(ctx):
     if reg.gcps is not None:
         approx = _seed_from_gcps(ctx, approx)
     diag = ctx.out / "figures" / "registration"
+    # the point cloud is older than the images: matches on moving ground would tilt the pose
+    zones = load_zones(ctx)
+    moving = (None if zones is None else
+              list(zones.loc[zones["zone"].astype(str) != "stable", "geometry"]) or None)
     res = register_camera(image, cloud, approx, matcher=reg.matcher, iterations=reg.iterations,
                           max_assign_px=reg.max_assign_px,
                           distortion=DISTORTION_MODE[ctx.project.camera.distortion], mask=mask,
-                          diag_dir=diag, min_inliers=reg.min_inliers)
+                          diag_dir=diag, min_inliers=reg.min_inliers, exclude_polygons=moving)
     cam_path = ctx.path("camera.json")
     az, pitch, roll = approx.angles
     res.camera.save_json(
         cam_path, rmse_px=float(res.rmse_px), n_inliers=int(res.n_inliers),
         n_matches=int(res.n_matches), distortion_fitted=bool(res.distortion_fitted),
+        converged=bool(res.converged),
         matcher=reg.matcher, reference_frame=frames.at[ref, "stem"],
         reference_time=str(frames.at[ref, "time"]), iterations=res.iterations,
         crs=ctx.project.project.crs,
