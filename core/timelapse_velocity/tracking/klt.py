@@ -5,12 +5,15 @@ Per frame t (images brightness-normalised once each, so global gain/offset chang
 not matter):
 1. points seen in frame t-1 are tracked t-1 -> t by LK (cv2.calcOpticalFlowPyrLK),
    checked backwards (forward-backward error > ``fb_max_px`` -> FLAG_FB_FAIL) and by the
-   normalised cross-correlation (NCC) with their frame-0 or last-good template;
+   normalised cross-correlation (NCC) with their frame-0 or last-good template (the
+   forward pass starts at the prediction and uses ``chain_levels`` pyramid levels, the
+   backward check all ``back_levels``: fewer backward levels confirm wrong tracks in fog);
    a point failing only the NCC check (snow dusting, shadows) is still accepted when its
    step agrees with the median step of its nearest accepted neighbours (``coherence_px``,
    NCC >= ``coherence_ncc_min``); forward-backward failures are retried once from the
    neighbours' median step;
-2. every alive point is then tracked by LK directly from frame 0 (one call): this refines
+2. every alive point is then tracked by LK directly from frame 0 (accepted points at full
+   resolution only, missing ones on the whole pyramid): this refines
    accepted points within ``anchor_max_jump_px`` (no drift accumulates over the batch) and
    recovers missing ones at the position predicted from their recent velocity
    (forward-backward and NCC checked);
@@ -53,12 +56,17 @@ DEFAULT_OPTIONS: dict = {
     "coherence_radius_px": 80.0,  # neighbours farther than this (frame-0 px) are ignored
     "anchor": True,             # refine each position by LK directly from frame 0
     "anchor_max_jump_px": 1.5,  # the anchored position must stay this close to the chained one
+    "chain_levels": 2,          # pyramid levels of the frame-to-frame LK (<= levels); it starts
+                                # at the position predicted from the point's last step
     "back_levels": 3,           # pyramid levels of the backward check (<= levels)
     "anchor_fb": False,         # forward-backward check of the anchor refinement too (slower)
     "normalize": "local",       # "local" (mean/std), "clahe" or "none"
     "norm_size": 15,            # box size (px, >= 12) of the local normalisation
     "min_frame_fraction": 0.3,  # below this share of points passing, a frame is unusable
     "max_gap": 4,               # give up a point missing for more frames than this (None: never)
+    "threads": 1,               # >1: LK calls with many points are split over this many threads
+                                # (capped by cv2.getNumThreads(); pays only on idle cores)
+    "thread_min_points": 400,   # ... when they have at least this many points
 }
 
 
@@ -67,8 +75,9 @@ def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 15) -> np
 
     "local": 128 + 40 (I - local mean) / (local std + 2), with mean and std over ``size`` px
     boxes estimated at 1/4 resolution (a smooth gain/offset field); "clahe": OpenCV CLAHE.
-    (LK gets the normalised image itself: OpenCV's Python binding does not accept the
-    pyramids of cv2.buildOpticalFlowPyramid, so each LK call builds its own.)
+    (LK gets the normalised image itself: opencv-python 5.1 refuses the pyramid returned
+    by cv2.buildOpticalFlowPyramid, as tuple or list, with or without derivatives -
+    "prevImg is not a numerical tuple" - so each LK call builds its own.)
     """
     import cv2
 
@@ -118,6 +127,21 @@ def _ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(den > 1e-6, r, 0.0)
 
 
+def _unit(p: np.ndarray) -> np.ndarray:
+    """Stack of patches (n, h, w) -> (n, h*w) float32 rows with zero mean and unit norm
+    (all-zero rows for flat patches), so that the NCC of two patches is one dot product."""
+    a = p.reshape(len(p), -1).astype(np.float32)
+    a = a - a.mean(axis=1, keepdims=True)
+    ss = np.einsum("ij,ij->i", a, a)
+    scale = np.where(ss > 1e-6, 1.0 / np.sqrt(np.maximum(ss, 1e-12)), 0.0).astype(np.float32)
+    return a * scale[:, None]
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products of (n, k) arrays -> (n,) float64."""
+    return np.einsum("ij,ij->i", a, b).astype(np.float64)
+
+
 def _subpixel_peak(res: np.ndarray) -> tuple[float, float, float]:
     """Location (x, y) and value of the maximum of a correlation map, parabola-refined."""
     import cv2
@@ -152,32 +176,63 @@ class KLTTracker:
 
     # -- helpers -------------------------------------------------------------------
     def _lk(self, img0, img1, p0, p1_guess, max_level=None):
+        """LK p0 -> p1 (n, 2) px from the guess; large calls are split over ``threads``
+        threads (cv2 releases the GIL; every point is tracked independently, so the result
+        is identical to one call)."""
         import cv2
 
         o = self.options
         win = (o["win"], o["win"])
         level = o["levels"] if max_level is None else max_level
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(
-            img0, img1, p0.astype(np.float32).reshape(-1, 1, 2),
-            p1_guess.astype(np.float32).reshape(-1, 1, 2), winSize=win, maxLevel=level,
-            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, o["lk_iterations"], 0.01),
-            flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-        return p1.reshape(-1, 2).astype(np.float64), st.reshape(-1).astype(bool)
+        a = p0.astype(np.float32).reshape(-1, 1, 2)
+        b = p1_guess.astype(np.float32).reshape(-1, 1, 2)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, o["lk_iterations"], 0.01)
+
+        def run(sl):
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(img0, img1, a[sl], b[sl].copy(), winSize=win,
+                                                 maxLevel=level, criteria=crit,
+                                                 flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            return p1.reshape(-1, 2), st.reshape(-1)
+
+        k = max(1, min(int(o["threads"]), cv2.getNumThreads()))
+        n = len(a)
+        if k > 1 and n >= o["thread_min_points"]:
+            bounds = np.linspace(0, n, k + 1).astype(int)
+            parts = list(self._pool().map(run, [slice(bounds[i], bounds[i + 1]) for i in range(k)]))
+            p1 = np.concatenate([x[0] for x in parts])
+            st = np.concatenate([x[1] for x in parts])
+        else:
+            p1, st = run(slice(0, n))
+        return p1.astype(np.float64), st.astype(bool)
+
+    def __getstate__(self):
+        # picklable for process pools / Dask: the thread pool is recreated on demand
+        state = dict(self.__dict__)
+        state.pop("_executor", None)
+        return state
+
+    def _pool(self):
+        from concurrent.futures import ThreadPoolExecutor
+
+        if getattr(self, "_executor", None) is None:
+            self._executor = ThreadPoolExecutor(max_workers=max(1, int(self.options["threads"])))
+        return self._executor
 
     @staticmethod
     def _inside(p, w, h):
         return np.isfinite(p).all(axis=1) & (p[:, 0] >= 0) & (p[:, 0] <= w - 1) \
             & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
 
-    def _lk_fb(self, img0, img1, p0, guess, max_level=None):
+    def _lk_fb(self, img0, img1, p0, guess, max_level=None, back_level=None):
         """Forward LK p0 -> p1 and backward check; returns p1, ok, fb error (px).
 
         The backward pass starts at p0 and only has to cover the forward-backward error; it
         runs on at most ``back_levels`` pyramid levels (fewer: cheaper, but a wrong
         forward result in a degraded frame is then more often confirmed)."""
         p1, st1 = self._lk(img0, img1, p0, guess, max_level)
-        level = self.options["levels"] if max_level is None else max_level
-        pb, st2 = self._lk(img1, img0, p1, p0, min(level, self.options["back_levels"]))
+        if back_level is None:
+            back_level = self.options["levels"] if max_level is None else max_level
+        pb, st2 = self._lk(img1, img0, p1, p0, min(back_level, self.options["back_levels"]))
         fb = np.linalg.norm(pb - p0, axis=1)
         return p1, st1 & st2 & np.isfinite(fb), fb
 
@@ -228,6 +283,13 @@ class KLTTracker:
         tmpl0 = np.zeros((n, 2 * half + 1, 2 * half + 1), np.float32)
         tmpl0[inside] = _patches(get_norm(0), q[inside], half)
         tmpl_last = tmpl0.copy()
+        z0 = _unit(tmpl0)                     # unit rows of the templates (NCC = dot product)
+        zl = z0.copy()
+
+        def best_ncc(sel, patch):
+            """max NCC of patches (m, h, w) with the frame-0 / last-good templates of sel."""
+            pz = _unit(patch)
+            return np.maximum(_dot(z0[sel], pz), _dot(zl[sel], pz))
 
         for t in range(1, s):
             idx_alive = np.flatnonzero(alive)
@@ -240,7 +302,9 @@ class KLTTracker:
             idx = idx_alive[last_t[idx_alive] == t - 1]
             if len(idx):
                 guess = last_p[idx] + vel[idx]
-                p1, ok, fb = self._lk_fb(get_norm(t - 1), img_t, last_p[idx], guess)
+                p1, ok, fb = self._lk_fb(get_norm(t - 1), img_t, last_p[idx], guess,
+                                         max_level=min(o["chain_levels"], o["levels"]),
+                                         back_level=o["levels"])
                 limit = o["search_px"] + 0.5 * np.linalg.norm(vel[idx], axis=1)
                 jump_ok = np.linalg.norm(p1 - guess, axis=1) <= limit
                 fb_ok = ok & (fb <= o["fb_max_px"]) & self._inside(p1, w, h) & jump_ok
@@ -251,7 +315,7 @@ class KLTTracker:
             idx = np.flatnonzero(accepted)
             if len(idx):
                 patch = _patches(img_t, new_p[idx], half)
-                best = np.maximum(_ncc(tmpl0[idx], patch), _ncc(tmpl_last[idx], patch))
+                best = best_ncc(idx, patch)
                 accepted[idx[best < o["ncc_min"]]] = False
             n_lk_ok = len(idx)
             n_ncc_ok = int(accepted.sum())
@@ -279,7 +343,7 @@ class KLTTracker:
                         & (np.linalg.norm(p1 - guess, axis=1) <= o["coherence_px"] + 0.25 * np.linalg.norm(med, axis=1))
                     if ok.any():
                         patch = _patches(img_t, p1[ok], half)
-                        c = np.maximum(_ncc(tmpl0[retry[ok]], patch), _ncc(tmpl_last[retry[ok]], patch))
+                        c = best_ncc(retry[ok], patch)
                         ok[np.flatnonzero(ok)[c < o["coherence_ncc_min"]]] = False
                     new_p[retry[ok]] = p1[ok]
                     accepted[retry[ok]] = True
@@ -295,19 +359,26 @@ class KLTTracker:
                 pred = last_p[idx] + vel[idx] * gaps[:, None]
                 was_ok = accepted[idx]
                 start = np.where(was_ok[:, None], new_p[idx], pred)
-                # one forward call for all; accepted points start within a pixel or two
-                level = 0 if was_ok.all() else None
-                if o["anchor_fb"]:
-                    pa, ok, fb = self._lk_fb(get_norm(0), img_t, q[idx], start, max_level=level)
-                else:
-                    # refinements of accepted points are bounded by anchor_max_jump_px (their
-                    # chained position passed all checks); only recoveries get the backward check
-                    pa, ok = self._lk(get_norm(0), img_t, q[idx], start, level)
-                    fb = np.zeros(len(idx))
+                # accepted points start within a pixel or two: full resolution only; the
+                # missing ones (predicted start) get the whole pyramid
+                pa = np.full((len(idx), 2), np.nan)
+                ok = np.zeros(len(idx), bool)
+                fb = np.zeros(len(idx))
+                for sel, level in ((was_ok, 0), (~was_ok, None)):
+                    if not sel.any():
+                        continue
+                    if o["anchor_fb"]:
+                        pa[sel], ok[sel], fb[sel] = self._lk_fb(get_norm(0), img_t, q[idx[sel]],
+                                                               start[sel], max_level=level)
+                    else:
+                        pa[sel], ok[sel] = self._lk(get_norm(0), img_t, q[idx[sel]], start[sel], level)
+                # refinements of accepted points are bounded by anchor_max_jump_px (their
+                # chained position passed all checks); only recoveries get the backward check
+                if not o["anchor_fb"]:
                     part = ~was_ok & ok
                     if part.any():
                         pb, st2 = self._lk(img_t, get_norm(0), pa[part], q[idx[part]],
-                                           min(o["back_levels"], o["levels"] if level is None else level))
+                                           min(o["back_levels"], o["levels"]))
                         fb[part] = np.linalg.norm(pb - q[idx[part]], axis=1)
                         ok[part] &= st2
                 ok &= (fb <= o["fb_max_px"]) & self._inside(pa, w, h)
@@ -318,7 +389,7 @@ class KLTTracker:
                 rec = ~was_ok & ok & (jump <= far)
                 if rec.any():
                     patch = _patches(img_t, pa[rec], half)
-                    c = np.maximum(_ncc(tmpl0[idx[rec]], patch), _ncc(tmpl_last[idx[rec]], patch))
+                    c = best_ncc(idx[rec], patch)
                     good = c >= o["recover_ncc"]
                     new_p[idx[rec][good]] = pa[rec][good]
                     accepted[idx[rec][good]] = True
@@ -336,7 +407,7 @@ class KLTTracker:
                     & (np.linalg.norm(p1 - pred, axis=1) <= far)
                 if ok.any():
                     patch = _patches(img_t, p1[ok], half)
-                    c = np.maximum(_ncc(tmpl0[sel[ok]], patch), _ncc(tmpl_last[sel[ok]], patch))
+                    c = best_ncc(sel[ok], patch)
                     good = sel[ok][c >= o["recover_ncc"]]
                     new_p[good] = p1[ok][c >= o["recover_ncc"]]
                     accepted[good] = True
@@ -355,7 +426,8 @@ class KLTTracker:
             idx = np.flatnonzero(accepted)
             if len(idx):
                 patch_t[idx] = _patches(img_t, new_p[idx], half)
-                ncc0[idx] = _ncc(tmpl0[idx], patch_t[idx])
+                pz_t = _unit(patch_t[idx])
+                ncc0[idx] = _dot(z0[idx], pz_t)
             # 5) a frame where too few points pass is unusable as a whole
             n_alive = max(len(idx_alive), 1)
             unstable = len(idx_alive) >= 10 and accepted[idx_alive].sum() < o["min_frame_fraction"] * n_alive
@@ -389,9 +461,11 @@ class KLTTracker:
                 last_p[idx] = new_p[idx]
                 # the last-good template follows slow appearance change (moving, deforming
                 # ground); patches of degraded frames (fog) correlate poorly and are not kept
-                best = np.maximum(ncc0[idx], _ncc(tmpl_last[idx], patch_t[idx]))
-                upd = idx[best >= o["template_update_ncc"]]
+                best = np.maximum(ncc0[idx], _dot(zl[idx], pz_t))
+                keep = best >= o["template_update_ncc"]
+                upd = idx[keep]
                 tmpl_last[upd] = patch_t[upd]
+                zl[upd] = pz_t[keep]
             missed = alive & ~accepted
             flags[t, missed] |= FLAG_LOST   # provisional; cleared if interpolated later
             if o["max_gap"] is not None:
