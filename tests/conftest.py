@@ -25,3 +25,42 @@ def real_dir() -> Path:
     if not (REAL / "images").is_dir():
         pytest.skip(f"real Grabengufer data not found at {REAL} (set TLV_REAL_DATA)")
     return REAL
+
+
+# --- QGIS: one QgsApplication per test session (two in one process crash at exit) --------
+QGIS_PLUGINS = Path("/usr/share/qgis/python/plugins")  # Debian: processing lives here
+PLUGIN_DIR = REPO / "qgis_plugin"
+
+
+@pytest.fixture(scope="session")
+def qgis_app(tmp_path_factory):
+    """QgsApplication (headless, fresh profile) + Processing; layers removed before exit."""
+    os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+    qgis_core = pytest.importorskip(
+        "qgis.core", reason="QGIS Python bindings (Debian python3-qgis) are not importable")
+    import sys
+
+    os.environ["QGIS_CUSTOM_CONFIG_PATH"] = str(tmp_path_factory.mktemp("qgis_profile"))
+    for p in (str(QGIS_PLUGINS), str(PLUGIN_DIR)):
+        if p not in sys.path:
+            sys.path.append(p)
+    app = qgis_core.QgsApplication([], False)
+    app.initQgis()
+    from processing.core.Processing import Processing
+
+    Processing.initialize()
+    yield app
+    qgis_core.QgsProject.instance().removeAllMapLayers()
+    qgis_core.QgsProject.instance().clear()
+    app.exitQgis()
+
+
+@pytest.fixture(scope="session")
+def plugin(qgis_app):
+    """The plugin, loaded once (its provider registered) for the session."""
+    import timelapse_velocity_qgis
+
+    p = timelapse_velocity_qgis.classFactory(None)
+    p.initProcessing()
+    yield p
+    p.unload()

@@ -30,32 +30,6 @@ ALGORITHM_IDS = {f"timelapsevelocity:{n}" for n in (
 TZ = "Europe/Zurich"
 
 
-@pytest.fixture(scope="session")
-def qgis_app(tmp_path_factory):
-    """QgsApplication (headless, fresh profile) + Processing; layers removed before exit."""
-    os.environ["QGIS_CUSTOM_CONFIG_PATH"] = str(tmp_path_factory.mktemp("qgis_profile"))
-    for p in (str(QGIS_PLUGINS), str(PLUGIN_DIR)):
-        if p not in sys.path:
-            sys.path.append(p)
-    app = qgis_core.QgsApplication([], False)
-    app.initQgis()
-    from processing.core.Processing import Processing
-
-    Processing.initialize()
-    yield app
-    qgis_core.QgsProject.instance().removeAllMapLayers()
-    qgis_core.QgsProject.instance().clear()
-    app.exitQgis()
-
-
-@pytest.fixture(scope="session")
-def plugin(qgis_app):
-    import timelapse_velocity_qgis
-
-    p = timelapse_velocity_qgis.classFactory(None)
-    p.initProcessing()
-    yield p
-    p.unload()
 
 
 def run_alg(alg_id, params, feedback=None):

@@ -10,7 +10,7 @@ import shutil
 import pandas as pd
 import pytest
 
-from test_qgis_plugin import plugin, qgis_app, qgis_core, run_alg  # noqa: F401 (fixtures)
+from test_qgis_plugin import qgis_core, run_alg  # noqa: F401
 
 pytestmark = [pytest.mark.qgis, pytest.mark.slow]
 
@@ -91,10 +91,12 @@ def test_validate_against_a_survey_layer(sample_run):
     merged = before.merge(after, on="point_id", suffixes=("_cli", "_qgis"))
     merged = merged[merged["point_id"].isin(ts_ids)]
     assert len(merged) == res["N_POINTS"]
-    # the track stage reruns with another query set (the GNSS point left out), which moves
-    # KLT's sub-pixel result a little: same numbers to 1 mm typically, 1 cm at most
+    # the track stage reruns with another query set (the GNSS point left out); KLT accepts a
+    # step by its neighbours' median step, so a patch next to the removed one moves by up to
+    # ~0.1 px (~3 cm at 250 m, f = 800 px): same numbers to 1 mm typically, 5 cm at most,
+    # well below the expected 3D error of a point (sigma ~ 0.2 m)
     d = (merged["diff_total_m_qgis"] - merged["diff_total_m_cli"]).abs()
-    assert d.median() < 1e-3 and d.max() < 1e-2
+    assert d.median() < 1e-3 and d.max() < 5e-2
     assert res["MAE_M"] == pytest.approx(after.loc[after["point_id"] == "MAE",
                                                    "diff_total_m"].iloc[0])
     del layer
