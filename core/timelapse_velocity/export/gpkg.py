@@ -293,12 +293,32 @@ def _metadata_strings(metadata: dict | None) -> dict[str, str]:
     return out
 
 
-def _write_layer_styles(gpkg: Path, styles: dict[str, tuple[str, str]]) -> None:
+def file_timestamp(velocities: pd.DataFrame | None = None) -> datetime:
+    """Deterministic time stamp (UTC) for the GeoPackage's bookkeeping fields
+    (``gpkg_contents.last_change``, ``gpkg_metadata_reference.timestamp``,
+    ``layer_styles.update_time``), so two runs on the same inputs write identical bytes:
+    ``SOURCE_DATE_EPOCH`` (unix s) when set, else the end of the data (latest ``t_end``),
+    else 1970-01-01."""
+    import os
+
+    sde = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
+    if sde.isdigit():
+        return datetime.fromtimestamp(int(sde), timezone.utc)
+    if velocities is not None and "t_end" in velocities and len(velocities):
+        t = pd.to_datetime(velocities["t_end"], utc=True).max()
+        if pd.notna(t):
+            return t.to_pydatetime().replace(microsecond=0)
+    return datetime(1970, 1, 1, tzinfo=timezone.utc)
+
+
+def _write_layer_styles(gpkg: Path, styles: dict[str, tuple[str, str]],
+                        now: datetime | None = None) -> None:
     """Append QGIS ``layer_styles`` rows (layer -> (geometry column, QML)) via pyogrio so the
-    table is registered in gpkg_contents (QGIS reads it through OGR)."""
+    table is registered in gpkg_contents (QGIS reads it through OGR). ``now``: the
+    ``update_time`` written (default :func:`file_timestamp`)."""
     import pyogrio
 
-    now = datetime.now(timezone.utc).replace(microsecond=0)
+    now = now or file_timestamp()
     rows = [{"f_table_catalog": "", "f_table_schema": "", "f_table_name": layer,
              "f_geometry_column": geomcol, "styleName": f"{layer} (timelapse-velocity)",
              "styleQML": qml, "styleSLD": "", "useAsDefault": True,
@@ -342,6 +362,20 @@ def write_gpkg(path, velocities: pd.DataFrame, tracks3d: pd.DataFrame, lod: pd.D
         z = zones if zones.crs is not None else zones.set_crs(crs)
         layers.append(("zones", z.to_crs(crs), None))
 
+    stamp = file_timestamp(velocities)
+    # GDAL stamps gpkg_contents / gpkg_metadata_reference with the wall clock unless told
+    pyogrio.set_gdal_config_options(
+        {"OGR_CURRENT_DATE": stamp.strftime("%Y-%m-%dT%H:%M:%S.000Z")})
+    try:
+        _write_layers(path, layers, meta, crs, stamp)
+    finally:
+        pyogrio.set_gdal_config_options({"OGR_CURRENT_DATE": None})
+    return path
+
+
+def _write_layers(path: Path, layers, meta: dict, crs: str, stamp: datetime) -> None:
+    import pyogrio
+
     with atomic_path(path) as tmp:
         geomcols = {}
         for i, (name, frame, _) in enumerate(layers):
@@ -366,9 +400,8 @@ def write_gpkg(path, velocities: pd.DataFrame, tracks3d: pd.DataFrame, lod: pd.D
             if qml is not None:
                 styles[name] = (geomcols.get(name, "geom"), qml)
         if styles:
-            _write_layer_styles(tmp, styles)
+            _write_layer_styles(tmp, styles, stamp)
         _stamp_contents(tmp)
-    return path
 
 
 def _stamp_contents(gpkg: Path) -> None:
