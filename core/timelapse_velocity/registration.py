@@ -838,7 +838,7 @@ def _plot_matches(path, real, synth, matches, inliers, title="", max_lines=150):
                 ax.scatter(matches.xy0[sel, 0], matches.xy0[sel, 1], s=1.5, c=colour, lw=0)
                 ax.scatter(matches.xy1[sel, 0] + w, matches.xy1[sel, 1], s=1.5, c=colour, lw=0)
     fig.suptitle(title[:200], fontsize=10)
-    fig.savefig(path)
+    _save(fig, path)
 
 
 def _plot_residuals(path, real, px, residuals, rmse):
@@ -852,4 +852,12 @@ def _plot_residuals(path, real, px, residuals, rmse):
                   angles="xy", scale_units="xy", scale=1 / 50.0, width=0.0015)
     fig.suptitle(f"reprojection residuals x50 (RMSE {rmse:.2f} px, {len(px)} points)",
                  fontsize=10)
-    fig.savefig(path)
+    _save(fig, path)
+
+
+def _save(fig, path):
+    """Write a figure atomically (a killed run never leaves half a PNG)."""
+    from .io_utils import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")

@@ -101,6 +101,9 @@ def write_tracks_laz(path, tracks3d: pd.DataFrame, velocities: pd.DataFrame | No
 
     header = laspy.LasHeader(point_format=6, version="1.4")
     header.global_encoding.gps_time_type = laspy.header.GpsTimeType.STANDARD
+    if len(t):  # creation date from the data (the last frame), not the clock: reproducible
+        last = pd.to_datetime(t["time"]).max()
+        header.creation_date = last.tz_convert("UTC").date() if last.tzinfo else last.date()
     header.add_extra_dims([
         laspy.ExtraBytesParams(name="track_id", type=np.int32, description="track id"),
         laspy.ExtraBytesParams(name="batch", type=np.int32, description="batch index"),
