@@ -8,7 +8,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "sample_data"
-REAL = Path(os.environ.get("TLV_REAL_DATA", REPO.parent / "shared" / "real" / "grabengufer_wcam04"))
+SHARED = Path(os.environ.get("TLV_SHARED", REPO.parent / "shared"))
+REAL = Path(os.environ.get("TLV_REAL_DATA", SHARED / "real" / "grabengufer_wcam04"))
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 

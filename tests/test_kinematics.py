@@ -1,4 +1,5 @@
 """Kinematics: velocities, LoD, outliers, accuracy on synthetic tracks with known truth."""
+from conftest import REAL as REAL_DATA, SHARED  # tests/ is on sys.path
 import numpy as np
 import pandas as pd
 import pytest
@@ -188,9 +189,9 @@ def test_theoretical_accuracy_and_zone_summary():
 # ---------------------------------------------------------------- real data (Grabengufer)
 from pathlib import Path  # noqa: E402
 
-REAL = Path("/work/shared/real/grabengufer_wcam04")
+REAL = REAL_DATA
 real = pytest.mark.skipif(not (REAL / "authors_3d").is_dir(),
-                          reason="real data /work/shared/real/grabengufer_wcam04 absent")
+                          reason=f"real data {REAL_DATA} absent")
 
 
 def authors_tracks3d():

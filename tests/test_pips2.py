@@ -1,6 +1,7 @@
 """PIPs++ model: official parameter layout, strict checkpoint loading, local correlation."""
 from __future__ import annotations
 
+from conftest import REAL as REAL_DATA, SHARED  # tests/ is on sys.path
 import argparse
 import json
 import math
@@ -22,7 +23,7 @@ from timelapse_velocity.tracking.pips2.model import (  # noqa: E402
     sample_features,
 )
 
-STATE_JSON = Path("/work/shared/design/pips2_state_dict.json")
+STATE_JSON = SHARED / "design" / "pips2_state_dict.json"
 
 
 @pytest.fixture(autouse=True, scope="module")

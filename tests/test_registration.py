@@ -1,6 +1,7 @@
 """Resection from 2D-3D sets and the render-match-resect registration loop."""
 from __future__ import annotations
 
+from conftest import REAL as REAL_DATA, SHARED  # tests/ is on sys.path
 import os
 from pathlib import Path
 
@@ -14,9 +15,7 @@ from timelapse_velocity.errors import RegistrationError  # noqa: E402
 from timelapse_velocity.registration import (  # noqa: E402
     _geometric_filter, assign_points, register_camera, resect)
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "real" / "grabengufer_wcam04"
-if not REAL.is_dir():
-    REAL = Path("/work/shared/real/grabengufer_wcam04")
+REAL = REAL_DATA
 
 TRUE_CAM = dict(width=2048, height=1536, position=[2600000.0, 1100000.0, 2500.0],
                 azimuth_deg=45.0, pitch_deg=-10.0, roll_deg=1.0, focal_px=1500.0)

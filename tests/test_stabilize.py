@@ -1,4 +1,5 @@
 """Stabilisation: homographies against a known warp, failure reporting, shift correction."""
+from conftest import REAL as REAL_DATA  # tests/ is on sys.path
 import cv2
 import numpy as np
 import pytest
@@ -117,7 +118,7 @@ def test_real_frames_stabilised_and_fog_rejected():
 
     from timelapse_velocity.tracking import default_mask
 
-    images = Path(__file__).resolve().parents[2] / "shared/real/grabengufer_wcam04/images"
+    images = REAL_DATA / "images"
     if not images.exists():
         pytest.skip(f"real data absent: {images}")
     files = sorted(images.glob("*.jpg"))

@@ -1,4 +1,5 @@
 """KLT tracker against synthetic sequences with exact sub-pixel motion (tests/_tracking_synth.py)."""
+from conftest import REAL as REAL_DATA  # tests/ is on sys.path
 from pathlib import Path
 
 import cv2
@@ -72,7 +73,7 @@ def clean_queries(width=320, height=240, step=12, margin=20):
     return q[keep], inner[keep]
 
 
-REAL = Path(__file__).resolve().parents[2] / "shared/real/grabengufer_wcam04"
+REAL = REAL_DATA
 
 
 def _err(res, q, disps):

@@ -1,4 +1,5 @@
 """Query layouts, batch layout, patch medians, masks and the tracker registry."""
+from conftest import REAL as REAL_DATA  # tests/ is on sys.path
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +10,7 @@ from timelapse_velocity.tracking import (
     TrackResult, batch_ranges, default_mask, grid_queries, make_tracker, patch_median, patch_queries,
 )
 
-AUTHORS_GRID = Path(__file__).resolve().parents[2] / "shared/real/grabengufer_wcam04/authors_pips_tracks/m220606170502705_raw_points1.txt"
+AUTHORS_GRID = REAL_DATA / "authors_pips_tracks/m220606170502705_raw_points1.txt"
 
 
 def test_grid_reproduces_paper_formula():

@@ -17,13 +17,14 @@ the figure in docs/.
 """
 from __future__ import annotations
 
+from conftest import REAL as REAL_DATA  # tests/ is on sys.path
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-REAL = Path(__file__).resolve().parents[2] / "shared/real/grabengufer_wcam04"
+REAL = REAL_DATA
 STEM = "m220606170502705"
 N_FRAMES = 19
 

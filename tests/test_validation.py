@@ -1,4 +1,5 @@
 """Validation: survey reading (mapping, CRS, bad rows, units) and comparison with known truth."""
+from conftest import REAL as REAL_DATA, SHARED  # tests/ is on sys.path
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +10,7 @@ from timelapse_velocity.errors import InputError
 from timelapse_velocity.validation import (SurveyRowWarning, fit_line, match_epochs,
                                            read_survey, validate, velocity_series)
 
-REAL = Path("/work/shared/real/grabengufer_wcam04")
+REAL = REAL_DATA
 TZ = "Europe/Zurich"
 
 
@@ -182,7 +183,7 @@ def test_fit_line_and_velocity_series():
 
 @pytest.mark.real
 @pytest.mark.skipif(not (REAL / "Fixed_GPS.csv").exists(),
-                    reason="real data /work/shared/real/grabengufer_wcam04 absent")
+                    reason=f"real data {REAL_DATA} absent")
 def test_real_fixed_gps_velocity_series_matches_published_column():
     path = REAL / "Fixed_GPS.csv"
     cols = {"time": ["DATE", "TIME GPS"], "E": "Y", "N": "X", "H": "H"}

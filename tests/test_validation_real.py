@@ -1,6 +1,7 @@
 """Validation on the real Grabengufer data: the permanent GNSS on the boulder (Fixed_GPS.csv,
 X = northing) against the image-derived trajectory of the boulder from the authors' 3D
 points (the id nearest the antenna). Skips when the data folder is absent."""
+from conftest import REAL as REAL_DATA, SHARED  # tests/ is on sys.path
 import sys
 import warnings
 from pathlib import Path
@@ -11,7 +12,7 @@ import pytest
 
 from timelapse_velocity.validation import read_survey, survey_positions_at, validate
 
-REAL = Path("/work/shared/real/grabengufer_wcam04")
+REAL = REAL_DATA
 pytestmark = [pytest.mark.real,
               pytest.mark.skipif(not (REAL / "Fixed_GPS.csv").exists()
                                  or not (REAL / "authors_3d").is_dir(),
