@@ -450,34 +450,6 @@ def _dilate(mask: np.ndarray, r: int = 3) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
 
 
-def _track_rows(batch, kind, names, frames, xy, raw, quality, flags, *, base_id, shift, zone):
-    from .tracking import FLAG_LOST, FLAG_UNSTABLE_FRAME
-
-    S, N = xy.shape[:2]
-    ids = base_id + np.arange(N)
-    df = pd.DataFrame({
-        "batch": np.repeat(np.int32(batch), S * N),
-        "track_id": np.tile(ids, S).astype(np.int64),
-        "point_index": np.tile(np.arange(N), S).astype(np.int32),
-        "kind": kind,
-        "name": np.tile(np.asarray(names, dtype=object), S),
-        "frame": np.repeat(frames["frame"].to_numpy(np.int32), N),
-        "time": np.repeat(frames["time"].to_numpy(), N),
-        "x_raw": raw[..., 0].ravel(), "y_raw": raw[..., 1].ravel(),
-        "x": xy[..., 0].ravel(), "y": xy[..., 1].ravel(),
-        "quality": quality.ravel().astype(np.float32),
-        "flags": flags.ravel().astype(np.uint8),
-        "shift_x": np.repeat(shift[:, 0], N), "shift_y": np.repeat(shift[:, 1], N),
-        "image_zone": np.tile(zone, S) if zone is not None else "",
-    })
-    df["time"] = pd.to_datetime(df["time"])
-    if df["time"].dt.tz is None:
-        df["time"] = df["time"].dt.tz_localize("UTC")
-    df["valid"] = (np.isfinite(df["x"]) & np.isfinite(df["y"])
-                   & ((df["flags"] & (FLAG_LOST | FLAG_UNSTABLE_FRAME)) == 0))
-    return df
-
-
 def stage_georeference(ctx):
     from .georeference import backproject
 

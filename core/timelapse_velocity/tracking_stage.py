@@ -53,11 +53,10 @@ def _tracker(method: str, options: dict):
 
 def track_batch(job: TrackBatch) -> pd.DataFrame:
     """Track the queries of one batch -> the rows of tracks.parquet for it (columns of
-    ``stages._track_rows``: pixel positions in the reference frame, raw-frame positions,
+    :func:`track_rows`: pixel positions in the reference frame, raw-frame positions,
     quality, flags, per-frame shift)."""
     from .frames import read_image
     from .stabilize import apply_homography, shift_correction
-    from .stages import _track_rows
     from .tracking import FLAG_UNSTABLE_FRAME, patch_median
 
     tracker = _tracker(job.method, job.options)
@@ -90,8 +89,37 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
             raw_k = patch_median(raw_k, job.patch)
             qual_k = np.nanmedian(qual_k.reshape(S, m, -1), axis=2)
             fl_k = np.bitwise_or.reduce(fl_k.reshape(S, m, -1), axis=2)
-        parts.append(_track_rows(b, kind, names, frames, xy_k, raw_k, qual_k, fl_k,
+        parts.append(track_rows(b, kind, names, frames, xy_k, raw_k, qual_k, fl_k,
                                  base_id=b * 1_000_000 + off, shift=shift,
                                  zone=job.grid_zone if kind == "grid" else None))
         off += n
     return pd.concat(parts, ignore_index=True)
+
+
+def track_rows(batch, kind, names, frames, xy, raw, quality, flags, *, base_id, shift, zone):
+    """Rows of tracks.parquet for one query group of one batch: (S, N) arrays -> S*N rows."""
+    from .tracking import FLAG_LOST, FLAG_UNSTABLE_FRAME
+
+    S, N = xy.shape[:2]
+    ids = base_id + np.arange(N)
+    df = pd.DataFrame({
+        "batch": np.repeat(np.int32(batch), S * N),
+        "track_id": np.tile(ids, S).astype(np.int64),
+        "point_index": np.tile(np.arange(N), S).astype(np.int32),
+        "kind": kind,
+        "name": np.tile(np.asarray(names, dtype=object), S),
+        "frame": np.repeat(frames["frame"].to_numpy(np.int32), N),
+        "time": np.repeat(frames["time"].to_numpy(), N),
+        "x_raw": raw[..., 0].ravel(), "y_raw": raw[..., 1].ravel(),
+        "x": xy[..., 0].ravel(), "y": xy[..., 1].ravel(),
+        "quality": quality.ravel().astype(np.float32),
+        "flags": flags.ravel().astype(np.uint8),
+        "shift_x": np.repeat(shift[:, 0], N), "shift_y": np.repeat(shift[:, 1], N),
+        "image_zone": np.tile(zone, S) if zone is not None else "",
+    })
+    df["time"] = pd.to_datetime(df["time"])
+    if df["time"].dt.tz is None:
+        df["time"] = df["time"].dt.tz_localize("UTC")
+    df["valid"] = (np.isfinite(df["x"]) & np.isfinite(df["y"])
+                   & ((df["flags"] & (FLAG_LOST | FLAG_UNSTABLE_FRAME)) == 0))
+    return df
