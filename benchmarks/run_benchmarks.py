@@ -479,8 +479,11 @@ def write_markdown(results: dict, path: Path) -> None:
          f"Measured {results['finished_at']} on {m['cpus']} CPU cores ({m['platform']}, "
          f"Python {m['python']}), mode `{results['mode']}`, {results['total_s']:.0f} s in all.",
          f"Load average at start {m['loadavg_start']}, at end {results['loadavg_end']}.", "",
-         "**The machine was shared with other jobs (load average well above the core count), so "
-         "every figure is pessimistic.** Each figure: median of the runs (min..max, runs); the "
+         ("**The machine was shared with other jobs (load average above the core count), so "
+          "every figure is pessimistic.** "
+          if max(m["loadavg_start"][0], results["loadavg_end"][0]) > m["cpus"] else
+          "The machine was otherwise idle (load average below the core count). ")
+         + "Each figure: median of the runs (min..max, runs); the "
          "load average (1/5/15 min) next to it was taken when it was measured.", "",
          "Regenerate: `make bench` (full) or `.venv/bin/python benchmarks/run_benchmarks.py "
          "--quick`. *cpu* is this process's CPU time (all its threads) for the "
