@@ -13,12 +13,12 @@ import hashlib
 import json
 import os
 import re
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from scene_utils import small_scene  # tests/ is on sys.path
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "sample_data"
@@ -32,18 +32,8 @@ N_FRAMES = 7
 
 def build_scene(root: Path) -> Path:
     """Copy of the sample scene with its first N_FRAMES frames, 300 grid points, 2 batches."""
-    (root / "images").mkdir(parents=True)
-    for p in sorted((SAMPLE / "images").glob("*.jpg"))[:N_FRAMES]:
-        shutil.copy2(p, root / "images" / p.name)
-    for name in ("uav_2022.laz", "zones.gpkg", "survey.csv", "gnss.csv"):
-        shutil.copy2(SAMPLE / name, root / name)
-    text = (SAMPLE / "project.toml").read_text()
-    for a, b in (("grid_points = 2000", "grid_points = 300"),
-                 ("batch_frames = 11", "batch_frames = 4")):
-        assert a in text, a
-        text = text.replace(a, b)
-    (root / "project.toml").write_text(text)
-    return root / "project.toml"
+    return small_scene(root, N_FRAMES, {"grid_points = 2000": "grid_points = 300",
+                                        "batch_frames = 11": "batch_frames = 4"})
 
 
 _WRITTEN = re.compile(rb"written \d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\+00:00")

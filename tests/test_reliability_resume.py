@@ -22,6 +22,7 @@ from pathlib import Path
 
 import pytest
 
+from scene_utils import small_scene  # tests/ is on sys.path
 from timelapse_velocity.pipeline import STAGES, is_temp_name
 
 REPO = Path(__file__).resolve().parents[1]
@@ -36,19 +37,10 @@ N_FRAMES = 5
 
 def build_scene(root: Path) -> Path:
     """Small copy of the sample scene (first N_FRAMES frames) -> project.toml path."""
-    (root / "images").mkdir(parents=True)
-    for p in sorted((SAMPLE / "images").glob("*.jpg"))[:N_FRAMES]:
-        shutil.copy2(p, root / "images" / p.name)
-    for name in ("uav_2022.laz", "zones.gpkg", "survey.csv", "gnss.csv"):
-        os.symlink(SAMPLE / name, root / name)
-    text = (SAMPLE / "project.toml").read_text()
-    for a, b in (("grid_points = 2000", "grid_points = 300"),
-                 ("batch_frames = 11", f"batch_frames = {N_FRAMES}"),
-                 ("iterations = 3", "iterations = 1")):
-        assert a in text, a
-        text = text.replace(a, b)
-    (root / "project.toml").write_text(text)
-    return root / "project.toml"
+    return small_scene(root, N_FRAMES, {"grid_points = 2000": "grid_points = 300",
+                                        "batch_frames = 11": f"batch_frames = {N_FRAMES}",
+                                        "iterations = 3": "iterations = 1"},
+                       link_inputs=True)
 
 
 _WRITTEN = re.compile(rb"written \d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\+00:00")
