@@ -108,29 +108,21 @@ def test_missing_weights_name_the_fix(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_lightglue_recovers_known_homography():
-    reason = _weights_ready("disk", "disk_lightglue")
+@pytest.mark.parametrize("method,weights,min_matches,min_fraction_2px", [
+    ("lightglue", ("disk", "disk_lightglue"), 300, 0.95),
+    ("xfeat", ("xfeat", "xfeat_lighterglue"), 200, 0.8),
+])
+def test_learned_matcher_recovers_known_homography(method, weights, min_matches,
+                                                   min_fraction_2px):
+    reason = _weights_ready(*weights)
     if reason:
-        pytest.skip(f"LightGlue weights not prepared: {reason}")
+        pytest.skip(f"{method} weights not prepared: {reason}")
     img0, img1 = warped_pair()
-    m = match_images(img0, img1, "lightglue", max_keypoints=1024)
-    assert len(m) >= 300
+    m = match_images(img0, img1, method, max_keypoints=1024)
+    assert len(m) >= min_matches
     err = homography_errors(m)
     assert np.median(err) < 0.3
-    assert np.mean(err < 2.0) > 0.95
-
-
-@pytest.mark.slow
-def test_xfeat_recovers_known_homography():
-    reason = _weights_ready("xfeat", "xfeat_lighterglue")
-    if reason:
-        pytest.skip(f"XFeat weights not prepared: {reason}")
-    img0, img1 = warped_pair()
-    m = match_images(img0, img1, "xfeat", max_keypoints=1024)
-    assert len(m) >= 200
-    err = homography_errors(m)
-    assert np.median(err) < 0.3
-    assert np.mean(err < 2.0) > 0.8
+    assert np.mean(err < 2.0) > min_fraction_2px
 
 
 def test_dense_matches_ncc_recovers_subpixel_shift_without_pixel_locking():

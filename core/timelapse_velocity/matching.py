@@ -242,53 +242,52 @@ def _run_lightglue(lg, kps, descs, sizes):
     return m, s
 
 
-def _match_disk_lightglue(rgb0, rgb1, s0, s1, m0, m1, max_keypoints):
-    disk, lg = _disk_lightglue_models()  # raises before importing torch
+def _match_learned(detect, lg, rgb0, rgb1, s0, s1, m0, m1):
+    """Detect on both images with ``detect(tensor) -> (keypoints (K,2), descriptors (K,D))``
+    at the working scales ``s0``/``s1``, drop keypoints outside the masks (tested at full
+    resolution), match with the LightGlue-style matcher ``lg``
+    -> (xy0 (M,2), xy1 (M,2) full-resolution px, score (M,))."""
     import torch
 
     kps, descs, sizes, full = [], [], [], []
     for rgb, s, mask in ((rgb0, s0, m0), (rgb1, s1, m1)):
         t, w, h = _to_tensor(rgb, s)
         with torch.inference_mode():
-            f = disk(t, n=int(max_keypoints), window_size=5, score_threshold=0.0,
-                     pad_if_not_divisible=True)[0]
-        kp = f.keypoints.float()
+            kp, desc = detect(t)
+        kp = kp.float()
         scale_xy = np.array([w / rgb.shape[1], h / rgb.shape[0]])
         kfull = _to_full(kp.cpu().numpy().astype(np.float64), scale_xy)
         keep = _keep_in_mask(kfull, mask)
         kk = torch.from_numpy(keep)
         kps.append(kp[kk])
-        descs.append(f.descriptors[kk])
+        descs.append(desc[kk])
         sizes.append((w, h))
         full.append(kfull[keep])
     if min(len(k) for k in kps) < 2:
         return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
-    m, s = _run_lightglue(lg, kps, descs, sizes)
-    return full[0][m[:, 0]], full[1][m[:, 1]], s
+    m, sc = _run_lightglue(lg, kps, descs, sizes)
+    return full[0][m[:, 0]], full[1][m[:, 1]], sc
+
+
+def _match_disk_lightglue(rgb0, rgb1, s0, s1, m0, m1, max_keypoints):
+    disk, lg = _disk_lightglue_models()  # raises before importing torch
+
+    def detect(t):
+        f = disk(t, n=int(max_keypoints), window_size=5, score_threshold=0.0,
+                 pad_if_not_divisible=True)[0]
+        return f.keypoints, f.descriptors
+
+    return _match_learned(detect, lg, rgb0, rgb1, s0, s1, m0, m1)
 
 
 def _match_xfeat(rgb0, rgb1, s0, s1, m0, m1, max_keypoints):
     xf, lg = _xfeat_models()  # raises before importing torch
-    import torch
 
-    kps, descs, sizes, full = [], [], [], []
-    for rgb, s, mask in ((rgb0, s0, m0), (rgb1, s1, m1)):
-        t, w, h = _to_tensor(rgb, s)
-        with torch.inference_mode():
-            f = xf.detectAndCompute(t, top_k=int(max_keypoints))[0]
-        kp = f["keypoints"].float()
-        scale_xy = np.array([w / rgb.shape[1], h / rgb.shape[0]])
-        kfull = _to_full(kp.cpu().numpy().astype(np.float64), scale_xy)
-        keep = _keep_in_mask(kfull, mask)
-        kk = torch.from_numpy(keep)
-        kps.append(kp[kk])
-        descs.append(f["descriptors"][kk])
-        sizes.append((w, h))
-        full.append(kfull[keep])
-    if min(len(k) for k in kps) < 2:
-        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
-    m, s = _run_lightglue(lg, kps, descs, sizes)
-    return full[0][m[:, 0]], full[1][m[:, 1]], s
+    def detect(t):
+        f = xf.detectAndCompute(t, top_k=int(max_keypoints))[0]
+        return f["keypoints"], f["descriptors"]
+
+    return _match_learned(detect, lg, rgb0, rgb1, s0, s1, m0, m1)
 
 
 # ---- full-resolution refinement ------------------------------------------------------------
