@@ -5,7 +5,12 @@ import os
 import shutil
 from pathlib import Path
 
+import pytest
+
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data"
+#: skip a module cleanly when the bundled sample scene is missing
+requires_sample = pytest.mark.skipif(not (SAMPLE / "project.toml").is_file(),
+                                     reason="sample_data/ missing")
 INPUTS = ("uav_2022.laz", "zones.gpkg", "survey.csv", "gnss.csv")
 
 

@@ -18,14 +18,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from scene_utils import small_scene  # tests/ is on sys.path
+from scene_utils import requires_sample, small_scene  # tests/ is on sys.path
 
-REPO = Path(__file__).resolve().parents[1]
-SAMPLE = REPO / "sample_data"
-
-pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(not (SAMPLE / "project.toml").is_file(),
-                                 reason="sample_data/ missing")]
+pytestmark = [pytest.mark.slow, requires_sample]
 
 N_FRAMES = 7
 

@@ -22,15 +22,10 @@ from pathlib import Path
 
 import pytest
 
-from scene_utils import small_scene  # tests/ is on sys.path
+from scene_utils import requires_sample, small_scene  # tests/ is on sys.path
 from timelapse_velocity.pipeline import STAGES, is_temp_name
 
-REPO = Path(__file__).resolve().parents[1]
-SAMPLE = REPO / "sample_data"
-
-pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(not (SAMPLE / "project.toml").is_file(),
-                                 reason="sample_data/ missing")]
+pytestmark = [pytest.mark.slow, requires_sample]
 
 N_FRAMES = 5
 
