@@ -9,6 +9,10 @@ when it was taken — on a shared machine the numbers are pessimistic):
 - ``backproject``: georeference.backproject throughput (target >= 2 M points/s)
 - ``registration``: one sift iteration of register_camera on the sample scene
 - ``end_to_end``: the sample scene, whole pipeline in a subprocess: wall time, peak RSS
+- ``paper_run``: benchmarks/bench_paper_run.py, the paper-sized scene (20 frames of
+  2048x1536, 2025 points, ~10 M cloud points) through ``timelapse-velocity run`` in a child:
+  wall, CPU, peak RSS, seconds per stage, accuracy vs truth (target <= 120 s); merged. The
+  scene is generated once (~4 min, untimed) and cached under ``$TLV_BENCH_CACHE``
 - ``tracking``: benchmarks/bench_tracking.py (KLT throughput, JPEG-decode floor), merged
 - ``pips2``: benchmarks/bench_pips2.py (PIPs++ on CPU, small settings), merged
 - ``scaling``: the track-stage batch loop over 100/400/1600 frames of a synthetic 320x240
@@ -19,6 +23,7 @@ when it was taken — on a shared machine the numbers are pessimistic):
     .venv/bin/python benchmarks/run_benchmarks.py            # full, about 10 minutes
     .venv/bin/python benchmarks/run_benchmarks.py --quick    # fewer repeats and sizes
     .venv/bin/python benchmarks/run_benchmarks.py --only render,scan
+    .venv/bin/python benchmarks/run_benchmarks.py --only paper_run --merge   # keep the rest
 """
 from __future__ import annotations
 
@@ -41,8 +46,8 @@ HERE = Path(__file__).resolve().parent
 SAMPLE = ROOT / "sample_data"
 #: run order: the subprocess benchmarks first, while this process is still small (a child's
 #: ru_maxrss starts at the parent's RSS at fork time; bench_tracking/bench_pips2 report it)
-SECTIONS = ("scan", "tracking", "pips2", "scaling", "end_to_end", "registration", "dask",
-            "render", "backproject")
+SECTIONS = ("scan", "tracking", "pips2", "scaling", "end_to_end", "paper_run", "registration",
+            "dask", "render", "backproject")
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -301,6 +306,23 @@ def bench_tracking(cfg, tmp: Path) -> dict:
     return {"args": cfg["tracking_args"], "loadavg": la, "child": info, "result": data}
 
 
+def bench_paper_run(cfg, tmp: Path) -> dict:
+    """benchmarks/bench_paper_run.py in a child (it runs the CLI in a grandchild per run)."""
+    script = HERE / "bench_paper_run.py"
+    out = tmp / "bench_paper_run.json"
+    args = [sys.executable, str(script), "--runs", str(cfg["paper_runs"]), "--out", str(out),
+            "--workdir", str(tmp / "paper_work")]
+    la = loadavg()
+    data, info = run_child(args, timeout=cfg["paper_timeout"])
+    if data is None and out.exists():
+        data = json.loads(out.read_text())
+    shutil.rmtree(tmp / "paper_work", ignore_errors=True)
+    res = {"args": args[2:], "loadavg": la, "child": info, "result": data}
+    if data is None:
+        res["error"] = f"bench_paper_run.py gave no result: {json.dumps(info)[:400]}"
+    return res
+
+
 def bench_pips2(cfg, tmp: Path) -> dict:
     script = HERE / "bench_pips2.py"
     if not script.exists():
@@ -478,11 +500,21 @@ def write_markdown(results: dict, path: Path) -> None:
     L = ["# Benchmark results", "",
          f"Measured {results['finished_at']} on {m['cpus']} CPU cores ({m['platform']}, "
          f"Python {m['python']}), mode `{results['mode']}`, {results['total_s']:.0f} s in all.",
-         f"Load average at start {m['loadavg_start']}, at end {results['loadavg_end']}.", "",
+         f"Load average at start {m['loadavg_start']}, at end {results['loadavg_end']}.", ""]
+    merged = results.get("merged", [])
+    for mg in merged:
+        busy = max(mg["loadavg_start"][0], mg["loadavg_end"][0]) > m["cpus"]
+        L += [f"Re-measured later and merged (`--only {','.join(mg['sections'])} --merge`): "
+              f"{mg['finished_at']}, mode `{mg['mode']}`, {mg['total_s']:.0f} s, load average "
+              f"at start {mg['loadavg_start']}, at end {mg['loadavg_end']}"
+              + (" (above the core count: shared, or the benchmark's own threads)." if busy
+                 else "."), ""]
+    L += [
          ("**The machine was shared with other jobs (load average above the core count), so "
           "every figure is pessimistic.** "
           if max(m["loadavg_start"][0], results["loadavg_end"][0]) > m["cpus"] else
-          "The machine was otherwise idle (load average below the core count). ")
+          "The machine was otherwise idle (load average below the core count)"
+          + (" during the main run. " if merged else ". "))
          + "Each figure: median of the runs (min..max, runs); the "
          "load average (1/5/15 min) next to it was taken when it was measured.", "",
          "Regenerate: `make bench` (full) or `.venv/bin/python benchmarks/run_benchmarks.py "
@@ -523,6 +555,43 @@ def write_markdown(results: dict, path: Path) -> None:
         row("end to end, sample scene (wall)", f"{e['wall_s']:.1f} s (1 run, rc {e['rc']})", "",
             e["loadavg"], f"{e['cpu_s']} s")
         row("end to end, sample scene (peak RSS, VmHWM)", f"{e['maxrss_mb']} MiB", "", e["loadavg"])
+    pr = (r.get("paper_run") or {}).get("result") or {}
+    if pr.get("wall_s"):
+        sc = pr["scene"]
+        what = (f"{sc['frames']} frames {sc['width']}x{sc['height']}, {sc['grid_points']} points, "
+                f"{sc['cloud_points']:,} cloud points")
+        ok_t = "pass" if pr["pass_time"] else "**FAIL**"
+        ok_a = "pass" if pr["pass_accuracy"] else "**FAIL**"
+        row(f"paper-sized run, end to end ({what}; wall)", _fmt_s(pr["wall_s"]),
+            f"<= {pr['target_wall_s']:.0f} s: {ok_t}", pr["loadavg"],
+            f"{pr['cpu_s']['median']:.3g} s")
+        rss = pr["peak_rss_mb"]
+        row("paper-sized run (peak RSS, VmHWM of the child)", f"{rss['median']:.0f} MiB" + (
+            f" ({rss['min']:.0f}..{rss['max']:.0f}, {rss['runs']} runs)" if rss["runs"] > 1
+            else " (1 run)"), "", pr["loadavg"])
+        st = pr["stage_seconds"]
+        order = ("frames", "stabilize", "register", "track", "georeference", "kinematics",
+                 "validate", "export")
+        row("paper-sized run, seconds per stage (median; min..max)", ", ".join(
+            f"{k} {st[k]['median']:.3g}" + (f" ({st[k]['min']:.3g}..{st[k]['max']:.3g})"
+                                            if st[k]["runs"] > 1 else "")
+            for k in sorted(st, key=lambda k: order.index(k) if k in order else 99)), "", "")
+        row("paper-sized run, track stage share (tracker rewritten separately)",
+            f"{st.get('track', {}).get('median', 0):.3g} s = {100 * pr['track_share']:.1f} % of "
+            f"the wall; everything else {pr['wall_outside_track_s']:.3g} s", "", "")
+        a = pr.get("accuracy") or {}
+        if a:
+            row("paper-sized run, accuracy vs truth",
+                f"registration RMSE {a['rmse_px']:.3g} px, rotation error "
+                f"{a['rotation_error_deg']:.3g} deg, centre error {a['centre_error_m']:.3g} m; "
+                f"moving-zone median v3d {a['median_moving_m_per_day']:.4f} m/day vs truth "
+                f"{a['true_median_moving_m_per_day']:.4f} ({a['median_error_pct']:+.2f} %), "
+                f"LoD {a['lod_m_per_day']:.4f} m/day; {len(a.get('iterations') or [])} "
+                "registration iterations run",
+                f"RMSE <= {a['limits']['rmse_px']:g} px, error within +-"
+                f"{a['limits']['abs_median_error_pct']:g} %: {ok_a}", "")
+    elif "paper_run" in r:
+        row("paper-sized run, end to end", "failed (see Errors)", "<= 120 s: **FAIL**", "")
     if "scaling" in r and "lengths" in r["scaling"]:
         sc = r["scaling"]
         for n, v in sc["lengths"].items():
@@ -555,6 +624,22 @@ def write_markdown(results: dict, path: Path) -> None:
         else:
             L += ["```json", json.dumps(v["result"], indent=1)[:6000], "```",
                   f"args {v['args']}, load at start {v['loadavg']}"]
+    if pr.get("wall_s"):
+        sc = pr["scene"]
+        L += ["", "*paper_run*: benchmarks/bench_paper_run.py; the real command line "
+              "(`timelapse-velocity run project.toml -q`) in a child process on a fresh copy of "
+              f"the cached synthetic scene ({sc['frames']} weekly JPEGs {sc['width']}x"
+              f"{sc['height']}, UAV cloud {sc['cloud_points']:,} points at "
+              f"{sc['uav_spacing_m']:.4f} m spacing, grid_points {sc['grid_points']}, "
+              f"batch_frames {sc['batch_frames']} -> batches {pr.get('batches')}, "
+              f"{sc['matcher']} registration with {sc['iterations']} iterations); scene "
+              "generation (once, cached) not timed. Wall and CPU (user + system) of that "
+              "child, peak RSS its VmHWM; stage seconds from `out/work/state/*.json`; "
+              f"{pr['startup_and_overhead_s']:.2g} s of the wall is start-up (imports) and "
+              f"bookkeeping outside the stages. Environment: {pr.get('env')}."
+              + ("" if pr.get("same_code_all_runs", True) else
+                 " **The package's sources changed between or during these runs** (the "
+                 "tracker is being edited in place): the spread includes code changes.")]
     for name in ("end_to_end", "scaling", "dask", "render", "registration"):
         note = r.get(name, {}).get("note") if isinstance(r.get(name), dict) else None
         if note:
@@ -575,13 +660,15 @@ def config(quick: bool) -> dict:
     if quick:
         return {"repeats": 1, "reg_repeats": 1, "render_millions": [1, 10], "bp_points": 1_000_000,
                 "scaling_lengths": [100, 400], "scaling_repeats": 1, "dask_repeats": 1,
-                "e2e_timeout": 400, "child_timeout": 300,
+                "e2e_timeout": 400, "child_timeout": 300, "paper_runs": 1,
+                "paper_timeout": 1500,
                 "tracking_args": ["--runs", "1", "--repeat", "1", "--no-stabilize"],
                 "pips2_args": ["--sizes", "1024x768", "--S", "8", "--N", "256", "--iters", "1",
                                "--enc-frames", "2", "--threads", "2"]}
     return {"repeats": 3, "reg_repeats": 2, "render_millions": [1, 10, 30], "bp_points": 2_000_000,
             "scaling_lengths": [100, 400, 1600], "scaling_repeats": 1, "dask_repeats": 2,
-            "e2e_timeout": 600, "child_timeout": 400,
+            "e2e_timeout": 600, "child_timeout": 400, "paper_runs": 3,
+            "paper_timeout": 2400,
             "tracking_args": ["--runs", "2", "--repeat", "1"],
             "pips2_args": ["--sizes", "1024x768", "--S", "8", "--N", "512", "--iters", "2",
                            "--enc-frames", "2", "--threads", "2"]}
@@ -592,6 +679,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer repeats and sizes (~3 min)")
     ap.add_argument("--only", help=f"comma-separated sections of {','.join(SECTIONS)}")
     ap.add_argument("--out-dir", type=Path, default=HERE, help="where results.json/RESULTS.md go")
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the other sections of the existing results.json (with --only)")
     ap.add_argument("--child-scaling", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child_scaling:
@@ -627,16 +716,28 @@ def main(argv=None) -> int:
             except Exception as exc:  # a failed section is reported, the others still run
                 res = {"error": f"{type(exc).__name__}: {exc}"}
             res["section_s"] = round(time.perf_counter() - t0, 1)
+            res["measured_at"] = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
             results["sections"][name] = res
             print(f"[bench] {name} done in {res['section_s']} s", file=sys.stderr, flush=True)
     results["total_s"] = round(time.perf_counter() - t_all, 1)
     results["loadavg_end"] = loadavg()
     results["finished_at"] = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    prev_path = a.out_dir / "results.json"
+    if a.merge and prev_path.exists():
+        prev = json.loads(prev_path.read_text())
+        run = {k: results[k] for k in ("mode", "total_s", "loadavg_end", "finished_at")}
+        run.update(sections=todo, loadavg_start=results["machine"]["loadavg_start"])
+        prev["sections"] = {**prev.get("sections", {}), **results["sections"]}
+        prev.setdefault("config", {}).update({k: v for k, v in cfg.items()
+                                              if k not in prev["config"]})
+        prev["merged"] = [m for m in prev.get("merged", [])
+                          if set(m["sections"]) - set(todo)] + [run]
+        results = prev
     a.out_dir.mkdir(parents=True, exist_ok=True)
     (a.out_dir / "results.json").write_text(json.dumps(results, indent=1, default=str) + "\n")
     write_markdown(results, a.out_dir / "RESULTS.md")
     print(f"wrote {a.out_dir / 'results.json'} and {a.out_dir / 'RESULTS.md'} "
-          f"({results['total_s']:.0f} s)", file=sys.stderr)
+          f"({time.perf_counter() - t_all:.0f} s)", file=sys.stderr)
     return 0
 
 

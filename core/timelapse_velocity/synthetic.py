@@ -197,13 +197,18 @@ def scene_params(seed: int = 0, width: int = 1024, height: int = 768, n_frames: 
 def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
                height: int = 768, start: str = "2022-06-06", uav_spacing_m: float = 0.33,
                jitter_frames=None, fog_frames=None, snow_frames=None, write_pointcloud=True,
+               uav_points: int | None = None, grid_points: int = 2000, batch_frames: int = 11,
                progress=None) -> dict:
     """Write the sample scene into ``out_dir``; return a summary dict (also truth/scene.json).
 
     Deterministic in ``seed``. ``jitter_frames``/``fog_frames``/``snow_frames``: None picks
     the defaults (a few jittered frames, two fog frames, snow on the first two and last
-    frame); a list (or dict frame -> fog density / snow kind) overrides. ``progress``:
-    optional callable ``progress(step: str, fraction: float)``. Prints nothing.
+    frame); a list (or dict frame -> fog density / snow kind) overrides. ``uav_points``: a
+    target size of the UAV cloud; when given, it sets the grid spacing (instead of
+    ``uav_spacing_m``) to the one that comes closest to it (see
+    :func:`synthetic_outputs.spacing_for_points`). ``grid_points``/``batch_frames`` go into
+    the project.toml's ``[tracking]``. ``progress``: optional callable
+    ``progress(step: str, fraction: float)``. Prints nothing.
     """
     import cv2
 
@@ -290,13 +295,45 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
     summary["survey_points"] = survey
     if write_pointcloud:
         report("point cloud", 0.8)
+        if uav_points is not None:
+            uav_spacing_m = so.spacing_for_points(vis, int(uav_points))
         summary["uav"] = so.write_uav_laz(model, out / "uav_2022.laz", vis, uav_time, t_ref,
                                           seed, uav_spacing_m)
-    so.write_project_toml(out / "project.toml", ref, seed)
+    so.write_project_toml(out / "project.toml", ref, seed, grid_points=grid_points,
+                          batch_frames=batch_frames)
     so.write_readme(out / "README.md", summary)
     atomic_write_text(out / "truth" / "scene.json", json.dumps(summary, indent=2, default=_jd))
     report("done", 1.0)
     return summary
+
+
+#: the paper-sized scene of the end-to-end benchmark (Hendrickx et al.: 2048x1536 webcam
+#: frames, batches of S = 19 frames, a 45 x 45 grid, a UAV cloud of about 10 million points)
+PAPER_SCENE = {"n_frames": 20, "width": 2048, "height": 1536, "uav_points": 10_000_000,
+               "grid_points": 2025, "batch_frames": 19}
+
+
+def paper_scene_kwargs(scale: float = 1.0, n_frames: int | None = None) -> dict:
+    """:func:`make_scene` arguments of the paper-sized scene, optionally reduced: image sides
+    times ``scale``, cloud target times ``scale**2`` (the same point density per pixel)."""
+    kw = dict(PAPER_SCENE)
+    if scale != 1.0:
+        kw["width"] = int(round(kw["width"] * scale))
+        kw["height"] = int(round(kw["height"] * scale))
+        kw["uav_points"] = int(round(kw["uav_points"] * scale * scale))
+    if n_frames is not None:
+        kw["n_frames"] = int(n_frames)
+    return kw
+
+
+def make_paper_scene(out_dir, *, seed: int = 0, scale: float = 1.0, n_frames: int | None = None,
+                     progress=None) -> dict:
+    """The paper-sized scene (:data:`PAPER_SCENE`) in ``out_dir``: 20 weekly 2048x1536
+    frames, a UAV cloud of about 10 M points, ``grid_points = 2025``, ``batch_frames = 19``;
+    the sample's other settings (SIFT registration, 3 iterations). Deterministic in ``seed``.
+    ``scale``/``n_frames`` make a reduced version (tests)."""
+    return make_scene(out_dir, seed=seed, progress=progress,
+                      **paper_scene_kwargs(scale, n_frames))
 
 
 def _jd(o):

@@ -246,16 +246,36 @@ def write_survey(model, view, cam, out: Path, t_ref: datetime, frames, seed: int
     return summary
 
 
+def uav_cells(vis) -> np.ndarray:
+    """The 5 m cells the UAV cloud covers: the visible cells, closed and dilated by 25 m."""
+    from scipy.ndimage import binary_closing, binary_dilation
+
+    return binary_dilation(binary_closing(vis["mask"], iterations=2), iterations=5)
+
+
+def spacing_for_points(vis, n_points: int) -> float:
+    """The UAV grid spacing (m) whose cloud comes closest to ``n_points`` points.
+
+    The cloud holds ``per**2`` points in each covered cell (``per = cell / spacing``), so the
+    count can only be hit to within about ``2 / per`` (1 M points: ~14 %, 10 M: ~5 %)."""
+    cells = int(uav_cells(vis).sum())
+    c = vis["cell"]
+    per = max(1, int(round(math.sqrt(n_points / max(cells, 1)))))
+    # closest per**2 * cells to the target (round() on the root can miss by one)
+    per = min((p for p in (per - 1, per, per + 1) if p >= 1),
+              key=lambda p: abs(p * p * cells - n_points))
+    return c / per
+
+
 def write_uav_laz(model: SceneModel, path: Path, vis, uav_time: datetime, t_ref: datetime,
                   seed: int, spacing: float) -> dict:
     """UAV-like coloured point cloud (LAS 1.4 PF7, EPSG:2056) over the visible terrain + 25 m,
     acquired at ``uav_time`` (the moving body's texture is displaced accordingly)."""
     import laspy
     import pyproj
-    from scipy.ndimage import binary_closing, binary_dilation
 
     rng = np.random.default_rng(seed + 900)
-    m = binary_dilation(binary_closing(vis["mask"], iterations=2), iterations=5)
+    m = uav_cells(vis)
     c = vis["cell"]
     per = int(round(c / spacing))
     iy, ix = np.nonzero(m)
@@ -301,7 +321,8 @@ def write_uav_laz(model: SceneModel, path: Path, vis, uav_time: datetime, t_ref:
             "size_bytes": path.stat().st_size}
 
 
-def write_project_toml(path: Path, cam, seed: int) -> None:
+def write_project_toml(path: Path, cam, seed: int, *, grid_points: int = 2000,
+                       batch_frames: int = 11) -> None:
     """project.toml with an approximate camera (pose and focal off as a user would guess)."""
     rng = np.random.default_rng(seed + 77)
     az, pitch, _ = cam.angles
@@ -345,8 +366,8 @@ max_reprojection_px = 2.0
 
 [tracking]
 method = "klt"
-grid_points = 2000
-batch_frames = 11
+grid_points = {grid_points}
+batch_frames = {batch_frames}
 
 [zones]
 path = "zones.gpkg"
