@@ -5,10 +5,14 @@ machine may be shared):
 - ``track_2000x19``: 2000 grid points through 19 frames of 2048x1536, frames already
   decoded (the real Wcam04 frames when ``../shared/real/grabengufer_wcam04`` exists,
   otherwise the sample frames upscaled 2x). Target <= 3 s on 2 cores.
-- ``decode_floor_400`` vs ``track_400``: decoding 400 JPEGs of 2048x1536 to grey, and a
-  400-frame run = decode + tracking of 400 frames in batches of 19 (overlap 1: 22 batches).
-  Measured on ``--frames`` real JPEGs (decoded ``--repeat`` times) and one batch, and
-  extrapolated linearly to 400 frames (stated in the JSON). Target: track_400 <= 2x floor.
+- ``decode_floor_400`` vs ``track_400``: a real 400-frame run. The 400 frames are the real
+  JPEGs in ping-pong order (0..20..0..: neighbours stay a week apart); the floor is decoding
+  them once each to grey in one thread with the pipeline's reader
+  (``frames.read_image``); the run is the track stage's own work,
+  ``tracking_stage.track_batch`` over 23 batches of 19 frames (overlap 1) through
+  ``execution.map_batches``: frames decoded inside each batch, tracked, mapped to the
+  reference frame, shift-corrected, turned into tracks.parquet rows - serially and on
+  ``--workers`` local processes (process start-up included). Target: run <= 2x floor.
 - ``stabilize_per_frame``: estimate_homographies on the same frames, seconds per frame.
 
     .venv/bin/python benchmarks/bench_tracking.py --threads 2 --out /tmp/bench_tracking.json
@@ -53,6 +57,58 @@ def _read(path, up):
     return g
 
 
+def _pingpong(paths, n):
+    """n paths 0, 1, .., k-1, k-2, .., 0, 1, ..: consecutive frames stay neighbours."""
+    k = len(paths)
+    cycle = list(range(k)) + list(range(k - 2, 0, -1))
+    return [paths[cycle[i % len(cycle)]] for i in range(n)]
+
+
+def long_run(paths, queries, n_frames: int, batch: int, workers: int) -> dict:
+    """Decode floor and the track stage's batches over n_frames real frames (module doc)."""
+    import numpy as np
+    import pandas as pd
+
+    from timelapse_velocity.execution import map_batches
+    from timelapse_velocity.frames import read_image
+    from timelapse_velocity.tracking import batch_ranges
+    from timelapse_velocity.tracking_stage import TrackBatch, track_batch
+
+    seq = _pingpong(paths, n_frames)
+    floors = []
+    for _ in range(2):
+        t = _clock()
+        for p in seq:
+            read_image(p, gray=True)
+        floors.append(_since(t))
+    floor = min(floors, key=lambda r: r["wall_s"])
+    times = pd.date_range("2022-06-06 17:05", periods=n_frames, freq="7D", tz="UTC")
+    n = len(queries)
+    jobs = []
+    for b, (s0, s1) in enumerate(batch_ranges(n_frames, batch, overlap=1)):
+        jobs.append(TrackBatch(
+            index=b, paths=[str(p) for p in seq[s0:s1]],
+            frames=pd.DataFrame({"frame": np.arange(s0, s1), "time": times[s0:s1]}),
+            H=np.repeat(np.eye(3)[None], s1 - s0, axis=0), h_ok=np.ones(s1 - s0, bool),
+            groups=[("grid", [""] * n, queries)], grid_zone=np.full(n, "stable"),
+            stable=np.ones(n, bool)))
+    out = {"decode_floor_400": {**floor, "frames": n_frames, "runs": len(floors),
+                                "all_wall_s": [r["wall_s"] for r in floors],
+                                "how": "frames.read_image(gray=True), one thread, each frame once"}}
+    for label, k in (("serial", 1), (f"processes_{workers}", workers)):
+        t = _clock()
+        parts = map_batches(track_batch, jobs, workers=k)
+        r = _since(t)
+        rows = sum(len(p) for p in parts)
+        valid = float(np.mean([p["valid"].mean() for p in parts]))
+        out[f"track_400_{label}"] = {**r, "batches": len(jobs), "rows": rows,
+                                     "valid_fraction": round(valid, 3),
+                                     "ratio_to_floor": round(r["wall_s"] / floor["wall_s"], 2),
+                                     "target_ratio": 2.0,
+                                     "cpu_note": "cpu_s counts this process only" if k > 1 else ""}
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=2000)
@@ -61,6 +117,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2, help="cv2.setNumThreads")
     ap.add_argument("--runs", type=int, default=2, help="tracking runs (the fastest is kept)")
     ap.add_argument("--no-stabilize", action="store_true")
+    ap.add_argument("--run-frames", type=int, default=400, help="frames of the long run (0: skip)")
+    ap.add_argument("--workers", type=int, default=2, help="local processes of the long run")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args(argv)
 
@@ -106,17 +164,10 @@ def main(argv=None) -> int:
     best["target_wall_s"] = 3.0
     result["track_2000x19"] = best
 
-    # 400-frame run, extrapolated linearly from one batch of S frames and the decode rate
-    s = len(frames)
-    n_batches = int(np.ceil((400 - 1) / (s - 1)))
-    floor = per * 400
-    run400 = floor + n_batches * best["wall_s"]
-    result["decode_floor_400"] = {"wall_s": round(floor, 2),
-                                  "note": f"extrapolated: {n_dec} decodes of {len(paths)} JPEGs x 400/{n_dec}"}
-    result["track_400"] = {"wall_s": round(run400, 2), "ratio_to_floor": round(run400 / floor, 2),
-                           "target_ratio": 2.0,
-                           "note": f"extrapolated: 400 decodes + {n_batches} batches of {s} frames "
-                                   f"(overlap 1) x the measured batch time"}
+    if a.run_frames:
+        result.update(long_run(paths, q, a.run_frames, len(frames), a.workers))
+    result["track_2000x19"]["per_point_frame_us"] = round(
+        1e6 * best["cpu_s"] / (result["points"] * (len(frames) - 1)), 2)
 
     if not a.no_stabilize:
         from timelapse_velocity.stabilize import estimate_homographies

@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from timelapse_velocity.errors import InputError
 from timelapse_velocity.tracking import (
     FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAME, grid_queries, make_tracker,
 )
@@ -148,6 +149,40 @@ def test_points_leaving_view_are_lost_not_invented():
     assert np.isnan(res.xy[1:]).all()
     assert (res.flags[1:] & FLAG_LOST).all()
     assert (res.flags[:, 2:] & FLAG_LOST).all()          # queries outside / NaN
+
+
+def _jumping_camera(n_frames=5, jump=(23.0, -17.0)):
+    """Still fine texture seen by a camera that jumps by ``jump`` px at frame 2 and stays
+    there (beyond the capture range of the LK passes on this texture) -> frames, offsets."""
+    base = texture(400, 300, seed=3)
+    offs = np.array([[0.0, 0.0] if t < 2 else jump for t in range(n_frames)])
+    frames = []
+    for d in offs:
+        m = np.float32([[1, 0, d[0]], [0, 1, d[1]]])
+        img = cv2.warpAffine(base, m, (400, 300), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        frames.append(np.clip(np.rint(img), 0, 255).astype(np.uint8))
+    return frames, offs
+
+
+def test_camera_jump_followed_with_known_motion_or_found_again():
+    frames, offs = _jumping_camera()
+    q = grid_queries(400, 300, 150, margin=60)
+    truth_xy = q[None] + offs[:, None]
+    motion = np.repeat(np.eye(3)[None], len(frames), axis=0)
+    motion[:, :2, 2] = offs + np.array([0.6, -0.4])      # as from stabilisation, 0.7 px off
+    for kw in ({"motion": motion}, {}):
+        tracker = make_tracker("klt")
+        res = tracker.track(frames, q, **kw)
+        err = np.linalg.norm(res.xy - truth_xy, axis=2)
+        assert res.valid[2:].mean() >= 0.95               # measured 1.0
+        assert np.nanmedian(err[2:]) <= 0.05              # measured 0.027 px
+        # without the motion, the 29 px jump is found by the coarse template search
+        assert tracker.stats[1]["reacquired"] == (not kw)
+    # neither motion nor the search: the prediction is 29 px off and the points are lost
+    blind = make_tracker("klt", global_motion=False).track(frames, q)
+    assert blind.valid[2:].mean() <= 0.2                  # measured 0.0
+    with pytest.raises(InputError, match="motion"):
+        make_tracker("klt").track(frames, q, motion=motion[:2])
 
 
 def test_grid_queries_tracked_fraction():

@@ -9,6 +9,8 @@ process and reused.
 """
 from __future__ import annotations
 
+import inspect
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,6 +44,32 @@ class TrackBatch:
     shift_correction: bool = True
 
 
+class DecodedFrames(Sequence):
+    """The grey frames (H, W) uint8 of ``paths``, decoded in order by one background thread
+    while the caller works on the earlier ones (OpenCV releases the GIL while decoding);
+    ``frames[i]`` waits for frame i. A file that cannot be read raises its InputError there."""
+
+    def __init__(self, paths):
+        from concurrent.futures import ThreadPoolExecutor
+
+        from .frames import read_image
+
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode")
+        self._futures = [self._pool.submit(read_image, p, gray=True) for p in paths]
+
+    def __len__(self) -> int:
+        return len(self._futures)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(len(self)))]
+        return self._futures[i].result()
+
+    def close(self) -> None:
+        """Stop decoding what nobody asked for yet and free the thread."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _tracker(method: str, options: dict):
     from .tracking import make_tracker
 
@@ -55,7 +83,6 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
     """Track the queries of one batch -> the rows of tracks.parquet for it (columns of
     :func:`track_rows`: pixel positions in the reference frame, raw-frame positions,
     quality, flags, per-frame shift)."""
-    from .frames import read_image
     from .stabilize import apply_homography, shift_correction
     from .tracking import FLAG_UNSTABLE_FRAME, patch_median
 
@@ -63,8 +90,14 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
     b, groups, Hm = job.index, job.groups, job.H
     q_ref = np.concatenate([g[2] for g in groups])
     q_raw = apply_homography(np.linalg.inv(Hm[0]), q_ref)
-    imgs = [read_image(p, gray=True) for p in job.paths]
-    res = tracker.track(imgs, q_raw)
+    imgs = DecodedFrames(job.paths)
+    extra = {}
+    if "motion" in inspect.signature(tracker.track).parameters:   # registered trackers may not
+        extra["motion"] = camera_motion(Hm, job.h_ok)
+    try:
+        res = tracker.track(imgs, q_raw, **extra)
+    finally:
+        imgs.close()
     del imgs
     S = len(job.paths)
     xy_ref = np.stack([apply_homography(Hm[s], res.xy[s]) for s in range(S)])
@@ -94,6 +127,20 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
                                  zone=job.grid_zone if kind == "grid" else None))
         off += n
     return pd.concat(parts, ignore_index=True)
+
+
+def camera_motion(H: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """(S, 3, 3) homographies raw frame-0 px -> raw frame-s px from the batch's raw->reference
+    homographies ``H`` (S, 3, 3); a frame that could not be stabilised (``ok`` False) gets the
+    motion of the last frame before it that could (identity when none)."""
+    out = np.repeat(np.eye(3)[None], len(H), axis=0)
+    last = np.eye(3)
+    for s in range(len(H)):
+        if ok[s] and ok[0] and np.isfinite(H[s]).all():
+            last = np.linalg.inv(H[s]) @ H[0]
+            last = last / last[2, 2]
+        out[s] = last
+    return out
 
 
 def track_rows(batch, kind, names, frames, xy, raw, quality, flags, *, base_id, shift, zone):

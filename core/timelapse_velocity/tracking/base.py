@@ -80,10 +80,13 @@ class Tracker(Protocol):
         queries: np.ndarray,
         *,
         progress: Callable[[int, int], None] | None = None,
+        motion: np.ndarray | None = None,
     ) -> TrackResult:
         """frames: list of S (H, W) uint8 grey images; queries: (N, 2) float64 px in frame 0.
 
-        ``progress(done, total)`` is called after each frame when given.
+        ``progress(done, total)`` is called after each frame when given. ``motion``: the
+        camera's known motion, (S, 3, 3) homographies frame-0 px -> frame-t px (from
+        stabilisation); a tracker may use it as a prediction or ignore it.
         """
         ...
 

@@ -31,6 +31,7 @@ Pixels are (x, y) = (column, row), origin at the centre of the top-left pixel.
 """
 from __future__ import annotations
 
+import time
 from typing import Callable, Sequence
 
 import numpy as np
@@ -40,29 +41,42 @@ from .base import FLAG_FB_FAIL, FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAM
 
 DEFAULT_OPTIONS: dict = {
     "win": 21,                  # LK window (px, odd)
-    "levels": 3,                # pyramid levels above full resolution
-    "lk_iterations": 15,        # LK iterations per level (stop earlier at 0.01 px)
+    "levels": 2,                # pyramid levels above full resolution (recovery passes)
+    "lk_iterations": 8,         # LK iterations per level (stop earlier at 0.01 px)
+    "anchor_levels": 0,         # pyramid levels of the pass from frame 0 for the points seen in
+                                # frame t-1 or t-2; it starts at the prediction (own motion +
+                                # the camera's: ``motion`` of track() and global_motion)
+    "anchor_iterations": 8,     # ... LK iterations per level
+    "anchor_ncc": 0.7,          # ... accepted at once when the NCC with a template >= this
+    "anchor_jump_px": 3.0,      # ... and it moved at most this far (px) + half its own motion
+    "ncc_min": 0.4,             # accept an LK result when NCC with a template >= this (and it
+                                # agrees with its neighbours, or passed the backward check)
     "fb_max_px": 0.75,          # forward-backward error above this -> FLAG_FB_FAIL
-    "ncc_min": 0.4,             # accept an LK result when NCC with a template >= this
+    "chain_levels": 1,          # pyramid levels of the frame-to-frame LK (its backward check
+                                # runs on all ``levels``: with fewer, wrong tracks in fog pass)
     "recover_ncc": 0.5,         # accept an LK recovery of a missing point when NCC >= this
     "redetect_ncc": 0.6,        # accept a template re-detection when its NCC peak >= this
+    "redetect_max": 200,        # at most this many template searches per frame (the points
+                                # missing for the fewest frames first)
     "template_half": 10,        # template = (2 half + 1)^2 px
     "search_px": 16,            # search radius / largest jump from the prediction (px) + motion/2
     "template_update_ncc": 0.3, # a patch becomes the "last good" template above this NCC
-    "coherence_px": 0.75,       # low-NCC LK result accepted when its step agrees with the
+    "coherence_px": 0.75,       # a low-NCC LK result is accepted when its step agrees with the
                                 # median step of its accepted neighbours within this (px)
     "coherence_ncc_min": 0.2,   # ... and its NCC with a template is at least this (fog guard)
     "coherence_neighbours": 8,  # neighbours (nearest in frame 0) for the coherence check
     "coherence_radius_px": 80.0,  # neighbours farther than this (frame-0 px) are ignored
-    "anchor": True,             # refine each position by LK directly from frame 0
-    "anchor_max_jump_px": 1.5,  # the anchored position must stay this close to the chained one
-    "chain_levels": 2,          # pyramid levels of the frame-to-frame LK (<= levels); it starts
-                                # at the position predicted from the point's last step
-    "back_levels": 3,           # pyramid levels of the backward check (<= levels)
-    "anchor_fb": False,         # forward-backward check of the anchor refinement too (slower)
+    "global_motion": True,      # estimate each frame's global shift (camera jitter) from the
+                                # points accepted in the first pass; it predicts the others
+    "reacquire_fraction": 0.2,  # fewer confirmed in the first pass: look for a camera jump
+    "reacquire_points": 60,     # ... by template matching of this many of the most textured
+    "reacquire_px": 64,         # ... points, within this distance (px) of their prediction
     "normalize": "local",       # "local" (mean/std), "clahe" or "none"
     "norm_size": 15,            # box size (px, >= 12) of the local normalisation
     "min_frame_fraction": 0.3,  # below this share of points passing, a frame is unusable
+    "min_batch_points": 50,     # smaller sets skip the LK recovery passes (template search only)
+    "recover_tries": 2,         # recovery passes try a missing point in this many usable frames
+                                # (frames flagged unstable do not count)
     "max_gap": 4,               # give up a point missing for more frames than this (None: never)
     "threads": 1,               # >1: LK calls with many points are split over this many threads
                                 # (capped by cv2.getNumThreads(); pays only on idle cores)
@@ -70,14 +84,17 @@ DEFAULT_OPTIONS: dict = {
 }
 
 
-def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 15) -> np.ndarray:
+def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 15,
+                    work: dict | None = None) -> np.ndarray:
     """Brightness-normalised copy of an (H, W) uint8 image (robust to gain/offset changes).
 
     "local": 128 + 40 (I - local mean) / (local std + 2), with mean and std over ``size`` px
     boxes estimated at 1/4 resolution (a smooth gain/offset field); "clahe": OpenCV CLAHE.
-    (LK gets the normalised image itself: opencv-python 5.1 refuses the pyramid returned
-    by cv2.buildOpticalFlowPyramid, as tuple or list, with or without derivatives -
-    "prevImg is not a numerical tuple" - so each LK call builds its own.)
+    ``work``: a dict that keeps the full-resolution float32 buffers between calls (fresh
+    12 MB arrays per 2048x1536 frame cost as much as the arithmetic). (LK gets the
+    normalised image itself: opencv-python 5.1 refuses the pyramid returned by
+    cv2.buildOpticalFlowPyramid, as tuple or list, with or without derivatives - "prevImg
+    is not a numerical tuple" - so each LK call builds its own.)
     """
     import cv2
 
@@ -90,28 +107,45 @@ def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 15) -> np
                          key="tracking.normalize")
     # gain and offset are smooth fields: estimate them at 1/4 resolution, apply at full
     h, w = gray.shape
-    f_small = cv2.resize(gray, (max(1, w // 4), max(1, h // 4)), interpolation=cv2.INTER_AREA)
-    f_small = f_small.astype(np.float32)
+    small = cv2.resize(gray, (max(1, w // 4), max(1, h // 4)),
+                       interpolation=cv2.INTER_AREA).astype(np.float32)
     k = max(3, size // 4)
-    mean = cv2.boxFilter(f_small, -1, (k, k), borderType=cv2.BORDER_REFLECT)
-    sq = cv2.sqrBoxFilter(f_small, -1, (k, k), borderType=cv2.BORDER_REFLECT)
+    mean = cv2.boxFilter(small, -1, (k, k), borderType=cv2.BORDER_REFLECT)
+    sq = cv2.sqrBoxFilter(small, -1, (k, k), borderType=cv2.BORDER_REFLECT)
     std = np.sqrt(np.maximum(sq - mean * mean, 0.0))
-    gain = 40.0 / (std + 2.0)
-    offset = 128.0 - mean * gain
-    gain = cv2.resize(gain, (w, h), interpolation=cv2.INTER_LINEAR)
-    offset = cv2.resize(offset, (w, h), interpolation=cv2.INTER_LINEAR)
-    out = cv2.multiply(gray, gain, dtype=cv2.CV_32F)
-    return cv2.add(out, offset, dtype=cv2.CV_8U)
+    gain = (40.0 / (std + 2.0)).astype(np.float32)   # sqrBoxFilter returns float64
+    offset = (128.0 - mean * gain).astype(np.float32)
+    work = {} if work is None else work
+    if work.get("shape") != (h, w):
+        work.clear()
+        work.update(shape=(h, w), gain=np.empty((h, w), np.float32),
+                    offset=np.empty((h, w), np.float32), prod=np.empty((h, w), np.float32))
+    # (cv2 writes into dst only when its type and shape fit; use what it returns)
+    g = cv2.resize(gain, (w, h), dst=work["gain"], interpolation=cv2.INTER_LINEAR)
+    b = cv2.resize(offset, (w, h), dst=work["offset"], interpolation=cv2.INTER_LINEAR)
+    prod = cv2.multiply(gray, g, dst=work["prod"], dtype=cv2.CV_32F)
+    return cv2.add(prod, b, dtype=cv2.CV_8U)
 
 
 def _patches(image: np.ndarray, xy: np.ndarray, half: int) -> np.ndarray:
-    """(n, 2T+1, 2T+1) float32 sub-pixel patches centred on xy (border replicated)."""
+    """(n, 2T+1, 2T+1) float32 sub-pixel patches centred on xy (bilinear, 1/32 px steps,
+    border replicated; one cv2.remap per 1500 patches)."""
     import cv2
 
-    size = (2 * half + 1, 2 * half + 1)
-    out = np.empty((len(xy), size[1], size[0]), np.float32)
-    for i, (x, y) in enumerate(xy):
-        out[i] = cv2.getRectSubPix(image, size, (float(x), float(y)), patchType=cv2.CV_32F)
+    xy = np.asarray(xy, np.float32).reshape(-1, 2)
+    size = 2 * half + 1
+    out = np.empty((len(xy), size, size), np.float32)
+    off = np.arange(-half, half + 1, dtype=np.float32)
+    chunk = 32000 // size                       # remap maps must stay below 32767 rows
+    for a in range(0, len(xy), chunk):
+        part = xy[a:a + chunk]
+        m = len(part)
+        mx = np.broadcast_to(part[:, 0, None, None] + off[None, None, :], (m, size, size))
+        my = np.broadcast_to(part[:, 1, None, None] + off[None, :, None], (m, size, size))
+        got = cv2.remap(image, np.ascontiguousarray(mx).reshape(m * size, size),
+                        np.ascontiguousarray(my).reshape(m * size, size), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+        out[a:a + m] = got.reshape(m, size, size)
     return out
 
 
@@ -164,6 +198,9 @@ def _subpixel_peak(res: np.ndarray) -> tuple[float, float, float]:
 class KLTTracker:
     """Pyramidal Lucas-Kanade tracker with re-detection; options: see ``DEFAULT_OPTIONS``."""
 
+    #: changes whenever results change for the same inputs (cached batches are recomputed)
+    version = "2"
+
     def __init__(self, **options):
         unknown = set(options) - set(DEFAULT_OPTIONS)
         if unknown:
@@ -175,7 +212,7 @@ class KLTTracker:
             self.options["win"] += 1
 
     # -- helpers -------------------------------------------------------------------
-    def _lk(self, img0, img1, p0, p1_guess, max_level=None):
+    def _lk(self, img0, img1, p0, p1_guess, max_level=None, iterations=None):
         """LK p0 -> p1 (n, 2) px from the guess; large calls are split over ``threads``
         threads (cv2 releases the GIL; every point is tracked independently, so the result
         is identical to one call)."""
@@ -186,7 +223,8 @@ class KLTTracker:
         level = o["levels"] if max_level is None else max_level
         a = p0.astype(np.float32).reshape(-1, 1, 2)
         b = p1_guess.astype(np.float32).reshape(-1, 1, 2)
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, o["lk_iterations"], 0.01)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
+                o["lk_iterations"] if iterations is None else iterations, 0.01)
 
         def run(sl):
             p1, st, _ = cv2.calcOpticalFlowPyrLK(img0, img1, a[sl], b[sl].copy(), winSize=win,
@@ -227,41 +265,57 @@ class KLTTracker:
         """Forward LK p0 -> p1 and backward check; returns p1, ok, fb error (px).
 
         The backward pass starts at p0 and only has to cover the forward-backward error; it
-        runs on at most ``back_levels`` pyramid levels (fewer: cheaper, but a wrong
-        forward result in a degraded frame is then more often confirmed)."""
+        runs on ``back_level`` pyramid levels (default: as many as the forward pass; fewer
+        is cheaper, but a wrong forward result in a degraded frame is then more often
+        confirmed)."""
         p1, st1 = self._lk(img0, img1, p0, guess, max_level)
         if back_level is None:
             back_level = self.options["levels"] if max_level is None else max_level
-        pb, st2 = self._lk(img1, img0, p1, p0, min(back_level, self.options["back_levels"]))
+        pb, st2 = self._lk(img1, img0, p1, p0, back_level)
         fb = np.linalg.norm(pb - p0, axis=1)
         return p1, st1 & st2 & np.isfinite(fb), fb
 
     # -- main ----------------------------------------------------------------------
     def track(self, frames: Sequence[np.ndarray], queries: np.ndarray, *,
-              progress: Callable[[int, int], None] | None = None) -> TrackResult:
-        """Track queries (N, 2) px of frame 0 through frames (S of (H, W) uint8) -> TrackResult.
+              progress: Callable[[int, int], None] | None = None,
+              motion: np.ndarray | None = None) -> TrackResult:
+        """Track queries (N, 2) px of frame 0 through frames (a sequence of S (H, W) uint8
+        images, read in order as needed) -> TrackResult.
 
-        Per-frame counters of the run are left in ``self.stats`` (list of dicts).
+        ``motion``: optional (S, 3, 3) homographies frame-0 px -> frame-t px, the camera's
+        motion as far as known (e.g. from stabilisation); predictions follow it, so camera
+        jumps beyond the LK capture range do not lose the points.
+
+        Per-frame counters of the run are left in ``self.stats`` (list of dicts), the
+        seconds spent in each step of the frame loop in ``self.seconds``.
         """
+        import cv2
+
         o = self.options
         self.stats = []
         if len(frames) < 1:
             raise TrackingError("no frames to track")
-        frames = [np.asarray(f) for f in frames]
-        h, w = frames[0].shape[:2]
-        for i, f in enumerate(frames):
+        # frames are read when first needed (a lazily decoding sequence overlaps decoding
+        # with tracking) and checked then
+        first = np.asarray(frames[0])
+        h, w = first.shape[:2]
+
+        def frame(i):
+            f = first if i == 0 else np.asarray(frames[i])
             if f.ndim != 2 or f.dtype != np.uint8:
                 raise InputError(f"frame {i}: expected (H, W) uint8 grey, got {f.shape} {f.dtype}",
                                  key="frames")
             if f.shape != (h, w):
                 raise InputError(f"frame {i}: size {f.shape} differs from frame 0 {(h, w)}", key="frames")
+            return f
+
+        frame(0)
         q = np.asarray(queries, dtype=np.float64).reshape(-1, 2)
         s, n = len(frames), len(q)
         xy = np.full((s, n, 2), np.nan)
         quality = np.zeros((s, n), np.float32)
         flags = np.zeros((s, n), np.uint8)
-        inside = np.isfinite(q).all(axis=1) & (q[:, 0] >= 0) & (q[:, 0] <= w - 1) \
-            & (q[:, 1] >= 0) & (q[:, 1] <= h - 1)
+        inside = self._inside(q, w, h)
         xy[0, inside] = q[inside]
         quality[0, inside] = 1.0
         flags[:, ~inside] = FLAG_LOST
@@ -270,176 +324,218 @@ class KLTTracker:
 
         half = o["template_half"]
         norm: dict[int, np.ndarray] = {}
+        work: dict = {}
 
         def get_norm(t):
             if t not in norm:
-                norm[t] = normalize_frame(frames[t], o["normalize"], o["norm_size"])
+                norm[t] = normalize_frame(frame(t), o["normalize"], o["norm_size"], work)
             return norm[t]
 
         alive = inside.copy()                 # still worth searching for
         last_t = np.zeros(n, int)
         last_p = q.copy()
-        vel = np.zeros((n, 2))
+        vel = np.zeros((n, 2))                # own motion per frame, without the global shift
+        shift = np.zeros((s, 2))              # global shift of each frame vs frame 0 (px)
         tmpl0 = np.zeros((n, 2 * half + 1, 2 * half + 1), np.float32)
         tmpl0[inside] = _patches(get_norm(0), q[inside], half)
         tmpl_last = tmpl0.copy()
         z0 = _unit(tmpl0)                     # unit rows of the templates (NCC = dot product)
         zl = z0.copy()
+        texture = tmpl0.reshape(n, -1).std(axis=1)   # contrast of each point's template
+        misses = np.zeros(n, int)             # usable frames missed since the last observation
+        nbr = self._neighbours(q)             # frame-0 neighbourhood (coherence checks)
+
+        # where the camera alone puts each query in each frame: motion + measured shift
+        base = np.repeat(q[None], s, axis=0)
+        if motion is not None:
+            from ..stabilize import apply_homography
+
+            motion = np.asarray(motion, np.float64)
+            if motion.shape != (s, 3, 3):
+                raise InputError(f"motion: expected shape {(s, 3, 3)}, got {motion.shape}", key="motion")
+            base = np.stack([apply_homography(motion[t], q) for t in range(s)])
+            base = np.where(np.isfinite(base), base, q[None])
+
+        def camera_step(sel, t, r):
+            """(m, 2) px the camera moved points sel from frames r (m,) to frame t."""
+            return base[t, sel] + shift[t] - base[r, sel] - shift[r]
+
+        def predict(sel, t):
+            """Expected position (m, 2) in frame t of points sel from their last observation."""
+            gap = (t - last_t[sel])[:, None]
+            return last_p[sel] + camera_step(sel, t, last_t[sel]) + vel[sel] * gap
 
         def best_ncc(sel, patch):
             """max NCC of patches (m, h, w) with the frame-0 / last-good templates of sel."""
             pz = _unit(patch)
             return np.maximum(_dot(z0[sel], pz), _dot(zl[sel], pz))
 
+        self.seconds = dict.fromkeys(("normalize", "anchored", "chained", "recovered",
+                                      "redetected", "commit"), 0.0)
+        clock = time.perf_counter()
+
+        def lap(step):
+            """Add the wall time since the last lap to ``self.seconds[step]``."""
+            nonlocal clock
+            now = time.perf_counter()
+            self.seconds[step] += now - clock
+            clock = now
+
         for t in range(1, s):
             idx_alive = np.flatnonzero(alive)
             new_p = np.full((n, 2), np.nan)
             accepted = np.zeros(n, bool)
+            have_patch = np.zeros(n, bool)
             ncc0 = np.zeros(n)
             fb_fail = np.zeros(n, bool)
+            clock = time.perf_counter()
             img_t = get_norm(t)
-            # 1) LK from the previous frame, forward-backward checked
-            idx = idx_alive[last_t[idx_alive] == t - 1]
-            if len(idx):
-                guess = last_p[idx] + vel[idx]
-                p1, ok, fb = self._lk_fb(get_norm(t - 1), img_t, last_p[idx], guess,
+            lap("normalize")
+            patch_t = np.zeros((n, 2 * half + 1, 2 * half + 1), np.float32)
+            count = dict.fromkeys(("n_anchored", "n_coherent", "n_chained", "n_recovered",
+                                   "n_gap_recovered", "n_redetected"), 0)
+            count["reacquired"] = False
+            shift[t] = shift[t - 1]           # the camera stays where it was, until measured
+            # 1) points seen in frame t-1 or t-2: LK straight from frame 0, starting at the
+            #    prediction (no drift accumulates over the batch). Accepted at once with a
+            #    high NCC (frame-0 or last-good template) and a short jump; with a fair NCC
+            #    when seen in t-1 and the step agrees with the accepted neighbours'.
+            seen = idx_alive[last_t[idx_alive] == t - 1]
+            first = idx_alive[last_t[idx_alive] >= t - 2]
+            if len(first):
+                gap = t - last_t[first]
+                limit = o["anchor_jump_px"] + 0.5 * np.linalg.norm(vel[first], axis=1) * gap
+
+                def first_pass():
+                    """LK from frame 0 at the predictions -> (pred, ok, LK result, NCC) of
+                    the points ``first``, NCC and positions of the ``ok`` ones only."""
+                    pred = predict(first, t)
+                    pa, st = self._lk(get_norm(0), img_t, q[first], pred,
+                                      min(o["anchor_levels"], o["levels"]), o["anchor_iterations"])
+                    ok = st & self._inside(pa, w, h) & (np.linalg.norm(pa - pred, axis=1) <= limit)
+                    patch = _patches(img_t, pa[ok], half)
+                    return pred, ok, pa[ok], patch, best_ncc(first[ok], patch)
+
+                pred, ok, pc, patch, c = first_pass()
+                if o["global_motion"] and (c >= o["anchor_ncc"]).sum() < o["reacquire_fraction"] * len(first):
+                    # most points missed: an unexpected camera jump? Find it with the most
+                    # textured points at coarse resolution, then try everyone again from there
+                    jump = self._camera_jump(get_norm(0), img_t, q, first, pred, texture)
+                    count["reacquired"] = jump is not None
+                    if jump is not None:
+                        shift[t] += jump
+                        pred, ok, pc, patch, c = first_pass()
+                cand, gap = first[ok], gap[ok]
+                hi = c >= o["anchor_ncc"]
+                sel = cand[hi]
+                new_p[sel] = pc[hi]
+                accepted[sel] = have_patch[sel] = True
+                patch_t[sel] = patch[hi]
+                if o["global_motion"] and len(sel) >= 20:
+                    # the camera moved: the median residual of the confirmed points
+                    shift[t] += np.median(pc[hi] - pred[ok][hi], axis=0)
+                fair = ~hi & (c >= o["ncc_min"]) & (gap == 1)
+                if fair.any() and len(sel) >= 10 and o["coherence_px"]:
+                    doubt = cand[fair]
+                    step = new_p - last_p
+                    step[doubt] = pc[fair] - last_p[doubt]
+                    good = self._coherent(nbr, doubt, accepted, step)
+                    new_p[doubt[good]] = pc[fair][good]
+                    accepted[doubt[good]] = have_patch[doubt[good]] = True
+                    patch_t[doubt[good]] = patch[fair][good]
+                    count["n_coherent"] = int(good.sum())
+                count["n_anchored"] = len(sel)
+            lap("anchored")
+            # 2) the rest of them: LK from frame t-1 (appearance close to frame t),
+            #    forward-backward checked, then NCC >= ncc_min or neighbour coherence
+            rest = seen[~accepted[seen]]
+            if len(rest):
+                guess = predict(rest, t)
+                p1, ok, fb = self._lk_fb(get_norm(t - 1), img_t, last_p[rest], guess,
                                          max_level=min(o["chain_levels"], o["levels"]),
                                          back_level=o["levels"])
-                limit = o["search_px"] + 0.5 * np.linalg.norm(vel[idx], axis=1)
-                jump_ok = np.linalg.norm(p1 - guess, axis=1) <= limit
-                fb_ok = ok & (fb <= o["fb_max_px"]) & self._inside(p1, w, h) & jump_ok
-                fb_fail[idx[~fb_ok]] = True
-                new_p[idx[fb_ok]] = p1[fb_ok]
-                accepted[idx[fb_ok]] = True
-            # 2) appearance check against the frame-0 and last-good templates
-            idx = np.flatnonzero(accepted)
-            if len(idx):
-                patch = _patches(img_t, new_p[idx], half)
-                best = best_ncc(idx, patch)
-                accepted[idx[best < o["ncc_min"]]] = False
-            n_lk_ok = len(idx)
-            n_ncc_ok = int(accepted.sum())
-            # 2b) appearance changed (snow dusting, shadows) but LK is forward-backward
-            #     consistent: accept when the step agrees with the accepted neighbours'
-            n_coherent = 0
-            doubt = idx[~accepted[idx]]
-            if len(doubt):
-                doubt = doubt[best[~accepted[idx]] >= o["coherence_ncc_min"]]
-            if len(doubt) and o["coherence_px"] and n_ncc_ok >= 10:
-                good = self._coherent(q, doubt, np.flatnonzero(accepted), new_p - last_p)
-                accepted[doubt[good]] = True
-                n_coherent = int(good.sum())
-            # 2c) forward-backward failures: retry once from the neighbours' median step
-            retry = np.flatnonzero(fb_fail & (last_t == t - 1))
-            if len(retry) and o["coherence_px"] and accepted.sum() >= 10:
-                ref = np.flatnonzero(accepted)
-                med = self._neighbour_step(q, retry, ref, new_p - last_p)
-                have = np.isfinite(med).all(axis=1)
-                retry, med = retry[have], med[have]
-                if len(retry):
-                    guess = last_p[retry] + med
-                    p1, ok, fb = self._lk_fb(get_norm(t - 1), img_t, last_p[retry], guess, max_level=1)
-                    ok &= (fb <= o["fb_max_px"]) & self._inside(p1, w, h) \
-                        & (np.linalg.norm(p1 - guess, axis=1) <= o["coherence_px"] + 0.25 * np.linalg.norm(med, axis=1))
-                    if ok.any():
-                        patch = _patches(img_t, p1[ok], half)
-                        c = best_ncc(retry[ok], patch)
-                        ok[np.flatnonzero(ok)[c < o["coherence_ncc_min"]]] = False
-                    new_p[retry[ok]] = p1[ok]
-                    accepted[retry[ok]] = True
-                    fb_fail[retry[ok]] = False
-                    n_coherent += int(ok.sum())
-            # 3) anchor: LK straight from frame 0, in one call for every alive point: refines
-            #    accepted points (no drift accumulation) and recovers the rest at their
-            #    predicted position (appearance-checked)
-            n_anchor_found = 0
-            idx = np.flatnonzero(alive) if o["anchor"] else np.zeros(0, int)
-            if len(idx):
-                gaps = t - last_t[idx]
-                pred = last_p[idx] + vel[idx] * gaps[:, None]
-                was_ok = accepted[idx]
-                start = np.where(was_ok[:, None], new_p[idx], pred)
-                # accepted points start within a pixel or two: full resolution only; the
-                # missing ones (predicted start) get the whole pyramid
-                pa = np.full((len(idx), 2), np.nan)
-                ok = np.zeros(len(idx), bool)
-                fb = np.zeros(len(idx))
-                for sel, level in ((was_ok, 0), (~was_ok, None)):
-                    if not sel.any():
-                        continue
-                    if o["anchor_fb"]:
-                        pa[sel], ok[sel], fb[sel] = self._lk_fb(get_norm(0), img_t, q[idx[sel]],
-                                                               start[sel], max_level=level)
-                    else:
-                        pa[sel], ok[sel] = self._lk(get_norm(0), img_t, q[idx[sel]], start[sel], level)
-                # refinements of accepted points are bounded by anchor_max_jump_px (their
-                # chained position passed all checks); only recoveries get the backward check
-                if not o["anchor_fb"]:
-                    part = ~was_ok & ok
-                    if part.any():
-                        pb, st2 = self._lk(img_t, get_norm(0), pa[part], q[idx[part]],
-                                           min(o["back_levels"], o["levels"]))
-                        fb[part] = np.linalg.norm(pb - q[idx[part]], axis=1)
-                        ok[part] &= st2
-                ok &= (fb <= o["fb_max_px"]) & self._inside(pa, w, h)
-                jump = np.linalg.norm(pa - start, axis=1)
-                refine = was_ok & ok & (jump <= o["anchor_max_jump_px"])
-                new_p[idx[refine]] = pa[refine]
-                far = o["search_px"] + 0.5 * np.linalg.norm(vel[idx], axis=1) * gaps
-                rec = ~was_ok & ok & (jump <= far)
-                if rec.any():
-                    patch = _patches(img_t, pa[rec], half)
-                    c = best_ncc(idx[rec], patch)
+                limit = o["search_px"] + 0.5 * np.linalg.norm(vel[rest], axis=1)
+                ok &= (fb <= o["fb_max_px"]) & self._inside(p1, w, h) \
+                    & (np.linalg.norm(p1 - guess, axis=1) <= limit)
+                fb_fail[rest[~ok]] = True
+                cand, pc = rest[ok], p1[ok]
+                if len(cand):
+                    c = best_ncc(cand, _patches(img_t, pc, half))
+                    good = c >= o["ncc_min"]
+                    doubt = cand[~good & (c >= o["coherence_ncc_min"])]
+                    new_p[cand] = pc
+                    accepted[cand[good]] = True
+                    count["n_chained"] = int(good.sum())
+                    if len(doubt) and o["coherence_px"] and accepted.sum() >= 10:
+                        ok2 = self._coherent(nbr, doubt, accepted, new_p - last_p)
+                        accepted[doubt[ok2]] = True
+                        count["n_coherent"] += int(ok2.sum())
+                    new_p[cand[~accepted[cand]]] = np.nan
+            lap("chained")
+            # 3) points missing since an earlier frame (fog, occlusion): LK from frame 0
+            #    on the whole pyramid at the prediction, forward-backward and NCC checked
+            trying = alive & (misses <= o["recover_tries"])
+            miss = np.flatnonzero(trying & ~accepted & (last_t < t - 1))
+            if len(miss) >= o["min_batch_points"]:
+                pred = predict(miss, t)
+                pa, ok, fb = self._lk_fb(get_norm(0), img_t, q[miss], pred)
+                far = o["search_px"] + 0.5 * np.linalg.norm(vel[miss], axis=1) * (t - last_t[miss])
+                ok &= (fb <= o["fb_max_px"]) & self._inside(pa, w, h) \
+                    & (np.linalg.norm(pa - pred, axis=1) <= far)
+                if ok.any():
+                    c = best_ncc(miss[ok], _patches(img_t, pa[ok], half))
                     good = c >= o["recover_ncc"]
-                    new_p[idx[rec][good]] = pa[rec][good]
-                    accepted[idx[rec][good]] = True
-                    n_anchor_found = int(good.sum())
-            # 3b) still missing after one missed frame (fog, a passing cloud): LK from frame
-            #     t-2 to the prediction (one call; longer gaps are left to the template search)
-            n_gap_found = 0
-            miss = np.flatnonzero(alive & ~accepted & (last_t == t - 2))
-            for r in ([t - 2] if len(miss) >= 10 else []):
-                sel = miss
-                pred = last_p[sel] + vel[sel] * (t - r)
-                p1, ok, fb = self._lk_fb(get_norm(int(r)), img_t, last_p[sel], pred)
-                far = o["search_px"] + 0.5 * np.linalg.norm(vel[sel], axis=1) * (t - r)
+                    sel = miss[ok][good]
+                    new_p[sel] = pa[ok][good]
+                    accepted[sel] = True
+                    count["n_recovered"] = len(sel)
+            # 3b) missing in frame t-1 only, appearance changed since frame 0: LK from t-2
+            miss = np.flatnonzero(trying & ~accepted & (last_t == t - 2))
+            if len(miss) >= o["min_batch_points"]:
+                pred = predict(miss, t)
+                p1, ok, fb = self._lk_fb(get_norm(t - 2), img_t, last_p[miss], pred)
+                far = o["search_px"] + np.linalg.norm(vel[miss], axis=1)
                 ok &= (fb <= o["fb_max_px"]) & self._inside(p1, w, h) \
                     & (np.linalg.norm(p1 - pred, axis=1) <= far)
                 if ok.any():
-                    patch = _patches(img_t, p1[ok], half)
-                    c = best_ncc(sel[ok], patch)
-                    good = sel[ok][c >= o["recover_ncc"]]
-                    new_p[good] = p1[ok][c >= o["recover_ncc"]]
-                    accepted[good] = True
-                    n_gap_found += len(good)
-            # 4) template re-detection (frame-0 and last-good templates) of what is still
-            #    missing, in a window around the position predicted from the recent velocity
-            lost_idx = np.flatnonzero(alive & ~accepted)
-            n_redetected = 0
-            if len(lost_idx):
-                found, cand = self._redetect(lost_idx, t, img_t, last_t, last_p, vel, tmpl0, tmpl_last, w, h)
-                sel = lost_idx[found]
+                    c = best_ncc(miss[ok], _patches(img_t, p1[ok], half))
+                    good = c >= o["recover_ncc"]
+                    sel = miss[ok][good]
+                    new_p[sel] = p1[ok][good]
+                    accepted[sel] = True
+                    count["n_gap_recovered"] = len(sel)
+            lap("recovered")
+            # 4) template re-detection (frame-0 and last-good templates) of points missing
+            #    since an earlier frame, in a window around the prediction (one try per
+            #    usable frame missed: it rarely finds what the LK passes did not)
+            lost = np.flatnonzero(alive & (misses <= 1) & ~accepted & (last_t < t - 1))
+            if len(lost):
+                lost = lost[np.argsort(t - last_t[lost], kind="stable")][:o["redetect_max"]]
+                found, cand = self._redetect(lost, t, img_t, last_t, predict(lost, t), vel,
+                                             tmpl0, tmpl_last, w, h)
+                sel = lost[found]
                 new_p[sel] = cand[found]
                 accepted[sel] = True
-                n_redetected = len(sel)
-            patch_t = np.zeros((n, 2 * half + 1, 2 * half + 1), np.float32)
+                count["n_redetected"] = len(sel)
             idx = np.flatnonzero(accepted)
+            slow = idx[~have_patch[idx]]
+            if len(slow):
+                patch_t[slow] = _patches(img_t, new_p[slow], half)
             if len(idx):
-                patch_t[idx] = _patches(img_t, new_p[idx], half)
                 pz_t = _unit(patch_t[idx])
                 ncc0[idx] = _dot(z0[idx], pz_t)
+            lap("redetected")
             # 5) a frame where too few points pass is unusable as a whole
             n_alive = max(len(idx_alive), 1)
             unstable = len(idx_alive) >= 10 and accepted[idx_alive].sum() < o["min_frame_fraction"] * n_alive
-            self.stats.append({"frame": t, "n_alive": len(idx_alive), "n_lk_ok": n_lk_ok,
-                               "n_appearance_ok": n_ncc_ok,
-                               "n_coherent": n_coherent, "n_redetected": n_redetected,
-                               "n_anchor_recovered": n_anchor_found,
-                               "n_gap_recovered": n_gap_found, "n_accepted": int(accepted.sum()),
+            self.stats.append({"frame": t, "n_alive": len(idx_alive), **count,
+                               "n_accepted": int(accepted.sum()),
+                               "shift_x": float(shift[t, 0]), "shift_y": float(shift[t, 1]),
                                "unstable": bool(unstable)})
             if unstable:
                 accepted[:] = False
                 flags[t] |= FLAG_UNSTABLE_FRAME
+                shift[t] = shift[t - 1]
             flags[t, fb_fail] |= FLAG_FB_FAIL
             # 6) commit accepted points, interpolate the frames they missed
             idx = np.flatnonzero(accepted)
@@ -456,7 +552,7 @@ class KLTTracker:
                         xy[r0 + k, sel] = (1 - a) * last_p[sel] + a * new_p[sel]
                         flags[r0 + k, sel] |= FLAG_INTERPOLATED
                         flags[r0 + k, sel] &= np.uint8(~FLAG_LOST & 0xFF)
-                vel[idx] = (new_p[idx] - last_p[idx]) / gap[:, None]
+                vel[idx] = (new_p[idx] - last_p[idx] - camera_step(idx, t, r)) / gap[:, None]
                 last_t[idx] = t
                 last_p[idx] = new_p[idx]
                 # the last-good template follows slow appearance change (moving, deforming
@@ -468,46 +564,105 @@ class KLTTracker:
                 zl[upd] = pz_t[keep]
             missed = alive & ~accepted
             flags[t, missed] |= FLAG_LOST   # provisional; cleared if interpolated later
+            misses[accepted] = 0
+            if not unstable:
+                misses[missed] += 1
             if o["max_gap"] is not None:
                 alive &= (t - last_t) <= o["max_gap"]
             # free normalised frames no longer referenced
             keep = {0, t - 1, t}
             for k in [k for k in norm if k not in keep]:
                 del norm[k]
+            lap("commit")
             if progress is not None:
                 progress(t, s - 1)
         return TrackResult(xy, quality, flags)
 
-    def _coherent(self, q, doubt, ref, step):
-        """Points ``doubt`` whose step (px) is within ``coherence_px`` of the median step of
-        their nearest accepted neighbours ``ref`` (neighbourhood in frame-0 px ``q``)."""
+    def _camera_jump(self, img0, img_t, q, idx, pred, texture):
+        """Global shift (2,) px to add to the predictions pred (m, 2) of points idx: template
+        matching of the ``reacquire_points`` most textured of them at 1/4 resolution
+        (33x33 px templates, search +-``reacquire_px``); None unless at least 10 of them
+        find a clear peak and agree within 1 coarse px."""
+        import cv2
+
         o = self.options
-        med = self._neighbour_step(q, doubt, ref, step)
+        f = 4
+        h, w = img0.shape
+        small0 = cv2.resize(img0, (w // f, h // f), interpolation=cv2.INTER_AREA)
+        small_t = cv2.resize(img_t, (w // f, h // f), interpolation=cv2.INTER_AREA)
+        sh, sw = small0.shape
+        r, rad = 4, int(np.ceil(o["reacquire_px"] / f))
+        order = np.argsort(-texture[idx], kind="stable")[:o["reacquire_points"]]
+        found = []
+        for j in order:
+            (x0, y0), (xp, yp) = np.rint((q[idx[j]] + 0.5) / f - 0.5).astype(int), \
+                np.rint((pred[j] + 0.5) / f - 0.5).astype(int)
+            if not (r <= x0 < sw - r and r <= y0 < sh - r):
+                continue
+            ya, yb, xa, xb = yp - r - rad, yp + r + rad + 1, xp - r - rad, xp + r + rad + 1
+            if ya < 0 or xa < 0 or yb > sh or xb > sw:
+                continue
+            tmpl = small0[y0 - r:y0 + r + 1, x0 - r:x0 + r + 1]
+            res = cv2.matchTemplate(small_t[ya:yb, xa:xb], tmpl, cv2.TM_CCOEFF_NORMED)
+            _, peak, _, (px, py) = cv2.minMaxLoc(res)
+            if peak >= o["redetect_ncc"]:
+                found.append((px - rad, py - rad))
+        if len(found) < 10:
+            return None
+        d = np.asarray(found, float)
+        jump = np.median(d, axis=0)
+        if (np.abs(d - jump).max(axis=1) <= 1).sum() < 10:
+            return None
+        return jump * f
+
+    def _neighbours(self, q):
+        """(N, 2k) indices of each query's nearest other queries within
+        ``coherence_radius_px`` (frame-0 px), nearest first; N where there are fewer."""
+        from scipy.spatial import cKDTree
+
+        o = self.options
+        n = len(q)
+        k = min(2 * o["coherence_neighbours"], n - 1)
+        if k < 1:
+            return np.full((n, 1), n)
+        finite = np.where(np.isfinite(q), q, -1e9)
+        _, nb = cKDTree(finite).query(finite, k=k + 1, distance_upper_bound=o["coherence_radius_px"])
+        nb = nb.reshape(n, k + 1)
+        # drop each point itself (normally the first column; duplicates may swap it)
+        own = nb == np.arange(n)[:, None]
+        order = np.argsort(own, axis=1, kind="stable")
+        return np.take_along_axis(np.where(own, n, nb), order, axis=1)[:, :k]
+
+    def _coherent(self, nbr, doubt, ref, step):
+        """Points ``doubt`` whose step (px) is within ``coherence_px`` of the median step of
+        their nearest accepted neighbours (``ref``: (N,) bool, ``nbr``: :meth:`_neighbours`)."""
+        o = self.options
+        med = self._neighbour_step(nbr, doubt, ref, step)
         dev = np.linalg.norm(step[doubt] - med, axis=1)
         limit = o["coherence_px"] + 0.25 * np.linalg.norm(med, axis=1)  # strain: relative part
         return np.isfinite(dev) & (dev <= limit)
 
-    def _neighbour_step(self, q, idx, ref, step):
-        """Median step (n, 2) px of the nearest ``ref`` points of each ``idx`` point (frame-0
-        neighbourhood ``q``); NaN where fewer than 3 lie within ``coherence_radius_px``."""
+    def _neighbour_step(self, nbr, idx, ref, step):
+        """Median step (n, 2) px of the ``coherence_neighbours`` nearest ``ref`` points of
+        each ``idx`` point; NaN where fewer than 3 lie within ``coherence_radius_px``."""
         import warnings
 
-        from scipy.spatial import cKDTree
-
-        o = self.options
-        k = min(o["coherence_neighbours"], len(ref))
-        dist, nb = cKDTree(q[ref]).query(q[idx], k=k, distance_upper_bound=o["coherence_radius_px"])
-        dist, nb = dist.reshape(len(idx), k), nb.reshape(len(idx), k)
-        have = np.isfinite(dist)
-        steps = np.where(have[..., None], step[ref][np.minimum(nb, len(ref) - 1)], np.nan)
+        n = len(ref)
+        cand = nbr[idx]
+        real = cand < n
+        cand = np.where(real, cand, 0)
+        use = real & ref[cand]
+        use &= np.cumsum(use, axis=1) <= self.options["coherence_neighbours"]
+        steps = np.where(use[..., None], step[cand], np.nan)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             med = np.nanmedian(steps, axis=1)
-        med[have.sum(axis=1) < 3] = np.nan
+        med[use.sum(axis=1) < 3] = np.nan
         return med
 
-    def _redetect(self, idx, t, img_t, last_t, last_p, vel, tmpl0, tmpl_last, w, h):
-        """Template search in frame t for points idx -> (found (n,) bool, positions (n, 2))."""
+    def _redetect(self, idx, t, img_t, last_t, pred, vel, tmpl0, tmpl_last, w, h):
+        """Template search in frame t for points idx around their predictions pred (n, 2)
+        -> (found (n,) bool, positions (n, 2))."""
         import cv2
 
         o = self.options
@@ -516,7 +671,6 @@ class KLTTracker:
         found = np.zeros(n, bool)
         cand = np.full((n, 2), np.nan)
         gaps = t - last_t[idx]
-        pred = last_p[idx] + vel[idx] * gaps[:, None]
         for j, i in enumerate(idx):
             if not np.isfinite(pred[j]).all():
                 continue

@@ -119,9 +119,11 @@ class Pips2Tracker:
         queries: np.ndarray,
         *,
         progress: Callable[[int, int], None] | None = None,
+        motion: np.ndarray | None = None,
     ):
         """frames: S images (gray or RGB uint8); queries (N, 2) px in frame 0 -> TrackResult
-        with xy (S, N, 2) px of the input frames, quality 1.0, flags 0."""
+        with xy (S, N, 2) px of the input frames, quality 1.0, flags 0. ``motion`` (the
+        camera's known motion) is not used: the network finds the points on its own."""
         import torch
 
         from ..base import TrackResult
