@@ -42,7 +42,8 @@ from .base import FLAG_FB_FAIL, FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAM
 DEFAULT_OPTIONS: dict = {
     "win": 21,                  # LK window (px, odd)
     "levels": 2,                # pyramid levels above full resolution (recovery passes)
-    "lk_iterations": 8,         # LK iterations per level (stop earlier at 0.01 px)
+    "lk_iterations": 8,         # LK iterations per level (stop earlier at lk_eps_px)
+    "lk_eps_px": 0.03,          # LK stops when an iteration moves the point less than this
     "anchor_levels": 0,         # pyramid levels of the pass from frame 0 for the points seen in
                                 # frame t-1 or t-2; it starts at the prediction (own motion +
                                 # the camera's: ``motion`` of track() and global_motion)
@@ -224,7 +225,7 @@ class KLTTracker:
         a = p0.astype(np.float32).reshape(-1, 1, 2)
         b = p1_guess.astype(np.float32).reshape(-1, 1, 2)
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
-                o["lk_iterations"] if iterations is None else iterations, 0.01)
+                o["lk_iterations"] if iterations is None else iterations, o["lk_eps_px"])
 
         def run(sl):
             p1, st, _ = cv2.calcOpticalFlowPyrLK(img0, img1, a[sl], b[sl].copy(), winSize=win,
