@@ -173,6 +173,7 @@ def main(argv=None) -> int:
         from timelapse_velocity.stabilize import estimate_homographies
 
         t = _clock()
+        s = len(frames)
         df = estimate_homographies(lambda i: frames[i], s, 0, mask=mask)
         r = _since(t)
         r["wall_s_per_frame"] = round(r["wall_s"] / (s - 1), 3)

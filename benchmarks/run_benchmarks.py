@@ -545,6 +545,25 @@ def write_markdown(results: dict, path: Path) -> None:
             f"{p['median'] / 1e6:.2f} M points/s ({p['min'] / 1e6:.2f}..{p['max'] / 1e6:.2f})",
             f">= 2 M/s: {'pass' if b['pass'] else 'FAIL'}", b["seconds"]["loadavg"],
             _cpu(b["seconds"]))
+    tk = (r.get("tracking") or {}).get("result") or {}
+    if "track_2000x19" in tk:
+        b = tk["track_2000x19"]
+        row(f"KLT, {tk['points']} points x {tk['frames']} frames of {tk['size']} ({tk['source']}, "
+            f"decoded; cv2 threads {tk['threads']})", f"{b['wall_s']:.2f} s (best of runs); valid "
+            f"{b['valid_fraction']:.3f}", f"<= 3 s: {'pass' if b['wall_s'] <= 3 else '**FAIL**'}",
+            b["loadavg"], f"{b['cpu_s']} s")
+    if "decode_floor_400" in tk:
+        f = tk["decode_floor_400"]
+        row(f"decode floor: {f['frames']} JPEGs {tk['size']} to grey, one thread",
+            f"{f['wall_s']:.2f} s (best of {f['runs']}: {f['all_wall_s']})", "", f["loadavg"],
+            f"{f['cpu_s']} s")
+        for k in [k for k in tk if k.startswith("track_400_")]:
+            v = tk[k]
+            row(f"{f['frames']}-frame tracking run, {k[10:].replace('_', ' ')} ({v['batches']} "
+                f"batches, decode + track + rows)", f"{v['wall_s']:.1f} s = "
+                f"{v['ratio_to_floor']}x the decode floor", f"<= 2x: "
+                f"{'pass' if v['ratio_to_floor'] <= 2 else '**FAIL**'}", v["loadavg"],
+                f"{v['cpu_s']} s" if not v.get("cpu_note") else "")
     if "registration" in r and "seconds_per_iteration" in r["registration"]:
         g = r["registration"]
         row(f"registration, one sift iteration ({g['image']}, {g['cloud_points']:,} pts)",

@@ -6,7 +6,8 @@ results come back in task order, so a stage's output is identical to a serial ru
 * ``workers == 1`` and no scheduler: a plain loop in this process (no pickling).
 * ``workers > 1``: a ``concurrent.futures.ProcessPoolExecutor`` with the *spawn* start
   method (safe with threads, OpenCV and PyTorch); ``fn`` and the tasks must be picklable
-  (``fn`` a module-level function).
+  (``fn`` a module-level function); each worker's native thread pools get cores / workers
+  threads.
 * ``scheduler`` (``"tcp://host:8786"``): a ``dask.distributed.Client`` connected to an
   existing cluster; each task becomes one Dask task, progress is reported as tasks finish on
   the cluster. The workers need the same ``timelapse_velocity`` version installed and must
@@ -61,7 +62,11 @@ def _map_processes(fn, tasks: Sequence, workers: int, progress: Progress | None)
     exe = _python_executable()
     if exe:
         ctx.set_executable(exe)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    import os
+
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_share_cores,
+                             initargs=(threads,)) as pool:
         futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
         try:
             for n, fut in enumerate(as_completed(futures), 1):
@@ -73,6 +78,21 @@ def _map_processes(fn, tasks: Sequence, workers: int, progress: Progress | None)
                 f.cancel()
             raise
     return results
+
+
+def _share_cores(threads: int) -> None:
+    """Worker start-up: native thread pools (OpenCV, OpenMP/BLAS, torch) get ``threads``
+    threads each, so that the workers together do not oversubscribe the cores."""
+    import os
+
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, str(threads))
+    try:
+        import cv2
+
+        cv2.setNumThreads(threads)
+    except ImportError:  # pragma: no cover - OpenCV is a declared dependency
+        pass
 
 
 def _python_executable() -> str | None:

@@ -76,8 +76,11 @@ DEFAULT_OPTIONS: dict = {
     "norm_size": 15,            # box size (px, >= 12) of the local normalisation
     "min_frame_fraction": 0.3,  # below this share of points passing, a frame is unusable
     "min_batch_points": 50,     # smaller sets skip the LK recovery passes (template search only)
-    "recover_tries": 2,         # recovery passes try a missing point in this many usable frames
-                                # (frames flagged unstable do not count)
+    "recover_tries": 1,         # the LK recovery from frame 0 tries a missing point in this many
+                                # usable frames (frames flagged unstable do not count) ...
+    "redetect_tries": 0,        # ... the template search in this many (0: points lost in
+                                # unusable frames only, e.g. fog: a point the LK passes missed
+                                # in a clear frame is rarely found by it)
     "max_gap": 4,               # give up a point missing for more frames than this (None: never)
     "threads": 1,               # >1: LK calls with many points are split over this many threads
                                 # (capped by cv2.getNumThreads(); pays only on idle cores)
@@ -491,7 +494,7 @@ class KLTTracker:
                     accepted[sel] = True
                     count["n_recovered"] = len(sel)
             # 3b) missing in frame t-1 only, appearance changed since frame 0: LK from t-2
-            miss = np.flatnonzero(trying & ~accepted & (last_t == t - 2))
+            miss = np.flatnonzero(alive & (misses <= 1) & ~accepted & (last_t == t - 2))
             if len(miss) >= o["min_batch_points"]:
                 pred = predict(miss, t)
                 p1, ok, fb = self._lk_fb(get_norm(t - 2), img_t, last_p[miss], pred)
@@ -509,7 +512,7 @@ class KLTTracker:
             # 4) template re-detection (frame-0 and last-good templates) of points missing
             #    since an earlier frame, in a window around the prediction (one try per
             #    usable frame missed: it rarely finds what the LK passes did not)
-            lost = np.flatnonzero(alive & (misses <= 1) & ~accepted & (last_t < t - 1))
+            lost = np.flatnonzero(alive & (misses <= o["redetect_tries"]) & ~accepted & (last_t < t - 1))
             if len(lost):
                 lost = lost[np.argsort(t - last_t[lost], kind="stable")][:o["redetect_max"]]
                 found, cand = self._redetect(lost, t, img_t, last_t, predict(lost, t), vel,
