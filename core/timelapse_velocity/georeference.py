@@ -27,6 +27,8 @@ point; for an interpolation: how far the surface support lies from the pixel). R
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pandas as pd
 
@@ -243,11 +245,23 @@ def backproject(camera: Camera, rendering, px, *, max_reprojection_px: float = 2
     near_valid = _near_valid(rendering, valid_map, int(search_radius_px))
     pts = np.full((len(px), 3), np.nan)
     reproj = np.full(len(px), np.nan)
-    for start in range(0, len(px), int(chunk)):
+
+    def one(start):
         sl = slice(start, start + int(chunk))
         pts[sl], reproj[sl] = _lookup(camera, maps, rendering.xyz, valid_map, near_valid,
                                       px[sl], max_reprojection_px, search_radius_px,
                                       same_surface_rel)
+
+    starts = range(0, len(px), int(chunk))
+    workers = min(len(starts), os.cpu_count() or 1, 8)
+    if workers > 1:   # numpy releases the GIL in the array operations: chunks in threads
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            list(pool.map(one, starts))
+    else:
+        for start in starts:
+            one(start)
     with np.errstate(invalid="ignore"):
         good = np.isfinite(pts).all(axis=1) & (reproj <= max_reprojection_px)
     pts[~good] = np.nan

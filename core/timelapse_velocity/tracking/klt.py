@@ -1,26 +1,24 @@
-"""Classical default tracker: pyramidal Lucas-Kanade with forward-backward check, frame-0
-anchoring and template re-detection after fog / snow frames.
+"""Classical default tracker: pyramidal Lucas-Kanade (cv2.calcOpticalFlowPyrLK) anchored to
+frame 0, with forward-backward checks, neighbour coherence and re-detection after fog.
 
-Per frame t (images brightness-normalised once each, so global gain/offset changes do
-not matter):
-1. points seen in frame t-1 are tracked t-1 -> t by LK (cv2.calcOpticalFlowPyrLK),
-   checked backwards (forward-backward error > ``fb_max_px`` -> FLAG_FB_FAIL) and by the
-   normalised cross-correlation (NCC) with their frame-0 or last-good template (the
-   forward pass starts at the prediction and uses ``chain_levels`` pyramid levels, the
-   backward check all ``back_levels``: fewer backward levels confirm wrong tracks in fog);
-   a point failing only the NCC check (snow dusting, shadows) is still accepted when its
-   step agrees with the median step of its nearest accepted neighbours (``coherence_px``,
-   NCC >= ``coherence_ncc_min``); forward-backward failures are retried once from the
-   neighbours' median step;
-2. every alive point is then tracked by LK directly from frame 0 (accepted points at full
-   resolution only, missing ones on the whole pyramid): this refines
-   accepted points within ``anchor_max_jump_px`` (no drift accumulates over the batch) and
-   recovers missing ones at the position predicted from their recent velocity
-   (forward-backward and NCC checked);
-3. points that missed only frame t-1 are tracked t-2 -> t; what is still missing is
-   searched by template matching (TM_CCOEFF_NORMED against the frame-0 and last-good
-   templates, sub-pixel parabola peak) in a window around the prediction; a point missing
-   for more than ``max_gap`` frames is given up;
+Images are brightness-normalised once each (local mean/std: gain/offset changes do not
+matter). Predictions follow the camera (``motion`` from stabilisation, plus each frame's
+residual global shift measured on the points confirmed first) and each point's own motion.
+Per frame t, a cascade - one cheap pass settles most points, the checks run on the rest:
+1. anchored pass, points seen in t-1 or t-2: LK from frame 0 at full resolution from the
+   prediction; accepted with NCC >= ``anchor_ncc`` against the frame-0 or last-good
+   template and a short jump, or (seen in t-1) with NCC >= ``ncc_min`` when the step
+   agrees with the median step of the nearest accepted neighbours (``coherence_px``).
+   When fewer than ``reacquire_fraction`` pass, a camera jump is searched for by template
+   matching at 1/4 resolution and the pass repeated;
+2. chained pass, the rest seen in t-1: LK t-1 -> t, forward-backward error <=
+   ``fb_max_px`` (else FLAG_FB_FAIL), then NCC >= ``ncc_min`` or neighbour coherence
+   (NCC >= ``coherence_ncc_min``: snow dusting, shadows);
+3. recoveries of points missing since an earlier frame: LK from frame 0 on the whole
+   pyramid (``recover_tries`` usable frames per point, at least ``min_batch_points``
+   points), LK from t-2, template matching (TM_CCOEFF_NORMED, frame-0 and last-good
+   templates, sub-pixel peak) for points lost in unusable frames; a point missing for more
+   than ``max_gap`` frames is given up;
 4. a frame where fewer than ``min_frame_fraction`` of the points pass is unusable as a
    whole (fog, snow): FLAG_UNSTABLE_FRAME for all its points.
 A point recovered after a gap gets positions linearly interpolated in time in the frames it
@@ -75,8 +73,8 @@ DEFAULT_OPTIONS: dict = {
     "normalize": "local",       # "local" (mean/std), "clahe" or "none"
     "norm_size": 15,            # box size (px, >= 12) of the local normalisation
     "min_frame_fraction": 0.3,  # below this share of points passing, a frame is unusable
-    "min_batch_points": 50,     # smaller sets skip the LK recovery passes (template search only)
-    "recover_tries": 1,         # the LK recovery from frame 0 tries a missing point in this many
+    "min_batch_points": 20,     # smaller sets skip the LK recovery passes (template search only)
+    "recover_tries": 3,         # the LK recovery from frame 0 tries a missing point in this many
                                 # usable frames (frames flagged unstable do not count) ...
     "redetect_tries": 0,        # ... the template search in this many (0: points lost in
                                 # unusable frames only, e.g. fog: a point the LK passes missed
@@ -293,8 +291,6 @@ class KLTTracker:
         Per-frame counters of the run are left in ``self.stats`` (list of dicts), the
         seconds spent in each step of the frame loop in ``self.seconds``.
         """
-        import cv2
-
         o = self.options
         self.stats = []
         if len(frames) < 1:
@@ -510,8 +506,9 @@ class KLTTracker:
                     count["n_gap_recovered"] = len(sel)
             lap("recovered")
             # 4) template re-detection (frame-0 and last-good templates) of points missing
-            #    since an earlier frame, in a window around the prediction (one try per
-            #    usable frame missed: it rarely finds what the LK passes did not)
+            #    since an earlier frame, in a window around the prediction; by default only
+            #    for points lost in unusable frames (``redetect_tries``): in a clear frame it
+            #    rarely finds what the LK passes missed
             lost = np.flatnonzero(alive & (misses <= o["redetect_tries"]) & ~accepted & (last_t < t - 1))
             if len(lost):
                 lost = lost[np.argsort(t - last_t[lost], kind="stable")][:o["redetect_max"]]
