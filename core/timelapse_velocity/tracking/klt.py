@@ -73,7 +73,7 @@ DEFAULT_OPTIONS: dict = {
     "normalize": "local",       # "local" (mean/std), "clahe" or "none"
     "norm_size": 15,            # box size (px, >= 12) of the local normalisation
     "min_frame_fraction": 0.3,  # below this share of points passing, a frame is unusable
-    "min_batch_points": 20,     # smaller sets skip the LK recovery passes (template search only)
+    "min_batch_points": 50,     # smaller sets skip the LK recovery passes (template search only)
     "recover_tries": 3,         # the LK recovery from frame 0 tries a missing point in this many
                                 # usable frames (frames flagged unstable do not count) ...
     "redetect_tries": 0,        # ... the template search in this many (0: points lost in
