@@ -474,36 +474,32 @@ class KLTTracker:
             lap("chained")
             # 3) points missing since an earlier frame (fog, occlusion): LK from frame 0
             #    on the whole pyramid at the prediction, forward-backward and NCC checked
-            trying = alive & (misses <= o["recover_tries"])
-            miss = np.flatnonzero(trying & ~accepted & (last_t < t - 1))
-            if len(miss) >= o["min_batch_points"]:
+            def recover(miss, img_from, p_from, far):
+                """LK of points miss from (img_from, p_from) to their predictions in frame
+                t, forward-backward, jump (``far`` px) and NCC >= recover_ncc checked ->
+                how many were accepted."""
                 pred = predict(miss, t)
-                pa, ok, fb = self._lk_fb(get_norm(0), img_t, q[miss], pred)
+                p1, ok, fb = self._lk_fb(img_from, img_t, p_from, pred)
+                ok &= (fb <= o["fb_max_px"]) & self._inside(p1, w, h) \
+                    & (np.linalg.norm(p1 - pred, axis=1) <= far)
+                if not ok.any():
+                    return 0
+                good = best_ncc(miss[ok], _patches(img_t, p1[ok], half)) >= o["recover_ncc"]
+                sel = miss[ok][good]
+                new_p[sel] = p1[ok][good]
+                accepted[sel] = True
+                return len(sel)
+
+            miss = np.flatnonzero(alive & (misses <= o["recover_tries"]) & ~accepted
+                                  & (last_t < t - 1))
+            if len(miss) >= o["min_batch_points"]:
                 far = o["search_px"] + 0.5 * np.linalg.norm(vel[miss], axis=1) * (t - last_t[miss])
-                ok &= (fb <= o["fb_max_px"]) & self._inside(pa, w, h) \
-                    & (np.linalg.norm(pa - pred, axis=1) <= far)
-                if ok.any():
-                    c = best_ncc(miss[ok], _patches(img_t, pa[ok], half))
-                    good = c >= o["recover_ncc"]
-                    sel = miss[ok][good]
-                    new_p[sel] = pa[ok][good]
-                    accepted[sel] = True
-                    count["n_recovered"] = len(sel)
+                count["n_recovered"] = recover(miss, get_norm(0), q[miss], far)
             # 3b) missing in frame t-1 only, appearance changed since frame 0: LK from t-2
             miss = np.flatnonzero(alive & (misses <= 1) & ~accepted & (last_t == t - 2))
             if len(miss) >= o["min_batch_points"]:
-                pred = predict(miss, t)
-                p1, ok, fb = self._lk_fb(get_norm(t - 2), img_t, last_p[miss], pred)
                 far = o["search_px"] + np.linalg.norm(vel[miss], axis=1)
-                ok &= (fb <= o["fb_max_px"]) & self._inside(p1, w, h) \
-                    & (np.linalg.norm(p1 - pred, axis=1) <= far)
-                if ok.any():
-                    c = best_ncc(miss[ok], _patches(img_t, p1[ok], half))
-                    good = c >= o["recover_ncc"]
-                    sel = miss[ok][good]
-                    new_p[sel] = p1[ok][good]
-                    accepted[sel] = True
-                    count["n_gap_recovered"] = len(sel)
+                count["n_gap_recovered"] = recover(miss, get_norm(t - 2), last_p[miss], far)
             lap("recovered")
             # 4) template re-detection (frame-0 and last-good templates) of points missing
             #    since an earlier frame, in a window around the prediction; by default only
