@@ -33,13 +33,14 @@ import json
 import os
 import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from childproc import run_timed  # noqa: E402  (benchmarks/childproc.py)
 TARGET_WALL_S = 120.0
 #: accuracy sanity limits (a run outside them fails the benchmark whatever its speed)
 MAX_RMSE_PX = 2.0
@@ -160,26 +161,9 @@ def run_cli(toml: Path, peak_file: Path, timeout: float, workers: int | None) ->
     if workers:
         cmd += ["--workers", str(workers)]
     peak_file.unlink(missing_ok=True)
-    timed_out = False
     la0 = loadavg()
-    t0 = time.perf_counter()
-    with tempfile.TemporaryFile() as err:
-        p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, cwd=ROOT)
-        deadline = t0 + timeout
-        while True:
-            pid, status, ru = os.wait4(p.pid, os.WNOHANG)
-            if pid:
-                break
-            if time.perf_counter() > deadline:
-                p.kill()
-                pid, status, ru = os.wait4(p.pid, 0)
-                timed_out = True
-                break
-            time.sleep(0.05)
-        wall = time.perf_counter() - t0
-        err.seek(0)
-        tail = err.read().decode(errors="replace")[-600:]
-    rc = "timeout" if timed_out else os.waitstatus_to_exitcode(status)
+    r = run_timed(cmd, timeout, ROOT)
+    rc, wall, ru, tail = r["rc"], r["wall_s"], r["rusage"], r["stderr_tail"]
     txt = peak_file.read_text().strip() if peak_file.exists() else ""
     return {"rc": rc, "wall_s": round(wall, 3), "cpu_s": round(ru.ru_utime + ru.ru_stime, 2),
             "user_s": round(ru.ru_utime, 2), "sys_s": round(ru.ru_stime, 2),

@@ -119,22 +119,14 @@ def run_child(args: list[str], timeout: float) -> tuple[dict | None, dict]:
 
 def run_measured(args: list[str], timeout: float) -> dict:
     """Run a command; wall time and CPU time of that one process (os.wait4)."""
-    t0 = time.perf_counter()
-    p = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
-    deadline = t0 + timeout
-    while True:
-        pid, status, ru = os.wait4(p.pid, os.WNOHANG)
-        if pid:
-            break
-        if time.perf_counter() > deadline:
-            p.kill()
-            pid, status, ru = os.wait4(p.pid, 0)
-            return {"rc": "timeout", "wall_s": round(time.perf_counter() - t0, 2)}
-        time.sleep(0.05)
-    wall = time.perf_counter() - t0
-    err = p.stderr.read().decode(errors="replace")[-500:] if p.stderr else ""
-    return {"rc": os.waitstatus_to_exitcode(status), "wall_s": round(wall, 3),
-            "cpu_s": round(ru.ru_utime + ru.ru_stime, 2), "stderr_tail": err}
+    from childproc import run_timed
+
+    r = run_timed(args, timeout, ROOT)
+    if r["rc"] == "timeout":
+        return {"rc": "timeout", "wall_s": round(r["wall_s"], 2)}
+    ru = r["rusage"]
+    return {"rc": r["rc"], "wall_s": r["wall_s"], "cpu_s": round(ru.ru_utime + ru.ru_stime, 2),
+            "stderr_tail": r["stderr_tail"][-500:]}
 
 
 def scene_copy(dest: Path) -> Path:
