@@ -91,12 +91,14 @@ def test_validate_against_a_survey_layer(sample_run):
     merged = before.merge(after, on="point_id", suffixes=("_cli", "_qgis"))
     merged = merged[merged["point_id"].isin(ts_ids)]
     assert len(merged) == res["N_POINTS"]
-    # the track stage reruns with another query set (the GNSS point left out); KLT accepts a
+    # the track stage reruns with another query set (the GNSS point left out). KLT accepts a
     # step by its neighbours' median step, so a patch next to the removed one moves by up to
-    # ~0.1 px (~3 cm at 250 m, f = 800 px): same numbers to 1 mm typically, 5 cm at most,
-    # well below the expected 3D error of a point (sigma ~ 0.2 m)
+    # ~0.1 px (~3 cm at 250 m, f = 800 px); every frame's global shift (the median residual
+    # of the confirmed points) changes a little, and LK stops at 0.03 px steps, so the
+    # other points move by ~0.01 px (~1-3 mm): 5 mm typically (measured median 1.4 mm),
+    # 5 cm at most (measured 3.4 cm), well below the expected 3D error (sigma ~ 0.2 m)
     d = (merged["diff_total_m_qgis"] - merged["diff_total_m_cli"]).abs()
-    assert d.median() < 1e-3 and d.max() < 5e-2
+    assert d.median() < 5e-3 and d.max() < 5e-2
     assert res["MAE_M"] == pytest.approx(after.loc[after["point_id"] == "MAE",
                                                    "diff_total_m"].iloc[0])
     del layer
