@@ -366,9 +366,18 @@ class KLTTracker:
             return last_p[sel] + camera_step(sel, t, last_t[sel]) + vel[sel] * gap
 
         def best_ncc(sel, patch):
-            """max NCC of patches (m, h, w) with the frame-0 / last-good templates of sel."""
+            """max NCC (m,) of patches (m, h, w) with the frame-0 / last-good templates of
+            sel, and the patches' unit rows (m, h*w)."""
             pz = _unit(patch)
-            return np.maximum(_dot(z0[sel], pz), _dot(zl[sel], pz))
+            return np.maximum(_dot(z0[sel], pz), _dot(zl[sel], pz)), pz
+
+        def take(sel, pos, patch, pz):
+            """Accept points sel at pos (m, 2) of frame t, keeping their patches and unit
+            rows for the commit."""
+            new_p[sel] = pos
+            accepted[sel] = have_patch[sel] = True
+            patch_t[sel] = patch
+            unit_t[sel] = pz
 
         self.seconds = dict.fromkeys(("normalize", "anchored", "chained", "recovered",
                                       "redetected", "commit"), 0.0)
@@ -392,6 +401,7 @@ class KLTTracker:
             img_t = get_norm(t)
             lap("normalize")
             patch_t = np.zeros((n, 2 * half + 1, 2 * half + 1), np.float32)
+            unit_t = np.zeros((n, (2 * half + 1) ** 2), np.float32)
             count = dict.fromkeys(("n_anchored", "n_coherent", "n_chained", "n_recovered",
                                    "n_gap_recovered", "n_redetected"), 0)
             count["reacquired"] = False
@@ -414,9 +424,9 @@ class KLTTracker:
                                       min(o["anchor_levels"], o["levels"]), o["anchor_iterations"])
                     ok = st & self._inside(pa, w, h) & (np.linalg.norm(pa - pred, axis=1) <= limit)
                     patch = _patches(img_t, pa[ok], half)
-                    return pred, ok, pa[ok], patch, best_ncc(first[ok], patch)
+                    return (pred, ok, pa[ok], patch) + best_ncc(first[ok], patch)
 
-                pred, ok, pc, patch, c = first_pass()
+                pred, ok, pc, patch, c, pz = first_pass()
                 if o["global_motion"] and (c >= o["anchor_ncc"]).sum() < o["reacquire_fraction"] * len(first):
                     # most points missed: an unexpected camera jump? Find it with the most
                     # textured points at coarse resolution, then try everyone again from there
@@ -424,13 +434,11 @@ class KLTTracker:
                     count["reacquired"] = jump is not None
                     if jump is not None:
                         shift[t] += jump
-                        pred, ok, pc, patch, c = first_pass()
+                        pred, ok, pc, patch, c, pz = first_pass()
                 cand, gap = first[ok], gap[ok]
                 hi = c >= o["anchor_ncc"]
                 sel = cand[hi]
-                new_p[sel] = pc[hi]
-                accepted[sel] = have_patch[sel] = True
-                patch_t[sel] = patch[hi]
+                take(sel, pc[hi], patch[hi], pz[hi])
                 if o["global_motion"] and len(sel) >= 20:
                     # the camera moved: the median residual of the confirmed points
                     shift[t] += np.median(pc[hi] - pred[ok][hi], axis=0)
@@ -440,9 +448,7 @@ class KLTTracker:
                     step = new_p - last_p
                     step[doubt] = pc[fair] - last_p[doubt]
                     good = self._coherent(nbr, doubt, accepted, step)
-                    new_p[doubt[good]] = pc[fair][good]
-                    accepted[doubt[good]] = have_patch[doubt[good]] = True
-                    patch_t[doubt[good]] = patch[fair][good]
+                    take(doubt[good], pc[fair][good], patch[fair][good], pz[fair][good])
                     count["n_coherent"] = int(good.sum())
                 count["n_anchored"] = len(sel)
             lap("anchored")
@@ -460,17 +466,19 @@ class KLTTracker:
                 fb_fail[rest[~ok]] = True
                 cand, pc = rest[ok], p1[ok]
                 if len(cand):
-                    c = best_ncc(cand, _patches(img_t, pc, half))
+                    patch = _patches(img_t, pc, half)
+                    c, pz = best_ncc(cand, patch)
                     good = c >= o["ncc_min"]
-                    doubt = cand[~good & (c >= o["coherence_ncc_min"])]
-                    new_p[cand] = pc
-                    accepted[cand[good]] = True
+                    take(cand[good], pc[good], patch[good], pz[good])
                     count["n_chained"] = int(good.sum())
-                    if len(doubt) and o["coherence_px"] and accepted.sum() >= 10:
-                        ok2 = self._coherent(nbr, doubt, accepted, new_p - last_p)
-                        accepted[doubt[ok2]] = True
-                        count["n_coherent"] += int(ok2.sum())
-                    new_p[cand[~accepted[cand]]] = np.nan
+                    doubt = ~good & (c >= o["coherence_ncc_min"])
+                    if doubt.any() and o["coherence_px"] and accepted.sum() >= 10:
+                        step = new_p - last_p
+                        step[cand[doubt]] = pc[doubt] - last_p[cand[doubt]]
+                        more = np.zeros(len(cand), bool)
+                        more[doubt] = self._coherent(nbr, cand[doubt], accepted, step)
+                        take(cand[more], pc[more], patch[more], pz[more])
+                        count["n_coherent"] += int(more.sum())
             lap("chained")
             # 3) points missing since an earlier frame (fog, occlusion): LK from frame 0
             #    on the whole pyramid at the prediction, forward-backward and NCC checked
@@ -484,11 +492,11 @@ class KLTTracker:
                     & (np.linalg.norm(p1 - pred, axis=1) <= far)
                 if not ok.any():
                     return 0
-                good = best_ncc(miss[ok], _patches(img_t, p1[ok], half)) >= o["recover_ncc"]
-                sel = miss[ok][good]
-                new_p[sel] = p1[ok][good]
-                accepted[sel] = True
-                return len(sel)
+                patch = _patches(img_t, p1[ok], half)
+                c, pz = best_ncc(miss[ok], patch)
+                good = c >= o["recover_ncc"]
+                take(miss[ok][good], p1[ok][good], patch[good], pz[good])
+                return int(good.sum())
 
             miss = np.flatnonzero(alive & (misses <= o["recover_tries"]) & ~accepted
                                   & (last_t < t - 1))
@@ -514,14 +522,14 @@ class KLTTracker:
                 new_p[sel] = cand[found]
                 accepted[sel] = True
                 count["n_redetected"] = len(sel)
+            lap("redetected")
             idx = np.flatnonzero(accepted)
-            slow = idx[~have_patch[idx]]
+            slow = idx[~have_patch[idx]]      # re-detected: no patch sampled yet
             if len(slow):
                 patch_t[slow] = _patches(img_t, new_p[slow], half)
-            if len(idx):
-                pz_t = _unit(patch_t[idx])
-                ncc0[idx] = _dot(z0[idx], pz_t)
-            lap("redetected")
+                unit_t[slow] = _unit(patch_t[slow])
+            pz_t = unit_t[idx]
+            ncc0[idx] = _dot(z0[idx], pz_t)
             # 5) a frame where too few points pass is unusable as a whole
             n_alive = max(len(idx_alive), 1)
             unstable = len(idx_alive) >= 10 and accepted[idx_alive].sum() < o["min_frame_fraction"] * n_alive
@@ -578,7 +586,7 @@ class KLTTracker:
     def _camera_jump(self, img0, img_t, q, idx, pred, texture):
         """Global shift (2,) px to add to the predictions pred (m, 2) of points idx: template
         matching of the ``reacquire_points`` most textured of them at 1/4 resolution
-        (33x33 px templates, search +-``reacquire_px``); None unless at least 10 of them
+        (9 x 9 coarse px templates, search +-``reacquire_px``); None unless at least 10 of them
         find a clear peak and agree within 1 coarse px."""
         import cv2
 
