@@ -587,7 +587,7 @@ def write_markdown(results: dict, path: Path) -> None:
             f"{k} {st[k]['median']:.3g}" + (f" ({st[k]['min']:.3g}..{st[k]['max']:.3g})"
                                             if st[k]["runs"] > 1 else "")
             for k in sorted(st, key=lambda k: order.index(k) if k in order else 99)), "", "")
-        row("paper-sized run, track stage share (tracker rewritten separately)",
+        row("paper-sized run, track stage share",
             f"{st.get('track', {}).get('median', 0):.3g} s = {100 * pr['track_share']:.1f} % of "
             f"the wall; everything else {pr['wall_outside_track_s']:.3g} s", "", "")
         a = pr.get("accuracy") or {}
@@ -649,8 +649,8 @@ def write_markdown(results: dict, path: Path) -> None:
               f"{pr['startup_and_overhead_s']:.2g} s of the wall is start-up (imports) and "
               f"bookkeeping outside the stages. Environment: {pr.get('env')}."
               + ("" if pr.get("same_code_all_runs", True) else
-                 " **The package's sources changed between or during these runs** (the "
-                 "tracker is being edited in place): the spread includes code changes.")]
+                 " **The package's sources changed between or during these runs**: the "
+                 "spread includes code changes.")]
     for name in ("end_to_end", "scaling", "dask", "render", "registration"):
         note = r.get(name, {}).get("note") if isinstance(r.get(name), dict) else None
         if note:
