@@ -122,6 +122,31 @@ def test_depth_edge_takes_one_surface_not_a_blend(camera):
     assert on_wall.any() and on_plane.any()
 
 
+def test_corners_holding_one_point_give_that_points_depth(camera):
+    """A cloud sparser than the pixels puts the same point in neighbouring pixels: the
+    result is the query's own ray at that point's depth (camera frame), not rounding noise
+    of a singular least-squares system."""
+    H, W = camera.height, camera.width
+    p = camera.C + 300.0 * camera.rays(np.array([[100.0, 75.0]]))[0]
+    # a 4 x 4 px block of pixels all holding p, nothing around it
+    xyz = np.full((H, W, 3), np.nan)
+    valid = np.zeros((H, W), bool)
+    xyz[73:77, 98:102] = p
+    valid[73:77, 98:102] = True
+    r = Rendering(np.zeros((H, W, 3), np.uint8), xyz, np.full((H, W), 300.0, np.float32), valid)
+    rng = np.random.default_rng(4)
+    px = np.array([100.0, 75.0]) + rng.uniform(-0.9, 0.9, (200, 2))   # 2 x 2 inside the block
+    df = backproject(camera, r, px)
+    v = df["valid"].to_numpy()
+    assert v.all()
+    z_p = (camera.R @ (p - camera.C))[2]
+    got = df[["E", "N", "H"]].to_numpy()[v]
+    z = (got - camera.C) @ camera.R.T
+    assert np.abs(z[:, 2] - z_p).max() < 1e-6 * z_p       # exactly p's depth
+    truth = camera.C + camera.rays(px[v]) * (z_p / (camera.rays(px[v]) @ camera.R.T)[:, 2:3])
+    assert np.linalg.norm(got - truth, axis=1).max() < 1e-6 * z_p   # on the query's ray
+
+
 def test_nearest_fallback_near_a_hole(camera, rendering):
     holey = Rendering(rendering.image, rendering.xyz.copy(), rendering.range_m.copy(),
                       rendering.valid.copy())

@@ -31,6 +31,7 @@ import os
 
 import numpy as np
 import pandas as pd
+from numba import njit
 
 from .camera import Camera
 from .errors import InputError
@@ -78,76 +79,112 @@ def _view_maps(camera: Camera, rendering, valid_map: np.ndarray):
 def _interpolate(camera: Camera, maps, shape, x, y, same_surface_rel, max_support_px):
     """Perspective-correct interpolation from the 2 x 2 neighbourhood.
 
-    maps: from :func:`_view_maps`. x, y: (M,) query pixels. Returns (points (M, 3),
+    maps: from :func:`_view_maps`. x, y: (M,) finite query pixels. Returns (points (M, 3),
     support distance px (M,), ok (M,) bool)."""
     H, W = shape
-    m = len(x)
+    return _interpolate_kernel(maps, H, W, np.ascontiguousarray(x, np.float64),
+                               np.ascontiguousarray(y, np.float64), float(camera.focal_px),
+                               np.ascontiguousarray(camera.R, np.float64),
+                               np.ascontiguousarray(camera.C, np.float64),
+                               float(same_surface_rel), float(max_support_px) ** 2)
+
+
+@njit(cache=True, nogil=True)
+def _interpolate_kernel(maps, H, W, x, y, f, R, C, tol, lim2):
+    """Per query: the 2 x 2 pixels' points (maps rows: nx, ny, 1/z, ux, uy) on the reference
+    surface (the nearest pixel centre's point, else the nearest surface) within sqrt(lim2)
+    px of the query's ray give 1/z = a + b du + c dv by least squares (du, dv px from the
+    query, centred; a ridge of _RIDGE_PX2 on b, c); the ray (bilinear in the pixel-centre rays) at
+    depth 1/a, in world coordinates R^T cam + C. -> (pts (M, 3), support px (M,), ok)."""
+    m = x.shape[0]
     pts = np.full((m, 3), np.nan)
     support = np.full(m, np.nan)
-    ok = np.zeros(m, dtype=bool)
-    x0 = np.floor(x).astype(np.int64)
-    y0 = np.floor(y).astype(np.int64)
-    inside = np.flatnonzero((x0 >= 0) & (y0 >= 0) & (x0 + 1 < W) & (y0 + 1 < H))
-    if len(inside) == 0:
-        return pts, support, ok
-    fx, fy = x[inside] - x0[inside], y[inside] - y0[inside]
-    base = y0[inside] * W + x0[inside]
-    corners = (base, base + 1, base + W, base + W + 1)
-    vals = [np.take(maps, c, axis=0) for c in corners]  # 4 x (K, 5): nx, ny, 1/z, ux, uy
-    izs = [vv[:, 2] for vv in vals]
-    # reference surface: the nearest pixel centre's point, else the nearest surface (max 1/z)
-    near = (fx >= 0.5).astype(np.int64) + 2 * (fy >= 0.5)
-    iz_ref = np.choose(near, izs)
-    front = np.fmax(np.fmax(izs[0], izs[1]), np.fmax(izs[2], izs[3]))
-    iz_ref = np.where(np.isfinite(iz_ref), iz_ref, front)
-    f = camera.focal_px
-    wx0, wx1 = 1.0 - fx, fx  # the query's ray: bilinear in the pixel-centre rays
-    qx = (vals[0][:, 3] * wx0 + vals[1][:, 3] * wx1) * (1.0 - fy) \
-        + (vals[2][:, 3] * wx0 + vals[3][:, 3] * wx1) * fy
-    qy = (vals[0][:, 4] * wx0 + vals[1][:, 4] * wx1) * (1.0 - fy) \
-        + (vals[2][:, 4] * wx0 + vals[3][:, 4] * wx1) * fy
-    lim2 = max_support_px * max_support_px
-    tol = same_surface_rel
-    w, du, dv = [], [], []
-    with np.errstate(invalid="ignore"):
-        for vv, izc in zip(vals, izs):
-            u = (vv[:, 0] - qx) * f
-            v = (vv[:, 1] - qy) * f
-            use = (np.abs(izc - iz_ref) <= tol * iz_ref) & (u * u + v * v <= lim2)
-            w.append(use.astype(np.float64))
-            du.append(np.where(use, u, 0.0))
-            dv.append(np.where(use, v, 0.0))
-    izs = [np.where(wc > 0, izc, 0.0) for wc, izc in zip(w, izs)]
-    count = w[0] + w[1] + w[2] + w[3]
-    # weighted least squares 1/z = a + b du + c dv (du, dv px from the query); a at the query
-    s1 = count
-    su = du[0] + du[1] + du[2] + du[3]
-    sv = dv[0] + dv[1] + dv[2] + dv[3]
-    suu = sum(d * d for d in du) + _RIDGE_PX2
-    svv = sum(d * d for d in dv) + _RIDGE_PX2
-    suv = sum(a_ * b_ for a_, b_ in zip(du, dv))
-    t0 = sum(izs)
-    t1 = sum(a_ * b_ for a_, b_ in zip(du, izs))
-    t2 = sum(a_ * b_ for a_, b_ in zip(dv, izs))
-    # Cramer's rule for the first unknown of the symmetric 3 x 3 system
-    c00 = suu * svv - suv * suv
-    c01 = su * svv - suv * sv
-    c02 = su * suv - suu * sv
-    det = s1 * c00 - su * c01 + sv * c02
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a = (t0 * c00 - su * (t1 * svv - suv * t2) + sv * (t1 * suv - suu * t2)) / det
-    good = (count >= 3) & (a > 0) & np.isfinite(a)
-    depth = 1.0 / np.where(good, a, 1.0)
-    k = inside[good]
-    depth, qx, qy = depth[good], qx[good], qy[good]
-    cam = (qx * depth, qy * depth, depth)
-    R, C = camera.R, camera.C
-    for i in range(3):  # world = R^T cam + C
-        pts[k, i] = R[0, i] * cam[0] + R[1, i] * cam[1] + R[2, i] * cam[2] + C[i]
-    sup2 = np.maximum(np.maximum(du[0] ** 2 + dv[0] ** 2, du[1] ** 2 + dv[1] ** 2),
-                      np.maximum(du[2] ** 2 + dv[2] ** 2, du[3] ** 2 + dv[3] ** 2))
-    support[k] = np.sqrt(sup2[good])
-    ok[k] = True
+    ok = np.zeros(m, np.bool_)
+    nx = np.empty(4)
+    ny = np.empty(4)
+    iz = np.empty(4)
+    du = np.empty(4)
+    dv = np.empty(4)
+    use = np.zeros(4, np.bool_)
+    for i in range(m):
+        fx0 = np.floor(x[i])
+        fy0 = np.floor(y[i])
+        x0 = int(fx0)
+        y0 = int(fy0)
+        if not (x0 >= 0 and y0 >= 0 and x0 + 1 < W and y0 + 1 < H):
+            continue
+        fx = x[i] - fx0
+        fy = y[i] - fy0
+        base = y0 * W + x0
+        qx = 0.0
+        qy = 0.0
+        front = np.nan
+        for c in range(4):
+            r = base + (c & 1) + (c >> 1) * W
+            nx[c] = maps[r, 0]
+            ny[c] = maps[r, 1]
+            iz[c] = maps[r, 2]
+            wgt = (fx if c & 1 else 1.0 - fx) * (fy if c >> 1 else 1.0 - fy)
+            qx += maps[r, 3] * wgt
+            qy += maps[r, 4] * wgt
+            if not np.isnan(iz[c]) and (np.isnan(front) or iz[c] > front):
+                front = iz[c]
+        near = (1 if fx >= 0.5 else 0) + (2 if fy >= 0.5 else 0)
+        iz_ref = iz[near] if np.isfinite(iz[near]) else front
+        # used corners: 1/z = a + b du + c dv by least squares on the centred du, dv (the
+        # corners often hold one and the same point where the cloud is sparser than the
+        # pixels; uncentred normal equations then cancel catastrophically)
+        s1 = 0.0
+        su = 0.0
+        sv = 0.0
+        t0 = 0.0
+        sup2 = 0.0
+        for c in range(4):
+            u = (nx[c] - qx) * f
+            v = (ny[c] - qy) * f
+            du[c] = u
+            dv[c] = v
+            use[c] = False
+            if abs(iz[c] - iz_ref) <= tol * iz_ref and u * u + v * v <= lim2:
+                use[c] = True
+                s1 += 1.0
+                su += u
+                sv += v
+                t0 += iz[c]
+                sup2 = max(sup2, u * u + v * v)
+        if s1 < 3:
+            continue
+        mu = su / s1
+        mv = sv / s1
+        mz = t0 / s1
+        suu = _RIDGE_PX2
+        svv = _RIDGE_PX2
+        suv = 0.0
+        t1 = 0.0
+        t2 = 0.0
+        for c in range(4):
+            if use[c]:
+                u = du[c] - mu
+                v = dv[c] - mv
+                z = iz[c] - mz
+                suu += u * u
+                svv += v * v
+                suv += u * v
+                t1 += u * z
+                t2 += v * z
+        det = suu * svv - suv * suv
+        b_ = (t1 * svv - t2 * suv) / det
+        c_ = (t2 * suu - t1 * suv) / det
+        a = mz - b_ * mu - c_ * mv
+        if not (a > 0 and np.isfinite(a)):
+            continue
+        depth = 1.0 / a
+        cx = qx * depth
+        cy = qy * depth
+        for k in range(3):
+            pts[i, k] = R[0, k] * cx + R[1, k] * cy + R[2, k] * depth + C[k]
+        support[i] = np.sqrt(sup2)
+        ok[i] = True
     return pts, support, ok
 
 
@@ -196,26 +233,41 @@ def _near_valid(rendering, valid_map: np.ndarray, radius: int) -> np.ndarray:
 
 def _nearest(xyz_map: np.ndarray, valid_map: np.ndarray, x: np.ndarray, y: np.ndarray,
              radius: int) -> np.ndarray:
-    """XYZ (M, 3) of the nearest valid pixel centre within ``radius`` px (NaN where none)."""
+    """XYZ (M, 3) of the nearest valid pixel centre within ``radius`` px (NaN where none;
+    ties: the first in row-major order of the offsets)."""
+    return _nearest_kernel(np.ascontiguousarray(xyz_map, np.float64), valid_map,
+                           np.ascontiguousarray(x, np.float64),
+                           np.ascontiguousarray(y, np.float64), int(radius))
+
+
+@njit(cache=True, nogil=True)
+def _nearest_kernel(xyz_map, valid_map, x, y, radius):
     H, W = valid_map.shape
-    xc, yc = np.rint(x).astype(np.int64), np.rint(y).astype(np.int64)
-    best = np.full(len(x), np.inf)
-    by = np.zeros(len(x), dtype=np.int64)
-    bx = np.zeros(len(x), dtype=np.int64)
+    m = x.shape[0]
+    out = np.full((m, 3), np.nan)
     lim = (radius + 0.5) ** 2
-    for dy in range(-radius, radius + 1):
-        for dx in range(-radius, radius + 1):
-            cx, cy = xc + dx, yc + dy
-            inside = (cx >= 0) & (cy >= 0) & (cx < W) & (cy < H)
-            cxs, cys = np.where(inside, cx, 0), np.where(inside, cy, 0)
-            d2 = (cx - x) ** 2 + (cy - y) ** 2
-            better = inside & valid_map[cys, cxs] & (d2 < best) & (d2 <= lim)
-            best = np.where(better, d2, best)
-            by = np.where(better, cys, by)
-            bx = np.where(better, cxs, bx)
-    out = np.full((len(x), 3), np.nan)
-    found = np.isfinite(best)
-    out[found] = xyz_map[by[found], bx[found]]
+    for i in range(m):
+        xc = int(np.rint(x[i]))
+        yc = int(np.rint(y[i]))
+        best = np.inf
+        bx = -1
+        by = -1
+        for dy in range(-radius, radius + 1):
+            cy = yc + dy
+            if cy < 0 or cy >= H:
+                continue
+            for dx in range(-radius, radius + 1):
+                cx = xc + dx
+                if cx < 0 or cx >= W or not valid_map[cy, cx]:
+                    continue
+                d2 = (cx - x[i]) ** 2 + (cy - y[i]) ** 2
+                if d2 < best and d2 <= lim:
+                    best = d2
+                    bx = cx
+                    by = cy
+        if bx >= 0:
+            for k in range(3):
+                out[i, k] = xyz_map[by, bx, k]
     return out
 
 
