@@ -7,7 +7,8 @@ import pytest
 
 from timelapse_velocity.errors import ConfigError, InputError
 from timelapse_velocity.tracking import (
-    TrackResult, batch_ranges, default_mask, grid_queries, make_tracker, patch_median, patch_queries,
+    FLAG_FB_FAIL, FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAME, TrackResult, batch_ranges,
+    default_mask, grid_queries, make_tracker, patch_flags, patch_median, patch_queries,
 )
 
 AUTHORS_GRID = REAL_DATA / "authors_pips_tracks/m220606170502705_raw_points1.txt"
@@ -58,6 +59,28 @@ def test_patch_queries_and_median():
     med = patch_median(xy, 5)
     np.testing.assert_allclose(med[:, 0], [[10, 20], [11, 22], [12, 24]], atol=1e-12)
     np.testing.assert_allclose(med[:, 1], [[50, 60]] * 3, atol=1e-12)
+
+
+def test_patch_flags_lost_only_without_a_majority():
+    """A 5 x 5 patch whose median rests on at least 13 usable points is usable, whatever the
+    other 12 did; with 12 or fewer it is lost. Other bits are the union of its points'."""
+    xy = np.zeros((4, 50, 2))
+    fl = np.zeros((4, 50), np.uint8)
+    fl[1, :12] = FLAG_LOST                  # frame 1: 13 of patch 0 usable
+    fl[1, 12] = FLAG_FB_FAIL
+    fl[2, :13] = FLAG_LOST                  # frame 2: 12 usable
+    xy[3, :6] = np.nan                      # frame 3: 6 NaN + 7 in an unstable frame
+    fl[3, 6:13] = FLAG_UNSTABLE_FRAME
+    fl[3, 30] = FLAG_INTERPOLATED           # patch 1: one interpolated point
+    out = patch_flags(fl, xy, 5)
+    assert out.shape == (4, 2)
+    assert out[0].tolist() == [0, 0]
+    assert out[1, 0] == FLAG_FB_FAIL        # usable, not lost
+    assert out[2, 0] & FLAG_LOST
+    assert out[3, 0] & FLAG_LOST and out[3, 0] & FLAG_UNSTABLE_FRAME
+    assert out[3, 1] == FLAG_INTERPOLATED and not out[:3, 1].any()
+    with pytest.raises(InputError, match="multiple of 25"):
+        patch_flags(fl[:, :30], xy[:, :30], 5)
 
 
 @pytest.mark.parametrize("n, b, overlap, expected", [

@@ -84,7 +84,7 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
     :func:`track_rows`: pixel positions in the reference frame, raw-frame positions,
     quality, flags, per-frame shift)."""
     from .stabilize import apply_homography, shift_correction
-    from .tracking import FLAG_UNSTABLE_FRAME, patch_median
+    from .tracking import FLAG_UNSTABLE_FRAME, patch_flags, patch_median
 
     tracker = _tracker(job.method, job.options)
     b, groups, Hm = job.index, job.groups, job.H
@@ -121,7 +121,7 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
             xy_k = patch_median(xy_k, job.patch)
             raw_k = patch_median(raw_k, job.patch)
             qual_k = np.nanmedian(qual_k.reshape(S, m, -1), axis=2)
-            fl_k = np.bitwise_or.reduce(fl_k.reshape(S, m, -1), axis=2)
+            fl_k = patch_flags(fl_k, res.xy[:, off:off + n], job.patch)
         parts.append(track_rows(b, kind, names, frames, xy_k, raw_k, qual_k, fl_k,
                                  base_id=b * 1_000_000 + off, shift=shift,
                                  zone=job.grid_zone if kind == "grid" else None))

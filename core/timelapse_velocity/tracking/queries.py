@@ -112,6 +112,30 @@ def patch_median(xy: np.ndarray, patch: int) -> np.ndarray:
     return centre0[None] + med
 
 
+def patch_flags(flags: np.ndarray, xy: np.ndarray, patch: int) -> np.ndarray:
+    """Flags of each patch's median trajectory: (S, M * patch**2) uint8 flags and
+    (S, M * patch**2, 2) positions -> (S, M) uint8.
+
+    FLAG_LOST when fewer than half of the patch's points are usable in that frame (finite,
+    neither lost nor in an unstable frame): the median of the rest is then not robust;
+    otherwise the patch is usable even though some of its points were lost. The other bits
+    (interpolated, unstable frame, forward-backward failure) are set when any point has them.
+    """
+    from .base import FLAG_LOST, FLAG_UNSTABLE_FRAME
+
+    flags = np.asarray(flags, np.uint8)
+    p2 = patch * patch
+    s, n = flags.shape
+    if n % p2:
+        raise InputError(f"expected a multiple of {p2} points for patch={patch}, got {n}", key="patch")
+    f = flags.reshape(s, n // p2, p2)
+    usable = np.isfinite(np.asarray(xy, np.float64)).all(axis=-1).reshape(s, n // p2, p2) \
+        & ((f & (FLAG_LOST | FLAG_UNSTABLE_FRAME)) == 0)
+    out = np.bitwise_or.reduce(f, axis=2) & np.uint8(~FLAG_LOST & 0xFF)
+    out[2 * usable.sum(axis=2) < p2] |= FLAG_LOST
+    return out
+
+
 def batch_ranges(n_frames: int, batch_frames: int, overlap: int = 1) -> list[tuple[int, int]]:
     """Split ``n_frames`` into batches of ``batch_frames`` -> [(start, stop)], stop exclusive.
 
