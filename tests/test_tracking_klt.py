@@ -140,6 +140,21 @@ def test_local_occlusion_interpolated_without_flagging_the_frame():
     assert np.nanmedian(err[4:]) <= 0.1
 
 
+def test_points_given_up_stay_flagged_lost():
+    """A point hidden for good is given up after max_gap frames; its later frames have no
+    position and say so (FLAG_LOST), like the frames before it was given up."""
+    frames, _ = sequence(10)
+    for f in frames[2:]:
+        f[20:90, 20:110] = 128                              # a snow patch from frame 2 on
+    q = grid_queries(320, 240, 300, margin=12)
+    hidden = (q[:, 0] > 40) & (q[:, 0] < 90) & (q[:, 1] > 40) & (q[:, 1] < 70)
+    res = make_tracker("klt", max_gap=3).track(frames, q)
+    assert hidden.sum() >= 5
+    assert np.isnan(res.xy[2:, hidden]).all()
+    assert (res.flags[2:, hidden] & FLAG_LOST).all()
+    assert not (res.flags[:, ~hidden] & FLAG_UNSTABLE_FRAME).any()
+
+
 def test_points_leaving_view_are_lost_not_invented():
     base = texture(320, 240, seed=5)
     frames = [np.clip(np.rint(render(base, np.zeros(2))), 0, 255).astype(np.uint8)] * 3

@@ -35,6 +35,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..errors import InputError, TrackingError
+from . import lucas_kanade
 from .base import FLAG_FB_FAIL, FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAME, TrackResult
 
 DEFAULT_OPTIONS: dict = {
@@ -80,23 +81,22 @@ DEFAULT_OPTIONS: dict = {
                                 # unusable frames only, e.g. fog: a point the LK passes missed
                                 # in a clear frame is rarely found by it)
     "max_gap": 4,               # give up a point missing for more frames than this (None: never)
+    "lk_backend": "numba",      # "numba": LK on pyramids built once per frame, frame 0's windows
+                                # sampled once per batch (lucas_kanade.py); "opencv":
+                                # cv2.calcOpticalFlowPyrLK (same algorithm, slower)
     "threads": 1,               # >1: LK calls with many points are split over this many threads
                                 # (capped by cv2.getNumThreads(); pays only on idle cores)
     "thread_min_points": 400,   # ... when they have at least this many points
 }
 
 
-def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 15,
-                    work: dict | None = None) -> np.ndarray:
+def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 15) -> np.ndarray:
     """Brightness-normalised copy of an (H, W) uint8 image (robust to gain/offset changes).
 
     "local": 128 + 40 (I - local mean) / (local std + 2), with mean and std over ``size`` px
-    boxes estimated at 1/4 resolution (a smooth gain/offset field); "clahe": OpenCV CLAHE.
-    ``work``: a dict that keeps the full-resolution float32 buffers between calls (fresh
-    12 MB arrays per 2048x1536 frame cost as much as the arithmetic). (LK gets the
-    normalised image itself: opencv-python 5.1 refuses the pyramid returned by
-    cv2.buildOpticalFlowPyramid, as tuple or list, with or without derivatives - "prevImg
-    is not a numerical tuple" - so each LK call builds its own.)
+    boxes estimated at 1/4 resolution (a smooth gain/offset field, applied at full
+    resolution in one pass: :func:`~.lucas_kanade.apply_gain_offset`); "clahe": OpenCV
+    CLAHE; "none": the image itself.
     """
     import cv2
 
@@ -117,16 +117,8 @@ def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 15,
     std = np.sqrt(np.maximum(sq - mean * mean, 0.0))
     gain = (40.0 / (std + 2.0)).astype(np.float32)   # sqrBoxFilter returns float64
     offset = (128.0 - mean * gain).astype(np.float32)
-    work = {} if work is None else work
-    if work.get("shape") != (h, w):
-        work.clear()
-        work.update(shape=(h, w), gain=np.empty((h, w), np.float32),
-                    offset=np.empty((h, w), np.float32), prod=np.empty((h, w), np.float32))
-    # (cv2 writes into dst only when its type and shape fit; use what it returns)
-    g = cv2.resize(gain, (w, h), dst=work["gain"], interpolation=cv2.INTER_LINEAR)
-    b = cv2.resize(offset, (w, h), dst=work["offset"], interpolation=cv2.INTER_LINEAR)
-    prod = cv2.multiply(gray, g, dst=work["prod"], dtype=cv2.CV_32F)
-    return cv2.add(prod, b, dtype=cv2.CV_8U)
+    return lucas_kanade.apply_gain_offset(np.ascontiguousarray(gray), gain, offset,
+                                          np.empty((h, w), np.uint8))
 
 
 def _patches(image: np.ndarray, xy: np.ndarray, half: int) -> np.ndarray:
@@ -201,7 +193,7 @@ class KLTTracker:
     """Pyramidal Lucas-Kanade tracker with re-detection; options: see ``DEFAULT_OPTIONS``."""
 
     #: changes whenever results change for the same inputs (cached batches are recomputed)
-    version = "2"
+    version = "3"
 
     def __init__(self, **options):
         unknown = set(options) - set(DEFAULT_OPTIONS)
@@ -210,40 +202,63 @@ class KLTTracker:
                              f"{sorted(DEFAULT_OPTIONS)}", key="tracking")
         self.options = {**DEFAULT_OPTIONS, **options}
         self.stats: list[dict] = []
+        if self.options["lk_backend"] not in ("numba", "opencv"):
+            raise InputError(f"unknown KLT lk_backend {self.options['lk_backend']!r}; expected "
+                             "'numba' or 'opencv'", key="tracking.lk_backend")
         if self.options["win"] % 2 == 0:
             self.options["win"] += 1
 
     # -- helpers -------------------------------------------------------------------
-    def _lk(self, img0, img1, p0, p1_guess, max_level=None, iterations=None):
-        """LK p0 -> p1 (n, 2) px from the guess; large calls are split over ``threads``
-        threads (cv2 releases the GIL; every point is tracked independently, so the result
-        is identical to one call)."""
-        import cv2
-
+    def _lk(self, pyr0, pyr1, p0, p1_guess, max_level=None, iterations=None, templates=None):
+        """LK p0 -> p1 (n, 2) px from the guess (pyr0/pyr1: :class:`~.lucas_kanade.Pyramid`
+        of the normalised frames) -> (p1, status (n,), patches (n, 2T+1, 2T+1) float32 of
+        pyr1 at p1, or None when the window is not the template size). ``templates``:
+        (:class:`~.lucas_kanade.Templates`, rows) - pyr0's windows at p0 sampled before.
+        Large calls are split over ``threads`` threads (the kernels release the GIL; every
+        point is tracked independently, so the result is identical to one call)."""
         o = self.options
-        win = (o["win"], o["win"])
         level = o["levels"] if max_level is None else max_level
-        a = p0.astype(np.float32).reshape(-1, 1, 2)
-        b = p1_guess.astype(np.float32).reshape(-1, 1, 2)
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
-                o["lk_iterations"] if iterations is None else iterations, o["lk_eps_px"])
+        iters = o["lk_iterations"] if iterations is None else iterations
+        a = np.ascontiguousarray(p0, np.float64).reshape(-1, 2)
+        b = np.ascontiguousarray(p1_guess, np.float64).reshape(-1, 2)
+        half = o["win"] // 2
+        shaped = half == o["template_half"]
 
-        def run(sl):
-            p1, st, _ = cv2.calcOpticalFlowPyrLK(img0, img1, a[sl], b[sl].copy(), winSize=win,
-                                                 maxLevel=level, criteria=crit,
-                                                 flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-            return p1.reshape(-1, 2), st.reshape(-1)
+        if o["lk_backend"] == "opencv":
+            import cv2
 
-        k = max(1, min(int(o["threads"]), cv2.getNumThreads()))
+            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iters, o["lk_eps_px"])
+
+            def run(sl):
+                p1, st, _ = cv2.calcOpticalFlowPyrLK(
+                    pyr0.image(0), pyr1.image(0), a[sl].astype(np.float32).reshape(-1, 1, 2),
+                    b[sl].astype(np.float32).reshape(-1, 1, 2), winSize=(o["win"], o["win"]),
+                    maxLevel=level, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+                return p1.reshape(-1, 2).astype(np.float64), st.reshape(-1).astype(bool), None
+        elif templates is not None and level == 0:
+            tm, rows = templates
+
+            def run(sl):
+                return tm.track(rows[sl], pyr1, b[sl], iterations=iters, eps=o["lk_eps_px"])
+        else:
+            def run(sl):
+                return lucas_kanade.track(pyr0, pyr1, a[sl], b[sl], half=half, max_level=level,
+                                          iterations=iters, eps=o["lk_eps_px"])
+
+        k = max(1, int(o["threads"]))
         n = len(a)
         if k > 1 and n >= o["thread_min_points"]:
             bounds = np.linspace(0, n, k + 1).astype(int)
             parts = list(self._pool().map(run, [slice(bounds[i], bounds[i + 1]) for i in range(k)]))
-            p1 = np.concatenate([x[0] for x in parts])
-            st = np.concatenate([x[1] for x in parts])
         else:
-            p1, st = run(slice(0, n))
-        return p1.astype(np.float64), st.astype(bool)
+            parts = [run(slice(0, n))]
+        p1 = np.concatenate([x[0] for x in parts])
+        st = np.concatenate([x[1] for x in parts])
+        patch = None
+        if shaped and parts[0][2] is not None:
+            size = 2 * half + 1
+            patch = np.concatenate([x[2] for x in parts]).reshape(n, size, size)
+        return p1, st, patch
 
     def __getstate__(self):
         # picklable for process pools / Dask: the thread pool is recreated on demand
@@ -263,19 +278,20 @@ class KLTTracker:
         return np.isfinite(p).all(axis=1) & (p[:, 0] >= 0) & (p[:, 0] <= w - 1) \
             & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
 
-    def _lk_fb(self, img0, img1, p0, guess, max_level=None, back_level=None):
-        """Forward LK p0 -> p1 and backward check; returns p1, ok, fb error (px).
+    def _lk_fb(self, pyr0, pyr1, p0, guess, max_level=None, back_level=None):
+        """Forward LK p0 -> p1 and backward check; returns p1, ok, fb error (px), patches of
+        pyr1 at p1 (or None, see :meth:`_lk`).
 
         The backward pass starts at p0 and only has to cover the forward-backward error; it
         runs on ``back_level`` pyramid levels (default: as many as the forward pass; fewer
         is cheaper, but a wrong forward result in a degraded frame is then more often
         confirmed)."""
-        p1, st1 = self._lk(img0, img1, p0, guess, max_level)
+        p1, st1, patch = self._lk(pyr0, pyr1, p0, guess, max_level)
         if back_level is None:
             back_level = self.options["levels"] if max_level is None else max_level
-        pb, st2 = self._lk(img1, img0, p1, p0, back_level)
+        pb, st2, _ = self._lk(pyr1, pyr0, p1, p0, back_level)
         fb = np.linalg.norm(pb - p0, axis=1)
-        return p1, st1 & st2 & np.isfinite(fb), fb
+        return p1, st1 & st2 & np.isfinite(fb), fb, patch
 
     # -- main ----------------------------------------------------------------------
     def track(self, frames: Sequence[np.ndarray], queries: np.ndarray, *,
@@ -323,13 +339,17 @@ class KLTTracker:
             return TrackResult(xy, quality, flags)
 
         half = o["template_half"]
-        norm: dict[int, np.ndarray] = {}
-        work: dict = {}
+        norm: dict[int, lucas_kanade.Pyramid] = {}
+
+        def get_pyr(t):
+            """Pyramid of normalised frame t (kept while frames t-1 and t need it)."""
+            if t not in norm:
+                norm[t] = lucas_kanade.Pyramid(
+                    normalize_frame(frame(t), o["normalize"], o["norm_size"]))
+            return norm[t]
 
         def get_norm(t):
-            if t not in norm:
-                norm[t] = normalize_frame(frame(t), o["normalize"], o["norm_size"], work)
-            return norm[t]
+            return get_pyr(t).image(0)
 
         alive = inside.copy()                 # still worth searching for
         last_t = np.zeros(n, int)
@@ -344,6 +364,11 @@ class KLTTracker:
         texture = tmpl0.reshape(n, -1).std(axis=1)   # contrast of each point's template
         misses = np.zeros(n, int)             # usable frames missed since the last observation
         nbr = self._neighbours(q)             # frame-0 neighbourhood (coherence checks)
+        anchor_level = min(o["anchor_levels"], o["levels"])
+        # frame 0's LK windows at the queries, sampled once for the anchored passes
+        anchors = None
+        if o["lk_backend"] != "opencv" and anchor_level == 0:
+            anchors = lucas_kanade.Templates(get_pyr(0), q, o["win"] // 2)
 
         # where the camera alone puts each query in each frame: motion + measured shift
         base = np.repeat(q[None], s, axis=0)
@@ -420,10 +445,11 @@ class KLTTracker:
                     """LK from frame 0 at the predictions -> (pred, ok, LK result, NCC) of
                     the points ``first``, NCC and positions of the ``ok`` ones only."""
                     pred = predict(first, t)
-                    pa, st = self._lk(get_norm(0), img_t, q[first], pred,
-                                      min(o["anchor_levels"], o["levels"]), o["anchor_iterations"])
+                    pa, st, patch = self._lk(get_pyr(0), get_pyr(t), q[first], pred, anchor_level,
+                                             o["anchor_iterations"],
+                                             None if anchors is None else (anchors, first))
                     ok = st & self._inside(pa, w, h) & (np.linalg.norm(pa - pred, axis=1) <= limit)
-                    patch = _patches(img_t, pa[ok], half)
+                    patch = _patches(img_t, pa[ok], half) if patch is None else patch[ok]
                     return (pred, ok, pa[ok], patch) + best_ncc(first[ok], patch)
 
                 pred, ok, pc, patch, c, pz = first_pass()
@@ -457,7 +483,7 @@ class KLTTracker:
             rest = seen[~accepted[seen]]
             if len(rest):
                 guess = predict(rest, t)
-                p1, ok, fb = self._lk_fb(get_norm(t - 1), img_t, last_p[rest], guess,
+                p1, ok, fb, patch = self._lk_fb(get_pyr(t - 1), get_pyr(t), last_p[rest], guess,
                                          max_level=min(o["chain_levels"], o["levels"]),
                                          back_level=o["levels"])
                 limit = o["search_px"] + 0.5 * np.linalg.norm(vel[rest], axis=1)
@@ -466,7 +492,7 @@ class KLTTracker:
                 fb_fail[rest[~ok]] = True
                 cand, pc = rest[ok], p1[ok]
                 if len(cand):
-                    patch = _patches(img_t, pc, half)
+                    patch = _patches(img_t, pc, half) if patch is None else patch[ok]
                     c, pz = best_ncc(cand, patch)
                     good = c >= o["ncc_min"]
                     take(cand[good], pc[good], patch[good], pz[good])
@@ -482,17 +508,17 @@ class KLTTracker:
             lap("chained")
             # 3) points missing since an earlier frame (fog, occlusion): LK from frame 0
             #    on the whole pyramid at the prediction, forward-backward and NCC checked
-            def recover(miss, img_from, p_from, far):
+            def recover(miss, pyr_from, p_from, far):
                 """LK of points miss from (img_from, p_from) to their predictions in frame
                 t, forward-backward, jump (``far`` px) and NCC >= recover_ncc checked ->
                 how many were accepted."""
                 pred = predict(miss, t)
-                p1, ok, fb = self._lk_fb(img_from, img_t, p_from, pred)
+                p1, ok, fb, patch = self._lk_fb(pyr_from, get_pyr(t), p_from, pred)
                 ok &= (fb <= o["fb_max_px"]) & self._inside(p1, w, h) \
                     & (np.linalg.norm(p1 - pred, axis=1) <= far)
                 if not ok.any():
                     return 0
-                patch = _patches(img_t, p1[ok], half)
+                patch = _patches(img_t, p1[ok], half) if patch is None else patch[ok]
                 c, pz = best_ncc(miss[ok], patch)
                 good = c >= o["recover_ncc"]
                 take(miss[ok][good], p1[ok][good], patch[good], pz[good])
@@ -502,12 +528,12 @@ class KLTTracker:
                                   & (last_t < t - 1))
             if len(miss) >= o["min_batch_points"]:
                 far = o["search_px"] + 0.5 * np.linalg.norm(vel[miss], axis=1) * (t - last_t[miss])
-                count["n_recovered"] = recover(miss, get_norm(0), q[miss], far)
+                count["n_recovered"] = recover(miss, get_pyr(0), q[miss], far)
             # 3b) missing in frame t-1 only, appearance changed since frame 0: LK from t-2
             miss = np.flatnonzero(alive & (misses <= 1) & ~accepted & (last_t == t - 2))
             if len(miss) >= o["min_batch_points"]:
                 far = o["search_px"] + np.linalg.norm(vel[miss], axis=1)
-                count["n_gap_recovered"] = recover(miss, get_norm(t - 2), last_p[miss], far)
+                count["n_gap_recovered"] = recover(miss, get_pyr(t - 2), last_p[miss], far)
             lap("recovered")
             # 4) template re-detection (frame-0 and last-good templates) of points missing
             #    since an earlier frame, in a window around the prediction; by default only
@@ -581,6 +607,9 @@ class KLTTracker:
             lap("commit")
             if progress is not None:
                 progress(t, s - 1)
+        # points given up (missing for more than max_gap frames) have no position from then
+        # on: lost, like those still searched for
+        flags[~np.isfinite(xy).all(axis=2)] |= FLAG_LOST
         return TrackResult(xy, quality, flags)
 
     def _camera_jump(self, img0, img_t, q, idx, pred, texture):

@@ -1,0 +1,298 @@
+"""Pyramidal Lucas-Kanade on shared pyramids (numba kernels).
+
+OpenCV's ``calcOpticalFlowPyrLK`` rebuilds both pyramids and the derivative images of the
+first image at every call, and re-samples the first image's windows every time; its Python
+binding refuses prebuilt pyramids. Here a frame's pyramid and Scharr derivatives are built
+once (:class:`Pyramid`) and the windows of the first image ("templates": intensities,
+derivatives and the 2x2 normal matrix) can be sampled once and reused in every frame of a
+batch (:func:`sample_templates`, :func:`iterate`) - frame 0's windows at the query points do
+not change within a batch.
+
+The algorithm follows OpenCV's (Bouguet's) formulation: window of (2 half + 1)^2 px, no
+weighting, derivatives Scharr / 32 of the first image sampled bilinearly at the window
+positions, Gauss-Newton steps until a step is shorter than ``eps`` px or ``iterations``
+were made, a half step back when two steps cancel, a point whose normal matrix has a
+minimum eigenvalue below ``min_eig`` (per window pixel) or that leaves the image fails.
+Pixels (x, y) = (column, row), origin at the centre of the top-left pixel; level l of a
+pyramid has coordinates p / 2**l. Images are (H, W) uint8, windows are sampled bilinearly
+with the border replicated.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+MIN_EIG = 1e-4      # OpenCV's default minEigThreshold (per window pixel, intensity^2/px^2)
+# reordered and fused float arithmetic (vectorised sums), but NaN/inf kept meaningful: the
+# kernels test for them (full ``fastmath`` would let LLVM drop those tests)
+_FAST = {"contract", "reassoc", "arcp", "nsz", "afn"}
+
+
+class Pyramid:
+    """Gaussian pyramid (cv2.pyrDown) of one (H, W) uint8 image, built lazily as levels
+    are asked for."""
+
+    def __init__(self, image: np.ndarray):
+        self.images = [np.ascontiguousarray(image)]
+
+    def image(self, l: int) -> np.ndarray:
+        """(H / 2**l, W / 2**l) uint8 level l."""
+        import cv2
+
+        while len(self.images) <= l:
+            self.images.append(cv2.pyrDown(self.images[-1]))
+        return self.images[l]
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _window(img, x, y, half, out, scale):
+    """Sample the (2 half + 1)^2 window of img centred on (x, y) into out (flat, float32),
+    multiplied by scale; bilinear, border replicated."""
+    h, w = img.shape
+    fx0 = np.floor(x)
+    fy0 = np.floor(y)
+    ax = np.float32(x - fx0)
+    ay = np.float32(y - fy0)
+    sc = np.float32(scale)
+    w00 = (np.float32(1.0) - ax) * (np.float32(1.0) - ay) * sc
+    w01 = ax * (np.float32(1.0) - ay) * sc
+    w10 = (np.float32(1.0) - ax) * ay * sc
+    w11 = ax * ay * sc
+    x0 = int(fx0) - half
+    y0 = int(fy0) - half
+    size = 2 * half + 1
+    if x0 >= 0 and y0 >= 0 and x0 + size < w and y0 + size < h:
+        for r in range(size):
+            ra = img[y0 + r, x0:x0 + size + 1]
+            rb = img[y0 + r + 1, x0:x0 + size + 1]
+            o = out[r * size:(r + 1) * size]
+            for c in range(size):
+                o[c] = (w00 * np.float32(ra[c]) + w01 * np.float32(ra[c + 1])
+                        + w10 * np.float32(rb[c]) + w11 * np.float32(rb[c + 1]))
+    else:
+        k = 0
+        for r in range(size):
+            ya = min(max(y0 + r, 0), h - 1)
+            yb = min(max(y0 + r + 1, 0), h - 1)
+            for c in range(size):
+                xa = min(max(x0 + c, 0), w - 1)
+                xb = min(max(x0 + c + 1, 0), w - 1)
+                out[k] = (w00 * np.float32(img[ya, xa]) + w01 * np.float32(img[ya, xb])
+                          + w10 * np.float32(img[yb, xa]) + w11 * np.float32(img[yb, xb]))
+                k += 1
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def sample_templates(img, pts, half, min_eig):
+    """Windows of the first image at pts (n, 2) px of this level -> (T, DX, DY) each
+    (n, (2 half + 1)^2) float32 (intensity, gradient per px: Scharr / 32 of the
+    interpolated window, which equals the interpolated Scharr image), the normal matrices
+    A (n, 3) float64 [sum DX^2, sum DX DY, sum DY^2] and ok (n,) bool (finite, inside the
+    image, minimum eigenvalue >= min_eig per window pixel)."""
+    n = pts.shape[0]
+    h, w = img.shape
+    size = 2 * half + 1
+    m = size * size
+    big = size + 2
+    buf = np.empty(big * big, np.float32)
+    T = np.zeros((n, m), np.float32)
+    DX = np.zeros((n, m), np.float32)
+    DY = np.zeros((n, m), np.float32)
+    A = np.zeros((n, 3))
+    ok = np.zeros(n, np.bool_)
+    c3 = np.float32(3.0 / 32.0)
+    c10 = np.float32(10.0 / 32.0)
+    for i in range(n):
+        x = pts[i, 0]
+        y = pts[i, 1]
+        if not (np.isfinite(x) and np.isfinite(y)) or x < 0 or y < 0 or x > w - 1 or y > h - 1:
+            continue
+        _window(img, x, y, half + 1, buf, 1.0)
+        ti = T[i]
+        gx = DX[i]
+        gy = DY[i]
+        a11 = np.float32(0.0)
+        a12 = np.float32(0.0)
+        a22 = np.float32(0.0)
+        for r in range(size):
+            up = buf[r * big:(r + 1) * big]
+            mid = buf[(r + 1) * big:(r + 2) * big]
+            lo = buf[(r + 2) * big:(r + 3) * big]
+            for c in range(size):
+                k = r * size + c
+                ti[k] = mid[c + 1]
+                vx = (c3 * (up[c + 2] - up[c] + lo[c + 2] - lo[c])
+                      + c10 * (mid[c + 2] - mid[c]))
+                vy = (c3 * (lo[c] - up[c] + lo[c + 2] - up[c + 2])
+                      + c10 * (lo[c + 1] - up[c + 1]))
+                gx[k] = vx
+                gy[k] = vy
+                a11 += vx * vx
+                a12 += vx * vy
+                a22 += vy * vy
+        A[i, 0] = a11
+        A[i, 1] = a12
+        A[i, 2] = a22
+        e = (a11 + a22 - np.sqrt((a11 - a22) ** 2 + 4.0 * a12 * a12)) / (2.0 * m)
+        ok[i] = e >= min_eig
+    return T, DX, DY, A, ok
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def iterate(T, DX, DY, A, ok, idx, img, pts, half, iterations, eps, final, patch):
+    """Gauss-Newton LK of templates idx (m,) (rows of T/DX/DY/A/ok) in img; pts (m, 2) px:
+    start in, result out (updated in place). Returns status (m,) bool (False: template
+    not usable or the point left the image; with ``final`` False a point outside only
+    stops, as on the coarse levels of a pyramid). With ``final``, patch (m, T.shape[1])
+    receives img's window at the result."""
+    h, w = img.shape
+    mlen = T.shape[1]
+    buf = np.empty(mlen, np.float32)
+    status = np.zeros(idx.shape[0], np.bool_)
+    for j in range(idx.shape[0]):
+        i = idx[j]
+        if not ok[i]:
+            continue
+        a11 = A[i, 0]
+        a12 = A[i, 1]
+        a22 = A[i, 2]
+        det = a11 * a22 - a12 * a12
+        if det < 1.1920929e-07:
+            continue
+        x = pts[j, 0]
+        y = pts[j, 1]
+        good = True
+        px = 0.0
+        py = 0.0
+        for it in range(iterations):
+            if not (x >= -half and y >= -half and x < w + half and y < h + half):
+                good = False
+                break
+            _window(img, x, y, half, buf, 1.0)
+            b1 = np.float32(0.0)
+            b2 = np.float32(0.0)
+            ti = T[i]
+            gxi = DX[i]
+            gyi = DY[i]
+            for k in range(mlen):
+                d = buf[k] - ti[k]
+                b1 += d * gxi[k]
+                b2 += d * gyi[k]
+            sx = (a12 * b2 - a22 * b1) / det
+            sy = (a12 * b1 - a11 * b2) / det
+            x += sx
+            y += sy
+            if sx * sx + sy * sy <= eps * eps:
+                break
+            if it > 0 and abs(sx + px) < 0.01 and abs(sy + py) < 0.01:
+                x -= 0.5 * sx
+                y -= 0.5 * sy
+                break
+            px = sx
+            py = sy
+        pts[j, 0] = x
+        pts[j, 1] = y
+        if final:
+            good = good and x >= 0 and y >= 0 and x <= w - 1 and y <= h - 1
+            if good:
+                _window(img, x, y, half, patch[j], 1.0)
+        status[j] = good
+    return status
+
+
+def track(pyr0: Pyramid, pyr1: Pyramid, p0: np.ndarray, guess: np.ndarray, *, half: int,
+          max_level: int, iterations: int, eps: float, min_eig: float = MIN_EIG):
+    """LK p0 (n, 2) px in pyr0 -> (p1 (n, 2) float64, status (n,) bool, patch (n, (2 half
+    + 1)^2) float32 window of pyr1's level-0 image at p1), coarse to fine from guess (n, 2)."""
+    p0 = np.ascontiguousarray(p0, np.float64).reshape(-1, 2)
+    cur = np.ascontiguousarray(guess, np.float64).reshape(-1, 2) / 2.0 ** max_level
+    n = len(p0)
+    idx = np.arange(n)
+    patch = np.zeros((n, (2 * half + 1) ** 2), np.float32)
+    status = np.ones(n, bool)
+    for l in range(max_level, -1, -1):
+        T, DX, DY, A, ok = sample_templates(pyr0.image(l), p0 / 2.0 ** l, half, min_eig)
+        st = iterate(T, DX, DY, A, ok, idx, pyr1.image(l), cur, half, iterations, eps,
+                     l == 0, patch)
+        if l > 0:
+            cur *= 2.0          # (coarse levels only move points: status from level 0)
+        else:
+            status &= st
+    return cur, status, patch
+
+
+class Templates:
+    """Level-0 windows of one image at fixed points (N, 2) px, sampled once and reused:
+    :meth:`track` runs LK of any subset of them into another image."""
+
+    def __init__(self, pyr: Pyramid, pts: np.ndarray, half: int, min_eig: float = MIN_EIG):
+        self.half = half
+        self.pts = np.ascontiguousarray(pts, np.float64).reshape(-1, 2)
+        self.T, self.DX, self.DY, self.A, self.ok = sample_templates(
+            pyr.image(0), self.pts, half, min_eig)
+
+    def track(self, idx: np.ndarray, pyr1: Pyramid, guess: np.ndarray, *, iterations: int,
+              eps: float):
+        """LK of points idx (m,) from their guesses (m, 2) px in pyr1's level 0 ->
+        (p1 (m, 2), status (m,), patch (m, (2 half + 1)^2) float32 at p1)."""
+        idx = np.ascontiguousarray(idx, np.int64)
+        cur = np.array(guess, np.float64).reshape(-1, 2)
+        patch = np.zeros((len(idx), self.T.shape[1]), np.float32)
+        st = iterate(self.T, self.DX, self.DY, self.A, self.ok, idx, pyr1.image(0), cur,
+                     self.half, iterations, eps, True, patch)
+        return cur, st, patch
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def apply_gain_offset(gray, gain, offset, out):
+    """out (H, W) uint8 = saturate(round(gray * G + B)), G and B the (h, w) float32 fields
+    gain/offset upsampled bilinearly to (H, W) (pixel centres aligned, edges clamped: as
+    cv2.resize INTER_LINEAR). One pass over the image."""
+    H, W = gray.shape
+    h, w = gain.shape
+    sx = w / W
+    sy = h / H
+    x0 = np.empty(W, np.int64)
+    x1 = np.empty(W, np.int64)
+    fx = np.empty(W, np.float32)
+    for c in range(W):
+        u = (c + 0.5) * sx - 0.5
+        if u < 0.0:
+            u = 0.0
+        i = min(int(u), w - 1)
+        x0[c] = i
+        x1[c] = min(i + 1, w - 1)
+        fx[c] = u - i
+    rows_g = np.empty((2, W), np.float32)
+    rows_b = np.empty((2, W), np.float32)
+    last = -1
+    for r in range(H):
+        v = (r + 0.5) * sy - 0.5
+        if v < 0.0:
+            v = 0.0
+        j = min(int(v), h - 1)
+        fy = np.float32(v - j)
+        if j != last:       # the two small rows, interpolated to full width
+            for k in range(2):
+                jj = min(j + k, h - 1)
+                g = gain[jj]
+                b = offset[jj]
+                rg = rows_g[k]
+                rb = rows_b[k]
+                for c in range(W):
+                    a = fx[c]
+                    rg[c] = g[x0[c]] + a * (g[x1[c]] - g[x0[c]])
+                    rb[c] = b[x0[c]] + a * (b[x1[c]] - b[x0[c]])
+            last = j
+        src = gray[r]
+        dst = out[r]
+        g0 = rows_g[0]
+        g1 = rows_g[1]
+        b0 = rows_b[0]
+        b1 = rows_b[1]
+        for c in range(W):
+            val = (g0[c] + fy * (g1[c] - g0[c])) * np.float32(src[c]) \
+                + (b0[c] + fy * (b1[c] - b0[c])) + np.float32(0.5)
+            val = min(max(val, np.float32(0.0)), np.float32(255.0))
+            dst[c] = np.uint8(val)
+    return out
