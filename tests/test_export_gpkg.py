@@ -128,6 +128,37 @@ def test_tracks_mean_velocity(gpkg):
     assert all(len(g.coords) == 4 for g in df.geometry)
 
 
+def test_tracks_layer_groups_valid_positions_per_batch_and_track():
+    """Lines over each (batch, track_id)'s valid, finite positions in frame order; tracks
+    with fewer than two are left out; means without outlier intervals."""
+    from timelapse_velocity.export.gpkg import tracks_layer
+
+    t3, vel = make_frames(n_tracks=3, n_frames=4)
+    second = t3.assign(batch=1, frame=t3["frame"] + 3, H=t3["H"] - 1.0)   # same ids, batch 1
+    t3 = pd.concat([t3, second], ignore_index=True)
+    t3.loc[(t3.batch == 0) & (t3.track_id == 1) & (t3.frame == 2), "valid"] = False
+    t3.loc[(t3.batch == 0) & (t3.track_id == 2) & (t3.frame == 3), "E"] = np.nan
+    t3.loc[(t3.batch == 1) & (t3.track_id == 0) & (t3.frame > 3), "valid"] = False  # 1 left
+    t3.loc[(t3.batch == 1) & (t3.track_id == 2), "name"] = "TS05"
+    t3 = t3.sample(frac=1.0, random_state=3)                                   # any order
+    vel = vel.assign(outlier=False)
+    vel.loc[vel.index[vel.track_id == 1][0], ["outlier", "v3d_m_per_day"]] = [True, 99.0]
+    lay = tracks_layer(t3, vel, "EPSG:2056")
+    keys = list(zip(lay["batch"], lay["track_id"]))
+    assert keys == [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2)]                  # (1, 0) left out
+    assert lay["n_frames"].tolist() == [4, 3, 3, 4, 4]
+    assert lay.loc[4, "name"] == "TS05" and pd.isna(lay.loc[1, "name"])
+    line = np.asarray(lay.geometry.iloc[1].coords)                           # (0, 1) without frame 2
+    g = t3[(t3.batch == 0) & (t3.track_id == 1) & (t3.frame != 2)].sort_values("frame")
+    np.testing.assert_allclose(line, g[["E", "N", "H"]].to_numpy())
+    assert lay.loc[1, "t_start"] == g["time"].iloc[0] and lay.loc[1, "t_end"] == g["time"].iloc[-1]
+    np.testing.assert_allclose(lay.loc[1, "d3d_total_m"],
+                               np.linalg.norm(line[-1] - line[0]), rtol=1e-12)
+    ok = vel[(vel.track_id == 1) & ~vel.outlier]
+    assert lay.loc[1, "v3d_mean_m_per_day"] == pytest.approx(ok["v3d_m_per_day"].mean(), abs=1e-12)
+    assert np.isnan(lay.loc[3, "v3d_mean_m_per_day"])                       # no batch-1 intervals
+
+
 def test_layer_styles_and_metadata(gpkg):
     path, _, _ = gpkg
     layers = dict(pyogrio.list_layers(path))

@@ -183,32 +183,41 @@ def tracks_layer(tracks3d: pd.DataFrame, velocities: pd.DataFrame, crs: str, pat
         cols = [c for c in ("v3d_m_per_day", "vh_m_per_day") if c in v.columns]
         vmean = v.groupby(["batch", "track_id"])[cols].mean()
 
-    rows, geoms = [], []
-    for (batch, tid), g in t.groupby(["batch", "track_id"], sort=True):
-        if len(g) < 2:
-            continue
-        xyz = g[["E", "N", "H"]].to_numpy(float)
-        geoms.append(shapely.linestrings(xyz))
-        row = {"batch": int(batch), "track_id": int(tid),
-               "kind": str(g["kind"].iloc[0]) if "kind" in g else None,
-               "name": (None if "name" not in g or pd.isna(g["name"].iloc[0])
-                        else str(g["name"].iloc[0])),
-               "n_frames": int(len(g)),
-               "t_start": g["time"].iloc[0], "t_end": g["time"].iloc[-1],
-               "d3d_total_m": float(np.linalg.norm(xyz[-1] - xyz[0])),
-               "v3d_mean_m_per_day": np.nan, "vh_mean_m_per_day": np.nan}
-        if vmean is not None and (batch, tid) in vmean.index:
-            for c in vmean.columns:
-                row[c.replace("_m_per_day", "_mean_m_per_day")] = float(vmean.loc[(batch, tid), c])
-        rows.append(row)
-    cols = ["batch", "track_id", "kind", "name", "n_frames", "t_start", "t_end",
-            "v3d_mean_m_per_day", "vh_mean_m_per_day", "d3d_total_m"]
-    df = pd.DataFrame(rows, columns=cols)
+    # one pass over the sorted rows: group boundaries, then all lines in one shapely call
+    bt = t["batch"].to_numpy(np.int64)
+    tid = t["track_id"].to_numpy(np.int64)
+    new_group = np.ones(len(t), bool)
+    new_group[1:] = (bt[1:] != bt[:-1]) | (tid[1:] != tid[:-1])
+    starts = np.flatnonzero(new_group)
+    sizes = np.diff(np.append(starts, len(t)))
+    keep = sizes >= 2
+    rows_of = np.flatnonzero(np.repeat(keep, sizes))      # rows of the tracks kept
+    starts, sizes = starts[keep], sizes[keep]
+    ends = starts + sizes - 1
+    group = np.repeat(np.arange(len(starts)), sizes)
+    xyz = t[["E", "N", "H"]].to_numpy(float)
+    geoms = shapely.linestrings(xyz[rows_of], indices=group) if len(starts) else []
+    first = t.iloc[starts]
+    df = pd.DataFrame({
+        "batch": bt[starts], "track_id": tid[starts],
+        "kind": (first["kind"].astype(str).to_numpy() if "kind" in t else None),
+        "name": ([None if pd.isna(x) else str(x) for x in first["name"]] if "name" in t
+                 else None),
+        "n_frames": sizes.astype(np.int64),
+        "t_start": first["time"].to_numpy(), "t_end": t["time"].iloc[ends].to_numpy(),
+        "v3d_mean_m_per_day": np.nan, "vh_mean_m_per_day": np.nan,
+        "d3d_total_m": np.linalg.norm(xyz[ends] - xyz[starts], axis=1),
+    })
+    if vmean is not None and len(df):
+        got = vmean.reindex(pd.MultiIndex.from_arrays([df["batch"], df["track_id"]]))
+        for c in vmean.columns:
+            df[c.replace("_m_per_day", "_mean_m_per_day")] = got[c].to_numpy(float)
     df["t_start"] = pd.to_datetime(df["t_start"], utc=True)
     df["t_end"] = pd.to_datetime(df["t_end"], utc=True)
     for c in ("batch", "track_id", "n_frames"):
         df[c] = df[c].astype("int64")
-    return gpd.GeoDataFrame(df, geometry=geoms if geoms else np.array([], dtype=object), crs=crs)
+    return gpd.GeoDataFrame(df, geometry=geoms if len(starts) else np.array([], dtype=object),
+                            crs=crs)
 
 
 #: Columns an empty lod / validation table still gets (so the layer exists with its schema).
