@@ -90,3 +90,17 @@ def test_usage_error_exit_code():
     with pytest.raises(SystemExit) as ei:
         main(["run"])
     assert ei.value.code == 2
+
+
+def test_python_dash_m_runs_the_command(scene):
+    """``python -m timelapse_velocity check`` = ``timelapse-velocity check``: same exit code,
+    same message for a project with a missing image folder."""
+    import subprocess
+    import sys
+
+    text = (scene / "project.toml").read_text().replace('dir = "images"', 'dir = "no_such_dir"')
+    (scene / "project.toml").write_text(text)
+    r = subprocess.run([sys.executable, "-m", "timelapse_velocity", "check",
+                        str(scene / "project.toml")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == main(["check", str(scene / "project.toml")]) != 0
+    assert "[images.dir]" in r.stderr + r.stdout and "not found" in r.stderr + r.stdout
