@@ -1,8 +1,10 @@
-"""Classical default tracker: pyramidal Lucas-Kanade (cv2.calcOpticalFlowPyrLK) anchored to
-frame 0, with forward-backward checks, neighbour coherence and re-detection after fog.
+"""Classical default tracker: pyramidal Lucas-Kanade (``lucas_kanade.py``, OpenCV's algorithm)
+anchored to frame 0, with forward-backward checks, neighbour coherence and re-detection
+after fog.
 
 Images are brightness-normalised once each (local mean/std: gain/offset changes do not
-matter). Predictions follow the camera (``motion`` from stabilisation, plus each frame's
+matter) and their pyramids built once; frame 0's LK windows at the queries are sampled once
+per batch. Predictions follow the camera (``motion`` from stabilisation, plus each frame's
 residual global shift measured on the points confirmed first) and each point's own motion.
 Per frame t, a cascade - one cheap pass settles most points, the checks run on the rest:
 1. anchored pass, points seen in t-1 or t-2: LK from frame 0 at full resolution from the
@@ -85,7 +87,7 @@ DEFAULT_OPTIONS: dict = {
                                 # sampled once per batch (lucas_kanade.py); "opencv":
                                 # cv2.calcOpticalFlowPyrLK (same algorithm, slower)
     "threads": 1,               # >1: LK calls with many points are split over this many threads
-                                # (capped by cv2.getNumThreads(); pays only on idle cores)
+                                # (pays only on idle cores)
     "thread_min_points": 400,   # ... when they have at least this many points
 }
 
@@ -484,8 +486,8 @@ class KLTTracker:
             if len(rest):
                 guess = predict(rest, t)
                 p1, ok, fb, patch = self._lk_fb(get_pyr(t - 1), get_pyr(t), last_p[rest], guess,
-                                         max_level=min(o["chain_levels"], o["levels"]),
-                                         back_level=o["levels"])
+                                                max_level=min(o["chain_levels"], o["levels"]),
+                                                back_level=o["levels"])
                 limit = o["search_px"] + 0.5 * np.linalg.norm(vel[rest], axis=1)
                 ok &= (fb <= o["fb_max_px"]) & self._inside(p1, w, h) \
                     & (np.linalg.norm(p1 - guess, axis=1) <= limit)
@@ -509,7 +511,7 @@ class KLTTracker:
             # 3) points missing since an earlier frame (fog, occlusion): LK from frame 0
             #    on the whole pyramid at the prediction, forward-backward and NCC checked
             def recover(miss, pyr_from, p_from, far):
-                """LK of points miss from (img_from, p_from) to their predictions in frame
+                """LK of points miss from (pyr_from, p_from) to their predictions in frame
                 t, forward-backward, jump (``far`` px) and NCC >= recover_ncc checked ->
                 how many were accepted."""
                 pred = predict(miss, t)

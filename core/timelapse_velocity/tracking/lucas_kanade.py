@@ -2,20 +2,20 @@
 
 OpenCV's ``calcOpticalFlowPyrLK`` rebuilds both pyramids and the derivative images of the
 first image at every call, and re-samples the first image's windows every time; its Python
-binding refuses prebuilt pyramids. Here a frame's pyramid and Scharr derivatives are built
-once (:class:`Pyramid`) and the windows of the first image ("templates": intensities,
-derivatives and the 2x2 normal matrix) can be sampled once and reused in every frame of a
-batch (:func:`sample_templates`, :func:`iterate`) - frame 0's windows at the query points do
-not change within a batch.
+binding refuses prebuilt pyramids. Here a frame's pyramid is built once (:class:`Pyramid`)
+and the windows of the first image ("templates": intensities, derivatives and the 2x2
+normal matrix, :func:`sample_templates`) can be sampled once and reused in every frame of a
+batch (:class:`Templates`, :func:`iterate`) - frame 0's windows at the query points do not
+change within a batch.
 
 The algorithm follows OpenCV's (Bouguet's) formulation: window of (2 half + 1)^2 px, no
-weighting, derivatives Scharr / 32 of the first image sampled bilinearly at the window
-positions, Gauss-Newton steps until a step is shorter than ``eps`` px or ``iterations``
-were made, a half step back when two steps cancel, a point whose normal matrix has a
-minimum eigenvalue below ``min_eig`` (per window pixel) or that leaves the image fails.
-Pixels (x, y) = (column, row), origin at the centre of the top-left pixel; level l of a
-pyramid has coordinates p / 2**l. Images are (H, W) uint8, windows are sampled bilinearly
-with the border replicated.
+weighting, derivatives Scharr / 32 of the first image at the window positions (computed on
+the bilinearly sampled window, which equals sampling the Scharr image), Gauss-Newton steps
+until a step is shorter than ``eps`` px or ``iterations`` were made, a half step back when
+two steps cancel; a point whose normal matrix has a minimum eigenvalue below ``min_eig``
+(per window pixel) or that leaves the image fails. Pixels (x, y) = (column, row), origin at
+the centre of the top-left pixel; level l of a pyramid has coordinates p / 2**l. Images are
+(H, W) uint8, windows are sampled bilinearly with the border replicated.
 """
 from __future__ import annotations
 
