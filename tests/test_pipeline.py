@@ -77,6 +77,38 @@ def test_median_moving_velocity_within_25_percent_of_truth(sample_run):
     assert abs(c["median_error_pct"]) <= 25.0, c
 
 
+def test_stabilisation_masks_the_moving_zone(sample_run):
+    """The homographies rest on the usable area without the moving zone: no reference pixel
+    whose rendered ground lies in the moving polygon is in work/stabilize_mask.png; stable
+    ground away from it is."""
+    import json
+
+    import cv2
+
+    from timelapse_velocity.render import Rendering
+    from timelapse_velocity.zones import assign_zones, read_zones
+
+    d, project = sample_run
+    work = project.work_dir
+    stab = cv2.imread(str(work / "stabilize_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    usable = cv2.imread(str(work / "mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    r = Rendering.load_npz(work / "reference_render.npz")
+    zones = read_zones(d / "zones.gpkg", project_crs="EPSG:2056")
+    iy, ix = np.nonzero(r.valid & usable)
+    label = assign_zones(r.xyz[iy, ix, 0], r.xyz[iy, ix, 1], zones)
+    assert (label == "moving").sum() > 1000
+    assert not stab[iy, ix][label == "moving"].any()
+    assert not (stab & ~usable).any()
+    # stable ground farther than the dilation (1 % of the width) from the moving zone: kept
+    moving = np.zeros_like(usable)
+    moving[iy[label == "moving"], ix[label == "moving"]] = True
+    far = cv2.distanceTransform((~moving).astype(np.uint8), cv2.DIST_L2, 5) > 0.02 * r.valid.shape[1]
+    stable = label == "stable"
+    assert stab[iy, ix][stable & far[iy, ix]].mean() > 0.99
+    summary = json.loads((work / "state" / "stabilize.json").read_text())["summary"]
+    assert 0.02 < summary["moving_masked_fraction"] < 0.9
+
+
 def test_second_run_does_no_work(sample_run):
     d, project = sample_run
     results = run(project)

@@ -1,6 +1,6 @@
 """The processing pipeline: stages, artifacts, resume.
 
-Stages run in order ``frames -> stabilize -> register -> track -> georeference ->
+Stages run in order ``frames -> register -> stabilize -> track -> georeference ->
 kinematics -> validate -> export``. Each writes its artifacts under ``<output_dir>/work/``
 atomically and records a state file ``work/state/<stage>.json`` with the fingerprint of its
 inputs (its config sections, its input files, the tokens of the upstream stages). A stage
@@ -33,13 +33,13 @@ from .io_utils import atomic_write_json, write_parquet
 
 log = logging.getLogger(__name__)
 
-STAGES = ("frames", "stabilize", "register", "track", "georeference", "kinematics",
+STAGES = ("frames", "register", "stabilize", "track", "georeference", "kinematics",
           "validate", "export")
 
 #: config sections whose values each stage depends on
 STAGE_SECTIONS = {
     "frames": ("images",),
-    "stabilize": ("images",),
+    "stabilize": ("images", "zones"),
     "register": ("camera", "pointcloud", "registration", "project", "zones"),
     "track": ("tracking", "zones", "validation"),
     "georeference": ("registration",),
@@ -152,7 +152,7 @@ def read_state(ctx: Context, stage: str) -> dict | None:
 #: images do not re-register the camera.
 STAGE_UPSTREAM = {
     "frames": (),
-    "stabilize": ("frames",),
+    "stabilize": ("frames", "register"),   # the moving zones are masked via the rendering
     "register": (),
     "track": ("frames", "stabilize", "register"),
     "georeference": ("register", "track"),

@@ -125,9 +125,39 @@ def stage_frames(ctx):
     return [out], summary
 
 
+def moving_zone_mask(ctx, shape: tuple[int, int]) -> np.ndarray | None:
+    """(H, W) bool: reference-frame pixels whose rendered ground (register's
+    reference_render.npz) lies in a zone other than ``stable``, looked up every 4 px and
+    dilated by 1 % of the image width (ground moving out of its polygon, edges); None
+    without zones. Shape (H, W) must be the reference frame's."""
+    import cv2
+
+    from .zones import STABLE, UNASSIGNED, assign_zones
+
+    zones = load_zones(ctx)
+    if zones is None:
+        return None
+    rendering = load_rendering(ctx)
+    if rendering.valid.shape != tuple(shape):
+        raise InputError(f"reference rendering is {rendering.valid.shape[1]}x"
+                         f"{rendering.valid.shape[0]} px, the reference frame "
+                         f"{shape[1]}x{shape[0]}; expected the same (rerun register)",
+                         path=ctx.path("reference_render.npz"))
+    step = 4
+    xyz = rendering.xyz[::step, ::step]
+    label = assign_zones(xyz[..., 0], xyz[..., 1], zones).reshape(xyz.shape[:2])
+    moving = ((label != STABLE) & (label != UNASSIGNED)).astype(np.uint8)
+    h, w = shape
+    full = cv2.resize(moving, (xyz.shape[1] * step, xyz.shape[0] * step),
+                      interpolation=cv2.INTER_NEAREST)[:h, :w]
+    r = max(step, int(round(0.01 * w)))
+    return cv2.dilate(full, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+
+
 def stage_stabilize(ctx):
-    """Homographies of every usable frame to the reference. Incremental: rows of frames whose
-    file, reference frame and mask are unchanged are reused from the previous run."""
+    """Homographies of every usable frame to the reference, from the usable area without the
+    moving zones (:func:`moving_zone_mask`). Incremental: rows of frames whose file,
+    reference frame and mask are unchanged are reused from the previous run."""
     import cv2
     import hashlib
     import json
@@ -141,9 +171,15 @@ def stage_stabilize(ctx):
     ref = reference_index(ctx, frames)
     ref_rgb = read_image(frames.at[ref, "path"])
     mask = image_mask(ctx, ref_rgb)
+    moving = moving_zone_mask(ctx, mask.shape)
+    stab_mask = mask if moving is None else mask & ~moving
+    if moving is not None and stab_mask.sum() < 0.1 * max(mask.sum(), 1):
+        log.warning("stabilize: the moving zones cover %.0f %% of the usable image; the "
+                    "homographies rest on the %.0f %% left", 100 * (mask & moving).sum()
+                    / max(mask.sum(), 1), 100 * stab_mask.sum() / max(mask.sum(), 1))
     paths = frames["path"].tolist()
     sigs = [json.dumps(_file_signature(Path(p))) for p in paths]
-    key = hashlib.sha256((sigs[ref] + hashlib.sha256(np.packbits(mask).tobytes()).hexdigest())
+    key = hashlib.sha256((sigs[ref] + hashlib.sha256(np.packbits(stab_mask).tobytes()).hexdigest())
                          .encode()).hexdigest()
     out = ctx.path("stabilize.parquet")
     cached = {}
@@ -161,7 +197,7 @@ def stage_stabilize(ctx):
             bar.update(1)
             return read_image(paths[local[j]], gray=True)
 
-        H = estimate_homographies(load_gray, len(local), 0, mask=mask)
+        H = estimate_homographies(load_gray, len(local), 0, mask=stab_mask)
         for rec in H.to_dict("records"):
             i = local[int(rec["frame"])]
             if i in todo:
@@ -175,15 +211,19 @@ def stage_stabilize(ctx):
     H["signature"] = [sigs[i] for i in H["frame"]]
     H["settings_key"] = key
     write_parquet(H, out)
-    mask_path = ctx.path("mask.png")
-    ok, buf = cv2.imencode(".png", mask.astype(np.uint8) * 255)
-    atomic_write_bytes(mask_path, buf.tobytes())
+    written = []
+    for name, m in (("mask.png", mask), ("stabilize_mask.png", stab_mask)):
+        ok, buf = cv2.imencode(".png", m.astype(np.uint8) * 255)
+        atomic_write_bytes(ctx.path(name), buf.tobytes())
+        written.append(ctx.path(name))
     bad = H[~H["ok"].astype(bool)]
     summary = {"reference": frames.at[ref, "stem"], "n_ok": int(H["ok"].sum()),
                "n_failed": int(len(bad)), "n_computed": len(todo), "n_reused": len(sigs) - len(todo),
                "failed": [{"frame": int(f), "reason": r} for f, r in zip(bad["frame"], bad["reason"])],
-               "median_rmse_px": float(np.nanmedian(H["rmse_px"])) if len(H) else None}
-    return [out, mask_path], summary
+               "median_rmse_px": float(np.nanmedian(H["rmse_px"])) if len(H) else None,
+               "moving_masked_fraction": (float((mask & moving).sum() / max(mask.sum(), 1))
+                                          if moving is not None else 0.0)}
+    return [out] + written, summary
 
 
 def approximate_camera(ctx, width: int, height: int) -> Camera:

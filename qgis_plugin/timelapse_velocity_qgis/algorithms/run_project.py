@@ -7,7 +7,7 @@ from .base import StageAlgorithm
 
 #: the core's stage order (timelapse_velocity.pipeline.STAGES), here so the dialog can be
 #: built without importing the core
-STAGES = ("frames", "stabilize", "register", "track", "georeference", "kinematics",
+STAGES = ("frames", "register", "stabilize", "track", "georeference", "kinematics",
           "validate", "export")
 
 
@@ -16,8 +16,8 @@ class RunProjectAlgorithm(StageAlgorithm):
     DISPLAY_NAME = "Run project"
     UNTIL_STAGE = "UNTIL"
     GPKG = "GPKG"
-    HELP = ("Runs the Time-lapse Velocity pipeline of a project.toml: frames, stabilize, "
-            "register, track, georeference, kinematics, validate, export. Stages whose "
+    HELP = ("Runs the Time-lapse Velocity pipeline of a project.toml: frames, register, "
+            "stabilize, track, georeference, kinematics, validate, export. Stages whose "
             "inputs did not change are skipped, so a second run does no work and a canceled "
             "run resumes where it stopped. <b>Run until stage</b> stops after that stage; "
             "<b>Rerun</b> forces the stages to run again. Outputs are written to the "
