@@ -435,7 +435,7 @@ def bench_dask(cfg, tmp: Path, scene: Path | None) -> dict:
     project = load_project(toml)
     if scene is None:
         project = replace(project, "images", end=dt.datetime(2022, 9, 1))
-        run(project, until="register")
+        run(project, until="stabilize")   # registered and stabilised
     project = replace(project, "tracking", batch_frames=6)
     ref = {}
 

@@ -78,7 +78,8 @@ def test_cli_run_has_scheduler_and_workers_options():
 
 @pytest.fixture(scope="module")
 def registered_scene(tmp_path_factory, sample_dir):
-    """A copy of the sample scene, 13 weekly frames, registered; batches of 4 frames."""
+    """A copy of the sample scene, 13 weekly frames, registered and stabilised; batches of 4
+    frames."""
     root = tmp_path_factory.mktemp("dask_scene")
     shutil.copytree(sample_dir, root, dirs_exist_ok=True, ignore=shutil.ignore_patterns("out"))
     project = load_project(root / "project.toml")
@@ -86,7 +87,7 @@ def registered_scene(tmp_path_factory, sample_dir):
     project = replace(project, "tracking", batch_frames=4)
     from timelapse_velocity.pipeline import run
 
-    run(project, until="register")
+    run(project, until="stabilize")   # registered and stabilised
     return project
 
 

@@ -461,17 +461,19 @@ def stage_track(ctx):
 
 def _batch_key(job) -> str:
     """Hash of everything a tracking batch's result depends on (files, homographies,
-    queries, zones, tracker settings and algorithm version, software version)."""
+    queries, zones, tracker settings and algorithm version, the rows' rules, software
+    version)."""
     import hashlib
     import json
 
     from . import __version__
     from .pipeline import _file_signature
-    from .tracking_stage import _tracker
+    from .tracking_stage import ROWS_VERSION, _tracker
 
     h = hashlib.sha256()
     h.update(json.dumps({
-        "version": __version__, "index": job.index, "method": job.method,
+        "version": __version__, "rows_version": ROWS_VERSION, "index": job.index,
+        "method": job.method,
         "tracker_version": getattr(_tracker(job.method, job.options), "version", ""),
         "options": repr(sorted(job.options.items())), "patch": job.patch,
         "shift": job.shift_correction,

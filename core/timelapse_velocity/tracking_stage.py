@@ -17,6 +17,9 @@ import numpy as np
 import pandas as pd
 
 _TRACKERS: dict = {}
+#: changes whenever track_batch turns the same tracker output into different rows (patch
+#: medians and flags, shift correction): cached batches are recomputed
+ROWS_VERSION = 2
 
 
 @dataclass
