@@ -131,3 +131,28 @@ def test_unknown_backend_named():
 
     with pytest.raises(InputError, match="lk_backend"):
         KLTTracker(lk_backend="cuda")
+
+
+def test_kernels_work_without_a_numba_cache_location():
+    """A read-only installation with no writable home gives numba no cache location: the
+    kernels are then compiled per process instead of failing at import (a fresh Python
+    where numba finds no locator)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import numba.core.caching as c\n"
+        "impl = getattr(c, 'CacheImpl', None) or getattr(c, '_CacheImpl')\n"
+        "impl._locator_classes = []\n"                 # no cache location anywhere
+        "import numpy as np\n"
+        "from timelapse_velocity.tracking import lucas_kanade as lk\n"
+        "from timelapse_velocity import georeference\n"
+        "img = (np.random.default_rng(0).random((120, 160)) * 255).astype(np.uint8)\n"
+        "q = np.array([[80.0, 60.0]])\n"
+        "p, st, _ = lk.track(lk.Pyramid(img), lk.Pyramid(img), q, q + 0.6, half=10,\n"
+        "                    max_level=1, iterations=20, eps=0.01)\n"
+        "print(bool(st[0]), float(abs(p - q).max()))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    ok, err = r.stdout.split()
+    assert ok == "True" and float(err) < 0.01          # same image: back to the query

@@ -31,10 +31,10 @@ import os
 
 import numpy as np
 import pandas as pd
-from numba import njit
 
 from .camera import Camera
 from .errors import InputError
+from .jit import compiled
 
 COLUMNS = ["E", "N", "H", "range_m", "reproj_px", "sigma_m", "valid"]
 _RIDGE_PX2 = 1e-6  # regularises the slope terms when neighbours hold the same point
@@ -89,7 +89,7 @@ def _interpolate(camera: Camera, maps, shape, x, y, same_surface_rel, max_suppor
                                float(same_surface_rel), float(max_support_px) ** 2)
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def _interpolate_kernel(maps, H, W, x, y, f, R, C, tol, lim2):
     """Per query: the 2 x 2 pixels' points (maps rows: nx, ny, 1/z, ux, uy) on the reference
     surface (the nearest pixel centre's point, else the nearest surface) within sqrt(lim2)
@@ -240,7 +240,7 @@ def _nearest(xyz_map: np.ndarray, valid_map: np.ndarray, x: np.ndarray, y: np.nd
                            np.ascontiguousarray(y, np.float64), int(radius))
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def _nearest_kernel(xyz_map, valid_map, x, y, radius):
     H, W = valid_map.shape
     m = x.shape[0]

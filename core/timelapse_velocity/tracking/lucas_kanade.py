@@ -20,7 +20,8 @@ the centre of the top-left pixel; level l of a pyramid has coordinates p / 2**l.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from ..jit import compiled
 
 MIN_EIG = 1e-4      # OpenCV's default minEigThreshold (per window pixel, intensity^2/px^2)
 # reordered and fused float arithmetic (vectorised sums), but NaN/inf kept meaningful: the
@@ -44,7 +45,7 @@ class Pyramid:
         return self.images[l]
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST)
+@compiled(fastmath=_FAST)
 def _window(img, x, y, half, out, scale):
     """Sample the (2 half + 1)^2 window of img centred on (x, y) into out (flat, float32),
     multiplied by scale; bilinear, border replicated."""
@@ -82,7 +83,7 @@ def _window(img, x, y, half, out, scale):
                 k += 1
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST)
+@compiled(fastmath=_FAST)
 def sample_templates(img, pts, half, min_eig):
     """Windows of the first image at pts (n, 2) px of this level -> (T, DX, DY) each
     (n, (2 half + 1)^2) float32 (intensity, gradient per px: Scharr / 32 of the
@@ -138,7 +139,7 @@ def sample_templates(img, pts, half, min_eig):
     return T, DX, DY, A, ok
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST)
+@compiled(fastmath=_FAST)
 def iterate(T, DX, DY, A, ok, idx, img, pts, half, iterations, eps, final, patch):
     """Gauss-Newton LK of templates idx (m,) (rows of T/DX/DY/A/ok) in img; pts (m, 2) px:
     start in, result out (updated in place). Returns status (m,) bool (False: template
@@ -243,7 +244,7 @@ class Templates:
         return cur, st, patch
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST)
+@compiled(fastmath=_FAST)
 def apply_gain_offset(gray, gain, offset, out):
     """out (H, W) uint8 = saturate(round(gray * G + B)), G and B the (h, w) float32 fields
     gain/offset upsampled bilinearly to (H, W) (pixel centres aligned, edges clamped: as
