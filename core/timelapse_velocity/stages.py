@@ -126,13 +126,10 @@ def stage_frames(ctx):
 
 
 def moving_zone_mask(ctx, shape: tuple[int, int]) -> np.ndarray | None:
-    """(H, W) bool: reference-frame pixels whose rendered ground (register's
-    reference_render.npz) lies in a zone other than ``stable``, looked up every 4 px and
-    dilated by 1 % of the image width (ground moving out of its polygon, edges); None
-    without zones. Shape (H, W) must be the reference frame's."""
-    import cv2
-
-    from .zones import STABLE, UNASSIGNED, assign_zones
+    """(H, W) bool: reference-frame pixels on moving zones (:func:`zones.moving_pixels` of
+    register's reference_render.npz); None without zones. Shape (H, W) must be the
+    reference frame's."""
+    from .zones import moving_pixels
 
     zones = load_zones(ctx)
     if zones is None:
@@ -143,15 +140,7 @@ def moving_zone_mask(ctx, shape: tuple[int, int]) -> np.ndarray | None:
                          f"{rendering.valid.shape[0]} px, the reference frame "
                          f"{shape[1]}x{shape[0]}; expected the same (rerun register)",
                          path=ctx.path("reference_render.npz"))
-    step = 4
-    xyz = rendering.xyz[::step, ::step]
-    label = assign_zones(xyz[..., 0], xyz[..., 1], zones).reshape(xyz.shape[:2])
-    moving = ((label != STABLE) & (label != UNASSIGNED)).astype(np.uint8)
-    h, w = shape
-    full = cv2.resize(moving, (xyz.shape[1] * step, xyz.shape[0] * step),
-                      interpolation=cv2.INTER_NEAREST)[:h, :w]
-    r = max(step, int(round(0.01 * w)))
-    return cv2.dilate(full, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+    return moving_pixels(rendering.xyz, zones)
 
 
 def stage_stabilize(ctx):

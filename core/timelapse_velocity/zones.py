@@ -88,6 +88,24 @@ def assign_zones(E, N, zones) -> np.ndarray:
     return out
 
 
+def moving_pixels(xyz_map: np.ndarray, zones, *, step: int = 4,
+                  margin_px: int | None = None) -> np.ndarray:
+    """(H, W) bool: pixels of a rendered XYZ map (H, W, 3; E, N, H in the zones' CRS, NaN
+    where empty) whose ground lies in a zone other than ``stable``, looked up every ``step``
+    px and dilated by ``margin_px`` (default 1 % of the width, at least ``step``) for ground
+    moving out of its polygon and for the lookup's coarseness."""
+    import cv2
+
+    h, w = xyz_map.shape[:2]
+    xyz = xyz_map[::step, ::step]
+    label = assign_zones(xyz[..., 0], xyz[..., 1], zones).reshape(xyz.shape[:2])
+    moving = ((label != STABLE) & (label != UNASSIGNED)).astype(np.uint8)
+    full = cv2.resize(moving, (xyz.shape[1] * step, xyz.shape[0] * step),
+                      interpolation=cv2.INTER_NEAREST)[:h, :w]
+    r = max(step, int(round(0.01 * w))) if margin_px is None else int(margin_px)
+    return cv2.dilate(full, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+
+
 def _track_medians(data: pd.DataFrame) -> pd.DataFrame:
     """Per track coherent 3D velocity ``v`` (m/day) and median start position (E, N).
 
