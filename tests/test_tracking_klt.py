@@ -248,3 +248,17 @@ def test_real_frames_stable_area_still_and_close_to_authors_pips():
     assert (stats["klt"][0] <= 1.0).all()                 # measured 0.28-0.44 px
     assert res.valid[1:, stable].mean() >= 0.6
     assert np.all(np.abs(stats["klt"][1] - stats["pips"][1]) <= 2.0)
+
+
+def test_background_preparation_changes_nothing():
+    """Frame t+1 read and normalised in a background thread (``prefetch``): the same tracks
+    as in one thread; a bad frame still raises its error naming the frame."""
+    frames, _ = sequence(8, brightness=(3,), fog=(5,))
+    q, _ = clean_queries()
+    a = make_tracker("klt", prefetch=True).track(frames, q)
+    b = make_tracker("klt", prefetch=False).track(frames, q)
+    assert np.array_equal(a.xy, b.xy, equal_nan=True)
+    assert np.array_equal(a.flags, b.flags) and np.array_equal(a.quality, b.quality)
+    bad = frames[:4] + [frames[4][:100]] + frames[5:]
+    with pytest.raises(InputError, match="frame 4"):
+        make_tracker("klt", prefetch=True).track(bad, q)

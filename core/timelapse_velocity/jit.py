@@ -13,6 +13,11 @@ from numba import njit
 
 log = logging.getLogger(__name__)
 
+#: ``fastmath`` flags for numeric kernels: reordered and fused float arithmetic (vectorised
+#: sums), but NaN/inf kept meaningful - kernels that test for them stay correct (full
+#: ``fastmath`` lets LLVM drop those tests)
+FAST_MATH = frozenset({"contract", "reassoc", "arcp", "nsz", "afn"})
+
 
 def compiled(**options):
     """Decorator: ``njit(cache=True, nogil=True, **options)``, uncached where no cache

@@ -91,7 +91,7 @@ def _klt_pairs(img, ref, ref_grid, fb_max_px=0.5, ncc_min=0.7, guess=None, ref_p
     """
     import cv2
 
-    from .tracking.klt import _ncc, _patches
+    from .tracking.similarity import ncc, patches
 
     p0 = ref_grid.astype(np.float32).reshape(-1, 1, 2)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
@@ -109,8 +109,8 @@ def _klt_pairs(img, ref, ref_grid, fb_max_px=0.5, ncc_min=0.7, guess=None, ref_p
     ok &= (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
     idx = np.flatnonzero(ok)
     if len(idx):
-        rp = _patches(ref, ref_grid[idx], 10) if ref_patches is None else ref_patches[idx]
-        c = _ncc(rp, _patches(img, p1[idx], 10))
+        rp = patches(ref, ref_grid[idx], 10) if ref_patches is None else ref_patches[idx]
+        c = ncc(rp, patches(img, p1[idx], 10))
         idx = idx[c >= ncc_min]
     return p1[idx], ref_grid[idx]
 
@@ -153,8 +153,8 @@ LK of a stable-area grid on ~512 px wide copies does, and the method is then "kl
     """
     import cv2
 
-    from .tracking.klt import _patches
     from .tracking.queries import grid_queries
+    from .tracking.similarity import patches
 
     if not 0 <= ref_index < n_frames:
         raise InputError(f"ref_index {ref_index} outside 0..{n_frames - 1}", key="stabilize.ref_index")
@@ -181,7 +181,7 @@ LK of a stable-area grid on ~512 px wide copies does, and the method is then "kl
     def ref_grid():
         if "grid" not in cache:
             g = grid_queries(w, h, klt_points, mask=mask, margin=16)
-            cache["grid"] = (g, _patches(ref, g, 10))
+            cache["grid"] = (g, patches(ref, g, 10))
         return cache["grid"]
 
     def frame_features(img, scale):
@@ -199,7 +199,7 @@ LK of a stable-area grid on ~512 px wide copies does, and the method is then "kl
             small_ref = _resize(ref, sc)
             sm = None if mask is None else _resize(mask.astype(np.uint8), sc) > 0
             g = grid_queries(small_ref.shape[1], small_ref.shape[0], 600, mask=sm, margin=12)
-            cache["coarse"] = (small_ref, g, _patches(small_ref, g, 7))
+            cache["coarse"] = (small_ref, g, patches(small_ref, g, 7))
         small_ref, g, _ = cache["coarse"]
         src, dst = _klt_pairs(_resize(img, sc), small_ref, g, fb_max_px=0.5, ncc_min=0.5)
         Hs, n_l, _ = _fit(src, dst, 1.0) if len(src) >= 4 else (None, len(src), np.nan)
@@ -221,17 +221,17 @@ LK of a stable-area grid on ~512 px wide copies does, and the method is then "kl
                     return None, (f"coarse sift: {n_c} inliers (< {min_inliers}); "
                                   f"coarse klt: {n_l} inliers (< {min_inliers})")
                 state["coarse"] = f"coarse sift: {n_c} inliers (< {min_inliers}), coarse klt used"
-            grid, patches = ref_grid()
+            grid, grid_patches = ref_grid()
             guess = apply_homography(np.linalg.inv(Hc), grid)
             return _klt_pairs(img, ref, grid, klt_fb_max_px, klt_ncc_min, guess=guess,
-                              ref_patches=patches), None
+                              ref_patches=grid_patches), None
         if method == "sift":
             fp, fd = frame_features(img, 1.0)
             rp, rd = ref_features(1.0)
             pr = _match(fd, rd, ratio)
             return (fp[pr[:, 0]], rp[pr[:, 1]]), None
-        grid, patches = ref_grid()
-        return _klt_pairs(img, ref, grid, klt_fb_max_px, klt_ncc_min, ref_patches=patches), None
+        grid, grid_patches = ref_grid()
+        return _klt_pairs(img, ref, grid, klt_fb_max_px, klt_ncc_min, ref_patches=grid_patches), None
 
     methods = (["sift+klt"] if refine else []) + ["sift"] + (["klt"] if klt_fallback else [])
     rows = []

@@ -3,8 +3,9 @@ anchored to frame 0, with forward-backward checks, neighbour coherence and re-de
 after fog.
 
 Images are brightness-normalised once each (local mean/std: gain/offset changes do not
-matter) and their pyramids built once; frame 0's LK windows at the queries are sampled once
-per batch. Predictions follow the camera (``motion`` from stabilisation, plus each frame's
+matter) and their pyramids built once, frame t+1's in a background thread while frame t is
+tracked (``prefetch``); frame 0's LK windows at the queries are sampled once per batch and
+pyramid level (anchored passes, recoveries from frame 0). Predictions follow the camera (``motion`` from stabilisation, plus each frame's
 residual global shift measured on the points confirmed first) and each point's own motion.
 Per frame t, a cascade - one cheap pass settles most points, the checks run on the rest:
 1. anchored pass, points seen in t-1 or t-2: LK from frame 0 at full resolution from the
@@ -37,7 +38,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..errors import InputError, TrackingError
-from . import lucas_kanade
+from . import coherence, lucas_kanade, similarity
 from .base import FLAG_FB_FAIL, FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAME, TrackResult
 
 DEFAULT_OPTIONS: dict = {
@@ -86,6 +87,8 @@ DEFAULT_OPTIONS: dict = {
     "lk_backend": "numba",      # "numba": LK on pyramids built once per frame, frame 0's windows
                                 # sampled once per batch (lucas_kanade.py); "opencv":
                                 # cv2.calcOpticalFlowPyrLK (same algorithm, slower)
+    "prefetch": True,           # prepare (read, normalise, pyramid) frame t+1 in a background
+                                # thread while frame t is tracked
     "threads": 1,               # >1: LK calls with many points are split over this many threads
                                 # (pays only on idle cores)
     "thread_min_points": 400,   # ... when they have at least this many points
@@ -115,61 +118,48 @@ def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 15) -> np
                        interpolation=cv2.INTER_AREA).astype(np.float32)
     k = max(3, size // 4)
     mean = cv2.boxFilter(small, -1, (k, k), borderType=cv2.BORDER_REFLECT)
-    sq = cv2.sqrBoxFilter(small, -1, (k, k), borderType=cv2.BORDER_REFLECT)
-    std = np.sqrt(np.maximum(sq - mean * mean, 0.0))
-    gain = (40.0 / (std + 2.0)).astype(np.float32)   # sqrBoxFilter returns float64
-    offset = (128.0 - mean * gain).astype(np.float32)
+    sq = cv2.sqrBoxFilter(small, cv2.CV_32F, (k, k), borderType=cv2.BORDER_REFLECT)
+    var = np.maximum(sq - mean * mean, np.float32(0.0))
+    gain = np.float32(40.0) / (np.sqrt(var) + np.float32(2.0))
+    offset = np.float32(128.0) - mean * gain
     return lucas_kanade.apply_gain_offset(np.ascontiguousarray(gray), gain, offset,
                                           np.empty((h, w), np.uint8))
 
 
-def _patches(image: np.ndarray, xy: np.ndarray, half: int) -> np.ndarray:
-    """(n, 2T+1, 2T+1) float32 sub-pixel patches centred on xy (bilinear, 1/32 px steps,
-    border replicated; one cv2.remap per 1500 patches)."""
-    import cv2
+class _FramePyramids:
+    """Pyramids of a batch's normalised frames by frame index (``prepare(t)`` builds one).
+    With ``background``, asking for frame t starts preparing frame t+1 in a background
+    thread, so that reading, decoding and normalising it overlap the tracking of frame t
+    (numba and OpenCV release the GIL)."""
 
-    xy = np.asarray(xy, np.float32).reshape(-1, 2)
-    size = 2 * half + 1
-    out = np.empty((len(xy), size, size), np.float32)
-    off = np.arange(-half, half + 1, dtype=np.float32)
-    chunk = 32000 // size                       # remap maps must stay below 32767 rows
-    for a in range(0, len(xy), chunk):
-        part = xy[a:a + chunk]
-        m = len(part)
-        mx = np.broadcast_to(part[:, 0, None, None] + off[None, None, :], (m, size, size))
-        my = np.broadcast_to(part[:, 1, None, None] + off[None, :, None], (m, size, size))
-        got = cv2.remap(image, np.ascontiguousarray(mx).reshape(m * size, size),
-                        np.ascontiguousarray(my).reshape(m * size, size), cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_REPLICATE)
-        out[a:a + m] = got.reshape(m, size, size)
-    return out
+    def __init__(self, prepare: Callable[[int], lucas_kanade.Pyramid], n_frames: int,
+                 background: bool):
+        from concurrent.futures import ThreadPoolExecutor
 
+        self.prepare, self.n_frames = prepare, n_frames
+        self.ready: dict[int, lucas_kanade.Pyramid] = {}
+        self.pending: dict = {}
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="prepare") if background else None
 
-def _ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Zero-mean normalised cross-correlation of stacks (n, h, w) -> (n,) in -1..1."""
-    a = a.reshape(len(a), -1)
-    b = b.reshape(len(b), -1)
-    a = a - a.mean(axis=1, keepdims=True)
-    b = b - b.mean(axis=1, keepdims=True)
-    den = np.sqrt((a * a).sum(axis=1) * (b * b).sum(axis=1))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        r = (a * b).sum(axis=1) / den
-    return np.where(den > 1e-6, r, 0.0)
+    def __getitem__(self, t: int) -> lucas_kanade.Pyramid:
+        if t not in self.ready:
+            job = self.pending.pop(t, None)
+            self.ready[t] = job.result() if job is not None else self.prepare(t)
+        ahead = t + 1
+        if (self.pool is not None and ahead < self.n_frames and ahead > max(self.ready)
+                and ahead not in self.pending):
+            self.pending[ahead] = self.pool.submit(self.prepare, ahead)
+        return self.ready[t]
 
+    def keep(self, frames: set) -> None:
+        """Forget the prepared frames not in ``frames``."""
+        for t in [t for t in self.ready if t not in frames]:
+            del self.ready[t]
 
-def _unit(p: np.ndarray) -> np.ndarray:
-    """Stack of patches (n, h, w) -> (n, h*w) float32 rows with zero mean and unit norm
-    (all-zero rows for flat patches), so that the NCC of two patches is one dot product."""
-    a = p.reshape(len(p), -1).astype(np.float32)
-    a = a - a.mean(axis=1, keepdims=True)
-    ss = np.einsum("ij,ij->i", a, a)
-    scale = np.where(ss > 1e-6, 1.0 / np.sqrt(np.maximum(ss, 1e-12)), 0.0).astype(np.float32)
-    return a * scale[:, None]
-
-
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise dot products of (n, k) arrays -> (n,) float64."""
-    return np.einsum("ij,ij->i", a, b).astype(np.float64)
+    def close(self) -> None:
+        """Stop the background thread (a frame still being prepared is finished first)."""
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _subpixel_peak(res: np.ndarray) -> tuple[float, float, float]:
@@ -195,7 +185,7 @@ class KLTTracker:
     """Pyramidal Lucas-Kanade tracker with re-detection; options: see ``DEFAULT_OPTIONS``."""
 
     #: changes whenever results change for the same inputs (cached batches are recomputed)
-    version = "3"
+    version = "4"
 
     def __init__(self, **options):
         unknown = set(options) - set(DEFAULT_OPTIONS)
@@ -211,11 +201,14 @@ class KLTTracker:
             self.options["win"] += 1
 
     # -- helpers -------------------------------------------------------------------
-    def _lk(self, pyr0, pyr1, p0, p1_guess, max_level=None, iterations=None, templates=None):
+    def _lk(self, pyr0, pyr1, p0, p1_guess, max_level=None, iterations=None, templates=None,
+            patches=True):
         """LK p0 -> p1 (n, 2) px from the guess (pyr0/pyr1: :class:`~.lucas_kanade.Pyramid`
         of the normalised frames) -> (p1, status (n,), patches (n, 2T+1, 2T+1) float32 of
-        pyr1 at p1, or None when the window is not the template size). ``templates``:
-        (:class:`~.lucas_kanade.Templates`, rows) - pyr0's windows at p0 sampled before.
+        pyr1 at p1, or None when the window is not the template size or ``patches`` is
+        False). ``templates``:
+        (:class:`~.lucas_kanade.Templates` of pyr0, rows) - pyr0's windows at p0 = their
+        points[rows], sampled before (on any level).
         Large calls are split over ``threads`` threads (the kernels release the GIL; every
         point is tracked independently, so the result is identical to one call)."""
         o = self.options
@@ -237,15 +230,16 @@ class KLTTracker:
                     b[sl].astype(np.float32).reshape(-1, 1, 2), winSize=(o["win"], o["win"]),
                     maxLevel=level, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
                 return p1.reshape(-1, 2).astype(np.float64), st.reshape(-1).astype(bool), None
-        elif templates is not None and level == 0:
+        elif templates is not None:
             tm, rows = templates
 
             def run(sl):
-                return tm.track(rows[sl], pyr1, b[sl], iterations=iters, eps=o["lk_eps_px"])
+                return tm.track(rows[sl], pyr1, b[sl], iterations=iters, eps=o["lk_eps_px"],
+                                max_level=level, patches=patches)
         else:
             def run(sl):
                 return lucas_kanade.track(pyr0, pyr1, a[sl], b[sl], half=half, max_level=level,
-                                          iterations=iters, eps=o["lk_eps_px"])
+                                          iterations=iters, eps=o["lk_eps_px"], patches=patches)
 
         k = max(1, int(o["threads"]))
         n = len(a)
@@ -279,21 +273,6 @@ class KLTTracker:
     def _inside(p, w, h):
         return np.isfinite(p).all(axis=1) & (p[:, 0] >= 0) & (p[:, 0] <= w - 1) \
             & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
-
-    def _lk_fb(self, pyr0, pyr1, p0, guess, max_level=None, back_level=None):
-        """Forward LK p0 -> p1 and backward check; returns p1, ok, fb error (px), patches of
-        pyr1 at p1 (or None, see :meth:`_lk`).
-
-        The backward pass starts at p0 and only has to cover the forward-backward error; it
-        runs on ``back_level`` pyramid levels (default: as many as the forward pass; fewer
-        is cheaper, but a wrong forward result in a degraded frame is then more often
-        confirmed)."""
-        p1, st1, patch = self._lk(pyr0, pyr1, p0, guess, max_level)
-        if back_level is None:
-            back_level = self.options["levels"] if max_level is None else max_level
-        pb, st2, _ = self._lk(pyr1, pyr0, p1, p0, back_level)
-        fb = np.linalg.norm(pb - p0, axis=1)
-        return p1, st1 & st2 & np.isfinite(fb), fb, patch
 
     # -- main ----------------------------------------------------------------------
     def track(self, frames: Sequence[np.ndarray], queries: np.ndarray, *,
@@ -341,14 +320,15 @@ class KLTTracker:
             return TrackResult(xy, quality, flags)
 
         half = o["template_half"]
-        norm: dict[int, lucas_kanade.Pyramid] = {}
 
-        def get_pyr(t):
-            """Pyramid of normalised frame t (kept while frames t-1 and t need it)."""
-            if t not in norm:
-                norm[t] = lucas_kanade.Pyramid(
-                    normalize_frame(frame(t), o["normalize"], o["norm_size"]))
-            return norm[t]
+        def prepare(t):
+            """Pyramid (all ``levels``) of normalised frame t."""
+            pyr = lucas_kanade.Pyramid(normalize_frame(frame(t), o["normalize"], o["norm_size"]))
+            pyr.image(o["levels"])
+            return pyr
+
+        pyramids = _FramePyramids(prepare, s, background=o["prefetch"])
+        get_pyr = pyramids.__getitem__
 
         def get_norm(t):
             return get_pyr(t).image(0)
@@ -358,19 +338,24 @@ class KLTTracker:
         last_p = q.copy()
         vel = np.zeros((n, 2))                # own motion per frame, without the global shift
         shift = np.zeros((s, 2))              # global shift of each frame vs frame 0 (px)
-        tmpl0 = np.zeros((n, 2 * half + 1, 2 * half + 1), np.float32)
-        tmpl0[inside] = _patches(get_norm(0), q[inside], half)
-        tmpl_last = tmpl0.copy()
-        z0 = _unit(tmpl0)                     # unit rows of the templates (NCC = dot product)
+        size = 2 * half + 1
+        # frame 0's LK windows at the queries, sampled once per pyramid level (anchored
+        # passes, recoveries from frame 0)
+        frame0 = None
+        if o["lk_backend"] != "opencv":
+            frame0 = lucas_kanade.Templates(get_pyr(0), q, o["win"] // 2)
+        tmpl0 = np.zeros((n, size, size), np.float32)
+        if frame0 is not None and o["win"] // 2 == half:
+            tmpl0[inside] = frame0.T[inside].reshape(-1, size, size)
+        else:
+            tmpl0[inside] = similarity.patches(get_norm(0), q[inside], half)
+        # unit rows of the frame-0 and last-good templates (NCC = dot product)
+        z0 = similarity.unit_rows(tmpl0.reshape(n, -1))
         zl = z0.copy()
         texture = tmpl0.reshape(n, -1).std(axis=1)   # contrast of each point's template
         misses = np.zeros(n, int)             # usable frames missed since the last observation
-        nbr = self._neighbours(q)             # frame-0 neighbourhood (coherence checks)
+        nbr = coherence.neighbours(q, 2 * o["coherence_neighbours"], o["coherence_radius_px"])
         anchor_level = min(o["anchor_levels"], o["levels"])
-        # frame 0's LK windows at the queries, sampled once for the anchored passes
-        anchors = None
-        if o["lk_backend"] != "opencv" and anchor_level == 0:
-            anchors = lucas_kanade.Templates(get_pyr(0), q, o["win"] // 2)
 
         # where the camera alone puts each query in each frame: motion + measured shift
         base = np.repeat(q[None], s, axis=0)
@@ -393,18 +378,48 @@ class KLTTracker:
             return last_p[sel] + camera_step(sel, t, last_t[sel]) + vel[sel] * gap
 
         def best_ncc(sel, patch):
-            """max NCC (m,) of patches (m, h, w) with the frame-0 / last-good templates of
-            sel, and the patches' unit rows (m, h*w)."""
-            pz = _unit(patch)
-            return np.maximum(_dot(z0[sel], pz), _dot(zl[sel], pz)), pz
+            """NCC of patches (m, h, w) with the frame-0 / last-good templates of points
+            sel -> (m,) the better one, and (c0, cl, unit rows (m, h*w)) for :func:`take`."""
+            c0, cl, pz = similarity.ncc_two(
+                np.ascontiguousarray(patch, np.float32).reshape(len(sel), size * size), z0,
+                zl, np.ascontiguousarray(sel, np.int64))
+            return np.maximum(c0, cl), (c0, cl, pz)
 
-        def take(sel, pos, patch, pz):
-            """Accept points sel at pos (m, 2) of frame t, keeping their patches and unit
-            rows for the commit."""
+        def take(sel, pos, ncc):
+            """Accept points sel at pos (m, 2) of frame t, keeping their NCCs (c0, cl) and
+            unit rows (``best_ncc``) for the commit."""
             new_p[sel] = pos
             accepted[sel] = have_patch[sel] = True
-            patch_t[sel] = patch
-            unit_t[sel] = pz
+            ncc0[sel], ncc_last[sel], unit_t[sel] = ncc
+
+        def part(ncc, keep):
+            """The rows ``keep`` of best_ncc's (c0, cl, unit rows)."""
+            return tuple(a[keep] for a in ncc)
+
+        def lk_checked(sel, pyr_from, p_from, pred, far, level, templates=None):
+            """LK of points sel (m,) from (pyr_from, p_from (m, 2) px) to frame t, starting
+            at pred (m, 2), on ``level`` pyramid levels; kept when the point stayed inside,
+            within far (m,) px of pred and passes the backward LK (all ``levels``, error <=
+            fb_max_px) -> (rows r (k,) of sel kept, positions (k, 2), best NCC (k,),
+            best_ncc's rows, failed (m,) bool)."""
+            p1, st, patch = self._lk(pyr_from, get_pyr(t), p_from, pred, level,
+                                     templates=templates)
+            r = np.flatnonzero(st & self._inside(p1, w, h)
+                               & (np.linalg.norm(p1 - pred, axis=1) <= far))
+            if len(r):
+                pb, st2, _ = self._lk(get_pyr(t), pyr_from, p1[r], p_from[r], o["levels"],
+                                      patches=False)
+                fb = np.linalg.norm(pb - p_from[r], axis=1)
+                back = st2 & (fb <= o["fb_max_px"])             # NaN error: not kept
+                if patch is not None:
+                    patch = patch[r[back]]
+                r = r[back]
+            if patch is None:
+                patch = similarity.patches(img_t, p1[r], half)
+            c, nc = best_ncc(sel[r], patch)
+            failed = np.ones(len(sel), bool)
+            failed[r] = False
+            return r, p1[r], c, nc, failed
 
         self.seconds = dict.fromkeys(("normalize", "anchored", "chained", "recovered",
                                       "redetected", "commit"), 0.0)
@@ -422,13 +437,13 @@ class KLTTracker:
             new_p = np.full((n, 2), np.nan)
             accepted = np.zeros(n, bool)
             have_patch = np.zeros(n, bool)
-            ncc0 = np.zeros(n)
+            ncc0 = np.zeros(n)                # NCC with the frame-0 template
+            ncc_last = np.zeros(n)            # ... with the last-good template
             fb_fail = np.zeros(n, bool)
             clock = time.perf_counter()
             img_t = get_norm(t)
             lap("normalize")
-            patch_t = np.zeros((n, 2 * half + 1, 2 * half + 1), np.float32)
-            unit_t = np.zeros((n, (2 * half + 1) ** 2), np.float32)
+            unit_t = np.empty((n, size * size), np.float32)   # rows valid where have_patch
             count = dict.fromkeys(("n_anchored", "n_coherent", "n_chained", "n_recovered",
                                    "n_gap_recovered", "n_redetected"), 0)
             count["reacquired"] = False
@@ -449,12 +464,12 @@ class KLTTracker:
                     pred = predict(first, t)
                     pa, st, patch = self._lk(get_pyr(0), get_pyr(t), q[first], pred, anchor_level,
                                              o["anchor_iterations"],
-                                             None if anchors is None else (anchors, first))
+                                             None if frame0 is None else (frame0, first))
                     ok = st & self._inside(pa, w, h) & (np.linalg.norm(pa - pred, axis=1) <= limit)
-                    patch = _patches(img_t, pa[ok], half) if patch is None else patch[ok]
-                    return (pred, ok, pa[ok], patch) + best_ncc(first[ok], patch)
+                    patch = similarity.patches(img_t, pa[ok], half) if patch is None else patch[ok]
+                    return (pred, ok, pa[ok]) + best_ncc(first[ok], patch)
 
-                pred, ok, pc, patch, c, pz = first_pass()
+                pred, ok, pc, c, nc = first_pass()
                 if o["global_motion"] and (c >= o["anchor_ncc"]).sum() < o["reacquire_fraction"] * len(first):
                     # most points missed: an unexpected camera jump? Find it with the most
                     # textured points at coarse resolution, then try everyone again from there
@@ -462,11 +477,11 @@ class KLTTracker:
                     count["reacquired"] = jump is not None
                     if jump is not None:
                         shift[t] += jump
-                        pred, ok, pc, patch, c, pz = first_pass()
+                        pred, ok, pc, c, nc = first_pass()
                 cand, gap = first[ok], gap[ok]
                 hi = c >= o["anchor_ncc"]
                 sel = cand[hi]
-                take(sel, pc[hi], patch[hi], pz[hi])
+                take(sel, pc[hi], part(nc, hi))
                 if o["global_motion"] and len(sel) >= 20:
                     # the camera moved: the median residual of the confirmed points
                     shift[t] += np.median(pc[hi] - pred[ok][hi], axis=0)
@@ -476,7 +491,7 @@ class KLTTracker:
                     step = new_p - last_p
                     step[doubt] = pc[fair] - last_p[doubt]
                     good = self._coherent(nbr, doubt, accepted, step)
-                    take(doubt[good], pc[fair][good], patch[fair][good], pz[fair][good])
+                    take(doubt[good], pc[fair][good], part(nc, np.flatnonzero(fair)[good]))
                     count["n_coherent"] = int(good.sum())
                 count["n_anchored"] = len(sel)
             lap("anchored")
@@ -484,20 +499,15 @@ class KLTTracker:
             #    forward-backward checked, then NCC >= ncc_min or neighbour coherence
             rest = seen[~accepted[seen]]
             if len(rest):
-                guess = predict(rest, t)
-                p1, ok, fb, patch = self._lk_fb(get_pyr(t - 1), get_pyr(t), last_p[rest], guess,
-                                                max_level=min(o["chain_levels"], o["levels"]),
-                                                back_level=o["levels"])
                 limit = o["search_px"] + 0.5 * np.linalg.norm(vel[rest], axis=1)
-                ok &= (fb <= o["fb_max_px"]) & self._inside(p1, w, h) \
-                    & (np.linalg.norm(p1 - guess, axis=1) <= limit)
-                fb_fail[rest[~ok]] = True
-                cand, pc = rest[ok], p1[ok]
+                r, pc, c, nc, failed = lk_checked(rest, get_pyr(t - 1), last_p[rest],
+                                                  predict(rest, t), limit,
+                                                  min(o["chain_levels"], o["levels"]))
+                fb_fail[rest[failed]] = True
+                cand = rest[r]
                 if len(cand):
-                    patch = _patches(img_t, pc, half) if patch is None else patch[ok]
-                    c, pz = best_ncc(cand, patch)
                     good = c >= o["ncc_min"]
-                    take(cand[good], pc[good], patch[good], pz[good])
+                    take(cand[good], pc[good], part(nc, good))
                     count["n_chained"] = int(good.sum())
                     doubt = ~good & (c >= o["coherence_ncc_min"])
                     if doubt.any() and o["coherence_px"] and accepted.sum() >= 10:
@@ -505,32 +515,27 @@ class KLTTracker:
                         step[cand[doubt]] = pc[doubt] - last_p[cand[doubt]]
                         more = np.zeros(len(cand), bool)
                         more[doubt] = self._coherent(nbr, cand[doubt], accepted, step)
-                        take(cand[more], pc[more], patch[more], pz[more])
+                        take(cand[more], pc[more], part(nc, more))
                         count["n_coherent"] += int(more.sum())
             lap("chained")
             # 3) points missing since an earlier frame (fog, occlusion): LK from frame 0
             #    on the whole pyramid at the prediction, forward-backward and NCC checked
-            def recover(miss, pyr_from, p_from, far):
+            def recover(miss, pyr_from, p_from, far, templates=None):
                 """LK of points miss from (pyr_from, p_from) to their predictions in frame
-                t, forward-backward, jump (``far`` px) and NCC >= recover_ncc checked ->
-                how many were accepted."""
-                pred = predict(miss, t)
-                p1, ok, fb, patch = self._lk_fb(pyr_from, get_pyr(t), p_from, pred)
-                ok &= (fb <= o["fb_max_px"]) & self._inside(p1, w, h) \
-                    & (np.linalg.norm(p1 - pred, axis=1) <= far)
-                if not ok.any():
-                    return 0
-                patch = _patches(img_t, p1[ok], half) if patch is None else patch[ok]
-                c, pz = best_ncc(miss[ok], patch)
+                t, checked (``lk_checked``, jump <= ``far`` px, NCC >= recover_ncc) -> how
+                many were accepted. ``templates``: see :meth:`_lk`."""
+                r, p1, c, nc, _ = lk_checked(miss, pyr_from, p_from, predict(miss, t), far,
+                                             o["levels"], templates)
                 good = c >= o["recover_ncc"]
-                take(miss[ok][good], p1[ok][good], patch[good], pz[good])
+                take(miss[r][good], p1[good], part(nc, good))
                 return int(good.sum())
 
             miss = np.flatnonzero(alive & (misses <= o["recover_tries"]) & ~accepted
                                   & (last_t < t - 1))
             if len(miss) >= o["min_batch_points"]:
                 far = o["search_px"] + 0.5 * np.linalg.norm(vel[miss], axis=1) * (t - last_t[miss])
-                count["n_recovered"] = recover(miss, get_pyr(0), q[miss], far)
+                count["n_recovered"] = recover(miss, get_pyr(0), q[miss], far,
+                                               None if frame0 is None else (frame0, miss))
             # 3b) missing in frame t-1 only, appearance changed since frame 0: LK from t-2
             miss = np.flatnonzero(alive & (misses <= 1) & ~accepted & (last_t == t - 2))
             if len(miss) >= o["min_batch_points"]:
@@ -545,7 +550,7 @@ class KLTTracker:
             if len(lost):
                 lost = lost[np.argsort(t - last_t[lost], kind="stable")][:o["redetect_max"]]
                 found, cand = self._redetect(lost, t, img_t, last_t, predict(lost, t), vel,
-                                             tmpl0, tmpl_last, w, h)
+                                             tmpl0, zl.reshape(n, size, size), w, h)
                 sel = lost[found]
                 new_p[sel] = cand[found]
                 accepted[sel] = True
@@ -554,10 +559,8 @@ class KLTTracker:
             idx = np.flatnonzero(accepted)
             slow = idx[~have_patch[idx]]      # re-detected: no patch sampled yet
             if len(slow):
-                patch_t[slow] = _patches(img_t, new_p[slow], half)
-                unit_t[slow] = _unit(patch_t[slow])
-            pz_t = unit_t[idx]
-            ncc0[idx] = _dot(z0[idx], pz_t)
+                ncc0[slow], ncc_last[slow], unit_t[slow] = best_ncc(
+                    slow, similarity.patches(img_t, new_p[slow], half))[1]
             # 5) a frame where too few points pass is unusable as a whole
             n_alive = max(len(idx_alive), 1)
             unstable = len(idx_alive) >= 10 and accepted[idx_alive].sum() < o["min_frame_fraction"] * n_alive
@@ -590,11 +593,8 @@ class KLTTracker:
                 last_p[idx] = new_p[idx]
                 # the last-good template follows slow appearance change (moving, deforming
                 # ground); patches of degraded frames (fog) correlate poorly and are not kept
-                best = np.maximum(ncc0[idx], _dot(zl[idx], pz_t))
-                keep = best >= o["template_update_ncc"]
-                upd = idx[keep]
-                tmpl_last[upd] = patch_t[upd]
-                zl[upd] = pz_t[keep]
+                upd = idx[np.maximum(ncc0[idx], ncc_last[idx]) >= o["template_update_ncc"]]
+                zl[upd] = unit_t[upd]
             missed = alive & ~accepted
             flags[t, missed] |= FLAG_LOST   # provisional; cleared if interpolated later
             misses[accepted] = 0
@@ -602,13 +602,11 @@ class KLTTracker:
                 misses[missed] += 1
             if o["max_gap"] is not None:
                 alive &= (t - last_t) <= o["max_gap"]
-            # free normalised frames no longer referenced
-            keep = {0, t - 1, t}
-            for k in [k for k in norm if k not in keep]:
-                del norm[k]
+            pyramids.keep({0, t - 1, t})      # free the frames no longer referenced
             lap("commit")
             if progress is not None:
                 progress(t, s - 1)
+        pyramids.close()
         # points given up (missing for more than max_gap frames) have no position from then
         # on: lost, like those still searched for
         flags[~np.isfinite(xy).all(axis=2)] |= FLAG_LOST
@@ -651,50 +649,12 @@ class KLTTracker:
             return None
         return jump * f
 
-    def _neighbours(self, q):
-        """(N, 2k) indices of each query's nearest other queries within
-        ``coherence_radius_px`` (frame-0 px), nearest first; N where there are fewer."""
-        from scipy.spatial import cKDTree
-
-        o = self.options
-        n = len(q)
-        k = min(2 * o["coherence_neighbours"], n - 1)
-        if k < 1:
-            return np.full((n, 1), n)
-        finite = np.where(np.isfinite(q), q, -1e9)
-        _, nb = cKDTree(finite).query(finite, k=k + 1, distance_upper_bound=o["coherence_radius_px"])
-        nb = nb.reshape(n, k + 1)
-        # drop each point itself (normally the first column; duplicates may swap it)
-        own = nb == np.arange(n)[:, None]
-        order = np.argsort(own, axis=1, kind="stable")
-        return np.take_along_axis(np.where(own, n, nb), order, axis=1)[:, :k]
-
     def _coherent(self, nbr, doubt, ref, step):
-        """Points ``doubt`` whose step (px) is within ``coherence_px`` of the median step of
-        their nearest accepted neighbours (``ref``: (N,) bool, ``nbr``: :meth:`_neighbours`)."""
+        """Points ``doubt`` whose step (px) agrees with their accepted (``ref``) neighbours'
+        (:func:`~.coherence.coherent`, ``coherence_px``, ``coherence_neighbours``)."""
         o = self.options
-        med = self._neighbour_step(nbr, doubt, ref, step)
-        dev = np.linalg.norm(step[doubt] - med, axis=1)
-        limit = o["coherence_px"] + 0.25 * np.linalg.norm(med, axis=1)  # strain: relative part
-        return np.isfinite(dev) & (dev <= limit)
-
-    def _neighbour_step(self, nbr, idx, ref, step):
-        """Median step (n, 2) px of the ``coherence_neighbours`` nearest ``ref`` points of
-        each ``idx`` point; NaN where fewer than 3 lie within ``coherence_radius_px``."""
-        import warnings
-
-        n = len(ref)
-        cand = nbr[idx]
-        real = cand < n
-        cand = np.where(real, cand, 0)
-        use = real & ref[cand]
-        use &= np.cumsum(use, axis=1) <= self.options["coherence_neighbours"]
-        steps = np.where(use[..., None], step[cand], np.nan)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(steps, axis=1)
-        med[use.sum(axis=1) < 3] = np.nan
-        return med
+        return coherence.coherent(nbr, doubt, ref, step, k=o["coherence_neighbours"],
+                                  tolerance_px=o["coherence_px"])
 
     def _redetect(self, idx, t, img_t, last_t, pred, vel, tmpl0, tmpl_last, w, h):
         """Template search in frame t for points idx around their predictions pred (n, 2)

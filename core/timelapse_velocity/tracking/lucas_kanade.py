@@ -4,9 +4,9 @@ OpenCV's ``calcOpticalFlowPyrLK`` rebuilds both pyramids and the derivative imag
 first image at every call, and re-samples the first image's windows every time; its Python
 binding refuses prebuilt pyramids. Here a frame's pyramid is built once (:class:`Pyramid`)
 and the windows of the first image ("templates": intensities, derivatives and the 2x2
-normal matrix, :func:`sample_templates`) can be sampled once and reused in every frame of a
-batch (:class:`Templates`, :func:`iterate`) - frame 0's windows at the query points do not
-change within a batch.
+normal matrix, :func:`sample_templates`) can be sampled once per pyramid level and reused in
+every frame of a batch (:class:`Templates`, :func:`iterate`) - frame 0's windows at the query
+points do not change within a batch.
 
 The algorithm follows OpenCV's (Bouguet's) formulation: window of (2 half + 1)^2 px, no
 weighting, derivatives Scharr / 32 of the first image at the window positions (computed on
@@ -21,12 +21,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..jit import compiled
+from ..jit import FAST_MATH, compiled
 
 MIN_EIG = 1e-4      # OpenCV's default minEigThreshold (per window pixel, intensity^2/px^2)
-# reordered and fused float arithmetic (vectorised sums), but NaN/inf kept meaningful: the
-# kernels test for them (full ``fastmath`` would let LLVM drop those tests)
-_FAST = {"contract", "reassoc", "arcp", "nsz", "afn"}
+_FAST = set(FAST_MATH)
 
 
 class Pyramid:
@@ -45,29 +43,35 @@ class Pyramid:
         return self.images[l]
 
 
+def stride_of(size: int) -> int:
+    """Row length (px) of the kernels' padded windows: size rounded up to a multiple of 8,
+    so that the inner loops run in whole 8-float SIMD vectors."""
+    return (size + 7) // 8 * 8
+
+
 @compiled(fastmath=_FAST)
-def _window(img, x, y, half, out, scale):
-    """Sample the (2 half + 1)^2 window of img centred on (x, y) into out (flat, float32),
-    multiplied by scale; bilinear, border replicated."""
+def _window(img, x, y, half, out, stride):
+    """Sample the window of img centred on (x, y) into out (flat, float32): 2 half + 1 rows
+    of ``stride`` >= 2 half + 1 samples each, from column x - half on (samples beyond the
+    window are whatever lies to its right); bilinear, border replicated."""
     h, w = img.shape
     fx0 = np.floor(x)
     fy0 = np.floor(y)
     ax = np.float32(x - fx0)
     ay = np.float32(y - fy0)
-    sc = np.float32(scale)
-    w00 = (np.float32(1.0) - ax) * (np.float32(1.0) - ay) * sc
-    w01 = ax * (np.float32(1.0) - ay) * sc
-    w10 = (np.float32(1.0) - ax) * ay * sc
-    w11 = ax * ay * sc
+    w00 = (np.float32(1.0) - ax) * (np.float32(1.0) - ay)
+    w01 = ax * (np.float32(1.0) - ay)
+    w10 = (np.float32(1.0) - ax) * ay
+    w11 = ax * ay
     x0 = int(fx0) - half
     y0 = int(fy0) - half
     size = 2 * half + 1
-    if x0 >= 0 and y0 >= 0 and x0 + size < w and y0 + size < h:
+    if x0 >= 0 and y0 >= 0 and x0 + stride < w and y0 + size < h:
         for r in range(size):
-            ra = img[y0 + r, x0:x0 + size + 1]
-            rb = img[y0 + r + 1, x0:x0 + size + 1]
-            o = out[r * size:(r + 1) * size]
-            for c in range(size):
+            ra = img[y0 + r, x0:x0 + stride + 1]
+            rb = img[y0 + r + 1, x0:x0 + stride + 1]
+            o = out[r * stride:(r + 1) * stride]
+            for c in range(stride):
                 o[c] = (w00 * np.float32(ra[c]) + w01 * np.float32(ra[c + 1])
                         + w10 * np.float32(rb[c]) + w11 * np.float32(rb[c + 1]))
     else:
@@ -75,7 +79,7 @@ def _window(img, x, y, half, out, scale):
         for r in range(size):
             ya = min(max(y0 + r, 0), h - 1)
             yb = min(max(y0 + r + 1, 0), h - 1)
-            for c in range(size):
+            for c in range(stride):
                 xa = min(max(x0 + c, 0), w - 1)
                 xb = min(max(x0 + c + 1, 0), w - 1)
                 out[k] = (w00 * np.float32(img[ya, xa]) + w01 * np.float32(img[ya, xb])
@@ -86,19 +90,27 @@ def _window(img, x, y, half, out, scale):
 @compiled(fastmath=_FAST)
 def sample_templates(img, pts, half, min_eig):
     """Windows of the first image at pts (n, 2) px of this level -> (T, DX, DY) each
-    (n, (2 half + 1)^2) float32 (intensity, gradient per px: Scharr / 32 of the
-    interpolated window, which equals the interpolated Scharr image), the normal matrices
-    A (n, 3) float64 [sum DX^2, sum DX DY, sum DY^2] and ok (n,) bool (finite, inside the
-    image, minimum eigenvalue >= min_eig per window pixel)."""
+    (n, (2 half + 1) * stride) float32, rows padded with zeros to :func:`stride_of`
+    (intensity, gradient per px: Scharr / 32 of the interpolated window, which equals the
+    interpolated Scharr image), the normal matrices A (n, 3) float64 [sum DX^2, sum DX DY,
+    sum DY^2] and ok (n,) bool (finite, inside the image, minimum eigenvalue >= min_eig per
+    window pixel). Rows of points outside the image may hold anything."""
     n = pts.shape[0]
     h, w = img.shape
     size = 2 * half + 1
     m = size * size
-    big = size + 2
-    buf = np.empty(big * big, np.float32)
-    T = np.zeros((n, m), np.float32)
-    DX = np.zeros((n, m), np.float32)
-    DY = np.zeros((n, m), np.float32)
+    stride = (size + 7) // 8 * 8
+    big = size + 2                           # rows of the sampled window
+    wide = stride + 2                        # ... and columns (whole vectors below)
+    buf = np.empty((big, wide), np.float32)
+    flat = buf.reshape(big * wide)
+    hd = np.empty((big, stride), np.float32)  # horizontal difference [-1 0 1]
+    hs = np.empty((big, stride), np.float32)  # horizontal smoothing [3 10 3] / 32
+    inside = np.zeros(stride, np.float32)     # 1 on the window's columns, 0 on the padding
+    inside[:size] = 1.0
+    T = np.empty((n, size * stride), np.float32)
+    DX = np.empty((n, size * stride), np.float32)
+    DY = np.empty((n, size * stride), np.float32)
     A = np.zeros((n, 3))
     ok = np.zeros(n, np.bool_)
     c3 = np.float32(3.0 / 32.0)
@@ -108,7 +120,12 @@ def sample_templates(img, pts, half, min_eig):
         y = pts[i, 1]
         if not (np.isfinite(x) and np.isfinite(y)) or x < 0 or y < 0 or x > w - 1 or y > h - 1:
             continue
-        _window(img, x, y, half + 1, buf, 1.0)
+        _window(img, x, y, half + 1, flat, wide)
+        # Scharr, separable: d/dx = [3 10 3]^T (x) [-1 0 1], d/dy = [-1 0 1]^T (x) [3 10 3]
+        for r in range(big):
+            for c in range(stride):
+                hd[r, c] = buf[r, c + 2] - buf[r, c]
+                hs[r, c] = c3 * (buf[r, c] + buf[r, c + 2]) + c10 * buf[r, c + 1]
         ti = T[i]
         gx = DX[i]
         gy = DY[i]
@@ -116,16 +133,11 @@ def sample_templates(img, pts, half, min_eig):
         a12 = np.float32(0.0)
         a22 = np.float32(0.0)
         for r in range(size):
-            up = buf[r * big:(r + 1) * big]
-            mid = buf[(r + 1) * big:(r + 2) * big]
-            lo = buf[(r + 2) * big:(r + 3) * big]
-            for c in range(size):
-                k = r * size + c
-                ti[k] = mid[c + 1]
-                vx = (c3 * (up[c + 2] - up[c] + lo[c + 2] - lo[c])
-                      + c10 * (mid[c + 2] - mid[c]))
-                vy = (c3 * (lo[c] - up[c] + lo[c + 2] - up[c + 2])
-                      + c10 * (lo[c + 1] - up[c + 1]))
+            for c in range(stride):
+                k = r * stride + c
+                vx = (c3 * (hd[r, c] + hd[r + 2, c]) + c10 * hd[r + 1, c]) * inside[c]
+                vy = (hs[r + 2, c] - hs[r, c]) * inside[c]
+                ti[k] = buf[r + 1, c + 1] * inside[c]
                 gx[k] = vx
                 gy[k] = vy
                 a11 += vx * vx
@@ -144,10 +156,13 @@ def iterate(T, DX, DY, A, ok, idx, img, pts, half, iterations, eps, final, patch
     """Gauss-Newton LK of templates idx (m,) (rows of T/DX/DY/A/ok) in img; pts (m, 2) px:
     start in, result out (updated in place). Returns status (m,) bool (False: template
     not usable or the point left the image; with ``final`` False a point outside only
-    stops, as on the coarse levels of a pyramid). With ``final``, patch (m, T.shape[1])
-    receives img's window at the result."""
+    stops, as on the coarse levels of a pyramid). With ``final``, patch (m, (2 half + 1)^2)
+    receives img's window at the result (unless it has no rows). T/DX/DY: padded rows of
+    :func:`sample_templates`."""
     h, w = img.shape
+    size = 2 * half + 1
     mlen = T.shape[1]
+    stride = mlen // size
     buf = np.empty(mlen, np.float32)
     status = np.zeros(idx.shape[0], np.bool_)
     for j in range(idx.shape[0]):
@@ -169,7 +184,7 @@ def iterate(T, DX, DY, A, ok, idx, img, pts, half, iterations, eps, final, patch
             if not (x >= -half and y >= -half and x < w + half and y < h + half):
                 good = False
                 break
-            _window(img, x, y, half, buf, 1.0)
+            _window(img, x, y, half, buf, stride)
             b1 = np.float32(0.0)
             b2 = np.float32(0.0)
             ti = T[i]
@@ -195,53 +210,64 @@ def iterate(T, DX, DY, A, ok, idx, img, pts, half, iterations, eps, final, patch
         pts[j, 1] = y
         if final:
             good = good and x >= 0 and y >= 0 and x <= w - 1 and y <= h - 1
-            if good:
-                _window(img, x, y, half, patch[j], 1.0)
+            if good and patch.shape[0] > 0:
+                _window(img, x, y, half, patch[j], size)
         status[j] = good
     return status
 
 
 def track(pyr0: Pyramid, pyr1: Pyramid, p0: np.ndarray, guess: np.ndarray, *, half: int,
-          max_level: int, iterations: int, eps: float, min_eig: float = MIN_EIG):
+          max_level: int, iterations: int, eps: float, min_eig: float = MIN_EIG,
+          patches: bool = True):
     """LK p0 (n, 2) px in pyr0 -> (p1 (n, 2) float64, status (n,) bool, patch (n, (2 half
-    + 1)^2) float32 window of pyr1's level-0 image at p1), coarse to fine from guess (n, 2)."""
-    p0 = np.ascontiguousarray(p0, np.float64).reshape(-1, 2)
-    cur = np.ascontiguousarray(guess, np.float64).reshape(-1, 2) / 2.0 ** max_level
-    n = len(p0)
-    idx = np.arange(n)
-    patch = np.zeros((n, (2 * half + 1) ** 2), np.float32)
-    status = np.ones(n, bool)
-    for l in range(max_level, -1, -1):
-        T, DX, DY, A, ok = sample_templates(pyr0.image(l), p0 / 2.0 ** l, half, min_eig)
-        st = iterate(T, DX, DY, A, ok, idx, pyr1.image(l), cur, half, iterations, eps,
-                     l == 0, patch)
-        if l > 0:
-            cur *= 2.0          # (coarse levels only move points: status from level 0)
-        else:
-            status &= st
-    return cur, status, patch
+    + 1)^2) float32 window of pyr1's level-0 image at p1, None without ``patches``), coarse
+    to fine from guess (n, 2)."""
+    tm = Templates(pyr0, p0, half, min_eig)
+    return tm.track(np.arange(len(tm.pts)), pyr1, guess, max_level=max_level,
+                    iterations=iterations, eps=eps, patches=patches)
 
 
 class Templates:
-    """Level-0 windows of one image at fixed points (N, 2) px, sampled once and reused:
-    :meth:`track` runs LK of any subset of them into another image."""
+    """Windows of one image (a :class:`Pyramid`) at fixed points (N, 2) px of level 0,
+    sampled on each pyramid level when first needed and then reused: :meth:`track` runs
+    LK of any subset of them into another image."""
 
     def __init__(self, pyr: Pyramid, pts: np.ndarray, half: int, min_eig: float = MIN_EIG):
+        self.pyr = pyr
         self.half = half
+        self.min_eig = min_eig
         self.pts = np.ascontiguousarray(pts, np.float64).reshape(-1, 2)
-        self.T, self.DX, self.DY, self.A, self.ok = sample_templates(
-            pyr.image(0), self.pts, half, min_eig)
+        self.levels: dict[int, tuple] = {}
+
+    def level(self, l: int) -> tuple:
+        """(T, DX, DY, A, ok) of :func:`sample_templates` on level l (sampled once)."""
+        if l not in self.levels:
+            self.levels[l] = sample_templates(self.pyr.image(l), self.pts / 2.0 ** l,
+                                              self.half, self.min_eig)
+        return self.levels[l]
+
+    @property
+    def T(self) -> np.ndarray:
+        """(N, (2 half + 1)^2) float32 level-0 windows (intensities)."""
+        size = 2 * self.half + 1
+        padded = self.level(0)[0].reshape(len(self.pts), size, stride_of(size))
+        return np.ascontiguousarray(padded[:, :, :size]).reshape(len(self.pts), size * size)
 
     def track(self, idx: np.ndarray, pyr1: Pyramid, guess: np.ndarray, *, iterations: int,
-              eps: float):
-        """LK of points idx (m,) from their guesses (m, 2) px in pyr1's level 0 ->
-        (p1 (m, 2), status (m,), patch (m, (2 half + 1)^2) float32 at p1)."""
+              eps: float, max_level: int = 0, patches: bool = True):
+        """LK of points idx (m,) from their guesses (m, 2) px of level 0 in pyr1, coarse to
+        fine over levels max_level..0 -> (p1 (m, 2), status (m,), patch (m, (2 half + 1)^2)
+        float32 window of pyr1's level 0 at p1; None without ``patches``)."""
         idx = np.ascontiguousarray(idx, np.int64)
-        cur = np.array(guess, np.float64).reshape(-1, 2)
-        patch = np.zeros((len(idx), self.T.shape[1]), np.float32)
-        st = iterate(self.T, self.DX, self.DY, self.A, self.ok, idx, pyr1.image(0), cur,
-                     self.half, iterations, eps, True, patch)
-        return cur, st, patch
+        cur = np.array(guess, np.float64).reshape(-1, 2) / 2.0 ** max_level
+        patch = np.zeros((len(idx) if patches else 0, (2 * self.half + 1) ** 2), np.float32)
+        for l in range(max_level, -1, -1):
+            T, DX, DY, A, ok = self.level(l)
+            st = iterate(T, DX, DY, A, ok, idx, pyr1.image(l), cur, self.half, iterations,
+                         eps, l == 0, patch)
+            if l > 0:
+                cur *= 2.0      # (coarse levels only move points: status from level 0)
+        return cur, st, patch if patches else None
 
 
 @compiled(fastmath=_FAST)

@@ -1,0 +1,99 @@
+"""Normalised cross-correlation of image windows against templates (numba kernels).
+
+A window or template of k pixels is kept as its "unit row": the k values minus their mean,
+divided by their Euclidean norm (all zeros for a flat window), so that the NCC of two of
+them is one dot product in -1..1.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..jit import FAST_MATH, compiled
+
+FLAT = 1e-6     # a window whose sum of squared deviations is below this is flat (NCC 0)
+
+
+def patches(image: np.ndarray, xy: np.ndarray, half: int) -> np.ndarray:
+    """(n, 2T+1, 2T+1) float32 sub-pixel patches centred on xy (bilinear, 1/32 px steps,
+    border replicated; one cv2.remap per 1500 patches)."""
+    import cv2
+
+    xy = np.asarray(xy, np.float32).reshape(-1, 2)
+    size = 2 * half + 1
+    out = np.empty((len(xy), size, size), np.float32)
+    off = np.arange(-half, half + 1, dtype=np.float32)
+    chunk = 32000 // size                       # remap maps must stay below 32767 rows
+    for a in range(0, len(xy), chunk):
+        part = xy[a:a + chunk]
+        m = len(part)
+        mx = np.broadcast_to(part[:, 0, None, None] + off[None, None, :], (m, size, size))
+        my = np.broadcast_to(part[:, 1, None, None] + off[None, :, None], (m, size, size))
+        got = cv2.remap(image, np.ascontiguousarray(mx).reshape(m * size, size),
+                        np.ascontiguousarray(my).reshape(m * size, size), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+        out[a:a + m] = got.reshape(m, size, size)
+    return out
+
+
+def ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Zero-mean normalised cross-correlation of stacks (n, h, w) -> (n,) float in -1..1
+    (0 where either is flat)."""
+    a = a.reshape(len(a), -1)
+    b = b.reshape(len(b), -1)
+    a = a - a.mean(axis=1, keepdims=True)
+    b = b - b.mean(axis=1, keepdims=True)
+    den = np.sqrt((a * a).sum(axis=1) * (b * b).sum(axis=1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = (a * b).sum(axis=1) / den
+    return np.where(den > 1e-6, r, 0.0)
+
+
+@compiled(fastmath=set(FAST_MATH))
+def _unit_into(src, dst):
+    """Unit row of src (k,) float32 into dst (k,) float32."""
+    k = src.shape[0]
+    s = 0.0
+    for j in range(k):
+        s += src[j]
+    mean = np.float32(s / k)
+    ss = 0.0
+    for j in range(k):
+        d = src[j] - mean
+        dst[j] = d
+        ss += d * d
+    scale = np.float32(1.0 / np.sqrt(ss)) if ss > FLAT else np.float32(0.0)
+    for j in range(k):
+        dst[j] *= scale
+
+
+@compiled(fastmath=set(FAST_MATH))
+def unit_rows(windows):
+    """(m, k) float32 windows -> (m, k) float32 unit rows."""
+    out = np.empty(windows.shape, np.float32)
+    for i in range(windows.shape[0]):
+        _unit_into(windows[i], out[i])
+    return out
+
+
+@compiled(fastmath=set(FAST_MATH))
+def ncc_two(windows, z0, zl, rows):
+    """NCC of windows (m, k) float32 with two templates of each: unit rows z0[rows[i]] and
+    zl[rows[i]] ((N, k) float32; rows (m,) int) -> (c0 (m,), cl (m,) float64, unit rows of
+    the windows (m, k) float32)."""
+    m, k = windows.shape
+    unit = np.empty((m, k), np.float32)
+    c0 = np.empty(m)
+    cl = np.empty(m)
+    for i in range(m):
+        u = unit[i]
+        _unit_into(windows[i], u)
+        a = z0[rows[i]]
+        b = zl[rows[i]]
+        s0 = 0.0
+        s1 = 0.0
+        for j in range(k):
+            s0 += a[j] * u[j]
+            s1 += b[j] * u[j]
+        c0[i] = s0
+        cl[i] = s1
+    return c0, cl, unit
