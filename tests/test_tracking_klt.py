@@ -262,3 +262,12 @@ def test_background_preparation_changes_nothing():
     bad = frames[:4] + [frames[4][:100]] + frames[5:]
     with pytest.raises(InputError, match="frame 4"):
         make_tracker("klt", prefetch=True).track(bad, q)
+    import gc
+    import threading
+    import time
+
+    gc.collect()                                  # the failed call's thread pool is gone
+    deadline = time.time() + 5
+    while any(t.name.startswith("prepare") for t in threading.enumerate()) and time.time() < deadline:
+        time.sleep(0.05)
+    assert not any(t.name.startswith("prepare") for t in threading.enumerate())

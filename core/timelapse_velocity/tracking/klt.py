@@ -260,6 +260,7 @@ class KLTTracker:
         # picklable for process pools / Dask: the thread pool is recreated on demand
         state = dict(self.__dict__)
         state.pop("_executor", None)
+        state.pop("_pyramids", None)
         return state
 
     def _pool(self):
@@ -288,6 +289,16 @@ class KLTTracker:
         Per-frame counters of the run are left in ``self.stats`` (list of dicts), the
         seconds spent in each step of the frame loop in ``self.seconds``.
         """
+        self._pyramids = None
+        try:
+            return self._track(frames, queries, progress, motion)
+        finally:
+            if self._pyramids is not None:      # also on errors: no thread left behind
+                self._pyramids.close()
+                self._pyramids = None
+
+    def _track(self, frames, queries, progress, motion) -> TrackResult:
+        """:meth:`track`'s work; the frame pyramids go to ``self._pyramids``."""
         o = self.options
         self.stats = []
         if len(frames) < 1:
@@ -327,7 +338,7 @@ class KLTTracker:
             pyr.image(o["levels"])
             return pyr
 
-        pyramids = _FramePyramids(prepare, s, background=o["prefetch"])
+        pyramids = self._pyramids = _FramePyramids(prepare, s, background=o["prefetch"])
         get_pyr = pyramids.__getitem__
 
         def get_norm(t):
@@ -606,7 +617,6 @@ class KLTTracker:
             lap("commit")
             if progress is not None:
                 progress(t, s - 1)
-        pyramids.close()
         # points given up (missing for more than max_gap frames) have no position from then
         # on: lost, like those still searched for
         flags[~np.isfinite(xy).all(axis=2)] |= FLAG_LOST
