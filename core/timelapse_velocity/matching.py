@@ -27,6 +27,7 @@ import numpy as np
 
 from .errors import DependencyError, InputError
 from .jit import FAST_MATH, compiled
+from .sampling import bilinear_window
 
 METHODS = ("sift", "lightglue", "xfeat")
 
@@ -411,27 +412,6 @@ def _parabola_peak(a, b, c):
 
 
 @compiled(fastmath=set(FAST_MATH))
-def _subpix_window(img, u, v, size, out):
-    """out (size, size) = img bilinearly resampled on the window centred at (u, v), border
-    replicated (as cv2.getRectSubPix)."""
-    h, w = img.shape
-    x0 = u - (size - 1) * 0.5
-    y0 = v - (size - 1) * 0.5
-    ix = int(np.floor(x0))
-    iy = int(np.floor(y0))
-    ax = x0 - ix
-    ay = y0 - iy
-    for r in range(size):
-        ya = min(max(iy + r, 0), h - 1)
-        yb = min(max(iy + r + 1, 0), h - 1)
-        for c in range(size):
-            xa = min(max(ix + c, 0), w - 1)
-            xb = min(max(ix + c + 1, 0), w - 1)
-            out[r, c] = ((1 - ay) * ((1 - ax) * img[ya, xa] + ax * img[ya, xb])
-                         + ay * ((1 - ax) * img[yb, xa] + ax * img[yb, xb]))
-
-
-@compiled(fastmath=set(FAST_MATH))
 def _dense_ncc(f0, f1, xs, ys, half, radius, min_std, min_ncc, passes):
     """The search of :func:`dense_matches_ncc` at the grid points (xs, ys) (m,) -> (xy1
     (m, 2), peak NCC (m,), -1 where skipped)."""
@@ -442,7 +422,7 @@ def _dense_ncc(f0, f1, xs, ys, half, radius, min_std, min_ncc, passes):
     score = np.full(m, -1.0)
     tz = np.empty((size, size))
     res = np.empty((n, n))
-    win = np.empty((size + 2, size + 2))
+    win = np.empty((size + 2, size + 2), np.float32)
     r3 = np.empty((3, 3))
     for i in range(m):
         x = xs[i]
@@ -480,7 +460,7 @@ def _dense_ncc(f0, f1, xs, ys, half, radius, min_std, min_ncc, passes):
             # the parabola is biased towards whole pixels ("pixel locking"), which would tie
             # the matches to the camera the rendering came from; re-correlate on a window
             # resampled at the estimate and correct by the (now small, unbiased) residual
-            _subpix_window(f1, u, v, size + 2, win)
+            bilinear_window(f1, u, v, half + 1, win.reshape(win.size), size + 2)
             for a in range(3):
                 for b in range(3):
                     r3[a, b] = _ncc_at(tz, tnorm, win, b, a, size)
