@@ -382,7 +382,6 @@ def dense_matches_ncc(img0: np.ndarray, img1: np.ndarray, *, mask0=None, mask1=N
     return Matches(xy0, out1[ok][order], score[ok][order])
 
 
-
 @compiled(fastmath=set(FAST_MATH))
 def _ncc_at(tz, tnorm, img, x0, y0, size):
     """NCC (TM_CCOEFF_NORMED) of the zero-mean template tz (size, size) (norm tnorm) with
@@ -470,6 +469,7 @@ def _dense_ncc(f0, f1, xs, ys, half, radius, min_std, min_ncc, passes):
         out[i, 1] = v
         score[i] = peak
     return out, score
+
 
 def _parabola(a, b, c) -> float:
     den = a - 2.0 * b + c

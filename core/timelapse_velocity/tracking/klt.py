@@ -5,8 +5,9 @@ after fog.
 Images are brightness-normalised once each (local mean/std: gain/offset changes do not
 matter) and their pyramids built once, frame t+1's in a background thread while frame t is
 tracked (``prefetch``); frame 0's LK windows at the queries are sampled once per batch and
-pyramid level (anchored passes, recoveries from frame 0). Predictions follow the camera (``motion`` from stabilisation, plus each frame's
-residual global shift measured on the points confirmed first) and each point's own motion.
+pyramid level (anchored passes, recoveries from frame 0). Predictions follow the camera
+(``motion`` from stabilisation, plus each frame's residual global shift measured on the
+points confirmed first) and each point's own motion.
 Per frame t, a cascade - one cheap pass settles most points, the checks run on the rest:
 1. anchored pass, points seen in t-1 or t-2: LK from frame 0 at full resolution from the
    prediction; accepted with NCC >= ``anchor_ncc`` against the frame-0 or last-good
@@ -531,6 +532,7 @@ class KLTTracker:
             lap("chained")
             # 3) points missing since an earlier frame (fog, occlusion): LK from frame 0
             #    on the whole pyramid at the prediction, forward-backward and NCC checked
+
             def recover(miss, pyr_from, p_from, far, templates=None):
                 """LK of points miss from (pyr_from, p_from) to their predictions in frame
                 t, checked (``lk_checked``, jump <= ``far`` px, NCC >= recover_ncc) -> how
