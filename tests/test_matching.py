@@ -145,23 +145,3 @@ def test_dense_matches_ncc_recovers_subpixel_shift_without_pixel_locking():
         # the plain parabola is off by up to 0.055 px here (pulled towards whole pixels)
         assert np.all(np.abs(np.median(d, axis=0) - [sx, sy]) < 0.015)
         assert np.all(np.abs(np.mean(d, axis=0) - [sx, sy]) < 0.015)
-
-
-def test_dense_ncc_kernel_equals_opencv_match_template():
-    """The compiled NCC of dense_matches_ncc is OpenCV's TM_CCOEFF_NORMED."""
-    import cv2
-
-    from timelapse_velocity.matching import _ncc_at
-
-    rng = np.random.default_rng(5)
-    img = cv2.GaussianBlur(rng.uniform(0, 255, (120, 140)).astype(np.float32), (0, 0), 1.5)
-    for _ in range(20):
-        x, y = rng.integers(20, 100, 2)
-        tpl = img[y:y + 17, x:x + 17] * 0.7 + 9.0 + rng.normal(0, 2, (17, 17)).astype(np.float32)
-        win = img[y - 3:y + 20, x - 3:x + 20]
-        want = cv2.matchTemplate(win, tpl.astype(np.float32), cv2.TM_CCOEFF_NORMED)
-        tz = (tpl - tpl.mean()).astype(np.float64)
-        got = np.array([[_ncc_at(tz, np.sqrt((tz * tz).sum()), win, dx, dy, 17)
-                         for dx in range(7)] for dy in range(7)])
-        assert np.abs(got - want).max() <= 1e-4
-        assert np.unravel_index(got.argmax(), got.shape) == (3, 3)

@@ -26,8 +26,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import DependencyError, InputError
-from .jit import FAST_MATH, compiled
-from .sampling import bilinear_window
 
 METHODS = ("sift", "lightglue", "xfeat")
 
@@ -374,101 +372,36 @@ def dense_matches_ncc(img0: np.ndarray, img1: np.ndarray, *, mask0=None, mask1=N
         er = cv2.erode(m1.astype(np.uint8), np.ones((2 * R + 1, 2 * R + 1), np.uint8)) > 0
         keep &= er[ys, xs]
     xs, ys = xs[keep], ys[keep]
-    out1, score = _dense_ncc(f0, f1, xs.astype(np.int64), ys.astype(np.int64), half, radius,
-                             float(min_std), float(min_ncc), int(subpixel_passes))
+    out1 = np.zeros((len(xs), 2))
+    score = np.full(len(xs), -1.0)
+    n = 2 * radius + 1
+    for i in range(len(xs)):
+        x, y = xs[i], ys[i]
+        tpl = f0[y - half:y + half + 1, x - half:x + half + 1]
+        if tpl.std() < min_std:
+            continue
+        win = f1[y - R:y + R + 1, x - R:x + R + 1]
+        res = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
+        _, peak, _, (px, py) = cv2.minMaxLoc(res)
+        if peak < min_ncc or px in (0, n - 1) or py in (0, n - 1):
+            continue
+        dx = _parabola(res[py, px - 1], res[py, px], res[py, px + 1])
+        dy = _parabola(res[py - 1, px], res[py, px], res[py + 1, px])
+        u, v = x - radius + px + dx, y - radius + py + dy
+        for _ in range(subpixel_passes):
+            # the parabola is biased towards whole pixels ("pixel locking"), which would tie
+            # the matches to the camera the rendering came from; re-correlate on a window
+            # resampled at the estimate and correct by the (now small, unbiased) residual
+            win = cv2.getRectSubPix(f1, (2 * half + 3, 2 * half + 3), (float(u), float(v)))
+            r3 = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
+            u += _parabola(r3[1, 0], r3[1, 1], r3[1, 2])
+            v += _parabola(r3[0, 1], r3[1, 1], r3[2, 1])
+        out1[i] = (u, v)
+        score[i] = peak
     ok = score >= min_ncc
     order = np.argsort(-score[ok], kind="stable")[:max_points]
     xy0 = np.column_stack([xs[ok], ys[ok]]).astype(np.float64)[order]
     return Matches(xy0, out1[ok][order], score[ok][order])
-
-
-@compiled(fastmath=set(FAST_MATH))
-def _ncc_at(tz, tnorm, img, x0, y0, size):
-    """NCC (TM_CCOEFF_NORMED) of the zero-mean template tz (size, size) (norm tnorm) with
-    img's size x size window whose top-left pixel is (x0, y0); 0 for a flat window."""
-    s = 0.0
-    s2 = 0.0
-    st = 0.0
-    for r in range(size):
-        for c in range(size):
-            v = img[y0 + r, x0 + c]
-            s += v
-            s2 += v * v
-            st += tz[r, c] * v
-    var = s2 - s * s / (size * size)
-    if var <= 1e-9 or tnorm <= 0.0:
-        return 0.0
-    return st / np.sqrt(var * tnorm * tnorm)
-
-
-@compiled(fastmath=set(FAST_MATH))
-def _parabola_peak(a, b, c):
-    """Sub-pixel offset (-0.5..0.5) of the maximum of a parabola through a, b, c."""
-    den = a - 2.0 * b + c
-    if den >= 0.0:
-        return 0.0
-    return min(max(0.5 * (a - c) / den, -0.5), 0.5)
-
-
-@compiled(fastmath=set(FAST_MATH))
-def _dense_ncc(f0, f1, xs, ys, half, radius, min_std, min_ncc, passes):
-    """The search of :func:`dense_matches_ncc` at the grid points (xs, ys) (m,) -> (xy1
-    (m, 2), peak NCC (m,), -1 where skipped)."""
-    m = xs.shape[0]
-    size = 2 * half + 1
-    n = 2 * radius + 1
-    out = np.zeros((m, 2))
-    score = np.full(m, -1.0)
-    tz = np.empty((size, size))
-    res = np.empty((n, n))
-    win = np.empty((size + 2, size + 2), np.float32)
-    r3 = np.empty((3, 3))
-    for i in range(m):
-        x = xs[i]
-        y = ys[i]
-        mean = 0.0
-        for r in range(size):
-            for c in range(size):
-                mean += f0[y - half + r, x - half + c]
-        mean /= size * size
-        ss = 0.0
-        for r in range(size):
-            for c in range(size):
-                d = f0[y - half + r, x - half + c] - mean
-                tz[r, c] = d
-                ss += d * d
-        if np.sqrt(ss / (size * size)) < min_std:
-            continue
-        tnorm = np.sqrt(ss)
-        peak = -2.0
-        px = 0
-        py = 0
-        for dy in range(n):
-            for dx in range(n):
-                c = _ncc_at(tz, tnorm, f1, x - half - radius + dx, y - half - radius + dy, size)
-                res[dy, dx] = c
-                if c > peak:
-                    peak = c
-                    px = dx
-                    py = dy
-        if peak < min_ncc or px == 0 or px == n - 1 or py == 0 or py == n - 1:
-            continue
-        u = x - radius + px + _parabola_peak(res[py, px - 1], res[py, px], res[py, px + 1])
-        v = y - radius + py + _parabola_peak(res[py - 1, px], res[py, px], res[py + 1, px])
-        for _ in range(passes):
-            # the parabola is biased towards whole pixels ("pixel locking"), which would tie
-            # the matches to the camera the rendering came from; re-correlate on a window
-            # resampled at the estimate and correct by the (now small, unbiased) residual
-            bilinear_window(f1, u, v, half + 1, win.reshape(win.size), size + 2)
-            for a in range(3):
-                for b in range(3):
-                    r3[a, b] = _ncc_at(tz, tnorm, win, b, a, size)
-            u += _parabola_peak(r3[1, 0], r3[1, 1], r3[1, 2])
-            v += _parabola_peak(r3[0, 1], r3[1, 1], r3[2, 1])
-        out[i, 0] = u
-        out[i, 1] = v
-        score[i] = peak
-    return out, score
 
 
 def _parabola(a, b, c) -> float:
