@@ -271,3 +271,21 @@ def test_background_preparation_changes_nothing():
     while any(t.name.startswith("prepare") for t in threading.enumerate()) and time.time() < deadline:
         time.sleep(0.05)
     assert not any(t.name.startswith("prepare") for t in threading.enumerate())
+
+
+def test_one_tracker_runs_batches_at_once():
+    """The track stage keeps one tracker per process; a Dask worker runs several batches in
+    threads at once. Each call keeps its own frame-preparation thread: the same tracks as
+    one call after the other."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    q, _ = clean_queries()
+    seqs = [sequence(16, brightness=(3,), seed=s)[0] for s in range(6)]
+    tracker = make_tracker("klt", prefetch=True)
+    alone = [tracker.track(f, q) for f in seqs]
+    for _ in range(3):
+        with ThreadPoolExecutor(3) as pool:
+            together = list(pool.map(lambda f: tracker.track(f, q), seqs))
+        for a, b in zip(alone, together):
+            assert np.array_equal(a.xy, b.xy, equal_nan=True)
+            assert np.array_equal(a.flags, b.flags)

@@ -261,7 +261,6 @@ class KLTTracker:
         # picklable for process pools / Dask: the thread pool is recreated on demand
         state = dict(self.__dict__)
         state.pop("_executor", None)
-        state.pop("_pyramids", None)
         return state
 
     def _pool(self):
@@ -290,16 +289,17 @@ class KLTTracker:
         Per-frame counters of the run are left in ``self.stats`` (list of dicts), the
         seconds spent in each step of the frame loop in ``self.seconds``.
         """
-        self._pyramids = None
+        opened: list[_FramePyramids] = []     # closed here, also on errors: no thread left
         try:
-            return self._track(frames, queries, progress, motion)
+            return self._track(frames, queries, progress, motion, opened)
         finally:
-            if self._pyramids is not None:      # also on errors: no thread left behind
-                self._pyramids.close()
-                self._pyramids = None
+            for pyramids in opened:
+                pyramids.close()
 
-    def _track(self, frames, queries, progress, motion) -> TrackResult:
-        """:meth:`track`'s work; the frame pyramids go to ``self._pyramids``."""
+    def _track(self, frames, queries, progress, motion, opened) -> TrackResult:
+        """:meth:`track`'s work; the batch's :class:`_FramePyramids` is appended to
+        ``opened`` (a call's own list: one tracker may run several batches at once, e.g. in
+        the threads of a Dask worker)."""
         o = self.options
         self.stats = []
         if len(frames) < 1:
@@ -339,7 +339,8 @@ class KLTTracker:
             pyr.image(o["levels"])
             return pyr
 
-        pyramids = self._pyramids = _FramePyramids(prepare, s, background=o["prefetch"])
+        pyramids = _FramePyramids(prepare, s, background=o["prefetch"])
+        opened.append(pyramids)
         get_pyr = pyramids.__getitem__
 
         def get_norm(t):

@@ -43,7 +43,8 @@ class Pyramid:
         return self.images[l]
 
 
-def stride_of(size: int) -> int:
+@compiled()
+def stride_of(size):
     """Row length (px) of the kernels' padded windows: size rounded up to a multiple of 8,
     so that the inner loops run in whole 8-float SIMD vectors."""
     return (size + 7) // 8 * 8
@@ -99,7 +100,7 @@ def sample_templates(img, pts, half, min_eig):
     h, w = img.shape
     size = 2 * half + 1
     m = size * size
-    stride = (size + 7) // 8 * 8
+    stride = stride_of(size)
     big = size + 2                           # rows of the sampled window
     wide = stride + 2                        # ... and columns (whole vectors below)
     buf = np.empty((big, wide), np.float32)
@@ -177,6 +178,9 @@ def iterate(T, DX, DY, A, ok, idx, img, pts, half, iterations, eps, final, patch
             continue
         x = pts[j, 0]
         y = pts[j, 1]
+        ti = T[i]
+        gxi = DX[i]
+        gyi = DY[i]
         good = True
         px = 0.0
         py = 0.0
@@ -187,9 +191,6 @@ def iterate(T, DX, DY, A, ok, idx, img, pts, half, iterations, eps, final, patch
             _window(img, x, y, half, buf, stride)
             b1 = np.float32(0.0)
             b2 = np.float32(0.0)
-            ti = T[i]
-            gxi = DX[i]
-            gyi = DY[i]
             for k in range(mlen):
                 d = buf[k] - ti[k]
                 b1 += d * gxi[k]
