@@ -11,8 +11,10 @@ machine may be shared):
   (``frames.read_image``); the run is the track stage's own work,
   ``tracking_stage.track_batch`` over 23 batches of 19 frames (overlap 1) through
   ``execution.map_batches``: frames decoded inside each batch, tracked, mapped to the
-  reference frame, shift-corrected, turned into tracks.parquet rows - serially and on
-  ``--workers`` local processes (process start-up included). Target: run <= 2x floor.
+  reference frame, shift-corrected, turned into tracks.parquet rows - one batch at a time,
+  as the pipeline runs by default (``[compute] threads`` auto: one batch per core in
+  threads of one process), and on ``--workers`` local processes (process start-up
+  included). Target: run <= 2x floor.
 - ``stabilize_per_frame``: estimate_homographies on the same frames, seconds per frame.
 
     .venv/bin/python benchmarks/bench_tracking.py --threads 2 --out /tmp/bench_tracking.json
@@ -69,7 +71,7 @@ def long_run(paths, queries, n_frames: int, batch: int, workers: int) -> dict:
     import numpy as np
     import pandas as pd
 
-    from timelapse_velocity.execution import map_batches
+    from timelapse_velocity.execution import auto_threads, map_batches
     from timelapse_velocity.frames import read_image
     from timelapse_velocity.tracking import batch_ranges
     from timelapse_velocity.tracking_stage import TrackBatch, track_batch
@@ -95,9 +97,11 @@ def long_run(paths, queries, n_frames: int, batch: int, workers: int) -> dict:
     out = {"decode_floor_400": {**floor, "frames": n_frames, "runs": len(floors),
                                 "all_wall_s": [r["wall_s"] for r in floors],
                                 "how": "frames.read_image(gray=True), one thread, each frame once"}}
-    for label, k in (("serial", 1), (f"processes_{workers}", workers)):
+    default = auto_threads(1)
+    for label, k, th in (("serial", 1, 1), (f"threads_{default}", 1, default),
+                         (f"processes_{workers}", workers, 1)):
         t = _clock()
-        parts = map_batches(track_batch, jobs, workers=k)
+        parts = map_batches(track_batch, jobs, workers=k, threads=th)
         r = _since(t)
         rows = sum(len(p) for p in parts)
         valid = float(np.mean([p["valid"].mean() for p in parts]))
@@ -105,6 +109,7 @@ def long_run(paths, queries, n_frames: int, batch: int, workers: int) -> dict:
                                      "valid_fraction": round(valid, 3),
                                      "ratio_to_floor": round(r["wall_s"] / floor["wall_s"], 2),
                                      "target_ratio": 2.0,
+                                     "pipeline_default": th == default and k == 1,
                                      "cpu_note": "cpu_s counts this process only" if k > 1 else ""}
     return out
 

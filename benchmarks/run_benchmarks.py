@@ -551,7 +551,8 @@ def write_markdown(results: dict, path: Path) -> None:
             f"{f['cpu_s']} s")
         for k in [k for k in tk if k.startswith("track_400_")]:
             v = tk[k]
-            row(f"{f['frames']}-frame tracking run, {k[10:].replace('_', ' ')} ({v['batches']} "
+            how = k[10:].replace('_', ' ') + (", the pipeline's default" if v.get("pipeline_default") else "")
+            row(f"{f['frames']}-frame tracking run, {how} ({v['batches']} "
                 f"batches, decode + track + rows)", f"{v['wall_s']:.1f} s = "
                 f"{v['ratio_to_floor']}x the decode floor", f"<= 2x: "
                 f"{'pass' if v['ratio_to_floor'] <= 2 else '**FAIL**'}", v["loadavg"],

@@ -1,4 +1,4 @@
-"""map_batches (serial, local processes, Dask) and the track stage on a real Dask cluster."""
+"""map_batches (serial, threads, local processes, Dask) and the track stage on a real Dask cluster."""
 from __future__ import annotations
 
 import datetime as dt
@@ -41,6 +41,26 @@ def test_map_batches_rejects_zero_workers_and_reraises_task_errors():
         map_batches(_fail_on_three, range(5))
 
 
+def test_map_batches_threads_keep_task_order_and_reraise_errors():
+    import threading
+
+    names = set()
+
+    def square(x):
+        names.add(threading.current_thread().name)
+        return _slow_square(x)
+
+    seen = []
+    out = map_batches(square, range(6), threads=3, progress=lambda d, n: seen.append(d))
+    assert out == [x * x for x in range(6)]
+    assert seen == list(range(1, 7))
+    assert len(names) == 3 and all(n.startswith("batch") for n in names)
+    with pytest.raises(ValueError, match="task 3 failed"):
+        map_batches(_fail_on_three, range(5), threads=2)
+    with pytest.raises(InputError, match="threads >= 1"):
+        map_batches(_slow_square, [1, 2], threads=0)
+
+
 @pytest.mark.slow
 def test_map_batches_processes_keep_task_order():
     seen = []
@@ -54,9 +74,11 @@ def test_config_accepts_a_scheduler_address_and_rejects_a_bare_name(tmp_path, sa
     for name in ("images", "uav_2022.laz", "zones.gpkg", "survey.csv", "gnss.csv"):
         (tmp_path / name).symlink_to(sample_dir / name)
     ok = tmp_path / "ok.toml"
-    ok.write_text(base + '\n[compute]\nscheduler = "tcp://127.0.0.1:8786"\nworkers = 2\n')
+    ok.write_text(base + '\n[compute]\nscheduler = "tcp://127.0.0.1:8786"\nworkers = 2\n'
+                  'threads = 3\n')
     p = load_project(ok)
     assert p.compute.scheduler == "tcp://127.0.0.1:8786" and p.compute.workers == 2
+    assert p.compute.threads == 3 and load_project(sample_dir / "project.toml").compute.threads == 0
     bad = tmp_path / "bad.toml"
     bad.write_text(base + '\n[compute]\nscheduler = "myhost"\n')
     with pytest.raises(ConfigError, match="scheduler"):
@@ -67,10 +89,10 @@ def test_cli_run_has_scheduler_and_workers_options():
     from timelapse_velocity.cli import build_parser
 
     a = build_parser().parse_args(["run", "p.toml", "--scheduler", "tcp://127.0.0.1:8786",
-                                   "--workers", "2"])
-    assert a.scheduler == "tcp://127.0.0.1:8786" and a.workers == 2
+                                   "--workers", "2", "--threads", "1"])
+    assert a.scheduler == "tcp://127.0.0.1:8786" and a.workers == 2 and a.threads == 1
     a = build_parser().parse_args(["run", "p.toml"])
-    assert a.scheduler is None and a.workers is None
+    assert a.scheduler is None and a.workers is None and a.threads is None
 
 
 # ----------------------------------------------------------------------------- Dask, real cluster
@@ -103,8 +125,11 @@ def _track_outputs(project, **kw):
 @pytest.mark.slow
 def test_track_stage_on_a_dask_cluster_is_identical_to_serial(registered_scene):
     distributed = pytest.importorskip("distributed")
-    tracks_serial, vel_serial, summ = _track_outputs(registered_scene)
+    tracks_serial, vel_serial, summ = _track_outputs(registered_scene, threads=1)
     assert summ["track"]["n_batches"] >= 4
+    tracks_threads, vel_threads, _ = _track_outputs(registered_scene, threads=3)
+    pd.testing.assert_frame_equal(tracks_serial, tracks_threads)
+    pd.testing.assert_frame_equal(vel_serial, vel_threads)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   host="127.0.0.1", dashboard_address=None) as cluster:
         with distributed.Client(cluster.scheduler_address) as client:

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from timelapse_velocity.tracking import grid_queries, lucas_kanade as lk
+from timelapse_velocity.tracking import brightness, grid_queries, lucas_kanade as lk
 from timelapse_velocity.tracking.klt import KLTTracker
 
 SHIFT = np.array([2.37, -1.61])     # px, exact: the second image is the first moved by this
@@ -101,12 +101,42 @@ def test_gain_offset_matches_opencv_resize():
     gray = rng.integers(0, 256, (301, 419), dtype=np.uint8)
     gain = rng.uniform(0.2, 3.0, (75, 104)).astype(np.float32)
     offset = rng.uniform(-80, 120, (75, 104)).astype(np.float32)
-    got = lk.apply_gain_offset(gray, gain, offset, np.empty_like(gray))
+    got = brightness.apply_gain_offset(gray, gain, offset, np.empty_like(gray))
     G = cv2.resize(gain, (419, 301), interpolation=cv2.INTER_LINEAR)
     B = cv2.resize(offset, (419, 301), interpolation=cv2.INTER_LINEAR)
     ref = np.clip(np.rint(gray * G.astype(np.float64) + B), 0, 255)
     d = np.abs(got.astype(float) - ref)
     assert d.max() <= 1 and (d > 0).mean() <= 0.01      # rounding at .5 only
+
+
+def test_quarter_resolution_equals_opencv_area_resize():
+    rng = np.random.default_rng(1)
+    for shape in [(768, 1024), (8, 12), (4, 4), (301, 419), (6, 9)]:
+        gray = rng.integers(0, 256, shape, dtype=np.uint8)
+        ref = cv2.resize(gray, (shape[1] // 4, shape[0] // 4), interpolation=cv2.INTER_AREA)
+        assert np.array_equal(brightness.quarter(gray), ref), shape
+
+
+def test_local_normalisation_follows_its_definition():
+    """128 + 40 (I - mean) / (std + 2), mean and std of 4x4 block means over 3x3 blocks
+    (15 px boxes), upsampled bilinearly: against the same steps in NumPy/OpenCV."""
+    rng = np.random.default_rng(2)
+    h, w = 240, 320
+    yy, xx = np.mgrid[0:h, 0:w]
+    gray = np.clip(60 + 0.3 * xx + 30 * np.sin(yy / 7.0) + rng.normal(0, 8, (h, w)), 0,
+                   255).astype(np.uint8)
+    got = brightness.normalize_frame(gray, "local", 15)
+    small = cv2.resize(gray, (w // 4, h // 4), interpolation=cv2.INTER_AREA).astype(np.float64)
+    mean = cv2.boxFilter(small, -1, (3, 3), borderType=cv2.BORDER_REFLECT)
+    var = np.maximum(cv2.boxFilter(small ** 2, -1, (3, 3), borderType=cv2.BORDER_REFLECT)
+                     - mean ** 2, 0)
+    gain = 40 / (np.sqrt(var) + 2)
+    G = cv2.resize(gain, (w, h), interpolation=cv2.INTER_LINEAR)
+    B = cv2.resize(128 - mean * gain, (w, h), interpolation=cv2.INTER_LINEAR)
+    ref = np.clip(np.rint(gray * G + B), 0, 255)
+    d = np.abs(got.astype(float) - ref)
+    assert d.max() <= 1 and (d > 0).mean() <= 0.01      # float32 rounding only
+    assert abs(got.mean() - 128) < 8 and 25 < got.std() < 55
 
 
 def test_klt_backends_agree():

@@ -44,7 +44,7 @@ def cmd_run(args) -> int:
     stages = args.only.split(",") if args.only else None
     results = run(project, stages=stages, until=args.until, force=args.force,
                   progress=_progress_factory(args.quiet), scheduler=args.scheduler,
-                  workers=args.workers)
+                  workers=args.workers, threads=args.threads)
     if not args.quiet:
         for r in results:
             print(f"{r.name:13s} {'ran' if r.ran else 'up to date'}"
@@ -144,6 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "overrides [compute] scheduler")
     r.add_argument("--workers", type=int, metavar="N",
                    help="local worker processes (overrides [compute] workers)")
+    r.add_argument("--threads", type=int, metavar="N",
+                   help="batches tracked at once in each process, 0: one per core "
+                        "(overrides [compute] threads)")
     r.set_defaults(func=cmd_run)
 
     c = sub.add_parser("check", parents=[common], help="validate a project's inputs")

@@ -165,6 +165,7 @@ class ExportSection:
 class ComputeSection:
     scheduler: str | None = None  # "tcp://host:8786" for a dask.distributed cluster
     workers: int = 1
+    threads: int = 0              # batches at once in each process; 0: auto (cores / workers)
 
 
 @dataclass(frozen=True)
@@ -564,7 +565,8 @@ def load_project(path, *, check_files: bool = True) -> Project:
     # [compute]
     r = reader("compute")
     cmp_ = ComputeSection(scheduler=r.str("scheduler"),
-                          workers=r.number("workers", 1, integer=True, minimum=1))
+                          workers=r.number("workers", 1, integer=True, minimum=1),
+                          threads=r.number("threads", 0, integer=True, minimum=0))
     if cmp_.scheduler and "://" not in cmp_.scheduler:
         raise r.err("scheduler", "expected a dask.distributed scheduler address such as "
                     "\"tcp://host:8786\"")

@@ -3,7 +3,10 @@
 :func:`map_batches` is the one entry point the stages use. Whatever runs the tasks, the
 results come back in task order, so a stage's output is identical to a serial run.
 
-* ``workers == 1`` and no scheduler: a plain loop in this process (no pickling).
+* ``workers == 1`` and no scheduler: a plain loop in this process (no pickling), or with
+  ``threads > 1`` that many tasks at once in threads of this process (for tasks whose work
+  releases the GIL - the KLT tracker's kernels, OpenCV, image decoding - and whose ``fn``
+  is thread-safe).
 * ``workers > 1``: a ``concurrent.futures.ProcessPoolExecutor`` with the *spawn* start
   method (safe with threads, OpenCV and PyTorch); ``fn`` and the tasks must be picklable
   (``fn`` a module-level function); each worker's native thread pools get cores / workers
@@ -17,7 +20,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from typing import Any, Callable, Iterable, Sequence
 
 from .errors import DependencyError, InputError
@@ -29,21 +32,36 @@ Progress = Callable[[int, int], Any]
 
 
 def map_batches(fn: Callable[[Any], Any], tasks: Iterable[Any], *, scheduler: str | None = None,
-                workers: int = 1, progress: Progress | None = None) -> list:
-    """``[fn(t) for t in tasks]`` run serially, on ``workers`` local processes or on the Dask
-    cluster at ``scheduler``; results in task order. The first task error is re-raised."""
+                workers: int = 1, threads: int = 1, progress: Progress | None = None) -> list:
+    """``[fn(t) for t in tasks]`` run serially (``threads`` tasks at once in this process),
+    on ``workers`` local processes or on the Dask cluster at ``scheduler``; results in task
+    order. The first task error is re-raised."""
     tasks = list(tasks)
     if workers is None:
         workers = 1
     if int(workers) < 1:
         raise InputError(f"expected workers >= 1, got {workers}", key="compute.workers")
+    if threads is None:
+        threads = 1
+    if int(threads) < 1:
+        raise InputError(f"expected threads >= 1, got {threads}", key="compute.threads")
     if not tasks:
         return []
     if scheduler:
         return _map_dask(fn, tasks, scheduler, progress)
     if int(workers) == 1 or len(tasks) == 1:
+        if int(threads) > 1 and len(tasks) > 1:
+            return _map_threads(fn, tasks, min(int(threads), len(tasks)), progress)
         return _map_serial(fn, tasks, progress)
     return _map_processes(fn, tasks, min(int(workers), len(tasks)), progress)
+
+
+def auto_threads(workers: int = 1) -> int:
+    """Tasks at once per process when ``[compute] threads`` is 0 (auto): the cores left to
+    each of ``workers`` processes (at least 1)."""
+    import os
+
+    return max(1, (os.cpu_count() or 1) // max(1, int(workers or 1)))
 
 
 def _map_serial(fn, tasks: Sequence, progress: Progress | None) -> list:
@@ -53,6 +71,25 @@ def _map_serial(fn, tasks: Sequence, progress: Progress | None) -> list:
         if progress:
             progress(len(out), len(tasks))
     return out
+
+
+def _map_threads(fn, tasks: Sequence, threads: int, progress: Progress | None) -> list:
+    """Tasks in ``threads`` threads, started in task order (at most ``threads`` in flight,
+    so memory stays that of ``threads`` tasks)."""
+    log.info("running %d tasks in %d threads", len(tasks), threads)
+    results: list = [None] * len(tasks)
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="batch") as pool:
+        futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
+        try:
+            for n, fut in enumerate(as_completed(futures), 1):
+                results[futures[fut]] = fut.result()
+                if progress:
+                    progress(n, len(tasks))
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+    return results
 
 
 def _map_processes(fn, tasks: Sequence, workers: int, progress: Progress | None) -> list:

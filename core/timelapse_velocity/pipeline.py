@@ -262,22 +262,27 @@ def remove_stale_temp_files(out: Path) -> list[Path]:
 
 def run(project: Project, *, stages=None, until: str | None = None, force: bool = False,
         progress: Callable[..., object] = NullProgress, scheduler: str | None = None,
-        workers: int | None = None) -> list[StageResult]:
+        workers: int | None = None, threads: int | None = None) -> list[StageResult]:
     """Run the pipeline. ``stages``: names to consider (default all, in order); ``until``:
     stop after this stage; ``force``: rerun the considered stages even when up to date;
-    ``scheduler``/``workers``: override ``[compute]`` (a Dask scheduler address, local
-    processes) for this run — results are identical, so they are not part of fingerprints.
+    ``scheduler``/``workers``/``threads``: override ``[compute]`` (a Dask scheduler address,
+    local processes, batches at once per process) for this run — results are identical, so they are not part of fingerprints.
 
     Returns one StageResult per considered stage (``ran`` False when skipped).
     """
     from . import stages as stage_impl
 
-    if scheduler is not None or workers is not None:
+    if scheduler is not None or workers is not None or threads is not None:
         from .config import replace
 
         changes = {"scheduler": scheduler} if scheduler is not None else {}
         if workers is not None:
             changes["workers"] = int(workers)
+        if threads is not None:
+            if int(threads) < 0:
+                raise InputError(f"expected threads >= 0 (0: one batch per core), got {threads}",
+                                 key="compute.threads")
+            changes["threads"] = int(threads)
         project = replace(project, "compute", **changes)
 
     names = list(STAGES)

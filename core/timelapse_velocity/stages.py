@@ -374,7 +374,7 @@ def _grid_zones(ctx, rendering, xy: np.ndarray) -> np.ndarray:
 
 
 def stage_track(ctx):
-    from .execution import map_batches
+    from .execution import auto_threads, map_batches
     from .tracking import batch_ranges, grid_queries, patch_queries
     from .tracking_stage import TrackBatch, _tracker, track_batch
 
@@ -397,7 +397,11 @@ def stage_track(ctx):
     options = {}
     if cfg.method == "pips2":
         options = {"checkpoint": cfg.checkpoint, "device": cfg.device}
-    _tracker(cfg.method, options)  # fail early on a bad method/checkpoint; reused serially
+    tracker = _tracker(cfg.method, options)  # fail early on a bad method/checkpoint; reused
+    compute = ctx.project.compute
+    threads = 1
+    if getattr(tracker, "thread_safe", False):
+        threads = compute.threads or auto_threads(compute.workers)
     ranges = batch_ranges(len(frames), cfg.batch_frames, overlap=cfg.batch_overlap)
     jobs = []
     for b, (s0, s1) in enumerate(ranges):
@@ -419,9 +423,8 @@ def stage_track(ctx):
     todo = [i for i, k in enumerate(keys)
             if ctx.force or not (cache / f"{k}.parquet").exists()]
     bar = ctx.progress(desc="track", total=len(todo))
-    computed = map_batches(track_batch, [jobs[i] for i in todo],
-                           scheduler=ctx.project.compute.scheduler,
-                           workers=ctx.project.compute.workers,
+    computed = map_batches(track_batch, [jobs[i] for i in todo], scheduler=compute.scheduler,
+                           workers=compute.workers, threads=threads,
                            progress=lambda d, n: bar.update(1))
     bar.close()
     for i, part in zip(todo, computed):

@@ -152,6 +152,9 @@ def track_rows(batch, kind, names, frames, xy, raw, quality, flags, *, base_id, 
 
     S, N = xy.shape[:2]
     ids = base_id + np.arange(N)
+    times = pd.DatetimeIndex(pd.to_datetime(frames["time"]))
+    if times.tz is None:
+        times = times.tz_localize("UTC")
     df = pd.DataFrame({
         "batch": np.repeat(np.int32(batch), S * N),
         "track_id": np.tile(ids, S).astype(np.int64),
@@ -159,7 +162,7 @@ def track_rows(batch, kind, names, frames, xy, raw, quality, flags, *, base_id, 
         "kind": kind,
         "name": np.tile(np.asarray(names, dtype=object), S),
         "frame": np.repeat(frames["frame"].to_numpy(np.int32), N),
-        "time": np.repeat(frames["time"].to_numpy(), N),
+        "time": times.repeat(N),
         "x_raw": raw[..., 0].ravel(), "y_raw": raw[..., 1].ravel(),
         "x": xy[..., 0].ravel(), "y": xy[..., 1].ravel(),
         "quality": quality.ravel().astype(np.float32),
@@ -167,9 +170,6 @@ def track_rows(batch, kind, names, frames, xy, raw, quality, flags, *, base_id, 
         "shift_x": np.repeat(shift[:, 0], N), "shift_y": np.repeat(shift[:, 1], N),
         "image_zone": np.tile(zone, S) if zone is not None else "",
     })
-    df["time"] = pd.to_datetime(df["time"])
-    if df["time"].dt.tz is None:
-        df["time"] = df["time"].dt.tz_localize("UTC")
     df["valid"] = (np.isfinite(df["x"]) & np.isfinite(df["y"])
                    & ((df["flags"] & (FLAG_LOST | FLAG_UNSTABLE_FRAME)) == 0))
     return df

@@ -72,7 +72,12 @@ class TrackResult:
 
 @runtime_checkable
 class Tracker(Protocol):
-    """Anything that tracks query points from frame 0 through a list of frames."""
+    """Anything that tracks query points from frame 0 through a list of frames.
+
+    A tracker whose ``track`` may run several batches at once in threads of one process
+    (its work releasing the GIL) says so with a class attribute ``thread_safe = True``;
+    the track stage then runs ``[compute] threads`` batches at once (otherwise one).
+    """
 
     def track(
         self,

@@ -41,6 +41,7 @@ import numpy as np
 from ..errors import InputError, TrackingError
 from . import coherence, lucas_kanade, similarity
 from .base import FLAG_FB_FAIL, FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAME, TrackResult
+from .brightness import normalize_frame
 
 DEFAULT_OPTIONS: dict = {
     "win": 21,                  # LK window (px, odd)
@@ -94,37 +95,6 @@ DEFAULT_OPTIONS: dict = {
                                 # (pays only on idle cores)
     "thread_min_points": 400,   # ... when they have at least this many points
 }
-
-
-def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 15) -> np.ndarray:
-    """Brightness-normalised copy of an (H, W) uint8 image (robust to gain/offset changes).
-
-    "local": 128 + 40 (I - local mean) / (local std + 2), with mean and std over ``size`` px
-    boxes estimated at 1/4 resolution (a smooth gain/offset field, applied at full
-    resolution in one pass: :func:`~.lucas_kanade.apply_gain_offset`); "clahe": OpenCV
-    CLAHE; "none": the image itself.
-    """
-    import cv2
-
-    if mode == "none":
-        return np.ascontiguousarray(gray)
-    if mode == "clahe":
-        return cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(gray)
-    if mode != "local":
-        raise InputError(f"unknown normalize mode {mode!r}; expected 'local', 'clahe' or 'none'",
-                         key="tracking.normalize")
-    # gain and offset are smooth fields: estimate them at 1/4 resolution, apply at full
-    h, w = gray.shape
-    small = cv2.resize(gray, (max(1, w // 4), max(1, h // 4)),
-                       interpolation=cv2.INTER_AREA).astype(np.float32)
-    k = max(3, size // 4)
-    mean = cv2.boxFilter(small, -1, (k, k), borderType=cv2.BORDER_REFLECT)
-    sq = cv2.sqrBoxFilter(small, cv2.CV_32F, (k, k), borderType=cv2.BORDER_REFLECT)
-    var = np.maximum(sq - mean * mean, np.float32(0.0))
-    gain = np.float32(40.0) / (np.sqrt(var) + np.float32(2.0))
-    offset = np.float32(128.0) - mean * gain
-    return lucas_kanade.apply_gain_offset(np.ascontiguousarray(gray), gain, offset,
-                                          np.empty((h, w), np.uint8))
 
 
 class _FramePyramids:
@@ -186,7 +156,10 @@ class KLTTracker:
     """Pyramidal Lucas-Kanade tracker with re-detection; options: see ``DEFAULT_OPTIONS``."""
 
     #: changes whenever results change for the same inputs (cached batches are recomputed)
-    version = "4"
+    version = "5"
+    #: one tracker may run several batches at once in threads (each track() call keeps its
+    #: own state; the kernels release the GIL): the track stage's ``[compute] threads``
+    thread_safe = True
 
     def __init__(self, **options):
         unknown = set(options) - set(DEFAULT_OPTIONS)
@@ -409,29 +382,31 @@ class KLTTracker:
             """The rows ``keep`` of best_ncc's (c0, cl, unit rows)."""
             return tuple(a[keep] for a in ncc)
 
-        def lk_checked(sel, pyr_from, p_from, pred, far, level, templates=None):
+        def lk_checked(sel, pyr_from, p_from, pred, far, level, min_ncc, templates=None):
             """LK of points sel (m,) from (pyr_from, p_from (m, 2) px) to frame t, starting
             at pred (m, 2), on ``level`` pyramid levels; kept when the point stayed inside,
-            within far (m,) px of pred and passes the backward LK (all ``levels``, error <=
-            fb_max_px) -> (rows r (k,) of sel kept, positions (k, 2), best NCC (k,),
-            best_ncc's rows, failed (m,) bool)."""
+            within far (m,) px of pred, its best NCC is >= min_ncc (the least its caller
+            accepts: the costly backward LK is not run for points rejected anyway) and it
+            passes the backward LK (all ``levels``, error <= fb_max_px) -> (rows r (k,) of
+            sel kept, positions (k, 2), best NCC (k,), best_ncc's rows, failed (m,) bool:
+            lost, left, jumped or failed the backward LK)."""
             p1, st, patch = self._lk(pyr_from, get_pyr(t), p_from, pred, level,
                                      templates=templates)
             r = np.flatnonzero(st & self._inside(p1, w, h)
                                & (np.linalg.norm(p1 - pred, axis=1) <= far))
+            failed = np.ones(len(sel), bool)
+            failed[r] = False
+            patch = similarity.patches(img_t, p1[r], half) if patch is None else patch[r]
+            c, nc = best_ncc(sel[r], patch)
+            similar = c >= min_ncc
+            r, c, nc = r[similar], c[similar], part(nc, similar)
             if len(r):
                 pb, st2, _ = self._lk(get_pyr(t), pyr_from, p1[r], p_from[r], o["levels"],
                                       patches=False)
                 fb = np.linalg.norm(pb - p_from[r], axis=1)
                 back = st2 & (fb <= o["fb_max_px"])             # NaN error: not kept
-                if patch is not None:
-                    patch = patch[r[back]]
-                r = r[back]
-            if patch is None:
-                patch = similarity.patches(img_t, p1[r], half)
-            c, nc = best_ncc(sel[r], patch)
-            failed = np.ones(len(sel), bool)
-            failed[r] = False
+                failed[r[~back]] = True
+                r, c, nc = r[back], c[back], part(nc, back)
             return r, p1[r], c, nc, failed
 
         self.seconds = dict.fromkeys(("normalize", "anchored", "chained", "recovered",
@@ -513,9 +488,10 @@ class KLTTracker:
             rest = seen[~accepted[seen]]
             if len(rest):
                 limit = o["search_px"] + 0.5 * np.linalg.norm(vel[rest], axis=1)
+                least = min(o["ncc_min"], o["coherence_ncc_min"] if o["coherence_px"] else 1.0)
                 r, pc, c, nc, failed = lk_checked(rest, get_pyr(t - 1), last_p[rest],
                                                   predict(rest, t), limit,
-                                                  min(o["chain_levels"], o["levels"]))
+                                                  min(o["chain_levels"], o["levels"]), least)
                 fb_fail[rest[failed]] = True
                 cand = rest[r]
                 if len(cand):
@@ -539,7 +515,7 @@ class KLTTracker:
                 t, checked (``lk_checked``, jump <= ``far`` px, NCC >= recover_ncc) -> how
                 many were accepted. ``templates``: see :meth:`_lk`."""
                 r, p1, c, nc, _ = lk_checked(miss, pyr_from, p_from, predict(miss, t), far,
-                                             o["levels"], templates)
+                                             o["levels"], o["recover_ncc"], templates)
                 good = c >= o["recover_ncc"]
                 take(miss[r][good], p1[good], part(nc, good))
                 return int(good.sum())
