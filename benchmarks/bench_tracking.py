@@ -66,8 +66,12 @@ def _pingpong(paths, n):
     return [paths[cycle[i % len(cycle)]] for i in range(n)]
 
 
-def long_run(paths, queries, n_frames: int, batch: int, workers: int) -> dict:
-    """Decode floor and the track stage's batches over n_frames real frames (module doc)."""
+def long_run(paths, queries, n_frames: int, batch: int, workers: int, repeats: int) -> dict:
+    """Decode floor and the track stage's batches over n_frames real frames (module doc).
+
+    The machine's speed drifts by +-20 % over minutes (a shared host), so every run is paired
+    with a floor measured just before it: ``repeats`` rounds of (floor, run) per mode; each
+    mode reports the median ratio run / its floor, with all of them."""
     import numpy as np
     import pandas as pd
 
@@ -77,13 +81,14 @@ def long_run(paths, queries, n_frames: int, batch: int, workers: int) -> dict:
     from timelapse_velocity.tracking_stage import TrackBatch, track_batch
 
     seq = _pingpong(paths, n_frames)
-    floors = []
-    for _ in range(2):
+
+    def decode_floor():
+        time.sleep(2.0)       # after a run on both cores the clock is lower for a while
         t = _clock()
         for p in seq:
             read_image(p, gray=True)
-        floors.append(_since(t))
-    floor = min(floors, key=lambda r: r["wall_s"])
+        return _since(t)
+
     times = pd.date_range("2022-06-06 17:05", periods=n_frames, freq="7D", tz="UTC")
     n = len(queries)
     jobs = []
@@ -94,23 +99,41 @@ def long_run(paths, queries, n_frames: int, batch: int, workers: int) -> dict:
             H=np.repeat(np.eye(3)[None], s1 - s0, axis=0), h_ok=np.ones(s1 - s0, bool),
             groups=[("grid", [""] * n, queries)], grid_zone=np.full(n, "stable"),
             stable=np.ones(n, bool)))
-    out = {"decode_floor_400": {**floor, "frames": n_frames, "runs": len(floors),
-                                "all_wall_s": [r["wall_s"] for r in floors],
-                                "how": "frames.read_image(gray=True), one thread, each frame once"}}
     default = auto_threads(1)
-    for label, k, th in (("serial", 1, 1), (f"threads_{default}", 1, default),
-                         (f"processes_{workers}", workers, 1)):
-        t = _clock()
-        parts = map_batches(track_batch, jobs, workers=k, threads=th)
-        r = _since(t)
-        rows = sum(len(p) for p in parts)
-        valid = float(np.mean([p["valid"].mean() for p in parts]))
-        out[f"track_400_{label}"] = {**r, "batches": len(jobs), "rows": rows,
-                                     "valid_fraction": round(valid, 3),
-                                     "ratio_to_floor": round(r["wall_s"] / floor["wall_s"], 2),
-                                     "target_ratio": 2.0,
-                                     "pipeline_default": th == default and k == 1,
-                                     "cpu_note": "cpu_s counts this process only" if k > 1 else ""}
+    modes = (("serial", 1, 1), (f"threads_{default}", 1, default),
+             (f"processes_{workers}", workers, 1))
+    decode_floor()                        # files in the page cache
+    floors, runs = [], {label: [] for label, _, _ in modes}
+    for _ in range(repeats):
+        for label, k, th in modes:
+            f = decode_floor()
+            t = _clock()
+            parts = map_batches(track_batch, jobs, workers=k, threads=th)
+            r = _since(t)
+            floors.append(f)
+            runs[label].append({**r, "floor_s": f["wall_s"], "ratio": r["wall_s"] / f["wall_s"],
+                                "rows": sum(len(p) for p in parts),
+                                "valid": float(np.mean([p["valid"].mean() for p in parts]))})
+    fw = [f["wall_s"] for f in floors]
+    out = {"decode_floor_400": {"wall_s": round(float(np.median(fw)), 3),
+                                "cpu_s": round(float(np.median([f["cpu_s"] for f in floors])), 3),
+                                "loadavg": floors[-1]["loadavg"], "frames": n_frames,
+                                "runs": len(floors), "all_wall_s": fw,
+                                "how": "frames.read_image(gray=True), one thread, each frame "
+                                       "once; measured just before each run"}}
+    for label, k, th in modes:
+        rs = runs[label]
+        ratios = [round(r["ratio"], 2) for r in rs]
+        out[f"track_400_{label}"] = {
+            "wall_s": round(float(np.median([r["wall_s"] for r in rs])), 3),
+            "cpu_s": round(float(np.median([r["cpu_s"] for r in rs])), 3),
+            "loadavg": rs[-1]["loadavg"], "batches": len(jobs), "rows": rs[-1]["rows"],
+            "valid_fraction": round(rs[-1]["valid"], 3),
+            "ratio_to_floor": round(float(np.median([r["ratio"] for r in rs])), 2),
+            "all_ratios": ratios, "all_wall_s": [r["wall_s"] for r in rs],
+            "floors_s": [r["floor_s"] for r in rs], "target_ratio": 2.0,
+            "pipeline_default": th == default and k == 1,
+            "cpu_note": "cpu_s counts this process only" if k > 1 else ""}
     return out
 
 
@@ -124,6 +147,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-stabilize", action="store_true")
     ap.add_argument("--run-frames", type=int, default=400, help="frames of the long run (0: skip)")
     ap.add_argument("--workers", type=int, default=2, help="local processes of the long run")
+    ap.add_argument("--run-repeats", type=int, default=3,
+                    help="(floor, run) rounds of each mode of the long run")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args(argv)
 
@@ -170,7 +195,7 @@ def main(argv=None) -> int:
     result["track_2000x19"] = best
 
     if a.run_frames:
-        result.update(long_run(paths, q, a.run_frames, len(frames), a.workers))
+        result.update(long_run(paths, q, a.run_frames, len(frames), a.workers, a.run_repeats))
     result["track_2000x19"]["per_point_frame_us"] = round(
         1e6 * best["cpu_s"] / (result["points"] * (len(frames) - 1)), 2)
 

@@ -546,15 +546,15 @@ def write_markdown(results: dict, path: Path) -> None:
             b["loadavg"], f"{b['cpu_s']} s")
     if "decode_floor_400" in tk:
         f = tk["decode_floor_400"]
-        row(f"decode floor: {f['frames']} JPEGs {tk['size']} to grey, one thread",
-            f"{f['wall_s']:.2f} s (best of {f['runs']}: {f['all_wall_s']})", "", f["loadavg"],
+        row(f"decode floor: {f['frames']} JPEGs {tk['size']} to grey, one thread (before each run)",
+            f"{f['wall_s']:.2f} s (median of {f['runs']}: {f['all_wall_s']})", "", f["loadavg"],
             f"{f['cpu_s']} s")
         for k in [k for k in tk if k.startswith("track_400_")]:
             v = tk[k]
             how = k[10:].replace('_', ' ') + (", the pipeline's default" if v.get("pipeline_default") else "")
             row(f"{f['frames']}-frame tracking run, {how} ({v['batches']} "
                 f"batches, decode + track + rows)", f"{v['wall_s']:.1f} s = "
-                f"{v['ratio_to_floor']}x the decode floor", f"<= 2x: "
+                f"{v['ratio_to_floor']}x its floor (median; {v.get('all_ratios', '')})", f"<= 2x: "
                 f"{'pass' if v['ratio_to_floor'] <= 2 else '**FAIL**'}", v["loadavg"],
                 f"{v['cpu_s']} s" if not v.get("cpu_note") else "")
     if "registration" in r and "seconds_per_iteration" in r["registration"]:

@@ -75,3 +75,14 @@ def test_coherent_accepts_the_step_of_the_neighbours():
     ref[[44, 55]] = False
     ok = coherence.coherent(nbr, np.array([44, 55]), ref, step, k=8, tolerance_px=0.75)
     assert ok.tolist() == [True, False]
+
+
+def test_copy_rows_equals_fancy_index_assignment():
+    rng = np.random.default_rng(3)
+    src = rng.random((50, 441), dtype=np.float32)
+    dst = rng.random((80, 441), dtype=np.float32)
+    want = dst.copy()
+    d_rows, s_rows = rng.choice(80, 30, replace=False), rng.integers(0, 50, 30)
+    want[d_rows] = src[s_rows]
+    similarity.copy_rows(dst, d_rows.astype(np.int64), src, s_rows.astype(np.int64))
+    assert np.array_equal(dst, want)

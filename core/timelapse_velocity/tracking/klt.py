@@ -365,22 +365,24 @@ class KLTTracker:
 
         def best_ncc(sel, patch):
             """NCC of patches (m, h, w) with the frame-0 / last-good templates of points
-            sel -> (m,) the better one, and (c0, cl, unit rows (m, h*w)) for :func:`take`."""
+            sel -> (m,) the better one, and (c0, cl, unit rows (m, h*w), their row of each)
+            for :func:`take` (the rows are not copied when :func:`part` selects some)."""
             c0, cl, pz = similarity.ncc_two(
                 np.ascontiguousarray(patch, np.float32).reshape(len(sel), size * size), z0,
                 zl, np.ascontiguousarray(sel, np.int64))
-            return np.maximum(c0, cl), (c0, cl, pz)
+            return np.maximum(c0, cl), (c0, cl, pz, np.arange(len(sel)))
 
         def take(sel, pos, ncc):
             """Accept points sel at pos (m, 2) of frame t, keeping their NCCs (c0, cl) and
             unit rows (``best_ncc``) for the commit."""
             new_p[sel] = pos
             accepted[sel] = have_patch[sel] = True
-            ncc0[sel], ncc_last[sel], unit_t[sel] = ncc
+            ncc0[sel], ncc_last[sel] = ncc[0], ncc[1]
+            similarity.copy_rows(unit_t, np.asarray(sel, np.int64), ncc[2], ncc[3])
 
         def part(ncc, keep):
-            """The rows ``keep`` of best_ncc's (c0, cl, unit rows)."""
-            return tuple(a[keep] for a in ncc)
+            """The entries ``keep`` (mask or indices) of best_ncc's (c0, cl, rows, row)."""
+            return ncc[0][keep], ncc[1][keep], ncc[2], ncc[3][keep]
 
         def lk_checked(sel, pyr_from, p_from, pred, far, level, min_ncc, templates=None):
             """LK of points sel (m,) from (pyr_from, p_from (m, 2) px) to frame t, starting
@@ -549,8 +551,8 @@ class KLTTracker:
             idx = np.flatnonzero(accepted)
             slow = idx[~have_patch[idx]]      # re-detected: no patch sampled yet
             if len(slow):
-                ncc0[slow], ncc_last[slow], unit_t[slow] = best_ncc(
-                    slow, similarity.patches(img_t, new_p[slow], half))[1]
+                patch = similarity.patches(img_t, new_p[slow], half)
+                take(slow, new_p[slow], best_ncc(slow, patch)[1])
             # 5) a frame where too few points pass is unusable as a whole
             n_alive = max(len(idx_alive), 1)
             unstable = len(idx_alive) >= 10 and accepted[idx_alive].sum() < o["min_frame_fraction"] * n_alive
@@ -584,7 +586,7 @@ class KLTTracker:
                 # the last-good template follows slow appearance change (moving, deforming
                 # ground); patches of degraded frames (fog) correlate poorly and are not kept
                 upd = idx[np.maximum(ncc0[idx], ncc_last[idx]) >= o["template_update_ncc"]]
-                zl[upd] = unit_t[upd]
+                similarity.copy_rows(zl, upd, unit_t, upd)
             missed = alive & ~accepted
             flags[t, missed] |= FLAG_LOST   # provisional; cleared if interpolated later
             misses[accepted] = 0

@@ -97,3 +97,14 @@ def ncc_two(windows, z0, zl, rows):
         c0[i] = s0
         cl[i] = s1
     return c0, cl, unit
+
+
+@compiled()
+def copy_rows(dst, dst_rows, src, src_rows):
+    """dst[dst_rows[i]] = src[src_rows[i]] for each i (2-D arrays of one row length; a
+    compiled loop: NumPy's fancy-index assignment of long rows is ~3x slower)."""
+    for i in range(dst_rows.shape[0]):
+        a = dst[dst_rows[i]]
+        b = src[src_rows[i]]
+        for k in range(a.shape[0]):
+            a[k] = b[k]
