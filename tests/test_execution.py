@@ -2,7 +2,11 @@
 from __future__ import annotations
 
 import datetime as dt
+import os
+import platform
 import shutil
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -140,3 +144,32 @@ def test_track_stage_on_a_dask_cluster_is_identical_to_serial(registered_scene):
     pd.testing.assert_frame_equal(tracks_serial, tracks_dask)
     pd.testing.assert_frame_equal(vel_serial, vel_dask)
     assert np.isfinite(vel_dask.select_dtypes("number").to_numpy(float)).any()
+
+
+_RSS_AFTER_FREE = """
+import numpy as np
+from timelapse_velocity.execution import tune_allocator
+tuned = tune_allocator()
+def rss():
+    return int(next(l for l in open("/proc/self/status") if l.startswith("VmRSS")).split()[1]) // 1024
+a = np.ones(64 << 17)            # 64 MiB, touched
+full = rss()
+del a
+print(tuned, full - rss())       # MiB returned to the system by the free
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
+                    reason="glibc only")
+def test_tune_allocator_keeps_freed_memory_for_reuse():
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+
+    def run(extra):
+        out = subprocess.run([sys.executable, "-c", _RSS_AFTER_FREE], env={**env, **extra},
+                             capture_output=True, text=True, check=True).stdout.split()
+        return out[0], int(out[1])
+
+    tuned, returned = run({})
+    assert tuned == "True" and returned < 8          # kept: the next frame reuses it
+    tuned, returned = run({"MALLOC_TRIM_THRESHOLD_": "131072"})
+    assert tuned == "False" and returned > 56        # the user's setting wins: given back

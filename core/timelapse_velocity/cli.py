@@ -174,6 +174,9 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _setup_logging(args.verbose, args.quiet)
+    from .execution import tune_allocator
+
+    tune_allocator()
     try:
         return args.func(args)
     except TimelapseVelocityError as exc:

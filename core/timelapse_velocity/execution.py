@@ -119,9 +119,11 @@ def _map_processes(fn, tasks: Sequence, workers: int, progress: Progress | None)
 
 def _share_cores(threads: int) -> None:
     """Worker start-up: native thread pools (OpenCV, OpenMP/BLAS, torch) get ``threads``
-    threads each, so that the workers together do not oversubscribe the cores."""
+    threads each, so that the workers together do not oversubscribe the cores; freed memory
+    is kept for reuse (:func:`tune_allocator`)."""
     import os
 
+    tune_allocator()
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, str(threads))
     try:
@@ -130,6 +132,30 @@ def _share_cores(threads: int) -> None:
         cv2.setNumThreads(threads)
     except ImportError:  # pragma: no cover - OpenCV is a declared dependency
         pass
+
+
+#: glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+
+
+def tune_allocator(threshold: int = 1 << 30) -> bool:
+    """Keep freed memory for reuse instead of returning it to the system (glibc: the same
+    as ``MALLOC_MMAP_THRESHOLD_=threshold MALLOC_TRIM_THRESHOLD_=threshold``). A frame-sized
+    array allocated afresh costs ~1 ms of page faults per 3 MB, and the trackers allocate
+    dozens per frame. No-op (False) off glibc or when either variable is already set."""
+    import ctypes
+    import os
+    import sys
+
+    if not sys.platform.startswith("linux") or any(
+            v in os.environ for v in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")):
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(_M_MMAP_THRESHOLD, int(threshold))
+                    and libc.mallopt(_M_TRIM_THRESHOLD, int(threshold)))
+    except (OSError, AttributeError):      # not glibc (musl, ...)
+        return False
 
 
 def _python_executable() -> str | None:
