@@ -17,8 +17,9 @@ when it was taken — on a shared machine the numbers are pessimistic):
 - ``pips2``: benchmarks/bench_pips2.py (PIPs++ on CPU, small settings), merged
 - ``scaling``: the track-stage batch loop over 100/400/1600 frames of a synthetic 320x240
   sequence: time (fitted exponent) and peak RSS per length, one fresh process each
-- ``dask``: the sample scene's track stage serial, on 2 local processes, and on a
-  dask.distributed LocalCluster with 1 and 2 workers (loopback)
+- ``dask``: the sample scene's track stage serial (one batch at a time), with the default
+  batches in threads, on 2 local processes, and on a dask.distributed LocalCluster with 1
+  and 2 workers (loopback)
 
     .venv/bin/python benchmarks/run_benchmarks.py            # full, about 10 minutes
     .venv/bin/python benchmarks/run_benchmarks.py --quick    # fewer repeats and sizes
@@ -444,9 +445,11 @@ def bench_dask(cfg, tmp: Path, scene: Path | None) -> dict:
         return pd.read_parquet(project.work_dir / "tracks.parquet")
 
     out = {"scene": f"sample scene track stage, batches of 6 frames ({toml.parent.name})"}
-    s, res = timed(lambda: track(), cfg["dask_repeats"])
+    s, res = timed(lambda: track(threads=1), cfg["dask_repeats"])
     ref = res[0]
     out["serial"] = {"seconds": s}
+    s, res = timed(lambda: track(), cfg["dask_repeats"])
+    out["threads_auto"] = {"seconds": s, "identical": bool(res[0].equals(ref))}
     s, res = timed(lambda: track(workers=2), cfg["dask_repeats"])
     out["processes_2"] = {"seconds": s, "identical": bool(res[0].equals(ref))}
     try:
@@ -616,7 +619,7 @@ def write_markdown(results: dict, path: Path) -> None:
             f"<= 1.10: {'pass' if sc['pass'] else 'FAIL'}", "")
     if "dask" in r and "serial" in r["dask"]:
         d = r["dask"]
-        for k in ("serial", "processes_2", "dask_1_workers", "dask_2_workers"):
+        for k in ("serial", "threads_auto", "processes_2", "dask_1_workers", "dask_2_workers"):
             if k in d:
                 same = "" if k == "serial" else f", identical: {d[k]['identical']}"
                 row(f"track stage, {k.replace('_', ' ')}", _fmt_s(d[k]["seconds"]) + same, "",

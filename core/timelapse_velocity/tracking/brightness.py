@@ -3,7 +3,8 @@
 The "local" normalisation maps each pixel to 128 + 40 (I - local mean) / (local std + 2).
 Mean and std are smooth fields, so they are estimated at 1/4 resolution (4x4 block means,
 then ``size`` px boxes) and applied at full resolution in one pass; every step costs about
-one pass over the image (a 2048x1536 frame in ~2.5 ms on one core).
+one pass over the image (a 2048x1536 frame in 3-5 ms on one core of the benchmark machine,
+OpenCV's resize and a NumPy formula took 7-10 ms).
 """
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 15) -> np
 def quarter(gray: np.ndarray) -> np.ndarray:
     """(H // 4, W // 4) uint8 area-average of an (H, W) uint8 image: equal to
     ``cv2.resize(gray, (W // 4, H // 4), interpolation=cv2.INTER_AREA)`` (4x4 block means
-    rounded half to even when H and W are multiples of 4 - a compiled pass, ~6x faster than
+    rounded half to even when H and W are multiples of 4 - a compiled pass, ~4x faster than
     OpenCV's general area path it takes for a factor of 4 - OpenCV's resize otherwise)."""
     import cv2
 
@@ -94,8 +95,8 @@ def apply_gain_offset(gray: np.ndarray, gain: np.ndarray, offset: np.ndarray,
                       out: np.ndarray | None = None) -> np.ndarray:
     """saturate(round(gray * G + B)) (H, W) uint8, G and B the (h, w) float32 fields gain /
     offset upsampled bilinearly to (H, W) (pixel centres aligned, edges clamped: as
-    cv2.resize INTER_LINEAR): rows interpolated by OpenCV, columns and the product in one
-    compiled pass."""
+    cv2.resize INTER_LINEAR): each row of the fields stretched to full width by OpenCV, the
+    interpolation between rows and the product in one compiled pass."""
     import cv2
 
     H, W = gray.shape
