@@ -77,43 +77,36 @@ def _map_threads(fn, tasks: Sequence, threads: int, progress: Progress | None) -
     """Tasks in ``threads`` threads, started in task order (at most ``threads`` in flight,
     so memory stays that of ``threads`` tasks)."""
     log.info("running %d tasks in %d threads", len(tasks), threads)
-    results: list = [None] * len(tasks)
     with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="batch") as pool:
-        futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
-        try:
-            for n, fut in enumerate(as_completed(futures), 1):
-                results[futures[fut]] = fut.result()
-                if progress:
-                    progress(n, len(tasks))
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
-    return results
+        return _gather(pool, fn, tasks, progress)
 
 
 def _map_processes(fn, tasks: Sequence, workers: int, progress: Progress | None) -> list:
     log.info("running %d tasks on %d local processes", len(tasks), workers)
-    results: list = [None] * len(tasks)
     ctx = multiprocessing.get_context("spawn")
     exe = _python_executable()
     if exe:
         ctx.set_executable(exe)
-    import os
-
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    threads = auto_threads(workers)
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_share_cores,
                              initargs=(threads,)) as pool:
-        futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
-        try:
-            for n, fut in enumerate(as_completed(futures), 1):
-                results[futures[fut]] = fut.result()
-                if progress:
-                    progress(n, len(tasks))
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
+        return _gather(pool, fn, tasks, progress)
+
+
+def _gather(pool, fn, tasks: Sequence, progress: Progress | None) -> list:
+    """Submit every task to a concurrent.futures pool -> results in task order; progress as
+    they finish; on the first error the tasks not started are cancelled and it is raised."""
+    results: list = [None] * len(tasks)
+    futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
+    try:
+        for n, fut in enumerate(as_completed(futures), 1):
+            results[futures[fut]] = fut.result()
+            if progress:
+                progress(n, len(tasks))
+    except BaseException:
+        for f in futures:
+            f.cancel()
+        raise
     return results
 
 
