@@ -11,9 +11,9 @@ machine may be shared):
   (``frames.read_image``); the run is the track stage's own work,
   ``tracking_stage.track_batch`` over 23 batches of 19 frames (overlap 1) through
   ``execution.map_batches``: frames decoded inside each batch, tracked, mapped to the
-  reference frame, shift-corrected, turned into tracks.parquet rows - one batch at a time,
-  as the pipeline runs by default (``[compute] threads`` auto: one batch per core in
-  threads of one process), and on ``--workers`` local processes (process start-up
+  reference frame, shift-corrected, turned into tracks.parquet rows - in three modes: one
+  batch at a time; as the pipeline runs by default (``[compute] threads`` auto: one batch
+  per core in threads of one process); on ``--workers`` local processes (process start-up
   included). Target: run <= 2x floor.
 - ``stabilize_per_frame``: estimate_homographies on the same frames, seconds per frame.
 
