@@ -145,8 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, metavar="N",
                    help="local worker processes (overrides [compute] workers)")
     r.add_argument("--threads", type=int, metavar="N",
-                   help="batches tracked at once in each process, 0: one per core "
-                        "(overrides [compute] threads)")
+                   help="batches tracked at once in this process when workers is 1, 0: one "
+                        "per core (overrides [compute] threads)")
     r.set_defaults(func=cmd_run)
 
     c = sub.add_parser("check", parents=[common], help="validate a project's inputs")

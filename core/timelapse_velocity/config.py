@@ -165,7 +165,7 @@ class ExportSection:
 class ComputeSection:
     scheduler: str | None = None  # "tcp://host:8786" for a dask.distributed cluster
     workers: int = 1
-    threads: int = 0              # batches at once in each process; 0: auto (cores / workers)
+    threads: int = 0              # batches at once in this process (workers = 1); 0: cores
 
 
 @dataclass(frozen=True)

@@ -19,9 +19,12 @@ log = logging.getLogger(__name__)
 FAST_MATH = frozenset({"contract", "reassoc", "arcp", "nsz", "afn"})
 
 
-def compiled(**options):
+def compiled(*, fast: bool = False, **options):
     """Decorator: ``njit(cache=True, nogil=True, **options)``, uncached where no cache
-    location is available."""
+    location is available; ``fast``: with the :data:`FAST_MATH` flags."""
+    if fast:
+        options["fastmath"] = set(FAST_MATH)
+
     def decorate(fn):
         try:
             return njit(cache=True, nogil=True, **options)(fn)

@@ -266,7 +266,7 @@ def run(project: Project, *, stages=None, until: str | None = None, force: bool 
     """Run the pipeline. ``stages``: names to consider (default all, in order); ``until``:
     stop after this stage; ``force``: rerun the considered stages even when up to date;
     ``scheduler``/``workers``/``threads``: override ``[compute]`` (a Dask scheduler address,
-    local processes, batches at once per process) for this run — results are identical, so
+    local processes, batches at once in this process) for this run — results are identical, so
     they are not part of fingerprints.
 
     Returns one StageResult per considered stage (``ran`` False when skipped).

@@ -11,9 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-from ..jit import FAST_MATH, compiled
-
-_FAST = set(FAST_MATH)
+from ..jit import compiled
 
 
 def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 15) -> np.ndarray:
@@ -111,7 +109,7 @@ def apply_gain_offset(gray: np.ndarray, gain: np.ndarray, offset: np.ndarray,
                        rows_b.reshape(h, W), out)
 
 
-@compiled(fastmath=_FAST)
+@compiled(fast=True)
 def _apply_rows(gray, rows_g, rows_b, out):
     """out (H, W) uint8 = saturate(round(gray * G + B)), G and B interpolated between the
     (h, W) float32 rows rows_g / rows_b (pixel centres aligned, edges clamped)."""

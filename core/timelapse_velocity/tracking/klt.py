@@ -15,9 +15,9 @@ Per frame t, a cascade - one cheap pass settles most points, the checks run on t
    agrees with the median step of the nearest accepted neighbours (``coherence_px``).
    When fewer than ``reacquire_fraction`` pass, a camera jump is searched for by template
    matching at 1/4 resolution and the pass repeated;
-2. chained pass, the rest seen in t-1: LK t-1 -> t, forward-backward error <=
-   ``fb_max_px`` (else FLAG_FB_FAIL), then NCC >= ``ncc_min`` or neighbour coherence
-   (NCC >= ``coherence_ncc_min``: snow dusting, shadows);
+2. chained pass, the rest seen in t-1: LK t-1 -> t, NCC >= ``ncc_min`` or neighbour
+   coherence (NCC >= ``coherence_ncc_min``: snow dusting, shadows), and - only for points
+   that pass the NCC - forward-backward error <= ``fb_max_px`` (else FLAG_FB_FAIL);
 3. recoveries of points missing since an earlier frame: LK from frame 0 on the whole
    pyramid (``recover_tries`` usable frames per point, at least ``min_batch_points``
    points), LK from t-2, template matching (TM_CCOEFF_NORMED, frame-0 and last-good

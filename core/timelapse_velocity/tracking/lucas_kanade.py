@@ -21,10 +21,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..jit import FAST_MATH, compiled
+from ..jit import compiled
 
 MIN_EIG = 1e-4      # OpenCV's default minEigThreshold (per window pixel, intensity^2/px^2)
-_FAST = set(FAST_MATH)
 
 
 class Pyramid:
@@ -50,7 +49,7 @@ def stride_of(size):
     return (size + 7) // 8 * 8
 
 
-@compiled(fastmath=_FAST)
+@compiled(fast=True)
 def _window(img, x, y, half, out, stride):
     """Sample the window of img centred on (x, y) into out (flat, float32): 2 half + 1 rows
     of ``stride`` >= 2 half + 1 samples each, from column x - half on (samples beyond the
@@ -88,7 +87,7 @@ def _window(img, x, y, half, out, stride):
                 k += 1
 
 
-@compiled(fastmath=_FAST)
+@compiled(fast=True)
 def sample_templates(img, pts, half, min_eig):
     """Windows of the first image at pts (n, 2) px of this level -> (T, DX, DY) each
     (n, (2 half + 1) * stride) float32, rows padded with zeros to :func:`stride_of`
@@ -152,7 +151,7 @@ def sample_templates(img, pts, half, min_eig):
     return T, DX, DY, A, ok
 
 
-@compiled(fastmath=_FAST)
+@compiled(fast=True)
 def iterate(T, DX, DY, A, ok, idx, img, pts, half, iterations, eps, final, patch):
     """Gauss-Newton LK of templates idx (m,) (rows of T/DX/DY/A/ok) in img; pts (m, 2) px:
     start in, result out (updated in place). Returns status (m,) bool (False: template

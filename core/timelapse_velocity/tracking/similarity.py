@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..jit import FAST_MATH, compiled
+from ..jit import compiled
 
 FLAT = 1e-6     # a window whose sum of squared deviations is below this is flat (NCC 0)
 
@@ -48,7 +48,7 @@ def ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(den > 1e-6, r, 0.0)
 
 
-@compiled(fastmath=set(FAST_MATH))
+@compiled(fast=True)
 def _unit_into(src, dst):
     """Unit row of src (k,) float32 into dst (k,) float32."""
     k = src.shape[0]
@@ -66,7 +66,7 @@ def _unit_into(src, dst):
         dst[j] *= scale
 
 
-@compiled(fastmath=set(FAST_MATH))
+@compiled(fast=True)
 def unit_rows(windows):
     """(m, k) float32 windows -> (m, k) float32 unit rows."""
     out = np.empty(windows.shape, np.float32)
@@ -75,7 +75,7 @@ def unit_rows(windows):
     return out
 
 
-@compiled(fastmath=set(FAST_MATH))
+@compiled(fast=True)
 def ncc_two(windows, z0, zl, rows):
     """NCC of windows (m, k) float32 with two templates of each: unit rows z0[rows[i]] and
     zl[rows[i]] ((N, k) float32; rows (m,) int) -> (c0 (m,), cl (m,) float64, unit rows of
