@@ -102,10 +102,18 @@ def test_clear_frames_subpixel_with_brightness_change():
 def test_dense_fog_frame_recovered_and_interpolated():
     frames, disps = sequence(8, fog=(4,), fog_level=0.98)
     q, moving = clean_queries()
-    res = make_tracker("klt").track(frames, q)
+    tracker = make_tracker("klt")
+    res = tracker.track(frames, q)
     err = _err(res, q, disps)
     # the fog frame is unusable as a whole: flagged, filled by interpolation
     assert (res.flags[4] & FLAG_UNSTABLE_FRAME).all()
+    # ... known to be after the first two passes (too few points left to reach 30 %): the
+    # recoveries and template searches, whose results would be discarded, are not run
+    fog = tracker.stats[3]
+    assert fog["frame"] == 4 and fog["unstable"] and fog["n_accepted"] < 0.3 * fog["n_alive"]
+    assert fog["searches_skipped"]
+    assert fog["n_recovered"] == fog["n_gap_recovered"] == fog["n_redetected"] == 0
+    assert not any(row["searches_skipped"] for row in tracker.stats if row["frame"] != 4)
     assert (res.flags[4] & FLAG_INTERPOLATED).mean() >= 0.9
     assert np.nanmax(err[4]) <= 1.0
     # every textured point is found again afterwards

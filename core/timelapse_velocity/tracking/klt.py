@@ -24,7 +24,8 @@ Per frame t, a cascade - one cheap pass settles most points, the checks run on t
    templates, sub-pixel peak) for points lost in unusable frames; a point missing for more
    than ``max_gap`` frames is given up;
 4. a frame where fewer than ``min_frame_fraction`` of the points pass is unusable as a
-   whole (fog, snow): FLAG_UNSTABLE_FRAME for all its points.
+   whole (fog, snow): FLAG_UNSTABLE_FRAME for all its points (the recoveries of 3 are
+   skipped when the first two passes leave too few points for the frame to pass).
 A point recovered after a gap gets positions linearly interpolated in time in the frames it
 missed (FLAG_INTERPOLATED); never recovered -> NaN + FLAG_LOST. ``quality`` is the NCC with
 the frame-0 template clipped to 0..1 (0 where interpolated or lost).
@@ -41,7 +42,7 @@ import numpy as np
 from ..errors import InputError, TrackingError
 from . import coherence, lucas_kanade, similarity
 from .base import FLAG_FB_FAIL, FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAME, TrackResult
-from .brightness import normalize_frame
+from .brightness import normalize_frame, quarter
 
 DEFAULT_OPTIONS: dict = {
     "win": 21,                  # LK window (px, odd)
@@ -342,6 +343,7 @@ class KLTTracker:
         misses = np.zeros(n, int)             # usable frames missed since the last observation
         nbr = coherence.neighbours(q, 2 * o["coherence_neighbours"], o["coherence_radius_px"])
         anchor_level = min(o["anchor_levels"], o["levels"])
+        small0 = None                         # frame 0 at 1/4 resolution (camera jumps)
 
         # where the camera alone puts each query in each frame: motion + measured shift
         base = np.repeat(q[None], s, axis=0)
@@ -436,7 +438,7 @@ class KLTTracker:
             unit_t = np.empty((n, size * size), np.float32)   # rows valid where have_patch
             count = dict.fromkeys(("n_anchored", "n_coherent", "n_chained", "n_recovered",
                                    "n_gap_recovered", "n_redetected"), 0)
-            count["reacquired"] = False
+            count["reacquired"] = count["searches_skipped"] = False
             shift[t] = shift[t - 1]           # the camera stays where it was, until measured
             # 1) points seen in frame t-1 or t-2: LK straight from frame 0, starting at the
             #    prediction (no drift accumulates over the batch). Accepted at once with a
@@ -463,7 +465,9 @@ class KLTTracker:
                 if o["global_motion"] and (c >= o["anchor_ncc"]).sum() < o["reacquire_fraction"] * len(first):
                     # most points missed: an unexpected camera jump? Find it with the most
                     # textured points at coarse resolution, then try everyone again from there
-                    jump = self._camera_jump(get_norm(0), img_t, q, first, pred, texture)
+                    if small0 is None:
+                        small0 = quarter(get_norm(0))
+                    jump = self._camera_jump(small0, img_t, q, first, pred, texture)
                     count["reacquired"] = jump is not None
                     if jump is not None:
                         shift[t] += jump
@@ -509,6 +513,12 @@ class KLTTracker:
                         take(cand[more], pc[more], part(nc, more))
                         count["n_coherent"] += int(more.sum())
             lap("chained")
+            # a frame that stays below min_frame_fraction even if every point still searched
+            # for were found is unusable (5): the searches below would be discarded
+            pending = alive & ~accepted & (last_t < t - 1)
+            hopeless = (len(idx_alive) >= 10 and accepted[idx_alive].sum() + pending.sum()
+                        < o["min_frame_fraction"] * len(idx_alive))
+            count["searches_skipped"] = bool(hopeless)
             # 3) points missing since an earlier frame (fog, occlusion): LK from frame 0
             #    on the whole pyramid at the prediction, forward-backward and NCC checked
 
@@ -524,13 +534,13 @@ class KLTTracker:
 
             miss = np.flatnonzero(alive & (misses <= o["recover_tries"]) & ~accepted
                                   & (last_t < t - 1))
-            if len(miss) >= o["min_batch_points"]:
+            if len(miss) >= o["min_batch_points"] and not hopeless:
                 far = o["search_px"] + 0.5 * np.linalg.norm(vel[miss], axis=1) * (t - last_t[miss])
                 count["n_recovered"] = recover(miss, get_pyr(0), q[miss], far,
                                                None if frame0 is None else (frame0, miss))
             # 3b) missing in frame t-1 only, appearance changed since frame 0: LK from t-2
             miss = np.flatnonzero(alive & (misses <= 1) & ~accepted & (last_t == t - 2))
-            if len(miss) >= o["min_batch_points"]:
+            if len(miss) >= o["min_batch_points"] and not hopeless:
                 far = o["search_px"] + np.linalg.norm(vel[miss], axis=1)
                 count["n_gap_recovered"] = recover(miss, get_pyr(t - 2), last_p[miss], far)
             lap("recovered")
@@ -539,7 +549,7 @@ class KLTTracker:
             #    for points lost in unusable frames (``redetect_tries``): in a clear frame it
             #    rarely finds what the LK passes missed
             lost = np.flatnonzero(alive & (misses <= o["redetect_tries"]) & ~accepted & (last_t < t - 1))
-            if len(lost):
+            if len(lost) and not hopeless:
                 lost = lost[np.argsort(t - last_t[lost], kind="stable")][:o["redetect_max"]]
                 found, cand = self._redetect(lost, t, img_t, last_t, predict(lost, t), vel,
                                              tmpl0, zl.reshape(n, size, size), w, h)
@@ -603,18 +613,17 @@ class KLTTracker:
         flags[~np.isfinite(xy).all(axis=2)] |= FLAG_LOST
         return TrackResult(xy, quality, flags)
 
-    def _camera_jump(self, img0, img_t, q, idx, pred, texture):
+    def _camera_jump(self, small0, img_t, q, idx, pred, texture):
         """Global shift (2,) px to add to the predictions pred (m, 2) of points idx: template
         matching of the ``reacquire_points`` most textured of them at 1/4 resolution
-        (9 x 9 coarse px templates, search +-``reacquire_px``); None unless at least 10 of them
-        find a clear peak and agree within 1 coarse px."""
+        (small0: frame 0 at that resolution, :func:`~.brightness.quarter`; 9 x 9 coarse px
+        templates, search +-``reacquire_px``); None unless at least 10 of them find a clear
+        peak and agree within 1 coarse px."""
         import cv2
 
         o = self.options
         f = 4
-        h, w = img0.shape
-        small0 = cv2.resize(img0, (w // f, h // f), interpolation=cv2.INTER_AREA)
-        small_t = cv2.resize(img_t, (w // f, h // f), interpolation=cv2.INTER_AREA)
+        small_t = quarter(img_t)
         sh, sw = small0.shape
         r, rad = 4, int(np.ceil(o["reacquire_px"] / f))
         order = np.argsort(-texture[idx], kind="stable")[:o["reacquire_points"]]
