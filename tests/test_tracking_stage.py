@@ -56,3 +56,55 @@ def test_decoded_frames_in_order_and_bad_file_named(tmp_path: Path):
             frames[2]
     finally:
         frames.close()
+
+
+def test_consecutive_batches_decode_their_common_frame_once(tmp_path: Path, monkeypatch):
+    import os
+
+    import timelapse_velocity.frames as frames_module
+    import timelapse_velocity.tracking_stage as stage
+
+    rng = np.random.default_rng(1)
+    paths = []
+    for i in range(5):
+        path = tmp_path / f"g{i}.jpg"
+        cv2.imwrite(str(path), rng.integers(0, 255, (40, 56), dtype=np.uint8))
+        paths.append(path)
+    decoded = []
+    real = frames_module.read_image
+
+    def counting(path, **kw):
+        decoded.append(Path(path).name)
+        return real(path, **kw)
+
+    monkeypatch.setattr(frames_module, "read_image", counting)
+
+    def fresh():
+        """A new process's state: no frame kept."""
+        monkeypatch.setattr(stage, "_BOUNDARY", stage._BoundaryFrames())
+        decoded.clear()
+
+    def run(batch):
+        frames = DecodedFrames(batch)
+        try:
+            return [frames[i] for i in range(len(batch))]
+        finally:
+            frames.close()
+
+    # batches 0-2 and 2-4 (overlap 1), in either order: frame 2 is decoded once
+    fresh()
+    first, second = run(paths[:3]), run(paths[2:])
+    assert sorted(decoded) == [f"g{i}.jpg" for i in range(5)]
+    for got, p in zip(first + second, paths[:3] + paths[2:]):
+        np.testing.assert_array_equal(got, cv2.imread(str(p), cv2.IMREAD_GRAYSCALE))
+    fresh()
+    run(paths[2:]), run(paths[:3])
+    assert sorted(decoded) == [f"g{i}.jpg" for i in range(5)]
+    # a file rewritten in between is decoded again (the kept frame is for the old file)
+    fresh()
+    run(paths[:3])
+    cv2.imwrite(str(paths[2]), rng.integers(0, 255, (40, 56), dtype=np.uint8))
+    os.utime(paths[2], ns=(os.stat(paths[2]).st_atime_ns, os.stat(paths[2]).st_mtime_ns + 10**9))
+    again = run(paths[2:])
+    assert decoded.count("g2.jpg") == 2
+    np.testing.assert_array_equal(again[0], cv2.imread(str(paths[2]), cv2.IMREAD_GRAYSCALE))

@@ -47,18 +47,69 @@ class TrackBatch:
     shift_correction: bool = True
 
 
+class _BoundaryFrames:
+    """Grey frames decoded at the ends of batches, kept for the batch that shares them
+    (batches overlap by a frame: the last of one is the first of the next, decoded once for
+    both when they run in one process). Keyed by file, modification time and size; each
+    frame is handed out once, at most ``keep`` are held (the oldest is dropped first; with
+    batches that do not overlap, the last ``keep`` ends stay unused)."""
+
+    def __init__(self, keep: int = 4):
+        import threading
+
+        self.keep = keep
+        self._frames: dict = {}
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _key(path):
+        import os
+
+        st = os.stat(path)
+        return str(path), st.st_mtime_ns, st.st_size
+
+    def read(self, path) -> np.ndarray:
+        """The grey frame of ``path``: the one another batch left, else decoded and left for
+        the batch that shares it."""
+        from .frames import read_image
+
+        try:
+            key = self._key(path)
+        except OSError:                       # read_image names the file and the problem
+            return read_image(path, gray=True)
+        with self._lock:
+            img = self._frames.pop(key, None)
+        if img is not None:
+            return img
+        img = read_image(path, gray=True)
+        with self._lock:
+            self._frames[key] = img
+            while len(self._frames) > self.keep:
+                self._frames.pop(next(iter(self._frames)))
+        return img
+
+
+_BOUNDARY = _BoundaryFrames()
+
+
 class DecodedFrames(Sequence):
     """The grey frames (H, W) uint8 of ``paths``, decoded in order by one background thread
     while the caller works on the earlier ones (OpenCV releases the GIL while decoding);
-    ``frames[i]`` waits for frame i. A file that cannot be read raises its InputError there."""
+    ``frames[i]`` waits for frame i. A file that cannot be read raises its InputError there.
+    The first and the last frame go through :class:`_BoundaryFrames` (``shared``): when
+    consecutive batches run in one process, their common frame is decoded once."""
 
-    def __init__(self, paths):
+    def __init__(self, paths, *, shared: bool = True):
         from concurrent.futures import ThreadPoolExecutor
 
         from .frames import read_image
 
+        paths = list(paths)
+        ends = {0, len(paths) - 1} if shared else set()
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode")
-        self._futures = [self._pool.submit(read_image, p, gray=True) for p in paths]
+        self._futures = [self._pool.submit(_BOUNDARY.read, p) if i in ends
+                         else self._pool.submit(read_image, p, gray=True)
+                         for i, p in enumerate(paths)]
 
     def __len__(self) -> int:
         return len(self._futures)
@@ -155,21 +206,29 @@ def track_rows(batch, kind, names, frames, xy, raw, quality, flags, *, base_id, 
     times = pd.DatetimeIndex(pd.to_datetime(frames["time"]))
     if times.tz is None:
         times = times.tz_localize("UTC")
-    df = pd.DataFrame({
+    point = np.tile(np.arange(N), S)
+    x, y = xy[..., 0].ravel(), xy[..., 1].ravel()
+    fl = flags.ravel().astype(np.uint8)
+    return pd.DataFrame({
         "batch": np.repeat(np.int32(batch), S * N),
         "track_id": np.tile(ids, S).astype(np.int64),
-        "point_index": np.tile(np.arange(N), S).astype(np.int32),
-        "kind": kind,
-        "name": np.tile(np.asarray(names, dtype=object), S),
+        "point_index": point.astype(np.int32),
+        "kind": _strings([kind], np.zeros(S * N, np.int64)),
+        "name": _strings(names, point),
         "frame": np.repeat(frames["frame"].to_numpy(np.int32), N),
         "time": times.repeat(N),
         "x_raw": raw[..., 0].ravel(), "y_raw": raw[..., 1].ravel(),
-        "x": xy[..., 0].ravel(), "y": xy[..., 1].ravel(),
+        "x": x, "y": y,
         "quality": quality.ravel().astype(np.float32),
-        "flags": flags.ravel().astype(np.uint8),
+        "flags": fl,
         "shift_x": np.repeat(shift[:, 0], N), "shift_y": np.repeat(shift[:, 1], N),
-        "image_zone": np.tile(zone, S) if zone is not None else "",
+        "image_zone": _strings(zone, point) if zone is not None
+        else _strings([""], np.zeros(S * N, np.int64)),
+        "valid": np.isfinite(x) & np.isfinite(y) & ((fl & (FLAG_LOST | FLAG_UNSTABLE_FRAME)) == 0),
     })
-    df["valid"] = (np.isfinite(df["x"]) & np.isfinite(df["y"])
-                   & ((df["flags"] & (FLAG_LOST | FLAG_UNSTABLE_FRAME)) == 0))
-    return df
+
+
+def _strings(values, index: np.ndarray) -> pd.Series:
+    """A string column: values[index] (index (n,) int), the values converted to pandas'
+    string type once each (converting n Python strings costs ~2 ms per 40,000)."""
+    return pd.Series(np.asarray(list(values), dtype=object)).take(index).reset_index(drop=True)
