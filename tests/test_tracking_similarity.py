@@ -12,12 +12,20 @@ def test_ncc_two_equals_numpy_ncc():
     n, k = 400, 441
     templ0 = rng.normal(100, 20, (n, k)).astype(np.float32)
     templl = rng.normal(100, 20, (n, k)).astype(np.float32)
-    rows = rng.integers(0, n, 250)
+    rows = rng.choice(n, 250, replace=False)                  # one window per template
     # windows: a template seen with another gain and offset, plus noise
     win = (1.7 * templ0[rows] - 30 + rng.normal(0, 8, (250, k))).astype(np.float32)
     win[:5] = 77.0                                            # flat windows
     z0, zl = similarity.unit_rows(templ0), similarity.unit_rows(templl)
-    c0, cl, unit = similarity.ncc_two(win, z0, zl, rows)
+    # the windows in another order (pick), unit rows written to the rows of their templates
+    m = len(rows)
+    order = rng.permutation(m)
+    shuffled = np.empty_like(win)
+    shuffled[order] = win
+    out = np.full((n, k), 9.0, np.float32)
+    c0, cl = similarity.ncc_two(shuffled, order.astype(np.int64), z0, zl, rows, out)
+    unit = out[rows]
+    assert np.all(np.delete(out, rows, axis=0) == 9.0)         # other rows untouched
     want0 = similarity.ncc(win, templ0[rows])
     wantl = similarity.ncc(win, templl[rows])
     assert np.abs(c0 - want0).max() <= 1e-5 and np.abs(cl - wantl).max() <= 1e-5

@@ -223,13 +223,16 @@ class KLTTracker:
             parts = list(self._pool().map(run, [slice(bounds[i], bounds[i + 1]) for i in range(k)]))
         else:
             parts = [run(slice(0, n))]
-        p1 = np.concatenate([x[0] for x in parts])
-        st = np.concatenate([x[1] for x in parts])
-        patch = None
-        if shaped and parts[0][2] is not None:
-            size = 2 * half + 1
-            patch = np.concatenate([x[2] for x in parts]).reshape(n, size, size)
-        return p1, st, patch
+        if len(parts) == 1:
+            p1, st, patch = parts[0]
+        else:
+            p1 = np.concatenate([x[0] for x in parts])
+            st = np.concatenate([x[1] for x in parts])
+            patch = None if parts[0][2] is None else np.concatenate([x[2] for x in parts])
+        if not shaped or patch is None:
+            return p1, st, None
+        size = 2 * half + 1
+        return p1, st, patch.reshape(n, size, size)
 
     def __getstate__(self):
         # picklable for process pools / Dask: the thread pool is recreated on demand
@@ -365,26 +368,28 @@ class KLTTracker:
             gap = (t - last_t[sel])[:, None]
             return last_p[sel] + camera_step(sel, t, last_t[sel]) + vel[sel] * gap
 
-        def best_ncc(sel, patch):
-            """NCC of patches (m, h, w) with the frame-0 / last-good templates of points
-            sel -> (m,) the better one, and (c0, cl, unit rows (m, h*w), their row of each)
-            for :func:`take` (the rows are not copied when :func:`part` selects some)."""
-            c0, cl, pz = similarity.ncc_two(
-                np.ascontiguousarray(patch, np.float32).reshape(len(sel), size * size), z0,
-                zl, np.ascontiguousarray(sel, np.int64))
-            return np.maximum(c0, cl), (c0, cl, pz, np.arange(len(sel)))
+        def best_ncc(sel, patch, pick=None):
+            """NCC of the patches patch[pick] (patch (M, h, w) or (M, h*w); pick (m,) int,
+            default all) with the frame-0 / last-good templates of points sel (m,) -> (m,)
+            the better one, and (c0, cl) for :func:`take`. The patches' unit rows go to
+            unit_t[sel] (each point's row is that of its last evaluation in frame t: the one
+            that accepted it, as an accepted point is not evaluated again)."""
+            windows = np.ascontiguousarray(patch, np.float32).reshape(len(patch), size * size)
+            pick = np.arange(len(sel)) if pick is None else pick
+            c0, cl = similarity.ncc_two(windows, np.ascontiguousarray(pick, np.int64), z0, zl,
+                                        np.ascontiguousarray(sel, np.int64), unit_t)
+            return np.maximum(c0, cl), (c0, cl)
 
         def take(sel, pos, ncc):
-            """Accept points sel at pos (m, 2) of frame t, keeping their NCCs (c0, cl) and
-            unit rows (``best_ncc``) for the commit."""
+            """Accept points sel at pos (m, 2) of frame t, keeping their NCCs (c0, cl) of
+            ``best_ncc`` (and their unit rows, in unit_t) for the commit."""
             new_p[sel] = pos
             accepted[sel] = have_patch[sel] = True
             ncc0[sel], ncc_last[sel] = ncc[0], ncc[1]
-            similarity.copy_rows(unit_t, np.asarray(sel, np.int64), ncc[2], ncc[3])
 
         def part(ncc, keep):
-            """The entries ``keep`` (mask or indices) of best_ncc's (c0, cl, rows, row)."""
-            return ncc[0][keep], ncc[1][keep], ncc[2], ncc[3][keep]
+            """The entries ``keep`` (mask or indices) of best_ncc's (c0, cl)."""
+            return ncc[0][keep], ncc[1][keep]
 
         def lk_checked(sel, pyr_from, p_from, pred, far, level, min_ncc, templates=None):
             """LK of points sel (m,) from (pyr_from, p_from (m, 2) px) to frame t, starting
@@ -400,8 +405,10 @@ class KLTTracker:
                                & (np.linalg.norm(p1 - pred, axis=1) <= far))
             failed = np.ones(len(sel), bool)
             failed[r] = False
-            patch = similarity.patches(img_t, p1[r], half) if patch is None else patch[r]
-            c, nc = best_ncc(sel[r], patch)
+            if patch is None:
+                c, nc = best_ncc(sel[r], similarity.patches(img_t, p1[r], half))
+            else:
+                c, nc = best_ncc(sel[r], patch, r)
             similar = c >= min_ncc
             r, c, nc = r[similar], c[similar], part(nc, similar)
             if len(r):
@@ -458,8 +465,10 @@ class KLTTracker:
                                              o["anchor_iterations"],
                                              None if frame0 is None else (frame0, first))
                     ok = st & self._inside(pa, w, h) & (np.linalg.norm(pa - pred, axis=1) <= limit)
-                    patch = similarity.patches(img_t, pa[ok], half) if patch is None else patch[ok]
-                    return (pred, ok, pa[ok]) + best_ncc(first[ok], patch)
+                    if patch is None:
+                        return (pred, ok, pa[ok]) + best_ncc(
+                            first[ok], similarity.patches(img_t, pa[ok], half))
+                    return (pred, ok, pa[ok]) + best_ncc(first[ok], patch, np.flatnonzero(ok))
 
                 pred, ok, pc, c, nc = first_pass()
                 if o["global_motion"] and (c >= o["anchor_ncc"]).sum() < o["reacquire_fraction"] * len(first):

@@ -76,17 +76,18 @@ def unit_rows(windows):
 
 
 @compiled(fast=True)
-def ncc_two(windows, z0, zl, rows):
-    """NCC of windows (m, k) float32 with two templates of each: unit rows z0[rows[i]] and
-    zl[rows[i]] ((N, k) float32; rows (m,) int) -> (c0 (m,), cl (m,) float64, unit rows of
-    the windows (m, k) float32)."""
-    m, k = windows.shape
-    unit = np.empty((m, k), np.float32)
+def ncc_two(windows, pick, z0, zl, rows, out):
+    """NCC of the windows windows[pick[i]] ((M, k) float32; pick (m,) int) with two
+    templates of each: unit rows z0[rows[i]] and zl[rows[i]] ((N, k) float32; rows (m,)
+    int) -> (c0 (m,), cl (m,) float64); the unit row of window pick[i] is written to
+    out[rows[i]] ((N, k) float32)."""
+    m = pick.shape[0]
+    k = windows.shape[1]
     c0 = np.empty(m)
     cl = np.empty(m)
     for i in range(m):
-        u = unit[i]
-        _unit_into(windows[i], u)
+        u = out[rows[i]]
+        _unit_into(windows[pick[i]], u)
         a = z0[rows[i]]
         b = zl[rows[i]]
         s0 = 0.0
@@ -96,7 +97,7 @@ def ncc_two(windows, z0, zl, rows):
             s1 += b[j] * u[j]
         c0[i] = s0
         cl[i] = s1
-    return c0, cl, unit
+    return c0, cl
 
 
 @compiled()
