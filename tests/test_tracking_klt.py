@@ -122,6 +122,37 @@ def test_dense_fog_frame_recovered_and_interpolated():
     assert (res.flags[5:] & (FLAG_INTERPOLATED | FLAG_LOST)).any(axis=0).mean() <= 0.1
 
 
+def test_patch_that_jumped_during_fog_found_again_by_template_search():
+    """The moving patch stands still, then jumps 12 x 8 px while a frame is fogged: the
+    prediction is 14 px off, beyond the LK passes' reach on this fine texture; the template
+    search around the prediction finds every point of the patch again."""
+    base = texture(sigma=1.0)
+    rng = np.random.default_rng(1)
+    jump = np.array([12.0, 8.0])
+    frames, disps = [], []
+    for t in range(8):
+        d = np.zeros(2) if t < 5 else jump
+        img = render(base, d)
+        if t == 4:
+            img = 0.02 * img + 0.98 * 128.0 + rng.normal(0, 1.5, img.shape)
+        frames.append(np.clip(np.rint(img), 0, 255).astype(np.uint8))
+        disps.append(d)
+    disps = np.array(disps)
+    q, moving = clean_queries()
+    errs = {}
+    for searches in (200, 0):
+        tracker = make_tracker("klt", redetect_max=searches)
+        res = tracker.track(frames, q)
+        assert (res.flags[4] & FLAG_UNSTABLE_FRAME).all()
+        errs[searches] = _err(res, q, disps)[5, moving]
+        if searches:
+            assert tracker.stats[4]["n_redetected"] == moving.sum()
+    assert np.isfinite(errs[200]).all() and np.median(errs[200]) <= 0.05
+    assert np.percentile(errs[200], 95) <= 0.2
+    # without the template search the patch is lost
+    assert not np.isfinite(errs[0]).any()
+
+
 @pytest.mark.parametrize("fog_level", [0.85, 0.92])
 def test_moderate_fog_frame_within_one_pixel(fog_level):
     frames, disps = sequence(7, fog=(3,), fog_level=fog_level)
