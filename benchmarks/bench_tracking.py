@@ -69,9 +69,10 @@ def _pingpong(paths, n):
 def long_run(paths, queries, n_frames: int, batch: int, workers: int, repeats: int) -> dict:
     """Decode floor and the track stage's batches over n_frames real frames (module doc).
 
-    The machine's speed drifts by +-20 % over minutes (a shared host), so every run is paired
-    with a floor measured just before it: ``repeats`` rounds of (floor, run) per mode; each
-    mode reports the median ratio run / its floor, with all of them."""
+    The machine's speed drifts by +-20 % over minutes (a shared host), so every run is
+    compared with the floor at its time, the mean of the floors measured just before and just
+    after it: ``repeats`` rounds of the modes, a floor after every run; each mode reports
+    the median ratio run / its floor, with all of them."""
     import numpy as np
     import pandas as pd
 
@@ -103,24 +104,29 @@ def long_run(paths, queries, n_frames: int, batch: int, workers: int, repeats: i
     modes = (("serial", 1, 1), (f"threads_{default}", 1, default),
              (f"processes_{workers}", workers, 1))
     decode_floor()                        # files in the page cache
-    floors, runs = [], {label: [] for label, _, _ in modes}
+    floors, done = [decode_floor()], []
     for _ in range(repeats):
         for label, k, th in modes:
-            f = decode_floor()
             t = _clock()
             parts = map_batches(track_batch, jobs, workers=k, threads=th)
             r = _since(t)
-            floors.append(f)
-            runs[label].append({**r, "floor_s": f["wall_s"], "ratio": r["wall_s"] / f["wall_s"],
-                                "rows": sum(len(p) for p in parts),
-                                "valid": float(np.mean([p["valid"].mean() for p in parts]))})
+            floors.append(decode_floor())
+            done.append((label, {**r, "rows": sum(len(p) for p in parts),
+                                 "valid": float(np.mean([p["valid"].mean() for p in parts]))}))
+    runs = {label: [] for label, _, _ in modes}
+    for i, (label, r) in enumerate(done):
+        # the floor at the time of the run: the mean of the floors just before and after it
+        f = 0.5 * (floors[i]["wall_s"] + floors[i + 1]["wall_s"])
+        runs[label].append({**r, "floor_s": round(f, 3), "ratio": r["wall_s"] / f})
     fw = [f["wall_s"] for f in floors]
     out = {"decode_floor_400": {"wall_s": round(float(np.median(fw)), 3),
                                 "cpu_s": round(float(np.median([f["cpu_s"] for f in floors])), 3),
                                 "loadavg": floors[-1]["loadavg"], "frames": n_frames,
                                 "runs": len(floors), "all_wall_s": fw,
                                 "how": "frames.read_image(gray=True), one thread, each frame "
-                                       "once; measured just before each run"}}
+                                       "once; measured before the first run and after each "
+                                       "run, 2 s after the last work; a run's floor is the mean "
+                                       "of the two around it"}}
     for label, k, th in modes:
         rs = runs[label]
         ratios = [round(r["ratio"], 2) for r in rs]
@@ -147,7 +153,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-stabilize", action="store_true")
     ap.add_argument("--run-frames", type=int, default=400, help="frames of the long run (0: skip)")
     ap.add_argument("--workers", type=int, default=2, help="local processes of the long run")
-    ap.add_argument("--run-repeats", type=int, default=3,
+    ap.add_argument("--run-repeats", type=int, default=5,
                     help="(floor, run) rounds of each mode of the long run")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args(argv)

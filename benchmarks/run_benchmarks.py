@@ -549,7 +549,7 @@ def write_markdown(results: dict, path: Path) -> None:
             b["loadavg"], f"{b['cpu_s']} s")
     if "decode_floor_400" in tk:
         f = tk["decode_floor_400"]
-        row(f"decode floor: {f['frames']} JPEGs {tk['size']} to grey, one thread (before each run)",
+        row(f"decode floor: {f['frames']} JPEGs {tk['size']} to grey, one thread (before and after each run)",
             f"{f['wall_s']:.2f} s (median of {f['runs']}: {f['all_wall_s']})", "", f["loadavg"],
             f"{f['cpu_s']} s")
         for k in [k for k in tk if k.startswith("track_400_")]:
@@ -677,12 +677,13 @@ def config(quick: bool) -> dict:
                 "scaling_lengths": [100, 400], "scaling_repeats": 1, "dask_repeats": 1,
                 "e2e_timeout": 400, "child_timeout": 300, "paper_runs": 1,
                 "paper_timeout": 1500,
-                "tracking_args": ["--runs", "1", "--repeat", "1", "--no-stabilize"],
+                "tracking_args": ["--runs", "1", "--repeat", "1", "--no-stabilize",
+                                  "--run-repeats", "1"],
                 "pips2_args": ["--sizes", "1024x768", "--S", "8", "--N", "256", "--iters", "1",
                                "--enc-frames", "2", "--threads", "2"]}
     return {"repeats": 3, "reg_repeats": 2, "render_millions": [1, 10, 30], "bp_points": 2_000_000,
             "scaling_lengths": [100, 400, 1600], "scaling_repeats": 1, "dask_repeats": 2,
-            "e2e_timeout": 600, "child_timeout": 400, "paper_runs": 3,
+            "e2e_timeout": 600, "child_timeout": 600, "paper_runs": 3,
             "paper_timeout": 2400,
             "tracking_args": ["--runs", "2", "--repeat", "1"],
             "pips2_args": ["--sizes", "1024x768", "--S", "8", "--N", "512", "--iters", "2",
