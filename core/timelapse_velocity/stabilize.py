@@ -6,13 +6,13 @@ Pixels are (x, y) = (column, row), origin at the centre of the top-left pixel. A
 """
 from __future__ import annotations
 
-import warnings
 from typing import Callable
 
 import numpy as np
 import pandas as pd
 
 from .errors import InputError
+from .nanstats import nanmedian
 
 H_COLUMNS = [f"h{r}{c}" for r in range(3) for c in range(3)]
 
@@ -307,8 +307,6 @@ def shift_correction(tracks_xy: np.ndarray, stable: np.ndarray) -> np.ndarray:
         raise InputError(f"expected tracks (S, N, 2) and stable (N,), got {xy.shape} and {stable.shape}",
                          key="stable")
     disp = xy[:, stable] - xy[0:1, stable]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        shift = np.nanmedian(disp, axis=1) if disp.shape[1] else np.full((xy.shape[0], 2), np.nan)
+    shift = nanmedian(disp, axis=1) if disp.shape[1] else np.full((xy.shape[0], 2), np.nan)
     shift[0] = 0.0
     return shift

@@ -5,11 +5,11 @@ Pixels are ``(x, y)`` = (column, row), origin at the centre of the top-left pixe
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 
 from ..errors import InputError
+from ..nanstats import nanmedian
 
 
 def _axis(n: int, size: int, margin: float) -> np.ndarray:
@@ -106,10 +106,7 @@ def patch_median(xy: np.ndarray, patch: int) -> np.ndarray:
     grouped = xy.reshape(s, n // p2, p2, 2)
     centre0 = grouped[0].mean(axis=1)  # the queries are symmetric around the centre
     disp = grouped - grouped[0:1]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN slices -> NaN
-        med = np.nanmedian(disp, axis=2)
-    return centre0[None] + med
+    return centre0[None] + nanmedian(disp, axis=2)     # all-NaN slices -> NaN
 
 
 def patch_flags(flags: np.ndarray, xy: np.ndarray, patch: int) -> np.ndarray:
