@@ -154,7 +154,7 @@ def main(argv=None) -> int:
     ap.add_argument("--run-frames", type=int, default=400, help="frames of the long run (0: skip)")
     ap.add_argument("--workers", type=int, default=2, help="local processes of the long run")
     ap.add_argument("--run-repeats", type=int, default=5,
-                    help="(floor, run) rounds of each mode of the long run")
+                    help="rounds of the long run's modes (a floor after every run)")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args(argv)
 

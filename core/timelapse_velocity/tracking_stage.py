@@ -52,7 +52,8 @@ class _BoundaryFrames:
     (batches overlap by a frame: the last of one is the first of the next, decoded once for
     both when they run in one process). Keyed by file, modification time and size; each
     frame is handed out once, at most ``keep`` are held (the oldest is dropped first; with
-    batches that do not overlap, the last ``keep`` ends stay unused)."""
+    batches that do not overlap, the last ``keep`` ends stay unused). Both batches get the
+    same array: trackers only read their frames."""
 
     def __init__(self, keep: int = 4):
         import threading
@@ -96,16 +97,16 @@ class DecodedFrames(Sequence):
     """The grey frames (H, W) uint8 of ``paths``, decoded in order by one background thread
     while the caller works on the earlier ones (OpenCV releases the GIL while decoding);
     ``frames[i]`` waits for frame i. A file that cannot be read raises its InputError there.
-    The first and the last frame go through :class:`_BoundaryFrames` (``shared``): when
+    The first and the last frame go through :class:`_BoundaryFrames`: when
     consecutive batches run in one process, their common frame is decoded once."""
 
-    def __init__(self, paths, *, shared: bool = True):
+    def __init__(self, paths):
         from concurrent.futures import ThreadPoolExecutor
 
         from .frames import read_image
 
         paths = list(paths)
-        ends = {0, len(paths) - 1} if shared else set()
+        ends = {0, len(paths) - 1}
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode")
         self._futures = [self._pool.submit(_BOUNDARY.read, p) if i in ends
                          else self._pool.submit(read_image, p, gray=True)

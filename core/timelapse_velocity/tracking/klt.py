@@ -397,7 +397,7 @@ class KLTTracker:
             within far (m,) px of pred, its best NCC is >= min_ncc (the least its caller
             accepts: the costly backward LK is not run for points rejected anyway) and it
             passes the backward LK (all ``levels``, error <= fb_max_px) -> (rows r (k,) of
-            sel kept, positions (k, 2), best NCC (k,), best_ncc's rows, failed (m,) bool:
+            sel kept, positions (k, 2), best NCC (k,), best_ncc's (c0, cl), failed (m,) bool:
             lost, left, jumped or failed the backward LK)."""
             p1, st, patch = self._lk(pyr_from, get_pyr(t), p_from, pred, level,
                                      templates=templates)
