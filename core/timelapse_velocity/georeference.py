@@ -323,6 +323,28 @@ def backproject(camera: Camera, rendering, px, *, max_reprojection_px: float = 2
                          "reproj_px": reproj, "sigma_m": sigma, "valid": good})
 
 
+def backproject_tracks(tracks: pd.DataFrame, camera: Camera, rendering, *,
+                       max_reprojection_px: float = 2.0, rmse_px: float = 0.0) -> pd.DataFrame:
+    """A track table in 3D: ``tracks`` (columns x, y reference-frame px and valid, e.g.
+    tracks.parquet or :func:`timelapse_velocity.sequence_tracking.track_sequence`) ->
+    the same rows + E, N, H, range_m, reproj_px, sigma_m (:func:`backproject`; NaN where
+    not back-projected); ``valid`` becomes the tracks' valid and back-projected."""
+    xy = tracks[["x", "y"]].to_numpy(float)
+    good = np.isfinite(xy).all(axis=1)
+    bp = pd.DataFrame(index=tracks.index, columns=["E", "N", "H", "range_m", "reproj_px",
+                                                   "sigma_m"], dtype=float)
+    bp_valid = np.zeros(len(tracks), bool)
+    if good.any():
+        r = backproject(camera, rendering, xy[good], max_reprojection_px=max_reprojection_px,
+                        rmse_px=rmse_px)
+        for c in bp.columns:
+            bp.loc[good, c] = r[c].to_numpy()
+        bp_valid[good] = r["valid"].to_numpy(bool)
+    t3 = pd.concat([tracks, bp], axis=1)
+    t3["valid"] = tracks["valid"].to_numpy() & bp_valid
+    return t3
+
+
 def _lookup(camera, maps, xyz_map, valid_map, near_valid, px, max_reprojection_px,
             search_radius_px, same_surface_rel):
     """One chunk: (points (M, 3) NaN where none, reproj_px / support distance (M,))."""

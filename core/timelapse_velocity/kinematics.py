@@ -53,11 +53,32 @@ class Kinematics:
     accuracy: pd.DataFrame | None = None
 
 
+#: what each required column of a 3D point table holds (the error messages say it)
+COLUMN_MEANING = {
+    "track_id": "the point's id, the same in every frame",
+    "frame": "integer frame number, increasing in time",
+    "time": "timezone-aware datetime of the frame",
+    "E": "easting (m, project CRS)", "N": "northing (m, project CRS)",
+    "H": "height (m)", "valid": "bool, the position is usable",
+}
+
+
 def _check_columns(tracks3d: pd.DataFrame) -> None:
     missing = [c for c in REQUIRED_COLUMNS if c not in tracks3d.columns]
     if missing:
-        raise InputError(f"tracks3d lacks columns {missing}; expected {list(REQUIRED_COLUMNS)}",
-                         key="tracks3d")
+        what = "; ".join(f"{c!r}: {COLUMN_MEANING[c]}" for c in missing)
+        raise InputError(f"tracks3d lacks column(s) {missing} ({what}); expected columns "
+                         f"{list(REQUIRED_COLUMNS)}", key="tracks3d")
+    for c in ("E", "N", "H"):
+        if not pd.api.types.is_numeric_dtype(tracks3d[c]):
+            raise InputError(f"tracks3d column {c!r} must be numeric ({COLUMN_MEANING[c]}), "
+                             f"got {tracks3d[c].dtype}", key=f"tracks3d.{c}")
+    if not pd.api.types.is_integer_dtype(tracks3d["frame"]):
+        raise InputError(f"tracks3d column 'frame' must be integers ({COLUMN_MEANING['frame']}),"
+                         f" got {tracks3d['frame'].dtype}", key="tracks3d.frame")
+    if not pd.api.types.is_bool_dtype(tracks3d["valid"]):
+        raise InputError(f"tracks3d column 'valid' must be bool ({COLUMN_MEANING['valid']}), "
+                         f"got {tracks3d['valid'].dtype}", key="tracks3d.valid")
 
 
 def displacement_intervals(tracks3d: pd.DataFrame, *, min_dt_days: float = 0.0) -> pd.DataFrame:
@@ -191,8 +212,10 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
                        max_reprojection_px: float | None = None) -> Kinematics:
     """Velocities, zones, outliers and LoD of ``tracks3d`` -> :class:`Kinematics`.
 
-    ``zones``: GeoDataFrame from :func:`zones.read_zones` (field ``zone``) or None. When it is
-    None, or holds no tracks in a ``stable`` polygon, zones are derived from the tracks
+    ``zones``: polygons (GeoDataFrame[zone, geometry] from :func:`zones.read_zones` or
+    :func:`zones.zones_from_polygons`, by each interval's start E, N), point-id lists
+    (:class:`zones.PointZones`) or an image label raster (:class:`zones.ImageZones`, by
+    x_px, y_px), or None. When it is None, or holds no tracks in a ``stable`` zone, zones are derived from the tracks
     (:func:`zones.derive_zones`; ``noise_m_per_day`` passed on) and the LoD uses the derived
     stable zone (``settings["lod_zone_source"] = "derived"``); an InputError naming
     ``zones.path`` (``zones_path``) is raised when nothing stable can be derived either.
@@ -205,7 +228,7 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
     camera.json and registration.max_reprojection_px) feed :func:`accuracy_table`
     (``Kinematics.accuracy``).
     """
-    from .zones import STABLE, assign_zones, derive_zones
+    from .zones import STABLE, assign_zones, derive_zones, label_points
 
     if lod_rule not in LOD_RULES:
         raise InputError(f"unknown LoD rule {lod_rule!r}; expected one of {LOD_RULES}",
@@ -220,11 +243,12 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
     settings = {"lod_rule": lod_rule, "lod_k": lod_k, "outlier_rule": outlier_rule,
                 "min_dt_days": min_dt_days, "min_lod_points": MIN_LOD_POINTS,
                 "sigma_combination": "sqrt(sigma_start^2 + sigma_end^2)",
-                "zones_source": "file" if zones is not None else "derived"}
+                "zones_source": getattr(zones, "source", "file") if zones is not None
+                else "derived"}
     used_zones = zones
     if zones is None:
         used_zones = derive_zones(vel, noise_m_per_day=noise_m_per_day)
-    vel["zone"] = assign_zones(vel["E"], vel["N"], used_zones)
+    vel["zone"] = label_points(vel, used_zones)
 
     outlier = np.zeros(len(vel), dtype=bool)
     if outlier_rule is not None:

@@ -375,8 +375,8 @@ def _grid_zones(ctx, rendering, xy: np.ndarray) -> np.ndarray:
 
 def stage_track(ctx):
     from .execution import auto_threads, map_batches
-    from .tracking import batch_ranges, grid_queries, patch_queries
-    from .tracking_stage import TrackBatch, _tracker, track_batch
+    from .tracking import grid_queries
+    from .tracking_stage import _tracker, batch_jobs, query_groups, track_batch
 
     cfg = ctx.project.tracking
     frames = load_frames(ctx)
@@ -402,21 +402,13 @@ def stage_track(ctx):
     threads = 1
     if getattr(tracker, "thread_safe", False):
         threads = compute.threads or auto_threads(compute.workers)
-    ranges = batch_ranges(len(frames), cfg.batch_frames, overlap=cfg.batch_overlap)
-    jobs = []
-    for b, (s0, s1) in enumerate(ranges):
-        sq = _survey_queries(ctx, camera, rendering, survey, frames.at[s0, "time"])
-        groups = [("grid", [""] * len(grid), grid)]
-        for kind, pts in (("named", named), ("survey", sq)):
-            if len(pts):
-                groups.append((kind, list(pts["name"]),
-                               patch_queries(pts[["x", "y"]].to_numpy(float), cfg.patch)))
-        jobs.append(TrackBatch(
-            index=b, paths=frames["path"].iloc[s0:s1].tolist(),
-            frames=frames[["frame", "time"]].iloc[s0:s1].reset_index(drop=True),
-            H=Hm[s0:s1], h_ok=h_ok[s0:s1], groups=groups, grid_zone=grid_zone, stable=stable,
-            method=cfg.method, options=options, patch=cfg.patch,
-            shift_correction=cfg.shift_correction))
+    jobs = batch_jobs(
+        frames["path"].tolist(), frames, Hm, h_ok,
+        lambda s0: query_groups(grid, [("named", named), ("survey", _survey_queries(
+            ctx, camera, rendering, survey, frames.at[s0, "time"]))], patch=cfg.patch),
+        grid_zone=grid_zone, stable=stable, batch_frames=cfg.batch_frames,
+        overlap=cfg.batch_overlap, method=cfg.method, options=options, patch=cfg.patch,
+        shift_correction=cfg.shift_correction)
     # incremental: a batch whose inputs are unchanged is read back from work/batches/
     cache = ctx.work / "batches"
     keys = [_batch_key(job) for job in jobs]
@@ -442,7 +434,7 @@ def stage_track(ctx):
     present = np.isfinite(g["x"]) & ((g["flags"] & FLAG_LOST) == 0)
     per_track = present.groupby(g["track_id"]).all()
     surveyed = tracks.loc[tracks["kind"] == "survey", "name"]
-    summary = {"n_batches": len(ranges), "n_grid_points": int(len(grid)),
+    summary = {"n_batches": len(jobs), "n_grid_points": int(len(grid)),
                "n_tracks": int(tracks["track_id"].nunique()),
                "fraction_tracked_through_batch": float(per_track.mean()) if len(per_track) else 0.0,
                "method": cfg.method, "n_survey_points": int(surveyed.nunique()),
@@ -487,25 +479,13 @@ def _dilate(mask: np.ndarray, r: int = 3) -> np.ndarray:
 
 
 def stage_georeference(ctx):
-    from .georeference import backproject
+    from .georeference import backproject_tracks
 
     tracks = pd.read_parquet(ctx.path("tracks.parquet"))
     camera, meta = load_camera(ctx)
-    rendering = load_rendering(ctx)
-    xy = tracks[["x", "y"]].to_numpy(float)
-    good = np.isfinite(xy).all(axis=1)
-    bp = pd.DataFrame(index=tracks.index, columns=["E", "N", "H", "range_m", "reproj_px",
-                                                   "sigma_m"], dtype=float)
-    bp_valid = np.zeros(len(tracks), bool)
-    if good.any():
-        r = backproject(camera, rendering, xy[good],
-                        max_reprojection_px=ctx.project.registration.max_reprojection_px,
-                        rmse_px=float(meta.get("rmse_px", 0.0)))
-        for c in bp.columns:
-            bp.loc[good, c] = r[c].to_numpy()
-        bp_valid[good] = r["valid"].to_numpy(bool)
-    t3 = pd.concat([tracks, bp], axis=1)
-    t3["valid"] = tracks["valid"].to_numpy() & bp_valid
+    t3 = backproject_tracks(tracks, camera, load_rendering(ctx),
+                            max_reprojection_px=ctx.project.registration.max_reprojection_px,
+                            rmse_px=float(meta.get("rmse_px", 0.0)))
     out = ctx.path("tracks3d.parquet")
     write_parquet(t3, out)
     summary = {"n_points": int(len(t3)), "n_valid": int(t3["valid"].sum()),

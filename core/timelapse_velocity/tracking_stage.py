@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from .errors import InputError
+
 _TRACKERS: dict = {}
 #: changes whenever track_batch turns the same tracker output into different rows (patch
 #: medians and flags, shift correction): cached batches are recomputed
@@ -93,12 +95,28 @@ class _BoundaryFrames:
 _BOUNDARY = _BoundaryFrames()
 
 
+def gray_frame(image: np.ndarray) -> np.ndarray:
+    """An image array as a grey frame: (H, W) or (H, W, 3) RGB -> (H, W) uint8 (RGB
+    converted as OpenCV does, other dtypes clipped to 0..255)."""
+    import cv2
+
+    image = np.asarray(image)
+    if image.ndim == 3:
+        image = cv2.cvtColor(np.clip(image[..., :3], 0, 255).astype(np.uint8),
+                             cv2.COLOR_RGB2GRAY)
+    if image.ndim != 2:
+        raise InputError(f"expected an image (H, W) or (H, W, 3), got shape {image.shape}",
+                         key="images")
+    return image if image.dtype == np.uint8 else np.clip(image, 0, 255).astype(np.uint8)
+
+
 class DecodedFrames(Sequence):
     """The grey frames (H, W) uint8 of ``paths``, decoded in order by one background thread
     while the caller works on the earlier ones (OpenCV releases the GIL while decoding);
     ``frames[i]`` waits for frame i. A file that cannot be read raises its InputError there.
     The first and the last frame go through :class:`_BoundaryFrames`: when
-    consecutive batches run in one process, their common frame is decoded once."""
+    consecutive batches run in one process, their common frame is decoded once. An item
+    of ``paths`` may also be an image array (:func:`gray_frame`), used as it is."""
 
     def __init__(self, paths):
         from concurrent.futures import ThreadPoolExecutor
@@ -108,7 +126,8 @@ class DecodedFrames(Sequence):
         paths = list(paths)
         ends = {0, len(paths) - 1}
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode")
-        self._futures = [self._pool.submit(_BOUNDARY.read, p) if i in ends
+        self._futures = [self._pool.submit(gray_frame, p) if isinstance(p, np.ndarray)
+                         else self._pool.submit(_BOUNDARY.read, p) if i in ends
                          else self._pool.submit(read_image, p, gray=True)
                          for i, p in enumerate(paths)]
 
@@ -132,6 +151,42 @@ def _tracker(method: str, options: dict):
     if key not in _TRACKERS:
         _TRACKERS[key] = make_tracker(method, **options)
     return _TRACKERS[key]
+
+
+def query_groups(grid: np.ndarray, points=(), *, patch: int) -> list:
+    """The query groups of a batch: ``grid`` (N, 2) reference px first, then each
+    ``(kind, DataFrame[name, x, y])`` of ``points`` with rows, as ``patch`` x ``patch``
+    queries per point -> [(kind, names, (N_k, 2) reference px)] (:class:`TrackBatch`)."""
+    from .tracking import patch_queries
+
+    groups = [("grid", [""] * len(grid), np.asarray(grid, float).reshape(-1, 2))]
+    for kind, pts in points:
+        if len(pts):
+            groups.append((kind, list(pts["name"]),
+                           patch_queries(pts[["x", "y"]].to_numpy(float), patch)))
+    return groups
+
+
+def batch_jobs(paths, frames: pd.DataFrame, H: np.ndarray, h_ok: np.ndarray, groups_at, *,
+               grid_zone, stable, batch_frames: int, overlap: int = 1, method: str = "klt",
+               options: dict | None = None, patch: int = 5,
+               shift_correction: bool = True) -> list:
+    """The sequence cut into overlapping batches (:func:`tracking.batch_ranges`) ->
+    [:class:`TrackBatch`]. ``paths`` (n,) images, ``frames`` DataFrame[frame, time] of them,
+    ``H`` (n, 3, 3) raw->reference homographies, ``h_ok`` (n,) bool; ``groups_at(start)`` ->
+    the query groups (:func:`query_groups`) of the batch starting at image ``start``;
+    ``grid_zone`` / ``stable`` (N_grid,) as in :class:`TrackBatch`."""
+    from .tracking import batch_ranges
+
+    paths, jobs = list(paths), []
+    for b, (s0, s1) in enumerate(batch_ranges(len(paths), batch_frames, overlap=overlap)):
+        jobs.append(TrackBatch(
+            index=b, paths=list(paths[s0:s1]),
+            frames=frames[["frame", "time"]].iloc[s0:s1].reset_index(drop=True),
+            H=H[s0:s1], h_ok=h_ok[s0:s1], groups=groups_at(s0), grid_zone=grid_zone,
+            stable=stable, method=method, options=dict(options or {}), patch=patch,
+            shift_correction=shift_correction))
+    return jobs
 
 
 def track_batch(job: TrackBatch) -> pd.DataFrame:

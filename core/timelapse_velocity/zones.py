@@ -5,10 +5,17 @@ A zone file is any OGR vector layer (GeoPackage, Shapefile, GeoJSON...) with a t
 stable zone feeds the level of detection (LoD). When no file is given, :func:`derive_zones`
 proposes stable / moving polygons from the tracks themselves (attribute ``derived=True``).
 All geometry is in the project CRS (default EPSG:2056, metres).
+
+For the library (docs/library.md) zones can also be built in memory: polygons
+(:func:`zones_from_polygons`), lists of point ids (:func:`zones_from_point_ids` ->
+:class:`PointZones`) or a label raster (:func:`zones_from_raster`: a map raster becomes
+polygons, an image-aligned one :class:`ImageZones`); :func:`label_points` labels the rows of
+a track or velocity table with any of them.
 """
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -245,3 +252,265 @@ def write_zones(path, gdf, *, layer: str = "zones") -> Path:
     with atomic_path(path) as tmp:
         gdf.to_file(tmp, layer=layer, driver="GPKG")
     return path
+
+
+# ----------------------------------------------------------------------------- constructors
+# Zones come as polygons in the project CRS (a GeoDataFrame[zone, geometry], the form
+# read_zones returns and every stage uses), or, for the library, as lists of point ids
+# (PointZones) or as a label raster aligned with the reference image (ImageZones).
+# label_points gives the zone of each row of a track or velocity table for all three.
+
+
+def _zone_name(name) -> str:
+    text = str(name).strip().lower()
+    if not text:
+        raise InputError(f"empty zone name {name!r}; expected names such as 'stable', 'moving'",
+                         key="zones")
+    return text
+
+
+def zones_from_polygons(polygons, *, crs: str = "EPSG:2056", project_crs: str = "EPSG:2056"):
+    """Zone polygons from memory -> GeoDataFrame[zone, geometry] in ``project_crs`` (the
+    form of :func:`read_zones`).
+
+    polygons: mapping zone name -> a shapely (Multi)Polygon, a list of them, or one ring as
+    a sequence of (E, N) vertices in ``crs``; e.g. ``{"stable": [(E0, N0), (E1, N1), ...],
+    "moving": shapely_polygon}``. Names are lower-cased.
+    """
+    import geopandas as gpd
+    import shapely
+
+    if not isinstance(polygons, dict) or not polygons:
+        raise InputError("expected a non-empty mapping zone name -> polygon(s)", key="zones")
+    names, geoms = [], []
+    for name, value in polygons.items():
+        zone = _zone_name(name)
+        items = value if isinstance(value, (list, tuple)) and value and \
+            isinstance(value[0], shapely.Geometry) else [value]
+        for item in items:
+            if not isinstance(item, shapely.Geometry):
+                ring = np.asarray(item, dtype=float)
+                if ring.ndim != 2 or ring.shape[1] != 2 or len(ring) < 3:
+                    raise InputError(f"zone {zone!r}: expected a polygon or >= 3 (E, N) "
+                                     f"vertices, got shape {ring.shape}", key="zones")
+                item = shapely.Polygon(ring)
+            if item.geom_type not in ("Polygon", "MultiPolygon") or item.is_empty:
+                raise InputError(f"zone {zone!r}: expected a non-empty Polygon or "
+                                 f"MultiPolygon, got {item.geom_type}", key="zones")
+            names.append(zone)
+            geoms.append(item)
+    out = gpd.GeoDataFrame({"zone": names}, geometry=geoms, crs=crs).to_crs(project_crs)
+    out["geometry"] = out.geometry.make_valid()
+    return out.reset_index(drop=True)
+
+
+def _id_text(value) -> str:
+    """A point id as text: 17, 17.0, np.int64(17) and "17" are all "17"."""
+    if isinstance(value, (float, np.floating)) and float(value).is_integer():
+        value = int(value)
+    return str(value).strip()
+
+
+@dataclass(frozen=True, eq=False)
+class PointZones:
+    """Zones as lists of point ids: ``zone_of`` id (text) -> zone name; ``key`` the
+    column the ids are matched against ("track_id" or "name"). Rows whose id is not listed
+    are "unassigned". Build with :func:`zones_from_point_ids`."""
+
+    zone_of: dict
+    key: str = "track_id"
+    source = "point_ids"
+
+    def labels_for(self, table: pd.DataFrame) -> np.ndarray:
+        """(N,) zone name of each row of ``table`` (a track or velocity table)."""
+        if self.key not in table.columns:
+            raise InputError(f"the table has no column {self.key!r} to match the zones' point "
+                             f"ids against; it has {list(table.columns)}", key="zones")
+        ids = table[self.key].map(_id_text)
+        return ids.map(self.zone_of).fillna(UNASSIGNED).to_numpy(object)
+
+    def names(self) -> list[str]:
+        return sorted(set(self.zone_of.values()))
+
+
+def zones_from_point_ids(ids_by_zone, *, key: str = "track_id") -> PointZones:
+    """Zones from published lists of point ids -> :class:`PointZones`.
+
+    ids_by_zone: mapping zone name -> ids, e.g. ``{"moving": [12, 13, 40], "stable": [...]}``;
+    ``key``: what the ids are, "track_id" (the tracks' track_id column; from
+    :func:`sequence_tracking.track_sequence` with one batch this is the query index) or
+    "name" (named or survey points). An id listed in two zones is an error.
+    """
+    if key not in ("track_id", "name"):
+        raise InputError(f"expected key 'track_id' or 'name', got {key!r}", key="zones")
+    if not isinstance(ids_by_zone, dict) or not ids_by_zone:
+        raise InputError("expected a non-empty mapping zone name -> list of point ids",
+                         key="zones")
+    zone_of: dict = {}
+    for name, ids in ids_by_zone.items():
+        zone = _zone_name(name)
+        if isinstance(ids, (str, bytes)) or not hasattr(ids, "__iter__"):
+            raise InputError(f"zone {zone!r}: expected a list of point ids, got {ids!r}",
+                             key="zones")
+        for value in ids:
+            pid = _id_text(value)
+            if zone_of.get(pid, zone) != zone:
+                raise InputError(f"point id {pid!r} is listed in zones {zone_of[pid]!r} and "
+                                 f"{zone!r}; expected each id in one zone", key="zones")
+            zone_of[pid] = zone
+    return PointZones(zone_of=zone_of, key=key)
+
+
+@dataclass(frozen=True, eq=False)
+class ImageZones:
+    """Zones as a label raster aligned with the reference image: ``codes`` (H, W) int,
+    ``names`` the zone of each code (``names[0]`` = "unassigned"). Pixel (x, y) = (column,
+    row), origin at the centre of the top-left pixel. Build with :func:`zones_from_raster`
+    (an array or a raster file without CRS) or :func:`zones_in_image` (polygons seen
+    through a rendering)."""
+
+    codes: np.ndarray
+    names: tuple
+    source = "image"
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.codes.shape
+
+    def label_pixels(self, xy) -> np.ndarray:
+        """(N, 2) reference-frame px -> (N,) zone name of the nearest pixel; "unassigned"
+        outside the image or for NaN."""
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        h, w = self.codes.shape
+        with np.errstate(invalid="ignore"):
+            col, row = np.rint(xy[:, 0]), np.rint(xy[:, 1])
+            inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        code = np.zeros(len(xy), np.int64)
+        code[inside] = self.codes[row[inside].astype(int), col[inside].astype(int)]
+        return np.asarray(self.names, dtype=object)[code]
+
+    def mask(self, *names: str) -> np.ndarray:
+        """(H, W) bool: pixels in any of the zones ``names``."""
+        wanted = [i for i, n in enumerate(self.names) if n in {_zone_name(x) for x in names}]
+        return np.isin(self.codes, wanted)
+
+    def labels_for(self, table: pd.DataFrame) -> np.ndarray:
+        """(N,) zone of each row by its reference-frame pixel: columns x_px, y_px (velocity
+        tables: start of the interval) or x, y (track tables)."""
+        for cx, cy in (("x_px", "y_px"), ("x", "y")):
+            if cx in table.columns and cy in table.columns:
+                return self.label_pixels(table[[cx, cy]].to_numpy(float))
+        raise InputError("image zones need reference-frame pixels: expected columns x_px, y_px "
+                         f"or x, y; the table has {list(table.columns)}", key="zones")
+
+
+def _image_zones(values: np.ndarray, valid: np.ndarray, labels: dict, path=None) -> ImageZones:
+    names = [UNASSIGNED]
+    codes = np.zeros(values.shape, np.int16)
+    for value, name in labels.items():
+        zone = _zone_name(name)
+        if zone not in names:
+            names.append(zone)
+        codes[valid & (values == value)] = names.index(zone)
+    if not (codes > 0).any():
+        found = np.unique(values[valid])[:10]
+        raise InputError(f"no cell holds a label value of {sorted(labels)}; the raster holds "
+                         f"{found.tolist()}", path=path, key="zones")
+    return ImageZones(codes=codes, names=tuple(names))
+
+
+def zones_from_raster(raster, labels, *, band: int = 1, crs: str | None = None,
+                      project_crs: str = "EPSG:2056"):
+    """Zones from a raster of integer labels; ``labels`` maps cell value -> zone name
+    (e.g. ``{1: "moving", 2: "stable"}``; other values and nodata are unassigned).
+
+    - A raster file with a CRS (a GeoTIFF in any CRS, or ``crs`` given for a georeferenced
+      file without one) is a map: its labelled cells become polygons -> GeoDataFrame[zone,
+      geometry] in ``project_crs``, like :func:`read_zones`.
+    - An (H, W) integer array, or a file without CRS and geotransform (e.g. a PNG painted
+      over the reference image), is aligned with the reference image -> :class:`ImageZones`.
+    """
+    if not isinstance(labels, dict) or not labels:
+        raise InputError("expected labels: a mapping cell value -> zone name", key="zones")
+    labels = {int(k): v for k, v in labels.items()}
+    if isinstance(raster, np.ndarray):
+        if raster.ndim != 2:
+            raise InputError(f"expected an (H, W) label array, got shape {raster.shape}",
+                             key="zones")
+        values = np.asarray(raster)
+        valid = np.isfinite(values) if values.dtype.kind == "f" else np.ones(values.shape, bool)
+        return _image_zones(np.where(valid, values, 0).astype(np.int64), valid, labels)
+    import warnings
+
+    import rasterio
+    from affine import Affine
+
+    path = Path(raster)
+    if not path.exists():
+        raise MissingFileError("zone raster not found", path=path, key="zones")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", rasterio.errors.NotGeoreferencedWarning)
+            with rasterio.open(path) as ds:
+                if not 1 <= band <= ds.count:
+                    raise InputError(f"band {band} not in 1..{ds.count}", path=path, key="zones")
+                data = ds.read(band)
+                valid = ds.read_masks(band) > 0
+                file_crs, transform = ds.crs, ds.transform
+    except rasterio.errors.RasterioIOError as exc:
+        raise InputError(f"cannot read the zone raster ({exc})", path=path, key="zones") from None
+    if data.dtype.kind == "f":
+        valid &= np.isfinite(data)
+    values = np.where(valid, data, 0).astype(np.int64)
+    georeferenced = transform != Affine.identity()
+    src_crs = crs or (file_crs.to_string() if file_crs is not None else None)
+    if src_crs is None:
+        if georeferenced:
+            raise CRSError("the zone raster has a geotransform but no CRS; give crs= (the "
+                           "map's CRS) or use a raster aligned with the reference image",
+                           path=path, key="zones")
+        return _image_zones(values, valid, labels, path)
+    import geopandas as gpd
+    import rasterio.features
+    import shapely
+
+    _image_zones(values, valid, labels, path)        # checks that some label occurs
+    names, geoms = [], []
+    for value, name in labels.items():
+        hit = valid & (values == value)
+        if not hit.any():
+            continue
+        parts = [shapely.geometry.shape(g) for g, _ in rasterio.features.shapes(
+            hit.astype(np.uint8), mask=hit, transform=transform)]
+        names.append(_zone_name(name))
+        geoms.append(shapely.unary_union(parts))
+    out = gpd.GeoDataFrame({"zone": names}, geometry=geoms, crs=src_crs)
+    out = out.dissolve(by="zone", sort=False).reset_index().to_crs(project_crs)
+    out["geometry"] = out.geometry.make_valid()
+    return out[["zone", "geometry"]].reset_index(drop=True)
+
+
+def zones_in_image(xyz_map: np.ndarray, zones) -> ImageZones:
+    """Polygon zones seen in the reference image -> :class:`ImageZones`: each pixel of a
+    rendered XYZ map ((H, W, 3) E, N, H in the zones' CRS, NaN where empty; e.g.
+    ``render(cloud, camera).xyz``) gets the zone its ground lies in (:func:`assign_zones`)."""
+    h, w = xyz_map.shape[:2]
+    label = assign_zones(xyz_map[..., 0], xyz_map[..., 1], zones).reshape(h, w)
+    names = [UNASSIGNED] + sorted(set(map(str, zones["zone"])) - {UNASSIGNED})
+    codes = np.zeros((h, w), np.int16)
+    for i, name in enumerate(names[1:], start=1):
+        codes[label == name] = i
+    return ImageZones(codes=codes, names=tuple(names))
+
+
+def label_points(table: pd.DataFrame, zones) -> np.ndarray:
+    """(N,) zone name of each row of a track or velocity table -> object array.
+
+    zones: polygons (GeoDataFrame[zone, geometry]: by the rows' E, N, project CRS),
+    :class:`PointZones` (by track_id or name), :class:`ImageZones` (by reference-frame
+    pixel), or None (all "unassigned")."""
+    if zones is None:
+        return np.full(len(table), UNASSIGNED, dtype=object)
+    if hasattr(zones, "labels_for"):
+        return zones.labels_for(table)
+    return assign_zones(table["E"], table["N"], zones)
