@@ -109,6 +109,44 @@ def test_stabilisation_masks_the_moving_zone(sample_run):
     assert 0.02 < summary["moving_masked_fraction"] < 0.9
 
 
+def test_library_tracking_of_the_first_batch_matches_the_track_stage(sample_run):
+    """track_sequence on the first batch's 11 images, with the stage's masks, grid and
+    survey-point positions, gives the stage's tracks.parquet rows: positions to 1e-6 px
+    (measured 0 px for the grid, 8e-13 px for the survey patches), flags and validity
+    equal."""
+    import cv2
+
+    from timelapse_velocity import SequenceOptions, track_sequence
+
+    d, project = sample_run
+    work = project.work_dir
+    frames = pd.read_parquet(work / "frames.parquet")
+    frames = frames[frames["frame"] >= 0].sort_values("frame")
+    stage = pd.read_parquet(work / "tracks.parquet")
+    b0 = stage[stage["batch"] == 0]
+    first = b0[b0["frame"] == b0["frame"].min()].sort_values("point_index")
+    grid, survey = first[first["kind"] == "grid"], first[first["kind"] == "survey"]
+    assert np.isfinite(grid[["x", "y"]].to_numpy()).all() and len(survey) >= 5
+    usable = cv2.imread(str(work / "mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    stab = cv2.imread(str(work / "stabilize_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    n = b0["frame"].nunique()
+    lib = track_sequence(frames["path"].tolist()[:n], times=frames["time"].tolist()[:n],
+                         queries=grid[["x", "y"]].to_numpy(), points=survey[["name", "x", "y"]],
+                         mask=usable, exclude=~stab,
+                         stable=(grid["image_zone"] == "stable").to_numpy(),
+                         options=SequenceOptions.from_tracking(project.tracking)).tracks
+    assert lib["batch"].unique().tolist() == [0]
+    for kind_stage, kind_lib in (("grid", "grid"), ("survey", "named")):
+        a = b0[b0["kind"] == kind_stage].sort_values(["frame", "point_index"])
+        b = lib[lib["kind"] == kind_lib].sort_values(["frame", "point_index"])
+        assert len(a) == len(b) > 0
+        for c in ("x", "y", "x_raw", "y_raw", "shift_x", "shift_y"):
+            np.testing.assert_allclose(b[c].to_numpy(), a[c].to_numpy(), rtol=0, atol=1e-6,
+                                       equal_nan=True, err_msg=f"{kind_stage} {c}")
+        for c in ("flags", "valid", "name", "time"):
+            assert (b[c].to_numpy() == a[c].to_numpy()).all(), (kind_stage, c)
+
+
 def test_second_run_does_no_work(sample_run):
     d, project = sample_run
     results = run(project)
