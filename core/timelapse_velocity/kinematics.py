@@ -215,9 +215,10 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
     ``zones``: polygons (GeoDataFrame[zone, geometry] from :func:`zones.read_zones` or
     :func:`zones.zones_from_polygons`, by each interval's start E, N), point-id lists
     (:class:`zones.PointZones`) or an image label raster (:class:`zones.ImageZones`, by
-    x_px, y_px), or None. When it is None, or holds no tracks in a ``stable`` zone, zones are derived from the tracks
-    (:func:`zones.derive_zones`; ``noise_m_per_day`` passed on) and the LoD uses the derived
-    stable zone (``settings["lod_zone_source"] = "derived"``); an InputError naming
+    x_px, y_px), or None. When it is None, or holds no tracks in a ``stable`` zone, zones
+    are derived from the tracks (:func:`zones.derive_zones`; ``noise_m_per_day`` passed
+    on) and the LoD uses the derived stable zone (``settings["lod_zone_source"] =
+    "derived"``); an InputError naming
     ``zones.path`` (``zones_path``) is raised when nothing stable can be derived either.
 
     velocities columns: those of :func:`displacement_intervals` + zone, outlier (bool),
