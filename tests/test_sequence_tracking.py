@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pandas as pd
 import pytest
 
 from timelapse_velocity import SequenceOptions, track_sequence
@@ -89,9 +90,15 @@ def test_files_give_the_same_tracks_as_arrays_and_batches_restart_at_the_queries
         paths.append(p)
     stable = ~scene["moving"]
     opts = SequenceOptions(batch_frames=4)         # batches 0-3 and 3-5 (overlap 1)
+    times = ["2020-10-18T12:00+02:00", "2020-10-25T12:00+01:00", "2020-11-01T11:00Z",
+             "2020-11-08T12:00+01:00", "2020-11-15T12:00+01:00", "2020-11-22T11:00Z"]
     a = track_sequence(scene["frames"], queries=scene["queries"], mask=np.ones((H, W), bool),
                        exclude=scene["moving"], stable=stable, options=opts,
-                       points={"P1": (200.0, 100.0)})
+                       points={"P1": (200.0, 100.0)}, times=times)
+    got = a.tracks.groupby("frame")["time"].first()        # mixed offsets (DST): instants kept
+    assert [t == pd.Timestamp(s) for t, s in zip(got, times)] == [True] * 6
+    hours = got.diff().dt.total_seconds().to_numpy()[1:] / 3600
+    np.testing.assert_array_equal(hours, [7 * 24 + 1] + [7 * 24] * 4)  # noon CEST -> CET
     b = track_sequence(paths, queries=scene["queries"], mask=np.ones((H, W), bool),
                        exclude=scene["moving"], stable=stable, options=opts,
                        points={"P1": (200.0, 100.0)})

@@ -142,8 +142,9 @@ def track_sequence(images, *, times=None, queries=None, points=None, reference: 
     """Stabilise and track a sequence of images -> :class:`SequenceTracks`.
 
     images: image files (any OpenCV format) or arrays ((H, W) grey or (H, W, 3) RGB uint8),
-    all of one size, in time order. times: their times (tz-aware; naive ones are taken as
-    UTC, as in the track stage), needed for velocities; None leaves ``time`` NaT.
+    all of one size, in time order. times: their times (tz-aware, e.g. ISO text with
+    offsets; mixed offsets are converted to UTC; naive times are taken as UTC, as in the
+    track stage), needed for velocities; None leaves ``time`` NaT.
     queries: (N, 2) reference-frame px of the points to track; None: a grid of about
     ``options.grid_points`` inside ``mask`` (:func:`tracking.grid_queries`). points: named
     points tracked as patches (DataFrame[name, x, y] or mapping name -> (x, y), reference
@@ -182,7 +183,11 @@ def track_sequence(images, *, times=None, queries=None, points=None, reference: 
     times = list(times)
     if len(times) != n:
         raise InputError(f"expected one time per image ({n}), got {len(times)}", key="times")
-    frames = pd.DataFrame({"frame": np.arange(n), "time": pd.to_datetime(times)})
+    try:
+        stamps = pd.to_datetime(times)                     # one time zone (or none)
+    except ValueError:                                     # mixed offsets, e.g. across DST
+        stamps = pd.to_datetime(times, utc=True)
+    frames = pd.DataFrame({"frame": np.arange(n), "time": stamps})
 
     H = estimate_homographies(load_gray, n, reference, mask=stab_mask)
     Hm = H[H_COLUMNS].to_numpy(float).reshape(-1, 3, 3)
