@@ -1,8 +1,10 @@
 """PIPs++ network (Zheng et al. 2023) with the parameter layout of the official checkpoint.
 
-Written from the facts in docs/shared PIPS2_SPEC.md (reference: aharley/pips2, MIT). The
-state_dict has 82 tensors / 17,565,410 parameters and loads the official
-``reference_model/model-*.pth`` strictly.
+Own implementation of the official code (aharley/pips2, MIT). The state_dict has 82
+tensors / 17,565,410 parameters and loads the official ``reference_model/model-*.pth``
+strictly. ``tests/test_pips2_official.py`` checks the forward pass against trajectories of
+the official code itself (fixture in ``tests/fixtures/pips2_official/``): equal to ~1e-10 px
+in float64.
 
 Differences to the reference that do not change the numbers:
 
@@ -354,9 +356,9 @@ class Pips2(nn.Module):
             templ = torch.stack([t0, t2, t4], dim=2)  # S, N, 3, C
             fcorr = self.correlations(pyramid, templ, coords, flats=flats)  # S, N, 588
             flows = coords[1:] - coords[:-1]
-            # the reference appends the flow of the FIRST step (flows_[:, 0:1]) to reach S
-            # values; we keep it so that the trained weights see what they were trained on
-            flows = torch.cat([flows, flows[:1]], dim=0)
+            # S - 1 frame-to-frame flows; the last one fills the last slot (as the official
+            # code since its fix of 2023-09-14, which its published model and results use)
+            flows = torch.cat([flows, flows[-1:]], dim=0)
             fcorr_, flows_ = fcorr.permute(1, 0, 2), flows.permute(1, 0, 2)  # N, S, C
             step = max(1, self.chunk_points)  # points are independent in the update block
             delta = torch.cat([self.delta_block(fcorr_[j : j + step], flows_[j : j + step])
