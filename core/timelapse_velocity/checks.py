@@ -25,6 +25,10 @@ class CheckReport:
     def fail(self, text):
         self.errors.append(text)
 
+    def notice(self, text):
+        """Information that is not a problem (shown, the check still passes)."""
+        self.lines.append(f"note  {text}")
+
 
 def _pointcloud_header(path: Path, project_crs: str, cfg_crs: str | None, colour: str):
     """(bounds (xmin, ymin, xmax, ymax) in the project CRS, n_points, crs) from a LAS header."""
@@ -95,15 +99,24 @@ def check_project(path) -> CheckReport:
         return rep
     w, h = next(iter(sizes))
     pc = project.pointcloud
+    if project.image_plane:
+        rep.notice("no [pointcloud] (nor DEM): results will be in image coordinates only "
+                   "(pixel tracks, px/day); add a point cloud later to get metres, the tracks "
+                   "are reused")
     try:
-        from .stages import approximate_camera
+        from .stages import approximate_camera, given_camera
 
         class _Ctx:  # approximate_camera only needs .project
             pass
 
         ctx = _Ctx()
         ctx.project = project
-        cam = approximate_camera(ctx, w, h)
+        if project.camera.file is not None:
+            cam, _ = given_camera(project, w, h)
+            rep.ok(f"known camera {project.camera.file.name} ({cam.width}x{cam.height} px, "
+                   f"focal {cam.focal_px:.1f} px): registration will be skipped")
+        elif not project.image_plane:
+            cam = approximate_camera(ctx, w, h)
         if pc.path is not None:
             bounds, n, src = _pointcloud_header(pc.path, project.project.crs, pc.crs, pc.colour)
             rep.ok(f"point cloud {pc.path.name}: {n} points, CRS {src}")

@@ -58,10 +58,17 @@ def format_summary(states: dict) -> str:
     """Human-readable key numbers of a run."""
     lines = []
     reg = states.get("register", {})
-    if reg:
+    if reg.get("image_plane"):
+        lines.append("image-plane mode (no point cloud): pixel tracks and px/day only")
+    elif reg.get("camera_source") == "given":
+        lines.append(f"camera: given ({reg.get('camera_file')}), not registered")
+    elif reg:
         lines.append(f"registration: RMSE {reg.get('rmse_px', float('nan')):.2f} px, "
                      f"{reg.get('n_inliers')} inliers of {reg.get('n_matches')} matches "
                      f"({reg.get('matcher')})")
+    if reg.get("n_points_read", 0) > reg.get("n_points_cloud", 0):
+        lines.append(f"point cloud: {reg['n_points_cloud']} of {reg['n_points_read']} points "
+                     "kept (pointcloud.max_points)")
     kin = states.get("kinematics", {})
     if kin:
         med, lod = kin.get("median_moving_v3d_m_per_day"), kin.get("lod_m_per_day")

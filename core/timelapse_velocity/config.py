@@ -59,6 +59,7 @@ class CameraSection:
     distortion: str = "auto"  # "none" | "auto" | "k1k2p1p2k3"
     distortion_coefficients: tuple[float, ...] | None = None  # known k1 k2 p1 p2 k3
     crs: str | None = None  # CRS of `position` when not the project CRS
+    file: Path | None = None  # a known camera (camera.json): registration is skipped
 
     def focal_pixels(self) -> float:
         """Approximate focal length in pixels."""
@@ -74,7 +75,7 @@ class PointcloudSection:
     orthophoto: Path | None = None
     crs: str | None = None
     colour: str = "rgb"  # "rgb" | "intensity"
-    max_points: int = 30_000_000
+    max_points: int = 30_000_000  # seeded random subsample above this many points
 
 
 @dataclass(frozen=True)
@@ -189,6 +190,12 @@ class Project:
     @property
     def output_dir(self) -> Path:
         return self.project.output_dir
+
+    @property
+    def image_plane(self) -> bool:
+        """True without a point cloud and without a DEM: results in image pixels only
+        (pixel tracks and px/day), no registration, back-projection or validation."""
+        return self.pointcloud.path is None and self.pointcloud.dem is None
 
     @property
     def work_dir(self) -> Path:
@@ -454,10 +461,15 @@ def load_project(path, *, check_files: bool = True) -> Project:
 
     # [camera]
     r = reader("camera")
-    if not r.has("position"):
-        raise r.err("position", "the approximate camera position [E, N, H] is required")
+    pc_table = data.get("pointcloud", {})
+    geometry = bool(pc_table.get("path") or pc_table.get("dem"))
+    camera_file = r.path("file", must_exist=ce)
+    pose_needed = geometry and camera_file is None  # registration needs a starting camera
+    if pose_needed and not r.has("position"):
+        raise r.err("position", "the approximate camera position [E, N, H] is required "
+                    "(or a known camera: file = \"camera.json\")")
     cam = CameraSection(
-        position=r.vector("position", 3),
+        position=r.vector("position", 3, (0.0, 0.0, 0.0)),
         azimuth_deg=r.number("azimuth_deg", 0.0),
         pitch_deg=r.number("pitch_deg", 0.0),
         roll_deg=r.number("roll_deg", 0.0),
@@ -467,8 +479,9 @@ def load_project(path, *, check_files: bool = True) -> Project:
         principal_point=r.vector("principal_point", 2),
         distortion=r.str("distortion", "auto", choices=("none", "auto", "k1k2p1p2k3")),
         distortion_coefficients=r.vector("distortion_coefficients", 5),
-        crs=_crs_text(r, "crs"))
-    if cam.focal_px is None and (cam.focal_length_mm is None or cam.pixel_size_um is None):
+        crs=_crs_text(r, "crs"), file=camera_file)
+    if pose_needed and cam.focal_px is None and (cam.focal_length_mm is None
+                                                 or cam.pixel_size_um is None):
         raise r.err("focal_length_mm", "give focal_px, or focal_length_mm and pixel_size_um")
     r.finish()
 
@@ -479,8 +492,9 @@ def load_project(path, *, check_files: bool = True) -> Project:
         orthophoto=r.path("orthophoto", must_exist=ce), crs=_crs_text(r, "crs"),
         colour=r.str("colour", "rgb", choices=("rgb", "intensity")),
         max_points=r.number("max_points", 30_000_000, integer=True, positive=True))
-    if pc.path is None and pc.dem is None:
-        raise r.err("path", "give a LAS/LAZ point cloud (path) or a DEM (dem) + orthophoto")
+    if "pointcloud" in data and pc.path is None and pc.dem is None:
+        raise r.err("path", "give a LAS/LAZ point cloud (path) or a DEM (dem) + orthophoto; "
+                    "leave out [pointcloud] for results in image coordinates only")
     if pc.dem is not None and pc.orthophoto is None:
         raise r.err("orthophoto", "a DEM needs an orthophoto GeoTIFF for the colours")
     r.finish()

@@ -107,6 +107,17 @@ def _file_signature(p: Path | None) -> list | None:
     return [str(p), st.st_size, st.st_mtime_ns]
 
 
+def _content_hash(p: Path | None) -> str | None:
+    """SHA-256 of a small file's bytes (a known camera: an edit that keeps size and time
+    must still rerun), None without a file or when it cannot be read."""
+    if p is None:
+        return None
+    try:
+        return hashlib.sha256(Path(p).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
 def _images_signature(project: Project) -> str:
     from .frames import list_images
 
@@ -126,7 +137,7 @@ def _input_files(project: Project, stage: str) -> list:
         "frames": [],
         "stabilize": [project.images.mask],
         "register": [pc.path, pc.dem, pc.orthophoto, project.registration.gcps,
-                     project.images.mask, project.zones.path],
+                     project.images.mask, project.zones.path, project.camera.file],
         "track": [project.tracking.points, project.zones.path, project.tracking.checkpoint]
                  + [s.path for s in val.sources()],
         "kinematics": [project.zones.path],
@@ -195,6 +206,7 @@ def fingerprint(ctx: Context, stage: str) -> str:
     if stage == "register":
         im = project.images
         payload["reference"] = [_reference_signature(ctx), im.reference, im.banner_rows]
+        payload["camera_file"] = _content_hash(project.camera.file)
     blob = json.dumps(payload, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()
 

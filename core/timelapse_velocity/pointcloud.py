@@ -32,6 +32,7 @@ class PointCloud:
     crs: str = "EPSG:2056"
     time: str | None = None
     source: str | None = None
+    n_source: int | None = None  # points in the source before subsampling (None: len)
     _spacing: float | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
@@ -64,8 +65,9 @@ class PointCloud:
         """Random subset of at most ``max_points`` points (same CRS); self if already small."""
         if len(self) <= max_points:
             return self
-        idx = np.sort(np.random.default_rng(seed).choice(len(self), int(max_points), replace=False))
-        return PointCloud(self.xyz[idx], self.rgb[idx], self.crs, self.time, self.source)
+        idx = subsample_indices(len(self), max_points, seed)
+        return PointCloud(self.xyz[idx], self.rgb[idx], self.crs, self.time, self.source,
+                          self.n_source or len(self))
 
     def spacing(self) -> float:
         """Mean point spacing (m) on the surface, estimated from the occupied plan area.
@@ -88,6 +90,14 @@ class PointCloud:
         occupied = len(np.unique(ij[:, 0] * (int(ext[1] / cell) + 2) + ij[:, 1]))
         self._spacing = float(math.sqrt(occupied * cell * cell / n))
         return self._spacing
+
+
+def subsample_indices(n: int, max_points: int, seed: int = 0) -> np.ndarray:
+    """Sorted indices of a random subset of ``max_points`` of ``n`` points (all when
+    ``n <= max_points``); the same for the same ``(n, max_points, seed)``."""
+    if n <= max_points:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(seed).choice(n, int(max_points), replace=False))
 
 
 # ---- CRS helpers --------------------------------------------------------------------------
@@ -155,7 +165,8 @@ def _intensity_to_grey(inten: np.ndarray) -> np.ndarray:
 
 
 def read_pointcloud(path, *, crs: str | None = None, colour: str = "rgb",
-                    project_crs: str = "EPSG:2056") -> PointCloud:
+                    project_crs: str = "EPSG:2056", max_points: int | None = None,
+                    seed: int = 0) -> PointCloud:
     """Read a LAS/LAZ file -> PointCloud (xyz in ``project_crs``, rgb uint8).
 
     path: .las / .laz (LAZ via laspy's lazrs backend). crs: the configured
@@ -163,7 +174,10 @@ def read_pointcloud(path, *, crs: str | None = None, colour: str = "rgb",
     warning when they differ; only horizontal CRSs are compared and transformed, heights pass
     through unchanged). colour: "rgb" (16-bit LAS colours scaled to 8-bit) or
     "intensity" (grey). Reads in chunks of ``CHUNK_POINTS`` so that only the output arrays
-    are held in full.
+    are held in full. max_points: keep a random subset of this many points (chosen by
+    :func:`subsample_indices` with ``seed``, the same as :meth:`PointCloud.subsample`),
+    selected chunk by chunk so only the subset is held; ``n_source`` of the result gives
+    the file's point count.
     """
     import laspy
 
@@ -202,24 +216,31 @@ def read_pointcloud(path, *, crs: str | None = None, colour: str = "rgb",
         src_text = _crs_text(src)
         dst_text = _transform_target(project_crs) if transform else project_crs
 
-        xyz = np.empty((n, 3), dtype=np.float64)
-        col = np.empty((n, 3), dtype=np.uint16) if colour == "rgb" else np.empty(n, np.float32)
-        i = 0
+        keep = subsample_indices(n, max_points if max_points is not None else n, seed)
+        n_out = len(keep)
+        xyz = np.empty((n_out, 3), dtype=np.float64)
+        col = (np.empty((n_out, 3), dtype=np.uint16) if colour == "rgb"
+               else np.empty(n_out, np.float32))
+        i = start = 0
         for pts in reader.chunk_iterator(CHUNK_POINTS):
             m = len(pts)
-            block = np.column_stack([np.asarray(pts.x), np.asarray(pts.y), np.asarray(pts.z)])
+            sel = keep[np.searchsorted(keep, start):np.searchsorted(keep, start + m)] - start
+            start += m
+            k = len(sel)
+            block = np.column_stack([np.asarray(pts.x)[sel], np.asarray(pts.y)[sel],
+                                     np.asarray(pts.z)[sel]])
             if transform:
                 from .crs import transform_xyz
 
                 block = transform_xyz(block, src_text, dst_text)
-            xyz[i:i + m] = block
+            xyz[i:i + k] = block
             if colour == "rgb":
-                col[i:i + m, 0] = pts.red
-                col[i:i + m, 1] = pts.green
-                col[i:i + m, 2] = pts.blue
+                col[i:i + k, 0] = np.asarray(pts.red)[sel]
+                col[i:i + k, 1] = np.asarray(pts.green)[sel]
+                col[i:i + k, 2] = np.asarray(pts.blue)[sel]
             else:
-                col[i:i + m] = pts.intensity
-            i += m
+                col[i:i + k] = np.asarray(pts.intensity)[sel]
+            i += k
     xyz, col = xyz[:i], col[:i]
     rgb = _scale_colour(col) if colour == "rgb" else _intensity_to_grey(col)
     when = None
@@ -228,7 +249,7 @@ def read_pointcloud(path, *, crs: str | None = None, colour: str = "rgb",
             when = header.date.isoformat()
     except Exception:
         when = None
-    return PointCloud(xyz, rgb, project_crs, when, str(path))
+    return PointCloud(xyz, rgb, project_crs, when, str(path), n)
 
 
 def write_las(path, cloud: PointCloud) -> None:

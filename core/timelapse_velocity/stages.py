@@ -228,13 +228,54 @@ def approximate_camera(ctx, width: int, height: int) -> Camera:
                             dist=c.distortion_coefficients)
 
 
+def given_camera(project, width: int, height: int) -> tuple[Camera, dict]:
+    """The known camera of ``[camera] file`` (camera.json: width, height, K, dist, R, C in
+    the project CRS, optional quality keys) -> (Camera, the file's other keys). InputError
+    naming the file when it is unreadable, not a camera, in another CRS or of another image
+    size than the ``width`` x ``height`` px images."""
+    import json
+
+    path = project.camera.file
+    cam = Camera.load_json(path)
+    meta = {k: v for k, v in json.loads(path.read_text()).items() if k not in cam.to_dict()}
+    ortho = np.abs(cam.R @ cam.R.T - np.eye(3)).max()
+    if not (np.isfinite(cam.K).all() and np.isfinite(cam.R).all() and np.isfinite(cam.C).all()
+            and np.isfinite(cam.dist).all()) or ortho > 1e-6 or np.linalg.det(cam.R) < 0:
+        raise InputError("expected finite K, dist, C and a rotation matrix R (orthonormal, "
+                         "det +1)", path=path, key="camera.file")
+    if cam.K[0, 0] <= 0 or cam.K[1, 1] <= 0:
+        raise InputError(f"expected positive focal lengths in K, got {cam.K[0, 0]:g}, "
+                         f"{cam.K[1, 1]:g}", path=path, key="camera.file")
+    if (cam.width, cam.height) != (int(width), int(height)):
+        raise InputError(f"the camera is for {cam.width}x{cam.height} px images, the images "
+                         f"are {width}x{height} px; expected a camera of the images' size",
+                         path=path, key="camera.file")
+    crs = meta.get("crs")
+    if crs and crs != project.project.crs:
+        raise InputError(f"the camera is in {crs}, the project in {project.project.crs}; "
+                         "expected a camera in the project CRS", path=path, key="camera.file")
+    return cam, meta
+
+
 def load_pointcloud(ctx):
+    """The project's point cloud (LAS/LAZ or DEM + orthophoto) in the project CRS, randomly
+    subsampled (seed 0, reproducible) to ``pointcloud.max_points``; the counts go to the log
+    and to ``ctx.cache['pointcloud_counts']`` (kept, read)."""
     from .pointcloud import pointcloud_from_dem, read_pointcloud
 
     pc, crs = ctx.project.pointcloud, ctx.project.project.crs
     if pc.path is not None:
-        return read_pointcloud(pc.path, crs=pc.crs, colour=pc.colour, project_crs=crs)
-    return pointcloud_from_dem(pc.dem, pc.orthophoto, project_crs=crs, crs=pc.crs)
+        cloud = read_pointcloud(pc.path, crs=pc.crs, colour=pc.colour, project_crs=crs,
+                                max_points=pc.max_points)
+    else:
+        cloud = pointcloud_from_dem(pc.dem, pc.orthophoto, project_crs=crs,
+                                    crs=pc.crs).subsample(pc.max_points, seed=0)
+    n_read = cloud.n_source or len(cloud)
+    if len(cloud) < n_read:
+        log.info("point cloud: %d of %d points kept (pointcloud.max_points = %d, random, "
+                 "seed 0)", len(cloud), n_read, pc.max_points)
+    ctx.cache["pointcloud_counts"] = (len(cloud), n_read)
+    return cloud
 
 
 def check_camera_in_cloud(camera: Camera, cloud, *, path=None, margin_m: float = 500.0):
@@ -256,10 +297,15 @@ def stage_register(ctx):
     from .frames import read_image
     from .registration import register_camera
 
+    if ctx.project.image_plane:
+        return [], {"image_plane": True, "note": "no point cloud or DEM: results in image "
+                    "coordinates only, registration not run"}
     frames = load_frames(ctx)
     ref = reference_index(ctx, frames)
     image = read_image(frames.at[ref, "path"])
     h, w = image.shape[:2]
+    if ctx.project.camera.file is not None:
+        return _register_given(ctx, frames, ref, w, h)
     mask = image_mask(ctx, image)
     cloud = load_pointcloud(ctx)
     approx = approximate_camera(ctx, w, h)
@@ -293,7 +339,42 @@ def stage_register(ctx):
                "n_matches": int(res.n_matches), "matcher": reg.matcher,
                "focal_px": res.camera.focal_px, "centre": res.camera.C.tolist(),
                "angles_deg": list(res.camera.angles),
-               "distortion_fitted": bool(res.distortion_fitted), "n_points_cloud": int(len(cloud.xyz))}
+               "distortion_fitted": bool(res.distortion_fitted), "n_points_cloud": int(len(cloud.xyz)),
+               "n_points_read": int(ctx.cache["pointcloud_counts"][1]), "camera_source": "registered"}
+    return [cam_path, render_path], summary
+
+
+def _register_given(ctx, frames, ref, w: int, h: int):
+    """The register stage with a known camera (``[camera] file``): no matching; the cloud is
+    rendered from the given camera and camera.json is the given camera, marked
+    ``source: "given"``."""
+    from .render import render
+
+    camera, given_meta = given_camera(ctx.project, w, h)
+    cloud = load_pointcloud(ctx)
+    check_camera_in_cloud(camera, cloud, path=ctx.project.camera.file)
+    rendering = render(cloud, camera)
+    if rendering.valid.sum() < 100:
+        raise InputError(f"the point cloud is (almost) not visible from the given camera "
+                         f"({int(rendering.valid.sum())} rendered pixels); check the camera's "
+                         "pose and the point cloud's CRS", path=ctx.project.camera.file,
+                         key="camera.file")
+    keep = {k: given_meta[k] for k in ("rmse_px", "n_inliers", "distortion_fitted")
+            if k in given_meta}
+    cam_path = ctx.path("camera.json")
+    camera.save_json(cam_path, **keep, source="given",
+                     camera_file=str(ctx.project.camera.file), converged=True,
+                     reference_frame=frames.at[ref, "stem"],
+                     reference_time=str(frames.at[ref, "time"]), crs=ctx.project.project.crs)
+    render_path = ctx.path("reference_render.npz")
+    rendering.save_npz(render_path)
+    log.info("register: the camera was given (%s), not registered", ctx.project.camera.file)
+    summary = {"camera_source": "given", "camera_file": str(ctx.project.camera.file),
+               "rmse_px": keep.get("rmse_px"), "focal_px": camera.focal_px,
+               "centre": camera.C.tolist(), "angles_deg": list(camera.angles),
+               "n_points_cloud": int(len(cloud)),
+               "n_points_read": int(ctx.cache["pointcloud_counts"][1]),
+               "n_rendered_pixels": int(rendering.valid.sum())}
     return [cam_path, render_path], summary
 
 
@@ -607,7 +688,8 @@ def stage_export(ctx):
                 "crs": p.project.crs, "vertical_crs": p.project.vertical_crs,
                 "lod_rule": p.kinematics.lod_rule, "tracker": p.tracking.method,
                 "registration_rmse_px": cam_meta.get("rmse_px"),
-                "matcher": cam_meta.get("matcher"), "settings": kin_meta.get("settings"),
+                "matcher": cam_meta.get("matcher"), "camera_source": _camera_source(cam_meta),
+                "settings": kin_meta.get("settings"),
                 "zones_derived": kin_meta.get("zones_derived", False)}
     outputs = []
     gp = out / "velocities.gpkg"
@@ -733,10 +815,18 @@ def _crs_operations(project) -> list[dict]:
     return describe_transforms([s for s in srcs if s], project.project.crs)
 
 
+def _camera_source(cam_meta: dict) -> str:
+    """How the reference camera came about, in words for the report and metadata."""
+    if cam_meta.get("source") == "given":
+        return f"given ({Path(cam_meta.get('camera_file', 'camera.json')).name}), not registered"
+    return "registered"
+
+
 def _report_summary(states, cam_meta, lod, val) -> dict:
     fr = states.get("frames", {})
     kin = states.get("kinematics", {})
     return {
+        "camera_source": _camera_source(cam_meta),
         "registration_rmse_px": cam_meta.get("rmse_px"),
         "registration_inliers": cam_meta.get("n_inliers"),
         "matcher": cam_meta.get("matcher"),

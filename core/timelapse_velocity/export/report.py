@@ -28,6 +28,7 @@ KEY_LABELS = {
     "period": "Period",
     "n_frames": "Frames used",
     "frames_usable": "Frames used",
+    "camera_source": "Camera",
     "registration_rmse_px": "Registration RMSE (px)",
     "n_inliers": "Registration inliers",
     "registration_inliers": "Registration inliers",
