@@ -160,7 +160,8 @@ def stage_stabilize(ctx):
     ref = reference_index(ctx, frames)
     ref_rgb = read_image(frames.at[ref, "path"])
     mask = image_mask(ctx, ref_rgb)
-    moving = moving_zone_mask(ctx, mask.shape)
+    image_plane_masks = _image_plane_tracking(ctx)
+    moving = None if image_plane_masks else moving_zone_mask(ctx, mask.shape)
     stab_mask = mask if moving is None else mask & ~moving
     if moving is not None and stab_mask.sum() < 0.1 * max(mask.sum(), 1):
         log.warning("stabilize: the moving zones cover %.0f %% of the usable image; the "
@@ -211,8 +212,50 @@ def stage_stabilize(ctx):
                "failed": [{"frame": int(f), "reason": r} for f, r in zip(bad["frame"], bad["reason"])],
                "median_rmse_px": float(np.nanmedian(H["rmse_px"])) if len(H) else None,
                "moving_masked_fraction": (float((mask & moving).sum() / max(mask.sum(), 1))
-                                          if moving is not None else 0.0)}
-    return [out] + written, summary
+                                          if moving is not None else 0.0),
+               "image_plane_masks": image_plane_masks}
+    marker = ctx.path(IMAGE_PLANE_MARKER)
+    if image_plane_masks:
+        summary["note"] = ("moving zones not masked (no geometry to place them in the image): "
+                           "fitted on the usable-area mask only" if ctx.project.image_plane else
+                           f"the image-plane masks of the earlier run are kept ({marker.name}) "
+                           "so that its tracks are reused; the moving zones are not masked")
+    return [out] + written + ([marker] if marker.exists() else []), summary
+
+
+#: in work/: written by an image-plane run (no point cloud); while it is there, stabilize and
+#: track keep the image-plane masks after a point cloud is added, so the tracks are reused
+IMAGE_PLANE_MARKER = "image_plane.json"
+
+
+def _image_plane_tracking(ctx) -> bool:
+    """Whether stabilisation and the tracking grid use the image-plane masks (the usable-area
+    mask only: no moving zones masked, no restriction to rendered pixels). True in
+    image-plane mode (and then writes :data:`IMAGE_PLANE_MARKER`), and after it while the
+    marker is there: adding a point cloud then keeps the homographies and grid, so every
+    finished tracking batch is reused. ``--force`` (or deleting the marker) drops it: the
+    stabilisation is then fitted outside the moving zones and everything is tracked again."""
+    marker = ctx.path(IMAGE_PLANE_MARKER)
+    if ctx.project.image_plane:
+        if not marker.exists():
+            atomic_write_json(marker, {
+                "written": pd.Timestamp.now(tz="UTC").isoformat(),
+                "note": "image-plane run: stabilisation on the usable-area mask only, grid "
+                        "over it; kept when geometry is added so that the tracks are "
+                        "reused. Delete this file (or run --force) to stabilise outside "
+                        "the moving zones instead."})
+        log.info("stabilize: no geometry, the moving zones are not masked (usable-area mask "
+                 "only: banner, sky or images.mask)")
+        return True
+    if marker.exists():
+        if ctx.force:
+            marker.unlink()
+            return False
+        log.info("stabilize: keeping the image-plane masks of the earlier run so that its "
+                 "tracks are reused (delete %s or run --force to stabilise outside the moving "
+                 "zones)", marker)
+        return True
+    return False
 
 
 def approximate_camera(ctx, width: int, height: int) -> Camera:
@@ -457,24 +500,31 @@ def _grid_zones(ctx, rendering, xy: np.ndarray) -> np.ndarray:
 def stage_track(ctx):
     from .execution import auto_threads, map_batches
     from .tracking import batch_ranges, grid_queries, patch_queries
-    from .tracking_stage import TrackBatch, _tracker, track_batch
+    from .tracking_stage import TrackBatch, _tracker, relabel_rows, track_batch
 
     cfg = ctx.project.tracking
     frames = load_frames(ctx)
     H = pd.read_parquet(ctx.path("stabilize.parquet")).sort_values("frame").reset_index(drop=True)
     Hm = H[[f"h{i}{j}" for i in range(3) for j in range(3)]].to_numpy(float).reshape(-1, 3, 3)
     h_ok = H["ok"].to_numpy(bool)
-    camera, _ = load_camera(ctx)
-    rendering = load_rendering(ctx)
     import cv2
 
     mask = cv2.imread(str(ctx.path("mask.png")), cv2.IMREAD_GRAYSCALE) > 127
-    mask &= rendering.valid | _dilate(rendering.valid)
-    grid = grid_queries(camera.width, camera.height, cfg.grid_points, mask=mask)
-    grid_zone = _grid_zones(ctx, rendering, grid)
+    image_plane = ctx.project.image_plane
+    if image_plane:  # no camera, no rendering: the grid over the usable area, no zones
+        camera = rendering = survey = None
+        grid = grid_queries(mask.shape[1], mask.shape[0], cfg.grid_points, mask=mask)
+        grid_zone = np.full(len(grid), "unassigned", dtype=object)
+    else:
+        camera, _ = load_camera(ctx)
+        rendering = load_rendering(ctx)
+        if not ctx.path(IMAGE_PLANE_MARKER).exists():  # else: the image-plane run's grid
+            mask &= rendering.valid | _dilate(rendering.valid)
+        grid = grid_queries(camera.width, camera.height, cfg.grid_points, mask=mask)
+        grid_zone = _grid_zones(ctx, rendering, grid)
+        survey = load_survey(ctx)
     stable = grid_zone == "stable"
     named = _named_points(ctx)
-    survey = load_survey(ctx)
     options = {}
     if cfg.method == "pips2":
         options = {"checkpoint": cfg.checkpoint, "device": cfg.device}
@@ -486,7 +536,8 @@ def stage_track(ctx):
     ranges = batch_ranges(len(frames), cfg.batch_frames, overlap=cfg.batch_overlap)
     jobs = []
     for b, (s0, s1) in enumerate(ranges):
-        sq = _survey_queries(ctx, camera, rendering, survey, frames.at[s0, "time"])
+        sq = (_survey_queries(ctx, camera, rendering, survey, frames.at[s0, "time"])
+              if not image_plane else pd.DataFrame(columns=["name", "x", "y"]))
         groups = [("grid", [""] * len(grid), grid)]
         for kind, pts in (("named", named), ("survey", sq)):
             if len(pts):
@@ -500,18 +551,32 @@ def stage_track(ctx):
             shift_correction=cfg.shift_correction))
     # incremental: a batch whose inputs are unchanged is read back from work/batches/
     cache = ctx.work / "batches"
-    keys = [_batch_key(job) for job in jobs]
-    todo = [i for i, k in enumerate(keys)
-            if ctx.force or not (cache / f"{k}.parquet").exists()]
+    plans = [_batch_plan(job, cache, ctx.force) for job in jobs]
+    todo = {}                                     # key -> job, each computed once
+    for plan in plans:
+        for key, job, _ in plan:
+            if (ctx.force or not (cache / f"{key}.parquet").exists()) and key not in todo:
+                todo[key] = job
     bar = ctx.progress(desc="track", total=len(todo))
-    computed = map_batches(track_batch, [jobs[i] for i in todo], scheduler=compute.scheduler,
+    computed = map_batches(track_batch, list(todo.values()), scheduler=compute.scheduler,
                            workers=compute.workers, threads=threads,
                            progress=lambda d, n: bar.update(1))
     bar.close()
-    for i, part in zip(todo, computed):
-        write_parquet(part, cache / f"{keys[i]}.parquet")
-    parts = [pd.read_parquet(cache / f"{k}.parquet") for k in keys]
-    for stale in set(cache.glob("*.parquet")) - {cache / f"{k}.parquet" for k in keys}:
+    for key, part in zip(todo, computed):
+        write_parquet(part, cache / f"{key}.parquet")
+    survey_parts = {plan[1][0] for plan in plans if len(plan) == 2}
+    n_grid_computed = len(set(todo) - survey_parts)
+    parts = []
+    for job, plan in zip(jobs, plans):
+        pieces = []
+        for key, _, id_offset in plan:
+            piece = pd.read_parquet(cache / f"{key}.parquet")
+            piece["track_id"] += id_offset
+            pieces.append(piece)
+        parts.append(relabel_rows(pd.concat(pieces, ignore_index=True), job.grid_zone,
+                                  job.stable, shift_correction=job.shift_correction))
+    used = {cache / f"{key}.parquet" for plan in plans for key, _, _ in plan}
+    for stale in set(cache.glob("*.parquet")) - used:
         stale.unlink()
     tracks = pd.concat(parts, ignore_index=True)
     out = ctx.path("tracks.parquet")
@@ -528,8 +593,37 @@ def stage_track(ctx):
                "fraction_tracked_through_batch": float(per_track.mean()) if len(per_track) else 0.0,
                "method": cfg.method, "n_survey_points": int(surveyed.nunique()),
                "n_stable_grid_points": int(stable.sum()),
-               "n_batches_computed": len(todo), "n_batches_reused": len(jobs) - len(todo)}
+               "n_batches_computed": n_grid_computed,
+               "n_batches_reused": len(jobs) - n_grid_computed,
+               "n_survey_parts_computed": len(todo) - n_grid_computed,
+               "image_plane": image_plane}
+    if image_plane:
+        summary["note"] = "image-plane mode: pixel tracks only, zones and survey not placed"
     return [out], summary
+
+
+def _batch_plan(job, cache: Path, force: bool) -> list:
+    """How one batch's rows are got: [(cache key, job, track-id offset)]. Normally the batch
+    itself; when only its grid and named points are cached (tracked before the survey
+    points could be placed: an image-plane run to which a point cloud was added), that part
+    plus a job for the survey points alone (their track ids shifted to where the whole
+    batch puts them)."""
+    import dataclasses
+
+    key = _batch_key(job)
+    kinds = [k for k, _, _ in job.groups]
+    if force or "survey" not in kinds or (cache / f"{key}.parquet").exists():
+        return [(key, job, 0)]
+    base = dataclasses.replace(job, groups=[g for g in job.groups if g[0] != "survey"])
+    base_key = _batch_key(base)
+    if not (cache / f"{base_key}.parquet").exists():
+        return [(key, job, 0)]
+    survey = dataclasses.replace(
+        job, groups=[("grid", [], np.zeros((0, 2)))] + [g for g in job.groups
+                                                       if g[0] == "survey"],
+        grid_zone=np.empty(0, dtype=object), stable=np.zeros(0, bool))
+    offset = sum(len(q) for k, _, q in job.groups if k != "survey")
+    return [(base_key, base, 0), (_batch_key(survey), survey, offset)]
 
 
 def _batch_key(job) -> str:
@@ -555,9 +649,10 @@ def _batch_key(job) -> str:
         "times": [str(t) for t in job.frames["time"]],
         "kinds": [(k, list(map(str, names))) for k, names, _ in job.groups],
     }, sort_keys=True, default=str).encode())
-    for arr in [job.H, job.h_ok, job.stable] + [q for _, _, q in job.groups]:
+    for arr in [job.H, job.h_ok] + [q for _, _, q in job.groups]:
         h.update(np.ascontiguousarray(arr).tobytes())
-    h.update("|".join(map(str, job.grid_zone)).encode())
+    # not the zones (grid_zone, stable): relabel_rows applies them to the cached rows, so a
+    # batch stays valid when the zones, or the geometry that places them, change
     return h.hexdigest()[:32]
 
 
@@ -570,6 +665,8 @@ def _dilate(mask: np.ndarray, r: int = 3) -> np.ndarray:
 def stage_georeference(ctx):
     from .georeference import backproject
 
+    if ctx.project.image_plane:
+        return [], {"image_plane": True, "note": "image-plane mode: nothing to back-project"}
     tracks = pd.read_parquet(ctx.path("tracks.parquet"))
     camera, meta = load_camera(ctx)
     rendering = load_rendering(ctx)
@@ -598,6 +695,8 @@ def stage_georeference(ctx):
 def stage_kinematics(ctx):
     from .kinematics import compute_velocities
 
+    if ctx.project.image_plane:
+        return _pixel_kinematics(ctx)
     t3 = pd.read_parquet(ctx.path("tracks3d.parquet"))
     zones = load_zones(ctx)
     k = ctx.project.kinematics
@@ -638,6 +737,9 @@ def stage_kinematics(ctx):
 def stage_validate(ctx):
     from .validation import validate
 
+    if ctx.project.image_plane:
+        return [], {"n_points": 0, "image_plane": True,
+                    "note": "image-plane mode: survey points cannot be placed in the image"}
     survey = load_survey(ctx)
     t3 = pd.read_parquet(ctx.path("tracks3d.parquet"))
     lod = pd.read_parquet(ctx.path("lod.parquet"))
@@ -666,6 +768,8 @@ def stage_export(ctx):
     from . import __version__
     from .export import figures, gpkg, laz, rasters, report, tables
 
+    if ctx.project.image_plane:
+        return _export_image_plane(ctx)
     p = ctx.project
     out = ctx.out
     t3 = pd.read_parquet(ctx.path("tracks3d.parquet"))
@@ -740,6 +844,74 @@ def stage_export(ctx):
     if pg_summary is not None:
         summary["postgis"] = pg_summary
     return outputs, summary
+
+
+def _pixel_kinematics(ctx):
+    """Kinematics without geometry: per-interval image velocities (px/day) of the tracks."""
+    from .image_plane import pixel_velocities
+
+    pv = pixel_velocities(pd.read_parquet(ctx.path("tracks.parquet")))
+    out = ctx.path("pixel_velocities.parquet")
+    write_parquet(pv, out)
+    g = pv[pv["kind"] == "grid"]
+    summary = {"image_plane": True, "n_velocities": int(len(pv)),
+               "median_grid_v_px_per_day": float(g["v_px_per_day"].median()) if len(g) else None,
+               "p95_grid_v_px_per_day": (float(g["v_px_per_day"].quantile(0.95))
+                                         if len(g) else None)}
+    return [out], summary
+
+
+def _export_image_plane(ctx):
+    """Export of an image-plane run: the px/day table (CSV, Parquet), monthly image-plane
+    rasters, text tracks, figures and the report."""
+    from .export import figures, report, tables
+    from .export.image_plane import pixel_velocity_map, write_pixel_rasters
+    from .frames import read_image
+    from .pipeline import run_summary
+
+    p, out = ctx.project, ctx.out
+    pv = pd.read_parquet(ctx.path("pixel_velocities.parquet"))
+    tracks = pd.read_parquet(ctx.path("tracks.parquet"))
+    outputs = [tables.write_csv(out / "pixel_velocities.csv", pv)]
+    write_parquet(pv, out / "pixel_velocities.parquet")
+    outputs.append(out / "pixel_velocities.parquet")
+    frames = load_frames(ctx)
+    ref_img = read_image(frames.at[reference_index(ctx, frames), "path"])
+    h, w = ref_img.shape[:2]
+    if p.export.monthly_rasters:
+        outputs += write_pixel_rasters(out / "rasters_image", pv, w, h)
+    if p.export.text_tracks:
+        outputs += _write_text_tracks(ctx, tracks)
+    figs = []
+    if p.export.figures:
+        folder = out / "figures"
+        for fn, path, kw in (
+                (pixel_velocity_map, folder / "pixel_velocity_map.png",
+                 dict(image=ref_img, velocities=pv[pv["kind"] == "grid"])),
+                (figures.track_quicklook, folder / "tracks_quicklook.png",
+                 dict(image=ref_img, tracks=tracks[tracks["kind"] == "grid"]))):
+            try:
+                figs.append(fn(path, **kw))
+            except Exception as exc:  # a figure must never lose the run's numbers
+                log.warning("figure %s not written: %s", path.name, exc)
+        outputs += figs
+    states = {k: v for k, v in run_summary(p).items() if k != "export"}
+    if p.export.report:
+        fr, kin = states.get("frames", {}), states.get("kinematics", {})
+        summary = {"project": p.project.name,
+                   "mode": "image plane (no point cloud): results in reference-frame pixels "
+                           "per day; add [pointcloud] for metres, the tracks are reused",
+                   "frames_usable": fr.get("n_usable"), "frames_skipped": fr.get("skipped", []),
+                   "median_grid_v_px_per_day": kin.get("median_grid_v_px_per_day"),
+                   "stages": states}
+        g = pv[pv["kind"] == "grid"]
+        per_interval = (g.groupby(["t_start", "t_end"])["v_px_per_day"]
+                        .agg(["median", "count"]).reset_index()
+                        .rename(columns={"median": "median_v_px_per_day",
+                                         "count": "n_intervals"}))
+        outputs.append(Path(report.write_report(out, summary=summary, figures=figs, tables={
+            "Image velocity per interval (grid, px/day)": per_interval})))
+    return outputs, {"n_outputs": len(outputs), "image_plane": True}
 
 
 def _write_text_tracks(ctx, t3) -> list[Path]:

@@ -233,3 +233,36 @@ def _strings(values, index: np.ndarray) -> pd.Series:
     """A string column: values[index] (index (n,) int), the values converted to pandas'
     string type once each (converting n Python strings costs ~2 ms per 40,000)."""
     return pd.Series(np.asarray(list(values), dtype=object)).take(index).reset_index(drop=True)
+
+
+def relabel_rows(rows: pd.DataFrame, grid_zone: np.ndarray, stable: np.ndarray, *,
+                 shift_correction: bool = True) -> pd.DataFrame:
+    """One batch's rows (:func:`track_batch`'s, perhaps read back from the cache) with the
+    grid's zone labels ``grid_zone`` (N_grid,) and the per-frame shift correction refitted on
+    the ``stable`` (N_grid,) grid points: the rows :func:`track_batch` gives for these zones
+    (to ~1e-12 px). The tracker's output does not depend on the zones, so cached batches stay
+    valid when the zones, or the geometry that places them in the image, change."""
+    from .stabilize import shift_correction as fit_shift
+
+    rows = rows.copy()
+    frames = np.unique(rows["frame"].to_numpy())
+    fidx = np.searchsorted(frames, rows["frame"].to_numpy())
+    xu = rows["x"].to_numpy(float) + rows["shift_x"].to_numpy(float)  # before the correction
+    yu = rows["y"].to_numpy(float) + rows["shift_y"].to_numpy(float)
+    grid = (rows["kind"] == "grid").to_numpy(bool)
+    point = rows["point_index"].to_numpy()[grid]
+    stable = np.asarray(stable, bool)
+    n_grid = len(grid_zone)
+    shift = np.zeros((len(frames), 2))
+    if shift_correction and n_grid and stable.sum() >= 5:
+        xy = np.full((len(frames), n_grid, 2), np.nan)
+        xy[fidx[grid], point, 0] = xu[grid]
+        xy[fidx[grid], point, 1] = yu[grid]
+        shift = np.nan_to_num(fit_shift(xy, stable))
+    rows["shift_x"], rows["shift_y"] = shift[fidx, 0], shift[fidx, 1]
+    rows["x"], rows["y"] = xu - shift[fidx, 0], yu - shift[fidx, 1]
+    if n_grid:
+        zone = rows["image_zone"].to_numpy(object).copy()
+        zone[grid] = np.asarray(grid_zone, dtype=object)[point]
+        rows["image_zone"] = zone
+    return rows
