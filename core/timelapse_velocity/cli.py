@@ -70,7 +70,10 @@ def format_summary(states: dict) -> str:
         lines.append(f"point cloud: {reg['n_points_cloud']} of {reg['n_points_read']} points "
                      "kept (pointcloud.max_points)")
     kin = states.get("kinematics", {})
-    if kin:
+    if kin.get("image_plane") and kin.get("median_grid_v_px_per_day") is not None:
+        lines.append(f"image velocity: median {kin['median_grid_v_px_per_day']:.3f} px/day, "
+                     f"p95 {kin['p95_grid_v_px_per_day']:.3f} px/day (grid)")
+    elif kin:
         med, lod = kin.get("median_moving_v3d_m_per_day"), kin.get("lod_m_per_day")
         if med is not None:
             lines.append(f"moving zone: median 3D velocity {med:.3f} m/day")

@@ -627,9 +627,9 @@ def _batch_plan(job, cache: Path, force: bool) -> list:
 
 
 def _batch_key(job) -> str:
-    """Hash of everything a tracking batch's result depends on (files, homographies,
-    queries, zones, tracker settings and algorithm version, the rows' rules, software
-    version)."""
+    """Hash of everything a tracking batch's tracked positions depend on (files,
+    homographies, queries, tracker settings and algorithm version, the rows' rules, software
+    version); not the zones, which :func:`tracking_stage.relabel_rows` applies afterwards."""
     import hashlib
     import json
 
