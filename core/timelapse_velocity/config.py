@@ -93,6 +93,7 @@ class RegistrationSection:
 class TrackingSection:
     method: str = "klt"  # "klt" | "pips2"
     grid_points: int = 2000
+    stable_points: int = 300  # extra queries per stable polygon (0: none)
     batch_frames: int = 19
     batch_overlap: int = 1
     points: Path | None = None  # CSV id, x, y in reference-frame pixels
@@ -505,6 +506,7 @@ def load_project(path, *, check_files: bool = True) -> Project:
     trk = TrackingSection(
         method=r.str("method", "klt", choices=("klt", "pips2")),
         grid_points=r.number("grid_points", 2000, integer=True, minimum=0),
+        stable_points=r.number("stable_points", 300, integer=True, minimum=0),
         batch_frames=r.number("batch_frames", 19, integer=True, minimum=2),
         batch_overlap=r.number("batch_overlap", 1, integer=True, minimum=0),
         points=r.path("points", must_exist=ce),

@@ -12,6 +12,13 @@ over all intervals, by ``lod_rule``: ``"p95"`` (95th percentile, default), ``"me
 ``outlier_rule="iqr25"`` it reproduces the published Grabengufer LoDs of ~0.007-0.01 m/day
 from the authors' points, where p95 gives 0.03-0.05). Outliers (``outlier_rule``) follow the
 authors' IQR rules per zone and interval and are left out of the LoD.
+
+No rule collapses on tied data (quantised points: many identical |v|, e.g. exact zeros):
+where the quartiles tie (IQR = 0) the outlier fences and the ``mad`` scale come from the
+distinct values (:func:`robust_spread`); a rule that still gives 0 while the points differ
+takes the smallest non-zero |v| (the data's resolution). Such fall-backs and intervals with
+fewer than ``MIN_RELIABLE_LOD_POINTS`` points are logged and named in the lod table's
+``warning`` column.
 """
 from __future__ import annotations
 
@@ -31,6 +38,10 @@ LOD_RULES = ("p95", "mean2sd", "mad", "mean")
 OUTLIER_RULES = (None, "iqr25", "iqr10")
 #: fewer stable points than this in an interval -> the interval uses the overall LoD.
 MIN_LOD_POINTS = 5
+#: fewer stable points than this -> the LoD is computed but flagged as uncertain (warning).
+MIN_RELIABLE_LOD_POINTS = 30
+#: normal-equivalent IQR per standard deviation (Q75 - Q25 of N(0, 1)).
+IQR_PER_SD = 1.3489795
 
 
 @dataclass
@@ -38,7 +49,9 @@ class Kinematics:
     """Result of :func:`compute_velocities`.
 
     velocities: one row per track per interval (columns in :func:`compute_velocities`);
-    lod: zone, interval, t_start, t_end, lod_m_per_day, lod_m, n_points, method;
+    lod: zone, interval, t_start, t_end, lod_m_per_day, lod_m, n_points (stable points
+    used, outliers left out), method, warning (text, "" when none: fewer than
+    MIN_RELIABLE_LOD_POINTS points, a tie fall-back);
     track_summary: one row per track; settings: rules and counts used; zones: the polygons
     used (GeoDataFrame; derived ones carry ``derived=True``) or None; accuracy: the
     theoretical accuracy per zone (:func:`accuracy_table`).
@@ -123,23 +136,79 @@ def interval_label(t_start, t_end) -> str:
     return f"{pd.Timestamp(t_start).isoformat()}/{pd.Timestamp(t_end).isoformat()}"
 
 
-def lod_value(v: np.ndarray, rule: str = "p95", k: float = 2.0) -> float:
-    """Level of detection (m/day) from stable-area velocities ``v`` (m/day) by ``rule``."""
-    v = np.abs(np.asarray(v, dtype=float))
+def robust_spread(v: np.ndarray, lo_q: float = 25, hi_q: float = 75
+                  ) -> tuple[float, float, float, bool]:
+    """Quantile range of ``v`` that a tie cannot collapse -> (q_lo, q_hi, spread, tied).
+
+    ``spread`` = Q_hi - Q_lo of the finite values. Where it is 0 (more than
+    ``hi_q - lo_q`` % of the values identical, e.g. quantised points that did not move) the
+    quantiles are taken over the distinct values instead (each value once), so the spread
+    is that of the values that differ, ``tied`` is True, and (q_lo, q_hi) are widened to
+    hold the tied value. All values identical: spread 0. Empty: NaNs.
+    """
+    v = np.asarray(v, dtype=float)
     v = v[np.isfinite(v)]
     if v.size == 0:
-        return float("nan")
+        return float("nan"), float("nan"), float("nan"), False
+    q_lo, q_hi = np.percentile(v, [lo_q, hi_q])
+    if q_hi > q_lo:
+        return float(q_lo), float(q_hi), float(q_hi - q_lo), False
+    u = np.unique(v)
+    if u.size < 2:
+        return float(q_lo), float(q_hi), 0.0, True
+    d_lo, d_hi = np.percentile(u, [lo_q, hi_q])
+    # the tied value stays between the quantiles
+    return float(min(d_lo, q_lo)), float(max(d_hi, q_hi)), float(d_hi - d_lo), True
+
+
+def lod_estimate(v: np.ndarray, rule: str = "p95", k: float = 2.0) -> tuple[float, list[str]]:
+    """Level of detection (m/day) from stable-area velocities ``v`` (m/day) by ``rule``
+    -> (lod, warnings).
+
+    ``mad`` = median + k * 1.4826 MAD; where the MAD is 0 (over half the values tied) the
+    scale is :func:`robust_spread` / 1.349 (the normal-equivalent sd from the distinct
+    values). Any rule that gives 0 while the values differ (e.g. p95 with > 95 % exact
+    zeros) returns the smallest non-zero |v| instead. Warnings (text) name each fall-back,
+    fewer than MIN_RELIABLE_LOD_POINTS values and all values identical.
+    """
+    if rule not in LOD_RULES:
+        raise InputError(f"unknown LoD rule {rule!r}; expected one of {LOD_RULES}",
+                         key="kinematics.lod_rule")
+    v = np.abs(np.asarray(v, dtype=float))
+    v = v[np.isfinite(v)]
+    notes: list[str] = []
+    if v.size == 0:
+        return float("nan"), ["no stable point"]
+    if v.size < MIN_RELIABLE_LOD_POINTS:
+        notes.append(f"only {v.size} stable points (< {MIN_RELIABLE_LOD_POINTS}): "
+                     "LoD uncertain")
     if rule == "p95":
-        return float(np.percentile(v, 95))
-    if rule == "mean2sd":
-        return float(v.mean() + k * (v.std(ddof=1) if v.size > 1 else 0.0))
-    if rule == "mean":
-        return float(v.mean())
-    if rule == "mad":
-        med = np.median(v)
-        return float(med + k * 1.4826 * np.median(np.abs(v - med)))
-    raise InputError(f"unknown LoD rule {rule!r}; expected one of {LOD_RULES}",
-                     key="kinematics.lod_rule")
+        lod = float(np.percentile(v, 95))
+    elif rule == "mean2sd":
+        lod = float(v.mean() + k * (v.std(ddof=1) if v.size > 1 else 0.0))
+    elif rule == "mean":
+        lod = float(v.mean())
+    else:
+        med = float(np.median(v))
+        scale = 1.4826 * float(np.median(np.abs(v - med)))
+        if scale <= 0:
+            scale = robust_spread(v)[2] / IQR_PER_SD
+            if scale > 0:
+                notes.append("MAD = 0 (tied values): scale from the distinct values")
+        lod = med + k * scale
+    if lod <= 0 and v.max() > v.min():
+        lod = float(v[v > 0].min())
+        notes.append(f"{rule} gave 0 (tied values): the smallest non-zero |v| is used")
+    elif v.max() == v.min():
+        notes.append(f"all {v.size} stable velocities identical ({v[0]:.4g} m/day): "
+                     "no noise to measure")
+    return lod, notes
+
+
+def lod_value(v: np.ndarray, rule: str = "p95", k: float = 2.0) -> float:
+    """Level of detection (m/day) from stable-area velocities ``v`` (m/day) by ``rule``
+    (:func:`lod_estimate` without its warnings)."""
+    return lod_estimate(v, rule, k)[0]
 
 
 def outlier_mask(v: np.ndarray, rule: str | None) -> np.ndarray:
@@ -147,7 +216,9 @@ def outlier_mask(v: np.ndarray, rule: str | None) -> np.ndarray:
 
     ``"iqr25"``: outside [Q25 - 1.5 (Q75 - Q25), Q75 + 1.5 (Q75 - Q25)];
     ``"iqr10"``: outside [Q10 - 1.5 (Q90 - Q10), Q90 + 1.5 (Q90 - Q10)]; None: none.
-    Fewer than 4 finite values: no outliers.
+    Where the quantiles tie (IQR = 0) they come from the distinct values
+    (:func:`robust_spread`), so a tie cannot mark every other value an outlier; values
+    between the quantiles are never outliers. Fewer than 4 finite values: no outliers.
     """
     v = np.asarray(v, dtype=float)
     out = np.zeros(v.shape, dtype=bool)
@@ -160,27 +231,46 @@ def outlier_mask(v: np.ndarray, rule: str | None) -> np.ndarray:
     if fin.sum() < 4:
         return out
     lo_q, hi_q = (25, 75) if rule == "iqr25" else (10, 90)
-    q_lo, q_hi = np.percentile(v[fin], [lo_q, hi_q])
-    iqr = q_hi - q_lo
+    q_lo, q_hi, iqr, _ = robust_spread(v[fin], lo_q, hi_q)
     out[fin] = (v[fin] < q_lo - 1.5 * iqr) | (v[fin] > q_hi + 1.5 * iqr)
     return out
 
 
-def _lod_table(vel: pd.DataFrame, stable: np.ndarray, rule: str, k: float) -> pd.DataFrame:
-    s = vel[stable & ~vel["outlier"].to_numpy()]
-    rows = []
-    for (t0, t1), g in s.groupby(["t_start", "t_end"], sort=True):
-        lod = lod_value(g["v3d_m_per_day"].to_numpy(), rule, k)
-        rows.append({"zone": "stable", "interval": interval_label(t0, t1), "t_start": t0,
-                     "t_end": t1, "lod_m_per_day": lod,
-                     "lod_m": lod * float(g["dt_days"].median()),
-                     "n_points": int(len(g)), "method": rule})
-    lod_all = lod_value(s["v3d_m_per_day"].to_numpy(), rule, k)
-    rows.append({"zone": "stable", "interval": "all", "t_start": s["t_start"].min(),
-                 "t_end": s["t_end"].max(), "lod_m_per_day": lod_all,
-                 "lod_m": lod_all * float(s["dt_days"].median()) if len(s) else np.nan,
-                 "n_points": int(len(s)), "method": rule})
-    return pd.DataFrame(rows)
+def outliers_tied(v: np.ndarray, rule: str | None) -> bool:
+    """True when ``rule``'s quantiles of ``v`` tie and :func:`outlier_mask` used the
+    distinct values (for the lod table's warning)."""
+    if rule not in ("iqr25", "iqr10"):
+        return False
+    v = np.asarray(v, dtype=float)
+    if np.isfinite(v).sum() < 4:
+        return False
+    lo_q, hi_q = (25, 75) if rule == "iqr25" else (10, 90)
+    return robust_spread(v, lo_q, hi_q)[3]
+
+
+def _lod_row(g: pd.DataFrame, rule: str, k: float, outlier_rule, interval, t0, t1) -> dict:
+    """One lod table row from the stable rows ``g`` of an interval (outliers included)."""
+    kept = g[~g["outlier"].to_numpy()]
+    lod, notes = lod_estimate(kept["v3d_m_per_day"].to_numpy(), rule, k)
+    if outliers_tied(g["v3d_m_per_day"].to_numpy(), outlier_rule):
+        notes.insert(0, f"{outlier_rule}: quantiles tied, fences from the distinct values")
+    return {"zone": "stable", "interval": interval, "t_start": t0, "t_end": t1,
+            "lod_m_per_day": lod,
+            "lod_m": lod * float(kept["dt_days"].median()) if len(kept) else np.nan,
+            "n_points": int(len(kept)), "method": rule, "warning": "; ".join(notes)}
+
+
+def _lod_table(vel: pd.DataFrame, stable: np.ndarray, rule: str, k: float,
+               outlier_rule: str | None = None) -> pd.DataFrame:
+    s = vel[stable]
+    rows = [_lod_row(g, rule, k, outlier_rule, interval_label(t0, t1), t0, t1)
+            for (t0, t1), g in s.groupby(["t_start", "t_end"], sort=True)]
+    rows.append(_lod_row(s, rule, k, None, "all", s["t_start"].min(), s["t_end"].max()))
+    lod = pd.DataFrame(rows)
+    for _, r in lod[lod["warning"] != ""].iterrows():
+        log.warning("LoD %s (%d points, %.4f m/day): %s", r["interval"], r["n_points"],
+                    r["lod_m_per_day"], r["warning"])
+    return lod
 
 
 def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p95",
@@ -219,6 +309,7 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
                          "back-projected frames", key="tracks3d")
     settings = {"lod_rule": lod_rule, "lod_k": lod_k, "outlier_rule": outlier_rule,
                 "min_dt_days": min_dt_days, "min_lod_points": MIN_LOD_POINTS,
+                "min_reliable_lod_points": MIN_RELIABLE_LOD_POINTS,
                 "sigma_combination": "sqrt(sigma_start^2 + sigma_end^2)",
                 "zones_source": "file" if zones is not None else "derived"}
     used_zones = zones
@@ -249,7 +340,7 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
         raise InputError("no track lies in a 'stable' zone and none could be derived; a "
                          "polygon with zone = 'stable' (ground that does not move) is needed "
                          "for the level of detection", path=zones_path, key="zones.path")
-    lod = _lod_table(vel, stable, lod_rule, lod_k)
+    lod = _lod_table(vel, stable, lod_rule, lod_k, outlier_rule)
     per = lod[(lod["interval"] != "all") & (lod["n_points"] >= MIN_LOD_POINTS)]
     lod_all = float(lod.loc[lod["interval"] == "all", "lod_m_per_day"].iloc[0])
     key = pd.MultiIndex.from_frame(vel[["t_start", "t_end"]])

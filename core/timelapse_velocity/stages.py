@@ -373,6 +373,19 @@ def _grid_zones(ctx, rendering, xy: np.ndarray) -> np.ndarray:
     return np.asarray(assign_zones(p[:, 0], p[:, 1], zones), dtype=object)
 
 
+def _stable_queries(ctx, rendering, mask: np.ndarray, n_per_zone: int) -> np.ndarray:
+    """Extra queries inside each stable polygon (seen through the reference rendering and
+    the usable ``mask``), about ``n_per_zone`` each (:func:`tracking.zone_queries`) ->
+    (M, 2) reference px; none without zones or with ``n_per_zone = 0``."""
+    from .tracking import zone_queries
+    from .zones import zone_pixel_masks
+
+    zones = load_zones(ctx)
+    if zones is None or n_per_zone == 0:
+        return np.zeros((0, 2))
+    return zone_queries(zone_pixel_masks(rendering.xyz, zones), n_per_zone, usable=mask)
+
+
 def stage_track(ctx):
     from .execution import auto_threads, map_batches
     from .tracking import batch_ranges, grid_queries, patch_queries
@@ -392,6 +405,7 @@ def stage_track(ctx):
     grid = grid_queries(camera.width, camera.height, cfg.grid_points, mask=mask)
     grid_zone = _grid_zones(ctx, rendering, grid)
     stable = grid_zone == "stable"
+    stable_extra = _stable_queries(ctx, rendering, mask, cfg.stable_points)
     named = _named_points(ctx)
     survey = load_survey(ctx)
     options = {}
@@ -407,6 +421,8 @@ def stage_track(ctx):
     for b, (s0, s1) in enumerate(ranges):
         sq = _survey_queries(ctx, camera, rendering, survey, frames.at[s0, "time"])
         groups = [("grid", [""] * len(grid), grid)]
+        if len(stable_extra):
+            groups.append(("stable", [""] * len(stable_extra), stable_extra))
         for kind, pts in (("named", named), ("survey", sq)):
             if len(pts):
                 groups.append((kind, list(pts["name"]),
@@ -447,6 +463,7 @@ def stage_track(ctx):
                "fraction_tracked_through_batch": float(per_track.mean()) if len(per_track) else 0.0,
                "method": cfg.method, "n_survey_points": int(surveyed.nunique()),
                "n_stable_grid_points": int(stable.sum()),
+               "n_stable_extra_points": int(len(stable_extra)),
                "n_batches_computed": len(todo), "n_batches_reused": len(jobs) - len(todo)}
     return [out], summary
 

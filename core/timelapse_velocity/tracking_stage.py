@@ -29,8 +29,9 @@ class TrackBatch:
     ``paths``: the S image files of the batch, ``frames``: DataFrame[frame, time] of them;
     ``H``: (S, 3, 3) raw->reference homographies, ``h_ok``: (S,) bool; ``groups``:
     [(kind, names, (N_k, 2) reference-frame query pixels)], the grid first (patch groups
-    hold patch*patch queries per point); ``grid_zone``: (N_grid,) zone label, ``stable``:
-    (N_grid,) bool.
+    hold patch*patch queries per point; a ``"stable"`` group holds single queries inside
+    the stable polygons); ``grid_zone``: (N_grid,) zone label, ``stable``: (N_grid,) bool.
+    The shift correction uses the grid's stable points and the whole ``"stable"`` group.
     """
 
     index: int
@@ -160,10 +161,12 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
     for s in range(S):
         if not job.h_ok[s]:
             flags[s] |= FLAG_UNSTABLE_FRAME
-    n_grid = len(groups[0][2])
+    # stable queries: the grid's stable points and every point of a "stable" group
+    stable = np.concatenate([job.stable if kind == "grid" else np.full(len(q), kind == "stable")
+                             for kind, _, q in groups])
     shift = np.zeros((S, 2))
-    if job.shift_correction and job.stable.sum() >= 5:
-        shift = np.nan_to_num(shift_correction(xy_ref[:, :n_grid], job.stable))
+    if job.shift_correction and stable.sum() >= 5:
+        shift = np.nan_to_num(shift_correction(xy_ref, stable))
         xy_ref = xy_ref - shift[:, None, :]
     frames = job.frames
     parts, off = [], 0
@@ -171,7 +174,7 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
         n = len(q)
         xy_k, raw_k = xy_ref[:, off:off + n], res.xy[:, off:off + n]
         qual_k, fl_k = res.quality[:, off:off + n], flags[:, off:off + n]
-        if kind != "grid":
+        if kind not in ("grid", "stable"):
             m = n // (job.patch * job.patch)
             xy_k = patch_median(xy_k, job.patch)
             raw_k = patch_median(raw_k, job.patch)
@@ -179,7 +182,8 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
             fl_k = patch_flags(fl_k, res.xy[:, off:off + n], job.patch)
         parts.append(track_rows(b, kind, names, frames, xy_k, raw_k, qual_k, fl_k,
                                  base_id=b * 1_000_000 + off, shift=shift,
-                                 zone=job.grid_zone if kind == "grid" else None))
+                                 zone=job.grid_zone if kind == "grid"
+                                 else [kind] * n if kind == "stable" else None))
         off += n
     return pd.concat(parts, ignore_index=True)
 

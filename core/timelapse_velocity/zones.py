@@ -106,6 +106,35 @@ def moving_pixels(xyz_map: np.ndarray, zones, *, step: int = 4,
     return cv2.dilate(full, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
 
 
+def zone_pixel_masks(xyz_map: np.ndarray, zones, zone: str = STABLE, *,
+                     step: int = 2) -> list[np.ndarray]:
+    """One (H, W) bool mask per polygon named ``zone``: the pixels of a rendered XYZ map
+    (H, W, 3; E, N, H in the zones' CRS, NaN where empty) whose ground lies in that polygon
+    and is labelled ``zone`` by :func:`assign_zones` (overlaps follow its precedence),
+    looked up every ``step`` px. Empty list without such polygons."""
+    import cv2
+    import shapely
+
+    if zones is None or len(zones) == 0:
+        return []
+    h, w = xyz_map.shape[:2]
+    xyz = xyz_map[::step, ::step]
+    E, N = xyz[..., 0].ravel(), xyz[..., 1].ravel()
+    label = assign_zones(E, N, zones)
+    ok = (label == zone) & np.isfinite(E) & np.isfinite(N)
+    out = []
+    for name, geom in zip(zones["zone"], zones.geometry):
+        if str(name) != zone or geom is None or geom.is_empty:
+            continue
+        inside = np.zeros(E.shape, bool)
+        inside[ok] = shapely.contains_xy(geom, E[ok], N[ok])
+        small = inside.reshape(xyz.shape[:2]).astype(np.uint8)
+        full = cv2.resize(small, (xyz.shape[1] * step, xyz.shape[0] * step),
+                          interpolation=cv2.INTER_NEAREST)[:h, :w]
+        out.append(full > 0)
+    return out
+
+
 def _track_medians(data: pd.DataFrame) -> pd.DataFrame:
     """Per track coherent 3D velocity ``v`` (m/day) and median start position (E, N).
 

@@ -58,7 +58,7 @@ LAYER_DESCRIPTIONS = {
     "vectors": "Displacement vector per track and interval, start -> end position in {crs} "
                "(arrows); v3d in m/day, azimuth in degrees.",
     "lod": "Level of detection per zone and interval: lod_m_per_day (m/day), lod_m (m), "
-           "n_points stable points used, method.",
+           "n_points stable points used, method, warning (few points, tie fall-backs).",
     "validation": "Comparison with survey (GNSS / total station) per point, metres and m/day; "
                   "the MAE row is the mean absolute error over points.",
     "zones": "Analysis zones (stable / moving) in {crs}.",
@@ -224,7 +224,7 @@ def tracks_layer(tracks3d: pd.DataFrame, velocities: pd.DataFrame, crs: str, pat
 TABLE_SCHEMAS = {
     "lod": {"zone": "str", "interval": "str", "t_start": "datetime", "t_end": "datetime",
             "lod_m_per_day": "float64", "lod_m": "float64", "n_points": "int64",
-            "method": "str"},
+            "method": "str", "warning": "str"},
     "validation": {"point_id": "str", "source": "str", "n_epochs": "int64",
                    "first": "datetime", "last": "datetime", "sd_line_ref_m": "float64",
                    "sd_line_img_m": "float64", "diff_x_m": "float64", "diff_y_m": "float64",

@@ -17,10 +17,12 @@ from .base import (
 )
 from .queries import (
     batch_ranges, default_mask, grid_queries, patch_flags, patch_median, patch_queries,
+    zone_queries,
 )
 
 __all__ = [
     "FLAG_FB_FAIL", "FLAG_INTERPOLATED", "FLAG_LOST", "FLAG_NAMES", "FLAG_UNSTABLE_FRAME",
     "Tracker", "TrackResult", "available_trackers", "make_tracker", "register_tracker",
     "batch_ranges", "default_mask", "grid_queries", "patch_flags", "patch_median", "patch_queries",
+    "zone_queries",
 ]

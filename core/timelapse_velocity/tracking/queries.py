@@ -78,6 +78,47 @@ def grid_queries(width: int, height: int, n_points: int, mask: np.ndarray | None
     return best
 
 
+#: closest spacing of the extra stable-zone queries (px): about 0.4 of the default KLT window
+#: (21 px; neighbouring windows overlap, so their noise is partly shared).
+MIN_ZONE_SPACING_PX = 8.0
+
+
+def zone_queries(masks, n_per_zone: int, *, usable: np.ndarray | None = None,
+                 min_spacing_px: float = MIN_ZONE_SPACING_PX, margin: float = 8
+                 ) -> np.ndarray:
+    """A regular grid of about ``n_per_zone`` queries inside each mask -> (M, 2) px.
+
+    ``masks``: list of (H, W) bool (e.g. one per stable polygon), ANDed with ``usable``
+    ((H, W) bool) and kept ``margin`` px from the image edge. A zone whose area cannot hold
+    ``n_per_zone`` points ``min_spacing_px`` apart gets area / spacing^2 of them (none when
+    that is below 1). Each zone's grid spans its bounding box (:func:`grid_queries` on the
+    crop), so a small zone is as dense as a large one. ``n_per_zone = 0``: no points.
+    """
+    if n_per_zone < 0:
+        raise InputError(f"expected stable_points >= 0, got {n_per_zone}",
+                         key="tracking.stable_points")
+    parts = [np.zeros((0, 2))]
+    if n_per_zone == 0:
+        return parts[0]
+    for m in masks:
+        m = np.asarray(m, dtype=bool).copy()
+        if usable is not None:
+            m &= np.asarray(usable, dtype=bool)
+        m[:int(margin)], m[m.shape[0] - int(margin):] = False, False
+        m[:, :int(margin)], m[:, m.shape[1] - int(margin):] = False, False
+        n = min(n_per_zone, int(m.sum() / min_spacing_px ** 2))
+        if n < 1:
+            continue
+        rows, cols = np.nonzero(m)
+        r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+        crop = m[r0:r1, c0:c1]
+        if crop.shape[0] < 3 or crop.shape[1] < 3:
+            continue
+        xy = grid_queries(crop.shape[1], crop.shape[0], n, mask=crop, margin=1.0)
+        parts.append(xy + np.array([c0, r0], float))
+    return np.concatenate(parts)
+
+
 def patch_queries(points: np.ndarray, patch: int = 5, spacing: float = 1.0) -> np.ndarray:
     """``patch x patch`` queries centred on each point -> (M * patch * patch, 2) px.
 
