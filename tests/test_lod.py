@@ -31,17 +31,20 @@ def test_quantised_iqr25_keeps_the_first_level_and_mean_matches_the_distribution
     v = quantised(2.5)
     p_zero = 2 * norm.cdf(1.25) - 1                          # 0.789 of the values are 0
     assert np.percentile(v, 25) == np.percentile(v, 75) == 0.0   # the tie: IQR = 0
-    # the old fences [0, 0] marked every moving value an outlier and the mean LoD was 0
+    # the old fences [0, 0] marked every moving value an outlier and the mean LoD was 0;
+    # now Q10/Q90 = 0/q: fences up to q + 1.5 q
     out = outlier_mask(v, "iqr25")
     assert not out[np.isclose(v, q)].any()                   # the first level is kept
     assert not out[v == 0].any()
-    # mean of the kept values = P(v = q) * q (2q and above are outliers: P = 1.8e-4)
+    # mean of the kept values = P(v = q) q + P(v = 2q) 2q (3q and above: P = 1e-9)
+    assert not out[np.isclose(v, 2 * q)].any() and out[v > 2.6 * q].all()
     lod, notes = lod_estimate(v[~out], "mean")
-    expected = 2 * (norm.cdf(3.75) - norm.cdf(1.25)) * q    # 0.00528 m/day
+    expected = 2 * ((norm.cdf(3.75) - norm.cdf(1.25)) * q
+                    + (norm.cdf(6.25) - norm.cdf(3.75)) * 2 * q)   # 0.00528 m/day
     assert lod == pytest.approx(expected, rel=0.03), (lod, expected)
     assert abs((v == 0).mean() - p_zero) < 0.005
-    lo, hi, spread, tied = robust_spread(v)
-    assert tied and spread > 0 and lo <= 0.0 <= hi
+    lo, hi, spread, pair = robust_spread(v)          # the authors' second rule: Q10/Q90
+    assert pair == (10, 90) and lo == 0.0 and hi == pytest.approx(q) and spread == hi
 
 
 def test_quantised_p95_is_the_distributions_quantile_not_zero():
@@ -62,10 +65,11 @@ def test_mad_on_exact_zeros_plus_a_known_half_normal():
     v = np.where(rng.random(n) < 0.8, 0.0, np.abs(rng.normal(0, SIGMA, n)))
     # p95 of the mixture = the half-normal's (0.95 - 0.8) / 0.2 = 0.75 quantile
     assert lod_value(v, "p95") == pytest.approx(SIGMA * norm.ppf(0.875), rel=0.03)
-    # mad: median 0 and MAD 0 -> scale = IQR of the distinct values (the half-normal's,
-    # (ppf(0.875) - ppf(0.625)) sigma) / 1.349; LoD = 0 + 2 * scale = 1.233 sigma
+    # mad: median 0 and MAD 0 (and Q25 = Q75) -> scale = normal sd of Q10..Q90:
+    # Q90 = the half-normal's 0.5 quantile (ppf(0.75) sigma), sd = Q90 / (2 ppf(0.9));
+    # LoD = 0 + 2 sd = 0.526 sigma
     lod, notes = lod_estimate(v, "mad", 2.0)
-    expected = 2 * SIGMA * (norm.ppf(0.875) - norm.ppf(0.625)) / 1.3489795
+    expected = 2 * SIGMA * norm.ppf(0.75) / (2 * norm.ppf(0.9))
     assert lod == pytest.approx(expected, rel=0.05), (lod, expected)
     assert any("MAD = 0" in n for n in notes)
     # the plain formula collapsed to 0
@@ -117,9 +121,9 @@ def test_compute_velocities_with_tied_stable_points_gives_the_true_mean_lod():
     k = compute_velocities(t, zones_gdf(), lod_rule="mean", outlier_rule="iqr25")
     per = k.lod[k.lod.interval != "all"]
     assert len(per) == 2
-    # fences from the distinct values (the half-normal's): Q75 + 1.5 IQR = 2.398 sigma;
-    # the mean of the kept values: 0.2 E[x; x < a] / (0.8 + 0.2 P(x < a)) = 0.151 sigma
-    a = norm.ppf(0.875) + 1.5 * (norm.ppf(0.875) - norm.ppf(0.625))
+    # fences from Q10 = 0 / Q90 = the half-normal's median (ppf(0.75) sigma): a = 2.5 Q90;
+    # the mean of the kept values: 0.2 E[x; x < a] / (0.8 + 0.2 P(x < a)) = 0.123 sigma
+    a = 2.5 * norm.ppf(0.75)
     e_kept = SIGMA * np.sqrt(2 / np.pi) * (1 - np.exp(-a ** 2 / 2))
     expected = 0.2 * e_kept / (0.8 + 0.2 * (2 * norm.cdf(a) - 1))
     v = k.velocities
@@ -129,7 +133,7 @@ def test_compute_velocities_with_tied_stable_points_gives_the_true_mean_lod():
         assert r.lod_m_per_day == pytest.approx(expected, rel=0.1), (r.lod_m_per_day,
                                                                      expected)
         assert "quantiles tied" in r.warning
-        assert r.n_points > 0.95 * n_st                  # few outliers, not 20 %
+        assert r.n_points > 0.97 * n_st                  # 1.8 % outliers, not 20 %
 
 
 def _report_tables(tmp_path):
@@ -206,3 +210,54 @@ def test_zone_pixel_masks_one_per_stable_polygon_through_the_rendering():
     assert (masks[1] == exp1).all()
     coarse = zone_pixel_masks(xyz, zones, step=2)        # every 2nd px looked up
     assert (coarse[1] != exp1).mean() < 0.05
+
+
+# --- real data: the authors' quantised 3D points of Wcam04, first batch --------------------
+from test_kinematics import REAL, authors_tracks3d, real  # noqa: E402
+
+#: weeks left out of the "regular" LoD: the late-July event and the late-September weeks
+#: where all ground moves (see test_kinematics.test_real_authors_points_weekly_...)
+IRREGULAR_WEEKS = ["07-25", "08-01", "09-19", "09-26", "10-03"]
+CAMERA_C = np.array([2628621.7, 1104518.2, 2799.2])   # the DLT fit of the folder's README
+
+
+@pytest.mark.real
+@real
+def test_real_wcam04_lod_cannot_collapse_and_matches_the_published_lod():
+    from timelapse_velocity.zones import read_zones
+    tracks = authors_tracks3d()
+    zones = read_zones(REAL / "zones_derived.gpkg", layer="zones")
+    first = tracks[tracks.valid].groupby("track_id").first()
+    rng_m = np.linalg.norm(first[["E", "N", "H"]].to_numpy() - CAMERA_C, axis=1)
+    stable = shapely.contains_xy(zones[zones.zone == "stable"].geometry.union_all(),
+                                 first.E, first.N)
+    published = (0.007, 0.010)                               # m/day, Hendrickx et al. 2025
+    for name, keep in (("all stable", first.index),
+                       # far stable ground (> 250 m): mostly exact zeros, IQR = 0 in most weeks
+                       ("far stable", first.index[~stable | (rng_m > 250)])):
+        k = compute_velocities(tracks[tracks.track_id.isin(keep)], zones, lod_rule="mean",
+                               outlier_rule="iqr25")
+        per = k.lod[k.lod.interval != "all"]
+        assert len(per) == 18 and (per.lod_m_per_day > 0).all(), name
+        regular = ~per.t_start.dt.strftime("%m-%d").isin(IRREGULAR_WEEKS)
+        med = per[regular].lod_m_per_day.median()    # measured 0.0085 (all), 0.0091 (far)
+        assert published[0] <= med <= published[1], (name, med)
+        v = k.velocities
+        s = v[v.zone == "stable"]
+        naive = []                                   # the plain rule: fences from Q25/Q75
+        for _, g in s.groupby("t_start"):
+            x = g.v3d_m_per_day.to_numpy()
+            q1, q3 = np.percentile(x, [25, 75])
+            naive.append(x[(x >= q1 - 1.5 * (q3 - q1)) & (x <= q3 + 1.5 * (q3 - q1))].mean())
+        n_zero = int(np.sum(np.array(naive) == 0))
+        if name == "far stable":
+            assert n_zero >= 8, n_zero               # measured 10 of 18 weeks at 0 m/day
+            assert per.warning.str.contains("quantiles tied").sum() == n_zero
+            assert (per.n_points >= 30).all()        # measured 55-73 per week
+        else:
+            assert n_zero == 0 and (per.warning == "").all()
+    # mad (median 0, MAD 0 in 8 weeks) no longer collapses either
+    km = compute_velocities(tracks, zones, lod_rule="mad")
+    per = km.lod[km.lod.interval != "all"]
+    assert (per.lod_m_per_day > 0.01).all()          # measured 0.024-0.16
+    assert per.warning.str.contains("MAD = 0").sum() >= 5

@@ -15,7 +15,7 @@ authors' IQR rules per zone and interval and are left out of the LoD.
 
 No rule collapses on tied data (quantised points: many identical |v|, e.g. exact zeros):
 where the quartiles tie (IQR = 0) the outlier fences and the ``mad`` scale come from the
-distinct values (:func:`robust_spread`); a rule that still gives 0 while the points differ
+next wider quantile pair that does not tie (:func:`robust_spread`); a rule that still gives 0 while the points differ
 takes the smallest non-zero |v| (the data's resolution). Such fall-backs and intervals with
 fewer than ``MIN_RELIABLE_LOD_POINTS`` points are logged and named in the lod table's
 ``warning`` column.
@@ -40,8 +40,8 @@ OUTLIER_RULES = (None, "iqr25", "iqr10")
 MIN_LOD_POINTS = 5
 #: fewer stable points than this -> the LoD is computed but flagged as uncertain (warning).
 MIN_RELIABLE_LOD_POINTS = 30
-#: normal-equivalent IQR per standard deviation (Q75 - Q25 of N(0, 1)).
-IQR_PER_SD = 1.3489795
+#: percentile pairs tried in turn where the quartiles tie (:func:`robust_spread`).
+QUANTILE_PAIRS = ((25, 75), (10, 90), (5, 95), (2.5, 97.5), (1, 99), (0, 100))
 
 
 @dataclass
@@ -137,39 +137,51 @@ def interval_label(t_start, t_end) -> str:
 
 
 def robust_spread(v: np.ndarray, lo_q: float = 25, hi_q: float = 75
-                  ) -> tuple[float, float, float, bool]:
-    """Quantile range of ``v`` that a tie cannot collapse -> (q_lo, q_hi, spread, tied).
+                  ) -> tuple[float, float, float, tuple[float, float]]:
+    """Quantile range of ``v`` that a tie cannot collapse -> (q_lo, q_hi, spread, pair).
 
-    ``spread`` = Q_hi - Q_lo of the finite values. Where it is 0 (more than
-    ``hi_q - lo_q`` % of the values identical, e.g. quantised points that did not move) the
-    quantiles are taken over the distinct values instead (each value once), so the spread
-    is that of the values that differ, ``tied`` is True, and (q_lo, q_hi) are widened to
-    hold the tied value. All values identical: spread 0. Empty: NaNs.
+    ``spread`` = Q_hi - Q_lo of the finite values for the percentile ``pair`` (lo_q, hi_q).
+    Where the two quantiles tie (more than ``hi_q - lo_q`` % of the values identical, e.g.
+    quantised points that did not move) the next wider pair of ``QUANTILE_PAIRS`` is used
+    (25/75 -> 10/90, the authors' second rule -> 5/95 -> 2.5/97.5 -> 1/99 -> 0/100) and
+    ``pair`` says which. All values identical: spread 0. Empty: NaNs.
     """
     v = np.asarray(v, dtype=float)
     v = v[np.isfinite(v)]
     if v.size == 0:
-        return float("nan"), float("nan"), float("nan"), False
-    q_lo, q_hi = np.percentile(v, [lo_q, hi_q])
-    if q_hi > q_lo:
-        return float(q_lo), float(q_hi), float(q_hi - q_lo), False
-    u = np.unique(v)
-    if u.size < 2:
-        return float(q_lo), float(q_hi), 0.0, True
-    d_lo, d_hi = np.percentile(u, [lo_q, hi_q])
-    # the tied value stays between the quantiles
-    return float(min(d_lo, q_lo)), float(max(d_hi, q_hi)), float(d_hi - d_lo), True
+        return float("nan"), float("nan"), float("nan"), (lo_q, hi_q)
+    pairs = [(lo_q, hi_q)] + [p for p in QUANTILE_PAIRS if p[0] < lo_q]
+    for pair in pairs:
+        q_lo, q_hi = np.percentile(v, pair)
+        if q_hi > q_lo:
+            break
+    return float(q_lo), float(q_hi), float(q_hi - q_lo), pair
 
 
-def lod_estimate(v: np.ndarray, rule: str = "p95", k: float = 2.0) -> tuple[float, list[str]]:
+def normal_sd(spread: float, pair: tuple[float, float]) -> float:
+    """Normal-equivalent standard deviation of a quantile range ``spread`` between the
+    percentiles ``pair`` (e.g. IQR / 1.349 for (25, 75)); the range itself for (0, 100)."""
+    from statistics import NormalDist
+
+    lo, hi = pair
+    if lo <= 0 or hi >= 100:
+        return float(spread)
+    z = NormalDist()
+    return float(spread / (z.inv_cdf(hi / 100) - z.inv_cdf(lo / 100)))
+
+
+def lod_estimate(v: np.ndarray, rule: str = "p95", k: float = 2.0, *,
+                 resolution_from: np.ndarray | None = None) -> tuple[float, list[str]]:
     """Level of detection (m/day) from stable-area velocities ``v`` (m/day) by ``rule``
     -> (lod, warnings).
 
     ``mad`` = median + k * 1.4826 MAD; where the MAD is 0 (over half the values tied) the
-    scale is :func:`robust_spread` / 1.349 (the normal-equivalent sd from the distinct
-    values). Any rule that gives 0 while the values differ (e.g. p95 with > 95 % exact
-    zeros) returns the smallest non-zero |v| instead. Warnings (text) name each fall-back,
-    fewer than MIN_RELIABLE_LOD_POINTS values and all values identical.
+    scale is the normal-equivalent sd (:func:`normal_sd`) of the first quantile pair that
+    does not tie (:func:`robust_spread`). Any rule that gives 0 while there are non-zero
+    values (e.g. p95 with > 95 % exact zeros) returns the smallest non-zero |v| instead
+    (the data's resolution), taken from ``resolution_from`` when given (e.g. the values
+    before outliers were left out). Warnings (text) name each fall-back, fewer than
+    MIN_RELIABLE_LOD_POINTS values and all values identical.
     """
     if rule not in LOD_RULES:
         raise InputError(f"unknown LoD rule {rule!r}; expected one of {LOD_RULES}",
@@ -192,12 +204,15 @@ def lod_estimate(v: np.ndarray, rule: str = "p95", k: float = 2.0) -> tuple[floa
         med = float(np.median(v))
         scale = 1.4826 * float(np.median(np.abs(v - med)))
         if scale <= 0:
-            scale = robust_spread(v)[2] / IQR_PER_SD
+            _, _, spread, pair = robust_spread(v)
+            scale = normal_sd(spread, pair)
             if scale > 0:
-                notes.append("MAD = 0 (tied values): scale from the distinct values")
+                notes.append(f"MAD = 0 (tied values): scale from Q{pair[0]:g}-Q{pair[1]:g}")
         lod = med + k * scale
-    if lod <= 0 and v.max() > v.min():
-        lod = float(v[v > 0].min())
+    ref = v if resolution_from is None else np.abs(np.asarray(resolution_from, float))
+    ref = ref[np.isfinite(ref)]
+    if lod <= 0 and ref.size and ref.max() > 0:
+        lod = float(ref[ref > 0].min())
         notes.append(f"{rule} gave 0 (tied values): the smallest non-zero |v| is used")
     elif v.max() == v.min():
         notes.append(f"all {v.size} stable velocities identical ({v[0]:.4g} m/day): "
@@ -216,9 +231,9 @@ def outlier_mask(v: np.ndarray, rule: str | None) -> np.ndarray:
 
     ``"iqr25"``: outside [Q25 - 1.5 (Q75 - Q25), Q75 + 1.5 (Q75 - Q25)];
     ``"iqr10"``: outside [Q10 - 1.5 (Q90 - Q10), Q90 + 1.5 (Q90 - Q10)]; None: none.
-    Where the quantiles tie (IQR = 0) they come from the distinct values
-    (:func:`robust_spread`), so a tie cannot mark every other value an outlier; values
-    between the quantiles are never outliers. Fewer than 4 finite values: no outliers.
+    Where the quantiles tie (IQR = 0) the next wider pair that does not is used
+    (:func:`robust_spread`: iqr25 -> Q10/Q90 -> Q5/Q95 ...), so a tie cannot mark every
+    other value an outlier. Fewer than 4 finite values: no outliers.
     """
     v = np.asarray(v, dtype=float)
     out = np.zeros(v.shape, dtype=bool)
@@ -231,29 +246,33 @@ def outlier_mask(v: np.ndarray, rule: str | None) -> np.ndarray:
     if fin.sum() < 4:
         return out
     lo_q, hi_q = (25, 75) if rule == "iqr25" else (10, 90)
-    q_lo, q_hi, iqr, _ = robust_spread(v[fin], lo_q, hi_q)
+    q_lo, q_hi, iqr, _pair = robust_spread(v[fin], lo_q, hi_q)
     out[fin] = (v[fin] < q_lo - 1.5 * iqr) | (v[fin] > q_hi + 1.5 * iqr)
     return out
 
 
-def outliers_tied(v: np.ndarray, rule: str | None) -> bool:
-    """True when ``rule``'s quantiles of ``v`` tie and :func:`outlier_mask` used the
-    distinct values (for the lod table's warning)."""
+def outlier_pair(v: np.ndarray, rule: str | None) -> tuple[float, float] | None:
+    """The percentile pair :func:`outlier_mask` used for ``v`` where ``rule``'s own pair
+    tied (for the lod table's warning); None where it did not tie or there is no rule."""
     if rule not in ("iqr25", "iqr10"):
-        return False
+        return None
     v = np.asarray(v, dtype=float)
     if np.isfinite(v).sum() < 4:
-        return False
-    lo_q, hi_q = (25, 75) if rule == "iqr25" else (10, 90)
-    return robust_spread(v, lo_q, hi_q)[3]
+        return None
+    own = (25, 75) if rule == "iqr25" else (10, 90)
+    pair = robust_spread(v, *own)[3]
+    return None if pair == own else pair
 
 
 def _lod_row(g: pd.DataFrame, rule: str, k: float, outlier_rule, interval, t0, t1) -> dict:
     """One lod table row from the stable rows ``g`` of an interval (outliers included)."""
     kept = g[~g["outlier"].to_numpy()]
-    lod, notes = lod_estimate(kept["v3d_m_per_day"].to_numpy(), rule, k)
-    if outliers_tied(g["v3d_m_per_day"].to_numpy(), outlier_rule):
-        notes.insert(0, f"{outlier_rule}: quantiles tied, fences from the distinct values")
+    lod, notes = lod_estimate(kept["v3d_m_per_day"].to_numpy(), rule, k,
+                              resolution_from=g["v3d_m_per_day"].to_numpy())
+    pair = outlier_pair(g["v3d_m_per_day"].to_numpy(), outlier_rule)
+    if pair is not None:
+        notes.insert(0, f"{outlier_rule}: quantiles tied, fences from Q{pair[0]:g}-"
+                        f"Q{pair[1]:g}")
     return {"zone": "stable", "interval": interval, "t_start": t0, "t_end": t1,
             "lod_m_per_day": lod,
             "lod_m": lod * float(kept["dt_days"].median()) if len(kept) else np.nan,
