@@ -261,3 +261,39 @@ def test_real_wcam04_lod_cannot_collapse_and_matches_the_published_lod():
     per = km.lod[km.lod.interval != "all"]
     assert (per.lod_m_per_day > 0.01).all()          # measured 0.024-0.16
     assert per.warning.str.contains("MAD = 0").sum() >= 5
+
+
+# --- the all-ground-outside-moving rule and the config keys --------------------------------
+def test_outside_moving_ground_gives_the_lod_without_a_stable_polygon():
+    t = make_tracks(n_moving=40, n_stable=120, noise=0.01, seed=7)
+    full = zones_gdf()
+    moving_only = full[full.zone == "moving"].reset_index(drop=True)
+    ref = compute_velocities(t, full)                         # stable polygon = that ground
+    k = compute_velocities(t, moving_only, lod_ground="outside_moving")
+    assert k.settings["lod_zone_source"] == "outside_moving"
+    assert set(k.velocities.zone) == {"moving", "unassigned"}
+    np.testing.assert_allclose(k.lod.lod_m_per_day, ref.lod.lod_m_per_day, rtol=1e-12)
+    assert (k.lod.n_points[:-1] == 120).all()
+    # the default still needs a stable polygon (here it falls back to derived zones)
+    assert compute_velocities(t, moving_only).settings["lod_zone_source"] == "derived"
+    with pytest.raises(Exception, match="lod_ground"):
+        compute_velocities(t, full, lod_ground="everything")
+
+
+def test_config_keys_stable_points_and_lod_ground(tmp_path):
+    from test_config import FULL, write
+    from timelapse_velocity.config import load_project
+    from timelapse_velocity.errors import ConfigError
+    (tmp_path / "images").mkdir()
+    for name in ("uav_2023.laz", "points.csv", "zones.gpkg", "survey.csv"):
+        (tmp_path / name).write_bytes(b"x")
+    p = load_project(write(tmp_path, FULL))
+    assert p.tracking.stable_points == 300 and p.kinematics.lod_ground == "stable"
+    text = FULL.replace("patch = 5", "patch = 5\nstable_points = 0") + \
+        '\n[kinematics]\nlod_ground = "outside_moving"\n'
+    p = load_project(write(tmp_path, text))
+    assert p.tracking.stable_points == 0 and p.kinematics.lod_ground == "outside_moving"
+    with pytest.raises(ConfigError, match=r"\[kinematics.lod_ground\].*one of"):
+        load_project(write(tmp_path, FULL + '\n[kinematics]\nlod_ground = "all"\n'))
+    with pytest.raises(ConfigError, match=r"\[tracking.stable_points\]"):
+        load_project(write(tmp_path, FULL.replace("patch = 5", "patch = 5\nstable_points = -1")))

@@ -19,6 +19,10 @@ from typing import Any
 
 from .errors import ConfigError, MissingFileError
 
+#: [kinematics] lod_ground: the LoD from tracks in ``stable`` polygons, or from all tracks
+#: outside the polygons of other zones (stable and unassigned ground alike).
+LOD_GROUNDS = ("stable", "outside_moving")
+
 # ----------------------------------------------------------------------------- sections
 
 
@@ -148,6 +152,7 @@ class KinematicsSection:
     lod_rule: str = "p95"  # "p95" | "mean2sd" | "mad" | "mean"
     lod_k: float = 2.0
     outlier_rule: str | None = None  # None | "iqr25" | "iqr10"
+    lod_ground: str = "stable"  # "stable" | "outside_moving"
 
 
 @dataclass(frozen=True)
@@ -551,7 +556,8 @@ def load_project(path, *, check_files: bool = True) -> Project:
     kin = KinematicsSection(
         lod_rule=r.str("lod_rule", "p95", choices=("p95", "mean2sd", "mad", "mean")),
         lod_k=r.number("lod_k", 2.0, positive=True),
-        outlier_rule=r.str("outlier_rule", None, choices=("iqr25", "iqr10")))
+        outlier_rule=r.str("outlier_rule", None, choices=("iqr25", "iqr10")),
+        lod_ground=r.str("lod_ground", "stable", choices=LOD_GROUNDS))
     r.finish()
 
     # [export]

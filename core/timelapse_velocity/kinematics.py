@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from .config import LOD_GROUNDS
 from .errors import InputError
 
 log = logging.getLogger(__name__)
@@ -297,7 +298,8 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
                        min_dt_days: float = 0.5, zones_path=None,
                        noise_m_per_day: float | None = None, focal_px: float | None = None,
                        rmse_px: float | None = None,
-                       max_reprojection_px: float | None = None) -> Kinematics:
+                       max_reprojection_px: float | None = None,
+                       lod_ground: str = "stable") -> Kinematics:
     """Velocities, zones, outliers and LoD of ``tracks3d`` -> :class:`Kinematics`.
 
     ``zones``: GeoDataFrame from :func:`zones.read_zones` (field ``zone``) or None. When it is
@@ -305,6 +307,9 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
     (:func:`zones.derive_zones`; ``noise_m_per_day`` passed on) and the LoD uses the derived
     stable zone (``settings["lod_zone_source"] = "derived"``); an InputError naming
     ``zones.path`` (``zones_path``) is raised when nothing stable can be derived either.
+    ``lod_ground = "outside_moving"``: the LoD uses every track outside the polygons of
+    other zones (``stable`` and ``unassigned`` alike), e.g. for a zone file with moving
+    polygons only; ``settings["lod_zone_source"]`` is then ``"outside_moving"``.
 
     velocities columns: those of :func:`displacement_intervals` + zone, outlier (bool),
     above_lod (bool: v3d above its interval's LoD, the overall LoD where the interval has
@@ -314,7 +319,11 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
     camera.json and registration.max_reprojection_px) feed :func:`accuracy_table`
     (``Kinematics.accuracy``).
     """
-    from .zones import STABLE, assign_zones, derive_zones
+    from .zones import STABLE, UNASSIGNED, assign_zones, derive_zones
+
+    if lod_ground not in LOD_GROUNDS:
+        raise InputError(f"unknown LoD ground {lod_ground!r}; expected one of {LOD_GROUNDS}",
+                         key="kinematics.lod_ground")
 
     if lod_rule not in LOD_RULES:
         raise InputError(f"unknown LoD rule {lod_rule!r}; expected one of {LOD_RULES}",
@@ -345,6 +354,10 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
 
     stable = (vel["zone"] == STABLE).to_numpy()
     settings["lod_zone_source"] = settings["zones_source"]
+    settings["lod_ground"] = lod_ground
+    if lod_ground == "outside_moving":
+        stable = vel["zone"].isin([STABLE, UNASSIGNED]).to_numpy()
+        settings["lod_zone_source"] = "outside_moving"
     if not stable.any() and zones is not None:
         try:
             derived = derive_zones(vel, noise_m_per_day=noise_m_per_day)

@@ -543,7 +543,8 @@ def stage_kinematics(ctx):
                              outlier_rule=k.outlier_rule,
                              zones_path=ctx.project.zones.path, focal_px=camera.focal_px,
                              rmse_px=float(meta.get("rmse_px", 0.0)),
-                             max_reprojection_px=ctx.project.registration.max_reprojection_px)
+                             max_reprojection_px=ctx.project.registration.max_reprojection_px,
+                             lod_ground=k.lod_ground)
     derived = zones is None
     if kin.zones is not None and (derived or kin.settings.get("lod_zone_source") == "derived"):
         from .zones import write_zones
