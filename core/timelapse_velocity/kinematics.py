@@ -15,10 +15,11 @@ authors' IQR rules per zone and interval and are left out of the LoD.
 
 No rule collapses on tied data (quantised points: many identical |v|, e.g. exact zeros):
 where the quartiles tie (IQR = 0) the outlier fences and the ``mad`` scale come from the
-next wider quantile pair that does not tie (:func:`robust_spread`); a rule that still gives 0 while the points differ
-takes the smallest non-zero |v| (the data's resolution). Such fall-backs and intervals with
-fewer than ``MIN_RELIABLE_LOD_POINTS`` points are logged and named in the lod table's
-``warning`` column.
+next wider quantile pair that does not tie (:func:`robust_spread`); a rule that still gives
+0 while some values are not 0 takes the smallest non-zero |v| (the data's resolution). Such
+fall-backs and intervals with fewer than ``MIN_RELIABLE_LOD_POINTS`` points are logged and
+named in the lod table's ``warning`` column. ``lod_ground = "outside_moving"`` takes the
+LoD from all tracks outside the non-stable polygons.
 """
 from __future__ import annotations
 
@@ -324,7 +325,6 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
     if lod_ground not in LOD_GROUNDS:
         raise InputError(f"unknown LoD ground {lod_ground!r}; expected one of {LOD_GROUNDS}",
                          key="kinematics.lod_ground")
-
     if lod_rule not in LOD_RULES:
         raise InputError(f"unknown LoD rule {lod_rule!r}; expected one of {LOD_RULES}",
                          key="kinematics.lod_rule")
