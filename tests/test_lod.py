@@ -8,7 +8,7 @@ import pytest
 import shapely
 from scipy.stats import norm
 
-from test_kinematics import make_tracks, zones_gdf  # tests/ is on sys.path
+from test_kinematics import REAL, authors_tracks3d, make_tracks, real, zones_gdf  # tests/
 from timelapse_velocity.kinematics import (MIN_RELIABLE_LOD_POINTS, compute_velocities,
                                            lod_estimate, lod_value, outlier_mask,
                                            robust_spread)
@@ -136,7 +136,7 @@ def test_compute_velocities_with_tied_stable_points_gives_the_true_mean_lod():
         assert r.n_points > 0.97 * n_st                  # 1.8 % outliers, not 20 %
 
 
-def _report_tables(tmp_path):
+def _lod_of_a_small_scene():
     t = make_tracks(n_moving=30, n_stable=40, noise=0.01, seed=6)
     return compute_velocities(t, zones_gdf()), t
 
@@ -145,7 +145,7 @@ def test_lod_layer_in_gpkg_has_n_points_and_warning_per_interval(tmp_path):
     import pyogrio
 
     from timelapse_velocity.export.gpkg import write_gpkg
-    k, t = _report_tables(tmp_path)
+    k, t = _lod_of_a_small_scene()
     t3 = t.assign(reproj_px=0.1)
     path = tmp_path / "v.gpkg"
     write_gpkg(path, k.velocities, t3, k.lod, None, crs="EPSG:2056", metadata={})
@@ -160,7 +160,7 @@ def test_lod_layer_in_gpkg_has_n_points_and_warning_per_interval(tmp_path):
 
 def test_report_shows_the_lod_table_with_point_counts(tmp_path):
     from timelapse_velocity.export.report import write_report
-    k, _ = _report_tables(tmp_path)
+    k, _ = _lod_of_a_small_scene()
     write_report(tmp_path, summary={"project": "t"}, tables={"Level of detection": k.lod})
     md = (tmp_path / "report.md").read_text()
     header = next(line for line in md.splitlines() if line.startswith("| zone | interval"))
@@ -213,8 +213,6 @@ def test_zone_pixel_masks_one_per_stable_polygon_through_the_rendering():
 
 
 # --- real data: the authors' quantised 3D points of Wcam04, first batch --------------------
-from test_kinematics import REAL, authors_tracks3d, real  # noqa: E402
-
 #: weeks left out of the "regular" LoD: the late-July event and the late-September weeks
 #: where all ground moves (see test_kinematics.test_real_authors_points_weekly_...)
 IRREGULAR_WEEKS = ["07-25", "08-01", "09-19", "09-26", "10-03"]
