@@ -3,7 +3,6 @@ table's n_points / warning in the GeoPackage and the report, extra stable-zone q
 import logging
 
 import numpy as np
-import pandas as pd
 import pytest
 import shapely
 from scipy.stats import norm
