@@ -106,6 +106,21 @@ def test_relabelled_cached_rows_equal_tracking_with_the_new_zones(tmp_path):
     none = relabel_rows(rows_a, np.full(len(grid), "unassigned", object), np.zeros(len(grid), bool))
     np.testing.assert_allclose(none["x"], rows_a["x"] + rows_a["shift_x"], atol=1e-12)
 
+    # with a "stable" group (queries inside the stable polygons) the refit uses it as well
+    extra = np.column_stack([np.linspace(40, 160, 6), np.full(6, 60.0)])
+
+    def job_extra(stable):
+        j = job(stable)
+        j.groups.append(("stable", [""] * len(extra), extra))
+        return j
+
+    none_grid = np.zeros(len(grid), bool)
+    rows_c, rows_d = track_batch(job_extra(a)), track_batch(job_extra(none_grid))
+    assert np.abs(rows_d["shift_x"]).max() > 0.5        # the stable group alone corrects it
+    got = relabel_rows(rows_c, job(none_grid).grid_zone, none_grid)
+    for c in ("x", "y", "shift_x", "shift_y"):
+        np.testing.assert_allclose(got[c], rows_d[c], atol=1e-9)
+
 
 def test_config_without_pointcloud_is_image_plane(tmp_path):
     (tmp_path / "project.toml").write_text('[project]\nname = "p"\n')  # not even a camera

@@ -19,6 +19,10 @@ from typing import Any
 
 from .errors import ConfigError, MissingFileError
 
+#: [kinematics] lod_ground: the LoD from tracks in ``stable`` polygons, or from all tracks
+#: outside the polygons of other zones (stable and unassigned ground alike).
+LOD_GROUNDS = ("stable", "outside_moving")
+
 # ----------------------------------------------------------------------------- sections
 
 
@@ -94,6 +98,7 @@ class RegistrationSection:
 class TrackingSection:
     method: str = "klt"  # "klt" | "pips2"
     grid_points: int = 2000
+    stable_points: int = 300  # extra queries per stable polygon (0: none)
     batch_frames: int = 19
     batch_overlap: int = 1
     points: Path | None = None  # CSV id, x, y in reference-frame pixels
@@ -148,6 +153,7 @@ class KinematicsSection:
     lod_rule: str = "p95"  # "p95" | "mean2sd" | "mad" | "mean"
     lod_k: float = 2.0
     outlier_rule: str | None = None  # None | "iqr25" | "iqr10"
+    lod_ground: str = "stable"  # "stable" | "outside_moving"
 
 
 @dataclass(frozen=True)
@@ -519,6 +525,7 @@ def load_project(path, *, check_files: bool = True) -> Project:
     trk = TrackingSection(
         method=r.str("method", "klt", choices=("klt", "pips2")),
         grid_points=r.number("grid_points", 2000, integer=True, minimum=0),
+        stable_points=r.number("stable_points", 300, integer=True, minimum=0),
         batch_frames=r.number("batch_frames", 19, integer=True, minimum=2),
         batch_overlap=r.number("batch_overlap", 1, integer=True, minimum=0),
         points=r.path("points", must_exist=ce),
@@ -563,7 +570,8 @@ def load_project(path, *, check_files: bool = True) -> Project:
     kin = KinematicsSection(
         lod_rule=r.str("lod_rule", "p95", choices=("p95", "mean2sd", "mad", "mean")),
         lod_k=r.number("lod_k", 2.0, positive=True),
-        outlier_rule=r.str("outlier_rule", None, choices=("iqr25", "iqr10")))
+        outlier_rule=r.str("outlier_rule", None, choices=("iqr25", "iqr10")),
+        lod_ground=r.str("lod_ground", "stable", choices=LOD_GROUNDS))
     r.finish()
 
     # [export]

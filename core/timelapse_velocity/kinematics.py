@@ -12,6 +12,14 @@ over all intervals, by ``lod_rule``: ``"p95"`` (95th percentile, default), ``"me
 ``outlier_rule="iqr25"`` it reproduces the published Grabengufer LoDs of ~0.007-0.01 m/day
 from the authors' points, where p95 gives 0.03-0.05). Outliers (``outlier_rule``) follow the
 authors' IQR rules per zone and interval and are left out of the LoD.
+
+No rule collapses on tied data (quantised points: many identical |v|, e.g. exact zeros):
+where the quartiles tie (IQR = 0) the outlier fences and the ``mad`` scale come from the
+next wider quantile pair that does not tie (:func:`robust_spread`); a rule that still gives
+0 while some values are not 0 takes the smallest non-zero |v| (the data's resolution). Such
+fall-backs and intervals with fewer than ``MIN_RELIABLE_LOD_POINTS`` points are logged and
+named in the lod table's ``warning`` column. ``lod_ground = "outside_moving"`` takes the
+LoD from all tracks outside the non-stable polygons.
 """
 from __future__ import annotations
 
@@ -21,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from .config import LOD_GROUNDS
 from .errors import InputError
 
 log = logging.getLogger(__name__)
@@ -31,6 +40,10 @@ LOD_RULES = ("p95", "mean2sd", "mad", "mean")
 OUTLIER_RULES = (None, "iqr25", "iqr10")
 #: fewer stable points than this in an interval -> the interval uses the overall LoD.
 MIN_LOD_POINTS = 5
+#: fewer stable points than this -> the LoD is computed but flagged as uncertain (warning).
+MIN_RELIABLE_LOD_POINTS = 30
+#: percentile pairs tried in turn where the quartiles tie (:func:`robust_spread`).
+QUANTILE_PAIRS = ((25, 75), (10, 90), (5, 95), (2.5, 97.5), (1, 99), (0, 100))
 
 
 @dataclass
@@ -38,7 +51,9 @@ class Kinematics:
     """Result of :func:`compute_velocities`.
 
     velocities: one row per track per interval (columns in :func:`compute_velocities`);
-    lod: zone, interval, t_start, t_end, lod_m_per_day, lod_m, n_points, method;
+    lod: zone, interval, t_start, t_end, lod_m_per_day, lod_m, n_points (stable points
+    used, outliers left out), method, warning (text, "" when none: fewer than
+    MIN_RELIABLE_LOD_POINTS points, a tie fall-back);
     track_summary: one row per track; settings: rules and counts used; zones: the polygons
     used (GeoDataFrame; derived ones carry ``derived=True``) or None; accuracy: the
     theoretical accuracy per zone (:func:`accuracy_table`).
@@ -123,23 +138,94 @@ def interval_label(t_start, t_end) -> str:
     return f"{pd.Timestamp(t_start).isoformat()}/{pd.Timestamp(t_end).isoformat()}"
 
 
-def lod_value(v: np.ndarray, rule: str = "p95", k: float = 2.0) -> float:
-    """Level of detection (m/day) from stable-area velocities ``v`` (m/day) by ``rule``."""
-    v = np.abs(np.asarray(v, dtype=float))
+def robust_spread(v: np.ndarray, lo_q: float = 25, hi_q: float = 75
+                  ) -> tuple[float, float, float, tuple[float, float]]:
+    """Quantile range of ``v`` that a tie cannot collapse -> (q_lo, q_hi, spread, pair).
+
+    ``spread`` = Q_hi - Q_lo of the finite values for the percentile ``pair`` (lo_q, hi_q).
+    Where the two quantiles tie (more than ``hi_q - lo_q`` % of the values identical, e.g.
+    quantised points that did not move) the next wider pair of ``QUANTILE_PAIRS`` is used
+    (25/75 -> 10/90, the authors' second rule -> 5/95 -> 2.5/97.5 -> 1/99 -> 0/100) and
+    ``pair`` says which. All values identical: spread 0. Empty: NaNs.
+    """
+    v = np.asarray(v, dtype=float)
     v = v[np.isfinite(v)]
     if v.size == 0:
-        return float("nan")
+        return float("nan"), float("nan"), float("nan"), (lo_q, hi_q)
+    pairs = [(lo_q, hi_q)] + [p for p in QUANTILE_PAIRS if p[0] < lo_q]
+    for pair in pairs:
+        q_lo, q_hi = np.percentile(v, pair)
+        if q_hi > q_lo:
+            break
+    return float(q_lo), float(q_hi), float(q_hi - q_lo), pair
+
+
+def normal_sd(spread: float, pair: tuple[float, float]) -> float:
+    """Normal-equivalent standard deviation of a quantile range ``spread`` between the
+    percentiles ``pair`` (e.g. IQR / 1.349 for (25, 75)); the range itself for (0, 100)."""
+    from statistics import NormalDist
+
+    lo, hi = pair
+    if lo <= 0 or hi >= 100:
+        return float(spread)
+    z = NormalDist()
+    return float(spread / (z.inv_cdf(hi / 100) - z.inv_cdf(lo / 100)))
+
+
+def lod_estimate(v: np.ndarray, rule: str = "p95", k: float = 2.0, *,
+                 resolution_from: np.ndarray | None = None) -> tuple[float, list[str]]:
+    """Level of detection (m/day) from stable-area velocities ``v`` (m/day) by ``rule``
+    -> (lod, warnings).
+
+    ``mad`` = median + k * 1.4826 MAD; where the MAD is 0 (over half the values tied) the
+    scale is the normal-equivalent sd (:func:`normal_sd`) of the first quantile pair that
+    does not tie (:func:`robust_spread`). Any rule that gives 0 while there are non-zero
+    values (e.g. p95 with > 95 % exact zeros) returns the smallest non-zero |v| instead
+    (the data's resolution), taken from ``resolution_from`` when given (e.g. the values
+    before outliers were left out). Warnings (text) name each fall-back, fewer than
+    MIN_RELIABLE_LOD_POINTS values and all values identical.
+    """
+    if rule not in LOD_RULES:
+        raise InputError(f"unknown LoD rule {rule!r}; expected one of {LOD_RULES}",
+                         key="kinematics.lod_rule")
+    v = np.abs(np.asarray(v, dtype=float))
+    v = v[np.isfinite(v)]
+    notes: list[str] = []
+    if v.size == 0:
+        return float("nan"), ["no stable point"]
+    if v.size < MIN_RELIABLE_LOD_POINTS:
+        notes.append(f"only {v.size} stable points (< {MIN_RELIABLE_LOD_POINTS}): "
+                     "LoD uncertain")
     if rule == "p95":
-        return float(np.percentile(v, 95))
-    if rule == "mean2sd":
-        return float(v.mean() + k * (v.std(ddof=1) if v.size > 1 else 0.0))
-    if rule == "mean":
-        return float(v.mean())
-    if rule == "mad":
-        med = np.median(v)
-        return float(med + k * 1.4826 * np.median(np.abs(v - med)))
-    raise InputError(f"unknown LoD rule {rule!r}; expected one of {LOD_RULES}",
-                     key="kinematics.lod_rule")
+        lod = float(np.percentile(v, 95))
+    elif rule == "mean2sd":
+        lod = float(v.mean() + k * (v.std(ddof=1) if v.size > 1 else 0.0))
+    elif rule == "mean":
+        lod = float(v.mean())
+    else:
+        med = float(np.median(v))
+        scale = 1.4826 * float(np.median(np.abs(v - med)))
+        if scale <= 0:
+            _, _, spread, pair = robust_spread(v)
+            scale = normal_sd(spread, pair)
+            if scale > 0:
+                notes.append(f"MAD = 0 (tied values): scale from Q{pair[0]:g}-Q{pair[1]:g}")
+        lod = med + k * scale
+    ref = v if resolution_from is None else np.abs(np.asarray(resolution_from, float))
+    ref = ref[np.isfinite(ref)]
+    if lod <= 0 and ref.size and ref.max() > 0:
+        lod = float(ref[ref > 0].min())
+        notes.append(f"{rule} gave 0 (tied values): the smallest non-zero |v| is used")
+    elif v.max() == v.min():
+        notes.append(f"all {v.size} stable velocities identical ({v[0]:.4g} m/day): "
+                     "no noise to measure")
+    return lod, notes
+
+
+def lod_value(v: np.ndarray, rule: str = "p95", k: float = 2.0) -> float:
+    """Level of detection (m/day) from stable-area velocities ``v`` (m/day) by ``rule``
+    (:func:`lod_estimate` without its warnings)."""
+    return lod_estimate(v, rule, k)[0]
 
 
 def outlier_mask(v: np.ndarray, rule: str | None) -> np.ndarray:
@@ -147,7 +233,9 @@ def outlier_mask(v: np.ndarray, rule: str | None) -> np.ndarray:
 
     ``"iqr25"``: outside [Q25 - 1.5 (Q75 - Q25), Q75 + 1.5 (Q75 - Q25)];
     ``"iqr10"``: outside [Q10 - 1.5 (Q90 - Q10), Q90 + 1.5 (Q90 - Q10)]; None: none.
-    Fewer than 4 finite values: no outliers.
+    Where the quantiles tie (IQR = 0) the next wider pair that does not is used
+    (:func:`robust_spread`: iqr25 -> Q10/Q90 -> Q5/Q95 ...), so a tie cannot mark every
+    other value an outlier. Fewer than 4 finite values: no outliers.
     """
     v = np.asarray(v, dtype=float)
     out = np.zeros(v.shape, dtype=bool)
@@ -160,27 +248,50 @@ def outlier_mask(v: np.ndarray, rule: str | None) -> np.ndarray:
     if fin.sum() < 4:
         return out
     lo_q, hi_q = (25, 75) if rule == "iqr25" else (10, 90)
-    q_lo, q_hi = np.percentile(v[fin], [lo_q, hi_q])
-    iqr = q_hi - q_lo
+    q_lo, q_hi, iqr, _pair = robust_spread(v[fin], lo_q, hi_q)
     out[fin] = (v[fin] < q_lo - 1.5 * iqr) | (v[fin] > q_hi + 1.5 * iqr)
     return out
 
 
-def _lod_table(vel: pd.DataFrame, stable: np.ndarray, rule: str, k: float) -> pd.DataFrame:
-    s = vel[stable & ~vel["outlier"].to_numpy()]
-    rows = []
-    for (t0, t1), g in s.groupby(["t_start", "t_end"], sort=True):
-        lod = lod_value(g["v3d_m_per_day"].to_numpy(), rule, k)
-        rows.append({"zone": "stable", "interval": interval_label(t0, t1), "t_start": t0,
-                     "t_end": t1, "lod_m_per_day": lod,
-                     "lod_m": lod * float(g["dt_days"].median()),
-                     "n_points": int(len(g)), "method": rule})
-    lod_all = lod_value(s["v3d_m_per_day"].to_numpy(), rule, k)
-    rows.append({"zone": "stable", "interval": "all", "t_start": s["t_start"].min(),
-                 "t_end": s["t_end"].max(), "lod_m_per_day": lod_all,
-                 "lod_m": lod_all * float(s["dt_days"].median()) if len(s) else np.nan,
-                 "n_points": int(len(s)), "method": rule})
-    return pd.DataFrame(rows)
+def outlier_pair(v: np.ndarray, rule: str | None) -> tuple[float, float] | None:
+    """The percentile pair :func:`outlier_mask` used for ``v`` where ``rule``'s own pair
+    tied (for the lod table's warning); None where it did not tie or there is no rule."""
+    if rule not in ("iqr25", "iqr10"):
+        return None
+    v = np.asarray(v, dtype=float)
+    if np.isfinite(v).sum() < 4:
+        return None
+    own = (25, 75) if rule == "iqr25" else (10, 90)
+    pair = robust_spread(v, *own)[3]
+    return None if pair == own else pair
+
+
+def _lod_row(g: pd.DataFrame, rule: str, k: float, outlier_rule, interval, t0, t1) -> dict:
+    """One lod table row from the stable rows ``g`` of an interval (outliers included)."""
+    kept = g[~g["outlier"].to_numpy()]
+    lod, notes = lod_estimate(kept["v3d_m_per_day"].to_numpy(), rule, k,
+                              resolution_from=g["v3d_m_per_day"].to_numpy())
+    pair = outlier_pair(g["v3d_m_per_day"].to_numpy(), outlier_rule)
+    if pair is not None:
+        notes.insert(0, f"{outlier_rule}: quantiles tied, fences from Q{pair[0]:g}-"
+                        f"Q{pair[1]:g}")
+    return {"zone": "stable", "interval": interval, "t_start": t0, "t_end": t1,
+            "lod_m_per_day": lod,
+            "lod_m": lod * float(kept["dt_days"].median()) if len(kept) else np.nan,
+            "n_points": int(len(kept)), "method": rule, "warning": "; ".join(notes)}
+
+
+def _lod_table(vel: pd.DataFrame, stable: np.ndarray, rule: str, k: float,
+               outlier_rule: str | None = None) -> pd.DataFrame:
+    s = vel[stable]
+    rows = [_lod_row(g, rule, k, outlier_rule, interval_label(t0, t1), t0, t1)
+            for (t0, t1), g in s.groupby(["t_start", "t_end"], sort=True)]
+    rows.append(_lod_row(s, rule, k, None, "all", s["t_start"].min(), s["t_end"].max()))
+    lod = pd.DataFrame(rows)
+    for _, r in lod[lod["warning"] != ""].iterrows():
+        log.warning("LoD %s (%d points, %.4f m/day): %s", r["interval"], r["n_points"],
+                    r["lod_m_per_day"], r["warning"])
+    return lod
 
 
 def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p95",
@@ -188,7 +299,8 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
                        min_dt_days: float = 0.5, zones_path=None,
                        noise_m_per_day: float | None = None, focal_px: float | None = None,
                        rmse_px: float | None = None,
-                       max_reprojection_px: float | None = None) -> Kinematics:
+                       max_reprojection_px: float | None = None,
+                       lod_ground: str = "stable") -> Kinematics:
     """Velocities, zones, outliers and LoD of ``tracks3d`` -> :class:`Kinematics`.
 
     ``zones``: GeoDataFrame from :func:`zones.read_zones` (field ``zone``) or None. When it is
@@ -196,6 +308,9 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
     (:func:`zones.derive_zones`; ``noise_m_per_day`` passed on) and the LoD uses the derived
     stable zone (``settings["lod_zone_source"] = "derived"``); an InputError naming
     ``zones.path`` (``zones_path``) is raised when nothing stable can be derived either.
+    ``lod_ground = "outside_moving"``: the LoD uses every track outside the polygons of
+    other zones (``stable`` and ``unassigned`` alike), e.g. for a zone file with moving
+    polygons only; ``settings["lod_zone_source"]`` is then ``"outside_moving"``.
 
     velocities columns: those of :func:`displacement_intervals` + zone, outlier (bool),
     above_lod (bool: v3d above its interval's LoD, the overall LoD where the interval has
@@ -205,8 +320,11 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
     camera.json and registration.max_reprojection_px) feed :func:`accuracy_table`
     (``Kinematics.accuracy``).
     """
-    from .zones import STABLE, assign_zones, derive_zones
+    from .zones import STABLE, UNASSIGNED, assign_zones, derive_zones
 
+    if lod_ground not in LOD_GROUNDS:
+        raise InputError(f"unknown LoD ground {lod_ground!r}; expected one of {LOD_GROUNDS}",
+                         key="kinematics.lod_ground")
     if lod_rule not in LOD_RULES:
         raise InputError(f"unknown LoD rule {lod_rule!r}; expected one of {LOD_RULES}",
                          key="kinematics.lod_rule")
@@ -219,6 +337,7 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
                          "back-projected frames", key="tracks3d")
     settings = {"lod_rule": lod_rule, "lod_k": lod_k, "outlier_rule": outlier_rule,
                 "min_dt_days": min_dt_days, "min_lod_points": MIN_LOD_POINTS,
+                "min_reliable_lod_points": MIN_RELIABLE_LOD_POINTS,
                 "sigma_combination": "sqrt(sigma_start^2 + sigma_end^2)",
                 "zones_source": "file" if zones is not None else "derived"}
     used_zones = zones
@@ -235,6 +354,10 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
 
     stable = (vel["zone"] == STABLE).to_numpy()
     settings["lod_zone_source"] = settings["zones_source"]
+    settings["lod_ground"] = lod_ground
+    if lod_ground == "outside_moving":
+        stable = vel["zone"].isin([STABLE, UNASSIGNED]).to_numpy()
+        settings["lod_zone_source"] = "outside_moving"
     if not stable.any() and zones is not None:
         try:
             derived = derive_zones(vel, noise_m_per_day=noise_m_per_day)
@@ -249,7 +372,7 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
         raise InputError("no track lies in a 'stable' zone and none could be derived; a "
                          "polygon with zone = 'stable' (ground that does not move) is needed "
                          "for the level of detection", path=zones_path, key="zones.path")
-    lod = _lod_table(vel, stable, lod_rule, lod_k)
+    lod = _lod_table(vel, stable, lod_rule, lod_k, outlier_rule)
     per = lod[(lod["interval"] != "all") & (lod["n_points"] >= MIN_LOD_POINTS)]
     lod_all = float(lod.loc[lod["interval"] == "all", "lod_m_per_day"].iloc[0])
     key = pd.MultiIndex.from_frame(vel[["t_start", "t_end"]])

@@ -497,6 +497,19 @@ def _grid_zones(ctx, rendering, xy: np.ndarray) -> np.ndarray:
     return np.asarray(assign_zones(p[:, 0], p[:, 1], zones), dtype=object)
 
 
+def _stable_queries(ctx, rendering, mask: np.ndarray, n_per_zone: int) -> np.ndarray:
+    """Extra queries inside each stable polygon (seen through the reference rendering and
+    the usable ``mask``), about ``n_per_zone`` each (:func:`tracking.zone_queries`) ->
+    (M, 2) reference px; none without zones or with ``n_per_zone = 0``."""
+    from .tracking import zone_queries
+    from .zones import zone_pixel_masks
+
+    zones = load_zones(ctx)
+    if zones is None or n_per_zone == 0:
+        return np.zeros((0, 2))
+    return zone_queries(zone_pixel_masks(rendering.xyz, zones), n_per_zone, usable=mask)
+
+
 def stage_track(ctx):
     from .execution import auto_threads, map_batches
     from .tracking import batch_ranges, grid_queries, patch_queries
@@ -524,6 +537,7 @@ def stage_track(ctx):
         grid_zone = _grid_zones(ctx, rendering, grid)
         survey = load_survey(ctx)
     stable = grid_zone == "stable"
+    stable_extra = _stable_queries(ctx, rendering, mask, cfg.stable_points)
     named = _named_points(ctx)
     options = {}
     if cfg.method == "pips2":
@@ -539,6 +553,8 @@ def stage_track(ctx):
         sq = (_survey_queries(ctx, camera, rendering, survey, frames.at[s0, "time"])
               if not image_plane else pd.DataFrame(columns=["name", "x", "y"]))
         groups = [("grid", [""] * len(grid), grid)]
+        if len(stable_extra):
+            groups.append(("stable", [""] * len(stable_extra), stable_extra))
         for kind, pts in (("named", named), ("survey", sq)):
             if len(pts):
                 groups.append((kind, list(pts["name"]),
@@ -593,6 +609,7 @@ def stage_track(ctx):
                "fraction_tracked_through_batch": float(per_track.mean()) if len(per_track) else 0.0,
                "method": cfg.method, "n_survey_points": int(surveyed.nunique()),
                "n_stable_grid_points": int(stable.sum()),
+               "n_stable_extra_points": int(len(stable_extra)),
                "n_batches_computed": n_grid_computed,
                "n_batches_reused": len(jobs) - n_grid_computed,
                "n_survey_parts_computed": len(todo) - n_grid_computed,
@@ -706,7 +723,8 @@ def stage_kinematics(ctx):
                              outlier_rule=k.outlier_rule,
                              zones_path=ctx.project.zones.path, focal_px=camera.focal_px,
                              rmse_px=float(meta.get("rmse_px", 0.0)),
-                             max_reprojection_px=ctx.project.registration.max_reprojection_px)
+                             max_reprojection_px=ctx.project.registration.max_reprojection_px,
+                             lod_ground=k.lod_ground)
     derived = zones is None
     if kin.zones is not None and (derived or kin.settings.get("lod_zone_source") == "derived"):
         from .zones import write_zones
