@@ -2,8 +2,8 @@
 
 :func:`resect` fits a pinhole camera (pose, focal length, principal point, optional OpenCV
 distortion) to pixel <-> world correspondences: RANSAC (OpenCV PnP from an approximate
-camera and/or a normalised DLT) followed by robust Levenberg-Marquardt (``scipy``
-``least_squares``, soft-L1 loss) with re-selection of inliers. World points are shifted to a
+camera and/or P4Pf LO-RANSAC, :mod:`.resection_ransac`) followed by robust
+Levenberg-Marquardt (``scipy`` ``least_squares``, soft-L1 loss) with re-selection of inliers. World points are shifted to a
 local origin (the approximate camera centre, else their median) before any float work.
 
 :func:`register_camera` follows Hendrickx et al.: render the coloured point cloud from the
@@ -25,6 +25,7 @@ import numpy as np
 
 from .camera import Camera, rotation_angle_deg
 from .errors import InputError, RegistrationError
+from .resection_ransac import ransac_camera
 
 log = logging.getLogger(__name__)
 
@@ -209,88 +210,6 @@ def _refine(cam, px, xyz_local, origin, inl, fit_focal, fit_pp, dist_mode, f_sca
     return model.camera(sol.x)
 
 
-# ==== DLT ====================================================================================
-def _normaliser(pts):
-    c = pts.mean(axis=0)
-    d = np.sqrt(((pts - c) ** 2).sum(axis=1)).mean()
-    s = math.sqrt(pts.shape[1]) / max(d, 1e-12)
-    T = np.eye(pts.shape[1] + 1)
-    T[:-1, :-1] *= s
-    T[:-1, -1] = -s * c
-    return T
-
-
-def _dlt(px, xyz):
-    """3x4 projection matrix from >= 6 correspondences (normalised DLT)."""
-    T2, T3 = _normaliser(px), _normaliser(xyz)
-    p = (np.column_stack([px, np.ones(len(px))]) @ T2.T)
-    X = (np.column_stack([xyz, np.ones(len(xyz))]) @ T3.T)
-    n = len(px)
-    A = np.zeros((2 * n, 12))
-    A[0::2, 0:4] = X
-    A[0::2, 8:12] = -p[:, :1] * X
-    A[1::2, 4:8] = X
-    A[1::2, 8:12] = -p[:, 1:2] * X
-    P = np.linalg.svd(A, full_matrices=False)[2][-1].reshape(3, 4)
-    return np.linalg.inv(T2) @ P @ T3
-
-
-def _proj_err_P(P, px, Xh):
-    q = Xh @ P.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = q[:, :2] / q[:, 2:3]
-    e = np.linalg.norm(uv - px, axis=1)
-    e[~np.isfinite(e)] = np.inf
-    return e, q[:, 2]
-
-
-def _camera_from_P(P, width, height, origin) -> Camera | None:
-    from scipy.linalg import rq
-
-    M = P[:, :3]
-    if abs(np.linalg.det(M)) < 1e-300:
-        return None
-    K, R = rq(M)
-    S = np.diag(np.sign(np.diag(K)))
-    K, R = K @ S, S @ R
-    if np.linalg.det(R) < 0:
-        R = -R
-    C = -np.linalg.solve(M, P[:, 3])
-    K = K / K[2, 2]
-    f = (K[0, 0] + K[1, 1]) / 2
-    if not (np.isfinite(f) and f > 0):
-        return None
-    Kc = np.array([[f, 0, K[0, 2]], [0, f, K[1, 2]], [0, 0, 1.0]])
-    return Camera(width, height, Kc, R, C + origin)
-
-
-def _ransac_dlt(px, xyz_local, thr, rng, max_iter=2000, conf=0.999):
-    n = len(px)
-    Xh = np.column_stack([xyz_local, np.ones(n)])
-    best, best_n = None, 0
-    it, need = 0, max_iter
-    while it < min(need, max_iter):
-        it += 1
-        idx = rng.choice(n, 6, replace=False)
-        try:
-            P = _dlt(px[idx], xyz_local[idx])
-        except np.linalg.LinAlgError:
-            continue
-        e, w = _proj_err_P(P, px, Xh)
-        if np.median(np.sign(w[idx])) < 0:
-            P, w = -P, -w
-        inl = (e < thr) & (w > 0)
-        k = int(inl.sum())
-        if k > best_n:
-            best, best_n = inl, k
-            frac = k / n
-            if frac > 0:
-                need = math.log(1 - conf) / math.log(max(1e-12, 1 - frac ** 6) if frac < 1 else 1e-12)
-    if best is None or best_n < 6:
-        return None
-    return _dlt(px[best], xyz_local[best])
-
-
 # ==== resection ==============================================================================
 def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
            height: int | None = None, ransac_px: float = 2.0, fit_focal: bool = True,
@@ -336,7 +255,6 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
                                 f"correspondences, got {n_ok}")
     origin = approx.C.copy() if approx is not None else np.median(xyz[ok], axis=0)
     P_, X_ = px[ok], xyz[ok] - origin
-    rng = np.random.default_rng(seed)
     cv2.setRNGSeed(int(seed))  # solvePnPRansac: reproducible
     start_thr = 4.0 * ransac_px
 
@@ -361,22 +279,17 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
         candidates.append(approx.copy())
     if len(P_) >= 6 and (approx is None or not candidates
                          or _count_inliers(candidates[0], P_, X_ + origin, start_thr) < 0.5 * len(P_)):
-        P = _ransac_dlt(P_, X_, start_thr if approx is not None else 2 * ransac_px, rng)
-        if P is not None:
-            cam = _camera_from_P(P, width, height, origin)
-            if cam is not None:
-                if not fit_principal_point:
-                    ref = approx.K if approx is not None else None
-                    cx = ref[0, 2] if ref is not None else (width - 1) / 2
-                    cy = ref[1, 2] if ref is not None else (height - 1) / 2
-                    cam.K[0, 2], cam.K[1, 2] = cx, cy
-                if not fit_focal and approx is not None:
-                    cam.K[0, 0] = cam.K[1, 1] = approx.focal_px
-                cam.dist = approx.dist.copy() if approx is not None else np.zeros(5)
-                candidates.append(cam)
+        # P4Pf LO-RANSAC (principal point: the approximate camera's or the image centre)
+        found = ransac_camera(P_, X_, width, height, 2.0 * ransac_px, origin=origin,
+                              approx=approx, fit_focal=fit_focal or approx is None, seed=seed)
+        if found is not None:
+            cam = found.camera
+            cam.dist = approx.dist.copy() if approx is not None else np.zeros(5)
+            candidates.append(cam)
     if not candidates:
         raise RegistrationError(f"resection found no initial camera from {len(P_)} "
-                                "correspondences (RANSAC DLT failed); give an approximate camera")
+                                "correspondences (RANSAC found no camera with >= 6 inliers); "
+                                "give an approximate camera or check the pairs")
 
     # robust-fit the candidates, most initial inliers first; stop once one keeps >= 50 %
     candidates.sort(key=lambda c: -_count_inliers(c, P_, X_ + origin, start_thr))
