@@ -25,11 +25,13 @@ import numpy as np
 
 from .camera import Camera, rotation_angle_deg
 from .errors import InputError, RegistrationError
-from .resection_ransac import ransac_camera
+from .resection_ransac import RansacOptions, ransac_camera
 
 log = logging.getLogger(__name__)
 
 DISTORTION_MODES = ("none", "auto", "k1k2", "full")
+LOW_INLIER_SHARE = 0.3  # resect warns when fewer of the valid pairs are inliers
+MAX_ABS_PX, MAX_ABS_WORLD_M = 1e7, 1e9  # larger |coordinates| are not valid pairs
 
 
 @dataclass
@@ -215,12 +217,18 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
            height: int | None = None, ransac_px: float = 2.0, fit_focal: bool = True,
            fit_principal_point: bool = True, distortion: str = "none", min_inliers: int = 6,
            prior: Camera | None | str = "approx", focal_sigma_rel: float = 0.1,
-           principal_point_sigma_rel: float = 0.05, seed: int = 0) -> ResectionResult:
+           principal_point_sigma_rel: float = 0.05, seed: int = 0,
+           ransac: RansacOptions | None = None) -> ResectionResult:
     """Robust camera resection from pixel <-> world correspondences.
 
     px: (N, 2) float pixels. xyz: (N, 3) float world points (project CRS, m).
     approx: approximate Camera (gives K for the PnP start, the focal / principal point kept
-    when not fitted, and the local origin) or None (start from RANSAC DLT; N >= 6).
+    when not fitted, and the local origin; it bounds the focal search of the RANSAC) or
+    None (N >= 6). Initial cameras: OpenCV PnP RANSAC from ``approx``, ``approx`` itself,
+    and, without ``approx`` or when those keep < 50 % of the pairs, the P4Pf LO-RANSAC of
+    :func:`timelapse_velocity.resection_ransac.ransac_camera` (principal point at the image
+    centre or ``approx``'s; handles >= 80 % outliers; the same result for any ``seed``;
+    ``ransac``: its options, default :class:`RansacOptions`).
     width, height: image size (px); default from ``approx``.
     ransac_px: inlier threshold (px). distortion: "none" | "auto" (k1, k2 when inliers cover
     >= 70 % of a 4x4 grid with >= 5 each) | "k1k2" | "full" (k1 k2 p1 p2 k3).
@@ -229,30 +237,50 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
     matter where the points leave the intrinsics undetermined (e.g. a narrow band of far
     points: principal point vs rotation, focal length vs distance). "approx" (default):
     ``approx``; None: no priors.
-    Raises RegistrationError when fewer than ``min_inliers`` inliers remain.
+    Pairs with NaN / inf or absurd coordinates (|px| >= 1e7, |xyz| >= 1e9) are not used.
+    Logs a warning when fewer than 30 % of the valid pairs are inliers.
+    Raises InputError for malformed input, RegistrationError when fewer than
+    ``min_inliers`` inliers remain.
     """
     import cv2
 
-    px = np.asarray(px, float).reshape(-1, 2)
-    xyz = np.asarray(xyz, float).reshape(-1, 3)
+    try:
+        px = np.asarray(px, float).reshape(-1, 2)
+        xyz = np.asarray(xyz, float).reshape(-1, 3)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"resect: expected pixels (N, 2) and world points (N, 3) as numbers: "
+                         f"{exc}") from None
     if len(px) != len(xyz):
         raise InputError(f"expected as many pixels as world points, got {len(px)} and {len(xyz)}")
     if distortion not in DISTORTION_MODES:
         raise InputError(f"expected distortion in {DISTORTION_MODES}, got {distortion!r}",
                          key="registration.distortion")
-    ok = np.all(np.isfinite(px), axis=1) & np.all(np.isfinite(xyz), axis=1)
+    with np.errstate(invalid="ignore"):  # NaN, inf and absurd magnitudes: not valid pairs
+        ok = (np.all(np.abs(px) < MAX_ABS_PX, axis=1)
+              & np.all(np.abs(xyz) < MAX_ABS_WORLD_M, axis=1))
     if approx is not None:
         width = approx.width if width is None else width
         height = approx.height if height is None else height
     if width is None or height is None:
         raise InputError("resect: give width and height (or an approximate camera)")
+    if not (int(width) > 0 and int(height) > 0):
+        raise InputError(f"resect: expected a positive image size, got {width}x{height} px")
     if approx is None and not (fit_focal and fit_principal_point):
         raise InputError("resect: fit_focal=False / fit_principal_point=False need an "
                          "approximate camera that holds the fixed values")
     n_ok = int(ok.sum())
-    if n_ok < max(6 if approx is None else 4, min_inliers):
-        raise RegistrationError(f"resection needs at least {max(6, min_inliers)} valid 2D-3D "
+    n_need = max(6 if approx is None else 4, min_inliers)
+    if n_ok < n_need:
+        raise RegistrationError(f"resection needs at least {n_need} valid 2D-3D "
                                 f"correspondences, got {n_ok}")
+    n_distinct = len(np.unique(xyz[ok], axis=0))
+    if n_distinct < n_need:
+        raise RegistrationError(f"resection needs at least {n_need} distinct world points, "
+                                f"got {n_distinct} among {n_ok} correspondences")
+    spread = np.linalg.svd(xyz[ok] - xyz[ok].mean(axis=0), compute_uv=False)
+    if spread[1] <= 1e-6 * spread[0]:
+        raise RegistrationError(f"resection: the {n_ok} world points lie on one line; a "
+                                "camera needs points spread over an area")
     origin = approx.C.copy() if approx is not None else np.median(xyz[ok], axis=0)
     P_, X_ = px[ok], xyz[ok] - origin
     cv2.setRNGSeed(int(seed))  # solvePnPRansac: reproducible
@@ -281,7 +309,8 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
                          or _count_inliers(candidates[0], P_, X_ + origin, start_thr) < 0.5 * len(P_)):
         # P4Pf LO-RANSAC (principal point: the approximate camera's or the image centre)
         found = ransac_camera(P_, X_, width, height, 2.0 * ransac_px, origin=origin,
-                              approx=approx, fit_focal=fit_focal or approx is None, seed=seed)
+                              approx=approx, fit_focal=fit_focal or approx is None, seed=seed,
+                              options=ransac)
         if found is not None:
             cam = found.camera
             cam.dist = approx.dist.copy() if approx is not None else np.zeros(5)
@@ -317,6 +346,11 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
     if inliers.sum() < min_inliers:
         raise RegistrationError(f"resection kept {int(inliers.sum())} inliers of {len(px)} "
                                 f"correspondences (< {min_inliers}) at {ransac_px} px")
+    if inliers.sum() < LOW_INLIER_SHARE * n_ok:
+        log.warning("resection: only %d of %d valid 2D-3D pairs (%.0f %%) fit the camera "
+                    "within %.1f px (< %.0f %%): check the pairs (sky, foreground, moving "
+                    "ground) or give an approximate camera", int(inliers.sum()), n_ok,
+                    100.0 * inliers.sum() / n_ok, ransac_px, 100 * LOW_INLIER_SHARE)
     return ResectionResult(cam, inliers, rmse, res_all, dist_fitted)
 
 

@@ -41,7 +41,8 @@ SAMPLE_SIZE = 4
 @dataclass
 class RansacOptions:
     """confidence: probability that an all-inlier sample was drawn when the search stops.
-    min_inlier_ratio: lowest inlier ratio the draw cap is sized for (0.05: ~1.1 M draws).
+    min_inlier_ratio: lowest inlier ratio the draw cap is sized for (0.1: ~140 000 draws;
+    fewer when N is small: ~C(N, 4) (ln C(N, 4) + 3) draws see every 4-subset).
     max_draws: hard cap on samples. time_budget_s: wall-clock cap (s); None: none.
     batch: samples solved together (vectorised). focal_range_rel: (lo, hi) focal lengths
     searched without an approximate camera, as multiples of max(width, height).
@@ -54,7 +55,7 @@ class RansacOptions:
     at 0.3-0.5 px noise); the stopping rule counts only those."""
 
     confidence: float = 0.999
-    min_inlier_ratio: float = 0.05
+    min_inlier_ratio: float = 0.1
     max_draws: int = 1_000_000
     time_budget_s: float | None = 60.0
     batch: int = 128
@@ -224,9 +225,8 @@ def _p4pf(uv_c, X, focals):
     h = lf[1] - lf[0] if F > 1 else 0.0
     good = np.isfinite(step) & (den > 0) & (np.abs(step) <= 1.0)
     lf_star = np.where(good, lf[i0] + step * h, lf[i])
-    # one more parabola on a finer stencil around the estimate
-    h2 = h / 4 if h > 0 else 0.0
-    if h2 > 0:
+    # two more parabolas on finer stencils around the estimate
+    for h2 in (h / 4, h / 16) if h > 0 else ():
         _, _, e3 = solve(np.exp(lf_star[:, None] + np.array([-h2, 0.0, h2])))
         y0, y1, y2 = e3.min(axis=2).T
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -348,6 +348,8 @@ def ransac_camera(px, xyz_local, width: int, height: int, thr_px: float, *,
     spread = max(8.0, opt.min_sample_spread_rel * max(width, height))
     eta = min(max(opt.good_sample_share, 1e-3), 1.0)
     cap = min(int(opt.max_draws), draws_needed(opt.min_inlier_ratio, opt.confidence, eta=eta))
+    n_subsets = math.comb(n, SAMPLE_SIZE)
+    cap = max(1, min(cap, math.ceil(n_subsets * (math.log(n_subsets) + 3))))
     best = None  # (cost, R, t, f, n_inliers)
     draws, needed, stopped = 0, cap, "draw cap"
     while draws < min(needed, cap):
