@@ -3,8 +3,9 @@
 :func:`resect` fits a pinhole camera (pose, focal length, principal point, optional OpenCV
 distortion) to pixel <-> world correspondences: RANSAC (OpenCV PnP from an approximate
 camera and/or P4Pf LO-RANSAC, :mod:`.resection_ransac`) followed by robust
-Levenberg-Marquardt (``scipy`` ``least_squares``, soft-L1 loss) with re-selection of inliers. World points are shifted to a
-local origin (the approximate camera centre, else their median) before any float work.
+Levenberg-Marquardt (``scipy`` ``least_squares``, soft-L1 loss) with re-selection of
+inliers. World points are shifted to a local origin (the approximate camera centre, else
+their median) before any float work.
 
 :func:`register_camera` follows Hendrickx et al.: render the coloured point cloud from the
 current camera, match the real image against the rendering, reject outliers with a
