@@ -131,11 +131,7 @@ def _p3p(bearings, world):
         A0 = (1 + amc) ** 2 - 4 * a2 / b2 * cg ** 2
         ok = np.isfinite(A4) & (np.abs(A4) > 1e-12 * (np.abs(A0) + np.abs(A2) + 1e-300))
         A4s = np.where(ok, A4, 1.0)
-        comp = np.zeros((B, 4, 4))
-        comp[:, 0, :] = -np.stack([A3, A2, A1, A0], axis=1) / A4s[:, None]
-        comp[:, 1, 0] = comp[:, 2, 1] = comp[:, 3, 2] = 1.0
-        comp[~np.all(np.isfinite(comp), axis=(1, 2))] = 0.0
-        roots = np.linalg.eigvals(comp)  # (B, 4) complex
+        roots = _quartic_roots(A3 / A4s, A2 / A4s, A1 / A4s, A0 / A4s)  # (B, 4) complex
         v = roots.real
         real = np.abs(roots.imag) <= 1e-6 * np.maximum(1.0, np.abs(v))
         u = (((-1 + amc)[:, None] * v ** 2 - 2 * (amc * cb)[:, None] * v + (1 + amc)[:, None])
@@ -151,6 +147,43 @@ def _p3p(bearings, world):
     R = np.where(valid[..., None, None], R, np.nan)
     t = np.where(valid[..., None], t, np.nan)
     return R, t, valid
+
+
+def _quartic_roots(b, c, d, e):
+    """The 4 complex roots of ``x^4 + b x^3 + c x^2 + d x + e`` (Ferrari), vectorised.
+
+    b, c, d, e: (B,) real. Returns (B, 4) complex, polished by two Newton steps; NaN where
+    the coefficients are not finite."""
+    with np.errstate(all="ignore"):
+        p = c - 3 * b * b / 8  # depressed quartic y^4 + p y^2 + q y + r, x = y - b/4
+        q = d - b * c / 2 + b ** 3 / 8
+        r = e - b * d / 4 + b * b * c / 16 - 3 * b ** 4 / 256
+        # resolvent cubic m^3 + p m^2 + (p^2/4 - r) m - q^2/8 = 0 (Cardano; largest |m|)
+        a2, a1, a0 = p, p * p / 4 - r, -q * q / 8
+        P = a1 - a2 * a2 / 3
+        Q = 2 * a2 ** 3 / 27 - a2 * a1 / 3 + a0
+        sq = np.sqrt(((Q / 2) ** 2 + (P / 3) ** 3).astype(complex))
+        u1, u2 = -Q / 2 + sq, -Q / 2 - sq
+        u = np.where(np.abs(u1) >= np.abs(u2), u1, u2) ** (1 / 3)
+        ms = []
+        for k in range(3):
+            uk = u * np.exp(2j * np.pi * k / 3)
+            ms.append(uk + np.where(np.abs(uk) > 0, -P / (3 * uk), 0) - a2 / 3)
+        ms = np.stack(ms, axis=-1)
+        m = ms[np.arange(len(b)), np.argmax(np.nan_to_num(np.abs(ms), nan=-1.0), axis=1)]
+        s2m = np.sqrt(2 * m)
+        roots = []
+        for sgn in (1.0, -1.0):  # y^2 - sgn s2m y + (p/2 + m + sgn q / (2 s2m)) = 0
+            B_ = -sgn * s2m
+            D_ = np.sqrt(B_ * B_ - 4 * (p / 2 + m + sgn * q / (2 * s2m)))
+            roots += [(-B_ + D_) / 2, (-B_ - D_) / 2]
+        x = np.stack(roots, axis=-1) - (b / 4)[:, None]
+        b_, c_, d_, e_ = (v[:, None] for v in (b, c, d, e))
+        for _ in range(2):
+            fx = (((x + b_) * x + c_) * x + d_) * x + e_
+            dfx = ((4 * x + 3 * b_) * x + 2 * c_) * x + d_
+            x = np.where(np.abs(dfx) > 0, x - fx / dfx, x)
+    return x
 
 
 def _absolute_orientation(cam_pts, world_pts):
@@ -177,7 +210,7 @@ def _project(R, t, f, uv_c, X):
 
     R (H, 3, 3), t (H, 3), f (H,), uv_c (N, 2) centred pixels, X (N, 3) local world points.
     Returns (H, N)."""
-    pc = np.einsum("hij,nj->hni", R, X) + t[:, None, :]
+    pc = X[None] @ np.swapaxes(R, 1, 2) + t[:, None, :]
     z = pc[..., 2]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         u = f[:, None] * pc[..., 0] / z - uv_c[None, :, 0]
@@ -202,7 +235,7 @@ def _p4pf(uv_c, X, focals):
         R, t, valid = _p3p(rays.reshape(B * G, 3, 3), Xw)
         R = R.reshape(B, G, 4, 3, 3)
         t = t.reshape(B, G, 4, 3)
-        p4 = np.einsum("bgkij,bj->bgki", R, X[:, 3]) + t
+        p4 = (R @ X[:, None, None, 3, :, None])[..., 0] + t
         with np.errstate(divide="ignore", invalid="ignore"):
             du = fvals[..., None] * p4[..., 0] / p4[..., 2] - uv_c[:, None, None, 3, 0]
             dv = fvals[..., None] * p4[..., 1] / p4[..., 2] - uv_c[:, None, None, 3, 1]
