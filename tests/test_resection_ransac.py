@@ -100,7 +100,7 @@ def test_resect_with_80_percent_outliers_ten_seeds(with_approx):
 
 
 def test_ransac_is_deterministic_and_seed_independent():
-    scene = outlier_scene(11, n=600)
+    scene = outlier_scene(11, n=400, inlier_ratio=0.3)
     o = np.median(scene.xyz, axis=0)
     args = (scene.px, scene.xyz - o, scene.camera.width, scene.camera.height, 4.0)
     a = ransac_camera(*args, origin=o, seed=5)
@@ -113,7 +113,7 @@ def test_ransac_is_deterministic_and_seed_independent():
 
 
 def test_resect_warns_when_few_pairs_are_inliers(caplog):
-    scene = outlier_scene(12, n=600)
+    scene = outlier_scene(12, n=400, inlier_ratio=0.25)
     with caplog.at_level(logging.WARNING, logger="timelapse_velocity.registration"):
         resect(scene.px, scene.xyz, None, width=scene.camera.width,
                height=scene.camera.height)
