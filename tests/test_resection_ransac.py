@@ -255,3 +255,16 @@ def test_resect_real_wcam04_without_approximate_camera_five_seeds():
         assert res.rmse_px < 1.0
         centres.append(res.camera.C)
     assert np.ptp(np.array(centres), axis=0).max() < 0.01  # the same camera for every seed
+
+
+def test_ransac_with_fixed_focal_length_from_the_approximate_camera():
+    scene = outlier_scene(13, n=400, inlier_ratio=0.3)
+    cam = scene.camera
+    approx = approximate_camera(cam, 13)
+    approx.K[0, 0] = approx.K[1, 1] = cam.focal_px  # the focal length is known
+    o = approx.C.copy()
+    res = ransac_camera(scene.px, scene.xyz - o, cam.width, cam.height, 4.0, origin=o,
+                        approx=approx, fit_focal=False, seed=1)
+    assert res.camera.focal_px == pytest.approx(cam.focal_px, rel=1e-12)
+    assert np.mean(res.inliers[scene.inlier]) > 0.97
+    assert np.linalg.norm(res.camera.C - cam.C) < 1.0

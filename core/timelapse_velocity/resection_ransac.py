@@ -248,16 +248,17 @@ def _p4pf(uv_c, X, focals):
     e_best = e.min(axis=2)  # (B, F)
     i = np.argmin(e_best, axis=1)
     ok = np.isfinite(e_best[np.arange(B), i])
-    # parabola through the neighbours (|r|^2 is quadratic in f where r is linear in f)
-    i0 = np.clip(i, 1, F - 2)
     lf = np.log(focals)
-    y0, y1, y2 = (e_best[np.arange(B), i0 + d] for d in (-1, 0, 1))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        den = y0 - 2 * y1 + y2
-        step = 0.5 * (y0 - y2) / den
     h = lf[1] - lf[0] if F > 1 else 0.0
-    good = np.isfinite(step) & (den > 0) & (np.abs(step) <= 1.0)
-    lf_star = np.where(good, lf[i0] + step * h, lf[i])
+    lf_star = lf[i]
+    if F >= 3:  # parabola through the neighbours (|r|^2 is quadratic where r is linear in f)
+        i0 = np.clip(i, 1, F - 2)
+        y0, y1, y2 = (e_best[np.arange(B), i0 + d] for d in (-1, 0, 1))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            den = y0 - 2 * y1 + y2
+            step = 0.5 * (y0 - y2) / den
+        good = np.isfinite(step) & (den > 0) & (np.abs(step) <= 1.0)
+        lf_star = np.where(good, lf[i0] + step * h, lf_star)
     # two more parabolas on finer stencils around the estimate
     for h2 in (h / 4, h / 16) if h > 0 else ():
         _, _, e3 = solve(np.exp(lf_star[:, None] + np.array([-h2, 0.0, h2])))
