@@ -38,19 +38,24 @@ def _depth_field(rng, near_m, far_m):
 
 
 def outlier_scene(seed: int, n: int = 1500, inlier_ratio: float = 0.2,
-                  noise_px: tuple[float, float] = (0.3, 0.5)) -> ResectionScene:
+                  noise_px: tuple[float, float] = (0.3, 0.5),
+                  pp_offset_rel: float = 0.0) -> ResectionScene:
     """A random camera (focal 600-3000 px, 1024x768 or 2048x1536, principal point at the
     centre, pitch -5..-25 deg, roll +-3 deg) seeing ground at 100-1500 m, ``n`` pairs of
     which ``inlier_ratio`` are true (noise ``noise_px`` range, px per axis) and the rest are
     outliers: half uniform in the image with random 3D points in the scene's box, half the
     hard kind: a pixel given the 3D point of the ground 15-150 px away in the image (what a
-    nearest-point assignment gives sky, foreground or far-valley pixels)."""
+    nearest-point assignment gives sky, foreground or far-valley pixels).
+    pp_offset_rel: the principal point lies off the centre by up to this share of the width
+    in x and y."""
     rng = np.random.default_rng(seed)
     W, H = SIZES[int(rng.integers(0, 2))]
     f = float(rng.uniform(600, 3000))
     cam = Camera.from_pose(W, H, rng.uniform(-1e3, 1e3, 3) + [2.6e6, 1.1e6, 2.5e3],
                            float(rng.uniform(0, 360)), float(rng.uniform(-25, -5)),
                            float(rng.uniform(-3, 3)), f)
+    if pp_offset_rel:
+        cam.K[:2, 2] += np.random.default_rng(seed + 20_000).uniform(-1, 1, 2) * pp_offset_rel * W
     near = float(rng.uniform(100, 300))
     far = float(rng.uniform(700, 1500))
     depth = _depth_field(rng, near, far)

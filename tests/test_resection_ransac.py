@@ -91,6 +91,16 @@ def test_resect_with_80_percent_outliers_one_seed(with_approx):
     _check_80_percent(7, with_approx)
 
 
+def test_resect_with_80_percent_outliers_and_principal_point_off_centre():
+    """The search holds the principal point at the centre; it is 2 % of the width off."""
+    scene = outlier_scene(8, pp_offset_rel=0.02)
+    res = resect(scene.px, scene.xyz, None, width=scene.camera.width,
+                 height=scene.camera.height, seed=8)
+    e = _true_inlier_errors(scene, res.camera)
+    assert np.sqrt(np.mean(e ** 2)) <= 0.5
+    assert np.mean(res.inliers[scene.inlier]) >= 0.97
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("with_approx", [False, True])
 def test_resect_with_80_percent_outliers_ten_seeds(with_approx):
