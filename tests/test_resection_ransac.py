@@ -278,3 +278,13 @@ def test_ransac_with_fixed_focal_length_from_the_approximate_camera():
     assert res.camera.focal_px == pytest.approx(cam.focal_px, rel=1e-12)
     assert np.mean(res.inliers[scene.inlier]) > 0.97
     assert np.linalg.norm(res.camera.C - cam.C) < 1.0
+
+
+def test_ransac_stops_at_its_time_budget_and_says_so(caplog):
+    scene = outlier_scene(14, n=400, inlier_ratio=0.2)
+    o = np.median(scene.xyz, axis=0)
+    with caplog.at_level(logging.WARNING, logger="timelapse_velocity.resection_ransac"):
+        res = ransac_camera(scene.px, scene.xyz - o, scene.camera.width, scene.camera.height,
+                            4.0, origin=o, options=RansacOptions(time_budget_s=0.0))
+    assert res is None or (res.stopped_by == "time budget" and res.draws == 128)
+    assert any("time budget" in r.getMessage() for r in caplog.records)
