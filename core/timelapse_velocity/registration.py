@@ -2,9 +2,10 @@
 
 :func:`resect` fits a pinhole camera (pose, focal length, principal point, optional OpenCV
 distortion) to pixel <-> world correspondences: RANSAC (OpenCV PnP from an approximate
-camera and/or a normalised DLT) followed by robust Levenberg-Marquardt (``scipy``
-``least_squares``, soft-L1 loss) with re-selection of inliers. World points are shifted to a
-local origin (the approximate camera centre, else their median) before any float work.
+camera and/or P4Pf LO-RANSAC, :mod:`.resection_ransac`) followed by robust
+Levenberg-Marquardt (``scipy`` ``least_squares``, soft-L1 loss) with re-selection of
+inliers. World points are shifted to a local origin (the approximate camera centre, else
+their median) before any float work.
 
 :func:`register_camera` follows Hendrickx et al.: render the coloured point cloud from the
 current camera, match the real image against the rendering, reject outliers with a
@@ -25,10 +26,13 @@ import numpy as np
 
 from .camera import Camera, rotation_angle_deg
 from .errors import InputError, RegistrationError
+from .resection_ransac import RansacOptions, ransac_camera
 
 log = logging.getLogger(__name__)
 
 DISTORTION_MODES = ("none", "auto", "k1k2", "full")
+LOW_INLIER_SHARE = 0.3  # resect warns when fewer of the valid pairs are inliers
+MAX_ABS_PX, MAX_ABS_WORLD_M = 1e7, 1e9  # larger |coordinates| are not valid pairs
 
 
 @dataclass
@@ -209,99 +213,23 @@ def _refine(cam, px, xyz_local, origin, inl, fit_focal, fit_pp, dist_mode, f_sca
     return model.camera(sol.x)
 
 
-# ==== DLT ====================================================================================
-def _normaliser(pts):
-    c = pts.mean(axis=0)
-    d = np.sqrt(((pts - c) ** 2).sum(axis=1)).mean()
-    s = math.sqrt(pts.shape[1]) / max(d, 1e-12)
-    T = np.eye(pts.shape[1] + 1)
-    T[:-1, :-1] *= s
-    T[:-1, -1] = -s * c
-    return T
-
-
-def _dlt(px, xyz):
-    """3x4 projection matrix from >= 6 correspondences (normalised DLT)."""
-    T2, T3 = _normaliser(px), _normaliser(xyz)
-    p = (np.column_stack([px, np.ones(len(px))]) @ T2.T)
-    X = (np.column_stack([xyz, np.ones(len(xyz))]) @ T3.T)
-    n = len(px)
-    A = np.zeros((2 * n, 12))
-    A[0::2, 0:4] = X
-    A[0::2, 8:12] = -p[:, :1] * X
-    A[1::2, 4:8] = X
-    A[1::2, 8:12] = -p[:, 1:2] * X
-    P = np.linalg.svd(A, full_matrices=False)[2][-1].reshape(3, 4)
-    return np.linalg.inv(T2) @ P @ T3
-
-
-def _proj_err_P(P, px, Xh):
-    q = Xh @ P.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = q[:, :2] / q[:, 2:3]
-    e = np.linalg.norm(uv - px, axis=1)
-    e[~np.isfinite(e)] = np.inf
-    return e, q[:, 2]
-
-
-def _camera_from_P(P, width, height, origin) -> Camera | None:
-    from scipy.linalg import rq
-
-    M = P[:, :3]
-    if abs(np.linalg.det(M)) < 1e-300:
-        return None
-    K, R = rq(M)
-    S = np.diag(np.sign(np.diag(K)))
-    K, R = K @ S, S @ R
-    if np.linalg.det(R) < 0:
-        R = -R
-    C = -np.linalg.solve(M, P[:, 3])
-    K = K / K[2, 2]
-    f = (K[0, 0] + K[1, 1]) / 2
-    if not (np.isfinite(f) and f > 0):
-        return None
-    Kc = np.array([[f, 0, K[0, 2]], [0, f, K[1, 2]], [0, 0, 1.0]])
-    return Camera(width, height, Kc, R, C + origin)
-
-
-def _ransac_dlt(px, xyz_local, thr, rng, max_iter=2000, conf=0.999):
-    n = len(px)
-    Xh = np.column_stack([xyz_local, np.ones(n)])
-    best, best_n = None, 0
-    it, need = 0, max_iter
-    while it < min(need, max_iter):
-        it += 1
-        idx = rng.choice(n, 6, replace=False)
-        try:
-            P = _dlt(px[idx], xyz_local[idx])
-        except np.linalg.LinAlgError:
-            continue
-        e, w = _proj_err_P(P, px, Xh)
-        if np.median(np.sign(w[idx])) < 0:
-            P, w = -P, -w
-        inl = (e < thr) & (w > 0)
-        k = int(inl.sum())
-        if k > best_n:
-            best, best_n = inl, k
-            frac = k / n
-            if frac > 0:
-                need = math.log(1 - conf) / math.log(max(1e-12, 1 - frac ** 6) if frac < 1 else 1e-12)
-    if best is None or best_n < 6:
-        return None
-    return _dlt(px[best], xyz_local[best])
-
-
 # ==== resection ==============================================================================
 def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
            height: int | None = None, ransac_px: float = 2.0, fit_focal: bool = True,
            fit_principal_point: bool = True, distortion: str = "none", min_inliers: int = 6,
            prior: Camera | None | str = "approx", focal_sigma_rel: float = 0.1,
-           principal_point_sigma_rel: float = 0.05, seed: int = 0) -> ResectionResult:
+           principal_point_sigma_rel: float = 0.05, seed: int = 0,
+           ransac: RansacOptions | None = None) -> ResectionResult:
     """Robust camera resection from pixel <-> world correspondences.
 
     px: (N, 2) float pixels. xyz: (N, 3) float world points (project CRS, m).
     approx: approximate Camera (gives K for the PnP start, the focal / principal point kept
-    when not fitted, and the local origin) or None (start from RANSAC DLT; N >= 6).
+    when not fitted, and the local origin; it bounds the focal search of the RANSAC) or
+    None (N >= 6). Initial cameras: OpenCV PnP RANSAC from ``approx``, ``approx`` itself,
+    and, without ``approx`` or when those keep < 50 % of the pairs, the P4Pf LO-RANSAC of
+    :func:`timelapse_velocity.resection_ransac.ransac_camera` (principal point at the image
+    centre or ``approx``'s; handles >= 80 % outliers; the same result for any ``seed``;
+    ``ransac``: its options, default :class:`RansacOptions`).
     width, height: image size (px); default from ``approx``.
     ransac_px: inlier threshold (px). distortion: "none" | "auto" (k1, k2 when inliers cover
     >= 70 % of a 4x4 grid with >= 5 each) | "k1k2" | "full" (k1 k2 p1 p2 k3).
@@ -310,33 +238,52 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
     matter where the points leave the intrinsics undetermined (e.g. a narrow band of far
     points: principal point vs rotation, focal length vs distance). "approx" (default):
     ``approx``; None: no priors.
-    Raises RegistrationError when fewer than ``min_inliers`` inliers remain.
+    Pairs with NaN / inf or absurd coordinates (|px| >= 1e7, |xyz| >= 1e9) are not used.
+    Logs a warning when fewer than 30 % of the valid pairs are inliers.
+    Raises InputError for malformed input, RegistrationError when fewer than
+    ``min_inliers`` inliers remain.
     """
     import cv2
 
-    px = np.asarray(px, float).reshape(-1, 2)
-    xyz = np.asarray(xyz, float).reshape(-1, 3)
+    try:
+        px = np.asarray(px, float).reshape(-1, 2)
+        xyz = np.asarray(xyz, float).reshape(-1, 3)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"resect: expected pixels (N, 2) and world points (N, 3) as numbers: "
+                         f"{exc}") from None
     if len(px) != len(xyz):
         raise InputError(f"expected as many pixels as world points, got {len(px)} and {len(xyz)}")
     if distortion not in DISTORTION_MODES:
         raise InputError(f"expected distortion in {DISTORTION_MODES}, got {distortion!r}",
                          key="registration.distortion")
-    ok = np.all(np.isfinite(px), axis=1) & np.all(np.isfinite(xyz), axis=1)
+    with np.errstate(invalid="ignore"):  # NaN, inf and absurd magnitudes: not valid pairs
+        ok = (np.all(np.abs(px) < MAX_ABS_PX, axis=1)
+              & np.all(np.abs(xyz) < MAX_ABS_WORLD_M, axis=1))
     if approx is not None:
         width = approx.width if width is None else width
         height = approx.height if height is None else height
     if width is None or height is None:
         raise InputError("resect: give width and height (or an approximate camera)")
+    if not (int(width) > 0 and int(height) > 0):
+        raise InputError(f"resect: expected a positive image size, got {width}x{height} px")
     if approx is None and not (fit_focal and fit_principal_point):
         raise InputError("resect: fit_focal=False / fit_principal_point=False need an "
                          "approximate camera that holds the fixed values")
     n_ok = int(ok.sum())
-    if n_ok < max(6 if approx is None else 4, min_inliers):
-        raise RegistrationError(f"resection needs at least {max(6, min_inliers)} valid 2D-3D "
+    n_need = max(6 if approx is None else 4, min_inliers)
+    if n_ok < n_need:
+        raise RegistrationError(f"resection needs at least {n_need} valid 2D-3D "
                                 f"correspondences, got {n_ok}")
+    n_distinct = len(np.unique(xyz[ok], axis=0))
+    if n_distinct < n_need:
+        raise RegistrationError(f"resection needs at least {n_need} distinct world points, "
+                                f"got {n_distinct} among {n_ok} correspondences")
+    spread = np.linalg.svd(xyz[ok] - xyz[ok].mean(axis=0), compute_uv=False)
+    if spread[1] <= 1e-6 * spread[0]:
+        raise RegistrationError(f"resection: the {n_ok} world points lie on one line; a "
+                                "camera needs points spread over an area")
     origin = approx.C.copy() if approx is not None else np.median(xyz[ok], axis=0)
     P_, X_ = px[ok], xyz[ok] - origin
-    rng = np.random.default_rng(seed)
     cv2.setRNGSeed(int(seed))  # solvePnPRansac: reproducible
     start_thr = 4.0 * ransac_px
 
@@ -361,22 +308,18 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
         candidates.append(approx.copy())
     if len(P_) >= 6 and (approx is None or not candidates
                          or _count_inliers(candidates[0], P_, X_ + origin, start_thr) < 0.5 * len(P_)):
-        P = _ransac_dlt(P_, X_, start_thr if approx is not None else 2 * ransac_px, rng)
-        if P is not None:
-            cam = _camera_from_P(P, width, height, origin)
-            if cam is not None:
-                if not fit_principal_point:
-                    ref = approx.K if approx is not None else None
-                    cx = ref[0, 2] if ref is not None else (width - 1) / 2
-                    cy = ref[1, 2] if ref is not None else (height - 1) / 2
-                    cam.K[0, 2], cam.K[1, 2] = cx, cy
-                if not fit_focal and approx is not None:
-                    cam.K[0, 0] = cam.K[1, 1] = approx.focal_px
-                cam.dist = approx.dist.copy() if approx is not None else np.zeros(5)
-                candidates.append(cam)
+        # P4Pf LO-RANSAC (principal point: the approximate camera's or the image centre)
+        found = ransac_camera(P_, X_, width, height, 2.0 * ransac_px, origin=origin,
+                              approx=approx, fit_focal=fit_focal or approx is None, seed=seed,
+                              options=ransac)
+        if found is not None:
+            cam = found.camera
+            cam.dist = approx.dist.copy() if approx is not None else np.zeros(5)
+            candidates.append(cam)
     if not candidates:
         raise RegistrationError(f"resection found no initial camera from {len(P_)} "
-                                "correspondences (RANSAC DLT failed); give an approximate camera")
+                                "correspondences (RANSAC found no camera with >= 6 inliers); "
+                                "give an approximate camera or check the pairs")
 
     # robust-fit the candidates, most initial inliers first; stop once one keeps >= 50 %
     candidates.sort(key=lambda c: -_count_inliers(c, P_, X_ + origin, start_thr))
@@ -404,6 +347,11 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
     if inliers.sum() < min_inliers:
         raise RegistrationError(f"resection kept {int(inliers.sum())} inliers of {len(px)} "
                                 f"correspondences (< {min_inliers}) at {ransac_px} px")
+    if inliers.sum() < LOW_INLIER_SHARE * n_ok:
+        log.warning("resection: only %d of %d valid 2D-3D pairs (%.0f %%) fit the camera "
+                    "within %.1f px (< %.0f %%): check the pairs (sky, foreground, moving "
+                    "ground) or give an approximate camera", int(inliers.sum()), n_ok,
+                    100.0 * inliers.sum() / n_ok, ransac_px, 100 * LOW_INLIER_SHARE)
     return ResectionResult(cam, inliers, rmse, res_all, dist_fitted)
 
 
