@@ -203,7 +203,7 @@ def test_sample_without_then_with_its_point_cloud(tmp_path):
         run(project)
     track = run_summary(project)["track"]
     assert track["n_batches_computed"] == 0 and track["n_batches_reused"] == 2
-    assert track["n_survey_parts_computed"] == 2 and track["n_survey_points"] == 8
+    assert track["n_placed_parts_computed"] == 2 and track["n_survey_points"] == 8
     after = {p.name: p.stat().st_mtime_ns for p in (work / "batches").glob("*.parquet")}
     assert {k: after[k] for k in batches} == batches      # the same files, not rewritten
     t3 = pd.read_parquet(work / "tracks3d.parquet")

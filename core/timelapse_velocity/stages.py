@@ -504,7 +504,7 @@ def _stable_queries(ctx, rendering, mask: np.ndarray, n_per_zone: int) -> np.nda
     from .tracking import zone_queries
     from .zones import zone_pixel_masks
 
-    zones = load_zones(ctx)
+    zones = load_zones(ctx) if rendering is not None else None  # image-plane: no zones
     if zones is None or n_per_zone == 0:
         return np.zeros((0, 2))
     return zone_queries(zone_pixel_masks(rendering.xyz, zones), n_per_zone, usable=mask)
@@ -552,13 +552,17 @@ def stage_track(ctx):
     for b, (s0, s1) in enumerate(ranges):
         sq = (_survey_queries(ctx, camera, rendering, survey, frames.at[s0, "time"])
               if not image_plane else pd.DataFrame(columns=["name", "x", "y"]))
+        # the groups that need the geometry to be placed ("stable", "survey") come last: see
+        # _batch_plan
         groups = [("grid", [""] * len(grid), grid)]
+        if len(named):
+            groups.append(("named", list(named["name"]),
+                           patch_queries(named[["x", "y"]].to_numpy(float), cfg.patch)))
         if len(stable_extra):
             groups.append(("stable", [""] * len(stable_extra), stable_extra))
-        for kind, pts in (("named", named), ("survey", sq)):
-            if len(pts):
-                groups.append((kind, list(pts["name"]),
-                               patch_queries(pts[["x", "y"]].to_numpy(float), cfg.patch)))
+        if len(sq):
+            groups.append(("survey", list(sq["name"]),
+                           patch_queries(sq[["x", "y"]].to_numpy(float), cfg.patch)))
         jobs.append(TrackBatch(
             index=b, paths=frames["path"].iloc[s0:s1].tolist(),
             frames=frames[["frame", "time"]].iloc[s0:s1].reset_index(drop=True),
@@ -580,8 +584,8 @@ def stage_track(ctx):
     bar.close()
     for key, part in zip(todo, computed):
         write_parquet(part, cache / f"{key}.parquet")
-    survey_parts = {plan[1][0] for plan in plans if len(plan) == 2}
-    n_grid_computed = len(set(todo) - survey_parts)
+    placed_parts = {plan[1][0] for plan in plans if len(plan) == 2}
+    n_grid_computed = len(set(todo) - placed_parts)
     parts = []
     for job, plan in zip(jobs, plans):
         pieces = []
@@ -612,35 +616,42 @@ def stage_track(ctx):
                "n_stable_extra_points": int(len(stable_extra)),
                "n_batches_computed": n_grid_computed,
                "n_batches_reused": len(jobs) - n_grid_computed,
-               "n_survey_parts_computed": len(todo) - n_grid_computed,
+               "n_placed_parts_computed": len(todo) - n_grid_computed,
                "image_plane": image_plane}
     if image_plane:
         summary["note"] = "image-plane mode: pixel tracks only, zones and survey not placed"
     return [out], summary
 
 
+#: query groups placed through the geometry (the reference rendering): tracked after the
+#: grid and named points, so that a batch tracked without them (an image-plane run to which a
+#: point cloud was added) is completed rather than recomputed
+GEOMETRY_KINDS = ("stable", "survey")
+
+
 def _batch_plan(job, cache: Path, force: bool) -> list:
     """How one batch's rows are got: [(cache key, job, track-id offset)]. Normally the batch
-    itself; when only its grid and named points are cached (tracked before the survey
-    points could be placed: an image-plane run to which a point cloud was added), that part
-    plus a job for the survey points alone (their track ids shifted to where the whole
-    batch puts them)."""
+    itself; when only its grid and named points are cached (tracked before the stable-zone
+    and survey points could be placed: an image-plane run to which a point cloud was added),
+    that part plus a job for the :data:`GEOMETRY_KINDS` groups alone (their track ids
+    shifted to where the whole batch puts them; :func:`tracking_stage.relabel_rows` refits
+    the shift correction over both)."""
     import dataclasses
 
     key = _batch_key(job)
     kinds = [k for k, _, _ in job.groups]
-    if force or "survey" not in kinds or (cache / f"{key}.parquet").exists():
+    if force or not set(kinds) & set(GEOMETRY_KINDS) or (cache / f"{key}.parquet").exists():
         return [(key, job, 0)]
-    base = dataclasses.replace(job, groups=[g for g in job.groups if g[0] != "survey"])
+    base = dataclasses.replace(job, groups=[g for g in job.groups if g[0] not in GEOMETRY_KINDS])
     base_key = _batch_key(base)
     if not (cache / f"{base_key}.parquet").exists():
         return [(key, job, 0)]
-    survey = dataclasses.replace(
+    placed = dataclasses.replace(
         job, groups=[("grid", [], np.zeros((0, 2)))] + [g for g in job.groups
-                                                       if g[0] == "survey"],
+                                                       if g[0] in GEOMETRY_KINDS],
         grid_zone=np.empty(0, dtype=object), stable=np.zeros(0, bool))
-    offset = sum(len(q) for k, _, q in job.groups if k != "survey")
-    return [(base_key, base, 0), (_batch_key(survey), survey, offset)]
+    offset = sum(len(q) for k, _, q in job.groups if k not in GEOMETRY_KINDS)
+    return [(base_key, base, 0), (_batch_key(placed), placed, offset)]
 
 
 def _batch_key(job) -> str:
