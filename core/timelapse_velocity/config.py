@@ -116,7 +116,7 @@ class SurveySource:
     columns: dict[str, str] = field(default_factory=dict)
     source: str | None = None  # default source label when the file has no source column
     time_format: str | None = None
-    dayfirst: bool = False
+    dayfirst: bool | None = None  # None: guessed from the dates
     timezone: str | None = None  # of naive survey times; default images.timezone
 
 
@@ -127,7 +127,7 @@ class ValidationSection:
     columns: dict[str, str] = field(default_factory=dict)
     source: str | None = None
     time_format: str | None = None
-    dayfirst: bool = False
+    dayfirst: bool | None = None  # None: guessed from the dates
     timezone: str | None = None
     tolerance_days: float = 3.5
     match: str = "nearest"  # "nearest" | "interpolate"
@@ -373,12 +373,17 @@ def _crs_text(r: _Reader, key, default=None, required=False):
     return v
 
 
+def _dayfirst(r: _Reader):
+    """``dayfirst``: true / false, or None (absent: guessed from the dates)."""
+    return r.bool("dayfirst") if r.has("dayfirst") else None
+
+
 def _survey_source(file, root, section, table) -> SurveySource:
     r = _Reader(file, section, table, root)
     src = SurveySource(
         path=r.path("path"), crs=_crs_text(r, "crs", required=True),
         columns=r.mapping("columns"), source=r.str("source"),
-        time_format=r.str("time_format"), dayfirst=r.bool("dayfirst", False),
+        time_format=r.str("time_format"), dayfirst=_dayfirst(r),
         timezone=_timezone(r, "timezone", None))
     if src.path is None:
         raise r.err("path", "expected the path of a survey file")
@@ -536,7 +541,7 @@ def load_project(path, *, check_files: bool = True) -> Project:
     val = ValidationSection(
         path=r.path("path", must_exist=ce), crs=_crs_text(r, "crs"),
         columns=r.mapping("columns"), source=r.str("source"),
-        time_format=r.str("time_format"), dayfirst=r.bool("dayfirst", False),
+        time_format=r.str("time_format"), dayfirst=_dayfirst(r),
         timezone=_timezone(r, "timezone", None),
         tolerance_days=r.number("tolerance_days", 3.5, positive=True),
         match=r.str("match", "nearest", choices=("nearest", "interpolate")), extra=extra)

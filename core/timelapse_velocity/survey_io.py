@@ -19,6 +19,7 @@ import pandas as pd
 from .config import Project, replace
 from .errors import InputError
 from .io_utils import atomic_write_text
+from .survey_table import check_timezone
 
 #: columns of the normalised survey CSV
 SURVEY_COLUMNS = ("point_id", "time", "E", "N", "H", "source")
@@ -26,44 +27,48 @@ SURVEY_COLUMNS = ("point_id", "time", "E", "N", "H", "source")
 SURVEY_CSV_NAME = "survey_selected.csv"
 
 
-def _iso_time(value, timezone: str, time_format: str | None, dayfirst: bool):
-    """One survey time (text, datetime or Timestamp) -> ISO 8601 with offset, or None.
-    Naive times are in ``timezone``; text is parsed with ``time_format`` when given."""
-    if value is None or (isinstance(value, float) and np.isnan(value)):
-        return None
-    try:
-        if isinstance(value, str):
-            text = value.strip()
-            if not text:
-                return None
-            if time_format:
-                from datetime import datetime
+def _iso_times(values: pd.Series, timezone: str, time_format: str | None,
+               dayfirst: bool | None, path) -> list:
+    """Survey times (text, datetimes or Timestamps) -> ISO 8601 with offset, None if
+    unreadable. Text goes through survey_table.parse_times (any mix of offsets; naive times
+    local in ``timezone``, a skipped or repeated local hour is an InputError); naive
+    datetimes are localised in ``timezone`` the same way."""
+    from .survey_table import parse_times
 
-                ts = pd.Timestamp(datetime.strptime(text, time_format))
-            else:
-                ts = pd.to_datetime(text, dayfirst=dayfirst)
-        else:
-            ts = pd.Timestamp(value)
-    except (TypeError, ValueError):
-        return None
-    if ts is pd.NaT:
-        return None
-    if ts.tzinfo is None:
-        ts = ts.tz_localize(timezone, ambiguous="NaT", nonexistent="NaT")
-        if ts is pd.NaT:
-            return None
-    return ts.isoformat()
+    values = values.reset_index(drop=True)
+    is_text = values.map(lambda v: isinstance(v, str)).to_numpy()
+    out: list = [None] * len(values)
+    if is_text.any():
+        text = values[is_text]
+        t, _ = parse_times(text, timezone=timezone, time_format=time_format,
+                           dayfirst=dayfirst, path=path, line0=2)
+        for i, ts in zip(np.flatnonzero(is_text), t):
+            out[i] = None if pd.isna(ts) else ts.isoformat()
+    for i in np.flatnonzero(~is_text):
+        v = values.iloc[i]
+        try:
+            ts = pd.Timestamp(v)
+        except (TypeError, ValueError):
+            continue
+        if pd.isna(ts):
+            continue
+        if ts.tzinfo is None:
+            t, _ = parse_times(pd.Series([ts.isoformat()]), timezone=timezone, path=path,
+                               line0=int(i) + 2)
+            ts = t.iloc[0]
+        out[i] = ts.isoformat()
+    return out
 
 
 def write_survey_csv(path, rows: pd.DataFrame, *, crs: str, project_crs: str,
                      source: str | None = None, timezone: str = "UTC",
-                     time_format: str | None = None, dayfirst: bool = False) -> Path:
+                     time_format: str | None = None, dayfirst: bool | None = None) -> Path:
     """Write survey rows as ``point_id,time,E,N,H,source`` (E, N, H in ``project_crs``, m;
     times ISO 8601 with offset).
 
     rows: DataFrame with ``point_id``, ``time`` (text, datetimes or Timestamps; naive ones
-    are in ``timezone``, text parsed with ``time_format`` (strptime) when given, else
-    pandas), ``E``, ``N``, ``H`` (metres, in ``crs``) and optionally ``source`` (default
+    are in ``timezone``, text parsed with ``time_format`` (strptime) when given, else by
+    survey_table.parse_times: any mix of offsets and ``Z``), ``E``, ``N``, ``H`` (metres, in ``crs``) and optionally ``source`` (default
     ``source`` or 'survey'). InputError listing the rows with unparseable times or
     non-numeric coordinates. The file is rewritten only when its content changes, so the
     pipeline's fingerprints stay valid. Returns the path.
@@ -83,15 +88,8 @@ def write_survey_csv(path, rows: pd.DataFrame, *, crs: str, project_crs: str,
         raise InputError(f"survey rows {[int(i) + 1 for i in bad[:10]]} have no numeric E/N/H "
                          "(check the height field or the layer's Z values)", path=path,
                          key="validation.columns")
-    try:
-        import zoneinfo
-
-        zoneinfo.ZoneInfo(timezone)
-    except (ValueError, KeyError):
-        raise InputError(f"unknown time zone {timezone!r}; expected an IANA name like "
-                         "\"Europe/Zurich\" or \"UTC\"", path=path,
-                         key="validation.timezone") from None
-    times = [_iso_time(t, timezone, time_format, dayfirst) for t in rows["time"]]
+    check_timezone(timezone, path=path)
+    times = _iso_times(rows["time"], timezone, time_format, dayfirst, path)
     bad_t = [i for i, t in enumerate(times) if t is None]
     if bad_t:
         raise InputError(f"survey rows {[i + 1 for i in bad_t[:10]]} have no readable time "

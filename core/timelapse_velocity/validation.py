@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import InputError, MissingFileError
+from .survey_table import XY_NAMES, find_column, joined_text, parse_times, time_columns
 
 log = logging.getLogger(__name__)
 
@@ -65,24 +66,61 @@ def _read_table(path: Path, layer=None) -> tuple[pd.DataFrame, object]:
 
 
 def _resolve(df: pd.DataFrame, columns: dict, ours: str, path: Path):
-    """File column(s) for our name: from the mapping, else exact, else case-insensitive."""
-    if ours in columns:
-        want = columns[ours]
-        names = [want] if isinstance(want, str) else list(want)
-        missing = [c for c in names if c not in df.columns]
-        if missing:
-            raise InputError(f"column(s) {missing} (mapped to {ours!r}) not found; the file "
-                             f"has {list(df.columns)}", path=path, key=f"validation.columns.{ours}")
-        return names
-    if ours in df.columns:
-        return [ours]
-    lower = {c.lower().strip(): c for c in df.columns}
-    if ours.lower() in lower:
-        return [lower[ours.lower()]]
+    """File column(s) for our name: the mapping, else a name or synonym matched without case
+    (survey_table.find_column; ``time`` may join a date and a time-of-day column), else the
+    point geometry of a vector layer (E/N/H)."""
+    if ours == "time":
+        return time_columns(df, columns=columns, path=path)
+    found = find_column(df, ours, columns=columns, path=path)
+    if found is not None:
+        return found
     fallback = {"E": "__x", "N": "__y", "H": "__z"}.get(ours)
     if fallback in df.columns:
         return [fallback]
     return None
+
+
+def _numeric(values: pd.Series) -> np.ndarray:
+    """Cells -> float64 (decimal commas like ``628000,50`` accepted; NaN when not a number)."""
+    text = values.astype(object).where(values.notna(), "").astype(str).str.strip()
+    text = text.str.replace(r"^([+-]?\d+),(\d+)$", r"\1.\2", regex=True)
+    return pd.to_numeric(text, errors="coerce").to_numpy(float)
+
+
+def _assign_xy(df: pd.DataFrame, columns: dict, crs_obj, factor: float, path: Path):
+    """(E column, N column) for a file with ``X``/``Y`` columns and no E/N names, or None.
+
+    Which is the easting follows the values: the assignment whose median values lie in the
+    CRS area of use (:func:`_area_bounds`) wins; when both or neither do, Swiss CRSs
+    (CH1903 / CH1903+) take ``Y`` = easting, ``X`` = northing, other CRSs ``X`` = easting."""
+    x = find_column(df, "x", names=XY_NAMES["x"])
+    y = find_column(df, "y", names=XY_NAMES["y"])
+    if x is None or y is None or "E" in columns or "N" in columns:
+        return None
+    xv, yv = _numeric(df[x[0]]) * factor, _numeric(df[y[0]]) * factor
+    swiss = "CH1903" in (crs_obj.name or "")
+    b = _area_bounds(crs_obj)
+    fits = {}
+    if b is not None and np.isfinite(xv).any() and np.isfinite(yv).any():
+        xmin, ymin, xmax, ymax = b
+        mx, my = 0.1 * (xmax - xmin), 0.1 * (ymax - ymin)
+
+        def inside(e, n):
+            me, mn = np.nanmedian(e), np.nanmedian(n)
+            return xmin - mx <= me <= xmax + mx and ymin - my <= mn <= ymax + my
+
+        fits = {"yx": inside(yv, xv), "xy": inside(xv, yv)}
+    if fits.get("yx") and not fits.get("xy"):
+        pick = "yx"
+    elif fits.get("xy") and not fits.get("yx"):
+        pick = "xy"
+    else:
+        pick = "yx" if swiss else "xy"
+    e, n = (y[0], x[0]) if pick == "yx" else (x[0], y[0])
+    log.info("%s: column %s read as easting and %s as northing (%s)", path, e, n,
+             "their values fit the area of use of " + crs_obj.name if fits.get(pick)
+             else ("Swiss convention" if swiss else "X = easting convention"))
+    return e, n
 
 
 def _area_bounds(crs_obj):
@@ -110,8 +148,10 @@ def _check_units(E, N, H, crs_obj, path, cols):
                 raise InputError(
                     f"easting/northing look swapped: column {cols['E']} holds values like "
                     f"{np.nanmedian(E):.1f} (northing range of {crs_obj.name}) and "
-                    f"{cols['N']} values like {np.nanmedian(N):.1f}; map them with "
-                    f"columns={{'E': {cols['N']!r}, 'N': {cols['E']!r}}}", path=path,
+                    f"{cols['N']} values like {np.nanmedian(N):.1f}; map them in project.toml "
+                    f"with [validation] columns = {{ E = \"{cols['N']}\", N = \"{cols['E']}\" }}"
+                    f" (read_survey: columns={{'E': {cols['N']!r}, 'N': {cols['E']!r}}}); in "
+                    "Swiss LV03/LV95 tables Y is the easting and X the northing", path=path,
                     key=f"validation.columns.E")
             bad_col = cols["E"] if not e_in.all() else cols["N"]
             vals = E if not e_in.all() else N
@@ -134,22 +174,8 @@ def _check_units(E, N, H, crs_obj, path, cols):
                          key="validation.columns.H")
 
 
-def _parse_time(raw: pd.Series, time_format, dayfirst, timezone) -> pd.Series:
-    """Strings -> tz-aware times in ``timezone`` (naive ones localised there); NaT if bad."""
-    t = pd.to_datetime(raw, format=time_format, dayfirst=dayfirst, errors="coerce", utc=False)
-    if not isinstance(t.dtype, pd.DatetimeTZDtype):
-        if t.dtype == object:        # mixed offsets: go through UTC
-            t = pd.to_datetime(raw, format=time_format, dayfirst=dayfirst, errors="coerce",
-                               utc=True).dt.tz_convert(timezone)
-        else:
-            t = t.dt.tz_localize(timezone, ambiguous="NaT", nonexistent="NaT")
-    else:
-        t = t.dt.tz_convert(timezone)
-    return t
-
-
 def read_survey(path, *, crs, project_crs: str = "EPSG:2056", columns: dict | None = None,
-                time_format: str | None = None, dayfirst: bool = False,
+                time_format: str | None = None, dayfirst: bool | None = None,
                 timezone: str = "Europe/Zurich", source: str | None = None,
                 units: str = "m", layer=None) -> pd.DataFrame:
     """Read GNSS/TS survey points -> DataFrame[point_id, time, E, N, H, source] (project CRS).
@@ -157,9 +183,15 @@ def read_survey(path, *, crs, project_crs: str = "EPSG:2056", columns: dict | No
     path: CSV (delimiter sniffed) or any OGR vector layer (point geometry used when E/N/H
     columns are absent; the layer's own CRS wins over ``crs``). columns: our name -> the
     file's column name(s); ``time`` may map to a list joined with a space (e.g.
-    ``["DATE", "TIME GPS"]``). Without a point_id column every row gets ``source`` (or the
-    file stem) as point_id. Naive times are read in ``timezone``. ``units`` scales the
-    coordinates to metres before the transform (crs.transform_xyz).
+    ``["DATE", "TIME GPS"]``). Unmapped columns are found by name without case and by
+    common synonyms (survey_table.SYNONYMS: ``Punkt``, ``Datum``, ``Easting``, ``Hochwert``,
+    ``Z`` ...); a date and a time-of-day column are joined; ``X``/``Y`` columns are
+    assigned to easting/northing by the CRS area of use (Swiss: ``Y`` = easting). Without a
+    point_id column every row gets ``source`` (or the file stem) as point_id. Times: any
+    mix of offsets and ``Z``; naive times are local in ``timezone`` (DST applied; a
+    skipped or repeated local hour is an InputError); ``dayfirst`` None guesses the day /
+    month order (survey_table.parse_times). ``units`` scales the coordinates to metres
+    before the transform (crs.transform_xyz).
 
     Rows with an unparseable time or a non-numeric coordinate are dropped with a
     SurveyRowWarning listing the row numbers (1-based file lines, header = line 1) and why;
@@ -179,25 +211,33 @@ def read_survey(path, *, crs, project_crs: str = "EPSG:2056", columns: dict | No
         raise InputError(f"unknown units {units!r}; expected one of {list(UNIT_FACTORS)}",
                          path=path, key="validation.units")
     df, file_crs = _read_table(path, layer)
+    df = df.reset_index(drop=True)
     if file_crs is not None and crs is not None and \
             not get_crs(crs, path=path, key="validation.crs").equals(file_crs):
         log.warning("%s carries its own CRS (%s); it wins over validation.crs = %s", path,
                     file_crs.to_string(), crs)
     src_crs = file_crs if file_crs is not None else get_crs(crs, path=path, key="validation.crs")
     src_crs = get_crs(src_crs, path=path, key="validation.crs")
-    cols = {}
+    f = UNIT_FACTORS[units]
+    cols = {ours: _resolve(df, columns, ours, path) for ours in ("time", "E", "N", "H")}
+    if cols["E"] is None or cols["N"] is None:
+        xy = _assign_xy(df, columns, src_crs, f, path)
+        if xy is not None:
+            cols["E"], cols["N"] = [xy[0]], [xy[1]]
     for ours in ("time", "E", "N", "H"):
-        c = _resolve(df, columns, ours, path)
-        if c is None:
+        if cols[ours] is None:
             raise InputError(f"no column for {ours!r}; the file has {list(df.columns)}; give "
-                             f"columns={{{ours!r}: '<file column>'}}", path=path,
-                             key=f"validation.columns.{ours}")
-        cols[ours] = c
-    raw_time = df[cols["time"]].astype(str).agg(" ".join, axis=1) if len(cols["time"]) > 1 \
-        else df[cols["time"][0]].astype(str)
-    time = _parse_time(raw_time.str.strip(), time_format, dayfirst, timezone)
-    xyz = {k: pd.to_numeric(df[cols[k][0]], errors="coerce").to_numpy(float)
-           for k in ("E", "N", "H")}
+                             f"columns={{{ours!r}: '<file column>'}} (project.toml: "
+                             f"[validation] columns = {{ {ours} = \"<file column>\" }})",
+                             path=path, key=f"validation.columns.{ours}")
+    if len(df) == 0:
+        raise InputError("the survey has no rows", path=path, key="validation.path")
+    line0 = 2 if path.suffix.lower() in (".csv", ".txt", ".tsv") else 1
+    raw_time = joined_text(df, cols["time"])
+    time, time_reasons = parse_times(raw_time, timezone=timezone, time_format=time_format,
+                                     dayfirst=dayfirst, path=path,
+                                     column=" + ".join(cols["time"]), line0=line0)
+    xyz = {k: _numeric(df[cols[k][0]]) for k in ("E", "N", "H")}
     pid_col = _resolve(df, columns, "point_id", path)
     src_col = _resolve(df, columns, "source", path)
     default_source = source or path.stem
@@ -205,13 +245,10 @@ def read_survey(path, *, crs, project_crs: str = "EPSG:2056", columns: dict | No
         pd.Series([default_source] * len(df))
     src = df[src_col[0]].astype(str) if src_col else pd.Series([default_source] * len(df))
 
-    line0 = 2 if path.suffix.lower() in (".csv", ".txt", ".tsv") else 1
-    reasons = {}
-    for i in np.flatnonzero(time.isna().to_numpy()):
-        reasons.setdefault(i, []).append(f"unparseable time {raw_time.iloc[i]!r}")
+    reasons = {i: [r] for i, r in time_reasons.items()}
     for k in ("E", "N", "H"):
         for i in np.flatnonzero(~np.isfinite(xyz[k])):
-            reasons.setdefault(i, []).append(
+            reasons.setdefault(int(i), []).append(
                 f"non-numeric {cols[k][0]} {df[cols[k][0]].iloc[i]!r}")
     keep = np.ones(len(df), dtype=bool)
     if reasons:
@@ -224,7 +261,6 @@ def read_survey(path, *, crs, project_crs: str = "EPSG:2056", columns: dict | No
                              key="validation.path")
         warnings.warn(f"{path}: {len(reasons)} survey rows dropped: {listed}{more}",
                       SurveyRowWarning, stacklevel=2)
-    f = UNIT_FACTORS[units]
     E, N, H = xyz["E"][keep] * f, xyz["N"][keep] * f, xyz["H"][keep] * f
     _check_units(E, N, H, src_crs, path, {k: v[0] for k, v in cols.items()})
     src_text = src_crs.to_string()
@@ -232,8 +268,7 @@ def read_survey(path, *, crs, project_crs: str = "EPSG:2056", columns: dict | No
     res = pd.DataFrame({"point_id": pid[keep].to_numpy(), "time": time[keep].to_numpy(),
                         "E": out[:, 0], "N": out[:, 1], "H": out[:, 2],
                         "source": src[keep].to_numpy()})
-    res["time"] = pd.to_datetime(res["time"]).dt.tz_convert(timezone) \
-        if not isinstance(res["time"].dtype, pd.DatetimeTZDtype) else res["time"]
+    res["time"] = pd.to_datetime(res["time"], utc=True).dt.tz_convert(timezone)
     return res.sort_values(["point_id", "time"], kind="stable").reset_index(drop=True)
 
 
