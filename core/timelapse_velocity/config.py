@@ -121,6 +121,25 @@ class SurveySource:
 
 
 @dataclass(frozen=True)
+class ReferenceSource:
+    """A velocity-only reference series (``[[validation.reference]]``): a time or interval
+    and a velocity per row, compared with the image velocities of ``zone`` or of the grid
+    tracks within ``radius_m`` of ``position`` (E, N, project CRS); see reference_series."""
+
+    path: Path
+    name: str | None = None  # series label; default the file's point_id column or stem
+    zone: str | None = None
+    position: tuple[float, float] | None = None
+    radius_m: float = 20.0
+    component: str = "3d"  # "3d" | "horizontal"
+    units: str = "m/day"
+    columns: dict[str, str] = field(default_factory=dict)
+    time_format: str | None = None
+    dayfirst: bool | None = None
+    timezone: str | None = None  # of naive times; default images.timezone
+
+
+@dataclass(frozen=True)
 class ValidationSection:
     path: Path | None = None
     crs: str | None = None
@@ -132,6 +151,7 @@ class ValidationSection:
     tolerance_days: float = 3.5
     match: str = "nearest"  # "nearest" | "interpolate"
     extra: tuple[SurveySource, ...] = ()
+    reference: tuple[ReferenceSource, ...] = ()
 
     def sources(self) -> list[SurveySource]:
         """All survey files: the main one (if any) and the extra ones."""
@@ -391,6 +411,26 @@ def _survey_source(file, root, section, table) -> SurveySource:
     return src
 
 
+def _reference_source(file, root, section, table) -> ReferenceSource:
+    from .reference_series import COMPONENTS, VELOCITY_UNITS
+
+    r = _Reader(file, section, table, root)
+    pos = r.vector("position", 2)
+    src = ReferenceSource(
+        path=r.path("path"), name=r.str("name"), zone=r.str("zone"), position=pos,
+        radius_m=r.number("radius_m", 20.0, positive=True),
+        component=r.str("component", "3d", choices=tuple(COMPONENTS)),
+        units=r.str("units", "m/day", choices=tuple(VELOCITY_UNITS)),
+        columns=r.mapping("columns"), time_format=r.str("time_format"),
+        dayfirst=_dayfirst(r), timezone=_timezone(r, "timezone", None))
+    if src.path is None:
+        raise r.err("path", "expected the path of a reference series file")
+    if src.zone is not None and src.position is not None:
+        raise r.err("position", "give zone or position, not both")
+    r.finish()
+    return src
+
+
 _SECTIONS = ("project", "images", "camera", "pointcloud", "registration", "tracking", "zones",
              "validation", "kinematics", "export", "compute")
 
@@ -538,13 +578,19 @@ def load_project(path, *, check_files: bool = True) -> Project:
         raise r.err("extra", "expected [[validation.extra]] tables with path and crs")
     extra = tuple(_survey_source(file, root, f"validation.extra[{i}]", t)
                   for i, t in enumerate(extra_raw))
+    ref_raw = r.raw("reference", [])
+    if not isinstance(ref_raw, list) or not all(isinstance(t, dict) for t in ref_raw):
+        raise r.err("reference", "expected [[validation.reference]] tables with a path")
+    reference = tuple(_reference_source(file, root, f"validation.reference[{i}]", t)
+                      for i, t in enumerate(ref_raw))
     val = ValidationSection(
         path=r.path("path", must_exist=ce), crs=_crs_text(r, "crs"),
         columns=r.mapping("columns"), source=r.str("source"),
         time_format=r.str("time_format"), dayfirst=_dayfirst(r),
         timezone=_timezone(r, "timezone", None),
         tolerance_days=r.number("tolerance_days", 3.5, positive=True),
-        match=r.str("match", "nearest", choices=("nearest", "interpolate")), extra=extra)
+        match=r.str("match", "nearest", choices=("nearest", "interpolate")), extra=extra,
+        reference=reference)
     if val.path is not None and val.crs is None:
         raise r.err("crs", "the survey file's CRS is required (e.g. \"EPSG:21781\" for LV03)")
     r.finish()

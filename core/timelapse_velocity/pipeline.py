@@ -130,7 +130,7 @@ def _input_files(project: Project, stage: str) -> list:
         "track": [project.tracking.points, project.zones.path, project.tracking.checkpoint]
                  + [s.path for s in val.sources()],
         "kinematics": [project.zones.path],
-        "validate": [s.path for s in val.sources()],
+        "validate": [s.path for s in val.sources()] + [s.path for s in val.reference],
     }.get(stage, [])
     return [_file_signature(f) for f in files if f is not None]
 
@@ -176,6 +176,16 @@ def _reference_signature(ctx: Context):
         return None
 
 
+def _section_payload(project: Project, stage: str, section: str) -> dict:
+    """A section's values for a stage's fingerprint; the reference series
+    (``validation.reference``) are read by the validate stage only, so they do not rerun
+    tracking."""
+    d = project.section_dict(section)
+    if section == "validation" and stage != "validate":
+        d.pop("reference", None)
+    return d
+
+
 def fingerprint(ctx: Context, stage: str) -> str:
     """Hash of everything the stage's result depends on."""
     project = ctx.project
@@ -186,7 +196,7 @@ def fingerprint(ctx: Context, stage: str) -> str:
     payload = {
         "stage": stage,
         "version": __version__,
-        "sections": {s: project.section_dict(s) for s in STAGE_SECTIONS[stage]},
+        "sections": {s: _section_payload(project, stage, s) for s in STAGE_SECTIONS[stage]},
         "files": _input_files(project, stage),
         "upstream": upstream,
     }

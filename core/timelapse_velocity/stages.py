@@ -562,9 +562,10 @@ def stage_validate(ctx):
     lod = pd.read_parquet(ctx.path("lod.parquet"))
     lod_all = lod.loc[lod["interval"] == "all", "lod_m_per_day"]
     out = ctx.path("validation.parquet")
+    ref_out, ref_summary = _reference_comparison(ctx)
     if survey is None:
         write_parquet(pd.DataFrame(), out)
-        return [out], {"n_points": 0}
+        return [out, ref_out], {"n_points": 0, **ref_summary}
     s = t3[(t3["kind"] == "survey") & t3["valid"]]
     traj = pd.DataFrame({"point_id": s["name"].astype(str), "time": s["time"], "E": s["E"],
                          "N": s["N"], "H": s["H"], "batch": s["batch"]})
@@ -577,8 +578,39 @@ def stage_validate(ctx):
     mae = val[val["point_id"] == "MAE"]
     summary = {"n_points": int((val["point_id"] != "MAE").sum()),
                "mae_diff_total_m": float(mae["diff_total_m"].iloc[0]) if len(mae) else None,
-               "mae_direction_deg": float(mae["diff_direction_deg"].iloc[0]) if len(mae) else None}
-    return [out, ctx.path("survey.parquet")], summary
+               "mae_direction_deg": float(mae["diff_direction_deg"].iloc[0]) if len(mae) else None,
+               **ref_summary}
+    return [out, ctx.path("survey.parquet"), ref_out], summary
+
+
+def _reference_comparison(ctx) -> tuple[Path, dict]:
+    """Velocity-only reference series ([[validation.reference]]) vs the image velocities ->
+    work/reference_comparison.parquet (empty without series) and summary numbers."""
+    from .reference_series import Selection, compare_reference, read_reference_series
+
+    cfg = ctx.project.validation
+    parts = []
+    vel = pd.read_parquet(ctx.path("velocities.parquet")) if cfg.reference else None
+    for i, ref in enumerate(cfg.reference):
+        key = f"validation.reference[{i}]"
+        series = read_reference_series(ref.path, columns=ref.columns or None,
+                                       time_format=ref.time_format, dayfirst=ref.dayfirst,
+                                       timezone=ref.timezone or ctx.project.images.timezone,
+                                       units=ref.units, name=ref.name, key=key)
+        sel = (Selection(position=ref.position, radius_m=ref.radius_m) if ref.position
+               else Selection(zone=ref.zone) if ref.zone else None)
+        parts.append(compare_reference(series, vel, selection=sel, component=ref.component,
+                                       tolerance_days=cfg.tolerance_days, path=ref.path,
+                                       key=key))
+    table = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
+    p = ctx.path("reference_comparison.parquet")
+    write_parquet(table, p)
+    if table.empty:
+        return p, {}
+    d = table["diff_m_per_day"].to_numpy(float)
+    return p, {"n_reference_intervals": int(np.isfinite(d).sum()),
+               "reference_mae_m_per_day": float(np.nanmean(np.abs(d))) if np.isfinite(d).any()
+               else None}
 
 
 def stage_export(ctx):
@@ -629,6 +661,13 @@ def stage_export(ctx):
     vp = out / "validation.csv"
     tables.write_validation_csv(vp, val)
     outputs.append(vp)
+    ref = _read_reference_comparison(ctx)
+    rcp = out / "reference_comparison.csv"
+    if len(ref):
+        tables.write_csv(rcp, ref)
+        outputs.append(rcp)
+    else:
+        rcp.unlink(missing_ok=True)     # a series removed from project.toml
     zp = out / "zone_weekly_summary.csv"
     tables.write_csv(zp, tables.zone_weekly_summary(vel))
     outputs.append(zp)
@@ -652,12 +691,19 @@ def stage_export(ctx):
         rp = report.write_report(out, summary=summary, figures=figs,
                                  tables={"Level of detection": lod,
                                          "Theoretical accuracy": acc,
-                                         "Validation": val})
+                                         "Validation": val,
+                                         **({"Reference series": ref} if len(ref) else {})})
         outputs.append(Path(rp))
     summary = {"n_outputs": len(outputs)}
     if pg_summary is not None:
         summary["postgis"] = pg_summary
     return outputs, summary
+
+
+def _read_reference_comparison(ctx) -> pd.DataFrame:
+    """The validate stage's reference series comparison (empty when none)."""
+    p = ctx.path("reference_comparison.parquet")
+    return pd.read_parquet(p) if p.exists() else pd.DataFrame()
 
 
 def _write_text_tracks(ctx, t3) -> list[Path]:
@@ -702,6 +748,10 @@ def _figures(ctx, vel, lod, t3, zones) -> list[Path]:
         (figures.track_quicklook, folder / "tracks_quicklook.png",
          dict(image=ref_img, tracks=t3[t3["kind"] == "grid"])),
     ]
+    ref = _read_reference_comparison(ctx)
+    if len(ref):
+        jobs.append((figures.reference_comparison, folder / "reference_comparison.png",
+                     dict(comparison=ref)))
     for fn, path, kw in jobs:
         try:
             fn(path, **kw)

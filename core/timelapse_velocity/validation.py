@@ -40,12 +40,30 @@ class SurveyRowWarning(UserWarning):
     """Some survey rows were dropped (the message lists row numbers and why)."""
 
 
+def _delimiter(path: Path) -> str:
+    """The CSV delimiter among , ; tab | (sniffed from the first lines), else runs of
+    whitespace when the header has any, else ','. (Sniffing any character splits a
+    one-column file at a letter.)"""
+    import csv
+
+    try:
+        with open(path, encoding="utf-8-sig", errors="replace", newline="") as fh:
+            sample = fh.read(65536)
+    except OSError:
+        return ","
+    try:
+        return csv.Sniffer().sniff(sample, delimiters=",;\t|").delimiter
+    except csv.Error:
+        header = sample.splitlines()[0] if sample.strip() else ""
+        return r"\s+" if len(header.split()) > 1 else ","
+
+
 def _read_table(path: Path, layer=None) -> tuple[pd.DataFrame, object]:
     """CSV/TXT via pandas (delimiter sniffed, BOM stripped); else any OGR layer -> (df, crs)."""
     if path.suffix.lower() in (".csv", ".txt", ".tsv"):
         try:
-            df = pd.read_csv(path, sep=None, engine="python", encoding="utf-8-sig",
-                             dtype=str, skipinitialspace=True)
+            df = pd.read_csv(path, sep=_delimiter(path), engine="python",
+                             encoding="utf-8-sig", dtype=str, skipinitialspace=True)
         except Exception as exc:
             raise InputError(f"cannot read the survey as CSV ({exc})", path=path,
                              key="validation.path") from None

@@ -1,5 +1,5 @@
 """Figures (matplotlib, Agg backend, PNG): velocity map, time series, stable vs moving,
-track quick-look on the reference image.
+track quick-look on the reference image, reference series comparison.
 
 Every function writes one PNG atomically and returns its path. Velocities in m/day,
 map coordinates E, N in the project CRS (metres).
@@ -109,6 +109,38 @@ def velocity_timeseries(path, velocities: pd.DataFrame, survey_series: pd.DataFr
     ax.set_xlabel("time")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
+    fig.autofmt_xdate()
+    return _save(fig, path)
+
+
+def reference_comparison(path, comparison: pd.DataFrame) -> Path:
+    """Reference series vs image velocities per reference interval (reference_series):
+    the reference as horizontal bars over its interval, the image velocity (overlap-weighted
+    interval medians) as dots with the p25-p75 range, one colour per series; below, the
+    difference image - reference (m/day)."""
+    plt = _plt()
+    c = comparison
+    fig, (ax, axd) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True,
+                                  gridspec_kw={"height_ratios": [3, 1.3]})
+    for (series, sel), g in c.groupby(["series", "selection"], sort=True):
+        mid = g["t_start"] + (g["t_end"] - g["t_start"]) / 2
+        bars = ax.hlines(g["v_ref_m_per_day"], g["t_start"], g["t_end"], lw=2.5,
+                         label=f"reference {series}")
+        colour = bars.get_color()[0] if len(bars.get_color()) else None
+        v = g["v_img_m_per_day"].to_numpy(float)
+        err = np.vstack([v - g["v_img_p25_m_per_day"].to_numpy(float),
+                         g["v_img_p75_m_per_day"].to_numpy(float) - v])
+        ax.errorbar(mid, v, yerr=np.clip(np.nan_to_num(err), 0, None), fmt="o", ms=4,
+                    capsize=2, color=colour, label=f"image, {sel}")
+        axd.plot(mid, g["diff_m_per_day"], marker="o", ms=3, color=colour)
+    axd.axhline(0.0, color="k", lw=0.8)
+    ax.set_ylabel("velocity (m/day)")
+    axd.set_ylabel("image - ref (m/day)")
+    axd.set_xlabel("time")
+    for a in (ax, axd):
+        a.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title("Reference series and image velocities")
     fig.autofmt_xdate()
     return _save(fig, path)
 
