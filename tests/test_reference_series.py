@@ -158,3 +158,37 @@ def test_selection_by_position_and_by_the_zone_column():
     with pytest.raises(InputError, match=r"r\.csv \[validation\.reference\[1\]\.zone\]: the "
                                          r"reference series names no zone"):
         compare_reference(ref.iloc[:1], vel, path="r.csv", key="validation.reference[1]")
+
+
+# ----------------------------------------------------------------------------- config
+
+def test_project_toml_reference_tables(tmp_path):
+    from test_config import FULL, write as write_toml  # tests/ is on sys.path
+
+    from timelapse_velocity.config import load_project
+    from timelapse_velocity.errors import ConfigError
+
+    (tmp_path / "images").mkdir()
+    for name in ("uav_2023.laz", "points.csv", "zones.gpkg", "survey.csv", "theo.csv"):
+        (tmp_path / name).write_bytes(b"x")
+    ref = ('\n[[validation.reference]]\npath = "theo.csv"\nzone = "moving"\nunits = "cm/day"\n'
+           'columns = { time = "DATE", velocity = "v" }\ndayfirst = true\n'
+           '\n[[validation.reference]]\npath = "theo.csv"\nposition = [2628600.0, 1104700.0]\n'
+           'component = "horizontal"\n')
+    p = load_project(write_toml(tmp_path, FULL + ref))
+    a, b = p.validation.reference
+    assert (a.path.name, a.zone, a.units, a.dayfirst, a.radius_m) == ("theo.csv", "moving",
+                                                                      "cm/day", True, 20.0)
+    assert a.columns == {"time": "DATE", "velocity": "v"}
+    assert b.position == (2628600.0, 1104700.0) and b.component == "horizontal"
+    assert b.dayfirst is None and p.validation.dayfirst is None
+    for bad, key, words in (('units = "cm/day"', "units", "expected one of"),
+                            ('zone = "moving"', "position", "zone or position, not both"),
+                            ('dayfirst = true', "dayfirst", "expected true or false"),
+                            ('units = "cm/day"', "unit", "unknown key")):
+        new = {"position": 'zone = "moving"\nposition = [1.0, 2.0]',
+               "dayfirst": 'dayfirst = "yes"', "unit": 'unit = "cm/day"'}.get(key,
+                                                                              'units = "m/s"')
+        with pytest.raises(ConfigError, match=rf"\[validation\.reference\[0\]\.{key}\]: "
+                                              rf".*{words}"):
+            load_project(write_toml(tmp_path, FULL + ref.replace(bad, new, 1)))

@@ -142,4 +142,15 @@ def check_project(path) -> CheckReport:
             rep.ok(f"survey {src.path.name}: {s['point_id'].nunique()} points, {len(s)} epochs")
         except TimelapseVelocityError as exc:
             rep.fail(str(exc))
+    for i, ref in enumerate(project.validation.reference):
+        try:
+            from .reference_series import read_reference_series
+
+            r = read_reference_series(ref.path, columns=ref.columns or None,
+                                      time_format=ref.time_format, dayfirst=ref.dayfirst,
+                                      timezone=ref.timezone or im.timezone, units=ref.units,
+                                      name=ref.name, key=f"validation.reference[{i}]")
+            rep.ok(f"reference series {ref.path.name}: {len(r)} intervals")
+        except TimelapseVelocityError as exc:
+            rep.fail(str(exc))
     return rep
