@@ -237,6 +237,26 @@ def test_garbage_cells_end_in_a_table_or_an_input_error(tmp_path_factory, edits,
     assert s["time"].notna().all()
 
 
+#: fragments of date-times, glued at random into time-like garbage
+FRAGMENTS = ["2022", "-06", "-07", "06", ".", "/", "-", "T", " ", "12", ":00", ":30", ".5",
+             "Z", "+02:00", "-0130", "+01", "UTC", "CEST", "24", "99", "0001", "9999", "[",
+             "Europe/Zurich", "]", "am", "pm", ","]
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.lists(st.sampled_from(FRAGMENTS), max_size=9).map("".join), min_size=1,
+                max_size=6), st.sampled_from([None, True, False]),
+       st.sampled_from([TZ, "UTC", "America/New_York"]))
+def test_time_like_garbage_gives_times_reasons_or_an_input_error(cells, dayfirst, tz):
+    try:
+        t, bad = parse_times(pd.Series(cells), timezone=tz, dayfirst=dayfirst, path="t.csv")
+    except InputError as exc:
+        assert str(exc).startswith("t.csv [validation.")
+        return
+    assert str(t.dt.tz) == tz and len(t) == len(cells)
+    assert set(bad) == set(np.flatnonzero(t.isna().to_numpy()))
+
+
 @settings(max_examples=40, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.binary(max_size=200))

@@ -30,6 +30,7 @@ Unreadable cells come back as NaT with a reason, so the caller can drop the rows
 from __future__ import annotations
 
 import re
+import warnings
 from datetime import datetime, timezone as dt_timezone
 
 import numpy as np
@@ -242,12 +243,23 @@ def parse_times(raw: pd.Series, *, timezone: str, time_format: str | None = None
                 try:
                     with np.errstate(all="ignore"):
                         t = pd.to_datetime(vals, errors="coerce", utc=sel_offset, **kw)
+                    clean = sel_offset or (pd.api.types.is_datetime64_dtype(t.dtype)
+                                           and not isinstance(t.dtype, pd.DatetimeTZDtype))
                 except (ValueError, TypeError, OverflowError):
-                    t = pd.Series([_one(v, sel_offset, kw) for v in vals], index=vals.index)
-                if sel_offset:
+                    clean = False
+                if clean and sel_offset:
                     utc[sel] = pd.to_datetime(t, utc=True).astype("datetime64[us, UTC]")
-                else:
-                    naive[sel] = pd.to_datetime(t).astype("datetime64[us]")
+                elif clean:
+                    naive[sel] = t.astype("datetime64[us]")
+                else:                # offsets in forms the pattern missed: cell by cell
+                    for i, v in vals.items():
+                        ts = _one(v, sel_offset, kw)
+                        if ts is pd.NaT or pd.isna(ts):
+                            continue
+                        if ts.tzinfo is not None:
+                            utc.iloc[i] = ts.tz_convert("UTC")
+                        else:
+                            naive.iloc[i] = ts
     local = naive.dt.tz_localize(timezone, ambiguous="NaT", nonexistent="NaT")
     bad_local = naive.notna() & local.isna()
     if bad_local.any():
@@ -267,10 +279,14 @@ def parse_times(raw: pd.Series, *, timezone: str, time_format: str | None = None
 
 
 def _one(value: str, with_offset: bool, kw: dict):
-    """One cell through pd.to_datetime (NaT when pandas cannot read it)."""
+    """One cell through pd.to_datetime (NaT when pandas cannot read it or it is outside
+    the representable range)."""
     try:
-        return pd.to_datetime(value, utc=with_offset, **kw)
-    except (ValueError, TypeError, OverflowError):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ts = pd.Timestamp(pd.to_datetime(value, utc=with_offset, **kw))
+        return ts.as_unit("us")
+    except (ValueError, TypeError, OverflowError, pd.errors.OutOfBoundsDatetime):
         return pd.NaT
 
 

@@ -131,7 +131,7 @@ def reference_comparison(path, comparison: pd.DataFrame) -> Path:
         err = np.vstack([v - g["v_img_p25_m_per_day"].to_numpy(float),
                          g["v_img_p75_m_per_day"].to_numpy(float) - v])
         ax.errorbar(mid, v, yerr=np.clip(np.nan_to_num(err), 0, None), fmt="o", ms=4,
-                    capsize=2, color=colour, label=f"image, {sel}")
+                    capsize=2, color=colour, label=f"image, {sel} (median, p25-p75)")
         axd.plot(mid, g["diff_m_per_day"], marker="o", ms=3, color=colour)
     axd.axhline(0.0, color="k", lw=0.8)
     ax.set_ylabel("velocity (m/day)")
