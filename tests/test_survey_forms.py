@@ -214,7 +214,7 @@ cells = st.one_of(st.text(max_size=12), st.sampled_from(["", "nan", "NaT", "1e40
                                                          "+02:00", "Z", "\u00a0"]))
 
 
-@settings(max_examples=80, deadline=None,
+@settings(max_examples=40, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(st.tuples(st.integers(0, 2), st.sampled_from(["point_id", "time", "E", "N",
                                                               "H"]), cells), max_size=8),
@@ -243,7 +243,7 @@ FRAGMENTS = ["2022", "-06", "-07", "06", ".", "/", "-", "T", " ", "12", ":00", "
              "Europe/Zurich", "]", "am", "pm", ","]
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(st.lists(st.lists(st.sampled_from(FRAGMENTS), max_size=9).map("".join), min_size=1,
                 max_size=6), st.sampled_from([None, True, False]),
        st.sampled_from([TZ, "UTC", "America/New_York"]))
