@@ -752,6 +752,8 @@ def _figures(ctx, vel, lod, t3, zones) -> list[Path]:
     if len(ref):
         jobs.append((figures.reference_comparison, folder / "reference_comparison.png",
                      dict(comparison=ref)))
+    else:
+        (folder / "reference_comparison.png").unlink(missing_ok=True)
     for fn, path, kw in jobs:
         try:
             fn(path, **kw)
