@@ -68,8 +68,8 @@ def write_survey_csv(path, rows: pd.DataFrame, *, crs: str, project_crs: str,
 
     rows: DataFrame with ``point_id``, ``time`` (text, datetimes or Timestamps; naive ones
     are in ``timezone``, text parsed with ``time_format`` (strptime) when given, else by
-    survey_table.parse_times: any mix of offsets and ``Z``), ``E``, ``N``, ``H`` (metres, in ``crs``) and optionally ``source`` (default
-    ``source`` or 'survey'). InputError listing the rows with unparseable times or
+    survey_table.parse_times: any mix of offsets and ``Z``), ``E``, ``N``, ``H`` (metres,
+    in ``crs``) and optionally ``source`` (default ``source`` or 'survey'). InputError listing the rows with unparseable times or
     non-numeric coordinates. The file is rewritten only when its content changes, so the
     pipeline's fingerprints stay valid. Returns the path.
     """

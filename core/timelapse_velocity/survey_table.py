@@ -65,7 +65,8 @@ TIME_OF_DAY_NAMES = ("time", "timegps", "gpstime", "timeutc", "utctime", "zeit",
 XY_NAMES = {"x": ("x", "xcoord", "xlv95", "xlv03"), "y": ("y", "ycoord", "ylv95", "ylv03")}
 
 _UNIT_SUFFIX = re.compile(r"[\[(][^\])]*[\])]\s*$")
-_OFFSET = re.compile(r"\d:\d{2}(?::\d{2}(?:[.,]\d+)?)?\s*(?:[Zz]|[+-]\d{2}(?::?\d{2})?|UTC|GMT)\s*$")
+_OFFSET = re.compile(r"\d:\d{2}(?::\d{2}(?:[.,]\d+)?)?\s*"
+                     r"(?:[Zz]|[+-]\d{2}(?::?\d{2})?|UTC|GMT)\s*$")
 _YEAR_FIRST = re.compile(r"^\s*\d{4}[-/.]\d{1,2}[-/.]\d{1,2}(?:$|[T\s])")
 _NUMERIC_DATE = re.compile(r"^\s*(\d{1,2})([./-])(\d{1,2})\2(\d{2,4})(?:$|[T\s])")
 _TIME_OF_DAY = re.compile(r"^\s*\d{1,2}:\d{2}(?::\d{2}(?:[.,]\d+)?)?\s*$")
