@@ -12,6 +12,7 @@ import zoneinfo
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import REAL  # tests/ is on sys.path
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from timelapse_velocity.errors import InputError
@@ -318,3 +319,16 @@ def test_write_survey_csv_takes_mixed_offsets(tmp_path):
     assert s["time"].dt.tz_convert("UTC").tolist() == [
         pd.Timestamp("2020-07-02T10:08:13.432Z"), pd.Timestamp("2020-11-04T12:53:23.705Z"),
         pd.Timestamp("2020-11-05T10:00:00Z")]
+
+
+@pytest.mark.real
+@pytest.mark.skipif(not (REAL / "Fixed_GPS.csv").exists(), reason=f"real data {REAL} absent")
+def test_real_gnss_table_reads_without_any_mapping():
+    """The published GNSS table (DATE dd/mm/yyyy, TIME GPS, X = northing, Y = easting) needs
+    no column mapping, time format or dayfirst any more: same result as the mapped read."""
+    path = REAL / "Fixed_GPS.csv"
+    mapped = read_survey(path, crs="EPSG:2056", timezone="UTC", time_format="%d/%m/%Y %H:%M",
+                         columns={"time": ["DATE", "TIME GPS"], "E": "Y", "N": "X", "H": "H"})
+    plain = read_survey(path, crs="EPSG:2056", timezone="UTC")
+    pd.testing.assert_frame_equal(mapped, plain)
+    assert len(plain) == 98
