@@ -19,6 +19,10 @@ from typing import Any
 
 from .errors import ConfigError, MissingFileError
 
+#: [kinematics] lod_ground: the LoD from tracks in ``stable`` polygons, or from all tracks
+#: outside the polygons of other zones (stable and unassigned ground alike).
+LOD_GROUNDS = ("stable", "outside_moving")
+
 # ----------------------------------------------------------------------------- sections
 
 
@@ -59,6 +63,7 @@ class CameraSection:
     distortion: str = "auto"  # "none" | "auto" | "k1k2p1p2k3"
     distortion_coefficients: tuple[float, ...] | None = None  # known k1 k2 p1 p2 k3
     crs: str | None = None  # CRS of `position` when not the project CRS
+    file: Path | None = None  # a known camera (camera.json): registration is skipped
 
     def focal_pixels(self) -> float:
         """Approximate focal length in pixels."""
@@ -74,7 +79,7 @@ class PointcloudSection:
     orthophoto: Path | None = None
     crs: str | None = None
     colour: str = "rgb"  # "rgb" | "intensity"
-    max_points: int = 30_000_000
+    max_points: int = 30_000_000  # seeded random subsample above this many points
 
 
 @dataclass(frozen=True)
@@ -93,6 +98,7 @@ class RegistrationSection:
 class TrackingSection:
     method: str = "klt"  # "klt" | "pips2"
     grid_points: int = 2000
+    stable_points: int = 300  # extra queries per stable polygon (0: none)
     batch_frames: int = 19
     batch_overlap: int = 1
     points: Path | None = None  # CSV id, x, y in reference-frame pixels
@@ -167,6 +173,7 @@ class KinematicsSection:
     lod_rule: str = "p95"  # "p95" | "mean2sd" | "mad" | "mean"
     lod_k: float = 2.0
     outlier_rule: str | None = None  # None | "iqr25" | "iqr10"
+    lod_ground: str = "stable"  # "stable" | "outside_moving"
 
 
 @dataclass(frozen=True)
@@ -209,6 +216,12 @@ class Project:
     @property
     def output_dir(self) -> Path:
         return self.project.output_dir
+
+    @property
+    def image_plane(self) -> bool:
+        """True without a point cloud and without a DEM: results in image pixels only
+        (pixel tracks and px/day), no registration, back-projection or validation."""
+        return self.pointcloud.path is None and self.pointcloud.dem is None
 
     @property
     def work_dir(self) -> Path:
@@ -499,10 +512,15 @@ def load_project(path, *, check_files: bool = True) -> Project:
 
     # [camera]
     r = reader("camera")
-    if not r.has("position"):
-        raise r.err("position", "the approximate camera position [E, N, H] is required")
+    pc_table = data.get("pointcloud", {})
+    geometry = bool(pc_table.get("path") or pc_table.get("dem"))
+    camera_file = r.path("file", must_exist=ce)
+    pose_needed = geometry and camera_file is None  # registration needs a starting camera
+    if pose_needed and not r.has("position"):
+        raise r.err("position", "the approximate camera position [E, N, H] is required "
+                    "(or a known camera: file = \"camera.json\")")
     cam = CameraSection(
-        position=r.vector("position", 3),
+        position=r.vector("position", 3, (0.0, 0.0, 0.0)),
         azimuth_deg=r.number("azimuth_deg", 0.0),
         pitch_deg=r.number("pitch_deg", 0.0),
         roll_deg=r.number("roll_deg", 0.0),
@@ -512,8 +530,9 @@ def load_project(path, *, check_files: bool = True) -> Project:
         principal_point=r.vector("principal_point", 2),
         distortion=r.str("distortion", "auto", choices=("none", "auto", "k1k2p1p2k3")),
         distortion_coefficients=r.vector("distortion_coefficients", 5),
-        crs=_crs_text(r, "crs"))
-    if cam.focal_px is None and (cam.focal_length_mm is None or cam.pixel_size_um is None):
+        crs=_crs_text(r, "crs"), file=camera_file)
+    if pose_needed and cam.focal_px is None and (cam.focal_length_mm is None
+                                                 or cam.pixel_size_um is None):
         raise r.err("focal_length_mm", "give focal_px, or focal_length_mm and pixel_size_um")
     r.finish()
 
@@ -524,8 +543,9 @@ def load_project(path, *, check_files: bool = True) -> Project:
         orthophoto=r.path("orthophoto", must_exist=ce), crs=_crs_text(r, "crs"),
         colour=r.str("colour", "rgb", choices=("rgb", "intensity")),
         max_points=r.number("max_points", 30_000_000, integer=True, positive=True))
-    if pc.path is None and pc.dem is None:
-        raise r.err("path", "give a LAS/LAZ point cloud (path) or a DEM (dem) + orthophoto")
+    if "pointcloud" in data and pc.path is None and pc.dem is None:
+        raise r.err("path", "give a LAS/LAZ point cloud (path) or a DEM (dem) + orthophoto; "
+                    "leave out [pointcloud] for results in image coordinates only")
     if pc.dem is not None and pc.orthophoto is None:
         raise r.err("orthophoto", "a DEM needs an orthophoto GeoTIFF for the colours")
     r.finish()
@@ -550,6 +570,7 @@ def load_project(path, *, check_files: bool = True) -> Project:
     trk = TrackingSection(
         method=r.str("method", "klt", choices=("klt", "pips2")),
         grid_points=r.number("grid_points", 2000, integer=True, minimum=0),
+        stable_points=r.number("stable_points", 300, integer=True, minimum=0),
         batch_frames=r.number("batch_frames", 19, integer=True, minimum=2),
         batch_overlap=r.number("batch_overlap", 1, integer=True, minimum=0),
         points=r.path("points", must_exist=ce),
@@ -600,7 +621,8 @@ def load_project(path, *, check_files: bool = True) -> Project:
     kin = KinematicsSection(
         lod_rule=r.str("lod_rule", "p95", choices=("p95", "mean2sd", "mad", "mean")),
         lod_k=r.number("lod_k", 2.0, positive=True),
-        outlier_rule=r.str("outlier_rule", None, choices=("iqr25", "iqr10")))
+        outlier_rule=r.str("outlier_rule", None, choices=("iqr25", "iqr10")),
+        lod_ground=r.str("lod_ground", "stable", choices=LOD_GROUNDS))
     r.finish()
 
     # [export]

@@ -160,7 +160,8 @@ def stage_stabilize(ctx):
     ref = reference_index(ctx, frames)
     ref_rgb = read_image(frames.at[ref, "path"])
     mask = image_mask(ctx, ref_rgb)
-    moving = moving_zone_mask(ctx, mask.shape)
+    image_plane_masks = _image_plane_tracking(ctx)
+    moving = None if image_plane_masks else moving_zone_mask(ctx, mask.shape)
     stab_mask = mask if moving is None else mask & ~moving
     if moving is not None and stab_mask.sum() < 0.1 * max(mask.sum(), 1):
         log.warning("stabilize: the moving zones cover %.0f %% of the usable image; the "
@@ -211,8 +212,50 @@ def stage_stabilize(ctx):
                "failed": [{"frame": int(f), "reason": r} for f, r in zip(bad["frame"], bad["reason"])],
                "median_rmse_px": float(np.nanmedian(H["rmse_px"])) if len(H) else None,
                "moving_masked_fraction": (float((mask & moving).sum() / max(mask.sum(), 1))
-                                          if moving is not None else 0.0)}
-    return [out] + written, summary
+                                          if moving is not None else 0.0),
+               "image_plane_masks": image_plane_masks}
+    marker = ctx.path(IMAGE_PLANE_MARKER)
+    if image_plane_masks:
+        summary["note"] = ("moving zones not masked (no geometry to place them in the image): "
+                           "fitted on the usable-area mask only" if ctx.project.image_plane else
+                           f"the image-plane masks of the earlier run are kept ({marker.name}) "
+                           "so that its tracks are reused; the moving zones are not masked")
+    return [out] + written + ([marker] if marker.exists() else []), summary
+
+
+#: in work/: written by an image-plane run (no point cloud); while it is there, stabilize and
+#: track keep the image-plane masks after a point cloud is added, so the tracks are reused
+IMAGE_PLANE_MARKER = "image_plane.json"
+
+
+def _image_plane_tracking(ctx) -> bool:
+    """Whether stabilisation and the tracking grid use the image-plane masks (the usable-area
+    mask only: no moving zones masked, no restriction to rendered pixels). True in
+    image-plane mode (and then writes :data:`IMAGE_PLANE_MARKER`), and after it while the
+    marker is there: adding a point cloud then keeps the homographies and grid, so every
+    finished tracking batch is reused. ``--force`` (or deleting the marker) drops it: the
+    stabilisation is then fitted outside the moving zones and everything is tracked again."""
+    marker = ctx.path(IMAGE_PLANE_MARKER)
+    if ctx.project.image_plane:
+        if not marker.exists():
+            atomic_write_json(marker, {
+                "written": pd.Timestamp.now(tz="UTC").isoformat(),
+                "note": "image-plane run: stabilisation on the usable-area mask only, grid "
+                        "over it; kept when geometry is added so that the tracks are "
+                        "reused. Delete this file (or run --force) to stabilise outside "
+                        "the moving zones instead."})
+        log.info("stabilize: no geometry, the moving zones are not masked (usable-area mask "
+                 "only: banner, sky or images.mask)")
+        return True
+    if marker.exists():
+        if ctx.force:
+            marker.unlink()
+            return False
+        log.info("stabilize: keeping the image-plane masks of the earlier run so that its "
+                 "tracks are reused (delete %s or run --force to stabilise outside the moving "
+                 "zones)", marker)
+        return True
+    return False
 
 
 def approximate_camera(ctx, width: int, height: int) -> Camera:
@@ -228,13 +271,54 @@ def approximate_camera(ctx, width: int, height: int) -> Camera:
                             dist=c.distortion_coefficients)
 
 
+def given_camera(project, width: int, height: int) -> tuple[Camera, dict]:
+    """The known camera of ``[camera] file`` (camera.json: width, height, K, dist, R, C in
+    the project CRS, optional quality keys) -> (Camera, the file's other keys). InputError
+    naming the file when it is unreadable, not a camera, in another CRS or of another image
+    size than the ``width`` x ``height`` px images."""
+    import json
+
+    path = project.camera.file
+    cam = Camera.load_json(path)
+    meta = {k: v for k, v in json.loads(path.read_text()).items() if k not in cam.to_dict()}
+    ortho = np.abs(cam.R @ cam.R.T - np.eye(3)).max()
+    if not (np.isfinite(cam.K).all() and np.isfinite(cam.R).all() and np.isfinite(cam.C).all()
+            and np.isfinite(cam.dist).all()) or ortho > 1e-6 or np.linalg.det(cam.R) < 0:
+        raise InputError("expected finite K, dist, C and a rotation matrix R (orthonormal, "
+                         "det +1)", path=path, key="camera.file")
+    if cam.K[0, 0] <= 0 or cam.K[1, 1] <= 0:
+        raise InputError(f"expected positive focal lengths in K, got {cam.K[0, 0]:g}, "
+                         f"{cam.K[1, 1]:g}", path=path, key="camera.file")
+    if (cam.width, cam.height) != (int(width), int(height)):
+        raise InputError(f"the camera is for {cam.width}x{cam.height} px images, the images "
+                         f"are {width}x{height} px; expected a camera of the images' size",
+                         path=path, key="camera.file")
+    crs = meta.get("crs")
+    if crs and crs != project.project.crs:
+        raise InputError(f"the camera is in {crs}, the project in {project.project.crs}; "
+                         "expected a camera in the project CRS", path=path, key="camera.file")
+    return cam, meta
+
+
 def load_pointcloud(ctx):
+    """The project's point cloud (LAS/LAZ or DEM + orthophoto) in the project CRS, randomly
+    subsampled (seed 0, reproducible) to ``pointcloud.max_points``; the counts go to the log
+    and to ``ctx.cache['pointcloud_counts']`` (kept, read)."""
     from .pointcloud import pointcloud_from_dem, read_pointcloud
 
     pc, crs = ctx.project.pointcloud, ctx.project.project.crs
     if pc.path is not None:
-        return read_pointcloud(pc.path, crs=pc.crs, colour=pc.colour, project_crs=crs)
-    return pointcloud_from_dem(pc.dem, pc.orthophoto, project_crs=crs, crs=pc.crs)
+        cloud = read_pointcloud(pc.path, crs=pc.crs, colour=pc.colour, project_crs=crs,
+                                max_points=pc.max_points)
+    else:
+        cloud = pointcloud_from_dem(pc.dem, pc.orthophoto, project_crs=crs,
+                                    crs=pc.crs).subsample(pc.max_points, seed=0)
+    n_read = cloud.n_source or len(cloud)
+    if len(cloud) < n_read:
+        log.info("point cloud: %d of %d points kept (pointcloud.max_points = %d, random, "
+                 "seed 0)", len(cloud), n_read, pc.max_points)
+    ctx.cache["pointcloud_counts"] = (len(cloud), n_read)
+    return cloud
 
 
 def check_camera_in_cloud(camera: Camera, cloud, *, path=None, margin_m: float = 500.0):
@@ -256,10 +340,15 @@ def stage_register(ctx):
     from .frames import read_image
     from .registration import register_camera
 
+    if ctx.project.image_plane:
+        return [], {"image_plane": True, "note": "no point cloud or DEM: results in image "
+                    "coordinates only, registration not run"}
     frames = load_frames(ctx)
     ref = reference_index(ctx, frames)
     image = read_image(frames.at[ref, "path"])
     h, w = image.shape[:2]
+    if ctx.project.camera.file is not None:
+        return _register_given(ctx, frames, ref, w, h)
     mask = image_mask(ctx, image)
     cloud = load_pointcloud(ctx)
     approx = approximate_camera(ctx, w, h)
@@ -293,7 +382,42 @@ def stage_register(ctx):
                "n_matches": int(res.n_matches), "matcher": reg.matcher,
                "focal_px": res.camera.focal_px, "centre": res.camera.C.tolist(),
                "angles_deg": list(res.camera.angles),
-               "distortion_fitted": bool(res.distortion_fitted), "n_points_cloud": int(len(cloud.xyz))}
+               "distortion_fitted": bool(res.distortion_fitted), "n_points_cloud": int(len(cloud.xyz)),
+               "n_points_read": int(ctx.cache["pointcloud_counts"][1]), "camera_source": "registered"}
+    return [cam_path, render_path], summary
+
+
+def _register_given(ctx, frames, ref, w: int, h: int):
+    """The register stage with a known camera (``[camera] file``): no matching; the cloud is
+    rendered from the given camera and camera.json is the given camera, marked
+    ``source: "given"``."""
+    from .render import render
+
+    camera, given_meta = given_camera(ctx.project, w, h)
+    cloud = load_pointcloud(ctx)
+    check_camera_in_cloud(camera, cloud, path=ctx.project.camera.file)
+    rendering = render(cloud, camera)
+    if rendering.valid.sum() < 100:
+        raise InputError(f"the point cloud is (almost) not visible from the given camera "
+                         f"({int(rendering.valid.sum())} rendered pixels); check the camera's "
+                         "pose and the point cloud's CRS", path=ctx.project.camera.file,
+                         key="camera.file")
+    keep = {k: given_meta[k] for k in ("rmse_px", "n_inliers", "distortion_fitted")
+            if k in given_meta}
+    cam_path = ctx.path("camera.json")
+    camera.save_json(cam_path, **keep, source="given",
+                     camera_file=str(ctx.project.camera.file), converged=True,
+                     reference_frame=frames.at[ref, "stem"],
+                     reference_time=str(frames.at[ref, "time"]), crs=ctx.project.project.crs)
+    render_path = ctx.path("reference_render.npz")
+    rendering.save_npz(render_path)
+    log.info("register: the camera was given (%s), not registered", ctx.project.camera.file)
+    summary = {"camera_source": "given", "camera_file": str(ctx.project.camera.file),
+               "rmse_px": keep.get("rmse_px"), "focal_px": camera.focal_px,
+               "centre": camera.C.tolist(), "angles_deg": list(camera.angles),
+               "n_points_cloud": int(len(cloud)),
+               "n_points_read": int(ctx.cache["pointcloud_counts"][1]),
+               "n_rendered_pixels": int(rendering.valid.sum())}
     return [cam_path, render_path], summary
 
 
@@ -373,27 +497,48 @@ def _grid_zones(ctx, rendering, xy: np.ndarray) -> np.ndarray:
     return np.asarray(assign_zones(p[:, 0], p[:, 1], zones), dtype=object)
 
 
+def _stable_queries(ctx, rendering, mask: np.ndarray, n_per_zone: int) -> np.ndarray:
+    """Extra queries inside each stable polygon (seen through the reference rendering and
+    the usable ``mask``), about ``n_per_zone`` each (:func:`tracking.zone_queries`) ->
+    (M, 2) reference px; none without zones or with ``n_per_zone = 0``."""
+    from .tracking import zone_queries
+    from .zones import zone_pixel_masks
+
+    zones = load_zones(ctx)
+    if zones is None or n_per_zone == 0:
+        return np.zeros((0, 2))
+    return zone_queries(zone_pixel_masks(rendering.xyz, zones), n_per_zone, usable=mask)
+
+
 def stage_track(ctx):
     from .execution import auto_threads, map_batches
     from .tracking import batch_ranges, grid_queries, patch_queries
-    from .tracking_stage import TrackBatch, _tracker, track_batch
+    from .tracking_stage import TrackBatch, _tracker, relabel_rows, track_batch
 
     cfg = ctx.project.tracking
     frames = load_frames(ctx)
     H = pd.read_parquet(ctx.path("stabilize.parquet")).sort_values("frame").reset_index(drop=True)
     Hm = H[[f"h{i}{j}" for i in range(3) for j in range(3)]].to_numpy(float).reshape(-1, 3, 3)
     h_ok = H["ok"].to_numpy(bool)
-    camera, _ = load_camera(ctx)
-    rendering = load_rendering(ctx)
     import cv2
 
     mask = cv2.imread(str(ctx.path("mask.png")), cv2.IMREAD_GRAYSCALE) > 127
-    mask &= rendering.valid | _dilate(rendering.valid)
-    grid = grid_queries(camera.width, camera.height, cfg.grid_points, mask=mask)
-    grid_zone = _grid_zones(ctx, rendering, grid)
+    image_plane = ctx.project.image_plane
+    if image_plane:  # no camera, no rendering: the grid over the usable area, no zones
+        camera = rendering = survey = None
+        grid = grid_queries(mask.shape[1], mask.shape[0], cfg.grid_points, mask=mask)
+        grid_zone = np.full(len(grid), "unassigned", dtype=object)
+    else:
+        camera, _ = load_camera(ctx)
+        rendering = load_rendering(ctx)
+        if not ctx.path(IMAGE_PLANE_MARKER).exists():  # else: the image-plane run's grid
+            mask &= rendering.valid | _dilate(rendering.valid)
+        grid = grid_queries(camera.width, camera.height, cfg.grid_points, mask=mask)
+        grid_zone = _grid_zones(ctx, rendering, grid)
+        survey = load_survey(ctx)
     stable = grid_zone == "stable"
+    stable_extra = _stable_queries(ctx, rendering, mask, cfg.stable_points)
     named = _named_points(ctx)
-    survey = load_survey(ctx)
     options = {}
     if cfg.method == "pips2":
         options = {"checkpoint": cfg.checkpoint, "device": cfg.device}
@@ -405,8 +550,11 @@ def stage_track(ctx):
     ranges = batch_ranges(len(frames), cfg.batch_frames, overlap=cfg.batch_overlap)
     jobs = []
     for b, (s0, s1) in enumerate(ranges):
-        sq = _survey_queries(ctx, camera, rendering, survey, frames.at[s0, "time"])
+        sq = (_survey_queries(ctx, camera, rendering, survey, frames.at[s0, "time"])
+              if not image_plane else pd.DataFrame(columns=["name", "x", "y"]))
         groups = [("grid", [""] * len(grid), grid)]
+        if len(stable_extra):
+            groups.append(("stable", [""] * len(stable_extra), stable_extra))
         for kind, pts in (("named", named), ("survey", sq)):
             if len(pts):
                 groups.append((kind, list(pts["name"]),
@@ -419,18 +567,32 @@ def stage_track(ctx):
             shift_correction=cfg.shift_correction))
     # incremental: a batch whose inputs are unchanged is read back from work/batches/
     cache = ctx.work / "batches"
-    keys = [_batch_key(job) for job in jobs]
-    todo = [i for i, k in enumerate(keys)
-            if ctx.force or not (cache / f"{k}.parquet").exists()]
+    plans = [_batch_plan(job, cache, ctx.force) for job in jobs]
+    todo = {}                                     # key -> job, each computed once
+    for plan in plans:
+        for key, job, _ in plan:
+            if (ctx.force or not (cache / f"{key}.parquet").exists()) and key not in todo:
+                todo[key] = job
     bar = ctx.progress(desc="track", total=len(todo))
-    computed = map_batches(track_batch, [jobs[i] for i in todo], scheduler=compute.scheduler,
+    computed = map_batches(track_batch, list(todo.values()), scheduler=compute.scheduler,
                            workers=compute.workers, threads=threads,
                            progress=lambda d, n: bar.update(1))
     bar.close()
-    for i, part in zip(todo, computed):
-        write_parquet(part, cache / f"{keys[i]}.parquet")
-    parts = [pd.read_parquet(cache / f"{k}.parquet") for k in keys]
-    for stale in set(cache.glob("*.parquet")) - {cache / f"{k}.parquet" for k in keys}:
+    for key, part in zip(todo, computed):
+        write_parquet(part, cache / f"{key}.parquet")
+    survey_parts = {plan[1][0] for plan in plans if len(plan) == 2}
+    n_grid_computed = len(set(todo) - survey_parts)
+    parts = []
+    for job, plan in zip(jobs, plans):
+        pieces = []
+        for key, _, id_offset in plan:
+            piece = pd.read_parquet(cache / f"{key}.parquet")
+            piece["track_id"] += id_offset
+            pieces.append(piece)
+        parts.append(relabel_rows(pd.concat(pieces, ignore_index=True), job.grid_zone,
+                                  job.stable, shift_correction=job.shift_correction))
+    used = {cache / f"{key}.parquet" for plan in plans for key, _, _ in plan}
+    for stale in set(cache.glob("*.parquet")) - used:
         stale.unlink()
     tracks = pd.concat(parts, ignore_index=True)
     out = ctx.path("tracks.parquet")
@@ -447,14 +609,44 @@ def stage_track(ctx):
                "fraction_tracked_through_batch": float(per_track.mean()) if len(per_track) else 0.0,
                "method": cfg.method, "n_survey_points": int(surveyed.nunique()),
                "n_stable_grid_points": int(stable.sum()),
-               "n_batches_computed": len(todo), "n_batches_reused": len(jobs) - len(todo)}
+               "n_stable_extra_points": int(len(stable_extra)),
+               "n_batches_computed": n_grid_computed,
+               "n_batches_reused": len(jobs) - n_grid_computed,
+               "n_survey_parts_computed": len(todo) - n_grid_computed,
+               "image_plane": image_plane}
+    if image_plane:
+        summary["note"] = "image-plane mode: pixel tracks only, zones and survey not placed"
     return [out], summary
 
 
+def _batch_plan(job, cache: Path, force: bool) -> list:
+    """How one batch's rows are got: [(cache key, job, track-id offset)]. Normally the batch
+    itself; when only its grid and named points are cached (tracked before the survey
+    points could be placed: an image-plane run to which a point cloud was added), that part
+    plus a job for the survey points alone (their track ids shifted to where the whole
+    batch puts them)."""
+    import dataclasses
+
+    key = _batch_key(job)
+    kinds = [k for k, _, _ in job.groups]
+    if force or "survey" not in kinds or (cache / f"{key}.parquet").exists():
+        return [(key, job, 0)]
+    base = dataclasses.replace(job, groups=[g for g in job.groups if g[0] != "survey"])
+    base_key = _batch_key(base)
+    if not (cache / f"{base_key}.parquet").exists():
+        return [(key, job, 0)]
+    survey = dataclasses.replace(
+        job, groups=[("grid", [], np.zeros((0, 2)))] + [g for g in job.groups
+                                                       if g[0] == "survey"],
+        grid_zone=np.empty(0, dtype=object), stable=np.zeros(0, bool))
+    offset = sum(len(q) for k, _, q in job.groups if k != "survey")
+    return [(base_key, base, 0), (_batch_key(survey), survey, offset)]
+
+
 def _batch_key(job) -> str:
-    """Hash of everything a tracking batch's result depends on (files, homographies,
-    queries, zones, tracker settings and algorithm version, the rows' rules, software
-    version)."""
+    """Hash of everything a tracking batch's tracked positions depend on (files,
+    homographies, queries, tracker settings and algorithm version, the rows' rules, software
+    version); not the zones, which :func:`tracking_stage.relabel_rows` applies afterwards."""
     import hashlib
     import json
 
@@ -474,9 +666,10 @@ def _batch_key(job) -> str:
         "times": [str(t) for t in job.frames["time"]],
         "kinds": [(k, list(map(str, names))) for k, names, _ in job.groups],
     }, sort_keys=True, default=str).encode())
-    for arr in [job.H, job.h_ok, job.stable] + [q for _, _, q in job.groups]:
+    for arr in [job.H, job.h_ok] + [q for _, _, q in job.groups]:
         h.update(np.ascontiguousarray(arr).tobytes())
-    h.update("|".join(map(str, job.grid_zone)).encode())
+    # not the zones (grid_zone, stable): relabel_rows applies them to the cached rows, so a
+    # batch stays valid when the zones, or the geometry that places them, change
     return h.hexdigest()[:32]
 
 
@@ -489,6 +682,8 @@ def _dilate(mask: np.ndarray, r: int = 3) -> np.ndarray:
 def stage_georeference(ctx):
     from .georeference import backproject
 
+    if ctx.project.image_plane:
+        return [], {"image_plane": True, "note": "image-plane mode: nothing to back-project"}
     tracks = pd.read_parquet(ctx.path("tracks.parquet"))
     camera, meta = load_camera(ctx)
     rendering = load_rendering(ctx)
@@ -517,6 +712,8 @@ def stage_georeference(ctx):
 def stage_kinematics(ctx):
     from .kinematics import compute_velocities
 
+    if ctx.project.image_plane:
+        return _pixel_kinematics(ctx)
     t3 = pd.read_parquet(ctx.path("tracks3d.parquet"))
     zones = load_zones(ctx)
     k = ctx.project.kinematics
@@ -526,7 +723,8 @@ def stage_kinematics(ctx):
                              outlier_rule=k.outlier_rule,
                              zones_path=ctx.project.zones.path, focal_px=camera.focal_px,
                              rmse_px=float(meta.get("rmse_px", 0.0)),
-                             max_reprojection_px=ctx.project.registration.max_reprojection_px)
+                             max_reprojection_px=ctx.project.registration.max_reprojection_px,
+                             lod_ground=k.lod_ground)
     derived = zones is None
     if kin.zones is not None and (derived or kin.settings.get("lod_zone_source") == "derived"):
         from .zones import write_zones
@@ -557,6 +755,9 @@ def stage_kinematics(ctx):
 def stage_validate(ctx):
     from .validation import validate
 
+    if ctx.project.image_plane:
+        return [], {"n_points": 0, "image_plane": True,
+                    "note": "image-plane mode: survey points cannot be placed in the image"}
     survey = load_survey(ctx)
     t3 = pd.read_parquet(ctx.path("tracks3d.parquet"))
     lod = pd.read_parquet(ctx.path("lod.parquet"))
@@ -617,6 +818,8 @@ def stage_export(ctx):
     from . import __version__
     from .export import figures, gpkg, laz, rasters, report, tables
 
+    if ctx.project.image_plane:
+        return _export_image_plane(ctx)
     p = ctx.project
     out = ctx.out
     t3 = pd.read_parquet(ctx.path("tracks3d.parquet"))
@@ -639,7 +842,8 @@ def stage_export(ctx):
                 "crs": p.project.crs, "vertical_crs": p.project.vertical_crs,
                 "lod_rule": p.kinematics.lod_rule, "tracker": p.tracking.method,
                 "registration_rmse_px": cam_meta.get("rmse_px"),
-                "matcher": cam_meta.get("matcher"), "settings": kin_meta.get("settings"),
+                "matcher": cam_meta.get("matcher"), "camera_source": _camera_source(cam_meta),
+                "settings": kin_meta.get("settings"),
                 "zones_derived": kin_meta.get("zones_derived", False)}
     outputs = []
     gp = out / "velocities.gpkg"
@@ -704,6 +908,74 @@ def _read_reference_comparison(ctx) -> pd.DataFrame:
     """The validate stage's reference series comparison (empty when none)."""
     p = ctx.path("reference_comparison.parquet")
     return pd.read_parquet(p) if p.exists() else pd.DataFrame()
+
+
+def _pixel_kinematics(ctx):
+    """Kinematics without geometry: per-interval image velocities (px/day) of the tracks."""
+    from .image_plane import pixel_velocities
+
+    pv = pixel_velocities(pd.read_parquet(ctx.path("tracks.parquet")))
+    out = ctx.path("pixel_velocities.parquet")
+    write_parquet(pv, out)
+    g = pv[pv["kind"] == "grid"]
+    summary = {"image_plane": True, "n_velocities": int(len(pv)),
+               "median_grid_v_px_per_day": float(g["v_px_per_day"].median()) if len(g) else None,
+               "p95_grid_v_px_per_day": (float(g["v_px_per_day"].quantile(0.95))
+                                         if len(g) else None)}
+    return [out], summary
+
+
+def _export_image_plane(ctx):
+    """Export of an image-plane run: the px/day table (CSV, Parquet), monthly image-plane
+    rasters, text tracks, figures and the report."""
+    from .export import figures, report, tables
+    from .export.image_plane import pixel_velocity_map, write_pixel_rasters
+    from .frames import read_image
+    from .pipeline import run_summary
+
+    p, out = ctx.project, ctx.out
+    pv = pd.read_parquet(ctx.path("pixel_velocities.parquet"))
+    tracks = pd.read_parquet(ctx.path("tracks.parquet"))
+    outputs = [tables.write_csv(out / "pixel_velocities.csv", pv)]
+    write_parquet(pv, out / "pixel_velocities.parquet")
+    outputs.append(out / "pixel_velocities.parquet")
+    frames = load_frames(ctx)
+    ref_img = read_image(frames.at[reference_index(ctx, frames), "path"])
+    h, w = ref_img.shape[:2]
+    if p.export.monthly_rasters:
+        outputs += write_pixel_rasters(out / "rasters_image", pv, w, h)
+    if p.export.text_tracks:
+        outputs += _write_text_tracks(ctx, tracks)
+    figs = []
+    if p.export.figures:
+        folder = out / "figures"
+        for fn, path, kw in (
+                (pixel_velocity_map, folder / "pixel_velocity_map.png",
+                 dict(image=ref_img, velocities=pv[pv["kind"] == "grid"])),
+                (figures.track_quicklook, folder / "tracks_quicklook.png",
+                 dict(image=ref_img, tracks=tracks[tracks["kind"] == "grid"]))):
+            try:
+                figs.append(fn(path, **kw))
+            except Exception as exc:  # a figure must never lose the run's numbers
+                log.warning("figure %s not written: %s", path.name, exc)
+        outputs += figs
+    states = {k: v for k, v in run_summary(p).items() if k != "export"}
+    if p.export.report:
+        fr, kin = states.get("frames", {}), states.get("kinematics", {})
+        summary = {"project": p.project.name,
+                   "mode": "image plane (no point cloud): results in reference-frame pixels "
+                           "per day; add [pointcloud] for metres, the tracks are reused",
+                   "frames_usable": fr.get("n_usable"), "frames_skipped": fr.get("skipped", []),
+                   "median_grid_v_px_per_day": kin.get("median_grid_v_px_per_day"),
+                   "stages": states}
+        g = pv[pv["kind"] == "grid"]
+        per_interval = (g.groupby(["t_start", "t_end"])["v_px_per_day"]
+                        .agg(["median", "count"]).reset_index()
+                        .rename(columns={"median": "median_v_px_per_day",
+                                         "count": "n_intervals"}))
+        outputs.append(Path(report.write_report(out, summary=summary, figures=figs, tables={
+            "Image velocity per interval (grid, px/day)": per_interval})))
+    return outputs, {"n_outputs": len(outputs), "image_plane": True}
 
 
 def _write_text_tracks(ctx, t3) -> list[Path]:
@@ -785,10 +1057,18 @@ def _crs_operations(project) -> list[dict]:
     return describe_transforms([s for s in srcs if s], project.project.crs)
 
 
+def _camera_source(cam_meta: dict) -> str:
+    """How the reference camera came about, in words for the report and metadata."""
+    if cam_meta.get("source") == "given":
+        return f"given ({Path(cam_meta.get('camera_file', 'camera.json')).name}), not registered"
+    return "registered"
+
+
 def _report_summary(states, cam_meta, lod, val) -> dict:
     fr = states.get("frames", {})
     kin = states.get("kinematics", {})
     return {
+        "camera_source": _camera_source(cam_meta),
         "registration_rmse_px": cam_meta.get("rmse_px"),
         "registration_inliers": cam_meta.get("n_inliers"),
         "matcher": cam_meta.get("matcher"),

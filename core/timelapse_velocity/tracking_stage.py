@@ -29,8 +29,9 @@ class TrackBatch:
     ``paths``: the S image files of the batch, ``frames``: DataFrame[frame, time] of them;
     ``H``: (S, 3, 3) raw->reference homographies, ``h_ok``: (S,) bool; ``groups``:
     [(kind, names, (N_k, 2) reference-frame query pixels)], the grid first (patch groups
-    hold patch*patch queries per point); ``grid_zone``: (N_grid,) zone label, ``stable``:
-    (N_grid,) bool.
+    hold patch*patch queries per point; a ``"stable"`` group holds single queries inside
+    the stable polygons); ``grid_zone``: (N_grid,) zone label, ``stable``: (N_grid,) bool.
+    The shift correction uses the grid's stable points and the whole ``"stable"`` group.
     """
 
     index: int
@@ -160,10 +161,12 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
     for s in range(S):
         if not job.h_ok[s]:
             flags[s] |= FLAG_UNSTABLE_FRAME
-    n_grid = len(groups[0][2])
+    # stable queries: the grid's stable points and every point of a "stable" group
+    stable = np.concatenate([job.stable if kind == "grid" else np.full(len(q), kind == "stable")
+                             for kind, _, q in groups])
     shift = np.zeros((S, 2))
-    if job.shift_correction and job.stable.sum() >= 5:
-        shift = np.nan_to_num(shift_correction(xy_ref[:, :n_grid], job.stable))
+    if job.shift_correction and stable.sum() >= 5:
+        shift = np.nan_to_num(shift_correction(xy_ref, stable))
         xy_ref = xy_ref - shift[:, None, :]
     frames = job.frames
     parts, off = [], 0
@@ -171,7 +174,7 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
         n = len(q)
         xy_k, raw_k = xy_ref[:, off:off + n], res.xy[:, off:off + n]
         qual_k, fl_k = res.quality[:, off:off + n], flags[:, off:off + n]
-        if kind != "grid":
+        if kind not in ("grid", "stable"):
             m = n // (job.patch * job.patch)
             xy_k = patch_median(xy_k, job.patch)
             raw_k = patch_median(raw_k, job.patch)
@@ -179,7 +182,8 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
             fl_k = patch_flags(fl_k, res.xy[:, off:off + n], job.patch)
         parts.append(track_rows(b, kind, names, frames, xy_k, raw_k, qual_k, fl_k,
                                  base_id=b * 1_000_000 + off, shift=shift,
-                                 zone=job.grid_zone if kind == "grid" else None))
+                                 zone=job.grid_zone if kind == "grid"
+                                 else [kind] * n if kind == "stable" else None))
         off += n
     return pd.concat(parts, ignore_index=True)
 
@@ -233,3 +237,43 @@ def _strings(values, index: np.ndarray) -> pd.Series:
     """A string column: values[index] (index (n,) int), the values converted to pandas'
     string type once each (converting n Python strings costs ~2 ms per 40,000)."""
     return pd.Series(np.asarray(list(values), dtype=object)).take(index).reset_index(drop=True)
+
+
+def relabel_rows(rows: pd.DataFrame, grid_zone: np.ndarray, stable: np.ndarray, *,
+                 shift_correction: bool = True) -> pd.DataFrame:
+    """One batch's rows (:func:`track_batch`'s, perhaps read back from the cache) with the
+    grid's zone labels ``grid_zone`` (N_grid,) and the per-frame shift correction refitted on
+    the ``stable`` (N_grid,) grid points and the batch's ``"stable"`` group: the rows :func:`track_batch` gives for these zones
+    (to ~1e-12 px). The tracker's output does not depend on the zones, so cached batches stay
+    valid when the zones, or the geometry that places them in the image, change."""
+    from .stabilize import shift_correction as fit_shift
+
+    rows = rows.copy()
+    frames = np.unique(rows["frame"].to_numpy())
+    fidx = np.searchsorted(frames, rows["frame"].to_numpy())
+    xu = rows["x"].to_numpy(float) + rows["shift_x"].to_numpy(float)  # before the correction
+    yu = rows["y"].to_numpy(float) + rows["shift_y"].to_numpy(float)
+    kind = rows["kind"].to_numpy(object)
+    grid = kind == "grid"
+    extra = kind == "stable"  # single queries inside the stable polygons: stable by definition
+    point_all = rows["point_index"].to_numpy()
+    point = point_all[grid]
+    n_grid = len(grid_zone)
+    n_extra = int(point_all[extra].max()) + 1 if extra.any() else 0
+    stable = np.concatenate([np.asarray(stable, bool), np.ones(n_extra, bool)])
+    shift = np.zeros((len(frames), 2))
+    if shift_correction and stable.sum() >= 5:
+        # the columns track_batch fits on: the grid's points, then the stable group's
+        use = grid | extra
+        col = np.where(grid, point_all, n_grid + point_all)[use]
+        xy = np.full((len(frames), n_grid + n_extra, 2), np.nan)
+        xy[fidx[use], col, 0] = xu[use]
+        xy[fidx[use], col, 1] = yu[use]
+        shift = np.nan_to_num(fit_shift(xy, stable))
+    rows["shift_x"], rows["shift_y"] = shift[fidx, 0], shift[fidx, 1]
+    rows["x"], rows["y"] = xu - shift[fidx, 0], yu - shift[fidx, 1]
+    if n_grid:
+        zone = rows["image_zone"].to_numpy(object).copy()
+        zone[grid] = np.asarray(grid_zone, dtype=object)[point]
+        rows["image_zone"] = zone
+    return rows
