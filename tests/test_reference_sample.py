@@ -22,7 +22,7 @@ from timelapse_velocity.synthetic import true_velocity_at
 pytestmark = [pytest.mark.slow, requires_sample]
 
 N_FRAMES = 6
-#: |image - reference| per reference interval, m/day (measured: <= 0.005 m/day, 3.5 %)
+#: |image - reference| per reference interval, m/day (measured: <= 0.0047 m/day, <= 3.2 %)
 TOL_M_PER_DAY = 0.01
 TOL_PCT = 6.0
 
