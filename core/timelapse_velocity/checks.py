@@ -25,6 +25,10 @@ class CheckReport:
     def fail(self, text):
         self.errors.append(text)
 
+    def notice(self, text):
+        """Information that is not a problem (shown, the check still passes)."""
+        self.lines.append(f"note  {text}")
+
 
 def _pointcloud_header(path: Path, project_crs: str, cfg_crs: str | None, colour: str):
     """(bounds (xmin, ymin, xmax, ymax) in the project CRS, n_points, crs) from a LAS header."""
@@ -95,15 +99,24 @@ def check_project(path) -> CheckReport:
         return rep
     w, h = next(iter(sizes))
     pc = project.pointcloud
+    if project.image_plane:
+        rep.notice("no [pointcloud] (nor DEM): results will be in image coordinates only "
+                   "(pixel tracks, px/day); add a point cloud later to get metres, the tracks "
+                   "are reused")
     try:
-        from .stages import approximate_camera
+        from .stages import approximate_camera, given_camera
 
         class _Ctx:  # approximate_camera only needs .project
             pass
 
         ctx = _Ctx()
         ctx.project = project
-        cam = approximate_camera(ctx, w, h)
+        if project.camera.file is not None:
+            cam, _ = given_camera(project, w, h)
+            rep.ok(f"known camera {project.camera.file.name} ({cam.width}x{cam.height} px, "
+                   f"focal {cam.focal_px:.1f} px): registration will be skipped")
+        elif not project.image_plane:
+            cam = approximate_camera(ctx, w, h)
         if pc.path is not None:
             bounds, n, src = _pointcloud_header(pc.path, project.project.crs, pc.crs, pc.colour)
             rep.ok(f"point cloud {pc.path.name}: {n} points, CRS {src}")
@@ -140,6 +153,17 @@ def check_project(path) -> CheckReport:
                             dayfirst=src.dayfirst, timezone=src.timezone or im.timezone,
                             source=src.source)
             rep.ok(f"survey {src.path.name}: {s['point_id'].nunique()} points, {len(s)} epochs")
+        except TimelapseVelocityError as exc:
+            rep.fail(str(exc))
+    for i, ref in enumerate(project.validation.reference):
+        try:
+            from .reference_series import read_reference_series
+
+            r = read_reference_series(ref.path, columns=ref.columns or None,
+                                      time_format=ref.time_format, dayfirst=ref.dayfirst,
+                                      timezone=ref.timezone or im.timezone, units=ref.units,
+                                      name=ref.name, key=f"validation.reference[{i}]")
+            rep.ok(f"reference series {ref.path.name}: {len(r)} intervals")
         except TimelapseVelocityError as exc:
             rep.fail(str(exc))
     return rep

@@ -19,6 +19,10 @@ from typing import Any
 
 from .errors import ConfigError, MissingFileError
 
+#: [kinematics] lod_ground: the LoD from tracks in ``stable`` polygons, or from all tracks
+#: outside the polygons of other zones (stable and unassigned ground alike).
+LOD_GROUNDS = ("stable", "outside_moving")
+
 # ----------------------------------------------------------------------------- sections
 
 
@@ -59,6 +63,7 @@ class CameraSection:
     distortion: str = "auto"  # "none" | "auto" | "k1k2p1p2k3"
     distortion_coefficients: tuple[float, ...] | None = None  # known k1 k2 p1 p2 k3
     crs: str | None = None  # CRS of `position` when not the project CRS
+    file: Path | None = None  # a known camera (camera.json): registration is skipped
 
     def focal_pixels(self) -> float:
         """Approximate focal length in pixels."""
@@ -74,7 +79,7 @@ class PointcloudSection:
     orthophoto: Path | None = None
     crs: str | None = None
     colour: str = "rgb"  # "rgb" | "intensity"
-    max_points: int = 30_000_000
+    max_points: int = 30_000_000  # seeded random subsample above this many points
 
 
 @dataclass(frozen=True)
@@ -93,6 +98,7 @@ class RegistrationSection:
 class TrackingSection:
     method: str = "klt"  # "klt" | "pips2"
     grid_points: int = 2000
+    stable_points: int = 300  # extra queries per stable polygon (0: none)
     batch_frames: int = 19
     batch_overlap: int = 1
     points: Path | None = None  # CSV id, x, y in reference-frame pixels
@@ -116,8 +122,27 @@ class SurveySource:
     columns: dict[str, str] = field(default_factory=dict)
     source: str | None = None  # default source label when the file has no source column
     time_format: str | None = None
-    dayfirst: bool = False
+    dayfirst: bool | None = None  # None: guessed from the dates
     timezone: str | None = None  # of naive survey times; default images.timezone
+
+
+@dataclass(frozen=True)
+class ReferenceSource:
+    """A velocity-only reference series (``[[validation.reference]]``): a time or interval
+    and a velocity per row, compared with the image velocities of ``zone`` or of the grid
+    tracks within ``radius_m`` of ``position`` (E, N, project CRS); see reference_series."""
+
+    path: Path
+    name: str | None = None  # series label; default the file's point_id column or stem
+    zone: str | None = None
+    position: tuple[float, float] | None = None
+    radius_m: float = 20.0
+    component: str = "3d"  # "3d" | "horizontal"
+    units: str = "m/day"
+    columns: dict[str, str] = field(default_factory=dict)
+    time_format: str | None = None
+    dayfirst: bool | None = None
+    timezone: str | None = None  # of naive times; default images.timezone
 
 
 @dataclass(frozen=True)
@@ -127,11 +152,12 @@ class ValidationSection:
     columns: dict[str, str] = field(default_factory=dict)
     source: str | None = None
     time_format: str | None = None
-    dayfirst: bool = False
+    dayfirst: bool | None = None  # None: guessed from the dates
     timezone: str | None = None
     tolerance_days: float = 3.5
     match: str = "nearest"  # "nearest" | "interpolate"
     extra: tuple[SurveySource, ...] = ()
+    reference: tuple[ReferenceSource, ...] = ()
 
     def sources(self) -> list[SurveySource]:
         """All survey files: the main one (if any) and the extra ones."""
@@ -147,6 +173,7 @@ class KinematicsSection:
     lod_rule: str = "p95"  # "p95" | "mean2sd" | "mad" | "mean"
     lod_k: float = 2.0
     outlier_rule: str | None = None  # None | "iqr25" | "iqr10"
+    lod_ground: str = "stable"  # "stable" | "outside_moving"
 
 
 @dataclass(frozen=True)
@@ -189,6 +216,12 @@ class Project:
     @property
     def output_dir(self) -> Path:
         return self.project.output_dir
+
+    @property
+    def image_plane(self) -> bool:
+        """True without a point cloud and without a DEM: results in image pixels only
+        (pixel tracks and px/day), no registration, back-projection or validation."""
+        return self.pointcloud.path is None and self.pointcloud.dem is None
 
     @property
     def work_dir(self) -> Path:
@@ -373,15 +406,40 @@ def _crs_text(r: _Reader, key, default=None, required=False):
     return v
 
 
+def _dayfirst(r: _Reader):
+    """``dayfirst``: true / false, or None (absent: guessed from the dates)."""
+    return r.bool("dayfirst") if r.has("dayfirst") else None
+
+
 def _survey_source(file, root, section, table) -> SurveySource:
     r = _Reader(file, section, table, root)
     src = SurveySource(
         path=r.path("path"), crs=_crs_text(r, "crs", required=True),
         columns=r.mapping("columns"), source=r.str("source"),
-        time_format=r.str("time_format"), dayfirst=r.bool("dayfirst", False),
+        time_format=r.str("time_format"), dayfirst=_dayfirst(r),
         timezone=_timezone(r, "timezone", None))
     if src.path is None:
         raise r.err("path", "expected the path of a survey file")
+    r.finish()
+    return src
+
+
+def _reference_source(file, root, section, table) -> ReferenceSource:
+    from .reference_series import COMPONENTS, VELOCITY_UNITS
+
+    r = _Reader(file, section, table, root)
+    pos = r.vector("position", 2)
+    src = ReferenceSource(
+        path=r.path("path"), name=r.str("name"), zone=r.str("zone"), position=pos,
+        radius_m=r.number("radius_m", 20.0, positive=True),
+        component=r.str("component", "3d", choices=tuple(COMPONENTS)),
+        units=r.str("units", "m/day", choices=tuple(VELOCITY_UNITS)),
+        columns=r.mapping("columns"), time_format=r.str("time_format"),
+        dayfirst=_dayfirst(r), timezone=_timezone(r, "timezone", None))
+    if src.path is None:
+        raise r.err("path", "expected the path of a reference series file")
+    if src.zone is not None and src.position is not None:
+        raise r.err("position", "give zone or position, not both")
     r.finish()
     return src
 
@@ -454,10 +512,15 @@ def load_project(path, *, check_files: bool = True) -> Project:
 
     # [camera]
     r = reader("camera")
-    if not r.has("position"):
-        raise r.err("position", "the approximate camera position [E, N, H] is required")
+    pc_table = data.get("pointcloud", {})
+    geometry = bool(pc_table.get("path") or pc_table.get("dem"))
+    camera_file = r.path("file", must_exist=ce)
+    pose_needed = geometry and camera_file is None  # registration needs a starting camera
+    if pose_needed and not r.has("position"):
+        raise r.err("position", "the approximate camera position [E, N, H] is required "
+                    "(or a known camera: file = \"camera.json\")")
     cam = CameraSection(
-        position=r.vector("position", 3),
+        position=r.vector("position", 3, (0.0, 0.0, 0.0)),
         azimuth_deg=r.number("azimuth_deg", 0.0),
         pitch_deg=r.number("pitch_deg", 0.0),
         roll_deg=r.number("roll_deg", 0.0),
@@ -467,8 +530,9 @@ def load_project(path, *, check_files: bool = True) -> Project:
         principal_point=r.vector("principal_point", 2),
         distortion=r.str("distortion", "auto", choices=("none", "auto", "k1k2p1p2k3")),
         distortion_coefficients=r.vector("distortion_coefficients", 5),
-        crs=_crs_text(r, "crs"))
-    if cam.focal_px is None and (cam.focal_length_mm is None or cam.pixel_size_um is None):
+        crs=_crs_text(r, "crs"), file=camera_file)
+    if pose_needed and cam.focal_px is None and (cam.focal_length_mm is None
+                                                 or cam.pixel_size_um is None):
         raise r.err("focal_length_mm", "give focal_px, or focal_length_mm and pixel_size_um")
     r.finish()
 
@@ -479,8 +543,9 @@ def load_project(path, *, check_files: bool = True) -> Project:
         orthophoto=r.path("orthophoto", must_exist=ce), crs=_crs_text(r, "crs"),
         colour=r.str("colour", "rgb", choices=("rgb", "intensity")),
         max_points=r.number("max_points", 30_000_000, integer=True, positive=True))
-    if pc.path is None and pc.dem is None:
-        raise r.err("path", "give a LAS/LAZ point cloud (path) or a DEM (dem) + orthophoto")
+    if "pointcloud" in data and pc.path is None and pc.dem is None:
+        raise r.err("path", "give a LAS/LAZ point cloud (path) or a DEM (dem) + orthophoto; "
+                    "leave out [pointcloud] for results in image coordinates only")
     if pc.dem is not None and pc.orthophoto is None:
         raise r.err("orthophoto", "a DEM needs an orthophoto GeoTIFF for the colours")
     r.finish()
@@ -505,6 +570,7 @@ def load_project(path, *, check_files: bool = True) -> Project:
     trk = TrackingSection(
         method=r.str("method", "klt", choices=("klt", "pips2")),
         grid_points=r.number("grid_points", 2000, integer=True, minimum=0),
+        stable_points=r.number("stable_points", 300, integer=True, minimum=0),
         batch_frames=r.number("batch_frames", 19, integer=True, minimum=2),
         batch_overlap=r.number("batch_overlap", 1, integer=True, minimum=0),
         points=r.path("points", must_exist=ce),
@@ -533,13 +599,19 @@ def load_project(path, *, check_files: bool = True) -> Project:
         raise r.err("extra", "expected [[validation.extra]] tables with path and crs")
     extra = tuple(_survey_source(file, root, f"validation.extra[{i}]", t)
                   for i, t in enumerate(extra_raw))
+    ref_raw = r.raw("reference", [])
+    if not isinstance(ref_raw, list) or not all(isinstance(t, dict) for t in ref_raw):
+        raise r.err("reference", "expected [[validation.reference]] tables with a path")
+    reference = tuple(_reference_source(file, root, f"validation.reference[{i}]", t)
+                      for i, t in enumerate(ref_raw))
     val = ValidationSection(
         path=r.path("path", must_exist=ce), crs=_crs_text(r, "crs"),
         columns=r.mapping("columns"), source=r.str("source"),
-        time_format=r.str("time_format"), dayfirst=r.bool("dayfirst", False),
+        time_format=r.str("time_format"), dayfirst=_dayfirst(r),
         timezone=_timezone(r, "timezone", None),
         tolerance_days=r.number("tolerance_days", 3.5, positive=True),
-        match=r.str("match", "nearest", choices=("nearest", "interpolate")), extra=extra)
+        match=r.str("match", "nearest", choices=("nearest", "interpolate")), extra=extra,
+        reference=reference)
     if val.path is not None and val.crs is None:
         raise r.err("crs", "the survey file's CRS is required (e.g. \"EPSG:21781\" for LV03)")
     r.finish()
@@ -549,7 +621,8 @@ def load_project(path, *, check_files: bool = True) -> Project:
     kin = KinematicsSection(
         lod_rule=r.str("lod_rule", "p95", choices=("p95", "mean2sd", "mad", "mean")),
         lod_k=r.number("lod_k", 2.0, positive=True),
-        outlier_rule=r.str("outlier_rule", None, choices=("iqr25", "iqr10")))
+        outlier_rule=r.str("outlier_rule", None, choices=("iqr25", "iqr10")),
+        lod_ground=r.str("lod_ground", "stable", choices=LOD_GROUNDS))
     r.finish()
 
     # [export]
