@@ -85,10 +85,9 @@ def test_clear_frames_subpixel_with_brightness_change():
     frames, disps = sequence(8, brightness=(3, 6))
     q, moving = clean_queries()
     calls = []
-    tracker = make_tracker("klt")
-    res = tracker.track(frames, q, progress=lambda done, total: calls.append((done, total)))
+    res = make_tracker("klt").track(frames, q, progress=lambda done, total: calls.append((done, total)))
     assert calls == [(k, 7) for k in range(1, 8)]
-    assert [row["frame"] for row in tracker.stats] == list(range(1, 8))
+    assert [row["frame"] for row in res.stats] == list(range(1, 8))
     err = _err(res, q, disps)
     assert res.xy.shape == (8, len(q), 2) and res.flags.dtype == np.uint8
     assert np.isfinite(err).mean() >= 0.9
@@ -102,18 +101,17 @@ def test_clear_frames_subpixel_with_brightness_change():
 def test_dense_fog_frame_recovered_and_interpolated():
     frames, disps = sequence(8, fog=(4,), fog_level=0.98)
     q, moving = clean_queries()
-    tracker = make_tracker("klt")
-    res = tracker.track(frames, q)
+    res = make_tracker("klt").track(frames, q)
     err = _err(res, q, disps)
     # the fog frame is unusable as a whole: flagged, filled by interpolation
     assert (res.flags[4] & FLAG_UNSTABLE_FRAME).all()
     # ... known to be after the first two passes (too few points left to reach 30 %): the
     # recoveries and template searches, whose results would be discarded, are not run
-    fog = tracker.stats[3]
+    fog = res.stats[3]
     assert fog["frame"] == 4 and fog["unstable"] and fog["n_accepted"] < 0.3 * fog["n_alive"]
     assert fog["searches_skipped"]
     assert fog["n_recovered"] == fog["n_gap_recovered"] == fog["n_redetected"] == 0
-    assert not any(row["searches_skipped"] for row in tracker.stats if row["frame"] != 4)
+    assert not any(row["searches_skipped"] for row in res.stats if row["frame"] != 4)
     assert (res.flags[4] & FLAG_INTERPOLATED).mean() >= 0.9
     assert np.nanmax(err[4]) <= 1.0
     # every textured point is found again afterwards
@@ -141,12 +139,11 @@ def test_patch_that_jumped_during_fog_found_again_by_template_search():
     q, moving = clean_queries()
     errs = {}
     for searches in (200, 0):
-        tracker = make_tracker("klt", redetect_max=searches)
-        res = tracker.track(frames, q)
+        res = make_tracker("klt", redetect_max=searches).track(frames, q)
         assert (res.flags[4] & FLAG_UNSTABLE_FRAME).all()
         errs[searches] = _err(res, q, disps)[5, moving]
         if searches:
-            assert tracker.stats[4]["n_redetected"] == moving.sum()
+            assert res.stats[4]["n_redetected"] == moving.sum()
     assert np.isfinite(errs[200]).all() and np.median(errs[200]) <= 0.05
     assert np.percentile(errs[200], 95) <= 0.2
     # without the template search the patch is lost
@@ -225,13 +222,12 @@ def test_camera_jump_followed_with_known_motion_or_found_again():
     motion = np.repeat(np.eye(3)[None], len(frames), axis=0)
     motion[:, :2, 2] = offs + np.array([0.6, -0.4])      # as from stabilisation, 0.7 px off
     for kw in ({"motion": motion}, {}):
-        tracker = make_tracker("klt")
-        res = tracker.track(frames, q, **kw)
+        res = make_tracker("klt").track(frames, q, **kw)
         err = np.linalg.norm(res.xy - truth_xy, axis=2)
         assert res.valid[2:].mean() >= 0.95               # measured 1.0
         assert np.nanmedian(err[2:]) <= 0.05              # measured 0.027 px
         # without the motion, the 29 px jump is found by the coarse template search
-        assert tracker.stats[1]["reacquired"] == (not kw)
+        assert res.stats[1]["reacquired"] == (not kw)
     # neither motion nor the search: the prediction is 29 px off and the points are lost
     blind = make_tracker("klt", global_motion=False).track(frames, q)
     assert blind.valid[2:].mean() <= 0.2                  # measured 0.0
@@ -328,3 +324,29 @@ def test_one_tracker_runs_batches_at_once():
         for a, b in zip(alone, together):
             assert np.array_equal(a.xy, b.xy, equal_nan=True)
             assert np.array_equal(a.flags, b.flags)
+            assert len(b.stats) == 15 and a.stats == b.stats   # each call's own counters
+
+
+def test_klt_options_object_keywords_and_checks():
+    """``KLTTracker(KLTOptions(...))``, keywords (as ``make_tracker`` passes them) or both
+    give the same options; bad values are refused naming the option."""
+    from timelapse_velocity.tracking.klt import DEFAULT_OPTIONS, KLTOptions, KLTTracker
+
+    assert KLTTracker().options == KLTOptions() and DEFAULT_OPTIONS["win"] == 21
+    a = KLTTracker(KLTOptions(win=25, max_gap=3))
+    b = make_tracker("klt", win=25, max_gap=3)
+    c = KLTTracker(KLTOptions(win=25), max_gap=3)
+    assert a.options == b.options == c.options
+    assert (a.options.win, a.options.max_gap, a.options.ncc_min) == (25, 3, 0.4)
+    assert KLTOptions(win=20).win == 21                    # an even window is made odd
+    for bad, key in (({"win": 1}, "win"), ({"lk_backend": "cuda"}, "lk_backend"),
+                     ({"normalize": "hist"}, "normalize"), ({"fb_max_px": 0}, "fb_max_px"),
+                     ({"min_frame_fraction": 1.5}, "min_frame_fraction"), ({"max_gap": 0}, "max_gap"),
+                     ({"threads": 2.5}, "threads")):
+        with pytest.raises(InputError, match=key) as err:
+            KLTOptions(**bad)
+        assert err.value.key == f"tracking.{key}"
+    with pytest.raises(InputError, match="no_such"):
+        KLTTracker(KLTOptions(), no_such=1)
+    with pytest.raises(InputError, match="KLTOptions"):
+        KLTTracker({"win": 25})

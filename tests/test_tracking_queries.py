@@ -117,7 +117,7 @@ def test_default_mask_banner_and_sky():
 
 def test_make_tracker_registry():
     tr = make_tracker("klt", win=25)
-    assert tr.options["win"] == 25
+    assert tr.options.win == 25
     with pytest.raises(ConfigError):
         make_tracker("nope")
     with pytest.raises(InputError):

@@ -5,7 +5,7 @@ Pixels are ``(x, y)`` = (column, row) with the origin at the centre of the top-l
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Protocol, Sequence, runtime_checkable
 
 import numpy as np
@@ -37,11 +37,17 @@ class TrackResult:
     quality: (S, N) float32 in 0..1 (normalised cross-correlation with the frame-0
         template, 0 where lost or interpolated).
     flags: (S, N) uint8 bit set of FLAG_* constants.
+    stats: the tracker's per-frame counters of this run, one dict per frame (KLT: frames
+        1..S-1, keys ``frame``, ``n_alive``, ``n_accepted``, ... see docs/tracking.md);
+        empty when the tracker keeps none.
+    seconds: wall time (s) per step of the tracker's frame loop; empty when not measured.
     """
 
     xy: np.ndarray
     quality: np.ndarray
     flags: np.ndarray
+    stats: list = field(default_factory=list, repr=False, compare=False)
+    seconds: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self):
         self.xy = np.asarray(self.xy, dtype=np.float64)

@@ -32,9 +32,11 @@ the frame-0 template clipped to 0..1 (0 where interpolated or lost).
 
 Pixels are (x, y) = (column, row), origin at the centre of the top-left pixel.
 """
+
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
@@ -43,59 +45,15 @@ from ..errors import InputError, TrackingError
 from . import coherence, lucas_kanade, similarity
 from .base import FLAG_FB_FAIL, FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAME, TrackResult
 from .brightness import normalize_frame, quarter
+from .klt_options import DEFAULT_OPTIONS, KLTOptions
 
-DEFAULT_OPTIONS: dict = {
-    "win": 21,                  # LK window (px, odd)
-    "levels": 2,                # pyramid levels above full resolution (recovery passes)
-    "lk_iterations": 8,         # LK iterations per level (stop earlier at lk_eps_px)
-    "lk_eps_px": 0.03,          # LK stops when an iteration moves the point less than this
-    "anchor_levels": 0,         # pyramid levels of the pass from frame 0 for the points seen in
-                                # frame t-1 or t-2; it starts at the prediction (own motion +
-                                # the camera's: ``motion`` of track() and global_motion)
-    "anchor_iterations": 8,     # ... LK iterations per level
-    "anchor_ncc": 0.7,          # ... accepted at once when the NCC with a template >= this
-    "anchor_jump_px": 3.0,      # ... and it moved at most this far (px) + half its own motion
-    "ncc_min": 0.4,             # accept an LK result when NCC with a template >= this (and it
-                                # agrees with its neighbours, or passed the backward check)
-    "fb_max_px": 0.75,          # forward-backward error above this -> FLAG_FB_FAIL
-    "chain_levels": 1,          # pyramid levels of the frame-to-frame LK (its backward check
-                                # runs on all ``levels``: with fewer, wrong tracks in fog pass)
-    "recover_ncc": 0.5,         # accept an LK recovery of a missing point when NCC >= this
-    "redetect_ncc": 0.6,        # accept a template re-detection when its NCC peak >= this
-    "redetect_max": 200,        # at most this many template searches per frame (the points
-                                # missing for the fewest frames first)
-    "template_half": 10,        # template = (2 half + 1)^2 px
-    "search_px": 16,            # search radius / largest jump from the prediction (px) + motion/2
-    "template_update_ncc": 0.3, # a patch becomes the "last good" template above this NCC
-    "coherence_px": 0.75,       # a low-NCC LK result is accepted when its step agrees with the
-                                # median step of its accepted neighbours within this (px)
-    "coherence_ncc_min": 0.2,   # ... and its NCC with a template is at least this (fog guard)
-    "coherence_neighbours": 8,  # neighbours (nearest in frame 0) for the coherence check
-    "coherence_radius_px": 80.0,  # neighbours farther than this (frame-0 px) are ignored
-    "global_motion": True,      # estimate each frame's global shift (camera jitter) from the
-                                # points accepted in the first pass; it predicts the others
-    "reacquire_fraction": 0.2,  # fewer confirmed in the first pass: look for a camera jump
-    "reacquire_points": 60,     # ... by template matching of this many of the most textured
-    "reacquire_px": 64,         # ... points, within this distance (px) of their prediction
-    "normalize": "local",       # "local" (mean/std), "clahe" or "none"
-    "norm_size": 15,            # box size (px, >= 12) of the local normalisation
-    "min_frame_fraction": 0.3,  # below this share of points passing, a frame is unusable
-    "min_batch_points": 50,     # smaller sets skip the LK recovery passes (template search only)
-    "recover_tries": 3,         # the LK recovery from frame 0 tries a missing point in this many
-                                # usable frames (frames flagged unstable do not count) ...
-    "redetect_tries": 0,        # ... the template search in this many (0: points lost in
-                                # unusable frames only, e.g. fog: a point the LK passes missed
-                                # in a clear frame is rarely found by it)
-    "max_gap": 4,               # give up a point missing for more frames than this (None: never)
-    "lk_backend": "numba",      # "numba": LK on pyramids built once per frame, frame 0's windows
-                                # sampled once per batch (lucas_kanade.py); "opencv":
-                                # cv2.calcOpticalFlowPyrLK (same algorithm, slower)
-    "prefetch": True,           # prepare (read, normalise, pyramid) frame t+1 in a background
-                                # thread while frame t is tracked
-    "threads": 1,               # >1: LK calls with many points are split over this many threads
-                                # (pays only on idle cores)
-    "thread_min_points": 400,   # ... when they have at least this many points
-}
+__all__ = ["DEFAULT_OPTIONS", "KLTOptions", "KLTTracker"]
+
+#: the steps of a frame whose wall time is in ``TrackResult.seconds``
+STEPS = ("normalize", "anchored", "chained", "recovered", "redetected", "commit")
+#: the per-frame counters of ``TrackResult.stats`` reset in every frame
+COUNTERS = ("n_anchored", "n_coherent", "n_chained", "n_recovered", "n_gap_recovered",
+            "n_redetected")
 
 
 class _FramePyramids:
@@ -153,29 +111,54 @@ def _subpixel_peak(res: np.ndarray) -> tuple[float, float, float]:
     return px + dx, py + dy, float(peak)
 
 
+def _inside(p: np.ndarray, w: int, h: int) -> np.ndarray:
+    """(m,) bool: positions p (m, 2) px finite and inside a w x h image."""
+    return np.isfinite(p).all(axis=1) & (p[:, 0] >= 0) & (p[:, 0] <= w - 1) \
+        & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
+
+
+def _part(ncc: tuple, keep) -> tuple:
+    """The entries ``keep`` (mask or indices) of :meth:`_Batch.best_ncc`'s (c0, cl)."""
+    return ncc[0][keep], ncc[1][keep]
+
+
 class KLTTracker:
-    """Pyramidal Lucas-Kanade tracker with re-detection; options: see ``DEFAULT_OPTIONS``."""
+    """Pyramidal Lucas-Kanade tracker with re-detection.
+
+    ``KLTTracker(KLTOptions(...))``, ``KLTTracker(win=25, ...)`` (the keyword options of
+    :class:`~.klt_options.KLTOptions`, as ``make_tracker("klt", **options)`` passes them) or
+    both (the keywords change the given options)."""
 
     #: changes whenever results change for the same inputs (cached batches are recomputed)
     version = "5"
     #: one tracker may run several batches at once in threads (each track() call keeps its
-    #: own state; the kernels release the GIL): the track stage's ``[compute] threads``
+    #: own state, a :class:`_Batch`; the kernels release the GIL): the track stage's
+    #: ``[compute] threads``
     thread_safe = True
 
-    def __init__(self, **options):
-        unknown = set(options) - set(DEFAULT_OPTIONS)
-        if unknown:
-            raise InputError(f"unknown KLT options {sorted(unknown)}; expected some of "
-                             f"{sorted(DEFAULT_OPTIONS)}", key="tracking")
-        self.options = {**DEFAULT_OPTIONS, **options}
-        self.stats: list[dict] = []
-        if self.options["lk_backend"] not in ("numba", "opencv"):
-            raise InputError(f"unknown KLT lk_backend {self.options['lk_backend']!r}; expected "
-                             "'numba' or 'opencv'", key="tracking.lk_backend")
-        if self.options["win"] % 2 == 0:
-            self.options["win"] += 1
+    def __init__(self, options: KLTOptions | None = None, /, **overrides):
+        if options is None:
+            options = KLTOptions.from_options(overrides)
+        elif not isinstance(options, KLTOptions):
+            raise InputError(f"KLTTracker: expected KLTOptions, got {type(options).__name__}",
+                             key="tracking")
+        elif overrides:
+            options = options.replace(**overrides)
+        self.options: KLTOptions = options
 
-    # -- helpers -------------------------------------------------------------------
+    def __getstate__(self):
+        # picklable for process pools / Dask: the thread pool is recreated on demand
+        state = dict(self.__dict__)
+        state.pop("_executor", None)
+        return state
+
+    def _pool(self):
+        from concurrent.futures import ThreadPoolExecutor
+
+        if getattr(self, "_executor", None) is None:
+            self._executor = ThreadPoolExecutor(max_workers=max(1, int(self.options.threads)))
+        return self._executor
+
     def _lk(self, pyr0, pyr1, p0, p1_guess, max_level=None, iterations=None, templates=None,
             patches=True):
         """LK p0 -> p1 (n, 2) px from the guess (pyr0/pyr1: :class:`~.lucas_kanade.Pyramid`
@@ -187,38 +170,38 @@ class KLTTracker:
         Large calls are split over ``threads`` threads (the kernels release the GIL; every
         point is tracked independently, so the result is identical to one call)."""
         o = self.options
-        level = o["levels"] if max_level is None else max_level
-        iters = o["lk_iterations"] if iterations is None else iterations
+        level = o.levels if max_level is None else max_level
+        iters = o.lk_iterations if iterations is None else iterations
         a = np.ascontiguousarray(p0, np.float64).reshape(-1, 2)
         b = np.ascontiguousarray(p1_guess, np.float64).reshape(-1, 2)
-        half = o["win"] // 2
-        shaped = half == o["template_half"]
+        half = o.win // 2
+        shaped = half == o.template_half
 
-        if o["lk_backend"] == "opencv":
+        if o.lk_backend == "opencv":
             import cv2
 
-            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iters, o["lk_eps_px"])
+            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iters, o.lk_eps_px)
 
             def run(sl):
                 p1, st, _ = cv2.calcOpticalFlowPyrLK(
                     pyr0.image(0), pyr1.image(0), a[sl].astype(np.float32).reshape(-1, 1, 2),
-                    b[sl].astype(np.float32).reshape(-1, 1, 2), winSize=(o["win"], o["win"]),
+                    b[sl].astype(np.float32).reshape(-1, 1, 2), winSize=(o.win, o.win),
                     maxLevel=level, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
                 return p1.reshape(-1, 2).astype(np.float64), st.reshape(-1).astype(bool), None
         elif templates is not None:
             tm, rows = templates
 
             def run(sl):
-                return tm.track(rows[sl], pyr1, b[sl], iterations=iters, eps=o["lk_eps_px"],
+                return tm.track(rows[sl], pyr1, b[sl], iterations=iters, eps=o.lk_eps_px,
                                 max_level=level, patches=patches)
         else:
             def run(sl):
                 return lucas_kanade.track(pyr0, pyr1, a[sl], b[sl], half=half, max_level=level,
-                                          iterations=iters, eps=o["lk_eps_px"], patches=patches)
+                                          iterations=iters, eps=o.lk_eps_px, patches=patches)
 
-        k = max(1, int(o["threads"]))
+        k = max(1, int(o.threads))
         n = len(a)
-        if k > 1 and n >= o["thread_min_points"]:
+        if k > 1 and n >= o.thread_min_points:
             bounds = np.linspace(0, n, k + 1).astype(int)
             parts = list(self._pool().map(run, [slice(bounds[i], bounds[i + 1]) for i in range(k)]))
         else:
@@ -234,25 +217,6 @@ class KLTTracker:
         size = 2 * half + 1
         return p1, st, patch.reshape(n, size, size)
 
-    def __getstate__(self):
-        # picklable for process pools / Dask: the thread pool is recreated on demand
-        state = dict(self.__dict__)
-        state.pop("_executor", None)
-        return state
-
-    def _pool(self):
-        from concurrent.futures import ThreadPoolExecutor
-
-        if getattr(self, "_executor", None) is None:
-            self._executor = ThreadPoolExecutor(max_workers=max(1, int(self.options["threads"])))
-        return self._executor
-
-    @staticmethod
-    def _inside(p, w, h):
-        return np.isfinite(p).all(axis=1) & (p[:, 0] >= 0) & (p[:, 0] <= w - 1) \
-            & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
-
-    # -- main ----------------------------------------------------------------------
     def track(self, frames: Sequence[np.ndarray], queries: np.ndarray, *,
               progress: Callable[[int, int], None] | None = None,
               motion: np.ndarray | None = None) -> TrackResult:
@@ -263,93 +227,109 @@ class KLTTracker:
         motion as far as known (e.g. from stabilisation); predictions follow it, so camera
         jumps beyond the LK capture range do not lose the points.
 
-        Per-frame counters of the run are left in ``self.stats`` (list of dicts), the
-        seconds spent in each step of the frame loop in ``self.seconds``.
+        The result's ``stats`` holds the per-frame counters of the run (list of dicts, one
+        per frame 1..S-1), its ``seconds`` the wall time of each step of the frame loop
+        (``STEPS``). Each call keeps its own state: calls may run at once in threads.
         """
-        opened: list[_FramePyramids] = []     # closed here, also on errors: no thread left
+        batch = _Batch(self, frames, queries, motion)
         try:
-            return self._track(frames, queries, progress, motion, opened)
+            return batch.run(progress)
         finally:
-            for pyramids in opened:
-                pyramids.close()
+            batch.close()             # no thread left, also on errors
 
-    def _track(self, frames, queries, progress, motion, opened) -> TrackResult:
-        """:meth:`track`'s work; the batch's :class:`_FramePyramids` is appended to
-        ``opened`` (a call's own list: one tracker may run several batches at once, e.g. in
-        the threads of a Dask worker)."""
-        o = self.options
-        self.stats = []
+
+@dataclass
+class _Frame:
+    """What the cascade knows about frame t while it runs (n points of the batch)."""
+
+    t: int
+    img: np.ndarray                   # normalised frame t, (H, W) uint8
+    idx_alive: np.ndarray             # (m,) points still searched for at the start of frame t
+    new_p: np.ndarray                 # (n, 2) px accepted positions (NaN elsewhere)
+    accepted: np.ndarray              # (n,) bool
+    have_patch: np.ndarray            # (n,) bool: unit_t row and NCCs of the accepted position
+    ncc0: np.ndarray                  # (n,) NCC with the frame-0 template
+    ncc_last: np.ndarray              # (n,) ... with the last-good template
+    fb_fail: np.ndarray               # (n,) bool: failed the chained pass's checks
+    unit_t: np.ndarray                # (n, size^2) float32 unit rows of frame t's patches
+    count: dict = field(default_factory=dict)   # this frame's row of TrackResult.stats
+
+    @classmethod
+    def start(cls, t: int, img: np.ndarray, alive: np.ndarray, size: int) -> "_Frame":
+        n = len(alive)
+        count = dict.fromkeys(COUNTERS, 0)
+        count["reacquired"] = count["searches_skipped"] = False
+        return cls(t=t, img=img, idx_alive=np.flatnonzero(alive),
+                   new_p=np.full((n, 2), np.nan), accepted=np.zeros(n, bool),
+                   have_patch=np.zeros(n, bool), ncc0=np.zeros(n), ncc_last=np.zeros(n),
+                   fb_fail=np.zeros(n, bool),
+                   unit_t=np.empty((n, size * size), np.float32),  # rows valid where have_patch
+                   count=count)
+
+
+class _Batch:
+    """One ``track()`` call: the batch's frames, queries and per-point state, the cascade's
+    passes as methods taking the frame's :class:`_Frame`.
+
+    Per point (n,): ``alive`` (still searched for), ``last_t`` / ``last_p`` (last frame and
+    position observed), ``vel`` (own motion per frame, px, without the camera's),
+    ``misses`` (usable frames missed since the last observation), the frame-0 and last-good
+    templates' unit rows ``z0`` / ``zl``; per frame (S,): ``shift`` (global shift vs frame 0,
+    px); ``base`` (S, n, 2): where the camera alone puts each query (``motion``)."""
+
+    def __init__(self, tracker: KLTTracker, frames, queries, motion):
+        o = self.o = tracker.options
+        self.lk = tracker._lk
+        self.pyramids = None
+        self.stats: list[dict] = []
+        self.seconds = dict.fromkeys(STEPS, 0.0)
         if len(frames) < 1:
             raise TrackingError("no frames to track")
         # frames are read when first needed (a lazily decoding sequence overlaps decoding
         # with tracking) and checked then
-        first = np.asarray(frames[0])
-        h, w = first.shape[:2]
-
-        def frame(i):
-            f = first if i == 0 else np.asarray(frames[i])
-            if f.ndim != 2 or f.dtype != np.uint8:
-                raise InputError(f"frame {i}: expected (H, W) uint8 grey, got {f.shape} {f.dtype}",
-                                 key="frames")
-            if f.shape != (h, w):
-                raise InputError(f"frame {i}: size {f.shape} differs from frame 0 {(h, w)}", key="frames")
-            return f
-
-        frame(0)
-        q = np.asarray(queries, dtype=np.float64).reshape(-1, 2)
-        s, n = len(frames), len(q)
-        xy = np.full((s, n, 2), np.nan)
-        quality = np.zeros((s, n), np.float32)
-        flags = np.zeros((s, n), np.uint8)
-        inside = self._inside(q, w, h)
-        xy[0, inside] = q[inside]
-        quality[0, inside] = 1.0
-        flags[:, ~inside] = FLAG_LOST
-        if s == 1 or n == 0:
-            return TrackResult(xy, quality, flags)
-
-        half = o["template_half"]
-
-        def prepare(t):
-            """Pyramid (all ``levels``) of normalised frame t."""
-            pyr = lucas_kanade.Pyramid(normalize_frame(frame(t), o["normalize"], o["norm_size"]))
-            pyr.image(o["levels"])
-            return pyr
-
-        pyramids = _FramePyramids(prepare, s, background=o["prefetch"])
-        opened.append(pyramids)
-        get_pyr = pyramids.__getitem__
-
-        def get_norm(t):
-            return get_pyr(t).image(0)
-
-        alive = inside.copy()                 # still worth searching for
-        last_t = np.zeros(n, int)
-        last_p = q.copy()
-        vel = np.zeros((n, 2))                # own motion per frame, without the global shift
-        shift = np.zeros((s, 2))              # global shift of each frame vs frame 0 (px)
-        size = 2 * half + 1
+        self.frames = frames
+        self.first = np.asarray(frames[0])
+        self.h, self.w = self.first.shape[:2]
+        self.frame(0)
+        q = self.q = np.asarray(queries, dtype=np.float64).reshape(-1, 2)
+        s, n = self.s, self.n = len(frames), len(q)
+        self.xy = np.full((s, n, 2), np.nan)
+        self.quality = np.zeros((s, n), np.float32)
+        self.flags = np.zeros((s, n), np.uint8)
+        inside = _inside(q, self.w, self.h)
+        self.xy[0, inside] = q[inside]
+        self.quality[0, inside] = 1.0
+        self.flags[:, ~inside] = FLAG_LOST
+        self.done = s == 1 or n == 0
+        if self.done:
+            return
+        half = self.half = o.template_half
+        size = self.size = 2 * half + 1
+        self.pyramids = _FramePyramids(self.prepare, s, background=o.prefetch)
+        self.alive = inside.copy()
+        self.last_t = np.zeros(n, int)
+        self.last_p = q.copy()
+        self.vel = np.zeros((n, 2))
+        self.shift = np.zeros((s, 2))
         # frame 0's LK windows at the queries, sampled once per pyramid level (anchored
         # passes, recoveries from frame 0)
-        frame0 = None
-        if o["lk_backend"] != "opencv":
-            frame0 = lucas_kanade.Templates(get_pyr(0), q, o["win"] // 2)
-        tmpl0 = np.zeros((n, size, size), np.float32)
-        if frame0 is not None and o["win"] // 2 == half:
-            tmpl0[inside] = frame0.T[inside].reshape(-1, size, size)
+        self.frame0 = None
+        if o.lk_backend != "opencv":
+            self.frame0 = lucas_kanade.Templates(self.pyr(0), q, o.win // 2)
+        tmpl0 = self.tmpl0 = np.zeros((n, size, size), np.float32)
+        if self.frame0 is not None and o.win // 2 == half:
+            tmpl0[inside] = self.frame0.T[inside].reshape(-1, size, size)
         else:
-            tmpl0[inside] = similarity.patches(get_norm(0), q[inside], half)
+            tmpl0[inside] = similarity.patches(self.norm(0), q[inside], half)
         # unit rows of the frame-0 and last-good templates (NCC = dot product)
-        z0 = similarity.unit_rows(tmpl0.reshape(n, -1))
-        zl = z0.copy()
-        texture = tmpl0.reshape(n, -1).std(axis=1)   # contrast of each point's template
-        misses = np.zeros(n, int)             # usable frames missed since the last observation
-        nbr = coherence.neighbours(q, 2 * o["coherence_neighbours"], o["coherence_radius_px"])
-        anchor_level = min(o["anchor_levels"], o["levels"])
-        small0 = None                         # frame 0 at 1/4 resolution (camera jumps)
-
-        # where the camera alone puts each query in each frame: motion + measured shift
-        base = np.repeat(q[None], s, axis=0)
+        self.z0 = similarity.unit_rows(tmpl0.reshape(n, -1))
+        self.zl = self.z0.copy()
+        self.texture = tmpl0.reshape(n, -1).std(axis=1)   # contrast of each point's template
+        self.misses = np.zeros(n, int)
+        self.nbr = coherence.neighbours(q, 2 * o.coherence_neighbours, o.coherence_radius_px)
+        self.anchor_level = min(o.anchor_levels, o.levels)
+        self.small0 = None                                # frame 0 at 1/4 resolution
+        self.base = np.repeat(q[None], s, axis=0)
         if motion is not None:
             from ..stabilize import apply_homography
 
@@ -357,272 +337,331 @@ class KLTTracker:
             if motion.shape != (s, 3, 3):
                 raise InputError(f"motion: expected shape {(s, 3, 3)}, got {motion.shape}", key="motion")
             base = np.stack([apply_homography(motion[t], q) for t in range(s)])
-            base = np.where(np.isfinite(base), base, q[None])
+            self.base = np.where(np.isfinite(base), base, q[None])
+        self.clock = time.perf_counter()
 
-        def camera_step(sel, t, r):
-            """(m, 2) px the camera moved points sel from frames r (m,) to frame t."""
-            return base[t, sel] + shift[t] - base[r, sel] - shift[r]
+    # -- frames ----------------------------------------------------------------------------
+    def frame(self, i: int) -> np.ndarray:
+        """Frame i, checked: (H, W) uint8 of frame 0's size."""
+        f = self.first if i == 0 else np.asarray(self.frames[i])
+        if f.ndim != 2 or f.dtype != np.uint8:
+            raise InputError(f"frame {i}: expected (H, W) uint8 grey, got {f.shape} {f.dtype}",
+                             key="frames")
+        if f.shape != (self.h, self.w):
+            raise InputError(f"frame {i}: size {f.shape} differs from frame 0 {(self.h, self.w)}",
+                             key="frames")
+        return f
 
-        def predict(sel, t):
-            """Expected position (m, 2) in frame t of points sel from their last observation."""
-            gap = (t - last_t[sel])[:, None]
-            return last_p[sel] + camera_step(sel, t, last_t[sel]) + vel[sel] * gap
+    def prepare(self, t: int) -> lucas_kanade.Pyramid:
+        """Pyramid (all ``levels``) of normalised frame t."""
+        pyr = lucas_kanade.Pyramid(normalize_frame(self.frame(t), self.o.normalize, self.o.norm_size))
+        pyr.image(self.o.levels)
+        return pyr
 
-        def best_ncc(sel, patch, pick=None):
-            """NCC of the patches patch[pick] (patch (M, h, w) or (M, h*w); pick (m,) int,
-            default all) with the frame-0 / last-good templates of points sel (m,) -> (m,)
-            the better one, and (c0, cl) for :func:`take`. The patches' unit rows go to
-            unit_t[sel] (each point's row is that of its last evaluation in frame t: the one
-            that accepted it, as an accepted point is not evaluated again)."""
-            windows = np.ascontiguousarray(patch, np.float32).reshape(len(patch), size * size)
-            pick = np.arange(len(sel)) if pick is None else pick
-            c0, cl = similarity.ncc_two(windows, np.ascontiguousarray(pick, np.int64), z0, zl,
-                                        np.ascontiguousarray(sel, np.int64), unit_t)
-            return np.maximum(c0, cl), (c0, cl)
+    def pyr(self, t: int) -> lucas_kanade.Pyramid:
+        return self.pyramids[t]
 
-        def take(sel, pos, ncc):
-            """Accept points sel at pos (m, 2) of frame t, keeping their NCCs (c0, cl) of
-            ``best_ncc`` (and their unit rows, in unit_t) for the commit."""
-            new_p[sel] = pos
-            accepted[sel] = have_patch[sel] = True
-            ncc0[sel], ncc_last[sel] = ncc[0], ncc[1]
+    def norm(self, t: int) -> np.ndarray:
+        """Normalised frame t, (H, W) uint8."""
+        return self.pyr(t).image(0)
 
-        def part(ncc, keep):
-            """The entries ``keep`` (mask or indices) of best_ncc's (c0, cl)."""
-            return ncc[0][keep], ncc[1][keep]
+    def close(self) -> None:
+        if self.pyramids is not None:
+            self.pyramids.close()
 
-        def lk_checked(sel, pyr_from, p_from, pred, far, level, min_ncc, templates=None):
-            """LK of points sel (m,) from (pyr_from, p_from (m, 2) px) to frame t, starting
-            at pred (m, 2), on ``level`` pyramid levels; kept when the point stayed inside,
-            within far (m,) px of pred, its best NCC is >= min_ncc (the least its caller
-            accepts: the costly backward LK is not run for points rejected anyway) and it
-            passes the backward LK (all ``levels``, error <= fb_max_px) -> (rows r (k,) of
-            sel kept, positions (k, 2), best NCC (k,), best_ncc's (c0, cl), failed (m,) bool:
-            lost, left, jumped or failed the backward LK)."""
-            p1, st, patch = self._lk(pyr_from, get_pyr(t), p_from, pred, level,
-                                     templates=templates)
-            r = np.flatnonzero(st & self._inside(p1, w, h)
-                               & (np.linalg.norm(p1 - pred, axis=1) <= far))
-            failed = np.ones(len(sel), bool)
-            failed[r] = False
+    def lap(self, step: str) -> None:
+        """Add the wall time since the last lap to ``seconds[step]``."""
+        now = time.perf_counter()
+        self.seconds[step] += now - self.clock
+        self.clock = now
+
+    # -- prediction and similarity ---------------------------------------------------------
+    def camera_step(self, sel, t, r):
+        """(m, 2) px the camera moved points sel from frames r (m,) to frame t."""
+        return self.base[t, sel] + self.shift[t] - self.base[r, sel] - self.shift[r]
+
+    def predict(self, sel, t):
+        """Expected position (m, 2) in frame t of points sel from their last observation."""
+        gap = (t - self.last_t[sel])[:, None]
+        return self.last_p[sel] + self.camera_step(sel, t, self.last_t[sel]) + self.vel[sel] * gap
+
+    def best_ncc(self, f: _Frame, sel, patch, pick=None):
+        """NCC of the patches patch[pick] (patch (M, h, w) or (M, h*w); pick (m,) int,
+        default all) with the frame-0 / last-good templates of points sel (m,) -> (m,)
+        the better one, and (c0, cl) for :meth:`take`. The patches' unit rows go to
+        f.unit_t[sel] (each point's row is that of its last evaluation in frame t: the one
+        that accepted it, as an accepted point is not evaluated again)."""
+        size = self.size
+        windows = np.ascontiguousarray(patch, np.float32).reshape(len(patch), size * size)
+        pick = np.arange(len(sel)) if pick is None else pick
+        c0, cl = similarity.ncc_two(windows, np.ascontiguousarray(pick, np.int64), self.z0, self.zl,
+                                    np.ascontiguousarray(sel, np.int64), f.unit_t)
+        return np.maximum(c0, cl), (c0, cl)
+
+    @staticmethod
+    def take(f: _Frame, sel, pos, ncc):
+        """Accept points sel at pos (m, 2) of frame t, keeping their NCCs (c0, cl) of
+        :meth:`best_ncc` (and their unit rows, in f.unit_t) for the commit."""
+        f.new_p[sel] = pos
+        f.accepted[sel] = f.have_patch[sel] = True
+        f.ncc0[sel], f.ncc_last[sel] = ncc[0], ncc[1]
+
+    def coherent(self, doubt, ref, step):
+        """Points ``doubt`` whose step (px) agrees with their accepted (``ref``) neighbours'
+        (:func:`~.coherence.coherent`, ``coherence_px``, ``coherence_neighbours``)."""
+        return coherence.coherent(self.nbr, doubt, ref, step, k=self.o.coherence_neighbours,
+                                  tolerance_px=self.o.coherence_px)
+
+    def lk_checked(self, f: _Frame, sel, pyr_from, p_from, pred, far, level, min_ncc,
+                   templates=None):
+        """LK of points sel (m,) from (pyr_from, p_from (m, 2) px) to frame t, starting
+        at pred (m, 2), on ``level`` pyramid levels; kept when the point stayed inside,
+        within far (m,) px of pred, its best NCC is >= min_ncc (the least its caller
+        accepts: the costly backward LK is not run for points rejected anyway) and it
+        passes the backward LK (all ``levels``, error <= fb_max_px) -> (rows r (k,) of
+        sel kept, positions (k, 2), best NCC (k,), best_ncc's (c0, cl), failed (m,) bool:
+        lost, left, jumped or failed the backward LK)."""
+        p1, st, patch = self.lk(pyr_from, self.pyr(f.t), p_from, pred, level, templates=templates)
+        r = np.flatnonzero(st & _inside(p1, self.w, self.h)
+                           & (np.linalg.norm(p1 - pred, axis=1) <= far))
+        failed = np.ones(len(sel), bool)
+        failed[r] = False
+        if patch is None:
+            c, nc = self.best_ncc(f, sel[r], similarity.patches(f.img, p1[r], self.half))
+        else:
+            c, nc = self.best_ncc(f, sel[r], patch, r)
+        similar = c >= min_ncc
+        r, c, nc = r[similar], c[similar], _part(nc, similar)
+        if len(r):
+            pb, st2, _ = self.lk(self.pyr(f.t), pyr_from, p1[r], p_from[r], self.o.levels,
+                                 patches=False)
+            fb = np.linalg.norm(pb - p_from[r], axis=1)
+            back = st2 & (fb <= self.o.fb_max_px)             # NaN error: not kept
+            failed[r[~back]] = True
+            r, c, nc = r[back], c[back], _part(nc, back)
+        return r, p1[r], c, nc, failed
+
+    # -- the frame loop --------------------------------------------------------------------
+    def run(self, progress) -> TrackResult:
+        if not self.done:
+            for t in range(1, self.s):
+                self.track_frame(t)
+                if progress is not None:
+                    progress(t, self.s - 1)
+            # points given up (missing for more than max_gap frames) have no position from
+            # then on: lost, like those still searched for
+            self.flags[~np.isfinite(self.xy).all(axis=2)] |= FLAG_LOST
+        return TrackResult(self.xy, self.quality, self.flags, stats=self.stats,
+                           seconds=self.seconds)
+
+    def track_frame(self, t: int) -> None:
+        """The cascade for frame t (``klt.py``'s docstring), committed to the batch state."""
+        alive = self.alive
+        self.clock = time.perf_counter()
+        f = _Frame.start(t, self.norm(t), alive, self.size)
+        self.lap("normalize")
+        self.shift[t] = self.shift[t - 1]     # the camera stays where it was, until measured
+        self.anchored_pass(f)
+        self.lap("anchored")
+        self.chained_pass(f)
+        self.lap("chained")
+        # a frame that stays below min_frame_fraction even if every point still searched
+        # for were found is unusable (5): the searches below would be discarded
+        pending = alive & ~f.accepted & (self.last_t < t - 1)
+        hopeless = (len(f.idx_alive) >= 10 and f.accepted[f.idx_alive].sum() + pending.sum()
+                    < self.o.min_frame_fraction * len(f.idx_alive))
+        f.count["searches_skipped"] = bool(hopeless)
+        if not hopeless:
+            self.recoveries(f)
+        self.lap("recovered")
+        if not hopeless:
+            self.redetection(f)
+        self.lap("redetected")
+        self.commit(f)
+        self.lap("commit")
+
+    def anchored_pass(self, f: _Frame) -> None:
+        """1) points seen in frame t-1 or t-2: LK straight from frame 0, starting at the
+        prediction (no drift accumulates over the batch). Accepted at once with a high NCC
+        (frame-0 or last-good template) and a short jump; with a fair NCC when seen in t-1
+        and the step agrees with the accepted neighbours'. Too few accepted: a camera jump
+        is searched for and the pass repeated."""
+        o, t, idx_alive = self.o, f.t, f.idx_alive
+        first = idx_alive[self.last_t[idx_alive] >= t - 2]
+        if not len(first):
+            return
+        gap = t - self.last_t[first]
+        limit = o.anchor_jump_px + 0.5 * np.linalg.norm(self.vel[first], axis=1) * gap
+
+        def attempt():
+            """LK from frame 0 at the predictions -> (pred, ok, LK result, NCC) of the
+            points ``first``, NCC and positions of the ``ok`` ones only."""
+            pred = self.predict(first, t)
+            pa, st, patch = self.lk(self.pyr(0), self.pyr(t), self.q[first], pred,
+                                    self.anchor_level, o.anchor_iterations,
+                                    None if self.frame0 is None else (self.frame0, first))
+            ok = st & _inside(pa, self.w, self.h) & (np.linalg.norm(pa - pred, axis=1) <= limit)
             if patch is None:
-                c, nc = best_ncc(sel[r], similarity.patches(img_t, p1[r], half))
-            else:
-                c, nc = best_ncc(sel[r], patch, r)
-            similar = c >= min_ncc
-            r, c, nc = r[similar], c[similar], part(nc, similar)
-            if len(r):
-                pb, st2, _ = self._lk(get_pyr(t), pyr_from, p1[r], p_from[r], o["levels"],
-                                      patches=False)
-                fb = np.linalg.norm(pb - p_from[r], axis=1)
-                back = st2 & (fb <= o["fb_max_px"])             # NaN error: not kept
-                failed[r[~back]] = True
-                r, c, nc = r[back], c[back], part(nc, back)
-            return r, p1[r], c, nc, failed
+                return (pred, ok, pa[ok]) + self.best_ncc(
+                    f, first[ok], similarity.patches(f.img, pa[ok], self.half))
+            return (pred, ok, pa[ok]) + self.best_ncc(f, first[ok], patch, np.flatnonzero(ok))
 
-        self.seconds = dict.fromkeys(("normalize", "anchored", "chained", "recovered",
-                                      "redetected", "commit"), 0.0)
-        clock = time.perf_counter()
+        pred, ok, pc, c, nc = attempt()
+        if o.global_motion and (c >= o.anchor_ncc).sum() < o.reacquire_fraction * len(first):
+            # most points missed: an unexpected camera jump? Find it with the most textured
+            # points at coarse resolution, then try everyone again from there
+            if self.small0 is None:
+                self.small0 = quarter(self.norm(0))
+            jump = self.camera_jump(f.img, first, pred)
+            f.count["reacquired"] = jump is not None
+            if jump is not None:
+                self.shift[t] += jump
+                pred, ok, pc, c, nc = attempt()
+        cand, gap = first[ok], gap[ok]
+        hi = c >= o.anchor_ncc
+        sel = cand[hi]
+        self.take(f, sel, pc[hi], _part(nc, hi))
+        if o.global_motion and len(sel) >= 20:
+            # the camera moved: the median residual of the confirmed points
+            self.shift[t] += np.median(pc[hi] - pred[ok][hi], axis=0)
+        fair = ~hi & (c >= o.ncc_min) & (gap == 1)
+        if fair.any() and len(sel) >= 10 and o.coherence_px:
+            doubt = cand[fair]
+            step = f.new_p - self.last_p
+            step[doubt] = pc[fair] - self.last_p[doubt]
+            good = self.coherent(doubt, f.accepted, step)
+            self.take(f, doubt[good], pc[fair][good], _part(nc, np.flatnonzero(fair)[good]))
+            f.count["n_coherent"] = int(good.sum())
+        f.count["n_anchored"] = len(sel)
 
-        def lap(step):
-            """Add the wall time since the last lap to ``self.seconds[step]``."""
-            nonlocal clock
-            now = time.perf_counter()
-            self.seconds[step] += now - clock
-            clock = now
+    def chained_pass(self, f: _Frame) -> None:
+        """2) the rest of the points seen in t-1: LK from frame t-1 (appearance close to
+        frame t), forward-backward checked, then NCC >= ncc_min or neighbour coherence."""
+        o, t, idx_alive = self.o, f.t, f.idx_alive
+        seen = idx_alive[self.last_t[idx_alive] == t - 1]
+        rest = seen[~f.accepted[seen]]
+        if not len(rest):
+            return
+        limit = o.search_px + 0.5 * np.linalg.norm(self.vel[rest], axis=1)
+        least = min(o.ncc_min, o.coherence_ncc_min if o.coherence_px else 1.0)
+        r, pc, c, nc, failed = self.lk_checked(f, rest, self.pyr(t - 1), self.last_p[rest],
+                                               self.predict(rest, t), limit,
+                                               min(o.chain_levels, o.levels), least)
+        f.fb_fail[rest[failed]] = True
+        cand = rest[r]
+        if not len(cand):
+            return
+        good = c >= o.ncc_min
+        self.take(f, cand[good], pc[good], _part(nc, good))
+        f.count["n_chained"] = int(good.sum())
+        doubt = ~good & (c >= o.coherence_ncc_min)
+        if doubt.any() and o.coherence_px and f.accepted.sum() >= 10:
+            step = f.new_p - self.last_p
+            step[cand[doubt]] = pc[doubt] - self.last_p[cand[doubt]]
+            more = np.zeros(len(cand), bool)
+            more[doubt] = self.coherent(cand[doubt], f.accepted, step)
+            self.take(f, cand[more], pc[more], _part(nc, more))
+            f.count["n_coherent"] += int(more.sum())
 
-        for t in range(1, s):
-            idx_alive = np.flatnonzero(alive)
-            new_p = np.full((n, 2), np.nan)
-            accepted = np.zeros(n, bool)
-            have_patch = np.zeros(n, bool)
-            ncc0 = np.zeros(n)                # NCC with the frame-0 template
-            ncc_last = np.zeros(n)            # ... with the last-good template
-            fb_fail = np.zeros(n, bool)
-            clock = time.perf_counter()
-            img_t = get_norm(t)
-            lap("normalize")
-            unit_t = np.empty((n, size * size), np.float32)   # rows valid where have_patch
-            count = dict.fromkeys(("n_anchored", "n_coherent", "n_chained", "n_recovered",
-                                   "n_gap_recovered", "n_redetected"), 0)
-            count["reacquired"] = count["searches_skipped"] = False
-            shift[t] = shift[t - 1]           # the camera stays where it was, until measured
-            # 1) points seen in frame t-1 or t-2: LK straight from frame 0, starting at the
-            #    prediction (no drift accumulates over the batch). Accepted at once with a
-            #    high NCC (frame-0 or last-good template) and a short jump; with a fair NCC
-            #    when seen in t-1 and the step agrees with the accepted neighbours'.
-            seen = idx_alive[last_t[idx_alive] == t - 1]
-            first = idx_alive[last_t[idx_alive] >= t - 2]
-            if len(first):
-                gap = t - last_t[first]
-                limit = o["anchor_jump_px"] + 0.5 * np.linalg.norm(vel[first], axis=1) * gap
+    def recover(self, f: _Frame, miss, pyr_from, p_from, far, templates=None) -> int:
+        """LK of points miss from (pyr_from, p_from) to their predictions in frame t,
+        checked (:meth:`lk_checked`, jump <= ``far`` px, NCC >= recover_ncc) -> how many
+        were accepted. ``templates``: see :meth:`KLTTracker._lk`."""
+        o = self.o
+        r, p1, c, nc, _ = self.lk_checked(f, miss, pyr_from, p_from, self.predict(miss, f.t), far,
+                                          o.levels, o.recover_ncc, templates)
+        good = c >= o.recover_ncc
+        self.take(f, miss[r][good], p1[good], _part(nc, good))
+        return int(good.sum())
 
-                def first_pass():
-                    """LK from frame 0 at the predictions -> (pred, ok, LK result, NCC) of
-                    the points ``first``, NCC and positions of the ``ok`` ones only."""
-                    pred = predict(first, t)
-                    pa, st, patch = self._lk(get_pyr(0), get_pyr(t), q[first], pred, anchor_level,
-                                             o["anchor_iterations"],
-                                             None if frame0 is None else (frame0, first))
-                    ok = st & self._inside(pa, w, h) & (np.linalg.norm(pa - pred, axis=1) <= limit)
-                    if patch is None:
-                        return (pred, ok, pa[ok]) + best_ncc(
-                            first[ok], similarity.patches(img_t, pa[ok], half))
-                    return (pred, ok, pa[ok]) + best_ncc(first[ok], patch, np.flatnonzero(ok))
+    def recoveries(self, f: _Frame) -> None:
+        """3) points missing since an earlier frame (fog, occlusion): LK from frame 0 on
+        the whole pyramid at the prediction; 3b) missing in frame t-1 only, appearance
+        changed since frame 0: LK from t-2; both forward-backward and NCC checked."""
+        o, t, alive, last_t, vel = self.o, f.t, self.alive, self.last_t, self.vel
+        miss = np.flatnonzero(alive & (self.misses <= o.recover_tries) & ~f.accepted
+                              & (last_t < t - 1))
+        if len(miss) >= o.min_batch_points:
+            far = o.search_px + 0.5 * np.linalg.norm(vel[miss], axis=1) * (t - last_t[miss])
+            f.count["n_recovered"] = self.recover(
+                f, miss, self.pyr(0), self.q[miss], far,
+                None if self.frame0 is None else (self.frame0, miss))
+        miss = np.flatnonzero(alive & (self.misses <= 1) & ~f.accepted & (last_t == t - 2))
+        if len(miss) >= o.min_batch_points:
+            far = o.search_px + np.linalg.norm(vel[miss], axis=1)
+            f.count["n_gap_recovered"] = self.recover(f, miss, self.pyr(t - 2), self.last_p[miss], far)
 
-                pred, ok, pc, c, nc = first_pass()
-                if o["global_motion"] and (c >= o["anchor_ncc"]).sum() < o["reacquire_fraction"] * len(first):
-                    # most points missed: an unexpected camera jump? Find it with the most
-                    # textured points at coarse resolution, then try everyone again from there
-                    if small0 is None:
-                        small0 = quarter(get_norm(0))
-                    jump = self._camera_jump(small0, img_t, q, first, pred, texture)
-                    count["reacquired"] = jump is not None
-                    if jump is not None:
-                        shift[t] += jump
-                        pred, ok, pc, c, nc = first_pass()
-                cand, gap = first[ok], gap[ok]
-                hi = c >= o["anchor_ncc"]
-                sel = cand[hi]
-                take(sel, pc[hi], part(nc, hi))
-                if o["global_motion"] and len(sel) >= 20:
-                    # the camera moved: the median residual of the confirmed points
-                    shift[t] += np.median(pc[hi] - pred[ok][hi], axis=0)
-                fair = ~hi & (c >= o["ncc_min"]) & (gap == 1)
-                if fair.any() and len(sel) >= 10 and o["coherence_px"]:
-                    doubt = cand[fair]
-                    step = new_p - last_p
-                    step[doubt] = pc[fair] - last_p[doubt]
-                    good = self._coherent(nbr, doubt, accepted, step)
-                    take(doubt[good], pc[fair][good], part(nc, np.flatnonzero(fair)[good]))
-                    count["n_coherent"] = int(good.sum())
-                count["n_anchored"] = len(sel)
-            lap("anchored")
-            # 2) the rest of them: LK from frame t-1 (appearance close to frame t),
-            #    forward-backward checked, then NCC >= ncc_min or neighbour coherence
-            rest = seen[~accepted[seen]]
-            if len(rest):
-                limit = o["search_px"] + 0.5 * np.linalg.norm(vel[rest], axis=1)
-                least = min(o["ncc_min"], o["coherence_ncc_min"] if o["coherence_px"] else 1.0)
-                r, pc, c, nc, failed = lk_checked(rest, get_pyr(t - 1), last_p[rest],
-                                                  predict(rest, t), limit,
-                                                  min(o["chain_levels"], o["levels"]), least)
-                fb_fail[rest[failed]] = True
-                cand = rest[r]
-                if len(cand):
-                    good = c >= o["ncc_min"]
-                    take(cand[good], pc[good], part(nc, good))
-                    count["n_chained"] = int(good.sum())
-                    doubt = ~good & (c >= o["coherence_ncc_min"])
-                    if doubt.any() and o["coherence_px"] and accepted.sum() >= 10:
-                        step = new_p - last_p
-                        step[cand[doubt]] = pc[doubt] - last_p[cand[doubt]]
-                        more = np.zeros(len(cand), bool)
-                        more[doubt] = self._coherent(nbr, cand[doubt], accepted, step)
-                        take(cand[more], pc[more], part(nc, more))
-                        count["n_coherent"] += int(more.sum())
-            lap("chained")
-            # a frame that stays below min_frame_fraction even if every point still searched
-            # for were found is unusable (5): the searches below would be discarded
-            pending = alive & ~accepted & (last_t < t - 1)
-            hopeless = (len(idx_alive) >= 10 and accepted[idx_alive].sum() + pending.sum()
-                        < o["min_frame_fraction"] * len(idx_alive))
-            count["searches_skipped"] = bool(hopeless)
-            # 3) points missing since an earlier frame (fog, occlusion): LK from frame 0
-            #    on the whole pyramid at the prediction, forward-backward and NCC checked
+    def redetection(self, f: _Frame) -> None:
+        """4) template re-detection (frame-0 and last-good templates) of points missing
+        since an earlier frame, in a window around the prediction; by default only for
+        points lost in unusable frames (``redetect_tries``): in a clear frame it rarely
+        finds what the LK passes missed."""
+        o, t = self.o, f.t
+        lost = np.flatnonzero(self.alive & (self.misses <= o.redetect_tries) & ~f.accepted
+                              & (self.last_t < t - 1))
+        if not len(lost):
+            return
+        lost = lost[np.argsort(t - self.last_t[lost], kind="stable")][:o.redetect_max]
+        found, cand = self.redetect(f, lost, self.predict(lost, t))
+        sel = lost[found]
+        f.new_p[sel] = cand[found]
+        f.accepted[sel] = True
+        f.count["n_redetected"] = len(sel)
 
-            def recover(miss, pyr_from, p_from, far, templates=None):
-                """LK of points miss from (pyr_from, p_from) to their predictions in frame
-                t, checked (``lk_checked``, jump <= ``far`` px, NCC >= recover_ncc) -> how
-                many were accepted. ``templates``: see :meth:`_lk`."""
-                r, p1, c, nc, _ = lk_checked(miss, pyr_from, p_from, predict(miss, t), far,
-                                             o["levels"], o["recover_ncc"], templates)
-                good = c >= o["recover_ncc"]
-                take(miss[r][good], p1[good], part(nc, good))
-                return int(good.sum())
+    def commit(self, f: _Frame) -> None:
+        """5) a frame where too few points pass is unusable as a whole; 6) commit the
+        accepted points, interpolate the frames they missed, update motion and templates."""
+        o, t, accepted, idx_alive = self.o, f.t, f.accepted, f.idx_alive
+        xy, flags, last_t, last_p = self.xy, self.flags, self.last_t, self.last_p
+        idx = np.flatnonzero(accepted)
+        slow = idx[~f.have_patch[idx]]      # re-detected: no patch sampled yet
+        if len(slow):
+            patch = similarity.patches(f.img, f.new_p[slow], self.half)
+            self.take(f, slow, f.new_p[slow], self.best_ncc(f, slow, patch)[1])
+        n_alive = max(len(idx_alive), 1)
+        unstable = len(idx_alive) >= 10 and accepted[idx_alive].sum() < o.min_frame_fraction * n_alive
+        self.stats.append({"frame": t, "n_alive": len(idx_alive), **f.count,
+                           "n_accepted": int(accepted.sum()),
+                           "shift_x": float(self.shift[t, 0]), "shift_y": float(self.shift[t, 1]),
+                           "unstable": bool(unstable)})
+        if unstable:
+            accepted[:] = False
+            flags[t] |= FLAG_UNSTABLE_FRAME
+            self.shift[t] = self.shift[t - 1]
+        flags[t, f.fb_fail] |= FLAG_FB_FAIL
+        idx = np.flatnonzero(accepted)
+        if len(idx):
+            r = last_t[idx]
+            new_p = f.new_p
+            xy[t, idx] = new_p[idx]
+            self.quality[t, idx] = np.clip(f.ncc0[idx], 0, 1)
+            gap = t - r
+            for g in np.unique(gap[gap > 1]):
+                sel = idx[gap == g]
+                r0 = t - g
+                for k in range(1, g):
+                    a = k / g
+                    xy[r0 + k, sel] = (1 - a) * last_p[sel] + a * new_p[sel]
+                    flags[r0 + k, sel] |= FLAG_INTERPOLATED
+                    flags[r0 + k, sel] &= np.uint8(~FLAG_LOST & 0xFF)
+            self.vel[idx] = (new_p[idx] - last_p[idx] - self.camera_step(idx, t, r)) / gap[:, None]
+            last_t[idx] = t
+            last_p[idx] = new_p[idx]
+            # the last-good template follows slow appearance change (moving, deforming
+            # ground); patches of degraded frames (fog) correlate poorly and are not kept
+            upd = idx[np.maximum(f.ncc0[idx], f.ncc_last[idx]) >= o.template_update_ncc]
+            similarity.copy_rows(self.zl, upd, f.unit_t, upd)
+        missed = self.alive & ~accepted
+        flags[t, missed] |= FLAG_LOST   # provisional; cleared if interpolated later
+        self.misses[accepted] = 0
+        if not unstable:
+            self.misses[missed] += 1
+        if o.max_gap is not None:
+            self.alive &= (t - last_t) <= o.max_gap
+        self.pyramids.keep({0, t - 1, t})      # free the frames no longer referenced
 
-            miss = np.flatnonzero(alive & (misses <= o["recover_tries"]) & ~accepted
-                                  & (last_t < t - 1))
-            if len(miss) >= o["min_batch_points"] and not hopeless:
-                far = o["search_px"] + 0.5 * np.linalg.norm(vel[miss], axis=1) * (t - last_t[miss])
-                count["n_recovered"] = recover(miss, get_pyr(0), q[miss], far,
-                                               None if frame0 is None else (frame0, miss))
-            # 3b) missing in frame t-1 only, appearance changed since frame 0: LK from t-2
-            miss = np.flatnonzero(alive & (misses <= 1) & ~accepted & (last_t == t - 2))
-            if len(miss) >= o["min_batch_points"] and not hopeless:
-                far = o["search_px"] + np.linalg.norm(vel[miss], axis=1)
-                count["n_gap_recovered"] = recover(miss, get_pyr(t - 2), last_p[miss], far)
-            lap("recovered")
-            # 4) template re-detection (frame-0 and last-good templates) of points missing
-            #    since an earlier frame, in a window around the prediction; by default only
-            #    for points lost in unusable frames (``redetect_tries``): in a clear frame it
-            #    rarely finds what the LK passes missed
-            lost = np.flatnonzero(alive & (misses <= o["redetect_tries"]) & ~accepted & (last_t < t - 1))
-            if len(lost) and not hopeless:
-                lost = lost[np.argsort(t - last_t[lost], kind="stable")][:o["redetect_max"]]
-                found, cand = self._redetect(lost, t, img_t, last_t, predict(lost, t), vel,
-                                             tmpl0, zl.reshape(n, size, size), w, h)
-                sel = lost[found]
-                new_p[sel] = cand[found]
-                accepted[sel] = True
-                count["n_redetected"] = len(sel)
-            lap("redetected")
-            idx = np.flatnonzero(accepted)
-            slow = idx[~have_patch[idx]]      # re-detected: no patch sampled yet
-            if len(slow):
-                patch = similarity.patches(img_t, new_p[slow], half)
-                take(slow, new_p[slow], best_ncc(slow, patch)[1])
-            # 5) a frame where too few points pass is unusable as a whole
-            n_alive = max(len(idx_alive), 1)
-            unstable = len(idx_alive) >= 10 and accepted[idx_alive].sum() < o["min_frame_fraction"] * n_alive
-            self.stats.append({"frame": t, "n_alive": len(idx_alive), **count,
-                               "n_accepted": int(accepted.sum()),
-                               "shift_x": float(shift[t, 0]), "shift_y": float(shift[t, 1]),
-                               "unstable": bool(unstable)})
-            if unstable:
-                accepted[:] = False
-                flags[t] |= FLAG_UNSTABLE_FRAME
-                shift[t] = shift[t - 1]
-            flags[t, fb_fail] |= FLAG_FB_FAIL
-            # 6) commit accepted points, interpolate the frames they missed
-            idx = np.flatnonzero(accepted)
-            if len(idx):
-                r = last_t[idx]
-                xy[t, idx] = new_p[idx]
-                quality[t, idx] = np.clip(ncc0[idx], 0, 1)
-                gap = t - r
-                for g in np.unique(gap[gap > 1]):
-                    sel = idx[gap == g]
-                    r0 = t - g
-                    for k in range(1, g):
-                        a = k / g
-                        xy[r0 + k, sel] = (1 - a) * last_p[sel] + a * new_p[sel]
-                        flags[r0 + k, sel] |= FLAG_INTERPOLATED
-                        flags[r0 + k, sel] &= np.uint8(~FLAG_LOST & 0xFF)
-                vel[idx] = (new_p[idx] - last_p[idx] - camera_step(idx, t, r)) / gap[:, None]
-                last_t[idx] = t
-                last_p[idx] = new_p[idx]
-                # the last-good template follows slow appearance change (moving, deforming
-                # ground); patches of degraded frames (fog) correlate poorly and are not kept
-                upd = idx[np.maximum(ncc0[idx], ncc_last[idx]) >= o["template_update_ncc"]]
-                similarity.copy_rows(zl, upd, unit_t, upd)
-            missed = alive & ~accepted
-            flags[t, missed] |= FLAG_LOST   # provisional; cleared if interpolated later
-            misses[accepted] = 0
-            if not unstable:
-                misses[missed] += 1
-            if o["max_gap"] is not None:
-                alive &= (t - last_t) <= o["max_gap"]
-            pyramids.keep({0, t - 1, t})      # free the frames no longer referenced
-            lap("commit")
-            if progress is not None:
-                progress(t, s - 1)
-        # points given up (missing for more than max_gap frames) have no position from then
-        # on: lost, like those still searched for
-        flags[~np.isfinite(xy).all(axis=2)] |= FLAG_LOST
-        return TrackResult(xy, quality, flags)
-
-    def _camera_jump(self, small0, img_t, q, idx, pred, texture):
+    # -- template matching -----------------------------------------------------------------
+    def camera_jump(self, img_t, idx, pred):
         """Global shift (2,) px to add to the predictions pred (m, 2) of points idx: template
         matching of the ``reacquire_points`` most textured of them at 1/4 resolution
         (small0: frame 0 at that resolution, :func:`~.brightness.quarter`; 9 x 9 coarse px
@@ -630,12 +669,12 @@ class KLTTracker:
         peak and agree within 1 coarse px."""
         import cv2
 
-        o = self.options
+        o, q, small0 = self.o, self.q, self.small0
         f = 4
         small_t = quarter(img_t)
         sh, sw = small0.shape
-        r, rad = 4, int(np.ceil(o["reacquire_px"] / f))
-        order = np.argsort(-texture[idx], kind="stable")[:o["reacquire_points"]]
+        r, rad = 4, int(np.ceil(o.reacquire_px / f))
+        order = np.argsort(-self.texture[idx], kind="stable")[:o.reacquire_points]
         found = []
         for j in order:
             (x0, y0), (xp, yp) = np.rint((q[idx[j]] + 0.5) / f - 0.5).astype(int), \
@@ -648,7 +687,7 @@ class KLTTracker:
             tmpl = small0[y0 - r:y0 + r + 1, x0 - r:x0 + r + 1]
             res = cv2.matchTemplate(small_t[ya:yb, xa:xb], tmpl, cv2.TM_CCOEFF_NORMED)
             _, peak, _, (px, py) = cv2.minMaxLoc(res)
-            if peak >= o["redetect_ncc"]:
+            if peak >= o.redetect_ncc:
                 found.append((px - rad, py - rad))
         if len(found) < 10:
             return None
@@ -658,20 +697,16 @@ class KLTTracker:
             return None
         return jump * f
 
-    def _coherent(self, nbr, doubt, ref, step):
-        """Points ``doubt`` whose step (px) agrees with their accepted (``ref``) neighbours'
-        (:func:`~.coherence.coherent`, ``coherence_px``, ``coherence_neighbours``)."""
-        o = self.options
-        return coherence.coherent(nbr, doubt, ref, step, k=o["coherence_neighbours"],
-                                  tolerance_px=o["coherence_px"])
-
-    def _redetect(self, idx, t, img_t, last_t, pred, vel, tmpl0, tmpl_last, w, h):
+    def redetect(self, f: _Frame, idx, pred):
         """Template search in frame t for points idx around their predictions pred (n, 2)
-        -> (found (n,) bool, positions (n, 2))."""
+        (frame-0 and, once observed after frame 0, last-good templates) -> (found (n,)
+        bool, positions (n, 2))."""
         import cv2
 
-        o = self.options
-        half = o["template_half"]
+        o, t, img_t, w, h = self.o, f.t, f.img, self.w, self.h
+        last_t, vel, tmpl0 = self.last_t, self.vel, self.tmpl0
+        tmpl_last = self.zl.reshape(self.n, self.size, self.size)
+        half = o.template_half
         n = len(idx)
         found = np.zeros(n, bool)
         cand = np.full((n, 2), np.nan)
@@ -679,7 +714,7 @@ class KLTTracker:
         for j, i in enumerate(idx):
             if not np.isfinite(pred[j]).all():
                 continue
-            radius = int(np.ceil(o["search_px"] + 0.5 * np.linalg.norm(vel[i]) * gaps[j]))
+            radius = int(np.ceil(o.search_px + 0.5 * np.linalg.norm(vel[i]) * gaps[j]))
             cx, cy = int(round(pred[j, 0])), int(round(pred[j, 1]))
             x0, x1 = max(cx - radius - half, 0), min(cx + radius + half + 1, w)
             y0, y1 = max(cy - radius - half, 0), min(cy + radius + half + 1, h)
@@ -693,11 +728,11 @@ class KLTTracker:
                 peak = float(res.max())
                 if peak > best_peak:
                     best_res, best_peak = res, peak
-            if best_peak < o["redetect_ncc"]:
+            if best_peak < o.redetect_ncc:
                 continue
             px, py, peak = _subpixel_peak(best_res)
             best = (x0 + px + half, y0 + py + half, peak)
-            if best[2] >= o["redetect_ncc"]:
+            if best[2] >= o.redetect_ncc:
                 found[j] = True
                 cand[j] = best[:2]
         found &= (cand[:, 0] >= 0) & (cand[:, 0] <= w - 1) & (cand[:, 1] >= 0) & (cand[:, 1] <= h - 1)
