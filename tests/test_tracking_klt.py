@@ -350,3 +350,23 @@ def test_klt_options_object_keywords_and_checks():
         KLTTracker(KLTOptions(), no_such=1)
     with pytest.raises(InputError, match="KLTOptions"):
         KLTTracker({"win": 25})
+
+
+def test_unusable_frames_treated_as_absent():
+    """Two dense fog frames in a row (4, 5): in frame 6 the points last seen in frame 3 are
+    followed by the anchored and chained passes from frame 3 (the last usable frame), as if
+    the fog frames were not there, not left to the recoveries from frame 0; frames 4-5 are
+    interpolated."""
+    frames, disps = sequence(9, fog=(4, 5), fog_level=0.98)
+    q, moving = clean_queries()
+    res = make_tracker("klt").track(frames, q)
+    assert (res.flags[4:6] & FLAG_UNSTABLE_FRAME).all()
+    after = res.stats[5]
+    assert after["frame"] == 6 and not after["unstable"]
+    assert after["n_anchored"] + after["n_chained"] + after["n_coherent"] >= 0.9 * after["n_alive"]
+    assert after["n_recovered"] == 0                  # before: every point, from frame 0
+    err = _err(res, q, disps)
+    assert np.isfinite(err[6:]).mean() >= 0.95
+    assert np.nanmedian(err[6:, moving]) <= 0.1 and np.nanmedian(err[6:, ~moving]) <= 0.1
+    assert (res.flags[4:6] & FLAG_INTERPOLATED).mean() >= 0.9
+    assert np.nanmax(err[4:6]) <= 1.5                 # the patch moves 0.84 px a frame

@@ -8,6 +8,8 @@ tracked (``prefetch``); frame 0's LK windows at the queries are sampled once per
 pyramid level (anchored passes, recoveries from frame 0). Predictions follow the camera
 (``motion`` from stabilisation, plus each frame's residual global shift measured on the
 points confirmed first) and each point's own motion.
+Below, "t-1" and "t-2" are the last two usable frames before t: a frame found unusable (4)
+is treated as absent, so the points seen before it are chained from there.
 Per frame t, a cascade - one cheap pass settles most points, the checks run on the rest:
 1. anchored pass, points seen in t-1 or t-2: LK from frame 0 at full resolution from the
    prediction; accepted with NCC >= ``anchor_ncc`` against the frame-0 or last-good
@@ -15,10 +17,12 @@ Per frame t, a cascade - one cheap pass settles most points, the checks run on t
    agrees with the median step of the nearest accepted neighbours (``coherence_px``).
    When fewer than ``reacquire_fraction`` pass, a camera jump is searched for by template
    matching at 1/4 resolution and the pass repeated;
-2. chained pass, the rest seen in t-1: LK t-1 -> t, NCC >= ``ncc_min`` or neighbour
-   coherence (NCC >= ``coherence_ncc_min``: snow dusting, shadows), and - only for points
-   that pass the NCC - forward-backward error <= ``fb_max_px`` (else FLAG_FB_FAIL);
-3. recoveries of points missing since an earlier frame: LK from frame 0 on the whole
+2. chained pass, the rest seen in t-1: LK t-1 -> t, NCC >= ``ncc_min`` (``recover_ncc``
+   when unusable frames lie between t-1 and t) or neighbour coherence (NCC >=
+   ``coherence_ncc_min``: snow dusting, shadows), and - only for points that pass the
+   NCC - forward-backward error <= ``fb_max_px`` (else FLAG_FB_FAIL);
+3. recoveries of points not observed in the frame just before t (missing, or last seen
+   before an unusable frame): LK from frame 0 on the whole
    pyramid (``recover_tries`` usable frames per point, at least ``min_batch_points``
    points), LK from t-2, template matching (TM_CCOEFF_NORMED, frame-0 and last-good
    templates, sub-pixel peak) for points lost in unusable frames; a point missing for more
@@ -130,7 +134,7 @@ class KLTTracker:
     both (the keywords change the given options)."""
 
     #: changes whenever results change for the same inputs (cached batches are recomputed)
-    version = "5"
+    version = "6"
     #: one tracker may run several batches at once in threads (each track() call keeps its
     #: own state, a :class:`_Batch`; the kernels release the GIL): the track stage's
     #: ``[compute] threads``
@@ -243,6 +247,8 @@ class _Frame:
     """What the cascade knows about frame t while it runs (n points of the batch)."""
 
     t: int
+    prev: int                         # the last usable frame before t (t-1 unless unusable)
+    prev2: int                        # the usable frame before that (-1: none)
     img: np.ndarray                   # normalised frame t, (H, W) uint8
     idx_alive: np.ndarray             # (m,) points still searched for at the start of frame t
     new_p: np.ndarray                 # (n, 2) px accepted positions (NaN elsewhere)
@@ -255,11 +261,14 @@ class _Frame:
     count: dict = field(default_factory=dict)   # this frame's row of TrackResult.stats
 
     @classmethod
-    def start(cls, t: int, img: np.ndarray, alive: np.ndarray, size: int) -> "_Frame":
+    def start(cls, t: int, usable: list, img: np.ndarray, alive: np.ndarray,
+              size: int) -> "_Frame":
+        """Frame t's empty state; usable: the usable frames before t, in order."""
         n = len(alive)
         count = dict.fromkeys(COUNTERS, 0)
         count["reacquired"] = count["searches_skipped"] = False
-        return cls(t=t, img=img, idx_alive=np.flatnonzero(alive),
+        return cls(t=t, prev=usable[-1], prev2=usable[-2] if len(usable) > 1 else -1,
+                   img=img, idx_alive=np.flatnonzero(alive),
                    new_p=np.full((n, 2), np.nan), accepted=np.zeros(n, bool),
                    have_patch=np.zeros(n, bool), ncc0=np.zeros(n), ncc_last=np.zeros(n),
                    fb_fail=np.zeros(n, bool),
@@ -311,6 +320,7 @@ class _Batch:
         self.last_p = q.copy()
         self.vel = np.zeros((n, 2))
         self.shift = np.zeros((s, 2))
+        self.usable = [0]             # frames not flagged unusable so far
         # frame 0's LK windows at the queries, sampled once per pyramid level (anchored
         # passes, recoveries from frame 0)
         self.frame0 = None
@@ -458,7 +468,7 @@ class _Batch:
         """The cascade for frame t (``klt.py``'s docstring), committed to the batch state."""
         alive = self.alive
         self.clock = time.perf_counter()
-        f = _Frame.start(t, self.norm(t), alive, self.size)
+        f = _Frame.start(t, self.usable, self.norm(t), alive, self.size)
         self.lap("normalize")
         self.shift[t] = self.shift[t - 1]     # the camera stays where it was, until measured
         self.anchored_pass(f)
@@ -481,13 +491,13 @@ class _Batch:
         self.lap("commit")
 
     def anchored_pass(self, f: _Frame) -> None:
-        """1) points seen in frame t-1 or t-2: LK straight from frame 0, starting at the
+        """1) points seen in frame t-1 or t-2 (f.prev, f.prev2): LK straight from frame 0, starting at the
         prediction (no drift accumulates over the batch). Accepted at once with a high NCC
         (frame-0 or last-good template) and a short jump; with a fair NCC when seen in t-1
         and the step agrees with the accepted neighbours'. Too few accepted: a camera jump
         is searched for and the pass repeated."""
         o, t, idx_alive = self.o, f.t, f.idx_alive
-        first = idx_alive[self.last_t[idx_alive] >= t - 2]
+        first = idx_alive[self.last_t[idx_alive] >= f.prev2]
         if not len(first):
             return
         gap = t - self.last_t[first]
@@ -517,14 +527,14 @@ class _Batch:
             if jump is not None:
                 self.shift[t] += jump
                 pred, ok, pc, c, nc = attempt()
-        cand, gap = first[ok], gap[ok]
+        cand = first[ok]
         hi = c >= o.anchor_ncc
         sel = cand[hi]
         self.take(f, sel, pc[hi], _part(nc, hi))
         if o.global_motion and len(sel) >= 20:
             # the camera moved: the median residual of the confirmed points
             self.shift[t] += np.median(pc[hi] - pred[ok][hi], axis=0)
-        fair = ~hi & (c >= o.ncc_min) & (gap == 1)
+        fair = ~hi & (c >= o.ncc_min) & (self.last_t[cand] == f.prev)
         if fair.any() and len(sel) >= 10 and o.coherence_px:
             doubt = cand[fair]
             step = f.new_p - self.last_p
@@ -535,23 +545,25 @@ class _Batch:
         f.count["n_anchored"] = len(sel)
 
     def chained_pass(self, f: _Frame) -> None:
-        """2) the rest of the points seen in t-1: LK from frame t-1 (appearance close to
-        frame t), forward-backward checked, then NCC >= ncc_min or neighbour coherence."""
+        """2) the rest of the points seen in t-1 (f.prev, the last usable frame): LK from
+        there (appearance close to frame t), forward-backward checked, then NCC >= ncc_min
+        (recover_ncc when unusable frames lie between) or neighbour coherence."""
         o, t, idx_alive = self.o, f.t, f.idx_alive
-        seen = idx_alive[self.last_t[idx_alive] == t - 1]
+        seen = idx_alive[self.last_t[idx_alive] == f.prev]
         rest = seen[~f.accepted[seen]]
         if not len(rest):
             return
         limit = o.search_px + 0.5 * np.linalg.norm(self.vel[rest], axis=1)
         least = min(o.ncc_min, o.coherence_ncc_min if o.coherence_px else 1.0)
-        r, pc, c, nc, failed = self.lk_checked(f, rest, self.pyr(t - 1), self.last_p[rest],
+        r, pc, c, nc, failed = self.lk_checked(f, rest, self.pyr(f.prev), self.last_p[rest],
                                                self.predict(rest, t), limit,
                                                min(o.chain_levels, o.levels), least)
         f.fb_fail[rest[failed]] = True
         cand = rest[r]
         if not len(cand):
             return
-        good = c >= o.ncc_min
+        # across unusable frames the NCC the recoveries ask for (or neighbour coherence)
+        good = c >= (o.ncc_min if f.prev == t - 1 else max(o.ncc_min, o.recover_ncc))
         self.take(f, cand[good], pc[good], _part(nc, good))
         f.count["n_chained"] = int(good.sum())
         doubt = ~good & (c >= o.coherence_ncc_min)
@@ -577,7 +589,7 @@ class _Batch:
     def recoveries(self, f: _Frame) -> None:
         """3) points missing since an earlier frame (fog, occlusion): LK from frame 0 on
         the whole pyramid at the prediction; 3b) missing in frame t-1 only, appearance
-        changed since frame 0: LK from t-2; both forward-backward and NCC checked."""
+        changed since frame 0: LK from t-2 (f.prev2); both forward-backward and NCC checked."""
         o, t, alive, last_t, vel = self.o, f.t, self.alive, self.last_t, self.vel
         miss = np.flatnonzero(alive & (self.misses <= o.recover_tries) & ~f.accepted
                               & (last_t < t - 1))
@@ -586,10 +598,10 @@ class _Batch:
             f.count["n_recovered"] = self.recover(
                 f, miss, self.pyr(0), self.q[miss], far,
                 None if self.frame0 is None else (self.frame0, miss))
-        miss = np.flatnonzero(alive & (self.misses <= 1) & ~f.accepted & (last_t == t - 2))
+        miss = np.flatnonzero(alive & (self.misses <= 1) & ~f.accepted & (last_t == f.prev2))
         if len(miss) >= o.min_batch_points:
             far = o.search_px + np.linalg.norm(vel[miss], axis=1)
-            f.count["n_gap_recovered"] = self.recover(f, miss, self.pyr(t - 2), self.last_p[miss], far)
+            f.count["n_gap_recovered"] = self.recover(f, miss, self.pyr(f.prev2), self.last_p[miss], far)
 
     def redetection(self, f: _Frame) -> None:
         """4) template re-detection (frame-0 and last-good templates) of points missing
@@ -658,7 +670,9 @@ class _Batch:
             self.misses[missed] += 1
         if o.max_gap is not None:
             self.alive &= (t - last_t) <= o.max_gap
-        self.pyramids.keep({0, t - 1, t})      # free the frames no longer referenced
+        if not unstable:
+            self.usable.append(t)
+        self.pyramids.keep({0, *self.usable[-2:]})   # free the frames no longer referenced
 
     # -- template matching -----------------------------------------------------------------
     def camera_jump(self, img_t, idx, pred):
