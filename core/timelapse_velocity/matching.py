@@ -52,10 +52,86 @@ class Matches:
         return Matches(self.xy0[keep], self.xy1[keep], self.score[keep])
 
 
+@dataclass
+class Features:
+    """Keypoints and descriptors of one image for one method (:func:`extract_features`).
+
+    method: one of :data:`METHODS`. xy: (K, 2) float64 full-resolution px. gray: (H, W)
+    uint8 full-resolution gray (for the NCC refinement). scale: working scale of the learned
+    detectors (1 for SIFT). data: method-specific (SIFT: (K, 128) float32 descriptors;
+    learned: (keypoints (K, 2) tensor at the working scale, descriptors (K, D) tensor,
+    (w, h) of the working image)). Compute the features of an image that is matched many
+    times (the real frame in the registration loop) once and pass them to
+    :func:`match_images` as ``features0``.
+    """
+
+    method: str
+    xy: np.ndarray
+    gray: np.ndarray
+    scale: float
+    data: object
+
+    def __len__(self) -> int:
+        return len(self.xy)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.gray.shape
+
+
+def extract_features(img: np.ndarray, method: str = "sift", *, mask: np.ndarray | None = None,
+                     max_keypoints: int = 4096, long_side: int = 1024) -> Features:
+    """Detect and describe ``img`` ((H, W, 3) or (H, W) uint8) for ``method``; keypoints only
+    where ``mask`` ((H, W) bool) is True. See :func:`match_images` for the parameters."""
+    _check_method(method)
+    gray, m = _check_image(img, mask, "image")
+    if method == "sift":
+        return _sift_features(gray, m, max_keypoints)
+    rgb = _as_rgb(img)
+    s = min(1.0, long_side / max(gray.shape))
+    if method == "lightglue":
+        disk, _ = _disk_lightglue_models()  # raises before importing torch
+
+        def detect(t):
+            f = disk(t, n=int(max_keypoints), window_size=5, score_threshold=0.0,
+                     pad_if_not_divisible=True)[0]
+            return f.keypoints, f.descriptors
+    else:
+        xf, _ = _xfeat_models()
+
+        def detect(t):
+            f = xf.detectAndCompute(t, top_k=int(max_keypoints))[0]
+            return f["keypoints"], f["descriptors"]
+    return _learned_features(method, detect, rgb, gray, s, m)
+
+
+def match_features(f0: Features, f1: Features, *, ratio: float = 0.8,
+                   refine: bool = True) -> Matches:
+    """Match two images' :class:`Features` (same method) -> :class:`Matches` sorted by
+    decreasing score (see :func:`match_images`)."""
+    if f0.method != f1.method:
+        raise InputError(f"cannot match {f0.method} features with {f1.method} features")
+    if f0.method == "sift":
+        return _match_sift(f0, f1, ratio)
+    lg = (_disk_lightglue_models() if f0.method == "lightglue" else _xfeat_models())[1]
+    if min(len(f0), len(f1)) < 2:
+        k0, k1, sc = np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+    else:
+        (kp0, d0, size0), (kp1, d1, size1) = f0.data, f1.data
+        m, sc = _run_lightglue(lg, [kp0, kp1], [d0, d1], [size0, size1])
+        k0, k1 = f0.xy[m[:, 0]], f1.xy[m[:, 1]]
+    if refine and len(k0):
+        radius = int(math.ceil(1.0 / min(f0.scale, f1.scale))) + 2
+        k0, k1, ok = refine_matches_ncc(f0.gray, f1.gray, k0, k1, radius=radius)
+        sc = np.where(ok, sc, 0.5 * sc)
+    order = np.argsort(-sc, kind="stable")
+    return Matches(k0[order], k1[order], sc[order])
+
+
 def match_images(img0: np.ndarray, img1: np.ndarray, method: str = "sift", *,
                  mask0: np.ndarray | None = None, mask1: np.ndarray | None = None,
                  max_keypoints: int = 4096, ratio: float = 0.8, long_side: int = 1024,
-                 refine: bool = True) -> Matches:
+                 refine: bool = True, features0: Features | None = None) -> Matches:
     """Match two images.
 
     img0, img1: (H, W, 3) uint8 RGB (or (H, W) uint8 gray); sizes may differ.
@@ -64,28 +140,26 @@ def match_images(img0: np.ndarray, img1: np.ndarray, method: str = "sift", *,
     mask0, mask1: (H, W) bool, True where keypoints may lie (e.g. False on the text banner
     and sky of a webcam image, or on empty pixels of a rendering).
     max_keypoints: per image. long_side / refine: see the module docstring (learned methods).
+    features0: :func:`extract_features` of ``img0`` (same method, computed with ``mask0``),
+    to skip detecting on ``img0`` again (``img0`` and ``mask0`` are then not read).
     Returns :class:`Matches` sorted by decreasing score. Raises DependencyError when torch,
     kornia or weights are missing (the message names the fix), InputError on bad arrays.
     """
+    _check_method(method)
+    if features0 is None:
+        features0 = extract_features(img0, method, mask=mask0, max_keypoints=max_keypoints,
+                                     long_side=long_side)
+    elif features0.method != method:
+        raise InputError(f"features0 were computed for {features0.method!r}, not {method!r}",
+                         key="matcher")
+    f1 = extract_features(img1, method, mask=mask1, max_keypoints=max_keypoints,
+                          long_side=long_side)
+    return match_features(features0, f1, ratio=ratio, refine=refine)
+
+
+def _check_method(method):
     if method not in METHODS:
         raise InputError(f"unknown matcher {method!r}; expected one of {METHODS}", key="matcher")
-    g0, m0 = _check_image(img0, mask0, "img0")
-    g1, m1 = _check_image(img1, mask1, "img1")
-    if method == "sift":
-        return _match_sift(g0, g1, m0, m1, max_keypoints, ratio)
-    rgb0, rgb1 = _as_rgb(img0), _as_rgb(img1)
-    s0 = min(1.0, long_side / max(g0.shape))
-    s1 = min(1.0, long_side / max(g1.shape))
-    if method == "lightglue":
-        k0, k1, sc = _match_disk_lightglue(rgb0, rgb1, s0, s1, m0, m1, max_keypoints)
-    else:
-        k0, k1, sc = _match_xfeat(rgb0, rgb1, s0, s1, m0, m1, max_keypoints)
-    if refine and len(k0):
-        radius = int(math.ceil(1.0 / min(s0, s1))) + 2
-        k0, k1, ok = refine_matches_ncc(g0, g1, k0, k1, radius=radius)
-        sc = np.where(ok, sc, 0.5 * sc)
-    order = np.argsort(-sc, kind="stable")
-    return Matches(k0[order], k1[order], sc[order])
 
 
 # ---- input checks ------------------------------------------------------------------------
@@ -109,13 +183,22 @@ def _as_rgb(img):
 
 
 # ---- SIFT --------------------------------------------------------------------------------
-def _match_sift(g0, g1, m0, m1, max_keypoints, ratio) -> Matches:
+def _sift_features(gray, mask, max_keypoints) -> Features:
     import cv2
 
     sift = cv2.SIFT_create(nfeatures=int(max_keypoints))
-    kp0, d0 = sift.detectAndCompute(g0, None if m0 is None else m0.astype(np.uint8) * 255)
-    kp1, d1 = sift.detectAndCompute(g1, None if m1 is None else m1.astype(np.uint8) * 255)
-    if d0 is None or d1 is None or len(kp0) < 2 or len(kp1) < 2:
+    kp, d = sift.detectAndCompute(gray, None if mask is None else mask.astype(np.uint8) * 255)
+    xy = np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2)
+    if d is None:
+        d = np.zeros((0, 128), np.float32)
+    return Features("sift", xy, gray, 1.0, d)
+
+
+def _match_sift(f0: Features, f1: Features, ratio) -> Matches:
+    import cv2
+
+    d0, d1 = f0.data, f1.data
+    if len(d0) < 2 or len(d1) < 2:
         return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
     bf = cv2.BFMatcher(cv2.NORM_L2)
     fwd = bf.knnMatch(d0, d1, k=2)
@@ -130,8 +213,8 @@ def _match_sift(g0, g1, m0, m1, max_keypoints, ratio) -> Matches:
             i0.append(a.queryIdx)
             i1.append(a.trainIdx)
             sc.append(1.0 - a.distance / max(b.distance, 1e-9))
-    p0 = np.array([kp0[i].pt for i in i0], dtype=np.float64).reshape(-1, 2)
-    p1 = np.array([kp1[i].pt for i in i1], dtype=np.float64).reshape(-1, 2)
+    p0 = f0.xy[np.asarray(i0, int)].reshape(-1, 2)
+    p1 = f1.xy[np.asarray(i1, int)].reshape(-1, 2)
     sc = np.asarray(sc, dtype=np.float64)
     order = np.argsort(-sc, kind="stable")
     return Matches(p0[order], p1[order], sc[order])
@@ -242,52 +325,20 @@ def _run_lightglue(lg, kps, descs, sizes):
     return m, s
 
 
-def _match_learned(detect, lg, rgb0, rgb1, s0, s1, m0, m1):
-    """Detect on both images with ``detect(tensor) -> (keypoints (K,2), descriptors (K,D))``
-    at the working scales ``s0``/``s1``, drop keypoints outside the masks (tested at full
-    resolution), match with the LightGlue-style matcher ``lg``
-    -> (xy0 (M,2), xy1 (M,2) full-resolution px, score (M,))."""
+def _learned_features(method, detect, rgb, gray, s, mask) -> Features:
+    """Detect with ``detect(tensor) -> (keypoints (K,2), descriptors (K,D))`` at the working
+    scale ``s`` and drop keypoints outside ``mask`` (tested at full resolution)."""
     import torch
 
-    kps, descs, sizes, full = [], [], [], []
-    for rgb, s, mask in ((rgb0, s0, m0), (rgb1, s1, m1)):
-        t, w, h = _to_tensor(rgb, s)
-        with torch.inference_mode():
-            kp, desc = detect(t)
-        kp = kp.float()
-        scale_xy = np.array([w / rgb.shape[1], h / rgb.shape[0]])
-        kfull = _to_full(kp.cpu().numpy().astype(np.float64), scale_xy)
-        keep = _keep_in_mask(kfull, mask)
-        kk = torch.from_numpy(keep)
-        kps.append(kp[kk])
-        descs.append(desc[kk])
-        sizes.append((w, h))
-        full.append(kfull[keep])
-    if min(len(k) for k in kps) < 2:
-        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
-    m, sc = _run_lightglue(lg, kps, descs, sizes)
-    return full[0][m[:, 0]], full[1][m[:, 1]], sc
-
-
-def _match_disk_lightglue(rgb0, rgb1, s0, s1, m0, m1, max_keypoints):
-    disk, lg = _disk_lightglue_models()  # raises before importing torch
-
-    def detect(t):
-        f = disk(t, n=int(max_keypoints), window_size=5, score_threshold=0.0,
-                 pad_if_not_divisible=True)[0]
-        return f.keypoints, f.descriptors
-
-    return _match_learned(detect, lg, rgb0, rgb1, s0, s1, m0, m1)
-
-
-def _match_xfeat(rgb0, rgb1, s0, s1, m0, m1, max_keypoints):
-    xf, lg = _xfeat_models()  # raises before importing torch
-
-    def detect(t):
-        f = xf.detectAndCompute(t, top_k=int(max_keypoints))[0]
-        return f["keypoints"], f["descriptors"]
-
-    return _match_learned(detect, lg, rgb0, rgb1, s0, s1, m0, m1)
+    t, w, h = _to_tensor(rgb, s)
+    with torch.inference_mode():
+        kp, desc = detect(t)
+    kp = kp.float()
+    scale_xy = np.array([w / rgb.shape[1], h / rgb.shape[0]])
+    kfull = _to_full(kp.cpu().numpy().astype(np.float64), scale_xy)
+    keep = _keep_in_mask(kfull, mask)
+    kk = torch.from_numpy(keep)
+    return Features(method, kfull[keep], gray, s, (kp[kk], desc[kk], (w, h)))
 
 
 # ---- full-resolution refinement ------------------------------------------------------------
