@@ -84,6 +84,10 @@ class RegistrationSection:
     max_assign_px: float = 2.5
     max_reprojection_px: float = 2.0
     min_inliers: int = 30
+    # acceptance: a camera whose spatially held-out reprojection error (median, px) is larger
+    # is refused; one whose held-out 95th percentile is larger than warn_... is kept, warned
+    max_heldout_px: float = 2.0
+    warn_heldout_p95_px: float = 3.0
     gcps: Path | None = None  # CSV id, x_px, y_px, E, N, H
     gcps_crs: str | None = None
     per_frame: bool = False
@@ -493,6 +497,10 @@ def load_project(path, *, check_files: bool = True) -> Project:
         max_assign_px=r.number("max_assign_px", 2.5, positive=True),
         max_reprojection_px=r.number("max_reprojection_px", 2.0, positive=True),
         min_inliers=r.number("min_inliers", 30, integer=True, minimum=6),
+        max_heldout_px=r.number("max_heldout_px", RegistrationSection.max_heldout_px,
+                                positive=True),
+        warn_heldout_p95_px=r.number("warn_heldout_p95_px",
+                                     RegistrationSection.warn_heldout_p95_px, positive=True),
         gcps=r.path("gcps", must_exist=ce), gcps_crs=_crs_text(r, "gcps_crs"),
         per_frame=r.bool("per_frame", False))
     if reg.per_frame:

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera, rotation_angle_deg
+from .config import RegistrationSection
 from .errors import InputError, RegistrationError
 
 log = logging.getLogger(__name__)
@@ -52,11 +53,17 @@ class ResectionResult:
 class RegistrationResult:
     """Outcome of :func:`register_camera`.
 
-    camera: registered Camera. rmse_px / n_inliers / n_matches: of the last iteration.
-    iterations: one dict per iteration (matches, geometric_inliers, assigned, inliers,
-    rmse_px, centre_change_m, rotation_change_deg, focal_change_rel, shift_px, seconds).
-    rendering: the rendering from the *final* camera (reuse it for back-projection).
-    converged: the last iteration met the convergence test (see :func:`register_camera`).
+    camera: registered Camera (of the kept iteration, ``best_iteration``). rmse_px /
+    n_inliers / n_matches: of that iteration. iterations: one dict per iteration (k, matches,
+    feature_matches, dense_matches, geometric_inliers, assigned, inliers, rmse_px,
+    heldout_median_px, heldout_p95_px, image_change_median_px, image_change_p95_px,
+    coverage, sigmas, centre_change_m, rotation_change_deg, focal_change_rel, shift_px,
+    converged, seconds). rendering: the rendering from the kept camera (reuse it for
+    back-projection). converged: the last iteration met the convergence test (see
+    :func:`register_camera`). heldout_px: {median, p95} spatially cross-validated
+    reprojection error (px). coverage: share of 8x6 image cells with >= 3 inliers. sigmas:
+    {rotation_deg, centre_m, focal_px, principal_point_px} (:func:`parameter_sigmas`).
+    warnings: sentences for the run summary and the report.
     """
 
     camera: Camera
@@ -67,6 +74,20 @@ class RegistrationResult:
     distortion_fitted: bool = False
     rendering: object = None
     converged: bool = False
+    heldout_px: dict = field(default_factory=dict)
+    coverage: float = 0.0
+    sigmas: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+    best_iteration: int = 0
+
+    def quality(self) -> dict:
+        """The camera-quality keys of camera.json: heldout_px {median, p95}, coverage,
+        sigmas {rotation_deg, centre_m, focal_px, principal_point_px}, iterations (history),
+        best_iteration, converged, warnings."""
+        return {"heldout_px": dict(self.heldout_px), "coverage": float(self.coverage),
+                "sigmas": dict(self.sigmas), "iterations": list(self.iterations),
+                "best_iteration": int(self.best_iteration), "converged": bool(self.converged),
+                "warnings": list(self.warnings)}
 
 
 # ==== camera parameter vector ==================================================================
@@ -181,7 +202,7 @@ def _distortion_plausible(cam: Camera) -> bool:
 
 
 def _refine(cam, px, xyz_local, origin, inl, fit_focal, fit_pp, dist_mode, f_scale,
-            priors=None):
+            priors=None, max_nfev=200):
     """LM (soft-L1) on the inliers. ``priors``: None or (values (3,) f, cx, cy in px,
     weights (3,) = prior_px_sigma / prior_sigma) -- Gaussian priors on the intrinsics,
     expressed as pseudo-observations of ``f_scale``-sized pixel residuals."""
@@ -205,7 +226,7 @@ def _refine(cam, px, xyz_local, origin, inl, fit_focal, fit_pp, dist_mode, f_sca
         return np.concatenate([r, extra])
 
     sol = least_squares(fun, x0, method="trf", loss="soft_l1", f_scale=f_scale,
-                        x_scale="jac", max_nfev=200)
+                        x_scale="jac", max_nfev=max_nfev)
     return model.camera(sol.x)
 
 
@@ -560,61 +581,224 @@ def _shift_px(cam_a: Camera, cam_b: Camera, xyz) -> float:
     return float(np.nanmedian(np.linalg.norm(pa - pb, axis=1)))
 
 
+# ==== camera quality: image change, held-out error, coverage, parameter sigmas ==================
+#: image-change convergence: median / 95th percentile (px) of the displacement of the visible
+#: cloud between two successive cameras
+CONVERGE_MEDIAN_PX = 0.1
+CONVERGE_P95_PX = 0.3
+#: coverage grid (columns, rows) and the inliers a cell needs to count as covered
+COVERAGE_GRID = (8, 6)
+COVERAGE_MIN_PER_CELL = 3
+#: a kept camera with less coverage than this gets a warning
+COVERAGE_WARN = 0.25
+#: spatial folds of the held-out error (a 4x4 grid of image cells in 4 interleaved folds)
+HELDOUT_FOLDS = 4
+
+
+def _cloud_sample(rendering, n: int = 5000, seed: int = 0) -> np.ndarray:
+    """(<= n, 3) world XYZ of a random subsample of the rendered (visible) pixels."""
+    valid = np.asarray(rendering.valid, bool)
+    xyz = np.asarray(rendering.xyz)[valid].astype(float)
+    xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
+    if len(xyz) > n:
+        xyz = xyz[np.random.default_rng(seed).choice(len(xyz), n, replace=False)]
+    return xyz
+
+
+def image_change_px(cam_a: Camera, cam_b: Camera, xyz) -> tuple[float, float]:
+    """(median, 95th percentile) px displacement of world points ``xyz`` (N, 3) between the
+    projections by two cameras, over the points in front of both and inside image a."""
+    if len(xyz) == 0:
+        return math.inf, math.inf
+    pa, da = cam_a.project(xyz)
+    pb, db = cam_b.project(xyz)
+    ok = (da > 0) & (db > 0) & cam_a.in_image(pa)
+    if not ok.any():
+        return math.inf, math.inf
+    d = np.linalg.norm(pa[ok] - pb[ok], axis=1)
+    return float(np.median(d)), float(np.percentile(d, 95))
+
+
+def match_coverage(px, width: int, height: int, grid=COVERAGE_GRID,
+                   min_per_cell: int = COVERAGE_MIN_PER_CELL) -> float:
+    """Share (0..1) of the cells of a ``grid`` = (columns, rows) partition of the image that
+    hold >= ``min_per_cell`` of the pixels ``px`` (N, 2)."""
+    px = np.asarray(px, float).reshape(-1, 2)
+    gx_n, gy_n = grid
+    if not len(px):
+        return 0.0
+    gx = np.clip((px[:, 0] / width * gx_n).astype(int), 0, gx_n - 1)
+    gy = np.clip((px[:, 1] / height * gy_n).astype(int), 0, gy_n - 1)
+    counts = np.bincount(gy * gx_n + gx, minlength=gx_n * gy_n)
+    return float(np.count_nonzero(counts >= min_per_cell) / (gx_n * gy_n))
+
+
+def _spatial_folds(px, width, height, k=HELDOUT_FOLDS) -> np.ndarray:
+    """Fold index (N,) of each pixel: a 4x4 grid of cells, cell (gx, gy) in fold
+    (gx + 2 gy) mod k, so every fold holds cells in several rows and columns."""
+    gx = np.clip((px[:, 0] / width * 4).astype(int), 0, 3)
+    gy = np.clip((px[:, 1] / height * 4).astype(int), 0, 3)
+    return (gx + 2 * gy) % k
+
+
+def heldout_errors(cam: Camera, px, xyz, *, fit_focal: bool, fit_pp: bool, dist_mode: str,
+                   priors=None, k: int = HELDOUT_FOLDS, f_scale: float = 0.5) -> np.ndarray:
+    """Spatially cross-validated reprojection errors (N,) px of the correspondences
+    ``px`` (N, 2) <-> ``xyz`` (N, 3, world): for each of ``k`` folds of image cells
+    (:func:`_spatial_folds`), the camera is refitted (from ``cam``, same free parameters)
+    without the fold's points and evaluated on them. NaN where a fold could not be fitted
+    (fewer than 6 training points)."""
+    px = np.asarray(px, float).reshape(-1, 2)
+    xyz = np.asarray(xyz, float).reshape(-1, 3)
+    out = np.full(len(px), np.nan)
+    if len(px) < 12:
+        return out
+    folds = _spatial_folds(px, cam.width, cam.height, k)
+    origin = cam.C.copy()
+    X_ = xyz - origin
+    for f in range(k):
+        test = folds == f
+        train = ~test
+        if not test.any() or train.sum() < 6:
+            continue
+        fc = _refine(cam, px, X_, origin, train, fit_focal, fit_pp, dist_mode, f_scale,
+                     priors=priors, max_nfev=50)
+        out[test] = _reproj_errors(fc, px[test], xyz[test])[1]
+    return out
+
+
+def parameter_sigmas(cam: Camera, px, xyz, n_dist: int = 0, fit_focal: bool = True,
+                     fit_pp: bool = True) -> dict:
+    """One-sigma uncertainties of the camera parameters from the Jacobian at the solution:
+    Cov = (J^T J)^-1 * s^2, s^2 = sum(r^2) / (2N - p), over the correspondences ``px`` (N, 2)
+    <-> ``xyz`` (N, 3, world) with every intrinsic free (focal length, principal point and the
+    first ``n_dist`` distortion coefficients), without priors: what the matches alone
+    determine. Rotation, centre and focal length sigmas are those of the fitted parameter set
+    (``fit_focal``, ``fit_pp``: held parameters are fixed); the principal point's is with it
+    free (is it determined by the matches?). Returns {rotation_deg (sqrt of the trace of the
+    small-rotation covariance), centre_m (idem for the centre), focal_px (0 when held),
+    principal_point_px (the larger of cx, cy)}; inf when the normal matrix is singular.
+    Optimistic when residuals are correlated (neighbouring dense matches)."""
+    import cv2
+
+    px = np.asarray(px, float).reshape(-1, 2)
+    xyz = np.asarray(xyz, float).reshape(-1, 3)
+    n_p = 9 + n_dist
+    inf = {"rotation_deg": math.inf, "centre_m": math.inf, "focal_px": math.inf,
+           "principal_point_px": math.inf}
+    if 2 * len(px) <= n_p:
+        return inf
+
+    def res(dx):
+        R = cv2.Rodrigues(np.asarray(dx[:3], float))[0] @ cam.R
+        K = cam.K.copy()
+        K[0, 0] = K[1, 1] = cam.focal_px + dx[6]
+        K[0, 2] += dx[7]
+        K[1, 2] += dx[8]
+        dist = cam.dist.copy()
+        dist[:n_dist] += dx[9:9 + n_dist]
+        c = Camera(cam.width, cam.height, K, R, cam.C + dx[3:6], dist)
+        return (c.project(xyz)[0] - px).ravel()
+
+    steps = np.array([1e-6] * 3 + [1e-3] * 3 + [1e-2] * 3 + [1e-6] * n_dist)
+    r0 = res(np.zeros(n_p))
+    J = np.empty((len(r0), n_p))
+    for i in range(n_p):
+        d = np.zeros(n_p)
+        d[i] = steps[i]
+        J[:, i] = (res(d) - res(-d)) / (2 * steps[i])
+    s2 = float(np.sum(r0 ** 2) / max(1, len(r0) - n_p))
+    N = J.T @ J
+    free = np.ones(n_p, bool)
+    free[6] = fit_focal
+    free[7:9] = fit_pp
+    try:
+        var_all = np.clip(np.diag(np.linalg.inv(N)) * s2, 0, None)
+        sub = np.linalg.inv(N[np.ix_(free, free)]) * s2
+    except np.linalg.LinAlgError:
+        return inf
+    var = np.zeros(n_p)
+    var[free] = np.clip(np.diag(sub), 0, None)
+    return {"rotation_deg": float(np.degrees(np.sqrt(var[:3].sum()))),
+            "centre_m": float(np.sqrt(var[3:6].sum())),
+            "focal_px": float(np.sqrt(var[6])),
+            "principal_point_px": float(np.sqrt(max(var_all[7], var_all[8])))}
+
+
+def _stats(e) -> tuple[float, float]:
+    e = np.asarray(e, float)
+    e = e[np.isfinite(e)]
+    if not len(e):
+        return math.inf, math.inf
+    return float(np.median(e)), float(np.percentile(e, 95))
+
+
 # ==== the registration loop ==================================================================
 def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iterations: int = 3,
                     max_assign_px: float = 2.5, distortion: str = "auto", mask=None,
                     diag_dir=None, min_inliers: int = 30, ransac_px: float = 2.0,
                     max_keypoints: int = 4096, max_focal_change: float = 0.3,
                     max_centre_move_m: float = 200.0, max_rmse_px: float = 10.0,
-                    max_final_shift_px: float = 3.0, max_principal_point_shift_rel: float = 0.05,
+                    max_principal_point_shift_rel: float = 0.05,
                     fit_focal: bool = True,
                     fit_principal_point: bool = True, render_options: dict | None = None,
                     exclude_polygons=None, seed: int = 0, dense_step_px: int = 8,
-                    dense_min_ncc: float = 0.6, converge_rotation_deg: float = 0.01,
-                    converge_centre_m: float = 0.05, max_extra_iterations: int = 5,
-                    max_final_rotation_deg: float = 0.02, max_final_centre_m: float = 0.2
-                    ) -> RegistrationResult:
+                    dense_min_ncc: float = 0.6, converge_median_px: float = CONVERGE_MEDIAN_PX,
+                    converge_p95_px: float = CONVERGE_P95_PX, max_extra_iterations: int = 5,
+                    max_heldout_px: float = RegistrationSection.max_heldout_px,
+                    warn_heldout_p95_px: float = RegistrationSection.warn_heldout_p95_px,
+                    progress=None) -> RegistrationResult:
     """Register ``image`` to the point cloud, starting from ``approx``.
 
     image: (H, W, 3) uint8 RGB of the reference frame (H, W = approx.height, approx.width).
     cloud: PointCloud in the project CRS. mask: (H, W) bool, True where the real image may be
     matched (False on the text banner and sky). Each iteration renders the cloud from the
     current camera (:func:`timelapse_velocity.render.render`), matches (``matcher``: "sift" |
-    "lightglue" | "xfeat") real vs synthetic (synthetic mask: valid geometry), filters the
-    matches by a fundamental-matrix RANSAC, assigns 3D points and calls :func:`resect` (pose,
-    focal length, principal point, distortion per ``distortion``: "auto" | "none" | "k1k2" |
-    "full", see :func:`resect`). Convergence: an iteration that used dense matches (unless
-    ``dense_step_px`` is 0) and
-    changed the rotation by < ``converge_rotation_deg`` and the centre by <
-    ``converge_centre_m``; the loop stops there (even before ``iterations``), and goes on
-    past ``iterations`` (up to ``max_extra_iterations`` more) while not converged: principal
-    point, pitch and centre trade against each other in a narrow view, so the pose may still
-    drift by 0.1 deg while the image moves by < 0.1 px. ``diag_dir``: diagnostic PNGs
-    (``registration_matches.png``, ``registration_residuals.png``). ``render_options``: passed
-    to ``render()``. fit_focal / fit_principal_point: passed to :func:`resect`.
+    "lightglue" | "xfeat"; the real image's features are computed once) real vs synthetic
+    (synthetic mask: valid geometry), filters the matches by a fundamental-matrix RANSAC,
+    assigns 3D points and calls :func:`resect` (pose, focal length, principal point,
+    distortion per ``distortion``: "auto" | "none" | "k1k2" | "full", see :func:`resect`).
+
+    Coarse to fine: once the previous iteration's inlier RMSE is < 1.5 px (the rendering
+    agrees with the image to ~1 px), dense NCC matches on a grid of ``dense_step_px``
+    (:func:`timelapse_velocity.matching.dense_matches_ncc`, 17 px patches, +-3 px search,
+    peak NCC >= ``dense_min_ncc``) are added: ~5x more and ~2x better localised
+    correspondences. ``dense_step_px`` = 0 disables.
+
+    Convergence: the image-space change of the visible cloud (a subsample of the rendered
+    pixels) between this iteration's camera and the previous one has median <
+    ``converge_median_px`` and 95th percentile < ``converge_p95_px`` (and the iteration used
+    dense matches, unless disabled); the loop stops there, before ``iterations`` if it can,
+    else up to ``max_extra_iterations`` more. Raw parameter changes are not tested: principal
+    point, pitch and centre trade against each other in a narrow view.
+
+    Quality (each iteration): spatially cross-validated (held-out) reprojection error of the
+    inliers (:func:`heldout_errors`), match coverage (:func:`match_coverage`), parameter
+    sigmas (:func:`parameter_sigmas`). The principal point is fitted only when the inliers
+    cover the image (:func:`resect`), under a Gaussian prior at the approximate camera's
+    (sigma 5 % of the image size; focal length: 10 %); else held there. The iteration with
+    the lowest held-out 95th percentile is kept.
+
+    Raises RegistrationError (and writes ``registration_failed.png`` into ``diag_dir``) when
+    no iteration succeeded (too few matches / inliers), when the kept camera's held-out
+    median exceeds ``max_heldout_px``, its focal length changed by more than
+    ``max_focal_change`` (relative), its centre moved more than ``max_centre_move_m`` or its
+    RMSE exceeds ``max_rmse_px``. Warnings (``RegistrationResult.warnings``) instead for: a
+    held-out 95th percentile above ``warn_heldout_p95_px``, coverage below
+    ``COVERAGE_WARN``, no convergence, a principal point moved by more than
+    ``max_principal_point_shift_rel`` of the image size.
+
+    ``diag_dir``: diagnostic PNGs (``registration_matches.png``,
+    ``registration_residuals.png``). ``render_options``: passed to ``render()``.
     exclude_polygons: optional shapely (Multi)Polygon or sequence of them in the project CRS
     (E, N); matches whose 3D point falls inside are not used for the resection. Pass the
     *moving* zones: the point cloud shows moving ground where it was at the survey date, not
-    at the reference frame, so those matches are biased by the displacement since then
-    (on the sample scene ~5 px, enough to tilt the camera by 0.3 deg).
+    at the reference frame, so those matches are biased by the displacement since then.
     seed: seeds OpenCV's RNG (RANSAC) and resect's DLT RANSAC: reproducible results.
-    dense_step_px: once the previous iteration's inlier RMSE is < 1.5 px (the new rendering
-    agrees with the image to ~1 px), add dense NCC
-    matches on a grid of this step (:func:`timelapse_velocity.matching.dense_matches_ncc`,
-    17 px patches, +-3 px search, peak NCC >= ``dense_min_ncc``) to the feature matches:
-    ~5x more and ~2x better localised correspondences, which pin down the principal point /
-    rotation trade-off. 0 disables.
-
-    Raises RegistrationError (and writes ``registration_failed.png`` into ``diag_dir``) when
-    fewer than ``min_inliers`` inliers remain, the focal length changes by more than
-    ``max_focal_change`` (relative), the centre moves more than ``max_centre_move_m``, the
-    RMSE exceeds ``max_rmse_px``, the principal point moves by more than
-    ``max_principal_point_shift_rel`` of the image size, or the loop did not converge (the
-    last iteration still moved the image by more than ``max_final_shift_px``, rotated the
-    camera by more than ``max_final_rotation_deg`` or moved it by more than
-    ``max_final_centre_m``).
+    progress: optional callable ``progress(k, n, info)`` after each iteration (k of at most
+    n; info: that iteration's history dict).
     """
-    from .matching import match_images
+    from .matching import Matches, dense_matches_ncc, extract_features, match_images
     from .render import render
 
     image = np.asarray(image)
@@ -630,15 +814,22 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
     ropts = dict(render_options or {})
     diag = Path(diag_dir) if diag_dir is not None else None
     excluded = _union_polygons(exclude_polygons)
+    W, H = approx.width, approx.height
     cam = approx.copy()
     history: list[dict] = []
-    last = None
-    dist_fitted = False
-    rendering = None
+    best = None  # dict of the kept iteration
+    n_max = int(iterations) + max(0, int(max_extra_iterations))
+    features0 = None
+    prior_cam = approx
+    sig_px = max(0.5, ransac_px / 4)
+    priors = (np.array([approx.focal_px, approx.K[0, 2], approx.K[1, 2]]),
+              np.array([sig_px / (0.1 * approx.focal_px), sig_px / (0.05 * max(W, H)),
+                        sig_px / (0.05 * max(W, H))]))
 
-    def fail(msg, rendering_, matches_=None, inl_=None):
-        hint = ("try a better approximate camera (position / azimuth / pitch / focal length), "
-                "ground control points, or another matcher (matcher='lightglue' or 'sift')")
+    def fail(msg, rendering_, matches_=None, inl_=None, hint=None):
+        hint = hint or ("try a better approximate camera (position / azimuth / pitch / focal "
+                        "length), ground control points, or another matcher (matcher="
+                        "'lightglue' or 'sift')")
         path = None
         if diag is not None and rendering_ is not None:
             path = diag / "registration_failed.png"
@@ -651,21 +842,24 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
         raise RegistrationError(f"registration failed: {msg}; {hint}{where}")
 
     converged = False
-    for it in range(int(iterations) + max(0, int(max_extra_iterations))):
+    failure = None
+    rendering = None
+    for it in range(n_max):
         t0 = time.perf_counter()
         rendering = render(cloud, cam, **ropts)
         valid = np.asarray(rendering.valid, bool)
         if valid.sum() < 100:
-            fail(f"iteration {it + 1}: the point cloud is (almost) not visible from the "
-                 f"camera ({int(valid.sum())} rendered pixels)", rendering)
+            failure = (f"iteration {it + 1}: the point cloud is (almost) not visible from the "
+                       f"camera ({int(valid.sum())} rendered pixels)", rendering, None, None)
+            break
         synth_mask = _erode(valid, 2)
-        matches = match_images(image, rendering.image, matcher, mask0=mask, mask1=synth_mask,
-                               max_keypoints=max_keypoints)
+        if features0 is None:  # the real image's features: computed once
+            features0 = extract_features(image, matcher, mask=mask, max_keypoints=max_keypoints)
+        matches = match_images(image, rendering.image, matcher, mask1=synth_mask,
+                               max_keypoints=max_keypoints, features0=features0)
         n_feature = len(matches)
         n_dense = 0
         if dense_step_px and history and history[-1].get("rmse_px", math.inf) < 1.5:
-            from .matching import Matches, dense_matches_ncc
-
             dm = dense_matches_ncc(image, rendering.image, mask0=mask, mask1=synth_mask,
                                    step=int(dense_step_px), min_ncc=dense_min_ncc)
             n_dense = len(dm)
@@ -683,94 +877,142 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
             n_excluded = int(inside.sum())
             use &= ~inside
         px_real = matches.xy0 - offset  # where the real image sees the assigned 3D point
-        info = {"iteration": it + 1, "matches": len(matches), "feature_matches": n_feature,
-                "dense_matches": n_dense, "geometric_inliers": int(geo.sum()),
-                "assigned": int(use.sum()), "excluded_zone": n_excluded}
+        info = {"k": it + 1, "iteration": it + 1, "matches": len(matches),
+                "feature_matches": n_feature, "dense_matches": n_dense,
+                "geometric_inliers": int(geo.sum()), "assigned": int(use.sum()),
+                "excluded_zone": n_excluded}
         if use.sum() < min_inliers:
             history.append(info)
-            fail(f"iteration {it + 1}: {len(matches)} matches, {int(geo.sum())} pass the "
-                 f"geometric check, {int(use.sum())} have 3D points (< min_inliers="
-                 f"{min_inliers})", rendering, matches, use)
+            failure = (f"iteration {it + 1}: {len(matches)} matches, {int(geo.sum())} pass the "
+                       f"geometric check, {int(use.sum())} have 3D points (< min_inliers="
+                       f"{min_inliers})", rendering, matches, use)
+            break
         try:
             res = resect(px_real[use], xyz[use], cam, ransac_px=ransac_px,
                          distortion=distortion, min_inliers=min_inliers, fit_focal=fit_focal,
-                         fit_principal_point=fit_principal_point, prior=approx, seed=seed)
+                         fit_principal_point=fit_principal_point, prior=prior_cam, seed=seed)
         except RegistrationError as exc:
             history.append(info)
-            fail(f"iteration {it + 1}: {exc}", rendering, matches, use)
+            failure = (f"iteration {it + 1}: {exc}", rendering, matches, use)
+            break
         new = res.camera
+        p_in, x_in = px_real[use][res.inliers], xyz[use][res.inliers]
+        dist_mode = ("full" if distortion == "full" else "k1k2") if res.distortion_fitted else "none"
+        # resect fits the principal point only where the inliers cover the image
+        fit_pp = fit_principal_point and _coverage_ok(p_in, np.ones(len(p_in), bool), W, H)
+        info["principal_point_fitted"] = bool(fit_pp)
+        held = heldout_errors(new, p_in, x_in, fit_focal=fit_focal, fit_pp=fit_pp,
+                              dist_mode=dist_mode, priors=priors,
+                              f_scale=max(0.5, ransac_px / 4))
+        h_med, h_p95 = _stats(held)
+        sig = parameter_sigmas(new, p_in, x_in, {"none": 0, "k1k2": 2, "full": 5}[dist_mode],
+                               fit_focal=fit_focal, fit_pp=fit_pp)
+        ch_med, ch_p95 = image_change_px(cam, new, _cloud_sample(rendering, seed=seed))
+        cover = match_coverage(p_in, W, H)
         info.update({
             "inliers": res.n_inliers, "rmse_px": res.rmse_px,
+            "heldout_median_px": h_med, "heldout_p95_px": h_p95,
+            "image_change_median_px": ch_med, "image_change_p95_px": ch_p95,
+            "coverage": cover, "sigmas": sig,
             "centre_change_m": float(np.linalg.norm(new.C - cam.C)),
             "rotation_change_deg": rotation_angle_deg(new.R, cam.R),
             "focal_change_rel": float(new.focal_px / cam.focal_px - 1.0),
-            "shift_px": _shift_px(cam, new, xyz[use][res.inliers]),
+            "shift_px": _shift_px(cam, new, x_in),
             "distortion_fitted": res.distortion_fitted,
-            "seconds": time.perf_counter() - t0,
         })
-        history.append(info)
-        log.info("registration iteration %d: %s", it + 1, info)
-        last = (matches, use, res, px_real, rendering)
-        dist_fitted = res.distortion_fitted
-        cam = new
         converged = ((n_dense > 0 or not dense_step_px)
-                     and info["rotation_change_deg"] < converge_rotation_deg
-                     and info["centre_change_m"] < converge_centre_m)
+                     and ch_med < converge_median_px and ch_p95 < converge_p95_px)
         info["converged"] = converged
+        info["seconds"] = time.perf_counter() - t0
+        history.append(info)
+        log.info("registration iteration %d: %d matches, %d inliers, RMSE %.2f px, held-out "
+                 "%.2f / %.2f px (median / p95), image change %.3f / %.3f px", it + 1,
+                 len(matches), res.n_inliers, res.rmse_px, h_med, h_p95, ch_med, ch_p95)
+        if progress is not None:
+            progress(it + 1, n_max, info)
+        if best is None or h_p95 <= best["info"]["heldout_p95_px"]:
+            best = {"info": info, "cam": new, "res": res, "matches": matches, "use": use,
+                    "px_real": px_real, "rendering": rendering, "held": held}
+        cam = new
         if converged:
             break
 
-    matches, use, res, px_real, matched_rendering = last
-    final = history[-1]
+    if best is None:
+        msg, rend_, m_, u_ = failure
+        fail(msg, rend_, m_, u_)
+    warnings_: list[str] = []
+    if failure is not None:
+        warnings_.append(f"registration stopped early ({failure[0]}); kept iteration "
+                         f"{best['info']['k']}")
+    cam, res, info = best["cam"], best["res"], best["info"]
     problems = []
     if abs(cam.focal_px / approx.focal_px - 1) > max_focal_change:
         problems.append(f"focal length changed from {approx.focal_px:.0f} to {cam.focal_px:.0f} px")
     if np.linalg.norm(cam.C - approx.C) > max_centre_move_m:
         problems.append(f"camera centre moved {np.linalg.norm(cam.C - approx.C):.0f} m "
                         f"(> {max_centre_move_m:.0f} m)")
-    pp_shift = float(np.max(np.abs(cam.K[:2, 2] - approx.K[:2, 2])))
-    if pp_shift > max_principal_point_shift_rel * max(cam.width, cam.height):
-        problems.append(f"principal point moved {pp_shift:.0f} px from the approximate one "
-                        f"(> {max_principal_point_shift_rel:.0%} of the image; it trades with the "
-                        "rotation when matches do not cover the image: try "
-                        "fit_principal_point=False)")
     if res.rmse_px > max_rmse_px:
         problems.append(f"RMSE {res.rmse_px:.1f} px > {max_rmse_px} px")
-    if not converged and (final["shift_px"] > max_final_shift_px
-                          or final["rotation_change_deg"] > max_final_rotation_deg
-                          or final["centre_change_m"] > max_final_centre_m):
-        problems.append(f"not converged after {len(history)} iterations: the last one still "
-                        f"moved the image by {final['shift_px']:.2f} px, rotated the camera by "
-                        f"{final['rotation_change_deg']:.3f} deg and moved it by "
-                        f"{final['centre_change_m']:.2f} m (increase iterations, or give a "
-                        "better approximate camera)")
-    elif not converged:
-        log.warning("registration: not fully converged after %d iterations (last change "
-                    "%.4f deg, %.3f m)", len(history), final["rotation_change_deg"],
-                    final["centre_change_m"])
     if res.n_inliers < min_inliers:
         problems.append(f"{res.n_inliers} inliers < {min_inliers}")
+    if not info["heldout_median_px"] <= max_heldout_px:
+        problems.append(f"the camera misses matches it was not fitted to by "
+                        f"{info['heldout_median_px']:.2f} px (median, > max_heldout_px = "
+                        f"{max_heldout_px} px; 95th percentile "
+                        f"{info['heldout_p95_px']:.2f} px)")
     if problems:
-        fail("; ".join(problems) + f" ({final['matches']} matches, {res.n_inliers} inliers)",
-             rendering, matches, use)
+        fail("; ".join(problems) + f" ({info['matches']} matches, {res.n_inliers} inliers, "
+             f"iteration {info['k']})", best["rendering"], best["matches"], best["use"],
+             hint="give a better approximate camera (position / azimuth / pitch / focal "
+                  "length) or ground control points, mask the sky, foreground and areas "
+                  "that changed since the point cloud (image mask, moving zones), or try "
+                  "another matcher (registration.matcher = 'lightglue' | 'sift' | 'xfeat')")
+    if info["heldout_p95_px"] > warn_heldout_p95_px:
+        warnings_.append(f"held-out reprojection error 95th percentile "
+                         f"{info['heldout_p95_px']:.1f} px > {warn_heldout_p95_px} px: the "
+                         "camera may be wrong away from its matches (see "
+                         "registration_residuals.png); a better approximate camera, ground "
+                         "control points or a mask of changed areas may help")
+    if info["coverage"] < COVERAGE_WARN:
+        warnings_.append(f"matches cover only {info['coverage']:.0%} of the image "
+                         f"({COVERAGE_GRID[0]}x{COVERAGE_GRID[1]} cells): the camera is "
+                         "extrapolated elsewhere")
+    if not converged:
+        last = history[-1]
+        warnings_.append(
+            f"not converged after {len(history)} iterations (last image change "
+            f"{last.get('image_change_median_px', math.nan):.2f} px median, "
+            f"{last.get('image_change_p95_px', math.nan):.2f} px p95); kept iteration "
+            f"{info['k']}")
+    pp_shift = float(np.max(np.abs(cam.K[:2, 2] - approx.K[:2, 2])))
+    if pp_shift > max_principal_point_shift_rel * max(W, H):
+        warnings_.append(f"principal point moved {pp_shift:.0f} px from the approximate one "
+                         f"(> {max_principal_point_shift_rel:.0%} of the image)")
+    for w in warnings_:
+        log.warning("registration: %s", w)
 
-    # rendering from the final camera, for back-projection and the diagnostics
+    # rendering from the kept camera, for back-projection and the diagnostics
     rendering = render(cloud, cam, **ropts)
+    matches, use, px_real = best["matches"], best["use"], best["px_real"]
     if diag is not None:
         diag.mkdir(parents=True, exist_ok=True)
         sel = np.flatnonzero(use)[res.inliers]
         inl = np.zeros(len(matches), bool)
         inl[sel] = True
         try:
-            _plot_matches(diag / "registration_matches.png", image, matched_rendering.image,
+            _plot_matches(diag / "registration_matches.png", image, best["rendering"].image,
                           matches, inl, title=f"{int(inl.sum())} inlier matches, RMSE "
                                                 f"{res.rmse_px:.2f} px")
             _plot_residuals(diag / "registration_residuals.png", image, px_real[sel],
-                            res.residuals_px[res.inliers], res.rmse_px)
+                            res.residuals_px[res.inliers], res.rmse_px, heldout=best["held"])
         except Exception as exc:
             log.warning("could not write registration diagnostics: %s", exc)
-    return RegistrationResult(cam, res.rmse_px, res.n_inliers, final["matches"], history,
-                              dist_fitted, rendering, converged)
+    return RegistrationResult(
+        cam, res.rmse_px, res.n_inliers, info["matches"], history, res.distortion_fitted,
+        rendering, converged,
+        heldout_px={"median": info["heldout_median_px"], "p95": info["heldout_p95_px"]},
+        coverage=info["coverage"], sigmas=info["sigmas"], warnings=warnings_,
+        best_iteration=info["k"])
 
 
 def _union_polygons(polys):
@@ -841,16 +1083,26 @@ def _plot_matches(path, real, synth, matches, inliers, title="", max_lines=150):
     _save(fig, path)
 
 
-def _plot_residuals(path, real, px, residuals, rmse):
-    """Residual vectors (projected - observed, x50) on the real image."""
+def _plot_residuals(path, real, px, residuals, rmse, heldout=None):
+    """Residual vectors (projected - observed, x50) on the real image; with ``heldout``
+    ((N,) px, the held-out errors of the same points) the points are coloured by it."""
     fig = _figure(12, 12 * real.shape[0] / real.shape[1] + 0.5)
     ax = fig.add_axes([0, 0, 1, 0.95])
     ax.imshow(real)
     ax.set_axis_off()
+    extra = ""
     if len(px):
         ax.quiver(px[:, 0], px[:, 1], residuals[:, 0], -residuals[:, 1], color="yellow",
                   angles="xy", scale_units="xy", scale=1 / 50.0, width=0.0015)
-    fig.suptitle(f"reprojection residuals x50 (RMSE {rmse:.2f} px, {len(px)} points)",
+        if heldout is not None and np.isfinite(heldout).any():
+            h = np.asarray(heldout, float)
+            ok = np.isfinite(h)
+            sc = ax.scatter(px[ok, 0], px[ok, 1], c=np.clip(h[ok], 0, 3), s=3, cmap="magma",
+                            vmin=0, vmax=3, lw=0)
+            fig.colorbar(sc, ax=ax, fraction=0.03, pad=0.01, label="held-out error (px)")
+            extra = (f"; held-out median {np.median(h[ok]):.2f} px, "
+                     f"p95 {np.percentile(h[ok], 95):.2f} px")
+    fig.suptitle(f"reprojection residuals x50 (RMSE {rmse:.2f} px, {len(px)} points{extra})",
                  fontsize=10)
     _save(fig, path)
 
