@@ -62,6 +62,14 @@ def format_summary(states: dict) -> str:
         lines.append(f"registration: RMSE {reg.get('rmse_px', float('nan')):.2f} px, "
                      f"{reg.get('n_inliers')} inliers of {reg.get('n_matches')} matches "
                      f"({reg.get('matcher')})")
+        held = reg.get("heldout_px") or {}
+        if held:
+            lines.append(f"registration held-out error: {held.get('median', float('nan')):.2f} px "
+                         f"median, {held.get('p95', float('nan')):.2f} px p95; coverage "
+                         f"{reg.get('coverage', float('nan')):.0%}; {reg.get('iterations')} "
+                         f"iterations{'' if reg.get('converged') else ' (not converged)'}")
+        for w in reg.get("warnings") or []:
+            lines.append(f"registration warning: {w}")
     kin = states.get("kinematics", {})
     if kin:
         med, lod = kin.get("median_moving_v3d_m_per_day"), kin.get("lod_m_per_day")

@@ -272,28 +272,48 @@ def stage_register(ctx):
     zones = load_zones(ctx)
     moving = (None if zones is None else
               list(zones.loc[zones["zone"].astype(str) != "stable", "geometry"]) or None)
-    res = register_camera(image, cloud, approx, matcher=reg.matcher, iterations=reg.iterations,
-                          max_assign_px=reg.max_assign_px,
-                          distortion=DISTORTION_MODE[ctx.project.camera.distortion], mask=mask,
-                          diag_dir=diag, min_inliers=reg.min_inliers, exclude_polygons=moving)
+    bar = ctx.progress(desc="register", total=None)
+
+    def on_iteration(k, n, info):
+        bar.total = n
+        bar.update(1)
+        text = (f"iteration {k} of at most {n}: {info['matches']} matches, RMSE "
+                f"{info['rmse_px']:.2f} px, held-out {info['heldout_median_px']:.2f} px")
+        if hasattr(bar, "set_postfix_str"):
+            bar.set_postfix_str(text)
+        log.info("register: %s", text)
+
+    try:
+        res = register_camera(image, cloud, approx, matcher=reg.matcher,
+                              iterations=reg.iterations, max_assign_px=reg.max_assign_px,
+                              distortion=DISTORTION_MODE[ctx.project.camera.distortion],
+                              mask=mask, diag_dir=diag, min_inliers=reg.min_inliers,
+                              exclude_polygons=moving, max_heldout_px=reg.max_heldout_px,
+                              warn_heldout_p95_px=reg.warn_heldout_p95_px,
+                              progress=on_iteration)
+    finally:
+        bar.close()
     cam_path = ctx.path("camera.json")
     az, pitch, roll = approx.angles
+    quality = res.quality()
     res.camera.save_json(
         cam_path, rmse_px=float(res.rmse_px), n_inliers=int(res.n_inliers),
         n_matches=int(res.n_matches), distortion_fitted=bool(res.distortion_fitted),
-        converged=bool(res.converged),
         matcher=reg.matcher, reference_frame=frames.at[ref, "stem"],
-        reference_time=str(frames.at[ref, "time"]), iterations=res.iterations,
-        crs=ctx.project.project.crs,
+        reference_time=str(frames.at[ref, "time"]), crs=ctx.project.project.crs,
         approximate={"C": approx.C.tolist(), "azimuth_deg": az, "pitch_deg": pitch,
-                     "roll_deg": roll, "focal_px": approx.focal_px})
+                     "roll_deg": roll, "focal_px": approx.focal_px},
+        residual_figure="figures/registration/registration_residuals.png", **quality)
     render_path = ctx.path("reference_render.npz")
     res.rendering.save_npz(render_path)
     summary = {"rmse_px": float(res.rmse_px), "n_inliers": int(res.n_inliers),
                "n_matches": int(res.n_matches), "matcher": reg.matcher,
                "focal_px": res.camera.focal_px, "centre": res.camera.C.tolist(),
                "angles_deg": list(res.camera.angles),
-               "distortion_fitted": bool(res.distortion_fitted), "n_points_cloud": int(len(cloud.xyz))}
+               "distortion_fitted": bool(res.distortion_fitted), "n_points_cloud": int(len(cloud.xyz)),
+               "heldout_px": quality["heldout_px"], "coverage": quality["coverage"],
+               "iterations": len(res.iterations), "converged": bool(res.converged),
+               "warnings": list(res.warnings)}
     return [cam_path, render_path], summary
 
 
@@ -733,6 +753,32 @@ def _crs_operations(project) -> list[dict]:
     return describe_transforms([s for s in srcs if s], project.project.crs)
 
 
+def camera_quality_summary(cam_meta: dict) -> dict:
+    """The report's camera-quality section from camera.json's keys: held-out reprojection
+    error, coverage, parameter sigmas, iterations, convergence, warnings (none when
+    camera.json predates these keys)."""
+    if "heldout_px" not in cam_meta:
+        return {}
+    h = cam_meta.get("heldout_px") or {}
+    sig = cam_meta.get("sigmas") or {}
+    its = cam_meta.get("iterations") or []
+    return {
+        "held-out reprojection median / p95 (px)": f"{_num(h.get('median'))} / {_num(h.get('p95'))}",
+        "match coverage (share of 8x6 image cells)": _num(cam_meta.get("coverage")),
+        "sigma rotation (deg), centre (m), focal (px), principal point (px)":
+            ", ".join(_num(sig.get(k)) for k in ("rotation_deg", "centre_m", "focal_px",
+                                                 "principal_point_px")),
+        "iterations (kept)": f"{len(its)} ({cam_meta.get('best_iteration')})",
+        "converged": bool(cam_meta.get("converged")),
+        "warnings": list(cam_meta.get("warnings") or []) or "none",
+        "residual map": cam_meta.get("residual_figure", "n/a"),
+    }
+
+
+def _num(v) -> str:
+    return "n/a" if v is None or not np.isfinite(v) else f"{v:.3g}"
+
+
 def _report_summary(states, cam_meta, lod, val) -> dict:
     fr = states.get("frames", {})
     kin = states.get("kinematics", {})
@@ -741,6 +787,7 @@ def _report_summary(states, cam_meta, lod, val) -> dict:
         "registration_inliers": cam_meta.get("n_inliers"),
         "matcher": cam_meta.get("matcher"),
         "distortion_fitted": cam_meta.get("distortion_fitted"),
+        "camera_quality": camera_quality_summary(cam_meta),
         "frames_usable": fr.get("n_usable"), "frames_skipped": fr.get("skipped", []),
         "median_moving_v3d_m_per_day": kin.get("median_moving_v3d_m_per_day"),
         "lod_m_per_day": kin.get("lod_m_per_day"), "lod_rule": kin.get("lod_rule"),

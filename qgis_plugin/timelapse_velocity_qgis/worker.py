@@ -44,6 +44,11 @@ class StageProgress:
         frac = min(self.done / self.total, 1.0) if self.total else 0.0
         self.sink.percent(100.0 * (self.index + frac) / self.n)
 
+    def set_postfix_str(self, text: str):
+        """A stage's status line (e.g. register: "iteration k of n, matches, RMSE") -> the
+        feedback's progress text."""
+        self.sink.text(str(text))
+
     def close(self):
         pass
 

@@ -32,6 +32,7 @@ KEY_LABELS = {
     "n_inliers": "Registration inliers",
     "registration_inliers": "Registration inliers",
     "matcher": "Matcher",
+    "camera_quality": "Camera quality",
     "lod_rule": "LoD rule",
     "lod_m_per_day": "LoD per zone (m/day)",
     "median_velocity_m_per_day": "Median velocity per zone (m/day)",
