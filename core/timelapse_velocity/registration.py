@@ -586,6 +586,9 @@ def _shift_px(cam_a: Camera, cam_b: Camera, xyz) -> float:
 #: cloud between two successive cameras
 CONVERGE_MEDIAN_PX = 0.1
 CONVERGE_P95_PX = 0.3
+#: a fitted principal point farther than this share of the image size from the approximate
+#: camera's is held there instead (it trades with the rotation when matches are a narrow band)
+PRINCIPAL_POINT_MAX_SHIFT_REL = 0.02
 #: coverage grid (columns, rows) and the inliers a cell needs to count as covered
 COVERAGE_GRID = (8, 6)
 COVERAGE_MIN_PER_CELL = 3
@@ -641,15 +644,18 @@ def _spatial_folds(px, width, height, k=HELDOUT_FOLDS) -> np.ndarray:
     return (gx + 2 * gy) % k
 
 
-def heldout_errors(cam: Camera, px, xyz, *, fit_focal: bool, fit_pp: bool, dist_mode: str,
-                   priors=None, k: int = HELDOUT_FOLDS, f_scale: float = 0.5) -> np.ndarray:
+def heldout_errors(cam: Camera, px, xyz, *, fit_mask=None, fit_focal: bool, fit_pp: bool,
+                   dist_mode: str, priors=None, k: int = HELDOUT_FOLDS,
+                   f_scale: float = 0.5) -> np.ndarray:
     """Spatially cross-validated reprojection errors (N,) px of the correspondences
     ``px`` (N, 2) <-> ``xyz`` (N, 3, world): for each of ``k`` folds of image cells
-    (:func:`_spatial_folds`), the camera is refitted (from ``cam``, same free parameters)
-    without the fold's points and evaluated on them. NaN where a fold could not be fitted
-    (fewer than 6 training points)."""
+    (:func:`_spatial_folds`), the camera is refitted (from ``cam``, same free parameters) to
+    the points of the other folds that are in ``fit_mask`` ((N,) bool, the inliers; default
+    all) and evaluated on *every* point of the fold, inlier or not: what the camera predicts
+    where it was not fitted. NaN where a fold could not be fitted (< 6 training points)."""
     px = np.asarray(px, float).reshape(-1, 2)
     xyz = np.asarray(xyz, float).reshape(-1, 3)
+    fit_mask = np.ones(len(px), bool) if fit_mask is None else np.asarray(fit_mask, bool)
     out = np.full(len(px), np.nan)
     if len(px) < 12:
         return out
@@ -658,7 +664,7 @@ def heldout_errors(cam: Camera, px, xyz, *, fit_focal: bool, fit_pp: bool, dist_
     X_ = xyz - origin
     for f in range(k):
         test = folds == f
-        train = ~test
+        train = ~test & fit_mask
         if not test.any() or train.sum() < 6:
             continue
         fc = _refine(cam, px, X_, origin, train, fit_focal, fit_pp, dist_mode, f_scale,
@@ -773,11 +779,14 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
     point, pitch and centre trade against each other in a narrow view.
 
     Quality (each iteration): spatially cross-validated (held-out) reprojection error of the
-    inliers (:func:`heldout_errors`), match coverage (:func:`match_coverage`), parameter
+    correspondences that passed the geometric check, inliers or not
+    (:func:`heldout_errors`), match coverage (:func:`match_coverage`), parameter
     sigmas (:func:`parameter_sigmas`). The principal point is fitted only when the inliers
     cover the image (:func:`resect`), under a Gaussian prior at the approximate camera's
-    (sigma 5 % of the image size; focal length: 10 %); else held there. The iteration with
-    the lowest held-out 95th percentile is kept.
+    (sigma 5 % of the image size; focal length: 10 %); else held there. A fitted principal
+    point that moves more than ``PRINCIPAL_POINT_MAX_SHIFT_REL`` (2 %) of the image size is
+    held at the approximate camera's and the resection repeated. The iteration with
+    the lowest held-out median + 95th percentile is kept.
 
     Raises RegistrationError (and writes ``registration_failed.png`` into ``diag_dir``) when
     no iteration succeeded (too few matches / inliers), when the kept camera's held-out
@@ -887,10 +896,22 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                        f"geometric check, {int(use.sum())} have 3D points (< min_inliers="
                        f"{min_inliers})", rendering, matches, use)
             break
+        pp_held = not fit_principal_point
         try:
             res = resect(px_real[use], xyz[use], cam, ransac_px=ransac_px,
                          distortion=distortion, min_inliers=min_inliers, fit_focal=fit_focal,
                          fit_principal_point=fit_principal_point, prior=prior_cam, seed=seed)
+            if (not pp_held and np.max(np.abs(res.camera.K[:2, 2] - approx.K[:2, 2]))
+                    > PRINCIPAL_POINT_MAX_SHIFT_REL * max(W, H)):
+                # the principal point ran off with the rotation (a narrow band of matches):
+                # hold it at the approximate camera's
+                pp_held = True
+                start = cam.copy()
+                start.K[:2, 2] = approx.K[:2, 2]
+                res = resect(px_real[use], xyz[use], start, ransac_px=ransac_px,
+                             distortion=distortion, min_inliers=min_inliers,
+                             fit_focal=fit_focal, fit_principal_point=False, prior=prior_cam,
+                             seed=seed)
         except RegistrationError as exc:
             history.append(info)
             failure = (f"iteration {it + 1}: {exc}", rendering, matches, use)
@@ -899,12 +920,13 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
         p_in, x_in = px_real[use][res.inliers], xyz[use][res.inliers]
         dist_mode = ("full" if distortion == "full" else "k1k2") if res.distortion_fitted else "none"
         # resect fits the principal point only where the inliers cover the image
-        fit_pp = fit_principal_point and _coverage_ok(p_in, np.ones(len(p_in), bool), W, H)
+        fit_pp = not pp_held and _coverage_ok(p_in, np.ones(len(p_in), bool), W, H)
         info["principal_point_fitted"] = bool(fit_pp)
-        held = heldout_errors(new, p_in, x_in, fit_focal=fit_focal, fit_pp=fit_pp,
-                              dist_mode=dist_mode, priors=priors,
-                              f_scale=max(0.5, ransac_px / 4))
-        h_med, h_p95 = _stats(held)
+        held_all = heldout_errors(new, px_real[use], xyz[use], fit_mask=res.inliers,
+                                  fit_focal=fit_focal, fit_pp=fit_pp, dist_mode=dist_mode,
+                                  priors=priors, f_scale=max(0.5, ransac_px / 4))
+        held = held_all[res.inliers]
+        h_med, h_p95 = _stats(held_all)
         sig = parameter_sigmas(new, p_in, x_in, {"none": 0, "k1k2": 2, "full": 5}[dist_mode],
                                fit_focal=fit_focal, fit_pp=fit_pp)
         ch_med, ch_p95 = image_change_px(cam, new, _cloud_sample(rendering, seed=seed))
@@ -930,8 +952,9 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                  len(matches), res.n_inliers, res.rmse_px, h_med, h_p95, ch_med, ch_p95)
         if progress is not None:
             progress(it + 1, n_max, info)
-        if best is None or h_p95 <= best["info"]["heldout_p95_px"]:
-            best = {"info": info, "cam": new, "res": res, "matches": matches, "use": use,
+        score = h_med + h_p95
+        if best is None or score <= best["score"]:
+            best = {"score": score, "info": info, "cam": new, "res": res, "matches": matches, "use": use,
                     "px_real": px_real, "rendering": rendering, "held": held}
         cam = new
         if converged:
