@@ -1,0 +1,179 @@
+"""Registration judged by the image: unseen scenes of other cameras and ranges, and cameras
+that must be refused or warned about.
+
+Each scene is a textured height-field slope seen by a pinhole camera of another focal length,
+range, pitch, principal point and distortion than the scenes the registration was tuned on;
+the 'real' image is rendered from a 4x denser cloud with another gain and noise. The test
+asserts what back-projection needs: the visible cloud projected by the registered camera
+lands within 0.5 px (median) and 1.5 px (90th percentile) of its projection by the true
+camera, the quality report (held-out error, coverage, sigmas, iteration history) is filled,
+and a camera is either good, or refused / warned about - never silently wrong.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+cv2 = pytest.importorskip("cv2")
+
+from timelapse_velocity.camera import Camera  # noqa: E402
+from timelapse_velocity.errors import RegistrationError  # noqa: E402
+from timelapse_velocity.registration import (  # noqa: E402
+    heldout_errors, image_change_px, match_coverage, parameter_sigmas, register_camera)
+
+W, H = 480, 360
+E0, N0, H0 = 2600000.0, 1200000.0, 2500.0
+
+
+def _noise(shape, rng, scales):
+    out = np.zeros(shape, np.float32)
+    for s, a in scales:
+        g = rng.normal(size=(shape[0] // s + 2, shape[1] // s + 2)).astype(np.float32)
+        out += a * cv2.resize(g, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
+    return out
+
+
+def make_slope_scene(seed: int, focal_px: float, range_m: float, pitch_deg: float,
+                     pp_offset=(0.0, 0.0), k1: float = 0.0, spacing_m: float = 0.5):
+    """(cloud, true camera, real image) of a textured slope ``range_m`` ahead of a camera
+    looking north with ``pitch_deg`` (negative: down)."""
+    from scipy.ndimage import map_coordinates
+
+    from timelapse_velocity.pointcloud import PointCloud
+    from timelapse_velocity.render import render
+
+    rng = np.random.default_rng(seed)
+    p = np.radians(pitch_deg)
+    cy_m, cz_m = range_m * np.cos(p), H0 + range_m * np.sin(p)  # where the view axis lands
+    half = 0.75 * range_m * W / focal_px
+    xs = np.arange(-half, half, spacing_m)
+    ys = np.arange(cy_m - 0.8 * half, cy_m + 1.2 * half, spacing_m)
+    X, Y = np.meshgrid(xs, ys)
+    Z = cz_m + 0.35 * (Y - cy_m) + _noise(X.shape, rng, [(80, 6.0), (20, 1.0)])
+    g = np.clip(128 + _noise(X.shape, rng, [(3, 25.0), (8, 30.0), (30, 40.0)]), 0, 255)
+
+    def cloud_at(xq, yq):
+        rc = np.vstack([(yq.ravel() - ys[0]) / spacing_m, (xq.ravel() - xs[0]) / spacing_m])
+        z = map_coordinates(Z, rc, order=1, mode="nearest")
+        a = map_coordinates(g, rc, order=1, mode="nearest")
+        rgb = np.stack([a, a * 0.9 + 10, a * 0.8 + 20], -1).astype(np.uint8)
+        return PointCloud(np.column_stack([xq.ravel() + E0, yq.ravel() + N0, z]), rgb)
+
+    cloud = cloud_at(X, Y)
+    fine = spacing_m / 2
+    dense = cloud_at(*np.meshgrid(np.arange(xs[0], xs[-1], fine), np.arange(ys[0], ys[-1], fine)))
+    truth = Camera.from_pose(W, H, [E0, N0, H0], 1.5, pitch_deg, 0.4, focal_px,
+                             cx=(W - 1) / 2 + pp_offset[0], cy=(H - 1) / 2 + pp_offset[1],
+                             dist=[k1, 0.0, 0.0, 0.0, 0.0])
+    real = render(dense, truth).image.astype(np.float32)
+    real = np.clip(1.1 * real + np.random.default_rng(seed + 50).normal(0, 4, real.shape) - 5,
+                   0, 255).astype(np.uint8)
+    return cloud, truth, real
+
+
+def _perturbed(cam, d_centre, d_az, d_pitch, focal_factor):
+    az, p, r = cam.angles
+    return Camera.from_pose(cam.width, cam.height, cam.C + d_centre, az + d_az, p + d_pitch, r,
+                            cam.focal_px * focal_factor)
+
+
+def truth_error_px(cam: Camera, truth: Camera, rendering) -> np.ndarray:
+    """Image distance (px) between the projections by ``cam`` and ``truth`` of the visible
+    cloud (the rendered pixels' XYZ), over the points inside the true image."""
+    xyz = np.asarray(rendering.xyz)[np.asarray(rendering.valid, bool)].astype(float)
+    pt, _ = truth.project(xyz)
+    pc, _ = cam.project(xyz)
+    inside = truth.in_image(pt)
+    return np.linalg.norm(pt - pc, axis=1)[inside]
+
+
+# seeds, cameras and ranges the registration was not tuned on
+SCENES = [
+    dict(seed=101, focal_px=600.0, range_m=220.0, pitch_deg=-14.0),
+    dict(seed=202, focal_px=1100.0, range_m=650.0, pitch_deg=-8.0, pp_offset=(6.0, -4.0)),
+    dict(seed=303, focal_px=1600.0, range_m=1100.0, pitch_deg=-6.0, k1=-0.04,
+         spacing_m=0.6),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("params", SCENES, ids=lambda p: f"f{p['focal_px']:.0f}_r{p['range_m']:.0f}")
+def test_register_unseen_scene_reprojects_ground(params, tmp_path):
+    cloud, truth, real = make_slope_scene(**params)
+    approx = _perturbed(truth, [3.0, -2.5, 1.5], 0.8, -0.5, 1.04)
+    res = register_camera(real, cloud, approx, matcher="sift", diag_dir=tmp_path)
+    err = truth_error_px(res.camera, truth, res.rendering)
+    assert np.median(err) < 0.5 and np.percentile(err, 90) < 1.5, (
+        np.median(err), np.percentile(err, 90), res.iterations[-1])
+    # the quality report: held-out error small, coverage, finite sigmas, history
+    assert res.heldout_px["median"] < 0.5
+    assert 0.3 <= res.coverage <= 1.0
+    assert all(np.isfinite(v) and v >= 0 for v in res.sigmas.values())
+    assert res.sigmas["rotation_deg"] < 0.2 and res.sigmas["centre_m"] < 5.0
+    assert res.converged and not res.warnings
+    assert 1 <= res.best_iteration <= len(res.iterations) <= 8
+    last = res.iterations[-1]
+    assert last["image_change_median_px"] < 0.1 and last["image_change_p95_px"] < 0.3
+    assert (tmp_path / "registration_residuals.png").stat().st_size > 10_000
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_slope_scene(**SCENES[1])
+
+
+@pytest.mark.slow
+def test_register_corrupted_matches_refused_or_warned(scene, tmp_path):
+    """A mask that leaves a small corner of the image to match: the camera is extrapolated
+    over the rest; it must be refused, warned about, or good."""
+    cloud, truth, real = scene
+    approx = _perturbed(truth, [3.0, -2.5, 1.5], 0.8, -0.5, 1.04)
+    mask = np.zeros((H, W), bool)
+    mask[250:, :110] = True  # ~11 % of the image
+    try:
+        res = register_camera(real, cloud, approx, matcher="sift", mask=mask,
+                              diag_dir=tmp_path, min_inliers=12)
+    except RegistrationError as exc:
+        assert "registration failed" in str(exc)
+        return
+    err = truth_error_px(res.camera, truth, res.rendering)
+    if np.percentile(err, 90) > 1.5:
+        assert res.warnings, (np.median(err), np.percentile(err, 90))
+    assert res.coverage < 0.25 and any("cover only" in w for w in res.warnings)
+
+
+@pytest.mark.slow
+def test_register_wrong_approximate_pose_refused_or_good(scene, tmp_path):
+    """An approximate camera turned away by 25 deg and 30 m off: refused with a message that
+    says what to change, or (if it still finds the slope) good or warned about."""
+    cloud, truth, real = scene
+    approx = _perturbed(truth, [30.0, -20.0, 8.0], 25.0, 6.0, 0.85)
+    try:
+        res = register_camera(real, cloud, approx, matcher="sift", diag_dir=tmp_path)
+    except RegistrationError as exc:
+        msg = str(exc)
+        assert "approximate camera" in msg and "matcher" in msg
+        return
+    err = truth_error_px(res.camera, truth, res.rendering)
+    assert (np.median(err) < 0.5 and np.percentile(err, 90) < 1.5) or res.warnings
+
+
+# ---- the quality measures on known inputs (fast) ------------------------------------------
+def test_quality_measures_on_known_correspondences():
+    cam = Camera.from_pose(W, H, [E0, N0, H0], 10.0, -10.0, 0.0, 700.0)
+    rng = np.random.default_rng(3)
+    px = np.column_stack([rng.uniform(0, W, 600), rng.uniform(0, H, 600)])
+    depth = rng.uniform(300, 800, 600)
+    xyz = cam.C + cam.rays(px) * depth[:, None]
+    noisy = px + rng.normal(0, 0.3, px.shape)
+    # a wrong camera (0.2 deg yaw) moves the image by ~ f * tan(0.2 deg) = 2.4 px
+    other = Camera.from_pose(W, H, [E0, N0, H0], 10.2, -10.0, 0.0, 700.0)
+    med, p95 = image_change_px(cam, other, xyz)
+    assert med == pytest.approx(700 * np.tan(np.radians(0.2)), rel=0.1)
+    held = heldout_errors(cam, noisy, xyz, fit_focal=True, fit_pp=False, dist_mode="none")
+    assert np.isfinite(held).all()
+    assert np.median(held) == pytest.approx(0.3 * np.sqrt(np.log(4)), rel=0.25)  # Rayleigh median
+    sig = parameter_sigmas(cam, noisy, xyz, fit_pp=False)
+    assert 0 < sig["rotation_deg"] < 0.05 and 0 < sig["focal_px"] < 2.0
+    assert match_coverage(px, W, H) == 1.0
+    assert match_coverage(px[px[:, 0] < W / 2], W, H) == 0.5
