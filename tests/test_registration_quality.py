@@ -177,3 +177,22 @@ def test_quality_measures_on_known_correspondences():
     assert 0 < sig["rotation_deg"] < 0.05 and 0 < sig["focal_px"] < 2.0
     assert match_coverage(px, W, H) == 1.0
     assert match_coverage(px[px[:, 0] < W / 2], W, H) == 0.5
+
+
+def test_guided_matches_recover_a_known_shift():
+    """The fine stage of coarse-to-fine matching: keypoints of image 0 found by local NCC in
+    image 1 = image 0 shifted by (2.3, -1.6) px."""
+    from timelapse_velocity.matching import extract_features, guided_matches_ncc
+
+    rng = np.random.default_rng(0)
+    g = cv2.GaussianBlur(rng.uniform(0, 255, (300, 400)).astype(np.float32), (0, 0), 2)
+    g = np.clip(g * 3 - 250, 0, 255).astype(np.uint8)
+    img0 = np.dstack([g] * 3)
+    shift = np.float32([[1, 0, 2.3], [0, 1, -1.6]])
+    img1 = cv2.warpAffine(img0, shift, (400, 300), flags=cv2.INTER_CUBIC)
+    f0 = extract_features(img0, "sift", max_keypoints=500)
+    m = guided_matches_ncc(f0, img1, radius=4)
+    assert len(m) > 0.7 * len(f0)
+    d = m.xy1 - m.xy0
+    assert np.allclose(np.median(d, axis=0), [2.3, -1.6], atol=0.05)
+    assert np.percentile(np.abs(d - [2.3, -1.6]), 90) < 0.3

@@ -387,6 +387,26 @@ def refine_matches_ncc(g0: np.ndarray, g1: np.ndarray, xy0: np.ndarray, xy1: np.
     return out0, out1, ok
 
 
+def guided_matches_ncc(features0: Features, img1: np.ndarray, *, mask1=None, radius: int = 6,
+                       min_ncc: float = 0.6) -> Matches:
+    """Matches of image 0's keypoints in an image 1 that already agrees with image 0 to within
+    ``radius`` px (real frame vs rendering from a nearly registered camera): each keypoint's
+    17x17 patch is searched by NCC around the same position in ``img1`` (sub-pixel peak,
+    :func:`refine_matches_ncc`); kept where the peak is >= ``min_ncc``, inside the search
+    window and, with ``mask1``, on a True pixel. The fine stage of coarse-to-fine matching:
+    no descriptor, no network. Returns :class:`Matches` (score = 1)."""
+    g1, m1 = _check_image(img1, mask1, "img1")
+    if g1.shape != features0.shape:
+        raise InputError(f"guided matching needs images of one size, got {features0.shape} "
+                         f"and {g1.shape}")
+    xy = features0.xy
+    k0, k1, ok = refine_matches_ncc(features0.gray, g1, xy, xy, radius=int(radius),
+                                    min_ncc=min_ncc)
+    if m1 is not None and ok.any():
+        ok &= _keep_in_mask(k1, m1)
+    return Matches(k0[ok], k1[ok], np.ones(int(ok.sum())))
+
+
 def dense_matches_ncc(img0: np.ndarray, img1: np.ndarray, *, mask0=None, mask1=None,
                       step: int = 8, half: int = 8, radius: int = 3, min_ncc: float = 0.6,
                       min_std: float = 3.0, max_points: int = 20000,

@@ -586,6 +586,12 @@ def _shift_px(cam_a: Camera, cam_b: Camera, xyz) -> float:
 #: cloud between two successive cameras
 CONVERGE_MEDIAN_PX = 0.1
 CONVERGE_P95_PX = 0.3
+#: coarse to fine (learned matchers): once the previous iteration changed the image by less
+#: than these (median, p95 px), the real keypoints are matched by NCC within this radius (px)
+#: around the same position in the rendering instead of by the network
+GUIDED_MEDIAN_PX = 1.0
+GUIDED_P95_PX = 4.0
+GUIDED_RADIUS_PX = 6
 #: a fitted principal point farther than this share of the image size from the approximate
 #: camera's is held there instead (it trades with the rotation when matches are a narrow band)
 PRINCIPAL_POINT_MAX_SHIFT_REL = 0.02
@@ -769,7 +775,12 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
     agrees with the image to ~1 px), dense NCC matches on a grid of ``dense_step_px``
     (:func:`timelapse_velocity.matching.dense_matches_ncc`, 17 px patches, +-3 px search,
     peak NCC >= ``dense_min_ncc``) are added: ~5x more and ~2x better localised
-    correspondences. ``dense_step_px`` = 0 disables.
+    correspondences. ``dense_step_px`` = 0 disables. Learned matchers: once the previous
+    iteration changed the image by < ``GUIDED_MEDIAN_PX`` (median) and < ``GUIDED_P95_PX``
+    (p95), the real image's keypoints are matched by NCC within ``GUIDED_RADIUS_PX`` of the
+    same position in the rendering (:func:`timelapse_velocity.matching.guided_matches_ncc`)
+    instead of by the network: the rendering agrees with the image by then, and the network
+    (seconds to minutes on a CPU) is not needed to find the matches.
 
     Convergence: the image-space change of the visible cloud (a subsample of the rendered
     pixels) between this iteration's camera and the previous one has median <
@@ -807,7 +818,8 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
     progress: optional callable ``progress(k, n, info)`` after each iteration (k of at most
     n; info: that iteration's history dict).
     """
-    from .matching import Matches, dense_matches_ncc, extract_features, match_images
+    from .matching import (Matches, dense_matches_ncc, extract_features, guided_matches_ncc,
+                           match_images)
     from .render import render
 
     image = np.asarray(image)
@@ -864,8 +876,15 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
         synth_mask = _erode(valid, 2)
         if features0 is None:  # the real image's features: computed once
             features0 = extract_features(image, matcher, mask=mask, max_keypoints=max_keypoints)
-        matches = match_images(image, rendering.image, matcher, mask1=synth_mask,
-                               max_keypoints=max_keypoints, features0=features0)
+        prev = history[-1] if history else {}
+        fine = (matcher != "sift" and prev.get("image_change_median_px", math.inf) < GUIDED_MEDIAN_PX
+                and prev.get("image_change_p95_px", math.inf) < GUIDED_P95_PX)
+        if fine:  # the rendering agrees with the image to a few px: local NCC at the keypoints
+            matches = guided_matches_ncc(features0, rendering.image, mask1=synth_mask,
+                                         radius=GUIDED_RADIUS_PX)
+        else:
+            matches = match_images(image, rendering.image, matcher, mask1=synth_mask,
+                                   max_keypoints=max_keypoints, features0=features0)
         n_feature = len(matches)
         n_dense = 0
         if dense_step_px and history and history[-1].get("rmse_px", math.inf) < 1.5:
@@ -887,7 +906,7 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
             use &= ~inside
         px_real = matches.xy0 - offset  # where the real image sees the assigned 3D point
         info = {"k": it + 1, "iteration": it + 1, "matches": len(matches),
-                "feature_matches": n_feature, "dense_matches": n_dense,
+                "feature_matches": n_feature, "guided": bool(fine), "dense_matches": n_dense,
                 "geometric_inliers": int(geo.sum()), "assigned": int(use.sum()),
                 "excluded_zone": n_excluded}
         if use.sum() < min_inliers:
