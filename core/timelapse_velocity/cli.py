@@ -64,9 +64,12 @@ def format_summary(states: dict) -> str:
                      f"({reg.get('matcher')})")
         held = reg.get("heldout_px") or {}
         if held:
-            lines.append(f"registration held-out error: {held.get('median', float('nan')):.2f} px "
-                         f"median, {held.get('p95', float('nan')):.2f} px p95; coverage "
-                         f"{reg.get('coverage', float('nan')):.0%}; {reg.get('iterations')} "
+            def num(v):
+                return float("nan") if v is None else float(v)
+
+            lines.append(f"registration held-out error: {num(held.get('median')):.2f} px "
+                         f"median, {num(held.get('p95')):.2f} px p95; coverage "
+                         f"{num(reg.get('coverage')):.0%}; {reg.get('iterations')} "
                          f"iterations{'' if reg.get('converged') else ' (not converged)'}")
         for w in reg.get("warnings") or []:
             lines.append(f"registration warning: {w}")

@@ -84,10 +84,26 @@ class RegistrationResult:
         """The camera-quality keys of camera.json: heldout_px {median, p95}, coverage,
         sigmas {rotation_deg, centre_m, focal_px, principal_point_px}, iterations (history),
         best_iteration, converged, warnings."""
-        return {"heldout_px": dict(self.heldout_px), "coverage": float(self.coverage),
-                "sigmas": dict(self.sigmas), "iterations": list(self.iterations),
-                "best_iteration": int(self.best_iteration), "converged": bool(self.converged),
-                "warnings": list(self.warnings)}
+        return _finite_or_none({
+            "heldout_px": dict(self.heldout_px), "coverage": float(self.coverage),
+            "sigmas": dict(self.sigmas), "iterations": list(self.iterations),
+            "best_iteration": int(self.best_iteration), "converged": bool(self.converged),
+            "warnings": list(self.warnings)})
+
+
+def _finite_or_none(v):
+    """JSON-safe copy: non-finite floats (inf sigmas, no image change yet) -> None."""
+    if isinstance(v, dict):
+        return {k: _finite_or_none(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite_or_none(x) for x in v]
+    if isinstance(v, (float, np.floating)):
+        return float(v) if math.isfinite(v) else None
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    return v
 
 
 # ==== camera parameter vector ==================================================================
