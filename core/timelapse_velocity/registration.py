@@ -753,6 +753,25 @@ def parameter_sigmas(cam: Camera, px, xyz, n_dist: int = 0, fit_focal: bool = Tr
             "principal_point_px": float(np.sqrt(max(var_all[7], var_all[8])))}
 
 
+def cell_percentile(px, err, width: int, height: int, q: float = 95.0, grid=COVERAGE_GRID,
+                    min_per_cell: int = COVERAGE_MIN_PER_CELL) -> float:
+    """``q``-th percentile over the image cells (``grid`` = columns, rows; cells with >=
+    ``min_per_cell`` finite errors) of the per-cell median of ``err`` (N,) at ``px`` (N, 2):
+    a regional error measure that scattered mismatches (which no camera fits) do not move,
+    but a camera that is wrong over part of the image does. inf when no cell qualifies."""
+    px = np.asarray(px, float).reshape(-1, 2)
+    err = np.asarray(err, float)
+    ok = np.isfinite(err)
+    gx_n, gy_n = grid
+    gx = np.clip((px[ok, 0] / width * gx_n).astype(int), 0, gx_n - 1)
+    gy = np.clip((px[ok, 1] / height * gy_n).astype(int), 0, gy_n - 1)
+    cell = gy * gx_n + gx
+    e = err[ok]
+    meds = [np.median(e[cell == c]) for c in np.unique(cell) if np.count_nonzero(cell == c)
+            >= min_per_cell]
+    return float(np.percentile(meds, q)) if meds else math.inf
+
+
 def _stats(e) -> tuple[float, float]:
     e = np.asarray(e, float)
     e = e[np.isfinite(e)]
@@ -807,7 +826,9 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
 
     Quality (each iteration): spatially cross-validated (held-out) reprojection error of the
     correspondences that passed the geometric check, inliers or not
-    (:func:`heldout_errors`), match coverage (:func:`match_coverage`), parameter
+    (:func:`heldout_errors`): median over the points, 95th percentile over the 8x6 image
+    cells of the per-cell median (:func:`cell_percentile`; scattered mismatches do not move
+    it, a camera wrong over part of the image does), match coverage (:func:`match_coverage`), parameter
     sigmas (:func:`parameter_sigmas`). The principal point is fitted only when the inliers
     cover the image (:func:`resect`), under a Gaussian prior at the approximate camera's
     (sigma 5 % of the image size; focal length: 10 %); else held there. A fitted principal
@@ -961,7 +982,8 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                                   fit_focal=fit_focal, fit_pp=fit_pp, dist_mode=dist_mode,
                                   priors=priors, f_scale=max(0.5, ransac_px / 4))
         held = held_all[res.inliers]
-        h_med, h_p95 = _stats(held_all)
+        h_med, h_p95_points = _stats(held_all)
+        h_p95 = cell_percentile(px_real[use], held_all, W, H)
         sig = parameter_sigmas(new, p_in, x_in, {"none": 0, "k1k2": 2, "full": 5}[dist_mode],
                                fit_focal=fit_focal, fit_pp=fit_pp)
         ch_med, ch_p95 = image_change_px(cam, new, _cloud_sample(rendering, seed=seed))
@@ -969,6 +991,7 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
         info.update({
             "inliers": res.n_inliers, "rmse_px": res.rmse_px,
             "heldout_median_px": h_med, "heldout_p95_px": h_p95,
+            "heldout_p95_points_px": h_p95_points,
             "image_change_median_px": ch_med, "image_change_p95_px": ch_p95,
             "coverage": cover, "sigmas": sig,
             "centre_change_m": float(np.linalg.norm(new.C - cam.C)),
