@@ -196,3 +196,17 @@ def test_guided_matches_recover_a_known_shift():
     d = m.xy1 - m.xy0
     assert np.allclose(np.median(d, axis=0), [2.3, -1.6], atol=0.05)
     assert np.percentile(np.abs(d - [2.3, -1.6]), 90) < 0.3
+
+
+def test_cell_percentile_ignores_scattered_mismatches_not_regional_error():
+    from timelapse_velocity.registration import cell_percentile
+
+    rng = np.random.default_rng(4)
+    px = np.column_stack([rng.uniform(0, W, 4000), rng.uniform(0, H, 4000)])
+    err = np.abs(rng.normal(0, 0.3, 4000))
+    bad = rng.random(4000) < 0.08  # 8 % scattered mismatches, 20-50 px off
+    scattered = np.where(bad, rng.uniform(20, 50, 4000), err)
+    assert np.percentile(scattered, 95) > 15  # over the points: dominated by mismatches
+    assert cell_percentile(px, scattered, W, H) < 0.6
+    regional = np.where(px[:, 0] > 0.8 * W, 5.0 + err, err)  # the right fifth is 5 px off
+    assert cell_percentile(px, regional, W, H) > 4.5
