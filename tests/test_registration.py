@@ -69,9 +69,14 @@ def test_resect_fits_distortion_only_when_asked_and_covered():
     none = resect(px, xyz, None, width=2048, height=1536, distortion="none")
     assert not none.distortion_fitted and not np.any(none.camera.dist)
     assert none.rmse_px > 2 * auto.rmse_px
-    # points in one image quarter only: "auto" must leave distortion at zero
+    # points in one image quarter only: "auto" must not fit distortion; it keeps the start
+    # camera's k1, k2 (zero when it has none)
     quarter = (px[:, 0] < 1024) & (px[:, 1] < 768)
     part = resect(px[quarter], xyz[quarter], cam, distortion="auto")
+    assert not part.distortion_fitted and np.allclose(part.camera.dist, cam.dist)
+    start = cam.copy()
+    start.dist[:] = 0.0
+    part = resect(px[quarter], xyz[quarter], start, distortion="auto")
     assert not part.distortion_fitted and not np.any(part.camera.dist)
 
 

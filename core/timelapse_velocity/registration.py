@@ -140,9 +140,11 @@ class _Model:
         if self.fit_pp:
             cx, cy = x[i], x[i + 1]
             i += 2
-        dist = np.zeros(5)
         if self.n_dist:
+            dist = np.zeros(5)
             dist[: self.n_dist] = x[i:i + self.n_dist]
+        else:  # distortion not fitted: the start camera's, held
+            dist = np.asarray(self.cam0.dist, float).copy()
         return rvec, c, f, cx, cy, dist
 
     def camera(self, x) -> Camera:
@@ -163,7 +165,7 @@ class _Model:
         good = z > 1e-6
         zs = np.where(good, z, 1.0)
         xn, yn = pc[:, 0] / zs, pc[:, 1] / zs
-        if self.n_dist:
+        if np.any(dist):
             k1, k2, p1, p2, k3 = dist
             r2 = xn * xn + yn * yn
             rad = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 ** 3
@@ -453,6 +455,8 @@ def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, di
     inl = err < thr
     dist_mode = "none" if distortion in ("none", "auto") else distortion
     cam = cam.copy()
+    incoming_dist = np.asarray(cam.dist, float).copy()
+    incoming_pp = cam.K[:2, 2].copy()
     if distortion == "auto" and np.any(cam.dist[:2]):
         dist_mode = "k1k2"  # keep refining the incoming k1, k2 (checked for coverage below)
         cam.dist[2:] = 0.0
@@ -496,10 +500,16 @@ def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, di
         if _coverage_ok(P_, inl, width, height):
             dist_fitted = True
         else:  # inliers do not cover the image: distortion (and the principal point,
-            # which would absorb it) are not determined -> zero / the prior's value
+            # which would absorb it) are not determined by these points -> held at the
+            # incoming camera's (fitted by an earlier registration iteration that covered
+            # the image; zeroing it there made the loop oscillate), else zero / the prior's
             cam = cam.copy()
+            kept = bool(np.any(incoming_dist[:2]))
             cam.dist[:] = 0.0
-            if priors is not None:
+            if kept:
+                cam.dist[:2] = incoming_dist[:2]
+                cam.K[0, 2], cam.K[1, 2] = incoming_pp
+            elif priors is not None:
                 cam.K[0, 2], cam.K[1, 2] = priors[0][1], priors[0][2]
             for _ in range(3):
                 cam = _refine(cam, P_, X_, origin, inl, fit_focal, False, "none",
@@ -510,7 +520,7 @@ def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, di
         dist_fitted = True
     if distortion == "auto" and not dist_fitted:
         log.info("distortion not fitted: inliers do not cover >= 70%% of a 4x4 grid "
-                 "with >= 5 points each (or no gain); kept zero")
+                 "with >= 5 points each (or no gain); kept the start camera's k1, k2 (or zero)")
     _, err = _reproj_errors(cam, P_, X_world)
     rmse = float(np.sqrt(np.mean(err[inl] ** 2))) if inl.any() else math.inf
     return cam, inl, rmse, dist_fitted
@@ -825,10 +835,11 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
     point, pitch and centre trade against each other in a narrow view.
 
     Quality (each iteration): spatially cross-validated (held-out) reprojection error of the
-    correspondences that passed the geometric check, inliers or not
-    (:func:`heldout_errors`): median over the points, 95th percentile over the 8x6 image
-    cells of the per-cell median (:func:`cell_percentile`; scattered mismatches do not move
-    it, a camera wrong over part of the image does), match coverage (:func:`match_coverage`), parameter
+    correspondences (:func:`heldout_errors`; refitted to the inliers of the other folds):
+    median over every correspondence that passed the geometric check, inlier or not (a
+    camera wrong over much of the image has a large median); 95th percentile over the
+    inliers (how well the camera extrapolates to cells it was not fitted to; over all
+    correspondences the p95 measures the mismatches, not the camera), match coverage (:func:`match_coverage`), parameter
     sigmas (:func:`parameter_sigmas`). The principal point is fitted only when the inliers
     cover the image (:func:`resect`), under a Gaussian prior at the approximate camera's
     (sigma 5 % of the image size; focal length: 10 %); else held there. A fitted principal
@@ -982,8 +993,8 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                                   fit_focal=fit_focal, fit_pp=fit_pp, dist_mode=dist_mode,
                                   priors=priors, f_scale=max(0.5, ransac_px / 4))
         held = held_all[res.inliers]
-        h_med, h_p95_points = _stats(held_all)
-        h_p95 = cell_percentile(px_real[use], held_all, W, H)
+        h_med, h_p95_all = _stats(held_all)
+        h_p95 = _stats(held)[1]
         sig = parameter_sigmas(new, p_in, x_in, {"none": 0, "k1k2": 2, "full": 5}[dist_mode],
                                fit_focal=fit_focal, fit_pp=fit_pp)
         ch_med, ch_p95 = image_change_px(cam, new, _cloud_sample(rendering, seed=seed))
@@ -991,7 +1002,8 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
         info.update({
             "inliers": res.n_inliers, "rmse_px": res.rmse_px,
             "heldout_median_px": h_med, "heldout_p95_px": h_p95,
-            "heldout_p95_points_px": h_p95_points,
+            "heldout_p95_all_px": h_p95_all,
+            "heldout_cell_p95_px": cell_percentile(px_real[use], held_all, W, H),
             "image_change_median_px": ch_med, "image_change_p95_px": ch_p95,
             "coverage": cover, "sigmas": sig,
             "centre_change_m": float(np.linalg.norm(new.C - cam.C)),
@@ -1088,8 +1100,10 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                             res.residuals_px[res.inliers], res.rmse_px, heldout=best["held"])
         except Exception as exc:
             log.warning("could not write registration diagnostics: %s", exc)
+    # distortion fitted in this or an earlier iteration (then held where not covered)
+    dist_fitted = bool(res.distortion_fitted or np.any(cam.dist))
     return RegistrationResult(
-        cam, res.rmse_px, res.n_inliers, info["matches"], history, res.distortion_fitted,
+        cam, res.rmse_px, res.n_inliers, info["matches"], history, dist_fitted,
         rendering, converged,
         heldout_px={"median": info["heldout_median_px"], "p95": info["heldout_p95_px"]},
         coverage=info["coverage"], sigmas=info["sigmas"], warnings=warnings_,
