@@ -85,8 +85,10 @@ class RegistrationSection:
     max_reprojection_px: float = 2.0
     min_inliers: int = 30
     # acceptance: a camera whose spatially held-out reprojection error (median, px) is larger
-    # is refused; one whose held-out 95th percentile is larger than warn_... is kept, warned
+    # is refused; one whose held-out median / 95th percentile is larger than warn_... is
+    # kept with a warning
     max_heldout_px: float = 2.0
+    warn_heldout_median_px: float = 0.5
     warn_heldout_p95_px: float = 3.0
     gcps: Path | None = None  # CSV id, x_px, y_px, E, N, H
     gcps_crs: str | None = None
@@ -499,6 +501,9 @@ def load_project(path, *, check_files: bool = True) -> Project:
         min_inliers=r.number("min_inliers", 30, integer=True, minimum=6),
         max_heldout_px=r.number("max_heldout_px", RegistrationSection.max_heldout_px,
                                 positive=True),
+        warn_heldout_median_px=r.number("warn_heldout_median_px",
+                                        RegistrationSection.warn_heldout_median_px,
+                                        positive=True),
         warn_heldout_p95_px=r.number("warn_heldout_p95_px",
                                      RegistrationSection.warn_heldout_p95_px, positive=True),
         gcps=r.path("gcps", must_exist=ce), gcps_crs=_crs_text(r, "gcps_crs"),

@@ -803,6 +803,7 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                     dense_min_ncc: float = 0.6, converge_median_px: float = CONVERGE_MEDIAN_PX,
                     converge_p95_px: float = CONVERGE_P95_PX, max_extra_iterations: int = 5,
                     max_heldout_px: float = RegistrationSection.max_heldout_px,
+                    warn_heldout_median_px: float = RegistrationSection.warn_heldout_median_px,
                     warn_heldout_p95_px: float = RegistrationSection.warn_heldout_p95_px,
                     progress=None) -> RegistrationResult:
     """Register ``image`` to the point cloud, starting from ``approx``.
@@ -852,7 +853,8 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
     median exceeds ``max_heldout_px``, its focal length changed by more than
     ``max_focal_change`` (relative), its centre moved more than ``max_centre_move_m`` or its
     RMSE exceeds ``max_rmse_px``. Warnings (``RegistrationResult.warnings``) instead for: a
-    held-out 95th percentile above ``warn_heldout_p95_px``, coverage below
+    held-out median above ``warn_heldout_median_px`` or 95th percentile above
+    ``warn_heldout_p95_px``, coverage below
     ``COVERAGE_WARN``, no convergence, a principal point moved by more than
     ``max_principal_point_shift_rel`` of the image size.
 
@@ -1060,6 +1062,12 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                   "length) or ground control points, mask the sky, foreground and areas "
                   "that changed since the point cloud (image mask, moving zones), or try "
                   "another matcher (registration.matcher = 'lightglue' | 'sift' | 'xfeat')")
+    if info["heldout_median_px"] > warn_heldout_median_px:
+        warnings_.append(f"held-out reprojection error median {info['heldout_median_px']:.2f} "
+                         f"px > {warn_heldout_median_px} px: the camera fits its matches "
+                         "loosely and may be off by pixels away from them; a better "
+                         "approximate camera, another matcher, ground control points or a "
+                         "mask of changed areas may help")
     if info["heldout_p95_px"] > warn_heldout_p95_px:
         warnings_.append(f"held-out reprojection error 95th percentile "
                          f"{info['heldout_p95_px']:.1f} px > {warn_heldout_p95_px} px: the "

@@ -289,6 +289,7 @@ def stage_register(ctx):
                               distortion=DISTORTION_MODE[ctx.project.camera.distortion],
                               mask=mask, diag_dir=diag, min_inliers=reg.min_inliers,
                               exclude_polygons=moving, max_heldout_px=reg.max_heldout_px,
+                              warn_heldout_median_px=reg.warn_heldout_median_px,
                               warn_heldout_p95_px=reg.warn_heldout_p95_px,
                               progress=on_iteration)
     finally:
