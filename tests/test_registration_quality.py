@@ -210,3 +210,25 @@ def test_cell_percentile_ignores_scattered_mismatches_not_regional_error():
     assert cell_percentile(px, scattered, W, H) < 0.6
     regional = np.where(px[:, 0] > 0.8 * W, 5.0 + err, err)  # the right fifth is 5 px off
     assert cell_percentile(px, regional, W, H) > 4.5
+
+
+def test_camera_quality_in_report(tmp_path):
+    """camera.json's quality keys -> the report's 'Camera quality' section (md and html)."""
+    from timelapse_velocity.export.report import write_report
+    from timelapse_velocity.stages import camera_quality_summary
+
+    meta = {"heldout_px": {"median": 0.18, "p95": 0.66}, "coverage": 0.67,
+            "sigmas": {"rotation_deg": 0.024, "centre_m": 0.028, "focal_px": 0.13,
+                       "principal_point_px": None},
+            "iterations": [{"k": 1}, {"k": 2}], "best_iteration": 2, "converged": True,
+            "warnings": ["held-out reprojection error median 0.79 px > 0.5 px"],
+            "residual_figure": "figures/registration/registration_residuals.png"}
+    q = camera_quality_summary(meta)
+    assert q["held-out reprojection median / p95 (px)"] == "0.18 / 0.66"
+    assert q["sigma rotation (deg), centre (m), focal (px), principal point (px)"].endswith("n/a")
+    assert q["iterations (kept)"] == "2 (2)" and q["warnings"] == meta["warnings"]
+    assert camera_quality_summary({"rmse_px": 0.3}) == {}  # camera.json of an older run
+    write_report(tmp_path, summary={"camera_quality": q})
+    md = (tmp_path / "report.md").read_text()
+    assert "**Camera quality**" in md and "0.18 / 0.66" in md and "0.79 px > 0.5 px" in md
+    assert "0.18 / 0.66" in (tmp_path / "report.html").read_text()
