@@ -66,6 +66,17 @@ def format_summary(states: dict) -> str:
         lines.append(f"registration: RMSE {reg.get('rmse_px', float('nan')):.2f} px, "
                      f"{reg.get('n_inliers')} inliers of {reg.get('n_matches')} matches "
                      f"({reg.get('matcher')})")
+        held = reg.get("heldout_px") or {}
+        if held:
+            def num(v):
+                return float("nan") if v is None else float(v)
+
+            lines.append(f"registration held-out error: {num(held.get('median')):.2f} px "
+                         f"median, {num(held.get('p95')):.2f} px p95; coverage "
+                         f"{num(reg.get('coverage')):.0%}; {reg.get('iterations')} "
+                         f"iterations{'' if reg.get('converged') else ' (not converged)'}")
+        for w in reg.get("warnings") or []:
+            lines.append(f"registration warning: {w}")
     if reg.get("n_points_read", 0) > reg.get("n_points_cloud", 0):
         lines.append(f"point cloud: {reg['n_points_cloud']} of {reg['n_points_read']} points "
                      "kept (pointcloud.max_points)")
