@@ -23,8 +23,9 @@ import numpy as np
 from .camera import Camera
 from .errors import InputError, MissingFileError
 from .io_utils import atomic_write_text
-from .synthetic_render import (TerrainTracer, burn_banner, shade, sky_colour, snow_cover,
-                               sun_position, sun_vector, to_uint8, vignette)
+from .synthetic_render import (TerrainTracer, burn_banner, cloud_shadow, shade, sky_colour,
+                               snow_cover, sun_position, sun_vector, sun_visibility, to_uint8,
+                               vignette)
 from .synthetic_terrain import SceneModel, default_params
 
 TZ = "Europe/Zurich"
@@ -36,7 +37,13 @@ UAV_DAYS_BEFORE = 21.0
 
 # ---- scene set-up -------------------------------------------------------------------------
 def true_reference_camera(params: dict, width: int, height: int) -> Camera:
-    """True reference camera (world coordinates EPSG:2056) of the scene."""
+    """True reference camera (world coordinates EPSG:2056) of the scene (a scene-family
+    variant's own camera when ``params`` holds one, see :func:`make_scene`)."""
+    if "variant_camera" in params:
+        c = params["variant_camera"]
+        return Camera.from_pose(width, height, c["position"], c["azimuth_deg"], c["pitch_deg"],
+                                c["roll_deg"], focal_px=c["focal_px"], cx=c["principal_point"][0],
+                                cy=c["principal_point"][1], dist=c["dist"])
     sc = width / 1024.0
     f = FOCAL_PX_1024 * sc
     cam = params["camera"]
@@ -103,6 +110,20 @@ def _frame_schedule(seed: int, n_frames: int, start: str, jitter_frames, fog_fra
     return frames
 
 
+def _variant_schedule(rows: list[dict]) -> list[dict]:
+    """A scene-family variant's frames (see :func:`make_scene`) in the schedule's form."""
+    frames = []
+    for k, r in enumerate(rows):
+        rv = np.asarray(r.get("jitter_rvec", (0.0, 0.0, 0.0)), float)
+        frames.append({"index": k, "time": datetime.fromisoformat(r["time"]).astimezone(ZoneInfo(TZ)),
+                       "jitter_rvec": rv, "jitter_deg": math.degrees(float(np.linalg.norm(rv))),
+                       "fog": float(r.get("fog", 0.0)), "snow": r.get("snow", ""),
+                       "gain": float(r.get("gain", 1.0)), "cloud": float(r.get("cloud", 0.0)),
+                       "cloud_shift": list(r.get("cloud_shift", (0.0, 0.0))),
+                       "off_schedule": bool(r.get("off_schedule", False))})
+    return frames
+
+
 def frame_file_name(t: datetime) -> str:
     """``mYYMMDDhhmmssmmm.jpg`` in local time."""
     return t.strftime("m%y%m%d%H%M%S") + f"{t.microsecond // 1000:03d}.jpg"
@@ -141,15 +162,39 @@ class _View:
             self.moving[h] = model.moving_mask(self.x[h], self.y[h])
 
 
-def _radiance(model, view: _View, albedo, sun, fr) -> np.ndarray:
-    """Linear radiance (H+2p, W+2p, 3) of the view (terrain shading, snow, haze, fog, sky)."""
+def _sunlit(model, tracer, view: _View, sun, fr, shadows: bool, sub: int = 4) -> np.ndarray:
+    """(hits,) direct-sun factor of the view's ground pixels: cast shadows (traced on every
+    ``sub``-th pixel, interpolated) times partial-cloud shadows (frames with ``cloud`` > 0)."""
+    from scipy.ndimage import map_coordinates
+
+    h = view.hit
+    lit = np.ones(int(h.sum()))
+    if shadows:
+        H2, W2 = view.shape
+        rows, cols = np.mgrid[0:H2 + sub:sub, 0:W2 + sub:sub]
+        rows, cols = np.minimum(rows, H2 - 1), np.minimum(cols, W2 - 1)
+        k = (rows * W2 + cols).ravel()
+        vis = np.ones(k.size)
+        kh = k[h[k]]
+        vis[h[k]] = sun_visibility(tracer, view.x[kh], view.y[kh], view.z[kh], sun)
+        yy, xx = np.divmod(np.nonzero(h)[0], W2)
+        lit = map_coordinates(vis.reshape(rows.shape), [yy / sub, xx / sub], order=1,
+                              mode="nearest")
+    if fr.get("cloud", 0.0) > 0:
+        lit = lit * cloud_shadow(model, view.x[h], view.y[h], fr["cloud"], fr["cloud_shift"])
+    return lit
+
+
+def _radiance(model, view: _View, albedo, sun, fr, sunlit=None) -> np.ndarray:
+    """Linear radiance (H+2p, W+2p, 3) of the view (terrain shading, snow, haze, fog, sky);
+    ``sunlit`` (hits,): optional direct-sun factor (shadows)."""
     lin = np.empty((len(view.px), 3))
     h = view.hit
     alb = albedo
     if fr["snow"]:
         cov = snow_cover(model, view.x[h], view.y[h], view.z[h], fr["snow"])
         alb = alb * (1 - cov[:, None]) + np.array([0.86, 0.88, 0.92]) * cov[:, None]
-    lin[h] = shade(alb, view.normals[h], sun)
+    lin[h] = shade(alb, view.normals[h], sun, sunlit=sunlit)
     lin[~h] = sky_colour(view.dirs[~h])
     t = np.where(h, view.t, 5000.0)
     a = (1 - np.exp(-t / 3500.0))[:, None] * 0.6
@@ -173,6 +218,8 @@ def _jitter_warp(ref: Camera, cam: Camera, pad: int) -> np.ndarray:
 def _finish(lin, fr, rng, vig) -> np.ndarray:
     """Vignetting, exposure, sensor noise, gamma, banner -> (H, W, 3) uint8 BGR."""
     gain = 1.0 + 0.05 * rng.standard_normal()
+    if "gain" in fr:  # a scene-family frame's exposure
+        gain *= fr["gain"]
     rgb = to_uint8(lin * vig[..., None], rng, gain=gain)
     bgr = np.ascontiguousarray(rgb[..., ::-1])
     burn_banner(bgr, fr["time"].strftime("%d.%m.%Y %H:%M:%S") + "  sample-grabengufer  TLV")
@@ -198,7 +245,7 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
                height: int = 768, start: str = "2022-06-06", uav_spacing_m: float = 0.33,
                jitter_frames=None, fog_frames=None, snow_frames=None, write_pointcloud=True,
                uav_points: int | None = None, grid_points: int = 2000, batch_frames: int = 11,
-               progress=None) -> dict:
+               progress=None, variant: dict | None = None) -> dict:
     """Write the sample scene into ``out_dir``; return a summary dict (also truth/scene.json).
 
     Deterministic in ``seed``. ``jitter_frames``/``fog_frames``/``snow_frames``: None picks
@@ -209,6 +256,18 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
     :func:`synthetic_outputs.spacing_for_points`). ``grid_points``/``batch_frames`` go into
     the project.toml's ``[tracking]``. ``progress``: optional callable
     ``progress(step: str, fraction: float)``. Prints nothing.
+
+    ``variant``: a scene of the test family (built by :mod:`synthetic_family`, which documents
+    it) instead of the sample; a JSON-serialisable dict with ``world`` (parameters merged into
+    the world's: ``ridge``, ``wall``, ``stone_scale``, ``tracer`` extents), ``camera`` (the true
+    camera: position, angles, ``focal_px``, ``principal_point``, ``dist``, ``pixel_size_um``),
+    ``frames`` (one dict per image: ISO ``time``, ``jitter_rvec`` rad, ``fog``, ``snow`` kind,
+    ``gain``, ``cloud`` cover and ``cloud_shift`` m, ``off_schedule``), ``shadows`` (bool: cast
+    shadows), ``uav_days_before`` and ``approx`` (the project.toml camera's offsets:
+    ``offset_m`` (3,), ``angles_deg`` (3,), ``focal_scale``). ``n_frames``, ``start``,
+    ``jitter_frames``, ``fog_frames``, ``snow_frames``, ``grid_points`` and ``batch_frames``
+    are then ignored (the project.toml keeps the default settings). None: the sample scene,
+    byte-identical to earlier versions.
     """
     import cv2
 
@@ -223,11 +282,23 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
             progress(step, float(frac))
 
     report("world", 0.0)
+    if variant is not None:
+        n_frames = len(variant["frames"])
+        start = variant["frames"][0]["time"][:10]
     params = scene_params(seed, width, height, n_frames, start)
+    if variant is not None:
+        params.update(variant.get("world", {}))
+        params["uav_days_before"] = float(variant.get("uav_days_before", UAV_DAYS_BEFORE))
+        params["variant_camera"] = variant["camera"]
+        params["variant_name"] = variant.get("name", "")
     model = SceneModel(params)
-    tracer = TerrainTracer(model, step=params["tracer_step_m"])
+    tracer = TerrainTracer(model, step=params["tracer_step_m"], **params.get("tracer", {}))
     ref = true_reference_camera(params, width, height)
-    frames = _frame_schedule(seed, n_frames, start, jitter_frames, fog_frames, snow_frames)
+    if variant is not None:
+        frames = _variant_schedule(variant["frames"])
+    else:
+        frames = _frame_schedule(seed, n_frames, start, jitter_frames, fog_frames, snow_frames)
+    shadows = bool(variant and variant.get("shadows"))
     t_ref = frames[0]["time"]
     vig = vignette(width, height)
     report("ray casting", 0.05)
@@ -251,7 +322,11 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
         if bx.size:
             alb[mov0] = model.albedo(bx, by, fp_mov)
         s_az, s_el = sun_position(fr["time"])
-        lin = _radiance(model, view0, alb, sun_vector(s_az, s_el), fr)
+        sun = sun_vector(s_az, s_el)
+        sunlit = None
+        if variant is not None:
+            sunlit = _sunlit(model, tracer, view0, sun, fr, shadows)
+        lin = _radiance(model, view0, alb, sun, fr, sunlit)
         if np.any(fr["jitter_rvec"]):
             from scipy.ndimage import map_coordinates
 
@@ -270,22 +345,29 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
                      "jitter_rx": rv[0], "jitter_ry": rv[1], "jitter_rz": rv[2],
                      "fog": fr["fog"], "snow": bool(fr["snow"]), "snow_kind": fr["snow"],
                      "sun_azimuth_deg": round(s_az, 4), "sun_elevation_deg": round(s_el, 4)})
+        if variant is not None:
+            rows[-1].update(gain=fr["gain"], cloud=fr["cloud"],
+                            off_schedule=fr["off_schedule"])
     _write_csv(out / "truth" / "frames.csv", rows)
     ref.save_json(out / "truth" / "camera.json", note="true reference camera (frame 0)")
 
     report("truth", 0.72)
     from . import synthetic_outputs as so
 
-    uav_time = t_ref - timedelta(days=UAV_DAYS_BEFORE)
+    uav_time = t_ref - timedelta(days=params["uav_days_before"])
     vis = so.visibility_cells(model, view0)
+    pixel_um = PIXEL_UM_1024 * 1024.0 / width
+    f_mm = FOCAL_PX_1024 * PIXEL_UM_1024 / 1000.0
+    if variant is not None:
+        pixel_um = float(variant["camera"]["pixel_size_um"])
+        f_mm = ref.focal_px * pixel_um / 1000.0
     summary = {"seed": seed, "t_ref": t_ref.isoformat(timespec="milliseconds"),
                "uav_time": uav_time.isoformat(), "n_frames": n_frames,
                "width": width, "height": height, "params": params,
                "camera_true": {"position": ref.C.tolist(), "azimuth_deg": ref.angles[0],
                                "pitch_deg": ref.angles[1], "roll_deg": ref.angles[2],
                                "focal_px": ref.focal_px,
-                               "focal_length_mm": FOCAL_PX_1024 * PIXEL_UM_1024 / 1000.0,
-                               "pixel_size_um": PIXEL_UM_1024 * 1024.0 / width,
+                               "focal_length_mm": f_mm, "pixel_size_um": pixel_um,
                                "principal_point": ref.K[:2, 2].tolist(),
                                "dist": ref.dist.tolist()}}
     summary.update(so.velocity_summary(model, view0))
@@ -299,9 +381,13 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
             uav_spacing_m = so.spacing_for_points(vis, int(uav_points))
         summary["uav"] = so.write_uav_laz(model, out / "uav_2022.laz", vis, uav_time, t_ref,
                                           seed, uav_spacing_m)
-    so.write_project_toml(out / "project.toml", ref, seed, grid_points=grid_points,
-                          batch_frames=batch_frames)
-    so.write_readme(out / "README.md", summary)
+    if variant is None:
+        so.write_project_toml(out / "project.toml", ref, seed, grid_points=grid_points,
+                              batch_frames=batch_frames)
+        so.write_readme(out / "README.md", summary)
+    else:
+        so.write_variant_project_toml(out / "project.toml", ref, pixel_um, variant["approx"],
+                                      variant.get("name", f"scene-{seed}"))
     atomic_write_text(out / "truth" / "scene.json", json.dumps(summary, indent=2, default=_jd))
     report("done", 1.0)
     return summary
@@ -389,8 +475,9 @@ def load_truth(scene_dir) -> dict:
 
 def _tracer(truth) -> TerrainTracer:
     if "tracer" not in truth:
-        truth["tracer"] = TerrainTracer(truth["model"],
-                                        step=truth["scene"]["params"].get("tracer_step_m", 1.0))
+        params = truth["scene"]["params"]
+        truth["tracer"] = TerrainTracer(truth["model"], step=params.get("tracer_step_m", 1.0),
+                                        **params.get("tracer", {}))
     return truth["tracer"]
 
 

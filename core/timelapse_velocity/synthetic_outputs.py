@@ -387,6 +387,57 @@ monthly_rasters = true
     atomic_write_text(path, text)
 
 
+def write_variant_project_toml(path: Path, cam, pixel_um: float, approx: dict,
+                               name: str) -> None:
+    """project.toml of a scene-family scene: the default settings (no [registration] or
+    [tracking] tuning), an approximate camera off by ``approx`` (``offset_m`` (3,) E/N/H m,
+    ``angles_deg`` (3,) azimuth/pitch/roll, ``focal_scale``), principal point not given."""
+    az, pitch, roll = cam.angles
+    pos = cam.C + np.asarray(approx["offset_m"], float)
+    da, dp, dr = (float(v) for v in approx["angles_deg"])
+    f_mm = cam.focal_px * pixel_um / 1000.0 * float(approx["focal_scale"])
+    text = f'''# Scene-family project {name} (synthetic, see truth/spec.json); default settings.
+[project]
+name = "{name}"
+crs = "EPSG:2056"
+output_dir = "out"
+
+[images]
+dir = "images"
+pattern = "*.jpg"
+timestamp = "filename"
+filename_time_format = "m%y%m%d%H%M%S"
+timezone = "Europe/Zurich"
+
+[camera]                      # approximate (offsets in truth/spec.json)
+position = [{pos[0]:.2f}, {pos[1]:.2f}, {pos[2]:.2f}]
+azimuth_deg = {az + da:.3f}
+pitch_deg = {pitch + dp:.3f}
+roll_deg = {roll + dr:.3f}
+focal_length_mm = {f_mm:.4f}
+pixel_size_um = {pixel_um:.4f}
+distortion = "auto"
+
+[pointcloud]
+path = "uav_2022.laz"
+colour = "rgb"
+
+[registration]
+
+[zones]
+path = "zones.gpkg"
+
+[validation]
+path = "survey.csv"
+crs = "EPSG:21781"
+
+[[validation.extra]]
+path = "gnss.csv"
+crs = "EPSG:2056"
+'''
+    atomic_write_text(path, text)
+
+
 def write_readme(path: Path, s: dict) -> None:
     p = s["params"]
     text = f"""# Sample data: synthetic Grabengufer-like webcam scene

@@ -21,9 +21,10 @@ class TerrainTracer:
     """First intersection of rays with the terrain of a :class:`SceneModel`."""
 
     def __init__(self, model: SceneModel, step: float = 1.0, s_range=(-40.0, 650.0),
-                 l_half: float = 520.0, slope_bound: float = 1.2):
+                 l_half: float = 520.0, slope_bound: float = 1.2, t_max: float = 1500.0):
         self.model = model
         self.step = step
+        self.t_max = t_max
         self.s0, s1 = s_range
         self.l0 = -l_half
         ns = int((s1 - self.s0) / step) + 1
@@ -53,12 +54,13 @@ class TerrainTracer:
              + (g[i + 1, j] * (1 - b) + g[i + 1, j + 1] * b) * a)
         return z, inside
 
-    def trace(self, C, D, t_max: float = 1500.0, t_start=None) -> np.ndarray:
+    def trace(self, C, D, t_max: float | None = None, t_start=None) -> np.ndarray:
         """Ray parameter t (m) of the first hit for rays ``C + t * D`` (D (N, 3) unit, C (3,)
         local); NaN where the ray leaves the terrain (sky). ``t_start`` (N,): optional safe
         lower bounds of t (e.g. from neighbouring rays) to skip the empty part of the ray."""
         D = np.asarray(D, float)
         C = np.asarray(C, float)
+        t_max = self.t_max if t_max is None else t_max
         n = len(D)
         t_hit = np.full(n, np.nan)
         lo = np.full(n, np.nan)
@@ -199,9 +201,12 @@ def sun_vector(az_deg: float, el_deg: float) -> np.ndarray:
 
 
 # ---- shading and effects --------------------------------------------------------------------
-def shade(albedo, normals, sun, ambient: float = 0.36, direct: float = 0.85):
-    """Linear radiance (..., 3): albedo * (sky ambient + direct sun * max(0, n . s))."""
+def shade(albedo, normals, sun, ambient: float = 0.36, direct: float = 0.85, sunlit=None):
+    """Linear radiance (..., 3): albedo * (sky ambient + direct sun * max(0, n . s)), the
+    direct term times ``sunlit`` (..., in [0, 1]: cast and cloud shadows) when given."""
     ndl = np.clip(normals @ sun, 0.0, None)
+    if sunlit is not None:
+        ndl = ndl * sunlit
     sky = ambient * (0.55 + 0.45 * normals[..., 2])
     return albedo * (sky + direct * ndl)[..., None]
 
@@ -224,6 +229,8 @@ def snow_cover(model: SceneModel, x, y, z, kind: str) -> np.ndarray:
         return _smooth01((z - 2915.0 + 35.0 * n) / 5.0)
     if kind == "remaining_less":
         return _smooth01((z - 2945.0 + 35.0 * n) / 5.0)
+    if kind.startswith("line:"):  # patches above a snow line (m), e.g. "line:2900" (melt)
+        return _smooth01((z - float(kind[5:]) + 35.0 * n) / 5.0)
     fine = fbm(x, y, seed + 81, [3.0, 1.2], [1.0, 0.6])
     return np.clip(0.35 + 0.35 * fine + 0.25 * n + (z - 2850.0) / 200.0, 0.0, 0.9)
 
@@ -255,3 +262,40 @@ def burn_banner(img_bgr: np.ndarray, text: str) -> int:
     cv2.putText(img_bgr, text, (3, bh - max(2, bh // 5)), cv2.FONT_HERSHEY_PLAIN, scale,
                 (255, 255, 255), 1, cv2.LINE_AA)
     return bh
+
+
+def sun_visibility(tracer: TerrainTracer, x, y, z, sun, max_m: float = 800.0) -> np.ndarray:
+    """(N,) 1.0 where the sun is visible from the surface points (local x, y, z), 0.0 in a cast
+    shadow: march from each point towards the sun over the tracer's height grid."""
+    sun = np.asarray(sun, float)
+    if sun[2] <= 0:
+        return np.zeros(len(x))
+    lit = np.ones(len(x))
+    idx = np.arange(len(x))
+    t = np.full(len(x), 1.0)
+    horiz = math.hypot(sun[0], sun[1])
+    denom = max(tracer.L * horiz - sun[2], 1e-3)
+    zmax = float(tracer.grid.max()) + 1.0
+    for _ in range(2000):
+        if idx.size == 0:
+            break
+        px, py, pz = x[idx] + t * sun[0], y[idx] + t * sun[1], z[idx] + 0.05 + t * sun[2]
+        gz, inside = tracer._grid_z(px, py)
+        gap = pz - gz
+        hit = inside & (gap < 0)
+        lit[idx[hit]] = 0.0
+        keep = ~hit & inside & (pz < zmax) & (t < max_m)
+        step = np.clip(gap / denom, 0.5, 50.0)
+        idx, t = idx[keep], t[keep] + step[keep]
+    return lit
+
+
+def cloud_shadow(model: SceneModel, x, y, cover: float, shift) -> np.ndarray:
+    """(N,) direct-sun factor in [0.15, 1] under partial cloud covering about ``cover`` of the
+    ground, the cloud field shifted by ``shift`` (m, local x/y) between frames."""
+    if cover <= 0:
+        return np.ones(np.shape(x))
+    c = fbm(np.asarray(x) + shift[0], np.asarray(y) + shift[1], model.params["seed"] + 91,
+            [260.0, 90.0, 30.0], [1.0, 0.45, 0.2])
+    thr = 0.9 - 1.8 * float(cover)
+    return 1.0 - 0.85 * _smooth01((c - thr) / 0.2)

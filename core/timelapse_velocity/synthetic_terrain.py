@@ -181,7 +181,23 @@ class SceneModel:
         gl, gw, gd = self.params["gully"]
         h = h - gd * np.exp(-((l - gl) / gw) ** 2) * _sigmoid((s - 120.0) / 25.0)
         h = h + self._lobe_sl(s, l)
+        if "ridge" in self.params:  # scene-family option: background ridge behind the cirque
+            rs, rw, rh = self.params["ridge"]
+            crest = rs + 30.0 * np.sin(l / 90.0 + 0.7) + 15.0 * np.sin(l / 31.0)
+            h = h + rh * _sigmoid((s - crest) / rw) * (0.75 + 0.25 * np.cos(l / 150.0))
+        if "wall" in self.params:  # scene-family option: a rock wall beside the body
+            wl, ww, wh = self.params["wall"]
+            h = h + wh * _sigmoid((np.sign(wl) * l - abs(wl)) / ww)
         return h
+
+    def wall_weight(self, x, y) -> np.ndarray:
+        """(...) in [0, 1]: 1 on the steep face of the optional rock wall (0 without one)."""
+        if "wall" not in self.params:
+            return np.zeros(np.shape(x))
+        wl, ww, _ = self.params["wall"]
+        _, l = self.to_sl(x, y)
+        q = _sigmoid((np.sign(wl) * l - abs(wl)) / ww)
+        return np.clip(6.0 * q * (1.0 - q), 0.0, 1.0)
 
     def _lobe_sl(self, s, l):
         lb = self.params["lobe"]
@@ -333,10 +349,22 @@ class SceneModel:
         fp = np.maximum(np.asarray(footprint, float), 0.02)
         tone = fbm(x, y, seed + 21, [90.0, 32.0, 12.0, 4.5], [0.30, 0.30, 0.18, 0.10], fp)
         # scree: dark interstices covered by stones of three sizes (largest on top)
+        # stone sizes: x stone_scale (scene-family option: < 1 fine debris, > 1 boulder field)
+        sc = self.params.get("stone_scale")
+        c1, c2, c3 = (0.7, 2.0, 6.5) if sc is None else (0.7 * sc, 2.0 * sc, 6.5 * sc)
         lum = 0.10 * np.exp(fbm(x, y, seed + 23, [1.1, 0.45], [0.4, 0.3], fp))
-        lum = _stones(lum, x, y, 0.7, 0.30, 0.55, 0.9, 0.22, seed + 51, fp)
-        lum = _stones(lum, x, y, 2.0, 0.25, 0.50, 0.7, 0.26, seed + 41, fp)
-        lum = _stones(lum, x, y, 6.5, 0.18, 0.45, 0.35, 0.22, seed + 31, fp)
+        lum = _stones(lum, x, y, c1, 0.30, 0.55, 0.9, 0.22, seed + 51, fp)
+        lum = _stones(lum, x, y, c2, 0.25, 0.50, 0.7, 0.26, seed + 41, fp)
+        lum = _stones(lum, x, y, c3, 0.18, 0.45, 0.35, 0.22, seed + 31, fp)
+        if "wall" in self.params:  # banded bedrock on the wall face
+            w = self.wall_weight(x, y)
+            if np.any(w):
+                z = self.z(x, y)
+                rock = 0.16 * np.exp(0.5 * fbm(x, z * 3.0, seed + 27, [9.0, 2.5, 0.8],
+                                               [0.6, 0.35, 0.2], fp)
+                                     + 0.25 * np.sin(z / 1.7 + 2.0 * value_noise(x / 25, y / 25,
+                                                                                 seed + 29)))
+                lum = lum * (1 - w) + rock * w
         lum = lum * np.exp(tone)
         tint = fbm(x, y, seed + 61, [120.0, 35.0, 9.0], [0.6, 0.4, 0.3])
         r = lum * (1.0 + 0.12 * tint)

@@ -1,0 +1,152 @@
+"""Tests of the synthetic scene family (synthetic_family) and the truth metrics
+(synthetic_metrics): deterministic and varied specs, a tiny generated scene against its own
+truth, and two small scenes run end to end (slow)."""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from datetime import datetime
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from timelapse_velocity.camera import Camera
+from timelapse_velocity.errors import InputError
+from timelapse_velocity.synthetic import frame_camera
+from timelapse_velocity.synthetic_family import (FOCAL_RANGE_PX, PRESETS, SceneSpec, family,
+                                                 frame_schedule, make_family_scene, preset,
+                                                 scaled, scene_variant)
+from timelapse_velocity.synthetic_metrics import ground_reprojection, scene_truth_metrics
+
+
+def test_family_is_deterministic():
+    a, b = family(10, 3), family(10, 3)
+    assert a == b
+    assert family(10, 4) != a
+    assert scene_variant(a[1]) == scene_variant(b[1])
+    # a spec survives its JSON form
+    d = json.loads(json.dumps(a[2].to_dict()))
+    assert SceneSpec.from_dict(d) == a[2]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 2026])
+def test_family_spans_the_ranges(seed):
+    specs = family(10, seed)
+    f = [s.focal_px for s in specs]
+    r = [s.range_m for s in specs]
+    assert min(f) >= FOCAL_RANGE_PX[0] and max(f) <= FOCAL_RANGE_PX[1]
+    assert min(f) <= 1000 and max(f) >= 2000, f
+    assert min(r) <= 200 and max(r) >= 1000, r
+    assert {(s.width, s.height) for s in specs} == {(1024, 768), (2048, 1536)}
+    assert {s.view for s in specs} == {"oblique", "flat", "narrow"}
+    assert sum(s.dst_crossing for s in specs) == 3
+    assert not any(s.dst_crossing for s in family(10, seed, dst=False))
+    assert any(s.off_schedule_frames for s in specs) and any(s.fog_frames for s in specs)
+    assert all(s.shake_frames for s in specs)
+    assert len({s.texture for s in specs}) >= 2
+    for s in specs:
+        assert np.hypot(*s.principal_offset_px) <= 0.02 * s.width * math.sqrt(2) + 1e-9
+        assert np.linalg.norm(s.approx_offset_m) <= 20.0 + 1e-6
+        assert max(abs(v) for v in s.approx_angles_deg) <= 3.0
+        assert abs(s.approx_focal_scale - 1) <= 0.08
+        assert 7 <= s.cloud_age_days <= 63
+
+
+def test_schedule_dst_and_off_schedule():
+    spec = replace(preset("autumn-dst"), n_frames=6)
+    rows = frame_schedule(spec, 2797.5)
+    offsets = {datetime.fromisoformat(r["time"]).utcoffset().total_seconds() / 3600 for r in rows}
+    assert offsets == {1.0, 2.0}  # across the end of daylight saving time
+    assert sum(r["off_schedule"] for r in rows) == 1
+    times = [datetime.fromisoformat(r["time"]) for r in rows]
+    assert times == sorted(times)
+    assert not np.any(rows[0]["jitter_rvec"]) and rows[0]["fog"] == 0  # frame 0 clean
+    no_dst = frame_schedule(replace(spec, dst_crossing=False), 2797.5)
+    assert {datetime.fromisoformat(r["time"]).utcoffset().total_seconds() for r in no_dst} == {7200}
+
+
+def test_bad_specs_are_refused():
+    with pytest.raises(InputError, match="view"):
+        SceneSpec(name="x", seed=1, view="sideways")
+    with pytest.raises(InputError, match="fog/shake"):
+        SceneSpec(name="x", seed=1, n_frames=3, fog_frames={0: 0.5})
+    with pytest.raises(InputError, match="preset"):
+        preset("nope")
+    assert set(PRESETS) >= {"near-wide", "far-narrow", "paper-like", "autumn-dst"}
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A tiny DST-crossing scene of the family (240 px wide, 4 weekly + 1 off-schedule)."""
+    spec = scaled(replace(preset("autumn-dst"), fog_frames={}, shake_frames={2: 0.2}), 240,
+                  n_frames=4, uav_points=60_000)
+    d = tmp_path_factory.mktemp("fam")
+    make_family_scene(spec, d)
+    return spec, d
+
+
+def test_tiny_scene_matches_its_spec(tiny):
+    spec, d = tiny
+    cam = Camera.load_json(d / "truth" / "camera.json")
+    assert (cam.width, cam.height) == (spec.width, spec.height)
+    assert cam.focal_px == pytest.approx(spec.focal_px, rel=1e-9)
+    assert cam.K[0, 2] - (spec.width - 1) / 2 == pytest.approx(spec.principal_offset_px[0])
+    assert cam.dist[:2].tolist() == pytest.approx(list(spec.distortion))
+    frames = pd.read_csv(d / "truth" / "frames.csv")
+    assert len(frames) == 5 and frames["off_schedule"].sum() == 1
+    assert frames["jitter_deg"].max() == pytest.approx(0.2, abs=1e-6)
+    survey = pd.read_csv(d / "survey.csv")
+    offs = {t[-6:] for t in survey["time"]}
+    assert offs == {"+02:00", "+01:00"}, offs  # survey times across the end of DST
+    sj = json.loads((d / "truth" / "scene.json").read_text())
+    assert sj["uav_time"] < sj["t_ref"]
+    days = (datetime.fromisoformat(sj["t_ref"]) - datetime.fromisoformat(sj["uav_time"])).days
+    assert days == int(spec.cloud_age_days)
+    import tomllib
+
+    toml = tomllib.loads((d / "project.toml").read_text())
+    assert toml["registration"] == {}  # default settings
+    off = np.asarray(toml["camera"]["position"]) - cam.C
+    assert off == pytest.approx(spec.approx_offset_m, abs=0.01)
+
+
+def test_ground_reprojection_of_true_and_rotated_camera(tiny):
+    _, d = tiny
+    cam = Camera.load_json(d / "truth" / "camera.json")
+    r0 = ground_reprojection(d, cam)
+    assert r0["ground_points"] > 300
+    assert r0["ground_reproj_p90_px"] < 1e-3  # the truth reprojects onto itself
+    rot = cam.copy()
+    rot.R = frame_camera(cam, [math.radians(0.1), 0.0, 0.0]).R  # 0.1 deg about camera x
+    # a 0.1 deg rotation moves every point by about f * 0.1 deg (distortion aside)
+    r1 = ground_reprojection(d, rot)
+    expect = cam.focal_px * math.radians(0.1)
+    assert r1["ground_reproj_median_px"] == pytest.approx(expect, rel=0.15)
+
+
+# ---- end to end (slow) -------------------------------------------------------------------
+CI_SCENES = ("far-narrow", "flat-grazing")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", CI_SCENES)
+def test_small_scene_end_to_end(name, tmp_path):
+    from timelapse_velocity.config import load_project
+    from timelapse_velocity.pipeline import run
+
+    spec = scaled(replace(preset(name), dst_crossing=False), 640, n_frames=5,
+                  uav_points=500_000)
+    make_family_scene(spec, tmp_path)
+    toml = tmp_path / "project.toml"
+    toml.write_text(toml.read_text().replace("[registration]\n",
+                                             '[registration]\nmatcher = "sift"\n'))
+    project = load_project(toml)
+    run(project)
+    m = scene_truth_metrics(tmp_path, project.output_dir)
+    assert m["ground_reproj_median_px"] <= 1.0, m
+    assert m["ground_reproj_p90_px"] <= 3.0, m
+    assert m["moving_velocities"] > 50
+    assert m["moving_median_abs_error_pct"] <= 40.0, m
+    assert m["direction_error_median_deg"] <= 15.0, m
