@@ -260,10 +260,11 @@ def merge_into_results(res: dict, results_path: Path) -> None:
     key = (res["matcher"].split()[0]) + ("_quick" if res["quick"] else "")
     sec[key] = res
     sec["measured_at"] = res["finished_at"]
-    results["merged"] = [m for m in results.get("merged", []) if m.get("sections") != [f"scenes:{key}"]]
+    results["merged"] = [m for m in results.get("merged", []) if m.get("scenes_key") != key]
     results["merged"].append({"mode": "quick" if res["quick"] else "full", "total_s": res["total_s"],
                               "loadavg_start": res["loadavg_start"], "loadavg_end": res["loadavg_end"],
-                              "finished_at": res["finished_at"], "sections": [f"scenes:{key}"]})
+                              "finished_at": res["finished_at"], "sections": ["scenes"],
+                              "scenes_key": key})
     results_path.write_text(json.dumps(results, indent=1, default=str) + "\n")
     rb.write_markdown(results, results_path.parent / "RESULTS.md")
 

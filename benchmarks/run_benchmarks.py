@@ -13,6 +13,10 @@ when it was taken — on a shared machine the numbers are pessimistic):
   2048x1536, 2025 points, ~10 M cloud points) through ``timelapse-velocity run`` in a child:
   wall, CPU, peak RSS, seconds per stage, accuracy vs truth (target <= 120 s); merged. The
   scene is generated once (~4 min, untimed) and cached under ``$TLV_BENCH_CACHE``
+- ``scenes``: benchmarks/bench_scenes.py, the synthetic scene family (>= 10 scenes of other
+  cameras, ranges, views, light and timing) end to end with the default config, per matcher:
+  completed, camera and ground-reprojection errors against the truth, register seconds,
+  moving-zone velocity errors, stable LoD; merged (``bench_scenes.py --merge`` also merges)
 - ``tracking``: benchmarks/bench_tracking.py (KLT throughput, JPEG-decode floor), merged
 - ``pips2``: benchmarks/bench_pips2.py (PIPs++ on CPU, small settings), merged
 - ``scaling``: the track-stage batch loop over 100/400/1600 frames of a synthetic 320x240
@@ -25,6 +29,7 @@ when it was taken — on a shared machine the numbers are pessimistic):
     .venv/bin/python benchmarks/run_benchmarks.py --quick    # fewer repeats and sizes
     .venv/bin/python benchmarks/run_benchmarks.py --only render,scan
     .venv/bin/python benchmarks/run_benchmarks.py --only paper_run --merge   # keep the rest
+    .venv/bin/python benchmarks/run_benchmarks.py --only scenes --quick --merge  # not by default
 """
 from __future__ import annotations
 
@@ -47,8 +52,10 @@ HERE = Path(__file__).resolve().parent
 SAMPLE = ROOT / "sample_data"
 #: run order: the subprocess benchmarks first, while this process is still small (a child's
 #: ru_maxrss starts at the parent's RSS at fork time; bench_tracking/bench_pips2 report it)
-SECTIONS = ("scan", "tracking", "pips2", "scaling", "end_to_end", "paper_run", "registration",
-            "dask", "render", "backproject")
+SECTIONS = ("scan", "tracking", "pips2", "scaling", "end_to_end", "paper_run", "scenes",
+            "registration", "dask", "render", "backproject")
+#: sections run only when named in --only (hours: the scene family with LightGlue)
+ON_REQUEST = ("scenes",)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -313,6 +320,24 @@ def bench_paper_run(cfg, tmp: Path) -> dict:
     res = {"args": args[2:], "loadavg": la, "child": info, "result": data}
     if data is None:
         res["error"] = f"bench_paper_run.py gave no result: {json.dumps(info)[:400]}"
+    return res
+
+
+def bench_scenes(cfg, tmp: Path) -> dict:
+    """benchmarks/bench_scenes.py in a child per matcher -> {matcher[_quick]: its result}."""
+    script = HERE / "bench_scenes.py"
+    res = {"loadavg": loadavg()}
+    for matcher in cfg["scenes_matchers"]:
+        out = tmp / f"scenes_{matcher}.json"
+        args = [sys.executable, str(script), "--matcher", matcher, "--out", str(out),
+                "--workdir", str(tmp / "scenes_work")] + cfg["scenes_args"]
+        data, info = run_child(args, timeout=cfg["scenes_timeout"])
+        if data is None and out.exists():
+            data = json.loads(out.read_text())
+        shutil.rmtree(tmp / "scenes_work", ignore_errors=True)
+        key = matcher + ("_quick" if "--quick" in cfg["scenes_args"] else "")
+        res[key] = data if data is not None else {"error": f"bench_scenes.py gave no result: "
+                                                           f"{json.dumps(info)[:400]}"}
     return res
 
 
@@ -627,6 +652,23 @@ def write_markdown(results: dict, path: Path) -> None:
         if "speedup_2_vs_1_workers" in d:
             row("Dask speed-up 2 vs 1 workers", f"{d['speedup_2_vs_1_workers']}x "
                 f"({d['n_batches']} batches)", "", "")
+    sc = r.get("scenes") or {}
+    runs = {k: v for k, v in sc.items() if isinstance(v, dict) and "scenes" in v}
+    if runs:
+        from bench_scenes import markdown_table
+
+        L += ["", "## scenes (benchmarks/bench_scenes.py: the synthetic scene family, default "
+              "config, end to end)", "",
+              "Per scene: completed (else the stage it stopped in and its error), the "
+              "registered camera's errors against the truth (rotation, centre, focal length), "
+              "truth ground points reprojected by it (median / p90 px over the visible "
+              "ground; target <= 0.5 / 1.5 px), the registration's held-out error when "
+              "camera.json reports it, register seconds, the moving zone's median abs speed "
+              "error per interval (and % of the true median), the share of velocities within "
+              "max(0.02 m/day, 20 %), the median direction error, the stable zone's LoD and "
+              "p95 speed."]
+        for k in sorted(runs):
+            L += [""] + markdown_table(runs[k])
     for name in ("tracking", "pips2"):
         v = r.get(name)
         if v is None:
@@ -680,14 +722,18 @@ def config(quick: bool) -> dict:
                 "tracking_args": ["--runs", "1", "--repeat", "1", "--no-stabilize",
                                   "--run-repeats", "1"],
                 "pips2_args": ["--sizes", "1024x768", "--S", "8", "--N", "256", "--iters", "1",
-                               "--enc-frames", "2", "--threads", "2"]}
+                               "--enc-frames", "2", "--threads", "2"],
+                "scenes_matchers": ["sift"], "scenes_args": ["--quick", "--timeout", "600"],
+                "scenes_timeout": 7200}
     return {"repeats": 3, "reg_repeats": 2, "render_millions": [1, 10, 30], "bp_points": 2_000_000,
             "scaling_lengths": [100, 400, 1600], "scaling_repeats": 1, "dask_repeats": 2,
             "e2e_timeout": 600, "child_timeout": 600, "paper_runs": 3,
             "paper_timeout": 2400,
             "tracking_args": ["--runs", "2", "--repeat", "1"],
             "pips2_args": ["--sizes", "1024x768", "--S", "8", "--N", "512", "--iters", "2",
-                           "--enc-frames", "2", "--threads", "2"]}
+                           "--enc-frames", "2", "--threads", "2"],
+            "scenes_matchers": ["lightglue", "sift", "xfeat"], "scenes_args": ["--timeout", "1200"],
+            "scenes_timeout": 6 * 3600}
 
 
 def main(argv=None) -> int:
@@ -703,7 +749,7 @@ def main(argv=None) -> int:
         c = json.loads(a.child_scaling)
         print(json.dumps(scaling_child(c["folder"], c["n"], c["points"], c["batch"])))
         return 0
-    todo = a.only.split(",") if a.only else list(SECTIONS)
+    todo = a.only.split(",") if a.only else [s for s in SECTIONS if s not in ON_REQUEST]
     bad = [s for s in todo if s not in SECTIONS]
     if bad:
         ap.error(f"unknown section(s) {bad}; expected some of {', '.join(SECTIONS)}")
