@@ -190,19 +190,26 @@ def run(a) -> dict:
                     f"{m.get('ground_reproj_median_px', float('nan')):.3g} / "
                     f"{m.get('ground_reproj_p90_px', float('nan')):.3g} px")
             result["scenes"].append(row)
+            if a.out:  # partial results survive a killed benchmark
+                a.out.write_text(json.dumps(result, indent=1, default=str) + "\n")
     result["total_s"] = round(time.perf_counter() - t0, 1)
     result["finished_at"] = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     result["loadavg_end"] = [round(x, 2) for x in os.getloadavg()]
+    result["summary"] = summarise(result)
+    return result
+
+
+def summarise(result: dict) -> dict:
+    """Counts of a result: completed, ran, registered, within the reprojection target."""
     ran = [s for s in result["scenes"] if "rc" in s]
     ok = [s for s in ran if s.get("metrics", {}).get("ground_reproj_p90_px") is not None]
-    result["summary"] = {
+    return {
         "completed": sum(1 for s in ran if s["completed"]), "ran": len(ran),
         "registered": len(ok),
         "within_reprojection_target": sum(
             1 for s in ok if s["metrics"]["ground_reproj_median_px"] <= TARGET_MEDIAN_PX
             and s["metrics"]["ground_reproj_p90_px"] <= TARGET_P90_PX),
         "target": f"ground reprojection median <= {TARGET_MEDIAN_PX} px, p90 <= {TARGET_P90_PX} px"}
-    return result
 
 
 def _f(v, fmt="{:.3g}") -> str:
@@ -241,7 +248,9 @@ def markdown_table(res: dict) -> list[str]:
             r["name"], what, done, _f(m.get("rotation_error_deg")), _f(m.get("centre_error_m")),
             _f(m.get("focal_error_pct"), "{:+.2f}"),
             (f"{m['ground_reproj_median_px']:.3g} / {m['ground_reproj_p90_px']:.3g}"
-             if "ground_reproj_median_px" in m else ""), _f(held), _f(r.get("register_s"), "{:.0f}"),
+             if "ground_reproj_median_px" in m else
+             (f"(approx. camera {m['approx']['ground_reproj_median_px']:.3g})"
+              if "approx" in m else "")), _f(held), _f(r.get("register_s"), "{:.0f}"),
             (f"{mae:.3f} ({m['moving_median_abs_error_pct']:.0f} %)" if mae is not None else ""),
             _f(m.get("moving_within_share"), "{:.0%}"), _f(m.get("direction_error_median_deg"),
                                                          "{:.1f}"),
@@ -255,6 +264,9 @@ def merge_into_results(res: dict, results_path: Path) -> None:
     under ``merged``) and rewrite RESULTS.md (run_benchmarks.write_markdown)."""
     import run_benchmarks as rb
 
+    if "finished_at" not in res:  # the partial result of a killed benchmark
+        res.update(finished_at=f"{res['started_at']} (partial: {len(res['scenes'])} scenes)",
+                   total_s=None, loadavg_end=None, summary=summarise(res))
     results = json.loads(results_path.read_text())
     sec = results.setdefault("sections", {}).setdefault("scenes", {})
     key = (res["matcher"].split()[0]) + ("_quick" if res["quick"] else "")
@@ -293,11 +305,14 @@ def main(argv=None) -> int:
                     help="also merge into benchmarks/results.json and rewrite RESULTS.md")
     a = ap.parse_args(argv)
     a.presets = [p for p in a.presets.split(",") if p]
-    res = run(a)
-    text = json.dumps(res, indent=1, default=str)
     if not a.generate_only:
         a.out = a.out or HERE / f"scenes_{a.matcher or 'default'}{'_quick' if a.quick else ''}.json"
         a.out.parent.mkdir(parents=True, exist_ok=True)
+    else:
+        a.out = None
+    res = run(a)
+    text = json.dumps(res, indent=1, default=str)
+    if a.out:
         a.out.write_text(text + "\n")
         if a.merge:
             merge_into_results(res, HERE / "results.json")

@@ -126,6 +126,19 @@ def test_ground_reprojection_of_true_and_rotated_camera(tiny):
     assert r1["ground_reproj_median_px"] == pytest.approx(expect, rel=0.15)
 
 
+def test_metrics_without_a_run_give_the_approximate_camera(tiny):
+    spec, d = tiny
+    m = scene_truth_metrics(d, d / "no-run")
+    assert set(m) == {"approx"}  # nothing registered or tracked
+    a = m["approx"]
+    assert a["centre_error_m"] == pytest.approx(np.linalg.norm(spec.approx_offset_m), abs=0.01)
+    assert a["focal_error_pct"] == pytest.approx(100 * (spec.approx_focal_scale - 1), abs=0.01)
+    # azimuth/pitch/roll offsets compose to a rotation of at most their sum
+    assert 0.5 * max(map(abs, spec.approx_angles_deg)) < a["rotation_error_deg"] \
+        <= sum(map(abs, spec.approx_angles_deg)) + 1e-6
+    assert a["ground_reproj_median_px"] > 1.0
+
+
 # ---- end to end (slow) -------------------------------------------------------------------
 #: two small scenes of other cameras than the sample's (640x480, 5 weekly frames + extras)
 CI_SCENES = ("near-wide", "flat-grazing")

@@ -6,7 +6,8 @@ camera's ray hits on a pixel grid over the visible ground) reprojected by the re
 camera (median and p90 px); the moving-zone velocities per interval against the true field
 (median abs error m/day, share within max(0.02 m/day, 20 %), direction error deg); the
 stable zone's LoD and p95 speed (m/day); and the registration's own quality keys from
-``camera.json`` where present (held-out reprojection, sigmas, coverage).
+``camera.json`` where present (held-out reprojection, sigmas, coverage); and, under
+``approx``, the errors of the project.toml's approximate camera (where registration starts).
 """
 from __future__ import annotations
 
@@ -132,15 +133,33 @@ def stable_stats(vel: pd.DataFrame, lod: pd.DataFrame | None) -> dict:
     return out
 
 
+def approximate_camera(scene_dir) -> Camera:
+    """The project.toml's approximate camera (principal point at the centre, no distortion)."""
+    import tomllib
+
+    d = Path(scene_dir)
+    c = tomllib.loads((d / "project.toml").read_text())["camera"]
+    truth = Camera.load_json(d / "truth" / "camera.json")
+    f = c.get("focal_px") or c["focal_length_mm"] * 1000.0 / c["pixel_size_um"]
+    return Camera.from_pose(truth.width, truth.height, c["position"], c["azimuth_deg"],
+                            c["pitch_deg"], c.get("roll_deg", 0.0), focal_px=f)
+
+
 def scene_truth_metrics(scene_dir, output_dir=None) -> dict:
     """All truth metrics of a run (``output_dir``: default ``scene_dir/out``); the parts
     whose outputs are missing (e.g. a run that stopped after ``register``) are left out."""
     scene_dir = Path(scene_dir)
     out_dir = Path(output_dir) if output_dir is not None else scene_dir / "out"
-    res: dict = {}
+    truth_cam = Camera.load_json(scene_dir / "truth" / "camera.json")
+    approx = approximate_camera(scene_dir)  # where registration started from
+    a_err = camera_errors(approx, truth_cam)
+    a_rep = ground_reprojection(scene_dir, approx)
+    res: dict = {"approx": {"rotation_error_deg": a_err["rotation_error_deg"],
+                            "centre_error_m": a_err["centre_error_m"],
+                            "focal_error_pct": a_err["focal_error_pct"],
+                            "ground_reproj_median_px": a_rep["ground_reproj_median_px"]}}
     cam_json = out_dir / "camera.json"
     if cam_json.is_file():
-        truth_cam = Camera.load_json(scene_dir / "truth" / "camera.json")
         cam = Camera.load_json(cam_json)
         res.update(camera_errors(cam, truth_cam))
         res.update(ground_reprojection(scene_dir, cam))
