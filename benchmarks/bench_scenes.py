@@ -226,14 +226,14 @@ def markdown_table(res: dict) -> list[str]:
          f"registered, {s.get('within_reprojection_target')} within the target "
          f"({s.get('target')}).", "",
          "| scene | size, f px, range m, view | completed | rot deg | centre m | f % | ground "
-         "reproj med / p90 px | held-out px | register s | moving MAE m/d (% of true) | "
+         "reproj med / p90 px | held-out med / p95 px | register s | moving MAE m/d (% of true) | "
          "within | dir deg | stable LoD / p95 m/d |", "|" + "---|" * 13]
     for r in res["scenes"]:
         m = r.get("metrics", {})
         q = m.get("quality", {})
-        held = next((q[k] for k in ("heldout_median_px", "heldout_px") if k in q), None)
-        if isinstance(held, dict):
-            held = held.get("median")
+        held = q.get("heldout_px", q.get("heldout_median_px"))
+        if isinstance(held, dict):  # {median, p95}
+            held = " / ".join(_f(held.get(k)) for k in ("median", "p95") if k in held)
         if "skipped" in r:
             done = f"skipped ({r['skipped']})"
         elif "rc" not in r:

@@ -139,6 +139,55 @@ def test_metrics_without_a_run_give_the_approximate_camera(tiny):
     assert a["ground_reproj_median_px"] > 1.0
 
 
+def _velocity_table(d, speed_factor=1.0, turn_deg=0.0, dt=7.0):
+    """Grid velocities of the truth: moving-zone points moved by the true field (speed times
+    ``speed_factor``, direction turned by ``turn_deg``) over two intervals, plus stable
+    points moving 0.01..0.05 m/day."""
+    from timelapse_velocity.synthetic import true_velocity_at
+    from timelapse_velocity.synthetic_metrics import truth_ground_points
+
+    _, xyz = truth_ground_points(d, step_px=3.0)
+    v = true_velocity_at(d, xyz[:, 0], xyz[:, 1])
+    mov = np.linalg.norm(v, axis=1) > 0.03
+    a = math.radians(turn_deg)
+    vx = (v[:, 0] * math.cos(a) + v[:, 1] * math.sin(a)) * speed_factor
+    vy = (-v[:, 0] * math.sin(a) + v[:, 1] * math.cos(a)) * speed_factor
+    rows = []
+    t0 = pd.Timestamp("2022-07-01", tz="UTC")
+    for k in range(2):
+        for i in np.nonzero(mov)[0]:
+            rows.append(("grid", "moving", t0 + pd.Timedelta(days=dt * k), xyz[i, 0], xyz[i, 1],
+                         vx[i] * dt, vy[i] * dt, v[i, 2] * speed_factor * dt))
+        for j, i in enumerate(np.nonzero(~mov)[0][:100]):
+            rows.append(("grid", "stable", t0 + pd.Timedelta(days=dt * k), xyz[i, 0], xyz[i, 1],
+                         (0.01 + 0.04 * j / 99) * dt, 0.0, 0.0))
+    df = pd.DataFrame(rows, columns=["kind", "zone", "t_start", "E", "N", "dx_m", "dy_m", "dz_m"])
+    df["t_end"] = df["t_start"] + pd.Timedelta(days=dt)
+    df["dt_days"] = dt
+    df["v3d_m_per_day"] = np.sqrt(df["dx_m"] ** 2 + df["dy_m"] ** 2 + df["dz_m"] ** 2) / dt
+    return df
+
+
+def test_velocity_errors_against_the_truth(tiny):
+    from timelapse_velocity.synthetic_metrics import stable_stats, velocity_errors
+
+    _, d = tiny
+    exact = velocity_errors(d, _velocity_table(d))
+    assert exact["intervals"] == 2 and exact["moving_velocities"] > 50
+    # the field at the start vs the mean of start and end: ~1 % over a week
+    assert exact["moving_median_abs_error_pct"] < 2.0
+    assert exact["moving_within_share"] == 1.0 and exact["intervals_within_share"] == 1.0
+    assert exact["direction_error_median_deg"] < 1.0
+    fast = velocity_errors(d, _velocity_table(d, speed_factor=1.3))
+    assert fast["moving_median_abs_error_pct"] == pytest.approx(30.0, abs=2.0)
+    assert fast["intervals_within_share"] == 0.0
+    turned = velocity_errors(d, _velocity_table(d, turn_deg=10.0))
+    assert turned["direction_error_median_deg"] == pytest.approx(10.0, abs=1.0)
+    st = stable_stats(_velocity_table(d), None)
+    assert st["stable_velocities"] == 200
+    assert st["stable_p95_m_per_day"] == pytest.approx(0.048, abs=0.001)
+
+
 # ---- end to end (slow) -------------------------------------------------------------------
 #: two small scenes of other cameras than the sample's (640x480, 5 weekly frames + extras)
 CI_SCENES = ("near-wide", "flat-grazing")
