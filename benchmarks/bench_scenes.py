@@ -42,8 +42,6 @@ from childproc import run_timed  # noqa: E402
 FAMILY_SEED = 2026
 GENERATOR_SOURCES = ("synthetic.py", "synthetic_outputs.py", "synthetic_render.py",
                      "synthetic_terrain.py", "synthetic_family.py", "camera.py")
-STAGES = ("frames", "stabilize", "register", "track", "georeference", "kinematics", "validate",
-          "export")
 #: acceptance of issue #16 for the ground reprojection (px)
 TARGET_MEDIAN_PX, TARGET_P90_PX = 0.5, 1.5
 
@@ -118,6 +116,7 @@ def last_error(tail: str) -> str:
 
 
 def run_scene(spec, folder: Path, work: Path, matcher: str | None, timeout: float) -> dict:
+    from timelapse_velocity.pipeline import STAGES
     from timelapse_velocity.synthetic_metrics import scene_truth_metrics
 
     dest = work / spec.name
