@@ -53,7 +53,8 @@ def log(msg: str) -> None:
 
 def cache_root() -> Path:
     env = os.environ.get("TLV_BENCH_CACHE")
-    base = Path(env).expanduser() if env else Path.home() / ".cache" / "timelapse-velocity" / "bench"
+    base = (Path(env).expanduser() if env
+            else Path.home() / ".cache" / "timelapse-velocity" / "bench")
     return base / "scenes"
 
 
@@ -106,7 +107,8 @@ def set_matcher(toml: Path, matcher: str | None) -> None:
     """Put ``matcher = ...`` into the copy's [registration] (None: the default)."""
     if matcher:
         text = toml.read_text()
-        toml.write_text(text.replace("[registration]\n", f'[registration]\nmatcher = "{matcher}"\n', 1))
+        toml.write_text(text.replace("[registration]\n",
+                                     f'[registration]\nmatcher = "{matcher}"\n', 1))
 
 
 def last_error(tail: str) -> str:
@@ -272,8 +274,9 @@ def merge_into_results(res: dict, results_path: Path) -> None:
     sec[key] = res
     sec["measured_at"] = res["finished_at"]
     results["merged"] = [m for m in results.get("merged", []) if m.get("scenes_key") != key]
-    results["merged"].append({"mode": "quick" if res["quick"] else "full", "total_s": res["total_s"],
-                              "loadavg_start": res["loadavg_start"], "loadavg_end": res["loadavg_end"],
+    results["merged"].append({"mode": "quick" if res["quick"] else "full",
+                              "total_s": res["total_s"], "loadavg_start": res["loadavg_start"],
+                              "loadavg_end": res["loadavg_end"],
                               "finished_at": res["finished_at"], "sections": ["scenes"],
                               "scenes_key": key})
     results_path.write_text(json.dumps(results, indent=1, default=str) + "\n")

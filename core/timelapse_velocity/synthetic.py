@@ -115,7 +115,8 @@ def _variant_schedule(rows: list[dict]) -> list[dict]:
     frames = []
     for k, r in enumerate(rows):
         rv = np.asarray(r.get("jitter_rvec", (0.0, 0.0, 0.0)), float)
-        frames.append({"index": k, "time": datetime.fromisoformat(r["time"]).astimezone(ZoneInfo(TZ)),
+        t = datetime.fromisoformat(r["time"]).astimezone(ZoneInfo(TZ))
+        frames.append({"index": k, "time": t,
                        "jitter_rvec": rv, "jitter_deg": math.degrees(float(np.linalg.norm(rv))),
                        "fog": float(r.get("fog", 0.0)), "snow": r.get("snow", ""),
                        "gain": float(r.get("gain", 1.0)), "cloud": float(r.get("cloud", 0.0)),
