@@ -167,7 +167,7 @@ def run(a) -> dict:
     todo = specs(a.n, a.seed, a.quick, not a.no_dst, a.presets)
     if a.only:
         todo = [s for s in todo if s.name in a.only.split(",")]
-    result = {"matcher": a.matcher or "default (lightglue)", "quick": a.quick,
+    result = {"matcher": a.matcher or "lightglue (the default)", "quick": a.quick,
               "family_seed": a.seed, "n": len(todo), "timeout_s": a.timeout,
               "started_at": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
               "loadavg_start": [round(x, 2) for x in os.getloadavg()], "scenes": []}

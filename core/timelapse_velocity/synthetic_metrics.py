@@ -159,6 +159,8 @@ def scene_truth_metrics(scene_dir, output_dir=None) -> dict:
                             "focal_error_pct": a_err["focal_error_pct"],
                             "ground_reproj_median_px": a_rep["ground_reproj_median_px"]}}
     cam_json = out_dir / "camera.json"
+    if not cam_json.is_file():  # a run that stopped after register: the work copy
+        cam_json = out_dir / "work" / "camera.json"
     if cam_json.is_file():
         cam = Camera.load_json(cam_json)
         res.update(camera_errors(cam, truth_cam))
