@@ -189,24 +189,34 @@ def test_velocity_errors_against_the_truth(tiny):
 
 
 # ---- end to end (slow) -------------------------------------------------------------------
-#: two small scenes of other cameras than the sample's (640x480, 5 weekly frames + extras)
-CI_SCENES = ("near-wide", "flat-grazing")
+#: two scenes of other cameras than the sample's, with the tolerances asserted: (ground
+#: reprojection median px, p90 px, moving-zone median abs error % of the true median, median
+#: direction error deg, share of intervals within max(0.02 m/day, 20 %), stable p95 m/day).
+#: s2026-09 (family seed 2026, 1024x768, f 1149 px, 388 m, flat view, 7 frames) registers on
+#: the current code (measured with SIFT: 0.02 / 0.03 px, 10 %, 1.8 deg, 1.0, 0.024 m/day):
+#: the issue-16/17 acceptance levels. near-wide at 640 px (120 m, f 388 px) is refused by
+#: registration on the current code; looser tolerances until registration and tracking are
+#: reworked.
+CI_SCENES = {
+    "s2026-09": (lambda: family(10, 2026)[9], (0.5, 1.5, 20.0, 5.0, 0.8, 0.05)),
+    "near-wide-640": (lambda: scaled(preset("near-wide"), 640, n_frames=5, uav_points=500_000),
+                      (1.0, 3.0, 40.0, 15.0, 0.5, 0.1)),
+}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", CI_SCENES)
+@pytest.mark.parametrize("name", sorted(CI_SCENES))
 def test_small_scene_end_to_end(name, tmp_path):
-    """The default config (matcher SIFT for speed) on a small family scene: the registered
-    camera reprojects the truth ground within 1 px (median) / 3 px (p90), the moving zone's
-    median abs error is within 40 % of the true median speed and its direction within 15 deg.
-    While registration refuses such cameras (issue 16: convergence judged on parameter
-    changes) the test is marked xfail with the refusal's message; any other error fails."""
+    """The default config (matcher SIFT for speed) on a family scene, against its truth.
+    While registration refuses a camera (issue 16: convergence judged on parameter changes)
+    the test is marked xfail with the refusal's message; any other error fails."""
     from timelapse_velocity.config import load_project
     from timelapse_velocity.errors import RegistrationError
     from timelapse_velocity.pipeline import run
 
-    spec = scaled(replace(preset(name), dst_crossing=False), 640, n_frames=5,
-                  uav_points=500_000)
+    make_spec, (med_px, p90_px, mae_pct, dir_deg, within, stable_p95) = CI_SCENES[name]
+    spec = make_spec()
+    assert not spec.dst_crossing
     make_family_scene(spec, tmp_path)
     toml = tmp_path / "project.toml"
     toml.write_text(toml.read_text().replace("[registration]\n",
@@ -217,8 +227,10 @@ def test_small_scene_end_to_end(name, tmp_path):
     except RegistrationError as exc:
         pytest.xfail(f"registration refuses scene {name} (issue 16): {exc}")
     m = scene_truth_metrics(tmp_path, project.output_dir)
-    assert m["ground_reproj_median_px"] <= 1.0, m
-    assert m["ground_reproj_p90_px"] <= 3.0, m
+    assert m["ground_reproj_median_px"] <= med_px, m
+    assert m["ground_reproj_p90_px"] <= p90_px, m
     assert m["moving_velocities"] > 50
-    assert m["moving_median_abs_error_pct"] <= 40.0, m
-    assert m["direction_error_median_deg"] <= 15.0, m
+    assert m["moving_median_abs_error_pct"] <= mae_pct, m
+    assert m["direction_error_median_deg"] <= dir_deg, m
+    assert m["intervals_within_share"] >= within, m
+    assert m["stable_p95_m_per_day"] <= stable_p95, m
