@@ -332,6 +332,11 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
             from scipy.ndimage import map_coordinates
 
             coords = _jitter_warp(ref, frame_camera(ref, fr["jitter_rvec"]), pad)
+            # corners of a wide, strongly distorted lens may have no inverse (NaN or ~1e24):
+            # edge values there (such coordinates crash map_coordinates); a no-op elsewhere
+            coords = np.nan_to_num(coords, nan=-1.0, posinf=-1.0, neginf=-1.0)
+            coords[0] = np.clip(coords[0], -1.0, lin.shape[0])
+            coords[1] = np.clip(coords[1], -1.0, lin.shape[1])
             lin = np.stack([map_coordinates(lin[..., c], coords, order=3, mode="nearest")
                             for c in range(3)], axis=-1)
         else:
