@@ -321,10 +321,13 @@ def load_pointcloud(ctx):
     return cloud
 
 
-def check_camera_in_cloud(camera: Camera, cloud, *, path=None, margin_m: float = 500.0):
-    """InputError when the camera centre lies outside the point cloud's extent (+ margin)."""
+def check_camera_in_cloud(camera: Camera, cloud, *, path=None, margin_m: float = 2000.0):
+    """InputError when the camera centre lies outside the point cloud's extent (+ a margin of
+    ``margin_m`` or 3x the extent's horizontal diagonal, whichever is larger: a webcam often
+    stands 1-2 km from the slope its cloud covers; a cloud of another place or CRS is km off)."""
     xmin, ymin, zmin, xmax, ymax, zmax = cloud.bounds
     E, N, _ = camera.C
+    margin_m = max(margin_m, 3.0 * float(np.hypot(xmax - xmin, ymax - ymin)))
     if not (xmin - margin_m <= E <= xmax + margin_m and ymin - margin_m <= N <= ymax + margin_m):
         raise InputError(
             f"the camera position ({E:.1f}, {N:.1f}) lies outside the point cloud extent "
