@@ -9,15 +9,14 @@ frames.parquet (absolute image paths; compared without the path column).
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import re
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from output_digests import CANONICAL, GOLDEN, canonical_bytes, digest, output_files, platform_key
 from scene_utils import requires_sample, small_scene  # tests/ is on sys.path
 
 pytestmark = [pytest.mark.slow, requires_sample]
@@ -29,58 +28,6 @@ def build_scene(root: Path) -> Path:
     """Copy of the sample scene with its first N_FRAMES frames, 300 grid points, 2 batches."""
     return small_scene(root, N_FRAMES, {"grid_points = 2000": "grid_points = 300",
                                         "batch_frames = 11": "batch_frames = 4"})
-
-
-_WRITTEN = re.compile(rb"written \d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\+00:00")
-#: how much stabilisation / tracking reused from their caches (run history, not data)
-_CACHE_COUNTS = re.compile(rb"(n_(?:[a-z]+_)?(?:computed|reused)): \d+")
-
-#: files compared canonically (the rest byte for byte) and why
-CANONICAL = {
-    "report.md": "the 'written <UTC time>' line and the stabilisation cache counts",
-    "report.html": "the 'written <UTC time>' line and the stabilisation cache counts",
-    "camera.json": "registration iteration timings ('seconds')",
-    "tracks3d.laz": "LAS header creation date (day of the run)",
-    "frames.parquet": "absolute image paths (column 'path')",
-    "stabilize.parquet": "absolute image paths and file signatures of the incremental "
-                         "stabilisation cache (columns 'path', 'signature', 'settings_key')",
-}
-PATH_COLUMNS = ("path", "signature", "settings_key")
-
-
-def canonical_bytes(path: Path) -> bytes:
-    data = path.read_bytes()
-    if path.name in ("report.md", "report.html"):
-        return _CACHE_COUNTS.sub(rb"\1: <n>", _WRITTEN.sub(b"written <time>", data))
-    if path.name == "camera.json":
-        d = json.loads(data)
-        for it in d.get("iterations") or []:
-            it.pop("seconds", None)
-        return json.dumps(d, sort_keys=True).encode()
-    if path.suffix in (".laz", ".las"):
-        b = bytearray(data)
-        b[90:94] = b"\0\0\0\0"              # header: creation day of year (u16), year (u16)
-        return bytes(b)
-    if path.name in ("frames.parquet", "stabilize.parquet"):
-        import pandas as pd
-
-        df = pd.read_parquet(path)
-        if "path" in df:
-            df["path"] = [Path(p).name for p in df["path"]]
-        df = df.drop(columns=[c for c in PATH_COLUMNS[1:] if c in df])
-        return df.to_json(orient="records", date_format="iso", double_precision=15).encode()
-    return data
-
-
-def digest(out: Path) -> dict[str, tuple[str, bool]]:
-    """relative path -> (sha256 of the raw bytes, raw bytes identical is required)."""
-    res = {}
-    for p in sorted(out.rglob("*")):
-        rel = p.relative_to(out).as_posix()
-        if p.is_file() and not rel.startswith(("work/state/", "work/batches/")) \
-                and p.name != ".lock":     # batches/: content-addressed tracking cache
-            res[rel] = p
-    return res
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +45,7 @@ def two_runs(tmp_path_factory):
 
 
 def test_two_runs_write_identical_outputs(two_runs):
-    a, b = (digest(o) for o in two_runs)
+    a, b = (output_files(o) for o in two_runs)
     assert a.keys() == b.keys()
     for must in ("velocities.gpkg", "validation.csv", "camera.json", "tracks3d.laz",
                  "report.md", "report.html", "zone_weekly_summary.csv",
@@ -147,3 +94,20 @@ def test_source_date_epoch_sets_the_geopackage_stamp(tmp_path, monkeypatch):
     assert file_timestamp().isoformat() == "2022-06-23T16:00:00+00:00"
     monkeypatch.delenv("SOURCE_DATE_EPOCH")
     assert file_timestamp().isoformat() == "1970-01-01T00:00:00+00:00"
+
+
+def test_outputs_match_the_golden_digests(two_runs):
+    """The run's outputs equal, file for file, the digests recorded before (refactorings keep
+    the outputs byte-identical). The bytes are defined for one platform (library versions,
+    CPU flags): elsewhere the comparison is skipped with the difference named."""
+    golden = json.loads(GOLDEN.read_text())
+    here = platform_key()
+    other = {k: (v, here.get(k)) for k, v in golden["platform"].items() if here.get(k) != v}
+    if other:
+        pytest.skip(f"golden digests recorded on another platform {other}; "
+                    "record them here with: python tests/output_digests.py --write")
+    now = digest(two_runs[0])
+    assert sorted(now) == sorted(golden["files"]), "the set of output files changed"
+    differ = sorted(rel for rel, sha in now.items() if golden["files"][rel] != sha)
+    assert differ == [], (f"outputs differ from the golden digests: {differ} (an intended "
+                          "change: python tests/output_digests.py --write)")

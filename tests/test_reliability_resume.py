@@ -9,7 +9,6 @@ while X runs, and started again.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
@@ -22,6 +21,7 @@ from pathlib import Path
 
 import pytest
 
+from output_digests import digest
 from scene_utils import requires_sample, small_scene  # tests/ is on sys.path
 from timelapse_velocity.pipeline import STAGES, is_temp_name
 
@@ -36,43 +36,6 @@ def build_scene(root: Path) -> Path:
                                         "batch_frames = 11": f"batch_frames = {N_FRAMES}",
                                         "iterations = 3": "iterations = 1"},
                        link_inputs=True)
-
-
-_WRITTEN = re.compile(rb"written \d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\+00:00")
-#: how much stabilisation / tracking reused from their caches (run history, not data)
-_CACHE_COUNTS = re.compile(rb"(n_(?:[a-z]+_)?(?:computed|reused)): \d+")
-
-
-def canonical_bytes(path: Path) -> bytes:
-    """File bytes with the known wall-clock fields neutralised (see docs/reliability.md):
-    the report's "written <time>" line and registration timings in camera.json."""
-    data = path.read_bytes()
-    if path.name in ("report.md", "report.html"):
-        return _CACHE_COUNTS.sub(rb"\1: <n>", _WRITTEN.sub(b"written <time>", data))
-    if path.name == "camera.json":
-        d = json.loads(data)
-        for it in d.get("iterations") or []:
-            it.pop("seconds", None)
-        return json.dumps(d, sort_keys=True).encode()
-    if path.suffix in (".laz", ".las"):
-        b = bytearray(data)
-        b[90:94] = b"\0\0\0\0"              # LAS header creation day-of-year + year
-        return bytes(b)
-    return data
-
-
-def digest(out: Path) -> dict[str, str]:
-    """relative path -> sha256 (canonical) of every artifact under ``out`` (state files, the
-    lock, temporary files and the content-addressed tracking cache work/batches/ excluded:
-    a resumed run may hold extra cache entries)."""
-    res = {}
-    for p in sorted(out.rglob("*")):
-        rel = p.relative_to(out).as_posix()
-        if not p.is_file() or rel.startswith(("work/state/", "work/batches/")) \
-                or p.name == ".lock" or is_temp_name(p.name):
-            continue
-        res[rel] = hashlib.sha256(canonical_bytes(p)).hexdigest()
-    return res
 
 
 def temp_files(out: Path) -> list[str]:
