@@ -73,7 +73,7 @@ def main(argv=None) -> int:
         n = int(m * 1e6)
         cloud, spacing = make_cloud(n)
         load0 = os.getloadavg()
-        res, r = timed(lambda: render(cloud, cam, spacing_m=spacing), a.repeats)
+        res, r = timed(lambda c=cloud, s=spacing: render(c, cam, spacing_m=s), a.repeats)
         res.update({"case": "render", "points": n, "valid_px": int(r.valid.sum()),
                     "loadavg_before": [round(v, 2) for v in load0],
                     "loadavg_after": [round(v, 2) for v in os.getloadavg()]})

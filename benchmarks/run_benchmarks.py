@@ -203,7 +203,7 @@ def bench_render(cfg, tmp: Path) -> dict:
         cloud = synthetic_cloud(int(millions * 1e6))
         cloud.spacing()
         reps = cfg["repeats"] if millions <= 10 else max(1, cfg["repeats"] - 1)
-        s, out = timed(lambda: render(cloud, cam), reps)
+        s, out = timed(lambda c=cloud: render(c, cam), reps)
         res[f"{millions:g}M"] = {"seconds": s, "valid_fraction": round(float(out[0].valid.mean()), 3)}
         del cloud, out
     if "10M" in res:
@@ -487,7 +487,7 @@ def bench_dask(cfg, tmp: Path, scene: Path | None) -> dict:
                           dashboard_address=None) as cluster:
             addr = cluster.scheduler_address
             track(scheduler=addr)  # warm-up: workers import the package once
-            s, res = timed(lambda: track(scheduler=addr), cfg["dask_repeats"])
+            s, res = timed(lambda a=addr: track(scheduler=a), cfg["dask_repeats"])
         out[f"dask_{nw}_workers"] = {"seconds": s, "identical": bool(res[0].equals(ref))}
     t1 = out["dask_1_workers"]["seconds"]["median"]
     t2 = out["dask_2_workers"]["seconds"]["median"]

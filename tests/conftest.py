@@ -28,6 +28,18 @@ def real_dir() -> Path:
     return REAL
 
 
+#: fixtures whose tests take the marker of the same concept, so that ``-m "not real"`` or
+#: ``-m "not qgis"`` leaves out every test that needs them
+FIXTURE_MARKERS = {"real_dir": "real", "qgis_app": "qgis"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        for fixture, marker in FIXTURE_MARKERS.items():
+            if fixture in getattr(item, "fixturenames", ()):
+                item.add_marker(getattr(pytest.mark, marker))
+
+
 # --- QGIS: one QgsApplication per test session (two in one process crash at exit) --------
 QGIS_PLUGINS = Path("/usr/share/qgis/python/plugins")  # Debian: processing lives here
 PLUGIN_DIR = REPO / "qgis_plugin"

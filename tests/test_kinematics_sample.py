@@ -128,8 +128,10 @@ def test_survey_point_velocities_match_truth_within_lod_or_15_percent(results, w
     assert 0.0 < lod < 0.1                                   # measured 0.035-0.042 (p95)
     v = kin.velocities[kin.velocities["kind"] == "survey"]
     ts = velocity_series(truth)
-    day = lambda t: (pd.DatetimeIndex(t).tz_convert("UTC") - pd.Timestamp(0, tz="UTC")) \
-        .total_seconds().to_numpy() / 86400.0
+    def day(t):
+        return (pd.DatetimeIndex(t).tz_convert("UTC") - pd.Timestamp(0, tz="UTC")) \
+            .total_seconds().to_numpy() / 86400.0
+
     checked = {}
     for pid, g in v.groupby("name"):
         tt = ts[ts["point_id"] == pid]

@@ -1,7 +1,7 @@
 """PIPs++ model: official parameter layout, strict checkpoint loading, local correlation."""
 from __future__ import annotations
 
-from conftest import REAL as REAL_DATA, SHARED  # tests/ is on sys.path
+from conftest import SHARED  # tests/ is on sys.path
 import argparse
 import json
 import math

@@ -84,6 +84,7 @@ def test_garbage_ends_in_a_series_or_an_input_error(tmp_path_factory, cells, hea
     assert (s["dt_days"] > 0).all() and np.isfinite(s["v_ref_m_per_day"]).all()
 
 
+@pytest.mark.real
 @pytest.mark.skipif(not (REAL / "Fixed_GPS.csv").exists(), reason=f"real data {REAL} absent")
 def test_real_gnss_summary_reads_as_a_velocity_series():
     """The published GNSS table read as a velocity-only series (DATE + TIME GPS joined,

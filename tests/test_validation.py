@@ -78,8 +78,10 @@ def synthetic_pair(theta_deg=10.0, offset=(0.3, -0.2, 0.1), d_perp=0.02):
     """Survey + image trajectories of 2 points with known movement, direction error, offset."""
     t_img = pd.date_range("2022-06-06 17:00", periods=5, freq="7D", tz=TZ)
     t_ref = t_img + pd.Timedelta(days=1)            # survey 1 day after each image epoch
-    u = np.array([2.0, -1.0, -0.5]); u /= np.linalg.norm(u)
-    w = np.cross(u, [0, 0, 1.0]); w /= np.linalg.norm(w)
+    u = np.array([2.0, -1.0, -0.5])
+    u /= np.linalg.norm(u)
+    w = np.cross(u, [0, 0, 1.0])
+    w /= np.linalg.norm(w)
     step = 0.35                                     # m per week along u
     base = np.array([2628100.0, 1104600.0, 2850.0])
     s = step * np.arange(5)

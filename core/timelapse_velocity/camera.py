@@ -1,6 +1,6 @@
 """Camera model: pinhole + OpenCV distortion, pose as R (world->camera) and centre C.
 
-Conventions (ARCHITECTURE §3):
+Conventions (docs/ARCHITECTURE.md §3):
 - World: project CRS, x = E (m), y = N (m), z = H (m, up).
 - Camera frame (OpenCV): x right, y down, z forward (optical axis).
 - ``R`` maps world vectors to camera vectors: ``X_cam = R @ (X_world - C)``.
@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .io_utils import atomic_write_text, json_default
 
 DIST_NAMES = ("k1", "k2", "p1", "p2", "k3")
 
@@ -224,11 +225,10 @@ class Camera:
 
     def save_json(self, path, **extra) -> None:
         """Write camera.json atomically; ``extra`` keys (rmse_px, n_inliers, ...) are added."""
-        from .io_utils import atomic_write_text
 
         d = self.to_dict()
         d.update(extra)
-        atomic_write_text(Path(path), json.dumps(d, indent=2, default=_json_default))
+        atomic_write_text(Path(path), json.dumps(d, indent=2, default=json_default))
 
     @classmethod
     def load_json(cls, path) -> "Camera":
@@ -238,11 +238,3 @@ class Camera:
         except (OSError, json.JSONDecodeError) as exc:
             raise InputError(f"cannot read camera JSON ({exc})", path=path) from None
         return cls.from_dict(d, source=str(path))
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o)}")

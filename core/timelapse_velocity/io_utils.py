@@ -11,6 +11,8 @@ import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 
 @contextlib.contextmanager
 def atomic_path(path, suffix: str | None = None):
@@ -50,11 +52,18 @@ def atomic_write_text(path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def json_default(o):
+    """``json.dumps`` default: numpy arrays -> lists, numpy scalars -> Python numbers."""
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
 def atomic_write_json(path, obj) -> None:
     """Write ``obj`` as indented JSON atomically (numpy scalars/arrays allowed)."""
-    from .camera import _json_default
-
-    atomic_write_text(path, json.dumps(obj, indent=2, default=_json_default, sort_keys=False))
+    atomic_write_text(path, json.dumps(obj, indent=2, default=json_default, sort_keys=False))
 
 
 def write_parquet(df, path) -> None:

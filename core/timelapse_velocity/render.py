@@ -260,7 +260,7 @@ def render(cloud, camera: Camera, *, fill: bool = True, point_size="auto",
             lin, d2, gs = lin[front], d2[front], gs[front]
         d2q = np.minimum(d2 * np.float32(1024.0), np.float32(65535.0)).astype(np.int64)
         np.minimum.at(buf, lin, (d2q << 32) | gs)
-    del groups
+    groups.clear()
 
     flat_hit = np.flatnonzero(buf != _EMPTY_KEY)
     won = buf[flat_hit] & 0xFFFFFFFF

@@ -109,7 +109,6 @@ def _p3p(bearings, world):
     world: (B, 3, 3) the three world points (m, local frame). Returns R (B, 4, 3, 3)
     world->camera, t (B, 4, 3) with ``x_cam = R @ X + t``, valid (B, 4) bool (real roots with
     positive distances); invalid branches hold NaN."""
-    B = bearings.shape[0]
     j1, j2, j3 = bearings[:, 0], bearings[:, 1], bearings[:, 2]
     X1, X2, X3 = world[:, 0], world[:, 1], world[:, 2]
     a2 = np.sum((X2 - X3) ** 2, axis=1)
@@ -317,7 +316,7 @@ def _local_optimise(R, t, f, uv_c, X, thr, rounds, fit_focal):
         p, Xi = uv_c[inl], X[inl]
         x0 = np.concatenate([cv2.Rodrigues(R)[0].ravel(), t, [math.log(f)] if fit_focal else []])
 
-        def fun(x):
+        def fun(x, p=p, Xi=Xi, f=f):
             Rx = cv2.Rodrigues(x[:3])[0]
             fx = math.exp(x[6]) if fit_focal else f
             pc = Xi @ Rx.T + x[3:6]

@@ -132,7 +132,7 @@ def validate_with_survey(project: Project, survey_csv, *, keep_extra: bool = Fal
                          force: bool = False, progress=None) -> pd.DataFrame:
     """Run the pipeline until ``validate`` against ``survey_csv`` (from
     :func:`write_survey_csv`) and write
-    ``<output_dir>/validation.csv`` -> the validation table (ARCHITECTURE §5, + "MAE" row;
+    ``<output_dir>/validation.csv`` -> the validation table (docs/ARCHITECTURE.md §5, + "MAE" row;
     empty when no survey point could be tracked).
 
     ``progress``: the pipeline's progress factory (default none).

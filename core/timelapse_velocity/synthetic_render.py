@@ -80,7 +80,7 @@ class TerrainTracer:
         ns, nl = self.grid.shape
         gflat = self.grid.ravel()
         inv = 1.0 / self.step
-        for it in range(4000):
+        for _ in range(4000):
             if idx.size == 0:
                 break
             dz = D[idx, 2]

@@ -3,7 +3,7 @@
 Survey tables are read into ``DataFrame[point_id, time (tz-aware), E, N, H, source]`` in the
 project CRS (default EPSG:2056, metres). :func:`validate` compares each survey point with the
 image trajectory of the same point (median trajectory of the 5x5 patch tracked around it,
-already back-projected) and returns the rows of ``validation.csv`` (ARCHITECTURE §5), the
+already back-projected) and returns the rows of ``validation.csv`` (docs/ARCHITECTURE.md §5), the
 quantities of Hendrickx et al.'s Table 2, plus a mean-absolute-error row ``point_id="MAE"``.
 
 Movement vector of a trajectory: the projection of (last - first matched position) on its
@@ -465,7 +465,7 @@ def chain_batches(trajectory: pd.DataFrame, *, bridge_points: int = 3,
         info["n_batches"] = int(t["batch"].nunique()) if "batch" in t.columns else 1
         return out, info
     done = None
-    for b, g in t.groupby("batch", sort=True):
+    for _batch, g in t.groupby("batch", sort=True):
         g = g.groupby("time", sort=True)[cols].median()
         info["n_batches"] += 1
         if done is None:

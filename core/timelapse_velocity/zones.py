@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from .displacements import displacement_intervals
 from .errors import CRSError, InputError, MissingFileError
 
 log = logging.getLogger(__name__)
@@ -150,8 +151,6 @@ def _track_medians(data: pd.DataFrame) -> pd.DataFrame:
     median of v3d_m_per_day.
     """
     if "v3d_m_per_day" not in data.columns:
-        from .kinematics import displacement_intervals
-
         data = displacement_intervals(data)
     d = data[np.isfinite(data["v3d_m_per_day"]) & np.isfinite(data["E"]) & np.isfinite(data["N"])]
     key = "track_id" if "track_id" in d.columns else d.index

@@ -1,4 +1,4 @@
-"""GIS deliverables written at the end of a run (ARCHITECTURE §5, stable names).
+"""GIS deliverables written at the end of a run (docs/ARCHITECTURE.md §5, stable names).
 
 - ``gpkg.write_gpkg`` -> ``velocities.gpkg`` (velocities / tracks / vectors / lod /
   validation / zones layers, QGIS default styles in ``layer_styles``);

@@ -1,6 +1,6 @@
 """The `velocities.gpkg` GeoPackage: velocity points, tracks, arrows, LoD and validation.
 
-Layers (ARCHITECTURE §5; all in the project CRS, default EPSG:2056):
+Layers (docs/ARCHITECTURE.md §5; all in the project CRS, default EPSG:2056):
 
 - ``velocities`` — Point Z at the interval's start position (E, N, H), one feature per track
   per interval; ``t_start`` / ``t_end`` are real DateTime fields (stored in UTC, ``...Z``,
@@ -34,7 +34,7 @@ from ..io_utils import atomic_path
 
 STYLES_DIR = Path(__file__).resolve().parent.parent / "styles"
 
-#: Velocity fields in output order with their dtype (ARCHITECTURE §5 + DESIGN).
+#: Velocity fields in output order with their dtype (docs/ARCHITECTURE.md §5 + DESIGN).
 VELOCITY_FIELDS = {
     "track_id": "int64", "batch": "int64", "kind": "str", "name": "str",
     "t_start": "datetime", "t_end": "datetime", "dt_days": "float64",
