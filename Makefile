@@ -2,6 +2,7 @@
 #   make install   venv + torch (CPU) + project[dev] + offline LightGlue/DISK weights + Swiss grid
 #   make demo      run the bundled sample scene and compare with its truth
 #   make test      the whole test suite (CI runs this)
+#   make lint      ruff (lint + format check) and mypy on the library API (CI runs this)
 #   make bench     benchmarks -> benchmarks/results.json + benchmarks/RESULTS.md
 #   make plugin    QGIS plugin zip -> dist/
 # Every step is idempotent; demo and test install first when needed.
@@ -17,7 +18,7 @@ WHEELS     := .cache/wheels
 export MALLOC_MMAP_THRESHOLD_ ?= 1000000000
 export MALLOC_TRIM_THRESHOLD_ ?= 1000000000
 
-.PHONY: install demo test test-fast bench clean-out sample plugin
+.PHONY: install demo test test-fast lint bench clean-out sample plugin
 
 install: $(STAMP) $(WEIGHTS) $(GRIDS)
 
@@ -58,6 +59,11 @@ demo: install
 
 test: install
 	$(PY) -m pytest -q
+
+lint: install
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy
 
 test-fast: install
 	$(PY) -m pytest -q -m "not slow"
