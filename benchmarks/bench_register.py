@@ -41,6 +41,7 @@ def run_one(scene: Path, matcher: str) -> dict:
     from timelapse_velocity.errors import RegistrationError
     from timelapse_velocity.pointcloud import read_pointcloud
     from timelapse_velocity.registration import register_camera
+    from timelapse_velocity.registration_options import RegistrationOptions
 
     truth = Camera.load_json(scene / "truth" / "camera.json")
     image = np.asarray(Image.open(sorted((scene / "images").glob("*.jpg"))[0]).convert("RGB"))
@@ -55,7 +56,8 @@ def run_one(scene: Path, matcher: str) -> dict:
     out = {"scene": scene.name, "matcher": matcher, "load_1min": os.getloadavg()[0]}
     t0 = time.perf_counter()
     try:
-        res = register_camera(image, cloud, approx, matcher=matcher, mask=mask)
+        res = register_camera(image, cloud, approx, RegistrationOptions(matcher=matcher),
+                              mask=mask)
     except RegistrationError as exc:
         out.update(seconds=round(time.perf_counter() - t0, 1), error=str(exc)[:300])
         return out

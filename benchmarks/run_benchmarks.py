@@ -256,12 +256,11 @@ def bench_registration(cfg, tmp: Path, scene: Path | None) -> dict:
     cloud = stages.load_pointcloud(ctx)
     cloud.spacing()
     approx = stages.approximate_camera(ctx, image.shape[1], image.shape[0])
-    mode = stages.DISTORTION_MODE[ctx.project.camera.distortion]
+    options = ctx.project.registration.options(ctx.project.camera.distortion).replace(
+        matcher="sift", iterations=1)
 
     def once():
-        return register_camera(image, cloud, approx, matcher="sift", iterations=1,
-                               max_assign_px=ctx.project.registration.max_assign_px,
-                               distortion=mode, mask=mask)
+        return register_camera(image, cloud, approx, options, mask=mask)
 
     s, out = timed(once, cfg["reg_repeats"])
     r = out[0]

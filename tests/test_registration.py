@@ -14,6 +14,7 @@ from timelapse_velocity.camera import Camera, rotation_angle_deg  # noqa: E402
 from timelapse_velocity.errors import RegistrationError  # noqa: E402
 from timelapse_velocity.registration import (  # noqa: E402
     _geometric_filter, assign_points, register_camera, resect)
+from timelapse_velocity.registration_options import RegistrationOptions  # noqa: E402
 
 REAL = REAL_DATA
 
@@ -198,7 +199,7 @@ def _perturbed(cam, d_centre, d_az, d_pitch, d_roll, focal_factor):
 def test_register_camera_recovers_perturbed_camera(scene, tmp_path):
     cloud, cam, real = scene
     approx = _perturbed(cam, [2.0, -1.5, 1.0], 0.6, -0.4, 0.3, 1.04)
-    res = register_camera(real, cloud, approx, matcher="sift", diag_dir=tmp_path)
+    res = register_camera(real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path)
     # principal point and pitch trade in this small view: the rotation is as good as its
     # sigma from the Jacobian says (~0.07 deg), while the image agrees to ~0.01 px
     rot_tol = max(0.05, 3 * res.sigmas["rotation_deg"])
@@ -229,7 +230,7 @@ def test_register_camera_bad_start_converges_or_raises(scene, tmp_path):
     outcomes = []
     for i, approx in enumerate(starts):
         try:
-            res = register_camera(real, cloud, approx, diag_dir=tmp_path / str(i))
+            res = register_camera(real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path / str(i))
         except RegistrationError as exc:
             outcomes.append("error")
             assert "try a better approximate camera" in str(exc)
@@ -256,8 +257,8 @@ def test_register_camera_learned_matcher(scene, matcher):
     approx = _perturbed(cam, [2.0, -1.5, 1.0], 0.6, -0.4, 0.3, 1.04)
     # principal point held: with it free, pitch and c_y trade (a 0.1 deg error moves the
     # image by < 0.2 px at the border), which this small view cannot resolve
-    res = register_camera(real, cloud, approx, matcher=matcher, iterations=2,
-                          max_keypoints=2048, fit_principal_point=False)
+    res = register_camera(real, cloud, approx, RegistrationOptions(
+        matcher=matcher, iterations=2, max_keypoints=2048, fit_principal_point=False))
     assert_camera_close(res.camera, cam, 1.0, 0.05, 0.01)
     assert res.rmse_px <= 1.5
     assert np.median(image_space_error(res.camera, cam, res.rendering)) < 0.3
@@ -308,7 +309,8 @@ def test_register_camera_on_sample_scene(tmp_path):
     cloud = read_pointcloud(SAMPLE / "uav_2022.laz")
     mask = np.ones(image.shape[:2], bool)
     mask[:20] = False  # burnt-in text banner
-    res = register_camera(image, cloud, approx, matcher="sift", mask=mask, diag_dir=tmp_path)
+    res = register_camera(image, cloud, approx, RegistrationOptions(matcher="sift"), mask=mask,
+                          diag_dir=tmp_path)
     err = image_space_error(truth, res.camera, res.rendering)
     assert np.median(err) < 0.6 and np.percentile(err, 90) < 1.5  # px
     assert res.rmse_px <= 1.5

@@ -20,6 +20,7 @@ from timelapse_velocity.camera import Camera  # noqa: E402
 from timelapse_velocity.errors import RegistrationError  # noqa: E402
 from timelapse_velocity.registration import (  # noqa: E402
     heldout_errors, image_change_px, match_coverage, parameter_sigmas, register_camera)
+from timelapse_velocity.registration_options import RegistrationOptions  # noqa: E402
 
 W, H = 480, 360
 E0, N0, H0 = 2600000.0, 1200000.0, 2500.0
@@ -101,7 +102,7 @@ SCENES = [
 def test_register_unseen_scene_reprojects_ground(params, tmp_path):
     cloud, truth, real = make_slope_scene(**params)
     approx = _perturbed(truth, [3.0, -2.5, 1.5], 0.8, -0.5, 1.04)
-    res = register_camera(real, cloud, approx, matcher="sift", diag_dir=tmp_path)
+    res = register_camera(real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path)
     err = truth_error_px(res.camera, truth, res.rendering)
     assert np.median(err) < 0.5 and np.percentile(err, 90) < 1.5, (
         np.median(err), np.percentile(err, 90), res.iterations[-1])
@@ -131,8 +132,9 @@ def test_register_corrupted_matches_refused_or_warned(scene, tmp_path):
     mask = np.zeros((H, W), bool)
     mask[250:, :110] = True  # ~11 % of the image
     try:
-        res = register_camera(real, cloud, approx, matcher="sift", mask=mask,
-                              diag_dir=tmp_path, min_inliers=12)
+        res = register_camera(real, cloud, approx,
+                              RegistrationOptions(matcher="sift", min_inliers=12), mask=mask,
+                              diag_dir=tmp_path)
     except RegistrationError as exc:
         assert "registration failed" in str(exc)
         return
@@ -149,7 +151,7 @@ def test_register_wrong_approximate_pose_refused_or_good(scene, tmp_path):
     cloud, truth, real = scene
     approx = _perturbed(truth, [30.0, -20.0, 8.0], 25.0, 6.0, 0.85)
     try:
-        res = register_camera(real, cloud, approx, matcher="sift", diag_dir=tmp_path)
+        res = register_camera(real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path)
     except RegistrationError as exc:
         msg = str(exc)
         assert "approximate camera" in msg and "matcher" in msg

@@ -18,9 +18,11 @@ import pytest
 from timelapse_velocity.camera import Camera, rotation_angle_deg
 from timelapse_velocity.errors import RegistrationError
 from timelapse_velocity.registration import register_camera
+from timelapse_velocity.registration_options import RegistrationOptions
 
 SAMPLE = Path(os.environ.get("TLV_SAMPLE_DIR", Path(__file__).resolve().parents[1] / "sample_data"))
 NEEDED = ["project.toml", "uav_2022.laz", "zones.gpkg", "truth/camera.json", "truth/scene.json"]
+SIFT = RegistrationOptions(matcher="sift")
 
 pytestmark = pytest.mark.slow
 
@@ -58,7 +60,7 @@ def _errors(cam: Camera, truth: Camera):
 @pytest.fixture(scope="module")
 def registered(sample):
     t0 = time.perf_counter()
-    res = register_camera(sample["image"], sample["cloud"], sample["approx"], matcher="sift",
+    res = register_camera(sample["image"], sample["cloud"], sample["approx"], SIFT,
                           mask=sample["mask"], exclude_polygons=sample["moving"])
     res.seconds = time.perf_counter() - t0
     return res
@@ -78,7 +80,7 @@ def test_sample_registration_from_project_approx(sample, registered):
 
 
 def test_sample_registration_is_reproducible(sample, registered):
-    again = register_camera(sample["image"], sample["cloud"], sample["approx"], matcher="sift",
+    again = register_camera(sample["image"], sample["cloud"], sample["approx"], SIFT,
                             mask=sample["mask"], exclude_polygons=sample["moving"])
     assert rotation_angle_deg(again.camera.R, registered.camera.R) < 1e-9
     assert np.allclose(again.camera.C, registered.camera.C, atol=1e-9, rtol=0)
@@ -98,7 +100,7 @@ def test_sample_registration_from_far_start_converges_or_raises(sample, pert):
     start = Camera.from_pose(truth.width, truth.height, truth.C + [dE, dN, dH], az + da,
                              pitch + dp, 0.0, focal_px=truth.focal_px * ff)
     try:
-        res = register_camera(sample["image"], sample["cloud"], start, matcher="sift",
+        res = register_camera(sample["image"], sample["cloud"], start, SIFT,
                               mask=sample["mask"], exclude_polygons=sample["moving"])
     except RegistrationError as exc:
         assert "registration failed" in str(exc) and "try" in str(exc)
@@ -152,7 +154,8 @@ def test_sample_registration_lightglue(sample):
     except Exception as exc:
         pytest.skip(f"LightGlue weights not prepared: {exc}")
     t0 = time.perf_counter()
-    res = register_camera(sample["image"], sample["cloud"], sample["approx"], matcher="lightglue",
+    res = register_camera(sample["image"], sample["cloud"], sample["approx"],
+                          RegistrationOptions(matcher="lightglue"),
                           mask=sample["mask"], exclude_polygons=sample["moving"])
     rot, centre, focal = _errors(res.camera, sample["truth"])
     print(f"LightGlue: rmse {res.rmse_px:.3f} px, {res.n_inliers} inliers of {res.n_matches} "

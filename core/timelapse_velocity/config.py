@@ -1,7 +1,11 @@
 """project.toml -> a typed, validated :class:`Project` (the only reader of the config).
 
-Every key of ARCHITECTURE §4 is accepted with its meaning there; further keys have
-defaults. Validation happens once, here: unknown keys, wrong types and missing files raise
+Every key of docs/configuration.md is a field of one of the section dataclasses below, which
+declares it once: its type, its default and, where it has them, its choices and limits
+(:func:`~timelapse_velocity.schema.setting`; choice lists come from the domain modules that
+use them, e.g. the matchers from ``matching.METHODS``, the tracking methods from the tracker
+registry). Validation happens once, here, generically from those declarations: unknown keys,
+wrong types, values out of range or not among the choices, and missing files raise
 :class:`~timelapse_velocity.errors.ConfigError` naming the file, the key (``section.key``)
 and what was expected. Relative paths are resolved against the folder of the project file.
 Downstream code receives the frozen dataclasses below, never raw dicts.
@@ -13,41 +17,45 @@ import datetime as dt
 import difflib
 import re
 import tomllib
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from .errors import ConfigError, MissingFileError
-
-#: [kinematics] lod_ground: the LoD from tracks in ``stable`` polygons, or from all tracks
-#: outside the polygons of other zones (stable and unassigned ground alike).
-LOD_GROUNDS = ("stable", "outside_moving")
+from .registration_options import CAMERA_DISTORTION, RegistrationOptions
+from .schema import choice_problem, declared, default_of, limit_problem, same_as, setting
 
 # ----------------------------------------------------------------------------- sections
+# setting() hints for the reader: kind "crs" (a CRS name), "timezone" (an IANA zone),
+# "strptime" (a format with % codes), "dir" (a Path that is a folder); exists=False: a Path
+# that need not exist; end_of_day: a date means its last instant; length: numbers in a list;
+# required: the message when the key is missing; tables: what [[section.key]] tables hold.
 
 
 @dataclass(frozen=True)
 class ProjectSection:
-    name: str = "project"
-    crs: str = "EPSG:2056"
-    vertical_crs: str = "EPSG:5728"  # LN02 heights
-    output_dir: Path = Path("out")
+    name: str = "project"  # default: the name of the project file's folder
+    crs: str = setting("EPSG:2056", kind="crs")
+    vertical_crs: str = setting("EPSG:5728", kind="crs")  # LN02 heights
+    output_dir: Path = setting(Path("out"), exists=False)
 
 
 @dataclass(frozen=True)
 class ImagesSection:
-    dir: Path = Path("images")
+    dir: Path = setting(Path("images"), kind="dir")
     pattern: str = "*.jpg"
-    timestamp: str = "filename"  # "filename" | "exif"
-    filename_time_format: str = "m%y%m%d%H%M%S"
-    timezone: str = "Europe/Zurich"
-    every: dt.timedelta | None = None
+    timestamp: str = setting("filename", choices=declared("frames", "TIMESTAMP_SOURCES"))
+    filename_time_format: str = setting("m%y%m%d%H%M%S", kind="strptime")
+    timezone: str = setting("Europe/Zurich", kind="timezone")
+    every: dt.timedelta | None = None  # "7D", "12h", ... (parse_period)
     time_of_day: dt.time | None = None
     start: dt.datetime | None = None
-    end: dt.datetime | None = None
+    end: dt.datetime | None = setting(None, end_of_day=True)
     reference: str | None = None  # file stem of the reference frame; default: first usable
     mask: Path | None = None  # image mask (white = usable) in reference-frame pixels
-    banner_rows: int | None = None  # rows of burnt-in text at the top; None = detect
+    banner_rows: int | None = setting(None, min=0)  # rows of burnt-in text; None = detect
 
 
 @dataclass(frozen=True)
@@ -56,13 +64,13 @@ class CameraSection:
     azimuth_deg: float = 0.0
     pitch_deg: float = 0.0
     roll_deg: float = 0.0
-    focal_length_mm: float | None = None
-    pixel_size_um: float | None = None
-    focal_px: float | None = None
+    focal_length_mm: float | None = setting(None, gt=0)
+    pixel_size_um: float | None = setting(None, gt=0)
+    focal_px: float | None = setting(None, gt=0)
     principal_point: tuple[float, float] | None = None
-    distortion: str = "auto"  # "none" | "auto" | "k1k2p1p2k3"
-    distortion_coefficients: tuple[float, ...] | None = None  # known k1 k2 p1 p2 k3
-    crs: str | None = None  # CRS of `position` when not the project CRS
+    distortion: str = setting("auto", choices=tuple(CAMERA_DISTORTION))
+    distortion_coefficients: tuple[float, ...] | None = setting(None, length=5)  # k1 k2 p1 p2 k3
+    crs: str | None = setting(None, kind="crs")  # CRS of `position` when not the project CRS
     file: Path | None = None  # a known camera (camera.json): registration is skipped
 
     def focal_pixels(self) -> float:
@@ -77,39 +85,48 @@ class PointcloudSection:
     path: Path | None = None
     dem: Path | None = None
     orthophoto: Path | None = None
-    crs: str | None = None
-    colour: str = "rgb"  # "rgb" | "intensity"
-    max_points: int = 30_000_000  # seeded random subsample above this many points
+    crs: str | None = setting(None, kind="crs")
+    colour: str = setting("rgb", choices=declared("pointcloud", "COLOURS"))
+    max_points: int = setting(30_000_000, gt=0)  # seeded random subsample above this many
 
 
 @dataclass(frozen=True)
 class RegistrationSection:
-    matcher: str = "lightglue"  # "lightglue" | "sift" | "xfeat"
-    iterations: int = 3
-    max_assign_px: float = 2.5
-    max_reprojection_px: float = 2.0
-    min_inliers: int = 30
-    # acceptance: a camera whose spatially held-out reprojection error (median, px) is larger
-    # is refused; one whose held-out median / 95th percentile is larger than warn_... is
-    # kept with a warning
-    max_heldout_px: float = 2.0
-    warn_heldout_median_px: float = 0.5
-    warn_heldout_p95_px: float = 3.0
+    """The keys of :class:`RegistrationOptions` that project.toml exposes (declared there),
+    plus the back-projection threshold and the ground control points."""
+
+    matcher: str = same_as(RegistrationOptions, "matcher")
+    iterations: int = same_as(RegistrationOptions, "iterations")
+    max_assign_px: float = same_as(RegistrationOptions, "max_assign_px")
+    max_reprojection_px: float = setting(2.0, gt=0)  # back-projection (georeference), px
+    min_inliers: int = same_as(RegistrationOptions, "min_inliers")
+    max_heldout_px: float = same_as(RegistrationOptions, "max_heldout_px")
+    warn_heldout_median_px: float = same_as(RegistrationOptions, "warn_heldout_median_px")
+    warn_heldout_p95_px: float = same_as(RegistrationOptions, "warn_heldout_p95_px")
     gcps: Path | None = None  # CSV id, x_px, y_px, E, N, H
-    gcps_crs: str | None = None
+    gcps_crs: str | None = setting(None, kind="crs")
     per_frame: bool = False
+
+    def options(self, distortion: str = "auto") -> RegistrationOptions:
+        """The options of ``register_camera``: this section's keys, the other options at
+        their defaults; ``distortion``: the ``[camera] distortion`` key."""
+        own = {f.name for f in dataclasses.fields(self)}
+        return RegistrationOptions(
+            distortion=CAMERA_DISTORTION[distortion],
+            **{f.name: getattr(self, f.name) for f in dataclasses.fields(RegistrationOptions)
+               if f.name in own})
 
 
 @dataclass(frozen=True)
 class TrackingSection:
-    method: str = "klt"  # "klt" | "pips2"
-    grid_points: int = 2000
-    stable_points: int = 300  # extra queries per stable polygon (0: none)
-    batch_frames: int = 19
-    batch_overlap: int = 1
+    method: str = setting("klt", choices=declared("tracking", "available_trackers"))
+    grid_points: int = setting(2000, min=0)
+    stable_points: int = setting(300, min=0)  # extra queries per stable polygon (0: none)
+    batch_frames: int = setting(19, min=2)
+    batch_overlap: int = setting(1, min=0)
     points: Path | None = None  # CSV id, x, y in reference-frame pixels
-    patch: int = 5
-    checkpoint: Path | None = None  # PIPs++ model-*.pth
+    patch: int = setting(5, min=1)  # odd
+    checkpoint: Path | None = setting(None, exists=False)  # PIPs++ model-*.pth
     device: str = "auto"
     shift_correction: bool = True
 
@@ -123,13 +140,13 @@ class ZonesSection:
 
 @dataclass(frozen=True)
 class SurveySource:
-    path: Path
-    crs: str
+    path: Path = setting(required="expected the path of a survey file")
+    crs: str = setting(kind="crs", required="a CRS is required (e.g. \"EPSG:2056\")")
     columns: dict[str, str] = field(default_factory=dict)
     source: str | None = None  # default source label when the file has no source column
     time_format: str | None = None
     dayfirst: bool | None = None  # None: guessed from the dates
-    timezone: str | None = None  # of naive survey times; default images.timezone
+    timezone: str | None = setting(None, kind="timezone")  # of naive times; default images'
 
 
 @dataclass(frozen=True)
@@ -138,32 +155,32 @@ class ReferenceSource:
     and a velocity per row, compared with the image velocities of ``zone`` or of the grid
     tracks within ``radius_m`` of ``position`` (E, N, project CRS); see reference_series."""
 
-    path: Path
+    path: Path = setting(required="expected the path of a reference series file")
     name: str | None = None  # series label; default the file's point_id column or stem
     zone: str | None = None
     position: tuple[float, float] | None = None
-    radius_m: float = 20.0
-    component: str = "3d"  # "3d" | "horizontal"
-    units: str = "m/day"
+    radius_m: float = setting(20.0, gt=0)
+    component: str = setting("3d", choices=declared("reference_series", "COMPONENTS"))
+    units: str = setting("m/day", choices=declared("reference_series", "VELOCITY_UNITS"))
     columns: dict[str, str] = field(default_factory=dict)
     time_format: str | None = None
     dayfirst: bool | None = None
-    timezone: str | None = None  # of naive times; default images.timezone
+    timezone: str | None = setting(None, kind="timezone")  # of naive times; default images'
 
 
 @dataclass(frozen=True)
 class ValidationSection:
     path: Path | None = None
-    crs: str | None = None
+    crs: str | None = setting(None, kind="crs")
     columns: dict[str, str] = field(default_factory=dict)
     source: str | None = None
     time_format: str | None = None
     dayfirst: bool | None = None  # None: guessed from the dates
-    timezone: str | None = None
-    tolerance_days: float = 3.5
-    match: str = "nearest"  # "nearest" | "interpolate"
-    extra: tuple[SurveySource, ...] = ()
-    reference: tuple[ReferenceSource, ...] = ()
+    timezone: str | None = setting(None, kind="timezone")
+    tolerance_days: float = setting(3.5, gt=0)
+    match: str = setting("nearest", choices=declared("validation", "MATCH_MODES"))
+    extra: tuple[SurveySource, ...] = setting((), tables="with path and crs")
+    reference: tuple[ReferenceSource, ...] = setting((), tables="with a path")
 
     def sources(self) -> list[SurveySource]:
         """All survey files: the main one (if any) and the extra ones."""
@@ -176,15 +193,15 @@ class ValidationSection:
 
 @dataclass(frozen=True)
 class KinematicsSection:
-    lod_rule: str = "p95"  # "p95" | "mean2sd" | "mad" | "mean"
-    lod_k: float = 2.0
-    outlier_rule: str | None = None  # None | "iqr25" | "iqr10"
-    lod_ground: str = "stable"  # "stable" | "outside_moving"
+    lod_rule: str = setting("p95", choices=declared("kinematics", "LOD_RULES"))
+    lod_k: float = setting(2.0, gt=0)
+    outlier_rule: str | None = setting(None, choices=declared("kinematics", "OUTLIER_RULES"))
+    lod_ground: str = setting("stable", choices=declared("kinematics", "LOD_GROUNDS"))
 
 
 @dataclass(frozen=True)
 class ExportSection:
-    raster_resolution_m: float = 2.0
+    raster_resolution_m: float = setting(2.0, gt=0)
     monthly_rasters: bool = True
     laz: bool = True
     figures: bool = True
@@ -197,8 +214,8 @@ class ExportSection:
 @dataclass(frozen=True)
 class ComputeSection:
     scheduler: str | None = None  # "tcp://host:8786" for a dask.distributed cluster
-    workers: int = 1
-    threads: int = 0              # batches at once in this process (workers = 1); 0: cores
+    workers: int = setting(1, min=1)
+    threads: int = setting(0, min=0)  # batches at once in this process (workers = 1); 0: cores
 
 
 @dataclass(frozen=True)
@@ -251,6 +268,15 @@ def _jsonable(o):
 # ----------------------------------------------------------------------------- parsing
 
 
+def _value_type(hint):
+    """``X | None`` -> X; other hints unchanged."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(args) == 1:
+            return args[0]
+    return hint
+
+
 class _Reader:
     """Typed access to one TOML table, recording which keys were used."""
 
@@ -264,53 +290,94 @@ class _Reader:
     def has(self, key):
         return key in self.table
 
-    def raw(self, key, default=None):
-        self.used.add(key)
-        return self.table.get(key, default)
+    def fields(self, cls, *, check_files: bool = True) -> dict:
+        """name -> value of every field of the dataclass ``cls``: read from the table and
+        validated against the field's declaration, or its default when the key is absent."""
+        hints = typing.get_type_hints(cls)
+        return {f.name: self.field(f, _value_type(hints[f.name]), check_files)
+                for f in dataclasses.fields(cls)}
 
-    def str(self, key, default=None, choices=None):
-        v = self.raw(key, default)
-        if v is None:
-            return None
+    def field(self, f: dataclasses.Field, t, check_files: bool):
+        key, meta = f.name, f.metadata
+        self.used.add(key)
+        exists = check_files and meta.get("exists", True)
+        if key not in self.table:
+            if "required" in meta:
+                raise self.err(key, meta["required"])
+            v = default_of(f)
+            return self.path(key, v, exists, meta.get("kind")) if isinstance(v, Path) else v
+        v = self.table[key]
+        if t is bool:
+            return self.bool(key, v)
+        if t in (int, float):
+            n = self.number(key, v, integer=t is int)
+            problem = limit_problem(f, n)
+            if problem:
+                raise self.err(key, problem)
+            return n
+        if t is Path:
+            return self.path(key, v, exists, meta.get("kind"))
+        if t is dt.timedelta:
+            return self.period(key, v)
+        if t is dt.time:
+            return self.time_of_day(key, v)
+        if t is dt.datetime:
+            return self.datetime(key, v, end=meta.get("end_of_day", False))
+        if typing.get_origin(t) is dict:
+            return self.mapping(key, v)
+        if typing.get_origin(t) is tuple:
+            args = typing.get_args(t)
+            if dataclasses.is_dataclass(args[0]):
+                return self.tables(key, v, args[0], meta.get("tables", ""), check_files)
+            return self.vector(key, v, meta.get("length", len(args)))
+        s = self.str(key, v)
+        problem = choice_problem(f, s) or self.text_problem(key, s, meta.get("kind"))
+        if problem:
+            raise self.err(key, problem)
+        return s
+
+    def str(self, key, v):
         if not isinstance(v, str):
             raise self.err(key, f"expected a string, got {type(v).__name__} {v!r}")
-        if choices is not None and v not in choices:
-            raise self.err(key, f"expected one of {', '.join(map(repr, choices))}, got {v!r}")
         return v
 
-    def number(self, key, default=None, *, positive=False, minimum=None, integer=False):
-        v = self.raw(key, default)
-        if v is None:
-            return None
+    def text_problem(self, key, v, kind) -> str | None:
+        """What is wrong with the string ``v`` of a ``kind`` (crs, timezone, strptime)."""
+        if kind == "crs":
+            from .crs import get_crs
+
+            get_crs(v, path=self.file, key=f"{self.section}.{key}")
+        elif kind == "timezone":
+            try:
+                import zoneinfo
+
+                zoneinfo.ZoneInfo(v)
+            except Exception:
+                return (f"unknown time zone {v!r}; expected an IANA name like "
+                        "\"Europe/Zurich\" or \"UTC\"")
+        elif kind == "strptime" and "%" not in v:
+            return f"expected a strptime format with % codes, got {v!r}"
+        return None
+
+    def number(self, key, v, *, integer=False):
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise self.err(key, f"expected a number, got {type(v).__name__} {v!r}")
         if integer and not float(v).is_integer():
             raise self.err(key, f"expected an integer, got {v!r}")
-        if positive and v <= 0:
-            raise self.err(key, f"expected a positive number, got {v!r}")
-        if minimum is not None and v < minimum:
-            raise self.err(key, f"expected a number >= {minimum}, got {v!r}")
         return int(v) if integer else float(v)
 
-    def bool(self, key, default=None):
-        v = self.raw(key, default)
+    def bool(self, key, v):
         if not isinstance(v, bool):
             raise self.err(key, f"expected true or false, got {v!r}")
         return v
 
-    def vector(self, key, n, default=None):
-        v = self.raw(key, default)
-        if v is None:
-            return None
+    def vector(self, key, v, n):
         if (not isinstance(v, (list, tuple)) or len(v) != n
                 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
             raise self.err(key, f"expected a list of {n} numbers, got {v!r}")
         return tuple(float(x) for x in v)
 
-    def path(self, key, default=None, *, must_exist=True, kind="file"):
-        v = self.raw(key, default)
-        if v is None:
-            return None
+    def path(self, key, v, must_exist=True, kind=None):
         if isinstance(v, Path):
             p = v
         elif isinstance(v, str) and v.strip():
@@ -327,11 +394,56 @@ class _Reader:
                                        key=f"{self.section}.{key}")
         return p
 
-    def mapping(self, key):
-        v = self.raw(key, {})
+    def mapping(self, key, v):
         if not isinstance(v, dict) or not all(isinstance(x, str) for x in v.values()):
             raise self.err(key, f"expected a table of column names (strings), got {v!r}")
         return dict(v)
+
+    def period(self, key, v):
+        text = self.str(key, v)
+        try:
+            return parse_period(text) if text else None
+        except ValueError as exc:
+            raise self.err(key, str(exc)) from None
+
+    def time_of_day(self, key, v):
+        if isinstance(v, dt.time):
+            return v
+        if isinstance(v, str):
+            try:
+                return dt.time.fromisoformat(v.strip())
+            except ValueError:
+                pass
+        raise self.err(key, f"expected a time of day like \"12:00\", got {v!r}")
+
+    def datetime(self, key, v, *, end=False):
+        if isinstance(v, dt.datetime):
+            return v
+        if isinstance(v, dt.date):
+            return dt.datetime.combine(v, dt.time.max if end else dt.time.min)
+        if isinstance(v, str):
+            try:
+                d = dt.datetime.fromisoformat(v.strip())
+                if end and len(v.strip()) == 10:
+                    d = dt.datetime.combine(d.date(), dt.time.max)
+                return d
+            except ValueError:
+                pass
+        raise self.err(key, f"expected a date like 2022-06-06 or a date-time, got {v!r}")
+
+    def tables(self, key, v, cls, what, check_files):
+        """``[[section.key]]`` tables -> a tuple of ``cls``, each validated like a section."""
+        if not isinstance(v, list) or not all(isinstance(t, dict) for t in v):
+            raise self.err(key, f"expected [[{self.section}.{key}]] tables {what}")
+        out = []
+        for i, table in enumerate(v):
+            r = _Reader(self.file, f"{self.section}.{key}[{i}]", table, self.root)
+            item = cls(**r.fields(cls, check_files=check_files))
+            if cls is ReferenceSource and item.zone is not None and item.position is not None:
+                raise r.err("position", "give zone or position, not both")
+            r.finish()
+            out.append(item)
+        return tuple(out)
 
     def finish(self):
         unknown = set(self.table) - self.used
@@ -353,105 +465,92 @@ def parse_period(text: str) -> dt.timedelta:
     return dt.timedelta(**{_PERIOD_UNITS[m.group(2)]: float(m.group(1))})
 
 
-def _time_of_day(r: _Reader, key):
-    v = r.raw(key)
-    if v is None:
-        return None
-    if isinstance(v, dt.time):
-        return v
-    if isinstance(v, str):
-        try:
-            return dt.time.fromisoformat(v.strip())
-        except ValueError:
-            pass
-    raise r.err(key, f"expected a time of day like \"12:00\", got {v!r}")
+# ------------------------------------------------- checks across the keys of one section
+# check(reader, section, data) -> the section (possibly completed); raises ConfigError.
 
 
-def _datetime(r: _Reader, key, *, end=False):
-    v = r.raw(key)
-    if v is None:
-        return None
-    if isinstance(v, dt.datetime):
-        return v
-    if isinstance(v, dt.date):
-        return dt.datetime.combine(v, dt.time.max if end else dt.time.min)
-    if isinstance(v, str):
-        try:
-            d = dt.datetime.fromisoformat(v.strip())
-            if end and len(v.strip()) == 10:
-                d = dt.datetime.combine(d.date(), dt.time.max)
-            return d
-        except ValueError:
-            pass
-    raise r.err(key, f"expected a date like 2022-06-06 or a date-time, got {v!r}")
+def _check_project(r, s, data):
+    if not r.has("name"):
+        s = dataclasses.replace(s, name=r.file.parent.name or s.name)
+    return s
 
 
-def _timezone(r: _Reader, key, default):
-    tz = r.str(key, default)
-    if tz is None:
-        return None
-    try:
-        import zoneinfo
-
-        zoneinfo.ZoneInfo(tz)
-    except Exception:
-        raise r.err(key, f"unknown time zone {tz!r}; expected an IANA name like "
-                    "\"Europe/Zurich\" or \"UTC\"") from None
-    return tz
+def _check_images(r, s, data):
+    if s.start and s.end and s.end < s.start:
+        raise r.err("end", "end is before start")
+    return s
 
 
-def _crs_text(r: _Reader, key, default=None, required=False):
-    v = r.str(key, default)
-    if v is None:
-        if required:
-            raise r.err(key, "a CRS is required (e.g. \"EPSG:2056\")")
-        return None
-    from .crs import get_crs
-
-    get_crs(v, path=r.file, key=f"{r.section}.{key}")
-    return v
-
-
-def _dayfirst(r: _Reader):
-    """``dayfirst``: true / false, or None (absent: guessed from the dates)."""
-    return r.bool("dayfirst") if r.has("dayfirst") else None
+def _check_camera(r, s, data):
+    pc = data.get("pointcloud", {})
+    # registration needs a starting camera
+    pose_needed = bool(pc.get("path") or pc.get("dem")) and s.file is None
+    if pose_needed and not r.has("position"):
+        raise r.err("position", "the approximate camera position [E, N, H] is required "
+                    "(or a known camera: file = \"camera.json\")")
+    if pose_needed and s.focal_px is None and (s.focal_length_mm is None
+                                               or s.pixel_size_um is None):
+        raise r.err("focal_length_mm", "give focal_px, or focal_length_mm and pixel_size_um")
+    return s
 
 
-def _survey_source(file, root, section, table) -> SurveySource:
-    r = _Reader(file, section, table, root)
-    src = SurveySource(
-        path=r.path("path"), crs=_crs_text(r, "crs", required=True),
-        columns=r.mapping("columns"), source=r.str("source"),
-        time_format=r.str("time_format"), dayfirst=_dayfirst(r),
-        timezone=_timezone(r, "timezone", None))
-    if src.path is None:
-        raise r.err("path", "expected the path of a survey file")
-    r.finish()
-    return src
+def _check_pointcloud(r, s, data):
+    if "pointcloud" in data and s.path is None and s.dem is None:
+        raise r.err("path", "give a LAS/LAZ point cloud (path) or a DEM (dem) + orthophoto; "
+                    "leave out [pointcloud] for results in image coordinates only")
+    if s.dem is not None and s.orthophoto is None:
+        raise r.err("orthophoto", "a DEM needs an orthophoto GeoTIFF for the colours")
+    return s
 
 
-def _reference_source(file, root, section, table) -> ReferenceSource:
-    from .reference_series import COMPONENTS, VELOCITY_UNITS
-
-    r = _Reader(file, section, table, root)
-    pos = r.vector("position", 2)
-    src = ReferenceSource(
-        path=r.path("path"), name=r.str("name"), zone=r.str("zone"), position=pos,
-        radius_m=r.number("radius_m", 20.0, positive=True),
-        component=r.str("component", "3d", choices=tuple(COMPONENTS)),
-        units=r.str("units", "m/day", choices=tuple(VELOCITY_UNITS)),
-        columns=r.mapping("columns"), time_format=r.str("time_format"),
-        dayfirst=_dayfirst(r), timezone=_timezone(r, "timezone", None))
-    if src.path is None:
-        raise r.err("path", "expected the path of a reference series file")
-    if src.zone is not None and src.position is not None:
-        raise r.err("position", "give zone or position, not both")
-    r.finish()
-    return src
+def _check_registration(r, s, data):
+    if s.per_frame:
+        raise r.err("per_frame", "per-frame registration is not available in this version; "
+                    "use the homography stabilisation (per_frame = false)")
+    return s
 
 
-_SECTIONS = ("project", "images", "camera", "pointcloud", "registration", "tracking", "zones",
-             "validation", "kinematics", "export", "compute")
+def _check_tracking(r, s, data):
+    if s.patch % 2 == 0:
+        raise r.err("patch", f"expected an odd patch size (e.g. 5), got {s.patch}")
+    if s.batch_overlap >= s.batch_frames:
+        raise r.err("batch_overlap", "must be smaller than tracking.batch_frames")
+    if s.method == "pips2" and s.checkpoint is None:
+        raise r.err("checkpoint", "method \"pips2\" needs the PIPs++ checkpoint (model-*.pth)")
+    return s
+
+
+def _check_validation(r, s, data):
+    if s.path is not None and s.crs is None:
+        raise r.err("crs", "the survey file's CRS is required (e.g. \"EPSG:21781\" for LV03)")
+    return s
+
+
+def _check_compute(r, s, data):
+    if s.scheduler and "://" not in s.scheduler:
+        raise r.err("scheduler", "expected a dask.distributed scheduler address such as "
+                    "\"tcp://host:8786\"")
+    return s
+
+
+def _no_check(r, s, data):
+    return s
+
+
+#: section name -> (dataclass, check across its keys), in the order of :class:`Project`
+_SECTIONS = {
+    "project": (ProjectSection, _check_project),
+    "images": (ImagesSection, _check_images),
+    "camera": (CameraSection, _check_camera),
+    "pointcloud": (PointcloudSection, _check_pointcloud),
+    "registration": (RegistrationSection, _check_registration),
+    "tracking": (TrackingSection, _check_tracking),
+    "zones": (ZonesSection, _no_check),
+    "validation": (ValidationSection, _check_validation),
+    "kinematics": (KinematicsSection, _no_check),
+    "export": (ExportSection, _no_check),
+    "compute": (ComputeSection, _check_compute),
+}
 
 
 def load_project(path, *, check_files: bool = True) -> Project:
@@ -472,193 +571,17 @@ def load_project(path, *, check_files: bool = True) -> Project:
     root = file.parent
     for key in data:
         if key not in _SECTIONS:
-            close = difflib.get_close_matches(key, _SECTIONS, n=1)
+            close = difflib.get_close_matches(key, list(_SECTIONS), n=1)
             hint = f" (did you mean [{close[0]}]?)" if close else ""
             raise ConfigError(f"unknown section [{key}]{hint}", path=file, key=key)
         if not isinstance(data[key], dict):
             raise ConfigError("expected a table (section)", path=file, key=key)
-    ce = check_files
-
-    def reader(name):
-        return _Reader(file, name, data.get(name, {}), root)
-
-    # [project]
-    r = reader("project")
-    proj = ProjectSection(
-        name=r.str("name", file.parent.name or "project"),
-        crs=_crs_text(r, "crs", "EPSG:2056"),
-        vertical_crs=_crs_text(r, "vertical_crs", "EPSG:5728"),
-        output_dir=r.path("output_dir", "out", must_exist=False))
-    r.finish()
-
-    # [images]
-    r = reader("images")
-    every = r.str("every")
-    try:
-        every_td = parse_period(every) if every else None
-    except ValueError as exc:
-        raise r.err("every", str(exc)) from None
-    tz = _timezone(r, "timezone", "Europe/Zurich")
-    fmt = r.str("filename_time_format", "m%y%m%d%H%M%S")
-    if "%" not in fmt:
-        raise r.err("filename_time_format", f"expected a strptime format with % codes, got {fmt!r}")
-    images = ImagesSection(
-        dir=r.path("dir", "images", must_exist=ce, kind="dir"),
-        pattern=r.str("pattern", "*.jpg"),
-        timestamp=r.str("timestamp", "filename", choices=("filename", "exif")),
-        filename_time_format=fmt, timezone=tz, every=every_td,
-        time_of_day=_time_of_day(r, "time_of_day"),
-        start=_datetime(r, "start"), end=_datetime(r, "end", end=True),
-        reference=r.str("reference"),
-        mask=r.path("mask", must_exist=ce),
-        banner_rows=r.number("banner_rows", integer=True, minimum=0))
-    r.finish()
-    if images.start and images.end and images.end < images.start:
-        raise ConfigError("end is before start", path=file, key="images.end")
-
-    # [camera]
-    r = reader("camera")
-    pc_table = data.get("pointcloud", {})
-    geometry = bool(pc_table.get("path") or pc_table.get("dem"))
-    camera_file = r.path("file", must_exist=ce)
-    pose_needed = geometry and camera_file is None  # registration needs a starting camera
-    if pose_needed and not r.has("position"):
-        raise r.err("position", "the approximate camera position [E, N, H] is required "
-                    "(or a known camera: file = \"camera.json\")")
-    cam = CameraSection(
-        position=r.vector("position", 3, (0.0, 0.0, 0.0)),
-        azimuth_deg=r.number("azimuth_deg", 0.0),
-        pitch_deg=r.number("pitch_deg", 0.0),
-        roll_deg=r.number("roll_deg", 0.0),
-        focal_length_mm=r.number("focal_length_mm", positive=True),
-        pixel_size_um=r.number("pixel_size_um", positive=True),
-        focal_px=r.number("focal_px", positive=True),
-        principal_point=r.vector("principal_point", 2),
-        distortion=r.str("distortion", "auto", choices=("none", "auto", "k1k2p1p2k3")),
-        distortion_coefficients=r.vector("distortion_coefficients", 5),
-        crs=_crs_text(r, "crs"), file=camera_file)
-    if pose_needed and cam.focal_px is None and (cam.focal_length_mm is None
-                                                 or cam.pixel_size_um is None):
-        raise r.err("focal_length_mm", "give focal_px, or focal_length_mm and pixel_size_um")
-    r.finish()
-
-    # [pointcloud]
-    r = reader("pointcloud")
-    pc = PointcloudSection(
-        path=r.path("path", must_exist=ce), dem=r.path("dem", must_exist=ce),
-        orthophoto=r.path("orthophoto", must_exist=ce), crs=_crs_text(r, "crs"),
-        colour=r.str("colour", "rgb", choices=("rgb", "intensity")),
-        max_points=r.number("max_points", 30_000_000, integer=True, positive=True))
-    if "pointcloud" in data and pc.path is None and pc.dem is None:
-        raise r.err("path", "give a LAS/LAZ point cloud (path) or a DEM (dem) + orthophoto; "
-                    "leave out [pointcloud] for results in image coordinates only")
-    if pc.dem is not None and pc.orthophoto is None:
-        raise r.err("orthophoto", "a DEM needs an orthophoto GeoTIFF for the colours")
-    r.finish()
-
-    # [registration]
-    r = reader("registration")
-    reg = RegistrationSection(
-        matcher=r.str("matcher", "lightglue", choices=("lightglue", "sift", "xfeat")),
-        iterations=r.number("iterations", 3, integer=True, minimum=1),
-        max_assign_px=r.number("max_assign_px", 2.5, positive=True),
-        max_reprojection_px=r.number("max_reprojection_px", 2.0, positive=True),
-        min_inliers=r.number("min_inliers", 30, integer=True, minimum=6),
-        max_heldout_px=r.number("max_heldout_px", RegistrationSection.max_heldout_px,
-                                positive=True),
-        warn_heldout_median_px=r.number("warn_heldout_median_px",
-                                        RegistrationSection.warn_heldout_median_px,
-                                        positive=True),
-        warn_heldout_p95_px=r.number("warn_heldout_p95_px",
-                                     RegistrationSection.warn_heldout_p95_px, positive=True),
-        gcps=r.path("gcps", must_exist=ce), gcps_crs=_crs_text(r, "gcps_crs"),
-        per_frame=r.bool("per_frame", False))
-    if reg.per_frame:
-        raise r.err("per_frame", "per-frame registration is not available in this version; "
-                    "use the homography stabilisation (per_frame = false)")
-    r.finish()
-
-    # [tracking]
-    r = reader("tracking")
-    trk = TrackingSection(
-        method=r.str("method", "klt", choices=("klt", "pips2")),
-        grid_points=r.number("grid_points", 2000, integer=True, minimum=0),
-        stable_points=r.number("stable_points", 300, integer=True, minimum=0),
-        batch_frames=r.number("batch_frames", 19, integer=True, minimum=2),
-        batch_overlap=r.number("batch_overlap", 1, integer=True, minimum=0),
-        points=r.path("points", must_exist=ce),
-        patch=r.number("patch", 5, integer=True, minimum=1),
-        checkpoint=r.path("checkpoint", must_exist=False),
-        device=r.str("device", "auto"),
-        shift_correction=r.bool("shift_correction", True))
-    if trk.patch % 2 == 0:
-        raise r.err("patch", f"expected an odd patch size (e.g. 5), got {trk.patch}")
-    if trk.batch_overlap >= trk.batch_frames:
-        raise r.err("batch_overlap", "must be smaller than tracking.batch_frames")
-    if trk.method == "pips2" and trk.checkpoint is None:
-        raise r.err("checkpoint", "method \"pips2\" needs the PIPs++ checkpoint (model-*.pth)")
-    r.finish()
-
-    # [zones]
-    r = reader("zones")
-    zon = ZonesSection(path=r.path("path", must_exist=ce), field=r.str("field", "zone"),
-                       layer=r.str("layer"))
-    r.finish()
-
-    # [validation]
-    r = reader("validation")
-    extra_raw = r.raw("extra", [])
-    if not isinstance(extra_raw, list) or not all(isinstance(t, dict) for t in extra_raw):
-        raise r.err("extra", "expected [[validation.extra]] tables with path and crs")
-    extra = tuple(_survey_source(file, root, f"validation.extra[{i}]", t)
-                  for i, t in enumerate(extra_raw))
-    ref_raw = r.raw("reference", [])
-    if not isinstance(ref_raw, list) or not all(isinstance(t, dict) for t in ref_raw):
-        raise r.err("reference", "expected [[validation.reference]] tables with a path")
-    reference = tuple(_reference_source(file, root, f"validation.reference[{i}]", t)
-                      for i, t in enumerate(ref_raw))
-    val = ValidationSection(
-        path=r.path("path", must_exist=ce), crs=_crs_text(r, "crs"),
-        columns=r.mapping("columns"), source=r.str("source"),
-        time_format=r.str("time_format"), dayfirst=_dayfirst(r),
-        timezone=_timezone(r, "timezone", None),
-        tolerance_days=r.number("tolerance_days", 3.5, positive=True),
-        match=r.str("match", "nearest", choices=("nearest", "interpolate")), extra=extra,
-        reference=reference)
-    if val.path is not None and val.crs is None:
-        raise r.err("crs", "the survey file's CRS is required (e.g. \"EPSG:21781\" for LV03)")
-    r.finish()
-
-    # [kinematics]
-    r = reader("kinematics")
-    kin = KinematicsSection(
-        lod_rule=r.str("lod_rule", "p95", choices=("p95", "mean2sd", "mad", "mean")),
-        lod_k=r.number("lod_k", 2.0, positive=True),
-        outlier_rule=r.str("outlier_rule", None, choices=("iqr25", "iqr10")),
-        lod_ground=r.str("lod_ground", "stable", choices=LOD_GROUNDS))
-    r.finish()
-
-    # [export]
-    r = reader("export")
-    exp = ExportSection(
-        raster_resolution_m=r.number("raster_resolution_m", 2.0, positive=True),
-        monthly_rasters=r.bool("monthly_rasters", True), laz=r.bool("laz", True),
-        figures=r.bool("figures", True), report=r.bool("report", True),
-        text_tracks=r.bool("text_tracks", True), postgis=r.str("postgis"),
-        postgis_schema=r.str("postgis_schema"))
-    r.finish()
-
-    # [compute]
-    r = reader("compute")
-    cmp_ = ComputeSection(scheduler=r.str("scheduler"),
-                          workers=r.number("workers", 1, integer=True, minimum=1),
-                          threads=r.number("threads", 0, integer=True, minimum=0))
-    if cmp_.scheduler and "://" not in cmp_.scheduler:
-        raise r.err("scheduler", "expected a dask.distributed scheduler address such as "
-                    "\"tcp://host:8786\"")
-    r.finish()
-
-    return Project(file, root, proj, images, cam, pc, reg, trk, zon, val, kin, exp, cmp_)
+    sections = {}
+    for name, (cls, check) in _SECTIONS.items():
+        r = _Reader(file, name, data.get(name, {}), root)
+        sections[name] = check(r, cls(**r.fields(cls, check_files=check_files)), data)
+        r.finish()
+    return Project(file, root, **sections)
 
 
 def replace(project: Project, section: str, **changes: Any) -> Project:

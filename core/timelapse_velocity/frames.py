@@ -19,6 +19,9 @@ import pandas as pd
 
 from .errors import InputError
 
+#: where a frame's time comes from (``[images] timestamp``)
+TIMESTAMP_SOURCES = ("filename", "exif")
+
 log = logging.getLogger(__name__)
 
 FRAME_COLUMNS = ["frame", "path", "stem", "time", "selected", "ok", "reason", "width",

@@ -29,7 +29,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from .config import LOD_GROUNDS
 from .errors import InputError
 
 log = logging.getLogger(__name__)
@@ -38,6 +37,9 @@ SECONDS_PER_DAY = 86400.0
 REQUIRED_COLUMNS = ("track_id", "frame", "time", "E", "N", "H", "valid")
 LOD_RULES = ("p95", "mean2sd", "mad", "mean")
 OUTLIER_RULES = (None, "iqr25", "iqr10")
+#: [kinematics] lod_ground: the LoD from tracks in ``stable`` polygons, or from all tracks
+#: outside the polygons of other zones (stable and unassigned ground alike).
+LOD_GROUNDS = ("stable", "outside_moving")
 #: fewer stable points than this in an interval -> the interval uses the overall LoD.
 MIN_LOD_POINTS = 5
 #: fewer stable points than this -> the LoD is computed but flagged as uncertain (warning).

@@ -16,6 +16,9 @@ import numpy as np
 
 from .errors import CRSError, InputError, MissingFileError
 
+#: colour sources of :func:`read_pointcloud` (``[pointcloud] colour``)
+COLOURS = ("rgb", "intensity")
+
 CHUNK_POINTS = 2_000_000  # points read per laspy chunk (bounded temporary memory)
 
 
@@ -185,7 +188,7 @@ def read_pointcloud(path, *, crs: str | None = None, colour: str = "rgb",
     if not path.is_file():
         raise MissingFileError("point cloud file not found (expected a .las/.laz file)",
                                path=path, key="pointcloud.path")
-    if colour not in ("rgb", "intensity"):
+    if colour not in COLOURS:
         raise InputError(f"expected colour \"rgb\" or \"intensity\", got {colour!r}",
                          path=path, key="pointcloud.colour")
     try:

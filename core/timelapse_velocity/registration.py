@@ -25,13 +25,12 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera, rotation_angle_deg
-from .config import RegistrationSection
 from .errors import InputError, RegistrationError
+from .registration_options import DISTORTION_MODES, RegistrationOptions
 from .resection_ransac import RansacOptions, ransac_camera
 
 log = logging.getLogger(__name__)
 
-DISTORTION_MODES = ("none", "auto", "k1k2", "full")
 LOW_INLIER_SHARE = 0.3  # resect warns when fewer of the valid pairs are inliers
 MAX_ABS_PX, MAX_ABS_WORLD_M = 1e7, 1e9  # larger |coordinates| are not valid pairs
 
@@ -556,10 +555,6 @@ def _shift_px(cam_a: Camera, cam_b: Camera, xyz) -> float:
 
 
 # ==== camera quality: image change, held-out error, coverage, parameter sigmas ==================
-#: image-change convergence: median / 95th percentile (px) of the displacement of the visible
-#: cloud between two successive cameras
-CONVERGE_MEDIAN_PX = 0.1
-CONVERGE_P95_PX = 0.3
 #: coarse to fine (learned matchers): once the previous iteration changed the image by less
 #: than these (median, p95 px), the real keypoints are matched by NCC within this radius (px)
 #: around the same position in the rendering instead of by the network
@@ -739,23 +734,13 @@ def _stats(e) -> tuple[float, float]:
 
 
 # ==== the registration loop ==================================================================
-def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iterations: int = 3,
-                    max_assign_px: float = 2.5, distortion: str = "auto", mask=None,
-                    diag_dir=None, min_inliers: int = 30, ransac_px: float = 2.0,
-                    max_keypoints: int = 4096, max_focal_change: float = 0.3,
-                    max_centre_move_m: float = 200.0, max_rmse_px: float = 10.0,
-                    max_principal_point_shift_rel: float = 0.05,
-                    fit_focal: bool = True,
-                    fit_principal_point: bool = True, render_options: dict | None = None,
-                    exclude_polygons=None, seed: int = 0, dense_step_px: int = 8,
-                    dense_min_ncc: float = 0.6, converge_median_px: float = CONVERGE_MEDIAN_PX,
-                    converge_p95_px: float = CONVERGE_P95_PX, max_extra_iterations: int = 5,
-                    max_heldout_px: float = RegistrationSection.max_heldout_px,
-                    warn_heldout_median_px: float = RegistrationSection.warn_heldout_median_px,
-                    warn_heldout_p95_px: float = RegistrationSection.warn_heldout_p95_px,
+def register_camera(image, cloud, approx: Camera, options: RegistrationOptions | None = None,
+                    *, mask=None, diag_dir=None, exclude_polygons=None,
                     progress=None) -> RegistrationResult:
     """Register ``image`` to the point cloud, starting from ``approx``.
 
+    options: the tuning (:class:`~.registration_options.RegistrationOptions`, its defaults
+    when None); the option names below are its fields.
     image: (H, W, 3) uint8 RGB of the reference frame (H, W = approx.height, approx.width).
     cloud: PointCloud in the project CRS. mask: (H, W) bool, True where the real image may be
     matched (False on the text banner and sky). Each iteration renders the cloud from the
@@ -807,12 +792,11 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
     ``max_principal_point_shift_rel`` of the image size.
 
     ``diag_dir``: diagnostic PNGs (``registration_matches.png``,
-    ``registration_residuals.png``). ``render_options``: passed to ``render()``.
+    ``registration_residuals.png``).
     exclude_polygons: optional shapely (Multi)Polygon or sequence of them in the project CRS
     (E, N); matches whose 3D point falls inside are not used for the resection. Pass the
     *moving* zones: the point cloud shows moving ground where it was at the survey date, not
     at the reference frame, so those matches are biased by the displacement since then.
-    seed: seeds OpenCV's RNG (RANSAC) and resect's DLT RANSAC: reproducible results.
     progress: optional callable ``progress(k, n, info)`` after each iteration (k of at most
     n; info: that iteration's history dict).
     """
@@ -820,27 +804,25 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                            match_images)
     from .render import render
 
+    o = RegistrationOptions() if options is None else options
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[:2] != (approx.height, approx.width):
         raise InputError(f"expected an image of {approx.width}x{approx.height} px (the "
                          f"camera size), got shape {image.shape}")
-    if distortion not in DISTORTION_MODES:
-        raise InputError(f"expected distortion in {DISTORTION_MODES}, got {distortion!r}",
-                         key="camera.distortion")
     import cv2
 
-    cv2.setRNGSeed(int(seed))
-    ropts = dict(render_options or {})
+    cv2.setRNGSeed(int(o.seed))
+    ropts = dict(o.render_options or {})
     diag = Path(diag_dir) if diag_dir is not None else None
     excluded = _union_polygons(exclude_polygons)
     W, H = approx.width, approx.height
     cam = approx.copy()
     history: list[dict] = []
     best = None  # dict of the kept iteration
-    n_max = int(iterations) + max(0, int(max_extra_iterations))
+    n_max = int(o.iterations) + max(0, int(o.max_extra_iterations))
     features0 = None
     prior_cam = approx
-    sig_px = max(0.5, ransac_px / 4)
+    sig_px = max(0.5, o.ransac_px / 4)
     priors = (np.array([approx.focal_px, approx.K[0, 2], approx.K[1, 2]]),
               np.array([sig_px / (0.1 * approx.focal_px), sig_px / (0.05 * max(W, H)),
                         sig_px / (0.05 * max(W, H))]))
@@ -873,26 +855,26 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
             break
         synth_mask = _erode(valid, 2)
         if features0 is None:  # the real image's features: computed once
-            features0 = extract_features(image, matcher, mask=mask, max_keypoints=max_keypoints)
+            features0 = extract_features(image, o.matcher, mask=mask, max_keypoints=o.max_keypoints)
         prev = history[-1] if history else {}
-        fine = (matcher != "sift" and prev.get("image_change_median_px", math.inf) < GUIDED_MEDIAN_PX
+        fine = (o.matcher != "sift" and prev.get("image_change_median_px", math.inf) < GUIDED_MEDIAN_PX
                 and prev.get("image_change_p95_px", math.inf) < GUIDED_P95_PX)
         if fine:  # the rendering agrees with the image to a few px: local NCC at the keypoints
             matches = guided_matches_ncc(features0, rendering.image, mask1=synth_mask,
                                          radius=GUIDED_RADIUS_PX)
         else:
-            matches = match_images(image, rendering.image, matcher, mask1=synth_mask,
-                                   max_keypoints=max_keypoints, features0=features0)
+            matches = match_images(image, rendering.image, o.matcher, mask1=synth_mask,
+                                   max_keypoints=o.max_keypoints, features0=features0)
         n_feature = len(matches)
         n_dense = 0
-        if dense_step_px and history and history[-1].get("rmse_px", math.inf) < 1.5:
+        if o.dense_step_px and history and history[-1].get("rmse_px", math.inf) < 1.5:
             dm = dense_matches_ncc(image, rendering.image, mask0=mask, mask1=synth_mask,
-                                   step=int(dense_step_px), min_ncc=dense_min_ncc)
+                                   step=int(o.dense_step_px), min_ncc=o.dense_min_ncc)
             n_dense = len(dm)
             matches = Matches(np.vstack([matches.xy0, dm.xy0]), np.vstack([matches.xy1, dm.xy1]),
                               np.concatenate([matches.score, dm.score]))
-        geo = _geometric_filter(matches.xy0, matches.xy1, thr=ransac_px)
-        xyz, offset = assign_points(rendering, cam, matches.xy1, max_assign_px=max_assign_px)
+        geo = _geometric_filter(matches.xy0, matches.xy1, thr=o.ransac_px)
+        xyz, offset = assign_points(rendering, cam, matches.xy1, max_assign_px=o.max_assign_px)
         use = geo & np.all(np.isfinite(xyz), axis=1)
         n_excluded = 0
         if excluded is not None and use.any():
@@ -907,17 +889,17 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                 "feature_matches": n_feature, "guided": bool(fine), "dense_matches": n_dense,
                 "geometric_inliers": int(geo.sum()), "assigned": int(use.sum()),
                 "excluded_zone": n_excluded}
-        if use.sum() < min_inliers:
+        if use.sum() < o.min_inliers:
             history.append(info)
             failure = (f"iteration {it + 1}: {len(matches)} matches, {int(geo.sum())} pass the "
                        f"geometric check, {int(use.sum())} have 3D points (< min_inliers="
-                       f"{min_inliers})", rendering, matches, use)
+                       f"{o.min_inliers})", rendering, matches, use)
             break
-        pp_held = not fit_principal_point
+        pp_held = not o.fit_principal_point
         try:
-            res = resect(px_real[use], xyz[use], cam, ransac_px=ransac_px,
-                         distortion=distortion, min_inliers=min_inliers, fit_focal=fit_focal,
-                         fit_principal_point=fit_principal_point, prior=prior_cam, seed=seed)
+            res = resect(px_real[use], xyz[use], cam, ransac_px=o.ransac_px,
+                         distortion=o.distortion, min_inliers=o.min_inliers, fit_focal=o.fit_focal,
+                         fit_principal_point=o.fit_principal_point, prior=prior_cam, seed=o.seed)
             if (not pp_held and np.max(np.abs(res.camera.K[:2, 2] - approx.K[:2, 2]))
                     > PRINCIPAL_POINT_MAX_SHIFT_REL * max(W, H)):
                 # the principal point ran off with the rotation (a narrow band of matches):
@@ -925,29 +907,29 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                 pp_held = True
                 start = cam.copy()
                 start.K[:2, 2] = approx.K[:2, 2]
-                res = resect(px_real[use], xyz[use], start, ransac_px=ransac_px,
-                             distortion=distortion, min_inliers=min_inliers,
-                             fit_focal=fit_focal, fit_principal_point=False, prior=prior_cam,
-                             seed=seed)
+                res = resect(px_real[use], xyz[use], start, ransac_px=o.ransac_px,
+                             distortion=o.distortion, min_inliers=o.min_inliers,
+                             fit_focal=o.fit_focal, fit_principal_point=False, prior=prior_cam,
+                             seed=o.seed)
         except RegistrationError as exc:
             history.append(info)
             failure = (f"iteration {it + 1}: {exc}", rendering, matches, use)
             break
         new = res.camera
         p_in, x_in = px_real[use][res.inliers], xyz[use][res.inliers]
-        dist_mode = ("full" if distortion == "full" else "k1k2") if res.distortion_fitted else "none"
+        dist_mode = ("full" if o.distortion == "full" else "k1k2") if res.distortion_fitted else "none"
         # resect fits the principal point only where the inliers cover the image
         fit_pp = not pp_held and _coverage_ok(p_in, np.ones(len(p_in), bool), W, H)
         info["principal_point_fitted"] = bool(fit_pp)
         held_all = heldout_errors(new, px_real[use], xyz[use], fit_mask=res.inliers,
-                                  fit_focal=fit_focal, fit_pp=fit_pp, dist_mode=dist_mode,
-                                  priors=priors, f_scale=max(0.5, ransac_px / 4))
+                                  fit_focal=o.fit_focal, fit_pp=fit_pp, dist_mode=dist_mode,
+                                  priors=priors, f_scale=max(0.5, o.ransac_px / 4))
         held = held_all[res.inliers]
         h_med, h_p95_all = _stats(held_all)
         h_p95 = _stats(held)[1]
         sig = parameter_sigmas(new, p_in, x_in, {"none": 0, "k1k2": 2, "full": 5}[dist_mode],
-                               fit_focal=fit_focal, fit_pp=fit_pp)
-        ch_med, ch_p95 = image_change_px(cam, new, _cloud_sample(rendering, seed=seed))
+                               fit_focal=o.fit_focal, fit_pp=fit_pp)
+        ch_med, ch_p95 = image_change_px(cam, new, _cloud_sample(rendering, seed=o.seed))
         cover = match_coverage(p_in, W, H)
         info.update({
             "inliers": res.n_inliers, "rmse_px": res.rmse_px,
@@ -962,8 +944,8 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
             "shift_px": _shift_px(cam, new, x_in),
             "distortion_fitted": res.distortion_fitted,
         })
-        converged = ((n_dense > 0 or not dense_step_px)
-                     and ch_med < converge_median_px and ch_p95 < converge_p95_px)
+        converged = ((n_dense > 0 or not o.dense_step_px)
+                     and ch_med < o.converge_median_px and ch_p95 < o.converge_p95_px)
         info["converged"] = converged
         info["seconds"] = time.perf_counter() - t0
         history.append(info)
@@ -989,19 +971,19 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                          f"{best['info']['k']}")
     cam, res, info = best["cam"], best["res"], best["info"]
     problems = []
-    if abs(cam.focal_px / approx.focal_px - 1) > max_focal_change:
+    if abs(cam.focal_px / approx.focal_px - 1) > o.max_focal_change:
         problems.append(f"focal length changed from {approx.focal_px:.0f} to {cam.focal_px:.0f} px")
-    if np.linalg.norm(cam.C - approx.C) > max_centre_move_m:
+    if np.linalg.norm(cam.C - approx.C) > o.max_centre_move_m:
         problems.append(f"camera centre moved {np.linalg.norm(cam.C - approx.C):.0f} m "
-                        f"(> {max_centre_move_m:.0f} m)")
-    if res.rmse_px > max_rmse_px:
-        problems.append(f"RMSE {res.rmse_px:.1f} px > {max_rmse_px} px")
-    if res.n_inliers < min_inliers:
-        problems.append(f"{res.n_inliers} inliers < {min_inliers}")
-    if not info["heldout_median_px"] <= max_heldout_px:
+                        f"(> {o.max_centre_move_m:.0f} m)")
+    if res.rmse_px > o.max_rmse_px:
+        problems.append(f"RMSE {res.rmse_px:.1f} px > {o.max_rmse_px} px")
+    if res.n_inliers < o.min_inliers:
+        problems.append(f"{res.n_inliers} inliers < {o.min_inliers}")
+    if not info["heldout_median_px"] <= o.max_heldout_px:
         problems.append(f"the camera misses matches it was not fitted to by "
                         f"{info['heldout_median_px']:.2f} px (median, > max_heldout_px = "
-                        f"{max_heldout_px} px; 95th percentile "
+                        f"{o.max_heldout_px} px; 95th percentile "
                         f"{info['heldout_p95_px']:.2f} px)")
     if problems:
         fail("; ".join(problems) + f" ({info['matches']} matches, {res.n_inliers} inliers, "
@@ -1010,15 +992,15 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
                   "length) or ground control points, mask the sky, foreground and areas "
                   "that changed since the point cloud (image mask, moving zones), or try "
                   "another matcher (registration.matcher = 'lightglue' | 'sift' | 'xfeat')")
-    if info["heldout_median_px"] > warn_heldout_median_px:
+    if info["heldout_median_px"] > o.warn_heldout_median_px:
         warnings_.append(f"held-out reprojection error median {info['heldout_median_px']:.2f} "
-                         f"px > {warn_heldout_median_px} px: the camera fits its matches "
+                         f"px > {o.warn_heldout_median_px} px: the camera fits its matches "
                          "loosely and may be off by pixels away from them; a better "
                          "approximate camera, another matcher, ground control points or a "
                          "mask of changed areas may help")
-    if info["heldout_p95_px"] > warn_heldout_p95_px:
+    if info["heldout_p95_px"] > o.warn_heldout_p95_px:
         warnings_.append(f"held-out reprojection error 95th percentile "
-                         f"{info['heldout_p95_px']:.1f} px > {warn_heldout_p95_px} px: the "
+                         f"{info['heldout_p95_px']:.1f} px > {o.warn_heldout_p95_px} px: the "
                          "camera may be wrong away from its matches (see "
                          "registration_residuals.png); a better approximate camera, ground "
                          "control points or a mask of changed areas may help")
@@ -1034,9 +1016,9 @@ def register_camera(image, cloud, approx: Camera, *, matcher: str = "sift", iter
             f"{last.get('image_change_p95_px', math.nan):.2f} px p95); kept iteration "
             f"{info['k']}")
     pp_shift = float(np.max(np.abs(cam.K[:2, 2] - approx.K[:2, 2])))
-    if pp_shift > max_principal_point_shift_rel * max(W, H):
+    if pp_shift > o.max_principal_point_shift_rel * max(W, H):
         warnings_.append(f"principal point moved {pp_shift:.0f} px from the approximate one "
-                         f"(> {max_principal_point_shift_rel:.0%} of the image)")
+                         f"(> {o.max_principal_point_shift_rel:.0%} of the image)")
     for w in warnings_:
         log.warning("registration: %s", w)
 

@@ -335,10 +335,6 @@ def check_camera_in_cloud(camera: Camera, cloud, *, path=None, margin_m: float =
             "camera.position and the point cloud's CRS", path=path, key="camera.position")
 
 
-#: camera.distortion (config) -> registration mode
-DISTORTION_MODE = {"none": "none", "auto": "auto", "k1k2p1p2k3": "full"}
-
-
 def stage_register(ctx):
     from .frames import read_image
     from .registration import register_camera
@@ -376,13 +372,8 @@ def stage_register(ctx):
         log.info("register: %s", text)
 
     try:
-        res = register_camera(image, cloud, approx, matcher=reg.matcher,
-                              iterations=reg.iterations, max_assign_px=reg.max_assign_px,
-                              distortion=DISTORTION_MODE[ctx.project.camera.distortion],
-                              mask=mask, diag_dir=diag, min_inliers=reg.min_inliers,
-                              exclude_polygons=moving, max_heldout_px=reg.max_heldout_px,
-                              warn_heldout_median_px=reg.warn_heldout_median_px,
-                              warn_heldout_p95_px=reg.warn_heldout_p95_px,
+        res = register_camera(image, cloud, approx, reg.options(ctx.project.camera.distortion),
+                              mask=mask, diag_dir=diag, exclude_polygons=moving,
                               progress=on_iteration)
     finally:
         bar.close()

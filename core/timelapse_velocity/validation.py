@@ -23,6 +23,9 @@ import pandas as pd
 from .errors import InputError, MissingFileError
 from .survey_table import XY_NAMES, find_column, joined_text, parse_times, time_columns
 
+#: how survey epochs are paired with image epochs (:func:`match_epochs`, ``[validation] match``)
+MATCH_MODES = ("nearest", "interpolate")
+
 log = logging.getLogger(__name__)
 
 SECONDS_PER_DAY = 86400.0
