@@ -7,13 +7,22 @@ import textwrap
 from pathlib import Path
 
 import pytest
-
-from timelapse_velocity import config, frames, kinematics, matching, pointcloud, validation
-from timelapse_velocity import reference_series
+from timelapse_velocity import (
+    config,
+    frames,
+    kinematics,
+    matching,
+    pointcloud,
+    reference_series,
+    validation,
+)
 from timelapse_velocity.config import load_project
 from timelapse_velocity.errors import ConfigError, InputError
 from timelapse_velocity.registration_options import (
-    CAMERA_DISTORTION, DISTORTION_MODES, RegistrationOptions)
+    CAMERA_DISTORTION,
+    DISTORTION_MODES,
+    RegistrationOptions,
+)
 from timelapse_velocity.schema import choices_of, default_of
 from timelapse_velocity.tracking import available_trackers, base
 

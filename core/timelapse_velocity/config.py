@@ -25,7 +25,14 @@ from typing import Any
 
 from .errors import ConfigError, MissingFileError
 from .registration_options import CAMERA_DISTORTION, RegistrationOptions
-from .schema import choice_problem, declared, default_of, limit_problem, same_as, setting
+from .schema import (
+    choice_problem,
+    declared,
+    default_of,
+    limit_problem,
+    same_as,
+    setting,
+)
 
 # ----------------------------------------------------------------------------- sections
 # setting() hints for the reader: kind "crs" (a CRS name), "timezone" (an IANA zone),

@@ -8,8 +8,8 @@ Pixels (px) are image pixels of the reference frame.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 from .errors import InputError
 from .schema import declared, problems, setting
@@ -75,6 +75,6 @@ class RegistrationOptions:
         for name, msg in problems(self):
             raise InputError(f"registration option {name}: {msg}", key=f"registration.{name}")
 
-    def replace(self, **changes) -> "RegistrationOptions":
+    def replace(self, **changes) -> RegistrationOptions:
         """A copy with some options changed (checked like the constructor's)."""
         return dataclasses.replace(self, **changes)
