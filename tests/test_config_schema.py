@@ -158,3 +158,28 @@ def test_registration_options_check_their_declarations(changes, key, words):
     assert ei.value.key == key and words in str(ei.value)
     with pytest.raises(InputError):
         RegistrationOptions().replace(**changes)
+
+
+@pytest.mark.parametrize("text,key,words", [
+    ("[images]\nstart = 2022-07-01\nend = 2022-06-01\n", "images.end", "end is before start"),
+    ('[camera]\nposition = [0, 0, 0]\nfocal_px = 900\n[pointcloud]\ndem = "dem.tif"\n',
+     "pointcloud.orthophoto", "needs an orthophoto"),
+    ("[pointcloud]\ncrs = \"EPSG:2056\"\n", "pointcloud.path", "give a LAS/LAZ point cloud"),
+    ("[registration]\nper_frame = true\n", "registration.per_frame", "not available"),
+    ("[tracking]\nbatch_frames = 5\nbatch_overlap = 5\n", "tracking.batch_overlap",
+     "must be smaller than tracking.batch_frames"),
+    ('[compute]\nscheduler = "host:8786"\n', "compute.scheduler", "tcp://host:8786"),
+    ('[[validation.extra]]\ncrs = "EPSG:2056"\n', "validation.extra[0].path",
+     "expected the path of a survey file"),
+    ('[[validation.extra]]\npath = "s.csv"\n', "validation.extra[0].crs", "a CRS is required"),
+    ('[validation]\nextra = "s.csv"\n', "validation.extra",
+     "expected [[validation.extra]] tables with path and crs"),
+    ('[[validation.reference]]\nzone = "moving"\n', "validation.reference[0].path",
+     "expected the path of a reference series file"),
+])
+def test_checks_across_keys_name_file_and_key(tmp_path, text, key, words):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as ei:
+        load_project(path, check_files=False)
+    msg = str(ei.value)
+    assert str(path) in msg and f"[{key}]" in msg and words in msg, msg

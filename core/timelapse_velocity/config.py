@@ -305,6 +305,8 @@ class _Reader:
                 for f in dataclasses.fields(cls)}
 
     def field(self, f: dataclasses.Field, t, check_files: bool):
+        """The value of field ``f`` (value type ``t``): type by the annotation, then the
+        declared choices, limits and reader hints (``kind``, ``exists``, ...)."""
         key, meta = f.name, f.metadata
         self.used.add(key)
         exists = check_files and meta.get("exists", True)
@@ -318,7 +320,7 @@ class _Reader:
             return self.bool(key, v)
         if t in (int, float):
             n = self.number(key, v, integer=t is int)
-            problem = limit_problem(f, n)
+            problem = limit_problem(f, v)  # the value as written, in the message
             if problem:
                 raise self.err(key, problem)
             return n
@@ -445,11 +447,9 @@ class _Reader:
         out = []
         for i, table in enumerate(v):
             r = _Reader(self.file, f"{self.section}.{key}[{i}]", table, self.root)
-            item = cls(**r.fields(cls, check_files=check_files))
-            if cls is ReferenceSource and item.zone is not None and item.position is not None:
-                raise r.err("position", "give zone or position, not both")
+            check = _TABLE_CHECKS.get(cls, _no_check)
+            out.append(check(r, cls(**r.fields(cls, check_files=check_files)), {}))
             r.finish()
-            out.append(item)
         return tuple(out)
 
     def finish(self):
@@ -540,8 +540,17 @@ def _check_compute(r, s, data):
     return s
 
 
+def _check_reference(r, s, data):
+    if s.zone is not None and s.position is not None:
+        raise r.err("position", "give zone or position, not both")
+    return s
+
+
 def _no_check(r, s, data):
     return s
+
+
+_TABLE_CHECKS = {ReferenceSource: _check_reference}
 
 
 #: section name -> (dataclass, check across its keys), in the order of :class:`Project`
