@@ -284,12 +284,14 @@ def merge_into_results(res: dict, results_path: Path) -> None:
 
 
 def main(argv=None) -> int:
+    from timelapse_velocity.matching import METHODS
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=10, help="family scenes (default 10)")
     ap.add_argument("--seed", type=int, default=FAMILY_SEED, help="family seed")
     ap.add_argument("--presets", default="", help="comma-separated presets to add")
     ap.add_argument("--only", help="comma-separated scene names to run")
-    ap.add_argument("--matcher", choices=("lightglue", "sift", "xfeat"),
+    ap.add_argument("--matcher", choices=METHODS,
                     help="registration matcher (default: the config's default)")
     ap.add_argument("--quick", action="store_true", help="small scenes (640 px, 5 frames)")
     ap.add_argument("--no-dst", action="store_true",

@@ -800,8 +800,8 @@ def register_camera(image, cloud, approx: Camera, options: RegistrationOptions |
     progress: optional callable ``progress(k, n, info)`` after each iteration (k of at most
     n; info: that iteration's history dict).
     """
-    from .matching import (Matches, dense_matches_ncc, extract_features, guided_matches_ncc,
-                           match_images)
+    from .matching import (METHODS, Matches, dense_matches_ncc, extract_features,
+                           guided_matches_ncc, match_images)
     from .render import render
 
     o = RegistrationOptions() if options is None else options
@@ -991,7 +991,7 @@ def register_camera(image, cloud, approx: Camera, options: RegistrationOptions |
              hint="give a better approximate camera (position / azimuth / pitch / focal "
                   "length) or ground control points, mask the sky, foreground and areas "
                   "that changed since the point cloud (image mask, moving zones), or try "
-                  "another matcher (registration.matcher = 'lightglue' | 'sift' | 'xfeat')")
+                  f"another matcher (registration.matcher = {' | '.join(map(repr, METHODS))})")
     if info["heldout_median_px"] > o.warn_heldout_median_px:
         warnings_.append(f"held-out reprojection error median {info['heldout_median_px']:.2f} "
                          f"px > {o.warn_heldout_median_px} px: the camera fits its matches "
