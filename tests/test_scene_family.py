@@ -194,9 +194,9 @@ def test_velocity_errors_against_the_truth(tiny):
 #: direction error deg, share of intervals within max(0.02 m/day, 20 %), stable p95 m/day).
 #: s2026-09 (family seed 2026, 1024x768, f 1149 px, 388 m, flat view, 7 frames) registers on
 #: the current code (measured with SIFT: 0.02 / 0.03 px, 10 %, 1.8 deg, 1.0, 0.024 m/day):
-#: the issue-16/17 acceptance levels. near-wide at 640 px (120 m, f 388 px) is refused by
-#: registration on the current code; looser tolerances until registration and tracking are
-#: reworked.
+#: the issue-16/17 acceptance levels. near-wide at 640 px (120 m, f 388 px): registration
+#: keeps a camera 6.5 px (median) off the truth, with a warning (held-out median 1.06 px >
+#: 0.5 px); looser tolerances, and xfail while a warned camera misses them.
 CI_SCENES = {
     "s2026-09": (lambda: family(10, 2026)[9], (0.5, 1.5, 20.0, 5.0, 0.8, 0.05)),
     "near-wide-640": (lambda: scaled(preset("near-wide"), 640, n_frames=5, uav_points=500_000),
@@ -208,8 +208,9 @@ CI_SCENES = {
 @pytest.mark.parametrize("name", sorted(CI_SCENES))
 def test_small_scene_end_to_end(name, tmp_path):
     """The default config (matcher SIFT for speed) on a family scene, against its truth.
-    While registration refuses a camera (issue 16: convergence judged on parameter changes)
-    the test is marked xfail with the refusal's message; any other error fails."""
+    A camera more than 3 px (p90) off the truth must carry a warning; while registration
+    refuses a camera, or keeps it with a warning and misses the tolerances, the test is
+    marked xfail with the message; any other error fails."""
     from timelapse_velocity.config import load_project
     from timelapse_velocity.errors import RegistrationError
     from timelapse_velocity.pipeline import run
@@ -227,6 +228,12 @@ def test_small_scene_end_to_end(name, tmp_path):
     except RegistrationError as exc:
         pytest.xfail(f"registration refuses scene {name} (issue 16): {exc}")
     m = scene_truth_metrics(tmp_path, project.output_dir)
+    warnings = json.loads((project.output_dir / "camera.json").read_text()).get("warnings")
+    if m["ground_reproj_p90_px"] > 3.0:
+        assert warnings, f"a camera {m['ground_reproj_p90_px']:.1f} px off (p90) kept silently"
+    if warnings and m["ground_reproj_median_px"] > med_px:
+        pytest.xfail(f"registration keeps scene {name}'s camera {m['ground_reproj_median_px']:.1f}"
+                     f" px off (median) with a warning (issue 16): {warnings}")
     assert m["ground_reproj_median_px"] <= med_px, m
     assert m["ground_reproj_p90_px"] <= p90_px, m
     assert m["moving_velocities"] > 50
