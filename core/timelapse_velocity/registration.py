@@ -16,6 +16,8 @@ than return a doubtful camera.
 """
 from __future__ import annotations
 
+from typing import Any, NoReturn
+
 import logging
 import math
 import time
@@ -361,7 +363,10 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
 
     # robust-fit the candidates, most initial inliers first; stop once one keeps >= 50 %
     candidates.sort(key=lambda c: -_count_inliers(c, P_, X_ + origin, start_thr))
-    prior_cam = approx if isinstance(prior, str) and prior == "approx" else prior
+    if isinstance(prior, str) and prior != "approx":
+        raise InputError(f"prior: expected a Camera, None or \"approx\", got {prior!r}",
+                         key="prior")
+    prior_cam: Camera | None = approx if isinstance(prior, str) else prior
     priors = None
     if prior_cam is not None:
         sig_px = max(0.5, ransac_px / 4)
@@ -369,7 +374,7 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
         sig_c = principal_point_sigma_rel * max(width, height)
         priors = (np.array([prior_cam.focal_px, prior_cam.K[0, 2], prior_cam.K[1, 2]]),
                   np.array([sig_px / sig_f, sig_px / sig_c, sig_px / sig_c]))
-    best = None
+    best: tuple | None = None
     for cam in candidates:
         if best is not None and best[1].sum() >= 0.5 * len(P_):
             break
@@ -377,6 +382,7 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
                              fit_principal_point, distortion, width, height, priors)
         if best is None or (fitted[1].sum(), -fitted[2]) > (best[1].sum(), -best[2]):
             best = fitted
+    assert best is not None                    # candidates is not empty
     cam, inl_ok, rmse, dist_fitted = best
     inliers = np.zeros(len(px), bool)
     inliers[np.flatnonzero(ok)] = inl_ok
@@ -818,7 +824,7 @@ def register_camera(image, cloud, approx: Camera, options: RegistrationOptions |
     W, H = approx.width, approx.height
     cam = approx.copy()
     history: list[dict] = []
-    best = None  # dict of the kept iteration
+    best: dict[str, Any] | None = None  # the kept iteration
     n_max = int(o.iterations) + max(0, int(o.max_extra_iterations))
     features0 = None
     prior_cam = approx
@@ -827,7 +833,7 @@ def register_camera(image, cloud, approx: Camera, options: RegistrationOptions |
               np.array([sig_px / (0.1 * approx.focal_px), sig_px / (0.05 * max(W, H)),
                         sig_px / (0.05 * max(W, H))]))
 
-    def fail(msg, rendering_, matches_=None, inl_=None, hint=None):
+    def fail(msg, rendering_, matches_=None, inl_=None, hint=None) -> NoReturn:
         hint = hint or ("try a better approximate camera (position / azimuth / pitch / focal "
                         "length), ground control points, or another matcher (matcher="
                         "'lightglue' or 'sift')")
@@ -843,7 +849,7 @@ def register_camera(image, cloud, approx: Camera, options: RegistrationOptions |
         raise RegistrationError(f"registration failed: {msg}; {hint}{where}")
 
     converged = False
-    failure = None
+    failure: tuple | None = None
     rendering = None
     for it in range(n_max):
         t0 = time.perf_counter()
@@ -885,7 +891,7 @@ def register_camera(image, cloud, approx: Camera, options: RegistrationOptions |
             n_excluded = int(inside.sum())
             use &= ~inside
         px_real = matches.xy0 - offset  # where the real image sees the assigned 3D point
-        info = {"k": it + 1, "iteration": it + 1, "matches": len(matches),
+        info: dict[str, Any] = {"k": it + 1, "iteration": it + 1, "matches": len(matches),
                 "feature_matches": n_feature, "guided": bool(fine), "dense_matches": n_dense,
                 "geometric_inliers": int(geo.sum()), "assigned": int(use.sum()),
                 "excluded_zone": n_excluded}
@@ -963,6 +969,7 @@ def register_camera(image, cloud, approx: Camera, options: RegistrationOptions |
             break
 
     if best is None:
+        assert failure is not None             # the loop ran at least once
         msg, rend_, m_, u_ = failure
         fail(msg, rend_, m_, u_)
     warnings_: list[str] = []
