@@ -216,7 +216,7 @@ def batches(toml: Path) -> list:
 
     project = load_project(toml)
     frames = pd.read_parquet(project.work_dir / "frames.parquet")
-    usable = int((frames["frame"] >= 0).sum())  # as stages.load_frames
+    usable = int((frames["frame"] >= 0).sum())  # as pipeline.artifacts.load_frames
     return [list(r) for r in batch_ranges(usable, project.tracking.batch_frames,
                                           overlap=project.tracking.batch_overlap)]
 

@@ -244,19 +244,21 @@ def _scene_ctx(toml: Path, until: str = "frames"):
 
 
 def bench_registration(cfg, tmp: Path, scene: Path | None) -> dict:
-    from timelapse_velocity import stages
+    from timelapse_velocity.camera_config import DISTORTION_MODE, approximate_camera
     from timelapse_velocity.frames import read_image
+    from timelapse_velocity.pipeline.artifacts import load_frames, reference_index
+    from timelapse_velocity.pipeline.inputs import image_mask, load_pointcloud
     from timelapse_velocity.registration import register_camera
 
     toml = scene or scene_copy(tmp / "reg_scene")
     ctx = _scene_ctx(toml)
-    frames = stages.load_frames(ctx)
-    image = read_image(frames.at[stages.reference_index(ctx, frames), "path"])
-    mask = stages.image_mask(ctx, image)
-    cloud = stages.load_pointcloud(ctx)
+    frames = load_frames(ctx)
+    image = read_image(frames.at[reference_index(ctx, frames), "path"])
+    mask = image_mask(ctx, image)
+    cloud = load_pointcloud(ctx)
     cloud.spacing()
-    approx = stages.approximate_camera(ctx, image.shape[1], image.shape[0])
-    mode = stages.DISTORTION_MODE[ctx.project.camera.distortion]
+    approx = approximate_camera(ctx.project, image.shape[1], image.shape[0])
+    mode = DISTORTION_MODE[ctx.project.camera.distortion]
 
     def once():
         return register_camera(image, cloud, approx, matcher="sift", iterations=1,

@@ -14,7 +14,7 @@ from timelapse_velocity.camera import Camera
 from timelapse_velocity.config import load_project
 from timelapse_velocity.errors import ConfigError, InputError, MissingFileError
 from timelapse_velocity.pipeline import Context, fingerprint
-from timelapse_velocity.stages import given_camera
+from timelapse_velocity.camera_config import given_camera
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data"
 TRUTH = {"width": 1024, "height": 768, "K": [[800.0, 0, 518.8], [0, 800.0, 378.4], [0, 0, 1]],

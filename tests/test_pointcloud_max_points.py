@@ -9,7 +9,7 @@ from timelapse_velocity import pointcloud as pcmod
 from timelapse_velocity.config import load_project
 from timelapse_velocity.pipeline import Context
 from timelapse_velocity.pointcloud import PointCloud, read_pointcloud, write_las
-from timelapse_velocity.stages import load_pointcloud
+from timelapse_velocity.pipeline.inputs import load_pointcloud
 
 
 def _laz(path, n=1000, seed=4):
@@ -44,7 +44,7 @@ def test_load_pointcloud_applies_and_reports_max_points(tmp_path, caplog):
         '[camera]\nposition = [2628650.0, 1104550.0, 2800.0]\nfocal_px = 800\n'
         '[pointcloud]\npath = "c.laz"\nmax_points = 250\n')
     ctx = Context(load_project(tmp_path / "project.toml", check_files=False))
-    with caplog.at_level(logging.INFO, logger="timelapse_velocity.stages"):
+    with caplog.at_level(logging.INFO, logger="timelapse_velocity.pipeline.inputs"):
         cloud = load_pointcloud(ctx)
     assert len(cloud) == 250 and ctx.cache["pointcloud_counts"] == (250, 1000)
     assert "250 of 1000 points kept" in caplog.text

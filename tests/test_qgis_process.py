@@ -41,7 +41,7 @@ def profile(tmp_path_factory):
         names = zf.namelist()
         assert {n.split("/")[0] for n in names} == {PLUGIN}
         for need in ("metadata.txt", "LICENSE", "icon.png", "__init__.py", "plugin.py",
-                     "ext/timelapse_velocity/pipeline.py", "ext/timelapse_velocity/styles/"
+                     "ext/timelapse_velocity/pipeline/runner.py", "ext/timelapse_velocity/styles/"
                      "velocities.qml"):
             assert f"{PLUGIN}/{need}" in names, need
         plugins = root / "profiles" / "default" / "python" / "plugins"

@@ -215,7 +215,7 @@ def test_cell_percentile_ignores_scattered_mismatches_not_regional_error():
 def test_camera_quality_in_report(tmp_path):
     """camera.json's quality keys -> the report's 'Camera quality' section (md and html)."""
     from timelapse_velocity.export.report import write_report
-    from timelapse_velocity.stages import camera_quality_summary
+    from timelapse_velocity.export.report import camera_quality_summary
 
     meta = {"heldout_px": {"median": 0.18, "p95": 0.66}, "coverage": 0.67,
             "sigmas": {"rotation_deg": 0.024, "centre_m": 0.028, "focal_px": 0.13,

@@ -133,11 +133,11 @@ def test_zero_byte_truncated_and_non_image_frames_are_skipped_and_listed(tmp_pat
 
 def test_skipped_frames_appear_in_the_report(tmp_path):
     from timelapse_velocity.export.report import write_report
-    from timelapse_velocity.stages import _report_summary
+    from timelapse_velocity.export.report import report_summary
 
     skipped = [{"file": "m220607120000000.jpg", "reason": "empty file (0 bytes)"},
                {"file": "m220608120000000.jpg", "reason": "truncated JPEG (no end-of-image marker)"}]
-    summary = _report_summary({"frames": {"n_usable": 3, "skipped": skipped}}, {},
+    summary = report_summary({"frames": {"n_usable": 3, "skipped": skipped}}, {},
                               pd.DataFrame(), pd.DataFrame())
     write_report(tmp_path, summary=summary)
     md = (tmp_path / "report.md").read_text()
@@ -293,7 +293,8 @@ def test_las_crs_differs_from_config_warns_and_file_wins(tmp_path):
 
 def test_point_cloud_that_does_not_cover_the_view(tmp_path):
     from timelapse_velocity.pointcloud import read_pointcloud
-    from timelapse_velocity.stages import approximate_camera, check_camera_in_cloud
+    from timelapse_velocity.camera_config import approximate_camera
+    from timelapse_velocity.pointcloud import check_camera_in_cloud
 
     # a cloud of another place, 20 km east: `check` and the register stage both refuse
     _write_las(tmp_path / "elsewhere.las", centre=(CAM[0] + 20000, CAM[1], CAM[2]))
@@ -302,13 +303,7 @@ def test_point_cloud_that_does_not_cover_the_view(tmp_path):
     assert any("[camera.position]: the camera position (2628620.6, 1104519.2) lies outside "
                "the point cloud extent" in e for e in rep.errors), rep.errors
     project = load_project(toml)
-
-    class _Ctx:
-        pass
-
-    ctx = _Ctx()
-    ctx.project = project
-    cam = approximate_camera(ctx, 1024, 768)
+    cam = approximate_camera(project, 1024, 768)
     with pytest.raises(InputError, match=r"project\.toml \[camera\.position\].*outside the "
                                          r"point cloud extent"):
         check_camera_in_cloud(cam, read_pointcloud(tmp_path / "elsewhere.las"), path=toml)

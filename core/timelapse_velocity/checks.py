@@ -104,19 +104,14 @@ def check_project(path) -> CheckReport:
                    "(pixel tracks, px/day); add a point cloud later to get metres, the tracks "
                    "are reused")
     try:
-        from .stages import approximate_camera, given_camera
+        from .camera_config import approximate_camera, given_camera
 
-        class _Ctx:  # approximate_camera only needs .project
-            pass
-
-        ctx = _Ctx()
-        ctx.project = project
         if project.camera.file is not None:
             cam, _ = given_camera(project, w, h)
             rep.ok(f"known camera {project.camera.file.name} ({cam.width}x{cam.height} px, "
                    f"focal {cam.focal_px:.1f} px): registration will be skipped")
         elif not project.image_plane:
-            cam = approximate_camera(ctx, w, h)
+            cam = approximate_camera(project, w, h)
         if pc.path is not None:
             bounds, n, src = _pointcloud_header(pc.path, project.project.crs, pc.crs, pc.colour)
             rep.ok(f"point cloud {pc.path.name}: {n} points, CRS {src}")

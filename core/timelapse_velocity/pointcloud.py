@@ -342,3 +342,17 @@ def _as_pyproj(rio_crs):
     from pyproj import CRS
 
     return CRS.from_wkt(rio_crs.to_wkt())
+
+
+def check_camera_in_cloud(camera, cloud: PointCloud, *, path=None, margin_m: float = 2000.0):
+    """InputError when the camera centre lies outside the point cloud's extent (+ a margin of
+    ``margin_m`` or 3x the extent's horizontal diagonal, whichever is larger: a webcam often
+    stands 1-2 km from the slope its cloud covers; a cloud of another place or CRS is km off)."""
+    xmin, ymin, zmin, xmax, ymax, zmax = cloud.bounds
+    E, N, _ = camera.C
+    margin_m = max(margin_m, 3.0 * float(np.hypot(xmax - xmin, ymax - ymin)))
+    if not (xmin - margin_m <= E <= xmax + margin_m and ymin - margin_m <= N <= ymax + margin_m):
+        raise InputError(
+            f"the camera position ({E:.1f}, {N:.1f}) lies outside the point cloud extent "
+            f"E {xmin:.1f}..{xmax:.1f}, N {ymin:.1f}..{ymax:.1f} (+{margin_m:.0f} m); check "
+            "camera.position and the point cloud's CRS", path=path, key="camera.position")

@@ -432,6 +432,36 @@ def survey_positions_at(survey: pd.DataFrame, times, *,
     return out
 
 
+def visible_survey_points(survey: pd.DataFrame | None, camera, rendering,
+                          t_start) -> pd.DataFrame:
+    """Survey points visible from ``camera`` at ``t_start`` (their position interpolated in
+    time between survey epochs): in the image (4 px margin), in front of the camera and not
+    hidden behind closer terrain of ``rendering`` (its range map, m) -> DataFrame[name, x, y]
+    (reference px). Points left out are named in the log."""
+    if survey is None or survey.empty:
+        return pd.DataFrame(columns=["name", "x", "y"])
+    pos = survey_positions_at(survey, [t_start])
+    rows = []
+    for pid, E, N, H in zip(pos["point_id"], pos["E"], pos["N"], pos["H"]):
+        xyz = np.array([E, N, H], float)
+        if not np.isfinite(xyz).all():
+            log.warning("survey point %s has no position near %s; not tracked in this batch",
+                        pid, t_start)
+            continue
+        px, depth = camera.project(xyz[None])
+        x, y = px[0]
+        if not (depth[0] > 0 and camera.in_image(px, margin=4)[0]):
+            log.warning("survey point %s is outside the view; not tracked", pid)
+            continue
+        r = rendering.range_m[int(round(y)), int(round(x))]
+        dist = float(np.linalg.norm(xyz - camera.C))
+        if np.isfinite(r) and dist > r * 1.05 + 2.0:
+            log.warning("survey point %s is hidden behind closer terrain; not tracked", pid)
+            continue
+        rows.append((str(pid), float(x), float(y)))
+    return pd.DataFrame(rows, columns=["name", "x", "y"])
+
+
 def _line_at(times: np.ndarray, xyz: np.ndarray, t: float) -> np.ndarray:
     """Least-squares straight-line motion through (times days, xyz (n,3)) evaluated at t."""
     if len(times) == 1:

@@ -113,6 +113,15 @@ def moving_pixels(xyz_map: np.ndarray, zones, *, step: int = 4,
     return cv2.dilate(full, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
 
 
+def zones_at_pixels(xyz_map: np.ndarray, xy: np.ndarray, zones) -> np.ndarray:
+    """Zone label (object array, or 'unassigned') of each (N, 2) image pixel ``xy``, through
+    the (H, W, 3) rendered ground coordinates ``xyz_map`` of the reference frame."""
+    ix = np.clip(np.round(xy[:, 0]).astype(int), 0, xyz_map.shape[1] - 1)
+    iy = np.clip(np.round(xy[:, 1]).astype(int), 0, xyz_map.shape[0] - 1)
+    p = xyz_map[iy, ix]
+    return np.asarray(assign_zones(p[:, 0], p[:, 1], zones), dtype=object)
+
+
 def zone_pixel_masks(xyz_map: np.ndarray, zones, zone: str = STABLE, *,
                      step: int = 2) -> list[np.ndarray]:
     """One (H, W) bool mask per polygon named ``zone``: the pixels of a rendered XYZ map

@@ -198,3 +198,78 @@ def write_report(folder, *, summary: dict, figures: list | None = None,
     html_path = folder / "report.html"
     atomic_write_text(html_path, _html(summary, figs, tables))
     return html_path
+
+
+def camera_source(cam_meta: dict) -> str:
+    """How the reference camera came about (camera.json's keys), in words for the report
+    and metadata."""
+    if cam_meta.get("source") == "given":
+        return f"given ({Path(cam_meta.get('camera_file', 'camera.json')).name}), not registered"
+    return "registered"
+
+
+def camera_quality_summary(cam_meta: dict) -> dict:
+    """The report's camera-quality section from camera.json's keys: held-out reprojection
+    error, coverage, parameter sigmas, iterations, convergence, warnings (none when
+    camera.json predates these keys)."""
+    if "heldout_px" not in cam_meta:
+        return {}
+    h = cam_meta.get("heldout_px") or {}
+    sig = cam_meta.get("sigmas") or {}
+    its = cam_meta.get("iterations") or []
+    return {
+        "held-out reprojection median / p95 (px)": f"{_num(h.get('median'))} / {_num(h.get('p95'))}",
+        "match coverage (share of 8x6 image cells)": _num(cam_meta.get("coverage")),
+        "sigma rotation (deg), centre (m), focal (px), principal point (px)":
+            ", ".join(_num(sig.get(k)) for k in ("rotation_deg", "centre_m", "focal_px",
+                                                 "principal_point_px")),
+        "iterations (kept)": f"{len(its)} ({cam_meta.get('best_iteration')})",
+        "converged": bool(cam_meta.get("converged")),
+        "warnings": list(cam_meta.get("warnings") or []) or "none",
+        "residual map": cam_meta.get("residual_figure", "n/a"),
+    }
+
+
+def _num(v) -> str:
+    return "n/a" if v is None or not np.isfinite(v) else f"{v:.3g}"
+
+
+def report_summary(states: dict, cam_meta: dict, lod, val) -> dict:
+    """The report's key numbers from the stage summaries (``{stage: summary}``) and
+    camera.json's keys."""
+    fr = states.get("frames", {})
+    kin = states.get("kinematics", {})
+    return {
+        "camera_source": camera_source(cam_meta),
+        "registration_rmse_px": cam_meta.get("rmse_px"),
+        "registration_inliers": cam_meta.get("n_inliers"),
+        "matcher": cam_meta.get("matcher"),
+        "distortion_fitted": cam_meta.get("distortion_fitted"),
+        "camera_quality": camera_quality_summary(cam_meta),
+        "frames_usable": fr.get("n_usable"), "frames_skipped": fr.get("skipped", []),
+        "median_moving_v3d_m_per_day": kin.get("median_moving_v3d_m_per_day"),
+        "lod_m_per_day": kin.get("lod_m_per_day"), "lod_rule": kin.get("lod_rule"),
+        "zones_derived": kin.get("zones_derived"),
+        "validation_mae_m": states.get("validate", {}).get("mae_diff_total_m"),
+        "stages": {k: v for k, v in states.items()},
+    }
+
+
+def crs_operations(project) -> list[dict]:
+    """How each input CRS of the project was transformed into the project CRS (grid used,
+    accuracy)."""
+    from ..crs import describe_transforms
+
+    srcs = [project.pointcloud.crs, project.camera.crs, project.registration.gcps_crs]
+    srcs += [s.crs for s in project.validation.sources()]
+    try:
+        import laspy
+
+        if project.pointcloud.path is not None:
+            with laspy.open(str(project.pointcloud.path)) as f:
+                c = f.header.parse_crs()
+            if c is not None:
+                srcs.append(c.to_string())
+    except Exception:  # the header was read by the register stage already; best effort here
+        pass
+    return describe_transforms([s for s in srcs if s], project.project.crs)

@@ -109,3 +109,22 @@ def zone_weekly_summary(velocities: pd.DataFrame) -> pd.DataFrame:
                             if "above_lod" in g else np.nan),
         })
     return pd.DataFrame(rows, columns=list(SUMMARY_COLUMNS))
+
+
+def write_text_tracks(folder, tracks: pd.DataFrame, stems) -> list[Path]:
+    """The original workflow's per-frame text files ``<folder>/<stem>_raw_points<k>.txt``:
+    per batch, the raw positions ``x y`` (px) of its grid points in its k-th frame (k from
+    1), named after the stem of the batch's first frame (``stems``: frame -> image stem)."""
+    folder = Path(folder)
+    outs = []
+    g = tracks[tracks["kind"] == "grid"]
+    for b, gb in g.groupby("batch"):
+        fr = sorted(gb["frame"].unique())
+        stem = stems[fr[0]]
+        for k, f in enumerate(fr, start=1):
+            rows = gb[gb["frame"] == f].sort_values("point_index")
+            text = "".join(f"{x:.18e} {y:.18e}\n" for x, y in zip(rows["x_raw"], rows["y_raw"]))
+            path = folder / f"{stem}_raw_points{k}.txt"
+            atomic_write_text(path, text)
+            outs.append(path)
+    return outs

@@ -5,11 +5,15 @@ Pixels are ``(x, y)`` = (column, row), origin at the centre of the top-left pixe
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..errors import InputError
 from ..nanstats import nanmedian
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def _axis(n: int, size: int, margin: float) -> np.ndarray:
@@ -172,6 +176,23 @@ def patch_flags(flags: np.ndarray, xy: np.ndarray, patch: int) -> np.ndarray:
     out = np.bitwise_or.reduce(f, axis=2) & np.uint8(~FLAG_LOST & 0xFF)
     out[2 * usable.sum(axis=2) < p2] |= FLAG_LOST
     return out
+
+
+def read_named_points(path) -> pd.DataFrame:
+    """Named points to track (``tracking.points``: CSV with x, y in reference-frame pixels
+    and an optional id) -> DataFrame[name, x, y]; empty without a file."""
+    import pandas as pd
+
+    if path is None:
+        return pd.DataFrame(columns=["name", "x", "y"])
+    df = pd.read_csv(path)
+    cols = {c.lower(): c for c in df.columns}
+    if not {"x", "y"} <= set(cols):
+        raise InputError("expected columns id, x, y (reference-frame pixels)", path=path,
+                         key="tracking.points")
+    ids = df[cols["id"]] if "id" in cols else df.index
+    return pd.DataFrame({"name": ids.astype(str), "x": df[cols["x"]].astype(float),
+                         "y": df[cols["y"]].astype(float)})
 
 
 def batch_ranges(n_frames: int, batch_frames: int, overlap: int = 1) -> list[tuple[int, int]]:

@@ -1,0 +1,217 @@
+"""export: the user-facing outputs in the output folder: velocities.gpkg (and PostGIS),
+CSV tables, camera.json, monthly rasters, LAZ and text tracks, figures and the report;
+the px/day tables, image rasters, figures and report in image-plane mode."""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import pandas as pd
+
+from ...io_utils import write_parquet
+from ..artifacts import load_camera, load_frames, reference_index
+from ..inputs import load_zones
+from ..stage import Stage
+from ..state import summaries
+
+log = logging.getLogger(__name__)
+
+
+def run(ctx):
+    from ... import __version__
+    from ...export import gpkg, laz, rasters, report, tables
+
+    if ctx.project.image_plane:
+        return _export_image_plane(ctx)
+    p = ctx.project
+    out = ctx.out
+    t3 = pd.read_parquet(ctx.path("tracks3d.parquet"))
+    vel = pd.read_parquet(ctx.path("velocities.parquet"))
+    lod = pd.read_parquet(ctx.path("lod.parquet"))
+    val = pd.read_parquet(ctx.path("validation.parquet"))
+    camera, cam_meta = load_camera(ctx)
+    kin_meta = json.loads(ctx.path("kinematics.json").read_text())
+    zones = load_zones(ctx)
+    if zones is None and (out / "zones_derived.gpkg").exists():
+        from ...zones import read_zones
+
+        zones = read_zones(out / "zones_derived.gpkg", project_crs=p.project.crs)
+    states = summaries(ctx, STAGE.upstream)  # every other stage; not a stale own state
+    metadata = {"software": f"timelapse-velocity {__version__}", "project": p.project.name,
+                "crs": p.project.crs, "vertical_crs": p.project.vertical_crs,
+                "lod_rule": p.kinematics.lod_rule, "tracker": p.tracking.method,
+                "registration_rmse_px": cam_meta.get("rmse_px"),
+                "matcher": cam_meta.get("matcher"),
+                "camera_source": report.camera_source(cam_meta),
+                "settings": kin_meta.get("settings"),
+                "zones_derived": kin_meta.get("zones_derived", False)}
+    outputs = []
+    gp = out / "velocities.gpkg"
+    gpkg.write_gpkg(gp, vel, t3, lod, val, crs=p.project.crs, metadata=metadata, zones=zones)
+    outputs.append(gp)
+    pg_summary = None
+    if p.export.postgis:
+        from ...export import postgis
+
+        res = postgis.write_postgis(p.export.postgis, vel, t3, lod, val, crs=p.project.crs,
+                                    metadata=metadata, zones=zones,
+                                    schema=p.export.postgis_schema)
+        pg_summary = {"schema": res.schema, "srid": res.srid, "rows": res.rows,
+                      "styles": res.styles, "note": res.note}
+    if p.export.monthly_rasters:
+        outputs += rasters.write_monthly_rasters(out / "rasters", vel,
+                                                 resolution_m=p.export.raster_resolution_m,
+                                                 crs=p.project.crs)
+    vp = out / "validation.csv"
+    tables.write_validation_csv(vp, val)
+    outputs.append(vp)
+    ref = _read_reference_comparison(ctx)
+    rcp = out / "reference_comparison.csv"
+    if len(ref):
+        tables.write_csv(rcp, ref)
+        outputs.append(rcp)
+    else:
+        rcp.unlink(missing_ok=True)     # a series removed from project.toml
+    zp = out / "zone_weekly_summary.csv"
+    tables.write_csv(zp, tables.zone_weekly_summary(vel))
+    outputs.append(zp)
+    cp = out / "camera.json"
+    camera.save_json(cp, **{k: v for k, v in cam_meta.items() if k not in camera.to_dict()})
+    outputs.append(cp)
+    if p.export.laz:
+        lp = out / "tracks3d.laz"
+        laz.write_tracks_laz(lp, t3, vel, crs=p.project.crs)
+        outputs.append(lp)
+    if p.export.text_tracks:
+        outputs += _write_text_tracks(ctx, t3)
+    figs = []
+    if p.export.figures:
+        figs = _figures(ctx, vel, lod, t3, zones)
+        outputs += figs
+    if p.export.report:
+        summary = report.report_summary(states, cam_meta, lod, val)
+        summary["crs_operations"] = report.crs_operations(p)
+        acc = pd.read_parquet(ctx.path("accuracy.parquet"))
+        rp = report.write_report(out, summary=summary, figures=figs,
+                                 tables={"Level of detection": lod,
+                                         "Theoretical accuracy": acc,
+                                         "Validation": val,
+                                         **({"Reference series": ref} if len(ref) else {})})
+        outputs.append(Path(rp))
+    summary = {"n_outputs": len(outputs)}
+    if pg_summary is not None:
+        summary["postgis"] = pg_summary
+    return outputs, summary
+
+
+def _read_reference_comparison(ctx) -> pd.DataFrame:
+    """The validate stage's reference series comparison (empty when none)."""
+    p = ctx.path("reference_comparison.parquet")
+    return pd.read_parquet(p) if p.exists() else pd.DataFrame()
+
+
+def _export_image_plane(ctx):
+    """Export of an image-plane run: the px/day table (CSV, Parquet), monthly image-plane
+    rasters, text tracks, figures and the report."""
+    from ...export import figures, report, tables
+    from ...export.image_plane import pixel_velocity_map, write_pixel_rasters
+    from ...frames import read_image
+
+    p, out = ctx.project, ctx.out
+    pv = pd.read_parquet(ctx.path("pixel_velocities.parquet"))
+    tracks = pd.read_parquet(ctx.path("tracks.parquet"))
+    outputs = [tables.write_csv(out / "pixel_velocities.csv", pv)]
+    write_parquet(pv, out / "pixel_velocities.parquet")
+    outputs.append(out / "pixel_velocities.parquet")
+    frames = load_frames(ctx)
+    ref_img = read_image(frames.at[reference_index(ctx, frames), "path"])
+    h, w = ref_img.shape[:2]
+    if p.export.monthly_rasters:
+        outputs += write_pixel_rasters(out / "rasters_image", pv, w, h)
+    if p.export.text_tracks:
+        outputs += _write_text_tracks(ctx, tracks)
+    figs = []
+    if p.export.figures:
+        folder = out / "figures"
+        for fn, path, kw in (
+                (pixel_velocity_map, folder / "pixel_velocity_map.png",
+                 dict(image=ref_img, velocities=pv[pv["kind"] == "grid"])),
+                (figures.track_quicklook, folder / "tracks_quicklook.png",
+                 dict(image=ref_img, tracks=tracks[tracks["kind"] == "grid"]))):
+            try:
+                figs.append(fn(path, **kw))
+            except Exception as exc:  # a figure must never lose the run's numbers
+                log.warning("figure %s not written: %s", path.name, exc)
+        outputs += figs
+    states = summaries(ctx, STAGE.upstream)
+    if p.export.report:
+        fr, kin = states.get("frames", {}), states.get("kinematics", {})
+        summary = {"project": p.project.name,
+                   "mode": "image plane (no point cloud): results in reference-frame pixels "
+                           "per day; add [pointcloud] for metres, the tracks are reused",
+                   "frames_usable": fr.get("n_usable"), "frames_skipped": fr.get("skipped", []),
+                   "median_grid_v_px_per_day": kin.get("median_grid_v_px_per_day"),
+                   "stages": states}
+        g = pv[pv["kind"] == "grid"]
+        per_interval = (g.groupby(["t_start", "t_end"])["v_px_per_day"]
+                        .agg(["median", "count"]).reset_index()
+                        .rename(columns={"median": "median_v_px_per_day",
+                                         "count": "n_intervals"}))
+        outputs.append(Path(report.write_report(out, summary=summary, figures=figs, tables={
+            "Image velocity per interval (grid, px/day)": per_interval})))
+    return outputs, {"n_outputs": len(outputs), "image_plane": True}
+
+
+def _write_text_tracks(ctx, tracks: pd.DataFrame) -> list[Path]:
+    """The per-frame text files of the grid tracks in ``<output_dir>/tracks_txt/``."""
+    from ...export.tables import write_text_tracks
+
+    stems = load_frames(ctx).set_index("frame")["stem"].to_dict()
+    return write_text_tracks(ctx.out / "tracks_txt", tracks, stems)
+
+
+def _figures(ctx, vel, lod, t3, zones) -> list[Path]:
+    from ...export import figures
+    from ...frames import read_image
+
+    folder = ctx.out / "figures"
+    frames = load_frames(ctx)
+    ref_img = read_image(frames.at[reference_index(ctx, frames), "path"])
+    outs = []
+    survey_series = None
+    sp = ctx.path("survey.parquet")
+    if sp.exists():
+        from ...validation import velocity_series
+
+        survey_series = velocity_series(pd.read_parquet(sp))
+    jobs = [
+        (figures.velocity_map, folder / "velocity_map.png", dict(velocities=vel, zones=zones)),
+        (figures.velocity_timeseries, folder / "velocity_timeseries.png",
+         dict(velocities=vel, survey_series=survey_series)),
+        (figures.stable_vs_moving, folder / "stable_vs_moving.png", dict(velocities=vel, lod=lod)),
+        (figures.track_quicklook, folder / "tracks_quicklook.png",
+         dict(image=ref_img, tracks=t3[t3["kind"] == "grid"])),
+    ]
+    ref = _read_reference_comparison(ctx)
+    if len(ref):
+        jobs.append((figures.reference_comparison, folder / "reference_comparison.png",
+                     dict(comparison=ref)))
+    else:
+        (folder / "reference_comparison.png").unlink(missing_ok=True)
+    for fn, path, kw in jobs:
+        try:
+            fn(path, **kw)
+            outs.append(path)
+        except Exception as exc:  # a figure must never lose the run's numbers
+            log.warning("figure %s not written: %s", path.name, exc)
+    diag = ctx.out / "figures" / "registration"
+    if diag.is_dir():
+        outs += sorted(diag.glob("*.png"))
+    return outs
+
+
+#: every other stage, in pipeline order (the order of the report's stage summaries)
+STAGE = Stage("export", run, sections=("export", "project"),
+              upstream=("frames", "register", "stabilize", "track", "georeference", "kinematics",
+                        "validate"))
