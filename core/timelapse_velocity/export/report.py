@@ -218,7 +218,8 @@ def camera_quality_summary(cam_meta: dict) -> dict:
     sig = cam_meta.get("sigmas") or {}
     its = cam_meta.get("iterations") or []
     return {
-        "held-out reprojection median / p95 (px)": f"{_num(h.get('median'))} / {_num(h.get('p95'))}",
+        "held-out reprojection median / p95 (px)":
+            f"{_num(h.get('median'))} / {_num(h.get('p95'))}",
         "match coverage (share of 8x6 image cells)": _num(cam_meta.get("coverage")),
         "sigma rotation (deg), centre (m), focal (px), principal point (px)":
             ", ".join(_num(sig.get(k)) for k in ("rotation_deg", "centre_m", "focal_px",

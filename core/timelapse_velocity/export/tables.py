@@ -118,7 +118,7 @@ def write_text_tracks(folder, tracks: pd.DataFrame, stems) -> list[Path]:
     folder = Path(folder)
     outs = []
     g = tracks[tracks["kind"] == "grid"]
-    for b, gb in g.groupby("batch"):
+    for _, gb in g.groupby("batch"):
         fr = sorted(gb["frame"].unique())
         stem = stems[fr[0]]
         for k, f in enumerate(fr, start=1):

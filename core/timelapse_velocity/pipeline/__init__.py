@@ -10,8 +10,20 @@ reruns gets a new token, so every stage after it reruns too.
 """
 from __future__ import annotations
 
-from .runner import (STAGE_SECTIONS, STAGE_UPSTREAM, STAGES, Context, NullProgress,
-                     StageResult, fingerprint, read_state, run, run_lock, run_summary, status)
+from .runner import (
+    STAGE_SECTIONS,
+    STAGE_UPSTREAM,
+    STAGES,
+    Context,
+    NullProgress,
+    StageResult,
+    fingerprint,
+    read_state,
+    run,
+    run_lock,
+    run_summary,
+    status,
+)
 from .stage import Stage
 from .state import is_temp_name, remove_stale_temp_files
 

@@ -1,9 +1,9 @@
 """A pipeline stage, declared once in its module under ``pipeline/stages/``."""
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 
 def no_inputs(project) -> list:

@@ -47,7 +47,8 @@ def run(ctx):
     med = v[(v["zone"] == "moving") & (v["kind"] == "grid") & ~v.get("outlier", False)]
     lod_all = kin.lod[(kin.lod["interval"] == "all")]
     summary = {"n_velocities": int(len(v)),
-               "median_moving_v3d_m_per_day": float(med["v3d_m_per_day"].median()) if len(med) else None,
+               "median_moving_v3d_m_per_day": (float(med["v3d_m_per_day"].median())
+                                               if len(med) else None),
                "lod_m_per_day": float(lod_all["lod_m_per_day"].iloc[0]) if len(lod_all) else None,
                "lod_rule": k.lod_rule, "zones_derived": derived,
                "fraction_above_lod_moving": float(med["above_lod"].mean()) if len(med) else None}

@@ -84,8 +84,10 @@ def run(ctx):
                "n_matches": int(res.n_matches), "matcher": reg.matcher,
                "focal_px": res.camera.focal_px, "centre": res.camera.C.tolist(),
                "angles_deg": list(res.camera.angles),
-               "distortion_fitted": bool(res.distortion_fitted), "n_points_cloud": int(len(cloud.xyz)),
-               "n_points_read": int(ctx.cache["pointcloud_counts"][1]), "camera_source": "registered",
+               "distortion_fitted": bool(res.distortion_fitted),
+               "n_points_cloud": int(len(cloud.xyz)),
+               "n_points_read": int(ctx.cache["pointcloud_counts"][1]),
+               "camera_source": "registered",
                "heldout_px": quality["heldout_px"], "coverage": quality["coverage"],
                "iterations": len(res.iterations), "converged": bool(res.converged),
                "warnings": list(res.warnings)}

@@ -77,8 +77,10 @@ def run(ctx):
         written.append(ctx.path(name))
     bad = H[~H["ok"].astype(bool)]
     summary = {"reference": frames.at[ref, "stem"], "n_ok": int(H["ok"].sum()),
-               "n_failed": int(len(bad)), "n_computed": len(todo), "n_reused": len(sigs) - len(todo),
-               "failed": [{"frame": int(f), "reason": r} for f, r in zip(bad["frame"], bad["reason"])],
+               "n_failed": int(len(bad)), "n_computed": len(todo),
+               "n_reused": len(sigs) - len(todo),
+               "failed": [{"frame": int(f), "reason": r}
+                          for f, r in zip(bad["frame"], bad["reason"])],
                "median_rmse_px": float(np.nanmedian(H["rmse_px"])) if len(H) else None,
                "moving_masked_fraction": (float((mask & moving).sum() / max(mask.sum(), 1))
                                           if moving is not None else 0.0),
