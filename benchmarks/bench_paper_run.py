@@ -2,7 +2,7 @@
 size of the paper's (Hendrickx et al.): 20 frames of 2048x1536, 2025 grid points, batches of
 S = 19 frames, a UAV cloud of about 10 million points, SIFT registration with 3 iterations.
 
-The scene (``timelapse_velocity.synthetic.make_paper_scene``) is generated once, untimed, and
+The scene (``timelapse_velocity.sample.scene.make_paper_scene``) is generated once, untimed, and
 cached outside the repository under ``${TLV_BENCH_CACHE:-~/.cache/timelapse-velocity/bench}/
 paper_scene_seed<seed>_<key>``; the key hashes the scene's parameters and the generator's
 source, so a changed generator makes a new scene and reruns reuse the old one. Each run copies
@@ -46,8 +46,8 @@ TARGET_WALL_S = 120.0
 MAX_RMSE_PX = 2.0
 MAX_MEDIAN_ERROR_PCT = 25.0  # the demo's criterion for the sample scene
 #: generator modules whose source is part of the cache key
-GENERATOR_SOURCES = ("synthetic.py", "synthetic_outputs.py", "synthetic_render.py",
-                     "synthetic_terrain.py", "camera.py")
+GENERATOR_SOURCES = ("sample/scene.py", "sample/outputs.py", "sample/render.py",
+                     "sample/terrain.py", "camera.py")
 
 CHILD = ("import sys; from pathlib import Path; from timelapse_velocity.cli import main; "
          "rc = main(sys.argv[2:]); "
@@ -90,7 +90,7 @@ def scene_key(seed: int, kwargs: dict) -> dict:
 
 def ensure_scene(seed: int, scale: float, n_frames: int | None, root: Path) -> tuple[Path, dict]:
     """The cached scene folder (generated when missing) -> (folder, its summary)."""
-    from timelapse_velocity.synthetic import make_paper_scene, paper_scene_kwargs
+    from timelapse_velocity.sample.scene import make_paper_scene, paper_scene_kwargs
 
     kwargs = paper_scene_kwargs(scale, n_frames)
     key = scene_key(seed, kwargs)
@@ -181,7 +181,7 @@ def stage_seconds(out_dir: Path) -> dict:
 
 
 def accuracy(scene: Path, out_dir: Path) -> dict:
-    from timelapse_velocity.demo import compare_with_truth
+    from timelapse_velocity.sample.demo import compare_with_truth
 
     c = compare_with_truth(scene, out_dir)
     keys = ("rmse_px", "rotation_error_deg", "centre_error_m", "focal_error_pct",

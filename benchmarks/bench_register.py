@@ -1,5 +1,5 @@
 """Registration benchmark: wall seconds and accuracy of ``register_camera`` on frame 0 of
-1024x768 scenes from ``synthetic.make_scene`` (seeds the registration was not tuned on),
+1024x768 scenes from ``sample.scene.make_scene`` (seeds the registration was not tuned on),
 from the scene's project.toml approximate camera, per matcher.
 
     .venv/bin/python benchmarks/bench_register.py                       # seeds 11 23, all matchers
@@ -26,7 +26,7 @@ import numpy as np
 
 
 def _scene(cache: Path, seed: int) -> Path:
-    from timelapse_velocity.synthetic import make_scene
+    from timelapse_velocity.sample.scene import make_scene
 
     d = cache / f"scene_seed{seed}"
     if not (d / "truth" / "camera.json").is_file():

@@ -1,11 +1,11 @@
 """Scene-family benchmark (issue #16): >= 10 synthetic scenes of other cameras, ranges, views,
-terrain, light and timing (``timelapse_velocity.synthetic_family``) run end to end with the
+terrain, light and timing (``timelapse_velocity.sample.family``) run end to end with the
 default config, each through the real command line (``timelapse-velocity run project.toml
 -q``) in a child process with a timeout; a failed run is recorded, not fatal. Per scene:
 completed (rc, the stage it stopped in, the error's last line), camera errors against the
 truth, truth ground points reprojected by the registered camera (median / p90 px), the
 registration's held-out error when camera.json reports it, register seconds, moving-zone
-velocity errors, stable LoD and p95 (``timelapse_velocity.synthetic_metrics``).
+velocity errors, stable LoD and p95 (``timelapse_velocity.sample.metrics``).
 
 Scenes are generated once (untimed, in a child each) and cached under
 ``${TLV_BENCH_CACHE:-~/.cache/timelapse-velocity/bench}/scenes/<name>_<key>``; the key hashes
@@ -40,8 +40,8 @@ from childproc import run_timed  # noqa: E402
 
 #: the family seed of the benchmark (not used while writing the generator)
 FAMILY_SEED = 2026
-GENERATOR_SOURCES = ("synthetic.py", "synthetic_outputs.py", "synthetic_render.py",
-                     "synthetic_terrain.py", "synthetic_family.py", "camera.py")
+GENERATOR_SOURCES = ("sample/scene.py", "sample/outputs.py", "sample/render.py",
+                     "sample/terrain.py", "sample/family.py", "camera.py")
 #: acceptance of issue #16 for the ground reprojection (px)
 TARGET_MEDIAN_PX, TARGET_P90_PX = 0.5, 1.5
 
@@ -69,7 +69,7 @@ def spec_key(spec_dict: dict) -> str:
 
 
 def specs(n: int, seed: int, quick: bool, dst: bool, presets: list[str]) -> list:
-    from timelapse_velocity.synthetic_family import family, preset, scaled
+    from timelapse_velocity.sample.family import family, preset, scaled
 
     out = [preset(p) for p in presets] + family(n, seed, dst=dst)
     if not dst:
@@ -89,7 +89,7 @@ def ensure_scene(spec, root: Path, timeout: float) -> tuple[Path | None, dict]:
         return folder, {"generated": False}
     root.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=folder.name + ".tmp-", dir=root))
-    cmd = [sys.executable, "-m", "timelapse_velocity.synthetic_family", str(tmp),
+    cmd = [sys.executable, "-m", "timelapse_velocity.sample.family", str(tmp),
            "--spec-json", json.dumps(d)]
     r = run_timed(cmd, timeout, ROOT)
     if r["rc"] != 0:
@@ -119,7 +119,7 @@ def last_error(tail: str) -> str:
 
 def run_scene(spec, folder: Path, work: Path, matcher: str | None, timeout: float) -> dict:
     from timelapse_velocity.pipeline import STAGES
-    from timelapse_velocity.synthetic_metrics import scene_truth_metrics
+    from timelapse_velocity.sample.metrics import scene_truth_metrics
 
     dest = work / spec.name
     if dest.exists():

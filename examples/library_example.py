@@ -64,7 +64,7 @@ def moving_velocities(kin, sample: Path, kind: str) -> dict:
     """The moving zone's ``kind`` intervals (outliers out) against the truth of the
     synthetic scene at the same places: median v3d and true median (m/day), median
     absolute error (m/day), number of intervals."""
-    from timelapse_velocity.synthetic import true_velocity_at
+    from timelapse_velocity.sample.scene import true_velocity_at
 
     v = kin.velocities
     g = v[(v["zone"] == "moving") & (v["kind"] == kind) & ~v["outlier"]]

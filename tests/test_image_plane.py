@@ -136,7 +136,7 @@ def _true_px_per_day(scene: Path, pv: pd.DataFrame, t3: pd.DataFrame):
     """(true px/day, true speed m/day) of the grid intervals of ``pv``: the true 3D velocity
     at the interval start (3D position from ``t3``) projected by the true camera."""
     from timelapse_velocity.camera import Camera
-    from timelapse_velocity.synthetic import true_velocity_at
+    from timelapse_velocity.sample.scene import true_velocity_at
 
     cam = Camera.load_json(scene / "truth" / "camera.json")
     pos = t3[["track_id", "time", "E", "N", "H", "valid"]].rename(
@@ -160,7 +160,7 @@ def test_sample_without_then_with_its_point_cloud(tmp_path):
     if not (SAMPLE / "project.toml").is_file():
         pytest.skip("sample_data/ is missing")
     from timelapse_velocity.checks import check_project
-    from timelapse_velocity.demo import compare_with_truth
+    from timelapse_velocity.sample.demo import compare_with_truth
     from timelapse_velocity.pipeline import run, run_summary
 
     scene = tmp_path / "scene"

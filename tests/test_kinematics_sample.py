@@ -83,7 +83,7 @@ def window_strain(results):
     window by this fraction, the point's velocity is known to about that fraction. Sample
     scene, measured: TS04 0.19 / 0.33 (batches 0 / 1), TS01 0.05 / 0.35, TS02 0.16 / 0.15,
     TS03 0.04 / 0.12, GNSS1 0.11 / 0.10, TS05 0.12 / 0.08."""
-    from timelapse_velocity.synthetic import true_pixel_tracks
+    from timelapse_velocity.sample.scene import true_pixel_tracks
 
     t3 = results["t3"]
     ys, xs = np.mgrid[-10:11:2, -10:11:2]
@@ -187,7 +187,7 @@ def test_stable_zone_lod_contains_zero_for_95_percent_of_stable_points(results):
     frac = float((stable["v3d_mean_m_per_day"].abs() <= overall["lod_m_per_day"]).mean())
     assert frac >= 0.95, frac                                 # measured 0.98-1.00
     # also against the truth: every grid track whose true velocity is 0
-    from timelapse_velocity.synthetic import true_velocity_at
+    from timelapse_velocity.sample.scene import true_velocity_at
 
     g = ts[ts["kind"] == "grid"]
     vt = np.linalg.norm(true_velocity_at(SAMPLE, g["E_start"], g["N_start"]), axis=1)

@@ -93,7 +93,7 @@ def test_sample_with_its_true_camera_skips_registration(tmp_path):
     median -1.2 % vs truth given, -1.8 % registered; median |error| 0.0140 vs 0.0142 m/day)."""
     if not (SAMPLE / "project.toml").is_file():
         pytest.skip("sample_data/ is missing")
-    from timelapse_velocity.demo import compare_with_truth
+    from timelapse_velocity.sample.demo import compare_with_truth
     from timelapse_velocity.pipeline import run, run_summary
 
     scene = tmp_path / "scene"

@@ -7,8 +7,8 @@ import cv2
 import laspy
 import numpy as np
 
-from timelapse_velocity import synthetic as syn
-from timelapse_velocity import synthetic_outputs as so
+from timelapse_velocity.sample import scene as syn
+from timelapse_velocity.sample import outputs as so
 
 
 def test_paper_scene_constants():

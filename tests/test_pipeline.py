@@ -69,7 +69,7 @@ def test_outputs_follow_the_contract(sample_run):
 
 
 def test_median_moving_velocity_within_25_percent_of_truth(sample_run):
-    from timelapse_velocity.demo import compare_with_truth
+    from timelapse_velocity.sample.demo import compare_with_truth
 
     d, project = sample_run
     c = compare_with_truth(d, project.output_dir)

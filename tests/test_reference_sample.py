@@ -17,7 +17,7 @@ from scene_utils import SAMPLE, requires_sample, small_scene  # tests/ is on sys
 
 from timelapse_velocity.config import load_project
 from timelapse_velocity.pipeline import run
-from timelapse_velocity.synthetic import true_velocity_at
+from timelapse_velocity.sample.scene import true_velocity_at
 
 pytestmark = [pytest.mark.slow, requires_sample]
 

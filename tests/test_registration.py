@@ -263,7 +263,7 @@ def test_register_camera_learned_matcher(scene, matcher):
     assert np.median(image_space_error(res.camera, cam, res.rendering)) < 0.3
 
 
-# ---- the sample scene (sample_data/, written by timelapse_velocity.synthetic) ------------------
+# ---- the sample scene (sample_data/, written by timelapse_velocity.sample.scene) ------------------
 SAMPLE = Path(os.environ.get("TLV_SAMPLE_DIR", Path(__file__).resolve().parents[1] / "sample_data"))
 
 

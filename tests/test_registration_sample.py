@@ -120,7 +120,7 @@ def test_sample_backprojection_moving_zone(sample, registered):
     import shapely
 
     from timelapse_velocity.georeference import backproject
-    from timelapse_velocity.synthetic import _tracer, _View, load_truth
+    from timelapse_velocity.sample.scene import _tracer, _View, load_truth
 
     truth = load_truth(SAMPLE)
     cam, rendering = registered.camera, registered.rendering

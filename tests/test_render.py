@@ -185,7 +185,7 @@ def test_point_index_maps_pixels_to_cloud_points(camera, plane_rendering):
     assert (r.point_index[~r.valid] == -1).all()
 
 
-# the synthetic sample scene (synthetic.make_scene); TLV_SAMPLE_DIR overrides the location
+# the synthetic sample scene (sample.scene.make_scene); TLV_SAMPLE_DIR overrides the location
 SAMPLE = Path(os.environ.get("TLV_SAMPLE_DIR",
                              Path(__file__).resolve().parents[1] / "sample_data"))
 

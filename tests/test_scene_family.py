@@ -1,5 +1,5 @@
-"""Tests of the synthetic scene family (synthetic_family) and the truth metrics
-(synthetic_metrics): deterministic and varied specs, a tiny generated scene against its own
+"""Tests of the synthetic scene family (sample.family) and the truth metrics
+(sample.metrics): deterministic and varied specs, a tiny generated scene against its own
 truth, and two small scenes run end to end (slow)."""
 from __future__ import annotations
 
@@ -14,11 +14,11 @@ import pytest
 
 from timelapse_velocity.camera import Camera
 from timelapse_velocity.errors import InputError
-from timelapse_velocity.synthetic import frame_camera
-from timelapse_velocity.synthetic_family import (FOCAL_RANGE_PX, PRESETS, SceneSpec, family,
+from timelapse_velocity.sample.scene import frame_camera
+from timelapse_velocity.sample.family import (FOCAL_RANGE_PX, PRESETS, SceneSpec, family,
                                                  frame_schedule, make_family_scene, preset,
                                                  scaled, scene_variant)
-from timelapse_velocity.synthetic_metrics import ground_reprojection, scene_truth_metrics
+from timelapse_velocity.sample.metrics import ground_reprojection, scene_truth_metrics
 
 
 def test_family_is_deterministic():
@@ -143,8 +143,8 @@ def _velocity_table(d, speed_factor=1.0, turn_deg=0.0, dt=7.0):
     """Grid velocities of the truth: moving-zone points moved by the true field (speed times
     ``speed_factor``, direction turned by ``turn_deg``) over two intervals, plus stable
     points moving 0.01..0.05 m/day."""
-    from timelapse_velocity.synthetic import true_velocity_at
-    from timelapse_velocity.synthetic_metrics import truth_ground_points
+    from timelapse_velocity.sample.scene import true_velocity_at
+    from timelapse_velocity.sample.metrics import truth_ground_points
 
     _, xyz = truth_ground_points(d, step_px=3.0)
     v = true_velocity_at(d, xyz[:, 0], xyz[:, 1])
@@ -169,7 +169,7 @@ def _velocity_table(d, speed_factor=1.0, turn_deg=0.0, dt=7.0):
 
 
 def test_velocity_errors_against_the_truth(tiny):
-    from timelapse_velocity.synthetic_metrics import stable_stats, velocity_errors
+    from timelapse_velocity.sample.metrics import stable_stats, velocity_errors
 
     _, d = tiny
     exact = velocity_errors(d, _velocity_table(d))

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from timelapse_velocity import synthetic as syn
+from timelapse_velocity.sample import scene as syn
 from timelapse_velocity.camera import Camera
 
 W, H, NF = 160, 120, 3

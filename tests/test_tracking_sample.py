@@ -31,8 +31,8 @@ def scene():
     import cv2
 
     from timelapse_velocity.stabilize import estimate_homographies
-    from timelapse_velocity.synthetic import _tracer, _View, load_truth, true_pixel_tracks
-    from timelapse_velocity.synthetic_render import snow_cover
+    from timelapse_velocity.sample.scene import _tracer, _View, load_truth, true_pixel_tracks
+    from timelapse_velocity.sample.render import snow_cover
     from timelapse_velocity.tracking import batch_ranges, default_mask, grid_queries, make_tracker
 
     if not (SAMPLE / "truth" / "scene.json").exists():

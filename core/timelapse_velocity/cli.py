@@ -115,7 +115,7 @@ def cmd_check(args) -> int:
 
 
 def cmd_sample(args) -> int:
-    from .synthetic import make_scene
+    from .sample.scene import make_scene
 
     info = make_scene(Path(args.dir), seed=args.seed)
     if not args.quiet:
@@ -128,7 +128,7 @@ def cmd_sample(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .demo import run_demo
+    from .sample.demo import run_demo
 
     res = run_demo(Path(args.dir) if args.dir else None, force=args.force,
                    progress=_progress_factory(args.quiet))

@@ -12,7 +12,7 @@ from datetime import datetime, timezone
 
 import numpy as np
 
-from .terrain import SceneModel, fbm, _smooth01
+from .terrain import SceneModel, _smooth01, fbm
 
 LAT_DEG, LON_DEG = 46.16, 7.80  # Grabengufer / Randa (for the sun position)
 

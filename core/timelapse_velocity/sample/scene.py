@@ -23,8 +23,19 @@ import numpy as np
 from ..camera import Camera
 from ..errors import InputError, MissingFileError
 from ..io_utils import atomic_write_text
-from .render import (TerrainTracer, burn_banner, cloud_shadow, shade, sky_colour, snow_cover,
-                     sun_position, sun_vector, sun_visibility, to_uint8, vignette)
+from .render import (
+    TerrainTracer,
+    burn_banner,
+    cloud_shadow,
+    shade,
+    sky_colour,
+    snow_cover,
+    sun_position,
+    sun_vector,
+    sun_visibility,
+    to_uint8,
+    vignette,
+)
 from .terrain import SceneModel, default_params
 
 TZ = "Europe/Zurich"
