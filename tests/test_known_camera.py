@@ -14,7 +14,7 @@ from timelapse_velocity.camera import Camera
 from timelapse_velocity.config import load_project
 from timelapse_velocity.errors import ConfigError, InputError, MissingFileError
 from timelapse_velocity.pipeline import Context, fingerprint
-from timelapse_velocity.stages import given_camera
+from timelapse_velocity.camera_config import given_camera
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data"
 TRUTH = {"width": 1024, "height": 768, "K": [[800.0, 0, 518.8], [0, 800.0, 378.4], [0, 0, 1]],
@@ -93,7 +93,7 @@ def test_sample_with_its_true_camera_skips_registration(tmp_path):
     median -1.2 % vs truth given, -1.8 % registered; median |error| 0.0140 vs 0.0142 m/day)."""
     if not (SAMPLE / "project.toml").is_file():
         pytest.skip("sample_data/ is missing")
-    from timelapse_velocity.demo import compare_with_truth
+    from timelapse_velocity.sample.demo import compare_with_truth
     from timelapse_velocity.pipeline import run, run_summary
 
     scene = tmp_path / "scene"

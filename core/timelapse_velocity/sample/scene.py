@@ -2,11 +2,11 @@
 
 ``make_scene(out_dir)`` writes a complete project (images, UAV point cloud, zones, survey,
 project.toml) plus ``truth/`` (true camera, per-frame effects, velocity and DEM rasters,
-survey truth, scene.json). The world is procedural (:mod:`synthetic_terrain`) and the images
-are ray cast (:mod:`synthetic_render`), so everything is deterministic in ``seed``.
+survey truth, scene.json). The world is procedural (:mod:`terrain`) and the images
+are ray cast (:mod:`render`), so everything is deterministic in ``seed``.
 
 Truth helpers for tests: :func:`true_pixel_tracks`, :func:`true_velocity_at`,
-:func:`load_truth`. Run ``python -m timelapse_velocity.synthetic OUT_DIR``.
+:func:`load_truth`. Run ``python -m timelapse_velocity.sample.scene OUT_DIR``.
 """
 from __future__ import annotations
 
@@ -20,13 +20,23 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 
-from .camera import Camera
-from .errors import InputError, MissingFileError
-from .io_utils import atomic_write_text
-from .synthetic_render import (TerrainTracer, burn_banner, cloud_shadow, shade, sky_colour,
-                               snow_cover, sun_position, sun_vector, sun_visibility, to_uint8,
-                               vignette)
-from .synthetic_terrain import SceneModel, default_params
+from ..camera import Camera
+from ..errors import InputError, MissingFileError
+from ..io_utils import atomic_write_text
+from .render import (
+    TerrainTracer,
+    burn_banner,
+    cloud_shadow,
+    shade,
+    sky_colour,
+    snow_cover,
+    sun_position,
+    sun_vector,
+    sun_visibility,
+    to_uint8,
+    vignette,
+)
+from .terrain import SceneModel, default_params
 
 TZ = "Europe/Zurich"
 CAMERA_H = 2800.0
@@ -254,11 +264,11 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
     frame); a list (or dict frame -> fog density / snow kind) overrides. ``uav_points``: a
     target size of the UAV cloud; when given, it sets the grid spacing (instead of
     ``uav_spacing_m``) to the one that comes closest to it (see
-    :func:`synthetic_outputs.spacing_for_points`). ``grid_points``/``batch_frames`` go into
+    :func:`outputs.spacing_for_points`). ``grid_points``/``batch_frames`` go into
     the project.toml's ``[tracking]``. ``progress``: optional callable
     ``progress(step: str, fraction: float)``. Prints nothing.
 
-    ``variant``: a scene of the test family (built by :mod:`synthetic_family`, which documents
+    ``variant``: a scene of the test family (built by :mod:`family`, which documents
     it) instead of the sample; a JSON-serialisable dict with ``world`` (parameters merged into
     the world's: ``ridge``, ``wall``, ``stone_scale``, ``tracer`` extents), ``camera`` (the true
     camera: position, angles, ``focal_px``, ``principal_point``, ``dist``, ``pixel_size_um``),
@@ -358,7 +368,7 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
     ref.save_json(out / "truth" / "camera.json", note="true reference camera (frame 0)")
 
     report("truth", 0.72)
-    from . import synthetic_outputs as so
+    from . import outputs as so
 
     uav_time = t_ref - timedelta(days=params["uav_days_before"])
     vis = so.visibility_cells(model, view0)
@@ -531,7 +541,7 @@ def true_pixel_tracks(scene_dir, px, i0: int, frames) -> np.ndarray:
 def main(argv=None) -> int:
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m timelapse_velocity.synthetic",
+    ap = argparse.ArgumentParser(prog="python -m timelapse_velocity.sample.scene",
                                  description="Write the synthetic sample scene with truth.")
     ap.add_argument("out_dir")
     ap.add_argument("--seed", type=int, default=0)

@@ -3,7 +3,7 @@
 Ray casting marches each ray over a tabulated copy of the height field (1 m grid, cheap
 bilinear look-ups with a slope-bounded safe step) and refines the first crossing on the
 analytic surface (``SceneModel.z``) by the Illinois method, so hits are exact to < 1 mm.
-Local coordinates as in :mod:`synthetic_terrain` (x = E - E0, y = N - N0, z absolute).
+Local coordinates as in :mod:`terrain` (x = E - E0, y = N - N0, z absolute).
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from datetime import datetime, timezone
 
 import numpy as np
 
-from .synthetic_terrain import SceneModel, fbm, _smooth01
+from .terrain import SceneModel, _smooth01, fbm
 
 LAT_DEG, LON_DEG = 46.16, 7.80  # Grabengufer / Randa (for the sun position)
 

@@ -1,6 +1,6 @@
 """A family of synthetic test scenes: other cameras, ranges, views, terrain, light and timing
 than the sample scene, each written as a complete project with truth by the sample generator
-(:func:`synthetic.make_scene` with its ``variant`` option).
+(:func:`scene.make_scene` with its ``variant`` option).
 
 - :class:`SceneSpec`: every knob of one scene, with units (frozen, JSON-serialisable).
 - :func:`family`: ``n`` varied specs drawn deterministically from a seed (stratified so that
@@ -12,7 +12,7 @@ than the sample scene, each written as a complete project with truth by the samp
 - :func:`scaled`: a smaller copy of a spec (quick benchmarks, tests).
 
 World coordinates EPSG:2056 (LV95) m, heights m; angles degrees; times Europe/Zurich.
-Run ``python -m timelapse_velocity.synthetic_family OUT --seed 7 --index 0``.
+Run ``python -m timelapse_velocity.sample.family OUT --seed 7 --index 0``.
 """
 from __future__ import annotations
 
@@ -26,10 +26,10 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 
-from .errors import InputError
-from .io_utils import atomic_write_text
-from .synthetic import TZ, make_scene, scene_params
-from .synthetic_terrain import SceneModel
+from ..errors import InputError
+from ..io_utils import atomic_write_text
+from .scene import TZ, make_scene, scene_params
+from .terrain import SceneModel
 
 VIEWS = ("oblique", "flat", "narrow")
 TEXTURES = ("scree", "fine_debris", "boulders")
@@ -381,7 +381,7 @@ def scene_variant(spec: SceneSpec) -> dict:
 
 
 def make_family_scene(spec: SceneSpec, folder, *, progress=None) -> dict:
-    """Write the spec's complete project into ``folder`` (see :func:`synthetic.make_scene`)
+    """Write the spec's complete project into ``folder`` (see :func:`scene.make_scene`)
     plus ``truth/spec.json``; return make_scene's summary."""
     out = Path(folder)
     variant = scene_variant(spec)
@@ -392,7 +392,7 @@ def make_family_scene(spec: SceneSpec, folder, *, progress=None) -> dict:
     cam = variant["camera"]
     atomic_write_text(out / "README.md", f"""# Scene-family scene {spec.name} (synthetic)
 
-Written by `timelapse_velocity.synthetic_family.make_family_scene`; the spec is in
+Written by `timelapse_velocity.sample.family.make_family_scene`; the spec is in
 `truth/spec.json`, the truth in `truth/` as for the sample scene. {len(variant['frames'])}
 frames {spec.width}x{spec.height}, focal {spec.focal_px:.0f} px, {spec.view} view from
 {cam['range_m']:.0f} m, true median speed of the moving area
@@ -405,7 +405,7 @@ settings and an approximate camera.
 def main(argv=None) -> int:
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m timelapse_velocity.synthetic_family",
+    ap = argparse.ArgumentParser(prog="python -m timelapse_velocity.sample.family",
                                  description="Write one scene of the synthetic test family.")
     ap.add_argument("out_dir")
     ap.add_argument("--seed", type=int, default=0, help="family seed")

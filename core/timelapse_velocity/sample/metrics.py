@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .camera import Camera, rotation_angle_deg
+from ..camera import Camera, rotation_angle_deg
 
 #: a moving-zone velocity is "within" when its speed error is <= max(ABS, REL * true speed)
 WITHIN_ABS_M_PER_DAY = 0.02
@@ -41,7 +41,7 @@ def camera_errors(cam: Camera, truth: Camera) -> dict:
 def truth_ground_points(scene_dir, step_px: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(pixels (N, 2), LV95 points (N, 3)) of the true reference camera's ray hits on a
     pixel grid (about 64 columns; ``step_px`` to choose) over the visible ground."""
-    from .synthetic import _tracer, _View, load_truth
+    from .scene import _tracer, _View, load_truth
 
     truth = load_truth(scene_dir)
     cam, model = truth["camera"], truth["model"]
@@ -73,7 +73,7 @@ def velocity_errors(scene_dir, vel: pd.DataFrame) -> dict:
     within max(0.02 m/day, 20 %), the share of intervals whose median speed is within that
     tolerance of the true median, the median direction error (deg) of the horizontal
     motion where the true speed exceeds 0.02 m/day."""
-    from .synthetic import true_velocity_at
+    from .scene import true_velocity_at
 
     g = vel[(vel["kind"] == "grid") & (vel["zone"] == "moving")]
     if "outlier" in g:
