@@ -7,7 +7,8 @@ import pytest
 
 from timelapse_velocity.errors import InputError
 from timelapse_velocity.stabilize import apply_homography
-from timelapse_velocity.tracking_stage import DecodedFrames, camera_motion
+from timelapse_velocity.frame_source import FrameSource
+from timelapse_velocity.tracking_stage import camera_motion
 
 
 def _translation(dx, dy):
@@ -40,7 +41,7 @@ def test_decoded_frames_in_order_and_bad_file_named(tmp_path: Path):
         path = tmp_path / f"f{i}.jpg"
         cv2.imwrite(str(path), img)
         paths.append(path)
-    frames = DecodedFrames(paths)
+    frames = FrameSource(paths)
     try:
         assert len(frames) == 4
         for i, p in enumerate(paths):
@@ -49,7 +50,7 @@ def test_decoded_frames_in_order_and_bad_file_named(tmp_path: Path):
     finally:
         frames.close()
     paths[2].write_bytes(paths[2].read_bytes()[:200])          # truncated JPEG
-    frames = DecodedFrames(paths)
+    frames = FrameSource(paths)
     try:
         assert frames[1].shape == (48, 64)
         with pytest.raises(InputError, match="f2.jpg"):
@@ -62,7 +63,7 @@ def test_consecutive_batches_decode_their_common_frame_once(tmp_path: Path, monk
     import os
 
     import timelapse_velocity.frames as frames_module
-    import timelapse_velocity.tracking_stage as stage
+    import timelapse_velocity.frame_source as source
 
     rng = np.random.default_rng(1)
     paths = []
@@ -81,11 +82,11 @@ def test_consecutive_batches_decode_their_common_frame_once(tmp_path: Path, monk
 
     def fresh():
         """A new process's state: no frame kept."""
-        monkeypatch.setattr(stage, "_BOUNDARY", stage._BoundaryFrames())
+        monkeypatch.setattr(source, "BOUNDARY", source.BoundaryFrames())
         decoded.clear()
 
     def run(batch):
-        frames = DecodedFrames(batch)
+        frames = FrameSource(batch)
         try:
             return [frames[i] for i in range(len(batch))]
         finally:

@@ -21,7 +21,11 @@ import pandas as pd
 
 from .config import TrackingSection
 from .errors import InputError
-from .tracking_stage import batch_jobs, gray_frame, query_groups, track_batch
+from .frame_source import gray_frame
+from .frames import read_image
+from .stabilize import H_COLUMNS, estimate_homographies
+from .tracking import default_mask, grid_queries
+from .tracking_stage import batch_jobs, query_groups, track_batch
 
 log = logging.getLogger(__name__)
 
@@ -155,10 +159,6 @@ def track_sequence(images, *, times=None, queries=None, points=None, reference: 
     of the reference image; None: the queries outside ``exclude`` when it is given, else
     no shift correction.
     """
-    from .frames import read_image
-    from .stabilize import H_COLUMNS, estimate_homographies
-    from .tracking import default_mask, grid_queries
-
     images = list(images)
     n = len(images)
     if n < 2:

@@ -5,18 +5,29 @@ A :class:`TrackBatch` carries everything a worker needs — image paths, the bat
 stabilisation homographies, the query groups in reference-frame pixels, the tracker name and
 options — so it runs the same in this process, a local process or a Dask worker. Only one
 batch of frames is decoded and held at a time (streaming). The tracker is built once per
-process and reused.
+process and reused. The frames come from a :class:`~.frame_source.FrameSource` (decoded
+ahead in a background thread, the frame shared with the neighbouring batch decoded once).
 """
 from __future__ import annotations
 
 import inspect
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
 
-from .errors import InputError
+from .frame_source import FrameSource
+from .stabilize import apply_homography
+from .stabilize import shift_correction as fit_shift
+from .tracking import (
+    FLAG_LOST,
+    FLAG_UNSTABLE_FRAME,
+    batch_ranges,
+    make_tracker,
+    patch_flags,
+    patch_median,
+    patch_queries,
+)
 
 _TRACKERS: dict = {}
 #: changes whenever track_batch turns the same tracker output into different rows (patch
@@ -50,104 +61,7 @@ class TrackBatch:
     shift_correction: bool = True
 
 
-class _BoundaryFrames:
-    """Grey frames decoded at the ends of batches, kept for the batch that shares them
-    (batches overlap by a frame: the last of one is the first of the next, decoded once for
-    both when they run in one process). Keyed by file, modification time and size; each
-    frame is handed out once, at most ``keep`` are held (the oldest is dropped first; with
-    batches that do not overlap, the last ``keep`` ends stay unused). Both batches get the
-    same array: trackers only read their frames."""
-
-    def __init__(self, keep: int = 4):
-        import threading
-
-        self.keep = keep
-        self._frames: dict = {}
-        self._lock = threading.Lock()
-
-    @staticmethod
-    def _key(path):
-        import os
-
-        st = os.stat(path)
-        return str(path), st.st_mtime_ns, st.st_size
-
-    def read(self, path) -> np.ndarray:
-        """The grey frame of ``path``: the one another batch left, else decoded and left for
-        the batch that shares it."""
-        from .frames import read_image
-
-        try:
-            key = self._key(path)
-        except OSError:                       # read_image names the file and the problem
-            return read_image(path, gray=True)
-        with self._lock:
-            img = self._frames.pop(key, None)
-        if img is not None:
-            return img
-        img = read_image(path, gray=True)
-        with self._lock:
-            self._frames[key] = img
-            while len(self._frames) > self.keep:
-                self._frames.pop(next(iter(self._frames)))
-        return img
-
-
-_BOUNDARY = _BoundaryFrames()
-
-
-def gray_frame(image: np.ndarray) -> np.ndarray:
-    """An image array as a grey frame: (H, W) or (H, W, 3) RGB -> (H, W) uint8 (RGB
-    converted as OpenCV does, other dtypes clipped to 0..255)."""
-    import cv2
-
-    image = np.asarray(image)
-    if image.ndim == 3:
-        image = cv2.cvtColor(np.clip(image[..., :3], 0, 255).astype(np.uint8),
-                             cv2.COLOR_RGB2GRAY)
-    if image.ndim != 2:
-        raise InputError(f"expected an image (H, W) or (H, W, 3), got shape {image.shape}",
-                         key="images")
-    return image if image.dtype == np.uint8 else np.clip(image, 0, 255).astype(np.uint8)
-
-
-class DecodedFrames(Sequence):
-    """The grey frames (H, W) uint8 of ``paths``, decoded in order by one background thread
-    while the caller works on the earlier ones (OpenCV releases the GIL while decoding);
-    ``frames[i]`` waits for frame i. A file that cannot be read raises its InputError there.
-    The first and the last frame go through :class:`_BoundaryFrames`: when
-    consecutive batches run in one process, their common frame is decoded once. An item
-    of ``paths`` may also be an image array (:func:`gray_frame`), used as it is."""
-
-    def __init__(self, paths):
-        from concurrent.futures import ThreadPoolExecutor
-
-        from .frames import read_image
-
-        paths = list(paths)
-        ends = {0, len(paths) - 1}
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode")
-        self._futures = [self._pool.submit(gray_frame, p) if isinstance(p, np.ndarray)
-                         else self._pool.submit(_BOUNDARY.read, p) if i in ends
-                         else self._pool.submit(read_image, p, gray=True)
-                         for i, p in enumerate(paths)]
-
-    def __len__(self) -> int:
-        return len(self._futures)
-
-    def __getitem__(self, i):
-        if isinstance(i, slice):
-            return [self[k] for k in range(*i.indices(len(self)))]
-        return self._futures[i].result()
-
-    def close(self) -> None:
-        """Stop decoding what nobody asked for yet and free the thread."""
-        self._pool.shutdown(wait=True, cancel_futures=True)
-
-
 def _tracker(method: str, options: dict):
-    from .tracking import make_tracker
-
     key = (method, repr(sorted(options.items())))
     if key not in _TRACKERS:
         _TRACKERS[key] = make_tracker(method, **options)
@@ -160,8 +74,6 @@ def query_groups(grid: np.ndarray, points=(), *, patch: int) -> list:
     survey points) as ``patch`` x ``patch`` queries per point, an (M, 2) array (e.g. the
     "stable" queries) as single unnamed queries -> [(kind, names, (N_k, 2) reference px)]
     (:class:`TrackBatch`)."""
-    from .tracking import patch_queries
-
     groups = [("grid", [""] * len(grid), np.asarray(grid, float).reshape(-1, 2))]
     for kind, pts in points:
         if not len(pts):
@@ -183,8 +95,6 @@ def batch_jobs(paths, frames: pd.DataFrame, H: np.ndarray, h_ok: np.ndarray, gro
     ``H`` (n, 3, 3) raw->reference homographies, ``h_ok`` (n,) bool; ``groups_at(start)`` ->
     the query groups (:func:`query_groups`) of the batch starting at image ``start``;
     ``grid_zone`` / ``stable`` (N_grid,) as in :class:`TrackBatch`."""
-    from .tracking import batch_ranges
-
     paths, jobs = list(paths), []
     for b, (s0, s1) in enumerate(batch_ranges(len(paths), batch_frames, overlap=overlap)):
         jobs.append(TrackBatch(
@@ -200,14 +110,11 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
     """Track the queries of one batch -> the rows of tracks.parquet for it (columns of
     :func:`track_rows`: pixel positions in the reference frame, raw-frame positions,
     quality, flags, per-frame shift)."""
-    from .stabilize import apply_homography, shift_correction
-    from .tracking import FLAG_UNSTABLE_FRAME, patch_flags, patch_median
-
     tracker = _tracker(job.method, job.options)
     b, groups, Hm = job.index, job.groups, job.H
     q_ref = np.concatenate([g[2] for g in groups])
     q_raw = apply_homography(np.linalg.inv(Hm[0]), q_ref)
-    imgs = DecodedFrames(job.paths)
+    imgs = FrameSource(job.paths)
     extra = {}
     if "motion" in inspect.signature(tracker.track).parameters:   # registered trackers may not
         extra["motion"] = camera_motion(Hm, job.h_ok)
@@ -227,7 +134,7 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
                              for kind, _, q in groups])
     shift = np.zeros((S, 2))
     if job.shift_correction and stable.sum() >= 5:
-        shift = np.nan_to_num(shift_correction(xy_ref, stable))
+        shift = np.nan_to_num(fit_shift(xy_ref, stable))
         xy_ref = xy_ref - shift[:, None, :]
     frames = job.frames
     parts, off = [], 0
@@ -265,8 +172,6 @@ def camera_motion(H: np.ndarray, ok: np.ndarray) -> np.ndarray:
 
 def track_rows(batch, kind, names, frames, xy, raw, quality, flags, *, base_id, shift, zone):
     """Rows of tracks.parquet for one query group of one batch: (S, N) arrays -> S*N rows."""
-    from .tracking import FLAG_LOST, FLAG_UNSTABLE_FRAME
-
     S, N = xy.shape[:2]
     ids = base_id + np.arange(N)
     times = pd.DatetimeIndex(pd.to_datetime(frames["time"]))
@@ -307,8 +212,6 @@ def relabel_rows(rows: pd.DataFrame, grid_zone: np.ndarray, stable: np.ndarray, 
     the ``stable`` (N_grid,) grid points and the batch's ``"stable"`` group: the rows :func:`track_batch` gives for these zones
     (to ~1e-12 px). The tracker's output does not depend on the zones, so cached batches stay
     valid when the zones, or the geometry that places them in the image, change."""
-    from .stabilize import shift_correction as fit_shift
-
     rows = rows.copy()
     frames = np.unique(rows["frame"].to_numpy())
     fidx = np.searchsorted(frames, rows["frame"].to_numpy())

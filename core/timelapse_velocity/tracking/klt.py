@@ -4,7 +4,7 @@ after fog.
 
 Images are brightness-normalised once each (local mean/std: gain/offset changes do not
 matter) and their pyramids built once, frame t+1's in a background thread while frame t is
-tracked (``prefetch``); frame 0's LK windows at the queries are sampled once per batch and
+tracked (``prefetch``, a :class:`~timelapse_velocity.frame_source.ReadAhead`); frame 0's LK windows at the queries are sampled once per batch and
 pyramid level (anchored passes, recoveries from frame 0). Predictions follow the camera
 (``motion`` from stabilisation, plus each frame's residual global shift measured on the
 points confirmed first) and each point's own motion.
@@ -40,12 +40,16 @@ Pixels are (x, y) = (column, row), origin at the centre of the top-left pixel.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
+import cv2
 import numpy as np
 
 from ..errors import InputError, TrackingError
+from ..frame_source import ReadAhead
+from ..stabilize import apply_homography
 from . import coherence, lucas_kanade, similarity
 from .base import FLAG_FB_FAIL, FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAME, TrackResult
 from .brightness import normalize_frame, quarter
@@ -60,46 +64,8 @@ COUNTERS = ("n_anchored", "n_coherent", "n_chained", "n_recovered", "n_gap_recov
             "n_redetected")
 
 
-class _FramePyramids:
-    """Pyramids of a batch's normalised frames by frame index (``prepare(t)`` builds one).
-    With ``background``, asking for frame t starts preparing frame t+1 in a background
-    thread, so that reading, decoding and normalising it overlap the tracking of frame t
-    (numba and OpenCV release the GIL)."""
-
-    def __init__(self, prepare: Callable[[int], lucas_kanade.Pyramid], n_frames: int,
-                 background: bool):
-        from concurrent.futures import ThreadPoolExecutor
-
-        self.prepare, self.n_frames = prepare, n_frames
-        self.ready: dict[int, lucas_kanade.Pyramid] = {}
-        self.pending: dict = {}
-        self.pool = ThreadPoolExecutor(1, thread_name_prefix="prepare") if background else None
-
-    def __getitem__(self, t: int) -> lucas_kanade.Pyramid:
-        if t not in self.ready:
-            job = self.pending.pop(t, None)
-            self.ready[t] = job.result() if job is not None else self.prepare(t)
-        ahead = t + 1
-        if (self.pool is not None and ahead < self.n_frames and ahead > max(self.ready)
-                and ahead not in self.pending):
-            self.pending[ahead] = self.pool.submit(self.prepare, ahead)
-        return self.ready[t]
-
-    def keep(self, frames: set) -> None:
-        """Forget the prepared frames not in ``frames``."""
-        for t in [t for t in self.ready if t not in frames]:
-            del self.ready[t]
-
-    def close(self) -> None:
-        """Stop the background thread (a frame still being prepared is finished first)."""
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
-
-
 def _subpixel_peak(res: np.ndarray) -> tuple[float, float, float]:
     """Location (x, y) and value of the maximum of a correlation map, parabola-refined."""
-    import cv2
-
     _, peak, _, (px, py) = cv2.minMaxLoc(res)
     dx = dy = 0.0
     if 0 < px < res.shape[1] - 1:
@@ -157,8 +123,6 @@ class KLTTracker:
         return state
 
     def _pool(self):
-        from concurrent.futures import ThreadPoolExecutor
-
         if getattr(self, "_executor", None) is None:
             self._executor = ThreadPoolExecutor(max_workers=max(1, int(self.options.threads)))
         return self._executor
@@ -182,8 +146,6 @@ class KLTTracker:
         shaped = half == o.template_half
 
         if o.lk_backend == "opencv":
-            import cv2
-
             crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iters, o.lk_eps_px)
 
             def run(sl):
@@ -314,7 +276,8 @@ class _Batch:
             return
         half = self.half = o.template_half
         size = self.size = 2 * half + 1
-        self.pyramids = _FramePyramids(self.prepare, s, background=o.prefetch)
+        self.pyramids = ReadAhead(self.prepare, s, ahead=1, background=o.prefetch,
+                                  name="prepare")
         self.alive = inside.copy()
         self.last_t = np.zeros(n, int)
         self.last_p = q.copy()
@@ -341,8 +304,6 @@ class _Batch:
         self.small0 = None                                # frame 0 at 1/4 resolution
         self.base = np.repeat(q[None], s, axis=0)
         if motion is not None:
-            from ..stabilize import apply_homography
-
             motion = np.asarray(motion, np.float64)
             if motion.shape != (s, 3, 3):
                 raise InputError(f"motion: expected shape {(s, 3, 3)}, got {motion.shape}", key="motion")
@@ -681,8 +642,6 @@ class _Batch:
         (small0: frame 0 at that resolution, :func:`~.brightness.quarter`; 9 x 9 coarse px
         templates, search +-``reacquire_px``); None unless at least 10 of them find a clear
         peak and agree within 1 coarse px."""
-        import cv2
-
         o, q, small0 = self.o, self.q, self.small0
         f = 4
         small_t = quarter(img_t)
@@ -715,8 +674,6 @@ class _Batch:
         """Template search in frame t for points idx around their predictions pred (n, 2)
         (frame-0 and, once observed after frame 0, last-good templates) -> (found (n,)
         bool, positions (n, 2))."""
-        import cv2
-
         o, t, img_t, w, h = self.o, f.t, f.img, self.w, self.h
         last_t, vel, tmpl0 = self.last_t, self.vel, self.tmpl0
         tmpl_last = self.zl.reshape(self.n, self.size, self.size)
