@@ -146,14 +146,10 @@ class KLTTracker:
         shaped = half == o.template_half
 
         if o.lk_backend == "opencv":
-            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iters, o.lk_eps_px)
-
             def run(sl):
-                p1, st, _ = cv2.calcOpticalFlowPyrLK(
-                    pyr0.image(0), pyr1.image(0), a[sl].astype(np.float32).reshape(-1, 1, 2),
-                    b[sl].astype(np.float32).reshape(-1, 1, 2), winSize=(o.win, o.win),
-                    maxLevel=level, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-                return p1.reshape(-1, 2).astype(np.float64), st.reshape(-1).astype(bool), None
+                return lucas_kanade.track_opencv(pyr0, pyr1, a[sl], b[sl], win=o.win,
+                                                 max_level=level, iterations=iters,
+                                                 eps=o.lk_eps_px)
         elif templates is not None:
             tm, rows = templates
 

@@ -25,7 +25,7 @@ import numpy as np
 from ._kernels_lucas_kanade import iterate, sample_templates, stride_of
 
 __all__ = ["MIN_EIG", "Pyramid", "Templates", "iterate", "sample_templates", "stride_of",
-           "track"]
+           "track", "track_opencv"]
 
 MIN_EIG = 1e-4      # OpenCV's default minEigThreshold (per window pixel, intensity^2/px^2)
 
@@ -53,6 +53,19 @@ def track(pyr0: Pyramid, pyr1: Pyramid, p0: np.ndarray, guess: np.ndarray, *, ha
     tm = Templates(pyr0, p0, half, min_eig)
     return tm.track(np.arange(len(tm.pts)), pyr1, guess, max_level=max_level,
                     iterations=iterations, eps=eps, patches=patches)
+
+
+def track_opencv(pyr0: Pyramid, pyr1: Pyramid, p0: np.ndarray, guess: np.ndarray, *, win: int,
+                 max_level: int, iterations: int, eps: float):
+    """``cv2.calcOpticalFlowPyrLK`` of p0 (n, 2) px from guess (n, 2) px on the level-0
+    images (OpenCV builds its own pyramids; win x win px window) -> (p1 (n, 2) float64,
+    status (n,) bool, None): the ``lk_backend="opencv"`` counterpart of :func:`track`."""
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, eps)
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(
+        pyr0.image(0), pyr1.image(0), p0.astype(np.float32).reshape(-1, 1, 2),
+        guess.astype(np.float32).reshape(-1, 1, 2), winSize=(win, win), maxLevel=max_level,
+        criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    return p1.reshape(-1, 2).astype(np.float64), st.reshape(-1).astype(bool), None
 
 
 class Templates:
