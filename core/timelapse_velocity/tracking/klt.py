@@ -5,9 +5,10 @@ after fog.
 Images are brightness-normalised once each (local mean/std: gain/offset changes do not
 matter) and their pyramids built once, frame t+1's in a background thread while frame t is
 tracked (``prefetch``, a :class:`~timelapse_velocity.frame_source.ReadAhead`); frame 0's LK
-windows at the queries are sampled once per batch and pyramid level (anchored passes, recoveries from frame 0). Predictions follow the camera
-(``motion`` from stabilisation, plus each frame's residual global shift measured on the
-points confirmed first) and each point's own motion.
+windows at the queries are sampled once per batch and pyramid level (anchored passes,
+recoveries from frame 0). Predictions follow the camera (``motion`` from stabilisation, plus
+each frame's residual global shift measured on the points confirmed first) and each point's
+own motion.
 Below, "t-1" and "t-2" are the last two usable frames before t: a frame found unusable (4)
 is treated as absent, so the points seen before it are chained from there.
 Per frame t, a cascade - one cheap pass settles most points, the checks run on the rest:
