@@ -25,6 +25,7 @@ project.toml -q``, i.e. ``timelapse_velocity.cli.main``) in a child process, and
 
 JSON on stdout (and in ``--out``); progress on stderr.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,19 +42,27 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from childproc import run_timed  # noqa: E402  (benchmarks/childproc.py)
+
 TARGET_WALL_S = 120.0
 #: accuracy sanity limits (a run outside them fails the benchmark whatever its speed)
 MAX_RMSE_PX = 2.0
 MAX_MEDIAN_ERROR_PCT = 25.0  # the demo's criterion for the sample scene
 #: generator modules whose source is part of the cache key
-GENERATOR_SOURCES = ("sample/scene.py", "sample/outputs.py", "sample/render.py",
-                     "sample/terrain.py", "camera.py")
+GENERATOR_SOURCES = (
+    "sample/scene.py",
+    "sample/outputs.py",
+    "sample/render.py",
+    "sample/terrain.py",
+    "camera.py",
+)
 
-CHILD = ("import sys; from pathlib import Path; from timelapse_velocity.cli import main; "
-         "rc = main(sys.argv[2:]); "
-         "hwm = [l for l in Path('/proc/self/status').read_text().splitlines() "
-         "if l.startswith('VmHWM:')]; "
-         "Path(sys.argv[1]).write_text(hwm[0].split()[1] if hwm else ''); sys.exit(rc)")
+CHILD = (
+    "import sys; from pathlib import Path; from timelapse_velocity.cli import main; "
+    "rc = main(sys.argv[2:]); "
+    "hwm = [l for l in Path('/proc/self/status').read_text().splitlines() "
+    "if l.startswith('VmHWM:')]; "
+    "Path(sys.argv[1]).write_text(hwm[0].split()[1] if hwm else ''); sys.exit(rc)"
+)
 
 
 def loadavg() -> list[float]:
@@ -65,14 +74,21 @@ def log(msg: str) -> None:
 
 
 def stats(values: list[float], unit: str = "s") -> dict:
-    return {"median": round(statistics.median(values), 4), "min": round(min(values), 4),
-            "max": round(max(values), 4), "runs": len(values), "unit": unit,
-            "values": [round(v, 4) for v in values]}
+    return {
+        "median": round(statistics.median(values), 4),
+        "min": round(min(values), 4),
+        "max": round(max(values), 4),
+        "runs": len(values),
+        "unit": unit,
+        "values": [round(v, 4) for v in values],
+    }
 
 
 def cache_root() -> Path:
     env = os.environ.get("TLV_BENCH_CACHE")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "timelapse-velocity" / "bench"
+    return (
+        Path(env).expanduser() if env else Path.home() / ".cache" / "timelapse-velocity" / "bench"
+    )
 
 
 def scene_key(seed: int, kwargs: dict) -> dict:
@@ -125,15 +141,20 @@ def scene_info(folder: Path) -> dict:
     with laspy.open(str(folder / "uav_2022.laz")) as f:
         n_points = int(f.header.point_count)
     images = sorted((folder / "images").glob("*.jpg"))
-    return {"frames": len(images), "width": scene["width"], "height": scene["height"],
-            "cloud_points": n_points, "uav_spacing_m": scene.get("uav", {}).get("spacing_m"),
-            "laz_mb": round((folder / "uav_2022.laz").stat().st_size / 2**20, 1),
-            "images_mb": round(sum(p.stat().st_size for p in images) / 2**20, 1),
-            "grid_points": toml["tracking"]["grid_points"],
-            "batch_frames": toml["tracking"]["batch_frames"],
-            "matcher": toml["registration"]["matcher"],
-            "iterations": toml["registration"]["iterations"],
-            "true_median_velocity_m_per_day": scene.get("true_median_velocity_m_per_day")}
+    return {
+        "frames": len(images),
+        "width": scene["width"],
+        "height": scene["height"],
+        "cloud_points": n_points,
+        "uav_spacing_m": scene.get("uav", {}).get("spacing_m"),
+        "laz_mb": round((folder / "uav_2022.laz").stat().st_size / 2**20, 1),
+        "images_mb": round(sum(p.stat().st_size for p in images) / 2**20, 1),
+        "grid_points": toml["tracking"]["grid_points"],
+        "batch_frames": toml["tracking"]["batch_frames"],
+        "matcher": toml["registration"]["matcher"],
+        "iterations": toml["registration"]["iterations"],
+        "true_median_velocity_m_per_day": scene.get("true_median_velocity_m_per_day"),
+    }
 
 
 def code_sha256() -> str:
@@ -165,12 +186,18 @@ def run_cli(toml: Path, peak_file: Path, timeout: float, workers: int | None) ->
     r = run_timed(cmd, timeout, ROOT)
     rc, wall, ru, tail = r["rc"], r["wall_s"], r["rusage"], r["stderr_tail"]
     txt = peak_file.read_text().strip() if peak_file.exists() else ""
-    return {"rc": rc, "wall_s": round(wall, 3), "cpu_s": round(ru.ru_utime + ru.ru_stime, 2),
-            "user_s": round(ru.ru_utime, 2), "sys_s": round(ru.ru_stime, 2),
-            "peak_rss_mb": round(int(txt) / 1024, 1) if txt else None,
-            "ru_maxrss_mb": round(ru.ru_maxrss / 1024, 1),
-            "loadavg_before": la0, "loadavg_after": loadavg(),
-            "stderr_tail": tail if rc != 0 else ""}
+    return {
+        "rc": rc,
+        "wall_s": round(wall, 3),
+        "cpu_s": round(ru.ru_utime + ru.ru_stime, 2),
+        "user_s": round(ru.ru_utime, 2),
+        "sys_s": round(ru.ru_stime, 2),
+        "peak_rss_mb": round(int(txt) / 1024, 1) if txt else None,
+        "ru_maxrss_mb": round(ru.ru_maxrss / 1024, 1),
+        "loadavg_before": la0,
+        "loadavg_after": loadavg(),
+        "stderr_tail": tail if rc != 0 else "",
+    }
 
 
 def stage_seconds(out_dir: Path) -> dict:
@@ -184,25 +211,47 @@ def accuracy(scene: Path, out_dir: Path) -> dict:
     from timelapse_velocity.sample.demo import compare_with_truth
 
     c = compare_with_truth(scene, out_dir)
-    keys = ("rmse_px", "rotation_error_deg", "centre_error_m", "focal_error_pct",
-            "median_moving_m_per_day", "true_median_moving_m_per_day", "median_error_pct",
-            "median_abs_error_m_per_day", "n_moving_velocities", "lod_m_per_day")
+    keys = (
+        "rmse_px",
+        "rotation_error_deg",
+        "centre_error_m",
+        "focal_error_pct",
+        "median_moving_m_per_day",
+        "true_median_moving_m_per_day",
+        "median_error_pct",
+        "median_abs_error_m_per_day",
+        "n_moving_velocities",
+        "lod_m_per_day",
+    )
     res = {k: (round(float(c[k]), 5) if isinstance(c.get(k), float) else c.get(k)) for k in keys}
     cam = json.loads((out_dir / "camera.json").read_text())
     for k in ("n_matches", "n_inliers", "converged"):
         if k in cam:
             res[k] = cam[k]
-    keep = ("matches", "dense_matches", "inliers", "rmse_px", "rotation_change_deg",
-            "centre_change_m", "seconds", "converged")
-    res["iterations"] = [{k: (round(v, 5) if isinstance(v, float) else v)
-                          for k, v in it.items() if k in keep}
-                         for it in cam.get("iterations", [])]
+    keep = (
+        "matches",
+        "dense_matches",
+        "inliers",
+        "rmse_px",
+        "rotation_change_deg",
+        "centre_change_m",
+        "seconds",
+        "converged",
+    )
+    res["iterations"] = [
+        {k: (round(v, 5) if isinstance(v, float) else v) for k, v in it.items() if k in keep}
+        for it in cam.get("iterations", [])
+    ]
     ok_rmse = res["rmse_px"] is not None and res["rmse_px"] <= MAX_RMSE_PX
-    ok_vel = (res["median_error_pct"] is not None
-              and abs(res["median_error_pct"]) <= MAX_MEDIAN_ERROR_PCT
-              and (res["n_moving_velocities"] or 0) > 0)
-    res.update(limits={"rmse_px": MAX_RMSE_PX, "abs_median_error_pct": MAX_MEDIAN_ERROR_PCT},
-               pass_=bool(ok_rmse and ok_vel))
+    ok_vel = (
+        res["median_error_pct"] is not None
+        and abs(res["median_error_pct"]) <= MAX_MEDIAN_ERROR_PCT
+        and (res["n_moving_velocities"] or 0) > 0
+    )
+    res.update(
+        limits={"rmse_px": MAX_RMSE_PX, "abs_median_error_pct": MAX_MEDIAN_ERROR_PCT},
+        pass_=bool(ok_rmse and ok_vel),
+    )
     res["pass"] = res.pop("pass_")
     return res
 
@@ -217,21 +266,37 @@ def batches(toml: Path) -> list:
     project = load_project(toml)
     frames = pd.read_parquet(project.work_dir / "frames.parquet")
     usable = int((frames["frame"] >= 0).sum())  # as pipeline.artifacts.load_frames
-    return [list(r) for r in batch_ranges(usable, project.tracking.batch_frames,
-                                          overlap=project.tracking.batch_overlap)]
+    return [
+        list(r)
+        for r in batch_ranges(
+            usable, project.tracking.batch_frames, overlap=project.tracking.batch_overlap
+        )
+    ]
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=1, help="repeated runs (default 1: a run is long)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--scale", type=float, default=1.0,
-                    help="image sides x scale, cloud x scale^2 (smoke tests; 1 = paper size)")
+    ap.add_argument(
+        "--scale",
+        type=float,
+        default=1.0,
+        help="image sides x scale, cloud x scale^2 (smoke tests; 1 = paper size)",
+    )
     ap.add_argument("--n-frames", type=int, default=None, help="fewer frames (smoke tests)")
-    ap.add_argument("--cache", type=Path, default=None,
-                    help="scene cache (default $TLV_BENCH_CACHE or ~/.cache/timelapse-velocity/bench)")
-    ap.add_argument("--workdir", type=Path, default=None,
-                    help="where the fresh copies run (default: a temporary folder, removed)")
+    ap.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        help="scene cache (default $TLV_BENCH_CACHE or ~/.cache/timelapse-velocity/bench)",
+    )
+    ap.add_argument(
+        "--workdir",
+        type=Path,
+        default=None,
+        help="where the fresh copies run (default: a temporary folder, removed)",
+    )
     ap.add_argument("--workers", type=int, default=None, help="pass --workers N to the run")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per run")
     ap.add_argument("--generate-only", action="store_true", help="build the cached scene, exit")
@@ -241,12 +306,21 @@ def main(argv=None) -> int:
     la_start = loadavg()
     scene, gen = ensure_scene(a.seed, a.scale, a.n_frames, a.cache or cache_root())
     info = scene_info(scene)
-    result = {"scene": {"folder": str(scene), **info, **{k: gen[k] for k in
-                                                          ("generated", "generate_s", "key")}},
-              "cpu_count": os.cpu_count(), "loadavg_start": la_start,
-              "env": {k: os.environ.get(k) for k in ("MALLOC_MMAP_THRESHOLD_",
-                                                     "MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")},
-              "target_wall_s": TARGET_WALL_S, "runs": []}
+    result = {
+        "scene": {
+            "folder": str(scene),
+            **info,
+            **{k: gen[k] for k in ("generated", "generate_s", "key")},
+        },
+        "cpu_count": os.cpu_count(),
+        "loadavg_start": la_start,
+        "env": {
+            k: os.environ.get(k)
+            for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")
+        },
+        "target_wall_s": TARGET_WALL_S,
+        "runs": [],
+    }
     if a.generate_only:
         print(json.dumps(result, indent=1))
         return 0
@@ -264,8 +338,10 @@ def main(argv=None) -> int:
             if r["rc"] == 0:
                 r["batches"] = batches(toml)
                 r["accuracy"] = accuracy(toml.parent, out_dir)
-            log(f"run {i + 1}: rc {r['rc']}, wall {r['wall_s']} s, cpu {r['cpu_s']} s, "
-                f"peak RSS {r['peak_rss_mb']} MiB, stages {r['stage_seconds']}")
+            log(
+                f"run {i + 1}: rc {r['rc']}, wall {r['wall_s']} s, cpu {r['cpu_s']} s, "
+                f"peak RSS {r['peak_rss_mb']} MiB, stages {r['stage_seconds']}"
+            )
             result["runs"].append(r)
     ok = [r for r in result["runs"] if r["rc"] == 0]
     if ok:
@@ -275,16 +351,19 @@ def main(argv=None) -> int:
         result["wall_s"] = stats(walls)
         result["cpu_s"] = stats([r["cpu_s"] for r in ok])
         result["peak_rss_mb"] = stats([r["peak_rss_mb"] for r in ok if r["peak_rss_mb"]], "MiB")
-        result["stage_seconds"] = {s: stats([r["stage_seconds"].get(s, 0.0) for r in ok])
-                                   for s in stages}
+        result["stage_seconds"] = {
+            s: stats([r["stage_seconds"].get(s, 0.0) for r in ok]) for s in stages
+        }
         track = statistics.median(r["stage_seconds"].get("track", 0.0) for r in ok)
         total = statistics.median(sum(r["stage_seconds"].values()) for r in ok)
         result["track_share"] = round(track / max(statistics.median(walls), 1e-9), 3)
-        result["wall_outside_track_s"] = round(statistics.median(
-            r["wall_s"] - r["stage_seconds"].get("track", 0.0) for r in ok), 2)
+        result["wall_outside_track_s"] = round(
+            statistics.median(r["wall_s"] - r["stage_seconds"].get("track", 0.0) for r in ok), 2
+        )
         result["stages_sum_s"] = round(total, 2)
-        result["startup_and_overhead_s"] = round(statistics.median(
-            r["wall_s"] - sum(r["stage_seconds"].values()) for r in ok), 2)
+        result["startup_and_overhead_s"] = round(
+            statistics.median(r["wall_s"] - sum(r["stage_seconds"].values()) for r in ok), 2
+        )
         result["accuracy"] = med.get("accuracy")
         result["batches"] = med.get("batches")
         result["loadavg"] = med["loadavg_before"]
@@ -294,8 +373,9 @@ def main(argv=None) -> int:
             log(f"warning: the package's sources changed during the runs ({sorted(codes)})")
         result["pass_time"] = result["wall_s"]["median"] <= TARGET_WALL_S
         result["pass_accuracy"] = all(r.get("accuracy", {}).get("pass", False) for r in ok)
-        result["pass"] = bool(result["pass_time"] and result["pass_accuracy"]
-                              and len(ok) == len(result["runs"]))
+        result["pass"] = bool(
+            result["pass_time"] and result["pass_accuracy"] and len(ok) == len(result["runs"])
+        )
     else:
         result["error"] = f"no run succeeded: {result['runs'][-1] if result['runs'] else 'none'}"
         result["pass"] = False

@@ -11,6 +11,7 @@ frames (the memory of all S feature maps and of the S uint8 frames is still allo
 
     .venv/bin/python benchmarks/bench_pips2.py --sizes 1024x768 2048x1536 --iters 2
 """
+
 from __future__ import annotations
 
 import argparse
@@ -58,7 +59,12 @@ def child(cfg: dict) -> dict:
     enc_pf = enc_wall / k
     ref_pi = ref_wall / iters
     return {
-        "width": w, "height": h, "S": s, "N": n, "iters_run": iters, "frames_encoded": k,
+        "width": w,
+        "height": h,
+        "S": s,
+        "N": n,
+        "iters_run": iters,
+        "frames_encoded": k,
         "threads": torch.get_num_threads(),
         "encoder_s_per_frame": round(enc_pf, 3),
         "encoder_cpu_s_per_frame": round(enc_cpu / k, 3),
@@ -78,7 +84,9 @@ def main(argv=None) -> int:
     ap.add_argument("--S", type=int, default=19)
     ap.add_argument("--N", type=int, default=2025)
     ap.add_argument("--iters", type=int, default=16)
-    ap.add_argument("--enc-frames", type=int, default=None, help="encode only K frames and extrapolate")
+    ap.add_argument(
+        "--enc-frames", type=int, default=None, help="encode only K frames and extrapolate"
+    )
     ap.add_argument("--chunk-frames", type=int, default=None)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--child", help=argparse.SUPPRESS)
@@ -89,10 +97,19 @@ def main(argv=None) -> int:
     results = []
     for size in a.sizes:
         w, h = (int(v) for v in size.lower().split("x"))
-        cfg = dict(width=w, height=h, S=a.S, N=a.N, iters=a.iters, enc_frames=a.enc_frames,
-                   chunk_frames=a.chunk_frames, threads=a.threads)
-        proc = subprocess.run([sys.executable, __file__, "--child", json.dumps(cfg)],
-                              capture_output=True, text=True)
+        cfg = dict(
+            width=w,
+            height=h,
+            S=a.S,
+            N=a.N,
+            iters=a.iters,
+            enc_frames=a.enc_frames,
+            chunk_frames=a.chunk_frames,
+            threads=a.threads,
+        )
+        proc = subprocess.run(
+            [sys.executable, __file__, "--child", json.dumps(cfg)], capture_output=True, text=True
+        )
         if proc.returncode != 0:
             results.append({"size": size, "error": proc.stderr.strip().splitlines()[-1:]})
         else:

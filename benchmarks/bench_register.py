@@ -12,6 +12,7 @@ cloud projected by the registered vs the true camera: median / p90 px; target <=
 Target (issue 16): LightGlue <= 60 s per 1024x768 frame on the 2-core machine. JSON lines on
 stdout, the 1-min load average with each line (the machine may be shared).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,18 +47,23 @@ def run_one(scene: Path, matcher: str) -> dict:
     truth = Camera.load_json(scene / "truth" / "camera.json")
     image = np.asarray(Image.open(sorted((scene / "images").glob("*.jpg"))[0]).convert("RGB"))
     cfg = tomllib.loads((scene / "project.toml").read_text())["camera"]
-    approx = Camera.from_pose(image.shape[1], image.shape[0], cfg["position"], cfg["azimuth_deg"],
-                              cfg["pitch_deg"], cfg.get("roll_deg", 0.0),
-                              focal_length_mm=cfg["focal_length_mm"],
-                              pixel_size_um=cfg["pixel_size_um"])
+    approx = Camera.from_pose(
+        image.shape[1],
+        image.shape[0],
+        cfg["position"],
+        cfg["azimuth_deg"],
+        cfg["pitch_deg"],
+        cfg.get("roll_deg", 0.0),
+        focal_length_mm=cfg["focal_length_mm"],
+        pixel_size_um=cfg["pixel_size_um"],
+    )
     cloud = read_pointcloud(scene / "uav_2022.laz")
     mask = np.ones(image.shape[:2], bool)
     mask[:20] = False  # burnt-in banner
     out = {"scene": scene.name, "matcher": matcher, "load_1min": os.getloadavg()[0]}
     t0 = time.perf_counter()
     try:
-        res = register_camera(image, cloud, approx, RegistrationOptions(matcher=matcher),
-                              mask=mask)
+        res = register_camera(image, cloud, approx, RegistrationOptions(matcher=matcher), mask=mask)
     except RegistrationError as exc:
         out.update(seconds=round(time.perf_counter() - t0, 1), error=str(exc)[:300])
         return out
@@ -67,12 +73,15 @@ def run_one(scene: Path, matcher: str) -> dict:
     pt, _ = truth.project(xyz)
     pr, _ = res.camera.project(xyz)
     e = np.linalg.norm(pt - pr, axis=1)[truth.in_image(pt)]
-    out.update(iterations=len(res.iterations),
-               iteration_seconds=[round(i["seconds"], 1) for i in res.iterations],
-               truth_median_px=round(float(np.median(e)), 3),
-               truth_p90_px=round(float(np.percentile(e, 90)), 3),
-               heldout_px={k: round(v, 3) for k, v in res.heldout_px.items()},
-               converged=res.converged, warnings=res.warnings)
+    out.update(
+        iterations=len(res.iterations),
+        iteration_seconds=[round(i["seconds"], 1) for i in res.iterations],
+        truth_median_px=round(float(np.median(e)), 3),
+        truth_p90_px=round(float(np.percentile(e, 90)), 3),
+        heldout_px={k: round(v, 3) for k, v in res.heldout_px.items()},
+        converged=res.converged,
+        warnings=res.warnings,
+    )
     return out
 
 
@@ -80,8 +89,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[11, 23])
     ap.add_argument("--matchers", nargs="+", default=["lightglue", "sift", "xfeat"])
-    ap.add_argument("--cache", type=Path, default=Path(os.environ.get(
-        "TLV_BENCH_CACHE", Path.home() / ".cache" / "timelapse-velocity" / "bench")) / "register")
+    ap.add_argument(
+        "--cache",
+        type=Path,
+        default=Path(
+            os.environ.get(
+                "TLV_BENCH_CACHE", Path.home() / ".cache" / "timelapse-velocity" / "bench"
+            )
+        )
+        / "register",
+    )
     args = ap.parse_args(argv)
     args.cache.mkdir(parents=True, exist_ok=True)
     for seed in args.seeds:

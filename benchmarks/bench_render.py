@@ -7,6 +7,7 @@ and after (the machine may be shared: compare CPU and wall time).
 
     python benchmarks/bench_render.py [--points 1 10 30] [--repeats 3] [--bp-points 2]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,8 +25,8 @@ def make_cloud(n: int, seed: int = 0):
 
     rng = np.random.default_rng(seed)
     E0, N0 = 2628620.0, 1104520.0
-    s = rng.uniform(200.0, 800.0, n)           # along the view (m)
-    t = rng.uniform(-0.55, 0.55, n) * s        # across (m), fills the horizontal field
+    s = rng.uniform(200.0, 800.0, n)  # along the view (m)
+    t = rng.uniform(-0.55, 0.55, n) * s  # across (m), fills the horizontal field
     h = 2800.0 - 40.0 + 0.45 * (s - 200.0) + 3.0 * np.sin(t / 7.0) * np.cos(s / 11.0)
     xyz = np.column_stack([E0 + t, N0 + s, h])
     g = (128 + 60 * np.sin(t * 1.7) * np.cos(s * 1.3) + rng.normal(0, 20, n)).clip(0, 255)
@@ -37,8 +38,16 @@ def make_cloud(n: int, seed: int = 0):
 def make_camera():
     from timelapse_velocity.camera import Camera
 
-    return Camera.from_pose(2048, 1536, [2628620.0, 1104520.0, 2800.0], 0.0, 8.0, 0.0,
-                            focal_px=1600.0, dist=[-0.05, 0.01, 0, 0, 0])
+    return Camera.from_pose(
+        2048,
+        1536,
+        [2628620.0, 1104520.0, 2800.0],
+        0.0,
+        8.0,
+        0.0,
+        focal_px=1600.0,
+        dist=[-0.05, 0.01, 0, 0, 0],
+    )
 
 
 def timed(fn, repeats):
@@ -49,9 +58,13 @@ def timed(fn, repeats):
         walls.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
     i = int(np.argsort(walls)[len(walls) // 2])
-    return {"wall_s_median": round(walls[i], 3), "wall_s_min": round(min(walls), 3),
-            "wall_s_max": round(max(walls), 3), "cpu_s_of_median": round(cpus[i], 3),
-            "repeats": repeats}, out
+    return {
+        "wall_s_median": round(walls[i], 3),
+        "wall_s_min": round(min(walls), 3),
+        "wall_s_max": round(max(walls), 3),
+        "cpu_s_of_median": round(cpus[i], 3),
+        "repeats": repeats,
+    }, out
 
 
 def main(argv=None) -> int:
@@ -59,24 +72,36 @@ def main(argv=None) -> int:
     from timelapse_velocity.render import render
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--points", type=float, nargs="+", default=[1, 10, 30],
-                    help="cloud sizes in millions")
+    ap.add_argument(
+        "--points", type=float, nargs="+", default=[1, 10, 30], help="cloud sizes in millions"
+    )
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--bp-points", type=float, default=2.0, help="millions of pixels")
     a = ap.parse_args(argv)
     cam = make_camera()
-    out = {"benchmark": "render + backproject", "image": [cam.width, cam.height],
-           "python": platform.python_version(), "numpy": np.__version__,
-           "cpu_count": os.cpu_count(), "cases": []}
+    out = {
+        "benchmark": "render + backproject",
+        "image": [cam.width, cam.height],
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "cpu_count": os.cpu_count(),
+        "cases": [],
+    }
     rendering = None
     for m in a.points:
         n = int(m * 1e6)
         cloud, spacing = make_cloud(n)
         load0 = os.getloadavg()
         res, r = timed(lambda c=cloud, s=spacing: render(c, cam, spacing_m=s), a.repeats)
-        res.update({"case": "render", "points": n, "valid_px": int(r.valid.sum()),
-                    "loadavg_before": [round(v, 2) for v in load0],
-                    "loadavg_after": [round(v, 2) for v in os.getloadavg()]})
+        res.update(
+            {
+                "case": "render",
+                "points": n,
+                "valid_px": int(r.valid.sum()),
+                "loadavg_before": [round(v, 2) for v in load0],
+                "loadavg_after": [round(v, 2) for v in os.getloadavg()],
+            }
+        )
         out["cases"].append(res)
         if m == 10 or rendering is None:
             rendering = r
@@ -89,10 +114,16 @@ def main(argv=None) -> int:
     px = np.column_stack([vx[pick], vy[pick]]) + rng.uniform(-0.5, 0.5, (nb, 2))
     load0 = os.getloadavg()
     res, df = timed(lambda: backproject(cam, rendering, px, rmse_px=0.5), a.repeats)
-    res.update({"case": "backproject", "pixels": nb, "valid": int(df["valid"].sum()),
-                "points_per_s": round(nb / res["wall_s_median"]),
-                "loadavg_before": [round(v, 2) for v in load0],
-                "loadavg_after": [round(v, 2) for v in os.getloadavg()]})
+    res.update(
+        {
+            "case": "backproject",
+            "pixels": nb,
+            "valid": int(df["valid"].sum()),
+            "points_per_s": round(nb / res["wall_s_median"]),
+            "loadavg_before": [round(v, 2) for v in load0],
+            "loadavg_after": [round(v, 2) for v in os.getloadavg()],
+        }
+    )
     out["cases"].append(res)
     print(json.dumps(out, indent=2))
     return 0

@@ -13,6 +13,7 @@ camera, several seeds: centre / focal error and their spread.
 
 Prints one JSON object; the machine may be shared (load average included).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,28 +40,33 @@ def synthetic(seeds):
             sc = outlier_scene(seed)
             approx = approximate_camera(sc.camera, seed) if with_approx else None
             t0 = time.perf_counter()
-            res = resect(sc.px, sc.xyz, approx, width=sc.camera.width,
-                         height=sc.camera.height, seed=seed)
+            res = resect(
+                sc.px, sc.xyz, approx, width=sc.camera.width, height=sc.camera.height, seed=seed
+            )
             dt = time.perf_counter() - t0
             X = sc.xyz[sc.inlier]
             e = np.linalg.norm(res.camera.project(X)[0] - sc.camera.project(X)[0], axis=1)
-            rows.append({
-                "seed": seed, "approx": with_approx, "size": [sc.camera.width, sc.camera.height],
-                "focal_true_px": round(sc.camera.focal_px, 1),
-                "rms_px": round(float(np.sqrt(np.mean(e ** 2))), 3),
-                "p95_px": round(float(np.percentile(e, 95)), 3),
-                "recall": round(float(np.mean(res.inliers[sc.inlier])), 4),
-                "precision": round(float(np.mean(sc.inlier[res.inliers])), 4),
-                "focal_err_rel": float(f"{res.camera.focal_px / sc.camera.focal_px - 1:.2e}"),
-                "centre_err_m": round(float(np.linalg.norm(res.camera.C - sc.camera.C)), 3),
-                "seconds": round(dt, 2)})
+            rows.append(
+                {
+                    "seed": seed,
+                    "approx": with_approx,
+                    "size": [sc.camera.width, sc.camera.height],
+                    "focal_true_px": round(sc.camera.focal_px, 1),
+                    "rms_px": round(float(np.sqrt(np.mean(e**2))), 3),
+                    "p95_px": round(float(np.percentile(e, 95)), 3),
+                    "recall": round(float(np.mean(res.inliers[sc.inlier])), 4),
+                    "precision": round(float(np.mean(sc.inlier[res.inliers])), 4),
+                    "focal_err_rel": float(f"{res.camera.focal_px / sc.camera.focal_px - 1:.2e}"),
+                    "centre_err_m": round(float(np.linalg.norm(res.camera.C - sc.camera.C)), 3),
+                    "seconds": round(dt, 2),
+                }
+            )
     return rows
 
 
 def real(n_seeds):
     import pytest
-
-    from test_resection_ransac import WCAM04_CENTRE, WCAM04_FOCAL_PX, wcam04_pairs_mostly_wrong
+    from test_resection_ransac import WCAM04_CENTRE, wcam04_pairs_mostly_wrong
 
     from timelapse_velocity.registration import resect
 
@@ -72,16 +78,25 @@ def real(n_seeds):
     for seed in range(n_seeds):
         t0 = time.perf_counter()
         res = resect(px, xyz, None, width=2048, height=1536, ransac_px=2.0, seed=seed)
-        out.append({"seed": seed, "centre": res.camera.C.round(4).tolist(),
-                    "centre_err_m": round(float(np.linalg.norm(res.camera.C - WCAM04_CENTRE)), 3),
-                    "focal_px": round(res.camera.focal_px, 3),
-                    "inlier_share": round(float(res.inliers.mean()), 4),
-                    "rmse_px": round(res.rmse_px, 3),
-                    "seconds": round(time.perf_counter() - t0, 2)})
+        out.append(
+            {
+                "seed": seed,
+                "centre": res.camera.C.round(4).tolist(),
+                "centre_err_m": round(float(np.linalg.norm(res.camera.C - WCAM04_CENTRE)), 3),
+                "focal_px": round(res.camera.focal_px, 3),
+                "inlier_share": round(float(res.inliers.mean()), 4),
+                "rmse_px": round(res.rmse_px, 3),
+                "seconds": round(time.perf_counter() - t0, 2),
+            }
+        )
     C = np.array([r["centre"] for r in out])
     f = np.array([r["focal_px"] for r in out])
-    return {"pairs": len(px), "runs": out,
-            "centre_spread_m": float(np.ptp(C, axis=0).max()), "focal_spread_px": float(np.ptp(f))}
+    return {
+        "pairs": len(px),
+        "runs": out,
+        "centre_spread_m": float(np.ptp(C, axis=0).max()),
+        "focal_spread_px": float(np.ptp(f)),
+    }
 
 
 def main():
@@ -96,10 +111,13 @@ def main():
         seeds = [int(s) for s in a.seeds.split(",")]
     load0 = os.getloadavg()
     rows = synthetic(seeds)
-    result = {"synthetic": rows,
-              "synthetic_worst_rms_px": max(r["rms_px"] for r in rows),
-              "synthetic_min_recall": min(r["recall"] for r in rows),
-              "real_wcam04": real(a.real_seeds), "loadavg": [load0, os.getloadavg()]}
+    result = {
+        "synthetic": rows,
+        "synthetic_worst_rms_px": max(r["rms_px"] for r in rows),
+        "synthetic_min_recall": min(r["recall"] for r in rows),
+        "real_wcam04": real(a.real_seeds),
+        "loadavg": [load0, os.getloadavg()],
+    }
     print(json.dumps(result, indent=1))
 
 

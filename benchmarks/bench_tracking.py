@@ -19,6 +19,7 @@ machine may be shared):
 
     .venv/bin/python benchmarks/bench_tracking.py --threads 2 --out /tmp/bench_tracking.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,8 +40,11 @@ def _clock():
 
 def _since(t):
     w, c = _clock()
-    return {"wall_s": round(w - t[0], 3), "cpu_s": round(c - t[1], 3),
-            "loadavg": [round(x, 2) for x in os.getloadavg()]}
+    return {
+        "wall_s": round(w - t[0], 3),
+        "cpu_s": round(c - t[1], 3),
+        "loadavg": [round(x, 2) for x in os.getloadavg()],
+    }
 
 
 def _frames(n: int):
@@ -84,7 +88,7 @@ def long_run(paths, queries, n_frames: int, batch: int, workers: int, repeats: i
     seq = _pingpong(paths, n_frames)
 
     def decode_floor():
-        time.sleep(2.0)       # after a run on both cores the clock is lower for a while
+        time.sleep(2.0)  # after a run on both cores the clock is lower for a while
         t = _clock()
         for p in seq:
             read_image(p, gray=True)
@@ -94,16 +98,25 @@ def long_run(paths, queries, n_frames: int, batch: int, workers: int, repeats: i
     n = len(queries)
     jobs = []
     for b, (s0, s1) in enumerate(batch_ranges(n_frames, batch, overlap=1)):
-        jobs.append(TrackBatch(
-            index=b, paths=[str(p) for p in seq[s0:s1]],
-            frames=pd.DataFrame({"frame": np.arange(s0, s1), "time": times[s0:s1]}),
-            H=np.repeat(np.eye(3)[None], s1 - s0, axis=0), h_ok=np.ones(s1 - s0, bool),
-            groups=[("grid", [""] * n, queries)], grid_zone=np.full(n, "stable"),
-            stable=np.ones(n, bool)))
+        jobs.append(
+            TrackBatch(
+                index=b,
+                paths=[str(p) for p in seq[s0:s1]],
+                frames=pd.DataFrame({"frame": np.arange(s0, s1), "time": times[s0:s1]}),
+                H=np.repeat(np.eye(3)[None], s1 - s0, axis=0),
+                h_ok=np.ones(s1 - s0, bool),
+                groups=[("grid", [""] * n, queries)],
+                grid_zone=np.full(n, "stable"),
+                stable=np.ones(n, bool),
+            )
+        )
     default = auto_threads(1)
-    modes = (("serial", 1, 1), (f"threads_{default}", 1, default),
-             (f"processes_{workers}", workers, 1))
-    decode_floor()                        # files in the page cache
+    modes = (
+        ("serial", 1, 1),
+        (f"threads_{default}", 1, default),
+        (f"processes_{workers}", workers, 1),
+    )
+    decode_floor()  # files in the page cache
     floors, done = [decode_floor()], []
     for _ in range(repeats):
         for label, k, th in modes:
@@ -111,35 +124,54 @@ def long_run(paths, queries, n_frames: int, batch: int, workers: int, repeats: i
             parts = map_batches(track_batch, jobs, workers=k, threads=th)
             r = _since(t)
             floors.append(decode_floor())
-            done.append((label, {**r, "rows": sum(len(p) for p in parts),
-                                 "valid": float(np.mean([p["valid"].mean() for p in parts]))}))
+            done.append(
+                (
+                    label,
+                    {
+                        **r,
+                        "rows": sum(len(p) for p in parts),
+                        "valid": float(np.mean([p["valid"].mean() for p in parts])),
+                    },
+                )
+            )
     runs = {label: [] for label, _, _ in modes}
     for i, (label, r) in enumerate(done):
         # the floor at the time of the run: the mean of the floors just before and after it
         f = 0.5 * (floors[i]["wall_s"] + floors[i + 1]["wall_s"])
         runs[label].append({**r, "floor_s": round(f, 3), "ratio": r["wall_s"] / f})
     fw = [f["wall_s"] for f in floors]
-    out = {"decode_floor_400": {"wall_s": round(float(np.median(fw)), 3),
-                                "cpu_s": round(float(np.median([f["cpu_s"] for f in floors])), 3),
-                                "loadavg": floors[-1]["loadavg"], "frames": n_frames,
-                                "runs": len(floors), "all_wall_s": fw,
-                                "how": "frames.read_image(gray=True), one thread, each frame "
-                                       "once; measured before the first run and after each "
-                                       "run, 2 s after the last work; a run's floor is the mean "
-                                       "of the two around it"}}
+    out = {
+        "decode_floor_400": {
+            "wall_s": round(float(np.median(fw)), 3),
+            "cpu_s": round(float(np.median([f["cpu_s"] for f in floors])), 3),
+            "loadavg": floors[-1]["loadavg"],
+            "frames": n_frames,
+            "runs": len(floors),
+            "all_wall_s": fw,
+            "how": "frames.read_image(gray=True), one thread, each frame "
+            "once; measured before the first run and after each "
+            "run, 2 s after the last work; a run's floor is the mean "
+            "of the two around it",
+        }
+    }
     for label, k, th in modes:
         rs = runs[label]
         ratios = [round(r["ratio"], 2) for r in rs]
         out[f"track_400_{label}"] = {
             "wall_s": round(float(np.median([r["wall_s"] for r in rs])), 3),
             "cpu_s": round(float(np.median([r["cpu_s"] for r in rs])), 3),
-            "loadavg": rs[-1]["loadavg"], "batches": len(jobs), "rows": rs[-1]["rows"],
+            "loadavg": rs[-1]["loadavg"],
+            "batches": len(jobs),
+            "rows": rs[-1]["rows"],
             "valid_fraction": round(rs[-1]["valid"], 3),
             "ratio_to_floor": round(float(np.median([r["ratio"] for r in rs])), 2),
-            "all_ratios": ratios, "all_wall_s": [r["wall_s"] for r in rs],
-            "floors_s": [r["floor_s"] for r in rs], "target_ratio": 2.0,
+            "all_ratios": ratios,
+            "all_wall_s": [r["wall_s"] for r in rs],
+            "floors_s": [r["floor_s"] for r in rs],
+            "target_ratio": 2.0,
             "pipeline_default": th == default and k == 1,
-            "cpu_note": "cpu_s counts this process only" if k > 1 else ""}
+            "cpu_note": "cpu_s counts this process only" if k > 1 else "",
+        }
     return out
 
 
@@ -153,13 +185,16 @@ def main(argv=None) -> int:
     ap.add_argument("--no-stabilize", action="store_true")
     ap.add_argument("--run-frames", type=int, default=400, help="frames of the long run (0: skip)")
     ap.add_argument("--workers", type=int, default=2, help="local processes of the long run")
-    ap.add_argument("--run-repeats", type=int, default=5,
-                    help="rounds of the long run's modes (a floor after every run)")
+    ap.add_argument(
+        "--run-repeats",
+        type=int,
+        default=5,
+        help="rounds of the long run's modes (a floor after every run)",
+    )
     ap.add_argument("--out", type=Path)
     a = ap.parse_args(argv)
 
     import cv2
-    import numpy as np
 
     from timelapse_velocity.tracking import default_mask, grid_queries, make_tracker
 
@@ -169,8 +204,13 @@ def main(argv=None) -> int:
         print(f"no frames found under {REAL} or {SAMPLE}", file=sys.stderr)
         return 2
     source = "wcam04 real frames" if up == 1 else "sample frames upscaled x2"
-    result = {"source": source, "threads": a.threads, "cpu_count": os.cpu_count(),
-              "points": a.points, "frames": len(paths)}
+    result = {
+        "source": source,
+        "threads": a.threads,
+        "cpu_count": os.cpu_count(),
+        "points": a.points,
+        "frames": len(paths),
+    }
 
     # JPEG decode floor (grey decode, as the tracking stage reads frames)
     t = _clock()
@@ -179,8 +219,12 @@ def main(argv=None) -> int:
     dec = _since(t)
     n_dec = a.repeat * len(paths)
     per = dec["wall_s"] / n_dec
-    result["decode_per_frame"] = {**dec, "n_decoded": n_dec, "wall_s_per_frame": round(per, 4),
-                                  "cpu_s_per_frame": round(dec["cpu_s"] / n_dec, 4)}
+    result["decode_per_frame"] = {
+        **dec,
+        "n_decoded": n_dec,
+        "wall_s_per_frame": round(per, 4),
+        "cpu_s_per_frame": round(dec["cpu_s"] / n_dec, 4),
+    }
     frames = [_read(p, up) for p in paths]
     h, w = frames[0].shape
     result["size"] = f"{w}x{h}"
@@ -203,7 +247,8 @@ def main(argv=None) -> int:
     if a.run_frames:
         result.update(long_run(paths, q, a.run_frames, len(frames), a.workers, a.run_repeats))
     result["track_2000x19"]["per_point_frame_us"] = round(
-        1e6 * best["cpu_s"] / (result["points"] * (len(frames) - 1)), 2)
+        1e6 * best["cpu_s"] / (result["points"] * (len(frames) - 1)), 2
+    )
 
     if not a.no_stabilize:
         from timelapse_velocity.stabilize import estimate_homographies

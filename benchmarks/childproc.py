@@ -1,4 +1,5 @@
 """Run one child process of a benchmark and measure it (shared by the bench scripts)."""
+
 from __future__ import annotations
 
 import os
@@ -31,5 +32,9 @@ def run_timed(cmd: list[str], timeout: float, cwd: Path) -> dict:
         wall = time.perf_counter() - t0
         err.seek(0)
         tail = err.read().decode(errors="replace")[-600:]
-    return {"rc": "timeout" if timed_out else os.waitstatus_to_exitcode(status),
-            "wall_s": round(wall, 3), "rusage": ru, "stderr_tail": tail}
+    return {
+        "rc": "timeout" if timed_out else os.waitstatus_to_exitcode(status),
+        "wall_s": round(wall, 3),
+        "rusage": ru,
+        "stderr_tail": tail,
+    }

@@ -31,6 +31,7 @@ when it was taken — on a shared machine the numbers are pessimistic):
     .venv/bin/python benchmarks/run_benchmarks.py --only paper_run --merge   # keep the rest
     .venv/bin/python benchmarks/run_benchmarks.py --only scenes --quick --merge  # not by default
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,8 +53,19 @@ HERE = Path(__file__).resolve().parent
 SAMPLE = ROOT / "sample_data"
 #: run order: the subprocess benchmarks first, while this process is still small (a child's
 #: ru_maxrss starts at the parent's RSS at fork time; bench_tracking/bench_pips2 report it)
-SECTIONS = ("scan", "tracking", "pips2", "scaling", "end_to_end", "paper_run", "scenes",
-            "registration", "dask", "render", "backproject")
+SECTIONS = (
+    "scan",
+    "tracking",
+    "pips2",
+    "scaling",
+    "end_to_end",
+    "paper_run",
+    "scenes",
+    "registration",
+    "dask",
+    "render",
+    "backproject",
+)
 #: sections run only when named in --only (hours: the scene family with LightGlue)
 ON_REQUEST = ("scenes",)
 
@@ -83,9 +95,14 @@ def peak_rss_mb() -> float:
 
 def stats(values: list[float], unit: str = "s") -> dict:
     """Median, min, max of repeated measurements."""
-    return {"median": round(statistics.median(values), 4), "min": round(min(values), 4),
-            "max": round(max(values), 4), "runs": len(values), "unit": unit,
-            "values": [round(v, 4) for v in values]}
+    return {
+        "median": round(statistics.median(values), 4),
+        "min": round(min(values), 4),
+        "max": round(max(values), 4),
+        "runs": len(values),
+        "unit": unit,
+        "values": [round(v, 4) for v in values],
+    }
 
 
 def timed(fn, repeats: int, setup=None) -> tuple[dict, list]:
@@ -107,15 +124,17 @@ def timed(fn, repeats: int, setup=None) -> tuple[dict, list]:
 def run_child(args: list[str], timeout: float) -> tuple[dict | None, dict]:
     """Run a subprocess -> (its JSON stdout or None, {wall_s, maxrss_mb, rc, stderr_tail})."""
     t0 = time.perf_counter()
-    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         cwd=ROOT)
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     try:
         out, err = p.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
         p.kill()
         out, err = p.communicate()
-        return None, {"rc": "timeout", "wall_s": round(time.perf_counter() - t0, 2),
-                      "stderr_tail": (err or "")[-500:]}
+        return None, {
+            "rc": "timeout",
+            "wall_s": round(time.perf_counter() - t0, 2),
+            "stderr_tail": (err or "")[-500:],
+        }
     wall = time.perf_counter() - t0
     info = {"rc": p.returncode, "wall_s": round(wall, 3), "stderr_tail": (err or "")[-500:]}
     try:
@@ -133,8 +152,12 @@ def run_measured(args: list[str], timeout: float) -> dict:
     if r["rc"] == "timeout":
         return {"rc": "timeout", "wall_s": round(r["wall_s"], 2)}
     ru = r["rusage"]
-    return {"rc": r["rc"], "wall_s": r["wall_s"], "cpu_s": round(ru.ru_utime + ru.ru_stime, 2),
-            "stderr_tail": r["stderr_tail"][-500:]}
+    return {
+        "rc": r["rc"],
+        "wall_s": r["wall_s"],
+        "cpu_s": round(ru.ru_utime + ru.ru_stime, 2),
+        "stderr_tail": r["stderr_tail"][-500:],
+    }
 
 
 def scene_copy(dest: Path) -> Path:
@@ -156,7 +179,9 @@ def bench_scan(cfg, tmp: Path) -> dict:
     d.mkdir()
     t0 = dt.datetime(2015, 1, 1, 0, 5, 3)
     for i in range(n):
-        name = (t0 + dt.timedelta(minutes=105 * i)).strftime("m%y%m%d%H%M%S") + f"{i % 1000:03d}.jpg"
+        name = (t0 + dt.timedelta(minutes=105 * i)).strftime(
+            "m%y%m%d%H%M%S"
+        ) + f"{i % 1000:03d}.jpg"
         os.close(os.open(d / name, os.O_CREAT | os.O_WRONLY, 0o644))
 
     def once():
@@ -167,8 +192,14 @@ def bench_scan(cfg, tmp: Path) -> dict:
 
     s, out = timed(once, cfg["repeats"])
     shutil.rmtree(d)
-    return {"files": n, "parsed": out[0][0], "selected_weekly": out[0][1], "seconds": s,
-            "target_s": 10.0, "pass": s["median"] <= 10.0}
+    return {
+        "files": n,
+        "parsed": out[0][0],
+        "selected_weekly": out[0][1],
+        "seconds": s,
+        "target_s": 10.0,
+        "pass": s["median"] <= 10.0,
+    }
 
 
 def synthetic_cloud(n: int, seed: int = 0):
@@ -189,22 +220,35 @@ def synthetic_cloud(n: int, seed: int = 0):
 def bench_camera(width=2048, height=1536):
     from timelapse_velocity.camera import Camera
 
-    return Camera.from_pose(width, height, [2628000.0, 1104000.0, 150.0], 0.0, -20.0, 0.0,
-                            focal_px=1800.0 * width / 2048)
+    return Camera.from_pose(
+        width,
+        height,
+        [2628000.0, 1104000.0, 150.0],
+        0.0,
+        -20.0,
+        0.0,
+        focal_px=1800.0 * width / 2048,
+    )
 
 
 def bench_render(cfg, tmp: Path) -> dict:
     from timelapse_velocity.render import render
 
     cam = bench_camera()
-    res = {"size": "2048x1536", "note": "cloud.spacing() computed once before timing (cached "
-           "on the cloud, as across registration iterations)"}
+    res = {
+        "size": "2048x1536",
+        "note": "cloud.spacing() computed once before timing (cached "
+        "on the cloud, as across registration iterations)",
+    }
     for millions in cfg["render_millions"]:
         cloud = synthetic_cloud(int(millions * 1e6))
         cloud.spacing()
         reps = cfg["repeats"] if millions <= 10 else max(1, cfg["repeats"] - 1)
         s, out = timed(lambda c=cloud: render(c, cam), reps)
-        res[f"{millions:g}M"] = {"seconds": s, "valid_fraction": round(float(out[0].valid.mean()), 3)}
+        res[f"{millions:g}M"] = {
+            "seconds": s,
+            "valid_fraction": round(float(out[0].valid.mean()), 3),
+        }
         del cloud, out
     if "10M" in res:
         res["target_10M_s"] = 3.0
@@ -224,14 +268,20 @@ def bench_backproject(cfg, tmp: Path) -> dict:
     rng = np.random.default_rng(1)
     iy, ix = np.nonzero(rendering.valid)
     k = rng.choice(len(ix), cfg["bp_points"], replace=True)
-    px = np.column_stack([ix[k] + rng.uniform(-0.5, 0.5, len(k)),
-                          iy[k] + rng.uniform(-0.5, 0.5, len(k))])
+    px = np.column_stack(
+        [ix[k] + rng.uniform(-0.5, 0.5, len(k)), iy[k] + rng.uniform(-0.5, 0.5, len(k))]
+    )
     backproject(cam, rendering, px[:1000])  # warm-up (view maps)
     s, out = timed(lambda: backproject(cam, rendering, px), cfg["repeats"])
     rate = [len(px) / t for t in s["values"]]
-    return {"points": len(px), "seconds": s, "points_per_s": stats(rate, "points/s"),
-            "valid_fraction": round(float(out[0]["valid"].mean()), 3),
-            "target_points_per_s": 2e6, "pass": statistics.median(rate) >= 2e6}
+    return {
+        "points": len(px),
+        "seconds": s,
+        "points_per_s": stats(rate, "points/s"),
+        "valid_fraction": round(float(out[0]["valid"].mean()), 3),
+        "target_points_per_s": 2e6,
+        "pass": statistics.median(rate) >= 2e6,
+    }
 
 
 def _scene_ctx(toml: Path, until: str = "frames"):
@@ -259,27 +309,34 @@ def bench_registration(cfg, tmp: Path, scene: Path | None) -> dict:
     cloud.spacing()
     approx = approximate_camera(ctx.project, image.shape[1], image.shape[0])
     options = ctx.project.registration.options(ctx.project.camera.distortion).replace(
-        matcher="sift", iterations=1)
+        matcher="sift", iterations=1
+    )
 
     def once():
         return register_camera(image, cloud, approx, options, mask=mask)
 
     s, out = timed(once, cfg["reg_repeats"])
     r = out[0]
-    return {"image": f"{image.shape[1]}x{image.shape[0]}", "cloud_points": int(len(cloud.xyz)),
-            "matcher": "sift", "seconds_per_iteration": s,
-            "rmse_px": round(float(getattr(r, "rmse_px", float("nan"))), 3),
-            "note": "one-iteration register_camera call (render + match + assign + resect)"}
+    return {
+        "image": f"{image.shape[1]}x{image.shape[0]}",
+        "cloud_points": int(len(cloud.xyz)),
+        "matcher": "sift",
+        "seconds_per_iteration": s,
+        "rmse_px": round(float(getattr(r, "rmse_px", float("nan"))), 3),
+        "note": "one-iteration register_camera call (render + match + assign + resect)",
+    }
 
 
 def bench_end_to_end(cfg, tmp: Path) -> tuple[dict, Path]:
     toml = scene_copy(tmp / "e2e_scene")
     peak = tmp / "e2e_peak.txt"
-    code = ("import sys; from pathlib import Path; from timelapse_velocity.cli import main; "
-            "rc = main(sys.argv[2:]); "
-            "hwm = [l for l in Path('/proc/self/status').read_text().splitlines() "
-            "if l.startswith('VmHWM:')]; "
-            "Path(sys.argv[1]).write_text(hwm[0].split()[1] if hwm else ''); sys.exit(rc)")
+    code = (
+        "import sys; from pathlib import Path; from timelapse_velocity.cli import main; "
+        "rc = main(sys.argv[2:]); "
+        "hwm = [l for l in Path('/proc/self/status').read_text().splitlines() "
+        "if l.startswith('VmHWM:')]; "
+        "Path(sys.argv[1]).write_text(hwm[0].split()[1] if hwm else ''); sys.exit(rc)"
+    )
     cmd = [sys.executable, "-c", code, str(peak), "run", str(toml), "-q"]
     la = loadavg()
     r = run_measured(cmd, timeout=cfg["e2e_timeout"])
@@ -288,10 +345,17 @@ def bench_end_to_end(cfg, tmp: Path) -> tuple[dict, Path]:
     states = {}
     for f in sorted((toml.parent / "out" / "work" / "state").glob("*.json")):
         states[f.stem] = json.loads(f.read_text()).get("seconds")
-    return {"scene": "sample_data (21 weekly frames 1024x768, 2000 grid points, sift)",
-            "wall_s": r.get("wall_s"), "maxrss_mb": r.get("maxrss_mb"), "cpu_s": r.get("cpu_s"),
-            "rc": r.get("rc"), "stage_seconds": states, "loadavg": la, "runs": 1,
-            "stderr_tail": r.get("stderr_tail", "")[-300:] if r.get("rc") else ""}, toml
+    return {
+        "scene": "sample_data (21 weekly frames 1024x768, 2000 grid points, sift)",
+        "wall_s": r.get("wall_s"),
+        "maxrss_mb": r.get("maxrss_mb"),
+        "cpu_s": r.get("cpu_s"),
+        "rc": r.get("rc"),
+        "stage_seconds": states,
+        "loadavg": la,
+        "runs": 1,
+        "stderr_tail": r.get("stderr_tail", "")[-300:] if r.get("rc") else "",
+    }, toml
 
 
 def bench_tracking(cfg, tmp: Path) -> dict:
@@ -311,8 +375,16 @@ def bench_paper_run(cfg, tmp: Path) -> dict:
     """benchmarks/bench_paper_run.py in a child (it runs the CLI in a grandchild per run)."""
     script = HERE / "bench_paper_run.py"
     out = tmp / "bench_paper_run.json"
-    args = [sys.executable, str(script), "--runs", str(cfg["paper_runs"]), "--out", str(out),
-            "--workdir", str(tmp / "paper_work")]
+    args = [
+        sys.executable,
+        str(script),
+        "--runs",
+        str(cfg["paper_runs"]),
+        "--out",
+        str(out),
+        "--workdir",
+        str(tmp / "paper_work"),
+    ]
     la = loadavg()
     data, info = run_child(args, timeout=cfg["paper_timeout"])
     if data is None and out.exists():
@@ -330,15 +402,26 @@ def bench_scenes(cfg, tmp: Path) -> dict:
     res = {"loadavg": loadavg()}
     for matcher in cfg["scenes_matchers"]:
         out = tmp / f"scenes_{matcher}.json"
-        args = [sys.executable, str(script), "--matcher", matcher, "--out", str(out),
-                "--workdir", str(tmp / "scenes_work")] + cfg["scenes_args"]
+        args = [
+            sys.executable,
+            str(script),
+            "--matcher",
+            matcher,
+            "--out",
+            str(out),
+            "--workdir",
+            str(tmp / "scenes_work"),
+        ] + cfg["scenes_args"]
         data, info = run_child(args, timeout=cfg["scenes_timeout"])
         if data is None and out.exists():
             data = json.loads(out.read_text())
         shutil.rmtree(tmp / "scenes_work", ignore_errors=True)
         key = matcher + ("_quick" if "--quick" in cfg["scenes_args"] else "")
-        res[key] = data if data is not None else {"error": f"bench_scenes.py gave no result: "
-                                                           f"{json.dumps(info)[:400]}"}
+        res[key] = (
+            data
+            if data is not None
+            else {"error": f"bench_scenes.py gave no result: {json.dumps(info)[:400]}"}
+        )
     return res
 
 
@@ -347,8 +430,9 @@ def bench_pips2(cfg, tmp: Path) -> dict:
     if not script.exists():
         return {"skipped": "benchmarks/bench_pips2.py not present"}
     la = loadavg()
-    data, info = run_child([sys.executable, str(script)] + cfg["pips2_args"],
-                           timeout=cfg["child_timeout"])
+    data, info = run_child(
+        [sys.executable, str(script)] + cfg["pips2_args"], timeout=cfg["child_timeout"]
+    )
     return {"args": cfg["pips2_args"], "loadavg": la, "child": info, "result": data}
 
 
@@ -388,14 +472,21 @@ def scaling_child(folder: str, n: int, points: int, batch: int) -> dict:
     _tracker("klt", {})
     rss0 = peak_rss_mb()
     times = pd.Series(pd.date_range("2020-01-01", periods=n, freq="D", tz="UTC"))
-    jobs = [TrackBatch(index=b, paths=paths[s0:s1],
-                       frames=pd.DataFrame({"frame": np.arange(s0, s1, dtype=np.int32),
-                                            "time": times.iloc[s0:s1].to_numpy()}),
-                       H=np.repeat(np.eye(3)[None], s1 - s0, axis=0), h_ok=np.ones(s1 - s0, bool),
-                       groups=[("grid", [""] * len(grid), grid)],
-                       grid_zone=np.full(len(grid), "unassigned", dtype=object),
-                       stable=np.zeros(len(grid), bool))
-            for b, (s0, s1) in enumerate(batch_ranges(n, batch, overlap=1))]
+    jobs = [
+        TrackBatch(
+            index=b,
+            paths=paths[s0:s1],
+            frames=pd.DataFrame(
+                {"frame": np.arange(s0, s1, dtype=np.int32), "time": times.iloc[s0:s1].to_numpy()}
+            ),
+            H=np.repeat(np.eye(3)[None], s1 - s0, axis=0),
+            h_ok=np.ones(s1 - s0, bool),
+            groups=[("grid", [""] * len(grid), grid)],
+            grid_zone=np.full(len(grid), "unassigned", dtype=object),
+            stable=np.zeros(len(grid), bool),
+        )
+        for b, (s0, s1) in enumerate(batch_ranges(n, batch, overlap=1))
+    ]
     rows, valid = 0, 0
     t0 = time.perf_counter()
     for j in jobs:  # the stage's loop; each batch's rows reduced at once (streaming)
@@ -404,11 +495,17 @@ def scaling_child(folder: str, n: int, points: int, batch: int) -> dict:
         valid += int(part["valid"].sum())
         bytes_per_row = part.memory_usage(deep=True).sum() / max(len(part), 1)
     wall = time.perf_counter() - t0
-    return {"frames": n, "points": int(len(grid)), "batches": len(jobs), "wall_s": round(wall, 3),
-            "rows": rows, "valid_fraction": round(valid / max(rows, 1), 3),
-            "tracks_table_mb": round(rows * bytes_per_row / 2**20, 1),
-            "rss_after_imports_mb": round(rss0, 1),
-            "maxrss_mb": round(peak_rss_mb(), 1)}
+    return {
+        "frames": n,
+        "points": int(len(grid)),
+        "batches": len(jobs),
+        "wall_s": round(wall, 3),
+        "rows": rows,
+        "valid_fraction": round(valid / max(rows, 1), 3),
+        "tracks_table_mb": round(rows * bytes_per_row / 2**20, 1),
+        "rss_after_imports_mb": round(rss0, 1),
+        "maxrss_mb": round(peak_rss_mb(), 1),
+    }
 
 
 def bench_scaling(cfg, tmp: Path) -> dict:
@@ -423,33 +520,48 @@ def bench_scaling(cfg, tmp: Path) -> dict:
     for n in lengths:
         per = []
         for _ in range(cfg["scaling_repeats"]):
-            data, info = run_child([sys.executable, str(Path(__file__).resolve()), "--child-scaling",
-                                    json.dumps({"folder": str(folder), "n": n, "points": 200,
-                                                "batch": 11})], timeout=cfg["child_timeout"])
+            data, info = run_child(
+                [
+                    sys.executable,
+                    str(Path(__file__).resolve()),
+                    "--child-scaling",
+                    json.dumps({"folder": str(folder), "n": n, "points": 200, "batch": 11}),
+                ],
+                timeout=cfg["child_timeout"],
+            )
             if data is None:
                 return {"error": info}
             data["loadavg"] = loadavg()
             per.append(data)
-        runs[str(n)] = {"seconds": stats([p["wall_s"] for p in per]),
-                        "maxrss_mb": stats([p["maxrss_mb"] for p in per], "MiB"),
-                        "seconds_per_frame": round(statistics.median(p["wall_s"] for p in per) / n, 5),
-                        "tracks_table_mb": per[0]["tracks_table_mb"], "rows": per[0]["rows"],
-                        "rss_after_imports_mb": per[0]["rss_after_imports_mb"],
-                        "valid_fraction": per[0]["valid_fraction"], "loadavg": per[0]["loadavg"],
-                        "all_frames_if_held_mb": round(n * SEQ_SIZE[0] * SEQ_SIZE[1] / 2**20, 1)}
+        runs[str(n)] = {
+            "seconds": stats([p["wall_s"] for p in per]),
+            "maxrss_mb": stats([p["maxrss_mb"] for p in per], "MiB"),
+            "seconds_per_frame": round(statistics.median(p["wall_s"] for p in per) / n, 5),
+            "tracks_table_mb": per[0]["tracks_table_mb"],
+            "rows": per[0]["rows"],
+            "rss_after_imports_mb": per[0]["rss_after_imports_mb"],
+            "valid_fraction": per[0]["valid_fraction"],
+            "loadavg": per[0]["loadavg"],
+            "all_frames_if_held_mb": round(n * SEQ_SIZE[0] * SEQ_SIZE[1] / 2**20, 1),
+        }
     ns = np.array(lengths, float)
     ts = np.array([runs[str(n)]["seconds"]["median"] for n in lengths])
     exponent = float(np.polyfit(np.log(ns), np.log(ts), 1)[0]) if len(ns) > 1 else None
     lo, hi = str(min(lengths)), str(max(lengths))
     ratio = runs[hi]["maxrss_mb"]["median"] / runs[lo]["maxrss_mb"]["median"]
-    return {"sequence": f"{SEQ_SIZE[0]}x{SEQ_SIZE[1]} JPEG, 200 grid points, KLT, batches of 11",
-            "generate_s": round(gen_s, 2), "lengths": runs,
-            "time_exponent": round(exponent, 3) if exponent is not None else None,
-            f"maxrss_ratio_{hi}_vs_{lo}": round(ratio, 3), "target_ratio": 1.10,
-            "pass": ratio <= 1.10,
-            "note": "peak RSS (VmHWM) of a fresh process running the track stage's batch loop with each "
-                    "batch's rows reduced at once; the tracks table the stage keeps is listed "
-                    "separately (tracks_table_mb, it grows with frames by design)"}
+    return {
+        "sequence": f"{SEQ_SIZE[0]}x{SEQ_SIZE[1]} JPEG, 200 grid points, KLT, batches of 11",
+        "generate_s": round(gen_s, 2),
+        "lengths": runs,
+        "time_exponent": round(exponent, 3) if exponent is not None else None,
+        f"maxrss_ratio_{hi}_vs_{lo}": round(ratio, 3),
+        "target_ratio": 1.10,
+        "pass": ratio <= 1.10,
+        "note": "peak RSS (VmHWM) of a fresh process running the track stage's batch loop "
+        "with each "
+        "batch's rows reduced at once; the tracks table the stage keeps is listed "
+        "separately (tracks_table_mb, it grows with frames by design)",
+    }
 
 
 def bench_dask(cfg, tmp: Path, scene: Path | None) -> dict:
@@ -462,7 +574,7 @@ def bench_dask(cfg, tmp: Path, scene: Path | None) -> dict:
     project = load_project(toml)
     if scene is None:
         project = replace(project, "images", end=dt.datetime(2022, 9, 1))
-        run(project, until="stabilize")   # registered and stabilised
+        run(project, until="stabilize")  # registered and stabilised
     project = replace(project, "tracking", batch_frames=6)
     ref = {}
 
@@ -484,8 +596,13 @@ def bench_dask(cfg, tmp: Path, scene: Path | None) -> dict:
         out["skipped"] = "dask.distributed not installed"
         return out
     for nw in (1, 2):
-        with LocalCluster(n_workers=nw, threads_per_worker=1, processes=True, host="127.0.0.1",
-                          dashboard_address=None) as cluster:
+        with LocalCluster(
+            n_workers=nw,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+        ) as cluster:
             addr = cluster.scheduler_address
             track(scheduler=addr)  # warm-up: workers import the package once
             s, res = timed(lambda a=addr: track(scheduler=a), cfg["dask_repeats"])
@@ -494,10 +611,12 @@ def bench_dask(cfg, tmp: Path, scene: Path | None) -> dict:
     t2 = out["dask_2_workers"]["seconds"]["median"]
     out["speedup_2_vs_1_workers"] = round(t1 / t2, 3)
     out["n_batches"] = int(ref["batch"].nunique())
-    out["note"] = ("stage wall time incl. setup (queries, rendering load); Dask: cluster "
-                   "start-up and one warm-up run (imports on the workers) excluded; local "
-                   "processes: pool start-up (spawn + imports) included; 2 CPU cores shared "
-                   "with other jobs")
+    out["note"] = (
+        "stage wall time incl. setup (queries, rendering load); Dask: cluster "
+        "start-up and one warm-up run (imports on the workers) excluded; local "
+        "processes: pool start-up (spawn + imports) included; 2 CPU cores shared "
+        "with other jobs"
+    )
     return out
 
 
@@ -518,30 +637,42 @@ def _cpu(s: dict | None) -> str:
 
 def write_markdown(results: dict, path: Path) -> None:
     m = results["machine"]
-    L = ["# Benchmark results", "",
-         f"Measured {results['finished_at']} on {m['cpus']} CPU cores ({m['platform']}, "
-         f"Python {m['python']}), mode `{results['mode']}`, {results['total_s']:.0f} s in all.",
-         f"Load average at start {m['loadavg_start']}, at end {results['loadavg_end']}.", ""]
+    L = [
+        "# Benchmark results",
+        "",
+        f"Measured {results['finished_at']} on {m['cpus']} CPU cores ({m['platform']}, "
+        f"Python {m['python']}), mode `{results['mode']}`, {results['total_s']:.0f} s in all.",
+        f"Load average at start {m['loadavg_start']}, at end {results['loadavg_end']}.",
+        "",
+    ]
     merged = results.get("merged", [])
     for mg in merged:
         busy = max(mg["loadavg_start"][0], mg["loadavg_end"][0]) > m["cpus"]
-        L += [f"Re-measured later and merged (`--only {','.join(mg['sections'])} --merge`): "
-              f"{mg['finished_at']}, mode `{mg['mode']}`, {mg['total_s']:.0f} s, load average "
-              f"at start {mg['loadavg_start']}, at end {mg['loadavg_end']}"
-              + (" (above the core count: shared, or the benchmark's own threads)." if busy
-                 else "."), ""]
+        L += [
+            f"Re-measured later and merged (`--only {','.join(mg['sections'])} --merge`): "
+            f"{mg['finished_at']}, mode `{mg['mode']}`, {mg['total_s']:.0f} s, load average "
+            f"at start {mg['loadavg_start']}, at end {mg['loadavg_end']}"
+            + (" (above the core count: shared, or the benchmark's own threads)." if busy else "."),
+            "",
+        ]
     L += [
-         ("**The machine was shared with other jobs (load average above the core count), so "
-          "every figure is pessimistic.** "
-          if max(m["loadavg_start"][0], results["loadavg_end"][0]) > m["cpus"] else
-          "The machine was otherwise idle (load average below the core count)"
-          + (" during the main run. " if merged else ". "))
-         + "Each figure: median of the runs (min..max, runs); the "
-         "load average (1/5/15 min) next to it was taken when it was measured.", "",
-         "Regenerate: `make bench` (full) or `.venv/bin/python benchmarks/run_benchmarks.py "
-         "--quick`. *cpu* is this process's CPU time (all its threads) for the "
-         "median run; wall time well above cpu/cores means the process waited for the CPU.",
-         "", "| figure | value (wall) | cpu | target | load |", "|---|---|---|---|---|"]
+        (
+            "**The machine was shared with other jobs (load average above the core count), so "
+            "every figure is pessimistic.** "
+            if max(m["loadavg_start"][0], results["loadavg_end"][0]) > m["cpus"]
+            else "The machine was otherwise idle (load average below the core count)"
+            + (" during the main run. " if merged else ". ")
+        )
+        + "Each figure: median of the runs (min..max, runs); the "
+        "load average (1/5/15 min) next to it was taken when it was measured.",
+        "",
+        "Regenerate: `make bench` (full) or `.venv/bin/python benchmarks/run_benchmarks.py "
+        "--quick`. *cpu* is this process's CPU time (all its threads) for the "
+        "median run; wall time well above cpu/cores means the process waited for the CPU.",
+        "",
+        "| figure | value (wall) | cpu | target | load |",
+        "|---|---|---|---|---|",
+    ]
 
     def row(name, value, target="", load="", cpu=""):
         L.append(f"| {name} | {value} | {cpu} | {target} | {load} |")
@@ -549,80 +680,152 @@ def write_markdown(results: dict, path: Path) -> None:
     r = results["sections"]
     if "scan" in r and "seconds" in r["scan"]:
         s = r["scan"]
-        row(f"scan {s['files']:,} files (names -> times, weekly schedule)", _fmt_s(s["seconds"]),
-            f"<= 10 s: {'pass' if s['pass'] else 'FAIL'}", s["seconds"]["loadavg"],
-            _cpu(s["seconds"]))
+        row(
+            f"scan {s['files']:,} files (names -> times, weekly schedule)",
+            _fmt_s(s["seconds"]),
+            f"<= 10 s: {'pass' if s['pass'] else 'FAIL'}",
+            s["seconds"]["loadavg"],
+            _cpu(s["seconds"]),
+        )
     if "render" in r:
         for k, v in r["render"].items():
             if isinstance(v, dict) and "seconds" in v:
-                tgt = (f"<= 3 s: {'pass' if r['render'].get('pass_10M') else 'FAIL'}"
-                       if k == "10M" else "")
-                row(f"render {k} points at 2048x1536", _fmt_s(v["seconds"]), tgt,
-                    v["seconds"]["loadavg"], _cpu(v["seconds"]))
+                tgt = (
+                    f"<= 3 s: {'pass' if r['render'].get('pass_10M') else 'FAIL'}"
+                    if k == "10M"
+                    else ""
+                )
+                row(
+                    f"render {k} points at 2048x1536",
+                    _fmt_s(v["seconds"]),
+                    tgt,
+                    v["seconds"]["loadavg"],
+                    _cpu(v["seconds"]),
+                )
     if "backproject" in r and "points_per_s" in r["backproject"]:
         b = r["backproject"]
         p = b["points_per_s"]
-        row(f"back-projection ({b['points']:,} px)",
+        row(
+            f"back-projection ({b['points']:,} px)",
             f"{p['median'] / 1e6:.2f} M points/s ({p['min'] / 1e6:.2f}..{p['max'] / 1e6:.2f})",
-            f">= 2 M/s: {'pass' if b['pass'] else 'FAIL'}", b["seconds"]["loadavg"],
-            _cpu(b["seconds"]))
+            f">= 2 M/s: {'pass' if b['pass'] else 'FAIL'}",
+            b["seconds"]["loadavg"],
+            _cpu(b["seconds"]),
+        )
     tk = (r.get("tracking") or {}).get("result") or {}
     if "track_2000x19" in tk:
         b = tk["track_2000x19"]
-        row(f"KLT, {tk['points']} points x {tk['frames']} frames of {tk['size']} ({tk['source']}, "
-            f"decoded; cv2 threads {tk['threads']})", f"{b['wall_s']:.2f} s (best of runs); valid "
-            f"{b['valid_fraction']:.3f}", f"<= 3 s: {'pass' if b['wall_s'] <= 3 else '**FAIL**'}",
-            b["loadavg"], f"{b['cpu_s']} s")
+        row(
+            f"KLT, {tk['points']} points x {tk['frames']} frames of {tk['size']} ({tk['source']}, "
+            f"decoded; cv2 threads {tk['threads']})",
+            f"{b['wall_s']:.2f} s (best of runs); valid {b['valid_fraction']:.3f}",
+            f"<= 3 s: {'pass' if b['wall_s'] <= 3 else '**FAIL**'}",
+            b["loadavg"],
+            f"{b['cpu_s']} s",
+        )
     if "decode_floor_400" in tk:
         f = tk["decode_floor_400"]
-        row(f"decode floor: {f['frames']} JPEGs {tk['size']} to grey, one thread (before and after each run)",
-            f"{f['wall_s']:.2f} s (median of {f['runs']}: {f['all_wall_s']})", "", f["loadavg"],
-            f"{f['cpu_s']} s")
+        row(
+            f"decode floor: {f['frames']} JPEGs {tk['size']} to grey, one thread "
+            "(before and after each run)",
+            f"{f['wall_s']:.2f} s (median of {f['runs']}: {f['all_wall_s']})",
+            "",
+            f["loadavg"],
+            f"{f['cpu_s']} s",
+        )
         for k in [k for k in tk if k.startswith("track_400_")]:
             v = tk[k]
-            how = k[10:].replace('_', ' ') + (", the pipeline's default" if v.get("pipeline_default") else "")
-            row(f"{f['frames']}-frame tracking run, {how} ({v['batches']} "
-                f"batches, decode + track + rows)", f"{v['wall_s']:.1f} s = "
-                f"{v['ratio_to_floor']}x its floor (median; {v.get('all_ratios', '')})", f"<= 2x: "
-                f"{'pass' if v['ratio_to_floor'] <= 2 else '**FAIL**'}", v["loadavg"],
-                f"{v['cpu_s']} s" if not v.get("cpu_note") else "")
+            how = k[10:].replace("_", " ") + (
+                ", the pipeline's default" if v.get("pipeline_default") else ""
+            )
+            row(
+                f"{f['frames']}-frame tracking run, {how} ({v['batches']} "
+                f"batches, decode + track + rows)",
+                f"{v['wall_s']:.1f} s = "
+                f"{v['ratio_to_floor']}x its floor (median; {v.get('all_ratios', '')})",
+                f"<= 2x: {'pass' if v['ratio_to_floor'] <= 2 else '**FAIL**'}",
+                v["loadavg"],
+                f"{v['cpu_s']} s" if not v.get("cpu_note") else "",
+            )
     if "registration" in r and "seconds_per_iteration" in r["registration"]:
         g = r["registration"]
-        row(f"registration, one sift iteration ({g['image']}, {g['cloud_points']:,} pts)",
-            _fmt_s(g["seconds_per_iteration"]), "", g["seconds_per_iteration"]["loadavg"],
-            _cpu(g["seconds_per_iteration"]))
+        row(
+            f"registration, one sift iteration ({g['image']}, {g['cloud_points']:,} pts)",
+            _fmt_s(g["seconds_per_iteration"]),
+            "",
+            g["seconds_per_iteration"]["loadavg"],
+            _cpu(g["seconds_per_iteration"]),
+        )
     if "end_to_end" in r and r["end_to_end"].get("wall_s") is not None:
         e = r["end_to_end"]
-        row("end to end, sample scene (wall)", f"{e['wall_s']:.1f} s (1 run, rc {e['rc']})", "",
-            e["loadavg"], f"{e['cpu_s']} s")
+        row(
+            "end to end, sample scene (wall)",
+            f"{e['wall_s']:.1f} s (1 run, rc {e['rc']})",
+            "",
+            e["loadavg"],
+            f"{e['cpu_s']} s",
+        )
         row("end to end, sample scene (peak RSS, VmHWM)", f"{e['maxrss_mb']} MiB", "", e["loadavg"])
     pr = (r.get("paper_run") or {}).get("result") or {}
     if pr.get("wall_s"):
         sc = pr["scene"]
-        what = (f"{sc['frames']} frames {sc['width']}x{sc['height']}, {sc['grid_points']} points, "
-                f"{sc['cloud_points']:,} cloud points")
+        what = (
+            f"{sc['frames']} frames {sc['width']}x{sc['height']}, {sc['grid_points']} points, "
+            f"{sc['cloud_points']:,} cloud points"
+        )
         ok_t = "pass" if pr["pass_time"] else "**FAIL**"
         ok_a = "pass" if pr["pass_accuracy"] else "**FAIL**"
-        row(f"paper-sized run, end to end ({what}; wall)", _fmt_s(pr["wall_s"]),
-            f"<= {pr['target_wall_s']:.0f} s: {ok_t}", pr["loadavg"],
-            f"{pr['cpu_s']['median']:.3g} s")
+        row(
+            f"paper-sized run, end to end ({what}; wall)",
+            _fmt_s(pr["wall_s"]),
+            f"<= {pr['target_wall_s']:.0f} s: {ok_t}",
+            pr["loadavg"],
+            f"{pr['cpu_s']['median']:.3g} s",
+        )
         rss = pr["peak_rss_mb"]
-        row("paper-sized run (peak RSS, VmHWM of the child)", f"{rss['median']:.0f} MiB" + (
-            f" ({rss['min']:.0f}..{rss['max']:.0f}, {rss['runs']} runs)" if rss["runs"] > 1
-            else " (1 run)"), "", pr["loadavg"])
+        row(
+            "paper-sized run (peak RSS, VmHWM of the child)",
+            f"{rss['median']:.0f} MiB"
+            + (
+                f" ({rss['min']:.0f}..{rss['max']:.0f}, {rss['runs']} runs)"
+                if rss["runs"] > 1
+                else " (1 run)"
+            ),
+            "",
+            pr["loadavg"],
+        )
         st = pr["stage_seconds"]
-        order = ("frames", "stabilize", "register", "track", "georeference", "kinematics",
-                 "validate", "export")
-        row("paper-sized run, seconds per stage (median; min..max)", ", ".join(
-            f"{k} {st[k]['median']:.3g}" + (f" ({st[k]['min']:.3g}..{st[k]['max']:.3g})"
-                                            if st[k]["runs"] > 1 else "")
-            for k in sorted(st, key=lambda k: order.index(k) if k in order else 99)), "", "")
-        row("paper-sized run, track stage share",
+        order = (
+            "frames",
+            "stabilize",
+            "register",
+            "track",
+            "georeference",
+            "kinematics",
+            "validate",
+            "export",
+        )
+        row(
+            "paper-sized run, seconds per stage (median; min..max)",
+            ", ".join(
+                f"{k} {st[k]['median']:.3g}"
+                + (f" ({st[k]['min']:.3g}..{st[k]['max']:.3g})" if st[k]["runs"] > 1 else "")
+                for k in sorted(st, key=lambda k: order.index(k) if k in order else 99)
+            ),
+            "",
+            "",
+        )
+        row(
+            "paper-sized run, track stage share",
             f"{st.get('track', {}).get('median', 0):.3g} s = {100 * pr['track_share']:.1f} % of "
-            f"the wall; everything else {pr['wall_outside_track_s']:.3g} s", "", "")
+            f"the wall; everything else {pr['wall_outside_track_s']:.3g} s",
+            "",
+            "",
+        )
         a = pr.get("accuracy") or {}
         if a:
-            row("paper-sized run, accuracy vs truth",
+            row(
+                "paper-sized run, accuracy vs truth",
                 f"registration RMSE {a['rmse_px']:.3g} px, rotation error "
                 f"{a['rotation_error_deg']:.3g} deg, centre error {a['centre_error_m']:.3g} m; "
                 f"moving-zone median v3d {a['median_moving_m_per_day']:.4f} m/day vs truth "
@@ -630,44 +833,66 @@ def write_markdown(results: dict, path: Path) -> None:
                 f"LoD {a['lod_m_per_day']:.4f} m/day; {len(a.get('iterations') or [])} "
                 "registration iterations run",
                 f"RMSE <= {a['limits']['rmse_px']:g} px, error within +-"
-                f"{a['limits']['abs_median_error_pct']:g} %: {ok_a}", "")
+                f"{a['limits']['abs_median_error_pct']:g} %: {ok_a}",
+                "",
+            )
     elif "paper_run" in r:
         row("paper-sized run, end to end", "failed (see Errors)", "<= 120 s: **FAIL**", "")
     if "scaling" in r and "lengths" in r["scaling"]:
         sc = r["scaling"]
         for n, v in sc["lengths"].items():
-            row(f"track loop {n} frames ({sc['sequence']})",
-                f"{_fmt_s(v['seconds'])}; peak RSS {v['maxrss_mb']['median']:.0f} MiB", "",
-                v["loadavg"])
+            row(
+                f"track loop {n} frames ({sc['sequence']})",
+                f"{_fmt_s(v['seconds'])}; peak RSS {v['maxrss_mb']['median']:.0f} MiB",
+                "",
+                v["loadavg"],
+            )
         key = [k for k in sc if k.startswith("maxrss_ratio")][0]
         row("time exponent (t ~ frames^k)", f"{sc['time_exponent']}", "~1 (linear)", "")
-        row(f"peak RSS ratio ({key[13:].replace('_', ' ')})", f"{sc[key]}",
-            f"<= 1.10: {'pass' if sc['pass'] else 'FAIL'}", "")
+        row(
+            f"peak RSS ratio ({key[13:].replace('_', ' ')})",
+            f"{sc[key]}",
+            f"<= 1.10: {'pass' if sc['pass'] else 'FAIL'}",
+            "",
+        )
     if "dask" in r and "serial" in r["dask"]:
         d = r["dask"]
         for k in ("serial", "threads_auto", "processes_2", "dask_1_workers", "dask_2_workers"):
             if k in d:
                 same = "" if k == "serial" else f", identical: {d[k]['identical']}"
-                row(f"track stage, {k.replace('_', ' ')}", _fmt_s(d[k]["seconds"]) + same, "",
-                    d[k]["seconds"]["loadavg"], _cpu(d[k]["seconds"]))
+                row(
+                    f"track stage, {k.replace('_', ' ')}",
+                    _fmt_s(d[k]["seconds"]) + same,
+                    "",
+                    d[k]["seconds"]["loadavg"],
+                    _cpu(d[k]["seconds"]),
+                )
         if "speedup_2_vs_1_workers" in d:
-            row("Dask speed-up 2 vs 1 workers", f"{d['speedup_2_vs_1_workers']}x "
-                f"({d['n_batches']} batches)", "", "")
+            row(
+                "Dask speed-up 2 vs 1 workers",
+                f"{d['speedup_2_vs_1_workers']}x ({d['n_batches']} batches)",
+                "",
+                "",
+            )
     sc = r.get("scenes") or {}
     runs = {k: v for k, v in sc.items() if isinstance(v, dict) and "scenes" in v}
     if runs:
         from bench_scenes import markdown_table
 
-        L += ["", "## scenes (benchmarks/bench_scenes.py: the synthetic scene family, default "
-              "config, end to end)", "",
-              "Per scene: completed (else the stage it stopped in and its error), the "
-              "registered camera's errors against the truth (rotation, centre, focal length), "
-              "truth ground points reprojected by it (median / p90 px over the visible "
-              "ground; target <= 0.5 / 1.5 px), the registration's held-out error when "
-              "camera.json reports it, register seconds, the moving zone's median abs speed "
-              "error per interval (and % of the true median), the share of velocities within "
-              "max(0.02 m/day, 20 %), the median direction error, the stable zone's LoD and "
-              "p95 speed."]
+        L += [
+            "",
+            "## scenes (benchmarks/bench_scenes.py: the synthetic scene family, default "
+            "config, end to end)",
+            "",
+            "Per scene: completed (else the stage it stopped in and its error), the "
+            "registered camera's errors against the truth (rotation, centre, focal length), "
+            "truth ground points reprojected by it (median / p90 px over the visible "
+            "ground; target <= 0.5 / 1.5 px), the registration's held-out error when "
+            "camera.json reports it, register seconds, the moving zone's median abs speed "
+            "error per interval (and % of the true median), the share of velocities within "
+            "max(0.02 m/day, 20 %), the median direction error, the stable zone's LoD and "
+            "p95 speed.",
+        ]
         for k in sorted(runs):
             L += [""] + markdown_table(runs[k])
     for name in ("tracking", "pips2"):
@@ -680,31 +905,44 @@ def write_markdown(results: dict, path: Path) -> None:
         elif v.get("result") is None:
             L.append(f"failed: {json.dumps(v.get('child'))[:400]}")
         else:
-            L += ["```json", json.dumps(v["result"], indent=1)[:6000], "```",
-                  f"args {v['args']}, load at start {v['loadavg']}"]
+            L += [
+                "```json",
+                json.dumps(v["result"], indent=1)[:6000],
+                "```",
+                f"args {v['args']}, load at start {v['loadavg']}",
+            ]
     if pr.get("wall_s"):
         sc = pr["scene"]
-        L += ["", "*paper_run*: benchmarks/bench_paper_run.py; the real command line "
-              "(`timelapse-velocity run project.toml -q`) in a child process on a fresh copy of "
-              f"the cached synthetic scene ({sc['frames']} weekly JPEGs {sc['width']}x"
-              f"{sc['height']}, UAV cloud {sc['cloud_points']:,} points at "
-              f"{sc['uav_spacing_m']:.4f} m spacing, grid_points {sc['grid_points']}, "
-              f"batch_frames {sc['batch_frames']} -> batches {pr.get('batches')}, "
-              f"{sc['matcher']} registration with {sc['iterations']} iterations); scene "
-              "generation (once, cached) not timed. Wall and CPU (user + system) of that "
-              "child, peak RSS its VmHWM; stage seconds from `out/work/state/*.json`; "
-              f"{pr['startup_and_overhead_s']:.2g} s of the wall is start-up (imports) and "
-              f"bookkeeping outside the stages. Environment: {pr.get('env')}."
-              + ("" if pr.get("same_code_all_runs", True) else
-                 " **The package's sources changed between or during these runs**: the "
-                 "spread includes code changes.")]
+        L += [
+            "",
+            "*paper_run*: benchmarks/bench_paper_run.py; the real command line "
+            "(`timelapse-velocity run project.toml -q`) in a child process on a fresh copy of "
+            f"the cached synthetic scene ({sc['frames']} weekly JPEGs {sc['width']}x"
+            f"{sc['height']}, UAV cloud {sc['cloud_points']:,} points at "
+            f"{sc['uav_spacing_m']:.4f} m spacing, grid_points {sc['grid_points']}, "
+            f"batch_frames {sc['batch_frames']} -> batches {pr.get('batches')}, "
+            f"{sc['matcher']} registration with {sc['iterations']} iterations); scene "
+            "generation (once, cached) not timed. Wall and CPU (user + system) of that "
+            "child, peak RSS its VmHWM; stage seconds from `out/work/state/*.json`; "
+            f"{pr['startup_and_overhead_s']:.2g} s of the wall is start-up (imports) and "
+            f"bookkeeping outside the stages. Environment: {pr.get('env')}."
+            + (
+                ""
+                if pr.get("same_code_all_runs", True)
+                else " **The package's sources changed between or during these runs**: the "
+                "spread includes code changes."
+            ),
+        ]
     for name in ("end_to_end", "scaling", "dask", "render", "registration"):
         note = r.get(name, {}).get("note") if isinstance(r.get(name), dict) else None
         if note:
             L.append(f"\n*{name}*: {note}")
     if "end_to_end" in r and r["end_to_end"].get("stage_seconds"):
-        L += ["", "End-to-end stage seconds: " + ", ".join(
-            f"{k} {v}" for k, v in r["end_to_end"]["stage_seconds"].items())]
+        L += [
+            "",
+            "End-to-end stage seconds: "
+            + ", ".join(f"{k} {v}" for k, v in r["end_to_end"]["stage_seconds"].items()),
+        ]
     errs = {k: v["error"] for k, v in r.items() if isinstance(v, dict) and "error" in v}
     if errs:
         L += ["", "## Errors", "", "```", json.dumps(errs, indent=1)[:3000], "```"]
@@ -716,25 +954,76 @@ def write_markdown(results: dict, path: Path) -> None:
 
 def config(quick: bool) -> dict:
     if quick:
-        return {"repeats": 1, "reg_repeats": 1, "render_millions": [1, 10], "bp_points": 1_000_000,
-                "scaling_lengths": [100, 400], "scaling_repeats": 1, "dask_repeats": 1,
-                "e2e_timeout": 400, "child_timeout": 300, "paper_runs": 1,
-                "paper_timeout": 1500,
-                "tracking_args": ["--runs", "1", "--repeat", "1", "--no-stabilize",
-                                  "--run-repeats", "1"],
-                "pips2_args": ["--sizes", "1024x768", "--S", "8", "--N", "256", "--iters", "1",
-                               "--enc-frames", "2", "--threads", "2"],
-                "scenes_matchers": ["sift"], "scenes_args": ["--quick", "--timeout", "600"],
-                "scenes_timeout": 7200}
-    return {"repeats": 3, "reg_repeats": 2, "render_millions": [1, 10, 30], "bp_points": 2_000_000,
-            "scaling_lengths": [100, 400, 1600], "scaling_repeats": 1, "dask_repeats": 2,
-            "e2e_timeout": 600, "child_timeout": 600, "paper_runs": 3,
-            "paper_timeout": 2400,
-            "tracking_args": ["--runs", "2", "--repeat", "1"],
-            "pips2_args": ["--sizes", "1024x768", "--S", "8", "--N", "512", "--iters", "2",
-                           "--enc-frames", "2", "--threads", "2"],
-            "scenes_matchers": ["lightglue", "sift", "xfeat"], "scenes_args": ["--timeout", "1200"],
-            "scenes_timeout": 6 * 3600}
+        return {
+            "repeats": 1,
+            "reg_repeats": 1,
+            "render_millions": [1, 10],
+            "bp_points": 1_000_000,
+            "scaling_lengths": [100, 400],
+            "scaling_repeats": 1,
+            "dask_repeats": 1,
+            "e2e_timeout": 400,
+            "child_timeout": 300,
+            "paper_runs": 1,
+            "paper_timeout": 1500,
+            "tracking_args": [
+                "--runs",
+                "1",
+                "--repeat",
+                "1",
+                "--no-stabilize",
+                "--run-repeats",
+                "1",
+            ],
+            "pips2_args": [
+                "--sizes",
+                "1024x768",
+                "--S",
+                "8",
+                "--N",
+                "256",
+                "--iters",
+                "1",
+                "--enc-frames",
+                "2",
+                "--threads",
+                "2",
+            ],
+            "scenes_matchers": ["sift"],
+            "scenes_args": ["--quick", "--timeout", "600"],
+            "scenes_timeout": 7200,
+        }
+    return {
+        "repeats": 3,
+        "reg_repeats": 2,
+        "render_millions": [1, 10, 30],
+        "bp_points": 2_000_000,
+        "scaling_lengths": [100, 400, 1600],
+        "scaling_repeats": 1,
+        "dask_repeats": 2,
+        "e2e_timeout": 600,
+        "child_timeout": 600,
+        "paper_runs": 3,
+        "paper_timeout": 2400,
+        "tracking_args": ["--runs", "2", "--repeat", "1"],
+        "pips2_args": [
+            "--sizes",
+            "1024x768",
+            "--S",
+            "8",
+            "--N",
+            "512",
+            "--iters",
+            "2",
+            "--enc-frames",
+            "2",
+            "--threads",
+            "2",
+        ],
+        "scenes_matchers": ["lightglue", "sift", "xfeat"],
+        "scenes_args": ["--timeout", "1200"],
+        "scenes_timeout": 6 * 3600,
+    }
 
 
 def main(argv=None) -> int:
@@ -742,8 +1031,11 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer repeats and sizes (~3 min)")
     ap.add_argument("--only", help=f"comma-separated sections of {','.join(SECTIONS)}")
     ap.add_argument("--out-dir", type=Path, default=HERE, help="where results.json/RESULTS.md go")
-    ap.add_argument("--merge", action="store_true",
-                    help="keep the other sections of the existing results.json (with --only)")
+    ap.add_argument(
+        "--merge",
+        action="store_true",
+        help="keep the other sections of the existing results.json (with --only)",
+    )
     ap.add_argument("--child-scaling", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child_scaling:
@@ -755,10 +1047,17 @@ def main(argv=None) -> int:
     if bad:
         ap.error(f"unknown section(s) {bad}; expected some of {', '.join(SECTIONS)}")
     cfg = config(a.quick)
-    results = {"mode": "quick" if a.quick else "full",
-               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
-                           "python": platform.python_version(), "loadavg_start": loadavg()},
-               "config": cfg, "sections": {}}
+    results = {
+        "mode": "quick" if a.quick else "full",
+        "machine": {
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+            "loadavg_start": loadavg(),
+        },
+        "config": cfg,
+        "sections": {},
+    }
     t_all = time.perf_counter()
     scene = None
     with tempfile.TemporaryDirectory(prefix="tlv_bench_") as td:
@@ -779,28 +1078,33 @@ def main(argv=None) -> int:
             except Exception as exc:  # a failed section is reported, the others still run
                 res = {"error": f"{type(exc).__name__}: {exc}"}
             res["section_s"] = round(time.perf_counter() - t0, 1)
-            res["measured_at"] = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+            res["measured_at"] = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
             results["sections"][name] = res
             print(f"[bench] {name} done in {res['section_s']} s", file=sys.stderr, flush=True)
     results["total_s"] = round(time.perf_counter() - t_all, 1)
     results["loadavg_end"] = loadavg()
-    results["finished_at"] = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    results["finished_at"] = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     prev_path = a.out_dir / "results.json"
     if a.merge and prev_path.exists():
         prev = json.loads(prev_path.read_text())
         run = {k: results[k] for k in ("mode", "total_s", "loadavg_end", "finished_at")}
         run.update(sections=todo, loadavg_start=results["machine"]["loadavg_start"])
         prev["sections"] = {**prev.get("sections", {}), **results["sections"]}
-        prev.setdefault("config", {}).update({k: v for k, v in cfg.items()
-                                              if k not in prev["config"]})
-        prev["merged"] = [m for m in prev.get("merged", [])
-                          if set(m["sections"]) - set(todo)] + [run]
+        prev.setdefault("config", {}).update(
+            {k: v for k, v in cfg.items() if k not in prev["config"]}
+        )
+        prev["merged"] = [m for m in prev.get("merged", []) if set(m["sections"]) - set(todo)] + [
+            run
+        ]
         results = prev
     a.out_dir.mkdir(parents=True, exist_ok=True)
     (a.out_dir / "results.json").write_text(json.dumps(results, indent=1, default=str) + "\n")
     write_markdown(results, a.out_dir / "RESULTS.md")
-    print(f"wrote {a.out_dir / 'results.json'} and {a.out_dir / 'RESULTS.md'} "
-          f"({time.perf_counter() - t_all:.0f} s)", file=sys.stderr)
+    print(
+        f"wrote {a.out_dir / 'results.json'} and {a.out_dir / 'RESULTS.md'} "
+        f"({time.perf_counter() - t_all:.0f} s)",
+        file=sys.stderr,
+    )
     return 0
 
 

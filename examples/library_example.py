@@ -16,6 +16,7 @@
 Prints the median 3D velocity of the moving zone for each and the truth of the synthetic
 scene at the same points; ``main()`` returns them (tests/test_library_example.py).
 """
+
 from __future__ import annotations
 
 import sys
@@ -24,17 +25,28 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from timelapse_velocity import (Camera, SequenceOptions, backproject_tracks,
-                                compute_velocities, moving_pixels, read_pointcloud,
-                                read_zones, resect, track_sequence, zones_from_point_ids,
-                                zones_from_raster, zones_in_image)
+from timelapse_velocity import (
+    Camera,
+    SequenceOptions,
+    backproject_tracks,
+    compute_velocities,
+    moving_pixels,
+    read_pointcloud,
+    read_zones,
+    resect,
+    track_sequence,
+    zones_from_point_ids,
+    zones_from_raster,
+    zones_in_image,
+)
 from timelapse_velocity.render import render
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data"
 
 
-def control_points(sample: Path, cloud, *, n: int = 60, noise_px: float = 0.3,
-                   seed: int = 0) -> pd.DataFrame:
+def control_points(
+    sample: Path, cloud, *, n: int = 60, noise_px: float = 0.3, seed: int = 0
+) -> pd.DataFrame:
     """Stand-in for clicked control points: DataFrame[id, x_px, y_px, E, N, H]."""
     truth = Camera.load_json(sample / "truth" / "camera.json")
     rng = np.random.default_rng(seed)
@@ -43,21 +55,34 @@ def control_points(sample: Path, cloud, *, n: int = 60, noise_px: float = 0.3,
     seen = (depth > 0) & truth.in_image(px, margin=10)
     xyz = cloud.xyz[pick][seen][:n]
     px = px[seen][:n] + rng.normal(0.0, noise_px, (len(xyz), 2))
-    return pd.DataFrame({"id": np.arange(len(xyz)), "x_px": px[:, 0], "y_px": px[:, 1],
-                         "E": xyz[:, 0], "N": xyz[:, 1], "H": xyz[:, 2]})
+    return pd.DataFrame(
+        {
+            "id": np.arange(len(xyz)),
+            "x_px": px[:, 0],
+            "y_px": px[:, 1],
+            "E": xyz[:, 0],
+            "N": xyz[:, 1],
+            "H": xyz[:, 2],
+        }
+    )
 
 
 def survey_points(sample: Path, camera: Camera, t0) -> pd.DataFrame:
     """The survey points at time ``t0`` in the reference image -> DataFrame[name, x, y]."""
     from timelapse_velocity.validation import read_survey, survey_positions_at
 
-    survey = pd.concat([read_survey(sample / "survey.csv", crs="EPSG:21781"),
-                        read_survey(sample / "gnss.csv", crs="EPSG:2056")])
+    survey = pd.concat(
+        [
+            read_survey(sample / "survey.csv", crs="EPSG:21781"),
+            read_survey(sample / "gnss.csv", crs="EPSG:2056"),
+        ]
+    )
     pos = survey_positions_at(survey, [t0])
     px, depth = camera.project(pos[["E", "N", "H"]].to_numpy(float))
     seen = (depth > 0) & camera.in_image(px, margin=4)
-    return pd.DataFrame({"name": pos["point_id"][seen].astype(str),
-                         "x": px[seen, 0], "y": px[seen, 1]})
+    return pd.DataFrame(
+        {"name": pos["point_id"][seen].astype(str), "x": px[seen, 0], "y": px[seen, 1]}
+    )
 
 
 def moving_velocities(kin, sample: Path, kind: str) -> dict:
@@ -71,25 +96,40 @@ def moving_velocities(kin, sample: Path, kind: str) -> dict:
     v0 = true_velocity_at(sample, g["E"], g["N"])
     v1 = true_velocity_at(sample, g["E"] + g["dx_m"], g["N"] + g["dy_m"])
     truth = 0.5 * (np.linalg.norm(v0, axis=1) + np.linalg.norm(v1, axis=1))
-    return {"median_m_per_day": float(g["v3d_m_per_day"].median()),
-            "truth_m_per_day": float(np.median(truth)),
-            "median_abs_error_m_per_day": float(np.median(np.abs(g["v3d_m_per_day"] - truth))),
-            "n": int(len(g))}
+    return {
+        "median_m_per_day": float(g["v3d_m_per_day"].median()),
+        "truth_m_per_day": float(np.median(truth)),
+        "median_abs_error_m_per_day": float(np.median(np.abs(g["v3d_m_per_day"] - truth))),
+        "n": int(len(g)),
+    }
 
 
 def main(sample: Path = SAMPLE) -> dict:
     sample = Path(sample)
     paths = sorted((sample / "images").glob("*.jpg"))
-    times = pd.to_datetime([p.stem[1:16] for p in paths], format="%y%m%d%H%M%S%f") \
-        .tz_localize("Europe/Zurich")
+    times = pd.to_datetime([p.stem[1:16] for p in paths], format="%y%m%d%H%M%S%f").tz_localize(
+        "Europe/Zurich"
+    )
 
     # 1. camera from 2D-3D pairs
     cloud = read_pointcloud(sample / "uav_2022.laz")
-    approx = Camera.from_pose(1024, 768, (2628620.6, 1104519.2, 2803.9), 36.1, 7.8, 0.0,
-                              focal_length_mm=4.70, pixel_size_um=5.6)
+    approx = Camera.from_pose(
+        1024,
+        768,
+        (2628620.6, 1104519.2, 2803.9),
+        36.1,
+        7.8,
+        0.0,
+        focal_length_mm=4.70,
+        pixel_size_um=5.6,
+    )
     gcps = control_points(sample, cloud)
-    fit = resect(gcps[["x_px", "y_px"]].to_numpy(), gcps[["E", "N", "H"]].to_numpy(), approx,
-                 distortion="k1k2")
+    fit = resect(
+        gcps[["x_px", "y_px"]].to_numpy(),
+        gcps[["E", "N", "H"]].to_numpy(),
+        approx,
+        distortion="k1k2",
+    )
     camera = fit.camera
     print(f"resection: {fit.n_inliers} of {len(gcps)} control points, RMSE {fit.rmse_px:.2f} px")
 
@@ -98,33 +138,53 @@ def main(sample: Path = SAMPLE) -> dict:
     polygons = read_zones(sample / "zones.gpkg")
     in_image = zones_in_image(rendering.xyz, polygons)
     tracked = track_sequence(
-        paths, times=times, points=survey_points(sample, camera, times[0]),
-        exclude=moving_pixels(rendering.xyz, polygons), stable=in_image.mask("stable"),
-        options=SequenceOptions(batch_frames=11))
+        paths,
+        times=times,
+        points=survey_points(sample, camera, times[0]),
+        exclude=moving_pixels(rendering.xyz, polygons),
+        stable=in_image.mask("stable"),
+        options=SequenceOptions(batch_frames=11),
+    )
     h = tracked.homographies
-    print(f"tracks: {len(tracked.queries)} grid points, {int(tracked.stable.sum())} stable, "
-          f"{int(h['ok'].sum())} of {len(h)} frames stabilised")
+    print(
+        f"tracks: {len(tracked.queries)} grid points, {int(tracked.stable.sum())} stable, "
+        f"{int(h['ok'].sum())} of {len(h)} frames stabilised"
+    )
 
     # 3. back-projection, 4. velocities and LoD with each form of zones
     t3 = backproject_tracks(tracked.tracks, camera, rendering, rmse_px=fit.rmse_px)
     zone_sets = {
         "polygons": (polygons, "grid"),
-        "raster": (zones_from_raster(sample / "truth" / "velocity.tif",
-                                     {0: "stable", 1: "moving"}, band=4), "grid"),
-        "point ids": (zones_from_point_ids(
-            {"moving": ["TS01", "TS02", "TS03", "TS04", "TS05", "GNSS1"],
-             "stable": ["TS11", "TS12"]}, key="name"), "named"),
+        "raster": (
+            zones_from_raster(
+                sample / "truth" / "velocity.tif", {0: "stable", 1: "moving"}, band=4
+            ),
+            "grid",
+        ),
+        "point ids": (
+            zones_from_point_ids(
+                {
+                    "moving": ["TS01", "TS02", "TS03", "TS04", "TS05", "GNSS1"],
+                    "stable": ["TS11", "TS12"],
+                },
+                key="name",
+            ),
+            "named",
+        ),
     }
     out = {"resection_rmse_px": fit.rmse_px, "n_grid": len(tracked.queries)}
     for label, (zones, kind) in zone_sets.items():
         kin = compute_velocities(t3, zones, focal_px=camera.focal_px, rmse_px=fit.rmse_px)
         m = moving_velocities(kin, sample, kind)
-        m["lod_m_per_day"] = float(kin.lod.loc[kin.lod["interval"] == "all",
-                                               "lod_m_per_day"].iloc[0])
-        print(f"zones from {label:9s}: moving-zone median {m['median_m_per_day']:.4f} m/day "
-              f"(truth {m['truth_m_per_day']:.4f}, median error "
-              f"{m['median_abs_error_m_per_day']:.4f}) over {m['n']} intervals of {kind} "
-              f"points; LoD {m['lod_m_per_day']:.4f} m/day")
+        m["lod_m_per_day"] = float(
+            kin.lod.loc[kin.lod["interval"] == "all", "lod_m_per_day"].iloc[0]
+        )
+        print(
+            f"zones from {label:9s}: moving-zone median {m['median_m_per_day']:.4f} m/day "
+            f"(truth {m['truth_m_per_day']:.4f}, median error "
+            f"{m['median_abs_error_m_per_day']:.4f}) over {m['n']} intervals of {kind} "
+            f"points; LoD {m['lod_m_per_day']:.4f} m/day"
+        )
         out[label] = m
     return out
 

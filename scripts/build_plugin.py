@@ -10,6 +10,7 @@ reproducible: sorted entries, fixed timestamps, no __pycache__.
 
 Usage: python scripts/build_plugin.py [--out dist] [--no-vendor]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,8 +48,10 @@ def make_icon(size: int = 64) -> bytes:
     img = Image.new("RGBA", (size, size), (0, 0, 0, 0))
     d = ImageDraw.Draw(img)
     d.rounded_rectangle([0, 0, size - 1, size - 1], radius=int(10 * s), fill=(120, 180, 230))
-    d.polygon([(2 * s, 58 * s), (24 * s, 16 * s), (34 * s, 32 * s), (42 * s, 22 * s),
-               (62 * s, 58 * s)], fill=(110, 100, 90))
+    d.polygon(
+        [(2 * s, 58 * s), (24 * s, 16 * s), (34 * s, 32 * s), (42 * s, 22 * s), (62 * s, 58 * s)],
+        fill=(110, 100, 90),
+    )
     d.polygon([(24 * s, 16 * s), (30 * s, 27 * s), (18 * s, 27 * s)], fill=(250, 250, 250))
     d.line([(16 * s, 40 * s), (40 * s, 50 * s)], fill=(220, 30, 30), width=max(2, int(4 * s)))
     d.polygon([(46 * s, 53 * s), (35 * s, 54 * s), (40 * s, 44 * s)], fill=(220, 30, 30))
@@ -63,12 +66,20 @@ def _plain_png(size: int, rgb) -> bytes:
     import zlib
 
     def chunk(kind: bytes, data: bytes) -> bytes:
-        return (struct.pack(">I", len(data)) + kind + data
-                + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+        return (
+            struct.pack(">I", len(data))
+            + kind
+            + data
+            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        )
 
     raw = b"".join(b"\x00" + bytes(rgb) * size for _ in range(size))
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", size, size, 8, 2, 0, 0, 0))
-            + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", size, size, 8, 2, 0, 0, 0))
+        + chunk(b"IDAT", zlib.compress(raw, 9))
+        + chunk(b"IEND", b"")
+    )
 
 
 def _files(root: Path, patterns=("*.py",)) -> list[Path]:
@@ -81,16 +92,19 @@ def _files(root: Path, patterns=("*.py",)) -> list[Path]:
 def plugin_entries(vendor: bool = True) -> dict[str, bytes]:
     """Archive name -> content of every file in the zip."""
     top = PLUGIN + "/"
-    entries = {top + p.relative_to(SOURCE).as_posix(): p.read_bytes()
-               for p in _files(SOURCE, ("*.py", "*.qml", "*.png", "*.svg"))}
+    entries = {
+        top + p.relative_to(SOURCE).as_posix(): p.read_bytes()
+        for p in _files(SOURCE, ("*.py", "*.qml", "*.png", "*.svg"))
+    }
     entries[top + "metadata.txt"] = (REPO / "metadata.txt").read_bytes()
     entries[top + "LICENSE"] = (REPO / "LICENSE").read_bytes()
     if top + "icon.png" not in entries:
         entries[top + "icon.png"] = make_icon()
     if vendor:
         for p in _files(CORE, ("*.py",) + CORE_DATA):
-            entries[top + "ext/timelapse_velocity/" + p.relative_to(CORE).as_posix()] = \
+            entries[top + "ext/timelapse_velocity/" + p.relative_to(CORE).as_posix()] = (
                 p.read_bytes()
+            )
     return entries
 
 
@@ -114,8 +128,11 @@ def build_plugin(out_dir: Path = REPO / "dist", *, vendor: bool = True) -> Path:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(REPO / "dist"), help="output folder (default dist/)")
-    ap.add_argument("--no-vendor", action="store_true",
-                    help="leave the core out (it must then be pip-installed)")
+    ap.add_argument(
+        "--no-vendor",
+        action="store_true",
+        help="leave the core out (it must then be pip-installed)",
+    )
     args = ap.parse_args(argv)
     path = build_plugin(Path(args.out), vendor=not args.no_vendor)
     with zipfile.ZipFile(path) as zf:

@@ -19,6 +19,7 @@ Uses only QGIS's own Python (``qgis.core``, Debian ``python3-qgis``); the map is
 ``QgsMapRendererParallelJob`` on the offscreen Qt platform. Prints a one-line JSON summary.
 Exit status 2 with a message for missing inputs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,7 +32,7 @@ from pathlib import Path
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
 
 MONTH_FILE = re.compile(r"^velocity_(\d{4})-(\d{2})\.tif$")
-POINT_SIZE_MM = 0.9      # points are dense (a few m apart): small, hairline outline
+POINT_SIZE_MM = 0.9  # points are dense (a few m apart): small, hairline outline
 POINT_STROKE = (30, 30, 30, 110)
 POINT_STROKE_MM = 0.06
 RASTER_OPACITY = 0.6
@@ -42,13 +43,18 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out_png", type=Path)
     ap.add_argument("run_dir", type=Path, help="a run's output folder (velocities.gpkg, rasters/)")
-    ap.add_argument("--month", help="YYYY-MM of the raster (default: the month with most "
-                                    "valid cells)")
+    ap.add_argument(
+        "--month", help="YYYY-MM of the raster (default: the month with most valid cells)"
+    )
     ap.add_argument("--size", default="1200x900", help="WIDTHxHEIGHT in pixels")
     ap.add_argument("--dpi", type=float, default=144.0)
-    ap.add_argument("--fill-m", type=float, default=0.0,
-                    help="display only: fill empty raster cells from neighbours up to this "
-                         "distance (m, GDAL FillNodata on a temporary copy); 0 = as stored")
+    ap.add_argument(
+        "--fill-m",
+        type=float,
+        default=0.0,
+        help="display only: fill empty raster cells from neighbours up to this "
+        "distance (m, GDAL FillNodata on a temporary copy); 0 = as stored",
+    )
     a = ap.parse_args(argv)
     m = re.fullmatch(r"(\d+)x(\d+)", a.size)
     if not m:
@@ -65,8 +71,7 @@ def pick_raster(rasters: Path, month: str | None) -> Path:
     if month:
         p = rasters / f"velocity_{month}.tif"
         if not p.is_file():
-            raise SystemExit(f"{p}: no raster for --month {month}; have "
-                             f"{[f.stem for f in files]}")
+            raise SystemExit(f"{p}: no raster for --month {month}; have {[f.stem for f in files]}")
         return p
     if not files:
         raise SystemExit(f"{rasters}: no monthly rasters velocity_YYYY-MM.tif")
@@ -77,6 +82,7 @@ def pick_raster(rasters: Path, month: str | None) -> Path:
         ds = gdal.Open(str(p))  # keep the dataset alive while its band is read
         cells = array("f", ds.GetRasterBand(1).ReadRaster(buf_type=gdal.GDT_Float32))
         return sum(1 for v in cells if v == v)
+
     return max(files, key=valid)
 
 
@@ -109,17 +115,22 @@ def month_range(year: int, month: int, tz: str):
     zone = QTimeZone(tz.encode())
     zone = zone if zone.isValid() else QTimeZone(b"UTC")
     ny, nm = year + (month == 12), month % 12 + 1
-    return QgsDateTimeRange(QDateTime(QDate(year, month, 1), QTime(0, 0), zone),
-                            QDateTime(QDate(ny, nm, 1), QTime(0, 0), zone), True, False)
+    return QgsDateTimeRange(
+        QDateTime(QDate(year, month, 1), QTime(0, 0), zone),
+        QDateTime(QDate(ny, nm, 1), QTime(0, 0), zone),
+        True,
+        False,
+    )
 
 
 def class_shader(layer, renderer):
     """Discrete pseudocolour for raster band 1 from a graduated renderer's ranges."""
-    from qgis.core import (QgsColorRampShader, QgsRasterShader,
-                           QgsSingleBandPseudoColorRenderer)
+    from qgis.core import QgsColorRampShader, QgsRasterShader, QgsSingleBandPseudoColorRenderer
 
-    items = [QgsColorRampShader.ColorRampItem(r.upperValue(), r.symbol().color(), r.label())
-             for r in renderer.ranges()]
+    items = [
+        QgsColorRampShader.ColorRampItem(r.upperValue(), r.symbol().color(), r.label())
+        for r in renderer.ranges()
+    ]
     fn = QgsColorRampShader(renderer.ranges()[0].lowerValue(), renderer.ranges()[-1].upperValue())
     fn.setColorRampType(QgsColorRampShader.Discrete)
     fn.setColorRampItemList(items)
@@ -164,15 +175,29 @@ def padded_extent(rect, width: int, height: int, pad: float = 0.04):
     return QgsRectangle(c.x() - w / 2, c.y() - h / 2, c.x() + w / 2, c.y() + h / 2)
 
 
-def render(out_png: Path, run_dir: Path, *, month: str | None = None, width: int = 1200,
-           height: int = 900, dpi: float = 144.0, fill_m: float = 0.0) -> dict:
+def render(
+    out_png: Path,
+    run_dir: Path,
+    *,
+    month: str | None = None,
+    width: int = 1200,
+    height: int = 900,
+    dpi: float = 144.0,
+    fill_m: float = 0.0,
+) -> dict:
     """Render the map (QgsApplication must be running); returns a summary dict."""
     import tempfile
 
     from osgeo import gdal
-    from qgis.core import (QgsBilinearRasterResampler, QgsGraduatedSymbolRenderer,
-                           QgsMapRendererParallelJob, QgsMapSettings, QgsRasterLayer,
-                           QgsVectorLayer, QgsVectorLayerTemporalProperties)
+    from qgis.core import (
+        QgsBilinearRasterResampler,
+        QgsGraduatedSymbolRenderer,
+        QgsMapRendererParallelJob,
+        QgsMapSettings,
+        QgsRasterLayer,
+        QgsVectorLayer,
+        QgsVectorLayerTemporalProperties,
+    )
     from qgis.PyQt.QtCore import QSize, Qt
     from qgis.PyQt.QtGui import QColor
 
@@ -241,11 +266,18 @@ def render(out_png: Path, run_dir: Path, *, month: str | None = None, width: int
     out_png.parent.mkdir(parents=True, exist_ok=True)
     if not img.save(str(out_png), "PNG"):
         raise SystemExit(f"{out_png}: could not write PNG")
-    summary = {"png": str(out_png), "raster": tif.name, "month": f"{year:04d}-{mon:02d}",
-               "crs": pts.crs().authid(), "size": [img.width(), img.height()],
-               "extent": extent,
-               "n_points": pts.featureCount(), "zones": zones is not None, "fill_m": fill_m,
-               "errors": errors}
+    summary = {
+        "png": str(out_png),
+        "raster": tif.name,
+        "month": f"{year:04d}-{mon:02d}",
+        "crs": pts.crs().authid(),
+        "size": [img.width(), img.height()],
+        "extent": extent,
+        "n_points": pts.featureCount(),
+        "zones": zones is not None,
+        "fill_m": fill_m,
+        "errors": errors,
+    }
     return summary
 
 
@@ -256,8 +288,15 @@ def main(argv=None) -> int:
     app = QgsApplication([], False)
     app.initQgis()
     try:
-        summary = render(a.out_png, a.run_dir, month=a.month, width=a.width, height=a.height,
-                         dpi=a.dpi, fill_m=a.fill_m)
+        summary = render(
+            a.out_png,
+            a.run_dir,
+            month=a.month,
+            width=a.width,
+            height=a.height,
+            dpi=a.dpi,
+            fill_m=a.fill_m,
+        )
     finally:
         QgsProject.instance().removeAllMapLayers()
     print(json.dumps(summary))

@@ -1,4 +1,5 @@
 """Shared fixtures: paths of the bundled sample scene and the real Grabengufer data."""
+
 from __future__ import annotations
 
 import os
@@ -17,7 +18,9 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 @pytest.fixture(scope="session")
 def sample_dir() -> Path:
     if not (SAMPLE / "project.toml").is_file():
-        pytest.skip("sample_data/ is missing; regenerate with `timelapse-velocity sample sample_data`")
+        pytest.skip(
+            "sample_data/ is missing; regenerate with `timelapse-velocity sample sample_data`"
+        )
     return SAMPLE
 
 
@@ -50,7 +53,8 @@ def qgis_app(tmp_path_factory):
     """QgsApplication (headless, fresh profile) + Processing; layers removed before exit."""
     os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
     qgis_core = pytest.importorskip(
-        "qgis.core", reason="QGIS Python bindings (Debian python3-qgis) are not importable")
+        "qgis.core", reason="QGIS Python bindings (Debian python3-qgis) are not importable"
+    )
     import sys
 
     os.environ["QGIS_CUSTOM_CONFIG_PATH"] = str(tmp_path_factory.mktemp("qgis_profile"))

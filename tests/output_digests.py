@@ -9,6 +9,7 @@ Run ``python tests/output_digests.py --write`` to record the golden digests of t
 sample scene on this machine (``tests/fixtures/output_digests.json``), after a change that
 is meant to change the outputs.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -28,7 +29,7 @@ CANONICAL = {
     "tracks3d.laz": "LAS header creation date (day of the run)",
     "frames.parquet": "absolute image paths (column 'path')",
     "stabilize.parquet": "absolute image paths and file signatures of the incremental "
-                         "stabilisation cache (columns 'path', 'signature', 'settings_key')",
+    "stabilisation cache (columns 'path', 'signature', 'settings_key')",
 }
 PATH_COLUMNS = ("path", "signature", "settings_key")
 #: folder prefixes and names that are run bookkeeping, not outputs
@@ -47,7 +48,7 @@ def canonical_bytes(path: Path) -> bytes:
         return json.dumps(d, sort_keys=True).encode()
     if path.suffix in (".laz", ".las"):
         b = bytearray(data)
-        b[90:94] = b"\0\0\0\0"              # header: creation day of year (u16), year (u16)
+        b[90:94] = b"\0\0\0\0"  # header: creation day of year (u16), year (u16)
         return bytes(b)
     if path.name in ("frames.parquet", "stabilize.parquet"):
         import pandas as pd
@@ -67,22 +68,40 @@ def output_files(out: Path) -> dict[str, Path]:
     res = {}
     for p in sorted(out.rglob("*")):
         rel = p.relative_to(out).as_posix()
-        if p.is_file() and not rel.startswith(SKIPPED_PREFIXES) and p.name != ".lock" \
-                and not is_temp_name(p.name):
+        if (
+            p.is_file()
+            and not rel.startswith(SKIPPED_PREFIXES)
+            and p.name != ".lock"
+            and not is_temp_name(p.name)
+        ):
             res[rel] = p
     return res
 
 
 def digest(out: Path) -> dict[str, str]:
     """relative path -> sha256 of the canonical bytes of every output under ``out``."""
-    return {rel: hashlib.sha256(canonical_bytes(p)).hexdigest()
-            for rel, p in output_files(out).items()}
+    return {
+        rel: hashlib.sha256(canonical_bytes(p)).hexdigest() for rel, p in output_files(out).items()
+    }
 
 
 GOLDEN = Path(__file__).parent / "fixtures" / "output_digests.json"
 #: the libraries whose versions decide the bytes (floating point, codecs, fonts)
-PLATFORM_LIBRARIES = ("numpy", "scipy", "cv2", "pandas", "pyarrow", "rasterio", "numba",
-                      "laspy", "lazrs", "pyproj", "matplotlib", "shapely", "torch")
+PLATFORM_LIBRARIES = (
+    "numpy",
+    "scipy",
+    "cv2",
+    "pandas",
+    "pyarrow",
+    "rasterio",
+    "numba",
+    "laspy",
+    "lazrs",
+    "pyproj",
+    "matplotlib",
+    "shapely",
+    "torch",
+)
 
 
 def platform_key() -> dict[str, str]:
@@ -122,8 +141,9 @@ def main() -> None:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         toml = build_scene(Path(tmp) / "run")
-        subprocess.run([sys.executable, "-m", "timelapse_velocity.cli", "run", str(toml), "-q"],
-                       check=True)
+        subprocess.run(
+            [sys.executable, "-m", "timelapse_velocity.cli", "run", str(toml), "-q"], check=True
+        )
         record = {"platform": platform_key(), "files": digest(toml.parent / "out")}
     text = json.dumps(record, indent=1, sort_keys=True) + "\n"
     if args.write:

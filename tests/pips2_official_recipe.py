@@ -5,6 +5,7 @@ depend on the torch version: the official aharley/pips2 model and ours get the v
 numbers. Only numpy here (no torch), so a script outside the repo can import it next to
 the official code.
 """
+
 from __future__ import annotations
 
 import math
@@ -51,8 +52,13 @@ def recipe_state_dict(names_shapes, seed: int = WEIGHT_SEED) -> dict[str, np.nda
     return out
 
 
-def drifting_clip(seed: int = CLIP_SEED, frames: int = FRAMES, height: int = HEIGHT, width: int = WIDTH,
-                  drift=DRIFT) -> np.ndarray:
+def drifting_clip(
+    seed: int = CLIP_SEED,
+    frames: int = FRAMES,
+    height: int = HEIGHT,
+    width: int = WIDTH,
+    drift=DRIFT,
+) -> np.ndarray:
     """(S, 3, H, W) float64 RGB in 7.5..247.5: a smooth random texture (32 plane waves of
     10-40 px wavelength, one colour weight each per channel) shifted by ``t * drift`` px in
     frame t, i.e. frame t at (x, y) equals frame 0 at (x - t*dx, y - t*dy)."""
@@ -67,12 +73,18 @@ def drifting_clip(seed: int = CLIP_SEED, frames: int = FRAMES, height: int = HEI
     clip = np.empty((frames, 3, height, width))
     for t in range(frames):
         x, y = xx - t * drift[0], yy - t * drift[1]
-        waves = np.cos(kx[:, None, None] * x + ky[:, None, None] * y + phase[:, None, None])  # k, H, W
-        clip[t] = 127.5 + 120.0 * np.tensordot(colour, waves, axes=1) / colour.sum(axis=1)[:, None, None]
+        waves = np.cos(
+            kx[:, None, None] * x + ky[:, None, None] * y + phase[:, None, None]
+        )  # k, H, W
+        clip[t] = (
+            127.5 + 120.0 * np.tensordot(colour, waves, axes=1) / colour.sum(axis=1)[:, None, None]
+        )
     return clip
 
 
-def query_points(seed: int = CLIP_SEED, n: int = N_QUERIES, height: int = HEIGHT, width: int = WIDTH) -> np.ndarray:
+def query_points(
+    seed: int = CLIP_SEED, n: int = N_QUERIES, height: int = HEIGHT, width: int = WIDTH
+) -> np.ndarray:
     """(N, 2) (x, y) px in frame 0: the two extreme pixel centres, then random points."""
     rng = np.random.default_rng(seed + 1)
     corners = np.array([[0.0, 0.0], [width - 1.0, height - 1.0]])

@@ -1,5 +1,6 @@
 """Synthetic 2D-3D sets for resection tests: a random camera over terrain-like ground,
 true pairs with pixel noise and outliers of two kinds (see :func:`outlier_scene`)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -30,16 +31,22 @@ def _depth_field(rng, near_m, far_m):
 
     def depth(s, r):
         base = np.log(far_m) + (np.log(near_m) - np.log(far_m)) * r ** rng.uniform(0.7, 1.3)
-        bumps = 0.25 * (np.sin(a[0] * 6 * s + ph[0]) * np.cos(a[1] * 5 * r + ph[1])
-                        + 0.5 * np.sin(a[2] * 11 * (s + r) + ph[2]))
+        bumps = 0.25 * (
+            np.sin(a[0] * 6 * s + ph[0]) * np.cos(a[1] * 5 * r + ph[1])
+            + 0.5 * np.sin(a[2] * 11 * (s + r) + ph[2])
+        )
         return np.exp(base + bumps * (1 - 0.5 * r))
 
     return depth
 
 
-def outlier_scene(seed: int, n: int = 1500, inlier_ratio: float = 0.2,
-                  noise_px: tuple[float, float] = (0.3, 0.5),
-                  pp_offset_rel: float = 0.0) -> ResectionScene:
+def outlier_scene(
+    seed: int,
+    n: int = 1500,
+    inlier_ratio: float = 0.2,
+    noise_px: tuple[float, float] = (0.3, 0.5),
+    pp_offset_rel: float = 0.0,
+) -> ResectionScene:
     """A random camera (focal 600-3000 px, 1024x768 or 2048x1536, principal point at the
     centre, pitch -5..-25 deg, roll +-3 deg) seeing ground at 100-1500 m, ``n`` pairs of
     which ``inlier_ratio`` are true (noise ``noise_px`` range, px per axis) and the rest are
@@ -51,9 +58,15 @@ def outlier_scene(seed: int, n: int = 1500, inlier_ratio: float = 0.2,
     rng = np.random.default_rng(seed)
     W, H = SIZES[int(rng.integers(0, 2))]
     f = float(rng.uniform(600, 3000))
-    cam = Camera.from_pose(W, H, rng.uniform(-1e3, 1e3, 3) + [2.6e6, 1.1e6, 2.5e3],
-                           float(rng.uniform(0, 360)), float(rng.uniform(-25, -5)),
-                           float(rng.uniform(-3, 3)), f)
+    cam = Camera.from_pose(
+        W,
+        H,
+        rng.uniform(-1e3, 1e3, 3) + [2.6e6, 1.1e6, 2.5e3],
+        float(rng.uniform(0, 360)),
+        float(rng.uniform(-25, -5)),
+        float(rng.uniform(-3, 3)),
+        f,
+    )
     if pp_offset_rel:
         cam.K[:2, 2] += np.random.default_rng(seed + 20_000).uniform(-1, 1, 2) * pp_offset_rel * W
     near = float(rng.uniform(100, 300))
@@ -77,8 +90,9 @@ def outlier_scene(seed: int, n: int = 1500, inlier_ratio: float = 0.2,
     hard = slice(n_in + n_uni, n)
     ang = rng.uniform(0, 2 * np.pi, n - n_in - n_uni)
     d = rng.uniform(15, 150, n - n_in - n_uni)
-    other = np.clip(uv[hard] + np.column_stack([np.cos(ang), np.sin(ang)]) * d[:, None],
-                    [0, 0], [W - 1, H - 1])
+    other = np.clip(
+        uv[hard] + np.column_stack([np.cos(ang), np.sin(ang)]) * d[:, None], [0, 0], [W - 1, H - 1]
+    )
     xyz[hard] = ground(other)
     inlier = np.zeros(n, bool)
     inlier[:n_in] = True
@@ -90,6 +104,12 @@ def approximate_camera(cam: Camera, seed: int) -> Camera:
     """``cam`` off by up to +-20 m, +-3 deg and +-8 % focal length."""
     rng = np.random.default_rng(seed + 10_000)
     az, pitch, roll = cam.angles
-    return Camera.from_pose(cam.width, cam.height, cam.C + rng.uniform(-20, 20, 3),
-                            az + rng.uniform(-3, 3), pitch + rng.uniform(-3, 3),
-                            roll + rng.uniform(-3, 3), cam.focal_px * rng.uniform(0.92, 1.08))
+    return Camera.from_pose(
+        cam.width,
+        cam.height,
+        cam.C + rng.uniform(-20, 20, 3),
+        az + rng.uniform(-3, 3),
+        pitch + rng.uniform(-3, 3),
+        roll + rng.uniform(-3, 3),
+        cam.focal_px * rng.uniform(0.92, 1.08),
+    )

@@ -1,4 +1,5 @@
 """Small derived copies of the bundled sample scene for tests that run the pipeline often."""
+
 from __future__ import annotations
 
 import os
@@ -9,13 +10,15 @@ import pytest
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data"
 #: skip a module cleanly when the bundled sample scene is missing
-requires_sample = pytest.mark.skipif(not (SAMPLE / "project.toml").is_file(),
-                                     reason="sample_data/ missing")
+requires_sample = pytest.mark.skipif(
+    not (SAMPLE / "project.toml").is_file(), reason="sample_data/ missing"
+)
 INPUTS = ("uav_2022.laz", "zones.gpkg", "survey.csv", "gnss.csv")
 
 
-def small_scene(root: Path, n_frames: int, settings: dict[str, str], *,
-                link_inputs: bool = False) -> Path:
+def small_scene(
+    root: Path, n_frames: int, settings: dict[str, str], *, link_inputs: bool = False
+) -> Path:
     """Copy the first ``n_frames`` sample frames and the inputs into ``root`` (inputs
     symlinked when ``link_inputs``) and write project.toml with each ``old -> new`` line
     replacement of ``settings`` applied (every ``old`` must occur). -> project.toml path."""

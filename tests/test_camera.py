@@ -1,4 +1,5 @@
 """Camera model: angles <-> R, project <-> rays, OpenCV agreement, JSON round trip."""
+
 from __future__ import annotations
 
 import cv2
@@ -7,8 +8,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from timelapse_velocity.camera import (Camera, angles_from_rotation, rotation_angle_deg,
-                                       rotation_from_angles)
+from timelapse_velocity.camera import (
+    Camera,
+    angles_from_rotation,
+    rotation_angle_deg,
+    rotation_from_angles,
+)
 
 angles = st.tuples(st.floats(0, 359.999), st.floats(-80, 80), st.floats(-60, 60))
 
@@ -44,12 +49,19 @@ def test_conventions():
 
 
 @settings(max_examples=200, deadline=None)
-@given(angles, st.floats(600, 3000), st.floats(-0.12, 0.1), st.floats(0.0, 0.03),
-       st.floats(-1e-3, 1e-3), st.floats(-1e-3, 1e-3))
+@given(
+    angles,
+    st.floats(600, 3000),
+    st.floats(-0.12, 0.1),
+    st.floats(0.0, 0.03),
+    st.floats(-1e-3, 1e-3),
+    st.floats(-1e-3, 1e-3),
+)
 def test_project_rays_round_trip_matches_opencv(a, f, k1, k2, p1, p2):
     """Lenses whose distortion stays invertible over the image (k2 >= 0, |k1| moderate)."""
-    cam = Camera.from_pose(1024, 768, [2628620.0, 1104520.0, 2800.0], *a, focal_px=f,
-                           dist=[k1, k2, p1, p2, 0.0])
+    cam = Camera.from_pose(
+        1024, 768, [2628620.0, 1104520.0, 2800.0], *a, focal_px=f, dist=[k1, k2, p1, p2, 0.0]
+    )
     rng = np.random.default_rng(0)
     px = rng.uniform([0, 0], [1023, 767], (50, 2))
     rays = cam.rays(px)
@@ -69,8 +81,18 @@ def test_behind_camera_is_nan():
 
 
 def test_json_round_trip(tmp_path):
-    cam = Camera.from_pose(2048, 1536, [2628621.7, 1104518.2, 2799.2], 70, 12, -1,
-                           focal_px=1300, cx=1024.5, cy=769.2, dist=[-0.05, 0.01, 0, 0, 0])
+    cam = Camera.from_pose(
+        2048,
+        1536,
+        [2628621.7, 1104518.2, 2799.2],
+        70,
+        12,
+        -1,
+        focal_px=1300,
+        cx=1024.5,
+        cy=769.2,
+        dist=[-0.05, 0.01, 0, 0, 0],
+    )
     cam.save_json(tmp_path / "camera.json", rmse_px=0.8, n_inliers=321)
     back = Camera.load_json(tmp_path / "camera.json")
     assert np.array_equal(back.R, cam.R) and np.array_equal(back.C, cam.C)

@@ -1,4 +1,5 @@
 """`timelapse-velocity check` messages and exit codes on broken projects."""
+
 from __future__ import annotations
 
 import shutil
@@ -100,7 +101,11 @@ def test_python_dash_m_runs_the_command(scene):
 
     text = (scene / "project.toml").read_text().replace('dir = "images"', 'dir = "no_such_dir"')
     (scene / "project.toml").write_text(text)
-    r = subprocess.run([sys.executable, "-m", "timelapse_velocity", "check",
-                        str(scene / "project.toml")], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "timelapse_velocity", "check", str(scene / "project.toml")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == main(["check", str(scene / "project.toml")]) != 0
     assert "[images.dir]" in r.stderr + r.stdout and "not found" in r.stderr + r.stdout

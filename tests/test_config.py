@@ -1,4 +1,5 @@
 """project.toml parsing: every contract key, path resolution, and errors that name file + key."""
+
 from __future__ import annotations
 
 import datetime as dt
@@ -100,19 +101,32 @@ def test_every_contract_key_is_accepted(project_dir):
     assert p.export.raster_resolution_m == 2.0 and p.export.monthly_rasters
 
 
-@pytest.mark.parametrize("old,new,key,words", [
-    ('dir = "images"', 'dir = "nowhere"', "images.dir", "folder not found"),
-    ('crs = "EPSG:21781"', 'crs = "EPSG:99999999"', "validation.crs", "unknown CRS"),
-    ("batch_frames = 19", "batch_frames = 1", "tracking.batch_frames", ">= 2"),
-    ("batch_frames = 19", 'batch_frames = "19"', "tracking.batch_frames", "expected a number"),
-    ('matcher = "lightglue"', 'matcher = "superpoint"', "registration.matcher", "one of"),
-    ('every = "7D"', 'every = "weekly"', "images.every", "period"),
-    ('timezone = "Europe/Zurich"', 'timezone = "Mars/Olympus"', "images.timezone", "time zone"),
-    ("patch = 5", "patch = 4", "tracking.patch", "odd"),
-    ("grid_points = 2000", "grid_point = 2000", "tracking.grid_point", "did you mean 'grid_points'"),
-    ('time_of_day = "12:00"', 'time_of_day = "noon"', "images.time_of_day", "time of day"),
-    ("position = [2629114.0, 1105319.0, 2870.0]", "position = [1, 2]", "camera.position", "3 numbers"),
-])
+@pytest.mark.parametrize(
+    "old,new,key,words",
+    [
+        ('dir = "images"', 'dir = "nowhere"', "images.dir", "folder not found"),
+        ('crs = "EPSG:21781"', 'crs = "EPSG:99999999"', "validation.crs", "unknown CRS"),
+        ("batch_frames = 19", "batch_frames = 1", "tracking.batch_frames", ">= 2"),
+        ("batch_frames = 19", 'batch_frames = "19"', "tracking.batch_frames", "expected a number"),
+        ('matcher = "lightglue"', 'matcher = "superpoint"', "registration.matcher", "one of"),
+        ('every = "7D"', 'every = "weekly"', "images.every", "period"),
+        ('timezone = "Europe/Zurich"', 'timezone = "Mars/Olympus"', "images.timezone", "time zone"),
+        ("patch = 5", "patch = 4", "tracking.patch", "odd"),
+        (
+            "grid_points = 2000",
+            "grid_point = 2000",
+            "tracking.grid_point",
+            "did you mean 'grid_points'",
+        ),
+        ('time_of_day = "12:00"', 'time_of_day = "noon"', "images.time_of_day", "time of day"),
+        (
+            "position = [2629114.0, 1105319.0, 2870.0]",
+            "position = [1, 2]",
+            "camera.position",
+            "3 numbers",
+        ),
+    ],
+)
 def test_errors_name_file_and_key(project_dir, old, new, key, words):
     assert old in FULL
     path = write(project_dir, FULL.replace(old, new))
@@ -151,7 +165,9 @@ def test_survey_needs_crs_and_pips_needs_checkpoint(project_dir):
 
 def test_toml_cannot_execute_code(project_dir):
     # a project file is data: strings that look like code stay strings
-    text = FULL.replace('name = "grabengufer-wcam05"', 'name = "__import__(\'os\').system(\'false\')"')
+    text = FULL.replace(
+        'name = "grabengufer-wcam05"', "name = \"__import__('os').system('false')\""
+    )
     p = load_project(write(project_dir, text))
     assert p.project.name.startswith("__import__")
 

@@ -1,5 +1,6 @@
 """The config schema: one declaration per key (default, choices, limits) in the section
 dataclasses, choice lists taken from the domain modules, generic validation by the reader."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -7,6 +8,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+
 from timelapse_velocity import (
     config,
     frames,
@@ -27,8 +29,11 @@ from timelapse_velocity.schema import choices_of, default_of
 from timelapse_velocity.tracking import available_trackers, base
 
 #: sections that may be given empty ([pointcloud] present needs a path or a DEM)
-EMPTY_OK = [f.name for f in dataclasses.fields(config.Project)
-            if f.name not in ("path", "root", "pointcloud")]
+EMPTY_OK = [
+    f.name
+    for f in dataclasses.fields(config.Project)
+    if f.name not in ("path", "root", "pointcloud")
+]
 
 
 def write(d: Path, text: str) -> Path:
@@ -58,21 +63,27 @@ def test_defaults_are_what_the_reader_gives_for_empty_sections(tmp_path, with_ta
             assert getattr(section, sf.name) == expected, f"{f.name}.{sf.name}"
 
 
-@pytest.mark.parametrize("cls,key,declared", [
-    (config.RegistrationSection, "matcher", lambda: matching.METHODS),
-    (config.TrackingSection, "method", available_trackers),
-    (config.KinematicsSection, "lod_rule", lambda: kinematics.LOD_RULES),
-    (config.KinematicsSection, "outlier_rule",
-     lambda: [r for r in kinematics.OUTLIER_RULES if r is not None]),
-    (config.KinematicsSection, "lod_ground", lambda: kinematics.LOD_GROUNDS),
-    (config.CameraSection, "distortion", lambda: CAMERA_DISTORTION),
-    (config.PointcloudSection, "colour", lambda: pointcloud.COLOURS),
-    (config.ImagesSection, "timestamp", lambda: frames.TIMESTAMP_SOURCES),
-    (config.ValidationSection, "match", lambda: validation.MATCH_MODES),
-    (config.ReferenceSource, "component", lambda: reference_series.COMPONENTS),
-    (config.ReferenceSource, "units", lambda: reference_series.VELOCITY_UNITS),
-    (RegistrationOptions, "distortion", lambda: DISTORTION_MODES),
-])
+@pytest.mark.parametrize(
+    "cls,key,declared",
+    [
+        (config.RegistrationSection, "matcher", lambda: matching.METHODS),
+        (config.TrackingSection, "method", available_trackers),
+        (config.KinematicsSection, "lod_rule", lambda: kinematics.LOD_RULES),
+        (
+            config.KinematicsSection,
+            "outlier_rule",
+            lambda: [r for r in kinematics.OUTLIER_RULES if r is not None],
+        ),
+        (config.KinematicsSection, "lod_ground", lambda: kinematics.LOD_GROUNDS),
+        (config.CameraSection, "distortion", lambda: CAMERA_DISTORTION),
+        (config.PointcloudSection, "colour", lambda: pointcloud.COLOURS),
+        (config.ImagesSection, "timestamp", lambda: frames.TIMESTAMP_SOURCES),
+        (config.ValidationSection, "match", lambda: validation.MATCH_MODES),
+        (config.ReferenceSource, "component", lambda: reference_series.COMPONENTS),
+        (config.ReferenceSource, "units", lambda: reference_series.VELOCITY_UNITS),
+        (RegistrationOptions, "distortion", lambda: DISTORTION_MODES),
+    ],
+)
 def test_choices_come_from_the_domain_declarations(cls, key, declared):
     assert choices_of(_field(cls, key)) == tuple(declared())
 
@@ -88,15 +99,19 @@ def test_registration_keys_are_the_options_declarations():
 def test_registration_section_builds_the_options():
     reg = config.RegistrationSection(matcher="sift", min_inliers=12, max_heldout_px=1.5)
     opts = reg.options("k1k2p1p2k3")
-    assert opts == RegistrationOptions(matcher="sift", min_inliers=12, max_heldout_px=1.5,
-                                       distortion="full")
+    assert opts == RegistrationOptions(
+        matcher="sift", min_inliers=12, max_heldout_px=1.5, distortion="full"
+    )
     assert config.RegistrationSection().options() == RegistrationOptions()
 
 
 def test_a_registered_tracker_is_a_valid_method(tmp_path, monkeypatch):
     path = write(tmp_path, '[tracking]\nmethod = "mytracker"\n')
-    with pytest.raises(ConfigError, match=r"\[tracking\.method\]: expected one of 'klt', "
-                                          r"'pips2', got 'mytracker'"):
+    with pytest.raises(
+        ConfigError,
+        match=r"\[tracking\.method\]: expected one of 'klt', "
+        r"'pips2', got 'mytracker'",
+    ):
         load_project(path, check_files=False)
     monkeypatch.setitem(base._REGISTRY, "mytracker", lambda **kw: None)
     assert load_project(path, check_files=False).tracking.method == "mytracker"
@@ -109,27 +124,35 @@ def test_a_declared_matcher_is_a_valid_matcher(tmp_path, monkeypatch):
     assert RegistrationOptions(matcher="orb").matcher == "orb"
 
 
-@pytest.mark.parametrize("section,key,value,words", [
-    ("kinematics", "lod_rule", '"p99"', "expected one of 'p95', 'mean2sd', 'mad', 'mean', got 'p99'"),
-    ("kinematics", "outlier_rule", '"iqr5"', "expected one of 'iqr25', 'iqr10', got 'iqr5'"),
-    ("kinematics", "lod_ground", '"all"', "expected one of 'stable', 'outside_moving'"),
-    ("camera", "distortion", '"k1"', "expected one of 'none', 'auto', 'k1k2p1p2k3', got 'k1'"),
-    ("images", "timestamp", '"mtime"', "expected one of 'filename', 'exif'"),
-    ("validation", "match", '"linear"', "expected one of 'nearest', 'interpolate'"),
-    ("registration", "matcher", '"orb"', "expected one of 'sift', 'lightglue', 'xfeat'"),
-    ("registration", "min_inliers", "3", "expected a number >= 6, got 3"),
-    ("registration", "iterations", "0", "expected a number >= 1, got 0"),
-    ("registration", "max_assign_px", "0", "expected a positive number, got 0"),
-    ("registration", "max_heldout_px", "-1.0", "expected a positive number, got -1.0"),
-    ("tracking", "grid_points", "-5", "expected a number >= 0, got -5"),
-    ("tracking", "batch_frames", "2.5", "expected an integer, got 2.5"),
-    ("images", "banner_rows", "-1", "expected a number >= 0, got -1"),
-    ("validation", "tolerance_days", "0", "expected a positive number"),
-    ("export", "raster_resolution_m", '"2 m"', "expected a number, got str '2 m'"),
-    ("export", "laz", '"yes"', "expected true or false"),
-    ("compute", "workers", "0", "expected a number >= 1, got 0"),
-    ("compute", "threads", "-1", "expected a number >= 0, got -1"),
-])
+@pytest.mark.parametrize(
+    "section,key,value,words",
+    [
+        (
+            "kinematics",
+            "lod_rule",
+            '"p99"',
+            "expected one of 'p95', 'mean2sd', 'mad', 'mean', got 'p99'",
+        ),
+        ("kinematics", "outlier_rule", '"iqr5"', "expected one of 'iqr25', 'iqr10', got 'iqr5'"),
+        ("kinematics", "lod_ground", '"all"', "expected one of 'stable', 'outside_moving'"),
+        ("camera", "distortion", '"k1"', "expected one of 'none', 'auto', 'k1k2p1p2k3', got 'k1'"),
+        ("images", "timestamp", '"mtime"', "expected one of 'filename', 'exif'"),
+        ("validation", "match", '"linear"', "expected one of 'nearest', 'interpolate'"),
+        ("registration", "matcher", '"orb"', "expected one of 'sift', 'lightglue', 'xfeat'"),
+        ("registration", "min_inliers", "3", "expected a number >= 6, got 3"),
+        ("registration", "iterations", "0", "expected a number >= 1, got 0"),
+        ("registration", "max_assign_px", "0", "expected a positive number, got 0"),
+        ("registration", "max_heldout_px", "-1.0", "expected a positive number, got -1.0"),
+        ("tracking", "grid_points", "-5", "expected a number >= 0, got -5"),
+        ("tracking", "batch_frames", "2.5", "expected an integer, got 2.5"),
+        ("images", "banner_rows", "-1", "expected a number >= 0, got -1"),
+        ("validation", "tolerance_days", "0", "expected a positive number"),
+        ("export", "raster_resolution_m", '"2 m"', "expected a number, got str '2 m'"),
+        ("export", "laz", '"yes"', "expected true or false"),
+        ("compute", "workers", "0", "expected a number >= 1, got 0"),
+        ("compute", "threads", "-1", "expected a number >= 0, got -1"),
+    ],
+)
 def test_invalid_values_name_file_key_and_allowed_values(tmp_path, section, key, value, words):
     path = write(tmp_path, f"[{section}]\n{key} = {value}\n")
     with pytest.raises(ConfigError) as ei:
@@ -141,17 +164,23 @@ def test_invalid_values_name_file_key_and_allowed_values(tmp_path, section, key,
 def test_reference_table_keys_are_validated_too(tmp_path):
     (tmp_path / "theo.csv").write_text("DATE;velocity_md\n")
     path = write(tmp_path, '[[validation.reference]]\npath = "theo.csv"\nunits = "km/h"\n')
-    with pytest.raises(ConfigError, match=r"\[validation\.reference\[0\]\.units\]: expected one "
-                                          r"of 'm/day', 'cm/day', 'mm/day', 'm/year'"):
+    with pytest.raises(
+        ConfigError,
+        match=r"\[validation\.reference\[0\]\.units\]: expected one "
+        r"of 'm/day', 'cm/day', 'mm/day', 'm/year'",
+    ):
         load_project(path, check_files=False)
 
 
-@pytest.mark.parametrize("changes,key,words", [
-    ({"min_inliers": 2}, "registration.min_inliers", ">= 6"),
-    ({"matcher": "orb"}, "registration.matcher", "'sift', 'lightglue', 'xfeat'"),
-    ({"distortion": "k1k2p1p2k3"}, "registration.distortion", "'none', 'auto', 'k1k2', 'full'"),
-    ({"ransac_px": 0.0}, "registration.ransac_px", "positive"),
-])
+@pytest.mark.parametrize(
+    "changes,key,words",
+    [
+        ({"min_inliers": 2}, "registration.min_inliers", ">= 6"),
+        ({"matcher": "orb"}, "registration.matcher", "'sift', 'lightglue', 'xfeat'"),
+        ({"distortion": "k1k2p1p2k3"}, "registration.distortion", "'none', 'auto', 'k1k2', 'full'"),
+        ({"ransac_px": 0.0}, "registration.ransac_px", "positive"),
+    ],
+)
 def test_registration_options_check_their_declarations(changes, key, words):
     with pytest.raises(InputError) as ei:
         RegistrationOptions(**changes)
@@ -160,23 +189,41 @@ def test_registration_options_check_their_declarations(changes, key, words):
         RegistrationOptions().replace(**changes)
 
 
-@pytest.mark.parametrize("text,key,words", [
-    ("[images]\nstart = 2022-07-01\nend = 2022-06-01\n", "images.end", "end is before start"),
-    ('[camera]\nposition = [0, 0, 0]\nfocal_px = 900\n[pointcloud]\ndem = "dem.tif"\n',
-     "pointcloud.orthophoto", "needs an orthophoto"),
-    ("[pointcloud]\ncrs = \"EPSG:2056\"\n", "pointcloud.path", "give a LAS/LAZ point cloud"),
-    ("[registration]\nper_frame = true\n", "registration.per_frame", "not available"),
-    ("[tracking]\nbatch_frames = 5\nbatch_overlap = 5\n", "tracking.batch_overlap",
-     "must be smaller than tracking.batch_frames"),
-    ('[compute]\nscheduler = "host:8786"\n', "compute.scheduler", "tcp://host:8786"),
-    ('[[validation.extra]]\ncrs = "EPSG:2056"\n', "validation.extra[0].path",
-     "expected the path of a survey file"),
-    ('[[validation.extra]]\npath = "s.csv"\n', "validation.extra[0].crs", "a CRS is required"),
-    ('[validation]\nextra = "s.csv"\n', "validation.extra",
-     "expected [[validation.extra]] tables with path and crs"),
-    ('[[validation.reference]]\nzone = "moving"\n', "validation.reference[0].path",
-     "expected the path of a reference series file"),
-])
+@pytest.mark.parametrize(
+    "text,key,words",
+    [
+        ("[images]\nstart = 2022-07-01\nend = 2022-06-01\n", "images.end", "end is before start"),
+        (
+            '[camera]\nposition = [0, 0, 0]\nfocal_px = 900\n[pointcloud]\ndem = "dem.tif"\n',
+            "pointcloud.orthophoto",
+            "needs an orthophoto",
+        ),
+        ('[pointcloud]\ncrs = "EPSG:2056"\n', "pointcloud.path", "give a LAS/LAZ point cloud"),
+        ("[registration]\nper_frame = true\n", "registration.per_frame", "not available"),
+        (
+            "[tracking]\nbatch_frames = 5\nbatch_overlap = 5\n",
+            "tracking.batch_overlap",
+            "must be smaller than tracking.batch_frames",
+        ),
+        ('[compute]\nscheduler = "host:8786"\n', "compute.scheduler", "tcp://host:8786"),
+        (
+            '[[validation.extra]]\ncrs = "EPSG:2056"\n',
+            "validation.extra[0].path",
+            "expected the path of a survey file",
+        ),
+        ('[[validation.extra]]\npath = "s.csv"\n', "validation.extra[0].crs", "a CRS is required"),
+        (
+            '[validation]\nextra = "s.csv"\n',
+            "validation.extra",
+            "expected [[validation.extra]] tables with path and crs",
+        ),
+        (
+            '[[validation.reference]]\nzone = "moving"\n',
+            "validation.reference[0].path",
+            "expected the path of a reference series file",
+        ),
+    ],
+)
 def test_checks_across_keys_name_file_and_key(tmp_path, text, key, words):
     path = write(tmp_path, text)
     with pytest.raises(ConfigError) as ei:

@@ -1,4 +1,5 @@
 """CRS module: LV03 -> LV95 with and without the CHENyx06 grid, CRS parsing errors."""
+
 import warnings
 
 import numpy as np
@@ -7,8 +8,9 @@ import pytest
 from timelapse_velocity import crs
 from timelapse_velocity.errors import CRSError, InputError
 
-needs_grid = pytest.mark.skipif(crs.ensure_swiss_grids() is None,
-                                reason="CHENyx06 grid not installed (Debian proj-data)")
+needs_grid = pytest.mark.skipif(
+    crs.ensure_swiss_grids() is None, reason="CHENyx06 grid not installed (Debian proj-data)"
+)
 
 
 @needs_grid
@@ -18,7 +20,7 @@ def test_lv03_to_lv95_with_grid_matches_swisstopo_value():
     assert out.shape == (1, 3)
     assert abs(out[0, 0] - 2627999.37) < 0.01
     assert abs(out[0, 1] - 1104999.67) < 0.01
-    assert abs(out[0, 2] - 1000.0) < 1e-6          # heights unchanged (LN02 both sides)
+    assert abs(out[0, 2] - 1000.0) < 1e-6  # heights unchanged (LN02 both sides)
     info = crs.transformer("EPSG:21781", "EPSG:2056")
     assert info.used_grid and not info.fallback
 

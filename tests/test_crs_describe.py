@@ -1,27 +1,37 @@
 """crs.describe_transforms: what each input CRS -> project CRS operation is, for the report."""
+
 import warnings
 
 import pytest
 
 from timelapse_velocity import crs
 
-needs_grid = pytest.mark.skipif(crs.ensure_swiss_grids() is None,
-                                reason="CHENyx06 grid not installed (Debian proj-data)")
+needs_grid = pytest.mark.skipif(
+    crs.ensure_swiss_grids() is None, reason="CHENyx06 grid not installed (Debian proj-data)"
+)
 
 
 @needs_grid
 def test_describe_grid_identity_and_other_transform():
-    d = crs.describe_transforms(["EPSG:21781", "EPSG:2056", None, "EPSG:21781", "EPSG:4326"],
-                                "EPSG:2056")
+    d = crs.describe_transforms(
+        ["EPSG:21781", "EPSG:2056", None, "EPSG:21781", "EPSG:4326"], "EPSG:2056"
+    )
     assert [x["src"] for x in d] == ["EPSG:21781", "EPSG:2056", "EPSG:4326"]
     lv03, same, wgs = d
     assert lv03["operation"] == "grid" and lv03["used_grid"] and not lv03["fallback"]
     assert any("CHENyx06" in g for g in lv03["grids"])
-    assert lv03["accuracy_m"] == pytest.approx(0.2)          # PROJ's figure for the grid path
+    assert lv03["accuracy_m"] == pytest.approx(0.2)  # PROJ's figure for the grid path
     assert "CH1903 to CH1903+" in lv03["description"]
-    assert same == {"src": "EPSG:2056", "dst": "EPSG:2056", "description": "identity (same CRS)",
-                    "accuracy_m": 0.0, "used_grid": False, "grids": [], "fallback": False,
-                    "operation": "identity"}
+    assert same == {
+        "src": "EPSG:2056",
+        "dst": "EPSG:2056",
+        "description": "identity (same CRS)",
+        "accuracy_m": 0.0,
+        "used_grid": False,
+        "grids": [],
+        "fallback": False,
+        "operation": "identity",
+    }
     assert wgs["operation"] == "transform" and wgs["accuracy_m"] == pytest.approx(1.0)
 
 
@@ -34,6 +44,6 @@ def test_describe_fallback_is_reported_with_about_1_m():
     assert d["accuracy_m"] == crs.FALLBACK_ACCURACY_M == 1.0
     assert "Ballpark" in d["description"]
     with warnings.catch_warnings():
-        warnings.simplefilter("error")                       # grid back: no warning
+        warnings.simplefilter("error")  # grid back: no warning
         (d,) = crs.describe_transforms(["EPSG:21781"], "EPSG:2056")
     assert d["operation"] == "grid"

@@ -7,6 +7,7 @@ reason: report.md / report.html (a "written <time>" line), camera.json (per-iter
 registration timings), tracks3d.laz (LAS header creation date = the day of the run), work/
 frames.parquet (absolute image paths; compared without the path column).
 """
+
 from __future__ import annotations
 
 import json
@@ -26,8 +27,11 @@ N_FRAMES = 7
 
 def build_scene(root: Path) -> Path:
     """Copy of the sample scene with its first N_FRAMES frames, 300 grid points, 2 batches."""
-    return small_scene(root, N_FRAMES, {"grid_points = 2000": "grid_points = 300",
-                                        "batch_frames = 11": "batch_frames = 4"})
+    return small_scene(
+        root,
+        N_FRAMES,
+        {"grid_points = 2000": "grid_points = 300", "batch_frames = 11": "batch_frames = 4"},
+    )
 
 
 @pytest.fixture(scope="module")
@@ -35,9 +39,15 @@ def two_runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("determinism")
     tomls = [build_scene(root / name) for name in ("run_a", "run_b_other_folder")]
     env = {k: v for k, v in os.environ.items() if k != "SOURCE_DATE_EPOCH"}
-    procs = [subprocess.Popen([sys.executable, "-m", "timelapse_velocity.cli", "run", str(t),
-                               "-q"], stderr=subprocess.PIPE, text=True, env=env)
-             for t in tomls]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "timelapse_velocity.cli", "run", str(t), "-q"],
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        for t in tomls
+    ]
     for p in procs:
         _, err = p.communicate(timeout=900)
         assert p.returncode == 0, err
@@ -47,10 +57,19 @@ def two_runs(tmp_path_factory):
 def test_two_runs_write_identical_outputs(two_runs):
     a, b = (output_files(o) for o in two_runs)
     assert a.keys() == b.keys()
-    for must in ("velocities.gpkg", "validation.csv", "camera.json", "tracks3d.laz",
-                 "report.md", "report.html", "zone_weekly_summary.csv",
-                 "rasters/velocity_mean.tif", "work/tracks3d.parquet",
-                 "work/velocities.parquet", "work/reference_render.npz"):
+    for must in (
+        "velocities.gpkg",
+        "validation.csv",
+        "camera.json",
+        "tracks3d.laz",
+        "report.md",
+        "report.html",
+        "zone_weekly_summary.csv",
+        "rasters/velocity_mean.tif",
+        "work/tracks3d.parquet",
+        "work/velocities.parquet",
+        "work/reference_render.npz",
+    ):
         assert must in a, must
     raw_equal, canon_equal, differ = [], [], []
     for rel in a:
@@ -104,10 +123,14 @@ def test_outputs_match_the_golden_digests(two_runs):
     here = platform_key()
     other = {k: (v, here.get(k)) for k, v in golden["platform"].items() if here.get(k) != v}
     if other:
-        pytest.skip(f"golden digests recorded on another platform {other}; "
-                    "record them here with: python tests/output_digests.py --write")
+        pytest.skip(
+            f"golden digests recorded on another platform {other}; "
+            "record them here with: python tests/output_digests.py --write"
+        )
     now = digest(two_runs[0])
     assert sorted(now) == sorted(golden["files"]), "the set of output files changed"
     differ = sorted(rel for rel, sha in now.items() if golden["files"][rel] != sha)
-    assert differ == [], (f"outputs differ from the golden digests: {differ} (an intended "
-                          "change: python tests/output_digests.py --write)")
+    assert differ == [], (
+        f"outputs differ from the golden digests: {differ} (an intended "
+        "change: python tests/output_digests.py --write)"
+    )

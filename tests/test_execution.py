@@ -1,4 +1,6 @@
-"""map_batches (serial, threads, local processes, Dask) and the track stage on a real Dask cluster."""
+"""map_batches (serial, threads, local processes, Dask) and the track stage on a real Dask
+cluster."""
+
 from __future__ import annotations
 
 import datetime as dt
@@ -78,8 +80,9 @@ def test_config_accepts_a_scheduler_address_and_rejects_a_bare_name(tmp_path, sa
     for name in ("images", "uav_2022.laz", "zones.gpkg", "survey.csv", "gnss.csv"):
         (tmp_path / name).symlink_to(sample_dir / name)
     ok = tmp_path / "ok.toml"
-    ok.write_text(base + '\n[compute]\nscheduler = "tcp://127.0.0.1:8786"\nworkers = 2\n'
-                  'threads = 3\n')
+    ok.write_text(
+        base + '\n[compute]\nscheduler = "tcp://127.0.0.1:8786"\nworkers = 2\nthreads = 3\n'
+    )
     p = load_project(ok)
     assert p.compute.scheduler == "tcp://127.0.0.1:8786" and p.compute.workers == 2
     assert p.compute.threads == 3 and load_project(sample_dir / "project.toml").compute.threads == 0
@@ -92,8 +95,9 @@ def test_config_accepts_a_scheduler_address_and_rejects_a_bare_name(tmp_path, sa
 def test_cli_run_has_scheduler_and_workers_options():
     from timelapse_velocity.cli import build_parser
 
-    a = build_parser().parse_args(["run", "p.toml", "--scheduler", "tcp://127.0.0.1:8786",
-                                   "--workers", "2", "--threads", "1"])
+    a = build_parser().parse_args(
+        ["run", "p.toml", "--scheduler", "tcp://127.0.0.1:8786", "--workers", "2", "--threads", "1"]
+    )
     assert a.scheduler == "tcp://127.0.0.1:8786" and a.workers == 2 and a.threads == 1
     a = build_parser().parse_args(["run", "p.toml"])
     assert a.scheduler is None and a.workers is None and a.threads is None
@@ -113,7 +117,7 @@ def registered_scene(tmp_path_factory, sample_dir):
     project = replace(project, "tracking", batch_frames=4)
     from timelapse_velocity.pipeline import run
 
-    run(project, until="stabilize")   # registered and stabilised
+    run(project, until="stabilize")  # registered and stabilised
     return project
 
 
@@ -122,8 +126,11 @@ def _track_outputs(project, **kw):
 
     res = run(project, stages=["track", "georeference", "kinematics"], force=True, **kw)
     work = project.work_dir
-    return (pd.read_parquet(work / "tracks.parquet"), pd.read_parquet(work / "velocities.parquet"),
-            {r.name: r.summary for r in res})
+    return (
+        pd.read_parquet(work / "tracks.parquet"),
+        pd.read_parquet(work / "velocities.parquet"),
+        {r.name: r.summary for r in res},
+    )
 
 
 @pytest.mark.slow
@@ -134,12 +141,14 @@ def test_track_stage_on_a_dask_cluster_is_identical_to_serial(registered_scene):
     tracks_threads, vel_threads, _ = _track_outputs(registered_scene, threads=3)
     pd.testing.assert_frame_equal(tracks_serial, tracks_threads)
     pd.testing.assert_frame_equal(vel_serial, vel_threads)
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  host="127.0.0.1", dashboard_address=None) as cluster:
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
         with distributed.Client(cluster.scheduler_address) as client:
             assert len(client.scheduler_info()["workers"]) == 2
-        tracks_dask, vel_dask, _ = _track_outputs(registered_scene,
-                                                  scheduler=cluster.scheduler_address)
+        tracks_dask, vel_dask, _ = _track_outputs(
+            registered_scene, scheduler=cluster.scheduler_address
+        )
     assert len(tracks_serial) > 1000 and tracks_serial["valid"].mean() > 0.5
     pd.testing.assert_frame_equal(tracks_serial, tracks_dask)
     pd.testing.assert_frame_equal(vel_serial, vel_dask)
@@ -147,11 +156,13 @@ def test_track_stage_on_a_dask_cluster_is_identical_to_serial(registered_scene):
 
 
 _RSS_AFTER_FREE = """
+from pathlib import Path
 import numpy as np
 from timelapse_velocity.execution import tune_allocator
 tuned = tune_allocator()
 def rss():
-    return int(next(l for l in open("/proc/self/status") if l.startswith("VmRSS")).split()[1]) // 1024
+    status = Path("/proc/self/status").read_text().splitlines()
+    return int(next(line for line in status if line.startswith("VmRSS")).split()[1]) // 1024
 a = np.ones(64 << 17)            # 64 MiB, touched
 full = rss()
 del a
@@ -159,17 +170,23 @@ print(tuned, full - rss())       # MiB returned to the system by the free
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
-                    reason="glibc only")
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc", reason="glibc only"
+)
 def test_tune_allocator_keeps_freed_memory_for_reuse():
     env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
 
     def run(extra):
-        out = subprocess.run([sys.executable, "-c", _RSS_AFTER_FREE], env={**env, **extra},
-                             capture_output=True, text=True, check=True).stdout.split()
+        out = subprocess.run(
+            [sys.executable, "-c", _RSS_AFTER_FREE],
+            env={**env, **extra},
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.split()
         return out[0], int(out[1])
 
     tuned, returned = run({})
-    assert tuned == "True" and returned < 8          # kept: the next frame reuses it
+    assert tuned == "True" and returned < 8  # kept: the next frame reuses it
     tuned, returned = run({"MALLOC_TRIM_THRESHOLD_": "131072"})
-    assert tuned == "False" and returned > 56        # the user's setting wins: given back
+    assert tuned == "False" and returned > 56  # the user's setting wins: given back

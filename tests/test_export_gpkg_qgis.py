@@ -4,13 +4,13 @@ Runs PyQGIS in a subprocess with the first Python that can import ``qgis.core`` 
 interpreter, then the system ``/usr/bin/python3`` of Debian's python3-qgis); skipped
 when there is none.
 """
+
 import json
 import os
 import subprocess
 import sys
 
 import pytest
-
 from test_export_gpkg import make_frames  # noqa: E402  (same folder, pytest rootdir)
 
 pytestmark = [pytest.mark.qgis, pytest.mark.slow]
@@ -61,8 +61,13 @@ def test_qgis_applies_default_styles_and_temporal(tmp_path):
         pytest.skip("no Python with qgis.core (install python3-qgis)")
     t3, vel = make_frames()
     path = write_gpkg(tmp_path / "velocities.gpkg", vel, t3, None, None)
-    r = subprocess.run([exe, "-c", SCRIPT, str(path)], capture_output=True, text=True,
-                       timeout=120, env={**os.environ, "QT_QPA_PLATFORM": "offscreen"})
+    r = subprocess.run(
+        [exe, "-c", SCRIPT, str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "QT_QPA_PLATFORM": "offscreen"},
+    )
     line = [x for x in r.stdout.splitlines() if x.startswith("JSON")]
     assert line, r.stderr[-2000:]
     res = json.loads(line[0][4:])

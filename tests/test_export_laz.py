@@ -1,4 +1,5 @@
 """tracks3d.laz: LAS 1.4, CRS VLR, extra dimensions, interval velocities, GPS time."""
+
 import laspy
 import numpy as np
 import pandas as pd
@@ -11,14 +12,48 @@ TZ = "Europe/Zurich"
 
 def frames():
     times = pd.date_range("2022-06-06 12:00", periods=3, freq="7D", tz=TZ)
-    t3 = pd.DataFrame([dict(batch=1, track_id=tid, frame=f, time=t, E=2629000.0 + tid + 0.7 * f,
-                            N=1105000.0, H=2500.0 + 0.001 * f, sigma_m=0.03, valid=True)
-                       for tid in (5, 6) for f, t in enumerate(times)])
-    t3.loc[len(t3)] = dict(batch=1, track_id=7, frame=0, time=times[0], E=np.nan, N=0.0,
-                           H=0.0, sigma_m=0.03, valid=True)  # not finite: dropped
-    vel = pd.DataFrame([dict(batch=1, track_id=tid, t_start=times[i], t_end=times[i + 1],
-                             v3d_m_per_day=0.1 * (i + 1) + tid, outlier=(i == 1))
-                        for tid in (5, 6) for i in range(2)])
+    t3 = pd.DataFrame(
+        [
+            dict(
+                batch=1,
+                track_id=tid,
+                frame=f,
+                time=t,
+                E=2629000.0 + tid + 0.7 * f,
+                N=1105000.0,
+                H=2500.0 + 0.001 * f,
+                sigma_m=0.03,
+                valid=True,
+            )
+            for tid in (5, 6)
+            for f, t in enumerate(times)
+        ]
+    )
+    t3.loc[len(t3)] = dict(
+        batch=1,
+        track_id=7,
+        frame=0,
+        time=times[0],
+        E=np.nan,
+        N=0.0,
+        H=0.0,
+        sigma_m=0.03,
+        valid=True,
+    )  # not finite: dropped
+    vel = pd.DataFrame(
+        [
+            dict(
+                batch=1,
+                track_id=tid,
+                t_start=times[i],
+                t_end=times[i + 1],
+                v3d_m_per_day=0.1 * (i + 1) + tid,
+                outlier=(i == 1),
+            )
+            for tid in (5, 6)
+            for i in range(2)
+        ]
+    )
     return t3, vel
 
 
@@ -48,11 +83,13 @@ def test_adjusted_gps_time_known_value():
     # 2022-06-06T10:00:00Z: GPS - UTC = 18 s
     unix = pd.Timestamp("2022-06-06T10:00:00Z").timestamp()
     assert unix_to_adjusted_gps(np.array([unix]))[0] == pytest.approx(
-        unix - 315964800 + 18 - 1e9, abs=1e-6)
+        unix - 315964800 + 18 - 1e9, abs=1e-6
+    )
     # 2016-06-01: 17 leap seconds
     unix = pd.Timestamp("2016-06-01T00:00:00Z").timestamp()
     assert unix_to_adjusted_gps(np.array([unix]))[0] == pytest.approx(
-        unix - 315964800 + 17 - 1e9, abs=1e-6)
+        unix - 315964800 + 17 - 1e9, abs=1e-6
+    )
 
 
 def test_missing_column_is_named(tmp_path):

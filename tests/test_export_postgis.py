@@ -5,6 +5,7 @@ temporary folder, started with ``pg_ctl`` on 127.0.0.1 (free port, unix socket i
 folder) and always stopped in a finalizer. As root it runs as the ``postgres`` user (the
 server refuses root). Skipped with the reason when the binaries, PostGIS or psycopg are absent.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -20,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-
 from test_export_gpkg import make_frames  # tests/ is on sys.path
 
 pytestmark = pytest.mark.slow
@@ -39,11 +39,18 @@ def _pg_bin() -> Path | None:
 
 
 def _has_postgis(bindir: Path) -> bool:
-    share = subprocess.run([str(bindir / "pg_config"), "--sharedir"], capture_output=True,
-                           text=True).stdout.strip() if (bindir / "pg_config").exists() else ""
+    share = (
+        subprocess.run(
+            [str(bindir / "pg_config"), "--sharedir"], capture_output=True, text=True
+        ).stdout.strip()
+        if (bindir / "pg_config").exists()
+        else ""
+    )
     cands = [Path(share, "extension", "postgis.control")] if share else []
-    cands += [Path(p) for p in glob.glob(f"/usr/share/postgresql/{bindir.parent.name}/extension/"
-                                         "postgis.control")]
+    cands += [
+        Path(p)
+        for p in glob.glob(f"/usr/share/postgresql/{bindir.parent.name}/extension/postgis.control")
+    ]
     return any(p.exists() for p in cands)
 
 
@@ -59,11 +66,14 @@ def local_postgis():
     and deleted on exit; pytest.skip when the server binaries or PostGIS are missing."""
     bindir = _pg_bin()
     if bindir is None:
-        pytest.skip("PostgreSQL server binaries (initdb, pg_ctl) not found; apt-get install "
-                    "postgresql-15 postgresql-15-postgis-3")
+        pytest.skip(
+            "PostgreSQL server binaries (initdb, pg_ctl) not found; apt-get install "
+            "postgresql-15 postgresql-15-postgis-3"
+        )
     if not _has_postgis(bindir):
-        pytest.skip(f"PostGIS extension not installed for {bindir}; apt-get install "
-                    "postgresql-15-postgis-3")
+        pytest.skip(
+            f"PostGIS extension not installed for {bindir}; apt-get install postgresql-15-postgis-3"
+        )
     prefix = []
     if os.geteuid() == 0:  # postgres refuses to run as root
         try:
@@ -77,16 +87,37 @@ def local_postgis():
     data, port = base / "data", _free_port()
 
     def run(*cmd):
-        r = subprocess.run(prefix + [str(c) for c in cmd], capture_output=True, text=True,
-                           timeout=120)
+        r = subprocess.run(
+            prefix + [str(c) for c in cmd], capture_output=True, text=True, timeout=120
+        )
         assert r.returncode == 0, f"{cmd[0]} failed: {r.stdout}\n{r.stderr}"
 
     started = False
     try:
-        run(bindir / "initdb", "-D", data, "-U", "postgres", "--auth=trust", "-E", "UTF8",
-            "--no-instructions")
-        run(bindir / "pg_ctl", "-D", data, "-l", base / "server.log", "-w", "-t", "60", "-o",
-            f"-h 127.0.0.1 -p {port} -k {base} -c fsync=off -c full_page_writes=off", "start")
+        run(
+            bindir / "initdb",
+            "-D",
+            data,
+            "-U",
+            "postgres",
+            "--auth=trust",
+            "-E",
+            "UTF8",
+            "--no-instructions",
+        )
+        run(
+            bindir / "pg_ctl",
+            "-D",
+            data,
+            "-l",
+            base / "server.log",
+            "-w",
+            "-t",
+            "60",
+            "-o",
+            f"-h 127.0.0.1 -p {port} -k {base} -c fsync=off -c full_page_writes=off",
+            "start",
+        )
         started = True
         admin = f"postgresql://postgres@127.0.0.1:{port}/postgres"
         with psycopg.connect(admin, autocommit=True) as con:
@@ -97,8 +128,11 @@ def local_postgis():
         yield dsn
     finally:
         if started:
-            subprocess.run(prefix + [str(bindir / "pg_ctl"), "-D", str(data), "-m", "fast",
-                                     "-w", "stop"], capture_output=True, timeout=60)
+            subprocess.run(
+                prefix + [str(bindir / "pg_ctl"), "-D", str(data), "-m", "fast", "-w", "stop"],
+                capture_output=True,
+                timeout=60,
+            )
         shutil.rmtree(base, ignore_errors=True)
 
 
@@ -110,13 +144,31 @@ def pg_server():
 
 def _frames():
     t3, vel = make_frames(n_tracks=3, n_frames=4)  # 3 tracks x 3 intervals, 7-day steps
-    lod = pd.DataFrame(dict(zone=["stable"], interval=["all"], t_start=[vel.t_start.min()],
-                            t_end=[vel.t_end.max()], lod_m_per_day=[0.004], lod_m=[0.03],
-                            n_points=[12], method=["p95 stable"]))
-    val = pd.DataFrame(dict(point_id=["P1", "MAE"], source=["gnss", None], n_epochs=[3, 3],
-                            E=[2629001.0, np.nan], N=[1105001.0, np.nan], H=[2501.0, np.nan],
-                            diff_total_m=[0.05, 0.05], v_ref_m_per_day=[0.1, np.nan],
-                            below_lod=[False, False]))
+    lod = pd.DataFrame(
+        dict(
+            zone=["stable"],
+            interval=["all"],
+            t_start=[vel.t_start.min()],
+            t_end=[vel.t_end.max()],
+            lod_m_per_day=[0.004],
+            lod_m=[0.03],
+            n_points=[12],
+            method=["p95 stable"],
+        )
+    )
+    val = pd.DataFrame(
+        dict(
+            point_id=["P1", "MAE"],
+            source=["gnss", None],
+            n_epochs=[3, 3],
+            E=[2629001.0, np.nan],
+            N=[1105001.0, np.nan],
+            H=[2501.0, np.nan],
+            diff_total_m=[0.05, 0.05],
+            v_ref_m_per_day=[0.1, np.nan],
+            below_lod=[False, False],
+        )
+    )
     return t3, vel, lod, val
 
 
@@ -124,10 +176,14 @@ def _zones():
     import geopandas as gpd
     import shapely
 
-    return gpd.GeoDataFrame({"zone": ["stable", "moving"]}, geometry=[
-        shapely.box(2628990, 1104990, 2629000, 1105000),
-        shapely.MultiPolygon([shapely.box(2629005, 1104995, 2629030, 1105010)])],
-        crs="EPSG:2056")
+    return gpd.GeoDataFrame(
+        {"zone": ["stable", "moving"]},
+        geometry=[
+            shapely.box(2628990, 1104990, 2629000, 1105000),
+            shapely.MultiPolygon([shapely.box(2629005, 1104995, 2629030, 1105010)]),
+        ],
+        crs="EPSG:2056",
+    )
 
 
 def _q(dsn, query, params=()):
@@ -137,24 +193,52 @@ def _q(dsn, query, params=()):
 
 def test_layers_types_srid_indexes_times(pg_server):
     t3, vel, lod, val = _frames()
-    res = postgis.write_postgis(pg_server, vel, t3, lod, val, crs="EPSG:2056",
-                                metadata={"project": "Grabengufer Test", "lod_rule": "p95"},
-                                zones=_zones(), run_id="r1")
+    res = postgis.write_postgis(
+        pg_server,
+        vel,
+        t3,
+        lod,
+        val,
+        crs="EPSG:2056",
+        metadata={"project": "Grabengufer Test", "lod_rule": "p95"},
+        zones=_zones(),
+        run_id="r1",
+    )
     s = res.schema
     assert s == "tlv_grabengufer_test_r1" and res.srid == 2056 and res.styles, res.note
     assert {k: v for k, v in res.rows.items() if k != "run_metadata"} == {
-        "velocities": 9, "tracks": 3, "vectors": 9, "lod": 1, "validation": 2, "zones": 2}
+        "velocities": 9,
+        "tracks": 3,
+        "vectors": 9,
+        "lod": 1,
+        "validation": 2,
+        "zones": 2,
+    }
     assert res.rows["run_metadata"] >= 6
-    geo = {r[0]: r[1:] for r in _q(pg_server, "SELECT f_table_name, type, coord_dimension, srid "
-                                   "FROM geometry_columns WHERE f_table_schema = %s", (s,))}
-    assert geo == {"velocities": ("POINT", 3, 2056), "tracks": ("LINESTRING", 3, 2056),
-                   "vectors": ("LINESTRING", 3, 2056), "validation": ("POINT", 3, 2056),
-                   "zones": ("MULTIPOLYGON", 2, 2056)}
+    geo = {
+        r[0]: r[1:]
+        for r in _q(
+            pg_server,
+            "SELECT f_table_name, type, coord_dimension, srid "
+            "FROM geometry_columns WHERE f_table_schema = %s",
+            (s,),
+        )
+    }
+    assert geo == {
+        "velocities": ("POINT", 3, 2056),
+        "tracks": ("LINESTRING", 3, 2056),
+        "vectors": ("LINESTRING", 3, 2056),
+        "validation": ("POINT", 3, 2056),
+        "zones": ("MULTIPOLYGON", 2, 2056),
+    }
     for table, n in res.rows.items():
         assert _q(pg_server, f'SELECT count(*) FROM "{s}"."{table}"')[0][0] == n
     # positions and velocities round-trip (mm / 1e-9 m/day)
-    rows = _q(pg_server, f'SELECT fid, ST_X(geom), ST_Y(geom), ST_Z(geom), "E", v3d_m_per_day, '
-                         f't_start FROM "{s}".velocities ORDER BY fid')
+    rows = _q(
+        pg_server,
+        f'SELECT fid, ST_X(geom), ST_Y(geom), ST_Z(geom), "E", v3d_m_per_day, '
+        f't_start FROM "{s}".velocities ORDER BY fid',
+    )
     assert [r[0] for r in rows] == list(range(1, 10))
     got = np.array([r[1:6] for r in rows], float)
     np.testing.assert_allclose(got[:, :3], vel[["E", "N", "H"]].to_numpy(), atol=1e-6)
@@ -163,22 +247,42 @@ def test_layers_types_srid_indexes_times(pg_server):
     # timestamptz = the same UTC instants (12:00 Europe/Zurich summer = 10:00 UTC)
     assert pd.Timestamp(rows[0][6]) == vel["t_start"].iloc[0]
     assert pd.Timestamp(rows[0][6]).tz_convert("UTC").hour == 10
-    types = dict(_q(pg_server, "SELECT table_name || '.' || column_name, data_type FROM "
-                    "information_schema.columns WHERE table_schema = %s", (s,)))
-    for col in ("velocities.t_start", "velocities.t_end", "tracks.t_start", "vectors.t_end",
-                "lod.t_start"):
+    types = dict(
+        _q(
+            pg_server,
+            "SELECT table_name || '.' || column_name, data_type FROM "
+            "information_schema.columns WHERE table_schema = %s",
+            (s,),
+        )
+    )
+    for col in (
+        "velocities.t_start",
+        "velocities.t_end",
+        "tracks.t_start",
+        "vectors.t_end",
+        "lod.t_start",
+    ):
         assert types[col] == "timestamp with time zone", col
     assert types["velocities.track_id"] == "bigint"
     assert types["velocities.above_lod"] == "boolean"
     assert types["velocities.v3d_m_per_day"] == "double precision"
     assert types["lod.n_points"] == "bigint" and types["validation.point_id"] == "text"
     # NaN -> NULL; the MAE row has no geometry
-    assert _q(pg_server, f'SELECT point_id, geom IS NULL, v_ref_m_per_day FROM "{s}".validation '
-                         "ORDER BY fid") == [("P1", False, 0.1), ("MAE", True, None)]
+    assert _q(
+        pg_server,
+        f'SELECT point_id, geom IS NULL, v_ref_m_per_day FROM "{s}".validation ORDER BY fid',
+    ) == [("P1", False, 0.1), ("MAE", True, None)]
     # primary keys on every table, GIST on each geometry column
-    pks = {r[0] for r in _q(pg_server, "SELECT tc.table_name FROM information_schema."
-                            "table_constraints tc WHERE tc.table_schema = %s AND "
-                            "tc.constraint_type = 'PRIMARY KEY'", (s,))}
+    pks = {
+        r[0]
+        for r in _q(
+            pg_server,
+            "SELECT tc.table_name FROM information_schema."
+            "table_constraints tc WHERE tc.table_schema = %s AND "
+            "tc.constraint_type = 'PRIMARY KEY'",
+            (s,),
+        )
+    }
     assert pks == set(res.rows)
     idx = _q(pg_server, "SELECT tablename, indexdef FROM pg_indexes WHERE schemaname = %s", (s,))
     gist = {t for t, d in idx if "USING gist (geom)" in d}
@@ -189,9 +293,13 @@ def test_layers_types_srid_indexes_times(pg_server):
     assert "m/day" in desc[0][0] and "EPSG:2056" in desc[0][0]
     md = dict(_q(pg_server, f'SELECT key, value FROM "{s}".run_metadata'))
     assert md["srid"] == "2056" and md["lod_rule"] == "p95" and md["software_version"]
-    st = _q(pg_server, "SELECT f_table_name, f_geometry_column, useasdefault, "
-            "xpath_exists('//renderer-v2', styleqml) FROM public.layer_styles "
-            "WHERE f_table_schema = %s ORDER BY 1", (s,))
+    st = _q(
+        pg_server,
+        "SELECT f_table_name, f_geometry_column, useasdefault, "
+        "xpath_exists('//renderer-v2', styleqml) FROM public.layer_styles "
+        "WHERE f_table_schema = %s ORDER BY 1",
+        (s,),
+    )
     assert st == [(n, "geom", True, True) for n in ("tracks", "vectors", "velocities")]
 
 
@@ -204,12 +312,21 @@ def test_rerun_replaces_tables_atomically(pg_server):
     short = vel[vel.track_id < 2]
     res = postgis.write_postgis(pg_server, short, t3[t3.track_id < 2], lod, None, **kw)
     assert res.rows["velocities"] == 6 and "zones" not in res.rows
-    tables = {r[0] for r in _q(pg_server, "SELECT table_name FROM information_schema.tables "
-                               "WHERE table_schema = 'tlv_rerun'")}
+    tables = {
+        r[0]
+        for r in _q(
+            pg_server,
+            "SELECT table_name FROM information_schema.tables WHERE table_schema = 'tlv_rerun'",
+        )
+    }
     assert tables == {"velocities", "tracks", "vectors", "lod", "run_metadata", "notes"}
     assert _q(pg_server, "SELECT count(*) FROM tlv_rerun.velocities")[0][0] == 6
-    assert _q(pg_server, "SELECT count(*) FROM public.layer_styles WHERE "
-              "f_table_schema = 'tlv_rerun'")[0][0] == 3  # replaced, not appended
+    assert (
+        _q(
+            pg_server, "SELECT count(*) FROM public.layer_styles WHERE f_table_schema = 'tlv_rerun'"
+        )[0][0]
+        == 3
+    )  # replaced, not appended
     # a failure mid-write leaves the previous run untouched (one transaction)
     bad = short.assign(track_id=short.track_id.astype(object))
     bad.loc[bad.index[0], "track_id"] = None  # -> InputError before connecting
@@ -225,9 +342,15 @@ def test_rerun_replaces_tables_atomically(pg_server):
         locker.rollback()
     assert _q(pg_server, "SELECT count(*) FROM tlv_rerun.velocities")[0][0] == 6
     assert _q(pg_server, "SELECT count(*) FROM tlv_rerun.tracks")[0][0] == 2
-    assert "n_bad" not in {r[0] for r in _q(pg_server, "SELECT column_name FROM information_"
-                                           "schema.columns WHERE table_schema = 'tlv_rerun' "
-                                           "AND table_name = 'velocities'")}
+    assert "n_bad" not in {
+        r[0]
+        for r in _q(
+            pg_server,
+            "SELECT column_name FROM information_"
+            "schema.columns WHERE table_schema = 'tlv_rerun' "
+            "AND table_name = 'velocities'",
+        )
+    }
 
 
 def test_schema_name_and_errors(pg_server):
@@ -251,7 +374,7 @@ def test_schema_name_and_errors(pg_server):
         postgis.write_postgis(pg_server.rsplit("/", 1)[0] + "/nopostgis", vel, t3, None, None)
 
 
-QGIS_CHECK = r'''
+QGIS_CHECK = r"""
 import json, os, sys
 os.environ["QT_QPA_PLATFORM"] = "offscreen"
 from qgis.core import QgsApplication, QgsDataSourceUri, QgsVectorLayer
@@ -274,7 +397,7 @@ for name, geom in (("velocities", "geom"), ("tracks", "geom"), ("vectors", "geom
     del lyr
 print(json.dumps(out))
 app.exitQgis()
-'''
+"""
 
 
 @pytest.mark.qgis
@@ -290,9 +413,22 @@ def test_qgis_opens_layers_styled_and_time_enabled(pg_server):
     t3, vel, lod, val = _frames()
     res = postgis.write_postgis(pg_server, vel, t3, lod, val, zones=_zones(), schema="tlv_qgis")
     u = urlparse(pg_server)
-    r = subprocess.run([sys.executable, "-c", QGIS_CHECK, u.hostname, str(u.port), u.path[1:],
-                        u.username, res.schema], capture_output=True, text=True, timeout=120,
-                       env=dict(os.environ, QT_QPA_PLATFORM="offscreen"))
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            QGIS_CHECK,
+            u.hostname,
+            str(u.port),
+            u.path[1:],
+            u.username,
+            res.schema,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, QT_QPA_PLATFORM="offscreen"),
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     got = __import__("json").loads(r.stdout.strip().splitlines()[-1])
     for name in ("velocities", "tracks", "vectors", "validation", "zones", "lod"):

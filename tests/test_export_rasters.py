@@ -1,4 +1,5 @@
 """Monthly velocity rasters: values, time weighting, nodata, tags, COG layout, alignment."""
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -42,9 +43,11 @@ def test_constant_field_gives_constant_cells(tmp_path):
 
 def test_interval_spanning_two_months_is_time_weighted(tmp_path):
     # same cell: A = 20 days in June at 2 m/d; B = 10 days June + 4 days July at 1 m/d
-    rows = [(2629000.5, 1105000.5, ts("2022-06-01"), ts("2022-06-21"), 2.0),
-            (2629001.5, 1105001.5, ts("2022-06-21"), ts("2022-07-05"), 1.0),
-            (2629001.0, 1105001.0, ts("2022-06-01"), ts("2022-06-02"), 99.0)]
+    rows = [
+        (2629000.5, 1105000.5, ts("2022-06-01"), ts("2022-06-21"), 2.0),
+        (2629001.5, 1105001.5, ts("2022-06-21"), ts("2022-07-05"), 1.0),
+        (2629001.0, 1105001.0, ts("2022-06-01"), ts("2022-06-02"), 99.0),
+    ]
     df = frame(rows)
     df.loc[2, "outlier"] = True  # excluded
     paths = write_monthly_rasters(tmp_path, df, resolution_m=2.0)
@@ -61,8 +64,10 @@ def test_interval_spanning_two_months_is_time_weighted(tmp_path):
 
 
 def test_nodata_tags_descriptions_and_cog_layout(tmp_path):
-    rows = [(2629000.0, 1105000.0, ts("2022-06-01"), ts("2022-06-08"), 0.2),
-            (2629599.0, 1105599.0, ts("2022-06-01"), ts("2022-06-08"), 0.4)]
+    rows = [
+        (2629000.0, 1105000.0, ts("2022-06-01"), ts("2022-06-08"), 0.2),
+        (2629599.0, 1105599.0, ts("2022-06-01"), ts("2022-06-08"), 0.4),
+    ]
     (p, _) = write_monthly_rasters(tmp_path, frame(rows), resolution_m=1.0)
     with rasterio.open(p) as ds:
         assert (ds.width, ds.height) == (600, 600)
@@ -79,8 +84,10 @@ def test_nodata_tags_descriptions_and_cog_layout(tmp_path):
 
 
 def test_gap_fill_within_distance_only(tmp_path):
-    rows = [(2629000.5, 1105000.5, ts("2022-06-01"), ts("2022-06-08"), 0.3),
-            (2629020.5, 1105000.5, ts("2022-06-01"), ts("2022-06-08"), 0.3)]
+    rows = [
+        (2629000.5, 1105000.5, ts("2022-06-01"), ts("2022-06-08"), 0.3),
+        (2629020.5, 1105000.5, ts("2022-06-01"), ts("2022-06-08"), 0.3),
+    ]
     (p, _) = write_monthly_rasters(tmp_path, frame(rows), resolution_m=1.0, gap_fill_m=3.0)
     with rasterio.open(p) as ds:
         v, cnt = ds.read(1), ds.read(2)
@@ -101,11 +108,15 @@ def test_zones_mask_cells_outside(tmp_path):
     import geopandas as gpd
     import shapely
 
-    rows = [(2629000.5, 1105000.5, ts("2022-06-01"), ts("2022-06-08"), 0.2),
-            (2629009.5, 1105000.5, ts("2022-06-01"), ts("2022-06-08"), 0.4)]
-    zones = gpd.GeoDataFrame({"zone": ["moving"]},
-                             geometry=[shapely.box(2629000, 1104990, 2629005, 1105010)],
-                             crs="EPSG:2056")
+    rows = [
+        (2629000.5, 1105000.5, ts("2022-06-01"), ts("2022-06-08"), 0.2),
+        (2629009.5, 1105000.5, ts("2022-06-01"), ts("2022-06-08"), 0.4),
+    ]
+    zones = gpd.GeoDataFrame(
+        {"zone": ["moving"]},
+        geometry=[shapely.box(2629000, 1104990, 2629005, 1105010)],
+        crs="EPSG:2056",
+    )
     (p, _) = write_monthly_rasters(tmp_path, frame(rows), resolution_m=1.0, zones=zones)
     with rasterio.open(p) as ds:
         v, cnt = ds.read(1), ds.read(2)

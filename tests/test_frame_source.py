@@ -1,4 +1,5 @@
 """ReadAhead: the read-ahead behind FrameSource and the KLT tracker's pyramids."""
+
 from __future__ import annotations
 
 import threading
@@ -26,13 +27,13 @@ def test_one_ahead_prepares_the_next_item_once():
     produce, made = _counting()
     ra = ReadAhead(produce, 4, ahead=1)
     try:
-        assert made == []                               # nothing before the first ask
+        assert made == []  # nothing before the first ask
         assert ra[0] == 0 and ra[1] == 10 and ra[1] == 10
-        assert ra[2] == 20 and 3 in ra.pending          # 3 started ahead of 2
+        assert ra[2] == 20 and 3 in ra.pending  # 3 started ahead of 2
         ra.keep({2})
         assert set(ra.ready) == {2}
         assert ra[-1] == 30 and len(ra) == 4
-        assert sorted(made) == [0, 1, 2, 3]             # each made once
+        assert sorted(made) == [0, 1, 2, 3]  # each made once
         with pytest.raises(IndexError):
             ra[4]
     finally:

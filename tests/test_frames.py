@@ -1,7 +1,9 @@
 """Frame discovery: timestamps from names, DST, schedules, and skipped bad files."""
+
 from __future__ import annotations
 
 import datetime as dt
+import zoneinfo
 
 import cv2
 import numpy as np
@@ -10,9 +12,13 @@ import pytest
 
 from timelapse_velocity.config import ImagesSection
 from timelapse_velocity.errors import InputError
-from timelapse_velocity.frames import (discover_frames, localize, parse_filename_time,
-                                       scan_times, select_schedule)
-import zoneinfo
+from timelapse_velocity.frames import (
+    discover_frames,
+    localize,
+    parse_filename_time,
+    scan_times,
+    select_schedule,
+)
 
 ZRH = zoneinfo.ZoneInfo("Europe/Zurich")
 
@@ -45,8 +51,12 @@ def test_dst_change_inside_series_keeps_true_elapsed_time(tmp_path):
     names = ["m221027120000000.jpg", "m221103120000000.jpg"]
     for n in names:
         (tmp_path / n).write_bytes(b"")
-    df = scan_times(sorted(tmp_path.iterdir()), timestamp="filename", fmt="m%y%m%d%H%M%S",
-                    timezone="Europe/Zurich")
+    df = scan_times(
+        sorted(tmp_path.iterdir()),
+        timestamp="filename",
+        fmt="m%y%m%d%H%M%S",
+        timezone="Europe/Zurich",
+    )
     elapsed = (df["time"].iloc[1] - df["time"].iloc[0]).total_seconds() / 3600
     assert elapsed == pytest.approx(7 * 24 + 1)
 
@@ -54,13 +64,19 @@ def test_dst_change_inside_series_keeps_true_elapsed_time(tmp_path):
 def test_unparseable_format_names_file_and_key(tmp_path):
     (tmp_path / "IMG_0001.jpg").write_bytes(b"")
     with pytest.raises(InputError, match=r"IMG_0001.jpg \[images.filename_time_format\]"):
-        scan_times([tmp_path / "IMG_0001.jpg"], timestamp="filename", fmt="m%y%m%d%H%M%S",
-                   timezone="Europe/Zurich")
+        scan_times(
+            [tmp_path / "IMG_0001.jpg"],
+            timestamp="filename",
+            fmt="m%y%m%d%H%M%S",
+            timezone="Europe/Zurich",
+        )
 
 
 def test_schedule_one_per_week_closest_to_noon():
     base = pd.Timestamp("2022-06-06", tz="Europe/Zurich")
-    times = pd.Series([base + pd.Timedelta(days=d, hours=h) for d in range(14) for h in (8, 11, 15)])
+    times = pd.Series(
+        [base + pd.Timedelta(days=d, hours=h) for d in range(14) for h in (8, 11, 15)]
+    )
     sel = select_schedule(times, every=dt.timedelta(days=7), time_of_day=dt.time(12, 0))
     picked = times[sel]
     assert len(picked) == 2
@@ -71,8 +87,13 @@ def test_schedule_one_per_week_closest_to_noon():
 def test_schedule_start_end_inclusive():
     base = pd.Timestamp("2022-06-06 12:00", tz="Europe/Zurich")
     times = pd.Series([base + pd.Timedelta(days=d) for d in range(10)])
-    sel = select_schedule(times, every=None, time_of_day=None,
-                          start=dt.datetime(2022, 6, 7), end=dt.datetime(2022, 6, 9, 23, 59, 59))
+    sel = select_schedule(
+        times,
+        every=None,
+        time_of_day=None,
+        start=dt.datetime(2022, 6, 7),
+        end=dt.datetime(2022, 6, 9, 23, 59, 59),
+    )
     assert sel.sum() == 3
 
 

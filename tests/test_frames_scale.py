@@ -1,4 +1,5 @@
 """Archive scale: 50,000 image names scanned, time-stamped and scheduled without decoding."""
+
 from __future__ import annotations
 
 import datetime as dt
@@ -17,18 +18,31 @@ T0 = dt.datetime(2015, 1, 1, 0, 5, 3)
 
 def _names(n: int) -> list[str]:
     """Hourly-ish names over ~10 years with millisecond suffixes (like the Grabengufer cam)."""
-    return [(T0 + dt.timedelta(minutes=105 * i)).strftime(FMT) + f"{i % 1000:03d}.jpg"
-            for i in range(n)]
+    return [
+        (T0 + dt.timedelta(minutes=105 * i)).strftime(FMT) + f"{i % 1000:03d}.jpg" for i in range(n)
+    ]
 
 
 def test_fast_scan_matches_the_per_file_parser_on_tricky_names(tmp_path):
-    from timelapse_velocity.frames import localize, parse_filename_time
     import zoneinfo
 
-    names = ["m220606170502705", "m220327023000", "m221030023000123", "m220606170502",
-             "m2206061705", "IMG_0001", "m22060617050x"]
-    df = scan_times([tmp_path / f"{n}.jpg" for n in names], timestamp="filename", fmt=FMT,
-                    timezone="Europe/Zurich")
+    from timelapse_velocity.frames import localize, parse_filename_time
+
+    names = [
+        "m220606170502705",
+        "m220327023000",
+        "m221030023000123",
+        "m220606170502",
+        "m2206061705",
+        "IMG_0001",
+        "m22060617050x",
+    ]
+    df = scan_times(
+        [tmp_path / f"{n}.jpg" for n in names],
+        timestamp="filename",
+        fmt=FMT,
+        timezone="Europe/Zurich",
+    )
     tz = zoneinfo.ZoneInfo("Europe/Zurich")
     for n, t, reason in zip(names, df["time"], df["reason"]):
         try:
@@ -37,7 +51,9 @@ def test_fast_scan_matches_the_per_file_parser_on_tricky_names(tmp_path):
             assert pd.isna(t) and reason.startswith("timestamp not parsed")
             continue
         assert t == want and reason == note, n
-    assert df.loc[1, "reason"].startswith("non-existent") and df.loc[2, "reason"].startswith("ambiguous")
+    assert df.loc[1, "reason"].startswith("non-existent") and df.loc[2, "reason"].startswith(
+        "ambiguous"
+    )
 
 
 @pytest.mark.slow
@@ -55,8 +71,9 @@ def test_scanning_50000_files_with_timestamps_takes_under_10_s(tmp_path):
     assert len(df) == n and df["time"].notna().all()
     # spot check against the generating clock (local Zurich time, ms suffix)
     k = 12_345
-    want = pd.Timestamp(T0 + dt.timedelta(minutes=105 * k, milliseconds=k % 1000),
-                        tz="Europe/Zurich")
+    want = pd.Timestamp(
+        T0 + dt.timedelta(minutes=105 * k, milliseconds=k % 1000), tz="Europe/Zurich"
+    )
     assert df["time"].iloc[k] == want
     # weekly schedule over ~10 years: one frame per 7-day period, each near 12:00
     weeks = (df["time"].max() - df["time"].min()) / pd.Timedelta(days=7)

@@ -1,4 +1,5 @@
 """backproject(): pixels -> 3D through a rendering, against the analytic ray-plane intersection."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -39,8 +40,16 @@ def ray_plane(camera, px):
 
 @pytest.fixture(scope="module")
 def camera():
-    return Camera.from_pose(200, 150, (E0, N0, 1100.0), 0.0, -20.0, 0.0, focal_px=200.0,
-                            dist=[-0.05, 0.01, 0.0, 0.0, 0.0])
+    return Camera.from_pose(
+        200,
+        150,
+        (E0, N0, 1100.0),
+        0.0,
+        -20.0,
+        0.0,
+        focal_px=200.0,
+        dist=[-0.05, 0.01, 0.0, 0.0, 0.0],
+    )
 
 
 @pytest.fixture(scope="module")
@@ -106,8 +115,9 @@ def test_depth_edge_takes_one_surface_not_a_blend(camera):
     far = plane_cloud(spacing=0.5)
     ee, hh = np.meshgrid(np.arange(-6.0, 6.0, 0.05), np.arange(1080.0, 1092.0, 0.05))
     wall = np.column_stack([E0 + ee.ravel(), np.full(ee.size, N0 + 30.0), hh.ravel()])
-    both = PointCloud(np.vstack([far.xyz, wall]),
-                      np.vstack([far.rgb, np.full((len(wall), 3), 255, np.uint8)]))
+    both = PointCloud(
+        np.vstack([far.xyz, wall]), np.vstack([far.rgb, np.full((len(wall), 3), 255, np.uint8)])
+    )
     r = render(both, camera)
     # pixels straddling the wall's left edge (wall at ~30 m, plane behind at >100 m)
     edge_e = E0 - 6.0
@@ -135,21 +145,22 @@ def test_corners_holding_one_point_give_that_points_depth(camera):
     valid[73:77, 98:102] = True
     r = Rendering(np.zeros((H, W, 3), np.uint8), xyz, np.full((H, W), 300.0, np.float32), valid)
     rng = np.random.default_rng(4)
-    px = np.array([100.0, 75.0]) + rng.uniform(-0.9, 0.9, (200, 2))   # 2 x 2 inside the block
+    px = np.array([100.0, 75.0]) + rng.uniform(-0.9, 0.9, (200, 2))  # 2 x 2 inside the block
     df = backproject(camera, r, px)
     v = df["valid"].to_numpy()
     assert v.all()
     z_p = (camera.R @ (p - camera.C))[2]
     got = df[["E", "N", "H"]].to_numpy()[v]
     z = (got - camera.C) @ camera.R.T
-    assert np.abs(z[:, 2] - z_p).max() < 1e-6 * z_p       # exactly p's depth
+    assert np.abs(z[:, 2] - z_p).max() < 1e-6 * z_p  # exactly p's depth
     truth = camera.C + camera.rays(px[v]) * (z_p / (camera.rays(px[v]) @ camera.R.T)[:, 2:3])
-    assert np.linalg.norm(got - truth, axis=1).max() < 1e-6 * z_p   # on the query's ray
+    assert np.linalg.norm(got - truth, axis=1).max() < 1e-6 * z_p  # on the query's ray
 
 
 def test_nearest_fallback_near_a_hole(camera, rendering):
-    holey = Rendering(rendering.image, rendering.xyz.copy(), rendering.range_m.copy(),
-                      rendering.valid.copy())
+    holey = Rendering(
+        rendering.image, rendering.xyz.copy(), rendering.range_m.copy(), rendering.valid.copy()
+    )
     holey.valid[90, 100] = False
     holey.xyz[90, 100] = np.nan
     df = backproject(camera, holey, np.array([[100.2, 90.1]]))
@@ -169,8 +180,16 @@ def test_shape_mismatch_is_an_input_error(camera, rendering):
 def test_fast_undistort_matches_camera_inverse():
     from timelapse_velocity.georeference import _undistort
 
-    cam = Camera.from_pose(2048, 1536, (E0, N0, 1100.0), 0.0, -20.0, 0.0, focal_px=1600.0,
-                           dist=[-0.08, 0.02, 0.001, -0.0005, 0.0])
+    cam = Camera.from_pose(
+        2048,
+        1536,
+        (E0, N0, 1100.0),
+        0.0,
+        -20.0,
+        0.0,
+        focal_px=1600.0,
+        dist=[-0.08, 0.02, 0.001, -0.0005, 0.0],
+    )
     rng = np.random.default_rng(0)
     px = np.column_stack([rng.uniform(-0.5, 2047.5, 5000), rng.uniform(-0.5, 1535.5, 5000)])
     a = _undistort(cam, px)

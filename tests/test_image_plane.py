@@ -1,6 +1,7 @@
 """Image-plane mode (no point cloud): pixel velocities, image-plane rasters, zone relabelling
 of cached batches, and the sample run without and then with its point cloud (issue 18,
 item 4)."""
+
 from __future__ import annotations
 
 import json
@@ -30,9 +31,20 @@ def _tracks(n_frames=3, step=(0.5, -2.0), days=7.0):
     rows = []
     for f in range(n_frames):
         for tid, (x0, y0), v in ((1, (100.0, 50.0), step), (2, (10.0, 20.0), (0.0, 0.0))):
-            rows.append(dict(track_id=tid, batch=0, kind="grid", name="", frame=f,
-                             time=t0 + pd.Timedelta(days=days * f), x=x0 + v[0] * f,
-                             y=y0 + v[1] * f, valid=True, image_zone="unassigned"))
+            rows.append(
+                dict(
+                    track_id=tid,
+                    batch=0,
+                    kind="grid",
+                    name="",
+                    frame=f,
+                    time=t0 + pd.Timedelta(days=days * f),
+                    x=x0 + v[0] * f,
+                    y=y0 + v[1] * f,
+                    valid=True,
+                    image_zone="unassigned",
+                )
+            )
     return pd.DataFrame(rows)
 
 
@@ -55,16 +67,16 @@ def test_pixel_rasters_are_monthly_medians_in_pixel_coordinates(tmp_path):
     pv = pixel_velocities(_tracks(n_frames=3, step=(0.5, -20.0)))
     paths = write_pixel_rasters(tmp_path, pv, width=120, height=60, cell_px=16)
     assert [p.name for p in paths] == ["pixel_velocity_2022-06.tif", "pixel_velocity_2022-07.tif"]
-    with rasterio.open(paths[1]) as ds:                  # GDAL reads it
+    with rasterio.open(paths[1]) as ds:  # GDAL reads it
         assert ds.crs is None and (ds.width, ds.height) == (8, 4) and ds.count == 4
         assert tuple(ds.transform)[:6] == (16.0, 0.0, -0.5, 0.0, 16.0, -0.5)  # y down
         b = ds.read()
         assert ds.tags()["units"] == "px/day"
-    row, col = ds.index(100.5, 30.0)                     # the second interval's start
+    row, col = ds.index(100.5, 30.0)  # the second interval's start
     assert (row, col) == (int((30 + 0.5) // 16), int((100.5 + 0.5) // 16)) == (1, 6)
     np.testing.assert_allclose(b[0, row, col], np.hypot(0.5, 20.0) / 7.0, rtol=1e-6)
     np.testing.assert_allclose(b[2, row, col], -20.0 / 7.0, rtol=1e-6)
-    assert b[3, row, col] == 1 and b[3, 3, 6] == 1      # the first interval touches July
+    assert b[3, row, col] == 1 and b[3, 3, 6] == 1  # the first interval touches July
     assert b[0, 1, 0] == 0.0 and b[3, 1, 0] == 2 and np.isnan(b[0, 3, 3])  # still / empty
 
 
@@ -86,19 +98,28 @@ def test_relabelled_cached_rows_equal_tracking_with_the_new_zones(tmp_path):
         cv2.imwrite(str(paths[-1]), np.clip(np.rint(img[10:130, 10:210]), 0, 255).astype(np.uint8))
     gx, gy = np.meshgrid(np.linspace(30, 170, 8), np.linspace(30, 90, 4))
     grid = np.column_stack([gx.ravel(), gy.ravel()])
-    frames = pd.DataFrame({"frame": np.arange(5),
-                           "time": pd.date_range("2022-06-06", periods=5, freq="7D", tz=TZ)})
+    frames = pd.DataFrame(
+        {"frame": np.arange(5), "time": pd.date_range("2022-06-06", periods=5, freq="7D", tz=TZ)}
+    )
 
     def job(stable):
         zone = np.where(stable, "stable", "moving").astype(object)
-        return TrackBatch(index=0, paths=paths, frames=frames, H=np.repeat(np.eye(3)[None], 5, 0),
-                          h_ok=np.ones(5, bool), groups=[("grid", [""] * len(grid), grid)],
-                          grid_zone=zone, stable=stable, method="klt")
+        return TrackBatch(
+            index=0,
+            paths=paths,
+            frames=frames,
+            H=np.repeat(np.eye(3)[None], 5, 0),
+            h_ok=np.ones(5, bool),
+            groups=[("grid", [""] * len(grid), grid)],
+            grid_zone=zone,
+            stable=stable,
+            method="klt",
+        )
 
     a = np.arange(len(grid)) < 12
     b = np.arange(len(grid)) % 3 == 0
     rows_a, rows_b = track_batch(job(a)), track_batch(job(b))
-    assert np.abs(rows_a["shift_x"]).max() > 0.5        # the jitter was corrected
+    assert np.abs(rows_a["shift_x"]).max() > 0.5  # the jitter was corrected
     got = relabel_rows(rows_a, job(b).grid_zone, b)
     for c in ("x", "y", "shift_x", "shift_y"):
         np.testing.assert_allclose(got[c], rows_b[c], atol=1e-9)
@@ -116,7 +137,7 @@ def test_relabelled_cached_rows_equal_tracking_with_the_new_zones(tmp_path):
 
     none_grid = np.zeros(len(grid), bool)
     rows_c, rows_d = track_batch(job_extra(a)), track_batch(job_extra(none_grid))
-    assert np.abs(rows_d["shift_x"]).max() > 0.5        # the stable group alone corrects it
+    assert np.abs(rows_d["shift_x"]).max() > 0.5  # the stable group alone corrects it
     got = relabel_rows(rows_c, job(none_grid).grid_zone, none_grid)
     for c in ("x", "y", "shift_x", "shift_y"):
         np.testing.assert_allclose(got[c], rows_d[c], atol=1e-9)
@@ -126,8 +147,9 @@ def test_config_without_pointcloud_is_image_plane(tmp_path):
     (tmp_path / "project.toml").write_text('[project]\nname = "p"\n')  # not even a camera
     p = load_project(tmp_path / "project.toml", check_files=False)
     assert p.image_plane
-    (tmp_path / "project.toml").write_text('[camera]\nposition = [0, 0, 0]\nfocal_px = 9\n'
-                                           '[pointcloud]\ncolour = "rgb"\n')
+    (tmp_path / "project.toml").write_text(
+        '[camera]\nposition = [0, 0, 0]\nfocal_px = 9\n[pointcloud]\ncolour = "rgb"\n'
+    )
     with pytest.raises(ConfigError, match=r"pointcloud.path.*leave out \[pointcloud\]"):
         load_project(tmp_path / "project.toml", check_files=False)
 
@@ -140,7 +162,8 @@ def _true_px_per_day(scene: Path, pv: pd.DataFrame, t3: pd.DataFrame):
 
     cam = Camera.load_json(scene / "truth" / "camera.json")
     pos = t3[["track_id", "time", "E", "N", "H", "valid"]].rename(
-        columns={"time": "t_start", "valid": "valid3d"})
+        columns={"time": "t_start", "valid": "valid3d"}
+    )
     m = pv[pv["kind"] == "grid"].merge(pos, on=["track_id", "t_start"], how="inner")
     m = m[m["valid3d"] & np.isfinite(m["E"])]
     X = m[["E", "N", "H"]].to_numpy(float)
@@ -160,8 +183,8 @@ def test_sample_without_then_with_its_point_cloud(tmp_path):
     if not (SAMPLE / "project.toml").is_file():
         pytest.skip("sample_data/ is missing")
     from timelapse_velocity.checks import check_project
-    from timelapse_velocity.sample.demo import compare_with_truth
     from timelapse_velocity.pipeline import run, run_summary
+    from timelapse_velocity.sample.demo import compare_with_truth
 
     scene = tmp_path / "scene"
     shutil.copytree(SAMPLE, scene, ignore=shutil.ignore_patterns("out"))
@@ -184,8 +207,7 @@ def test_sample_without_then_with_its_point_cloud(tmp_path):
     csv = pd.read_csv(out / "pixel_velocities.csv")
     assert len(csv) == len(pv) > 30_000 and "v_px_per_day" in csv
     rasters = sorted((out / "rasters_image").glob("pixel_velocity_*.tif"))
-    assert [p.stem[-7:] for p in rasters] == ["2022-06", "2022-07", "2022-08", "2022-09",
-                                              "2022-10"]
+    assert [p.stem[-7:] for p in rasters] == ["2022-06", "2022-07", "2022-08", "2022-09", "2022-10"]
     with rasterio.open(rasters[1]) as ds:
         band = ds.read(1)
         assert ds.crs is None and ds.transform.e > 0 and np.isfinite(band).sum() > 500
@@ -205,14 +227,14 @@ def test_sample_without_then_with_its_point_cloud(tmp_path):
     assert track["n_batches_computed"] == 0 and track["n_batches_reused"] == 2
     assert track["n_placed_parts_computed"] == 2 and track["n_survey_points"] == 8
     after = {p.name: p.stat().st_mtime_ns for p in (work / "batches").glob("*.parquet")}
-    assert {k: after[k] for k in batches} == batches      # the same files, not rewritten
+    assert {k: after[k] for k in batches} == batches  # the same files, not rewritten
     t3 = pd.read_parquet(work / "tracks3d.parquet")
     m, true_px, speed = _true_px_per_day(scene, pv, t3)
     moving = speed > 0.05
     assert moving.sum() > 5000
     med, med_true = np.median(m["v_px_per_day"][moving]), np.median(true_px[moving])
-    assert abs(med / med_true - 1) < 0.05                         # measured +1.3 %
+    assert abs(med / med_true - 1) < 0.05  # measured +1.3 %
     assert np.median(np.abs(m["v_px_per_day"][moving] - true_px[moving])) < 0.05  # 0.029
     c = compare_with_truth(scene, out)
-    assert abs(c["median_error_pct"]) < 5.0                        # measured -1.5 %
+    assert abs(c["median_error_pct"]) < 5.0  # measured -1.5 %
     assert json.loads((work / "image_plane.json").read_text())["note"]

@@ -5,6 +5,7 @@ imports inside functions (a cycle hidden in a function is still a cycle), except
 ``if TYPE_CHECKING:``. A package's ``__init__`` importing its own submodules is an ordinary
 edge like any other.
 """
+
 from __future__ import annotations
 
 import ast
@@ -40,7 +41,7 @@ def _targets(module: str, is_package: bool, node: ast.Import | ast.ImportFrom) -
         return [a.name for a in node.names]
     if node.level:
         base = module.split(".") if is_package else module.split(".")[:-1]
-        base = base[:len(base) - (node.level - 1)]
+        base = base[: len(base) - (node.level - 1)]
         origin = ".".join(base + ([node.module] if node.module else []))
     else:
         origin = node.module or ""
@@ -112,7 +113,7 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_no_import_cycles():
     graph = import_graph(module_files())
-    assert len(graph) > 40                 # the whole package was read
+    assert len(graph) > 40  # the whole package was read
     assert cycles(graph) == []
 
 
@@ -123,8 +124,10 @@ def test_the_cycle_finder_finds_cycles(tmp_path):
     (pkg / "a.py").write_text("from . import b\n")
     (pkg / "b.py").write_text("def f():\n    from .sub.c import g\n")
     (pkg / "sub" / "__init__.py").write_text("")
-    (pkg / "sub" / "c.py").write_text("from ..a import x\nfrom typing import TYPE_CHECKING\n"
-                                      "if TYPE_CHECKING:\n    from .. import d\n")
+    (pkg / "sub" / "c.py").write_text(
+        "from ..a import x\nfrom typing import TYPE_CHECKING\n"
+        "if TYPE_CHECKING:\n    from .. import d\n"
+    )
     (pkg / "d.py").write_text("from timelapse_velocity.sub import c\n")
     graph = import_graph(module_files(pkg))
     assert graph[f"{PACKAGE}.sub.c"] == {f"{PACKAGE}.a"}

@@ -1,4 +1,5 @@
 """Incremental runs: images added to a finished run are processed as new batches only."""
+
 from __future__ import annotations
 
 import json
@@ -46,4 +47,6 @@ def test_adding_a_week_processes_only_the_new_batch(sample_dir, tmp_path):
     pd.testing.assert_frame_equal(old, new)
     assert after["frame"].max() == before["frame"].max() + 1
     vel = pd.read_parquet(project.work_dir / "velocities.parquet")
-    assert vel["t_end"].max() > pd.read_parquet(project.work_dir / "frames.parquet")["time"].iloc[-2]
+    assert (
+        vel["t_end"].max() > pd.read_parquet(project.work_dir / "frames.parquet")["time"].iloc[-2]
+    )

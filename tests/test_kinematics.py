@@ -1,17 +1,23 @@
 """Kinematics: velocities, LoD, outliers, accuracy on synthetic tracks with known truth."""
-from conftest import REAL as REAL_DATA, SHARED  # tests/ is on sys.path
+
 import numpy as np
 import pandas as pd
 import pytest
 import shapely
+from conftest import REAL as REAL_DATA  # tests/ is on sys.path
 
 from timelapse_velocity.errors import InputError
-from timelapse_velocity.kinematics import (compute_velocities, displacement_intervals,
-                                           lod_value, outlier_mask, theoretical_accuracy,
-                                           accuracy_by_zone)
+from timelapse_velocity.kinematics import (
+    accuracy_by_zone,
+    compute_velocities,
+    displacement_intervals,
+    lod_value,
+    outlier_mask,
+    theoretical_accuracy,
+)
 
 T0 = pd.Timestamp("2022-06-06 17:05", tz="Europe/Zurich")
-V_MOVE = np.array([0.03, -0.04, -0.012])   # m/day E, N, H of the moving group
+V_MOVE = np.array([0.03, -0.04, -0.012])  # m/day E, N, H of the moving group
 
 
 def make_tracks(n_moving=60, n_stable=80, n_frames=5, noise=0.0, seed=0, dt_days=7.0):
@@ -26,20 +32,40 @@ def make_tracks(n_moving=60, n_stable=80, n_frames=5, noise=0.0, seed=0, dt_days
         for f in range(n_frames):
             d = V_MOVE * dt_days * f if moving else np.zeros(3)
             eps = rng.normal(0, noise, 3)
-            rows.append(dict(batch=0, track_id=tid, kind="grid", name="", frame=f,
-                             time=T0 + pd.Timedelta(days=dt_days * f), x=float(tid), y=1.0,
-                             E=2628000 + e0[tid] + d[0] + eps[0],
-                             N=1105000 + n0[tid] + d[1] + eps[1], H=2800 + d[2] + eps[2],
-                             range_m=150.0, sigma_m=0.05, valid=True, quality=1.0, flags=0))
+            rows.append(
+                dict(
+                    batch=0,
+                    track_id=tid,
+                    kind="grid",
+                    name="",
+                    frame=f,
+                    time=T0 + pd.Timedelta(days=dt_days * f),
+                    x=float(tid),
+                    y=1.0,
+                    E=2628000 + e0[tid] + d[0] + eps[0],
+                    N=1105000 + n0[tid] + d[1] + eps[1],
+                    H=2800 + d[2] + eps[2],
+                    range_m=150.0,
+                    sigma_m=0.05,
+                    valid=True,
+                    quality=1.0,
+                    flags=0,
+                )
+            )
     return pd.DataFrame(rows)
 
 
 def zones_gdf():
     import geopandas as gpd
+
     return gpd.GeoDataFrame(
         {"zone": ["moving", "stable"]},
-        geometry=[shapely.box(2628000 - 200, 1104800, 2628000, 1105300),
-                  shapely.box(2628000, 1104800, 2628000 + 200, 1105300)], crs="EPSG:2056")
+        geometry=[
+            shapely.box(2628000 - 200, 1104800, 2628000, 1105300),
+            shapely.box(2628000, 1104800, 2628000 + 200, 1105300),
+        ],
+        crs="EPSG:2056",
+    )
 
 
 def test_noise_free_velocities_match_truth():
@@ -53,22 +79,23 @@ def test_noise_free_velocities_match_truth():
     np.testing.assert_allclose(mv.v3d_m_per_day, np.linalg.norm(V_MOVE), rtol=1e-6)
     np.testing.assert_allclose(mv.vh_m_per_day, np.hypot(*V_MOVE[:2]), rtol=1e-6)
     np.testing.assert_allclose(mv.vz_m_per_day, V_MOVE[2], rtol=1e-6)
-    az = np.degrees(np.arctan2(V_MOVE[0], V_MOVE[1])) % 360   # 143.13 deg (SE)
+    az = np.degrees(np.arctan2(V_MOVE[0], V_MOVE[1])) % 360  # 143.13 deg (SE)
     np.testing.assert_allclose(mv.azimuth_deg, az, atol=1e-6)
     plunge = np.degrees(np.arctan2(-V_MOVE[2], np.hypot(*V_MOVE[:2])))
     np.testing.assert_allclose(mv.plunge_deg, plunge, atol=1e-6)
-    assert plunge > 0                                        # moving downward
+    assert plunge > 0  # moving downward
     np.testing.assert_allclose(v.sigma_m, np.sqrt(2) * 0.05, rtol=1e-9)
     assert (v.zone == "stable").sum() == 80 * 4
     assert str(v.t_start.dt.tz) == "Europe/Zurich"
     s = k.track_summary
     assert len(s) == 140 and (s.n_intervals == 4).all()
-    np.testing.assert_allclose(s[s.zone == "moving"].v_net_m_per_day,
-                               np.linalg.norm(V_MOVE), rtol=1e-6)
+    np.testing.assert_allclose(
+        s[s.zone == "moving"].v_net_m_per_day, np.linalg.norm(V_MOVE), rtol=1e-6
+    )
 
 
 def test_noisy_velocities_within_tolerance_and_above_lod():
-    noise = 0.01      # m per coordinate per epoch -> ~0.002 m/day on a 7-day interval
+    noise = 0.01  # m per coordinate per epoch -> ~0.002 m/day on a 7-day interval
     t = make_tracks(noise=noise, seed=3)
     k = compute_velocities(t, zones_gdf(), lod_rule="p95")
     v = k.velocities
@@ -84,7 +111,7 @@ def test_noisy_velocities_within_tolerance_and_above_lod():
     np.testing.assert_allclose(k.lod.lod_m, k.lod.lod_m_per_day * 7.0, rtol=1e-9)
     assert mv.above_lod.all()
     st = v[v.zone == "stable"]
-    assert 0.02 < st.above_lod.mean() < 0.10      # ~5 % above their own p95 by definition
+    assert 0.02 < st.above_lod.mean() < 0.10  # ~5 % above their own p95 by definition
 
 
 def test_invalid_end_drops_interval_and_short_dt_dropped():
@@ -92,7 +119,7 @@ def test_invalid_end_drops_interval_and_short_dt_dropped():
     t.loc[(t.track_id == 0) & (t.frame == 1), "valid"] = False
     t.loc[(t.track_id == 1) & (t.frame == 2), ["E", "N", "H"]] = np.nan
     iv = displacement_intervals(t)
-    assert (iv.track_id == 0).sum() == 0          # frame 1 invalid kills both intervals
+    assert (iv.track_id == 0).sum() == 0  # frame 1 invalid kills both intervals
     assert (iv.track_id == 1).sum() == 1
     assert len(iv) == 20 * 2 - 3
     t2 = make_tracks(n_moving=10, n_stable=10, n_frames=3, dt_days=0.25)
@@ -101,12 +128,14 @@ def test_invalid_end_drops_interval_and_short_dt_dropped():
 
 def test_lod_rules_on_known_distribution():
     rng = np.random.default_rng(1)
-    v = np.abs(rng.normal(0, 0.01, 200_000))     # half-normal, sigma 0.01
+    v = np.abs(rng.normal(0, 0.01, 200_000))  # half-normal, sigma 0.01
     assert abs(lod_value(v, "p95") - 1.95996 * 0.01) < 2e-4
     # half-normal: mean = s*sqrt(2/pi), sd = s*sqrt(1-2/pi)
-    assert abs(lod_value(v, "mean2sd", 2.0)
-               - 0.01 * (np.sqrt(2 / np.pi) + 2 * np.sqrt(1 - 2 / np.pi))) < 2e-4
-    x = np.array([1.0, 2.0, 3.0, 4.0, 100.0])    # median 3, MAD 1
+    assert (
+        abs(lod_value(v, "mean2sd", 2.0) - 0.01 * (np.sqrt(2 / np.pi) + 2 * np.sqrt(1 - 2 / np.pi)))
+        < 2e-4
+    )
+    x = np.array([1.0, 2.0, 3.0, 4.0, 100.0])  # median 3, MAD 1
     assert lod_value(x, "mad", 2.0) == pytest.approx(3 + 2 * 1.4826)
     with pytest.raises(InputError, match="lod_rule"):
         lod_value(x, "p99")
@@ -141,25 +170,31 @@ def test_outliers_flagged_per_zone_interval_and_left_out_of_lod():
 
 def test_no_stable_zone_raises_naming_zones_path():
     import geopandas as gpd
-    t = make_tracks(n_moving=40, n_stable=0)          # everything moves the same way
-    z = gpd.GeoDataFrame({"zone": ["moving"]}, geometry=[shapely.box(2627000, 1104000,
-                                                                      2629000, 1106000)],
-                         crs="EPSG:2056")
+
+    t = make_tracks(n_moving=40, n_stable=0)  # everything moves the same way
+    z = gpd.GeoDataFrame(
+        {"zone": ["moving"]},
+        geometry=[shapely.box(2627000, 1104000, 2629000, 1106000)],
+        crs="EPSG:2056",
+    )
     with pytest.raises(InputError, match=r"zones.gpkg.*zones.path.*stable"):
         compute_velocities(t, z, zones_path="zones.gpkg")
 
 
 def test_zone_file_without_stable_polygon_falls_back_to_derived_stable():
     import geopandas as gpd
+
     t = make_tracks(noise=0.003, seed=4, n_moving=150, n_stable=150)
-    z = gpd.GeoDataFrame({"zone": ["moving"]}, geometry=[shapely.box(2627800, 1104800,
-                                                                      2628000, 1105300)],
-                         crs="EPSG:2056")
+    z = gpd.GeoDataFrame(
+        {"zone": ["moving"]},
+        geometry=[shapely.box(2627800, 1104800, 2628000, 1105300)],
+        crs="EPSG:2056",
+    )
     k = compute_velocities(t, z, zones_path="zones.gpkg")
     assert k.settings["zones_source"] == "file" and k.settings["lod_zone_source"] == "derived"
-    assert set(k.velocities.zone) == {"moving", "unassigned"}      # the file's zones kept
+    assert set(k.velocities.zone) == {"moving", "unassigned"}  # the file's zones kept
     lod = k.lod[k.lod.interval == "all"].lod_m_per_day.iloc[0]
-    expected = 2.7955 * np.sqrt(2) * 0.003 / 7.0                  # p95 of the stable noise
+    expected = 2.7955 * np.sqrt(2) * 0.003 / 7.0  # p95 of the stable noise
     assert abs(lod - expected) / expected < 0.2
 
 
@@ -176,8 +211,7 @@ def test_without_zones_uses_derived_zones():
 
 
 def test_theoretical_accuracy_and_zone_summary():
-    a = theoretical_accuracy([100.0, 300.0], rmse_px=0.65, focal_px=1300.0,
-                             max_reprojection_px=2.0)
+    a = theoretical_accuracy([100.0, 300.0], rmse_px=0.65, focal_px=1300.0, max_reprojection_px=2.0)
     np.testing.assert_allclose(a.sigma_m, [0.05, 0.15])
     np.testing.assert_allclose(a.reproj_threshold_m, [100 * 2 / 1300, 300 * 2 / 1300])
     k = compute_velocities(make_tracks(), zones_gdf())
@@ -187,68 +221,88 @@ def test_theoretical_accuracy_and_zone_summary():
 
 
 # ---------------------------------------------------------------- real data (Grabengufer)
-from pathlib import Path  # noqa: E402
 
 REAL = REAL_DATA
-real = pytest.mark.skipif(not (REAL / "authors_3d").is_dir(),
-                          reason=f"real data {REAL_DATA} absent")
+real = pytest.mark.skipif(
+    not (REAL / "authors_3d").is_dir(), reason=f"real data {REAL_DATA} absent"
+)
 
 
 def authors_tracks3d():
     """tracks3d of the first batch (19 weekly frames) from the authors' 3D points, paired by
     ID; times from the image names mYYMMDDhhmmssmmm (local Europe/Zurich)."""
     stems = sorted(p.stem for p in (REAL / "images").glob("m*.jpg"))[:19]
-    times = [pd.Timestamp(pd.to_datetime(s[1:13], format="%y%m%d%H%M%S")
-                          + pd.Timedelta(milliseconds=int(s[13:16]))).tz_localize(
-                              "Europe/Zurich") for s in stems]
+    times = [
+        pd.Timestamp(
+            pd.to_datetime(s[1:13], format="%y%m%d%H%M%S")
+            + pd.Timedelta(milliseconds=int(s[13:16]))
+        ).tz_localize("Europe/Zurich")
+        for s in stems
+    ]
     frames = []
     for k in range(1, 20):
         d = pd.read_csv(REAL / f"authors_3d/tracked_coordinates_{k}.txt", sep="\t")
         frames.append(d.assign(frame=k - 1))
     d = pd.concat(frames)
-    full = pd.MultiIndex.from_product([np.unique(d.ID), range(19)],
-                                      names=["ID", "frame"]).to_frame(index=False)
+    full = pd.MultiIndex.from_product([np.unique(d.ID), range(19)], names=["ID", "frame"]).to_frame(
+        index=False
+    )
     t = full.merge(d, on=["ID", "frame"], how="left")
-    return pd.DataFrame(dict(
-        batch=0, track_id=t.ID, kind="grid", name="", frame=t.frame,
-        time=pd.DatetimeIndex([times[f] for f in t.frame]), x=np.nan, y=np.nan,
-        E=t.X, N=t.Y, H=t.Z, range_m=np.nan, sigma_m=np.nan, valid=t.X.notna()))
+    return pd.DataFrame(
+        dict(
+            batch=0,
+            track_id=t.ID,
+            kind="grid",
+            name="",
+            frame=t.frame,
+            time=pd.DatetimeIndex([times[f] for f in t.frame]),
+            x=np.nan,
+            y=np.nan,
+            E=t.X,
+            N=t.Y,
+            H=t.Z,
+            range_m=np.nan,
+            sigma_m=np.nan,
+            valid=t.X.notna(),
+        )
+    )
 
 
 @pytest.mark.real
 @real
 def test_real_authors_points_weekly_velocities_and_lod():
     from timelapse_velocity.zones import derive_zones, read_zones
+
     tracks = authors_tracks3d()
     zones = read_zones(REAL / "zones_derived.gpkg", layer="zones")
     k = compute_velocities(tracks, zones, lod_rule="p95", outlier_rule="iqr25")
     v = k.velocities
     weekly = v[~v.outlier].groupby(["t_start", "zone"]).v3d_m_per_day.median().unstack()
     # published: median velocity of the moving area for the first weekly pair ~0.04 m/day
-    first_moving = weekly["moving"].iloc[0]                       # measured 0.0367
+    first_moving = weekly["moving"].iloc[0]  # measured 0.0367
     assert abs(first_moving - 0.04) < 0.005, first_moving
     # weekly medians (docs/method-velocities.md): moving ~0.035 m/day in regular weeks,
     # stable 0 (quantised points: most stable ids do not move at all), the late-July event
     # weeks 0.35 / 0.29 m/day
     assert len(weekly) == 18
-    assert abs(weekly["moving"].median() - 0.035) < 0.003         # measured 0.0348
+    assert abs(weekly["moving"].median() - 0.035) < 0.003  # measured 0.0348
     assert weekly["stable"].median() == 0.0
     assert (weekly["stable"] < 0.045).all()
     event = weekly.index.strftime("%m-%d").isin(["07-25", "08-01"])
-    assert (weekly["moving"][event] > 0.25).all()                 # measured 0.354, 0.293
+    assert (weekly["moving"][event] > 0.25).all()  # measured 0.354, 0.293
     assert (weekly["moving"][~event] < 0.13).all()
     # regular weeks (leave out the late-July event and the late-September weeks where
     # everything, stable ground included, moves > 0.02 m/day)
     lod = k.lod[k.lod.interval != "all"]
-    lod_p95 = lod.lod_m_per_day.median()                         # measured 0.0325
+    lod_p95 = lod.lod_m_per_day.median()  # measured 0.0325
     # p95 on these quantised points (nearest-point assignment) is above the published LoD
     assert 0.02 < lod_p95 < 0.06, lod_p95
     km = compute_velocities(tracks, zones, lod_rule="mean", outlier_rule="iqr25")
-    lod_mean = km.lod[km.lod.interval != "all"].lod_m_per_day.median()   # measured 0.0089
+    lod_mean = km.lod[km.lod.interval != "all"].lod_m_per_day.median()  # measured 0.0089
     # published LoDs for this camera ~0.007-0.01 m/day
     assert 0.005 < lod_mean < 0.012, lod_mean
     # zones derived from the tracks alone overlap the published moving split
     dz = derive_zones(v)
     a = zones[zones.zone == "moving"].geometry.union_all()
     b = dz[dz.zone == "moving"].geometry.union_all()
-    assert a.intersection(b).area / a.union(b).area > 0.5         # measured 0.62
+    assert a.intersection(b).area / a.union(b).area > 0.5  # measured 0.62

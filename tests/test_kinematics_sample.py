@@ -5,6 +5,7 @@ The module fixture runs the pipeline up to ``georeference`` once on a copy of sa
 (~2 min of CPU); set ``TLV_SAMPLE_RUN=<out folder of a finished run>`` to reuse one. The
 kinematics and validation are then recomputed here with the current modules.
 """
+
 from __future__ import annotations
 
 import json
@@ -56,14 +57,23 @@ def results(run_dir):
     t3 = pd.read_parquet(work / "tracks3d.parquet")
     cam = json.loads((work / "camera.json").read_text())
     zones = read_zones(SAMPLE / "zones.gpkg", project_crs="EPSG:2056")
-    kin = compute_velocities(t3, zones, lod_rule="p95", focal_px=cam["focal_px"],
-                             rmse_px=cam["rmse_px"], max_reprojection_px=2.0)
+    kin = compute_velocities(
+        t3,
+        zones,
+        lod_rule="p95",
+        focal_px=cam["focal_px"],
+        rmse_px=cam["rmse_px"],
+        max_reprojection_px=2.0,
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        survey = pd.concat([
-            read_survey(SAMPLE / "survey.csv", crs="EPSG:21781", timezone=TZ),
-            read_survey(SAMPLE / "gnss.csv", crs="EPSG:2056", timezone=TZ)],
-            ignore_index=True)
+        survey = pd.concat(
+            [
+                read_survey(SAMPLE / "survey.csv", crs="EPSG:21781", timezone=TZ),
+                read_survey(SAMPLE / "gnss.csv", crs="EPSG:2056", timezone=TZ),
+            ],
+            ignore_index=True,
+        )
     truth = pd.read_csv(SAMPLE / "truth" / "survey_truth.csv")
     truth["time"] = pd.to_datetime(truth["time"], utc=True).dt.tz_convert(TZ)
     truth["source"] = "truth"
@@ -98,7 +108,7 @@ def window_strain(results):
         d = tr[-1] - tr[0]
         d = d[np.isfinite(d).all(axis=1)]
         move = np.linalg.norm(np.median(d, axis=0)) if len(d) else 0.0
-        if move < 1.0:   # still ground: no strain to speak of
+        if move < 1.0:  # still ground: no strain to speak of
             rel = 0.0
         else:
             rel = np.percentile(np.linalg.norm(d - np.median(d, axis=0), axis=1), 90) / move
@@ -113,8 +123,16 @@ def _tolerance(lod, v_ref, strain):
 
 def _survey_traj(t3):
     s = t3[(t3["kind"] == "survey") & t3["valid"]]
-    return pd.DataFrame({"point_id": s["name"].astype(str), "time": s["time"], "E": s["E"],
-                         "N": s["N"], "H": s["H"], "batch": s["batch"]})
+    return pd.DataFrame(
+        {
+            "point_id": s["name"].astype(str),
+            "time": s["time"],
+            "E": s["E"],
+            "N": s["N"],
+            "H": s["H"],
+            "batch": s["batch"],
+        }
+    )
 
 
 def test_survey_point_velocities_match_truth_within_lod_or_15_percent(results, window_strain):
@@ -125,12 +143,14 @@ def test_survey_point_velocities_match_truth_within_lod_or_15_percent(results, w
     tracker of 2026-12-14 and +16 to +19 % with the cascade of 2026-12-17)."""
     kin, truth = results["kin"], results["truth"]
     lod = kin.settings["lod_m_per_day"]
-    assert 0.0 < lod < 0.1                                   # measured 0.035-0.042 (p95)
+    assert 0.0 < lod < 0.1  # measured 0.035-0.042 (p95)
     v = kin.velocities[kin.velocities["kind"] == "survey"]
     ts = velocity_series(truth)
+
     def day(t):
-        return (pd.DatetimeIndex(t).tz_convert("UTC") - pd.Timestamp(0, tz="UTC")) \
-            .total_seconds().to_numpy() / 86400.0
+        return (
+            pd.DatetimeIndex(t).tz_convert("UTC") - pd.Timestamp(0, tz="UTC")
+        ).total_seconds().to_numpy() / 86400.0
 
     checked = {}
     for pid, g in v.groupby("name"):
@@ -147,7 +167,7 @@ def test_survey_point_velocities_match_truth_within_lod_or_15_percent(results, w
     assert set(checked) == {"GNSS1", "TS01", "TS02", "TS03", "TS04", "TS05", "TS11", "TS12"}
     fast = [p for p, (_, vt) in checked.items() if vt > 0.05]
     rel = np.array([checked[p][0] / checked[p][1] - 1.0 for p in fast])
-    assert np.median(np.abs(rel)) < 0.10                     # measured median |rel| 0.03
+    assert np.median(np.abs(rel)) < 0.10  # measured median |rel| 0.03
 
 
 def test_validation_velocities_chained_over_batches_match_truth(results, window_strain):
@@ -163,8 +183,11 @@ def test_validation_velocities_chained_over_batches_match_truth(results, window_
         pts = val[(val["point_id"] != "MAE") & (val["n_epochs"] >= 2)]
         assert len(pts) >= 6, val[["point_id", "n_epochs", "note"]]
         err = (pts["v_img_m_per_day"] - pts["v_ref_m_per_day"]).abs()
-        tol = _tolerance(lod, pts["v_ref_m_per_day"].to_numpy(),
-                         [window_strain.get(p, 0.0) for p in pts["point_id"]])
+        tol = _tolerance(
+            lod,
+            pts["v_ref_m_per_day"].to_numpy(),
+            [window_strain.get(p, 0.0) for p in pts["point_id"]],
+        )
         assert (err <= tol).all(), pts[["point_id", "v_ref_m_per_day", "v_img_m_per_day"]]
         # the stable points TS11 / TS12 are below the LoD and sit within 0.1 m of the survey
         st = pts[pts["point_id"].isin(["TS11", "TS12"])].set_index("point_id")
@@ -187,7 +210,7 @@ def test_stable_zone_lod_contains_zero_for_95_percent_of_stable_points(results):
     stable = ts[(ts["zone"] == "stable") & (ts["kind"] == "grid")]
     assert len(stable) > 100
     frac = float((stable["v3d_mean_m_per_day"].abs() <= overall["lod_m_per_day"]).mean())
-    assert frac >= 0.95, frac                                 # measured 0.98-1.00
+    assert frac >= 0.95, frac  # measured 0.98-1.00
     # also against the truth: every grid track whose true velocity is 0
     from timelapse_velocity.sample.scene import true_velocity_at
 
@@ -196,11 +219,11 @@ def test_stable_zone_lod_contains_zero_for_95_percent_of_stable_points(results):
     still = g[vt == 0]
     assert len(still) > 1000
     frac0 = float((still["v3d_mean_m_per_day"] <= overall["lod_m_per_day"]).mean())
-    assert frac0 >= 0.95, frac0                               # measured 0.988-0.994
+    assert frac0 >= 0.95, frac0  # measured 0.988-0.994
     # above_lod flags: most true-moving intervals above, few stable ones
     v = kin.velocities
     st_int = v[(v["zone"] == "stable") & (v["kind"] == "grid")]
-    assert st_int["above_lod"].mean() <= 0.08                 # p95 per interval -> ~5.6 %
+    assert st_int["above_lod"].mean() <= 0.08  # p95 per interval -> ~5.6 %
 
 
 def test_theoretical_accuracy_table(results):
@@ -212,12 +235,12 @@ def test_theoretical_accuracy_table(results):
         r = acc.loc[zone]
         # sigma of one position at the median range = rmse * range / f (within 5 %)
         assert r["sigma_median_m"] == pytest.approx(rmse * r["range_median_m"] / f, rel=0.05)
-        assert r["reproj_threshold_median_m"] == pytest.approx(2.0 * r["range_median_m"] / f,
-                                                               rel=1e-6)
+        assert r["reproj_threshold_median_m"] == pytest.approx(
+            2.0 * r["range_median_m"] / f, rel=1e-6
+        )
     v = kin.velocities
     np.testing.assert_allclose(v["reproj_threshold_m"], 2.0 * v["range_m"] / f, rtol=1e-9)
-    np.testing.assert_allclose(v["sigma_v_m_per_day"], v["sigma_m"] / v["dt_days"],
-                               rtol=1e-9)
+    np.testing.assert_allclose(v["sigma_v_m_per_day"], v["sigma_m"] / v["dt_days"], rtol=1e-9)
     # the stable area is farther than the moving one (~300 m vs ~180 m), so its expected
     # error is larger; the registration sigma is an upper bound of the observed stable noise
     assert acc.loc["stable", "range_median_m"] > acc.loc["moving", "range_median_m"]

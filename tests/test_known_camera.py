@@ -1,4 +1,5 @@
 """[camera] file: a known camera replaces the registration (issue 18, item 3)."""
+
 from __future__ import annotations
 
 import json
@@ -11,15 +12,20 @@ import numpy as np
 import pytest
 
 from timelapse_velocity.camera import Camera
+from timelapse_velocity.camera_config import given_camera
 from timelapse_velocity.config import load_project
 from timelapse_velocity.errors import ConfigError, InputError, MissingFileError
 from timelapse_velocity.pipeline import Context, fingerprint
-from timelapse_velocity.camera_config import given_camera
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data"
-TRUTH = {"width": 1024, "height": 768, "K": [[800.0, 0, 518.8], [0, 800.0, 378.4], [0, 0, 1]],
-         "dist": [-0.05, 0.01, 0, 0, 0], "C": [2628620.0, 1104520.0, 2800.0],
-         "R": Camera.from_pose(1024, 768, (0, 0, 0), 33.6, 8.8, 0.5, 800.0).R.tolist()}
+TRUTH = {
+    "width": 1024,
+    "height": 768,
+    "K": [[800.0, 0, 518.8], [0, 800.0, 378.4], [0, 0, 1]],
+    "dist": [-0.05, 0.01, 0, 0, 0],
+    "C": [2628620.0, 1104520.0, 2800.0],
+    "R": Camera.from_pose(1024, 768, (0, 0, 0), 33.6, 8.8, 0.5, 800.0).R.tolist(),
+}
 
 
 def _project(tmp_path, camera: dict | str | None, extra=""):
@@ -29,7 +35,8 @@ def _project(tmp_path, camera: dict | str | None, extra=""):
         (tmp_path / "cam.json").write_text(text)
     (tmp_path / "c.laz").write_bytes(b"")
     (tmp_path / "project.toml").write_text(
-        '[camera]\nfile = "cam.json"\n' + extra + '[pointcloud]\npath = "c.laz"\n')
+        '[camera]\nfile = "cam.json"\n' + extra + '[pointcloud]\npath = "c.laz"\n'
+    )
     return load_project(tmp_path / "project.toml")
 
 
@@ -41,12 +48,15 @@ def test_given_camera_reads_the_file_without_position_or_focal(tmp_path):
     assert meta["rmse_px"] == 0.4
 
 
-@pytest.mark.parametrize("change, words", [
-    ({"width": 2048, "height": 1536}, "2048x1536 px images, the images are 1024x768 px"),
-    ({"R": [[1, 0, 0], [0, 1, 0], [0, 0, 2]]}, "rotation matrix"),
-    ({"K": [[-800.0, 0, 500], [0, 800.0, 380], [0, 0, 1]]}, "positive focal"),
-    ({"crs": "EPSG:21781"}, "in EPSG:21781, the project in EPSG:2056"),
-])
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        ({"width": 2048, "height": 1536}, "2048x1536 px images, the images are 1024x768 px"),
+        ({"R": [[1, 0, 0], [0, 1, 0], [0, 0, 2]]}, "rotation matrix"),
+        ({"K": [[-800.0, 0, 500], [0, 800.0, 380], [0, 0, 1]]}, "positive focal"),
+        ({"crs": "EPSG:21781"}, "in EPSG:21781, the project in EPSG:2056"),
+    ],
+)
 def test_given_camera_errors_name_the_file_and_what_is_wrong(tmp_path, change, words):
     p = _project(tmp_path, {**TRUTH, **change})
     with pytest.raises(InputError, match=words) as exc:
@@ -67,8 +77,9 @@ def test_missing_or_invalid_camera_file(tmp_path):
 
 def test_registration_still_needs_a_position_without_a_file(tmp_path):
     (tmp_path / "c.laz").write_bytes(b"")
-    (tmp_path / "project.toml").write_text('[camera]\nfocal_px = 800\n[pointcloud]\n'
-                                           'path = "c.laz"\n')
+    (tmp_path / "project.toml").write_text(
+        '[camera]\nfocal_px = 800\n[pointcloud]\npath = "c.laz"\n'
+    )
     with pytest.raises(ConfigError, match=r"camera.position.*file = \"camera.json\""):
         load_project(tmp_path / "project.toml", check_files=False)
 
@@ -93,15 +104,16 @@ def test_sample_with_its_true_camera_skips_registration(tmp_path):
     median -1.2 % vs truth given, -1.8 % registered; median |error| 0.0140 vs 0.0142 m/day)."""
     if not (SAMPLE / "project.toml").is_file():
         pytest.skip("sample_data/ is missing")
-    from timelapse_velocity.sample.demo import compare_with_truth
     from timelapse_velocity.pipeline import run, run_summary
+    from timelapse_velocity.sample.demo import compare_with_truth
 
     scene = tmp_path / "scene"
     shutil.copytree(SAMPLE, scene, ignore=shutil.ignore_patterns("out"))
     shutil.copy(scene / "truth" / "camera.json", scene / "known.json")
     toml = (scene / "project.toml").read_text()
-    (scene / "project.toml").write_text(toml.replace('distortion = "auto"',
-                                                     'distortion = "auto"\nfile = "known.json"'))
+    (scene / "project.toml").write_text(
+        toml.replace('distortion = "auto"', 'distortion = "auto"\nfile = "known.json"')
+    )
     project = load_project(scene / "project.toml")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -117,5 +129,5 @@ def test_sample_with_its_true_camera_skips_registration(tmp_path):
     assert meta["source"] == "given" and meta["camera_file"].endswith("known.json")
     assert "given (known.json), not registered" in (project.output_dir / "report.md").read_text()
     c = compare_with_truth(scene, project.output_dir)
-    assert abs(c["median_error_pct"]) < 5.0          # registered: -1.8 %
-    assert c["median_abs_error_m_per_day"] < 0.016   # registered: 0.0142 m/day
+    assert abs(c["median_error_pct"]) < 5.0  # registered: -1.8 %
+    assert c["median_abs_error_m_per_day"] < 0.016  # registered: 0.0142 m/day

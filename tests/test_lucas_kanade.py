@@ -1,13 +1,15 @@
 """numba Lucas-Kanade kernels (tracking/lucas_kanade.py) against exact sub-pixel shifts and
 against OpenCV's calcOpticalFlowPyrLK, which implements the same algorithm."""
+
 import cv2
 import numpy as np
 import pytest
 
-from timelapse_velocity.tracking import brightness, grid_queries, lucas_kanade as lk
+from timelapse_velocity.tracking import brightness, grid_queries
+from timelapse_velocity.tracking import lucas_kanade as lk
 from timelapse_velocity.tracking.klt import KLTTracker
 
-SHIFT = np.array([2.37, -1.61])     # px, exact: the second image is the first moved by this
+SHIFT = np.array([2.37, -1.61])  # px, exact: the second image is the first moved by this
 
 
 def textured(width=480, height=360, seed=3):
@@ -20,8 +22,13 @@ def shifted_pair(shift=SHIFT):
     base = textured()
     h, w = base.shape
     gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    moved = cv2.remap(base, gx - np.float32(shift[0]), gy - np.float32(shift[1]), cv2.INTER_CUBIC,
-                      borderMode=cv2.BORDER_REFLECT)
+    moved = cv2.remap(
+        base,
+        gx - np.float32(shift[0]),
+        gy - np.float32(shift[1]),
+        cv2.INTER_CUBIC,
+        borderMode=cv2.BORDER_REFLECT,
+    )
     to8 = lambda a: np.clip(np.rint(a), 0, 255).astype(np.uint8)  # noqa: E731
     return to8(base), to8(moved)
 
@@ -37,8 +44,9 @@ def pair():
 def test_recovers_exact_subpixel_shift(pair, level, start_off):
     a, b, q = pair
     guess = q + SHIFT + np.array(start_off)
-    p1, st, patch = lk.track(lk.Pyramid(a), lk.Pyramid(b), q, guess, half=10, max_level=level,
-                             iterations=20, eps=0.01)
+    p1, st, patch = lk.track(
+        lk.Pyramid(a), lk.Pyramid(b), q, guess, half=10, max_level=level, iterations=20, eps=0.01
+    )
     err = np.linalg.norm(p1 - q - SHIFT, axis=1)
     assert st.mean() >= 0.99
     # bilinear interpolation and 8-bit images bias LK by a few 1/100 px (OpenCV's: the same)
@@ -54,27 +62,35 @@ def test_recovers_exact_subpixel_shift(pair, level, start_off):
 def test_agrees_with_opencv(pair):
     a, b, q = pair
     guess = q + np.array([1.5, -1.0])
-    p1, st, _ = lk.track(lk.Pyramid(a), lk.Pyramid(b), q, guess, half=10, max_level=1,
-                         iterations=8, eps=0.03)
-    c1, cs, _ = cv2.calcOpticalFlowPyrLK(a, b, q.astype(np.float32).reshape(-1, 1, 2),
-                                         guess.astype(np.float32).reshape(-1, 1, 2),
-                                         winSize=(21, 21), maxLevel=1,
-                                         criteria=(3, 8, 0.03), flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    p1, st, _ = lk.track(
+        lk.Pyramid(a), lk.Pyramid(b), q, guess, half=10, max_level=1, iterations=8, eps=0.03
+    )
+    c1, cs, _ = cv2.calcOpticalFlowPyrLK(
+        a,
+        b,
+        q.astype(np.float32).reshape(-1, 1, 2),
+        guess.astype(np.float32).reshape(-1, 1, 2),
+        winSize=(21, 21),
+        maxLevel=1,
+        criteria=(3, 8, 0.03),
+        flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+    )
     cs = cs.ravel().astype(bool)
     both = st & cs
     assert both.mean() >= 0.98
     d = np.linalg.norm(p1 - c1.reshape(-1, 2), axis=1)[both]
-    assert np.median(d) <= 0.005    # OpenCV works in fixed point (1/16384 px weights)
+    assert np.median(d) <= 0.005  # OpenCV works in fixed point (1/16384 px weights)
     assert np.percentile(d, 99) <= 0.05
 
 
 def test_cached_templates_give_the_same_result(pair):
     a, b, q = pair
     guess = q + SHIFT + 0.3
-    p1, st, patch = lk.track(lk.Pyramid(a), lk.Pyramid(b), q, guess, half=10, max_level=0,
-                             iterations=8, eps=0.03)
+    p1, st, patch = lk.track(
+        lk.Pyramid(a), lk.Pyramid(b), q, guess, half=10, max_level=0, iterations=8, eps=0.03
+    )
     tm = lk.Templates(lk.Pyramid(a), q, 10)
-    rows = np.arange(len(q))[::-1].copy()                   # any subset, any order
+    rows = np.arange(len(q))[::-1].copy()  # any subset, any order
     c1, cs, cpatch = tm.track(rows, lk.Pyramid(b), guess[rows], iterations=8, eps=0.03)
     assert np.array_equal(c1, p1[rows]) and np.array_equal(cs, st[rows])
     assert np.array_equal(cpatch, patch[rows])
@@ -84,16 +100,33 @@ def test_unusable_points_fail_without_crashing():
     a, b = shifted_pair()
     h, w = a.shape
     flat = np.full_like(a, 90)
-    q = np.array([[-5.0, 10.0], [np.nan, 3.0], [w + 3.0, 10.0], [0.0, 0.0], [w - 1.0, h - 1.0],
-                  [200.0, 150.0]])
+    q = np.array(
+        [
+            [-5.0, 10.0],
+            [np.nan, 3.0],
+            [w + 3.0, 10.0],
+            [0.0, 0.0],
+            [w - 1.0, h - 1.0],
+            [200.0, 150.0],
+        ]
+    )
     guess = q + SHIFT
     guess[5] = [np.inf, 1.0]
-    _, st, _ = lk.track(lk.Pyramid(a), lk.Pyramid(b), q, guess, half=10, max_level=2,
-                        iterations=8, eps=0.03)
+    _, st, _ = lk.track(
+        lk.Pyramid(a), lk.Pyramid(b), q, guess, half=10, max_level=2, iterations=8, eps=0.03
+    )
     assert not st[[0, 1, 2, 5]].any()
-    _, st, _ = lk.track(lk.Pyramid(flat), lk.Pyramid(b), q[[3, 4]], guess[[3, 4]], half=10,
-                        max_level=0, iterations=8, eps=0.03)
-    assert not st.any()                                     # flat window: no gradient
+    _, st, _ = lk.track(
+        lk.Pyramid(flat),
+        lk.Pyramid(b),
+        q[[3, 4]],
+        guess[[3, 4]],
+        half=10,
+        max_level=0,
+        iterations=8,
+        eps=0.03,
+    )
+    assert not st.any()  # flat window: no gradient
 
 
 def test_gain_offset_matches_opencv_resize():
@@ -106,7 +139,7 @@ def test_gain_offset_matches_opencv_resize():
     B = cv2.resize(offset, (419, 301), interpolation=cv2.INTER_LINEAR)
     ref = np.clip(np.rint(gray * G.astype(np.float64) + B), 0, 255)
     d = np.abs(got.astype(float) - ref)
-    assert d.max() <= 1 and (d > 0).mean() <= 0.01      # rounding at .5 only
+    assert d.max() <= 1 and (d > 0).mean() <= 0.01  # rounding at .5 only
 
 
 def test_quarter_resolution_equals_opencv_area_resize():
@@ -123,19 +156,21 @@ def test_local_normalisation_follows_its_definition():
     rng = np.random.default_rng(2)
     h, w = 240, 320
     yy, xx = np.mgrid[0:h, 0:w]
-    gray = np.clip(60 + 0.3 * xx + 30 * np.sin(yy / 7.0) + rng.normal(0, 8, (h, w)), 0,
-                   255).astype(np.uint8)
+    gray = np.clip(60 + 0.3 * xx + 30 * np.sin(yy / 7.0) + rng.normal(0, 8, (h, w)), 0, 255).astype(
+        np.uint8
+    )
     got = brightness.normalize_frame(gray, "local", 15)
     small = cv2.resize(gray, (w // 4, h // 4), interpolation=cv2.INTER_AREA).astype(np.float64)
     mean = cv2.boxFilter(small, -1, (3, 3), borderType=cv2.BORDER_REFLECT)
-    var = np.maximum(cv2.boxFilter(small ** 2, -1, (3, 3), borderType=cv2.BORDER_REFLECT)
-                     - mean ** 2, 0)
+    var = np.maximum(
+        cv2.boxFilter(small**2, -1, (3, 3), borderType=cv2.BORDER_REFLECT) - mean**2, 0
+    )
     gain = 40 / (np.sqrt(var) + 2)
     G = cv2.resize(gain, (w, h), interpolation=cv2.INTER_LINEAR)
     B = cv2.resize(128 - mean * gain, (w, h), interpolation=cv2.INTER_LINEAR)
     ref = np.clip(np.rint(gray * G + B), 0, 255)
     d = np.abs(got.astype(float) - ref)
-    assert d.max() <= 1 and (d > 0).mean() <= 0.01      # float32 rounding only
+    assert d.max() <= 1 and (d > 0).mean() <= 0.01  # float32 rounding only
     assert abs(got.mean() - 128) < 8 and 25 < got.std() < 55
 
 
@@ -173,7 +208,7 @@ def test_kernels_work_without_a_numba_cache_location():
     code = (
         "import numba.core.caching as c\n"
         "impl = getattr(c, 'CacheImpl', None) or getattr(c, '_CacheImpl')\n"
-        "impl._locator_classes = []\n"                 # no cache location anywhere
+        "impl._locator_classes = []\n"  # no cache location anywhere
         "import numpy as np\n"
         "from timelapse_velocity.tracking import lucas_kanade as lk\n"
         "from timelapse_velocity import georeference\n"
@@ -181,8 +216,9 @@ def test_kernels_work_without_a_numba_cache_location():
         "q = np.array([[80.0, 60.0]])\n"
         "p, st, _ = lk.track(lk.Pyramid(img), lk.Pyramid(img), q, q + 0.6, half=10,\n"
         "                    max_level=1, iterations=20, eps=0.01)\n"
-        "print(bool(st[0]), float(abs(p - q).max()))\n")
+        "print(bool(st[0]), float(abs(p - q).max()))\n"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     ok, err = r.stdout.split()
-    assert ok == "True" and float(err) < 0.01          # same image: back to the query
+    assert ok == "True" and float(err) < 0.01  # same image: back to the query

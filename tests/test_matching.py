@@ -1,4 +1,5 @@
 """Feature matching: SIFT / LightGlue / XFeat recover a known homography."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -18,7 +19,7 @@ def textured_image(w=512, h=384, seed=0) -> np.ndarray:
     img = np.zeros((h, w), np.float32)
     for s in (2, 4, 8, 16, 32):
         n = rng.normal(size=(h // s + 2, w // s + 2)).astype(np.float32)
-        img += cv2.resize(n, (w, h), interpolation=cv2.INTER_CUBIC) * s ** 0.5
+        img += cv2.resize(n, (w, h), interpolation=cv2.INTER_CUBIC) * s**0.5
     img = cv2.GaussianBlur(img, (0, 0), 1.0)
     img = np.clip((img - img.mean()) / img.std() * 40 + 128, 0, 255).astype(np.uint8)
     return np.dstack([img, np.roll(img, 3, 1), img])
@@ -108,12 +109,14 @@ def test_missing_weights_name_the_fix(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method,weights,min_matches,min_fraction_2px", [
-    ("lightglue", ("disk", "disk_lightglue"), 300, 0.95),
-    ("xfeat", ("xfeat", "xfeat_lighterglue"), 200, 0.8),
-])
-def test_learned_matcher_recovers_known_homography(method, weights, min_matches,
-                                                   min_fraction_2px):
+@pytest.mark.parametrize(
+    "method,weights,min_matches,min_fraction_2px",
+    [
+        ("lightglue", ("disk", "disk_lightglue"), 300, 0.95),
+        ("xfeat", ("xfeat", "xfeat_lighterglue"), 200, 0.8),
+    ],
+)
+def test_learned_matcher_recovers_known_homography(method, weights, min_matches, min_fraction_2px):
     reason = _weights_ready(*weights)
     if reason:
         pytest.skip(f"{method} weights not prepared: {reason}")

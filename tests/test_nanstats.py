@@ -1,4 +1,5 @@
 """NaN-aware statistics (nanstats.py) against NumPy, silent on all-NaN slices, in threads."""
+
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 
@@ -11,7 +12,7 @@ def test_nanmedian_equals_numpy_and_is_nan_on_empty_slices_without_warning():
     rng = np.random.default_rng(0)
     a = rng.normal(size=(6, 7, 5, 2))
     a[rng.random(a.shape) < 0.4] = np.nan
-    a[2, 3] = np.nan                         # all-NaN slices along axis 2
+    a[2, 3] = np.nan  # all-NaN slices along axis 2
     a[4, :, :, 1] = np.nan
     for axis in (0, 1, 2, 3):
         with warnings.catch_warnings():

@@ -1,4 +1,5 @@
 """The paper-sized benchmark scene's generator (benchmarks/bench_paper_run.py), at 1/8 size."""
+
 from __future__ import annotations
 
 import tomllib
@@ -7,14 +8,19 @@ import cv2
 import laspy
 import numpy as np
 
-from timelapse_velocity.sample import scene as syn
 from timelapse_velocity.sample import outputs as so
+from timelapse_velocity.sample import scene as syn
 
 
 def test_paper_scene_constants():
-    assert syn.PAPER_SCENE == {"n_frames": 20, "width": 2048, "height": 1536,
-                               "uav_points": 10_000_000, "grid_points": 2025,
-                               "batch_frames": 19}
+    assert syn.PAPER_SCENE == {
+        "n_frames": 20,
+        "width": 2048,
+        "height": 1536,
+        "uav_points": 10_000_000,
+        "grid_points": 2025,
+        "batch_frames": 19,
+    }
     kw = syn.paper_scene_kwargs(0.125, n_frames=2)
     assert (kw["width"], kw["height"], kw["n_frames"]) == (256, 192, 2)
     assert kw["uav_points"] == 156_250 and kw["grid_points"] == 2025
@@ -43,8 +49,9 @@ def test_reduced_paper_scene(tmp_path):
     per = round(5.0 / summary["uav"]["spacing_m"])
     assert n % (per * per) == 0
     cells = n // (per * per)
-    assert abs(per * per * cells - 156_250) <= min(abs(p * p * cells - 156_250)
-                                                   for p in (per - 1, per + 1))
+    assert abs(per * per * cells - 156_250) <= min(
+        abs(p * p * cells - 156_250) for p in (per - 1, per + 1)
+    )
     toml = tomllib.loads((tmp_path / "project.toml").read_text())
     assert toml["tracking"]["grid_points"] == 2025
     assert toml["tracking"]["batch_frames"] == 19

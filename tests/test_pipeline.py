@@ -1,4 +1,5 @@
 """The whole pipeline on the bundled sample scene: outputs, accuracy against truth, resume."""
+
 from __future__ import annotations
 
 import shutil
@@ -14,13 +15,40 @@ from timelapse_velocity.pipeline import STAGES, run, run_lock
 
 pytestmark = pytest.mark.slow
 
-VELOCITY_FIELDS = ["track_id", "t_start", "t_end", "dt_days", "dx_m", "dy_m", "dz_m",
-                   "v3d_m_per_day", "vh_m_per_day", "azimuth_deg", "zone", "above_lod",
-                   "sigma_m", "x_px", "y_px"]
-VALIDATION_FIELDS = ["point_id", "source", "n_epochs", "first", "last", "sd_line_ref_m",
-                     "sd_line_img_m", "diff_x_m", "diff_y_m", "diff_z_m", "diff_total_m",
-                     "diff_direction_deg", "centroid_offset_m", "v_ref_m_per_day",
-                     "v_img_m_per_day"]
+VELOCITY_FIELDS = [
+    "track_id",
+    "t_start",
+    "t_end",
+    "dt_days",
+    "dx_m",
+    "dy_m",
+    "dz_m",
+    "v3d_m_per_day",
+    "vh_m_per_day",
+    "azimuth_deg",
+    "zone",
+    "above_lod",
+    "sigma_m",
+    "x_px",
+    "y_px",
+]
+VALIDATION_FIELDS = [
+    "point_id",
+    "source",
+    "n_epochs",
+    "first",
+    "last",
+    "sd_line_ref_m",
+    "sd_line_img_m",
+    "diff_x_m",
+    "diff_y_m",
+    "diff_z_m",
+    "diff_total_m",
+    "diff_direction_deg",
+    "centroid_offset_m",
+    "v_ref_m_per_day",
+    "v_img_m_per_day",
+]
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +130,9 @@ def test_stabilisation_masks_the_moving_zone(sample_run):
     # stable ground farther than the dilation (1 % of the width) from the moving zone: kept
     moving = np.zeros_like(usable)
     moving[iy[label == "moving"], ix[label == "moving"]] = True
-    far = cv2.distanceTransform((~moving).astype(np.uint8), cv2.DIST_L2, 5) > 0.02 * r.valid.shape[1]
+    far = (
+        cv2.distanceTransform((~moving).astype(np.uint8), cv2.DIST_L2, 5) > 0.02 * r.valid.shape[1]
+    )
     stable = label == "stable"
     assert stab[iy, ix][stable & far[iy, ix]].mean() > 0.99
     summary = json.loads((work / "state" / "stabilize.json").read_text())["summary"]
@@ -132,26 +162,43 @@ def test_library_tracking_of_the_first_batch_matches_the_track_stage(sample_run)
     usable = cv2.imread(str(work / "mask.png"), cv2.IMREAD_GRAYSCALE) > 127
     stab = cv2.imread(str(work / "stabilize_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
     n = b0["frame"].nunique()
-    lib = track_sequence(frames["path"].tolist()[:n], times=frames["time"].tolist()[:n],
-                         queries=queries[["x", "y"]].to_numpy(),
-                         points=survey[["name", "x", "y"]], mask=usable, exclude=~stab,
-                         stable=(queries["image_zone"] == "stable").to_numpy(),
-                         options=SequenceOptions.from_tracking(project.tracking)).tracks
+    lib = track_sequence(
+        frames["path"].tolist()[:n],
+        times=frames["time"].tolist()[:n],
+        queries=queries[["x", "y"]].to_numpy(),
+        points=survey[["name", "x", "y"]],
+        mask=usable,
+        exclude=~stab,
+        stable=(queries["image_zone"] == "stable").to_numpy(),
+        options=SequenceOptions.from_tracking(project.tracking),
+    ).tracks
     assert lib["batch"].unique().tolist() == [0]
     got = lib[lib["kind"] == "grid"]
     n_grid = len(grid)
-    pairs = [("grid", got[got["point_index"] < n_grid]),
-             ("stable", got[got["point_index"] >= n_grid]),
-             ("survey", lib[lib["kind"] == "named"])]
+    pairs = [
+        ("grid", got[got["point_index"] < n_grid]),
+        ("stable", got[got["point_index"] >= n_grid]),
+        ("survey", lib[lib["kind"] == "named"]),
+    ]
     for kind, b in pairs:
         a = b0[b0["kind"] == kind].sort_values(["frame", "point_index"])
         b = b.sort_values(["frame", "point_index"])
         assert len(a) == len(b) > 0, kind
         for c in ("x", "y", "x_raw", "y_raw", "shift_x", "shift_y"):
-            np.testing.assert_allclose(b[c].to_numpy(), a[c].to_numpy(), rtol=0, atol=1e-6,
-                                       equal_nan=True, err_msg=f"{kind} {c}")
-            print(kind, c, "max |library - stage| px",
-                  np.nanmax(np.abs(b[c].to_numpy() - a[c].to_numpy())))
+            np.testing.assert_allclose(
+                b[c].to_numpy(),
+                a[c].to_numpy(),
+                rtol=0,
+                atol=1e-6,
+                equal_nan=True,
+                err_msg=f"{kind} {c}",
+            )
+            print(
+                kind,
+                c,
+                "max |library - stage| px",
+                np.nanmax(np.abs(b[c].to_numpy() - a[c].to_numpy())),
+            )
         for c in ("flags", "valid", "time") + (("name",) if kind == "survey" else ()):
             assert (b[c].to_numpy() == a[c].to_numpy()).all(), (kind, c)
 
@@ -167,7 +214,7 @@ def test_deleting_an_artifact_reruns_that_stage_and_the_later_ones(sample_run):
     (project.work_dir / "tracks3d.parquet").unlink()
     results = run(project)
     ran = [r.name for r in results if r.ran]
-    assert ran == list(STAGES[STAGES.index("georeference"):])
+    assert ran == list(STAGES[STAGES.index("georeference") :])
     # and a second pass is quiet again
     assert not any(r.ran for r in run(project))
 

@@ -1,7 +1,7 @@
 """PIPs++ model: official parameter layout, strict checkpoint loading, local correlation."""
+
 from __future__ import annotations
 
-from conftest import SHARED  # tests/ is on sys.path
 import argparse
 import json
 import math
@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SHARED  # tests/ is on sys.path
 
 torch = pytest.importorskip("torch")
 F = torch.nn.functional
@@ -37,7 +38,9 @@ def _one_thread():
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):
-    return make_official_layout_checkpoint(tmp_path_factory.mktemp("pips2") / "model-000200000.pth", seed=0)
+    return make_official_layout_checkpoint(
+        tmp_path_factory.mktemp("pips2") / "model-000200000.pth", seed=0
+    )
 
 
 def test_state_dict_layout():
@@ -64,7 +67,9 @@ def test_checkpoint_loads_strictly(ckpt):
 def test_checkpoint_module_prefix_is_stripped(ckpt, tmp_path):
     sd = torch.load(ckpt, weights_only=True)["model_state_dict"]
     p = tmp_path / "dp.pth"
-    torch.save({"module." + k: v for k, v in sd.items()}, p)  # bare state_dict with DataParallel prefix
+    torch.save(
+        {"module." + k: v for k, v in sd.items()}, p
+    )  # bare state_dict with DataParallel prefix
     model = load_pips2(p)
     assert torch.equal(model.state_dict()["delta_block.dense.bias"], sd["delta_block.dense.bias"])
 
@@ -123,9 +128,13 @@ def test_local_correlation_equals_full_volume():
     fmap = torch.randn(2, 16, 9, 11, generator=g, dtype=torch.float64)
     templates = torch.randn(2, 6, 3, 16, generator=g, dtype=torch.float64)
     # inside, near / across the borders, integer positions and far outside
-    xy = torch.tensor([[[4.3, 5.7], [0.0, 0.0], [10.0, 8.0], [-1.5, 3.2], [10.9, -2.4], [30.0, 30.0]],
-                       [[2.5, 2.5], [7.0, 1.0], [5.25, 8.75], [-3.99, -3.99], [9.01, 4.0], [1.0, 7.5]]],
-                      dtype=torch.float64)
+    xy = torch.tensor(
+        [
+            [[4.3, 5.7], [0.0, 0.0], [10.0, 8.0], [-1.5, 3.2], [10.9, -2.4], [30.0, 30.0]],
+            [[2.5, 2.5], [7.0, 1.0], [5.25, 8.75], [-3.99, -3.99], [9.01, 4.0], [1.0, 7.5]],
+        ],
+        dtype=torch.float64,
+    )
     for lvl, fm in enumerate(feature_pyramid(fmap, levels=2)):
         xl = xy / 2**lvl
         got = local_correlation(fm, templates, xl)
@@ -135,17 +144,27 @@ def test_local_correlation_equals_full_volume():
     # the window order is the reference's: index i*7+j <-> (dx = i-3, dy = j-3)
     one = torch.zeros(1, 1, 9, 11, dtype=torch.float64)
     one[0, 0, 4 + 2, 5 - 1] = 1.0  # x = 4 = 5 - 1, y = 6 = 4 + 2
-    win = local_correlation(one, torch.ones(1, 1, 1, 1, dtype=torch.float64), torch.tensor([[[5.0, 4.0]]], dtype=torch.float64))
+    win = local_correlation(
+        one,
+        torch.ones(1, 1, 1, 1, dtype=torch.float64),
+        torch.tensor([[[5.0, 4.0]]], dtype=torch.float64),
+    )
     assert int(win[0, 0, 0].argmax()) == (-1 + 3) * 7 + (2 + 3)
 
 
 def test_sample_features_is_bilinear_with_border_clamp():
     g = torch.Generator().manual_seed(1)
     fmap = torch.randn(3, 5, 6, 7, generator=g, dtype=torch.float64)
-    xy = torch.rand(3, 10, 2, generator=g, dtype=torch.float64) * torch.tensor([10.0, 9.0], dtype=torch.float64) - 2.0
+    xy = (
+        torch.rand(3, 10, 2, generator=g, dtype=torch.float64)
+        * torch.tensor([10.0, 9.0], dtype=torch.float64)
+        - 2.0
+    )
     got = sample_features(fmap, xy)
     grid = torch.stack([2 * xy[..., 0] / 6 - 1, 2 * xy[..., 1] / 5 - 1], -1)[:, :, None]
-    want = F.grid_sample(fmap, grid, align_corners=True, padding_mode="border")[..., 0].permute(0, 2, 1)
+    want = F.grid_sample(fmap, grid, align_corners=True, padding_mode="border")[..., 0].permute(
+        0, 2, 1
+    )
     assert torch.allclose(got, want, atol=1e-10)
 
 
@@ -192,7 +211,9 @@ def test_forward_uses_local_correlation_like_full_volume(ckpt, monkeypatch):
     model = load_pips2(ckpt).double()
     g = torch.Generator().manual_seed(5)
     rgbs = torch.rand(1, 3, 3, 64, 80, generator=g, dtype=torch.float64) * 255
-    q = torch.rand(1, 5, 2, generator=g, dtype=torch.float64) * torch.tensor([79.0, 63.0], dtype=torch.float64)
+    q = torch.rand(1, 5, 2, generator=g, dtype=torch.float64) * torch.tensor(
+        [79.0, 63.0], dtype=torch.float64
+    )
     with torch.no_grad():
         fast = model(rgbs, q, iters=2)
 

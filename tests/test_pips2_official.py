@@ -4,15 +4,16 @@ The fixture (tests/fixtures/pips2_official/, see its README) holds the official 
 trajectories after 4 iterations in float64 for weights, clip and queries rebuilt here from
 numpy seeds (pips2_official_recipe.py). Weights are not stored.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
+import pips2_official_recipe as recipe  # tests/ is on sys.path
 import pytest
 import torch
 
-import pips2_official_recipe as recipe  # tests/ is on sys.path
 from timelapse_velocity.tracking.pips2.checkpoint import load_pips2
 from timelapse_velocity.tracking.pips2.model import Pips2
 
@@ -39,6 +40,7 @@ def test_pips2_official_recipe_matches_fixture(official):
     # frame t is frame 0 moved by t * drift: exact on the overlap for a whole-pixel drift
     whole = recipe.drifting_clip(frames=3, drift=(3.0, -1.0))
     np.testing.assert_allclose(whole[2, :, :-2, 6:], whole[0, :, 2:, :-6], rtol=0, atol=1e-9)
+
 
 def test_pips2_official_trajectories(official, tmp_path):
     """Recipe weights in the official checkpoint layout, loaded strictly by load_pips2, run

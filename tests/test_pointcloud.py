@@ -1,4 +1,5 @@
 """Point clouds: LAS/LAZ reading (CRS, colours, errors) and DEM + orthophoto conversion."""
+
 from __future__ import annotations
 
 import warnings
@@ -10,8 +11,12 @@ from pyproj import CRS
 
 from timelapse_velocity.crs import transform_xyz
 from timelapse_velocity.errors import CRSError, InputError, MissingFileError
-from timelapse_velocity.pointcloud import (PointCloud, pointcloud_from_dem, read_pointcloud,
-                                           write_las)
+from timelapse_velocity.pointcloud import (
+    PointCloud,
+    pointcloud_from_dem,
+    read_pointcloud,
+    write_las,
+)
 
 
 def _cloud(n=500, seed=1, origin=(2628600.0, 1104500.0, 2750.0), crs="EPSG:2056"):
@@ -69,8 +74,9 @@ def test_spacing_of_a_regular_grid():
 
 
 def test_crs_from_file_and_lv03_to_lv95_transform(tmp_path):
-    lv03 = np.array([[628600.0, 104500.0, 2750.0], [628700.0, 104650.0, 2800.0],
-                     [628650.5, 104580.25, 2777.0]])
+    lv03 = np.array(
+        [[628600.0, 104500.0, 2750.0], [628700.0, 104650.0, 2800.0], [628650.5, 104580.25, 2777.0]]
+    )
     rgb = np.full((3, 3), 200 * 257, np.uint16)
     _raw_las(tmp_path / "lv03.las", lv03, crs="EPSG:21781", rgb16=rgb)
     # the configured crs is only a fallback; the file says LV03
@@ -92,12 +98,12 @@ def test_las12_geotiff_keys_crs(tmp_path):
     # LAS 1.2 point format 3 carries its CRS as GeoTIFF keys, not WKT
     lv03 = np.array([[628600.0, 104500.0, 2750.0], [628700.0, 104650.0, 2800.0]])
     path = tmp_path / "old.las"
-    _raw_las(path, lv03, fmt=3, version="1.2", crs="EPSG:21781",
-             rgb16=np.full((2, 3), 100, np.uint16))
+    _raw_las(
+        path, lv03, fmt=3, version="1.2", crs="EPSG:21781", rgb16=np.full((2, 3), 100, np.uint16)
+    )
     assert "GeoKeyDirectoryVlr" in [type(v).__name__ for v in laspy.read(path).header.vlrs]
     cloud = read_pointcloud(path)
-    np.testing.assert_allclose(cloud.xyz, transform_xyz(lv03, "EPSG:21781", "EPSG:2056"),
-                               atol=1e-6)
+    np.testing.assert_allclose(cloud.xyz, transform_xyz(lv03, "EPSG:21781", "EPSG:2056"), atol=1e-6)
     np.testing.assert_array_equal(cloud.rgb, 100)  # 8-bit values stored in 16 bits
 
 
@@ -115,8 +121,9 @@ def test_colour_scaling_16_bit_and_8_bit_in_16(tmp_path):
     xyz = _cloud(n=4).xyz
     full = np.array([[65535, 0, 32768], [257, 512, 1024]] * 2, np.uint16)
     _raw_las(tmp_path / "c16.las", xyz, crs="EPSG:2056", rgb16=full)
-    np.testing.assert_array_equal(read_pointcloud(tmp_path / "c16.las").rgb,
-                                  [[255, 0, 128], [1, 2, 4]] * 2)
+    np.testing.assert_array_equal(
+        read_pointcloud(tmp_path / "c16.las").rgb, [[255, 0, 128], [1, 2, 4]] * 2
+    )
     small = np.array([[255, 0, 128], [1, 2, 4]] * 2, np.uint16)  # 8-bit values in 16 bits
     _raw_las(tmp_path / "c8.las", xyz, crs="EPSG:2056", rgb16=small)
     np.testing.assert_array_equal(read_pointcloud(tmp_path / "c8.las").rgb, small)
@@ -166,9 +173,18 @@ def _write_tif(path, array, transform, crs, nodata=None):
     import rasterio
 
     arr = array if array.ndim == 3 else array[None]
-    with rasterio.open(path, "w", driver="GTiff", width=arr.shape[2], height=arr.shape[1],
-                       count=arr.shape[0], dtype=arr.dtype, crs=crs, transform=transform,
-                       nodata=nodata) as dst:
+    with rasterio.open(
+        path,
+        "w",
+        driver="GTiff",
+        width=arr.shape[2],
+        height=arr.shape[1],
+        count=arr.shape[0],
+        dtype=arr.dtype,
+        crs=crs,
+        transform=transform,
+        nodata=nodata,
+    ) as dst:
         dst.write(arr)
 
 
@@ -185,8 +201,9 @@ def test_pointcloud_from_dem_and_ortho(tmp_path):
     ortho = np.stack([(oc // 4) * 40, (orow // 4) * 50, np.full_like(oc, 7)]).astype(np.uint8)
     _write_tif(tmp_path / "ortho.tif", ortho, Affine(0.5, 0, e0, 0, -0.5, n0), "EPSG:2056")
 
-    cloud = pointcloud_from_dem(tmp_path / "dem.tif", tmp_path / "ortho.tif",
-                                project_crs="EPSG:2056")
+    cloud = pointcloud_from_dem(
+        tmp_path / "dem.tif", tmp_path / "ortho.tif", project_crs="EPSG:2056"
+    )
     assert len(cloud) == 29 and cloud.crs == "EPSG:2056"
     col = np.rint((cloud.xyz[:, 0] - e0 - 1.0) / 2.0).astype(int)
     row = np.rint((n0 - cloud.xyz[:, 1] - 1.0) / 2.0).astype(int)
@@ -198,8 +215,9 @@ def test_pointcloud_from_dem_and_ortho(tmp_path):
     assert (cloud.rgb[:, 2] == 7).all()
 
     # step=2: every 2nd cell; the colour averages a 2 x 2 cell footprint centred on it
-    c2 = pointcloud_from_dem(tmp_path / "dem.tif", tmp_path / "ortho.tif",
-                             project_crs="EPSG:2056", step=2)
+    c2 = pointcloud_from_dem(
+        tmp_path / "dem.tif", tmp_path / "ortho.tif", project_crs="EPSG:2056", step=2
+    )
     assert len(c2) == 9
     i = np.argmin(np.hypot(c2.xyz[:, 0] - (e0 + 5), c2.xyz[:, 1] - (n0 - 5)))  # cell (2, 2)
     np.testing.assert_allclose(c2.xyz[i], [e0 + 5, n0 - 5, 2705.0], atol=1e-4)
@@ -207,12 +225,19 @@ def test_pointcloud_from_dem_and_ortho(tmp_path):
     np.testing.assert_array_equal(c2.rgb[i], [80, 100, 7])
 
     # LV95 project, DEM in LV03: coordinates transformed
-    _write_tif(tmp_path / "dem03.tif", dem, Affine(2.0, 0, e0 - 2e6, 0, -2.0, n0 - 1e6),
-               "EPSG:21781", -9999.0)
-    _write_tif(tmp_path / "ortho03.tif", ortho, Affine(0.5, 0, e0 - 2e6, 0, -0.5, n0 - 1e6),
-               "EPSG:21781")
-    c3 = pointcloud_from_dem(tmp_path / "dem03.tif", tmp_path / "ortho03.tif",
-                             project_crs="EPSG:2056")
+    _write_tif(
+        tmp_path / "dem03.tif",
+        dem,
+        Affine(2.0, 0, e0 - 2e6, 0, -2.0, n0 - 1e6),
+        "EPSG:21781",
+        -9999.0,
+    )
+    _write_tif(
+        tmp_path / "ortho03.tif", ortho, Affine(0.5, 0, e0 - 2e6, 0, -0.5, n0 - 1e6), "EPSG:21781"
+    )
+    c3 = pointcloud_from_dem(
+        tmp_path / "dem03.tif", tmp_path / "ortho03.tif", project_crs="EPSG:2056"
+    )
     lv03 = c3.xyz.copy()
     np.testing.assert_allclose(c3.xyz[:, :2], cloud.xyz[:, :2], atol=2.0)
     back = transform_xyz(lv03, "EPSG:2056", "EPSG:21781")
@@ -227,11 +252,15 @@ def test_dem_missing_files_and_crs(tmp_path):
         pointcloud_from_dem(tmp_path / "no.tif", tmp_path / "no2.tif", project_crs="EPSG:2056")
     dem = np.full((3, 3), 2700.0, np.float32)
     _write_tif(tmp_path / "dem.tif", dem, Affine(2.0, 0, 2628600.0, 0, -2.0, 1104600.0), None)
-    _write_tif(tmp_path / "ortho.tif", np.zeros((3, 12, 12), np.uint8),
-               Affine(0.5, 0, 2628600.0, 0, -0.5, 1104600.0), None)
+    _write_tif(
+        tmp_path / "ortho.tif",
+        np.zeros((3, 12, 12), np.uint8),
+        Affine(0.5, 0, 2628600.0, 0, -0.5, 1104600.0),
+        None,
+    )
     with pytest.raises(CRSError, match=r"dem\.tif.*pointcloud\.crs"):
-        pointcloud_from_dem(tmp_path / "dem.tif", tmp_path / "ortho.tif",
-                            project_crs="EPSG:2056")
-    cloud = pointcloud_from_dem(tmp_path / "dem.tif", tmp_path / "ortho.tif",
-                                project_crs="EPSG:2056", crs="EPSG:2056")
+        pointcloud_from_dem(tmp_path / "dem.tif", tmp_path / "ortho.tif", project_crs="EPSG:2056")
+    cloud = pointcloud_from_dem(
+        tmp_path / "dem.tif", tmp_path / "ortho.tif", project_crs="EPSG:2056", crs="EPSG:2056"
+    )
     assert len(cloud) == 9

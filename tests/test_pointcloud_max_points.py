@@ -1,4 +1,5 @@
 """pointcloud.max_points: a seeded random subsample, chosen while reading, reported."""
+
 from __future__ import annotations
 
 import logging
@@ -8,8 +9,8 @@ import numpy as np
 from timelapse_velocity import pointcloud as pcmod
 from timelapse_velocity.config import load_project
 from timelapse_velocity.pipeline import Context
-from timelapse_velocity.pointcloud import PointCloud, read_pointcloud, write_las
 from timelapse_velocity.pipeline.inputs import load_pointcloud
+from timelapse_velocity.pointcloud import PointCloud, read_pointcloud, write_las
 
 
 def _laz(path, n=1000, seed=4):
@@ -41,8 +42,9 @@ def test_read_with_max_points_is_the_seeded_subsample_chunk_by_chunk(tmp_path, m
 def test_load_pointcloud_applies_and_reports_max_points(tmp_path, caplog):
     _laz(tmp_path / "c.laz")
     (tmp_path / "project.toml").write_text(
-        '[camera]\nposition = [2628650.0, 1104550.0, 2800.0]\nfocal_px = 800\n'
-        '[pointcloud]\npath = "c.laz"\nmax_points = 250\n')
+        "[camera]\nposition = [2628650.0, 1104550.0, 2800.0]\nfocal_px = 800\n"
+        '[pointcloud]\npath = "c.laz"\nmax_points = 250\n'
+    )
     ctx = Context(load_project(tmp_path / "project.toml", check_files=False))
     with caplog.at_level(logging.INFO, logger="timelapse_velocity.pipeline.inputs"):
         cloud = load_pointcloud(ctx)

@@ -3,6 +3,7 @@ round trips over Switzerland, file-name timestamps, and config parsing of arbitr
 
 Example counts: run with ``--hypothesis-show-statistics``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -31,8 +32,15 @@ def _camera(a, f, dist, centre=(2628620.0, 1104520.0, 2800.0), cx=None, cy=None)
 
 
 @settings(max_examples=200, deadline=None)
-@given(angles, st.floats(800, 4000), st.floats(-0.1, 0.1), st.floats(0, 0.02),
-       st.floats(412, 612), st.floats(284, 484), st.integers(0, 2**31 - 1))
+@given(
+    angles,
+    st.floats(800, 4000),
+    st.floats(-0.1, 0.1),
+    st.floats(0, 0.02),
+    st.floats(412, 612),
+    st.floats(284, 484),
+    st.integers(0, 2**31 - 1),
+)
 def test_world_points_project_then_rays_pass_through_them(a, f, k1, k2, cx, cy, seed):
     """World first (test_camera goes pixel first): points in the view -> pixels -> rays;
     each ray passes within 1 mm of its point at 50..5000 m, with an off-centre principal
@@ -54,8 +62,13 @@ def test_world_points_project_then_rays_pass_through_them(a, f, k1, k2, cx, cy, 
 
 
 @settings(max_examples=150, deadline=None)
-@given(angles, st.floats(500, 4000), swiss_en, st.floats(300, 4500),
-       st.tuples(st.floats(-5000, 5000), st.floats(-5000, 5000), st.floats(-500, 500)))
+@given(
+    angles,
+    st.floats(500, 4000),
+    swiss_en,
+    st.floats(300, 4500),
+    st.tuples(st.floats(-5000, 5000), st.floats(-5000, 5000), st.floats(-500, 500)),
+)
 def test_projection_is_invariant_to_a_common_translation(a, f, en, h, shift):
     """Moving camera and points together leaves pixels unchanged (to 1e-6 px) anywhere in
     LV95: no precision loss from 7-digit coordinates."""
@@ -69,8 +82,14 @@ def test_projection_is_invariant_to_a_common_translation(a, f, en, h, shift):
 
 
 @settings(max_examples=150, deadline=None)
-@given(angles, st.floats(500, 4000), st.floats(-0.1, 0.1), st.floats(0, 0.02),
-       st.floats(-1e-3, 1e-3), st.floats(-1e-3, 1e-3))
+@given(
+    angles,
+    st.floats(500, 4000),
+    st.floats(-0.1, 0.1),
+    st.floats(0, 0.02),
+    st.floats(-1e-3, 1e-3),
+    st.floats(-1e-3, 1e-3),
+)
 def test_camera_dict_round_trip_keeps_the_projection(a, f, k1, k2, p1, p2):
     cam = _camera(a, f, [k1, k2, p1, p2, 0.0])
     back = Camera.from_dict(cam.to_dict())
@@ -81,14 +100,20 @@ def test_camera_dict_round_trip_keeps_the_projection(a, f, k1, k2, p1, p2):
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.floats(-0.1, 0.1), st.floats(0, 0.02), st.floats(-1e-3, 1e-3),
-       st.floats(-1e-3, 1e-3), st.floats(-0.5, 0.5), st.floats(-0.4, 0.4))
+@given(
+    st.floats(-0.1, 0.1),
+    st.floats(0, 0.02),
+    st.floats(-1e-3, 1e-3),
+    st.floats(-1e-3, 1e-3),
+    st.floats(-0.5, 0.5),
+    st.floats(-0.4, 0.4),
+)
 def test_undistort_inverts_distort(k1, k2, p1, p2, xn, yn):
     cam = _camera((0, 0, 0), 1000.0, [k1, k2, p1, p2, 0.0])
     xd, yd = cam.distort_normalized(np.array([xn]), np.array([yn]))
     px = np.column_stack([cam.K[0, 0] * xd + cam.K[0, 2], cam.K[1, 1] * yd + cam.K[1, 2]])
     und = cam.undistort_normalized(px)
-    assert np.abs(und - [[xn, yn]]).max() < 1e-7          # ~1e-4 px at f = 1000 px
+    assert np.abs(und - [[xn, yn]]).max() < 1e-7  # ~1e-4 px at f = 1000 px
 
 
 # ----------------------------------------------------------------------------- CRS
@@ -106,7 +131,7 @@ def test_lv95_lv03_round_trip_within_a_millimetre(en, h):
     # LV03 = LV95 - (2 000 000, 1 000 000) up to the FINELTRA distortions (< 2 m)
     d = lv03[0, :2] - (p[0, :2] - [2_000_000, 1_000_000])
     assert np.abs(d).max() < 2.0
-    assert lv03[0, 2] == pytest.approx(h, abs=1e-6)        # heights pass through
+    assert lv03[0, 2] == pytest.approx(h, abs=1e-6)  # heights pass through
 
 
 @settings(max_examples=200, deadline=None)
@@ -115,7 +140,7 @@ def test_lv95_wgs84_round_trip_within_a_millimetre(en):
     from timelapse_velocity.crs import transform_xyz
 
     p = np.array([en])
-    ll = transform_xyz(p, "EPSG:2056", "EPSG:4326")        # always_xy: lon, lat
+    ll = transform_xyz(p, "EPSG:2056", "EPSG:4326")  # always_xy: lon, lat
     assert 5.5 < ll[0, 0] < 10.8 and 45.6 < ll[0, 1] < 48.0
     back = transform_xyz(ll, "EPSG:4326", "EPSG:2056")
     # 1.1-1.2 mm systematic: the 3-parameter datum shift (CH1903+ to WGS 84 (1)) is applied at
@@ -147,18 +172,21 @@ def test_filename_time_round_trip_with_trailing_digits(t, fmt, n_digits, frac):
     t = t.replace(microsecond=0)
     if "%S" not in fmt:
         t = t.replace(second=0)
-        n_digits = 0                       # trailing digits are fractions of a second
+        n_digits = 0  # trailing digits are fractions of a second
     digits = f"{frac:03d}"[:n_digits]
     stem = t.strftime(fmt) + digits
     got = parse_filename_time(stem, fmt)
-    expect = t + dt.timedelta(microseconds=round(int(digits) / 10 ** len(digits) * 1e6)
-                              if digits else 0)
+    expect = t + dt.timedelta(
+        microseconds=round(int(digits) / 10 ** len(digits) * 1e6) if digits else 0
+    )
     assert got == expect
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.lists(st.tuples(times, st.integers(0, 999)), min_size=1, max_size=12),
-       st.sampled_from(["Europe/Zurich", "UTC", "America/New_York"]))
+@given(
+    st.lists(st.tuples(times, st.integers(0, 999)), min_size=1, max_size=12),
+    st.sampled_from(["Europe/Zurich", "UTC", "America/New_York"]),
+)
 def test_scan_times_agrees_with_parse_and_localize(items, tz):
     """The vectorised scan (frames._scan_filename_fast) and the per-file path give the same
     aware times and DST notes, including names in DST gaps and repeated hours."""
@@ -167,8 +195,9 @@ def test_scan_times_agrees_with_parse_and_localize(items, tz):
     fmt = "m%y%m%d%H%M%S"
     zi = zoneinfo.ZoneInfo(tz)
     stems = [t.strftime(fmt) + f"{ms:03d}" for t, ms in items]
-    df = scan_times([Path(f"/nowhere/{s}.jpg") for s in stems], timestamp="filename", fmt=fmt,
-                    timezone=tz)
+    df = scan_times(
+        [Path(f"/nowhere/{s}.jpg") for s in stems], timestamp="filename", fmt=fmt, timezone=tz
+    )
     for stem, got, reason in zip(stems, df["time"], df["reason"]):
         want, note = localize(parse_filename_time(stem, fmt), zi)
         assert got == want, stem
@@ -176,6 +205,7 @@ def test_scan_times_agrees_with_parse_and_localize(items, tz):
 
 
 # ----------------------------------------------------------------------------- config
+
 
 def _toml_key(k: str) -> str:
     bare = k and all(c.isascii() and (c.isalnum() or c in "_-") for c in k)
@@ -238,35 +268,79 @@ def to_toml(doc: dict) -> str:
 def _known_keys() -> dict[str, list[str]]:
     from timelapse_velocity import config as c
 
-    classes = {"project": c.ProjectSection, "images": c.ImagesSection,
-               "camera": c.CameraSection, "pointcloud": c.PointcloudSection,
-               "registration": c.RegistrationSection, "tracking": c.TrackingSection,
-               "zones": c.ZonesSection, "validation": c.ValidationSection,
-               "kinematics": c.KinematicsSection, "export": c.ExportSection,
-               "compute": c.ComputeSection}
+    classes = {
+        "project": c.ProjectSection,
+        "images": c.ImagesSection,
+        "camera": c.CameraSection,
+        "pointcloud": c.PointcloudSection,
+        "registration": c.RegistrationSection,
+        "tracking": c.TrackingSection,
+        "zones": c.ZonesSection,
+        "validation": c.ValidationSection,
+        "kinematics": c.KinematicsSection,
+        "export": c.ExportSection,
+        "compute": c.ComputeSection,
+    }
     return {s: [f.name for f in dataclasses.fields(k)] for s, k in classes.items()}
 
 
 KNOWN = _known_keys()
 BASE = {
     "project": {"name": "p", "crs": "EPSG:2056", "output_dir": "out"},
-    "images": {"dir": "images", "pattern": "*.jpg", "filename_time_format": "m%y%m%d%H%M%S",
-               "timezone": "Europe/Zurich"},
-    "camera": {"position": [2628620.6, 1104519.2, 2803.9], "azimuth_deg": 36.1,
-               "pitch_deg": 7.8, "focal_length_mm": 4.7, "pixel_size_um": 5.6},
+    "images": {
+        "dir": "images",
+        "pattern": "*.jpg",
+        "filename_time_format": "m%y%m%d%H%M%S",
+        "timezone": "Europe/Zurich",
+    },
+    "camera": {
+        "position": [2628620.6, 1104519.2, 2803.9],
+        "azimuth_deg": 36.1,
+        "pitch_deg": 7.8,
+        "focal_length_mm": 4.7,
+        "pixel_size_um": 5.6,
+    },
     "pointcloud": {"path": "cloud.laz"},
     "validation": {"path": "survey.csv", "crs": "EPSG:21781"},
 }
 
 text = st.text(st.characters(codec="utf-8", exclude_categories=("Cs",)), max_size=12)
-scalars = (st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=True)
-           | text | st.sampled_from(["EPSG:2056", "7D", "12:00", "2022-06-06", "auto", "rgb",
-                                     "sift", "klt", "p95", "*.jpg", "stable", "none", ""])
-           | st.datetimes(min_value=dt.datetime(1900, 1, 1)) | st.dates() | st.times())
-values = st.recursive(scalars, lambda inner: st.lists(inner, max_size=4)
-                      | st.dictionaries(st.sampled_from(["E", "N", "H", "time", "x", "path",
-                                                         "crs"]) | text, inner, max_size=3),
-                      max_leaves=8)
+scalars = (
+    st.booleans()
+    | st.integers(-(10**6), 10**6)
+    | st.floats(allow_nan=True)
+    | text
+    | st.sampled_from(
+        [
+            "EPSG:2056",
+            "7D",
+            "12:00",
+            "2022-06-06",
+            "auto",
+            "rgb",
+            "sift",
+            "klt",
+            "p95",
+            "*.jpg",
+            "stable",
+            "none",
+            "",
+        ]
+    )
+    | st.datetimes(min_value=dt.datetime(1900, 1, 1))
+    | st.dates()
+    | st.times()
+)
+values = st.recursive(
+    scalars,
+    lambda inner: (
+        st.lists(inner, max_size=4)
+        | st.dictionaries(
+            st.sampled_from(["E", "N", "H", "time", "x", "path", "crs"]) | text, inner, max_size=3
+        )
+    ),
+    max_leaves=8,
+)
 
 
 @st.composite
@@ -292,8 +366,13 @@ def mutated_configs(draw):
 
 @st.composite
 def arbitrary_configs(draw):
-    return draw(st.dictionaries(st.sampled_from(sorted(KNOWN)) | text,
-                                st.dictionaries(text, values, max_size=4) | values, max_size=4))
+    return draw(
+        st.dictionaries(
+            st.sampled_from(sorted(KNOWN)) | text,
+            st.dictionaries(text, values, max_size=4) | values,
+            max_size=4,
+        )
+    )
 
 
 def _check_load(tmp_path, doc):
@@ -303,26 +382,32 @@ def _check_load(tmp_path, doc):
     try:
         parsed = tomllib.loads(src)
     except tomllib.TOMLDecodeError:
-        assume(False)                         # a writer limitation, not the property
+        assume(False)  # a writer limitation, not the property
     p = tmp_path / "project.toml"
     p.write_text(src, encoding="utf-8")
     for check in (False, True):
         try:
             load_project(p, check_files=check)
         except (ConfigError, InputError):
-            pass                               # the only allowed failures
+            pass  # the only allowed failures
     return parsed
 
 
-@settings(max_examples=400, deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(
+    max_examples=400,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 @given(mutated_configs())
 def test_mutated_config_loads_or_raises_config_error(tmp_path, doc):
     _check_load(tmp_path, doc)
 
 
-@settings(max_examples=300, deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(
+    max_examples=300,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 @given(arbitrary_configs())
 def test_arbitrary_toml_loads_or_raises_config_error(tmp_path, doc):
     _check_load(tmp_path, doc)
@@ -342,7 +427,9 @@ def test_arbitrary_bytes_load_or_raise_config_error(tmp_path_factory, data):
 
 
 def test_toml_writer_round_trips():
-    doc = {"project": {"name": 'a "q" \\ \n', "n": 3, "x": 1.5, "b": True},
-           "camera": {"position": [1.0, 2.0, 3.0], "t": dt.datetime(2022, 6, 6, 12, 0)},
-           "validation": {"columns": {"E": "Y", "N": "X"}}}
+    doc = {
+        "project": {"name": 'a "q" \\ \n', "n": 3, "x": 1.5, "b": True},
+        "camera": {"position": [1.0, 2.0, 3.0], "t": dt.datetime(2022, 6, 6, 12, 0)},
+        "validation": {"columns": {"E": "Y", "N": "X"}},
+    }
     assert tomllib.loads(to_toml(doc)) == doc

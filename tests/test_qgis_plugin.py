@@ -4,6 +4,7 @@
 Skipped when ``qgis.core`` cannot be imported (install Debian's python3-qgis; the venv must
 be made with --system-site-packages). QGIS starts once per session, headless.
 """
+
 from __future__ import annotations
 
 import os
@@ -17,19 +18,27 @@ import pytest
 pytestmark = [pytest.mark.qgis, pytest.mark.slow]
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
 qgis_core = pytest.importorskip(
-    "qgis.core", reason="QGIS Python bindings (Debian python3-qgis) are not importable")
+    "qgis.core", reason="QGIS Python bindings (Debian python3-qgis) are not importable"
+)
 
 from test_export_gpkg import make_frames  # noqa: E402  (tests/ is on sys.path)
 
 REPO = Path(__file__).resolve().parents[1]
 PLUGIN_DIR = REPO / "qgis_plugin"
 QGIS_PLUGINS = Path("/usr/share/qgis/python/plugins")  # Debian: processing lives here
-ALGORITHM_IDS = {f"timelapsevelocity:{n}" for n in (
-    "runproject", "registercamera", "track", "computevelocities", "validatesurvey",
-    "exportrasters", "loadresults")}
+ALGORITHM_IDS = {
+    f"timelapsevelocity:{n}"
+    for n in (
+        "runproject",
+        "registercamera",
+        "track",
+        "computevelocities",
+        "validatesurvey",
+        "exportrasters",
+        "loadresults",
+    )
+}
 TZ = "Europe/Zurich"
-
-
 
 
 def run_alg(alg_id, params, feedback=None):
@@ -56,9 +65,18 @@ def run_outputs(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("run") / "out"
     t3, vel = make_frames(n_tracks=3, n_frames=6)
-    lod = pd.DataFrame(dict(zone=["stable"], interval=["all"], t_start=[vel.t_start.min()],
-                            t_end=[vel.t_end.max()], lod_m_per_day=[0.004], lod_m=[0.03],
-                            n_points=[5], method=["p95"]))
+    lod = pd.DataFrame(
+        dict(
+            zone=["stable"],
+            interval=["all"],
+            t_start=[vel.t_start.min()],
+            t_end=[vel.t_end.max()],
+            lod_m_per_day=[0.004],
+            lod_m=[0.03],
+            n_points=[5],
+            method=["p95"],
+        )
+    )
     write_gpkg(out / "velocities.gpkg", vel, t3, lod, None, crs="EPSG:2056")
     write_monthly_rasters(out / "rasters", vel, resolution_m=5.0, crs="EPSG:2056")
     vel.to_parquet(out / "velocities.parquet")
@@ -84,8 +102,10 @@ def test_provider_registers_once_and_unloads(qgis_app):
 def test_install_hint_names_the_pip_command():
     from timelapse_velocity_qgis import deps
 
-    missing = [("cv2", "opencv-python-headless", "ImportError: no cv2"),
-               ("laspy", "laspy[lazrs]", "ImportError: no laspy")]
+    missing = [
+        ("cv2", "opencv-python-headless", "ImportError: no cv2"),
+        ("laspy", "laspy[lazrs]", "ImportError: no laspy"),
+    ]
     cmd = deps.install_command(missing)
     assert cmd.endswith('-m pip install --user opencv-python-headless "laspy[lazrs]"')
     hint = deps.install_hint(missing)
@@ -98,8 +118,14 @@ def test_load_results_styled_and_time_enabled(plugin, run_outputs):
     assert len(ctx.layersToLoadOnCompletion()) == 6  # the GUI adds these to the project
     # processing.run takes the result layers out of the context and hands them out
     layers = {lyr.name(): lyr for lyr in res["LAYERS"]}
-    assert set(layers) == {"velocity_2022-06", "velocity_2022-07", "velocity_mean",
-                           "tracks", "vectors", "velocities"}
+    assert set(layers) == {
+        "velocity_2022-06",
+        "velocity_2022-07",
+        "velocity_mean",
+        "tracks",
+        "vectors",
+        "velocities",
+    }
     v = layers["velocities"]
     assert v.featureCount() == 15 and v.crs().authid() == "EPSG:2056"
     r = v.renderer()
@@ -108,8 +134,10 @@ def test_load_results_styled_and_time_enabled(plugin, run_outputs):
     for name in ("velocities", "vectors", "tracks"):
         tp = layers[name].temporalProperties()
         assert tp.isActive(), name
-        assert tp.mode() == qgis_core.QgsVectorLayerTemporalProperties.\
-            ModeFeatureDateTimeStartAndEndFromFields
+        assert (
+            tp.mode()
+            == qgis_core.QgsVectorLayerTemporalProperties.ModeFeatureDateTimeStartAndEndFromFields
+        )
         assert (tp.startField(), tp.endField()) == ("t_start", "t_end")
     # arrows: a marker line whose marker angle is data-defined by azimuth_deg
     sym = layers["vectors"].renderer().symbols(qgis_core.QgsRenderContext())[0]
@@ -119,16 +147,22 @@ def test_load_results_styled_and_time_enabled(plugin, run_outputs):
         subs = [sl.subSymbol()] if sl.subSymbol() else []
         for s in subs:
             props = s.symbolLayer(0).dataDefinedProperties()
-            texts += [props.property(k).expressionString() or props.property(k).field()
-                      for k in props.propertyKeys()]
+            texts += [
+                props.property(k).expressionString() or props.property(k).field()
+                for k in props.propertyKeys()
+            ]
         props = sl.dataDefinedProperties()
-        texts += [props.property(k).expressionString() or props.property(k).field()
-                  for k in props.propertyKeys()]
+        texts += [
+            props.property(k).expressionString() or props.property(k).field()
+            for k in props.propertyKeys()
+        ]
     assert any("azimuth_deg" in t for t in texts), texts
     # monthly rasters: fixed month range in the rasters' time zone, one colour range
     june = layers["velocity_2022-06"].temporalProperties()
-    assert june.isActive() and june.mode() == \
-        qgis_core.QgsRasterLayerTemporalProperties.ModeFixedTemporalRange
+    assert (
+        june.isActive()
+        and june.mode() == qgis_core.QgsRasterLayerTemporalProperties.ModeFixedTemporalRange
+    )
     rng = june.fixedTemporalRange()
     assert rng.begin().toUTC().toString("yyyy-MM-ddTHH:mm") == "2022-05-31T22:00"
     assert rng.end().toUTC().toString("yyyy-MM-ddTHH:mm") == "2022-06-30T22:00"
@@ -154,17 +188,29 @@ def _check_rasters(res, folder):
 
 
 def test_export_rasters_in_qgis_python(plugin, run_outputs, tmp_path):
-    res, _ = run_alg("timelapsevelocity:exportrasters", {
-        "VELOCITIES": str(run_outputs / "velocities.parquet"), "CRS": "EPSG:2056",
-        "RESOLUTION": 4.0, "OUTPUT_FOLDER": str(tmp_path / "r")})
+    res, _ = run_alg(
+        "timelapsevelocity:exportrasters",
+        {
+            "VELOCITIES": str(run_outputs / "velocities.parquet"),
+            "CRS": "EPSG:2056",
+            "RESOLUTION": 4.0,
+            "OUTPUT_FOLDER": str(tmp_path / "r"),
+        },
+    )
     _check_rasters(res, tmp_path / "r")
 
 
 def test_export_rasters_in_external_python(plugin, run_outputs, tmp_path, monkeypatch):
     monkeypatch.setenv("TIMELAPSE_VELOCITY_PYTHON", sys.executable)
-    res, _ = run_alg("timelapsevelocity:exportrasters", {
-        "VELOCITIES": str(run_outputs / "velocities.parquet"), "CRS": "EPSG:2056",
-        "RESOLUTION": 4.0, "OUTPUT_FOLDER": str(tmp_path / "r")})
+    res, _ = run_alg(
+        "timelapsevelocity:exportrasters",
+        {
+            "VELOCITIES": str(run_outputs / "velocities.parquet"),
+            "CRS": "EPSG:2056",
+            "RESOLUTION": 4.0,
+            "OUTPUT_FOLDER": str(tmp_path / "r"),
+        },
+    )
     _check_rasters(res, tmp_path / "r")
 
 

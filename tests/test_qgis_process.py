@@ -6,6 +6,7 @@ with ``qgis_process.bin plugins enable``, then algorithms run with the core in t
 Python (TIMELAPSE_VELOCITY_PYTHON): QGIS's own Python has only the plugin and its vendored
 core, as on a user's machine. Skipped without qgis_process.bin.
 """
+
 from __future__ import annotations
 
 import json
@@ -40,32 +41,55 @@ def profile(tmp_path_factory):
     with zipfile.ZipFile(zip_path) as zf:
         names = zf.namelist()
         assert {n.split("/")[0] for n in names} == {PLUGIN}
-        for need in ("metadata.txt", "LICENSE", "icon.png", "__init__.py", "plugin.py",
-                     "ext/timelapse_velocity/pipeline/runner.py", "ext/timelapse_velocity/styles/"
-                     "velocities.qml"):
+        for need in (
+            "metadata.txt",
+            "LICENSE",
+            "icon.png",
+            "__init__.py",
+            "plugin.py",
+            "ext/timelapse_velocity/pipeline/runner.py",
+            "ext/timelapse_velocity/styles/velocities.qml",
+        ):
             assert f"{PLUGIN}/{need}" in names, need
         plugins = root / "profiles" / "default" / "python" / "plugins"
         plugins.mkdir(parents=True)
         zf.extractall(plugins)
     env = qgis_env(root)
-    r = subprocess.run([QGIS_PROCESS, "plugins", "enable", PLUGIN], env=env,
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [QGIS_PROCESS, "plugins", "enable", PLUGIN],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     return root
 
 
 def qgis_env(root, **extra):
     """Environment of a user's QGIS: headless, the fresh profile, no venv on PYTHONPATH."""
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("PYTHONPATH", "VIRTUAL_ENV", "TIMELAPSE_VELOCITY_PYTHON")}
-    env.update(QT_QPA_PLATFORM="offscreen", QGIS_CUSTOM_CONFIG_PATH=str(root),
-               XDG_RUNTIME_DIR=str(root), **extra)
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("PYTHONPATH", "VIRTUAL_ENV", "TIMELAPSE_VELOCITY_PYTHON")
+    }
+    env.update(
+        QT_QPA_PLATFORM="offscreen",
+        QGIS_CUSTOM_CONFIG_PATH=str(root),
+        XDG_RUNTIME_DIR=str(root),
+        **extra,
+    )
     return env
 
 
 def qgis_process(root, *args, **env):
-    return subprocess.run([QGIS_PROCESS, *args], env=qgis_env(root, **env),
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [QGIS_PROCESS, *args],
+        env=qgis_env(root, **env),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_zip_plugin_loads_in_a_fresh_profile(profile):
@@ -74,20 +98,35 @@ def test_zip_plugin_loads_in_a_fresh_profile(profile):
     assert f"* {PLUGIN}" in r.stdout  # '*': loaded and providing a Processing provider
     r = qgis_process(profile, "list")
     assert r.returncode == 0
-    for alg in ("runproject", "registercamera", "track", "computevelocities",
-                "validatesurvey", "exportrasters", "loadresults"):
+    for alg in (
+        "runproject",
+        "registercamera",
+        "track",
+        "computevelocities",
+        "validatesurvey",
+        "exportrasters",
+        "loadresults",
+    ):
         assert f"timelapsevelocity:{alg}" in r.stdout
 
 
 def test_export_rasters_through_qgis_process(profile, tmp_path):
     t3, vel = make_frames(n_tracks=3, n_frames=6)
     vel.to_parquet(tmp_path / "velocities.parquet")
-    r = qgis_process(profile, "--json", "run", "timelapsevelocity:exportrasters", "--",
-                     f"VELOCITIES={tmp_path / 'velocities.parquet'}", "CRS=EPSG:2056",
-                     "RESOLUTION=4", f"OUTPUT_FOLDER={tmp_path / 'r'}",
-                     TIMELAPSE_VELOCITY_PYTHON=sys.executable)
+    r = qgis_process(
+        profile,
+        "--json",
+        "run",
+        "timelapsevelocity:exportrasters",
+        "--",
+        f"VELOCITIES={tmp_path / 'velocities.parquet'}",
+        "CRS=EPSG:2056",
+        "RESOLUTION=4",
+        f"OUTPUT_FOLDER={tmp_path / 'r'}",
+        TIMELAPSE_VELOCITY_PYTHON=sys.executable,
+    )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    results = json.loads(r.stdout[r.stdout.index("{"):])["results"]
+    results = json.loads(r.stdout[r.stdout.index("{") :])["results"]
     assert results["N_MONTHS"] == 2
     import rasterio
 
@@ -100,8 +139,14 @@ def test_export_rasters_through_qgis_process(profile, tmp_path):
 def test_core_error_exits_1_with_the_clean_message(profile, tmp_path):
     bad = tmp_path / "project.toml"
     bad.write_text('[project]\nname = "x"\nouput_dir = "out"\n')
-    r = qgis_process(profile, "run", "timelapsevelocity:runproject", "--",
-                     f"PROJECT={bad}", TIMELAPSE_VELOCITY_PYTHON=sys.executable)
+    r = qgis_process(
+        profile,
+        "run",
+        "timelapsevelocity:runproject",
+        "--",
+        f"PROJECT={bad}",
+        TIMELAPSE_VELOCITY_PYTHON=sys.executable,
+    )
     assert r.returncode == 1
     assert "project.ouput_dir" in r.stdout + r.stderr
 
@@ -109,14 +154,20 @@ def test_core_error_exits_1_with_the_clean_message(profile, tmp_path):
 def test_missing_packages_give_the_pip_command(profile, tmp_path):
     """QGIS's own Python (Debian) lacks OpenCV, laspy, ...: the algorithm says what to
     install instead of crashing; the vendored core is found under ext/."""
-    probe = subprocess.run(["/usr/bin/python3", "-c", "import cv2, laspy, pyogrio"],
-                           capture_output=True)
+    probe = subprocess.run(
+        ["/usr/bin/python3", "-c", "import cv2, laspy, pyogrio"], capture_output=True
+    )
     if probe.returncode == 0:
         pytest.skip("the system Python has the core's packages; nothing is missing")
     t3, vel = make_frames()
     vel.to_parquet(tmp_path / "v.parquet")
-    r = qgis_process(profile, "run", "timelapsevelocity:exportrasters", "--",
-                     f"VELOCITIES={tmp_path / 'v.parquet'}")
+    r = qgis_process(
+        profile,
+        "run",
+        "timelapsevelocity:exportrasters",
+        "--",
+        f"VELOCITIES={tmp_path / 'v.parquet'}",
+    )
     out = r.stdout + r.stderr
     assert r.returncode == 1, out[-2000:]
     assert "-m pip install --user" in out and "opencv-python-headless" in out

@@ -6,6 +6,7 @@ is written with the core's exporters into tmp_path; the script renders it in a c
 blank, each track's points drawn in the colour of its velocity class from the stored style,
 background where there is no data. Skipped without QGIS (Debian python3-qgis).
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -22,8 +23,9 @@ import pytest
 
 pytestmark = [pytest.mark.qgis, pytest.mark.slow]
 if importlib.util.find_spec("qgis") is None:
-    pytest.skip("QGIS Python bindings (Debian python3-qgis) are not importable",
-                allow_module_level=True)
+    pytest.skip(
+        "QGIS Python bindings (Debian python3-qgis) are not importable", allow_module_level=True
+    )
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "render_qgis_png.py"
@@ -36,10 +38,10 @@ SPEEDS = (0.004, 0.15, 0.7)
 def class_colours() -> list[tuple[int, int, int]]:
     """Fill colour of each graduated class of the shipped velocities style (by range order)."""
     text = QML.read_text(encoding="utf-8")
-    renderer = text[text.index("<renderer-v2"):text.index("</renderer-v2>")]
+    renderer = text[text.index("<renderer-v2") : text.index("</renderer-v2>")]
     cols = []
     for i in range(7):
-        sym = renderer[renderer.index(f'<symbol type="marker" name="{i}"'):]
+        sym = renderer[renderer.index(f'<symbol type="marker" name="{i}"') :]
         m = re.search(r'name="color" value="(\d+),(\d+),(\d+),\d+"', sym)
         cols.append(tuple(int(g) for g in m.groups()))
     return cols
@@ -55,15 +57,47 @@ def make_run(out: Path):
     for tid, v in enumerate(SPEEDS):
         e0, n0 = 2629000.0 + 20.0 * tid, 1105000.0 - 8.0 * tid
         for f, t in enumerate(times):
-            t3.append(dict(batch=0, track_id=tid, kind="grid", name=None, frame=f, time=t,
-                           E=e0 + 7 * v * f, N=n0, H=2500.0, valid=True))
+            t3.append(
+                dict(
+                    batch=0,
+                    track_id=tid,
+                    kind="grid",
+                    name=None,
+                    frame=f,
+                    time=t,
+                    E=e0 + 7 * v * f,
+                    N=n0,
+                    H=2500.0,
+                    valid=True,
+                )
+            )
         for f in range(len(times) - 1):
             d = 7 * v
-            vel.append(dict(track_id=tid, batch=0, kind="grid", t_start=times[f],
-                            t_end=times[f + 1], dt_days=7.0, E=e0 + d * f, N=n0, H=2500.0,
-                            dx_m=d, dy_m=0.0, dz_m=0.0, d3d_m=d, v3d_m_per_day=v,
-                            vh_m_per_day=v, vz_m_per_day=0.0, azimuth_deg=90.0,
-                            plunge_deg=0.0, zone="moving", above_lod=True, outlier=False))
+            vel.append(
+                dict(
+                    track_id=tid,
+                    batch=0,
+                    kind="grid",
+                    t_start=times[f],
+                    t_end=times[f + 1],
+                    dt_days=7.0,
+                    E=e0 + d * f,
+                    N=n0,
+                    H=2500.0,
+                    dx_m=d,
+                    dy_m=0.0,
+                    dz_m=0.0,
+                    d3d_m=d,
+                    v3d_m_per_day=v,
+                    vh_m_per_day=v,
+                    vz_m_per_day=0.0,
+                    azimuth_deg=90.0,
+                    plunge_deg=0.0,
+                    zone="moving",
+                    above_lod=True,
+                    outlier=False,
+                )
+            )
     t3, vel = pd.DataFrame(t3), pd.DataFrame(vel)
     write_gpkg(out / "velocities.gpkg", vel, t3, None, None, crs="EPSG:2056")
     write_monthly_rasters(out / "rasters", vel, resolution_m=4.0, crs="EPSG:2056")
@@ -72,8 +106,13 @@ def make_run(out: Path):
 
 def render(png: Path, run: Path, *args) -> dict:
     env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
-    r = subprocess.run([sys.executable, str(SCRIPT), str(png), str(run), *args],
-                       capture_output=True, text=True, timeout=120, env=env)
+    r = subprocess.run(
+        [sys.executable, str(SCRIPT), str(png), str(run), *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     return json.loads(r.stdout.strip().splitlines()[-1])
 
@@ -104,7 +143,7 @@ def test_render_styled_points_over_raster(tmp_path):
     want = {0: colours[0], 1: colours[4], 2: colours[6]}
     for row in vel.itertuples():
         x, y = to_pixel(row.E, row.N, s["extent"], s["size"])
-        px = img[y - 1:y + 2, x - 1:x + 2].reshape(-1, 3)
+        px = img[y - 1 : y + 2, x - 1 : x + 2].reshape(-1, 3)
         dist = np.abs(px - np.array(want[row.track_id])).max(axis=1)
         assert dist.min() <= 12, (row.track_id, px.tolist(), want[row.track_id])
     # raster (4 m cells, grid on multiples of 4 m) under the points: class colour of the
@@ -125,14 +164,17 @@ def test_render_fill_and_month_selection(tmp_path):
     run = tmp_path / "out"
     make_run(run)
     a = render(tmp_path / "a.png", run)  # default month: most valid cells -> June
-    b = render(tmp_path / "b.png", run, "--month", "2022-06", "--fill-m", "12",
-               "--size", "600x450")
+    b = render(tmp_path / "b.png", run, "--month", "2022-06", "--fill-m", "12", "--size", "600x450")
     assert a["month"] == "2022-06" and b["size"] == [600, 450] and b["fill_m"] == 12.0
     ia = np.asarray(Image.open(tmp_path / "a.png").convert("RGB")).astype(int)
     ib = np.asarray(Image.open(tmp_path / "b.png").convert("RGB")).astype(int)
     frac = [(np.abs(i - np.array(BACKGROUND)).max(axis=2) > 30).mean() for i in (ia, ib)]
     assert frac[1] > frac[0]  # filled empty cells are drawn
-    r = subprocess.run([sys.executable, str(SCRIPT), str(tmp_path / "c.png"), str(run),
-                        "--month", "1999-01"], capture_output=True, text=True, timeout=120,
-                       env=dict(os.environ, QT_QPA_PLATFORM="offscreen"))
+    r = subprocess.run(
+        [sys.executable, str(SCRIPT), str(tmp_path / "c.png"), str(run), "--month", "1999-01"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, QT_QPA_PLATFORM="offscreen"),
+    )
     assert r.returncode != 0 and "no raster for --month 1999-01" in r.stderr

@@ -2,6 +2,7 @@
 project through ``processing.run`` (once per session, on a copy), resume, load the results,
 validate against the survey as a QGIS layer. Skipped without QGIS or without sample_data/.
 """
+
 from __future__ import annotations
 
 import json
@@ -9,7 +10,6 @@ import shutil
 
 import pandas as pd
 import pytest
-
 from test_qgis_plugin import qgis_core, run_alg  # noqa: F401
 
 pytestmark = [pytest.mark.qgis, pytest.mark.slow]
@@ -25,8 +25,9 @@ def sample_run(plugin, sample_dir, tmp_path_factory):  # noqa: F811
     fb = qgis_core.QgsProcessingFeedback()
     progress = []
     fb.progressChanged.connect(progress.append)
-    res, _ = run_alg("timelapsevelocity:runproject", {"PROJECT": str(root / "project.toml")},
-                     feedback=fb)
+    res, _ = run_alg(
+        "timelapsevelocity:runproject", {"PROJECT": str(root / "project.toml")}, feedback=fb
+    )
     return root, res, progress
 
 
@@ -41,8 +42,9 @@ def test_run_project_writes_the_outputs(sample_run):
         assert (out / name).is_file(), name
     assert sorted(p.name for p in (out / "rasters").glob("velocity_2022-*.tif"))
     summary = json.loads(res["SUMMARY"])
-    assert summary == json.loads(json.dumps(run_summary(load_project(root / "project.toml")),
-                                            default=str))
+    assert summary == json.loads(
+        json.dumps(run_summary(load_project(root / "project.toml")), default=str)
+    )
     assert progress and max(progress) == pytest.approx(100.0)
     assert progress == sorted(progress)  # monotonic over the stages
     truth = json.loads((root / "truth" / "scene.json").read_text())
@@ -53,11 +55,11 @@ def test_run_project_writes_the_outputs(sample_run):
 
 def test_second_run_is_up_to_date(sample_run):
     root, _, _ = sample_run
-    res, _ = run_alg("timelapsevelocity:computevelocities",
-                     {"PROJECT": str(root / "project.toml")})
+    res, _ = run_alg("timelapsevelocity:computevelocities", {"PROJECT": str(root / "project.toml")})
     assert res["VELOCITIES"] == str(root / "out" / "work" / "velocities.parquet")
     assert res["MEDIAN_MOVING_V3D"] == pytest.approx(
-        json.loads(res["SUMMARY"])["kinematics"]["median_moving_v3d_m_per_day"])
+        json.loads(res["SUMMARY"])["kinematics"]["median_moving_v3d_m_per_day"]
+    )
 
 
 def test_load_results_of_the_sample(sample_run):
@@ -77,13 +79,23 @@ def test_validate_against_a_survey_layer(sample_run):
     as the project's own [validation] run (same survey rows, same tracking)."""
     root, _, _ = sample_run
     before = pd.read_csv(root / "out" / "validation.csv")
-    uri = (f"file://{root / 'survey.csv'}?type=csv&delimiter=,&xField=E&yField=N"
-           "&crs=EPSG:21781&detectTypes=yes&geomType=point")
+    uri = (
+        f"file://{root / 'survey.csv'}?type=csv&delimiter=,&xField=E&yField=N"
+        "&crs=EPSG:21781&detectTypes=yes&geomType=point"
+    )
     layer = qgis_core.QgsVectorLayer(uri, "survey", "delimitedtext")
     assert layer.isValid() and layer.featureCount() > 0
-    res, _ = run_alg("timelapsevelocity:validatesurvey", {
-        "PROJECT": str(root / "project.toml"), "INPUT": layer, "POINT_ID_FIELD": "point_id",
-        "TIME_FIELD": "time", "HEIGHT_FIELD": "H", "SOURCE_FIELD": "source"})
+    res, _ = run_alg(
+        "timelapsevelocity:validatesurvey",
+        {
+            "PROJECT": str(root / "project.toml"),
+            "INPUT": layer,
+            "POINT_ID_FIELD": "point_id",
+            "TIME_FIELD": "time",
+            "HEIGHT_FIELD": "H",
+            "SOURCE_FIELD": "source",
+        },
+    )
     after = pd.read_csv(res["VALIDATION_CSV"])
     ts_ids = set(pd.read_csv(root / "survey.csv")["point_id"].astype(str))
     assert res["N_POINTS"] == len(set(after["point_id"]) - {"MAE"}) > 0
@@ -104,6 +116,7 @@ def test_validate_against_a_survey_layer(sample_run):
     good = merged["diff_total_m_cli"] < 0.5
     assert d.median() < 5e-3 and d[good].max() < 5e-2
     assert (d[~good] < 0.2 * merged.loc[~good, "diff_total_m_cli"]).all()
-    assert res["MAE_M"] == pytest.approx(after.loc[after["point_id"] == "MAE",
-                                                   "diff_total_m"].iloc[0])
+    assert res["MAE_M"] == pytest.approx(
+        after.loc[after["point_id"] == "MAE", "diff_total_m"].iloc[0]
+    )
     del layer

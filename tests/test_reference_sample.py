@@ -8,6 +8,7 @@
 - the survey written with a mix of +02:00, +01:00 and Z (same instants) gives the same
   validation table as the original (all +02:00).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -30,10 +31,16 @@ TOL_PCT = 6.0
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("refsample") / "scene"
-    toml = small_scene(root, N_FRAMES, {"grid_points = 2000": "grid_points = 300",
-                                        "batch_frames = 11": f"batch_frames = {N_FRAMES}",
-                                        "iterations = 3": "iterations = 1"},
-                       link_inputs=True)
+    toml = small_scene(
+        root,
+        N_FRAMES,
+        {
+            "grid_points = 2000": "grid_points = 300",
+            "batch_frames = 11": f"batch_frames = {N_FRAMES}",
+            "iterations = 3": "iterations = 1",
+        },
+        link_inputs=True,
+    )
     run(load_project(toml))
     return root, toml
 
@@ -43,8 +50,7 @@ def true_interval_speed(vel: pd.DataFrame, a, b, mask) -> float:
     inside [a, b] (the field is steady: mean of the speed at the start and end positions)."""
     g = vel[mask & (vel["t_start"] >= a) & (vel["t_end"] <= b)]
     v0 = np.linalg.norm(true_velocity_at(SAMPLE, g["E"], g["N"]), axis=1)
-    v1 = np.linalg.norm(true_velocity_at(SAMPLE, g["E"] + g["dx_m"], g["N"] + g["dy_m"]),
-                        axis=1)
+    v1 = np.linalg.norm(true_velocity_at(SAMPLE, g["E"] + g["dx_m"], g["N"] + g["dy_m"]), axis=1)
     return float(np.median(0.5 * (v0 + v1)))
 
 
@@ -58,8 +64,10 @@ def test_reference_series_compared_with_the_moving_zone(scene):
     moving = grid & (vel["zone"] == "moving")
     lines = ["DATE;velocity_md"] + [f"{epochs[0].tz_convert('Europe/Zurich'):%d.%m.%Y %H:%M};"]
     for a, b in zip(epochs[:-1], epochs[1:]):
-        lines.append(f"{b.tz_convert('Europe/Zurich'):%d.%m.%Y %H:%M};"
-                     f"{true_interval_speed(vel, a, b, moving):.4f}")
+        lines.append(
+            f"{b.tz_convert('Europe/Zurich'):%d.%m.%Y %H:%M};"
+            f"{true_interval_speed(vel, a, b, moving):.4f}"
+        )
     (root / "theodolite.csv").write_text("\n".join(lines) + "\n")
     # a point series: interval form, UTC times, the tracks within 25 m of a moving position
     pos = vel.loc[moving, ["E", "N"]].median().to_numpy()
@@ -68,12 +76,15 @@ def test_reference_series_compared_with_the_moving_zone(scene):
     (root / "point.csv").write_text(
         "point,from,to,v [m/d]\n"
         f"P7,{a.tz_convert('UTC'):%Y-%m-%dT%H:%M:%S.%fZ},{b.tz_convert('UTC'):%Y-%m-%dT%H:%M:%SZ},"
-        f"{true_interval_speed(vel, a, b, near):.4f}\n")
+        f"{true_interval_speed(vel, a, b, near):.4f}\n"
+    )
     with toml.open("a") as f:
-        f.write('\n[[validation.reference]]\npath = "theodolite.csv"\nzone = "moving"\n'
-                'name = "theodolite"\n'
-                f'\n[[validation.reference]]\npath = "point.csv"\nposition = [{pos[0]:.2f}, '
-                f'{pos[1]:.2f}]\nradius_m = 25.0\n')
+        f.write(
+            '\n[[validation.reference]]\npath = "theodolite.csv"\nzone = "moving"\n'
+            'name = "theodolite"\n'
+            f'\n[[validation.reference]]\npath = "point.csv"\nposition = [{pos[0]:.2f}, '
+            f"{pos[1]:.2f}]\nradius_m = 25.0\n"
+        )
     results = run(load_project(toml))
     assert [r.name for r in results if r.ran] == ["validate", "export"]
     out = root / "out"
@@ -83,9 +94,20 @@ def test_reference_series_compared_with_the_moving_zone(scene):
     assert csv["selection"].iloc[-1].startswith("within 25 m of E")
     diff = csv["diff_m_per_day"].abs()
     pct = csv["diff_pct"].abs()
-    print("reference vs image:\n" + csv[["series", "t_start", "t_end", "v_ref_m_per_day",
-                                         "v_img_m_per_day", "diff_m_per_day",
-                                         "diff_pct"]].to_string())
+    print(
+        "reference vs image:\n"
+        + csv[
+            [
+                "series",
+                "t_start",
+                "t_end",
+                "v_ref_m_per_day",
+                "v_img_m_per_day",
+                "diff_m_per_day",
+                "diff_pct",
+            ]
+        ].to_string()
+    )
     assert (diff <= TOL_M_PER_DAY).all() and (pct <= TOL_PCT).all()
     assert (out / "figures" / "reference_comparison.png").stat().st_size > 10_000
     report = (out / "report.md").read_text()
@@ -105,7 +127,7 @@ def test_survey_with_mixed_offsets_gives_the_same_validation(scene):
         tz = {"+02:00": "Etc/GMT-2", "+01:00": "Etc/GMT-1", "Z": "UTC"}[off]
         text = t.tz_convert(tz).strftime("%Y-%m-%dT%H:%M:%S")
         mixed.append(text + off)
-    (root / "survey.csv").unlink()          # a link to the sample's file
+    (root / "survey.csv").unlink()  # a link to the sample's file
     s.assign(time=mixed).to_csv(root / "survey.csv", index=False)
     assert {"+01:00", "Z"} <= {m[-6:] if m[-1] != "Z" else "Z" for m in mixed}
     run(load_project(toml), until="validate")

@@ -1,25 +1,37 @@
 """Resection from 2D-3D sets and the render-match-resect registration loop."""
+
 from __future__ import annotations
 
-from conftest import REAL as REAL_DATA, SHARED  # tests/ is on sys.path
 import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import REAL as REAL_DATA  # tests/ is on sys.path
 
 cv2 = pytest.importorskip("cv2")
 
 from timelapse_velocity.camera import Camera, rotation_angle_deg  # noqa: E402
 from timelapse_velocity.errors import RegistrationError  # noqa: E402
 from timelapse_velocity.registration import (  # noqa: E402
-    _geometric_filter, assign_points, register_camera, resect)
+    _geometric_filter,
+    assign_points,
+    register_camera,
+    resect,
+)
 from timelapse_velocity.registration_options import RegistrationOptions  # noqa: E402
 
 REAL = REAL_DATA
 
-TRUE_CAM = dict(width=2048, height=1536, position=[2600000.0, 1100000.0, 2500.0],
-                azimuth_deg=45.0, pitch_deg=-10.0, roll_deg=1.0, focal_px=1500.0)
+TRUE_CAM = dict(
+    width=2048,
+    height=1536,
+    position=[2600000.0, 1100000.0, 2500.0],
+    azimuth_deg=45.0,
+    pitch_deg=-10.0,
+    roll_deg=1.0,
+    focal_px=1500.0,
+)
 
 
 def synthetic_set(n=800, outliers=0.15, noise_px=0.3, dist=None, seed=1):
@@ -191,15 +203,24 @@ def make_test_scene():
 
 def _perturbed(cam, d_centre, d_az, d_pitch, d_roll, focal_factor):
     az, p, r = cam.angles
-    return Camera.from_pose(cam.width, cam.height, cam.C + d_centre, az + d_az, p + d_pitch,
-                            r + d_roll, cam.focal_px * focal_factor)
+    return Camera.from_pose(
+        cam.width,
+        cam.height,
+        cam.C + d_centre,
+        az + d_az,
+        p + d_pitch,
+        r + d_roll,
+        cam.focal_px * focal_factor,
+    )
 
 
 @pytest.mark.slow
 def test_register_camera_recovers_perturbed_camera(scene, tmp_path):
     cloud, cam, real = scene
     approx = _perturbed(cam, [2.0, -1.5, 1.0], 0.6, -0.4, 0.3, 1.04)
-    res = register_camera(real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path)
+    res = register_camera(
+        real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path
+    )
     # principal point and pitch trade in this small view: the rotation is as good as its
     # sigma from the Jacobian says (~0.07 deg), while the image agrees to ~0.01 px
     rot_tol = max(0.05, 3 * res.sigmas["rotation_deg"])
@@ -210,9 +231,20 @@ def test_register_camera_recovers_perturbed_camera(scene, tmp_path):
     assert res.n_inliers >= 500 and res.n_matches >= res.n_inliers
     assert 1 <= len(res.iterations) <= 3 + 5  # iterations + max_extra_iterations
     assert res.converged
-    assert {"matches", "inliers", "rmse_px", "centre_change_m", "rotation_change_deg",
-            "focal_change_rel", "k", "heldout_median_px", "heldout_p95_px",
-            "image_change_median_px", "image_change_p95_px", "seconds"} <= set(res.iterations[0])
+    assert {
+        "matches",
+        "inliers",
+        "rmse_px",
+        "centre_change_m",
+        "rotation_change_deg",
+        "focal_change_rel",
+        "k",
+        "heldout_median_px",
+        "heldout_p95_px",
+        "image_change_median_px",
+        "image_change_p95_px",
+        "seconds",
+    } <= set(res.iterations[0])
     last = res.iterations[-1]
     assert last["image_change_median_px"] < 0.1 and last["image_change_p95_px"] < 0.3
     assert res.heldout_px["median"] < 0.5 and res.heldout_px["p95"] < 1.5
@@ -225,12 +257,16 @@ def test_register_camera_recovers_perturbed_camera(scene, tmp_path):
 @pytest.mark.slow
 def test_register_camera_bad_start_converges_or_raises(scene, tmp_path):
     cloud, cam, real = scene
-    starts = [_perturbed(cam, [20.0, -20.0, 5.0], 12.0, 4.0, 2.0, 1.2),
-              _perturbed(cam, [0.0, 0.0, 0.0], 180.0, 0.0, 0.0, 1.0)]  # looking away
+    starts = [
+        _perturbed(cam, [20.0, -20.0, 5.0], 12.0, 4.0, 2.0, 1.2),
+        _perturbed(cam, [0.0, 0.0, 0.0], 180.0, 0.0, 0.0, 1.0),
+    ]  # looking away
     outcomes = []
     for i, approx in enumerate(starts):
         try:
-            res = register_camera(real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path / str(i))
+            res = register_camera(
+                real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path / str(i)
+            )
         except RegistrationError as exc:
             outcomes.append("error")
             assert "try a better approximate camera" in str(exc)
@@ -257,14 +293,21 @@ def test_register_camera_learned_matcher(scene, matcher):
     approx = _perturbed(cam, [2.0, -1.5, 1.0], 0.6, -0.4, 0.3, 1.04)
     # principal point held: with it free, pitch and c_y trade (a 0.1 deg error moves the
     # image by < 0.2 px at the border), which this small view cannot resolve
-    res = register_camera(real, cloud, approx, RegistrationOptions(
-        matcher=matcher, iterations=2, max_keypoints=2048, fit_principal_point=False))
+    res = register_camera(
+        real,
+        cloud,
+        approx,
+        RegistrationOptions(
+            matcher=matcher, iterations=2, max_keypoints=2048, fit_principal_point=False
+        ),
+    )
     assert_camera_close(res.camera, cam, 1.0, 0.05, 0.01)
     assert res.rmse_px <= 1.5
     assert np.median(image_space_error(res.camera, cam, res.rendering)) < 0.3
 
 
-# ---- the sample scene (sample_data/, written by timelapse_velocity.sample.scene) ------------------
+# ---- the sample scene (sample_data/, written by timelapse_velocity.sample.scene)
+# ------------------
 SAMPLE = Path(os.environ.get("TLV_SAMPLE_DIR", Path(__file__).resolve().parents[1] / "sample_data"))
 
 
@@ -292,8 +335,12 @@ def test_register_camera_on_sample_scene(tmp_path):
     """
     import tomllib
 
-    needed = [SAMPLE / "project.toml", SAMPLE / "uav_2022.laz", SAMPLE / "truth" / "camera.json",
-              SAMPLE / "truth" / "frames.csv"]
+    needed = [
+        SAMPLE / "project.toml",
+        SAMPLE / "uav_2022.laz",
+        SAMPLE / "truth" / "camera.json",
+        SAMPLE / "truth" / "frames.csv",
+    ]
     if not all(p.is_file() for p in needed):
         pytest.skip(f"sample scene not found under {SAMPLE} (make sample)")
     from timelapse_velocity.pointcloud import read_pointcloud
@@ -301,16 +348,23 @@ def test_register_camera_on_sample_scene(tmp_path):
     truth = Camera.load_json(SAMPLE / "truth" / "camera.json")
     image = _sample_reference_frame(SAMPLE)
     cfg = tomllib.loads((SAMPLE / "project.toml").read_text())["camera"]
-    approx = Camera.from_pose(image.shape[1], image.shape[0], cfg["position"], cfg["azimuth_deg"],
-                              cfg["pitch_deg"], cfg.get("roll_deg", 0.0),
-                              focal_px=cfg.get("focal_px"),
-                              focal_length_mm=cfg.get("focal_length_mm"),
-                              pixel_size_um=cfg.get("pixel_size_um"))
+    approx = Camera.from_pose(
+        image.shape[1],
+        image.shape[0],
+        cfg["position"],
+        cfg["azimuth_deg"],
+        cfg["pitch_deg"],
+        cfg.get("roll_deg", 0.0),
+        focal_px=cfg.get("focal_px"),
+        focal_length_mm=cfg.get("focal_length_mm"),
+        pixel_size_um=cfg.get("pixel_size_um"),
+    )
     cloud = read_pointcloud(SAMPLE / "uav_2022.laz")
     mask = np.ones(image.shape[:2], bool)
     mask[:20] = False  # burnt-in text banner
-    res = register_camera(image, cloud, approx, RegistrationOptions(matcher="sift"), mask=mask,
-                          diag_dir=tmp_path)
+    res = register_camera(
+        image, cloud, approx, RegistrationOptions(matcher="sift"), mask=mask, diag_dir=tmp_path
+    )
     err = image_space_error(truth, res.camera, res.rendering)
     assert np.median(err) < 0.6 and np.percentile(err, 90) < 1.5  # px
     assert res.rmse_px <= 1.5

@@ -9,6 +9,7 @@ lands within 0.5 px (median) and 1.5 px (90th percentile) of its projection by t
 camera, the quality report (held-out error, coverage, sigmas, iteration history) is filled,
 and a camera is either good, or refused / warned about - never silently wrong.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -19,7 +20,12 @@ cv2 = pytest.importorskip("cv2")
 from timelapse_velocity.camera import Camera  # noqa: E402
 from timelapse_velocity.errors import RegistrationError  # noqa: E402
 from timelapse_velocity.registration import (  # noqa: E402
-    heldout_errors, image_change_px, match_coverage, parameter_sigmas, register_camera)
+    heldout_errors,
+    image_change_px,
+    match_coverage,
+    parameter_sigmas,
+    register_camera,
+)
 from timelapse_velocity.registration_options import RegistrationOptions  # noqa: E402
 
 W, H = 480, 360
@@ -34,8 +40,15 @@ def _noise(shape, rng, scales):
     return out
 
 
-def make_slope_scene(seed: int, focal_px: float, range_m: float, pitch_deg: float,
-                     pp_offset=(0.0, 0.0), k1: float = 0.0, spacing_m: float = 0.5):
+def make_slope_scene(
+    seed: int,
+    focal_px: float,
+    range_m: float,
+    pitch_deg: float,
+    pp_offset=(0.0, 0.0),
+    k1: float = 0.0,
+    spacing_m: float = 0.5,
+):
     """(cloud, true camera, real image) of a textured slope ``range_m`` ahead of a camera
     looking north with ``pitch_deg`` (negative: down)."""
     from scipy.ndimage import map_coordinates
@@ -63,19 +76,36 @@ def make_slope_scene(seed: int, focal_px: float, range_m: float, pitch_deg: floa
     cloud = cloud_at(X, Y)
     fine = spacing_m / 2
     dense = cloud_at(*np.meshgrid(np.arange(xs[0], xs[-1], fine), np.arange(ys[0], ys[-1], fine)))
-    truth = Camera.from_pose(W, H, [E0, N0, H0], 1.5, pitch_deg, 0.4, focal_px,
-                             cx=(W - 1) / 2 + pp_offset[0], cy=(H - 1) / 2 + pp_offset[1],
-                             dist=[k1, 0.0, 0.0, 0.0, 0.0])
+    truth = Camera.from_pose(
+        W,
+        H,
+        [E0, N0, H0],
+        1.5,
+        pitch_deg,
+        0.4,
+        focal_px,
+        cx=(W - 1) / 2 + pp_offset[0],
+        cy=(H - 1) / 2 + pp_offset[1],
+        dist=[k1, 0.0, 0.0, 0.0, 0.0],
+    )
     real = render(dense, truth).image.astype(np.float32)
-    real = np.clip(1.1 * real + np.random.default_rng(seed + 50).normal(0, 4, real.shape) - 5,
-                   0, 255).astype(np.uint8)
+    real = np.clip(
+        1.1 * real + np.random.default_rng(seed + 50).normal(0, 4, real.shape) - 5, 0, 255
+    ).astype(np.uint8)
     return cloud, truth, real
 
 
 def _perturbed(cam, d_centre, d_az, d_pitch, focal_factor):
     az, p, r = cam.angles
-    return Camera.from_pose(cam.width, cam.height, cam.C + d_centre, az + d_az, p + d_pitch, r,
-                            cam.focal_px * focal_factor)
+    return Camera.from_pose(
+        cam.width,
+        cam.height,
+        cam.C + d_centre,
+        az + d_az,
+        p + d_pitch,
+        r,
+        cam.focal_px * focal_factor,
+    )
 
 
 def truth_error_px(cam: Camera, truth: Camera, rendering) -> np.ndarray:
@@ -92,20 +122,26 @@ def truth_error_px(cam: Camera, truth: Camera, rendering) -> np.ndarray:
 SCENES = [
     dict(seed=101, focal_px=600.0, range_m=220.0, pitch_deg=-14.0),
     dict(seed=202, focal_px=1100.0, range_m=650.0, pitch_deg=-8.0, pp_offset=(6.0, -4.0)),
-    dict(seed=303, focal_px=1600.0, range_m=1100.0, pitch_deg=-6.0, k1=-0.04,
-         spacing_m=0.6),
+    dict(seed=303, focal_px=1600.0, range_m=1100.0, pitch_deg=-6.0, k1=-0.04, spacing_m=0.6),
 ]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("params", SCENES, ids=lambda p: f"f{p['focal_px']:.0f}_r{p['range_m']:.0f}")
+@pytest.mark.parametrize(
+    "params", SCENES, ids=lambda p: f"f{p['focal_px']:.0f}_r{p['range_m']:.0f}"
+)
 def test_register_unseen_scene_reprojects_ground(params, tmp_path):
     cloud, truth, real = make_slope_scene(**params)
     approx = _perturbed(truth, [3.0, -2.5, 1.5], 0.8, -0.5, 1.04)
-    res = register_camera(real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path)
+    res = register_camera(
+        real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path
+    )
     err = truth_error_px(res.camera, truth, res.rendering)
     assert np.median(err) < 0.5 and np.percentile(err, 90) < 1.5, (
-        np.median(err), np.percentile(err, 90), res.iterations[-1])
+        np.median(err),
+        np.percentile(err, 90),
+        res.iterations[-1],
+    )
     # the quality report: held-out error small, coverage, finite sigmas, history
     assert res.heldout_px["median"] < 0.5
     assert 0.3 <= res.coverage <= 1.0
@@ -132,9 +168,14 @@ def test_register_corrupted_matches_refused_or_warned(scene, tmp_path):
     mask = np.zeros((H, W), bool)
     mask[250:, :110] = True  # ~11 % of the image
     try:
-        res = register_camera(real, cloud, approx,
-                              RegistrationOptions(matcher="sift", min_inliers=12), mask=mask,
-                              diag_dir=tmp_path)
+        res = register_camera(
+            real,
+            cloud,
+            approx,
+            RegistrationOptions(matcher="sift", min_inliers=12),
+            mask=mask,
+            diag_dir=tmp_path,
+        )
     except RegistrationError as exc:
         assert "registration failed" in str(exc)
         return
@@ -151,7 +192,9 @@ def test_register_wrong_approximate_pose_refused_or_good(scene, tmp_path):
     cloud, truth, real = scene
     approx = _perturbed(truth, [30.0, -20.0, 8.0], 25.0, 6.0, 0.85)
     try:
-        res = register_camera(real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path)
+        res = register_camera(
+            real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path
+        )
     except RegistrationError as exc:
         msg = str(exc)
         assert "approximate camera" in msg and "matcher" in msg
@@ -216,15 +259,23 @@ def test_cell_percentile_ignores_scattered_mismatches_not_regional_error():
 
 def test_camera_quality_in_report(tmp_path):
     """camera.json's quality keys -> the report's 'Camera quality' section (md and html)."""
-    from timelapse_velocity.export.report import write_report
-    from timelapse_velocity.export.report import camera_quality_summary
+    from timelapse_velocity.export.report import camera_quality_summary, write_report
 
-    meta = {"heldout_px": {"median": 0.18, "p95": 0.66}, "coverage": 0.67,
-            "sigmas": {"rotation_deg": 0.024, "centre_m": 0.028, "focal_px": 0.13,
-                       "principal_point_px": None},
-            "iterations": [{"k": 1}, {"k": 2}], "best_iteration": 2, "converged": True,
-            "warnings": ["held-out reprojection error median 0.79 px > 0.5 px"],
-            "residual_figure": "figures/registration/registration_residuals.png"}
+    meta = {
+        "heldout_px": {"median": 0.18, "p95": 0.66},
+        "coverage": 0.67,
+        "sigmas": {
+            "rotation_deg": 0.024,
+            "centre_m": 0.028,
+            "focal_px": 0.13,
+            "principal_point_px": None,
+        },
+        "iterations": [{"k": 1}, {"k": 2}],
+        "best_iteration": 2,
+        "converged": True,
+        "warnings": ["held-out reprojection error median 0.79 px > 0.5 px"],
+        "residual_figure": "figures/registration/registration_residuals.png",
+    }
     q = camera_quality_summary(meta)
     assert q["held-out reprojection median / p95 (px)"] == "0.18 / 0.66"
     assert q["sigma rotation (deg), centre (m), focal (px), principal point (px)"].endswith("n/a")

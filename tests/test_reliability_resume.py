@@ -7,6 +7,7 @@ points, 1 registration iteration); for each stage X the reference output folder 
 with the states (and artifacts) of X and every later stage removed, the CLI is started, killed
 while X runs, and started again.
 """
+
 from __future__ import annotations
 
 import json
@@ -20,9 +21,9 @@ import time
 from pathlib import Path
 
 import pytest
-
 from output_digests import digest
 from scene_utils import requires_sample, small_scene  # tests/ is on sys.path
+
 from timelapse_velocity.pipeline import STAGES, is_temp_name
 
 pytestmark = [pytest.mark.slow, requires_sample]
@@ -32,10 +33,16 @@ N_FRAMES = 5
 
 def build_scene(root: Path) -> Path:
     """Small copy of the sample scene (first N_FRAMES frames) -> project.toml path."""
-    return small_scene(root, N_FRAMES, {"grid_points = 2000": "grid_points = 300",
-                                        "batch_frames = 11": f"batch_frames = {N_FRAMES}",
-                                        "iterations = 3": "iterations = 1"},
-                       link_inputs=True)
+    return small_scene(
+        root,
+        N_FRAMES,
+        {
+            "grid_points = 2000": "grid_points = 300",
+            "batch_frames = 11": f"batch_frames = {N_FRAMES}",
+            "iterations = 3": "iterations = 1",
+        },
+        link_inputs=True,
+    )
 
 
 def temp_files(out: Path) -> list[str]:
@@ -43,8 +50,12 @@ def temp_files(out: Path) -> list[str]:
 
 
 def cli(toml: Path, *args, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "timelapse_velocity.cli", "run", str(toml),
-                             *args], cwd=toml.parent, text=True, **kw)
+    return subprocess.Popen(
+        [sys.executable, "-m", "timelapse_velocity.cli", "run", str(toml), *args],
+        cwd=toml.parent,
+        text=True,
+        **kw,
+    )
 
 
 def wait_for(path: Path, needle: str, proc: subprocess.Popen, timeout: float = 300) -> None:
@@ -53,8 +64,9 @@ def wait_for(path: Path, needle: str, proc: subprocess.Popen, timeout: float = 3
         if needle in path.read_text(errors="replace"):
             return
         if proc.poll() is not None:
-            raise AssertionError(f"run ended (rc {proc.returncode}) before {needle!r}:\n"
-                                 + path.read_text()[-3000:])
+            raise AssertionError(
+                f"run ended (rc {proc.returncode}) before {needle!r}:\n" + path.read_text()[-3000:]
+            )
         time.sleep(0.005)
     raise AssertionError(f"timeout waiting for {needle!r}")
 
@@ -64,8 +76,12 @@ def scene(tmp_path_factory):
     """(project.toml, reference out/ copy, reference digest, reference states)."""
     root = tmp_path_factory.mktemp("resume")
     toml = build_scene(root / "scene")
-    r = subprocess.run([sys.executable, "-m", "timelapse_velocity.cli", "run", str(toml), "-q"],
-                       capture_output=True, text=True, timeout=900)
+    r = subprocess.run(
+        [sys.executable, "-m", "timelapse_velocity.cli", "run", str(toml), "-q"],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert r.returncode == 0, r.stderr
     ref = root / "reference_out"
     shutil.copytree(root / "scene" / "out", ref, symlinks=True)
@@ -81,11 +97,11 @@ def restore_before(toml: Path, ref: Path, states: dict, stage: str) -> Path:
     shutil.rmtree(out, ignore_errors=True)
     shutil.copytree(ref, out, symlinks=True)
     after_register = STAGES.index(stage) > STAGES.index("register")
-    for s in STAGES[STAGES.index(stage):]:
+    for s in STAGES[STAGES.index(stage) :]:
         (out / "work" / "state" / f"{s}.json").unlink()
         for o in states[s]["outputs"]:
             if after_register and o.startswith("figures/registration/"):
-                continue          # written by register, only listed again by export
+                continue  # written by register, only listed again by export
             (out / o).unlink(missing_ok=True)
     if not after_register:
         shutil.rmtree(out / "figures" / "registration", ignore_errors=True)
@@ -109,12 +125,17 @@ def test_kill_in_stage_then_resume_gives_identical_outputs(scene, stage, tmp_pat
         if stage == "register":
             # the lock: a stopped run still holds it; a second run is refused clearly
             os.kill(p.pid, signal.SIGSTOP)
-            r = subprocess.run([sys.executable, "-m", "timelapse_velocity.cli", "run", str(toml),
-                                "-q"], capture_output=True, text=True, timeout=300)
+            r = subprocess.run(
+                [sys.executable, "-m", "timelapse_velocity.cli", "run", str(toml), "-q"],
+                capture_output=True,
+                text=True,
+                timeout=300,
+            )
             lock_msg = r.stderr.strip()
             assert r.returncode == 1, r.stderr
-            assert lock_msg.startswith(f"error: another run is using the output folder {out} "
-                                       f"(pid {p.pid} since "), lock_msg
+            assert lock_msg.startswith(
+                f"error: another run is using the output folder {out} (pid {p.pid} since "
+            ), lock_msg
             assert "wait for it to finish or use another project.output_dir" in lock_msg
         os.kill(p.pid, signal.SIGKILL)
         p.wait(timeout=60)
@@ -125,26 +146,36 @@ def test_kill_in_stage_then_resume_gives_identical_outputs(scene, stage, tmp_pat
     after_kill = digest(out)
     for rel, h in after_kill.items():
         assert rel in ref_digest, f"unexpected file {rel} after the kill"
-        assert h == ref_digest[rel], f"{rel} differs from the reference after the kill " \
-                                     "(truncated or partial?)"
+        assert h == ref_digest[rel], (
+            f"{rel} differs from the reference after the kill (truncated or partial?)"
+        )
 
-    r = subprocess.run([sys.executable, "-m", "timelapse_velocity.cli", "run", str(toml)],
-                       capture_output=True, text=True, timeout=900)
+    r = subprocess.run(
+        [sys.executable, "-m", "timelapse_velocity.cli", "run", str(toml)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert r.returncode == 0, r.stderr
-    lines = {ln.split()[0]: ln for ln in r.stdout.splitlines() if ln.split()
-             and ln.split()[0] in STAGES}
+    lines = {
+        ln.split()[0]: ln for ln in r.stdout.splitlines() if ln.split() and ln.split()[0] in STAGES
+    }
     i = STAGES.index(stage)
     for s in STAGES[:i]:
-        assert "up to date" in lines[s], (s, r.stdout)       # finished work is kept
-    for s in STAGES[i + (1 if killed_done else 0):]:
+        assert "up to date" in lines[s], (s, r.stdout)  # finished work is kept
+    for s in STAGES[i + (1 if killed_done else 0) :]:
         assert "ran" in lines[s], (s, r.stdout)
-    assert temp_files(out) == []                             # leftovers cleaned
+    assert temp_files(out) == []  # leftovers cleaned
     got = digest(out)
     assert got.keys() == ref_digest.keys()
     diff = [k for k in got if got[k] != ref_digest[k]]
     assert diff == [], f"outputs differ from the uninterrupted run: {diff}"
-    RESULTS[stage] = {"temp_files_left_by_kill": len(left), "stage_state_written": killed_done,
-                      "files_compared": len(got), "lock_message": lock_msg}
+    RESULTS[stage] = {
+        "temp_files_left_by_kill": len(left),
+        "stage_state_written": killed_done,
+        "files_compared": len(got),
+        "lock_message": lock_msg,
+    }
     print(f"\nkill in {stage}: {RESULTS[stage]}")
 
 
@@ -156,16 +187,21 @@ def test_force_reruns_every_stage_cleanly(scene):
     # a leftover temp file of a crashed writer is removed by the next run
     stray = out / ".velocities.gpkg.abcd1234.gpkg"
     stray.write_bytes(b"partial")
-    r = subprocess.run([sys.executable, "-m", "timelapse_velocity.cli", "run", str(toml),
-                        "--force"], capture_output=True, text=True, timeout=900)
+    r = subprocess.run(
+        [sys.executable, "-m", "timelapse_velocity.cli", "run", str(toml), "--force"],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert r.returncode == 0, r.stderr
     for s in STAGES:
         assert re.search(rf"^{s}\s+ran \(", r.stdout, re.M), r.stdout
     assert not stray.exists()
     got = digest(out)
     assert got == ref_digest
-    tokens = {s: json.loads((out / "work" / "state" / f"{s}.json").read_text())["token"]
-              for s in STAGES}
+    tokens = {
+        s: json.loads((out / "work" / "state" / f"{s}.json").read_text())["token"] for s in STAGES
+    }
     assert all(tokens[s] != states[s]["token"] for s in STAGES)
 
 
@@ -174,8 +210,12 @@ def test_up_to_date_run_does_nothing(scene):
     out = toml.parent / "out"
     shutil.rmtree(out, ignore_errors=True)
     shutil.copytree(ref, out, symlinks=True)
-    r = subprocess.run([sys.executable, "-m", "timelapse_velocity.cli", "run", str(toml)],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "timelapse_velocity.cli", "run", str(toml)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     for s in STAGES:
         assert re.search(rf"^{s}\s+up to date$", r.stdout, re.M), r.stdout

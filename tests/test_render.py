@@ -1,4 +1,5 @@
 """render(): analytic tilted textured plane seen by a known camera (truth known exactly)."""
+
 from __future__ import annotations
 
 import os
@@ -42,8 +43,16 @@ def plane_cloud(spacing=0.6, seed=0, n_range=(80.0, 500.0), hole=None):
 @pytest.fixture(scope="module")
 def camera():
     # 100 m above the plane's origin, looking north and 20 deg down, mild barrel distortion
-    return Camera.from_pose(200, 150, (E0, N0, 1100.0), 0.0, -20.0, 0.0, focal_px=200.0,
-                            dist=[-0.05, 0.01, 0.0, 0.0, 0.0])
+    return Camera.from_pose(
+        200,
+        150,
+        (E0, N0, 1100.0),
+        0.0,
+        -20.0,
+        0.0,
+        focal_px=200.0,
+        dist=[-0.05, 0.01, 0.0, 0.0, 0.0],
+    )
 
 
 @pytest.fixture(scope="module")
@@ -71,8 +80,7 @@ def test_rendered_points_lie_on_plane_and_reproject_to_their_pixel(camera, plane
     offset = (uv - _pixel_grid(r.valid)).mean(axis=0)
     assert np.abs(offset).max() < 0.15 and np.median(err) < 0.3
     # range map = distance camera -> stored point; NaN exactly where not valid
-    np.testing.assert_allclose(r.range_m[r.valid], np.linalg.norm(p - camera.C, axis=1),
-                               rtol=1e-6)
+    np.testing.assert_allclose(r.range_m[r.valid], np.linalg.norm(p - camera.C, axis=1), rtol=1e-6)
     assert np.isnan(r.range_m[~r.valid]).all() and np.isnan(r.xyz[~r.valid]).all()
     # colours are those of the stored points (no filling at valid pixels)
     np.testing.assert_array_equal(r.image[r.valid], texture(p[:, 0], p[:, 1]))
@@ -82,8 +90,9 @@ def test_sky_stays_black_and_empty(camera, plane_rendering):
     r = plane_rendering
     # rays above the plane's far edge (N0 + 500 m, H = 1050 m) meet no geometry
     e = E0 + np.linspace(-310, 310, 400)
-    edge, _ = camera.project(np.column_stack([e, np.full_like(e, N0 + 500.0),
-                                              plane_h(e, N0 + 500.0)]))
+    edge, _ = camera.project(
+        np.column_stack([e, np.full_like(e, N0 + 500.0), plane_h(e, N0 + 500.0)])
+    )
     edge = edge[np.argsort(edge[:, 0])]
     edge_row = np.interp(np.arange(200), edge[:, 0], edge[:, 1])
     sky = np.arange(150)[:, None] < edge_row[None, :] - 1.5
@@ -105,16 +114,16 @@ def test_far_points_behind_a_near_wall_are_removed(camera):
     corners, _ = camera.project(wall_xyz)
     x0, y0 = np.ceil(corners.min(axis=0)).astype(int) + 1
     x1, y1 = np.floor(corners.max(axis=0)).astype(int) - 1
-    strip_raw = r_raw.range_m[y0:y1 + 1, x0:x1 + 1]
-    strip = r.range_m[y0:y1 + 1, x0:x1 + 1]
+    strip_raw = r_raw.range_m[y0 : y1 + 1, x0 : x1 + 1]
+    strip = r.range_m[y0 : y1 + 1, x0 : x1 + 1]
     # without clean-up the far plane shows through the gaps of the wall
     assert np.nansum(strip_raw > 60) > 20
     # with it, every remaining pixel in the wall's image belongs to the wall (30-35 m)
     assert np.nanmax(strip) < 40.0
     assert np.isfinite(strip).sum() > 0.15 * strip.size  # ~1 point per 2.3 x 2.3 px
     # beside the strip, the far plane is kept
-    assert r.valid[y0:y1 + 1, x1 + 5:].mean() > 0.9
-    assert r.valid[y0:y1 + 1, :x0 - 5].mean() > 0.9
+    assert r.valid[y0 : y1 + 1, x1 + 5 :].mean() > 0.9
+    assert r.valid[y0 : y1 + 1, : x0 - 5].mean() > 0.9
 
 
 def test_gap_filling_fills_holes_inside_the_surface_only(camera):
@@ -127,7 +136,7 @@ def test_gap_filling_fills_holes_inside_the_surface_only(camera):
     assert r.filled[cy, cx]
     assert not r_nofill.filled.any() and (r_nofill.image[cy, cx] == 0).all()
     # the filled colour comes from the neighbourhood (within the texture's range, not black)
-    neigh = r.image[cy - 4:cy + 5, cx - 4:cx + 5][r.valid[cy - 4:cy + 5, cx - 4:cx + 5]]
+    neigh = r.image[cy - 4 : cy + 5, cx - 4 : cx + 5][r.valid[cy - 4 : cy + 5, cx - 4 : cx + 5]]
     got = r.image[cy, cx].astype(int)
     assert got[2] == 90  # constant blue channel of the texture
     assert neigh[:, 0].min() - 2 <= got[0] <= neigh[:, 0].max() + 2
@@ -186,13 +195,14 @@ def test_point_index_maps_pixels_to_cloud_points(camera, plane_rendering):
 
 
 # the synthetic sample scene (sample.scene.make_scene); TLV_SAMPLE_DIR overrides the location
-SAMPLE = Path(os.environ.get("TLV_SAMPLE_DIR",
-                             Path(__file__).resolve().parents[1] / "sample_data"))
+SAMPLE = Path(os.environ.get("TLV_SAMPLE_DIR", Path(__file__).resolve().parents[1] / "sample_data"))
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not (SAMPLE / "truth" / "camera.json").is_file(),
-                    reason="sample_data/ (synthetic scene) not generated")
+@pytest.mark.skipif(
+    not (SAMPLE / "truth" / "camera.json").is_file(),
+    reason="sample_data/ (synthetic scene) not generated",
+)
 def test_sample_scene_rendering_matches_true_surface():
     import rasterio
 

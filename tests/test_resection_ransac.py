@@ -1,4 +1,5 @@
 """Resection with many outliers: the P4Pf LO-RANSAC (resection_ransac.py) and resect() on it."""
+
 from __future__ import annotations
 
 import logging
@@ -6,17 +7,22 @@ import math
 
 import numpy as np
 import pytest
+from conftest import REAL  # tests/ is on sys.path
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
-
-from conftest import REAL  # tests/ is on sys.path
 from resection_scenes import approximate_camera, outlier_scene
+
 from timelapse_velocity.camera import Camera, rotation_angle_deg
 from timelapse_velocity.errors import InputError, RegistrationError
 from timelapse_velocity.registration import resect
 from timelapse_velocity.resection_ransac import (
-    RansacOptions, _p3p, _p4pf, draws_needed, ransac_camera)
+    RansacOptions,
+    _p3p,
+    _p4pf,
+    draws_needed,
+    ransac_camera,
+)
 
 pytest.importorskip("cv2")
 
@@ -36,7 +42,7 @@ def test_draws_needed_follows_the_formula_and_never_divides_by_zero():
     assert draws_needed(0.2, 0.999) == 4314
     assert draws_needed(0.2, 0.999, eta=0.5) == math.ceil(math.log(1e-3) / math.log1p(-0.0008))
     assert draws_needed(1.0, 0.999) == 1  # w clamped below 1
-    assert draws_needed(0.0, 0.999) == 2 ** 62  # w clamped above 0: huge, not an error
+    assert draws_needed(0.0, 0.999) == 2**62  # w clamped above 0: huge, not an error
     assert draws_needed(1e-3, 0.999) == math.ceil(math.log(1e-3) / math.log1p(-1e-12))
     ks = [draws_needed(w, 0.999) for w in (0.9, 0.5, 0.3, 0.2, 0.1)]
     assert ks == sorted(ks)
@@ -44,8 +50,15 @@ def test_draws_needed_follows_the_formula_and_never_divides_by_zero():
 
 def _random_view(seed, n=60):
     rng = np.random.default_rng(seed)
-    cam = Camera.from_pose(2048, 1536, [10.0, -20.0, 30.0], rng.uniform(0, 360),
-                           rng.uniform(-30, 0), rng.uniform(-5, 5), rng.uniform(700, 2800))
+    cam = Camera.from_pose(
+        2048,
+        1536,
+        [10.0, -20.0, 30.0],
+        rng.uniform(0, 360),
+        rng.uniform(-30, 0),
+        rng.uniform(-5, 5),
+        rng.uniform(700, 2800),
+    )
     uv = np.column_stack([rng.uniform(0, 2047, n), rng.uniform(0, 1535, n)])
     X = cam.C + cam.rays(uv) * rng.uniform(80, 1500, n)[:, None]
     return cam, uv, X
@@ -58,8 +71,9 @@ def test_p3p_recovers_exact_pose():
     rays = cam.rays(uv[idx].reshape(-1, 2)) @ cam.R.T  # camera-frame unit rays
     R, t, valid = _p3p(rays.reshape(-1, 3, 3), X[idx])
     t_true = -cam.R @ cam.C
-    err = np.where(valid, np.abs(R - cam.R).max(axis=(2, 3)) + np.abs(t - t_true).max(axis=2)
-                   / 1e3, np.inf).min(axis=1)
+    err = np.where(
+        valid, np.abs(R - cam.R).max(axis=(2, 3)) + np.abs(t - t_true).max(axis=2) / 1e3, np.inf
+    ).min(axis=1)
     assert np.all(err < 1e-8)  # one branch is the true pose for every triple
 
 
@@ -77,10 +91,11 @@ def test_p4pf_recovers_focal_length_from_four_exact_pairs():
 def _check_80_percent(seed, with_approx):
     scene = outlier_scene(seed)  # 1500 pairs, 20 % true with 0.3-0.5 px noise
     approx = approximate_camera(scene.camera, seed) if with_approx else None
-    res = resect(scene.px, scene.xyz, approx, width=scene.camera.width,
-                 height=scene.camera.height, seed=seed)
+    res = resect(
+        scene.px, scene.xyz, approx, width=scene.camera.width, height=scene.camera.height, seed=seed
+    )
     e = _true_inlier_errors(scene, res.camera)
-    assert np.sqrt(np.mean(e ** 2)) <= 0.5, seed  # RMS vs the noise-free projections
+    assert np.sqrt(np.mean(e**2)) <= 0.5, seed  # RMS vs the noise-free projections
     assert np.mean(res.inliers[scene.inlier]) >= 0.97, seed  # recall of the true inliers
     assert np.mean(scene.inlier[res.inliers]) >= 0.97, seed  # precision
     assert abs(res.camera.focal_px / scene.camera.focal_px - 1) < 0.01, seed
@@ -94,10 +109,11 @@ def test_resect_with_80_percent_outliers_one_seed(with_approx):
 def test_resect_with_80_percent_outliers_and_principal_point_off_centre():
     """The search holds the principal point at the centre; it is 2 % of the width off."""
     scene = outlier_scene(8, pp_offset_rel=0.02)
-    res = resect(scene.px, scene.xyz, None, width=scene.camera.width,
-                 height=scene.camera.height, seed=8)
+    res = resect(
+        scene.px, scene.xyz, None, width=scene.camera.width, height=scene.camera.height, seed=8
+    )
     e = _true_inlier_errors(scene, res.camera)
-    assert np.sqrt(np.mean(e ** 2)) <= 0.5
+    assert np.sqrt(np.mean(e**2)) <= 0.5
     assert np.mean(res.inliers[scene.inlier]) >= 0.97
 
 
@@ -125,15 +141,20 @@ def test_ransac_is_deterministic_and_seed_independent():
 def test_resect_warns_when_few_pairs_are_inliers(caplog):
     scene = outlier_scene(12, n=400, inlier_ratio=0.25)
     with caplog.at_level(logging.WARNING, logger="timelapse_velocity.registration"):
-        resect(scene.px, scene.xyz, None, width=scene.camera.width,
-               height=scene.camera.height)
-    assert any("fit the camera" in r.getMessage() and "< 30 %" in r.getMessage()
-               for r in caplog.records)
+        resect(scene.px, scene.xyz, None, width=scene.camera.width, height=scene.camera.height)
+    assert any(
+        "fit the camera" in r.getMessage() and "< 30 %" in r.getMessage() for r in caplog.records
+    )
     caplog.clear()
     keep = scene.inlier | (np.cumsum(~scene.inlier) <= 20)  # ~85 % inliers
     with caplog.at_level(logging.WARNING, logger="timelapse_velocity.registration"):
-        resect(scene.px[keep], scene.xyz[keep], None, width=scene.camera.width,
-               height=scene.camera.height)
+        resect(
+            scene.px[keep],
+            scene.xyz[keep],
+            None,
+            width=scene.camera.width,
+            height=scene.camera.height,
+        )
     assert not [r for r in caplog.records if "fit the camera" in r.getMessage()]
 
 
@@ -181,7 +202,7 @@ def _resect_or_clear_error(uv, X, approx):
 
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.sampled_from(KINDS), st.integers(0, 10), st.booleans(), st.integers(0, 2 ** 31 - 1))
+@given(st.sampled_from(KINDS), st.integers(0, 10), st.booleans(), st.integers(0, 2**31 - 1))
 def test_resect_any_small_input_gives_a_camera_or_a_clear_error(kind, n, with_approx, seed):
     rng = np.random.default_rng(seed)
     cam, uv, X = _pairs(kind, n, rng)
@@ -192,9 +213,15 @@ finite_or_not = st.floats(allow_nan=True, allow_infinity=True, width=64)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.integers(0, 12).flatmap(lambda n: st.tuples(
-    arrays(np.float64, (n, 2), elements=finite_or_not),
-    arrays(np.float64, (n, 3), elements=finite_or_not))), st.booleans())
+@given(
+    st.integers(0, 12).flatmap(
+        lambda n: st.tuples(
+            arrays(np.float64, (n, 2), elements=finite_or_not),
+            arrays(np.float64, (n, 3), elements=finite_or_not),
+        )
+    ),
+    st.booleans(),
+)
 def test_resect_arbitrary_floats_give_a_camera_or_a_clear_error(pairs, with_approx):
     uv, X = pairs
     approx = None
@@ -273,8 +300,17 @@ def test_ransac_with_fixed_focal_length_from_the_approximate_camera():
     approx = approximate_camera(cam, 13)
     approx.K[0, 0] = approx.K[1, 1] = cam.focal_px  # the focal length is known
     o = approx.C.copy()
-    res = ransac_camera(scene.px, scene.xyz - o, cam.width, cam.height, 4.0, origin=o,
-                        approx=approx, fit_focal=False, seed=1)
+    res = ransac_camera(
+        scene.px,
+        scene.xyz - o,
+        cam.width,
+        cam.height,
+        4.0,
+        origin=o,
+        approx=approx,
+        fit_focal=False,
+        seed=1,
+    )
     assert res.camera.focal_px == pytest.approx(cam.focal_px, rel=1e-12)
     assert np.mean(res.inliers[scene.inlier]) > 0.97
     assert np.linalg.norm(res.camera.C - cam.C) < 1.0
@@ -284,7 +320,14 @@ def test_ransac_stops_at_its_time_budget_and_says_so(caplog):
     scene = outlier_scene(14, n=400, inlier_ratio=0.2)
     o = np.median(scene.xyz, axis=0)
     with caplog.at_level(logging.WARNING, logger="timelapse_velocity.resection_ransac"):
-        res = ransac_camera(scene.px, scene.xyz - o, scene.camera.width, scene.camera.height,
-                            4.0, origin=o, options=RansacOptions(time_budget_s=0.0))
+        res = ransac_camera(
+            scene.px,
+            scene.xyz - o,
+            scene.camera.width,
+            scene.camera.height,
+            4.0,
+            origin=o,
+            options=RansacOptions(time_budget_s=0.0),
+        )
     assert res is None or (res.stopped_by == "time budget" and res.draws == 128)
     assert any("time budget" in r.getMessage() for r in caplog.records)

@@ -1,6 +1,7 @@
 """Tests of the synthetic scene family (sample.family) and the truth metrics
 (sample.metrics): deterministic and varied specs, a tiny generated scene against its own
 truth, and two small scenes run end to end (slow)."""
+
 from __future__ import annotations
 
 import json
@@ -14,11 +15,19 @@ import pytest
 
 from timelapse_velocity.camera import Camera
 from timelapse_velocity.errors import InputError
-from timelapse_velocity.sample.scene import frame_camera
-from timelapse_velocity.sample.family import (FOCAL_RANGE_PX, PRESETS, SceneSpec, family,
-                                                 frame_schedule, make_family_scene, preset,
-                                                 scaled, scene_variant)
+from timelapse_velocity.sample.family import (
+    FOCAL_RANGE_PX,
+    PRESETS,
+    SceneSpec,
+    family,
+    frame_schedule,
+    make_family_scene,
+    preset,
+    scaled,
+    scene_variant,
+)
 from timelapse_velocity.sample.metrics import ground_reprojection, scene_truth_metrics
+from timelapse_velocity.sample.scene import frame_camera
 
 
 def test_family_is_deterministic():
@@ -80,8 +89,12 @@ def test_bad_specs_are_refused():
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """A tiny DST-crossing scene of the family (240 px wide, 4 weekly + 1 off-schedule)."""
-    spec = scaled(replace(preset("autumn-dst"), fog_frames={}, shake_frames={2: 0.2}), 240,
-                  n_frames=4, uav_points=60_000)
+    spec = scaled(
+        replace(preset("autumn-dst"), fog_frames={}, shake_frames={2: 0.2}),
+        240,
+        n_frames=4,
+        uav_points=60_000,
+    )
     d = tmp_path_factory.mktemp("fam")
     make_family_scene(spec, d)
     return spec, d
@@ -134,8 +147,11 @@ def test_metrics_without_a_run_give_the_approximate_camera(tiny):
     assert a["centre_error_m"] == pytest.approx(np.linalg.norm(spec.approx_offset_m), abs=0.01)
     assert a["focal_error_pct"] == pytest.approx(100 * (spec.approx_focal_scale - 1), abs=0.01)
     # azimuth/pitch/roll offsets compose to a rotation of at most their sum
-    assert 0.5 * max(map(abs, spec.approx_angles_deg)) < a["rotation_error_deg"] \
+    assert (
+        0.5 * max(map(abs, spec.approx_angles_deg))
+        < a["rotation_error_deg"]
         <= sum(map(abs, spec.approx_angles_deg)) + 1e-6
+    )
     assert a["ground_reproj_median_px"] > 1.0
 
 
@@ -143,8 +159,8 @@ def _velocity_table(d, speed_factor=1.0, turn_deg=0.0, dt=7.0):
     """Grid velocities of the truth: moving-zone points moved by the true field (speed times
     ``speed_factor``, direction turned by ``turn_deg``) over two intervals, plus stable
     points moving 0.01..0.05 m/day."""
-    from timelapse_velocity.sample.scene import true_velocity_at
     from timelapse_velocity.sample.metrics import truth_ground_points
+    from timelapse_velocity.sample.scene import true_velocity_at
 
     _, xyz = truth_ground_points(d, step_px=3.0)
     v = true_velocity_at(d, xyz[:, 0], xyz[:, 1])
@@ -156,11 +172,31 @@ def _velocity_table(d, speed_factor=1.0, turn_deg=0.0, dt=7.0):
     t0 = pd.Timestamp("2022-07-01", tz="UTC")
     for k in range(2):
         for i in np.nonzero(mov)[0]:
-            rows.append(("grid", "moving", t0 + pd.Timedelta(days=dt * k), xyz[i, 0], xyz[i, 1],
-                         vx[i] * dt, vy[i] * dt, v[i, 2] * speed_factor * dt))
+            rows.append(
+                (
+                    "grid",
+                    "moving",
+                    t0 + pd.Timedelta(days=dt * k),
+                    xyz[i, 0],
+                    xyz[i, 1],
+                    vx[i] * dt,
+                    vy[i] * dt,
+                    v[i, 2] * speed_factor * dt,
+                )
+            )
         for j, i in enumerate(np.nonzero(~mov)[0][:100]):
-            rows.append(("grid", "stable", t0 + pd.Timedelta(days=dt * k), xyz[i, 0], xyz[i, 1],
-                         (0.01 + 0.04 * j / 99) * dt, 0.0, 0.0))
+            rows.append(
+                (
+                    "grid",
+                    "stable",
+                    t0 + pd.Timedelta(days=dt * k),
+                    xyz[i, 0],
+                    xyz[i, 1],
+                    (0.01 + 0.04 * j / 99) * dt,
+                    0.0,
+                    0.0,
+                )
+            )
     df = pd.DataFrame(rows, columns=["kind", "zone", "t_start", "E", "N", "dx_m", "dy_m", "dz_m"])
     df["t_end"] = df["t_start"] + pd.Timedelta(days=dt)
     df["dt_days"] = dt
@@ -199,8 +235,10 @@ def test_velocity_errors_against_the_truth(tiny):
 #: 0.5 px); looser tolerances, and xfail while a warned camera misses them.
 CI_SCENES = {
     "s2026-09": (lambda: family(10, 2026)[9], (0.5, 1.5, 20.0, 5.0, 0.8, 0.05)),
-    "near-wide-640": (lambda: scaled(preset("near-wide"), 640, n_frames=5, uav_points=500_000),
-                      (1.0, 3.0, 40.0, 15.0, 0.5, 0.1)),
+    "near-wide-640": (
+        lambda: scaled(preset("near-wide"), 640, n_frames=5, uav_points=500_000),
+        (1.0, 3.0, 40.0, 15.0, 0.5, 0.1),
+    ),
 }
 
 
@@ -220,8 +258,9 @@ def test_small_scene_end_to_end(name, tmp_path):
     assert not spec.dst_crossing
     make_family_scene(spec, tmp_path)
     toml = tmp_path / "project.toml"
-    toml.write_text(toml.read_text().replace("[registration]\n",
-                                             '[registration]\nmatcher = "sift"\n'))
+    toml.write_text(
+        toml.read_text().replace("[registration]\n", '[registration]\nmatcher = "sift"\n')
+    )
     project = load_project(toml)
     try:
         run(project)
@@ -232,8 +271,10 @@ def test_small_scene_end_to_end(name, tmp_path):
     if m["ground_reproj_p90_px"] > 3.0:
         assert warnings, f"a camera {m['ground_reproj_p90_px']:.1f} px off (p90) kept silently"
     if warnings and m["ground_reproj_median_px"] > med_px:
-        pytest.xfail(f"registration keeps scene {name}'s camera {m['ground_reproj_median_px']:.1f}"
-                     f" px off (median) with a warning (issue 16): {warnings}")
+        pytest.xfail(
+            f"registration keeps scene {name}'s camera {m['ground_reproj_median_px']:.1f}"
+            f" px off (median) with a warning (issue 16): {warnings}"
+        )
     assert m["ground_reproj_median_px"] <= med_px, m
     assert m["ground_reproj_p90_px"] <= p90_px, m
     assert m["moving_velocities"] > 50

@@ -6,6 +6,7 @@ by s * V px. After stabilisation and shift correction, stable points stay where 
 in the reference frame and moving ones advance by s * V; in the raw frames both also carry
 the camera shake c_s.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -19,8 +20,8 @@ from timelapse_velocity.tracking import FLAG_LOST
 
 W, H = 320, 240
 SHAKE = np.array([[0.0, 0.0], [1.3, -0.7], [-0.8, 0.9], [2.1, 0.4], [0.6, -1.6], [-1.2, -0.3]])
-V = np.array([0.9, 0.5])                       # px per frame inside the window
-WINDOW = (slice(60, 150), slice(170, 280))     # rows, columns of the moving ground
+V = np.array([0.9, 0.5])  # px per frame inside the window
+WINDOW = (slice(60, 150), slice(170, 280))  # rows, columns of the moving ground
 
 
 def _texture(seed):
@@ -32,8 +33,9 @@ def _texture(seed):
 
 def _shift(img, d):
     m = np.float32([[1, 0, d[0]], [0, 1, d[1]]])
-    return cv2.warpAffine(img, m, (img.shape[1], img.shape[0]), flags=cv2.INTER_CUBIC,
-                          borderMode=cv2.BORDER_REFLECT)
+    return cv2.warpAffine(
+        img, m, (img.shape[1], img.shape[0]), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
+    )
 
 
 @pytest.fixture(scope="module")
@@ -49,20 +51,30 @@ def scene():
     xs, ys = np.meshgrid(np.arange(30, 300, 16.0), np.arange(30, 215, 16.0))
     q = np.column_stack([xs.ravel(), ys.ravel()])
     inner = np.zeros((H, W), bool)
-    inner[75:135, 185:265] = True              # well inside the window: no edge mixing
+    inner[75:135, 185:265] = True  # well inside the window: no edge mixing
     far = cv2.dilate(moving.astype(np.uint8), np.ones((31, 31), np.uint8)) == 0
-    return {"frames": frames, "moving": moving, "queries": q,
-            "inner": inner[q[:, 1].astype(int), q[:, 0].astype(int)],
-            "far": far[q[:, 1].astype(int), q[:, 0].astype(int)]}
+    return {
+        "frames": frames,
+        "moving": moving,
+        "queries": q,
+        "inner": inner[q[:, 1].astype(int), q[:, 0].astype(int)],
+        "far": far[q[:, 1].astype(int), q[:, 0].astype(int)],
+    }
 
 
 def test_stable_points_still_and_moving_points_advance_in_the_reference_frame(scene):
     exclude = cv2.dilate(scene["moving"].astype(np.uint8), np.ones((21, 21), np.uint8)) > 0
-    res = track_sequence(scene["frames"], queries=scene["queries"], mask=np.ones((H, W), bool),
-                         exclude=exclude, options=SequenceOptions(batch_frames=None))
+    res = track_sequence(
+        scene["frames"],
+        queries=scene["queries"],
+        mask=np.ones((H, W), bool),
+        exclude=exclude,
+        options=SequenceOptions(batch_frames=None),
+    )
     assert res.homographies["ok"].all()
-    np.testing.assert_array_equal(res.stable, ~exclude[scene["queries"][:, 1].astype(int),
-                                                         scene["queries"][:, 0].astype(int)])
+    np.testing.assert_array_equal(
+        res.stable, ~exclude[scene["queries"][:, 1].astype(int), scene["queries"][:, 0].astype(int)]
+    )
     xy, raw = res.positions(), res.positions(raw=True)
     S = len(SHAKE)
     assert xy.shape == (S, len(scene["queries"]), 2)
@@ -72,12 +84,19 @@ def test_stable_points_still_and_moving_points_advance_in_the_reference_frame(sc
     adv = xy[:, inner] - scene["queries"][inner] - np.arange(S)[:, None, None] * V
     # raw frames: camera shake on top (frame s shows the world shifted by +c_s)
     raw_err = np.linalg.norm(raw[:, far] - scene["queries"][far] - SHAKE[:, None, :], axis=2)
-    print("stable points |x - x0| px: median", np.median(still).round(3), "max",
-          still.max().round(3), "; moving points max |x - x0 - s V| px",
-          np.abs(adv).max().round(3), "; raw max |x_raw - x0 - c_s| px", raw_err.max().round(3))
-    assert np.median(still) <= 0.03 and still.max() <= 0.15       # measured 0.017, 0.108
-    assert np.abs(adv).max() <= 0.15               # measured 0.087
-    assert raw_err.max() <= 0.2                    # measured 0.126
+    print(
+        "stable points |x - x0| px: median",
+        np.median(still).round(3),
+        "max",
+        still.max().round(3),
+        "; moving points max |x - x0 - s V| px",
+        np.abs(adv).max().round(3),
+        "; raw max |x_raw - x0 - c_s| px",
+        raw_err.max().round(3),
+    )
+    assert np.median(still) <= 0.03 and still.max() <= 0.15  # measured 0.017, 0.108
+    assert np.abs(adv).max() <= 0.15  # measured 0.087
+    assert raw_err.max() <= 0.2  # measured 0.126
     assert (res.column("flags")[:, far | inner] & FLAG_LOST == 0).all()
     assert res.column("valid")[:, far | inner].all()
 
@@ -89,19 +108,38 @@ def test_files_give_the_same_tracks_as_arrays_and_batches_restart_at_the_queries
         cv2.imwrite(str(p), f)
         paths.append(p)
     stable = ~scene["moving"]
-    opts = SequenceOptions(batch_frames=4)         # batches 0-3 and 3-5 (overlap 1)
-    times = ["2020-10-18T12:00+02:00", "2020-10-25T12:00+01:00", "2020-11-01T11:00Z",
-             "2020-11-08T12:00+01:00", "2020-11-15T12:00+01:00", "2020-11-22T11:00Z"]
-    a = track_sequence(scene["frames"], queries=scene["queries"], mask=np.ones((H, W), bool),
-                       exclude=scene["moving"], stable=stable, options=opts,
-                       points={"P1": (200.0, 100.0)}, times=times)
-    got = a.tracks.groupby("frame")["time"].first()        # mixed offsets (DST): instants kept
+    opts = SequenceOptions(batch_frames=4)  # batches 0-3 and 3-5 (overlap 1)
+    times = [
+        "2020-10-18T12:00+02:00",
+        "2020-10-25T12:00+01:00",
+        "2020-11-01T11:00Z",
+        "2020-11-08T12:00+01:00",
+        "2020-11-15T12:00+01:00",
+        "2020-11-22T11:00Z",
+    ]
+    a = track_sequence(
+        scene["frames"],
+        queries=scene["queries"],
+        mask=np.ones((H, W), bool),
+        exclude=scene["moving"],
+        stable=stable,
+        options=opts,
+        points={"P1": (200.0, 100.0)},
+        times=times,
+    )
+    got = a.tracks.groupby("frame")["time"].first()  # mixed offsets (DST): instants kept
     assert [t == pd.Timestamp(s) for t, s in zip(got, times)] == [True] * 6
     hours = got.diff().dt.total_seconds().to_numpy()[1:] / 3600
     np.testing.assert_array_equal(hours, [7 * 24 + 1] + [7 * 24] * 4)  # noon CEST -> CET
-    b = track_sequence(paths, queries=scene["queries"], mask=np.ones((H, W), bool),
-                       exclude=scene["moving"], stable=stable, options=opts,
-                       points={"P1": (200.0, 100.0)})
+    b = track_sequence(
+        paths,
+        queries=scene["queries"],
+        mask=np.ones((H, W), bool),
+        exclude=scene["moving"],
+        stable=stable,
+        options=opts,
+        points={"P1": (200.0, 100.0)},
+    )
     cols = ["x", "y", "x_raw", "y_raw", "shift_x", "shift_y"]
     np.testing.assert_array_equal(a.tracks[cols].to_numpy(), b.tracks[cols].to_numpy())
     assert sorted(a.tracks["batch"].unique()) == [0, 1]

@@ -1,12 +1,16 @@
 """Stabilisation: homographies against a known warp, failure reporting, shift correction."""
-from conftest import REAL as REAL_DATA  # tests/ is on sys.path
+
 import cv2
 import numpy as np
 import pytest
+from conftest import REAL as REAL_DATA  # tests/ is on sys.path
 
 from timelapse_velocity.errors import InputError
 from timelapse_velocity.stabilize import (
-    apply_homography, estimate_homographies, homography_from_row, shift_correction,
+    apply_homography,
+    estimate_homographies,
+    homography_from_row,
+    shift_correction,
 )
 
 W, H = 320, 240
@@ -21,8 +25,9 @@ def texture(width=W, height=H, seed=0, sigma=2.0):
 
 
 def _warp(img, Hm):
-    out = cv2.warpPerspective(img.astype(np.float32), Hm, (W, H), flags=cv2.INTER_CUBIC,
-                              borderMode=cv2.BORDER_REFLECT)
+    out = cv2.warpPerspective(
+        img.astype(np.float32), Hm, (W, H), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
+    )
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
@@ -41,16 +46,16 @@ def test_homography_recovers_known_warp_with_moving_area_masked():
     # frame = reference warped by G (frame px = G(ref px)); a patch of it "moves" besides
     G = _true_h(0.4, 1.7, -0.9)
     frame = _warp(ref, G)
-    frame[60:140, 100:200] = np.roll(frame[60:140, 100:200], 5, axis=1)   # moving zone
+    frame[60:140, 100:200] = np.roll(frame[60:140, 100:200], 5, axis=1)  # moving zone
     mask = np.ones((H, W), bool)
     mask[50:150, 90:210] = False
-    frames = [ref, frame, np.full((H, W), 128, np.uint8)]                 # frame 2: featureless
+    frames = [ref, frame, np.full((H, W), 128, np.uint8)]  # frame 2: featureless
     df = estimate_homographies(lambda i: frames[i], 3, 0, mask=mask)
     assert list(df["ok"]) == [True, True, False]
     assert "only" in df.loc[2, "reason"] and np.isnan(df.loc[2, "h00"])
-    assert df.loc[1, "method"] == "sift+klt"                              # coarse SIFT, LK refined
+    assert df.loc[1, "method"] == "sift+klt"  # coarse SIFT, LK refined
     np.testing.assert_allclose(homography_from_row(df.iloc[0]), np.eye(3))
-    Hest = homography_from_row(df.iloc[1])                                 # frame px -> ref px
+    Hest = homography_from_row(df.iloc[1])  # frame px -> ref px
     ref_pts = np.random.default_rng(1).uniform([20, 20], [W - 20, H - 20], (200, 2))
     frame_pts = apply_homography(G, ref_pts)
     err = np.linalg.norm(apply_homography(Hest, frame_pts) - ref_pts, axis=1)
@@ -83,10 +88,10 @@ def test_shift_correction_recovers_global_shift():
     motion = np.zeros((s, n, 2))
     stable = np.zeros(n, bool)
     stable[:200] = True
-    motion[:, ~stable] = np.arange(s)[:, None, None] * [2.0, 1.0]        # moving area
+    motion[:, ~stable] = np.arange(s)[:, None, None] * [2.0, 1.0]  # moving area
     xy = start + motion + shift[:, None] + rng.normal(0, 0.1, (s, n, 2))
-    xy[2, :30] = np.nan                                                   # some lost
-    xy[3, 30:40] += 25.0                                                  # some outliers
+    xy[2, :30] = np.nan  # some lost
+    xy[3, 30:40] += 25.0  # some outliers
     est = shift_correction(xy, stable)
     np.testing.assert_allclose(est[0], 0.0)
     np.testing.assert_allclose(est, shift, atol=0.05)
@@ -101,11 +106,13 @@ def test_klt_fallback_when_descriptor_matching_fails():
     frames = [ref, frame]
     # ratio=0 rejects every SIFT match, so the Lucas-Kanade grid has to do the work
     df = estimate_homographies(lambda i: frames[i], 2, 0, ratio=0.0)
-    assert df.loc[1, "ok"] and df.loc[1, "method"] == "klt"                 # coarse LK + LK refine
+    assert df.loc[1, "ok"] and df.loc[1, "method"] == "klt"  # coarse LK + LK refine
     assert "coarse sift: 0 inliers" in df.loc[1, "reason"]
     ref_pts = np.random.default_rng(2).uniform([20, 20], [W - 20, H - 20], (200, 2))
-    err = np.linalg.norm(apply_homography(homography_from_row(df.iloc[1]), apply_homography(G, ref_pts))
-                         - ref_pts, axis=1)
+    err = np.linalg.norm(
+        apply_homography(homography_from_row(df.iloc[1]), apply_homography(G, ref_pts)) - ref_pts,
+        axis=1,
+    )
     assert err.max() <= 0.2
     off = estimate_homographies(lambda i: frames[i], 2, 0, ratio=0.0, klt_fallback=False)
     assert not off.loc[1, "ok"] and np.isnan(off.loc[1, "h00"])
@@ -114,7 +121,6 @@ def test_klt_fallback_when_descriptor_matching_fails():
 @pytest.mark.slow
 @pytest.mark.real
 def test_real_frames_stabilised_and_fog_rejected():
-    from pathlib import Path
 
     from timelapse_velocity.tracking import default_mask
 
@@ -122,7 +128,7 @@ def test_real_frames_stabilised_and_fog_rejected():
     if not images.exists():
         pytest.skip(f"real data absent: {images}")
     files = sorted(images.glob("*.jpg"))
-    chosen = [files[0], files[1], files[16], files[17]]   # 16: fog; 17: hard shadows and snow
+    chosen = [files[0], files[1], files[16], files[17]]  # 16: fog; 17: hard shadows and snow
     load = lambda i: cv2.imread(str(chosen[i]), cv2.IMREAD_GRAYSCALE)  # noqa: E731
     df = estimate_homographies(load, len(chosen), 0, mask=default_mask(load(0)))
     print(df[["frame", "n_inliers", "rmse_px", "method", "ok", "reason"]].to_string())

@@ -1,5 +1,6 @@
 """The stage registry: one declaration per stage, in pipeline order, found by the runner only
 through the registry."""
+
 from __future__ import annotations
 
 import ast
@@ -13,8 +14,16 @@ PIPELINE = Path(__file__).resolve().parents[1] / "core" / "timelapse_velocity" /
 
 
 def test_registry_order_and_views():
-    assert STAGES == ("frames", "register", "stabilize", "track", "georeference", "kinematics",
-                      "validate", "export")
+    assert STAGES == (
+        "frames",
+        "register",
+        "stabilize",
+        "track",
+        "georeference",
+        "kinematics",
+        "validate",
+        "export",
+    )
     assert all(isinstance(s, Stage) for s in REGISTRY)
     assert set(BY_NAME) == set(STAGES)
     assert STAGE_SECTIONS == {s.name: s.sections for s in REGISTRY}
@@ -41,7 +50,8 @@ def _imports(path: Path) -> set[str]:
 def test_runner_finds_stages_through_the_registry_and_stages_not_the_runner():
     assert not any(m.startswith(".stages.") for m in _imports(PIPELINE / "runner.py"))
     for path in (PIPELINE / "stages").glob("*.py"):
-        assert not any(m.endswith("runner") or m in ("..", "...pipeline")
-                       for m in _imports(path)), path.name
+        assert not any(
+            m.endswith("runner") or m in ("..", "...pipeline") for m in _imports(path)
+        ), path.name
     for path in (PIPELINE / "state.py", PIPELINE / "stage.py"):
         assert not any("stages" in m or "runner" in m for m in _imports(path)), path.name

@@ -1,4 +1,5 @@
 """survey_io: a survey table chosen at run time -> normalised CSV + project copy."""
+
 import os
 import time
 
@@ -13,18 +14,30 @@ from timelapse_velocity.validation import read_survey
 
 
 def rows_lv03():
-    return pd.DataFrame({"point_id": ["TS01", "TS01", " TS02"],
-                         "time": ["2022-06-09T14:48:00+02:00",
-                                  pd.Timestamp("2022-07-01 13:34", tz="Europe/Zurich"),
-                                  "2022-06-09 15:00"],
-                         "E": [628639.475, 628638.1217, 628700.0],
-                         "N": [104714.7302, 104713.1758, 104750.0],
-                         "H": [2837.0307, 2835.3259, 2850.0]})
+    return pd.DataFrame(
+        {
+            "point_id": ["TS01", "TS01", " TS02"],
+            "time": [
+                "2022-06-09T14:48:00+02:00",
+                pd.Timestamp("2022-07-01 13:34", tz="Europe/Zurich"),
+                "2022-06-09 15:00",
+            ],
+            "E": [628639.475, 628638.1217, 628700.0],
+            "N": [104714.7302, 104713.1758, 104750.0],
+            "H": [2837.0307, 2835.3259, 2850.0],
+        }
+    )
 
 
 def test_csv_in_project_crs_reads_back(tmp_path):
-    path = write_survey_csv(tmp_path / "s.csv", rows_lv03(), crs="EPSG:21781",
-                            project_crs="EPSG:2056", source="TS", timezone="Europe/Zurich")
+    path = write_survey_csv(
+        tmp_path / "s.csv",
+        rows_lv03(),
+        crs="EPSG:21781",
+        project_crs="EPSG:2056",
+        source="TS",
+        timezone="Europe/Zurich",
+    )
     df = pd.read_csv(path)
     assert list(df.columns) == ["point_id", "time", "E", "N", "H", "source"]
     # LV03 -> LV95 is ~ +2 000 000 / +1 000 000 m (CHENyx06: within ~1 m of the plain shift)
@@ -40,8 +53,7 @@ def test_csv_in_project_crs_reads_back(tmp_path):
 
 
 def test_unchanged_table_is_not_rewritten(tmp_path):
-    p = write_survey_csv(tmp_path / "s.csv", rows_lv03(), crs="EPSG:21781",
-                         project_crs="EPSG:2056")
+    p = write_survey_csv(tmp_path / "s.csv", rows_lv03(), crs="EPSG:21781", project_crs="EPSG:2056")
     old = os.stat(p).st_mtime_ns
     time.sleep(0.01)
     write_survey_csv(p, rows_lv03(), crs="EPSG:21781", project_crs="EPSG:2056")
@@ -50,18 +62,32 @@ def test_unchanged_table_is_not_rewritten(tmp_path):
 
 def test_bad_tables_name_what_is_wrong(tmp_path):
     with pytest.raises(InputError, match="lacks column"):
-        write_survey_csv(tmp_path / "s.csv", rows_lv03().drop(columns="H"), crs="EPSG:2056",
-                         project_crs="EPSG:2056")
+        write_survey_csv(
+            tmp_path / "s.csv",
+            rows_lv03().drop(columns="H"),
+            crs="EPSG:2056",
+            project_crs="EPSG:2056",
+        )
     bad = rows_lv03().assign(H=[1.0, None, 2.0])
     with pytest.raises(InputError, match=r"rows \[2\]"):
         write_survey_csv(tmp_path / "s.csv", bad, crs="EPSG:2056", project_crs="EPSG:2056")
     bad = rows_lv03().assign(time=["09.06.2022 14:48", "x", "2022-06-09"])
     with pytest.raises(InputError, match=r"rows \[1, 2\] have no readable time"):
-        write_survey_csv(tmp_path / "s.csv", bad, crs="EPSG:2056", project_crs="EPSG:2056",
-                         time_format="%Y-%m-%d")
+        write_survey_csv(
+            tmp_path / "s.csv",
+            bad,
+            crs="EPSG:2056",
+            project_crs="EPSG:2056",
+            time_format="%Y-%m-%d",
+        )
     with pytest.raises(InputError, match="unknown time zone 'Mars/Olympus'"):
-        write_survey_csv(tmp_path / "s.csv", rows_lv03(), crs="EPSG:2056",
-                         project_crs="EPSG:2056", timezone="Mars/Olympus")
+        write_survey_csv(
+            tmp_path / "s.csv",
+            rows_lv03(),
+            crs="EPSG:2056",
+            project_crs="EPSG:2056",
+            timezone="Mars/Olympus",
+        )
 
 
 def test_project_with_survey_replaces_validation(sample_dir, tmp_path):

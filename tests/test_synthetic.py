@@ -1,4 +1,5 @@
 """Tests of the sample-scene generator (tiny scene in tmp_path) and its truth helpers."""
+
 from __future__ import annotations
 
 import hashlib
@@ -12,8 +13,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from timelapse_velocity.sample import scene as syn
 from timelapse_velocity.camera import Camera
+from timelapse_velocity.sample import scene as syn
 
 W, H, NF = 160, 120, 3
 KW = dict(n_frames=NF, width=W, height=H, uav_spacing_m=1.25, jitter_frames=[2])
@@ -30,8 +31,10 @@ def scene(tmp_path_factory):
 
 
 def _digest(folder: Path) -> dict:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted((folder / "images").glob("*.jpg"))}
+    return {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted((folder / "images").glob("*.jpg"))
+    }
 
 
 def test_same_seed_gives_identical_files(scene, tmp_path):
@@ -67,7 +70,7 @@ def test_file_names_parse_to_local_times(scene):
     img = cv2.imread(str(d / "images" / files[0]))
     assert img.shape == (H, W, 3)
     band = max(6, round(14 * H / 768))
-    assert np.median(img[:band]) < 30 and img[band + 1:].mean() > 60  # black banner ...
+    assert np.median(img[:band]) < 30 and img[band + 1 :].mean() > 60  # black banner ...
     assert img[:band].max() > 150  # ... with white text
 
 
@@ -87,8 +90,10 @@ def test_laz_carries_crs_rgb_and_covers_view(scene):
     px, depth = cam.project(xyz)
     seen = cam.in_image(px) & (depth > 0)
     cover = np.zeros((H // 10, W // 10), bool)
-    cover[(px[seen, 1] // 10).astype(int).clip(0, H // 10 - 1),
-          (px[seen, 0] // 10).astype(int).clip(0, W // 10 - 1)] = True
+    cover[
+        (px[seen, 1] // 10).astype(int).clip(0, H // 10 - 1),
+        (px[seen, 0] // 10).astype(int).clip(0, W // 10 - 1),
+    ] = True
     assert cover[3:].all()  # every 10 px block below the ridge area holds cloud points
     # heights follow the true surface within the stated 2 cm noise
     truth = syn.load_truth(d)
@@ -177,7 +182,7 @@ def test_forward_backward_advection_consistent(scene):
 
     for i in range(5):
         sol = solve_ivp(rhs, (0, 60.0), [x[i], y[i]], rtol=1e-10, atol=1e-9)
-        xf, yf = m.flow(x[i:i + 1], y[i:i + 1], 60.0)
+        xf, yf = m.flow(x[i : i + 1], y[i : i + 1], 60.0)
         assert math.hypot(sol.y[0, -1] - xf[0], sol.y[1, -1] - yf[0]) < 0.005
 
 
@@ -268,9 +273,20 @@ def test_project_toml_is_approximate(scene):
 
 @pytest.mark.skipif(not (SAMPLE / "truth" / "scene.json").exists(), reason="no sample_data")
 def test_committed_sample_data_is_complete():
-    names = ["project.toml", "uav_2022.laz", "zones.gpkg", "survey.csv", "gnss.csv",
-             "README.md", "truth/camera.json", "truth/frames.csv", "truth/velocity.tif",
-             "truth/dem.tif", "truth/survey_truth.csv", "truth/scene.json"]
+    names = [
+        "project.toml",
+        "uav_2022.laz",
+        "zones.gpkg",
+        "survey.csv",
+        "gnss.csv",
+        "README.md",
+        "truth/camera.json",
+        "truth/frames.csv",
+        "truth/velocity.tif",
+        "truth/dem.tif",
+        "truth/survey_truth.csv",
+        "truth/scene.json",
+    ]
     for n in names:
         assert (SAMPLE / n).exists(), n
     assert len(list((SAMPLE / "images").glob("m*.jpg"))) == 21
@@ -283,9 +299,9 @@ def _match_shift(A, B, x, y, guess, r=12, R=20):
     """Sub-pixel shift of the (2r+1)^2 patch of A at (x, y) in B, searched around guess."""
     import cv2
 
-    P = A[y - r:y + r + 1, x - r:x + r + 1]
+    P = A[y - r : y + r + 1, x - r : x + r + 1]
     cx, cy = int(round(x + guess[0])), int(round(y + guess[1]))
-    S = B[cy - R:cy + R + 1, cx - R:cx + R + 1]
+    S = B[cy - R : cy + R + 1, cx - R : cx + R + 1]
     res = cv2.matchTemplate(S, P, cv2.TM_CCOEFF_NORMED)
     _, _, _, (k, j) = cv2.minMaxLoc(res)
 
@@ -293,8 +309,8 @@ def _match_shift(A, B, x, y, guess, r=12, R=20):
         den = v0 - 2 * v1 + v2
         return 0.0 if den == 0 else 0.5 * (v0 - v2) / den
 
-    sx = sub(*res[j, k - 1:k + 2]) if 0 < k < res.shape[1] - 1 else 0.0
-    sy = sub(*res[j - 1:j + 2, k]) if 0 < j < res.shape[0] - 1 else 0.0
+    sx = sub(*res[j, k - 1 : k + 2]) if 0 < k < res.shape[1] - 1 else 0.0
+    sy = sub(*res[j - 1 : j + 2, k]) if 0 < j < res.shape[0] - 1 else 0.0
     return np.array([cx - R + k + sx + r - x, cy - R + j + sy + r - y])
 
 
@@ -310,8 +326,12 @@ def test_sample_images_move_as_the_truth_says(sample_dir):
     view = syn._View(m, syn._tracer(truth), cam)
     taper = np.zeros(len(view.px))
     taper[view.hit] = m.body_taper(view.x[view.hit], view.y[view.hit])
-    inner = ((view.px[:, 0] > 40) & (view.px[:, 0] < cam.width - 40) & (view.px[:, 1] > 60)
-             & (view.px[:, 1] < cam.height - 40))
+    inner = (
+        (view.px[:, 0] > 40)
+        & (view.px[:, 0] < cam.width - 40)
+        & (view.px[:, 1] > 60)
+        & (view.px[:, 1] < cam.height - 40)
+    )
     rng = np.random.default_rng(1)
     jittered = int(np.nonzero(frames["jitter_deg"].to_numpy() > 0.1)[0][0])
     for a, b, stable_tol in ((2, 3, 0.05), (jittered - 1, jittered, 0.15)):
@@ -323,8 +343,9 @@ def test_sample_images_move_as_the_truth_says(sample_dir):
             tr = syn.true_pixel_tracks(sample_dir, px, a, [a, b])
             ok = np.isfinite(tr).all(axis=(0, 2))
             d_true = tr[1, ok] - tr[0, ok]
-            d_img = np.array([_match_shift(A, B, int(x), int(y), g)
-                              for (x, y), g in zip(px[ok], d_true)])
+            d_img = np.array(
+                [_match_shift(A, B, int(x), int(y), g) for (x, y), g in zip(px[ok], d_true)]
+            )
             err = np.hypot(*(d_img - d_true).T)
             if moving:
                 along = ((d_img - d_true) * d_true).sum(1) / np.hypot(*d_true.T)

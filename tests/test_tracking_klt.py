@@ -1,19 +1,23 @@
-"""KLT tracker against synthetic sequences with exact sub-pixel motion (tests/_tracking_synth.py)."""
-from conftest import REAL as REAL_DATA  # tests/ is on sys.path
-from pathlib import Path
+"""KLT tracker against synthetic sequences with exact sub-pixel motion
+(tests/_tracking_synth.py)."""
 
 import cv2
 import numpy as np
 import pytest
+from conftest import REAL as REAL_DATA  # tests/ is on sys.path
 
 from timelapse_velocity.errors import InputError
 from timelapse_velocity.tracking import (
-    FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAME, grid_queries, make_tracker,
+    FLAG_INTERPOLATED,
+    FLAG_LOST,
+    FLAG_UNSTABLE_FRAME,
+    grid_queries,
+    make_tracker,
 )
 
 # --- synthetic sequences: a textured patch moving by an exact sub-pixel step, still background
 RECT = (120.0, 80.0, 220.0, 170.0)  # moving patch in frame-0 pixels: x0, y0, x1, y1
-STEP = np.array([0.73, 0.41])       # patch motion per frame (px)
+STEP = np.array([0.73, 0.41])  # patch motion per frame (px)
 
 
 def texture(width=320, height=240, seed=0, sigma=2.0):
@@ -25,7 +29,12 @@ def texture(width=320, height=240, seed=0, sigma=2.0):
 
 def in_rect(xy, rect=RECT, pad=0.0):
     x0, y0, x1, y1 = rect
-    return (xy[..., 0] >= x0 - pad) & (xy[..., 0] <= x1 + pad) & (xy[..., 1] >= y0 - pad) & (xy[..., 1] <= y1 + pad)
+    return (
+        (xy[..., 0] >= x0 - pad)
+        & (xy[..., 0] <= x1 + pad)
+        & (xy[..., 1] >= y0 - pad)
+        & (xy[..., 1] <= y1 + pad)
+    )
 
 
 def render(base, disp):
@@ -85,14 +94,16 @@ def test_clear_frames_subpixel_with_brightness_change():
     frames, disps = sequence(8, brightness=(3, 6))
     q, moving = clean_queries()
     calls = []
-    res = make_tracker("klt").track(frames, q, progress=lambda done, total: calls.append((done, total)))
+    res = make_tracker("klt").track(
+        frames, q, progress=lambda done, total: calls.append((done, total))
+    )
     assert calls == [(k, 7) for k in range(1, 8)]
     assert [row["frame"] for row in res.stats] == list(range(1, 8))
     err = _err(res, q, disps)
     assert res.xy.shape == (8, len(q), 2) and res.flags.dtype == np.uint8
     assert np.isfinite(err).mean() >= 0.9
-    assert np.nanmedian(err[1:, moving]) <= 0.1       # moving patch, 0.41-0.73 px/frame
-    assert np.nanmedian(err[1:, ~moving]) <= 0.1      # stable background
+    assert np.nanmedian(err[1:, moving]) <= 0.1  # moving patch, 0.41-0.73 px/frame
+    assert np.nanmedian(err[1:, ~moving]) <= 0.1  # stable background
     assert np.nanpercentile(err[1:], 95) <= 0.3
     assert res.valid.mean() >= 0.9
     assert (res.quality[1:][res.valid[1:]] > 0.8).mean() > 0.9
@@ -157,15 +168,15 @@ def test_moderate_fog_frame_within_one_pixel(fog_level):
     res = make_tracker("klt").track(frames, q)
     err = _err(res, q, disps)
     assert np.isfinite(err[3]).mean() >= 0.9
-    assert np.nanpercentile(err[3], 95) <= 1.0          # tracked or interpolated
-    assert np.nanmedian(err[4:, moving]) <= 0.15         # no damage after the fog
+    assert np.nanpercentile(err[3], 95) <= 1.0  # tracked or interpolated
+    assert np.nanmedian(err[4:, moving]) <= 0.15  # no damage after the fog
 
 
 def test_local_occlusion_interpolated_without_flagging_the_frame():
     frames, disps = sequence(7)
     q, moving = clean_queries()
     occluded = frames[3].copy()
-    occluded[:, :100] = 128                               # a grey bar hides the left part
+    occluded[:, :100] = 128  # a grey bar hides the left part
     frames[3] = occluded
     res = make_tracker("klt").track(frames, q)
     err = _err(res, q, disps)
@@ -181,7 +192,7 @@ def test_points_given_up_stay_flagged_lost():
     position and say so (FLAG_LOST), like the frames before it was given up."""
     frames, _ = sequence(10)
     for f in frames[2:]:
-        f[20:90, 20:110] = 128                              # a snow patch from frame 2 on
+        f[20:90, 20:110] = 128  # a snow patch from frame 2 on
     q = grid_queries(320, 240, 300, margin=12)
     hidden = (q[:, 0] > 40) & (q[:, 0] < 90) & (q[:, 1] > 40) & (q[:, 1] < 70)
     res = make_tracker("klt", max_gap=3).track(frames, q)
@@ -194,12 +205,12 @@ def test_points_given_up_stay_flagged_lost():
 def test_points_leaving_view_are_lost_not_invented():
     base = texture(320, 240, seed=5)
     frames = [np.clip(np.rint(render(base, np.zeros(2))), 0, 255).astype(np.uint8)] * 3
-    frames = frames[:1] + [np.full((240, 320), 128, np.uint8)] * 2   # texture gone for good
+    frames = frames[:1] + [np.full((240, 320), 128, np.uint8)] * 2  # texture gone for good
     q = np.array([[160.0, 120.0], [200.0, 100.0], [-5.0, 10.0], [np.nan, 3.0]])
     res = make_tracker("klt").track(frames, q)
     assert np.isnan(res.xy[1:]).all()
     assert (res.flags[1:] & FLAG_LOST).all()
-    assert (res.flags[:, 2:] & FLAG_LOST).all()          # queries outside / NaN
+    assert (res.flags[:, 2:] & FLAG_LOST).all()  # queries outside / NaN
 
 
 def _jumping_camera(n_frames=5, jump=(23.0, -17.0)):
@@ -210,7 +221,9 @@ def _jumping_camera(n_frames=5, jump=(23.0, -17.0)):
     frames = []
     for d in offs:
         m = np.float32([[1, 0, d[0]], [0, 1, d[1]]])
-        img = cv2.warpAffine(base, m, (400, 300), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        img = cv2.warpAffine(
+            base, m, (400, 300), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
+        )
         frames.append(np.clip(np.rint(img), 0, 255).astype(np.uint8))
     return frames, offs
 
@@ -220,17 +233,17 @@ def test_camera_jump_followed_with_known_motion_or_found_again():
     q = grid_queries(400, 300, 150, margin=60)
     truth_xy = q[None] + offs[:, None]
     motion = np.repeat(np.eye(3)[None], len(frames), axis=0)
-    motion[:, :2, 2] = offs + np.array([0.6, -0.4])      # as from stabilisation, 0.7 px off
+    motion[:, :2, 2] = offs + np.array([0.6, -0.4])  # as from stabilisation, 0.7 px off
     for kw in ({"motion": motion}, {}):
         res = make_tracker("klt").track(frames, q, **kw)
         err = np.linalg.norm(res.xy - truth_xy, axis=2)
-        assert res.valid[2:].mean() >= 0.95               # measured 1.0
-        assert np.nanmedian(err[2:]) <= 0.05              # measured 0.027 px
+        assert res.valid[2:].mean() >= 0.95  # measured 1.0
+        assert np.nanmedian(err[2:]) <= 0.05  # measured 0.027 px
         # without the motion, the 29 px jump is found by the coarse template search
         assert res.stats[1]["reacquired"] == (not kw)
     # neither motion nor the search: the prediction is 29 px off and the points are lost
     blind = make_tracker("klt", global_motion=False).track(frames, q)
-    assert blind.valid[2:].mean() <= 0.2                  # measured 0.0
+    assert blind.valid[2:].mean() <= 0.2  # measured 0.0
     with pytest.raises(InputError, match="motion"):
         make_tracker("klt").track(frames, q, motion=motion[:2])
 
@@ -239,7 +252,7 @@ def test_grid_queries_tracked_fraction():
     frames, disps = sequence(6, brightness=(2,))
     q = grid_queries(320, 240, 400, margin=16)
     res = make_tracker("klt").track(frames, q)
-    occl = in_rect(q, pad=4) & ~in_rect(q, pad=-4)       # patch edges: occlusion zone
+    occl = in_rect(q, pad=4) & ~in_rect(q, pad=-4)  # patch edges: occlusion zone
     err = _err(res, q, disps)[:, ~occl]
     assert (err[1:] <= 0.5).mean() >= 0.9
 
@@ -261,7 +274,9 @@ def test_real_frames_stable_area_still_and_close_to_authors_pips():
         pytest.skip(f"real data absent: {REAL}")
     files = sorted((REAL / "images").glob("*.jpg"))[:5]
     frames = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
-    authors = np.stack([np.loadtxt(tracks / f"m220606170502705_raw_points{k}.txt") for k in range(1, 6)])
+    authors = np.stack(
+        [np.loadtxt(tracks / f"m220606170502705_raw_points{k}.txt") for k in range(1, 6)]
+    )
     ids = pd.read_csv(REAL / "authors_3d/tracked_coordinates_1.txt", sep="\t")
     zones = gpd.read_file(REAL / "zones_derived.gpkg", layer="zones")
     pts = shapely.points(ids["X"], ids["Y"])
@@ -275,12 +290,28 @@ def test_real_frames_stable_area_still_and_close_to_authors_pips():
     for name, xy in (("klt", np.where(res.valid[..., None], res.xy, np.nan)), ("pips", authors)):
         corrected = xy - shift_correction(xy, stable)[:, None]
         disp = np.linalg.norm(corrected - corrected[0], axis=2)
-        stats[name] = (np.nanmedian(disp[1:, stable], axis=1), np.nanmedian(disp[1:, moving], axis=1))
-    print("stable-zone median |displacement| px, KLT:", stats["klt"][0].round(2), "PIPs++:", stats["pips"][0].round(2))
-    print("moving-zone median |displacement| px, KLT:", stats["klt"][1].round(2), "PIPs++:", stats["pips"][1].round(2))
-    print("valid fraction stable / moving:", res.valid[1:, stable].mean(axis=1).round(2),
-          res.valid[1:, moving].mean(axis=1).round(2))
-    assert (stats["klt"][0] <= 1.0).all()                 # measured 0.28-0.44 px
+        stats[name] = (
+            np.nanmedian(disp[1:, stable], axis=1),
+            np.nanmedian(disp[1:, moving], axis=1),
+        )
+    print(
+        "stable-zone median |displacement| px, KLT:",
+        stats["klt"][0].round(2),
+        "PIPs++:",
+        stats["pips"][0].round(2),
+    )
+    print(
+        "moving-zone median |displacement| px, KLT:",
+        stats["klt"][1].round(2),
+        "PIPs++:",
+        stats["pips"][1].round(2),
+    )
+    print(
+        "valid fraction stable / moving:",
+        res.valid[1:, stable].mean(axis=1).round(2),
+        res.valid[1:, moving].mean(axis=1).round(2),
+    )
+    assert (stats["klt"][0] <= 1.0).all()  # measured 0.28-0.44 px
     assert res.valid[1:, stable].mean() >= 0.6
     assert np.all(np.abs(stats["klt"][1] - stats["pips"][1]) <= 2.0)
 
@@ -301,9 +332,11 @@ def test_background_preparation_changes_nothing():
     import threading
     import time
 
-    gc.collect()                                  # the failed call's thread pool is gone
+    gc.collect()  # the failed call's thread pool is gone
     deadline = time.time() + 5
-    while any(t.name.startswith("prepare") for t in threading.enumerate()) and time.time() < deadline:
+    while (
+        any(t.name.startswith("prepare") for t in threading.enumerate()) and time.time() < deadline
+    ):
         time.sleep(0.05)
     assert not any(t.name.startswith("prepare") for t in threading.enumerate())
 
@@ -324,7 +357,7 @@ def test_one_tracker_runs_batches_at_once():
         for a, b in zip(alone, together):
             assert np.array_equal(a.xy, b.xy, equal_nan=True)
             assert np.array_equal(a.flags, b.flags)
-            assert len(b.stats) == 15 and a.stats == b.stats   # each call's own counters
+            assert len(b.stats) == 15 and a.stats == b.stats  # each call's own counters
 
 
 def test_klt_options_object_keywords_and_checks():
@@ -338,11 +371,16 @@ def test_klt_options_object_keywords_and_checks():
     c = KLTTracker(KLTOptions(win=25), max_gap=3)
     assert a.options == b.options == c.options
     assert (a.options.win, a.options.max_gap, a.options.ncc_min) == (25, 3, 0.4)
-    assert KLTOptions(win=20).win == 21                    # an even window is made odd
-    for bad, key in (({"win": 1}, "win"), ({"lk_backend": "cuda"}, "lk_backend"),
-                     ({"normalize": "hist"}, "normalize"), ({"fb_max_px": 0}, "fb_max_px"),
-                     ({"min_frame_fraction": 1.5}, "min_frame_fraction"), ({"max_gap": 0}, "max_gap"),
-                     ({"threads": 2.5}, "threads")):
+    assert KLTOptions(win=20).win == 21  # an even window is made odd
+    for bad, key in (
+        ({"win": 1}, "win"),
+        ({"lk_backend": "cuda"}, "lk_backend"),
+        ({"normalize": "hist"}, "normalize"),
+        ({"fb_max_px": 0}, "fb_max_px"),
+        ({"min_frame_fraction": 1.5}, "min_frame_fraction"),
+        ({"max_gap": 0}, "max_gap"),
+        ({"threads": 2.5}, "threads"),
+    ):
         with pytest.raises(InputError, match=key) as err:
             KLTOptions(**bad)
         assert err.value.key == f"tracking.{key}"
@@ -364,9 +402,9 @@ def test_unusable_frames_treated_as_absent():
     after = res.stats[5]
     assert after["frame"] == 6 and not after["unstable"]
     assert after["n_anchored"] + after["n_chained"] + after["n_coherent"] >= 0.9 * after["n_alive"]
-    assert after["n_recovered"] == 0                  # before: every point, from frame 0
+    assert after["n_recovered"] == 0  # before: every point, from frame 0
     err = _err(res, q, disps)
     assert np.isfinite(err[6:]).mean() >= 0.95
     assert np.nanmedian(err[6:, moving]) <= 0.1 and np.nanmedian(err[6:, ~moving]) <= 0.1
     assert (res.flags[4:6] & FLAG_INTERPOLATED).mean() >= 0.9
-    assert np.nanmax(err[4:6]) <= 1.5                 # the patch moves 0.84 px a frame
+    assert np.nanmax(err[4:6]) <= 1.5  # the patch moves 0.84 px a frame

@@ -1,14 +1,23 @@
 """Query layouts, batch layout, patch medians, masks and the tracker registry."""
-from conftest import REAL as REAL_DATA  # tests/ is on sys.path
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import REAL as REAL_DATA  # tests/ is on sys.path
 
 from timelapse_velocity.errors import ConfigError, InputError
 from timelapse_velocity.tracking import (
-    FLAG_FB_FAIL, FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAME, TrackResult, batch_ranges,
-    default_mask, grid_queries, make_tracker, patch_flags, patch_median, patch_queries,
+    FLAG_FB_FAIL,
+    FLAG_INTERPOLATED,
+    FLAG_LOST,
+    FLAG_UNSTABLE_FRAME,
+    TrackResult,
+    batch_ranges,
+    default_mask,
+    grid_queries,
+    make_tracker,
+    patch_flags,
+    patch_median,
+    patch_queries,
 )
 
 AUTHORS_GRID = REAL_DATA / "authors_pips_tracks/m220606170502705_raw_points1.txt"
@@ -30,7 +39,9 @@ def test_grid_matches_authors_query_file():
     if not AUTHORS_GRID.exists():
         pytest.skip(f"real data absent: {AUTHORS_GRID}")
     authors = np.loadtxt(AUTHORS_GRID)
-    np.testing.assert_allclose(grid_queries(2048, 1536, 2025), authors, atol=1e-4)  # file is float32
+    np.testing.assert_allclose(
+        grid_queries(2048, 1536, 2025), authors, atol=1e-4
+    )  # file is float32
 
 
 def test_grid_non_square_and_mask():
@@ -66,16 +77,16 @@ def test_patch_flags_lost_only_without_a_majority():
     other 12 did; with 12 or fewer it is lost. Other bits are the union of its points'."""
     xy = np.zeros((4, 50, 2))
     fl = np.zeros((4, 50), np.uint8)
-    fl[1, :12] = FLAG_LOST                  # frame 1: 13 of patch 0 usable
+    fl[1, :12] = FLAG_LOST  # frame 1: 13 of patch 0 usable
     fl[1, 12] = FLAG_FB_FAIL
-    fl[2, :13] = FLAG_LOST                  # frame 2: 12 usable
-    xy[3, :6] = np.nan                      # frame 3: 6 NaN + 7 in an unstable frame
+    fl[2, :13] = FLAG_LOST  # frame 2: 12 usable
+    xy[3, :6] = np.nan  # frame 3: 6 NaN + 7 in an unstable frame
     fl[3, 6:13] = FLAG_UNSTABLE_FRAME
-    fl[3, 30] = FLAG_INTERPOLATED           # patch 1: one interpolated point
+    fl[3, 30] = FLAG_INTERPOLATED  # patch 1: one interpolated point
     out = patch_flags(fl, xy, 5)
     assert out.shape == (4, 2)
     assert out[0].tolist() == [0, 0]
-    assert out[1, 0] == FLAG_FB_FAIL        # usable, not lost
+    assert out[1, 0] == FLAG_FB_FAIL  # usable, not lost
     assert out[2, 0] & FLAG_LOST
     assert out[3, 0] & FLAG_LOST and out[3, 0] & FLAG_UNSTABLE_FRAME
     assert out[3, 1] == FLAG_INTERPOLATED and not out[:3, 1].any()
@@ -83,15 +94,18 @@ def test_patch_flags_lost_only_without_a_majority():
         patch_flags(fl[:, :30], xy[:, :30], 5)
 
 
-@pytest.mark.parametrize("n, b, overlap, expected", [
-    (19, 19, 1, [(0, 19)]),
-    (21, 19, 1, [(0, 19), (18, 21)]),
-    (21, 19, 0, [(0, 19), (19, 21)]),
-    (20, 19, 0, [(0, 19)]),          # 1-frame tail dropped
-    (37, 19, 1, [(0, 19), (18, 37)]),
-    (10, 4, 1, [(0, 4), (3, 7), (6, 10)]),
-    (1, 19, 1, []),
-])
+@pytest.mark.parametrize(
+    "n, b, overlap, expected",
+    [
+        (19, 19, 1, [(0, 19)]),
+        (21, 19, 1, [(0, 19), (18, 21)]),
+        (21, 19, 0, [(0, 19), (19, 21)]),
+        (20, 19, 0, [(0, 19)]),  # 1-frame tail dropped
+        (37, 19, 1, [(0, 19), (18, 37)]),
+        (10, 4, 1, [(0, 4), (3, 7), (6, 10)]),
+        (1, 19, 1, []),
+    ],
+)
 def test_batch_ranges(n, b, overlap, expected):
     assert batch_ranges(n, b, overlap) == expected
 
@@ -106,13 +120,13 @@ def test_batch_ranges_cover_every_interval():
 
 def test_default_mask_banner_and_sky():
     rng = np.random.default_rng(0)
-    img = np.full((300, 400), 240, np.uint8)            # bright flat sky
-    img[120:] = rng.integers(40, 200, (180, 400))        # textured ground
-    img[:12] = 10                                        # dark banner
+    img = np.full((300, 400), 240, np.uint8)  # bright flat sky
+    img[120:] = rng.integers(40, 200, (180, 400))  # textured ground
+    img[:12] = 10  # dark banner
     m = default_mask(img)
     assert not m[:12].any()
-    assert not m[20:100].any()                           # sky excluded
-    assert m[140:].mean() > 0.95                         # ground kept
+    assert not m[20:100].any()  # sky excluded
+    assert m[140:].mean() > 0.95  # ground kept
 
 
 def test_make_tracker_registry():

@@ -15,14 +15,15 @@ least half of the stable points were observed (not lost, not interpolated).
 Run ``python tests/test_tracking_real.py docs/img/tracking_vs_pips_wcam04.png`` to redraw
 the figure in docs/.
 """
+
 from __future__ import annotations
 
-from conftest import REAL as REAL_DATA  # tests/ is on sys.path
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import REAL as REAL_DATA  # tests/ is on sys.path
 
 REAL = REAL_DATA
 STEM = "m220606170502705"
@@ -36,14 +37,22 @@ def analyse(real: Path = REAL) -> dict:
     import pandas as pd
     import shapely
 
-    from timelapse_velocity.stabilize import (apply_homography, estimate_homographies,
-                                              homography_from_row, shift_correction)
+    from timelapse_velocity.stabilize import (
+        apply_homography,
+        estimate_homographies,
+        homography_from_row,
+        shift_correction,
+    )
     from timelapse_velocity.tracking import FLAG_INTERPOLATED, default_mask, make_tracker
 
     files = sorted((real / "images").glob("*.jpg"))[:N_FRAMES]
     frames = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
-    pips = np.stack([np.loadtxt(real / "authors_pips_tracks" / f"{STEM}_raw_points{k}.txt")
-                     for k in range(1, N_FRAMES + 1)])                       # (S, 2025, 2)
+    pips = np.stack(
+        [
+            np.loadtxt(real / "authors_pips_tracks" / f"{STEM}_raw_points{k}.txt")
+            for k in range(1, N_FRAMES + 1)
+        ]
+    )  # (S, 2025, 2)
     ids = pd.read_csv(real / "authors_3d" / "tracked_coordinates_1.txt", sep="\t")
     zones = gpd.read_file(real / "zones_derived.gpkg", layer="zones")
     pts = shapely.points(ids["X"].to_numpy(), ids["Y"].to_numpy())
@@ -66,10 +75,15 @@ def analyse(real: Path = REAL) -> dict:
         return ref - shift_correction(ref, stable)[:, None]
 
     ours_ref, pips_ref = stabilised(ours), stabilised(pips)
-    weekly = lambda xy: np.linalg.norm(np.diff(xy, axis=0), axis=2)     # noqa: E731 (S-1, N)
-    diff = np.linalg.norm(ours - pips, axis=2)                            # raw px, (S, N)
+    weekly = lambda xy: np.linalg.norm(np.diff(xy, axis=0), axis=2)  # noqa: E731 (S-1, N)
+    diff = np.linalg.norm(ours - pips, axis=2)  # raw px, (S, N)
     observed = res.valid[:, stable].mean(axis=1)
-    clear = H["ok"].to_numpy()[1:] & H["ok"].to_numpy()[:-1] & (observed[1:] >= 0.5) & (observed[:-1] >= 0.5)
+    clear = (
+        H["ok"].to_numpy()[1:]
+        & H["ok"].to_numpy()[:-1]
+        & (observed[1:] >= 0.5)
+        & (observed[:-1] >= 0.5)
+    )
     with np.errstate(invalid="ignore"):
         import warnings
 
@@ -77,19 +91,27 @@ def analyse(real: Path = REAL) -> dict:
             warnings.simplefilter("ignore", RuntimeWarning)
             out = {
                 "dates": [f.stem[1:7] for f in files],
-                "stable": stable, "moving": moving, "diff": diff,
+                "stable": stable,
+                "moving": moving,
+                "diff": diff,
                 "ours_stable_week": np.nanmedian(weekly(ours_ref)[:, stable], axis=1),
                 "pips_stable_week": np.nanmedian(weekly(pips_ref)[:, stable], axis=1),
                 "ours_moving_week": np.nanmedian(weekly(ours_ref)[:, moving], axis=1),
                 "pips_moving_week": np.nanmedian(weekly(pips_ref)[:, moving], axis=1),
-                "ours_stable_cum": np.nanmedian(np.linalg.norm(ours_ref - ours_ref[0], axis=2)[:, stable], axis=1),
-                "pips_stable_cum": np.nanmedian(np.linalg.norm(pips_ref - pips_ref[0], axis=2)[:, stable], axis=1),
+                "ours_stable_cum": np.nanmedian(
+                    np.linalg.norm(ours_ref - ours_ref[0], axis=2)[:, stable], axis=1
+                ),
+                "pips_stable_cum": np.nanmedian(
+                    np.linalg.norm(pips_ref - pips_ref[0], axis=2)[:, stable], axis=1
+                ),
                 "diff_stable": np.nanmedian(diff[:, stable], axis=1),
                 "diff_moving": np.nanmedian(diff[:, moving], axis=1),
                 "tracked_stable": good[:, stable].all(axis=0).mean(),
                 "tracked_moving": good[:, moving].all(axis=0).mean(),
-                "observed_stable": observed, "clear_week": clear,
-                "h_ok": H["ok"].to_numpy(), "h_rmse": H["rmse_px"].to_numpy(),
+                "observed_stable": observed,
+                "clear_week": clear,
+                "h_ok": H["ok"].to_numpy(),
+                "h_rmse": H["rmse_px"].to_numpy(),
             }
     return out
 
@@ -107,7 +129,9 @@ def wcam04():
 def test_wcam04_stable_area_still_and_close_to_authors_pips(wcam04):
     r = wcam04
     print("weeks:", r["dates"])
-    print("stable-area median apparent motion per week px, KLT:", np.round(r["ours_stable_week"], 2))
+    print(
+        "stable-area median apparent motion per week px, KLT:", np.round(r["ours_stable_week"], 2)
+    )
     print("                                          PIPs++:", np.round(r["pips_stable_week"], 2))
     print("moving-area median motion per week px, KLT:", np.round(r["ours_moving_week"], 2))
     print("                                     PIPs++:", np.round(r["pips_moving_week"], 2))
@@ -116,13 +140,16 @@ def test_wcam04_stable_area_still_and_close_to_authors_pips(wcam04):
     print("stable-area drift from frame 1 px, KLT:", np.round(r["ours_stable_cum"], 2))
     print("                                PIPs++:", np.round(r["pips_stable_cum"], 2))
     print("clear weeks:", r["clear_week"].astype(int), "homography ok:", r["h_ok"].astype(int))
-    print(f"tracked through the batch: stable {r['tracked_stable']:.3f}, moving {r['tracked_moving']:.3f}")
+    print(
+        f"tracked through the batch: stable {r['tracked_stable']:.3f}, "
+        f"moving {r['tracked_moving']:.3f}"
+    )
     assert r["stable"].sum() >= 100 and r["moving"].sum() >= 100
     clear = r["clear_week"]
-    assert clear.sum() >= 12                                   # most weeks are usable
+    assert clear.sum() >= 12  # most weeks are usable
     # still ground stays still: < 1 px per week after stabilisation and shift correction
     assert np.nanmax(r["ours_stable_week"][clear]) < 1.0
-    assert np.nanmedian(r["ours_stable_week"][clear]) < 0.3   # measured 0.255 px
+    assert np.nanmedian(r["ours_stable_week"][clear]) < 0.3  # measured 0.255 px
     # tracked through the 19 frames (observed or interpolated): measured 0.733 stable, 0.273
     # moving (0.715 / 0.255 before the frame after an unusable one was chained from the
     # last usable frame)
@@ -144,11 +171,19 @@ def figure(r: dict, out: Path) -> None:
     fig, ax = plt.subplots(1, 3, figsize=(15, 4.6))
     last = r["diff"][-1]
     bins = np.linspace(0, 6, 61)
-    for sel, name, colour in ((r["stable"], "stable", "tab:blue"), (r["moving"], "moving", "tab:red")):
+    for sel, name, colour in (
+        (r["stable"], "stable", "tab:blue"),
+        (r["moving"], "moving", "tab:red"),
+    ):
         v = last[sel]
         v = v[np.isfinite(v)]
-        ax[0].hist(np.clip(v, 0, 6), bins=bins, alpha=0.6, color=colour,
-                   label=f"{name} (n={len(v)}, median {np.median(v):.2f} px)")
+        ax[0].hist(
+            np.clip(v, 0, 6),
+            bins=bins,
+            alpha=0.6,
+            color=colour,
+            label=f"{name} (n={len(v)}, median {np.median(v):.2f} px)",
+        )
     ax[0].set_xlabel(f"|KLT - PIPs++| in frame {len(r['dates'])} (px, clipped at 6)")
     ax[0].set_ylabel("grid points")
     ax[0].set_title("Difference after 18 weeks, raw image px")
@@ -156,10 +191,20 @@ def figure(r: dict, out: Path) -> None:
     k = np.arange(1, len(r["dates"]))
     ax[1].plot(k, r["diff_stable"][1:], "o-", color="tab:blue", label="stable")
     ax[1].plot(k, r["diff_moving"][1:], "s-", color="tab:red", label="moving")
-    ax[1].plot(k, r["ours_stable_cum"][1:], "o--", color="tab:green",
-               label="stable, KLT drift from frame 1 (stabilised)")
-    ax[1].plot(k, r["pips_stable_cum"][1:], "x--", color="tab:purple",
-               label="stable, PIPs++ drift from frame 1 (stabilised)")
+    ax[1].plot(
+        k,
+        r["ours_stable_cum"][1:],
+        "o--",
+        color="tab:green",
+        label="stable, KLT drift from frame 1 (stabilised)",
+    )
+    ax[1].plot(
+        k,
+        r["pips_stable_cum"][1:],
+        "x--",
+        color="tab:purple",
+        label="stable, PIPs++ drift from frame 1 (stabilised)",
+    )
     ax[1].set_xlabel("frame (week) of the batch")
     ax[1].set_ylabel("median (px)")
     ax[1].set_title("|KLT - PIPs++| per frame, and stable-area drift")
@@ -171,12 +216,17 @@ def figure(r: dict, out: Path) -> None:
     ax[2].plot(x, r["pips_moving_week"], "x--", color="tab:orange", label="PIPs++ moving")
     for i in np.flatnonzero(~r["clear_week"]):
         ax[2].axvspan(i - 0.5, i + 0.5, color="0.85", zorder=0)
-    ax[2].set_xticks(x, [f"{a}-{b}" for a, b in zip(r["dates"][:-1], r["dates"][1:])], rotation=70,
-                     fontsize=6)
+    ax[2].set_xticks(
+        x, [f"{a}-{b}" for a, b in zip(r["dates"][:-1], r["dates"][1:])], rotation=70, fontsize=6
+    )
     ax[2].set_ylabel("median weekly motion (px)")
-    ax[2].set_title("Weekly apparent motion, stabilised + shift-corrected\n(grey: not a clear week)")
+    ax[2].set_title(
+        "Weekly apparent motion, stabilised + shift-corrected\n(grey: not a clear week)"
+    )
     ax[2].legend(fontsize=7)
-    fig.suptitle("Wcam04, first batch (19 frames, 45x45 authors' grid): our KLT vs the authors' PIPs++")
+    fig.suptitle(
+        "Wcam04, first batch (19 frames, 45x45 authors' grid): our KLT vs the authors' PIPs++"
+    )
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
@@ -184,11 +234,35 @@ def figure(r: dict, out: Path) -> None:
 
 if __name__ == "__main__":
     result = analyse()
-    for key in ("ours_stable_cum", "pips_stable_cum", "ours_stable_week", "pips_stable_week", "ours_moving_week", "pips_moving_week",
-                "diff_stable", "diff_moving", "observed_stable", "clear_week", "h_ok", "h_rmse"):
+    for key in (
+        "ours_stable_cum",
+        "pips_stable_cum",
+        "ours_stable_week",
+        "pips_stable_week",
+        "ours_moving_week",
+        "pips_moving_week",
+        "diff_stable",
+        "diff_moving",
+        "observed_stable",
+        "clear_week",
+        "h_ok",
+        "h_rmse",
+    ):
         print(key, np.round(np.asarray(result[key], float), 3).tolist())
-    print("tracked_stable", result["tracked_stable"], "tracked_moving", result["tracked_moving"],
-          "n stable", int(result["stable"].sum()), "n moving", int(result["moving"].sum()))
-    print("last-frame diff percentiles stable", np.nanpercentile(result["diff"][-1, result["stable"]], [25, 50, 75, 90]).round(2),
-          "moving", np.nanpercentile(result["diff"][-1, result["moving"]], [25, 50, 75, 90]).round(2))
+    print(
+        "tracked_stable",
+        result["tracked_stable"],
+        "tracked_moving",
+        result["tracked_moving"],
+        "n stable",
+        int(result["stable"].sum()),
+        "n moving",
+        int(result["moving"].sum()),
+    )
+    print(
+        "last-frame diff percentiles stable",
+        np.nanpercentile(result["diff"][-1, result["stable"]], [25, 50, 75, 90]).round(2),
+        "moving",
+        np.nanpercentile(result["diff"][-1, result["moving"]], [25, 50, 75, 90]).round(2),
+    )
     figure(result, Path(sys.argv[1] if len(sys.argv) > 1 else "tracking_vs_pips_wcam04.png"))

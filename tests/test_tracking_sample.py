@@ -15,6 +15,7 @@ Definitions used by the acceptance numbers (issue 4):
 - clear frame: truth/frames.csv fog == 0; fog frame: fog > 0 (frames 9 and 14);
 - stable point: truth velocity exactly 0 at the point's ground position.
 """
+
 from pathlib import Path
 
 import numpy as np
@@ -30,9 +31,9 @@ pytestmark = pytest.mark.slow
 def scene():
     import cv2
 
-    from timelapse_velocity.stabilize import estimate_homographies
-    from timelapse_velocity.sample.scene import _tracer, _View, load_truth, true_pixel_tracks
     from timelapse_velocity.sample.render import snow_cover
+    from timelapse_velocity.sample.scene import _tracer, _View, load_truth, true_pixel_tracks
+    from timelapse_velocity.stabilize import estimate_homographies
     from timelapse_velocity.tracking import batch_ranges, default_mask, grid_queries, make_tracker
 
     if not (SAMPLE / "truth" / "scene.json").exists():
@@ -57,13 +58,23 @@ def scene():
             if isinstance(kind, str) and kind:
                 view = _View(model, tracer, truth["cameras"][i], true[j, visible])
                 cover = np.ones(visible.sum())
-                cover[view.hit] = snow_cover(model, view.x[view.hit], view.y[view.hit], view.z[view.hit], kind)
+                cover[view.hit] = snow_cover(
+                    model, view.x[view.hit], view.y[view.hit], view.z[view.hit], kind
+                )
                 snowless[np.flatnonzero(visible)[cover >= 0.5]] = False
         v0 = _View(model, tracer, truth["cameras"][s0], grid)
         speed = np.full(len(grid), np.nan)
         speed[v0.hit] = np.linalg.norm(model.velocity3d(v0.x[v0.hit], v0.y[v0.hit]), axis=1)
-        batches.append({"frames": idx, "res": res, "true": true, "textured": snowless,
-                        "stable": visible & (speed == 0), "fog": frames_csv["fog"].to_numpy()[idx] > 0})
+        batches.append(
+            {
+                "frames": idx,
+                "res": res,
+                "true": true,
+                "textured": snowless,
+                "stable": visible & (speed == 0),
+                "fog": frames_csv["fog"].to_numpy()[idx] > 0,
+            }
+        )
     H = estimate_homographies(lambda i: grey[i], len(grey), 0, mask=mask)
     return {"batches": batches, "H": H, "n_grid": len(grid)}
 
@@ -83,9 +94,13 @@ def test_grid_tracks_subpixel_in_clear_frames_and_within_1px_in_fog(scene):
         clear[0] = False
         med_clear = [np.median(err[t][valid[t]]) for t in np.flatnonzero(clear)]
         med_fog = [np.median(err[t][good[t]]) for t in np.flatnonzero(b["fog"])]
-        print(f"frames {b['frames'][0]}-{b['frames'][-1]}: clear-frame median error px",
-              np.round(med_clear, 3), "fog-frame", np.round(med_fog, 3))
-        assert max(med_clear) <= 0.3        # measured 0.03-0.15 px (0.15: snow dusting)
+        print(
+            f"frames {b['frames'][0]}-{b['frames'][-1]}: clear-frame median error px",
+            np.round(med_clear, 3),
+            "fog-frame",
+            np.round(med_fog, 3),
+        )
+        assert max(med_clear) <= 0.3  # measured 0.03-0.15 px (0.15: snow dusting)
         assert all(m <= 1.0 for m in med_fog)  # measured 0.17-0.22 px
         assert b["fog"].any() == bool(med_fog)
 
@@ -94,10 +109,13 @@ def test_textured_grid_points_tracked_through_each_batch(scene):
     for b in scene["batches"]:
         tex = b["textured"]
         through = _good(b["res"])[:, tex].all(axis=0).mean()
-        print(f"frames {b['frames'][0]}-{b['frames'][-1]}: {tex.sum()} of {scene['n_grid']} grid points "
-              f"on textured terrain, tracked through the batch: {through:.3f}")
+        print(
+            f"frames {b['frames'][0]}-{b['frames'][-1]}: {tex.sum()} of {scene['n_grid']} "
+            "grid points "
+            f"on textured terrain, tracked through the batch: {through:.3f}"
+        )
         assert tex.sum() >= 0.6 * scene["n_grid"]
-        assert through >= 0.9               # measured 0.99 and 0.92
+        assert through >= 0.9  # measured 0.99 and 0.92
 
 
 def test_stable_points_still_after_stabilisation_and_shift_correction(scene):
@@ -109,12 +127,18 @@ def test_stable_points_still_after_stabilisation_and_shift_correction(scene):
         res, st = b["res"], b["stable"]
         assert st.sum() >= 50
         xy = np.where(_good(res)[..., None], res.xy, np.nan)
-        ref = np.stack([apply_homography(homography_from_row(H.iloc[i]), xy[j])
-                        for j, i in enumerate(b["frames"])])
+        ref = np.stack(
+            [
+                apply_homography(homography_from_row(H.iloc[i]), xy[j])
+                for j, i in enumerate(b["frames"])
+            ]
+        )
         before = np.nanmedian(np.linalg.norm(np.diff(ref[:, st], axis=0), axis=2), axis=1)
         ref = ref - shift_correction(ref, st)[:, None]
         motion = np.nanmedian(np.linalg.norm(np.diff(ref[:, st], axis=0), axis=2), axis=1)
-        print(f"frames {b['frames'][0]}-{b['frames'][-1]}: stable points {st.sum()}, median apparent "
-              f"motion per interval px: homography only {np.round(before, 3)}, + shift "
-              f"correction {np.round(motion, 3)}")
-        assert motion.max() <= 0.2           # measured 0.02-0.05 clear, 0.11 and 0.19 at the fog frames
+        print(
+            f"frames {b['frames'][0]}-{b['frames'][-1]}: stable points {st.sum()}, median apparent "
+            f"motion per interval px: homography only {np.round(before, 3)}, + shift "
+            f"correction {np.round(motion, 3)}"
+        )
+        assert motion.max() <= 0.2  # measured 0.02-0.05 clear, 0.11 and 0.19 at the fog frames

@@ -1,4 +1,5 @@
 """The track stage's batch helpers: camera motion from stabilisation, background decoding."""
+
 from pathlib import Path
 
 import cv2
@@ -6,8 +7,8 @@ import numpy as np
 import pytest
 
 from timelapse_velocity.errors import InputError
-from timelapse_velocity.stabilize import apply_homography
 from timelapse_velocity.frame_source import FrameSource
+from timelapse_velocity.stabilize import apply_homography
 from timelapse_velocity.tracking_stage import camera_motion
 
 
@@ -49,7 +50,7 @@ def test_decoded_frames_in_order_and_bad_file_named(tmp_path: Path):
         assert [f.shape for f in frames[1:3]] == [(48, 64)] * 2
     finally:
         frames.close()
-    paths[2].write_bytes(paths[2].read_bytes()[:200])          # truncated JPEG
+    paths[2].write_bytes(paths[2].read_bytes()[:200])  # truncated JPEG
     frames = FrameSource(paths)
     try:
         assert frames[1].shape == (48, 64)
@@ -62,8 +63,8 @@ def test_decoded_frames_in_order_and_bad_file_named(tmp_path: Path):
 def test_consecutive_batches_decode_their_common_frame_once(tmp_path: Path, monkeypatch):
     import os
 
-    import timelapse_velocity.frames as frames_module
     import timelapse_velocity.frame_source as source
+    import timelapse_velocity.frames as frames_module
 
     rng = np.random.default_rng(1)
     paths = []

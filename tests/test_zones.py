@@ -1,4 +1,5 @@
 """Zones: reading polygons, point assignment, derivation from tracks, writing."""
+
 import geopandas as gpd
 import numpy as np
 import pandas as pd
@@ -14,8 +15,12 @@ E0, N0 = 2628000.0, 1105000.0
 def lv95_zones():
     return gpd.GeoDataFrame(
         {"Zone": [" Stable", "MOVING"]},
-        geometry=[shapely.box(E0, N0, E0 + 100, N0 + 100),
-                  shapely.Point(E0 + 50, N0 + 50).buffer(20)], crs="EPSG:2056")
+        geometry=[
+            shapely.box(E0, N0, E0 + 100, N0 + 100),
+            shapely.Point(E0 + 50, N0 + 50).buffer(20),
+        ],
+        crs="EPSG:2056",
+    )
 
 
 def test_read_zones_normalises_and_transforms_from_lv03(tmp_path):
@@ -26,8 +31,10 @@ def test_read_zones_normalises_and_transforms_from_lv03(tmp_path):
     assert out.crs.to_epsg() == 2056
     assert out.zone.tolist() == ["stable", "moving"]
     # LV03 -> LV95 round trip through the grid: polygon back within 1 cm
-    assert out.geometry.iloc[0].symmetric_difference(
-        lv95_zones().geometry.iloc[0]).area < 100 * 4 * 0.01
+    assert (
+        out.geometry.iloc[0].symmetric_difference(lv95_zones().geometry.iloc[0]).area
+        < 100 * 4 * 0.01
+    )
 
 
 @pytest.mark.filterwarnings("ignore:'crs' was not provided")
@@ -37,7 +44,7 @@ def test_read_zones_errors(tmp_path):
     p = tmp_path / "zones.gpkg"
     lv95_zones().to_file(p)
     with pytest.raises(InputError, match=r"zones.gpkg.*field 'zone' not found"):
-        read_zones(p)                        # field is "Zone", not "zone"
+        read_zones(p)  # field is "Zone", not "zone"
     shp = tmp_path / "nocrs.shp"
     lv95_zones().set_crs(None, allow_override=True).to_file(shp)
     with pytest.raises(CRSError, match=r"nocrs.shp.*no CRS"):
@@ -60,8 +67,16 @@ def disc_velocities(seed=0, n=2500, radius=40.0, v_move=0.05, noise=0.004):
     N = N0 + rng.uniform(0, 200, n)
     inside = np.hypot(E - E0 - 100, N - N0 - 100) < radius
     v = np.abs(rng.normal(0, noise, n)) + np.where(inside, v_move, 0.0)
-    return pd.DataFrame({"track_id": np.arange(n), "E": E, "N": N, "v3d_m_per_day": v,
-                         "dt_days": 7.0, "sigma_m": 0.03}), inside
+    return pd.DataFrame(
+        {
+            "track_id": np.arange(n),
+            "E": E,
+            "N": N,
+            "v3d_m_per_day": v,
+            "dt_days": 7.0,
+            "sigma_m": 0.03,
+        }
+    ), inside
 
 
 @pytest.mark.parametrize("noise_given", [None, 0.015])
@@ -94,9 +109,18 @@ def test_derive_zones_from_tracks3d_table():
         e, n = rng.uniform(0, 100, 2)
         mv = e < 50
         for f in range(3):
-            rows.append(dict(track_id=tid, frame=f, time=t0 + pd.Timedelta(days=7 * f),
-                             E=E0 + e + (0.3 * f if mv else 0) + rng.normal(0, 0.005),
-                             N=N0 + n, H=2800.0, valid=True, sigma_m=0.02))
+            rows.append(
+                dict(
+                    track_id=tid,
+                    frame=f,
+                    time=t0 + pd.Timedelta(days=7 * f),
+                    E=E0 + e + (0.3 * f if mv else 0) + rng.normal(0, 0.005),
+                    N=N0 + n,
+                    H=2800.0,
+                    valid=True,
+                    sigma_m=0.02,
+                )
+            )
     z = derive_zones(pd.DataFrame(rows))
     moving = z[z.zone == "moving"].geometry.iloc[0]
     half = shapely.box(E0, N0, E0 + 50, N0 + 100)
@@ -110,4 +134,4 @@ def test_write_zones_roundtrip(tmp_path):
     back = read_zones(p)
     assert back.zone.tolist() == z.zone.tolist()
     assert abs(back.geometry.area.sum() - z.geometry.area.sum()) < 1e-3
-    assert not list((tmp_path / "sub").glob(".zones_derived*"))   # no temp file left
+    assert not list((tmp_path / "sub").glob(".zones_derived*"))  # no temp file left

@@ -9,18 +9,25 @@ so that ``import timelapse_velocity`` stays light)::
 
     from timelapse_velocity import track_sequence, resect, compute_velocities
 """
+
 __version__ = "0.1.0"
 
 #: public name -> module that defines it (PEP 562 lazy attributes)
 _LIBRARY = {
-    "track_sequence": "sequence_tracking", "SequenceOptions": "sequence_tracking",
+    "track_sequence": "sequence_tracking",
+    "SequenceOptions": "sequence_tracking",
     "SequenceTracks": "sequence_tracking",
-    "Camera": "camera", "resect": "registration",
+    "Camera": "camera",
+    "resect": "registration",
     "read_pointcloud": "pointcloud",
     "backproject_tracks": "georeference",
     "compute_velocities": "kinematics",
-    "read_zones": "zones", "zones_from_polygons": "zones", "zones_from_point_ids": "zones",
-    "zones_from_raster": "zones", "zones_in_image": "zones", "label_points": "zones",
+    "read_zones": "zones",
+    "zones_from_polygons": "zones",
+    "zones_from_point_ids": "zones",
+    "zones_from_raster": "zones",
+    "zones_in_image": "zones",
+    "label_points": "zones",
     "moving_pixels": "zones",
 }
 __all__ = ["__version__", *_LIBRARY]

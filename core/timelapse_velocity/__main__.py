@@ -1,4 +1,5 @@
 """``python -m timelapse_velocity ...``: the same as the ``timelapse-velocity`` command."""
+
 import sys
 
 from .cli import main

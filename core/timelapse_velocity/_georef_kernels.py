@@ -2,6 +2,7 @@
 
 Pixels (x, y) = (column, row) of the reference frame, maps and points in float64.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -110,7 +111,6 @@ def _interpolate_kernel(maps, H, W, x, y, f, R, C, tol, lim2):
     return pts, support, ok
 
 
-
 @compiled()
 def _nearest_kernel(xyz_map, valid_map, x, y, radius):
     H, W = valid_map.shape
@@ -140,4 +140,3 @@ def _nearest_kernel(xyz_map, valid_map, x, y, radius):
             for k in range(3):
                 out[i, k] = xyz_map[by, bx, k]
     return out
-

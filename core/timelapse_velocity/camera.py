@@ -10,6 +10,7 @@ Conventions (docs/ARCHITECTURE.md §3):
 - Pixels ``(x, y)`` = (column, row), origin at the centre of the top-left pixel.
 - Distortion: OpenCV ``(k1, k2, p1, p2, k3)``.
 """
+
 from __future__ import annotations
 
 import json
@@ -53,8 +54,9 @@ def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     """Angle (deg) of the relative rotation between two rotation matrices."""
     M = np.asarray(Ra) @ np.asarray(Rb).T
     c = (np.trace(M) - 1.0) / 2.0
-    s = 0.5 * math.sqrt((M[2, 1] - M[1, 2]) ** 2 + (M[0, 2] - M[2, 0]) ** 2
-                        + (M[1, 0] - M[0, 1]) ** 2)
+    s = 0.5 * math.sqrt(
+        (M[2, 1] - M[1, 2]) ** 2 + (M[0, 2] - M[2, 0]) ** 2 + (M[1, 0] - M[0, 1]) ** 2
+    )
     return math.degrees(math.atan2(s, c))  # stable for small and large angles
 
 
@@ -86,10 +88,22 @@ class Camera:
 
     # ---- construction -------------------------------------------------------------
     @classmethod
-    def from_pose(cls, width: int, height: int, position, azimuth_deg: float, pitch_deg: float,
-                  roll_deg: float = 0.0, focal_px: float | None = None, *,
-                  focal_length_mm: float | None = None, pixel_size_um: float | None = None,
-                  cx: float | None = None, cy: float | None = None, dist=None) -> "Camera":
+    def from_pose(
+        cls,
+        width: int,
+        height: int,
+        position,
+        azimuth_deg: float,
+        pitch_deg: float,
+        roll_deg: float = 0.0,
+        focal_px: float | None = None,
+        *,
+        focal_length_mm: float | None = None,
+        pixel_size_um: float | None = None,
+        cx: float | None = None,
+        cy: float | None = None,
+        dist=None,
+    ) -> Camera:
         """Camera from position (E, N, H), angles (deg) and a focal length.
 
         Give ``focal_px`` or both ``focal_length_mm`` and ``pixel_size_um``. The principal
@@ -102,8 +116,14 @@ class Camera:
         cx = (width - 1) / 2.0 if cx is None else cx
         cy = (height - 1) / 2.0 if cy is None else cy
         K = np.array([[focal_px, 0, cx], [0, focal_px, cy], [0, 0, 1.0]])
-        return cls(width, height, K, rotation_from_angles(azimuth_deg, pitch_deg, roll_deg),
-                   np.asarray(position, dtype=float), np.zeros(5) if dist is None else dist)
+        return cls(
+            width,
+            height,
+            K,
+            rotation_from_angles(azimuth_deg, pitch_deg, roll_deg),
+            np.asarray(position, dtype=float),
+            np.zeros(5) if dist is None else dist,
+        )
 
     # ---- derived quantities -------------------------------------------------------
     @property
@@ -124,9 +144,10 @@ class Camera:
         rvec, _ = cv2.Rodrigues(self.R)
         return rvec.ravel(), -self.R @ self.C
 
-    def copy(self) -> "Camera":
-        return Camera(self.width, self.height, self.K.copy(), self.R.copy(), self.C.copy(),
-                      self.dist.copy())
+    def copy(self) -> Camera:
+        return Camera(
+            self.width, self.height, self.K.copy(), self.R.copy(), self.C.copy(), self.dist.copy()
+        )
 
     # ---- projection ---------------------------------------------------------------
     def to_camera(self, xyz: np.ndarray) -> np.ndarray:
@@ -140,7 +161,7 @@ class Camera:
         if not np.any(self.dist):
             return xn, yn
         r2 = xn * xn + yn * yn
-        radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 ** 3
+        radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2**3
         xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
         yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
         return xd, yd
@@ -202,26 +223,38 @@ class Camera:
     def in_image(self, px: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """(N,) bool: pixel inside the image (with a margin, px)."""
         px = np.asarray(px).reshape(-1, 2)
-        return ((px[:, 0] >= -0.5 + margin) & (px[:, 0] <= self.width - 0.5 - margin)
-                & (px[:, 1] >= -0.5 + margin) & (px[:, 1] <= self.height - 0.5 - margin))
+        return (
+            (px[:, 0] >= -0.5 + margin)
+            & (px[:, 0] <= self.width - 0.5 - margin)
+            & (px[:, 1] >= -0.5 + margin)
+            & (px[:, 1] <= self.height - 0.5 - margin)
+        )
 
     # ---- serialisation --------------------------------------------------------------
     def to_dict(self) -> dict:
         az, pitch, roll = self.angles
         return {
-            "width": self.width, "height": self.height,
-            "K": self.K.tolist(), "dist": self.dist.tolist(), "dist_names": list(DIST_NAMES),
-            "R": self.R.tolist(), "C": self.C.tolist(),
+            "width": self.width,
+            "height": self.height,
+            "K": self.K.tolist(),
+            "dist": self.dist.tolist(),
+            "dist_names": list(DIST_NAMES),
+            "R": self.R.tolist(),
+            "C": self.C.tolist(),
             "focal_px": self.focal_px,
-            "azimuth_deg": az, "pitch_deg": pitch, "roll_deg": roll,
+            "azimuth_deg": az,
+            "pitch_deg": pitch,
+            "roll_deg": roll,
         }
 
     @classmethod
-    def from_dict(cls, d: dict, *, source: str = "camera") -> "Camera":
+    def from_dict(cls, d: dict, *, source: str = "camera") -> Camera:
         try:
             return cls(d["width"], d["height"], d["K"], d["R"], d["C"], d.get("dist", np.zeros(5)))
         except KeyError as exc:
-            raise InputError(f"missing key {exc.args[0]!r} in camera description", path=source) from None
+            raise InputError(
+                f"missing key {exc.args[0]!r} in camera description", path=source
+            ) from None
 
     def save_json(self, path, **extra) -> None:
         """Write camera.json atomically; ``extra`` keys (rmse_px, n_inliers, ...) are added."""
@@ -231,7 +264,7 @@ class Camera:
         atomic_write_text(Path(path), json.dumps(d, indent=2, default=json_default))
 
     @classmethod
-    def load_json(cls, path) -> "Camera":
+    def load_json(cls, path) -> Camera:
         path = Path(path)
         try:
             d = json.loads(path.read_text())

@@ -4,6 +4,7 @@ Checks that the project file parses, files exist, CRSs are known, images are rea
 their timestamps parse, the point cloud has the colour asked for and the camera lies inside
 its extent, and the zone and survey files read. Cheap: reads headers, decodes few images.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -44,20 +45,34 @@ def _pointcloud_header(path: Path, project_crs: str, cfg_crs: str | None, colour
             crs = h.parse_crs()
             mins, maxs = h.mins, h.maxs
     except Exception as exc:  # laspy raises several types for broken files
-        raise InputError(f"cannot read the LAS/LAZ header ({exc})", path=path,
-                         key="pointcloud.path") from None
+        raise InputError(
+            f"cannot read the LAS/LAZ header ({exc})", path=path, key="pointcloud.path"
+        ) from None
     if n == 0:
         raise InputError("the point cloud holds no points", path=path, key="pointcloud.path")
     if colour == "rgb" and not {"red", "green", "blue"} <= dims:
-        raise InputError("the point cloud has no RGB colour (point format "
-                         f"{h.point_format.id}); set pointcloud.colour = \"intensity\" or use a "
-                         "coloured cloud", path=path, key="pointcloud.colour")
+        raise InputError(
+            "the point cloud has no RGB colour (point format "
+            f'{h.point_format.id}); set pointcloud.colour = "intensity" or use a '
+            "coloured cloud",
+            path=path,
+            key="pointcloud.colour",
+        )
     src = crs.to_string() if crs is not None else cfg_crs
     if src is None:
-        raise InputError("the file carries no CRS; set pointcloud.crs (e.g. \"EPSG:2056\")",
-                         path=path, key="pointcloud.crs")
-    corners = np.array([[mins[0], mins[1], mins[2]], [maxs[0], maxs[1], maxs[2]],
-                        [mins[0], maxs[1], mins[2]], [maxs[0], mins[1], maxs[2]]])
+        raise InputError(
+            'the file carries no CRS; set pointcloud.crs (e.g. "EPSG:2056")',
+            path=path,
+            key="pointcloud.crs",
+        )
+    corners = np.array(
+        [
+            [mins[0], mins[1], mins[2]],
+            [maxs[0], maxs[1], maxs[2]],
+            [mins[0], maxs[1], mins[2]],
+            [maxs[0], mins[1], maxs[2]],
+        ]
+    )
     c = transform_xyz(corners, src, project_crs)
     return (c[:, 0].min(), c[:, 1].min(), c[:, 0].max(), c[:, 1].max()), n, src
 
@@ -79,19 +94,24 @@ def check_project(path) -> CheckReport:
         paths = list_images(im.dir, im.pattern)
         if not paths:
             raise InputError(f"no images match {im.pattern!r}", path=im.dir, key="images.pattern")
-        times = scan_times(paths, timestamp=im.timestamp, fmt=im.filename_time_format,
-                           timezone=im.timezone)
+        times = scan_times(
+            paths, timestamp=im.timestamp, fmt=im.filename_time_format, timezone=im.timezone
+        )
         bad = times[times["time"].isna()]
-        rep.ok(f"{len(paths)} images, {times['time'].min()} .. {times['time'].max()}"
-               + (f", {len(bad)} with unparseable times (skipped)" if len(bad) else ""))
+        rep.ok(
+            f"{len(paths)} images, {times['time'].min()} .. {times['time'].max()}"
+            + (f", {len(bad)} with unparseable times (skipped)" if len(bad) else "")
+        )
         sample = [paths[0], paths[len(paths) // 2], paths[-1]]
         sizes = set()
         for p in dict.fromkeys(sample):
             img = read_image(p, gray=True)
             sizes.add(img.shape[::-1])
         if len(sizes) > 1:
-            rep.fail(f"images of different sizes in {im.dir}: {sorted(sizes)}; expected one "
-                     "size for the whole series")
+            rep.fail(
+                f"images of different sizes in {im.dir}: {sorted(sizes)}; expected one "
+                "size for the whole series"
+            )
         else:
             rep.ok(f"images readable, size {next(iter(sizes))[0]}x{next(iter(sizes))[1]}")
     except TimelapseVelocityError as exc:
@@ -100,16 +120,20 @@ def check_project(path) -> CheckReport:
     w, h = next(iter(sizes))
     pc = project.pointcloud
     if project.image_plane:
-        rep.notice("no [pointcloud] (nor DEM): results will be in image coordinates only "
-                   "(pixel tracks, px/day); add a point cloud later to get metres, the tracks "
-                   "are reused")
+        rep.notice(
+            "no [pointcloud] (nor DEM): results will be in image coordinates only "
+            "(pixel tracks, px/day); add a point cloud later to get metres, the tracks "
+            "are reused"
+        )
     try:
         from .camera_config import approximate_camera, given_camera
 
         if project.camera.file is not None:
             cam, _ = given_camera(project, w, h)
-            rep.ok(f"known camera {project.camera.file.name} ({cam.width}x{cam.height} px, "
-                   f"focal {cam.focal_px:.1f} px): registration will be skipped")
+            rep.ok(
+                f"known camera {project.camera.file.name} ({cam.width}x{cam.height} px, "
+                f"focal {cam.focal_px:.1f} px): registration will be skipped"
+            )
         elif not project.image_plane:
             cam = approximate_camera(project, w, h)
         if pc.path is not None:
@@ -122,7 +146,9 @@ def check_project(path) -> CheckReport:
                 raise InputError(
                     f"the camera position ({E:.1f}, {N:.1f}) lies outside the point cloud "
                     f"extent E {xmin:.1f}..{xmax:.1f}, N {ymin:.1f}..{ymax:.1f} (+{margin:.0f} m)",
-                    path=project.path, key="camera.position")
+                    path=project.path,
+                    key="camera.position",
+                )
             rep.ok("camera position inside the point cloud extent")
     except TimelapseVelocityError as exc:
         rep.fail(str(exc))
@@ -130,23 +156,35 @@ def check_project(path) -> CheckReport:
         try:
             from .zones import read_zones
 
-            z = read_zones(project.zones.path, project_crs=project.project.crs,
-                           field=project.zones.field, layer=project.zones.layer)
+            z = read_zones(
+                project.zones.path,
+                project_crs=project.project.crs,
+                field=project.zones.field,
+                layer=project.zones.layer,
+            )
             vals = sorted(set(z[project.zones.field] if project.zones.field in z else z["zone"]))
             rep.ok(f"zones {project.zones.path.name}: {', '.join(map(str, vals))}")
             if "stable" not in vals:
-                rep.fail(f"{project.zones.path}: [zones.field] has no 'stable' polygon; the "
-                         "level of detection needs one")
+                rep.fail(
+                    f"{project.zones.path}: [zones.field] has no 'stable' polygon; the "
+                    "level of detection needs one"
+                )
         except TimelapseVelocityError as exc:
             rep.fail(str(exc))
     for src in project.validation.sources():
         try:
             from .validation import read_survey
 
-            s = read_survey(src.path, crs=src.crs, project_crs=project.project.crs,
-                            columns=src.columns or None, time_format=src.time_format,
-                            dayfirst=src.dayfirst, timezone=src.timezone or im.timezone,
-                            source=src.source)
+            s = read_survey(
+                src.path,
+                crs=src.crs,
+                project_crs=project.project.crs,
+                columns=src.columns or None,
+                time_format=src.time_format,
+                dayfirst=src.dayfirst,
+                timezone=src.timezone or im.timezone,
+                source=src.source,
+            )
             rep.ok(f"survey {src.path.name}: {s['point_id'].nunique()} points, {len(s)} epochs")
         except TimelapseVelocityError as exc:
             rep.fail(str(exc))
@@ -154,10 +192,16 @@ def check_project(path) -> CheckReport:
         try:
             from .reference_series import read_reference_series
 
-            r = read_reference_series(ref.path, columns=ref.columns or None,
-                                      time_format=ref.time_format, dayfirst=ref.dayfirst,
-                                      timezone=ref.timezone or im.timezone, units=ref.units,
-                                      name=ref.name, key=f"validation.reference[{i}]")
+            r = read_reference_series(
+                ref.path,
+                columns=ref.columns or None,
+                time_format=ref.time_format,
+                dayfirst=ref.dayfirst,
+                timezone=ref.timezone or im.timezone,
+                units=ref.units,
+                name=ref.name,
+                key=f"validation.reference[{i}]",
+            )
             rep.ok(f"reference series {ref.path.name}: {len(r)} intervals")
         except TimelapseVelocityError as exc:
             rep.fail(str(exc))

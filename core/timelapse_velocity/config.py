@@ -10,6 +10,7 @@ wrong types, values out of range or not among the choices, and missing files rai
 and what was expected. Relative paths are resolved against the folder of the project file.
 Downstream code receives the frozen dataclasses below, never raw dicts.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -120,8 +121,12 @@ class RegistrationSection:
         own = {f.name for f in dataclasses.fields(self)}
         return RegistrationOptions(
             distortion=CAMERA_DISTORTION[distortion],
-            **{f.name: getattr(self, f.name) for f in dataclasses.fields(RegistrationOptions)
-               if f.name in own})
+            **{
+                f.name: getattr(self, f.name)
+                for f in dataclasses.fields(RegistrationOptions)
+                if f.name in own
+            },
+        )
 
 
 @dataclass(frozen=True)
@@ -148,7 +153,7 @@ class ZonesSection:
 @dataclass(frozen=True)
 class SurveySource:
     path: Path = setting(required="expected the path of a survey file")
-    crs: str = setting(kind="crs", required="a CRS is required (e.g. \"EPSG:2056\")")
+    crs: str = setting(kind="crs", required='a CRS is required (e.g. "EPSG:2056")')
     columns: dict[str, str] = field(default_factory=dict)
     source: str | None = None  # default source label when the file has no source column
     time_format: str | None = None
@@ -193,8 +198,17 @@ class ValidationSection:
         """All survey files: the main one (if any) and the extra ones."""
         out = []
         if self.path is not None:
-            out.append(SurveySource(self.path, self.crs, dict(self.columns), self.source,
-                                    self.time_format, self.dayfirst, self.timezone))
+            out.append(
+                SurveySource(
+                    self.path,
+                    self.crs,
+                    dict(self.columns),
+                    self.source,
+                    self.time_format,
+                    self.dayfirst,
+                    self.timezone,
+                )
+            )
         return out + list(self.extra)
 
 
@@ -301,8 +315,10 @@ class _Reader:
         """name -> value of every field of the dataclass ``cls``: read from the table and
         validated against the field's declaration, or its default when the key is absent."""
         hints = typing.get_type_hints(cls)
-        return {f.name: self.field(f, _value_type(hints[f.name]), check_files)
-                for f in dataclasses.fields(cls)}
+        return {
+            f.name: self.field(f, _value_type(hints[f.name]), check_files)
+            for f in dataclasses.fields(cls)
+        }
 
     def field(self, f: dataclasses.Field, t, check_files: bool):
         """The value of field ``f`` (value type ``t``): type by the annotation, then the
@@ -362,8 +378,9 @@ class _Reader:
 
                 zoneinfo.ZoneInfo(v)
             except Exception:
-                return (f"unknown time zone {v!r}; expected an IANA name like "
-                        "\"Europe/Zurich\" or \"UTC\"")
+                return (
+                    f'unknown time zone {v!r}; expected an IANA name like "Europe/Zurich" or "UTC"'
+                )
         elif kind == "strptime" and "%" not in v:
             return f"expected a strptime format with % codes, got {v!r}"
         return None
@@ -381,8 +398,11 @@ class _Reader:
         return v
 
     def vector(self, key, v, n):
-        if (not isinstance(v, (list, tuple)) or len(v) != n
-                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+        if (
+            not isinstance(v, (list, tuple))
+            or len(v) != n
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+        ):
             raise self.err(key, f"expected a list of {n} numbers, got {v!r}")
         return tuple(float(x) for x in v)
 
@@ -399,8 +419,9 @@ class _Reader:
             ok = p.is_dir() if kind == "dir" else p.is_file()
             if not ok:
                 what = "folder" if kind == "dir" else "file"
-                raise MissingFileError(f"{what} not found: {p}", path=self.file,
-                                       key=f"{self.section}.{key}")
+                raise MissingFileError(
+                    f"{what} not found: {p}", path=self.file, key=f"{self.section}.{key}"
+                )
         return p
 
     def mapping(self, key, v):
@@ -423,7 +444,7 @@ class _Reader:
                 return dt.time.fromisoformat(v.strip())
             except ValueError:
                 pass
-        raise self.err(key, f"expected a time of day like \"12:00\", got {v!r}")
+        raise self.err(key, f'expected a time of day like "12:00", got {v!r}')
 
     def datetime(self, key, v, *, end=False):
         if isinstance(v, dt.datetime):
@@ -465,7 +486,7 @@ _PERIOD_UNITS = {"s": "seconds", "m": "minutes", "h": "hours", "D": "days", "W":
 
 
 def parse_period(text: str) -> dt.timedelta:
-    """"7D" -> 7 days; units s, m (minutes), h, D, W."""
+    """ "7D" -> 7 days; units s, m (minutes), h, D, W."""
     m = _PERIOD.match(text or "")
     if not m:
         raise ValueError(f"expected a period like '7D', '12h', '1W', got {text!r}")
@@ -493,18 +514,27 @@ def _check_camera(r, s, data):
     # registration needs a starting camera
     pose_needed = bool(pc.get("path") or pc.get("dem")) and s.file is None
     if pose_needed and not r.has("position"):
-        raise r.err("position", "the approximate camera position [E, N, H] is required "
-                    "(or a known camera: file = \"camera.json\")")
-    if pose_needed and s.focal_px is None and (s.focal_length_mm is None
-                                               or s.pixel_size_um is None):
+        raise r.err(
+            "position",
+            "the approximate camera position [E, N, H] is required "
+            '(or a known camera: file = "camera.json")',
+        )
+    if (
+        pose_needed
+        and s.focal_px is None
+        and (s.focal_length_mm is None or s.pixel_size_um is None)
+    ):
         raise r.err("focal_length_mm", "give focal_px, or focal_length_mm and pixel_size_um")
     return s
 
 
 def _check_pointcloud(r, s, data):
     if "pointcloud" in data and s.path is None and s.dem is None:
-        raise r.err("path", "give a LAS/LAZ point cloud (path) or a DEM (dem) + orthophoto; "
-                    "leave out [pointcloud] for results in image coordinates only")
+        raise r.err(
+            "path",
+            "give a LAS/LAZ point cloud (path) or a DEM (dem) + orthophoto; "
+            "leave out [pointcloud] for results in image coordinates only",
+        )
     if s.dem is not None and s.orthophoto is None:
         raise r.err("orthophoto", "a DEM needs an orthophoto GeoTIFF for the colours")
     return s
@@ -512,8 +542,11 @@ def _check_pointcloud(r, s, data):
 
 def _check_registration(r, s, data):
     if s.per_frame:
-        raise r.err("per_frame", "per-frame registration is not available in this version; "
-                    "use the homography stabilisation (per_frame = false)")
+        raise r.err(
+            "per_frame",
+            "per-frame registration is not available in this version; "
+            "use the homography stabilisation (per_frame = false)",
+        )
     return s
 
 
@@ -523,20 +556,21 @@ def _check_tracking(r, s, data):
     if s.batch_overlap >= s.batch_frames:
         raise r.err("batch_overlap", "must be smaller than tracking.batch_frames")
     if s.method == "pips2" and s.checkpoint is None:
-        raise r.err("checkpoint", "method \"pips2\" needs the PIPs++ checkpoint (model-*.pth)")
+        raise r.err("checkpoint", 'method "pips2" needs the PIPs++ checkpoint (model-*.pth)')
     return s
 
 
 def _check_validation(r, s, data):
     if s.path is not None and s.crs is None:
-        raise r.err("crs", "the survey file's CRS is required (e.g. \"EPSG:21781\" for LV03)")
+        raise r.err("crs", 'the survey file\'s CRS is required (e.g. "EPSG:21781" for LV03)')
     return s
 
 
 def _check_compute(r, s, data):
     if s.scheduler and "://" not in s.scheduler:
-        raise r.err("scheduler", "expected a dask.distributed scheduler address such as "
-                    "\"tcp://host:8786\"")
+        raise r.err(
+            "scheduler", 'expected a dask.distributed scheduler address such as "tcp://host:8786"'
+        )
     return s
 
 

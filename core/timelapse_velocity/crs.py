@@ -5,6 +5,7 @@ axis order says. LV03 (EPSG:21781) -> LV95 (EPSG:2056) uses the CHENyx06 NTv2 gr
 can be found (Debian's ``proj-data`` ships it as ``CHENYX06a.gsb``; PROJ looks for
 ``CHENyx06a.gsb``), and otherwise falls back to the ~1 m Helmert path with a warning.
 """
+
 from __future__ import annotations
 
 import logging
@@ -94,13 +95,15 @@ def get_crs(text, *, path=None, key: str | None = None):
     from pyproj.exceptions import CRSError as PyprojCRSError
 
     if text is None or (isinstance(text, str) and not text.strip()):
-        raise CRSError("a CRS is required (e.g. \"EPSG:2056\"); none was given",
-                       path=path, key=key)
+        raise CRSError('a CRS is required (e.g. "EPSG:2056"); none was given', path=path, key=key)
     try:
         return CRS.from_user_input(text)
     except PyprojCRSError as exc:
-        raise CRSError(f"unknown CRS {str(text)[:80]!r}: expected e.g. \"EPSG:2056\" "
-                       f"or \"EPSG:21781\" ({exc})", path=path, key=key) from None
+        raise CRSError(
+            f'unknown CRS {str(text)[:80]!r}: expected e.g. "EPSG:2056" or "EPSG:21781" ({exc})',
+            path=path,
+            key=key,
+        ) from None
 
 
 @dataclass(frozen=True)
@@ -126,11 +129,17 @@ def _grid_names(tr) -> list[str]:
 #: none): its ballpark offset is 0.1-0.93 m off the grid result over Switzerland.
 FALLBACK_ACCURACY_M = 1.0
 
+
 def _is_swiss_pair(s, d) -> bool:
     def codes(c):
         return {c.to_epsg()} | {x.to_epsg() for x in (c.sub_crs_list or [])}
-    return bool(codes(s) & {21781, 4149}) and bool(codes(d) & {2056, 4150}) or \
-        bool(codes(d) & {21781, 4149}) and bool(codes(s) & {2056, 4150})
+
+    return (
+        bool(codes(s) & {21781, 4149})
+        and bool(codes(d) & {2056, 4150})
+        or bool(codes(d) & {21781, 4149})
+        and bool(codes(s) & {2056, 4150})
+    )
 
 
 @lru_cache(maxsize=64)
@@ -163,16 +172,22 @@ def transformer(src: str, dst: str) -> TransformInfo:
         acc_b = best.accuracy if best.accuracy is not None else -1
         if acc_u >= 0 and (acc_b < 0 or acc_u < acc_b):
             fallback = True
-            acc_text = (f"{acc_b} m" if acc_b >= 0 else
-                        f"about {FALLBACK_ACCURACY_M:g} m (CH1903 -> CH1903+ ballpark offset; "
-                        "0.1-0.93 m off the grid across Switzerland)"
-                        if _is_swiss_pair(s, d) else "unknown accuracy")
+            acc_text = (
+                f"{acc_b} m"
+                if acc_b >= 0
+                else f"about {FALLBACK_ACCURACY_M:g} m (CH1903 -> CH1903+ ballpark offset; "
+                "0.1-0.93 m off the grid across Switzerland)"
+                if _is_swiss_pair(s, d)
+                else "unknown accuracy"
+            )
             warnings.warn(
                 f"transformation {s.to_string()} -> {d.to_string()} runs without its grid "
                 f"({first_unavail.name}); using '{best.description}' with {acc_text} "
                 f"instead of {acc_u} m. Install "
                 "Debian's proj-data (CHENYX06a.gsb) or set TLV_GRID_DIR.",
-                GridFallbackWarning, stacklevel=2)
+                GridFallbackWarning,
+                stacklevel=2,
+            )
     grids = _grid_names(best)
     acc = best.accuracy if best.accuracy is not None else -1.0
     return TransformInfo(best, best.description, float(acc), bool(grids), fallback)
@@ -196,7 +211,7 @@ HEIGHT_SYSTEMS = {
     "EPSG:5728": "LN02 levelling heights (Swiss, 'Landesnivellement 1902'), the default with LV95",
     "EPSG:5729": "LHN95 orthometric heights (Swiss national height network 1995)",
     "ellipsoidal": "ellipsoidal heights on the CRS ellipsoid (Bessel 1841 for CH1903/CH1903+, "
-                   "GRS80 for ETRS89/WGS84 GNSS); differ from LN02 by ~50 m in the Alps",
+    "GRS80 for ETRS89/WGS84 GNSS); differ from LN02 by ~50 m in the Alps",
 }
 
 
@@ -239,8 +254,9 @@ def hidden_swiss_grids():
 
     keep = [d for d in old_dirs.split(os.pathsep) if d and not has_grid(d)]
     if not keep:
-        raise RuntimeError(f"cannot hide the Swiss grids: every PROJ data folder holds them "
-                           f"({old_dirs})")
+        raise RuntimeError(
+            f"cannot hide the Swiss grids: every PROJ data folder holds them ({old_dirs})"
+        )
     pyproj.datadir.set_data_dir(os.pathsep.join(keep))
     _state.update(grid_dir=None, checked=True)
     _clear_caches()
@@ -272,9 +288,18 @@ def describe_transforms(src_list, dst: str) -> list[dict]:
         seen.add(str(src))
         s = get_crs(src)
         if s.equals(dst_crs):
-            out.append({"src": str(src), "dst": str(dst), "description": "identity (same CRS)",
-                        "accuracy_m": 0.0, "used_grid": False, "grids": [], "fallback": False,
-                        "operation": "identity"})
+            out.append(
+                {
+                    "src": str(src),
+                    "dst": str(dst),
+                    "description": "identity (same CRS)",
+                    "accuracy_m": 0.0,
+                    "used_grid": False,
+                    "grids": [],
+                    "fallback": False,
+                    "operation": "identity",
+                }
+            )
             continue
         info = transformer(str(src), str(dst))
         grids = _grid_names(info.transformer)
@@ -282,7 +307,16 @@ def describe_transforms(src_list, dst: str) -> list[dict]:
         acc = info.accuracy_m
         if info.fallback and acc < 0 and _is_swiss_pair(s, dst_crs):
             acc = FALLBACK_ACCURACY_M
-        out.append({"src": str(src), "dst": str(dst), "description": info.description,
-                    "accuracy_m": acc, "used_grid": info.used_grid,
-                    "grids": grids, "fallback": info.fallback, "operation": op})
+        out.append(
+            {
+                "src": str(src),
+                "dst": str(dst),
+                "description": info.description,
+                "accuracy_m": acc,
+                "used_grid": info.used_grid,
+                "grids": grids,
+                "fallback": info.fallback,
+                "operation": op,
+            }
+        )
     return out

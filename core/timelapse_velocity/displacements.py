@@ -6,6 +6,7 @@ Input ``tracks3d``: one row per track per frame of its batch (columns in
 one row per track per interval, displacements in metres, velocities in m/day (86 400 s),
 angles in degrees.
 """
+
 from __future__ import annotations
 
 import logging
@@ -26,8 +27,10 @@ COLUMN_MEANING = {
     "track_id": "the point's id, the same in every frame",
     "frame": "integer frame number, increasing in time",
     "time": "timezone-aware datetime of the frame",
-    "E": "easting (m, project CRS)", "N": "northing (m, project CRS)",
-    "H": "height (m)", "valid": "bool, the position is usable",
+    "E": "easting (m, project CRS)",
+    "N": "northing (m, project CRS)",
+    "H": "height (m)",
+    "valid": "bool, the position is usable",
 }
 
 
@@ -35,18 +38,30 @@ def check_track_columns(tracks3d: pd.DataFrame) -> None:
     missing = [c for c in REQUIRED_COLUMNS if c not in tracks3d.columns]
     if missing:
         what = "; ".join(f"{c!r}: {COLUMN_MEANING[c]}" for c in missing)
-        raise InputError(f"tracks3d lacks column(s) {missing} ({what}); expected columns "
-                         f"{list(REQUIRED_COLUMNS)}", key="tracks3d")
+        raise InputError(
+            f"tracks3d lacks column(s) {missing} ({what}); expected columns "
+            f"{list(REQUIRED_COLUMNS)}",
+            key="tracks3d",
+        )
     for c in ("E", "N", "H"):
         if not pd.api.types.is_numeric_dtype(tracks3d[c]):
-            raise InputError(f"tracks3d column {c!r} must be numeric ({COLUMN_MEANING[c]}), "
-                             f"got {tracks3d[c].dtype}", key=f"tracks3d.{c}")
+            raise InputError(
+                f"tracks3d column {c!r} must be numeric ({COLUMN_MEANING[c]}), "
+                f"got {tracks3d[c].dtype}",
+                key=f"tracks3d.{c}",
+            )
     if not pd.api.types.is_integer_dtype(tracks3d["frame"]):
-        raise InputError(f"tracks3d column 'frame' must be integers ({COLUMN_MEANING['frame']}),"
-                         f" got {tracks3d['frame'].dtype}", key="tracks3d.frame")
+        raise InputError(
+            f"tracks3d column 'frame' must be integers ({COLUMN_MEANING['frame']}),"
+            f" got {tracks3d['frame'].dtype}",
+            key="tracks3d.frame",
+        )
     if not pd.api.types.is_bool_dtype(tracks3d["valid"]):
-        raise InputError(f"tracks3d column 'valid' must be bool ({COLUMN_MEANING['valid']}), "
-                         f"got {tracks3d['valid'].dtype}", key="tracks3d.valid")
+        raise InputError(
+            f"tracks3d column 'valid' must be bool ({COLUMN_MEANING['valid']}), "
+            f"got {tracks3d['valid'].dtype}",
+            key="tracks3d.valid",
+        )
 
 
 def displacement_intervals(tracks3d: pd.DataFrame, *, min_dt_days: float = 0.0) -> pd.DataFrame:
@@ -61,18 +76,24 @@ def displacement_intervals(tracks3d: pd.DataFrame, *, min_dt_days: float = 0.0) 
     check_track_columns(tracks3d)
     t = tracks3d.sort_values(["track_id", "frame"], kind="stable").reset_index(drop=True)
     if not isinstance(t["time"].dtype, pd.DatetimeTZDtype):
-        raise InputError(f"tracks3d column 'time' must be timezone-aware datetimes, got "
-                         f"{t['time'].dtype}", key="tracks3d.time")
+        raise InputError(
+            f"tracks3d column 'time' must be timezone-aware datetimes, got {t['time'].dtype}",
+            key="tracks3d.time",
+        )
     nxt = t.groupby("track_id", sort=False).shift(-1)
-    ok = (t["valid"].astype(bool) & nxt["valid"].fillna(False).astype(bool)
-          & np.isfinite(t["E"]) & np.isfinite(nxt["E"].astype(float)))
+    ok = (
+        t["valid"].astype(bool)
+        & nxt["valid"].fillna(False).astype(bool)
+        & np.isfinite(t["E"])
+        & np.isfinite(nxt["E"].astype(float))
+    )
     a, b = t[ok], nxt[ok]
     dt = (b["time"] - a["time"]).dt.total_seconds().to_numpy() / SECONDS_PER_DAY
     dx = b["E"].to_numpy(float) - a["E"].to_numpy(float)
     dy = b["N"].to_numpy(float) - a["N"].to_numpy(float)
     dz = b["H"].to_numpy(float) - a["H"].to_numpy(float)
     dh = np.hypot(dx, dy)
-    d3 = np.sqrt(dh ** 2 + dz ** 2)
+    d3 = np.sqrt(dh**2 + dz**2)
 
     def col(name, default):
         return a[name].to_numpy() if name in a.columns else np.full(len(a), default)
@@ -80,27 +101,37 @@ def displacement_intervals(tracks3d: pd.DataFrame, *, min_dt_days: float = 0.0) 
     s0 = col("sigma_m", np.nan).astype(float)
     s1 = b["sigma_m"].to_numpy(float) if "sigma_m" in b.columns else np.full(len(a), np.nan)
     with np.errstate(divide="ignore", invalid="ignore"):
-        out = pd.DataFrame({
-            "track_id": a["track_id"].to_numpy(),
-            "batch": col("batch", 0),
-            "kind": col("kind", "grid"),
-            "name": col("name", ""),
-            "t_start": a["time"].to_numpy(),
-            "t_end": b["time"].to_numpy(),
-            "dt_days": dt,
-            "E": a["E"].to_numpy(float), "N": a["N"].to_numpy(float),
-            "H": a["H"].to_numpy(float),
-            "dx_m": dx, "dy_m": dy, "dz_m": dz, "d3d_m": d3,
-            "v3d_m_per_day": d3 / dt, "vh_m_per_day": dh / dt, "vz_m_per_day": dz / dt,
-            "azimuth_deg": np.mod(np.degrees(np.arctan2(dx, dy)), 360.0),
-            "plunge_deg": np.degrees(np.arctan2(-dz, dh)),
-            "sigma_m": np.sqrt(s0 ** 2 + s1 ** 2),
-            "range_m": col("range_m", np.nan).astype(float),
-            "x_px": col("x", np.nan).astype(float), "y_px": col("y", np.nan).astype(float),
-        })
+        out = pd.DataFrame(
+            {
+                "track_id": a["track_id"].to_numpy(),
+                "batch": col("batch", 0),
+                "kind": col("kind", "grid"),
+                "name": col("name", ""),
+                "t_start": a["time"].to_numpy(),
+                "t_end": b["time"].to_numpy(),
+                "dt_days": dt,
+                "E": a["E"].to_numpy(float),
+                "N": a["N"].to_numpy(float),
+                "H": a["H"].to_numpy(float),
+                "dx_m": dx,
+                "dy_m": dy,
+                "dz_m": dz,
+                "d3d_m": d3,
+                "v3d_m_per_day": d3 / dt,
+                "vh_m_per_day": dh / dt,
+                "vz_m_per_day": dz / dt,
+                "azimuth_deg": np.mod(np.degrees(np.arctan2(dx, dy)), 360.0),
+                "plunge_deg": np.degrees(np.arctan2(-dz, dh)),
+                "sigma_m": np.sqrt(s0**2 + s1**2),
+                "range_m": col("range_m", np.nan).astype(float),
+                "x_px": col("x", np.nan).astype(float),
+                "y_px": col("y", np.nan).astype(float),
+            }
+        )
     out["t_start"] = out["t_start"].dt.tz_convert(t["time"].dt.tz) if len(out) else a["time"]
-    out["t_end"] = pd.to_datetime(out["t_end"]).dt.tz_convert(t["time"].dt.tz) \
-        if len(out) else b["time"]
+    out["t_end"] = (
+        pd.to_datetime(out["t_end"]).dt.tz_convert(t["time"].dt.tz) if len(out) else b["time"]
+    )
     keep = out["dt_days"] >= min_dt_days
     if (~keep).any():
         log.warning("%d intervals shorter than %.2f days dropped", int((~keep).sum()), min_dt_days)

@@ -4,6 +4,7 @@ Every subclass also inherits a builtin so callers may catch either
 (``except InputError`` or ``except ValueError``). Messages name the file, the
 field (key) and what was expected.
 """
+
 from __future__ import annotations
 
 

@@ -16,12 +16,14 @@ results come back in task order, so a stage's output is identical to a serial ru
   the cluster. The workers need the same ``timelapse_velocity`` version installed and must
   be able to read the image files under the same paths (shared file system).
 """
+
 from __future__ import annotations
 
 import logging
 import multiprocessing
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 from .errors import DependencyError, InputError
 
@@ -31,8 +33,15 @@ log = logging.getLogger(__name__)
 Progress = Callable[[int, int], Any]
 
 
-def map_batches(fn: Callable[[Any], Any], tasks: Iterable[Any], *, scheduler: str | None = None,
-                workers: int = 1, threads: int = 1, progress: Progress | None = None) -> list:
+def map_batches(
+    fn: Callable[[Any], Any],
+    tasks: Iterable[Any],
+    *,
+    scheduler: str | None = None,
+    workers: int = 1,
+    threads: int = 1,
+    progress: Progress | None = None,
+) -> list:
     """``[fn(t) for t in tasks]`` run serially (``threads`` tasks at once in this process),
     on ``workers`` local processes or on the Dask cluster at ``scheduler``; results in task
     order. The first task error is re-raised."""
@@ -88,8 +97,9 @@ def _map_processes(fn, tasks: Sequence, workers: int, progress: Progress | None)
     if exe:
         ctx.set_executable(exe)
     threads = auto_threads(workers)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_share_cores,
-                             initargs=(threads,)) as pool:
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=ctx, initializer=_share_cores, initargs=(threads,)
+    ) as pool:
         return _gather(pool, fn, tasks, progress)
 
 
@@ -141,13 +151,16 @@ def tune_allocator(threshold: int = 1 << 30) -> bool:
     import sys
 
     if not sys.platform.startswith("linux") or any(
-            v in os.environ for v in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")):
+        v in os.environ for v in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
+    ):
         return False
     try:
         libc = ctypes.CDLL("libc.so.6")
-        return bool(libc.mallopt(_M_MMAP_THRESHOLD, int(threshold))
-                    and libc.mallopt(_M_TRIM_THRESHOLD, int(threshold)))
-    except (OSError, AttributeError):      # not glibc (musl, ...)
+        return bool(
+            libc.mallopt(_M_MMAP_THRESHOLD, int(threshold))
+            and libc.mallopt(_M_TRIM_THRESHOLD, int(threshold))
+        )
+    except (OSError, AttributeError):  # not glibc (musl, ...)
         return False
 
 
@@ -159,9 +172,11 @@ def _python_executable() -> str | None:
 
     if "python" in os.path.basename(sys.executable).lower():
         return None
-    for cand in (getattr(sys, "_base_executable", ""),
-                 os.path.join(sys.exec_prefix, "bin", "python3"),
-                 os.path.join(sys.exec_prefix, "python.exe")):
+    for cand in (
+        getattr(sys, "_base_executable", ""),
+        os.path.join(sys.exec_prefix, "bin", "python3"),
+        os.path.join(sys.exec_prefix, "python.exe"),
+    ):
         if cand and "python" in os.path.basename(cand).lower() and os.path.isfile(cand):
             return cand
     return None
@@ -173,16 +188,19 @@ def dask_client(scheduler):
     try:
         from distributed import Client
     except ImportError as exc:  # pragma: no cover - dask is a declared dependency
-        raise DependencyError("Dask execution needs dask.distributed: "
-                              "pip install 'dask[distributed]'") from exc
+        raise DependencyError(
+            "Dask execution needs dask.distributed: pip install 'dask[distributed]'"
+        ) from exc
     if isinstance(scheduler, Client):
         return scheduler, False
     try:
         return Client(scheduler, timeout="20s", set_as_default=False), True
     except (OSError, TimeoutError) as exc:
-        raise InputError(f"cannot connect to the Dask scheduler {scheduler!r}: {exc}; expected "
-                         "the address of a running dask scheduler (tcp://host:8786)",
-                         key="compute.scheduler") from exc
+        raise InputError(
+            f"cannot connect to the Dask scheduler {scheduler!r}: {exc}; expected "
+            "the address of a running dask scheduler (tcp://host:8786)",
+            key="compute.scheduler",
+        ) from exc
 
 
 def _map_dask(fn, tasks: Sequence, scheduler, progress: Progress | None) -> list:
@@ -191,8 +209,12 @@ def _map_dask(fn, tasks: Sequence, scheduler, progress: Progress | None) -> list
     client, own = dask_client(scheduler)
     try:
         n_workers = len(client.scheduler_info().get("workers", {}))
-        log.info("running %d tasks on the Dask cluster %s (%d workers)", len(tasks),
-                 getattr(client.scheduler, "address", scheduler), n_workers)
+        log.info(
+            "running %d tasks on the Dask cluster %s (%d workers)",
+            len(tasks),
+            getattr(client.scheduler, "address", scheduler),
+            n_workers,
+        )
         futures = [client.submit(fn, t, pure=False) for t in tasks]
         index = {f.key: i for i, f in enumerate(futures)}
         results: list = [None] * len(tasks)

@@ -13,13 +13,13 @@ too (``ahead=1``: frame t+1's is prepared while frame t is tracked).
 
 Frames are only read by the trackers: one array may be handed to several batches.
 """
+
 from __future__ import annotations
 
 import os
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -39,8 +39,15 @@ class ReadAhead:
     highest one made so far. Without ``background`` items are made when asked for. Safe to
     read from several threads (an item being made is waited for, not made twice)."""
 
-    def __init__(self, produce: Callable[[int], object], n: int, *, ahead: int | None = 1,
-                 background: bool = True, name: str = "read-ahead"):
+    def __init__(
+        self,
+        produce: Callable[[int], object],
+        n: int,
+        *,
+        ahead: int | None = 1,
+        background: bool = True,
+        name: str = "read-ahead",
+    ):
         self.produce, self.n, self.ahead = produce, n, ahead
         self.ready: dict[int, object] = {}
         self.pending: dict = {}
@@ -111,7 +118,7 @@ class BoundaryFrames:
         the batch that shares it."""
         try:
             key = self._key(path)
-        except OSError:                       # read_image names the file and the problem
+        except OSError:  # read_image names the file and the problem
             return frame_files.read_image(path, gray=True)
         with self._lock:
             img = self._frames.pop(key, None)
@@ -134,11 +141,11 @@ def gray_frame(image: np.ndarray) -> np.ndarray:
     converted as OpenCV does, other dtypes clipped to 0..255)."""
     image = np.asarray(image)
     if image.ndim == 3:
-        image = cv2.cvtColor(np.clip(image[..., :3], 0, 255).astype(np.uint8),
-                             cv2.COLOR_RGB2GRAY)
+        image = cv2.cvtColor(np.clip(image[..., :3], 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
     if image.ndim != 2:
-        raise InputError(f"expected an image (H, W) or (H, W, 3), got shape {image.shape}",
-                         key="images")
+        raise InputError(
+            f"expected an image (H, W) or (H, W, 3), got shape {image.shape}", key="images"
+        )
     return image if image.dtype == np.uint8 else np.clip(image, 0, 255).astype(np.uint8)
 
 
@@ -175,4 +182,3 @@ class FrameSource(Sequence):
     def close(self) -> None:
         """Stop decoding what nobody asked for yet and free the thread."""
         self._frames.close()
-

@@ -4,6 +4,7 @@ Scanning never decodes images: file names are listed with ``os.scandir`` and tim
 from the names (or from the EXIF header only). Naive times are local times in
 ``images.timezone``; the result carries timezone-aware timestamps.
 """
+
 from __future__ import annotations
 
 import datetime as dt
@@ -24,9 +25,24 @@ TIMESTAMP_SOURCES = ("filename", "exif")
 
 log = logging.getLogger(__name__)
 
-FRAME_COLUMNS = ["frame", "path", "stem", "time", "selected", "ok", "reason", "width",
-                 "height", "brightness", "contrast", "sharpness", "overexposed", "dark",
-                 "fog", "blurred"]
+FRAME_COLUMNS = [
+    "frame",
+    "path",
+    "stem",
+    "time",
+    "selected",
+    "ok",
+    "reason",
+    "width",
+    "height",
+    "brightness",
+    "contrast",
+    "sharpness",
+    "overexposed",
+    "dark",
+    "fog",
+    "blurred",
+]
 
 
 def list_images(folder: Path, pattern: str) -> list[Path]:
@@ -83,17 +99,23 @@ def localize(naive: dt.datetime, tz: zoneinfo.ZoneInfo) -> tuple[pd.Timestamp, s
     aware = naive.replace(tzinfo=tz)
     note = ""
     # round trip through UTC detects non-existent local times (spring-forward gap)
-    back = aware.astimezone(dt.timezone.utc).astimezone(tz).replace(tzinfo=None)
+    back = aware.astimezone(dt.UTC).astimezone(tz).replace(tzinfo=None)
     if back != naive:
         note = "non-existent local time (DST gap), shifted"
-        aware = aware.astimezone(dt.timezone.utc).astimezone(tz)
+        aware = aware.astimezone(dt.UTC).astimezone(tz)
     elif naive.replace(tzinfo=tz, fold=1).utcoffset() != aware.utcoffset():
         note = "ambiguous local time (DST end), first occurrence used"
     return pd.Timestamp(aware), note
 
 
-def scan_times(paths: list[Path], *, timestamp: str, fmt: str, timezone: str,
-               source_key: str = "images.filename_time_format") -> pd.DataFrame:
+def scan_times(
+    paths: list[Path],
+    *,
+    timestamp: str,
+    fmt: str,
+    timezone: str,
+    source_key: str = "images.filename_time_format",
+) -> pd.DataFrame:
     """Parse the time of every file -> DataFrame[path, stem, time, reason].
 
     Unparseable names raise InputError when *no* file parses (the format is wrong), else the
@@ -103,8 +125,11 @@ def scan_times(paths: list[Path], *, timestamp: str, fmt: str, timezone: str,
     strs = [os.fspath(p) for p in paths]
     stems = [os.path.splitext(os.path.basename(x))[0] for x in strs]
     fast = _scan_filename_fast(stems, fmt, timezone) if timestamp != "exif" else None
-    times = fast if fast is not None else pd.Series(pd.NaT, index=range(len(strs)),
-                                                   dtype=f"datetime64[us, {timezone}]")
+    times = (
+        fast
+        if fast is not None
+        else pd.Series(pd.NaT, index=range(len(strs)), dtype=f"datetime64[us, {timezone}]")
+    )
     reasons = [""] * len(strs)
     first_error = None
     todo = range(len(strs)) if fast is None else np.flatnonzero(fast.isna().to_numpy())
@@ -120,11 +145,17 @@ def scan_times(paths: list[Path], *, timestamp: str, fmt: str, timezone: str,
     df = pd.DataFrame({"path": strs, "stem": stems, "time": times.to_numpy(), "reason": reasons})
     if len(df) and df["time"].isna().all():
         p, exc = first_error
-        what = ("EXIF time" if timestamp == "exif"
-                else f"time from file name {p.stem!r} with format {fmt!r}")
-        raise InputError(f"cannot read the {what}: {exc}. Expected names like "
-                         f"{dt.datetime(2022, 6, 6, 17, 5, 2).strftime(fmt)}",
-                         path=p, key="images.timestamp" if timestamp == "exif" else source_key)
+        what = (
+            "EXIF time"
+            if timestamp == "exif"
+            else f"time from file name {p.stem!r} with format {fmt!r}"
+        )
+        raise InputError(
+            f"cannot read the {what}: {exc}. Expected names like "
+            f"{dt.datetime(2022, 6, 6, 17, 5, 2).strftime(fmt)}",
+            path=p,
+            key="images.timestamp" if timestamp == "exif" else source_key,
+        )
     df["time"] = pd.to_datetime(df["time"], utc=True).dt.tz_convert(timezone)
     return df
 
@@ -161,8 +192,14 @@ def _scan_filename_fast(stems: list[str], fmt: str, timezone: str) -> pd.Series 
     return pd.Series(aware, dtype=f"datetime64[us, {timezone}]")
 
 
-def select_schedule(times: pd.Series, *, every: dt.timedelta | None,
-                    time_of_day: dt.time | None, start=None, end=None) -> np.ndarray:
+def select_schedule(
+    times: pd.Series,
+    *,
+    every: dt.timedelta | None,
+    time_of_day: dt.time | None,
+    start=None,
+    end=None,
+) -> np.ndarray:
     """Boolean selection over ``times`` (tz-aware): within [start, end], then one frame per
     ``every`` period, the one closest to ``time_of_day`` (or the first in the period)."""
     t = pd.to_datetime(times)
@@ -256,13 +293,19 @@ def discover_frames(images, *, progress=None) -> pd.DataFrame:
     """
     paths = list_images(images.dir, images.pattern)
     if not paths:
-        raise InputError(f"no images match {images.pattern!r}", path=images.dir,
-                         key="images.pattern")
-    df = scan_times(paths, timestamp=images.timestamp, fmt=images.filename_time_format,
-                    timezone=images.timezone)
-    df["selected"] = select_schedule(df["time"], every=images.every,
-                                     time_of_day=images.time_of_day,
-                                     start=images.start, end=images.end)
+        raise InputError(
+            f"no images match {images.pattern!r}", path=images.dir, key="images.pattern"
+        )
+    df = scan_times(
+        paths, timestamp=images.timestamp, fmt=images.filename_time_format, timezone=images.timezone
+    )
+    df["selected"] = select_schedule(
+        df["time"],
+        every=images.every,
+        time_of_day=images.time_of_day,
+        start=images.start,
+        end=images.end,
+    )
     df["ok"] = df["time"].notna()
     dup = df["time"].duplicated(keep="first") & df["time"].notna()
     df.loc[dup, "ok"] = False
@@ -289,8 +332,9 @@ def discover_frames(images, *, progress=None) -> pd.DataFrame:
             ref_size = (w, h)
         elif (w, h) != ref_size:
             df.at[i, "ok"] = False
-            df.at[i, "reason"] = (f"image size {w}x{h} differs from the series "
-                                  f"({ref_size[0]}x{ref_size[1]})")
+            df.at[i, "reason"] = (
+                f"image size {w}x{h} differs from the series ({ref_size[0]}x{ref_size[1]})"
+            )
             log.warning("skipping frame %s: %s", path, df.at[i, "reason"])
             continue
         for k, v in frame_quality(gray).items():
@@ -300,9 +344,16 @@ def discover_frames(images, *, progress=None) -> pd.DataFrame:
     _flag_quality(df)
     usable = df["selected"] & df["ok"]
     if not usable.any():
-        raise InputError("no usable frame: every selected image was skipped "
-                         f"({df.loc[df['selected'], 'reason'].iloc[0] if df['selected'].any() else 'none selected by start/end/every'})",
-                         path=images.dir, key="images")
+        why = (
+            df.loc[df["selected"], "reason"].iloc[0]
+            if df["selected"].any()
+            else "none selected by start/end/every"
+        )
+        raise InputError(
+            f"no usable frame: every selected image was skipped ({why})",
+            path=images.dir,
+            key="images",
+        )
     df["frame"] = -1
     df.loc[usable, "frame"] = np.arange(int(usable.sum()))
     df["reason"] = df["reason"].fillna("")

@@ -1,5 +1,6 @@
 """Ground control points (``registration.gcps``): image pixels with known coordinates,
 used to seed the registration with a resected camera."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,8 +17,11 @@ def read_gcps(path, *, crs: str | None, project_crs: str) -> tuple[np.ndarray, n
     need = ["x_px", "y_px", "E", "N", "H"]
     missing = [c for c in need if c not in g.columns]
     if missing:
-        raise InputError(f"missing columns {missing}; expected id, x_px, y_px, E, N, H",
-                         path=path, key="registration.gcps")
+        raise InputError(
+            f"missing columns {missing}; expected id, x_px, y_px, E, N, H",
+            path=path,
+            key="registration.gcps",
+        )
     xyz = g[["E", "N", "H"]].to_numpy(float)
     if crs and crs != project_crs:
         from .crs import transform_xyz

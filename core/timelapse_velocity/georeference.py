@@ -25,6 +25,7 @@ point; for an interpolation: how far the surface support lies from the pixel). R
 ``rmse_px`` pixels at range ``r`` displaces the point laterally by ``rmse_px * r / f``
 (``f`` = focal length in px), i.e. ``sigma_m = rmse_px * range_m / focal_px``.
 """
+
 from __future__ import annotations
 
 import os
@@ -83,11 +84,18 @@ def _interpolate(camera: Camera, maps, shape, x, y, same_surface_rel, max_suppor
     maps: from :func:`_view_maps`. x, y: (M,) finite query pixels. Returns (points (M, 3),
     support distance px (M,), ok (M,) bool)."""
     H, W = shape
-    return _interpolate_kernel(maps, H, W, np.ascontiguousarray(x, np.float64),
-                               np.ascontiguousarray(y, np.float64), float(camera.focal_px),
-                               np.ascontiguousarray(camera.R, np.float64),
-                               np.ascontiguousarray(camera.C, np.float64),
-                               float(same_surface_rel), float(max_support_px) ** 2)
+    return _interpolate_kernel(
+        maps,
+        H,
+        W,
+        np.ascontiguousarray(x, np.float64),
+        np.ascontiguousarray(y, np.float64),
+        float(camera.focal_px),
+        np.ascontiguousarray(camera.R, np.float64),
+        np.ascontiguousarray(camera.C, np.float64),
+        float(same_surface_rel),
+        float(max_support_px) ** 2,
+    )
 
 
 def _undistort(camera: Camera, px: np.ndarray, iterations: int = 12) -> np.ndarray:
@@ -131,18 +139,31 @@ def _near_valid(rendering, valid_map: np.ndarray, radius: int) -> np.ndarray:
     return near
 
 
-def _nearest(xyz_map: np.ndarray, valid_map: np.ndarray, x: np.ndarray, y: np.ndarray,
-             radius: int) -> np.ndarray:
+def _nearest(
+    xyz_map: np.ndarray, valid_map: np.ndarray, x: np.ndarray, y: np.ndarray, radius: int
+) -> np.ndarray:
     """XYZ (M, 3) of the nearest valid pixel centre within ``radius`` px (NaN where none;
     ties: the first in row-major order of the offsets)."""
-    return _nearest_kernel(np.ascontiguousarray(xyz_map, np.float64), valid_map,
-                           np.ascontiguousarray(x, np.float64),
-                           np.ascontiguousarray(y, np.float64), int(radius))
+    return _nearest_kernel(
+        np.ascontiguousarray(xyz_map, np.float64),
+        valid_map,
+        np.ascontiguousarray(x, np.float64),
+        np.ascontiguousarray(y, np.float64),
+        int(radius),
+    )
 
 
-def backproject(camera: Camera, rendering, px, *, max_reprojection_px: float = 2.0,
-                rmse_px: float = 0.0, search_radius_px: int = 2,
-                same_surface_rel: float = 0.1, chunk: int = 1 << 15) -> pd.DataFrame:
+def backproject(
+    camera: Camera,
+    rendering,
+    px,
+    *,
+    max_reprojection_px: float = 2.0,
+    rmse_px: float = 0.0,
+    search_radius_px: int = 2,
+    same_surface_rel: float = 0.1,
+    chunk: int = 1 << 15,
+) -> pd.DataFrame:
     """Pixels -> 3D points through the rendering's XYZ map.
 
     camera: the registered reference camera that produced ``rendering``. px: (N, 2) float
@@ -159,9 +180,11 @@ def backproject(camera: Camera, rendering, px, *, max_reprojection_px: float = 2
     px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
     valid_map = np.asarray(rendering.valid, dtype=bool)
     if valid_map.shape != (camera.height, camera.width):
-        raise InputError(f"rendering is {valid_map.shape[1]}x{valid_map.shape[0]} px but the "
-                         f"camera is {camera.width}x{camera.height} px; expected the rendering "
-                         "made with this camera")
+        raise InputError(
+            f"rendering is {valid_map.shape[1]}x{valid_map.shape[0]} px but the "
+            f"camera is {camera.width}x{camera.height} px; expected the rendering "
+            "made with this camera"
+        )
     maps = _view_maps(camera, rendering, valid_map)
     near_valid = _near_valid(rendering, valid_map, int(search_radius_px))
     pts = np.full((len(px), 3), np.nan)
@@ -169,13 +192,21 @@ def backproject(camera: Camera, rendering, px, *, max_reprojection_px: float = 2
 
     def one(start):
         sl = slice(start, start + int(chunk))
-        pts[sl], reproj[sl] = _lookup(camera, maps, rendering.xyz, valid_map, near_valid,
-                                      px[sl], max_reprojection_px, search_radius_px,
-                                      same_surface_rel)
+        pts[sl], reproj[sl] = _lookup(
+            camera,
+            maps,
+            rendering.xyz,
+            valid_map,
+            near_valid,
+            px[sl],
+            max_reprojection_px,
+            search_radius_px,
+            same_surface_rel,
+        )
 
     starts = range(0, len(px), int(chunk))
     workers = min(len(starts), os.cpu_count() or 1, 8)
-    if workers > 1:   # numpy releases the GIL in the array operations: chunks in threads
+    if workers > 1:  # numpy releases the GIL in the array operations: chunks in threads
         with ThreadPoolExecutor(max_workers=workers) as pool:
             list(pool.map(one, starts))
     else:
@@ -186,24 +217,41 @@ def backproject(camera: Camera, rendering, px, *, max_reprojection_px: float = 2
     pts[~good] = np.nan
     rng = np.linalg.norm(pts - camera.C, axis=1)
     sigma = float(rmse_px) * rng / camera.focal_px
-    return pd.DataFrame({"E": pts[:, 0], "N": pts[:, 1], "H": pts[:, 2], "range_m": rng,
-                         "reproj_px": reproj, "sigma_m": sigma, "valid": good})
+    return pd.DataFrame(
+        {
+            "E": pts[:, 0],
+            "N": pts[:, 1],
+            "H": pts[:, 2],
+            "range_m": rng,
+            "reproj_px": reproj,
+            "sigma_m": sigma,
+            "valid": good,
+        }
+    )
 
 
-def backproject_tracks(tracks: pd.DataFrame, camera: Camera, rendering, *,
-                       max_reprojection_px: float = 2.0, rmse_px: float = 0.0) -> pd.DataFrame:
+def backproject_tracks(
+    tracks: pd.DataFrame,
+    camera: Camera,
+    rendering,
+    *,
+    max_reprojection_px: float = 2.0,
+    rmse_px: float = 0.0,
+) -> pd.DataFrame:
     """A track table in 3D: ``tracks`` (columns x, y reference-frame px and valid, e.g.
     tracks.parquet or :func:`timelapse_velocity.sequence_tracking.track_sequence`) ->
     the same rows + E, N, H, range_m, reproj_px, sigma_m (:func:`backproject`; NaN where
     not back-projected); ``valid`` becomes the tracks' valid and back-projected."""
     xy = tracks[["x", "y"]].to_numpy(float)
     good = np.isfinite(xy).all(axis=1)
-    bp = pd.DataFrame(index=tracks.index, columns=["E", "N", "H", "range_m", "reproj_px",
-                                                   "sigma_m"], dtype=float)
+    bp = pd.DataFrame(
+        index=tracks.index, columns=["E", "N", "H", "range_m", "reproj_px", "sigma_m"], dtype=float
+    )
     bp_valid = np.zeros(len(tracks), bool)
     if good.any():
-        r = backproject(camera, rendering, xy[good], max_reprojection_px=max_reprojection_px,
-                        rmse_px=rmse_px)
+        r = backproject(
+            camera, rendering, xy[good], max_reprojection_px=max_reprojection_px, rmse_px=rmse_px
+        )
         for c in bp.columns:
             bp.loc[good, c] = r[c].to_numpy()
         bp_valid[good] = r["valid"].to_numpy(bool)
@@ -212,14 +260,24 @@ def backproject_tracks(tracks: pd.DataFrame, camera: Camera, rendering, *,
     return t3
 
 
-def _lookup(camera, maps, xyz_map, valid_map, near_valid, px, max_reprojection_px,
-            search_radius_px, same_surface_rel):
+def _lookup(
+    camera,
+    maps,
+    xyz_map,
+    valid_map,
+    near_valid,
+    px,
+    max_reprojection_px,
+    search_radius_px,
+    same_surface_rel,
+):
     """One chunk: (points (M, 3) NaN where none, reproj_px / support distance (M,))."""
     x, y = px[:, 0], px[:, 1]
     finite = np.isfinite(x) & np.isfinite(y)
     xs, ys = np.where(finite, x, -10.0), np.where(finite, y, -10.0)
-    pts, reproj, ok = _interpolate(camera, maps, valid_map.shape, xs, ys,
-                                   same_surface_rel, max_reprojection_px)
+    pts, reproj, ok = _interpolate(
+        camera, maps, valid_map.shape, xs, ys, same_surface_rel, max_reprojection_px
+    )
     rest = np.flatnonzero(finite & ~ok)
     if len(rest):  # only where a valid pixel lies within the search radius (not the sky)
         H, W = valid_map.shape

@@ -5,6 +5,7 @@ Positions are the stabilised, shift-corrected reference-frame pixels of tracks.p
 (x = column, y = row, y down). A velocity is the displacement between consecutive frames of
 a track divided by their time difference; both ends must be valid.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -26,8 +27,7 @@ def pixel_velocities(tracks: pd.DataFrame) -> pd.DataFrame:
     """
     missing = [c for c in COLUMNS if c not in tracks.columns]
     if missing:
-        raise InputError(f"tracks lack columns {missing}; expected {list(COLUMNS)}",
-                         key="tracks")
+        raise InputError(f"tracks lack columns {missing}; expected {list(COLUMNS)}", key="tracks")
     t = tracks.sort_values(["track_id", "frame"], kind="stable").reset_index(drop=True)
     nxt = t.groupby("track_id", sort=False).shift(-1)
     ok = (t["valid"].astype(bool) & nxt["valid"].fillna(False).astype(bool)).to_numpy()
@@ -37,17 +37,29 @@ def pixel_velocities(tracks: pd.DataFrame) -> pd.DataFrame:
     dy = b["y"].to_numpy(float) - a["y"].to_numpy(float)
     d = np.hypot(dx, dy)
     with np.errstate(divide="ignore", invalid="ignore"):
-        out = pd.DataFrame({
-            "track_id": a["track_id"].to_numpy(), "batch": a["batch"].to_numpy(),
-            "kind": a["kind"].to_numpy(), "name": a["name"].to_numpy(),
-            "image_zone": (a["image_zone"].to_numpy() if "image_zone" in a
-                           else np.full(len(a), "", object)),
-            "t_start": a["time"].to_numpy(), "t_end": b["time"].to_numpy(), "dt_days": dt,
-            "x_px": a["x"].to_numpy(float), "y_px": a["y"].to_numpy(float),
-            "dx_px": dx, "dy_px": dy, "d_px": d,
-            "v_px_per_day": d / dt, "vx_px_per_day": dx / dt, "vy_px_per_day": dy / dt,
-            "direction_deg": np.mod(np.degrees(np.arctan2(dx, -dy)), 360.0),
-        })
+        out = pd.DataFrame(
+            {
+                "track_id": a["track_id"].to_numpy(),
+                "batch": a["batch"].to_numpy(),
+                "kind": a["kind"].to_numpy(),
+                "name": a["name"].to_numpy(),
+                "image_zone": (
+                    a["image_zone"].to_numpy() if "image_zone" in a else np.full(len(a), "", object)
+                ),
+                "t_start": a["time"].to_numpy(),
+                "t_end": b["time"].to_numpy(),
+                "dt_days": dt,
+                "x_px": a["x"].to_numpy(float),
+                "y_px": a["y"].to_numpy(float),
+                "dx_px": dx,
+                "dy_px": dy,
+                "d_px": d,
+                "v_px_per_day": d / dt,
+                "vx_px_per_day": dx / dt,
+                "vy_px_per_day": dy / dt,
+                "direction_deg": np.mod(np.degrees(np.arctan2(dx, -dy)), 360.0),
+            }
+        )
     tz = t["time"].dt.tz
     for c in ("t_start", "t_end"):
         out[c] = pd.to_datetime(out[c], utc=True).dt.tz_convert(tz)

@@ -3,6 +3,7 @@
 Every artifact is written to a temporary file in the target folder, flushed, fsynced and
 renamed over the target, so a killed run never leaves a half-written file behind.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -23,8 +24,9 @@ def atomic_path(path, suffix: str | None = None):
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix,
-                               dir=path.parent)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{path.name}.", suffix=suffix or path.suffix, dir=path.parent
+    )
     os.close(fd)
     os.unlink(tmp)  # let the writer create it (some drivers refuse an existing file)
     try:

@@ -5,6 +5,7 @@ numba finds no writable cache location for the source file (a read-only installa
 no writable home directory, e.g. a service account): then the functions are compiled in
 each process instead (a few seconds at the first call) rather than failing at import.
 """
+
 from __future__ import annotations
 
 import logging
@@ -28,8 +29,10 @@ def compiled(*, fast: bool = False, **options):
     def decorate(fn):
         try:
             return njit(cache=True, nogil=True, **options)(fn)
-        except RuntimeError as e:          # numba: "cannot cache function ...: no locator"
-            log.info("numba cache unavailable for %s (%s); compiling per process",
-                     fn.__qualname__, e)
+        except RuntimeError as e:  # numba: "cannot cache function ...: no locator"
+            log.info(
+                "numba cache unavailable for %s (%s); compiling per process", fn.__qualname__, e
+            )
             return njit(cache=False, nogil=True, **options)(fn)
+
     return decorate

@@ -21,6 +21,7 @@ fall-backs and intervals with fewer than ``MIN_RELIABLE_LOD_POINTS`` points are 
 named in the lod table's ``warning`` column. ``lod_ground = "outside_moving"`` takes the
 LoD from all tracks outside the non-stable polygons.
 """
+
 from __future__ import annotations
 
 import logging
@@ -75,8 +76,9 @@ def interval_label(t_start, t_end) -> str:
     return f"{pd.Timestamp(t_start).isoformat()}/{pd.Timestamp(t_end).isoformat()}"
 
 
-def robust_spread(v: np.ndarray, lo_q: float = 25, hi_q: float = 75
-                  ) -> tuple[float, float, float, tuple[float, float]]:
+def robust_spread(
+    v: np.ndarray, lo_q: float = 25, hi_q: float = 75
+) -> tuple[float, float, float, tuple[float, float]]:
     """Quantile range of ``v`` that a tie cannot collapse -> (q_lo, q_hi, spread, pair).
 
     ``spread`` = Q_hi - Q_lo of the finite values for the percentile ``pair`` (lo_q, hi_q).
@@ -109,8 +111,9 @@ def normal_sd(spread: float, pair: tuple[float, float]) -> float:
     return float(spread / (z.inv_cdf(hi / 100) - z.inv_cdf(lo / 100)))
 
 
-def lod_estimate(v: np.ndarray, rule: str = "p95", k: float = 2.0, *,
-                 resolution_from: np.ndarray | None = None) -> tuple[float, list[str]]:
+def lod_estimate(
+    v: np.ndarray, rule: str = "p95", k: float = 2.0, *, resolution_from: np.ndarray | None = None
+) -> tuple[float, list[str]]:
     """Level of detection (m/day) from stable-area velocities ``v`` (m/day) by ``rule``
     -> (lod, warnings).
 
@@ -123,16 +126,16 @@ def lod_estimate(v: np.ndarray, rule: str = "p95", k: float = 2.0, *,
     MIN_RELIABLE_LOD_POINTS values and all values identical.
     """
     if rule not in LOD_RULES:
-        raise InputError(f"unknown LoD rule {rule!r}; expected one of {LOD_RULES}",
-                         key="kinematics.lod_rule")
+        raise InputError(
+            f"unknown LoD rule {rule!r}; expected one of {LOD_RULES}", key="kinematics.lod_rule"
+        )
     v = np.abs(np.asarray(v, dtype=float))
     v = v[np.isfinite(v)]
     notes: list[str] = []
     if v.size == 0:
         return float("nan"), ["no stable point"]
     if v.size < MIN_RELIABLE_LOD_POINTS:
-        notes.append(f"only {v.size} stable points (< {MIN_RELIABLE_LOD_POINTS}): "
-                     "LoD uncertain")
+        notes.append(f"only {v.size} stable points (< {MIN_RELIABLE_LOD_POINTS}): LoD uncertain")
     if rule == "p95":
         lod = float(np.percentile(v, 95))
     elif rule == "mean2sd":
@@ -154,8 +157,9 @@ def lod_estimate(v: np.ndarray, rule: str = "p95", k: float = 2.0, *,
         lod = float(ref[ref > 0].min())
         notes.append(f"{rule} gave 0 (tied values): the smallest non-zero |v| is used")
     elif v.max() == v.min():
-        notes.append(f"all {v.size} stable velocities identical ({v[0]:.4g} m/day): "
-                     "no noise to measure")
+        notes.append(
+            f"all {v.size} stable velocities identical ({v[0]:.4g} m/day): no noise to measure"
+        )
     return lod, notes
 
 
@@ -179,8 +183,10 @@ def outlier_mask(v: np.ndarray, rule: str | None) -> np.ndarray:
     if rule is None:
         return out
     if rule not in ("iqr25", "iqr10"):
-        raise InputError(f"unknown outlier rule {rule!r}; expected one of {OUTLIER_RULES}",
-                         key="kinematics.outlier_rule")
+        raise InputError(
+            f"unknown outlier rule {rule!r}; expected one of {OUTLIER_RULES}",
+            key="kinematics.outlier_rule",
+        )
     fin = np.isfinite(v)
     if fin.sum() < 4:
         return out
@@ -206,38 +212,61 @@ def outlier_pair(v: np.ndarray, rule: str | None) -> tuple[float, float] | None:
 def _lod_row(g: pd.DataFrame, rule: str, k: float, outlier_rule, interval, t0, t1) -> dict:
     """One lod table row from the stable rows ``g`` of an interval (outliers included)."""
     kept = g[~g["outlier"].to_numpy()]
-    lod, notes = lod_estimate(kept["v3d_m_per_day"].to_numpy(), rule, k,
-                              resolution_from=g["v3d_m_per_day"].to_numpy())
+    lod, notes = lod_estimate(
+        kept["v3d_m_per_day"].to_numpy(), rule, k, resolution_from=g["v3d_m_per_day"].to_numpy()
+    )
     pair = outlier_pair(g["v3d_m_per_day"].to_numpy(), outlier_rule)
     if pair is not None:
-        notes.insert(0, f"{outlier_rule}: quantiles tied, fences from Q{pair[0]:g}-"
-                        f"Q{pair[1]:g}")
-    return {"zone": "stable", "interval": interval, "t_start": t0, "t_end": t1,
-            "lod_m_per_day": lod,
-            "lod_m": lod * float(kept["dt_days"].median()) if len(kept) else np.nan,
-            "n_points": int(len(kept)), "method": rule, "warning": "; ".join(notes)}
+        notes.insert(0, f"{outlier_rule}: quantiles tied, fences from Q{pair[0]:g}-Q{pair[1]:g}")
+    return {
+        "zone": "stable",
+        "interval": interval,
+        "t_start": t0,
+        "t_end": t1,
+        "lod_m_per_day": lod,
+        "lod_m": lod * float(kept["dt_days"].median()) if len(kept) else np.nan,
+        "n_points": int(len(kept)),
+        "method": rule,
+        "warning": "; ".join(notes),
+    }
 
 
-def _lod_table(vel: pd.DataFrame, stable: np.ndarray, rule: str, k: float,
-               outlier_rule: str | None = None) -> pd.DataFrame:
+def _lod_table(
+    vel: pd.DataFrame, stable: np.ndarray, rule: str, k: float, outlier_rule: str | None = None
+) -> pd.DataFrame:
     s = vel[stable]
-    rows = [_lod_row(g, rule, k, outlier_rule, interval_label(t0, t1), t0, t1)
-            for (t0, t1), g in s.groupby(["t_start", "t_end"], sort=True)]
+    rows = [
+        _lod_row(g, rule, k, outlier_rule, interval_label(t0, t1), t0, t1)
+        for (t0, t1), g in s.groupby(["t_start", "t_end"], sort=True)
+    ]
     rows.append(_lod_row(s, rule, k, None, "all", s["t_start"].min(), s["t_end"].max()))
     lod = pd.DataFrame(rows)
     for _, r in lod[lod["warning"] != ""].iterrows():
-        log.warning("LoD %s (%d points, %.4f m/day): %s", r["interval"], r["n_points"],
-                    r["lod_m_per_day"], r["warning"])
+        log.warning(
+            "LoD %s (%d points, %.4f m/day): %s",
+            r["interval"],
+            r["n_points"],
+            r["lod_m_per_day"],
+            r["warning"],
+        )
     return lod
 
 
-def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p95",
-                       lod_k: float = 2.0, outlier_rule: str | None = None,
-                       min_dt_days: float = 0.5, zones_path=None,
-                       noise_m_per_day: float | None = None, focal_px: float | None = None,
-                       rmse_px: float | None = None,
-                       max_reprojection_px: float | None = None,
-                       lod_ground: str = "stable") -> Kinematics:
+def compute_velocities(
+    tracks3d: pd.DataFrame,
+    zones=None,
+    *,
+    lod_rule: str = "p95",
+    lod_k: float = 2.0,
+    outlier_rule: str | None = None,
+    min_dt_days: float = 0.5,
+    zones_path=None,
+    noise_m_per_day: float | None = None,
+    focal_px: float | None = None,
+    rmse_px: float | None = None,
+    max_reprojection_px: float | None = None,
+    lod_ground: str = "stable",
+) -> Kinematics:
     """Velocities, zones, outliers and LoD of ``tracks3d`` -> :class:`Kinematics`.
 
     ``zones``: polygons (GeoDataFrame[zone, geometry] from :func:`zones.read_zones` or
@@ -262,24 +291,36 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
     """
 
     if lod_ground not in LOD_GROUNDS:
-        raise InputError(f"unknown LoD ground {lod_ground!r}; expected one of {LOD_GROUNDS}",
-                         key="kinematics.lod_ground")
+        raise InputError(
+            f"unknown LoD ground {lod_ground!r}; expected one of {LOD_GROUNDS}",
+            key="kinematics.lod_ground",
+        )
     if lod_rule not in LOD_RULES:
-        raise InputError(f"unknown LoD rule {lod_rule!r}; expected one of {LOD_RULES}",
-                         key="kinematics.lod_rule")
+        raise InputError(
+            f"unknown LoD rule {lod_rule!r}; expected one of {LOD_RULES}", key="kinematics.lod_rule"
+        )
     if outlier_rule not in OUTLIER_RULES:
-        raise InputError(f"unknown outlier rule {outlier_rule!r}; expected one of "
-                         f"{OUTLIER_RULES}", key="kinematics.outlier_rule")
+        raise InputError(
+            f"unknown outlier rule {outlier_rule!r}; expected one of {OUTLIER_RULES}",
+            key="kinematics.outlier_rule",
+        )
     vel = displacement_intervals(tracks3d, min_dt_days=min_dt_days)
     if vel.empty:
-        raise InputError("no interval with both ends valid; expected tracks with >= 2 valid "
-                         "back-projected frames", key="tracks3d")
-    settings = {"lod_rule": lod_rule, "lod_k": lod_k, "outlier_rule": outlier_rule,
-                "min_dt_days": min_dt_days, "min_lod_points": MIN_LOD_POINTS,
-                "min_reliable_lod_points": MIN_RELIABLE_LOD_POINTS,
-                "sigma_combination": "sqrt(sigma_start^2 + sigma_end^2)",
-                "zones_source": getattr(zones, "source", "file") if zones is not None
-                else "derived"}
+        raise InputError(
+            "no interval with both ends valid; expected tracks with >= 2 valid "
+            "back-projected frames",
+            key="tracks3d",
+        )
+    settings = {
+        "lod_rule": lod_rule,
+        "lod_k": lod_k,
+        "outlier_rule": outlier_rule,
+        "min_dt_days": min_dt_days,
+        "min_lod_points": MIN_LOD_POINTS,
+        "min_reliable_lod_points": MIN_RELIABLE_LOD_POINTS,
+        "sigma_combination": "sqrt(sigma_start^2 + sigma_end^2)",
+        "zones_source": getattr(zones, "source", "file") if zones is not None else "derived",
+    }
     used_zones = zones
     if zones is None:
         used_zones = derive_zones(vel, noise_m_per_day=noise_m_per_day)
@@ -306,31 +347,48 @@ def compute_velocities(tracks3d: pd.DataFrame, zones=None, *, lod_rule: str = "p
         if derived is not None:
             stable = assign_zones(vel["E"], vel["N"], derived) == STABLE
             settings["lod_zone_source"] = "derived"
-            log.warning("no track in a 'stable' polygon of %s; LoD from derived zones",
-                        zones_path or "the zone file")
+            log.warning(
+                "no track in a 'stable' polygon of %s; LoD from derived zones",
+                zones_path or "the zone file",
+            )
     if not stable.any():
-        raise InputError("no track lies in a 'stable' zone and none could be derived; a "
-                         "polygon with zone = 'stable' (ground that does not move) is needed "
-                         "for the level of detection", path=zones_path, key="zones.path")
+        raise InputError(
+            "no track lies in a 'stable' zone and none could be derived; a "
+            "polygon with zone = 'stable' (ground that does not move) is needed "
+            "for the level of detection",
+            path=zones_path,
+            key="zones.path",
+        )
     lod = _lod_table(vel, stable, lod_rule, lod_k, outlier_rule)
     per = lod[(lod["interval"] != "all") & (lod["n_points"] >= MIN_LOD_POINTS)]
     lod_all = float(lod.loc[lod["interval"] == "all", "lod_m_per_day"].iloc[0])
     key = pd.MultiIndex.from_frame(vel[["t_start", "t_end"]])
-    lut = pd.Series(per["lod_m_per_day"].to_numpy(),
-                    index=pd.MultiIndex.from_frame(per[["t_start", "t_end"]]))
+    lut = pd.Series(
+        per["lod_m_per_day"].to_numpy(), index=pd.MultiIndex.from_frame(per[["t_start", "t_end"]])
+    )
     vel["lod_m_per_day"] = lut.reindex(key).fillna(lod_all).to_numpy() if len(per) else lod_all
     vel["above_lod"] = vel["v3d_m_per_day"].to_numpy() > vel["lod_m_per_day"].to_numpy()
-    settings.update(lod_m_per_day=lod_all, n_stable=int(stable.sum()),
-                    n_intervals=int(len(vel)))
+    settings.update(lod_m_per_day=lod_all, n_stable=int(stable.sum()), n_intervals=int(len(vel)))
     add_accuracy_columns(vel, focal_px=focal_px, max_reprojection_px=max_reprojection_px)
-    acc = accuracy_table(vel, focal_px=focal_px, rmse_px=rmse_px,
-                         max_reprojection_px=max_reprojection_px, lod=lod)
-    settings.update(accuracy_formula="sigma_m = rmse_px * range_m / focal_px; "
-                                     "reproj_threshold_m = max_reprojection_px * range_m / "
-                                     "focal_px", focal_px=focal_px, rmse_px=rmse_px,
-                    max_reprojection_px=max_reprojection_px)
-    return Kinematics(velocities=vel, lod=lod, track_summary=track_summary(vel),
-                      settings=settings, zones=used_zones, accuracy=acc)
+    acc = accuracy_table(
+        vel, focal_px=focal_px, rmse_px=rmse_px, max_reprojection_px=max_reprojection_px, lod=lod
+    )
+    settings.update(
+        accuracy_formula="sigma_m = rmse_px * range_m / focal_px; "
+        "reproj_threshold_m = max_reprojection_px * range_m / "
+        "focal_px",
+        focal_px=focal_px,
+        rmse_px=rmse_px,
+        max_reprojection_px=max_reprojection_px,
+    )
+    return Kinematics(
+        velocities=vel,
+        lod=lod,
+        track_summary=track_summary(vel),
+        settings=settings,
+        zones=used_zones,
+        accuracy=acc,
+    )
 
 
 def track_summary(velocities: pd.DataFrame) -> pd.DataFrame:
@@ -347,39 +405,54 @@ def track_summary(velocities: pd.DataFrame) -> pd.DataFrame:
         vin = v
     g = v.groupby("track_id", sort=True)
     first, last = g.first(), g.last()
-    out = pd.DataFrame({
-        "track_id": first.index.to_numpy(),
-        "batch": first["batch"].to_numpy(), "kind": first["kind"].to_numpy(),
-        "name": first["name"].to_numpy(),
-        "zone": first["zone"].to_numpy() if "zone" in first else "unassigned",
-        "t_start": first["t_start"].to_numpy(), "t_end": last["t_end"].to_numpy(),
-        "n_intervals": g.size().to_numpy(),
-        "E_start": first["E"].to_numpy(), "N_start": first["N"].to_numpy(),
-        "H_start": first["H"].to_numpy(),
-        "E_end": (last["E"] + last["dx_m"]).to_numpy(),
-        "N_end": (last["N"] + last["dy_m"]).to_numpy(),
-        "H_end": (last["H"] + last["dz_m"]).to_numpy(),
-    })
+    out = pd.DataFrame(
+        {
+            "track_id": first.index.to_numpy(),
+            "batch": first["batch"].to_numpy(),
+            "kind": first["kind"].to_numpy(),
+            "name": first["name"].to_numpy(),
+            "zone": first["zone"].to_numpy() if "zone" in first else "unassigned",
+            "t_start": first["t_start"].to_numpy(),
+            "t_end": last["t_end"].to_numpy(),
+            "n_intervals": g.size().to_numpy(),
+            "E_start": first["E"].to_numpy(),
+            "N_start": first["N"].to_numpy(),
+            "H_start": first["H"].to_numpy(),
+            "E_end": (last["E"] + last["dx_m"]).to_numpy(),
+            "N_end": (last["N"] + last["dy_m"]).to_numpy(),
+            "H_end": (last["H"] + last["dz_m"]).to_numpy(),
+        }
+    )
     out["t_start"] = pd.to_datetime(out["t_start"]).dt.tz_convert(v["t_start"].dt.tz)
     out["t_end"] = pd.to_datetime(out["t_end"]).dt.tz_convert(v["t_start"].dt.tz)
     mean = vin.groupby("track_id")["v3d_m_per_day"].mean()
     out["v3d_mean_m_per_day"] = mean.reindex(out["track_id"]).to_numpy()
     days = (out["t_end"] - out["t_start"]).dt.total_seconds() / SECONDS_PER_DAY
-    net = np.sqrt((out["E_end"] - out["E_start"]) ** 2 + (out["N_end"] - out["N_start"]) ** 2
-                  + (out["H_end"] - out["H_start"]) ** 2)
+    net = np.sqrt(
+        (out["E_end"] - out["E_start"]) ** 2
+        + (out["N_end"] - out["N_start"]) ** 2
+        + (out["H_end"] - out["H_start"]) ** 2
+    )
     out["v_net_m_per_day"] = (net / days).to_numpy()
     if "above_lod" in v.columns:
         out["frac_above_lod"] = g["above_lod"].mean().to_numpy()
-    for c, name in (("range_m", "range_median_m"), ("sigma_m", "sigma_median_m"),
-                    ("sigma_v_m_per_day", "sigma_v_median_m_per_day"),
-                    ("reproj_threshold_m", "reproj_threshold_median_m")):
+    for c, name in (
+        ("range_m", "range_median_m"),
+        ("sigma_m", "sigma_median_m"),
+        ("sigma_v_m_per_day", "sigma_v_median_m_per_day"),
+        ("reproj_threshold_m", "reproj_threshold_median_m"),
+    ):
         if c in v.columns:
             out[name] = g[c].median().to_numpy()
     return out
 
 
-def add_accuracy_columns(velocities: pd.DataFrame, *, focal_px: float | None = None,
-                         max_reprojection_px: float | None = None) -> pd.DataFrame:
+def add_accuracy_columns(
+    velocities: pd.DataFrame,
+    *,
+    focal_px: float | None = None,
+    max_reprojection_px: float | None = None,
+) -> pd.DataFrame:
     """Add, in place, sigma_v_m_per_day = sigma_m / dt_days (1-sigma velocity error of the
     interval, m/day; sigma_m already combines both ends) and reproj_threshold_m =
     max_reprojection_px * range_m / focal_px (the back-projection acceptance radius in
@@ -389,17 +462,21 @@ def add_accuracy_columns(velocities: pd.DataFrame, *, focal_px: float | None = N
         v["sigma_v_m_per_day"] = v["sigma_m"].to_numpy(float) / v["dt_days"].to_numpy(float)
     if focal_px is not None and max_reprojection_px is not None:
         if focal_px <= 0:
-            raise InputError(f"focal length must be > 0 px, got {focal_px}",
-                             key="camera.focal_px")
+            raise InputError(f"focal length must be > 0 px, got {focal_px}", key="camera.focal_px")
         v["reproj_threshold_m"] = max_reprojection_px * v["range_m"].to_numpy(float) / focal_px
     else:
         v["reproj_threshold_m"] = np.nan
     return v
 
 
-def accuracy_table(velocities: pd.DataFrame, *, focal_px: float | None = None,
-                   rmse_px: float | None = None, max_reprojection_px: float | None = None,
-                   lod: pd.DataFrame | None = None) -> pd.DataFrame:
+def accuracy_table(
+    velocities: pd.DataFrame,
+    *,
+    focal_px: float | None = None,
+    rmse_px: float | None = None,
+    max_reprojection_px: float | None = None,
+    lod: pd.DataFrame | None = None,
+) -> pd.DataFrame:
     """Theoretical accuracy per zone and overall (zone "all") -> DataFrame.
 
     Columns: zone, n_tracks, n_intervals, range_median_m, range_p95_m, sigma_median_m and
@@ -412,8 +489,9 @@ def accuracy_table(velocities: pd.DataFrame, *, focal_px: float | None = None,
     zone, track_id, range_m, sigma_m, dt_days)."""
     v = velocities
     if "sigma_v_m_per_day" not in v.columns or "reproj_threshold_m" not in v.columns:
-        v = add_accuracy_columns(v.copy(), focal_px=focal_px,
-                                 max_reprojection_px=max_reprojection_px)
+        v = add_accuracy_columns(
+            v.copy(), focal_px=focal_px, max_reprojection_px=max_reprojection_px
+        )
     lod_all = np.nan
     if lod is not None and len(lod):
         hit = lod.loc[lod["interval"] == "all", "lod_m_per_day"]
@@ -426,23 +504,32 @@ def accuracy_table(velocities: pd.DataFrame, *, focal_px: float | None = None,
             return float(np.percentile(x, p)) if x.size else np.nan
 
         sd = q("sigma_m", 50)
-        return {"zone": zone, "n_tracks": int(g["track_id"].nunique()),
-                "n_intervals": int(len(g)),
-                "range_median_m": q("range_m", 50), "range_p95_m": q("range_m", 95),
-                "sigma_median_m": sd / np.sqrt(2), "sigma_p95_m": q("sigma_m", 95) / np.sqrt(2),
-                "sigma_d_median_m": sd, "sigma_v_median_m_per_day": q("sigma_v_m_per_day", 50),
-                "reproj_threshold_median_m": q("reproj_threshold_m", 50),
-                "reproj_threshold_p95_m": q("reproj_threshold_m", 95),
-                "lod_m_per_day": lod_all, "rmse_px": rmse_px, "focal_px": focal_px,
-                "max_reprojection_px": max_reprojection_px}
+        return {
+            "zone": zone,
+            "n_tracks": int(g["track_id"].nunique()),
+            "n_intervals": int(len(g)),
+            "range_median_m": q("range_m", 50),
+            "range_p95_m": q("range_m", 95),
+            "sigma_median_m": sd / np.sqrt(2),
+            "sigma_p95_m": q("sigma_m", 95) / np.sqrt(2),
+            "sigma_d_median_m": sd,
+            "sigma_v_median_m_per_day": q("sigma_v_m_per_day", 50),
+            "reproj_threshold_median_m": q("reproj_threshold_m", 50),
+            "reproj_threshold_p95_m": q("reproj_threshold_m", 95),
+            "lod_m_per_day": lod_all,
+            "rmse_px": rmse_px,
+            "focal_px": focal_px,
+            "max_reprojection_px": max_reprojection_px,
+        }
 
     rows = [stats(z, g) for z, g in v.groupby("zone", sort=True)] if "zone" in v.columns else []
     rows.append(stats("all", v))
     return pd.DataFrame(rows)
 
 
-def theoretical_accuracy(range_m, rmse_px: float, focal_px: float,
-                         max_reprojection_px: float) -> pd.DataFrame:
+def theoretical_accuracy(
+    range_m, rmse_px: float, focal_px: float, max_reprojection_px: float
+) -> pd.DataFrame:
     """Expected 3D error by range: sigma_m = rmse_px * range / focal_px, and the
     back-projection threshold in metres (max_reprojection_px * range / focal_px).
 
@@ -451,8 +538,13 @@ def theoretical_accuracy(range_m, rmse_px: float, focal_px: float,
     r = np.asarray(range_m, dtype=float).ravel()
     if focal_px <= 0:
         raise InputError(f"focal length must be > 0 px, got {focal_px}", key="camera.focal_px")
-    return pd.DataFrame({"range_m": r, "sigma_m": rmse_px * r / focal_px,
-                         "reproj_threshold_m": max_reprojection_px * r / focal_px})
+    return pd.DataFrame(
+        {
+            "range_m": r,
+            "sigma_m": rmse_px * r / focal_px,
+            "reproj_threshold_m": max_reprojection_px * r / focal_px,
+        }
+    )
 
 
 def accuracy_by_zone(velocities: pd.DataFrame) -> pd.DataFrame:
@@ -464,10 +556,15 @@ def accuracy_by_zone(velocities: pd.DataFrame) -> pd.DataFrame:
         s = g["sigma_m"].to_numpy(float)
         fr, fs = r[np.isfinite(r)], s[np.isfinite(s)]
         dtm = float(g["dt_days"].median())
-        rows.append({"zone": zone, "n": int(len(g)),
-                     "range_median_m": float(np.median(fr)) if fr.size else np.nan,
-                     "range_p95_m": float(np.percentile(fr, 95)) if fr.size else np.nan,
-                     "sigma_median_m": float(np.median(fs)) if fs.size else np.nan,
-                     "sigma_p95_m": float(np.percentile(fs, 95)) if fs.size else np.nan,
-                     "sigma_median_m_per_day": float(np.median(fs)) / dtm if fs.size else np.nan})
+        rows.append(
+            {
+                "zone": zone,
+                "n": int(len(g)),
+                "range_median_m": float(np.median(fr)) if fr.size else np.nan,
+                "range_p95_m": float(np.percentile(fr, 95)) if fr.size else np.nan,
+                "sigma_median_m": float(np.median(fs)) if fs.size else np.nan,
+                "sigma_p95_m": float(np.percentile(fs, 95)) if fs.size else np.nan,
+                "sigma_median_m_per_day": float(np.median(fs)) / dtm if fs.size else np.nan,
+            }
+        )
     return pd.DataFrame(rows)

@@ -4,6 +4,7 @@
 tracked in threads at once let NumPy's "All-NaN slice encountered" RuntimeWarning through
 it. These functions do not warn in the first place.
 """
+
 from __future__ import annotations
 
 import numpy as np

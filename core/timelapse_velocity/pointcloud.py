@@ -5,6 +5,7 @@ A :class:`PointCloud` holds ``xyz`` (N, 3) float64 E, N, H metres in the project
 CRS from the file itself (LAS WKT / GeoTIFF VLR, GeoTIFF CRS); the configured
 ``pointcloud.crs`` is only a fallback for files that carry none.
 """
+
 from __future__ import annotations
 
 import math
@@ -45,8 +46,11 @@ class PointCloud:
             rgb = np.repeat(rgb[:, None], 3, axis=1)
         self.rgb = np.ascontiguousarray(rgb.reshape(-1, 3).astype(np.uint8, copy=False))
         if len(self.rgb) != len(self.xyz):
-            raise InputError(f"expected as many colours as points, got {len(self.rgb)} colours "
-                             f"for {len(self.xyz)} points", path=self.source)
+            raise InputError(
+                f"expected as many colours as points, got {len(self.rgb)} colours "
+                f"for {len(self.xyz)} points",
+                path=self.source,
+            )
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -64,13 +68,19 @@ class PointCloud:
         """(3,) mean E, N, H (m)."""
         return self.xyz.mean(axis=0)
 
-    def subsample(self, max_points: int, seed: int = 0) -> "PointCloud":
+    def subsample(self, max_points: int, seed: int = 0) -> PointCloud:
         """Random subset of at most ``max_points`` points (same CRS); self if already small."""
         if len(self) <= max_points:
             return self
         idx = subsample_indices(len(self), max_points, seed)
-        return PointCloud(self.xyz[idx], self.rgb[idx], self.crs, self.time, self.source,
-                          self.n_source or len(self))
+        return PointCloud(
+            self.xyz[idx],
+            self.rgb[idx],
+            self.crs,
+            self.time,
+            self.source,
+            self.n_source or len(self),
+        )
 
     def spacing(self) -> float:
         """Mean point spacing (m) on the surface, estimated from the occupied plan area.
@@ -123,14 +133,21 @@ def _resolve_crs(file_crs, config_crs, path, key="pointcloud.crs"):
     cfg = get_crs(config_crs, path=path, key=key) if config_crs else None
     if file_crs is None:
         if cfg is None:
-            raise CRSError("the file carries no CRS and none is configured: set pointcloud.crs "
-                           "(e.g. \"EPSG:2056\")", path=path, key=key)
+            raise CRSError(
+                "the file carries no CRS and none is configured: set pointcloud.crs "
+                '(e.g. "EPSG:2056")',
+                path=path,
+                key=key,
+            )
         return _horizontal(cfg)
     fh = _horizontal(file_crs)
     if cfg is not None and not fh.equals(_horizontal(cfg), ignore_axis_order=True):
-        warnings.warn(f"{path}: the file's CRS {_crs_text(fh)!r} differs from the configured "
-                      f"pointcloud.crs {config_crs!r}; using the file's CRS", UserWarning,
-                      stacklevel=3)
+        warnings.warn(
+            f"{path}: the file's CRS {_crs_text(fh)!r} differs from the configured "
+            f"pointcloud.crs {config_crs!r}; using the file's CRS",
+            UserWarning,
+            stacklevel=3,
+        )
     return fh
 
 
@@ -167,9 +184,15 @@ def _intensity_to_grey(inten: np.ndarray) -> np.ndarray:
     return np.clip((inten.astype(np.float32) - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
 
 
-def read_pointcloud(path, *, crs: str | None = None, colour: str = "rgb",
-                    project_crs: str = "EPSG:2056", max_points: int | None = None,
-                    seed: int = 0) -> PointCloud:
+def read_pointcloud(
+    path,
+    *,
+    crs: str | None = None,
+    colour: str = "rgb",
+    project_crs: str = "EPSG:2056",
+    max_points: int | None = None,
+    seed: int = 0,
+) -> PointCloud:
     """Read a LAS/LAZ file -> PointCloud (xyz in ``project_crs``, rgb uint8).
 
     path: .las / .laz (LAZ via laspy's lazrs backend). crs: the configured
@@ -186,33 +209,49 @@ def read_pointcloud(path, *, crs: str | None = None, colour: str = "rgb",
 
     path = Path(path)
     if not path.is_file():
-        raise MissingFileError("point cloud file not found (expected a .las/.laz file)",
-                               path=path, key="pointcloud.path")
+        raise MissingFileError(
+            "point cloud file not found (expected a .las/.laz file)",
+            path=path,
+            key="pointcloud.path",
+        )
     if colour not in COLOURS:
-        raise InputError(f"expected colour \"rgb\" or \"intensity\", got {colour!r}",
-                         path=path, key="pointcloud.colour")
+        raise InputError(
+            f'expected colour "rgb" or "intensity", got {colour!r}',
+            path=path,
+            key="pointcloud.colour",
+        )
     try:
         reader = laspy.open(str(path))
     except Exception as exc:  # laspy raises LaspyException / OSError variants
-        raise InputError(f"cannot read LAS/LAZ file ({exc})", path=path,
-                         key="pointcloud.path") from None
+        raise InputError(
+            f"cannot read LAS/LAZ file ({exc})", path=path, key="pointcloud.path"
+        ) from None
     with reader:
         header = reader.header
         n = int(header.point_count)
         if n == 0:
-            raise InputError("the point cloud is empty (0 points); expected a LAS/LAZ file "
-                             "with points", path=path, key="pointcloud.path")
+            raise InputError(
+                "the point cloud is empty (0 points); expected a LAS/LAZ file with points",
+                path=path,
+                key="pointcloud.path",
+            )
         dims = set(header.point_format.dimension_names)
         if colour == "rgb" and not {"red", "green", "blue"} <= dims:
-            raise InputError(f"the file has no RGB colours (point format "
-                             f"{header.point_format.id}); set pointcloud.colour = "
-                             "\"intensity\" or use a coloured point cloud",
-                             path=path, key="pointcloud.colour")
+            raise InputError(
+                f"the file has no RGB colours (point format "
+                f"{header.point_format.id}); set pointcloud.colour = "
+                '"intensity" or use a coloured point cloud',
+                path=path,
+                key="pointcloud.colour",
+            )
         try:
             file_crs = header.parse_crs()
         except Exception:  # unparsable VLR: treat as missing but say so
-            warnings.warn(f"{path}: cannot parse the CRS VLR; falling back to pointcloud.crs",
-                          UserWarning, stacklevel=2)
+            warnings.warn(
+                f"{path}: cannot parse the CRS VLR; falling back to pointcloud.crs",
+                UserWarning,
+                stacklevel=2,
+            )
             file_crs = None
         src = _resolve_crs(file_crs, crs, path)
         transform = _needs_transform(src, project_crs)
@@ -222,27 +261,31 @@ def read_pointcloud(path, *, crs: str | None = None, colour: str = "rgb",
         keep = subsample_indices(n, max_points if max_points is not None else n, seed)
         n_out = len(keep)
         xyz = np.empty((n_out, 3), dtype=np.float64)
-        col = (np.empty((n_out, 3), dtype=np.uint16) if colour == "rgb"
-               else np.empty(n_out, np.float32))
+        col = (
+            np.empty((n_out, 3), dtype=np.uint16)
+            if colour == "rgb"
+            else np.empty(n_out, np.float32)
+        )
         i = start = 0
         for pts in reader.chunk_iterator(CHUNK_POINTS):
             m = len(pts)
-            sel = keep[np.searchsorted(keep, start):np.searchsorted(keep, start + m)] - start
+            sel = keep[np.searchsorted(keep, start) : np.searchsorted(keep, start + m)] - start
             start += m
             k = len(sel)
-            block = np.column_stack([np.asarray(pts.x)[sel], np.asarray(pts.y)[sel],
-                                     np.asarray(pts.z)[sel]])
+            block = np.column_stack(
+                [np.asarray(pts.x)[sel], np.asarray(pts.y)[sel], np.asarray(pts.z)[sel]]
+            )
             if transform:
                 from .crs import transform_xyz
 
                 block = transform_xyz(block, src_text, dst_text)
-            xyz[i:i + k] = block
+            xyz[i : i + k] = block
             if colour == "rgb":
-                col[i:i + k, 0] = np.asarray(pts.red)[sel]
-                col[i:i + k, 1] = np.asarray(pts.green)[sel]
-                col[i:i + k, 2] = np.asarray(pts.blue)[sel]
+                col[i : i + k, 0] = np.asarray(pts.red)[sel]
+                col[i : i + k, 1] = np.asarray(pts.green)[sel]
+                col[i : i + k, 2] = np.asarray(pts.blue)[sel]
             else:
-                col[i:i + k] = np.asarray(pts.intensity)[sel]
+                col[i : i + k] = np.asarray(pts.intensity)[sel]
             i += k
     xyz, col = xyz[:i], col[:i]
     rgb = _scale_colour(col) if colour == "rgb" else _intensity_to_grey(col)
@@ -280,8 +323,9 @@ def write_las(path, cloud: PointCloud) -> None:
 
 
 # ---- DEM + orthophoto ---------------------------------------------------------------------
-def pointcloud_from_dem(dem_path, ortho_path, *, project_crs: str = "EPSG:2056",
-                        crs: str | None = None, step: int = 1) -> PointCloud:
+def pointcloud_from_dem(
+    dem_path, ortho_path, *, project_crs: str = "EPSG:2056", crs: str | None = None, step: int = 1
+) -> PointCloud:
     """DEM GeoTIFF + orthophoto GeoTIFF -> PointCloud, one point per DEM cell.
 
     E, N: the cell centre; H: the DEM value (nodata cells dropped). Colour: the orthophoto
@@ -304,8 +348,11 @@ def pointcloud_from_dem(dem_path, ortho_path, *, project_crs: str = "EPSG:2056",
         band = dem.read(1, masked=True)[::step, ::step]
         dem_crs = dem.crs
         src = _resolve_crs(_as_pyproj(dem_crs), crs, dem_path, key="pointcloud.crs")
-        t = dem.transform @ Affine.translation(0.5 - step / 2.0, 0.5 - step / 2.0) \
+        t = (
+            dem.transform
+            @ Affine.translation(0.5 - step / 2.0, 0.5 - step / 2.0)
             @ Affine.scale(step)
+        )
     h, w = band.shape
     ok = ~np.ma.getmaskarray(band) & np.isfinite(np.ma.filled(band.astype(np.float64), np.nan))
     if not ok.any():
@@ -320,10 +367,16 @@ def pointcloud_from_dem(dem_path, ortho_path, *, project_crs: str = "EPSG:2056",
         if ortho.crs is None and dem_crs is None and crs is None:
             raise CRSError("the orthophoto carries no CRS", path=ortho_path, key="pointcloud.crs")
         dst = np.zeros((nb, h, w), dtype=np.float32)
-        reproject(source=rasterio.band(ortho, list(range(1, nb + 1))), destination=dst,
-                  src_crs=ortho.crs or dem_crs or src.to_wkt(), dst_transform=t,
-                  dst_crs=dem_crs or src.to_wkt(), resampling=Resampling.average,
-                  src_nodata=ortho.nodata, dst_nodata=0)
+        reproject(
+            source=rasterio.band(ortho, list(range(1, nb + 1))),
+            destination=dst,
+            src_crs=ortho.crs or dem_crs or src.to_wkt(),
+            dst_transform=t,
+            dst_crs=dem_crs or src.to_wkt(),
+            resampling=Resampling.average,
+            src_nodata=ortho.nodata,
+            dst_nodata=0,
+        )
         is16 = np.dtype(ortho.dtypes[0]).itemsize > 1
     vals = dst[:, rows, cols].T
     if is16 and vals.size and vals.max() > 255:
@@ -358,4 +411,7 @@ def check_camera_in_cloud(camera, cloud: PointCloud, *, path=None, margin_m: flo
         raise InputError(
             f"the camera position ({E:.1f}, {N:.1f}) lies outside the point cloud extent "
             f"E {xmin:.1f}..{xmax:.1f}, N {ymin:.1f}..{ymax:.1f} (+{margin_m:.0f} m); check "
-            "camera.position and the point cloud's CRS", path=path, key="camera.position")
+            "camera.position and the point cloud's CRS",
+            path=path,
+            key="camera.position",
+        )

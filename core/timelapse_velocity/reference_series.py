@@ -23,6 +23,7 @@ the image interval whose mid-time is nearest its own mid-time, when they are at 
 "none"``). Selection: the zone named by ``zone`` (or by the row's zone column), or the grid
 tracks starting within ``radius_m`` of ``position`` (E, N in the project CRS).
 """
+
 from __future__ import annotations
 
 import warnings
@@ -42,10 +43,24 @@ COMPONENTS = {"3d": "v3d_m_per_day", "horizontal": "vh_m_per_day"}
 #: columns of a read series
 SERIES_COLUMNS = ("series", "zone", "t_start", "t_end", "dt_days", "v_ref_m_per_day")
 #: columns of the comparison table (reference_comparison.csv)
-COMPARISON_COLUMNS = ("series", "selection", "t_start", "t_end", "dt_days", "v_ref_m_per_day",
-                      "v_img_m_per_day", "v_img_p25_m_per_day", "v_img_p75_m_per_day",
-                      "diff_m_per_day", "diff_pct", "n_image_intervals", "n_tracks",
-                      "coverage", "match", "note")
+COMPARISON_COLUMNS = (
+    "series",
+    "selection",
+    "t_start",
+    "t_end",
+    "dt_days",
+    "v_ref_m_per_day",
+    "v_img_m_per_day",
+    "v_img_p25_m_per_day",
+    "v_img_p75_m_per_day",
+    "diff_m_per_day",
+    "diff_pct",
+    "n_image_intervals",
+    "n_tracks",
+    "coverage",
+    "match",
+    "note",
+)
 
 
 class ReferenceRowWarning(UserWarning):
@@ -63,15 +78,23 @@ class Selection:
 
     def label(self) -> str:
         if self.position is not None:
-            return (f"within {self.radius_m:g} m of E {self.position[0]:.1f}, "
-                    f"N {self.position[1]:.1f}")
+            return (
+                f"within {self.radius_m:g} m of E {self.position[0]:.1f}, N {self.position[1]:.1f}"
+            )
         return f"zone {self.zone}"
 
 
-def read_reference_series(path, *, columns: dict | None = None, time_format: str | None = None,
-                          dayfirst: bool | None = None, timezone: str = "Europe/Zurich",
-                          units: str = "m/day", name: str | None = None,
-                          key: str = "validation.reference") -> pd.DataFrame:
+def read_reference_series(
+    path,
+    *,
+    columns: dict | None = None,
+    time_format: str | None = None,
+    dayfirst: bool | None = None,
+    timezone: str = "Europe/Zurich",
+    units: str = "m/day",
+    name: str | None = None,
+    key: str = "validation.reference",
+) -> pd.DataFrame:
     """Read a velocity-only table -> DataFrame[series, zone, t_start, t_end, dt_days,
     v_ref_m_per_day] (times tz-aware in ``timezone``, velocities m/day).
 
@@ -87,39 +110,56 @@ def read_reference_series(path, *, columns: dict | None = None, time_format: str
     if not path.exists():
         raise MissingFileError("reference series file not found", path=path, key=f"{key}.path")
     if units not in VELOCITY_UNITS:
-        raise InputError(f"unknown units {units!r}; expected one of {list(VELOCITY_UNITS)}",
-                         path=path, key=f"{key}.units")
+        raise InputError(
+            f"unknown units {units!r}; expected one of {list(VELOCITY_UNITS)}",
+            path=path,
+            key=f"{key}.units",
+        )
     columns = dict(columns or {})
     known = ("time", "t_start", "t_end", "velocity", "point_id", "zone")
     unknown = set(columns) - set(known)
     if unknown:
-        raise InputError(f"unknown keys {sorted(unknown)} in the column mapping; expected "
-                         f"some of {list(known)}", path=path, key=f"{key}.columns")
+        raise InputError(
+            f"unknown keys {sorted(unknown)} in the column mapping; expected some of {list(known)}",
+            path=path,
+            key=f"{key}.columns",
+        )
     df, _ = _read_table(path, None)
     df = df.reset_index(drop=True)
     ck = f"{key}.columns"
     vcol = find_column(df, "velocity", columns=columns, path=path, key=ck)
     if vcol is None:
-        raise InputError(f"no column for 'velocity' (m/day); the file has {list(df.columns)}; "
-                         "give columns = { velocity = \"<file column>\" }", path=path,
-                         key=f"{ck}.velocity")
+        raise InputError(
+            f"no column for 'velocity' (m/day); the file has {list(df.columns)}; "
+            'give columns = { velocity = "<file column>" }',
+            path=path,
+            key=f"{ck}.velocity",
+        )
     start = time_columns(df, columns=columns, path=path, key=ck, ours="t_start")
     end = time_columns(df, columns=columns, path=path, key=ck, ours="t_end")
     single = None
     if start is None or end is None:
         if (start is None) != (end is None) and ("t_start" in columns or "t_end" in columns):
-            raise InputError("give both t_start and t_end, or one time column", path=path,
-                             key=ck)
+            raise InputError("give both t_start and t_end, or one time column", path=path, key=ck)
         single = time_columns(df, columns=columns, path=path, key=ck)
         if single is None:
-            raise InputError(f"no time column (time, date, or t_start + t_end); the file has "
-                             f"{list(df.columns)}; give columns = {{ time = \"<file column>\" }}",
-                             path=path, key=f"{ck}.time")
+            raise InputError(
+                f"no time column (time, date, or t_start + t_end); the file has "
+                f'{list(df.columns)}; give columns = {{ time = "<file column>" }}',
+                path=path,
+                key=f"{ck}.time",
+            )
     if len(df) == 0:
         raise InputError("the reference series has no rows", path=path, key=f"{key}.path")
     line0 = 2 if path.suffix.lower() in (".csv", ".txt", ".tsv") else 1
-    opts = dict(timezone=timezone, time_format=time_format, dayfirst=dayfirst, path=path,
-                line0=line0, key=key)
+    opts = dict(
+        timezone=timezone,
+        time_format=time_format,
+        dayfirst=dayfirst,
+        path=path,
+        line0=line0,
+        key=key,
+    )
     reasons: dict[int, list[str]] = {}
 
     def times(cols):
@@ -132,16 +172,20 @@ def read_reference_series(path, *, columns: dict | None = None, time_format: str
     empty_v = joined_text(df, vcol).to_numpy() == ""
     for i in np.flatnonzero(~np.isfinite(v) & ~empty_v):
         reasons.setdefault(int(i), []).append(f"non-numeric {vcol[0]} {df[vcol[0]].iloc[i]!r}")
-    if single is None:               # an interval without a velocity is not compared
+    if single is None:  # an interval without a velocity is not compared
         for i in np.flatnonzero(empty_v):
             reasons.setdefault(int(i), [])
     pid = find_column(df, "point_id", columns=columns, path=path, key=ck)
     zcol = find_column(df, "zone", columns=columns, path=path, key=ck)
     label = name or path.stem
-    out = pd.DataFrame({
-        "series": df[pid[0]].astype(str).str.strip() if pid else label,
-        "zone": df[zcol[0]].astype(str).str.strip() if zcol else None,
-        "v_ref_m_per_day": v, "_row": np.arange(len(df))})
+    out = pd.DataFrame(
+        {
+            "series": df[pid[0]].astype(str).str.strip() if pid else label,
+            "zone": df[zcol[0]].astype(str).str.strip() if zcol else None,
+            "v_ref_m_per_day": v,
+            "_row": np.arange(len(df)),
+        }
+    )
     if single is None:
         out["t_start"], out["t_end"] = times(start), times(end)
     else:
@@ -153,12 +197,18 @@ def read_reference_series(path, *, columns: dict | None = None, time_format: str
         listed = "; ".join(f"row {i + line0}: {', '.join(r)}" for i, r in sorted(told.items())[:20])
         more = f" (and {len(told) - 20} more)" if len(told) > 20 else ""
         if not keep.any():
-            raise InputError(f"no usable reference row: {listed or 'no velocity given'}{more}",
-                             path=path, key=f"{key}.path")
-        warnings.warn(f"{path}: {len(told)} reference rows dropped: {listed}{more}",
-                      ReferenceRowWarning, stacklevel=2)
+            raise InputError(
+                f"no usable reference row: {listed or 'no velocity given'}{more}",
+                path=path,
+                key=f"{key}.path",
+            )
+        warnings.warn(
+            f"{path}: {len(told)} reference rows dropped: {listed}{more}",
+            ReferenceRowWarning,
+            stacklevel=2,
+        )
     out = out[keep]
-    if single is not None:           # one time per row: the interval since the previous row
+    if single is not None:  # one time per row: the interval since the previous row
         out = out.sort_values(["series", "t_end"], kind="stable")
         out["t_start"] = out.groupby("series", sort=False)["t_end"].shift(1)
         out = out[out["t_start"].notna() & np.isfinite(out["v_ref_m_per_day"])]
@@ -169,17 +219,28 @@ def read_reference_series(path, *, columns: dict | None = None, time_format: str
     bad = out[out["dt_days"] <= 0]
     if len(bad):
         rows = [int(r) + line0 for r in bad["_row"][:10]]
-        raise InputError(f"rows {rows}: the interval end is not after its start (or two rows "
-                         "of one series share a time)", path=path, key=f"{key}.path")
+        raise InputError(
+            f"rows {rows}: the interval end is not after its start (or two rows "
+            "of one series share a time)",
+            path=path,
+            key=f"{key}.path",
+        )
     if out.empty:
-        raise InputError("no reference interval: with one time per row a series needs at "
-                         "least two rows", path=path, key=f"{key}.path")
-    return out[list(SERIES_COLUMNS)].sort_values(["series", "t_start"], kind="stable") \
+        raise InputError(
+            "no reference interval: with one time per row a series needs at least two rows",
+            path=path,
+            key=f"{key}.path",
+        )
+    return (
+        out[list(SERIES_COLUMNS)]
+        .sort_values(["series", "t_start"], kind="stable")
         .reset_index(drop=True)
+    )
 
 
-def image_interval_velocities(velocities: pd.DataFrame, selection: Selection, *,
-                              component: str = "3d") -> pd.DataFrame:
+def image_interval_velocities(
+    velocities: pd.DataFrame, selection: Selection, *, component: str = "3d"
+) -> pd.DataFrame:
     """Per image interval of the selected grid tracks -> DataFrame[t_start, t_end, median,
     p25, p75, n] (m/day; outliers left out). Empty when nothing is selected."""
     col = COMPONENTS[component]
@@ -194,22 +255,40 @@ def image_interval_velocities(velocities: pd.DataFrame, selection: Selection, *,
         v = v[np.hypot(v["E"] - e, v["N"] - n) <= selection.radius_m]
     else:
         v = v[v["zone"].astype(str) == str(selection.zone)]
-    rows = [{"t_start": ts, "t_end": te, "median": float(np.median(g[col])),
-             "p25": float(np.percentile(g[col], 25)), "p75": float(np.percentile(g[col], 75)),
-             "n": int(len(g))}
-            for (ts, te), g in v.groupby(["t_start", "t_end"], sort=True)]
+    rows = [
+        {
+            "t_start": ts,
+            "t_end": te,
+            "median": float(np.median(g[col])),
+            "p25": float(np.percentile(g[col], 25)),
+            "p75": float(np.percentile(g[col], 75)),
+            "n": int(len(g)),
+        }
+        for (ts, te), g in v.groupby(["t_start", "t_end"], sort=True)
+    ]
     return pd.DataFrame(rows, columns=["t_start", "t_end", "median", "p25", "p75", "n"])
 
 
 def _days(t) -> np.ndarray:
-    return pd.to_datetime(pd.Series(t), utc=True).astype("datetime64[us, UTC]") \
-        .astype("int64").to_numpy() / 86400e6
+    return (
+        pd.to_datetime(pd.Series(t), utc=True)
+        .astype("datetime64[us, UTC]")
+        .astype("int64")
+        .to_numpy()
+        / 86400e6
+    )
 
 
-def compare_reference(series: pd.DataFrame, velocities: pd.DataFrame, *,
-                      selection: Selection | None = None, component: str = "3d",
-                      tolerance_days: float = 3.5, path=None,
-                      key: str = "validation.reference") -> pd.DataFrame:
+def compare_reference(
+    series: pd.DataFrame,
+    velocities: pd.DataFrame,
+    *,
+    selection: Selection | None = None,
+    component: str = "3d",
+    tolerance_days: float = 3.5,
+    path=None,
+    key: str = "validation.reference",
+) -> pd.DataFrame:
     """Compare a reference series (:func:`read_reference_series`) with the image velocities
     (the kinematics ``velocities`` table) -> one row per reference interval, columns
     COMPARISON_COLUMNS (diff = image - reference, m/day; diff_pct relative to the reference).
@@ -219,26 +298,41 @@ def compare_reference(series: pd.DataFrame, velocities: pd.DataFrame, *,
     ``key``) when a row has no zone and no selection is given.
     """
     if component not in COMPONENTS:
-        raise InputError(f"unknown component {component!r}; expected one of "
-                         f"{list(COMPONENTS)}", path=path, key=f"{key}.component")
+        raise InputError(
+            f"unknown component {component!r}; expected one of {list(COMPONENTS)}",
+            path=path,
+            key=f"{key}.component",
+        )
     cache: dict[Selection, pd.DataFrame] = {}
     rows = []
     for r in series.itertuples(index=False):
         sel = selection
         if sel is None:
             if r.zone is None or (isinstance(r.zone, float) and np.isnan(r.zone)):
-                raise InputError("the reference series names no zone; give zone = \"moving\" "
-                                 "(a zone of [zones]) or position = [E, N]", path=path,
-                                 key=f"{key}.zone")
+                raise InputError(
+                    'the reference series names no zone; give zone = "moving" '
+                    "(a zone of [zones]) or position = [E, N]",
+                    path=path,
+                    key=f"{key}.zone",
+                )
             sel = Selection(zone=str(r.zone))
         if sel not in cache:
             cache[sel] = image_interval_velocities(velocities, sel, component=component)
         img = cache[sel]
         a, b = _days([r.t_start, r.t_end])
-        row = {"series": r.series, "selection": sel.label(), "t_start": r.t_start,
-               "t_end": r.t_end, "dt_days": r.dt_days, "v_ref_m_per_day": r.v_ref_m_per_day,
-               "n_image_intervals": 0, "n_tracks": 0, "coverage": 0.0, "match": "none",
-               "note": ""}
+        row = {
+            "series": r.series,
+            "selection": sel.label(),
+            "t_start": r.t_start,
+            "t_end": r.t_end,
+            "dt_days": r.dt_days,
+            "v_ref_m_per_day": r.v_ref_m_per_day,
+            "n_image_intervals": 0,
+            "n_tracks": 0,
+            "coverage": 0.0,
+            "match": "none",
+            "note": "",
+        }
         if img.empty:
             rows.append({**row, "note": f"no image velocities in {sel.label()}"})
             continue
@@ -259,13 +353,17 @@ def compare_reference(series: pd.DataFrame, velocities: pd.DataFrame, *,
             w = np.ones(1)
             row["match"] = "nearest"
         g = img[use]
-        for q, c in (("median", "v_img_m_per_day"), ("p25", "v_img_p25_m_per_day"),
-                     ("p75", "v_img_p75_m_per_day")):
+        for q, c in (
+            ("median", "v_img_m_per_day"),
+            ("p25", "v_img_p25_m_per_day"),
+            ("p75", "v_img_p75_m_per_day"),
+        ):
             row[c] = float(np.sum(w * g[q].to_numpy()) / w.sum())
         row.update(n_image_intervals=int(use.sum()), n_tracks=int(g["n"].min()))
         row["diff_m_per_day"] = row["v_img_m_per_day"] - r.v_ref_m_per_day
-        row["diff_pct"] = (100.0 * row["diff_m_per_day"] / r.v_ref_m_per_day
-                           if r.v_ref_m_per_day else np.nan)
+        row["diff_pct"] = (
+            100.0 * row["diff_m_per_day"] / r.v_ref_m_per_day if r.v_ref_m_per_day else np.nan
+        )
         rows.append(row)
     out = pd.DataFrame(rows)
     for c in COMPARISON_COLUMNS:
@@ -274,6 +372,14 @@ def compare_reference(series: pd.DataFrame, velocities: pd.DataFrame, *,
     return out[list(COMPARISON_COLUMNS)]
 
 
-__all__ = ["VELOCITY_UNITS", "COMPONENTS", "SERIES_COLUMNS", "COMPARISON_COLUMNS",
-           "ReferenceRowWarning", "Selection", "read_reference_series",
-           "image_interval_velocities", "compare_reference"]
+__all__ = [
+    "VELOCITY_UNITS",
+    "COMPONENTS",
+    "SERIES_COLUMNS",
+    "COMPARISON_COLUMNS",
+    "ReferenceRowWarning",
+    "Selection",
+    "read_reference_series",
+    "image_interval_velocities",
+    "compare_reference",
+]

@@ -14,15 +14,15 @@ of the nearest valid rendered pixel (within ``max_assign_px``), resect, and iter
 new pose. It raises :class:`RegistrationError` (after writing a diagnostic figure) rather
 than return a doubtful camera.
 """
-from __future__ import annotations
 
-from typing import Any, NoReturn
+from __future__ import annotations
 
 import logging
 import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -89,11 +89,17 @@ class RegistrationResult:
         """The camera-quality keys of camera.json: heldout_px {median, p95}, coverage,
         sigmas {rotation_deg, centre_m, focal_px, principal_point_px}, iterations (history),
         best_iteration, converged, warnings."""
-        return _finite_or_none({
-            "heldout_px": dict(self.heldout_px), "coverage": float(self.coverage),
-            "sigmas": dict(self.sigmas), "iterations": list(self.iterations),
-            "best_iteration": int(self.best_iteration), "converged": bool(self.converged),
-            "warnings": list(self.warnings)})
+        return _finite_or_none(
+            {
+                "heldout_px": dict(self.heldout_px),
+                "coverage": float(self.coverage),
+                "sigmas": dict(self.sigmas),
+                "iterations": list(self.iterations),
+                "best_iteration": int(self.best_iteration),
+                "converged": bool(self.converged),
+                "warnings": list(self.warnings),
+            }
+        )
 
 
 def _finite_or_none(v):
@@ -147,7 +153,7 @@ class _Model:
             i += 2
         if self.n_dist:
             dist = np.zeros(5)
-            dist[: self.n_dist] = x[i:i + self.n_dist]
+            dist[: self.n_dist] = x[i : i + self.n_dist]
         else:  # distortion not fitted: the start camera's, held
             dist = np.asarray(self.cam0.dist, float).copy()
         return rvec, c, f, cx, cy, dist
@@ -157,8 +163,9 @@ class _Model:
 
         rvec, c, f, cx, cy, dist = self.unpack(x)
         K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
-        return Camera(self.cam0.width, self.cam0.height, K, cv2.Rodrigues(rvec)[0],
-                      c + self.origin, dist)
+        return Camera(
+            self.cam0.width, self.cam0.height, K, cv2.Rodrigues(rvec)[0], c + self.origin, dist
+        )
 
     def residuals(self, x, px, xyz_local):
         import cv2
@@ -173,7 +180,7 @@ class _Model:
         if np.any(dist):
             k1, k2, p1, p2, k3 = dist
             r2 = xn * xn + yn * yn
-            rad = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 ** 3
+            rad = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2**3
             xd = xn * rad + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
             yd = yn * rad + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
         else:
@@ -194,12 +201,14 @@ def _count_inliers(cam, px, xyz, thr) -> int:
     return int(np.count_nonzero(_reproj_errors(cam, px, xyz)[1] < thr))
 
 
-def _coverage_ok(px, inl, width, height, grid=4, min_per_cell=5, frac=0.7,
-                 min_cells_frac=0.5) -> bool:
+def _coverage_ok(
+    px, inl, width, height, grid=4, min_per_cell=5, frac=0.7, min_cells_frac=0.5
+) -> bool:
     """Do the inliers cover the image? On a ``grid`` x ``grid`` partition, a cell is covered
     with >= ``min_per_cell`` inliers; of the cells that hold >= ``min_per_cell``
     correspondences at all (sky and empty geometry cannot be covered), >= ``frac`` must be
     covered, and covered cells must be >= ``min_cells_frac`` of the grid."""
+
     def counts(p):
         gx = np.clip((p[:, 0] / width * grid).astype(int), 0, grid - 1)
         gy = np.clip((p[:, 1] / height * grid).astype(int), 0, grid - 1)
@@ -215,17 +224,32 @@ def _coverage_ok(px, inl, width, height, grid=4, min_per_cell=5, frac=0.7,
 def _distortion_plausible(cam: Camera) -> bool:
     """Radial mapping monotonic and within 25 % over the image diagonal."""
     k1, k2, p1, p2, k3 = cam.dist
-    corners = np.array([[0, 0], [cam.width - 1, 0], [0, cam.height - 1],
-                        [cam.width - 1, cam.height - 1]], float)
+    corners = np.array(
+        [[0, 0], [cam.width - 1, 0], [0, cam.height - 1], [cam.width - 1, cam.height - 1]], float
+    )
     rmax = np.max(np.linalg.norm((corners - cam.K[:2, 2]) / cam.focal_px, axis=1)) * 1.05
     r = np.linspace(0, rmax, 50)
-    rd = r * (1 + k1 * r ** 2 + k2 * r ** 4 + k3 * r ** 6)
-    return bool(np.all(np.diff(rd) > 0) and np.max(np.abs(rd[1:] / r[1:] - 1)) < 0.25
-                and max(abs(p1), abs(p2)) < 0.05)
+    rd = r * (1 + k1 * r**2 + k2 * r**4 + k3 * r**6)
+    return bool(
+        np.all(np.diff(rd) > 0)
+        and np.max(np.abs(rd[1:] / r[1:] - 1)) < 0.25
+        and max(abs(p1), abs(p2)) < 0.05
+    )
 
 
-def _refine(cam, px, xyz_local, origin, inl, fit_focal, fit_pp, dist_mode, f_scale,
-            priors=None, max_nfev=200):
+def _refine(
+    cam,
+    px,
+    xyz_local,
+    origin,
+    inl,
+    fit_focal,
+    fit_pp,
+    dist_mode,
+    f_scale,
+    priors=None,
+    max_nfev=200,
+):
     """LM (soft-L1) on the inliers. ``priors``: None or (values (3,) f, cx, cy in px,
     weights (3,) = prior_px_sigma / prior_sigma) -- Gaussian priors on the intrinsics,
     expressed as pseudo-observations of ``f_scale``-sized pixel residuals."""
@@ -248,18 +272,31 @@ def _refine(cam, px, xyz_local, origin, inl, fit_focal, fit_pp, dist_mode, f_sca
             extra += [(cx - vals[1]) * w[1], (cy - vals[2]) * w[2]]
         return np.concatenate([r, extra])
 
-    sol = least_squares(fun, x0, method="trf", loss="soft_l1", f_scale=f_scale,
-                        x_scale="jac", max_nfev=max_nfev)
+    sol = least_squares(
+        fun, x0, method="trf", loss="soft_l1", f_scale=f_scale, x_scale="jac", max_nfev=max_nfev
+    )
     return model.camera(sol.x)
 
 
 # ==== resection ==============================================================================
-def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
-           height: int | None = None, ransac_px: float = 2.0, fit_focal: bool = True,
-           fit_principal_point: bool = True, distortion: str = "none", min_inliers: int = 6,
-           prior: Camera | None | str = "approx", focal_sigma_rel: float = 0.1,
-           principal_point_sigma_rel: float = 0.05, seed: int = 0,
-           ransac: RansacOptions | None = None) -> ResectionResult:
+def resect(
+    px,
+    xyz,
+    approx: Camera | None = None,
+    *,
+    width: int | None = None,
+    height: int | None = None,
+    ransac_px: float = 2.0,
+    fit_focal: bool = True,
+    fit_principal_point: bool = True,
+    distortion: str = "none",
+    min_inliers: int = 6,
+    prior: Camera | None | str = "approx",
+    focal_sigma_rel: float = 0.1,
+    principal_point_sigma_rel: float = 0.05,
+    seed: int = 0,
+    ransac: RansacOptions | None = None,
+) -> ResectionResult:
     """Robust camera resection from pixel <-> world correspondences.
 
     px: (N, 2) float pixels. xyz: (N, 3) float world points (project CRS, m).
@@ -289,16 +326,18 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
         px = np.asarray(px, float).reshape(-1, 2)
         xyz = np.asarray(xyz, float).reshape(-1, 3)
     except (TypeError, ValueError) as exc:
-        raise InputError(f"resect: expected pixels (N, 2) and world points (N, 3) as numbers: "
-                         f"{exc}") from None
+        raise InputError(
+            f"resect: expected pixels (N, 2) and world points (N, 3) as numbers: {exc}"
+        ) from None
     if len(px) != len(xyz):
         raise InputError(f"expected as many pixels as world points, got {len(px)} and {len(xyz)}")
     if distortion not in DISTORTION_MODES:
-        raise InputError(f"expected distortion in {DISTORTION_MODES}, got {distortion!r}",
-                         key="registration.distortion")
+        raise InputError(
+            f"expected distortion in {DISTORTION_MODES}, got {distortion!r}",
+            key="registration.distortion",
+        )
     with np.errstate(invalid="ignore"):  # NaN, inf and absurd magnitudes: not valid pairs
-        ok = (np.all(np.abs(px) < MAX_ABS_PX, axis=1)
-              & np.all(np.abs(xyz) < MAX_ABS_WORLD_M, axis=1))
+        ok = np.all(np.abs(px) < MAX_ABS_PX, axis=1) & np.all(np.abs(xyz) < MAX_ABS_WORLD_M, axis=1)
     if approx is not None:
         width = approx.width if width is None else width
         height = approx.height if height is None else height
@@ -307,21 +346,28 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
     if not (int(width) > 0 and int(height) > 0):
         raise InputError(f"resect: expected a positive image size, got {width}x{height} px")
     if approx is None and not (fit_focal and fit_principal_point):
-        raise InputError("resect: fit_focal=False / fit_principal_point=False need an "
-                         "approximate camera that holds the fixed values")
+        raise InputError(
+            "resect: fit_focal=False / fit_principal_point=False need an "
+            "approximate camera that holds the fixed values"
+        )
     n_ok = int(ok.sum())
     n_need = max(6 if approx is None else 4, min_inliers)
     if n_ok < n_need:
-        raise RegistrationError(f"resection needs at least {n_need} valid 2D-3D "
-                                f"correspondences, got {n_ok}")
+        raise RegistrationError(
+            f"resection needs at least {n_need} valid 2D-3D correspondences, got {n_ok}"
+        )
     n_distinct = len(np.unique(xyz[ok], axis=0))
     if n_distinct < n_need:
-        raise RegistrationError(f"resection needs at least {n_need} distinct world points, "
-                                f"got {n_distinct} among {n_ok} correspondences")
+        raise RegistrationError(
+            f"resection needs at least {n_need} distinct world points, "
+            f"got {n_distinct} among {n_ok} correspondences"
+        )
     spread = np.linalg.svd(xyz[ok] - xyz[ok].mean(axis=0), compute_uv=False)
     if spread[1] <= 1e-6 * spread[0]:
-        raise RegistrationError(f"resection: the {n_ok} world points lie on one line; a "
-                                "camera needs points spread over an area")
+        raise RegistrationError(
+            f"resection: the {n_ok} world points lie on one line; a "
+            "camera needs points spread over an area"
+        )
     origin = approx.C.copy() if approx is not None else np.median(xyz[ok], axis=0)
     P_, X_ = px[ok], xyz[ok] - origin
     cv2.setRNGSeed(int(seed))  # solvePnPRansac: reproducible
@@ -335,72 +381,128 @@ def resect(px, xyz, approx: Camera | None = None, *, width: int | None = None,
         tvec0 = -approx.R @ (approx.C - origin)
         try:
             okp, rvec, tvec, _ = cv2.solvePnPRansac(
-                X_.astype(np.float64), P_.astype(np.float64), K0, approx.dist, rvec0.copy(),
-                tvec0.reshape(3, 1).copy(), useExtrinsicGuess=True, iterationsCount=1000,
-                reprojectionError=float(start_thr), confidence=0.999,
-                flags=cv2.SOLVEPNP_ITERATIVE)
+                X_.astype(np.float64),
+                P_.astype(np.float64),
+                K0,
+                approx.dist,
+                rvec0.copy(),
+                tvec0.reshape(3, 1).copy(),
+                useExtrinsicGuess=True,
+                iterationsCount=1000,
+                reprojectionError=float(start_thr),
+                confidence=0.999,
+                flags=cv2.SOLVEPNP_ITERATIVE,
+            )
         except cv2.error:
             okp = False
         if okp:
             R = cv2.Rodrigues(rvec)[0]
-            candidates.append(Camera(width, height, K0, R, -R.T @ tvec.ravel() + origin,
-                                     approx.dist.copy()))
+            candidates.append(
+                Camera(width, height, K0, R, -R.T @ tvec.ravel() + origin, approx.dist.copy())
+            )
         candidates.append(approx.copy())
-    if len(P_) >= 6 and (approx is None or not candidates
-                         or _count_inliers(candidates[0], P_, X_ + origin, start_thr) < 0.5 * len(P_)):
+    if len(P_) >= 6 and (
+        approx is None
+        or not candidates
+        or _count_inliers(candidates[0], P_, X_ + origin, start_thr) < 0.5 * len(P_)
+    ):
         # P4Pf LO-RANSAC (principal point: the approximate camera's or the image centre)
-        found = ransac_camera(P_, X_, width, height, 2.0 * ransac_px, origin=origin,
-                              approx=approx, fit_focal=fit_focal or approx is None, seed=seed,
-                              options=ransac)
+        found = ransac_camera(
+            P_,
+            X_,
+            width,
+            height,
+            2.0 * ransac_px,
+            origin=origin,
+            approx=approx,
+            fit_focal=fit_focal or approx is None,
+            seed=seed,
+            options=ransac,
+        )
         if found is not None:
             cam = found.camera
             cam.dist = approx.dist.copy() if approx is not None else np.zeros(5)
             candidates.append(cam)
     if not candidates:
-        raise RegistrationError(f"resection found no initial camera from {len(P_)} "
-                                "correspondences (RANSAC found no camera with >= 6 inliers); "
-                                "give an approximate camera or check the pairs")
+        raise RegistrationError(
+            f"resection found no initial camera from {len(P_)} "
+            "correspondences (RANSAC found no camera with >= 6 inliers); "
+            "give an approximate camera or check the pairs"
+        )
 
     # robust-fit the candidates, most initial inliers first; stop once one keeps >= 50 %
     candidates.sort(key=lambda c: -_count_inliers(c, P_, X_ + origin, start_thr))
     if isinstance(prior, str) and prior != "approx":
-        raise InputError(f"prior: expected a Camera, None or \"approx\", got {prior!r}",
-                         key="prior")
+        raise InputError(f'prior: expected a Camera, None or "approx", got {prior!r}', key="prior")
     prior_cam: Camera | None = approx if isinstance(prior, str) else prior
     priors = None
     if prior_cam is not None:
         sig_px = max(0.5, ransac_px / 4)
         sig_f = focal_sigma_rel * prior_cam.focal_px
         sig_c = principal_point_sigma_rel * max(width, height)
-        priors = (np.array([prior_cam.focal_px, prior_cam.K[0, 2], prior_cam.K[1, 2]]),
-                  np.array([sig_px / sig_f, sig_px / sig_c, sig_px / sig_c]))
+        priors = (
+            np.array([prior_cam.focal_px, prior_cam.K[0, 2], prior_cam.K[1, 2]]),
+            np.array([sig_px / sig_f, sig_px / sig_c, sig_px / sig_c]),
+        )
     best: tuple | None = None
     for cam in candidates:
         if best is not None and best[1].sum() >= 0.5 * len(P_):
             break
-        fitted = _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal,
-                             fit_principal_point, distortion, width, height, priors)
+        fitted = _robust_fit(
+            cam,
+            P_,
+            X_,
+            origin,
+            ransac_px,
+            start_thr,
+            fit_focal,
+            fit_principal_point,
+            distortion,
+            width,
+            height,
+            priors,
+        )
         if best is None or (fitted[1].sum(), -fitted[2]) > (best[1].sum(), -best[2]):
             best = fitted
-    assert best is not None                    # candidates is not empty
+    assert best is not None  # candidates is not empty
     cam, inl_ok, rmse, dist_fitted = best
     inliers = np.zeros(len(px), bool)
     inliers[np.flatnonzero(ok)] = inl_ok
     res_all = np.full((len(px), 2), np.nan)
     res_all[ok] = _reproj_errors(cam, px[ok], xyz[ok])[0]
     if inliers.sum() < min_inliers:
-        raise RegistrationError(f"resection kept {int(inliers.sum())} inliers of {len(px)} "
-                                f"correspondences (< {min_inliers}) at {ransac_px} px")
+        raise RegistrationError(
+            f"resection kept {int(inliers.sum())} inliers of {len(px)} "
+            f"correspondences (< {min_inliers}) at {ransac_px} px"
+        )
     if inliers.sum() < LOW_INLIER_SHARE * n_ok:
-        log.warning("resection: only %d of %d valid 2D-3D pairs (%.0f %%) fit the camera "
-                    "within %.1f px (< %.0f %%): check the pairs (sky, foreground, moving "
-                    "ground) or give an approximate camera", int(inliers.sum()), n_ok,
-                    100.0 * inliers.sum() / n_ok, ransac_px, 100 * LOW_INLIER_SHARE)
+        log.warning(
+            "resection: only %d of %d valid 2D-3D pairs (%.0f %%) fit the camera "
+            "within %.1f px (< %.0f %%): check the pairs (sky, foreground, moving "
+            "ground) or give an approximate camera",
+            int(inliers.sum()),
+            n_ok,
+            100.0 * inliers.sum() / n_ok,
+            ransac_px,
+            100 * LOW_INLIER_SHARE,
+        )
     return ResectionResult(cam, inliers, rmse, res_all, dist_fitted)
 
 
-def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, distortion,
-                width, height, priors=None):
+def _robust_fit(
+    cam,
+    P_,
+    X_,
+    origin,
+    ransac_px,
+    start_thr,
+    fit_focal,
+    fit_pp,
+    distortion,
+    width,
+    height,
+    priors=None,
+):
     """Alternate LM refinement and inlier selection with a threshold shrinking to ransac_px."""
     X_world = X_ + origin
     _, err = _reproj_errors(cam, P_, X_world)
@@ -424,8 +526,18 @@ def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, di
             break
         # the principal point trades with the rotation unless the points cover the image
         fit_pp = fit_pp_wanted and _coverage_ok(P_, inl, width, height)
-        cam = _refine(cam, P_, X_, origin, inl, fit_focal, fit_pp, dist_mode,
-                      f_scale=max(0.5, thr / 4), priors=priors)
+        cam = _refine(
+            cam,
+            P_,
+            X_,
+            origin,
+            inl,
+            fit_focal,
+            fit_pp,
+            dist_mode,
+            f_scale=max(0.5, thr / 4),
+            priors=priors,
+        )
         _, err = _reproj_errors(cam, P_, X_world)
         thr = max(ransac_px, thr / 2)
         inl = err < thr
@@ -436,12 +548,23 @@ def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, di
             # rejects the image border, which is where k1, k2 show
             trials += 1
             wide = err < 8.0 * max(thr, ransac_px * 2)
-            trial = _refine(cam, P_, X_, origin, wide, fit_focal, fit_pp, "k1k2",
-                            f_scale=max(0.5, thr / 2), priors=priors)
+            trial = _refine(
+                cam,
+                P_,
+                X_,
+                origin,
+                wide,
+                fit_focal,
+                fit_pp,
+                "k1k2",
+                f_scale=max(0.5, thr / 2),
+                priors=priors,
+            )
             t_inl = _reproj_errors(trial, P_, X_world)[1] < thr
             if _distortion_plausible(trial) and (
-                    t_inl.sum() > 1.05 * inl.sum()
-                    or (t_inl.sum() >= inl.sum() and _coverage_ok(P_, t_inl, width, height))):
+                t_inl.sum() > 1.05 * inl.sum()
+                or (t_inl.sum() >= inl.sum() and _coverage_ok(P_, t_inl, width, height))
+            ):
                 cam, dist_mode, inl = trial, "k1k2", t_inl
                 prev = None
                 continue
@@ -465,15 +588,27 @@ def _robust_fit(cam, P_, X_, origin, ransac_px, start_thr, fit_focal, fit_pp, di
             elif priors is not None:
                 cam.K[0, 2], cam.K[1, 2] = priors[0][1], priors[0][2]
             for _ in range(3):
-                cam = _refine(cam, P_, X_, origin, inl, fit_focal, False, "none",
-                              f_scale=max(0.5, ransac_px / 4), priors=priors)
+                cam = _refine(
+                    cam,
+                    P_,
+                    X_,
+                    origin,
+                    inl,
+                    fit_focal,
+                    False,
+                    "none",
+                    f_scale=max(0.5, ransac_px / 4),
+                    priors=priors,
+                )
                 _, err = _reproj_errors(cam, P_, X_world)
                 inl = err < ransac_px
     elif distortion in ("k1k2", "full"):
         dist_fitted = True
     if distortion == "auto" and not dist_fitted:
-        log.info("distortion not fitted: inliers do not cover >= 70%% of a 4x4 grid "
-                 "with >= 5 points each (or no gain); kept the start camera's k1, k2 (or zero)")
+        log.info(
+            "distortion not fitted: inliers do not cover >= 70%% of a 4x4 grid "
+            "with >= 5 points each (or no gain); kept the start camera's k1, k2 (or zero)"
+        )
     _, err = _reproj_errors(cam, P_, X_world)
     rmse = float(np.sqrt(np.mean(err[inl] ** 2))) if inl.any() else math.inf
     return cam, inl, rmse, dist_fitted
@@ -603,8 +738,9 @@ def image_change_px(cam_a: Camera, cam_b: Camera, xyz) -> tuple[float, float]:
     return float(np.median(d)), float(np.percentile(d, 95))
 
 
-def match_coverage(px, width: int, height: int, grid=COVERAGE_GRID,
-                   min_per_cell: int = COVERAGE_MIN_PER_CELL) -> float:
+def match_coverage(
+    px, width: int, height: int, grid=COVERAGE_GRID, min_per_cell: int = COVERAGE_MIN_PER_CELL
+) -> float:
     """Share (0..1) of the cells of a ``grid`` = (columns, rows) partition of the image that
     hold >= ``min_per_cell`` of the pixels ``px`` (N, 2)."""
     px = np.asarray(px, float).reshape(-1, 2)
@@ -625,9 +761,19 @@ def _spatial_folds(px, width, height, k=HELDOUT_FOLDS) -> np.ndarray:
     return (gx + 2 * gy) % k
 
 
-def heldout_errors(cam: Camera, px, xyz, *, fit_mask=None, fit_focal: bool, fit_pp: bool,
-                   dist_mode: str, priors=None, k: int = HELDOUT_FOLDS,
-                   f_scale: float = 0.5) -> np.ndarray:
+def heldout_errors(
+    cam: Camera,
+    px,
+    xyz,
+    *,
+    fit_mask=None,
+    fit_focal: bool,
+    fit_pp: bool,
+    dist_mode: str,
+    priors=None,
+    k: int = HELDOUT_FOLDS,
+    f_scale: float = 0.5,
+) -> np.ndarray:
     """Spatially cross-validated reprojection errors (N,) px of the correspondences
     ``px`` (N, 2) <-> ``xyz`` (N, 3, world): for each of ``k`` folds of image cells
     (:func:`_spatial_folds`), the camera is refitted (from ``cam``, same free parameters) to
@@ -648,14 +794,26 @@ def heldout_errors(cam: Camera, px, xyz, *, fit_mask=None, fit_focal: bool, fit_
         train = ~test & fit_mask
         if not test.any() or train.sum() < 6:
             continue
-        fc = _refine(cam, px, X_, origin, train, fit_focal, fit_pp, dist_mode, f_scale,
-                     priors=priors, max_nfev=50)
+        fc = _refine(
+            cam,
+            px,
+            X_,
+            origin,
+            train,
+            fit_focal,
+            fit_pp,
+            dist_mode,
+            f_scale,
+            priors=priors,
+            max_nfev=50,
+        )
         out[test] = _reproj_errors(fc, px[test], xyz[test])[1]
     return out
 
 
-def parameter_sigmas(cam: Camera, px, xyz, n_dist: int = 0, fit_focal: bool = True,
-                     fit_pp: bool = True) -> dict:
+def parameter_sigmas(
+    cam: Camera, px, xyz, n_dist: int = 0, fit_focal: bool = True, fit_pp: bool = True
+) -> dict:
     """One-sigma uncertainties of the camera parameters from the Jacobian at the solution:
     Cov = (J^T J)^-1 * s^2, s^2 = sum(r^2) / (2N - p), over the correspondences ``px`` (N, 2)
     <-> ``xyz`` (N, 3, world) with every intrinsic free (focal length, principal point and the
@@ -671,8 +829,12 @@ def parameter_sigmas(cam: Camera, px, xyz, n_dist: int = 0, fit_focal: bool = Tr
     px = np.asarray(px, float).reshape(-1, 2)
     xyz = np.asarray(xyz, float).reshape(-1, 3)
     n_p = 9 + n_dist
-    inf = {"rotation_deg": math.inf, "centre_m": math.inf, "focal_px": math.inf,
-           "principal_point_px": math.inf}
+    inf = {
+        "rotation_deg": math.inf,
+        "centre_m": math.inf,
+        "focal_px": math.inf,
+        "principal_point_px": math.inf,
+    }
     if 2 * len(px) <= n_p:
         return inf
 
@@ -683,7 +845,7 @@ def parameter_sigmas(cam: Camera, px, xyz, n_dist: int = 0, fit_focal: bool = Tr
         K[0, 2] += dx[7]
         K[1, 2] += dx[8]
         dist = cam.dist.copy()
-        dist[:n_dist] += dx[9:9 + n_dist]
+        dist[:n_dist] += dx[9 : 9 + n_dist]
         c = Camera(cam.width, cam.height, K, R, cam.C + dx[3:6], dist)
         return (c.project(xyz)[0] - px).ravel()
 
@@ -694,7 +856,7 @@ def parameter_sigmas(cam: Camera, px, xyz, n_dist: int = 0, fit_focal: bool = Tr
         d = np.zeros(n_p)
         d[i] = steps[i]
         J[:, i] = (res(d) - res(-d)) / (2 * steps[i])
-    s2 = float(np.sum(r0 ** 2) / max(1, len(r0) - n_p))
+    s2 = float(np.sum(r0**2) / max(1, len(r0) - n_p))
     N = J.T @ J
     free = np.ones(n_p, bool)
     free[6] = fit_focal
@@ -706,14 +868,23 @@ def parameter_sigmas(cam: Camera, px, xyz, n_dist: int = 0, fit_focal: bool = Tr
         return inf
     var = np.zeros(n_p)
     var[free] = np.clip(np.diag(sub), 0, None)
-    return {"rotation_deg": float(np.degrees(np.sqrt(var[:3].sum()))),
-            "centre_m": float(np.sqrt(var[3:6].sum())),
-            "focal_px": float(np.sqrt(var[6])),
-            "principal_point_px": float(np.sqrt(max(var_all[7], var_all[8])))}
+    return {
+        "rotation_deg": float(np.degrees(np.sqrt(var[:3].sum()))),
+        "centre_m": float(np.sqrt(var[3:6].sum())),
+        "focal_px": float(np.sqrt(var[6])),
+        "principal_point_px": float(np.sqrt(max(var_all[7], var_all[8]))),
+    }
 
 
-def cell_percentile(px, err, width: int, height: int, q: float = 95.0, grid=COVERAGE_GRID,
-                    min_per_cell: int = COVERAGE_MIN_PER_CELL) -> float:
+def cell_percentile(
+    px,
+    err,
+    width: int,
+    height: int,
+    q: float = 95.0,
+    grid=COVERAGE_GRID,
+    min_per_cell: int = COVERAGE_MIN_PER_CELL,
+) -> float:
     """``q``-th percentile over the image cells (``grid`` = columns, rows; cells with >=
     ``min_per_cell`` finite errors) of the per-cell median of ``err`` (N,) at ``px`` (N, 2):
     a regional error measure that scattered mismatches (which no camera fits) do not move,
@@ -726,8 +897,11 @@ def cell_percentile(px, err, width: int, height: int, q: float = 95.0, grid=COVE
     gy = np.clip((px[ok, 1] / height * gy_n).astype(int), 0, gy_n - 1)
     cell = gy * gx_n + gx
     e = err[ok]
-    meds = [np.median(e[cell == c]) for c in np.unique(cell) if np.count_nonzero(cell == c)
-            >= min_per_cell]
+    meds = [
+        np.median(e[cell == c])
+        for c in np.unique(cell)
+        if np.count_nonzero(cell == c) >= min_per_cell
+    ]
     return float(np.percentile(meds, q)) if meds else math.inf
 
 
@@ -740,9 +914,17 @@ def _stats(e) -> tuple[float, float]:
 
 
 # ==== the registration loop ==================================================================
-def register_camera(image, cloud, approx: Camera, options: RegistrationOptions | None = None,
-                    *, mask=None, diag_dir=None, exclude_polygons=None,
-                    progress=None) -> RegistrationResult:
+def register_camera(
+    image,
+    cloud,
+    approx: Camera,
+    options: RegistrationOptions | None = None,
+    *,
+    mask=None,
+    diag_dir=None,
+    exclude_polygons=None,
+    progress=None,
+) -> RegistrationResult:
     """Register ``image`` to the point cloud, starting from ``approx``.
 
     options: the tuning (:class:`~.registration_options.RegistrationOptions`, its defaults
@@ -779,7 +961,8 @@ def register_camera(image, cloud, approx: Camera, options: RegistrationOptions |
     median over every correspondence that passed the geometric check, inlier or not (a
     camera wrong over much of the image has a large median); 95th percentile over the
     inliers (how well the camera extrapolates to cells it was not fitted to; over all
-    correspondences the p95 measures the mismatches, not the camera), match coverage (:func:`match_coverage`), parameter
+    correspondences the p95 measures the mismatches, not the camera), match coverage
+    (:func:`match_coverage`), parameter
     sigmas (:func:`parameter_sigmas`). The principal point is fitted only when the inliers
     cover the image (:func:`resect`), under a Gaussian prior at the approximate camera's
     (sigma 5 % of the image size; focal length: 10 %); else held there. A fitted principal
@@ -806,15 +989,23 @@ def register_camera(image, cloud, approx: Camera, options: RegistrationOptions |
     progress: optional callable ``progress(k, n, info)`` after each iteration (k of at most
     n; info: that iteration's history dict).
     """
-    from .matching import (METHODS, Matches, dense_matches_ncc, extract_features,
-                           guided_matches_ncc, match_images)
+    from .matching import (
+        METHODS,
+        Matches,
+        dense_matches_ncc,
+        extract_features,
+        guided_matches_ncc,
+        match_images,
+    )
     from .render import render
 
     o = RegistrationOptions() if options is None else options
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[:2] != (approx.height, approx.width):
-        raise InputError(f"expected an image of {approx.width}x{approx.height} px (the "
-                         f"camera size), got shape {image.shape}")
+        raise InputError(
+            f"expected an image of {approx.width}x{approx.height} px (the "
+            f"camera size), got shape {image.shape}"
+        )
     import cv2
 
     cv2.setRNGSeed(int(o.seed))
@@ -829,14 +1020,23 @@ def register_camera(image, cloud, approx: Camera, options: RegistrationOptions |
     features0 = None
     prior_cam = approx
     sig_px = max(0.5, o.ransac_px / 4)
-    priors = (np.array([approx.focal_px, approx.K[0, 2], approx.K[1, 2]]),
-              np.array([sig_px / (0.1 * approx.focal_px), sig_px / (0.05 * max(W, H)),
-                        sig_px / (0.05 * max(W, H))]))
+    priors = (
+        np.array([approx.focal_px, approx.K[0, 2], approx.K[1, 2]]),
+        np.array(
+            [
+                sig_px / (0.1 * approx.focal_px),
+                sig_px / (0.05 * max(W, H)),
+                sig_px / (0.05 * max(W, H)),
+            ]
+        ),
+    )
 
     def fail(msg, rendering_, matches_=None, inl_=None, hint=None) -> NoReturn:
-        hint = hint or ("try a better approximate camera (position / azimuth / pitch / focal "
-                        "length), ground control points, or another matcher (matcher="
-                        "'lightglue' or 'sift')")
+        hint = hint or (
+            "try a better approximate camera (position / azimuth / pitch / focal "
+            "length), ground control points, or another matcher (matcher="
+            "'lightglue' or 'sift')"
+        )
         path = None
         if diag is not None and rendering_ is not None:
             path = diag / "registration_failed.png"
@@ -856,29 +1056,53 @@ def register_camera(image, cloud, approx: Camera, options: RegistrationOptions |
         rendering = render(cloud, cam, **ropts)
         valid = np.asarray(rendering.valid, bool)
         if valid.sum() < 100:
-            failure = (f"iteration {it + 1}: the point cloud is (almost) not visible from the "
-                       f"camera ({int(valid.sum())} rendered pixels)", rendering, None, None)
+            failure = (
+                f"iteration {it + 1}: the point cloud is (almost) not visible from the "
+                f"camera ({int(valid.sum())} rendered pixels)",
+                rendering,
+                None,
+                None,
+            )
             break
         synth_mask = _erode(valid, 2)
         if features0 is None:  # the real image's features: computed once
             features0 = extract_features(image, o.matcher, mask=mask, max_keypoints=o.max_keypoints)
         prev = history[-1] if history else {}
-        fine = (o.matcher != "sift" and prev.get("image_change_median_px", math.inf) < GUIDED_MEDIAN_PX
-                and prev.get("image_change_p95_px", math.inf) < GUIDED_P95_PX)
+        fine = (
+            o.matcher != "sift"
+            and prev.get("image_change_median_px", math.inf) < GUIDED_MEDIAN_PX
+            and prev.get("image_change_p95_px", math.inf) < GUIDED_P95_PX
+        )
         if fine:  # the rendering agrees with the image to a few px: local NCC at the keypoints
-            matches = guided_matches_ncc(features0, rendering.image, mask1=synth_mask,
-                                         radius=GUIDED_RADIUS_PX)
+            matches = guided_matches_ncc(
+                features0, rendering.image, mask1=synth_mask, radius=GUIDED_RADIUS_PX
+            )
         else:
-            matches = match_images(image, rendering.image, o.matcher, mask1=synth_mask,
-                                   max_keypoints=o.max_keypoints, features0=features0)
+            matches = match_images(
+                image,
+                rendering.image,
+                o.matcher,
+                mask1=synth_mask,
+                max_keypoints=o.max_keypoints,
+                features0=features0,
+            )
         n_feature = len(matches)
         n_dense = 0
         if o.dense_step_px and history and history[-1].get("rmse_px", math.inf) < 1.5:
-            dm = dense_matches_ncc(image, rendering.image, mask0=mask, mask1=synth_mask,
-                                   step=int(o.dense_step_px), min_ncc=o.dense_min_ncc)
+            dm = dense_matches_ncc(
+                image,
+                rendering.image,
+                mask0=mask,
+                mask1=synth_mask,
+                step=int(o.dense_step_px),
+                min_ncc=o.dense_min_ncc,
+            )
             n_dense = len(dm)
-            matches = Matches(np.vstack([matches.xy0, dm.xy0]), np.vstack([matches.xy1, dm.xy1]),
-                              np.concatenate([matches.score, dm.score]))
+            matches = Matches(
+                np.vstack([matches.xy0, dm.xy0]),
+                np.vstack([matches.xy1, dm.xy1]),
+                np.concatenate([matches.score, dm.score]),
+            )
         geo = _geometric_filter(matches.xy0, matches.xy1, thr=o.ransac_px)
         xyz, offset = assign_points(rendering, cam, matches.xy1, max_assign_px=o.max_assign_px)
         use = geo & np.all(np.isfinite(xyz), axis=1)
@@ -891,141 +1115,233 @@ def register_camera(image, cloud, approx: Camera, options: RegistrationOptions |
             n_excluded = int(inside.sum())
             use &= ~inside
         px_real = matches.xy0 - offset  # where the real image sees the assigned 3D point
-        info: dict[str, Any] = {"k": it + 1, "iteration": it + 1, "matches": len(matches),
-                "feature_matches": n_feature, "guided": bool(fine), "dense_matches": n_dense,
-                "geometric_inliers": int(geo.sum()), "assigned": int(use.sum()),
-                "excluded_zone": n_excluded}
+        info: dict[str, Any] = {
+            "k": it + 1,
+            "iteration": it + 1,
+            "matches": len(matches),
+            "feature_matches": n_feature,
+            "guided": bool(fine),
+            "dense_matches": n_dense,
+            "geometric_inliers": int(geo.sum()),
+            "assigned": int(use.sum()),
+            "excluded_zone": n_excluded,
+        }
         if use.sum() < o.min_inliers:
             history.append(info)
-            failure = (f"iteration {it + 1}: {len(matches)} matches, {int(geo.sum())} pass the "
-                       f"geometric check, {int(use.sum())} have 3D points (< min_inliers="
-                       f"{o.min_inliers})", rendering, matches, use)
+            failure = (
+                f"iteration {it + 1}: {len(matches)} matches, {int(geo.sum())} pass the "
+                f"geometric check, {int(use.sum())} have 3D points (< min_inliers="
+                f"{o.min_inliers})",
+                rendering,
+                matches,
+                use,
+            )
             break
         pp_held = not o.fit_principal_point
         try:
-            res = resect(px_real[use], xyz[use], cam, ransac_px=o.ransac_px,
-                         distortion=o.distortion, min_inliers=o.min_inliers, fit_focal=o.fit_focal,
-                         fit_principal_point=o.fit_principal_point, prior=prior_cam, seed=o.seed)
-            if (not pp_held and np.max(np.abs(res.camera.K[:2, 2] - approx.K[:2, 2]))
-                    > PRINCIPAL_POINT_MAX_SHIFT_REL * max(W, H)):
+            res = resect(
+                px_real[use],
+                xyz[use],
+                cam,
+                ransac_px=o.ransac_px,
+                distortion=o.distortion,
+                min_inliers=o.min_inliers,
+                fit_focal=o.fit_focal,
+                fit_principal_point=o.fit_principal_point,
+                prior=prior_cam,
+                seed=o.seed,
+            )
+            if not pp_held and np.max(
+                np.abs(res.camera.K[:2, 2] - approx.K[:2, 2])
+            ) > PRINCIPAL_POINT_MAX_SHIFT_REL * max(W, H):
                 # the principal point ran off with the rotation (a narrow band of matches):
                 # hold it at the approximate camera's
                 pp_held = True
                 start = cam.copy()
                 start.K[:2, 2] = approx.K[:2, 2]
-                res = resect(px_real[use], xyz[use], start, ransac_px=o.ransac_px,
-                             distortion=o.distortion, min_inliers=o.min_inliers,
-                             fit_focal=o.fit_focal, fit_principal_point=False, prior=prior_cam,
-                             seed=o.seed)
+                res = resect(
+                    px_real[use],
+                    xyz[use],
+                    start,
+                    ransac_px=o.ransac_px,
+                    distortion=o.distortion,
+                    min_inliers=o.min_inliers,
+                    fit_focal=o.fit_focal,
+                    fit_principal_point=False,
+                    prior=prior_cam,
+                    seed=o.seed,
+                )
         except RegistrationError as exc:
             history.append(info)
             failure = (f"iteration {it + 1}: {exc}", rendering, matches, use)
             break
         new = res.camera
         p_in, x_in = px_real[use][res.inliers], xyz[use][res.inliers]
-        dist_mode = ("full" if o.distortion == "full" else "k1k2") if res.distortion_fitted else "none"
+        dist_mode = (
+            ("full" if o.distortion == "full" else "k1k2") if res.distortion_fitted else "none"
+        )
         # resect fits the principal point only where the inliers cover the image
         fit_pp = not pp_held and _coverage_ok(p_in, np.ones(len(p_in), bool), W, H)
         info["principal_point_fitted"] = bool(fit_pp)
-        held_all = heldout_errors(new, px_real[use], xyz[use], fit_mask=res.inliers,
-                                  fit_focal=o.fit_focal, fit_pp=fit_pp, dist_mode=dist_mode,
-                                  priors=priors, f_scale=max(0.5, o.ransac_px / 4))
+        held_all = heldout_errors(
+            new,
+            px_real[use],
+            xyz[use],
+            fit_mask=res.inliers,
+            fit_focal=o.fit_focal,
+            fit_pp=fit_pp,
+            dist_mode=dist_mode,
+            priors=priors,
+            f_scale=max(0.5, o.ransac_px / 4),
+        )
         held = held_all[res.inliers]
         h_med, h_p95_all = _stats(held_all)
         h_p95 = _stats(held)[1]
-        sig = parameter_sigmas(new, p_in, x_in, {"none": 0, "k1k2": 2, "full": 5}[dist_mode],
-                               fit_focal=o.fit_focal, fit_pp=fit_pp)
+        sig = parameter_sigmas(
+            new,
+            p_in,
+            x_in,
+            {"none": 0, "k1k2": 2, "full": 5}[dist_mode],
+            fit_focal=o.fit_focal,
+            fit_pp=fit_pp,
+        )
         ch_med, ch_p95 = image_change_px(cam, new, _cloud_sample(rendering, seed=o.seed))
         cover = match_coverage(p_in, W, H)
-        info.update({
-            "inliers": res.n_inliers, "rmse_px": res.rmse_px,
-            "heldout_median_px": h_med, "heldout_p95_px": h_p95,
-            "heldout_p95_all_px": h_p95_all,
-            "heldout_cell_p95_px": cell_percentile(px_real[use], held_all, W, H),
-            "image_change_median_px": ch_med, "image_change_p95_px": ch_p95,
-            "coverage": cover, "sigmas": sig,
-            "centre_change_m": float(np.linalg.norm(new.C - cam.C)),
-            "rotation_change_deg": rotation_angle_deg(new.R, cam.R),
-            "focal_change_rel": float(new.focal_px / cam.focal_px - 1.0),
-            "shift_px": _shift_px(cam, new, x_in),
-            "distortion_fitted": res.distortion_fitted,
-        })
-        converged = ((n_dense > 0 or not o.dense_step_px)
-                     and ch_med < o.converge_median_px and ch_p95 < o.converge_p95_px)
+        info.update(
+            {
+                "inliers": res.n_inliers,
+                "rmse_px": res.rmse_px,
+                "heldout_median_px": h_med,
+                "heldout_p95_px": h_p95,
+                "heldout_p95_all_px": h_p95_all,
+                "heldout_cell_p95_px": cell_percentile(px_real[use], held_all, W, H),
+                "image_change_median_px": ch_med,
+                "image_change_p95_px": ch_p95,
+                "coverage": cover,
+                "sigmas": sig,
+                "centre_change_m": float(np.linalg.norm(new.C - cam.C)),
+                "rotation_change_deg": rotation_angle_deg(new.R, cam.R),
+                "focal_change_rel": float(new.focal_px / cam.focal_px - 1.0),
+                "shift_px": _shift_px(cam, new, x_in),
+                "distortion_fitted": res.distortion_fitted,
+            }
+        )
+        converged = (
+            (n_dense > 0 or not o.dense_step_px)
+            and ch_med < o.converge_median_px
+            and ch_p95 < o.converge_p95_px
+        )
         info["converged"] = converged
         info["seconds"] = time.perf_counter() - t0
         history.append(info)
-        log.info("registration iteration %d: %d matches, %d inliers, RMSE %.2f px, held-out "
-                 "%.2f / %.2f px (median / p95), image change %.3f / %.3f px", it + 1,
-                 len(matches), res.n_inliers, res.rmse_px, h_med, h_p95, ch_med, ch_p95)
+        log.info(
+            "registration iteration %d: %d matches, %d inliers, RMSE %.2f px, held-out "
+            "%.2f / %.2f px (median / p95), image change %.3f / %.3f px",
+            it + 1,
+            len(matches),
+            res.n_inliers,
+            res.rmse_px,
+            h_med,
+            h_p95,
+            ch_med,
+            ch_p95,
+        )
         if progress is not None:
             progress(it + 1, n_max, info)
         score = h_med + h_p95
         if best is None or score <= best["score"]:
-            best = {"score": score, "info": info, "cam": new, "res": res, "matches": matches, "use": use,
-                    "px_real": px_real, "rendering": rendering, "held": held}
+            best = {
+                "score": score,
+                "info": info,
+                "cam": new,
+                "res": res,
+                "matches": matches,
+                "use": use,
+                "px_real": px_real,
+                "rendering": rendering,
+                "held": held,
+            }
         cam = new
         if converged:
             break
 
     if best is None:
-        assert failure is not None             # the loop ran at least once
+        assert failure is not None  # the loop ran at least once
         msg, rend_, m_, u_ = failure
         fail(msg, rend_, m_, u_)
     warnings_: list[str] = []
     if failure is not None:
-        warnings_.append(f"registration stopped early ({failure[0]}); kept iteration "
-                         f"{best['info']['k']}")
+        warnings_.append(
+            f"registration stopped early ({failure[0]}); kept iteration {best['info']['k']}"
+        )
     cam, res, info = best["cam"], best["res"], best["info"]
     problems = []
     if abs(cam.focal_px / approx.focal_px - 1) > o.max_focal_change:
         problems.append(f"focal length changed from {approx.focal_px:.0f} to {cam.focal_px:.0f} px")
     if np.linalg.norm(cam.C - approx.C) > o.max_centre_move_m:
-        problems.append(f"camera centre moved {np.linalg.norm(cam.C - approx.C):.0f} m "
-                        f"(> {o.max_centre_move_m:.0f} m)")
+        problems.append(
+            f"camera centre moved {np.linalg.norm(cam.C - approx.C):.0f} m "
+            f"(> {o.max_centre_move_m:.0f} m)"
+        )
     if res.rmse_px > o.max_rmse_px:
         problems.append(f"RMSE {res.rmse_px:.1f} px > {o.max_rmse_px} px")
     if res.n_inliers < o.min_inliers:
         problems.append(f"{res.n_inliers} inliers < {o.min_inliers}")
     if not info["heldout_median_px"] <= o.max_heldout_px:
-        problems.append(f"the camera misses matches it was not fitted to by "
-                        f"{info['heldout_median_px']:.2f} px (median, > max_heldout_px = "
-                        f"{o.max_heldout_px} px; 95th percentile "
-                        f"{info['heldout_p95_px']:.2f} px)")
+        problems.append(
+            f"the camera misses matches it was not fitted to by "
+            f"{info['heldout_median_px']:.2f} px (median, > max_heldout_px = "
+            f"{o.max_heldout_px} px; 95th percentile "
+            f"{info['heldout_p95_px']:.2f} px)"
+        )
     if problems:
-        fail("; ".join(problems) + f" ({info['matches']} matches, {res.n_inliers} inliers, "
-             f"iteration {info['k']})", best["rendering"], best["matches"], best["use"],
-             hint="give a better approximate camera (position / azimuth / pitch / focal "
-                  "length) or ground control points, mask the sky, foreground and areas "
-                  "that changed since the point cloud (image mask, moving zones), or try "
-                  f"another matcher (registration.matcher = {' | '.join(map(repr, METHODS))})")
+        fail(
+            "; ".join(problems) + f" ({info['matches']} matches, {res.n_inliers} inliers, "
+            f"iteration {info['k']})",
+            best["rendering"],
+            best["matches"],
+            best["use"],
+            hint="give a better approximate camera (position / azimuth / pitch / focal "
+            "length) or ground control points, mask the sky, foreground and areas "
+            "that changed since the point cloud (image mask, moving zones), or try "
+            f"another matcher (registration.matcher = {' | '.join(map(repr, METHODS))})",
+        )
     if info["heldout_median_px"] > o.warn_heldout_median_px:
-        warnings_.append(f"held-out reprojection error median {info['heldout_median_px']:.2f} "
-                         f"px > {o.warn_heldout_median_px} px: the camera fits its matches "
-                         "loosely and may be off by pixels away from them; a better "
-                         "approximate camera, another matcher, ground control points or a "
-                         "mask of changed areas may help")
+        warnings_.append(
+            f"held-out reprojection error median {info['heldout_median_px']:.2f} "
+            f"px > {o.warn_heldout_median_px} px: the camera fits its matches "
+            "loosely and may be off by pixels away from them; a better "
+            "approximate camera, another matcher, ground control points or a "
+            "mask of changed areas may help"
+        )
     if info["heldout_p95_px"] > o.warn_heldout_p95_px:
-        warnings_.append(f"held-out reprojection error 95th percentile "
-                         f"{info['heldout_p95_px']:.1f} px > {o.warn_heldout_p95_px} px: the "
-                         "camera may be wrong away from its matches (see "
-                         "registration_residuals.png); a better approximate camera, ground "
-                         "control points or a mask of changed areas may help")
+        warnings_.append(
+            f"held-out reprojection error 95th percentile "
+            f"{info['heldout_p95_px']:.1f} px > {o.warn_heldout_p95_px} px: the "
+            "camera may be wrong away from its matches (see "
+            "registration_residuals.png); a better approximate camera, ground "
+            "control points or a mask of changed areas may help"
+        )
     if info["coverage"] < COVERAGE_WARN:
-        warnings_.append(f"matches cover only {info['coverage']:.0%} of the image "
-                         f"({COVERAGE_GRID[0]}x{COVERAGE_GRID[1]} cells): the camera is "
-                         "extrapolated elsewhere")
+        warnings_.append(
+            f"matches cover only {info['coverage']:.0%} of the image "
+            f"({COVERAGE_GRID[0]}x{COVERAGE_GRID[1]} cells): the camera is "
+            "extrapolated elsewhere"
+        )
     if not converged:
         last = history[-1]
         warnings_.append(
             f"not converged after {len(history)} iterations (last image change "
             f"{last.get('image_change_median_px', math.nan):.2f} px median, "
             f"{last.get('image_change_p95_px', math.nan):.2f} px p95); kept iteration "
-            f"{info['k']}")
+            f"{info['k']}"
+        )
     pp_shift = float(np.max(np.abs(cam.K[:2, 2] - approx.K[:2, 2])))
     if pp_shift > o.max_principal_point_shift_rel * max(W, H):
-        warnings_.append(f"principal point moved {pp_shift:.0f} px from the approximate one "
-                         f"(> {o.max_principal_point_shift_rel:.0%} of the image)")
+        warnings_.append(
+            f"principal point moved {pp_shift:.0f} px from the approximate one "
+            f"(> {o.max_principal_point_shift_rel:.0%} of the image)"
+        )
     for w in warnings_:
         log.warning("registration: %s", w)
 
@@ -1038,21 +1354,41 @@ def register_camera(image, cloud, approx: Camera, options: RegistrationOptions |
         inl = np.zeros(len(matches), bool)
         inl[sel] = True
         try:
-            _plot_matches(diag / "registration_matches.png", image, best["rendering"].image,
-                          matches, inl, title=f"{int(inl.sum())} inlier matches, RMSE "
-                                                f"{res.rmse_px:.2f} px")
-            _plot_residuals(diag / "registration_residuals.png", image, px_real[sel],
-                            res.residuals_px[res.inliers], res.rmse_px, heldout=best["held"])
+            _plot_matches(
+                diag / "registration_matches.png",
+                image,
+                best["rendering"].image,
+                matches,
+                inl,
+                title=f"{int(inl.sum())} inlier matches, RMSE {res.rmse_px:.2f} px",
+            )
+            _plot_residuals(
+                diag / "registration_residuals.png",
+                image,
+                px_real[sel],
+                res.residuals_px[res.inliers],
+                res.rmse_px,
+                heldout=best["held"],
+            )
         except Exception as exc:
             log.warning("could not write registration diagnostics: %s", exc)
     # distortion fitted in this or an earlier iteration (then held where not covered)
     dist_fitted = bool(res.distortion_fitted or np.any(cam.dist))
     return RegistrationResult(
-        cam, res.rmse_px, res.n_inliers, info["matches"], history, dist_fitted,
-        rendering, converged,
+        cam,
+        res.rmse_px,
+        res.n_inliers,
+        info["matches"],
+        history,
+        dist_fitted,
+        rendering,
+        converged,
         heldout_px={"median": info["heldout_median_px"], "p95": info["heldout_p95_px"]},
-        coverage=info["coverage"], sigmas=info["sigmas"], warnings=warnings_,
-        best_iteration=info["k"])
+        coverage=info["coverage"],
+        sigmas=info["sigmas"],
+        warnings=warnings_,
+        best_iteration=info["k"],
+    )
 
 
 def _union_polygons(polys):
@@ -1067,8 +1403,11 @@ def _union_polygons(polys):
         return None
     for g in geoms:
         if g.geom_type not in ("Polygon", "MultiPolygon", "GeometryCollection"):
-            raise InputError(f"exclude_polygons: expected polygons (E, N in the project CRS), "
-                             f"got a {g.geom_type}", key="exclude_polygons")
+            raise InputError(
+                f"exclude_polygons: expected polygons (E, N in the project CRS), "
+                f"got a {g.geom_type}",
+                key="exclude_polygons",
+            )
     u = shapely.union_all(geoms)
     shapely.prepare(u)
     return u
@@ -1099,7 +1438,7 @@ def _plot_matches(path, real, synth, matches, inliers, title="", max_lines=150):
     h, w = real.shape[:2]
     canvas = np.zeros((max(h, synth.shape[0]), w + synth.shape[1], 3), np.uint8)
     canvas[:h, :w] = real
-    canvas[:synth.shape[0], w:] = synth
+    canvas[: synth.shape[0], w:] = synth
     fig = _figure(16, 16 * canvas.shape[0] / canvas.shape[1] + 0.5)
     ax = fig.add_axes([0, 0, 1, 0.95])
     ax.imshow(canvas)
@@ -1132,18 +1471,38 @@ def _plot_residuals(path, real, px, residuals, rmse, heldout=None):
     ax.set_axis_off()
     extra = ""
     if len(px):
-        ax.quiver(px[:, 0], px[:, 1], residuals[:, 0], -residuals[:, 1], color="yellow",
-                  angles="xy", scale_units="xy", scale=1 / 50.0, width=0.0015)
+        ax.quiver(
+            px[:, 0],
+            px[:, 1],
+            residuals[:, 0],
+            -residuals[:, 1],
+            color="yellow",
+            angles="xy",
+            scale_units="xy",
+            scale=1 / 50.0,
+            width=0.0015,
+        )
         if heldout is not None and np.isfinite(heldout).any():
             h = np.asarray(heldout, float)
             ok = np.isfinite(h)
-            sc = ax.scatter(px[ok, 0], px[ok, 1], c=np.clip(h[ok], 0, 3), s=3, cmap="magma",
-                            vmin=0, vmax=3, lw=0)
+            sc = ax.scatter(
+                px[ok, 0],
+                px[ok, 1],
+                c=np.clip(h[ok], 0, 3),
+                s=3,
+                cmap="magma",
+                vmin=0,
+                vmax=3,
+                lw=0,
+            )
             fig.colorbar(sc, ax=ax, fraction=0.03, pad=0.01, label="held-out error (px)")
-            extra = (f"; held-out median {np.median(h[ok]):.2f} px, "
-                     f"p95 {np.percentile(h[ok], 95):.2f} px")
-    fig.suptitle(f"reprojection residuals x50 (RMSE {rmse:.2f} px, {len(px)} points{extra})",
-                 fontsize=10)
+            extra = (
+                f"; held-out median {np.median(h[ok]):.2f} px, "
+                f"p95 {np.percentile(h[ok], 95):.2f} px"
+            )
+    fig.suptitle(
+        f"reprojection residuals x50 (RMSE {rmse:.2f} px, {len(px)} points{extra})", fontsize=10
+    )
     _save(fig, path)
 
 

@@ -5,6 +5,7 @@ default, choices and limits of each option declared once (:func:`schema.setting`
 a project's ``[registration]`` section builds one with ``project.registration.options(...)``.
 Pixels (px) are image pixels of the reference frame.
 """
+
 from __future__ import annotations
 
 import dataclasses

@@ -8,6 +8,7 @@ occlusion clean-up (drop points seen through gaps of closer surfaces) and radiom
 filling of empty pixels inside the surface (sky, i.e. pixels far from any geometry, stays
 black and empty).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -55,9 +56,12 @@ class Rendering:
         from .io_utils import atomic_path
 
         flat = self.valid.ravel()
-        arrays = {"image": self.image, "valid": self.valid,
-                  "xyz_valid": self.xyz.reshape(-1, 3)[flat],
-                  "range_valid": self.range_m.ravel()[flat]}
+        arrays = {
+            "image": self.image,
+            "valid": self.valid,
+            "xyz_valid": self.xyz.reshape(-1, 3)[flat],
+            "range_valid": self.range_m.ravel()[flat],
+        }
         if self.filled is not None:
             arrays["filled"] = self.filled
         if self.point_index is not None:
@@ -69,11 +73,10 @@ class Rendering:
                     small = arr.dtype in (np.uint8, np.bool_)
                     info.compress_type = zipfile.ZIP_DEFLATED if small else zipfile.ZIP_STORED
                     with zf.open(info, "w", force_zip64=True) as fh:
-                        np.lib.format.write_array(fh, np.ascontiguousarray(arr),
-                                                  allow_pickle=False)
+                        np.lib.format.write_array(fh, np.ascontiguousarray(arr), allow_pickle=False)
 
     @classmethod
-    def load_npz(cls, path) -> "Rendering":
+    def load_npz(cls, path) -> Rendering:
         """Read a rendering written by :meth:`save_npz` (no pickles)."""
         path = Path(path)
         try:
@@ -82,18 +85,28 @@ class Rendering:
         except (OSError, ValueError, EOFError) as exc:
             raise InputError(f"cannot read rendering ({exc})", path=path) from None
         if {"xyz", "range_m"} <= set(d):  # full maps (older files)
-            return cls(d["image"], d["xyz"], d["range_m"], d["valid"].astype(bool),
-                       d.get("filled"), d.get("point_index"))
+            return cls(
+                d["image"],
+                d["xyz"],
+                d["range_m"],
+                d["valid"].astype(bool),
+                d.get("filled"),
+                d.get("point_index"),
+            )
         missing = {"image", "valid", "xyz_valid", "range_valid"} - set(d)
         if missing:
-            raise InputError(f"rendering file lacks arrays {sorted(missing)}; expected a file "
-                             "written by Rendering.save_npz", path=path)
+            raise InputError(
+                f"rendering file lacks arrays {sorted(missing)}; expected a file "
+                "written by Rendering.save_npz",
+                path=path,
+            )
         valid = d["valid"].astype(bool)
         h, w = valid.shape
         flat = valid.ravel()
         if len(d["xyz_valid"]) != int(flat.sum()):
-            raise InputError("rendering file is inconsistent (xyz count != valid pixels)",
-                             path=path)
+            raise InputError(
+                "rendering file is inconsistent (xyz count != valid pixels)", path=path
+            )
         xyz = np.full((h * w, 3), np.nan)
         xyz[flat] = d["xyz_valid"]
         rng = np.full(h * w, np.nan, dtype=np.float32)
@@ -103,8 +116,9 @@ class Rendering:
             pidx = np.full(h * w, -1, dtype=np.int64)
             pidx[flat] = d["point_index_valid"]
             pidx = pidx.reshape(h, w)
-        return cls(d["image"], xyz.reshape(h, w, 3), rng.reshape(h, w), valid, d.get("filled"),
-                   pidx)
+        return cls(
+            d["image"], xyz.reshape(h, w, 3), rng.reshape(h, w), valid, d.get("filled"), pidx
+        )
 
 
 def _normalised_limits(camera: Camera, margin_px: float) -> tuple[float, ...]:
@@ -114,15 +128,24 @@ def _normalised_limits(camera: Camera, margin_px: float) -> tuple[float, ...]:
     w, h = camera.width, camera.height
     xs = np.linspace(-0.5 - margin_px, w - 0.5 + margin_px, 17)
     ys = np.linspace(-0.5 - margin_px, h - 0.5 + margin_px, 13)
-    border = np.concatenate([np.column_stack([xs, np.full_like(xs, ys[0])]),
-                             np.column_stack([xs, np.full_like(xs, ys[-1])]),
-                             np.column_stack([np.full_like(ys, xs[0]), ys]),
-                             np.column_stack([np.full_like(ys, xs[-1]), ys])])
+    border = np.concatenate(
+        [
+            np.column_stack([xs, np.full_like(xs, ys[0])]),
+            np.column_stack([xs, np.full_like(xs, ys[-1])]),
+            np.column_stack([np.full_like(ys, xs[0]), ys]),
+            np.column_stack([np.full_like(ys, xs[-1]), ys]),
+        ]
+    )
     n = camera.undistort_normalized(border)
     pad = 0.02 * (np.abs(n).max() + 1e-9) if np.any(camera.dist) else 0.0
-    r2max = float(((n ** 2).sum(axis=1)).max()) * (1.3 if np.any(camera.dist) else np.inf)
-    return (float(n[:, 0].min() - pad), float(n[:, 0].max() + pad),
-            float(n[:, 1].min() - pad), float(n[:, 1].max() + pad), r2max)
+    r2max = float(((n**2).sum(axis=1)).max()) * (1.3 if np.any(camera.dist) else np.inf)
+    return (
+        float(n[:, 0].min() - pad),
+        float(n[:, 0].max() + pad),
+        float(n[:, 1].min() - pad),
+        float(n[:, 1].max() + pad),
+        r2max,
+    )
 
 
 def _project_chunk(xyz: np.ndarray, camera: Camera, R32: np.ndarray, lims, near: float):
@@ -160,10 +183,21 @@ def _project_chunk(xyz: np.ndarray, camera: Camera, R32: np.ndarray, lims, near:
     return idx, u, v, z
 
 
-def render(cloud, camera: Camera, *, fill: bool = True, point_size="auto",
-           spacing_m: float | None = None, max_point_px: int = 8, near_m: float = 0.5,
-           occlusion_window: int = 7, occlusion_rel: float = 0.08, fill_window: int = 9,
-           surface_tol: float = 0.03, chunk_points: int = 2_000_000) -> Rendering:
+def render(
+    cloud,
+    camera: Camera,
+    *,
+    fill: bool = True,
+    point_size="auto",
+    spacing_m: float | None = None,
+    max_point_px: int = 8,
+    near_m: float = 0.5,
+    occlusion_window: int = 7,
+    occlusion_rel: float = 0.08,
+    fill_window: int = 9,
+    surface_tol: float = 0.03,
+    chunk_points: int = 2_000_000,
+) -> Rendering:
     """Render ``cloud`` (PointCloud in the camera's CRS) seen by ``camera`` -> Rendering.
 
     point_size: "auto" (square footprint of ``ceil(spacing * f / depth)`` px, clipped to
@@ -180,7 +214,7 @@ def render(cloud, camera: Camera, *, fill: bool = True, point_size="auto",
     W, H = camera.width, camera.height
     xyz_all = np.asarray(cloud.xyz)
     rgb_all = np.asarray(cloud.rgb)
-    if len(xyz_all) >= 2 ** 31:
+    if len(xyz_all) >= 2**31:
         raise InputError("too many points for one rendering (>= 2^31); subsample the cloud")
     if point_size == "auto":
         if spacing_m:
@@ -195,8 +229,9 @@ def render(cloud, camera: Camera, *, fill: bool = True, point_size="auto",
     else:
         fixed = int(point_size)
         if fixed < 1:
-            raise InputError(f"expected point_size >= 1 or \"auto\", got {point_size!r}",
-                             key="render.point_size")
+            raise InputError(
+                f'expected point_size >= 1 or "auto", got {point_size!r}', key="render.point_size"
+            )
     f = np.float32(camera.focal_px)
     half_max = (max_point_px if fixed is None else fixed) // 2 + 1
     lims = _normalised_limits(camera, margin_px=float(half_max))
@@ -206,11 +241,11 @@ def render(cloud, camera: Camera, *, fill: bool = True, point_size="auto",
     # by footprint size
     groups = []
     for start in range(0, len(xyz_all), chunk_points):
-        idx, u, v, z = _project_chunk(xyz_all[start:start + chunk_points], camera, R32,
-                                      lims, near_m)
+        idx, u, v, z = _project_chunk(
+            xyz_all[start : start + chunk_points], camera, R32, lims, near_m
+        )
         if fixed is None:
-            size = np.clip(np.ceil(np.float32(spacing) * f / z), 1,
-                           max_point_px).astype(np.int8)
+            size = np.clip(np.ceil(np.float32(spacing) * f / z), 1, max_point_px).astype(np.int8)
         else:
             size = np.full(len(z), fixed, dtype=np.int8)
         gidx = idx.astype(np.int64) + start
@@ -238,8 +273,7 @@ def render(cloud, camera: Camera, *, fill: bool = True, point_size="auto",
                     if ok.all():
                         yield vv * W + uu, zs, d2, gs
                     else:
-                        yield (vv[ok] * W + uu[ok], zs[ok], d2[ok] if with_d2 else None,
-                               gs[ok])
+                        yield (vv[ok] * W + uu[ok], zs[ok], d2[ok] if with_d2 else None, gs[ok])
 
     # two-pass z-buffer. Pass 1: the nearest depth per pixel (float32 depths > 0 sort like
     # their int32 bit patterns). Pass 2: of the points within ``surface_tol`` (relative)
@@ -312,8 +346,9 @@ def _fill_gaps(image: np.ndarray, valid: np.ndarray, window: int) -> tuple[np.nd
 
     window = max(3, window | 1)
     kern = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (window, window))
-    closed = cv2.morphologyEx(valid.astype(np.uint8), cv2.MORPH_CLOSE, kern,
-                              borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+    closed = cv2.morphologyEx(
+        valid.astype(np.uint8), cv2.MORPH_CLOSE, kern, borderType=cv2.BORDER_CONSTANT, borderValue=0
+    ).astype(bool)
     todo = closed & ~valid
     if not todo.any():
         return image, todo

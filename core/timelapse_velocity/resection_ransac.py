@@ -22,6 +22,7 @@ confidence, at most ``max_draws``), or when ``time_budget_s`` is spent. One
 ``numpy.random.default_rng(seed)`` draws every sample, so the result depends only on the
 input and the seed, unless the time budget stops the search (logged as a warning).
 """
+
 from __future__ import annotations
 
 import logging
@@ -85,8 +86,9 @@ class RansacResult:
         return float(np.mean(self.inliers)) if self.inliers.size else 0.0
 
 
-def draws_needed(inlier_ratio: float, confidence: float, sample_size: int = SAMPLE_SIZE,
-                 eta: float = 1.0) -> int:
+def draws_needed(
+    inlier_ratio: float, confidence: float, sample_size: int = SAMPLE_SIZE, eta: float = 1.0
+) -> int:
     """Samples needed to draw, with probability ``confidence``, one all-inlier sample that
     is good (probability ``eta`` per all-inlier sample): ``log(1 - conf) / log(1 - eta w^s)``.
 
@@ -94,11 +96,11 @@ def draws_needed(inlier_ratio: float, confidence: float, sample_size: int = SAMP
     returns at least 1 and at most 2**62."""
     w = min(max(float(inlier_ratio), 1e-9), 1.0 - 1e-9)
     conf = min(max(float(confidence), 1e-9), 1.0 - 1e-12)
-    p_good = eta * w ** sample_size
+    p_good = eta * w**sample_size
     denom = math.log1p(-p_good) if p_good < 1.0 else -math.inf
     if denom == 0.0:  # p_good below float resolution
-        return 2 ** 62
-    return int(min(2 ** 62, max(1, math.ceil(math.log(1.0 - conf) / denom))))
+        return 2**62
+    return int(min(2**62, max(1, math.ceil(math.log(1.0 - conf) / denom))))
 
 
 # ==== minimal solvers =========================================================================
@@ -122,25 +124,34 @@ def _p3p(bearings, world):
         apc = (a2 + c2) / b2
         bmc = (b2 - c2) / b2
         bma = (b2 - a2) / b2
-        A4 = (amc - 1) ** 2 - 4 * c2 / b2 * ca ** 2
-        A3 = 4 * (amc * (1 - amc) * cb - (1 - apc) * ca * cg + 2 * c2 / b2 * ca ** 2 * cb)
-        A2 = 2 * (amc ** 2 - 1 + 2 * amc ** 2 * cb ** 2 + 2 * bmc * ca ** 2
-                  - 4 * apc * ca * cb * cg + 2 * bma * cg ** 2)
-        A1 = 4 * (-amc * (1 + amc) * cb + 2 * a2 / b2 * cg ** 2 * cb - (1 - apc) * ca * cg)
-        A0 = (1 + amc) ** 2 - 4 * a2 / b2 * cg ** 2
+        A4 = (amc - 1) ** 2 - 4 * c2 / b2 * ca**2
+        A3 = 4 * (amc * (1 - amc) * cb - (1 - apc) * ca * cg + 2 * c2 / b2 * ca**2 * cb)
+        A2 = 2 * (
+            amc**2
+            - 1
+            + 2 * amc**2 * cb**2
+            + 2 * bmc * ca**2
+            - 4 * apc * ca * cb * cg
+            + 2 * bma * cg**2
+        )
+        A1 = 4 * (-amc * (1 + amc) * cb + 2 * a2 / b2 * cg**2 * cb - (1 - apc) * ca * cg)
+        A0 = (1 + amc) ** 2 - 4 * a2 / b2 * cg**2
         ok = np.isfinite(A4) & (np.abs(A4) > 1e-12 * (np.abs(A0) + np.abs(A2) + 1e-300))
         A4s = np.where(ok, A4, 1.0)
         roots = _quartic_roots(A3 / A4s, A2 / A4s, A1 / A4s, A0 / A4s)  # (B, 4) complex
         v = roots.real
         real = np.abs(roots.imag) <= 1e-6 * np.maximum(1.0, np.abs(v))
-        u = (((-1 + amc)[:, None] * v ** 2 - 2 * (amc * cb)[:, None] * v + (1 + amc)[:, None])
-             / (2 * (cg[:, None] - v * ca[:, None])))
-        s1sq = b2[:, None] / (1 + v ** 2 - 2 * v * cb[:, None])
+        u = ((-1 + amc)[:, None] * v**2 - 2 * (amc * cb)[:, None] * v + (1 + amc)[:, None]) / (
+            2 * (cg[:, None] - v * ca[:, None])
+        )
+        s1sq = b2[:, None] / (1 + v**2 - 2 * v * cb[:, None])
         s1 = np.sqrt(np.where(s1sq > 0, s1sq, np.nan))
         s2, s3 = u * s1, v * s1
         valid = ok[:, None] & real & (v > 0) & (u > 0) & np.isfinite(s1)
-        Pc = np.stack([s1[..., None] * j1[:, None], s2[..., None] * j2[:, None],
-                       s3[..., None] * j3[:, None]], axis=2)  # (B, 4, 3, 3)
+        Pc = np.stack(
+            [s1[..., None] * j1[:, None], s2[..., None] * j2[:, None], s3[..., None] * j3[:, None]],
+            axis=2,
+        )  # (B, 4, 3, 3)
     Pc = np.where(valid[..., None, None], Pc, 0.0)
     R, t = _absolute_orientation(Pc, np.broadcast_to(world[:, None], Pc.shape))
     R = np.where(valid[..., None, None], R, np.nan)
@@ -155,12 +166,12 @@ def _quartic_roots(b, c, d, e):
     the coefficients are not finite."""
     with np.errstate(all="ignore"):
         p = c - 3 * b * b / 8  # depressed quartic y^4 + p y^2 + q y + r, x = y - b/4
-        q = d - b * c / 2 + b ** 3 / 8
-        r = e - b * d / 4 + b * b * c / 16 - 3 * b ** 4 / 256
+        q = d - b * c / 2 + b**3 / 8
+        r = e - b * d / 4 + b * b * c / 16 - 3 * b**4 / 256
         # resolvent cubic m^3 + p m^2 + (p^2/4 - r) m - q^2/8 = 0 (Cardano; largest |m|)
         a2, a1, a0 = p, p * p / 4 - r, -q * q / 8
         P = a1 - a2 * a2 / 3
-        Q = 2 * a2 ** 3 / 27 - a2 * a1 / 3 + a0
+        Q = 2 * a2**3 / 27 - a2 * a1 / 3 + a0
         sq = np.sqrt(((Q / 2) ** 2 + (P / 3) ** 3).astype(complex))
         u1, u2 = -Q / 2 + sq, -Q / 2 - sq
         u = np.where(np.abs(u1) >= np.abs(u2), u1, u2) ** (1 / 3)
@@ -191,6 +202,7 @@ def _absolute_orientation(cam_pts, world_pts):
     cam_pts, world_pts: (..., 3, 3) (three points, xyz). Each triangle gives an orthonormal
     frame (first edge, normal, their cross product); R maps one frame onto the other
     (exact for the congruent triangles P3P returns). Returns R (..., 3, 3), t (..., 3)."""
+
     def frame(P):
         e1 = P[..., 1, :] - P[..., 0, :]
         e1 = e1 / np.linalg.norm(e1, axis=-1, keepdims=True)
@@ -227,8 +239,9 @@ def _p4pf(uv_c, X, focals):
 
     def solve(fvals):  # fvals (B, G) -> R (B, G, 4, 3, 3), t, err4 (B, G, 4) px^2
         G = fvals.shape[1]
-        rays = np.concatenate([uv_c[:, None, :3, :] / fvals[:, :, None, None],
-                               np.ones((B, G, 3, 1))], axis=3)
+        rays = np.concatenate(
+            [uv_c[:, None, :3, :] / fvals[:, :, None, None], np.ones((B, G, 3, 1))], axis=3
+        )
         rays /= np.linalg.norm(rays, axis=3, keepdims=True)
         Xw = np.broadcast_to(X[:, None, :3], (B, G, 3, 3)).reshape(B * G, 3, 3)
         R, t, valid = _p3p(rays.reshape(B * G, 3, 3), Xw)
@@ -289,8 +302,7 @@ def _degenerate(uv, X, min_spread_px):
     # the first three (the P3P triple): not collinear in the image nor in the world
     d1, d2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
     area = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
-    bad |= area < min_spread_px * np.maximum(np.linalg.norm(d1, axis=1),
-                                             np.linalg.norm(d2, axis=1))
+    bad |= area < min_spread_px * np.maximum(np.linalg.norm(d1, axis=1), np.linalg.norm(d2, axis=1))
     w1, w2 = X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]
     cross = np.linalg.norm(np.cross(w1, w2), axis=1)
     bad |= cross < 1e-3 * np.linalg.norm(w1, axis=1) * np.linalg.norm(w2, axis=1)
@@ -324,8 +336,9 @@ def _local_optimise(R, t, f, uv_c, X, thr, rounds, fit_focal):
             return np.concatenate([fx * pc[:, 0] / z - p[:, 0], fx * pc[:, 1] / z - p[:, 1]])
 
         try:
-            sol = least_squares(fun, x0, loss="soft_l1", f_scale=max(0.5, thr / 3),
-                                method="trf", max_nfev=30)
+            sol = least_squares(
+                fun, x0, loss="soft_l1", f_scale=max(0.5, thr / 3), method="trf", max_nfev=30
+            )
         except (ValueError, np.linalg.LinAlgError):
             break
         R1 = cv2.Rodrigues(sol.x[:3])[0]
@@ -339,10 +352,20 @@ def _local_optimise(R, t, f, uv_c, X, thr, rounds, fit_focal):
 
 
 # ==== the search ================================================================================
-def ransac_camera(px, xyz_local, width: int, height: int, thr_px: float, *,
-                  origin=(0.0, 0.0, 0.0), principal_point=None, approx: Camera | None = None,
-                  fit_focal: bool = True, seed: int = 0,
-                  options: RansacOptions | None = None) -> RansacResult | None:
+def ransac_camera(
+    px,
+    xyz_local,
+    width: int,
+    height: int,
+    thr_px: float,
+    *,
+    origin=(0.0, 0.0, 0.0),
+    principal_point=None,
+    approx: Camera | None = None,
+    fit_focal: bool = True,
+    seed: int = 0,
+    options: RansacOptions | None = None,
+) -> RansacResult | None:
     """Robust pose + focal length from 2D-3D pairs (see the module docstring).
 
     px: (N, 2) pixels. xyz_local: (N, 3) world points minus ``origin`` (m). width, height:
@@ -360,8 +383,11 @@ def ransac_camera(px, xyz_local, width: int, height: int, thr_px: float, *,
     if n < SAMPLE_SIZE + 2:
         return None
     if principal_point is None:
-        principal_point = (approx.K[0, 2], approx.K[1, 2]) if approx is not None else (
-            (width - 1) / 2.0, (height - 1) / 2.0)
+        principal_point = (
+            (approx.K[0, 2], approx.K[1, 2])
+            if approx is not None
+            else ((width - 1) / 2.0, (height - 1) / 2.0)
+        )
     cx, cy = map(float, principal_point)
     uv_c = px - [cx, cy]
     if not fit_focal:
@@ -406,8 +432,9 @@ def ransac_camera(px, xyz_local, width: int, height: int, thr_px: float, *,
                 cost = np.sum(np.minimum(e2, thr2), axis=1)
                 j = int(np.argmin(cost))
                 if best is None or cost[j] < best[0]:
-                    Rj, tj, fj, cj = _local_optimise(R[j], t[j], float(f[j]), uv_c, X, thr_px,
-                                                     opt.lo_iterations, fit_focal)
+                    Rj, tj, fj, cj = _local_optimise(
+                        R[j], t[j], float(f[j]), uv_c, X, thr_px, opt.lo_iterations, fit_focal
+                    )
                     if best is None or cj < best[0]:
                         e2j = _project(Rj[None], tj[None], np.array([fj]), uv_c, X)[0]
                         best = (cj, Rj, tj, fj, int(np.count_nonzero(e2j < thr2)))
@@ -417,10 +444,15 @@ def ransac_camera(px, xyz_local, width: int, height: int, thr_px: float, *,
             break
         if opt.time_budget_s is not None and time.perf_counter() - t_start > opt.time_budget_s:
             stopped = "time budget"
-            log.warning("resection RANSAC stopped by its %.0f s time budget after %d draws "
-                        "(%d needed for %.1f %% confidence): the result may depend on the "
-                        "machine's speed", opt.time_budget_s, draws, needed,
-                        100 * opt.confidence)
+            log.warning(
+                "resection RANSAC stopped by its %.0f s time budget after %d draws "
+                "(%d needed for %.1f %% confidence): the result may depend on the "
+                "machine's speed",
+                opt.time_budget_s,
+                draws,
+                needed,
+                100 * opt.confidence,
+            )
             break
     seconds = time.perf_counter() - t_start
     if best is None or best[4] < 6:
@@ -430,6 +462,13 @@ def ransac_camera(px, xyz_local, width: int, height: int, thr_px: float, *,
     C = -R.T @ t + np.asarray(origin, float)
     cam = Camera(width, height, K, R, C)
     inl = _project(R[None], t[None], np.array([f]), uv_c, X)[0] < thr2
-    log.debug("resection RANSAC: %d draws (%d needed), %d/%d inliers, f=%.1f px, %.2f s",
-              draws, needed, int(inl.sum()), n, f, seconds)
-    return RansacResult(cam, inl, draws, int(min(needed, 2 ** 62)), stopped, seconds)
+    log.debug(
+        "resection RANSAC: %d draws (%d needed), %d/%d inliers, f=%.1f px, %.2f s",
+        draws,
+        needed,
+        int(inl.sum()),
+        n,
+        f,
+        seconds,
+    )
+    return RansacResult(cam, inl, draws, int(min(needed, 2**62)), stopped, seconds)

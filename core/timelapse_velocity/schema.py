@@ -9,6 +9,7 @@ options objects (e.g. ``RegistrationOptions``) check values against:
 - ``min`` / ``max``: inclusive limits, ``gt``: an exclusive lower limit (``gt=0``: positive);
 - further keywords are hints for the reader (``kind``, ``exists``, ``length``, ...).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -19,11 +20,22 @@ from typing import Any
 _MISSING = dataclasses.MISSING
 
 
-def setting(default: Any = _MISSING, *, default_factory: Any = _MISSING, choices=None,
-            min=None, max=None, gt=None, **hints) -> Any:
+def setting(
+    default: Any = _MISSING,
+    *,
+    default_factory: Any = _MISSING,
+    choices=None,
+    min=None,
+    max=None,
+    gt=None,
+    **hints,
+) -> Any:
     """A dataclass field with its default, ``choices`` and limits in its metadata."""
-    meta = {k: v for k, v in (("choices", choices), ("min", min), ("max", max), ("gt", gt))
-            if v is not None}
+    meta = {
+        k: v
+        for k, v in (("choices", choices), ("min", min), ("max", max), ("gt", gt))
+        if v is not None
+    }
     meta.update(hints)
     return dataclasses.field(default=default, default_factory=default_factory, metadata=meta)
 
@@ -31,6 +43,7 @@ def setting(default: Any = _MISSING, *, default_factory: Any = _MISSING, choices
 def declared(module: str, name: str) -> Callable[[], tuple]:
     """Choices declared as ``name`` in ``timelapse_velocity.<module>`` (a sequence, a mapping or
     a function returning one), imported and read when a value is checked."""
+
     def choices() -> tuple:
         value = getattr(importlib.import_module(f"timelapse_velocity.{module}"), name)
         return tuple(value() if callable(value) else value)
@@ -43,8 +56,9 @@ def same_as(cls, name: str) -> Any:
     """A field with the default and metadata of field ``name`` of dataclass ``cls`` (a config
     key that exposes an option of a domain options object)."""
     f = next(f for f in dataclasses.fields(cls) if f.name == name)
-    return dataclasses.field(default=f.default, default_factory=f.default_factory,
-                             metadata=f.metadata)
+    return dataclasses.field(
+        default=f.default, default_factory=f.default_factory, metadata=f.metadata
+    )
 
 
 def default_of(f: dataclasses.Field) -> Any:
@@ -76,8 +90,11 @@ def limit_problem(f: dataclasses.Field, value) -> str | None:
     """A message when the number ``value`` is outside the field's limits, else None."""
     m = f.metadata
     if "gt" in m and not value > m["gt"]:
-        return (f"expected a positive number, got {value!r}" if m["gt"] == 0
-                else f"expected a number > {m['gt']}, got {value!r}")
+        return (
+            f"expected a positive number, got {value!r}"
+            if m["gt"] == 0
+            else f"expected a number > {m['gt']}, got {value!r}"
+        )
     if "min" in m and not value >= m["min"]:
         return f"expected a number >= {m['min']}, got {value!r}"
     if "max" in m and not value <= m["max"]:

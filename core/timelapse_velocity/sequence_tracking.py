@@ -10,6 +10,7 @@ corrected for the residual shift of the stable points (:func:`stabilize.shift_co
 Pixels are ``(x, y)`` = (column, row), origin at the centre of the top-left pixel; query
 points, masks and the ``x, y`` of the result are in the reference frame.
 """
+
 from __future__ import annotations
 
 import logging
@@ -50,14 +51,22 @@ class SequenceOptions:
     shift_correction: bool = TrackingSection.shift_correction
 
     @classmethod
-    def from_tracking(cls, tracking: TrackingSection) -> "SequenceOptions":
+    def from_tracking(cls, tracking: TrackingSection) -> SequenceOptions:
         """The options of a project's ``[tracking]`` section (``project.tracking``)."""
-        opts = ({"checkpoint": tracking.checkpoint, "device": tracking.device}
-                if tracking.method == "pips2" else {})
-        return cls(method=tracking.method, tracker_options=opts,
-                   grid_points=tracking.grid_points, batch_frames=tracking.batch_frames,
-                   batch_overlap=tracking.batch_overlap, patch=tracking.patch,
-                   shift_correction=tracking.shift_correction)
+        opts = (
+            {"checkpoint": tracking.checkpoint, "device": tracking.device}
+            if tracking.method == "pips2"
+            else {}
+        )
+        return cls(
+            method=tracking.method,
+            tracker_options=opts,
+            grid_points=tracking.grid_points,
+            batch_frames=tracking.batch_frames,
+            batch_overlap=tracking.batch_overlap,
+            patch=tracking.patch,
+            shift_correction=tracking.shift_correction,
+        )
 
 
 @dataclass
@@ -101,9 +110,11 @@ class SequenceTracks:
         t = self.tracks
         g = t[(t["batch"] == batch) & (t["kind"] == kind)]
         if g.empty:
-            raise InputError(f"no {kind!r} tracks in batch {batch}; batches "
-                             f"{sorted(t['batch'].unique())}, kinds {sorted(t['kind'].unique())}",
-                             key="batch")
+            raise InputError(
+                f"no {kind!r} tracks in batch {batch}; batches "
+                f"{sorted(t['batch'].unique())}, kinds {sorted(t['kind'].unique())}",
+                key="batch",
+            )
         return g
 
 
@@ -116,18 +127,24 @@ def _named_points(points) -> pd.DataFrame:
     df = pd.DataFrame(points)
     missing = [c for c in ("name", "x", "y") if c not in df.columns]
     if missing:
-        raise InputError(f"points lack column(s) {missing}; expected name, x, y "
-                         "(reference-frame px) or a mapping name -> (x, y)", key="points")
-    return pd.DataFrame({"name": df["name"].astype(str), "x": df["x"].astype(float),
-                         "y": df["y"].astype(float)})
+        raise InputError(
+            f"points lack column(s) {missing}; expected name, x, y "
+            "(reference-frame px) or a mapping name -> (x, y)",
+            key="points",
+        )
+    return pd.DataFrame(
+        {"name": df["name"].astype(str), "x": df["x"].astype(float), "y": df["y"].astype(float)}
+    )
 
 
 def _pixel_mask(mask, shape, what: str) -> np.ndarray:
     m = np.asarray(mask, dtype=bool)
     if m.shape != tuple(shape):
-        raise InputError(f"{what} is {m.shape[1] if m.ndim == 2 else m.shape} px; expected "
-                         f"the reference image's {shape[1]}x{shape[0]} (H, W) bool array",
-                         key=what)
+        raise InputError(
+            f"{what} is {m.shape[1] if m.ndim == 2 else m.shape} px; expected "
+            f"the reference image's {shape[1]}x{shape[0]} (H, W) bool array",
+            key=what,
+        )
     return m
 
 
@@ -140,9 +157,18 @@ def _at(mask: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return out
 
 
-def track_sequence(images, *, times=None, queries=None, points=None, reference: int = 0,
-                   mask=None, exclude=None, stable=None,
-                   options: SequenceOptions = SequenceOptions()) -> SequenceTracks:
+def track_sequence(
+    images,
+    *,
+    times=None,
+    queries=None,
+    points=None,
+    reference: int = 0,
+    mask=None,
+    exclude=None,
+    stable=None,
+    options: SequenceOptions = SequenceOptions(),
+) -> SequenceTracks:
     """Stabilise and track a sequence of images -> :class:`SequenceTracks`.
 
     images: image files (any OpenCV format) or arrays ((H, W) grey or (H, W, 3) RGB uint8),
@@ -184,8 +210,8 @@ def track_sequence(images, *, times=None, queries=None, points=None, reference: 
     if len(times) != n:
         raise InputError(f"expected one time per image ({n}), got {len(times)}", key="times")
     try:
-        stamps = pd.to_datetime(times)                     # one time zone (or none)
-    except ValueError:                                     # mixed offsets, e.g. across DST
+        stamps = pd.to_datetime(times)  # one time zone (or none)
+    except ValueError:  # mixed offsets, e.g. across DST
         stamps = pd.to_datetime(times, utc=True)
     frames = pd.DataFrame({"frame": np.arange(n), "time": stamps})
 
@@ -198,25 +224,42 @@ def track_sequence(images, *, times=None, queries=None, points=None, reference: 
     if queries.ndim != 2 or queries.shape[1] != 2:
         raise InputError(f"expected queries (N, 2) px, got shape {queries.shape}", key="queries")
     if stable is None:
-        stable = (~_at(exclude, queries) if exclude is not None
-                  else np.zeros(len(queries), bool))
+        stable = ~_at(exclude, queries) if exclude is not None else np.zeros(len(queries), bool)
     elif np.ndim(stable) == 2:
         stable = _at(_pixel_mask(stable, (h, w), "stable"), queries)
     stable = np.asarray(stable, bool)
     if stable.shape != (len(queries),):
-        raise InputError(f"expected stable (N,) = ({len(queries)},) per query or an (H, W) "
-                         f"mask, got shape {stable.shape}", key="stable")
+        raise InputError(
+            f"expected stable (N,) = ({len(queries)},) per query or an (H, W) "
+            f"mask, got shape {stable.shape}",
+            key="stable",
+        )
     if options.shift_correction and stable.sum() < 5:
         log.info("track_sequence: %d stable points (< 5): no shift correction", stable.sum())
     named = _named_points(points)
     zone = np.where(stable, "stable", "unassigned").astype(object)
-    jobs = batch_jobs(images, frames, Hm, h_ok,
-                      lambda s0: query_groups(queries, [("named", named)], patch=options.patch),
-                      grid_zone=zone, stable=stable,
-                      batch_frames=options.batch_frames or n,
-                      overlap=options.batch_overlap if options.batch_frames else 0,
-                      method=options.method, options=dict(options.tracker_options),
-                      patch=options.patch, shift_correction=options.shift_correction)
+    jobs = batch_jobs(
+        images,
+        frames,
+        Hm,
+        h_ok,
+        lambda s0: query_groups(queries, [("named", named)], patch=options.patch),
+        grid_zone=zone,
+        stable=stable,
+        batch_frames=options.batch_frames or n,
+        overlap=options.batch_overlap if options.batch_frames else 0,
+        method=options.method,
+        options=dict(options.tracker_options),
+        patch=options.patch,
+        shift_correction=options.shift_correction,
+    )
     tracks = pd.concat([track_batch(job) for job in jobs], ignore_index=True)
-    return SequenceTracks(tracks=tracks, homographies=H, queries=queries, stable=stable,
-                          mask=mask, stabilize_mask=stab_mask, reference=reference)
+    return SequenceTracks(
+        tracks=tracks,
+        homographies=H,
+        queries=queries,
+        stable=stable,
+        mask=mask,
+        stabilize_mask=stab_mask,
+        reference=reference,
+    )

@@ -4,9 +4,10 @@ paper's residual-shift correction from stable-area tracks.
 Pixels are (x, y) = (column, row), origin at the centre of the top-left pixel. A homography
 ``H`` (3, 3) maps pixels of a frame to pixels of the reference frame.
 """
+
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import pandas as pd
@@ -48,8 +49,11 @@ def _match(desc_a, desc_b, ratio: float):
         return np.zeros((0, 2), int)
     matcher = cv2.BFMatcher(cv2.NORM_L2)
     pairs = matcher.knnMatch(desc_a, desc_b, k=2)
-    good = [(m.queryIdx, m.trainIdx) for m, *rest in pairs
-            if rest and m.distance < ratio * rest[0].distance]
+    good = [
+        (m.queryIdx, m.trainIdx)
+        for m, *rest in pairs
+        if rest and m.distance < ratio * rest[0].distance
+    ]
     return np.array(good, int).reshape(-1, 2)
 
 
@@ -77,7 +81,7 @@ def _fit(src: np.ndarray, dst: np.ndarray, ransac_px: float):
         if H_t is not None:
             H, inl = H_t / H_t[2, 2], tight
     res = np.linalg.norm(apply_homography(H, src[inl]) - dst[inl], axis=1)
-    rmse = float(np.sqrt(np.mean(res ** 2))) if len(res) else np.nan
+    rmse = float(np.sqrt(np.mean(res**2))) if len(res) else np.nan
     return H, int(inl.sum()), rmse
 
 
@@ -100,12 +104,24 @@ def _klt_pairs(img, ref, ref_grid, fb_max_px=0.5, ncc_min=0.7, guess=None, ref_p
         p1, st1, _ = cv2.calcOpticalFlowPyrLK(ref, img, p0, None, **kw)
     else:
         kw = dict(winSize=(21, 21), maxLevel=2, criteria=crit)
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(ref, img, p0, guess.astype(np.float32).reshape(-1, 1, 2),
-                                              flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **kw)
-    pb, st2, _ = cv2.calcOpticalFlowPyrLK(img, ref, p1, p0.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **kw)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(
+            ref,
+            img,
+            p0,
+            guess.astype(np.float32).reshape(-1, 1, 2),
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+            **kw,
+        )
+    pb, st2, _ = cv2.calcOpticalFlowPyrLK(
+        img, ref, p1, p0.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **kw
+    )
     p1, pb = p1.reshape(-1, 2).astype(np.float64), pb.reshape(-1, 2).astype(np.float64)
     h, w = ref.shape
-    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(pb - ref_grid, axis=1) <= fb_max_px)
+    ok = (
+        (st1.ravel() == 1)
+        & (st2.ravel() == 1)
+        & (np.linalg.norm(pb - ref_grid, axis=1) <= fb_max_px)
+    )
     ok &= (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
     idx = np.flatnonzero(ok)
     if len(idx):
@@ -121,35 +137,50 @@ def _resize(gray: np.ndarray, scale: float) -> np.ndarray:
     if scale == 1.0:
         return gray
     h, w = gray.shape[:2]
-    return cv2.resize(gray, (max(1, int(round(w * scale))), max(1, int(round(h * scale)))),
-                      interpolation=cv2.INTER_AREA)
+    return cv2.resize(
+        gray,
+        (max(1, int(round(w * scale))), max(1, int(round(h * scale)))),
+        interpolation=cv2.INTER_AREA,
+    )
 
 
-def estimate_homographies(load_gray: Callable[[int], np.ndarray], n_frames: int, ref_index: int = 0, *,
-                          mask: np.ndarray | None = None, min_inliers: int = 30,
-                          max_rmse_px: float = 1.5, ransac_px: float = 1.5, ratio: float = 0.8,
-                          n_features: int = 1000, fallback_features: int = 5000,
-                          klt_fallback: bool = True,
-                          klt_points: int = 1500, detect_scale: float = 0.5,
-                          refine: bool = True, klt_ncc_min: float = 0.7,
-                          klt_fb_max_px: float = 0.5) -> pd.DataFrame:
+def estimate_homographies(
+    load_gray: Callable[[int], np.ndarray],
+    n_frames: int,
+    ref_index: int = 0,
+    *,
+    mask: np.ndarray | None = None,
+    min_inliers: int = 30,
+    max_rmse_px: float = 1.5,
+    ransac_px: float = 1.5,
+    ratio: float = 0.8,
+    n_features: int = 1000,
+    fallback_features: int = 5000,
+    klt_fallback: bool = True,
+    klt_points: int = 1500,
+    detect_scale: float = 0.5,
+    refine: bool = True,
+    klt_ncc_min: float = 0.7,
+    klt_fb_max_px: float = 0.5,
+) -> pd.DataFrame:
     """Homography of each frame to the reference frame.
 
-    load_gray(i) -> (H, W) uint8 of frame i; ``mask`` (H, W) bool, True = stable usable area
-    (moving zone, sky and banner set False). Images are contrast-normalised (CLAHE). Fast
-    path (``refine``): SIFT features (``n_features``) detected at ``detect_scale`` of the
-    resolution (reference features computed once) give a coarse homography (when they fail,
-LK of a stable-area grid on ~512 px wide copies does, and the method is then "klt"); a grid of
-    ``klt_points`` in the stable area is then tracked reference -> frame at full resolution
-    by Lucas-Kanade from that prediction, and the homography refitted (RANSAC ``ransac_px``
-    + least squares on the inliers): method "sift+klt". When that fails, full-resolution
-    SIFT matching (``fallback_features``, ratio test; method "sift") and, with ``klt_fallback``, LK of the grid
-    from scratch (method "klt") are tried.
+        load_gray(i) -> (H, W) uint8 of frame i; ``mask`` (H, W) bool, True = stable usable area
+        (moving zone, sky and banner set False). Images are contrast-normalised (CLAHE). Fast
+        path (``refine``): SIFT features (``n_features``) detected at ``detect_scale`` of the
+        resolution (reference features computed once) give a coarse homography (when they fail,
+    LK of a stable-area grid on ~512 px wide copies does, and the method is then "klt"); a grid of
+        ``klt_points`` in the stable area is then tracked reference -> frame at full resolution
+        by Lucas-Kanade from that prediction, and the homography refitted (RANSAC ``ransac_px``
+        + least squares on the inliers): method "sift+klt". When that fails, full-resolution
+        SIFT matching (``fallback_features``, ratio test; method "sift") and, with
+        ``klt_fallback``, LK of the grid
+        from scratch (method "klt") are tried.
 
-    Returns one row per frame: frame, h00..h22 (H maps frame px -> reference px; identity
-    for the reference), n_inliers, rmse_px (inlier RMS, px), method, ok, reason. Frames that
-    cannot be stabilised get ok=False, a reason and NaN coefficients when no homography was
-    found; they are never silently used.
+        Returns one row per frame: frame, h00..h22 (H maps frame px -> reference px; identity
+        for the reference), n_inliers, rmse_px (inlier RMS, px), method, ok, reason. Frames that
+        cannot be stabilised get ok=False, a reason and NaN coefficients when no homography was
+        found; they are never silently used.
     """
     import cv2
 
@@ -157,24 +188,33 @@ LK of a stable-area grid on ~512 px wide copies does, and the method is then "kl
     from .tracking.similarity import patches
 
     if not 0 <= ref_index < n_frames:
-        raise InputError(f"ref_index {ref_index} outside 0..{n_frames - 1}", key="stabilize.ref_index")
+        raise InputError(
+            f"ref_index {ref_index} outside 0..{n_frames - 1}", key="stabilize.ref_index"
+        )
     if not 0 < detect_scale <= 1:
-        raise InputError(f"expected 0 < detect_scale <= 1, got {detect_scale}", key="stabilize.detect_scale")
+        raise InputError(
+            f"expected 0 < detect_scale <= 1, got {detect_scale}", key="stabilize.detect_scale"
+        )
     clahe = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8))
     ref = clahe.apply(load_gray(ref_index))
     if mask is not None:
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != ref.shape[:2]:
-            raise InputError(f"mask shape {mask.shape} does not match the reference frame {ref.shape[:2]}",
-                             key="stabilize.mask")
+            raise InputError(
+                f"mask shape {mask.shape} does not match the reference frame {ref.shape[:2]}",
+                key="stabilize.mask",
+            )
     h, w = ref.shape
     cache: dict = {}
 
     def ref_features(scale):
         if scale not in cache:
             m = None if mask is None else _resize(mask.astype(np.uint8), scale) > 0
-            pts, desc = _features(_resize(ref, scale), m, n_features if scale == detect_scale and refine
-                                  else fallback_features)
+            pts, desc = _features(
+                _resize(ref, scale),
+                m,
+                n_features if scale == detect_scale and refine else fallback_features,
+            )
             cache[scale] = (pts / scale, desc)
         return cache[scale]
 
@@ -186,8 +226,11 @@ LK of a stable-area grid on ~512 px wide copies does, and the method is then "kl
 
     def frame_features(img, scale):
         m = None if mask is None else _resize(mask.astype(np.uint8), scale) > 0
-        pts, desc = _features(_resize(img, scale), m, n_features if scale == detect_scale and refine
-                              else fallback_features)
+        pts, desc = _features(
+            _resize(img, scale),
+            m,
+            n_features if scale == detect_scale and refine else fallback_features,
+        )
         return pts / scale, desc
 
     state: dict = {}
@@ -218,30 +261,47 @@ LK of a stable-area grid on ~512 px wide copies does, and the method is then "kl
                 # descriptors defeated (shadows, light): coarse LK on a small image instead
                 Hc, n_l = coarse_lk(img) if klt_fallback else (None, 0)
                 if Hc is None:
-                    return None, (f"coarse sift: {n_c} inliers (< {min_inliers}); "
-                                  f"coarse klt: {n_l} inliers (< {min_inliers})")
+                    return None, (
+                        f"coarse sift: {n_c} inliers (< {min_inliers}); "
+                        f"coarse klt: {n_l} inliers (< {min_inliers})"
+                    )
                 state["coarse"] = f"coarse sift: {n_c} inliers (< {min_inliers}), coarse klt used"
             grid, grid_patches = ref_grid()
             guess = apply_homography(np.linalg.inv(Hc), grid)
-            return _klt_pairs(img, ref, grid, klt_fb_max_px, klt_ncc_min, guess=guess,
-                              ref_patches=grid_patches), None
+            return _klt_pairs(
+                img, ref, grid, klt_fb_max_px, klt_ncc_min, guess=guess, ref_patches=grid_patches
+            ), None
         if method == "sift":
             fp, fd = frame_features(img, 1.0)
             rp, rd = ref_features(1.0)
             pr = _match(fd, rd, ratio)
             return (fp[pr[:, 0]], rp[pr[:, 1]]), None
         grid, grid_patches = ref_grid()
-        return _klt_pairs(img, ref, grid, klt_fb_max_px, klt_ncc_min, ref_patches=grid_patches), None
+        return _klt_pairs(
+            img, ref, grid, klt_fb_max_px, klt_ncc_min, ref_patches=grid_patches
+        ), None
 
     methods = (["sift+klt"] if refine else []) + ["sift"] + (["klt"] if klt_fallback else [])
     rows = []
     for i in range(n_frames):
-        row = {"frame": i, **{c: np.nan for c in H_COLUMNS}, "n_inliers": 0, "rmse_px": np.nan,
-               "method": "", "ok": False, "reason": ""}
+        row = {
+            "frame": i,
+            **{c: np.nan for c in H_COLUMNS},
+            "n_inliers": 0,
+            "rmse_px": np.nan,
+            "method": "",
+            "ok": False,
+            "reason": "",
+        }
         if i == ref_index:
-            row.update(dict(zip(H_COLUMNS, np.eye(3).ravel())), n_inliers=len(ref_features(
-                detect_scale if refine else 1.0)[0]), rmse_px=0.0, method="reference", ok=True,
-                reason="reference")
+            row.update(
+                dict(zip(H_COLUMNS, np.eye(3).ravel())),
+                n_inliers=len(ref_features(detect_scale if refine else 1.0)[0]),
+                rmse_px=0.0,
+                method="reference",
+                ok=True,
+                reason="reference",
+            )
             rows.append(row)
             continue
         try:
@@ -251,7 +311,10 @@ LK of a stable-area grid on ~512 px wide copies does, and the method is then "kl
             rows.append(row)
             continue
         if img is None or img.shape[:2] != ref.shape[:2]:
-            row["reason"] = f"size {None if img is None else img.shape[:2]} differs from reference {ref.shape[:2]}"
+            row["reason"] = (
+                f"size {None if img is None else img.shape[:2]} differs from reference "
+                f"{ref.shape[:2]}"
+            )
             rows.append(row)
             continue
         img = clahe.apply(img)
@@ -280,11 +343,19 @@ LK of a stable-area grid on ~512 px wide copies does, and the method is then "kl
             elif np.linalg.det(H[:2, :2]) <= 0:
                 reasons.append(f"{method}: degenerate homography (orientation flip)")
             else:
-                row.update(dict(zip(H_COLUMNS, H.ravel())), n_inliers=n_in, rmse_px=rmse, method=method,
-                           ok=True, reason="; ".join(reasons + ["ok"]))
+                row.update(
+                    dict(zip(H_COLUMNS, H.ravel())),
+                    n_inliers=n_in,
+                    rmse_px=rmse,
+                    method=method,
+                    ok=True,
+                    reason="; ".join(reasons + ["ok"]),
+                )
                 break
             if not row["method"] or n_in > row["n_inliers"]:  # keep the best failed attempt
-                row.update(dict(zip(H_COLUMNS, H.ravel())), n_inliers=n_in, rmse_px=rmse, method=method)
+                row.update(
+                    dict(zip(H_COLUMNS, H.ravel())), n_inliers=n_in, rmse_px=rmse, method=method
+                )
         if not row["ok"]:
             row["reason"] = "; ".join(reasons)
         rows.append(row)
@@ -304,8 +375,10 @@ def shift_correction(tracks_xy: np.ndarray, stable: np.ndarray) -> np.ndarray:
     xy = np.asarray(tracks_xy, dtype=np.float64)
     stable = np.asarray(stable, dtype=bool)
     if xy.ndim != 3 or xy.shape[2] != 2 or stable.shape != (xy.shape[1],):
-        raise InputError(f"expected tracks (S, N, 2) and stable (N,), got {xy.shape} and {stable.shape}",
-                         key="stable")
+        raise InputError(
+            f"expected tracks (S, N, 2) and stable (N,), got {xy.shape} and {stable.shape}",
+            key="stable",
+        )
     disp = xy[:, stable] - xy[0:1, stable]
     shift = nanmedian(disp, axis=1) if disp.shape[1] else np.full((xy.shape[0], 2), np.nan)
     shift[0] = 0.0

@@ -27,11 +27,12 @@ Times (:func:`parse_times`): each cell on its own, so one column may mix forms.
   (:func:`time_columns`).
 Unreadable cells come back as NaT with a reason, so the caller can drop the rows and say so.
 """
+
 from __future__ import annotations
 
 import re
 import warnings
-from datetime import datetime, timezone as dt_timezone
+from datetime import UTC, datetime
 
 import numpy as np
 import pandas as pd
@@ -41,32 +42,99 @@ from .errors import InputError
 #: our column name -> accepted file column names, normalised by :func:`normalise_name`,
 #: in order of preference.
 SYNONYMS: dict[str, tuple[str, ...]] = {
-    "point_id": ("pointid", "point", "id", "pid", "pointname", "name", "punkt", "punktnr",
-                 "punktnummer", "punktname", "pt", "station", "target", "prism", "nr"),
-    "time": ("time", "datetime", "timestamp", "datumzeit", "zeitpunkt", "zeit", "epoch",
-             "date", "datum", "day"),
+    "point_id": (
+        "pointid",
+        "point",
+        "id",
+        "pid",
+        "pointname",
+        "name",
+        "punkt",
+        "punktnr",
+        "punktnummer",
+        "punktname",
+        "pt",
+        "station",
+        "target",
+        "prism",
+        "nr",
+    ),
+    "time": (
+        "time",
+        "datetime",
+        "timestamp",
+        "datumzeit",
+        "zeitpunkt",
+        "zeit",
+        "epoch",
+        "date",
+        "datum",
+        "day",
+    ),
     "E": ("e", "east", "easting", "rechtswert", "ecoord"),
     "N": ("n", "north", "northing", "hochwert", "ncoord"),
-    "H": ("h", "z", "height", "elevation", "elev", "alt", "altitude", "hoehe", "höhe",
-          "orthometricheight"),
+    "H": (
+        "h",
+        "z",
+        "height",
+        "elevation",
+        "elev",
+        "alt",
+        "altitude",
+        "hoehe",
+        "höhe",
+        "orthometricheight",
+    ),
     "source": ("source", "quelle", "instrument", "method", "sensor"),
-    "velocity": ("velocity", "vmperday", "velocitymperday", "velocitymd", "vmd", "v",
-                 "vel", "speed", "v3d", "v3dmperday", "geschwindigkeit"),
-    "t_start": ("tstart", "start", "from", "begin", "von", "datefrom", "timefrom",
-                "startdate", "starttime"),
+    "velocity": (
+        "velocity",
+        "vmperday",
+        "velocitymperday",
+        "velocitymd",
+        "vmd",
+        "v",
+        "vel",
+        "speed",
+        "v3d",
+        "v3dmperday",
+        "geschwindigkeit",
+    ),
+    "t_start": (
+        "tstart",
+        "start",
+        "from",
+        "begin",
+        "von",
+        "datefrom",
+        "timefrom",
+        "startdate",
+        "starttime",
+    ),
     "t_end": ("tend", "end", "to", "until", "bis", "dateto", "timeto", "enddate", "endtime"),
     "zone": ("zone", "area", "gebiet", "sector"),
 }
 #: a date column's names and a time-of-day column's names: joined when both are present
 DATE_NAMES = ("date", "datum", "day")
-TIME_OF_DAY_NAMES = ("time", "timegps", "gpstime", "timeutc", "utctime", "zeit", "uhrzeit",
-                     "hour", "clock", "timeofday")
+TIME_OF_DAY_NAMES = (
+    "time",
+    "timegps",
+    "gpstime",
+    "timeutc",
+    "utctime",
+    "zeit",
+    "uhrzeit",
+    "hour",
+    "clock",
+    "timeofday",
+)
 #: names for X / Y coordinates whose meaning (easting or northing) depends on the convention
 XY_NAMES = {"x": ("x", "xcoord", "xlv95", "xlv03"), "y": ("y", "ycoord", "ylv95", "ylv03")}
 
 _UNIT_SUFFIX = re.compile(r"[\[(][^\])]*[\])]\s*$")
-_OFFSET = re.compile(r"\d:\d{2}(?::\d{2}(?:[.,]\d+)?)?\s*"
-                     r"(?:[Zz]|[+-]\d{2}(?::?\d{2})?|UTC|GMT)\s*$")
+_OFFSET = re.compile(
+    r"\d:\d{2}(?::\d{2}(?:[.,]\d+)?)?\s*"
+    r"(?:[Zz]|[+-]\d{2}(?::?\d{2})?|UTC|GMT)\s*$"
+)
 _YEAR_FIRST = re.compile(r"^\s*\d{4}[-/.]\d{1,2}[-/.]\d{1,2}(?:$|[T\s])")
 _NUMERIC_DATE = re.compile(r"^\s*(\d{1,2})([./-])(\d{1,2})\2(\d{2,4})(?:$|[T\s])")
 _TIME_OF_DAY = re.compile(r"^\s*\d{1,2}:\d{2}(?::\d{2}(?:[.,]\d+)?)?\s*$")
@@ -85,13 +153,23 @@ def _mapped(df: pd.DataFrame, columns: dict, ours: str, path, key: str):
     names = [want] if isinstance(want, str) else list(want)
     missing = [c for c in names if c not in df.columns]
     if missing:
-        raise InputError(f"column(s) {missing} (mapped to {ours!r}) not found; the file has "
-                         f"{list(df.columns)}", path=path, key=f"{key}.{ours}")
+        raise InputError(
+            f"column(s) {missing} (mapped to {ours!r}) not found; the file has {list(df.columns)}",
+            path=path,
+            key=f"{key}.{ours}",
+        )
     return names
 
 
-def find_column(df: pd.DataFrame, ours: str, *, columns: dict | None = None, path=None,
-                key: str = "validation.columns", names=None) -> list[str] | None:
+def find_column(
+    df: pd.DataFrame,
+    ours: str,
+    *,
+    columns: dict | None = None,
+    path=None,
+    key: str = "validation.columns",
+    names=None,
+) -> list[str] | None:
     """File column(s) for our name: ``columns[ours]`` (a name or a list), else the first of
     ``names`` (default ``SYNONYMS[ours]``, our own name first) that a column's normalised
     name equals -> [column] or None. InputError (``key.ours``) when a mapped column is
@@ -110,8 +188,14 @@ def find_column(df: pd.DataFrame, ours: str, *, columns: dict | None = None, pat
     return None
 
 
-def time_columns(df: pd.DataFrame, *, columns: dict | None = None, path=None,
-                 key: str = "validation.columns", ours: str = "time") -> list[str] | None:
+def time_columns(
+    df: pd.DataFrame,
+    *,
+    columns: dict | None = None,
+    path=None,
+    key: str = "validation.columns",
+    ours: str = "time",
+) -> list[str] | None:
     """Column(s) holding the time: the mapping; else a date column plus a time-of-day
     column (both named as in DATE_NAMES / TIME_OF_DAY_NAMES, the latter holding only
     ``hh:mm[:ss[.f]]``), joined with a space; else :func:`find_column`."""
@@ -131,8 +215,7 @@ def time_columns(df: pd.DataFrame, *, columns: dict | None = None, path=None,
 
 def joined_text(df: pd.DataFrame, cols: list[str]) -> pd.Series:
     """The cells of ``cols`` as text, joined with a space per row (missing cells -> '')."""
-    parts = [df[c].astype(object).where(df[c].notna(), "").astype(str).str.strip()
-             for c in cols]
+    parts = [df[c].astype(object).where(df[c].notna(), "").astype(str).str.strip() for c in cols]
     out = parts[0]
     for p in parts[1:]:
         out = out + " " + p
@@ -146,13 +229,17 @@ def check_timezone(tz: str, *, path=None, key: str = "validation.timezone") -> s
     try:
         zoneinfo.ZoneInfo(str(tz))
     except (ValueError, KeyError, TypeError, zoneinfo.ZoneInfoNotFoundError):
-        raise InputError(f"unknown time zone {tz!r}; expected an IANA name like "
-                         "\"Europe/Zurich\" or \"UTC\"", path=path, key=key) from None
+        raise InputError(
+            f'unknown time zone {tz!r}; expected an IANA name like "Europe/Zurich" or "UTC"',
+            path=path,
+            key=key,
+        ) from None
     return str(tz)
 
 
-def infer_dayfirst(text: pd.Series, *, path=None, column: str = "time",
-                   key: str = "validation.dayfirst") -> bool:
+def infer_dayfirst(
+    text: pd.Series, *, path=None, column: str = "time", key: str = "validation.dayfirst"
+) -> bool:
     """Day-first or month-first for the numeric non-ISO dates of a column (rule in the
     module docstring); False when there are none."""
     m = text.str.extract(_NUMERIC_DATE)
@@ -160,7 +247,7 @@ def infer_dayfirst(text: pd.Series, *, path=None, column: str = "time",
     if m.empty:
         return False
     a, b = m[0].astype(int), m[2].astype(int)
-    if (a == b).all():                  # 06/06/2022: the order does not matter
+    if (a == b).all():  # 06/06/2022: the order does not matter
         return False
     if (a > 12).any():
         return True
@@ -169,9 +256,12 @@ def infer_dayfirst(text: pd.Series, *, path=None, column: str = "time",
     if (m[1] == ".").all():
         return True
     example = text[text.str.match(_NUMERIC_DATE)].iloc[0]
-    raise InputError(f"column {column!r}: dates like {example!r} can be day-first or "
-                     "month-first; set dayfirst = true (dd/mm/yyyy) or false (mm/dd/yyyy)",
-                     path=path, key=key)
+    raise InputError(
+        f"column {column!r}: dates like {example!r} can be day-first or "
+        "month-first; set dayfirst = true (dd/mm/yyyy) or false (mm/dd/yyyy)",
+        path=path,
+        key=key,
+    )
 
 
 def _local_problem(naive: pd.Timestamp, tz: str) -> str:
@@ -181,7 +271,7 @@ def _local_problem(naive: pd.Timestamp, tz: str) -> str:
     z = zoneinfo.ZoneInfo(tz)
     d = naive.to_pydatetime()
     a, b = d.replace(tzinfo=z, fold=0), d.replace(tzinfo=z, fold=1)
-    back = a.astimezone(dt_timezone.utc).astimezone(z).replace(tzinfo=None)
+    back = a.astimezone(UTC).astimezone(z).replace(tzinfo=None)
     if back != d:
         return "does not exist (clocks jump forward: start of daylight saving time)"
     if a.utcoffset() != b.utcoffset():
@@ -203,9 +293,17 @@ def _strptime_utc(text: pd.Series, fmt: str, tz: str) -> pd.Series:
     return pd.Series(out, index=text.index, dtype=object)
 
 
-def parse_times(raw: pd.Series, *, timezone: str, time_format: str | None = None,
-                dayfirst: bool | None = None, path=None, column: str = "time",
-                line0: int = 2, key: str = "validation") -> tuple[pd.Series, dict]:
+def parse_times(
+    raw: pd.Series,
+    *,
+    timezone: str,
+    time_format: str | None = None,
+    dayfirst: bool | None = None,
+    path=None,
+    column: str = "time",
+    line0: int = 2,
+    key: str = "validation",
+) -> tuple[pd.Series, dict]:
     """Cells -> (times tz-aware in ``timezone``, {row index: reason} for unreadable cells).
 
     Rules in the module docstring. ``line0``: file line of the first row (for messages).
@@ -230,29 +328,36 @@ def parse_times(raw: pd.Series, *, timezone: str, time_format: str | None = None
         has_offset = text.str.contains(_OFFSET)
         year_first = text.str.match(_YEAR_FIRST)
         other = ~year_first & (text != "")
-        df_flag = dayfirst if dayfirst is not None else \
-            infer_dayfirst(text[other], path=path, column=column, key=f"{key}.dayfirst")
+        df_flag = (
+            dayfirst
+            if dayfirst is not None
+            else infer_dayfirst(text[other], path=path, column=column, key=f"{key}.dayfirst")
+        )
         for sel_offset in (True, False):
             for sel_iso in (True, False):
                 sel = (has_offset == sel_offset) & (year_first == sel_iso) & (text != "")
                 if not sel.any():
                     continue
-                kw = dict(format="ISO8601") if sel_iso else dict(format="mixed",
-                                                                  dayfirst=df_flag)
-                vals = text[sel].str.replace(r"\s+(UTC|GMT)$", "Z", regex=True) \
-                    if sel_offset else text[sel]
+                kw = dict(format="ISO8601") if sel_iso else dict(format="mixed", dayfirst=df_flag)
+                vals = (
+                    text[sel].str.replace(r"\s+(UTC|GMT)$", "Z", regex=True)
+                    if sel_offset
+                    else text[sel]
+                )
                 try:
                     with np.errstate(all="ignore"):
                         t = pd.to_datetime(vals, errors="coerce", utc=sel_offset, **kw)
-                    clean = sel_offset or (pd.api.types.is_datetime64_dtype(t.dtype)
-                                           and not isinstance(t.dtype, pd.DatetimeTZDtype))
+                    clean = sel_offset or (
+                        pd.api.types.is_datetime64_dtype(t.dtype)
+                        and not isinstance(t.dtype, pd.DatetimeTZDtype)
+                    )
                 except (ValueError, TypeError, OverflowError):
                     clean = False
                 if clean and sel_offset:
                     utc[sel] = pd.to_datetime(t, utc=True).astype("datetime64[us, UTC]")
                 elif clean:
                     naive[sel] = t.astype("datetime64[us]")
-                else:                # offsets in forms the pattern missed: cell by cell
+                else:  # offsets in forms the pattern missed: cell by cell
                     for i, v in vals.items():
                         ts = _one(v, sel_offset, kw)
                         if ts is pd.NaT or pd.isna(ts):
@@ -265,17 +370,23 @@ def parse_times(raw: pd.Series, *, timezone: str, time_format: str | None = None
     bad_local = naive.notna() & local.isna()
     if bad_local.any():
         idx = np.flatnonzero(bad_local.to_numpy())
-        listed = "; ".join(f"row {i + line0} {text.iloc[i]!r} "
-                           f"{_local_problem(naive.iloc[i], timezone)}" for i in idx[:10])
+        listed = "; ".join(
+            f"row {i + line0} {text.iloc[i]!r} {_local_problem(naive.iloc[i], timezone)}"
+            for i in idx[:10]
+        )
         more = f" (and {len(idx) - 10} more)" if len(idx) > 10 else ""
-        raise InputError(f"column {column!r}: local time in {timezone}: {listed}{more}; "
-                         "write the offset in the file (e.g. 2022-10-30T02:30+01:00) or give "
-                         "the times in UTC with timezone = \"UTC\"", path=path,
-                         key=f"{key}.timezone")
+        raise InputError(
+            f"column {column!r}: local time in {timezone}: {listed}{more}; "
+            "write the offset in the file (e.g. 2022-10-30T02:30+01:00) or give "
+            'the times in UTC with timezone = "UTC"',
+            path=path,
+            key=f"{key}.timezone",
+        )
     times = utc.where(utc.notna(), local.dt.tz_convert("UTC")).dt.tz_convert(timezone)
-    reasons = {int(i): ("empty time" if text.iloc[i] == "" else
-                        f"unparseable time {text.iloc[i]!r}")
-               for i in np.flatnonzero(times.isna().to_numpy())}
+    reasons = {
+        int(i): ("empty time" if text.iloc[i] == "" else f"unparseable time {text.iloc[i]!r}")
+        for i in np.flatnonzero(times.isna().to_numpy())
+    }
     return times, reasons
 
 
@@ -291,5 +402,13 @@ def _one(value: str, with_offset: bool, kw: dict):
         return pd.NaT
 
 
-__all__ = ["SYNONYMS", "normalise_name", "find_column", "time_columns", "joined_text",
-           "check_timezone", "infer_dayfirst", "parse_times"]
+__all__ = [
+    "SYNONYMS",
+    "normalise_name",
+    "find_column",
+    "time_columns",
+    "joined_text",
+    "check_timezone",
+    "infer_dayfirst",
+    "parse_times",
+]

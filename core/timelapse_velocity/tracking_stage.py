@@ -8,6 +8,7 @@ batch of frames is decoded and held at a time (streaming). The tracker is built 
 process and reused. The frames come from a :class:`~.frame_source.FrameSource` (decoded
 ahead in a background thread, the frame shared with the neighbouring batch decoded once).
 """
+
 from __future__ import annotations
 
 import inspect
@@ -79,17 +80,30 @@ def query_groups(grid: np.ndarray, points=(), *, patch: int) -> list:
         if not len(pts):
             continue
         if isinstance(pts, pd.DataFrame):
-            groups.append((kind, list(pts["name"]),
-                           patch_queries(pts[["x", "y"]].to_numpy(float), patch)))
+            groups.append(
+                (kind, list(pts["name"]), patch_queries(pts[["x", "y"]].to_numpy(float), patch))
+            )
         else:
             groups.append((kind, [""] * len(pts), np.asarray(pts, float).reshape(-1, 2)))
     return groups
 
 
-def batch_jobs(paths, frames: pd.DataFrame, H: np.ndarray, h_ok: np.ndarray, groups_at, *,
-               grid_zone, stable, batch_frames: int, overlap: int = 1, method: str = "klt",
-               options: dict | None = None, patch: int = 5,
-               shift_correction: bool = True) -> list:
+def batch_jobs(
+    paths,
+    frames: pd.DataFrame,
+    H: np.ndarray,
+    h_ok: np.ndarray,
+    groups_at,
+    *,
+    grid_zone,
+    stable,
+    batch_frames: int,
+    overlap: int = 1,
+    method: str = "klt",
+    options: dict | None = None,
+    patch: int = 5,
+    shift_correction: bool = True,
+) -> list:
     """The sequence cut into overlapping batches (:func:`tracking.batch_ranges`) ->
     [:class:`TrackBatch`]. ``paths`` (n,) images, ``frames`` DataFrame[frame, time] of them,
     ``H`` (n, 3, 3) raw->reference homographies, ``h_ok`` (n,) bool; ``groups_at(start)`` ->
@@ -97,12 +111,22 @@ def batch_jobs(paths, frames: pd.DataFrame, H: np.ndarray, h_ok: np.ndarray, gro
     ``grid_zone`` / ``stable`` (N_grid,) as in :class:`TrackBatch`."""
     paths, jobs = list(paths), []
     for b, (s0, s1) in enumerate(batch_ranges(len(paths), batch_frames, overlap=overlap)):
-        jobs.append(TrackBatch(
-            index=b, paths=list(paths[s0:s1]),
-            frames=frames[["frame", "time"]].iloc[s0:s1].reset_index(drop=True),
-            H=H[s0:s1], h_ok=h_ok[s0:s1], groups=groups_at(s0), grid_zone=grid_zone,
-            stable=stable, method=method, options=dict(options or {}), patch=patch,
-            shift_correction=shift_correction))
+        jobs.append(
+            TrackBatch(
+                index=b,
+                paths=list(paths[s0:s1]),
+                frames=frames[["frame", "time"]].iloc[s0:s1].reset_index(drop=True),
+                H=H[s0:s1],
+                h_ok=h_ok[s0:s1],
+                groups=groups_at(s0),
+                grid_zone=grid_zone,
+                stable=stable,
+                method=method,
+                options=dict(options or {}),
+                patch=patch,
+                shift_correction=shift_correction,
+            )
+        )
     return jobs
 
 
@@ -116,7 +140,7 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
     q_raw = apply_homography(np.linalg.inv(Hm[0]), q_ref)
     imgs = FrameSource(job.paths)
     extra = {}
-    if "motion" in inspect.signature(tracker.track).parameters:   # registered trackers may not
+    if "motion" in inspect.signature(tracker.track).parameters:  # registered trackers may not
         extra["motion"] = camera_motion(Hm, job.h_ok)
     try:
         res = tracker.track(imgs, q_raw, **extra)
@@ -130,8 +154,12 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
         if not job.h_ok[s]:
             flags[s] |= FLAG_UNSTABLE_FRAME
     # stable queries: the grid's stable points and every point of a "stable" group
-    stable = np.concatenate([job.stable if kind == "grid" else np.full(len(q), kind == "stable")
-                             for kind, _, q in groups])
+    stable = np.concatenate(
+        [
+            job.stable if kind == "grid" else np.full(len(q), kind == "stable")
+            for kind, _, q in groups
+        ]
+    )
     shift = np.zeros((S, 2))
     if job.shift_correction and stable.sum() >= 5:
         shift = np.nan_to_num(fit_shift(xy_ref, stable))
@@ -140,18 +168,29 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
     parts, off = [], 0
     for kind, names, q in groups:
         n = len(q)
-        xy_k, raw_k = xy_ref[:, off:off + n], res.xy[:, off:off + n]
-        qual_k, fl_k = res.quality[:, off:off + n], flags[:, off:off + n]
+        xy_k, raw_k = xy_ref[:, off : off + n], res.xy[:, off : off + n]
+        qual_k, fl_k = res.quality[:, off : off + n], flags[:, off : off + n]
         if kind not in ("grid", "stable"):
             m = n // (job.patch * job.patch)
             xy_k = patch_median(xy_k, job.patch)
             raw_k = patch_median(raw_k, job.patch)
             qual_k = np.nanmedian(qual_k.reshape(S, m, -1), axis=2)
-            fl_k = patch_flags(fl_k, res.xy[:, off:off + n], job.patch)
-        parts.append(track_rows(b, kind, names, frames, xy_k, raw_k, qual_k, fl_k,
-                                 base_id=b * 1_000_000 + off, shift=shift,
-                                 zone=job.grid_zone if kind == "grid"
-                                 else [kind] * n if kind == "stable" else None))
+            fl_k = patch_flags(fl_k, res.xy[:, off : off + n], job.patch)
+        parts.append(
+            track_rows(
+                b,
+                kind,
+                names,
+                frames,
+                xy_k,
+                raw_k,
+                qual_k,
+                fl_k,
+                base_id=b * 1_000_000 + off,
+                shift=shift,
+                zone=job.grid_zone if kind == "grid" else [kind] * n if kind == "stable" else None,
+            )
+        )
         off += n
     return pd.concat(parts, ignore_index=True)
 
@@ -180,23 +219,31 @@ def track_rows(batch, kind, names, frames, xy, raw, quality, flags, *, base_id, 
     point = np.tile(np.arange(N), S)
     x, y = xy[..., 0].ravel(), xy[..., 1].ravel()
     fl = flags.ravel().astype(np.uint8)
-    return pd.DataFrame({
-        "batch": np.repeat(np.int32(batch), S * N),
-        "track_id": np.tile(ids, S).astype(np.int64),
-        "point_index": point.astype(np.int32),
-        "kind": _strings([kind], np.zeros(S * N, np.int64)),
-        "name": _strings(names, point),
-        "frame": np.repeat(frames["frame"].to_numpy(np.int32), N),
-        "time": times.repeat(N),
-        "x_raw": raw[..., 0].ravel(), "y_raw": raw[..., 1].ravel(),
-        "x": x, "y": y,
-        "quality": quality.ravel().astype(np.float32),
-        "flags": fl,
-        "shift_x": np.repeat(shift[:, 0], N), "shift_y": np.repeat(shift[:, 1], N),
-        "image_zone": _strings(zone, point) if zone is not None
-        else _strings([""], np.zeros(S * N, np.int64)),
-        "valid": np.isfinite(x) & np.isfinite(y) & ((fl & (FLAG_LOST | FLAG_UNSTABLE_FRAME)) == 0),
-    })
+    return pd.DataFrame(
+        {
+            "batch": np.repeat(np.int32(batch), S * N),
+            "track_id": np.tile(ids, S).astype(np.int64),
+            "point_index": point.astype(np.int32),
+            "kind": _strings([kind], np.zeros(S * N, np.int64)),
+            "name": _strings(names, point),
+            "frame": np.repeat(frames["frame"].to_numpy(np.int32), N),
+            "time": times.repeat(N),
+            "x_raw": raw[..., 0].ravel(),
+            "y_raw": raw[..., 1].ravel(),
+            "x": x,
+            "y": y,
+            "quality": quality.ravel().astype(np.float32),
+            "flags": fl,
+            "shift_x": np.repeat(shift[:, 0], N),
+            "shift_y": np.repeat(shift[:, 1], N),
+            "image_zone": _strings(zone, point)
+            if zone is not None
+            else _strings([""], np.zeros(S * N, np.int64)),
+            "valid": np.isfinite(x)
+            & np.isfinite(y)
+            & ((fl & (FLAG_LOST | FLAG_UNSTABLE_FRAME)) == 0),
+        }
+    )
 
 
 def _strings(values, index: np.ndarray) -> pd.Series:
@@ -205,11 +252,13 @@ def _strings(values, index: np.ndarray) -> pd.Series:
     return pd.Series(np.asarray(list(values), dtype=object)).take(index).reset_index(drop=True)
 
 
-def relabel_rows(rows: pd.DataFrame, grid_zone: np.ndarray, stable: np.ndarray, *,
-                 shift_correction: bool = True) -> pd.DataFrame:
+def relabel_rows(
+    rows: pd.DataFrame, grid_zone: np.ndarray, stable: np.ndarray, *, shift_correction: bool = True
+) -> pd.DataFrame:
     """One batch's rows (:func:`track_batch`'s, perhaps read back from the cache) with the
     grid's zone labels ``grid_zone`` (N_grid,) and the per-frame shift correction refitted on
-    the ``stable`` (N_grid,) grid points and the batch's ``"stable"`` group: the rows :func:`track_batch` gives for these zones
+    the ``stable`` (N_grid,) grid points and the batch's ``"stable"`` group: the rows
+    :func:`track_batch` gives for these zones
     (to ~1e-12 px). The tracker's output does not depend on the zones, so cached batches stay
     valid when the zones, or the geometry that places them in the image, change."""
     rows = rows.copy()

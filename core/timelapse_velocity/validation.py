@@ -11,6 +11,7 @@ Movement vector of a trajectory: the projection of (last - first matched positio
 equals last - first. ``sd_line_*_m``: root mean square of the perpendicular distances of the
 matched positions to that line (the SD of the residuals about the line).
 """
+
 from __future__ import annotations
 
 import logging
@@ -31,10 +32,23 @@ log = logging.getLogger(__name__)
 SECONDS_PER_DAY = 86400.0
 OUR_COLUMNS = ("point_id", "time", "E", "N", "H", "source")
 UNIT_FACTORS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "km": 1000.0}
-VALIDATION_COLUMNS = ["point_id", "source", "n_epochs", "first", "last", "sd_line_ref_m",
-                      "sd_line_img_m", "diff_x_m", "diff_y_m", "diff_z_m", "diff_total_m",
-                      "diff_direction_deg", "centroid_offset_m", "v_ref_m_per_day",
-                      "v_img_m_per_day"]
+VALIDATION_COLUMNS = [
+    "point_id",
+    "source",
+    "n_epochs",
+    "first",
+    "last",
+    "sd_line_ref_m",
+    "sd_line_img_m",
+    "diff_x_m",
+    "diff_y_m",
+    "diff_z_m",
+    "diff_total_m",
+    "diff_direction_deg",
+    "centroid_offset_m",
+    "v_ref_m_per_day",
+    "v_img_m_per_day",
+]
 #: plausible orthometric heights (m); outside -> wrong units.
 H_RANGE = (-500.0, 9000.0)
 
@@ -65,19 +79,27 @@ def _read_table(path: Path, layer=None) -> tuple[pd.DataFrame, object]:
     """CSV/TXT via pandas (delimiter sniffed, BOM stripped); else any OGR layer -> (df, crs)."""
     if path.suffix.lower() in (".csv", ".txt", ".tsv"):
         try:
-            df = pd.read_csv(path, sep=_delimiter(path), engine="python",
-                             encoding="utf-8-sig", dtype=str, skipinitialspace=True)
+            df = pd.read_csv(
+                path,
+                sep=_delimiter(path),
+                engine="python",
+                encoding="utf-8-sig",
+                dtype=str,
+                skipinitialspace=True,
+            )
         except Exception as exc:
-            raise InputError(f"cannot read the survey as CSV ({exc})", path=path,
-                             key="validation.path") from None
+            raise InputError(
+                f"cannot read the survey as CSV ({exc})", path=path, key="validation.path"
+            ) from None
         return df, None
     import geopandas as gpd
 
     try:
         gdf = gpd.read_file(path, layer=layer)
     except Exception as exc:
-        raise InputError(f"cannot read the survey as a vector layer ({exc})", path=path,
-                         key="validation.path") from None
+        raise InputError(
+            f"cannot read the survey as a vector layer ({exc})", path=path, key="validation.path"
+        ) from None
     df = pd.DataFrame(gdf.drop(columns=gdf.geometry.name))
     geom = gdf.geometry
     if len(gdf) and geom.notna().all() and (geom.geom_type == "Point").all():
@@ -138,9 +160,15 @@ def _assign_xy(df: pd.DataFrame, columns: dict, crs_obj, factor: float, path: Pa
     else:
         pick = "yx" if swiss else "xy"
     e, n = (y[0], x[0]) if pick == "yx" else (x[0], y[0])
-    log.info("%s: column %s read as easting and %s as northing (%s)", path, e, n,
-             "their values fit the area of use of " + crs_obj.name if fits.get(pick)
-             else ("Swiss convention" if swiss else "X = easting convention"))
+    log.info(
+        "%s: column %s read as easting and %s as northing (%s)",
+        path,
+        e,
+        n,
+        "their values fit the area of use of " + crs_obj.name
+        if fits.get(pick)
+        else ("Swiss convention" if swiss else "X = easting convention"),
+    )
     return e, n
 
 
@@ -164,16 +192,18 @@ def _check_units(E, N, H, crs_obj, path, cols):
         e_in = (E >= xmin - mx) & (E <= xmax + mx)
         n_in = (N >= ymin - my) & (N <= ymax + my)
         if not (e_in.all() and n_in.all()):
-            swapped = ((N >= xmin - mx) & (N <= xmax + mx) & (E >= ymin - my) & (E <= ymax + my))
+            swapped = (N >= xmin - mx) & (N <= xmax + mx) & (E >= ymin - my) & (E <= ymax + my)
             if swapped.mean() > 0.5:
                 raise InputError(
                     f"easting/northing look swapped: column {cols['E']} holds values like "
                     f"{np.nanmedian(E):.1f} (northing range of {crs_obj.name}) and "
                     f"{cols['N']} values like {np.nanmedian(N):.1f}; map them in project.toml "
-                    f"with [validation] columns = {{ E = \"{cols['N']}\", N = \"{cols['E']}\" }}"
+                    f'with [validation] columns = {{ E = "{cols["N"]}", N = "{cols["E"]}" }}'
                     f" (read_survey: columns={{'E': {cols['N']!r}, 'N': {cols['E']!r}}}); in "
-                    "Swiss LV03/LV95 tables Y is the easting and X the northing", path=path,
-                    key=f"validation.columns.E")
+                    "Swiss LV03/LV95 tables Y is the easting and X the northing",
+                    path=path,
+                    key="validation.columns.E",
+                )
             bad_col = cols["E"] if not e_in.all() else cols["N"]
             vals = E if not e_in.all() else N
             med = float(np.nanmedian(vals))
@@ -187,18 +217,33 @@ def _check_units(E, N, H, crs_obj, path, cols):
             raise InputError(
                 f"column {bad_col} holds values like {med:.3f}, outside the area of use of "
                 f"{crs_obj.name} ([{xmin:.0f}, {xmax:.0f}] x [{ymin:.0f}, {ymax:.0f}] m){hint}; "
-                "expected metres in the declared CRS", path=path, key="validation.crs")
+                "expected metres in the declared CRS",
+                path=path,
+                key="validation.crs",
+            )
     fh = H[np.isfinite(H)]
     if fh.size and (fh.min() < H_RANGE[0] or fh.max() > H_RANGE[1]):
-        raise InputError(f"column {cols['H']} holds heights like {np.median(fh):.3f}, outside "
-                         f"{H_RANGE} m; expected metres (wrong units?)", path=path,
-                         key="validation.columns.H")
+        raise InputError(
+            f"column {cols['H']} holds heights like {np.median(fh):.3f}, outside "
+            f"{H_RANGE} m; expected metres (wrong units?)",
+            path=path,
+            key="validation.columns.H",
+        )
 
 
-def read_survey(path, *, crs, project_crs: str = "EPSG:2056", columns: dict | None = None,
-                time_format: str | None = None, dayfirst: bool | None = None,
-                timezone: str = "Europe/Zurich", source: str | None = None,
-                units: str = "m", layer=None) -> pd.DataFrame:
+def read_survey(
+    path,
+    *,
+    crs,
+    project_crs: str = "EPSG:2056",
+    columns: dict | None = None,
+    time_format: str | None = None,
+    dayfirst: bool | None = None,
+    timezone: str = "Europe/Zurich",
+    source: str | None = None,
+    units: str = "m",
+    layer=None,
+) -> pd.DataFrame:
     """Read GNSS/TS survey points -> DataFrame[point_id, time, E, N, H, source] (project CRS).
 
     path: CSV (delimiter sniffed) or any OGR vector layer (point geometry used when E/N/H
@@ -226,17 +271,31 @@ def read_survey(path, *, crs, project_crs: str = "EPSG:2056", columns: dict | No
     columns = dict(columns or {})
     unknown = set(columns) - set(OUR_COLUMNS)
     if unknown:
-        raise InputError(f"unknown keys {sorted(unknown)} in the column mapping; expected "
-                         f"some of {list(OUR_COLUMNS)}", path=path, key="validation.columns")
+        raise InputError(
+            f"unknown keys {sorted(unknown)} in the column mapping; expected "
+            f"some of {list(OUR_COLUMNS)}",
+            path=path,
+            key="validation.columns",
+        )
     if units not in UNIT_FACTORS:
-        raise InputError(f"unknown units {units!r}; expected one of {list(UNIT_FACTORS)}",
-                         path=path, key="validation.units")
+        raise InputError(
+            f"unknown units {units!r}; expected one of {list(UNIT_FACTORS)}",
+            path=path,
+            key="validation.units",
+        )
     df, file_crs = _read_table(path, layer)
     df = df.reset_index(drop=True)
-    if file_crs is not None and crs is not None and \
-            not get_crs(crs, path=path, key="validation.crs").equals(file_crs):
-        log.warning("%s carries its own CRS (%s); it wins over validation.crs = %s", path,
-                    file_crs.to_string(), crs)
+    if (
+        file_crs is not None
+        and crs is not None
+        and not get_crs(crs, path=path, key="validation.crs").equals(file_crs)
+    ):
+        log.warning(
+            "%s carries its own CRS (%s); it wins over validation.crs = %s",
+            path,
+            file_crs.to_string(),
+            crs,
+        )
     src_crs = file_crs if file_crs is not None else get_crs(crs, path=path, key="validation.crs")
     src_crs = get_crs(src_crs, path=path, key="validation.crs")
     f = UNIT_FACTORS[units]
@@ -247,48 +306,71 @@ def read_survey(path, *, crs, project_crs: str = "EPSG:2056", columns: dict | No
             cols["E"], cols["N"] = [xy[0]], [xy[1]]
     for ours in ("time", "E", "N", "H"):
         if cols[ours] is None:
-            raise InputError(f"no column for {ours!r}; the file has {list(df.columns)}; give "
-                             f"columns={{{ours!r}: '<file column>'}} (project.toml: "
-                             f"[validation] columns = {{ {ours} = \"<file column>\" }})",
-                             path=path, key=f"validation.columns.{ours}")
+            raise InputError(
+                f"no column for {ours!r}; the file has {list(df.columns)}; give "
+                f"columns={{{ours!r}: '<file column>'}} (project.toml: "
+                f'[validation] columns = {{ {ours} = "<file column>" }})',
+                path=path,
+                key=f"validation.columns.{ours}",
+            )
     if len(df) == 0:
         raise InputError("the survey has no rows", path=path, key="validation.path")
     line0 = 2 if path.suffix.lower() in (".csv", ".txt", ".tsv") else 1
     raw_time = joined_text(df, cols["time"])
-    time, time_reasons = parse_times(raw_time, timezone=timezone, time_format=time_format,
-                                     dayfirst=dayfirst, path=path,
-                                     column=" + ".join(cols["time"]), line0=line0)
+    time, time_reasons = parse_times(
+        raw_time,
+        timezone=timezone,
+        time_format=time_format,
+        dayfirst=dayfirst,
+        path=path,
+        column=" + ".join(cols["time"]),
+        line0=line0,
+    )
     xyz = {k: _numeric(df[cols[k][0]]) for k in ("E", "N", "H")}
     pid_col = _resolve(df, columns, "point_id", path)
     src_col = _resolve(df, columns, "source", path)
     default_source = source or path.stem
-    pid = df[pid_col[0]].astype(str).str.strip() if pid_col else \
-        pd.Series([default_source] * len(df))
+    pid = (
+        df[pid_col[0]].astype(str).str.strip() if pid_col else pd.Series([default_source] * len(df))
+    )
     src = df[src_col[0]].astype(str) if src_col else pd.Series([default_source] * len(df))
 
     reasons = {i: [r] for i, r in time_reasons.items()}
     for k in ("E", "N", "H"):
         for i in np.flatnonzero(~np.isfinite(xyz[k])):
             reasons.setdefault(int(i), []).append(
-                f"non-numeric {cols[k][0]} {df[cols[k][0]].iloc[i]!r}")
+                f"non-numeric {cols[k][0]} {df[cols[k][0]].iloc[i]!r}"
+            )
     keep = np.ones(len(df), dtype=bool)
     if reasons:
         keep[list(reasons)] = False
-        listed = "; ".join(f"row {i + line0}: {', '.join(r)}"
-                           for i, r in sorted(reasons.items())[:20])
+        listed = "; ".join(
+            f"row {i + line0}: {', '.join(r)}" for i, r in sorted(reasons.items())[:20]
+        )
         more = f" (and {len(reasons) - 20} more)" if len(reasons) > 20 else ""
         if not keep.any():
-            raise InputError(f"no usable survey row: {listed}{more}", path=path,
-                             key="validation.path")
-        warnings.warn(f"{path}: {len(reasons)} survey rows dropped: {listed}{more}",
-                      SurveyRowWarning, stacklevel=2)
+            raise InputError(
+                f"no usable survey row: {listed}{more}", path=path, key="validation.path"
+            )
+        warnings.warn(
+            f"{path}: {len(reasons)} survey rows dropped: {listed}{more}",
+            SurveyRowWarning,
+            stacklevel=2,
+        )
     E, N, H = xyz["E"][keep] * f, xyz["N"][keep] * f, xyz["H"][keep] * f
     _check_units(E, N, H, src_crs, path, {k: v[0] for k, v in cols.items()})
     src_text = src_crs.to_string()
     out = transform_xyz(np.column_stack([E, N, H]), src_text, project_crs)
-    res = pd.DataFrame({"point_id": pid[keep].to_numpy(), "time": time[keep].to_numpy(),
-                        "E": out[:, 0], "N": out[:, 1], "H": out[:, 2],
-                        "source": src[keep].to_numpy()})
+    res = pd.DataFrame(
+        {
+            "point_id": pid[keep].to_numpy(),
+            "time": time[keep].to_numpy(),
+            "E": out[:, 0],
+            "N": out[:, 1],
+            "H": out[:, 2],
+            "source": src[keep].to_numpy(),
+        }
+    )
     res["time"] = pd.to_datetime(res["time"], utc=True).dt.tz_convert(timezone)
     return res.sort_values(["point_id", "time"], kind="stable").reset_index(drop=True)
 
@@ -302,11 +384,25 @@ def velocity_series(survey: pd.DataFrame) -> pd.DataFrame:
         t = g["time"]
         d = np.linalg.norm(np.diff(p, axis=0), axis=1)
         dt = np.diff(_days(t))
-        rows.append(pd.DataFrame({"point_id": pid, "t_start": t.iloc[:-1].to_numpy(),
-                                  "t_end": t.iloc[1:].to_numpy(), "dt_days": dt, "d3d_m": d,
-                                  "v_m_per_day": d / dt}))
-    out = pd.concat(rows, ignore_index=True) if rows else pd.DataFrame(
-        columns=["point_id", "t_start", "t_end", "dt_days", "d3d_m", "v_m_per_day"])
+        rows.append(
+            pd.DataFrame(
+                {
+                    "point_id": pid,
+                    "t_start": t.iloc[:-1].to_numpy(),
+                    "t_end": t.iloc[1:].to_numpy(),
+                    "dt_days": dt,
+                    "d3d_m": d,
+                    "v_m_per_day": d / dt,
+                }
+            )
+        )
+    out = (
+        pd.concat(rows, ignore_index=True)
+        if rows
+        else pd.DataFrame(
+            columns=["point_id", "t_start", "t_end", "dt_days", "d3d_m", "v_m_per_day"]
+        )
+    )
     tz = survey["time"].dt.tz
     for c in ("t_start", "t_end"):
         out[c] = pd.to_datetime(out[c], utc=True).dt.tz_convert(tz)
@@ -324,7 +420,7 @@ def fit_line(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     _, _, vt = np.linalg.svd(q, full_matrices=False)
     u = vt[0]
     perp = q - np.outer(q @ u, u)
-    return c, u, float(np.sqrt(np.mean(np.sum(perp ** 2, axis=1))))
+    return c, u, float(np.sqrt(np.mean(np.sum(perp**2, axis=1))))
 
 
 def movement_vector(points: np.ndarray) -> tuple[np.ndarray, float]:
@@ -352,13 +448,15 @@ def _days(t) -> np.ndarray:
     """tz-aware times -> days since 1970-01-01 UTC (float64), whatever the resolution."""
     idx = pd.DatetimeIndex(t)
     if idx.tz is None:
-        raise InputError("times must be timezone-aware; expected e.g. 2022-06-06T12:00+02:00",
-                         key="time")
+        raise InputError(
+            "times must be timezone-aware; expected e.g. 2022-06-06T12:00+02:00", key="time"
+        )
     return (idx.tz_convert("UTC") - _EPOCH).total_seconds().to_numpy() / SECONDS_PER_DAY
 
 
-def match_epochs(ref: pd.DataFrame, img: pd.DataFrame, *, tolerance_days: float = 3.5,
-                 match: str = "nearest") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def match_epochs(
+    ref: pd.DataFrame, img: pd.DataFrame, *, tolerance_days: float = 3.5, match: str = "nearest"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Pair survey epochs with image epochs of one point.
 
     ref, img: DataFrame[time, E, N, H]. ``"nearest"``: each survey epoch takes the nearest
@@ -389,12 +487,14 @@ def match_epochs(ref: pd.DataFrame, img: pd.DataFrame, *, tolerance_days: float 
         t = rt[ok]
         interp = np.column_stack([np.interp(t, it, ix[:, k]) for k in range(3)])
         return rx[ok], interp, t, t
-    raise InputError(f"unknown match {match!r}; expected 'nearest' or 'interpolate'",
-                     key="validation.match")
+    raise InputError(
+        f"unknown match {match!r}; expected 'nearest' or 'interpolate'", key="validation.match"
+    )
 
 
-def survey_positions_at(survey: pd.DataFrame, times, *,
-                        max_extrapolate_days: float = 14.0) -> pd.DataFrame:
+def survey_positions_at(
+    survey: pd.DataFrame, times, *, max_extrapolate_days: float = 14.0
+) -> pd.DataFrame:
     """Survey positions of every point at ``times`` by linear interpolation in time.
 
     survey: DataFrame[point_id, time, E, N, H]; times: tz-aware timestamp(s). Between two
@@ -428,15 +528,16 @@ def survey_positions_at(survey: pd.DataFrame, times, *,
             if extra and gap > max_extrapolate_days:
                 xyz = np.full(3, np.nan)
             rows.append((pid, tk, *xyz, gap, extra))
-    out = pd.DataFrame(rows, columns=["point_id", "t", "E", "N", "H", "gap_days",
-                                      "extrapolated"])
-    out.insert(1, "time", (_EPOCH + pd.to_timedelta(out.pop("t"), unit="D")).dt.round("us")
-               .dt.tz_convert(tz))
+    out = pd.DataFrame(rows, columns=["point_id", "t", "E", "N", "H", "gap_days", "extrapolated"])
+    out.insert(
+        1,
+        "time",
+        (_EPOCH + pd.to_timedelta(out.pop("t"), unit="D")).dt.round("us").dt.tz_convert(tz),
+    )
     return out
 
 
-def visible_survey_points(survey: pd.DataFrame | None, camera, rendering,
-                          t_start) -> pd.DataFrame:
+def visible_survey_points(survey: pd.DataFrame | None, camera, rendering, t_start) -> pd.DataFrame:
     """Survey points visible from ``camera`` at ``t_start`` (their position interpolated in
     time between survey epochs): in the image (4 px margin), in front of the camera and not
     hidden behind closer terrain of ``rendering`` (its range map, m) -> DataFrame[name, x, y]
@@ -448,8 +549,9 @@ def visible_survey_points(survey: pd.DataFrame | None, camera, rendering,
     for pid, E, N, H in zip(pos["point_id"], pos["E"], pos["N"], pos["H"]):
         xyz = np.array([E, N, H], float)
         if not np.isfinite(xyz).all():
-            log.warning("survey point %s has no position near %s; not tracked in this batch",
-                        pid, t_start)
+            log.warning(
+                "survey point %s has no position near %s; not tracked in this batch", pid, t_start
+            )
             continue
         px, depth = camera.project(xyz[None])
         x, y = px[0]
@@ -474,8 +576,9 @@ def _line_at(times: np.ndarray, xyz: np.ndarray, t: float) -> np.ndarray:
     return coef[0] + coef[1] * (t - times.mean())
 
 
-def chain_batches(trajectory: pd.DataFrame, *, bridge_points: int = 3,
-                  max_bridge_days: float = 10.0) -> tuple[pd.DataFrame, dict]:
+def chain_batches(
+    trajectory: pd.DataFrame, *, bridge_points: int = 3, max_bridge_days: float = 10.0
+) -> tuple[pd.DataFrame, dict]:
     """Join the per-batch image trajectories of one point into one trajectory.
 
     trajectory: DataFrame[time, E, N, H, batch] of one point (one row per time and batch).
@@ -517,8 +620,9 @@ def chain_batches(trajectory: pd.DataFrame, *, bridge_points: int = 3,
                 gap = float(ta[0] - tb[-1])
                 if (len(before) >= 2 and len(after) >= 2) or gap <= max_bridge_days:
                     tm = 0.5 * (ta[0] + tb[-1])
-                    shift = (_line_at(tb, before.to_numpy(float), tm)
-                             - _line_at(ta, after.to_numpy(float), tm))
+                    shift = _line_at(tb, before.to_numpy(float), tm) - _line_at(
+                        ta, after.to_numpy(float), tm
+                    )
                     info["bridged"] += 1
         if shift is not None:
             g = g + shift
@@ -529,14 +633,21 @@ def chain_batches(trajectory: pd.DataFrame, *, bridge_points: int = 3,
     return done.reset_index(), info
 
 
-def validate(survey: pd.DataFrame, image_trajectories: pd.DataFrame, *, lod_m_per_day: float,
-             tolerance_days: float = 3.5, match: str = "nearest",
-             chain: bool = True) -> pd.DataFrame:
+def validate(
+    survey: pd.DataFrame,
+    image_trajectories: pd.DataFrame,
+    *,
+    lod_m_per_day: float,
+    tolerance_days: float = 3.5,
+    match: str = "nearest",
+    chain: bool = True,
+) -> pd.DataFrame:
     """Compare survey points with image trajectories -> validation table (+ "MAE" row).
 
     survey: DataFrame[point_id, time, E, N, H, source] (project CRS); image_trajectories:
     DataFrame[point_id, time, E, N, H] (rows sharing point_id and time are reduced to their
-    median, so the raw 5x5 patch tracks may be passed; NaN rows ignored). Per point: matched epochs (:func:`match_epochs`),
+    median, so the raw 5x5 patch tracks may be passed; NaN rows ignored). Per point: matched epochs
+    (:func:`match_epochs`),
     movement vectors (:func:`movement_vector`), diff_x/y/z_m = image - reference movement
     (the image movement scaled by ``span_scale`` = survey time span / image time span of the
     matched epochs, 1 for ``"interpolate"``, so both cover the same time),
@@ -581,13 +692,22 @@ def validate(survey: pd.DataFrame, image_trajectories: pd.DataFrame, *, lod_m_pe
             continue
         ci = chain_info.get(pid, chain_info.get(str(pid)))
         if ci is not None:
-            row.update(n_batches=ci["n_batches"], bridged_batches=ci["bridged"],
-                       unchained_batches=ci["unchained"], batch_shift_m=ci["max_shift_m"])
+            row.update(
+                n_batches=ci["n_batches"],
+                bridged_batches=ci["bridged"],
+                unchained_batches=ci["unchained"],
+                batch_shift_m=ci["max_shift_m"],
+            )
         rx, ix, rt, it = match_epochs(ref, img, tolerance_days=tolerance_days, match=match)
         row["n_epochs"] = int(len(rx))
         if len(rx) < 2:
-            rows.append({**row, "note": f"fewer than 2 survey epochs within {tolerance_days} "
-                                        "days of an image epoch"})
+            rows.append(
+                {
+                    **row,
+                    "note": f"fewer than 2 survey epochs within {tolerance_days} "
+                    "days of an image epoch",
+                }
+            )
             continue
         tz = ref["time"].dt.tz
         row["first"] = (_EPOCH + pd.Timedelta(days=float(rt[0]))).round("us").tz_convert(tz)
@@ -601,37 +721,61 @@ def validate(survey: pd.DataFrame, image_trajectories: pd.DataFrame, *, lod_m_pe
         diff = m_img_s - m_ref
         v_ref = np.linalg.norm(m_ref) / (rt[-1] - rt[0])
         v_img = np.linalg.norm(m_img) / (it[-1] - it[0]) if it[-1] > it[0] else np.nan
-        row.update({
-            "sd_line_ref_m": sd_ref, "sd_line_img_m": sd_img,
-            "diff_x_m": diff[0], "diff_y_m": diff[1], "diff_z_m": diff[2],
-            "diff_total_m": float(np.linalg.norm(diff)),
-            "diff_direction_deg": _angle_deg(m_img, m_ref),
-            "centroid_offset_m": float(np.linalg.norm(ix.mean(axis=0) - rx.mean(axis=0))),
-            "v_ref_m_per_day": float(v_ref), "v_img_m_per_day": float(v_img),
-            "diff_length_m": float(np.linalg.norm(m_img_s) - np.linalg.norm(m_ref)),
-            "span_scale": float(span_scale),
-            "below_lod": bool(v_ref < lod_m_per_day),
-            "max_match_gap_days": float(np.max(np.abs(rt - it))),
-            "note": "",
-        })
+        row.update(
+            {
+                "sd_line_ref_m": sd_ref,
+                "sd_line_img_m": sd_img,
+                "diff_x_m": diff[0],
+                "diff_y_m": diff[1],
+                "diff_z_m": diff[2],
+                "diff_total_m": float(np.linalg.norm(diff)),
+                "diff_direction_deg": _angle_deg(m_img, m_ref),
+                "centroid_offset_m": float(np.linalg.norm(ix.mean(axis=0) - rx.mean(axis=0))),
+                "v_ref_m_per_day": float(v_ref),
+                "v_img_m_per_day": float(v_img),
+                "diff_length_m": float(np.linalg.norm(m_img_s) - np.linalg.norm(m_ref)),
+                "span_scale": float(span_scale),
+                "below_lod": bool(v_ref < lod_m_per_day),
+                "max_match_gap_days": float(np.max(np.abs(rt - it))),
+                "note": "",
+            }
+        )
         rows.append(row)
     out = pd.DataFrame(rows)
-    for c in VALIDATION_COLUMNS + ["diff_length_m", "span_scale", "below_lod",
-                                   "max_match_gap_days", "note", "n_batches", "bridged_batches", "unchained_batches",
-                                   "batch_shift_m"]:
+    for c in VALIDATION_COLUMNS + [
+        "diff_length_m",
+        "span_scale",
+        "below_lod",
+        "max_match_gap_days",
+        "note",
+        "n_batches",
+        "bridged_batches",
+        "unchained_batches",
+        "batch_shift_m",
+    ]:
         if c not in out.columns:
             out[c] = np.nan
     numeric = [c for c in VALIDATION_COLUMNS[5:] + ["diff_length_m"]]
     good = out[out["n_epochs"] >= 2]
-    mae = {c: float(np.nanmean(np.abs(good[c].astype(float)))) if len(good) else np.nan
-           for c in numeric}
-    mae.update(point_id="MAE", source="mean absolute value over points",
-               n_epochs=int(good["n_epochs"].sum()) if len(good) else 0,
-               first=pd.NaT, last=pd.NaT, below_lod=None, max_match_gap_days=np.nan,
-               span_scale=np.nan, n_batches=np.nan, bridged_batches=np.nan, unchained_batches=np.nan,
-               batch_shift_m=np.nan,
-               note=f"lod_m_per_day={lod_m_per_day:.4f}; match={match}; "
-                    f"batches chained={bool(by_batch)}")
+    mae = {
+        c: float(np.nanmean(np.abs(good[c].astype(float)))) if len(good) else np.nan
+        for c in numeric
+    }
+    mae.update(
+        point_id="MAE",
+        source="mean absolute value over points",
+        n_epochs=int(good["n_epochs"].sum()) if len(good) else 0,
+        first=pd.NaT,
+        last=pd.NaT,
+        below_lod=None,
+        max_match_gap_days=np.nan,
+        span_scale=np.nan,
+        n_batches=np.nan,
+        bridged_batches=np.nan,
+        unchained_batches=np.nan,
+        batch_shift_m=np.nan,
+        note=f"lod_m_per_day={lod_m_per_day:.4f}; match={match}; batches chained={bool(by_batch)}",
+    )
     out = pd.concat([out, pd.DataFrame([mae])], ignore_index=True)
     extra = [c for c in out.columns if c not in VALIDATION_COLUMNS]
     return out[VALIDATION_COLUMNS + extra]

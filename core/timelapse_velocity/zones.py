@@ -12,6 +12,7 @@ For the library (docs/library.md) zones can also be built in memory: polygons
 polygons, an image-aligned one :class:`ImageZones`); :func:`label_points` labels the rows of
 a track or velocity table with any of them.
 """
+
 from __future__ import annotations
 
 import logging
@@ -41,28 +42,43 @@ def read_zones(path, *, project_crs: str = "EPSG:2056", field: str = "zone", lay
 
     path = Path(path)
     if not path.exists():
-        raise MissingFileError("zone file not found; expected an OGR vector layer "
-                               "(e.g. GeoPackage) with polygons", path=path, key="zones.path")
+        raise MissingFileError(
+            "zone file not found; expected an OGR vector layer (e.g. GeoPackage) with polygons",
+            path=path,
+            key="zones.path",
+        )
     try:
         gdf = gpd.read_file(path, layer=layer)
     except Exception as exc:  # pyogrio raises DataSourceError / DataLayerError
-        raise InputError(f"cannot read zones as a vector layer ({exc})", path=path,
-                         key="zones.path") from None
+        raise InputError(
+            f"cannot read zones as a vector layer ({exc})", path=path, key="zones.path"
+        ) from None
     if gdf.crs is None:
-        raise CRSError("the zone layer carries no CRS; expected polygons with a CRS "
-                       f"(e.g. {project_crs})", path=path, key="zones.path")
+        raise CRSError(
+            f"the zone layer carries no CRS; expected polygons with a CRS (e.g. {project_crs})",
+            path=path,
+            key="zones.path",
+        )
     if field not in gdf.columns:
-        raise InputError(f"field {field!r} not found; the layer has {list(gdf.columns)}; "
-                         "expected a text field with values such as 'stable' / 'moving'",
-                         path=path, key="zones.field")
+        raise InputError(
+            f"field {field!r} not found; the layer has {list(gdf.columns)}; "
+            "expected a text field with values such as 'stable' / 'moving'",
+            path=path,
+            key="zones.field",
+        )
     gdf = gdf[~(gdf.geometry.is_empty | gdf.geometry.isna())]
     gdf = gdf[gdf.geometry.geom_type.isin(["Polygon", "MultiPolygon"])]
     if gdf.empty:
-        raise InputError("no polygon in the zone layer; expected Polygon / MultiPolygon "
-                         "features", path=path, key="zones.path")
+        raise InputError(
+            "no polygon in the zone layer; expected Polygon / MultiPolygon features",
+            path=path,
+            key="zones.path",
+        )
     out = gpd.GeoDataFrame(
         {"zone": gdf[field].astype(str).str.strip().str.lower().to_numpy()},
-        geometry=gdf.geometry.to_numpy(), crs=gdf.crs).to_crs(project_crs)
+        geometry=gdf.geometry.to_numpy(),
+        crs=gdf.crs,
+    ).to_crs(project_crs)
     out["geometry"] = out.geometry.make_valid()
     return out.reset_index(drop=True)
 
@@ -96,8 +112,9 @@ def assign_zones(E, N, zones) -> np.ndarray:
     return out
 
 
-def moving_pixels(xyz_map: np.ndarray, zones, *, step: int = 4,
-                  margin_px: int | None = None) -> np.ndarray:
+def moving_pixels(
+    xyz_map: np.ndarray, zones, *, step: int = 4, margin_px: int | None = None
+) -> np.ndarray:
     """(H, W) bool: pixels of a rendered XYZ map (H, W, 3; E, N, H in the zones' CRS, NaN
     where empty) whose ground lies in a zone other than ``stable``, looked up every ``step``
     px and dilated by ``margin_px`` (default 1 % of the width, at least ``step``) for ground
@@ -108,8 +125,9 @@ def moving_pixels(xyz_map: np.ndarray, zones, *, step: int = 4,
     xyz = xyz_map[::step, ::step]
     label = assign_zones(xyz[..., 0], xyz[..., 1], zones).reshape(xyz.shape[:2])
     moving = ((label != STABLE) & (label != UNASSIGNED)).astype(np.uint8)
-    full = cv2.resize(moving, (xyz.shape[1] * step, xyz.shape[0] * step),
-                      interpolation=cv2.INTER_NEAREST)[:h, :w]
+    full = cv2.resize(
+        moving, (xyz.shape[1] * step, xyz.shape[0] * step), interpolation=cv2.INTER_NEAREST
+    )[:h, :w]
     r = max(step, int(round(0.01 * w))) if margin_px is None else int(margin_px)
     return cv2.dilate(full, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
 
@@ -123,8 +141,9 @@ def zones_at_pixels(xyz_map: np.ndarray, xy: np.ndarray, zones) -> np.ndarray:
     return np.asarray(assign_zones(p[:, 0], p[:, 1], zones), dtype=object)
 
 
-def zone_pixel_masks(xyz_map: np.ndarray, zones, zone: str = STABLE, *,
-                     step: int = 2) -> list[np.ndarray]:
+def zone_pixel_masks(
+    xyz_map: np.ndarray, zones, zone: str = STABLE, *, step: int = 2
+) -> list[np.ndarray]:
     """One (H, W) bool mask per polygon named ``zone``: the pixels of a rendered XYZ map
     (H, W, 3; E, N, H in the zones' CRS, NaN where empty) whose ground lies in that polygon
     and is labelled ``zone`` by :func:`assign_zones` (overlaps follow its precedence),
@@ -146,8 +165,9 @@ def zone_pixel_masks(xyz_map: np.ndarray, zones, zone: str = STABLE, *,
         inside = np.zeros(E.shape, bool)
         inside[ok] = shapely.contains_xy(geom, E[ok], N[ok])
         small = inside.reshape(xyz.shape[:2]).astype(np.uint8)
-        full = cv2.resize(small, (xyz.shape[1] * step, xyz.shape[0] * step),
-                          interpolation=cv2.INTER_NEAREST)[:h, :w]
+        full = cv2.resize(
+            small, (xyz.shape[1] * step, xyz.shape[0] * step), interpolation=cv2.INTER_NEAREST
+        )[:h, :w]
         out.append(full > 0)
     return out
 
@@ -169,11 +189,12 @@ def _track_medians(data: pd.DataFrame) -> pd.DataFrame:
         agg["sigma_v"] = ("sigma_v", "median")
     coherent = all(c in d.columns for c in ("dx_m", "dy_m", "dz_m", "dt_days"))
     if coherent:
-        agg.update(sx=("dx_m", "sum"), sy=("dy_m", "sum"), sz=("dz_m", "sum"),
-                   sdt=("dt_days", "sum"))
+        agg.update(
+            sx=("dx_m", "sum"), sy=("dy_m", "sum"), sz=("dz_m", "sum"), sdt=("dt_days", "sum")
+        )
     out = d.groupby(key).agg(**agg).reset_index(drop=True)
     if coherent:
-        out["v"] = np.sqrt(out.sx ** 2 + out.sy ** 2 + out.sz ** 2) / out.sdt
+        out["v"] = np.sqrt(out.sx**2 + out.sy**2 + out.sz**2) / out.sdt
         out = out.drop(columns=["sx", "sy", "sz", "sdt"])
     return out
 
@@ -183,23 +204,27 @@ def estimate_noise(v_track, *, k: float = 4.0, max_iter: int = 50) -> tuple[floa
 
     The slowest population is found by one-sided clipping that starts from the slowest 20 %
     of the tracks and grows: S = {v <= median(S) + k * 1.4826 * MAD(S)} until it stops
-    changing (the SD replaces a zero MAD, e.g. for quantised velocities). ``split`` is that final bound (a track above it moves); ``noise`` is the 95th
+    changing (the SD replaces a zero MAD, e.g. for quantised velocities). ``split`` is that final
+    bound (a track above it moves); ``noise`` is the 95th
     percentile of S (the LoD-like noise level). Pure noise converges to (nearly) all tracks.
     """
     v = np.asarray(v_track, dtype=float)
     v = v[np.isfinite(v)]
     if v.size < 10:
-        raise InputError(f"too few tracks ({v.size}) to derive zones; expected >= 10 tracks "
-                         "with valid 3D positions", key="zones.path")
+        raise InputError(
+            f"too few tracks ({v.size}) to derive zones; expected >= 10 tracks "
+            "with valid 3D positions",
+            key="zones.path",
+        )
     split = float(np.percentile(v, 20))
     for _ in range(max_iter):
         S = v[v <= split]
         m = np.median(S)
         scale = 1.4826 * np.median(np.abs(S - m))
-        if scale <= 0:                      # quantised values (many exact zeros)
+        if scale <= 0:  # quantised values (many exact zeros)
             scale = np.std(S) if np.std(S) > 0 else np.percentile(v, 50) - m
         new = float(m + k * scale)
-        new = max(new, split)              # the set only grows: convergence is monotone
+        new = max(new, split)  # the set only grows: convergence is monotone
         if np.isclose(new, split, rtol=1e-9, atol=0.0):
             break
         split = new
@@ -207,20 +232,28 @@ def estimate_noise(v_track, *, k: float = 4.0, max_iter: int = 50) -> tuple[floa
     return float(np.percentile(S, 95)), split
 
 
-def derive_zones(velocities_or_tracks: pd.DataFrame, *, noise_m_per_day: float | None = None,
-                 cell_m: float | None = None, min_cells: int = 4, crs: str = "EPSG:2056"):
+def derive_zones(
+    velocities_or_tracks: pd.DataFrame,
+    *,
+    noise_m_per_day: float | None = None,
+    cell_m: float | None = None,
+    min_cells: int = 4,
+    crs: str = "EPSG:2056",
+):
     """Propose stable / moving polygons from the tracks -> GeoDataFrame[zone, derived, ...].
 
     ``velocities_or_tracks``: a velocities table (v3d_m_per_day, E, N, track_id) or a
     ``tracks3d`` table (converted to consecutive-frame intervals first). Each track gets its
-    coherent 3D velocity (|sum of its displacements| / days; median v3d without them); a track moves when that exceeds ``noise_m_per_day`` (default: the
+    coherent 3D velocity (|sum of its displacements| / days; median v3d without them); a track
+    moves when that exceeds ``noise_m_per_day`` (default: the
     clipping bound of :func:`estimate_noise`; the column noise_m_per_day then holds the
     p95 of the slow population). The tracks' extent is cut into square cells of
     ``cell_m`` metres (default: 2x the mean point spacing); a cell is moving when at least
     half of its tracks move; moving cells are merged, closed (buffer +/- cell/2) and parts
     smaller than ``min_cells`` cells dropped. ``stable`` = convex hull of all tracks
     (buffered by cell/2) minus ``moving``; it is left out when the slow tracks move faster
-    than 3x their expected error (median sigma_m / dt_days), e.g. when everything moves. Columns: zone, derived (True), noise_m_per_day,
+    than 3x their expected error (median sigma_m / dt_days), e.g. when everything moves. Columns:
+    zone, derived (True), noise_m_per_day,
     cell_m, n_tracks, geometry.
     """
     import geopandas as gpd
@@ -228,8 +261,11 @@ def derive_zones(velocities_or_tracks: pd.DataFrame, *, noise_m_per_day: float |
 
     med = _track_medians(velocities_or_tracks)
     if len(med) < 10:
-        raise InputError(f"too few tracks ({len(med)}) to derive zones; give a zone file "
-                         "with a 'stable' polygon", key="zones.path")
+        raise InputError(
+            f"too few tracks ({len(med)}) to derive zones; give a zone file "
+            "with a 'stable' polygon",
+            key="zones.path",
+        )
     if noise_m_per_day is None:
         noise, split = estimate_noise(med["v"].to_numpy())
     else:
@@ -243,8 +279,12 @@ def derive_zones(velocities_or_tracks: pd.DataFrame, *, noise_m_per_day: float |
         slow = v[v <= split]
         if slow.size and np.median(slow) > 3.0 * sigma_v:
             stable_possible = False
-            log.warning("slowest tracks move %.4f m/day, > 3x their expected error "
-                        "%.4f m/day: no stable zone derived", float(np.median(slow)), sigma_v)
+            log.warning(
+                "slowest tracks move %.4f m/day, > 3x their expected error "
+                "%.4f m/day: no stable zone derived",
+                float(np.median(slow)),
+                sigma_v,
+            )
     pts = shapely.points(E, N)
     hull = shapely.convex_hull(shapely.multipoints(np.column_stack([E, N])))
     if cell_m is None:
@@ -254,15 +294,22 @@ def derive_zones(velocities_or_tracks: pd.DataFrame, *, noise_m_per_day: float |
     ix = np.floor((E - E.min()) / cell_m).astype(np.int64)
     iy = np.floor((N - N.min()) / cell_m).astype(np.int64)
     cells = pd.DataFrame({"ix": ix, "iy": iy, "m": moving_flag}).groupby(["ix", "iy"])["m"].mean()
-    boxes = [shapely.box(E.min() + i * cell_m, N.min() + j * cell_m,
-                         E.min() + (i + 1) * cell_m, N.min() + (j + 1) * cell_m)
-             for (i, j), frac in cells.items() if frac >= 0.5]
+    boxes = [
+        shapely.box(
+            E.min() + i * cell_m,
+            N.min() + j * cell_m,
+            E.min() + (i + 1) * cell_m,
+            N.min() + (j + 1) * cell_m,
+        )
+        for (i, j), frac in cells.items()
+        if frac >= 0.5
+    ]
     area_domain = hull.buffer(cell_m / 2)
     moving = shapely.unary_union(boxes) if boxes else shapely.Polygon()
     if not moving.is_empty:
         moving = moving.buffer(cell_m / 2).buffer(-cell_m / 2)
         parts = getattr(moving, "geoms", [moving])
-        parts = [p for p in parts if p.area >= min_cells * cell_m ** 2]
+        parts = [p for p in parts if p.area >= min_cells * cell_m**2]
         moving = shapely.unary_union(parts) if parts else shapely.Polygon()
         moving = moving.intersection(area_domain)
     stable = area_domain.difference(moving) if not moving.is_empty else area_domain
@@ -271,13 +318,29 @@ def derive_zones(velocities_or_tracks: pd.DataFrame, *, noise_m_per_day: float |
         if geom.is_empty or (name == STABLE and not stable_possible):
             continue
         n = int(shapely.contains(geom, pts).sum())
-        rows.append({"zone": name, "derived": True, "noise_m_per_day": noise,
-                     "cell_m": cell_m, "n_tracks": n, "geometry": geom})
-    log.info("derived zones: noise %.4f m/day, cell %.1f m, %d moving tracks of %d",
-             noise, cell_m, int(moving_flag.sum()), len(med))
+        rows.append(
+            {
+                "zone": name,
+                "derived": True,
+                "noise_m_per_day": noise,
+                "cell_m": cell_m,
+                "n_tracks": n,
+                "geometry": geom,
+            }
+        )
+    log.info(
+        "derived zones: noise %.4f m/day, cell %.1f m, %d moving tracks of %d",
+        noise,
+        cell_m,
+        int(moving_flag.sum()),
+        len(med),
+    )
     if not rows:
-        return gpd.GeoDataFrame({"zone": [], "derived": [], "noise_m_per_day": [],
-                                 "cell_m": [], "n_tracks": []}, geometry=[], crs=crs)
+        return gpd.GeoDataFrame(
+            {"zone": [], "derived": [], "noise_m_per_day": [], "cell_m": [], "n_tracks": []},
+            geometry=[],
+            crs=crs,
+        )
     return gpd.GeoDataFrame(rows, geometry="geometry", crs=crs)
 
 
@@ -301,8 +364,9 @@ def write_zones(path, gdf, *, layer: str = "zones") -> Path:
 def _zone_name(name) -> str:
     text = str(name).strip().lower()
     if not text:
-        raise InputError(f"empty zone name {name!r}; expected names such as 'stable', 'moving'",
-                         key="zones")
+        raise InputError(
+            f"empty zone name {name!r}; expected names such as 'stable', 'moving'", key="zones"
+        )
     return text
 
 
@@ -322,18 +386,27 @@ def zones_from_polygons(polygons, *, crs: str = "EPSG:2056", project_crs: str = 
     names, geoms = [], []
     for name, value in polygons.items():
         zone = _zone_name(name)
-        items = value if isinstance(value, (list, tuple)) and value and \
-            isinstance(value[0], shapely.Geometry) else [value]
+        items = (
+            value
+            if isinstance(value, (list, tuple)) and value and isinstance(value[0], shapely.Geometry)
+            else [value]
+        )
         for item in items:
             if not isinstance(item, shapely.Geometry):
                 ring = np.asarray(item, dtype=float)
                 if ring.ndim != 2 or ring.shape[1] != 2 or len(ring) < 3:
-                    raise InputError(f"zone {zone!r}: expected a polygon or >= 3 (E, N) "
-                                     f"vertices, got shape {ring.shape}", key="zones")
+                    raise InputError(
+                        f"zone {zone!r}: expected a polygon or >= 3 (E, N) "
+                        f"vertices, got shape {ring.shape}",
+                        key="zones",
+                    )
                 item = shapely.Polygon(ring)
             if item.geom_type not in ("Polygon", "MultiPolygon") or item.is_empty:
-                raise InputError(f"zone {zone!r}: expected a non-empty Polygon or "
-                                 f"MultiPolygon, got {item.geom_type}", key="zones")
+                raise InputError(
+                    f"zone {zone!r}: expected a non-empty Polygon or "
+                    f"MultiPolygon, got {item.geom_type}",
+                    key="zones",
+                )
             names.append(zone)
             geoms.append(item)
     out = gpd.GeoDataFrame({"zone": names}, geometry=geoms, crs=crs).to_crs(project_crs)
@@ -361,8 +434,11 @@ class PointZones:
     def labels_for(self, table: pd.DataFrame) -> np.ndarray:
         """(N,) zone name of each row of ``table`` (a track or velocity table)."""
         if self.key not in table.columns:
-            raise InputError(f"the table has no column {self.key!r} to match the zones' point "
-                             f"ids against; it has {list(table.columns)}", key="zones")
+            raise InputError(
+                f"the table has no column {self.key!r} to match the zones' point "
+                f"ids against; it has {list(table.columns)}",
+                key="zones",
+            )
         ids = table[self.key].map(_id_text)
         return ids.map(self.zone_of).fillna(UNASSIGNED).to_numpy(object)
 
@@ -381,19 +457,22 @@ def zones_from_point_ids(ids_by_zone, *, key: str = "track_id") -> PointZones:
     if key not in ("track_id", "name"):
         raise InputError(f"expected key 'track_id' or 'name', got {key!r}", key="zones")
     if not isinstance(ids_by_zone, dict) or not ids_by_zone:
-        raise InputError("expected a non-empty mapping zone name -> list of point ids",
-                         key="zones")
+        raise InputError("expected a non-empty mapping zone name -> list of point ids", key="zones")
     zone_of: dict = {}
     for name, ids in ids_by_zone.items():
         zone = _zone_name(name)
         if isinstance(ids, (str, bytes)) or not hasattr(ids, "__iter__"):
-            raise InputError(f"zone {zone!r}: expected a list of point ids, got {ids!r}",
-                             key="zones")
+            raise InputError(
+                f"zone {zone!r}: expected a list of point ids, got {ids!r}", key="zones"
+            )
         for value in ids:
             pid = _id_text(value)
             if zone_of.get(pid, zone) != zone:
-                raise InputError(f"point id {pid!r} is listed in zones {zone_of[pid]!r} and "
-                                 f"{zone!r}; expected each id in one zone", key="zones")
+                raise InputError(
+                    f"point id {pid!r} is listed in zones {zone_of[pid]!r} and "
+                    f"{zone!r}; expected each id in one zone",
+                    key="zones",
+                )
             zone_of[pid] = zone
     return PointZones(zone_of=zone_of, key=key)
 
@@ -437,8 +516,11 @@ class ImageZones:
         for cx, cy in (("x_px", "y_px"), ("x", "y")):
             if cx in table.columns and cy in table.columns:
                 return self.label_pixels(table[[cx, cy]].to_numpy(float))
-        raise InputError("image zones need reference-frame pixels: expected columns x_px, y_px "
-                         f"or x, y; the table has {list(table.columns)}", key="zones")
+        raise InputError(
+            "image zones need reference-frame pixels: expected columns x_px, y_px "
+            f"or x, y; the table has {list(table.columns)}",
+            key="zones",
+        )
 
 
 def _image_zones(values: np.ndarray, valid: np.ndarray, labels: dict, path=None) -> ImageZones:
@@ -451,13 +533,17 @@ def _image_zones(values: np.ndarray, valid: np.ndarray, labels: dict, path=None)
         codes[valid & (values == value)] = names.index(zone)
     if not (codes > 0).any():
         found = np.unique(values[valid])[:10]
-        raise InputError(f"no cell holds a label value of {sorted(labels)}; the raster holds "
-                         f"{found.tolist()}", path=path, key="zones")
+        raise InputError(
+            f"no cell holds a label value of {sorted(labels)}; the raster holds {found.tolist()}",
+            path=path,
+            key="zones",
+        )
     return ImageZones(codes=codes, names=tuple(names))
 
 
-def zones_from_raster(raster, labels, *, band: int = 1, crs: str | None = None,
-                      project_crs: str = "EPSG:2056"):
+def zones_from_raster(
+    raster, labels, *, band: int = 1, crs: str | None = None, project_crs: str = "EPSG:2056"
+):
     """Zones from a raster of integer labels; ``labels`` maps cell value -> zone name
     (e.g. ``{1: "moving", 2: "stable"}``; other values and nodata are unassigned).
 
@@ -472,8 +558,9 @@ def zones_from_raster(raster, labels, *, band: int = 1, crs: str | None = None,
     labels = {int(k): v for k, v in labels.items()}
     if isinstance(raster, np.ndarray):
         if raster.ndim != 2:
-            raise InputError(f"expected an (H, W) label array, got shape {raster.shape}",
-                             key="zones")
+            raise InputError(
+                f"expected an (H, W) label array, got shape {raster.shape}", key="zones"
+            )
         values = np.asarray(raster)
         valid = np.isfinite(values) if values.dtype.kind == "f" else np.ones(values.shape, bool)
         return _image_zones(np.where(valid, values, 0).astype(np.int64), valid, labels)
@@ -503,22 +590,29 @@ def zones_from_raster(raster, labels, *, band: int = 1, crs: str | None = None,
     src_crs = crs or (file_crs.to_string() if file_crs is not None else None)
     if src_crs is None:
         if georeferenced:
-            raise CRSError("the zone raster has a geotransform but no CRS; give crs= (the "
-                           "map's CRS) or use a raster aligned with the reference image",
-                           path=path, key="zones")
+            raise CRSError(
+                "the zone raster has a geotransform but no CRS; give crs= (the "
+                "map's CRS) or use a raster aligned with the reference image",
+                path=path,
+                key="zones",
+            )
         return _image_zones(values, valid, labels, path)
     import geopandas as gpd
     import rasterio.features
     import shapely
 
-    _image_zones(values, valid, labels, path)        # checks that some label occurs
+    _image_zones(values, valid, labels, path)  # checks that some label occurs
     names, geoms = [], []
     for value, name in labels.items():
         hit = valid & (values == value)
         if not hit.any():
             continue
-        parts = [shapely.geometry.shape(g) for g, _ in rasterio.features.shapes(
-            hit.astype(np.uint8), mask=hit, transform=transform)]
+        parts = [
+            shapely.geometry.shape(g)
+            for g, _ in rasterio.features.shapes(
+                hit.astype(np.uint8), mask=hit, transform=transform
+            )
+        ]
         names.append(_zone_name(name))
         geoms.append(shapely.unary_union(parts))
     out = gpd.GeoDataFrame({"zone": names}, geometry=geoms, crs=src_crs)

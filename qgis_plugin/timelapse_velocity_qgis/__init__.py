@@ -5,6 +5,7 @@ install), the copy vendored in the plugin zip under ``ext/`` is put on ``sys.pat
 binary dependencies (numpy, OpenCV, rasterio, ...) must be installed in QGIS's Python
 (:mod:`.deps` says what is missing and the pip command).
 """
+
 import importlib.util
 import os
 import sys

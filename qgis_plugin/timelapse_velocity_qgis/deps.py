@@ -6,6 +6,7 @@ TIMELAPSE_VELOCITY_PYTHON names another interpreter (a venv) that runs the core 
 process (recommended where QGIS links the system GDAL/PROJ and the packages are PyPI wheels
 that bundle their own). Nothing here needs QGIS except :func:`report_missing`.
 """
+
 from __future__ import annotations
 
 import os
@@ -66,8 +67,11 @@ def qgis_python() -> str:
     exe = sys.executable or ""
     if os.path.basename(exe).lower().startswith("python"):
         return exe
-    names = ("python.exe", "python3.exe") if os.name == "nt" else (
-        f"python{sys.version_info.major}.{sys.version_info.minor}", "python3")
+    names = (
+        ("python.exe", "python3.exe")
+        if os.name == "nt"
+        else (f"python{sys.version_info.major}.{sys.version_info.minor}", "python3")
+    )
     folders = (sys.exec_prefix, os.path.join(sys.exec_prefix, "bin"))
     for folder in folders:
         for name in names:
@@ -83,7 +87,8 @@ def install_command(missing) -> str:
     if any(m == "timelapse_velocity" for m, _, _ in missing) and len(reqs) > 1:
         reqs = [r for r in reqs if r != "timelapse-velocity"]  # the core needs the others
     return f'"{qgis_python()}" -m pip install --user ' + " ".join(
-        f'"{r}"' if "[" in r else r for r in reqs)
+        f'"{r}"' if "[" in r else r for r in reqs
+    )
 
 
 def install_hint(missing) -> str:
@@ -91,22 +96,25 @@ def install_hint(missing) -> str:
     if not missing:
         return ""
     names = ", ".join(m for m, _, _ in missing)
-    return (f"Time-lapse Velocity needs Python packages that QGIS's Python ({qgis_python()}, "
-            f"{sys.version.split()[0]}) cannot import: {names}. Install them with\n  "
-            f"{install_command(missing)}\n(on Debian/Ubuntu add --break-system-packages, or "
-            "point PYTHONPATH at the site-packages of a venv made with "
-            "`python3 -m venv --system-site-packages`; on Windows run the command in the "
-            f"OSGeo4W shell), then restart QGIS. Or set {EXTERNAL_PYTHON_ENV} to a Python that "
-            "has timelapse-velocity installed (e.g. /path/to/venv/bin/python) and the plugin "
-            "runs the core there. Details: "
-            + "; ".join(f"{m}: {e}" for m, _, e in missing))
+    return (
+        f"Time-lapse Velocity needs Python packages that QGIS's Python ({qgis_python()}, "
+        f"{sys.version.split()[0]}) cannot import: {names}. Install them with\n  "
+        f"{install_command(missing)}\n(on Debian/Ubuntu add --break-system-packages, or "
+        "point PYTHONPATH at the site-packages of a venv made with "
+        "`python3 -m venv --system-site-packages`; on Windows run the command in the "
+        f"OSGeo4W shell), then restart QGIS. Or set {EXTERNAL_PYTHON_ENV} to a Python that "
+        "has timelapse-velocity installed (e.g. /path/to/venv/bin/python) and the plugin "
+        "runs the core there. Details: " + "; ".join(f"{m}: {e}" for m, _, e in missing)
+    )
 
 
 def install_hint_external(python: str) -> str:
     """What to do when the external interpreter cannot run the core."""
-    return (f"{EXTERNAL_PYTHON_ENV}={python}: that Python must have timelapse-velocity "
-            f'installed: "{python}" -m pip install timelapse-velocity (or unset '
-            f"{EXTERNAL_PYTHON_ENV} to run in QGIS's Python)")
+    return (
+        f"{EXTERNAL_PYTHON_ENV}={python}: that Python must have timelapse-velocity "
+        f'installed: "{python}" -m pip install timelapse-velocity (or unset '
+        f"{EXTERNAL_PYTHON_ENV} to run in QGIS's Python)"
+    )
 
 
 def report_missing(iface=None) -> list[tuple[str, str, str]]:
@@ -117,8 +125,9 @@ def report_missing(iface=None) -> list[tuple[str, str, str]]:
 
     python = external_python()
     if python:
-        QgsMessageLog.logMessage(f"the core runs in {python} ({EXTERNAL_PYTHON_ENV})",
-                                 LOG_TAG, Qgis.Info)
+        QgsMessageLog.logMessage(
+            f"the core runs in {python} ({EXTERNAL_PYTHON_ENV})", LOG_TAG, Qgis.Info
+        )
         return []
     missing = missing_dependencies(load=False)
     if missing:
@@ -126,7 +135,11 @@ def report_missing(iface=None) -> list[tuple[str, str, str]]:
         QgsMessageLog.logMessage(hint, LOG_TAG, Qgis.Warning)
         if iface is not None and hasattr(iface, "messageBar"):
             iface.messageBar().pushMessage(
-                LOG_TAG, "missing Python packages: " + ", ".join(m for m, _, _ in missing)
-                + f" — install with: {install_command(missing)}", level=Qgis.Warning,
-                duration=0)
+                LOG_TAG,
+                "missing Python packages: "
+                + ", ".join(m for m, _, _ in missing)
+                + f" — install with: {install_command(missing)}",
+                level=Qgis.Warning,
+                duration=0,
+            )
     return missing

@@ -8,16 +8,25 @@
   months) with a fixed temporal range = the calendar month in the raster's time zone;
   ``velocity_mean.tif`` without a temporal range.
 """
+
 from __future__ import annotations
 
 import re
 from datetime import datetime
 from pathlib import Path
 
-from qgis.core import (QgsColorRampShader, QgsDateTimeRange, QgsRasterBandStats,
-                       QgsRasterLayer, QgsRasterLayerTemporalProperties, QgsRasterShader,
-                       QgsSingleBandPseudoColorRenderer, QgsStyle, QgsVectorLayer,
-                       QgsVectorLayerTemporalProperties)
+from qgis.core import (
+    QgsColorRampShader,
+    QgsDateTimeRange,
+    QgsRasterBandStats,
+    QgsRasterLayer,
+    QgsRasterLayerTemporalProperties,
+    QgsRasterShader,
+    QgsSingleBandPseudoColorRenderer,
+    QgsStyle,
+    QgsVectorLayer,
+    QgsVectorLayerTemporalProperties,
+)
 from qgis.PyQt.QtCore import QDateTime, QTimeZone
 
 VECTOR_LAYERS = ("tracks", "vectors", "velocities")  # bottom -> top
@@ -122,8 +131,9 @@ def raster_layers(folder) -> list[QgsRasterLayer]:
         if m:
             tp = layer.temporalProperties()
             tp.setMode(QgsRasterLayerTemporalProperties.ModeFixedTemporalRange)
-            tp.setFixedTemporalRange(month_range(int(m.group(1)), int(m.group(2)),
-                                                 raster_time_zone(layer)))
+            tp.setFixedTemporalRange(
+                month_range(int(m.group(1)), int(m.group(2)), raster_time_zone(layer))
+            )
             tp.setIsActive(True)
         layers.append(layer)
     vmin, vmax = band_range(layers)

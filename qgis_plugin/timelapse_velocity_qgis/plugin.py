@@ -1,4 +1,5 @@
 """The plugin object QGIS holds: registers one Processing provider, removes it on unload."""
+
 from __future__ import annotations
 
 from qgis.core import QgsApplication

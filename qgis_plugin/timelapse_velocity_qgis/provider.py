@@ -1,4 +1,5 @@
 """The Processing provider ``timelapsevelocity``: one algorithm per user verb."""
+
 from __future__ import annotations
 
 import os

@@ -11,6 +11,7 @@ carries JSON lines ``{"event": "progress", "percent": p, "text": t}``, ``{"event
 "level": n, "message": m}``, then ``{"event": "result", "value": {...}}`` or ``{"event":
 "error", "message": m, "known": bool}``. Exit code 0, 1 (known error) or 2 (crash).
 """
+
 from __future__ import annotations
 
 import json
@@ -76,13 +77,24 @@ def run_stages(sink, project_file: str, until: str, force: bool = False, project
         ran.append([res.name, bool(res.ran), round(float(res.seconds), 3)])
     sink.percent(100.0)
     summary = run_summary(project)
-    return {"output_dir": str(project.output_dir), "summary": summary,
-            "summary_text": format_summary(summary), "stages": ran}
+    return {
+        "output_dir": str(project.output_dir),
+        "summary": summary,
+        "summary_text": format_summary(summary),
+        "stages": ran,
+    }
 
 
-def validate_survey(sink, project_file: str, rows: list, crs: str, source: str = "survey",
-                    timezone: str | None = None, time_format: str | None = None,
-                    force: bool = False) -> dict:
+def validate_survey(
+    sink,
+    project_file: str,
+    rows: list,
+    crs: str,
+    source: str = "survey",
+    timezone: str | None = None,
+    time_format: str | None = None,
+    force: bool = False,
+) -> dict:
     """Survey rows (dicts point_id, time, E, N, H[, source] in ``crs``) -> survey CSV in the
     output folder -> run until validate -> validation.csv. Returns paths, counts, MAE (m)."""
     import pandas as pd
@@ -91,25 +103,38 @@ def validate_survey(sink, project_file: str, rows: list, crs: str, source: str =
     from timelapse_velocity.config import load_project
 
     project = load_project(project_file)
-    csv = survey_io.write_survey_csv(project.output_dir / survey_io.SURVEY_CSV_NAME,
-                                     pd.DataFrame(rows), crs=crs,
-                                     project_crs=project.project.crs, source=source,
-                                     timezone=timezone or project.images.timezone,
-                                     time_format=time_format)
+    csv = survey_io.write_survey_csv(
+        project.output_dir / survey_io.SURVEY_CSV_NAME,
+        pd.DataFrame(rows),
+        crs=crs,
+        project_crs=project.project.crs,
+        source=source,
+        timezone=timezone or project.images.timezone,
+        time_format=time_format,
+    )
     log.info("%d survey rows written to %s", len(rows), csv)
     p2 = survey_io.project_with_survey(project, csv)
     run_stages(sink, project_file, "validate", force, project=p2)
     val = survey_io.write_validation(p2)
     pts = val[val["point_id"] != "MAE"] if len(val) else val
     mae = val.loc[val["point_id"] == "MAE", "diff_total_m"] if len(val) else []
-    return {"validation_csv": str(project.output_dir / "validation.csv") if len(val) else "",
-            "survey_csv": str(csv), "n_points": int(len(pts)),
-            "mae_m": float(mae.iloc[0]) if len(mae) else None}
+    return {
+        "validation_csv": str(project.output_dir / "validation.csv") if len(val) else "",
+        "survey_csv": str(csv),
+        "n_points": int(len(pts)),
+        "mae_m": float(mae.iloc[0]) if len(mae) else None,
+    }
 
 
-def export_rasters(sink, project_file: str | None = None, velocities: str | None = None,
-                   crs: str = "EPSG:2056", resolution_m: float = 0.0,
-                   folder: str | None = None, force: bool = False) -> dict:
+def export_rasters(
+    sink,
+    project_file: str | None = None,
+    velocities: str | None = None,
+    crs: str = "EPSG:2056",
+    resolution_m: float = 0.0,
+    folder: str | None = None,
+    force: bool = False,
+) -> dict:
     """Monthly velocity rasters from a project (run until kinematics) or a velocities
     Parquet file (in ``crs``) -> {folder, rasters: [paths], n_months, resolution_m}."""
     from pathlib import Path
@@ -138,12 +163,19 @@ def export_rasters(sink, project_file: str | None = None, velocities: str | None
     paths = write_monthly_rasters(folder, vel, resolution_m=res, crs=crs)
     months = [p for p in paths if p.stem != "velocity_mean"]
     log.info("%d monthly rasters + mean in %s (%g m cells)", len(months), folder, res)
-    return {"folder": str(folder), "rasters": [str(p) for p in paths],
-            "n_months": len(months), "resolution_m": res}
+    return {
+        "folder": str(folder),
+        "rasters": [str(p) for p in paths],
+        "n_months": len(months),
+        "resolution_m": res,
+    }
 
 
-TASKS = {"run_stages": run_stages, "validate_survey": validate_survey,
-         "export_rasters": export_rasters}
+TASKS = {
+    "run_stages": run_stages,
+    "validate_survey": validate_survey,
+    "export_rasters": export_rasters,
+}
 
 
 # ----------------------------------------------------------------------------- subprocess side
@@ -201,8 +233,12 @@ def main(argv=None) -> int:
     except Exception as exc:  # report, do not hang the parent
         import traceback
 
-        _emit(event="error", message=f"{type(exc).__name__}: {exc}", known=False,
-              traceback=traceback.format_exc())
+        _emit(
+            event="error",
+            message=f"{type(exc).__name__}: {exc}",
+            known=False,
+            traceback=traceback.format_exc(),
+        )
         return 2
 
 

@@ -11,4 +11,5 @@
 Submodules are imported on demand (``from timelapse_velocity.export import gpkg``) so
 importing the package stays light.
 """
+
 __all__ = ["gpkg", "rasters", "laz", "tables", "figures", "report"]

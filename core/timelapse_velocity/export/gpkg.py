@@ -18,11 +18,12 @@ software version and run settings go to ``gpkg_metadata`` (GDAL metadata, datase
 layer level). Default QGIS styles (``styles/*.qml``) are stored in the ``layer_styles``
 table (QGIS convention) with ``useAsDefault = 1`` so QGIS applies them on open.
 """
+
 from __future__ import annotations
 
 import json
 import sqlite3
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -36,31 +37,58 @@ STYLES_DIR = Path(__file__).resolve().parent.parent / "styles"
 
 #: Velocity fields in output order with their dtype (docs/ARCHITECTURE.md §5 + DESIGN).
 VELOCITY_FIELDS = {
-    "track_id": "int64", "batch": "int64", "kind": "str", "name": "str",
-    "t_start": "datetime", "t_end": "datetime", "dt_days": "float64",
-    "E": "float64", "N": "float64", "H": "float64",
-    "dx_m": "float64", "dy_m": "float64", "dz_m": "float64", "d3d_m": "float64",
-    "v3d_m_per_day": "float64", "vh_m_per_day": "float64", "vz_m_per_day": "float64",
-    "azimuth_deg": "float64", "plunge_deg": "float64", "zone": "str",
-    "above_lod": "bool", "sigma_m": "float64", "x_px": "float64", "y_px": "float64",
+    "track_id": "int64",
+    "batch": "int64",
+    "kind": "str",
+    "name": "str",
+    "t_start": "datetime",
+    "t_end": "datetime",
+    "dt_days": "float64",
+    "E": "float64",
+    "N": "float64",
+    "H": "float64",
+    "dx_m": "float64",
+    "dy_m": "float64",
+    "dz_m": "float64",
+    "d3d_m": "float64",
+    "v3d_m_per_day": "float64",
+    "vh_m_per_day": "float64",
+    "vz_m_per_day": "float64",
+    "azimuth_deg": "float64",
+    "plunge_deg": "float64",
+    "zone": "str",
+    "above_lod": "bool",
+    "sigma_m": "float64",
+    "x_px": "float64",
+    "y_px": "float64",
     "outlier": "bool",
 }
-REQUIRED_VELOCITY = ("track_id", "t_start", "t_end", "E", "N", "H", "dx_m", "dy_m", "dz_m",
-                     "v3d_m_per_day")
+REQUIRED_VELOCITY = (
+    "track_id",
+    "t_start",
+    "t_end",
+    "E",
+    "N",
+    "H",
+    "dx_m",
+    "dy_m",
+    "dz_m",
+    "v3d_m_per_day",
+)
 
 LAYER_DESCRIPTIONS = {
     "velocities": "Surface velocity per track and interval; point at the interval start "
-                  "(E, N, H in {crs}); velocities in m/day (86 400 s), displacements in m, "
-                  "angles in degrees (azimuth clockwise from grid north, plunge positive down); "
-                  "times UTC.",
+    "(E, N, H in {crs}); velocities in m/day (86 400 s), displacements in m, "
+    "angles in degrees (azimuth clockwise from grid north, plunge positive down); "
+    "times UTC.",
     "tracks": "Track polyline (E, N, H in {crs}) per batch and track over its valid frames, "
-              "with the mean of its interval velocities (m/day).",
+    "with the mean of its interval velocities (m/day).",
     "vectors": "Displacement vector per track and interval, start -> end position in {crs} "
-               "(arrows); v3d in m/day, azimuth in degrees.",
+    "(arrows); v3d in m/day, azimuth in degrees.",
     "lod": "Level of detection per zone and interval: lod_m_per_day (m/day), lod_m (m), "
-           "n_points stable points used, method, warning (few points, tie fall-backs).",
+    "n_points stable points used, method, warning (few points, tie fall-backs).",
     "validation": "Comparison with survey (GNSS / total station) per point, metres and m/day; "
-                  "the MAE row is the mean absolute error over points.",
+    "the MAE row is the mean absolute error over points.",
     "zones": "Analysis zones (stable / moving) in {crs}.",
 }
 
@@ -72,15 +100,19 @@ def check_crs(crs: str, path=None) -> None:
     try:
         pyproj.CRS.from_user_input(crs)
     except pyproj.exceptions.CRSError as exc:
-        raise CRSError(f"unknown CRS {crs!r}; expected e.g. 'EPSG:2056' ({exc})", path=path,
-                       key="project.crs") from None
+        raise CRSError(
+            f"unknown CRS {crs!r}; expected e.g. 'EPSG:2056' ({exc})", path=path, key="project.crs"
+        ) from None
 
 
 def _check_columns(df: pd.DataFrame, required, what: str, path) -> None:
     missing = [c for c in required if c not in df.columns]
     if missing:
-        raise InputError(f"{what} frame lacks column(s) {missing}; expected at least "
-                         f"{list(required)}", path=path, key=what)
+        raise InputError(
+            f"{what} frame lacks column(s) {missing}; expected at least {list(required)}",
+            path=path,
+            key=what,
+        )
 
 
 def to_utc(series: pd.Series, *, name: str, path=None) -> pd.Series:
@@ -88,8 +120,11 @@ def to_utc(series: pd.Series, *, name: str, path=None) -> pd.Series:
     s = pd.to_datetime(series)
     if getattr(s.dt, "tz", None) is None:
         if s.notna().any():
-            raise InputError(f"column {name!r} holds naive datetimes; expected timezone-aware "
-                             "times", path=path, key=name)
+            raise InputError(
+                f"column {name!r} holds naive datetimes; expected timezone-aware times",
+                path=path,
+                key=name,
+            )
         return s.dt.tz_localize("UTC")
     return s.dt.tz_convert("UTC")
 
@@ -104,16 +139,18 @@ def _typed(df: pd.DataFrame, spec: dict, path) -> pd.DataFrame:
             out[col] = to_utc(s, name=col, path=path)
         elif kind == "int64":
             if s.isna().any():
-                raise InputError(f"column {col!r} has missing values; expected integers",
-                                 path=path, key=col)
+                raise InputError(
+                    f"column {col!r} has missing values; expected integers", path=path, key=col
+                )
             out[col] = s.astype("int64")
         elif kind == "float64":
             out[col] = pd.to_numeric(s, errors="coerce").astype("float64")
         elif kind == "bool":
             out[col] = s.fillna(False).astype(bool)
         elif kind == "str":
-            out[col] = s.astype(object).where(s.notna(), None).map(
-                lambda v: None if v is None else str(v))
+            out[col] = (
+                s.astype(object).where(s.notna(), None).map(lambda v: None if v is None else str(v))
+            )
         else:
             out[col] = s
     return out
@@ -130,8 +167,7 @@ def velocities_layer(velocities: pd.DataFrame, crs: str, path=None):
     import shapely
 
     _check_columns(velocities, REQUIRED_VELOCITY, "velocities", path)
-    df = _ordered(_typed(velocities.reset_index(drop=True), VELOCITY_FIELDS, path),
-                  VELOCITY_FIELDS)
+    df = _ordered(_typed(velocities.reset_index(drop=True), VELOCITY_FIELDS, path), VELOCITY_FIELDS)
     geom = shapely.points(df[["E", "N", "H"]].to_numpy(float))
     return gpd.GeoDataFrame(df, geometry=geom, crs=crs)
 
@@ -142,10 +178,28 @@ def vectors_layer(velocities: pd.DataFrame, crs: str, path=None):
     import shapely
 
     _check_columns(velocities, REQUIRED_VELOCITY, "velocities", path)
-    keep = [c for c in ("track_id", "batch", "kind", "name", "t_start", "t_end", "dt_days",
-                        "d3d_m", "v3d_m_per_day", "vh_m_per_day", "vz_m_per_day",
-                        "azimuth_deg", "plunge_deg", "zone", "above_lod", "outlier")
-            if c in velocities.columns]
+    keep = [
+        c
+        for c in (
+            "track_id",
+            "batch",
+            "kind",
+            "name",
+            "t_start",
+            "t_end",
+            "dt_days",
+            "d3d_m",
+            "v3d_m_per_day",
+            "vh_m_per_day",
+            "vz_m_per_day",
+            "azimuth_deg",
+            "plunge_deg",
+            "zone",
+            "above_lod",
+            "outlier",
+        )
+        if c in velocities.columns
+    ]
     v = velocities.reset_index(drop=True)
     df = _typed(v[keep], VELOCITY_FIELDS, path)
     start = v[["E", "N", "H"]].to_numpy(float)
@@ -166,8 +220,9 @@ def tracks_layer(tracks3d: pd.DataFrame, velocities: pd.DataFrame, crs: str, pat
     import geopandas as gpd
     import shapely
 
-    _check_columns(tracks3d, ("batch", "track_id", "frame", "time", "E", "N", "H"),
-                   "tracks3d", path)
+    _check_columns(
+        tracks3d, ("batch", "track_id", "frame", "time", "E", "N", "H"), "tracks3d", path
+    )
     t = tracks3d
     ok = np.isfinite(t[["E", "N", "H"]].to_numpy(float)).all(axis=1)
     if "valid" in t.columns:
@@ -191,23 +246,29 @@ def tracks_layer(tracks3d: pd.DataFrame, velocities: pd.DataFrame, crs: str, pat
     starts = np.flatnonzero(new_group)
     sizes = np.diff(np.append(starts, len(t)))
     keep = sizes >= 2
-    rows_of = np.flatnonzero(np.repeat(keep, sizes))      # rows of the tracks kept
+    rows_of = np.flatnonzero(np.repeat(keep, sizes))  # rows of the tracks kept
     starts, sizes = starts[keep], sizes[keep]
     ends = starts + sizes - 1
     group = np.repeat(np.arange(len(starts)), sizes)
     xyz = t[["E", "N", "H"]].to_numpy(float)
     geoms = shapely.linestrings(xyz[rows_of], indices=group) if len(starts) else []
     first = t.iloc[starts]
-    df = pd.DataFrame({
-        "batch": bt[starts], "track_id": tid[starts],
-        "kind": (first["kind"].astype(str).to_numpy() if "kind" in t else None),
-        "name": ([None if pd.isna(x) else str(x) for x in first["name"]] if "name" in t
-                 else None),
-        "n_frames": sizes.astype(np.int64),
-        "t_start": first["time"].to_numpy(), "t_end": t["time"].iloc[ends].to_numpy(),
-        "v3d_mean_m_per_day": np.nan, "vh_mean_m_per_day": np.nan,
-        "d3d_total_m": np.linalg.norm(xyz[ends] - xyz[starts], axis=1),
-    })
+    df = pd.DataFrame(
+        {
+            "batch": bt[starts],
+            "track_id": tid[starts],
+            "kind": (first["kind"].astype(str).to_numpy() if "kind" in t else None),
+            "name": (
+                [None if pd.isna(x) else str(x) for x in first["name"]] if "name" in t else None
+            ),
+            "n_frames": sizes.astype(np.int64),
+            "t_start": first["time"].to_numpy(),
+            "t_end": t["time"].iloc[ends].to_numpy(),
+            "v3d_mean_m_per_day": np.nan,
+            "vh_mean_m_per_day": np.nan,
+            "d3d_total_m": np.linalg.norm(xyz[ends] - xyz[starts], axis=1),
+        }
+    )
     if vmean is not None and len(df):
         got = vmean.reindex(pd.MultiIndex.from_arrays([df["batch"], df["track_id"]]))
         for c in vmean.columns:
@@ -216,29 +277,52 @@ def tracks_layer(tracks3d: pd.DataFrame, velocities: pd.DataFrame, crs: str, pat
     df["t_end"] = pd.to_datetime(df["t_end"], utc=True)
     for c in ("batch", "track_id", "n_frames"):
         df[c] = df[c].astype("int64")
-    return gpd.GeoDataFrame(df, geometry=geoms if len(starts) else np.array([], dtype=object),
-                            crs=crs)
+    return gpd.GeoDataFrame(
+        df, geometry=geoms if len(starts) else np.array([], dtype=object), crs=crs
+    )
 
 
 #: Columns an empty lod / validation table still gets (so the layer exists with its schema).
 TABLE_SCHEMAS = {
-    "lod": {"zone": "str", "interval": "str", "t_start": "datetime", "t_end": "datetime",
-            "lod_m_per_day": "float64", "lod_m": "float64", "n_points": "int64",
-            "method": "str", "warning": "str"},
-    "validation": {"point_id": "str", "source": "str", "n_epochs": "int64",
-                   "first": "datetime", "last": "datetime", "sd_line_ref_m": "float64",
-                   "sd_line_img_m": "float64", "diff_x_m": "float64", "diff_y_m": "float64",
-                   "diff_z_m": "float64", "diff_total_m": "float64",
-                   "diff_direction_deg": "float64", "centroid_offset_m": "float64",
-                   "v_ref_m_per_day": "float64", "v_img_m_per_day": "float64"},
+    "lod": {
+        "zone": "str",
+        "interval": "str",
+        "t_start": "datetime",
+        "t_end": "datetime",
+        "lod_m_per_day": "float64",
+        "lod_m": "float64",
+        "n_points": "int64",
+        "method": "str",
+        "warning": "str",
+    },
+    "validation": {
+        "point_id": "str",
+        "source": "str",
+        "n_epochs": "int64",
+        "first": "datetime",
+        "last": "datetime",
+        "sd_line_ref_m": "float64",
+        "sd_line_img_m": "float64",
+        "diff_x_m": "float64",
+        "diff_y_m": "float64",
+        "diff_z_m": "float64",
+        "diff_total_m": "float64",
+        "diff_direction_deg": "float64",
+        "centroid_offset_m": "float64",
+        "v_ref_m_per_day": "float64",
+        "v_img_m_per_day": "float64",
+    },
 }
 
 
 def _empty_with_schema(name: str) -> pd.DataFrame:
     cols = {}
     for c, kind in TABLE_SCHEMAS[name].items():
-        cols[c] = (pd.Series([], dtype="datetime64[ms, UTC]") if kind == "datetime"
-                   else pd.Series([], dtype=object if kind == "str" else kind))
+        cols[c] = (
+            pd.Series([], dtype="datetime64[ms, UTC]")
+            if kind == "datetime"
+            else pd.Series([], dtype=object if kind == "str" else kind)
+        )
     return pd.DataFrame(cols)
 
 
@@ -273,7 +357,8 @@ def _scalar(x):
 
 def validation_layer(validation: pd.DataFrame, crs: str, path=None):
     """Validation rows: a point layer (Point Z at first position) when E/N are given, else a
-    plain table. Position columns tried: ``E``/``N``/``H`` then ``E_first``/``N_first``/``H_first``."""
+    plain table. Position columns tried: ``E``/``N``/``H`` then
+    ``E_first``/``N_first``/``H_first``."""
     import geopandas as gpd
     import shapely
 
@@ -281,11 +366,16 @@ def validation_layer(validation: pd.DataFrame, crs: str, path=None):
     for e, n, h in (("E", "N", "H"), ("E_first", "N_first", "H_first")):
         if e in df.columns and n in df.columns:
             z = df[h] if h in df.columns else pd.Series(0.0, index=df.index)
-            xyz = np.column_stack([pd.to_numeric(df[e], errors="coerce"),
-                                   pd.to_numeric(df[n], errors="coerce"),
-                                   pd.to_numeric(z, errors="coerce").fillna(0.0)])
-            geom = np.array([shapely.Point(*p) if np.isfinite(p[:2]).all() else None
-                             for p in xyz], dtype=object)
+            xyz = np.column_stack(
+                [
+                    pd.to_numeric(df[e], errors="coerce"),
+                    pd.to_numeric(df[n], errors="coerce"),
+                    pd.to_numeric(z, errors="coerce").fillna(0.0),
+                ]
+            )
+            geom = np.array(
+                [shapely.Point(*p) if np.isfinite(p[:2]).all() else None for p in xyz], dtype=object
+            )
             return gpd.GeoDataFrame(df, geometry=geom, crs=crs)
     return df
 
@@ -312,39 +402,63 @@ def file_timestamp(velocities: pd.DataFrame | None = None) -> datetime:
 
     sde = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
     if sde.isdigit():
-        return datetime.fromtimestamp(int(sde), timezone.utc)
+        return datetime.fromtimestamp(int(sde), UTC)
     if velocities is not None and "t_end" in velocities and len(velocities):
         t = pd.to_datetime(velocities["t_end"], utc=True).max()
         if pd.notna(t):
             return t.to_pydatetime().replace(microsecond=0)
-    return datetime(1970, 1, 1, tzinfo=timezone.utc)
+    return datetime(1970, 1, 1, tzinfo=UTC)
 
 
-def _write_layer_styles(gpkg: Path, styles: dict[str, tuple[str, str]],
-                        now: datetime | None = None) -> None:
+def _write_layer_styles(
+    gpkg: Path, styles: dict[str, tuple[str, str]], now: datetime | None = None
+) -> None:
     """Append QGIS ``layer_styles`` rows (layer -> (geometry column, QML)) via pyogrio so the
     table is registered in gpkg_contents (QGIS reads it through OGR). ``now``: the
     ``update_time`` written (default :func:`file_timestamp`)."""
     import pyogrio
 
     now = now or file_timestamp()
-    rows = [{"f_table_catalog": "", "f_table_schema": "", "f_table_name": layer,
-             "f_geometry_column": geomcol, "styleName": f"{layer} (timelapse-velocity)",
-             "styleQML": qml, "styleSLD": "", "useAsDefault": True,
-             "description": f"Default style shipped with timelapse-velocity {__version__}",
-             "owner": "timelapse-velocity", "ui": None, "update_time": now}
-            for layer, (geomcol, qml) in styles.items()]
+    rows = [
+        {
+            "f_table_catalog": "",
+            "f_table_schema": "",
+            "f_table_name": layer,
+            "f_geometry_column": geomcol,
+            "styleName": f"{layer} (timelapse-velocity)",
+            "styleQML": qml,
+            "styleSLD": "",
+            "useAsDefault": True,
+            "description": f"Default style shipped with timelapse-velocity {__version__}",
+            "owner": "timelapse-velocity",
+            "ui": None,
+            "update_time": now,
+        }
+        for layer, (geomcol, qml) in styles.items()
+    ]
     df = pd.DataFrame(rows)
     df["update_time"] = pd.to_datetime(df["update_time"], utc=True)
     df["ui"] = df["ui"].astype(object)
-    pyogrio.write_dataframe(df, gpkg, layer="layer_styles", driver="GPKG",
-                            layer_options={"FID": "id",
-                                           "DESCRIPTION": "QGIS layer styles"})
+    pyogrio.write_dataframe(
+        df,
+        gpkg,
+        layer="layer_styles",
+        driver="GPKG",
+        layer_options={"FID": "id", "DESCRIPTION": "QGIS layer styles"},
+    )
 
 
-def write_gpkg(path, velocities: pd.DataFrame, tracks3d: pd.DataFrame, lod: pd.DataFrame,
-               validation: pd.DataFrame | None, *, crs: str = "EPSG:2056",
-               metadata: dict | None = None, zones=None) -> Path:
+def write_gpkg(
+    path,
+    velocities: pd.DataFrame,
+    tracks3d: pd.DataFrame,
+    lod: pd.DataFrame,
+    validation: pd.DataFrame | None,
+    *,
+    crs: str = "EPSG:2056",
+    metadata: dict | None = None,
+    zones=None,
+) -> Path:
     """Write ``velocities.gpkg`` (layers above) atomically; returns the path.
 
     ``velocities`` / ``tracks3d`` / ``lod`` / ``validation``: the pipeline frames (DESIGN);
@@ -356,9 +470,13 @@ def write_gpkg(path, velocities: pd.DataFrame, tracks3d: pd.DataFrame, lod: pd.D
 
     path = Path(path)
     check_crs(crs, path)
-    meta = {"software": "timelapse-velocity", "software_version": __version__, "crs": crs,
-            "units": "m, m/day (86400 s), degrees; times UTC",
-            **_metadata_strings(metadata)}
+    meta = {
+        "software": "timelapse-velocity",
+        "software_version": __version__,
+        "crs": crs,
+        "units": "m, m/day (86400 s), degrees; times UTC",
+        **_metadata_strings(metadata),
+    }
     layers: list[tuple[str, object, str | None]] = []  # (name, frame, style name)
     layers.append(("velocities", velocities_layer(velocities, crs, path), "velocities"))
     layers.append(("tracks", tracks_layer(tracks3d, velocities, crs, path), "tracks"))
@@ -373,8 +491,7 @@ def write_gpkg(path, velocities: pd.DataFrame, tracks3d: pd.DataFrame, lod: pd.D
 
     stamp = file_timestamp(velocities)
     # GDAL stamps gpkg_contents / gpkg_metadata_reference with the wall clock unless told
-    pyogrio.set_gdal_config_options(
-        {"OGR_CURRENT_DATE": stamp.strftime("%Y-%m-%dT%H:%M:%S.000Z")})
+    pyogrio.set_gdal_config_options({"OGR_CURRENT_DATE": stamp.strftime("%Y-%m-%dT%H:%M:%S.000Z")})
     try:
         _write_layers(path, layers, meta, crs, stamp)
     finally:
@@ -390,8 +507,11 @@ def _write_layers(path: Path, layers, meta: dict, crs: str, stamp: datetime) -> 
         for i, (name, frame, _) in enumerate(layers):
             is_geo = hasattr(frame, "geometry") and getattr(frame, "_geometry_column_name", None)
             opts = {"DESCRIPTION": LAYER_DESCRIPTIONS.get(name, name).format(crs=crs)}
-            layer_md = {"description": opts["DESCRIPTION"], "crs": crs,
-                        "software_version": __version__}
+            layer_md = {
+                "description": opts["DESCRIPTION"],
+                "crs": crs,
+                "software_version": __version__,
+            }
             if name == "lod" and "lod_rule" in meta:
                 layer_md["lod_rule"] = meta["lod_rule"]
             kw = {}
@@ -399,8 +519,15 @@ def _write_layers(path: Path, layers, meta: dict, crs: str, stamp: datetime) -> 
                 kw["dataset_metadata"] = meta
             if is_geo and name in ("velocities", "vectors", "tracks"):
                 kw["geometry_type"] = {"velocities": "Point Z"}.get(name, "LineString Z")
-            pyogrio.write_dataframe(frame, tmp, layer=name, driver="GPKG",
-                                    layer_options=opts, layer_metadata=layer_md, **kw)
+            pyogrio.write_dataframe(
+                frame,
+                tmp,
+                layer=name,
+                driver="GPKG",
+                layer_options=opts,
+                layer_metadata=layer_md,
+                **kw,
+            )
             if is_geo:
                 geomcols[name] = pyogrio.read_info(tmp, layer=name)["geometry_name"] or "geom"
         styles = {}
@@ -417,8 +544,10 @@ def _stamp_contents(gpkg: Path) -> None:
     """Make sure every gpkg_contents row has a description (sqlite3, after GDAL closed)."""
     con = sqlite3.connect(gpkg)
     try:
-        con.execute("UPDATE gpkg_contents SET description = table_name "
-                    "WHERE description IS NULL OR description = ''")
+        con.execute(
+            "UPDATE gpkg_contents SET description = table_name "
+            "WHERE description IS NULL OR description = ''"
+        )
         con.commit()
     finally:
         con.close()

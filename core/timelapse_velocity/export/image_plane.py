@@ -7,6 +7,7 @@ integers, as everywhere in this package). Band 1: median px/day of the intervals
 overlap the month and start in the cell; bands 2, 3: median x / y components (px/day, y
 down); band 4: number of intervals. Months are calendar months in the time zone of the data.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -31,22 +32,23 @@ def _medians(shape, row, col, values: np.ndarray) -> np.ndarray:
     cells, start = np.unique(cell[order], return_index=True)
     for k in range(values.shape[1]):
         v = values[order, k]
-        med = [np.nanmedian(g) if np.isfinite(g).any() else np.nan
-               for g in np.split(v, start[1:])]
+        med = [np.nanmedian(g) if np.isfinite(g).any() else np.nan for g in np.split(v, start[1:])]
         out[k].flat[cells] = med
     return out
 
 
-def write_pixel_rasters(folder, velocities: pd.DataFrame, width: int, height: int, *,
-                        cell_px: int = CELL_PX) -> list[Path]:
+def write_pixel_rasters(
+    folder, velocities: pd.DataFrame, width: int, height: int, *, cell_px: int = CELL_PX
+) -> list[Path]:
     """Write ``pixel_velocity_YYYY-MM.tif`` per month touched by the intervals of
     ``velocities`` (:func:`timelapse_velocity.image_plane.pixel_velocities`) over an image of
     ``width`` x ``height`` px. Returns the paths in month order."""
     from affine import Affine
 
     folder = Path(folder)
-    v = velocities.loc[np.isfinite(velocities[["x_px", "y_px", "v_px_per_day"]]
-                                   .to_numpy(float)).all(axis=1)]
+    v = velocities.loc[
+        np.isfinite(velocities[["x_px", "y_px", "v_px_per_day"]].to_numpy(float)).all(axis=1)
+    ]
     if v.empty:
         return []
     shape = (int(np.ceil(height / cell_px)), int(np.ceil(width / cell_px)))
@@ -55,12 +57,18 @@ def write_pixel_rasters(folder, velocities: pd.DataFrame, width: int, height: in
     transform = Affine(cell_px, 0.0, -0.5, 0.0, cell_px, -0.5)
     ts, te = v["t_start"], v["t_end"]
     tz = ts.dt.tz
-    months = pd.period_range(ts.min().tz_localize(None).to_period("M"),
-                             (te.max() - pd.Timedelta(microseconds=1)).tz_localize(None)
-                             .to_period("M"), freq="M")
+    months = pd.period_range(
+        ts.min().tz_localize(None).to_period("M"),
+        (te.max() - pd.Timedelta(microseconds=1)).tz_localize(None).to_period("M"),
+        freq="M",
+    )
     values = v[["v_px_per_day", "vx_px_per_day", "vy_px_per_day"]].to_numpy(float)
-    desc = ("median velocity (px/day)", "median x velocity (px/day)",
-            "median y velocity (px/day, down)", "number of intervals")
+    desc = (
+        "median velocity (px/day)",
+        "median x velocity (px/day)",
+        "median y velocity (px/day, down)",
+        "number of intervals",
+    )
     out = []
     for m in months:
         use = month_overlap_days(ts, te, m, tz) > 0
@@ -69,20 +77,33 @@ def write_pixel_rasters(folder, velocities: pd.DataFrame, width: int, height: in
         med = _medians(shape, row[use], col[use], values[use])
         cnt = np.zeros(shape)
         np.add.at(cnt, (row[use], col[use]), 1.0)
-        tags = {"units": "px/day", "month": m.strftime("%Y-%m"), "timezone": str(tz),
-                "coordinates": f"reference-frame pixels (x right, y down), cell {cell_px} px",
-                "method": "median of the per-interval image velocities that overlap the "
-                          "month, at the interval start pixel",
-                "n_intervals": str(int(use.sum())),
-                "software": f"timelapse-velocity {__version__}"}
+        tags = {
+            "units": "px/day",
+            "month": m.strftime("%Y-%m"),
+            "timezone": str(tz),
+            "coordinates": f"reference-frame pixels (x right, y down), cell {cell_px} px",
+            "method": "median of the per-interval image velocities that overlap the "
+            "month, at the interval start pixel",
+            "n_intervals": str(int(use.sum())),
+            "software": f"timelapse-velocity {__version__}",
+        }
         p = folder / f"pixel_velocity_{m.strftime('%Y-%m')}.tif"
-        out.append(write_geotiff(p, np.concatenate([med, cnt[None]]).astype("float32"),
-                                 transform, None, descriptions=desc, tags=tags))
+        out.append(
+            write_geotiff(
+                p,
+                np.concatenate([med, cnt[None]]).astype("float32"),
+                transform,
+                None,
+                descriptions=desc,
+                tags=tags,
+            )
+        )
     return out
 
 
-def pixel_velocity_map(path, image: np.ndarray, velocities: pd.DataFrame, *,
-                       max_arrows: int = 2000) -> Path:
+def pixel_velocity_map(
+    path, image: np.ndarray, velocities: pd.DataFrame, *, max_arrows: int = 2000
+) -> Path:
     """Per-track median image velocity (px/day) as arrows coloured by speed over ``image``
     (H, W, 3) RGB, at each track's first position; arrows scaled to be visible (the
     scale is in the title)."""
@@ -96,14 +117,31 @@ def pixel_velocity_map(path, image: np.ndarray, velocities: pd.DataFrame, *,
     v = velocities.loc[np.isfinite(velocities["v_px_per_day"].to_numpy(float))]
     scale = 1.0
     if len(v):
-        g = v.groupby("track_id").agg(x=("x_px", "first"), y=("y_px", "first"),
-                                      vx=("vx_px_per_day", "median"),
-                                      vy=("vy_px_per_day", "median"),
-                                      s=("v_px_per_day", "median")).iloc[:max_arrows]
+        g = (
+            v.groupby("track_id")
+            .agg(
+                x=("x_px", "first"),
+                y=("y_px", "first"),
+                vx=("vx_px_per_day", "median"),
+                vy=("vy_px_per_day", "median"),
+                s=("v_px_per_day", "median"),
+            )
+            .iloc[:max_arrows]
+        )
         top = float(np.nanpercentile(g["s"], 95)) if len(g) else 0.0
-        scale = 30.0 / top if top > 0 else 1.0           # the p95 speed draws 30 px long
-        q = ax.quiver(g["x"], g["y"], g["vx"] * scale, g["vy"] * scale, g["s"], angles="xy",
-                      scale_units="xy", scale=1, cmap="viridis", width=0.002)
+        scale = 30.0 / top if top > 0 else 1.0  # the p95 speed draws 30 px long
+        q = ax.quiver(
+            g["x"],
+            g["y"],
+            g["vx"] * scale,
+            g["vy"] * scale,
+            g["s"],
+            angles="xy",
+            scale_units="xy",
+            scale=1,
+            cmap="viridis",
+            width=0.002,
+        )
         fig.colorbar(q, ax=ax, label="median image velocity (px/day)", shrink=0.6)
     ax.set_xlim(-0.5, w - 0.5)
     ax.set_ylim(h - 0.5, -0.5)

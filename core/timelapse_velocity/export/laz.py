@@ -14,6 +14,7 @@ X, Y, Z = E, N, H (metres, project CRS); ``gps_time`` = Adjusted Standard GPS Ti
 
 Only valid rows with finite E, N, H are written.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -26,11 +27,29 @@ from ..io_utils import atomic_path
 
 GPS_EPOCH_UNIX = 315964800.0  # 1980-01-06T00:00:00Z
 #: Unix times at which GPS - UTC grew by one second (leap seconds since 1980).
-_LEAPS = pd.to_datetime([
-    "1981-07-01", "1982-07-01", "1983-07-01", "1985-07-01", "1988-01-01", "1990-01-01",
-    "1991-01-01", "1992-07-01", "1993-07-01", "1994-07-01", "1996-01-01", "1997-07-01",
-    "1999-01-01", "2006-01-01", "2009-01-01", "2012-07-01", "2015-07-01", "2017-01-01",
-], utc=True)
+_LEAPS = pd.to_datetime(
+    [
+        "1981-07-01",
+        "1982-07-01",
+        "1983-07-01",
+        "1985-07-01",
+        "1988-01-01",
+        "1990-01-01",
+        "1991-01-01",
+        "1992-07-01",
+        "1993-07-01",
+        "1994-07-01",
+        "1996-01-01",
+        "1997-07-01",
+        "1999-01-01",
+        "2006-01-01",
+        "2009-01-01",
+        "2012-07-01",
+        "2015-07-01",
+        "2017-01-01",
+    ],
+    utc=True,
+)
 _LEAPS = ((_LEAPS - pd.Timestamp("1970-01-01", tz="UTC")) / pd.Timedelta(seconds=1)).to_numpy(float)
 
 
@@ -44,8 +63,10 @@ def unix_to_adjusted_gps(unix_s: np.ndarray) -> np.ndarray:
 def _unix_seconds(times: pd.Series) -> np.ndarray:
     t = pd.to_datetime(times)
     if t.dt.tz is None:
-        raise InputError("column 'time' holds naive datetimes; expected timezone-aware times",
-                         key="tracks3d.time")
+        raise InputError(
+            "column 'time' holds naive datetimes; expected timezone-aware times",
+            key="tracks3d.time",
+        )
     utc = t.dt.tz_convert("UTC")
     return ((utc - pd.Timestamp("1970-01-01", tz="UTC")) / pd.Timedelta(seconds=1)).to_numpy(float)
 
@@ -58,8 +79,9 @@ def interval_velocity(tracks3d: pd.DataFrame, velocities: pd.DataFrame | None):
     if velocities is None or velocities.empty:
         return v3d, out
     t_pt = _unix_seconds(tracks3d["time"])
-    vel = velocities.assign(_ts=_unix_seconds(velocities["t_start"]),
-                            _te=_unix_seconds(velocities["t_end"]))
+    vel = velocities.assign(
+        _ts=_unix_seconds(velocities["t_start"]), _te=_unix_seconds(velocities["t_end"])
+    )
     keys = ["batch", "track_id"] if "batch" in vel and "batch" in tracks3d else ["track_id"]
     pos = pd.Series(np.arange(n), index=tracks3d.index)
     for key, g in vel.sort_values("_ts").groupby(keys):
@@ -79,8 +101,9 @@ def interval_velocity(tracks3d: pd.DataFrame, velocities: pd.DataFrame | None):
     return v3d, out
 
 
-def write_tracks_laz(path, tracks3d: pd.DataFrame, velocities: pd.DataFrame | None = None, *,
-                     crs: str = "EPSG:2056") -> Path:
+def write_tracks_laz(
+    path, tracks3d: pd.DataFrame, velocities: pd.DataFrame | None = None, *, crs: str = "EPSG:2056"
+) -> Path:
     """Write the 3D track points to ``path`` (.laz compressed, .las plain), atomically."""
     import laspy
     import pyproj
@@ -89,8 +112,11 @@ def write_tracks_laz(path, tracks3d: pd.DataFrame, velocities: pd.DataFrame | No
     need = ("batch", "track_id", "frame", "time", "E", "N", "H")
     missing = [c for c in need if c not in tracks3d.columns]
     if missing:
-        raise InputError(f"tracks3d frame lacks column(s) {missing}; expected {list(need)}",
-                         path=path, key="tracks3d")
+        raise InputError(
+            f"tracks3d frame lacks column(s) {missing}; expected {list(need)}",
+            path=path,
+            key="tracks3d",
+        )
     t = tracks3d
     ok = np.isfinite(t[["E", "N", "H"]].to_numpy(float)).all(axis=1)
     if "valid" in t.columns:
@@ -104,15 +130,17 @@ def write_tracks_laz(path, tracks3d: pd.DataFrame, velocities: pd.DataFrame | No
     if len(t):  # creation date from the data (the last frame), not the clock: reproducible
         last = pd.to_datetime(t["time"]).max()
         header.creation_date = last.tz_convert("UTC").date() if last.tzinfo else last.date()
-    header.add_extra_dims([
-        laspy.ExtraBytesParams(name="track_id", type=np.int32, description="track id"),
-        laspy.ExtraBytesParams(name="batch", type=np.int32, description="batch index"),
-        laspy.ExtraBytesParams(name="frame", type=np.int32, description="frame index"),
-        laspy.ExtraBytesParams(name="time", type=np.float64, description="unix s UTC"),
-        laspy.ExtraBytesParams(name="v3d_m_per_day", type=np.float32, description="m/day"),
-        laspy.ExtraBytesParams(name="outlier", type=np.uint8, description="1=outlier"),
-        laspy.ExtraBytesParams(name="sigma_m", type=np.float32, description="3D error m"),
-    ])
+    header.add_extra_dims(
+        [
+            laspy.ExtraBytesParams(name="track_id", type=np.int32, description="track id"),
+            laspy.ExtraBytesParams(name="batch", type=np.int32, description="batch index"),
+            laspy.ExtraBytesParams(name="frame", type=np.int32, description="frame index"),
+            laspy.ExtraBytesParams(name="time", type=np.float64, description="unix s UTC"),
+            laspy.ExtraBytesParams(name="v3d_m_per_day", type=np.float32, description="m/day"),
+            laspy.ExtraBytesParams(name="outlier", type=np.uint8, description="1=outlier"),
+            laspy.ExtraBytesParams(name="sigma_m", type=np.float32, description="3D error m"),
+        ]
+    )
     xyz = t[["E", "N", "H"]].to_numpy(float)
     header.scales = np.array([0.001, 0.001, 0.001])
     header.offsets = np.floor(xyz.min(axis=0)) if len(xyz) else np.zeros(3)
@@ -129,8 +157,9 @@ def write_tracks_laz(path, tracks3d: pd.DataFrame, velocities: pd.DataFrame | No
     las.time = unix
     las.v3d_m_per_day = v3d.astype(np.float32)
     las.outlier = outl
-    las.sigma_m = (t["sigma_m"].to_numpy(float) if "sigma_m" in t
-                   else np.full(len(t), np.nan)).astype(np.float32)
+    las.sigma_m = (
+        t["sigma_m"].to_numpy(float) if "sigma_m" in t else np.full(len(t), np.nan)
+    ).astype(np.float32)
     with atomic_path(path) as tmp:
         las.write(str(tmp))
     return path

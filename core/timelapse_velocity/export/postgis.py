@@ -21,6 +21,7 @@ Atomic: one transaction (plus an advisory lock on the schema name); a rerun drop
 recreates the schema's tables of this module, other tables in the schema are left alone.
 Needs ``psycopg`` 3 (``pip install "psycopg[binary]"``).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -40,8 +41,12 @@ KEY = "export.postgis"
 #: Every table this module writes (dropped on rerun, also when not written this time).
 TABLES = ("velocities", "tracks", "vectors", "lod", "validation", "zones", "run_metadata")
 #: Geometry type per layer (PostGIS typmod); zones: from the data.
-GEOMETRY_TYPES = {"velocities": "PointZ", "tracks": "LineStringZ", "vectors": "LineStringZ",
-                  "validation": "PointZ"}
+GEOMETRY_TYPES = {
+    "velocities": "PointZ",
+    "tracks": "LineStringZ",
+    "vectors": "LineStringZ",
+    "validation": "PointZ",
+}
 STYLED = ("velocities", "tracks", "vectors")
 _TIME_INDEX = ("t_start", "t_end", "track_id", "point_id", "zone")
 
@@ -51,12 +56,14 @@ LAYER_STYLES_DDL = (
     "f_table_catalog varchar, f_table_schema varchar, f_table_name varchar, "
     "f_geometry_column varchar, styleName text, styleQML xml, styleSLD xml, "
     "useAsDefault boolean, description text, owner varchar(63) DEFAULT CURRENT_USER, "
-    "ui xml, update_time timestamp DEFAULT CURRENT_TIMESTAMP, type varchar)")
+    "ui xml, update_time timestamp DEFAULT CURRENT_TIMESTAMP, type varchar)"
+)
 
 
 @dataclass
 class PostgisResult:
     """What :func:`write_postgis` wrote: schema, rows per table, SRID, styles stored."""
+
     schema: str
     srid: int
     rows: dict[str, int] = field(default_factory=dict)
@@ -68,8 +75,9 @@ def _psycopg():
     try:
         import psycopg
     except ImportError:
-        raise DependencyError('PostGIS export needs psycopg 3: pip install "psycopg[binary]" '
-                              f"(key {KEY})") from None
+        raise DependencyError(
+            f'PostGIS export needs psycopg 3: pip install "psycopg[binary]" (key {KEY})'
+        ) from None
     return psycopg
 
 
@@ -79,8 +87,9 @@ def redact(dsn: str) -> str:
     return re.sub(r"(password\s*=\s*)\S+", r"\1***", s)
 
 
-def schema_name(project: str | None, run_id: str | None = None,
-                velocities: pd.DataFrame | None = None) -> str:
+def schema_name(
+    project: str | None, run_id: str | None = None, velocities: pd.DataFrame | None = None
+) -> str:
     """Default schema: ``tlv_<project>_<run id>`` in [a-z0-9_], at most 63 characters.
 
     ``run_id``: e.g. the first characters of the export stage's fingerprint, or a time stamp
@@ -90,8 +99,11 @@ def schema_name(project: str | None, run_id: str | None = None,
     if run_id is None:
         h = hashlib.sha256()
         if velocities is not None and len(velocities):
-            h.update(pd.util.hash_pandas_object(velocities.reset_index(drop=True),
-                                                index=False).to_numpy().tobytes())
+            h.update(
+                pd.util.hash_pandas_object(velocities.reset_index(drop=True), index=False)
+                .to_numpy()
+                .tobytes()
+            )
             h.update(",".join(map(str, velocities.columns)).encode())
         run_id = h.hexdigest()[:12]
     rid = re.sub(r"[^a-z0-9]+", "_", str(run_id).lower()).strip("_")
@@ -102,9 +114,12 @@ def schema_name(project: str | None, run_id: str | None = None,
 def check_schema(schema: str) -> str:
     """InputError unless ``schema`` is a plain lower-case identifier (no quoting surprises)."""
     if not re.fullmatch(r"[a-z_][a-z0-9_]{0,62}", schema or "") or schema.startswith("pg_"):
-        raise InputError(f"schema {schema!r} is not a valid schema name; expected lower-case "
-                         "letters, digits and '_', starting with a letter, at most 63 characters "
-                         "and not 'pg_...'", key="export.postgis_schema")
+        raise InputError(
+            f"schema {schema!r} is not a valid schema name; expected lower-case "
+            "letters, digits and '_', starting with a letter, at most 63 characters "
+            "and not 'pg_...'",
+            key="export.postgis_schema",
+        )
     return schema
 
 
@@ -115,12 +130,15 @@ def srid_of(crs: str) -> int:
     _gpkg.check_crs(crs)
     code = pyproj.CRS.from_user_input(crs).to_epsg()
     if code is None:
-        raise CRSError(f"CRS {crs!r} has no EPSG code; PostGIS export needs an SRID "
-                       "(e.g. 'EPSG:2056')", key="project.crs")
+        raise CRSError(
+            f"CRS {crs!r} has no EPSG code; PostGIS export needs an SRID (e.g. 'EPSG:2056')",
+            key="project.crs",
+        )
     return int(code)
 
 
 # ----------------------------------------------------------------- column typing
+
 
 def _sql_type(s: pd.Series) -> str:
     if pd.api.types.is_bool_dtype(s):
@@ -136,8 +154,9 @@ def _sql_type(s: pd.Series) -> str:
         return "boolean"
     if vals and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in vals):
         return "bigint"
-    if vals and all(isinstance(v, (int, float, np.number)) and not isinstance(v, bool)
-                    for v in vals):
+    if vals and all(
+        isinstance(v, (int, float, np.number)) and not isinstance(v, bool) for v in vals
+    ):
         return "double precision"
     return "text"
 
@@ -179,8 +198,14 @@ def _zones_type(geoms) -> tuple[str, object]:
         return "Polygon" + z, g
     if types <= {"Polygon", "MultiPolygon"} and types:
         return "MultiPolygon" + z, np.array(
-            [None if x is None else (shapely.MultiPolygon([x]) if x.geom_type == "Polygon" else x)
-             for x in g], dtype=object)
+            [
+                None
+                if x is None
+                else (shapely.MultiPolygon([x]) if x.geom_type == "Polygon" else x)
+                for x in g
+            ],
+            dtype=object,
+        )
     return "Geometry", g
 
 
@@ -201,6 +226,7 @@ def _ewkb_hex(geoms, srid: int) -> list:
 
 
 # ----------------------------------------------------------------- layers
+
 
 def build_layers(velocities, tracks3d, lod, validation, *, crs: str, zones=None):
     """The GeoPackage's layers as (name, attribute frame, geometries or None, geometry type),
@@ -235,20 +261,27 @@ def _connect(dsn: str):
     try:
         return psycopg.connect(dsn, autocommit=False, connect_timeout=15)
     except psycopg.Error as exc:
-        raise InputError(f"cannot connect to PostgreSQL at {redact(dsn)!r}: "
-                         f"{str(exc).strip()}; expected a reachable server and a DSN like "
-                         "'postgresql://user@host:5432/db'", key=KEY) from None
+        raise InputError(
+            f"cannot connect to PostgreSQL at {redact(dsn)!r}: "
+            f"{str(exc).strip()}; expected a reachable server and a DSN like "
+            "'postgresql://user@host:5432/db'",
+            key=KEY,
+        ) from None
 
 
 def _check_postgis(cur, dsn: str, srid: int) -> None:
     cur.execute("SELECT extversion FROM pg_extension WHERE extname = 'postgis'")
     if cur.fetchone() is None:
-        raise InputError(f"database {redact(dsn)!r} has no PostGIS extension; expected "
-                         "'CREATE EXTENSION postgis;' run once by the database owner", key=KEY)
+        raise InputError(
+            f"database {redact(dsn)!r} has no PostGIS extension; expected "
+            "'CREATE EXTENSION postgis;' run once by the database owner",
+            key=KEY,
+        )
     cur.execute("SELECT 1 FROM spatial_ref_sys WHERE srid = %s", (srid,))
     if cur.fetchone() is None:
-        raise CRSError(f"SRID {srid} is not in spatial_ref_sys of {redact(dsn)!r}",
-                       key="project.crs")
+        raise CRSError(
+            f"SRID {srid} is not in spatial_ref_sys of {redact(dsn)!r}", key="project.crs"
+        )
 
 
 def _create_table(cur, schema, name, attrs, geoms, gtype, srid, description) -> int:
@@ -267,17 +300,24 @@ def _create_table(cur, schema, name, attrs, geoms, gtype, srid, description) -> 
     if geoms is not None:
         columns.append(_ewkb_hex(geoms, srid))
     copy_sql = sql.SQL("COPY {} ({}) FROM STDIN").format(
-        table, sql.SQL(", ").join(map(sql.Identifier, names)))
+        table, sql.SQL(", ").join(map(sql.Identifier, names))
+    )
     with cur.copy(copy_sql) as cp:
         for row in zip(*columns):
             cp.write_row(row)
     if geoms is not None:
-        cur.execute(sql.SQL("CREATE INDEX {} ON {} USING GIST (geom)").format(
-            sql.Identifier(f"{name}_geom_gist"), table))
+        cur.execute(
+            sql.SQL("CREATE INDEX {} ON {} USING GIST (geom)").format(
+                sql.Identifier(f"{name}_geom_gist"), table
+            )
+        )
     for c in _TIME_INDEX:
         if c in types:
-            cur.execute(sql.SQL("CREATE INDEX {} ON {} ({})").format(
-                sql.Identifier(f"{name}_{c}_idx"), table, sql.Identifier(c)))
+            cur.execute(
+                sql.SQL("CREATE INDEX {} ON {} ({})").format(
+                    sql.Identifier(f"{name}_{c}_idx"), table, sql.Identifier(c)
+                )
+            )
     cur.execute(sql.SQL("COMMENT ON TABLE {} IS {}").format(table, sql.Literal(description)))
     return len(attrs)
 
@@ -287,8 +327,11 @@ def _write_styles(cur, schema: str, written: list[str]) -> None:
     cur.execute("SELECT current_database()")
     catalog = cur.fetchone()[0]
     names = [n for n in STYLED if n in written]
-    cur.execute("DELETE FROM public.layer_styles WHERE f_table_catalog = %s AND "
-                "f_table_schema = %s AND f_table_name = ANY(%s)", (catalog, schema, names))
+    cur.execute(
+        "DELETE FROM public.layer_styles WHERE f_table_catalog = %s AND "
+        "f_table_schema = %s AND f_table_name = ANY(%s)",
+        (catalog, schema, names),
+    )
     for name in names:
         qml = _gpkg._load_style(name)
         if qml is None:
@@ -297,8 +340,15 @@ def _write_styles(cur, schema: str, written: list[str]) -> None:
             "INSERT INTO public.layer_styles (f_table_catalog, f_table_schema, f_table_name, "
             "f_geometry_column, styleName, styleQML, styleSLD, useAsDefault, description, ui) "
             "VALUES (%s, %s, %s, 'geom', %s, XMLPARSE(DOCUMENT %s), NULL, true, %s, NULL)",
-            (catalog, schema, name, f"{name} (timelapse-velocity)", _strip_doctype(qml),
-             f"Default style shipped with timelapse-velocity {__version__}"))
+            (
+                catalog,
+                schema,
+                name,
+                f"{name} (timelapse-velocity)",
+                _strip_doctype(qml),
+                f"Default style shipped with timelapse-velocity {__version__}",
+            ),
+        )
 
 
 def _strip_doctype(qml: str) -> str:
@@ -306,11 +356,20 @@ def _strip_doctype(qml: str) -> str:
     return re.sub(r"<!DOCTYPE[^>]*>\s*", "", qml, count=1)
 
 
-def write_postgis(dsn: str, velocities: pd.DataFrame, tracks3d: pd.DataFrame,
-                  lod: pd.DataFrame | None, validation: pd.DataFrame | None, *,
-                  crs: str = "EPSG:2056", metadata: dict | None = None, zones=None,
-                  schema: str | None = None, run_id: str | None = None,
-                  styles: bool = True) -> PostgisResult:
+def write_postgis(
+    dsn: str,
+    velocities: pd.DataFrame,
+    tracks3d: pd.DataFrame,
+    lod: pd.DataFrame | None,
+    validation: pd.DataFrame | None,
+    *,
+    crs: str = "EPSG:2056",
+    metadata: dict | None = None,
+    zones=None,
+    schema: str | None = None,
+    run_id: str | None = None,
+    styles: bool = True,
+) -> PostgisResult:
     """Write the GeoPackage layers into PostGIS schema ``schema`` in one transaction.
 
     ``dsn``: libpq URI or key=value string. Frames: the pipeline frames (DESIGN), E/N/H in
@@ -327,9 +386,14 @@ def write_postgis(dsn: str, velocities: pd.DataFrame, tracks3d: pd.DataFrame,
     project = (metadata or {}).get("project")
     schema = check_schema(schema or schema_name(project, run_id, velocities))
     layers = build_layers(velocities, tracks3d, lod, validation, crs=crs, zones=zones)
-    meta = {"software": "timelapse-velocity", "software_version": __version__, "crs": crs,
-            "srid": str(srid), "units": "m, m/day (86400 s), degrees; times UTC",
-            **_gpkg._metadata_strings(metadata)}
+    meta = {
+        "software": "timelapse-velocity",
+        "software_version": __version__,
+        "crs": crs,
+        "srid": str(srid),
+        "units": "m, m/day (86400 s), degrees; times UTC",
+        **_gpkg._metadata_strings(metadata),
+    }
     result = PostgisResult(schema=schema, srid=srid)
     con = _connect(dsn)
     try:
@@ -337,26 +401,42 @@ def write_postgis(dsn: str, velocities: pd.DataFrame, tracks3d: pd.DataFrame,
             _check_postgis(cur, dsn, srid)
             cur.execute("SELECT pg_advisory_xact_lock(hashtext(%s))", (f"tlv:{schema}",))
             cur.execute(sql.SQL("CREATE SCHEMA IF NOT EXISTS {}").format(sql.Identifier(schema)))
-            cur.execute(sql.SQL("COMMENT ON SCHEMA {} IS {}").format(
-                sql.Identifier(schema), sql.Literal(
-                    f"timelapse-velocity {__version__} run of {project or 'a project'}")))
+            cur.execute(
+                sql.SQL("COMMENT ON SCHEMA {} IS {}").format(
+                    sql.Identifier(schema),
+                    sql.Literal(
+                        f"timelapse-velocity {__version__} run of {project or 'a project'}"
+                    ),
+                )
+            )
             for name in TABLES:
-                cur.execute(sql.SQL("DROP TABLE IF EXISTS {} CASCADE").format(
-                    sql.Identifier(schema, name)))
+                cur.execute(
+                    sql.SQL("DROP TABLE IF EXISTS {} CASCADE").format(sql.Identifier(schema, name))
+                )
             for name, attrs, geoms, gtype in layers:
                 desc = _gpkg.LAYER_DESCRIPTIONS.get(name, name).format(crs=crs)
-                result.rows[name] = _create_table(cur, schema, name, attrs, geoms, gtype, srid,
-                                                  desc)
+                result.rows[name] = _create_table(
+                    cur, schema, name, attrs, geoms, gtype, srid, desc
+                )
             md = pd.DataFrame({"key": list(meta), "value": list(meta.values())})
-            cur.execute(sql.SQL("CREATE TABLE {} (key text PRIMARY KEY, value text)").format(
-                sql.Identifier(schema, "run_metadata")))
-            with cur.copy(sql.SQL("COPY {} (key, value) FROM STDIN").format(
-                    sql.Identifier(schema, "run_metadata"))) as cp:
+            cur.execute(
+                sql.SQL("CREATE TABLE {} (key text PRIMARY KEY, value text)").format(
+                    sql.Identifier(schema, "run_metadata")
+                )
+            )
+            with cur.copy(
+                sql.SQL("COPY {} (key, value) FROM STDIN").format(
+                    sql.Identifier(schema, "run_metadata")
+                )
+            ) as cp:
                 for row in md.itertuples(index=False):
                     cp.write_row(tuple(row))
-            cur.execute(sql.SQL("COMMENT ON TABLE {} IS {}").format(
-                sql.Identifier(schema, "run_metadata"),
-                sql.Literal("Run metadata: units, CRS, method, software version, settings")))
+            cur.execute(
+                sql.SQL("COMMENT ON TABLE {} IS {}").format(
+                    sql.Identifier(schema, "run_metadata"),
+                    sql.Literal("Run metadata: units, CRS, method, software version, settings"),
+                )
+            )
             result.rows["run_metadata"] = len(md)
             if styles:
                 cur.execute("SAVEPOINT tlv_styles")
@@ -366,13 +446,18 @@ def write_postgis(dsn: str, velocities: pd.DataFrame, tracks3d: pd.DataFrame,
                     result.styles = True
                 except psycopg.Error as exc:
                     cur.execute("ROLLBACK TO SAVEPOINT tlv_styles")
-                    result.note = ("QGIS styles not stored in public.layer_styles: "
-                                   f"{str(exc).strip().splitlines()[0]}")
+                    result.note = (
+                        "QGIS styles not stored in public.layer_styles: "
+                        f"{str(exc).strip().splitlines()[0]}"
+                    )
         con.commit()
     except psycopg.Error as exc:
         con.rollback()
-        raise InputError(f"writing schema {schema!r} to {redact(dsn)!r} failed, nothing was "
-                         f"written: {str(exc).strip()}", key=KEY) from None
+        raise InputError(
+            f"writing schema {schema!r} to {redact(dsn)!r} failed, nothing was "
+            f"written: {str(exc).strip()}",
+            key=KEY,
+        ) from None
     finally:
         con.close()
     return result

@@ -13,6 +13,7 @@ touched the cell in that period. Months are calendar months in the time zone of 
 (the first ``t_start``'s zone; UTC if naive). Outlier rows are left out.
 The grid is aligned to multiples of ``resolution_m`` and shared by all months.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -24,8 +25,10 @@ from .. import __version__
 from ..errors import InputError
 from ..io_utils import atomic_path
 
-DEFAULT_METHOD = ("time-weighted mean of per-interval 3D velocities at the interval start "
-                  "position; weight = overlap of the interval with the period (days)")
+DEFAULT_METHOD = (
+    "time-weighted mean of per-interval 3D velocities at the interval start "
+    "position; weight = overlap of the interval with the period (days)"
+)
 
 
 def _cog_available() -> bool:
@@ -35,8 +38,9 @@ def _cog_available() -> bool:
         return "COG" in env.drivers()
 
 
-def write_geotiff(path, bands: np.ndarray, transform, crs: str, *, descriptions,
-                  tags: dict, nodata=np.nan) -> Path:
+def write_geotiff(
+    path, bands: np.ndarray, transform, crs: str, *, descriptions, tags: dict, nodata=np.nan
+) -> Path:
     """Write ``bands`` (B, H, W) float32 as a Cloud-Optimised GeoTIFF, atomically.
 
     Uses GDAL's COG driver when rasterio's GDAL has it (LAYOUT=COG, overviews, DEFLATE),
@@ -51,10 +55,21 @@ def write_geotiff(path, bands: np.ndarray, transform, crs: str, *, descriptions,
     b, h, w = bands.shape
     with atomic_path(path) as tmp:
         if _cog_available():
-            profile = dict(driver="COG", width=w, height=h, count=b, dtype="float32",
-                           crs=crs, transform=transform, nodata=nodata, compress="DEFLATE",
-                           predictor=3, blocksize=256, overview_resampling="average",
-                           BIGTIFF="IF_SAFER")
+            profile = dict(
+                driver="COG",
+                width=w,
+                height=h,
+                count=b,
+                dtype="float32",
+                crs=crs,
+                transform=transform,
+                nodata=nodata,
+                compress="DEFLATE",
+                predictor=3,
+                blocksize=256,
+                overview_resampling="average",
+                BIGTIFF="IF_SAFER",
+            )
             with rasterio.open(tmp, "w", **profile) as dst:
                 dst.write(bands)
                 for i, d in enumerate(descriptions, start=1):
@@ -62,9 +77,20 @@ def write_geotiff(path, bands: np.ndarray, transform, crs: str, *, descriptions,
                 dst.update_tags(**tags)
         else:  # pragma: no cover - old GDAL without the COG driver
             mem = tmp.with_suffix(".tmp.tif")
-            prof = dict(driver="GTiff", width=w, height=h, count=b, dtype="float32", crs=crs,
-                        transform=transform, nodata=nodata, tiled=True, blockxsize=256,
-                        blockysize=256, compress="DEFLATE")
+            prof = dict(
+                driver="GTiff",
+                width=w,
+                height=h,
+                count=b,
+                dtype="float32",
+                crs=crs,
+                transform=transform,
+                nodata=nodata,
+                tiled=True,
+                blockxsize=256,
+                blockysize=256,
+                compress="DEFLATE",
+            )
             with rasterio.open(mem, "w", **prof) as dst:
                 dst.write(bands)
                 for i, d in enumerate(descriptions, start=1):
@@ -74,9 +100,16 @@ def write_geotiff(path, bands: np.ndarray, transform, crs: str, *, descriptions,
                 if factors:
                     dst.build_overviews(factors, Resampling.average)
             with rasterio.open(mem) as src:
-                rasterio.shutil.copy(src, tmp, driver="GTiff", tiled=True, blockxsize=256,
-                                     blockysize=256, compress="DEFLATE",
-                                     COPY_SRC_OVERVIEWS="YES")
+                rasterio.shutil.copy(
+                    src,
+                    tmp,
+                    driver="GTiff",
+                    tiled=True,
+                    blockxsize=256,
+                    blockysize=256,
+                    compress="DEFLATE",
+                    COPY_SRC_OVERVIEWS="YES",
+                )
             mem.unlink()
     return path
 
@@ -98,8 +131,7 @@ def grid_for(e: np.ndarray, n: np.ndarray, resolution_m: float):
     return transform, height, width, col, row
 
 
-def month_overlap_days(t_start: pd.Series, t_end: pd.Series, month: pd.Period,
-                       tz) -> np.ndarray:
+def month_overlap_days(t_start: pd.Series, t_end: pd.Series, month: pd.Period, tz) -> np.ndarray:
     """Days of each interval [t_start, t_end] inside calendar ``month`` (in zone ``tz``)."""
     m0 = pd.Timestamp(month.start_time).tz_localize(tz)
     m1 = pd.Timestamp((month + 1).start_time).tz_localize(tz)
@@ -130,13 +162,23 @@ def _fill_gaps(mean: np.ndarray, max_distance_m: float, resolution_m: float, mas
     if not valid.any() or valid.all():
         return mean
     dist_px = max(1, int(round(max_distance_m / resolution_m)))
-    filled = fillnodata(np.where(valid, mean, 0.0).astype("float32"),
-                        mask=valid.astype("uint8"), max_search_distance=dist_px,
-                        smoothing_iterations=0)
+    filled = fillnodata(
+        np.where(valid, mean, 0.0).astype("float32"),
+        mask=valid.astype("uint8"),
+        max_search_distance=dist_px,
+        smoothing_iterations=0,
+    )
     out = np.where(valid, mean, filled).astype(float)
     # fillnodata leaves unreachable cells at the input value (0): keep those NaN
-    reach = fillnodata(valid.astype("float32"), mask=valid.astype("uint8"),
-                       max_search_distance=dist_px, smoothing_iterations=0) > 0.5
+    reach = (
+        fillnodata(
+            valid.astype("float32"),
+            mask=valid.astype("uint8"),
+            max_search_distance=dist_px,
+            smoothing_iterations=0,
+        )
+        > 0.5
+    )
     out[~reach] = np.nan
     if mask is not None:
         out[~mask & ~valid] = np.nan
@@ -151,9 +193,16 @@ def _zones_mask(zones, transform, shape, crs):
     return geometry_mask(list(z.geometry), out_shape=shape, transform=transform, invert=True)
 
 
-def write_monthly_rasters(folder, velocities: pd.DataFrame, *, resolution_m: float = 2.0,
-                          crs: str = "EPSG:2056", zones=None, gap_fill_m: float | None = None,
-                          method_note: str = "") -> list[Path]:
+def write_monthly_rasters(
+    folder,
+    velocities: pd.DataFrame,
+    *,
+    resolution_m: float = 2.0,
+    crs: str = "EPSG:2056",
+    zones=None,
+    gap_fill_m: float | None = None,
+    method_note: str = "",
+) -> list[Path]:
     """Write ``velocity_YYYY-MM.tif`` per month touched by the intervals + ``velocity_mean.tif``.
 
     ``velocities``: DESIGN's velocity frame (E, N start position in ``crs``; t_start, t_end
@@ -169,11 +218,14 @@ def write_monthly_rasters(folder, velocities: pd.DataFrame, *, resolution_m: flo
     need = ("E", "N", "t_start", "t_end", "v3d_m_per_day")
     missing = [c for c in need if c not in velocities.columns]
     if missing:
-        raise InputError(f"velocities frame lacks column(s) {missing}; expected {list(need)}",
-                         key="velocities")
+        raise InputError(
+            f"velocities frame lacks column(s) {missing}; expected {list(need)}", key="velocities"
+        )
     if not resolution_m or resolution_m <= 0:
-        raise InputError(f"expected a positive raster resolution, got {resolution_m!r}",
-                         key="export.raster_resolution_m")
+        raise InputError(
+            f"expected a positive raster resolution, got {resolution_m!r}",
+            key="export.raster_resolution_m",
+        )
     v = velocities
     if "outlier" in v.columns:
         v = v.loc[~v["outlier"].fillna(False).astype(bool)]
@@ -190,15 +242,21 @@ def write_monthly_rasters(folder, velocities: pd.DataFrame, *, resolution_m: flo
     transform, h, w, col, row = grid_for(e, n, resolution_m)
     zmask = _zones_mask(zones, transform, (h, w), crs) if zones is not None else None
 
-    months = pd.period_range(ts.min().tz_localize(None).to_period("M"),
-                             (te.max() - pd.Timedelta(microseconds=1)).tz_localize(None)
-                             .to_period("M"), freq="M")
+    months = pd.period_range(
+        ts.min().tz_localize(None).to_period("M"),
+        (te.max() - pd.Timedelta(microseconds=1)).tz_localize(None).to_period("M"),
+        freq="M",
+    )
     method = DEFAULT_METHOD + (f"; {method_note}" if method_note else "")
     if gap_fill_m:
         method += f"; gaps filled within {gap_fill_m:g} m (inverse distance)"
-    base_tags = {"units": "m/day", "method": method, "crs": crs,
-                 "resolution_m": f"{resolution_m:g}",
-                 "software": f"timelapse-velocity {__version__}"}
+    base_tags = {
+        "units": "m/day",
+        "method": method,
+        "crs": crs,
+        "resolution_m": f"{resolution_m:g}",
+        "software": f"timelapse-velocity {__version__}",
+    }
     desc = ("mean 3D velocity (m/day)", "number of intervals")
 
     def finish(mean, cnt):
@@ -216,14 +274,30 @@ def write_monthly_rasters(folder, velocities: pd.DataFrame, *, resolution_m: flo
             continue
         mean, cnt = _accumulate((h, w), row, col, vel, wgt)
         p = folder / f"velocity_{m.strftime('%Y-%m')}.tif"
-        tags = {**base_tags, "month": m.strftime("%Y-%m"), "timezone": str(tz),
-                "n_intervals": str(int((wgt > 0).sum()))}
-        out.append(write_geotiff(p, finish(mean, cnt), transform, crs, descriptions=desc,
-                                 tags=tags))
+        tags = {
+            **base_tags,
+            "month": m.strftime("%Y-%m"),
+            "timezone": str(tz),
+            "n_intervals": str(int((wgt > 0).sum())),
+        }
+        out.append(
+            write_geotiff(p, finish(mean, cnt), transform, crs, descriptions=desc, tags=tags)
+        )
     dur = ((te - ts) / pd.Timedelta(days=1)).to_numpy(float)
     mean, cnt = _accumulate((h, w), row, col, vel, dur)
-    tags = {**base_tags, "period": f"{ts.min().isoformat()}/{te.max().isoformat()}",
-            "n_intervals": str(int((dur > 0).sum()))}
-    out.append(write_geotiff(folder / "velocity_mean.tif", finish(mean, cnt), transform, crs,
-                             descriptions=desc, tags=tags))
+    tags = {
+        **base_tags,
+        "period": f"{ts.min().isoformat()}/{te.max().isoformat()}",
+        "n_intervals": str(int((dur > 0).sum())),
+    }
+    out.append(
+        write_geotiff(
+            folder / "velocity_mean.tif",
+            finish(mean, cnt),
+            transform,
+            crs,
+            descriptions=desc,
+            tags=tags,
+        )
+    )
     return out

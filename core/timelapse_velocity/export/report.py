@@ -6,12 +6,13 @@
 skipped frames with reasons, CRS operations); any other key is listed after them. Values
 may be scalars, dicts (shown as nested key/value lists), lists or DataFrames.
 """
+
 from __future__ import annotations
 
 import base64
 import html
 import os
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -102,18 +103,24 @@ def _md_value(key, value, depth: int = 0) -> str:
         return "\n\n" + _md_table(value) + "\n"
     if isinstance(value, dict):
         pad = "  " * (depth + 1)
-        return "\n" + "\n".join(f"{pad}- {k}: {_md_value(k, v, depth + 1)}"
-                                 for k, v in value.items())
+        return "\n" + "\n".join(
+            f"{pad}- {k}: {_md_value(k, v, depth + 1)}" for k, v in value.items()
+        )
     if isinstance(value, (list, tuple)):
         return ("\n" + "\n".join(f"  - {_fmt(v)}" for v in value)) if value else "none"
     return _fmt(value)
 
 
 def _markdown(summary, figures, tables, folder: Path) -> str:
-    out = ["# Time-lapse Velocity report", "",
-           f"timelapse-velocity {__version__}, written "
-           f"{datetime.now(timezone.utc).replace(microsecond=0).isoformat()}", "",
-           "## Key numbers", ""]
+    out = [
+        "# Time-lapse Velocity report",
+        "",
+        f"timelapse-velocity {__version__}, written "
+        f"{datetime.now(UTC).replace(microsecond=0).isoformat()}",
+        "",
+        "## Key numbers",
+        "",
+    ]
     for k, v in _ordered_items(summary):
         out.append(f"- **{_label(k)}**: {_md_value(k, v)}")
     if figures:
@@ -136,49 +143,69 @@ def _html_value(key, value) -> str:
             return "none"
         return f"{len(rows)}<ul>" + "".join(f"<li>{e(r)}</li>" for r in rows) + "</ul>"
     if isinstance(value, pd.DataFrame):
-        return format_times(value).to_html(index=False, float_format=lambda x: f"{x:.4g}",
-                                           border=0, classes="t")
+        return format_times(value).to_html(
+            index=False, float_format=lambda x: f"{x:.4g}", border=0, classes="t"
+        )
     if isinstance(value, dict):
-        return "<ul>" + "".join(f"<li>{e(str(k))}: {_html_value(k, v)}</li>"
-                                for k, v in value.items()) + "</ul>"
+        return (
+            "<ul>"
+            + "".join(f"<li>{e(str(k))}: {_html_value(k, v)}</li>" for k, v in value.items())
+            + "</ul>"
+        )
     if isinstance(value, (list, tuple)):
-        return ("<ul>" + "".join(f"<li>{e(_fmt(v))}</li>" for v in value) + "</ul>"
-                if value else "none")
+        return (
+            "<ul>" + "".join(f"<li>{e(_fmt(v))}</li>" for v in value) + "</ul>" if value else "none"
+        )
     return e(_fmt(value))
 
 
 def _html(summary, figures, tables) -> str:
     e = html.escape
-    parts = ["<!DOCTYPE html><html><head><meta charset='utf-8'>",
-             "<title>Time-lapse Velocity report</title><style>",
-             "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}",
-             "table{border-collapse:collapse;font-size:90%}td,th{border:1px solid #ccc;"
-             "padding:2px 6px;text-align:right}th{background:#eee}img{max-width:100%}",
-             "</style></head><body>", "<h1>Time-lapse Velocity report</h1>",
-             f"<p>timelapse-velocity {e(__version__)}, written "
-             f"{datetime.now(timezone.utc).replace(microsecond=0).isoformat()}</p>",
-             "<h2>Key numbers</h2><table class='key'>"]
+    parts = [
+        "<!DOCTYPE html><html><head><meta charset='utf-8'>",
+        "<title>Time-lapse Velocity report</title><style>",
+        "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}",
+        "table{border-collapse:collapse;font-size:90%}td,th{border:1px solid #ccc;"
+        "padding:2px 6px;text-align:right}th{background:#eee}img{max-width:100%}",
+        "</style></head><body>",
+        "<h1>Time-lapse Velocity report</h1>",
+        f"<p>timelapse-velocity {e(__version__)}, written "
+        f"{datetime.now(UTC).replace(microsecond=0).isoformat()}</p>",
+        "<h2>Key numbers</h2><table class='key'>",
+    ]
     for k, v in _ordered_items(summary):
-        parts.append(f"<tr><th style='text-align:left'>{e(_label(k))}</th>"
-                     f"<td style='text-align:left'>{_html_value(k, v)}</td></tr>")
+        parts.append(
+            f"<tr><th style='text-align:left'>{e(_label(k))}</th>"
+            f"<td style='text-align:left'>{_html_value(k, v)}</td></tr>"
+        )
     parts.append("</table>")
     if figures:
         parts.append("<h2>Figures</h2>")
         for f in figures:
             data = base64.b64encode(Path(f).read_bytes()).decode("ascii")
-            parts.append(f"<figure><img alt='{e(Path(f).stem)}' "
-                         f"src='data:image/png;base64,{data}'><figcaption>{e(Path(f).stem)}"
-                         "</figcaption></figure>")
+            parts.append(
+                f"<figure><img alt='{e(Path(f).stem)}' "
+                f"src='data:image/png;base64,{data}'><figcaption>{e(Path(f).stem)}"
+                "</figcaption></figure>"
+            )
     for name, df in tables.items():
         parts.append(f"<h2>{e(name)}</h2>")
-        parts.append(format_times(df).to_html(index=False, border=0, na_rep="",
-                                              float_format=lambda x: f"{x:.4g}"))
+        parts.append(
+            format_times(df).to_html(
+                index=False, border=0, na_rep="", float_format=lambda x: f"{x:.4g}"
+            )
+        )
     parts.append("</body></html>")
     return "\n".join(parts)
 
 
-def write_report(folder, *, summary: dict, figures: list | None = None,
-                 tables: dict[str, pd.DataFrame] | None = None) -> Path:
+def write_report(
+    folder,
+    *,
+    summary: dict,
+    figures: list | None = None,
+    tables: dict[str, pd.DataFrame] | None = None,
+) -> Path:
     """Write ``report.html`` and ``report.md`` into ``folder``; returns the HTML path.
 
     ``figures``: PNG paths (embedded as base64 in the HTML, linked relative in the MD);
@@ -218,12 +245,13 @@ def camera_quality_summary(cam_meta: dict) -> dict:
     sig = cam_meta.get("sigmas") or {}
     its = cam_meta.get("iterations") or []
     return {
-        "held-out reprojection median / p95 (px)":
-            f"{_num(h.get('median'))} / {_num(h.get('p95'))}",
+        "held-out reprojection median / p95 (px)": (
+            f"{_num(h.get('median'))} / {_num(h.get('p95'))}"
+        ),
         "match coverage (share of 8x6 image cells)": _num(cam_meta.get("coverage")),
-        "sigma rotation (deg), centre (m), focal (px), principal point (px)":
-            ", ".join(_num(sig.get(k)) for k in ("rotation_deg", "centre_m", "focal_px",
-                                                 "principal_point_px")),
+        "sigma rotation (deg), centre (m), focal (px), principal point (px)": ", ".join(
+            _num(sig.get(k)) for k in ("rotation_deg", "centre_m", "focal_px", "principal_point_px")
+        ),
         "iterations (kept)": f"{len(its)} ({cam_meta.get('best_iteration')})",
         "converged": bool(cam_meta.get("converged")),
         "warnings": list(cam_meta.get("warnings") or []) or "none",
@@ -247,9 +275,11 @@ def report_summary(states: dict, cam_meta: dict, lod, val) -> dict:
         "matcher": cam_meta.get("matcher"),
         "distortion_fitted": cam_meta.get("distortion_fitted"),
         "camera_quality": camera_quality_summary(cam_meta),
-        "frames_usable": fr.get("n_usable"), "frames_skipped": fr.get("skipped", []),
+        "frames_usable": fr.get("n_usable"),
+        "frames_skipped": fr.get("skipped", []),
         "median_moving_v3d_m_per_day": kin.get("median_moving_v3d_m_per_day"),
-        "lod_m_per_day": kin.get("lod_m_per_day"), "lod_rule": kin.get("lod_rule"),
+        "lod_m_per_day": kin.get("lod_m_per_day"),
+        "lod_rule": kin.get("lod_rule"),
         "zones_derived": kin.get("zones_derived"),
         "validation_mae_m": states.get("validate", {}).get("mae_diff_total_m"),
         "stages": {k: v for k, v in states.items()},

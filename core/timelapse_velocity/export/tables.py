@@ -1,4 +1,5 @@
 """CSV tables: validation.csv, per-zone interval summaries; ISO 8601 times with offsets."""
+
 from __future__ import annotations
 
 from datetime import datetime
@@ -11,13 +12,37 @@ from ..errors import InputError
 from ..io_utils import atomic_write_text
 
 #: docs/ARCHITECTURE.md §5 column order of validation.csv (extra columns follow, in input order).
-VALIDATION_COLUMNS = ("point_id", "source", "n_epochs", "first", "last", "sd_line_ref_m",
-                      "sd_line_img_m", "diff_x_m", "diff_y_m", "diff_z_m", "diff_total_m",
-                      "diff_direction_deg", "centroid_offset_m", "v_ref_m_per_day",
-                      "v_img_m_per_day")
+VALIDATION_COLUMNS = (
+    "point_id",
+    "source",
+    "n_epochs",
+    "first",
+    "last",
+    "sd_line_ref_m",
+    "sd_line_img_m",
+    "diff_x_m",
+    "diff_y_m",
+    "diff_z_m",
+    "diff_total_m",
+    "diff_direction_deg",
+    "centroid_offset_m",
+    "v_ref_m_per_day",
+    "v_img_m_per_day",
+)
 
-SUMMARY_COLUMNS = ("zone", "interval", "t_start", "t_end", "dt_days", "n", "median_m_per_day",
-                   "mean_m_per_day", "p25_m_per_day", "p75_m_per_day", "n_above_lod")
+SUMMARY_COLUMNS = (
+    "zone",
+    "interval",
+    "t_start",
+    "t_end",
+    "dt_days",
+    "n",
+    "median_m_per_day",
+    "mean_m_per_day",
+    "p25_m_per_day",
+    "p75_m_per_day",
+    "n_above_lod",
+)
 
 
 def _iso(value) -> str:
@@ -41,8 +66,10 @@ def format_times(df: pd.DataFrame) -> pd.DataFrame:
         is_dt = pd.api.types.is_datetime64_any_dtype(s)
         if not is_dt and s.dtype == object:
             nonnull = s.dropna()
-            is_dt = len(nonnull) > 0 and nonnull.map(
-                lambda x: isinstance(x, (pd.Timestamp, datetime))).all()
+            is_dt = (
+                len(nonnull) > 0
+                and nonnull.map(lambda x: isinstance(x, (pd.Timestamp, datetime))).all()
+            )
         if is_dt:
             try:
                 out[c] = s.map(_iso).astype(object)
@@ -55,8 +82,7 @@ def write_csv(path, df: pd.DataFrame, *, float_format: str | None = None) -> Pat
     """Write ``df`` as UTF-8 CSV atomically (no index, times ISO 8601 with offset)."""
     path = Path(path)
     try:
-        text = format_times(df).to_csv(index=False, float_format=float_format,
-                                       lineterminator="\n")
+        text = format_times(df).to_csv(index=False, float_format=float_format, lineterminator="\n")
     except InputError as exc:
         raise InputError(str(exc), path=path) from None
     atomic_write_text(path, text)
@@ -90,8 +116,9 @@ def zone_weekly_summary(velocities: pd.DataFrame) -> pd.DataFrame:
     need = ("zone", "t_start", "t_end", "v3d_m_per_day")
     missing = [c for c in need if c not in velocities.columns]
     if missing:
-        raise InputError(f"velocities frame lacks column(s) {missing}; expected {list(need)}",
-                         key="velocities")
+        raise InputError(
+            f"velocities frame lacks column(s) {missing}; expected {list(need)}", key="velocities"
+        )
     v = velocities
     if "outlier" in v.columns:
         v = v.loc[~v["outlier"].fillna(False).astype(bool)]
@@ -99,15 +126,25 @@ def zone_weekly_summary(velocities: pd.DataFrame) -> pd.DataFrame:
     rows = []
     for (zone, ts, te), g in v.groupby(["zone", "t_start", "t_end"], sort=True, dropna=False):
         x = g["v3d_m_per_day"].to_numpy(float)
-        rows.append({
-            "zone": zone, "interval": f"{_iso(ts)}/{_iso(te)}", "t_start": ts, "t_end": te,
-            "dt_days": (te - ts) / pd.Timedelta(days=1), "n": int(len(x)),
-            "median_m_per_day": float(np.median(x)), "mean_m_per_day": float(np.mean(x)),
-            "p25_m_per_day": float(np.percentile(x, 25)),
-            "p75_m_per_day": float(np.percentile(x, 75)),
-            "n_above_lod": (int(g["above_lod"].fillna(False).astype(bool).sum())
-                            if "above_lod" in g else np.nan),
-        })
+        rows.append(
+            {
+                "zone": zone,
+                "interval": f"{_iso(ts)}/{_iso(te)}",
+                "t_start": ts,
+                "t_end": te,
+                "dt_days": (te - ts) / pd.Timedelta(days=1),
+                "n": int(len(x)),
+                "median_m_per_day": float(np.median(x)),
+                "mean_m_per_day": float(np.mean(x)),
+                "p25_m_per_day": float(np.percentile(x, 25)),
+                "p75_m_per_day": float(np.percentile(x, 75)),
+                "n_above_lod": (
+                    int(g["above_lod"].fillna(False).astype(bool).sum())
+                    if "above_lod" in g
+                    else np.nan
+                ),
+            }
+        )
     return pd.DataFrame(rows, columns=list(SUMMARY_COLUMNS))
 
 

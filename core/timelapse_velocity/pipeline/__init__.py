@@ -8,6 +8,7 @@ whose fingerprint is unchanged and whose artifacts all exist is skipped, so a se
 does no work and an interrupted run resumes at the stage that did not finish. A stage that
 reruns gets a new token, so every stage after it reruns too.
 """
+
 from __future__ import annotations
 
 from .runner import (
@@ -27,6 +28,20 @@ from .runner import (
 from .stage import Stage
 from .state import is_temp_name, remove_stale_temp_files
 
-__all__ = ["STAGES", "STAGE_SECTIONS", "STAGE_UPSTREAM", "Context", "NullProgress", "Stage",
-           "StageResult", "fingerprint", "is_temp_name", "read_state", "remove_stale_temp_files",
-           "run", "run_lock", "run_summary", "status"]
+__all__ = [
+    "STAGES",
+    "STAGE_SECTIONS",
+    "STAGE_UPSTREAM",
+    "Context",
+    "NullProgress",
+    "Stage",
+    "StageResult",
+    "fingerprint",
+    "is_temp_name",
+    "read_state",
+    "remove_stale_temp_files",
+    "run",
+    "run_lock",
+    "run_summary",
+    "status",
+]

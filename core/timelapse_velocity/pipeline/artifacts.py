@@ -1,4 +1,5 @@
 """Results of earlier stages, read back from ``<output_dir>/work/``."""
+
 from __future__ import annotations
 
 import json
@@ -30,8 +31,11 @@ def reference_index(ctx, frames: pd.DataFrame) -> int:
         return int(clean.idxmax()) if clean.any() else 0
     hit = frames.index[frames["stem"] == Path(ref).stem]
     if len(hit) == 0:
-        raise InputError(f"reference frame {ref!r} is not among the usable frames",
-                         path=ctx.project.path, key="images.reference")
+        raise InputError(
+            f"reference frame {ref!r} is not among the usable frames",
+            path=ctx.project.path,
+            key="images.reference",
+        )
     return int(hit[0])
 
 

@@ -1,5 +1,6 @@
 """Incremental tracking: each tracking batch's rows are kept in ``work/batches/<key>.parquet``
 under a key of everything its tracked positions depend on, and read back while the key holds."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -33,9 +34,11 @@ def batch_plan(job, cache: Path, force: bool) -> list:
     if not (cache / f"{base_key}.parquet").exists():
         return [(key, job, 0)]
     placed = dataclasses.replace(
-        job, groups=[("grid", [], np.zeros((0, 2)))] + [g for g in job.groups
-                                                       if g[0] in GEOMETRY_KINDS],
-        grid_zone=np.empty(0, dtype=object), stable=np.zeros(0, bool))
+        job,
+        groups=[("grid", [], np.zeros((0, 2)))] + [g for g in job.groups if g[0] in GEOMETRY_KINDS],
+        grid_zone=np.empty(0, dtype=object),
+        stable=np.zeros(0, bool),
+    )
     offset = sum(len(q) for k, _, q in job.groups if k not in GEOMETRY_KINDS)
     return [(base_key, base, 0), (batch_key(placed), placed, offset)]
 
@@ -48,17 +51,26 @@ def batch_key(job) -> str:
     from ..tracking_stage import ROWS_VERSION, _tracker
 
     h = hashlib.sha256()
-    h.update(json.dumps({
-        "version": __version__, "rows_version": ROWS_VERSION, "index": job.index,
-        "method": job.method,
-        "tracker_version": getattr(_tracker(job.method, job.options), "version", ""),
-        "options": repr(sorted(job.options.items())), "patch": job.patch,
-        "shift": job.shift_correction,
-        "files": [file_signature(Path(p)) for p in job.paths],
-        "frames": job.frames["frame"].tolist(),
-        "times": [str(t) for t in job.frames["time"]],
-        "kinds": [(k, list(map(str, names))) for k, names, _ in job.groups],
-    }, sort_keys=True, default=str).encode())
+    h.update(
+        json.dumps(
+            {
+                "version": __version__,
+                "rows_version": ROWS_VERSION,
+                "index": job.index,
+                "method": job.method,
+                "tracker_version": getattr(_tracker(job.method, job.options), "version", ""),
+                "options": repr(sorted(job.options.items())),
+                "patch": job.patch,
+                "shift": job.shift_correction,
+                "files": [file_signature(Path(p)) for p in job.paths],
+                "frames": job.frames["frame"].tolist(),
+                "times": [str(t) for t in job.frames["time"]],
+                "kinds": [(k, list(map(str, names))) for k, names, _ in job.groups],
+            },
+            sort_keys=True,
+            default=str,
+        ).encode()
+    )
     for arr in [job.H, job.h_ok] + [q for _, _, q in job.groups]:
         h.update(np.ascontiguousarray(arr).tobytes())
     # not the zones (grid_zone, stable): relabel_rows applies them to the cached rows, so a

@@ -1,4 +1,5 @@
 """The project's input data as the stages read it: image mask, zones, survey, point cloud."""
+
 from __future__ import annotations
 
 import logging
@@ -19,9 +20,11 @@ def image_mask(ctx, ref_rgb: np.ndarray) -> np.ndarray:
     if cfg.mask is not None:
         m = cv2.imread(str(cfg.mask), cv2.IMREAD_GRAYSCALE)
         if m is None or m.shape != ref_rgb.shape[:2]:
-            raise InputError(f"expected a readable mask image of size "
-                             f"{ref_rgb.shape[1]}x{ref_rgb.shape[0]}", path=cfg.mask,
-                             key="images.mask")
+            raise InputError(
+                f"expected a readable mask image of size {ref_rgb.shape[1]}x{ref_rgb.shape[0]}",
+                path=cfg.mask,
+                key="images.mask",
+            )
         return m > 127
     from ..tracking.queries import default_mask
 
@@ -44,11 +47,18 @@ def load_survey(ctx) -> pd.DataFrame | None:
 
     parts = []
     for src in ctx.project.validation.sources():
-        parts.append(read_survey(src.path, crs=src.crs, project_crs=ctx.project.project.crs,
-                                 columns=src.columns or None, time_format=src.time_format,
-                                 dayfirst=src.dayfirst,
-                                 timezone=src.timezone or ctx.project.images.timezone,
-                                 source=src.source))
+        parts.append(
+            read_survey(
+                src.path,
+                crs=src.crs,
+                project_crs=ctx.project.project.crs,
+                columns=src.columns or None,
+                time_format=src.time_format,
+                dayfirst=src.dayfirst,
+                timezone=src.timezone or ctx.project.images.timezone,
+                source=src.source,
+            )
+        )
     if not parts:
         return None
     return pd.concat(parts, ignore_index=True)
@@ -62,14 +72,20 @@ def load_pointcloud(ctx):
 
     pc, crs = ctx.project.pointcloud, ctx.project.project.crs
     if pc.path is not None:
-        cloud = read_pointcloud(pc.path, crs=pc.crs, colour=pc.colour, project_crs=crs,
-                                max_points=pc.max_points)
+        cloud = read_pointcloud(
+            pc.path, crs=pc.crs, colour=pc.colour, project_crs=crs, max_points=pc.max_points
+        )
     else:
-        cloud = pointcloud_from_dem(pc.dem, pc.orthophoto, project_crs=crs,
-                                    crs=pc.crs).subsample(pc.max_points, seed=0)
+        cloud = pointcloud_from_dem(pc.dem, pc.orthophoto, project_crs=crs, crs=pc.crs).subsample(
+            pc.max_points, seed=0
+        )
     n_read = cloud.n_source or len(cloud)
     if len(cloud) < n_read:
-        log.info("point cloud: %d of %d points kept (pointcloud.max_points = %d, random, "
-                 "seed 0)", len(cloud), n_read, pc.max_points)
+        log.info(
+            "point cloud: %d of %d points kept (pointcloud.max_points = %d, random, seed 0)",
+            len(cloud),
+            n_read,
+            pc.max_points,
+        )
     ctx.cache["pointcloud_counts"] = (len(cloud), n_read)
     return cloud

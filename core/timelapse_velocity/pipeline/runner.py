@@ -1,5 +1,6 @@
 """Running the pipeline: the stages of the registry in order, each skipped while its
 fingerprint and outputs are unchanged, under an exclusive lock on the output folder."""
+
 from __future__ import annotations
 
 import contextlib
@@ -95,9 +96,11 @@ def run_lock(work: Path):
         except BlockingIOError:
             fh.seek(0)
             holder = fh.read().strip()
-            raise LockError(f"another run is using the output folder {work.parent} "
-                            f"({holder or 'unknown process'}); wait for it to finish or use "
-                            "another project.output_dir") from None
+            raise LockError(
+                f"another run is using the output folder {work.parent} "
+                f"({holder or 'unknown process'}); wait for it to finish or use "
+                "another project.output_dir"
+            ) from None
         fh.seek(0)
         fh.truncate()
         fh.write(f"pid {os.getpid()} since {time.strftime('%Y-%m-%dT%H:%M:%S')}")
@@ -109,9 +112,17 @@ def run_lock(work: Path):
         fh.close()
 
 
-def run(project: Project, *, stages=None, until: str | None = None, force: bool = False,
-        progress: Callable[..., object] = NullProgress, scheduler: str | None = None,
-        workers: int | None = None, threads: int | None = None) -> list[StageResult]:
+def run(
+    project: Project,
+    *,
+    stages=None,
+    until: str | None = None,
+    force: bool = False,
+    progress: Callable[..., object] = NullProgress,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    threads: int | None = None,
+) -> list[StageResult]:
     """Run the pipeline. ``stages``: names to consider (default all, in order); ``until``:
     stop after this stage; ``force``: rerun the considered stages even when up to date;
     ``scheduler``/``workers``/``threads``: override ``[compute]`` (a Dask scheduler address,
@@ -128,8 +139,10 @@ def run(project: Project, *, stages=None, until: str | None = None, force: bool 
             changes["workers"] = int(workers)
         if threads is not None:
             if int(threads) < 0:
-                raise InputError(f"expected threads >= 0 (0: one batch per core), got {threads}",
-                                 key="compute.threads")
+                raise InputError(
+                    f"expected threads >= 0 (0: one batch per core), got {threads}",
+                    key="compute.threads",
+                )
             changes["threads"] = int(threads)
         project = replace(project, "compute", **changes)
 
@@ -152,27 +165,35 @@ def run(project: Project, *, stages=None, until: str | None = None, force: bool 
             fp = state.fingerprint(ctx, stage)
             st = state.read_state(ctx, name)
             outputs_ok = st is not None and all(
-                (ctx.out / o).exists() for o in st.get("outputs", []))
+                (ctx.out / o).exists() for o in st.get("outputs", [])
+            )
             if not force and st and st.get("fingerprint") == fp and outputs_ok:
                 log.info("stage %s is up to date, skipped", name)
                 results.append(StageResult(name, False, 0.0, st.get("summary", {})))
                 continue
-            missing = [s for s in STAGES[: STAGES.index(name)]
-                       if state.read_state(ctx, s) is None]
+            missing = [s for s in STAGES[: STAGES.index(name)] if state.read_state(ctx, s) is None]
             if missing:
-                raise InputError(f"stage {name!r} needs {', '.join(missing)} first; run "
-                                 "without --only, or include those stages")
+                raise InputError(
+                    f"stage {name!r} needs {', '.join(missing)} first; run "
+                    "without --only, or include those stages"
+                )
             log.info("stage %s: running", name)
             t0 = time.perf_counter()
             outputs, summary = stage.run(ctx)
             dt_s = time.perf_counter() - t0
             rel = [str(Path(o).resolve().relative_to(ctx.out.resolve())) for o in outputs]
-            atomic_write_json(state.state_path(ctx, name), {
-                "stage": name, "fingerprint": state.fingerprint(ctx, stage),
-                "token": uuid.uuid4().hex,
-                "outputs": rel, "seconds": round(dt_s, 3), "summary": summary,
-                "finished_at": pd.Timestamp.now(tz="UTC").isoformat(),
-            })
+            atomic_write_json(
+                state.state_path(ctx, name),
+                {
+                    "stage": name,
+                    "fingerprint": state.fingerprint(ctx, stage),
+                    "token": uuid.uuid4().hex,
+                    "outputs": rel,
+                    "seconds": round(dt_s, 3),
+                    "summary": summary,
+                    "finished_at": pd.Timestamp.now(tz="UTC").isoformat(),
+                },
+            )
             log.info("stage %s finished in %.1f s", name, dt_s)
             results.append(StageResult(name, True, dt_s, summary))
     return results

@@ -1,4 +1,5 @@
 """A pipeline stage, declared once in its module under ``pipeline/stages/``."""
+
 from __future__ import annotations
 
 from collections.abc import Callable

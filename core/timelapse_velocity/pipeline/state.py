@@ -5,6 +5,7 @@ config sections, its input files, the tokens of its upstream stages, and what el
 :class:`~timelapse_velocity.pipeline.stage.Stage` adds). A stage whose fingerprint is
 unchanged and whose outputs all exist is skipped.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -102,8 +103,10 @@ def fingerprint(ctx, stage) -> str:
 
 #: temporary names made by io_utils.atomic_path: ``.<target>.<8 random chars><suffix>``
 #: plus the side files SQLite/GDAL may open next to them
-_TEMP_NAME = re.compile(r"^\.(?P<target>.+)\.[a-z0-9_]{8}(?P<suffix>\.[^.-]*)?"
-                        r"(-journal|-wal|-shm|\.aux\.xml)?$")
+_TEMP_NAME = re.compile(
+    r"^\.(?P<target>.+)\.[a-z0-9_]{8}(?P<suffix>\.[^.-]*)?"
+    r"(-journal|-wal|-shm|\.aux\.xml)?$"
+)
 
 
 def is_temp_name(name: str) -> bool:

@@ -1,4 +1,5 @@
 """``timelapse-velocity demo``: run the sample scene and compare the results with its truth."""
+
 from __future__ import annotations
 
 import json
@@ -41,15 +42,19 @@ def compare_with_truth(scene_dir: Path, output_dir: Path) -> dict:
         # true velocity of the material point over the interval: average of the field at the
         # start and end positions (the field is steady)
         v0 = true_velocity_at(scene_dir, g["E"].to_numpy(), g["N"].to_numpy())
-        v1 = true_velocity_at(scene_dir, (g["E"] + g["dx_m"]).to_numpy(),
-                              (g["N"] + g["dy_m"]).to_numpy())
+        v1 = true_velocity_at(
+            scene_dir, (g["E"] + g["dx_m"]).to_numpy(), (g["N"] + g["dy_m"]).to_numpy()
+        )
         vt = 0.5 * (np.linalg.norm(v0, axis=1) + np.linalg.norm(v1, axis=1))
         med_true = float(np.nanmedian(vt))
         med = float(g["v3d_m_per_day"].median())
-        out.update(median_moving_m_per_day=med, true_median_moving_m_per_day=med_true,
-                   median_error_pct=100.0 * (med / med_true - 1.0),
-                   n_moving_velocities=int(len(g)),
-                   median_abs_error_m_per_day=float(np.nanmedian(np.abs(g["v3d_m_per_day"] - vt))))
+        out.update(
+            median_moving_m_per_day=med,
+            true_median_moving_m_per_day=med_true,
+            median_error_pct=100.0 * (med / med_true - 1.0),
+            n_moving_velocities=int(len(g)),
+            median_abs_error_m_per_day=float(np.nanmedian(np.abs(g["v3d_m_per_day"] - vt))),
+        )
     la = lod[lod["interval"] == "all"]
     if len(la):
         out["lod_m_per_day"] = float(la["lod_m_per_day"].iloc[0])
@@ -57,15 +62,19 @@ def compare_with_truth(scene_dir: Path, output_dir: Path) -> dict:
 
 
 def format_comparison(c: dict) -> str:
-    lines = ["Sample scene vs truth:",
-             f"  registration RMSE          {c['rmse_px']:.2f} px",
-             f"  camera rotation error      {c['rotation_error_deg']:.3f} deg",
-             f"  camera centre error        {c['centre_error_m']:.2f} m",
-             f"  focal length error         {c['focal_error_pct']:+.2f} %"]
+    lines = [
+        "Sample scene vs truth:",
+        f"  registration RMSE          {c['rmse_px']:.2f} px",
+        f"  camera rotation error      {c['rotation_error_deg']:.3f} deg",
+        f"  camera centre error        {c['centre_error_m']:.2f} m",
+        f"  focal length error         {c['focal_error_pct']:+.2f} %",
+    ]
     if "median_moving_m_per_day" in c:
-        lines += [f"  moving zone median v3d     {c['median_moving_m_per_day']:.3f} m/day "
-                  f"(truth {c['true_median_moving_m_per_day']:.3f} m/day, "
-                  f"{c['median_error_pct']:+.1f} %)"]
+        lines += [
+            f"  moving zone median v3d     {c['median_moving_m_per_day']:.3f} m/day "
+            f"(truth {c['true_median_moving_m_per_day']:.3f} m/day, "
+            f"{c['median_error_pct']:+.1f} %)"
+        ]
     if "lod_m_per_day" in c:
         lines.append(f"  stable zone LoD            {c['lod_m_per_day']:.4f} m/day")
     return "\n".join(lines)
@@ -88,7 +97,10 @@ def run_demo(scene_dir: Path | None = None, *, force: bool = False, progress=Non
     run(project, force=force, progress=progress or NullProgress)
     c = compare_with_truth(scene_dir, project.output_dir)
     ok = abs(c.get("median_error_pct", 1e9)) <= 25.0
-    outputs = sorted(str(p.relative_to(project.output_dir))
-                     for p in project.output_dir.glob("*") if p.name != "work")
+    outputs = sorted(
+        str(p.relative_to(project.output_dir))
+        for p in project.output_dir.glob("*")
+        if p.name != "work"
+    )
     text = format_comparison(c) + f"\n\nOutputs in {project.output_dir}: " + ", ".join(outputs)
     return {"ok": ok, "text": text, "comparison": c, "output_dir": project.output_dir}

@@ -14,6 +14,7 @@ than the sample scene, each written as a complete project with truth by the samp
 World coordinates EPSG:2056 (LV95) m, heights m; angles degrees; times Europe/Zurich.
 Run ``python -m timelapse_velocity.sample.family OUT --seed 7 --index 0``.
 """
+
 from __future__ import annotations
 
 import json
@@ -108,15 +109,21 @@ class SceneSpec:
         if self.view not in VIEWS:
             raise InputError(f"scene {self.name}: view must be one of {VIEWS}, got {self.view!r}")
         if self.texture not in TEXTURES:
-            raise InputError(f"scene {self.name}: texture must be one of {TEXTURES}, "
-                             f"got {self.texture!r}")
+            raise InputError(
+                f"scene {self.name}: texture must be one of {TEXTURES}, got {self.texture!r}"
+            )
         if self.n_frames < 2 or self.width < 64 or self.height < 48:
             raise InputError(f"scene {self.name}: expected >= 2 frames and >= 64x48 px")
-        bad = [k for k in list(self.fog_frames) + list(self.shake_frames)
-               if not 0 < int(k) < self.n_frames + self.off_schedule_frames]
+        bad = [
+            k
+            for k in list(self.fog_frames) + list(self.shake_frames)
+            if not 0 < int(k) < self.n_frames + self.off_schedule_frames
+        ]
         if bad:
-            raise InputError(f"scene {self.name}: fog/shake frame indices {bad} outside "
-                             f"1..{self.n_frames + self.off_schedule_frames - 1}")
+            raise InputError(
+                f"scene {self.name}: fog/shake frame indices {bad} outside "
+                f"1..{self.n_frames + self.off_schedule_frames - 1}"
+            )
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -125,10 +132,16 @@ class SceneSpec:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "SceneSpec":
+    def from_dict(cls, d: dict) -> SceneSpec:
         d = dict(d)
-        for k in ("principal_offset_px", "distortion", "hours", "dusting_frames",
-                  "approx_offset_m", "approx_angles_deg"):
+        for k in (
+            "principal_offset_px",
+            "distortion",
+            "hours",
+            "dusting_frames",
+            "approx_offset_m",
+            "approx_angles_deg",
+        ):
             if k in d and d[k] is not None:
                 d[k] = tuple(d[k])
         d["fog_frames"] = {int(k): float(v) for k, v in d.get("fog_frames", {}).items()}
@@ -162,71 +175,142 @@ def family(n: int = 10, seed: int = 0, *, dst: bool = True) -> list[SceneSpec]:
         lo, hi = (float(np.clip(c * rng_m * w / 200.0, *FOCAL_RANGE_PX)) for c in (0.3, 2.5))
         fq = (q + rng.uniform(-0.15, 0.15)) % 1.0
         f = _log_uniform(rng, lo, hi, q=fq) if hi > lo else lo
-        los = {"oblique": rng.uniform(2.0, 9.0), "flat": rng.uniform(14.0, 20.0),
-               "narrow": rng.uniform(-22.0, -8.0)}[view]
+        los = {
+            "oblique": rng.uniform(2.0, 9.0),
+            "flat": rng.uniform(14.0, 20.0),
+            "narrow": rng.uniform(-22.0, -8.0),
+        }[view]
         n_frames = int(rng.integers(6, 9))
         extra = int(rng.integers(0, 3))
         total = n_frames + extra
         later = list(range(1, total))
-        fog = {int(k): round(float(rng.uniform(0.45, 0.95)), 3)
-               for k in rng.choice(later, size=int(rng.integers(0, 3)), replace=False)}
-        shake = {int(k): round(float(rng.uniform(0.05, 0.3)), 3)
-                 for k in rng.choice(later, size=int(rng.integers(1, 3)), replace=False)}
+        fog = {
+            int(k): round(float(rng.uniform(0.45, 0.95)), 3)
+            for k in rng.choice(later, size=int(rng.integers(0, 3)), replace=False)
+        }
+        shake = {
+            int(k): round(float(rng.uniform(0.05, 0.3)), 3)
+            for k in rng.choice(later, size=int(rng.integers(1, 3)), replace=False)
+        }
         snow = None if rng.uniform() < 0.3 else round(float(rng.uniform(60.0, 180.0)), 1)
         dusting = (total - 1,) if rng.uniform() < 0.35 else ()
         off = rng.normal(size=3)
         off = off / np.linalg.norm(off) * rng.uniform(2.0, 20.0)
         start = date(2022, 6, 1) + timedelta(days=int(rng.integers(0, 60)))
-        specs.append(SceneSpec(
-            name=f"s{seed}-{i:02d}", seed=int(seed * 1000 + i + 101), width=w, height=h,
-            focal_px=round(f, 1),
-            principal_offset_px=tuple(round(float(v), 2) for v in rng.uniform(-0.02, 0.02, 2) * w),
-            distortion=(round(float(rng.uniform(-0.12, 0.05)), 4),
-                        round(float(rng.uniform(-0.02, 0.03)), 4)),
-            range_m=round(rng_m, 1), view=view, los_elevation_deg=round(float(los), 2),
-            yaw_offset_deg=round(float(rng.uniform(-25.0, 25.0)), 2),
-            roll_deg=round(float(rng.uniform(-1.5, 1.5)), 2),
-            clearance_m=round(float(rng.uniform(2.0, 25.0)), 1),
-            texture=TEXTURES[int(rng.integers(0, 3))], rock_wall=bool(rng.uniform() < 0.5),
-            ridge=bool(rng.uniform() < 0.7),
-            hours=(round(float(rng.uniform(9.0, 12.0)), 2),
-                   round(float(rng.uniform(13.0, 16.0)), 2)),
-            exposure_sigma=round(float(rng.uniform(0.04, 0.2)), 3),
-            cloud_share=round(float(rng.uniform(0.0, 0.6)), 2), shadows=True,
-            snow_line_m=snow, melt_m_per_week=round(float(rng.uniform(10.0, 40.0)), 1),
-            dusting_frames=dusting, n_frames=n_frames, start=start.isoformat(),
-            off_schedule_frames=extra, fog_frames=fog, shake_frames=shake,
-            dst_crossing=bool(dst and i % 3 == 2),
-            cloud_age_days=round(float(rng.uniform(7.0, 63.0)), 1),
-            uav_points=2_000_000 if w <= 1024 else 4_000_000,
-            approx_offset_m=tuple(round(float(v), 2) for v in off),
-            approx_angles_deg=tuple(round(float(v), 3) for v in rng.uniform(-3.0, 3.0, 3)),
-            approx_focal_scale=round(float(1.0 + rng.uniform(-0.08, 0.08)), 4)))
+        specs.append(
+            SceneSpec(
+                name=f"s{seed}-{i:02d}",
+                seed=int(seed * 1000 + i + 101),
+                width=w,
+                height=h,
+                focal_px=round(f, 1),
+                principal_offset_px=tuple(
+                    round(float(v), 2) for v in rng.uniform(-0.02, 0.02, 2) * w
+                ),
+                distortion=(
+                    round(float(rng.uniform(-0.12, 0.05)), 4),
+                    round(float(rng.uniform(-0.02, 0.03)), 4),
+                ),
+                range_m=round(rng_m, 1),
+                view=view,
+                los_elevation_deg=round(float(los), 2),
+                yaw_offset_deg=round(float(rng.uniform(-25.0, 25.0)), 2),
+                roll_deg=round(float(rng.uniform(-1.5, 1.5)), 2),
+                clearance_m=round(float(rng.uniform(2.0, 25.0)), 1),
+                texture=TEXTURES[int(rng.integers(0, 3))],
+                rock_wall=bool(rng.uniform() < 0.5),
+                ridge=bool(rng.uniform() < 0.7),
+                hours=(
+                    round(float(rng.uniform(9.0, 12.0)), 2),
+                    round(float(rng.uniform(13.0, 16.0)), 2),
+                ),
+                exposure_sigma=round(float(rng.uniform(0.04, 0.2)), 3),
+                cloud_share=round(float(rng.uniform(0.0, 0.6)), 2),
+                shadows=True,
+                snow_line_m=snow,
+                melt_m_per_week=round(float(rng.uniform(10.0, 40.0)), 1),
+                dusting_frames=dusting,
+                n_frames=n_frames,
+                start=start.isoformat(),
+                off_schedule_frames=extra,
+                fog_frames=fog,
+                shake_frames=shake,
+                dst_crossing=bool(dst and i % 3 == 2),
+                cloud_age_days=round(float(rng.uniform(7.0, 63.0)), 1),
+                uav_points=2_000_000 if w <= 1024 else 4_000_000,
+                approx_offset_m=tuple(round(float(v), 2) for v in off),
+                approx_angles_deg=tuple(round(float(v), 3) for v in rng.uniform(-3.0, 3.0, 3)),
+                approx_focal_scale=round(float(1.0 + rng.uniform(-0.08, 0.08)), 4),
+            )
+        )
     return specs
 
 
 PRESETS: dict[str, dict] = {
     # close to the body's edge, a wide lens: moving and stable ground side by side
-    "near-wide": dict(seed=9101, focal_px=620.0, range_m=120.0, view="oblique",
-                      los_elevation_deg=8.0, texture="boulders", rock_wall=True,
-                      principal_offset_px=(-15.0, 9.0), distortion=(-0.11, 0.02)),
+    "near-wide": dict(
+        seed=9101,
+        focal_px=620.0,
+        range_m=120.0,
+        view="oblique",
+        los_elevation_deg=8.0,
+        texture="boulders",
+        rock_wall=True,
+        principal_offset_px=(-15.0, 9.0),
+        distortion=(-0.11, 0.02),
+    ),
     # a telephoto from an opposite slope far away: a narrow depth range
-    "far-narrow": dict(seed=9102, focal_px=2900.0, range_m=1400.0, view="narrow",
-                       los_elevation_deg=-12.0, texture="fine_debris", ridge=False,
-                       principal_offset_px=(18.0, -12.0), distortion=(0.03, 0.0)),
+    "far-narrow": dict(
+        seed=9102,
+        focal_px=2900.0,
+        range_m=1400.0,
+        view="narrow",
+        los_elevation_deg=-12.0,
+        texture="fine_debris",
+        ridge=False,
+        principal_offset_px=(18.0, -12.0),
+        distortion=(0.03, 0.0),
+    ),
     # grazing view from close to the ground
-    "flat-grazing": dict(seed=9103, focal_px=1100.0, range_m=300.0, view="flat",
-                         los_elevation_deg=18.0, yaw_offset_deg=12.0, hours=(9.5, 15.5)),
+    "flat-grazing": dict(
+        seed=9103,
+        focal_px=1100.0,
+        range_m=300.0,
+        view="flat",
+        los_elevation_deg=18.0,
+        yaw_offset_deg=12.0,
+        hours=(9.5, 15.5),
+    ),
     # the paper's camera size
-    "paper-like": dict(seed=9104, width=2048, height=1536, focal_px=1700.0, range_m=500.0,
-                       view="oblique", los_elevation_deg=5.0, n_frames=8, uav_points=4_000_000),
+    "paper-like": dict(
+        seed=9104,
+        width=2048,
+        height=1536,
+        focal_px=1700.0,
+        range_m=500.0,
+        view="oblique",
+        los_elevation_deg=5.0,
+        n_frames=8,
+        uav_points=4_000_000,
+    ),
     # autumn: low sun, fresh snow, fog, across the end of daylight saving time
-    "autumn-dst": dict(seed=9105, focal_px=1300.0, range_m=700.0, dst_crossing=True,
-                       snow_line_m=None, dusting_frames=(7,), fog_frames={3: 0.8},
-                       shake_frames={5: 0.25}, off_schedule_frames=1, cloud_share=0.5,
-                       exposure_sigma=0.15, cloud_age_days=56.0,
-                       approx_offset_m=(14.0, -12.0, 6.0), approx_angles_deg=(-2.8, 2.5, 1.0),
-                       approx_focal_scale=0.93),
+    "autumn-dst": dict(
+        seed=9105,
+        focal_px=1300.0,
+        range_m=700.0,
+        dst_crossing=True,
+        snow_line_m=None,
+        dusting_frames=(7,),
+        fog_frames={3: 0.8},
+        shake_frames={5: 0.25},
+        off_schedule_frames=1,
+        cloud_share=0.5,
+        exposure_sigma=0.15,
+        cloud_age_days=56.0,
+        approx_offset_m=(14.0, -12.0, 6.0),
+        approx_angles_deg=(-2.8, 2.5, 1.0),
+        approx_focal_scale=0.93,
+    ),
 }
 
 
@@ -237,8 +321,9 @@ def preset(name: str) -> SceneSpec:
     return SceneSpec(name=name, **PRESETS[name])
 
 
-def scaled(spec: SceneSpec, width: int, *, n_frames: int | None = None,
-           uav_points: int | None = None) -> SceneSpec:
+def scaled(
+    spec: SceneSpec, width: int, *, n_frames: int | None = None, uav_points: int | None = None
+) -> SceneSpec:
     """The spec at another image width (height, focal length and principal-point offset
     scaled alike: the same view) and optionally fewer weekly frames / a smaller cloud; frame
     effects beyond the new sequence are dropped."""
@@ -246,13 +331,18 @@ def scaled(spec: SceneSpec, width: int, *, n_frames: int | None = None,
     nf = spec.n_frames if n_frames is None else int(n_frames)
     total = nf + spec.off_schedule_frames
     keep = lambda d: {i: v for i, v in d.items() if 0 < i < total}  # noqa: E731
-    return replace(spec, width=int(width), height=int(round(spec.height * k)),
-                   focal_px=round(spec.focal_px * k, 2),
-                   principal_offset_px=tuple(round(v * k, 2) for v in spec.principal_offset_px),
-                   n_frames=nf, fog_frames=keep(spec.fog_frames),
-                   shake_frames=keep(spec.shake_frames),
-                   dusting_frames=tuple(i for i in spec.dusting_frames if i < total),
-                   uav_points=spec.uav_points if uav_points is None else int(uav_points))
+    return replace(
+        spec,
+        width=int(width),
+        height=int(round(spec.height * k)),
+        focal_px=round(spec.focal_px * k, 2),
+        principal_offset_px=tuple(round(v * k, 2) for v in spec.principal_offset_px),
+        n_frames=nf,
+        fog_frames=keep(spec.fog_frames),
+        shake_frames=keep(spec.shake_frames),
+        dusting_frames=tuple(i for i in spec.dusting_frames if i < total),
+        uav_points=spec.uav_points if uav_points is None else int(uav_points),
+    )
 
 
 # ---- from a spec to make_scene's variant ------------------------------------------------------
@@ -264,11 +354,17 @@ def world_params(spec: SceneSpec) -> dict:
         w["stone_scale"] = STONE_SCALE[spec.texture]
     if spec.rock_wall:
         side = 1.0 if rng.uniform() < 0.5 else -1.0
-        w["wall"] = [side * float(rng.uniform(170.0, 230.0)), float(rng.uniform(5.0, 9.0)),
-                     float(rng.uniform(40.0, 80.0))]
+        w["wall"] = [
+            side * float(rng.uniform(170.0, 230.0)),
+            float(rng.uniform(5.0, 9.0)),
+            float(rng.uniform(40.0, 80.0)),
+        ]
     if spec.ridge:
-        w["ridge"] = [float(rng.uniform(540.0, 600.0)), float(rng.uniform(25.0, 45.0)),
-                      float(rng.uniform(90.0, 180.0))]
+        w["ridge"] = [
+            float(rng.uniform(540.0, 600.0)),
+            float(rng.uniform(25.0, 45.0)),
+            float(rng.uniform(90.0, 180.0)),
+        ]
     return w
 
 
@@ -296,18 +392,28 @@ def place_camera(spec: SceneSpec, model: SceneModel) -> tuple[dict, dict]:
     azimuth = math.degrees(math.atan2(d[0], d[1])) % 360.0
     pitch = math.degrees(math.atan2(d[2], math.hypot(d[0], d[1])))
     W, H = spec.width, spec.height
-    cam = {"position": [cx + model.E0, cy + model.N0, cz], "azimuth_deg": azimuth,
-           "pitch_deg": pitch, "roll_deg": spec.roll_deg, "focal_px": spec.focal_px,
-           "principal_point": [(W - 1) / 2 + spec.principal_offset_px[0],
-                               (H - 1) / 2 + spec.principal_offset_px[1]],
-           "dist": [spec.distortion[0], spec.distortion[1], 0.0, 0.0, 0.0],
-           "pixel_size_um": round(5.6 * 1024.0 / W, 4),
-           "range_m": float(np.linalg.norm(d)), "los_elevation_deg": pitch}
+    cam = {
+        "position": [cx + model.E0, cy + model.N0, cz],
+        "azimuth_deg": azimuth,
+        "pitch_deg": pitch,
+        "roll_deg": spec.roll_deg,
+        "focal_px": spec.focal_px,
+        "principal_point": [
+            (W - 1) / 2 + spec.principal_offset_px[0],
+            (H - 1) / 2 + spec.principal_offset_px[1],
+        ],
+        "dist": [spec.distortion[0], spec.distortion[1], 0.0, 0.0, 0.0],
+        "pixel_size_um": round(5.6 * 1024.0 / W, 4),
+        "range_m": float(np.linalg.norm(d)),
+        "los_elevation_deg": pitch,
+    }
     s_cam, l_cam = model.to_sl(cx, cy)
     s_hi = 900.0 if spec.ridge else 650.0
-    tracer = {"s_range": [min(-40.0, float(s_cam) - 60.0), s_hi],
-              "l_half": max(520.0, abs(float(l_cam)) + 80.0),
-              "t_max": max(1500.0, float(np.linalg.norm(d)) + 1200.0)}
+    tracer = {
+        "s_range": [min(-40.0, float(s_cam) - 60.0), s_hi],
+        "l_half": max(520.0, abs(float(l_cam)) + 80.0),
+        "t_max": max(1500.0, float(np.linalg.norm(d)) + 1200.0),
+    }
     return cam, tracer
 
 
@@ -330,16 +436,24 @@ def frame_schedule(spec: SceneSpec, ground_z: float) -> list[dict]:
     for k in range(spec.n_frames):
         hour = rng.uniform(*spec.hours)
         d = d0 + timedelta(days=7 * k)
-        times.append((datetime(d.year, d.month, d.day, tzinfo=tz)
-                      + timedelta(hours=float(hour), milliseconds=float(rng.integers(0, 1000))),
-                      False))
+        times.append(
+            (
+                datetime(d.year, d.month, d.day, tzinfo=tz)
+                + timedelta(hours=float(hour), milliseconds=float(rng.integers(0, 1000))),
+                False,
+            )
+        )
     for _ in range(spec.off_schedule_frames):
         k = int(rng.integers(0, spec.n_frames - 1))
         d = d0 + timedelta(days=7 * k + int(rng.integers(2, 5)))
         hour = rng.choice([rng.uniform(7.5, 9.0), rng.uniform(16.0, 17.5)])
-        times.append((datetime(d.year, d.month, d.day, tzinfo=tz)
-                      + timedelta(hours=float(hour), milliseconds=float(rng.integers(0, 1000))),
-                      True))
+        times.append(
+            (
+                datetime(d.year, d.month, d.day, tzinfo=tz)
+                + timedelta(hours=float(hour), milliseconds=float(rng.integers(0, 1000))),
+                True,
+            )
+        )
     times.sort()
     rows = []
     for k, (t, off) in enumerate(times):
@@ -357,10 +471,18 @@ def frame_schedule(spec: SceneSpec, ground_z: float) -> list[dict]:
         if rng.uniform() < spec.cloud_share:
             cloud = float(rng.uniform(0.2, 0.6))
             shift = rng.uniform(-600.0, 600.0, 2).tolist()
-        rows.append({"time": t.isoformat(timespec="milliseconds"), "jitter_rvec": rv,
-                     "fog": float(spec.fog_frames.get(k, 0.0)), "snow": snow,
-                     "gain": float(math.exp(rng.normal(0.0, spec.exposure_sigma))),
-                     "cloud": cloud, "cloud_shift": shift, "off_schedule": off})
+        rows.append(
+            {
+                "time": t.isoformat(timespec="milliseconds"),
+                "jitter_rvec": rv,
+                "fog": float(spec.fog_frames.get(k, 0.0)),
+                "snow": snow,
+                "gain": float(math.exp(rng.normal(0.0, spec.exposure_sigma))),
+                "cloud": cloud,
+                "cloud_shift": shift,
+                "off_schedule": off,
+            }
+        )
     return rows
 
 
@@ -372,12 +494,19 @@ def scene_variant(spec: SceneSpec) -> dict:
     model = SceneModel(params)
     cam, tracer = place_camera(spec, model)
     world["tracer"] = tracer
-    return {"name": spec.name, "world": world, "camera": cam,
-            "frames": frame_schedule(spec, params["ground_z"]), "shadows": spec.shadows,
-            "uav_days_before": spec.cloud_age_days,
-            "approx": {"offset_m": list(spec.approx_offset_m),
-                       "angles_deg": list(spec.approx_angles_deg),
-                       "focal_scale": spec.approx_focal_scale}}
+    return {
+        "name": spec.name,
+        "world": world,
+        "camera": cam,
+        "frames": frame_schedule(spec, params["ground_z"]),
+        "shadows": spec.shadows,
+        "uav_days_before": spec.cloud_age_days,
+        "approx": {
+            "offset_m": list(spec.approx_offset_m),
+            "angles_deg": list(spec.approx_angles_deg),
+            "focal_scale": spec.approx_focal_scale,
+        },
+    }
 
 
 def make_family_scene(spec: SceneSpec, folder, *, progress=None) -> dict:
@@ -385,28 +514,42 @@ def make_family_scene(spec: SceneSpec, folder, *, progress=None) -> dict:
     plus ``truth/spec.json``; return make_scene's summary."""
     out = Path(folder)
     variant = scene_variant(spec)
-    summary = make_scene(out, seed=spec.seed, width=spec.width, height=spec.height,
-                         uav_points=spec.uav_points, progress=progress, variant=variant)
-    atomic_write_text(out / "truth" / "spec.json", json.dumps(
-        {"spec": spec.to_dict(), "camera": variant["camera"]}, indent=1) + "\n")
+    summary = make_scene(
+        out,
+        seed=spec.seed,
+        width=spec.width,
+        height=spec.height,
+        uav_points=spec.uav_points,
+        progress=progress,
+        variant=variant,
+    )
+    atomic_write_text(
+        out / "truth" / "spec.json",
+        json.dumps({"spec": spec.to_dict(), "camera": variant["camera"]}, indent=1) + "\n",
+    )
     cam = variant["camera"]
-    atomic_write_text(out / "README.md", f"""# Scene-family scene {spec.name} (synthetic)
+    atomic_write_text(
+        out / "README.md",
+        f"""# Scene-family scene {spec.name} (synthetic)
 
 Written by `timelapse_velocity.sample.family.make_family_scene`; the spec is in
-`truth/spec.json`, the truth in `truth/` as for the sample scene. {len(variant['frames'])}
+`truth/spec.json`, the truth in `truth/` as for the sample scene. {len(variant["frames"])}
 frames {spec.width}x{spec.height}, focal {spec.focal_px:.0f} px, {spec.view} view from
-{cam['range_m']:.0f} m, true median speed of the moving area
-{summary['true_median_velocity_m_per_day']:.3f} m/day. The project.toml uses the default
+{cam["range_m"]:.0f} m, true median speed of the moving area
+{summary["true_median_velocity_m_per_day"]:.3f} m/day. The project.toml uses the default
 settings and an approximate camera.
-""")
+""",
+    )
     return summary
 
 
 def main(argv=None) -> int:
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m timelapse_velocity.sample.family",
-                                 description="Write one scene of the synthetic test family.")
+    ap = argparse.ArgumentParser(
+        prog="python -m timelapse_velocity.sample.family",
+        description="Write one scene of the synthetic test family.",
+    )
     ap.add_argument("out_dir")
     ap.add_argument("--seed", type=int, default=0, help="family seed")
     ap.add_argument("--index", type=int, default=0, help="scene of the family")

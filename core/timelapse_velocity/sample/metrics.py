@@ -9,6 +9,7 @@ stable zone's LoD and p95 speed (m/day); and the registration's own quality keys
 ``camera.json`` where present (held-out reprojection, sigmas, coverage); and, under
 ``approx``, the errors of the project.toml's approximate camera (where registration starts).
 """
+
 from __future__ import annotations
 
 import json
@@ -26,16 +27,28 @@ WITHIN_REL = 0.20
 #: direction errors only where the true horizontal speed exceeds this (m/day)
 MIN_DIRECTION_SPEED = 0.02
 #: camera.json keys of the registration quality report copied when present
-QUALITY_KEYS = ("heldout_px", "heldout_median_px", "heldout_p95_px", "coverage", "sigmas",
-                "quality", "warnings", "converged", "rmse_px", "n_inliers")
+QUALITY_KEYS = (
+    "heldout_px",
+    "heldout_median_px",
+    "heldout_p95_px",
+    "coverage",
+    "sigmas",
+    "quality",
+    "warnings",
+    "converged",
+    "rmse_px",
+    "n_inliers",
+)
 
 
 def camera_errors(cam: Camera, truth: Camera) -> dict:
     """Registered vs true camera: rotation (deg), centre (m), focal (%), principal point (px)."""
-    return {"rotation_error_deg": rotation_angle_deg(cam.R, truth.R),
-            "centre_error_m": float(np.linalg.norm(cam.C - truth.C)),
-            "focal_error_pct": 100.0 * (cam.focal_px / truth.focal_px - 1.0),
-            "principal_point_error_px": float(np.linalg.norm(cam.K[:2, 2] - truth.K[:2, 2]))}
+    return {
+        "rotation_error_deg": rotation_angle_deg(cam.R, truth.R),
+        "centre_error_m": float(np.linalg.norm(cam.C - truth.C)),
+        "focal_error_pct": 100.0 * (cam.focal_px / truth.focal_px - 1.0),
+        "principal_point_error_px": float(np.linalg.norm(cam.K[:2, 2] - truth.K[:2, 2])),
+    }
 
 
 def truth_ground_points(scene_dir, step_px: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -46,7 +59,7 @@ def truth_ground_points(scene_dir, step_px: float | None = None) -> tuple[np.nda
     truth = load_truth(scene_dir)
     cam, model = truth["camera"], truth["model"]
     step = step_px or max(4.0, cam.width / 64.0)
-    ys, xs = np.mgrid[step / 2:cam.height:step, step / 2:cam.width:step]
+    ys, xs = np.mgrid[step / 2 : cam.height : step, step / 2 : cam.width : step]
     px = np.column_stack([xs.ravel(), ys.ravel()])
     v = _View(model, _tracer(truth), cam, px)
     h = v.hit
@@ -61,9 +74,12 @@ def ground_reprojection(scene_dir, cam: Camera) -> dict:
     uv, depth = cam.project(xyz)
     d = np.linalg.norm(uv - px, axis=1)
     d = np.where(depth > 0, d, np.inf)
-    return {"ground_reproj_median_px": float(np.median(d)),
-            "ground_reproj_p90_px": float(np.percentile(d, 90)),
-            "ground_reproj_max_px": float(np.max(d)), "ground_points": int(len(d))}
+    return {
+        "ground_reproj_median_px": float(np.median(d)),
+        "ground_reproj_p90_px": float(np.percentile(d, 90)),
+        "ground_reproj_max_px": float(np.max(d)),
+        "ground_points": int(len(d)),
+    }
 
 
 def velocity_errors(scene_dir, vel: pd.DataFrame) -> dict:
@@ -91,8 +107,9 @@ def velocity_errors(scene_dir, vel: pd.DataFrame) -> dict:
     within = err <= np.maximum(WITHIN_ABS_M_PER_DAY, WITHIN_REL * st)
     th = np.hypot(vt[:, 0], vt[:, 1])
     ok = th > MIN_DIRECTION_SPEED
-    cosang = ((vt[ok, 0] * vm[ok, 0] + vt[ok, 1] * vm[ok, 1])
-              / np.maximum(th[ok] * np.hypot(vm[ok, 0], vm[ok, 1]), 1e-12))
+    cosang = (vt[ok, 0] * vm[ok, 0] + vt[ok, 1] * vm[ok, 1]) / np.maximum(
+        th[ok] * np.hypot(vm[ok, 0], vm[ok, 1]), 1e-12
+    )
     ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
     per = []
     key = pd.MultiIndex.from_frame(g[["t_start", "t_end"]]).codes
@@ -100,17 +117,25 @@ def velocity_errors(scene_dir, vel: pd.DataFrame) -> dict:
     for c in np.unique(code):
         m = code == c
         mt, mm = float(np.median(st[m])), float(np.median(sm[m]))
-        per.append({"median_abs_error": float(np.median(err[m])), "median_true": mt,
-                    "ok": abs(mm - mt) <= max(WITHIN_ABS_M_PER_DAY, WITHIN_REL * mt)})
+        per.append(
+            {
+                "median_abs_error": float(np.median(err[m])),
+                "median_true": mt,
+                "ok": abs(mm - mt) <= max(WITHIN_ABS_M_PER_DAY, WITHIN_REL * mt),
+            }
+        )
     mae = float(np.median([p["median_abs_error"] for p in per]))
     mtrue = float(np.median([p["median_true"] for p in per]))
-    return {"moving_velocities": int(len(g)), "intervals": len(per),
-            "moving_median_abs_error_m_per_day": mae,
-            "moving_true_median_m_per_day": mtrue,
-            "moving_median_abs_error_pct": 100.0 * mae / mtrue if mtrue > 0 else math.nan,
-            "moving_within_share": float(within.mean()),
-            "intervals_within_share": float(np.mean([p["ok"] for p in per])),
-            "direction_error_median_deg": float(np.median(ang)) if ang.size else math.nan}
+    return {
+        "moving_velocities": int(len(g)),
+        "intervals": len(per),
+        "moving_median_abs_error_m_per_day": mae,
+        "moving_true_median_m_per_day": mtrue,
+        "moving_median_abs_error_pct": 100.0 * mae / mtrue if mtrue > 0 else math.nan,
+        "moving_within_share": float(within.mean()),
+        "intervals_within_share": float(np.mean([p["ok"] for p in per])),
+        "direction_error_median_deg": float(np.median(ang)) if ang.size else math.nan,
+    }
 
 
 def stable_stats(vel: pd.DataFrame, lod: pd.DataFrame | None) -> dict:
@@ -141,8 +166,15 @@ def approximate_camera(scene_dir) -> Camera:
     c = tomllib.loads((d / "project.toml").read_text())["camera"]
     truth = Camera.load_json(d / "truth" / "camera.json")
     f = c.get("focal_px") or c["focal_length_mm"] * 1000.0 / c["pixel_size_um"]
-    return Camera.from_pose(truth.width, truth.height, c["position"], c["azimuth_deg"],
-                            c["pitch_deg"], c.get("roll_deg", 0.0), focal_px=f)
+    return Camera.from_pose(
+        truth.width,
+        truth.height,
+        c["position"],
+        c["azimuth_deg"],
+        c["pitch_deg"],
+        c.get("roll_deg", 0.0),
+        focal_px=f,
+    )
 
 
 def scene_truth_metrics(scene_dir, output_dir=None) -> dict:
@@ -154,10 +186,14 @@ def scene_truth_metrics(scene_dir, output_dir=None) -> dict:
     approx = approximate_camera(scene_dir)  # where registration started from
     a_err = camera_errors(approx, truth_cam)
     a_rep = ground_reprojection(scene_dir, approx)
-    res: dict = {"approx": {"rotation_error_deg": a_err["rotation_error_deg"],
-                            "centre_error_m": a_err["centre_error_m"],
-                            "focal_error_pct": a_err["focal_error_pct"],
-                            "ground_reproj_median_px": a_rep["ground_reproj_median_px"]}}
+    res: dict = {
+        "approx": {
+            "rotation_error_deg": a_err["rotation_error_deg"],
+            "centre_error_m": a_err["centre_error_m"],
+            "focal_error_pct": a_err["focal_error_pct"],
+            "ground_reproj_median_px": a_rep["ground_reproj_median_px"],
+        }
+    }
     cam_json = out_dir / "camera.json"
     if not cam_json.is_file():  # a run that stopped after register: the work copy
         cam_json = out_dir / "work" / "camera.json"

@@ -1,9 +1,10 @@
 """Writers of the sample scene's non-image files: truth rasters, zones, survey, UAV LAZ,
 project.toml and README (all in EPSG:2056 unless stated; survey.csv in EPSG:21781)."""
+
 from __future__ import annotations
 
 import math
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from zoneinfo import ZoneInfo
 
@@ -43,8 +44,11 @@ def _vis_polygon(model, vis, dilate_cells: int = 0):
     c = vis["cell"]
     ny = m.shape[0]
     tr = Affine(c, 0.0, model.E0 + vis["x0"], 0.0, -c, model.N0 + vis["y0"] + ny * c)
-    polys = [shape(g) for g, v in rasterio.features.shapes(m[::-1].astype(np.uint8),
-                                                           mask=m[::-1], transform=tr) if v]
+    polys = [
+        shape(g)
+        for g, v in rasterio.features.shapes(m[::-1].astype(np.uint8), mask=m[::-1], transform=tr)
+        if v
+    ]
     return unary_union(polys)
 
 
@@ -56,26 +60,40 @@ def velocity_summary(model: SceneModel, view) -> dict:
     v_cell = np.linalg.norm(model.velocity3d(cells[:, 0], cells[:, 1]), axis=1)
     v_px = np.linalg.norm(model.velocity3d(x, y), axis=1)
     med = float(np.median(v_cell))
-    return {"true_median_velocity_m_per_day": med,
-            "true_median_moving_v3d_m_per_day": med,  # alias read by the CLI
-            "true_median_velocity_pixels_m_per_day": float(np.median(v_px)),
-            "true_max_velocity_m_per_day": float(v_cell.max()),
-            "true_velocity_p10_p90_m_per_day": [float(np.percentile(v_cell, 10)),
-                                                float(np.percentile(v_cell, 90))],
-            "visible_moving_area_m2": int(len(cells)),
-            "moving_pixel_fraction": float(h.sum() / view.inner.sum())}
+    return {
+        "true_median_velocity_m_per_day": med,
+        "true_median_moving_v3d_m_per_day": med,  # alias read by the CLI
+        "true_median_velocity_pixels_m_per_day": float(np.median(v_px)),
+        "true_max_velocity_m_per_day": float(v_cell.max()),
+        "true_velocity_p10_p90_m_per_day": [
+            float(np.percentile(v_cell, 10)),
+            float(np.percentile(v_cell, 90)),
+        ],
+        "visible_moving_area_m2": int(len(cells)),
+        "moving_pixel_fraction": float(h.sum() / view.inner.sum()),
+    }
 
 
-def _write_tif(path: Path, bands: np.ndarray, west: float, north: float, res: float,
-               descriptions, tags: dict) -> None:
+def _write_tif(
+    path: Path, bands: np.ndarray, west: float, north: float, res: float, descriptions, tags: dict
+) -> None:
     import rasterio
     from affine import Affine
 
     bands = np.asarray(bands, np.float32)
-    prof = {"driver": "GTiff", "width": bands.shape[2], "height": bands.shape[1],
-            "count": bands.shape[0], "dtype": "float32", "crs": "EPSG:2056",
-            "transform": Affine(res, 0.0, west, 0.0, -res, north), "nodata": np.nan,
-            "compress": "deflate", "predictor": 3, "tiled": True}
+    prof = {
+        "driver": "GTiff",
+        "width": bands.shape[2],
+        "height": bands.shape[1],
+        "count": bands.shape[0],
+        "dtype": "float32",
+        "crs": "EPSG:2056",
+        "transform": Affine(res, 0.0, west, 0.0, -res, north),
+        "nodata": np.nan,
+        "compress": "deflate",
+        "predictor": 3,
+        "tiled": True,
+    }
     with atomic_path(path) as tmp:
         with rasterio.open(tmp, "w", **prof) as ds:
             ds.write(bands)
@@ -100,9 +118,15 @@ def write_truth_rasters(model: SceneModel, truth_dir: Path, vis) -> None:
     EE, NN = np.meshgrid(E - model.E0, N - model.N0)
     v = model.velocity3d(EE, NN)
     mask = model.moving_mask(EE, NN).astype(np.float32)
-    _write_tif(truth_dir / "velocity.tif", [v[..., 0], v[..., 1], v[..., 2], mask], west, north,
-               res, ["vE_m_per_day", "vN_m_per_day", "vH_m_per_day", "moving_mask"],
-               {"units": "m/day", "method": "synthetic truth (steady field)"})
+    _write_tif(
+        truth_dir / "velocity.tif",
+        [v[..., 0], v[..., 1], v[..., 2], mask],
+        west,
+        north,
+        res,
+        ["vE_m_per_day", "vN_m_per_day", "vH_m_per_day", "moving_mask"],
+        {"units": "m/day", "method": "synthetic truth (steady field)"},
+    )
     c = vis["cell"]
     mny, mnx = vis["mask"].shape
     res = 1.0
@@ -112,8 +136,15 @@ def write_truth_rasters(model: SceneModel, truth_dir: Path, vis) -> None:
     E = west + res * (np.arange(w) + 0.5)
     N = north - res * (np.arange(h) + 0.5)
     EE, NN = np.meshgrid(E - model.E0, N - model.N0)
-    _write_tif(truth_dir / "dem.tif", [model.z(EE, NN)], west, north, res, ["height_m"],
-               {"units": "m", "method": "synthetic truth surface (LN02 heights)"})
+    _write_tif(
+        truth_dir / "dem.tif",
+        [model.z(EE, NN)],
+        west,
+        north,
+        res,
+        ["height_m"],
+        {"units": "m", "method": "synthetic truth surface (LN02 heights)"},
+    )
 
 
 def _body_polygon_sl(model: SceneModel, n: int = 80):
@@ -162,7 +193,8 @@ def _pick_survey_pixels(model, view, cam, rng):
     inner = view.hit & (u > margin) & (u < W - margin) & (v > 0.12 * H) & (v < H - margin)
     speed = np.zeros(len(u))
     speed[view.moving] = np.linalg.norm(
-        model.velocity3d(view.x[view.moving], view.y[view.moving]), axis=1)
+        model.velocity3d(view.x[view.moving], view.y[view.moving]), axis=1
+    )
     taper = np.zeros(len(u))
     taper[view.moving] = model.body_taper(view.x[view.moving], view.y[view.moving])
     chosen = []
@@ -179,11 +211,17 @@ def _pick_survey_pixels(model, view, cam, rng):
     ts = np.array([model.body_taper(view.x[stable], view.y[stable])]).ravel()
     stable = stable[ts == 0]
     st_choice = []
-    far = stable[np.linalg.norm(np.column_stack([view.x[stable], view.y[stable]])
-                                - _body_centre(model), axis=1) > 130]
+    far = stable[
+        np.linalg.norm(
+            np.column_stack([view.x[stable], view.y[stable]]) - _body_centre(model), axis=1
+        )
+        > 130
+    ]
     for i in rng.permutation(far):
-        if all(math.hypot(view.x[i] - view.x[j], view.y[i] - view.y[j]) > 60
-               for j in st_choice) and abs(u[i] - W / 2) > 0.2 * W:
+        if (
+            all(math.hypot(view.x[i] - view.x[j], view.y[i] - view.y[j]) > 60 for j in st_choice)
+            and abs(u[i] - W / 2) > 0.2 * W
+        ):
             st_choice.append(i)
         if len(st_choice) == 2:
             break
@@ -209,12 +247,17 @@ def write_survey(model, view, cam, out: Path, t_ref: datetime, frames, seed: int
     ts_epochs = []
     d = t_ref.date() + timedelta(days=3)
     while datetime(d.year, d.month, d.day, tzinfo=tz) < last + timedelta(days=4):
-        ts_epochs.append(datetime(d.year, d.month, d.day, 9, 0, tzinfo=tz)
-                         + timedelta(minutes=float(rng.integers(0, 420))))
+        ts_epochs.append(
+            datetime(d.year, d.month, d.day, 9, 0, tzinfo=tz)
+            + timedelta(minutes=float(rng.integers(0, 420)))
+        )
         d = d + timedelta(days=21 + int(rng.integers(-2, 3)))
-    gnss_epochs = [datetime(t_ref.year, t_ref.month, t_ref.day, 12, tzinfo=timezone.utc)
-                   - timedelta(days=4) + timedelta(days=14 * k)
-                   for k in range(int((last - t_ref).days / 14) + 2)]
+    gnss_epochs = [
+        datetime(t_ref.year, t_ref.month, t_ref.day, 12, tzinfo=UTC)
+        - timedelta(days=4)
+        + timedelta(days=14 * k)
+        for k in range(int((last - t_ref).days / 14) + 2)
+    ]
     # GNSS antenna on the fastest visible boulder
     gi = moving[-1]
     gnss = ("GNSS1", view.x[gi] + 1.5, view.y[gi] + 1.0)
@@ -223,8 +266,14 @@ def write_survey(model, view, cam, out: Path, t_ref: datetime, frames, seed: int
     for pid, x0, y0 in pts + [gnss]:
         epochs = gnss_epochs if pid == "GNSS1" else ts_epochs
         vel = model.velocity3d(np.array([x0]), np.array([y0]))[0]
-        summary.append({"point_id": pid, "E_ref": x0 + model.E0, "N_ref": y0 + model.N0,
-                        "speed_m_per_day": float(np.linalg.norm(vel))})
+        summary.append(
+            {
+                "point_id": pid,
+                "E_ref": x0 + model.E0,
+                "N_ref": y0 + model.N0,
+                "speed_m_per_day": float(np.linalg.norm(vel)),
+            }
+        )
         for t in epochs:
             days = (t - t_ref).total_seconds() / 86400.0
             x, y = model.flow(np.array([x0]), np.array([y0]), days)
@@ -237,12 +286,23 @@ def write_survey(model, view, cam, out: Path, t_ref: datetime, frames, seed: int
                 ts_rows.append((pid, iso, xyz + rng.normal(0, 0.01, 3)))
     lv03 = transform_xyz(np.array([r[2] for r in ts_rows]), "EPSG:2056", "EPSG:21781")
     hdr = "point_id,time,E,N,H,source\n"
-    atomic_write_text(out / "survey.csv", hdr + "".join(
-        f"{r[0]},{r[1]},{p[0]:.4f},{p[1]:.4f},{p[2]:.4f},TS\n" for r, p in zip(ts_rows, lv03)))
-    atomic_write_text(out / "gnss.csv", hdr + "".join(
-        f"{r[0]},{r[1]},{r[2]:.4f},{r[3]:.4f},{r[4]:.4f},{r[5]}\n" for r in gnss_rows))
-    atomic_write_text(out / "truth" / "survey_truth.csv", "point_id,time,E,N,H\n" + "".join(
-        f"{r[0]},{r[1]},{r[2]:.5f},{r[3]:.5f},{r[4]:.5f}\n" for r in truth_rows))
+    atomic_write_text(
+        out / "survey.csv",
+        hdr
+        + "".join(
+            f"{r[0]},{r[1]},{p[0]:.4f},{p[1]:.4f},{p[2]:.4f},TS\n" for r, p in zip(ts_rows, lv03)
+        ),
+    )
+    atomic_write_text(
+        out / "gnss.csv",
+        hdr
+        + "".join(f"{r[0]},{r[1]},{r[2]:.4f},{r[3]:.4f},{r[4]:.4f},{r[5]}\n" for r in gnss_rows),
+    )
+    atomic_write_text(
+        out / "truth" / "survey_truth.csv",
+        "point_id,time,E,N,H\n"
+        + "".join(f"{r[0]},{r[1]},{r[2]:.5f},{r[3]:.5f},{r[4]:.5f}\n" for r in truth_rows),
+    )
     return summary
 
 
@@ -262,13 +322,21 @@ def spacing_for_points(vis, n_points: int) -> float:
     c = vis["cell"]
     per = max(1, int(round(math.sqrt(n_points / max(cells, 1)))))
     # closest per**2 * cells to the target (round() on the root can miss by one)
-    per = min((p for p in (per - 1, per, per + 1) if p >= 1),
-              key=lambda p: abs(p * p * cells - n_points))
+    per = min(
+        (p for p in (per - 1, per, per + 1) if p >= 1), key=lambda p: abs(p * p * cells - n_points)
+    )
     return c / per
 
 
-def write_uav_laz(model: SceneModel, path: Path, vis, uav_time: datetime, t_ref: datetime,
-                  seed: int, spacing: float) -> dict:
+def write_uav_laz(
+    model: SceneModel,
+    path: Path,
+    vis,
+    uav_time: datetime,
+    t_ref: datetime,
+    seed: int,
+    spacing: float,
+) -> dict:
     """UAV-like coloured point cloud (LAS 1.4 PF7, EPSG:2056) over the visible terrain + 25 m,
     acquired at ``uav_time`` (the moving body's texture is displaced accordingly)."""
     import laspy
@@ -305,24 +373,34 @@ def write_uav_laz(model: SceneModel, path: Path, vis, uav_time: datetime, t_ref:
     E, N = x + model.E0, y + model.N0
     hdr = laspy.LasHeader(point_format=7, version="1.4")
     hdr.scales = np.array([0.001, 0.001, 0.001])
-    hdr.offsets = np.array([math.floor(E.min() / 1000) * 1000, math.floor(N.min() / 1000) * 1000,
-                            math.floor(z.min() / 100) * 100])
+    hdr.offsets = np.array(
+        [
+            math.floor(E.min() / 1000) * 1000,
+            math.floor(N.min() / 1000) * 1000,
+            math.floor(z.min() / 100) * 100,
+        ]
+    )
     hdr.add_crs(pyproj.CRS("EPSG:2056"))
     hdr.global_encoding.gps_time_type = laspy.header.GpsTimeType.STANDARD
     las = laspy.LasData(hdr)
     las.x, las.y, las.z = E, N, z
     las.red, las.green, las.blue = rgb[:, 0], rgb[:, 1], rgb[:, 2]
     las.classification = np.full(E.size, 2, np.uint8)
-    gps = (uav_time - datetime(1980, 1, 6, tzinfo=timezone.utc)).total_seconds() - 1e9 + 18
+    gps = (uav_time - datetime(1980, 1, 6, tzinfo=UTC)).total_seconds() - 1e9 + 18
     las.gps_time = np.full(E.size, gps)
     with atomic_path(path) as tmp:
         las.write(str(tmp), do_compress=True)
-    return {"n_points": int(E.size), "spacing_m": spacing, "time": uav_time.isoformat(),
-            "size_bytes": path.stat().st_size}
+    return {
+        "n_points": int(E.size),
+        "spacing_m": spacing,
+        "time": uav_time.isoformat(),
+        "size_bytes": path.stat().st_size,
+    }
 
 
-def write_project_toml(path: Path, cam, seed: int, *, grid_points: int = 2000,
-                       batch_frames: int = 11) -> None:
+def write_project_toml(
+    path: Path, cam, seed: int, *, grid_points: int = 2000, batch_frames: int = 11
+) -> None:
     """project.toml with an approximate camera (pose and focal off as a user would guess)."""
     rng = np.random.default_rng(seed + 77)
     az, pitch, _ = cam.angles
@@ -332,7 +410,7 @@ def write_project_toml(path: Path, cam, seed: int, *, grid_points: int = 2000,
     sc = cam.width / 1024.0
     pix_um = 5.6 / sc
     f_mm = cam.focal_px * pix_um / 1000.0 * 1.05
-    text = f'''# Sample project (synthetic scene, seed {seed}); see README.md.
+    text = f"""# Sample project (synthetic scene, seed {seed}); see README.md.
 [project]
 name = "sample-grabengufer"
 crs = "EPSG:2056"
@@ -383,12 +461,11 @@ crs = "EPSG:2056"
 [export]
 raster_resolution_m = 2.0
 monthly_rasters = true
-'''
+"""
     atomic_write_text(path, text)
 
 
-def write_variant_project_toml(path: Path, cam, pixel_um: float, approx: dict,
-                               name: str) -> None:
+def write_variant_project_toml(path: Path, cam, pixel_um: float, approx: dict, name: str) -> None:
     """project.toml of a scene-family scene: the default settings (no [registration] or
     [tracking] tuning), an approximate camera off by ``approx`` (``offset_m`` (3,) E/N/H m,
     ``angles_deg`` (3,) azimuth/pitch/roll, ``focal_scale``), principal point not given."""
@@ -442,19 +519,19 @@ def write_readme(path: Path, s: dict) -> None:
     p = s["params"]
     text = f"""# Sample data: synthetic Grabengufer-like webcam scene
 
-Generated by `timelapse_velocity.sample.scene.make_scene` (seed {s['seed']}); regenerate with
+Generated by `timelapse_velocity.sample.scene.make_scene` (seed {s["seed"]}); regenerate with
 
-    python -m timelapse_velocity.sample.scene sample_data --seed {s['seed']}
+    python -m timelapse_velocity.sample.scene sample_data --seed {s["seed"]}
 
 (or `timelapse-velocity sample DIR`). Everything is synthetic; the ground truth is in `truth/`.
 
-- `images/` - {s['n_frames']} weekly JPEGs {s['width']}x{s['height']} from {s['t_ref'][:10]},
+- `images/` - {s["n_frames"]} weekly JPEGs {s["width"]}x{s["height"]} from {s["t_ref"][:10]},
   about 12:00-13:00 local time, named `mYYMMDDhhmmssmmm.jpg` (Europe/Zurich). Effects: changing
   sun, sensor noise, vignetting, a burnt-in text banner (top ~14 rows), two fog frames, snow
   (remaining patches on the first two frames, a fresh dusting on the last), small camera jitter
   on a few frames (see `truth/frames.csv`).
-- `uav_2022.laz` - coloured point cloud (LAS 1.4, PF 7, EPSG:2056), acquired {s['uav']['time'][:10] if 'uav' in s else '-'}
-  (3 weeks before the first image: moving material is displaced there), {s.get('uav', {}).get('n_points', 0):,} points.
+- `uav_2022.laz` - coloured point cloud (LAS 1.4, PF 7, EPSG:2056), acquired {s["uav"]["time"][:10] if "uav" in s else "-"}
+  (3 weeks before the first image: moving material is displaced there), {s.get("uav", {}).get("n_points", 0):,} points.
 - `zones.gpkg` - layer `zones`, field `zone` (`moving`, `stable`), EPSG:2056.
 - `survey.csv` - total-station points (EPSG:21781 / LV03, 1 cm noise); `gnss.csv` - one GNSS
   point (EPSG:2056, 2 cm noise).
@@ -468,8 +545,8 @@ Generation takes about 50 s of CPU time on one core. The JPEG bytes are reproduc
 given OpenCV/libjpeg build; the arrays behind them are deterministic in the seed.
 
 True velocity field: steady, downslope, 0 on stable ground; median 3D speed of the visible
-moving area {s['true_median_velocity_m_per_day']:.3f} m/day (max {s['true_max_velocity_m_per_day']:.2f} m/day).
-Camera azimuth {p['camera']['azimuth_deg']:.2f} deg, focal {s['camera_true']['focal_px']:.0f} px,
+moving area {s["true_median_velocity_m_per_day"]:.3f} m/day (max {s["true_max_velocity_m_per_day"]:.2f} m/day).
+Camera azimuth {p["camera"]["azimuth_deg"]:.2f} deg, focal {s["camera_true"]["focal_px"]:.0f} px,
 k1 -0.05, k2 0.01.
 """
     atomic_write_text(path, text)

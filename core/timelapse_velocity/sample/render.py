@@ -5,10 +5,11 @@ bilinear look-ups with a slope-bounded safe step) and refines the first crossing
 analytic surface (``SceneModel.z``) by the Illinois method, so hits are exact to < 1 mm.
 Local coordinates as in :mod:`terrain` (x = E - E0, y = N - N0, z absolute).
 """
+
 from __future__ import annotations
 
 import math
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import numpy as np
 
@@ -20,8 +21,15 @@ LAT_DEG, LON_DEG = 46.16, 7.80  # Grabengufer / Randa (for the sun position)
 class TerrainTracer:
     """First intersection of rays with the terrain of a :class:`SceneModel`."""
 
-    def __init__(self, model: SceneModel, step: float = 1.0, s_range=(-40.0, 650.0),
-                 l_half: float = 520.0, slope_bound: float = 1.2, t_max: float = 1500.0):
+    def __init__(
+        self,
+        model: SceneModel,
+        step: float = 1.0,
+        s_range=(-40.0, 650.0),
+        l_half: float = 520.0,
+        slope_bound: float = 1.2,
+        t_max: float = 1500.0,
+    ):
         self.model = model
         self.step = step
         self.t_max = t_max
@@ -29,8 +37,9 @@ class TerrainTracer:
         self.l0 = -l_half
         ns = int((s1 - self.s0) / step) + 1
         nl = int(2 * l_half / step) + 1
-        S, Lg = np.meshgrid(self.s0 + step * np.arange(ns), self.l0 + step * np.arange(nl),
-                            indexing="ij")
+        S, Lg = np.meshgrid(
+            self.s0 + step * np.arange(ns), self.l0 + step * np.arange(nl), indexing="ij"
+        )
         x, y = model.from_sl(S, Lg)
         self.grid = model.z(x, y).astype(np.float32)  # (ns, nl)
         gs = np.diff(self.grid, axis=0)[:, :-1] / step
@@ -50,8 +59,9 @@ class TerrainTracer:
         a = fs - i
         b = fl - j
         g = self.grid
-        z = ((g[i, j] * (1 - b) + g[i, j + 1] * b) * (1 - a)
-             + (g[i + 1, j] * (1 - b) + g[i + 1, j + 1] * b) * a)
+        z = (g[i, j] * (1 - b) + g[i, j + 1] * b) * (1 - a) + (
+            g[i + 1, j] * (1 - b) + g[i + 1, j + 1] * b
+        ) * a
         return z, inside
 
     def trace(self, C, D, t_max: float | None = None, t_start=None) -> np.ndarray:
@@ -176,21 +186,37 @@ class TerrainTracer:
 # ---- sun ----------------------------------------------------------------------------------
 def sun_position(when: datetime, lat_deg: float = LAT_DEG, lon_deg: float = LON_DEG):
     """(azimuth_deg clockwise from north, elevation_deg) of the sun (NOAA approximation)."""
-    u = when.astimezone(timezone.utc)
+    u = when.astimezone(UTC)
     doy = u.timetuple().tm_yday
     hour = u.hour + u.minute / 60 + u.second / 3600
     g = 2 * math.pi / 365 * (doy - 1 + (hour - 12) / 24)
-    eqt = 229.18 * (0.000075 + 0.001868 * math.cos(g) - 0.032077 * math.sin(g)
-                    - 0.014615 * math.cos(2 * g) - 0.040849 * math.sin(2 * g))
-    decl = (0.006918 - 0.399912 * math.cos(g) + 0.070257 * math.sin(g) - 0.006758 * math.cos(2 * g)
-            + 0.000907 * math.sin(2 * g) - 0.002697 * math.cos(3 * g) + 0.00148 * math.sin(3 * g))
+    eqt = 229.18 * (
+        0.000075
+        + 0.001868 * math.cos(g)
+        - 0.032077 * math.sin(g)
+        - 0.014615 * math.cos(2 * g)
+        - 0.040849 * math.sin(2 * g)
+    )
+    decl = (
+        0.006918
+        - 0.399912 * math.cos(g)
+        + 0.070257 * math.sin(g)
+        - 0.006758 * math.cos(2 * g)
+        + 0.000907 * math.sin(2 * g)
+        - 0.002697 * math.cos(3 * g)
+        + 0.00148 * math.sin(3 * g)
+    )
     tst = hour * 60 + eqt + 4 * lon_deg
     ha = math.radians(tst / 4 - 180)
     lat = math.radians(lat_deg)
     cz = math.sin(lat) * math.sin(decl) + math.cos(lat) * math.cos(decl) * math.cos(ha)
     zen = math.acos(max(-1.0, min(1.0, cz)))
-    az = math.degrees(math.atan2(math.sin(ha), math.cos(ha) * math.sin(lat)
-                                 - math.tan(decl) * math.cos(lat))) + 180.0
+    az = (
+        math.degrees(
+            math.atan2(math.sin(ha), math.cos(ha) * math.sin(lat) - math.tan(decl) * math.cos(lat))
+        )
+        + 180.0
+    )
     return az % 360.0, 90.0 - math.degrees(zen)
 
 
@@ -245,8 +271,11 @@ def vignette(width: int, height: int, strength: float = 0.42) -> np.ndarray:
 def to_uint8(lin, rng, noise_sigma: float = 0.010, gain: float = 1.0) -> np.ndarray:
     """Linear RGB (H, W, 3) -> gamma-encoded uint8 with sensor noise (deterministic rng)."""
     v = np.clip(lin * gain, 0.0, 1.0) ** (1 / 2.1)
-    v = v + rng.normal(0.0, noise_sigma, v.shape[:2])[..., None] \
+    v = (
+        v
+        + rng.normal(0.0, noise_sigma, v.shape[:2])[..., None]
         + rng.normal(0.0, noise_sigma * 0.6, v.shape)
+    )
     return np.clip(np.round(v * 255.0), 0, 255).astype(np.uint8)
 
 
@@ -259,8 +288,16 @@ def burn_banner(img_bgr: np.ndarray, text: str) -> int:
     bh = max(6, int(round(14 * h / 768)))
     img_bgr[:bh] = 0
     scale = 0.8 * bh / 14
-    cv2.putText(img_bgr, text, (3, bh - max(2, bh // 5)), cv2.FONT_HERSHEY_PLAIN, scale,
-                (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(
+        img_bgr,
+        text,
+        (3, bh - max(2, bh // 5)),
+        cv2.FONT_HERSHEY_PLAIN,
+        scale,
+        (255, 255, 255),
+        1,
+        cv2.LINE_AA,
+    )
     return bh
 
 
@@ -295,7 +332,12 @@ def cloud_shadow(model: SceneModel, x, y, cover: float, shift) -> np.ndarray:
     ground, the cloud field shifted by ``shift`` (m, local x/y) between frames."""
     if cover <= 0:
         return np.ones(np.shape(x))
-    c = fbm(np.asarray(x) + shift[0], np.asarray(y) + shift[1], model.params["seed"] + 91,
-            [260.0, 90.0, 30.0], [1.0, 0.45, 0.2])
+    c = fbm(
+        np.asarray(x) + shift[0],
+        np.asarray(y) + shift[1],
+        model.params["seed"] + 91,
+        [260.0, 90.0, 30.0],
+        [1.0, 0.45, 0.2],
+    )
     thr = 0.9 - 1.8 * float(cover)
     return 1.0 - 0.85 * _smooth01((c - thr) / 0.2)

@@ -8,6 +8,7 @@ are ray cast (:mod:`render`), so everything is deterministic in ``seed``.
 Truth helpers for tests: :func:`true_pixel_tracks`, :func:`true_velocity_at`,
 :func:`load_truth`. Run ``python -m timelapse_velocity.sample.scene OUT_DIR``.
 """
+
 from __future__ import annotations
 
 import csv
@@ -51,18 +52,34 @@ def true_reference_camera(params: dict, width: int, height: int) -> Camera:
     variant's own camera when ``params`` holds one, see :func:`make_scene`)."""
     if "variant_camera" in params:
         c = params["variant_camera"]
-        return Camera.from_pose(width, height, c["position"], c["azimuth_deg"], c["pitch_deg"],
-                                c["roll_deg"], focal_px=c["focal_px"], cx=c["principal_point"][0],
-                                cy=c["principal_point"][1], dist=c["dist"])
+        return Camera.from_pose(
+            width,
+            height,
+            c["position"],
+            c["azimuth_deg"],
+            c["pitch_deg"],
+            c["roll_deg"],
+            focal_px=c["focal_px"],
+            cx=c["principal_point"][0],
+            cy=c["principal_point"][1],
+            dist=c["dist"],
+        )
     sc = width / 1024.0
     f = FOCAL_PX_1024 * sc
     cam = params["camera"]
     return Camera.from_pose(
-        width, height, (params["origin_EN"][0], params["origin_EN"][1], CAMERA_H),
-        cam["azimuth_deg"], cam["pitch_deg"], cam["roll_deg"],
-        focal_length_mm=f * PIXEL_UM_1024 / sc / 1000.0, pixel_size_um=PIXEL_UM_1024 / sc,
-        cx=(width - 1) / 2 + 7.3 * sc, cy=(height - 1) / 2 - 5.1 * sc,
-        dist=[-0.05, 0.01, 0.0, 0.0, 0.0])
+        width,
+        height,
+        (params["origin_EN"][0], params["origin_EN"][1], CAMERA_H),
+        cam["azimuth_deg"],
+        cam["pitch_deg"],
+        cam["roll_deg"],
+        focal_length_mm=f * PIXEL_UM_1024 / sc / 1000.0,
+        pixel_size_um=PIXEL_UM_1024 / sc,
+        cx=(width - 1) / 2 + 7.3 * sc,
+        cy=(height - 1) / 2 - 5.1 * sc,
+        dist=[-0.05, 0.01, 0.0, 0.0, 0.0],
+    )
 
 
 def _rotation_small(rvec) -> np.ndarray:
@@ -106,8 +123,9 @@ def _frame_schedule(seed: int, n_frames: int, start: str, jitter_frames, fog_fra
     frames = []
     for k in range(n_frames):
         t = datetime(y, m, d, 12, 0, 0, tzinfo=tz) + timedelta(days=7 * k)
-        t = t + timedelta(seconds=float(rng.integers(0, 3600)),
-                          milliseconds=float(rng.integers(0, 1000)))
+        t = t + timedelta(
+            seconds=float(rng.integers(0, 3600)), milliseconds=float(rng.integers(0, 1000))
+        )
         rv = np.zeros(3)
         ang = 0.0
         if k in jitter_frames and k != 0:
@@ -115,8 +133,16 @@ def _frame_schedule(seed: int, n_frames: int, start: str, jitter_frames, fog_fra
             axis = rng.normal(size=3)
             axis /= np.linalg.norm(axis)
             rv = axis * math.radians(ang)
-        frames.append({"index": k, "time": t, "jitter_rvec": rv, "jitter_deg": ang,
-                       "fog": float(fog_frames.get(k, 0.0)), "snow": snow_frames.get(k, "")})
+        frames.append(
+            {
+                "index": k,
+                "time": t,
+                "jitter_rvec": rv,
+                "jitter_deg": ang,
+                "fog": float(fog_frames.get(k, 0.0)),
+                "snow": snow_frames.get(k, ""),
+            }
+        )
     return frames
 
 
@@ -126,12 +152,20 @@ def _variant_schedule(rows: list[dict]) -> list[dict]:
     for k, r in enumerate(rows):
         rv = np.asarray(r.get("jitter_rvec", (0.0, 0.0, 0.0)), float)
         t = datetime.fromisoformat(r["time"]).astimezone(ZoneInfo(TZ))
-        frames.append({"index": k, "time": t,
-                       "jitter_rvec": rv, "jitter_deg": math.degrees(float(np.linalg.norm(rv))),
-                       "fog": float(r.get("fog", 0.0)), "snow": r.get("snow", ""),
-                       "gain": float(r.get("gain", 1.0)), "cloud": float(r.get("cloud", 0.0)),
-                       "cloud_shift": list(r.get("cloud_shift", (0.0, 0.0))),
-                       "off_schedule": bool(r.get("off_schedule", False))})
+        frames.append(
+            {
+                "index": k,
+                "time": t,
+                "jitter_rvec": rv,
+                "jitter_deg": math.degrees(float(np.linalg.norm(rv))),
+                "fog": float(r.get("fog", 0.0)),
+                "snow": r.get("snow", ""),
+                "gain": float(r.get("gain", 1.0)),
+                "cloud": float(r.get("cloud", 0.0)),
+                "cloud_shift": list(r.get("cloud_shift", (0.0, 0.0))),
+                "off_schedule": bool(r.get("off_schedule", False)),
+            }
+        )
     return frames
 
 
@@ -144,17 +178,22 @@ def frame_file_name(t: datetime) -> str:
 class _View:
     """Per-pixel ray-cast geometry of one camera (local coordinates)."""
 
-    def __init__(self, model: SceneModel, tracer: TerrainTracer, cam: Camera, px=None,
-                 pad: int = 0):
+    def __init__(
+        self, model: SceneModel, tracer: TerrainTracer, cam: Camera, px=None, pad: int = 0
+    ):
         C = cam.C - np.array([model.E0, model.N0, 0.0])
         self.pad = pad
         self.shape = (cam.height + 2 * pad, cam.width + 2 * pad)
         if px is None:
-            yy, xx = np.mgrid[-pad:cam.height + pad, -pad:cam.width + pad]
+            yy, xx = np.mgrid[-pad : cam.height + pad, -pad : cam.width + pad]
             px = np.column_stack([xx.ravel(), yy.ravel()]).astype(float)
         self.px = px
-        self.inner = ((px[:, 0] >= 0) & (px[:, 0] <= cam.width - 1)
-                      & (px[:, 1] >= 0) & (px[:, 1] <= cam.height - 1))
+        self.inner = (
+            (px[:, 0] >= 0)
+            & (px[:, 0] <= cam.width - 1)
+            & (px[:, 1] >= 0)
+            & (px[:, 1] <= cam.height - 1)
+        )
         self.dirs = cam.rays(px)
         self.t = tracer.trace(C, self.dirs)
         self.hit = np.isfinite(self.t)
@@ -182,15 +221,16 @@ def _sunlit(model, tracer, view: _View, sun, fr, shadows: bool, sub: int = 4) ->
     lit = np.ones(int(h.sum()))
     if shadows:
         H2, W2 = view.shape
-        rows, cols = np.mgrid[0:H2 + sub:sub, 0:W2 + sub:sub]
+        rows, cols = np.mgrid[0 : H2 + sub : sub, 0 : W2 + sub : sub]
         rows, cols = np.minimum(rows, H2 - 1), np.minimum(cols, W2 - 1)
         k = (rows * W2 + cols).ravel()
         vis = np.ones(k.size)
         kh = k[h[k]]
         vis[h[k]] = sun_visibility(tracer, view.x[kh], view.y[kh], view.z[kh], sun)
         yy, xx = np.divmod(np.nonzero(h)[0], W2)
-        lit = map_coordinates(vis.reshape(rows.shape), [yy / sub, xx / sub], order=1,
-                              mode="nearest")
+        lit = map_coordinates(
+            vis.reshape(rows.shape), [yy / sub, xx / sub], order=1, mode="nearest"
+        )
     if fr.get("cloud", 0.0) > 0:
         lit = lit * cloud_shadow(model, view.x[h], view.y[h], fr["cloud"], fr["cloud_shift"])
     return lit
@@ -219,11 +259,12 @@ def _radiance(model, view: _View, albedo, sun, fr, sunlit=None) -> np.ndarray:
 def _jitter_warp(ref: Camera, cam: Camera, pad: int) -> np.ndarray:
     """Sampling positions (2, H, W) (row, col in the padded reference image) of each pixel of
     the rotated camera ``cam``: same centre, so the warp is exact (no parallax)."""
-    yy, xx = np.mgrid[0:cam.height, 0:cam.width]
+    yy, xx = np.mgrid[0 : cam.height, 0 : cam.width]
     px = np.column_stack([xx.ravel(), yy.ravel()]).astype(float)
     q, _ = ref.project(ref.C + cam.rays(px))
-    return np.stack([q[:, 1].reshape(cam.height, cam.width) + pad,
-                     q[:, 0].reshape(cam.height, cam.width) + pad])
+    return np.stack(
+        [q[:, 1].reshape(cam.height, cam.width) + pad, q[:, 0].reshape(cam.height, cam.width) + pad]
+    )
 
 
 def _finish(lin, fr, rng, vig) -> np.ndarray:
@@ -238,25 +279,53 @@ def _finish(lin, fr, rng, vig) -> np.ndarray:
 
 
 # ---- main entry -----------------------------------------------------------------------------
-def scene_params(seed: int = 0, width: int = 1024, height: int = 768, n_frames: int = 21,
-                 start: str = "2022-06-06") -> dict:
+def scene_params(
+    seed: int = 0,
+    width: int = 1024,
+    height: int = 768,
+    n_frames: int = 21,
+    start: str = "2022-06-06",
+) -> dict:
     """All parameters of a scene (world + camera + sequence), JSON-serialisable."""
     p = default_params(seed)
     rng = np.random.default_rng(seed + 3)
-    p["camera"] = {"azimuth_deg": p["azimuth_deg"] + 3.0 + float(rng.uniform(-0.5, 0.5)),
-                   "pitch_deg": 9.0 + float(rng.uniform(-0.3, 0.3)),
-                   "roll_deg": 0.4 + float(rng.uniform(-0.2, 0.2))}
-    p.update({"width": int(width), "height": int(height), "n_frames": int(n_frames),
-              "start": start, "uav_days_before": UAV_DAYS_BEFORE,
-              "tracer_step_m": 1.0 if width >= 512 else 2.0})
+    p["camera"] = {
+        "azimuth_deg": p["azimuth_deg"] + 3.0 + float(rng.uniform(-0.5, 0.5)),
+        "pitch_deg": 9.0 + float(rng.uniform(-0.3, 0.3)),
+        "roll_deg": 0.4 + float(rng.uniform(-0.2, 0.2)),
+    }
+    p.update(
+        {
+            "width": int(width),
+            "height": int(height),
+            "n_frames": int(n_frames),
+            "start": start,
+            "uav_days_before": UAV_DAYS_BEFORE,
+            "tracer_step_m": 1.0 if width >= 512 else 2.0,
+        }
+    )
     return p
 
 
-def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
-               height: int = 768, start: str = "2022-06-06", uav_spacing_m: float = 0.33,
-               jitter_frames=None, fog_frames=None, snow_frames=None, write_pointcloud=True,
-               uav_points: int | None = None, grid_points: int = 2000, batch_frames: int = 11,
-               progress=None, variant: dict | None = None) -> dict:
+def make_scene(
+    out_dir,
+    *,
+    seed: int = 0,
+    n_frames: int = 21,
+    width: int = 1024,
+    height: int = 768,
+    start: str = "2022-06-06",
+    uav_spacing_m: float = 0.33,
+    jitter_frames=None,
+    fog_frames=None,
+    snow_frames=None,
+    write_pointcloud=True,
+    uav_points: int | None = None,
+    grid_points: int = 2000,
+    batch_frames: int = 11,
+    progress=None,
+    variant: dict | None = None,
+) -> dict:
     """Write the sample scene into ``out_dir``; return a summary dict (also truth/scene.json).
 
     Deterministic in ``seed``. ``jitter_frames``/``fog_frames``/``snow_frames``: None picks
@@ -347,23 +416,35 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
             coords = np.nan_to_num(coords, nan=-1.0, posinf=-1.0, neginf=-1.0)
             coords[0] = np.clip(coords[0], -1.0, lin.shape[0])
             coords[1] = np.clip(coords[1], -1.0, lin.shape[1])
-            lin = np.stack([map_coordinates(lin[..., c], coords, order=3, mode="nearest")
-                            for c in range(3)], axis=-1)
+            lin = np.stack(
+                [map_coordinates(lin[..., c], coords, order=3, mode="nearest") for c in range(3)],
+                axis=-1,
+            )
         else:
-            lin = lin[pad:pad + height, pad:pad + width]
+            lin = lin[pad : pad + height, pad : pad + width]
         img = _finish(np.clip(lin, 0.0, None), fr, rng, vig)
         name = frame_file_name(fr["time"])
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
         (out / "images" / name).write_bytes(buf.tobytes())
         rv = fr["jitter_rvec"]
-        rows.append({"file": name, "time": fr["time"].isoformat(timespec="milliseconds"),
-                     "days": days, "jitter_deg": round(fr["jitter_deg"], 6),
-                     "jitter_rx": rv[0], "jitter_ry": rv[1], "jitter_rz": rv[2],
-                     "fog": fr["fog"], "snow": bool(fr["snow"]), "snow_kind": fr["snow"],
-                     "sun_azimuth_deg": round(s_az, 4), "sun_elevation_deg": round(s_el, 4)})
+        rows.append(
+            {
+                "file": name,
+                "time": fr["time"].isoformat(timespec="milliseconds"),
+                "days": days,
+                "jitter_deg": round(fr["jitter_deg"], 6),
+                "jitter_rx": rv[0],
+                "jitter_ry": rv[1],
+                "jitter_rz": rv[2],
+                "fog": fr["fog"],
+                "snow": bool(fr["snow"]),
+                "snow_kind": fr["snow"],
+                "sun_azimuth_deg": round(s_az, 4),
+                "sun_elevation_deg": round(s_el, 4),
+            }
+        )
         if variant is not None:
-            rows[-1].update(gain=fr["gain"], cloud=fr["cloud"],
-                            off_schedule=fr["off_schedule"])
+            rows[-1].update(gain=fr["gain"], cloud=fr["cloud"], off_schedule=fr["off_schedule"])
     _write_csv(out / "truth" / "frames.csv", rows)
     ref.save_json(out / "truth" / "camera.json", note="true reference camera (frame 0)")
 
@@ -377,15 +458,26 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
     if variant is not None:
         pixel_um = float(variant["camera"]["pixel_size_um"])
         f_mm = ref.focal_px * pixel_um / 1000.0
-    summary = {"seed": seed, "t_ref": t_ref.isoformat(timespec="milliseconds"),
-               "uav_time": uav_time.isoformat(), "n_frames": n_frames,
-               "width": width, "height": height, "params": params,
-               "camera_true": {"position": ref.C.tolist(), "azimuth_deg": ref.angles[0],
-                               "pitch_deg": ref.angles[1], "roll_deg": ref.angles[2],
-                               "focal_px": ref.focal_px,
-                               "focal_length_mm": f_mm, "pixel_size_um": pixel_um,
-                               "principal_point": ref.K[:2, 2].tolist(),
-                               "dist": ref.dist.tolist()}}
+    summary = {
+        "seed": seed,
+        "t_ref": t_ref.isoformat(timespec="milliseconds"),
+        "uav_time": uav_time.isoformat(),
+        "n_frames": n_frames,
+        "width": width,
+        "height": height,
+        "params": params,
+        "camera_true": {
+            "position": ref.C.tolist(),
+            "azimuth_deg": ref.angles[0],
+            "pitch_deg": ref.angles[1],
+            "roll_deg": ref.angles[2],
+            "focal_px": ref.focal_px,
+            "focal_length_mm": f_mm,
+            "pixel_size_um": pixel_um,
+            "principal_point": ref.K[:2, 2].tolist(),
+            "dist": ref.dist.tolist(),
+        },
+    }
     summary.update(so.velocity_summary(model, view0))
     so.write_truth_rasters(model, out / "truth", vis)
     so.write_zones(model, out / "zones.gpkg", vis)
@@ -395,15 +487,22 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
         report("point cloud", 0.8)
         if uav_points is not None:
             uav_spacing_m = so.spacing_for_points(vis, int(uav_points))
-        summary["uav"] = so.write_uav_laz(model, out / "uav_2022.laz", vis, uav_time, t_ref,
-                                          seed, uav_spacing_m)
+        summary["uav"] = so.write_uav_laz(
+            model, out / "uav_2022.laz", vis, uav_time, t_ref, seed, uav_spacing_m
+        )
     if variant is None:
-        so.write_project_toml(out / "project.toml", ref, seed, grid_points=grid_points,
-                              batch_frames=batch_frames)
+        so.write_project_toml(
+            out / "project.toml", ref, seed, grid_points=grid_points, batch_frames=batch_frames
+        )
         so.write_readme(out / "README.md", summary)
     else:
-        so.write_variant_project_toml(out / "project.toml", ref, pixel_um, variant["approx"],
-                                      variant.get("name", f"scene-{seed}"))
+        so.write_variant_project_toml(
+            out / "project.toml",
+            ref,
+            pixel_um,
+            variant["approx"],
+            variant.get("name", f"scene-{seed}"),
+        )
     atomic_write_text(out / "truth" / "scene.json", json.dumps(summary, indent=2, default=_jd))
     report("done", 1.0)
     return summary
@@ -411,8 +510,14 @@ def make_scene(out_dir, *, seed: int = 0, n_frames: int = 21, width: int = 1024,
 
 #: the paper-sized scene of the end-to-end benchmark (Hendrickx et al.: 2048x1536 webcam
 #: frames, batches of S = 19 frames, a 45 x 45 grid, a UAV cloud of about 10 million points)
-PAPER_SCENE = {"n_frames": 20, "width": 2048, "height": 1536, "uav_points": 10_000_000,
-               "grid_points": 2025, "batch_frames": 19}
+PAPER_SCENE = {
+    "n_frames": 20,
+    "width": 2048,
+    "height": 1536,
+    "uav_points": 10_000_000,
+    "grid_points": 2025,
+    "batch_frames": 19,
+}
 
 
 def paper_scene_kwargs(scale: float = 1.0, n_frames: int | None = None) -> dict:
@@ -428,14 +533,14 @@ def paper_scene_kwargs(scale: float = 1.0, n_frames: int | None = None) -> dict:
     return kw
 
 
-def make_paper_scene(out_dir, *, seed: int = 0, scale: float = 1.0, n_frames: int | None = None,
-                     progress=None) -> dict:
+def make_paper_scene(
+    out_dir, *, seed: int = 0, scale: float = 1.0, n_frames: int | None = None, progress=None
+) -> dict:
     """The paper-sized scene (:data:`PAPER_SCENE`) in ``out_dir``: 20 weekly 2048x1536
     frames, a UAV cloud of about 10 M points, ``grid_points = 2025``, ``batch_frames = 19``;
     the sample's other settings (SIFT registration, 3 iterations). Deterministic in ``seed``.
     ``scale``/``n_frames`` make a reduced version (tests)."""
-    return make_scene(out_dir, seed=seed, progress=progress,
-                      **paper_scene_kwargs(scale, n_frames))
+    return make_scene(out_dir, seed=seed, progress=progress, **paper_scene_kwargs(scale, n_frames))
 
 
 def _jd(o):
@@ -481,10 +586,18 @@ def load_truth(scene_dir) -> dict:
     frames = pd.read_csv(d / "truth" / "frames.csv")
     frames["time"] = pd.to_datetime(frames["time"].map(datetime.fromisoformat), utc=True)
     model = SceneModel(scene["params"])
-    cams = [frame_camera(cam, r[["jitter_rx", "jitter_ry", "jitter_rz"]].to_numpy(float))
-            for _, r in frames.iterrows()]
-    truth = {"scene": scene, "camera": cam, "frames": frames, "model": model, "cameras": cams,
-             "days": frames["days"].to_numpy(float)}
+    cams = [
+        frame_camera(cam, r[["jitter_rx", "jitter_ry", "jitter_rz"]].to_numpy(float))
+        for _, r in frames.iterrows()
+    ]
+    truth = {
+        "scene": scene,
+        "camera": cam,
+        "frames": frames,
+        "model": model,
+        "cameras": cams,
+        "days": frames["days"].to_numpy(float),
+    }
     _CACHE[key] = truth
     return truth
 
@@ -492,8 +605,9 @@ def load_truth(scene_dir) -> dict:
 def _tracer(truth) -> TerrainTracer:
     if "tracer" not in truth:
         params = truth["scene"]["params"]
-        truth["tracer"] = TerrainTracer(truth["model"], step=params.get("tracer_step_m", 1.0),
-                                        **params.get("tracer", {}))
+        truth["tracer"] = TerrainTracer(
+            truth["model"], step=params.get("tracer_step_m", 1.0), **params.get("tracer", {})
+        )
     return truth["tracer"]
 
 
@@ -541,8 +655,10 @@ def true_pixel_tracks(scene_dir, px, i0: int, frames) -> np.ndarray:
 def main(argv=None) -> int:
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m timelapse_velocity.sample.scene",
-                                 description="Write the synthetic sample scene with truth.")
+    ap = argparse.ArgumentParser(
+        prog="python -m timelapse_velocity.sample.scene",
+        description="Write the synthetic sample scene with truth.",
+    )
     ap.add_argument("out_dir")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames", type=int, default=21)

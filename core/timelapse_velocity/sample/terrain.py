@@ -9,6 +9,7 @@ Coordinates: *local* ``x = E - E0``, ``y = N - N0`` (m, EPSG:2056 shifted by the
 coordinates ``s`` (along the camera azimuth, upslope) and ``l`` (to the right).
 Velocities are m/day; times are days.
 """
+
 from __future__ import annotations
 
 import math
@@ -21,9 +22,11 @@ _M32 = np.uint64(0xFFFFFFFF)
 # ---- hashing / noise ------------------------------------------------------------------
 def _hash01(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
     """Integer lattice (ix, iy) -> uniform [0, 1) float64 (stateless hash)."""
-    h = (ix.astype(np.int64).astype(np.uint64) * np.uint64(374761393)
-         + iy.astype(np.int64).astype(np.uint64) * np.uint64(668265263)
-         + np.uint64((seed * 2246822519) & 0xFFFFFFFF)) & _M32
+    h = (
+        ix.astype(np.int64).astype(np.uint64) * np.uint64(374761393)
+        + iy.astype(np.int64).astype(np.uint64) * np.uint64(668265263)
+        + np.uint64((seed * 2246822519) & 0xFFFFFFFF)
+    ) & _M32
     h = ((h ^ (h >> np.uint64(13))) * np.uint64(1274126177)) & _M32
     h = ((h ^ (h >> np.uint64(16))) * np.uint64(2246822519)) & _M32
     h = h ^ (h >> np.uint64(15))
@@ -37,7 +40,7 @@ _TABLE = None
 def _table() -> np.ndarray:
     global _TABLE
     if _TABLE is None:
-        j, i = np.mgrid[0:1 << _TABLE_BITS, 0:1 << _TABLE_BITS]
+        j, i = np.mgrid[0 : 1 << _TABLE_BITS, 0 : 1 << _TABLE_BITS]
         _TABLE = _hash01(i.ravel(), j.ravel(), 12345)
     return _TABLE
 
@@ -121,25 +124,57 @@ def default_params(seed: int = 0) -> dict:
     base = [(185.0, -35.0), (250.0, 40.0), (300.0, -10.0), (215.0, 20.0)]
     amps = [0.34, 0.30, 0.25, 0.20]
     for (s, l), a in zip(base, amps):
-        spots.append([s + float(rng.uniform(-10, 10)), l + float(rng.uniform(-8, 8)),
-                      float(rng.uniform(9, 14)), a])
+        spots.append(
+            [
+                s + float(rng.uniform(-10, 10)),
+                l + float(rng.uniform(-8, 8)),
+                float(rng.uniform(9, 14)),
+                a,
+            ]
+        )
     return {
         "seed": int(seed),
         "origin_EN": [2628620.0, 1104520.0],
         "azimuth_deg": 32.0 + float(rng.uniform(-2, 2)),
         "ground_z": 2797.5,
         "z_offset": 0.0,  # set by SceneModel so that z(0, 0) == ground_z
-        "profile": {"g0": 0.0, "s0": 12.0, "w0": 4.0, "d0": -0.75,
-                    "s1": 70.0, "w1": 22.0, "d1": 1.45,
-                    "s2": 400.0, "w2": 16.0, "d2": -0.95, "bowl": 0.00032},
+        "profile": {
+            "g0": 0.0,
+            "s0": 12.0,
+            "w0": 4.0,
+            "d0": -0.75,
+            "s1": 70.0,
+            "w1": 22.0,
+            "d1": 1.45,
+            "s2": 400.0,
+            "w2": 16.0,
+            "d2": -0.95,
+            "bowl": 0.00032,
+        },
         "summit": [430.0, -190.0, 55.0, 80.0],  # s, l, height, sigma
         "gully": [185.0, 14.0, 9.0],  # l, width, depth
-        "lobe": {"front_s": 135.0, "front_curv": 0.0045, "top_s": 360.0, "half_width": 100.0,
-                 "thickness": 7.0, "front_w": 4.5},
+        "lobe": {
+            "front_s": 135.0,
+            "front_curv": 0.0045,
+            "top_s": 360.0,
+            "half_width": 100.0,
+            "thickness": 7.0,
+            "front_w": 4.5,
+        },
         "rough": {"wavelengths": [60.0, 21.0, 7.0], "amplitudes": [3.0, 0.9, 0.12]},
-        "body": {"toe": 6.0, "front_taper": 10.0, "top_taper": 22.0, "side_taper": 16.0,
-                 "v_base": 0.085, "v_core": 0.10, "core_s": 240.0, "core_l": 0.0,
-                 "core_sigma_s": 95.0, "core_sigma_l": 60.0, "spots": spots},
+        "body": {
+            "toe": 6.0,
+            "front_taper": 10.0,
+            "top_taper": 22.0,
+            "side_taper": 16.0,
+            "v_base": 0.085,
+            "v_core": 0.10,
+            "core_s": 240.0,
+            "core_l": 0.0,
+            "core_sigma_s": 95.0,
+            "core_sigma_l": 60.0,
+            "spots": spots,
+        },
         "vgrid_step": 0.5,
         "rk4_step_days": 1.75,
     }
@@ -174,12 +209,17 @@ class SceneModel:
     def _smooth_sl(self, s, l):
         p = self.params["profile"]
         s2 = p["s2"] + 25.0 * np.sin(l / 120.0) + 12.0 * np.sin(l / 47.0 + 1.0)
-        h = (p["g0"] * s + p["d0"] * p["w0"] * _softplus((s - p["s0"]) / p["w0"]) + p["d1"] * p["w1"] * _softplus((s - p["s1"]) / p["w1"])
-             + p["d2"] * p["w2"] * _softplus((s - s2) / p["w2"]) + p["bowl"] * l * l)
+        h = (
+            p["g0"] * s
+            + p["d0"] * p["w0"] * _softplus((s - p["s0"]) / p["w0"])
+            + p["d1"] * p["w1"] * _softplus((s - p["s1"]) / p["w1"])
+            + p["d2"] * p["w2"] * _softplus((s - s2) / p["w2"])
+            + p["bowl"] * l * l
+        )
         ss, sl, sh, sg = self.params["summit"]
         h = h + sh * np.exp(-((s - ss) ** 2 + (l - sl) ** 2) / (2 * sg * sg))
         gl, gw, gd = self.params["gully"]
-        h = h - gd * np.exp(-((l - gl) / gw) ** 2) * _sigmoid((s - 120.0) / 25.0)
+        h = h - gd * np.exp(-(((l - gl) / gw) ** 2)) * _sigmoid((s - 120.0) / 25.0)
         h = h + self._lobe_sl(s, l)
         if "ridge" in self.params:  # scene-family option: background ridge behind the cirque
             rs, rw, rh = self.params["ridge"]
@@ -204,8 +244,12 @@ class SceneModel:
         front = lb["front_s"] + lb["front_curv"] * l * l
         q = (l / lb["half_width"]) ** 2
         across = np.exp(-q * q * q)
-        return (lb["thickness"] * _sigmoid((s - front) / lb["front_w"])
-                * _sigmoid((lb["top_s"] - s) / 30.0) * across)
+        return (
+            lb["thickness"]
+            * _sigmoid((s - front) / lb["front_w"])
+            * _sigmoid((lb["top_s"] - s) / 30.0)
+            * across
+        )
 
     def _z_raw(self, x, y):
         s, l = self.to_sl(x, y)
@@ -214,8 +258,14 @@ class SceneModel:
         rough = fbm(x, y, seed + 11, r["wavelengths"], r["amplitudes"])
         # transverse ridges on the lobe (typical rock-glacier surface)
         lobe = self._lobe_sl(s, l) / self.params["lobe"]["thickness"]
-        ridges = 0.35 * lobe * np.sin(2 * np.pi * (s + 0.004 * l * l) / 17.0
-                                     + 1.5 * value_noise(x / 40.0, y / 40.0, seed + 5))
+        ridges = (
+            0.35
+            * lobe
+            * np.sin(
+                2 * np.pi * (s + 0.004 * l * l) / 17.0
+                + 1.5 * value_noise(x / 40.0, y / 40.0, seed + 5)
+            )
+        )
         return self._smooth_sl(s, l) + rough + ridges
 
     def z(self, x, y) -> np.ndarray:
@@ -248,13 +298,18 @@ class SceneModel:
     def _taper_sl(self, s, l):
         lb, b = self.params["lobe"], self.params["body"]
         front = lb["front_s"] + lb["front_curv"] * l * l - b["toe"]
-        return (_ramp(s - front, b["front_taper"]) * _ramp(lb["top_s"] + 10.0 - s, b["top_taper"])
-                * _ramp(lb["half_width"] - np.abs(l), b["side_taper"]))
+        return (
+            _ramp(s - front, b["front_taper"])
+            * _ramp(lb["top_s"] + 10.0 - s, b["top_taper"])
+            * _ramp(lb["half_width"] - np.abs(l), b["side_taper"])
+        )
 
     def _speed_sl(self, s, l):
         b = self.params["body"]
-        v = b["v_base"] + b["v_core"] * np.exp(-((s - b["core_s"]) / b["core_sigma_s"]) ** 2
-                                               - ((l - b["core_l"]) / b["core_sigma_l"]) ** 2)
+        v = b["v_base"] + b["v_core"] * np.exp(
+            -(((s - b["core_s"]) / b["core_sigma_s"]) ** 2)
+            - ((l - b["core_l"]) / b["core_sigma_l"]) ** 2
+        )
         for ss, sl, sg, a in b["spots"]:
             v = v + a * np.exp(-((s - ss) ** 2 + (l - sl) ** 2) / (2 * sg * sg))
         return v * self._taper_sl(s, l)
@@ -306,8 +361,9 @@ class SceneModel:
 
         x = np.asarray(x, float)
         st = self.vg_step
-        c = np.stack([((np.asarray(y, float) - self.vg_y0) / st).ravel(),
-                      ((x - self.vg_x0) / st).ravel()])
+        c = np.stack(
+            [((np.asarray(y, float) - self.vg_y0) / st).ravel(), ((x - self.vg_x0) / st).ravel()]
+        )
         vx = map_coordinates(self._vgx, c, order=1, mode="constant", cval=0.0, prefilter=False)
         vy = map_coordinates(self._vgy, c, order=1, mode="constant", cval=0.0, prefilter=False)
         return vx.reshape(x.shape), vy.reshape(x.shape)
@@ -360,10 +416,10 @@ class SceneModel:
             w = self.wall_weight(x, y)
             if np.any(w):
                 z = self.z(x, y)
-                rock = 0.16 * np.exp(0.5 * fbm(x, z * 3.0, seed + 27, [9.0, 2.5, 0.8],
-                                               [0.6, 0.35, 0.2], fp)
-                                     + 0.25 * np.sin(z / 1.7 + 2.0 * value_noise(x / 25, y / 25,
-                                                                                 seed + 29)))
+                rock = 0.16 * np.exp(
+                    0.5 * fbm(x, z * 3.0, seed + 27, [9.0, 2.5, 0.8], [0.6, 0.35, 0.2], fp)
+                    + 0.25 * np.sin(z / 1.7 + 2.0 * value_noise(x / 25, y / 25, seed + 29))
+                )
                 lum = lum * (1 - w) + rock * w
         lum = lum * np.exp(tone)
         tint = fbm(x, y, seed + 61, [120.0, 35.0, 9.0], [0.6, 0.4, 0.3])
@@ -381,8 +437,9 @@ def _cellrand(ix, iy, seed: int) -> np.ndarray:
     return tab[(((iy + sy) & m) << _TABLE_BITS) | ((ix + sx) & m)]
 
 
-def _stones(base, x, y, cell: float, rmin: float, rmax: float, presence: float, mean: float,
-            seed: int, fp) -> np.ndarray:
+def _stones(
+    base, x, y, cell: float, rmin: float, rmax: float, presence: float, mean: float, seed: int, fp
+) -> np.ndarray:
     """Composite one layer of stones over ``base`` luminance: at most one disc per lattice
     cell (radius rmin..rmax * cell, present with probability ``presence``), brightness
     around ``mean`` with a fixed top-left light / bottom-right shade across the disc; the

@@ -3,6 +3,7 @@
 ``make_tracker("klt")`` (default) or ``make_tracker("pips2", ...)`` (PIPs++ in ``pips2/``,
 imported lazily because it needs torch).
 """
+
 from .base import (
     FLAG_FB_FAIL,
     FLAG_INTERPOLATED,
@@ -16,13 +17,31 @@ from .base import (
     register_tracker,
 )
 from .queries import (
-    batch_ranges, default_mask, grid_queries, patch_flags, patch_median, patch_queries,
+    batch_ranges,
+    default_mask,
+    grid_queries,
+    patch_flags,
+    patch_median,
+    patch_queries,
     zone_queries,
 )
 
 __all__ = [
-    "FLAG_FB_FAIL", "FLAG_INTERPOLATED", "FLAG_LOST", "FLAG_NAMES", "FLAG_UNSTABLE_FRAME",
-    "Tracker", "TrackResult", "available_trackers", "make_tracker", "register_tracker",
-    "batch_ranges", "default_mask", "grid_queries", "patch_flags", "patch_median", "patch_queries",
+    "FLAG_FB_FAIL",
+    "FLAG_INTERPOLATED",
+    "FLAG_LOST",
+    "FLAG_NAMES",
+    "FLAG_UNSTABLE_FRAME",
+    "Tracker",
+    "TrackResult",
+    "available_trackers",
+    "make_tracker",
+    "register_tracker",
+    "batch_ranges",
+    "default_mask",
+    "grid_queries",
+    "patch_flags",
+    "patch_median",
+    "patch_queries",
     "zone_queries",
 ]

@@ -2,6 +2,7 @@
 
 Images (H, W) uint8, gain/offset fields float32.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -28,7 +29,7 @@ def _block_means4(gray, out):
     return out
 
 
-@compiled()           # no fast-math: the same float32 arithmetic as NumPy's
+@compiled()  # no fast-math: the same float32 arithmetic as NumPy's
 def _gain_offset(mean, sq):
     """Gain 40 / (std + 2) and offset 128 - mean gain (h, w) float32 from the box mean and
     box mean of squares (h, w) float32."""
@@ -43,7 +44,6 @@ def _gain_offset(mean, sq):
             gain[r, c] = g
             offset[r, c] = np.float32(128.0) - m * g
     return gain, offset
-
 
 
 @compiled(fast=True)
@@ -67,9 +67,11 @@ def _apply_rows(gray, rows_g, rows_b, out):
         src = gray[r]
         dst = out[r]
         for c in range(W):
-            val = (g0[c] + fy * (g1[c] - g0[c])) * np.float32(src[c]) \
-                + (b0[c] + fy * (b1[c] - b0[c])) + np.float32(0.5)
+            val = (
+                (g0[c] + fy * (g1[c] - g0[c])) * np.float32(src[c])
+                + (b0[c] + fy * (b1[c] - b0[c]))
+                + np.float32(0.5)
+            )
             val = min(max(val, np.float32(0.0)), np.float32(255.0))
             dst[c] = np.int32(val)
     return out
-

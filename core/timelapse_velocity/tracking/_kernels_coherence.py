@@ -2,6 +2,7 @@
 
 Steps (x, y) px float64, neighbour indices int64 (N: none).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -49,4 +50,3 @@ def median_step(nbr, idx, ref, step, k):
             out[i, 0] = _median(vx, c)
             out[i, 1] = _median(vy, c)
     return out
-

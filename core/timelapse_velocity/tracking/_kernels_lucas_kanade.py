@@ -3,6 +3,7 @@
 Images (H, W) uint8, windows float32 rows padded to :func:`stride_of`, pixels (x, y)
 float64 of the level sampled.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -36,12 +37,16 @@ def _window(img, x, y, half, out, stride):
     size = 2 * half + 1
     if x0 >= 0 and y0 >= 0 and x0 + stride < w and y0 + size < h:
         for r in range(size):
-            ra = img[y0 + r, x0:x0 + stride + 1]
-            rb = img[y0 + r + 1, x0:x0 + stride + 1]
-            o = out[r * stride:(r + 1) * stride]
+            ra = img[y0 + r, x0 : x0 + stride + 1]
+            rb = img[y0 + r + 1, x0 : x0 + stride + 1]
+            o = out[r * stride : (r + 1) * stride]
             for c in range(stride):
-                o[c] = (w00 * np.float32(ra[c]) + w01 * np.float32(ra[c + 1])
-                        + w10 * np.float32(rb[c]) + w11 * np.float32(rb[c + 1]))
+                o[c] = (
+                    w00 * np.float32(ra[c])
+                    + w01 * np.float32(ra[c + 1])
+                    + w10 * np.float32(rb[c])
+                    + w11 * np.float32(rb[c + 1])
+                )
     else:
         k = 0
         for r in range(size):
@@ -50,8 +55,12 @@ def _window(img, x, y, half, out, stride):
             for c in range(stride):
                 xa = min(max(x0 + c, 0), w - 1)
                 xb = min(max(x0 + c + 1, 0), w - 1)
-                out[k] = (w00 * np.float32(img[ya, xa]) + w01 * np.float32(img[ya, xb])
-                          + w10 * np.float32(img[yb, xa]) + w11 * np.float32(img[yb, xb]))
+                out[k] = (
+                    w00 * np.float32(img[ya, xa])
+                    + w01 * np.float32(img[ya, xb])
+                    + w10 * np.float32(img[yb, xa])
+                    + w11 * np.float32(img[yb, xb])
+                )
                 k += 1
 
 
@@ -68,13 +77,13 @@ def sample_templates(img, pts, half, min_eig):
     size = 2 * half + 1
     m = size * size
     stride = stride_of(size)
-    big = size + 2                           # rows of the sampled window
-    wide = stride + 2                        # ... and columns (whole vectors below)
+    big = size + 2  # rows of the sampled window
+    wide = stride + 2  # ... and columns (whole vectors below)
     buf = np.empty((big, wide), np.float32)
     flat = buf.reshape(big * wide)
     hd = np.empty((big, stride), np.float32)  # horizontal difference [-1 0 1]
     hs = np.empty((big, stride), np.float32)  # horizontal smoothing [3 10 3] / 32
-    inside = np.zeros(stride, np.float32)     # 1 on the window's columns, 0 on the padding
+    inside = np.zeros(stride, np.float32)  # 1 on the window's columns, 0 on the padding
     inside[:size] = 1.0
     T = np.empty((n, size * stride), np.float32)
     DX = np.empty((n, size * stride), np.float32)
@@ -182,4 +191,3 @@ def iterate(T, DX, DY, A, ok, idx, img, pts, half, iterations, eps, final, patch
                 _window(img, x, y, half, patch[j], size)
         status[j] = good
     return status
-

@@ -2,14 +2,14 @@
 
 Windows and templates as float32 rows of k px; a unit row: minus its mean, over its norm.
 """
+
 from __future__ import annotations
 
 import numpy as np
 
 from ..jit import compiled
 
-FLAT = 1e-6     # a window whose sum of squared deviations is below this is flat (NCC 0)
-
+FLAT = 1e-6  # a window whose sum of squared deviations is below this is flat (NCC 0)
 
 
 @compiled(fast=True)
@@ -73,4 +73,3 @@ def copy_rows(dst, dst_rows, src, src_rows):
         b = src[src_rows[i]]
         for k in range(a.shape[0]):
             a[k] = b[k]
-

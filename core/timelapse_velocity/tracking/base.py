@@ -2,11 +2,13 @@
 
 Pixels are ``(x, y)`` = (column, row) with the origin at the centre of the top-left pixel.
 """
+
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Protocol, Sequence, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -54,12 +56,16 @@ class TrackResult:
         self.quality = np.asarray(self.quality, dtype=np.float32)
         self.flags = np.asarray(self.flags, dtype=np.uint8)
         if self.xy.ndim != 3 or self.xy.shape[2] != 2:
-            raise InputError(f"TrackResult.xy: expected shape (S, N, 2), got {self.xy.shape}", key="xy")
+            raise InputError(
+                f"TrackResult.xy: expected shape (S, N, 2), got {self.xy.shape}", key="xy"
+            )
         s, n = self.xy.shape[:2]
         for name in ("quality", "flags"):
             arr = getattr(self, name)
             if arr.shape != (s, n):
-                raise InputError(f"TrackResult.{name}: expected shape {(s, n)}, got {arr.shape}", key=name)
+                raise InputError(
+                    f"TrackResult.{name}: expected shape {(s, n)}, got {arr.shape}", key=name
+                )
 
     @property
     def n_frames(self) -> int:

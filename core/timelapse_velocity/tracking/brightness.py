@@ -6,6 +6,7 @@ then ``size`` px boxes) and applied at full resolution in one pass; every step c
 one pass over the image (a 2048x1536 frame in 3-5 ms on one core of the benchmark machine,
 OpenCV's resize and a NumPy formula took 7-10 ms).
 """
+
 from __future__ import annotations
 
 import cv2
@@ -28,8 +29,10 @@ def normalize_frame(gray: np.ndarray, mode: str = "local", size: int = 15) -> np
     if mode == "clahe":
         return cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(gray)
     if mode != "local":
-        raise InputError(f"unknown normalize mode {mode!r}; expected 'local', 'clahe' or 'none'",
-                         key="tracking.normalize")
+        raise InputError(
+            f"unknown normalize mode {mode!r}; expected 'local', 'clahe' or 'none'",
+            key="tracking.normalize",
+        )
     gray = np.ascontiguousarray(gray)
     small = quarter(gray).astype(np.float32)
     k = max(3, size // 4)
@@ -50,21 +53,21 @@ def quarter(gray: np.ndarray) -> np.ndarray:
     return _block_means4(gray, np.empty((h // 4, w // 4), np.uint8))
 
 
-def apply_gain_offset(gray: np.ndarray, gain: np.ndarray, offset: np.ndarray,
-                      out: np.ndarray | None = None) -> np.ndarray:
+def apply_gain_offset(
+    gray: np.ndarray, gain: np.ndarray, offset: np.ndarray, out: np.ndarray | None = None
+) -> np.ndarray:
     """saturate(round(gray * G + B)) (H, W) uint8, G and B the (h, w) float32 fields gain /
     offset upsampled bilinearly to (H, W) (pixel centres aligned, edges clamped: as
     cv2.resize INTER_LINEAR): each row of the fields stretched to full width by OpenCV, the
     interpolation between rows and the product in one compiled pass."""
     H, W = gray.shape
     h = gain.shape[0]
-    rows_g = cv2.resize(np.ascontiguousarray(gain, np.float32), (W, h),
-                        interpolation=cv2.INTER_LINEAR)
-    rows_b = cv2.resize(np.ascontiguousarray(offset, np.float32), (W, h),
-                        interpolation=cv2.INTER_LINEAR)
+    rows_g = cv2.resize(
+        np.ascontiguousarray(gain, np.float32), (W, h), interpolation=cv2.INTER_LINEAR
+    )
+    rows_b = cv2.resize(
+        np.ascontiguousarray(offset, np.float32), (W, h), interpolation=cv2.INTER_LINEAR
+    )
     if out is None:
         out = np.empty((H, W), np.uint8)
-    return _apply_rows(np.ascontiguousarray(gray), rows_g.reshape(h, W),
-                       rows_b.reshape(h, W), out)
-
-
+    return _apply_rows(np.ascontiguousarray(gray), rows_g.reshape(h, W), rows_b.reshape(h, W), out)

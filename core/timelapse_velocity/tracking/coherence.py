@@ -4,6 +4,7 @@ A doubtful LK result (fair NCC: snow dusting, shadows) is accepted when its step
 the median step of its nearest accepted neighbours - ground moves coherently, a wrong match
 does not. Neighbourhoods are fixed per batch (nearest queries in frame 0); steps are (x, y) px.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -30,13 +31,21 @@ def neighbours(q: np.ndarray, k: int, radius_px: float) -> np.ndarray:
     return np.take_along_axis(np.where(own, n, nb), order, axis=1)[:, :k]
 
 
-def coherent(nbr: np.ndarray, doubt: np.ndarray, ref: np.ndarray, step: np.ndarray, *, k: int,
-             tolerance_px: float) -> np.ndarray:
+def coherent(
+    nbr: np.ndarray,
+    doubt: np.ndarray,
+    ref: np.ndarray,
+    step: np.ndarray,
+    *,
+    k: int,
+    tolerance_px: float,
+) -> np.ndarray:
     """(m,) bool: points doubt (m,) whose step (step (N, 2) px) is within tolerance_px + 1/4
     of the neighbours' median step (strain: a relative part) of :func:`median_step`."""
     doubt = np.ascontiguousarray(doubt, np.int64)
-    med = median_step(nbr, doubt, np.ascontiguousarray(ref, np.bool_),
-                      np.ascontiguousarray(step, np.float64), k)
+    med = median_step(
+        nbr, doubt, np.ascontiguousarray(ref, np.bool_), np.ascontiguousarray(step, np.float64), k
+    )
     dev = np.linalg.norm(step[doubt] - med, axis=1)
     limit = tolerance_px + 0.25 * np.linalg.norm(med, axis=1)
     return np.isfinite(dev) & (dev <= limit)

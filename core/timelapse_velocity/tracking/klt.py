@@ -41,9 +41,9 @@ Pixels are (x, y) = (column, row), origin at the centre of the top-left pixel.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -61,8 +61,14 @@ __all__ = ["DEFAULT_OPTIONS", "KLTOptions", "KLTTracker"]
 #: the steps of a frame whose wall time is in ``TrackResult.seconds``
 STEPS = ("normalize", "anchored", "chained", "recovered", "redetected", "commit")
 #: the per-frame counters of ``TrackResult.stats`` reset in every frame
-COUNTERS = ("n_anchored", "n_coherent", "n_chained", "n_recovered", "n_gap_recovered",
-            "n_redetected")
+COUNTERS = (
+    "n_anchored",
+    "n_coherent",
+    "n_chained",
+    "n_recovered",
+    "n_gap_recovered",
+    "n_redetected",
+)
 
 
 def _subpixel_peak(res: np.ndarray) -> tuple[float, float, float]:
@@ -84,8 +90,13 @@ def _subpixel_peak(res: np.ndarray) -> tuple[float, float, float]:
 
 def _inside(p: np.ndarray, w: int, h: int) -> np.ndarray:
     """(m,) bool: positions p (m, 2) px finite and inside a w x h image."""
-    return np.isfinite(p).all(axis=1) & (p[:, 0] >= 0) & (p[:, 0] <= w - 1) \
-        & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
+    return (
+        np.isfinite(p).all(axis=1)
+        & (p[:, 0] >= 0)
+        & (p[:, 0] <= w - 1)
+        & (p[:, 1] >= 0)
+        & (p[:, 1] <= h - 1)
+    )
 
 
 def _part(ncc: tuple, keep) -> tuple:
@@ -111,8 +122,9 @@ class KLTTracker:
         if options is None:
             options = KLTOptions.from_options(overrides)
         elif not isinstance(options, KLTOptions):
-            raise InputError(f"KLTTracker: expected KLTOptions, got {type(options).__name__}",
-                             key="tracking")
+            raise InputError(
+                f"KLTTracker: expected KLTOptions, got {type(options).__name__}", key="tracking"
+            )
         elif overrides:
             options = options.replace(**overrides)
         self.options: KLTOptions = options
@@ -128,8 +140,17 @@ class KLTTracker:
             self._executor = ThreadPoolExecutor(max_workers=max(1, int(self.options.threads)))
         return self._executor
 
-    def _lk(self, pyr0, pyr1, p0, p1_guess, max_level=None, iterations=None, templates=None,
-            patches=True):
+    def _lk(
+        self,
+        pyr0,
+        pyr1,
+        p0,
+        p1_guess,
+        max_level=None,
+        iterations=None,
+        templates=None,
+        patches=True,
+    ):
         """LK p0 -> p1 (n, 2) px from the guess (pyr0/pyr1: :class:`~.lucas_kanade.Pyramid`
         of the normalised frames) -> (p1, status (n,), patches (n, 2T+1, 2T+1) float32 of
         pyr1 at p1, or None when the window is not the template size or ``patches`` is
@@ -147,20 +168,45 @@ class KLTTracker:
         shaped = half == o.template_half
 
         if o.lk_backend == "opencv":
+
             def run(sl):
-                return lucas_kanade.track_opencv(pyr0, pyr1, a[sl], b[sl], win=o.win,
-                                                 max_level=level, iterations=iters,
-                                                 eps=o.lk_eps_px)
+                return lucas_kanade.track_opencv(
+                    pyr0,
+                    pyr1,
+                    a[sl],
+                    b[sl],
+                    win=o.win,
+                    max_level=level,
+                    iterations=iters,
+                    eps=o.lk_eps_px,
+                )
         elif templates is not None:
             tm, rows = templates
 
             def run(sl):
-                return tm.track(rows[sl], pyr1, b[sl], iterations=iters, eps=o.lk_eps_px,
-                                max_level=level, patches=patches)
+                return tm.track(
+                    rows[sl],
+                    pyr1,
+                    b[sl],
+                    iterations=iters,
+                    eps=o.lk_eps_px,
+                    max_level=level,
+                    patches=patches,
+                )
         else:
+
             def run(sl):
-                return lucas_kanade.track(pyr0, pyr1, a[sl], b[sl], half=half, max_level=level,
-                                          iterations=iters, eps=o.lk_eps_px, patches=patches)
+                return lucas_kanade.track(
+                    pyr0,
+                    pyr1,
+                    a[sl],
+                    b[sl],
+                    half=half,
+                    max_level=level,
+                    iterations=iters,
+                    eps=o.lk_eps_px,
+                    patches=patches,
+                )
 
         k = max(1, int(o.threads))
         n = len(a)
@@ -180,9 +226,14 @@ class KLTTracker:
         size = 2 * half + 1
         return p1, st, patch.reshape(n, size, size)
 
-    def track(self, frames: Sequence[np.ndarray], queries: np.ndarray, *,
-              progress: Callable[[int, int], None] | None = None,
-              motion: np.ndarray | None = None) -> TrackResult:
+    def track(
+        self,
+        frames: Sequence[np.ndarray],
+        queries: np.ndarray,
+        *,
+        progress: Callable[[int, int], None] | None = None,
+        motion: np.ndarray | None = None,
+    ) -> TrackResult:
         """Track queries (N, 2) px of frame 0 through frames (a sequence of S (H, W) uint8
         images, read in order as needed) -> TrackResult.
 
@@ -198,7 +249,7 @@ class KLTTracker:
         try:
             return batch.run(progress)
         finally:
-            batch.close()             # no thread left, also on errors
+            batch.close()  # no thread left, also on errors
 
 
 @dataclass
@@ -206,33 +257,40 @@ class _Frame:
     """What the cascade knows about frame t while it runs (n points of the batch)."""
 
     t: int
-    prev: int                         # the last usable frame before t (t-1 unless unusable)
-    prev2: int                        # the usable frame before that (-1: none)
-    img: np.ndarray                   # normalised frame t, (H, W) uint8
-    idx_alive: np.ndarray             # (m,) points still searched for at the start of frame t
-    new_p: np.ndarray                 # (n, 2) px accepted positions (NaN elsewhere)
-    accepted: np.ndarray              # (n,) bool
-    have_patch: np.ndarray            # (n,) bool: unit_t row and NCCs of the accepted position
-    ncc0: np.ndarray                  # (n,) NCC with the frame-0 template
-    ncc_last: np.ndarray              # (n,) ... with the last-good template
-    fb_fail: np.ndarray               # (n,) bool: failed the chained pass's checks
-    unit_t: np.ndarray                # (n, size^2) float32 unit rows of frame t's patches
-    count: dict = field(default_factory=dict)   # this frame's row of TrackResult.stats
+    prev: int  # the last usable frame before t (t-1 unless unusable)
+    prev2: int  # the usable frame before that (-1: none)
+    img: np.ndarray  # normalised frame t, (H, W) uint8
+    idx_alive: np.ndarray  # (m,) points still searched for at the start of frame t
+    new_p: np.ndarray  # (n, 2) px accepted positions (NaN elsewhere)
+    accepted: np.ndarray  # (n,) bool
+    have_patch: np.ndarray  # (n,) bool: unit_t row and NCCs of the accepted position
+    ncc0: np.ndarray  # (n,) NCC with the frame-0 template
+    ncc_last: np.ndarray  # (n,) ... with the last-good template
+    fb_fail: np.ndarray  # (n,) bool: failed the chained pass's checks
+    unit_t: np.ndarray  # (n, size^2) float32 unit rows of frame t's patches
+    count: dict = field(default_factory=dict)  # this frame's row of TrackResult.stats
 
     @classmethod
-    def start(cls, t: int, usable: list, img: np.ndarray, alive: np.ndarray,
-              size: int) -> "_Frame":
+    def start(cls, t: int, usable: list, img: np.ndarray, alive: np.ndarray, size: int) -> _Frame:
         """Frame t's empty state; usable: the usable frames before t, in order."""
         n = len(alive)
         count = dict.fromkeys(COUNTERS, 0)
         count["reacquired"] = count["searches_skipped"] = False
-        return cls(t=t, prev=usable[-1], prev2=usable[-2] if len(usable) > 1 else -1,
-                   img=img, idx_alive=np.flatnonzero(alive),
-                   new_p=np.full((n, 2), np.nan), accepted=np.zeros(n, bool),
-                   have_patch=np.zeros(n, bool), ncc0=np.zeros(n), ncc_last=np.zeros(n),
-                   fb_fail=np.zeros(n, bool),
-                   unit_t=np.empty((n, size * size), np.float32),  # rows valid where have_patch
-                   count=count)
+        return cls(
+            t=t,
+            prev=usable[-1],
+            prev2=usable[-2] if len(usable) > 1 else -1,
+            img=img,
+            idx_alive=np.flatnonzero(alive),
+            new_p=np.full((n, 2), np.nan),
+            accepted=np.zeros(n, bool),
+            have_patch=np.zeros(n, bool),
+            ncc0=np.zeros(n),
+            ncc_last=np.zeros(n),
+            fb_fail=np.zeros(n, bool),
+            unit_t=np.empty((n, size * size), np.float32),  # rows valid where have_patch
+            count=count,
+        )
 
 
 class _Batch:
@@ -273,14 +331,13 @@ class _Batch:
             return
         half = self.half = o.template_half
         size = self.size = 2 * half + 1
-        self.pyramids = ReadAhead(self.prepare, s, ahead=1, background=o.prefetch,
-                                  name="prepare")
+        self.pyramids = ReadAhead(self.prepare, s, ahead=1, background=o.prefetch, name="prepare")
         self.alive = inside.copy()
         self.last_t = np.zeros(n, int)
         self.last_p = q.copy()
         self.vel = np.zeros((n, 2))
         self.shift = np.zeros((s, 2))
-        self.usable = [0]             # frames not flagged unusable so far
+        self.usable = [0]  # frames not flagged unusable so far
         # frame 0's LK windows at the queries, sampled once per pyramid level (anchored
         # passes, recoveries from frame 0)
         self.frame0 = None
@@ -294,16 +351,18 @@ class _Batch:
         # unit rows of the frame-0 and last-good templates (NCC = dot product)
         self.z0 = similarity.unit_rows(tmpl0.reshape(n, -1))
         self.zl = self.z0.copy()
-        self.texture = tmpl0.reshape(n, -1).std(axis=1)   # contrast of each point's template
+        self.texture = tmpl0.reshape(n, -1).std(axis=1)  # contrast of each point's template
         self.misses = np.zeros(n, int)
         self.nbr = coherence.neighbours(q, 2 * o.coherence_neighbours, o.coherence_radius_px)
         self.anchor_level = min(o.anchor_levels, o.levels)
-        self.small0 = None                                # frame 0 at 1/4 resolution
+        self.small0 = None  # frame 0 at 1/4 resolution
         self.base = np.repeat(q[None], s, axis=0)
         if motion is not None:
             motion = np.asarray(motion, np.float64)
             if motion.shape != (s, 3, 3):
-                raise InputError(f"motion: expected shape {(s, 3, 3)}, got {motion.shape}", key="motion")
+                raise InputError(
+                    f"motion: expected shape {(s, 3, 3)}, got {motion.shape}", key="motion"
+                )
             base = np.stack([apply_homography(motion[t], q) for t in range(s)])
             self.base = np.where(np.isfinite(base), base, q[None])
         self.clock = time.perf_counter()
@@ -313,16 +372,20 @@ class _Batch:
         """Frame i, checked: (H, W) uint8 of frame 0's size."""
         f = self.first if i == 0 else np.asarray(self.frames[i])
         if f.ndim != 2 or f.dtype != np.uint8:
-            raise InputError(f"frame {i}: expected (H, W) uint8 grey, got {f.shape} {f.dtype}",
-                             key="frames")
+            raise InputError(
+                f"frame {i}: expected (H, W) uint8 grey, got {f.shape} {f.dtype}", key="frames"
+            )
         if f.shape != (self.h, self.w):
-            raise InputError(f"frame {i}: size {f.shape} differs from frame 0 {(self.h, self.w)}",
-                             key="frames")
+            raise InputError(
+                f"frame {i}: size {f.shape} differs from frame 0 {(self.h, self.w)}", key="frames"
+            )
         return f
 
     def prepare(self, t: int) -> lucas_kanade.Pyramid:
         """Pyramid (all ``levels``) of normalised frame t."""
-        pyr = lucas_kanade.Pyramid(normalize_frame(self.frame(t), self.o.normalize, self.o.norm_size))
+        pyr = lucas_kanade.Pyramid(
+            normalize_frame(self.frame(t), self.o.normalize, self.o.norm_size)
+        )
         pyr.image(self.o.levels)
         return pyr
 
@@ -362,8 +425,14 @@ class _Batch:
         size = self.size
         windows = np.ascontiguousarray(patch, np.float32).reshape(len(patch), size * size)
         pick = np.arange(len(sel)) if pick is None else pick
-        c0, cl = similarity.ncc_two(windows, np.ascontiguousarray(pick, np.int64), self.z0, self.zl,
-                                    np.ascontiguousarray(sel, np.int64), f.unit_t)
+        c0, cl = similarity.ncc_two(
+            windows,
+            np.ascontiguousarray(pick, np.int64),
+            self.z0,
+            self.zl,
+            np.ascontiguousarray(sel, np.int64),
+            f.unit_t,
+        )
         return np.maximum(c0, cl), (c0, cl)
 
     @staticmethod
@@ -377,11 +446,18 @@ class _Batch:
     def coherent(self, doubt, ref, step):
         """Points ``doubt`` whose step (px) agrees with their accepted (``ref``) neighbours'
         (:func:`~.coherence.coherent`, ``coherence_px``, ``coherence_neighbours``)."""
-        return coherence.coherent(self.nbr, doubt, ref, step, k=self.o.coherence_neighbours,
-                                  tolerance_px=self.o.coherence_px)
+        return coherence.coherent(
+            self.nbr,
+            doubt,
+            ref,
+            step,
+            k=self.o.coherence_neighbours,
+            tolerance_px=self.o.coherence_px,
+        )
 
-    def lk_checked(self, f: _Frame, sel, pyr_from, p_from, pred, far, level, min_ncc,
-                   templates=None):
+    def lk_checked(
+        self, f: _Frame, sel, pyr_from, p_from, pred, far, level, min_ncc, templates=None
+    ):
         """LK of points sel (m,) from (pyr_from, p_from (m, 2) px) to frame t, starting
         at pred (m, 2), on ``level`` pyramid levels; kept when the point stayed inside,
         within far (m,) px of pred, its best NCC is >= min_ncc (the least its caller
@@ -390,8 +466,9 @@ class _Batch:
         sel kept, positions (k, 2), best NCC (k,), best_ncc's (c0, cl), failed (m,) bool:
         lost, left, jumped or failed the backward LK)."""
         p1, st, patch = self.lk(pyr_from, self.pyr(f.t), p_from, pred, level, templates=templates)
-        r = np.flatnonzero(st & _inside(p1, self.w, self.h)
-                           & (np.linalg.norm(p1 - pred, axis=1) <= far))
+        r = np.flatnonzero(
+            st & _inside(p1, self.w, self.h) & (np.linalg.norm(p1 - pred, axis=1) <= far)
+        )
         failed = np.ones(len(sel), bool)
         failed[r] = False
         if patch is None:
@@ -401,10 +478,11 @@ class _Batch:
         similar = c >= min_ncc
         r, c, nc = r[similar], c[similar], _part(nc, similar)
         if len(r):
-            pb, st2, _ = self.lk(self.pyr(f.t), pyr_from, p1[r], p_from[r], self.o.levels,
-                                 patches=False)
+            pb, st2, _ = self.lk(
+                self.pyr(f.t), pyr_from, p1[r], p_from[r], self.o.levels, patches=False
+            )
             fb = np.linalg.norm(pb - p_from[r], axis=1)
-            back = st2 & (fb <= self.o.fb_max_px)             # NaN error: not kept
+            back = st2 & (fb <= self.o.fb_max_px)  # NaN error: not kept
             failed[r[~back]] = True
             r, c, nc = r[back], c[back], _part(nc, back)
         return r, p1[r], c, nc, failed
@@ -419,8 +497,9 @@ class _Batch:
             # points given up (missing for more than max_gap frames) have no position from
             # then on: lost, like those still searched for
             self.flags[~np.isfinite(self.xy).all(axis=2)] |= FLAG_LOST
-        return TrackResult(self.xy, self.quality, self.flags, stats=self.stats,
-                           seconds=self.seconds)
+        return TrackResult(
+            self.xy, self.quality, self.flags, stats=self.stats, seconds=self.seconds
+        )
 
     def track_frame(self, t: int) -> None:
         """The cascade for frame t (``klt.py``'s docstring), committed to the batch state."""
@@ -428,7 +507,7 @@ class _Batch:
         self.clock = time.perf_counter()
         f = _Frame.start(t, self.usable, self.norm(t), alive, self.size)
         self.lap("normalize")
-        self.shift[t] = self.shift[t - 1]     # the camera stays where it was, until measured
+        self.shift[t] = self.shift[t - 1]  # the camera stays where it was, until measured
         self.anchored_pass(f)
         self.lap("anchored")
         self.chained_pass(f)
@@ -436,8 +515,9 @@ class _Batch:
         # a frame that stays below min_frame_fraction even if every point still searched
         # for were found is unusable (5): the searches below would be discarded
         pending = alive & ~f.accepted & (self.last_t < t - 1)
-        hopeless = (len(f.idx_alive) >= 10 and f.accepted[f.idx_alive].sum() + pending.sum()
-                    < self.o.min_frame_fraction * len(f.idx_alive))
+        hopeless = len(f.idx_alive) >= 10 and f.accepted[
+            f.idx_alive
+        ].sum() + pending.sum() < self.o.min_frame_fraction * len(f.idx_alive)
         f.count["searches_skipped"] = bool(hopeless)
         if not hopeless:
             self.recoveries(f)
@@ -449,7 +529,8 @@ class _Batch:
         self.lap("commit")
 
     def anchored_pass(self, f: _Frame) -> None:
-        """1) points seen in frame t-1 or t-2 (f.prev, f.prev2): LK straight from frame 0, starting at the
+        """1) points seen in frame t-1 or t-2 (f.prev, f.prev2): LK straight from frame 0, starting
+        at the
         prediction (no drift accumulates over the batch). Accepted at once with a high NCC
         (frame-0 or last-good template) and a short jump; with a fair NCC when seen in t-1
         and the step agrees with the accepted neighbours'. Too few accepted: a camera jump
@@ -465,13 +546,20 @@ class _Batch:
             """LK from frame 0 at the predictions -> (pred, ok, LK result, NCC) of the
             points ``first``, NCC and positions of the ``ok`` ones only."""
             pred = self.predict(first, t)
-            pa, st, patch = self.lk(self.pyr(0), self.pyr(t), self.q[first], pred,
-                                    self.anchor_level, o.anchor_iterations,
-                                    None if self.frame0 is None else (self.frame0, first))
+            pa, st, patch = self.lk(
+                self.pyr(0),
+                self.pyr(t),
+                self.q[first],
+                pred,
+                self.anchor_level,
+                o.anchor_iterations,
+                None if self.frame0 is None else (self.frame0, first),
+            )
             ok = st & _inside(pa, self.w, self.h) & (np.linalg.norm(pa - pred, axis=1) <= limit)
             if patch is None:
                 return (pred, ok, pa[ok]) + self.best_ncc(
-                    f, first[ok], similarity.patches(f.img, pa[ok], self.half))
+                    f, first[ok], similarity.patches(f.img, pa[ok], self.half)
+                )
             return (pred, ok, pa[ok]) + self.best_ncc(f, first[ok], patch, np.flatnonzero(ok))
 
         pred, ok, pc, c, nc = attempt()
@@ -513,9 +601,16 @@ class _Batch:
             return
         limit = o.search_px + 0.5 * np.linalg.norm(self.vel[rest], axis=1)
         least = min(o.ncc_min, o.coherence_ncc_min if o.coherence_px else 1.0)
-        r, pc, c, nc, failed = self.lk_checked(f, rest, self.pyr(f.prev), self.last_p[rest],
-                                               self.predict(rest, t), limit,
-                                               min(o.chain_levels, o.levels), least)
+        r, pc, c, nc, failed = self.lk_checked(
+            f,
+            rest,
+            self.pyr(f.prev),
+            self.last_p[rest],
+            self.predict(rest, t),
+            limit,
+            min(o.chain_levels, o.levels),
+            least,
+        )
         f.fb_fail[rest[failed]] = True
         cand = rest[r]
         if not len(cand):
@@ -538,8 +633,17 @@ class _Batch:
         checked (:meth:`lk_checked`, jump <= ``far`` px, NCC >= recover_ncc) -> how many
         were accepted. ``templates``: see :meth:`KLTTracker._lk`."""
         o = self.o
-        r, p1, c, nc, _ = self.lk_checked(f, miss, pyr_from, p_from, self.predict(miss, f.t), far,
-                                          o.levels, o.recover_ncc, templates)
+        r, p1, c, nc, _ = self.lk_checked(
+            f,
+            miss,
+            pyr_from,
+            p_from,
+            self.predict(miss, f.t),
+            far,
+            o.levels,
+            o.recover_ncc,
+            templates,
+        )
         good = c >= o.recover_ncc
         self.take(f, miss[r][good], p1[good], _part(nc, good))
         return int(good.sum())
@@ -549,17 +653,25 @@ class _Batch:
         the whole pyramid at the prediction; 3b) missing in frame t-1 only, appearance
         changed since frame 0: LK from t-2 (f.prev2); both forward-backward and NCC checked."""
         o, t, alive, last_t, vel = self.o, f.t, self.alive, self.last_t, self.vel
-        miss = np.flatnonzero(alive & (self.misses <= o.recover_tries) & ~f.accepted
-                              & (last_t < t - 1))
+        miss = np.flatnonzero(
+            alive & (self.misses <= o.recover_tries) & ~f.accepted & (last_t < t - 1)
+        )
         if len(miss) >= o.min_batch_points:
             far = o.search_px + 0.5 * np.linalg.norm(vel[miss], axis=1) * (t - last_t[miss])
             f.count["n_recovered"] = self.recover(
-                f, miss, self.pyr(0), self.q[miss], far,
-                None if self.frame0 is None else (self.frame0, miss))
+                f,
+                miss,
+                self.pyr(0),
+                self.q[miss],
+                far,
+                None if self.frame0 is None else (self.frame0, miss),
+            )
         miss = np.flatnonzero(alive & (self.misses <= 1) & ~f.accepted & (last_t == f.prev2))
         if len(miss) >= o.min_batch_points:
             far = o.search_px + np.linalg.norm(vel[miss], axis=1)
-            f.count["n_gap_recovered"] = self.recover(f, miss, self.pyr(f.prev2), self.last_p[miss], far)
+            f.count["n_gap_recovered"] = self.recover(
+                f, miss, self.pyr(f.prev2), self.last_p[miss], far
+            )
 
     def redetection(self, f: _Frame) -> None:
         """4) template re-detection (frame-0 and last-good templates) of points missing
@@ -567,11 +679,12 @@ class _Batch:
         points lost in unusable frames (``redetect_tries``): in a clear frame it rarely
         finds what the LK passes missed."""
         o, t = self.o, f.t
-        lost = np.flatnonzero(self.alive & (self.misses <= o.redetect_tries) & ~f.accepted
-                              & (self.last_t < t - 1))
+        lost = np.flatnonzero(
+            self.alive & (self.misses <= o.redetect_tries) & ~f.accepted & (self.last_t < t - 1)
+        )
         if not len(lost):
             return
-        lost = lost[np.argsort(t - self.last_t[lost], kind="stable")][:o.redetect_max]
+        lost = lost[np.argsort(t - self.last_t[lost], kind="stable")][: o.redetect_max]
         found, cand = self.redetect(f, lost, self.predict(lost, t))
         sel = lost[found]
         f.new_p[sel] = cand[found]
@@ -584,16 +697,25 @@ class _Batch:
         o, t, accepted, idx_alive = self.o, f.t, f.accepted, f.idx_alive
         xy, flags, last_t, last_p = self.xy, self.flags, self.last_t, self.last_p
         idx = np.flatnonzero(accepted)
-        slow = idx[~f.have_patch[idx]]      # re-detected: no patch sampled yet
+        slow = idx[~f.have_patch[idx]]  # re-detected: no patch sampled yet
         if len(slow):
             patch = similarity.patches(f.img, f.new_p[slow], self.half)
             self.take(f, slow, f.new_p[slow], self.best_ncc(f, slow, patch)[1])
         n_alive = max(len(idx_alive), 1)
-        unstable = len(idx_alive) >= 10 and accepted[idx_alive].sum() < o.min_frame_fraction * n_alive
-        self.stats.append({"frame": t, "n_alive": len(idx_alive), **f.count,
-                           "n_accepted": int(accepted.sum()),
-                           "shift_x": float(self.shift[t, 0]), "shift_y": float(self.shift[t, 1]),
-                           "unstable": bool(unstable)})
+        unstable = (
+            len(idx_alive) >= 10 and accepted[idx_alive].sum() < o.min_frame_fraction * n_alive
+        )
+        self.stats.append(
+            {
+                "frame": t,
+                "n_alive": len(idx_alive),
+                **f.count,
+                "n_accepted": int(accepted.sum()),
+                "shift_x": float(self.shift[t, 0]),
+                "shift_y": float(self.shift[t, 1]),
+                "unstable": bool(unstable),
+            }
+        )
         if unstable:
             accepted[:] = False
             flags[t] |= FLAG_UNSTABLE_FRAME
@@ -622,7 +744,7 @@ class _Batch:
             upd = idx[np.maximum(f.ncc0[idx], f.ncc_last[idx]) >= o.template_update_ncc]
             similarity.copy_rows(self.zl, upd, f.unit_t, upd)
         missed = self.alive & ~accepted
-        flags[t, missed] |= FLAG_LOST   # provisional; cleared if interpolated later
+        flags[t, missed] |= FLAG_LOST  # provisional; cleared if interpolated later
         self.misses[accepted] = 0
         if not unstable:
             self.misses[missed] += 1
@@ -630,7 +752,7 @@ class _Batch:
             self.alive &= (t - last_t) <= o.max_gap
         if not unstable:
             self.usable.append(t)
-        self.pyramids.keep({0, *self.usable[-2:]})   # free the frames no longer referenced
+        self.pyramids.keep({0, *self.usable[-2:]})  # free the frames no longer referenced
 
     # -- template matching -----------------------------------------------------------------
     def camera_jump(self, img_t, idx, pred):
@@ -644,17 +766,19 @@ class _Batch:
         small_t = quarter(img_t)
         sh, sw = small0.shape
         r, rad = 4, int(np.ceil(o.reacquire_px / f))
-        order = np.argsort(-self.texture[idx], kind="stable")[:o.reacquire_points]
+        order = np.argsort(-self.texture[idx], kind="stable")[: o.reacquire_points]
         found = []
         for j in order:
-            (x0, y0), (xp, yp) = np.rint((q[idx[j]] + 0.5) / f - 0.5).astype(int), \
-                np.rint((pred[j] + 0.5) / f - 0.5).astype(int)
+            (x0, y0), (xp, yp) = (
+                np.rint((q[idx[j]] + 0.5) / f - 0.5).astype(int),
+                np.rint((pred[j] + 0.5) / f - 0.5).astype(int),
+            )
             if not (r <= x0 < sw - r and r <= y0 < sh - r):
                 continue
             ya, yb, xa, xb = yp - r - rad, yp + r + rad + 1, xp - r - rad, xp + r + rad + 1
             if ya < 0 or xa < 0 or yb > sh or xb > sw:
                 continue
-            tmpl = small0[y0 - r:y0 + r + 1, x0 - r:x0 + r + 1]
+            tmpl = small0[y0 - r : y0 + r + 1, x0 - r : x0 + r + 1]
             res = cv2.matchTemplate(small_t[ya:yb, xa:xb], tmpl, cv2.TM_CCOEFF_NORMED)
             _, peak, _, (px, py) = cv2.minMaxLoc(res)
             if peak >= o.redetect_ncc:
@@ -703,5 +827,7 @@ class _Batch:
             if best[2] >= o.redetect_ncc:
                 found[j] = True
                 cand[j] = best[:2]
-        found &= (cand[:, 0] >= 0) & (cand[:, 0] <= w - 1) & (cand[:, 1] >= 0) & (cand[:, 1] <= h - 1)
+        found &= (
+            (cand[:, 0] >= 0) & (cand[:, 0] <= w - 1) & (cand[:, 1] >= 0) & (cand[:, 1] <= h - 1)
+        )
         return found, cand

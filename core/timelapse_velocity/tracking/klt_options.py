@@ -4,6 +4,7 @@
 Pixels are frame pixels (px) of the batch's raw frames; NCC values are normalised
 cross-correlations in -1..1.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -122,37 +123,66 @@ class KLTOptions:
 
     def __post_init__(self):
         if self.lk_backend not in LK_BACKENDS:
-            raise InputError(f"unknown KLT lk_backend {self.lk_backend!r}; expected 'numba' or "
-                             "'opencv'", key="tracking.lk_backend")
+            raise InputError(
+                f"unknown KLT lk_backend {self.lk_backend!r}; expected 'numba' or 'opencv'",
+                key="tracking.lk_backend",
+            )
         if self.normalize not in NORMALIZE_MODES:
-            raise InputError(f"unknown KLT normalize mode {self.normalize!r}; expected one of "
-                             f"{list(NORMALIZE_MODES)}", key="tracking.normalize")
-        minimum = {"win": 3, "levels": 0, "lk_iterations": 1, "anchor_levels": 0,
-                   "anchor_iterations": 1, "chain_levels": 0, "redetect_max": 0,
-                   "template_half": 1, "coherence_neighbours": 1, "reacquire_points": 10,
-                   "norm_size": 12, "min_batch_points": 0, "recover_tries": 0,
-                   "redetect_tries": 0, "threads": 1, "thread_min_points": 1}
+            raise InputError(
+                f"unknown KLT normalize mode {self.normalize!r}; expected one of "
+                f"{list(NORMALIZE_MODES)}",
+                key="tracking.normalize",
+            )
+        minimum = {
+            "win": 3,
+            "levels": 0,
+            "lk_iterations": 1,
+            "anchor_levels": 0,
+            "anchor_iterations": 1,
+            "chain_levels": 0,
+            "redetect_max": 0,
+            "template_half": 1,
+            "coherence_neighbours": 1,
+            "reacquire_points": 10,
+            "norm_size": 12,
+            "min_batch_points": 0,
+            "recover_tries": 0,
+            "redetect_tries": 0,
+            "threads": 1,
+            "thread_min_points": 1,
+        }
         for name, least in minimum.items():
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
-                raise InputError(f"KLT option {name}: expected an integer >= {least}, got "
-                                 f"{value!r}", key=f"tracking.{name}")
+                raise InputError(
+                    f"KLT option {name}: expected an integer >= {least}, got {value!r}",
+                    key=f"tracking.{name}",
+                )
         for name in ("lk_eps_px", "fb_max_px", "search_px", "coherence_radius_px", "reacquire_px"):
             if not getattr(self, name) > 0:
-                raise InputError(f"KLT option {name}: expected a number > 0 (px), got "
-                                 f"{getattr(self, name)!r}", key=f"tracking.{name}")
+                raise InputError(
+                    f"KLT option {name}: expected a number > 0 (px), got {getattr(self, name)!r}",
+                    key=f"tracking.{name}",
+                )
         for name in ("anchor_jump_px", "coherence_px"):
             if not getattr(self, name) >= 0:
-                raise InputError(f"KLT option {name}: expected a number >= 0 (px), got "
-                                 f"{getattr(self, name)!r}", key=f"tracking.{name}")
+                raise InputError(
+                    f"KLT option {name}: expected a number >= 0 (px), got {getattr(self, name)!r}",
+                    key=f"tracking.{name}",
+                )
         for name in ("reacquire_fraction", "min_frame_fraction"):
             if not 0 <= getattr(self, name) <= 1:
-                raise InputError(f"KLT option {name}: expected a share in 0..1, got "
-                                 f"{getattr(self, name)!r}", key=f"tracking.{name}")
-        if self.max_gap is not None and (isinstance(self.max_gap, bool)
-                                         or not isinstance(self.max_gap, int) or self.max_gap < 1):
-            raise InputError(f"KLT option max_gap: expected an integer >= 1 or None, got "
-                             f"{self.max_gap!r}", key="tracking.max_gap")
+                raise InputError(
+                    f"KLT option {name}: expected a share in 0..1, got {getattr(self, name)!r}",
+                    key=f"tracking.{name}",
+                )
+        if self.max_gap is not None and (
+            isinstance(self.max_gap, bool) or not isinstance(self.max_gap, int) or self.max_gap < 1
+        ):
+            raise InputError(
+                f"KLT option max_gap: expected an integer >= 1 or None, got {self.max_gap!r}",
+                key="tracking.max_gap",
+            )
         if self.win % 2 == 0:
             object.__setattr__(self, "win", self.win + 1)
 
@@ -162,15 +192,17 @@ class KLTOptions:
         return [f.name for f in dataclasses.fields(cls)]
 
     @classmethod
-    def from_options(cls, options: dict) -> "KLTOptions":
+    def from_options(cls, options: dict) -> KLTOptions:
         """KLTOptions from a dict of some of the options; unknown names -> InputError."""
         unknown = set(options) - set(cls.names())
         if unknown:
-            raise InputError(f"unknown KLT options {sorted(unknown)}; expected some of "
-                             f"{sorted(cls.names())}", key="tracking")
+            raise InputError(
+                f"unknown KLT options {sorted(unknown)}; expected some of {sorted(cls.names())}",
+                key="tracking",
+            )
         return cls(**options)
 
-    def replace(self, **changes) -> "KLTOptions":
+    def replace(self, **changes) -> KLTOptions:
         """A copy with some options changed (checked like the constructor's)."""
         return self.from_options({**dataclasses.asdict(self), **changes})
 

@@ -17,6 +17,7 @@ two steps cancel; a point whose normal matrix has a minimum eigenvalue below ``m
 the centre of the top-left pixel; level l of a pyramid has coordinates p / 2**l. Images are
 (H, W) uint8, windows are sampled bilinearly with the border replicated.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -24,10 +25,18 @@ import numpy as np
 
 from ._kernels_lucas_kanade import iterate, sample_templates, stride_of
 
-__all__ = ["MIN_EIG", "Pyramid", "Templates", "iterate", "sample_templates", "stride_of",
-           "track", "track_opencv"]
+__all__ = [
+    "MIN_EIG",
+    "Pyramid",
+    "Templates",
+    "iterate",
+    "sample_templates",
+    "stride_of",
+    "track",
+    "track_opencv",
+]
 
-MIN_EIG = 1e-4      # OpenCV's default minEigThreshold (per window pixel, intensity^2/px^2)
+MIN_EIG = 1e-4  # OpenCV's default minEigThreshold (per window pixel, intensity^2/px^2)
 
 
 class Pyramid:
@@ -44,27 +53,59 @@ class Pyramid:
         return self.images[l]
 
 
-def track(pyr0: Pyramid, pyr1: Pyramid, p0: np.ndarray, guess: np.ndarray, *, half: int,
-          max_level: int, iterations: int, eps: float, min_eig: float = MIN_EIG,
-          patches: bool = True):
+def track(
+    pyr0: Pyramid,
+    pyr1: Pyramid,
+    p0: np.ndarray,
+    guess: np.ndarray,
+    *,
+    half: int,
+    max_level: int,
+    iterations: int,
+    eps: float,
+    min_eig: float = MIN_EIG,
+    patches: bool = True,
+):
     """LK p0 (n, 2) px in pyr0 -> (p1 (n, 2) float64, status (n,) bool, patch (n, (2 half
     + 1)^2) float32 window of pyr1's level-0 image at p1, None without ``patches``), coarse
     to fine from guess (n, 2)."""
     tm = Templates(pyr0, p0, half, min_eig)
-    return tm.track(np.arange(len(tm.pts)), pyr1, guess, max_level=max_level,
-                    iterations=iterations, eps=eps, patches=patches)
+    return tm.track(
+        np.arange(len(tm.pts)),
+        pyr1,
+        guess,
+        max_level=max_level,
+        iterations=iterations,
+        eps=eps,
+        patches=patches,
+    )
 
 
-def track_opencv(pyr0: Pyramid, pyr1: Pyramid, p0: np.ndarray, guess: np.ndarray, *, win: int,
-                 max_level: int, iterations: int, eps: float):
+def track_opencv(
+    pyr0: Pyramid,
+    pyr1: Pyramid,
+    p0: np.ndarray,
+    guess: np.ndarray,
+    *,
+    win: int,
+    max_level: int,
+    iterations: int,
+    eps: float,
+):
     """``cv2.calcOpticalFlowPyrLK`` of p0 (n, 2) px from guess (n, 2) px on the level-0
     images (OpenCV builds its own pyramids; win x win px window) -> (p1 (n, 2) float64,
     status (n,) bool, None): the ``lk_backend="opencv"`` counterpart of :func:`track`."""
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, eps)
     p1, st, _ = cv2.calcOpticalFlowPyrLK(
-        pyr0.image(0), pyr1.image(0), p0.astype(np.float32).reshape(-1, 1, 2),
-        guess.astype(np.float32).reshape(-1, 1, 2), winSize=(win, win), maxLevel=max_level,
-        criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        pyr0.image(0),
+        pyr1.image(0),
+        p0.astype(np.float32).reshape(-1, 1, 2),
+        guess.astype(np.float32).reshape(-1, 1, 2),
+        winSize=(win, win),
+        maxLevel=max_level,
+        criteria=crit,
+        flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+    )
     return p1.reshape(-1, 2).astype(np.float64), st.reshape(-1).astype(bool), None
 
 
@@ -83,8 +124,9 @@ class Templates:
     def level(self, l: int) -> tuple:
         """(T, DX, DY, A, ok) of :func:`sample_templates` on level l (sampled once)."""
         if l not in self.levels:
-            self.levels[l] = sample_templates(self.pyr.image(l), self.pts / 2.0 ** l,
-                                              self.half, self.min_eig)
+            self.levels[l] = sample_templates(
+                self.pyr.image(l), self.pts / 2.0**l, self.half, self.min_eig
+            )
         return self.levels[l]
 
     @property
@@ -94,18 +136,28 @@ class Templates:
         padded = self.level(0)[0].reshape(len(self.pts), size, stride_of(size))
         return np.ascontiguousarray(padded[:, :, :size]).reshape(len(self.pts), size * size)
 
-    def track(self, idx: np.ndarray, pyr1: Pyramid, guess: np.ndarray, *, iterations: int,
-              eps: float, max_level: int = 0, patches: bool = True):
+    def track(
+        self,
+        idx: np.ndarray,
+        pyr1: Pyramid,
+        guess: np.ndarray,
+        *,
+        iterations: int,
+        eps: float,
+        max_level: int = 0,
+        patches: bool = True,
+    ):
         """LK of points idx (m,) from their guesses (m, 2) px of level 0 in pyr1, coarse to
         fine over levels max_level..0 -> (p1 (m, 2), status (m,), patch (m, (2 half + 1)^2)
         float32 window of pyr1's level 0 at p1; None without ``patches``)."""
         idx = np.ascontiguousarray(idx, np.int64)
-        cur = np.array(guess, np.float64).reshape(-1, 2) / 2.0 ** max_level
+        cur = np.array(guess, np.float64).reshape(-1, 2) / 2.0**max_level
         patch = np.zeros((len(idx) if patches else 0, (2 * self.half + 1) ** 2), np.float32)
         for l in range(max_level, -1, -1):
             T, DX, DY, A, ok = self.level(l)
-            st = iterate(T, DX, DY, A, ok, idx, pyr1.image(l), cur, self.half, iterations,
-                         eps, l == 0, patch)
+            st = iterate(
+                T, DX, DY, A, ok, idx, pyr1.image(l), cur, self.half, iterations, eps, l == 0, patch
+            )
             if l > 0:
-                cur *= 2.0      # (coarse levels only move points: status from level 0)
+                cur *= 2.0  # (coarse levels only move points: status from level 0)
         return cur, st, patch if patches else None

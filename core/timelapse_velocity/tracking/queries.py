@@ -2,6 +2,7 @@
 
 Pixels are ``(x, y)`` = (column, row), origin at the centre of the top-left pixel.
 """
+
 from __future__ import annotations
 
 import math
@@ -29,7 +30,9 @@ def _grid(nx: int, ny: int, width: int, height: int, margin: float) -> np.ndarra
     return np.column_stack([gx.ravel(), gy.ravel()])
 
 
-def _shape_for(n: int, width: int, height: int, margin: float, square_ok: bool = True) -> tuple[int, int]:
+def _shape_for(
+    n: int, width: int, height: int, margin: float, square_ok: bool = True
+) -> tuple[int, int]:
     side = math.isqrt(n)
     if square_ok and side * side == n:
         return side, side  # the paper's layout: a square number -> side x side
@@ -45,8 +48,9 @@ def _inside(mask: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return mask[row, col]
 
 
-def grid_queries(width: int, height: int, n_points: int, mask: np.ndarray | None = None,
-                 margin: float = 8) -> np.ndarray:
+def grid_queries(
+    width: int, height: int, n_points: int, mask: np.ndarray | None = None, margin: float = 8
+) -> np.ndarray:
     """Regular grid of about ``n_points`` query points -> (N, 2) float64 px.
 
     Without a mask and with a square ``n_points`` (e.g. 2025) this is the paper's layout:
@@ -63,7 +67,9 @@ def grid_queries(width: int, height: int, n_points: int, mask: np.ndarray | None
         return _grid(*_shape_for(n_points, width, height, margin), width, height, margin)
     mask = np.asarray(mask, dtype=bool)
     if mask.shape != (height, width):
-        raise InputError(f"mask shape {mask.shape} does not match image {(height, width)}", key="mask")
+        raise InputError(
+            f"mask shape {mask.shape} does not match image {(height, width)}", key="mask"
+        )
     if not mask.any():
         return np.zeros((0, 2))
     target = n_points
@@ -87,9 +93,14 @@ def grid_queries(width: int, height: int, n_points: int, mask: np.ndarray | None
 MIN_ZONE_SPACING_PX = 8.0
 
 
-def zone_queries(masks, n_per_zone: int, *, usable: np.ndarray | None = None,
-                 min_spacing_px: float = MIN_ZONE_SPACING_PX, margin: float = 8
-                 ) -> np.ndarray:
+def zone_queries(
+    masks,
+    n_per_zone: int,
+    *,
+    usable: np.ndarray | None = None,
+    min_spacing_px: float = MIN_ZONE_SPACING_PX,
+    margin: float = 8,
+) -> np.ndarray:
     """A regular grid of about ``n_per_zone`` queries inside each mask -> (M, 2) px.
 
     ``masks``: list of (H, W) bool (e.g. one per stable polygon), ANDed with ``usable``
@@ -99,8 +110,9 @@ def zone_queries(masks, n_per_zone: int, *, usable: np.ndarray | None = None,
     crop), so a small zone is as dense as a large one. ``n_per_zone = 0``: no points.
     """
     if n_per_zone < 0:
-        raise InputError(f"expected stable_points >= 0, got {n_per_zone}",
-                         key="tracking.stable_points")
+        raise InputError(
+            f"expected stable_points >= 0, got {n_per_zone}", key="tracking.stable_points"
+        )
     parts = [np.zeros((0, 2))]
     if n_per_zone == 0:
         return parts[0]
@@ -108,9 +120,9 @@ def zone_queries(masks, n_per_zone: int, *, usable: np.ndarray | None = None,
         m = np.asarray(m, dtype=bool).copy()
         if usable is not None:
             m &= np.asarray(usable, dtype=bool)
-        m[:int(margin)], m[m.shape[0] - int(margin):] = False, False
-        m[:, :int(margin)], m[:, m.shape[1] - int(margin):] = False, False
-        n = min(n_per_zone, int(m.sum() / min_spacing_px ** 2))
+        m[: int(margin)], m[m.shape[0] - int(margin) :] = False, False
+        m[:, : int(margin)], m[:, m.shape[1] - int(margin) :] = False, False
+        n = min(n_per_zone, int(m.sum() / min_spacing_px**2))
         if n < 1:
             continue
         rows, cols = np.nonzero(m)
@@ -147,11 +159,13 @@ def patch_median(xy: np.ndarray, patch: int) -> np.ndarray:
     p2 = patch * patch
     s, n, _ = xy.shape
     if n % p2:
-        raise InputError(f"expected a multiple of {p2} points for patch={patch}, got {n}", key="patch")
+        raise InputError(
+            f"expected a multiple of {p2} points for patch={patch}, got {n}", key="patch"
+        )
     grouped = xy.reshape(s, n // p2, p2, 2)
     centre0 = grouped[0].mean(axis=1)  # the queries are symmetric around the centre
     disp = grouped - grouped[0:1]
-    return centre0[None] + nanmedian(disp, axis=2)     # all-NaN slices -> NaN
+    return centre0[None] + nanmedian(disp, axis=2)  # all-NaN slices -> NaN
 
 
 def patch_flags(flags: np.ndarray, xy: np.ndarray, patch: int) -> np.ndarray:
@@ -169,10 +183,13 @@ def patch_flags(flags: np.ndarray, xy: np.ndarray, patch: int) -> np.ndarray:
     p2 = patch * patch
     s, n = flags.shape
     if n % p2:
-        raise InputError(f"expected a multiple of {p2} points for patch={patch}, got {n}", key="patch")
+        raise InputError(
+            f"expected a multiple of {p2} points for patch={patch}, got {n}", key="patch"
+        )
     f = flags.reshape(s, n // p2, p2)
-    usable = np.isfinite(np.asarray(xy, np.float64)).all(axis=-1).reshape(s, n // p2, p2) \
-        & ((f & (FLAG_LOST | FLAG_UNSTABLE_FRAME)) == 0)
+    usable = np.isfinite(np.asarray(xy, np.float64)).all(axis=-1).reshape(s, n // p2, p2) & (
+        (f & (FLAG_LOST | FLAG_UNSTABLE_FRAME)) == 0
+    )
     out = np.bitwise_or.reduce(f, axis=2) & np.uint8(~FLAG_LOST & 0xFF)
     out[2 * usable.sum(axis=2) < p2] |= FLAG_LOST
     return out
@@ -188,11 +205,17 @@ def read_named_points(path) -> pd.DataFrame:
     df = pd.read_csv(path)
     cols = {c.lower(): c for c in df.columns}
     if not {"x", "y"} <= set(cols):
-        raise InputError("expected columns id, x, y (reference-frame pixels)", path=path,
-                         key="tracking.points")
+        raise InputError(
+            "expected columns id, x, y (reference-frame pixels)", path=path, key="tracking.points"
+        )
     ids = df[cols["id"]] if "id" in cols else df.index
-    return pd.DataFrame({"name": ids.astype(str), "x": df[cols["x"]].astype(float),
-                         "y": df[cols["y"]].astype(float)})
+    return pd.DataFrame(
+        {
+            "name": ids.astype(str),
+            "x": df[cols["x"]].astype(float),
+            "y": df[cols["y"]].astype(float),
+        }
+    )
 
 
 def batch_ranges(n_frames: int, batch_frames: int, overlap: int = 1) -> list[tuple[int, int]]:
@@ -203,9 +226,13 @@ def batch_ranges(n_frames: int, batch_frames: int, overlap: int = 1) -> list[tup
     A short tail batch is kept when it has >= 2 frames.
     """
     if batch_frames < 2:
-        raise InputError(f"expected batch_frames >= 2, got {batch_frames}", key="tracking.batch_frames")
+        raise InputError(
+            f"expected batch_frames >= 2, got {batch_frames}", key="tracking.batch_frames"
+        )
     if not 0 <= overlap < batch_frames:
-        raise InputError(f"expected 0 <= overlap < batch_frames, got {overlap}", key="tracking.overlap")
+        raise InputError(
+            f"expected 0 <= overlap < batch_frames, got {overlap}", key="tracking.overlap"
+        )
     ranges: list[tuple[int, int]] = []
     start = 0
     step = batch_frames - overlap
@@ -241,8 +268,14 @@ def detect_banner_rows(gray: np.ndarray, max_fraction: float = 0.08, dark: float
     return n
 
 
-def default_mask(image: np.ndarray, banner_rows: int | None = None, *, sky_brightness: float = 190.0,
-                 sky_texture: float = 6.0, margin_px: int = 8) -> np.ndarray:
+def default_mask(
+    image: np.ndarray,
+    banner_rows: int | None = None,
+    *,
+    sky_brightness: float = 190.0,
+    sky_texture: float = 6.0,
+    margin_px: int = 8,
+) -> np.ndarray:
     """Usable-area mask (H, W) bool (True = usable) excluding the text banner and the sky.
 
     image: (H, W) grey or (H, W, 3) RGB uint8. ``banner_rows=None`` detects dark top rows
@@ -257,8 +290,15 @@ def default_mask(image: np.ndarray, banner_rows: int | None = None, *, sky_brigh
     if banner_rows is None:
         banner_rows = max(detect_banner_rows(gray), int(math.ceil(0.015 * h)))
     scale = min(1.0, 512.0 / max(h, w))
-    small = cv2.resize(gray, (max(1, int(round(w * scale))), max(1, int(round(h * scale)))),
-                       interpolation=cv2.INTER_AREA) if scale < 1 else gray
+    small = (
+        cv2.resize(
+            gray,
+            (max(1, int(round(w * scale))), max(1, int(round(h * scale)))),
+            interpolation=cv2.INTER_AREA,
+        )
+        if scale < 1
+        else gray
+    )
     f = small.astype(np.float32)
     k = 7
     mean = cv2.blur(f, (k, k))
@@ -270,7 +310,9 @@ def default_mask(image: np.ndarray, banner_rows: int | None = None, *, sky_brigh
     n, labels = cv2.connectedComponents(candidate.astype(np.uint8), connectivity=4)
     top_labels = np.unique(labels[0][candidate[0]])
     sky_small = np.isin(labels, top_labels[top_labels > 0]) & candidate
-    sky = cv2.resize(sky_small.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
+    sky = cv2.resize(sky_small.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(
+        bool
+    )
     if margin_px > 0 and sky.any():
         kernel = np.ones((2 * margin_px + 1, 2 * margin_px + 1), np.uint8)
         sky = cv2.dilate(sky.astype(np.uint8), kernel).astype(bool)

@@ -5,6 +5,7 @@ A window or template of k pixels is kept as its "unit row": the k values minus t
 divided by their Euclidean norm (all zeros for a flat window), so that the NCC of two of
 them is one dot product in -1..1.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -22,16 +23,20 @@ def patches(image: np.ndarray, xy: np.ndarray, half: int) -> np.ndarray:
     size = 2 * half + 1
     out = np.empty((len(xy), size, size), np.float32)
     off = np.arange(-half, half + 1, dtype=np.float32)
-    chunk = 32000 // size                       # remap maps must stay below 32767 rows
+    chunk = 32000 // size  # remap maps must stay below 32767 rows
     for a in range(0, len(xy), chunk):
-        part = xy[a:a + chunk]
+        part = xy[a : a + chunk]
         m = len(part)
         mx = np.broadcast_to(part[:, 0, None, None] + off[None, None, :], (m, size, size))
         my = np.broadcast_to(part[:, 1, None, None] + off[None, :, None], (m, size, size))
-        got = cv2.remap(image, np.ascontiguousarray(mx).reshape(m * size, size),
-                        np.ascontiguousarray(my).reshape(m * size, size), cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_REPLICATE)
-        out[a:a + m] = got.reshape(m, size, size)
+        got = cv2.remap(
+            image,
+            np.ascontiguousarray(mx).reshape(m * size, size),
+            np.ascontiguousarray(my).reshape(m * size, size),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        out[a : a + m] = got.reshape(m, size, size)
     return out
 
 
@@ -46,5 +51,3 @@ def ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         r = (a * b).sum(axis=1) / den
     return np.where(den > 1e-6, r, 0.0)
-
-

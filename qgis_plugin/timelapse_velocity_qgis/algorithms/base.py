@@ -5,15 +5,21 @@ QgsProcessingFeedback, in QGIS's Python or in the interpreter TIMELAPSE_VELOCITY
 The core is imported lazily so the provider loads, and explains what to install, even when
 the core or its dependencies are missing.
 """
+
 from __future__ import annotations
 
 import logging
 import os
 import warnings
 
-from qgis.core import (QgsProcessingAlgorithm, QgsProcessingException,
-                       QgsProcessingOutputFolder, QgsProcessingOutputString,
-                       QgsProcessingParameterBoolean, QgsProcessingParameterFile)
+from qgis.core import (
+    QgsProcessingAlgorithm,
+    QgsProcessingException,
+    QgsProcessingOutputFolder,
+    QgsProcessingOutputString,
+    QgsProcessingParameterBoolean,
+    QgsProcessingParameterFile,
+)
 from qgis.PyQt.QtGui import QIcon
 
 from .. import deps
@@ -57,7 +63,7 @@ class _FeedbackLog(logging.Handler):
         _push(self.feedback, record.levelno, record.getMessage())
 
 
-CANCELED = ("canceled; run the algorithm again to resume at the stage that did not finish")
+CANCELED = "canceled; run the algorithm again to resume at the stage that did not finish"
 
 
 def run_task(feedback, task: str, **kwargs) -> dict:
@@ -112,17 +118,25 @@ def _run_external(python, feedback, task, kwargs):
     env = dict(os.environ, MPLBACKEND="Agg", PYTHONUNBUFFERED="1")
     env.pop("PYTHONHOME", None)
     try:
-        proc = subprocess.Popen([python, worker.__file__], stdin=subprocess.PIPE,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                env=env, creationflags=getattr(subprocess, "CREATE_NO_WINDOW", 0))
+        proc = subprocess.Popen(
+            [python, worker.__file__],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            creationflags=getattr(subprocess, "CREATE_NO_WINDOW", 0),
+        )
         proc.stdin.write(request)  # stdin: a survey layer can exceed the argv size limit
         proc.stdin.close()
     except OSError as exc:
-        raise QgsProcessingException(f"TIMELAPSE_VELOCITY_PYTHON={python}: cannot start it "
-                                     f"({exc})") from None
+        raise QgsProcessingException(
+            f"TIMELAPSE_VELOCITY_PYTHON={python}: cannot start it ({exc})"
+        ) from None
     lines, err = queue.Queue(), []
-    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout] + [lines.put(None)],
-                     daemon=True).start()
+    threading.Thread(
+        target=lambda: [lines.put(x) for x in proc.stdout] + [lines.put(None)], daemon=True
+    ).start()
     threading.Thread(target=lambda: err.extend(proc.stderr), daemon=True).start()
     result, error = None, None
     while True:
@@ -160,8 +174,10 @@ def _run_external(python, feedback, task, kwargs):
         raise QgsProcessingException(error.get("message", "the worker failed"))
     if rc != 0 or result is None:
         tail = "".join(err)[-2000:]
-        raise QgsProcessingException(f"{python} {worker.__file__} exited with code {rc}; "
-                                     f"stderr: {tail}\n{deps.install_hint_external(python)}")
+        raise QgsProcessingException(
+            f"{python} {worker.__file__} exited with code {rc}; "
+            f"stderr: {tail}\n{deps.install_hint_external(python)}"
+        )
     return result
 
 
@@ -212,10 +228,16 @@ class StageAlgorithm(TimelapseAlgorithm):
     UNTIL = "export"
 
     def initAlgorithm(self, config=None):  # noqa: N802
-        self.addParameter(QgsProcessingParameterFile(
-            self.PROJECT, "Project file (project.toml)", extension="toml"))
-        self.addParameter(QgsProcessingParameterBoolean(
-            self.FORCE, "Rerun stages that are up to date", defaultValue=False))
+        self.addParameter(
+            QgsProcessingParameterFile(
+                self.PROJECT, "Project file (project.toml)", extension="toml"
+            )
+        )
+        self.addParameter(
+            QgsProcessingParameterBoolean(
+                self.FORCE, "Rerun stages that are up to date", defaultValue=False
+            )
+        )
         self.addOutput(QgsProcessingOutputFolder(self.OUTPUT_DIR, "Output folder"))
         self.addOutput(QgsProcessingOutputString(self.SUMMARY, "Summary (JSON)"))
         self.add_stage_outputs()
@@ -234,13 +256,18 @@ class StageAlgorithm(TimelapseAlgorithm):
         import json
         from pathlib import Path
 
-        res = run_task(feedback, "run_stages",
-                       project_file=self.project_file(parameters, self.PROJECT, context),
-                       until=self.until(parameters, context),
-                       force=self.parameterAsBool(parameters, self.FORCE, context))
+        res = run_task(
+            feedback,
+            "run_stages",
+            project_file=self.project_file(parameters, self.PROJECT, context),
+            until=self.until(parameters, context),
+            force=self.parameterAsBool(parameters, self.FORCE, context),
+        )
         for line in res["summary_text"].splitlines():
             feedback.pushInfo(line)
-        out = {self.OUTPUT_DIR: res["output_dir"],
-               self.SUMMARY: json.dumps(res["summary"], default=str)}
+        out = {
+            self.OUTPUT_DIR: res["output_dir"],
+            self.SUMMARY: json.dumps(res["summary"], default=str),
+        }
         out.update(self.stage_outputs(Path(res["output_dir"]), res["summary"]))
         return out

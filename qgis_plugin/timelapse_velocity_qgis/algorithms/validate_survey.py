@@ -1,10 +1,18 @@
 """Validate a run against a survey point layer chosen in QGIS (GNSS / total station)."""
+
 from __future__ import annotations
 
-from qgis.core import (QgsProcessing, QgsProcessingException, QgsProcessingOutputFile,
-                       QgsProcessingOutputNumber, QgsProcessingParameterBoolean,
-                       QgsProcessingParameterFeatureSource, QgsProcessingParameterField,
-                       QgsProcessingParameterFile, QgsProcessingParameterString)
+from qgis.core import (
+    QgsProcessing,
+    QgsProcessingException,
+    QgsProcessingOutputFile,
+    QgsProcessingOutputNumber,
+    QgsProcessingParameterBoolean,
+    QgsProcessingParameterFeatureSource,
+    QgsProcessingParameterField,
+    QgsProcessingParameterFile,
+    QgsProcessingParameterString,
+)
 from qgis.PyQt.QtCore import QDate, QDateTime, Qt
 
 from .base import TimelapseAlgorithm, run_task
@@ -58,42 +66,83 @@ class ValidateSurveyAlgorithm(TimelapseAlgorithm):
     SURVEY_CSV = "SURVEY_CSV"
     N_POINTS = "N_POINTS"
     MAE_M = "MAE_M"
-    HELP = ("Compares the image trajectories with survey points (GNSS, total station) "
-            "from a point layer: one feature per point and epoch, with fields for the "
-            "point id, the time and optionally the height (else the geometry's Z) and the "
-            "source. The layer is written, in the project CRS, to "
-            "<output_dir>/survey_selected.csv and the project runs until the validate stage "
-            "with it (the survey points are tracked, so track and later stages rerun the "
-            "first time; project.toml is not changed). Times without an offset are read in "
-            "the given time zone (default: the project's images.timezone). Outputs "
-            "validation.csv (paper's Table 2 quantities, + MAE row).")
+    HELP = (
+        "Compares the image trajectories with survey points (GNSS, total station) "
+        "from a point layer: one feature per point and epoch, with fields for the "
+        "point id, the time and optionally the height (else the geometry's Z) and the "
+        "source. The layer is written, in the project CRS, to "
+        "<output_dir>/survey_selected.csv and the project runs until the validate stage "
+        "with it (the survey points are tracked, so track and later stages rerun the "
+        "first time; project.toml is not changed). Times without an offset are read in "
+        "the given time zone (default: the project's images.timezone). Outputs "
+        "validation.csv (paper's Table 2 quantities, + MAE row)."
+    )
 
     def initAlgorithm(self, config=None):  # noqa: N802
-        self.addParameter(QgsProcessingParameterFile(
-            self.PROJECT, "Project file (project.toml)", extension="toml"))
-        self.addParameter(QgsProcessingParameterFeatureSource(
-            self.INPUT, "Survey points", [QgsProcessing.TypeVectorPoint]))
-        self.addParameter(QgsProcessingParameterField(
-            self.POINT_ID_FIELD, "Point id field", parentLayerParameterName=self.INPUT))
-        self.addParameter(QgsProcessingParameterField(
-            self.TIME_FIELD, "Time field", parentLayerParameterName=self.INPUT))
-        self.addParameter(QgsProcessingParameterField(
-            self.HEIGHT_FIELD, "Height field (m; empty: geometry Z)", optional=True,
-            parentLayerParameterName=self.INPUT, type=QgsProcessingParameterField.Numeric))
-        self.addParameter(QgsProcessingParameterField(
-            self.SOURCE_FIELD, "Source field (e.g. gnss / ts)", optional=True,
-            parentLayerParameterName=self.INPUT))
-        self.addParameter(QgsProcessingParameterString(
-            self.SOURCE_LABEL, "Source label when there is no source field",
-            defaultValue="survey", optional=True))
-        self.addParameter(QgsProcessingParameterString(
-            self.TIMEZONE, "Time zone of times without offset (IANA, empty: project's)",
-            optional=True))
-        self.addParameter(QgsProcessingParameterString(
-            self.TIME_FORMAT, "strptime format of text times (empty: ISO / automatic)",
-            optional=True))
-        self.addParameter(QgsProcessingParameterBoolean(
-            self.FORCE, "Rerun stages that are up to date", defaultValue=False))
+        self.addParameter(
+            QgsProcessingParameterFile(
+                self.PROJECT, "Project file (project.toml)", extension="toml"
+            )
+        )
+        self.addParameter(
+            QgsProcessingParameterFeatureSource(
+                self.INPUT, "Survey points", [QgsProcessing.TypeVectorPoint]
+            )
+        )
+        self.addParameter(
+            QgsProcessingParameterField(
+                self.POINT_ID_FIELD, "Point id field", parentLayerParameterName=self.INPUT
+            )
+        )
+        self.addParameter(
+            QgsProcessingParameterField(
+                self.TIME_FIELD, "Time field", parentLayerParameterName=self.INPUT
+            )
+        )
+        self.addParameter(
+            QgsProcessingParameterField(
+                self.HEIGHT_FIELD,
+                "Height field (m; empty: geometry Z)",
+                optional=True,
+                parentLayerParameterName=self.INPUT,
+                type=QgsProcessingParameterField.Numeric,
+            )
+        )
+        self.addParameter(
+            QgsProcessingParameterField(
+                self.SOURCE_FIELD,
+                "Source field (e.g. gnss / ts)",
+                optional=True,
+                parentLayerParameterName=self.INPUT,
+            )
+        )
+        self.addParameter(
+            QgsProcessingParameterString(
+                self.SOURCE_LABEL,
+                "Source label when there is no source field",
+                defaultValue="survey",
+                optional=True,
+            )
+        )
+        self.addParameter(
+            QgsProcessingParameterString(
+                self.TIMEZONE,
+                "Time zone of times without offset (IANA, empty: project's)",
+                optional=True,
+            )
+        )
+        self.addParameter(
+            QgsProcessingParameterString(
+                self.TIME_FORMAT,
+                "strptime format of text times (empty: ISO / automatic)",
+                optional=True,
+            )
+        )
+        self.addParameter(
+            QgsProcessingParameterBoolean(
+                self.FORCE, "Rerun stages that are up to date", defaultValue=False
+            )
+        )
         self.addOutput(QgsProcessingOutputFile(self.VALIDATION_CSV, "validation.csv"))
         self.addOutput(QgsProcessingOutputFile(self.SURVEY_CSV, "Survey table used"))
         self.addOutput(QgsProcessingOutputNumber(self.N_POINTS, "Survey points compared"))
@@ -105,8 +154,10 @@ class ValidateSurveyAlgorithm(TimelapseAlgorithm):
         src = self.parameterAsSource(parameters, self.INPUT, context)
         if src is None:
             raise QgsProcessingException(f"{self.INPUT}: expected a point layer")
-        f_id, f_time, f_h, f_src = (self.parameterAsString(parameters, k, context) for k in (
-            self.POINT_ID_FIELD, self.TIME_FIELD, self.HEIGHT_FIELD, self.SOURCE_FIELD))
+        f_id, f_time, f_h, f_src = (
+            self.parameterAsString(parameters, k, context)
+            for k in (self.POINT_ID_FIELD, self.TIME_FIELD, self.HEIGHT_FIELD, self.SOURCE_FIELD)
+        )
         rows = []
         for feat in src.getFeatures():
             geom = feat.geometry()
@@ -115,9 +166,16 @@ class ValidateSurveyAlgorithm(TimelapseAlgorithm):
                 continue
             pt = next(iter(geom.vertices()))
             h = feat[f_h] if f_h else pt.z()
-            rows.append({"point_id": str(feat[f_id]), "time": time_text(feat[f_time]),
-                         "E": pt.x(), "N": pt.y(), "H": _number(h),
-                         "source": str(feat[f_src]) if f_src else None})
+            rows.append(
+                {
+                    "point_id": str(feat[f_id]),
+                    "time": time_text(feat[f_time]),
+                    "E": pt.x(),
+                    "N": pt.y(),
+                    "H": _number(h),
+                    "source": str(feat[f_src]) if f_src else None,
+                }
+            )
         return rows, crs_text(src.sourceCrs())
 
     def processAlgorithm(self, parameters, context, feedback):  # noqa: N802
@@ -125,12 +183,19 @@ class ValidateSurveyAlgorithm(TimelapseAlgorithm):
         if not rows:
             raise QgsProcessingException(f"{self.INPUT}: the survey layer has no points")
         res = run_task(
-            feedback, "validate_survey",
+            feedback,
+            "validate_survey",
             project_file=self.project_file(parameters, self.PROJECT, context),
-            rows=rows, crs=crs,
+            rows=rows,
+            crs=crs,
             source=self.parameterAsString(parameters, self.SOURCE_LABEL, context) or "survey",
             timezone=self.parameterAsString(parameters, self.TIMEZONE, context) or None,
             time_format=self.parameterAsString(parameters, self.TIME_FORMAT, context) or None,
-            force=self.parameterAsBool(parameters, self.FORCE, context))
-        return {self.VALIDATION_CSV: res["validation_csv"], self.SURVEY_CSV: res["survey_csv"],
-                self.N_POINTS: res["n_points"], self.MAE_M: res["mae_m"]}
+            force=self.parameterAsBool(parameters, self.FORCE, context),
+        )
+        return {
+            self.VALIDATION_CSV: res["validation_csv"],
+            self.SURVEY_CSV: res["survey_csv"],
+            self.N_POINTS: res["n_points"],
+            self.MAE_M: res["mae_m"],
+        }

@@ -1,6 +1,7 @@
 """export: the user-facing outputs in the output folder: velocities.gpkg (and PostGIS),
 CSV tables, camera.json, monthly rasters, LAZ and text tracks, figures and the report;
 the px/day tables, image rasters, figures and report in image-plane mode."""
+
 from __future__ import annotations
 
 import json
@@ -38,14 +39,19 @@ def run(ctx):
 
         zones = read_zones(out / "zones_derived.gpkg", project_crs=p.project.crs)
     states = summaries(ctx, STAGE.upstream)  # every other stage; not a stale own state
-    metadata = {"software": f"timelapse-velocity {__version__}", "project": p.project.name,
-                "crs": p.project.crs, "vertical_crs": p.project.vertical_crs,
-                "lod_rule": p.kinematics.lod_rule, "tracker": p.tracking.method,
-                "registration_rmse_px": cam_meta.get("rmse_px"),
-                "matcher": cam_meta.get("matcher"),
-                "camera_source": report.camera_source(cam_meta),
-                "settings": kin_meta.get("settings"),
-                "zones_derived": kin_meta.get("zones_derived", False)}
+    metadata = {
+        "software": f"timelapse-velocity {__version__}",
+        "project": p.project.name,
+        "crs": p.project.crs,
+        "vertical_crs": p.project.vertical_crs,
+        "lod_rule": p.kinematics.lod_rule,
+        "tracker": p.tracking.method,
+        "registration_rmse_px": cam_meta.get("rmse_px"),
+        "matcher": cam_meta.get("matcher"),
+        "camera_source": report.camera_source(cam_meta),
+        "settings": kin_meta.get("settings"),
+        "zones_derived": kin_meta.get("zones_derived", False),
+    }
     outputs = []
     gp = out / "velocities.gpkg"
     gpkg.write_gpkg(gp, vel, t3, lod, val, crs=p.project.crs, metadata=metadata, zones=zones)
@@ -54,15 +60,28 @@ def run(ctx):
     if p.export.postgis:
         from ...export import postgis
 
-        res = postgis.write_postgis(p.export.postgis, vel, t3, lod, val, crs=p.project.crs,
-                                    metadata=metadata, zones=zones,
-                                    schema=p.export.postgis_schema)
-        pg_summary = {"schema": res.schema, "srid": res.srid, "rows": res.rows,
-                      "styles": res.styles, "note": res.note}
+        res = postgis.write_postgis(
+            p.export.postgis,
+            vel,
+            t3,
+            lod,
+            val,
+            crs=p.project.crs,
+            metadata=metadata,
+            zones=zones,
+            schema=p.export.postgis_schema,
+        )
+        pg_summary = {
+            "schema": res.schema,
+            "srid": res.srid,
+            "rows": res.rows,
+            "styles": res.styles,
+            "note": res.note,
+        }
     if p.export.monthly_rasters:
-        outputs += rasters.write_monthly_rasters(out / "rasters", vel,
-                                                 resolution_m=p.export.raster_resolution_m,
-                                                 crs=p.project.crs)
+        outputs += rasters.write_monthly_rasters(
+            out / "rasters", vel, resolution_m=p.export.raster_resolution_m, crs=p.project.crs
+        )
     vp = out / "validation.csv"
     tables.write_validation_csv(vp, val)
     outputs.append(vp)
@@ -72,7 +91,7 @@ def run(ctx):
         tables.write_csv(rcp, ref)
         outputs.append(rcp)
     else:
-        rcp.unlink(missing_ok=True)     # a series removed from project.toml
+        rcp.unlink(missing_ok=True)  # a series removed from project.toml
     zp = out / "zone_weekly_summary.csv"
     tables.write_csv(zp, tables.zone_weekly_summary(vel))
     outputs.append(zp)
@@ -93,11 +112,17 @@ def run(ctx):
         summary = report.report_summary(states, cam_meta, lod, val)
         summary["crs_operations"] = report.crs_operations(p)
         acc = pd.read_parquet(ctx.path("accuracy.parquet"))
-        rp = report.write_report(out, summary=summary, figures=figs,
-                                 tables={"Level of detection": lod,
-                                         "Theoretical accuracy": acc,
-                                         "Validation": val,
-                                         **({"Reference series": ref} if len(ref) else {})})
+        rp = report.write_report(
+            out,
+            summary=summary,
+            figures=figs,
+            tables={
+                "Level of detection": lod,
+                "Theoretical accuracy": acc,
+                "Validation": val,
+                **({"Reference series": ref} if len(ref) else {}),
+            },
+        )
         outputs.append(Path(rp))
     summary = {"n_outputs": len(outputs)}
     if pg_summary is not None:
@@ -135,10 +160,17 @@ def _export_image_plane(ctx):
     if p.export.figures:
         folder = out / "figures"
         for fn, path, kw in (
-                (pixel_velocity_map, folder / "pixel_velocity_map.png",
-                 dict(image=ref_img, velocities=pv[pv["kind"] == "grid"])),
-                (figures.track_quicklook, folder / "tracks_quicklook.png",
-                 dict(image=ref_img, tracks=tracks[tracks["kind"] == "grid"]))):
+            (
+                pixel_velocity_map,
+                folder / "pixel_velocity_map.png",
+                dict(image=ref_img, velocities=pv[pv["kind"] == "grid"]),
+            ),
+            (
+                figures.track_quicklook,
+                folder / "tracks_quicklook.png",
+                dict(image=ref_img, tracks=tracks[tracks["kind"] == "grid"]),
+            ),
+        ):
             try:
                 figs.append(fn(path, **kw))
             except Exception as exc:  # a figure must never lose the run's numbers
@@ -147,19 +179,32 @@ def _export_image_plane(ctx):
     states = summaries(ctx, STAGE.upstream)
     if p.export.report:
         fr, kin = states.get("frames", {}), states.get("kinematics", {})
-        summary = {"project": p.project.name,
-                   "mode": "image plane (no point cloud): results in reference-frame pixels "
-                           "per day; add [pointcloud] for metres, the tracks are reused",
-                   "frames_usable": fr.get("n_usable"), "frames_skipped": fr.get("skipped", []),
-                   "median_grid_v_px_per_day": kin.get("median_grid_v_px_per_day"),
-                   "stages": states}
+        summary = {
+            "project": p.project.name,
+            "mode": "image plane (no point cloud): results in reference-frame pixels "
+            "per day; add [pointcloud] for metres, the tracks are reused",
+            "frames_usable": fr.get("n_usable"),
+            "frames_skipped": fr.get("skipped", []),
+            "median_grid_v_px_per_day": kin.get("median_grid_v_px_per_day"),
+            "stages": states,
+        }
         g = pv[pv["kind"] == "grid"]
-        per_interval = (g.groupby(["t_start", "t_end"])["v_px_per_day"]
-                        .agg(["median", "count"]).reset_index()
-                        .rename(columns={"median": "median_v_px_per_day",
-                                         "count": "n_intervals"}))
-        outputs.append(Path(report.write_report(out, summary=summary, figures=figs, tables={
-            "Image velocity per interval (grid, px/day)": per_interval})))
+        per_interval = (
+            g.groupby(["t_start", "t_end"])["v_px_per_day"]
+            .agg(["median", "count"])
+            .reset_index()
+            .rename(columns={"median": "median_v_px_per_day", "count": "n_intervals"})
+        )
+        outputs.append(
+            Path(
+                report.write_report(
+                    out,
+                    summary=summary,
+                    figures=figs,
+                    tables={"Image velocity per interval (grid, px/day)": per_interval},
+                )
+            )
+        )
     return outputs, {"n_outputs": len(outputs), "image_plane": True}
 
 
@@ -187,16 +232,27 @@ def _figures(ctx, vel, lod, t3, zones) -> list[Path]:
         survey_series = velocity_series(pd.read_parquet(sp))
     jobs = [
         (figures.velocity_map, folder / "velocity_map.png", dict(velocities=vel, zones=zones)),
-        (figures.velocity_timeseries, folder / "velocity_timeseries.png",
-         dict(velocities=vel, survey_series=survey_series)),
+        (
+            figures.velocity_timeseries,
+            folder / "velocity_timeseries.png",
+            dict(velocities=vel, survey_series=survey_series),
+        ),
         (figures.stable_vs_moving, folder / "stable_vs_moving.png", dict(velocities=vel, lod=lod)),
-        (figures.track_quicklook, folder / "tracks_quicklook.png",
-         dict(image=ref_img, tracks=t3[t3["kind"] == "grid"])),
+        (
+            figures.track_quicklook,
+            folder / "tracks_quicklook.png",
+            dict(image=ref_img, tracks=t3[t3["kind"] == "grid"]),
+        ),
     ]
     ref = _read_reference_comparison(ctx)
     if len(ref):
-        jobs.append((figures.reference_comparison, folder / "reference_comparison.png",
-                     dict(comparison=ref)))
+        jobs.append(
+            (
+                figures.reference_comparison,
+                folder / "reference_comparison.png",
+                dict(comparison=ref),
+            )
+        )
     else:
         (folder / "reference_comparison.png").unlink(missing_ok=True)
     for fn, path, kw in jobs:
@@ -212,6 +268,9 @@ def _figures(ctx, vel, lod, t3, zones) -> list[Path]:
 
 
 #: every other stage, in pipeline order (the order of the report's stage summaries)
-STAGE = Stage("export", run, sections=("export", "project"),
-              upstream=("frames", "register", "stabilize", "track", "georeference", "kinematics",
-                        "validate"))
+STAGE = Stage(
+    "export",
+    run,
+    sections=("export", "project"),
+    upstream=("frames", "register", "stabilize", "track", "georeference", "kinematics", "validate"),
+)

@@ -1,4 +1,5 @@
 """frames: list the images, read their times, flag and select them -> work/frames.parquet."""
+
 from __future__ import annotations
 
 import hashlib
@@ -19,10 +20,12 @@ def run(ctx):
     write_parquet(df, out)
     skipped = df[(~df["ok"]) & df["selected"] | (df["reason"].str.len() > 0) & ~df["ok"]]
     summary = {
-        "n_images": int(len(df)), "n_selected": int(df["selected"].sum()),
+        "n_images": int(len(df)),
+        "n_selected": int(df["selected"].sum()),
         "n_usable": int((df["frame"] >= 0).sum()),
-        "skipped": [{"file": Path(p).name, "reason": r}
-                    for p, r in zip(skipped["path"], skipped["reason"])],
+        "skipped": [
+            {"file": Path(p).name, "reason": r} for p, r in zip(skipped["path"], skipped["reason"])
+        ],
         "first": str(df.loc[df["frame"] >= 0, "time"].min()),
         "last": str(df.loc[df["frame"] >= 0, "time"].max()),
         "fog_frames": [Path(p).name for p in df.loc[df["fog"], "path"]],

@@ -1,6 +1,7 @@
 """kinematics: velocities (m/day), level of detection and accuracy per zone ->
 work/velocities.parquet, lod.parquet, track_summary.parquet, accuracy.parquet,
 kinematics.json; image velocities (px/day, pixel_velocities.parquet) in image-plane mode."""
+
 from __future__ import annotations
 
 import pandas as pd
@@ -21,12 +22,18 @@ def run(ctx):
     k = ctx.project.kinematics
     outputs = []
     camera, meta = load_camera(ctx)
-    kin = compute_velocities(t3, zones, lod_rule=k.lod_rule, lod_k=k.lod_k,
-                             outlier_rule=k.outlier_rule,
-                             zones_path=ctx.project.zones.path, focal_px=camera.focal_px,
-                             rmse_px=float(meta.get("rmse_px", 0.0)),
-                             max_reprojection_px=ctx.project.registration.max_reprojection_px,
-                             lod_ground=k.lod_ground)
+    kin = compute_velocities(
+        t3,
+        zones,
+        lod_rule=k.lod_rule,
+        lod_k=k.lod_k,
+        outlier_rule=k.outlier_rule,
+        zones_path=ctx.project.zones.path,
+        focal_px=camera.focal_px,
+        rmse_px=float(meta.get("rmse_px", 0.0)),
+        max_reprojection_px=ctx.project.registration.max_reprojection_px,
+        lod_ground=k.lod_ground,
+    )
     derived = zones is None
     if kin.zones is not None and (derived or kin.settings.get("lod_zone_source") == "derived"):
         from ...zones import write_zones
@@ -34,24 +41,30 @@ def run(ctx):
         zp = ctx.out / "zones_derived.gpkg"
         write_zones(zp, kin.zones)
         outputs.append(zp)
-    for name, df in (("velocities", kin.velocities), ("lod", kin.lod),
-                     ("track_summary", kin.track_summary),
-                     ("accuracy", kin.accuracy if kin.accuracy is not None else pd.DataFrame())):
+    for name, df in (
+        ("velocities", kin.velocities),
+        ("lod", kin.lod),
+        ("track_summary", kin.track_summary),
+        ("accuracy", kin.accuracy if kin.accuracy is not None else pd.DataFrame()),
+    ):
         p = ctx.path(f"{name}.parquet")
         write_parquet(df, p)
         outputs.append(p)
-    atomic_write_json(ctx.path("kinematics.json"), {"settings": kin.settings,
-                                                   "zones_derived": derived})
+    atomic_write_json(
+        ctx.path("kinematics.json"), {"settings": kin.settings, "zones_derived": derived}
+    )
     outputs.append(ctx.path("kinematics.json"))
     v = kin.velocities
     med = v[(v["zone"] == "moving") & (v["kind"] == "grid") & ~v.get("outlier", False)]
     lod_all = kin.lod[(kin.lod["interval"] == "all")]
-    summary = {"n_velocities": int(len(v)),
-               "median_moving_v3d_m_per_day": (float(med["v3d_m_per_day"].median())
-                                               if len(med) else None),
-               "lod_m_per_day": float(lod_all["lod_m_per_day"].iloc[0]) if len(lod_all) else None,
-               "lod_rule": k.lod_rule, "zones_derived": derived,
-               "fraction_above_lod_moving": float(med["above_lod"].mean()) if len(med) else None}
+    summary = {
+        "n_velocities": int(len(v)),
+        "median_moving_v3d_m_per_day": (float(med["v3d_m_per_day"].median()) if len(med) else None),
+        "lod_m_per_day": float(lod_all["lod_m_per_day"].iloc[0]) if len(lod_all) else None,
+        "lod_rule": k.lod_rule,
+        "zones_derived": derived,
+        "fraction_above_lod_moving": float(med["above_lod"].mean()) if len(med) else None,
+    }
     return outputs, summary
 
 
@@ -63,12 +76,19 @@ def _pixel_kinematics(ctx):
     out = ctx.path("pixel_velocities.parquet")
     write_parquet(pv, out)
     g = pv[pv["kind"] == "grid"]
-    summary = {"image_plane": True, "n_velocities": int(len(pv)),
-               "median_grid_v_px_per_day": float(g["v_px_per_day"].median()) if len(g) else None,
-               "p95_grid_v_px_per_day": (float(g["v_px_per_day"].quantile(0.95))
-                                         if len(g) else None)}
+    summary = {
+        "image_plane": True,
+        "n_velocities": int(len(pv)),
+        "median_grid_v_px_per_day": float(g["v_px_per_day"].median()) if len(g) else None,
+        "p95_grid_v_px_per_day": (float(g["v_px_per_day"].quantile(0.95)) if len(g) else None),
+    }
     return [out], summary
 
 
-STAGE = Stage("kinematics", run, sections=("zones", "kinematics"), upstream=("georeference",),
-              inputs=lambda project: [project.zones.path])
+STAGE = Stage(
+    "kinematics",
+    run,
+    sections=("zones", "kinematics"),
+    upstream=("georeference",),
+    inputs=lambda project: [project.zones.path],
+)

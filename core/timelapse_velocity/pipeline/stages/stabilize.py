@@ -1,5 +1,6 @@
 """stabilize: homographies of every usable frame to the reference -> work/stabilize.parquet,
 work/mask.png (usable area), work/stabilize_mask.png (usable area less the moving zones)."""
+
 from __future__ import annotations
 
 import hashlib
@@ -38,9 +39,12 @@ def run(ctx):
     moving = None if image_plane_masks else moving_zone_mask(ctx, mask.shape)
     stab_mask = mask if moving is None else mask & ~moving
     if moving is not None and stab_mask.sum() < 0.1 * max(mask.sum(), 1):
-        log.warning("stabilize: the moving zones cover %.0f %% of the usable image; the "
-                    "homographies rest on the %.0f %% left", 100 * (mask & moving).sum()
-                    / max(mask.sum(), 1), 100 * stab_mask.sum() / max(mask.sum(), 1))
+        log.warning(
+            "stabilize: the moving zones cover %.0f %% of the usable image; the "
+            "homographies rest on the %.0f %% left",
+            100 * (mask & moving).sum() / max(mask.sum(), 1),
+            100 * stab_mask.sum() / max(mask.sum(), 1),
+        )
     paths = frames["path"].tolist()
     sigs = [json.dumps(file_signature(Path(p))) for p in paths]
     key = _settings_key(sigs[ref], stab_mask)
@@ -76,21 +80,28 @@ def run(ctx):
         atomic_write_bytes(ctx.path(name), buf.tobytes())
         written.append(ctx.path(name))
     bad = H[~H["ok"].astype(bool)]
-    summary = {"reference": frames.at[ref, "stem"], "n_ok": int(H["ok"].sum()),
-               "n_failed": int(len(bad)), "n_computed": len(todo),
-               "n_reused": len(sigs) - len(todo),
-               "failed": [{"frame": int(f), "reason": r}
-                          for f, r in zip(bad["frame"], bad["reason"])],
-               "median_rmse_px": float(np.nanmedian(H["rmse_px"])) if len(H) else None,
-               "moving_masked_fraction": (float((mask & moving).sum() / max(mask.sum(), 1))
-                                          if moving is not None else 0.0),
-               "image_plane_masks": image_plane_masks}
+    summary = {
+        "reference": frames.at[ref, "stem"],
+        "n_ok": int(H["ok"].sum()),
+        "n_failed": int(len(bad)),
+        "n_computed": len(todo),
+        "n_reused": len(sigs) - len(todo),
+        "failed": [{"frame": int(f), "reason": r} for f, r in zip(bad["frame"], bad["reason"])],
+        "median_rmse_px": float(np.nanmedian(H["rmse_px"])) if len(H) else None,
+        "moving_masked_fraction": (
+            float((mask & moving).sum() / max(mask.sum(), 1)) if moving is not None else 0.0
+        ),
+        "image_plane_masks": image_plane_masks,
+    }
     marker = ctx.path(IMAGE_PLANE_MARKER)
     if image_plane_masks:
-        summary["note"] = ("moving zones not masked (no geometry to place them in the image): "
-                           "fitted on the usable-area mask only" if ctx.project.image_plane else
-                           f"the image-plane masks of the earlier run are kept ({marker.name}) "
-                           "so that its tracks are reused; the moving zones are not masked")
+        summary["note"] = (
+            "moving zones not masked (no geometry to place them in the image): "
+            "fitted on the usable-area mask only"
+            if ctx.project.image_plane
+            else f"the image-plane masks of the earlier run are kept ({marker.name}) "
+            "so that its tracks are reused; the moving zones are not masked"
+        )
     return [out] + written + ([marker] if marker.exists() else []), summary
 
 
@@ -123,10 +134,12 @@ def moving_zone_mask(ctx, shape: tuple[int, int]) -> np.ndarray | None:
         return None
     rendering = load_rendering(ctx)
     if rendering.valid.shape != tuple(shape):
-        raise InputError(f"reference rendering is {rendering.valid.shape[1]}x"
-                         f"{rendering.valid.shape[0]} px, the reference frame "
-                         f"{shape[1]}x{shape[0]}; expected the same (rerun register)",
-                         path=ctx.path("reference_render.npz"))
+        raise InputError(
+            f"reference rendering is {rendering.valid.shape[1]}x"
+            f"{rendering.valid.shape[0]} px, the reference frame "
+            f"{shape[1]}x{shape[0]}; expected the same (rerun register)",
+            path=ctx.path("reference_render.npz"),
+        )
     return moving_pixels(rendering.xyz, zones)
 
 
@@ -140,26 +153,39 @@ def image_plane_tracking(ctx) -> bool:
     marker = ctx.path(IMAGE_PLANE_MARKER)
     if ctx.project.image_plane:
         if not marker.exists():
-            atomic_write_json(marker, {
-                "written": pd.Timestamp.now(tz="UTC").isoformat(),
-                "note": "image-plane run: stabilisation on the usable-area mask only, grid "
-                        "over it; kept when geometry is added so that the tracks are "
-                        "reused. Delete this file (or run --force) to stabilise outside "
-                        "the moving zones instead."})
-        log.info("stabilize: no geometry, the moving zones are not masked (usable-area mask "
-                 "only: banner, sky or images.mask)")
+            atomic_write_json(
+                marker,
+                {
+                    "written": pd.Timestamp.now(tz="UTC").isoformat(),
+                    "note": "image-plane run: stabilisation on the usable-area mask only, grid "
+                    "over it; kept when geometry is added so that the tracks are "
+                    "reused. Delete this file (or run --force) to stabilise outside "
+                    "the moving zones instead.",
+                },
+            )
+        log.info(
+            "stabilize: no geometry, the moving zones are not masked (usable-area mask "
+            "only: banner, sky or images.mask)"
+        )
         return True
     if marker.exists():
         if ctx.force:
             marker.unlink()
             return False
-        log.info("stabilize: keeping the image-plane masks of the earlier run so that its "
-                 "tracks are reused (delete %s or run --force to stabilise outside the moving "
-                 "zones)", marker)
+        log.info(
+            "stabilize: keeping the image-plane masks of the earlier run so that its "
+            "tracks are reused (delete %s or run --force to stabilise outside the moving "
+            "zones)",
+            marker,
+        )
         return True
     return False
 
 
-STAGE = Stage("stabilize", run, sections=("images", "zones"),
-              upstream=("frames", "register"),  # the moving zones are masked via the rendering
-              inputs=lambda project: [project.images.mask])
+STAGE = Stage(
+    "stabilize",
+    run,
+    sections=("images", "zones"),
+    upstream=("frames", "register"),  # the moving zones are masked via the rendering
+    inputs=lambda project: [project.images.mask],
+)

@@ -1,6 +1,7 @@
 """track: the grid, named, stable-zone and survey points tracked through the stabilised
 frames in batches -> work/tracks.parquet (reference-frame pixels). Incremental: unchanged
 batches are read back from work/batches/ (:mod:`..batch_cache`)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -54,29 +55,49 @@ def run(ctx):
         threads = compute.threads or auto_threads(compute.workers)
 
     def groups_at(s0):
-        sq = (visible_survey_points(survey, camera, rendering, frames.at[s0, "time"])
-              if not image_plane else pd.DataFrame(columns=["name", "x", "y"]))
+        sq = (
+            visible_survey_points(survey, camera, rendering, frames.at[s0, "time"])
+            if not image_plane
+            else pd.DataFrame(columns=["name", "x", "y"])
+        )
         # the groups that need the geometry to be placed ("stable", "survey") come last: see
         # batch_cache.batch_plan
-        return query_groups(grid, [("named", named), ("stable", stable_extra), ("survey", sq)],
-                            patch=cfg.patch)
+        return query_groups(
+            grid, [("named", named), ("stable", stable_extra), ("survey", sq)], patch=cfg.patch
+        )
 
-    jobs = batch_jobs(frames["path"].tolist(), frames, Hm, h_ok, groups_at,
-                      grid_zone=grid_zone, stable=stable, batch_frames=cfg.batch_frames,
-                      overlap=cfg.batch_overlap, method=cfg.method, options=options,
-                      patch=cfg.patch, shift_correction=cfg.shift_correction)
+    jobs = batch_jobs(
+        frames["path"].tolist(),
+        frames,
+        Hm,
+        h_ok,
+        groups_at,
+        grid_zone=grid_zone,
+        stable=stable,
+        batch_frames=cfg.batch_frames,
+        overlap=cfg.batch_overlap,
+        method=cfg.method,
+        options=options,
+        patch=cfg.patch,
+        shift_correction=cfg.shift_correction,
+    )
     # incremental: a batch whose inputs are unchanged is read back from work/batches/
     cache = ctx.work / "batches"
     plans = [batch_plan(job, cache, ctx.force) for job in jobs]
-    todo = {}                                     # key -> job, each computed once
+    todo = {}  # key -> job, each computed once
     for plan in plans:
         for key, job, _ in plan:
             if (ctx.force or not (cache / f"{key}.parquet").exists()) and key not in todo:
                 todo[key] = job
     bar = ctx.progress(desc="track", total=len(todo))
-    computed = map_batches(track_batch, list(todo.values()), scheduler=compute.scheduler,
-                           workers=compute.workers, threads=threads,
-                           progress=lambda d, n: bar.update(1))
+    computed = map_batches(
+        track_batch,
+        list(todo.values()),
+        scheduler=compute.scheduler,
+        workers=compute.workers,
+        threads=threads,
+        progress=lambda d, n: bar.update(1),
+    )
     bar.close()
     for key, part in zip(todo, computed):
         write_parquet(part, cache / f"{key}.parquet")
@@ -89,8 +110,14 @@ def run(ctx):
             piece = pd.read_parquet(cache / f"{key}.parquet")
             piece["track_id"] += id_offset
             pieces.append(piece)
-        parts.append(relabel_rows(pd.concat(pieces, ignore_index=True), job.grid_zone,
-                                  job.stable, shift_correction=job.shift_correction))
+        parts.append(
+            relabel_rows(
+                pd.concat(pieces, ignore_index=True),
+                job.grid_zone,
+                job.stable,
+                shift_correction=job.shift_correction,
+            )
+        )
     used = {cache / f"{key}.parquet" for plan in plans for key, _, _ in plan}
     for stale in set(cache.glob("*.parquet")) - used:
         stale.unlink()
@@ -104,16 +131,20 @@ def run(ctx):
     present = np.isfinite(g["x"]) & ((g["flags"] & FLAG_LOST) == 0)
     per_track = present.groupby(g["track_id"]).all()
     surveyed = tracks.loc[tracks["kind"] == "survey", "name"]
-    summary = {"n_batches": len(jobs), "n_grid_points": int(len(grid)),
-               "n_tracks": int(tracks["track_id"].nunique()),
-               "fraction_tracked_through_batch": float(per_track.mean()) if len(per_track) else 0.0,
-               "method": cfg.method, "n_survey_points": int(surveyed.nunique()),
-               "n_stable_grid_points": int(stable.sum()),
-               "n_stable_extra_points": int(len(stable_extra)),
-               "n_batches_computed": n_grid_computed,
-               "n_batches_reused": len(jobs) - n_grid_computed,
-               "n_placed_parts_computed": len(todo) - n_grid_computed,
-               "image_plane": image_plane}
+    summary = {
+        "n_batches": len(jobs),
+        "n_grid_points": int(len(grid)),
+        "n_tracks": int(tracks["track_id"].nunique()),
+        "fraction_tracked_through_batch": float(per_track.mean()) if len(per_track) else 0.0,
+        "method": cfg.method,
+        "n_survey_points": int(surveyed.nunique()),
+        "n_stable_grid_points": int(stable.sum()),
+        "n_stable_extra_points": int(len(stable_extra)),
+        "n_batches_computed": n_grid_computed,
+        "n_batches_reused": len(jobs) - n_grid_computed,
+        "n_placed_parts_computed": len(todo) - n_grid_computed,
+        "image_plane": image_plane,
+    }
     if image_plane:
         summary["note"] = "image-plane mode: pixel tracks only, zones and survey not placed"
     return [out], summary
@@ -151,10 +182,16 @@ def _dilate(mask: np.ndarray, r: int = 3) -> np.ndarray:
 def input_files(project) -> list:
     """Named points, zones, the tracker checkpoint and the survey files (survey points are
     tracked)."""
-    return ([project.tracking.points, project.zones.path, project.tracking.checkpoint]
-            + [s.path for s in project.validation.sources()])
+    return [project.tracking.points, project.zones.path, project.tracking.checkpoint] + [
+        s.path for s in project.validation.sources()
+    ]
 
 
-STAGE = Stage("track", run, sections=("tracking", "zones", "validation"),
-              upstream=("frames", "stabilize", "register"), inputs=input_files,
-              ignore=("validation.reference",))  # reference series: read by validate only
+STAGE = Stage(
+    "track",
+    run,
+    sections=("tracking", "zones", "validation"),
+    upstream=("frames", "stabilize", "register"),
+    inputs=input_files,
+    ignore=("validation.reference",),
+)  # reference series: read by validate only

@@ -2,9 +2,17 @@
 
 Importing this package does not import torch; the submodules do.
 """
+
 from __future__ import annotations
 
-__all__ = ["Pips2", "load_pips2", "make_official_layout_checkpoint", "Pips2Tracker", "PAPER", "DEMO"]
+__all__ = [
+    "Pips2",
+    "load_pips2",
+    "make_official_layout_checkpoint",
+    "Pips2Tracker",
+    "PAPER",
+    "DEMO",
+]
 
 
 def __getattr__(name):

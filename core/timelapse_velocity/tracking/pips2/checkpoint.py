@@ -4,6 +4,7 @@ The official file is ``reference_model/model-<step>.pth`` of the aharley/pips2 r
 (``get_reference_model.sh``): a dict with ``model_state_dict`` (82 tensors, 17,565,410
 parameters, no ``module.`` prefix).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -28,9 +29,15 @@ def _torch():
 
 def _mismatch_message(path, missing, unexpected, wrong_shape, limit: int = 5) -> str:
     parts = []
-    for label, items in (("missing", missing), ("unexpected", unexpected), ("wrong shape", wrong_shape)):
+    for label, items in (
+        ("missing", missing),
+        ("unexpected", unexpected),
+        ("wrong shape", wrong_shape),
+    ):
         if items:
-            shown = ", ".join(items[:limit]) + (f", ... (+{len(items) - limit})" if len(items) > limit else "")
+            shown = ", ".join(items[:limit]) + (
+                f", ... (+{len(items) - limit})" if len(items) > limit else ""
+            )
             parts.append(f"{len(items)} {label}: {shown}")
     return (
         "not a PIPs++ checkpoint in the official layout (expected the 82 tensors of "

@@ -16,6 +16,7 @@ Differences to the reference that do not change the numbers:
 
 Pixel convention: ``(x, y)`` = (column, row), origin at the centre of the top-left pixel.
 """
+
 from __future__ import annotations
 
 import math
@@ -49,7 +50,9 @@ class _ResBlock2d(nn.Module):
         if stride == 1:
             self.downsample = None
         else:
-            self.downsample = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride=stride), nn.InstanceNorm2d(c_out))
+            self.downsample = nn.Sequential(
+                nn.Conv2d(c_in, c_out, 1, stride=stride), nn.InstanceNorm2d(c_out)
+            )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = F.relu(self.norm1(self.conv1(x)), inplace=True)
@@ -69,7 +72,11 @@ class BasicEncoder(nn.Module):
         self.norm1 = nn.InstanceNorm2d(64)
         widths = [(64, 64, 1), (64, 96, 2), (96, 128, 2), (128, 128, 2)]
         for i, (c_in, c_out, s) in enumerate(widths, start=1):
-            setattr(self, f"layer{i}", nn.Sequential(_ResBlock2d(c_in, c_out, s), _ResBlock2d(c_out, c_out, 1)))
+            setattr(
+                self,
+                f"layer{i}",
+                nn.Sequential(_ResBlock2d(c_in, c_out, s), _ResBlock2d(c_out, c_out, 1)),
+            )
         self.conv2 = nn.Conv2d(64 + 96 + 128 + 128, output_dim * 2, 3, padding=1)
         self.norm2 = nn.InstanceNorm2d(output_dim * 2)
         self.conv3 = nn.Conv2d(output_dim * 2, output_dim, 1)
@@ -83,7 +90,8 @@ class BasicEncoder(nn.Module):
         c = self.layer3(b)
         d = self.layer4(c)
         cat = torch.cat(
-            [F.interpolate(t, (h8, w8), mode="bilinear", align_corners=True) for t in (a, b, c, d)], dim=1
+            [F.interpolate(t, (h8, w8), mode="bilinear", align_corners=True) for t in (a, b, c, d)],
+            dim=1,
         )
         del a, b, c, d
         x = F.relu(self.norm2(self.conv2(cat)), inplace=True)
@@ -152,7 +160,9 @@ class DeltaBlock(nn.Module):
         return self.dense(out)
 
 
-def flow_embedding(flow: torch.Tensor, channels: int = LATENT_DIM, temperature: float = 10000.0) -> torch.Tensor:
+def flow_embedding(
+    flow: torch.Tensor, channels: int = LATENT_DIM, temperature: float = 10000.0
+) -> torch.Tensor:
     """(B, S, 2) flow -> (B, S, channels + 2): [sin x, cos x, sin y, cos y] (channels/4 each,
     ``omega_k = 1 / temperature^(k / (channels/4 - 1))``) followed by the raw (x, y)."""
     q = channels // 4
@@ -226,9 +236,13 @@ def _local_correlation_flat(flat, h: int, w: int, templates, xy, radius: int = C
     off = torch.arange(-radius, radius + 2, device=xy.device)
     px = x0f.long().unsqueeze(-1) + off  # M, N, k
     py = y0f.long().unsqueeze(-1) + off
-    inside = ((py >= 0) & (py < h)).unsqueeze(-1) & ((px >= 0) & (px < w)).unsqueeze(-2)  # M,N,ky,kx
+    inside = ((py >= 0) & (py < h)).unsqueeze(-1) & ((px >= 0) & (px < w)).unsqueeze(
+        -2
+    )  # M,N,ky,kx
     base = (torch.arange(m, device=xy.device) * (h * w)).view(m, 1, 1, 1)
-    idx = base + py.clamp(0, h - 1).unsqueeze(-1) * w + px.clamp(0, w - 1).unsqueeze(-2)  # M,N,ky,kx
+    idx = (
+        base + py.clamp(0, h - 1).unsqueeze(-1) * w + px.clamp(0, w - 1).unsqueeze(-2)
+    )  # M,N,ky,kx
     patch = flat.index_select(0, idx.reshape(-1)).view(m, n, k * k, c)
     dots = torch.matmul(templates, patch.transpose(-1, -2))  # M, N, T, k*k
     dots = (dots * (inside.view(m, n, 1, k * k).to(dots.dtype) / math.sqrt(c))).view(m, n, t, k, k)
@@ -274,7 +288,9 @@ class Pips2(nn.Module):
             chunk_frames = self.chunk_frames or max(1, int(2_000_000 // max(h * w, 1)))
         par = next(self.parameters())
         # stored channels-last, so that the correlation's flat (S*h*w, C) view needs no copy
-        out = torch.empty(s, h // self.stride, w // self.stride, LATENT_DIM, device=par.device, dtype=par.dtype)
+        out = torch.empty(
+            s, h // self.stride, w // self.stride, LATENT_DIM, device=par.device, dtype=par.dtype
+        )
         for i in range(0, s, chunk_frames):
             x = rgbs[i : i + chunk_frames].to(par.device, par.dtype)
             out[i : i + chunk_frames] = self.fnet(2.0 * (x / 255.0) - 1.0).permute(0, 2, 3, 1)
@@ -283,22 +299,36 @@ class Pips2(nn.Module):
     @staticmethod
     def channels_last(pyramid: list[torch.Tensor]) -> list[tuple[torch.Tensor, int, int]]:
         """levels of (S, C, h, w) -> [(flat (S*h*w, C), h, w)] as used by :meth:`correlations`."""
-        return [(fm.permute(0, 2, 3, 1).reshape(-1, fm.shape[1]), fm.shape[2], fm.shape[3]) for fm in pyramid]
+        return [
+            (fm.permute(0, 2, 3, 1).reshape(-1, fm.shape[1]), fm.shape[2], fm.shape[3])
+            for fm in pyramid
+        ]
 
-    def correlations(self, pyramid: list[torch.Tensor], templates: torch.Tensor, coords: torch.Tensor,
-                     flats=None) -> torch.Tensor:
+    def correlations(
+        self, pyramid: list[torch.Tensor], templates: torch.Tensor, coords: torch.Tensor, flats=None
+    ) -> torch.Tensor:
         """pyramid: levels of (S, C, h, w); templates (S, N, 3, C); coords (S, N, 2) stride-8
         px -> (S, N, 3 * 196) ordered [template][level][window]. ``flats``: the pyramid from
         :meth:`channels_last`, computed once per clip."""
         s, n = coords.shape[:2]
-        out = torch.empty(s, n, 3, CORR_LEVELS, (2 * CORR_RADIUS + 1) ** 2, device=coords.device, dtype=coords.dtype)
+        out = torch.empty(
+            s,
+            n,
+            3,
+            CORR_LEVELS,
+            (2 * CORR_RADIUS + 1) ** 2,
+            device=coords.device,
+            dtype=coords.dtype,
+        )
         if flats is None:
             flats = self.channels_last(pyramid)
         step = max(1, self.chunk_points)
         for j in range(0, n, step):
             sl = slice(j, j + step)
             for lvl, (flat, h, w) in enumerate(flats):
-                out[:, sl, :, lvl] = _local_correlation_flat(flat, h, w, templates[:, sl], coords[:, sl] / 2**lvl)
+                out[:, sl, :, lvl] = _local_correlation_flat(
+                    flat, h, w, templates[:, sl], coords[:, sl] / 2**lvl
+                )
         return out.reshape(s, n, 3 * CORR_PER_TEMPLATE)
 
     # -- forward --------------------------------------------------------------------
@@ -332,7 +362,11 @@ class Pips2(nn.Module):
         for bi in range(b):
             fmaps = self.encode(rgbs[bi])  # S, C, h8, w8
             q = queries[bi].to(dev, dt) / self.stride  # N, 2
-            feat0 = feat_init[bi].to(dev, dt) if feat_init is not None else sample_features(fmaps[:1], q[None])[0]
+            feat0 = (
+                feat_init[bi].to(dev, dt)
+                if feat_init is not None
+                else sample_features(fmaps[:1], q[None])[0]
+            )
             results.append(self._refine(fmaps, q, feat0, iters, beautify, delta_mult) * self.stride)
         return torch.stack(results, dim=0)
 
@@ -361,8 +395,13 @@ class Pips2(nn.Module):
             flows = torch.cat([flows, flows[-1:]], dim=0)
             fcorr_, flows_ = fcorr.permute(1, 0, 2), flows.permute(1, 0, 2)  # N, S, C
             step = max(1, self.chunk_points)  # points are independent in the update block
-            delta = torch.cat([self.delta_block(fcorr_[j : j + step], flows_[j : j + step])
-                               for j in range(0, n, step)], dim=0)  # N, S, 2
+            delta = torch.cat(
+                [
+                    self.delta_block(fcorr_[j : j + step], flows_[j : j + step])
+                    for j in range(0, n, step)
+                ],
+                dim=0,
+            )  # N, S, 2
             del fcorr, fcorr_
             if delta_mult is not None:
                 delta = delta * delta_mult

@@ -5,9 +5,10 @@ frame and ``flags`` are 0; downstream quality control (forward-backward, LoD) mu
 from elsewhere. Pixels are (x, y) = (column, row), origin at the centre of the top-left
 pixel.
 """
+
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -60,14 +61,20 @@ class Pips2Tracker:
                 h, w = (int(v) for v in resolution)
             except (TypeError, ValueError):
                 raise InputError(
-                    f"expected 'full' or (height, width), got {resolution!r}", key="tracking.resolution"
+                    f"expected 'full' or (height, width), got {resolution!r}",
+                    key="tracking.resolution",
                 ) from None
             if h < MIN_SIZE or w < MIN_SIZE:
-                raise InputError(f"working resolution {resolution!r} too small (height and width >= {MIN_SIZE} px)",
-                                 key="tracking.resolution")
+                raise InputError(
+                    f"working resolution {resolution!r} too small "
+                    f"(height and width >= {MIN_SIZE} px)",
+                    key="tracking.resolution",
+                )
             resolution = (h, w)
         if clip_frames is not None and int(clip_frames) < 2:
-            raise InputError(f"clip_frames must be >= 2, got {clip_frames!r}", key="tracking.clip_frames")
+            raise InputError(
+                f"clip_frames must be >= 2, got {clip_frames!r}", key="tracking.clip_frames"
+            )
         self.device = _resolve_device(device)
         self.iters = int(iters)
         self.resolution = resolution
@@ -77,7 +84,7 @@ class Pips2Tracker:
         self.model = load_pips2(checkpoint, device=self.device, chunk_frames=chunk_frames)
 
     @classmethod
-    def from_preset(cls, checkpoint, preset: dict, **options) -> "Pips2Tracker":
+    def from_preset(cls, checkpoint, preset: dict, **options) -> Pips2Tracker:
         """Build with the resolution of ``PAPER`` or ``DEMO`` (S and N are the caller's)."""
         return cls(checkpoint, resolution=preset.get("resolution", "full"), **options)
 
@@ -97,20 +104,31 @@ class Pips2Tracker:
             elif a.ndim == 3 and a.shape[2] == 1:
                 a = np.repeat(a, 3, axis=2)
             elif not (a.ndim == 3 and a.shape[2] == 3):
-                raise InputError(f"frame {i}: expected (H, W) gray or (H, W, 3) RGB, got shape {a.shape}", key="frames")
+                raise InputError(
+                    f"frame {i}: expected (H, W) gray or (H, W, 3) RGB, got shape {a.shape}",
+                    key="frames",
+                )
             if shape is None:
                 shape = a.shape[:2]
             elif a.shape[:2] != shape:
-                raise InputError(f"frame {i}: size {a.shape[:2]} differs from frame 0 {shape}", key="frames")
+                raise InputError(
+                    f"frame {i}: size {a.shape[:2]} differs from frame 0 {shape}", key="frames"
+                )
             arrs.append(a)
         # uint8 until the encoder converts each chunk (2048x1536x19 float32 would be 0.7 GB)
-        x = torch.from_numpy(np.ascontiguousarray(np.stack(arrs).astype(np.uint8, copy=False))).permute(0, 3, 1, 2)
+        x = torch.from_numpy(
+            np.ascontiguousarray(np.stack(arrs).astype(np.uint8, copy=False))
+        ).permute(0, 3, 1, 2)
         h, w = shape
         if self.resolution == "full" or tuple(self.resolution) == (h, w):
             return x, (1.0, 1.0)
         th, tw = self.resolution
-        x = torch.cat([F.interpolate(x[i : i + 4].float(), (th, tw), mode="bilinear", align_corners=False)
-                       for i in range(0, len(x), 4)])
+        x = torch.cat(
+            [
+                F.interpolate(x[i : i + 4].float(), (th, tw), mode="bilinear", align_corners=False)
+                for i in range(0, len(x), 4)
+            ]
+        )
         return x, (tw / w, th / h)
 
     def track(
@@ -130,13 +148,17 @@ class Pips2Tracker:
 
         q = np.asarray(queries, dtype=np.float64)
         if q.ndim != 2 or q.shape[1] != 2 or not np.isfinite(q).all():
-            raise InputError(f"expected finite queries of shape (N, 2), got {q.shape}", key="queries")
+            raise InputError(
+                f"expected finite queries of shape (N, 2), got {q.shape}", key="queries"
+            )
         s = len(frames)
         if s < 2:
             raise TrackingError(f"PIPs++ needs at least 2 frames, got {s}")
         n = len(q)
         if n == 0:
-            return TrackResult(np.zeros((s, 0, 2)), np.zeros((s, 0), np.float32), np.zeros((s, 0), np.uint8))
+            return TrackResult(
+                np.zeros((s, 0, 2)), np.zeros((s, 0), np.float32), np.zeros((s, 0), np.uint8)
+            )
         rgbs, (sx, sy) = self._to_tensor(frames)
         # pixel centres: x_work + 0.5 = (x + 0.5) * sx
         qw = np.stack([(q[:, 0] + 0.5) * sx - 0.5, (q[:, 1] + 0.5) * sy - 0.5], axis=1)
@@ -153,8 +175,14 @@ class Pips2Tracker:
 
                     fm0 = self.model.encode(rgbs[:1])
                     feat0 = sample_features(fm0, cur.to(fm0.device)[None] / self.model.stride)
-                tr = self.model(seq, cur[None], iters=self.iters, beautify=self.beautify,
-                                delta_mult=self.delta_mult, feat_init=feat0)[0]
+                tr = self.model(
+                    seq,
+                    cur[None],
+                    iters=self.iters,
+                    beautify=self.beautify,
+                    delta_mult=self.delta_mult,
+                    feat_init=feat0,
+                )[0]
                 out[start + 1 : stop] = tr[1:].double().cpu().numpy()
                 cur = tr[-1].float().cpu()
                 if progress is not None:
