@@ -17,6 +17,7 @@ than return a doubtful camera.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -1138,19 +1139,19 @@ def register_camera(
             )
             break
         pp_held = not o.fit_principal_point
+        fit = functools.partial(
+            resect,
+            px_real[use],
+            xyz[use],
+            ransac_px=o.ransac_px,
+            distortion=o.distortion,
+            min_inliers=o.min_inliers,
+            fit_focal=o.fit_focal,
+            prior=prior_cam,
+            seed=o.seed,
+        )
         try:
-            res = resect(
-                px_real[use],
-                xyz[use],
-                cam,
-                ransac_px=o.ransac_px,
-                distortion=o.distortion,
-                min_inliers=o.min_inliers,
-                fit_focal=o.fit_focal,
-                fit_principal_point=o.fit_principal_point,
-                prior=prior_cam,
-                seed=o.seed,
-            )
+            res = fit(cam, fit_principal_point=o.fit_principal_point)
             if not pp_held and np.max(
                 np.abs(res.camera.K[:2, 2] - approx.K[:2, 2])
             ) > PRINCIPAL_POINT_MAX_SHIFT_REL * max(W, H):
@@ -1159,18 +1160,7 @@ def register_camera(
                 pp_held = True
                 start = cam.copy()
                 start.K[:2, 2] = approx.K[:2, 2]
-                res = resect(
-                    px_real[use],
-                    xyz[use],
-                    start,
-                    ransac_px=o.ransac_px,
-                    distortion=o.distortion,
-                    min_inliers=o.min_inliers,
-                    fit_focal=o.fit_focal,
-                    fit_principal_point=False,
-                    prior=prior_cam,
-                    seed=o.seed,
-                )
+                res = fit(start, fit_principal_point=False)
         except RegistrationError as exc:
             history.append(info)
             failure = (f"iteration {it + 1}: {exc}", rendering, matches, use)

@@ -32,6 +32,7 @@ log = logging.getLogger(__name__)
 SECONDS_PER_DAY = 86400.0
 OUR_COLUMNS = ("point_id", "time", "E", "N", "H", "source")
 UNIT_FACTORS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "km": 1000.0}
+#: the column order of validation.csv (docs/ARCHITECTURE.md §5); extra columns follow
 VALIDATION_COLUMNS = [
     "point_id",
     "source",

@@ -53,18 +53,21 @@ def write_geotiff(
     path = Path(path)
     bands = np.asarray(bands, dtype="float32")
     b, h, w = bands.shape
+    grid = dict(
+        width=w,
+        height=h,
+        count=b,
+        dtype="float32",
+        crs=crs,
+        transform=transform,
+        nodata=nodata,
+        compress="DEFLATE",
+    )
     with atomic_path(path) as tmp:
         if _cog_available():
             profile = dict(
                 driver="COG",
-                width=w,
-                height=h,
-                count=b,
-                dtype="float32",
-                crs=crs,
-                transform=transform,
-                nodata=nodata,
-                compress="DEFLATE",
+                **grid,
                 predictor=3,
                 blocksize=256,
                 overview_resampling="average",
@@ -77,20 +80,7 @@ def write_geotiff(
                 dst.update_tags(**tags)
         else:  # pragma: no cover - old GDAL without the COG driver
             mem = tmp.with_suffix(".tmp.tif")
-            prof = dict(
-                driver="GTiff",
-                width=w,
-                height=h,
-                count=b,
-                dtype="float32",
-                crs=crs,
-                transform=transform,
-                nodata=nodata,
-                tiled=True,
-                blockxsize=256,
-                blockysize=256,
-                compress="DEFLATE",
-            )
+            prof = dict(driver="GTiff", **grid, tiled=True, blockxsize=256, blockysize=256)
             with rasterio.open(mem, "w", **prof) as dst:
                 dst.write(bands)
                 for i, d in enumerate(descriptions, start=1):

@@ -10,25 +10,7 @@ import pandas as pd
 
 from ..errors import InputError
 from ..io_utils import atomic_write_text
-
-#: docs/ARCHITECTURE.md §5 column order of validation.csv (extra columns follow, in input order).
-VALIDATION_COLUMNS = (
-    "point_id",
-    "source",
-    "n_epochs",
-    "first",
-    "last",
-    "sd_line_ref_m",
-    "sd_line_img_m",
-    "diff_x_m",
-    "diff_y_m",
-    "diff_z_m",
-    "diff_total_m",
-    "diff_direction_deg",
-    "centroid_offset_m",
-    "v_ref_m_per_day",
-    "v_img_m_per_day",
-)
+from ..validation import VALIDATION_COLUMNS
 
 SUMMARY_COLUMNS = (
     "zone",
