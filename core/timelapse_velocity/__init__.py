@@ -10,6 +10,8 @@ so that ``import timelapse_velocity`` stays light)::
     from timelapse_velocity import track_sequence, resect, compute_velocities
 """
 
+import importlib
+
 __version__ = "0.1.0"
 
 #: public name -> module that defines it (PEP 562 lazy attributes)
@@ -37,7 +39,6 @@ def __getattr__(name):
     module = _LIBRARY.get(name)
     if module is None:
         raise AttributeError(f"module 'timelapse_velocity' has no attribute {name!r}")
-    import importlib
 
     value = getattr(importlib.import_module(f".{module}", __name__), name)
     globals()[name] = value

@@ -8,6 +8,7 @@ import json
 import numpy as np
 
 from .camera import Camera
+from .crs import transform_xyz
 from .errors import InputError
 
 
@@ -17,8 +18,6 @@ def approximate_camera(project, width: int, height: int) -> Camera:
     c = project.camera
     pos = np.asarray(c.position, float)
     if c.crs is not None and c.crs != project.project.crs:
-        from .crs import transform_xyz
-
         pos = transform_xyz(pos[None], c.crs, project.project.crs)[0]
     cx, cy = c.principal_point if c.principal_point else (None, None)
     return Camera.from_pose(

@@ -12,7 +12,14 @@ from pathlib import Path
 
 import numpy as np
 
+from .camera_config import approximate_camera, given_camera
+from .config import load_project
+from .crs import transform_xyz
 from .errors import InputError, TimelapseVelocityError
+from .frames import list_images, read_image, scan_times
+from .reference_series import read_reference_series
+from .validation import read_survey
+from .zones import read_zones
 
 
 @dataclass
@@ -34,8 +41,6 @@ class CheckReport:
 def _pointcloud_header(path: Path, project_crs: str, cfg_crs: str | None, colour: str):
     """(bounds (xmin, ymin, xmax, ymax) in the project CRS, n_points, crs) from a LAS header."""
     import laspy
-
-    from .crs import transform_xyz
 
     try:
         with laspy.open(str(path)) as f:
@@ -79,9 +84,6 @@ def _pointcloud_header(path: Path, project_crs: str, cfg_crs: str | None, colour
 
 def check_project(path) -> CheckReport:
     """Run all checks; never raises for bad input (errors are collected in the report)."""
-    from .config import load_project
-    from .frames import list_images, read_image, scan_times
-
     rep = CheckReport()
     try:
         project = load_project(path)
@@ -126,8 +128,6 @@ def check_project(path) -> CheckReport:
             "are reused"
         )
     try:
-        from .camera_config import approximate_camera, given_camera
-
         if project.camera.file is not None:
             cam, _ = given_camera(project, w, h)
             rep.ok(
@@ -154,8 +154,6 @@ def check_project(path) -> CheckReport:
         rep.fail(str(exc))
     if project.zones.path is not None:
         try:
-            from .zones import read_zones
-
             z = read_zones(
                 project.zones.path,
                 project_crs=project.project.crs,
@@ -173,8 +171,6 @@ def check_project(path) -> CheckReport:
             rep.fail(str(exc))
     for src in project.validation.sources():
         try:
-            from .validation import read_survey
-
             s = read_survey(
                 src.path,
                 crs=src.crs,
@@ -190,8 +186,6 @@ def check_project(path) -> CheckReport:
             rep.fail(str(exc))
     for i, ref in enumerate(project.validation.reference):
         try:
-            from .reference_series import read_reference_series
-
             r = read_reference_series(
                 ref.path,
                 columns=ref.columns or None,

@@ -14,6 +14,9 @@ from pathlib import Path
 from . import __version__
 from .errors import TimelapseVelocityError
 
+# The commands import what they run (pipeline, config, checks, sample, execution, tqdm)
+# inside their functions: those pull in numpy, pandas, OpenCV..., and ``--help`` stays fast.
+
 
 def _progress_factory(quiet: bool):
     if quiet:

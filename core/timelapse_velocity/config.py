@@ -20,6 +20,7 @@ import re
 import tomllib
 import types
 import typing
+import zoneinfo
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -369,13 +370,11 @@ class _Reader:
     def text_problem(self, key, v, kind) -> str | None:
         """What is wrong with the string ``v`` of a ``kind`` (crs, timezone, strptime)."""
         if kind == "crs":
-            from .crs import get_crs
+            from .crs import get_crs  # numpy and pyproj: loading a config stays light
 
             get_crs(v, path=self.file, key=f"{self.section}.{key}")
         elif kind == "timezone":
             try:
-                import zoneinfo
-
                 zoneinfo.ZoneInfo(v)
             except Exception:
                 return (

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -68,8 +69,6 @@ def ensure_swiss_grids(extra_dirs=()) -> Path | None:
                         try:
                             link.symlink_to(candidate.resolve())
                         except OSError:
-                            import shutil
-
                             shutil.copyfile(candidate, link)
                     found = True
                     break

@@ -19,8 +19,11 @@ results come back in task order, so a stage's output is identical to a serial ru
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import multiprocessing
+import os
+import sys
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from typing import Any
@@ -68,8 +71,6 @@ def map_batches(
 def auto_threads(workers: int = 1) -> int:
     """Tasks at once per process when ``[compute] threads`` is 0 (auto): the cores left to
     each of ``workers`` processes (at least 1)."""
-    import os
-
     return max(1, (os.cpu_count() or 1) // max(1, int(workers or 1)))
 
 
@@ -124,8 +125,6 @@ def _share_cores(threads: int) -> None:
     """Worker start-up: native thread pools (OpenCV, OpenMP/BLAS, torch) get ``threads``
     threads each, so that the workers together do not oversubscribe the cores; freed memory
     is kept for reuse (:func:`tune_allocator`)."""
-    import os
-
     tune_allocator()
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, str(threads))
@@ -146,10 +145,6 @@ def tune_allocator(threshold: int = 1 << 30) -> bool:
     as ``MALLOC_MMAP_THRESHOLD_=threshold MALLOC_TRIM_THRESHOLD_=threshold``). A frame-sized
     array allocated afresh costs ~1 ms of page faults per 3 MB, and the trackers allocate
     dozens per frame. No-op (False) off glibc or when either variable is already set."""
-    import ctypes
-    import os
-    import sys
-
     if not sys.platform.startswith("linux") or any(
         v in os.environ for v in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
     ):
@@ -167,9 +162,6 @@ def tune_allocator(threshold: int = 1 << 30) -> bool:
 def _python_executable() -> str | None:
     """A Python interpreter for spawned workers when this process is not one (embedded in
     QGIS, ``sys.executable`` is the QGIS binary); None to keep multiprocessing's default."""
-    import os
-    import sys
-
     if "python" in os.path.basename(sys.executable).lower():
         return None
     for cand in (

@@ -7,7 +7,9 @@ import numpy as np
 import pandas as pd
 
 from .camera import Camera
+from .crs import transform_xyz
 from .errors import InputError
+from .registration import resect
 
 
 def read_gcps(path, *, crs: str | None, project_crs: str) -> tuple[np.ndarray, np.ndarray]:
@@ -24,15 +26,11 @@ def read_gcps(path, *, crs: str | None, project_crs: str) -> tuple[np.ndarray, n
         )
     xyz = g[["E", "N", "H"]].to_numpy(float)
     if crs and crs != project_crs:
-        from .crs import transform_xyz
-
         xyz = transform_xyz(xyz, crs, project_crs)
     return g[["x_px", "y_px"]].to_numpy(float), xyz
 
 
 def camera_from_gcps(path, approx: Camera, *, crs: str | None, project_crs: str) -> Camera:
     """The camera resected from the GCPs of ``path``, starting at ``approx``."""
-    from .registration import resect
-
     xy, xyz = read_gcps(path, crs=crs, project_crs=project_crs)
     return resect(xy, xyz, approx, width=approx.width, height=approx.height).camera

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from statistics import NormalDist
 
 import numpy as np
 import pandas as pd
@@ -102,8 +103,6 @@ def robust_spread(
 def normal_sd(spread: float, pair: tuple[float, float]) -> float:
     """Normal-equivalent standard deviation of a quantile range ``spread`` between the
     percentiles ``pair`` (e.g. IQR / 1.349 for (25, 75)); the range itself for (0, 100)."""
-    from statistics import NormalDist
-
     lo, hi = pair
     if lo <= 0 or hi >= 100:
         return float(spread)

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import DependencyError, InputError
+from .weights import load_weights, weight_path
 
 METHODS = ("sift", "lightglue", "xfeat")
 
@@ -261,8 +262,6 @@ def _torch_kornia():
 
 @functools.lru_cache(maxsize=1)
 def _disk_lightglue_models():
-    from .weights import load_weights, weight_path
-
     weight_path("disk"), weight_path("disk_lightglue")  # fail fast, before importing torch
     torch, kornia = _torch_kornia()
     from kornia.feature import DISK, LightGlue
@@ -280,8 +279,6 @@ def _disk_lightglue_models():
 
 @functools.lru_cache(maxsize=1)
 def _xfeat_models():
-    from .weights import load_weights, weight_path
-
     weight_path("xfeat"), weight_path("xfeat_lighterglue")
     torch, kornia = _torch_kornia()
     from kornia.feature import LightGlue

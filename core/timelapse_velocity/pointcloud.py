@@ -15,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .crs import get_crs, transform_xyz
 from .errors import CRSError, InputError, MissingFileError
+from .io_utils import atomic_path
 
 #: colour sources of :func:`read_pointcloud` (``[pointcloud] colour``)
 COLOURS = ("rgb", "intensity")
@@ -128,8 +130,6 @@ def _crs_text(crs) -> str:
 
 def _resolve_crs(file_crs, config_crs, path, key="pointcloud.crs"):
     """Pick the source CRS (pyproj.CRS, horizontal part): the file's wins over the config."""
-    from .crs import get_crs
-
     cfg = get_crs(config_crs, path=path, key=key) if config_crs else None
     if file_crs is None:
         if cfg is None:
@@ -276,8 +276,6 @@ def read_pointcloud(
                 [np.asarray(pts.x)[sel], np.asarray(pts.y)[sel], np.asarray(pts.z)[sel]]
             )
             if transform:
-                from .crs import transform_xyz
-
                 block = transform_xyz(block, src_text, dst_text)
             xyz[i : i + k] = block
             if colour == "rgb":
@@ -305,8 +303,6 @@ def write_las(path, cloud: PointCloud) -> None:
     """
     import laspy
     from pyproj import CRS
-
-    from .io_utils import atomic_path
 
     header = laspy.LasHeader(point_format=7, version="1.4")
     lo = np.floor(cloud.xyz.min(axis=0)) if len(cloud) else np.zeros(3)
@@ -386,8 +382,6 @@ def pointcloud_from_dem(
         rgb = np.repeat(rgb[:, :1], 3, axis=1)
     xyz = np.column_stack([e, nn, z])
     if _needs_transform(src, project_crs):
-        from .crs import transform_xyz
-
         xyz = transform_xyz(xyz, _crs_text(src), _transform_target(project_crs))
     return PointCloud(xyz, rgb, project_crs, None, f"{dem_path} + {ortho_path}")
 

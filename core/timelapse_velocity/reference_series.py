@@ -35,6 +35,7 @@ import pandas as pd
 
 from .errors import InputError, MissingFileError
 from .survey_table import find_column, joined_text, parse_times, time_columns
+from .validation import _numeric, _read_table
 
 #: velocity units -> factor to m/day
 VELOCITY_UNITS = {"m/day": 1.0, "cm/day": 0.01, "mm/day": 0.001, "m/year": 1.0 / 365.25}
@@ -104,8 +105,6 @@ def read_reference_series(
     velocity are dropped with a ReferenceRowWarning naming the rows; InputError (naming
     the file, the key and the column) when a column is missing or nothing is left.
     """
-    from .validation import _numeric, _read_table
-
     path = Path(path)
     if not path.exists():
         raise MissingFileError("reference series file not found", path=path, key=f"{key}.path")

@@ -29,7 +29,17 @@ import numpy as np
 
 from .camera import Camera, rotation_angle_deg
 from .errors import InputError, RegistrationError
+from .io_utils import atomic_path
+from .matching import (
+    METHODS,
+    Matches,
+    dense_matches_ncc,
+    extract_features,
+    guided_matches_ncc,
+    match_images,
+)
 from .registration_options import DISTORTION_MODES, RegistrationOptions
+from .render import render
 from .resection_ransac import RansacOptions, ransac_camera
 
 log = logging.getLogger(__name__)
@@ -990,16 +1000,6 @@ def register_camera(
     progress: optional callable ``progress(k, n, info)`` after each iteration (k of at most
     n; info: that iteration's history dict).
     """
-    from .matching import (
-        METHODS,
-        Matches,
-        dense_matches_ncc,
-        extract_features,
-        guided_matches_ncc,
-        match_images,
-    )
-    from .render import render
-
     o = RegistrationOptions() if options is None else options
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[:2] != (approx.height, approx.width):
@@ -1498,7 +1498,5 @@ def _plot_residuals(path, real, px, residuals, rmse, heldout=None):
 
 def _save(fig, path):
     """Write a figure atomically (a killed run never leaves half a PNG)."""
-    from .io_utils import atomic_path
-
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")

@@ -11,6 +11,7 @@ black and empty).
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +19,8 @@ import numpy as np
 
 from .camera import Camera
 from .errors import InputError
+from .io_utils import atomic_path
+from .pointcloud import PointCloud
 
 _EMPTY_KEY = np.iinfo(np.int64).max
 
@@ -51,10 +54,6 @@ class Rendering:
         (packed, uncompressed: float64 coordinates barely compress and zlib is slow);
         image and masks are deflate-compressed. :meth:`load_npz` restores the full maps.
         """
-        import zipfile
-
-        from .io_utils import atomic_path
-
         flat = self.valid.ravel()
         arrays = {
             "image": self.image,
@@ -222,8 +221,6 @@ def render(
         elif hasattr(cloud, "spacing"):
             spacing = float(cloud.spacing())
         else:  # any object with xyz / rgb arrays
-            from .pointcloud import PointCloud
-
             spacing = PointCloud(xyz_all, rgb_all).spacing()
         fixed = None
     else:

@@ -14,6 +14,8 @@ import pandas as pd
 
 from .errors import InputError
 from .nanstats import nanmedian
+from .tracking.queries import grid_queries
+from .tracking.similarity import ncc, patches
 
 H_COLUMNS = [f"h{r}{c}" for r in range(3) for c in range(3)]
 
@@ -94,8 +96,6 @@ def _klt_pairs(img, ref, ref_grid, fb_max_px=0.5, ncc_min=0.7, guess=None, ref_p
     px) and survives illumination changes that defeat descriptor matching.
     """
     import cv2
-
-    from .tracking.similarity import ncc, patches
 
     p0 = ref_grid.astype(np.float32).reshape(-1, 1, 2)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
@@ -183,9 +183,6 @@ def estimate_homographies(
         found; they are never silently used.
     """
     import cv2
-
-    from .tracking.queries import grid_queries
-    from .tracking.similarity import patches
 
     if not 0 <= ref_index < n_frames:
         raise InputError(

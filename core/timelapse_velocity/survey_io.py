@@ -18,9 +18,12 @@ import numpy as np
 import pandas as pd
 
 from .config import Project, replace
+from .crs import transform_xyz
 from .errors import InputError
+from .export.tables import write_validation_csv
 from .io_utils import atomic_write_text
-from .survey_table import check_timezone
+from .pipeline import NullProgress, run
+from .survey_table import check_timezone, parse_times
 
 #: columns of the normalised survey CSV
 SURVEY_COLUMNS = ("point_id", "time", "E", "N", "H", "source")
@@ -35,8 +38,6 @@ def _iso_times(
     unreadable. Text goes through survey_table.parse_times (any mix of offsets; naive times
     local in ``timezone``, a skipped or repeated local hour is an InputError); naive
     datetimes are localised in ``timezone`` the same way."""
-    from .survey_table import parse_times
-
     values = values.reset_index(drop=True)
     is_text = values.map(lambda v: isinstance(v, str)).to_numpy()
     out: list = [None] * len(values)
@@ -86,8 +87,6 @@ def write_survey_csv(
     non-numeric coordinates. The file is rewritten only when its content changes, so the
     pipeline's fingerprints stay valid. Returns the path.
     """
-    from .crs import transform_xyz
-
     path = Path(path)
     missing = [c for c in ("point_id", "time", "E", "N", "H") if c not in rows.columns]
     if missing:
@@ -160,8 +159,6 @@ def project_with_survey(project: Project, survey_csv, *, keep_extra: bool = Fals
 def write_validation(project: Project) -> pd.DataFrame:
     """The validate stage's table (work/validation.parquet) -> ``<output_dir>/validation.csv``
     (written when not empty); returns the table."""
-    from .export.tables import write_validation_csv
-
     val = pd.read_parquet(project.work_dir / "validation.parquet")
     if not val.empty:
         write_validation_csv(project.output_dir / "validation.csv", val)
@@ -178,8 +175,6 @@ def validate_with_survey(
 
     ``progress``: the pipeline's progress factory (default none).
     """
-    from .pipeline import NullProgress, run
-
     p = project_with_survey(project, survey_csv, keep_extra=keep_extra)
     run(p, until="validate", force=force, progress=progress or NullProgress)
     return write_validation(p)

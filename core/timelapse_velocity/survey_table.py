@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import re
 import warnings
+import zoneinfo
 from datetime import UTC, datetime
 
 import numpy as np
@@ -224,8 +225,6 @@ def joined_text(df: pd.DataFrame, cols: list[str]) -> pd.Series:
 
 def check_timezone(tz: str, *, path=None, key: str = "validation.timezone") -> str:
     """InputError unless ``tz`` is an IANA zone name; returns it."""
-    import zoneinfo
-
     try:
         zoneinfo.ZoneInfo(str(tz))
     except (ValueError, KeyError, TypeError, zoneinfo.ZoneInfoNotFoundError):
@@ -266,8 +265,6 @@ def infer_dayfirst(
 
 def _local_problem(naive: pd.Timestamp, tz: str) -> str:
     """'does not exist' / 'occurs twice' for a naive time that cannot be localised in tz."""
-    import zoneinfo
-
     z = zoneinfo.ZoneInfo(tz)
     d = naive.to_pydatetime()
     a, b = d.replace(tzinfo=z, fold=0), d.replace(tzinfo=z, fold=1)

@@ -14,6 +14,7 @@ matched positions to that line (the SD of the residuals about the line).
 
 from __future__ import annotations
 
+import csv
 import logging
 import warnings
 from pathlib import Path
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from .crs import get_crs, transform_xyz
 from .errors import InputError, MissingFileError
 from .survey_table import XY_NAMES, find_column, joined_text, parse_times, time_columns
 
@@ -62,8 +64,6 @@ def _delimiter(path: Path) -> str:
     """The CSV delimiter among , ; tab | (sniffed from the first lines), else runs of
     whitespace when the header has any, else ','. (Sniffing any character splits a
     one-column file at a letter.)"""
-    import csv
-
     try:
         with open(path, encoding="utf-8-sig", errors="replace", newline="") as fh:
             sample = fh.read(65536)
@@ -264,8 +264,6 @@ def read_survey(
     SurveyRowWarning listing the row numbers (1-based file lines, header = line 1) and why;
     InputError when none is left, and when the values look like wrong units or swapped axes.
     """
-    from .crs import get_crs, transform_xyz
-
     path = Path(path)
     if not path.exists():
         raise MissingFileError("survey file not found", path=path, key="validation.path")

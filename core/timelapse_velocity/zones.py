@@ -16,6 +16,7 @@ a track or velocity table with any of them.
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +25,7 @@ import pandas as pd
 
 from .displacements import displacement_intervals
 from .errors import CRSError, InputError, MissingFileError
+from .io_utils import atomic_path
 
 log = logging.getLogger(__name__)
 
@@ -346,8 +348,6 @@ def derive_zones(
 
 def write_zones(path, gdf, *, layer: str = "zones") -> Path:
     """Write zones as a GeoPackage layer, atomically (temp file renamed over ``path``)."""
-    from .io_utils import atomic_path
-
     path = Path(path)
     with atomic_path(path) as tmp:
         gdf.to_file(tmp, layer=layer, driver="GPKG")
@@ -564,7 +564,6 @@ def zones_from_raster(
         values = np.asarray(raster)
         valid = np.isfinite(values) if values.dtype.kind == "f" else np.ones(values.shape, bool)
         return _image_zones(np.where(valid, values, 0).astype(np.int64), valid, labels)
-    import warnings
 
     import rasterio
     from affine import Affine

@@ -22,6 +22,7 @@ table (QGIS convention) with ``useAsDefault = 1`` so QGIS applies them on open.
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 from datetime import UTC, datetime
 from pathlib import Path
@@ -398,8 +399,6 @@ def file_timestamp(velocities: pd.DataFrame | None = None) -> datetime:
     ``layer_styles.update_time``), so two runs on the same inputs write identical bytes:
     ``SOURCE_DATE_EPOCH`` (unix s) when set, else the end of the data (latest ``t_end``),
     else 1970-01-01."""
-    import os
-
     sde = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
     if sde.isdigit():
         return datetime.fromtimestamp(int(sde), UTC)

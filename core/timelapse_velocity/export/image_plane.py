@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from .. import __version__
+from .figures import _plt, _save
 from .rasters import month_overlap_days, write_geotiff
 
 #: raster cell size in reference-frame pixels
@@ -107,8 +108,6 @@ def pixel_velocity_map(
     """Per-track median image velocity (px/day) as arrows coloured by speed over ``image``
     (H, W, 3) RGB, at each track's first position; arrows scaled to be visible (the
     scale is in the title)."""
-    from .figures import _plt, _save
-
     plt = _plt()
     img = np.asarray(image)
     h, w = img.shape[:2]

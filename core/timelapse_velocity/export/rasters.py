@@ -24,6 +24,7 @@ import pandas as pd
 from .. import __version__
 from ..errors import InputError
 from ..io_utils import atomic_path
+from .gpkg import check_crs
 
 DEFAULT_METHOD = (
     "time-weighted mean of per-interval 3D velocities at the interval start "
@@ -201,8 +202,6 @@ def write_monthly_rasters(
     neighbours up to this distance (m); off by default (count band stays 0 there).
     Returns the written paths (months in order, then the mean).
     """
-    from .gpkg import check_crs
-
     folder = Path(folder)
     check_crs(crs, folder)
     need = ("E", "N", "t_start", "t_end", "v3d_m_per_day")

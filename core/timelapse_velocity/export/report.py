@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from .. import __version__
+from ..crs import describe_transforms
 from ..io_utils import atomic_write_text
 from .tables import format_times
 
@@ -289,8 +290,6 @@ def report_summary(states: dict, cam_meta: dict, lod, val) -> dict:
 def crs_operations(project) -> list[dict]:
     """How each input CRS of the project was transformed into the project CRS (grid used,
     accuracy)."""
-    from ..crs import describe_transforms
-
     srcs = [project.pointcloud.crs, project.camera.crs, project.registration.gcps_crs]
     srcs += [s.crs for s in project.validation.sources()]
     try:

@@ -9,6 +9,7 @@ import pandas as pd
 
 from ..camera import Camera
 from ..errors import InputError
+from ..render import Rendering
 
 #: in work/: written by an image-plane run (no point cloud); while it is there, stabilize and
 #: track keep the image-plane masks after a point cloud is added, so the tracks are reused
@@ -49,7 +50,5 @@ def load_rendering(ctx):
     """The point cloud rendered from the reference camera (work/reference_render.npz),
     cached in ``ctx.cache``."""
     if "rendering" not in ctx.cache:
-        from ..render import Rendering
-
         ctx.cache["rendering"] = Rendering.load_npz(ctx.path("reference_render.npz"))
     return ctx.cache["rendering"]

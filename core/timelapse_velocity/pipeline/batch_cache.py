@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import __version__
+from ..tracking_stage import ROWS_VERSION, _tracker
 from .state import file_signature
 
 #: query groups placed through the geometry (the reference rendering): tracked after the
@@ -47,9 +49,6 @@ def batch_key(job) -> str:
     """Hash of everything a tracking batch's tracked positions depend on (files,
     homographies, queries, tracker settings and algorithm version, the rows' rules, software
     version); not the zones, which :func:`tracking_stage.relabel_rows` applies afterwards."""
-    from .. import __version__
-    from ..tracking_stage import ROWS_VERSION, _tracker
-
     h = hashlib.sha256()
     h.update(
         json.dumps(

@@ -8,6 +8,10 @@ import numpy as np
 import pandas as pd
 
 from ..errors import InputError
+from ..pointcloud import pointcloud_from_dem, read_pointcloud
+from ..tracking.queries import default_mask
+from ..validation import read_survey
+from ..zones import read_zones
 
 log = logging.getLogger(__name__)
 
@@ -26,7 +30,6 @@ def image_mask(ctx, ref_rgb: np.ndarray) -> np.ndarray:
                 key="images.mask",
             )
         return m > 127
-    from ..tracking.queries import default_mask
 
     return default_mask(ref_rgb, banner_rows=cfg.banner_rows)
 
@@ -36,15 +39,12 @@ def load_zones(ctx):
     z = ctx.project.zones
     if z.path is None:
         return None
-    from ..zones import read_zones
 
     return read_zones(z.path, project_crs=ctx.project.project.crs, field=z.field, layer=z.layer)
 
 
 def load_survey(ctx) -> pd.DataFrame | None:
     """All survey sources of ``[validation]`` in one table (project CRS), or None."""
-    from ..validation import read_survey
-
     parts = []
     for src in ctx.project.validation.sources():
         parts.append(
@@ -68,8 +68,6 @@ def load_pointcloud(ctx):
     """The project's point cloud (LAS/LAZ or DEM + orthophoto) in the project CRS, randomly
     subsampled (seed 0, reproducible) to ``pointcloud.max_points``; the counts go to the log
     and to ``ctx.cache['pointcloud_counts']`` (kept, read)."""
-    from ..pointcloud import pointcloud_from_dem, read_pointcloud
-
     pc, crs = ctx.project.pointcloud, ctx.project.project.crs
     if pc.path is not None:
         cloud = read_pointcloud(

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from ..config import Project
+from ..config import Project, replace
 from ..errors import InputError, LockError
 from ..io_utils import atomic_write_json
 from . import state
@@ -85,7 +85,7 @@ def fingerprint(ctx: Context, stage: str) -> str:
 @contextlib.contextmanager
 def run_lock(work: Path):
     """Exclusive lock on an output folder; LockError when another run holds it."""
-    import fcntl
+    import fcntl  # POSIX only
 
     work.mkdir(parents=True, exist_ok=True)
     lock_path = work / ".lock"
@@ -132,8 +132,6 @@ def run(
     Returns one StageResult per considered stage (``ran`` False when skipped).
     """
     if scheduler is not None or workers is not None or threads is not None:
-        from ..config import replace
-
         changes = {"scheduler": scheduler} if scheduler is not None else {}
         if workers is not None:
             changes["workers"] = int(workers)

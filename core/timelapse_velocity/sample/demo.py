@@ -9,6 +9,9 @@ import numpy as np
 import pandas as pd
 
 from ..camera import Camera, rotation_angle_deg
+from ..config import load_project
+from ..pipeline import NullProgress, run
+from .scene import make_scene, true_velocity_at
 
 
 def find_sample_dir() -> Path | None:
@@ -22,8 +25,6 @@ def find_sample_dir() -> Path | None:
 
 def compare_with_truth(scene_dir: Path, output_dir: Path) -> dict:
     """Registration and velocity errors of a finished run of the sample scene."""
-    from .scene import true_velocity_at
-
     truth_cam = Camera.load_json(scene_dir / "truth" / "camera.json")
     cam = Camera.load_json(output_dir / "camera.json")
     meta = json.loads((output_dir / "camera.json").read_text())
@@ -82,10 +83,6 @@ def format_comparison(c: dict) -> str:
 
 def run_demo(scene_dir: Path | None = None, *, force: bool = False, progress=None) -> dict:
     """Generate (if needed) and run the sample scene; returns {'ok', 'text', 'comparison'}."""
-    from ..config import load_project
-    from ..pipeline import NullProgress, run
-    from .scene import make_scene
-
     if scene_dir is None:
         scene_dir = find_sample_dir()
         if scene_dir is None:

@@ -17,6 +17,7 @@ Run ``python -m timelapse_velocity.sample.family OUT --seed 7 --index 0``.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
@@ -544,8 +545,6 @@ settings and an approximate camera.
 
 
 def main(argv=None) -> int:
-    import argparse
-
     ap = argparse.ArgumentParser(
         prog="python -m timelapse_velocity.sample.family",
         description="Write one scene of the synthetic test family.",

@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from ..camera import Camera, rotation_angle_deg
+from .scene import _tracer, _View, load_truth, true_velocity_at
 
 #: a moving-zone velocity is "within" when its speed error is <= max(ABS, REL * true speed)
 WITHIN_ABS_M_PER_DAY = 0.02
@@ -54,8 +56,6 @@ def camera_errors(cam: Camera, truth: Camera) -> dict:
 def truth_ground_points(scene_dir, step_px: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(pixels (N, 2), LV95 points (N, 3)) of the true reference camera's ray hits on a
     pixel grid (about 64 columns; ``step_px`` to choose) over the visible ground."""
-    from .scene import _tracer, _View, load_truth
-
     truth = load_truth(scene_dir)
     cam, model = truth["camera"], truth["model"]
     step = step_px or max(4.0, cam.width / 64.0)
@@ -89,8 +89,6 @@ def velocity_errors(scene_dir, vel: pd.DataFrame) -> dict:
     within max(0.02 m/day, 20 %), the share of intervals whose median speed is within that
     tolerance of the true median, the median direction error (deg) of the horizontal
     motion where the true speed exceeds 0.02 m/day."""
-    from .scene import true_velocity_at
-
     g = vel[(vel["kind"] == "grid") & (vel["zone"] == "moving")]
     if "outlier" in g:
         g = g[~g["outlier"].astype(bool)]
@@ -160,8 +158,6 @@ def stable_stats(vel: pd.DataFrame, lod: pd.DataFrame | None) -> dict:
 
 def approximate_camera(scene_dir) -> Camera:
     """The project.toml's approximate camera (principal point at the centre, no distortion)."""
-    import tomllib
-
     d = Path(scene_dir)
     c = tomllib.loads((d / "project.toml").read_text())["camera"]
     truth = Camera.load_json(d / "truth" / "camera.json")

@@ -10,6 +10,7 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 
+from ..crs import transform_xyz
 from ..io_utils import atomic_path, atomic_write_text
 from .render import shade, sun_vector
 from .terrain import SceneModel
@@ -236,8 +237,6 @@ def _body_centre(model):
 
 def write_survey(model, view, cam, out: Path, t_ref: datetime, frames, seed: int) -> list[dict]:
     """survey.csv (TS, LV03, 1 cm noise), gnss.csv (LV95, 2 cm), truth/survey_truth.csv."""
-    from ..crs import transform_xyz
-
     rng = np.random.default_rng(seed + 500)
     tz = ZoneInfo("Europe/Zurich")
     moving, stable = _pick_survey_pixels(model, view, cam, rng)

@@ -11,7 +11,9 @@ Truth helpers for tests: :func:`true_pixel_tracks`, :func:`true_velocity_at`,
 
 from __future__ import annotations
 
+import argparse
 import csv
+import io
 import json
 import math
 import sys
@@ -24,6 +26,7 @@ import numpy as np
 from ..camera import Camera
 from ..errors import InputError, MissingFileError
 from ..io_utils import atomic_write_text
+from . import outputs as so
 from .render import (
     TerrainTracer,
     burn_banner,
@@ -449,7 +452,6 @@ def make_scene(
     ref.save_json(out / "truth" / "camera.json", note="true reference camera (frame 0)")
 
     report("truth", 0.72)
-    from . import outputs as so
 
     uav_time = t_ref - timedelta(days=params["uav_days_before"])
     vis = so.visibility_cells(model, view0)
@@ -554,8 +556,6 @@ def _jd(o):
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
-    import io
-
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(rows[0].keys()), lineterminator="\n")
     w.writeheader()
@@ -653,8 +653,6 @@ def true_pixel_tracks(scene_dir, px, i0: int, frames) -> np.ndarray:
 
 
 def main(argv=None) -> int:
-    import argparse
-
     ap = argparse.ArgumentParser(
         prog="python -m timelapse_velocity.sample.scene",
         description="Write the synthetic sample scene with truth.",

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..nanstats import nanmedian
+from .base import FLAG_LOST, FLAG_UNSTABLE_FRAME
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -177,8 +178,6 @@ def patch_flags(flags: np.ndarray, xy: np.ndarray, patch: int) -> np.ndarray:
     otherwise the patch is usable even though some of its points were lost. The other bits
     (interpolated, unstable frame, forward-backward failure) are set when any point has them.
     """
-    from .base import FLAG_LOST, FLAG_UNSTABLE_FRAME
-
     flags = np.asarray(flags, np.uint8)
     p2 = patch * patch
     s, n = flags.shape

@@ -10,7 +10,14 @@ from pathlib import Path
 
 import pandas as pd
 
+from ... import __version__
+from ...export import figures, gpkg, laz, postgis, rasters, report, tables
+from ...export.image_plane import pixel_velocity_map, write_pixel_rasters
+from ...export.tables import write_text_tracks
+from ...frames import read_image
 from ...io_utils import write_parquet
+from ...validation import velocity_series
+from ...zones import read_zones
 from ..artifacts import load_camera, load_frames, reference_index
 from ..inputs import load_zones
 from ..stage import Stage
@@ -20,9 +27,6 @@ log = logging.getLogger(__name__)
 
 
 def run(ctx):
-    from ... import __version__
-    from ...export import gpkg, laz, rasters, report, tables
-
     if ctx.project.image_plane:
         return _export_image_plane(ctx)
     p = ctx.project
@@ -35,8 +39,6 @@ def run(ctx):
     kin_meta = json.loads(ctx.path("kinematics.json").read_text())
     zones = load_zones(ctx)
     if zones is None and (out / "zones_derived.gpkg").exists():
-        from ...zones import read_zones
-
         zones = read_zones(out / "zones_derived.gpkg", project_crs=p.project.crs)
     states = summaries(ctx, STAGE.upstream)  # every other stage; not a stale own state
     metadata = {
@@ -58,8 +60,6 @@ def run(ctx):
     outputs.append(gp)
     pg_summary = None
     if p.export.postgis:
-        from ...export import postgis
-
         res = postgis.write_postgis(
             p.export.postgis,
             vel,
@@ -139,10 +139,6 @@ def _read_reference_comparison(ctx) -> pd.DataFrame:
 def _export_image_plane(ctx):
     """Export of an image-plane run: the px/day table (CSV, Parquet), monthly image-plane
     rasters, text tracks, figures and the report."""
-    from ...export import figures, report, tables
-    from ...export.image_plane import pixel_velocity_map, write_pixel_rasters
-    from ...frames import read_image
-
     p, out = ctx.project, ctx.out
     pv = pd.read_parquet(ctx.path("pixel_velocities.parquet"))
     tracks = pd.read_parquet(ctx.path("tracks.parquet"))
@@ -210,16 +206,11 @@ def _export_image_plane(ctx):
 
 def _write_text_tracks(ctx, tracks: pd.DataFrame) -> list[Path]:
     """The per-frame text files of the grid tracks in ``<output_dir>/tracks_txt/``."""
-    from ...export.tables import write_text_tracks
-
     stems = load_frames(ctx).set_index("frame")["stem"].to_dict()
     return write_text_tracks(ctx.out / "tracks_txt", tracks, stems)
 
 
 def _figures(ctx, vel, lod, t3, zones) -> list[Path]:
-    from ...export import figures
-    from ...frames import read_image
-
     folder = ctx.out / "figures"
     frames = load_frames(ctx)
     ref_img = read_image(frames.at[reference_index(ctx, frames), "path"])
@@ -227,8 +218,6 @@ def _figures(ctx, vel, lod, t3, zones) -> list[Path]:
     survey_series = None
     sp = ctx.path("survey.parquet")
     if sp.exists():
-        from ...validation import velocity_series
-
         survey_series = velocity_series(pd.read_parquet(sp))
     jobs = [
         (figures.velocity_map, folder / "velocity_map.png", dict(velocities=vel, zones=zones)),

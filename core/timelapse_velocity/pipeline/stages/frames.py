@@ -6,13 +6,12 @@ import hashlib
 from pathlib import Path
 
 from ...errors import InputError
+from ...frames import discover_frames, list_images
 from ...io_utils import write_parquet
 from ..stage import Stage
 
 
 def run(ctx):
-    from ...frames import discover_frames
-
     bar = ctx.progress(desc="frames", total=None)
     df = discover_frames(ctx.project.images, progress=lambda i, n: bar.update(1))
     bar.close()
@@ -35,8 +34,6 @@ def run(ctx):
 
 def images_signature(ctx) -> dict:
     """``{"images": hash}`` of the image listing (names, sizes, modification times)."""
-    from ...frames import list_images
-
     images = ctx.project.images
     h = hashlib.sha256()
     try:

@@ -6,14 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from ...georeference import backproject_tracks
 from ...io_utils import write_parquet
 from ..artifacts import load_camera, load_rendering
 from ..stage import Stage
 
 
 def run(ctx):
-    from ...georeference import backproject_tracks
-
     if ctx.project.image_plane:
         return [], {"image_plane": True, "note": "image-plane mode: nothing to back-project"}
     tracks = pd.read_parquet(ctx.path("tracks.parquet"))

@@ -6,15 +6,16 @@ from __future__ import annotations
 
 import pandas as pd
 
+from ...image_plane import pixel_velocities
 from ...io_utils import atomic_write_json, write_parquet
+from ...kinematics import compute_velocities
+from ...zones import write_zones
 from ..artifacts import load_camera
 from ..inputs import load_zones
 from ..stage import Stage
 
 
 def run(ctx):
-    from ...kinematics import compute_velocities
-
     if ctx.project.image_plane:
         return _pixel_kinematics(ctx)
     t3 = pd.read_parquet(ctx.path("tracks3d.parquet"))
@@ -36,8 +37,6 @@ def run(ctx):
     )
     derived = zones is None
     if kin.zones is not None and (derived or kin.settings.get("lod_zone_source") == "derived"):
-        from ...zones import write_zones
-
         zp = ctx.out / "zones_derived.gpkg"
         write_zones(zp, kin.zones)
         outputs.append(zp)
@@ -70,8 +69,6 @@ def run(ctx):
 
 def _pixel_kinematics(ctx):
     """Kinematics without geometry: per-interval image velocities (px/day) of the tracks."""
-    from ...image_plane import pixel_velocities
-
     pv = pixel_velocities(pd.read_parquet(ctx.path("tracks.parquet")))
     out = ctx.path("pixel_velocities.parquet")
     write_parquet(pv, out)

@@ -7,7 +7,13 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from ...camera_config import approximate_camera, given_camera
 from ...errors import InputError
+from ...frames import read_image
+from ...gcps import camera_from_gcps
+from ...pointcloud import check_camera_in_cloud
+from ...registration import register_camera
+from ...render import render
 from ..artifacts import load_frames, reference_index
 from ..inputs import image_mask, load_pointcloud, load_zones
 from ..stage import Stage
@@ -17,11 +23,6 @@ log = logging.getLogger(__name__)
 
 
 def run(ctx):
-    from ...camera_config import approximate_camera
-    from ...frames import read_image
-    from ...pointcloud import check_camera_in_cloud
-    from ...registration import register_camera
-
     if ctx.project.image_plane:
         return [], {
             "image_plane": True,
@@ -40,8 +41,6 @@ def run(ctx):
     check_camera_in_cloud(approx, cloud, path=ctx.project.path)
     reg = ctx.project.registration
     if reg.gcps is not None:
-        from ...gcps import camera_from_gcps
-
         approx = camera_from_gcps(
             reg.gcps, approx, crs=reg.gcps_crs, project_crs=ctx.project.project.crs
         )
@@ -129,10 +128,6 @@ def _register_given(ctx, frames, ref, w: int, h: int):
     """The register stage with a known camera (``[camera] file``): no matching; the cloud is
     rendered from the given camera and camera.json is the given camera, marked
     ``source: "given"``."""
-    from ...camera_config import given_camera
-    from ...pointcloud import check_camera_in_cloud
-    from ...render import render
-
     camera, given_meta = given_camera(ctx.project, w, h)
     cloud = load_pointcloud(ctx)
     check_camera_in_cloud(camera, cloud, path=ctx.project.camera.file)

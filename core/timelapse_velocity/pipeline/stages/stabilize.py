@@ -12,7 +12,10 @@ import numpy as np
 import pandas as pd
 
 from ...errors import InputError
-from ...io_utils import atomic_write_json, write_parquet
+from ...frames import read_image
+from ...io_utils import atomic_write_bytes, atomic_write_json, write_parquet
+from ...stabilize import estimate_homographies
+from ...zones import moving_pixels
 from ..artifacts import IMAGE_PLANE_MARKER, load_frames, load_rendering, reference_index
 from ..inputs import image_mask, load_zones
 from ..stage import Stage
@@ -26,10 +29,6 @@ def run(ctx):
     moving zones (:func:`moving_zone_mask`). Incremental: rows of frames whose file,
     reference frame and mask are unchanged are reused from the previous run."""
     import cv2
-
-    from ...frames import read_image
-    from ...io_utils import atomic_write_bytes
-    from ...stabilize import estimate_homographies
 
     frames = load_frames(ctx)
     ref = reference_index(ctx, frames)
@@ -127,8 +126,6 @@ def moving_zone_mask(ctx, shape: tuple[int, int]) -> np.ndarray | None:
     """(H, W) bool: reference-frame pixels on moving zones (:func:`zones.moving_pixels` of
     register's reference_render.npz); None without zones. Shape (H, W) must be the
     reference frame's."""
-    from ...zones import moving_pixels
-
     zones = load_zones(ctx)
     if zones is None:
         return None

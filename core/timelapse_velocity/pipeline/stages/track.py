@@ -7,7 +7,13 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from ...execution import auto_threads, map_batches
 from ...io_utils import write_parquet
+from ...tracking import FLAG_LOST, grid_queries, zone_queries
+from ...tracking.queries import read_named_points
+from ...tracking_stage import _tracker, batch_jobs, query_groups, relabel_rows, track_batch
+from ...validation import visible_survey_points
+from ...zones import zone_pixel_masks, zones_at_pixels
 from ..artifacts import IMAGE_PLANE_MARKER, load_camera, load_frames, load_rendering
 from ..batch_cache import batch_plan
 from ..inputs import load_survey, load_zones
@@ -16,12 +22,6 @@ from ..stage import Stage
 
 def run(ctx):
     import cv2
-
-    from ...execution import auto_threads, map_batches
-    from ...tracking import grid_queries
-    from ...tracking.queries import read_named_points
-    from ...tracking_stage import _tracker, batch_jobs, query_groups, relabel_rows, track_batch
-    from ...validation import visible_survey_points
 
     cfg = ctx.project.tracking
     frames = load_frames(ctx)
@@ -124,7 +124,6 @@ def run(ctx):
     tracks = pd.concat(parts, ignore_index=True)
     out = ctx.path("tracks.parquet")
     write_parquet(tracks, out)
-    from ...tracking import FLAG_LOST
 
     g = tracks[tracks["kind"] == "grid"]
     # tracked = a position (observed or interpolated) in every frame of the batch
@@ -155,7 +154,6 @@ def _grid_zones(ctx, rendering, xy: np.ndarray) -> np.ndarray:
     zones = load_zones(ctx)
     if zones is None:
         return np.full(len(xy), "unassigned", dtype=object)
-    from ...zones import zones_at_pixels
 
     return zones_at_pixels(rendering.xyz, xy, zones)
 
@@ -164,9 +162,6 @@ def _stable_queries(ctx, rendering, mask: np.ndarray, n_per_zone: int) -> np.nda
     """Extra queries inside each stable polygon (seen through the reference rendering and
     the usable ``mask``), about ``n_per_zone`` each (:func:`tracking.zone_queries`) ->
     (M, 2) reference px; none without zones or with ``n_per_zone = 0``."""
-    from ...tracking import zone_queries
-    from ...zones import zone_pixel_masks
-
     zones = load_zones(ctx) if rendering is not None else None  # image-plane: no zones
     if zones is None or n_per_zone == 0:
         return np.zeros((0, 2))

@@ -10,13 +10,13 @@ import numpy as np
 import pandas as pd
 
 from ...io_utils import write_parquet
+from ...reference_series import Selection, compare_reference, read_reference_series
+from ...validation import validate
 from ..inputs import load_survey
 from ..stage import Stage
 
 
 def run(ctx):
-    from ...validation import validate
-
     if ctx.project.image_plane:
         return [], {
             "n_points": 0,
@@ -66,8 +66,6 @@ def run(ctx):
 def _reference_comparison(ctx) -> tuple[Path, dict]:
     """Velocity-only reference series ([[validation.reference]]) vs the image velocities ->
     work/reference_comparison.parquet (empty without series) and summary numbers."""
-    from ...reference_series import Selection, compare_reference, read_reference_series
-
     cfg = ctx.project.validation
     parts = []
     vel = pd.read_parquet(ctx.path("velocities.parquet")) if cfg.reference else None

@@ -1,9 +1,13 @@
 """PIPs++ (Zheng et al. 2023) point tracker: model, strict checkpoint loading, Tracker adapter.
 
-Importing this package does not import torch; the submodules do.
+Importing this package does not import torch; the model (:mod:`.model`) does, and the other
+submodules import it when called.
 """
 
 from __future__ import annotations
+
+from .checkpoint import load_pips2, make_official_layout_checkpoint
+from .tracker import DEMO, PAPER, Pips2Tracker
 
 __all__ = [
     "Pips2",
@@ -20,12 +24,4 @@ def __getattr__(name):
         from .model import Pips2
 
         return Pips2
-    if name in ("load_pips2", "make_official_layout_checkpoint"):
-        from . import checkpoint
-
-        return getattr(checkpoint, name)
-    if name in ("Pips2Tracker", "PAPER", "DEMO"):
-        from . import tracker
-
-        return getattr(tracker, name)
     raise AttributeError(name)

@@ -13,6 +13,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from ...errors import InputError, TrackingError
+from ..base import TrackResult
+from .checkpoint import load_pips2
 
 #: Setting of the original workflow (Hendrickx et al.): 19-frame batches, 45x45 grid,
 #: full-resolution 2048x1536 frames.
@@ -53,7 +55,6 @@ class Pips2Tracker:
         beautify: bool = False,
         delta_mult: float | None = None,
     ):
-        from .checkpoint import load_pips2
         from .model import MIN_SIZE
 
         if resolution != "full":
@@ -143,8 +144,6 @@ class Pips2Tracker:
         with xy (S, N, 2) px of the input frames, quality 1.0, flags 0. ``motion`` (the
         camera's known motion) is not used: the network finds the points on its own."""
         import torch
-
-        from ..base import TrackResult
 
         q = np.asarray(queries, dtype=np.float64)
         if q.ndim != 2 or q.shape[1] != 2 or not np.isfinite(q).all():
