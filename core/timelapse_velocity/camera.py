@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from .errors import InputError
@@ -139,8 +140,6 @@ class Camera:
     @property
     def rvec_tvec(self) -> tuple[np.ndarray, np.ndarray]:
         """OpenCV (rvec (3,), tvec (3,)) with ``tvec = -R @ C`` (world origin, not local)."""
-        import cv2
-
         rvec, _ = cv2.Rodrigues(self.R)
         return rvec.ravel(), -self.R @ self.C
 

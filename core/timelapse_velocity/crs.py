@@ -18,6 +18,10 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+import pyproj.datadir
+from pyproj import CRS, Transformer
+from pyproj.exceptions import CRSError as PyprojCRSError
+from pyproj.transformer import TransformerGroup
 
 from .errors import CRSError
 
@@ -49,8 +53,6 @@ def ensure_swiss_grids(extra_dirs=()) -> Path | None:
     files (either spelling), links them under the names PROJ expects into a cache folder and
     appends that folder to pyproj's data directories. Idempotent.
     """
-    import pyproj.datadir
-
     if _state["grid_dir"] is not None and not extra_dirs:
         return _state["grid_dir"]
     dirs = [Path(d) for d in extra_dirs]
@@ -90,9 +92,6 @@ def get_crs(text, *, path=None, key: str | None = None):
 
     Raises CRSError naming the file and key when the CRS is missing or unknown.
     """
-    from pyproj import CRS
-    from pyproj.exceptions import CRSError as PyprojCRSError
-
     if text is None or (isinstance(text, str) and not text.strip()):
         raise CRSError('a CRS is required (e.g. "EPSG:2056"); none was given', path=path, key=key)
     try:
@@ -148,9 +147,6 @@ def transformer(src: str, dst: str) -> TransformInfo:
     For LV03 <-> LV95 the CHENyx06 grid is required for cm accuracy; without it the
     Helmert fallback (~1 m) is used and a GridFallbackWarning is issued.
     """
-    from pyproj import CRS, Transformer
-    from pyproj.transformer import TransformerGroup
-
     if not _state["checked"]:
         ensure_swiss_grids()
     s, d = CRS.from_user_input(src), CRS.from_user_input(dst)
@@ -243,8 +239,6 @@ def hidden_swiss_grids():
     transformer cache is cleared; on exit the previous directories and state come back.
     For tests and for comparing grid vs Helmert results.
     """
-    import pyproj.datadir
-
     old_dirs = pyproj.datadir.get_data_dir()
     old_state = dict(_state)
 

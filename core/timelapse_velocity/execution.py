@@ -129,7 +129,7 @@ def _share_cores(threads: int) -> None:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, str(threads))
     try:
-        import cv2
+        import cv2  # in the workers only: this module stays free of numpy / OpenCV
 
         cv2.setNumThreads(threads)
     except ImportError:  # pragma: no cover - OpenCV is a declared dependency

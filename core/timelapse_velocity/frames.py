@@ -15,8 +15,10 @@ import re
 import zoneinfo
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
+from PIL import Image
 
 from .errors import InputError
 
@@ -79,8 +81,6 @@ def parse_filename_time(stem: str, fmt: str) -> dt.datetime:
 
 def exif_time(path: Path) -> dt.datetime:
     """DateTimeOriginal (or DateTime) of an image's EXIF header, naive. Raises ValueError."""
-    from PIL import Image
-
     with Image.open(path) as im:
         exif = im.getexif()
         value = exif.get_ifd(0x8769).get(36867) or exif.get(306)
@@ -240,8 +240,6 @@ def select_schedule(
 def frame_quality(gray: np.ndarray) -> dict:
     """Quality statistics of a (H, W) uint8 frame (0..255 units): brightness (mean), contrast
     (std of the high-pass image), sharpness (std of the Laplacian), over/under-exposed fractions."""
-    import cv2
-
     g = gray
     if max(g.shape) > 1024:  # statistics do not need full resolution
         s = 1024 / max(g.shape)
@@ -263,8 +261,6 @@ def frame_quality(gray: np.ndarray) -> dict:
 
 def read_image(path, *, gray: bool = False) -> np.ndarray:
     """Decode an image file -> (H, W, 3) uint8 RGB or (H, W) uint8. Raises InputError."""
-    import cv2
-
     data = np.fromfile(str(path), dtype=np.uint8)
     if data.size == 0:
         raise InputError("empty file (0 bytes)", path=path)

@@ -24,6 +24,7 @@ import functools
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .errors import DependencyError, InputError
@@ -194,7 +195,6 @@ def _check_image(img, mask, name):
     img = np.asarray(img)
     if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
         raise InputError(f"{name}: expected (H, W, 3) or (H, W) uint8, got {img.shape} {img.dtype}")
-    import cv2
 
     gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
     if mask is not None:
@@ -211,8 +211,6 @@ def _as_rgb(img):
 
 # ---- SIFT --------------------------------------------------------------------------------
 def _sift_features(gray, mask, max_keypoints) -> Features:
-    import cv2
-
     sift = cv2.SIFT_create(nfeatures=int(max_keypoints))
     kp, d = sift.detectAndCompute(gray, None if mask is None else mask.astype(np.uint8) * 255)
     xy = np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2)
@@ -222,8 +220,6 @@ def _sift_features(gray, mask, max_keypoints) -> Features:
 
 
 def _match_sift(f0: Features, f1: Features, ratio) -> Matches:
-    import cv2
-
     d0, d1 = f0.data, f1.data
     if len(d0) < 2 or len(d1) < 2:
         return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
@@ -317,7 +313,6 @@ def _load_lightglue_state(lg, sd) -> None:
 
 
 def _to_tensor(rgb, scale):
-    import cv2
     import torch
 
     if scale < 1.0:
@@ -397,8 +392,6 @@ def refine_matches_ncc(
     Returns (xy0 rounded (M, 2), xy1 refined (M, 2), ok (M,) bool); where not ok, xy0 and
     xy1 are returned unchanged.
     """
-    import cv2
-
     xy0 = np.asarray(xy0, dtype=np.float64).reshape(-1, 2)
     xy1 = np.asarray(xy1, dtype=np.float64).reshape(-1, 2)
     out0, out1 = xy0.copy(), xy1.copy()
@@ -489,8 +482,6 @@ def dense_matches_ncc(
     Returns :class:`Matches` (xy0 on the integer grid, xy1 sub-pixel, score = peak NCC),
     sorted by decreasing score; at most ``max_points`` (the best).
     """
-    import cv2
-
     g0, m0 = _check_image(img0, mask0, "img0")
     g1, m1 = _check_image(img1, mask1, "img1")
     if g0.shape != g1.shape:

@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from affine import Affine
+from pyproj import CRS
 
 from .crs import get_crs, transform_xyz
 from .errors import CRSError, InputError, MissingFileError
@@ -156,8 +158,6 @@ def _needs_transform(src, project_crs: str) -> bool:
 
 
 def _project_horizontal(project_crs: str):
-    from pyproj import CRS
-
     return _horizontal(CRS.from_user_input(project_crs))
 
 
@@ -302,7 +302,6 @@ def write_las(path, cloud: PointCloud) -> None:
     A .laz suffix writes LAZ (lazrs). Scales 1 mm, offsets at the lower bounds.
     """
     import laspy
-    from pyproj import CRS
 
     header = laspy.LasHeader(point_format=7, version="1.4")
     lo = np.floor(cloud.xyz.min(axis=0)) if len(cloud) else np.zeros(3)
@@ -332,7 +331,6 @@ def pointcloud_from_dem(
     DEM without one (the file's wins). The swissALTI3D + SWISSIMAGE case.
     """
     import rasterio
-    from affine import Affine
     from rasterio.warp import Resampling, reproject
 
     dem_path, ortho_path = Path(dem_path), Path(ortho_path)
@@ -389,7 +387,6 @@ def pointcloud_from_dem(
 def _as_pyproj(rio_crs):
     if rio_crs is None:
         return None
-    from pyproj import CRS
 
     return CRS.from_wkt(rio_crs.to_wkt())
 

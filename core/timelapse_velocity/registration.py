@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn
 
+import cv2
 import numpy as np
 
 from .camera import Camera, rotation_angle_deg
@@ -139,8 +140,6 @@ class _Model:
         self.n_dist = {"none": 0, "k1k2": 2, "full": 5}[dist_mode]
 
     def pack(self, cam: Camera) -> np.ndarray:
-        import cv2
-
         rvec = cv2.Rodrigues(cam.R)[0].ravel()
         x = [rvec, cam.C - self.origin]
         if self.fit_focal:
@@ -170,8 +169,6 @@ class _Model:
         return rvec, c, f, cx, cy, dist
 
     def camera(self, x) -> Camera:
-        import cv2
-
         rvec, c, f, cx, cy, dist = self.unpack(x)
         K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
         return Camera(
@@ -179,8 +176,6 @@ class _Model:
         )
 
     def residuals(self, x, px, xyz_local):
-        import cv2
-
         rvec, c, f, cx, cy, dist = self.unpack(x)
         R = cv2.Rodrigues(rvec)[0]
         pc = (xyz_local - c) @ R.T
@@ -331,8 +326,6 @@ def resect(
     Raises InputError for malformed input, RegistrationError when fewer than
     ``min_inliers`` inliers remain.
     """
-    import cv2
-
     try:
         px = np.asarray(px, float).reshape(-1, 2)
         xyz = np.asarray(xyz, float).reshape(-1, 3)
@@ -666,8 +659,6 @@ def _geometric_filter(xy0, xy1, thr=2.0):
     fundamental-matrix RANSAC (``thr`` px; handles parallax from a wrong centre) and a
     homography RANSAC (``4 * thr`` px; the F test degenerates when the two views nearly
     coincide, i.e. near convergence)."""
-    import cv2
-
     n = len(xy0)
     best = np.zeros(n, bool)
     if n < 8:
@@ -835,8 +826,6 @@ def parameter_sigmas(
     small-rotation covariance), centre_m (idem for the centre), focal_px (0 when held),
     principal_point_px (the larger of cx, cy)}; inf when the normal matrix is singular.
     Optimistic when residuals are correlated (neighbouring dense matches)."""
-    import cv2
-
     px = np.asarray(px, float).reshape(-1, 2)
     xyz = np.asarray(xyz, float).reshape(-1, 3)
     n_p = 9 + n_dist
@@ -1007,7 +996,6 @@ def register_camera(
             f"expected an image of {approx.width}x{approx.height} px (the "
             f"camera size), got shape {image.shape}"
         )
-    import cv2
 
     cv2.setRNGSeed(int(o.seed))
     ropts = dict(o.render_options or {})

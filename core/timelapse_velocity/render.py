@@ -15,6 +15,7 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from .camera import Camera
@@ -303,8 +304,6 @@ def render(
 
     # occlusion clean-up: far points seen through gaps of a closer surface
     if occlusion_window and occlusion_window > 1:
-        import cv2
-
         kern = np.ones((int(occlusion_window), int(occlusion_window)), np.uint8)
         local_min = cv2.erode(depth, kern, borderType=cv2.BORDER_REPLICATE).ravel()
         keep = zw[flat_hit] <= local_min[flat_hit] * np.float32(1.0 + occlusion_rel)
@@ -338,7 +337,6 @@ def _fill_gaps(image: np.ndarray, valid: np.ndarray, window: int) -> tuple[np.nd
 
     Colour = Gaussian-weighted mean of valid neighbours (sigma ~ window/4), falling back to the
     nearest valid pixel. Returns (image, filled mask)."""
-    import cv2
     from scipy import ndimage
 
     window = max(3, window | 1)

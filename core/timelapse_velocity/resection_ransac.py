@@ -30,6 +30,7 @@ import math
 import time
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .camera import Camera
@@ -313,7 +314,6 @@ def _degenerate(uv, X, min_spread_px):
 def _local_optimise(R, t, f, uv_c, X, thr, rounds, fit_focal):
     """LM (soft-L1) of rotation, translation and focal length on the inliers at ``thr``,
     re-selected after each round while the MSAC cost drops. Returns (R, t, f, cost)."""
-    import cv2
     from scipy.optimize import least_squares
 
     def cost_of(R_, t_, f_):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import cv2
 import numpy as np
 import pandas as pd
 
@@ -35,8 +36,6 @@ def homography_from_row(row) -> np.ndarray:
 
 
 def _features(gray: np.ndarray, mask: np.ndarray | None, n_features: int):
-    import cv2
-
     sift = cv2.SIFT_create(nfeatures=n_features)
     m = None if mask is None else mask.astype(np.uint8) * 255
     kp, desc = sift.detectAndCompute(gray, m)
@@ -45,8 +44,6 @@ def _features(gray: np.ndarray, mask: np.ndarray | None, n_features: int):
 
 
 def _match(desc_a, desc_b, ratio: float):
-    import cv2
-
     if desc_a is None or desc_b is None or len(desc_a) < 2 or len(desc_b) < 2:
         return np.zeros((0, 2), int)
     matcher = cv2.BFMatcher(cv2.NORM_L2)
@@ -61,8 +58,6 @@ def _match(desc_a, desc_b, ratio: float):
 
 def _fit(src: np.ndarray, dst: np.ndarray, ransac_px: float):
     """RANSAC + least-squares homography src -> dst -> (H or None, n_inliers, rmse_px)."""
-    import cv2
-
     if len(src) < 4:
         return None, 0, np.nan
     H, inl = cv2.findHomography(src, dst, cv2.RANSAC, ransac_px, maxIters=5000, confidence=0.999)
@@ -95,8 +90,6 @@ def _klt_pairs(img, ref, ref_grid, fb_max_px=0.5, ncc_min=0.7, guess=None, ref_p
     Returns (frame px (K, 2), reference px (K, 2)). Works for small camera motion (tens of
     px) and survives illumination changes that defeat descriptor matching.
     """
-    import cv2
-
     p0 = ref_grid.astype(np.float32).reshape(-1, 1, 2)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
     if guess is None:
@@ -132,8 +125,6 @@ def _klt_pairs(img, ref, ref_grid, fb_max_px=0.5, ncc_min=0.7, guess=None, ref_p
 
 
 def _resize(gray: np.ndarray, scale: float) -> np.ndarray:
-    import cv2
-
     if scale == 1.0:
         return gray
     h, w = gray.shape[:2]
@@ -182,8 +173,6 @@ def estimate_homographies(
         cannot be stabilised get ok=False, a reason and NaN coefficients when no homography was
         found; they are never silently used.
     """
-    import cv2
-
     if not 0 <= ref_index < n_frames:
         raise InputError(
             f"ref_index {ref_index} outside 0..{n_frames - 1}", key="stabilize.ref_index"

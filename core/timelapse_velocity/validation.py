@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from pyproj import Transformer
 
 from .crs import get_crs, transform_xyz
 from .errors import InputError, MissingFileError
@@ -175,8 +176,6 @@ def _assign_xy(df: pd.DataFrame, columns: dict, crs_obj, factor: float, path: Pa
 
 def _area_bounds(crs_obj):
     """Projected (xmin, ymin, xmax, ymax) of the CRS area of use, or None."""
-    from pyproj import Transformer
-
     aou = crs_obj.area_of_use
     if aou is None or not crs_obj.is_projected:
         return None

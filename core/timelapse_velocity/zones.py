@@ -20,8 +20,10 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
+from affine import Affine
 
 from .displacements import displacement_intervals
 from .errors import CRSError, InputError, MissingFileError
@@ -121,8 +123,6 @@ def moving_pixels(
     where empty) whose ground lies in a zone other than ``stable``, looked up every ``step``
     px and dilated by ``margin_px`` (default 1 % of the width, at least ``step``) for ground
     moving out of its polygon and for the lookup's coarseness."""
-    import cv2
-
     h, w = xyz_map.shape[:2]
     xyz = xyz_map[::step, ::step]
     label = assign_zones(xyz[..., 0], xyz[..., 1], zones).reshape(xyz.shape[:2])
@@ -150,7 +150,6 @@ def zone_pixel_masks(
     (H, W, 3; E, N, H in the zones' CRS, NaN where empty) whose ground lies in that polygon
     and is labelled ``zone`` by :func:`assign_zones` (overlaps follow its precedence),
     looked up every ``step`` px. Empty list without such polygons."""
-    import cv2
     import shapely
 
     if zones is None or len(zones) == 0:
@@ -566,7 +565,6 @@ def zones_from_raster(
         return _image_zones(np.where(valid, values, 0).astype(np.int64), valid, labels)
 
     import rasterio
-    from affine import Affine
 
     path = Path(raster)
     if not path.exists():

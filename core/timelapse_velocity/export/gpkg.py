@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyproj
 
 from .. import __version__
 from ..errors import CRSError, InputError
@@ -96,8 +97,6 @@ LAYER_DESCRIPTIONS = {
 
 def check_crs(crs: str, path=None) -> None:
     """CRSError naming ``project.crs`` when ``crs`` is not a CRS pyproj knows."""
-    import pyproj
-
     try:
         pyproj.CRS.from_user_input(crs)
     except pyproj.exceptions.CRSError as exc:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from affine import Affine
 
 from .. import __version__
 from .figures import _plt, _save
@@ -44,8 +45,6 @@ def write_pixel_rasters(
     """Write ``pixel_velocity_YYYY-MM.tif`` per month touched by the intervals of
     ``velocities`` (:func:`timelapse_velocity.image_plane.pixel_velocities`) over an image of
     ``width`` x ``height`` px. Returns the paths in month order."""
-    from affine import Affine
-
     folder = Path(folder)
     v = velocities.loc[
         np.isfinite(velocities[["x_px", "y_px", "v_px_per_day"]].to_numpy(float)).all(axis=1)

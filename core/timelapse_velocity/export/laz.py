@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyproj
 
 from ..errors import InputError
 from ..io_utils import atomic_path
@@ -106,7 +107,6 @@ def write_tracks_laz(
 ) -> Path:
     """Write the 3D track points to ``path`` (.laz compressed, .las plain), atomically."""
     import laspy
-    import pyproj
 
     path = Path(path)
     need = ("batch", "track_id", "frame", "time", "E", "N", "H")

@@ -32,6 +32,7 @@ from datetime import datetime
 
 import numpy as np
 import pandas as pd
+import pyproj
 
 from .. import __version__
 from ..errors import CRSError, DependencyError, InputError
@@ -125,8 +126,6 @@ def check_schema(schema: str) -> str:
 
 def srid_of(crs: str) -> int:
     """EPSG code of ``crs`` (CRSError when it has none)."""
-    import pyproj
-
     _gpkg.check_crs(crs)
     code = pyproj.CRS.from_user_input(crs).to_epsg()
     if code is None:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from affine import Affine
 
 from .. import __version__
 from ..errors import InputError
@@ -111,8 +112,6 @@ def grid_for(e: np.ndarray, n: np.ndarray, resolution_m: float):
     Cell edges are multiples of ``resolution_m``; cell (k, l) holds ``k r <= E < (k+1) r``
     and ``l r <= N < (l+1) r`` (a point on an edge goes to the cell east / north of it).
     """
-    from affine import Affine
-
     r = float(resolution_m)
     ke, kn = np.floor(e / r).astype(np.int64), np.floor(n / r).astype(np.int64)
     col = (ke - ke.min()).astype(int)

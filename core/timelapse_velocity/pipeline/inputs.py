@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 
+import cv2
 import numpy as np
 import pandas as pd
 
@@ -18,8 +19,6 @@ log = logging.getLogger(__name__)
 
 def image_mask(ctx, ref_rgb: np.ndarray) -> np.ndarray:
     """(H, W) bool usable-area mask of the reference frame: user mask or banner/sky detection."""
-    import cv2
-
     cfg = ctx.project.images
     if cfg.mask is not None:
         m = cv2.imread(str(cfg.mask), cv2.IMREAD_GRAYSCALE)

@@ -9,6 +9,8 @@ from pathlib import Path
 from zoneinfo import ZoneInfo
 
 import numpy as np
+import pyproj
+from affine import Affine
 
 from ..crs import transform_xyz
 from ..io_utils import atomic_path, atomic_write_text
@@ -34,7 +36,6 @@ def visibility_cells(model: SceneModel, view) -> dict:
 def _vis_polygon(model, vis, dilate_cells: int = 0):
     """Shapely (multi)polygon of the visible cells in LV95."""
     import rasterio.features
-    from affine import Affine
     from scipy.ndimage import binary_closing, binary_dilation
     from shapely.geometry import shape
     from shapely.ops import unary_union
@@ -79,7 +80,6 @@ def _write_tif(
     path: Path, bands: np.ndarray, west: float, north: float, res: float, descriptions, tags: dict
 ) -> None:
     import rasterio
-    from affine import Affine
 
     bands = np.asarray(bands, np.float32)
     prof = {
@@ -339,7 +339,6 @@ def write_uav_laz(
     """UAV-like coloured point cloud (LAS 1.4 PF7, EPSG:2056) over the visible terrain + 25 m,
     acquired at ``uav_time`` (the moving body's texture is displaced accordingly)."""
     import laspy
-    import pyproj
 
     rng = np.random.default_rng(seed + 900)
     m = uav_cells(vis)

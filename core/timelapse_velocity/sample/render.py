@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from datetime import UTC, datetime
 
+import cv2
 import numpy as np
 
 from .terrain import SceneModel, _smooth01, fbm
@@ -282,8 +283,6 @@ def to_uint8(lin, rng, noise_sigma: float = 0.010, gain: float = 1.0) -> np.ndar
 def burn_banner(img_bgr: np.ndarray, text: str) -> int:
     """Black banner over the top rows with a white text line (like the real webcam);
     returns its height in rows."""
-    import cv2
-
     h, w = img_bgr.shape[:2]
     bh = max(6, int(round(14 * h / 768)))
     img_bgr[:bh] = 0

@@ -21,7 +21,9 @@ from datetime import datetime, timedelta
 from pathlib import Path
 from zoneinfo import ZoneInfo
 
+import cv2
 import numpy as np
+import pandas as pd
 
 from ..camera import Camera
 from ..errors import InputError, MissingFileError
@@ -86,8 +88,6 @@ def true_reference_camera(params: dict, width: int, height: int) -> Camera:
 
 
 def _rotation_small(rvec) -> np.ndarray:
-    import cv2
-
     R, _ = cv2.Rodrigues(np.asarray(rvec, float).reshape(3, 1))
     return R
 
@@ -352,8 +352,6 @@ def make_scene(
     are then ignored (the project.toml keeps the default settings). None: the sample scene,
     byte-identical to earlier versions.
     """
-    import cv2
-
     out = Path(out_dir)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "truth").mkdir(parents=True, exist_ok=True)
@@ -572,8 +570,6 @@ def load_truth(scene_dir) -> dict:
     """Truth of a scene folder: ``{"scene": scene.json dict, "camera": Camera (reference),
     "frames": DataFrame (truth/frames.csv, ``time`` tz-aware), "model": SceneModel,
     "cameras": [Camera per frame incl. jitter], "days": (S,) days since t_ref}``."""
-    import pandas as pd
-
     d = Path(scene_dir)
     sj = d / "truth" / "scene.json"
     if not sj.exists():

@@ -8,7 +8,9 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
+import pandas as pd
 
 from ..errors import InputError
 from ..nanstats import nanmedian
@@ -197,8 +199,6 @@ def patch_flags(flags: np.ndarray, xy: np.ndarray, patch: int) -> np.ndarray:
 def read_named_points(path) -> pd.DataFrame:
     """Named points to track (``tracking.points``: CSV with x, y in reference-frame pixels
     and an optional id) -> DataFrame[name, x, y]; empty without a file."""
-    import pandas as pd
-
     if path is None:
         return pd.DataFrame(columns=["name", "x", "y"])
     df = pd.read_csv(path)
@@ -246,8 +246,6 @@ def batch_ranges(n_frames: int, batch_frames: int, overlap: int = 1) -> list[tup
 
 
 def _to_gray(image: np.ndarray) -> np.ndarray:
-    import cv2
-
     image = np.asarray(image)
     if image.ndim == 3:
         image = cv2.cvtColor(image[..., :3].astype(np.uint8), cv2.COLOR_RGB2GRAY)
@@ -282,8 +280,6 @@ def default_mask(
     bright, low-texture pixels (or very dark low-texture vignetting) connected to the top
     edge, grown by ``margin_px``.
     """
-    import cv2
-
     gray = _to_gray(image)
     h, w = gray.shape
     if banner_rows is None:

@@ -8,6 +8,7 @@ import json
 import logging
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 
@@ -28,8 +29,6 @@ def run(ctx):
     """Homographies of every usable frame to the reference, from the usable area without the
     moving zones (:func:`moving_zone_mask`). Incremental: rows of frames whose file,
     reference frame and mask are unchanged are reused from the previous run."""
-    import cv2
-
     frames = load_frames(ctx)
     ref = reference_index(ctx, frames)
     ref_rgb = read_image(frames.at[ref, "path"])

@@ -4,6 +4,7 @@ batches are read back from work/batches/ (:mod:`..batch_cache`)."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pandas as pd
 
@@ -21,8 +22,6 @@ from ..stage import Stage
 
 
 def run(ctx):
-    import cv2
-
     cfg = ctx.project.tracking
     frames = load_frames(ctx)
     H = pd.read_parquet(ctx.path("stabilize.parquet")).sort_values("frame").reset_index(drop=True)
@@ -169,8 +168,6 @@ def _stable_queries(ctx, rendering, mask: np.ndarray, n_per_zone: int) -> np.nda
 
 
 def _dilate(mask: np.ndarray, r: int = 3) -> np.ndarray:
-    import cv2
-
     return cv2.dilate(mask.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
 
 
