@@ -20,6 +20,7 @@ cv2 = pytest.importorskip("cv2")
 from timelapse_velocity.camera import Camera  # noqa: E402
 from timelapse_velocity.errors import RegistrationError  # noqa: E402
 from timelapse_velocity.registration import (  # noqa: E402
+    best_iteration,
     heldout_errors,
     image_change_px,
     match_coverage,
@@ -222,6 +223,39 @@ def test_quality_measures_on_known_correspondences():
     assert 0 < sig["rotation_deg"] < 0.05 and 0 < sig["focal_px"] < 2.0
     assert match_coverage(px, W, H) == 1.0
     assert match_coverage(px[px[:, 0] < W / 2], W, H) == 0.5
+
+
+def test_best_iteration_is_judged_on_the_last_iterations_matches():
+    """An early camera that fits its own (top-half) matches well but is 2 px off on the
+    lower half, where only the last iteration found matches, must not be kept; a later
+    camera within 10 % of the last's score does not displace the last."""
+    cam = Camera.from_pose(W, H, [E0, N0, H0], 10.0, -10.0, 0.0, 700.0)
+    rng = np.random.default_rng(5)
+    px = np.column_stack([rng.uniform(0, W, 800), rng.uniform(0, H, 800)])
+    xyz = cam.C + cam.rays(px) * rng.uniform(300, 800, 800)[:, None]
+    top = px[:, 1] < H / 2
+    early = Camera.from_pose(W, H, [E0, N0, H0], 10.0, -10.0, 0.0, 700.0)
+    a = 2.0 / H  # rows stretched about the top edge: 0 px off there, 1 px at mid-height,
+    early.K[1, 2] += a * early.K[1, 2]  # 2 px at the bottom edge
+    early.K[1, 1] *= 1.0 + a
+    near = Camera.from_pose(W, H, [E0, N0, H0], 10.0005, -10.0, 0.0, 700.0)
+
+    matched = px + rng.normal(0, 0.2, px.shape)  # the last iteration's matches (0.2 px noise)
+    held = np.linalg.norm(cam.project(xyz)[0] - matched, axis=1)
+
+    def cand(c, held=np.zeros(0)):
+        return {"cam": c, "info": {}, "p_in": matched, "x_in": xyz, "held": held}
+
+    own_early = np.linalg.norm(early.project(xyz[top])[0] - px[top], axis=1)
+    assert np.median(own_early) < 0.6        # it looked good on its own matches
+    first, middle, last = cand(early), cand(near), cand(cam, held)
+    assert best_iteration([first, middle, last]) is last
+    assert first["info"]["final_matches_px"][1] > 1.5       # p95 on the final matches
+    assert last["info"]["final_matches_px"][0] == pytest.approx(np.median(held))
+    # an earlier camera clearly better than the last (whose held-out errors are large) wins
+    bad_last = cand(early, held + 3.0)
+    assert best_iteration([cand(cam), bad_last]) is not bad_last
+    assert best_iteration([]) is None
 
 
 def test_guided_matches_recover_a_known_shift():

@@ -914,6 +914,44 @@ def _stats(e) -> tuple[float, float]:
 
 
 # ==== the registration loop ==================================================================
+#: an earlier iteration is kept instead of the last only when its score on the last
+#: iteration's matches is lower by more than this share
+EARLIER_MARGIN = 0.1
+
+
+def best_iteration(candidates: list[dict]) -> dict | None:
+    """The iteration to keep, judged on one set of matches: the last iteration's inliers
+    (``p_in`` (N, 2) px <-> ``x_in`` (N, 3) world; its rendering is the closest to the image,
+    so its matches cover the most). The last camera is scored by its held-out errors on them
+    (``held``), every earlier camera by its plain reprojection errors (it was not fitted to
+    them): median + p95 px. The last camera is kept unless an earlier one scores clearly
+    lower (by more than ``EARLIER_MARGIN``), then the lowest of those. Each candidate's
+    ``info`` gets ``final_matches_px`` [median, p95]. None when there is no candidate.
+
+    Scores of different iterations on their own matches are not comparable: an early
+    iteration matches only where the rendering already agreed, and may be pixels off where
+    later iterations found matches."""
+    if not candidates:
+        return None
+    last = candidates[-1]
+    p, x = last["p_in"], last["x_in"]
+    scores = []
+    for c in candidates:
+        if c is last:
+            e = np.asarray(c["held"], float)
+        else:
+            uv, depth = c["cam"].project(x)
+            e = np.where(depth > 0, np.linalg.norm(uv - p, axis=1), 1e6)  # behind: far off
+        med, p95 = _stats(e)
+        c["info"]["final_matches_px"] = [med, p95]
+        scores.append(med + p95)
+    best, best_score = last, (1.0 - EARLIER_MARGIN) * scores[-1]
+    for c, score in zip(candidates[:-1], scores[:-1]):
+        if score < best_score:
+            best, best_score = c, score
+    return best
+
+
 def register_camera(
     image,
     cloud,
@@ -1004,7 +1042,7 @@ def register_camera(
     W, H = approx.width, approx.height
     cam = approx.copy()
     history: list[dict] = []
-    best: dict[str, Any] | None = None  # the kept iteration
+    candidates: list[dict[str, Any]] = []  # one per iteration that fitted a camera
     n_max = int(o.iterations) + max(0, int(o.max_extra_iterations))
     features0 = None
     prior_cam = approx
@@ -1226,10 +1264,8 @@ def register_camera(
         )
         if progress is not None:
             progress(it + 1, n_max, info)
-        score = h_med + h_p95
-        if best is None or score <= best["score"]:
-            best = {
-                "score": score,
+        candidates.append(
+            {
                 "info": info,
                 "cam": new,
                 "res": res,
@@ -1238,11 +1274,15 @@ def register_camera(
                 "px_real": px_real,
                 "rendering": rendering,
                 "held": held,
+                "p_in": p_in,
+                "x_in": x_in,
             }
+        )
         cam = new
         if converged:
             break
 
+    best = best_iteration(candidates)
     if best is None:
         assert failure is not None  # the loop ran at least once
         msg, rend_, m_, u_ = failure
