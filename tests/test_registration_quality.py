@@ -247,10 +247,10 @@ def test_best_iteration_is_judged_on_the_last_iterations_matches():
         return {"cam": c, "info": {}, "p_in": matched, "x_in": xyz, "held": held}
 
     own_early = np.linalg.norm(early.project(xyz[top])[0] - px[top], axis=1)
-    assert np.median(own_early) < 0.6        # it looked good on its own matches
+    assert np.median(own_early) < 0.6  # it looked good on its own matches
     first, middle, last = cand(early), cand(near), cand(cam, held)
     assert best_iteration([first, middle, last]) is last
-    assert first["info"]["final_matches_px"][1] > 1.5       # p95 on the final matches
+    assert first["info"]["final_matches_px"][1] > 1.5  # p95 on the final matches
     assert last["info"]["final_matches_px"][0] == pytest.approx(np.median(held))
     # an earlier camera clearly better than the last (whose held-out errors are large) wins
     bad_last = cand(early, held + 3.0)
