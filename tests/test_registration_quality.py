@@ -243,7 +243,8 @@ def test_best_iteration_is_judged_on_the_last_iterations_matches():
     matched = px + rng.normal(0, 0.2, px.shape)  # the last iteration's matches (0.2 px noise)
     held = np.linalg.norm(cam.project(xyz)[0] - matched, axis=1)
 
-    def cand(c, held=np.zeros(0)):
+    def cand(c, held=None):
+        held = np.zeros(0) if held is None else held
         return {"cam": c, "info": {}, "p_in": matched, "x_in": xyz, "held": held}
 
     own_early = np.linalg.norm(early.project(xyz[top])[0] - px[top], axis=1)
