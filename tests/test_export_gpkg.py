@@ -78,10 +78,9 @@ def make_frames(n_tracks=3, n_frames=4):
     return t3, pd.DataFrame(vel)
 
 
-@pytest.fixture
-def gpkg(tmp_path):
-    t3, vel = make_frames()
-    lod = pd.DataFrame(
+def overall_lod(vel: pd.DataFrame, *, n_points: int = 12, method: str = "p95 stable"):
+    """A one-row lod table ("all" intervals of the stable zone, 0.004 m/day) over ``vel``."""
+    return pd.DataFrame(
         dict(
             zone=["stable"],
             interval=["all"],
@@ -89,10 +88,16 @@ def gpkg(tmp_path):
             t_end=[vel.t_end.max()],
             lod_m_per_day=[0.004],
             lod_m=[0.03],
-            n_points=[12],
-            method=["p95 stable"],
+            n_points=[n_points],
+            method=[method],
         )
     )
+
+
+@pytest.fixture
+def gpkg(tmp_path):
+    t3, vel = make_frames()
+    lod = overall_lod(vel)
     val = pd.DataFrame(
         dict(
             point_id=["P1", "MAE"],

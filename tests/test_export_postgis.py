@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from test_export_gpkg import make_frames  # tests/ is on sys.path
+from test_export_gpkg import make_frames, overall_lod  # tests/ is on sys.path
 
 pytestmark = pytest.mark.slow
 psycopg = pytest.importorskip("psycopg", reason='psycopg 3 missing: pip install "psycopg[binary]"')
@@ -144,18 +144,7 @@ def pg_server():
 
 def _frames():
     t3, vel = make_frames(n_tracks=3, n_frames=4)  # 3 tracks x 3 intervals, 7-day steps
-    lod = pd.DataFrame(
-        dict(
-            zone=["stable"],
-            interval=["all"],
-            t_start=[vel.t_start.min()],
-            t_end=[vel.t_end.max()],
-            lod_m_per_day=[0.004],
-            lod_m=[0.03],
-            n_points=[12],
-            method=["p95 stable"],
-        )
-    )
+    lod = overall_lod(vel)
     val = pd.DataFrame(
         dict(
             point_id=["P1", "MAE"],

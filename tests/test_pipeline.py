@@ -8,47 +8,13 @@ import sqlite3
 import numpy as np
 import pandas as pd
 import pytest
+from output_contract import VALIDATION_FIELDS, VELOCITY_FIELDS  # tests/ is on sys.path
 
 from timelapse_velocity.config import load_project
 from timelapse_velocity.errors import LockError
 from timelapse_velocity.pipeline import STAGES, run, run_lock
 
 pytestmark = pytest.mark.slow
-
-VELOCITY_FIELDS = [
-    "track_id",
-    "t_start",
-    "t_end",
-    "dt_days",
-    "dx_m",
-    "dy_m",
-    "dz_m",
-    "v3d_m_per_day",
-    "vh_m_per_day",
-    "azimuth_deg",
-    "zone",
-    "above_lod",
-    "sigma_m",
-    "x_px",
-    "y_px",
-]
-VALIDATION_FIELDS = [
-    "point_id",
-    "source",
-    "n_epochs",
-    "first",
-    "last",
-    "sd_line_ref_m",
-    "sd_line_img_m",
-    "diff_x_m",
-    "diff_y_m",
-    "diff_z_m",
-    "diff_total_m",
-    "diff_direction_deg",
-    "centroid_offset_m",
-    "v_ref_m_per_day",
-    "v_img_m_per_day",
-]
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
 
 pytestmark = [pytest.mark.qgis, pytest.mark.slow]
@@ -21,7 +20,7 @@ qgis_core = pytest.importorskip(
     "qgis.core", reason="QGIS Python bindings (Debian python3-qgis) are not importable"
 )
 
-from test_export_gpkg import make_frames  # noqa: E402  (tests/ is on sys.path)
+from test_export_gpkg import make_frames, overall_lod  # noqa: E402  (tests/ is on sys.path)
 
 REPO = Path(__file__).resolve().parents[1]
 PLUGIN_DIR = REPO / "qgis_plugin"
@@ -65,18 +64,7 @@ def run_outputs(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("run") / "out"
     t3, vel = make_frames(n_tracks=3, n_frames=6)
-    lod = pd.DataFrame(
-        dict(
-            zone=["stable"],
-            interval=["all"],
-            t_start=[vel.t_start.min()],
-            t_end=[vel.t_end.max()],
-            lod_m_per_day=[0.004],
-            lod_m=[0.03],
-            n_points=[5],
-            method=["p95"],
-        )
-    )
+    lod = overall_lod(vel, n_points=5, method="p95")
     write_gpkg(out / "velocities.gpkg", vel, t3, lod, None, crs="EPSG:2056")
     write_monthly_rasters(out / "rasters", vel, resolution_m=5.0, crs="EPSG:2056")
     vel.to_parquet(out / "velocities.parquet")

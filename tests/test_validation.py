@@ -4,6 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from conftest import REAL as REAL_DATA  # tests/ is on sys.path
+from output_contract import VALIDATION_FIELDS  # tests/ is on sys.path
 
 from timelapse_velocity.errors import InputError
 from timelapse_velocity.validation import (
@@ -146,23 +147,7 @@ def synthetic_pair(theta_deg=10.0, offset=(0.3, -0.2, 0.1), d_perp=0.02):
 def test_validate_known_offset_and_direction():
     survey, traj, ref, img, u, u_img, step = synthetic_pair()
     out = validate(survey, traj, lod_m_per_day=0.01)
-    assert out.columns[:15].tolist() == [
-        "point_id",
-        "source",
-        "n_epochs",
-        "first",
-        "last",
-        "sd_line_ref_m",
-        "sd_line_img_m",
-        "diff_x_m",
-        "diff_y_m",
-        "diff_z_m",
-        "diff_total_m",
-        "diff_direction_deg",
-        "centroid_offset_m",
-        "v_ref_m_per_day",
-        "v_img_m_per_day",
-    ]
+    assert out.columns[: len(VALIDATION_FIELDS)].tolist() == VALIDATION_FIELDS
     r = out.set_index("point_id").loc["GPS1"]
     m_ref, m_img = 4 * step * u, 4 * step * u_img
     assert r.n_epochs == 5
