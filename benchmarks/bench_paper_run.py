@@ -41,7 +41,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from childproc import run_timed  # noqa: E402  (benchmarks/childproc.py)
+from childproc import run_timed, stats  # noqa: E402  (benchmarks/childproc.py)
 
 TARGET_WALL_S = 120.0
 #: accuracy sanity limits (a run outside them fails the benchmark whatever its speed)
@@ -71,17 +71,6 @@ def loadavg() -> list[float]:
 
 def log(msg: str) -> None:
     print(f"[paper_run] {msg} (load {loadavg()})", file=sys.stderr, flush=True)
-
-
-def stats(values: list[float], unit: str = "s") -> dict:
-    return {
-        "median": round(statistics.median(values), 4),
-        "min": round(min(values), 4),
-        "max": round(max(values), 4),
-        "runs": len(values),
-        "unit": unit,
-        "values": [round(v, 4) for v in values],
-    }
 
 
 def cache_root() -> Path:

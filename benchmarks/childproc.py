@@ -1,8 +1,10 @@
-"""Run one child process of a benchmark and measure it (shared by the bench scripts)."""
+"""Run one child process of a benchmark and measure it; summarise repeated measurements
+(shared by the bench scripts)."""
 
 from __future__ import annotations
 
 import os
+import statistics
 import subprocess
 import tempfile
 import time
@@ -37,4 +39,16 @@ def run_timed(cmd: list[str], timeout: float, cwd: Path) -> dict:
         "wall_s": round(wall, 3),
         "rusage": ru,
         "stderr_tail": tail,
+    }
+
+
+def stats(values: list[float], unit: str = "s") -> dict:
+    """Median, min, max of repeated measurements."""
+    return {
+        "median": round(statistics.median(values), 4),
+        "min": round(min(values), 4),
+        "max": round(max(values), 4),
+        "runs": len(values),
+        "unit": unit,
+        "values": [round(v, 4) for v in values],
     }

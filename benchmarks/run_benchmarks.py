@@ -50,6 +50,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from childproc import stats  # noqa: E402  (benchmarks/childproc.py)
+
 SAMPLE = ROOT / "sample_data"
 #: run order: the subprocess benchmarks first, while this process is still small (a child's
 #: ru_maxrss starts at the parent's RSS at fork time; bench_tracking/bench_pips2 report it)
@@ -91,18 +94,6 @@ def peak_rss_mb() -> float:
     except OSError:
         pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def stats(values: list[float], unit: str = "s") -> dict:
-    """Median, min, max of repeated measurements."""
-    return {
-        "median": round(statistics.median(values), 4),
-        "min": round(min(values), 4),
-        "max": round(max(values), 4),
-        "runs": len(values),
-        "unit": unit,
-        "values": [round(v, 4) for v in values],
-    }
 
 
 def timed(fn, repeats: int, setup=None) -> tuple[dict, list]:
