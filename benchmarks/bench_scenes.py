@@ -28,6 +28,7 @@ import datetime as dt
 import hashlib
 import json
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -125,7 +126,7 @@ def ensure_scene(spec, root: Path, timeout: float) -> tuple[Path | None, dict]:
 def set_matcher(toml: Path, matcher: str | None) -> None:
     """Put ``matcher = ...`` into the copy's [registration] (None: the default)."""
     if matcher:
-        text = toml.read_text()
+        text = re.sub(r'(?m)^matcher = "[^"]*"\n', "", toml.read_text())
         toml.write_text(
             text.replace("[registration]\n", f'[registration]\nmatcher = "{matcher}"\n', 1)
         )
@@ -278,8 +279,8 @@ def markdown_table(res: dict) -> list[str]:
         "",
         "| scene | size, f px, range m, view | completed | rot deg | centre m | f % | ground "
         "reproj med / p90 px | held-out med / p95 px | register s | moving MAE m/d (% of true) | "
-        "within | dir deg | stable LoD / p95 m/d |",
-        "|" + "---|" * 13,
+        "within | intervals within | dir deg | stable LoD / p95 m/d | stable p95 / sigma_v |",
+        "|" + "---|" * 15,
     ]
     for r in res["scenes"]:
         m = r.get("metrics", {})
@@ -329,12 +330,14 @@ def markdown_table(res: dict) -> list[str]:
                         else ""
                     ),
                     _f(m.get("moving_within_share"), "{:.0%}"),
+                    _f(m.get("intervals_within_share"), "{:.0%}"),
                     _f(m.get("direction_error_median_deg"), "{:.1f}"),
                     (
                         f"{_f(m.get('lod_m_per_day'))} / {_f(m.get('stable_p95_m_per_day'))}"
                         if "stable_velocities" in m
                         else ""
                     ),
+                    _f(m.get("stable_p95_over_sigma_v"), "{:.2f}"),
                 ]
             )
             + " |"

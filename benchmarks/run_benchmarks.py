@@ -881,8 +881,11 @@ def write_markdown(results: dict, path: Path) -> None:
             "ground; target <= 0.5 / 1.5 px), the registration's held-out error when "
             "camera.json reports it, register seconds, the moving zone's median abs speed "
             "error per interval (and % of the true median), the share of velocities within "
-            "max(0.02 m/day, 20 %), the median direction error, the stable zone's LoD and "
-            "p95 speed.",
+            "max(0.02 m/day, 20 %), the share of intervals whose median speed is within "
+            "that (target >= 80 %), the median direction error, the stable zone's LoD and "
+            "p95 speed, and that p95 over the median theoretical speed sigma of the stable "
+            "velocities (target <= 2). Ground points are those the true lens model images "
+            "(corners beyond a strong barrel distortion's fold are left out).",
         ]
         for k in sorted(runs):
             L += [""] + markdown_table(runs[k])

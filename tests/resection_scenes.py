@@ -113,3 +113,37 @@ def approximate_camera(cam: Camera, seed: int) -> Camera:
         roll + rng.uniform(-3, 3),
         cam.focal_px * rng.uniform(0.92, 1.08),
     )
+
+
+def banded_scene(seed: int, *, dist=(0.02, 0.013), pp_offset=(19.5, 12.8), noise_px=0.15):
+    """(truth Camera, pairs px (N, 2), xyz (N, 3), ground check px (M, 2), xyz (M, 3)).
+    Pairs only in the lower 40 % of the image, in the left and right quarters."""
+    W, H = 1024, 768
+    rng = np.random.default_rng(seed)
+    f = float(rng.uniform(700, 1000))
+    cam = Camera.from_pose(
+        W,
+        H,
+        np.array([2.6e6, 1.1e6, 2.5e3]) + rng.uniform(-500, 500, 3),
+        float(rng.uniform(0, 360)),
+        float(rng.uniform(-18, -8)),
+        float(rng.uniform(-2, 2)),
+        f,
+    )
+    cam.K[0, 2] += pp_offset[0]
+    cam.K[1, 2] += pp_offset[1]
+    cam.dist[:2] = dist
+    depth = _depth_field(rng, float(rng.uniform(200, 300)), float(rng.uniform(400, 600)))
+
+    def ground(uv):
+        return cam.C + cam.rays(uv) * depth(uv[:, 0] / W, uv[:, 1] / H)[:, None]
+
+    uv = np.column_stack([rng.uniform(0, W - 1, 6000), rng.uniform(0.6 * H, H - 1, 6000)])
+    band = (uv[:, 0] < 0.25 * W) | (uv[:, 0] > 0.75 * W)
+    uv = uv[band][:500]
+    xyz = ground(uv)
+    px = cam.project(xyz)[0] + rng.normal(0, noise_px, (len(uv), 2))
+    gy, gx = np.mgrid[0.3 * H : H : 24, 8:W:24]
+    g_uv = np.column_stack([gx.ravel(), gy.ravel()]).astype(float)
+    g_xyz = ground(g_uv)
+    return cam, px, xyz, cam.project(g_xyz)[0], g_xyz

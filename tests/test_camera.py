@@ -101,3 +101,26 @@ def test_json_round_trip(tmp_path):
 
     d = json.loads((tmp_path / "camera.json").read_text())
     assert d["rmse_px"] == 0.8 and d["n_inliers"] == 321 and d["width"] == 2048
+
+
+def test_strong_barrel_distortion_does_not_fold_outside_points_into_the_image():
+    """k1 -0.053, k2 -0.016 at f 906 px on 2048x1536: r_distorted peaks at r = 1.645
+    (slope 1 + 3 k1 r^2 + 5 k2 r^4 = 0) and the image corners lie beyond what the model
+    reaches; points farther off-axis than the fold (e.g. the ground beside and below the
+    camera) must not project into the image."""
+    cam = Camera.from_pose(2048, 1536, [0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 906.0)
+    cam.dist[:2] = (-0.0528, -0.0156)
+    k1, k2 = cam.dist[:2]
+    r = cam.fold_radius()
+    assert 1 + 3 * k1 * r**2 + 5 * k2 * r**4 == pytest.approx(0.0, abs=2e-3)
+    assert r == pytest.approx(1.645, abs=0.002)
+    # normalised radius 2.5 (68 deg off-axis) would fold to r_d = 2.5 (1 + k1 6.25 + k2 39)
+    # = 0.15 -> 136 px from the centre, inside the image
+    d = np.array([[2.5, 0.0, 1.0], [0.0, 2.0, 1.0], [1.0, 0.5, 1.0]])
+    pc = d @ cam.R  # camera frame -> world (C = 0)
+    px, depth = cam.project(pc * 100.0)
+    assert np.all(depth > 0)
+    assert np.isnan(px[:2]).all()  # beyond the fold: not imaged
+    assert np.isfinite(px[2]).all() and cam.in_image(px[2:]).all()  # r 1.12: imaged
+    plain = Camera.from_pose(2048, 1536, [0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 906.0)
+    assert plain.fold_radius() == float("inf")

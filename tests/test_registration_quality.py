@@ -24,6 +24,7 @@ from timelapse_velocity.registration import (  # noqa: E402
     heldout_errors,
     image_change_px,
     match_coverage,
+    match_depth,
     parameter_sigmas,
     register_camera,
 )
@@ -225,6 +226,24 @@ def test_quality_measures_on_known_correspondences():
     assert match_coverage(px[px[:, 0] < W / 2], W, H) == 0.5
 
 
+def test_match_depth_measures_ground_nearer_than_the_matches():
+    """Matches at 600-800 m; the visible sample has 40 % of its points at 30-200 m (a
+    foreground the matches do not reach): share 0.4 +- sampling; none when all is far."""
+    cam = Camera.from_pose(W, H, [E0, N0, H0], 10.0, -10.0, 0.0, 700.0)
+    rng = np.random.default_rng(8)
+    px = np.column_stack([rng.uniform(0, W, 2000), rng.uniform(0, H, 2000)])
+    matched = cam.C + cam.rays(px[:500]) * rng.uniform(600, 800, 500)[:, None]
+    near = rng.random(2000) < 0.4
+    d = np.where(near, rng.uniform(30, 200, 2000), rng.uniform(400, 900, 2000))
+    visible = cam.C + cam.rays(px) * d[:, None]
+    depth = match_depth(cam, matched, visible)
+    assert depth["nearer_ground_share"] == pytest.approx(near.mean(), abs=0.01)
+    assert depth["match_range_m"][0] == pytest.approx(604, abs=5)  # p2 of U(600, 800)
+    assert 30 <= depth["nearest_ground_m"] <= 45
+    far = match_depth(cam, matched, visible[~near])
+    assert far["nearer_ground_share"] == 0.0
+
+
 def test_best_iteration_is_judged_on_the_last_iterations_matches():
     """An early camera that fits its own (top-half) matches well but is 2 px off on the
     lower half, where only the last iteration found matches, must not be kept; a later
@@ -320,3 +339,31 @@ def test_camera_quality_in_report(tmp_path):
     md = (tmp_path / "report.md").read_text()
     assert "**Camera quality**" in md and "0.18 / 0.66" in md and "0.79 px > 0.5 px" in md
     assert "0.18 / 0.66" in (tmp_path / "report.html").read_text()
+
+
+def test_coarse_pose_from_few_pairs_brings_a_far_camera_closer():
+    """15 pairs (fewer than min_inliers = 30) and an approximate camera 2 deg / 10 m / 5 %
+    off: the coarse pose (principal point and distortion held) must land within 0.5 deg
+    of the truth, so the next rendering matches; 11 pairs give none."""
+    from resection_scenes import banded_scene
+
+    from timelapse_velocity.camera import rotation_angle_deg
+    from timelapse_velocity.registration import _coarse_pose
+    from timelapse_velocity.registration_options import RegistrationOptions
+
+    truth, px, xyz, _, _ = banded_scene(7, dist=(0.0, 0.0), pp_offset=(0, 0), noise_px=0.3)
+    az, pitch, roll = truth.angles
+    approx = Camera.from_pose(
+        truth.width,
+        truth.height,
+        truth.C + [10.0, -6.0, 4.0],
+        az + 2.0,
+        pitch - 1.5,
+        roll,
+        truth.focal_px * 1.05,
+    )
+    before = rotation_angle_deg(approx.R, truth.R)
+    res = _coarse_pose(approx, px[:15], xyz[:15], RegistrationOptions())
+    assert res is not None and res.n_inliers >= 12
+    assert rotation_angle_deg(res.camera.R, truth.R) < min(0.5, 0.25 * before)
+    assert _coarse_pose(approx, px[:11], xyz[:11], RegistrationOptions()) is None

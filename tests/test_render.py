@@ -241,3 +241,22 @@ def test_zbuffer_has_no_vertical_bias_on_grazing_terrain():
     assert len(dv) > 5000
     assert abs(dv.mean()) < 0.03 and abs(du.mean()) < 0.03  # px
     assert np.abs(dv).max() <= 4.5  # within the largest footprint
+
+
+def test_strong_barrel_distortion_renders_no_folded_points():
+    """Ground 60-80 deg off-axis (beside and below a wide camera with k1 -0.053, k2 -0.016,
+    fold at r = 1.645) would fold into the middle of the image; the rendering must stay
+    empty, while a point on the axis is rendered."""
+    cam = Camera.from_pose(2048, 1536, [E0, N0, 1000.0], 0.0, 0.0, 0.0, 906.0)
+    cam.dist[:2] = (-0.0528, -0.0156)
+    rng = np.random.default_rng(2)
+    ang = np.radians(rng.uniform(60, 80, 5000))
+    phi = rng.uniform(0, 2 * np.pi, 5000)
+    d_cam = np.column_stack([np.tan(ang) * np.cos(phi), np.tan(ang) * np.sin(phi), np.ones(5000)])
+    xyz = cam.C + 50.0 * (d_cam / np.linalg.norm(d_cam, axis=1, keepdims=True)) @ cam.R
+    grey = np.full((5000, 3), 200, np.uint8)
+    r = render(PointCloud(xyz, grey), cam, fill=False)
+    assert not r.valid.any()
+    on_axis = cam.C + np.array([[0.0, 0.0, 80.0]]) @ cam.R
+    r = render(PointCloud(np.vstack([xyz, on_axis]), np.vstack([grey, grey[:1]])), cam)
+    assert r.valid.sum() >= 1

@@ -165,16 +165,37 @@ class Camera:
         yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
         return xd, yd
 
+    def fold_radius(self) -> float:
+        """Undistorted normalised radius beyond which the radial distortion polynomial stops
+        increasing (strong barrel distortion: k1, k2 < 0); beyond it the model folds points
+        from outside the field of view back into the image. inf when it increases up to
+        r = 10 (45 deg off-axis is r = 1)."""
+        k1, k2, _, _, k3 = self.dist
+        if not (k1 or k2 or k3):
+            return math.inf
+        r = np.linspace(1e-3, 10.0, 20000)
+        r2 = r * r
+        slope = 1 + 3 * k1 * r2 + 5 * k2 * r2 * r2 + 7 * k3 * r2**3  # d(r_distorted) / dr
+        bad = np.flatnonzero(slope <= 0)
+        return float(r[bad[0]]) if len(bad) else math.inf
+
     def project(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points (N, 3) -> (pixels (N, 2) float64, depth (N,) m along the optical axis).
 
-        Points behind the camera get NaN pixels (depth <= 0 is returned as is).
+        Points behind the camera get NaN pixels (depth <= 0 is returned as is), and so do
+        points beyond :meth:`fold_radius` (not imaged by this lens model).
         """
         pc = self.to_camera(xyz)
         z = pc[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             xn = np.where(z > 0, pc[:, 0] / z, np.nan)
             yn = np.where(z > 0, pc[:, 1] / z, np.nan)
+        fold = self.fold_radius()
+        if math.isfinite(fold):
+            with np.errstate(invalid="ignore"):
+                beyond = xn * xn + yn * yn > fold * fold
+            xn = np.where(beyond, np.nan, xn)
+            yn = np.where(beyond, np.nan, yn)
         xd, yd = self.distort_normalized(xn, yn)
         K = self.K
         u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]

@@ -29,7 +29,17 @@ import cv2
 import numpy as np
 
 from .camera import Camera, rotation_angle_deg
+from .camera_fit import (
+    count_inliers,
+    coverage_ok,
+    distortion_plausible,
+    heldout_errors,
+    parameter_sigmas,
+    refine_camera,
+    reprojection_errors,
+)
 from .errors import InputError, RegistrationError
+from .intrinsics_choice import ChoiceSettings, choose_intrinsics, model_name
 from .io_utils import atomic_path
 from .matching import (
     METHODS,
@@ -80,7 +90,8 @@ class RegistrationResult:
     :func:`register_camera`). heldout_px: {median, p95} spatially cross-validated
     reprojection error (px). coverage: share of 8x6 image cells with >= 3 inliers. sigmas:
     {rotation_deg, centre_m, focal_px, principal_point_px} (:func:`parameter_sigmas`).
-    warnings: sentences for the run summary and the report.
+    warnings: sentences for the run summary and the report. match_depth: the matches' ranges
+    against the visible ground's (:func:`match_depth`).
     """
 
     camera: Camera
@@ -96,11 +107,12 @@ class RegistrationResult:
     sigmas: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
     best_iteration: int = 0
+    match_depth: dict = field(default_factory=dict)
 
     def quality(self) -> dict:
         """The camera-quality keys of camera.json: heldout_px {median, p95}, coverage,
         sigmas {rotation_deg, centre_m, focal_px, principal_point_px}, iterations (history),
-        best_iteration, converged, warnings."""
+        best_iteration, converged, warnings, match_depth (:func:`match_depth`)."""
         return _finite_or_none(
             {
                 "heldout_px": dict(self.heldout_px),
@@ -110,6 +122,7 @@ class RegistrationResult:
                 "best_iteration": int(self.best_iteration),
                 "converged": bool(self.converged),
                 "warnings": list(self.warnings),
+                "match_depth": dict(self.match_depth),
             }
         )
 
@@ -127,161 +140,6 @@ def _finite_or_none(v):
     if isinstance(v, np.bool_):
         return bool(v)
     return v
-
-
-# ==== camera parameter vector ==================================================================
-class _Model:
-    """Maps a parameter vector to a camera in local coordinates (origin ``origin``)."""
-
-    def __init__(self, cam: Camera, origin, fit_focal, fit_pp, dist_mode):
-        self.cam0 = cam
-        self.origin = np.asarray(origin, float)
-        self.fit_focal, self.fit_pp = fit_focal, fit_pp
-        self.n_dist = {"none": 0, "k1k2": 2, "full": 5}[dist_mode]
-
-    def pack(self, cam: Camera) -> np.ndarray:
-        rvec = cv2.Rodrigues(cam.R)[0].ravel()
-        x = [rvec, cam.C - self.origin]
-        if self.fit_focal:
-            x.append([cam.focal_px])
-        if self.fit_pp:
-            x.append(cam.K[:2, 2])
-        if self.n_dist:
-            x.append(cam.dist[: self.n_dist])
-        return np.concatenate([np.asarray(v, float).ravel() for v in x])
-
-    def unpack(self, x):
-        rvec, c = x[:3], x[3:6]
-        i = 6
-        f = self.cam0.focal_px
-        cx, cy = self.cam0.K[0, 2], self.cam0.K[1, 2]
-        if self.fit_focal:
-            f = x[i]
-            i += 1
-        if self.fit_pp:
-            cx, cy = x[i], x[i + 1]
-            i += 2
-        if self.n_dist:
-            dist = np.zeros(5)
-            dist[: self.n_dist] = x[i : i + self.n_dist]
-        else:  # distortion not fitted: the start camera's, held
-            dist = np.asarray(self.cam0.dist, float).copy()
-        return rvec, c, f, cx, cy, dist
-
-    def camera(self, x) -> Camera:
-        rvec, c, f, cx, cy, dist = self.unpack(x)
-        K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
-        return Camera(
-            self.cam0.width, self.cam0.height, K, cv2.Rodrigues(rvec)[0], c + self.origin, dist
-        )
-
-    def residuals(self, x, px, xyz_local):
-        rvec, c, f, cx, cy, dist = self.unpack(x)
-        R = cv2.Rodrigues(rvec)[0]
-        pc = (xyz_local - c) @ R.T
-        z = pc[:, 2]
-        good = z > 1e-6
-        zs = np.where(good, z, 1.0)
-        xn, yn = pc[:, 0] / zs, pc[:, 1] / zs
-        if np.any(dist):
-            k1, k2, p1, p2, k3 = dist
-            r2 = xn * xn + yn * yn
-            rad = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2**3
-            xd = xn * rad + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
-            yd = yn * rad + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
-        else:
-            xd, yd = xn, yn
-        res = np.column_stack([f * xd + cx - px[:, 0], f * yd + cy - px[:, 1]])
-        res[~good] = 1e3
-        return res
-
-
-def _reproj_errors(cam: Camera, px, xyz):
-    proj, depth = cam.project(xyz)
-    res = proj - px
-    res[~(depth > 0)] = 1e6
-    return res, np.linalg.norm(res, axis=1)
-
-
-def _count_inliers(cam, px, xyz, thr) -> int:
-    return int(np.count_nonzero(_reproj_errors(cam, px, xyz)[1] < thr))
-
-
-def _coverage_ok(
-    px, inl, width, height, grid=4, min_per_cell=5, frac=0.7, min_cells_frac=0.5
-) -> bool:
-    """Do the inliers cover the image? On a ``grid`` x ``grid`` partition, a cell is covered
-    with >= ``min_per_cell`` inliers; of the cells that hold >= ``min_per_cell``
-    correspondences at all (sky and empty geometry cannot be covered), >= ``frac`` must be
-    covered, and covered cells must be >= ``min_cells_frac`` of the grid."""
-
-    def counts(p):
-        gx = np.clip((p[:, 0] / width * grid).astype(int), 0, grid - 1)
-        gy = np.clip((p[:, 1] / height * grid).astype(int), 0, grid - 1)
-        return np.bincount(gy * grid + gx, minlength=grid * grid)
-
-    if not np.any(inl):
-        return False
-    covered = np.count_nonzero(counts(px[inl]) >= min_per_cell)
-    occupied = np.count_nonzero(counts(px) >= min_per_cell)
-    return covered >= frac * occupied and covered >= min_cells_frac * grid * grid
-
-
-def _distortion_plausible(cam: Camera) -> bool:
-    """Radial mapping monotonic and within 25 % over the image diagonal."""
-    k1, k2, p1, p2, k3 = cam.dist
-    corners = np.array(
-        [[0, 0], [cam.width - 1, 0], [0, cam.height - 1], [cam.width - 1, cam.height - 1]], float
-    )
-    rmax = np.max(np.linalg.norm((corners - cam.K[:2, 2]) / cam.focal_px, axis=1)) * 1.05
-    r = np.linspace(0, rmax, 50)
-    rd = r * (1 + k1 * r**2 + k2 * r**4 + k3 * r**6)
-    return bool(
-        np.all(np.diff(rd) > 0)
-        and np.max(np.abs(rd[1:] / r[1:] - 1)) < 0.25
-        and max(abs(p1), abs(p2)) < 0.05
-    )
-
-
-def _refine(
-    cam,
-    px,
-    xyz_local,
-    origin,
-    inl,
-    fit_focal,
-    fit_pp,
-    dist_mode,
-    f_scale,
-    priors=None,
-    max_nfev=200,
-):
-    """LM (soft-L1) on the inliers. ``priors``: None or (values (3,) f, cx, cy in px,
-    weights (3,) = prior_px_sigma / prior_sigma) -- Gaussian priors on the intrinsics,
-    expressed as pseudo-observations of ``f_scale``-sized pixel residuals."""
-    from scipy.optimize import least_squares
-
-    model = _Model(cam, origin, fit_focal, fit_pp, dist_mode)
-    x0 = model.pack(cam)
-    p, X = px[inl], xyz_local[inl]
-
-    def fun(x):
-        r = model.residuals(x, p, X).ravel()
-        if priors is None or not (fit_focal or fit_pp):
-            return r
-        _, _, f, cx, cy, _ = model.unpack(x)
-        vals, w = priors
-        extra = []
-        if fit_focal:
-            extra.append((f - vals[0]) * w[0])
-        if fit_pp:
-            extra += [(cx - vals[1]) * w[1], (cy - vals[2]) * w[2]]
-        return np.concatenate([r, extra])
-
-    sol = least_squares(
-        fun, x0, method="trf", loss="soft_l1", f_scale=f_scale, x_scale="jac", max_nfev=max_nfev
-    )
-    return model.camera(sol.x)
 
 
 # ==== resection ==============================================================================
@@ -408,7 +266,7 @@ def resect(
     if len(P_) >= 6 and (
         approx is None
         or not candidates
-        or _count_inliers(candidates[0], P_, X_ + origin, start_thr) < 0.5 * len(P_)
+        or count_inliers(candidates[0], P_, X_ + origin, start_thr) < 0.5 * len(P_)
     ):
         # P4Pf LO-RANSAC (principal point: the approximate camera's or the image centre)
         found = ransac_camera(
@@ -435,7 +293,7 @@ def resect(
         )
 
     # robust-fit the candidates, most initial inliers first; stop once one keeps >= 50 %
-    candidates.sort(key=lambda c: -_count_inliers(c, P_, X_ + origin, start_thr))
+    candidates.sort(key=lambda c: -count_inliers(c, P_, X_ + origin, start_thr))
     if isinstance(prior, str) and prior != "approx":
         raise InputError(f'prior: expected a Camera, None or "approx", got {prior!r}', key="prior")
     prior_cam: Camera | None = approx if isinstance(prior, str) else prior
@@ -473,7 +331,7 @@ def resect(
     inliers = np.zeros(len(px), bool)
     inliers[np.flatnonzero(ok)] = inl_ok
     res_all = np.full((len(px), 2), np.nan)
-    res_all[ok] = _reproj_errors(cam, px[ok], xyz[ok])[0]
+    res_all[ok] = reprojection_errors(cam, px[ok], xyz[ok])[0]
     if inliers.sum() < min_inliers:
         raise RegistrationError(
             f"resection kept {int(inliers.sum())} inliers of {len(px)} "
@@ -509,7 +367,7 @@ def _robust_fit(
 ):
     """Alternate LM refinement and inlier selection with a threshold shrinking to ransac_px."""
     X_world = X_ + origin
-    _, err = _reproj_errors(cam, P_, X_world)
+    _, err = reprojection_errors(cam, P_, X_world)
     thr = start_thr
     inl = err < thr
     dist_mode = "none" if distortion in ("none", "auto") else distortion
@@ -529,8 +387,8 @@ def _robust_fit(
         if inl.sum() < 6:
             break
         # the principal point trades with the rotation unless the points cover the image
-        fit_pp = fit_pp_wanted and _coverage_ok(P_, inl, width, height)
-        cam = _refine(
+        fit_pp = fit_pp_wanted and coverage_ok(P_, inl, width, height)
+        cam = refine_camera(
             cam,
             P_,
             X_,
@@ -542,7 +400,7 @@ def _robust_fit(
             f_scale=max(0.5, thr / 4),
             priors=priors,
         )
-        _, err = _reproj_errors(cam, P_, X_world)
+        _, err = reprojection_errors(cam, P_, X_world)
         thr = max(ransac_px, thr / 2)
         inl = err < thr
         if distortion == "auto" and dist_mode == "none" and trials < 4 and inl.sum() >= 12:
@@ -552,7 +410,7 @@ def _robust_fit(
             # rejects the image border, which is where k1, k2 show
             trials += 1
             wide = err < 8.0 * max(thr, ransac_px * 2)
-            trial = _refine(
+            trial = refine_camera(
                 cam,
                 P_,
                 X_,
@@ -564,10 +422,10 @@ def _robust_fit(
                 f_scale=max(0.5, thr / 2),
                 priors=priors,
             )
-            t_inl = _reproj_errors(trial, P_, X_world)[1] < thr
-            if _distortion_plausible(trial) and (
+            t_inl = reprojection_errors(trial, P_, X_world)[1] < thr
+            if distortion_plausible(trial) and (
                 t_inl.sum() > 1.05 * inl.sum()
-                or (t_inl.sum() >= inl.sum() and _coverage_ok(P_, t_inl, width, height))
+                or (t_inl.sum() >= inl.sum() and coverage_ok(P_, t_inl, width, height))
             ):
                 cam, dist_mode, inl = trial, "k1k2", t_inl
                 prev = None
@@ -577,7 +435,7 @@ def _robust_fit(
             break
         prev = key
     if dist_mode == "k1k2" and distortion == "auto":
-        if _coverage_ok(P_, inl, width, height):
+        if coverage_ok(P_, inl, width, height):
             dist_fitted = True
         else:  # inliers do not cover the image: distortion (and the principal point,
             # which would absorb it) are not determined by these points -> held at the
@@ -592,7 +450,7 @@ def _robust_fit(
             elif priors is not None:
                 cam.K[0, 2], cam.K[1, 2] = priors[0][1], priors[0][2]
             for _ in range(3):
-                cam = _refine(
+                cam = refine_camera(
                     cam,
                     P_,
                     X_,
@@ -604,7 +462,7 @@ def _robust_fit(
                     f_scale=max(0.5, ransac_px / 4),
                     priors=priors,
                 )
-                _, err = _reproj_errors(cam, P_, X_world)
+                _, err = reprojection_errors(cam, P_, X_world)
                 inl = err < ransac_px
     elif distortion in ("k1k2", "full"):
         dist_fitted = True
@@ -613,7 +471,7 @@ def _robust_fit(
             "distortion not fitted: inliers do not cover >= 70%% of a 4x4 grid "
             "with >= 5 points each (or no gain); kept the start camera's k1, k2 (or zero)"
         )
-    _, err = _reproj_errors(cam, P_, X_world)
+    _, err = reprojection_errors(cam, P_, X_world)
     rmse = float(np.sqrt(np.mean(err[inl] ** 2))) if inl.any() else math.inf
     return cam, inl, rmse, dist_fitted
 
@@ -712,8 +570,14 @@ COVERAGE_GRID = (8, 6)
 COVERAGE_MIN_PER_CELL = 3
 #: a kept camera with less coverage than this gets a warning
 COVERAGE_WARN = 0.25
-#: spatial folds of the held-out error (a 4x4 grid of image cells in 4 interleaved folds)
-HELDOUT_FOLDS = 4
+#: an iteration with fewer usable pairs than ``min_inliers`` but at least this many (before
+#: any camera was fitted) gives a coarse pose for the next rendering instead of failing
+COARSE_MIN_PAIRS = 12
+#: visible ground nearer than this share of the matches' 2nd-percentile range is "nearer
+#: than the matches"; a kept camera that sees more of it than NEAR_GROUND_WARN_SHARE of the
+#: rendered image gets a warning (its error there is extrapolated and grows as 1 / range)
+NEAR_GROUND_FACTOR = 0.5
+NEAR_GROUND_WARN_SHARE = 0.1
 
 
 def _cloud_sample(rendering, n: int = 5000, seed: int = 0) -> np.ndarray:
@@ -724,6 +588,59 @@ def _cloud_sample(rendering, n: int = 5000, seed: int = 0) -> np.ndarray:
     if len(xyz) > n:
         xyz = xyz[np.random.default_rng(seed).choice(len(xyz), n, replace=False)]
     return xyz
+
+
+def match_depth(cam: Camera, x_in, visible_xyz) -> dict:
+    """How the matches' ranges compare with the visible ground's. x_in: (N, 3) world points
+    of the inliers; visible_xyz: (M, 3) a sample of the rendered (visible) cloud. Returns
+    {match_range_m: [p2, p50, p98] of the inliers' ranges from ``cam``, nearest_ground_m:
+    the visible ground's 2nd-percentile range, nearer_ground_share: share of the visible
+    sample nearer than ``NEAR_GROUND_FACTOR`` x the matches' p2 range}. A centre error moves
+    ground at range d by ~ f * error / d px: ground much nearer than every match is where the
+    camera is extrapolated in depth (a foreground the point cloud is too sparse to texture)."""
+    x_in = np.asarray(x_in, float).reshape(-1, 3)
+    vis = np.asarray(visible_xyz, float).reshape(-1, 3)
+    if not len(x_in) or not len(vis):
+        return {"match_range_m": None, "nearest_ground_m": None, "nearer_ground_share": 0.0}
+    mr = np.percentile(np.linalg.norm(x_in - cam.C, axis=1), [2, 50, 98])
+    vr = np.linalg.norm(vis - cam.C, axis=1)
+    return {
+        "match_range_m": [float(v) for v in mr],
+        "nearest_ground_m": float(np.percentile(vr, 2)),
+        "nearer_ground_share": float(np.mean(vr < NEAR_GROUND_FACTOR * mr[0])),
+    }
+
+
+def _coarse_pose(cam: Camera, px, xyz, o: RegistrationOptions) -> ResectionResult | None:
+    """A pose (and focal length, under its prior) from fewer pairs than ``min_inliers``:
+    >= ``COARSE_MIN_PAIRS`` usable pairs, principal point and distortion held, threshold
+    2x ``ransac_px``; None when that fails or keeps fewer than ``COARSE_MIN_PAIRS``
+    inliers."""
+    if len(px) < COARSE_MIN_PAIRS:
+        return None
+    try:
+        return resect(
+            px,
+            xyz,
+            cam,
+            ransac_px=2.0 * o.ransac_px,
+            fit_focal=o.fit_focal,
+            fit_principal_point=False,
+            distortion="none",
+            min_inliers=COARSE_MIN_PAIRS,
+            seed=o.seed,
+        )
+    except RegistrationError:
+        return None
+
+
+def _matched_depth_sample(visible_xyz, cam: Camera, x_in) -> np.ndarray:
+    """The points of ``visible_xyz`` (M, 3) not nearer than ``NEAR_GROUND_FACTOR`` x the
+    2nd-percentile range of the inliers ``x_in`` (N, 3) from ``cam``."""
+    if not len(x_in) or not len(visible_xyz):
+        return visible_xyz
+    near = NEAR_GROUND_FACTOR * np.percentile(np.linalg.norm(x_in - cam.C, axis=1), 2)
+    return visible_xyz[np.linalg.norm(visible_xyz - cam.C, axis=1) >= near]
 
 
 def image_change_px(cam_a: Camera, cam_b: Camera, xyz) -> tuple[float, float]:
@@ -753,127 +670,6 @@ def match_coverage(
     gy = np.clip((px[:, 1] / height * gy_n).astype(int), 0, gy_n - 1)
     counts = np.bincount(gy * gx_n + gx, minlength=gx_n * gy_n)
     return float(np.count_nonzero(counts >= min_per_cell) / (gx_n * gy_n))
-
-
-def _spatial_folds(px, width, height, k=HELDOUT_FOLDS) -> np.ndarray:
-    """Fold index (N,) of each pixel: a 4x4 grid of cells, cell (gx, gy) in fold
-    (gx + 2 gy) mod k, so every fold holds cells in several rows and columns."""
-    gx = np.clip((px[:, 0] / width * 4).astype(int), 0, 3)
-    gy = np.clip((px[:, 1] / height * 4).astype(int), 0, 3)
-    return (gx + 2 * gy) % k
-
-
-def heldout_errors(
-    cam: Camera,
-    px,
-    xyz,
-    *,
-    fit_mask=None,
-    fit_focal: bool,
-    fit_pp: bool,
-    dist_mode: str,
-    priors=None,
-    k: int = HELDOUT_FOLDS,
-    f_scale: float = 0.5,
-) -> np.ndarray:
-    """Spatially cross-validated reprojection errors (N,) px of the correspondences
-    ``px`` (N, 2) <-> ``xyz`` (N, 3, world): for each of ``k`` folds of image cells
-    (:func:`_spatial_folds`), the camera is refitted (from ``cam``, same free parameters) to
-    the points of the other folds that are in ``fit_mask`` ((N,) bool, the inliers; default
-    all) and evaluated on *every* point of the fold, inlier or not: what the camera predicts
-    where it was not fitted. NaN where a fold could not be fitted (< 6 training points)."""
-    px = np.asarray(px, float).reshape(-1, 2)
-    xyz = np.asarray(xyz, float).reshape(-1, 3)
-    fit_mask = np.ones(len(px), bool) if fit_mask is None else np.asarray(fit_mask, bool)
-    out = np.full(len(px), np.nan)
-    if len(px) < 12:
-        return out
-    folds = _spatial_folds(px, cam.width, cam.height, k)
-    origin = cam.C.copy()
-    X_ = xyz - origin
-    for f in range(k):
-        test = folds == f
-        train = ~test & fit_mask
-        if not test.any() or train.sum() < 6:
-            continue
-        fc = _refine(
-            cam,
-            px,
-            X_,
-            origin,
-            train,
-            fit_focal,
-            fit_pp,
-            dist_mode,
-            f_scale,
-            priors=priors,
-            max_nfev=50,
-        )
-        out[test] = _reproj_errors(fc, px[test], xyz[test])[1]
-    return out
-
-
-def parameter_sigmas(
-    cam: Camera, px, xyz, n_dist: int = 0, fit_focal: bool = True, fit_pp: bool = True
-) -> dict:
-    """One-sigma uncertainties of the camera parameters from the Jacobian at the solution:
-    Cov = (J^T J)^-1 * s^2, s^2 = sum(r^2) / (2N - p), over the correspondences ``px`` (N, 2)
-    <-> ``xyz`` (N, 3, world) with every intrinsic free (focal length, principal point and the
-    first ``n_dist`` distortion coefficients), without priors: what the matches alone
-    determine. Rotation, centre and focal length sigmas are those of the fitted parameter set
-    (``fit_focal``, ``fit_pp``: held parameters are fixed); the principal point's is with it
-    free (is it determined by the matches?). Returns {rotation_deg (sqrt of the trace of the
-    small-rotation covariance), centre_m (idem for the centre), focal_px (0 when held),
-    principal_point_px (the larger of cx, cy)}; inf when the normal matrix is singular.
-    Optimistic when residuals are correlated (neighbouring dense matches)."""
-    px = np.asarray(px, float).reshape(-1, 2)
-    xyz = np.asarray(xyz, float).reshape(-1, 3)
-    n_p = 9 + n_dist
-    inf = {
-        "rotation_deg": math.inf,
-        "centre_m": math.inf,
-        "focal_px": math.inf,
-        "principal_point_px": math.inf,
-    }
-    if 2 * len(px) <= n_p:
-        return inf
-
-    def res(dx):
-        R = cv2.Rodrigues(np.asarray(dx[:3], float))[0] @ cam.R
-        K = cam.K.copy()
-        K[0, 0] = K[1, 1] = cam.focal_px + dx[6]
-        K[0, 2] += dx[7]
-        K[1, 2] += dx[8]
-        dist = cam.dist.copy()
-        dist[:n_dist] += dx[9 : 9 + n_dist]
-        c = Camera(cam.width, cam.height, K, R, cam.C + dx[3:6], dist)
-        return (c.project(xyz)[0] - px).ravel()
-
-    steps = np.array([1e-6] * 3 + [1e-3] * 3 + [1e-2] * 3 + [1e-6] * n_dist)
-    r0 = res(np.zeros(n_p))
-    J = np.empty((len(r0), n_p))
-    for i in range(n_p):
-        d = np.zeros(n_p)
-        d[i] = steps[i]
-        J[:, i] = (res(d) - res(-d)) / (2 * steps[i])
-    s2 = float(np.sum(r0**2) / max(1, len(r0) - n_p))
-    N = J.T @ J
-    free = np.ones(n_p, bool)
-    free[6] = fit_focal
-    free[7:9] = fit_pp
-    try:
-        var_all = np.clip(np.diag(np.linalg.inv(N)) * s2, 0, None)
-        sub = np.linalg.inv(N[np.ix_(free, free)]) * s2
-    except np.linalg.LinAlgError:
-        return inf
-    var = np.zeros(n_p)
-    var[free] = np.clip(np.diag(sub), 0, None)
-    return {
-        "rotation_deg": float(np.degrees(np.sqrt(var[:3].sum()))),
-        "centre_m": float(np.sqrt(var[3:6].sum())),
-        "focal_px": float(np.sqrt(var[6])),
-        "principal_point_px": float(np.sqrt(max(var_all[7], var_all[8]))),
-    }
 
 
 def cell_percentile(
@@ -988,9 +784,12 @@ def register_camera(
     (seconds to minutes on a CPU) is not needed to find the matches.
 
     Convergence: the image-space change of the visible cloud (a subsample of the rendered
-    pixels) between this iteration's camera and the previous one has median <
-    ``converge_median_px`` and 95th percentile < ``converge_p95_px`` (and the iteration used
-    dense matches, unless disabled); the loop stops there, before ``iterations`` if it can,
+    pixels, without ground nearer than ``NEAR_GROUND_FACTOR`` x the inliers' 2nd-percentile
+    range, which the matches do not determine) between this iteration's camera and the
+    previous one has median <
+    ``converge_median_px`` (or half the held-out median, if larger) and 95th percentile <
+    ``converge_p95_px`` (or half the held-out p95) (and the iteration was a fine one, with
+    dense matching, unless disabled); the loop stops there, before ``iterations`` if it can,
     else up to ``max_extra_iterations`` more. Raw parameter changes are not tested: principal
     point, pitch and centre trade against each other in a narrow view.
 
@@ -1007,6 +806,11 @@ def register_camera(
     point that moves more than ``PRINCIPAL_POINT_MAX_SHIFT_REL`` (2 %) of the image size is
     held at the approximate camera's and the resection repeated. The iteration with
     the lowest held-out median + 95th percentile is kept.
+
+    An iteration before any camera was fitted that has fewer usable pairs than
+    ``min_inliers`` but >= ``COARSE_MIN_PAIRS`` gives a coarse pose (principal point and
+    distortion held, :func:`_coarse_pose`) for the next rendering, once; it is marked
+    ``coarse`` in the history and never kept.
 
     Raises RegistrationError (and writes ``registration_failed.png`` into ``diag_dir``) when
     no iteration succeeded (too few matches / inliers), when the kept camera's held-out
@@ -1056,6 +860,19 @@ def register_camera(
                 sig_px / (0.05 * max(W, H)),
             ]
         ),
+    )
+    choice_settings = ChoiceSettings(
+        prior_pp=(float(approx.K[0, 2]), float(approx.K[1, 2])),
+        ransac_px=o.ransac_px,
+        fit_focal=o.fit_focal,
+        priors=priors,
+        f_scale=sig_px,
+        # the held-out score guards against a principal point that runs off with the
+        # rotation; a model is only barred beyond the warning limit (5 % by default)
+        max_pp_shift_px=o.max_principal_point_shift_rel * max(W, H),
+        dist_modes=("none", "k1k2") if o.distortion == "auto" else ("none",),
+        allow_pp=o.fit_principal_point,
+        seed=o.seed,
     )
 
     def fail(msg, rendering_, matches_=None, inl_=None, hint=None) -> NoReturn:
@@ -1115,7 +932,8 @@ def register_camera(
             )
         n_feature = len(matches)
         n_dense = 0
-        if o.dense_step_px and history and history[-1].get("rmse_px", math.inf) < 1.5:
+        fine_stage = bool(history) and history[-1].get("rmse_px", math.inf) < 1.5
+        if o.dense_step_px and fine_stage:
             dm = dense_matches_ncc(
                 image,
                 rendering.image,
@@ -1153,43 +971,65 @@ def register_camera(
             "assigned": int(use.sum()),
             "excluded_zone": n_excluded,
         }
-        if use.sum() < o.min_inliers:
-            history.append(info)
-            failure = (
-                f"iteration {it + 1}: {len(matches)} matches, {int(geo.sum())} pass the "
-                f"geometric check, {int(use.sum())} have 3D points (< min_inliers="
-                f"{o.min_inliers})",
-                rendering,
-                matches,
-                use,
-            )
-            break
+        failed = None  # why this iteration fitted no camera
+        res = None
         pp_held = not o.fit_principal_point
-        fit = functools.partial(
-            resect,
-            px_real[use],
-            xyz[use],
-            ransac_px=o.ransac_px,
-            distortion=o.distortion,
-            min_inliers=o.min_inliers,
-            fit_focal=o.fit_focal,
-            prior=prior_cam,
-            seed=o.seed,
-        )
-        try:
-            res = fit(cam, fit_principal_point=o.fit_principal_point)
-            if not pp_held and np.max(
-                np.abs(res.camera.K[:2, 2] - approx.K[:2, 2])
-            ) > PRINCIPAL_POINT_MAX_SHIFT_REL * max(W, H):
-                # the principal point ran off with the rotation (a narrow band of matches):
-                # hold it at the approximate camera's
-                pp_held = True
-                start = cam.copy()
-                start.K[:2, 2] = approx.K[:2, 2]
-                res = fit(start, fit_principal_point=False)
-        except RegistrationError as exc:
+        if use.sum() < o.min_inliers:
+            failed = (
+                f"iteration {it + 1}: {len(matches)} matches, {int(geo.sum())} pass the "
+                f"geometric check, {int(use.sum()) + n_excluded} have 3D points"
+                + (f", {n_excluded} of them in the moving zones (not used)" if n_excluded else "")
+                + f"; {int(use.sum())} usable (< min_inliers={o.min_inliers})"
+            )
+        else:
+            fit = functools.partial(
+                resect,
+                px_real[use],
+                xyz[use],
+                ransac_px=o.ransac_px,
+                distortion=o.distortion,
+                min_inliers=o.min_inliers,
+                fit_focal=o.fit_focal,
+                prior=prior_cam,
+                seed=o.seed,
+            )
+            try:
+                res = fit(cam, fit_principal_point=o.fit_principal_point)
+                if not pp_held and np.max(
+                    np.abs(res.camera.K[:2, 2] - approx.K[:2, 2])
+                ) > PRINCIPAL_POINT_MAX_SHIFT_REL * max(W, H):
+                    # the principal point ran off with the rotation (a narrow band of
+                    # matches): hold it at the approximate camera's
+                    pp_held = True
+                    start = cam.copy()
+                    start.K[:2, 2] = approx.K[:2, 2]
+                    res = fit(start, fit_principal_point=False)
+            except RegistrationError as exc:
+                failed = f"iteration {it + 1}: {exc}"
+        if res is None:
+            first = not candidates and not any(h.get("coarse") for h in history)
+            coarse = _coarse_pose(cam, px_real[use], xyz[use], o) if first else None
+            if coarse is not None:
+                # too few pairs for a camera to keep, enough for a closer rendering: the
+                # next iteration matches against it (an approximate camera a few degrees
+                # off leaves few matches between a photo and a rendering)
+                info.update(coarse=True, inliers=coarse.n_inliers, rmse_px=coarse.rmse_px)
+                info["seconds"] = time.perf_counter() - t0
+                history.append(info)
+                log.info(
+                    "registration iteration %d: %s; a coarse pose from %d inliers (RMSE "
+                    "%.2f px) for the next rendering",
+                    it + 1,
+                    failed,
+                    coarse.n_inliers,
+                    coarse.rmse_px,
+                )
+                if progress is not None:
+                    progress(it + 1, n_max, info)
+                cam = coarse.camera
+                continue
             history.append(info)
-            failure = (f"iteration {it + 1}: {exc}", rendering, matches, use)
+            failure = (failed, rendering, matches, use)
             break
         new = res.camera
         p_in, x_in = px_real[use][res.inliers], xyz[use][res.inliers]
@@ -1197,7 +1037,25 @@ def register_camera(
             ("full" if o.distortion == "full" else "k1k2") if res.distortion_fitted else "none"
         )
         # resect fits the principal point only where the inliers cover the image
-        fit_pp = not pp_held and _coverage_ok(p_in, np.ones(len(p_in), bool), W, H)
+        fit_pp = not pp_held and coverage_ok(p_in, np.ones(len(p_in), bool), W, H)
+        held_back = not fit_pp or (o.distortion == "auto" and not res.distortion_fitted)
+        if o.choose_intrinsics and o.distortion in ("auto", "none") and held_back and fine_stage:
+            # the matches do not cover the image: do they determine the principal point
+            # and k1, k2 anyway? the model with the lowest held-out error decides (in fine
+            # iterations only: the first matches, against a rendering pixels off, are few
+            # and may all lie in a far band that trades intrinsics for near-ground error)
+            choice = choose_intrinsics(new, px_real[use], xyz[use], res.inliers, choice_settings)
+            info["intrinsics_scores"] = choice.scores
+            res = ResectionResult(
+                choice.camera,
+                choice.inliers,
+                choice.rmse_px,
+                reprojection_errors(choice.camera, px_real[use], xyz[use])[0],
+                choice.dist_mode != "none",
+            )
+            new, dist_mode, fit_pp = res.camera, choice.dist_mode, choice.fit_pp
+            p_in, x_in = px_real[use][res.inliers], xyz[use][res.inliers]
+        info["intrinsics"] = model_name(dist_mode, fit_pp)
         info["principal_point_fitted"] = bool(fit_pp)
         held_all = heldout_errors(
             new,
@@ -1221,7 +1079,11 @@ def register_camera(
             fit_focal=o.fit_focal,
             fit_pp=fit_pp,
         )
-        ch_med, ch_p95 = image_change_px(cam, new, _cloud_sample(rendering, seed=o.seed))
+        # judged on the ground the matches determine: ground much nearer than every match
+        # moves by pixels for a centimetre of the centre (warned about at the end)
+        ch_med, ch_p95 = image_change_px(
+            cam, new, _matched_depth_sample(_cloud_sample(rendering, seed=o.seed), new, x_in)
+        )
         cover = match_coverage(p_in, W, H)
         info.update(
             {
@@ -1242,10 +1104,12 @@ def register_camera(
                 "distortion_fitted": res.distortion_fitted,
             }
         )
+        # a change below half the camera's own held-out error is the fit's noise, not
+        # progress (a few hundred SIFT matches move the image by ~0.1 px per iteration)
         converged = (
-            (n_dense > 0 or not o.dense_step_px)
-            and ch_med < o.converge_median_px
-            and ch_p95 < o.converge_p95_px
+            (fine_stage or not o.dense_step_px)
+            and ch_med < max(o.converge_median_px, 0.5 * h_med)
+            and ch_p95 < max(o.converge_p95_px, 0.5 * h_p95)
         )
         info["converged"] = converged
         info["seconds"] = time.perf_counter() - t0
@@ -1346,6 +1210,18 @@ def register_camera(
             f"({COVERAGE_GRID[0]}x{COVERAGE_GRID[1]} cells): the camera is "
             "extrapolated elsewhere"
         )
+    depth = match_depth(cam, best["x_in"], _cloud_sample(best["rendering"], seed=o.seed))
+    if depth["nearer_ground_share"] > NEAR_GROUND_WARN_SHARE:
+        near_m, match_m = depth["nearest_ground_m"], depth["match_range_m"][0]
+        warnings_.append(
+            f"{depth['nearer_ground_share']:.0%} of the visible ground is nearer than "
+            f"{NEAR_GROUND_FACTOR:g}x the nearest matches ({match_m:.0f} m; the ground comes "
+            f"to {near_m:.0f} m): the camera is extrapolated there and its error grows as "
+            f"1 / range (x{match_m / max(near_m, 1e-3):.0f} at {near_m:.0f} m; a centre "
+            f"error of 0.1 m moves that ground by {cam.focal_px * 0.1 / max(near_m, 1e-3):.1f}"
+            " px); a denser point cloud of the foreground, ground control points there or a "
+            "mask of the foreground help"
+        )
     if not converged:
         last = history[-1]
         warnings_.append(
@@ -1406,6 +1282,7 @@ def register_camera(
         sigmas=info["sigmas"],
         warnings=warnings_,
         best_iteration=info["k"],
+        match_depth=depth,
     )
 
 

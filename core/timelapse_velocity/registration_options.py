@@ -51,6 +51,10 @@ class RegistrationOptions:
     """Passed to ``resect``."""
     fit_principal_point: bool = True
     """Passed to ``resect``."""
+    choose_intrinsics: bool = True
+    """When the inliers do not cover the image, the principal point and k1, k2 are still
+    fitted if that lowers the held-out error (:func:`intrinsics_choice.choose_intrinsics`);
+    False: held, as the paper does."""
     render_options: Mapping | None = None
     """Keyword arguments of ``render.render``."""
     seed: int = 0
@@ -65,7 +69,7 @@ class RegistrationOptions:
     """... and by less than this (95th percentile, px)."""
     max_extra_iterations: int = setting(5, min=0)
     """Iterations allowed beyond ``iterations`` until converged."""
-    max_heldout_px: float = setting(2.0, gt=0)
+    max_heldout_px: float = setting(1.0, gt=0)
     """A camera whose held-out reprojection error (median, px) is larger is refused."""
     warn_heldout_median_px: float = setting(0.5, gt=0)
     """A kept camera whose held-out median (px) is larger gets a warning."""

@@ -11,6 +11,7 @@ black and empty).
 
 from __future__ import annotations
 
+import math
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,8 +138,16 @@ def _normalised_limits(camera: Camera, margin_px: float) -> tuple[float, ...]:
         ]
     )
     n = camera.undistort_normalized(border)
+    fold2 = camera.fold_radius() ** 2
+    if math.isfinite(fold2):  # border pixels the lens model cannot reach: up to the fold
+        d = camera.distort_normalized(n[:, 0], n[:, 1])
+        reached = np.hypot(*(np.column_stack(d) - _normalised(camera, border)).T) < 1e-6
+        reached &= (n**2).sum(axis=1) <= fold2
+        far = np.sqrt(fold2) * n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)
+        n = np.where(reached[:, None], n, far)
     pad = 0.02 * (np.abs(n).max() + 1e-9) if np.any(camera.dist) else 0.0
     r2max = float(((n**2).sum(axis=1)).max()) * (1.3 if np.any(camera.dist) else np.inf)
+    r2max = min(r2max, fold2)
     return (
         float(n[:, 0].min() - pad),
         float(n[:, 0].max() + pad),
@@ -146,6 +155,13 @@ def _normalised_limits(camera: Camera, margin_px: float) -> tuple[float, ...]:
         float(n[:, 1].max() + pad),
         r2max,
     )
+
+
+def _normalised(camera: Camera, px) -> np.ndarray:
+    """Distorted normalised coordinates (N, 2) of pixels (N, 2)."""
+    K = camera.K
+    y = (px[:, 1] - K[1, 2]) / K[1, 1]
+    return np.column_stack([(px[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0], y])
 
 
 def _project_chunk(xyz: np.ndarray, camera: Camera, R32: np.ndarray, lims, near: float):

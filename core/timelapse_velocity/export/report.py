@@ -236,6 +236,14 @@ def camera_source(cam_meta: dict) -> str:
     return "registered"
 
 
+def _match_depth_text(depth: dict) -> str:
+    ranges = depth.get("match_range_m")
+    if not ranges:
+        return "n/a"
+    share = depth.get("nearer_ground_share") or 0.0
+    return " / ".join(f"{v:.0f}" for v in ranges) + f"; {share:.0%}"
+
+
 def camera_quality_summary(cam_meta: dict) -> dict:
     """The report's camera-quality section from camera.json's keys: held-out reprojection
     error, coverage, parameter sigmas, iterations, convergence, warnings (none when
@@ -252,6 +260,17 @@ def camera_quality_summary(cam_meta: dict) -> dict:
         "match coverage (share of 8x6 image cells)": _num(cam_meta.get("coverage")),
         "sigma rotation (deg), centre (m), focal (px), principal point (px)": ", ".join(
             _num(sig.get(k)) for k in ("rotation_deg", "centre_m", "focal_px", "principal_point_px")
+        ),
+        "free intrinsics besides the focal length (kept iteration)": next(
+            (
+                it.get("intrinsics", "n/a")
+                for it in its
+                if it.get("k") == cam_meta.get("best_iteration")
+            ),
+            "n/a",
+        ),
+        "matches' range p2 / p50 / p98 (m); visible ground nearer than half the nearest": (
+            _match_depth_text(cam_meta.get("match_depth") or {})
         ),
         "iterations (kept)": f"{len(its)} ({cam_meta.get('best_iteration')})",
         "converged": bool(cam_meta.get("converged")),

@@ -55,7 +55,10 @@ def camera_errors(cam: Camera, truth: Camera) -> dict:
 
 def truth_ground_points(scene_dir, step_px: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(pixels (N, 2), LV95 points (N, 3)) of the true reference camera's ray hits on a
-    pixel grid (about 64 columns; ``step_px`` to choose) over the visible ground."""
+    pixel grid (about 64 columns; ``step_px`` to choose) over the visible ground. Pixels
+    the true lens model cannot image (corners beyond the fold of a strong barrel
+    distortion, :meth:`Camera.fold_radius`: the true camera does not project the hit back
+    onto the pixel) are left out."""
     truth = load_truth(scene_dir)
     cam, model = truth["camera"], truth["model"]
     step = step_px or max(4.0, cam.width / 64.0)
@@ -64,7 +67,10 @@ def truth_ground_points(scene_dir, step_px: float | None = None) -> tuple[np.nda
     v = _View(model, _tracer(truth), cam, px)
     h = v.hit
     xyz = np.column_stack([v.x[h] + model.E0, v.y[h] + model.N0, v.z[h]])
-    return px[h], xyz
+    back = cam.project(xyz)[0]
+    with np.errstate(invalid="ignore"):
+        imaged = np.linalg.norm(back - px[h], axis=1) < 0.01
+    return px[h][imaged], xyz[imaged]
 
 
 def ground_reprojection(scene_dir, cam: Camera) -> dict:
@@ -138,7 +144,8 @@ def velocity_errors(scene_dir, vel: pd.DataFrame) -> dict:
 
 def stable_stats(vel: pd.DataFrame, lod: pd.DataFrame | None) -> dict:
     """Stable-zone LoD ("all" row of lod.parquet) and p95 of the stable grid speeds (m/day);
-    the true speed there is 0."""
+    the true speed there is 0. With the velocities' theoretical sigma (``sigma_v_m_per_day``):
+    its median and the ratio p95 / that median (acceptance: <= 2)."""
     out: dict = {}
     if lod is not None and len(lod):
         la = lod[lod["interval"] == "all"]
@@ -153,6 +160,13 @@ def stable_stats(vel: pd.DataFrame, lod: pd.DataFrame | None) -> dict:
     if v.size:
         out["stable_p95_m_per_day"] = float(np.percentile(v, 95))
         out["stable_median_m_per_day"] = float(np.median(v))
+    if "sigma_v_m_per_day" in s:
+        sig = s["sigma_v_m_per_day"].to_numpy(float)
+        sig = sig[np.isfinite(sig)]
+        if sig.size and v.size:
+            # the theoretical speed sigma (registration RMSE and range) the p95 is held to
+            out["stable_sigma_v_median_m_per_day"] = float(np.median(sig))
+            out["stable_p95_over_sigma_v"] = float(np.percentile(v, 95) / np.median(sig))
     return out
 
 

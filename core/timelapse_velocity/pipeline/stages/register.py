@@ -57,9 +57,10 @@ def run(ctx):
     def on_iteration(k, n, info):
         bar.total = n
         bar.update(1)
-        text = (
-            f"iteration {k} of at most {n}: {info['matches']} matches, RMSE "
+        text = f"iteration {k} of at most {n}: {info['matches']} matches, RMSE " + (
             f"{info['rmse_px']:.2f} px, held-out {info['heldout_median_px']:.2f} px"
+            if "heldout_median_px" in info
+            else f"{info['rmse_px']:.2f} px (coarse pose, {info['inliers']} inliers)"
         )
         if hasattr(bar, "set_postfix_str"):
             bar.set_postfix_str(text)
