@@ -41,6 +41,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_scenes import set_matcher  # noqa: E402  (benchmarks/bench_scenes.py)
 from childproc import run_timed, stats  # noqa: E402  (benchmarks/childproc.py)
 
 TARGET_WALL_S = 120.0
@@ -287,6 +288,7 @@ def main(argv=None) -> int:
         help="where the fresh copies run (default: a temporary folder, removed)",
     )
     ap.add_argument("--workers", type=int, default=None, help="pass --workers N to the run")
+    ap.add_argument("--matcher", help="[registration] matcher of the runs (default: the scene's)")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per run")
     ap.add_argument("--generate-only", action="store_true", help="build the cached scene, exit")
     ap.add_argument("--out", type=Path, help="also write the JSON here")
@@ -295,6 +297,8 @@ def main(argv=None) -> int:
     la_start = loadavg()
     scene, gen = ensure_scene(a.seed, a.scale, a.n_frames, a.cache or cache_root())
     info = scene_info(scene)
+    if a.matcher:
+        info["matcher"] = a.matcher
     result = {
         "scene": {
             "folder": str(scene),
@@ -318,6 +322,8 @@ def main(argv=None) -> int:
         work.mkdir(parents=True, exist_ok=True)
         for i in range(a.runs):
             toml = fresh_copy(scene, work / "paper_scene")
+            if a.matcher:
+                set_matcher(toml, a.matcher)
             log(f"run {i + 1}/{a.runs}: timelapse-velocity run {toml} -q")
             code = code_sha256()
             r = run_cli(toml, work / f"peak_{i}.txt", a.timeout, a.workers)

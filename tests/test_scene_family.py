@@ -231,13 +231,14 @@ def test_velocity_errors_against_the_truth(tiny):
 #: s2026-09 (family seed 2026, 1024x768, f 1149 px, 388 m, flat view, 7 frames) registers on
 #: the current code (measured with SIFT: 0.02 / 0.03 px, 10 %, 1.8 deg, 1.0, 0.024 m/day):
 #: the issue-16/17 acceptance levels. near-wide at 640 px (120 m, f 388 px): registration
-#: keeps a camera 6.5 px (median) off the truth, with a warning (held-out median 1.06 px >
-#: 0.5 px); looser tolerances, and xfail while a warned camera misses them.
+#: at the issue's levels (measured 2026-12-21: 0.11 / 0.78 px; it kept a camera 6.5 px off
+#: with a warning before the intrinsics were chosen by held-out error); velocities looser
+#: (measured: 11 %, 3.2 deg, every interval within, stable p95 0.073 m/day at 640 px).
 CI_SCENES = {
     "s2026-09": (lambda: family(10, 2026)[9], (0.5, 1.5, 20.0, 5.0, 0.8, 0.05)),
     "near-wide-640": (
         lambda: scaled(preset("near-wide"), 640, n_frames=5, uav_points=500_000),
-        (1.0, 3.0, 40.0, 15.0, 0.5, 0.1),
+        (0.5, 1.5, 20.0, 10.0, 0.8, 0.1),
     ),
 }
 

@@ -870,7 +870,7 @@ def register_camera(
         # the held-out score guards against a principal point that runs off with the
         # rotation; a model is only barred beyond the warning limit (5 % by default)
         max_pp_shift_px=o.max_principal_point_shift_rel * max(W, H),
-        dist_modes=("none", "k1k2") if o.distortion == "auto" else ("none",),
+        dist_modes=("none", "k1k2"),
         allow_pp=o.fit_principal_point,
         seed=o.seed,
     )
@@ -1039,7 +1039,7 @@ def register_camera(
         # resect fits the principal point only where the inliers cover the image
         fit_pp = not pp_held and coverage_ok(p_in, np.ones(len(p_in), bool), W, H)
         held_back = not fit_pp or (o.distortion == "auto" and not res.distortion_fitted)
-        if o.choose_intrinsics and o.distortion in ("auto", "none") and held_back and fine_stage:
+        if o.choose_intrinsics and o.distortion == "auto" and held_back and fine_stage:
             # the matches do not cover the image: do they determine the principal point
             # and k1, k2 anyway? the model with the lowest held-out error decides (in fine
             # iterations only: the first matches, against a rendering pixels off, are few

@@ -52,9 +52,9 @@ class RegistrationOptions:
     fit_principal_point: bool = True
     """Passed to ``resect``."""
     choose_intrinsics: bool = True
-    """When the inliers do not cover the image, the principal point and k1, k2 are still
-    fitted if that lowers the held-out error (:func:`intrinsics_choice.choose_intrinsics`);
-    False: held, as the paper does."""
+    """With ``distortion="auto"``: when the inliers do not cover the image, the principal
+    point and k1, k2 are still fitted if that lowers the held-out error
+    (:func:`intrinsics_choice.choose_intrinsics`); False: held, as the paper does."""
     render_options: Mapping | None = None
     """Keyword arguments of ``render.render``."""
     seed: int = 0
