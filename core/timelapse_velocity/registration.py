@@ -1325,6 +1325,16 @@ def _figure(w_in, h_in):
     return fig
 
 
+def _imshow(ax, img, width_px: int) -> None:
+    """``img`` (H, W[, 3]) in its pixel coordinates, reduced by an integer factor to at most
+    about ``width_px`` columns first (the figure's width: matplotlib spends seconds reducing
+    a 4096 px canvas at draw time)."""
+    h, w = img.shape[:2]
+    f = max(1, math.ceil(w / width_px))
+    small = cv2.resize(img, (w // f, h // f), interpolation=cv2.INTER_AREA) if f > 1 else img
+    ax.imshow(small, extent=(-0.5, w - 0.5, h - 0.5, -0.5))
+
+
 def _plot_matches(path, real, synth, matches, inliers, title="", max_lines=150):
     """Side-by-side real | synthetic image: match points, with up to ``max_lines`` lines each
     for inliers (green) and rejected matches (red)."""
@@ -1336,7 +1346,7 @@ def _plot_matches(path, real, synth, matches, inliers, title="", max_lines=150):
     canvas[: synth.shape[0], w:] = synth
     fig = _figure(16, 16 * canvas.shape[0] / canvas.shape[1] + 0.5)
     ax = fig.add_axes([0, 0, 1, 0.95])
-    ax.imshow(canvas)
+    _imshow(ax, canvas, 1600)
     ax.set_axis_off()
     if matches is not None and len(matches):
         inl = np.zeros(len(matches), bool) if inliers is None else np.asarray(inliers, bool)
@@ -1362,7 +1372,7 @@ def _plot_residuals(path, real, px, residuals, rmse, heldout=None):
     ((N,) px, the held-out errors of the same points) the points are coloured by it."""
     fig = _figure(12, 12 * real.shape[0] / real.shape[1] + 0.5)
     ax = fig.add_axes([0, 0, 1, 0.95])
-    ax.imshow(real)
+    _imshow(ax, real, 1200)
     ax.set_axis_off()
     extra = ""
     if len(px):
