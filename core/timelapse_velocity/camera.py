@@ -202,16 +202,21 @@ class Camera:
         v = K[1, 1] * yd + K[1, 2]
         return np.column_stack([u, v]), z
 
+    def distorted_normalized(self, px: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) -> distorted normalised image coordinates (N, 2) (K^-1 only)."""
+        px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
+        K = self.K
+        yd = (px[:, 1] - K[1, 2]) / K[1, 1]
+        xd = (px[:, 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+        return np.column_stack([xd, yd])
+
     def undistort_normalized(self, px: np.ndarray, iterations: int = 12) -> np.ndarray:
         """Pixels (N, 2) -> undistorted normalised image coordinates (N, 2).
 
         Newton iterations on the distortion model (Jacobian by central differences), which
         converge to ~1e-12 in a few steps wherever the lens model is invertible.
         """
-        px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
-        K = self.K
-        yd = (px[:, 1] - K[1, 2]) / K[1, 1]
-        xd = (px[:, 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+        xd, yd = self.distorted_normalized(px).T
         if not np.any(self.dist):
             return np.column_stack([xd, yd])
         xn, yn = xd.copy(), yd.copy()

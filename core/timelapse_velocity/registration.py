@@ -607,7 +607,7 @@ def match_depth(cam: Camera, x_in, visible_xyz) -> dict:
     return {
         "match_range_m": [float(v) for v in mr],
         "nearest_ground_m": float(np.percentile(vr, 2)),
-        "nearer_ground_share": float(np.mean(vr < NEAR_GROUND_FACTOR * mr[0])),
+        "nearer_ground_share": float(np.mean(vr < near_ground_range_m(cam, x_in))),
     }
 
 
@@ -634,12 +634,21 @@ def _coarse_pose(cam: Camera, px, xyz, o: RegistrationOptions) -> ResectionResul
         return None
 
 
+def near_ground_range_m(cam: Camera, x_in) -> float:
+    """Range (m) below which visible ground is "nearer than the matches":
+    ``NEAR_GROUND_FACTOR`` x the 2nd-percentile range of the inliers ``x_in`` (N, 3) from
+    ``cam``; 0 without inliers."""
+    x_in = np.asarray(x_in, float).reshape(-1, 3)
+    if not len(x_in):
+        return 0.0
+    return float(NEAR_GROUND_FACTOR * np.percentile(np.linalg.norm(x_in - cam.C, axis=1), 2))
+
+
 def _matched_depth_sample(visible_xyz, cam: Camera, x_in) -> np.ndarray:
-    """The points of ``visible_xyz`` (M, 3) not nearer than ``NEAR_GROUND_FACTOR`` x the
-    2nd-percentile range of the inliers ``x_in`` (N, 3) from ``cam``."""
-    if not len(x_in) or not len(visible_xyz):
+    """The points of ``visible_xyz`` (M, 3) not nearer than :func:`near_ground_range_m`."""
+    if not len(visible_xyz):
         return visible_xyz
-    near = NEAR_GROUND_FACTOR * np.percentile(np.linalg.norm(x_in - cam.C, axis=1), 2)
+    near = near_ground_range_m(cam, x_in)
     return visible_xyz[np.linalg.norm(visible_xyz - cam.C, axis=1) >= near]
 
 

@@ -141,7 +141,7 @@ def _normalised_limits(camera: Camera, margin_px: float) -> tuple[float, ...]:
     fold2 = camera.fold_radius() ** 2
     if math.isfinite(fold2):  # border pixels the lens model cannot reach: up to the fold
         d = camera.distort_normalized(n[:, 0], n[:, 1])
-        reached = np.hypot(*(np.column_stack(d) - _normalised(camera, border)).T) < 1e-6
+        reached = np.hypot(*(np.column_stack(d) - camera.distorted_normalized(border)).T) < 1e-6
         reached &= (n**2).sum(axis=1) <= fold2
         far = np.sqrt(fold2) * n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)
         n = np.where(reached[:, None], n, far)
@@ -155,13 +155,6 @@ def _normalised_limits(camera: Camera, margin_px: float) -> tuple[float, ...]:
         float(n[:, 1].max() + pad),
         r2max,
     )
-
-
-def _normalised(camera: Camera, px) -> np.ndarray:
-    """Distorted normalised coordinates (N, 2) of pixels (N, 2)."""
-    K = camera.K
-    y = (px[:, 1] - K[1, 2]) / K[1, 1]
-    return np.column_stack([(px[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0], y])
 
 
 def _project_chunk(xyz: np.ndarray, camera: Camera, R32: np.ndarray, lims, near: float):
