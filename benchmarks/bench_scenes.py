@@ -279,7 +279,8 @@ def markdown_table(res: dict) -> list[str]:
         "",
         "| scene | size, f px, range m, view | completed | rot deg | centre m | f % | ground "
         "reproj med / p90 px | held-out med / p95 px | register s | moving MAE m/d (% of true) | "
-        "within | intervals within | dir deg | stable LoD / p95 m/d | stable p95 / sigma_v |",
+        "within | intervals within | dir deg | stable LoD / p95 m/d | stable p95 / sigma_v "
+        "(pooled; per velocity) |",
         "|" + "---|" * 15,
     ]
     for r in res["scenes"]:
@@ -337,7 +338,11 @@ def markdown_table(res: dict) -> list[str]:
                         if "stable_velocities" in m
                         else ""
                     ),
-                    _f(m.get("stable_p95_over_sigma_v"), "{:.2f}"),
+                    "; ".join(
+                        _f(m.get(k), "{:.2f}")
+                        for k in ("stable_p95_over_sigma_v", "stable_p95_of_v_over_sigma_v")
+                        if k in m
+                    ),
                 ]
             )
             + " |"

@@ -884,8 +884,11 @@ def write_markdown(results: dict, path: Path) -> None:
             "max(0.02 m/day, 20 %), the share of intervals whose median speed is within "
             "that (target >= 80 %), the median direction error, the stable zone's LoD and "
             "p95 speed, and that p95 over the median theoretical speed sigma of the stable "
-            "velocities (target <= 2). Ground points are those the true lens model images "
-            "(corners beyond a strong barrel distortion's fold are left out).",
+            "velocities (pooled) and the p95 of each stable speed over its own sigma (per "
+            "velocity; target <= 2; sigma includes the tracking precision since "
+            "2026-12-21, the registration RMSE alone before). Ground points are those the "
+            "true lens model images (corners beyond a strong barrel distortion's fold are "
+            "left out).",
         ]
         for k in sorted(runs):
             L += [""] + markdown_table(runs[k])

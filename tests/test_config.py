@@ -175,3 +175,33 @@ def test_toml_cannot_execute_code(project_dir):
 @pytest.mark.parametrize("text,days", [("7D", 7), ("1W", 7), ("12h", 0.5), ("90m", 90 / 1440)])
 def test_parse_period(text, days):
     assert parse_period(text).total_seconds() == pytest.approx(days * 86400)
+
+
+def test_tracking_klt_table_builds_the_trackers_options(project_dir):
+    from timelapse_velocity.tracking import make_tracker
+
+    klt = "\n[tracking.klt]\nrecover_ncc = 0.35\nwin = 25\nmax_gap = 6\n"
+    p = load_project(write(project_dir, FULL + klt))
+    assert (p.tracking.klt.recover_ncc, p.tracking.klt.win, p.tracking.klt.max_gap) == (0.35, 25, 6)
+    tracker = make_tracker(p.tracking.method, **p.tracking.tracker_options())
+    assert tracker.options == p.tracking.klt
+    # without the table: the tracker's defaults
+    assert load_project(write(project_dir, FULL)).tracking.tracker_options()["recover_ncc"] == 0.5
+
+
+@pytest.mark.parametrize(
+    "line, match",
+    [
+        (
+            "recover_nc = 0.3",
+            r"\[tracking.klt.recover_nc\]: unknown key \(did you mean 'recover_ncc'",
+        ),
+        ("win = 2", r"\[tracking.klt.win\]: KLT option win: expected an integer >= 3, got 2"),
+        ('win = "a"', r"\[tracking.klt.win\]: expected a number"),
+        ('normalize = "x"', r"\[tracking.klt.normalize\]: unknown KLT normalize mode"),
+        ("prefetch = 3", r"\[tracking.klt.prefetch\]: expected true or false"),
+    ],
+)
+def test_tracking_klt_table_errors_name_the_key(project_dir, line, match):
+    with pytest.raises(ConfigError, match=match):
+        load_project(write(project_dir, FULL + f"\n[tracking.klt]\n{line}\n"))

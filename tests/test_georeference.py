@@ -195,3 +195,23 @@ def test_fast_undistort_matches_camera_inverse():
     a = _undistort(cam, px)
     b = cam.undistort_normalized(px)
     assert np.max(np.abs(a - b)) * cam.focal_px < 1e-6  # px
+
+
+def test_footprint_is_the_surface_displacement_per_pixel(camera, rendering):
+    """footprint_m_per_px against the analytic ray-plane intersection 1 px either side: the
+    camera looks 20 deg down at a plane tilted away, so the footprint exceeds range / f."""
+    from timelapse_velocity.georeference import footprint_m_per_px
+
+    px = _interior_pixels(rendering, 300, seed=5)
+    got = footprint_m_per_px(camera, rendering, px)
+    d = [ray_plane(camera, px + s) for s in ([1, 0], [-1, 0], [0, 1], [0, -1])]
+    gx = np.linalg.norm(d[0] - d[1], axis=1) / 2
+    gy = np.linalg.norm(d[2] - d[3], axis=1) / 2
+    want = np.sqrt((gx**2 + gy**2) / 2)
+    facing = np.linalg.norm(ray_plane(camera, px) - camera.C, axis=1) / camera.focal_px
+    assert np.median(want / facing) > 1.5  # oblique: the case the range / f rule misses
+    ok = np.isfinite(got)
+    assert ok.mean() > 0.95
+    # measured: median ratio 1 + 6e-7, p90 |ratio - 1| 2e-6 (perspective-correct lookups)
+    np.testing.assert_allclose(np.median(got[ok] / want[ok]), 1.0, atol=1e-3)
+    assert np.percentile(np.abs(got[ok] / want[ok] - 1), 90) < 1e-3

@@ -120,11 +120,12 @@ def test_relabelled_cached_rows_equal_tracking_with_the_new_zones(tmp_path):
     b = np.arange(len(grid)) % 3 == 0
     rows_a, rows_b = track_batch(job(a)), track_batch(job(b))
     assert np.abs(rows_a["shift_x"]).max() > 0.5  # the jitter was corrected
-    got = relabel_rows(rows_a, job(b).grid_zone, b)
+    got = relabel_rows(rows_a, job(b).grid_zone, b, job(b))
     for c in ("x", "y", "shift_x", "shift_y"):
         np.testing.assert_allclose(got[c], rows_b[c], atol=1e-9)
     assert (got["image_zone"].astype(str) == rows_b["image_zone"].astype(str)).all()
-    none = relabel_rows(rows_a, np.full(len(grid), "unassigned", object), np.zeros(len(grid), bool))
+    off = np.zeros(len(grid), bool)
+    none = relabel_rows(rows_a, np.full(len(grid), "unassigned", object), off, job(off))
     np.testing.assert_allclose(none["x"], rows_a["x"] + rows_a["shift_x"], atol=1e-12)
 
     # with a "stable" group (queries inside the stable polygons) the refit uses it as well
@@ -138,7 +139,7 @@ def test_relabelled_cached_rows_equal_tracking_with_the_new_zones(tmp_path):
     none_grid = np.zeros(len(grid), bool)
     rows_c, rows_d = track_batch(job_extra(a)), track_batch(job_extra(none_grid))
     assert np.abs(rows_d["shift_x"]).max() > 0.5  # the stable group alone corrects it
-    got = relabel_rows(rows_c, job(none_grid).grid_zone, none_grid)
+    got = relabel_rows(rows_c, job(none_grid).grid_zone, none_grid, job_extra(none_grid))
     for c in ("x", "y", "shift_x", "shift_y"):
         np.testing.assert_allclose(got[c], rows_d[c], atol=1e-9)
 

@@ -233,16 +233,26 @@ def test_theoretical_accuracy_table(results):
     f, rmse = cam["focal_px"], cam["rmse_px"]
     for zone in ("moving", "stable"):
         r = acc.loc[zone]
-        # sigma of one position at the median range = rmse * range / f (within 5 %)
-        assert r["sigma_median_m"] == pytest.approx(rmse * r["range_median_m"] / f, rel=0.05)
+        # one position's sigma: the registration RMSE and the tracking precision over the
+        # surface's footprint, never below the paper's rmse * range / f (the footprint of a
+        # surface facing the camera)
+        paper = rmse * r["range_median_m"] / f
+        print(f"{zone}: sigma median {r['sigma_median_m']:.4f} m, paper's {paper:.4f} m")
+        assert r["sigma_median_m"] >= 0.99 * paper
         assert r["reproj_threshold_median_m"] == pytest.approx(
             2.0 * r["range_median_m"] / f, rel=1e-6
         )
     v = kin.velocities
     np.testing.assert_allclose(v["reproj_threshold_m"], 2.0 * v["range_m"] / f, rtol=1e-9)
     np.testing.assert_allclose(v["sigma_v_m_per_day"], v["sigma_m"] / v["dt_days"], rtol=1e-9)
-    # the stable area is farther than the moving one (~300 m vs ~180 m), so its expected
-    # error is larger; the registration sigma is an upper bound of the observed stable noise
+    # the stable area is farther than the moving one (~300 m vs ~180 m)
     assert acc.loc["stable", "range_median_m"] > acc.loc["moving", "range_median_m"]
-    st = v[(v["zone"] == "stable") & (v["kind"] == "grid")]
-    assert st["v3d_m_per_day"].median() < acc.loc["stable", "sigma_v_median_m_per_day"]
+    # against the truth (stable ground does not move): each stable speed over its own sigma
+    st = v[(v["zone"] == "stable") & (v["kind"] == "grid") & ~v["outlier"].astype(bool)]
+    ratio = (st["v3d_m_per_day"] / st["sigma_v_m_per_day"]).to_numpy(float)
+    ratio = ratio[np.isfinite(ratio)]
+    p95 = np.percentile(ratio, 95)
+    print(f"stable |v| / sigma_v: median {np.median(ratio):.2f}, p95 {p95:.2f}")
+    # here sigma is an upper bound: the registration RMSE (0.77 px, most of sigma) is the
+    # same in both frames of an interval and mostly cancels (measured median 0.07, p95 0.39)
+    assert p95 <= 1.0

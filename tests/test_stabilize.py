@@ -1,4 +1,4 @@
-"""Stabilisation: homographies against a known warp, failure reporting, shift correction."""
+"""Stabilisation: homographies against a known warp, failure reporting."""
 
 import cv2
 import numpy as np
@@ -10,7 +10,6 @@ from timelapse_velocity.stabilize import (
     apply_homography,
     estimate_homographies,
     homography_from_row,
-    shift_correction,
 )
 
 W, H = 320, 240
@@ -78,24 +77,6 @@ def test_bad_ref_index_and_mask():
         estimate_homographies(lambda i: img, 2, 5)
     with pytest.raises(InputError):
         estimate_homographies(lambda i: img, 2, 0, mask=np.ones((5, 5), bool))
-
-
-def test_shift_correction_recovers_global_shift():
-    rng = np.random.default_rng(0)
-    s, n = 5, 300
-    start = rng.uniform(0, 300, (n, 2))
-    shift = np.array([[0, 0], [0.31, -0.12], [-0.52, 0.27], [1.05, 0.4], [0.0, -0.77]])
-    motion = np.zeros((s, n, 2))
-    stable = np.zeros(n, bool)
-    stable[:200] = True
-    motion[:, ~stable] = np.arange(s)[:, None, None] * [2.0, 1.0]  # moving area
-    xy = start + motion + shift[:, None] + rng.normal(0, 0.1, (s, n, 2))
-    xy[2, :30] = np.nan  # some lost
-    xy[3, 30:40] += 25.0  # some outliers
-    est = shift_correction(xy, stable)
-    np.testing.assert_allclose(est[0], 0.0)
-    np.testing.assert_allclose(est, shift, atol=0.05)
-    assert np.isnan(shift_correction(xy, np.zeros(n, bool))[1:]).all()
 
 
 def test_klt_fallback_when_descriptor_matching_fails():

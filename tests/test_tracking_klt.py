@@ -267,7 +267,7 @@ def test_real_frames_stable_area_still_and_close_to_authors_pips():
 
     gpd = pytest.importorskip("geopandas")
     shapely = pytest.importorskip("shapely")
-    from timelapse_velocity.stabilize import shift_correction
+    from timelapse_velocity.stable_motion import fit_stable_motion
 
     tracks = REAL / "authors_pips_tracks"
     if not tracks.exists():
@@ -288,7 +288,7 @@ def test_real_frames_stable_area_still_and_close_to_authors_pips():
     res = make_tracker("klt").track(frames, authors[0])
     stats = {}
     for name, xy in (("klt", np.where(res.valid[..., None], res.xy, np.nan)), ("pips", authors)):
-        corrected = xy - shift_correction(xy, stable)[:, None]
+        corrected = fit_stable_motion(xy, stable, "shift").apply(xy)
         disp = np.linalg.norm(corrected - corrected[0], axis=2)
         stats[name] = (
             np.nanmedian(disp[1:, stable], axis=1),

@@ -119,7 +119,8 @@ def test_textured_grid_points_tracked_through_each_batch(scene):
 
 
 def test_stable_points_still_after_stabilisation_and_shift_correction(scene):
-    from timelapse_velocity.stabilize import apply_homography, homography_from_row, shift_correction
+    from timelapse_velocity.stabilize import apply_homography, homography_from_row
+    from timelapse_velocity.stable_motion import fit_stable_motion
 
     H = scene["H"]
     assert H["ok"].all()
@@ -134,7 +135,7 @@ def test_stable_points_still_after_stabilisation_and_shift_correction(scene):
             ]
         )
         before = np.nanmedian(np.linalg.norm(np.diff(ref[:, st], axis=0), axis=2), axis=1)
-        ref = ref - shift_correction(ref, st)[:, None]
+        ref = fit_stable_motion(ref, st).apply(ref)
         motion = np.nanmedian(np.linalg.norm(np.diff(ref[:, st], axis=0), axis=2), axis=1)
         print(
             f"frames {b['frames'][0]}-{b['frames'][-1]}: stable points {st.sum()}, median apparent "

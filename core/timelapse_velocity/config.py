@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError, MissingFileError
+from .errors import ConfigError, InputError, MissingFileError
 from .registration_options import CAMERA_DISTORTION, RegistrationOptions
 from .schema import (
     choice_problem,
@@ -35,6 +35,7 @@ from .schema import (
     same_as,
     setting,
 )
+from .tracking.klt_options import KLTOptions
 
 # ----------------------------------------------------------------------------- sections
 # setting() hints for the reader: kind "crs" (a CRS name), "timezone" (an IANA zone),
@@ -143,6 +144,16 @@ class TrackingSection:
     checkpoint: Path | None = setting(None, exists=False)  # PIPs++ model-*.pth
     device: str = "auto"
     shift_correction: bool = True
+    shift_model: str = setting("auto", choices=declared("stable_motion", "MODEL_CHOICES"))
+    klt: KLTOptions = field(default_factory=KLTOptions)  # [tracking.klt]: the KLT cascade
+
+    def tracker_options(self) -> dict:
+        """The keyword options of ``make_tracker(method, ...)`` for this section."""
+        if self.method == "pips2":
+            return {"checkpoint": self.checkpoint, "device": self.device}
+        if self.method == "klt":
+            return dataclasses.asdict(self.klt)
+        return {}
 
 
 @dataclass(frozen=True)
@@ -352,6 +363,8 @@ class _Reader:
             return self.datetime(key, v, end=meta.get("end_of_day", False))
         if typing.get_origin(t) is dict:
             return self.mapping(key, v)
+        if dataclasses.is_dataclass(t):
+            return self.options(key, v, t)
         if typing.get_origin(t) is tuple:
             args = typing.get_args(t)
             if dataclasses.is_dataclass(args[0]):
@@ -423,6 +436,23 @@ class _Reader:
                     f"{what} not found: {p}", path=self.file, key=f"{self.section}.{key}"
                 )
         return p
+
+    def options(self, key, v, cls):
+        """A domain options object (e.g. :class:`KLTOptions`) from the table ``key``: its
+        keys read like a section's (types by the annotations, unknown keys refused), then
+        the object's own checks."""
+        if not isinstance(v, dict):
+            raise self.err(key, f"expected a table of {cls.__name__} options, got {v!r}")
+        sub = _Reader(self.file, f"{self.section}.{key}", v, self.root)
+        values = sub.fields(cls, check_files=False)
+        sub.finish()
+        try:
+            return cls(**values)
+        except ConfigError:
+            raise
+        except InputError as exc:
+            name = (exc.key or "").rpartition(".")[2]
+            raise sub.err(name, exc.message) if name in v else self.err(key, exc.message) from None
 
     def mapping(self, key, v):
         if not isinstance(v, dict) or not all(isinstance(x, str) for x in v.values()):

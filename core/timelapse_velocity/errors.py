@@ -23,6 +23,7 @@ class InputError(TimelapseVelocityError, ValueError):
             where.append(f"[{key}]")
         prefix = (" ".join(where) + ": ") if where else ""
         super().__init__(prefix + message)
+        self.message = message
         self.path = path
         self.key = key
 

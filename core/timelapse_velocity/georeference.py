@@ -23,7 +23,13 @@ point; for an interpolation: how far the surface support lies from the pixel). R
 
 ``sigma_m`` is the expected 3D error (m) from the registration residual: an image error of
 ``rmse_px`` pixels at range ``r`` displaces the point laterally by ``rmse_px * r / f``
-(``f`` = focal length in px), i.e. ``sigma_m = rmse_px * range_m / focal_px``.
+(``f`` = focal length in px), i.e. ``sigma_m = rmse_px * range_m / focal_px`` (the paper's
+theoretical accuracy). :func:`backproject_tracks` adds each position's tracking precision
+(``match_sigma_px``, per axis) and the surface's obliquity:
+``sigma_m = sqrt(rmse_px^2 + 2 match_sigma_px^2) * footprint_m_per_px`` with the footprint
+the surface displacement per image pixel (:func:`footprint_m_per_px`; ``range / f`` on a
+surface facing the camera, more where the line of sight grazes it); a NaN precision (a
+tracker that gives none) counts as 0.
 """
 
 from __future__ import annotations
@@ -40,6 +46,9 @@ from .camera import Camera
 from .errors import InputError
 
 COLUMNS = ["E", "N", "H", "range_m", "reproj_px", "sigma_m", "valid"]
+#: the footprint is capped at this many times range / f (a line of sight within ~6 deg of
+#: the surface)
+MAX_OBLIQUITY = 10.0
 
 
 def _camera_frame(camera: Camera, xyz: np.ndarray) -> np.ndarray:
@@ -230,6 +239,24 @@ def backproject(
     )
 
 
+def footprint_m_per_px(camera: Camera, rendering, px, **lookup) -> np.ndarray:
+    """Surface displacement per image pixel (N,) m/px at pixels ``px`` (N, 2): the RMS over
+    the image's two axes of the back-projected points' central differences 1 px apart
+    (:func:`backproject`, ``lookup`` its keyword options); ``range / f`` where a neighbour
+    is not back-projected (edges, holes), at most :data:`MAX_OBLIQUITY` times that."""
+    px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
+    steps = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    pts = backproject(camera, rendering, np.concatenate([px + d for d in steps]), **lookup)
+    xyz = pts[["E", "N", "H"]].to_numpy(float).reshape(4, len(px), 3)
+    gx = np.linalg.norm(xyz[0] - xyz[1], axis=1) / 2.0
+    gy = np.linalg.norm(xyz[2] - xyz[3], axis=1) / 2.0
+    fp = np.sqrt((gx * gx + gy * gy) / 2.0)
+    centre = backproject(camera, rendering, px, **lookup)
+    facing = centre["range_m"].to_numpy(float) / camera.focal_px
+    with np.errstate(invalid="ignore"):
+        return np.where(np.isfinite(fp), np.minimum(fp, MAX_OBLIQUITY * facing), facing)
+
+
 def backproject_tracks(
     tracks: pd.DataFrame,
     camera: Camera,
@@ -241,7 +268,10 @@ def backproject_tracks(
     """A track table in 3D: ``tracks`` (columns x, y reference-frame px and valid, e.g.
     tracks.parquet or :func:`timelapse_velocity.sequence_tracking.track_sequence`) ->
     the same rows + E, N, H, range_m, reproj_px, sigma_m (:func:`backproject`; NaN where
-    not back-projected); ``valid`` becomes the tracks' valid and back-projected."""
+    not back-projected); ``valid`` becomes the tracks' valid and back-projected. With a
+    ``match_sigma_px`` column (the tracker's per-axis precision, px) and ``track_id``,
+    ``sigma_m`` combines it with ``rmse_px`` over each track's footprint (module doc; the
+    footprint taken at the track's first back-projected position)."""
     xy = tracks[["x", "y"]].to_numpy(float)
     good = np.isfinite(xy).all(axis=1)
     bp = pd.DataFrame(
@@ -255,9 +285,29 @@ def backproject_tracks(
         for c in bp.columns:
             bp.loc[good, c] = r[c].to_numpy()
         bp_valid[good] = r["valid"].to_numpy(bool)
+    if "match_sigma_px" in tracks.columns and "track_id" in tracks.columns and bp_valid.any():
+        bp["sigma_m"] = _tracking_sigma_m(
+            tracks, xy, bp_valid, camera, rendering, rmse_px, max_reprojection_px
+        )
     t3 = pd.concat([tracks, bp], axis=1)
     t3["valid"] = tracks["valid"].to_numpy() & bp_valid
     return t3
+
+
+def _tracking_sigma_m(tracks, xy, bp_valid, camera, rendering, rmse_px, max_reprojection_px):
+    """(rows,) sigma_m of :func:`backproject_tracks` with the tracking precision: one
+    footprint per track (its first back-projected row), NaN where not back-projected."""
+    ids = tracks["track_id"].to_numpy()
+    rows = np.flatnonzero(bp_valid)
+    uniq, first = np.unique(ids[rows], return_index=True)
+    fp_track = footprint_m_per_px(
+        camera, rendering, xy[rows[first]], max_reprojection_px=max_reprojection_px
+    )
+    fp = np.full(len(tracks), np.nan)
+    fp[rows] = fp_track[np.searchsorted(uniq, ids[rows])]
+    match = tracks["match_sigma_px"].to_numpy(float)
+    match = np.where(np.isfinite(match), match, 0.0)
+    return np.sqrt(float(rmse_px) ** 2 + 2.0 * match**2) * fp
 
 
 def _lookup(

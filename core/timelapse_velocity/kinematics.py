@@ -373,9 +373,10 @@ def compute_velocities(
         vel, focal_px=focal_px, rmse_px=rmse_px, max_reprojection_px=max_reprojection_px, lod=lod
     )
     settings.update(
-        accuracy_formula="sigma_m = rmse_px * range_m / focal_px; "
-        "reproj_threshold_m = max_reprojection_px * range_m / "
-        "focal_px",
+        accuracy_formula="sigma_m = sqrt(rmse_px^2 + 2 match_sigma_px^2) * footprint_m_per_px "
+        "(footprint = range_m / focal_px on a surface facing the camera, without tracking "
+        "precision sigma_m = rmse_px * range_m / focal_px); "
+        "reproj_threshold_m = max_reprojection_px * range_m / focal_px",
         focal_px=focal_px,
         rmse_px=rmse_px,
         max_reprojection_px=max_reprojection_px,
@@ -479,8 +480,8 @@ def accuracy_table(
     """Theoretical accuracy per zone and overall (zone "all") -> DataFrame.
 
     Columns: zone, n_tracks, n_intervals, range_median_m, range_p95_m, sigma_median_m and
-    sigma_p95_m (expected 3D error of one position, sigma = rmse_px * range / focal_px, half
-    the combined interval value sqrt(2) sigma), sigma_d_median_m (of an interval
+    sigma_p95_m (expected 3D error of one position, half the combined interval value
+    sqrt(2) sigma; :mod:`.georeference`), sigma_d_median_m (of an interval
     displacement, sqrt(2) sigma), sigma_v_median_m_per_day (sigma_d / dt),
     reproj_threshold_median_m / _p95_m (max_reprojection_px * range / focal_px),
     lod_m_per_day (the overall LoD, same on every row, for comparison), rmse_px, focal_px,

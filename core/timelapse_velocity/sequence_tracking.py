@@ -5,7 +5,7 @@ Every frame is stabilised to a reference frame (:func:`stabilize.estimate_homogr
 raw frame px -> reference px, moving ground left out), the query points are tracked batch
 by batch (:mod:`tracking_stage`: the same :class:`~tracking_stage.TrackBatch` and
 :func:`~tracking_stage.track_batch` the stage runs), mapped into the reference frame and
-corrected for the residual shift of the stable points (:func:`stabilize.shift_correction`).
+corrected for the residual motion of the stable points (:mod:`stable_motion`).
 
 Pixels are ``(x, y)`` = (column, row), origin at the centre of the top-left pixel; query
 points, masks and the ``x, y`` of the result are in the reference frame.
@@ -39,8 +39,8 @@ class SequenceOptions:
     for ``"pips2"``); ``grid_points``: size of the query grid when no queries are given;
     ``batch_frames`` / ``batch_overlap``: the batches (None: the whole sequence is one
     batch); ``patch``: named points are tracked as the median of ``patch`` x ``patch``
-    queries 1 px apart; ``shift_correction``: subtract the stable points' median apparent
-    shift per frame."""
+    queries 1 px apart; ``shift_correction``: subtract the stable points' residual
+    apparent motion per frame, of model ``shift_model`` (:mod:`.stable_motion`)."""
 
     method: str = TrackingSection.method
     tracker_options: Mapping = field(default_factory=dict)
@@ -49,23 +49,20 @@ class SequenceOptions:
     batch_overlap: int = TrackingSection.batch_overlap
     patch: int = TrackingSection.patch
     shift_correction: bool = TrackingSection.shift_correction
+    shift_model: str = TrackingSection.shift_model
 
     @classmethod
     def from_tracking(cls, tracking: TrackingSection) -> SequenceOptions:
         """The options of a project's ``[tracking]`` section (``project.tracking``)."""
-        opts = (
-            {"checkpoint": tracking.checkpoint, "device": tracking.device}
-            if tracking.method == "pips2"
-            else {}
-        )
         return cls(
             method=tracking.method,
-            tracker_options=opts,
+            tracker_options=tracking.tracker_options(),
             grid_points=tracking.grid_points,
             batch_frames=tracking.batch_frames,
             batch_overlap=tracking.batch_overlap,
             patch=tracking.patch,
             shift_correction=tracking.shift_correction,
+            shift_model=tracking.shift_model,
         )
 
 
@@ -252,6 +249,7 @@ def track_sequence(
         options=dict(options.tracker_options),
         patch=options.patch,
         shift_correction=options.shift_correction,
+        shift_model=options.shift_model,
     )
     tracks = pd.concat([track_batch(job) for job in jobs], ignore_index=True)
     return SequenceTracks(

@@ -1,5 +1,5 @@
-"""Per-frame homography to the reference frame (SIFT + RANSAC, moving area masked) and the
-paper's residual-shift correction from stable-area tracks.
+"""Per-frame homography to the reference frame (SIFT + RANSAC, moving area masked); the
+residual motion left after it is corrected from stable-area tracks (``stable_motion.py``).
 
 Pixels are (x, y) = (column, row), origin at the centre of the top-left pixel. A homography
 ``H`` (3, 3) maps pixels of a frame to pixels of the reference frame.
@@ -14,7 +14,6 @@ import numpy as np
 import pandas as pd
 
 from .errors import InputError
-from .nanstats import nanmedian
 from .tracking.queries import grid_queries
 from .tracking.similarity import ncc, patches
 
@@ -349,23 +348,3 @@ def estimate_homographies(
     df["n_inliers"] = df["n_inliers"].astype(int)
     df["ok"] = df["ok"].astype(bool)
     return df
-
-
-def shift_correction(tracks_xy: np.ndarray, stable: np.ndarray) -> np.ndarray:
-    """Residual apparent shift per frame from stable-area tracks -> (S, 2) px.
-
-    tracks_xy: (S, N, 2) px; stable: (N,) bool. Per frame the median (NaN-aware) displacement
-    of the stable tracks relative to frame 0; subtract it from all tracks of that frame.
-    Frame 0 is 0; a frame with no valid stable track is NaN.
-    """
-    xy = np.asarray(tracks_xy, dtype=np.float64)
-    stable = np.asarray(stable, dtype=bool)
-    if xy.ndim != 3 or xy.shape[2] != 2 or stable.shape != (xy.shape[1],):
-        raise InputError(
-            f"expected tracks (S, N, 2) and stable (N,), got {xy.shape} and {stable.shape}",
-            key="stable",
-        )
-    disp = xy[:, stable] - xy[0:1, stable]
-    shift = nanmedian(disp, axis=1) if disp.shape[1] else np.full((xy.shape[0], 2), np.nan)
-    shift[0] = 0.0
-    return shift

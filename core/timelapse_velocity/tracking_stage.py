@@ -17,9 +17,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from .config import TrackingSection
 from .frame_source import FrameSource
 from .stabilize import apply_homography
-from .stabilize import shift_correction as fit_shift
+from .stable_motion import StableMotion, fit_stable_motion
 from .tracking import (
     FLAG_LOST,
     FLAG_UNSTABLE_FRAME,
@@ -29,11 +30,12 @@ from .tracking import (
     patch_median,
     patch_queries,
 )
+from .tracking.precision import match_sigma, template_statistics
 
 _TRACKERS: dict = {}
 #: changes whenever track_batch turns the same tracker output into different rows (patch
 #: medians and flags, shift correction): cached batches are recomputed
-ROWS_VERSION = 2
+ROWS_VERSION = 3
 
 
 @dataclass
@@ -45,7 +47,8 @@ class TrackBatch:
     [(kind, names, (N_k, 2) reference-frame query pixels)], the grid first (patch groups
     hold patch*patch queries per point; a ``"stable"`` group holds single queries inside
     the stable polygons); ``grid_zone``: (N_grid,) zone label, ``stable``: (N_grid,) bool.
-    The shift correction uses the grid's stable points and the whole ``"stable"`` group.
+    The shift correction (``shift_model``: :data:`stable_motion.MODEL_CHOICES`) uses the
+    grid's stable points and the whole ``"stable"`` group.
     """
 
     index: int
@@ -59,7 +62,32 @@ class TrackBatch:
     method: str = "klt"
     options: dict = field(default_factory=dict)
     patch: int = 3
-    shift_correction: bool = True
+    shift_correction: bool = TrackingSection.shift_correction
+    shift_model: str = TrackingSection.shift_model
+
+
+#: grid zones that are not moving ground (the others are the stable motion's targets)
+NOT_MOVING = ("stable", "unassigned")
+
+
+def stable_correction(
+    xy: np.ndarray, stable: np.ndarray, targets: np.ndarray, job
+) -> StableMotion | None:
+    """The residual motion of the ``stable`` (N,) tracks of ``xy`` (S, N, 2) stabilised px
+    that ``job`` (a :class:`TrackBatch`) corrects, or None (no correction: switched off or
+    fewer than 5 stable points); ``targets`` (N,) bool: the moving ground's tracks (none:
+    every track that is not stable)."""
+    if not job.shift_correction or stable.sum() < 5:
+        return None
+    return fit_stable_motion(xy, stable, job.shift_model, targets if targets.any() else None)
+
+
+def moving_grid(grid_zone: np.ndarray, n: int) -> np.ndarray:
+    """(n,) bool over n >= N_grid columns whose first N_grid are the grid's (zones
+    ``grid_zone``): the grid points on moving ground (a zone other than :data:`NOT_MOVING`)."""
+    out = np.zeros(n, bool)
+    out[: len(grid_zone)] = ~np.isin(np.asarray(grid_zone, dtype=object), NOT_MOVING)
+    return out
 
 
 def _tracker(method: str, options: dict):
@@ -102,7 +130,8 @@ def batch_jobs(
     method: str = "klt",
     options: dict | None = None,
     patch: int = 5,
-    shift_correction: bool = True,
+    shift_correction: bool = TrackingSection.shift_correction,
+    shift_model: str = TrackingSection.shift_model,
 ) -> list:
     """The sequence cut into overlapping batches (:func:`tracking.batch_ranges`) ->
     [:class:`TrackBatch`]. ``paths`` (n,) images, ``frames`` DataFrame[frame, time] of them,
@@ -125,6 +154,7 @@ def batch_jobs(
                 options=dict(options or {}),
                 patch=patch,
                 shift_correction=shift_correction,
+                shift_model=shift_model,
             )
         )
     return jobs
@@ -139,6 +169,7 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
     q_ref = np.concatenate([g[2] for g in groups])
     q_raw = apply_homography(np.linalg.inv(Hm[0]), q_ref)
     imgs = FrameSource(job.paths)
+    first = imgs[0]
     extra = {}
     if "motion" in inspect.signature(tracker.track).parameters:  # registered trackers may not
         extra["motion"] = camera_motion(Hm, job.h_ok)
@@ -148,6 +179,7 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
         imgs.close()
     del imgs
     S = len(job.paths)
+    sigma = tracking_sigma(tracker, first, q_raw, res.quality)
     xy_ref = np.stack([apply_homography(Hm[s], res.xy[s]) for s in range(S)])
     flags = res.flags.copy()
     for s in range(S):
@@ -160,39 +192,53 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
             for kind, _, q in groups
         ]
     )
-    shift = np.zeros((S, 2))
-    if job.shift_correction and stable.sum() >= 5:
-        shift = np.nan_to_num(fit_shift(xy_ref, stable))
-        xy_ref = xy_ref - shift[:, None, :]
+    # the grid comes first in the groups (TrackBatch)
+    motion = stable_correction(xy_ref, stable, moving_grid(job.grid_zone, len(stable)), job)
     frames = job.frames
     parts, off = [], 0
     for kind, names, q in groups:
         n = len(q)
         xy_k, raw_k = xy_ref[:, off : off + n], res.xy[:, off : off + n]
         qual_k, fl_k = res.quality[:, off : off + n], flags[:, off : off + n]
+        sig_k = sigma[:, off : off + n]
         if kind not in ("grid", "stable"):
             m = n // (job.patch * job.patch)
             xy_k = patch_median(xy_k, job.patch)
             raw_k = patch_median(raw_k, job.patch)
             qual_k = np.nanmedian(qual_k.reshape(S, m, -1), axis=2)
+            sig_k = np.nanmedian(sig_k.reshape(S, m, -1), axis=2)
             fl_k = patch_flags(fl_k, res.xy[:, off : off + n], job.patch)
+        # corrected at the (patch-median) position, as relabel_rows redoes it
+        corrected = xy_k if motion is None else motion.apply(xy_k)
         parts.append(
             track_rows(
                 b,
                 kind,
                 names,
                 frames,
-                xy_k,
+                corrected,
                 raw_k,
                 qual_k,
                 fl_k,
+                sig_k,
                 base_id=b * 1_000_000 + off,
-                shift=shift,
+                shift=xy_k - corrected,
                 zone=job.grid_zone if kind == "grid" else [kind] * n if kind == "stable" else None,
             )
         )
         off += n
     return pd.concat(parts, ignore_index=True)
+
+
+def tracking_sigma(tracker, first: np.ndarray, q_raw: np.ndarray, quality: np.ndarray):
+    """(S, N) per-axis matching precision (px) of the positions of ``quality`` (S, N) for
+    queries ``q_raw`` (N, 2) raw px of the batch's first frame ``first`` (H, W) uint8
+    (:mod:`tracking.precision`); NaN for a tracker without ``match_window``."""
+    win = getattr(tracker, "match_window", None)
+    if not win:
+        return np.full(quality.shape, np.nan, np.float32)
+    var, trinv = template_statistics(first, q_raw, int(win))
+    return match_sigma(quality, var, trinv, int(win))
 
 
 def camera_motion(H: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -209,8 +255,10 @@ def camera_motion(H: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return out
 
 
-def track_rows(batch, kind, names, frames, xy, raw, quality, flags, *, base_id, shift, zone):
-    """Rows of tracks.parquet for one query group of one batch: (S, N) arrays -> S*N rows."""
+def track_rows(batch, kind, names, frames, xy, raw, quality, flags, sigma, *, base_id, shift, zone):
+    """Rows of tracks.parquet for one query group of one batch: (S, N) arrays -> S*N rows;
+    ``shift`` (S, N, 2) px: the stable-motion correction subtracted from each position;
+    ``sigma`` (S, N) px: the matching precision (:func:`tracking_sigma`)."""
     S, N = xy.shape[:2]
     ids = base_id + np.arange(N)
     times = pd.DatetimeIndex(pd.to_datetime(frames["time"]))
@@ -233,9 +281,10 @@ def track_rows(batch, kind, names, frames, xy, raw, quality, flags, *, base_id, 
             "x": x,
             "y": y,
             "quality": quality.ravel().astype(np.float32),
+            "match_sigma_px": sigma.ravel().astype(np.float32),
             "flags": fl,
-            "shift_x": np.repeat(shift[:, 0], N),
-            "shift_y": np.repeat(shift[:, 1], N),
+            "shift_x": shift[..., 0].ravel(),
+            "shift_y": shift[..., 1].ravel(),
             "image_zone": _strings(zone, point)
             if zone is not None
             else _strings([""], np.zeros(S * N, np.int64)),
@@ -253,11 +302,12 @@ def _strings(values, index: np.ndarray) -> pd.Series:
 
 
 def relabel_rows(
-    rows: pd.DataFrame, grid_zone: np.ndarray, stable: np.ndarray, *, shift_correction: bool = True
+    rows: pd.DataFrame, grid_zone: np.ndarray, stable: np.ndarray, job
 ) -> pd.DataFrame:
     """One batch's rows (:func:`track_batch`'s, perhaps read back from the cache) with the
-    grid's zone labels ``grid_zone`` (N_grid,) and the per-frame shift correction refitted on
-    the ``stable`` (N_grid,) grid points and the batch's ``"stable"`` group: the rows
+    grid's zone labels ``grid_zone`` (N_grid,) and the per-frame shift correction (as
+    ``job``, a :class:`TrackBatch`, sets it) refitted on the ``stable`` (N_grid,) grid
+    points and the batch's ``"stable"`` group: the rows
     :func:`track_batch` gives for these zones
     (to ~1e-12 px). The tracker's output does not depend on the zones, so cached batches stay
     valid when the zones, or the geometry that places them in the image, change."""
@@ -274,17 +324,21 @@ def relabel_rows(
     n_grid = len(grid_zone)
     n_extra = int(point_all[extra].max()) + 1 if extra.any() else 0
     stable = np.concatenate([np.asarray(stable, bool), np.ones(n_extra, bool)])
-    shift = np.zeros((len(frames), 2))
-    if shift_correction and stable.sum() >= 5:
-        # the columns track_batch fits on: the grid's points, then the stable group's
-        use = grid | extra
-        col = np.where(grid, point_all, n_grid + point_all)[use]
-        xy = np.full((len(frames), n_grid + n_extra, 2), np.nan)
-        xy[fidx[use], col, 0] = xu[use]
-        xy[fidx[use], col, 1] = yu[use]
-        shift = np.nan_to_num(fit_shift(xy, stable))
-    rows["shift_x"], rows["shift_y"] = shift[fidx, 0], shift[fidx, 1]
-    rows["x"], rows["y"] = xu - shift[fidx, 0], yu - shift[fidx, 1]
+    # the columns track_batch fits on: the grid's points, then the stable group's
+    use = grid | extra
+    col = np.where(grid, point_all, n_grid + point_all)[use]
+    xy = np.full((len(frames), n_grid + n_extra, 2), np.nan)
+    xy[fidx[use], col, 0] = xu[use]
+    xy[fidx[use], col, 1] = yu[use]
+    motion = stable_correction(xy, stable, moving_grid(grid_zone, len(stable)), job)
+    x, y = xu, yu
+    if motion is not None:
+        C = motion.corrections[fidx]  # (rows, 3, 3)
+        w = C[:, 2, 0] * xu + C[:, 2, 1] * yu + C[:, 2, 2]
+        x = (C[:, 0, 0] * xu + C[:, 0, 1] * yu + C[:, 0, 2]) / w
+        y = (C[:, 1, 0] * xu + C[:, 1, 1] * yu + C[:, 1, 2]) / w
+    rows["shift_x"], rows["shift_y"] = xu - x, yu - y
+    rows["x"], rows["y"] = x, y
     if n_grid:
         zone = rows["image_zone"].to_numpy(object).copy()
         zone[grid] = np.asarray(grid_zone, dtype=object)[point]

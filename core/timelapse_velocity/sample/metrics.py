@@ -145,7 +145,9 @@ def velocity_errors(scene_dir, vel: pd.DataFrame) -> dict:
 def stable_stats(vel: pd.DataFrame, lod: pd.DataFrame | None) -> dict:
     """Stable-zone LoD ("all" row of lod.parquet) and p95 of the stable grid speeds (m/day);
     the true speed there is 0. With the velocities' theoretical sigma (``sigma_v_m_per_day``):
-    its median and the ratio p95 / that median (acceptance: <= 2)."""
+    its median, the ratio p95 / that median, and the p95 of each speed over its own sigma
+    (``stable_p95_of_v_over_sigma_v``: intervals of different lengths and frames of
+    different quality each held to their own sigma; acceptance: <= 2)."""
     out: dict = {}
     if lod is not None and len(lod):
         la = lod[lod["interval"] == "all"]
@@ -162,6 +164,10 @@ def stable_stats(vel: pd.DataFrame, lod: pd.DataFrame | None) -> dict:
         out["stable_median_m_per_day"] = float(np.median(v))
     if "sigma_v_m_per_day" in s:
         sig = s["sigma_v_m_per_day"].to_numpy(float)
+        speed = s["v3d_m_per_day"].to_numpy(float)
+        both = np.isfinite(sig) & np.isfinite(speed) & (sig > 0)
+        if both.any():
+            out["stable_p95_of_v_over_sigma_v"] = float(np.percentile(speed[both] / sig[both], 95))
         sig = sig[np.isfinite(sig)]
         if sig.size and v.size:
             # the theoretical speed sigma (registration RMSE and range) the p95 is held to

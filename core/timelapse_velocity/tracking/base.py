@@ -89,6 +89,9 @@ class Tracker(Protocol):
     A tracker whose ``track`` may run several batches at once in threads of one process
     (its work releasing the GIL) says so with a class attribute ``thread_safe = True``;
     the track stage then runs ``[compute] threads`` batches at once (otherwise one).
+    A tracker whose ``quality`` is the NCC of a window of ``match_window`` x
+    ``match_window`` px with the frame-0 template says so with that attribute (an odd int);
+    each position then gets its matching precision (:mod:`.precision`), else NaN.
     """
 
     def track(

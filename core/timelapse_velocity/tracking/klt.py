@@ -129,6 +129,11 @@ class KLTTracker:
             options = options.replace(**overrides)
         self.options: KLTOptions = options
 
+    @property
+    def match_window(self) -> int:
+        """The LK window (px): ``quality`` is the NCC of such windows (tracking.precision)."""
+        return int(self.options.win)
+
     def __getstate__(self):
         # picklable for process pools / Dask: the thread pool is recreated on demand
         state = dict(self.__dict__)

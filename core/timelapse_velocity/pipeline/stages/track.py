@@ -44,9 +44,7 @@ def run(ctx):
     stable = grid_zone == "stable"
     stable_extra = _stable_queries(ctx, rendering, mask, cfg.stable_points)
     named = read_named_points(cfg.points)
-    options = {}
-    if cfg.method == "pips2":
-        options = {"checkpoint": cfg.checkpoint, "device": cfg.device}
+    options = cfg.tracker_options()
     tracker = _tracker(cfg.method, options)  # fail early on a bad method/checkpoint; reused
     compute = ctx.project.compute
     threads = 1
@@ -79,6 +77,7 @@ def run(ctx):
         options=options,
         patch=cfg.patch,
         shift_correction=cfg.shift_correction,
+        shift_model=cfg.shift_model,
     )
     # incremental: a batch whose inputs are unchanged is read back from work/batches/
     cache = ctx.work / "batches"
@@ -114,7 +113,7 @@ def run(ctx):
                 pd.concat(pieces, ignore_index=True),
                 job.grid_zone,
                 job.stable,
-                shift_correction=job.shift_correction,
+                job,
             )
         )
     used = {cache / f"{key}.parquet" for plan in plans for key, _, _ in plan}
