@@ -253,6 +253,7 @@ def test_theoretical_accuracy_table(results):
     ratio = ratio[np.isfinite(ratio)]
     p95 = np.percentile(ratio, 95)
     print(f"stable |v| / sigma_v: median {np.median(ratio):.2f}, p95 {p95:.2f}")
-    # here sigma is an upper bound: the registration RMSE (0.77 px, most of sigma) is the
-    # same in both frames of an interval and mostly cancels (measured median 0.07, p95 0.39)
+    # here sigma is an upper bound: the registration RMSE (0.34 px against a tracking
+    # precision of 0.04 px on the stable ground) is the same in both frames of an interval
+    # and mostly cancels (measured median 0.07, p95 0.39)
     assert p95 <= 1.0
