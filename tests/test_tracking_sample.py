@@ -142,4 +142,6 @@ def test_stable_points_still_after_stabilisation_and_shift_correction(scene):
             f"motion per interval px: homography only {np.round(before, 3)}, + shift "
             f"correction {np.round(motion, 3)}"
         )
-        assert motion.max() <= 0.2  # measured 0.02-0.05 clear, 0.11 and 0.19 at the fog frames
+        # measured 0.02-0.05 clear, 0.09 and 0.14 at the fog frames (0.11 and 0.19 with the
+        # paper's shift correction)
+        assert motion.max() <= 0.2
