@@ -7,7 +7,7 @@ import pytest
 
 from timelapse_velocity.errors import InputError
 from timelapse_velocity.stabilize import apply_homography
-from timelapse_velocity.stable_motion import MODELS, fit_stable_motion
+from timelapse_velocity.stable_motion import MIN_ENCLOSED, MODELS, enclosed_share, fit_stable_motion
 
 W, H = 2048, 1536
 #: the moving area (x0, y0, x1, y1) px: off the image centre, as a lobe below a ridge
@@ -139,3 +139,16 @@ def test_bad_input_names_the_key():
         fit_stable_motion(xy, np.ones(10, bool), "spline")
     with pytest.raises(InputError, match=r"\(S, N, 2\)"):
         fit_stable_motion(xy, np.ones(9, bool))
+
+
+@pytest.mark.parametrize("seed", range(40, 46))
+def test_auto_takes_no_homography_where_it_would_extrapolate(seed):
+    # a perspective residual seen only by stable ground in the top-left corner: the moving
+    # area lies outside the stable tracks' hull, so "auto" may not take a homography there
+    # (with MIN_ENCLOSED = 0 all six seeds take one in both frames)
+    xy, stable, _, true_mv = _scene(seed, "perspective", stable_box=(0, 0, 0.45 * W, 0.45 * H))
+    fit = fit_stable_motion(xy, stable, "auto")
+    assert "homography" not in fit.models, fit.models
+    # surrounded (stable ground all over the image): the same residual may take it
+    xy, stable, _, _ = _scene(seed, "perspective")
+    assert enclosed_share(xy[0, stable], xy[0, ~stable]) >= MIN_ENCLOSED
