@@ -75,6 +75,11 @@ def test_stable_points_still_and_moving_points_advance_in_the_reference_frame(sc
     np.testing.assert_array_equal(
         res.stable, ~exclude[scene["queries"][:, 1].astype(int), scene["queries"][:, 0].astype(int)]
     )
+    # the queries inside exclude are the moving ground (the stable-motion correction's targets)
+    first = res.tracks[res.tracks["frame"] == 0].sort_values("point_index")
+    np.testing.assert_array_equal(
+        first["image_zone"].astype(str).to_numpy(), np.where(res.stable, "stable", "moving")
+    )
     xy, raw = res.positions(), res.positions(raw=True)
     S = len(SHAKE)
     assert xy.shape == (S, len(scene["queries"]), 2)

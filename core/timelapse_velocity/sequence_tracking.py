@@ -234,7 +234,9 @@ def track_sequence(
     if options.shift_correction and stable.sum() < 5:
         log.info("track_sequence: %d stable points (< 5): no shift correction", stable.sum())
     named = _named_points(points)
-    zone = np.where(stable, "stable", "unassigned").astype(object)
+    # queries in the excluded (moving) area: the stable-motion correction's targets
+    moving = _at(exclude, queries) & ~stable if exclude is not None else np.zeros_like(stable)
+    zone = np.where(stable, "stable", np.where(moving, "moving", "unassigned")).astype(object)
     jobs = batch_jobs(
         images,
         frames,
