@@ -96,3 +96,40 @@ def test_missing_column_is_named(tmp_path):
     t3, vel = frames()
     with pytest.raises(ValueError, match="frame"):
         write_tracks_laz(tmp_path / "x.laz", t3.drop(columns="frame"), vel)
+
+
+def test_interval_velocity_picks_each_rows_interval():
+    """Per row the interval of its own (batch, track) that contains its time: the later one
+    at a shared frame time, the first one within 1 ms before its start, none after the end."""
+    from timelapse_velocity.export.laz import interval_velocity
+
+    t0 = pd.Timestamp("2022-07-01 12:00", tz="UTC")
+    day = pd.Timedelta(days=1)
+    vel = pd.DataFrame(
+        {
+            "batch": [0, 0, 1, 0],
+            "track_id": [5, 5, 5, 6],
+            "t_start": [t0, t0 + 7 * day, t0, t0],
+            "t_end": [t0 + 7 * day, t0 + 14 * day, t0 + 7 * day, t0 + 7 * day],
+            "v3d_m_per_day": [0.1, 0.2, 0.3, 0.4],
+            "outlier": [False, True, False, False],
+        }
+    )
+    rows = pd.DataFrame(
+        {
+            "batch": [0, 0, 0, 0, 1, 0, 0],
+            "track_id": [5, 5, 5, 5, 5, 6, 6],
+            "time": [
+                t0 - pd.Timedelta(microseconds=500),  # within 1 ms before the start
+                t0 + 7 * day,  # shared frame: the interval that starts there
+                t0 + 14 * day,  # the last frame
+                t0 + 15 * day,  # after the last interval
+                t0 + 3 * day,  # another batch, same track id
+                t0 + 2 * day,
+                t0 - pd.Timedelta(seconds=1),  # before its only interval: none
+            ],
+        }
+    )
+    v3d, out = interval_velocity(rows, vel)
+    np.testing.assert_array_equal(v3d, [0.1, 0.2, 0.2, np.nan, 0.3, 0.4, np.nan])
+    np.testing.assert_array_equal(out, [0, 1, 1, 0, 0, 0, 0])

@@ -73,32 +73,40 @@ def _unix_seconds(times: pd.Series) -> np.ndarray:
 
 
 def interval_velocity(tracks3d: pd.DataFrame, velocities: pd.DataFrame | None):
-    """Per tracks3d row: (v3d_m_per_day, outlier) of the interval containing its time."""
+    """Per tracks3d row: (v3d_m_per_day, outlier) of its track's interval containing its
+    time (the latest one starting at or before it; within 1 ms of an interval's ends)."""
     n = len(tracks3d)
     v3d = np.full(n, np.nan)
     out = np.zeros(n, dtype=np.uint8)
-    if velocities is None or velocities.empty:
+    if velocities is None or velocities.empty or n == 0:
         return v3d, out
-    t_pt = _unix_seconds(tracks3d["time"])
-    vel = velocities.assign(
-        _ts=_unix_seconds(velocities["t_start"]), _te=_unix_seconds(velocities["t_end"])
+    keys = ["batch", "track_id"] if "batch" in velocities and "batch" in tracks3d else ["track_id"]
+    rows = tracks3d[keys].assign(_t=_unix_seconds(tracks3d["time"]), _row=np.arange(n))
+    vel = velocities[keys].assign(
+        _ts=_unix_seconds(velocities["t_start"]),
+        _te=_unix_seconds(velocities["t_end"]),
+        _v=velocities["v3d_m_per_day"].to_numpy(float),
+        _out=(
+            velocities["outlier"].fillna(False).astype(bool).to_numpy()
+            if "outlier" in velocities
+            else np.zeros(len(velocities), bool)
+        ),
     )
-    keys = ["batch", "track_id"] if "batch" in vel and "batch" in tracks3d else ["track_id"]
-    pos = pd.Series(np.arange(n), index=tracks3d.index)
-    for key, g in vel.sort_values("_ts").groupby(keys):
-        key = key if isinstance(key, tuple) else (key,)
-        sel = np.ones(n, dtype=bool)
-        for k, val in zip(keys, key):
-            sel &= (tracks3d[k] == val).to_numpy()
-        idx = pos.to_numpy()[sel]
-        if not len(idx):
-            continue
-        ts, te = g["_ts"].to_numpy(), g["_te"].to_numpy()
-        j = np.clip(np.searchsorted(ts, t_pt[idx], side="right") - 1, 0, len(g) - 1)
-        inside = (t_pt[idx] >= ts[j] - 1e-3) & (t_pt[idx] <= te[j] + 1e-3)
-        v3d[idx[inside]] = g["v3d_m_per_day"].to_numpy(float)[j[inside]]
-        if "outlier" in g:
-            out[idx[inside]] = g["outlier"].fillna(False).astype(bool).to_numpy()[j[inside]]
+    rows = rows[np.isfinite(rows["_t"].to_numpy(float))]  # no time: no interval
+    rows = rows.astype({k: np.int64 for k in keys}).sort_values("_t", kind="stable")
+    vel = vel[np.isfinite(vel["_ts"].to_numpy(float))]
+    vel = vel.astype({k: np.int64 for k in keys}).sort_values("_ts", kind="stable")
+    hit = pd.merge_asof(rows, vel, left_on="_t", right_on="_ts", by=keys, direction="backward")
+    # a time just before its track's first interval (within 1 ms) belongs to that interval
+    first = pd.merge_asof(rows, vel, left_on="_t", right_on="_ts", by=keys, direction="forward")
+    use_first = hit["_ts"].isna().to_numpy()
+    for c in ("_ts", "_te", "_v", "_out"):
+        hit[c] = np.where(use_first, first[c].to_numpy(), hit[c].to_numpy())
+    t = hit["_t"].to_numpy(float)
+    inside = (t >= hit["_ts"].to_numpy(float) - 1e-3) & (t <= hit["_te"].to_numpy(float) + 1e-3)
+    idx = hit["_row"].to_numpy()[inside]
+    v3d[idx] = hit["_v"].to_numpy(float)[inside]
+    out[idx] = hit["_out"].to_numpy()[inside].astype(bool)
     return v3d, out
 
 
