@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .camera_fit import spatial_folds
 from .errors import InputError
 from .stabilize import apply_homography
 
@@ -129,12 +130,11 @@ def enclosed_share(hull_of: np.ndarray, points: np.ndarray) -> float:
 
 
 def _folds(a: np.ndarray, k: int = FOLDS) -> np.ndarray:
-    """Fold index (n,) of points a (n, 2): a 4 x 4 grid of cells over their bounding box,
-    cell (gx, gy) in fold (gx + 2 gy) mod k."""
-    lo, hi = a.min(axis=0), a.max(axis=0)
-    span = np.maximum(hi - lo, 1e-9)
-    g = np.clip(((a - lo) / span * 4).astype(int), 0, 3)
-    return (g[:, 0] + 2 * g[:, 1]) % k
+    """Fold index (n,) of points a (n, 2): the registration's spatial folds
+    (:func:`camera_fit.spatial_folds`, a 4 x 4 grid of cells) over their bounding box."""
+    lo = a.min(axis=0)
+    span = np.maximum(a.max(axis=0) - lo, 1e-9)
+    return spatial_folds(a - lo, span[0], span[1], k)
 
 
 def heldout_score(model: str, a: np.ndarray, b: np.ndarray, k: int = FOLDS) -> float:
