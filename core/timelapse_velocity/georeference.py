@@ -245,14 +245,13 @@ def footprint_m_per_px(camera: Camera, rendering, px, **lookup) -> np.ndarray:
     (:func:`backproject`, ``lookup`` its keyword options); ``range / f`` where a neighbour
     is not back-projected (edges, holes), at most :data:`MAX_OBLIQUITY` times that."""
     px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
-    steps = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    steps = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0], [0.0, 0.0]])
     pts = backproject(camera, rendering, np.concatenate([px + d for d in steps]), **lookup)
-    xyz = pts[["E", "N", "H"]].to_numpy(float).reshape(4, len(px), 3)
+    xyz = pts[["E", "N", "H"]].to_numpy(float).reshape(5, len(px), 3)
     gx = np.linalg.norm(xyz[0] - xyz[1], axis=1) / 2.0
     gy = np.linalg.norm(xyz[2] - xyz[3], axis=1) / 2.0
     fp = np.sqrt((gx * gx + gy * gy) / 2.0)
-    centre = backproject(camera, rendering, px, **lookup)
-    facing = centre["range_m"].to_numpy(float) / camera.focal_px
+    facing = pts["range_m"].to_numpy(float).reshape(5, len(px))[4] / camera.focal_px
     with np.errstate(invalid="ignore"):
         return np.where(np.isfinite(fp), np.minimum(fp, MAX_OBLIQUITY * facing), facing)
 
