@@ -175,6 +175,16 @@ def refine_camera(
     return model.camera(sol.x)
 
 
+#: a richer model (more free parameters) replaces a simpler one only when its held-out
+#: score is lower by more than this share (camera intrinsics, the stable ground's motion)
+MODEL_MARGIN = 0.1
+
+
+def beats_simpler(score: float, simpler_score: float) -> bool:
+    """A richer model's held-out ``score`` beats the simpler choice's by :data:`MODEL_MARGIN`."""
+    return score < (1.0 - MODEL_MARGIN) * simpler_score
+
+
 def spatial_folds(px, width, height, k=HELDOUT_FOLDS) -> np.ndarray:
     """Fold index (N,) of each pixel: a 4x4 grid of cells, cell (gx, gy) in fold
     (gx + 2 gy) mod k, so every fold holds cells in several rows and columns."""

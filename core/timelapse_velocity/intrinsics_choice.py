@@ -23,12 +23,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import Camera
-from .camera_fit import distortion_plausible, heldout_errors, refine_camera, reprojection_errors
+from .camera_fit import (
+    beats_simpler,
+    distortion_plausible,
+    heldout_errors,
+    refine_camera,
+    reprojection_errors,
+)
 
 #: candidate models, simplest first: (distortion mode, principal point free)
 INTRINSICS_MODELS = (("none", False), ("none", True), ("k1k2", False), ("k1k2", True))
-#: a richer model replaces a simpler one only when its held-out score is lower by this share
-MODEL_MARGIN = 0.1
 #: the choice is made on at most this many correspondences (a seeded subsample)
 MAX_CHOICE_PAIRS = 3000
 
@@ -132,9 +136,9 @@ def choose_intrinsics(cam: Camera, px, xyz, inliers, settings: ChoiceSettings) -
     resection's camera) with ``inliers`` (N,) bool as the start. Models are scored by their
     held-out error on a seeded subsample of at most :data:`MAX_CHOICE_PAIRS` pairs, simplest
     first; a richer model is chosen only when it scores lower than the current choice by
-    more than :data:`MODEL_MARGIN`. Models whose distortion is implausible or whose principal
-    point moves more than ``max_pp_shift_px`` are not admissible. When none is admissible,
-    the simplest model is returned (as fitted)."""
+    more than :data:`.camera_fit.MODEL_MARGIN`. Models whose distortion is implausible or
+    whose principal point moves more than ``max_pp_shift_px`` are not admissible. When
+    none is admissible, the simplest model is returned (as fitted)."""
     s = settings
     px = np.asarray(px, float).reshape(-1, 2)
     xyz = np.asarray(xyz, float).reshape(-1, 3)
@@ -155,7 +159,7 @@ def choose_intrinsics(cam: Camera, px, xyz, inliers, settings: ChoiceSettings) -
         if _admissible(fitted, inl, dm, s):
             score = _score(fitted, px[sub], xyz[sub], inl, dm, pp, s)
         scores[model_name(dm, pp)] = score
-        if chosen is None or score < (1.0 - MODEL_MARGIN) * chosen_score:
+        if chosen is None or beats_simpler(score, chosen_score):
             chosen, chosen_score = (dm, pp), score
     if chosen is None:
         raise ValueError(f"no candidate model for distortion modes {s.dist_modes}")

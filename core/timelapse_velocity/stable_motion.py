@@ -12,8 +12,8 @@ residual motion where they are; its model is removed from every track of the fra
   squares) affine fit keeps;
 - ``"auto"`` (default): per frame, the model that best predicts stable tracks it was not
   fitted to (spatial cross-validation over blocks of the stable area); a richer model must
-  score :data:`MODEL_MARGIN` better than the simpler one, so noise alone keeps the shift,
-  and the homography is tried only where the stable tracks surround the moving ground's
+  score :data:`.camera_fit.MODEL_MARGIN` better than the simpler one, so noise alone keeps
+  the shift, and the homography is tried only where the stable tracks surround the moving ground's
   tracks (:data:`MIN_ENCLOSED`).
 
 Pixels are (x, y) reference-frame px (stabilised), origin at the centre of the top-left
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .camera_fit import spatial_folds
+from .camera_fit import beats_simpler, spatial_folds
 from .errors import InputError
 from .stabilize import apply_homography
 
@@ -36,8 +36,6 @@ MODELS = ("shift", "affine", "homography")
 MODEL_CHOICES = (*MODELS, "auto")
 #: fewest valid stable tracks a model is fitted to (fewer: the simpler model)
 MIN_POINTS = {"shift": 5, "affine": 12, "homography": 24}
-#: a richer model must predict held-out stable tracks this much better (relative)
-MODEL_MARGIN = 0.10
 #: spatial cross-validation folds over the stable area (cells of a 4 x 4 grid)
 FOLDS = 5
 #: "auto" tries the homography only where at least this share of the frame's target tracks
@@ -161,13 +159,13 @@ def heldout_score(model: str, a: np.ndarray, b: np.ndarray, k: int = FOLDS) -> f
 def choose_model(a: np.ndarray, b: np.ndarray, models=MODELS) -> str:
     """The model of ``models`` (simplest first, "shift" first) for stable positions
     a (n, 2) -> b (n, 2) (outliers removed): the richest one whose held-out score beats the
-    simpler choice by :data:`MODEL_MARGIN`."""
+    simpler choice by :data:`.camera_fit.MODEL_MARGIN`."""
     best, best_score = "shift", heldout_score("shift", a, b)
     for model in models[1:]:
         if len(a) < MIN_POINTS[model]:
             break
         score = heldout_score(model, a, b)
-        if score < (1.0 - MODEL_MARGIN) * best_score:
+        if beats_simpler(score, best_score):
             best, best_score = model, score
     return best
 
