@@ -20,7 +20,6 @@ import json
 import os
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -43,20 +42,11 @@ def run_one(scene: Path, matcher: str) -> dict:
     from timelapse_velocity.pointcloud import read_pointcloud
     from timelapse_velocity.registration import register_camera
     from timelapse_velocity.registration_options import RegistrationOptions
+    from timelapse_velocity.sample.metrics import approximate_camera
 
     truth = Camera.load_json(scene / "truth" / "camera.json")
     image = np.asarray(Image.open(sorted((scene / "images").glob("*.jpg"))[0]).convert("RGB"))
-    cfg = tomllib.loads((scene / "project.toml").read_text())["camera"]
-    approx = Camera.from_pose(
-        image.shape[1],
-        image.shape[0],
-        cfg["position"],
-        cfg["azimuth_deg"],
-        cfg["pitch_deg"],
-        cfg.get("roll_deg", 0.0),
-        focal_length_mm=cfg["focal_length_mm"],
-        pixel_size_um=cfg["pixel_size_um"],
-    )
+    approx = approximate_camera(scene)
     cloud = read_pointcloud(scene / "uav_2022.laz")
     mask = np.ones(image.shape[:2], bool)
     mask[:20] = False  # burnt-in banner

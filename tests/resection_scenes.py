@@ -100,19 +100,28 @@ def outlier_scene(
     return ResectionScene(cam, px[order], xyz[order], inlier[order])
 
 
-def approximate_camera(cam: Camera, seed: int) -> Camera:
-    """``cam`` off by up to +-20 m, +-3 deg and +-8 % focal length."""
-    rng = np.random.default_rng(seed + 10_000)
+def perturbed_camera(cam: Camera, d_centre, d_angles, focal_factor: float) -> Camera:
+    """``cam`` (no distortion, principal point at the centre) moved by ``d_centre`` (3,) m,
+    turned by ``d_angles`` (azimuth, pitch, roll) deg, its focal length scaled."""
     az, pitch, roll = cam.angles
+    da, dp, dr = d_angles
     return Camera.from_pose(
         cam.width,
         cam.height,
-        cam.C + rng.uniform(-20, 20, 3),
-        az + rng.uniform(-3, 3),
-        pitch + rng.uniform(-3, 3),
-        roll + rng.uniform(-3, 3),
-        cam.focal_px * rng.uniform(0.92, 1.08),
+        cam.C + np.asarray(d_centre, float),
+        az + da,
+        pitch + dp,
+        roll + dr,
+        cam.focal_px * focal_factor,
     )
+
+
+def approximate_camera(cam: Camera, seed: int) -> Camera:
+    """``cam`` off by up to +-20 m, +-3 deg and +-8 % focal length."""
+    rng = np.random.default_rng(seed + 10_000)
+    d_centre = rng.uniform(-20, 20, 3)
+    d_angles = (rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-3, 3))
+    return perturbed_camera(cam, d_centre, d_angles, rng.uniform(0.92, 1.08))
 
 
 def banded_scene(seed: int, *, dist=(0.02, 0.013), pp_offset=(19.5, 12.8), noise_px=0.15):

@@ -36,3 +36,18 @@ def small_scene(
         text = text.replace(old, new)
     (root / "project.toml").write_text(text)
     return root / "project.toml"
+
+
+def quick_scene(root: Path, n_frames: int) -> Path:
+    """:func:`small_scene` set up for a quick run: 300 grid points, one batch of all
+    ``n_frames`` frames, one registration iteration, inputs linked. -> project.toml path."""
+    return small_scene(
+        root,
+        n_frames,
+        {
+            "grid_points = 2000": "grid_points = 300",
+            "batch_frames = 11": f"batch_frames = {n_frames}",
+            "iterations = 3": "iterations = 1",
+        },
+        link_inputs=True,
+    )

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from strategies import angles, lens  # tests/ is on sys.path
 
 from timelapse_velocity.camera import (
     Camera,
@@ -14,8 +15,6 @@ from timelapse_velocity.camera import (
     rotation_angle_deg,
     rotation_from_angles,
 )
-
-angles = st.tuples(st.floats(0, 359.999), st.floats(-80, 80), st.floats(-60, 60))
 
 
 @settings(max_examples=300, deadline=None)
@@ -49,19 +48,10 @@ def test_conventions():
 
 
 @settings(max_examples=200, deadline=None)
-@given(
-    angles,
-    st.floats(600, 3000),
-    st.floats(-0.12, 0.1),
-    st.floats(0.0, 0.03),
-    st.floats(-1e-3, 1e-3),
-    st.floats(-1e-3, 1e-3),
-)
-def test_project_rays_round_trip_matches_opencv(a, f, k1, k2, p1, p2):
+@given(angles, st.floats(600, 3000), lens(k1=(-0.12, 0.1), k2=(0.0, 0.03)))
+def test_project_rays_round_trip_matches_opencv(a, f, dist):
     """Lenses whose distortion stays invertible over the image (k2 >= 0, |k1| moderate)."""
-    cam = Camera.from_pose(
-        1024, 768, [2628620.0, 1104520.0, 2800.0], *a, focal_px=f, dist=[k1, k2, p1, p2, 0.0]
-    )
+    cam = Camera.from_pose(1024, 768, [2628620.0, 1104520.0, 2800.0], *a, focal_px=f, dist=dist)
     rng = np.random.default_rng(0)
     px = rng.uniform([0, 0], [1023, 767], (50, 2))
     rays = cam.rays(px)

@@ -13,15 +13,15 @@ from timelapse_velocity.errors import ConfigError, CRSError, InputError, Missing
 FULL = """
 [project]
 name = "grabengufer-wcam05"
-crs = "EPSG:2056"
 output_dir = "out"
+crs = "EPSG:2056"
 
 [images]
 dir = "images"
+timezone = "Europe/Zurich"
 pattern = "*.jpg"
 timestamp = "filename"
 filename_time_format = "m%y%m%d%H%M%S"
-timezone = "Europe/Zurich"
 every = "7D"
 time_of_day = "12:00"
 start = 2022-06-06
@@ -144,7 +144,7 @@ def test_missing_file_is_filenotfound(project_dir):
 
 
 def test_unknown_crs_is_crserror(project_dir):
-    path = write(project_dir, FULL.replace('crs = "EPSG:2056"\noutput', 'crs = "LV95-ish"\noutput'))
+    path = write(project_dir, FULL.replace('out"\ncrs = "EPSG:2056"', 'out"\ncrs = "LV95-ish"'))
     with pytest.raises(CRSError, match=r"\[project.crs\].*unknown CRS"):
         load_project(path)
 

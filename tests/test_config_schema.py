@@ -125,40 +125,36 @@ def test_a_declared_matcher_is_a_valid_matcher(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize(
-    "section,key,value,words",
+    "key,value,words",
     [
-        (
-            "kinematics",
-            "lod_rule",
-            '"p99"',
-            "expected one of 'p95', 'mean2sd', 'mad', 'mean', got 'p99'",
-        ),
-        ("kinematics", "outlier_rule", '"iqr5"', "expected one of 'iqr25', 'iqr10', got 'iqr5'"),
-        ("kinematics", "lod_ground", '"all"', "expected one of 'stable', 'outside_moving'"),
-        ("camera", "distortion", '"k1"', "expected one of 'none', 'auto', 'k1k2p1p2k3', got 'k1'"),
-        ("images", "timestamp", '"mtime"', "expected one of 'filename', 'exif'"),
-        ("validation", "match", '"linear"', "expected one of 'nearest', 'interpolate'"),
-        ("registration", "matcher", '"orb"', "expected one of 'sift', 'lightglue', 'xfeat'"),
-        ("registration", "min_inliers", "3", "expected a number >= 6, got 3"),
-        ("registration", "iterations", "0", "expected a number >= 1, got 0"),
-        ("registration", "max_assign_px", "0", "expected a positive number, got 0"),
-        ("registration", "max_heldout_px", "-1.0", "expected a positive number, got -1.0"),
-        ("tracking", "grid_points", "-5", "expected a number >= 0, got -5"),
-        ("tracking", "batch_frames", "2.5", "expected an integer, got 2.5"),
-        ("images", "banner_rows", "-1", "expected a number >= 0, got -1"),
-        ("validation", "tolerance_days", "0", "expected a positive number"),
-        ("export", "raster_resolution_m", '"2 m"', "expected a number, got str '2 m'"),
-        ("export", "laz", '"yes"', "expected true or false"),
-        ("compute", "workers", "0", "expected a number >= 1, got 0"),
-        ("compute", "threads", "-1", "expected a number >= 0, got -1"),
+        ("kinematics.lod_rule", '"p99"', "expected one of 'p95', 'mean2sd', 'mad', 'mean'"),
+        ("kinematics.outlier_rule", '"iqr5"', "expected one of 'iqr25', 'iqr10', got 'iqr5'"),
+        ("kinematics.lod_ground", '"all"', "expected one of 'stable', 'outside_moving'"),
+        ("camera.distortion", '"k1"', "expected one of 'none', 'auto', 'k1k2p1p2k3', got 'k1'"),
+        ("images.timestamp", '"mtime"', "expected one of 'filename', 'exif'"),
+        ("validation.match", '"linear"', "expected one of 'nearest', 'interpolate'"),
+        ("registration.matcher", '"orb"', "expected one of 'sift', 'lightglue', 'xfeat'"),
+        ("registration.min_inliers", "3", "expected a number >= 6, got 3"),
+        ("registration.iterations", "0", "expected a number >= 1, got 0"),
+        ("registration.max_assign_px", "0", "expected a positive number, got 0"),
+        ("registration.max_heldout_px", "-1.0", "expected a positive number, got -1.0"),
+        ("tracking.grid_points", "-5", "expected a number >= 0, got -5"),
+        ("tracking.batch_frames", "2.5", "expected an integer, got 2.5"),
+        ("images.banner_rows", "-1", "expected a number >= 0, got -1"),
+        ("validation.tolerance_days", "0", "expected a positive number"),
+        ("export.raster_resolution_m", '"2 m"', "expected a number, got str '2 m'"),
+        ("export.laz", '"yes"', "expected true or false"),
+        ("compute.workers", "0", "expected a number >= 1, got 0"),
+        ("compute.threads", "-1", "expected a number >= 0, got -1"),
     ],
 )
-def test_invalid_values_name_file_key_and_allowed_values(tmp_path, section, key, value, words):
-    path = write(tmp_path, f"[{section}]\n{key} = {value}\n")
+def test_invalid_values_name_file_key_and_allowed_values(tmp_path, key, value, words):
+    section, name = key.split(".")
+    path = write(tmp_path, f"[{section}]\n{name} = {value}\n")
     with pytest.raises(ConfigError) as ei:
         load_project(path, check_files=False)
     msg = str(ei.value)
-    assert str(path) in msg and f"[{section}.{key}]" in msg and words in msg, msg
+    assert str(path) in msg and f"[{key}]" in msg and words in msg, msg
 
 
 def test_reference_table_keys_are_validated_too(tmp_path):
@@ -189,39 +185,24 @@ def test_registration_options_check_their_declarations(changes, key, words):
         RegistrationOptions().replace(**changes)
 
 
+DEM_ONLY = '[camera]\nposition = [0, 0, 0]\nfocal_px = 900\n[pointcloud]\ndem = "d.tif"\n'
+OVERLAP_AS_LONG_AS_BATCH = "[tracking]\nbatch_frames = 5\nbatch_overlap = 5\n"
+REFERENCE_WITHOUT_PATH = '[[validation.reference]]\nzone = "moving"\n'
+
+
 @pytest.mark.parametrize(
     "text,key,words",
     [
         ("[images]\nstart = 2022-07-01\nend = 2022-06-01\n", "images.end", "end is before start"),
-        (
-            '[camera]\nposition = [0, 0, 0]\nfocal_px = 900\n[pointcloud]\ndem = "dem.tif"\n',
-            "pointcloud.orthophoto",
-            "needs an orthophoto",
-        ),
+        (DEM_ONLY, "pointcloud.orthophoto", "needs an orthophoto"),
         ('[pointcloud]\ncrs = "EPSG:2056"\n', "pointcloud.path", "give a LAS/LAZ point cloud"),
         ("[registration]\nper_frame = true\n", "registration.per_frame", "not available"),
-        (
-            "[tracking]\nbatch_frames = 5\nbatch_overlap = 5\n",
-            "tracking.batch_overlap",
-            "must be smaller than tracking.batch_frames",
-        ),
+        (OVERLAP_AS_LONG_AS_BATCH, "tracking.batch_overlap", "smaller than tracking.batch_frames"),
         ('[compute]\nscheduler = "host:8786"\n', "compute.scheduler", "tcp://host:8786"),
-        (
-            '[[validation.extra]]\ncrs = "EPSG:2056"\n',
-            "validation.extra[0].path",
-            "expected the path of a survey file",
-        ),
+        ('[[validation.extra]]\ncrs = "EPSG:2056"\n', "validation.extra[0].path", "a survey file"),
         ('[[validation.extra]]\npath = "s.csv"\n', "validation.extra[0].crs", "a CRS is required"),
-        (
-            '[validation]\nextra = "s.csv"\n',
-            "validation.extra",
-            "expected [[validation.extra]] tables with path and crs",
-        ),
-        (
-            '[[validation.reference]]\nzone = "moving"\n',
-            "validation.reference[0].path",
-            "expected the path of a reference series file",
-        ),
+        ('[validation]\nextra = "s.csv"\n', "validation.extra", "[[validation.extra]] tables"),
+        (REFERENCE_WITHOUT_PATH, "validation.reference[0].path", "a reference series file"),
     ],
 )
 def test_checks_across_keys_name_file_and_key(tmp_path, text, key, words):

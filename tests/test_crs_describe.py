@@ -22,16 +22,10 @@ def test_describe_grid_identity_and_other_transform():
     assert any("CHENyx06" in g for g in lv03["grids"])
     assert lv03["accuracy_m"] == pytest.approx(0.2)  # PROJ's figure for the grid path
     assert "CH1903 to CH1903+" in lv03["description"]
-    assert same == {
-        "src": "EPSG:2056",
-        "dst": "EPSG:2056",
-        "description": "identity (same CRS)",
-        "accuracy_m": 0.0,
-        "used_grid": False,
-        "grids": [],
-        "fallback": False,
-        "operation": "identity",
-    }
+    assert same == dict(
+        src="EPSG:2056", dst="EPSG:2056", description="identity (same CRS)", accuracy_m=0.0,
+        used_grid=False, grids=[], fallback=False, operation="identity",
+    )  # fmt: skip
     assert wgs["operation"] == "transform" and wgs["accuracy_m"] == pytest.approx(1.0)
 
 

@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 import pyogrio
 import pytest
+from tables import grid_track_row  # tests/ is on sys.path
 
 from timelapse_velocity.export.gpkg import STYLES_DIR, write_gpkg
 
@@ -20,13 +21,11 @@ def make_frames(n_tracks=3, n_frames=4):
     for tid in range(n_tracks):
         for f, t in enumerate(times):
             rows.append(
-                dict(
-                    batch=0,
-                    track_id=tid,
-                    kind="grid",
+                grid_track_row(
+                    tid,
+                    f,
+                    t,
                     name=None,
-                    frame=f,
-                    time=t,
                     x=100.0 + tid,
                     y=200.0,
                     E=2629000.0 + 10 * tid + 0.1 * f * tid,
@@ -94,11 +93,9 @@ def overall_lod(vel: pd.DataFrame, *, n_points: int = 12, method: str = "p95 sta
     )
 
 
-@pytest.fixture
-def gpkg(tmp_path):
-    t3, vel = make_frames()
-    lod = overall_lod(vel)
-    val = pd.DataFrame(
+def validation_rows(**extra) -> pd.DataFrame:
+    """A validation.csv table: one GNSS point and the MAE row (columns ``extra`` added)."""
+    return pd.DataFrame(
         dict(
             point_id=["P1", "MAE"],
             source=["gnss", None],
@@ -108,10 +105,17 @@ def gpkg(tmp_path):
             H=[2501.0, np.nan],
             diff_total_m=[0.05, 0.05],
             v_ref_m_per_day=[0.1, np.nan],
-            first=pd.Series([vel.t_start.min(), pd.NaT], dtype=object),
+            **extra,
             below_lod=[False, False],
         )
     )
+
+
+@pytest.fixture
+def gpkg(tmp_path):
+    t3, vel = make_frames()
+    lod = overall_lod(vel)
+    val = validation_rows(first=pd.Series([vel.t_start.min(), pd.NaT], dtype=object))
     path = tmp_path / "velocities.gpkg"
     write_gpkg(
         path,

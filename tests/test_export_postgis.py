@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from test_export_gpkg import make_frames, overall_lod  # tests/ is on sys.path
+from test_export_gpkg import make_frames, overall_lod, validation_rows  # tests/ is on sys.path
 
 pytestmark = pytest.mark.slow
 psycopg = pytest.importorskip("psycopg", reason='psycopg 3 missing: pip install "psycopg[binary]"')
@@ -145,19 +145,7 @@ def pg_server():
 def _frames():
     t3, vel = make_frames(n_tracks=3, n_frames=4)  # 3 tracks x 3 intervals, 7-day steps
     lod = overall_lod(vel)
-    val = pd.DataFrame(
-        dict(
-            point_id=["P1", "MAE"],
-            source=["gnss", None],
-            n_epochs=[3, 3],
-            E=[2629001.0, np.nan],
-            N=[1105001.0, np.nan],
-            H=[2501.0, np.nan],
-            diff_total_m=[0.05, 0.05],
-            v_ref_m_per_day=[0.1, np.nan],
-            below_lod=[False, False],
-        )
-    )
+    val = validation_rows()
     return t3, vel, lod, val
 
 

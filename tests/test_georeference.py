@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import plane_scene  # tests/ is on sys.path
 import pytest
+from plane_scene import E0, H0, N0, SLOPE_E, SLOPE_N, plane_camera, plane_h
 
 from timelapse_velocity.camera import Camera
 from timelapse_velocity.errors import InputError
@@ -11,22 +13,9 @@ from timelapse_velocity.georeference import COLUMNS, backproject
 from timelapse_velocity.pointcloud import PointCloud
 from timelapse_velocity.render import Rendering, render
 
-E0, N0 = 2600000.0, 1200000.0
-SLOPE_E, SLOPE_N, H0 = 0.05, 0.1, 1000.0
-
-
-def plane_h(e, n):
-    return H0 + SLOPE_N * (n - N0) + SLOPE_E * (e - E0)
-
 
 def plane_cloud(spacing=0.5, seed=0):
-    rng = np.random.default_rng(seed)
-    ee, nn = np.meshgrid(np.arange(-320, 320, spacing), np.arange(80.0, 500.0, spacing))
-    keep = np.abs(ee) < 0.6 * nn + 10
-    ee = ee[keep] + rng.uniform(-spacing / 2, spacing / 2, keep.sum()) + E0
-    nn = nn[keep] + rng.uniform(-spacing / 2, spacing / 2, keep.sum()) + N0
-    g = (128 + 100 * np.sin(ee / 4.0) * np.cos(nn / 6.0)).astype(np.uint8)
-    return PointCloud(np.column_stack([ee, nn, plane_h(ee, nn)]), g)
+    return plane_scene.plane_cloud(spacing, seed, rgb=False)
 
 
 def ray_plane(camera, px):
@@ -40,16 +29,7 @@ def ray_plane(camera, px):
 
 @pytest.fixture(scope="module")
 def camera():
-    return Camera.from_pose(
-        200,
-        150,
-        (E0, N0, 1100.0),
-        0.0,
-        -20.0,
-        0.0,
-        focal_px=200.0,
-        dist=[-0.05, 0.01, 0.0, 0.0, 0.0],
-    )
+    return plane_camera()
 
 
 @pytest.fixture(scope="module")

@@ -5,6 +5,7 @@ import pandas as pd
 import pytest
 import shapely
 from conftest import REAL as REAL_DATA  # tests/ is on sys.path
+from tables import grid_track_row  # tests/ is on sys.path
 
 from timelapse_velocity.errors import InputError
 from timelapse_velocity.kinematics import (
@@ -33,13 +34,10 @@ def make_tracks(n_moving=60, n_stable=80, n_frames=5, noise=0.0, seed=0, dt_days
             d = V_MOVE * dt_days * f if moving else np.zeros(3)
             eps = rng.normal(0, noise, 3)
             rows.append(
-                dict(
-                    batch=0,
-                    track_id=tid,
-                    kind="grid",
-                    name="",
-                    frame=f,
-                    time=T0 + pd.Timedelta(days=dt_days * f),
+                grid_track_row(
+                    tid,
+                    f,
+                    T0 + pd.Timedelta(days=dt_days * f),
                     x=float(tid),
                     y=1.0,
                     E=2628000 + e0[tid] + d[0] + eps[0],
@@ -249,13 +247,10 @@ def authors_tracks3d():
     )
     t = full.merge(d, on=["ID", "frame"], how="left")
     return pd.DataFrame(
-        dict(
-            batch=0,
-            track_id=t.ID,
-            kind="grid",
-            name="",
-            frame=t.frame,
-            time=pd.DatetimeIndex([times[f] for f in t.frame]),
+        grid_track_row(
+            t.ID,
+            t.frame,
+            pd.DatetimeIndex([times[f] for f in t.frame]),
             x=np.nan,
             y=np.nan,
             E=t.X,

@@ -19,7 +19,12 @@ import pandas as pd
 import pytest
 
 from timelapse_velocity.kinematics import compute_velocities
-from timelapse_velocity.validation import read_survey, validate, velocity_series
+from timelapse_velocity.validation import (
+    read_survey,
+    survey_trajectories,
+    validate,
+    velocity_series,
+)
 from timelapse_velocity.zones import read_zones
 
 pytestmark = pytest.mark.slow
@@ -121,20 +126,6 @@ def _tolerance(lod, v_ref, strain):
     return np.maximum(lod, np.where(np.asarray(strain) > STRAIN_LIMIT, 0.25, 0.15) * v_ref)
 
 
-def _survey_traj(t3):
-    s = t3[(t3["kind"] == "survey") & t3["valid"]]
-    return pd.DataFrame(
-        {
-            "point_id": s["name"].astype(str),
-            "time": s["time"],
-            "E": s["E"],
-            "N": s["N"],
-            "H": s["H"],
-            "batch": s["batch"],
-        }
-    )
-
-
 def test_survey_point_velocities_match_truth_within_lod_or_15_percent(results, window_strain):
     """Per survey point: mean of its image interval velocities vs the noise-free survey
     speed (survey_truth.csv, epoch-to-epoch chords interpolated to the interval middles),
@@ -177,7 +168,7 @@ def test_validation_velocities_chained_over_batches_match_truth(results, window_
     bias is shown on exact data in test_validation_chain.)"""
     kin = results["kin"]
     lod = kin.settings["lod_m_per_day"]
-    traj = _survey_traj(results["t3"])
+    traj = survey_trajectories(results["t3"])
     for ref in (results["truth"], results["survey"]):
         val = validate(ref, traj, lod_m_per_day=lod, tolerance_days=3.5, match="nearest")
         pts = val[(val["point_id"] != "MAE") & (val["n_epochs"] >= 2)]

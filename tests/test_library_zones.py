@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import shapely
+from tables import write_geotiff  # tests/ is on sys.path
 
 from timelapse_velocity import (
     compute_velocities,
@@ -86,37 +87,12 @@ def test_image_raster_labels_reference_pixels():
     assert z.mask("moving").sum() == 300 and z.mask("stable").sum() == 150
     assert z.mask("moving", "stable").sum() == 450
     xy = np.array([[10, 5], [29.4, 19.4], [29.6, 10], [47, 30], [0, 0], [-3, 10], [np.nan, 1]])
-    assert list(z.label_pixels(xy)) == [
-        "moving",
-        "moving",
-        "unassigned",
-        "stable",
-        "unassigned",
-        "unassigned",
-        "unassigned",
-    ]
+    labels = "moving moving unassigned stable unassigned unassigned unassigned".split()
+    assert list(z.label_pixels(xy)) == labels
     v = pd.DataFrame({"x_px": xy[:4, 0], "y_px": xy[:4, 1]})
     assert list(label_points(v, z)) == ["moving", "moving", "unassigned", "stable"]
     with pytest.raises(InputError, match=r"no cell holds a label value of \[3\]"):
         zones_from_raster(codes, {3: "moving"})
-
-
-def _write_raster(path, data, *, crs, transform, nodata=None):
-    import rasterio
-
-    with rasterio.open(
-        path,
-        "w",
-        driver="GTiff",
-        width=data.shape[1],
-        height=data.shape[0],
-        count=1,
-        dtype=data.dtype,
-        crs=crs,
-        transform=transform,
-        nodata=nodata,
-    ) as ds:
-        ds.write(data, 1)
 
 
 def test_map_raster_becomes_polygons_in_the_project_crs(tmp_path):
@@ -127,30 +103,24 @@ def test_map_raster_becomes_polygons_in_the_project_crs(tmp_path):
     data[:, 20:] = 2  # stable: 20 x 10 cells -> 800 m2
     data[0, 25] = 255  # nodata: left out of the stable zone
     p = tmp_path / "zones_lv95.tif"
-    _write_raster(
+    write_geotiff(
         p, data, crs="EPSG:2056", transform=from_origin(E0, N0 + 40, 2.0, 2.0), nodata=255
     )
     z = zones_from_raster(p, {1: "moving", 2: "stable"})
     assert sorted(z["zone"]) == ["moving", "stable"] and z.crs.to_epsg() == 2056
     area = dict(zip(z["zone"], z.geometry.area))
     assert area["moving"] == pytest.approx(960.0) and area["stable"] == pytest.approx(796.0)
+    labels = "moving moving unassigned stable unassigned unassigned".split()
     pts = pd.DataFrame(
         {
             "E": [E0 + 1, E0 + 23.9, E0 + 30, E0 + 59, E0 + 51, E0 + 100],
             "N": [N0 + 1, N0 + 39, N0 + 20, N0 + 1, N0 + 39, N0 + 1],
         }
     )
-    assert list(label_points(pts, z)) == [
-        "moving",
-        "moving",
-        "unassigned",
-        "stable",
-        "unassigned",
-        "unassigned",
-    ]
+    assert list(label_points(pts, z)) == labels
     # the same map in LV03: reprojected onto the LV95 points
     p3 = tmp_path / "zones_lv03.tif"
-    _write_raster(
+    write_geotiff(
         p3,
         data,
         crs="EPSG:21781",
@@ -161,10 +131,10 @@ def test_map_raster_becomes_polygons_in_the_project_crs(tmp_path):
     assert list(label_points(pts.iloc[[0, 3]], z3)) == ["moving", "stable"]
     # no CRS: identity transform -> the reference image; a geotransform alone is an error
     p_img = tmp_path / "painted.tif"
-    _write_raster(p_img, data, crs=None, transform=from_origin(0, 0, 1, -1))
+    write_geotiff(p_img, data, crs=None, transform=from_origin(0, 0, 1, -1))
     assert isinstance(zones_from_raster(p_img, {1: "moving"}), ImageZones)
     p_geo = tmp_path / "no_crs.tif"
-    _write_raster(p_geo, data, crs=None, transform=from_origin(E0, N0, 2.0, 2.0))
+    write_geotiff(p_geo, data, crs=None, transform=from_origin(E0, N0, 2.0, 2.0))
     with pytest.raises(CRSError, match="no CRS"):
         zones_from_raster(p_geo, {1: "moving"})
     assert zones_from_raster(p_geo, {1: "moving"}, crs="EPSG:2056").crs.to_epsg() == 2056

@@ -8,6 +8,7 @@ import laspy
 import numpy as np
 import pytest
 from pyproj import CRS
+from tables import write_geotiff  # tests/ is on sys.path
 
 from timelapse_velocity.crs import transform_xyz
 from timelapse_velocity.errors import CRSError, InputError, MissingFileError
@@ -170,22 +171,7 @@ def test_chunked_read_matches_single_read(tmp_path, monkeypatch):
 
 # ---- DEM + orthophoto ------------------------------------------------------------------
 def _write_tif(path, array, transform, crs, nodata=None):
-    import rasterio
-
-    arr = array if array.ndim == 3 else array[None]
-    with rasterio.open(
-        path,
-        "w",
-        driver="GTiff",
-        width=arr.shape[2],
-        height=arr.shape[1],
-        count=arr.shape[0],
-        dtype=arr.dtype,
-        crs=crs,
-        transform=transform,
-        nodata=nodata,
-    ) as dst:
-        dst.write(arr)
+    write_geotiff(path, array, crs=crs, transform=transform, nodata=nodata)
 
 
 def test_pointcloud_from_dem_and_ortho(tmp_path):

@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
+from strategies import angles, lens  # tests/ is on sys.path
 
 from timelapse_velocity.camera import Camera
 from timelapse_velocity.errors import ConfigError, InputError
 
 # ----------------------------------------------------------------------------- camera
 
-angles = st.tuples(st.floats(0, 359.999), st.floats(-80, 80), st.floats(-60, 60))
 swiss_en = st.tuples(st.floats(2_490_000, 2_830_000), st.floats(1_080_000, 1_290_000))
 
 
@@ -82,16 +82,9 @@ def test_projection_is_invariant_to_a_common_translation(a, f, en, h, shift):
 
 
 @settings(max_examples=150, deadline=None)
-@given(
-    angles,
-    st.floats(500, 4000),
-    st.floats(-0.1, 0.1),
-    st.floats(0, 0.02),
-    st.floats(-1e-3, 1e-3),
-    st.floats(-1e-3, 1e-3),
-)
-def test_camera_dict_round_trip_keeps_the_projection(a, f, k1, k2, p1, p2):
-    cam = _camera(a, f, [k1, k2, p1, p2, 0.0])
+@given(angles, st.floats(500, 4000), lens())
+def test_camera_dict_round_trip_keeps_the_projection(a, f, dist):
+    cam = _camera(a, f, dist)
     back = Camera.from_dict(cam.to_dict())
     rng = np.random.default_rng(2)
     xyz = cam.C + cam.rays(rng.uniform([0, 0], [1023, 767], (20, 2))) * 500.0

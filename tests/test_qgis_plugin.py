@@ -27,15 +27,8 @@ PLUGIN_DIR = REPO / "qgis_plugin"
 QGIS_PLUGINS = Path("/usr/share/qgis/python/plugins")  # Debian: processing lives here
 ALGORITHM_IDS = {
     f"timelapsevelocity:{n}"
-    for n in (
-        "runproject",
-        "registercamera",
-        "track",
-        "computevelocities",
-        "validatesurvey",
-        "exportrasters",
-        "loadresults",
-    )
+    for n in "runproject registercamera track computevelocities validatesurvey exportrasters "
+    "loadresults".split()
 }
 TZ = "Europe/Zurich"
 
@@ -175,21 +168,12 @@ def _check_rasters(res, folder):
     assert np.nanmin(band) == pytest.approx(0.01 / 7.0, rel=1e-5)  # track 0: 1 cm/7 d down
 
 
-def test_export_rasters_in_qgis_python(plugin, run_outputs, tmp_path):
-    res, _ = run_alg(
-        "timelapsevelocity:exportrasters",
-        {
-            "VELOCITIES": str(run_outputs / "velocities.parquet"),
-            "CRS": "EPSG:2056",
-            "RESOLUTION": 4.0,
-            "OUTPUT_FOLDER": str(tmp_path / "r"),
-        },
-    )
-    _check_rasters(res, tmp_path / "r")
-
-
-def test_export_rasters_in_external_python(plugin, run_outputs, tmp_path, monkeypatch):
-    monkeypatch.setenv("TIMELAPSE_VELOCITY_PYTHON", sys.executable)
+@pytest.mark.parametrize("external", [False, True])
+def test_export_rasters_in_qgis_or_external_python(
+    plugin, run_outputs, tmp_path, monkeypatch, external
+):
+    if external:
+        monkeypatch.setenv("TIMELAPSE_VELOCITY_PYTHON", sys.executable)
     res, _ = run_alg(
         "timelapsevelocity:exportrasters",
         {

@@ -98,15 +98,8 @@ def test_zip_plugin_loads_in_a_fresh_profile(profile):
     assert f"* {PLUGIN}" in r.stdout  # '*': loaded and providing a Processing provider
     r = qgis_process(profile, "list")
     assert r.returncode == 0
-    for alg in (
-        "runproject",
-        "registercamera",
-        "track",
-        "computevelocities",
-        "validatesurvey",
-        "exportrasters",
-        "loadresults",
-    ):
+    provided = "runproject registercamera track computevelocities validatesurvey exportrasters "
+    for alg in (provided + "loadresults").split():
         assert f"timelapsevelocity:{alg}" in r.stdout
 
 

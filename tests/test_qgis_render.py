@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from tables import grid_track_row  # tests/ is on sys.path
 
 pytestmark = [pytest.mark.qgis, pytest.mark.slow]
 if importlib.util.find_spec("qgis") is None:
@@ -58,13 +59,11 @@ def make_run(out: Path):
         e0, n0 = 2629000.0 + 20.0 * tid, 1105000.0 - 8.0 * tid
         for f, t in enumerate(times):
             t3.append(
-                dict(
-                    batch=0,
-                    track_id=tid,
-                    kind="grid",
+                grid_track_row(
+                    tid,
+                    f,
+                    t,
                     name=None,
-                    frame=f,
-                    time=t,
                     E=e0 + 7 * v * f,
                     N=n0,
                     H=2500.0,

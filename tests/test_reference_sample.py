@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-from scene_utils import SAMPLE, requires_sample, small_scene  # tests/ is on sys.path
+from scene_utils import SAMPLE, quick_scene, requires_sample  # tests/ is on sys.path
 
 from timelapse_velocity.config import load_project
 from timelapse_velocity.pipeline import run
@@ -31,16 +31,7 @@ TOL_PCT = 6.0
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("refsample") / "scene"
-    toml = small_scene(
-        root,
-        N_FRAMES,
-        {
-            "grid_points = 2000": "grid_points = 300",
-            "batch_frames = 11": f"batch_frames = {N_FRAMES}",
-            "iterations = 3": "iterations = 1",
-        },
-        link_inputs=True,
-    )
+    toml = quick_scene(root, N_FRAMES)
     run(load_project(toml))
     return root, toml
 

@@ -129,47 +129,27 @@ def image_velocities():
     and one track 100 m away."""
     t = pd.date_range("2022-06-06 12:00", periods=4, freq="7D", tz=TZ)
     rows = []
+
+    def row(k, zone, east, v3d, vh, outlier=False):
+        rows.append(
+            dict(
+                kind="grid",
+                zone=zone,
+                t_start=t[k],
+                t_end=t[k + 1],
+                E=east,
+                N=1105000.0,
+                v3d_m_per_day=v3d,
+                vh_m_per_day=vh,
+                outlier=outlier,
+            )
+        )
+
     for k, v in enumerate([0.1, 0.2, 0.3]):
         for j, dv in enumerate([-0.01, 0.0, 0.05]):
-            rows.append(
-                dict(
-                    kind="grid",
-                    zone="moving",
-                    t_start=t[k],
-                    t_end=t[k + 1],
-                    E=2628000.0 + j,
-                    N=1105000.0,
-                    v3d_m_per_day=v + dv,
-                    vh_m_per_day=(v + dv) * 0.8,
-                    outlier=False,
-                )
-            )
-        rows.append(
-            dict(
-                kind="grid",
-                zone="moving",
-                t_start=t[k],
-                t_end=t[k + 1],
-                E=2628000.0,
-                N=1105000.0,
-                v3d_m_per_day=9.0,
-                vh_m_per_day=9.0,
-                outlier=True,
-            )
-        )
-        rows.append(
-            dict(
-                kind="grid",
-                zone="stable",
-                t_start=t[k],
-                t_end=t[k + 1],
-                E=2628100.0,
-                N=1105000.0,
-                v3d_m_per_day=0.002,
-                vh_m_per_day=0.001,
-                outlier=False,
-            )
-        )
+            row(k, "moving", 2628000.0 + j, v + dv, (v + dv) * 0.8)
+        row(k, "moving", 2628000.0, 9.0, 9.0, outlier=True)
+        row(k, "stable", 2628100.0, 0.002, 0.001)
     return pd.DataFrame(rows), t
 
 

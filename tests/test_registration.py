@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import REAL as REAL_DATA  # tests/ is on sys.path
+from resection_scenes import perturbed_camera  # tests/ is on sys.path
 
 cv2 = pytest.importorskip("cv2")
 
@@ -201,23 +202,10 @@ def make_test_scene():
     return cloud, cam, real
 
 
-def _perturbed(cam, d_centre, d_az, d_pitch, d_roll, focal_factor):
-    az, p, r = cam.angles
-    return Camera.from_pose(
-        cam.width,
-        cam.height,
-        cam.C + d_centre,
-        az + d_az,
-        p + d_pitch,
-        r + d_roll,
-        cam.focal_px * focal_factor,
-    )
-
-
 @pytest.mark.slow
 def test_register_camera_recovers_perturbed_camera(scene, tmp_path):
     cloud, cam, real = scene
-    approx = _perturbed(cam, [2.0, -1.5, 1.0], 0.6, -0.4, 0.3, 1.04)
+    approx = perturbed_camera(cam, [2.0, -1.5, 1.0], (0.6, -0.4, 0.3), 1.04)
     res = register_camera(
         real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path
     )
@@ -258,8 +246,8 @@ def test_register_camera_recovers_perturbed_camera(scene, tmp_path):
 def test_register_camera_bad_start_converges_or_raises(scene, tmp_path):
     cloud, cam, real = scene
     starts = [
-        _perturbed(cam, [20.0, -20.0, 5.0], 12.0, 4.0, 2.0, 1.2),
-        _perturbed(cam, [0.0, 0.0, 0.0], 180.0, 0.0, 0.0, 1.0),
+        perturbed_camera(cam, [20.0, -20.0, 5.0], (12.0, 4.0, 2.0), 1.2),
+        perturbed_camera(cam, [0.0, 0.0, 0.0], (180.0, 0.0, 0.0), 1.0),
     ]  # looking away
     outcomes = []
     for i, approx in enumerate(starts):
@@ -290,7 +278,7 @@ def test_register_camera_learned_matcher(scene, matcher):
     except Exception as exc:
         pytest.skip(f"LightGlue weights not prepared: {exc}")
     cloud, cam, real = scene
-    approx = _perturbed(cam, [2.0, -1.5, 1.0], 0.6, -0.4, 0.3, 1.04)
+    approx = perturbed_camera(cam, [2.0, -1.5, 1.0], (0.6, -0.4, 0.3), 1.04)
     # principal point held: with it free, pitch and c_y trade (a 0.1 deg error moves the
     # image by < 0.2 px at the border), which this small view cannot resolve
     res = register_camera(
@@ -333,7 +321,6 @@ def test_register_camera_on_sample_scene(tmp_path):
     the image-space agreement of the registered camera with the truth over the rendered
     terrain, plus loose parameter bounds.
     """
-    import tomllib
 
     needed = [
         SAMPLE / "project.toml",
@@ -344,21 +331,11 @@ def test_register_camera_on_sample_scene(tmp_path):
     if not all(p.is_file() for p in needed):
         pytest.skip(f"sample scene not found under {SAMPLE} (make sample)")
     from timelapse_velocity.pointcloud import read_pointcloud
+    from timelapse_velocity.sample.metrics import approximate_camera
 
     truth = Camera.load_json(SAMPLE / "truth" / "camera.json")
     image = _sample_reference_frame(SAMPLE)
-    cfg = tomllib.loads((SAMPLE / "project.toml").read_text())["camera"]
-    approx = Camera.from_pose(
-        image.shape[1],
-        image.shape[0],
-        cfg["position"],
-        cfg["azimuth_deg"],
-        cfg["pitch_deg"],
-        cfg.get("roll_deg", 0.0),
-        focal_px=cfg.get("focal_px"),
-        focal_length_mm=cfg.get("focal_length_mm"),
-        pixel_size_um=cfg.get("pixel_size_um"),
-    )
+    approx = approximate_camera(SAMPLE)
     cloud = read_pointcloud(SAMPLE / "uav_2022.laz")
     mask = np.ones(image.shape[:2], bool)
     mask[:20] = False  # burnt-in text banner

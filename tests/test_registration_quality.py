@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from resection_scenes import perturbed_camera  # tests/ is on sys.path
 
 cv2 = pytest.importorskip("cv2")
 
@@ -97,19 +98,6 @@ def make_slope_scene(
     return cloud, truth, real
 
 
-def _perturbed(cam, d_centre, d_az, d_pitch, focal_factor):
-    az, p, r = cam.angles
-    return Camera.from_pose(
-        cam.width,
-        cam.height,
-        cam.C + d_centre,
-        az + d_az,
-        p + d_pitch,
-        r,
-        cam.focal_px * focal_factor,
-    )
-
-
 def truth_error_px(cam: Camera, truth: Camera, rendering) -> np.ndarray:
     """Image distance (px) between the projections by ``cam`` and ``truth`` of the visible
     cloud (the rendered pixels' XYZ), over the points inside the true image."""
@@ -134,7 +122,7 @@ SCENES = [
 )
 def test_register_unseen_scene_reprojects_ground(params, tmp_path):
     cloud, truth, real = make_slope_scene(**params)
-    approx = _perturbed(truth, [3.0, -2.5, 1.5], 0.8, -0.5, 1.04)
+    approx = perturbed_camera(truth, [3.0, -2.5, 1.5], (0.8, -0.5, 0.0), 1.04)
     res = register_camera(
         real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path
     )
@@ -166,7 +154,7 @@ def test_register_corrupted_matches_refused_or_warned(scene, tmp_path):
     """A mask that leaves a small corner of the image to match: the camera is extrapolated
     over the rest; it must be refused, warned about, or good."""
     cloud, truth, real = scene
-    approx = _perturbed(truth, [3.0, -2.5, 1.5], 0.8, -0.5, 1.04)
+    approx = perturbed_camera(truth, [3.0, -2.5, 1.5], (0.8, -0.5, 0.0), 1.04)
     mask = np.zeros((H, W), bool)
     mask[250:, :110] = True  # ~11 % of the image
     try:
@@ -192,7 +180,7 @@ def test_register_wrong_approximate_pose_refused_or_good(scene, tmp_path):
     """An approximate camera turned away by 25 deg and 30 m off: refused with a message that
     says what to change, or (if it still finds the slope) good or warned about."""
     cloud, truth, real = scene
-    approx = _perturbed(truth, [30.0, -20.0, 8.0], 25.0, 6.0, 0.85)
+    approx = perturbed_camera(truth, [30.0, -20.0, 8.0], (25.0, 6.0, 0.0), 0.85)
     try:
         res = register_camera(
             real, cloud, approx, RegistrationOptions(matcher="sift"), diag_dir=tmp_path

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ from timelapse_velocity.camera import Camera, rotation_angle_deg
 from timelapse_velocity.errors import RegistrationError
 from timelapse_velocity.registration import register_camera
 from timelapse_velocity.registration_options import RegistrationOptions
+from timelapse_velocity.sample.metrics import approximate_camera
 
 SAMPLE = Path(os.environ.get("TLV_SAMPLE_DIR", Path(__file__).resolve().parents[1] / "sample_data"))
 NEEDED = ["project.toml", "uav_2022.laz", "zones.gpkg", "truth/camera.json", "truth/scene.json"]
@@ -40,17 +40,7 @@ def sample():
     truth = Camera.load_json(SAMPLE / "truth" / "camera.json")
     frame0 = sorted((SAMPLE / "images").glob("*.jpg"))[0]
     image = np.asarray(Image.open(frame0).convert("RGB"))
-    cfg = tomllib.loads((SAMPLE / "project.toml").read_text())["camera"]
-    approx = Camera.from_pose(
-        image.shape[1],
-        image.shape[0],
-        cfg["position"],
-        cfg["azimuth_deg"],
-        cfg["pitch_deg"],
-        cfg.get("roll_deg", 0.0),
-        focal_length_mm=cfg["focal_length_mm"],
-        pixel_size_um=cfg["pixel_size_um"],
-    )
+    approx = approximate_camera(SAMPLE)
     zones = gpd.read_file(SAMPLE / "zones.gpkg")
     moving = list(zones[zones["zone"] == "moving"].geometry)
     mask = np.ones(image.shape[:2], bool)
@@ -73,10 +63,10 @@ def _errors(cam: Camera, truth: Camera):
     )
 
 
-@pytest.fixture(scope="module")
-def registered(sample):
-    t0 = time.perf_counter()
-    res = register_camera(
+def _register_sample(sample):
+    """The sample's first frame registered with SIFT from the project's approximate camera,
+    the moving zone left out."""
+    return register_camera(
         sample["image"],
         sample["cloud"],
         sample["approx"],
@@ -84,6 +74,12 @@ def registered(sample):
         mask=sample["mask"],
         exclude_polygons=sample["moving"],
     )
+
+
+@pytest.fixture(scope="module")
+def registered(sample):
+    t0 = time.perf_counter()
+    res = _register_sample(sample)
     res.seconds = time.perf_counter() - t0
     return res
 
@@ -104,14 +100,7 @@ def test_sample_registration_from_project_approx(sample, registered):
 
 
 def test_sample_registration_is_reproducible(sample, registered):
-    again = register_camera(
-        sample["image"],
-        sample["cloud"],
-        sample["approx"],
-        SIFT,
-        mask=sample["mask"],
-        exclude_polygons=sample["moving"],
-    )
+    again = _register_sample(sample)
     assert rotation_angle_deg(again.camera.R, registered.camera.R) < 1e-9
     assert np.allclose(again.camera.C, registered.camera.C, atol=1e-9, rtol=0)
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from tables import grid_track_row  # tests/ is on sys.path
 
 from timelapse_velocity.checks import check_project
 from timelapse_velocity.config import load_project
@@ -471,13 +472,10 @@ def _tracks(moving: bool, n=60, frames=4, seed=0):
             d = 0.05 * 7 * f if mv else 0.0
             eps = rng.normal(0, 0.003, 3)
             rows.append(
-                dict(
-                    batch=0,
-                    track_id=tid,
-                    kind="grid",
-                    name="",
-                    frame=f,
-                    time=t0 + pd.Timedelta(days=7 * f),
+                grid_track_row(
+                    tid,
+                    f,
+                    t0 + pd.Timedelta(days=7 * f),
                     x=float(tid),
                     y=1.0,
                     E=e0 + d + eps[0],

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 from output_digests import digest
-from scene_utils import requires_sample, small_scene  # tests/ is on sys.path
+from scene_utils import quick_scene, requires_sample  # tests/ is on sys.path
 
 from timelapse_velocity.pipeline import STAGES, is_temp_name
 
@@ -33,16 +33,7 @@ N_FRAMES = 5
 
 def build_scene(root: Path) -> Path:
     """Small copy of the sample scene (first N_FRAMES frames) -> project.toml path."""
-    return small_scene(
-        root,
-        N_FRAMES,
-        {
-            "grid_points = 2000": "grid_points = 300",
-            "batch_frames = 11": f"batch_frames = {N_FRAMES}",
-            "iterations = 3": "iterations = 1",
-        },
-        link_inputs=True,
-    )
+    return quick_scene(root, N_FRAMES)
 
 
 def temp_files(out: Path) -> list[str]:

@@ -7,52 +7,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from plane_scene import E0, N0, plane_camera, plane_cloud, plane_h, texture  # tests/ is on sys.path
 
 from timelapse_velocity.camera import Camera
 from timelapse_velocity.errors import InputError
 from timelapse_velocity.pointcloud import PointCloud
 from timelapse_velocity.render import Rendering, render
 
-E0, N0 = 2600000.0, 1200000.0
-
-
-def plane_h(e, n):
-    """Tilted plane: H = 1000 m + 10 % slope to the north + 5 % to the east."""
-    return 1000.0 + 0.1 * (n - N0) + 0.05 * (e - E0)
-
-
-def texture(e, n):
-    g = 128 + 100 * np.sin(e / 4.0) * np.cos(n / 6.0)
-    return np.column_stack([g, 255 - g, np.full_like(g, 90)]).astype(np.uint8)
-
-
-def plane_cloud(spacing=0.6, seed=0, n_range=(80.0, 500.0), hole=None):
-    """Jittered grid on the plane, a wedge in front of the camera; ``hole`` = (E, N, radius)
-    removes a disc of points."""
-    rng = np.random.default_rng(seed)
-    ee, nn = np.meshgrid(np.arange(-320, 320, spacing), np.arange(*n_range, spacing))
-    keep = np.abs(ee) < 0.6 * nn + 10
-    ee = ee[keep] + rng.uniform(-spacing / 2, spacing / 2, keep.sum()) + E0
-    nn = nn[keep] + rng.uniform(-spacing / 2, spacing / 2, keep.sum()) + N0
-    if hole is not None:
-        out = np.hypot(ee - hole[0], nn - hole[1]) > hole[2]
-        ee, nn = ee[out], nn[out]
-    return PointCloud(np.column_stack([ee, nn, plane_h(ee, nn)]), texture(ee, nn))
-
 
 @pytest.fixture(scope="module")
 def camera():
-    # 100 m above the plane's origin, looking north and 20 deg down, mild barrel distortion
-    return Camera.from_pose(
-        200,
-        150,
-        (E0, N0, 1100.0),
-        0.0,
-        -20.0,
-        0.0,
-        focal_px=200.0,
-        dist=[-0.05, 0.01, 0.0, 0.0, 0.0],
-    )
+    return plane_camera()
 
 
 @pytest.fixture(scope="module")

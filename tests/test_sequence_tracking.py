@@ -122,29 +122,20 @@ def test_files_give_the_same_tracks_as_arrays_and_batches_restart_at_the_queries
         "2020-11-15T12:00+01:00",
         "2020-11-22T11:00Z",
     ]
-    a = track_sequence(
-        scene["frames"],
+    common = dict(
         queries=scene["queries"],
         mask=np.ones((H, W), bool),
         exclude=scene["moving"],
         stable=stable,
         options=opts,
         points={"P1": (200.0, 100.0)},
-        times=times,
     )
+    a = track_sequence(scene["frames"], times=times, **common)
     got = a.tracks.groupby("frame")["time"].first()  # mixed offsets (DST): instants kept
     assert [t == pd.Timestamp(s) for t, s in zip(got, times)] == [True] * 6
     hours = got.diff().dt.total_seconds().to_numpy()[1:] / 3600
     np.testing.assert_array_equal(hours, [7 * 24 + 1] + [7 * 24] * 4)  # noon CEST -> CET
-    b = track_sequence(
-        paths,
-        queries=scene["queries"],
-        mask=np.ones((H, W), bool),
-        exclude=scene["moving"],
-        stable=stable,
-        options=opts,
-        points={"P1": (200.0, 100.0)},
-    )
+    b = track_sequence(paths, **common)
     cols = ["x", "y", "x_raw", "y_raw", "shift_x", "shift_y"]
     np.testing.assert_array_equal(a.tracks[cols].to_numpy(), b.tracks[cols].to_numpy())
     assert sorted(a.tracks["batch"].unique()) == [0, 1]

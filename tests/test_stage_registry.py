@@ -14,15 +14,8 @@ PIPELINE = Path(__file__).resolve().parents[1] / "core" / "timelapse_velocity" /
 
 
 def test_registry_order_and_views():
-    assert STAGES == (
-        "frames",
-        "register",
-        "stabilize",
-        "track",
-        "georeference",
-        "kinematics",
-        "validate",
-        "export",
+    assert STAGES == tuple(
+        "frames register stabilize track georeference kinematics validate export".split()
     )
     assert all(isinstance(s, Stage) for s in REGISTRY)
     assert set(BY_NAME) == set(STAGES)
@@ -55,3 +48,16 @@ def test_runner_finds_stages_through_the_registry_and_stages_not_the_runner():
         ), path.name
     for path in (PIPELINE / "state.py", PIPELINE / "stage.py"):
         assert not any("stages" in m or "runner" in m for m in _imports(path)), path.name
+
+
+def test_the_qgis_dialog_lists_the_core_stages():
+    """The plugin writes the stage order out (its dialog is built without the core): it must
+    be the registry's."""
+    path = PIPELINE.parents[2] / "qgis_plugin" / "timelapse_velocity_qgis" / "algorithms"
+    tree = ast.parse((path / "run_project.py").read_text())
+    listed = next(
+        ast.literal_eval(node.value)
+        for node in tree.body
+        if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", None) == "STAGES"
+    )
+    assert tuple(listed) == STAGES

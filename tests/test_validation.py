@@ -5,6 +5,7 @@ import pandas as pd
 import pytest
 from conftest import REAL as REAL_DATA  # tests/ is on sys.path
 from output_contract import VALIDATION_FIELDS  # tests/ is on sys.path
+from tables import point_rows  # tests/ is on sys.path
 
 from timelapse_velocity.errors import InputError
 from timelapse_velocity.validation import (
@@ -107,16 +108,7 @@ def synthetic_pair(theta_deg=10.0, offset=(0.3, -0.2, 0.1), d_perp=0.02):
     th = np.radians(theta_deg)
     u_img = np.cos(th) * u + np.sin(th) * w
     img = base + np.asarray(offset) + np.outer(s, u_img)
-    survey = pd.DataFrame(
-        {
-            "point_id": "GPS1",
-            "time": t_ref,
-            "E": ref[:, 0],
-            "N": ref[:, 1],
-            "H": ref[:, 2],
-            "source": "GNSS",
-        }
-    )
+    survey = point_rows("GPS1", t_ref, ref, source="GNSS")
     traj = pd.DataFrame(
         {"point_id": "GPS1", "time": t_img, "E": img[:, 0], "N": img[:, 1], "H": img[:, 2]}
     )

@@ -4,6 +4,7 @@ movement comparison over equal time spans (synthetic, known truth)."""
 import numpy as np
 import pandas as pd
 import pytest
+from tables import point_rows  # tests/ is on sys.path
 
 from timelapse_velocity.validation import chain_batches, survey_positions_at, validate
 
@@ -18,16 +19,7 @@ def weekly(n, start="2022-06-06 12:00"):
 def batch_rows(times, p0, batch, t0):
     d = ((times - t0).total_seconds() / 86400.0).to_numpy()
     xyz = p0 + d[:, None] * V
-    return pd.DataFrame(
-        {
-            "point_id": "P",
-            "time": times,
-            "E": xyz[:, 0],
-            "N": xyz[:, 1],
-            "H": xyz[:, 2],
-            "batch": batch,
-        }
-    )
+    return point_rows("P", times, xyz, batch=batch)
 
 
 def two_batches(offset_m, drop_shared=False):
@@ -70,16 +62,7 @@ def test_validate_chained_velocity_equals_truth_unchained_is_biased():
     ts = pd.date_range("2022-06-08 12:00", periods=4, freq="21D", tz=TZ)
     d = ((ts - t[0]).total_seconds() / 86400.0).to_numpy()
     xyz = p0 + d[:, None] * V
-    survey = pd.DataFrame(
-        {
-            "point_id": "P",
-            "time": ts,
-            "E": xyz[:, 0],
-            "N": xyz[:, 1],
-            "H": xyz[:, 2],
-            "source": "TS",
-        }
-    )
+    survey = point_rows("P", ts, xyz, source="TS")
     v_true = float(np.linalg.norm(V))
     val = validate(survey, traj, lod_m_per_day=0.01, tolerance_days=3.5)
     r = val.iloc[0]
@@ -103,16 +86,7 @@ def test_validate_scales_image_movement_to_the_survey_span():
     ts = pd.DatetimeIndex([t[0] + pd.Timedelta(days=1), t[4] - pd.Timedelta(days=1)])
     d = ((ts - t[0]).total_seconds() / 86400.0).to_numpy()
     xyz = p0 + d[:, None] * V
-    survey = pd.DataFrame(
-        {
-            "point_id": "P",
-            "time": ts,
-            "E": xyz[:, 0],
-            "N": xyz[:, 1],
-            "H": xyz[:, 2],
-            "source": "GNSS",
-        }
-    )
+    survey = point_rows("P", ts, xyz, source="GNSS")
     r = validate(survey, img, lod_m_per_day=0.01).iloc[0]
     assert r["span_scale"] == pytest.approx(26 / 28)
     assert r["diff_total_m"] == pytest.approx(0.0, abs=1e-6)

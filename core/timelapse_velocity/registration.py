@@ -306,24 +306,15 @@ def resect(
             np.array([prior_cam.focal_px, prior_cam.K[0, 2], prior_cam.K[1, 2]]),
             np.array([sig_px / sig_f, sig_px / sig_c, sig_px / sig_c]),
         )
+    setup = _FitSetup(
+        P_, X_, origin, ransac_px, start_thr, fit_focal, fit_principal_point, distortion,
+        width, height, priors,
+    )  # fmt: skip
     best: tuple | None = None
     for cam in candidates:
         if best is not None and best[1].sum() >= 0.5 * len(P_):
             break
-        fitted = _robust_fit(
-            cam,
-            P_,
-            X_,
-            origin,
-            ransac_px,
-            start_thr,
-            fit_focal,
-            fit_principal_point,
-            distortion,
-            width,
-            height,
-            priors,
-        )
+        fitted = _robust_fit(cam, setup)
         if best is None or (fitted[1].sum(), -fitted[2]) > (best[1].sum(), -best[2]):
             best = fitted
     assert best is not None  # candidates is not empty
@@ -351,21 +342,34 @@ def resect(
     return ResectionResult(cam, inliers, rmse, res_all, dist_fitted)
 
 
-def _robust_fit(
-    cam,
-    P_,
-    X_,
-    origin,
-    ransac_px,
-    start_thr,
-    fit_focal,
-    fit_pp,
-    distortion,
-    width,
-    height,
-    priors=None,
-):
-    """Alternate LM refinement and inlier selection with a threshold shrinking to ransac_px."""
+@dataclass(frozen=True)
+class _FitSetup:
+    """What every robust fit of one resection shares: the pairs (``P`` (N, 2) px, ``X``
+    (N, 3) m relative to ``origin``), the final and the starting inlier threshold (px), which
+    intrinsics may move, the distortion mode, the image size and the intrinsics priors."""
+
+    P: np.ndarray
+    X: np.ndarray
+    origin: np.ndarray
+    ransac_px: float
+    start_thr: float
+    fit_focal: bool
+    fit_pp: bool
+    distortion: str
+    width: int
+    height: int
+    priors: tuple | None = None
+
+
+def _robust_fit(cam, setup: _FitSetup):
+    """Alternate LM refinement and inlier selection with a threshold shrinking to
+    ``setup.ransac_px`` -> (camera, inliers (N,) bool, rmse px, distortion fitted)."""
+    P_, X_, origin = setup.P, setup.X, setup.origin
+    ransac_px, fit_focal, fit_pp, distortion = (
+        setup.ransac_px, setup.fit_focal, setup.fit_pp, setup.distortion,
+    )  # fmt: skip
+    width, height, priors = setup.width, setup.height, setup.priors
+    start_thr = setup.start_thr
     X_world = X_ + origin
     _, err = reprojection_errors(cam, P_, X_world)
     thr = start_thr

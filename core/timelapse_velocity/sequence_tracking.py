@@ -15,55 +15,19 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
 
-from .config import TrackingSection
 from .errors import InputError
 from .frame_source import gray_frame
 from .frames import read_image
 from .stabilize import H_COLUMNS, estimate_homographies
 from .tracking import default_mask, grid_queries
-from .tracking_stage import batch_jobs, query_groups, track_batch
+from .tracking_stage import SequenceOptions, batch_jobs, query_groups, track_batch
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class SequenceOptions:
-    """How :func:`track_sequence` tracks; the defaults are the ``[tracking]`` defaults of
-    project.toml. ``method``: tracker name (:func:`tracking.make_tracker`);
-    ``tracker_options``: its keyword options (e.g. ``{"checkpoint": ..., "device": "cpu"}``
-    for ``"pips2"``); ``grid_points``: size of the query grid when no queries are given;
-    ``batch_frames`` / ``batch_overlap``: the batches (None: the whole sequence is one
-    batch); ``patch``: named points are tracked as the median of ``patch`` x ``patch``
-    queries 1 px apart; ``shift_correction``: subtract the stable points' residual
-    apparent motion per frame, of model ``shift_model`` (:mod:`.stable_motion`)."""
-
-    method: str = TrackingSection.method
-    tracker_options: Mapping = field(default_factory=dict)
-    grid_points: int = TrackingSection.grid_points
-    batch_frames: int | None = TrackingSection.batch_frames
-    batch_overlap: int = TrackingSection.batch_overlap
-    patch: int = TrackingSection.patch
-    shift_correction: bool = TrackingSection.shift_correction
-    shift_model: str = TrackingSection.shift_model
-
-    @classmethod
-    def from_tracking(cls, tracking: TrackingSection) -> SequenceOptions:
-        """The options of a project's ``[tracking]`` section (``project.tracking``)."""
-        return cls(
-            method=tracking.method,
-            tracker_options=tracking.tracker_options(),
-            grid_points=tracking.grid_points,
-            batch_frames=tracking.batch_frames,
-            batch_overlap=tracking.batch_overlap,
-            patch=tracking.patch,
-            shift_correction=tracking.shift_correction,
-            shift_model=tracking.shift_model,
-        )
 
 
 @dataclass
@@ -245,13 +209,7 @@ def track_sequence(
         lambda s0: query_groups(queries, [("named", named)], patch=options.patch),
         grid_zone=zone,
         stable=stable,
-        batch_frames=options.batch_frames or n,
-        overlap=options.batch_overlap if options.batch_frames else 0,
-        method=options.method,
-        options=dict(options.tracker_options),
-        patch=options.patch,
-        shift_correction=options.shift_correction,
-        shift_model=options.shift_model,
+        options=options,
     )
     tracks = pd.concat([track_batch(job) for job in jobs], ignore_index=True)
     return SequenceTracks(

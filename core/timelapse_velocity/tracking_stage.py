@@ -12,7 +12,8 @@ ahead in a background thread, the frame shared with the neighbouring batch decod
 from __future__ import annotations
 
 import inspect
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import pandas as pd
@@ -36,6 +37,36 @@ _TRACKERS: dict = {}
 #: changes whenever track_batch turns the same tracker output into different rows (patch
 #: medians and flags, shift correction): cached batches are recomputed
 ROWS_VERSION = 3
+
+
+@dataclass(frozen=True)
+class SequenceOptions:
+    """How a sequence is tracked (:func:`sequence_tracking.track_sequence`, the track stage);
+    the defaults are project.toml's ``[tracking]`` defaults. ``method``: tracker name
+    (:func:`tracking.make_tracker`);
+    ``tracker_options``: its keyword options (e.g. ``{"checkpoint": ..., "device": "cpu"}``
+    for ``"pips2"``); ``grid_points``: size of the query grid when no queries are given;
+    ``batch_frames`` / ``batch_overlap``: the batches (None: the whole sequence is one
+    batch); ``patch``: named points are tracked as the median of ``patch`` x ``patch``
+    queries 1 px apart; ``shift_correction``: subtract the stable points' residual
+    apparent motion per frame, of model ``shift_model`` (:mod:`.stable_motion`)."""
+
+    method: str = TrackingSection.method
+    tracker_options: Mapping = field(default_factory=dict)
+    grid_points: int = TrackingSection.grid_points
+    batch_frames: int | None = TrackingSection.batch_frames
+    batch_overlap: int = TrackingSection.batch_overlap
+    patch: int = TrackingSection.patch
+    shift_correction: bool = TrackingSection.shift_correction
+    shift_model: str = TrackingSection.shift_model
+
+    @classmethod
+    def from_tracking(cls, tracking: TrackingSection) -> SequenceOptions:
+        """The options of a project's ``[tracking]`` section (``project.tracking``)."""
+        same = {
+            f.name: getattr(tracking, f.name) for f in fields(cls) if f.name != "tracker_options"
+        }
+        return cls(tracker_options=tracking.tracker_options(), **same)
 
 
 @dataclass
@@ -125,21 +156,18 @@ def batch_jobs(
     *,
     grid_zone,
     stable,
-    batch_frames: int,
-    overlap: int = 1,
-    method: str = "klt",
-    options: dict | None = None,
-    patch: int = 5,
-    shift_correction: bool = TrackingSection.shift_correction,
-    shift_model: str = TrackingSection.shift_model,
+    options: SequenceOptions,
 ) -> list:
     """The sequence cut into overlapping batches (:func:`tracking.batch_ranges`) ->
     [:class:`TrackBatch`]. ``paths`` (n,) images, ``frames`` DataFrame[frame, time] of them,
     ``H`` (n, 3, 3) raw->reference homographies, ``h_ok`` (n,) bool; ``groups_at(start)`` ->
     the query groups (:func:`query_groups`) of the batch starting at image ``start``;
-    ``grid_zone`` / ``stable`` (N_grid,) as in :class:`TrackBatch`."""
+    ``grid_zone`` / ``stable`` (N_grid,) as in :class:`TrackBatch`; ``options``: the tracker,
+    the batches (``batch_frames`` None: one batch), the patch and the shift correction."""
     paths, jobs = list(paths), []
-    for b, (s0, s1) in enumerate(batch_ranges(len(paths), batch_frames, overlap=overlap)):
+    size = options.batch_frames or len(paths)
+    overlap = options.batch_overlap if options.batch_frames else 0
+    for b, (s0, s1) in enumerate(batch_ranges(len(paths), size, overlap=overlap)):
         jobs.append(
             TrackBatch(
                 index=b,
@@ -150,11 +178,11 @@ def batch_jobs(
                 groups=groups_at(s0),
                 grid_zone=grid_zone,
                 stable=stable,
-                method=method,
-                options=dict(options or {}),
-                patch=patch,
-                shift_correction=shift_correction,
-                shift_model=shift_model,
+                method=options.method,
+                options=dict(options.tracker_options),
+                patch=options.patch,
+                shift_correction=options.shift_correction,
+                shift_model=options.shift_model,
             )
         )
     return jobs

@@ -565,6 +565,23 @@ def visible_survey_points(survey: pd.DataFrame | None, camera, rendering, t_star
     return pd.DataFrame(rows, columns=["name", "x", "y"])
 
 
+def survey_trajectories(tracks3d: pd.DataFrame) -> pd.DataFrame:
+    """The image trajectories of the survey points: the valid ``kind == "survey"`` rows of
+    tracks3d.parquet -> DataFrame[point_id (str), time, E, N, H (project CRS, m), batch], the
+    input of :func:`validate`."""
+    s = tracks3d[(tracks3d["kind"] == "survey") & tracks3d["valid"]]
+    return pd.DataFrame(
+        {
+            "point_id": s["name"].astype(str),
+            "time": s["time"],
+            "E": s["E"],
+            "N": s["N"],
+            "H": s["H"],
+            "batch": s["batch"],
+        }
+    )
+
+
 def _line_at(times: np.ndarray, xyz: np.ndarray, t: float) -> np.ndarray:
     """Least-squares straight-line motion through (times days, xyz (n,3)) evaluated at t."""
     if len(times) == 1:

@@ -14,13 +14,14 @@ from __future__ import annotations
 
 import json
 import math
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from .. import camera_config
 from ..camera import Camera, rotation_angle_deg
+from ..config import load_project
 from .scene import _tracer, _View, load_truth, true_velocity_at
 
 #: a moving-zone velocity is "within" when its speed error is <= max(ABS, REL * true speed)
@@ -177,20 +178,12 @@ def stable_stats(vel: pd.DataFrame, lod: pd.DataFrame | None) -> dict:
 
 
 def approximate_camera(scene_dir) -> Camera:
-    """The project.toml's approximate camera (principal point at the centre, no distortion)."""
+    """The project.toml's approximate camera as a run starts from it (the pipeline's reader
+    of ``[camera]``), for the size of the scene's true camera."""
     d = Path(scene_dir)
-    c = tomllib.loads((d / "project.toml").read_text())["camera"]
     truth = Camera.load_json(d / "truth" / "camera.json")
-    f = c.get("focal_px") or c["focal_length_mm"] * 1000.0 / c["pixel_size_um"]
-    return Camera.from_pose(
-        truth.width,
-        truth.height,
-        c["position"],
-        c["azimuth_deg"],
-        c["pitch_deg"],
-        c.get("roll_deg", 0.0),
-        focal_px=f,
-    )
+    project = load_project(d / "project.toml", check_files=False)
+    return camera_config.approximate_camera(project, truth.width, truth.height)
 
 
 def scene_truth_metrics(scene_dir, output_dir=None) -> dict:

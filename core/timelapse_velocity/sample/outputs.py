@@ -396,6 +396,36 @@ def write_uav_laz(
     }
 
 
+#: the [zones] and survey sections of the sample projects' project.toml
+_ZONES_AND_SURVEYS = """[zones]
+path = "zones.gpkg"
+
+[validation]
+path = "survey.csv"
+crs = "EPSG:21781"
+
+[[validation.extra]]
+path = "gnss.csv"
+crs = "EPSG:2056"
+"""
+
+
+def _project_and_images(name: str) -> str:
+    """The [project] and [images] sections of a sample project.toml (images named by time)."""
+    return f"""[project]
+name = "{name}"
+crs = "EPSG:2056"
+output_dir = "out"
+
+[images]
+dir = "images"
+pattern = "*.jpg"
+timestamp = "filename"
+filename_time_format = "m%y%m%d%H%M%S"
+timezone = "Europe/Zurich"
+"""
+
+
 def write_project_toml(
     path: Path, cam, seed: int, *, grid_points: int = 2000, batch_frames: int = 11
 ) -> None:
@@ -409,18 +439,7 @@ def write_project_toml(
     pix_um = 5.6 / sc
     f_mm = cam.focal_px * pix_um / 1000.0 * 1.05
     text = f"""# Sample project (synthetic scene, seed {seed}); see README.md.
-[project]
-name = "sample-grabengufer"
-crs = "EPSG:2056"
-output_dir = "out"
-
-[images]
-dir = "images"
-pattern = "*.jpg"
-timestamp = "filename"
-filename_time_format = "m%y%m%d%H%M%S"
-timezone = "Europe/Zurich"
-
+{_project_and_images("sample-grabengufer")}
 [camera]                      # approximate (about 4 m, 2.5 deg, 1 deg, 5 % off the truth)
 position = [{pos[0]:.1f}, {pos[1]:.1f}, {pos[2]:.1f}]
 azimuth_deg = {az + 2.5:.1f}
@@ -445,17 +464,7 @@ method = "klt"
 grid_points = {grid_points}
 batch_frames = {batch_frames}
 
-[zones]
-path = "zones.gpkg"
-
-[validation]
-path = "survey.csv"
-crs = "EPSG:21781"
-
-[[validation.extra]]
-path = "gnss.csv"
-crs = "EPSG:2056"
-
+{_ZONES_AND_SURVEYS}
 [export]
 raster_resolution_m = 2.0
 monthly_rasters = true
@@ -471,19 +480,8 @@ def write_variant_project_toml(path: Path, cam, pixel_um: float, approx: dict, n
     pos = cam.C + np.asarray(approx["offset_m"], float)
     da, dp, dr = (float(v) for v in approx["angles_deg"])
     f_mm = cam.focal_px * pixel_um / 1000.0 * float(approx["focal_scale"])
-    text = f'''# Scene-family project {name} (synthetic, see truth/spec.json); default settings.
-[project]
-name = "{name}"
-crs = "EPSG:2056"
-output_dir = "out"
-
-[images]
-dir = "images"
-pattern = "*.jpg"
-timestamp = "filename"
-filename_time_format = "m%y%m%d%H%M%S"
-timezone = "Europe/Zurich"
-
+    text = f"""# Scene-family project {name} (synthetic, see truth/spec.json); default settings.
+{_project_and_images(name)}
 [camera]                      # approximate (offsets in truth/spec.json)
 position = [{pos[0]:.2f}, {pos[1]:.2f}, {pos[2]:.2f}]
 azimuth_deg = {az + da:.3f}
@@ -499,17 +497,7 @@ colour = "rgb"
 
 [registration]
 
-[zones]
-path = "zones.gpkg"
-
-[validation]
-path = "survey.csv"
-crs = "EPSG:21781"
-
-[[validation.extra]]
-path = "gnss.csv"
-crs = "EPSG:2056"
-'''
+{_ZONES_AND_SURVEYS}"""
     atomic_write_text(path, text)
 
 

@@ -12,7 +12,14 @@ from ...execution import auto_threads, map_batches
 from ...io_utils import write_parquet
 from ...tracking import FLAG_LOST, grid_queries, zone_queries
 from ...tracking.queries import read_named_points
-from ...tracking_stage import _tracker, batch_jobs, query_groups, relabel_rows, track_batch
+from ...tracking_stage import (
+    SequenceOptions,
+    _tracker,
+    batch_jobs,
+    query_groups,
+    relabel_rows,
+    track_batch,
+)
 from ...validation import visible_survey_points
 from ...zones import zone_pixel_masks, zones_at_pixels
 from ..artifacts import IMAGE_PLANE_MARKER, load_camera, load_frames, load_rendering
@@ -71,13 +78,7 @@ def run(ctx):
         groups_at,
         grid_zone=grid_zone,
         stable=stable,
-        batch_frames=cfg.batch_frames,
-        overlap=cfg.batch_overlap,
-        method=cfg.method,
-        options=options,
-        patch=cfg.patch,
-        shift_correction=cfg.shift_correction,
-        shift_model=cfg.shift_model,
+        options=SequenceOptions.from_tracking(cfg),
     )
     # incremental: a batch whose inputs are unchanged is read back from work/batches/
     cache = ctx.work / "batches"

@@ -11,7 +11,7 @@ import pandas as pd
 
 from ...io_utils import write_parquet
 from ...reference_series import Selection, compare_reference, read_reference_series
-from ...validation import validate
+from ...validation import survey_trajectories, validate
 from ..inputs import load_survey
 from ..stage import Stage
 
@@ -32,17 +32,7 @@ def run(ctx):
     if survey is None:
         write_parquet(pd.DataFrame(), out)
         return [out, ref_out], {"n_points": 0, **ref_summary}
-    s = t3[(t3["kind"] == "survey") & t3["valid"]]
-    traj = pd.DataFrame(
-        {
-            "point_id": s["name"].astype(str),
-            "time": s["time"],
-            "E": s["E"],
-            "N": s["N"],
-            "H": s["H"],
-            "batch": s["batch"],
-        }
-    )
+    traj = survey_trajectories(t3)
     survey = survey.assign(point_id=survey["point_id"].astype(str))
     val = validate(
         survey,
