@@ -97,16 +97,8 @@ def main(argv=None) -> int:
     results = []
     for size in a.sizes:
         w, h = (int(v) for v in size.lower().split("x"))
-        cfg = dict(
-            width=w,
-            height=h,
-            S=a.S,
-            N=a.N,
-            iters=a.iters,
-            enc_frames=a.enc_frames,
-            chunk_frames=a.chunk_frames,
-            threads=a.threads,
-        )
+        passed = ("S", "N", "iters", "enc_frames", "chunk_frames", "threads")
+        cfg = dict(width=w, height=h, **{k: getattr(a, k) for k in passed})
         proc = subprocess.run(
             [sys.executable, __file__, "--child", json.dumps(cfg)], capture_output=True, text=True
         )

@@ -22,10 +22,10 @@ def test_describe_grid_identity_and_other_transform():
     assert any("CHENyx06" in g for g in lv03["grids"])
     assert lv03["accuracy_m"] == pytest.approx(0.2)  # PROJ's figure for the grid path
     assert "CH1903 to CH1903+" in lv03["description"]
-    assert same == dict(
-        src="EPSG:2056", dst="EPSG:2056", description="identity (same CRS)", accuracy_m=0.0,
-        used_grid=False, grids=[], fallback=False, operation="identity",
-    )  # fmt: skip
+    assert len(same) == 8 and (same["src"], same["dst"]) == ("EPSG:2056", "EPSG:2056")
+    assert same["operation"] == "identity" and same["description"] == "identity (same CRS)"
+    assert same["accuracy_m"] == 0.0 and same["grids"] == []
+    assert same["used_grid"] is False and same["fallback"] is False
     assert wgs["operation"] == "transform" and wgs["accuracy_m"] == pytest.approx(1.0)
 
 

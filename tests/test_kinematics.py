@@ -251,14 +251,11 @@ def authors_tracks3d():
             t.ID,
             t.frame,
             pd.DatetimeIndex([times[f] for f in t.frame]),
-            x=np.nan,
-            y=np.nan,
             E=t.X,
             N=t.Y,
             H=t.Z,
-            range_m=np.nan,
-            sigma_m=np.nan,
             valid=t.X.notna(),
+            **dict.fromkeys(["x", "y", "range_m", "sigma_m"], np.nan),
         )
     )
 

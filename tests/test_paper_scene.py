@@ -13,10 +13,8 @@ from timelapse_velocity.sample import scene as syn
 
 
 def test_paper_scene_constants():
-    assert syn.PAPER_SCENE == dict(
-        n_frames=20, width=2048, height=1536, uav_points=10_000_000, grid_points=2025,
-        batch_frames=19,
-    )  # fmt: skip
+    names = "n_frames width height uav_points grid_points batch_frames".split()
+    assert syn.PAPER_SCENE == dict(zip(names, (20, 2048, 1536, 10_000_000, 2025, 19)))
     kw = syn.paper_scene_kwargs(0.125, n_frames=2)
     assert (kw["width"], kw["height"], kw["n_frames"]) == (256, 192, 2)
     assert kw["uav_points"] == 156_250 and kw["grid_points"] == 2025

@@ -100,15 +100,9 @@ def make_scene(
         if not (root / name).exists():
             os.symlink(SAMPLE / name, root / name)
     toml = root / "project.toml"
+    inputs = dict(cloud=cloud, zones=zones, pc_extra=pc_extra)
     toml.write_text(
-        PROJECT.format(
-            cloud=cloud,
-            zones=zones,
-            pc_extra=pc_extra,
-            extra=extra,
-            iterations=iterations,
-            images_extra=images_extra,
-        )
+        PROJECT.format(**inputs, extra=extra, iterations=iterations, images_extra=images_extra)
     )
     return toml
 

@@ -14,7 +14,7 @@ import logging
 import numpy as np
 import pandas as pd
 
-from .errors import InputError
+from .errors import InputError, require_columns
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +32,20 @@ COLUMN_MEANING = {
     "H": "height (m)",
     "valid": "bool, the position is usable",
 }
+
+
+#: the columns of a tracks3d table that its exports (trajectories, LAZ points) need
+POSITION_COLUMNS = ("batch", "track_id", "frame", "time", "E", "N", "H")
+
+
+def usable_positions(tracks3d: pd.DataFrame, *, path=None) -> pd.DataFrame:
+    """The rows of ``tracks3d`` (:data:`POSITION_COLUMNS` required; InputError naming
+    ``path`` otherwise) with finite E, N, H that are ``valid`` where that column is given."""
+    require_columns(tracks3d, POSITION_COLUMNS, "tracks3d", path=path)
+    ok = np.isfinite(tracks3d[["E", "N", "H"]].to_numpy(float)).all(axis=1)
+    if "valid" in tracks3d.columns:
+        ok &= tracks3d["valid"].fillna(False).astype(bool).to_numpy()
+    return tracks3d.loc[ok]
 
 
 def check_track_columns(tracks3d: pd.DataFrame) -> None:

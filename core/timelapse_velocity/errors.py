@@ -54,3 +54,16 @@ class DependencyError(TimelapseVelocityError, ImportError):
 
 class LockError(TimelapseVelocityError, RuntimeError):
     """Another run holds the lock on the same output folder."""
+
+
+def require_columns(table, required, what: str, *, key: str | None = None, path=None) -> None:
+    """InputError unless the DataFrame ``table`` has every column of ``required``: names
+    ``what`` the table is (e.g. "tracks3d"), the missing and the expected columns; ``key``
+    (default ``what``) and ``path`` say where it came from."""
+    missing = [c for c in required if c not in table.columns]
+    if missing:
+        raise InputError(
+            f"{what} lacks column(s) {missing}; expected {list(required)}",
+            path=path,
+            key=what if key is None else key,
+        )

@@ -8,7 +8,7 @@ import pandas as pd
 
 from .camera import Camera
 from .crs import transform_xyz
-from .errors import InputError
+from .errors import require_columns
 from .registration import resect
 
 
@@ -17,13 +17,7 @@ def read_gcps(path, *, crs: str | None, project_crs: str) -> tuple[np.ndarray, n
     in the project CRS, moved from ``crs`` when that differs)."""
     g = pd.read_csv(path)
     need = ["x_px", "y_px", "E", "N", "H"]
-    missing = [c for c in need if c not in g.columns]
-    if missing:
-        raise InputError(
-            f"missing columns {missing}; expected id, x_px, y_px, E, N, H",
-            path=path,
-            key="registration.gcps",
-        )
+    require_columns(g, need, "GCP table", key="registration.gcps", path=path)
     xyz = g[["E", "N", "H"]].to_numpy(float)
     if crs and crs != project_crs:
         xyz = transform_xyz(xyz, crs, project_crs)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .errors import InputError
+from .errors import require_columns
 
 SECONDS_PER_DAY = 86_400.0
 COLUMNS = ("track_id", "batch", "kind", "name", "frame", "time", "x", "y", "valid")
@@ -25,9 +25,7 @@ def pixel_velocities(tracks: pd.DataFrame) -> pd.DataFrame:
     vx_px_per_day, vy_px_per_day (y down), direction_deg (image direction of motion,
     clockwise from image up, 0..360).
     """
-    missing = [c for c in COLUMNS if c not in tracks.columns]
-    if missing:
-        raise InputError(f"tracks lack columns {missing}; expected {list(COLUMNS)}", key="tracks")
+    require_columns(tracks, COLUMNS, "tracks")
     t = tracks.sort_values(["track_id", "frame"], kind="stable").reset_index(drop=True)
     nxt = t.groupby("track_id", sort=False).shift(-1)
     ok = (t["valid"].astype(bool) & nxt["valid"].fillna(False).astype(bool)).to_numpy()

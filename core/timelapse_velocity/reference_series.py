@@ -151,14 +151,8 @@ def read_reference_series(
     if len(df) == 0:
         raise InputError("the reference series has no rows", path=path, key=f"{key}.path")
     line0 = 2 if path.suffix.lower() in (".csv", ".txt", ".tsv") else 1
-    opts = dict(
-        timezone=timezone,
-        time_format=time_format,
-        dayfirst=dayfirst,
-        path=path,
-        line0=line0,
-        key=key,
-    )
+    opts = dict(timezone=timezone, time_format=time_format, dayfirst=dayfirst)
+    opts.update(path=path, line0=line0, key=key)  # where errors point
     reasons: dict[int, list[str]] = {}
 
     def times(cols):

@@ -306,10 +306,8 @@ def resect(
             np.array([prior_cam.focal_px, prior_cam.K[0, 2], prior_cam.K[1, 2]]),
             np.array([sig_px / sig_f, sig_px / sig_c, sig_px / sig_c]),
         )
-    setup = _FitSetup(
-        P_, X_, origin, ransac_px, start_thr, fit_focal, fit_principal_point, distortion,
-        width, height, priors,
-    )  # fmt: skip
+    intrinsics = (fit_focal, fit_principal_point, distortion)
+    setup = _FitSetup(P_, X_, origin, ransac_px, start_thr, *intrinsics, width, height, priors)
     best: tuple | None = None
     for cam in candidates:
         if best is not None and best[1].sum() >= 0.5 * len(P_):
@@ -365,11 +363,15 @@ def _robust_fit(cam, setup: _FitSetup):
     """Alternate LM refinement and inlier selection with a threshold shrinking to
     ``setup.ransac_px`` -> (camera, inliers (N,) bool, rmse px, distortion fitted)."""
     P_, X_, origin = setup.P, setup.X, setup.origin
-    ransac_px, fit_focal, fit_pp, distortion = (
-        setup.ransac_px, setup.fit_focal, setup.fit_pp, setup.distortion,
-    )  # fmt: skip
-    width, height, priors = setup.width, setup.height, setup.priors
-    start_thr = setup.start_thr
+    ransac_px, start_thr, fit_focal = setup.ransac_px, setup.start_thr, setup.fit_focal
+    fit_pp, distortion, priors = setup.fit_pp, setup.distortion, setup.priors
+    width, height = setup.width, setup.height
+
+    def refine(cam, inl, fit_pp, dist_mode, f_scale):
+        return refine_camera(
+            cam, P_, X_, origin, inl, fit_focal, fit_pp, dist_mode, f_scale=f_scale, priors=priors
+        )
+
     X_world = X_ + origin
     _, err = reprojection_errors(cam, P_, X_world)
     thr = start_thr
@@ -392,18 +394,7 @@ def _robust_fit(cam, setup: _FitSetup):
             break
         # the principal point trades with the rotation unless the points cover the image
         fit_pp = fit_pp_wanted and coverage_ok(P_, inl, width, height)
-        cam = refine_camera(
-            cam,
-            P_,
-            X_,
-            origin,
-            inl,
-            fit_focal,
-            fit_pp,
-            dist_mode,
-            f_scale=max(0.5, thr / 4),
-            priors=priors,
-        )
+        cam = refine(cam, inl, fit_pp, dist_mode, max(0.5, thr / 4))
         _, err = reprojection_errors(cam, P_, X_world)
         thr = max(ransac_px, thr / 2)
         inl = err < thr
@@ -414,18 +405,7 @@ def _robust_fit(cam, setup: _FitSetup):
             # rejects the image border, which is where k1, k2 show
             trials += 1
             wide = err < 8.0 * max(thr, ransac_px * 2)
-            trial = refine_camera(
-                cam,
-                P_,
-                X_,
-                origin,
-                wide,
-                fit_focal,
-                fit_pp,
-                "k1k2",
-                f_scale=max(0.5, thr / 2),
-                priors=priors,
-            )
+            trial = refine(cam, wide, fit_pp, "k1k2", max(0.5, thr / 2))
             t_inl = reprojection_errors(trial, P_, X_world)[1] < thr
             if distortion_plausible(trial) and (
                 t_inl.sum() > 1.05 * inl.sum()
@@ -454,18 +434,7 @@ def _robust_fit(cam, setup: _FitSetup):
             elif priors is not None:
                 cam.K[0, 2], cam.K[1, 2] = priors[0][1], priors[0][2]
             for _ in range(3):
-                cam = refine_camera(
-                    cam,
-                    P_,
-                    X_,
-                    origin,
-                    inl,
-                    fit_focal,
-                    False,
-                    "none",
-                    f_scale=max(0.5, ransac_px / 4),
-                    priors=priors,
-                )
+                cam = refine(cam, inl, False, "none", max(0.5, ransac_px / 4))
                 _, err = reprojection_errors(cam, P_, X_world)
                 inl = err < ransac_px
     elif distortion in ("k1k2", "full"):

@@ -212,12 +212,4 @@ def track_sequence(
         options=options,
     )
     tracks = pd.concat([track_batch(job) for job in jobs], ignore_index=True)
-    return SequenceTracks(
-        tracks=tracks,
-        homographies=H,
-        queries=queries,
-        stable=stable,
-        mask=mask,
-        stabilize_mask=stab_mask,
-        reference=reference,
-    )
+    return SequenceTracks(tracks, H, queries, stable, mask, stab_mask, reference)

@@ -19,7 +19,7 @@ import pandas as pd
 
 from .config import Project, replace
 from .crs import transform_xyz
-from .errors import InputError
+from .errors import InputError, require_columns
 from .export.tables import write_validation_csv
 from .io_utils import atomic_write_text
 from .pipeline import NullProgress, run
@@ -88,13 +88,8 @@ def write_survey_csv(
     pipeline's fingerprints stay valid. Returns the path.
     """
     path = Path(path)
-    missing = [c for c in ("point_id", "time", "E", "N", "H") if c not in rows.columns]
-    if missing:
-        raise InputError(
-            f"survey table lacks column(s) {missing}; expected {list(SURVEY_COLUMNS)}",
-            path=path,
-            key="validation.columns",
-        )
+    need = SURVEY_COLUMNS[:5]  # source: optional
+    require_columns(rows, need, "survey table", key="validation.columns", path=path)
     if rows.empty:
         raise InputError("the survey table has no rows", path=path, key="validation.path")
     xyz = rows[["E", "N", "H"]].apply(pd.to_numeric, errors="coerce").to_numpy(float)

@@ -783,14 +783,10 @@ def validate(
         first=pd.NaT,
         last=pd.NaT,
         below_lod=None,
-        max_match_gap_days=np.nan,
-        span_scale=np.nan,
-        n_batches=np.nan,
-        bridged_batches=np.nan,
-        unchained_batches=np.nan,
-        batch_shift_m=np.nan,
         note=f"lod_m_per_day={lod_m_per_day:.4f}; match={match}; batches chained={bool(by_batch)}",
     )
+    per_point = ("max_match_gap_days", "span_scale", "n_batches", "bridged_batches")
+    mae.update(dict.fromkeys(per_point + ("unchained_batches", "batch_shift_m"), np.nan))
     out = pd.concat([out, pd.DataFrame([mae])], ignore_index=True)
     extra = [c for c in out.columns if c not in VALIDATION_COLUMNS]
     return out[VALIDATION_COLUMNS + extra]

@@ -32,7 +32,8 @@ import pandas as pd
 import pyproj
 
 from .. import __version__
-from ..errors import CRSError, InputError
+from ..displacements import usable_positions
+from ..errors import CRSError, InputError, require_columns
 from ..io_utils import atomic_path
 
 STYLES_DIR = Path(__file__).resolve().parent.parent / "styles"
@@ -105,16 +106,6 @@ def check_crs(crs: str, path=None) -> None:
         ) from None
 
 
-def _check_columns(df: pd.DataFrame, required, what: str, path) -> None:
-    missing = [c for c in required if c not in df.columns]
-    if missing:
-        raise InputError(
-            f"{what} frame lacks column(s) {missing}; expected at least {list(required)}",
-            path=path,
-            key=what,
-        )
-
-
 def to_utc(series: pd.Series, *, name: str, path=None) -> pd.Series:
     """Datetime-like column -> tz-aware UTC (naive times are an error: zone unknown)."""
     s = pd.to_datetime(series)
@@ -166,7 +157,7 @@ def velocities_layer(velocities: pd.DataFrame, crs: str, path=None):
     import geopandas as gpd
     import shapely
 
-    _check_columns(velocities, REQUIRED_VELOCITY, "velocities", path)
+    require_columns(velocities, REQUIRED_VELOCITY, "velocities", path=path)
     df = _ordered(_typed(velocities.reset_index(drop=True), VELOCITY_FIELDS, path), VELOCITY_FIELDS)
     geom = shapely.points(df[["E", "N", "H"]].to_numpy(float))
     return gpd.GeoDataFrame(df, geometry=geom, crs=crs)
@@ -177,7 +168,7 @@ def vectors_layer(velocities: pd.DataFrame, crs: str, path=None):
     import geopandas as gpd
     import shapely
 
-    _check_columns(velocities, REQUIRED_VELOCITY, "velocities", path)
+    require_columns(velocities, REQUIRED_VELOCITY, "velocities", path=path)
     keep = [
         c
         for c in (
@@ -220,14 +211,7 @@ def tracks_layer(tracks3d: pd.DataFrame, velocities: pd.DataFrame, crs: str, pat
     import geopandas as gpd
     import shapely
 
-    _check_columns(
-        tracks3d, ("batch", "track_id", "frame", "time", "E", "N", "H"), "tracks3d", path
-    )
-    t = tracks3d
-    ok = np.isfinite(t[["E", "N", "H"]].to_numpy(float)).all(axis=1)
-    if "valid" in t.columns:
-        ok &= t["valid"].fillna(False).astype(bool).to_numpy()
-    t = t.loc[ok].sort_values(["batch", "track_id", "frame"])
+    t = usable_positions(tracks3d, path=path).sort_values(["batch", "track_id", "frame"])
     t = t.assign(time=to_utc(t["time"], name="time", path=path))
 
     vmean = None

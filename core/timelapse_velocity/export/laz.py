@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 import pyproj
 
+from ..displacements import usable_positions
 from ..errors import InputError
 from ..io_utils import atomic_path
 
@@ -117,19 +118,7 @@ def write_tracks_laz(
     import laspy
 
     path = Path(path)
-    need = ("batch", "track_id", "frame", "time", "E", "N", "H")
-    missing = [c for c in need if c not in tracks3d.columns]
-    if missing:
-        raise InputError(
-            f"tracks3d frame lacks column(s) {missing}; expected {list(need)}",
-            path=path,
-            key="tracks3d",
-        )
-    t = tracks3d
-    ok = np.isfinite(t[["E", "N", "H"]].to_numpy(float)).all(axis=1)
-    if "valid" in t.columns:
-        ok &= t["valid"].fillna(False).astype(bool).to_numpy()
-    t = t.loc[ok].reset_index(drop=True)
+    t = usable_positions(tracks3d, path=path).reset_index(drop=True)
     v3d, outl = interval_velocity(t, velocities)
     unix = _unix_seconds(t["time"]) if len(t) else np.zeros(0)
 

@@ -42,12 +42,9 @@ KEY = "export.postgis"
 #: Every table this module writes (dropped on rerun, also when not written this time).
 TABLES = ("velocities", "tracks", "vectors", "lod", "validation", "zones", "run_metadata")
 #: Geometry type per layer (PostGIS typmod); zones: from the data.
-GEOMETRY_TYPES = {
-    "velocities": "PointZ",
-    "tracks": "LineStringZ",
-    "vectors": "LineStringZ",
-    "validation": "PointZ",
-}
+GEOMETRY_TYPES = dict(
+    velocities="PointZ", tracks="LineStringZ", vectors="LineStringZ", validation="PointZ"
+)
 STYLED = ("velocities", "tracks", "vectors")
 _TIME_INDEX = ("t_start", "t_end", "track_id", "point_id", "zone")
 

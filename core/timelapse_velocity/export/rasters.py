@@ -23,7 +23,7 @@ import pandas as pd
 from affine import Affine
 
 from .. import __version__
-from ..errors import InputError
+from ..errors import InputError, require_columns
 from ..io_utils import atomic_path
 from .gpkg import check_crs
 
@@ -204,11 +204,7 @@ def write_monthly_rasters(
     folder = Path(folder)
     check_crs(crs, folder)
     need = ("E", "N", "t_start", "t_end", "v3d_m_per_day")
-    missing = [c for c in need if c not in velocities.columns]
-    if missing:
-        raise InputError(
-            f"velocities frame lacks column(s) {missing}; expected {list(need)}", key="velocities"
-        )
+    require_columns(velocities, need, "velocities")
     if not resolution_m or resolution_m <= 0:
         raise InputError(
             f"expected a positive raster resolution, got {resolution_m!r}",

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..errors import InputError
+from ..errors import InputError, require_columns
 from ..io_utils import atomic_write_text
 from ..validation import VALIDATION_COLUMNS
 
@@ -96,11 +96,7 @@ def zone_weekly_summary(velocities: pd.DataFrame) -> pd.DataFrame:
     Rows are sorted by zone then t_start.
     """
     need = ("zone", "t_start", "t_end", "v3d_m_per_day")
-    missing = [c for c in need if c not in velocities.columns]
-    if missing:
-        raise InputError(
-            f"velocities frame lacks column(s) {missing}; expected {list(need)}", key="velocities"
-        )
+    require_columns(velocities, need, "velocities")
     v = velocities
     if "outlier" in v.columns:
         v = v.loc[~v["outlier"].fillna(False).astype(bool)]

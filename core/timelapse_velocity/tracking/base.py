@@ -8,7 +8,7 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Protocol, TypeAlias, runtime_checkable
 
 import numpy as np
 
@@ -82,6 +82,16 @@ class TrackResult:
         return finite & ((self.flags & (FLAG_INTERPOLATED | FLAG_LOST)) == 0)
 
 
+#: the frames of a batch: S (H, W) uint8 grey images (or RGB where a tracker takes them)
+Frames: TypeAlias = Sequence[np.ndarray]
+#: (N, 2) float64 px in frame 0
+Queries: TypeAlias = np.ndarray
+#: ``progress(done, total)`` after each frame, or None
+Progress: TypeAlias = Callable[[int, int], None] | None
+#: the camera's known motion, (S, 3, 3) homographies frame-0 px -> frame-t px, or None
+Motion: TypeAlias = np.ndarray | None
+
+
 @runtime_checkable
 class Tracker(Protocol):
     """Anything that tracks query points from frame 0 through a list of frames.
@@ -95,12 +105,7 @@ class Tracker(Protocol):
     """
 
     def track(
-        self,
-        frames: Sequence[np.ndarray],
-        queries: np.ndarray,
-        *,
-        progress: Callable[[int, int], None] | None = None,
-        motion: np.ndarray | None = None,
+        self, frames: Frames, queries: Queries, *, progress: Progress = None, motion: Motion = None
     ) -> TrackResult:
         """frames: list of S (H, W) uint8 grey images; queries: (N, 2) float64 px in frame 0.
 

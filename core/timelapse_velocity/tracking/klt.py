@@ -41,7 +41,6 @@ Pixels are (x, y) = (column, row), origin at the centre of the top-left pixel.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -52,7 +51,17 @@ from ..errors import InputError, TrackingError
 from ..frame_source import ReadAhead
 from ..stabilize import apply_homography
 from . import coherence, lucas_kanade, similarity
-from .base import FLAG_FB_FAIL, FLAG_INTERPOLATED, FLAG_LOST, FLAG_UNSTABLE_FRAME, TrackResult
+from .base import (
+    FLAG_FB_FAIL,
+    FLAG_INTERPOLATED,
+    FLAG_LOST,
+    FLAG_UNSTABLE_FRAME,
+    Frames,
+    Motion,
+    Progress,
+    Queries,
+    TrackResult,
+)
 from .brightness import normalize_frame, quarter
 from .klt_options import DEFAULT_OPTIONS, KLTOptions
 
@@ -232,12 +241,7 @@ class KLTTracker:
         return p1, st, patch.reshape(n, size, size)
 
     def track(
-        self,
-        frames: Sequence[np.ndarray],
-        queries: np.ndarray,
-        *,
-        progress: Callable[[int, int], None] | None = None,
-        motion: np.ndarray | None = None,
+        self, frames: Frames, queries: Queries, *, progress: Progress = None, motion: Motion = None
     ) -> TrackResult:
         """Track queries (N, 2) px of frame 0 through frames (a sequence of S (H, W) uint8
         images, read in order as needed) -> TrackResult.

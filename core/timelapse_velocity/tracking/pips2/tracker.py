@@ -8,12 +8,12 @@ pixel.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
 from ...errors import InputError, TrackingError
-from ..base import TrackResult
+from ..base import Frames, Motion, Progress, Queries, TrackResult
 from .checkpoint import load_pips2
 
 #: Setting of the original workflow (Hendrickx et al.): 19-frame batches, 45x45 grid,
@@ -133,12 +133,7 @@ class Pips2Tracker:
         return x, (tw / w, th / h)
 
     def track(
-        self,
-        frames: Sequence[np.ndarray],
-        queries: np.ndarray,
-        *,
-        progress: Callable[[int, int], None] | None = None,
-        motion: np.ndarray | None = None,
+        self, frames: Frames, queries: Queries, *, progress: Progress = None, motion: Motion = None
     ):
         """frames: S images (gray or RGB uint8); queries (N, 2) px in frame 0 -> TrackResult
         with xy (S, N, 2) px of the input frames, quality 1.0, flags 0. ``motion`` (the
