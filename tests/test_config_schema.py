@@ -107,11 +107,8 @@ def test_registration_section_builds_the_options():
 
 def test_a_registered_tracker_is_a_valid_method(tmp_path, monkeypatch):
     path = write(tmp_path, '[tracking]\nmethod = "mytracker"\n')
-    with pytest.raises(
-        ConfigError,
-        match=r"\[tracking\.method\]: expected one of 'klt', "
-        r"'pips2', got 'mytracker'",
-    ):
+    expected = r"\[tracking\.method\]: expected one of 'klt', 'pips2', got 'mytracker'"
+    with pytest.raises(ConfigError, match=expected):
         load_project(path, check_files=False)
     monkeypatch.setitem(base._REGISTRY, "mytracker", lambda **kw: None)
     assert load_project(path, check_files=False).tracking.method == "mytracker"
@@ -160,10 +157,9 @@ def test_invalid_values_name_file_key_and_allowed_values(tmp_path, key, value, w
 def test_reference_table_keys_are_validated_too(tmp_path):
     (tmp_path / "theo.csv").write_text("DATE;velocity_md\n")
     path = write(tmp_path, '[[validation.reference]]\npath = "theo.csv"\nunits = "km/h"\n')
+    units = r"'m/day', 'cm/day', 'mm/day', 'm/year'"
     with pytest.raises(
-        ConfigError,
-        match=r"\[validation\.reference\[0\]\.units\]: expected one "
-        r"of 'm/day', 'cm/day', 'mm/day', 'm/year'",
+        ConfigError, match=r"\[validation\.reference\[0\]\.units\]: expected one of " + units
     ):
         load_project(path, check_files=False)
 

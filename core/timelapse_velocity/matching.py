@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -455,19 +455,29 @@ def guided_matches_ncc(
     return Matches(k0[ok], k1[ok], np.ones(int(ok.sum())))
 
 
+@dataclass(frozen=True)
+class DenseMatchOptions:
+    """How :func:`dense_matches_ncc` matches: a (2 ``half`` + 1)^2 patch every ``step`` px
+    with a grey-level std >= ``min_std``, searched within ``radius`` px, kept with a peak
+    NCC >= ``min_ncc``, refined ``subpixel_passes`` times; at most ``max_points``."""
+
+    step: int = 8
+    half: int = 8
+    radius: int = 3
+    min_ncc: float = 0.6
+    min_std: float = 3.0
+    max_points: int = 20000
+    subpixel_passes: int = 2
+
+
 def dense_matches_ncc(
     img0: np.ndarray,
     img1: np.ndarray,
     *,
     mask0=None,
     mask1=None,
-    step: int = 8,
-    half: int = 8,
-    radius: int = 3,
-    min_ncc: float = 0.6,
-    min_std: float = 3.0,
-    max_points: int = 20000,
-    subpixel_passes: int = 2,
+    options: DenseMatchOptions | None = None,
+    **changes,
 ) -> Matches:
     """Dense grid matches by normalised cross-correlation, for two images that already agree
     to within ``radius`` px (real frame vs rendering from a nearly registered camera).
@@ -482,15 +492,16 @@ def dense_matches_ncc(
     Returns :class:`Matches` (xy0 on the integer grid, xy1 sub-pixel, score = peak NCC),
     sorted by decreasing score; at most ``max_points`` (the best).
     """
+    o = replace(options or DenseMatchOptions(), **changes)
     g0, m0 = _check_image(img0, mask0, "img0")
     g1, m1 = _check_image(img1, mask1, "img1")
     if g0.shape != g1.shape:
         raise InputError(f"dense matching needs images of one size, got {g0.shape} and {g1.shape}")
     h, w = g0.shape
-    R = half + radius
+    R = o.half + o.radius
     f0 = g0.astype(np.float32)
     f1 = g1.astype(np.float32)
-    ys, xs = np.mgrid[R : h - R : step, R : w - R : step]
+    ys, xs = np.mgrid[R : h - R : o.step, R : w - R : o.step]
     xs, ys = xs.ravel(), ys.ravel()
     keep = np.ones(len(xs), bool)
     if m0 is not None:
@@ -501,32 +512,32 @@ def dense_matches_ncc(
     xs, ys = xs[keep], ys[keep]
     out1 = np.zeros((len(xs), 2))
     score = np.full(len(xs), -1.0)
-    n = 2 * radius + 1
+    n = 2 * o.radius + 1
     for i in range(len(xs)):
         x, y = xs[i], ys[i]
-        tpl = f0[y - half : y + half + 1, x - half : x + half + 1]
-        if tpl.std() < min_std:
+        tpl = f0[y - o.half : y + o.half + 1, x - o.half : x + o.half + 1]
+        if tpl.std() < o.min_std:
             continue
         win = f1[y - R : y + R + 1, x - R : x + R + 1]
         res = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
         _, peak, _, (px, py) = cv2.minMaxLoc(res)
-        if peak < min_ncc or px in (0, n - 1) or py in (0, n - 1):
+        if peak < o.min_ncc or px in (0, n - 1) or py in (0, n - 1):
             continue
         dx = _parabola(res[py, px - 1], res[py, px], res[py, px + 1])
         dy = _parabola(res[py - 1, px], res[py, px], res[py + 1, px])
-        u, v = x - radius + px + dx, y - radius + py + dy
-        for _ in range(subpixel_passes):
+        u, v = x - o.radius + px + dx, y - o.radius + py + dy
+        for _ in range(o.subpixel_passes):
             # the parabola is biased towards whole pixels ("pixel locking"), which would tie
             # the matches to the camera the rendering came from; re-correlate on a window
             # resampled at the estimate and correct by the (now small, unbiased) residual
-            win = cv2.getRectSubPix(f1, (2 * half + 3, 2 * half + 3), (float(u), float(v)))
+            win = cv2.getRectSubPix(f1, (2 * o.half + 3, 2 * o.half + 3), (float(u), float(v)))
             r3 = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
             u += _parabola(r3[1, 0], r3[1, 1], r3[1, 2])
             v += _parabola(r3[0, 1], r3[1, 1], r3[2, 1])
         out1[i] = (u, v)
         score[i] = peak
-    ok = score >= min_ncc
-    order = np.argsort(-score[ok], kind="stable")[:max_points]
+    ok = score >= o.min_ncc
+    order = np.argsort(-score[ok], kind="stable")[: o.max_points]
     xy0 = np.column_stack([xs[ok], ys[ok]]).astype(np.float64)[order]
     return Matches(xy0, out1[ok][order], score[ok][order])
 

@@ -210,13 +210,11 @@ def read_pointcloud(
     path = Path(path)
     if not path.is_file():
         raise MissingFileError(
-            "point cloud file not found (expected a .las/.laz file)",
-            path=path,
-            key="pointcloud.path",
+            "point cloud not found (expected a .las/.laz file)", path=path, key="pointcloud.path"
         )
     if colour not in COLOURS:
         raise InputError(
-            f'expected colour "rgb" or "intensity", got {colour!r}',
+            f"expected colour one of {list(COLOURS)}, got {colour!r}",
             path=path,
             key="pointcloud.colour",
         )

@@ -43,6 +43,7 @@ from .intrinsics_choice import ChoiceSettings, choose_intrinsics, model_name
 from .io_utils import atomic_path
 from .matching import (
     METHODS,
+    DenseMatchOptions,
     Matches,
     dense_matches_ncc,
     extract_features,
@@ -916,13 +917,9 @@ def register_camera(
         n_dense = 0
         fine_stage = bool(history) and history[-1].get("rmse_px", math.inf) < 1.5
         if o.dense_step_px and fine_stage:
+            dense = DenseMatchOptions(step=int(o.dense_step_px), min_ncc=o.dense_min_ncc)
             dm = dense_matches_ncc(
-                image,
-                rendering.image,
-                mask0=mask,
-                mask1=synth_mask,
-                step=int(o.dense_step_px),
-                min_ncc=o.dense_min_ncc,
+                image, rendering.image, mask0=mask, mask1=synth_mask, options=dense
             )
             n_dense = len(dm)
             matches = Matches(

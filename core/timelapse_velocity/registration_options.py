@@ -56,7 +56,7 @@ class RegistrationOptions:
     point and k1, k2 are still fitted if that lowers the held-out error
     (:func:`intrinsics_choice.choose_intrinsics`); False: held, as the paper does."""
     render_options: Mapping | None = None
-    """Keyword arguments of ``render.render``."""
+    """Changes to the default ``render.RenderOptions`` by name (e.g. ``{"fill": False}``)."""
     seed: int = 0
     """Seeds OpenCV's RNG and the DLT RANSAC: reproducible results."""
     dense_step_px: int = setting(8, min=0)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -192,22 +192,9 @@ def _project_chunk(xyz: np.ndarray, camera: Camera, R32: np.ndarray, lims, near:
     return idx, u, v, z
 
 
-def render(
-    cloud,
-    camera: Camera,
-    *,
-    fill: bool = True,
-    point_size="auto",
-    spacing_m: float | None = None,
-    max_point_px: int = 8,
-    near_m: float = 0.5,
-    occlusion_window: int = 7,
-    occlusion_rel: float = 0.08,
-    fill_window: int = 9,
-    surface_tol: float = 0.03,
-    chunk_points: int = 2_000_000,
-) -> Rendering:
-    """Render ``cloud`` (PointCloud in the camera's CRS) seen by ``camera`` -> Rendering.
+@dataclass(frozen=True)
+class RenderOptions:
+    """How :func:`render` draws a cloud.
 
     point_size: "auto" (square footprint of ``ceil(spacing * f / depth)`` px, clipped to
     1..max_point_px, spacing from ``spacing_m`` or ``cloud.spacing()``) or an int (px).
@@ -219,40 +206,59 @@ def render(
     fill: fill empty pixels whose ``fill_window`` x ``fill_window`` neighbourhood closure
     contains geometry with the colour of nearby valid pixels (Gaussian-weighted, then
     nearest); those pixels are flagged in ``filled`` and keep NaN xyz / range.
+    chunk_points: points projected at a time (memory).
     """
+
+    fill: bool = True
+    point_size: int | str = "auto"
+    spacing_m: float | None = None
+    max_point_px: int = 8
+    near_m: float = 0.5
+    occlusion_window: int = 7
+    occlusion_rel: float = 0.08
+    fill_window: int = 9
+    surface_tol: float = 0.03
+    chunk_points: int = 2_000_000
+
+
+def render(cloud, camera: Camera, options: RenderOptions | None = None, **changes) -> Rendering:
+    """Render ``cloud`` (PointCloud in the camera's CRS) seen by ``camera`` -> Rendering,
+    drawn as ``options`` say (default :class:`RenderOptions`), with ``changes`` to them given
+    by name (e.g. ``fill=False``)."""
+    o = replace(options or RenderOptions(), **changes)
     W, H = camera.width, camera.height
     xyz_all = np.asarray(cloud.xyz)
     rgb_all = np.asarray(cloud.rgb)
     if len(xyz_all) >= 2**31:
         raise InputError("too many points for one rendering (>= 2^31); subsample the cloud")
-    if point_size == "auto":
-        if spacing_m:
-            spacing = float(spacing_m)
+    if o.point_size == "auto":
+        if o.spacing_m:
+            spacing = float(o.spacing_m)
         elif hasattr(cloud, "spacing"):
             spacing = float(cloud.spacing())
         else:  # any object with xyz / rgb arrays
             spacing = PointCloud(xyz_all, rgb_all).spacing()
         fixed = None
     else:
-        fixed = int(point_size)
+        fixed = int(o.point_size)
         if fixed < 1:
             raise InputError(
-                f'expected point_size >= 1 or "auto", got {point_size!r}', key="render.point_size"
+                f'expected point_size >= 1 or "auto", got {o.point_size!r}', key="render.point_size"
             )
     f = np.float32(camera.focal_px)
-    half_max = (max_point_px if fixed is None else fixed) // 2 + 1
+    half_max = (o.max_point_px if fixed is None else fixed) // 2 + 1
     lims = _normalised_limits(camera, margin_px=float(half_max))
     R32 = camera.R.astype(np.float32)
 
     # project once (kept for both z-buffer passes: ~20 bytes per point in view), grouped
     # by footprint size
     groups = []
-    for start in range(0, len(xyz_all), chunk_points):
+    for start in range(0, len(xyz_all), o.chunk_points):
         idx, u, v, z = _project_chunk(
-            xyz_all[start : start + chunk_points], camera, R32, lims, near_m
+            xyz_all[start : start + o.chunk_points], camera, R32, lims, o.near_m
         )
         if fixed is None:
-            size = np.clip(np.ceil(np.float32(spacing) * f / z), 1, max_point_px).astype(np.int8)
+            size = np.clip(np.ceil(np.float32(spacing) * f / z), 1, o.max_point_px).astype(np.int8)
         else:
             size = np.full(len(z), fixed, dtype=np.int8)
         gidx = idx.astype(np.int64) + start
@@ -293,7 +299,7 @@ def render(
     for lin, zs, _, _ in splats(False):
         np.minimum.at(zfront, lin, zs.view(np.int32))
     zfront_f = zfront.view(np.float32)
-    tol = np.float32(1.0 + surface_tol)
+    tol = np.float32(1.0 + o.surface_tol)
     buf = np.full(W * H, _EMPTY_KEY, dtype=np.int64)
     for lin, zs, d2, gs in splats(True):
         front = zs <= zfront_f[lin] * tol
@@ -312,10 +318,10 @@ def render(
     depth = zw.reshape(H, W)
 
     # occlusion clean-up: far points seen through gaps of a closer surface
-    if occlusion_window and occlusion_window > 1:
-        kern = np.ones((int(occlusion_window), int(occlusion_window)), np.uint8)
+    if o.occlusion_window and o.occlusion_window > 1:
+        kern = np.ones((int(o.occlusion_window), int(o.occlusion_window)), np.uint8)
         local_min = cv2.erode(depth, kern, borderType=cv2.BORDER_REPLICATE).ravel()
-        keep = zw[flat_hit] <= local_min[flat_hit] * np.float32(1.0 + occlusion_rel)
+        keep = zw[flat_hit] <= local_min[flat_hit] * np.float32(1.0 + o.occlusion_rel)
         if not keep.all():
             flat_hit, won, pts, rel = flat_hit[keep], won[keep], pts[keep], rel[keep]
 
@@ -336,8 +342,8 @@ def render(
     range_map = range_map.reshape(H, W)
 
     filled = np.zeros((H, W), dtype=bool)
-    if fill and valid.any() and not valid.all():
-        image, filled = _fill_gaps(image, valid, int(fill_window))
+    if o.fill and valid.any() and not valid.all():
+        image, filled = _fill_gaps(image, valid, int(o.fill_window))
     return Rendering(image, xyz_map, range_map, valid, filled, pidx)
 
 

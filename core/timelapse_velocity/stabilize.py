@@ -8,6 +8,7 @@ Pixels are (x, y) = (column, row), origin at the centre of the top-left pixel. A
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -134,24 +135,37 @@ def _resize(gray: np.ndarray, scale: float) -> np.ndarray:
     )
 
 
+@dataclass(frozen=True)
+class StabilizeOptions:
+    """How :func:`estimate_homographies` stabilises (its docstring tells the steps): SIFT
+    features ``n_features`` at ``detect_scale`` of the resolution, ``fallback_features`` at
+    full resolution, Lowe ``ratio``; the LK grid of ``klt_points`` (``klt_ncc_min`` NCC,
+    ``klt_fb_max_px`` forward-backward px) with ``refine``, and from scratch with
+    ``klt_fallback``; a homography needs ``min_inliers`` within ``ransac_px`` and an inlier
+    RMSE <= ``max_rmse_px``."""
+
+    min_inliers: int = 30
+    max_rmse_px: float = 1.5
+    ransac_px: float = 1.5
+    ratio: float = 0.8
+    n_features: int = 1000
+    fallback_features: int = 5000
+    klt_fallback: bool = True
+    klt_points: int = 1500
+    detect_scale: float = 0.5
+    refine: bool = True
+    klt_ncc_min: float = 0.7
+    klt_fb_max_px: float = 0.5
+
+
 def estimate_homographies(
     load_gray: Callable[[int], np.ndarray],
     n_frames: int,
     ref_index: int = 0,
     *,
     mask: np.ndarray | None = None,
-    min_inliers: int = 30,
-    max_rmse_px: float = 1.5,
-    ransac_px: float = 1.5,
-    ratio: float = 0.8,
-    n_features: int = 1000,
-    fallback_features: int = 5000,
-    klt_fallback: bool = True,
-    klt_points: int = 1500,
-    detect_scale: float = 0.5,
-    refine: bool = True,
-    klt_ncc_min: float = 0.7,
-    klt_fb_max_px: float = 0.5,
+    options: StabilizeOptions | None = None,
+    **changes,
 ) -> pd.DataFrame:
     """Homography of each frame to the reference frame.
 
@@ -172,13 +186,14 @@ def estimate_homographies(
         cannot be stabilised get ok=False, a reason and NaN coefficients when no homography was
         found; they are never silently used.
     """
+    o = replace(options or StabilizeOptions(), **changes)
     if not 0 <= ref_index < n_frames:
         raise InputError(
             f"ref_index {ref_index} outside 0..{n_frames - 1}", key="stabilize.ref_index"
         )
-    if not 0 < detect_scale <= 1:
+    if not 0 < o.detect_scale <= 1:
         raise InputError(
-            f"expected 0 < detect_scale <= 1, got {detect_scale}", key="stabilize.detect_scale"
+            f"expected 0 < detect_scale <= 1, got {o.detect_scale}", key="stabilize.detect_scale"
         )
     clahe = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8))
     ref = clahe.apply(load_gray(ref_index))
@@ -198,14 +213,14 @@ def estimate_homographies(
             pts, desc = _features(
                 _resize(ref, scale),
                 m,
-                n_features if scale == detect_scale and refine else fallback_features,
+                o.n_features if scale == o.detect_scale and o.refine else o.fallback_features,
             )
             cache[scale] = (pts / scale, desc)
         return cache[scale]
 
     def ref_grid():
         if "grid" not in cache:
-            g = grid_queries(w, h, klt_points, mask=mask, margin=16)
+            g = grid_queries(w, h, o.klt_points, mask=mask, margin=16)
             cache["grid"] = (g, patches(ref, g, 10))
         return cache["grid"]
 
@@ -214,7 +229,7 @@ def estimate_homographies(
         pts, desc = _features(
             _resize(img, scale),
             m,
-            n_features if scale == detect_scale and refine else fallback_features,
+            o.n_features if scale == o.detect_scale and o.refine else o.fallback_features,
         )
         return pts / scale, desc
 
@@ -231,42 +246,48 @@ def estimate_homographies(
         small_ref, g, _ = cache["coarse"]
         src, dst = _klt_pairs(_resize(img, sc), small_ref, g, fb_max_px=0.5, ncc_min=0.5)
         Hs, n_l, _ = _fit(src, dst, 1.0) if len(src) >= 4 else (None, len(src), np.nan)
-        if Hs is None or n_l < max(min_inliers, 4):
+        if Hs is None or n_l < max(o.min_inliers, 4):
             return None, n_l
         S = np.diag([sc, sc, 1.0])
         return np.linalg.inv(S) @ Hs @ S, n_l
 
     def pairs(method, img):
         if method == "sift+klt":
-            fp, fd = frame_features(img, detect_scale)
-            rp, rd = ref_features(detect_scale)
-            pr = _match(fd, rd, ratio)
-            Hc, n_c, _ = _fit(fp[pr[:, 0]], rp[pr[:, 1]], ransac_px / detect_scale)
-            if Hc is None or n_c < max(min_inliers, 4):
+            fp, fd = frame_features(img, o.detect_scale)
+            rp, rd = ref_features(o.detect_scale)
+            pr = _match(fd, rd, o.ratio)
+            Hc, n_c, _ = _fit(fp[pr[:, 0]], rp[pr[:, 1]], o.ransac_px / o.detect_scale)
+            if Hc is None or n_c < max(o.min_inliers, 4):
                 # descriptors defeated (shadows, light): coarse LK on a small image instead
-                Hc, n_l = coarse_lk(img) if klt_fallback else (None, 0)
+                Hc, n_l = coarse_lk(img) if o.klt_fallback else (None, 0)
                 if Hc is None:
                     return None, (
-                        f"coarse sift: {n_c} inliers (< {min_inliers}); "
-                        f"coarse klt: {n_l} inliers (< {min_inliers})"
+                        f"coarse sift: {n_c} inliers (< {o.min_inliers}); "
+                        f"coarse klt: {n_l} inliers (< {o.min_inliers})"
                     )
-                state["coarse"] = f"coarse sift: {n_c} inliers (< {min_inliers}), coarse klt used"
+                state["coarse"] = f"coarse sift: {n_c} inliers (< {o.min_inliers}), coarse klt used"
             grid, grid_patches = ref_grid()
             guess = apply_homography(np.linalg.inv(Hc), grid)
             return _klt_pairs(
-                img, ref, grid, klt_fb_max_px, klt_ncc_min, guess=guess, ref_patches=grid_patches
+                img,
+                ref,
+                grid,
+                o.klt_fb_max_px,
+                o.klt_ncc_min,
+                guess=guess,
+                ref_patches=grid_patches,
             ), None
         if method == "sift":
             fp, fd = frame_features(img, 1.0)
             rp, rd = ref_features(1.0)
-            pr = _match(fd, rd, ratio)
+            pr = _match(fd, rd, o.ratio)
             return (fp[pr[:, 0]], rp[pr[:, 1]]), None
         grid, grid_patches = ref_grid()
         return _klt_pairs(
-            img, ref, grid, klt_fb_max_px, klt_ncc_min, ref_patches=grid_patches
+            img, ref, grid, o.klt_fb_max_px, o.klt_ncc_min, ref_patches=grid_patches
         ), None
 
-    methods = (["sift+klt"] if refine else []) + ["sift"] + (["klt"] if klt_fallback else [])
+    methods = (["sift+klt"] if o.refine else []) + ["sift"] + (["klt"] if o.klt_fallback else [])
     rows = []
     for i in range(n_frames):
         row = {
@@ -281,7 +302,7 @@ def estimate_homographies(
         if i == ref_index:
             row.update(
                 dict(zip(H_COLUMNS, np.eye(3).ravel())),
-                n_inliers=len(ref_features(detect_scale if refine else 1.0)[0]),
+                n_inliers=len(ref_features(o.detect_scale if o.refine else 1.0)[0]),
                 rmse_px=0.0,
                 method="reference",
                 ok=True,
@@ -314,17 +335,17 @@ def estimate_homographies(
                 reasons.append(why)
                 continue
             src, dst = got
-            if len(src) < max(min_inliers, 4):
-                reasons.append(f"{method}: only {len(src)} matches (< {min_inliers})")
+            if len(src) < max(o.min_inliers, 4):
+                reasons.append(f"{method}: only {len(src)} matches (< {o.min_inliers})")
                 continue
-            H, n_in, rmse = _fit(src, dst, ransac_px)
+            H, n_in, rmse = _fit(src, dst, o.ransac_px)
             if H is None:
                 reasons.append(f"{method}: RANSAC found no homography")
                 continue
-            if n_in < min_inliers:
-                reasons.append(f"{method}: {n_in} inliers (< {min_inliers})")
-            elif not rmse <= max_rmse_px:
-                reasons.append(f"{method}: inlier RMSE {rmse:.2f} px (> {max_rmse_px})")
+            if n_in < o.min_inliers:
+                reasons.append(f"{method}: {n_in} inliers (< {o.min_inliers})")
+            elif not rmse <= o.max_rmse_px:
+                reasons.append(f"{method}: inlier RMSE {rmse:.2f} px (> {o.max_rmse_px})")
             elif np.linalg.det(H[:2, :2]) <= 0:
                 reasons.append(f"{method}: degenerate homography (orientation flip)")
             else:

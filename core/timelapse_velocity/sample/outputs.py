@@ -426,6 +426,30 @@ timezone = "Europe/Zurich"
 """
 
 
+def _camera_and_cloud(note: str, pos, angles, f_mm: float, pix_um: float, digits) -> str:
+    """The [camera] (approximate: ``note`` says how) and [pointcloud] sections; ``digits``:
+    decimals of the position, the angles, the focal length and the pixel size."""
+    dp, da, df, dx = digits
+    az, pitch, roll = angles
+    return f"""[camera]                      # approximate ({note})
+position = [{pos[0]:.{dp}f}, {pos[1]:.{dp}f}, {pos[2]:.{dp}f}]
+azimuth_deg = {az:.{da}f}
+pitch_deg = {pitch:.{da}f}
+roll_deg = {roll:.{da}f}
+focal_length_mm = {f_mm:.{df}f}
+pixel_size_um = {pix_um:.{dx}f}
+distortion = "auto"
+
+[pointcloud]
+path = "uav_2022.laz"
+colour = "rgb"
+"""
+
+
+#: how far the sample's approximate camera is off
+SAMPLE_NOTE = "about 4 m, 2.5 deg, 1 deg, 5 % off the truth"
+
+
 def write_project_toml(
     path: Path, cam, seed: int, *, grid_points: int = 2000, batch_frames: int = 11
 ) -> None:
@@ -440,19 +464,7 @@ def write_project_toml(
     f_mm = cam.focal_px * pix_um / 1000.0 * 1.05
     text = f"""# Sample project (synthetic scene, seed {seed}); see README.md.
 {_project_and_images("sample-grabengufer")}
-[camera]                      # approximate (about 4 m, 2.5 deg, 1 deg, 5 % off the truth)
-position = [{pos[0]:.1f}, {pos[1]:.1f}, {pos[2]:.1f}]
-azimuth_deg = {az + 2.5:.1f}
-pitch_deg = {pitch - 1.0:.1f}
-roll_deg = 0.0
-focal_length_mm = {f_mm:.2f}
-pixel_size_um = {pix_um:.3f}
-distortion = "auto"
-
-[pointcloud]
-path = "uav_2022.laz"
-colour = "rgb"
-
+{_camera_and_cloud(SAMPLE_NOTE, pos, (az + 2.5, pitch - 1.0, 0.0), f_mm, pix_um, (1, 1, 2, 3))}
 [registration]
 matcher = "sift"
 iterations = 3
@@ -480,21 +492,10 @@ def write_variant_project_toml(path: Path, cam, pixel_um: float, approx: dict, n
     pos = cam.C + np.asarray(approx["offset_m"], float)
     da, dp, dr = (float(v) for v in approx["angles_deg"])
     f_mm = cam.focal_px * pixel_um / 1000.0 * float(approx["focal_scale"])
+    note, angles = "offsets in truth/spec.json", (az + da, pitch + dp, roll + dr)
     text = f"""# Scene-family project {name} (synthetic, see truth/spec.json); default settings.
 {_project_and_images(name)}
-[camera]                      # approximate (offsets in truth/spec.json)
-position = [{pos[0]:.2f}, {pos[1]:.2f}, {pos[2]:.2f}]
-azimuth_deg = {az + da:.3f}
-pitch_deg = {pitch + dp:.3f}
-roll_deg = {roll + dr:.3f}
-focal_length_mm = {f_mm:.4f}
-pixel_size_um = {pixel_um:.4f}
-distortion = "auto"
-
-[pointcloud]
-path = "uav_2022.laz"
-colour = "rgb"
-
+{_camera_and_cloud(note, pos, angles, f_mm, pixel_um, (2, 3, 4, 4))}
 [registration]
 
 {_ZONES_AND_SURVEYS}"""
