@@ -355,3 +355,19 @@ def test_coarse_pose_from_few_pairs_brings_a_far_camera_closer():
     assert res is not None and res.n_inliers >= 12
     assert rotation_angle_deg(res.camera.R, truth.R) < min(0.5, 0.25 * before)
     assert _coarse_pose(approx, px[:11], xyz[:11], RegistrationOptions()) is None
+
+
+def test_convergence_needs_a_measured_heldout_error():
+    """Converged: a fine iteration whose image change is below the thresholds or half the
+    held-out error; never when the held-out error could not be measured (inf)."""
+    from timelapse_velocity.registration import is_converged
+
+    o = RegistrationOptions()  # 0.1 / 0.3 px
+    assert is_converged((0.05, 0.2), (0.1, 0.3), o, True)
+    assert not is_converged((0.05, 0.2), (0.1, 0.3), o, False)  # not a fine iteration
+    assert not is_converged((0.5, 0.2), (0.1, 0.3), o, True)  # still moving
+    assert is_converged((0.5, 1.0), (1.2, 2.4), o, True)  # below half the held-out error
+    assert not is_converged((0.7, 1.0), (1.2, 2.4), o, True)
+    inf = float("inf")
+    assert not is_converged((0.0, 0.0), (inf, inf), o, True)  # folds could not be fitted
+    assert not is_converged((0.0, 0.0), (0.1, inf), o, True)

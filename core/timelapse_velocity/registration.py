@@ -698,6 +698,22 @@ def _stats(e) -> tuple[float, float]:
 EARLIER_MARGIN = 0.1
 
 
+def is_converged(change_px, heldout_px, o: RegistrationOptions, fine: bool) -> bool:
+    """Whether an iteration converged: a ``fine`` one (dense matching tried, or none asked
+    for) whose image change (median, p95 px of the visible cloud between the cameras) is
+    below ``o.converge_median_px`` / ``o.converge_p95_px`` or, if larger, half the
+    camera's held-out error (median, p95 px): a change below that is the fit's noise, not
+    progress (a few hundred SIFT matches move the image by ~0.1 px per iteration). A camera
+    whose held-out error could not be measured (inf: too few pairs per fold) has not
+    converged."""
+    (ch_med, ch_p95), (h_med, h_p95) = change_px, heldout_px
+    if not (fine and math.isfinite(h_med) and math.isfinite(h_p95)):
+        return False
+    return ch_med < max(o.converge_median_px, 0.5 * h_med) and ch_p95 < max(
+        o.converge_p95_px, 0.5 * h_p95
+    )
+
+
 def best_iteration(candidates: list[dict]) -> dict | None:
     """The iteration to keep, judged on one set of matches: the last iteration's inliers
     (``p_in`` (N, 2) px <-> ``x_in`` (N, 3) world; its rendering is the closest to the image,
@@ -1083,24 +1099,22 @@ def register_camera(
                 "distortion_fitted": res.distortion_fitted,
             }
         )
-        # a change below half the camera's own held-out error is the fit's noise, not
-        # progress (a few hundred SIFT matches move the image by ~0.1 px per iteration)
-        converged = (
-            (fine_stage or not o.dense_step_px)
-            and ch_med < max(o.converge_median_px, 0.5 * h_med)
-            and ch_p95 < max(o.converge_p95_px, 0.5 * h_p95)
+        converged = is_converged(
+            (ch_med, ch_p95), (h_med, h_p95), o, fine_stage or not o.dense_step_px
         )
         info["converged"] = converged
         info["seconds"] = time.perf_counter() - t0
         history.append(info)
         log.info(
             "registration iteration %d: %d matches, %d inliers, RMSE %.2f px, held-out "
-            "%.2f / %.2f px (median / p95), image change %.3f / %.3f px",
+            "%.2f px (median of the %d checked pairs) / %.2f px (p95 of the inliers), image "
+            "change %.3f / %.3f px",
             it + 1,
             len(matches),
             res.n_inliers,
             res.rmse_px,
             h_med,
+            int(np.isfinite(held_all).sum()),
             h_p95,
             ch_med,
             ch_p95,
