@@ -17,7 +17,6 @@ Run ``python -m timelapse_velocity.sample.family OUT --seed 7 --index 0``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -30,7 +29,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..io_utils import atomic_write_text
-from .scene import TZ, make_scene, scene_params
+from .scene import TZ, make_scene, scene_params, scene_parser
 from .terrain import SceneModel
 
 VIEWS = ("oblique", "flat", "narrow")
@@ -545,11 +544,9 @@ settings and an approximate camera.
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m timelapse_velocity.sample.family",
-        description="Write one scene of the synthetic test family.",
+    ap = scene_parser(
+        "timelapse_velocity.sample.family", "Write one scene of the synthetic test family."
     )
-    ap.add_argument("out_dir")
     ap.add_argument("--seed", type=int, default=0, help="family seed")
     ap.add_argument("--index", type=int, default=0, help="scene of the family")
     ap.add_argument("--n", type=int, default=10, help="family size")

@@ -648,16 +648,19 @@ def true_pixel_tracks(scene_dir, px, i0: int, frames) -> np.ndarray:
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m timelapse_velocity.sample.scene",
-        description="Write the synthetic sample scene with truth.",
-    )
+def scene_parser(module: str, description: str) -> argparse.ArgumentParser:
+    """The command line of ``python -m <module>``, which writes a scene into ``out_dir``."""
+    ap = argparse.ArgumentParser(prog=f"python -m {module}", description=description)
     ap.add_argument("out_dir")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--frames", type=int, default=21)
-    ap.add_argument("--width", type=int, default=1024)
-    ap.add_argument("--height", type=int, default=768)
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = scene_parser(
+        "timelapse_velocity.sample.scene", "Write the synthetic sample scene with truth."
+    )
+    for name, default in (("--seed", 0), ("--frames", 21), ("--width", 1024), ("--height", 768)):
+        ap.add_argument(name, type=int, default=default)
     a = ap.parse_args(argv)
     if a.frames < 2 or a.width < 64 or a.height < 48:
         raise InputError("expected at least 2 frames and an image of at least 64x48 px")

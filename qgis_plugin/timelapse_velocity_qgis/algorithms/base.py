@@ -188,6 +188,8 @@ class TimelapseAlgorithm(QgsProcessingAlgorithm):
     DISPLAY_NAME = ""
     HELP = ""
     GROUP, GROUP_ID = "Pipeline", "pipeline"
+    #: the outputs filled from the result of the algorithm's task: {output name: result key}
+    TASK_OUTPUTS: dict = {}
 
     def name(self):
         return self.NAME
@@ -209,6 +211,10 @@ class TimelapseAlgorithm(QgsProcessingAlgorithm):
 
     def createInstance(self):  # noqa: N802
         return type(self)()
+
+    def task_outputs(self, res: dict) -> dict:
+        """The algorithm's outputs from its task's result ``res`` (:data:`TASK_OUTPUTS`)."""
+        return {name: res[key] for name, key in self.TASK_OUTPUTS.items()}
 
     def project_file(self, parameters, key, context, optional=False) -> str:
         """The path of a project.toml parameter ('' when optional and not given)."""

@@ -28,6 +28,7 @@ class ExportRastersAlgorithm(TimelapseAlgorithm):
     OUTPUT_FOLDER = "OUTPUT_FOLDER"
     RASTERS = "RASTERS"
     N_MONTHS = "N_MONTHS"
+    TASK_OUTPUTS = {OUTPUT_FOLDER: "folder", RASTERS: "rasters", N_MONTHS: "n_months"}
     HELP = (
         "Writes velocity_YYYY-MM.tif per calendar month touched by the velocity "
         "intervals (band 1: interval mean of the 3D velocity in m/day, weighted by the "
@@ -102,8 +103,4 @@ class ExportRastersAlgorithm(TimelapseAlgorithm):
             folder=self.parameterAsFileOutput(parameters, self.OUTPUT_FOLDER, context) or None,
             force=self.parameterAsBool(parameters, self.FORCE, context),
         )
-        return {
-            self.OUTPUT_FOLDER: res["folder"],
-            self.RASTERS: res["rasters"],
-            self.N_MONTHS: res["n_months"],
-        }
+        return self.task_outputs(res)

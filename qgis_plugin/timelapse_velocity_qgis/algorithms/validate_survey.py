@@ -66,6 +66,12 @@ class ValidateSurveyAlgorithm(TimelapseAlgorithm):
     SURVEY_CSV = "SURVEY_CSV"
     N_POINTS = "N_POINTS"
     MAE_M = "MAE_M"
+    TASK_OUTPUTS = {
+        VALIDATION_CSV: "validation_csv",
+        SURVEY_CSV: "survey_csv",
+        N_POINTS: "n_points",
+        MAE_M: "mae_m",
+    }
     HELP = (
         "Compares the image trajectories with survey points (GNSS, total station) "
         "from a point layer: one feature per point and epoch, with fields for the "
@@ -193,9 +199,4 @@ class ValidateSurveyAlgorithm(TimelapseAlgorithm):
             time_format=self.parameterAsString(parameters, self.TIME_FORMAT, context) or None,
             force=self.parameterAsBool(parameters, self.FORCE, context),
         )
-        return {
-            self.VALIDATION_CSV: res["validation_csv"],
-            self.SURVEY_CSV: res["survey_csv"],
-            self.N_POINTS: res["n_points"],
-            self.MAE_M: res["mae_m"],
-        }
+        return self.task_outputs(res)
