@@ -33,23 +33,26 @@ def _frames(seed, shift, noise):
 
 @pytest.mark.parametrize("seed", [3, 4, 5])
 @pytest.mark.parametrize("noise", [6.0, 14.0])
-def test_predicted_sigma_matches_the_scatter(seed, noise):
+@pytest.mark.parametrize("normalize", ["local", "clahe"])
+def test_predicted_sigma_matches_the_scatter(seed, noise, normalize):
     shift = np.array([0.37, -0.21])
     frames = _frames(seed, shift, noise)
     g = np.mgrid[40 : W - 40 : 12, 40 : H - 40 : 12].reshape(2, -1).T.astype(float)
-    tracker = make_tracker("klt")
+    tracker = make_tracker("klt", normalize=normalize)
     res = tracker.track(frames, g)
     err = res.xy[1] - (g + shift)
     ok = res.valid[1]
     assert ok.mean() > 0.9
-    var, trinv = template_statistics(frames[0], g, tracker.match_window)
+    norm = tracker.match_normalization
+    assert norm == (normalize, 15)
+    var, trinv = template_statistics(frames[0], g, tracker.match_window, norm)
     sigma = match_sigma(res.quality, var, trinv, tracker.match_window)
     assert np.all(sigma[0][ok] == 0)  # frame 0 is the template itself
     measured = float(np.sqrt(np.mean(err[ok] ** 2)))  # per-axis RMS, px
     predicted = float(np.sqrt(np.mean(sigma[1][ok] ** 2)))
     print(f"noise {noise}: measured {measured:.4f} px, predicted {predicted:.4f} px")
     # the estimate ignores the noise's spatial correlation after the tracker's smoothing
-    # and the uint8 rounding; measured predicted / scatter 0.82-0.94 on these six cases
+    # and the uint8 rounding; measured predicted / scatter 0.82-0.98 (local), 0.77-0.95 (CLAHE)
     assert 0.7 * measured <= predicted <= 1.4 * measured
 
 
@@ -63,3 +66,18 @@ def test_flat_template_is_nan_and_a_better_match_is_more_precise():
     assert s[0] < s[1] < s[2]
     # sigma grows as sqrt(1 - NCC)
     np.testing.assert_allclose(s[1] / s[0], np.sqrt(0.1 / 0.01), rtol=1e-9)
+
+
+def test_the_track_stage_reads_the_windows_as_the_tracker_normalised_them():
+    from timelapse_velocity.tracking_stage import tracking_sigma
+
+    frames = _frames(8, (0.3, 0.1), 6.0)
+    g = np.mgrid[40 : W - 40 : 24, 40 : H - 40 : 24].reshape(2, -1).T.astype(float)
+    quality = np.full((2, len(g)), 0.9)
+    sig = {}
+    for mode in ("local", "clahe"):
+        tracker = make_tracker("klt", normalize=mode)
+        sig[mode] = tracking_sigma(tracker, frames[0], g, quality)
+        var, trinv = template_statistics(frames[0], g, 21, (mode, 15))
+        np.testing.assert_allclose(sig[mode], match_sigma(quality, var, trinv, 21))
+    assert np.nanmax(np.abs(sig["local"] - sig["clahe"])) > 1e-3  # not the same windows

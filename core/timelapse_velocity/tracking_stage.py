@@ -31,7 +31,7 @@ from .tracking import (
     patch_median,
     patch_queries,
 )
-from .tracking.precision import match_sigma, template_statistics
+from .tracking.precision import DEFAULT_NORMALIZATION, match_sigma, template_statistics
 
 _TRACKERS: dict = {}
 #: changes whenever track_batch turns the same tracker output into different rows (patch
@@ -265,7 +265,8 @@ def tracking_sigma(tracker, first: np.ndarray, q_raw: np.ndarray, quality: np.nd
     win = getattr(tracker, "match_window", None)
     if not win:
         return np.full(quality.shape, np.nan, np.float32)
-    var, trinv = template_statistics(first, q_raw, int(win))
+    norm = getattr(tracker, "match_normalization", DEFAULT_NORMALIZATION)
+    var, trinv = template_statistics(first, q_raw, int(win), norm)
     return match_sigma(quality, var, trinv, int(win))
 
 

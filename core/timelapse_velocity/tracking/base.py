@@ -101,7 +101,9 @@ class Tracker(Protocol):
     the track stage then runs ``[compute] threads`` batches at once (otherwise one).
     A tracker whose ``quality`` is the NCC of a window of ``match_window`` x
     ``match_window`` px with the frame-0 template says so with that attribute (an odd int);
-    each position then gets its matching precision (:mod:`.precision`), else NaN.
+    each position then gets its matching precision (:mod:`.precision`), else NaN; the
+    windows' brightness normalisation is ``match_normalization`` ((mode, box px), default
+    ``("local", 15)``).
     """
 
     def track(

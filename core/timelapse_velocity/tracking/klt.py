@@ -143,6 +143,11 @@ class KLTTracker:
         """The LK window (px): ``quality`` is the NCC of such windows (tracking.precision)."""
         return int(self.options.win)
 
+    @property
+    def match_normalization(self) -> tuple[str, int]:
+        """(mode, box px) of the brightness normalisation of the matched windows."""
+        return self.options.normalize, int(self.options.norm_size)
+
     def __getstate__(self):
         # picklable for process pools / Dask: the thread pool is recreated on demand
         state = dict(self.__dict__)

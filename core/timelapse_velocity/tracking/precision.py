@@ -22,14 +22,19 @@ import numpy as np
 
 from .brightness import normalize_frame
 
+#: the brightness normalisation of a tracker that does not name its own: (mode, box px)
+DEFAULT_NORMALIZATION = ("local", 15)
+
 
 def template_statistics(
-    gray: np.ndarray, px: np.ndarray, win: int
+    gray: np.ndarray, px: np.ndarray, win: int, normalization=DEFAULT_NORMALIZATION
 ) -> tuple[np.ndarray, np.ndarray]:
     """var(T) (N,) grey^2 and trace(G^-1) (N,) px^2/grey^2 of the ``win`` x ``win`` windows of
-    the brightness-normalised (H, W) uint8 frame ``gray`` at pixels ``px`` (N, 2) (nearest
-    pixel; NaN outside the image or where G is singular)."""
-    n = normalize_frame(gray).astype(np.float32)
+    the (H, W) uint8 frame ``gray`` at pixels ``px`` (N, 2) (nearest pixel; NaN outside the
+    image or where G is singular), brightness-normalised as the tracker matched them
+    (``normalization``: (mode, box size) of :func:`.brightness.normalize_frame`)."""
+    mode, size = normalization
+    n = normalize_frame(gray, mode, int(size)).astype(np.float32)
     gx = cv2.Scharr(n, cv2.CV_32F, 1, 0) / 32.0  # grey / px
     gy = cv2.Scharr(n, cv2.CV_32F, 0, 1) / 32.0
     k = (int(win), int(win))
