@@ -36,7 +36,7 @@ from .tracking.precision import DEFAULT_NORMALIZATION, match_sigma, template_sta
 _TRACKERS: dict = {}
 #: changes whenever track_batch turns the same tracker output into different rows (patch
 #: medians and flags, shift correction): cached batches are recomputed
-ROWS_VERSION = 3
+ROWS_VERSION = 4  # 4: match_sigma_px from the tracker's own brightness normalisation
 
 
 @dataclass(frozen=True)
