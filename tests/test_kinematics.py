@@ -298,3 +298,14 @@ def test_real_authors_points_weekly_velocities_and_lod():
     a = zones[zones.zone == "moving"].geometry.union_all()
     b = dz[dz.zone == "moving"].geometry.union_all()
     assert a.intersection(b).area / a.union(b).area > 0.5  # measured 0.62
+
+
+def test_a_missing_column_is_named_with_what_it_holds():
+    from timelapse_velocity.displacements import COLUMN_MEANING, check_track_columns
+
+    t = make_tracks(n_moving=3, n_stable=3, n_frames=2).drop(columns=["valid", "H"])
+    with pytest.raises(InputError) as ei:
+        check_track_columns(t)
+    msg = str(ei.value)
+    assert "tracks3d lacks column(s) ['H', 'valid']" in msg
+    assert f"'valid': {COLUMN_MEANING['valid']}" in msg and "[tracks3d]" in msg

@@ -49,14 +49,8 @@ def usable_positions(tracks3d: pd.DataFrame, *, path=None) -> pd.DataFrame:
 
 
 def check_track_columns(tracks3d: pd.DataFrame) -> None:
-    missing = [c for c in REQUIRED_COLUMNS if c not in tracks3d.columns]
-    if missing:
-        what = "; ".join(f"{c!r}: {COLUMN_MEANING[c]}" for c in missing)
-        raise InputError(
-            f"tracks3d lacks column(s) {missing} ({what}); expected columns "
-            f"{list(REQUIRED_COLUMNS)}",
-            key="tracks3d",
-        )
+    """InputError naming what a tracks3d table lacks: a required column, numeric E, N, H."""
+    require_columns(tracks3d, REQUIRED_COLUMNS, "tracks3d", meaning=COLUMN_MEANING)
     for c in ("E", "N", "H"):
         if not pd.api.types.is_numeric_dtype(tracks3d[c]):
             raise InputError(

@@ -56,14 +56,18 @@ class LockError(TimelapseVelocityError, RuntimeError):
     """Another run holds the lock on the same output folder."""
 
 
-def require_columns(table, required, what: str, *, key: str | None = None, path=None) -> None:
+def require_columns(
+    table, required, what: str, *, key: str | None = None, path=None, meaning=None
+) -> None:
     """InputError unless the DataFrame ``table`` has every column of ``required``: names
-    ``what`` the table is (e.g. "tracks3d"), the missing and the expected columns; ``key``
-    (default ``what``) and ``path`` say where it came from."""
+    ``what`` the table is (e.g. "tracks3d"), the missing columns (with what each holds, from
+    the mapping ``meaning``, when given) and the expected ones; ``key`` (default ``what``)
+    and ``path`` say where it came from."""
     missing = [c for c in required if c not in table.columns]
     if missing:
+        held = f" ({'; '.join(f'{c!r}: {meaning[c]}' for c in missing)})" if meaning else ""
         raise InputError(
-            f"{what} lacks column(s) {missing}; expected {list(required)}",
+            f"{what} lacks column(s) {missing}{held}; expected {list(required)}",
             path=path,
             key=what if key is None else key,
         )

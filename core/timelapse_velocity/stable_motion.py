@@ -212,8 +212,8 @@ def fit_stable_motion(
         a_in, b_in = a[keep], b[keep]
         m = model
         if model == "auto":
-            targets = others[s][np.isfinite(others[s]).all(axis=1)]
-            surrounded = enclosed_share(a_in, targets) >= MIN_ENCLOSED
+            moving_now = others[s][np.isfinite(others[s]).all(axis=1)]
+            surrounded = enclosed_share(a_in, moving_now) >= MIN_ENCLOSED
             m = choose_model(a_in, b_in, MODELS if surrounded else MODELS[:2])
         while MIN_POINTS[m] > len(a_in) and m != "shift":
             m = MODELS[MODELS.index(m) - 1]
