@@ -225,3 +225,38 @@ def test_strong_barrel_distortion_renders_no_folded_points():
     on_axis = cam.C + np.array([[0.0, 0.0, 80.0]]) @ cam.R
     r = render(PointCloud(np.vstack([xyz, on_axis]), np.vstack([grey, grey[:1]])), cam)
     assert r.valid.sum() >= 1
+
+
+def test_sparse_foreground_is_drawn_as_an_interpolated_surface(camera):
+    # 6 m spacing: footprints of ~6-9 px at 130-200 m, more than the splats close
+    sparse = plane_cloud(spacing=6.0)
+    r = render(sparse, camera, fill=False, interpolate_px=3.0)
+    r_splats = render(sparse, camera, fill=False)
+    rows = slice(100, 150)
+    assert r.valid[rows].mean() > 0.97 and r_splats.valid[rows].mean() < 0.9
+    drawn = r.valid & ~r_splats.valid
+    assert drawn.sum() > 1000
+    # interpolated geometry lies on the plane and images at its own pixel centre
+    p = r.xyz[drawn]
+    assert np.abs(p[:, 2] - plane_h(p[:, 0], p[:, 1])).max() < 1e-6  # m
+    uv, _ = camera.project(p)
+    yy, xx = np.nonzero(drawn)
+    assert np.hypot(uv[:, 0] - xx, uv[:, 1] - yy).max() < 0.05  # px (triangles in the
+    # distorted image: straight there, slightly curved in 3D)
+    np.testing.assert_allclose(r.range_m[drawn], np.linalg.norm(p - camera.C, axis=1), rtol=1e-6)
+    assert (r.point_index[drawn] >= 0).all()
+
+
+def test_interpolated_surface_does_not_bridge_a_depth_edge(camera):
+    # a sparse wall 30 m in front of the camera, before the sparse plane (>= 137 m away):
+    # no triangle joins the two, so no pixel gets a depth between them
+    ee, hh = np.meshgrid(np.arange(-6.0, 6.0, 1.0), np.arange(1080.0, 1092.0, 1.0))
+    wall_xyz = np.column_stack([E0 + ee.ravel(), np.full(ee.size, N0 + 30.0), hh.ravel()])
+    plane = plane_cloud(spacing=6.0)
+    both = PointCloud(
+        np.vstack([plane.xyz, wall_xyz]),
+        np.vstack([plane.rgb, np.full((len(wall_xyz), 3), 255, np.uint8)]),
+    )
+    rng = render(both, camera, fill=False, interpolate_px=3.0).range_m
+    assert ((rng > 25) & (rng < 40)).sum() > 3000  # the wall, drawn whole
+    assert not ((rng > 40) & (rng < 130)).any()

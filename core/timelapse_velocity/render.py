@@ -206,6 +206,14 @@ class RenderOptions:
     fill: fill empty pixels whose ``fill_window`` x ``fill_window`` neighbourhood closure
     contains geometry with the colour of nearby valid pixels (Gaussian-weighted, then
     nearest); those pixels are flagged in ``filled`` and keep NaN xyz / range.
+    interpolate_px: where the visible points' footprints are at least this many px (with
+    ``point_size="auto"``: a near foreground whose points lie farther apart in the image
+    than the splats can cover), the surface between them is drawn as triangles (Delaunay
+    in the image, perspective-correct interpolation of colour and XYZ: the pixels get real,
+    interpolated geometry, ``valid``); triangles with an edge longer than
+    ``interpolate_edge`` footprints or a depth spread above ``occlusion_rel`` are not
+    drawn (gaps, occlusion edges). 0 (default) disables: for registration the smoothed
+    foreground matched the real image worse than none (see the developers' notes).
     chunk_points: points projected at a time (memory).
     """
 
@@ -218,6 +226,8 @@ class RenderOptions:
     occlusion_rel: float = 0.08
     fill_window: int = 9
     surface_tol: float = 0.03
+    interpolate_px: float = 0.0
+    interpolate_edge: float = 3.0
     chunk_points: int = 2_000_000
 
 
@@ -340,11 +350,78 @@ def render(cloud, camera: Camera, options: RenderOptions | None = None, **change
     range_map = np.full(H * W, np.nan, dtype=np.float32)
     range_map[flat_hit] = np.sqrt(np.einsum("ij,ij->i", rel, rel))
     range_map = range_map.reshape(H, W)
+    if o.interpolate_px and fixed is None:
+        front = np.full(H * W, np.inf, dtype=np.float32)  # depth after occlusion clean-up
+        front[flat_hit] = zw[flat_hit]
+        surface = _SparseSurface(camera, R32, lims, o, spacing, f)
+        seen = np.zeros(len(xyz_all), bool)
+        seen[won] = True
+        surface.draw(xyz_all, rgb_all, np.flatnonzero(seen), front.reshape(H, W))
+        surface.paint(image, xyz_map, range_map, valid, pidx)
 
     filled = np.zeros((H, W), dtype=bool)
     if o.fill and valid.any() and not valid.all():
         image, filled = _fill_gaps(image, valid, int(o.fill_window))
     return Rendering(image, xyz_map, range_map, valid, filled, pidx)
+
+
+class _SparseSurface:
+    """The interpolated surface of :class:`RenderOptions` ``interpolate_px``: Delaunay
+    triangles of the visible points whose footprint is at least that (their image
+    positions, px), rasterised with a depth test (``_surface_kernels``)."""
+
+    def __init__(self, camera: Camera, R32, lims, o: RenderOptions, spacing: float, f):
+        self.camera, self.R32, self.lims, self.o = camera, R32, lims, o
+        self.spacing, self.f = float(spacing), float(f)
+        self.drawn = None
+
+    def draw(self, xyz_all, rgb_all, visible, depth) -> None:
+        """Triangulate and rasterise the sparse ones of the ``visible`` cloud indices;
+        depth (H, W) float32 m (inf: empty) is updated where triangles are drawn."""
+        from scipy.spatial import Delaunay, QhullError
+
+        from ._surface_kernels import barycentric_weights, rasterise_triangles
+
+        o = self.o
+        idx, u, v, z = _project_chunk(xyz_all[visible], self.camera, self.R32, self.lims, o.near_m)
+        size = self.spacing * self.f / z.astype(np.float64)
+        sparse = size >= o.interpolate_px
+        if sparse.sum() < 3:
+            return
+        idx, u, v, z, size = idx[sparse], u[sparse], v[sparse], z[sparse], size[sparse]
+        uv = np.column_stack([u, v]).astype(np.float64)
+        try:
+            tri = Delaunay(uv).simplices
+        except QhullError:  # degenerate (e.g. collinear) points: nothing to draw
+            return
+        corners = uv[tri]  # (T, 3, 2)
+        edges = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(axis=1)
+        zt = z[tri]
+        keep = (edges <= o.interpolate_edge * size[tri].max(axis=1)) & (
+            zt.max(axis=1) <= zt.min(axis=1) * (1.0 + o.occlusion_rel)
+        )
+        tri = np.ascontiguousarray(tri[keep], np.int64)
+        owner = np.full(depth.shape, -1, np.int32)
+        u64, v64, z64 = uv[:, 0].copy(), uv[:, 1].copy(), z.astype(np.float64)
+        rasterise_triangles(tri, u64, v64, z64, depth, o.surface_tol, owner)
+        self.drawn = drawn = owner >= 0
+        rows, cols = np.nonzero(drawn)
+        corners = tri[owner[drawn]]  # (m, 3) vertex indices
+        self.weight = barycentric_weights(corners, u64, v64, z64, cols, rows)
+        self.cloud_index = visible[idx][corners]  # (m, 3) cloud indices
+        self.xyz = np.einsum("mk,mkc->mc", self.weight, xyz_all[self.cloud_index])
+        self.rgb = np.einsum("mk,mkc->mc", self.weight, rgb_all[self.cloud_index].astype(float))
+
+    def paint(self, image, xyz_map, range_map, valid, pidx) -> None:
+        """Write the drawn pixels into the rendering's maps (in place)."""
+        if self.drawn is None:
+            return
+        d = self.drawn
+        image[d] = np.clip(np.rint(self.rgb), 0, 255).astype(np.uint8)
+        xyz_map[d] = self.xyz
+        range_map[d] = np.linalg.norm(self.xyz - self.camera.C, axis=1)
+        valid[d] = True
+        pidx[d] = self.cloud_index[np.arange(len(self.weight)), self.weight.argmax(axis=1)]
 
 
 def _fill_gaps(image: np.ndarray, valid: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
