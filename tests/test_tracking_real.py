@@ -30,8 +30,9 @@ STEM = "m220606170502705"
 N_FRAMES = 19
 
 
-def analyse(real: Path = REAL) -> dict:
-    """Track the first batch and compare with PIPs++ -> dict of arrays (see keys below)."""
+def analyse(real: Path = REAL, klt_options: dict | None = None) -> dict:
+    """Track the first batch (KLT, default options changed by ``klt_options``) and compare
+    with PIPs++ -> dict of arrays (see keys below)."""
     import cv2
     import geopandas as gpd
     import pandas as pd
@@ -61,7 +62,7 @@ def analyse(real: Path = REAL) -> dict:
         zone[ids["ID"].to_numpy()[shapely.contains(row.geometry, pts)]] = row["zone"]
     stable, moving = zone == "stable", zone == "moving"
 
-    tracker = make_tracker("klt")
+    tracker = make_tracker("klt", **(klt_options or {}))
     res = tracker.track(frames, pips[0])
     good = res.valid | ((res.flags & FLAG_INTERPOLATED) > 0)
     ours = np.where(good[..., None], res.xy, np.nan)
