@@ -245,6 +245,8 @@ def test_sparse_foreground_is_drawn_as_an_interpolated_surface(camera):
     # distorted image: straight there, slightly curved in 3D)
     np.testing.assert_allclose(r.range_m[drawn], np.linalg.norm(p - camera.C, axis=1), rtol=1e-6)
     assert (r.point_index[drawn] >= 0).all()
+    with pytest.raises(InputError, match="interpolate_px"):
+        render(sparse, camera, interpolate_px=-1.0)
 
 
 def test_interpolated_surface_does_not_bridge_a_depth_edge(camera):

@@ -4,9 +4,10 @@ Steps (all vectorised, float32 after shifting to the camera centre as local orig
 projection with the camera's distortion, frustum culling, range-dependent square point
 footprints (``ceil(spacing * f / depth)`` px), a two-pass z-buffer (nearest depth per pixel; then,
 among the points within ``surface_tol`` of it, the one closest to the pixel centre),
-occlusion clean-up (drop points seen through gaps of closer surfaces) and radiometric gap
-filling of empty pixels inside the surface (sky, i.e. pixels far from any geometry, stays
-black and empty).
+occlusion clean-up (drop points seen through gaps of closer surfaces), optionally an
+interpolated surface between points whose footprints are large (a near foreground;
+``RenderOptions.interpolate_px``), and radiometric gap filling of empty pixels inside the
+surface (sky, i.e. pixels far from any geometry, stays black and empty).
 """
 
 from __future__ import annotations
@@ -213,7 +214,8 @@ class RenderOptions:
     interpolated geometry, ``valid``); triangles with an edge longer than
     ``interpolate_edge`` footprints or a depth spread above ``occlusion_rel`` are not
     drawn (gaps, occlusion edges). 0 (default) disables: for registration the smoothed
-    foreground matched the real image worse than none (see the developers' notes).
+    foreground matched the real image worse than none (docs/registration.md, "Ground nearer
+    than every match").
     chunk_points: points projected at a time (memory).
     """
 
@@ -255,6 +257,12 @@ def render(cloud, camera: Camera, options: RenderOptions | None = None, **change
             raise InputError(
                 f'expected point_size >= 1 or "auto", got {o.point_size!r}', key="render.point_size"
             )
+    if not (o.interpolate_px >= 0 and o.interpolate_edge > 0):
+        raise InputError(
+            "expected interpolate_px >= 0 (px; 0: off) and interpolate_edge > 0 (footprints), "
+            f"got {o.interpolate_px!r} and {o.interpolate_edge!r}",
+            key="render.interpolate_px",
+        )
     f = np.float32(camera.focal_px)
     half_max = (o.max_point_px if fixed is None else fixed) // 2 + 1
     lims = _normalised_limits(camera, margin_px=float(half_max))
