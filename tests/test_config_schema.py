@@ -127,6 +127,7 @@ def test_a_declared_matcher_is_a_valid_matcher(tmp_path, monkeypatch):
         ("kinematics.lod_rule", '"p99"', "expected one of 'p95', 'mean2sd', 'mad', 'mean'"),
         ("kinematics.outlier_rule", '"iqr5"', "expected one of 'iqr25', 'iqr10', got 'iqr5'"),
         ("kinematics.lod_ground", '"all"', "expected one of 'stable', 'outside_moving'"),
+        ("kinematics.coherence_sigma", "-1.0", "expected a number >= 0, got -1.0"),
         ("camera.distortion", '"k1"', "expected one of 'none', 'auto', 'k1k2p1p2k3', got 'k1'"),
         ("images.timestamp", '"mtime"', "expected one of 'filename', 'exif'"),
         ("validation.match", '"linear"', "expected one of 'nearest', 'interpolate'"),

@@ -231,6 +231,7 @@ class KinematicsSection:
     lod_k: float = setting(2.0, gt=0)
     outlier_rule: str | None = setting(None, choices=declared("kinematics", "OUTLIER_RULES"))
     lod_ground: str = setting("stable", choices=declared("kinematics", "LOD_GROUNDS"))
+    coherence_sigma: float = setting(3.0, min=0)  # 0: no neighbour-coherence check
 
 
 @dataclass(frozen=True)

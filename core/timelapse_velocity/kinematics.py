@@ -33,6 +33,7 @@ import pandas as pd
 
 from .displacements import SECONDS_PER_DAY, displacement_intervals
 from .errors import InputError
+from .velocity_coherence import incoherent_velocities
 from .zones import STABLE, UNASSIGNED, assign_zones, derive_zones, label_points
 
 log = logging.getLogger(__name__)
@@ -265,6 +266,7 @@ def compute_velocities(
     rmse_px: float | None = None,
     max_reprojection_px: float | None = None,
     lod_ground: str = "stable",
+    coherence_sigma: float = 3.0,
 ) -> Kinematics:
     """Velocities, zones, outliers and LoD of ``tracks3d`` -> :class:`Kinematics`.
 
@@ -280,7 +282,12 @@ def compute_velocities(
     other zones (``stable`` and ``unassigned`` alike), e.g. for a zone file with moving
     polygons only; ``settings["lod_zone_source"]`` is then ``"outside_moving"``.
 
-    velocities columns: those of :func:`displacement_intervals` + zone, outlier (bool),
+    ``coherence_sigma``: velocities that disagree with their neighbours' by more than this
+    many sigma (:func:`velocity_coherence.incoherent_velocities`; 0: none) are flagged
+    ``incoherent`` and count as outliers.
+
+    velocities columns: those of :func:`displacement_intervals` + zone, incoherent (bool),
+    outlier (bool: incoherent, or an outlier by ``outlier_rule``),
     above_lod (bool: v3d above its interval's LoD, the overall LoD where the interval has
     fewer than MIN_LOD_POINTS stable points), lod_m_per_day, sigma_v_m_per_day
     (sigma_m / dt_days) and reproj_threshold_m (max_reprojection_px * range_m / focal_px;
@@ -325,10 +332,14 @@ def compute_velocities(
         used_zones = derive_zones(vel, noise_m_per_day=noise_m_per_day)
     vel["zone"] = label_points(vel, used_zones)
 
-    outlier = np.zeros(len(vel), dtype=bool)
+    incoherent = incoherent_velocities(vel, sigma_factor=coherence_sigma)
+    vel["incoherent"] = incoherent
+    settings["coherence_sigma"] = coherence_sigma
+    settings["n_incoherent"] = int(incoherent.sum())
+    outlier = incoherent.copy()
     if outlier_rule is not None:
         for _, idx in vel.groupby(["zone", "t_start", "t_end"]).indices.items():
-            outlier[idx] = outlier_mask(vel["v3d_m_per_day"].to_numpy()[idx], outlier_rule)
+            outlier[idx] |= outlier_mask(vel["v3d_m_per_day"].to_numpy()[idx], outlier_rule)
     vel["outlier"] = outlier
     settings["n_outliers"] = int(outlier.sum())
 

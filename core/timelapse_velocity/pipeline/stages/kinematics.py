@@ -34,6 +34,7 @@ def run(ctx):
         rmse_px=float(meta.get("rmse_px", 0.0)),
         max_reprojection_px=ctx.project.registration.max_reprojection_px,
         lod_ground=k.lod_ground,
+        coherence_sigma=k.coherence_sigma,
     )
     derived = zones is None
     if kin.zones is not None and (derived or kin.settings.get("lod_zone_source") == "derived"):
@@ -58,6 +59,7 @@ def run(ctx):
     lod_all = kin.lod[(kin.lod["interval"] == "all")]
     summary = {
         "n_velocities": int(len(v)),
+        "n_incoherent": int(kin.settings.get("n_incoherent", 0)),
         "median_moving_v3d_m_per_day": (float(med["v3d_m_per_day"].median()) if len(med) else None),
         "lod_m_per_day": float(lod_all["lod_m_per_day"].iloc[0]) if len(lod_all) else None,
         "lod_rule": k.lod_rule,
