@@ -12,9 +12,10 @@ from timelapse_velocity.velocity_coherence import incoherent_velocities
 SIGMA_M = 0.035  # m over 7 days: 0.005 m/day 1-sigma per axis
 
 
-def field(seed=0, n=24, wrong=(), zone=None):
-    """A weekly interval of an n x n grid (40 px apart) moving 0.05-0.15 m/day east with
-    0.005 m/day noise per axis; rows ``wrong`` get 0.05 m/day (10 sigma) extra north."""
+def field(seed=0, n=24, wrong=(), zone="stable"):
+    """A weekly interval of an n x n grid (40 px apart, one ``zone``) moving 0.05-0.15 m/day
+    east with 0.005 m/day noise per axis (the check itself does not assume the ground
+    still); rows ``wrong`` get 0.05 m/day (10 sigma) extra north."""
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:n, 0:n]
     x, y = xx.ravel() * 40.0, yy.ravel() * 40.0
@@ -27,7 +28,7 @@ def field(seed=0, n=24, wrong=(), zone=None):
             "batch": 0,
             "t_start": pd.Timestamp("2022-07-01", tz="UTC"),
             "t_end": pd.Timestamp("2022-07-08", tz="UTC"),
-            "zone": zone if zone is not None else "moving",
+            "zone": zone,
             "x_px": x,
             "y_px": y,
             "dx_m": d[:, 0],
@@ -50,17 +51,19 @@ def test_injected_mismatches_are_flagged_and_little_else(seed):
     assert flag[others].mean() < 0.02
 
 
-def test_zones_are_judged_apart_and_unusable_rows_never_flagged():
-    v = field(4)
-    # a still 2 x 2 block (a stable outcrop) in the moving field
+def test_only_the_named_zones_are_judged_and_unusable_rows_never_flagged():
+    v = field(4, wrong=[100, 200])
+    # moving ground is not judged by default (its motion varies over the neighbours' spacing)
+    assert not incoherent_velocities(v.assign(zone="moving")).any()
+    assert incoherent_velocities(v.assign(zone="moving"), zones=("moving",))[[100, 200]].all()
+    # a still 2 x 2 block in a field judged as one zone disagrees with its neighbours; as
+    # its own zone it is judged only among its own (too few: never flagged)
     block = (v["x_px"].isin([400.0, 440.0]) & v["y_px"].isin([400.0, 440.0])).to_numpy()
     v.loc[block, ["dx_m", "dy_m", "dz_m"]] = 0.0
-    # one zone: the block disagrees with its (moving) neighbours
     assert incoherent_velocities(v)[block].all()
-    # its own zone: judged only among its own (too few: never flagged), the field unchanged
-    v["zone"] = np.where(block, "stable", "moving")
-    flag = incoherent_velocities(v)
-    assert not flag[block].any() and flag[~block].mean() < 0.02
+    v["zone"] = np.where(block, "unassigned", "stable")
+    flag = incoherent_velocities(v, zones=("stable", "unassigned"))
+    assert not flag[block].any() and flag[[100, 200]].all()
     v.loc[[0, 1], "sigma_m"] = np.nan
     v.loc[[2], "dx_m"] = np.nan
     assert not incoherent_velocities(v)[[0, 1, 2]].any()

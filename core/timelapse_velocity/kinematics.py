@@ -282,9 +282,10 @@ def compute_velocities(
     other zones (``stable`` and ``unassigned`` alike), e.g. for a zone file with moving
     polygons only; ``settings["lod_zone_source"]`` is then ``"outside_moving"``.
 
-    ``coherence_sigma``: velocities that disagree with their neighbours' by more than this
-    many sigma (:func:`velocity_coherence.incoherent_velocities`; 0: none) are flagged
-    ``incoherent`` and count as outliers.
+    ``coherence_sigma``: velocities of the LoD's ground (``stable``; with ``lod_ground =
+    "outside_moving"`` also ``unassigned``) that disagree with their neighbours' by more
+    than this many sigma (:func:`velocity_coherence.incoherent_velocities`; 0: none) are
+    flagged ``incoherent`` and count as outliers.
 
     velocities columns: those of :func:`displacement_intervals` + zone, incoherent (bool),
     outlier (bool: incoherent, or an outlier by ``outlier_rule``),
@@ -332,7 +333,8 @@ def compute_velocities(
         used_zones = derive_zones(vel, noise_m_per_day=noise_m_per_day)
     vel["zone"] = label_points(vel, used_zones)
 
-    incoherent = incoherent_velocities(vel, sigma_factor=coherence_sigma)
+    ground = (STABLE, UNASSIGNED) if lod_ground == "outside_moving" else (STABLE,)
+    incoherent = incoherent_velocities(vel, zones=ground, sigma_factor=coherence_sigma)
     vel["incoherent"] = incoherent
     settings["coherence_sigma"] = coherence_sigma
     settings["n_incoherent"] = int(incoherent.sum())
