@@ -9,7 +9,7 @@ median speed (real variation of the motion) is a wrong match that NCC did not re
 
 Only ground that should not move is judged (the LoD's ground: ``stable``, with
 ``lod_ground = "outside_moving"`` also ``unassigned``). Measured on the synthetic scene
-family (LightGlue, 10 scenes, ``sigma_factor`` 3): 0.1-3 % of the stable velocities are
+family (LightGlue, 10 scenes, ``sigma_factor`` 3): 0.02-3 % of the stable velocities are
 flagged, s2026-04's stable p95 of speed / sigma_v falls from 2.25 to 1.6 (its tail: isolated
 wrong matches, their neighbours' speed 0.2-0.56 sigma). In moving zones the motion itself
 varies over the neighbours' spacing (a lobe's front and edges): judged there, 8-23 % of the
