@@ -269,6 +269,34 @@ def test_register_camera_bad_start_converges_or_raises(scene, tmp_path):
 
 
 @pytest.mark.slow
+def test_refusal_after_an_early_stop_says_why_the_iterations_stopped(scene, tmp_path, monkeypatch):
+    """A camera refused after the iterations ended early (a later rendering left too few
+    matches) names that reason too: the refusal is of an earlier iteration's camera."""
+    import timelapse_velocity.registration as reg
+
+    cloud, cam, real = scene
+    approx = perturbed_camera(cam, [2.0, -1.5, 1.0], (0.6, -0.4, 0.3), 1.04)
+    done = []
+    real_resect = reg.resect
+
+    def resect_once(*args, **kwargs):
+        if done:  # every fit after the first iteration fails, as with too few matches
+            raise RegistrationError("only 4 correspondences (need at least 30)")
+        return real_resect(*args, **kwargs)
+
+    monkeypatch.setattr(reg, "resect", resect_once)
+    # a held-out limit no camera meets: the first iteration's camera is refused
+    opts = RegistrationOptions(matcher="sift", max_heldout_px=1e-6)
+    with pytest.raises(RegistrationError) as err:
+        register_camera(
+            real, cloud, approx, opts, diag_dir=tmp_path, progress=lambda *a: done.append(a)
+        )
+    msg = str(err.value)
+    assert "misses matches it was not fitted to" in msg and "iteration 1" in msg
+    assert "the iterations stopped early: iteration 2: only 4 correspondences" in msg
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("matcher", ["lightglue"])
 def test_register_camera_learned_matcher(scene, matcher):
     from timelapse_velocity.weights import weight_path

@@ -1024,6 +1024,7 @@ def register_camera(
                 cam = coarse.camera
                 continue
             history.append(info)
+            log.info("registration iteration %d fitted no camera: %s", it + 1, failed)
             failure = (failed, rendering, matches, use)
             break
         new = res.camera
@@ -1170,9 +1171,12 @@ def register_camera(
             f"{info['heldout_p95_px']:.2f} px)"
         )
     if problems:
+        # why the iterations ended before converging, when they did (a rendering that
+        # left too few matches): the refusal is of an earlier iteration's camera
+        stopped = f"; the iterations stopped early: {failure[0]}" if failure else ""
         fail(
             "; ".join(problems) + f" ({info['matches']} matches, {res.n_inliers} inliers, "
-            f"iteration {info['k']})",
+            f"iteration {info['k']}){stopped}",
             best["rendering"],
             best["matches"],
             best["use"],
