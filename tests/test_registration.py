@@ -269,6 +269,47 @@ def test_register_camera_bad_start_converges_or_raises(scene, tmp_path):
 
 
 @pytest.mark.slow
+def test_fallback_matcher_completes_a_matcher_that_finds_nothing(scene, tmp_path, monkeypatch):
+    """A matcher that leaves fewer than min_inliers usable pairs (here: none at all) gets the
+    fallback matcher's (SIFT) matches added, in that iteration and every later one; the
+    camera is then as good as SIFT's own. Without a fallback the registration is refused."""
+    import timelapse_velocity.registration as reg
+    from timelapse_velocity.matching import Matches
+
+    cloud, cam, real = scene
+    approx = perturbed_camera(cam, [2.0, -1.5, 1.0], (0.6, -0.4, 0.3), 1.04)
+    real_match, real_features = reg.match_images, reg.extract_features
+    calls = []
+
+    def match_images(img0, img1, method="sift", **kw):
+        calls.append(method)
+        if method == "xfeat":  # a matcher that finds nothing in this scene
+            return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+        return real_match(img0, img1, method, **kw)
+
+    def extract_features(image, method="sift", **kw):  # no network needed for "xfeat"
+        return real_features(image, "sift", **kw)
+
+    monkeypatch.setattr(reg, "match_images", match_images)
+    monkeypatch.setattr(reg, "extract_features", extract_features)
+    res = register_camera(
+        real, cloud, approx, RegistrationOptions(matcher="xfeat"), diag_dir=tmp_path
+    )
+    assert "sift" in calls and "xfeat" in calls
+    assert all(it["fallback_matches"] > 100 for it in res.iterations)
+    assert np.median(image_space_error(res.camera, cam, res.rendering)) < 0.3
+    assert res.heldout_px["median"] < 0.5
+    with pytest.raises(RegistrationError, match="min_inliers"):
+        register_camera(
+            real,
+            cloud,
+            approx,
+            RegistrationOptions(matcher="xfeat", fallback_matcher="none"),
+            diag_dir=tmp_path,
+        )
+
+
+@pytest.mark.slow
 def test_refusal_after_an_early_stop_says_why_the_iterations_stopped(scene, tmp_path, monkeypatch):
     """A camera refused after the iterations ended early (a later rendering left too few
     matches) names that reason too: the refusal is of an earlier iteration's camera."""

@@ -106,6 +106,7 @@ class RegistrationSection:
     plus the back-projection threshold and the ground control points."""
 
     matcher: str = same_as(RegistrationOptions, "matcher")
+    fallback_matcher: str = same_as(RegistrationOptions, "fallback_matcher")
     iterations: int = same_as(RegistrationOptions, "iterations")
     max_assign_px: float = same_as(RegistrationOptions, "max_assign_px")
     max_reprojection_px: float = setting(2.0, gt=0)  # back-projection (georeference), px

@@ -31,6 +31,8 @@ from .errors import DependencyError, InputError
 from .weights import load_weights, weight_path
 
 METHODS = ("sift", "lightglue", "xfeat")
+#: choices of the registration's fallback matcher: a method or "none"
+FALLBACK_CHOICES = ("none", *METHODS)
 
 
 @dataclass

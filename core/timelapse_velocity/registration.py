@@ -83,8 +83,8 @@ class RegistrationResult:
 
     camera: registered Camera (of the kept iteration, ``best_iteration``). rmse_px /
     n_inliers / n_matches: of that iteration. iterations: one dict per iteration (k, matches,
-    feature_matches, dense_matches, geometric_inliers, assigned, inliers, rmse_px,
-    heldout_median_px, heldout_p95_px, image_change_median_px, image_change_p95_px,
+    feature_matches, dense_matches, fallback_matches, geometric_inliers, assigned, inliers,
+    rmse_px, heldout_median_px, heldout_p95_px, image_change_median_px, image_change_p95_px,
     coverage, sigmas, centre_change_m, rotation_change_deg, focal_change_rel, shift_px,
     converged, seconds). rendering: the rendering from the kept camera (reuse it for
     back-projection). converged: the last iteration met the convergence test (see
@@ -806,6 +806,11 @@ def register_camera(
     held at the approximate camera's and the resection repeated. The iteration with
     the lowest held-out median + 95th percentile is kept.
 
+    Fallback: an iteration whose matches leave fewer than ``min_inliers`` usable pairs (after
+    the geometric check, the 3D assignment and the excluded zones) gets the matches of
+    ``fallback_matcher`` (SIFT by default) on the same image pair added, and so does every
+    later iteration (``fallback_matches`` in the history).
+
     An iteration before any camera was fitted that has fewer usable pairs than
     ``min_inliers`` but >= ``COARSE_MIN_PAIRS`` gives a coarse pose (principal point and
     distortion held, :func:`_coarse_pose`) for the next rendering, once; it is marked
@@ -848,6 +853,8 @@ def register_camera(
     candidates: list[dict[str, Any]] = []  # one per iteration that fitted a camera
     n_max = int(o.iterations) + max(0, int(o.max_extra_iterations))
     features0 = None
+    fallback_features0 = None  # the real image's features for the fallback matcher
+    fallback_since = 0  # the first iteration whose matches the fallback matcher completed
     prior_cam = approx
     sig_px = max(0.5, o.ransac_px / 4)
     priors = (
@@ -943,18 +950,46 @@ def register_camera(
                 np.vstack([matches.xy1, dm.xy1]),
                 np.concatenate([matches.score, dm.score]),
             )
-        geo = _geometric_filter(matches.xy0, matches.xy1, thr=o.ransac_px)
-        xyz, offset = assign_points(rendering, cam, matches.xy1, max_assign_px=o.max_assign_px)
-        use = geo & np.all(np.isfinite(xyz), axis=1)
-        n_excluded = 0
-        if excluded is not None and use.any():
-            import shapely
-
-            inside = np.zeros(len(use), bool)
-            inside[use] = shapely.contains_xy(excluded, xyz[use, 0], xyz[use, 1])
-            n_excluded = int(inside.sum())
-            use &= ~inside
-        px_real = matches.xy0 - offset  # where the real image sees the assigned 3D point
+        pairs = _pairs(matches, rendering, cam, o, excluded)
+        n_fallback = 0
+        if o.fallback_matcher not in ("none", o.matcher) and (
+            fallback_since or int(pairs.use.sum()) < o.min_inliers
+        ):
+            # too few usable pairs from the matcher (e.g. XFeat against a rendering whose
+            # light differs from the photo's): the fallback matcher's on the same pair are
+            # added, in this iteration and every later one (the matcher failed once here)
+            if fallback_features0 is None:
+                fallback_features0 = extract_features(
+                    image, o.fallback_matcher, mask=mask, max_keypoints=o.max_keypoints
+                )
+            extra = match_images(
+                image,
+                rendering.image,
+                o.fallback_matcher,
+                mask1=synth_mask,
+                max_keypoints=o.max_keypoints,
+                features0=fallback_features0,
+            )
+            n_fallback = len(extra)
+            log.info(
+                "registration iteration %d: %d usable pairs from %s%s; %d more matches from "
+                "the fallback matcher %s",
+                it + 1,
+                int(pairs.use.sum()),
+                o.matcher,
+                f" (< min_inliers={o.min_inliers})" if not fallback_since else "",
+                n_fallback,
+                o.fallback_matcher,
+            )
+            fallback_since = fallback_since or it + 1
+            matches = Matches(
+                np.vstack([matches.xy0, extra.xy0]),
+                np.vstack([matches.xy1, extra.xy1]),
+                np.concatenate([matches.score, extra.score]),
+            )
+            pairs = _pairs(matches, rendering, cam, o, excluded)
+        geo, xyz, use, n_excluded = pairs.geo, pairs.xyz, pairs.use, pairs.n_excluded
+        px_real = matches.xy0 - pairs.offset  # where the real image sees the assigned 3D point
         info: dict[str, Any] = {
             "k": it + 1,
             "iteration": it + 1,
@@ -962,6 +997,7 @@ def register_camera(
             "feature_matches": n_feature,
             "guided": bool(fine),
             "dense_matches": n_dense,
+            "fallback_matches": n_fallback,
             "geometric_inliers": int(geo.sum()),
             "assigned": int(use.sum()),
             "excluded_zone": n_excluded,
@@ -1281,6 +1317,38 @@ def register_camera(
         best_iteration=info["k"],
         match_depth=depth,
     )
+
+
+@dataclass(frozen=True)
+class _Pairs:
+    """2D-3D pairs of one iteration's matches (M of them): ``geo`` (M,) passed the geometric
+    check, ``xyz`` (M, 3) the assigned 3D point (project CRS, m; NaN: none), ``offset``
+    (M, 2) px from the match to where the rendering has that point, ``use`` (M,) usable for
+    the resection (geometric, assigned, outside the excluded zones), ``n_excluded``."""
+
+    geo: np.ndarray
+    xyz: np.ndarray
+    offset: np.ndarray
+    use: np.ndarray
+    n_excluded: int
+
+
+def _pairs(matches: Matches, rendering, cam: Camera, o: RegistrationOptions, excluded) -> _Pairs:
+    """The 2D-3D pairs of ``matches`` (real image xy0 <-> rendering xy1): geometric check
+    (``o.ransac_px``), 3D points of the rendering within ``o.max_assign_px``, none inside
+    ``excluded`` (a shapely geometry in the project CRS, or None)."""
+    geo = _geometric_filter(matches.xy0, matches.xy1, thr=o.ransac_px)
+    xyz, offset = assign_points(rendering, cam, matches.xy1, max_assign_px=o.max_assign_px)
+    use = geo & np.all(np.isfinite(xyz), axis=1)
+    n_excluded = 0
+    if excluded is not None and use.any():
+        import shapely
+
+        inside = np.zeros(len(use), bool)
+        inside[use] = shapely.contains_xy(excluded, xyz[use, 0], xyz[use, 1])
+        n_excluded = int(inside.sum())
+        use &= ~inside
+    return _Pairs(geo, xyz, offset, use, n_excluded)
 
 
 def _union_polygons(polys):

@@ -274,10 +274,21 @@ def camera_quality_summary(cam_meta: dict) -> dict:
             _match_depth_text(cam_meta.get("match_depth") or {})
         ),
         "iterations (kept)": f"{len(its)} ({cam_meta.get('best_iteration')})",
+        "matches added by the fallback matcher": _fallback_text(its),
         "converged": bool(cam_meta.get("converged")),
         "warnings": list(cam_meta.get("warnings") or []) or "none",
         "residual map": cam_meta.get("residual_figure", "n/a"),
     }
+
+
+def _fallback_text(iterations: list[dict]) -> str:
+    """'159 in iteration 4, 164 in 5' from the iterations' ``fallback_matches``; 'none'."""
+    used = [(it.get("k"), n) for it in iterations if (n := it.get("fallback_matches"))]
+    if not used:
+        return "none"
+    return ", ".join(
+        f"{n} in iteration {k}" if i == 0 else f"{n} in {k}" for i, (k, n) in enumerate(used)
+    )
 
 
 def _num(v) -> str:
