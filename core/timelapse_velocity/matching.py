@@ -56,6 +56,14 @@ class Matches:
         """Matches selected by a boolean mask or an index array."""
         return Matches(self.xy0[keep], self.xy1[keep], self.score[keep])
 
+    def plus(self, other: Matches) -> Matches:
+        """These matches followed by ``other``'s (the same two images)."""
+        return Matches(
+            np.vstack([self.xy0, other.xy0]),
+            np.vstack([self.xy1, other.xy1]),
+            np.concatenate([self.score, other.score]),
+        )
+
 
 @dataclass
 class Features:

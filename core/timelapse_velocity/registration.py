@@ -945,11 +945,7 @@ def register_camera(
                 image, rendering.image, mask0=mask, mask1=synth_mask, options=dense
             )
             n_dense = len(dm)
-            matches = Matches(
-                np.vstack([matches.xy0, dm.xy0]),
-                np.vstack([matches.xy1, dm.xy1]),
-                np.concatenate([matches.score, dm.score]),
-            )
+            matches = matches.plus(dm)
         pairs = _pairs(matches, rendering, cam, o, excluded)
         n_fallback = 0
         if o.fallback_matcher not in ("none", o.matcher) and (
@@ -982,11 +978,7 @@ def register_camera(
                 o.fallback_matcher,
             )
             fallback_since = fallback_since or it + 1
-            matches = Matches(
-                np.vstack([matches.xy0, extra.xy0]),
-                np.vstack([matches.xy1, extra.xy1]),
-                np.concatenate([matches.score, extra.score]),
-            )
+            matches = matches.plus(extra)
             pairs = _pairs(matches, rendering, cam, o, excluded)
         geo, xyz, use, n_excluded = pairs.geo, pairs.xyz, pairs.use, pairs.n_excluded
         px_real = matches.xy0 - pairs.offset  # where the real image sees the assigned 3D point
