@@ -928,14 +928,7 @@ def register_camera(
                 features0, rendering.image, mask1=synth_mask, radius=GUIDED_RADIUS_PX
             )
         else:
-            matches = match_images(
-                image,
-                rendering.image,
-                o.matcher,
-                mask1=synth_mask,
-                max_keypoints=o.max_keypoints,
-                features0=features0,
-            )
+            matches = _match_rendering(image, features0, rendering.image, synth_mask, o.matcher, o)
         n_feature = len(matches)
         n_dense = 0
         fine_stage = bool(history) and history[-1].get("rmse_px", math.inf) < 1.5
@@ -958,13 +951,8 @@ def register_camera(
                 fallback_features0 = extract_features(
                     image, o.fallback_matcher, mask=mask, max_keypoints=o.max_keypoints
                 )
-            extra = match_images(
-                image,
-                rendering.image,
-                o.fallback_matcher,
-                mask1=synth_mask,
-                max_keypoints=o.max_keypoints,
-                features0=fallback_features0,
+            extra = _match_rendering(
+                image, fallback_features0, rendering.image, synth_mask, o.fallback_matcher, o
             )
             n_fallback = len(extra)
             log.info(
@@ -1308,6 +1296,21 @@ def register_camera(
         warnings=warnings_,
         best_iteration=info["k"],
         match_depth=depth,
+    )
+
+
+def _match_rendering(
+    image, features0, synthetic, synth_mask, method: str, o: RegistrationOptions
+) -> Matches:
+    """Matches of the real ``image`` (H, W, 3; its ``features0`` for ``method``) with the
+    rendering ``synthetic`` (H, W, 3) inside ``synth_mask`` (H, W) bool, by ``method``."""
+    return match_images(
+        image,
+        synthetic,
+        method,
+        mask1=synth_mask,
+        max_keypoints=o.max_keypoints,
+        features0=features0,
     )
 
 
