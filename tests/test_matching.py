@@ -148,3 +148,22 @@ def test_dense_matches_ncc_recovers_subpixel_shift_without_pixel_locking():
         # the plain parabola is off by up to 0.055 px here (pulled towards whole pixels)
         assert np.all(np.abs(np.median(d, axis=0) - [sx, sy]) < 0.015)
         assert np.all(np.abs(np.mean(d, axis=0) - [sx, sy]) < 0.015)
+
+
+def test_fallback_matcher_choice(monkeypatch):
+    """'auto' completes a learned matcher with SIFT and SIFT with LightGlue where LightGlue
+    loads (no fallback where it does not); a matcher is never its own fallback."""
+    import timelapse_velocity.matching as matching
+
+    fb = matching.fallback_for
+    assert fb("xfeat", "auto") == "sift" and fb("lightglue", "auto") == "sift"
+    assert fb("lightglue", "none") is None and fb("sift", "sift") is None
+    assert fb("lightglue", "xfeat") == "xfeat"
+
+    def missing():
+        raise DependencyError("model weights 'disk' not found")
+
+    monkeypatch.setattr(matching, "_disk_lightglue_models", missing)
+    assert fb("sift", "auto") is None
+    monkeypatch.setattr(matching, "_disk_lightglue_models", lambda: ("disk", "lightglue"))
+    assert fb("sift", "auto") == "lightglue"

@@ -31,8 +31,9 @@ from .errors import DependencyError, InputError
 from .weights import load_weights, weight_path
 
 METHODS = ("sift", "lightglue", "xfeat")
-#: choices of the registration's fallback matcher: a method or "none"
-FALLBACK_CHOICES = ("none", *METHODS)
+#: choices of the registration's fallback matcher: "auto" (:func:`fallback_for`), a method
+#: or "none"
+FALLBACK_CHOICES = ("auto", "none", *METHODS)
 
 
 @dataclass
@@ -251,6 +252,24 @@ def _match_sift(f0: Features, f1: Features, ratio) -> Matches:
     sc = np.asarray(sc, dtype=np.float64)
     order = np.argsort(-sc, kind="stable")
     return Matches(p0[order], p1[order], sc[order])
+
+
+def fallback_for(matcher: str, choice: str) -> str | None:
+    """The matcher that completes ``matcher``'s matches when they are too few, for the option
+    ``choice`` (one of :data:`FALLBACK_CHOICES`): "auto" is SIFT for the learned matchers and
+    LightGlue for SIFT where torch, kornia and its weights load; None: no fallback ("none",
+    ``matcher`` itself, or "auto" for SIFT without LightGlue)."""
+    if choice in ("none", matcher):
+        return None
+    if choice != "auto":
+        return choice
+    if matcher != "sift":
+        return "sift"
+    try:
+        _disk_lightglue_models()
+    except DependencyError:
+        return None
+    return "lightglue"
 
 
 # ---- learned matchers (lazy torch / kornia) -------------------------------------------------

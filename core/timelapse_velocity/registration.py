@@ -47,6 +47,7 @@ from .matching import (
     Matches,
     dense_matches_ncc,
     extract_features,
+    fallback_for,
     guided_matches_ncc,
     match_images,
 )
@@ -808,8 +809,9 @@ def register_camera(
 
     Fallback: an iteration whose matches leave fewer than ``min_inliers`` usable pairs (after
     the geometric check, the 3D assignment and the excluded zones) gets the matches of
-    ``fallback_matcher`` (SIFT by default) on the same image pair added, and so does every
-    later iteration (``fallback_matches`` in the history).
+    ``fallback_matcher`` (:func:`timelapse_velocity.matching.fallback_for`: by default SIFT
+    for the learned matchers, LightGlue for SIFT) on the same image pair added, and so does
+    every later iteration (``fallback_matches`` in the history).
 
     An iteration before any camera was fitted that has fewer usable pairs than
     ``min_inliers`` but >= ``COARSE_MIN_PAIRS`` gives a coarse pose (principal point and
@@ -853,6 +855,7 @@ def register_camera(
     candidates: list[dict[str, Any]] = []  # one per iteration that fitted a camera
     n_max = int(o.iterations) + max(0, int(o.max_extra_iterations))
     features0 = None
+    fallback: str | None = None  # the fallback matcher, once needed ("": none)
     fallback_features0 = None  # the real image's features for the fallback matcher
     fallback_since = 0  # the first iteration whose matches the fallback matcher completed
     prior_cam = approx
@@ -941,18 +944,21 @@ def register_camera(
             matches = matches.plus(dm)
         pairs = _pairs(matches, rendering, cam, o, excluded)
         n_fallback = 0
-        if o.fallback_matcher not in ("none", o.matcher) and (
-            fallback_since or int(pairs.use.sum()) < o.min_inliers
-        ):
-            # too few usable pairs from the matcher (e.g. XFeat against a rendering whose
-            # light differs from the photo's): the fallback matcher's on the same pair are
-            # added, in this iteration and every later one (the matcher failed once here)
+        # too few usable pairs from the matcher (e.g. XFeat against a rendering whose light
+        # differs from the photo's): the fallback matcher's on the same pair are added, in
+        # this iteration and every later one (the matcher failed once here)
+        need_fallback = bool(fallback_since) or int(pairs.use.sum()) < o.min_inliers
+        if need_fallback and fallback is None:
+            fallback = fallback_for(o.matcher, o.fallback_matcher) or ""  # "": none
+            if not fallback:
+                log.info("registration: no fallback matcher for %s", o.matcher)
+        if need_fallback and fallback:
             if fallback_features0 is None:
                 fallback_features0 = extract_features(
-                    image, o.fallback_matcher, mask=mask, max_keypoints=o.max_keypoints
+                    image, fallback, mask=mask, max_keypoints=o.max_keypoints
                 )
             extra = _match_rendering(
-                image, fallback_features0, rendering.image, synth_mask, o.fallback_matcher, o
+                image, fallback_features0, rendering.image, synth_mask, fallback, o
             )
             n_fallback = len(extra)
             log.info(
@@ -963,7 +969,7 @@ def register_camera(
                 o.matcher,
                 f" (< min_inliers={o.min_inliers})" if not fallback_since else "",
                 n_fallback,
-                o.fallback_matcher,
+                fallback,
             )
             fallback_since = fallback_since or it + 1
             matches = matches.plus(extra)

@@ -37,9 +37,10 @@ class RegistrationOptions:
     """Fewer inliers is a failure."""
     ransac_px: float = setting(2.0, gt=0)
     """Final inlier threshold (px)."""
-    fallback_matcher: str = setting("sift", choices=declared("matching", "FALLBACK_CHOICES"))
+    fallback_matcher: str = setting("auto", choices=declared("matching", "FALLBACK_CHOICES"))
     """Matcher added in an iteration whose matches leave fewer than ``min_inliers`` usable
-    pairs ("none": no fallback; the same as ``matcher``: none)."""
+    pairs: "auto" (SIFT for the learned matchers, LightGlue for SIFT where it loads), a
+    matcher, or "none" (:func:`matching.fallback_for`)."""
     max_keypoints: int = setting(4096, min=1)
     """Keypoints per image of the feature matchers."""
     max_focal_change: float = setting(0.3, min=0)
