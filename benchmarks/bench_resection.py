@@ -32,7 +32,7 @@ sys.path.insert(0, str(TESTS))
 def synthetic(seeds):
     from resection_scenes import approximate_camera, outlier_scene
 
-    from timelapse_velocity.registration import resect
+    from timelapse_velocity.resection import resect
 
     rows = []
     for with_approx in (False, True):
@@ -68,7 +68,7 @@ def real(n_seeds):
     import pytest
     from test_resection_ransac import WCAM04_CENTRE, wcam04_pairs_mostly_wrong
 
-    from timelapse_velocity.registration import resect
+    from timelapse_velocity.resection import resect
 
     try:
         px, xyz = wcam04_pairs_mostly_wrong()

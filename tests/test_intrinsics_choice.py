@@ -14,7 +14,7 @@ from resection_scenes import banded_scene
 from timelapse_velocity.camera import Camera
 from timelapse_velocity.camera_fit import coverage_ok
 from timelapse_velocity.intrinsics_choice import ChoiceSettings, choose_intrinsics
-from timelapse_velocity.registration import resect
+from timelapse_velocity.resection import resect
 
 W, H = 1024, 768  # banded_scene's image size
 

@@ -18,9 +18,9 @@ from timelapse_velocity.registration import (  # noqa: E402
     _geometric_filter,
     assign_points,
     register_camera,
-    resect,
 )
 from timelapse_velocity.registration_options import RegistrationOptions  # noqa: E402
+from timelapse_velocity.resection import resect  # noqa: E402
 
 REAL = REAL_DATA
 

@@ -19,17 +19,16 @@ from resection_scenes import perturbed_camera  # tests/ is on sys.path
 cv2 = pytest.importorskip("cv2")
 
 from timelapse_velocity.camera import Camera  # noqa: E402
+from timelapse_velocity.camera_fit import heldout_errors, parameter_sigmas  # noqa: E402
 from timelapse_velocity.errors import RegistrationError  # noqa: E402
-from timelapse_velocity.registration import (  # noqa: E402
+from timelapse_velocity.registration import register_camera  # noqa: E402
+from timelapse_velocity.registration_options import RegistrationOptions  # noqa: E402
+from timelapse_velocity.registration_quality import (  # noqa: E402
     best_iteration,
-    heldout_errors,
     image_change_px,
     match_coverage,
     match_depth,
-    parameter_sigmas,
-    register_camera,
 )
-from timelapse_velocity.registration_options import RegistrationOptions  # noqa: E402
 
 W, H = 480, 360
 E0, N0, H0 = 2600000.0, 1200000.0, 2500.0
@@ -286,7 +285,7 @@ def test_guided_matches_recover_a_known_shift():
 
 
 def test_cell_percentile_ignores_scattered_mismatches_not_regional_error():
-    from timelapse_velocity.registration import cell_percentile
+    from timelapse_velocity.registration_quality import cell_percentile
 
     rng = np.random.default_rng(4)
     px = np.column_stack([rng.uniform(0, W, 4000), rng.uniform(0, H, 4000)])
@@ -365,7 +364,7 @@ def test_coarse_pose_from_few_pairs_brings_a_far_camera_closer():
 def test_convergence_needs_a_measured_heldout_error():
     """Converged: a fine iteration whose image change is below the thresholds or half the
     held-out error; never when the held-out error could not be measured (inf)."""
-    from timelapse_velocity.registration import is_converged
+    from timelapse_velocity.registration_quality import is_converged
 
     o = RegistrationOptions()  # 0.1 / 0.3 px
     assert is_converged((0.05, 0.2), (0.1, 0.3), o, True)

@@ -15,7 +15,7 @@ from resection_scenes import approximate_camera, outlier_scene
 
 from timelapse_velocity.camera import Camera, rotation_angle_deg
 from timelapse_velocity.errors import InputError, RegistrationError
-from timelapse_velocity.registration import resect
+from timelapse_velocity.resection import resect
 from timelapse_velocity.resection_ransac import (
     RansacOptions,
     _p3p,

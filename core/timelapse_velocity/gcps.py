@@ -9,7 +9,7 @@ import pandas as pd
 from .camera import Camera
 from .crs import transform_xyz
 from .errors import require_columns
-from .registration import resect
+from .resection import resect
 
 
 def read_gcps(path, *, crs: str | None, project_crs: str) -> tuple[np.ndarray, np.ndarray]:

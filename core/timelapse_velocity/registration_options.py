@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from .errors import InputError
 from .schema import declared, problems, setting
 
-#: distortion modes of the resection (:func:`registration.resect`)
+#: distortion modes of the resection (:func:`resection.resect`)
 DISTORTION_MODES = ("none", "auto", "k1k2", "full")
 #: ``[camera] distortion`` of project.toml -> the resection's distortion mode
 CAMERA_DISTORTION = {"none": "none", "auto": "auto", "k1k2p1p2k3": "full"}
