@@ -124,6 +124,39 @@ def test_invalid_end_drops_interval_and_short_dt_dropped():
     assert len(displacement_intervals(t2, min_dt_days=0.5)) == 0
 
 
+def test_interval_frames_spans_and_noise():
+    """interval_frames = n: intervals from each track's first frame every n frames, the last
+    one ending at the track's last frame (n to 2n - 1 frames); the velocity noise (stable
+    p95 LoD) falls as 1 / n for position noise that does not grow with time."""
+    t = make_tracks(n_frames=8, noise=0.0)
+    iv = displacement_intervals(t, interval_frames=3)  # frames 0-3 and 3-7
+    spans = sorted(iv.groupby(["t_start", "t_end"]).size().index.map(lambda i: i[1] - i[0]))
+    assert [s.days for s in spans] == [21, 28]
+    assert len(iv) == 140 * 2
+    mv = iv[iv.E < 2628000]
+    np.testing.assert_allclose(mv.v3d_m_per_day, np.linalg.norm(V_MOVE), rtol=1e-6)
+    one = displacement_intervals(t, interval_frames=9)  # fewer frames than n: one interval
+    assert len(one) == 140 and (one.dt_days == 49.0).all()
+    # a missing end frame drops that interval only (the frames in between are not used)
+    t.loc[(t.track_id == 0) & (t.frame == 3), "valid"] = False
+    t.loc[(t.track_id == 1) & (t.frame == 2), "valid"] = False
+    iv = displacement_intervals(t, interval_frames=3)
+    assert (iv.track_id == 0).sum() == 0 and (iv.track_id == 1).sum() == 2
+    # the LoD over 4-frame (28-day) intervals: chi(3) p95 * sqrt(2) * noise / 28 days
+    noise = 0.01
+    t = make_tracks(n_frames=9, noise=noise, seed=5)
+    lod = {}
+    for n in (1, 4):
+        k = compute_velocities(t, zones_gdf(), lod_rule="p95", interval_frames=n)
+        lod[n] = k.lod[k.lod.interval == "all"].lod_m_per_day.iloc[0]
+        assert k.settings["interval_frames"] == n
+    expected = 2.7955 * np.sqrt(2) * noise / 28.0
+    assert abs(lod[4] - expected) / expected < 0.2
+    assert 3.2 < lod[1] / lod[4] < 4.8
+    with pytest.raises(InputError, match="interval_frames"):
+        displacement_intervals(t, interval_frames=0)
+
+
 def test_lod_rules_on_known_distribution():
     rng = np.random.default_rng(1)
     v = np.abs(rng.normal(0, 0.01, 200_000))  # half-normal, sigma 0.01

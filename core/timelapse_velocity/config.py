@@ -233,6 +233,7 @@ class KinematicsSection:
     outlier_rule: str | None = setting(None, choices=declared("kinematics", "OUTLIER_RULES"))
     lod_ground: str = setting("stable", choices=declared("kinematics", "LOD_GROUNDS"))
     coherence_sigma: float = setting(3.0, min=0)  # 0: no neighbour-coherence check
+    interval_frames: int = setting(1, min=1)  # frames per velocity interval
 
 
 @dataclass(frozen=True)

@@ -72,8 +72,17 @@ def check_track_columns(tracks3d: pd.DataFrame) -> None:
         )
 
 
-def displacement_intervals(tracks3d: pd.DataFrame, *, min_dt_days: float = 0.0) -> pd.DataFrame:
-    """Consecutive-frame intervals of each track -> DataFrame (no zones, LoD or outliers).
+def displacement_intervals(
+    tracks3d: pd.DataFrame, *, min_dt_days: float = 0.0, interval_frames: int = 1
+) -> pd.DataFrame:
+    """Intervals of ``interval_frames`` frames along each track -> DataFrame (no zones, LoD
+    or outliers).
+
+    ``interval_frames`` = 1: every frame to the next; n > 1: from the track's first frame in
+    steps of n frames (a longer baseline: the same position noise over n times the time, so
+    about n times less velocity noise; less temporal resolution), the last interval of a
+    track ending at its last frame (n to 2n - 1 frames long, so that every frame is used).
+    Both ends must be valid; frames in between are not used.
 
     Columns: track_id, batch, kind, name, t_start, t_end, dt_days, E, N, H (start), dx_m,
     dy_m, dz_m, d3d_m, v3d_m_per_day, vh_m_per_day, vz_m_per_day, azimuth_deg (clockwise
@@ -82,13 +91,19 @@ def displacement_intervals(tracks3d: pd.DataFrame, *, min_dt_days: float = 0.0) 
     ``min_dt_days`` are dropped.
     """
     check_track_columns(tracks3d)
+    n = int(interval_frames)
+    if n < 1:
+        raise InputError(
+            f"interval_frames must be >= 1 (frames per velocity interval), got {interval_frames}",
+            key="kinematics.interval_frames",
+        )
     t = tracks3d.sort_values(["track_id", "frame"], kind="stable").reset_index(drop=True)
     if not isinstance(t["time"].dtype, pd.DatetimeTZDtype):
         raise InputError(
             f"tracks3d column 'time' must be timezone-aware datetimes, got {t['time'].dtype}",
             key="tracks3d.time",
         )
-    nxt = t.groupby("track_id", sort=False).shift(-1)
+    nxt = _interval_ends(t, n)
     ok = (
         t["valid"].astype(bool)
         & nxt["valid"].fillna(False).astype(bool)
@@ -144,3 +159,25 @@ def displacement_intervals(tracks3d: pd.DataFrame, *, min_dt_days: float = 0.0) 
     if (~keep).any():
         log.warning("%d intervals shorter than %.2f days dropped", int((~keep).sum()), min_dt_days)
     return out[keep].reset_index(drop=True)
+
+
+def _interval_ends(t: pd.DataFrame, n: int) -> pd.DataFrame:
+    """For each row of ``t`` (sorted by track_id, frame) the row that ends the interval
+    starting there, not valid where no interval starts or that row is missing. n = 1: the
+    next row. n > 1: intervals start at the track's first frame and every n frames after;
+    each ends n frames later, the last one at the track's last frame (n to 2n - 1 frames;
+    a track shorter than n frames has one interval)."""
+    if n == 1:
+        return t.groupby("track_id", sort=False).shift(-1)
+    frame = t["frame"].to_numpy()
+    g = t.groupby("track_id", sort=False)["frame"]
+    first, last = g.transform("min").to_numpy(), g.transform("max").to_numpy()
+    offset, length = frame - first, last - first
+    n_intervals = np.maximum(1, length // n)
+    starts = (offset % n == 0) & (offset // n < n_intervals) & (offset < length)
+    end = np.where(offset // n == n_intervals - 1, last, frame + n)
+    by_frame = t.drop_duplicates(["track_id", "frame"]).set_index(["track_id", "frame"])
+    out = by_frame.reindex(pd.MultiIndex.from_arrays([t["track_id"].to_numpy(), end]))
+    out = out.reset_index(drop=True)
+    out["valid"] = out["valid"].fillna(False).astype(bool).to_numpy() & starts
+    return out

@@ -267,6 +267,7 @@ def compute_velocities(
     max_reprojection_px: float | None = None,
     lod_ground: str = "stable",
     coherence_sigma: float = 3.0,
+    interval_frames: int = 1,
 ) -> Kinematics:
     """Velocities, zones, outliers and LoD of ``tracks3d`` -> :class:`Kinematics`.
 
@@ -286,6 +287,9 @@ def compute_velocities(
     "outside_moving"`` also ``unassigned``) that disagree with their neighbours' by more
     than this many sigma (:func:`velocity_coherence.incoherent_velocities`; 0: none) are
     flagged ``incoherent`` and count as outliers.
+
+    ``interval_frames``: frames per velocity interval (1: each frame to the next; n: every
+    n frames from each track's first, :func:`displacement_intervals`).
 
     velocities columns: those of :func:`displacement_intervals` + zone, incoherent (bool),
     outlier (bool: incoherent, or an outlier by ``outlier_rule``),
@@ -311,7 +315,7 @@ def compute_velocities(
             f"unknown outlier rule {outlier_rule!r}; expected one of {OUTLIER_RULES}",
             key="kinematics.outlier_rule",
         )
-    vel = displacement_intervals(tracks3d, min_dt_days=min_dt_days)
+    vel = displacement_intervals(tracks3d, min_dt_days=min_dt_days, interval_frames=interval_frames)
     if vel.empty:
         raise InputError(
             "no interval with both ends valid; expected tracks with >= 2 valid "
@@ -323,6 +327,7 @@ def compute_velocities(
         "lod_k": lod_k,
         "outlier_rule": outlier_rule,
         "min_dt_days": min_dt_days,
+        "interval_frames": int(interval_frames),
         "min_lod_points": MIN_LOD_POINTS,
         "min_reliable_lod_points": MIN_RELIABLE_LOD_POINTS,
         "sigma_combination": "sqrt(sigma_start^2 + sigma_end^2)",

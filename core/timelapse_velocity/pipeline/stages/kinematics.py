@@ -35,6 +35,7 @@ def run(ctx):
         max_reprojection_px=ctx.project.registration.max_reprojection_px,
         lod_ground=k.lod_ground,
         coherence_sigma=k.coherence_sigma,
+        interval_frames=k.interval_frames,
     )
     derived = zones is None
     if kin.zones is not None and (derived or kin.settings.get("lod_zone_source") == "derived"):
@@ -63,6 +64,7 @@ def run(ctx):
         "median_moving_v3d_m_per_day": (float(med["v3d_m_per_day"].median()) if len(med) else None),
         "lod_m_per_day": float(lod_all["lod_m_per_day"].iloc[0]) if len(lod_all) else None,
         "lod_rule": k.lod_rule,
+        "interval_frames": k.interval_frames,
         "zones_derived": derived,
         "fraction_above_lod_moving": float(med["above_lod"].mean()) if len(med) else None,
     }
