@@ -333,6 +333,34 @@ def test_real_authors_points_weekly_velocities_and_lod():
     assert a.intersection(b).area / a.union(b).area > 0.5  # measured 0.62
 
 
+@pytest.mark.real
+@real
+def test_real_authors_points_three_week_intervals_halve_the_lod():
+    """Wcam04's published 3D points over 3-week intervals (interval_frames = 3): six
+    intervals in the 18 weeks, the LoD about half the weekly one for both rules (measured
+    p95 0.0327 -> 0.0160, mean 0.0091 -> 0.0046 m/day; not 1/3: the points are quantised
+    by the nearest-point assignment), the moving median 0.0348 -> 0.0284 m/day (a weekly
+    |v| carries the noise of its direction, an n-week one less of it)."""
+    from timelapse_velocity.zones import read_zones
+
+    tracks = authors_tracks3d()
+    zones = read_zones(REAL / "zones_derived.gpkg", layer="zones")
+    out = {}
+    for n in (1, 3):
+        for rule in ("p95", "mean"):
+            k = compute_velocities(
+                tracks, zones, lod_rule=rule, outlier_rule="iqr25", interval_frames=n
+            )
+            lod = k.lod[k.lod.interval != "all"]
+            v = k.velocities
+            moving = v[(v.zone == "moving") & ~v.outlier].groupby("t_start").v3d_m_per_day
+            out[n, rule] = (len(lod), lod.lod_m_per_day.median(), moving.median().median())
+    assert out[1, "p95"][0] == 18 and out[3, "p95"][0] == 6
+    for rule in ("p95", "mean"):
+        assert 0.35 < out[3, rule][1] / out[1, rule][1] < 0.65, out
+    assert 0.022 < out[3, "p95"][2] < out[1, "p95"][2] < 0.04, out
+
+
 def test_a_missing_column_is_named_with_what_it_holds():
     from timelapse_velocity.displacements import COLUMN_MEANING, check_track_columns
 
