@@ -157,6 +157,28 @@ def test_interval_frames_spans_and_noise():
         displacement_intervals(t, interval_frames=0)
 
 
+def test_velocity_options_object_and_names_agree_and_bad_values_are_named():
+    from timelapse_velocity.config import KinematicsSection
+    from timelapse_velocity.velocity_options import VelocityOptions
+
+    t = make_tracks(n_frames=5, noise=0.01, seed=7)
+    by_name = compute_velocities(t, zones_gdf(), lod_rule="mean", interval_frames=2)
+    o = VelocityOptions(lod_rule="mean", interval_frames=2)
+    by_object = compute_velocities(t, zones_gdf(), options=o)
+    pd.testing.assert_frame_equal(by_name.lod, by_object.lod)
+    assert by_object.settings["lod_rule"] == "mean" and len(by_object.lod) == 3  # 2 + "all"
+    # a name given with the object overrides it
+    k = compute_velocities(t, zones_gdf(), options=o, lod_rule="p95")
+    assert k.settings["lod_rule"] == "p95" and k.settings["interval_frames"] == 2
+    # [kinematics] builds the same object
+    assert KinematicsSection(lod_rule="mean", interval_frames=2).options() == o
+    with pytest.raises(InputError, match="interval_frames") as ei:
+        VelocityOptions(interval_frames=0)
+    assert ei.value.key == "kinematics.interval_frames"
+    with pytest.raises(InputError, match="lod_rule"):
+        compute_velocities(t, zones_gdf(), lod_rule="p99")
+
+
 def test_lod_rules_on_known_distribution():
     rng = np.random.default_rng(1)
     v = np.abs(rng.normal(0, 0.01, 200_000))  # half-normal, sigma 0.01

@@ -36,6 +36,7 @@ from .schema import (
     setting,
 )
 from .tracking.klt_options import KLTOptions
+from .velocity_options import VelocityOptions
 
 # ----------------------------------------------------------------------------- sections
 # setting() hints for the reader: kind "crs" (a CRS name), "timezone" (an IANA zone),
@@ -228,12 +229,19 @@ class ValidationSection:
 
 @dataclass(frozen=True)
 class KinematicsSection:
-    lod_rule: str = setting("p95", choices=declared("kinematics", "LOD_RULES"))
-    lod_k: float = setting(2.0, gt=0)
-    outlier_rule: str | None = setting(None, choices=declared("kinematics", "OUTLIER_RULES"))
-    lod_ground: str = setting("stable", choices=declared("kinematics", "LOD_GROUNDS"))
-    coherence_sigma: float = setting(3.0, min=0)  # 0: no neighbour-coherence check
-    interval_frames: int = setting(1, min=1)  # frames per velocity interval
+    """The keys of :class:`VelocityOptions` that project.toml exposes (declared there)."""
+
+    lod_rule: str = same_as(VelocityOptions, "lod_rule")
+    lod_k: float = same_as(VelocityOptions, "lod_k")
+    outlier_rule: str | None = same_as(VelocityOptions, "outlier_rule")
+    lod_ground: str = same_as(VelocityOptions, "lod_ground")
+    coherence_sigma: float = same_as(VelocityOptions, "coherence_sigma")
+    interval_frames: int = same_as(VelocityOptions, "interval_frames")
+
+    def options(self) -> VelocityOptions:
+        """The options of ``compute_velocities``: this section's keys, the others at their
+        defaults."""
+        return VelocityOptions(**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
 
 
 @dataclass(frozen=True)

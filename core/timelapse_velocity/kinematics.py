@@ -4,7 +4,8 @@ Input ``tracks3d``: one row per track per frame of its batch, columns batch, tra
 name, frame, time (tz-aware), x, y (reference-frame px), E, N, H (m, project CRS, NaN when
 not back-projected), range_m, sigma_m (expected 3D error, m), valid. Output velocities are
 m/day (86 400 s), displacements metres, angles degrees; one row per track per interval
-between consecutive frames of its batch where both ends are valid.
+between consecutive frames of its batch (or ``interval_frames`` apart) where both ends are
+valid. The tuning is a :class:`~.velocity_options.VelocityOptions`.
 
 Level of detection (LoD): from |v3d| of the tracks in the ``stable`` zone, per interval and
 over all intervals, by ``lod_rule``: ``"p95"`` (95th percentile, default), ``"mean2sd"``
@@ -34,6 +35,7 @@ import pandas as pd
 from .displacements import SECONDS_PER_DAY, displacement_intervals
 from .errors import InputError
 from .velocity_coherence import incoherent_velocities
+from .velocity_options import VelocityOptions
 from .zones import STABLE, UNASSIGNED, assign_zones, derive_zones, label_points
 
 log = logging.getLogger(__name__)
@@ -256,20 +258,18 @@ def compute_velocities(
     tracks3d: pd.DataFrame,
     zones=None,
     *,
-    lod_rule: str = "p95",
-    lod_k: float = 2.0,
-    outlier_rule: str | None = None,
-    min_dt_days: float = 0.5,
+    options: VelocityOptions | None = None,
     zones_path=None,
-    noise_m_per_day: float | None = None,
     focal_px: float | None = None,
     rmse_px: float | None = None,
     max_reprojection_px: float | None = None,
-    lod_ground: str = "stable",
-    coherence_sigma: float = 3.0,
-    interval_frames: int = 1,
+    **changes,
 ) -> Kinematics:
     """Velocities, zones, outliers and LoD of ``tracks3d`` -> :class:`Kinematics`.
+
+    options: the tuning (:class:`~.velocity_options.VelocityOptions`, its defaults when
+    None), with ``changes`` applied by name (``compute_velocities(t3, zones,
+    lod_rule="mean")``); the option names below are its fields.
 
     ``zones``: polygons (GeoDataFrame[zone, geometry] from :func:`zones.read_zones` or
     :func:`zones.zones_from_polygons`, by each interval's start E, N), point-id lists
@@ -301,21 +301,12 @@ def compute_velocities(
     (``Kinematics.accuracy``).
     """
 
-    if lod_ground not in LOD_GROUNDS:
-        raise InputError(
-            f"unknown LoD ground {lod_ground!r}; expected one of {LOD_GROUNDS}",
-            key="kinematics.lod_ground",
-        )
-    if lod_rule not in LOD_RULES:
-        raise InputError(
-            f"unknown LoD rule {lod_rule!r}; expected one of {LOD_RULES}", key="kinematics.lod_rule"
-        )
-    if outlier_rule not in OUTLIER_RULES:
-        raise InputError(
-            f"unknown outlier rule {outlier_rule!r}; expected one of {OUTLIER_RULES}",
-            key="kinematics.outlier_rule",
-        )
-    vel = displacement_intervals(tracks3d, min_dt_days=min_dt_days, interval_frames=interval_frames)
+    o = (options or VelocityOptions()).replace(**changes)
+    lod_rule, lod_k, outlier_rule, lod_ground = o.lod_rule, o.lod_k, o.outlier_rule, o.lod_ground
+    min_dt_days, noise_m_per_day = o.min_dt_days, o.noise_m_per_day
+    vel = displacement_intervals(
+        tracks3d, min_dt_days=min_dt_days, interval_frames=o.interval_frames
+    )
     if vel.empty:
         raise InputError(
             "no interval with both ends valid; expected tracks with >= 2 valid "
@@ -327,7 +318,7 @@ def compute_velocities(
         "lod_k": lod_k,
         "outlier_rule": outlier_rule,
         "min_dt_days": min_dt_days,
-        "interval_frames": int(interval_frames),
+        "interval_frames": o.interval_frames,
         "min_lod_points": MIN_LOD_POINTS,
         "min_reliable_lod_points": MIN_RELIABLE_LOD_POINTS,
         "sigma_combination": "sqrt(sigma_start^2 + sigma_end^2)",
@@ -339,9 +330,9 @@ def compute_velocities(
     vel["zone"] = label_points(vel, used_zones)
 
     ground = (STABLE, UNASSIGNED) if lod_ground == "outside_moving" else (STABLE,)
-    incoherent = incoherent_velocities(vel, zones=ground, sigma_factor=coherence_sigma)
+    incoherent = incoherent_velocities(vel, zones=ground, sigma_factor=o.coherence_sigma)
     vel["incoherent"] = incoherent
-    settings["coherence_sigma"] = coherence_sigma
+    settings["coherence_sigma"] = o.coherence_sigma
     settings["n_incoherent"] = int(incoherent.sum())
     outlier = incoherent.copy()
     if outlier_rule is not None:

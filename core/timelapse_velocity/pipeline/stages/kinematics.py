@@ -26,16 +26,11 @@ def run(ctx):
     kin = compute_velocities(
         t3,
         zones,
-        lod_rule=k.lod_rule,
-        lod_k=k.lod_k,
-        outlier_rule=k.outlier_rule,
+        options=k.options(),
         zones_path=ctx.project.zones.path,
         focal_px=camera.focal_px,
         rmse_px=float(meta.get("rmse_px", 0.0)),
         max_reprojection_px=ctx.project.registration.max_reprojection_px,
-        lod_ground=k.lod_ground,
-        coherence_sigma=k.coherence_sigma,
-        interval_frames=k.interval_frames,
     )
     derived = zones is None
     if kin.zones is not None and (derived or kin.settings.get("lod_zone_source") == "derived"):
