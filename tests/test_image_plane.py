@@ -62,6 +62,19 @@ def test_pixel_velocities_of_known_motion():
     assert (pixel_velocities(t)["track_id"] == 1).sum() == 0  # both intervals touch it
 
 
+def test_pixel_velocities_over_several_frames():
+    """interval_frames = 2 over 7 frames: frames 0-2, 2-4 and 4-6 (14 days each), the same
+    velocity; a missing middle frame does not matter, a missing end drops that interval."""
+    t = _tracks(n_frames=7)
+    pv = pixel_velocities(t, interval_frames=2)
+    m = pv[pv["track_id"] == 1]
+    assert len(m) == 3 and (m["dt_days"] == 14.0).all()
+    np.testing.assert_allclose(m["v_px_per_day"], np.hypot(0.5, 2.0) / 7.0, rtol=1e-12)
+    t.loc[(t["track_id"] == 1) & (t["frame"] == 1), "valid"] = False  # inside 0-2
+    t.loc[(t["track_id"] == 1) & (t["frame"] == 4), "valid"] = False  # end of 2-4, start of 4-6
+    assert len(pixel_velocities(t, interval_frames=2).query("track_id == 1")) == 1
+
+
 def test_pixel_rasters_are_monthly_medians_in_pixel_coordinates(tmp_path):
     # intervals 27.6.-4.7. (both months) and 4.7.-11.7. (July), track 1 from y 50 to 30 to 10
     pv = pixel_velocities(_tracks(n_frames=3, step=(0.5, -20.0)))

@@ -103,7 +103,7 @@ def displacement_intervals(
             f"tracks3d column 'time' must be timezone-aware datetimes, got {t['time'].dtype}",
             key="tracks3d.time",
         )
-    nxt = _interval_ends(t, n)
+    nxt = interval_ends(t, n)
     ok = (
         t["valid"].astype(bool)
         & nxt["valid"].fillna(False).astype(bool)
@@ -161,9 +161,10 @@ def displacement_intervals(
     return out[keep].reset_index(drop=True)
 
 
-def _interval_ends(t: pd.DataFrame, n: int) -> pd.DataFrame:
-    """For each row of ``t`` (sorted by track_id, frame) the row that ends the interval
-    starting there, not valid where no interval starts or that row is missing. n = 1: the
+def interval_ends(t: pd.DataFrame, n: int) -> pd.DataFrame:
+    """For each row of ``t`` (sorted by track_id, frame; columns track_id, frame, valid and
+    the rest) the row that ends the interval starting there, same columns, not valid where
+    no interval starts or that row is missing. n = 1: the
     next row. n > 1: intervals start at the track's first frame and every n frames after;
     each ends n frames later, the last one at the track's last frame (n to 2n - 1 frames;
     a track shorter than n frames has one interval)."""

@@ -3,7 +3,8 @@ per day (px/day), for runs without geometry (no point cloud, no DEM).
 
 Positions are the stabilised, shift-corrected reference-frame pixels of tracks.parquet
 (x = column, y = row, y down). A velocity is the displacement between consecutive frames of
-a track divided by their time difference; both ends must be valid.
+a track (or ``interval_frames`` apart, :func:`.displacements.interval_ends`) divided by
+their time difference; both ends must be valid.
 """
 
 from __future__ import annotations
@@ -11,14 +12,17 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .errors import require_columns
+from .displacements import interval_ends
+from .errors import InputError, require_columns
 
 SECONDS_PER_DAY = 86_400.0
 COLUMNS = ("track_id", "batch", "kind", "name", "frame", "time", "x", "y", "valid")
 
 
-def pixel_velocities(tracks: pd.DataFrame) -> pd.DataFrame:
-    """tracks.parquet rows -> one row per track and consecutive-frame interval.
+def pixel_velocities(tracks: pd.DataFrame, interval_frames: int = 1) -> pd.DataFrame:
+    """tracks.parquet rows -> one row per track and interval (consecutive frames, or
+    ``interval_frames`` apart: from each track's first frame every n frames, the last
+    interval ending at its last frame).
 
     Columns: track_id, batch, kind, name, image_zone, t_start, t_end (tz-aware), dt_days,
     x_px, y_px (start, reference-frame px), dx_px, dy_px (px), d_px, v_px_per_day,
@@ -26,8 +30,13 @@ def pixel_velocities(tracks: pd.DataFrame) -> pd.DataFrame:
     clockwise from image up, 0..360).
     """
     require_columns(tracks, COLUMNS, "tracks")
+    if int(interval_frames) < 1:
+        raise InputError(
+            f"interval_frames must be >= 1 (frames per velocity interval), got {interval_frames}",
+            key="kinematics.interval_frames",
+        )
     t = tracks.sort_values(["track_id", "frame"], kind="stable").reset_index(drop=True)
-    nxt = t.groupby("track_id", sort=False).shift(-1)
+    nxt = interval_ends(t, int(interval_frames))
     ok = (t["valid"].astype(bool) & nxt["valid"].fillna(False).astype(bool)).to_numpy()
     a, b = t[ok], nxt[ok]
     dt = (b["time"] - a["time"]).dt.total_seconds().to_numpy() / SECONDS_PER_DAY

@@ -68,7 +68,8 @@ def run(ctx):
 
 def _pixel_kinematics(ctx):
     """Kinematics without geometry: per-interval image velocities (px/day) of the tracks."""
-    pv = pixel_velocities(pd.read_parquet(ctx.path("tracks.parquet")))
+    tracks = pd.read_parquet(ctx.path("tracks.parquet"))
+    pv = pixel_velocities(tracks, interval_frames=ctx.project.kinematics.interval_frames)
     out = ctx.path("pixel_velocities.parquet")
     write_parquet(pv, out)
     g = pv[pv["kind"] == "grid"]
