@@ -120,6 +120,17 @@ def test_report_contains_key_numbers(tmp_path):
     assert "| zone | interval | lod_m_per_day |" in md
 
 
+def test_report_written_time_honours_source_date_epoch(tmp_path, monkeypatch):
+    """SOURCE_DATE_EPOCH fixes the "written" time of both reports (identical rebuilds)."""
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1656000000")  # 2022-06-23T16:00:00Z
+    write_report(tmp_path, summary={"lod_m_per_day": 0.01}, figures=[], tables={})
+    for name in ("report.md", "report.html"):
+        assert "written 2022-06-23T16:00:00+00:00" in (tmp_path / name).read_text()
+    monkeypatch.delenv("SOURCE_DATE_EPOCH")
+    write_report(tmp_path, summary={"lod_m_per_day": 0.01}, figures=[], tables={})
+    assert "written 2022-06-23" not in (tmp_path / "report.md").read_text()
+
+
 def test_report_nested_summary_and_pipeline_keys(tmp_path):
     summary = {
         "registration_inliers": 77,

@@ -114,12 +114,20 @@ def _md_value(key, value, depth: int = 0) -> str:
     return _fmt(value)
 
 
+def written_time() -> datetime:
+    """When the report says it was written (UTC, whole seconds): ``SOURCE_DATE_EPOCH`` (unix
+    s) when set, so that a rebuild on the same inputs writes identical bytes; else now."""
+    sde = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
+    if sde.isdigit():
+        return datetime.fromtimestamp(int(sde), UTC)
+    return datetime.now(UTC).replace(microsecond=0)
+
+
 def _markdown(summary, figures, tables, folder: Path) -> str:
     out = [
         "# Time-lapse Velocity report",
         "",
-        f"timelapse-velocity {__version__}, written "
-        f"{datetime.now(UTC).replace(microsecond=0).isoformat()}",
+        f"timelapse-velocity {__version__}, written {written_time().isoformat()}",
         "",
         "## Key numbers",
         "",
@@ -172,8 +180,7 @@ def _html(summary, figures, tables) -> str:
         "padding:2px 6px;text-align:right}th{background:#eee}img{max-width:100%}",
         "</style></head><body>",
         "<h1>Time-lapse Velocity report</h1>",
-        f"<p>timelapse-velocity {e(__version__)}, written "
-        f"{datetime.now(UTC).replace(microsecond=0).isoformat()}</p>",
+        f"<p>timelapse-velocity {e(__version__)}, written {written_time().isoformat()}</p>",
         "<h2>Key numbers</h2><table class='key'>",
     ]
     for k, v in _ordered_items(summary):
