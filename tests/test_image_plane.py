@@ -16,7 +16,7 @@ import pytest
 import rasterio
 
 from timelapse_velocity.config import load_project
-from timelapse_velocity.errors import ConfigError
+from timelapse_velocity.errors import ConfigError, InputError
 from timelapse_velocity.export.image_plane import write_pixel_rasters
 from timelapse_velocity.image_plane import pixel_velocities
 from timelapse_velocity.tracking_stage import TrackBatch, relabel_rows, track_batch
@@ -73,6 +73,8 @@ def test_pixel_velocities_over_several_frames():
     t.loc[(t["track_id"] == 1) & (t["frame"] == 1), "valid"] = False  # inside 0-2
     t.loc[(t["track_id"] == 1) & (t["frame"] == 4), "valid"] = False  # end of 2-4, start of 4-6
     assert len(pixel_velocities(t, interval_frames=2).query("track_id == 1")) == 1
+    with pytest.raises(InputError, match="interval_frames"):
+        pixel_velocities(t, interval_frames=0)
 
 
 def test_pixel_rasters_are_monthly_medians_in_pixel_coordinates(tmp_path):

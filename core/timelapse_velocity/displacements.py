@@ -91,19 +91,13 @@ def displacement_intervals(
     ``min_dt_days`` are dropped.
     """
     check_track_columns(tracks3d)
-    n = int(interval_frames)
-    if n < 1:
-        raise InputError(
-            f"interval_frames must be >= 1 (frames per velocity interval), got {interval_frames}",
-            key="kinematics.interval_frames",
-        )
     t = tracks3d.sort_values(["track_id", "frame"], kind="stable").reset_index(drop=True)
     if not isinstance(t["time"].dtype, pd.DatetimeTZDtype):
         raise InputError(
             f"tracks3d column 'time' must be timezone-aware datetimes, got {t['time'].dtype}",
             key="tracks3d.time",
         )
-    nxt = interval_ends(t, n)
+    nxt = interval_ends(t, interval_frames)
     ok = (
         t["valid"].astype(bool)
         & nxt["valid"].fillna(False).astype(bool)
@@ -167,7 +161,13 @@ def interval_ends(t: pd.DataFrame, n: int) -> pd.DataFrame:
     no interval starts or that row is missing. n = 1: the
     next row. n > 1: intervals start at the track's first frame and every n frames after;
     each ends n frames later, the last one at the track's last frame (n to 2n - 1 frames;
-    a track shorter than n frames has one interval)."""
+    a track shorter than n frames has one interval). InputError when n < 1."""
+    if int(n) < 1:
+        raise InputError(
+            f"interval_frames must be >= 1 (frames per velocity interval), got {n}",
+            key="kinematics.interval_frames",
+        )
+    n = int(n)
     if n == 1:
         return t.groupby("track_id", sort=False).shift(-1)
     frame = t["frame"].to_numpy()

@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 
 from .displacements import interval_ends
-from .errors import InputError, require_columns
+from .errors import require_columns
 
 SECONDS_PER_DAY = 86_400.0
 COLUMNS = ("track_id", "batch", "kind", "name", "frame", "time", "x", "y", "valid")
@@ -30,13 +30,8 @@ def pixel_velocities(tracks: pd.DataFrame, interval_frames: int = 1) -> pd.DataF
     clockwise from image up, 0..360).
     """
     require_columns(tracks, COLUMNS, "tracks")
-    if int(interval_frames) < 1:
-        raise InputError(
-            f"interval_frames must be >= 1 (frames per velocity interval), got {interval_frames}",
-            key="kinematics.interval_frames",
-        )
     t = tracks.sort_values(["track_id", "frame"], kind="stable").reset_index(drop=True)
-    nxt = interval_ends(t, int(interval_frames))
+    nxt = interval_ends(t, interval_frames)
     ok = (t["valid"].astype(bool) & nxt["valid"].fillna(False).astype(bool)).to_numpy()
     a, b = t[ok], nxt[ok]
     dt = (b["time"] - a["time"]).dt.total_seconds().to_numpy() / SECONDS_PER_DAY
