@@ -72,3 +72,12 @@ def write_parquet(df, path) -> None:
     """Write a pandas DataFrame to Parquet atomically (deterministic: no pandas index)."""
     with atomic_path(path) as tmp:
         df.to_parquet(tmp, index=False)
+
+
+def source_date_epoch():
+    """``SOURCE_DATE_EPOCH`` (unix seconds, the reproducible-builds convention) as a UTC
+    datetime, or None when it is not set to a whole number."""
+    from datetime import UTC, datetime
+
+    sde = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
+    return datetime.fromtimestamp(int(sde), UTC) if sde.isdigit() else None

@@ -302,10 +302,8 @@ def compute_velocities(
     """
 
     o = (options or VelocityOptions()).replace(**changes)
-    lod_rule, lod_k, outlier_rule, lod_ground = o.lod_rule, o.lod_k, o.outlier_rule, o.lod_ground
-    min_dt_days, noise_m_per_day = o.min_dt_days, o.noise_m_per_day
     vel = displacement_intervals(
-        tracks3d, min_dt_days=min_dt_days, interval_frames=o.interval_frames
+        tracks3d, min_dt_days=o.min_dt_days, interval_frames=o.interval_frames
     )
     if vel.empty:
         raise InputError(
@@ -314,10 +312,10 @@ def compute_velocities(
             key="tracks3d",
         )
     settings = {
-        "lod_rule": lod_rule,
-        "lod_k": lod_k,
-        "outlier_rule": outlier_rule,
-        "min_dt_days": min_dt_days,
+        "lod_rule": o.lod_rule,
+        "lod_k": o.lod_k,
+        "outlier_rule": o.outlier_rule,
+        "min_dt_days": o.min_dt_days,
         "interval_frames": o.interval_frames,
         "min_lod_points": MIN_LOD_POINTS,
         "min_reliable_lod_points": MIN_RELIABLE_LOD_POINTS,
@@ -326,30 +324,30 @@ def compute_velocities(
     }
     used_zones = zones
     if zones is None:
-        used_zones = derive_zones(vel, noise_m_per_day=noise_m_per_day)
+        used_zones = derive_zones(vel, noise_m_per_day=o.noise_m_per_day)
     vel["zone"] = label_points(vel, used_zones)
 
-    ground = (STABLE, UNASSIGNED) if lod_ground == "outside_moving" else (STABLE,)
+    ground = (STABLE, UNASSIGNED) if o.lod_ground == "outside_moving" else (STABLE,)
     incoherent = incoherent_velocities(vel, zones=ground, sigma_factor=o.coherence_sigma)
     vel["incoherent"] = incoherent
     settings["coherence_sigma"] = o.coherence_sigma
     settings["n_incoherent"] = int(incoherent.sum())
     outlier = incoherent.copy()
-    if outlier_rule is not None:
+    if o.outlier_rule is not None:
         for _, idx in vel.groupby(["zone", "t_start", "t_end"]).indices.items():
-            outlier[idx] |= outlier_mask(vel["v3d_m_per_day"].to_numpy()[idx], outlier_rule)
+            outlier[idx] |= outlier_mask(vel["v3d_m_per_day"].to_numpy()[idx], o.outlier_rule)
     vel["outlier"] = outlier
     settings["n_outliers"] = int(outlier.sum())
 
     stable = (vel["zone"] == STABLE).to_numpy()
     settings["lod_zone_source"] = settings["zones_source"]
-    settings["lod_ground"] = lod_ground
-    if lod_ground == "outside_moving":
+    settings["lod_ground"] = o.lod_ground
+    if o.lod_ground == "outside_moving":
         stable = vel["zone"].isin([STABLE, UNASSIGNED]).to_numpy()
         settings["lod_zone_source"] = "outside_moving"
     if not stable.any() and zones is not None:
         try:
-            derived = derive_zones(vel, noise_m_per_day=noise_m_per_day)
+            derived = derive_zones(vel, noise_m_per_day=o.noise_m_per_day)
         except InputError:
             derived = None
         if derived is not None:
@@ -367,7 +365,7 @@ def compute_velocities(
             path=zones_path,
             key="zones.path",
         )
-    lod = _lod_table(vel, stable, lod_rule, lod_k, outlier_rule)
+    lod = _lod_table(vel, stable, o.lod_rule, o.lod_k, o.outlier_rule)
     per = lod[(lod["interval"] != "all") & (lod["n_points"] >= MIN_LOD_POINTS)]
     lod_all = float(lod.loc[lod["interval"] == "all", "lod_m_per_day"].iloc[0])
     key = pd.MultiIndex.from_frame(vel[["t_start", "t_end"]])

@@ -22,7 +22,6 @@ table (QGIS convention) with ``useAsDefault = 1`` so QGIS applies them on open.
 from __future__ import annotations
 
 import json
-import os
 import sqlite3
 from datetime import UTC, datetime
 from pathlib import Path
@@ -34,7 +33,7 @@ import pyproj
 from .. import __version__
 from ..displacements import usable_positions
 from ..errors import CRSError, InputError, require_columns
-from ..io_utils import atomic_path
+from ..io_utils import atomic_path, source_date_epoch
 
 STYLES_DIR = Path(__file__).resolve().parent.parent / "styles"
 
@@ -382,9 +381,9 @@ def file_timestamp(velocities: pd.DataFrame | None = None) -> datetime:
     ``layer_styles.update_time``), so two runs on the same inputs write identical bytes:
     ``SOURCE_DATE_EPOCH`` (unix s) when set, else the end of the data (latest ``t_end``),
     else 1970-01-01."""
-    sde = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
-    if sde.isdigit():
-        return datetime.fromtimestamp(int(sde), UTC)
+    sde = source_date_epoch()
+    if sde is not None:
+        return sde
     if velocities is not None and "t_end" in velocities and len(velocities):
         t = pd.to_datetime(velocities["t_end"], utc=True).max()
         if pd.notna(t):

@@ -20,7 +20,7 @@ import pandas as pd
 
 from .. import __version__
 from ..crs import describe_transforms
-from ..io_utils import atomic_write_text
+from ..io_utils import atomic_write_text, source_date_epoch
 from .tables import format_times
 
 #: summary key -> label shown in the report (in this order).
@@ -117,10 +117,7 @@ def _md_value(key, value, depth: int = 0) -> str:
 def written_time() -> datetime:
     """When the report says it was written (UTC, whole seconds): ``SOURCE_DATE_EPOCH`` (unix
     s) when set, so that a rebuild on the same inputs writes identical bytes; else now."""
-    sde = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
-    if sde.isdigit():
-        return datetime.fromtimestamp(int(sde), UTC)
-    return datetime.now(UTC).replace(microsecond=0)
+    return source_date_epoch() or datetime.now(UTC).replace(microsecond=0)
 
 
 def _markdown(summary, figures, tables, folder: Path) -> str:
