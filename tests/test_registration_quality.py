@@ -322,10 +322,12 @@ def test_camera_quality_in_report(tmp_path):
     assert q["sigma rotation (deg), centre (m), focal (px), principal point (px)"].endswith("n/a")
     assert q["iterations (kept)"] == "2 (2)" and q["warnings"] == meta["warnings"]
     assert q["matches added by the fallback matcher"] == "none"
+    assert q["near-ground matches (reduced images)"] == "none"
     meta["iterations"] = [{"k": 1, "fallback_matches": 0}, {"k": 2, "fallback_matches": 159}]
-    meta["iterations"].append({"k": 3, "fallback_matches": 164})
+    meta["iterations"].append({"k": 3, "fallback_matches": 164, "near_ground_matches": 1765})
     q3 = camera_quality_summary(meta)
     assert q3["matches added by the fallback matcher"] == "159 in iteration 2, 164 in 3"
+    assert q3["near-ground matches (reduced images)"] == "1765 in iteration 3"
     assert camera_quality_summary({"rmse_px": 0.3}) == {}  # camera.json of an older run
     write_report(tmp_path, summary={"camera_quality": q})
     md = (tmp_path / "report.md").read_text()

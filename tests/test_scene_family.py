@@ -283,3 +283,31 @@ def test_small_scene_end_to_end(name, tmp_path):
     assert m["direction_error_median_deg"] <= dir_deg, m
     assert m["intervals_within_share"] >= within, m
     assert m["stable_p95_m_per_day"] <= stable_p95, m
+
+
+@pytest.mark.slow
+def test_near_foreground_is_matched(tmp_path):
+    """s2026-00 at 1024 px (flat view, f 1459 px, 5 frames, a 1M-point cloud; SIFT): the
+    matcher's inliers lie 650-1100 m away while 28 % of the visible ground is nearer than
+    330 m, down to 30 m, where the cloud's points lie pixels apart. Registered without
+    near-ground matches (``near_ground_scale = 0``) the camera reprojects that foreground
+    36 px off the truth (p90; measured 2026-12-25, benchmarks/near_ground_sift.json); with
+    them (the default) within 3 px (measured 1.5 px; 2.3 px before the search widened),
+    the foreground no longer unmatched."""
+    from timelapse_velocity.config import load_project
+    from timelapse_velocity.pipeline import run
+
+    make_family_scene(scaled(family(10, 2026)[0], 1024, n_frames=5, uav_points=1_000_000), tmp_path)
+    toml = tmp_path / "project.toml"
+    toml.write_text(
+        toml.read_text().replace("[registration]\n", '[registration]\nmatcher = "sift"\n')
+    )
+    project = load_project(toml)
+    run(project, until="register")
+    cam = Camera.load_json(project.output_dir / "work" / "camera.json")
+    m = ground_reprojection(tmp_path, cam)
+    assert m["ground_reproj_median_px"] <= 0.5, m
+    assert m["ground_reproj_p90_px"] <= 3.0, m
+    info = json.loads((project.output_dir / "work" / "camera.json").read_text())
+    assert max(h["near_ground_matches"] for h in info["iterations"]) > 100
+    assert info["match_depth"]["nearer_ground_share"] <= 0.1, info["match_depth"]

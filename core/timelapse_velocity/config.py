@@ -116,6 +116,7 @@ class RegistrationSection:
     warn_heldout_median_px: float = same_as(RegistrationOptions, "warn_heldout_median_px")
     warn_heldout_p95_px: float = same_as(RegistrationOptions, "warn_heldout_p95_px")
     choose_intrinsics: bool = same_as(RegistrationOptions, "choose_intrinsics")
+    near_ground_scale: int = same_as(RegistrationOptions, "near_ground_scale")
     gcps: Path | None = None  # CSV id, x_px, y_px, E, N, H
     gcps_crs: str | None = setting(None, kind="crs")
     per_frame: bool = False

@@ -36,6 +36,7 @@ from .matching import (
     guided_matches_ncc,
     match_images,
 )
+from .near_ground import NearGround, near_ground_matches
 from .registration_figures import plot_matches, plot_residuals
 from .registration_options import RegistrationOptions
 from .registration_quality import (
@@ -275,6 +276,15 @@ def register_camera(
     instead of by the network: the rendering agrees with the image by then, and the network
     (seconds to minutes on a CPU) is not needed to find the matches.
 
+    Near ground: when the loop first converges with more than
+    ``registration_quality.NEAR_GROUND_WARN_SHARE`` of the visible cloud nearer than
+    ``NEAR_GROUND_FACTOR`` x its inliers' 2nd-percentile range (a foreground the cloud is
+    too sparse to texture at full resolution, where the camera is extrapolated), it goes on,
+    and every later iteration adds matches of that ground on both images reduced
+    ``near_ground_scale`` times (:func:`.near_ground.near_ground_matches`; 0 disables),
+    twice as much after an iteration in which few of them became inliers
+    (:meth:`.near_ground.NearGround.escalate`).
+
     Convergence: the image-space change of the visible cloud (a subsample of the rendered
     pixels, without ground nearer than ``registration_quality.NEAR_GROUND_FACTOR`` x the
     inliers' 2nd-percentile range, which the matches do not determine) between this
@@ -345,8 +355,7 @@ def register_camera(
     history: list[dict] = []
     candidates: list[dict[str, Any]] = []  # one per iteration that fitted a camera
     n_max = int(o.iterations) + max(0, int(o.max_extra_iterations))
-    features0 = None
-    fallback = _Fallback()
+    state = _LoopState()
 
     def fail(msg, rendering_, matches_=None, inl_=None, hint=None) -> NoReturn:
         hint = hint or (
@@ -380,12 +389,12 @@ def register_camera(
                 None,
             )
             break
-        if features0 is None:  # the real image's features: computed once
-            features0 = extract_features(image, o.matcher, mask=mask, max_keypoints=o.max_keypoints)
+        if state.features0 is None:  # the real image's features: computed once
+            state.features0 = extract_features(
+                image, o.matcher, mask=mask, max_keypoints=o.max_keypoints
+            )
         fine_stage = bool(history) and history[-1].get("rmse_px", math.inf) < 1.5
-        matches, pairs, info = _iteration_pairs(
-            ctx, it, cam, rendering, features0, history, fine_stage, fallback
-        )
+        matches, pairs, info = _iteration_pairs(ctx, it, cam, rendering, history, fine_stage, state)
         use = pairs.use
         px_real = matches.xy0 - pairs.offset  # where the real image sees the assigned 3D point
         res, failed, pp_held = _resect_iteration(ctx, it, cam, matches, pairs, px_real)
@@ -421,6 +430,36 @@ def register_camera(
         candidate.update(matches=matches, use=use, px_real=px_real, rendering=rendering)
         new, res = candidate["cam"], candidate["res"]
         converged = info["converged"]
+        if converged and o.near_ground_scale and state.near.range_m is None and it + 1 < n_max:
+            # converged on the ground the matches cover; a near foreground they leave
+            # extrapolated (the near-ground warning) gets its own matches first
+            if state.near.decide(new, rendering, candidate["x_in"], o.near_ground_scale, o.seed):
+                converged = False
+                info["near_ground_pending"] = True
+                log.info(
+                    "registration iteration %d: converged, but much of the visible ground is "
+                    "nearer than %.0f m (half the inliers' nearest): matching it on the "
+                    "images reduced %dx",
+                    it + 1,
+                    state.near.range_m,
+                    state.near.scale,
+                )
+        elif state.near.matches is not None and it + 1 < n_max:
+            a, b = state.near.matches
+            sel = np.flatnonzero(use)[res.inliers]  # inliers' indices into the matches
+            info["near_ground_inliers"] = n_in = int(((sel >= a) & (sel < b)).sum())
+            if state.near.escalate(n_in):
+                # the near ground lies farther off than the search reached
+                converged = False
+                info["near_ground_pending"] = True
+                log.info(
+                    "registration iteration %d: %d of %d near-ground matches are inliers: "
+                    "searching on the images reduced %dx",
+                    it + 1,
+                    n_in,
+                    b - a,
+                    state.near.scale,
+                )
         info["seconds"] = time.perf_counter() - t0
         history.append(info)
         log.info(
@@ -557,16 +596,29 @@ class _Fallback:
     since: int = 0
 
 
+@dataclass
+class _LoopState:
+    """What one registration's iterations carry forward: the real image's ``features0``
+    for the matcher (computed in the first iteration), the ``fallback`` matcher's state,
+    and the ``near`` ground decision."""
+
+    features0: Any = None
+    fallback: _Fallback = field(default_factory=_Fallback)
+    near: NearGround = field(default_factory=NearGround)
+
+
 def _iteration_pairs(
-    ctx: _Context, it: int, cam: Camera, rendering, features0, history, fine_stage, fallback
+    ctx: _Context, it: int, cam: Camera, rendering, history, fine_stage, state: _LoopState
 ) -> tuple[Matches, _Pairs, dict]:
     """Iteration ``it``'s (0-based) matches of the real image with ``rendering`` (from
     ``cam``) and their 2D-3D pairs, with the fallback matcher's added where the matcher left
     fewer than ``min_inliers`` usable pairs -> (matches, pairs, the iteration's history
     dict so far). Coarse to fine: guided NCC at the keypoints once the previous iteration
     changed the image by little (learned matchers), dense NCC once its RMSE was < 1.5 px
-    (``fine_stage``)."""
+    (``fine_stage``), and near-ground matches at a reduced scale once a converged camera
+    left much of the visible cloud nearer than its inliers (:mod:`.near_ground`)."""
     o, image, mask = ctx.o, ctx.image, ctx.mask
+    features0, fallback = state.features0, state.fallback
     synth_mask = _erode(np.asarray(rendering.valid, bool), 2)
     prev = history[-1] if history else {}
     guided = (
@@ -587,6 +639,23 @@ def _iteration_pairs(
         dm = dense_matches_ncc(image, rendering.image, mask0=mask, mask1=synth_mask, options=dense)
         n_dense = len(dm)
         matches = matches.plus(dm)
+    n_near = 0
+    state.near.matches = None
+    if o.near_ground_scale and state.near.range_m:  # decided at convergence (the loop)
+        # coarser than the full-resolution matches: at most as many, so that they cannot
+        # set the held-out median alone
+        nm = near_ground_matches(
+            image,
+            rendering,
+            state.near.range_m,
+            mask=mask,
+            scale=state.near.scale,
+            max_points=max(len(matches), 1),
+        )
+        n_near = len(nm)
+        state.near.matches = (len(matches), len(matches) + n_near)
+        matches = matches.plus(nm)
+        state.near.since = state.near.since or it + 1
     pairs = _pairs(matches, rendering, cam, o, ctx.excluded)
     n_fallback = 0
     # too few usable pairs from the matcher (e.g. XFeat against a rendering whose light
@@ -626,6 +695,8 @@ def _iteration_pairs(
         "feature_matches": n_feature,
         "guided": bool(guided),
         "dense_matches": n_dense,
+        "near_ground_matches": n_near,
+        "near_ground_scale": state.near.scale if n_near else 0,
         "fallback_matches": n_fallback,
         "geometric_inliers": int(pairs.geo.sum()),
         "assigned": int(pairs.use.sum()),

@@ -67,6 +67,10 @@ class RegistrationOptions:
     """Grid step (px) of the dense NCC matches of the fine iterations (0: none)."""
     dense_min_ncc: float = setting(0.6, min=-1, max=1)
     """Dense matches need an NCC peak at least this."""
+    near_ground_scale: int = setting(2, min=0)
+    """Near-ground matches (:mod:`near_ground`) on the images reduced this many times, in
+    the fine iterations of a registration whose inliers leave much of the visible ground
+    nearer than themselves (0: none)."""
     converge_median_px: float = setting(0.1, gt=0)
     """Converged when the image of the visible cloud changed by less (median, px) ..."""
     converge_p95_px: float = setting(0.3, gt=0)

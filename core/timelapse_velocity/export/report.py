@@ -279,16 +279,17 @@ def camera_quality_summary(cam_meta: dict) -> dict:
             _match_depth_text(cam_meta.get("match_depth") or {})
         ),
         "iterations (kept)": f"{len(its)} ({cam_meta.get('best_iteration')})",
-        "matches added by the fallback matcher": _fallback_text(its),
+        "matches added by the fallback matcher": _per_iteration_text(its, "fallback_matches"),
+        "near-ground matches (reduced images)": _per_iteration_text(its, "near_ground_matches"),
         "converged": bool(cam_meta.get("converged")),
         "warnings": list(cam_meta.get("warnings") or []) or "none",
         "residual map": cam_meta.get("residual_figure", "n/a"),
     }
 
 
-def _fallback_text(iterations: list[dict]) -> str:
-    """'159 in iteration 4, 164 in 5' from the iterations' ``fallback_matches``; 'none'."""
-    used = [(it.get("k"), n) for it in iterations if (n := it.get("fallback_matches"))]
+def _per_iteration_text(iterations: list[dict], key: str) -> str:
+    """'159 in iteration 4, 164 in 5' from the iterations' counts under ``key``; 'none'."""
+    used = [(it.get("k"), n) for it in iterations if (n := it.get(key))]
     if not used:
         return "none"
     return ", ".join(
