@@ -93,13 +93,11 @@ class NearGround:
     :func:`~.registration_quality.near_ground_range_m` of the converged camera when more
     than ``NEAR_GROUND_WARN_SHARE`` of the visible cloud lies nearer (the camera would be
     warned about); it is kept for every later iteration (the near matches, once found,
-    would otherwise lower the threshold below themselves). ``since``: the first iteration
-    (1-based) that had them. ``scale``: the reduction they are sought at (the configured
-    one, doubled by :meth:`escalate`). ``matches``: (start, stop) of the last iteration's
-    near matches among its matches, or None."""
+    would otherwise lower the threshold below themselves). ``scale``: the reduction they
+    are sought at (the configured one, doubled by :meth:`escalate`). ``matches``: (start,
+    stop) of the last iteration's near matches among its matches, or None."""
 
     range_m: float | None = None
-    since: int = 0
     scale: int = 0
     matches: tuple[int, int] | None = None
 
@@ -121,7 +119,8 @@ class NearGround:
         if self.matches is None:
             return False
         n = self.matches[1] - self.matches[0]
-        if n and n_inliers >= MIN_INLIER_SHARE * n or 2 * self.scale > MAX_SCALE:
+        reached = n > 0 and n_inliers >= MIN_INLIER_SHARE * n
+        if reached or 2 * self.scale > MAX_SCALE:
             return False
         self.scale *= 2
         return True

@@ -655,7 +655,6 @@ def _iteration_pairs(
         n_near = len(nm)
         state.near.matches = (len(matches), len(matches) + n_near)
         matches = matches.plus(nm)
-        state.near.since = state.near.since or it + 1
     pairs = _pairs(matches, rendering, cam, o, ctx.excluded)
     n_fallback = 0
     # too few usable pairs from the matcher (e.g. XFeat against a rendering whose light
