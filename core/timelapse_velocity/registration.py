@@ -430,36 +430,8 @@ def register_camera(
         candidate.update(matches=matches, use=use, px_real=px_real, rendering=rendering)
         new, res = candidate["cam"], candidate["res"]
         converged = info["converged"]
-        if converged and o.near_ground_scale and state.near.range_m is None and it + 1 < n_max:
-            # converged on the ground the matches cover; a near foreground they leave
-            # extrapolated (the near-ground warning) gets its own matches first
-            if state.near.decide(new, rendering, candidate["x_in"], o.near_ground_scale, o.seed):
-                converged = False
-                info["near_ground_pending"] = True
-                log.info(
-                    "registration iteration %d: converged, but much of the visible ground is "
-                    "nearer than %.0f m (half the inliers' nearest): matching it on the "
-                    "images reduced %dx",
-                    it + 1,
-                    state.near.range_m,
-                    state.near.scale,
-                )
-        elif state.near.matches is not None and it + 1 < n_max:
-            a, b = state.near.matches
-            sel = np.flatnonzero(use)[res.inliers]  # inliers' indices into the matches
-            info["near_ground_inliers"] = n_in = int(((sel >= a) & (sel < b)).sum())
-            if state.near.escalate(n_in):
-                # the near ground lies farther off than the search reached
-                converged = False
-                info["near_ground_pending"] = True
-                log.info(
-                    "registration iteration %d: %d of %d near-ground matches are inliers: "
-                    "searching on the images reduced %dx",
-                    it + 1,
-                    n_in,
-                    b - a,
-                    state.near.scale,
-                )
+        if _near_ground_goes_on(state.near, o, it + 1 == n_max, candidate, rendering, info):
+            converged = False
         info["seconds"] = time.perf_counter() - t0
         history.append(info)
         log.info(
@@ -594,6 +566,47 @@ class _Fallback:
     method: str | None = None
     features0: Any = None
     since: int = 0
+
+
+def _near_ground_goes_on(
+    near: NearGround, o: RegistrationOptions, last: bool, candidate: dict, rendering, info
+) -> bool:
+    """Whether the near ground keeps the loop going after this iteration (``candidate``, from
+    ``rendering``; ``last``: no iteration may follow): the first converged camera that leaves
+    much of the visible ground nearer than its inliers (the near-ground warning) starts the
+    near-ground matches; an iteration whose near matches were mostly outliers widens their
+    search (:meth:`.near_ground.NearGround.escalate`). Writes ``near_ground_inliers`` and
+    ``near_ground_pending`` into ``info``."""
+    if not o.near_ground_scale:
+        return False
+    if near.range_m is None:
+        if not info["converged"] or last:
+            return False
+        if not near.decide(
+            candidate["cam"], rendering, candidate["x_in"], o.near_ground_scale, o.seed
+        ):
+            return False
+        why = (
+            f"converged, but much of the visible ground is nearer than {near.range_m:.0f} m "
+            "(half the inliers' nearest)"
+        )
+    elif near.matches is not None:
+        a, b = near.matches
+        sel = np.flatnonzero(candidate["use"])[candidate["res"].inliers]  # into the matches
+        info["near_ground_inliers"] = n_in = int(((sel >= a) & (sel < b)).sum())
+        if last or not near.escalate(n_in):
+            return False
+        why = f"{n_in} of {b - a} near-ground matches are inliers"
+    else:
+        return False
+    info["near_ground_pending"] = True
+    log.info(
+        "registration iteration %d: %s: matching it on the images reduced %dx",
+        info["k"],
+        why,
+        near.scale,
+    )
+    return True
 
 
 @dataclass
