@@ -190,3 +190,27 @@ def test_tune_allocator_keeps_freed_memory_for_reuse():
     assert tuned == "True" and returned < 8  # kept: the next frame reuses it
     tuned, returned = run({"MALLOC_TRIM_THRESHOLD_": "131072"})
     assert tuned == "False" and returned > 56  # the user's setting wins: given back
+
+
+def test_in_background_runs_beside_the_caller_and_reraises():
+    """The call runs in another thread while the block runs (it waits for an event the
+    block sets), returns its value, and its exception reaches the caller."""
+    import threading
+
+    from timelapse_velocity.execution import in_background
+
+    started = threading.Event()
+    go = threading.Event()
+
+    def work(x):
+        started.set()
+        assert go.wait(10)
+        return x * 2, threading.current_thread().name
+
+    with in_background(work, 21, name="figures") as job:
+        assert started.wait(10)  # already running while the block runs
+        go.set()
+        value, thread = job.result(timeout=10)
+    assert value == 42 and thread.startswith("figures")
+    with pytest.raises(ZeroDivisionError), in_background(lambda: 1 / 0) as job:
+        job.result(timeout=10)

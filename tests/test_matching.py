@@ -167,3 +167,50 @@ def test_fallback_matcher_choice(monkeypatch):
     assert fb("sift", "auto") is None
     monkeypatch.setattr(matching, "_disk_lightglue_models", lambda: ("disk", "lightglue"))
     assert fb("sift", "auto") == "lightglue"
+
+
+def test_compiled_ncc_search_equals_opencv_template_matching():
+    """``_ncc_search_kernels``: the coarse NCC is OpenCV's TM_CCOEFF_NORMED (flat windows
+    score 0), and a search without sub-pixel passes finds the peak and parabola offsets that
+    ``cv2.matchTemplate`` + ``cv2.minMaxLoc`` give."""
+    import cv2
+
+    from timelapse_velocity._ncc_search_kernels import _ncc_map, _zero_mean_template, search_patches
+
+    img0, img1 = warped_pair()
+    f0 = cv2.cvtColor(img0, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    f1 = cv2.cvtColor(img1, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    f1[40:80, 40:80] = 77.0  # a flat area
+    half, radius = 8, 5
+    rng = np.random.default_rng(5)
+    xy0 = rng.integers(40, 340, size=(300, 2))
+    xy1 = np.rint(cv2.perspectiveTransform(xy0[None].astype(float), H_TRUE)[0]).astype(np.int64)
+    xy1[:20] = rng.integers(54, 66, size=(20, 2))  # windows on the flat area
+    inside = np.all((xy1 >= half + radius) & (xy1 < [512 - half - radius, 384 - half - radius]), 1)
+    xy0, xy1 = xy0[inside], xy1[inside]
+    tpl = np.empty((17, 17))
+    res = np.empty((11, 11))
+    work = np.empty((3, 28, 28))
+    peaks, offsets = [], []
+    for (x0, y0), (x, y) in zip(xy0, xy1):
+        std, mean = _zero_mean_template(f0, x0, y0, half, tpl)
+        patch = f0[y0 - half : y0 + half + 1, x0 - half : x0 + half + 1]
+        assert abs(std - patch.astype(float).std()) < 1e-9 * max(1.0, std)
+        win = f1[
+            y - half - radius : y + half + radius + 1, x - half - radius : x + half + radius + 1
+        ]
+        want = cv2.matchTemplate(win, patch, cv2.TM_CCOEFF_NORMED)
+        _ncc_map(f1, x, y, radius, tpl, std * 17, mean, work, res)
+        np.testing.assert_allclose(res, want, atol=2e-5)
+        _, peak, _, (px, py) = cv2.minMaxLoc(want)
+        peaks.append(peak)
+        offsets.append((px, py))
+    assert np.all(np.asarray(peaks)[:20] == 0)  # the flat windows
+    found = np.zeros((len(xy0), 2))
+    score = np.full(len(xy0), -np.inf)
+    search_patches(f0, f1, xy0, xy1, half, radius, 3.0, 0.6, 0, found, score)
+    hit = np.isfinite(score)
+    assert 200 < hit.sum() < len(xy0)
+    np.testing.assert_allclose(score[hit], np.asarray(peaks)[hit], atol=2e-5)
+    grid = np.asarray(offsets)[hit] - radius + xy1[hit]
+    assert np.all(np.abs(found[hit] - grid) <= 0.5 + 1e-12)  # parabola offsets of the same peak

@@ -262,3 +262,97 @@ def test_interpolated_surface_does_not_bridge_a_depth_edge(camera):
     rng = render(both, camera, fill=False, interpolate_px=3.0).range_m
     assert ((rng > 25) & (rng < 40)).sum() > 3000  # the wall, drawn whole
     assert not ((rng > 40) & (rng < 130)).any()
+
+
+def _numpy_projection(xyz, camera, lims, near):
+    """The projection as numpy evaluates it on float32 arrays (the rule the compiled
+    ``_render_kernels.project_points`` follows operation for operation)."""
+    R32 = camera.R.astype(np.float32)
+    d = [(xyz[:, i] - camera.C[i]).astype(np.float32) for i in range(3)]
+    z = R32[2, 0] * d[0] + R32[2, 1] * d[1] + R32[2, 2] * d[2]
+    idx = np.flatnonzero(z > np.float32(near))
+    d, z = [c[idx] for c in d], z[idx]
+    inv = np.float32(1.0) / z
+    xn = (R32[0, 0] * d[0] + R32[0, 1] * d[1] + R32[0, 2] * d[2]) * inv
+    yn = (R32[1, 0] * d[0] + R32[1, 1] * d[1] + R32[1, 2] * d[2]) * inv
+    lim = np.asarray(lims, np.float32)
+    keep = (xn >= lim[0]) & (xn <= lim[1]) & (yn >= lim[2]) & (yn <= lim[3])
+    keep &= xn * xn + yn * yn <= lim[4]
+    idx, xn, yn, z = idx[keep], xn[keep], yn[keep], z[keep]
+    k1, k2, p1, p2, k3 = (np.float32(v) for v in camera.dist)
+    r2 = xn * xn + yn * yn
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
+    yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
+    K = camera.K.astype(np.float32)
+    return idx, K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2], z
+
+
+def _numpy_zbuffer(u, v, z, size, index, W, H, tol):
+    """The two-pass z-buffer in numpy (``np.minimum.at`` over every covered pixel)."""
+    zfront = np.full(W * H, np.inf, np.float32)
+    keys = np.full(W * H, np.iinfo(np.int64).max, np.int64)
+    for pass_ in (1, 2):
+        for s in np.unique(size):
+            sel = size == s
+            us, vs, zs, gs = u[sel], v[sel], z[sel], index[sel]
+            half = np.float32((s - 1) / 2.0 - 0.5)
+            u0 = np.floor(us - half).astype(np.int64)
+            v0 = np.floor(vs - half).astype(np.int64)
+            for dy in range(s):
+                for dx in range(s):
+                    uu, vv = u0 + dx, v0 + dy
+                    ok = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+                    lin = vv[ok] * W + uu[ok]
+                    if pass_ == 1:
+                        np.minimum.at(zfront, lin, zs[ok])
+                        continue
+                    front = zs[ok] <= zfront[lin] * tol
+                    du = us[ok] - uu[ok].astype(np.float32)
+                    dv = vs[ok] - vv[ok].astype(np.float32)
+                    d2 = du * du + dv * dv
+                    d2q = np.minimum(d2 * np.float32(1024), np.float32(65535)).astype(np.int64)
+                    np.minimum.at(keys, lin[front], ((d2q << 32) | gs[ok])[front])
+    return zfront, keys
+
+
+def test_compiled_projection_and_zbuffer_follow_the_numpy_rule():
+    """The compiled loops (``_render_kernels``) give bit for bit what the same float32
+    expressions give in numpy, with distortion and mixed footprints, in any point order."""
+    from timelapse_velocity._render_kernels import nearest_centres, nearest_depths, project_points
+    from timelapse_velocity.render import _normalised_limits
+
+    rng = np.random.default_rng(7)
+    cam = Camera.from_pose(200, 150, (E0, N0 - 120.0, 60.0), 0.0, -20.0, 0.0, focal_px=180.0)
+    cam.dist = np.array([-0.12, 0.03, 0.002, -0.001, 0.0])
+    xyz = np.column_stack(
+        [
+            E0 + rng.uniform(-80, 80, 40_000),
+            N0 + rng.uniform(-60, 120, 40_000),
+            rng.uniform(-10, 40, 40_000),
+        ]
+    )
+    lims = _normalised_limits(cam, margin_px=3.0)
+    want = _numpy_projection(xyz, cam, lims, 0.5)
+    m = len(xyz)
+    idx, u, v, z = np.empty(m, np.int64), *(np.empty(m, np.float32) for _ in range(3))
+    args = (cam.C, cam.R.astype(np.float32), cam.K.astype(np.float32))
+    n = project_points(
+        xyz, *args, cam.dist.astype(np.float32), np.asarray(lims, np.float32),
+        np.float32(0.5), idx, u, v, z,
+    )  # fmt: skip
+    assert 1000 < n < m
+    for got, ref in zip((idx[:n], u[:n], v[:n], z[:n]), want):
+        np.testing.assert_array_equal(got, ref)
+    idx, u, v, z = want
+    size = rng.integers(1, 5, len(z)).astype(np.int8)
+    tol = np.float32(1.03)
+    zf_ref, keys_ref = _numpy_zbuffer(u, v, z, size, idx, 200, 150, tol)
+    order = rng.permutation(len(z))  # the minima do not depend on the order
+    zf = np.full(200 * 150, np.inf, np.float32)
+    keys = np.full(200 * 150, np.iinfo(np.int64).max, np.int64)
+    nearest_depths(u[order], v[order], z[order], size[order], 200, 150, zf)
+    nearest_centres(u[order], v[order], z[order], size[order], idx[order], 200, 150, zf, tol, keys)
+    np.testing.assert_array_equal(zf, zf_ref)
+    np.testing.assert_array_equal(keys, keys_ref)
+    assert (keys != np.iinfo(np.int64).max).mean() > 0.3

@@ -140,3 +140,24 @@ def _nearest_kernel(xyz_map, valid_map, x, y, radius):
             for k in range(3):
                 out[i, k] = xyz_map[by, bx, k]
     return out
+
+
+@compiled()
+def undistort_fixed_point(xd, yd, dist, iterations, x, y):
+    """The fixed-point undistortion of ``georeference._undistort`` per point: distorted
+    normalised xd, yd (M,) -> x, y (M,) after ``iterations`` steps of x = (x_d -
+    tangential(x)) / radial(x) with ``dist`` (5,) = k1, k2, p1, p2, k3 (float64, the same
+    operations in the same order as the numpy expression)."""
+    k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
+    n = xd.shape[0]
+    for i in range(n):
+        x[i] = xd[i]
+        y[i] = yd[i]
+    for _ in range(iterations):  # points innermost: independent, so the loop vectorises
+        for i in range(n):
+            xi, yi = x[i], y[i]
+            r2 = xi * xi + yi * yi
+            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            xi = (xd[i] - (2 * p1 * xi * yi + p2 * (r2 + 2 * xi * xi))) / radial
+            y[i] = (yd[i] - (p1 * (r2 + 2 * yi * yi) + 2 * p2 * xi * yi)) / radial
+            x[i] = xi

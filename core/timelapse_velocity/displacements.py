@@ -124,8 +124,8 @@ def displacement_intervals(
                 "batch": col("batch", 0),
                 "kind": col("kind", "grid"),
                 "name": col("name", ""),
-                "t_start": a["time"].to_numpy(),
-                "t_end": b["time"].to_numpy(),
+                "t_start": a["time"].array,
+                "t_end": b["time"].array,
                 "dt_days": dt,
                 "E": a["E"].to_numpy(float),
                 "N": a["N"].to_numpy(float),
@@ -145,10 +145,6 @@ def displacement_intervals(
                 "y_px": col("y", np.nan).astype(float),
             }
         )
-    out["t_start"] = out["t_start"].dt.tz_convert(t["time"].dt.tz) if len(out) else a["time"]
-    out["t_end"] = (
-        pd.to_datetime(out["t_end"]).dt.tz_convert(t["time"].dt.tz) if len(out) else b["time"]
-    )
     keep = out["dt_days"] >= min_dt_days
     if (~keep).any():
         log.warning("%d intervals shorter than %.2f days dropped", int((~keep).sum()), min_dt_days)

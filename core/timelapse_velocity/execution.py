@@ -15,10 +15,14 @@ results come back in task order, so a stage's output is identical to a serial ru
   existing cluster; each task becomes one Dask task, progress is reported as tasks finish on
   the cluster. The workers need the same ``timelapse_velocity`` version installed and must
   be able to read the image files under the same paths (shared file system).
+
+:func:`in_background` runs one call in a thread of its own beside the caller's work (the
+export's figures while its layers are written).
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import logging
 import multiprocessing
@@ -66,6 +70,16 @@ def map_batches(
             return _map_threads(fn, tasks, min(int(threads), len(tasks)), progress)
         return _map_serial(fn, tasks, progress)
     return _map_processes(fn, tasks, min(int(workers), len(tasks)), progress)
+
+
+@contextlib.contextmanager
+def in_background(fn, *args, name: str = "background", **kwargs):
+    """``fn(*args, **kwargs)`` in a thread of its own while the with-block runs: yields its
+    Future (``result()`` returns its value or raises its exception); leaving the block waits
+    for it. For work that releases the GIL (OpenCV, torch, GDAL) or Python the caller does
+    not run meanwhile."""
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix=name) as pool:
+        yield pool.submit(fn, *args, **kwargs)
 
 
 def auto_threads(workers: int = 1) -> int:

@@ -41,7 +41,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from ._georef_kernels import _interpolate_kernel, _nearest_kernel
+from ._georef_kernels import _interpolate_kernel, _nearest_kernel, undistort_fixed_point
 from .camera import Camera
 from .errors import InputError
 
@@ -118,13 +118,8 @@ def _undistort(camera: Camera, px: np.ndarray, iterations: int = 12) -> np.ndarr
     xd = (px[:, 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
     if not np.any(camera.dist):
         return np.column_stack([xd, yd])
-    k1, k2, p1, p2, k3 = camera.dist
-    x, y = xd.copy(), yd.copy()
-    for _ in range(iterations):
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        x = (xd - (2 * p1 * x * y + p2 * (r2 + 2 * x * x))) / radial
-        y = (yd - (p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)) / radial
+    x, y = np.empty_like(xd), np.empty_like(yd)
+    undistort_fixed_point(xd, yd, np.asarray(camera.dist, np.float64), int(iterations), x, y)
     ex, ey = camera.distort_normalized(x, y)
     with np.errstate(invalid="ignore"):
         bad = ~(np.abs(ex - xd) + np.abs(ey - yd) < 1e-10)

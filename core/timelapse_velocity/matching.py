@@ -27,6 +27,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from ._ncc_search_kernels import search_patches
 from .errors import DependencyError, InputError
 from .weights import load_weights, weight_path
 
@@ -429,37 +430,29 @@ def refine_matches_ncc(
     f1 = g1.astype(np.float32)
     h0, w0 = g0.shape
     h1, w1 = g1.shape
-    c0 = np.rint(xy0).astype(int)
-    c1 = np.rint(xy1).astype(int)
+    c0 = np.rint(xy0).astype(np.int64)
+    c1 = np.rint(xy1).astype(np.int64)
     R = half + radius
-    for i in range(len(xy0)):
-        x0, y0 = c0[i]
-        x1, y1 = c1[i]
-        if (
-            x0 < half
-            or y0 < half
-            or x0 >= w0 - half
-            or y0 >= h0 - half
-            or x1 < R
-            or y1 < R
-            or x1 >= w1 - R
-            or y1 >= h1 - R
-        ):
-            continue
-        tpl = f0[y0 - half : y0 + half + 1, x0 - half : x0 + half + 1]
-        if tpl.std() < 2.0:
-            continue
-        win = f1[y1 - R : y1 + R + 1, x1 - R : x1 + R + 1]
-        res = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
-        _, peak, _, (px, py) = cv2.minMaxLoc(res)
-        n = res.shape[0]
-        if peak < min_ncc or px in (0, n - 1) or py in (0, n - 1):
-            continue
-        dx = _parabola(res[py, px - 1], res[py, px], res[py, px + 1])
-        dy = _parabola(res[py - 1, px], res[py, px], res[py + 1, px])
-        out0[i] = (x0, y0)
-        out1[i] = (x1 - radius + px + dx, y1 - radius + py + dy)
-        ok[i] = True
+    inside = (
+        (c0[:, 0] >= half)
+        & (c0[:, 1] >= half)
+        & (c0[:, 0] < w0 - half)
+        & (c0[:, 1] < h0 - half)
+        & (c1[:, 0] >= R)
+        & (c1[:, 1] >= R)
+        & (c1[:, 0] < w1 - R)
+        & (c1[:, 1] < h1 - R)
+    )
+    sel = np.flatnonzero(inside)
+    found = np.zeros((len(sel), 2))
+    score = np.full(len(sel), -np.inf)
+    search_patches(
+        f0, f1, c0[sel], c1[sel], int(half), int(radius), 2.0, float(min_ncc), 0, found, score,
+    )  # fmt: skip
+    hit = sel[score >= min_ncc]
+    out0[hit] = c0[hit]
+    out1[hit] = found[score >= min_ncc]
+    ok[hit] = True
     return out0, out1, ok
 
 
@@ -517,7 +510,8 @@ def dense_matches_ncc(
     within ``radius`` px of the same position; the peak is located to sub-pixel by a parabola
     per axis, then refined ``subpixel_passes`` times by re-correlating against img1 resampled
     (bilinear) at the estimate, which removes the parabola's bias towards whole pixels.
-    Kept when the peak NCC is >= ``min_ncc`` and not on the search border.
+    Kept when the peak NCC is >= ``min_ncc`` and not on the search border. The search is
+    the compiled ``_ncc_search_kernels.search_patches`` (OpenCV's TM_CCOEFF_NORMED).
     Returns :class:`Matches` (xy0 on the integer grid, xy1 sub-pixel, score = peak NCC),
     sorted by decreasing score; at most ``max_points`` (the best).
     """
@@ -541,38 +535,12 @@ def dense_matches_ncc(
     xs, ys = xs[keep], ys[keep]
     out1 = np.zeros((len(xs), 2))
     score = np.full(len(xs), -1.0)
-    n = 2 * o.radius + 1
-    for i in range(len(xs)):
-        x, y = xs[i], ys[i]
-        tpl = f0[y - o.half : y + o.half + 1, x - o.half : x + o.half + 1]
-        if tpl.std() < o.min_std:
-            continue
-        win = f1[y - R : y + R + 1, x - R : x + R + 1]
-        res = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
-        _, peak, _, (px, py) = cv2.minMaxLoc(res)
-        if peak < o.min_ncc or px in (0, n - 1) or py in (0, n - 1):
-            continue
-        dx = _parabola(res[py, px - 1], res[py, px], res[py, px + 1])
-        dy = _parabola(res[py - 1, px], res[py, px], res[py + 1, px])
-        u, v = x - o.radius + px + dx, y - o.radius + py + dy
-        for _ in range(o.subpixel_passes):
-            # the parabola is biased towards whole pixels ("pixel locking"), which would tie
-            # the matches to the camera the rendering came from; re-correlate on a window
-            # resampled at the estimate and correct by the (now small, unbiased) residual
-            win = cv2.getRectSubPix(f1, (2 * o.half + 3, 2 * o.half + 3), (float(u), float(v)))
-            r3 = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
-            u += _parabola(r3[1, 0], r3[1, 1], r3[1, 2])
-            v += _parabola(r3[0, 1], r3[1, 1], r3[2, 1])
-        out1[i] = (u, v)
-        score[i] = peak
+    grid = np.column_stack([xs, ys]).astype(np.int64)
+    search_patches(
+        f0, f1, grid, grid, int(o.half), int(o.radius), float(o.min_std), float(o.min_ncc),
+        int(o.subpixel_passes), out1, score,
+    )  # fmt: skip
     ok = score >= o.min_ncc
     order = np.argsort(-score[ok], kind="stable")[: o.max_points]
     xy0 = np.column_stack([xs[ok], ys[ok]]).astype(np.float64)[order]
     return Matches(xy0, out1[ok][order], score[ok][order])
-
-
-def _parabola(a, b, c) -> float:
-    den = a - 2.0 * b + c
-    if den >= 0:  # not a maximum
-        return 0.0
-    return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))

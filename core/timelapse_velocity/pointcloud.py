@@ -64,8 +64,10 @@ class PointCloud:
         """(xmin, ymin, zmin, xmax, ymax, zmax) in metres."""
         if len(self.xyz) == 0:
             return (math.nan,) * 6
-        lo, hi = self.xyz.min(axis=0), self.xyz.max(axis=0)
-        return (float(lo[0]), float(lo[1]), float(lo[2]), float(hi[0]), float(hi[1]), float(hi[2]))
+        # per column: numpy's axis-0 reduction of an (N, 3) array is ~7x slower
+        lo = [float(self.xyz[:, i].min()) for i in range(3)]
+        hi = [float(self.xyz[:, i].max()) for i in range(3)]
+        return (lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
 
     @property
     def centroid(self) -> np.ndarray:
@@ -267,9 +269,12 @@ def read_pointcloud(
         i = start = 0
         for pts in reader.chunk_iterator(CHUNK_POINTS):
             m = len(pts)
-            sel = keep[np.searchsorted(keep, start) : np.searchsorted(keep, start + m)] - start
+            if n_out == n:  # every point: a view, not a copy by index
+                sel, k = slice(None), m
+            else:
+                sel = keep[np.searchsorted(keep, start) : np.searchsorted(keep, start + m)] - start
+                k = len(sel)
             start += m
-            k = len(sel)
             block = np.column_stack(
                 [np.asarray(pts.x)[sel], np.asarray(pts.y)[sel], np.asarray(pts.z)[sel]]
             )

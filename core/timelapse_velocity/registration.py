@@ -145,14 +145,18 @@ def assign_points(rendering, camera: Camera, xy_synth, *, max_assign_px=2.5, max
     d = np.hypot(nx - xy[:, 0], ny - xy[:, 1])
     xyz = rendering.xyz[ny, nx].astype(float)
     bad = (d > max_assign_px) | ~valid[ny, nx]
-    rng_m = np.asarray(rendering.range_m, float)
-    for i in np.flatnonzero(~bad):
-        y0, y1 = max(0, ny[i] - 2), min(H, ny[i] + 3)
-        x0, x1 = max(0, nx[i] - 2), min(W, nx[i] + 3)
-        w = rng_m[y0:y1, x0:x1]
-        w = w[np.isfinite(w)]
-        if w.size and (w.max() - w.min()) > max_range_rel * rng_m[ny[i], nx[i]]:
-            bad[i] = True
+    # the range's spread in the 5x5 window (inside the image; NaN: no geometry)
+    rng32 = np.asarray(rendering.range_m, np.float32)
+    five = np.ones((5, 5), np.uint8)
+    lo = cv2.erode(
+        np.where(np.isfinite(rng32), rng32, np.inf), five, borderType=cv2.BORDER_REPLICATE
+    )
+    hi = cv2.dilate(
+        np.where(np.isfinite(rng32), rng32, -np.inf), five, borderType=cv2.BORDER_REPLICATE
+    )
+    ok = ~bad
+    spread = hi[ny[ok], nx[ok]].astype(float) - lo[ny[ok], nx[ok]].astype(float)
+    bad[ok] = spread > max_range_rel * rng32[ny[ok], nx[ok]].astype(float)
     xyz[bad] = np.nan
     proj, _ = camera.project(np.where(bad[:, None], 0.0, xyz))
     offset = xy - proj
@@ -241,6 +245,15 @@ def _coarse_pose(cam: Camera, px, xyz, o: RegistrationOptions) -> ResectionResul
         return None
 
 
+def image_features(image, options: RegistrationOptions | None = None, *, mask=None):
+    """The features of the real ``image`` (H, W, 3) uint8 that :func:`register_camera`
+    matches (``options.matcher``, at most ``options.max_keypoints``; ``mask`` (H, W) bool as
+    there) -> :class:`~.matching.Features`. Computed once per registration; a caller may
+    compute them beforehand (e.g. while the point cloud is read) and pass them in."""
+    o = RegistrationOptions() if options is None else options
+    return extract_features(image, o.matcher, mask=mask, max_keypoints=o.max_keypoints)
+
+
 def register_camera(
     image,
     cloud,
@@ -248,6 +261,7 @@ def register_camera(
     options: RegistrationOptions | None = None,
     *,
     mask=None,
+    features=None,
     diag_dir=None,
     exclude_polygons=None,
     progress=None,
@@ -330,6 +344,8 @@ def register_camera(
     ``registration_quality.COVERAGE_WARN``, no convergence, a principal point moved by more than
     ``max_principal_point_shift_rel`` of the image size.
 
+    features: the real image's features from :func:`image_features` with the same
+    ``options`` and ``mask``, when computed beforehand (None: computed here).
     ``diag_dir``: diagnostic PNGs (``registration_matches.png``,
     ``registration_residuals.png``).
     exclude_polygons: optional shapely (Multi)Polygon or sequence of them in the project CRS
@@ -355,7 +371,7 @@ def register_camera(
     history: list[dict] = []
     candidates: list[dict[str, Any]] = []  # one per iteration that fitted a camera
     n_max = int(o.iterations) + max(0, int(o.max_extra_iterations))
-    state = _LoopState()
+    state = _LoopState(features0=features)
 
     def fail(msg, rendering_, matches_=None, inl_=None, hint=None) -> NoReturn:
         hint = hint or (
@@ -390,9 +406,7 @@ def register_camera(
             )
             break
         if state.features0 is None:  # the real image's features: computed once
-            state.features0 = extract_features(
-                image, o.matcher, mask=mask, max_keypoints=o.max_keypoints
-            )
+            state.features0 = image_features(image, o, mask=mask)
         fine_stage = bool(history) and history[-1].get("rmse_px", math.inf) < 1.5
         matches, pairs, info = _iteration_pairs(ctx, it, cam, rendering, history, fine_stage, state)
         use = pairs.use

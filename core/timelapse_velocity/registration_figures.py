@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .io_utils import atomic_path
+from .io_utils import save_png
 
 
 def _figure(w_in, h_in):
@@ -62,7 +62,7 @@ def plot_matches(path, real, synth, matches, inliers, title="", max_lines=150):
                 ax.scatter(matches.xy0[sel, 0], matches.xy0[sel, 1], s=1.5, c=colour, lw=0)
                 ax.scatter(matches.xy1[sel, 0] + w, matches.xy1[sel, 1], s=1.5, c=colour, lw=0)
     fig.suptitle(title[:200], fontsize=10)
-    _save(fig, path)
+    save_png(fig, path)
 
 
 def plot_residuals(path, real, px, residuals, rmse, heldout=None):
@@ -106,10 +106,4 @@ def plot_residuals(path, real, px, residuals, rmse, heldout=None):
     fig.suptitle(
         f"reprojection residuals x50 (RMSE {rmse:.2f} px, {len(px)} points{extra})", fontsize=10
     )
-    _save(fig, path)
-
-
-def _save(fig, path):
-    """Write a figure atomically (a killed run never leaves half a PNG)."""
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
+    save_png(fig, path)

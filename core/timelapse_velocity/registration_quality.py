@@ -31,12 +31,14 @@ NEAR_GROUND_WARN_SHARE = 0.1
 
 def cloud_sample(rendering, n: int = 5000, seed: int = 0) -> np.ndarray:
     """(<= n, 3) world XYZ of a random subsample of the rendered (visible) pixels."""
-    valid = np.asarray(rendering.valid, bool)
-    xyz = np.asarray(rendering.xyz)[valid].astype(float)
-    xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
-    if len(xyz) > n:
-        xyz = xyz[np.random.default_rng(seed).choice(len(xyz), n, replace=False)]
-    return xyz
+    xyz = np.asarray(rendering.xyz, float).reshape(-1, 3)
+    keep = np.asarray(rendering.valid, bool).ravel().copy()
+    for c in range(3):  # per coordinate: no copy of the whole map
+        keep &= np.isfinite(xyz[:, c])
+    idx = np.flatnonzero(keep)
+    if len(idx) > n:
+        idx = idx[np.random.default_rng(seed).choice(len(idx), n, replace=False)]
+    return xyz[idx]
 
 
 def match_depth(cam: Camera, x_in, visible_xyz) -> dict:

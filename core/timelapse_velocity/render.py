@@ -1,6 +1,7 @@
 """Render a coloured PointCloud as seen by a Camera: synthetic image + per-pixel XYZ map.
 
-Steps (all vectorised, float32 after shifting to the camera centre as local origin):
+Steps (float32 after shifting to the camera centre as local origin; the per-point and
+per-pixel loops compiled in ``_render_kernels``):
 projection with the camera's distortion, frustum culling, range-dependent square point
 footprints (``ceil(spacing * f / depth)`` px), a two-pass z-buffer (nearest depth per pixel; then,
 among the points within ``surface_tol`` of it, the one closest to the pixel centre),
@@ -20,6 +21,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ._render_kernels import (
+    fill_maps,
+    kept_depths,
+    nearest_centres,
+    nearest_depths,
+    project_points,
+)
 from .camera import Camera
 from .errors import InputError
 from .io_utils import atomic_path
@@ -161,36 +169,27 @@ def _normalised_limits(camera: Camera, margin_px: float) -> tuple[float, ...]:
 def _project_chunk(xyz: np.ndarray, camera: Camera, R32: np.ndarray, lims, near: float):
     """World points (M, 3) float64 -> (index into the chunk, u, v, depth) of points in view.
 
-    u, v: distorted pixel coordinates (float32); depth: along the optical axis (m). The
-    shift to the camera centre is done in float64, per column (float32 (M,3)@(3,3) matmuls
-    are slow in numpy), everything after in float32."""
-    d = [(xyz[:, i] - camera.C[i]).astype(np.float32) for i in range(3)]
-    z = R32[2, 0] * d[0] + R32[2, 1] * d[1] + R32[2, 2] * d[2]
-    idx = np.flatnonzero(z > near)
-    if len(idx) < len(z):
-        d = [c[idx] for c in d]
-        z = z[idx]
-    inv = np.float32(1.0) / z
-    xn = (R32[0, 0] * d[0] + R32[0, 1] * d[1] + R32[0, 2] * d[2]) * inv
-    yn = (R32[1, 0] * d[0] + R32[1, 1] * d[1] + R32[1, 2] * d[2]) * inv
-    xmin, xmax, ymin, ymax, r2max = lims
-    keep = (xn >= xmin) & (xn <= xmax) & (yn >= ymin) & (yn <= ymax)
-    if np.isfinite(r2max):
-        keep &= xn * xn + yn * yn <= r2max
-    if not keep.all():
-        idx, xn, yn, z = idx[keep], xn[keep], yn[keep], z[keep]
-    if np.any(camera.dist):
-        k1, k2, p1, p2, k3 = (np.float32(v) for v in camera.dist)
-        r2 = xn * xn + yn * yn
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
-        yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
-    else:
-        xd, yd = xn, yn
-    K = camera.K.astype(np.float32)
-    u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
-    v = K[1, 1] * yd + K[1, 2]
-    return idx, u, v, z
+    u, v: distorted pixel coordinates (float32); depth: along the optical axis (m), float32
+    after the shift to the camera centre in float64 (``_render_kernels.project_points``)."""
+    m = len(xyz)
+    idx = np.empty(m, np.int64)
+    u, v, z = (np.empty(m, np.float32) for _ in range(3))
+    n = project_points(
+        np.ascontiguousarray(xyz, np.float64),
+        np.asarray(camera.C, np.float64),
+        R32,
+        camera.K.astype(np.float32),
+        np.asarray(camera.dist, np.float32),
+        np.asarray(lims, np.float32),
+        np.float32(near),
+        idx,
+        u,
+        v,
+        z,
+    )
+    out = idx[:n], u[:n], v[:n], z[:n]
+    # the chunk's buffers stay alive with views of them: copy when most points are culled
+    return tuple(a.copy() for a in out) if n < m // 2 else out
 
 
 @dataclass(frozen=True)
@@ -268,9 +267,9 @@ def render(cloud, camera: Camera, options: RenderOptions | None = None, **change
     lims = _normalised_limits(camera, margin_px=float(half_max))
     R32 = camera.R.astype(np.float32)
 
-    # project once (kept for both z-buffer passes: ~20 bytes per point in view), grouped
-    # by footprint size
-    groups = []
+    # project once (kept for both z-buffer passes: ~20 bytes per point in view), with
+    # each point's footprint size
+    chunks = []
     for start in range(0, len(xyz_all), o.chunk_points):
         idx, u, v, z = _project_chunk(
             xyz_all[start : start + o.chunk_points], camera, R32, lims, o.near_m
@@ -279,92 +278,50 @@ def render(cloud, camera: Camera, options: RenderOptions | None = None, **change
             size = np.clip(np.ceil(np.float32(spacing) * f / z), 1, o.max_point_px).astype(np.int8)
         else:
             size = np.full(len(z), fixed, dtype=np.int8)
-        gidx = idx.astype(np.int64) + start
-        sizes = np.flatnonzero(np.bincount(size, minlength=2))
-        for sz in sizes:
-            sel = np.flatnonzero(size == sz) if len(sizes) > 1 else slice(None)
-            groups.append((int(sz), u[sel], v[sel], z[sel], gidx[sel]))
+        chunks.append((u, v, z, size, idx + start))
 
-    def splats(with_d2: bool):
-        """Yield (pixel index int32, depth float32, distance^2 to the pixel centre float32
-        or None, cloud index int64) for every pixel covered by every point in view."""
-        for s, us, vs, zs, gs in groups:
-            # the s x s pixels nearest to (u, v): first column/row = round(u - (s - 1) / 2)
-            half = np.float32((s - 1) / 2.0 - 0.5)
-            u0 = np.floor(us - half).astype(np.int32)
-            v0 = np.floor(vs - half).astype(np.int32)
-            for dy in range(s):
-                vv = v0 + dy
-                ddv = (vs - vv.astype(np.float32)) ** 2 if with_d2 else None
-                okv = (vv >= 0) & (vv < H)
-                for dx in range(s):
-                    uu = u0 + dx
-                    d2 = (us - uu.astype(np.float32)) ** 2 + ddv if with_d2 else None
-                    ok = okv & (uu >= 0) & (uu < W)
-                    if ok.all():
-                        yield vv * W + uu, zs, d2, gs
-                    else:
-                        yield (vv[ok] * W + uu[ok], zs[ok], d2[ok] if with_d2 else None, gs[ok])
-
-    # two-pass z-buffer. Pass 1: the nearest depth per pixel (float32 depths > 0 sort like
-    # their int32 bit patterns). Pass 2: of the points within ``surface_tol`` (relative)
-    # of that front depth, the one projecting closest to the pixel centre wins (one int64
-    # key: squared distance in 1/1024 px^2 << 32 | point index). A tolerance relative to
-    # each pixel's own front depth has no bucket boundaries; fixed depth buckets let the
-    # nearer bucket win across a boundary, which on grazing terrain shifts the rendered
-    # texture by a fraction of a pixel (measured 0.1-0.2 px upwards on the sample scene).
-    zfront = np.full(W * H, np.iinfo(np.int32).max, dtype=np.int32)
-    for lin, zs, _, _ in splats(False):
-        np.minimum.at(zfront, lin, zs.view(np.int32))
-    zfront_f = zfront.view(np.float32)
+    # two-pass z-buffer (``_render_kernels``). Pass 1: the nearest depth per pixel. Pass
+    # 2: of the points within ``surface_tol`` (relative) of that front depth, the one
+    # projecting closest to the pixel centre wins (one int64 key: squared distance in
+    # 1/1024 px^2 << 32 | point index). A tolerance relative to each pixel's own front
+    # depth has no bucket boundaries; fixed depth buckets let the nearer bucket win across
+    # a boundary, which on grazing terrain shifts the rendered texture by a fraction of a
+    # pixel (measured 0.1-0.2 px upwards on the sample scene).
+    zfront = np.full(W * H, np.inf, dtype=np.float32)
+    for u, v, z, size, _ in chunks:
+        nearest_depths(u, v, z, size, W, H, zfront)
     tol = np.float32(1.0 + o.surface_tol)
     buf = np.full(W * H, _EMPTY_KEY, dtype=np.int64)
-    for lin, zs, d2, gs in splats(True):
-        front = zs <= zfront_f[lin] * tol
-        if not front.all():
-            lin, d2, gs = lin[front], d2[front], gs[front]
-        d2q = np.minimum(d2 * np.float32(1024.0), np.float32(65535.0)).astype(np.int64)
-        np.minimum.at(buf, lin, (d2q << 32) | gs)
-    groups.clear()
+    for u, v, z, size, gidx in chunks:
+        nearest_centres(u, v, z, size, gidx, W, H, zfront, tol, buf)
+    chunks.clear()
 
-    flat_hit = np.flatnonzero(buf != _EMPTY_KEY)
-    won = buf[flat_hit] & 0xFFFFFFFF
-    pts = xyz_all[won]  # (M, 3) float64 kept points
-    rel = pts - camera.C
     zw = np.full(H * W, np.inf, dtype=np.float32)  # depth of the kept point (m)
-    zw[flat_hit] = rel @ camera.R[2]
-    depth = zw.reshape(H, W)
-
+    kept_depths(buf, xyz_all, camera.C, camera.R[2].copy(), _EMPTY_KEY, zw)
     # occlusion clean-up: far points seen through gaps of a closer surface
     if o.occlusion_window and o.occlusion_window > 1:
         kern = np.ones((int(o.occlusion_window), int(o.occlusion_window)), np.uint8)
-        local_min = cv2.erode(depth, kern, borderType=cv2.BORDER_REPLICATE).ravel()
-        keep = zw[flat_hit] <= local_min[flat_hit] * np.float32(1.0 + o.occlusion_rel)
-        if not keep.all():
-            flat_hit, won, pts, rel = flat_hit[keep], won[keep], pts[keep], rel[keep]
-
+        local_min = cv2.erode(zw.reshape(H, W), kern, borderType=cv2.BORDER_REPLICATE).ravel()
+        limit = local_min * np.float32(1.0 + o.occlusion_rel)
+    else:
+        limit = zw
     valid = np.zeros(H * W, dtype=bool)
-    valid[flat_hit] = True
-    valid = valid.reshape(H, W)
     pidx = np.full(H * W, -1, dtype=np.int64)
-    pidx[flat_hit] = won
-    pidx = pidx.reshape(H, W)
     image = np.zeros((H * W, 3), dtype=np.uint8)
-    image[flat_hit] = rgb_all[won]
-    image = image.reshape(H, W, 3)
     xyz_map = np.full((H * W, 3), np.nan, dtype=np.float64)
-    xyz_map[flat_hit] = pts
-    xyz_map = xyz_map.reshape(H, W, 3)
     range_map = np.full(H * W, np.nan, dtype=np.float32)
-    range_map[flat_hit] = np.sqrt(np.einsum("ij,ij->i", rel, rel))
-    range_map = range_map.reshape(H, W)
+    fill_maps(
+        buf, zw, limit, xyz_all, rgb_all, camera.C, _EMPTY_KEY, valid, pidx, image, xyz_map,
+        range_map,
+    )  # fmt: skip
+    valid, pidx, image = valid.reshape(H, W), pidx.reshape(H, W), image.reshape(H, W, 3)
+    xyz_map, range_map = xyz_map.reshape(H, W, 3), range_map.reshape(H, W)
     if o.interpolate_px and fixed is None:
-        front = np.full(H * W, np.inf, dtype=np.float32)  # depth after occlusion clean-up
-        front[flat_hit] = zw[flat_hit]
-        surface = _SparseSurface(camera, R32, lims, o, spacing, f)
+        front = np.where(valid, zw.reshape(H, W), np.float32(np.inf))  # after the clean-up
         seen = np.zeros(len(xyz_all), bool)
-        seen[won] = True
-        surface.draw(xyz_all, rgb_all, np.flatnonzero(seen), front.reshape(H, W))
+        seen[pidx[valid]] = True
+        surface = _SparseSurface(camera, R32, lims, o, spacing, f)
+        surface.draw(xyz_all, rgb_all, np.flatnonzero(seen), front)
         surface.paint(image, xyz_map, range_map, valid, pidx)
 
     filled = np.zeros((H, W), dtype=bool)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..io_utils import atomic_path
+from ..io_utils import save_png
 from .tables import zone_weekly_summary
 
 
@@ -26,9 +26,7 @@ def _plt():
 
 
 def _save(fig, path) -> Path:
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
+    path = save_png(fig, path, dpi=120, bbox_inches="tight")
     _plt().close(fig)
     return path
 

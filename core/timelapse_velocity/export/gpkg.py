@@ -507,6 +507,7 @@ def _write_layers(path: Path, layers, meta: dict, crs: str, stamp: datetime) -> 
                 driver="GPKG",
                 layer_options=opts,
                 layer_metadata=layer_md,
+                use_arrow=True,
                 **kw,
             )
             if is_geo:

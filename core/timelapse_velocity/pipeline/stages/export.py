@@ -4,13 +4,16 @@ the px/day tables, image rasters, figures and report in image-plane mode."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
 
 from ... import __version__
+from ...execution import in_background
 from ...export import figures, gpkg, laz, postgis, rasters, report, tables
 from ...export.image_plane import pixel_velocity_map, write_pixel_rasters
 from ...export.tables import write_text_tracks
@@ -26,21 +29,70 @@ from ..state import summaries
 log = logging.getLogger(__name__)
 
 
+@dataclass(frozen=True)
+class _Inputs:
+    """What the export writes: the upstream stages' tables (tracks3d, velocities, lod,
+    validation, the reference series comparison), the camera and its metadata, the zones
+    (project CRS) and the dataset metadata of the GeoPackage."""
+
+    t3: pd.DataFrame
+    vel: pd.DataFrame
+    lod: pd.DataFrame
+    val: pd.DataFrame
+    ref: pd.DataFrame
+    camera: object
+    cam_meta: dict
+    zones: object
+    metadata: dict
+
+
 def run(ctx):
     if ctx.project.image_plane:
         return _export_image_plane(ctx)
     p = ctx.project
-    out = ctx.out
-    t3 = pd.read_parquet(ctx.path("tracks3d.parquet"))
-    vel = pd.read_parquet(ctx.path("velocities.parquet"))
-    lod = pd.read_parquet(ctx.path("lod.parquet"))
-    val = pd.read_parquet(ctx.path("validation.parquet"))
+    inputs = _read_inputs(ctx)
+    outputs: list[Path] = []
+    # the figures (matplotlib; nothing else in this stage uses it) are drawn in a thread of
+    # their own while the layers and tables are written
+    drawing = (
+        in_background(_figures, ctx, inputs, name="export-figures")
+        if p.export.figures
+        else contextlib.nullcontext()
+    )
+    with drawing as figures_job:
+        pg_summary = _write_tables(ctx, inputs, outputs)
+        figs = figures_job.result() if figures_job is not None else []
+    outputs += figs
+    if p.export.report:
+        states = summaries(ctx, STAGE.upstream)  # every other stage; not a stale own state
+        summary = report.report_summary(states, inputs.cam_meta, inputs.lod, inputs.val)
+        summary["crs_operations"] = report.crs_operations(p)
+        acc = pd.read_parquet(ctx.path("accuracy.parquet"))
+        rp = report.write_report(
+            ctx.out,
+            summary=summary,
+            figures=figs,
+            tables={
+                "Level of detection": inputs.lod,
+                "Theoretical accuracy": acc,
+                "Validation": inputs.val,
+                **({"Reference series": inputs.ref} if len(inputs.ref) else {}),
+            },
+        )
+        outputs.append(Path(rp))
+    summary = {"n_outputs": len(outputs)}
+    if pg_summary is not None:
+        summary["postgis"] = pg_summary
+    return outputs, summary
+
+
+def _read_inputs(ctx) -> _Inputs:
+    p, out = ctx.project, ctx.out
     camera, cam_meta = load_camera(ctx)
     kin_meta = json.loads(ctx.path("kinematics.json").read_text())
     zones = load_zones(ctx)
     if zones is None and (out / "zones_derived.gpkg").exists():
         zones = read_zones(out / "zones_derived.gpkg", project_crs=p.project.crs)
-    states = summaries(ctx, STAGE.upstream)  # every other stage; not a stale own state
     metadata = {
         "software": f"timelapse-velocity {__version__}",
         "project": p.project.name,
@@ -54,9 +106,27 @@ def run(ctx):
         "settings": kin_meta.get("settings"),
         "zones_derived": kin_meta.get("zones_derived", False),
     }
-    outputs = []
+    return _Inputs(
+        t3=pd.read_parquet(ctx.path("tracks3d.parquet")),
+        vel=pd.read_parquet(ctx.path("velocities.parquet")),
+        lod=pd.read_parquet(ctx.path("lod.parquet")),
+        val=pd.read_parquet(ctx.path("validation.parquet")),
+        ref=_read_reference_comparison(ctx),
+        camera=camera,
+        cam_meta=cam_meta,
+        zones=zones,
+        metadata=metadata,
+    )
+
+
+def _write_tables(ctx, inputs: _Inputs, outputs: list[Path]) -> dict | None:
+    """The GeoPackage (and PostGIS), rasters, CSV tables, camera.json, LAZ and text tracks;
+    their paths appended to ``outputs`` -> the PostGIS summary (None without PostGIS)."""
+    p, out = ctx.project, ctx.out
+    vel, t3, lod, val, ref = inputs.vel, inputs.t3, inputs.lod, inputs.val, inputs.ref
+    crs, zones, metadata = p.project.crs, inputs.zones, inputs.metadata
     gp = out / "velocities.gpkg"
-    gpkg.write_gpkg(gp, vel, t3, lod, val, crs=p.project.crs, metadata=metadata, zones=zones)
+    gpkg.write_gpkg(gp, vel, t3, lod, val, crs=crs, metadata=metadata, zones=zones)
     outputs.append(gp)
     pg_summary = None
     if p.export.postgis:
@@ -66,7 +136,7 @@ def run(ctx):
             t3,
             lod,
             val,
-            crs=p.project.crs,
+            crs=crs,
             metadata=metadata,
             zones=zones,
             schema=p.export.postgis_schema,
@@ -80,12 +150,11 @@ def run(ctx):
         }
     if p.export.monthly_rasters:
         outputs += rasters.write_monthly_rasters(
-            out / "rasters", vel, resolution_m=p.export.raster_resolution_m, crs=p.project.crs
+            out / "rasters", vel, resolution_m=p.export.raster_resolution_m, crs=crs
         )
     vp = out / "validation.csv"
     tables.write_validation_csv(vp, val)
     outputs.append(vp)
-    ref = _read_reference_comparison(ctx)
     rcp = out / "reference_comparison.csv"
     if len(ref):
         tables.write_csv(rcp, ref)
@@ -96,38 +165,16 @@ def run(ctx):
     tables.write_csv(zp, tables.zone_weekly_summary(vel))
     outputs.append(zp)
     cp = out / "camera.json"
-    camera.save_json(cp, **{k: v for k, v in cam_meta.items() if k not in camera.to_dict()})
+    camera = inputs.camera
+    camera.save_json(cp, **{k: v for k, v in inputs.cam_meta.items() if k not in camera.to_dict()})
     outputs.append(cp)
     if p.export.laz:
         lp = out / "tracks3d.laz"
-        laz.write_tracks_laz(lp, t3, vel, crs=p.project.crs)
+        laz.write_tracks_laz(lp, t3, vel, crs=crs)
         outputs.append(lp)
     if p.export.text_tracks:
         outputs += _write_text_tracks(ctx, t3)
-    figs = []
-    if p.export.figures:
-        figs = _figures(ctx, vel, lod, t3, zones)
-        outputs += figs
-    if p.export.report:
-        summary = report.report_summary(states, cam_meta, lod, val)
-        summary["crs_operations"] = report.crs_operations(p)
-        acc = pd.read_parquet(ctx.path("accuracy.parquet"))
-        rp = report.write_report(
-            out,
-            summary=summary,
-            figures=figs,
-            tables={
-                "Level of detection": lod,
-                "Theoretical accuracy": acc,
-                "Validation": val,
-                **({"Reference series": ref} if len(ref) else {}),
-            },
-        )
-        outputs.append(Path(rp))
-    summary = {"n_outputs": len(outputs)}
-    if pg_summary is not None:
-        summary["postgis"] = pg_summary
-    return outputs, summary
+    return pg_summary
 
 
 def _read_reference_comparison(ctx) -> pd.DataFrame:
@@ -210,7 +257,10 @@ def _write_text_tracks(ctx, tracks: pd.DataFrame) -> list[Path]:
     return write_text_tracks(ctx.out / "tracks_txt", tracks, stems)
 
 
-def _figures(ctx, vel, lod, t3, zones) -> list[Path]:
+def _figures(ctx, inputs: _Inputs) -> list[Path]:
+    """The run's figures in ``<output_dir>/figures/`` (a figure that fails is logged and
+    left out) and the registration's diagnostic figures -> their paths."""
+    vel, lod, t3, ref = inputs.vel, inputs.lod, inputs.t3, inputs.ref
     folder = ctx.out / "figures"
     frames = load_frames(ctx)
     ref_img = read_image(frames.at[reference_index(ctx, frames), "path"])
@@ -220,7 +270,11 @@ def _figures(ctx, vel, lod, t3, zones) -> list[Path]:
     if sp.exists():
         survey_series = velocity_series(pd.read_parquet(sp))
     jobs = [
-        (figures.velocity_map, folder / "velocity_map.png", dict(velocities=vel, zones=zones)),
+        (
+            figures.velocity_map,
+            folder / "velocity_map.png",
+            dict(velocities=vel, zones=inputs.zones),
+        ),
         (
             figures.velocity_timeseries,
             folder / "velocity_timeseries.png",
@@ -233,7 +287,6 @@ def _figures(ctx, vel, lod, t3, zones) -> list[Path]:
             dict(image=ref_img, tracks=t3[t3["kind"] == "grid"]),
         ),
     ]
-    ref = _read_reference_comparison(ctx)
     if len(ref):
         jobs.append(
             (

@@ -9,10 +9,11 @@ from pathlib import Path
 
 from ...camera_config import approximate_camera, given_camera
 from ...errors import InputError
+from ...execution import in_background
 from ...frames import read_image
 from ...gcps import camera_from_gcps
 from ...pointcloud import check_camera_in_cloud
-from ...registration import register_camera
+from ...registration import image_features, register_camera
 from ...render import render
 from ..artifacts import load_frames, reference_index
 from ..inputs import image_mask, load_pointcloud, load_zones
@@ -36,10 +37,14 @@ def run(ctx):
     if ctx.project.camera.file is not None:
         return _register_given(ctx, frames, ref, w, h)
     mask = image_mask(ctx, image)
-    cloud = load_pointcloud(ctx)
-    approx = approximate_camera(ctx.project, w, h)
-    check_camera_in_cloud(approx, cloud, path=ctx.project.path)
     reg = ctx.project.registration
+    options = reg.options(ctx.project.camera.distortion)
+    approx = approximate_camera(ctx.project, w, h)
+    # the reference frame's features (seconds for a learned matcher) while the cloud is read
+    with in_background(image_features, image, options, mask=mask, name="features") as job:
+        cloud = load_pointcloud(ctx)
+        check_camera_in_cloud(approx, cloud, path=ctx.project.path)
+        features = job.result()
     if reg.gcps is not None:
         approx = camera_from_gcps(
             reg.gcps, approx, crs=reg.gcps_crs, project_crs=ctx.project.project.crs
@@ -71,8 +76,9 @@ def run(ctx):
             image,
             cloud,
             approx,
-            reg.options(ctx.project.camera.distortion),
+            options,
             mask=mask,
+            features=features,
             diag_dir=diag,
             exclude_polygons=moving,
             progress=on_iteration,
