@@ -54,17 +54,6 @@ def atomic_write_text(path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def save_png(fig, path, **savefig) -> Path:
-    """Write the matplotlib figure ``fig`` as a PNG atomically (a killed run never leaves
-    half a file), zlib level 1: the figures hold photos, which compress little better at
-    higher levels (a 1600 x 650 px match figure: 863 KiB against 890 KiB at level 6, in half
-    the time). ``savefig``: further ``Figure.savefig`` arguments (dpi, bbox_inches)."""
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", pil_kwargs={"compress_level": 1}, **savefig)
-    return path
-
-
 def json_default(o):
     """``json.dumps`` default: numpy arrays -> lists, numpy scalars -> Python numbers."""
     if isinstance(o, np.ndarray):

@@ -275,12 +275,14 @@ def read_pointcloud(
                 sel = keep[np.searchsorted(keep, start) : np.searchsorted(keep, start + m)] - start
                 k = len(sel)
             start += m
-            block = np.column_stack(
-                [np.asarray(pts.x)[sel], np.asarray(pts.y)[sel], np.asarray(pts.z)[sel]]
-            )
             if transform:
-                block = transform_xyz(block, src_text, dst_text)
-            xyz[i : i + k] = block
+                block = np.column_stack(
+                    [np.asarray(pts.x)[sel], np.asarray(pts.y)[sel], np.asarray(pts.z)[sel]]
+                )
+                xyz[i : i + k] = transform_xyz(block, src_text, dst_text)
+            else:  # straight into the output's columns
+                for c, scaled in enumerate((pts.x, pts.y, pts.z)):
+                    xyz[i : i + k, c] = np.asarray(scaled)[sel]
             if colour == "rgb":
                 col[i : i + k, 0] = np.asarray(pts.red)[sel]
                 col[i : i + k, 1] = np.asarray(pts.green)[sel]

@@ -5,13 +5,11 @@ PNG files written atomically; images are reduced to the figure's width before dr
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from .io_utils import save_png
+from .plotting import imshow_reduced, save_png
 
 
 def _figure(w_in, h_in):
@@ -21,16 +19,6 @@ def _figure(w_in, h_in):
     fig = Figure(figsize=(w_in, h_in), dpi=100)
     FigureCanvasAgg(fig)
     return fig
-
-
-def _imshow(ax, img, width_px: int) -> None:
-    """``img`` (H, W[, 3]) in its pixel coordinates, reduced by an integer factor to at most
-    about ``width_px`` columns first (the figure's width: matplotlib spends seconds reducing
-    a 4096 px canvas at draw time)."""
-    h, w = img.shape[:2]
-    f = max(1, math.ceil(w / width_px))
-    small = cv2.resize(img, (w // f, h // f), interpolation=cv2.INTER_AREA) if f > 1 else img
-    ax.imshow(small, extent=(-0.5, w - 0.5, h - 0.5, -0.5))
 
 
 def plot_matches(path, real, synth, matches, inliers, title="", max_lines=150):
@@ -44,7 +32,7 @@ def plot_matches(path, real, synth, matches, inliers, title="", max_lines=150):
     canvas[: synth.shape[0], w:] = synth
     fig = _figure(16, 16 * canvas.shape[0] / canvas.shape[1] + 0.5)
     ax = fig.add_axes([0, 0, 1, 0.95])
-    _imshow(ax, canvas, 1600)
+    imshow_reduced(ax, canvas, 1600)
     ax.set_axis_off()
     if matches is not None and len(matches):
         inl = np.zeros(len(matches), bool) if inliers is None else np.asarray(inliers, bool)
@@ -70,7 +58,7 @@ def plot_residuals(path, real, px, residuals, rmse, heldout=None):
     ((N,) px, the held-out errors of the same points) the points are coloured by it."""
     fig = _figure(12, 12 * real.shape[0] / real.shape[1] + 0.5)
     ax = fig.add_axes([0, 0, 1, 0.95])
-    _imshow(ax, real, 1200)
+    imshow_reduced(ax, real, 1200)
     ax.set_axis_off()
     extra = ""
     if len(px):

@@ -138,7 +138,9 @@ def _resize(gray: np.ndarray, scale: float) -> np.ndarray:
 @dataclass(frozen=True)
 class StabilizeOptions:
     """How :func:`estimate_homographies` stabilises (its docstring tells the steps): SIFT
-    features ``n_features`` at ``detect_scale`` of the resolution, ``fallback_features`` at
+    features ``n_features`` at ``detect_scale`` of the resolution, or less where that would
+    give a long side above ``detect_max_side_px`` (the coarse homography they give is only
+    the prediction of the full-resolution LK; 2048x1536 frames: 0.25), ``fallback_features`` at
     full resolution, Lowe ``ratio``; the LK grid of ``klt_points`` (``klt_ncc_min`` NCC,
     ``klt_fb_max_px`` forward-backward px) with ``refine``, and from scratch with
     ``klt_fallback``; a homography needs ``min_inliers`` within ``ransac_px`` and an inlier
@@ -153,6 +155,7 @@ class StabilizeOptions:
     klt_fallback: bool = True
     klt_points: int = 1500
     detect_scale: float = 0.5
+    detect_max_side_px: int = 512
     refine: bool = True
     klt_ncc_min: float = 0.7
     klt_fb_max_px: float = 0.5
@@ -172,7 +175,8 @@ def estimate_homographies(
         load_gray(i) -> (H, W) uint8 of frame i; ``mask`` (H, W) bool, True = stable usable area
         (moving zone, sky and banner set False). Images are contrast-normalised (CLAHE). Fast
         path (``refine``): SIFT features (``n_features``) detected at ``detect_scale`` of the
-        resolution (reference features computed once) give a coarse homography (when they fail,
+        resolution (at most ``detect_max_side_px`` long; reference features computed once)
+        give a coarse homography (when they fail,
     LK of a stable-area grid on ~512 px wide copies does, and the method is then "klt"); a grid of
         ``klt_points`` in the stable area is then tracked reference -> frame at full resolution
         by Lucas-Kanade from that prediction, and the homography refitted (RANSAC ``ransac_px``
@@ -195,6 +199,11 @@ def estimate_homographies(
         raise InputError(
             f"expected 0 < detect_scale <= 1, got {o.detect_scale}", key="stabilize.detect_scale"
         )
+    if o.detect_max_side_px < 64:
+        raise InputError(
+            f"expected detect_max_side_px >= 64, got {o.detect_max_side_px}",
+            key="stabilize.detect_max_side_px",
+        )
     clahe = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8))
     ref = clahe.apply(load_gray(ref_index))
     if mask is not None:
@@ -205,6 +214,7 @@ def estimate_homographies(
                 key="stabilize.mask",
             )
     h, w = ref.shape
+    seed_scale = min(o.detect_scale, o.detect_max_side_px / max(h, w))
     cache: dict = {}
 
     def ref_features(scale):
@@ -213,7 +223,7 @@ def estimate_homographies(
             pts, desc = _features(
                 _resize(ref, scale),
                 m,
-                o.n_features if scale == o.detect_scale and o.refine else o.fallback_features,
+                o.n_features if scale == seed_scale and o.refine else o.fallback_features,
             )
             cache[scale] = (pts / scale, desc)
         return cache[scale]
@@ -229,7 +239,7 @@ def estimate_homographies(
         pts, desc = _features(
             _resize(img, scale),
             m,
-            o.n_features if scale == o.detect_scale and o.refine else o.fallback_features,
+            o.n_features if scale == seed_scale and o.refine else o.fallback_features,
         )
         return pts / scale, desc
 
@@ -253,10 +263,10 @@ def estimate_homographies(
 
     def pairs(method, img):
         if method == "sift+klt":
-            fp, fd = frame_features(img, o.detect_scale)
-            rp, rd = ref_features(o.detect_scale)
+            fp, fd = frame_features(img, seed_scale)
+            rp, rd = ref_features(seed_scale)
             pr = _match(fd, rd, o.ratio)
-            Hc, n_c, _ = _fit(fp[pr[:, 0]], rp[pr[:, 1]], o.ransac_px / o.detect_scale)
+            Hc, n_c, _ = _fit(fp[pr[:, 0]], rp[pr[:, 1]], o.ransac_px / seed_scale)
             if Hc is None or n_c < max(o.min_inliers, 4):
                 # descriptors defeated (shadows, light): coarse LK on a small image instead
                 Hc, n_l = coarse_lk(img) if o.klt_fallback else (None, 0)
@@ -302,7 +312,7 @@ def estimate_homographies(
         if i == ref_index:
             row.update(
                 dict(zip(H_COLUMNS, np.eye(3).ravel())),
-                n_inliers=len(ref_features(o.detect_scale if o.refine else 1.0)[0]),
+                n_inliers=len(ref_features(seed_scale if o.refine else 1.0)[0]),
                 rmse_px=0.0,
                 method="reference",
                 ok=True,

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..io_utils import save_png
+from ..plotting import imshow_reduced, save_png
 from .tables import zone_weekly_summary
 
 
@@ -220,7 +220,7 @@ def track_quicklook(
     img = np.asarray(image)
     h, w = img.shape[:2]
     fig, ax = plt.subplots(figsize=(10, 10 * h / max(w, 1)))
-    ax.imshow(img, cmap="gray" if img.ndim == 2 else None)
+    imshow_reduced(ax, img, 1200, cmap="gray" if img.ndim == 2 else None)
     t = tracks
     if "valid" in t.columns:
         t = t.loc[t["valid"].fillna(False).astype(bool)]

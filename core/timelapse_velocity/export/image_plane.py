@@ -17,6 +17,7 @@ import pandas as pd
 from affine import Affine
 
 from .. import __version__
+from ..plotting import imshow_reduced
 from .figures import _plt, _save
 from .rasters import month_overlap_days, write_geotiff
 
@@ -111,7 +112,7 @@ def pixel_velocity_map(
     img = np.asarray(image)
     h, w = img.shape[:2]
     fig, ax = plt.subplots(figsize=(10, 10 * h / max(w, 1)))
-    ax.imshow(img, cmap="gray" if img.ndim == 2 else None)
+    imshow_reduced(ax, img, 1200, cmap="gray" if img.ndim == 2 else None)
     v = velocities.loc[np.isfinite(velocities["v_px_per_day"].to_numpy(float))]
     scale = 1.0
     if len(v):
