@@ -13,6 +13,7 @@ surface (sky, i.e. pixels far from any geometry, stays black and empty).
 
 from __future__ import annotations
 
+import io
 import math
 import zipfile
 from dataclasses import dataclass, replace
@@ -63,7 +64,8 @@ class Rendering:
 
         Per-pixel values (xyz, range_m, point_index) are stored only for ``valid`` pixels
         (packed, uncompressed: float64 coordinates barely compress and zlib is slow);
-        image and masks are deflate-compressed. :meth:`load_npz` restores the full maps.
+        image and masks are deflate-compressed (level 1). :meth:`load_npz` restores the full
+        maps.
         """
         flat = self.valid.ravel()
         arrays = {
@@ -80,10 +82,16 @@ class Rendering:
             with zipfile.ZipFile(tmp, "w", allowZip64=True) as zf:
                 for name, arr in arrays.items():
                     info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
-                    small = arr.dtype in (np.uint8, np.bool_)
-                    info.compress_type = zipfile.ZIP_DEFLATED if small else zipfile.ZIP_STORED
+                    arr = np.ascontiguousarray(arr)
+                    if arr.dtype in (np.uint8, np.bool_):  # deflate, level 1 (3x faster)
+                        info.compress_type = zipfile.ZIP_DEFLATED
+                        buf = io.BytesIO()
+                        np.lib.format.write_array(buf, arr, allow_pickle=False)
+                        zf.writestr(info, buf.getvalue(), compresslevel=1)
+                        continue
+                    info.compress_type = zipfile.ZIP_STORED
                     with zf.open(info, "w", force_zip64=True) as fh:
-                        np.lib.format.write_array(fh, np.ascontiguousarray(arr), allow_pickle=False)
+                        np.lib.format.write_array(fh, arr, allow_pickle=False)
 
     @classmethod
     def load_npz(cls, path) -> Rendering:
