@@ -1,5 +1,7 @@
 """matplotlib helpers of the figure modules (``registration_figures``, ``export.figures``,
-``export.image_plane``): atomic PNG writing and images drawn reduced to the figure's size."""
+``export.image_plane``): figures on their own Agg canvas (no pyplot: no global state, so a
+figure can be drawn in any thread), atomic PNG writing, images drawn reduced to the
+figure's size."""
 
 from __future__ import annotations
 
@@ -10,6 +12,23 @@ import cv2
 import numpy as np
 
 from .io_utils import atomic_path
+
+
+def agg_figure(figsize, dpi: float | None = None):
+    """A matplotlib Figure of ``figsize`` (w, h) inches on an Agg canvas of its own."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=dpi)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def subplots(*grid, figsize, **kwargs):
+    """(fig, axes) like ``pyplot.subplots(*grid, figsize=..., **kwargs)`` on an
+    :func:`agg_figure`."""
+    fig = agg_figure(figsize)
+    return fig, fig.subplots(*grid, **kwargs)
 
 
 def save_png(fig, path, **savefig) -> Path:

@@ -9,16 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .plotting import imshow_reduced, save_png
-
-
-def _figure(w_in, h_in):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(w_in, h_in), dpi=100)
-    FigureCanvasAgg(fig)
-    return fig
+from .plotting import agg_figure, imshow_reduced, save_png
 
 
 def plot_matches(path, real, synth, matches, inliers, title="", max_lines=150):
@@ -30,7 +21,7 @@ def plot_matches(path, real, synth, matches, inliers, title="", max_lines=150):
     canvas = np.zeros((max(h, synth.shape[0]), w + synth.shape[1], 3), np.uint8)
     canvas[:h, :w] = real
     canvas[: synth.shape[0], w:] = synth
-    fig = _figure(16, 16 * canvas.shape[0] / canvas.shape[1] + 0.5)
+    fig = agg_figure((16, 16 * canvas.shape[0] / canvas.shape[1] + 0.5), dpi=100)
     ax = fig.add_axes([0, 0, 1, 0.95])
     imshow_reduced(ax, canvas, 1600)
     ax.set_axis_off()
@@ -56,7 +47,7 @@ def plot_matches(path, real, synth, matches, inliers, title="", max_lines=150):
 def plot_residuals(path, real, px, residuals, rmse, heldout=None):
     """Residual vectors (projected - observed, x50) on the real image; with ``heldout``
     ((N,) px, the held-out errors of the same points) the points are coloured by it."""
-    fig = _figure(12, 12 * real.shape[0] / real.shape[1] + 0.5)
+    fig = agg_figure((12, 12 * real.shape[0] / real.shape[1] + 0.5), dpi=100)
     ax = fig.add_axes([0, 0, 1, 0.95])
     imshow_reduced(ax, real, 1200)
     ax.set_axis_off()

@@ -1,4 +1,4 @@
-"""Figures (matplotlib, Agg backend, PNG): velocity map, time series, stable vs moving,
+"""Figures (matplotlib on Agg canvases, PNG): velocity map, time series, stable vs moving,
 track quick-look on the reference image, reference series comparison.
 
 Every function writes one PNG atomically and returns its path. Velocities in m/day,
@@ -12,23 +12,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..plotting import imshow_reduced, save_png
+from ..plotting import imshow_reduced, save_png, subplots
 from .tables import zone_weekly_summary
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _save(fig, path) -> Path:
-    path = save_png(fig, path, dpi=120, bbox_inches="tight")
-    _plt().close(fig)
-    return path
+    return save_png(fig, path, dpi=120, bbox_inches="tight")
 
 
 def _clean(velocities: pd.DataFrame) -> pd.DataFrame:
@@ -62,7 +51,6 @@ def velocity_map(
     ``background``: optional ``(image, extent)``, image (H, W, 3) RGB or (H, W) hillshade,
     extent ``(xmin, xmax, ymin, ymax)`` in the project CRS. ``zones``: optional polygons.
     """
-    plt = _plt()
     v = _clean(velocities)
     keys = [k for k in ("batch", "track_id") if k in v.columns]
     g = v.sort_values("t_start").groupby(keys) if keys else None
@@ -71,7 +59,7 @@ def velocity_map(
         if g is not None
         else v.rename(columns={"v3d_m_per_day": "v"})
     )
-    fig, ax = plt.subplots(figsize=(7, 6))
+    fig, ax = subplots(figsize=(7, 6))
     if background is not None:
         img, extent = background
         img = np.asarray(img)
@@ -106,9 +94,8 @@ def velocity_timeseries(
     ``survey_series``: optional frame with ``v_m_per_day`` and either ``time`` or
     ``t_start``/``t_end`` (plotted at the mid-time), optional ``point_id``: survey velocities.
     """
-    plt = _plt()
     s = zone_weekly_summary(velocities)
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = subplots(figsize=(8, 4))
     for zone, g in s.groupby("zone", sort=True):
         mid = g["t_start"] + (g["t_end"] - g["t_start"]) / 2
         ax.plot(mid, g["median_m_per_day"], marker="o", ms=3, label=f"{zone} (median)")
@@ -140,9 +127,8 @@ def reference_comparison(path, comparison: pd.DataFrame) -> Path:
     the reference as horizontal bars over its interval, the image velocity (overlap-weighted
     interval medians) as dots with the p25-p75 range, one colour per series; below, the
     difference image - reference (m/day)."""
-    plt = _plt()
     c = comparison
-    fig, (ax, axd) = plt.subplots(
+    fig, (ax, axd) = subplots(
         2, 1, figsize=(8, 5.5), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]}
     )
     for (series, sel), g in c.groupby(["series", "selection"], sort=True):
@@ -184,9 +170,8 @@ def reference_comparison(path, comparison: pd.DataFrame) -> Path:
 def stable_vs_moving(path, velocities: pd.DataFrame, lod: pd.DataFrame | None = None) -> Path:
     """Velocity distributions per zone (histograms, log-spaced bins) with the LoD marked
     (the paper's Fig. 5c style). LoD: median ``lod_m_per_day`` per zone of ``lod``."""
-    plt = _plt()
     v = _clean(velocities)
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = subplots(figsize=(7, 4))
     x = v["v3d_m_per_day"].to_numpy(float)
     pos = x[x > 0]
     lo = max(pos.min() if len(pos) else 1e-4, 1e-5)
@@ -216,10 +201,9 @@ def track_quicklook(
     """Displacement vectors (first -> last valid position per track, pixels) on ``image``
     (H, W, 3) RGB or (H, W) grey. ``tracks``: frame with track_id (+ batch), frame, x, y
     (pixel column/row); ``scale`` multiplies the drawn vectors."""
-    plt = _plt()
     img = np.asarray(image)
     h, w = img.shape[:2]
-    fig, ax = plt.subplots(figsize=(10, 10 * h / max(w, 1)))
+    fig, ax = subplots(figsize=(10, 10 * h / max(w, 1)))
     imshow_reduced(ax, img, 1200, cmap="gray" if img.ndim == 2 else None)
     t = tracks
     if "valid" in t.columns:

@@ -17,8 +17,8 @@ import pandas as pd
 from affine import Affine
 
 from .. import __version__
-from ..plotting import imshow_reduced
-from .figures import _plt, _save
+from ..plotting import imshow_reduced, subplots
+from .figures import _save
 from .rasters import month_overlap_days, write_geotiff
 
 #: raster cell size in reference-frame pixels
@@ -108,10 +108,9 @@ def pixel_velocity_map(
     """Per-track median image velocity (px/day) as arrows coloured by speed over ``image``
     (H, W, 3) RGB, at each track's first position; arrows scaled to be visible (the
     scale is in the title)."""
-    plt = _plt()
     img = np.asarray(image)
     h, w = img.shape[:2]
-    fig, ax = plt.subplots(figsize=(10, 10 * h / max(w, 1)))
+    fig, ax = subplots(figsize=(10, 10 * h / max(w, 1)))
     imshow_reduced(ax, img, 1200, cmap="gray" if img.ndim == 2 else None)
     v = velocities.loc[np.isfinite(velocities["v_px_per_day"].to_numpy(float))]
     scale = 1.0
