@@ -236,15 +236,17 @@ def _match_sift(f0: Features, f1: Features, ratio) -> Matches:
     if len(d0) < 2 or len(d1) < 2:
         return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
     bf = cv2.BFMatcher(cv2.NORM_L2)
-    fwd = bf.knnMatch(d0, d1, k=2)
-    bwd = bf.knnMatch(d1, d0, k=1)
-    best_back = np.array([m[0].trainIdx if m else -1 for m in bwd])
+    fwd = [p for p in bf.knnMatch(d0, d1, k=2) if len(p) == 2]
+    fwd = [(a, b) for a, b in fwd if a.distance < ratio * b.distance]  # Lowe's ratio test
+    # mutual check: the backward nearest neighbour of the matched image-1 features only
+    back_of = np.unique(np.array([a.trainIdx for a, _ in fwd], int))
+    best_back = np.full(len(d1), -1)
+    if len(back_of):
+        bwd = bf.knnMatch(d1[back_of], d0, k=1)
+        best_back[back_of] = [m[0].trainIdx if m else -1 for m in bwd]
     i0, i1, sc = [], [], []
-    for pair in fwd:
-        if len(pair) < 2:
-            continue
-        a, b = pair
-        if a.distance < ratio * b.distance and best_back[a.trainIdx] == a.queryIdx:
+    for a, b in fwd:
+        if best_back[a.trainIdx] == a.queryIdx:
             i0.append(a.queryIdx)
             i1.append(a.trainIdx)
             sc.append(1.0 - a.distance / max(b.distance, 1e-9))

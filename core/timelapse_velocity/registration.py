@@ -11,6 +11,7 @@ diagnostic figure, :mod:`.registration_figures`) rather than return a doubtful c
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import math
@@ -25,6 +26,7 @@ import numpy as np
 from .camera import Camera, rotation_angle_deg
 from .camera_fit import coverage_ok, heldout_errors, parameter_sigmas, reprojection_errors
 from .errors import InputError, RegistrationError
+from .execution import in_background
 from .intrinsics_choice import ChoiceSettings, choose_intrinsics, model_name
 from .matching import (
     METHODS,
@@ -501,10 +503,15 @@ def register_camera(
     for w in warnings_:
         log.warning("registration: %s", w)
 
-    # rendering from the kept camera, for back-projection and the diagnostics
-    rendering = render(cloud, cam, **ropts)
-    if diag is not None:
-        _write_diagnostics(diag, image, best)
+    # the rendering from the kept camera, for back-projection; the diagnostic figures of
+    # the kept iteration are drawn meanwhile (the rendering's loops release the GIL)
+    drawing = (
+        in_background(_write_diagnostics, diag, image, best, name="diagnostics")
+        if diag is not None
+        else contextlib.nullcontext()
+    )
+    with drawing:
+        rendering = render(cloud, cam, **ropts)
     # distortion fitted in this or an earlier iteration (then held where not covered)
     dist_fitted = bool(res.distortion_fitted or np.any(cam.dist))
     return RegistrationResult(
