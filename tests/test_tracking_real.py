@@ -30,6 +30,22 @@ STEM = "m220606170502705"
 N_FRAMES = 19
 
 
+def first_batch(real: Path = REAL) -> tuple[list, np.ndarray]:
+    """The first batch's files (19 paths), frames (grey uint8) and the authors' PIPs++
+    positions (19, 2025, 2) px -> (files, frames, pips)."""
+    import cv2
+
+    files = sorted((real / "images").glob("*.jpg"))[:N_FRAMES]
+    frames = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
+    pips = np.stack(
+        [
+            np.loadtxt(real / "authors_pips_tracks" / f"{STEM}_raw_points{k}.txt")
+            for k in range(1, N_FRAMES + 1)
+        ]
+    )
+    return files, frames, pips
+
+
 def analyse(real: Path = REAL, klt_options: dict | None = None) -> dict:
     """Track the first batch (KLT, default options changed by ``klt_options``) and compare
     with PIPs++ -> dict of arrays (see keys below)."""
@@ -46,14 +62,7 @@ def analyse(real: Path = REAL, klt_options: dict | None = None) -> dict:
     from timelapse_velocity.stable_motion import fit_stable_motion
     from timelapse_velocity.tracking import FLAG_INTERPOLATED, default_mask, make_tracker
 
-    files = sorted((real / "images").glob("*.jpg"))[:N_FRAMES]
-    frames = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
-    pips = np.stack(
-        [
-            np.loadtxt(real / "authors_pips_tracks" / f"{STEM}_raw_points{k}.txt")
-            for k in range(1, N_FRAMES + 1)
-        ]
-    )  # (S, 2025, 2)
+    files, frames, pips = first_batch(real)  # pips (S, 2025, 2)
     ids = pd.read_csv(real / "authors_3d" / "tracked_coordinates_1.txt", sep="\t")
     zones = gpd.read_file(real / "zones_derived.gpkg", layer="zones")
     pts = shapely.points(ids["X"].to_numpy(), ids["Y"].to_numpy())

@@ -65,13 +65,40 @@ def _window(img, x, y, half, out, stride):
 
 
 @compiled(fast=True)
-def sample_templates(img, pts, half, min_eig):
-    """Windows of the first image at pts (n, 2) px of this level -> (T, DX, DY) each
-    (n, (2 half + 1) * stride) float32, rows padded with zeros to :func:`stride_of`
-    (intensity, gradient per px: Scharr / 32 of the interpolated window, which equals the
-    interpolated Scharr image), the normal matrices A (n, 3) float64 [sum DX^2, sum DX DY,
-    sum DY^2] and ok (n,) bool (finite, inside the image, minimum eigenvalue >= min_eig per
-    window pixel). Rows of points outside the image may hold anything."""
+def _warped_window(img, x, y, jinv, half, out, stride):
+    """Like :func:`_window`, but sample img at (x, y) + jinv (2, 2) @ (c - half, r - half)
+    for row r, column c of out (a window that deforms with the ground's local affine motion;
+    jinv maps window offsets of the target frame to offsets of img); bilinear, border
+    replicated."""
+    h, w = img.shape
+    size = 2 * half + 1
+    j00, j01, j10, j11 = jinv[0, 0], jinv[0, 1], jinv[1, 0], jinv[1, 1]
+    for r in range(size):
+        dy = r - half
+        for c in range(stride):
+            dx = c - half
+            sx = x + j00 * dx + j01 * dy
+            sy = y + j10 * dx + j11 * dy
+            fx0 = np.floor(sx)
+            fy0 = np.floor(sy)
+            ax = np.float32(sx - fx0)
+            ay = np.float32(sy - fy0)
+            xa = min(max(int(fx0), 0), w - 1)
+            xb = min(max(int(fx0) + 1, 0), w - 1)
+            ya = min(max(int(fy0), 0), h - 1)
+            yb = min(max(int(fy0) + 1, 0), h - 1)
+            out[r * stride + c] = (
+                (np.float32(1.0) - ax) * (np.float32(1.0) - ay) * np.float32(img[ya, xa])
+                + ax * (np.float32(1.0) - ay) * np.float32(img[ya, xb])
+                + (np.float32(1.0) - ax) * ay * np.float32(img[yb, xa])
+                + ax * ay * np.float32(img[yb, xb])
+            )
+
+
+@compiled(fast=True)
+def _sample(img, pts, jinv, half, min_eig, warped):
+    """The loop of :func:`sample_templates` (``warped`` False) and
+    :func:`sample_warped_templates`."""
     n = pts.shape[0]
     h, w = img.shape
     size = 2 * half + 1
@@ -97,7 +124,10 @@ def sample_templates(img, pts, half, min_eig):
         y = pts[i, 1]
         if not (np.isfinite(x) and np.isfinite(y)) or x < 0 or y < 0 or x > w - 1 or y > h - 1:
             continue
-        _window(img, x, y, half + 1, flat, wide)
+        if warped:
+            _warped_window(img, x, y, jinv[i], half + 1, flat, wide)
+        else:
+            _window(img, x, y, half + 1, flat, wide)
         # Scharr, separable: d/dx = [3 10 3]^T (x) [-1 0 1], d/dy = [-1 0 1]^T (x) [3 10 3]
         for r in range(big):
             for c in range(stride):
@@ -126,6 +156,26 @@ def sample_templates(img, pts, half, min_eig):
         e = (a11 + a22 - np.sqrt((a11 - a22) ** 2 + 4.0 * a12 * a12)) / (2.0 * m)
         ok[i] = e >= min_eig
     return T, DX, DY, A, ok
+
+
+@compiled()
+def sample_templates(img, pts, half, min_eig):
+    """Windows of the first image at pts (n, 2) px of this level -> (T, DX, DY) each
+    (n, (2 half + 1) * stride) float32, rows padded with zeros to :func:`stride_of`
+    (intensity, gradient per px: Scharr / 32 of the interpolated window, which equals the
+    interpolated Scharr image), the normal matrices A (n, 3) float64 [sum DX^2, sum DX DY,
+    sum DY^2] and ok (n,) bool (finite, inside the image, minimum eigenvalue >= min_eig per
+    window pixel). Rows of points outside the image may hold anything."""
+    return _sample(img, pts, np.zeros((1, 2, 2)), half, min_eig, False)
+
+
+@compiled()
+def sample_warped_templates(img, pts, jinv, half, min_eig):
+    """:func:`sample_templates` with deformed windows: point i's window samples img at
+    pts[i] + jinv[i] @ offset (jinv (n, 2, 2): the inverse of the local affine motion from
+    the first image to the target frame), so that it looks like the target frame's
+    undeformed window; its gradients are per target-frame px."""
+    return _sample(img, pts, jinv, half, min_eig, True)
 
 
 @compiled(fast=True)

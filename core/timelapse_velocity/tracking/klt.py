@@ -13,7 +13,10 @@ Below, "t-1" and "t-2" are the last two usable frames before t: a frame found un
 is treated as absent, so the points seen before it are chained from there.
 Per frame t, a cascade - one cheap pass settles most points, the checks run on the rest:
 1. anchored pass, points seen in t-1 or t-2: LK from frame 0 at full resolution from the
-   prediction; accepted with NCC >= ``anchor_ncc`` against the frame-0 or last-good
+   prediction; where the ground around a point has deformed since frame 0 (the affine
+   motion of its ``strain_neighbours`` nearest neighbours to t-1 beyond ``strain_min``:
+   ``strain.py``) with frame 0's window warped by that motion, elsewhere the square one;
+   accepted with NCC >= ``anchor_ncc`` against the frame-0 (warped) or last-good
    template and a short jump, or (seen in t-1) with NCC >= ``ncc_min`` when the step
    agrees with the median step of the nearest accepted neighbours (``coherence_px``).
    When fewer than ``reacquire_fraction`` pass, a camera jump is searched for by template
@@ -50,7 +53,7 @@ import numpy as np
 from ..errors import InputError, TrackingError
 from ..frame_source import ReadAhead
 from ..stabilize import apply_homography
-from . import coherence, lucas_kanade, similarity
+from . import coherence, lucas_kanade, similarity, strain
 from .base import (
     FLAG_FB_FAIL,
     FLAG_INTERPOLATED,
@@ -121,7 +124,7 @@ class KLTTracker:
     both (the keywords change the given options)."""
 
     #: changes whenever results change for the same inputs (cached batches are recomputed)
-    version = "6"
+    version = "7"
     #: one tracker may run several batches at once in threads (each track() call keeps its
     #: own state, a :class:`_Batch`; the kernels release the GIL): the track stage's
     #: ``[compute] threads``
@@ -169,13 +172,15 @@ class KLTTracker:
         iterations=None,
         templates=None,
         patches=True,
+        out=None,
     ):
         """LK p0 -> p1 (n, 2) px from the guess (pyr0/pyr1: :class:`~.lucas_kanade.Pyramid`
         of the normalised frames) -> (p1, status (n,), patches (n, 2T+1, 2T+1) float32 of
         pyr1 at p1, or None when the window is not the template size or ``patches`` is
         False). ``templates``:
         (:class:`~.lucas_kanade.Templates` of pyr0, rows) - pyr0's windows at p0 = their
-        points[rows], sampled before (on any level).
+        points[rows], sampled before (on any level); ``out`` then takes the patches
+        (C-contiguous float32 (n, (2T+1)^2), the template size only).
         Large calls are split over ``threads`` threads (the kernels release the GIL; every
         point is tracked independently, so the result is identical to one call)."""
         o = self.options
@@ -211,6 +216,7 @@ class KLTTracker:
                     eps=o.lk_eps_px,
                     max_level=level,
                     patches=patches,
+                    out=None if out is None else out[sl],
                 )
         else:
 
@@ -239,7 +245,10 @@ class KLTTracker:
         else:
             p1 = np.concatenate([x[0] for x in parts])
             st = np.concatenate([x[1] for x in parts])
-            patch = None if parts[0][2] is None else np.concatenate([x[2] for x in parts])
+            if out is not None and patches:
+                patch = out
+            else:
+                patch = None if parts[0][2] is None else np.concatenate([x[2] for x in parts])
         if not shaped or patch is None:
             return p1, st, None
         size = 2 * half + 1
@@ -553,6 +562,7 @@ class _Batch:
         first = idx_alive[self.last_t[idx_alive] >= f.prev2]
         if not len(first):
             return
+        first, warp = self.deformed_windows(f, first)
         gap = t - self.last_t[first]
         limit = o.anchor_jump_px + 0.5 * np.linalg.norm(self.vel[first], axis=1) * gap
 
@@ -560,21 +570,15 @@ class _Batch:
             """LK from frame 0 at the predictions -> (pred, ok, LK result, NCC) of the
             points ``first``, NCC and positions of the ``ok`` ones only."""
             pred = self.predict(first, t)
-            pa, st, patch = self.lk(
-                self.pyr(0),
-                self.pyr(t),
-                self.q[first],
-                pred,
-                self.anchor_level,
-                o.anchor_iterations,
-                None if self.frame0 is None else (self.frame0, first),
-            )
+            pa, st, patch = self.anchored_lk(t, first, pred, warp)
             ok = st & _inside(pa, self.w, self.h) & (np.linalg.norm(pa - pred, axis=1) <= limit)
             if patch is None:
-                return (pred, ok, pa[ok]) + self.best_ncc(
-                    f, first[ok], similarity.patches(f.img, pa[ok], self.half)
-                )
-            return (pred, ok, pa[ok]) + self.best_ncc(f, first[ok], patch, np.flatnonzero(ok))
+                c, nc = self.best_ncc(f, first[ok], similarity.patches(f.img, pa[ok], self.half))
+            else:
+                c, nc = self.best_ncc(f, first[ok], patch, np.flatnonzero(ok))
+            if warp is not None:
+                c, nc = self.deformed_ncc(f, first, ok, warp, nc)
+            return pred, ok, pa[ok], c, nc
 
         pred, ok, pc, c, nc = attempt()
         if o.global_motion and (c >= o.anchor_ncc).sum() < o.reacquire_fraction * len(first):
@@ -603,6 +607,75 @@ class _Batch:
             self.take(f, doubt[good], pc[fair][good], _part(nc, np.flatnonzero(fair)[good]))
             f.count["n_coherent"] = int(good.sum())
         f.count["n_anchored"] = len(sel)
+
+    def deformed_windows(self, f: _Frame, first):
+        """Points among ``first`` (m,) whose neighbourhood has deformed since frame 0 (the
+        local affine motion to the last usable frame, :func:`~.strain.local_jacobians`,
+        beyond ``strain_min``) -> (first reordered: the others, then those k points; None
+        or (their frame-0 windows warped by that motion, a
+        :class:`~.lucas_kanade.WarpedTemplates`, and those windows' unit rows (k, size^2)
+        for the NCC, None unless the LK window is the template's size))."""
+        o = self.o
+        if not o.strain_neighbours or self.frame0 is None or f.prev == 0:
+            return first, None
+        seen = self.last_t == f.prev
+        J, fitted = strain.local_jacobians(
+            self.q, self.last_p, self.nbr, seen, first, k=o.strain_neighbours
+        )
+        deformed = fitted & (np.abs(J - np.eye(2)).max(axis=(1, 2)) > o.strain_min)
+        deformed[deformed] = np.linalg.det(J[deformed]) > 0.25  # folded fits: square windows
+        if not deformed.any():
+            return first, None
+        tm = lucas_kanade.WarpedTemplates(
+            self.pyr(0), self.q[first[deformed]], np.linalg.inv(J[deformed]), o.win // 2
+        )
+        zw = similarity.unit_rows(np.ascontiguousarray(tm.T)) if o.win // 2 == self.half else None
+        return np.concatenate([first[~deformed], first[deformed]]), (tm, zw)
+
+    def deformed_ncc(self, f: _Frame, first, ok, warp, nc):
+        """The anchored pass's NCCs (c0, cl) of points first[ok] (``best_ncc``) with c0 of
+        the deformed points (the last ones of first, ``warp``) taken against their deformed
+        frame-0 window -> (best NCC, (c0, cl))."""
+        _, zw = warp
+        if zw is None:
+            return np.maximum(*nc), nc
+        okr = np.flatnonzero(ok)
+        sub = np.flatnonzero(okr >= len(first) - len(zw))
+        c0 = np.array(nc[0], copy=True)
+        c0[sub] = np.einsum(
+            "ij,ij->i", f.unit_t[first[okr[sub]]], zw[okr[sub] - (len(first) - len(zw))]
+        )
+        return np.maximum(c0, nc[1]), (c0, nc[1])
+
+    def anchored_lk(self, t, first, pred, warp):
+        """LK of points first (m,) from frame 0 to their predictions pred (m, 2) in frame t,
+        the last ones with the deformed windows of ``warp`` (:meth:`deformed_windows`) ->
+        (positions (m, 2), status (m,), frame-t patches (m, size, size) or None)."""
+        o = self.o
+
+        def lk(part, templates, out=None):
+            return self.lk(
+                self.pyr(0),
+                self.pyr(t),
+                self.q[first[part]],
+                pred[part],
+                self.anchor_level,
+                o.anchor_iterations,
+                templates,
+                out=out,
+            )
+
+        if warp is None:
+            return lk(slice(None), None if self.frame0 is None else (self.frame0, first))
+        tm, _ = warp
+        m, k = len(first), len(tm.pts)
+        square, deformed = slice(0, m - k), slice(m - k, m)
+        size = 2 * (o.win // 2) + 1
+        patch = np.zeros((m, size * size), np.float32)
+        p_sq, st_sq, patch_sq = lk(square, (self.frame0, first[square]), patch[square])
+        p_w, st_w, _ = lk(deformed, (tm, np.arange(k)), patch[deformed])
+        pa, st = np.concatenate([p_sq, p_w]), np.concatenate([st_sq, st_w])
+        return pa, st, None if patch_sq is None else patch.reshape(m, size, size)
 
     def chained_pass(self, f: _Frame) -> None:
         """2) the rest of the points seen in t-1 (f.prev, the last usable frame): LK from

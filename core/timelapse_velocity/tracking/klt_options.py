@@ -43,6 +43,13 @@ class KLTOptions:
     """Accepted at once when the NCC with the frame-0 or last-good template >= this."""
     anchor_jump_px: float = 3.0
     """... and it moved at most this far (px, >= 0) from the prediction + half its own motion."""
+    strain_neighbours: int = 8
+    """A point's frame-0 window deforms with the ground (``strain.py``): the local affine
+    motion fitted to its this many nearest neighbours (0 or >= 4; 0: square windows) seen
+    in the last usable frame ..."""
+    strain_min: float = 0.04
+    """... where it differs from a translation by more than this (largest element of
+    |J - I|, >= 0); elsewhere frame 0's square window."""
 
     # -- acceptance of LK results ------------------------------------------------------
     ncc_min: float = 0.4
@@ -139,6 +146,7 @@ class KLTOptions:
             "lk_iterations": 1,
             "anchor_levels": 0,
             "anchor_iterations": 1,
+            "strain_neighbours": 0,
             "chain_levels": 0,
             "redetect_max": 0,
             "template_half": 1,
@@ -164,6 +172,17 @@ class KLTOptions:
                     f"KLT option {name}: expected a number > 0 (px), got {getattr(self, name)!r}",
                     key=f"tracking.{name}",
                 )
+        if 0 < self.strain_neighbours < 4:
+            raise InputError(
+                "KLT option strain_neighbours: expected 0 (off) or >= 4 (an affine fit), got "
+                f"{self.strain_neighbours!r}",
+                key="tracking.strain_neighbours",
+            )
+        if not self.strain_min >= 0:
+            raise InputError(
+                f"KLT option strain_min: expected a number >= 0, got {self.strain_min!r}",
+                key="tracking.strain_min",
+            )
         for name in ("anchor_jump_px", "coherence_px"):
             if not getattr(self, name) >= 0:
                 raise InputError(

@@ -23,12 +23,13 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ._kernels_lucas_kanade import iterate, sample_templates, stride_of
+from ._kernels_lucas_kanade import iterate, sample_templates, sample_warped_templates, stride_of
 
 __all__ = [
     "MIN_EIG",
     "Pyramid",
     "Templates",
+    "WarpedTemplates",
     "iterate",
     "sample_templates",
     "stride_of",
@@ -146,13 +147,19 @@ class Templates:
         eps: float,
         max_level: int = 0,
         patches: bool = True,
+        out: np.ndarray | None = None,
     ):
         """LK of points idx (m,) from their guesses (m, 2) px of level 0 in pyr1, coarse to
         fine over levels max_level..0 -> (p1 (m, 2), status (m,), patch (m, (2 half + 1)^2)
-        float32 window of pyr1's level 0 at p1; None without ``patches``)."""
+        float32 window of pyr1's level 0 at p1; None without ``patches``). ``out``: a
+        C-contiguous float32 (m, (2 half + 1)^2) array to write the patches into (returned
+        as ``patch``)."""
         idx = np.ascontiguousarray(idx, np.int64)
         cur = np.array(guess, np.float64).reshape(-1, 2) / 2.0**max_level
-        patch = np.zeros((len(idx) if patches else 0, (2 * self.half + 1) ** 2), np.float32)
+        if out is not None and patches:
+            patch = out
+        else:
+            patch = np.zeros((len(idx) if patches else 0, (2 * self.half + 1) ** 2), np.float32)
         for l in range(max_level, -1, -1):
             T, DX, DY, A, ok = self.level(l)
             st = iterate(
@@ -161,3 +168,21 @@ class Templates:
             if l > 0:
                 cur *= 2.0  # (coarse levels only move points: status from level 0)
         return cur, st, patch if patches else None
+
+
+class WarpedTemplates(Templates):
+    """:class:`Templates` whose windows deform with the ground: point i's window samples
+    the image at pts[i] + jinv[i] @ offset (jinv (N, 2, 2), the inverse of the local affine
+    motion (2 x 2 Jacobian) from this image to the target frame; the same on every level),
+    so that LK compares it with the target frame's square window."""
+
+    def __init__(self, pyr: Pyramid, pts: np.ndarray, jinv: np.ndarray, half: int, **kw):
+        super().__init__(pyr, pts, half, **kw)
+        self.jinv = np.ascontiguousarray(jinv, np.float64).reshape(-1, 2, 2)
+
+    def level(self, l: int) -> tuple:
+        if l not in self.levels:
+            self.levels[l] = sample_warped_templates(
+                self.pyr.image(l), self.pts / 2.0**l, self.jinv, self.half, self.min_eig
+            )
+        return self.levels[l]
