@@ -96,9 +96,18 @@ def _warped_window(img, x, y, jinv, half, out, stride):
 
 
 @compiled(fast=True)
-def _sample(img, pts, jinv, half, min_eig, warped):
-    """The loop of :func:`sample_templates` (``warped`` False) and
-    :func:`sample_warped_templates`."""
+def sample_windows(img, pts, jinv, half, min_eig, warped):
+    """Windows of the first image at pts (n, 2) px of this level -> (T, DX, DY) each
+    (n, (2 half + 1) * stride) float32, rows padded with zeros to :func:`stride_of`
+    (intensity, gradient per px: Scharr / 32 of the interpolated window, which equals the
+    interpolated Scharr image), the normal matrices A (n, 3) float64 [sum DX^2, sum DX DY,
+    sum DY^2] and ok (n,) bool (finite, inside the image, minimum eigenvalue >= min_eig per
+    window pixel). Rows of points outside the image may hold anything. ``warped``: point
+    i's window samples img at pts[i] + jinv[i] @ offset (jinv (n, 2, 2), the inverse of the
+    local affine motion from the first image to the target frame: a window that looks like
+    the target frame's undeformed one, gradients per target-frame px); otherwise the square
+    window (jinv unused, any (k, 2, 2) array). Called from Python only: compiled inside
+    another kernel, its float32 sums come out in another order than when cached."""
     n = pts.shape[0]
     h, w = img.shape
     size = 2 * half + 1
@@ -156,26 +165,6 @@ def _sample(img, pts, jinv, half, min_eig, warped):
         e = (a11 + a22 - np.sqrt((a11 - a22) ** 2 + 4.0 * a12 * a12)) / (2.0 * m)
         ok[i] = e >= min_eig
     return T, DX, DY, A, ok
-
-
-@compiled()
-def sample_templates(img, pts, half, min_eig):
-    """Windows of the first image at pts (n, 2) px of this level -> (T, DX, DY) each
-    (n, (2 half + 1) * stride) float32, rows padded with zeros to :func:`stride_of`
-    (intensity, gradient per px: Scharr / 32 of the interpolated window, which equals the
-    interpolated Scharr image), the normal matrices A (n, 3) float64 [sum DX^2, sum DX DY,
-    sum DY^2] and ok (n,) bool (finite, inside the image, minimum eigenvalue >= min_eig per
-    window pixel). Rows of points outside the image may hold anything."""
-    return _sample(img, pts, np.zeros((1, 2, 2)), half, min_eig, False)
-
-
-@compiled()
-def sample_warped_templates(img, pts, jinv, half, min_eig):
-    """:func:`sample_templates` with deformed windows: point i's window samples img at
-    pts[i] + jinv[i] @ offset (jinv (n, 2, 2): the inverse of the local affine motion from
-    the first image to the target frame), so that it looks like the target frame's
-    undeformed window; its gradients are per target-frame px."""
-    return _sample(img, pts, jinv, half, min_eig, True)
 
 
 @compiled(fast=True)

@@ -23,7 +23,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ._kernels_lucas_kanade import iterate, sample_templates, sample_warped_templates, stride_of
+from ._kernels_lucas_kanade import iterate, sample_windows, stride_of
 
 __all__ = [
     "MIN_EIG",
@@ -32,12 +32,30 @@ __all__ = [
     "WarpedTemplates",
     "iterate",
     "sample_templates",
+    "sample_warped_templates",
     "stride_of",
     "track",
     "track_opencv",
 ]
 
 MIN_EIG = 1e-4  # OpenCV's default minEigThreshold (per window pixel, intensity^2/px^2)
+
+
+_SQUARE = np.zeros((1, 2, 2))  # sample_windows' jinv for square windows (unused)
+
+
+def sample_templates(img: np.ndarray, pts: np.ndarray, half: int, min_eig: float) -> tuple:
+    """Square windows of img (H, W) uint8 at pts (n, 2) px -> (T, DX, DY, A, ok) of
+    :func:`~._kernels_lucas_kanade.sample_windows`."""
+    return sample_windows(img, pts, _SQUARE, half, min_eig, False)
+
+
+def sample_warped_templates(
+    img: np.ndarray, pts: np.ndarray, jinv: np.ndarray, half: int, min_eig: float
+) -> tuple:
+    """Deformed windows: point i's window samples img at pts[i] + jinv[i] @ offset (jinv
+    (n, 2, 2)) -> (T, DX, DY, A, ok) of :func:`~._kernels_lucas_kanade.sample_windows`."""
+    return sample_windows(img, pts, jinv, half, min_eig, True)
 
 
 class Pyramid:
