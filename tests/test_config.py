@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import datetime as dt
+import re
 import textwrap
 
 import pytest
 
 from timelapse_velocity.config import load_project, parse_period
 from timelapse_velocity.errors import ConfigError, CRSError, InputError, MissingFileError
+from timelapse_velocity.tracking.klt_options import KLTOptions
 
 FULL = """
 [project]
@@ -159,8 +161,19 @@ def test_unknown_section_and_bad_toml(project_dir):
 def test_survey_needs_crs_and_pips_needs_checkpoint(project_dir):
     with pytest.raises(ConfigError, match=r"\[validation.crs\]"):
         load_project(write(project_dir, FULL.replace('crs = "EPSG:21781"', "")))
-    with pytest.raises(ConfigError, match=r"\[tracking.checkpoint\]"):
-        load_project(write(project_dir, FULL.replace('method = "klt"', 'method = "pips2"')))
+    for method in ("pips2", "klt+pips2"):
+        with pytest.raises(ConfigError, match=rf'\[tracking.checkpoint\].*"{re.escape(method)}"'):
+            load_project(write(project_dir, FULL.replace('method = "klt"', f'method = "{method}"')))
+
+
+def test_klt_plus_pips2_options_carry_the_klt_table(project_dir):
+    ckpt = project_dir / "model-000200000.pth"
+    ckpt.write_bytes(b"")
+    text = FULL.replace('method = "klt"', f'method = "klt+pips2"\ncheckpoint = "{ckpt}"')
+    cfg = load_project(write(project_dir, text + "\n[tracking.klt]\nwin = 25\n"))
+    opts = cfg.tracking.tracker_options()
+    assert opts["checkpoint"] == ckpt and opts["device"] == "auto"
+    assert opts["klt"]["win"] == 25 and opts["klt"]["ncc_min"] == KLTOptions().ncc_min
 
 
 def test_toml_cannot_execute_code(project_dir):

@@ -107,7 +107,9 @@ def test_registration_section_builds_the_options():
 
 def test_a_registered_tracker_is_a_valid_method(tmp_path, monkeypatch):
     path = write(tmp_path, '[tracking]\nmethod = "mytracker"\n')
-    expected = r"\[tracking\.method\]: expected one of 'klt', 'pips2', got 'mytracker'"
+    expected = (
+        r"\[tracking\.method\]: expected one of 'klt', 'klt\+pips2', 'pips2', got 'mytracker'"
+    )
     with pytest.raises(ConfigError, match=expected):
         load_project(path, check_files=False)
     monkeypatch.setitem(base._REGISTRY, "mytracker", lambda **kw: None)

@@ -157,3 +157,48 @@ def test_bad_inputs_name_what_was_expected(scene):
         track_sequence(f[:3], times=["2022-06-01T12:00Z"])
     with pytest.raises(InputError, match=r"stable \(N,\)"):
         track_sequence(f[:2], queries=scene["queries"], stable=np.ones(3, bool))
+
+
+def test_klt_plus_pips2_fills_what_klt_gives_up_and_keeps_the_rest(scene, tmp_path):
+    """The moving ground gets a new texture from frame 3 on: KLT gives its points up,
+    ``klt+pips2`` carries them on (PIPs++ with seeded random weights: the plumbing, not the
+    network's accuracy) and leaves every position KLT tracked as KLT alone gives it."""
+    torch = pytest.importorskip("torch")
+    from timelapse_velocity.tracking import FLAG_FILLED
+    from timelapse_velocity.tracking.pips2.checkpoint import make_official_layout_checkpoint
+
+    ckpt = make_official_layout_checkpoint(tmp_path / "model-000200000.pth", seed=0)
+    frames = [f.copy() for f in scene["frames"]]
+    other = np.clip(_texture(9)[:H, :W], 0, 255).astype(np.uint8)
+    for f in frames[3:]:
+        f[WINDOW] = other[WINDOW]
+    common = dict(queries=scene["queries"], mask=np.ones((H, W), bool), exclude=scene["moving"])
+    torch.set_num_threads(1)
+    klt = track_sequence(frames, **common, options=SequenceOptions(batch_frames=None))
+    both = track_sequence(
+        frames,
+        **common,
+        options=SequenceOptions(
+            method="klt+pips2",
+            tracker_options={
+                "checkpoint": ckpt,
+                "device": "cpu",
+                "pips2": {"iters": 1, "resolution": (64, 96)},
+            },
+            batch_frames=None,
+        ),
+    )
+    lost = (klt.column("flags") & FLAG_LOST) > 0
+    filled = (both.column("flags") & FLAG_FILLED) > 0
+    assert lost[:, scene["inner"]].any(axis=0).mean() >= 0.5  # KLT gives most of them up
+    np.testing.assert_array_equal(filled, lost)
+    assert both.column("valid")[filled].all() and np.isfinite(both.positions()[filled]).all()
+    assert (both.column("quality")[filled] == 0).all()
+    kept = ~lost
+    for col in ("x", "y", "quality", "match_sigma_px"):
+        np.testing.assert_array_equal(both.column(col)[kept], klt.column(col)[kept])
+    # a filled position's precision is that of its template matching nothing (NCC 0): the
+    # weakest its point gets in any frame
+    sigma = both.column("match_sigma_px")
+    worst = np.broadcast_to(np.nanmax(np.where(kept, sigma, np.nan), axis=0), sigma.shape)
+    assert (sigma[filled] >= worst[filled]).all()

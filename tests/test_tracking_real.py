@@ -46,9 +46,13 @@ def first_batch(real: Path = REAL) -> tuple[list, np.ndarray]:
     return files, frames, pips
 
 
-def analyse(real: Path = REAL, klt_options: dict | None = None) -> dict:
+def analyse(
+    real: Path = REAL, klt_options: dict | None = None, *, fill_from_pips: bool = False
+) -> dict:
     """Track the first batch (KLT, default options changed by ``klt_options``) and compare
-    with PIPs++ -> dict of arrays (see keys below)."""
+    with PIPs++ -> dict of arrays (see keys below). ``fill_from_pips``: the frames KLT did
+    not observe filled from the authors' PIPs++ tracks (``tracking.gap_fill``: what
+    ``method = "klt+pips2"`` does with the official checkpoint)."""
     import cv2
     import geopandas as gpd
     import pandas as pd
@@ -60,7 +64,14 @@ def analyse(real: Path = REAL, klt_options: dict | None = None) -> dict:
         homography_from_row,
     )
     from timelapse_velocity.stable_motion import fit_stable_motion
-    from timelapse_velocity.tracking import FLAG_INTERPOLATED, default_mask, make_tracker
+    from timelapse_velocity.tracking import (
+        FLAG_FILLED,
+        FLAG_INTERPOLATED,
+        TrackResult,
+        default_mask,
+        make_tracker,
+    )
+    from timelapse_velocity.tracking.gap_fill import fill_gaps
 
     files, frames, pips = first_batch(real)  # pips (S, 2025, 2)
     ids = pd.read_csv(real / "authors_3d" / "tracked_coordinates_1.txt", sep="\t")
@@ -73,7 +84,10 @@ def analyse(real: Path = REAL, klt_options: dict | None = None) -> dict:
 
     tracker = make_tracker("klt", **(klt_options or {}))
     res = tracker.track(frames, pips[0])
-    good = res.valid | ((res.flags & FLAG_INTERPOLATED) > 0)
+    if fill_from_pips:
+        ones = np.ones(pips.shape[:2])
+        res = fill_gaps(res, TrackResult(pips, ones, np.zeros_like(ones)))
+    good = res.valid | ((res.flags & (FLAG_INTERPOLATED | FLAG_FILLED)) > 0)
     ours = np.where(good[..., None], res.xy, np.nan)
 
     mask = default_mask(cv2.imread(str(files[0]))[..., ::-1])
@@ -101,6 +115,10 @@ def analyse(real: Path = REAL, klt_options: dict | None = None) -> dict:
             warnings.simplefilter("ignore", RuntimeWarning)
             out = {
                 "dates": [f.stem[1:7] for f in files],
+                "xy": ours,  # (S, N, 2) raw px, NaN where not tracked
+                "filled": (res.flags & FLAG_FILLED) > 0,  # (S, N)
+                "pips": pips,  # (S, N, 2) raw px, the authors' PIPs++ tracks
+                "queries": pips[0],
                 "stable": stable,
                 "moving": moving,
                 "diff": diff,
@@ -174,6 +192,29 @@ def test_wcam04_stable_area_still_and_close_to_authors_pips(wcam04):
     assert np.median(diff_week) < 0.5 and np.mean(diff_week < 1.0) >= 0.9
     # cumulative difference to PIPs++ in the stable area stays within a few px
     assert np.nanmax(r["diff_stable"]) < 3.0
+
+
+@pytest.mark.slow
+@pytest.mark.real
+def test_wcam04_klt_filled_from_pips_follows_the_moving_area_through(wcam04):
+    """``method = "klt+pips2"`` on the first batch, the authors' PIPs++ tracks standing in for
+    the network (the official checkpoint is not part of the project): every point followed
+    through the 19 frames, the stable ground nearly as still as with KLT alone."""
+    r = analyse(fill_from_pips=True)
+    print(
+        f"filled from PIPs++: tracked through stable {r['tracked_stable']:.3f}, moving "
+        f"{r['tracked_moving']:.3f}; stable weekly motion, median of the clear weeks "
+        f"{np.nanmedian(r['ours_stable_week'][r['clear_week']]):.3f} px (KLT alone "
+        f"{np.nanmedian(wcam04['ours_stable_week'][wcam04['clear_week']]):.3f}, PIPs++ "
+        f"{np.nanmedian(wcam04['pips_stable_week'][wcam04['clear_week']]):.3f})"
+    )
+    assert np.array_equal(r["clear_week"], wcam04["clear_week"])  # KLT's observations decide
+    assert r["tracked_moving"] >= 0.6 and r["tracked_stable"] >= 0.95  # measured 1.0 / 1.0
+    # measured 0.295 px (KLT alone 0.256, PIPs++ alone 0.587): the points KLT gives up carry
+    # the network's noise from there on
+    week = r["ours_stable_week"][r["clear_week"]]
+    assert np.nanmedian(week) < 0.3 and np.nanmax(week) < 1.0
+    assert np.nanmedian(week) < 0.6 * np.nanmedian(wcam04["pips_stable_week"][r["clear_week"]])
 
 
 def figure(r: dict, out: Path) -> None:

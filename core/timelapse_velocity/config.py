@@ -156,6 +156,12 @@ class TrackingSection:
             return {"checkpoint": self.checkpoint, "device": self.device}
         if self.method == "klt":
             return dataclasses.asdict(self.klt)
+        if self.method == "klt+pips2":
+            return {
+                "checkpoint": self.checkpoint,
+                "device": self.device,
+                "klt": dataclasses.asdict(self.klt),
+            }
         return {}
 
 
@@ -597,8 +603,8 @@ def _check_tracking(r, s, data):
         raise r.err("patch", f"expected an odd patch size (e.g. 5), got {s.patch}")
     if s.batch_overlap >= s.batch_frames:
         raise r.err("batch_overlap", "must be smaller than tracking.batch_frames")
-    if s.method == "pips2" and s.checkpoint is None:
-        raise r.err("checkpoint", 'method "pips2" needs the PIPs++ checkpoint (model-*.pth)')
+    if s.method in ("pips2", "klt+pips2") and s.checkpoint is None:
+        raise r.err("checkpoint", f'method "{s.method}" needs the PIPs++ checkpoint (model-*.pth)')
     return s
 
 

@@ -1,11 +1,13 @@
 """Point tracking: the Tracker contract, the classical KLT default, query layouts.
 
 ``make_tracker("klt")`` (default) or ``make_tracker("pips2", ...)`` (PIPs++ in ``pips2/``,
-imported lazily because it needs torch).
+imported lazily because it needs torch), ``make_tracker("klt+pips2", ...)`` (KLT with the
+frames it did not observe filled from PIPs++, ``gap_fill.py``).
 """
 
 from .base import (
     FLAG_FB_FAIL,
+    FLAG_FILLED,
     FLAG_INTERPOLATED,
     FLAG_LOST,
     FLAG_NAMES,
@@ -28,6 +30,7 @@ from .queries import (
 
 __all__ = [
     "FLAG_FB_FAIL",
+    "FLAG_FILLED",
     "FLAG_INTERPOLATED",
     "FLAG_LOST",
     "FLAG_NAMES",

@@ -22,12 +22,16 @@ FLAG_LOST = 2
 FLAG_UNSTABLE_FRAME = 4
 #: Forward-backward consistency check failed for this point in this frame.
 FLAG_FB_FAIL = 8
+#: Position taken from a second tracker's motion where the first did not observe the point
+#: (:mod:`.gap_fill`); ``quality`` is 0.
+FLAG_FILLED = 16
 
 FLAG_NAMES = {
     FLAG_INTERPOLATED: "interpolated",
     FLAG_LOST: "lost",
     FLAG_UNSTABLE_FRAME: "unstable_frame",
     FLAG_FB_FAIL: "fb_fail",
+    FLAG_FILLED: "filled",
 }
 
 
@@ -77,9 +81,10 @@ class TrackResult:
 
     @property
     def valid(self) -> np.ndarray:
-        """(S, N) bool: a finite position that was observed (not interpolated, not lost)."""
+        """(S, N) bool: a finite position that was observed (not interpolated, filled or
+        lost)."""
         finite = np.isfinite(self.xy).all(axis=2)
-        return finite & ((self.flags & (FLAG_INTERPOLATED | FLAG_LOST)) == 0)
+        return finite & ((self.flags & (FLAG_INTERPOLATED | FLAG_LOST | FLAG_FILLED)) == 0)
 
 
 #: the frames of a batch: S (H, W) uint8 grey images (or RGB where a tracker takes them)
@@ -122,6 +127,7 @@ class Tracker(Protocol):
 _REGISTRY: dict[str, str | Callable[..., Tracker]] = {
     "klt": "timelapse_velocity.tracking.klt:KLTTracker",
     "pips2": "timelapse_velocity.tracking.pips2.tracker:Pips2Tracker",
+    "klt+pips2": "timelapse_velocity.tracking.gap_fill:klt_filled_by_pips2",
 }
 
 
@@ -135,7 +141,8 @@ def available_trackers() -> list[str]:
 
 
 def make_tracker(method: str = "klt", **options) -> Tracker:
-    """Build the tracker named ``method`` ("klt" default, "pips2") with keyword options."""
+    """Build the tracker named ``method`` ("klt" default, "pips2", "klt+pips2") with keyword
+    options."""
     key = (method or "klt").lower()
     if key not in _REGISTRY:
         raise ConfigError(
