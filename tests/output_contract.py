@@ -5,7 +5,7 @@ added to but never renamed."""
 #: fields of the ``velocities`` layer of velocities.gpkg
 VELOCITY_FIELDS = """
 track_id t_start t_end dt_days dx_m dy_m dz_m v3d_m_per_day vh_m_per_day azimuth_deg zone
-above_lod sigma_m x_px y_px
+above_lod sigma_m x_px y_px interpolated filled
 """.split()
 #: the first columns of validation.csv, in this order
 VALIDATION_FIELDS = """

@@ -124,6 +124,26 @@ def test_invalid_end_drops_interval_and_short_dt_dropped():
     assert len(displacement_intervals(t2, min_dt_days=0.5)) == 0
 
 
+def test_intervals_say_which_end_was_interpolated_or_filled():
+    from timelapse_velocity.tracking import FLAG_FB_FAIL, FLAG_FILLED, FLAG_INTERPOLATED
+
+    t = make_tracks(n_moving=3, n_stable=3, n_frames=4)
+    t.loc[(t.track_id == 0) & (t.frame == 1), "flags"] = FLAG_INTERPOLATED
+    t.loc[(t.track_id == 1) & (t.frame == 3), "flags"] = FLAG_FILLED | FLAG_FB_FAIL
+    t.loc[(t.track_id == 2), "flags"] = FLAG_FB_FAIL  # observed everywhere
+    iv = displacement_intervals(t).set_index(["track_id", "t_start"]).sort_index()
+    start = {f: T0 + pd.Timedelta(days=7.0 * f) for f in range(3)}
+    interp = [(0, start[0]), (0, start[1])]  # both intervals that end or start at frame 1
+    assert sorted(iv.index[iv["interpolated"]]) == interp
+    assert list(iv.index[iv["filled"]]) == [(1, start[2])]  # the last interval of track 1
+    assert iv["interpolated"].dtype == bool and iv["filled"].sum() == 1
+    three = displacement_intervals(t, interval_frames=3)  # frames 0-3: ends only
+    assert not three.loc[three.track_id == 0, "interpolated"].any()
+    assert three.loc[three.track_id == 1, "filled"].all()
+    none = displacement_intervals(t.drop(columns="flags"))
+    assert not none["interpolated"].any() and not none["filled"].any()
+
+
 def test_interval_frames_spans_and_noise():
     """interval_frames = n: intervals from each track's first frame every n frames, the last
     one ending at the track's last frame (n to 2n - 1 frames); the velocity noise (stable

@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import InputError, require_columns
+from .tracking.base import FLAG_FILLED, FLAG_INTERPOLATED
 
 log = logging.getLogger(__name__)
 
@@ -87,8 +88,10 @@ def displacement_intervals(
     Columns: track_id, batch, kind, name, t_start, t_end, dt_days, E, N, H (start), dx_m,
     dy_m, dz_m, d3d_m, v3d_m_per_day, vh_m_per_day, vz_m_per_day, azimuth_deg (clockwise
     from grid north, 0..360), plunge_deg (positive downward), sigma_m (sqrt(s0^2 + s1^2)),
-    range_m (start), x_px, y_px (start reference px). Intervals shorter than
-    ``min_dt_days`` are dropped.
+    range_m (start), x_px, y_px (start reference px), interpolated / filled (bool: a
+    position at either end was interpolated in time / filled from a second tracker, by the
+    tracks' ``flags``; False without that column). Intervals shorter than ``min_dt_days``
+    are dropped.
     """
     check_track_columns(tracks3d)
     t = tracks3d.sort_values(["track_id", "frame"], kind="stable").reset_index(drop=True)
@@ -114,6 +117,13 @@ def displacement_intervals(
 
     def col(name, default):
         return a[name].to_numpy() if name in a.columns else np.full(len(a), default)
+
+    def either_end(bit):
+        if "flags" not in t.columns:
+            return np.zeros(len(a), bool)
+        fa = np.nan_to_num(a["flags"].to_numpy(float)).astype(np.int64)
+        fb = np.nan_to_num(b["flags"].to_numpy(float)).astype(np.int64)
+        return ((fa | fb) & bit) > 0
 
     s0 = col("sigma_m", np.nan).astype(float)
     s1 = b["sigma_m"].to_numpy(float) if "sigma_m" in b.columns else np.full(len(a), np.nan)
@@ -143,6 +153,8 @@ def displacement_intervals(
                 "range_m": col("range_m", np.nan).astype(float),
                 "x_px": col("x", np.nan).astype(float),
                 "y_px": col("y", np.nan).astype(float),
+                "interpolated": either_end(FLAG_INTERPOLATED),
+                "filled": either_end(FLAG_FILLED),
             }
         )
     keep = out["dt_days"] >= min_dt_days

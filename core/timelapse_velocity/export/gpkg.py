@@ -64,6 +64,8 @@ VELOCITY_FIELDS = {
     "x_px": "float64",
     "y_px": "float64",
     "outlier": "bool",
+    "interpolated": "bool",
+    "filled": "bool",
 }
 REQUIRED_VELOCITY = (
     "track_id",
@@ -187,6 +189,8 @@ def vectors_layer(velocities: pd.DataFrame, crs: str, path=None):
             "zone",
             "above_lod",
             "outlier",
+            "interpolated",
+            "filled",
         )
         if c in velocities.columns
     ]
