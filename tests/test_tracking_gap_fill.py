@@ -103,16 +103,19 @@ def test_mismatched_tracks_are_refused_with_their_shapes():
 
 
 class _TruthTracker:
-    """A secondary that knows where the points are (with a constant 2.5 px offset)."""
+    """A secondary that knows where the points are (with a constant 2.5 px offset); it
+    records the queries it was given."""
 
     def __init__(self, xy):
-        self.xy = xy
+        self.xy, self.queries = xy, None
 
     def track(self, frames, queries, *, progress=None):
+        self.queries = queries
         for t in range(1, len(frames)):
             if progress is not None:
                 progress(t, len(frames) - 1)
-        xy = self.xy + np.array([2.5, -1.5])
+        rows = [int(np.argmin(np.linalg.norm(self.xy[0] - q, axis=1))) for q in queries]
+        xy = self.xy[:, rows] + np.array([2.5, -1.5])
         xy[0] = queries
         return TrackResult(xy, np.ones(xy.shape[:2]), np.zeros(xy.shape[:2]))
 
@@ -130,8 +133,12 @@ def test_klt_filled_where_the_moving_patch_changes_appearance():
     klt = make_tracker("klt")
     alone = klt.track(frames, q)
     calls = []
-    tracker = GapFillTracker(klt, _TruthTracker(xy_true))
+    secondary = _TruthTracker(xy_true)
+    tracker = GapFillTracker(klt, secondary)
     res = tracker.track(frames, q, progress=lambda d, t: calls.append((d, t)))
+    # only the points KLT left without a position somewhere went to the secondary
+    gone = ~np.isfinite(alone.xy).all(axis=2).all(axis=0)
+    np.testing.assert_array_equal(secondary.queries, q[gone])
     assert calls[-1] == (14, 14) and [c[0] for c in calls] == sorted(c[0] for c in calls)
     assert tracker.match_window == klt.match_window and tracker.thread_safe is False
     lost = ~alone.valid[7] & moving
@@ -141,6 +148,11 @@ def test_klt_filled_where_the_moving_patch_changes_appearance():
     assert np.median(err[5:, lost]) <= 0.1 and err[5:, lost].max() <= 0.5
     assert np.array_equal(res.xy[alone.valid], alone.xy[alone.valid])
     assert RECT[0] < q[lost, 0].min()  # the filled points are the patch's
+    # nothing to fill: the secondary is not run
+    calls.clear()
+    quiet = _TruthTracker(xy_true)
+    GapFillTracker(klt, quiet).track(frames[:4], q[~gone], progress=lambda d, t: calls.append(d))
+    assert quiet.queries is None and calls[-1] == 2
 
 
 def test_klt_plus_pips2_from_the_registry(tmp_path):
@@ -159,3 +171,17 @@ def test_klt_plus_pips2_from_the_registry(tmp_path):
     alone = make_tracker("klt").track(frames, q)
     assert np.array_equal(res.xy[alone.valid], alone.xy[alone.valid])
     assert res.xy.shape == (4, 3, 2)
+
+
+def test_pips2_gives_a_point_the_same_track_with_fewer_queries(tmp_path):
+    """Why the secondary may be given only the points to fill: PIPs++ tracks each query on
+    its own (the same positions to the bit with a third of the queries)."""
+    torch = pytest.importorskip("torch")
+    from timelapse_velocity.tracking.pips2.checkpoint import make_official_layout_checkpoint
+
+    ckpt = make_official_layout_checkpoint(tmp_path / "model-000200000.pth", seed=0)
+    torch.set_num_threads(1)
+    frames, _ = sequence(5, width=160, height=128)
+    q = np.random.default_rng(0).uniform(20, 120, (40, 2))
+    tr = make_tracker("pips2", checkpoint=ckpt, device="cpu", iters=2, resolution=(64, 96))
+    np.testing.assert_array_equal(tr.track(frames, q).xy[:, ::3], tr.track(frames, q[::3]).xy)

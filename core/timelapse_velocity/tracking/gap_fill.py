@@ -97,18 +97,33 @@ class GapFillTracker:
         self, frames: Frames, queries: Queries, *, progress: Progress = None, motion: Motion = None
     ) -> TrackResult:
         """frames: S (H, W) uint8 grey images; queries (N, 2) px in frame 0 -> the primary's
-        TrackResult with its gaps filled (:func:`fill_gaps`). ``progress(done, total)``
-        counts both passes (``done`` of ``total`` of pass k reported as ``k * total + done``
-        of ``2 total``); ``motion`` goes to each tracker that takes it."""
-        results = []
-        for k, tracker in enumerate((self.primary, self.secondary)):
-            extra = {}
-            if "motion" in inspect.signature(tracker.track).parameters:
-                extra["motion"] = motion
+        TrackResult with its gaps filled (:func:`fill_gaps`). The secondary tracks only the
+        queries the primary left without a position in some frame (none when there are
+        none): a secondary that tracks each query on its own, as PIPs++ does, gives them
+        the same positions as with all queries. ``progress(done, total)`` counts both
+        passes (``done`` of ``total`` of pass k reported as ``k * total + done`` of
+        ``2 total``); ``motion`` goes to each tracker that takes it."""
+        queries = np.asarray(queries, dtype=np.float64)
+        first = self._run(self.primary, frames, queries, progress, motion, 0)
+        need = ~np.isfinite(first.xy).all(axis=2).all(axis=0)  # (N,) a frame without one
+        if not need.any():
             if progress is not None:
-                extra["progress"] = lambda done, total, k=k: progress(k * total + done, 2 * total)
-            results.append(tracker.track(frames, queries, **extra))
-        return fill_gaps(*results)
+                progress(2, 2)
+            return first
+        part = self._run(self.secondary, frames, queries[need], progress, motion, 1)
+        xy = np.full(first.xy.shape, np.nan)
+        xy[:, need] = part.xy
+        return fill_gaps(first, TrackResult(xy, np.zeros(xy.shape[:2]), np.zeros(xy.shape[:2])))
+
+    @staticmethod
+    def _run(tracker, frames, queries, progress, motion, k: int) -> TrackResult:
+        """``tracker.track`` as pass ``k`` of two (progress and motion passed on)."""
+        extra = {}
+        if "motion" in inspect.signature(tracker.track).parameters:
+            extra["motion"] = motion
+        if progress is not None:
+            extra["progress"] = lambda done, total: progress(k * total + done, 2 * total)
+        return tracker.track(frames, queries, **extra)
 
 
 def klt_filled_by_pips2(
