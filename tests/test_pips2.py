@@ -246,7 +246,7 @@ def test_tracker_gray_frames_resize_and_chaining(ckpt):
     assert calls == [(3, 5), (5, 5)]
     with pytest.raises(InputError):
         tr.track([np.zeros((96, 128, 2), np.uint8)] * 2, q)
-    with pytest.raises(InputError, match="tracking.resolution"):
+    with pytest.raises(InputError, match=r"tracking\.pips2\.resolution"):
         Pips2Tracker(ckpt, resolution=(32, 48))
 
 

@@ -36,6 +36,7 @@ from .schema import (
     setting,
 )
 from .tracking.klt_options import KLTOptions
+from .tracking.pips2_options import Pips2Options
 from .velocity_options import VelocityOptions
 
 # ----------------------------------------------------------------------------- sections
@@ -149,18 +150,20 @@ class TrackingSection:
     shift_correction: bool = True
     shift_model: str = setting("auto", choices=declared("stable_motion", "MODEL_CHOICES"))
     klt: KLTOptions = field(default_factory=KLTOptions)  # [tracking.klt]: the KLT cascade
+    pips2: Pips2Options = field(default_factory=Pips2Options)  # [tracking.pips2]: PIPs++
 
     def tracker_options(self) -> dict:
         """The keyword options of ``make_tracker(method, ...)`` for this section."""
+        network = {"checkpoint": self.checkpoint, "device": self.device}
         if self.method == "pips2":
-            return {"checkpoint": self.checkpoint, "device": self.device}
+            return {**network, **self.pips2.tracker_options()}
         if self.method == "klt":
             return dataclasses.asdict(self.klt)
         if self.method == "klt+pips2":
             return {
-                "checkpoint": self.checkpoint,
-                "device": self.device,
+                **network,
                 "klt": dataclasses.asdict(self.klt),
+                "pips2": self.pips2.tracker_options(),
             }
         return {}
 

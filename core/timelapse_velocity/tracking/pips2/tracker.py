@@ -63,18 +63,18 @@ class Pips2Tracker:
             except (TypeError, ValueError):
                 raise InputError(
                     f"expected 'full' or (height, width), got {resolution!r}",
-                    key="tracking.resolution",
+                    key="tracking.pips2.resolution",
                 ) from None
             if h < MIN_SIZE or w < MIN_SIZE:
                 raise InputError(
                     f"working resolution {resolution!r} too small "
                     f"(height and width >= {MIN_SIZE} px)",
-                    key="tracking.resolution",
+                    key="tracking.pips2.resolution",
                 )
             resolution = (h, w)
         if clip_frames is not None and int(clip_frames) < 2:
             raise InputError(
-                f"clip_frames must be >= 2, got {clip_frames!r}", key="tracking.clip_frames"
+                f"clip_frames must be >= 2, got {clip_frames!r}", key="tracking.pips2.clip_frames"
             )
         self.device = _resolve_device(device)
         self.iters = int(iters)
