@@ -185,3 +185,45 @@ def test_pips2_gives_a_point_the_same_track_with_fewer_queries(tmp_path):
     q = np.random.default_rng(0).uniform(20, 120, (40, 2))
     tr = make_tracker("pips2", checkpoint=ckpt, device="cpu", iters=2, resolution=(64, 96))
     np.testing.assert_array_equal(tr.track(frames, q).xy[:, ::3], tr.track(frames, q[::3]).xy)
+
+
+@pytest.mark.slow
+def test_track_stage_with_klt_plus_pips2_from_project_toml(sample_dir, tmp_path):
+    """``method = "klt+pips2"`` and ``[tracking.pips2]`` read from project.toml, through the
+    track stage on the sample scene (PIPs++ with seeded random weights at 96x128: the
+    plumbing): every grid position KLT gave is the default run's, the rest are filled."""
+    import shutil
+
+    pytest.importorskip("torch")
+    import pandas as pd
+
+    from timelapse_velocity.config import load_project
+    from timelapse_velocity.pipeline import run
+    from timelapse_velocity.tracking.pips2.checkpoint import make_official_layout_checkpoint
+
+    ckpt = make_official_layout_checkpoint(tmp_path / "model-000200000.pth", seed=0)
+    tracks = {}
+    for method in ("klt", "klt+pips2"):
+        d = tmp_path / method
+        shutil.copytree(sample_dir, d, ignore=shutil.ignore_patterns("out"))
+        toml = d / "project.toml"
+        text = toml.read_text()
+        assert '[tracking]\nmethod = "klt"' in text
+        if method != "klt":
+            text = text.replace(
+                '[tracking]\nmethod = "klt"',
+                f'[tracking]\nmethod = "{method}"\ncheckpoint = "{ckpt}"\ndevice = "cpu"',
+            )
+            text += "\n[tracking.pips2]\niters = 1\nresolution = [96, 128]\n"
+        toml.write_text(text)
+        project = load_project(toml)
+        run(project, until="track")
+        t = pd.read_parquet(project.output_dir / "work" / "tracks.parquet")
+        tracks[method] = t[t["kind"] == "grid"].sort_values(["batch", "track_id", "frame"])
+    klt, both = (tracks[m].reset_index(drop=True) for m in ("klt", "klt+pips2"))
+    filled = (both["flags"] & FLAG_FILLED) > 0
+    lost = (klt["flags"] & FLAG_LOST) > 0
+    assert lost.sum() >= 100 and (filled == lost).all()  # measured 1058 grid rows
+    assert both.loc[filled, "valid"].all() and (both.loc[filled, "quality"] == 0).all()
+    for col in ("x", "y", "x_raw", "y_raw", "quality", "match_sigma_px"):
+        np.testing.assert_array_equal(both.loc[~filled, col], klt.loc[~filled, col])

@@ -94,11 +94,15 @@ def analyse(
     H = estimate_homographies(lambda i: frames[i], len(frames), 0, mask=mask)
     Hs = [homography_from_row(H.iloc[i]) for i in range(len(frames))]
 
-    def stabilised(xy):
+    def stabilised(xy, left_out=None):
+        """Mapped to the reference frame and shift-corrected; the correction fitted without
+        the positions ``left_out`` (S, N) (filled ones, as the track stage does)."""
         ref = np.stack([apply_homography(Hs[i], xy[i]) for i in range(len(xy))])
-        return fit_stable_motion(ref, stable, targets=moving).apply(ref)
+        fit = ref if left_out is None else np.where(left_out[..., None], np.nan, ref)
+        return fit_stable_motion(fit, stable, targets=moving).apply(ref)
 
-    ours_ref, pips_ref = stabilised(ours), stabilised(pips)
+    filled = (res.flags & FLAG_FILLED) > 0
+    ours_ref, pips_ref = stabilised(ours, filled), stabilised(pips)
     weekly = lambda xy: np.linalg.norm(np.diff(xy, axis=0), axis=2)  # noqa: E731 (S-1, N)
     diff = np.linalg.norm(ours - pips, axis=2)  # raw px, (S, N)
     observed = res.valid[:, stable].mean(axis=1)
@@ -116,7 +120,7 @@ def analyse(
             out = {
                 "dates": [f.stem[1:7] for f in files],
                 "xy": ours,  # (S, N, 2) raw px, NaN where not tracked
-                "filled": (res.flags & FLAG_FILLED) > 0,  # (S, N)
+                "filled": filled,  # (S, N)
                 "pips": pips,  # (S, N, 2) raw px, the authors' PIPs++ tracks
                 "queries": pips[0],
                 "stable": stable,

@@ -23,6 +23,7 @@ from .frame_source import FrameSource
 from .stabilize import apply_homography
 from .stable_motion import StableMotion, fit_stable_motion
 from .tracking import (
+    FLAG_FILLED,
     FLAG_LOST,
     FLAG_UNSTABLE_FRAME,
     batch_ranges,
@@ -220,8 +221,10 @@ def track_batch(job: TrackBatch) -> pd.DataFrame:
             for kind, _, q in groups
         ]
     )
-    # the grid comes first in the groups (TrackBatch)
-    motion = stable_correction(xy_ref, stable, moving_grid(job.grid_zone, len(stable)), job)
+    # the grid comes first in the groups (TrackBatch); fitted on the positions the tracker
+    # gave, not on those a second tracker filled (noisier: tracking/gap_fill.py)
+    fit_xy = np.where(((flags & FLAG_FILLED) > 0)[..., None], np.nan, xy_ref)
+    motion = stable_correction(fit_xy, stable, moving_grid(job.grid_zone, len(stable)), job)
     frames = job.frames
     parts, off = [], 0
     for kind, names, q in groups:
@@ -353,8 +356,9 @@ def relabel_rows(
     n_grid = len(grid_zone)
     n_extra = int(point_all[extra].max()) + 1 if extra.any() else 0
     stable = np.concatenate([np.asarray(stable, bool), np.ones(n_extra, bool)])
-    # the columns track_batch fits on: the grid's points, then the stable group's
-    use = grid | extra
+    # the columns track_batch fits on: the grid's points, then the stable group's, without
+    # the positions a second tracker filled
+    use = (grid | extra) & ((rows["flags"].to_numpy() & FLAG_FILLED) == 0)
     col = np.where(grid, point_all, n_grid + point_all)[use]
     xy = np.full((len(frames), n_grid + n_extra, 2), np.nan)
     xy[fidx[use], col, 0] = xu[use]
