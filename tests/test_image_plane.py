@@ -60,6 +60,12 @@ def test_pixel_velocities_of_known_motion():
     t = _tracks()
     t.loc[(t["track_id"] == 1) & (t["frame"] == 1), "valid"] = False
     assert (pixel_velocities(t)["track_id"] == 1).sum() == 0  # both intervals touch it
+    assert not pv["interpolated"].any() and not pv["filled"].any()  # no flags column
+    t = _tracks().assign(flags=0)
+    t.loc[(t["track_id"] == 2) & (t["frame"] == 2), "flags"] = 16 | 8  # filled, fb_fail
+    pv = pixel_velocities(t).set_index(["track_id", "t_start"]).sort_index()
+    assert pv["filled"].tolist() == [False, False, False, True]  # track 2, frames 1-2
+    assert not pv["interpolated"].any()
 
 
 def test_pixel_velocities_over_several_frames():

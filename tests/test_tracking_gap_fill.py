@@ -158,6 +158,7 @@ def test_klt_filled_where_the_moving_patch_changes_appearance():
 def test_klt_plus_pips2_from_the_registry(tmp_path):
     torch = pytest.importorskip("torch")
     from timelapse_velocity.tracking.pips2.checkpoint import make_official_layout_checkpoint
+    from timelapse_velocity.tracking.pips2.tracker import Pips2Tracker
 
     ckpt = make_official_layout_checkpoint(tmp_path / "model-000200000.pth", seed=0)
     torch.set_num_threads(1)
@@ -166,7 +167,8 @@ def test_klt_plus_pips2_from_the_registry(tmp_path):
     tr = make_tracker(
         "klt+pips2", checkpoint=ckpt, device="cpu", pips2={"iters": 1, "resolution": (64, 96)}
     )
-    assert isinstance(tr, GapFillTracker) and tr.version.startswith(f"fill:{KLTTracker.version}+")
+    assert isinstance(tr, GapFillTracker)
+    assert tr.version == f"fill:{KLTTracker.version}+{Pips2Tracker.version}"
     res = tr.track(frames, q)
     alone = make_tracker("klt").track(frames, q)
     assert np.array_equal(res.xy[alone.valid], alone.xy[alone.valid])

@@ -118,13 +118,6 @@ def displacement_intervals(
     def col(name, default):
         return a[name].to_numpy() if name in a.columns else np.full(len(a), default)
 
-    def either_end(bit):
-        if "flags" not in t.columns:
-            return np.zeros(len(a), bool)
-        fa = np.nan_to_num(a["flags"].to_numpy(float)).astype(np.int64)
-        fb = np.nan_to_num(b["flags"].to_numpy(float)).astype(np.int64)
-        return ((fa | fb) & bit) > 0
-
     s0 = col("sigma_m", np.nan).astype(float)
     s1 = b["sigma_m"].to_numpy(float) if "sigma_m" in b.columns else np.full(len(a), np.nan)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -153,14 +146,24 @@ def displacement_intervals(
                 "range_m": col("range_m", np.nan).astype(float),
                 "x_px": col("x", np.nan).astype(float),
                 "y_px": col("y", np.nan).astype(float),
-                "interpolated": either_end(FLAG_INTERPOLATED),
-                "filled": either_end(FLAG_FILLED),
+                "interpolated": either_end(a, b, FLAG_INTERPOLATED),
+                "filled": either_end(a, b, FLAG_FILLED),
             }
         )
     keep = out["dt_days"] >= min_dt_days
     if (~keep).any():
         log.warning("%d intervals shorter than %.2f days dropped", int((~keep).sum()), min_dt_days)
     return out[keep].reset_index(drop=True)
+
+
+def either_end(start: pd.DataFrame, end: pd.DataFrame, bit: int) -> np.ndarray:
+    """(n,) bool: the tracking flag ``bit`` is set at the ``start`` or ``end`` row (n rows
+    each, a ``flags`` column) of each interval; all False without that column."""
+    if "flags" not in start.columns:
+        return np.zeros(len(start), bool)
+    fa = np.nan_to_num(start["flags"].to_numpy(float)).astype(np.int64)
+    fb = np.nan_to_num(end["flags"].to_numpy(float)).astype(np.int64)
+    return ((fa | fb) & bit) > 0
 
 
 def interval_ends(t: pd.DataFrame, n: int) -> pd.DataFrame:

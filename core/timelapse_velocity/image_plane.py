@@ -12,8 +12,9 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .displacements import interval_ends
+from .displacements import either_end, interval_ends
 from .errors import require_columns
+from .tracking.base import FLAG_FILLED, FLAG_INTERPOLATED
 
 SECONDS_PER_DAY = 86_400.0
 COLUMNS = ("track_id", "batch", "kind", "name", "frame", "time", "x", "y", "valid")
@@ -27,7 +28,8 @@ def pixel_velocities(tracks: pd.DataFrame, interval_frames: int = 1) -> pd.DataF
     Columns: track_id, batch, kind, name, image_zone, t_start, t_end (tz-aware), dt_days,
     x_px, y_px (start, reference-frame px), dx_px, dy_px (px), d_px, v_px_per_day,
     vx_px_per_day, vy_px_per_day (y down), direction_deg (image direction of motion,
-    clockwise from image up, 0..360).
+    clockwise from image up, 0..360), interpolated / filled (bool: a position at either end
+    interpolated in time / filled from a second tracker; False without a ``flags`` column).
     """
     require_columns(tracks, COLUMNS, "tracks")
     t = tracks.sort_values(["track_id", "frame"], kind="stable").reset_index(drop=True)
@@ -60,6 +62,8 @@ def pixel_velocities(tracks: pd.DataFrame, interval_frames: int = 1) -> pd.DataF
                 "vx_px_per_day": dx / dt,
                 "vy_px_per_day": dy / dt,
                 "direction_deg": np.mod(np.degrees(np.arctan2(dx, -dy)), 360.0),
+                "interpolated": either_end(a, b, FLAG_INTERPOLATED),
+                "filled": either_end(a, b, FLAG_FILLED),
             }
         )
     tz = t["time"].dt.tz

@@ -43,6 +43,10 @@ class Pips2Tracker:
     update damping of the reference (see :meth:`Pips2.forward`).
     """
 
+    #: enters the batch cache key (as ``KLTTracker.version``): bump it when a change of the
+    #: network code or of this adapter changes the tracks, so cached batches are recomputed
+    version = "1"
+
     def __init__(
         self,
         checkpoint,
