@@ -31,7 +31,7 @@ from timelapse_velocity.tracking import make_tracker
 from timelapse_velocity.tracking.brightness import normalize_frame
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from error_budget import _scene_dirs  # noqa: E402  (benchmarks/error_budget.py)
+from script_io import emit, scene_dirs  # noqa: E402  (benchmarks/script_io.py)
 
 MODES = {"deforming": {}, "square": {"strain_neighbours": 0}}
 
@@ -92,14 +92,12 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, help="also write the JSON here")
     a = ap.parse_args(argv)
     rows = []
-    for scene in _scene_dirs(a.dirs):
+    for scene in scene_dirs(a.dirs):
         rows.append(scene_errors(scene, a.step))
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     body = ",\n  ".join(json.dumps(r) for r in rows)  # one scene a line
     text = f'{{"step_px": {a.step}, "rows": [\n  {body}\n]}}'
-    print(text)
-    if a.out:
-        a.out.write_text(text + "\n")
+    emit(text, a.out)
     return 0
 
 

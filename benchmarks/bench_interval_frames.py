@@ -25,6 +25,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from script_io import emit  # benchmarks/ (the script's folder) is on sys.path
+
 #: metrics reported per scene and n (keys of scene_truth_metrics)
 METRICS = (
     "intervals",
@@ -82,9 +84,7 @@ def main() -> None:
                 rows.append(row)
                 print(json.dumps(row), file=sys.stderr)
     text = json.dumps({"runs": str(args.dir), "rows": rows}, indent=1)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    emit(text, args.out)
 
 
 if __name__ == "__main__":

@@ -29,6 +29,8 @@ import sys
 import time
 from pathlib import Path
 
+from script_io import emit  # benchmarks/ (the script's folder) is on sys.path
+
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared/real/grabengufer_wcam04/images"
 SAMPLE = ROOT / "sample_data/images"
@@ -264,9 +266,7 @@ def main(argv=None) -> int:
         result["stabilize"] = r
 
     text = json.dumps(result, indent=2)
-    print(text)
-    if a.out:
-        a.out.write_text(text + "\n")
+    emit(text, a.out)
     return 0
 
 

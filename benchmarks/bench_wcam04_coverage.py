@@ -27,6 +27,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from script_io import emit, require_real_data  # benchmarks/ (the script's folder)
 
 TESTS = Path(__file__).resolve().parents[1] / "tests"
 sys.path.insert(0, str(TESTS))
@@ -104,8 +105,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, help="also write the JSON here")
     args = ap.parse_args()
-    if not (REAL / "images").is_dir():
-        sys.exit(f"real data not found at {REAL}: set TLV_REAL_DATA")
+    require_real_data(REAL)
     runs = [(name, changes, False) for name, changes in VARIANTS.items()]
     runs += [(f"{name}, filled from PIPs++", VARIANTS[name], True) for name in FILLED]
     rows = []
@@ -130,9 +130,7 @@ def main() -> None:
         },
     }
     text = json.dumps(out, indent=1)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    emit(text, args.out)
 
 
 if __name__ == "__main__":

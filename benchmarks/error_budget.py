@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from script_io import scene_dirs  # benchmarks/ (the script's folder) is on sys.path
 
 from timelapse_velocity.camera import Camera
 from timelapse_velocity.georeference import backproject
@@ -45,16 +46,6 @@ from timelapse_velocity.sample.scene import _tracer, _View, load_truth
 
 TERMS = ("registration", "backprojection", "image", "timing")
 PIXEL_TERMS = ("tracking_px", "stabilisation_px")
-
-
-def _scene_dirs(paths) -> list[Path]:
-    out = []
-    for p in map(Path, paths):
-        if (p / "truth" / "scene.json").is_file():
-            out.append(p)
-        else:
-            out += sorted(q for q in p.glob("s*") if (q / "truth" / "scene.json").is_file())
-    return out
 
 
 def _intervals(work: Path) -> pd.DataFrame:
@@ -231,7 +222,7 @@ def main(argv=None) -> int:
     ap.add_argument("--figure", type=Path, help="write the bar chart (PNG)")
     a = ap.parse_args(argv)
     rows = []
-    for d in _scene_dirs(a.dirs):
+    for d in scene_dirs(a.dirs):
         try:
             rows.append(scene_budget(d))
         except FileNotFoundError as exc:

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from script_io import emit, require_real_data  # benchmarks/ (the script's folder)
 
 TESTS = Path(__file__).resolve().parents[1] / "tests"
 sys.path.insert(0, str(TESTS))
@@ -58,8 +59,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, help="also write the JSON here")
     args = ap.parse_args()
-    if not (REAL / "images").is_dir():
-        sys.exit(f"real data not found at {REAL}: set TLV_REAL_DATA")
+    require_real_data(REAL)
     files, frames, pips = first_batch(REAL)
     moving = np.flatnonzero(analyse(REAL, {})["moving"])
     s = len(frames)
@@ -93,9 +93,7 @@ def main() -> None:
         },
     }
     text = json.dumps(out, indent=1)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    emit(text, args.out)
 
 
 if __name__ == "__main__":
